@@ -1,0 +1,3 @@
+"""Spatial Temporal Reasoning Models: vision-only localisation."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,61 @@
+"""One error hierarchy for the whole core.
+
+Adapters (gRPC, REST, CLI) map these once; the core never knows about status codes.
+"""
+
+from __future__ import annotations
+
+
+class STRMError(Exception):
+    """Base of every error the core raises on purpose."""
+
+
+class InvalidFrame(STRMError):
+    """A frame could not be decoded or is outside the accepted limits."""
+
+
+class NoModelForPosition(STRMError):
+    """No registered model covers the requested position."""
+
+    def __init__(self, lat: float, lon: float, message: str | None = None):
+        self.lat, self.lon = lat, lon
+        super().__init__(message or f"no model covers lat={lat:.6f} lon={lon:.6f}")
+
+
+class SessionNotFound(STRMError):
+    """The session id is unknown or has expired."""
+
+
+class Overloaded(STRMError):
+    """A bounded queue or limit is full; the caller should retry later."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0):
+        self.retry_after_s = retry_after_s
+        super().__init__(message)
+
+
+class ValidationFailed(STRMError):
+    """An artifact (bundle, manifest, upload) failed validation; carries every reason found."""
+
+    def __init__(self, reasons: list[str], subject: str = "input"):
+        self.reasons = list(reasons)
+        self.subject = subject
+        super().__init__(f"{subject} failed validation: " + "; ".join(self.reasons))
+
+
+class CheckpointError(STRMError):
+    """A checkpoint file is missing, truncated, foreign or inconsistent with its config."""
+
+
+class BundleError(STRMError):
+    """A model bundle cannot be loaded (missing file, bad manifest, sha256 mismatch)."""
+
+
+class DataFormatError(STRMError):
+    """A raw input file (video, log, image) is malformed. Names the file and, for text, the line."""
+
+    def __init__(self, path: object, message: str, line: int | None = None):
+        self.path = str(path)
+        self.line = line
+        where = f"{self.path}:{line}" if line is not None else self.path
+        super().__init__(f"{where}: {message}")
