@@ -1,0 +1,26 @@
+"""strm export CHECKPOINT --out BUNDLE_DIR"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("export", help="export a checkpoint to a bundle (3 ONNX graphs + manifest.json)")
+    p.add_argument("checkpoint", help="a .safetensors checkpoint written by strm train")
+    p.add_argument("--out", required=True, help="bundle directory to write")
+    p.add_argument("--name", default="region", help="region slug for the manifest (default: region)")
+    p.add_argument("--version", type=int, default=1, help="bundle version, a positive integer")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from strm.checkpoint import load_checkpoint
+    from strm.export import export_bundle
+
+    model, extra = load_checkpoint(args.checkpoint)
+    region = extra.get("region_bbox")
+    out = export_bundle(model, args.out, name=args.name, version=args.version,
+                        region_bbox=tuple(region) if region else None)
+    print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters)")
+    return 0

@@ -1,0 +1,160 @@
+"""Export a trained STRM to a bundle: three ONNX graphs + manifest.json.
+
+  encoder.onnx  fpp (N, 3, H, W) float32 in [0, 1]        -> mu (N, D)
+  head.onnx     mu (B, L, D), 1 <= L <= seq_len           -> coords (B, L, 2), coord_logvar (B, L, 2), latent (B, L, D)
+  decoder.onnx  latent (N, D)                             -> gmp (N, 3, Hg, Wg) in [0, 1]
+
+Batch and window length are dynamic axes.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+from strm.manifest import GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec, sha256_file, write_manifest
+from strm.model import STRM
+
+OPSET = 17
+
+
+class _Encoder(nn.Module):
+    def __init__(self, model: STRM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, fpp: torch.Tensor) -> torch.Tensor:
+        return self.model.encode(fpp)
+
+
+class _Head(nn.Module):
+    def __init__(self, model: STRM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, mu: torch.Tensor):
+        out = self.model.run_head(mu)
+        return out.coords, out.coord_logvar, out.latent
+
+
+class _Decoder(nn.Module):
+    def __init__(self, model: STRM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return self.model.decode(latent)
+
+
+def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str], axes: dict) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation chatter
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            input_names=inputs,
+            output_names=outputs,
+            dynamic_axes=axes,
+            opset_version=OPSET,
+            do_constant_folding=True,
+            dynamo=False,
+            external_data=False,
+        )
+
+
+def export_graphs(model: STRM, out_dir: Path) -> dict[str, Path]:
+    cfg = model.cfg
+    model = model.eval()
+    out_dir = Path(out_dir)
+    paths = {key: out_dir / fname for key, fname in GRAPH_FILES.items()}
+    h, w = cfg.fpp_size
+    with torch.no_grad():
+        _export(
+            _Encoder(model).eval(), (torch.rand(2, 3, h, w),), paths["encoder"], ["fpp"], ["mu"],
+            {"fpp": {0: "batch"}, "mu": {0: "batch"}},
+        )
+        window = min(cfg.seq_len, 3) if cfg.seq_len > 1 else 1
+        _export(
+            _Head(model).eval(), (torch.randn(2, window, cfg.latent_dim),), paths["head"], ["mu"],
+            ["coords", "coord_logvar", "latent"],
+            {name: {0: "batch", 1: "window"} for name in ("mu", "coords", "coord_logvar", "latent")},
+        )
+        if model.decoder is not None:
+            _export(
+                _Decoder(model).eval(), (torch.randn(2, cfg.latent_dim),), paths["decoder"], ["latent"], ["gmp"],
+                {"latent": {0: "batch"}, "gmp": {0: "batch"}},
+            )
+        else:
+            paths["decoder"] = _write_no_decoder(out_dir / GRAPH_FILES["decoder"], cfg.latent_dim)
+    model.eval()  # the exporter restores each wrapper's mode, and a fresh wrapper starts in train mode
+    return paths
+
+
+def _write_no_decoder(path: Path, latent_dim: int) -> Path:
+    """A model trained without reconstruction has no decoder. The bundle still carries a
+    decoder graph, so every bundle has the same three files, but it yields an empty batch of
+    images: consumers check manifest.with_recon before asking for a GMP."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    inp = helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["batch", latent_dim])
+    out = helper.make_tensor_value_info("gmp", TensorProto.FLOAT, ["batch", 0])
+    shape = helper.make_node("Shape", ["latent"], ["shape"], start=0, end=1)
+    zero = helper.make_tensor("zero", TensorProto.INT64, [1], [0])
+    concat = helper.make_node("Concat", ["shape", "zero"], ["out_shape"], axis=0)
+    fill = helper.make_node("ConstantOfShape", ["out_shape"], ["gmp"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [0.0]))
+    graph = helper.make_graph([shape, concat, fill], "no_decoder", [inp], [out], initializer=[zero])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)]), str(path))
+    return path
+
+
+def export_bundle(
+    model: STRM,
+    out_dir: str | os.PathLike,
+    name: str = "region",
+    version: int = 1,
+    region_bbox: tuple[float, float, float, float] | None = None,
+    metrics: BundleMetrics | None = None,
+) -> Path:
+    """Write a complete bundle directory. It appears under `out_dir` only once complete."""
+    cfg = model.cfg
+    if cfg.norm_bbox is None:
+        raise ValueError("the model's config has no norm_bbox; a bundle cannot map coordinates to lat/lon")
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        paths = export_graphs(model, staging)
+        norm = BBox(**dict(zip(("min_lat", "min_lon", "max_lat", "max_lon"), cfg.norm_bbox)))
+        region = BBox(**dict(zip(("min_lat", "min_lon", "max_lat", "max_lon"), region_bbox))) if region_bbox else norm
+        manifest = BundleManifest(
+            name=name,
+            version=version,
+            arch=cfg.arch,
+            region_bbox=region,
+            norm_bbox=norm,
+            fpp=ImageSpec(height=cfg.fpp_size[0], width=cfg.fpp_size[1]),
+            gmp=GMPSpec(height=cfg.gmp_size[0], width=cfg.gmp_size[1], meters_per_pixel=cfg.gmp_meters_per_pixel),
+            seq_len=cfg.seq_len,
+            frame_interval_s=cfg.frame_interval_s,
+            latent_dim=cfg.latent_dim,
+            with_recon=cfg.with_recon,
+            config=cfg.to_dict(),
+            metrics=metrics or BundleMetrics(),
+            files={p.name: sha256_file(p) for p in paths.values()},
+        )
+        write_manifest(staging, manifest)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out_dir

@@ -1,0 +1,149 @@
+"""The bundle manifest: how to feed a bundle's graphs and how to read their outputs.
+
+A bundle is `manifest.json` + `encoder.onnx` + `head.onnx` + `decoder.onnx`, and must be
+usable from its manifest alone. This module is torch-free; `model_registry` builds on it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+MANIFEST_NAME = "manifest.json"
+GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decoder.onnx"}
+SCHEMA_VERSION = 1
+_SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
+
+
+class BBox(BaseModel):
+    """A WGS84 box. Crossing the antimeridian is not supported: split such a region in two."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min_lat: float = Field(ge=-90, le=90)
+    min_lon: float = Field(ge=-180, le=180)
+    max_lat: float = Field(ge=-90, le=90)
+    max_lon: float = Field(ge=-180, le=180)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "BBox":
+        if not self.min_lat < self.max_lat:
+            raise ValueError(f"min_lat ({self.min_lat}) must be < max_lat ({self.max_lat})")
+        if not self.min_lon < self.max_lon:
+            raise ValueError(
+                f"min_lon ({self.min_lon}) must be < max_lon ({self.max_lon}); "
+                "boxes across the antimeridian are not supported"
+            )
+        return self
+
+    def contains(self, lat: float, lon: float) -> bool:
+        return self.min_lat <= lat <= self.max_lat and self.min_lon <= lon <= self.max_lon
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        return (self.min_lat, self.min_lon, self.max_lat, self.max_lon)
+
+
+class ImageSpec(BaseModel):
+    """How a frame becomes the encoder's input tensor: resize to (height, width), RGB,
+    multiply by `scale`, lay out as NCHW float32."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    height: int = Field(gt=0, le=4096)
+    width: int = Field(gt=0, le=4096)
+    channels: Literal[3] = 3
+    color_order: Literal["RGB"] = "RGB"
+    layout: Literal["NCHW"] = "NCHW"
+    dtype: Literal["float32"] = "float32"
+    scale: float = 1.0 / 255.0
+
+
+class GMPSpec(ImageSpec):
+    """The decoder's output image, in [0, 1] after dividing the uint8 image by 255."""
+
+    meters_per_pixel: float = Field(gt=0)
+
+
+class BundleMetrics(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    auc: float | None = Field(default=None, ge=0, le=1)
+    auc_t_max_m: float | None = Field(default=None, gt=0)
+    median_m: float | None = Field(default=None, ge=0)
+    test_drives: list[str] = Field(default_factory=list)
+
+
+class BundleManifest(BaseModel):
+    """manifest.json of a bundle. `files` maps each file name to its sha256 hex digest."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    name: str
+    version: int = Field(ge=1)
+    arch: Literal["transformer", "rnn"]
+    region_bbox: BBox
+    norm_bbox: BBox
+    fpp: ImageSpec
+    gmp: GMPSpec
+    seq_len: int = Field(gt=0, le=1024)
+    frame_interval_s: float = Field(gt=0)
+    latent_dim: int = Field(gt=0)
+    with_recon: bool = True
+    config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
+    metrics: BundleMetrics = Field(default_factory=BundleMetrics)
+    created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc))
+    files: dict[str, str] = Field(description="file name -> sha256 hex")
+
+    @field_validator("name")
+    @classmethod
+    def _slug(cls, value: str) -> str:
+        if not _SLUG.match(value):
+            raise ValueError(f"name {value!r} must be a slug: lowercase letters, digits and '-'")
+        return value
+
+    @field_validator("files")
+    @classmethod
+    def _graphs_listed(cls, files: dict[str, str]) -> dict[str, str]:
+        missing = [f for f in GRAPH_FILES.values() if f not in files]
+        if missing:
+            raise ValueError(f"files must list {missing}")
+        for fname, digest in files.items():
+            if "/" in fname or "\\" in fname or fname.startswith("."):
+                raise ValueError(f"file name {fname!r} must be a plain name")
+            if not re.fullmatch(r"[0-9a-f]{64}", digest):
+                raise ValueError(f"sha256 of {fname!r} is not 64 hex digits")
+        return files
+
+    @property
+    def ref(self) -> str:
+        return f"{self.name}@{self.version}"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_manifest(bundle_dir: Path) -> BundleManifest:
+    path = Path(bundle_dir) / MANIFEST_NAME
+    return BundleManifest.model_validate_json(path.read_bytes())
+
+
+def write_manifest(bundle_dir: Path, manifest: BundleManifest) -> Path:
+    path = Path(bundle_dir) / MANIFEST_NAME
+    path.write_text(manifest.model_dump_json(indent=2) + "\n")
+    return path
+
+
+def manifest_json_schema() -> str:
+    return json.dumps(BundleManifest.model_json_schema(), indent=2)

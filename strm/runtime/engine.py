@@ -1,0 +1,139 @@
+"""onnxruntime sessions over a bundle's three graphs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from strm.errors import BundleError, InvalidFrame
+from strm.manifest import GRAPH_FILES, BundleManifest, read_manifest, sha256_file
+from strm.runtime.geo import CoordinateFrame
+
+
+class HeadResult(NamedTuple):
+    coords: np.ndarray  # (B, L, 2) normalised (lat, lon)
+    coord_logvar: np.ndarray  # (B, L, 2)
+    latent: np.ndarray  # (B, L, D)
+
+
+def session_options(intra_op_threads: int = 0) -> ort.SessionOptions:
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.intra_op_num_threads = intra_op_threads
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    return opts
+
+
+class Runtime:
+    """A loaded bundle. Thread-safe for concurrent `run` calls (onnxruntime sessions are)."""
+
+    def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0):
+        self.bundle_dir = Path(bundle_dir)
+        try:
+            self.manifest: BundleManifest = read_manifest(self.bundle_dir)
+        except FileNotFoundError as exc:
+            raise BundleError(f"{self.bundle_dir}: no manifest.json") from exc
+        except ValueError as exc:  # pydantic.ValidationError is a ValueError
+            raise BundleError(f"{self.bundle_dir}/manifest.json is invalid: {exc}") from exc
+        if verify:
+            self.verify()
+        opts = session_options(intra_op_threads)
+        providers = ["CPUExecutionProvider"]
+        try:
+            self._sessions = {
+                key: ort.InferenceSession(str(self.bundle_dir / fname), sess_options=opts, providers=providers)
+                for key, fname in GRAPH_FILES.items()
+            }
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
+        self.frame = CoordinateFrame.from_bbox(self.manifest.norm_bbox)
+        self.fpp_hw = (self.manifest.fpp.height, self.manifest.fpp.width)
+        self.gmp_hw = (self.manifest.gmp.height, self.manifest.gmp.width)
+
+    def verify(self) -> None:
+        """Refuse a bundle whose files do not match the sha256 in its manifest."""
+        for fname, expected in self.manifest.files.items():
+            path = self.bundle_dir / fname
+            if not path.is_file():
+                raise BundleError(f"{path}: listed in the manifest but missing")
+            actual = sha256_file(path)
+            if actual != expected:
+                raise BundleError(f"{path}: sha256 {actual[:12]}... does not match the manifest's {expected[:12]}...")
+
+    @property
+    def ref(self) -> str:
+        return self.manifest.ref
+
+    @property
+    def seq_len(self) -> int:
+        return self.manifest.seq_len
+
+    @property
+    def frame_interval_s(self) -> float:
+        return self.manifest.frame_interval_s
+
+    @property
+    def latent_dim(self) -> int:
+        return self.manifest.latent_dim
+
+    # -- input
+
+    def preprocess(self, frames_rgb: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """uint8 RGB frames (N, H, W, 3) of any size -> encoder input (N, 3, h, w) float32."""
+        h, w = self.fpp_hw
+        out = np.empty((len(frames_rgb), 3, h, w), dtype=np.float32)
+        for i, frame in enumerate(frames_rgb):
+            if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+                raise InvalidFrame(f"frame {i}: expected uint8 (H, W, 3) RGB, got {frame.dtype} {frame.shape}")
+            if frame.shape[:2] != (h, w):
+                # INTER_AREA is the right filter for the usual case, shrinking a camera frame
+                frame = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+            out[i] = frame.transpose(2, 0, 1)
+        out *= np.float32(self.manifest.fpp.scale)
+        return out
+
+    # -- the three graphs
+
+    def encode(self, fpp: np.ndarray) -> np.ndarray:
+        """(N, 3, h, w) float32 -> mu (N, D)."""
+        return self._sessions["encoder"].run(None, {"fpp": np.ascontiguousarray(fpp, dtype=np.float32)})[0]
+
+    def encode_frames(self, frames_rgb) -> np.ndarray:
+        return self.encode(self.preprocess(frames_rgb))
+
+    def head(self, mu_window: np.ndarray) -> HeadResult:
+        """(B, L, D) with 1 <= L <= seq_len -> HeadResult."""
+        mu_window = np.ascontiguousarray(mu_window, dtype=np.float32)
+        if mu_window.ndim != 3 or not 1 <= mu_window.shape[1] <= self.seq_len:
+            raise ValueError(f"window must be (B, L<= {self.seq_len}, D), got {mu_window.shape}")
+        coords, logvar, latent = self._sessions["head"].run(None, {"mu": mu_window})
+        return HeadResult(coords, logvar, latent)
+
+    def decode(self, latent: np.ndarray) -> np.ndarray:
+        """(N, D) -> GMP (N, 3, Hg, Wg) float32 in [0, 1]."""
+        if not self.manifest.with_recon:
+            raise BundleError(f"{self.ref} was trained without reconstruction and has no decoder")
+        return self._sessions["decoder"].run(None, {"latent": np.ascontiguousarray(latent, dtype=np.float32)})[0]
+
+    @staticmethod
+    def gmp_to_uint8(gmp: np.ndarray) -> np.ndarray:
+        """(N, 3, H, W) in [0, 1] -> (N, H, W, 3) uint8 RGB."""
+        return np.clip(gmp.transpose(0, 2, 3, 1) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+    # -- coordinates
+
+    def to_latlon(self, norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.frame.denormalise(norm)
+
+    def from_latlon(self, lat, lon) -> np.ndarray:
+        return self.frame.normalise(lat, lon)
+
+    def accuracy_m(self, coord_logvar: np.ndarray) -> np.ndarray:
+        return self.frame.accuracy_radius_m(coord_logvar)
