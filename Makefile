@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/strm demo
+	$(BIN)/strm smoke
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
