@@ -18,6 +18,7 @@ from strm.errors import STRMError
 COMMAND_MODULES = [
     "strm.commands.smoke",
     "strm.commands.export",
+    "strm.commands.train",
 ]
 
 

@@ -1,0 +1,333 @@
+"""Training as the paper does it: Adam, batch 16, KL annealing, early stopping (patience 5)
+on a validation set of 10 % of the training data, best/last checkpoints and resume.
+
+Runs on one process (CPU or CUDA) or under `torchrun` with DistributedDataParallel (NCCL on
+GPUs, gloo on CPUs). Only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
+
+from strm.checkpoint import load_checkpoint, save_checkpoint
+from strm.data.dataset import DriveDataset
+from strm.data.torch_dataset import make_splits
+from strm.model import STRM, KLAnnealing, STRMConfig
+
+# Model sizes per preset. fpp/gmp sizes and the normalisation box come from the dataset.
+PRESETS: dict[str, dict] = {
+    # A few minutes on 2 CPU cores, end to end, for tests and the demo.
+    "smoke": dict(
+        model=dict(latent_dim=64, d_model=64, n_layer=2, n_head=4, d_ff=128, seq_len=8, frame_interval_s=2.0,
+                   enc_channels=(16, 32, 32, 32), dec_channels=(64, 32, 32, 16, 16), coord_hidden=64, dropout=0.0),
+        train=dict(lr=2e-3, max_epochs=60, kl_anneal_steps=200, decode_steps=2, max_minutes=2.0, stride=1),
+    ),
+    # Between the two: trains in well under 45 min on this 2-core machine.
+    "medium": dict(
+        model=dict(latent_dim=256, d_model=128, n_layer=4, n_head=8, d_ff=256, seq_len=12, frame_interval_s=5.0,
+                   dec_channels=(128, 64, 64, 32, 32), coord_hidden=128, dropout=0.05),
+        train=dict(lr=1e-3, max_epochs=40, kl_anneal_steps=2000, decode_steps=2, max_minutes=40.0, stride=2),
+    ),
+    # The paper's configuration.
+    "paper": dict(model=dict(), train=dict(lr=1e-4, max_epochs=200, kl_anneal_steps=10_000, decode_steps=4,
+                                           max_minutes=None, stride=1)),
+}
+
+
+@dataclass
+class TrainConfig:
+    dataset: str
+    out: str
+    preset: str = "smoke"
+    arch: str = "transformer"
+    rnn_cell: str = "gru"
+    with_recon: bool = True
+    test_drives: Sequence[str] = ()
+    lr: float | None = None
+    batch_size: int = 16
+    max_epochs: int | None = None
+    kl_anneal_steps: int | None = None
+    patience: int = 5
+    decode_steps: int | None = None  # GMP-decoded steps per sequence; None = preset, 0 = all
+    val_fraction: float = 0.1
+    seed: int = 0
+    max_minutes: float | None = None
+    stride: int | None = None
+    num_workers: int = 0
+    device: str = "auto"
+    resume: bool = False
+    model_overrides: dict = field(default_factory=dict)
+
+    def resolved(self) -> "TrainConfig":
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
+        defaults = PRESETS[self.preset]["train"]
+        return replace(self, **{k: (defaults[k] if getattr(self, k) is None else getattr(self, k)) for k in defaults})
+
+
+def model_config_for(cfg: TrainConfig, data: DriveDataset) -> STRMConfig:
+    info = data.info
+    nb = info.norm_bbox
+    params = {**PRESETS[cfg.preset]["model"], **cfg.model_overrides}
+    return STRMConfig(
+        **params,
+        arch=cfg.arch,
+        rnn_cell=cfg.rnn_cell,
+        with_recon=cfg.with_recon,
+        fpp_size=tuple(info.fpp_size),
+        gmp_size=tuple(info.gmp_size),
+        norm_bbox=(nb.min_lat, nb.min_lon, nb.max_lat, nb.max_lon),
+        gmp_meters_per_pixel=info.gmp_m_per_px,
+    )
+
+
+# ----------------------------------------------------------------------------- distributed
+
+
+@dataclass(frozen=True)
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_kind: str) -> Dist:
+    if "RANK" not in os.environ or int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return Dist()
+    backend = "nccl" if device_kind == "cuda" else "gloo"
+    dist.init_process_group(backend=backend)
+    return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def pick_device(requested: str, d: Dist) -> torch.device:
+    if requested == "auto":
+        requested = "cuda" if torch.cuda.is_available() else "cpu"
+    if requested == "cuda":
+        return torch.device("cuda", d.local_rank)
+    return torch.device(requested)
+
+
+def all_mean(value: float, d: Dist, device: torch.device) -> float:
+    if d.world == 1:
+        return value
+    t = torch.tensor([value], dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return float(t.item()) / d.world
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def pick_decode_steps(seq_len: int, k: int, generator: torch.Generator) -> list[int] | None:
+    """Always decode the last step (the one a stream reports) plus k-1 random others."""
+    if k <= 0 or k >= seq_len:
+        return None
+    others = torch.randperm(seq_len - 1, generator=generator)[: k - 1].tolist()
+    return sorted(others) + [seq_len - 1]
+
+
+def _batch_to(batch: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return (batch["fpp"].to(device, non_blocking=True), batch["coords"].to(device, non_blocking=True),
+            batch["gmp"].to(device, non_blocking=True))
+
+
+@torch.no_grad()
+def evaluate_loss(model: STRM, loader: DataLoader, device: torch.device, beta: float) -> dict[str, float]:
+    """Validation loss at the current beta; coordinate error also in normalised units."""
+    model.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    for batch in loader:
+        fpp, coords, gmp = _batch_to(batch, device)
+        out = model(fpp)
+        terms = model.loss(out, coords, gmp, beta)
+        b = fpp.shape[0]
+        for key, value in terms._asdict().items():
+            sums[key] = sums.get(key, 0.0) + float(value) * b
+        n += b
+    return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train and return a summary (best val loss, epochs, wall time, paths)."""
+    cfg = cfg.resolved()
+    device_kind = "cuda" if cfg.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+    d = init_distributed(device_kind)
+    device = pick_device(cfg.device, d)
+    seed_everything(cfg.seed + d.rank)
+    out_dir = Path(cfg.out)
+    if d.main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+
+    data = DriveDataset(cfg.dataset)
+    if not cfg.test_drives:
+        raise ValueError("name at least one held-out test drive (--test-drives); a test drive never trains")
+    mcfg = model_config_for(cfg, data)
+    train_ds, val_ds, _, split = make_splits(
+        data, cfg.test_drives, seq_len=mcfg.seq_len, frame_interval_s=mcfg.frame_interval_s,
+        stride=cfg.stride, val_fraction=cfg.val_fraction, seed=cfg.seed,
+    )
+    if len(train_ds) == 0 or len(val_ds) == 0:
+        raise ValueError(
+            f"the split left {len(train_ds)} training and {len(val_ds)} validation windows of "
+            f"{mcfg.seq_len} x {mcfg.frame_interval_s} s; record longer drives or use a smaller preset"
+        )
+
+    model = STRM(mcfg).to(device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    annealing = KLAnnealing(total_steps=cfg.kl_anneal_steps)
+    state = {"epoch": 0, "step": 0, "best_val": math.inf, "bad_epochs": 0, "elapsed_s": 0.0}
+    if cfg.resume:
+        state = _resume(out_dir, model, optimiser, annealing, state, device)
+    ddp_model = DistributedDataParallel(model) if d.world > 1 else model
+
+    sampler = DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, seed=cfg.seed) if d.world > 1 else None
+    loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
+                        num_workers=cfg.num_workers, drop_last=len(train_ds) >= cfg.batch_size * d.world,
+                        pin_memory=device.type == "cuda", persistent_workers=cfg.num_workers > 0)
+    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, num_workers=cfg.num_workers)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    extra = {
+        "region_bbox": list(data.info.region_bbox),
+        "dataset": str(Path(cfg.dataset).resolve()),
+        "test_drives": list(cfg.test_drives),
+        "val_mode": split.val_mode,
+        "preset": cfg.preset,
+        "seed": cfg.seed,
+    }
+    if d.main:
+        (out_dir / "config.json").write_text(json.dumps(
+            {"model": mcfg.to_dict(), "train": {k: v for k, v in asdict(cfg).items()}, "split": {
+                "train_windows": len(train_ds), "val_windows": len(val_ds), "val_mode": split.val_mode,
+                "test_drives": list(cfg.test_drives)}}, indent=2, default=list))
+        print(f"training {mcfg.arch}{'' if mcfg.with_recon else ' (no recon)'} preset={cfg.preset} "
+              f"{model.num_parameters() / 1e6:.2f} M params on {device} x{d.world}: "
+              f"{len(train_ds)} train / {len(val_ds)} val windows ({split.val_mode})")
+
+    log = open(out_dir / "metrics.jsonl", "a") if d.main else None
+    budget_s = cfg.max_minutes * 60 if cfg.max_minutes else math.inf
+    started = time.perf_counter() - state["elapsed_s"]
+    stop_reason = "max_epochs"
+    try:
+        while state["epoch"] < cfg.max_epochs:
+            epoch = state["epoch"]
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            ddp_model.train()
+            bar = tqdm(loader, desc=f"epoch {epoch}", disable=not d.main, leave=False, dynamic_ncols=True)
+            sums = {"total": 0.0, "recon": 0.0, "kl": 0.0, "coord": 0.0, "accuracy_nll": 0.0}
+            batches = 0
+            for batch in bar:
+                fpp, coords, gmp = _batch_to(batch, device)
+                steps = pick_decode_steps(mcfg.seq_len, cfg.decode_steps, generator)
+                beta = annealing.step()
+                out = ddp_model(fpp, decode_steps=steps)
+                terms = model.loss(out, coords, gmp, beta)
+                optimiser.zero_grad(set_to_none=True)
+                terms.total.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+                optimiser.step()
+                state["step"] += 1
+                batches += 1
+                for key, value in terms._asdict().items():
+                    sums[key] += float(value)
+                bar.set_postfix(loss=f"{float(terms.total):.4f}", coord=f"{float(terms.coord):.4f}",
+                                recon=f"{float(terms.recon):.4f}", kl=f"{float(terms.kl):.4f}", beta=f"{beta:.2f}")
+                if time.perf_counter() - started > budget_s:
+                    break
+            val = evaluate_loss(model, val_loader, device, beta=annealing.beta())
+            val_total = all_mean(val["total"], d, device)
+            state["epoch"] += 1
+            state["elapsed_s"] = time.perf_counter() - started
+            improved = val_total < state["best_val"]
+            if improved:
+                state["best_val"], state["bad_epochs"] = val_total, 0
+            else:
+                state["bad_epochs"] += 1
+            if d.main:
+                record = {"epoch": epoch, "step": state["step"], "beta": annealing.beta(),
+                          "elapsed_s": round(state["elapsed_s"], 2),
+                          **{f"train_{k}": v / max(batches, 1) for k, v in sums.items()},
+                          **{f"val_{k}": v for k, v in val.items()}, "best": improved}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                print(f"epoch {epoch}: train {record['train_total']:.4f} (coord {record['train_coord']:.4f}) "
+                      f"val {val_total:.4f} (coord {val['coord']:.4f}){' *' if improved else ''} "
+                      f"[{state['elapsed_s']:.0f} s]")
+                meta = {**extra, "epoch": epoch, "step": state["step"], "val_loss": val_total}
+                if improved:
+                    save_checkpoint(out_dir / "best.safetensors", model, meta)
+                save_checkpoint(out_dir / "last.safetensors", model, meta)
+                _save_state(out_dir, optimiser, annealing, state)
+            if state["bad_epochs"] >= cfg.patience:
+                stop_reason = "early_stopping"
+                break
+            if state["elapsed_s"] > budget_s:
+                stop_reason = "time_budget"
+                break
+    finally:
+        if log:
+            log.close()
+        if d.world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+    summary = {"best_val_loss": state["best_val"], "epochs": state["epoch"], "steps": state["step"],
+               "wall_s": round(state["elapsed_s"], 1), "stop_reason": stop_reason, "run_dir": str(out_dir),
+               "world_size": d.world, "device": str(device)}
+    if d.main:
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(f"done: {stop_reason} after {state['epoch']} epochs, best val {state['best_val']:.4f}, "
+              f"{state['elapsed_s']:.0f} s -> {out_dir / 'best.safetensors'}")
+    return summary
+
+
+def _save_state(out_dir: Path, optimiser, annealing: KLAnnealing, state: dict) -> None:
+    """Optimiser and loop state beside last.safetensors; plain tensors and numbers only, so
+    it loads with weights_only=True."""
+    payload = {"optimiser": optimiser.state_dict(), "annealing": annealing.state_dict(),
+               "state": {k: float(v) if isinstance(v, float) else v for k, v in state.items()},
+               "torch_rng": torch.get_rng_state()}
+    tmp = out_dir / "last.state.pt.tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, out_dir / "last.state.pt")
+
+
+def _resume(out_dir: Path, model: STRM, optimiser, annealing: KLAnnealing, state: dict, device) -> dict:
+    ckpt, state_file = out_dir / "last.safetensors", out_dir / "last.state.pt"
+    if not ckpt.is_file() or not state_file.is_file():
+        raise FileNotFoundError(f"--resume needs {ckpt} and {state_file}")
+    loaded, _ = load_checkpoint(ckpt)
+    if loaded.cfg != model.cfg:
+        raise ValueError(f"{ckpt} was trained with another model config; resume with the same preset and flags")
+    model.load_state_dict(loaded.state_dict())
+    payload = torch.load(state_file, map_location=device, weights_only=True)
+    optimiser.load_state_dict(payload["optimiser"])
+    annealing.load_state_dict(payload["annealing"])
+    torch.set_rng_state(payload["torch_rng"].cpu())
+    restored = {**state, **payload["state"]}
+    print(f"resumed from epoch {restored['epoch']} step {restored['step']} (best val {restored['best_val']:.4f})")
+    return restored
