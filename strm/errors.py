@@ -59,3 +59,16 @@ class DataFormatError(STRMError):
         self.line = line
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {message}")
+
+
+class ModelNotFound(STRMError):
+    """A model reference (name, name@version or name@alias) names nothing in the registry."""
+
+    def __init__(self, ref: str, message: str | None = None):
+        self.ref = ref
+        super().__init__(message or f"no model {ref!r} in the registry")
+
+
+class VersionExists(ValidationFailed):
+    """An upload reuses a (name, version) that is taken, or is not above every version the
+    name has had: versions are immutable and never reused. Adapters may map it to 409."""

@@ -26,10 +26,10 @@ class BBox(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    min_lat: float = Field(ge=-90, le=90)
-    min_lon: float = Field(ge=-180, le=180)
-    max_lat: float = Field(ge=-90, le=90)
-    max_lon: float = Field(ge=-180, le=180)
+    min_lat: float = Field(ge=-90, le=90, description="southern edge, degrees WGS84")
+    min_lon: float = Field(ge=-180, le=180, description="western edge, degrees WGS84")
+    max_lat: float = Field(ge=-90, le=90, description="northern edge, degrees WGS84")
+    max_lon: float = Field(ge=-180, le=180, description="eastern edge, degrees WGS84")
 
     @model_validator(mode="after")
     def _ordered(self) -> "BBox":
@@ -61,22 +61,22 @@ class ImageSpec(BaseModel):
     color_order: Literal["RGB"] = "RGB"
     layout: Literal["NCHW"] = "NCHW"
     dtype: Literal["float32"] = "float32"
-    scale: float = 1.0 / 255.0
+    scale: float = Field(default=1.0 / 255.0, gt=0, description="uint8 pixel value x scale = tensor value")
 
 
 class GMPSpec(ImageSpec):
     """The decoder's output image, in [0, 1] after dividing the uint8 image by 255."""
 
-    meters_per_pixel: float = Field(gt=0)
+    meters_per_pixel: float = Field(gt=0, description="ground size of one GMP pixel")
 
 
 class BundleMetrics(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    auc: float | None = Field(default=None, ge=0, le=1)
-    auc_t_max_m: float | None = Field(default=None, gt=0)
-    median_m: float | None = Field(default=None, ge=0)
-    test_drives: list[str] = Field(default_factory=list)
+    auc: float | None = Field(default=None, ge=0, le=1, description="area under the error CDF up to auc_t_max_m")
+    auc_t_max_m: float | None = Field(default=None, gt=0, description="T_max of the AUC, metres")
+    median_m: float | None = Field(default=None, ge=0, description="median position error on the test drives, metres")
+    test_drives: list[str] = Field(default_factory=list, description="ids of the drives the metrics come from")
 
 
 class BundleManifest(BaseModel):
@@ -85,20 +85,20 @@ class BundleManifest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     schema_version: Literal[1] = SCHEMA_VERSION
-    name: str
-    version: int = Field(ge=1)
+    name: str = Field(description="region slug: lowercase letters, digits and '-', at most 63 characters")
+    version: int = Field(ge=1, description="monotonic per name; (name, version) is immutable once registered")
     arch: Literal["transformer", "rnn"]
-    region_bbox: BBox
-    norm_bbox: BBox
-    fpp: ImageSpec
-    gmp: GMPSpec
-    seq_len: int = Field(gt=0, le=1024)
-    frame_interval_s: float = Field(gt=0)
-    latent_dim: int = Field(gt=0)
-    with_recon: bool = True
+    region_bbox: BBox = Field(description="where the model is served; the registry indexes this box")
+    norm_bbox: BBox = Field(description="the box that maps lat/lon to the head's normalised [0, 1]^2 coordinates")
+    fpp: ImageSpec = Field(description="the encoder's input frame")
+    gmp: GMPSpec = Field(description="the decoder's output satellite view")
+    seq_len: int = Field(gt=0, le=1024, description="the head's longest window, in frames")
+    frame_interval_s: float = Field(gt=0, description="time between the frames of a window, seconds")
+    latent_dim: int = Field(gt=0, description="D, the width of mu and latent")
+    with_recon: bool = Field(default=True, description="False: the decoder graph is a stub yielding an empty batch")
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
-    created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc))
+    created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")
     files: dict[str, str] = Field(description="file name -> sha256 hex")
 
     @field_validator("name")
