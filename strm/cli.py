@@ -18,6 +18,8 @@ from strm.errors import STRMError
 COMMAND_MODULES = [
     "strm.commands.smoke",
     "strm.commands.export",
+    "strm.commands.simulate",
+    "strm.commands.dataset",
     "strm.commands.train",
 ]
 

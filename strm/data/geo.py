@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,9 +22,8 @@ GEOTIFF_EXTENSIONS = (".tif", ".tiff")
 PLAIN_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
 
-@dataclass(frozen=True)
-class BBox:
-    """WGS84 bounding box, in the order the dataset stores it."""
+class BBox(NamedTuple):
+    """WGS84 bounding box, in the order the dataset stores it (a tuple, so list(bbox) works)."""
 
     min_lat: float
     min_lon: float
@@ -65,11 +64,10 @@ class BaseImage:
     def to_pixel(self, lat, lon) -> tuple[np.ndarray, np.ndarray]:
         """Continuous pixel coordinates; (0.5, 0.5) is the centre of the top-left pixel."""
         x, y = self._to_crs.transform(np.asarray(lon, float), np.asarray(lat, float))
-        col, row = self.inverse * (np.asarray(x), np.asarray(y))
-        return np.asarray(col), np.asarray(row)
+        return _apply(self.inverse, np.asarray(x), np.asarray(y))
 
     def to_latlon(self, col, row) -> tuple[np.ndarray, np.ndarray]:
-        x, y = self.transform * (np.asarray(col, float), np.asarray(row, float))
+        x, y = _apply(self.transform, np.asarray(col, float), np.asarray(row, float))
         lon, lat = self._to_wgs.transform(np.asarray(x), np.asarray(y))
         return np.asarray(lat), np.asarray(lon)
 
@@ -100,6 +98,18 @@ class BaseImage:
         _, jac = self.local_frame(float(lat), float(lon))
         return float(1.0 / math.sqrt(abs(np.linalg.det(jac))))
 
+    def downsampled(self, factor: int) -> "BaseImage":
+        """The image averaged down by an integer factor, so crops at coarser resolution
+        do not alias (warpAffine only interpolates, it does not low-pass)."""
+        import cv2
+        from affine import Affine
+
+        if factor <= 1:
+            return self
+        w, h = self.width // factor, self.height // factor
+        small = cv2.resize(self.rgb[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_AREA)
+        return BaseImage(small, self.transform * Affine.scale(factor), self.crs, self.path)
+
     def crop(self, lat: float, lon: float, ground_m: float, size_px: int,
              heading_deg: float | None = None) -> np.ndarray | None:
         """A size_px x size_px RGB crop covering ground_m x ground_m centred on the fix.
@@ -128,6 +138,11 @@ class BaseImage:
         return cv2.warpAffine(self.rgb, matrix, (size_px, size_px),
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
+
+
+def _apply(t, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply an affine.Affine to arrays (spelled out: the operator changed across versions)."""
+    return t.a * u + t.b * v + t.c, t.d * u + t.e * v + t.f
 
 
 def load_base_image(region_dir: str | Path) -> BaseImage:

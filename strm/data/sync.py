@@ -77,16 +77,20 @@ def _interp_angle(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(s, c)) % 360.0  # NaN in, NaN out
 
 
-def course_deg(lat: np.ndarray, lon: np.ndarray, min_step_m: float = 0.05) -> np.ndarray:
-    """Course over ground along a sequence of positions (central differences), NaN while still."""
-    lat = np.asarray(lat, float)
-    lon = np.asarray(lon, float)
-    if len(lat) < 2:
-        return np.full(len(lat), np.nan)
-    north = np.gradient(lat) * 111_320.0
-    east = np.gradient(lon) * 111_320.0 * np.cos(np.radians(lat))
+def course_at(track: Track, t: np.ndarray, half_window_s: float = 1.0, min_move_m: float = 0.3) -> np.ndarray:
+    """Course over ground at times t from the positions half_window_s before and after.
+
+    Differencing over a window (not neighbouring fixes) keeps cm-level RTK noise from
+    turning into heading noise at walking speed. NaN where the vehicle barely moved.
+    """
+    t = np.asarray(t, float)
+    clip = lambda x: np.clip(x, track.t[0], track.t[-1])  # noqa: E731
+    a = interpolate_track(track, clip(t - half_window_s), np.inf)
+    b = interpolate_track(track, clip(t + half_window_s), np.inf)
+    north = (b.lat - a.lat) * 111_320.0
+    east = (b.lon - a.lon) * 111_320.0 * np.cos(np.radians(a.lat))
     course = np.degrees(np.arctan2(east, north)) % 360.0
-    course[np.hypot(east, north) < min_step_m] = np.nan
+    course[np.hypot(east, north) < min_move_m] = np.nan
     return course
 
 
