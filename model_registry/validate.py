@@ -1,0 +1,456 @@
+"""The upload gate: what an uploaded bundle must pass before anything is stored.
+
+An upload is received into a private staging directory (an archive is extracted there, a
+directory is copied there, so nothing can change under the checks), then validated. Every
+check runs and every reason is reported: size limits, safe archive members, the manifest
+schema, sha256 of every file, `onnx.checker`, graph inputs/outputs against the manifest, a
+test inference on zeros with finite outputs, and the region box.
+
+Archive extraction never lets a member name touch the filesystem: each accepted member is
+copied, by its validated base name, into a file this module creates. Links, devices,
+absolute paths and `..` are refused outright, and `tarfile.data_filter` double-checks.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+import os
+import tarfile
+import zlib
+from pathlib import Path, PurePosixPath
+from typing import Iterable, NamedTuple
+
+import numpy as np
+
+from model_registry import _faults
+from model_registry.index import bbox_problems
+from strm.errors import ValidationFailed
+from strm.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest
+
+_COPY_CHUNK = 1 << 20
+
+
+class UploadLimits(NamedTuple):
+    max_upload_bytes: int = 4 << 30  # the archive as sent
+    max_unpacked_bytes: int = 8 << 30  # all files of the bundle together
+    max_members: int = 32  # archive members (files and directories)
+    max_manifest_bytes: int = 1 << 20
+
+
+class ValidBundle(NamedTuple):
+    dir: Path  # the staging directory, holding exactly the manifest and the files it lists
+    manifest: BundleManifest
+    manifest_sha256: str  # of manifest.json as uploaded, byte for byte
+
+
+# --------------------------------------------------------------------------- receiving
+
+
+def receive_stream(chunks: Iterable[bytes], dest: Path, max_bytes: int) -> int:
+    """Write `chunks` to `dest`, stopping as soon as they pass `max_bytes`."""
+    total = 0
+    with open(dest, "xb") as fh:
+        for chunk in chunks:
+            total += len(chunk)
+            if total > max_bytes:
+                raise ValidationFailed([f"upload exceeds the size limit of {max_bytes} bytes"], subject="upload")
+            fh.write(chunk)
+            _faults.point("streaming")
+        fh.flush()
+        os.fsync(fh.fileno())
+    return total
+
+
+def member_problem(m: tarfile.TarInfo) -> str | None:
+    """Why an archive member is refused, or None. Pure: looks at the header only."""
+    name = m.name
+    if "\x00" in name or "\\" in name:
+        return f"{name!r}: member names may not hold NUL or backslash"
+    if name.startswith("/") or (len(name) > 1 and name[1] == ":"):
+        return f"{name!r}: absolute path"
+    if ".." in PurePosixPath(name).parts:
+        return f"{name!r}: path escapes the bundle ('..')"
+    if m.issym():
+        return f"{name!r}: symbolic link (to {m.linkname!r}) is not allowed"
+    if m.islnk():
+        return f"{name!r}: hard link (to {m.linkname!r}) is not allowed"
+    if m.ischr() or m.isblk():
+        return f"{name!r}: device file is not allowed"
+    if m.isfifo():
+        return f"{name!r}: FIFO is not allowed"
+    if m.issparse():
+        return f"{name!r}: sparse file is not allowed"
+    if not (m.isreg() or m.isdir()):
+        return f"{name!r}: unsupported member type {m.type!r}"
+    return None
+
+
+def split_member_path(name: str) -> tuple[str, str | None]:
+    """(top directory or "", base name or None for a directory entry). Bundles are flat:
+    the files sit at the archive's top level or inside one directory."""
+    parts = [p for p in PurePosixPath(name).parts if p != "."]
+    if len(parts) == 1:
+        return "", parts[0]
+    if len(parts) == 2:
+        return parts[0], parts[1]
+    raise ValueError(f"{name!r}: nested path; a bundle's files sit at one level")
+
+
+def _copy_bounded(src, dst_path: Path, size: int) -> None:
+    with open(dst_path, "xb") as out:
+        left = size
+        while left > 0:
+            block = src.read(min(_COPY_CHUNK, left))
+            if not block:
+                raise EOFError(f"{dst_path.name}: archive ended inside the file")
+            out.write(block)
+            left -= len(block)
+        out.flush()
+        os.fsync(out.fileno())
+
+
+def extract_archive(archive: Path, dest: Path, limits: UploadLimits) -> list[str]:
+    """Extract a .tar.gz (or plain .tar) into the empty directory `dest`; every reason it
+    is refused. Stream mode: one pass, no seeking, so a stream never needs to fit twice."""
+    reasons: list[str] = []
+    seen: set[str] = set()
+    tops: set[str] = set()
+    count = total = 0
+    try:
+        size = archive.stat().st_size
+        if size > limits.max_upload_bytes:
+            return [f"upload is {size} bytes, over the limit of {limits.max_upload_bytes}"]
+        with tarfile.open(archive, mode="r|*") as tf:
+            for m in tf:
+                count += 1
+                if count > limits.max_members:
+                    reasons.append(f"archive has more than {limits.max_members} members")
+                    break
+                problem = member_problem(m)
+                if problem is None:
+                    try:  # belt and braces: the stdlib's own 'data' policy must agree
+                        tarfile.data_filter(m, str(dest))
+                    except tarfile.FilterError as exc:
+                        problem = f"{m.name!r}: {exc}"
+                if problem:
+                    reasons.append(problem)
+                    continue
+                try:
+                    top, base = split_member_path(m.name)
+                except ValueError as exc:
+                    reasons.append(str(exc))
+                    continue
+                if m.isdir():
+                    continue  # directories are implied by the files' paths
+                tops.add(top)
+                if base in seen:
+                    reasons.append(f"{m.name!r}: duplicate file {base!r}")
+                    continue
+                seen.add(base)
+                total += m.size
+                if total > limits.max_unpacked_bytes:
+                    reasons.append(f"archive unpacks to more than {limits.max_unpacked_bytes} bytes")
+                    break
+                if base.startswith("."):
+                    reasons.append(f"{m.name!r}: hidden file")
+                    continue
+                if not reasons:  # once refused, only headers are read
+                    src = tf.extractfile(m)
+                    assert src is not None  # a regular file
+                    _copy_bounded(src, dest / base, m.size)
+    except (tarfile.TarError, EOFError, zlib.error, gzip.BadGzipFile) as exc:
+        reasons.append(f"archive is truncated or corrupt: {exc}")
+    if len(tops) > 1:
+        shown = sorted(t or "(top level)" for t in tops)
+        reasons.append(f"files must sit at the archive's top level or in one directory, found {shown}")
+    if count == 0 and not reasons:
+        reasons.append("archive is empty")
+    return reasons
+
+
+def copy_bundle_dir(src: Path, dest: Path, limits: UploadLimits) -> list[str]:
+    """Copy a bundle directory into `dest`, holding it to the archive rules."""
+    reasons: list[str] = []
+    entries = sorted(os.scandir(src), key=lambda e: e.name)
+    if len(entries) > limits.max_members:
+        return [f"bundle directory has {len(entries)} entries, more than {limits.max_members}"]
+    total = 0
+    plain = []
+    for e in entries:
+        if e.is_symlink():
+            reasons.append(f"{e.name!r}: symbolic link is not allowed")
+        elif not e.is_file(follow_symlinks=False):
+            reasons.append(f"{e.name!r}: only plain files are allowed in a bundle")
+        elif e.name.startswith("."):
+            reasons.append(f"{e.name!r}: hidden file")
+        else:
+            total += e.stat(follow_symlinks=False).st_size
+            plain.append(e)
+    if total > limits.max_unpacked_bytes:
+        reasons.append(f"bundle is {total} bytes, over the limit of {limits.max_unpacked_bytes}")
+    if reasons:
+        return reasons
+    for e in plain:
+        # O_NOFOLLOW: the entry was a plain file when listed and must still be one now
+        fd = os.open(e.path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        with os.fdopen(fd, "rb") as fh:
+            _copy_bounded(fh, dest / e.name, os.fstat(fd).st_size)
+    return reasons
+
+
+# --------------------------------------------------------------------------- the manifest
+
+
+def _pydantic_reasons(exc) -> list[str]:
+    return [f"manifest: {'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()]
+
+
+def check_manifest(raw: bytes) -> tuple[BundleManifest | None, list[str]]:
+    from pydantic import ValidationError
+
+    try:
+        return BundleManifest.model_validate_json(raw), []
+    except ValidationError as exc:
+        return None, _pydantic_reasons(exc)
+
+
+def check_region(manifest: BundleManifest) -> list[str]:
+    return [f"region_bbox: {r}" for r in bbox_problems(*manifest.region_bbox.as_tuple())]
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _sha256_path(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(_COPY_CHUNK):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def check_files(bundle: Path, listed: dict[str, str]) -> list[str]:
+    """The bundle holds exactly the listed files, each with its listed sha256."""
+    reasons = []
+    present = {p.name for p in bundle.iterdir()} - {MANIFEST_NAME}
+    for fname in sorted(set(listed) - present):
+        reasons.append(f"{fname}: listed in the manifest but missing")
+    for fname in sorted(present - set(listed)):
+        reasons.append(f"{fname}: present but not listed in the manifest's files")
+    for fname in sorted(present & set(listed)):
+        actual = _sha256_path(bundle / fname)
+        if actual != listed[fname]:
+            reasons.append(f"{fname}: sha256 {actual} does not match the manifest's {listed[fname]}")
+    return reasons
+
+
+# --------------------------------------------------------------------------- the graphs
+
+DYN = None  # a dimension that must be dynamic (batch, window)
+
+
+class TensorSpec(NamedTuple):
+    name: str
+    dims: tuple[int | None, ...]
+
+
+class GraphSpec(NamedTuple):
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+
+def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
+    """What strm.export writes and strm.runtime feeds, from the manifest alone."""
+    d = m.latent_dim
+    gmp = TensorSpec("gmp", (DYN, 3, m.gmp.height, m.gmp.width) if m.with_recon else (DYN, 0))
+    return {
+        "encoder": GraphSpec((TensorSpec("fpp", (DYN, m.fpp.channels, m.fpp.height, m.fpp.width)),),
+                             (TensorSpec("mu", (DYN, d)),)),
+        "head": GraphSpec((TensorSpec("mu", (DYN, DYN, d)),),
+                          (TensorSpec("coords", (DYN, DYN, 2)), TensorSpec("coord_logvar", (DYN, DYN, 2)),
+                           TensorSpec("latent", (DYN, DYN, d)))),
+        "decoder": GraphSpec((TensorSpec("latent", (DYN, d)),), (gmp,)),
+    }
+
+
+def _dims(value_info) -> list[int | str | None]:
+    """A graph tensor's dims: an int (fixed), a str (symbolic) or None (unknown)."""
+    out: list[int | str | None] = []
+    for dim in value_info.type.tensor_type.shape.dim:
+        if dim.HasField("dim_value"):
+            out.append(dim.dim_value)
+        else:
+            out.append(dim.dim_param or None)
+    return out
+
+
+def compare_io(fname: str, kind: str, actual: list, expected: tuple[TensorSpec, ...]) -> list[str]:
+    """Names, element types and shapes of a graph's inputs or outputs against the spec.
+    A symbolic dimension where a size is expected passes here; the test inference checks it."""
+    from onnx import TensorProto
+
+    names = [vi.name for vi in actual]
+    want = [t.name for t in expected]
+    if names != want:
+        return [f"{fname}: {kind} are {names}, the manifest needs {want}"]
+    reasons = []
+    for vi, spec in zip(actual, expected):
+        if vi.type.tensor_type.elem_type != TensorProto.FLOAT:
+            reasons.append(f"{fname}: {kind[:-1]} {vi.name!r} is not float32")
+        dims = _dims(vi)
+        if len(dims) != len(spec.dims):
+            reasons.append(f"{fname}: {kind[:-1]} {vi.name!r} has rank {len(dims)}, the manifest needs {len(spec.dims)}")
+            continue
+        for axis, (got, need) in enumerate(zip(dims, spec.dims)):
+            if need is DYN and isinstance(got, int):
+                reasons.append(f"{fname}: {kind[:-1]} {vi.name!r} axis {axis} is fixed at {got} but must be dynamic")
+            elif need is not DYN and isinstance(got, int) and got != need:
+                reasons.append(f"{fname}: {kind[:-1]} {vi.name!r} axis {axis} is {got}, the manifest needs {need}")
+    return reasons
+
+
+def _all_tensors(graph) -> Iterable:
+    """Initializers and constant-attribute tensors, subgraphs included."""
+    from onnx import AttributeProto
+
+    yield from graph.initializer
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.type == AttributeProto.TENSOR:
+                yield attr.t
+            elif attr.type == AttributeProto.TENSORS:
+                yield from attr.tensors
+            elif attr.type == AttributeProto.GRAPH:
+                yield from _all_tensors(attr.g)
+            elif attr.type == AttributeProto.GRAPHS:
+                for g in attr.graphs:
+                    yield from _all_tensors(g)
+
+
+def check_graph(path: Path, spec: GraphSpec | None) -> list[str]:
+    """onnx.checker plus the I/O contract. spec None (the manifest is unusable): checker only."""
+    import onnx
+    from onnx import external_data_helper
+
+    fname = path.name
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception as exc:  # protobuf's DecodeError and friends: anything that is not ONNX
+        return [f"{fname}: not an ONNX model ({type(exc).__name__}: {str(exc)[:200]})"]
+    # External data would make onnxruntime read files named inside the graph: refuse it.
+    if any(external_data_helper.uses_external_data(t) for t in _all_tensors(model.graph)):
+        return [f"{fname}: uses external data files; a bundle's graphs must be self-contained"]
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except Exception as exc:  # onnx.checker.ValidationError, shape-inference errors
+        return [f"{fname}: onnx.checker: {str(exc).strip().splitlines()[0][:300]}"]
+    if spec is None:
+        return []
+    initializers = {i.name for i in model.graph.initializer}
+    inputs = [vi for vi in model.graph.input if vi.name not in initializers]
+    return (compare_io(fname, "inputs", inputs, spec.inputs)
+            + compare_io(fname, "outputs", list(model.graph.output), spec.outputs))
+
+
+def zero_inputs(spec: GraphSpec, window: int) -> dict[str, np.ndarray]:
+    """Batch 1; a dynamic axis after the batch is the window, at its longest."""
+    feeds = {}
+    for t in spec.inputs:
+        shape = [1] + [window if d is DYN else d for d in t.dims[1:]]
+        feeds[t.name] = np.zeros(shape, dtype=np.float32)
+    return feeds
+
+
+def check_inference(path: Path, spec: GraphSpec, window: int) -> list[str]:
+    """Run the graph on zeros: outputs must have the manifest's shapes and be finite."""
+    import onnxruntime as ort
+
+    from strm.runtime.engine import session_options
+
+    fname = path.name
+    try:
+        session = ort.InferenceSession(str(path), sess_options=session_options(1), providers=["CPUExecutionProvider"])
+        outputs = session.run([t.name for t in spec.outputs], zero_inputs(spec, window))
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        return [f"{fname}: test inference on zeros failed: {str(exc).strip()[:300]}"]
+    reasons = []
+    for t, out in zip(spec.outputs, outputs):
+        want = tuple(1 if i == 0 else (window if d is DYN else d) for i, d in enumerate(t.dims))
+        if tuple(out.shape) != want:
+            reasons.append(f"{fname}: output {t.name!r} has shape {tuple(out.shape)} on zeros, the manifest needs {want}")
+        elif out.size and not np.isfinite(out).all():
+            reasons.append(f"{fname}: output {t.name!r} is not finite on zeros")
+    return reasons
+
+
+# --------------------------------------------------------------------------- the whole bundle
+
+
+def _raw_files(raw: bytes) -> dict[str, str]:
+    """The manifest's `files`, read leniently, so sha256 is checked even when the manifest
+    fails its schema for another reason."""
+    try:
+        files = json.loads(raw).get("files")
+    except (ValueError, AttributeError):
+        return {}
+    if not isinstance(files, dict):
+        return {}
+    return {k: v for k, v in files.items() if isinstance(k, str) and isinstance(v, str)
+            and "/" not in k and not k.startswith(".")}
+
+
+class Inspection(NamedTuple):
+    dir: Path
+    manifest: BundleManifest | None  # None: manifest.json is missing or fails its schema
+    manifest_sha256: str | None
+    reasons: list[str]  # empty: the bundle may go live
+
+
+def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = True) -> Inspection:
+    """Every check over a staged bundle directory, collecting every reason."""
+    mpath = bundle / MANIFEST_NAME
+    if not mpath.is_file():
+        return Inspection(bundle, None, None, [f"no {MANIFEST_NAME} in the bundle"])
+    size = mpath.stat().st_size
+    if size > limits.max_manifest_bytes:
+        return Inspection(bundle, None, None, [f"{MANIFEST_NAME} is {size} bytes, over {limits.max_manifest_bytes}"])
+    raw = mpath.read_bytes()
+    manifest, reasons = check_manifest(raw)
+    if manifest is not None:
+        reasons += check_region(manifest)
+    listed = manifest.files if manifest is not None else _raw_files(raw)
+    reasons += check_files(bundle, listed)
+    specs = expected_graphs(manifest) if manifest is not None else {}
+    graph_ok = {}
+    for key, fname in GRAPH_FILES.items():
+        path = bundle / fname
+        if not path.is_file():
+            if manifest is None:
+                reasons.append(f"{fname}: missing")
+            continue  # with a manifest, check_files already said so
+        problems = check_graph(path, specs.get(key))
+        reasons += problems
+        graph_ok[key] = not problems
+    if test_inference and manifest is not None:
+        for key, fname in GRAPH_FILES.items():
+            if graph_ok.get(key):  # onnxruntime only sees graphs that passed the checker
+                reasons += check_inference(bundle / fname, specs[key], manifest.seq_len)
+    return Inspection(bundle, manifest, sha256_bytes(raw), reasons)
+
+
+def validate_staged(bundle: Path, limits: UploadLimits, test_inference: bool = True) -> ValidBundle:
+    """inspect_staged, raising ValidationFailed with every reason."""
+    found = inspect_staged(bundle, limits, test_inference)
+    if found.reasons or found.manifest is None:
+        raise ValidationFailed(found.reasons, subject=found.manifest.ref if found.manifest else "bundle")
+    return ValidBundle(bundle, found.manifest, found.manifest_sha256)
+
+
+__all__ = [
+    "UploadLimits", "ValidBundle", "check_files", "check_graph", "check_inference", "check_manifest",
+    "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "member_problem",
+    "receive_stream", "validate_staged",
+]
