@@ -86,11 +86,14 @@ def add_member(tf: tarfile.TarFile, name: str, data: bytes = b"", **attrs) -> No
 
 def tree_digest(root: Path) -> str:
     """Every path under root with its type, link target and content: equal digests mean
-    the tree is exactly as it was."""
+    the tree is exactly as it was. SQLite's WAL index (-shm) is left out: it is shared
+    memory that every read rewrites, not data."""
     h = hashlib.sha256()
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames.sort()
         for name in sorted(dirnames + filenames):
+            if name.endswith(".sqlite-shm"):
+                continue
             p = Path(dirpath) / name
             rel = p.relative_to(root).as_posix()
             if p.is_symlink():

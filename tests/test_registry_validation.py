@@ -1,0 +1,330 @@
+"""The upload gate: every attack and defect is refused with every reason, and a refused
+upload leaves the store and the catalog exactly as they were."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import tarfile
+
+import numpy as np
+import onnx
+import pytest
+from onnx import numpy_helper
+
+from model_registry import Registry, UploadLimits
+from model_registry.validate import member_problem
+from registry_fixtures import CITY, add_member, bundles, catalog_snapshot, pack, tree_digest  # noqa: F401
+from strm.errors import ValidationFailed, VersionExists
+from strm.manifest import MANIFEST_NAME
+
+
+@pytest.fixture
+def reg(tmp_path, bundles):  # noqa: F811
+    r = Registry(tmp_path / "registry", durable=False)
+    r.upload(bundles.make("existing", 1, CITY), aliases=["production"])  # something for a rejection to leave alone
+    yield r
+    r.close()
+
+
+def rejected(reg: Registry, upload, *args) -> ValidationFailed:
+    """Run a rejected upload; assert the store and catalog did not change; return the error."""
+    before_tree, before_catalog = tree_digest(reg.root), catalog_snapshot(reg)
+    with pytest.raises(ValidationFailed) as info:
+        upload(*args)
+    assert tree_digest(reg.root) == before_tree
+    assert catalog_snapshot(reg) == before_catalog
+    fresh = Registry(reg.root, durable=False)  # and so does what a restart reads
+    try:
+        assert catalog_snapshot(fresh) == before_catalog
+    finally:
+        fresh.close()
+    return info.value
+
+
+def assert_reason(err: ValidationFailed, *words: str) -> None:
+    for w in words:
+        assert any(w in r for r in err.reasons), (w, err.reasons)
+
+
+# ----------------------------------------------------------------------------- accepted forms
+
+
+def test_directory_archive_and_stream_uploads_are_accepted(reg, bundles, tmp_path):  # noqa: F811
+    a = reg.upload(bundles.make("alpha", 1, CITY))
+    b = reg.upload(pack(bundles.make("beta", 1, CITY), tmp_path / "beta.tar.gz", top="beta"))
+    c = reg.upload(pack(bundles.make("gamma", 1, CITY), tmp_path / "gamma.tar.gz", top=None))
+    data = pack(bundles.make("delta", 1, CITY), tmp_path / "delta.tar.gz").read_bytes()
+    d = reg.upload_stream(data[i:i + 1000] for i in range(0, len(data), 1000))
+    e = reg.upload(bundles.make("norecon", 1, CITY, recon=False))
+    assert [r.ref for r in (a, b, c, d, e)] == ["alpha@1", "beta@1", "gamma@1", "delta@1", "norecon@1"]
+    assert not e.manifest.with_recon
+
+
+# ----------------------------------------------------------------------------- archive attacks
+
+
+def _archive(tmp_path, bundle, extra, name="evil.tar.gz"):
+    out = tmp_path / name
+    with tarfile.open(out, "w:gz") as tf:
+        for f in sorted(bundle.iterdir()):
+            tf.add(f, arcname=f.name)
+        extra(tf)
+    return out
+
+
+@pytest.mark.parametrize("attack, words", [
+    (lambda tf: add_member(tf, "../escape.txt", b"x"), "'..'"),
+    (lambda tf: add_member(tf, "bundle/../../escape.txt", b"x"), "'..'"),
+    (lambda tf: add_member(tf, "/etc/cron.d/evil", b"x"), "absolute path"),
+    (lambda tf: add_member(tf, "link.onnx", type=tarfile.SYMTYPE, linkname="/etc/passwd"), "symbolic link"),
+    (lambda tf: add_member(tf, "hard.onnx", type=tarfile.LNKTYPE, linkname="encoder.onnx"), "hard link"),
+    (lambda tf: add_member(tf, "dev", type=tarfile.CHRTYPE, devmajor=1, devminor=3), "device"),
+    (lambda tf: add_member(tf, "blk", type=tarfile.BLKTYPE, devmajor=8, devminor=0), "device"),
+    (lambda tf: add_member(tf, "fifo", type=tarfile.FIFOTYPE), "FIFO"),
+    (lambda tf: add_member(tf, "a/b/c.onnx", b"x"), "nested path"),
+    (lambda tf: add_member(tf, ".hidden", b"x"), "hidden"),
+    (lambda tf: add_member(tf, "encoder.onnx", b"again"), "duplicate"),
+])
+def test_archive_attacks_are_refused(reg, bundles, tmp_path, attack, words):  # noqa: F811
+    archive = _archive(tmp_path, bundles.make("evil", 1, CITY), attack)
+    err = rejected(reg, reg.upload, archive)
+    assert_reason(err, words)
+    assert not (tmp_path / "escape.txt").exists() and not (reg.root / "escape.txt").exists()
+
+
+def test_every_bad_member_is_reported(reg, bundles, tmp_path):  # noqa: F811
+    def attacks(tf):
+        add_member(tf, "../up", b"x")
+        add_member(tf, "s", type=tarfile.SYMTYPE, linkname="x")
+        add_member(tf, "/abs", b"x")
+    err = rejected(reg, reg.upload, _archive(tmp_path, bundles.make("evil", 1, CITY), attacks))
+    assert_reason(err, "'..'", "symbolic link", "absolute path")
+
+
+def test_symlink_in_a_bundle_directory_is_refused(reg, bundles):  # noqa: F811
+    b = bundles.make("linky", 1, CITY)
+    (b / "extra").symlink_to("/etc/passwd")
+    assert_reason(rejected(reg, reg.upload, b), "symbolic link")
+
+
+def test_member_problem_is_pure():
+    assert member_problem(tarfile.TarInfo("ok.onnx")) is None
+    assert "absolute" in member_problem(tarfile.TarInfo("C:/x"))
+
+
+# ----------------------------------------------------------------------------- size limits
+
+
+def test_oversize_archive_is_refused(tmp_path, bundles):  # noqa: F811
+    archive = pack(bundles.make("big", 1, CITY), tmp_path / "big.tar.gz")
+    reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_upload_bytes=archive.stat().st_size - 1))
+    assert_reason(rejected(reg, reg.upload, archive), "over the limit")
+    data = archive.read_bytes()
+    consumed = []
+
+    def chunks():
+        for i in range(0, len(data), 4096):
+            consumed.append(i)
+            yield data[i:i + 4096]
+    assert_reason(rejected(reg, reg.upload_stream, chunks()), "size limit")
+    assert len(consumed) < math.ceil(len(data) / 4096) + 1  # stopped at the limit, not after the stream
+    reg.close()
+
+
+def test_unpacked_size_and_member_count_are_bounded(tmp_path, bundles):  # noqa: F811
+    b = bundles.make("big", 1, CITY)
+    total = sum(f.stat().st_size for f in b.iterdir())
+    archive = pack(b, tmp_path / "b.tar.gz")
+    reg = Registry(tmp_path / "r1", durable=False, limits=UploadLimits(max_unpacked_bytes=total - 1))
+    assert_reason(rejected(reg, reg.upload, archive), "unpacks to more than")
+    assert_reason(rejected(reg, reg.upload, b), "over the limit")
+    reg.close()
+    reg = Registry(tmp_path / "r2", durable=False, limits=UploadLimits(max_members=3))
+    assert_reason(rejected(reg, reg.upload, archive), "more than 3 members")
+    reg.close()
+
+
+def test_gzip_bomb_header_is_refused_before_reading(tmp_path, bundles):  # noqa: F811
+    # a member claiming 1 TB: refused from its header, nothing is inflated
+    out = tmp_path / "bomb.tar.gz"
+    with tarfile.open(out, "w:gz") as tf:
+        info = tarfile.TarInfo("encoder.onnx")
+        info.size = 1 << 40
+        tf.addfile(info)  # header only
+    reg = Registry(tmp_path / "r", durable=False)
+    assert_reason(rejected(reg, reg.upload, out), "unpacks to more than")
+    reg.close()
+
+
+# ----------------------------------------------------------------------------- broken archives and files
+
+
+def test_truncated_archive_is_refused(reg, bundles, tmp_path):  # noqa: F811
+    data = pack(bundles.make("cut", 1, CITY), tmp_path / "full.tar.gz").read_bytes()
+    for cut in (len(data) // 2, len(data) - 30, 10):
+        part = tmp_path / f"cut{cut}.tar.gz"
+        part.write_bytes(data[:cut])
+        assert_reason(rejected(reg, reg.upload, part), "truncated or corrupt")
+    junk = tmp_path / "junk.tar.gz"
+    junk.write_bytes(b"this is not an archive" * 10)
+    assert_reason(rejected(reg, reg.upload, junk), "truncated or corrupt")
+
+
+def test_non_onnx_file_is_refused(reg, bundles):  # noqa: F811
+    b = bundles.make("fake", 1, CITY)
+    (b / "encoder.onnx").write_bytes(b"\x89PNG\r\n\x1a\n not a graph at all")
+    bundles.rehash(b)  # the sha256 matches: the ONNX check is what refuses it
+    err = rejected(reg, reg.upload, b)
+    assert_reason(err, "encoder.onnx: not an ONNX model")
+    assert not any("sha256" in r for r in err.reasons)
+
+
+def test_sha256_mismatch_missing_and_unlisted_files(reg, bundles):  # noqa: F811
+    b = bundles.make("tampered", 1, CITY)
+    with open(b / "head.onnx", "ab") as fh:
+        fh.write(b"\0")  # still parses as ONNX? does not matter: the sha256 must catch it
+    (b / "decoder.onnx").unlink()
+    (b / "notes.txt").write_text("hello")
+    err = rejected(reg, reg.upload, b)
+    assert_reason(err, "head.onnx: sha256", "decoder.onnx: listed in the manifest but missing",
+                  "notes.txt: present but not listed")
+
+
+def test_missing_or_invalid_manifest(reg, bundles):  # noqa: F811
+    b = bundles.make("nomanifest", 1, CITY)
+    (b / MANIFEST_NAME).unlink()
+    assert_reason(rejected(reg, reg.upload, b), "no manifest.json")
+    b = bundles.make("badmanifest", 1, CITY)
+    (b / MANIFEST_NAME).write_text("{not json")
+    assert_reason(rejected(reg, reg.upload, b), "manifest:")
+
+
+def test_manifest_schema_errors_are_all_reported(reg, bundles):  # noqa: F811
+    def edit(m):
+        m["name"] = "Not A Slug"
+        m["version"] = 0
+        m["seq_len"] = -1
+        m["surprise"] = True
+    err = rejected(reg, reg.upload, bundles.make("x", 1, CITY, edit=edit))
+    assert_reason(err, "manifest: name", "manifest: version", "manifest: seq_len", "manifest: surprise")
+    assert err.subject == "bundle"
+
+
+# ----------------------------------------------------------------------------- graphs against the manifest
+
+
+def test_shape_mismatch_is_refused(reg, bundles):  # noqa: F811
+    def edit(m):
+        m["latent_dim"] = 8  # the graphs are 24 wide
+        m["fpp"]["height"] = 64  # the encoder takes 32
+    err = rejected(reg, reg.upload, bundles.make("shapes", 1, CITY, edit=edit))
+    assert_reason(err, "encoder.onnx: input 'fpp' axis 2 is 32, the manifest needs 64",
+                  "encoder.onnx: output 'mu' axis 1 is 24, the manifest needs 8", "head.onnx", "decoder.onnx")
+
+
+def test_gmp_size_mismatch_is_caught_by_the_test_inference(reg, bundles):  # noqa: F811
+    # the decoder's output H, W are symbolic in the graph: only running it shows the size
+    def edit(m):
+        m["gmp"]["height"] = 64
+    err = rejected(reg, reg.upload, bundles.make("gmp", 1, CITY, edit=edit))
+    assert_reason(err, "decoder.onnx: output 'gmp' has shape (1, 3, 32, 32) on zeros, the manifest needs (1, 3, 64, 32)")
+
+
+def test_renamed_graph_input_is_refused(reg, bundles):  # noqa: F811
+    b = bundles.make("renamed", 1, CITY)
+    model = onnx.load(str(b / "head.onnx"))
+    old = model.graph.input[0].name
+    model.graph.input[0].name = "frames"
+    for node in model.graph.node:
+        node.input[:] = ["frames" if i == old else i for i in node.input]
+    onnx.save(model, str(b / "head.onnx"))
+    bundles.rehash(b)
+    assert_reason(rejected(reg, reg.upload, b), "head.onnx: inputs are ['frames'], the manifest needs ['mu']")
+
+
+def test_non_finite_outputs_are_refused(reg, bundles):  # noqa: F811
+    b = bundles.make("nan", 1, CITY)
+    model = onnx.load(str(b / "encoder.onnx"))
+    # poison every bias: the output on zeros is then NaN whatever the weights do
+    for init in model.graph.initializer:
+        arr = numpy_helper.to_array(init)
+        if arr.ndim == 1 and arr.dtype == np.float32:
+            init.CopyFrom(numpy_helper.from_array(np.full_like(arr, np.nan), init.name))
+    onnx.save(model, str(b / "encoder.onnx"))
+    bundles.rehash(b)
+    assert_reason(rejected(reg, reg.upload, b), "encoder.onnx: output 'mu' is not finite on zeros")
+
+
+def test_external_data_is_refused(reg, bundles):  # noqa: F811
+    from onnx import external_data_helper
+
+    b = bundles.make("external", 1, CITY)
+    model = onnx.load(str(b / "encoder.onnx"))
+    big = max(model.graph.initializer, key=lambda t: len(t.raw_data))
+    external_data_helper.set_external_data(big, location="../../etc/passwd")
+    big.ClearField("raw_data")
+    big.data_location = onnx.TensorProto.EXTERNAL
+    (b / "encoder.onnx").write_bytes(model.SerializeToString())
+    bundles.rehash(b)
+    assert_reason(rejected(reg, reg.upload, b), "external data")
+
+
+# ----------------------------------------------------------------------------- region boxes
+
+
+@pytest.mark.parametrize("region, words", [
+    ((48.3, 11.0, 48.1, 11.5), "min_lat"),  # min > max
+    ((95.0, 11.0, 96.0, 11.5), "less than or equal to 90"),
+    ((48.0, -190.0, 48.1, 11.5), "greater than or equal to -180"),
+    ((48.0, 170.0, 48.1, -170.0), "antimeridian"),
+    ((84.0, 11.0, 86.0, 11.5), "Web-Mercator"),
+    ((48.0, 11.0, 48.0000001, 11.5), "degenerate"),
+])
+def test_bad_region_bbox_is_refused(reg, bundles, region, words):  # noqa: F811
+    err = rejected(reg, reg.upload, bundles.make("badbox", 1, region))
+    assert_reason(err, words)
+
+
+def test_all_reasons_together(reg, bundles):  # noqa: F811
+    def edit(m):
+        m["region_bbox"] = {"min_lat": 84.0, "min_lon": 11.0, "max_lat": 86.0, "max_lon": 11.5}
+        m["latent_dim"] = 8
+    b = bundles.make("many", 1, edit=edit)
+    (b / "decoder.onnx").write_bytes(b"garbage")
+    err = rejected(reg, reg.upload, b, ["BAD ALIAS"])
+    assert_reason(err, "Web-Mercator", "encoder.onnx: output 'mu'", "decoder.onnx: sha256",
+                  "decoder.onnx: not an ONNX model", "alias 'BAD ALIAS'")
+
+
+# ----------------------------------------------------------------------------- versions at the gate
+
+
+def test_taken_and_lower_versions_are_refused(reg, bundles):  # noqa: F811
+    town = bundles.make("town", 2, CITY)
+    first = reg.upload(town)
+    # the same bundle, byte for byte, again: idempotent (a retry after a lost reply)
+    again = reg.upload(town, aliases=["canary"])
+    assert again.ref == "town@2" and again.manifest_sha256 == first.manifest_sha256
+    assert again.aliases == ("canary", "latest") and again.created_at == first.created_at
+    err = rejected(reg, reg.upload, bundles.make("town", 2, CITY, edit=lambda m: m["metrics"].update(auc=0.5)))
+    assert isinstance(err, VersionExists)
+    assert_reason(err, "already exists with different content")
+    assert_reason(rejected(reg, reg.upload, bundles.make("town", 1, CITY)), "must be above 2")
+
+
+def test_a_refused_upload_says_what_it_was(reg, bundles):  # noqa: F811
+    err = rejected(reg, reg.upload, bundles.make("shapes", 3, CITY, edit=lambda m: m.update(latent_dim=8)))
+    assert err.subject == "shapes@3"
+    assert str(err).startswith("shapes@3 failed validation: ")
+    assert json.dumps(err.reasons)  # plain strings, ready for an API body
+
+
+def test_upload_of_a_missing_path(reg, tmp_path):
+    assert_reason(rejected(reg, reg.upload, tmp_path / "nope.tar.gz"), "no such file")
+
+
+def test_stream_of_garbage(reg):
+    assert_reason(rejected(reg, reg.upload_stream, iter([b"\x1f\x8b garbage"])), "truncated or corrupt")
+    assert_reason(rejected(reg, reg.upload_stream, iter([io.BytesIO(b"").read()])), "")
