@@ -40,6 +40,28 @@ def fix_from_head(runtime: Runtime, t: float, window: Window, coords, logvar, la
     )
 
 
+def fixes_for_windows(runtime: Runtime, times, windows: list[Window]) -> list[Fix]:
+    """The head over many windows at once (e.g. of many sessions): one call per window length.
+
+    Equivalent to running each window alone; the service's micro-batcher uses it.
+    """
+    fixes: list[Fix | None] = [None] * len(windows)
+    by_len: dict[int, list[int]] = {}
+    for i, window in enumerate(windows):
+        by_len.setdefault(window.fill, []).append(i)
+    for idx in by_len.values():
+        out = runtime.head(np.stack([windows[i].mu for i in idx]))
+        for b, i in enumerate(idx):
+            fixes[i] = fix_from_head(runtime, times[i], windows[i], out.coords[b, -1], out.coord_logvar[b, -1],
+                                     out.latent[b, -1])
+    return fixes  # type: ignore[return-value]
+
+
+def gmp_images(runtime: Runtime, fixes: list[Fix]) -> np.ndarray:
+    """(N, Hg, Wg, 3) uint8 RGB reconstructions for the fixes, in one decoder call."""
+    return runtime.gmp_to_uint8(runtime.decode(np.stack([f.latent for f in fixes])))
+
+
 class StreamLocalizer:
     """Runtime + WindowBuffer for one stream. `push_mu` is the step after (batched) encoding."""
 
@@ -53,11 +75,8 @@ class StreamLocalizer:
 
     def push_mu(self, t: float, mu: np.ndarray) -> Fix:
         self.buffer.add(t, mu)
-        window = self.buffer.window_at(t)
-        out = self.runtime.head(window.mu[None])
-        return fix_from_head(runtime=self.runtime, t=t, window=window, coords=out.coords[0, -1],
-                             logvar=out.coord_logvar[0, -1], latent=out.latent[0, -1])
+        return fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)])[0]
 
     def gmp(self, fix: Fix) -> np.ndarray:
         """(Hg, Wg, 3) uint8 RGB reconstruction of the satellite view at this fix."""
-        return self.runtime.gmp_to_uint8(self.runtime.decode(fix.latent[None]))[0]
+        return gmp_images(self.runtime, [fix])[0]

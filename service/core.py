@@ -1,0 +1,745 @@
+"""The localisation core: sessions, routing and handoff, the micro-batcher. Knows nothing of HTTP or gRPC.
+
+The path of one frame (ARCHITECTURE.md):
+  admission (event loop)  probe the image header against the limits, bound the queue, stamp a deadline
+  worker thread           decode -> encode (one call for the whole batch, per model) -> buffer.add ->
+                          window_at -> head (one call per window length) -> fix_from_head -> GMP decode
+                          (batched) for the frames the policy picks -> handoff check -> persist the session
+  back on the loop        the future of each frame resolves to a FrameOut
+
+Frames of one session always go to the same worker and keep their arrival order, so a batch that
+holds several frames of one session gives exactly the fixes of one-at-a-time processing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import queue
+import threading
+import time
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from service import images
+from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy
+from service.metrics import Metrics
+from service.registry_port import ModelRecordLike, RegistryPort
+from service.sessions import (
+    GMP_EVERY_N,
+    GMP_NEVER,
+    GMP_ON_REQUEST,
+    MemorySessionStore,
+    RecentFrames,
+    RedisSessionStore,
+    SessionState,
+    SessionStore,
+    check_session_id,
+    new_owner,
+    new_session_id,
+)
+from service.settings import ServiceSettings
+from strm.errors import InvalidFrame, ModelNotFound, NoModelForPosition, Overloaded, STRMError, ValidationFailed
+from strm.runtime import Runtime
+from strm.runtime.stream import Fix, fixes_for_windows, gmp_images, new_buffer
+
+log = logging.getLogger("strm.service")
+_M_PER_DEG = 111_320.0
+
+
+# ----------------------------------------------------------------------------- value types
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """What opens a session (a stream's first message, POST /v1/sessions, a unary Localize)."""
+
+    prior: tuple[float, float, float] | None = None  # lat, lon, accuracy_m
+    model: str | None = None  # pin: name, name@version or name@alias
+    gmp_mode: str = GMP_NEVER
+    gmp_every_n: int = 1
+    gmp_format: str = images.PNG
+    image_encoding: str | None = None
+
+
+@dataclass
+class FrameIn:
+    data: bytes
+    t: float
+    sequence: int = 0
+    encoding: str | None = None
+    width: int = 0
+    height: int = 0
+    want_gmp: bool = False
+
+
+@dataclass
+class GmpOut:
+    data: bytes
+    format: str
+    width: int
+    height: int
+    meters_per_pixel: float
+
+
+@dataclass
+class FrameOut:
+    session_id: str
+    sequence: int
+    t: float
+    error: STRMError | None = None
+    fix: Fix | None = None
+    model: str = ""
+    fill: int = 0
+    warming: bool = True
+    latency_s: float = 0.0
+    gmp: GmpOut | None = None
+    handoff: tuple[str, str, int] | None = None  # from, to, re-encoded frames
+
+
+@dataclass
+class Attachment:
+    """A stream (or one REST call) holding a session's ownership lease."""
+
+    state: SessionState
+    owner: str
+    worker: int
+    lost: bool = False
+    resumed: bool = False
+    pending: set = field(default_factory=set)
+
+    @property
+    def session_id(self) -> str:
+        return self.state.session_id
+
+
+@dataclass
+class _Job:
+    att: Attachment
+    frame: FrameIn
+    header: images.FrameHeader
+    received: float  # perf_counter
+    deadline: float  # monotonic
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future
+    rgb: np.ndarray | None = None
+    window: Any = None
+    out: FrameOut | None = None
+
+
+_STOP = object()
+
+
+def _distance_outside_m(bbox, lat: float, lon: float) -> float:
+    """Metres from (lat, lon) to the box; 0 inside."""
+    dlat = max(bbox.min_lat - lat, 0.0, lat - bbox.max_lat)
+    dlon = max(bbox.min_lon - lon, 0.0, lon - bbox.max_lon)
+    return math.hypot(dlat * _M_PER_DEG, dlon * _M_PER_DEG * math.cos(math.radians(lat)))
+
+
+def _resolve(fut: asyncio.Future, value) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+# ----------------------------------------------------------------------------- routing
+
+
+class Router:
+    """Picks a session's first model, then hands off when its own fixes leave the region.
+
+    Hysteresis: a fix counts as outside only `margin_m` beyond the region's box, and only
+    `confirm` consecutive outside fixes trigger a handoff; a fix back inside resets the count.
+    A pinned session never hands off.
+    """
+
+    def __init__(self, registry: RegistryPort, margin_m: float, confirm: int):
+        self.registry = registry
+        self.margin_m = margin_m
+        self.confirm = confirm
+        self._records: dict[str, ModelRecordLike] = {}
+        self._lock = threading.Lock()
+
+    def forget(self, *_args, **_kwargs) -> None:
+        """Drop cached records (the registry's on_change hook)."""
+        with self._lock:
+            self._records.clear()
+
+    def record(self, ref: str) -> ModelRecordLike:
+        with self._lock:
+            rec = self._records.get(ref)
+        if rec is None:
+            try:
+                rec = self.registry.get(ref)
+            except ModelNotFound as exc:
+                raise ModelUnavailable(f"model {ref} is no longer in the registry") from exc
+            with self._lock:
+                self._records[ref] = rec
+        return rec
+
+    def pick(self, spec: SessionSpec) -> ModelRecordLike:
+        if spec.model:
+            return self.registry.get(spec.model)
+        if spec.prior is not None:
+            lat, lon, _ = spec.prior
+            found = [r for r in self.registry.resolve(lat, lon) if not getattr(r, "retired", False)]
+            if not found:
+                raise NoModelForPosition(lat, lon, f"no registered model covers the prior lat={lat:.6f} lon={lon:.6f}")
+            return found[0]
+        names = sorted({r.name for r in self.registry.list()})
+        if len(names) == 1:  # a one-region deployment needs no prior
+            return self.registry.get(names[0])
+        raise ValidationFailed(
+            [f"a prior position or a model pin is needed to choose among {len(names)} models"], subject="session"
+        )
+
+    def observe(self, state: SessionState, fix: Fix) -> ModelRecordLike | None:
+        """After each fix: the model to hand off to, or None."""
+        if state.pin or state.model_ref is None:
+            return None
+        region = self.record(state.model_ref).manifest.region_bbox
+        if _distance_outside_m(region, fix.lat, fix.lon) <= self.margin_m:
+            state.outside = 0
+            return None
+        state.outside += 1
+        if state.outside < self.confirm:
+            return None
+        for rec in self.registry.resolve(fix.lat, fix.lon):
+            if rec.ref != state.model_ref and not getattr(rec, "retired", False):
+                state.outside = 0
+                return rec
+        return None  # nothing else covers the fix: stay on the current model
+
+
+# ----------------------------------------------------------------------------- the micro-batcher
+
+
+class Batcher:
+    """Per-worker FIFO queues; each worker thread takes up to max_batch frames, waiting at most
+    max_wait for more while other streams are active, and runs the whole batch."""
+
+    def __init__(self, core: "LocalizationCore", workers: int, max_batch: int, max_wait_s: float, max_queue: int):
+        self.core = core
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.max_queue = max_queue
+        self._queues = [queue.Queue() for _ in range(workers)]
+        self._depth = 0
+        self._lock = threading.Lock()
+        self._threads = [
+            threading.Thread(target=self._run, args=(q,), name=f"strm-infer-{i}", daemon=True)
+            for i, q in enumerate(self._queues)
+        ]
+        for t in self._threads:
+            t.start()
+
+    @property
+    def depth(self) -> int:
+        return self._depth
+
+    def submit(self, worker: int, job: _Job) -> None:
+        with self._lock:
+            if self._depth >= self.max_queue:
+                raise Overloaded(f"the inference queue is full ({self.max_queue} frames)", self.core.settings.retry_after_s)
+            self._depth += 1
+        self.core.metrics.queue_depth.set(self._depth)
+        self._queues[worker].put(job)
+
+    def stop(self) -> None:
+        for q in self._queues:
+            q.put(_STOP)
+        for t in self._threads:
+            t.join(timeout=10)
+
+    def _run(self, q: queue.Queue) -> None:
+        while True:
+            first = q.get()
+            if first is _STOP:
+                return
+            batch = [first]
+            until = time.monotonic() + self.max_wait_s
+            while len(batch) < self.max_batch:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    # Wait only while more streams are active than this batch serves.
+                    sessions = len({id(j.att) for j in batch})
+                    left = until - time.monotonic()
+                    if left <= 0 or self.core.active_streams <= sessions:
+                        break
+                    try:
+                        item = q.get(timeout=left)
+                    except queue.Empty:
+                        break
+                if item is _STOP:
+                    q.put(_STOP)
+                    break
+                batch.append(item)
+            with self._lock:
+                self._depth -= len(batch)
+            self.core.metrics.queue_depth.set(self._depth)
+            self.core.metrics.batch_size.observe(len(batch))
+            try:
+                self.core._process(batch)
+            except Exception as exc:  # never let a worker die: fail the batch
+                log.exception("inference batch failed")
+                for job in batch:
+                    if job.out is None:
+                        job.out = self.core._error_out(job, STRMError(f"internal error: {exc}"))
+                    job.loop.call_soon_threadsafe(_resolve, job.future, job.out)
+
+
+# ----------------------------------------------------------------------------- the core
+
+
+class LocalizationCore:
+    def __init__(
+        self,
+        settings: ServiceSettings,
+        registry_factory: Callable[[Callable], RegistryPort],
+        store: SessionStore | None = None,
+        metrics: Metrics | None = None,
+    ):
+        self.settings = settings
+        self.metrics = metrics or Metrics()
+        self.replica_id = new_session_id()[:12]
+        self._registry_factory = registry_factory
+        self.registry: RegistryPort | None = None
+        self.router: Router | None = None
+        self.store: SessionStore = store or self._make_store(settings)
+        self.limits = images.Limits(settings.max_frame_bytes, settings.max_image_width, settings.max_image_height,
+                                    settings.max_image_pixels)
+        self.ready = False
+        self.draining = False
+        self.load_error: str | None = None
+        self._attachments: dict[int, Attachment] = {}
+        self._drain_hooks: dict[int, Callable[[], None]] = {}
+        self.batcher = Batcher(self, settings.inference_workers, settings.max_batch, settings.max_wait_ms / 1000.0,
+                               settings.queue_max_frames)
+        self._tasks: list[asyncio.Task] = []
+
+    @staticmethod
+    def _make_store(s: ServiceSettings) -> SessionStore:
+        if s.session_backend == "redis":
+            return RedisSessionStore(s.redis_url, s.redis_prefix, s.max_sessions, s.session_idle_ttl_s, s.session_lease_ttl_s)
+        return MemorySessionStore(s.max_sessions, s.session_idle_ttl_s)
+
+    @property
+    def active_streams(self) -> int:
+        return len(self._attachments)
+
+    # -- lifecycle
+
+    def load(self) -> None:
+        """Open the registry and warm the configured models (blocking; health says NOT_SERVING until done)."""
+        router_box: list[Router] = []
+        self.registry = self._registry_factory(lambda *a, **k: router_box[0].forget() if router_box else None)
+        self.router = Router(self.registry, self.settings.handoff_margin_m, self.settings.handoff_confirm_fixes)
+        router_box.append(self.router)
+        self.metrics.watch_registry(self.registry.stats)
+        for ref in self.settings.warm_models:
+            self.registry.warm(ref)
+        self.ready = True
+
+    async def start(self) -> None:
+        """Load in the background; the listeners come up at once and report NOT_SERVING meanwhile."""
+
+        async def _load():
+            try:
+                await asyncio.to_thread(self.load)
+                log.info("registry loaded; serving")
+            except Exception as exc:  # stays not ready, and says why
+                self.load_error = f"{type(exc).__name__}: {exc}"
+                log.exception("registry failed to load")
+
+        self._tasks.append(asyncio.create_task(_load()))
+        self._tasks.append(asyncio.create_task(self._housekeeping()))
+
+    async def _housekeeping(self) -> None:
+        """Renew the leases of attached sessions; sweep idle ones."""
+        period = max(0.05, min(self.settings.session_lease_ttl_s / 3.0, self.settings.session_idle_ttl_s / 4.0, 30.0))
+        while True:
+            await asyncio.sleep(period)
+            try:
+                for att in list(self._attachments.values()):
+                    if not att.state.ephemeral and not await asyncio.to_thread(self.store.renew, att.session_id, att.owner):
+                        att.lost = True
+                await asyncio.to_thread(self.store.sweep)
+            except Exception:
+                log.exception("session housekeeping failed")
+
+    def require_ready(self) -> RegistryPort:
+        if self.draining:
+            raise NotReady("the server is shutting down")
+        if not self.ready or self.registry is None:
+            raise NotReady("the model registry is not loaded yet" + (f": {self.load_error}" if self.load_error else ""))
+        return self.registry
+
+    async def drain(self, grace_s: float) -> None:
+        """Stop taking frames, let in-flight ones finish, persist and release every session."""
+        self.draining = True
+        for hook in list(self._drain_hooks.values()):
+            hook()
+        until = time.monotonic() + grace_s
+        while self._attachments and time.monotonic() < until:
+            await asyncio.sleep(0.02)
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await asyncio.to_thread(self.batcher.stop)
+        if self.registry is not None:
+            await asyncio.to_thread(self.registry.close)
+        await asyncio.to_thread(self.store.close)
+
+    # -- sessions
+
+    def _new_state(self, spec: SessionSpec, rec: ModelRecordLike, session_id: str | None = None,
+                   ephemeral: bool = False) -> SessionState:
+        state = SessionState(
+            session_id=session_id or new_session_id(),
+            pin=spec.model or None,
+            prior=spec.prior,
+            ephemeral=ephemeral,
+        )
+        self._apply_policy(state, spec)
+        self._set_model(state, rec)
+        return state
+
+    @staticmethod
+    def _apply_policy(state: SessionState, spec: SessionSpec) -> None:
+        state.gmp_mode = spec.gmp_mode
+        state.gmp_every_n = max(1, spec.gmp_every_n)
+        state.gmp_format = spec.gmp_format
+        state.image_encoding = spec.image_encoding
+
+    def _set_model(self, state: SessionState, rec: ModelRecordLike) -> None:
+        m = rec.manifest
+        state.model_ref = rec.ref
+        state.buffer = None  # created on the first frame from the Runtime (new_buffer)
+        cap = self.settings.handoff_frames if self.settings.handoff_frames is not None else m.seq_len
+        state.recent = RecentFrames(cap, 0.9 * m.frame_interval_s)
+        state.outside = 0
+
+    def _worker_of(self, session_id: str) -> int:
+        return zlib.crc32(session_id.encode()) % len(self.batcher._queues)
+
+    def _attach(self, state: SessionState, owner: str, resumed: bool) -> Attachment:
+        att = Attachment(state, owner, self._worker_of(state.session_id), resumed=resumed)
+        self._attachments[id(att)] = att
+        self.metrics.active_sessions.set(len(self._attachments))
+        return att
+
+    async def open(self, spec: SessionSpec, session_id: str | None = None) -> Attachment:
+        """Open a new session, or resume `session_id` (waiting up to lease_wait_s for its lease)."""
+        self.require_ready()
+        owner = new_owner(self.replica_id)
+        if session_id:
+            check_session_id(session_id)
+            state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
+            try:
+                self._apply_policy(state, spec)
+                await asyncio.to_thread(self._revalidate_model, state)
+            except BaseException:
+                await asyncio.to_thread(self.store.release, session_id, owner)
+                raise
+            return self._attach(state, owner, resumed=True)
+        rec = await asyncio.to_thread(self.router.pick, spec)
+        state = self._new_state(spec, rec)
+        await asyncio.to_thread(self.store.create, state, owner)
+        return self._attach(state, owner, resumed=False)
+
+    def _revalidate_model(self, state: SessionState) -> None:
+        """A resumed session whose model was deleted meanwhile re-routes from its last fix."""
+        try:
+            self.router.record(state.model_ref)
+        except ModelUnavailable:
+            pos = state.last_fix[1:3] if state.last_fix else (state.prior[:2] if state.prior else None)
+            if state.pin:
+                rec = self.registry.get(state.pin)
+            elif pos is None:
+                raise
+            else:
+                found = self.registry.resolve(*pos)
+                if not found:
+                    raise NoModelForPosition(*pos)
+                rec = found[0]
+            self._set_model(state, rec)
+
+    async def close_attachment(self, att: Attachment) -> None:
+        """Wait for the attachment's in-flight frames, then persist and release the lease."""
+        if att.pending:
+            await asyncio.gather(*list(att.pending), return_exceptions=True)
+        self._attachments.pop(id(att), None)
+        self._drain_hooks.pop(id(att), None)
+        self.metrics.active_sessions.set(len(self._attachments))
+        if att.state.ephemeral:
+            return
+        try:
+            if not att.lost:
+                await asyncio.to_thread(self.store.save, att.state, att.owner)
+        except STRMError:
+            pass
+        finally:
+            await asyncio.to_thread(self.store.release, att.session_id, att.owner)
+
+    def on_drain(self, att: Attachment, hook: Callable[[], None]) -> None:
+        self._drain_hooks[id(att)] = hook
+
+    async def create_session(self, spec: SessionSpec) -> SessionState:
+        att = await self.open(spec)
+        await self.close_attachment(att)
+        return att.state
+
+    async def get_session(self, session_id: str) -> SessionState:
+        check_session_id(session_id)
+        return await asyncio.to_thread(self.store.peek, session_id)
+
+    async def delete_session(self, session_id: str) -> bool:
+        check_session_id(session_id)
+        return await asyncio.to_thread(self.store.delete, session_id)
+
+    # -- frames
+
+    def submit(self, att: Attachment, frame: FrameIn, deadline_s: float | None = None) -> asyncio.Future:
+        """Admit one frame; the future resolves to a FrameOut (errors included, never raised)."""
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        received = time.perf_counter()
+        budget = self.settings.frame_deadline_ms / 1000.0
+        if deadline_s is not None:
+            budget = min(budget, deadline_s)
+        job = _Job(att, frame, None, received, time.monotonic() + budget, loop, fut)  # type: ignore[arg-type]
+        try:
+            if self.draining:
+                raise NotReady("the server is shutting down")
+            if att.lost:
+                raise SessionBusy(att.session_id)
+            if not math.isfinite(frame.t):
+                raise InvalidFrame(f"capture time {frame.t!r} is not finite")
+            job.header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
+                                      frame.width, frame.height)
+            self.batcher.submit(att.worker, job)
+        except STRMError as exc:
+            fut.set_result(self._error_out(job, exc))
+            return fut
+        att.pending.add(fut)
+        fut.add_done_callback(att.pending.discard)
+        return fut
+
+    async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None) -> list[FrameOut]:
+        """A sequence without a stored session: fixes in capture-time order."""
+        self.require_ready()
+        if len(frames) > self.settings.max_frames_per_request:
+            raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
+                                   subject="request")
+        rec = await asyncio.to_thread(self.router.pick, spec)
+        state = self._new_state(spec, rec, ephemeral=True)
+        att = self._attach(state, "ephemeral", resumed=False)
+        try:
+            futs = [self.submit(att, f, deadline_s) for f in sorted(frames, key=lambda f: f.t)]
+            return list(await asyncio.gather(*futs))
+        finally:
+            await self.close_attachment(att)
+
+    async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None) -> list[FrameOut]:
+        """REST: attach, push frames in order, detach."""
+        if len(frames) > self.settings.max_frames_per_request:
+            raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
+                                   subject="request")
+        self.require_ready()
+        owner = new_owner(self.replica_id)
+        check_session_id(session_id)
+        state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
+        att = self._attach(state, owner, resumed=True)
+        try:
+            await asyncio.to_thread(self._revalidate_model, state)
+            futs = [self.submit(att, f) for f in frames]
+            return list(await asyncio.gather(*futs))
+        finally:
+            await self.close_attachment(att)
+
+    # -- the worker side
+
+    def _error_out(self, job: _Job, exc: STRMError) -> FrameOut:
+        state = job.att.state
+        out = FrameOut(state.session_id, job.frame.sequence, job.frame.t, error=exc, model=state.model_ref or "",
+                       latency_s=time.perf_counter() - job.received)
+        self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()
+        return out
+
+    def _process(self, batch: list[_Job]) -> None:
+        now = time.monotonic()
+        live: list[_Job] = []
+        for job in batch:
+            if job.future.cancelled():
+                continue
+            try:
+                if now > job.deadline:
+                    raise FrameDeadlineExceeded(
+                        f"frame {job.frame.sequence} waited {time.perf_counter() - job.received:.3f} s, past its deadline"
+                    )
+                job.rgb = images.decode(job.frame.data, job.header)
+                live.append(job)
+            except STRMError as exc:
+                job.out = self._error_out(job, exc)
+        by_model: dict[str, list[_Job]] = {}
+        for job in live:
+            by_model.setdefault(job.att.state.model_ref, []).append(job)
+        for ref, jobs in by_model.items():
+            try:
+                with self.registry.acquire(ref) as runtime:
+                    self._run_model(runtime, jobs)
+            except ModelNotFound as exc:
+                err = ModelUnavailable(f"model {ref} is no longer in the registry: {exc}")
+                for job in jobs:
+                    if job.out is None:
+                        job.out = self._error_out(job, err)
+            except STRMError as exc:
+                for job in jobs:
+                    if job.out is None:
+                        job.out = self._error_out(job, exc)
+        self._handoffs(live)
+        self._persist(batch)
+        for job in batch:
+            if job.out is None:  # cancelled before processing
+                continue
+            job.loop.call_soon_threadsafe(_resolve, job.future, job.out)
+
+    def _run_model(self, runtime: Runtime, jobs: list[_Job]) -> None:
+        mus = runtime.encode(runtime.preprocess([j.rgb for j in jobs]))
+        ready: list[_Job] = []
+        px = self.settings.handoff_frame_px
+        for job, mu in zip(jobs, mus):
+            state = job.att.state
+            if state.buffer is None:
+                state.buffer = new_buffer(runtime)
+            t = job.frame.t
+            try:
+                if state.buffer.add(t, mu):
+                    state.recent.clear()  # a long gap: the old frames cannot make a window any more
+            except InvalidFrame as exc:
+                job.out = self._error_out(job, exc)
+                continue
+            job.window = state.buffer.window_at(t)  # a copy: later frames of the batch do not change it
+            if state.recent.capacity:
+                rgb = job.rgb
+                state.recent.offer(t, make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
+            ready.append(job)
+        if not ready:
+            return
+        fixes = fixes_for_windows(runtime, [j.frame.t for j in ready], [j.window for j in ready])
+        want: list[int] = []
+        m = runtime.manifest
+        for i, (job, fix) in enumerate(zip(ready, fixes)):
+            state = job.att.state
+            state.frames += 1
+            state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
+            state.last_sequence = max(state.last_sequence, job.frame.sequence)
+            state.updated_at = time.time()
+            job.out = FrameOut(state.session_id, job.frame.sequence, fix.t, fix=fix, model=runtime.ref, fill=fix.fill,
+                               warming=fix.warming)
+            if m.with_recon and self._wants_gmp(state, job.frame):
+                want.append(i)
+        if want:
+            imgs = gmp_images(runtime, [fixes[i] for i in want])
+            for i, img in zip(want, imgs):
+                state = ready[i].att.state
+                ready[i].out.gmp = GmpOut(images.encode(img, state.gmp_format), state.gmp_format, m.gmp.width,
+                                          m.gmp.height, m.gmp.meters_per_pixel)
+                self.metrics.gmp.labels(runtime.ref).inc()
+        for job in ready:
+            job.out.latency_s = time.perf_counter() - job.received
+            self.metrics.frames.labels(runtime.ref, "OK").inc()
+            self.metrics.frame_latency.labels(runtime.ref).observe(job.out.latency_s)
+
+    @staticmethod
+    def _wants_gmp(state: SessionState, frame: FrameIn) -> bool:
+        if state.gmp_mode == GMP_EVERY_N:
+            return (state.frames - 1) % state.gmp_every_n == 0
+        if state.gmp_mode == GMP_ON_REQUEST:
+            return frame.want_gmp
+        return False
+
+    def _handoffs(self, jobs: list[_Job]) -> None:
+        for job in jobs:
+            out = job.out
+            if out is None or out.fix is None:
+                continue
+            state = job.att.state
+            if out.model != state.model_ref:
+                continue  # this session already moved within the batch
+            try:
+                target = self.router.observe(state, out.fix)
+                if target is not None:
+                    out.handoff = self._handoff(state, target)
+            except STRMError as exc:
+                log.warning("handoff of session %s failed: %s", state.session_id, exc)
+
+    def _handoff(self, state: SessionState, target: ModelRecordLike) -> tuple[str, str, int]:
+        """Move the session to `target`, re-encoding its recent frames into a fresh buffer."""
+        old = state.model_ref
+        frames = list(state.recent.items)
+        with self.registry.acquire(target.ref) as runtime:
+            buffer = new_buffer(runtime)
+            if frames:
+                rgbs = [images.decode(b, images.probe(b, images.JPEG, self.limits)) for _, b in frames]
+                mus = runtime.encode(runtime.preprocess(rgbs))
+                for (t, _), mu in zip(frames, mus):
+                    buffer.add(t, mu)
+        self._set_model(state, target)
+        state.buffer = buffer
+        state.recent.items = frames[-state.recent.capacity:] if state.recent.capacity else []
+        state.handoffs += 1
+        self.metrics.handoffs.labels(old or "-", target.ref).inc()
+        log.info("session %s handed off %s -> %s (%d frames re-encoded)", state.session_id, old, target.ref, len(frames))
+        return (old or "", target.ref, len(frames))
+
+    def _persist(self, batch: list[_Job]) -> None:
+        seen: dict[int, Attachment] = {}
+        for job in batch:
+            if not job.att.state.ephemeral and job.out is not None:
+                seen[id(job.att)] = job.att
+        for att in seen.values():
+            if att.lost:
+                continue
+            try:
+                nbytes = self.store.save(att.state, att.owner)
+                self.metrics.session_bytes.observe(nbytes)
+            except SessionBusy as exc:
+                att.lost = True
+                for job in batch:
+                    if job.att is att:
+                        job.out = self._error_out(job, exc)
+            except Exception as exc:  # the store is down: the fix is fine, the resume point is not
+                log.warning("saving session %s failed: %s", att.session_id, exc)
+
+    # -- registry pass-through (blocking; the adapters run these in a thread)
+
+    def list_models(self, name: str | None = None, include_retired: bool = False):
+        return self.require_ready().list(name=name, include_retired=include_retired)
+
+    def get_model(self, ref: str):
+        return self.require_ready().get(ref)
+
+    def resolve(self, lat: float, lon: float):
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise ValidationFailed([f"lat={lat} lon={lon} is not a WGS84 position"], subject="request")
+        return self.require_ready().resolve(lat, lon)
+
+    def upload(self, chunks: Iterable[bytes], aliases: Iterable[str] = ()):
+        return self.require_ready().upload_stream(chunks, aliases=tuple(aliases))
+
+    def set_alias(self, name: str, alias: str, version: int):
+        reg = self.require_ready()
+        reg.set_alias(name, alias, version)
+        return reg.get(f"{name}@{alias}")
+
+    def delete_model(self, ref: str):
+        reg = self.require_ready()
+        return reg.delete(reg.get(ref).ref)

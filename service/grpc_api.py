@@ -1,0 +1,344 @@
+"""The gRPC adapter (grpc.aio): parse, authenticate, map errors. The work is in service.core.
+
+Errors map once, in STATUS_OF. Health (grpc.health.v1) says NOT_SERVING until the registry
+is loaded and again while draining; reflection is on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import tempfile
+import time
+
+import grpc
+from google.protobuf import duration_pb2, timestamp_pb2
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from service import images
+from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
+from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.protos import localizer_pb2 as lpb
+from service.protos import localizer_pb2_grpc as lgrpc
+from service.protos import model_registry_pb2 as rpb
+from service.protos import model_registry_pb2_grpc as rgrpc
+from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST
+from strm import errors as E
+
+log = logging.getLogger("strm.service.grpc")
+SC = grpc.StatusCode
+
+STATUS_OF: dict[type, grpc.StatusCode] = {
+    E.InvalidFrame: SC.INVALID_ARGUMENT,
+    E.ValidationFailed: SC.INVALID_ARGUMENT,
+    E.NoModelForPosition: SC.NOT_FOUND,
+    E.SessionNotFound: SC.NOT_FOUND,
+    E.Overloaded: SC.RESOURCE_EXHAUSTED,
+    E.BundleError: SC.INTERNAL,
+    Unauthenticated: SC.UNAUTHENTICATED,
+    PermissionDenied: SC.PERMISSION_DENIED,
+    SessionBusy: SC.ABORTED,
+    FrameDeadlineExceeded: SC.DEADLINE_EXCEEDED,
+    ModelUnavailable: SC.FAILED_PRECONDITION,
+    NotReady: SC.UNAVAILABLE,
+    E.STRMError: SC.INTERNAL,
+}
+for _name, _code in (("ModelNotFound", SC.NOT_FOUND), ("VersionExists", SC.ALREADY_EXISTS)):
+    if hasattr(E, _name):
+        STATUS_OF[getattr(E, _name)] = _code
+
+
+def status_of(exc: BaseException) -> grpc.StatusCode:
+    for cls in type(exc).__mro__:
+        if cls in STATUS_OF:
+            return STATUS_OF[cls]
+    return SC.INTERNAL
+
+
+def _trailers(exc: BaseException) -> tuple:
+    retry = getattr(exc, "retry_after_s", None)
+    return (("retry-after", f"{max(1, round(retry))}"),) if retry is not None else ()
+
+
+async def _abort(context: grpc.aio.ServicerContext, exc: BaseException):
+    await context.abort(status_of(exc), str(exc), trailing_metadata=_trailers(exc))
+
+
+_ENCODING = {lpb.IMAGE_ENCODING_JPEG: images.JPEG, lpb.IMAGE_ENCODING_PNG: images.PNG,
+             lpb.IMAGE_ENCODING_RAW_RGB: images.RAW_RGB}
+_GMP_MODE = {lpb.GMP_MODE_UNSPECIFIED: GMP_NEVER, lpb.GMP_MODE_NEVER: GMP_NEVER, lpb.GMP_MODE_EVERY_N: GMP_EVERY_N,
+             lpb.GMP_MODE_ON_REQUEST: GMP_ON_REQUEST}
+_GMP_FORMAT = {lpb.GMP_FORMAT_JPEG: images.JPEG}
+_GMP_FORMAT_PB = {images.PNG: lpb.GMP_FORMAT_PNG, images.JPEG: lpb.GMP_FORMAT_JPEG}
+
+
+def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSpec:
+    return SessionSpec(
+        prior=(prior.lat, prior.lon, prior.accuracy_m) if has_prior else None,
+        model=model or None,
+        gmp_mode=_GMP_MODE.get(policy.mode, GMP_NEVER),
+        gmp_every_n=max(1, policy.every_n or 1),
+        gmp_format=_GMP_FORMAT.get(policy.format, images.PNG),
+        image_encoding=_ENCODING.get(encoding),
+    )
+
+
+def frame_from(msg: lpb.Frame) -> FrameIn:
+    t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if msg.HasField("capture_time") else time.time()
+    return FrameIn(data=msg.data, t=t, sequence=msg.sequence, encoding=_ENCODING.get(msg.encoding),
+                   width=msg.width, height=msg.height, want_gmp=msg.want_gmp)
+
+
+def result_pb(out: FrameOut) -> lpb.FrameResult:
+    seconds = int(out.t // 1)
+    r = lpb.FrameResult(
+        session_id=out.session_id,
+        sequence=out.sequence,
+        capture_time=timestamp_pb2.Timestamp(seconds=seconds, nanos=int(round((out.t - seconds) * 1e9)) % 1_000_000_000),
+        model=out.model,
+        buffer_fill=out.fill,
+        warming=out.warming,
+        server_latency=duration_pb2.Duration(nanos=int(out.latency_s * 1e9) % 1_000_000_000, seconds=int(out.latency_s)),
+    )
+    if out.error is not None:
+        r.status.code = status_of(out.error).value[0]
+        r.status.message = str(out.error)
+        return r
+    f = out.fix
+    r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m = f.lat, f.lon, f.h_acc_m
+    r.fix.normalized.lat, r.fix.normalized.lon = f.norm
+    if out.gmp is not None:
+        g = out.gmp
+        r.gmp.data, r.gmp.format, r.gmp.width, r.gmp.height, r.gmp.meters_per_pixel = (
+            g.data, _GMP_FORMAT_PB[g.format], g.width, g.height, g.meters_per_pixel)
+    if out.handoff is not None:
+        r.handoff.from_model, r.handoff.to_model, r.handoff.reencoded_frames = out.handoff
+    return r
+
+
+def model_pb(rec) -> rpb.Model:
+    m = rec.manifest
+    created = timestamp_pb2.Timestamp()
+    created_at = getattr(rec, "created_at", None) or m.created_at
+    with contextlib.suppress(Exception):
+        if isinstance(created_at, (int, float)):
+            created.FromNanoseconds(int(created_at * 1e9))
+        else:
+            created.FromDatetime(created_at)
+    box = lambda b: rpb.BoundingBox(min_lat=b.min_lat, min_lon=b.min_lon, max_lat=b.max_lat, max_lon=b.max_lon)  # noqa: E731
+    return rpb.Model(
+        name=rec.name, version=rec.version, ref=rec.ref, aliases=sorted(getattr(rec, "aliases", ()) or ()),
+        region=box(m.region_bbox), norm_bbox=box(m.norm_bbox), arch=m.arch, seq_len=m.seq_len,
+        frame_interval_s=m.frame_interval_s, latent_dim=m.latent_dim, input_width=m.fpp.width,
+        input_height=m.fpp.height, gmp_width=m.gmp.width, gmp_height=m.gmp.height, with_recon=m.with_recon,
+        retired=bool(getattr(rec, "retired", False)), created_at=created, manifest_json=m.model_dump_json(),
+    )
+
+
+class _Base:
+    def __init__(self, core: LocalizationCore, auth: Authenticator):
+        self.core = core
+        self.auth = auth
+
+    def _count(self, method: str, code: grpc.StatusCode) -> None:
+        self.core.metrics.requests.labels("grpc", method, code.name).inc()
+
+    async def _guard(self, context, scope: str, method: str) -> None:
+        try:
+            self.auth.authorize(Authenticator.key_from_headers(context.invocation_metadata() or ()), scope)
+        except E.STRMError as exc:
+            self._count(method, status_of(exc))
+            await _abort(context, exc)
+
+    async def _call(self, context, method: str, fn, *args):
+        """Run a blocking core call in a thread; map its error."""
+        try:
+            result = await asyncio.to_thread(fn, *args)
+        except E.STRMError as exc:
+            self._count(method, status_of(exc))
+            await _abort(context, exc)
+        self._count(method, SC.OK)
+        return result
+
+
+class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
+    async def StreamLocalize(self, request_iterator, context):
+        method = "StreamLocalize"
+        await self._guard(context, LOCALIZE, method)
+        requests = request_iterator.__aiter__()
+        try:
+            first = await requests.__anext__()
+        except StopAsyncIteration:
+            return
+        if not first.HasField("open"):
+            self._count(method, SC.INVALID_ARGUMENT)
+            await context.abort(SC.INVALID_ARGUMENT, "the first message of a stream must be `open`")
+        o = first.open
+        spec = spec_from(o.prior, o.HasField("prior"), o.model, o.gmp_policy, o.image_encoding)
+        try:
+            att = await self.core.open(spec, o.session_id or None)
+        except E.STRMError as exc:
+            self._count(method, status_of(exc))
+            await _abort(context, exc)
+        pending: asyncio.Queue = asyncio.Queue()
+        slots = asyncio.Semaphore(self.core.settings.stream_max_inflight)
+        stop = object()
+        self.core.on_drain(att, lambda: pending.put_nowait(stop))
+
+        async def reader():
+            try:
+                async for req in requests:
+                    if self.core.draining or att.lost:
+                        break
+                    await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
+                    if req.HasField("frame"):
+                        left = context.time_remaining()
+                        fut = self.core.submit(att, frame_from(req.frame), left)
+                    else:
+                        fut = asyncio.get_running_loop().create_future()
+                        fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
+                            ["only the first message of a stream may be `open`"], subject="stream")))
+                    pending.put_nowait(fut)
+            finally:
+                pending.put_nowait(stop)
+
+        task = asyncio.create_task(reader())
+        ended = None
+        try:
+            while True:
+                fut = await pending.get()
+                if fut is stop:
+                    break
+                out = await fut
+                slots.release()
+                yield lpb.StreamLocalizeResponse(result=result_pb(out))
+                if att.lost:
+                    ended = SessionBusy(att.session_id)
+                    break
+            if ended is None and self.core.draining:
+                ended = NotReady(f"the server is shutting down; resume with session_id={att.session_id}")
+        finally:
+            task.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+            await self.core.close_attachment(att)
+        if ended is not None:
+            self._count(method, status_of(ended))
+            await _abort(context, ended)
+        self._count(method, SC.OK)
+
+    async def Localize(self, request, context):
+        method = "Localize"
+        await self._guard(context, LOCALIZE, method)
+        spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
+                         request.image_encoding)
+        try:
+            outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining())
+        except E.STRMError as exc:
+            self._count(method, status_of(exc))
+            await _abort(context, exc)
+        self._count(method, SC.OK)
+        return lpb.LocalizeResponse(results=[result_pb(o) for o in outs])
+
+
+class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
+    async def UploadModel(self, request_iterator, context):
+        method = "UploadModel"
+        await self._guard(context, ADMIN, method)
+        aliases: list[str] = []
+        limit = self.core.settings.max_upload_bytes
+        # Spooled to an anonymous temporary file: no name from the request reaches the filesystem.
+        with tempfile.SpooledTemporaryFile(max_size=64 << 20) as spool:
+            size = 0
+            async for req in request_iterator:
+                if req.HasField("metadata"):
+                    aliases = list(req.metadata.aliases)
+                elif req.HasField("chunk"):
+                    size += len(req.chunk)
+                    if size > limit:
+                        exc = E.ValidationFailed([f"upload exceeds {limit} bytes"], subject="upload")
+                        self._count(method, status_of(exc))
+                        await _abort(context, exc)
+                    spool.write(req.chunk)
+            spool.seek(0)
+            chunks = iter(lambda: spool.read(1 << 20), b"")
+            rec = await self._call(context, method, self.core.upload, chunks, aliases)
+        return rpb.UploadModelResponse(model=model_pb(rec))
+
+    async def ListModels(self, request, context):
+        await self._guard(context, LOCALIZE, "ListModels")
+        recs = await self._call(context, "ListModels", self.core.list_models, request.name or None, request.include_retired)
+        return rpb.ListModelsResponse(models=[model_pb(r) for r in recs])
+
+    async def GetModel(self, request, context):
+        await self._guard(context, LOCALIZE, "GetModel")
+        rec = await self._call(context, "GetModel", self.core.get_model, request.ref)
+        return rpb.GetModelResponse(model=model_pb(rec))
+
+    async def ResolveRegion(self, request, context):
+        await self._guard(context, LOCALIZE, "ResolveRegion")
+        recs = await self._call(context, "ResolveRegion", self.core.resolve, request.lat, request.lon)
+        return rpb.ResolveRegionResponse(models=[model_pb(r) for r in recs])
+
+    async def SetAlias(self, request, context):
+        await self._guard(context, ADMIN, "SetAlias")
+        rec = await self._call(context, "SetAlias", self.core.set_alias, request.name, request.alias, request.version)
+        return rpb.SetAliasResponse(model=model_pb(rec))
+
+    async def DeleteModel(self, request, context):
+        await self._guard(context, ADMIN, "DeleteModel")
+        await self._call(context, "DeleteModel", self.core.delete_model, request.ref)
+        return rpb.DeleteModelResponse()
+
+
+SERVICE_NAMES = (
+    lpb.DESCRIPTOR.services_by_name["Localizer"].full_name,
+    rpb.DESCRIPTOR.services_by_name["ModelRegistry"].full_name,
+)
+
+
+class GrpcServer:
+    """grpc.aio server with the two services, health and reflection."""
+
+    def __init__(self, core: LocalizationCore, auth: Authenticator, host: str, port: int):
+        s = core.settings
+        self.core = core
+        self.server = grpc.aio.server(options=[
+            ("grpc.max_receive_message_length", s.max_message_bytes),
+            ("grpc.max_send_message_length", s.max_message_bytes),
+            ("grpc.so_reuseport", 0),
+        ])
+        lgrpc.add_LocalizerServicer_to_server(LocalizerServicer(core, auth), self.server)
+        rgrpc.add_ModelRegistryServicer_to_server(ModelRegistryServicer(core, auth), self.server)
+        self.health = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection((*SERVICE_NAMES, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+        self.port = self.server.add_insecure_port(f"{host}:{port}")
+        self._watch: asyncio.Task | None = None
+
+    async def _set(self, status) -> None:
+        for name in ("", *SERVICE_NAMES):
+            await self.health.set(name, status)
+
+    async def start(self) -> None:
+        await self._set(health_pb2.HealthCheckResponse.NOT_SERVING)
+        await self.server.start()
+
+        async def watch():
+            while not self.core.ready:
+                await asyncio.sleep(0.02)
+            if not self.core.draining:
+                await self._set(health_pb2.HealthCheckResponse.SERVING)
+
+        self._watch = asyncio.create_task(watch())
+
+    async def begin_drain(self) -> None:
+        if self._watch:
+            self._watch.cancel()
+        await self.health.enter_graceful_shutdown()
+
+    async def stop(self, grace_s: float) -> None:
+        await self.server.stop(grace_s)

@@ -1,0 +1,145 @@
+"""Frame decoding with limits, GMP encoding. No filesystem access: bytes in, arrays out.
+
+`probe()` reads the width and height from the JPEG/PNG header *before* anything is decoded,
+so a small file that claims a huge image (a decompression bomb) is refused without
+allocating it. `decode()` then decodes and checks the result matches the header.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from strm.errors import InvalidFrame
+
+JPEG, PNG, RAW_RGB = "jpeg", "png", "raw_rgb"
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+# SOF markers that carry the frame size (C4 = DHT, C8 = JPG extension, CC = DAC are not SOFs).
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_bytes: int = 8 << 20
+    max_width: int = 4096
+    max_height: int = 4096
+    max_pixels: int = 4096 * 3072
+
+
+@dataclass(frozen=True)
+class FrameHeader:
+    encoding: str
+    width: int
+    height: int
+
+
+def sniff(data: bytes) -> str:
+    if data[:3] == b"\xff\xd8\xff":
+        return JPEG
+    if data[:8] == _PNG_SIG:
+        return PNG
+    raise InvalidFrame("frame bytes are neither JPEG nor PNG (set the encoding for raw RGB)")
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    if data[:2] != b"\xff\xd8":
+        raise InvalidFrame("not a JPEG: no SOI marker")
+    i, n = 2, len(data)
+    while i < n:
+        if data[i] != 0xFF:
+            raise InvalidFrame(f"corrupt JPEG: expected a marker at byte {i}")
+        while i < n and data[i] == 0xFF:  # fill bytes
+            i += 1
+        if i >= n:
+            break
+        marker = data[i]
+        i += 1
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:
+            continue  # stand-alone markers
+        if marker in (0xD9, 0xDA):
+            raise InvalidFrame("corrupt JPEG: no frame header (SOF) before the image data")
+        if i + 2 > n:
+            break
+        (length,) = struct.unpack_from(">H", data, i)
+        if length < 2:
+            raise InvalidFrame("corrupt JPEG: bad segment length")
+        if marker in _SOF:
+            if i + 7 > n:
+                break
+            height, width = struct.unpack_from(">HH", data, i + 3)
+            return width, height
+        i += length
+    raise InvalidFrame("corrupt JPEG: truncated before the frame header")
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise InvalidFrame("corrupt PNG: no IHDR chunk")
+    width, height = struct.unpack_from(">II", data, 16)
+    return width, height
+
+
+def probe(data: bytes, encoding: str | None, limits: Limits, width: int = 0, height: int = 0) -> FrameHeader:
+    """Check size and header-declared dimensions; decodes nothing."""
+    if not data:
+        raise InvalidFrame("empty frame (zero bytes)")
+    if len(data) > limits.max_bytes:
+        raise InvalidFrame(f"frame is {len(data)} bytes, the limit is {limits.max_bytes}")
+    encoding = encoding or sniff(data)
+    if encoding == JPEG:
+        width, height = _jpeg_size(data)
+    elif encoding == PNG:
+        if data[:8] != _PNG_SIG:
+            raise InvalidFrame("not a PNG: bad signature")
+        width, height = _png_size(data)
+    elif encoding == RAW_RGB:
+        if width <= 0 or height <= 0:
+            raise InvalidFrame("raw RGB frames need width and height")
+    else:
+        raise InvalidFrame(f"unknown image encoding {encoding!r}")
+    if width <= 0 or height <= 0:
+        raise InvalidFrame(f"image declares {width}x{height} pixels")
+    if width > limits.max_width or height > limits.max_height or width * height > limits.max_pixels:
+        raise InvalidFrame(
+            f"image is {width}x{height}; the limits are {limits.max_width}x{limits.max_height} "
+            f"and {limits.max_pixels} pixels"
+        )
+    if encoding == RAW_RGB and len(data) != width * height * 3:
+        raise InvalidFrame(f"raw RGB {width}x{height} needs {width * height * 3} bytes, got {len(data)}")
+    return FrameHeader(encoding, width, height)
+
+
+def decode(data: bytes, header: FrameHeader) -> np.ndarray:
+    """-> (H, W, 3) uint8 RGB, after probe()."""
+    if header.encoding == RAW_RGB:
+        return np.frombuffer(data, dtype=np.uint8).reshape(header.height, header.width, 3)
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InvalidFrame(f"corrupt {header.encoding.upper()}: the image data cannot be decoded")
+    if bgr.shape[:2] != (header.height, header.width):
+        raise InvalidFrame(f"decoded {bgr.shape[1]}x{bgr.shape[0]} but the header says {header.width}x{header.height}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def encode(rgb: np.ndarray, fmt: str = PNG, jpeg_quality: int = 90) -> bytes:
+    """(H, W, 3) uint8 RGB -> PNG or JPEG bytes."""
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if fmt == JPEG:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    else:
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:  # pragma: no cover - opencv only fails on invalid input
+        raise RuntimeError("opencv could not encode the image")
+    return buf.tobytes()
+
+
+def shrink(rgb: np.ndarray, max_side: int) -> np.ndarray:
+    """Downscale so the longer side is at most max_side (the recent-frames buffer for handoff)."""
+    h, w = rgb.shape[:2]
+    scale = max_side / max(h, w)
+    if scale >= 1.0:
+        return rgb
+    return cv2.resize(rgb, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)

@@ -1,0 +1,52 @@
+"""What the service needs from the model registry (`model_registry.Registry`), as a Protocol.
+
+The service never indexes tiles or stores bundles itself: routing goes through
+`resolve(lat, lon)` and inference through `acquire(ref)` (the registry's ref-counted LRU of
+loaded `strm.runtime.Runtime`s).
+"""
+
+from __future__ import annotations
+
+from contextlib import AbstractContextManager
+from typing import Any, Iterable, Protocol
+
+from strm.manifest import BundleManifest
+from strm.runtime import Runtime
+
+
+class ModelRecordLike(Protocol):
+    name: str
+    version: int
+    manifest: BundleManifest
+    aliases: Any
+    created_at: Any
+    retired: bool
+
+    @property
+    def ref(self) -> str: ...
+
+
+class RegistryPort(Protocol):
+    def get(self, ref: str) -> ModelRecordLike: ...
+    def resolve(self, lat: float, lon: float) -> list[ModelRecordLike]: ...
+    def list(self, name: str | None = None, include_retired: bool = False) -> list[ModelRecordLike]: ...
+    def upload_stream(self, chunks: Iterable[bytes], aliases: Iterable[str] = ()) -> ModelRecordLike: ...
+    def set_alias(self, name: str, alias: str, version: int) -> Any: ...
+    def delete(self, ref: str) -> Any: ...
+    def acquire(self, ref: str) -> AbstractContextManager[Runtime]: ...
+    def warm(self, ref: str) -> Any: ...
+    def stats(self) -> Any: ...
+    def close(self) -> None: ...
+
+
+def open_registry(settings, on_change=None) -> RegistryPort:
+    """The real registry, configured from ServiceSettings."""
+    from model_registry import Registry
+
+    return Registry(
+        settings.registry_root,
+        catalog=settings.registry_catalog,
+        redis_url=settings.registry_redis_url or (settings.redis_url if settings.registry_catalog == "redis" else None),
+        cache_budget_bytes=settings.model_cache_bytes,
+        on_change=on_change,
+    )

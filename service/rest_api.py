@@ -1,0 +1,329 @@
+"""The REST adapter (FastAPI): thin route handlers over service.core, errors mapped once in HTTP_OF.
+
+OpenAPI at /openapi.json. Every /v1 route needs an API key (`Authorization: Bearer <key>`);
+/healthz, /readyz and /metrics do not.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+from typing import Literal
+
+from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, Field
+
+from service import images
+from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
+from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
+from strm import errors as E
+
+HTTP_OF: dict[type, int] = {
+    E.InvalidFrame: 400,
+    E.ValidationFailed: 422,
+    E.NoModelForPosition: 404,
+    E.SessionNotFound: 404,
+    E.Overloaded: 503,
+    E.BundleError: 500,
+    Unauthenticated: 401,
+    PermissionDenied: 403,
+    SessionBusy: 409,
+    FrameDeadlineExceeded: 504,
+    ModelUnavailable: 409,
+    NotReady: 503,
+    E.STRMError: 500,
+}
+for _name, _code in (("ModelNotFound", 404), ("VersionExists", 409)):
+    if hasattr(E, _name):
+        HTTP_OF[getattr(E, _name)] = _code
+
+
+def http_of(exc: BaseException) -> int:
+    for cls in type(exc).__mro__:
+        if cls in HTTP_OF:
+            return HTTP_OF[cls]
+    return 500
+
+
+def error_body(exc: BaseException) -> dict:
+    body = {"error": type(exc).__name__, "message": str(exc)}
+    for attr in ("reasons", "lat", "lon", "ref", "scope", "session_id", "retry_after_s"):
+        if hasattr(exc, attr):
+            body[attr] = getattr(exc, attr)
+    return body
+
+
+def error_response(exc: BaseException) -> JSONResponse:
+    headers = {}
+    if isinstance(exc, Unauthenticated):
+        headers["WWW-Authenticate"] = "Bearer"
+    retry = getattr(exc, "retry_after_s", None)
+    if retry is not None:
+        headers["Retry-After"] = str(max(1, round(retry)))
+    return JSONResponse(error_body(exc), status_code=http_of(exc), headers=headers)
+
+
+# ----------------------------------------------------------------------------- JSON shapes
+
+
+class PriorIn(BaseModel):
+    lat: float = Field(ge=-90, le=90)
+    lon: float = Field(ge=-180, le=180)
+    accuracy_m: float = Field(0.0, ge=0)
+
+
+class GmpPolicyIn(BaseModel):
+    mode: Literal["never", "every_n", "on_request"] = GMP_NEVER
+    every_n: int = Field(1, ge=1)
+    format: Literal["png", "jpeg"] = images.PNG
+
+
+class SessionIn(BaseModel):
+    prior: PriorIn | None = None
+    model: str | None = Field(None, description="pin: name, name@version or name@alias")
+    gmp_policy: GmpPolicyIn = Field(default_factory=GmpPolicyIn)
+    image_encoding: Literal["jpeg", "png"] | None = None
+
+
+class AliasIn(BaseModel):
+    version: int = Field(ge=1)
+
+
+def spec_of(body: SessionIn) -> SessionSpec:
+    p = body.prior
+    return SessionSpec(
+        prior=(p.lat, p.lon, p.accuracy_m) if p else None, model=body.model or None, gmp_mode=body.gmp_policy.mode,
+        gmp_every_n=body.gmp_policy.every_n, gmp_format=body.gmp_policy.format, image_encoding=body.image_encoding,
+    )
+
+
+def result_json(out: FrameOut) -> dict:
+    r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": out.t, "model": out.model,
+               "buffer_fill": out.fill, "warming": out.warming, "server_latency_ms": round(out.latency_s * 1000, 3)}
+    if out.error is not None:
+        r["status"] = {"code": http_of(out.error), **error_body(out.error)}
+        return r
+    f = out.fix
+    r["status"] = {"code": 200}
+    r["fix"] = {"lat": f.lat, "lon": f.lon, "horizontal_accuracy_m": f.h_acc_m,
+                "normalized": {"lat": f.norm[0], "lon": f.norm[1]}}
+    if out.gmp is not None:
+        g = out.gmp
+        r["gmp"] = {"format": g.format, "width": g.width, "height": g.height, "meters_per_pixel": g.meters_per_pixel,
+                    "data_base64": base64.b64encode(g.data).decode()}
+    if out.handoff is not None:
+        r["handoff"] = dict(zip(("from_model", "to_model", "reencoded_frames"), out.handoff))
+    return r
+
+
+def model_json(rec) -> dict:
+    m = rec.manifest
+    created = getattr(rec, "created_at", None)
+    return {"name": rec.name, "version": rec.version, "ref": rec.ref, "aliases": sorted(getattr(rec, "aliases", ()) or ()),
+            "retired": bool(getattr(rec, "retired", False)),
+            "created_at": created.isoformat() if hasattr(created, "isoformat") else created,
+            "manifest": m.model_dump(mode="json", exclude={"config"})}
+
+
+def session_json(state: SessionState) -> dict:
+    window = state.buffer.window_at(state.buffer.newest_t) if state.buffer is not None and len(state.buffer) else None
+    return {
+        "session_id": state.session_id, "model": state.model_ref, "pinned": bool(state.pin), "frames": state.frames,
+        "buffer_entries": len(state.buffer) if state.buffer is not None else 0,
+        "buffer_fill": window.fill if window else 0, "warming": window.warming if window else True,
+        "last_fix": dict(zip(("t", "lat", "lon", "horizontal_accuracy_m"), state.last_fix)) if state.last_fix else None,
+        "handoffs": state.handoffs, "state_bytes": state.nbytes, "recent_frames": len(state.recent.items),
+        "gmp_policy": {"mode": state.gmp_mode, "every_n": state.gmp_every_n, "format": state.gmp_format},
+        "created_at": state.created_at, "updated_at": state.updated_at,
+    }
+
+
+# ----------------------------------------------------------------------------- body size limit
+
+
+class _TooLarge(Exception):
+    pass
+
+
+class BodyLimit:
+    """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body."""
+
+    def __init__(self, app, default: int, upload: int, upload_paths: tuple[str, ...] = ("/v1/models",)):
+        self.app, self.default, self.upload, self.upload_paths = app, default, upload, upload_paths
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit = self.upload if scope["path"] in self.upload_paths else self.default
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length" and value.isdigit() and int(value) > limit:
+                return await self._reject(send, limit)
+        seen = 0
+        started = False
+
+        async def limited_receive():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    raise _TooLarge()
+            return message
+
+        async def tracking_send(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await self._reject(send, limit)
+
+    @staticmethod
+    async def _reject(send, limit: int):
+        body = JSONResponse({"error": "PayloadTooLarge", "message": f"request body exceeds {limit} bytes"}).body
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+# ----------------------------------------------------------------------------- the app
+
+
+def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
+    app = FastAPI(title="strm localisation service", version="1", openapi_url="/openapi.json",
+                  description="Vision-based localisation over a database of regional STRMs.")
+    s = core.settings
+
+    @app.exception_handler(E.STRMError)
+    async def _strm_error(request: Request, exc: E.STRMError):
+        return error_response(exc)
+
+    @app.middleware("http")
+    async def _count(request: Request, call_next):
+        response = await call_next(request)
+        route = request.scope.get("route")
+        core.metrics.requests.labels("rest", getattr(route, "path", "unmatched"), str(response.status_code)).inc()
+        return response
+
+    def need(scope: str):
+        async def dep(request: Request):
+            auth.authorize(Authenticator.key_from_headers(request.headers), scope)
+        return Depends(dep)
+
+    async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool) -> list[FrameIn]:
+        ts = [float(x) for item in timestamps for x in item.split(",") if x.strip()]
+        if len(ts) != len(files):
+            raise E.ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
+        if len(files) > s.max_frames_per_request:
+            raise E.ValidationFailed([f"at most {s.max_frames_per_request} images per request"], subject="request")
+        frames = []
+        for i, (f, t) in enumerate(zip(files, ts)):
+            data = await f.read(s.max_frame_bytes + 1)  # the bytes only: the part's filename is never used
+            frames.append(FrameIn(data=data, t=t, sequence=i, want_gmp=want_gmp))
+        return frames
+
+    # -- localisation
+
+    @app.post("/v1/localize", dependencies=[need(LOCALIZE)], tags=["localize"])
+    async def localize(
+        images_: list[UploadFile] = File(..., alias="images", description="JPEG or PNG frames"),
+        timestamps: list[str] = Form(..., description="capture times in seconds, one per image (repeated or comma-separated)"),
+        lat: float | None = Form(None), lon: float | None = Form(None), accuracy_m: float = Form(0.0),
+        model: str | None = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
+        gmp_every_n: int = Form(1, ge=1), gmp_format: Literal["png", "jpeg"] = Form(images.PNG),
+    ):
+        if (lat is None) != (lon is None):
+            raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
+        spec = SessionSpec(prior=(lat, lon, accuracy_m) if lat is not None else None, model=model or None,
+                           gmp_mode=GMP_EVERY_N if gmp == GMP_ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
+                           gmp_format=gmp_format)
+        frames = await read_frames(images_, timestamps, want_gmp=False)
+        outs = await core.localize(spec, frames)
+        return {"results": [result_json(o) for o in outs]}
+
+    # -- sessions
+
+    @app.post("/v1/sessions", status_code=201, dependencies=[need(LOCALIZE)], tags=["sessions"])
+    async def create_session(body: SessionIn):
+        return session_json(await core.create_session(spec_of(body)))
+
+    @app.post("/v1/sessions/{session_id}/frames", dependencies=[need(LOCALIZE)], tags=["sessions"])
+    async def push_frames(
+        session_id: str,
+        images_: list[UploadFile] = File(..., alias="images"),
+        timestamps: list[str] = Form(...),
+        want_gmp: bool = Form(False),
+    ):
+        frames = await read_frames(images_, timestamps, want_gmp=want_gmp)
+        outs = await core.push(session_id, frames)
+        return {"results": [result_json(o) for o in outs]}
+
+    @app.get("/v1/sessions/{session_id}", dependencies=[need(LOCALIZE)], tags=["sessions"])
+    async def get_session(session_id: str):
+        return session_json(await core.get_session(session_id))
+
+    @app.delete("/v1/sessions/{session_id}", status_code=204, dependencies=[need(LOCALIZE)], tags=["sessions"])
+    async def delete_session(session_id: str):
+        if not await core.delete_session(session_id):
+            raise E.SessionNotFound(f"session {session_id} is unknown or expired")
+        return Response(status_code=204)
+
+    # -- models
+
+    @app.post("/v1/models", status_code=201, dependencies=[need(ADMIN)], tags=["models"])
+    async def upload_model(bundle: UploadFile = File(..., description="the bundle as .tar.gz"),
+                           aliases: list[str] = Form(default=[])):
+        names = [a.strip() for item in aliases for a in item.split(",") if a.strip()]
+        chunks = iter(lambda: bundle.file.read(1 << 20), b"")  # the spooled part; its filename is ignored
+        rec = await asyncio.to_thread(core.upload, chunks, names)
+        return model_json(rec)
+
+    @app.get("/v1/models", dependencies=[need(LOCALIZE)], tags=["models"])
+    async def list_models(name: str | None = None, include_retired: bool = False):
+        recs = await asyncio.to_thread(core.list_models, name, include_retired)
+        return {"models": [model_json(r) for r in recs]}
+
+    @app.get("/v1/models/{ref}", dependencies=[need(LOCALIZE)], tags=["models"])
+    async def get_model(ref: str):
+        return model_json(await asyncio.to_thread(core.get_model, ref))
+
+    @app.put("/v1/models/{name}/aliases/{alias}", dependencies=[need(ADMIN)], tags=["models"])
+    async def set_alias(name: str, alias: str, body: AliasIn):
+        return model_json(await asyncio.to_thread(core.set_alias, name, alias, body.version))
+
+    @app.delete("/v1/models/{ref}", status_code=204, dependencies=[need(ADMIN)], tags=["models"])
+    async def delete_model(ref: str):
+        await asyncio.to_thread(core.delete_model, ref)
+        return Response(status_code=204)
+
+    @app.get("/v1/regions:resolve", dependencies=[need(LOCALIZE)], tags=["models"])
+    async def resolve(lat: float = Query(...), lon: float = Query(...)):
+        recs = await asyncio.to_thread(core.resolve, lat, lon)
+        return {"lat": lat, "lon": lon, "models": [model_json(r) for r in recs]}
+
+    # -- operations
+
+    @app.get("/healthz", tags=["ops"])
+    async def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["ops"])
+    async def readyz():
+        if core.ready and not core.draining:
+            return {"status": "ready"}
+        status = "draining" if core.draining else ("failed" if core.load_error else "loading")
+        return JSONResponse({"status": status, "error": core.load_error}, status_code=503)
+
+    @app.get("/metrics", tags=["ops"])
+    async def metrics():
+        return Response(core.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+
+    app.add_middleware(BodyLimit, default=s.max_message_bytes, upload=s.max_upload_bytes)
+    return app

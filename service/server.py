@@ -1,0 +1,107 @@
+"""One process, one event loop: the REST app (uvicorn) and the gRPC server share one core.
+
+SIGTERM / SIGINT: readiness and health turn NOT_SERVING, streams stop taking frames, finish the
+in-flight ones, persist their sessions and end with UNAVAILABLE ("resume with session_id"),
+then both listeners stop within shutdown_grace_s.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+from pathlib import Path
+
+import uvicorn
+
+from service.auth import Authenticator
+from service.core import LocalizationCore
+from service.grpc_api import GrpcServer
+from service.registry_port import open_registry
+from service.rest_api import create_app
+from service.settings import ServiceSettings
+
+log = logging.getLogger("strm.service")
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn without its own signal handling: this process handles SIGTERM once, for both servers."""
+
+    @contextlib.contextmanager
+    def capture_signals(self):
+        yield
+
+    def install_signal_handlers(self) -> None:  # uvicorn < 0.29
+        pass
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(2048)
+    sock.setblocking(False)
+    return sock
+
+
+def check_security(settings: ServiceSettings) -> None:
+    if not settings.api_keys and not settings.allow_anonymous:
+        raise SystemExit("strm serve: no API keys configured: set STRM_API_KEYS (sha256 digests; "
+                         "`python -m service.auth new` makes one) or STRM_ALLOW_ANONYMOUS=true for development")
+
+
+async def serve(settings: ServiceSettings, registry_factory=None, port_file: str | os.PathLike | None = None,
+                stop: asyncio.Event | None = None) -> None:
+    check_security(settings)
+    factory = registry_factory or (lambda on_change: open_registry(settings, on_change))
+    core = LocalizationCore(settings, factory)
+    auth = Authenticator(settings.api_keys, settings.allow_anonymous)
+    grpc_server = GrpcServer(core, auth, settings.host, settings.grpc_port)
+    await grpc_server.start()
+    sock = _bind(settings.host, settings.rest_port)
+    rest = _Uvicorn(uvicorn.Config(create_app(core, auth), log_level="warning", lifespan="off", access_log=False,
+                                   timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s))))
+    rest_task = asyncio.create_task(rest.serve(sockets=[sock]))
+    await core.start()
+
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    while not rest.started and not rest_task.done():
+        await asyncio.sleep(0.01)
+    ports = {"rest": sock.getsockname()[1], "grpc": grpc_server.port, "pid": os.getpid()}
+    if port_file:
+        tmp = Path(f"{port_file}.tmp")
+        tmp.write_text(json.dumps(ports))
+        os.replace(tmp, port_file)
+    log.warning("strm serve: REST on %s:%d, gRPC on %s:%d", settings.host, ports["rest"], settings.host, ports["grpc"])
+
+    stopper = asyncio.create_task(stop.wait())
+    await asyncio.wait({stopper, rest_task}, return_when=asyncio.FIRST_COMPLETED)
+    log.warning("strm serve: draining (grace %.1f s)", settings.shutdown_grace_s)
+    await grpc_server.begin_drain()
+    await core.drain(settings.shutdown_grace_s)
+    await grpc_server.stop(max(0.5, settings.shutdown_grace_s / 2))
+    rest.should_exit = True
+    with contextlib.suppress(Exception):
+        await asyncio.wait_for(rest_task, timeout=max(1.0, settings.shutdown_grace_s))
+    await core.close()
+    stopper.cancel()
+    if port_file:  # an exit report: the serving process must never have imported torch
+        Path(port_file).write_text(json.dumps({**ports, "stopped": True, "torch_imported": "torch" in sys.modules}))
+    log.warning("strm serve: stopped")
+
+
+def run(settings: ServiceSettings, port_file: str | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("strm").setLevel(logging.INFO)
+    asyncio.run(serve(settings, port_file=port_file))
+    return 0

@@ -1,0 +1,411 @@
+"""Session state and its two stores: in-memory (default) and Redis (shared by replicas).
+
+A session is one vehicle's stream: the model it is on, its `WindowBuffer` of (t, mu), a bounded
+ring of recent downscaled frames (re-encoded for a new model at handoff), its GMP policy and its
+last fix. A stream *attaches* to a session for its lifetime: the attachment holds an ownership
+lease (a unique owner token) and every write is fenced by it, so two streams -- on one replica or
+two -- never write one session at once. In Redis the lease is a key with a TTL, renewed while the
+stream lives: a killed replica's lease lapses and any replica can take the session over, with
+the buffer as last written (the state is written after every processed batch of frames).
+
+State bytes per session are bounded: `WindowBuffer.max_nbytes` + ring frames (count x one
+downscaled JPEG) + a small JSON header; `SessionState.nbytes` is the serialised size.
+
+Redis keys (`prefix` from settings, unique per deployment or test run):
+    {prefix}session:{id}   the serialised state, PX = idle TTL
+    {prefix}lease:{id}     the owner token, PX = lease TTL
+    {prefix}sessions       ZSET id -> expiry (ms), to count live sessions against max_sessions
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import secrets
+import struct
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from service.errors import SessionBusy
+from strm.errors import Overloaded, SessionNotFound, ValidationFailed
+from strm.runtime.buffer import WindowBuffer
+
+_SESSION_ID = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
+GMP_NEVER, GMP_EVERY_N, GMP_ON_REQUEST = "never", "every_n", "on_request"
+
+
+def new_session_id() -> str:
+    return secrets.token_urlsafe(16)
+
+
+def check_session_id(session_id: str) -> str:
+    if not _SESSION_ID.match(session_id or ""):
+        raise ValidationFailed(["session_id must be 8-64 characters of [A-Za-z0-9_-]"], subject="request")
+    return session_id
+
+
+def new_owner(replica_id: str) -> str:
+    """A unique token per attachment: fencing works between streams of one replica too."""
+    return f"{replica_id}:{uuid.uuid4().hex[:12]}"
+
+
+@dataclass
+class RecentFrames:
+    """Downscaled JPEG frames, at most `capacity`, about one per model interval (for handoff)."""
+
+    capacity: int
+    min_spacing_s: float
+    items: list[tuple[float, bytes]] = field(default_factory=list)
+
+    def offer(self, t: float, jpeg: bytes | None = None, make=None) -> bool:
+        """Keep the frame when it is `min_spacing_s` after the newest kept one; `make()` builds the JPEG lazily."""
+        if self.capacity <= 0:
+            return False
+        if self.items and t < self.items[-1][0] + self.min_spacing_s:
+            return False
+        self.items.append((float(t), jpeg if jpeg is not None else make()))
+        del self.items[: max(0, len(self.items) - self.capacity)]
+        return True
+
+    def clear(self) -> None:
+        self.items.clear()
+
+    @property
+    def nbytes(self) -> int:
+        return sum(len(b) + 12 for _, b in self.items)
+
+
+@dataclass
+class SessionState:
+    session_id: str
+    model_ref: str | None = None  # "name@version" the buffer belongs to
+    pin: str | None = None  # as the client gave it; a pinned session never hands off
+    prior: tuple[float, float, float] | None = None  # lat, lon, accuracy_m
+    gmp_mode: str = GMP_NEVER
+    gmp_every_n: int = 1
+    gmp_format: str = "png"
+    image_encoding: str | None = None  # None = sniff
+    buffer: WindowBuffer | None = None
+    recent: RecentFrames = field(default_factory=lambda: RecentFrames(0, 1.0))
+    frames: int = 0  # frames that produced a fix
+    last_fix: tuple[float, float, float, float] | None = None  # t, lat, lon, h_acc_m
+    outside: int = 0  # consecutive fixes outside the model's region (handoff hysteresis)
+    handoffs: int = 0
+    last_sequence: int = 0
+    created_at: float = field(default_factory=time.time)
+    updated_at: float = field(default_factory=time.time)
+    ephemeral: bool = False  # unary Localize: never stored
+
+    _MAGIC = b"STRMSS1\n"
+
+    # -- serialisation (shared by the Redis store and the bytes-per-session figure)
+
+    def to_bytes(self) -> bytes:
+        meta = {
+            "session_id": self.session_id,
+            "model_ref": self.model_ref,
+            "pin": self.pin,
+            "prior": self.prior,
+            "gmp_mode": self.gmp_mode,
+            "gmp_every_n": self.gmp_every_n,
+            "gmp_format": self.gmp_format,
+            "image_encoding": self.image_encoding,
+            "recent_capacity": self.recent.capacity,
+            "recent_spacing_s": self.recent.min_spacing_s,
+            "recent_times": [t for t, _ in self.recent.items],
+            "recent_sizes": [len(b) for _, b in self.recent.items],
+            "frames": self.frames,
+            "last_fix": self.last_fix,
+            "outside": self.outside,
+            "handoffs": self.handoffs,
+            "last_sequence": self.last_sequence,
+            "created_at": self.created_at,
+            "updated_at": self.updated_at,
+        }
+        header = json.dumps(meta, separators=(",", ":")).encode()
+        buf = self.buffer.to_bytes() if self.buffer is not None else b""
+        parts = [self._MAGIC, struct.pack("<II", len(header), len(buf)), header, buf]
+        parts.extend(b for _, b in self.recent.items)
+        return b"".join(parts)
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> "SessionState":
+        if not blob.startswith(cls._MAGIC):
+            raise ValueError("not a serialised session")
+        off = len(cls._MAGIC)
+        hlen, blen = struct.unpack_from("<II", blob, off)
+        off += 8
+        meta = json.loads(blob[off : off + hlen])
+        off += hlen
+        buffer = WindowBuffer.from_bytes(blob[off : off + blen]) if blen else None
+        off += blen
+        items = []
+        for t, size in zip(meta.pop("recent_times"), meta.pop("recent_sizes")):
+            items.append((float(t), bytes(blob[off : off + size])))
+            off += size
+        if off != len(blob):
+            raise ValueError(f"serialised session has {len(blob)} bytes, expected {off}")
+        recent = RecentFrames(meta.pop("recent_capacity"), meta.pop("recent_spacing_s"), items)
+        for key in ("prior", "last_fix"):
+            if meta[key] is not None:
+                meta[key] = tuple(meta[key])
+        return cls(buffer=buffer, recent=recent, **meta)
+
+    @property
+    def nbytes(self) -> int:
+        """Exact: the serialised size."""
+        return len(self.to_bytes())
+
+    @property
+    def approx_nbytes(self) -> int:
+        """Cheap: buffer + kept frames + a JSON header of about 1 kB."""
+        return (self.buffer.nbytes if self.buffer is not None else 0) + self.recent.nbytes + 1024
+
+
+class SessionStore(Protocol):
+    """What the core needs from a store. Blocking calls: the core runs them off the event loop."""
+
+    def create(self, state: SessionState, owner: str) -> None: ...
+    def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState: ...
+    def save(self, state: SessionState, owner: str) -> int: ...  # -> state bytes
+    def renew(self, session_id: str, owner: str) -> bool: ...
+    def release(self, session_id: str, owner: str) -> None: ...
+    def peek(self, session_id: str) -> SessionState: ...
+    def delete(self, session_id: str) -> bool: ...
+    def count(self) -> int: ...
+    def sweep(self) -> int: ...
+    def close(self) -> None: ...
+
+
+class MemorySessionStore:
+    """The default: sessions live in this process; the attachment lock is the lease."""
+
+    def __init__(self, max_sessions: int, idle_ttl_s: float, clock=time.monotonic):
+        self.max_sessions = max_sessions
+        self.idle_ttl_s = idle_ttl_s
+        self._clock = clock
+        self._cond = threading.Condition()
+        self._sessions: dict[str, list] = {}  # id -> [state, owner | None, last_used]
+
+    def create(self, state: SessionState, owner: str) -> None:
+        with self._cond:
+            self._sweep_locked()
+            if len(self._sessions) >= self.max_sessions:
+                raise Overloaded(f"the server holds its maximum of {self.max_sessions} sessions", retry_after_s=5.0)
+            if state.session_id in self._sessions:
+                raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
+            self._sessions[state.session_id] = [state, owner, self._clock()]
+
+    def _entry(self, session_id: str) -> list:
+        entry = self._sessions.get(session_id)
+        if entry is None or (entry[1] is None and self._clock() - entry[2] > self.idle_ttl_s):
+            self._sessions.pop(session_id, None)
+            raise SessionNotFound(f"session {session_id} is unknown or expired")
+        return entry
+
+    def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState:
+        deadline = self._clock() + wait_s
+        with self._cond:
+            while True:
+                entry = self._entry(session_id)
+                if entry[1] is None or entry[1] == owner:
+                    entry[1], entry[2] = owner, self._clock()
+                    return entry[0]
+                left = deadline - self._clock()
+                if left <= 0:
+                    raise SessionBusy(session_id, retry_after_s=1.0)
+                self._cond.wait(left)
+
+    def save(self, state: SessionState, owner: str) -> None:
+        with self._cond:
+            entry = self._entry(state.session_id)
+            if entry[1] != owner:
+                raise SessionBusy(state.session_id)
+            entry[0], entry[2] = state, self._clock()
+        return state.approx_nbytes
+
+    def renew(self, session_id: str, owner: str) -> bool:
+        with self._cond:
+            entry = self._sessions.get(session_id)
+            if entry is None or entry[1] != owner:
+                return False
+            entry[2] = self._clock()
+            return True
+
+    def release(self, session_id: str, owner: str) -> None:
+        with self._cond:
+            entry = self._sessions.get(session_id)
+            if entry is not None and entry[1] == owner:
+                entry[1], entry[2] = None, self._clock()
+                self._cond.notify_all()
+
+    def peek(self, session_id: str) -> SessionState:
+        with self._cond:
+            return self._entry(session_id)[0]
+
+    def delete(self, session_id: str) -> bool:
+        with self._cond:
+            found = self._sessions.pop(session_id, None) is not None
+            self._cond.notify_all()
+            return found
+
+    def count(self) -> int:
+        with self._cond:
+            self._sweep_locked()
+            return len(self._sessions)
+
+    def _sweep_locked(self) -> int:
+        now = self._clock()
+        idle = [sid for sid, (_, owner, used) in self._sessions.items() if owner is None and now - used > self.idle_ttl_s]
+        for sid in idle:
+            del self._sessions[sid]
+        return len(idle)
+
+    def sweep(self) -> int:
+        with self._cond:
+            return self._sweep_locked()
+
+    def close(self) -> None:
+        pass
+
+
+_CREATE = """
+redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[5])
+if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[6]) then return -1 end
+if redis.call('EXISTS', KEYS[1]) == 1 then return -2 end
+redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[4])
+redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3])
+redis.call('ZADD', KEYS[3], tonumber(ARGV[5]) + tonumber(ARGV[3]), ARGV[7])
+return 1
+"""
+_ACQUIRE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return {-1, 0} end
+local cur = redis.call('GET', KEYS[2])
+if cur and cur ~= ARGV[1] then return {-2, redis.call('PTTL', KEYS[2])} end
+redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[2])
+return {1, redis.call('GET', KEYS[1])}
+"""
+_SAVE = """
+if redis.call('GET', KEYS[2]) ~= ARGV[1] then return 0 end
+redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3])
+redis.call('PEXPIRE', KEYS[2], ARGV[4])
+redis.call('ZADD', KEYS[3], ARGV[5], ARGV[6])
+return 1
+"""
+_RENEW = """
+if redis.call('GET', KEYS[2]) ~= ARGV[1] then return 0 end
+redis.call('PEXPIRE', KEYS[2], ARGV[2])
+redis.call('PEXPIRE', KEYS[1], ARGV[3])
+redis.call('ZADD', KEYS[3], ARGV[4], ARGV[5])
+return 1
+"""
+_RELEASE = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+
+
+class RedisSessionStore:
+    """Sessions shared by replicas. Every write checks the lease inside one Lua script."""
+
+    def __init__(self, url: str, prefix: str, max_sessions: int, idle_ttl_s: float, lease_ttl_s: float, client=None):
+        import redis
+
+        self.redis = client or redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=5.0)
+        self.prefix = prefix
+        self.max_sessions = max_sessions
+        self.ttl_ms = max(1, int(idle_ttl_s * 1000))
+        self.lease_ms = max(1, int(lease_ttl_s * 1000))
+        self._create = self.redis.register_script(_CREATE)
+        self._acquire = self.redis.register_script(_ACQUIRE)
+        self._save = self.redis.register_script(_SAVE)
+        self._renew = self.redis.register_script(_RENEW)
+        self._release = self.redis.register_script(_RELEASE)
+
+    def _keys(self, sid: str) -> list[str]:
+        return [f"{self.prefix}session:{sid}", f"{self.prefix}lease:{sid}", f"{self.prefix}sessions"]
+
+    @staticmethod
+    def _now_ms() -> int:
+        return int(time.time() * 1000)
+
+    def create(self, state: SessionState, owner: str) -> None:
+        rc = self._create(
+            keys=self._keys(state.session_id),
+            args=[owner, state.to_bytes(), self.ttl_ms, self.lease_ms, self._now_ms(), self.max_sessions, state.session_id],
+        )
+        if rc == -1:
+            raise Overloaded(f"the deployment holds its maximum of {self.max_sessions} sessions", retry_after_s=5.0)
+        if rc == -2:
+            raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
+
+    def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState:
+        deadline = time.monotonic() + wait_s
+        keys = self._keys(session_id)[:2]
+        while True:
+            rc, value = self._acquire(keys=keys, args=[owner, self.lease_ms])
+            if rc == -1:
+                raise SessionNotFound(f"session {session_id} is unknown or expired")
+            if rc == 1:
+                return SessionState.from_bytes(value)
+            left = deadline - time.monotonic()
+            pttl_s = max(0.0, float(value) / 1000.0)
+            if left <= 0:
+                raise SessionBusy(session_id, retry_after_s=max(0.1, pttl_s))
+            time.sleep(min(left, max(0.02, min(pttl_s, 0.25))))  # poll the lease until it lapses or is released
+
+    def save(self, state: SessionState, owner: str) -> None:
+        now = self._now_ms()
+        blob = state.to_bytes()
+        ok = self._save(keys=self._keys(state.session_id), args=[owner, blob, self.ttl_ms, self.lease_ms,
+                                                                  now + self.ttl_ms, state.session_id])
+        if not ok:
+            raise SessionBusy(state.session_id)
+        return len(blob)
+
+    def renew(self, session_id: str, owner: str) -> bool:
+        now = self._now_ms()
+        return bool(self._renew(keys=self._keys(session_id), args=[owner, self.lease_ms, self.ttl_ms, now + self.ttl_ms, session_id]))
+
+    def release(self, session_id: str, owner: str) -> None:
+        self._release(keys=[self._keys(session_id)[1]], args=[owner])
+
+    def peek(self, session_id: str) -> SessionState:
+        value = self.redis.get(self._keys(session_id)[0])
+        if value is None:
+            raise SessionNotFound(f"session {session_id} is unknown or expired")
+        return SessionState.from_bytes(value)
+
+    def delete(self, session_id: str) -> bool:
+        state, lease, index = self._keys(session_id)
+        pipe = self.redis.pipeline()
+        pipe.delete(state, lease)
+        pipe.zrem(index, session_id)
+        return bool(pipe.execute()[0])
+
+    def count(self) -> int:
+        index = self._keys("x")[2]
+        pipe = self.redis.pipeline()
+        pipe.zremrangebyscore(index, "-inf", self._now_ms())
+        pipe.zcard(index)
+        return int(pipe.execute()[1])
+
+    def sweep(self) -> int:
+        return int(self.redis.zremrangebyscore(self._keys("x")[2], "-inf", self._now_ms()))
+
+    def close(self) -> None:
+        self.redis.close()
+
+
+def window_buffer_bound(seq_len: int, latent_dim: int) -> int:
+    """WindowBuffer.max_nbytes for the default max_entries, without building one."""
+    return WindowBuffer(seq_len, 1.0, latent_dim).max_nbytes
+
+
+__all__ = [
+    "GMP_EVERY_N", "GMP_NEVER", "GMP_ON_REQUEST", "MemorySessionStore", "RecentFrames", "RedisSessionStore",
+    "SessionState", "SessionStore", "check_session_id", "new_owner", "new_session_id",
+]

@@ -1,0 +1,136 @@
+"""Service configuration: pydantic-settings from `STRM_*` environment variables and an optional file.
+
+    STRM_GRPC_PORT=50051 STRM_SESSION_BACKEND=redis STRM_REDIS_URL=redis://host:6379/0 strm serve
+    strm serve --config service.toml        # or STRM_CONFIG_FILE=service.toml (TOML or JSON)
+
+Environment variables win over the file. Nested values (lists, API keys) are JSON in env vars:
+    STRM_API_KEYS='[{"name": "fleet", "sha256": "<hex>", "scopes": ["localize"]}]'
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field, field_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+Scope = Literal["localize", "admin"]
+
+
+class ApiKeyConfig(BaseModel):
+    """A key is configured by its sha256 hex digest only; the key itself is never stored."""
+
+    name: str = "key"
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    scopes: list[Scope] = Field(default_factory=lambda: ["localize"])
+
+
+class _FileSource(PydanticBaseSettingsSource):
+    """Values from a TOML or JSON file named by STRM_CONFIG_FILE (or ServiceSettings(_config_file=...))."""
+
+    def __init__(self, settings_cls, path: str | None):
+        super().__init__(settings_cls)
+        self.path = path
+
+    def get_field_value(self, field, field_name):  # pragma: no cover - __call__ does the work
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        if not self.path:
+            return {}
+        path = Path(self.path)
+        raw = path.read_bytes()
+        if path.suffix.lower() == ".json":
+            data = json.loads(raw)
+        else:
+            import tomllib
+
+            data = tomllib.loads(raw.decode())
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a table of settings")
+        return data
+
+
+class ServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="STRM_", extra="forbid", validate_default=True)
+
+    # -- listeners
+    host: str = "0.0.0.0"
+    rest_port: int = Field(8080, ge=0, le=65535)
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    shutdown_grace_s: float = Field(10.0, ge=0)
+
+    # -- registry (model_registry.Registry)
+    registry_root: Path = Path("artifacts/registry")
+    registry_catalog: Literal["sqlite", "redis"] = "sqlite"
+    registry_redis_url: str | None = None
+    model_cache_bytes: int = Field(2 << 30, gt=0)
+    warm_models: list[str] = Field(default_factory=list, description="refs loaded before the server turns ready")
+
+    # -- sessions
+    session_backend: Literal["memory", "redis"] = "memory"
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    redis_prefix: str = "strm:"
+    session_idle_ttl_s: float = Field(600.0, gt=0)
+    max_sessions: int = Field(10_000, gt=0)
+    session_lease_ttl_s: float = Field(10.0, gt=0, description="ownership lease of a session held by a stream")
+    session_lease_wait_s: float | None = Field(None, ge=0, description="how long a resume waits for a lease; default lease ttl + 1 s")
+
+    # -- routing and handoff
+    handoff_margin_m: float = Field(25.0, ge=0, description="a fix must be this far outside the region to count")
+    handoff_confirm_fixes: int = Field(3, ge=1, description="consecutive outside fixes before a handoff")
+    handoff_frames: int | None = Field(None, ge=0, description="recent frames kept for re-encoding; default seq_len")
+    handoff_frame_px: int = Field(64, ge=8, le=1024, description="longer side of the kept (downscaled) frames")
+
+    # -- inference
+    max_batch: int = Field(32, ge=1)
+    max_wait_ms: float = Field(2.0, ge=0)
+    inference_workers: int = Field(1, ge=1)
+    queue_max_frames: int = Field(512, ge=1)
+    stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
+    frame_deadline_ms: float = Field(5000.0, gt=0)
+    retry_after_s: float = Field(1.0, gt=0)
+
+    # -- limits
+    max_message_bytes: int = Field(16 << 20, gt=0)
+    max_frame_bytes: int = Field(8 << 20, gt=0)
+    max_image_width: int = Field(4096, gt=0)
+    max_image_height: int = Field(4096, gt=0)
+    max_image_pixels: int = Field(4096 * 3072, gt=0)
+    max_frames_per_request: int = Field(256, gt=0)
+    max_upload_bytes: int = Field(2 << 30, gt=0)
+
+    # -- security
+    api_keys: list[ApiKeyConfig] = Field(default_factory=list)
+    allow_anonymous: bool = Field(False, description="no keys needed (development only)")
+
+    @field_validator("redis_prefix")
+    @classmethod
+    def _prefix(cls, value: str) -> str:
+        if not value or any(c.isspace() for c in value):
+            raise ValueError("redis_prefix must be non-empty without whitespace")
+        return value
+
+    @property
+    def lease_wait_s(self) -> float:
+        return self.session_lease_wait_s if self.session_lease_wait_s is not None else self.session_lease_ttl_s + 1.0
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings):
+        path = os.environ.get("STRM_CONFIG_FILE") or _CONFIG_FILE.get("path")
+        return (init_settings, env_settings, _FileSource(settings_cls, path))
+
+
+_CONFIG_FILE: dict[str, str | None] = {}
+
+
+def load_settings(config_file: str | os.PathLike | None = None, **overrides) -> ServiceSettings:
+    """Settings from overrides > env > file."""
+    _CONFIG_FILE["path"] = str(config_file) if config_file else None
+    try:
+        return ServiceSettings(**overrides)
+    finally:
+        _CONFIG_FILE.clear()

@@ -1,0 +1,212 @@
+"""End to end over gRPC: a real `strm serve` process on loopback, a tiny model uploaded over gRPC."""
+
+from __future__ import annotations
+
+import cv2
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from service.protos import localizer_pb2 as lpb
+from service.protos import model_registry_pb2 as rpb
+from service_support import (ADMIN, CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle, pack,
+                             png_bomb, upload_grpc)
+from strm.runtime import Runtime, StreamLocalizer
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+PRIOR = lpb.Prior(lat=48.01, lon=11.01, accuracy_m=30.0)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    return make_bundle(tmp_path_factory.mktemp("grpc-bundle") / "west", "west", NORM, WEST, seed=3)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    work = tmp_path_factory.mktemp("grpc-server")
+    srv = Server(work, work / "registry").start()
+    yield srv
+    report = srv.stop()
+    assert report["stopped"] and report["torch_imported"] is False, report
+
+
+@pytest.fixture(scope="module")
+def stubs(server):
+    channel, loc, reg = grpc_stubs(server.grpc_target)
+    yield loc, reg
+    channel.close()
+
+
+@pytest.fixture(scope="module")
+def uploaded(stubs, bundle):
+    _, reg = stubs
+    return upload_grpc(reg, pack(bundle), aliases=["production"])
+
+
+def stream(loc, open_msg, frames, metadata=CLIENT):
+    def gen():
+        yield lpb.StreamLocalizeRequest(open=open_msg)
+        for f in frames:
+            yield lpb.StreamLocalizeRequest(frame=f)
+    return [r.result for r in loc.StreamLocalize(gen(), metadata=metadata, timeout=60)]
+
+
+def expected_fixes(bundle, rgbs, times):
+    """The same frames through strm.runtime directly, one at a time (what `strm evaluate` does)."""
+    sl = StreamLocalizer(Runtime(bundle))
+    return [sl.push_frame(t, cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg(f), np.uint8), cv2.IMREAD_COLOR),
+                                          cv2.COLOR_BGR2RGB)) for f, t in zip(rgbs, times)]
+
+
+def test_upload_over_grpc_then_used(stubs, uploaded):
+    loc, reg = stubs
+    m = uploaded.model
+    assert (m.name, m.version, m.ref) == ("west", 1, "west@1") and "production" in m.aliases
+    assert (m.region.min_lon, m.region.max_lon) == (WEST[1], WEST[3]) and m.seq_len == 4
+    assert [x.ref for x in reg.ListModels(rpb.ListModelsRequest(), metadata=CLIENT).models] == ["west@1"]
+    assert reg.GetModel(rpb.GetModelRequest(ref="west@production"), metadata=CLIENT).model.ref == "west@1"
+    assert [x.ref for x in reg.ResolveRegion(rpb.ResolveRegionRequest(lat=48.01, lon=11.01), metadata=CLIENT).models] == ["west@1"]
+    assert list(reg.ResolveRegion(rpb.ResolveRegionRequest(lat=10.0, lon=10.0), metadata=CLIENT).models) == []
+    out = stream(loc, lpb.SessionOpen(prior=PRIOR), [frame_msg(jpeg(drive_frames(1)[0]), 5.0, 1)])
+    assert out[0].status.code == 0 and out[0].model == "west@1"
+
+
+def test_simulated_drive_streams_fixes_and_gmp_images(stubs, uploaded, bundle):
+    loc, _ = stubs
+    rgbs = drive_frames(12, seed=5)
+    times = [1000.0 + i for i in range(12)]
+    opening = lpb.SessionOpen(prior=PRIOR, gmp_policy=lpb.GmpPolicy(mode=lpb.GMP_MODE_EVERY_N, every_n=3),
+                              image_encoding=lpb.IMAGE_ENCODING_JPEG)
+    out = stream(loc, opening, [frame_msg(jpeg(f), t, 100 + i) for i, (f, t) in enumerate(zip(rgbs, times))])
+    assert [r.sequence for r in out] == list(range(100, 112))  # one response per frame, in order
+    assert all(r.status.code == 0 for r in out)
+    assert len({r.session_id for r in out}) == 1 and out[0].session_id
+    assert [r.buffer_fill for r in out] == [1, 2, 3] + [4] * 9
+    assert [r.warming for r in out] == [True] * 3 + [False] * 9
+    assert all(r.model == "west@1" and r.server_latency.ToNanoseconds() > 0 for r in out)
+    want = expected_fixes(bundle, rgbs, times)
+    got = np.array([[r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m] for r in out])
+    assert np.allclose(got, [[f.lat, f.lon, f.h_acc_m] for f in want], rtol=0, atol=1e-6)
+    assert np.allclose([[r.fix.normalized.lat, r.fix.normalized.lon] for r in out], [f.norm for f in want], atol=1e-5)
+    with_gmp = [i for i, r in enumerate(out) if r.gmp.data]
+    assert with_gmp == [0, 3, 6, 9]
+    g = out[3].gmp
+    img = cv2.imdecode(np.frombuffer(g.data, np.uint8), cv2.IMREAD_COLOR)
+    assert g.format == lpb.GMP_FORMAT_PNG and img.shape == (32, 32, 3) and (g.width, g.height) == (32, 32)
+    expected = StreamLocalizer(Runtime(bundle)).gmp(want[3])
+    assert np.abs(cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(int) - expected).max() <= 1
+
+
+def test_bad_frames_get_invalid_argument_and_the_stream_goes_on(stubs, uploaded):
+    loc, _ = stubs
+    good = [jpeg(f) for f in drive_frames(3, seed=8)]
+    corrupt = good[0][:200] + b"\x00\x13" * 300  # a JPEG header, then garbage
+    frames = [
+        frame_msg(good[0], 10.0, 1),
+        frame_msg(corrupt, 11.0, 2),
+        frame_msg(b"", 12.0, 3),
+        frame_msg(png_bomb(30000, 30000), 13.0, 4),
+        frame_msg(b"\x01\x02\x03", 14.0, 5, encoding=lpb.IMAGE_ENCODING_RAW_RGB, width=1, height=2),
+        frame_msg(good[1], 11.0, 6),
+        frame_msg(good[2], 12.0, 7),
+    ]
+    out = stream(loc, lpb.SessionOpen(prior=PRIOR), frames)
+    codes = [r.status.code for r in out]
+    assert codes == [0, 3, 3, 3, 3, 0, 0]  # 3 = INVALID_ARGUMENT
+    assert "zero bytes" in out[2].status.message and "30000x30000" in out[3].status.message
+    assert not out[1].HasField("fix") and out[1].session_id == out[0].session_id
+    assert [r.buffer_fill for r in out if r.status.code == 0] == [1, 2, 3]  # bad frames never reached the buffer
+
+
+def test_gmp_on_request_and_raw_rgb(stubs, uploaded):
+    loc, _ = stubs
+    rgbs = drive_frames(3, seed=9)
+    opening = lpb.SessionOpen(prior=PRIOR, gmp_policy=lpb.GmpPolicy(mode=lpb.GMP_MODE_ON_REQUEST, format=lpb.GMP_FORMAT_JPEG))
+    frames = [frame_msg(f.tobytes(), 20.0 + i, i, encoding=lpb.IMAGE_ENCODING_RAW_RGB, width=64, height=48,
+                        want_gmp=(i == 1)) for i, f in enumerate(rgbs)]
+    out = stream(loc, opening, frames)
+    assert [r.status.code for r in out] == [0, 0, 0]
+    assert [bool(r.gmp.data) for r in out] == [False, True, False]
+    assert out[1].gmp.format == lpb.GMP_FORMAT_JPEG and out[1].gmp.data[:3] == b"\xff\xd8\xff"
+
+
+def test_unary_localize_sorts_by_capture_time(stubs, uploaded, bundle):
+    loc, _ = stubs
+    rgbs = drive_frames(4, seed=11)
+    times = [50.0, 51.0, 52.0, 53.0]
+    order = [2, 0, 3, 1]
+    req = lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(jpeg(rgbs[i]), times[i], i) for i in order])
+    res = loc.Localize(req, metadata=CLIENT, timeout=30).results
+    assert [r.sequence for r in res] == [0, 1, 2, 3]
+    want = expected_fixes(bundle, rgbs, times)
+    assert np.allclose([[r.fix.lat, r.fix.lon] for r in res], [[f.lat, f.lon] for f in want], atol=1e-6)
+
+
+def test_routing_errors_name_the_position(stubs, uploaded):
+    loc, _ = stubs
+    frames = [frame_msg(jpeg(drive_frames(1)[0]), 1.0, 1)]
+    with pytest.raises(grpc.RpcError) as err:
+        stream(loc, lpb.SessionOpen(prior=lpb.Prior(lat=-33.9, lon=151.2)), frames)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND and "lat=-33.900000 lon=151.200000" in err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        stream(loc, lpb.SessionOpen(model="nowhere@3"), frames)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
+    with pytest.raises(grpc.RpcError) as err:
+        stream(loc, lpb.SessionOpen(session_id="no-such-session-1"), frames)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
+    with pytest.raises(grpc.RpcError) as err:
+        stream(loc, lpb.SessionOpen(session_id="../../etc/passwd"), frames)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as err:
+        list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(frame=frames[0])]), metadata=CLIENT, timeout=10))
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT  # the first message must open
+
+
+def test_resume_same_replica_keeps_the_buffer(stubs, uploaded):
+    loc, _ = stubs
+    rgbs = drive_frames(5, seed=12)
+    first = stream(loc, lpb.SessionOpen(prior=PRIOR), [frame_msg(jpeg(f), 70.0 + i, i) for i, f in enumerate(rgbs[:3])])
+    sid = first[0].session_id
+    again = stream(loc, lpb.SessionOpen(session_id=sid), [frame_msg(jpeg(rgbs[3]), 73.0, 3)])
+    assert again[0].session_id == sid and again[0].buffer_fill == 4 and not again[0].warming
+
+
+def test_auth_cases(stubs, uploaded, bundle):
+    loc, reg = stubs
+    frames = [frame_msg(jpeg(drive_frames(1)[0]), 1.0, 1)]
+    for metadata in ((), (("authorization", "Bearer wrong"),), (("authorization", "Basic abc"),)):
+        with pytest.raises(grpc.RpcError) as err:
+            stream(loc, lpb.SessionOpen(prior=PRIOR), frames, metadata=metadata)
+        assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        with pytest.raises(grpc.RpcError) as err:
+            reg.ListModels(rpb.ListModelsRequest(), metadata=metadata)
+        assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    # a client key may localise and read the catalog, not change it
+    assert stream(loc, lpb.SessionOpen(prior=PRIOR), frames, metadata=(("x-api-key", CLIENT[0][1][7:]),))[0].status.code == 0
+    for call in (lambda: upload_grpc(reg, pack(bundle), metadata=CLIENT),
+                 lambda: reg.SetAlias(rpb.SetAliasRequest(name="west", alias="canary", version=1), metadata=CLIENT),
+                 lambda: reg.DeleteModel(rpb.DeleteModelRequest(ref="west@1"), metadata=CLIENT)):
+        with pytest.raises(grpc.RpcError) as err:
+            call()
+        assert err.value.code() == grpc.StatusCode.PERMISSION_DENIED
+    assert reg.SetAlias(rpb.SetAliasRequest(name="west", alias="canary", version=1), metadata=ADMIN).model.ref == "west@1"
+    with pytest.raises(grpc.RpcError) as err:
+        upload_grpc(reg, b"not a tarball", metadata=ADMIN)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_health_and_reflection(server, uploaded):
+    channel = grpc.insecure_channel(server.grpc_target)
+    try:
+        h = health_pb2_grpc.HealthStub(channel)
+        for name in ("", "strm.v1.Localizer", "strm.v1.ModelRegistry"):
+            assert h.Check(health_pb2.HealthCheckRequest(service=name), timeout=5).status == health_pb2.HealthCheckResponse.SERVING
+        r = reflection_pb2_grpc.ServerReflectionStub(channel)
+        resp = next(r.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=5))
+        names = {s.name for s in resp.list_services_response.service}
+        assert {"strm.v1.Localizer", "strm.v1.ModelRegistry", "grpc.health.v1.Health"} <= names
+    finally:
+        channel.close()

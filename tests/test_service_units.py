@@ -1,0 +1,328 @@
+"""Unit tests of the service's pieces: images, auth, settings, session state and stores, routing, protos."""
+
+from __future__ import annotations
+
+import struct
+import time
+import uuid
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import redis
+
+from service import images
+from service.auth import ADMIN, LOCALIZE, Authenticator, hash_key
+from service.errors import PermissionDenied, SessionBusy, Unauthenticated
+from service.sessions import MemorySessionStore, RecentFrames, RedisSessionStore, SessionState, check_session_id
+from service.settings import ApiKeyConfig, ServiceSettings, load_settings
+from service_support import drive_frames, jpeg, png, png_bomb
+from strm.errors import InvalidFrame, Overloaded, SessionNotFound, ValidationFailed
+from strm.manifest import BBox
+from strm.runtime.buffer import WindowBuffer
+
+LIMITS = images.Limits(max_bytes=1 << 20, max_width=1024, max_height=1024, max_pixels=1024 * 768)
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def test_probe_reads_dimensions_from_headers():
+    rgb = drive_frames(1, size=(40, 56))[0]
+    for data, enc in ((jpeg(rgb), images.JPEG), (png(rgb), images.PNG)):
+        h = images.probe(data, None, LIMITS)
+        assert (h.encoding, h.width, h.height) == (enc, 56, 40)
+        out = images.decode(data, h)
+        assert out.shape == (40, 56, 3) and out.dtype == np.uint8
+    assert np.array_equal(images.decode(png(rgb), images.probe(png(rgb), None, LIMITS)), rgb)  # PNG is lossless, RGB order kept
+
+
+def test_decompression_bomb_is_refused_from_the_header():
+    bomb = png_bomb(30000, 30000)
+    assert len(bomb) < 2000
+    with pytest.raises(InvalidFrame, match="30000x30000"):
+        images.probe(bomb, None, LIMITS)
+    # a JPEG whose SOF claims 20000 x 20000
+    data = bytearray(jpeg(drive_frames(1, size=(16, 16))[0]))
+    i = next(i for i in range(2, len(data) - 9) if data[i] == 0xFF and data[i + 1] in (0xC0, 0xC2))
+    struct.pack_into(">HH", data, i + 5, 20000, 20000)
+    with pytest.raises(InvalidFrame, match="20000x20000"):
+        images.probe(bytes(data), None, LIMITS)
+
+
+@pytest.mark.parametrize("data,match", [
+    (b"", "zero bytes"),
+    (b"\xff\xd8\xff\xe0garbage", "corrupt JPEG"),
+    (b"hello world", "neither JPEG nor PNG"),
+    (b"\x89PNG\r\n\x1a\n\x00\x00", "corrupt PNG"),
+])
+def test_bad_bytes(data, match):
+    with pytest.raises(InvalidFrame, match=match):
+        images.probe(data, None, LIMITS)
+
+
+def test_corrupt_body_fails_at_decode_and_oversize_at_probe():
+    good = jpeg(drive_frames(1, size=(32, 32))[0])
+    broken = good[:40] + b"\x00" * (len(good) - 40)
+    with pytest.raises(InvalidFrame):
+        images.decode(broken, images.probe(broken, None, LIMITS))
+    with pytest.raises(InvalidFrame, match="limit"):
+        images.probe(b"\xff\xd8\xff" + b"\x00" * (2 << 20), None, LIMITS)
+
+
+def test_raw_rgb_needs_matching_shape():
+    rgb = drive_frames(1, size=(8, 10))[0]
+    h = images.probe(rgb.tobytes(), images.RAW_RGB, LIMITS, width=10, height=8)
+    assert np.array_equal(images.decode(rgb.tobytes(), h), rgb)
+    with pytest.raises(InvalidFrame, match="needs 240 bytes"):
+        images.probe(rgb.tobytes()[:-3], images.RAW_RGB, LIMITS, width=10, height=8)
+    with pytest.raises(InvalidFrame, match="width and height"):
+        images.probe(rgb.tobytes(), images.RAW_RGB, LIMITS)
+
+
+# ----------------------------------------------------------------------------- auth and settings
+
+
+def test_api_keys_are_hashed_and_scoped():
+    auth = Authenticator([ApiKeyConfig(name="a", sha256=hash_key("adm"), scopes=["admin"]),
+                          ApiKeyConfig(name="c", sha256=hash_key("cli"), scopes=["localize"])])
+    assert auth.authorize("adm", ADMIN).name == "a"
+    assert auth.authorize("adm", LOCALIZE).name == "a"  # admin implies localize
+    assert auth.authorize("cli", LOCALIZE).name == "c"
+    with pytest.raises(PermissionDenied):
+        auth.authorize("cli", ADMIN)
+    with pytest.raises(Unauthenticated):
+        auth.authorize("nope", LOCALIZE)
+    with pytest.raises(Unauthenticated):
+        auth.authorize(None, LOCALIZE)
+    assert Authenticator.key_from_headers({"Authorization": "Bearer xyz"}) == "xyz"
+    assert Authenticator.key_from_headers([("x-api-key", "k")]) == "k"
+    assert Authenticator.key_from_headers({"authorization": "Basic xyz"}) is None
+    assert Authenticator([], allow_anonymous=True).authorize(None, ADMIN).name == "anonymous"
+
+
+def test_settings_from_env_and_file(tmp_path, monkeypatch):
+    cfg = tmp_path / "service.toml"
+    cfg.write_text('grpc_port = 6000\nmax_batch = 7\n[[api_keys]]\nname = "f"\nsha256 = "%s"\nscopes = ["admin"]\n'
+                   % hash_key("k"))
+    monkeypatch.setenv("STRM_MAX_BATCH", "9")
+    monkeypatch.setenv("STRM_SESSION_BACKEND", "redis")
+    s = load_settings(cfg)
+    assert (s.grpc_port, s.max_batch, s.session_backend) == (6000, 9, "redis")  # env wins over the file
+    assert s.api_keys[0].scopes == ["admin"]
+    monkeypatch.setenv("STRM_CONFIG_FILE", str(cfg))
+    assert ServiceSettings().grpc_port == 6000
+    with pytest.raises(ValueError):
+        ServiceSettings(max_batch=0)
+    with pytest.raises(ValueError):
+        ApiKeyConfig(sha256="not-a-digest")
+
+
+# ----------------------------------------------------------------------------- session state
+
+
+def _state(seq_len=4, d=8, n=6) -> SessionState:
+    buf = WindowBuffer(seq_len, 1.0, d)
+    for i in range(n):
+        buf.add(10.0 + i, np.full(d, i, np.float32))
+    recent = RecentFrames(3, 0.9, [(12.0, b"a" * 10), (13.0, b"bb")])
+    return SessionState(session_id="sess-0001", model_ref="west@1", buffer=buf, recent=recent, frames=n,
+                        last_fix=(15.0, 48.0, 11.0, 3.0), prior=(48.0, 11.0, 50.0))
+
+
+def test_session_state_round_trips_and_is_bounded():
+    st = _state()
+    back = SessionState.from_bytes(st.to_bytes())
+    assert back.model_ref == "west@1" and back.last_fix == st.last_fix and back.prior == st.prior
+    assert back.recent.items == st.recent.items
+    w0, w1 = st.buffer.window_at(15.0), back.buffer.window_at(15.0)
+    assert np.array_equal(w0.mu, w1.mu) and w0.fill == w1.fill == 4
+    # bounded: a long stream keeps at most max_entries latents and `capacity` frames
+    big = _state(n=500)
+    big.recent = RecentFrames(3, 0.9)
+    for i in range(100):
+        big.recent.offer(float(i), b"x" * 100)
+    assert len(big.buffer) <= big.buffer.max_entries and len(big.recent.items) == 3
+    assert big.nbytes <= big.buffer.max_nbytes + 3 * (100 + 12) + 1024
+    with pytest.raises(ValueError):
+        SessionState.from_bytes(st.to_bytes()[:-1])
+
+
+def test_recent_frames_keep_about_one_per_interval():
+    r = RecentFrames(4, 0.9)
+    kept = [r.offer(t, b"f") for t in np.arange(0, 3.01, 0.25)]
+    assert sum(kept) == 4 and [t for t, _ in r.items] == [0.0, 1.0, 2.0, 3.0]
+
+
+def test_session_id_format():
+    assert check_session_id("abcDEF12_-")
+    for bad in ("short", "../../etc/passwd", "a" * 65, "with space!"):
+        with pytest.raises(ValidationFailed):
+            check_session_id(bad)
+
+
+# ----------------------------------------------------------------------------- stores
+
+
+def test_memory_store_limits_ttl_and_lease():
+    now = [0.0]
+    store = MemorySessionStore(max_sessions=2, idle_ttl_s=10.0, clock=lambda: now[0])
+    store.create(_state(), "o1")
+    store.create(SessionState(session_id="sess-0002"), "o2")
+    with pytest.raises(Overloaded):
+        store.create(SessionState(session_id="sess-0003"), "o3")
+    with pytest.raises(SessionBusy):
+        store.acquire("sess-0001", "other", wait_s=0.0)  # o1 holds it
+    with pytest.raises(SessionBusy):
+        store.save(_state(), "other")
+    store.release("sess-0001", "o1")
+    assert store.acquire("sess-0001", "o4", wait_s=0.0).model_ref == "west@1"
+    store.release("sess-0001", "o4")
+    store.release("sess-0002", "o2")
+    now[0] = 11.0  # idle past the TTL
+    with pytest.raises(SessionNotFound):
+        store.acquire("sess-0001", "o5", wait_s=0.0)
+    assert store.count() == 0
+
+
+@pytest.fixture
+def redis_store():
+    prefix = f"strm-test-{uuid.uuid4().hex[:8]}:"
+    client = redis.Redis.from_url("redis://127.0.0.1:6379/0")
+    store = RedisSessionStore("redis://127.0.0.1:6379/0", prefix, max_sessions=2, idle_ttl_s=5.0, lease_ttl_s=0.3)
+    yield store
+    for key in client.scan_iter(f"{prefix}*"):
+        client.delete(key)
+    assert not list(client.scan_iter(f"{prefix}*"))
+    store.close()
+
+
+def test_redis_store_fences_writes_with_the_lease(redis_store):
+    store = redis_store
+    st = _state()
+    store.create(st, "replica-a:1")
+    with pytest.raises(ValidationFailed):
+        store.create(st, "replica-a:2")  # the id exists
+    # another owner cannot take it while the lease is renewed, nor write it
+    assert store.renew(st.session_id, "replica-a:1")
+    with pytest.raises(SessionBusy):
+        store.acquire(st.session_id, "replica-b:1", wait_s=0.05)
+    with pytest.raises(SessionBusy):
+        store.save(st, "replica-b:1")
+    st.frames = 42
+    assert store.save(st, "replica-a:1") > 0
+    # replica a dies: its lease lapses and b takes the session over with the state as last written
+    got = store.acquire(st.session_id, "replica-b:1", wait_s=2.0)
+    assert got.frames == 42 and np.array_equal(got.buffer.window_at(15.0).mu, st.buffer.window_at(15.0).mu)
+    with pytest.raises(SessionBusy):
+        store.save(st, "replica-a:1")  # a zombie a can no longer write
+    store.release(st.session_id, "replica-b:1")
+    assert store.acquire(st.session_id, "replica-c:1", wait_s=0.0).frames == 42  # released: no wait
+    assert store.count() == 1
+    store.create(SessionState(session_id="sess-0002"), "x:1")
+    with pytest.raises(Overloaded):
+        store.create(SessionState(session_id="sess-0003"), "x:2")
+    assert store.delete(st.session_id) and store.count() == 1
+    with pytest.raises(SessionNotFound):
+        store.peek(st.session_id)
+
+
+def test_redis_store_expires_idle_sessions(redis_store):
+    store = RedisSessionStore("redis://127.0.0.1:6379/0", redis_store.prefix, 10, idle_ttl_s=0.2, lease_ttl_s=0.1)
+    store.create(SessionState(session_id="sess-idle1"), "o:1")
+    store.release("sess-idle1", "o:1")
+    deadline = time.monotonic() + 5
+    while True:  # wait for Redis to expire the key (PX 200 ms)
+        try:
+            store.peek("sess-idle1")
+        except SessionNotFound:
+            break
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert store.count() == 0
+
+
+# ----------------------------------------------------------------------------- routing
+
+
+class _Rec(SimpleNamespace):
+    @property
+    def ref(self):
+        return f"{self.name}@{self.version}"
+
+
+class _Reg:
+    """Two adjacent regions for the Router; the real registry is used end to end."""
+
+    def __init__(self):
+        self.recs = {
+            "west@1": _Rec(name="west", version=1, retired=False,
+                           manifest=SimpleNamespace(region_bbox=BBox(min_lat=0, min_lon=0, max_lat=1, max_lon=1))),
+            "east@1": _Rec(name="east", version=1, retired=False,
+                           manifest=SimpleNamespace(region_bbox=BBox(min_lat=0, min_lon=1, max_lat=1, max_lon=2))),
+        }
+
+    def get(self, ref):
+        return self.recs[ref if "@" in ref else f"{ref}@1"]
+
+    def resolve(self, lat, lon):
+        return [r for r in self.recs.values() if r.manifest.region_bbox.contains(lat, lon)]
+
+    def list(self, name=None, include_retired=False):
+        return list(self.recs.values())
+
+
+def test_router_hands_off_with_hysteresis():
+    from service.core import Router
+
+    router = Router(_Reg(), margin_m=100.0, confirm=3)
+    st = SessionState(session_id="sess-route", model_ref="west@1")
+    fix = lambda lon: SimpleNamespace(lat=0.5, lon=lon)  # noqa: E731
+    assert router.observe(st, fix(1.0005)) is None  # 55 m outside: within the margin
+    assert st.outside == 0
+    assert router.observe(st, fix(1.01)) is None and router.observe(st, fix(1.01)) is None
+    assert router.observe(st, fix(0.99)) is None and st.outside == 0  # back inside: the count restarts
+    assert [router.observe(st, fix(1.01)) for _ in range(3)][-1].ref == "east@1"
+    pinned = SessionState(session_id="sess-pinnd", model_ref="west@1", pin="west")
+    assert all(router.observe(pinned, fix(1.5)) is None for _ in range(5))
+    with pytest.raises(Exception, match="covers the prior"):
+        router.pick(SimpleNamespace(model=None, prior=(5.0, 5.0, 0.0)))
+    assert router.pick(SimpleNamespace(model=None, prior=(0.5, 1.5, 0.0))).ref == "east@1"
+    with pytest.raises(ValidationFailed, match="prior position or a model pin"):
+        router.pick(SimpleNamespace(model=None, prior=None))
+
+
+# ----------------------------------------------------------------------------- protos
+
+
+def test_generated_code_comes_from_the_protos(tmp_path, monkeypatch):
+    import shutil
+    import subprocess
+
+    from service import protos
+
+    assert (protos.GENERATED / "STAMP").read_text() == protos._stamp(protos.protos_root())
+    # generate into a scratch folder from a copy of the protos, then change a .proto
+    root = tmp_path / "protos"
+    shutil.copytree(protos.protos_root(), root)
+    monkeypatch.setenv("STRM_PROTOS_DIR", str(root))
+    monkeypatch.setattr(protos, "GENERATED", tmp_path / "pkg" / "_generated")
+    out = protos.generate()
+    text = (out / "localizer_pb2_grpc.py").read_text()
+    assert "from strm.v1" not in text and "from . import localizer_pb2" in text
+    first = (out / "STAMP").read_text()
+    assert protos.generate() == out and (out / "STAMP").read_text() == first  # up to date: untouched
+    p = root / "strm" / "v1" / "localizer.proto"
+    p.write_text(p.read_text().replace("bool want_gmp = 7;", "bool want_gmp = 7;\n  string note = 99;"))
+    protos.generate()
+    assert (out / "STAMP").read_text() != first and "note" in (out / "localizer_pb2.pyi").read_text()
+
+    from service.protos import localizer_pb2, model_registry_pb2
+
+    assert localizer_pb2.DESCRIPTOR.package == "strm.v1"
+    assert set(localizer_pb2.DESCRIPTOR.services_by_name) == {"Localizer"}
+    assert set(model_registry_pb2.DESCRIPTOR.services_by_name["ModelRegistry"].methods_by_name) == {
+        "UploadModel", "ListModels", "GetModel", "ResolveRegion", "SetAlias", "DeleteModel"}
+    tracked = subprocess.run(["git", "ls-files", "service/_generated"], capture_output=True, text=True,
+                             cwd=protos.protos_root().parent).stdout
+    assert tracked == ""  # never committed
