@@ -49,6 +49,10 @@ class STRMConfig:
     norm_bbox: tuple[float, float, float, float] | None = None
     gmp_meters_per_pixel: float = 0.5
     accuracy_weight: float = 0.1  # weight of the accuracy head's NLL (its own parameters only)
+    # Scale of the KL term under beta(t). The paper anneals beta 0 -> 1 without saying how its
+    # KL is normalised; with a per-dimension mean at full weight the posterior collapses
+    # towards the prior and the latent loses the position (measured on the simulator).
+    kl_weight: float = 0.01
 
     def __post_init__(self) -> None:
         if self.arch not in ("transformer", "rnn"):
@@ -245,7 +249,7 @@ class STRMOutput(NamedTuple):
 class LossTerms(NamedTuple):
     total: torch.Tensor
     recon: torch.Tensor  # MSE(GMP)
-    kl: torch.Tensor  # KL(q(z|x) || N(0, I)), mean over latent dims and frames
+    kl: torch.Tensor  # KL(q(z|x) || N(0, I)), mean over latent dims and frames (before kl_weight)
     coord: torch.Tensor  # mean Euclidean distance of normalised coordinates
     accuracy_nll: torch.Tensor  # Gaussian NLL of the accuracy head (detached errors)
 
@@ -307,7 +311,7 @@ class STRM(nn.Module):
         else:
             recon = torch.zeros((), device=target_coords.device)
         accuracy = accuracy_nll(out.coord_logvar, (out.coords - target_coords).detach())
-        total = recon + beta * kl + coord + self.cfg.accuracy_weight * accuracy
+        total = recon + beta * self.cfg.kl_weight * kl + coord + self.cfg.accuracy_weight * accuracy
         return LossTerms(total, recon, kl, coord, accuracy)
 
 

@@ -70,6 +70,7 @@ class TrainConfig:
     num_workers: int = 0
     device: str = "auto"
     resume: bool = False
+    augment: float = 1.0  # photometric jitter strength; 0 turns it off
     model_overrides: dict = field(default_factory=dict)
 
     def resolved(self) -> "TrainConfig":
@@ -77,6 +78,21 @@ class TrainConfig:
             raise ValueError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
         defaults = PRESETS[self.preset]["train"]
         return replace(self, **{k: (defaults[k] if getattr(self, k) is None else getattr(self, k)) for k in defaults})
+
+
+class PreloadedDataset(DriveDataset):
+    """Every image in RAM: random window access then costs a copy instead of gzip chunk
+    reads (100x faster on this data). A 1 h, 1 fps, 128x128 drive is about 350 MB."""
+
+    def __init__(self, path: str | os.PathLike):
+        super().__init__(path)
+        import h5py
+
+        with h5py.File(self.path, "r") as f:
+            self._arrays = {"fpp": f["fpp"][:], "gmp": f["gmp"][:]}
+
+    def _read(self, name: str, indices) -> np.ndarray:
+        return self._arrays[name][np.atleast_1d(np.asarray(indices, dtype=np.int64))]
 
 
 def model_config_for(cfg: TrainConfig, data: DriveDataset) -> STRMConfig:
@@ -150,6 +166,24 @@ def pick_decode_steps(seq_len: int, k: int, generator: torch.Generator) -> list[
     return sorted(others) + [seq_len - 1]
 
 
+def photometric_jitter(fpp: torch.Tensor, generator: torch.Generator, strength: float) -> torch.Tensor:
+    """Per-sequence brightness, contrast and colour-cast jitter plus pixel noise, because the
+    drives to localise are recorded on other days, under other light, with other cameras.
+    fpp (B, L, 3, H, W) in [0, 1]."""
+    if strength <= 0:
+        return fpp
+    B = fpp.shape[0]
+    rand = lambda *shape: torch.rand(*shape, generator=generator).to(fpp.device)  # noqa: E731
+    gain = 1 + strength * (rand(B, 1, 1, 1, 1) * 0.6 - 0.3)  # brightness
+    cast = 1 + strength * (rand(B, 1, 3, 1, 1) * 0.2 - 0.1)  # white balance
+    mean = fpp.mean(dim=(2, 3, 4), keepdim=True)
+    contrast = 1 + strength * (rand(B, 1, 1, 1, 1) * 0.4 - 0.2)
+    out = (fpp - mean) * contrast + mean
+    out = out * gain * cast
+    noise = torch.randn(fpp.shape, generator=generator).to(fpp.device) * (0.02 * strength)
+    return (out + noise).clamp_(0.0, 1.0)
+
+
 def _batch_to(batch: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return (batch["fpp"].to(device, non_blocking=True), batch["coords"].to(device, non_blocking=True),
             batch["gmp"].to(device, non_blocking=True))
@@ -183,7 +217,7 @@ def train(cfg: TrainConfig) -> dict:
     if d.main:
         out_dir.mkdir(parents=True, exist_ok=True)
 
-    data = DriveDataset(cfg.dataset)
+    data = PreloadedDataset(cfg.dataset)
     if not cfg.test_drives:
         raise ValueError("name at least one held-out test drive (--test-drives); a test drive never trains")
     mcfg = model_config_for(cfg, data)
@@ -243,6 +277,7 @@ def train(cfg: TrainConfig) -> dict:
             batches = 0
             for batch in bar:
                 fpp, coords, gmp = _batch_to(batch, device)
+                fpp = photometric_jitter(fpp, generator, cfg.augment)
                 steps = pick_decode_steps(mcfg.seq_len, cfg.decode_steps, generator)
                 beta = annealing.step()
                 out = ddp_model(fpp, decode_steps=steps)
@@ -254,13 +289,16 @@ def train(cfg: TrainConfig) -> dict:
                 state["step"] += 1
                 batches += 1
                 for key, value in terms._asdict().items():
-                    sums[key] += float(value)
+                    sums[key] += float(value.detach())
                 bar.set_postfix(loss=f"{float(terms.total):.4f}", coord=f"{float(terms.coord):.4f}",
                                 recon=f"{float(terms.recon):.4f}", kl=f"{float(terms.kl):.4f}", beta=f"{beta:.2f}")
                 if time.perf_counter() - started > budget_s:
                     break
-            val = evaluate_loss(model, val_loader, device, beta=annealing.beta())
-            val_total = all_mean(val["total"], d, device)
+            # Early stopping watches the paper's loss at the final beta = 1, so that epochs compare
+            # on one scale while beta anneals; the accuracy head's NLL is left out, so an
+            # over-confident variance head cannot stop the localiser's training.
+            val = evaluate_loss(model, val_loader, device, beta=1.0)
+            val_total = all_mean(val["recon"] + mcfg.kl_weight * val["kl"] + val["coord"], d, device)
             state["epoch"] += 1
             state["elapsed_s"] = time.perf_counter() - started
             improved = val_total < state["best_val"]

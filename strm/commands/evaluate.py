@@ -1,0 +1,53 @@
+"""strm evaluate MODEL DRIVE_DIR... --region REGION_DIR --out REPORT_DIR"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="stream held-out drives through models; LPC/AUC report with baselines",
+        description="MODEL is a bundle or a run directory; several comma-separated paths (seeds) form one "
+                    "method with a mean curve and a min-max band. --compare adds more methods.")
+    p.add_argument("model", help="bundle or run dir, or several comma-separated (seeds of one method)")
+    p.add_argument("drives", nargs="+", metavar="DRIVE_DIR", help="held-out raw drive folders")
+    p.add_argument("--region", required=True, help="region folder with the satellite base image")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--label", default=None, help="name of MODEL's method in the report (default: its arch)")
+    p.add_argument("--compare", action="append", default=[], metavar="LABEL=PATH[,PATH...]",
+                   help="another method, e.g. rnn=runs/rnn-s0,runs/rnn-s1 (repeatable)")
+    p.add_argument("--dataset", help="training dataset for the retrieval baseline (default: the run's own)")
+    p.add_argument("--no-retrieval", action="store_true")
+    p.add_argument("--t-max", type=float, default=20.0, help="AUC threshold range in metres (default 20)")
+    p.add_argument("--stream-interval", type=float, default=1.0, help="seconds between streamed frames")
+    p.add_argument("--max-h-acc", type=float, default=5.0, help="score only frames whose RTK h_acc is within this")
+    p.set_defaults(handler=run)
+
+
+def _label_for(path: str) -> str:
+    from strm.evaluate import resolve_model
+    from strm.manifest import read_manifest
+
+    bundle, _ = resolve_model(path)
+    m = read_manifest(bundle)
+    return m.arch + ("" if m.with_recon else " (no recon)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from strm.evaluate import evaluate_models
+    from strm.report import table, write_report
+
+    paths = [p for p in args.model.split(",") if p]
+    groups = {args.label or _label_for(paths[0]): paths}
+    for spec in args.compare:
+        label, _, rest = spec.partition("=")
+        if not rest:
+            raise SystemExit(f"--compare wants LABEL=PATH[,PATH...], got {spec!r}")
+        groups[label] = [p for p in rest.split(",") if p]
+    runs = evaluate_models(groups, args.drives, stream_interval_s=args.stream_interval, max_h_acc_m=args.max_h_acc,
+                           dataset=args.dataset, retrieval=not args.no_retrieval)
+    metrics = write_report(args.out, runs, args.region, t_max_m=args.t_max)
+    print(table(metrics["methods"], args.t_max))
+    print(f"report: {args.out}/report.md")
+    return 0

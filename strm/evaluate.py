@@ -1,0 +1,283 @@
+"""Stream-mode evaluation, as the paper measures: a held-out drive's video is fed frame by
+frame through `strm.runtime` and the same window buffer the service uses; every streamed frame
+gets a fix, scored against RTK with the geodesic distance.
+
+Beside the model: phone GPS (when the drive has it) and a retrieval baseline (the nearest
+training frame by the model's encoder mu, answering with that frame's RTK position).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, NamedTuple, Sequence
+
+import numpy as np
+
+from strm.data.drive import RawDrive, iter_frames, load_drive
+from strm.data.sync import interpolate_track, sample_frames
+from strm.runtime import Runtime, StreamLocalizer
+from strm.runtime.geo import geodesic_distance_m
+
+DEFAULT_T_MAX_M = 20.0
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def lpc_curve(errors_m: np.ndarray, t_max_m: float = DEFAULT_T_MAX_M, n: int = 201) -> tuple[np.ndarray, np.ndarray]:
+    """Localisation-precision curve: share of fixes within each threshold in [0, t_max]."""
+    thresholds = np.linspace(0.0, t_max_m, n)
+    errors = np.sort(np.asarray(errors_m, dtype=np.float64))
+    if len(errors) == 0:
+        return thresholds, np.zeros_like(thresholds)
+    share = np.searchsorted(errors, thresholds, side="right") / len(errors)
+    return thresholds, share
+
+
+def lpc_auc(errors_m: np.ndarray, t_max_m: float = DEFAULT_T_MAX_M) -> float:
+    """Area under the LPC curve over [0, t_max], divided by t_max (1.0 = every fix exact).
+
+    Exact for the step function: the mean over fixes of (t_max - min(e, t_max)) / t_max.
+    """
+    errors = np.asarray(errors_m, dtype=np.float64)
+    if len(errors) == 0:
+        return float("nan")
+    return float(np.mean(1.0 - np.minimum(errors, t_max_m) / t_max_m))
+
+
+class Summary(NamedTuple):
+    n: int
+    median_m: float
+    mean_m: float
+    p90_m: float
+    median_pct_diagonal: float
+    auc: float
+    auc_t_max_m: float
+    within_1x_accuracy: float | None  # share of fixes whose error <= the reported radius
+    within_2x_accuracy: float | None
+
+
+def summarise(errors_m: np.ndarray, diagonal_m: float, t_max_m: float = DEFAULT_T_MAX_M,
+              reported_m: np.ndarray | None = None) -> Summary:
+    e = np.asarray(errors_m, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    if len(e) == 0:
+        nan = float("nan")
+        return Summary(0, nan, nan, nan, nan, nan, t_max_m, None, None)
+    within1 = within2 = None
+    if reported_m is not None:
+        r = np.asarray(reported_m, dtype=np.float64)
+        ok = np.isfinite(np.asarray(errors_m)) & np.isfinite(r)
+        if ok.any():
+            within1 = float(np.mean(np.asarray(errors_m)[ok] <= r[ok]))
+            within2 = float(np.mean(np.asarray(errors_m)[ok] <= 2 * r[ok]))
+    median = float(np.median(e))
+    return Summary(len(e), median, float(np.mean(e)), float(np.percentile(e, 90)),
+                   100.0 * median / diagonal_m, lpc_auc(e, t_max_m), t_max_m, within1, within2)
+
+
+# ----------------------------------------------------------------------------- retrieval baseline
+
+
+class RetrievalIndex:
+    """Nearest training frame by cosine similarity of encoder mu; answers its RTK position."""
+
+    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray):
+        norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
+        self.descriptors = (descriptors / np.maximum(norms, 1e-12)).astype(np.float32)
+        self.lat, self.lon = np.asarray(lat), np.asarray(lon)
+
+    @classmethod
+    def from_dataset(cls, runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
+                     max_frames: int = 20_000, batch: int = 64) -> "RetrievalIndex":
+        from strm.data.dataset import DriveDataset
+
+        with DriveDataset(dataset_path) as data:
+            excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
+            idx = np.flatnonzero(~np.isin(data.drive, excluded))
+            if len(idx) > max_frames:
+                idx = idx[np.linspace(0, len(idx) - 1, max_frames).astype(np.int64)]
+            mus = [runtime.encode_frames(data.fpp(idx[i:i + batch])) for i in range(0, len(idx), batch)]
+            return cls(np.concatenate(mus), data.lat[idx], data.lon[idx])
+
+    def query(self, mu: np.ndarray) -> tuple[float, float]:
+        q = mu / max(float(np.linalg.norm(mu)), 1e-12)
+        j = int(np.argmax(self.descriptors @ q.astype(np.float32)))
+        return float(self.lat[j]), float(self.lon[j])
+
+
+# ----------------------------------------------------------------------------- streaming one drive
+
+
+@dataclass
+class DriveResult:
+    drive: str
+    t: np.ndarray
+    rtk_lat: np.ndarray
+    rtk_lon: np.ndarray
+    rtk_h_acc: np.ndarray
+    scored: np.ndarray  # bool: RTK valid and within the accuracy filter
+    pred_lat: np.ndarray
+    pred_lon: np.ndarray
+    reported_m: np.ndarray
+    warming: np.ndarray
+    error_m: np.ndarray
+    phone_lat: np.ndarray | None = None
+    phone_lon: np.ndarray | None = None
+    phone_error_m: np.ndarray | None = None
+    retrieval_lat: np.ndarray | None = None
+    retrieval_lon: np.ndarray | None = None
+    retrieval_error_m: np.ndarray | None = None
+    samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
+
+
+def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval_s: float = 1.0,
+                 max_h_acc_m: float = 5.0, retrieval: RetrievalIndex | None = None,
+                 n_samples: int = 4) -> DriveResult:
+    """Feed the drive's video as a continuous stream at `stream_interval_s`; one fix per frame.
+
+    The buffer takes the window at the model's own interval from the frames seen so far,
+    exactly as a service session does.
+    """
+    if not isinstance(drive, RawDrive):
+        drive = load_drive(drive)
+    start = max(drive.frame_times[0], drive.rtk.t[0])
+    end = min(drive.frame_times[-1], drive.rtk.t[-1])
+    targets, frame_idx = sample_frames(drive.frame_times, start, end, stream_interval_s, 0.5 * stream_interval_s)
+    wanted = frame_idx[frame_idx >= 0]
+    times = drive.frame_times[wanted]
+    localizer = StreamLocalizer(runtime)
+    n = len(wanted)
+    pred = np.full((n, 2), np.nan)
+    reported = np.full(n, np.nan)
+    warming = np.zeros(n, dtype=bool)
+    retr = np.full((n, 2), np.nan) if retrieval is not None else None
+    sample_at = set(np.linspace(n // 4, n - 1, n_samples).astype(int).tolist()) if n and n_samples else set()
+    samples = []
+    for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
+        mu = runtime.encode_frames([rgb])[0]
+        fix = localizer.push_mu(float(times[i]), mu)
+        pred[i] = fix.lat, fix.lon
+        reported[i] = fix.h_acc_m
+        warming[i] = fix.warming
+        if retr is not None:
+            retr[i] = retrieval.query(mu)
+        if i in sample_at and runtime.manifest.with_recon:
+            samples.append((float(times[i]), rgb, localizer.gmp(fix)))
+    truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
+    scored = truth.valid & (truth.h_acc <= max_h_acc_m)
+    error = np.where(scored, geodesic_distance_m(truth.lat, truth.lon, pred[:, 0], pred[:, 1]), np.nan)
+    result = DriveResult(drive.name, times, truth.lat, truth.lon, truth.h_acc, scored, pred[:, 0], pred[:, 1],
+                         reported, warming, error)
+    result.samples = [(t, fpp, gmp, float(np.interp(t, times, truth.lat)), float(np.interp(t, times, truth.lon)))
+                      for t, fpp, gmp in samples]
+    if drive.phone is not None:
+        phone = interpolate_track(drive.phone, times, max_gap_s=5.0)
+        result.phone_lat = np.where(phone.valid, phone.lat, np.nan)
+        result.phone_lon = np.where(phone.valid, phone.lon, np.nan)
+        ok = scored & phone.valid
+        result.phone_error_m = np.where(ok, geodesic_distance_m(truth.lat, truth.lon, phone.lat, phone.lon), np.nan)
+    if retr is not None:
+        result.retrieval_lat, result.retrieval_lon = retr[:, 0], retr[:, 1]
+        result.retrieval_error_m = np.where(
+            scored, geodesic_distance_m(truth.lat, truth.lon, retr[:, 0], retr[:, 1]), np.nan)
+    return result
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def resolve_model(path: str | Path, cache_dir: Path | None = None) -> tuple[Path, dict]:
+    """A bundle directory as is; a run directory is exported (once) from its best checkpoint.
+
+    Returns (bundle_dir, run metadata such as the training dataset and test drives)."""
+    import json
+
+    path = Path(path)
+    if (path / "manifest.json").is_file():
+        return path, {}
+    ckpt = path / "best.safetensors"
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{path} is neither a bundle (manifest.json) nor a run directory (best.safetensors)")
+    bundle = path / "bundle"
+    from strm.checkpoint import load_checkpoint, read_checkpoint_metadata
+    _, extra = read_checkpoint_metadata(ckpt)
+    stale = not (bundle / "manifest.json").is_file() or (bundle / "manifest.json").stat().st_mtime < ckpt.stat().st_mtime
+    if stale:
+        from strm.export import export_bundle
+
+        model, _ = load_checkpoint(ckpt)
+        region = extra.get("region_bbox")
+        export_bundle(model, bundle, name=_slug(path.name), region_bbox=tuple(region) if region else None)
+    if (path / "config.json").is_file():
+        extra = {**json.loads((path / "config.json").read_text()).get("split", {}), **extra}
+    return bundle, extra
+
+
+def _slug(text: str) -> str:
+    import re
+
+    slug = re.sub(r"[^a-z0-9-]+", "-", text.lower()).strip("-")
+    return slug[:63] or "model"
+
+
+@dataclass
+class ModelRun:
+    label: str  # group, e.g. "transformer"
+    path: str
+    bundle: Path
+    results: list[DriveResult]
+
+
+def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Path], stream_interval_s: float = 1.0,
+                    max_h_acc_m: float = 5.0, dataset: str | None = None, retrieval: bool = True,
+                    progress: bool = True) -> list[ModelRun]:
+    """Stream every drive through every model. The baselines (phone GPS, retrieval) ride on
+    the first model's stream, so they are scored on exactly the same frames."""
+    drives = [load_drive(d) for d in drive_dirs]
+    runs: list[ModelRun] = []
+    first = True
+    for label, paths in groups.items():
+        for path in paths:
+            bundle, meta = resolve_model(path)
+            runtime = Runtime(bundle)
+            index = None
+            data_path = dataset or meta.get("dataset")
+            if first and retrieval and data_path:
+                exclude = list(meta.get("test_drives", [])) + [d.name for d in drives]
+                index = RetrievalIndex.from_dataset(runtime, data_path, exclude)
+            results = []
+            for drive in _progress(drives, f"{label} {Path(path).name}", progress):
+                results.append(stream_drive(runtime, drive, stream_interval_s, max_h_acc_m,
+                                            retrieval=index, n_samples=4 if first else 0))
+            runs.append(ModelRun(label, str(path), bundle, results))
+            first = False
+    return runs
+
+
+def _progress(items: Iterable, desc: str, enabled: bool):
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, leave=False)
+
+
+def pooled(results: Sequence[DriveResult], attr: str = "error_m") -> np.ndarray:
+    arrays = [getattr(r, attr) for r in results if getattr(r, attr) is not None]
+    return np.concatenate(arrays) if arrays else np.zeros(0)
+
+
+def environment_diagonal_m(results: Sequence[DriveResult]) -> float:
+    """Diagonal of the box the RTK tracks span: the environment actually driven. (The base
+    image's box adds margins and would flatter the % figure.)"""
+    lat, lon = pooled(results, "rtk_lat"), pooled(results, "rtk_lon")
+    ok = np.isfinite(lat) & np.isfinite(lon)
+    lat, lon = lat[ok], lon[ok]
+    return float(geodesic_distance_m(lat.min(), lon.min(), lat.max(), lon.max()))
+
+
+def nan_to_none(x: float) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x

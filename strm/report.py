@@ -1,0 +1,221 @@
+"""The evaluation report folder: metrics.json, predictions.csv, report.md and PNG plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from strm.evaluate import (
+    DEFAULT_T_MAX_M, ModelRun, Summary, environment_diagonal_m, lpc_curve, pooled, summarise,
+)
+
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float) -> dict[str, dict]:
+    """Per method: each run's summary, and the summary of all its runs pooled."""
+    out: dict[str, dict] = {}
+    for label in dict.fromkeys(r.label for r in runs):
+        group = [r for r in runs if r.label == label]
+        per_run = [summarise(pooled(r.results), diagonal_m, t_max_m, pooled(r.results, "reported_m"))._asdict()
+                   for r in group]
+        all_errors = np.concatenate([pooled(r.results) for r in group])
+        all_reported = np.concatenate([pooled(r.results, "reported_m") for r in group])
+        out[label] = {"runs": [r.path for r in group], "per_run": per_run,
+                      "pooled": summarise(all_errors, diagonal_m, t_max_m, all_reported)._asdict()}
+    base = runs[0].results
+    phone = pooled(base, "phone_error_m")
+    if np.isfinite(phone).any():
+        out["phone GPS"] = {"runs": [], "per_run": [], "pooled": summarise(phone, diagonal_m, t_max_m)._asdict()}
+    retrieval = pooled(base, "retrieval_error_m")
+    if np.isfinite(retrieval).any():
+        out["retrieval"] = {"runs": [runs[0].path], "per_run": [],
+                            "pooled": summarise(retrieval, diagonal_m, t_max_m)._asdict()}
+    return out
+
+
+def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["method", "run", "drive", "t_unix_s", "rtk_lat", "rtk_lon", "rtk_h_acc_m", "scored",
+                    "pred_lat", "pred_lon", "error_m", "reported_accuracy_m", "warming",
+                    "phone_lat", "phone_lon", "retrieval_lat", "retrieval_lon"])
+        for run in runs:
+            for r in run.results:
+                for i in range(len(r.t)):
+                    opt = lambda a: "" if a is None or not np.isfinite(a[i]) else f"{a[i]:.8f}"  # noqa: E731
+                    w.writerow([run.label, run.path, r.drive, f"{r.t[i]:.3f}", f"{r.rtk_lat[i]:.8f}",
+                                f"{r.rtk_lon[i]:.8f}", f"{r.rtk_h_acc[i]:.3f}", int(r.scored[i]),
+                                f"{r.pred_lat[i]:.8f}", f"{r.pred_lon[i]:.8f}",
+                                "" if not np.isfinite(r.error_m[i]) else f"{r.error_m[i]:.3f}",
+                                f"{r.reported_m[i]:.3f}", int(r.warming[i]),
+                                opt(r.phone_lat), opt(r.phone_lon), opt(r.retrieval_lat), opt(r.retrieval_lon)])
+
+
+def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: float) -> None:
+    plt = _mpl()
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for label in dict.fromkeys(r.label for r in runs):
+        curves = []
+        for run in (r for r in runs if r.label == label):
+            th, share = lpc_curve(pooled(run.results)[np.isfinite(pooled(run.results))], t_max_m)
+            curves.append(share)
+        curves = np.array(curves)
+        auc = summaries[label]["pooled"]["auc"]
+        line, = ax.plot(th, curves.mean(0), label=f"{label} (AUC {auc:.3f}, n={len(curves)})")
+        if len(curves) > 1:
+            ax.fill_between(th, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
+    for label, attr, style in (("phone GPS", "phone_error_m", "--"), ("retrieval", "retrieval_error_m", ":")):
+        if label in summaries:
+            e = pooled(runs[0].results, attr)
+            th, share = lpc_curve(e[np.isfinite(e)], t_max_m)
+            ax.plot(th, share, style, label=f"{label} (AUC {summaries[label]['pooled']['auc']:.3f})")
+    ax.set(xlabel="deviation threshold (m)", ylabel="share of fixes within threshold",
+           title=f"LPC curve (AUC over [0, {t_max_m:g} m])", xlim=(0, t_max_m), ylim=(0, 1.01))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_deviation_over_time(path: Path, runs: Sequence[ModelRun]) -> None:
+    plt = _mpl()
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    seen = set()
+    for run in runs:
+        if run.label in seen:
+            continue
+        seen.add(run.label)
+        r = run.results[0]
+        ax.plot(r.t - r.t[0], r.error_m, lw=0.8, label=f"{run.label} error")
+        if run is runs[0]:
+            ax.plot(r.t - r.t[0], r.reported_m, lw=0.6, alpha=0.7, label=f"{run.label} reported accuracy")
+    r0 = runs[0].results[0]
+    if r0.phone_error_m is not None:
+        ax.plot(r0.t - r0.t[0], r0.phone_error_m, lw=0.6, alpha=0.8, label="phone GPS error")
+    ax.set(xlabel=f"time in drive {r0.drive} (s)", ylabel="deviation (m)", title="Deviation over time")
+    ax.set_ylim(0, max(5.0, float(np.nanpercentile(np.concatenate([pooled(r.results[:1]) for r in runs]), 98)) * 1.2))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_tracks(path: Path, runs: Sequence[ModelRun], region_dir: str | Path) -> None:
+    from strm.data.geo import load_base_image
+
+    plt = _mpl()
+    base = load_base_image(region_dir)
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    ax.imshow(base.rgb)
+    r0 = runs[0].results[0]
+    col, row = base.to_pixel(r0.rtk_lat, r0.rtk_lon)
+    ax.plot(col, row, "-", color="white", lw=2.0, label="RTK")
+    seen = set()
+    for run in runs:
+        if run.label in seen:
+            continue
+        seen.add(run.label)
+        r = run.results[0]
+        c, w = base.to_pixel(r.pred_lat, r.pred_lon)
+        ax.plot(c, w, ".", ms=2.5, label=run.label)
+    if r0.phone_lat is not None:
+        c, w = base.to_pixel(r0.phone_lat, r0.phone_lon)
+        ax.plot(c, w, ".", ms=1.5, alpha=0.6, label="phone GPS")
+    ax.set_title(f"Tracks over the satellite image, drive {r0.drive}")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_gmp_grid(path: Path, run: ModelRun, region_dir: str | Path) -> bool:
+    from strm.data.geo import load_base_image
+    from strm.runtime import Runtime
+
+    samples = [s for r in run.results for s in r.samples]
+    if not samples:
+        return False
+    manifest = Runtime(run.bundle, verify=False).manifest
+    ground_m = manifest.gmp.meters_per_pixel * manifest.gmp.width
+    base = load_base_image(region_dir)
+    plt = _mpl()
+    fig, axes = plt.subplots(len(samples), 3, figsize=(7.2, 2.4 * len(samples)), squeeze=False)
+    for row, (t, fpp, recon, lat, lon) in zip(axes, samples):
+        truth = base.crop(lat, lon, ground_m, manifest.gmp.width)
+        for ax, img, title in zip(row, (fpp, truth, recon), ("FPP input", "GMP truth", "GMP reconstruction")):
+            if img is not None:
+                ax.imshow(img)
+            ax.set_title(title, fontsize=8)
+            ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _row(label: str, s: dict) -> str:
+    f = lambda v, fmt: "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)  # noqa: E731
+    return (f"| {label} | {f(s['median_m'], '.2f')} | {f(s['median_pct_diagonal'], '.2f')} | {f(s['auc'], '.3f')} | "
+            f"{f(s['p90_m'], '.2f')} | {f(s['mean_m'], '.2f')} | {f(s['within_1x_accuracy'], '.2f')} | "
+            f"{f(s['within_2x_accuracy'], '.2f')} | {s['n']} |")
+
+
+def table(summaries: dict, t_max_m: float) -> str:
+    lines = [f"| method | median m | median % diag | AUC (T_max {t_max_m:g} m) | p90 m | mean m | "
+             f"within 1x reported | within 2x reported | fixes |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [_row(label, s["pooled"]) for label, s in summaries.items()]
+    return "\n".join(lines)
+
+
+def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str | Path,
+                 t_max_m: float = DEFAULT_T_MAX_M, extra: dict | None = None) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    diagonal = environment_diagonal_m([r for run in runs for r in run.results])
+    summaries = method_summaries(runs, diagonal, t_max_m)
+    write_predictions(out / "predictions.csv", runs)
+    plot_lpc(out / "lpc.png", runs, summaries, t_max_m)
+    plot_deviation_over_time(out / "deviation.png", runs)
+    plot_tracks(out / "tracks.png", runs, region_dir)
+    has_grid = plot_gmp_grid(out / "gmp_grid.png", runs[0], region_dir)
+    metrics = {
+        "created_at": datetime.now(timezone.utc).isoformat(),
+        "auc_t_max_m": t_max_m,
+        "environment_diagonal_m": diagonal,
+        "drives": [r.drive for r in runs[0].results],
+        "methods": summaries,
+        **(extra or {}),
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    md = [
+        "# STRM evaluation report", "",
+        f"Stream mode: each held-out drive's video fed frame by frame through `strm.runtime`. "
+        f"Drives: {', '.join(metrics['drives'])}. Environment diagonal (RTK extent): {diagonal:.1f} m. "
+        f"AUC is the area under the LPC curve over [0, {t_max_m:g} m] divided by {t_max_m:g} m.", "",
+        table(summaries, t_max_m), "",
+        "Accuracy calibration: the share of fixes whose error lies within the reported radius "
+        "(target about 0.68) and within twice it.", "",
+        "![LPC curves](lpc.png)", "", "![Deviation over time](deviation.png)", "",
+        "![Tracks over the satellite image](tracks.png)", "",
+    ]
+    if has_grid:
+        md += ["![FPP input, GMP truth, GMP reconstruction](gmp_grid.png)", ""]
+    (out / "report.md").write_text("\n".join(md))
+    return metrics

@@ -1,0 +1,153 @@
+"""Issue 4: training CLI, stream-mode evaluation, metrics and the smoke preset end to end."""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from strm.evaluate import lpc_auc, lpc_curve, summarise
+
+REPO = Path(__file__).resolve().parents[1]
+STRM = [sys.executable, "-m", "strm.cli"]
+
+
+def run(args, timeout=600, **kw):
+    out = subprocess.run([*STRM, *args], capture_output=True, text=True, timeout=timeout, cwd=REPO, **kw)
+    assert out.returncode == 0, f"strm {' '.join(map(str, args))} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def test_lpc_curve_counts_fixes_within_each_threshold():
+    th, share = lpc_curve(np.array([0.5, 1.0, 3.0, 30.0]), t_max_m=4.0, n=5)
+    assert th.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert share.tolist() == [0.0, 0.5, 0.5, 0.75, 0.75]
+
+
+def test_auc_is_area_over_t_max_normalised():
+    assert lpc_auc(np.zeros(10), 20.0) == pytest.approx(1.0)
+    assert lpc_auc(np.full(10, 25.0), 20.0) == pytest.approx(0.0)
+    assert lpc_auc(np.array([10.0]), 20.0) == pytest.approx(0.5)
+    # numerically integrating the LPC curve gives the same number
+    errors = np.random.default_rng(0).exponential(4.0, 5000)
+    th, share = lpc_curve(errors, 20.0, n=20001)
+    assert np.trapezoid(share, th) / 20.0 == pytest.approx(lpc_auc(errors, 20.0), abs=1e-3)
+
+
+def test_phone_like_errors_with_median_3_2_m_score_about_0_8():
+    # Rayleigh radial errors (2-D Gaussian), scaled to a 3.2 m median
+    r = np.random.default_rng(1).rayleigh(1.0, 200_000)
+    r *= 3.2 / np.median(r)
+    assert 0.78 <= lpc_auc(r, 20.0) <= 0.85
+
+
+def test_summary_reports_median_percent_of_diagonal_and_calibration():
+    errors = np.array([1.0, 2.0, 3.0, 4.0, np.nan])
+    reported = np.array([2.0, 1.0, 3.5, 1.0, 5.0])
+    s = summarise(errors, diagonal_m=100.0, t_max_m=20.0, reported_m=reported)
+    assert s.n == 4 and s.median_m == 2.5 and s.median_pct_diagonal == 2.5
+    assert s.within_1x_accuracy == 0.5  # 1<=2 and 3<=3.5
+    assert s.within_2x_accuracy == 0.75  # and 2<=2
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """Three simulated days of the tiny world, built at 64x64: two train, one held out."""
+    root = tmp_path_factory.mktemp("tinyworld")
+    run(["simulate", str(root / "world"), "--preset", "tiny", "--drives", "3", "--seed", "7",
+         "--size", "64", "--duration-s", "300", "--quiet"])
+    drives = sorted((root / "world" / "drives").iterdir())
+    run(["dataset", "build", str(root / "world" / "region"), *map(str, drives), "--out", str(root / "ds.h5"),
+         "--fpp-size", "64", "--gmp-size", "64", "--quiet"])
+    return root, drives
+
+
+def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_world):
+    root, drives = tiny_world
+    run_dir = root / "run"
+    out = run(["train", str(root / "ds.h5"), "--preset", "smoke", "--test-drives", drives[-1].name,
+               "--out", str(run_dir), "--seed", "0"])
+    assert "done:" in out.stdout
+    for name in ("best.safetensors", "last.safetensors", "last.state.pt", "metrics.jsonl", "config.json"):
+        assert (run_dir / name).is_file(), name
+    log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert {"train_coord", "train_recon", "train_kl", "val_coord", "beta"} <= set(log[0])
+    assert log[-1]["beta"] > log[0]["beta"]
+
+    report = root / "report"
+    run(["evaluate", str(run_dir), str(drives[-1]), "--region", str(root / "world" / "region"),
+         "--out", str(report)])
+    metrics = json.loads((report / "metrics.json").read_text())
+    model = metrics["methods"]["transformer"]["pooled"]
+    assert {"phone GPS", "retrieval"} <= set(metrics["methods"])
+    for png in ("lpc.png", "deviation.png", "tracks.png", "gmp_grid.png"):
+        assert (report / png).stat().st_size > 5_000, png
+    assert "![LPC curves](lpc.png)" in (report / "report.md").read_text()
+
+    # Baseline: always answer the centre of the region.
+    with open(report / "predictions.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["method"] == "transformer" and r["scored"] == "1"]
+    assert len(rows) == model["n"] > 100
+    assert {"warming", "reported_accuracy_m", "phone_lat", "retrieval_lat"} <= set(rows[0])
+    from pyproj import Geod
+
+    lat = np.array([float(r["rtk_lat"]) for r in rows])
+    lon = np.array([float(r["rtk_lon"]) for r in rows])
+    centre = Geod(ellps="WGS84").inv(np.full(len(lat), lon.mean()), np.full(len(lat), lat.mean()), lon, lat)[2]
+    print(f"smoke: model median {model['median_m']:.2f} m, centre {np.median(centre):.2f} m, "
+          f"AUC {model['auc']:.3f}, within 1x reported {model['within_1x_accuracy']:.2f}")
+    assert model["median_m"] < 0.5 * np.median(centre)
+    assert np.isfinite(model["auc"]) and model["auc"] > 0.3
+
+
+def test_resume_continues_from_the_last_epoch(tiny_world, tmp_path):
+    root, drives = tiny_world
+    args = ["train", str(root / "ds.h5"), "--preset", "smoke", "--arch", "rnn", "--test-drives", drives[-1].name,
+            "--out", str(tmp_path / "run"), "--stride", "4"]
+    run([*args, "--epochs", "1"])
+    out = run([*args, "--epochs", "2", "--resume"])
+    assert "resumed from epoch 1" in out.stdout
+    epochs = [json.loads(line)["epoch"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert epochs == [0, 1]
+
+
+def test_no_recon_ablation_trains_and_exports(tiny_world, tmp_path):
+    root, drives = tiny_world
+    run(["train", str(root / "ds.h5"), "--preset", "smoke", "--no-recon", "--test-drives", drives[-1].name,
+         "--out", str(tmp_path / "run"), "--epochs", "1", "--stride", "4"])
+    run(["export", str(tmp_path / "run" / "best.safetensors"), "--out", str(tmp_path / "bundle")])
+    manifest = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
+    assert manifest["with_recon"] is False and manifest["region_bbox"]["min_lat"] < manifest["region_bbox"]["max_lat"]
+
+
+def test_torchrun_ddp_with_gloo_on_two_cpu_processes(tiny_world, tmp_path):
+    root, drives = tiny_world
+    torchrun = Path(sys.executable).with_name("torchrun")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "strm.cli", "train", str(root / "ds.h5"),
+         "--preset", "smoke", "--test-drives", drives[-1].name, "--out", str(tmp_path / "ddp"), "--epochs", "1",
+         "--stride", "2", "--device", "cpu"],
+        capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((tmp_path / "ddp" / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["epochs"] == 1
+    assert (tmp_path / "ddp" / "best.safetensors").is_file()
+
+
+def test_train_refuses_a_dataset_without_held_out_drive(tiny_world, tmp_path):
+    root, _ = tiny_world
+    out = subprocess.run([*STRM, "train", str(root / "ds.h5"), "--test-drives", "no_such_drive",
+                          "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode != 0 and "no_such_drive" in out.stderr
