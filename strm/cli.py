@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "strm.commands.simulate",
     "strm.commands.dataset",
     "strm.commands.train",
+    "strm.commands.evaluate",
     "strm.commands.serve",
 ]
 
