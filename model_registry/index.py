@@ -31,6 +31,10 @@ MAX_LAT = 85.0511287798066
 MIN_SPAN_DEG = 1e-6  # about 0.1 m: anything thinner is a degenerate box
 
 _ZSHIFT = 2 * MAX_ZOOM  # bucket key = zoom << 48 | x << 24 | y
+# resolve_bbox also finds a region through its ancestor tiles this many zooms up, so a
+# large query box over small regions enumerates 4**COARSE_STEP times fewer tiles
+COARSE_STEP = 6
+_DIRECT_TILES = 64  # up to this many query tiles per zoom, look them up one by one
 
 
 class BBoxTuple(NamedTuple):
@@ -127,6 +131,16 @@ def bucket_key(tile: mercantile.Tile) -> int:
     return (tile.z << _ZSHIFT) | (tile.x << MAX_ZOOM) | tile.y
 
 
+def coarse_key(entry_zoom: int, tile: mercantile.Tile) -> int:
+    """Key of the coarse bucket holding regions indexed at `entry_zoom` under `tile`."""
+    return (entry_zoom << 56) | bucket_key(tile)
+
+
+def coarse_tiles(entry: "IndexEntry") -> set[mercantile.Tile]:
+    zc = max(entry.zoom - COARSE_STEP, 0)
+    return {mercantile.parent(t, zoom=zc) if zc < t.z else t for t in entry.tiles}
+
+
 def make_entry(key: str, bbox: Iterable[float], value: Any = None) -> IndexEntry:
     b = BBoxTuple(*map(float, bbox))
     reasons = bbox_problems(*b)
@@ -147,6 +161,8 @@ class TileIndex:
     def __init__(self) -> None:
         self._entries: dict[str, IndexEntry] = {}
         self._buckets: dict[int, tuple[IndexEntry, ...]] = {}
+        # for resolve_bbox only, which takes the lock: plain dicts, O(1) to add and remove
+        self._coarse: dict[int, dict[str, IndexEntry]] = {}
         self._by_zoom: dict[int, dict[str, IndexEntry]] = {}  # zoom -> the regions indexed at it
         self._zooms: tuple[int, ...] = ()  # populated zooms, deepest first
         self._lock = threading.Lock()
@@ -172,6 +188,8 @@ class TileIndex:
             for tile in entry.tiles:
                 bk = bucket_key(tile)
                 self._buckets[bk] = self._buckets.get(bk, ()) + (entry,)
+            for tile in coarse_tiles(entry):
+                self._coarse.setdefault(coarse_key(entry.zoom, tile), {})[key] = entry
             self._entries[key] = entry
             self._zoom_add(entry)
         return entry
@@ -182,7 +200,7 @@ class TileIndex:
 
     def clear(self) -> None:
         with self._lock:
-            self._entries, self._buckets, self._by_zoom, self._zooms = {}, {}, {}, ()
+            self._entries, self._buckets, self._coarse, self._by_zoom, self._zooms = {}, {}, {}, {}, ()
 
     def _remove_locked(self, key: str) -> bool:
         entry = self._entries.pop(key, None)
@@ -195,6 +213,12 @@ class TileIndex:
                 self._buckets[bk] = rest
             else:
                 self._buckets.pop(bk, None)
+        for tile in coarse_tiles(entry):
+            ck = coarse_key(entry.zoom, tile)
+            coarse = self._coarse[ck]
+            del coarse[key]
+            if not coarse:
+                del self._coarse[ck]
         level = self._by_zoom[entry.zoom]
         del level[key]
         if not level:  # the zoom vanished
@@ -237,27 +261,37 @@ class TileIndex:
     def overlapping_entries(self, min_lat: float, min_lon: float, max_lat: float, max_lon: float) -> list[IndexEntry]:
         """Entries whose box overlaps the query box (touching counts), most specific first.
 
-        Per populated zoom it enumerates the query's tiles, or scans that zoom's buckets when
-        they are fewer, so a continent-sized query over campus-sized regions stays bounded.
+        Per populated zoom it looks up the query's tiles when they are few, else the
+        query's tiles COARSE_STEP zooms up in the coarse buckets, else (a continent over
+        campuses) scans that zoom's regions: the cheapest of the three.
         """
         reasons = bbox_problems(min_lat, min_lon, max_lat, max_lon)
         if reasons:
             raise ValueError("query box: " + "; ".join(reasons))
         q = BBoxTuple(min_lat, min_lon, max_lat, max_lon)
+        with self._lock:  # a listing, not the hot path: it may read the mutable structures
+            seen = self._overlapping_locked(q)
+        return sorted(seen.values(), key=_specific_first)
+
+    def _overlapping_locked(self, q: BBoxTuple) -> dict[str, IndexEntry]:
         seen: dict[str, IndexEntry] = {}
         buckets = self._buckets
         for z in self._zooms:
             level = self._by_zoom.get(z, {})
-            if tile_count(q, z) <= len(level) * MAX_TILES:
+            zc = max(z - COARSE_STEP, 0)
+            if tile_count(q, z) <= min(_DIRECT_TILES, len(level) * MAX_TILES):
                 candidates: Iterable[IndexEntry] = (
                     e for t in covering_tiles(q, z) for e in buckets.get(bucket_key(t), ()))
+            elif tile_count(q, zc) <= len(level):
+                coarse = self._coarse
+                candidates = (e for t in covering_tiles(q, zc) for e in coarse.get(coarse_key(z, t), {}).values())
             else:
                 candidates = list(level.values())
             for e in candidates:
                 b = e.bbox
                 if b.min_lat <= q.max_lat and q.min_lat <= b.max_lat and b.min_lon <= q.max_lon and q.min_lon <= b.max_lon:
                     seen[e.key] = e
-        return sorted(seen.values(), key=_specific_first)
+        return seen
 
     def resolve_bbox(self, min_lat: float, min_lon: float, max_lat: float, max_lon: float) -> list[Any]:
         return [e.value for e in self.overlapping_entries(min_lat, min_lon, max_lat, max_lon)]

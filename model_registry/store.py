@@ -187,16 +187,16 @@ class ContentStore:
         """Remove what no catalog entry needs and that is older than `max_age_s` (younger
         entries may belong to an upload in flight on this or another node)."""
         now = time.time()
-        tmp_removed = bundles_removed = 0
+        tmp_removed = bundles_removed = objects_removed = 0
         for p in self.tmp.iterdir():
             if now - p.lstat().st_mtime >= max_age_s:
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
                 tmp_removed += 1
         for name in self.bundle_dirs():
             if name not in live_bundles and now - self.bundle_path(name).lstat().st_mtime >= max_age_s:
-                self.remove_bundle(name)
+                objects_removed += self.remove_bundle(name)
                 bundles_removed += 1
         all_objects = (p.name for d in self.objects.iterdir() if d.is_dir() for p in d.iterdir()
                        if not p.name.startswith("."))
-        objects_removed = self._drop_unlinked(list(all_objects), min_age_s=max_age_s)
+        objects_removed += self._drop_unlinked(list(all_objects), min_age_s=max_age_s)
         return GCReport(tmp_removed, bundles_removed, objects_removed)

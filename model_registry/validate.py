@@ -216,6 +216,45 @@ def check_manifest(raw: bytes) -> tuple[BundleManifest | None, list[str]]:
         return None, _pydantic_reasons(exc)
 
 
+# Fields the graph checks do not read, with stand-ins: when only these fail the schema,
+# the graphs are still checked against the rest, so the uploader hears every problem at once.
+_STAND_INS = {
+    "schema_version": 1, "name": "x", "version": 1, "arch": "transformer", "config": {}, "metrics": {},
+    "frame_interval_s": 1.0, "created_at": "2000-01-01T00:00:00Z",
+    "region_bbox": {"min_lat": 0, "min_lon": 0, "max_lat": 1, "max_lon": 1},
+    "norm_bbox": {"min_lat": 0, "min_lon": 0, "max_lat": 1, "max_lon": 1},
+}
+
+
+def graph_view(raw: bytes) -> BundleManifest | None:
+    """A manifest good enough to check the graphs by, from one that failed its schema only
+    in fields the graphs do not depend on; None when that is not so."""
+    from pydantic import ValidationError
+
+    try:
+        data = json.loads(raw)
+        BundleManifest.model_validate(data)
+        return None  # it validates: the caller has it already
+    except ValidationError as exc:
+        if not isinstance(data, dict):
+            return None
+        bad = {err["loc"][0] for err in exc.errors() if err["loc"]}
+    except ValueError:
+        return None
+    fixed = dict(data)
+    for key in bad:
+        if key in _STAND_INS:
+            fixed[key] = _STAND_INS[key]
+        elif key not in BundleManifest.model_fields:
+            fixed.pop(key)  # an unknown field
+        else:
+            return None  # a field the graphs are checked against is itself wrong
+    try:
+        return BundleManifest.model_validate(fixed)
+    except ValidationError:
+        return None
+
+
 def check_region(manifest: BundleManifest) -> list[str]:
     return [f"region_bbox: {r}" for r in bbox_problems(*manifest.region_bbox.as_tuple())]
 
@@ -421,23 +460,24 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     manifest, reasons = check_manifest(raw)
     if manifest is not None:
         reasons += check_region(manifest)
-    listed = manifest.files if manifest is not None else _raw_files(raw)
+    view = manifest if manifest is not None else graph_view(raw)
+    listed = view.files if view is not None else _raw_files(raw)
     reasons += check_files(bundle, listed)
-    specs = expected_graphs(manifest) if manifest is not None else {}
+    specs = expected_graphs(view) if view is not None else {}
     graph_ok = {}
     for key, fname in GRAPH_FILES.items():
         path = bundle / fname
         if not path.is_file():
-            if manifest is None:
+            if view is None:
                 reasons.append(f"{fname}: missing")
             continue  # with a manifest, check_files already said so
         problems = check_graph(path, specs.get(key))
         reasons += problems
         graph_ok[key] = not problems
-    if test_inference and manifest is not None:
+    if test_inference and view is not None:
         for key, fname in GRAPH_FILES.items():
             if graph_ok.get(key):  # onnxruntime only sees graphs that passed the checker
-                reasons += check_inference(bundle / fname, specs[key], manifest.seq_len)
+                reasons += check_inference(bundle / fname, specs[key], view.seq_len)
     return Inspection(bundle, manifest, sha256_bytes(raw), reasons)
 
 
