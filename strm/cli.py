@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "strm.commands.train",
     "strm.commands.evaluate",
     "strm.commands.serve",
+    "strm.commands.models",
 ]
 
 

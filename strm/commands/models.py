@@ -1,0 +1,209 @@
+"""strm models upload|list|show|resolve|alias|retire|delete|gc|schema
+
+Works against a local registry directory (`--registry DIR`, default $STRM_REGISTRY_DIR or
+./.strm-registry) with its SQLite catalog, or the shared Redis catalog (`--catalog redis`).
+
+Every handler talks to a *target* returned by `open_target(args)`: anything with the
+methods of `RegistryTarget` below. `model_registry.Registry` is the local one; a client of a
+running service can be plugged in there (a `--server URL` option) without touching the
+handlers. Records may be `ModelRecord`s or plain dicts shaped like `ModelRecord.summary()`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any, Protocol, Sequence
+
+DEFAULT_REGISTRY_DIR = ".strm-registry"
+
+
+class RegistryTarget(Protocol):
+    def upload(self, bundle_path: str, aliases: Sequence[str] = ()) -> Any: ...
+    def list(self, name: str | None = None, include_retired: bool = False) -> list: ...
+    def get(self, ref: str) -> Any: ...
+    def resolve(self, lat: float, lon: float) -> list: ...
+    def set_alias(self, name: str, alias: str, version: int) -> Any: ...
+    def remove_alias(self, name: str, alias: str) -> None: ...
+    def retire(self, ref: str) -> Any: ...
+    def delete(self, ref: str) -> None: ...
+    def close(self) -> None: ...
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("models", help="the model registry: upload, list, show, resolve, alias, delete")
+    p.add_argument("--registry", default=os.environ.get("STRM_REGISTRY_DIR", DEFAULT_REGISTRY_DIR),
+                   help="registry directory (default: $STRM_REGISTRY_DIR or ./.strm-registry)")
+    p.add_argument("--catalog", choices=("sqlite", "redis"), default=os.environ.get("STRM_REGISTRY_CATALOG", "sqlite"),
+                   help="catalog backend (default: sqlite, in the registry directory)")
+    p.add_argument("--redis-url", default=os.environ.get("STRM_REDIS_URL"), help="Redis URL for --catalog redis")
+    p.add_argument("--redis-prefix", default=os.environ.get("STRM_REGISTRY_PREFIX", "strm:registry"),
+                   help="Redis key prefix for --catalog redis")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    sub = p.add_subparsers(dest="models_command", metavar="ACTION", required=True)
+
+    s = sub.add_parser("upload", help="validate and register a bundle directory or .tar.gz")
+    s.add_argument("bundle")
+    s.add_argument("--alias", action="append", default=[], help="also point this alias at it (repeatable)")
+    s.set_defaults(handler=_upload)
+
+    s = sub.add_parser("list", help="list versions")
+    s.add_argument("name", nargs="?")
+    s.add_argument("--all", action="store_true", help="include retired versions")
+    s.set_defaults(handler=_list)
+
+    s = sub.add_parser("show", help="one version's record and manifest: NAME, NAME@VERSION or NAME@ALIAS")
+    s.add_argument("ref")
+    s.set_defaults(handler=_show)
+
+    s = sub.add_parser("resolve", help="the models serving a position, most specific first")
+    s.add_argument("lat", type=float)
+    s.add_argument("lon", type=float)
+    s.set_defaults(handler=_resolve)
+
+    s = sub.add_parser("alias", help="point NAME@ALIAS at VERSION (or --remove it)")
+    s.add_argument("name")
+    s.add_argument("alias")
+    s.add_argument("version", type=int, nargs="?")
+    s.add_argument("--remove", action="store_true")
+    s.set_defaults(handler=_alias)
+
+    s = sub.add_parser("retire", help="stop serving a version (kept, listed with --all)")
+    s.add_argument("ref")
+    s.set_defaults(handler=_retire)
+
+    s = sub.add_parser("delete", help="remove a version and its artifacts")
+    s.add_argument("ref")
+    s.set_defaults(handler=_delete)
+
+    s = sub.add_parser("gc", help="remove staging leftovers and unreferenced artifacts")
+    s.add_argument("--max-age", type=float, default=3600.0, help="only what is older than this, seconds")
+    s.set_defaults(handler=_gc)
+
+    s = sub.add_parser("schema", help="print (or --out write) the bundle manifest's JSON Schema")
+    s.add_argument("--out")
+    s.set_defaults(handler=_schema)
+
+
+def open_target(args: argparse.Namespace) -> RegistryTarget:
+    """The registry the command acts on. The plug-in point for a remote (service) target."""
+    from model_registry import Registry
+
+    return Registry(args.registry, catalog=args.catalog, redis_url=args.redis_url, redis_prefix=args.redis_prefix,
+                    cache_budget_bytes=0)
+
+
+def summary(record: Any) -> dict:
+    return record if isinstance(record, dict) else record.summary()
+
+
+def _table(records: list) -> str:
+    rows = [summary(r) for r in records]
+    if not rows:
+        return "(none)"
+    head = ("REF", "ALIASES", "RETIRED", "REGION (min_lat min_lon max_lat max_lon)", "REGISTERED")
+    body = [(r["ref"], ",".join(r["aliases"]) or "-", "yes" if r["retired"] else "",
+             " ".join(f"{v:.5f}" for v in r["region_bbox"]), r["created_at"][:19]) for r in rows]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    return "\n".join("  ".join(str(c).ljust(w) for c, w in zip(line, widths)).rstrip() for line in (head, *body))
+
+
+def _emit(args: argparse.Namespace, data: Any, text: str) -> None:
+    print(json.dumps(data, indent=2, default=str) if args.json else text)
+
+
+def _with_target(fn):
+    def run(args: argparse.Namespace) -> int:
+        target = open_target(args)
+        try:
+            return fn(args, target) or 0
+        finally:
+            target.close()
+    return run
+
+
+@_with_target
+def _upload(args, target) -> int:
+    from strm.errors import ValidationFailed
+
+    try:
+        rec = target.upload(args.bundle, aliases=args.alias)
+    except ValidationFailed as exc:
+        print(f"strm models upload: {exc.subject} rejected:", file=sys.stderr)
+        for reason in exc.reasons:
+            print(f"  - {reason}", file=sys.stderr)
+        return 1
+    s = summary(rec)
+    _emit(args, s, f"registered {s['ref']} (aliases: {', '.join(s['aliases']) or '-'})")
+    return 0
+
+
+@_with_target
+def _list(args, target) -> int:
+    recs = target.list(args.name, include_retired=args.all)
+    _emit(args, [summary(r) for r in recs], _table(recs))
+    return 0
+
+
+@_with_target
+def _show(args, target) -> int:
+    rec = target.get(args.ref)
+    s = summary(rec)
+    manifest = rec["manifest"] if isinstance(rec, dict) else json.loads(rec.manifest.model_dump_json())
+    data = {**s, "manifest": manifest}
+    _emit(args, data, json.dumps(data, indent=2, default=str))
+    return 0
+
+
+@_with_target
+def _resolve(args, target) -> int:
+    recs = target.resolve(args.lat, args.lon)
+    _emit(args, [summary(r) for r in recs], _table(recs))
+    return 0 if recs else 3  # 3: nothing covers the position
+
+
+@_with_target
+def _alias(args, target) -> int:
+    if args.remove:
+        target.remove_alias(args.name, args.alias)
+        _emit(args, {"removed": f"{args.name}@{args.alias}"}, f"removed {args.name}@{args.alias}")
+        return 0
+    if args.version is None:
+        print("strm models alias: give VERSION, or --remove", file=sys.stderr)
+        return 2
+    rec = target.set_alias(args.name, args.alias, args.version)
+    _emit(args, summary(rec), f"{args.name}@{args.alias} -> {summary(rec)['ref']}")
+    return 0
+
+
+@_with_target
+def _retire(args, target) -> int:
+    rec = target.retire(args.ref)
+    _emit(args, summary(rec), f"retired {summary(rec)['ref']}")
+    return 0
+
+
+@_with_target
+def _delete(args, target) -> int:
+    target.delete(args.ref)
+    _emit(args, {"deleted": args.ref}, f"deleted {args.ref}")
+    return 0
+
+
+@_with_target
+def _gc(args, target) -> int:
+    report = target.gc(max_age_s=args.max_age)
+    _emit(args, report._asdict(), ", ".join(f"{k}={v}" for k, v in report._asdict().items()))
+    return 0
+
+
+def _schema(args) -> int:
+    from model_registry.schema import schema_text, write_schema
+
+    if args.out:
+        print(f"wrote {write_schema(args.out)}")
+    else:
+        sys.stdout.write(schema_text())
+    return 0

@@ -1,0 +1,87 @@
+"""`strm models ...` against a local registry directory, and the published JSON Schema."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from model_registry.schema import DOCS_PATH, manifest_schema, schema_text
+from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, bundles, pack  # noqa: F401
+from strm.cli import main
+
+
+@pytest.fixture
+def cli(tmp_path, capsys):
+    registry = tmp_path / "registry"
+
+    def run(*argv: str, json_out: bool = False):
+        args = ["models", "--registry", str(registry), *(["--json"] if json_out else []), *argv]
+        code = main(args)
+        out = capsys.readouterr()
+        return code, (json.loads(out.out) if json_out and code == 0 else out.out), out.err
+    return run
+
+
+def test_models_commands_end_to_end(cli, bundles, tmp_path):  # noqa: F811
+    code, out, _ = cli("upload", str(bundles.make("munich", 1, CITY)), "--alias", "production")
+    assert code == 0 and "registered munich@1 (aliases: latest, production)" in out
+    code, rec, _ = cli("upload", str(pack(bundles.make("tum", 1, CAMPUS), tmp_path / "tum.tar.gz")), json_out=True)
+    assert code == 0 and rec["ref"] == "tum@1"
+    cli("upload", str(bundles.make("munich", 2, CITY)))
+
+    code, rows, _ = cli("list", json_out=True)
+    assert [r["ref"] for r in rows] == ["munich@1", "munich@2", "tum@1"]
+    code, out, _ = cli("list", "munich")
+    assert code == 0 and out.splitlines()[0].startswith("REF") and "munich@2" in out and "tum" not in out
+
+    code, shown, _ = cli("show", "munich", json_out=True)  # production
+    assert shown["ref"] == "munich@1" and shown["manifest"]["name"] == "munich"
+    code, shown, _ = cli("show", "munich@latest", json_out=True)
+    assert shown["ref"] == "munich@2"
+
+    code, found, _ = cli("resolve", str(CAMPUS_POINT[0]), str(CAMPUS_POINT[1]), json_out=True)
+    assert [r["ref"] for r in found] == ["tum@1", "munich@1"]
+    code, _, _ = cli("resolve", "0", "0")
+    assert code == 3  # nothing covers it
+
+    code, rec, _ = cli("alias", "munich", "production", "2", json_out=True)
+    assert code == 0 and rec["ref"] == "munich@2" and "production" in rec["aliases"]
+    code, out, _ = cli("alias", "munich", "production", "--remove")
+    assert code == 0
+    code, out, _ = cli("retire", "munich@1")
+    assert code == 0 and "retired munich@1" in out
+    code, rows, _ = cli("list", "--all", json_out=True)
+    assert [(r["ref"], r["retired"]) for r in rows] == [("munich@1", True), ("munich@2", False), ("tum@1", False)]
+    code, out, _ = cli("delete", "munich@1")
+    assert code == 0
+    code, out, err = cli("show", "munich@1")
+    assert code == 1 and "no model 'munich@1'" in err
+    code, report, _ = cli("gc", "--max-age", "0", json_out=True)
+    assert code == 0 and set(report) == {"tmp_removed", "bundles_removed", "objects_removed"}
+
+
+def test_rejected_upload_lists_every_reason(cli, bundles):  # noqa: F811
+    b = bundles.make("broken", 1, (48.0, 170.0, 48.1, -170.0), edit=lambda m: m.update(latent_dim=8))
+    code, _, err = cli("upload", str(b))
+    assert code == 1 and "rejected" in err
+    assert "antimeridian" in err and "axis 1 is 24, the manifest needs 8" in err
+    assert err.count("\n  - ") >= 2
+
+
+def test_published_schema_is_current():
+    assert DOCS_PATH.read_text() == schema_text(), (
+        "docs/bundle-manifest.schema.json is stale: run `strm models schema --out docs/bundle-manifest.schema.json`")
+
+
+def test_schema_describes_every_manifest_field(bundles):  # noqa: F811
+    schema = manifest_schema()
+    manifest = json.loads((bundles.base / "manifest.json").read_text())
+    assert set(manifest) <= set(schema["properties"])
+    assert set(schema["required"]) <= set(manifest)
+    assert schema["additionalProperties"] is False
+
+
+def test_schema_command_prints_it(capsys):
+    assert main(["models", "schema"]) == 0
+    assert json.loads(capsys.readouterr().out) == manifest_schema()
