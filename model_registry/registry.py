@@ -142,6 +142,9 @@ class Registry:
             except STRMError as exc:
                 log.error("cannot warm %s before it takes over from %s: %s", new_served.ref, old_served.ref, exc)
         with self._lock:
+            current = self._states.get(name)
+            if current is not None and state.rev < current.rev:
+                return  # an older state than the one applied already (threads raced): keep the newer
             old_records = self._records.get(name, {})
             if state.exists or state.hwm:
                 self._states[name], self._records[name] = state, records
@@ -168,8 +171,8 @@ class Registry:
             self._apply(self._catalog.load(name))
             return
         states = self._catalog.load_all()
-        for gone in set(self._states) - set(states):
-            self._apply(V.NameState(gone))
+        for gone in set(self._states) - set(states):  # the catalog was wiped under us
+            self._apply(V.NameState(gone, rev=self._states[gone].rev))
         for state in states.values():
             self._apply(state)
 

@@ -55,6 +55,7 @@ class Ref(NamedTuple):
 class NameState:
     name: str
     hwm: int = 0  # highest version ever registered under this name
+    rev: int = 0  # bumped by every committed change: orders states seen out of order
     versions: Mapping[int, VersionRow] = field(default_factory=dict)
     aliases: Mapping[str, int] = field(default_factory=dict)
 

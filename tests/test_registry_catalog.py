@@ -251,3 +251,14 @@ def test_pure_transitions():
     with pytest.raises(TypeError):
         s3.aliases["x"] = 1  # and read-only
     assert parse_ref("a@7") == ("a", 7, None) and parse_ref("a@prod") == ("a", None, "prod")
+
+
+def test_an_older_state_never_overwrites_a_newer_one(make_registry, bundles):  # noqa: F811
+    # the subscriber thread and a local commit may apply states of one name out of order
+    reg = make_registry()
+    reg.upload(bundles.make("munich", 1, CITY))
+    stale = reg._catalog.load("munich")
+    reg.upload(bundles.make("munich", 2, CITY))
+    assert reg._catalog.load("munich").rev == stale.rev + 1
+    reg._apply(stale)
+    assert reg.get("munich").ref == "munich@2"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from abc import ABC, abstractmethod
+from dataclasses import replace
 from typing import Callable
 
 from model_registry.records import ChangeEvent
@@ -11,6 +12,11 @@ from model_registry.versions import NameState, VersionRow
 
 EventCallback = Callable[[ChangeEvent], None]
 Transition = Callable[[NameState], NameState]
+
+
+def next_state(old: NameState, fn: Transition) -> NameState:
+    """fn's new state, one revision on."""
+    return replace(fn(old), rev=old.rev + 1)
 
 
 def row_to_json(row: VersionRow) -> str:

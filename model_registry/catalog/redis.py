@@ -2,7 +2,8 @@
 
 Layout, under a configurable key prefix P (tests use a unique one each):
 
-    P:name:<name>   hash   hwm -> highest version ever; v:<n> -> VersionRow JSON; a:<alias> -> n
+    P:name:<name>   hash   hwm -> highest version ever; rev -> change count;
+                           v:<n> -> VersionRow JSON; a:<alias> -> n
     P:names         set    every name with a hash
     P:events        channel  one ChangeEvent JSON per committed change
 
@@ -22,7 +23,7 @@ import time
 
 import redis
 
-from model_registry.catalog.base import Catalog, EventCallback, Transition, row_from_json, row_to_json
+from model_registry.catalog.base import Catalog, EventCallback, Transition, next_state, row_from_json, row_to_json
 from model_registry.records import ChangeEvent
 from model_registry.versions import NameState
 
@@ -39,7 +40,7 @@ def decode_state(name: str, fields: dict[str, str]) -> NameState:
             versions[row.version] = row
         elif key.startswith("a:"):
             aliases[key[2:]] = int(value)
-    return NameState(name, int(fields.get("hwm", 0)), versions, aliases)
+    return NameState(name, int(fields.get("hwm", 0)), int(fields.get("rev", 0)), versions, aliases)
 
 
 def encode_diff(old: NameState, new: NameState) -> tuple[dict[str, str], list[str]]:
@@ -47,6 +48,8 @@ def encode_diff(old: NameState, new: NameState) -> tuple[dict[str, str], list[st
     put: dict[str, str] = {}
     if new.hwm != old.hwm:
         put["hwm"] = str(new.hwm)
+    if new.rev != old.rev:
+        put["rev"] = str(new.rev)
     for v, row in new.versions.items():
         if old.versions.get(v) != row:
             put[f"v:{v}"] = row_to_json(row)
@@ -91,7 +94,7 @@ class RedisCatalog(Catalog):
                 try:
                     pipe.watch(key)
                     old = decode_state(name, pipe.hgetall(key))
-                    new = fn(old)
+                    new = next_state(old, fn)
                     put, drop = encode_diff(old, new)
                     pipe.multi()
                     if drop:

@@ -13,14 +13,15 @@ import sqlite3
 import threading
 from pathlib import Path
 
-from model_registry.catalog.base import Catalog, Transition
+from model_registry.catalog.base import Catalog, Transition, next_state
 from model_registry.records import ChangeEvent
 from model_registry.versions import NameState, VersionRow
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS names (
     name TEXT PRIMARY KEY,
-    hwm INTEGER NOT NULL                     -- highest version ever registered
+    hwm INTEGER NOT NULL,                    -- highest version ever registered
+    rev INTEGER NOT NULL DEFAULT 0           -- bumped by every change
 );
 CREATE TABLE IF NOT EXISTS versions (
     name TEXT NOT NULL REFERENCES names(name),
@@ -57,8 +58,8 @@ class SQLiteCatalog(Catalog):
 
     def _load(self, name: str) -> NameState:
         db = self._db
-        hwm = db.execute("SELECT hwm FROM names WHERE name = ?", (name,)).fetchone()
-        if hwm is None:
+        head = db.execute("SELECT hwm, rev FROM names WHERE name = ?", (name,)).fetchone()
+        if head is None:
             return NameState(name)
         versions = {
             r[0]: VersionRow(r[0], r[1], r[2], r[3], bool(r[4]))
@@ -66,7 +67,7 @@ class SQLiteCatalog(Catalog):
                                 "FROM versions WHERE name = ?", (name,))
         }
         aliases = dict(db.execute("SELECT alias, version FROM aliases WHERE name = ?", (name,)).fetchall())
-        return NameState(name, hwm[0], versions, aliases)
+        return NameState(name, head[0], head[1], versions, aliases)
 
     def load(self, name: str) -> NameState:
         with self._lock:
@@ -83,7 +84,7 @@ class SQLiteCatalog(Catalog):
             db.execute("BEGIN IMMEDIATE")
             try:
                 old = self._load(name)
-                new = fn(old)
+                new = next_state(old, fn)
                 self._write(old, new)
                 db.execute("COMMIT")
             except BaseException:
@@ -93,8 +94,8 @@ class SQLiteCatalog(Catalog):
 
     def _write(self, old: NameState, new: NameState) -> None:
         db, name = self._db, new.name
-        db.execute("INSERT INTO names(name, hwm) VALUES (?, ?) ON CONFLICT(name) DO UPDATE SET hwm = excluded.hwm",
-                   (name, new.hwm))
+        db.execute("INSERT INTO names(name, hwm, rev) VALUES (?, ?, ?) "
+                   "ON CONFLICT(name) DO UPDATE SET hwm = excluded.hwm, rev = excluded.rev", (name, new.hwm, new.rev))
         # aliases first: they reference versions
         db.execute("DELETE FROM aliases WHERE name = ?", (name,))
         for version in set(old.versions) - set(new.versions):
