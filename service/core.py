@@ -241,6 +241,12 @@ class Batcher:
     def depth(self) -> int:
         return self._depth
 
+    def admit(self, n: int) -> None:
+        """Refuse a request of n frames up front when the queue cannot take them (REST / unary)."""
+        if self._depth + n > self.max_queue:
+            raise Overloaded(f"the inference queue cannot take {n} more frames ({self._depth} of {self.max_queue} queued)",
+                             self.core.settings.retry_after_s)
+
     def submit(self, worker: int, job: _Job) -> None:
         with self._lock:
             if self._depth >= self.max_queue:
@@ -538,6 +544,7 @@ class LocalizationCore:
         if len(frames) > self.settings.max_frames_per_request:
             raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
                                    subject="request")
+        self.batcher.admit(len(frames))
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, ephemeral=True)
         att = self._attach(state, "ephemeral", resumed=False)
@@ -553,6 +560,7 @@ class LocalizationCore:
             raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
                                    subject="request")
         self.require_ready()
+        self.batcher.admit(len(frames))
         owner = new_owner(self.replica_id)
         check_session_id(session_id)
         state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
@@ -604,7 +612,7 @@ class LocalizationCore:
                 for job in jobs:
                     if job.out is None:
                         job.out = self._error_out(job, exc)
-        self._handoffs(live)
+        self._route(live)
         self._persist(batch)
         for job in batch:
             if job.out is None:  # cancelled before processing
@@ -614,7 +622,6 @@ class LocalizationCore:
     def _run_model(self, runtime: Runtime, jobs: list[_Job]) -> None:
         mus = runtime.encode(runtime.preprocess([j.rgb for j in jobs]))
         ready: list[_Job] = []
-        px = self.settings.handoff_frame_px
         for job, mu in zip(jobs, mus):
             state = job.att.state
             if state.buffer is None:
@@ -627,9 +634,6 @@ class LocalizationCore:
                 job.out = self._error_out(job, exc)
                 continue
             job.window = state.buffer.window_at(t)  # a copy: later frames of the batch do not change it
-            if state.recent.capacity:
-                rgb = job.rgb
-                state.recent.offer(t, make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
             ready.append(job)
         if not ready:
             return
@@ -666,25 +670,42 @@ class LocalizationCore:
             return frame.want_gmp
         return False
 
-    def _handoffs(self, jobs: list[_Job]) -> None:
+    def _route(self, jobs: list[_Job]) -> None:
+        """Per session, in frame order: keep the frame for a later handoff, then route on its fix.
+        A handoff at frame k re-runs the session's later frames of this batch on the new model,
+        so batching never changes the answers."""
+        px = self.settings.handoff_frame_px
+        per_session: dict[int, list[_Job]] = {}
         for job in jobs:
-            out = job.out
-            if out is None or out.fix is None:
-                continue
-            state = job.att.state
-            if out.model != state.model_ref:
-                continue  # this session already moved within the batch
-            try:
-                target = self.router.observe(state, out.fix)
-                if target is not None:
-                    out.handoff = self._handoff(state, target)
-            except STRMError as exc:
-                log.warning("handoff of session %s failed: %s", state.session_id, exc)
+            per_session.setdefault(id(job.att), []).append(job)
+        for session_jobs in per_session.values():
+            for k, job in enumerate(session_jobs):
+                out = job.out
+                state = job.att.state
+                if out is None or out.fix is None or out.model != state.model_ref:
+                    continue
+                if state.recent.capacity:
+                    rgb = job.rgb
+                    state.recent.offer(job.frame.t, make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
+                try:
+                    target = self.router.observe(state, out.fix)
+                    if target is None:
+                        continue
+                    later = [j for j in session_jobs[k + 1:] if j.out is not None and j.out.fix is not None]
+                    out.handoff = self._handoff(state, target, upto_t=job.frame.t)
+                    if later:
+                        state.frames -= len(later)
+                        for j in later:
+                            j.out = None
+                        with self.registry.acquire(target.ref) as runtime:
+                            self._run_model(runtime, later)
+                except STRMError as exc:
+                    log.warning("handoff of session %s failed: %s", state.session_id, exc)
 
-    def _handoff(self, state: SessionState, target: ModelRecordLike) -> tuple[str, str, int]:
-        """Move the session to `target`, re-encoding its recent frames into a fresh buffer."""
+    def _handoff(self, state: SessionState, target: ModelRecordLike, upto_t: float) -> tuple[str, str, int]:
+        """Move the session to `target`, re-encoding its recent frames (up to upto_t) into a fresh buffer."""
         old = state.model_ref
-        frames = list(state.recent.items)
+        frames = [item for item in state.recent.items if item[0] <= upto_t]
         with self.registry.acquire(target.ref) as runtime:
             buffer = new_buffer(runtime)
             if frames:

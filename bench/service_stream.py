@@ -1,0 +1,219 @@
+"""Service benchmark: a paper-size STRM (20.8 M parameters, 128x128) behind `strm serve`, over gRPC loopback.
+
+    .venv/bin/python bench/service_stream.py            # full run, prints a table
+    .venv/bin/python bench/service_stream.py --quick    # fewer frames
+
+Measures, with the client on the same machine (so it shares the cores with the server):
+  * single stream, GMP off and on: FPS and p50/p99 latency, lock-step (one frame in flight)
+    and pipelined (up to --inflight frames in flight, the way a vehicle streams);
+  * 64 concurrent streams: aggregate FPS with micro-batching (max_batch 32, max_wait 2 ms)
+    and without (max_batch 1);
+  * bytes per session: the serialised state of a session with a full window.
+The server process is checked to never import torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+from service_support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
+
+NORM = (37.70, -122.52, 37.82, -122.35)
+
+
+def paper_bundle(cache: Path) -> Path:
+    out = cache / "paper-bundle"
+    if (out / "manifest.json").exists():
+        return out
+    import torch
+
+    from strm.export import export_bundle
+    from strm.model import STRM, STRMConfig
+
+    torch.manual_seed(0)
+    model = STRM(STRMConfig(norm_bbox=NORM)).eval()
+    print(f"exporting a paper-size STRM ({model.num_parameters() / 1e6:.1f} M parameters)", flush=True)
+    return export_bundle(model, out, name="sf", version=1)
+
+
+def register(root: Path, bundle: Path) -> None:
+    from model_registry import Registry
+
+    reg = Registry(root)
+    try:
+        if not reg.list():
+            reg.upload(bundle, aliases=["production"])
+    finally:
+        reg.close()
+
+
+def pct(values, q):
+    return float(np.percentile(np.asarray(values) * 1000.0, q))
+
+
+async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inflight: int, session_id: str = ""):
+    """-> (latencies, wall_s, responses, session_id)."""
+    import grpc
+
+    from service.protos import localizer_pb2 as lpb
+    from service.protos import localizer_pb2_grpc
+
+    policy = lpb.GmpPolicy(mode=lpb.GMP_MODE_EVERY_N if gmp else lpb.GMP_MODE_NEVER, every_n=1)
+    async with grpc.aio.insecure_channel(target) as channel:
+        stub = localizer_pb2_grpc.LocalizerStub(channel)
+        call = stub.StreamLocalize(metadata=CLIENT)
+        await call.write(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(
+            session_id=session_id, prior=lpb.Prior(lat=37.76, lon=-122.44), gmp_policy=policy)))
+        sent: dict[int, float] = {}
+        lat: list[float] = []
+        recv: list[float] = []
+        slots = asyncio.Semaphore(inflight)
+        sid = ""
+
+        async def writer():
+            for i, data in enumerate(frames):
+                await slots.acquire()
+                sent[i] = time.perf_counter()
+                await call.write(lpb.StreamLocalizeRequest(frame=frame_msg(data, t0 + 0.1 * i, i)))
+            await call.done_writing()
+
+        start = time.perf_counter()
+        task = asyncio.create_task(writer())
+        n = 0
+        async for resp in call:
+            r = resp.result
+            now = time.perf_counter()
+            lat.append(now - sent[r.sequence])
+            recv.append(now)
+            assert r.status.code == 0, r.status.message
+            assert (len(r.gmp.data) > 0) == gmp
+            sid = r.session_id
+            n += 1
+            slots.release()
+        wall = time.perf_counter() - start
+        await task
+        return lat, wall, n, sid, recv
+
+
+def single(server: Server, frames, gmp: bool, inflight: int):
+    lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight))
+    warm = len(lat) // 10  # the first frames pay for warm-up
+    return {"fps": (n - 1 - warm) / (recv[-1] - recv[warm]), "p50": pct(lat[warm:], 50), "p99": pct(lat[warm:], 99)}
+
+
+def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
+    async def run():
+        t = time.perf_counter()
+        results = await asyncio.gather(*[
+            one_stream(server.grpc_target, frames[:per_stream], 5000.0 + 1000 * k, False, inflight) for k in range(streams)
+        ])
+        return results, time.perf_counter() - t
+
+    # warm-up round, then the measured one
+    asyncio.run(one_stream(server.grpc_target, frames[:20], 1.0, False, 1))
+    results, wall = asyncio.run(run())
+    total = sum(r[2] for r in results)
+    lat = [x for r in results for x in r[0]]
+    return {"fps": total / wall, "p50": pct(lat, 50), "p99": pct(lat, 99)}
+
+
+def batch_histogram(server: Server) -> str:
+    import httpx
+
+    text = httpx.get(f"{server.rest}/metrics").text
+    count = total = 0.0
+    for line in text.splitlines():
+        if line.startswith("strm_batch_size_count"):
+            count = float(line.split()[-1])
+        elif line.startswith("strm_batch_size_sum"):
+            total = float(line.split()[-1])
+    return f"{total / count:.1f}" if count else "-"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--inflight", type=int, default=4)
+    ap.add_argument("--streams", type=int, default=64)
+    ap.add_argument("--cache", default=str(REPO / "artifacts" / "bench-service"))
+    args = ap.parse_args()
+    n = 150 if args.quick else args.frames
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    bundle = paper_bundle(cache)
+    work = Path(tempfile.mkdtemp(prefix="strm-bench-"))
+    try:
+        register(work / "registry", bundle)
+        frames = [jpeg(f) for f in drive_frames(max(n, 64), size=(128, 128))]
+        rows = []
+        env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096"}
+        srv = Server(work, work / "registry", env={**env, "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"},
+                     name="batched").start(timeout=180)
+        try:
+            for gmp in (False, True):
+                for inflight in (1, args.inflight):
+                    r = single(srv, frames[:n], gmp, inflight)
+                    mode = "lock-step" if inflight == 1 else f"pipelined x{inflight}"
+                    rows.append((f"1 stream, GMP {'on ' if gmp else 'off'}, {mode}", r))
+                    print(rows[-1], flush=True)
+            per = 10 if args.quick else 30
+            r = many(srv, frames, args.streams, per, 1)
+            r["batch"] = batch_histogram(srv)
+            rows.append((f"{args.streams} streams, micro-batching (max 32, 2 ms)", r))
+            print(rows[-1], flush=True)
+            state = session_bytes(srv, frames)
+        finally:
+            report = srv.stop()
+        assert report.get("torch_imported") is False, report
+        srv = Server(work, work / "registry", env={**env, "STRM_MAX_BATCH": "1", "STRM_MAX_WAIT_MS": "0"},
+                     name="unbatched").start(timeout=180)
+        try:
+            r = many(srv, frames, args.streams, per, 1)
+            r["batch"] = batch_histogram(srv)
+            rows.append((f"{args.streams} streams, no micro-batching (max 1)", r))
+            print(rows[-1], flush=True)
+        finally:
+            srv.stop()
+        print_table(rows, state)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+def session_bytes(server: Server, frames) -> dict:
+    """A session fed 3 minutes of drive at 10 Hz against a 10 s interval, 24-frame window."""
+    import httpx
+
+    _, _, _, sid, _ = asyncio.run(one_stream(server.grpc_target, (frames * 40)[:1800], 0.0, False, 8))
+    info = httpx.get(f"{server.rest}/v1/sessions/{sid}", headers=dict(CLIENT)).json()
+    return info
+
+
+def print_table(rows, state) -> None:
+    print()
+    print(f"{'scenario (paper-size STRM, 128x128, gRPC loopback, 2 cores)':<58} {'FPS':>8} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
+    print("-" * 92)
+    for name, r in rows:
+        print(f"{name:<58} {r['fps']:>8.1f} {r['p50']:>8.2f} {r['p99']:>8.2f} {r.get('batch', ''):>6}")
+    print()
+    print(f"bytes per session (serialised, full window): {state['state_bytes']:,} "
+          f"({state['buffer_entries']} buffer entries, {state['recent_frames']} recent frames kept for handoff)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

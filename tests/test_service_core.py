@@ -1,0 +1,116 @@
+"""The core in-process (no sockets): micro-batching equivalence, deadlines, bounded queues."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from service.core import FrameIn, LocalizationCore, SessionSpec
+from service.errors import FrameDeadlineExceeded
+from service.registry_port import open_registry
+from service.settings import ServiceSettings
+from service_support import WEST, drive_frames, jpeg, make_bundle
+from strm.errors import Overloaded
+from strm.runtime import Runtime, StreamLocalizer
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+PRIOR = (48.01, 11.01, 0.0)
+
+
+@pytest.fixture(scope="module")
+def registry_root(tmp_path_factory):
+    from model_registry import Registry
+
+    work = tmp_path_factory.mktemp("core")
+    bundle = make_bundle(work / "west", "west", NORM, WEST, seed=51)
+    reg = Registry(work / "registry")
+    reg.upload(bundle)
+    reg.close()
+    return work / "registry", bundle
+
+
+def make_core(root, **overrides) -> LocalizationCore:
+    s = ServiceSettings(registry_root=root, allow_anonymous=True, **overrides)
+    core = LocalizationCore(s, lambda cb: open_registry(s, cb))
+    core.load()
+    return core
+
+
+def _decoded(rgb):
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg(rgb), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def test_micro_batches_across_sessions_give_the_sequential_fixes(registry_root):
+    root, bundle = registry_root
+    n_sessions, n_frames = 6, 5
+    drives = [drive_frames(n_frames, seed=60 + k) for k in range(n_sessions)]
+
+    async def run():
+        core = make_core(root, max_batch=64, max_wait_ms=20)
+        try:
+            atts = [await core.open(SessionSpec(prior=PRIOR)) for _ in range(n_sessions)]
+            # every session sends all its frames at once, interleaved with the others
+            futs = [[None] * n_frames for _ in range(n_sessions)]
+            for i in range(n_frames):
+                for k, att in enumerate(atts):
+                    futs[k][i] = core.submit(att, FrameIn(jpeg(drives[k][i]), 10.0 + 0.5 * i * (k + 1), i))
+            outs = [[await f for f in row] for row in futs]
+            for att in atts:
+                await core.close_attachment(att)
+            metric = core.metrics.batch_size
+            count = metric._sum.get(), sum(b.get() for b in metric._buckets)
+            return outs, count
+        finally:
+            await core.close()
+
+    outs, (frames_total, batches) = asyncio.run(run())
+    assert frames_total == n_sessions * n_frames and batches < frames_total  # frames really were batched
+    for k in range(n_sessions):
+        sl = StreamLocalizer(Runtime(bundle))
+        want = [sl.push_frame(10.0 + 0.5 * i * (k + 1), _decoded(drives[k][i])) for i in range(n_frames)]
+        got = outs[k]
+        assert all(o.error is None for o in got)
+        assert [o.fill for o in got] == [w.fill for w in want]
+        assert np.allclose([[o.fix.lat, o.fix.lon, o.fix.h_acc_m] for o in got], [[w.lat, w.lon, w.h_acc_m] for w in want],
+                           atol=1e-6)
+
+
+def test_frame_deadline_and_bounded_queue(registry_root):
+    root, _ = registry_root
+
+    async def run():
+        core = make_core(root, queue_max_frames=3, max_batch=1)
+        gate = threading.Event()
+        real = core._process
+
+        def held(batch):  # the worker waits: the queue fills up deterministically
+            gate.wait(10)
+            real(batch)
+
+        core._process = held
+        try:
+            att = await core.open(SessionSpec(prior=PRIOR))
+            data = jpeg(drive_frames(1)[0])
+            late = core.submit(att, FrameIn(data, 1.0, 1), deadline_s=-1.0)  # already past its deadline
+            await asyncio.sleep(0)
+            queued = [core.submit(att, FrameIn(data, 2.0 + i, 2 + i)) for i in range(3)]
+            overflow = core.submit(att, FrameIn(data, 9.0, 9))
+            assert overflow.done()  # answered at once: the queue is full
+            with pytest.raises(Overloaded):
+                await core.localize(SessionSpec(prior=PRIOR), [FrameIn(data, 1.0)] * 2)
+            gate.set()
+            results = [await late] + [await f for f in queued] + [await overflow]
+            await core.close_attachment(att)
+            return results
+        finally:
+            gate.set()
+            await core.close()
+
+    late, *queued, overflow = asyncio.run(run())
+    assert isinstance(late.error, FrameDeadlineExceeded)
+    assert isinstance(overflow.error, Overloaded) and overflow.error.retry_after_s > 0
+    assert sum(q.error is None for q in queued) >= 2

@@ -1,0 +1,131 @@
+"""Sessions shared through Redis: a stream resumes on a second replica after the first is killed (-9).
+
+Two real `strm serve` processes share one registry directory and one Redis (a unique key
+prefix per run, removed afterwards).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import uuid
+
+import cv2
+import grpc
+import numpy as np
+import pytest
+import redis
+
+from service.protos import localizer_pb2 as lpb
+from service_support import CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
+from strm.runtime import Runtime, StreamLocalizer
+
+REDIS_URL = "redis://127.0.0.1:6379/0"
+NORM = (47.99, 10.99, 48.03, 11.05)
+
+
+@pytest.fixture(scope="module")
+def replicas(tmp_path_factory):
+    from model_registry import Registry
+
+    work = tmp_path_factory.mktemp("redis-replicas")
+    bundle = make_bundle(work / "west", "west", NORM, WEST, seed=41)
+    reg = Registry(work / "registry")
+    reg.upload(bundle)
+    reg.close()
+    prefix = f"strm-test-{uuid.uuid4().hex[:10]}:"
+    env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix,
+           "STRM_SESSION_LEASE_TTL_S": "1.0", "STRM_SESSION_LEASE_WAIT_S": "2.5"}
+    a = Server(work, work / "registry", env=env, name="a")
+    b = Server(work, work / "registry", env=env, name="b")
+    a.start()
+    b.start()
+    yield a, b, bundle, prefix
+    a.kill()
+    b.stop()
+    client = redis.Redis.from_url(REDIS_URL)
+    for key in client.scan_iter(f"{prefix}*"):
+        client.delete(key)
+    assert not list(client.scan_iter(f"{prefix}*"))
+
+
+class OpenStream:
+    """A stream whose frames are fed one at a time, so it can be left open (and its server killed)."""
+
+    def __init__(self, target: str, opening):
+        self.channel, loc, _ = grpc_stubs(target)
+        self.q: queue.Queue = queue.Queue()
+        self.q.put(lpb.StreamLocalizeRequest(open=opening))
+        self.responses = loc.StreamLocalize(iter(self.q.get, None), metadata=CLIENT, timeout=60)
+
+    def send(self, data: bytes, t: float, seq: int):
+        self.q.put(lpb.StreamLocalizeRequest(frame=frame_msg(data, t, seq)))
+        return next(self.responses).result
+
+    def close(self):
+        self.q.put(None)
+        self.channel.close()
+
+
+def _decoded(rgb):
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg(rgb), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def test_resume_on_another_replica_after_kill(replicas):
+    a, b, bundle, prefix = replicas
+    rgbs = drive_frames(8, seed=42)
+    times = [500.0 + i for i in range(8)]
+    on_a = OpenStream(a.grpc_target, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)))
+    first = [on_a.send(jpeg(rgbs[i]), times[i], i) for i in range(5)]
+    sid = first[0].session_id
+    assert [r.buffer_fill for r in first] == [1, 2, 3, 4, 4]
+    assert redis.Redis.from_url(REDIS_URL).exists(f"{prefix}session:{sid}")
+
+    # while a holds the stream (and renews its lease), b refuses to take the session over
+    channel, loc, _ = grpc_stubs(b.grpc_target)
+    with pytest.raises(grpc.RpcError) as err:
+        list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=sid)),
+                                      lpb.StreamLocalizeRequest(frame=frame_msg(jpeg(rgbs[5]), times[5], 5))]),
+                                metadata=CLIENT, timeout=20))
+    assert err.value.code() == grpc.StatusCode.ABORTED
+
+    a.kill()  # SIGKILL, with the stream open: no goodbye, the lease just lapses
+    with pytest.raises(grpc.RpcError):
+        on_a.send(jpeg(rgbs[5]), times[5], 5)
+    on_a.close()
+
+    on_b = OpenStream(b.grpc_target, lpb.SessionOpen(session_id=sid))
+    rest = [on_b.send(jpeg(rgbs[i]), times[i], i) for i in range(5, 8)]
+    on_b.close()
+    channel.close()
+    assert all(r.status.code == 0 and r.session_id == sid for r in rest)
+    assert [r.buffer_fill for r in rest] == [4, 4, 4] and not rest[0].warming  # the buffer came through intact
+    # and the fixes are exactly those of one uninterrupted stream
+    sl = StreamLocalizer(Runtime(bundle))
+    want = [sl.push_frame(t, _decoded(f)) for f, t in zip(rgbs, times)]
+    got = [[r.fix.lat, r.fix.lon] for r in first + rest]
+    assert np.allclose(got, [[f.lat, f.lon] for f in want], atol=1e-6)
+
+
+def test_sigterm_drains_streams_and_hands_sessions_over(replicas, tmp_path):
+    _, b, bundle, prefix = replicas
+    c = Server(tmp_path, b.env["STRM_REGISTRY_ROOT"], env={k: v for k, v in b.env.items() if k.startswith("STRM_")
+                                                           and k not in ("STRM_REST_PORT", "STRM_GRPC_PORT")}, name="c")
+    c.start()
+    rgbs = drive_frames(5, seed=43)
+    on_c = OpenStream(c.grpc_target, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)))
+    first = [on_c.send(jpeg(rgbs[i]), 50.0 + i, i) for i in range(3)]
+    sid = first[0].session_id
+    c.proc.send_signal(15)  # SIGTERM
+    with pytest.raises(grpc.RpcError) as err:
+        next(on_c.responses)
+    assert err.value.code() == grpc.StatusCode.UNAVAILABLE and f"session_id={sid}" in err.value.details()
+    on_c.close()
+    report = c.stop()
+    assert c.proc.returncode == 0 and report["stopped"] and report["torch_imported"] is False
+    r = redis.Redis.from_url(REDIS_URL)
+    assert r.exists(f"{prefix}session:{sid}") and not r.exists(f"{prefix}lease:{sid}")  # saved, lease released
+    on_b = OpenStream(b.grpc_target, lpb.SessionOpen(session_id=sid))
+    nxt = on_b.send(jpeg(rgbs[3]), 53.0, 3)
+    on_b.close()
+    assert nxt.status.code == 0 and nxt.buffer_fill == 4

@@ -1,0 +1,184 @@
+"""End to end over REST (and a little gRPC on the same process): a real `strm serve` on loopback."""
+
+from __future__ import annotations
+
+import base64
+
+import cv2
+import grpc
+import httpx
+import numpy as np
+import pytest
+
+from service.protos import localizer_pb2 as lpb
+from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
+                             make_bundle, pack, png_bomb)
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+A = {"Authorization": f"Bearer {ADMIN_KEY}"}
+C = {"Authorization": f"Bearer {CLIENT_KEY}"}
+MAX_SESSIONS = 4
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    work = tmp_path_factory.mktemp("rest-server")
+    srv = Server(work, work / "registry", env={"STRM_MAX_SESSIONS": str(MAX_SESSIONS), "STRM_QUEUE_MAX_FRAMES": "6",
+                                               "STRM_MAX_MESSAGE_BYTES": str(2 << 20)}).start()
+    yield srv
+    report = srv.stop()
+    assert report["torch_imported"] is False
+
+
+@pytest.fixture(scope="module")
+def http(server):
+    with httpx.Client(base_url=server.rest, timeout=60) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def uploaded(http, tmp_path_factory):
+    bundle = make_bundle(tmp_path_factory.mktemp("rest-bundle") / "west", "west", NORM, WEST, seed=4)
+    r = http.post("/v1/models", headers=A, files={"bundle": ("../../etc/evil.tar.gz", pack(bundle), "application/gzip")},
+                  data={"aliases": "production,stable"})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def files_of(frames):
+    return [("images", (f"../frame{i}.jpg", data, "image/jpeg")) for i, data in enumerate(frames)]
+
+
+def test_model_uploaded_over_rest_then_used(http, uploaded):
+    assert uploaded["ref"] == "west@1" and {"production", "stable"} <= set(uploaded["aliases"])
+    assert uploaded["manifest"]["region_bbox"]["min_lon"] == WEST[1]
+    assert [m["ref"] for m in http.get("/v1/models", headers=C).json()["models"]] == ["west@1"]
+    assert http.get("/v1/models/west@stable", headers=C).json()["ref"] == "west@1"
+    r = http.get("/v1/regions:resolve", params={"lat": 48.01, "lon": 11.01}, headers=C)
+    assert [m["ref"] for m in r.json()["models"]] == ["west@1"]
+    assert http.get("/v1/regions:resolve", params={"lat": 1.0, "lon": 1.0}, headers=C).json()["models"] == []
+    assert http.get("/v1/regions:resolve", params={"lat": 95.0, "lon": 1.0}, headers=C).status_code == 422
+    frames = [jpeg(f) for f in drive_frames(1)]
+    res = http.post("/v1/localize", headers=C, files=files_of(frames), data={"timestamps": "1.0", "lat": "48.01",
+                                                                                "lon": "11.01"})
+    assert res.status_code == 200 and res.json()["results"][0]["model"] == "west@1"
+
+
+def test_rest_localize_sequence_with_gmp(http, uploaded):
+    rgbs = drive_frames(5, seed=2)
+    frames = [jpeg(f) for f in rgbs]
+    r = http.post("/v1/localize", headers=C, files=files_of(frames),
+                  data={"timestamps": ["3", "4", "5", "6", "7"], "lat": "48.01", "lon": "11.01", "gmp": "every_n",
+                        "gmp_every_n": "2"})
+    assert r.status_code == 200, r.text
+    res = r.json()["results"]
+    assert [x["status"]["code"] for x in res] == [200] * 5
+    assert [x["buffer_fill"] for x in res] == [1, 2, 3, 4, 4] and [x["warming"] for x in res] == [True] * 3 + [False] * 2
+    assert all(np.isfinite([x["fix"]["lat"], x["fix"]["lon"], x["fix"]["horizontal_accuracy_m"]]).all() for x in res)
+    assert [("gmp" in x) for x in res] == [True, False, True, False, True]
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(res[2]["gmp"]["data_base64"]), np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (32, 32, 3)
+
+
+def test_rest_bad_frames_and_limits(http, uploaded):
+    good = jpeg(drive_frames(1)[0])
+    r = http.post("/v1/localize", headers=C, files=files_of([good, b"", png_bomb(), good[:100]]),
+                  data={"timestamps": "1,2,3,4", "lat": "48.01", "lon": "11.01"})
+    assert r.status_code == 200
+    codes = [x["status"]["code"] for x in r.json()["results"]]
+    assert codes == [200, 400, 400, 400]
+    assert r.json()["results"][2]["status"]["error"] == "InvalidFrame"
+    r = http.post("/v1/localize", headers=C, files=files_of([good]), data={"timestamps": "1,2"})
+    assert r.status_code == 422 and "timestamps" in r.json()["reasons"][0]
+    r = http.post("/v1/localize", headers=C, files=files_of([b"\xff\xd8\xff" + b"\x00" * (3 << 20)]),
+                  data={"timestamps": "1"})
+    assert r.status_code == 413  # past max_message_bytes: refused while streaming the body
+    r = http.post("/v1/localize", headers=C, files=files_of([good] * 8), data={"timestamps": ",".join(map(str, range(8))),
+                                                                              "lat": "48.01", "lon": "11.01"})
+    assert r.status_code == 503 and int(r.headers["Retry-After"]) >= 1  # more frames than the queue holds (6)
+    r = http.post("/v1/localize", headers=C, files=files_of([good]), data={"timestamps": "1", "lat": "-33.9", "lon": "151.2"})
+    assert r.status_code == 404 and r.json()["error"] == "NoModelForPosition"
+    assert (r.json()["lat"], r.json()["lon"]) == (-33.9, 151.2)
+
+
+def test_sessions_lifecycle(http, uploaded):
+    r = http.post("/v1/sessions", headers=C, json={"prior": {"lat": 48.01, "lon": 11.01, "accuracy_m": 20},
+                                                   "gmp_policy": {"mode": "on_request"}})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
+    assert r.json()["model"] == "west@1" and r.json()["buffer_fill"] == 0
+    rgbs = drive_frames(6, seed=6)
+    out = []
+    for i in range(0, 6, 2):
+        r = http.post(f"/v1/sessions/{sid}/frames", headers=C, files=files_of([jpeg(rgbs[i]), jpeg(rgbs[i + 1])]),
+                      data={"timestamps": f"{10 + i},{11 + i}", "want_gmp": "true"})
+        assert r.status_code == 200, r.text
+        out += r.json()["results"]
+    assert [x["buffer_fill"] for x in out] == [1, 2, 3, 4, 4, 4]  # the buffer lives on between requests
+    assert all("gmp" in x for x in out)
+    info = http.get(f"/v1/sessions/{sid}", headers=C).json()
+    assert info["frames"] == 6 and info["buffer_fill"] == 4 and not info["warming"]
+    assert info["last_fix"]["lat"] == pytest.approx(out[-1]["fix"]["lat"])
+    assert 0 < info["state_bytes"] < 20_000
+    assert http.delete(f"/v1/sessions/{sid}", headers=C).status_code == 204
+    assert http.get(f"/v1/sessions/{sid}", headers=C).status_code == 404
+    assert http.post(f"/v1/sessions/{sid}/frames", headers=C, files=files_of([jpeg(rgbs[0])]),
+                     data={"timestamps": "1"}).status_code == 404
+    assert http.get("/v1/sessions/..%2F..%2Fetc", headers=C).status_code in (404, 422)
+
+
+def test_max_sessions(http, server, uploaded):
+    made, refused = [], None
+    for _ in range(MAX_SESSIONS + 1):
+        r = http.post("/v1/sessions", headers=C, json={"model": "west"})
+        if r.status_code == 503:
+            refused = r
+            break
+        assert r.status_code == 201
+        made.append(r.json()["session_id"])
+    assert refused is not None and "maximum of 4 sessions" in refused.json()["message"]
+    assert "Retry-After" in refused.headers
+    channel, loc, _ = grpc_stubs(server.grpc_target)
+    with pytest.raises(grpc.RpcError) as err:  # the same limit over gRPC
+        list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")),
+                                      lpb.StreamLocalizeRequest(frame=frame_msg(jpeg(drive_frames(1)[0]), 1.0, 1))]),
+                                metadata=CLIENT, timeout=10))
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    channel.close()
+    for sid in made:
+        assert http.delete(f"/v1/sessions/{sid}", headers=C).status_code == 204
+    assert http.post("/v1/sessions", headers=C, json={"model": "west"}).status_code == 201
+
+
+def test_rest_auth_cases(http, uploaded):
+    for headers in ({}, {"Authorization": "Bearer nope"}, {"Authorization": "Token " + CLIENT_KEY}):
+        r = http.get("/v1/models", headers=headers)
+        assert r.status_code == 401 and r.headers["WWW-Authenticate"] == "Bearer"
+    assert http.put("/v1/models/west/aliases/canary", headers=C, json={"version": 1}).status_code == 403
+    assert http.delete("/v1/models/west@1", headers=C).status_code == 403
+    assert http.post("/v1/models", headers=C, files={"bundle": ("b.tar.gz", b"x")}).status_code == 403
+    r = http.put("/v1/models/west/aliases/canary", headers=A, json={"version": 1})
+    assert r.status_code == 200 and "canary" in r.json()["aliases"]
+    r = http.post("/v1/models", headers=A, files={"bundle": ("b.tar.gz", b"not a tarball")})
+    assert r.status_code == 422 and r.json()["reasons"]
+    assert http.get("/v1/models/nothing-here", headers=C).status_code == 404
+
+
+def test_ops_endpoints(http, uploaded):
+    assert http.get("/healthz").json() == {"status": "ok"}
+    assert http.get("/readyz").status_code == 200
+    spec = http.get("/openapi.json").json()
+    assert {"/v1/localize", "/v1/sessions", "/v1/sessions/{session_id}/frames", "/v1/models", "/v1/regions:resolve"} <= set(spec["paths"])
+    text = http.get("/metrics").text
+    for name in ("strm_frames_total{code=\"OK\",model=\"west@1\"}", "strm_frame_latency_seconds_bucket",
+                 "strm_active_sessions", "strm_batch_size_bucket", "strm_queue_depth", "strm_model_loads_total",
+                 "strm_model_evictions_total", "strm_requests_total"):
+        assert name in text, name
+
+
+def test_delete_model_over_rest(http, uploaded):
+    assert http.delete("/v1/models/west@1", headers=A).status_code == 204
+    assert http.get("/v1/models/west@1", headers=C).status_code == 404
+    r = http.post("/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]),
+                  data={"timestamps": "1", "lat": "48.01", "lon": "11.01"})
+    assert r.status_code == 404
