@@ -34,7 +34,8 @@ PRESETS: dict[str, dict] = {
     "smoke": dict(
         model=dict(latent_dim=64, d_model=64, n_layer=2, n_head=4, d_ff=128, seq_len=8, frame_interval_s=2.0,
                    enc_channels=(16, 32, 32, 32), dec_channels=(64, 32, 32, 16, 16), coord_hidden=64, dropout=0.0),
-        train=dict(lr=2e-3, max_epochs=60, kl_anneal_steps=200, decode_steps=2, max_minutes=2.0, stride=1),
+        # A fixed epoch count, not a clock, so that a loaded machine gives the same model.
+        train=dict(lr=2e-3, max_epochs=15, kl_anneal_steps=200, decode_steps=2, max_minutes=None, stride=1),
     ),
     # Between the two: trains in well under 45 min on this 2-core machine.
     "medium": dict(
@@ -218,8 +219,8 @@ def train(cfg: TrainConfig) -> dict:
         out_dir.mkdir(parents=True, exist_ok=True)
 
     data = PreloadedDataset(cfg.dataset)
-    if not cfg.test_drives:
-        raise ValueError("name at least one held-out test drive (--test-drives); a test drive never trains")
+    if not cfg.test_drives and d.main:
+        print("note: no --test-drives; every drive of the dataset trains (keep evaluation drives out of it)")
     mcfg = model_config_for(cfg, data)
     train_ds, val_ds, _, split = make_splits(
         data, cfg.test_drives, seq_len=mcfg.seq_len, frame_interval_s=mcfg.frame_interval_s,

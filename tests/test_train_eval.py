@@ -63,9 +63,9 @@ def test_summary_reports_median_percent_of_diagonal_and_calibration():
 
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory):
-    """Three simulated days of the tiny world, built at 64x64: two train, one held out."""
+    """Four simulated days of the tiny world, built at 64x64: three train, one held out."""
     root = tmp_path_factory.mktemp("tinyworld")
-    run(["simulate", str(root / "world"), "--preset", "tiny", "--drives", "3", "--seed", "7",
+    run(["simulate", str(root / "world"), "--preset", "tiny", "--drives", "4", "--seed", "7",
          "--size", "64", "--duration-s", "300", "--quiet"])
     drives = sorted((root / "world" / "drives").iterdir())
     run(["dataset", "build", str(root / "world" / "region"), *map(str, drives), "--out", str(root / "ds.h5"),

@@ -15,7 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rnn-cell", choices=["gru", "lstm"], default="gru")
     p.add_argument("--no-recon", action="store_true", help="the paper's ablation: no decoder, no reconstruction loss")
     p.add_argument("--preset", choices=["smoke", "medium", "paper"], default="smoke")
-    p.add_argument("--test-drives", required=True, help="comma-separated drive ids held out of training")
+    p.add_argument("--test-drives", default="",
+                   help="comma-separated drive ids of the dataset held out of training (never trained on)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs (default: the preset's)")
