@@ -91,14 +91,15 @@ def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: flo
     plt.close(fig)
 
 
+def first_run_per_method(runs: Sequence[ModelRun]) -> list[ModelRun]:
+    """One run per method for per-drive plots, where a band of seeds would be unreadable."""
+    return list({run.label: run for run in reversed(runs)}.values())[::-1]
+
+
 def plot_deviation_over_time(path: Path, runs: Sequence[ModelRun]) -> None:
     plt = _mpl()
     fig, ax = plt.subplots(figsize=(8, 3.6))
-    seen = set()
-    for run in runs:
-        if run.label in seen:
-            continue
-        seen.add(run.label)
+    for run in first_run_per_method(runs):
         r = run.results[0]
         ax.plot(r.t - r.t[0], r.error_m, lw=0.8, label=f"{run.label} error")
         if run is runs[0]:
@@ -125,11 +126,7 @@ def plot_tracks(path: Path, runs: Sequence[ModelRun], region_dir: str | Path) ->
     r0 = runs[0].results[0]
     col, row = base.to_pixel(r0.rtk_lat, r0.rtk_lon)
     ax.plot(col, row, "-", color="white", lw=2.0, label="RTK")
-    seen = set()
-    for run in runs:
-        if run.label in seen:
-            continue
-        seen.add(run.label)
+    for run in first_run_per_method(runs):
         r = run.results[0]
         c, w = base.to_pixel(r.pred_lat, r.pred_lon)
         ax.plot(c, w, ".", ms=2.5, label=run.label)
