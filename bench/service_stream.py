@@ -5,7 +5,8 @@
 
 Measures, with the client on the same machine (so it shares the cores with the server):
   * single stream, GMP off and on: FPS and p50/p99 latency, lock-step (one frame in flight)
-    and pipelined (up to --inflight frames in flight, the way a vehicle streams);
+    and pipelined (up to --inflight frames in flight, the way a vehicle streams); capture times
+    one model interval (10 s) apart, so once warm every window is full (24 frames, the costliest head);
   * 64 concurrent streams: aggregate FPS with micro-batching (max_batch 32, max_wait 2 ms)
     and without (max_batch 1);
   * bytes per session: the serialised state of a session with a full window.
@@ -33,6 +34,7 @@ sys.path.insert(0, str(REPO / "tests"))
 from service_support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
 
 NORM = (37.70, -122.52, 37.82, -122.35)
+SEQ_LEN = 24  # the paper-size STRMConfig
 
 
 def paper_bundle(cache: Path) -> Path:
@@ -65,7 +67,8 @@ def pct(values, q):
     return float(np.percentile(np.asarray(values) * 1000.0, q))
 
 
-async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inflight: int, session_id: str = ""):
+async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inflight: int, session_id: str = "",
+                     spacing: float = 10.0):
     """-> (latencies, wall_s, responses, session_id)."""
     import grpc
 
@@ -88,7 +91,7 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
             for i, data in enumerate(frames):
                 await slots.acquire()
                 sent[i] = time.perf_counter()
-                await call.write(lpb.StreamLocalizeRequest(frame=frame_msg(data, t0 + 0.1 * i, i)))
+                await call.write(lpb.StreamLocalizeRequest(frame=frame_msg(data, t0 + spacing * i, i)))
             await call.done_writing()
 
         start = time.perf_counter()
@@ -111,7 +114,7 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
 
 def single(server: Server, frames, gmp: bool, inflight: int):
     lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight))
-    warm = len(lat) // 10  # the first frames pay for warm-up
+    warm = max(SEQ_LEN, len(lat) // 10)  # measured on full windows (seq_len frames at the interval) only
     return {"fps": (n - 1 - warm) / (recv[-1] - recv[warm]), "p50": pct(lat[warm:], 50), "p99": pct(lat[warm:], 99)}
 
 
@@ -123,12 +126,49 @@ def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
         ])
         return results, time.perf_counter() - t
 
-    # warm-up round, then the measured one
+    # warm-up round, then the measured one; counted once every stream has full windows
     asyncio.run(one_stream(server.grpc_target, frames[:20], 1.0, False, 1))
     results, wall = asyncio.run(run())
-    total = sum(r[2] for r in results)
-    lat = [x for r in results for x in r[0]]
-    return {"fps": total / wall, "p50": pct(lat, 50), "p99": pct(lat, 99)}
+    start = max(r[4][SEQ_LEN - 1] for r in results)
+    recv = sorted(t for r in results for t in r[4] if t > start)
+    lat = [x for r in results for x, t in zip(r[0], r[4]) if t > start]
+    return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": pct(lat, 50), "p99": pct(lat, 99)}
+
+
+def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int) -> dict:
+    """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
+    from service.core import FrameIn, LocalizationCore, SessionSpec
+    from service.registry_port import open_registry
+    from service.settings import ServiceSettings
+
+    settings = ServiceSettings(registry_root=root, allow_anonymous=True, max_batch=max_batch,
+                               max_wait_ms=2 if max_batch > 1 else 0, queue_max_frames=100_000, max_sessions=10_000)
+
+    async def run():
+        core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))
+        await asyncio.to_thread(core.load)
+        atts = [await core.open(SessionSpec(prior=(37.76, -122.44, 0.0))) for _ in range(streams)]
+
+        async def drive(k, att):
+            recv = []
+            for i in range(per_stream):
+                out = await core.submit(att, FrameIn(frames[i % len(frames)], 10.0 * i, i))
+                assert out.error is None, out.error
+                recv.append(time.perf_counter())
+            return recv
+
+        results = await asyncio.gather(*[drive(k, a) for k, a in enumerate(atts)])
+        for att in atts:
+            await core.close_attachment(att)
+        m = core.metrics.batch_size
+        batch = m._sum.get() / max(1, sum(b.get() for b in m._buckets))
+        await core.close()
+        return results, batch
+
+    results, batch = asyncio.run(run())
+    start = max(r[SEQ_LEN - 1] for r in results)
+    recv = sorted(t for r in results for t in r if t > start)
+    return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": float("nan"), "p99": float("nan"), "batch": f"{batch:.1f}"}
 
 
 def batch_histogram(server: Server) -> str:
@@ -171,7 +211,7 @@ def main() -> int:
                     mode = "lock-step" if inflight == 1 else f"pipelined x{inflight}"
                     rows.append((f"1 stream, GMP {'on ' if gmp else 'off'}, {mode}", r))
                     print(rows[-1], flush=True)
-            per = 10 if args.quick else 30
+            per = SEQ_LEN + (8 if args.quick else 24)
             r = many(srv, frames, args.streams, per, 1)
             r["batch"] = batch_histogram(srv)
             rows.append((f"{args.streams} streams, micro-batching (max 32, 2 ms)", r))
@@ -189,6 +229,10 @@ def main() -> int:
             print(rows[-1], flush=True)
         finally:
             srv.stop()
+        for mb in (32, 1):
+            r = core_only(work / "registry", frames, args.streams, per, mb)
+            rows.append((f"{args.streams} sessions in-process (no transport), max_batch {mb}", r))
+            print(rows[-1], flush=True)
         print_table(rows, state)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -199,7 +243,7 @@ def session_bytes(server: Server, frames) -> dict:
     """A session fed 3 minutes of drive at 10 Hz against a 10 s interval, 24-frame window."""
     import httpx
 
-    _, _, _, sid, _ = asyncio.run(one_stream(server.grpc_target, (frames * 40)[:1800], 0.0, False, 8))
+    _, _, _, sid, _ = asyncio.run(one_stream(server.grpc_target, (frames * 40)[:1800], 0.0, False, 8, spacing=0.1))
     info = httpx.get(f"{server.rest}/v1/sessions/{sid}", headers=dict(CLIENT)).json()
     return info
 

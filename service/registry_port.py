@@ -49,4 +49,5 @@ def open_registry(settings, on_change=None) -> RegistryPort:
         redis_url=settings.registry_redis_url or (settings.redis_url if settings.registry_catalog == "redis" else None),
         cache_budget_bytes=settings.model_cache_bytes,
         on_change=on_change,
+        runtime_threads=settings.inference_threads,
     )

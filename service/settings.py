@@ -89,6 +89,7 @@ class ServiceSettings(BaseSettings):
     max_batch: int = Field(32, ge=1)
     max_wait_ms: float = Field(2.0, ge=0)
     inference_workers: int = Field(1, ge=1)
+    inference_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
     queue_max_frames: int = Field(512, ge=1)
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
     frame_deadline_ms: float = Field(5000.0, gt=0)

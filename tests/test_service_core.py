@@ -114,3 +114,44 @@ def test_frame_deadline_and_bounded_queue(registry_root):
     assert isinstance(late.error, FrameDeadlineExceeded)
     assert isinstance(overflow.error, Overloaded) and overflow.error.retry_after_s > 0
     assert sum(q.error is None for q in queued) >= 2
+
+
+def test_health_is_not_serving_until_the_registry_is_loaded(registry_root):
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from service.auth import Authenticator
+    from service.grpc_api import GrpcServer
+
+    root, _ = registry_root
+    s = ServiceSettings(registry_root=root, allow_anonymous=True)
+    release = threading.Event()
+
+    def slow_registry(cb):
+        release.wait(10)
+        return open_registry(s, cb)
+
+    async def run():
+        core = LocalizationCore(s, slow_registry)
+        server = GrpcServer(core, Authenticator([], allow_anonymous=True), "127.0.0.1", 0)
+        await server.start()
+        await core.start()
+        statuses = []
+        async with grpc.aio.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+            stub = health_pb2_grpc.HealthStub(channel)
+            check = lambda: stub.Check(health_pb2.HealthCheckRequest(service="strm.v1.Localizer"), timeout=5)  # noqa: E731
+            statuses.append((await check()).status)
+            release.set()
+            watch = stub.Watch(health_pb2.HealthCheckRequest(service="strm.v1.Localizer"), timeout=10)
+            async for msg in watch:  # a readiness stream, not a sleep
+                if msg.status == health_pb2.HealthCheckResponse.SERVING:
+                    break
+            statuses.append((await check()).status)
+            await server.begin_drain()
+            statuses.append((await check()).status)
+        await server.stop(0.5)
+        await core.close()
+        return statuses
+
+    S = health_pb2.HealthCheckResponse
+    assert asyncio.run(run()) == [S.NOT_SERVING, S.SERVING, S.NOT_SERVING]
