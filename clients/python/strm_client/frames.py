@@ -1,0 +1,146 @@
+"""Frame sources: a video file, a camera index, or any iterable of frames.
+
+Every source yields `Frame(t, data, encoding, width, height)` with encoded bytes ready for the
+wire. Items of an iterable may be a `Frame`, a `(t, image)` pair or a bare image (timestamped
+on arrival), where an image is JPEG/PNG bytes or a uint8 RGB numpy array (HxWx3).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+JPEG, PNG, RAW_RGB = "jpeg", "png", "raw_rgb"
+
+
+@dataclass(frozen=True)
+class Frame:
+    t: float  # capture time, unix seconds
+    data: bytes
+    encoding: str = JPEG  # "jpeg" | "png" | "raw_rgb"
+    width: int = 0  # raw RGB only
+    height: int = 0
+    want_gmp: bool = False
+
+
+def _sniff(data: bytes) -> str:
+    if data[:3] == b"\xff\xd8\xff":
+        return JPEG
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return PNG
+    raise ValueError("frame bytes are neither JPEG nor PNG; pass a numpy RGB array or a Frame")
+
+
+def encode_rgb(rgb: Any, encoding: str = JPEG, quality: int = 90) -> tuple[bytes, str, int, int]:
+    """A uint8 RGB array -> (bytes, encoding, width, height). Raw RGB needs no opencv."""
+    import numpy as np
+
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an HxWx3 RGB array, got shape {rgb.shape}")
+    h, w = rgb.shape[:2]
+    if encoding == RAW_RGB:
+        return rgb.tobytes(), RAW_RGB, w, h
+    import cv2
+
+    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, quality]) if encoding == JPEG else (".png", [])
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise ValueError("opencv could not encode the frame")
+    return buf.tobytes(), encoding, 0, 0
+
+
+def to_frame(item: Any, encoding: str = JPEG) -> Frame:
+    if isinstance(item, Frame):
+        return item
+    if isinstance(item, tuple) and len(item) == 2:
+        t, image = item
+    else:
+        t, image = time.time(), item
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        return Frame(float(t), data, _sniff(data))
+    data, enc, w, h = encode_rgb(image, encoding)
+    return Frame(float(t), data, enc, w, h)
+
+
+def video_frames(path: str | Path, every_s: float | None = None, start_time: float | None = None,
+                 encoding: str = JPEG, fps: float | None = None) -> Iterator[Frame]:
+    """Frames of a video file, timestamped `start_time` (default: now) + the container's presentation time.
+
+    `every_s` keeps one frame per that many seconds of video; `fps` overrides the container's rate."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise FileNotFoundError(f"{path}: opencv cannot open this video")
+    t0 = time.time() if start_time is None else float(start_time)
+    last = None
+    i = 0
+    try:
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                return
+            pts = i / fps if fps else cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            i += 1
+            if every_s and last is not None and pts - last < every_s - 1e-6:
+                continue
+            last = pts
+            data, enc, w, h = encode_rgb(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), encoding)
+            yield Frame(t0 + pts, data, enc, w, h)
+    finally:
+        cap.release()
+
+
+def video_frame_count(path: str | Path) -> int | None:
+    try:
+        import cv2
+
+        cap = cv2.VideoCapture(str(path))
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        cap.release()
+        return n if n > 0 else None
+    except Exception:
+        return None
+
+
+def camera_frames(index: int, every_s: float | None = None, encoding: str = JPEG,
+                  max_frames: int | None = None) -> Iterator[Frame]:
+    """Live frames of camera `index`, timestamped on capture."""
+    import cv2
+
+    cap = cv2.VideoCapture(int(index))
+    if not cap.isOpened():
+        raise RuntimeError(f"camera {index} cannot be opened")
+    last = None
+    n = 0
+    try:
+        while max_frames is None or n < max_frames:
+            ok, bgr = cap.read()
+            if not ok:
+                return
+            t = time.time()
+            if every_s and last is not None and t - last < every_s:
+                continue
+            last = t
+            n += 1
+            data, enc, w, h = encode_rgb(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), encoding)
+            yield Frame(t, data, enc, w, h)
+    finally:
+        cap.release()
+
+
+def frames_of(source: Any, every_s: float | None = None, encoding: str = JPEG) -> Iterator[Frame]:
+    """Any supported source -> Frames: a path (video file), an int (camera index) or an iterable."""
+    if isinstance(source, bool):
+        raise TypeError("a frame source cannot be a bool")
+    if isinstance(source, int):
+        return camera_frames(source, every_s, encoding)
+    if isinstance(source, (str, Path)):
+        return video_frames(source, every_s, encoding=encoding)
+    if isinstance(source, Iterable):
+        return (to_frame(item, encoding) for item in source)
+    raise TypeError(f"unsupported frame source {type(source).__name__}: a video path, a camera index or an iterable")

@@ -1,0 +1,250 @@
+"""REST clients (httpx), sync and asyncio, over the service's /v1 JSON API.
+
+    from strm_client.rest import RestClient
+
+    with RestClient("http://127.0.0.1:8080", api_key="...") as rest:
+        results = rest.localize(["a.jpg", "b.jpg"], timestamps=[0.0, 1.0])
+
+Each method is described once (`_Calls`: the request and how to read the answer) and run by
+either transport. Errors come back as `RestError` with the server's JSON error body.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Sequence
+
+import httpx
+
+from strm_client import bundle as _bundle
+from strm_client.client import api_key_from_env
+from strm_client.frames import JPEG, to_frame
+from strm_client.types import FrameResult, Model
+
+
+class RestError(RuntimeError):
+    def __init__(self, status: int, body: Any):
+        self.status = status
+        self.body = body
+        msg = body.get("message") if isinstance(body, dict) else str(body)
+        super().__init__(f"HTTP {status}: {msg}")
+
+
+class _Call(NamedTuple):
+    method: str
+    path: str
+    kwargs: dict
+    parse: Callable[[httpx.Response], Any]
+
+
+def _json(resp: httpx.Response) -> Any:
+    return resp.json()
+
+
+def _results(resp: httpx.Response) -> list[FrameResult]:
+    return [FrameResult.from_json(r) for r in resp.json()["results"]]
+
+
+def _image_bytes(item: Any, encoding: str) -> tuple[bytes, str]:
+    if isinstance(item, (str, Path)):
+        data = Path(item).read_bytes()
+    else:
+        f = to_frame((0.0, item), encoding)
+        if f.encoding not in ("jpeg", "png"):
+            raise ValueError("REST takes JPEG or PNG images")
+        data = f.data
+    return data, ("image/png" if data[:4] == b"\x89PNG" else "image/jpeg")
+
+
+def _prior_fields(prior) -> dict:
+    if prior is None:
+        return {}
+    lat, lon, *rest = prior
+    return {"lat": str(lat), "lon": str(lon), "accuracy_m": str(rest[0] if rest else 0.0)}
+
+
+class _Calls:
+    """The request of each endpoint and the parser of its answer."""
+
+    @staticmethod
+    def localize(images: Sequence[Any], timestamps: Sequence[float] | None, prior, model, gmp, gmp_every_n,
+                 encoding) -> _Call:
+        ts = list(timestamps) if timestamps is not None else [float(i) for i in range(len(images))]
+        files = []
+        for i, item in enumerate(images):
+            data, ctype = _image_bytes(item, encoding)
+            files.append(("images", (f"frame{i}", data, ctype)))
+        data = {"timestamps": ",".join(repr(float(t)) for t in ts), "gmp": gmp, "gmp_every_n": str(gmp_every_n),
+                **_prior_fields(prior)}
+        if model:
+            data["model"] = model
+        return _Call("POST", "/v1/localize", {"files": files, "data": data}, _results)
+
+    @staticmethod
+    def localize_video(video, interval_s, prior, model, gmp, gmp_every_n) -> _Call:
+        blob = Path(video).read_bytes() if isinstance(video, (str, Path)) else bytes(video)
+        data = {"interval_s": str(interval_s), "gmp": gmp, "gmp_every_n": str(gmp_every_n), **_prior_fields(prior)}
+        if model:
+            data["model"] = model
+        return _Call("POST", "/v1/localize:video", {"files": [("video", ("video", blob, "video/mp4"))], "data": data},
+                     _results)
+
+    @staticmethod
+    def create_session(prior, model, gmp, gmp_every_n) -> _Call:
+        body: dict = {"gmp_policy": {"mode": gmp, "every_n": gmp_every_n}}
+        if prior is not None:
+            lat, lon, *rest = prior
+            body["prior"] = {"lat": lat, "lon": lon, "accuracy_m": rest[0] if rest else 0.0}
+        if model:
+            body["model"] = model
+        return _Call("POST", "/v1/sessions", {"json": body}, _json)
+
+    @staticmethod
+    def push_frames(session_id: str, images, timestamps, want_gmp: bool, encoding) -> _Call:
+        files = [("images", (f"frame{i}", *_image_bytes(item, encoding))) for i, item in enumerate(images)]
+        data = {"timestamps": ",".join(repr(float(t)) for t in timestamps), "want_gmp": str(want_gmp).lower()}
+        return _Call("POST", f"/v1/sessions/{session_id}/frames", {"files": files, "data": data}, _results)
+
+    @staticmethod
+    def upload_model(bundle, aliases: Sequence[str]) -> _Call:
+        blob = _bundle.bundle_bytes(bundle)
+        return _Call("POST", "/v1/models", {"files": [("bundle", ("bundle.tar.gz", blob, "application/gzip"))],
+                                            "data": {"aliases": ",".join(aliases)}},
+                     lambda r: Model.from_json(r.json()))
+
+
+class _Base:
+    def __init__(self, base_url: str, api_key: str | None, timeout_s: float):
+        self.base_url = base_url.rstrip("/")
+        if "://" not in self.base_url:
+            self.base_url = "http://" + self.base_url
+        self.api_key = api_key_from_env(api_key)
+        self.headers = {"authorization": f"Bearer {self.api_key}"} if self.api_key else {}
+        self.timeout_s = timeout_s
+
+    @staticmethod
+    def _check(resp: httpx.Response) -> httpx.Response:
+        if resp.status_code >= 400:
+            try:
+                body = resp.json()
+            except ValueError:
+                body = resp.text
+            raise RestError(resp.status_code, body)
+        return resp
+
+
+class RestClient(_Base):
+    """Synchronous REST client."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout_s: float = 120.0):
+        super().__init__(base_url, api_key, timeout_s)
+        self._http = httpx.Client(base_url=self.base_url, headers=self.headers, timeout=timeout_s)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "RestClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _do(self, call: _Call):
+        return call.parse(self._check(self._http.request(call.method, call.path, **call.kwargs)))
+
+    def _get(self, path: str, **params):
+        return self._do(_Call("GET", path, {"params": {k: v for k, v in params.items() if v is not None}}, _json))
+
+    def localize(self, images: Sequence[Any], timestamps: Sequence[float] | None = None, *, prior=None,
+                 model: str | None = None, gmp: str = "never", gmp_every_n: int = 1,
+                 encoding: str = JPEG) -> list[FrameResult]:
+        """Images (paths, JPEG/PNG bytes or RGB arrays) with capture times (default 0, 1, 2, ... s)."""
+        return self._do(_Calls.localize(images, timestamps, prior, model, gmp, gmp_every_n, encoding))
+
+    def localize_video(self, video, interval_s: float = 1.0, *, prior=None, model: str | None = None,
+                       gmp: str = "never", gmp_every_n: int = 1) -> list[FrameResult]:
+        """A whole video file: the server samples one frame per `interval_s` and localises the sequence."""
+        return self._do(_Calls.localize_video(video, interval_s, prior, model, gmp, gmp_every_n))
+
+    def create_session(self, *, prior=None, model: str | None = None, gmp: str = "never", gmp_every_n: int = 1) -> dict:
+        return self._do(_Calls.create_session(prior, model, gmp, gmp_every_n))
+
+    def push_frames(self, session_id: str, images: Sequence[Any], timestamps: Sequence[float], want_gmp: bool = False,
+                    encoding: str = JPEG) -> list[FrameResult]:
+        return self._do(_Calls.push_frames(session_id, images, timestamps, want_gmp, encoding))
+
+    def get_session(self, session_id: str) -> dict:
+        return self._get(f"/v1/sessions/{session_id}")
+
+    def delete_session(self, session_id: str) -> None:
+        self._check(self._http.delete(f"/v1/sessions/{session_id}"))
+
+    def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
+        return self._do(_Calls.upload_model(bundle, aliases))
+
+    def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
+        return [Model.from_json(m) for m in self._get("/v1/models", name=name,
+                                                      include_retired=str(include_retired).lower())["models"]]
+
+    def get_model(self, ref: str) -> Model:
+        return Model.from_json(self._get(f"/v1/models/{ref}"))
+
+    def resolve(self, lat: float, lon: float) -> list[Model]:
+        return [Model.from_json(m) for m in self._get("/v1/regions:resolve", lat=lat, lon=lon)["models"]]
+
+    def tracks(self) -> dict:
+        """The replica's recently active sessions with their recent fixes (what the operator page shows)."""
+        return self._get("/v1/tracks")
+
+    def ready(self) -> bool:
+        try:
+            return self._http.get("/readyz").status_code == 200
+        except httpx.HTTPError:
+            return False
+
+
+class AsyncRestClient(_Base):
+    """asyncio REST client (httpx.AsyncClient); the same methods as RestClient, awaited."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout_s: float = 120.0):
+        super().__init__(base_url, api_key, timeout_s)
+        self._http = httpx.AsyncClient(base_url=self.base_url, headers=self.headers, timeout=timeout_s)
+
+    async def close(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> "AsyncRestClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def _do(self, call: _Call):
+        return call.parse(self._check(await self._http.request(call.method, call.path, **call.kwargs)))
+
+    async def localize(self, images, timestamps=None, *, prior=None, model=None, gmp="never", gmp_every_n=1,
+                       encoding=JPEG) -> list[FrameResult]:
+        return await self._do(_Calls.localize(images, timestamps, prior, model, gmp, gmp_every_n, encoding))
+
+    async def localize_video(self, video, interval_s: float = 1.0, *, prior=None, model=None, gmp="never",
+                             gmp_every_n=1) -> list[FrameResult]:
+        return await self._do(_Calls.localize_video(video, interval_s, prior, model, gmp, gmp_every_n))
+
+    async def create_session(self, *, prior=None, model=None, gmp="never", gmp_every_n=1) -> dict:
+        return await self._do(_Calls.create_session(prior, model, gmp, gmp_every_n))
+
+    async def push_frames(self, session_id, images, timestamps, want_gmp=False, encoding=JPEG) -> list[FrameResult]:
+        return await self._do(_Calls.push_frames(session_id, images, timestamps, want_gmp, encoding))
+
+    async def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
+        return await self._do(_Calls.upload_model(bundle, aliases))
+
+    async def list_models(self, name: str | None = None) -> list[Model]:
+        resp = await self._do(_Call("GET", "/v1/models", {"params": {"name": name} if name else {}}, _json))
+        return [Model.from_json(m) for m in resp["models"]]
+
+    async def ready(self) -> bool:
+        try:
+            return (await self._http.get("/readyz")).status_code == 200
+        except httpx.HTTPError:
+            return False

@@ -1,0 +1,151 @@
+"""Typed results: plain frozen dataclasses, built from gRPC messages or REST JSON alike."""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+# google.rpc.Code values a FrameResult's `code` may carry (0 = OK).
+OK, INVALID_ARGUMENT, NOT_FOUND, ABORTED, RESOURCE_EXHAUSTED, FAILED_PRECONDITION, UNAVAILABLE = 0, 3, 5, 10, 8, 9, 14
+_HTTP_TO_RPC = {200: OK, 400: INVALID_ARGUMENT, 404: NOT_FOUND, 409: ABORTED, 422: INVALID_ARGUMENT,
+                503: UNAVAILABLE, 504: 4}
+
+
+@dataclass(frozen=True)
+class Fix:
+    lat: float
+    lon: float
+    horizontal_accuracy_m: float
+    normalized: tuple[float, float] = (float("nan"), float("nan"))
+
+
+@dataclass(frozen=True)
+class GmpImage:
+    """The reconstructed satellite view at the fix (encoded PNG or JPEG bytes)."""
+
+    data: bytes
+    format: str  # "png" | "jpeg"
+    width: int
+    height: int
+    meters_per_pixel: float
+
+    def to_rgb(self):
+        """Decoded uint8 RGB array (needs opencv)."""
+        import cv2
+        import numpy as np
+
+        bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+@dataclass(frozen=True)
+class Handoff:
+    from_model: str
+    to_model: str
+    reencoded_frames: int
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The answer for one frame. `code` is a google.rpc.Code (0 = OK); `fix` is None on error."""
+
+    session_id: str
+    sequence: int
+    capture_time: float
+    code: int = OK
+    message: str = ""
+    fix: Fix | None = None
+    model: str = ""
+    buffer_fill: int = 0
+    warming: bool = True
+    server_latency_s: float = 0.0
+    gmp: GmpImage | None = None
+    handoff: Handoff | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.code == OK and self.fix is not None
+
+    @classmethod
+    def from_pb(cls, r) -> "FrameResult":
+        fix = None
+        if r.status.code == 0 and r.HasField("fix"):
+            fix = Fix(r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m, (r.fix.normalized.lat, r.fix.normalized.lon))
+        gmp = None
+        if r.HasField("gmp") and r.gmp.data:
+            gmp = GmpImage(bytes(r.gmp.data), "jpeg" if r.gmp.format == 2 else "png", r.gmp.width, r.gmp.height,
+                           r.gmp.meters_per_pixel)
+        handoff = None
+        if r.HasField("handoff") and r.handoff.to_model:
+            handoff = Handoff(r.handoff.from_model, r.handoff.to_model, r.handoff.reencoded_frames)
+        t = r.capture_time.seconds + r.capture_time.nanos * 1e-9
+        latency = r.server_latency.seconds + r.server_latency.nanos * 1e-9
+        return cls(r.session_id, r.sequence, t, r.status.code, r.status.message, fix, r.model, r.buffer_fill,
+                   r.warming, latency, gmp, handoff)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "FrameResult":
+        status = d.get("status") or {}
+        http = int(status.get("code", 200))
+        fix = None
+        if http == 200 and d.get("fix"):
+            f = d["fix"]
+            norm = f.get("normalized") or {}
+            fix = Fix(f["lat"], f["lon"], f["horizontal_accuracy_m"],
+                      (norm.get("lat", float("nan")), norm.get("lon", float("nan"))))
+        gmp = None
+        if d.get("gmp"):
+            g = d["gmp"]
+            gmp = GmpImage(base64.b64decode(g["data_base64"]), g["format"], g["width"], g["height"],
+                           g["meters_per_pixel"])
+        handoff = Handoff(**d["handoff"]) if d.get("handoff") else None
+        return cls(d.get("session_id", ""), int(d.get("sequence", 0)), float(d.get("t", 0.0)),
+                   _HTTP_TO_RPC.get(http, 2), status.get("message", ""), fix, d.get("model", ""),
+                   int(d.get("buffer_fill", 0)), bool(d.get("warming", True)),
+                   float(d.get("server_latency_ms", 0.0)) / 1000.0, gmp, handoff)
+
+
+@dataclass(frozen=True)
+class BoundingBox:
+    min_lat: float
+    min_lon: float
+    max_lat: float
+    max_lon: float
+
+    @classmethod
+    def of(cls, b: Any) -> "BoundingBox":
+        if isinstance(b, dict):
+            return cls(b["min_lat"], b["min_lon"], b["max_lat"], b["max_lon"])
+        return cls(b.min_lat, b.min_lon, b.max_lat, b.max_lon)
+
+
+@dataclass(frozen=True)
+class Model:
+    name: str
+    version: int
+    ref: str
+    aliases: tuple[str, ...]
+    region: BoundingBox
+    norm_bbox: BoundingBox
+    arch: str
+    seq_len: int
+    frame_interval_s: float
+    with_recon: bool
+    retired: bool = False
+    manifest: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @classmethod
+    def from_pb(cls, m) -> "Model":
+        manifest = json.loads(m.manifest_json) if m.manifest_json else {}
+        return cls(m.name, m.version, m.ref, tuple(m.aliases), BoundingBox.of(m.region), BoundingBox.of(m.norm_bbox),
+                   m.arch, m.seq_len, m.frame_interval_s, m.with_recon, m.retired, manifest)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Model":
+        m = d.get("manifest", {})
+        return cls(d["name"], int(d["version"]), d["ref"], tuple(d.get("aliases", ())), BoundingBox.of(m["region_bbox"]),
+                   BoundingBox.of(m["norm_bbox"]), m.get("arch", ""), int(m.get("seq_len", 0)),
+                   float(m.get("frame_interval_s", 0.0)), bool(m.get("with_recon", True)), bool(d.get("retired", False)),
+                   m)

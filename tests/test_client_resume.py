@@ -1,0 +1,195 @@
+"""strm_client: reconnect-and-resume.
+
+1. Against a scripted in-process server that drops the stream (UNAVAILABLE) with frames in flight,
+   some processed but unanswered: every frame is answered exactly once, on one session, in order.
+2. Against two real `strm serve` replicas sharing Redis: the first is killed (-9) mid-stream and
+   the client resumes the same session on the second; the fixes equal one uninterrupted stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import uuid
+from concurrent import futures
+
+import grpc
+import numpy as np
+import pytest
+import redis
+
+from service_support import CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle
+from strm_client import Client, Frame, StreamError
+from strm_client._protos import localizer_pb2 as lpb
+from strm_client._protos import localizer_pb2_grpc as lgrpc
+from strm_client.aio import AsyncClient
+
+REDIS_URL = "redis://127.0.0.1:6379/0"
+NORM = (47.99, 10.99, 48.03, 11.05)
+
+
+# ----------------------------------------------------------------------------- a scripted server
+
+
+class Scripted(lgrpc.LocalizerServicer):
+    """Answers frame k with lat = k. The first `drops` streams die with UNAVAILABLE after
+    `die_after` frames were read, the last of them 'processed' but never answered."""
+
+    def __init__(self, die_after: int = 5, drops: int = 1, unanswered: int = 2):
+        self.die_after, self.drops, self.unanswered = die_after, drops, unanswered
+        self.opens: list[str] = []
+        self.seen: list[list[int]] = []  # sequences received per stream
+        self.lock = threading.Lock()
+
+    def StreamLocalize(self, request_iterator, context):
+        first = next(request_iterator)
+        assert first.HasField("open")
+        with self.lock:
+            self.opens.append(first.open.session_id)
+            n = len(self.opens)
+            self.seen.append([])
+        sid = first.open.session_id or "sess-" + uuid.uuid4().hex[:8]
+        read = 0
+        for req in request_iterator:
+            seq = req.frame.sequence
+            self.seen[-1].append(seq)
+            read += 1
+            if n <= self.drops and read > self.die_after - self.unanswered:
+                if read >= self.die_after:
+                    context.abort(grpc.StatusCode.UNAVAILABLE, f"replica going away; resume with session_id={sid}")
+                continue  # processed, answer lost with the replica
+            r = lpb.FrameResult(session_id=sid, sequence=seq, model="m@1", buffer_fill=1)
+            r.fix.lat, r.fix.lon = float(seq), 0.0
+            r.capture_time.CopyFrom(req.frame.capture_time)
+            yield lpb.StreamLocalizeResponse(result=r)
+
+
+@pytest.fixture()
+def scripted():
+    servicer = Scripted()
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    lgrpc.add_LocalizerServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    yield servicer, f"127.0.0.1:{port}"
+    server.stop(0)
+
+
+def _frames(n: int):
+    return [Frame(1000.0 + i, b"\xff\xd8\xff-not-decoded-by-the-scripted-server") for i in range(n)]
+
+
+def test_every_frame_answered_once_across_a_dropped_stream(scripted):
+    servicer, target = scripted
+    events = []
+    with Client(target) as client:
+        stream = client.stream(iter(_frames(20)), max_inflight=4, on_event=lambda k, info: events.append(info))
+        results = list(stream)
+    assert [r.sequence for r in results] == list(range(1, 21))
+    assert [r.fix.lat for r in results] == [float(i) for i in range(1, 21)]
+    assert [r.capture_time for r in results] == pytest.approx([1000.0 + i for i in range(20)])
+    assert len({r.session_id for r in results}) == 1
+    sid = results[0].session_id
+    assert servicer.opens == ["", sid]  # the second stream resumed the first session
+    assert stream.reconnects == 1 and events[0]["code"] == "UNAVAILABLE"
+    # the unanswered frames were resent first, then the stream went on with new ones
+    answered_first = {r.sequence for r in results[:3]}
+    lost = [s for s in servicer.seen[0] if s not in answered_first]
+    assert lost and servicer.seen[1][:len(lost)] == lost
+
+
+def test_async_client_resumes_the_same_way(scripted):
+    servicer, target = scripted
+
+    async def go():
+        async with AsyncClient(target) as client:
+            return [r async for r in client.stream(_frames(12), max_inflight=3)]
+
+    results = asyncio.run(go())
+    assert [r.sequence for r in results] == list(range(1, 13))
+    assert len({r.session_id for r in results}) == 1 and len(servicer.opens) == 2
+
+
+def test_a_non_retryable_error_is_raised(scripted):
+    servicer, target = scripted
+    servicer.drops = 0
+
+    class Refuse(lgrpc.LocalizerServicer):
+        def StreamLocalize(self, request_iterator, context):
+            context.abort(grpc.StatusCode.PERMISSION_DENIED, "no")
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    lgrpc.add_LocalizerServicer_to_server(Refuse(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        with Client(f"127.0.0.1:{port}") as client, pytest.raises(StreamError) as err:
+            list(client.stream(iter(_frames(3))))
+        assert err.value.code == "PERMISSION_DENIED"
+    finally:
+        server.stop(0)
+
+
+def test_reconnecting_gives_up_after_its_budget():
+    with Client("127.0.0.1:9") as client, pytest.raises(StreamError) as err:  # nothing listens on port 9
+        list(client.stream(iter(_frames(2)), reconnect_timeout_s=0.5))
+    assert err.value.code == "UNAVAILABLE"
+
+
+# ----------------------------------------------------------------------------- real replicas, kill -9
+
+
+@pytest.fixture(scope="module")
+def replicas(tmp_path_factory):
+    from model_registry import Registry
+
+    work = tmp_path_factory.mktemp("client-replicas")
+    bundle = make_bundle(work / "west", "west", NORM, WEST, seed=71)
+    reg = Registry(work / "registry")
+    reg.upload(bundle)
+    reg.close()
+    prefix = f"strm-client-test-{uuid.uuid4().hex[:10]}:"
+    env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix,
+           "STRM_SESSION_LEASE_TTL_S": "1.0", "STRM_SESSION_LEASE_WAIT_S": "2.5"}
+    a = Server(work, work / "registry", env=env, name="a").start()
+    b = Server(work, work / "registry", env=env, name="b").start()
+    yield a, b, bundle
+    a.kill()
+    b.stop()
+    r = redis.Redis.from_url(REDIS_URL)
+    for key in r.scan_iter(f"{prefix}*"):
+        r.delete(key)
+
+
+def test_stream_survives_kill_9_of_its_replica(replicas):
+    from strm.runtime import Runtime, StreamLocalizer
+
+    a, b, bundle = replicas
+    n, kill_at = 24, 9
+    rgbs = drive_frames(n, seed=72)
+    times = [2000.0 + i for i in range(n)]
+    frames = [(t, jpeg(rgb)) for t, rgb in zip(times, rgbs)]
+    events = []
+    results = []
+    with Client([a.grpc_target, b.grpc_target], api_key=CLIENT_KEY) as client:
+        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=4,
+                               on_event=lambda kind, info: events.append(info))
+        for r in stream:
+            results.append(r)
+            if len(results) == kill_at:
+                a.kill()  # SIGKILL with frames in flight: no goodbye, the lease lapses
+    assert [r.sequence for r in results] == list(range(1, n + 1))
+    assert all(r.ok for r in results), [r.message for r in results if not r.ok]
+    assert len({r.session_id for r in results}) == 1
+    assert stream.reconnects >= 1 and events[0]["from"] == a.grpc_target and events[-1]["to"] == b.grpc_target
+    assert results[-1].buffer_fill == 4 and not results[kill_at].warming  # the buffer came through Redis intact
+    # exactly the fixes of one uninterrupted stream
+    import cv2
+
+    sl = StreamLocalizer(Runtime(bundle))
+    want = []
+    for t, data in frames:
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        want.append(sl.push_frame(t, rgb))
+    got = np.array([[r.fix.lat, r.fix.lon] for r in results])
+    assert np.allclose(got, [[f.lat, f.lon] for f in want], atol=1e-6)
