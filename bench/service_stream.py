@@ -135,14 +135,15 @@ def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
     return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": pct(lat, 50), "p99": pct(lat, 99)}
 
 
-def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int) -> dict:
+def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int) -> dict:
     """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
     from service.core import FrameIn, LocalizationCore, SessionSpec
     from service.registry_port import open_registry
     from service.settings import ServiceSettings
 
     settings = ServiceSettings(registry_root=root, allow_anonymous=True, max_batch=max_batch,
-                               max_wait_ms=2 if max_batch > 1 else 0, queue_max_frames=100_000, max_sessions=10_000)
+                               max_wait_ms=2 if max_batch > 1 else 0, queue_max_frames=100_000, max_sessions=10_000,
+                               inference_threads=threads)
 
     async def run():
         core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))
@@ -188,9 +189,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--frames", type=int, default=600)
-    ap.add_argument("--inflight", type=int, default=4)
+    ap.add_argument("--inflight", type=int, default=8)
     ap.add_argument("--streams", type=int, default=64)
     ap.add_argument("--cache", default=str(REPO / "artifacts" / "bench-service"))
+    ap.add_argument("--inference-threads", type=int, default=1, help="STRM_INFERENCE_THREADS of the server")
     args = ap.parse_args()
     n = 150 if args.quick else args.frames
     cache = Path(args.cache)
@@ -201,7 +203,8 @@ def main() -> int:
         register(work / "registry", bundle)
         frames = [jpeg(f) for f in drive_frames(max(n, 64), size=(128, 128))]
         rows = []
-        env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096"}
+        env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
+               "STRM_INFERENCE_THREADS": str(args.inference_threads), "STRM_STREAM_MAX_INFLIGHT": "16"}
         srv = Server(work, work / "registry", env={**env, "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"},
                      name="batched").start(timeout=180)
         try:
@@ -230,7 +233,7 @@ def main() -> int:
         finally:
             srv.stop()
         for mb in (32, 1):
-            r = core_only(work / "registry", frames, args.streams, per, mb)
+            r = core_only(work / "registry", frames, args.streams, per, mb, args.inference_threads)
             rows.append((f"{args.streams} sessions in-process (no transport), max_batch {mb}", r))
             print(rows[-1], flush=True)
         print_table(rows, state)
@@ -250,7 +253,7 @@ def session_bytes(server: Server, frames) -> dict:
 
 def print_table(rows, state) -> None:
     print()
-    print(f"{'scenario (paper-size STRM, 128x128, gRPC loopback, 2 cores)':<58} {'FPS':>8} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
+    print(f"{'scenario (paper-size STRM, 128x128, full 24-frame windows)':<58} {'FPS':>8} {'p50 ms':>8} {'p99 ms':>8} {'batch':>6}")
     print("-" * 92)
     for name, r in rows:
         print(f"{name:<58} {r['fps']:>8.1f} {r['p50']:>8.2f} {r['p99']:>8.2f} {r.get('batch', ''):>6}")

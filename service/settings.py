@@ -89,7 +89,10 @@ class ServiceSettings(BaseSettings):
     max_batch: int = Field(32, ge=1)
     max_wait_ms: float = Field(2.0, ge=0)
     inference_workers: int = Field(1, ge=1)
-    inference_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
+    # One intra-op thread per worker by default: the same process runs the gRPC/REST event loop, and on a
+    # small (2-core) box onnxruntime's thread barriers lose badly to any competition for the cores
+    # (bench/service_stream.py). Scale with inference_workers (sessions are spread over them) on bigger boxes.
+    inference_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
     queue_max_frames: int = Field(512, ge=1)
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
     frame_deadline_ms: float = Field(5000.0, gt=0)
