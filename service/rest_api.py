@@ -11,8 +11,10 @@ import base64
 from typing import Literal
 
 from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator
@@ -205,6 +207,23 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     async def _strm_error(request: Request, exc: E.STRMError):
         return error_response(exc)
 
+    @app.exception_handler(RequestValidationError)
+    async def _bad_request(request: Request, exc: RequestValidationError):
+        # The same body as ValidationFailed: a message a person can read, one reason per field.
+        reasons = [f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
+        return JSONResponse({"error": "ValidationFailed", "message": "invalid request: " + "; ".join(reasons)[:2000],
+                             "reasons": reasons}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and message == "Not Found":
+            message = f"no route {request.url.path}"
+        elif exc.status_code == 405:
+            message = f"{request.method} is not allowed on {request.url.path}"
+        return JSONResponse({"error": type(exc).__name__, "message": message}, status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
     @app.middleware("http")
     async def _count(request: Request, call_next):
         response = await call_next(request)
@@ -218,7 +237,13 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return Depends(dep)
 
     async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool) -> list[FrameIn]:
-        ts = [float(x) for item in timestamps for x in item.split(",") if x.strip()]
+        ts = []
+        for x in (x for item in timestamps for x in item.split(",") if x.strip()):
+            try:
+                ts.append(float(x))
+            except ValueError:
+                raise E.ValidationFailed([f"timestamp {x.strip()[:40]!r} is not a number of seconds"],
+                                         subject="request") from None
         if len(ts) != len(files):
             raise E.ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
         if len(files) > s.max_frames_per_request:

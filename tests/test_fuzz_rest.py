@@ -1,0 +1,112 @@
+"""schemathesis against the real server's /openapi.json: a bounded run, no 5xx, and every 4xx carries
+a JSON body with a non-empty `message` a person can act on.
+
+The server is a real `strm serve` on loopback with one tiny model uploaded, so generated requests
+reach the core (sessions, routing, frame decoding) and not only the validation layer. Every call
+carries the admin key (which implies `localize`); one more test checks the unauthenticated answers.
+"""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, Phase, given, settings
+
+from service_support import ADMIN_KEY, WEST, Server, make_bundle, pack
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+A = {"Authorization": f"Bearer {ADMIN_KEY}"}
+EXAMPLES = 25  # per operation; about 14 operations
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    work = tmp_path_factory.mktemp("fuzz-rest")
+    srv = Server(work, work / "registry", env={"STRM_MAX_SESSIONS": "50", "STRM_MAX_UPLOAD_BYTES": str(4 << 20)}).start()
+    bundle = make_bundle(work / "west", "west", NORM, WEST, seed=1)
+    r = httpx.post(f"{srv.rest}/v1/models", headers=A, files={"bundle": ("b.tar.gz", pack(bundle), "application/gzip")},
+                   data={"aliases": "production"}, timeout=60)
+    assert r.status_code == 201, r.text
+    yield srv
+    report = srv.stop()
+    assert report["torch_imported"] is False
+
+
+def check_answer(case, response) -> None:
+    """The contract every answer must meet, whatever the input."""
+    code = response.status_code
+    where = f"{case.method} {case.formatted_path} -> {code}: {response.text[:400]}"
+    assert code < 500, where
+    if 400 <= code < 500:
+        ctype = response.headers.get("content-type") or response.headers.get("Content-Type") or ""
+        ctype = ctype[0] if isinstance(ctype, list) else ctype  # schemathesis keeps every header as a list
+        assert ctype.startswith("application/json"), where
+        body = response.json()
+        assert isinstance(body.get("message"), str) and len(body["message"].strip()) >= 8, where
+        assert body.get("error"), where
+
+
+def test_openapi_fuzz_no_5xx_and_4xx_explain_themselves(server):
+    api = schemathesis.openapi.from_url(f"{server.rest}/openapi.json")
+    failures: dict[str, str] = {}
+    operations = calls = 0
+    for result in api.get_all_operations():
+        op = result.ok()
+        operations += 1
+
+        @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
+                  phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
+        @given(op.as_strategy())
+        def fuzz(case):
+            case.headers = {**(case.headers or {}), **A}
+            nonlocal calls
+            calls += 1
+            response = case.call(timeout=60)
+            try:
+                check_answer(case, response)
+            except AssertionError as exc:
+                failures.setdefault(op.label, str(exc))
+
+        fuzz()
+    assert operations >= 12 and calls >= 8 * operations, (operations, calls)  # every route, many inputs each
+    assert not failures, "\n".join(f"{k}: {v}" for k, v in failures.items())
+    assert httpx.get(f"{server.rest}/readyz", timeout=10).status_code == 200  # and the server is still fine
+
+
+def test_the_checker_catches_a_bare_4xx_and_a_5xx():
+    """check_answer must fail on the answers it exists to catch (FastAPI's default bodies, a 500)."""
+
+    class Resp:
+        def __init__(self, code, text, ctype="application/json"):
+            self.status_code, self.text, self.headers = code, text, {"content-type": ctype}
+
+        def json(self):
+            import json
+
+            return json.loads(self.text)
+
+    class Case:
+        method, formatted_path = "GET", "/x"
+
+    for bad in (Resp(500, "Internal Server Error", "text/plain"), Resp(404, '{"detail": "Not Found"}'),
+                Resp(422, '{"error": "X", "message": ""}')):
+        with pytest.raises(AssertionError):
+            check_answer(Case(), bad)
+    check_answer(Case(), Resp(404, '{"error": "NotFound", "message": "no route /x"}'))
+
+
+def test_regressions_found_by_fuzzing(server):
+    """Inputs the fuzzer found that used to answer 500 or a bare FastAPI body."""
+    with httpx.Client(base_url=server.rest, headers=A, timeout=30) as http:
+        jpeg = b"\xff\xd8\xff\xe0" + b"\x00" * 32
+        r = http.post("/v1/localize", files=[("images", ("a.jpg", jpeg, "image/jpeg"))], data={"timestamps": "redis_prefix"})
+        assert r.status_code == 422 and "'redis_prefix' is not a number" in r.json()["message"], r.text
+        r = http.post("/v1/sessions", json={"prior": {"lat": 91, "lon": 0}})
+        assert r.status_code == 422 and "prior.lat" in r.json()["message"], r.text
+        r = http.get("/v1/no-such-route")
+        assert r.status_code == 404 and r.json()["message"] == "no route /v1/no-such-route", r.text
+        r = http.put("/healthz")
+        assert r.status_code == 405 and "PUT is not allowed" in r.json()["message"], r.text
+    r = httpx.get(f"{server.rest}/v1/models", timeout=30)
+    assert r.status_code == 401 and r.json()["message"], r.text
