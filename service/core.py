@@ -43,6 +43,7 @@ from service.sessions import (
     new_session_id,
 )
 from service.settings import ServiceSettings
+from service.tracks import TrackLog
 from strm.errors import InvalidFrame, ModelNotFound, NoModelForPosition, Overloaded, STRMError, ValidationFailed
 from strm.runtime import Runtime
 from strm.runtime.stream import Fix, fixes_for_windows, gmp_images, new_buffer
@@ -327,6 +328,7 @@ class LocalizationCore:
         self.batcher = Batcher(self, settings.inference_workers, settings.max_batch, settings.max_wait_ms / 1000.0,
                                settings.queue_max_frames)
         self._tasks: list[asyncio.Task] = []
+        self.tracks = TrackLog()  # recent fixes per session, for the operator page (GET /v1/tracks)
 
     @staticmethod
     def _make_store(s: ServiceSettings) -> SessionStore:
@@ -614,6 +616,10 @@ class LocalizationCore:
                         job.out = self._error_out(job, exc)
         self._route(live)
         self._persist(batch)
+        try:
+            self.tracks.record(batch)
+        except Exception:  # a view for people: never fails a batch
+            log.exception("recording tracks failed")
         for job in batch:
             if job.out is None:  # cancelled before processing
                 continue

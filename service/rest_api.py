@@ -350,5 +350,8 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     async def metrics():
         return Response(core.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
 
+    from service.operator_api import add_routes as add_operator_routes
+
+    add_operator_routes(app, core, auth, result_json)  # the operator page at / and its /v1 helpers
     app.add_middleware(BodyLimit, default=s.max_message_bytes, upload=s.max_upload_bytes)
     return app

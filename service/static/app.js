@@ -1,0 +1,223 @@
+// strm operator page: plain JS + SVG, no build step, no CDN. Talks to the service's own /v1 API.
+"use strict";
+
+const SVGNS = "http://www.w3.org/2000/svg";
+const W = 800, H = 600, PAD = 24;
+const COLORS = ["#4cc2ff", "#ffb347", "#7bd88f", "#ff6b9a", "#c792ea", "#f7e463", "#5ee6d0", "#ff8c66"];
+const state = { models: [], previews: {}, sessions: [], upload: null, selected: null, replica: "" };
+
+// ---------------------------------------------------------------- API key and requests
+
+const params = new URLSearchParams(location.search);
+if (params.get("key")) localStorage.setItem("strm-api-key", params.get("key"));
+const keyInput = document.getElementById("api-key");
+keyInput.value = localStorage.getItem("strm-api-key") || "";
+keyInput.addEventListener("change", () => { localStorage.setItem("strm-api-key", keyInput.value.trim()); refreshAll(); });
+
+function headers() {
+  const k = (keyInput.value || "").trim();
+  return k ? { Authorization: "Bearer " + k } : {};
+}
+
+async function api(path, opts = {}) {
+  const r = await fetch(path, { ...opts, headers: { ...headers(), ...(opts.headers || {}) } });
+  if (!r.ok) {
+    let msg = r.status + "";
+    try { msg += ": " + (await r.json()).message; } catch (e) { /* not JSON */ }
+    throw new Error(msg);
+  }
+  return r;
+}
+
+async function blobUrl(path) {
+  const r = await api(path, { cache: "no-store" });
+  return URL.createObjectURL(await r.blob());
+}
+
+// ---------------------------------------------------------------- projection
+
+function bounds() {
+  let b = null;
+  const add = (lat, lon) => {
+    if (!isFinite(lat) || !isFinite(lon)) return;
+    if (!b) b = { minLat: lat, maxLat: lat, minLon: lon, maxLon: lon };
+    b.minLat = Math.min(b.minLat, lat); b.maxLat = Math.max(b.maxLat, lat);
+    b.minLon = Math.min(b.minLon, lon); b.maxLon = Math.max(b.maxLon, lon);
+  };
+  for (const m of state.models) { const r = m.manifest.region_bbox; add(r.min_lat, r.min_lon); add(r.max_lat, r.max_lon); }
+  for (const s of state.sessions) for (const p of s.points) add(p[1], p[2]);
+  if (state.upload) for (const p of state.upload) add(p[1], p[2]);
+  return b;
+}
+
+function projection(b) {
+  const k = Math.cos(((b.minLat + b.maxLat) / 2) * Math.PI / 180);
+  const spanX = Math.max((b.maxLon - b.minLon) * k, 1e-9), spanY = Math.max(b.maxLat - b.minLat, 1e-9);
+  const s = Math.min((W - 2 * PAD) / spanX, (H - 2 * PAD) / spanY);
+  const ox = (W - spanX * s) / 2, oy = (H - spanY * s) / 2;
+  return (lat, lon) => [ox + (lon - b.minLon) * k * s, oy + (b.maxLat - lat) * s];
+}
+
+function el(name, attrs, parent) {
+  const e = document.createElementNS(SVGNS, name);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+
+function clear(id) { const g = document.getElementById(id); while (g.firstChild) g.removeChild(g.firstChild); return g; }
+
+function polyline(points, proj, attrs, parent) {
+  const pts = points.filter(p => isFinite(p[1]) && isFinite(p[2])).map(p => proj(p[1], p[2]).map(v => v.toFixed(1)).join(","));
+  return el("polyline", { points: pts.join(" "), fill: "none", "stroke-linejoin": "round", ...attrs }, parent);
+}
+
+// ---------------------------------------------------------------- drawing
+
+function draw() {
+  const b = bounds();
+  const gPrev = clear("previews"), gReg = clear("regions"), gTr = clear("tracks"), gUp = clear("upload-track");
+  const legend = document.getElementById("legend");
+  legend.innerHTML = "";
+  if (!b) { document.getElementById("map-note").textContent = "no regions registered yet"; return; }
+  document.getElementById("map-note").textContent =
+    `${state.models.length} region(s), ${state.sessions.length} session(s)`;
+  const proj = projection(b);
+  for (const m of state.models) {
+    const r = m.manifest.region_bbox;
+    const [x0, y0] = proj(r.max_lat, r.min_lon), [x1, y1] = proj(r.min_lat, r.max_lon);
+    const box = { x: x0.toFixed(1), y: y0.toFixed(1), width: (x1 - x0).toFixed(1), height: (y1 - y0).toFixed(1) };
+    if (state.previews[m.ref]) {
+      el("image", { ...box, href: state.previews[m.ref], preserveAspectRatio: "none", class: "preview",
+                    "data-ref": m.ref }, gPrev);
+    }
+    el("rect", { ...box, class: "region", "data-ref": m.ref, fill: state.previews[m.ref] ? "none" : "rgba(76,194,255,.08)",
+                 stroke: "#4cc2ff", "stroke-width": 2 }, gReg);
+    const label = el("text", { x: x0 + 6, y: y0 + 16, class: "region-label" }, gReg);
+    label.textContent = m.ref + (m.aliases.length ? " (" + m.aliases.join(", ") + ")" : "");
+  }
+  state.sessions.forEach((s, i) => {
+    const color = COLORS[i % COLORS.length];
+    polyline(s.points, proj, { class: "track", "data-session": s.session_id, stroke: color,
+                               "stroke-width": s.session_id === state.selected ? 3 : 2 }, gTr);
+    const last = s.points[s.points.length - 1];
+    if (last) {
+      const [x, y] = proj(last[1], last[2]);
+      el("circle", { cx: x.toFixed(1), cy: y.toFixed(1), r: 5, fill: color, stroke: "#000", class: "track-head" }, gTr);
+    }
+    legend.insertAdjacentHTML("beforeend", `<span><i style="background:${color}"></i>${s.session_id.slice(0, 8)}</span>`);
+  });
+  if (state.upload && state.upload.length) {
+    polyline(state.upload, proj, { id: "upload-polyline", class: "upload", stroke: "#ffffff", "stroke-width": 2,
+                                   "stroke-dasharray": "6 4" }, gUp);
+    legend.insertAdjacentHTML("beforeend", `<span><i style="background:#fff"></i>uploaded video</span>`);
+  }
+}
+
+function drawSessions() {
+  const tbody = document.querySelector("#sessions tbody");
+  tbody.innerHTML = "";
+  const now = Date.now() / 1000;
+  for (const s of state.sessions) {
+    const last = s.points[s.points.length - 1];
+    const tr = document.createElement("tr");
+    tr.dataset.session = s.session_id;
+    if (s.session_id === state.selected) tr.className = "selected";
+    tr.innerHTML = `<td title="${s.session_id}">${s.session_id.slice(0, 10)}</td><td>${s.model}</td><td>${s.frames}</td>` +
+      `<td>${last ? last[1].toFixed(6) + ", " + last[2].toFixed(6) + " ±" + last[3].toFixed(1) + " m" : "–"}</td>` +
+      `<td>${Math.max(0, now - s.updated_at).toFixed(0)} s</td>`;
+    tr.addEventListener("click", () => { state.selected = s.session_id; drawSessions(); draw(); refreshImages(); });
+    tbody.appendChild(tr);
+  }
+  document.getElementById("replica").textContent = state.replica ? "replica " + state.replica : "";
+}
+
+// ---------------------------------------------------------------- polling
+
+async function refreshStatus() {
+  const pill = document.getElementById("status");
+  try {
+    const r = await fetch("/readyz");
+    const body = await r.json();
+    pill.textContent = body.status; pill.className = "pill " + (r.ok ? "ok" : "bad");
+  } catch (e) { pill.textContent = "unreachable"; pill.className = "pill bad"; }
+}
+
+async function refreshModels() {
+  try {
+    const body = await (await api("/v1/models")).json();
+    state.models = body.models;
+    const ul = document.getElementById("models");
+    ul.innerHTML = "";
+    for (const m of state.models) {
+      const li = document.createElement("li");
+      const met = m.manifest.metrics || {};
+      li.textContent = `${m.ref} ${m.manifest.arch}, seq ${m.manifest.seq_len} × ${m.manifest.frame_interval_s} s` +
+        (met.median_m != null ? `, median ${met.median_m.toFixed(1)} m` : "");
+      ul.appendChild(li);
+      if (!(m.ref in state.previews) && (m.manifest.files || {})["preview.png"]) {
+        state.previews[m.ref] = null;
+        blobUrl(`/v1/models/${encodeURIComponent(m.ref)}/preview.png`)
+          .then(u => { state.previews[m.ref] = u; draw(); })
+          .catch(() => { delete state.previews[m.ref]; });
+      }
+    }
+    draw();
+  } catch (e) { document.getElementById("map-note").textContent = "models: " + e.message; }
+}
+
+async function refreshTracks() {
+  try {
+    const body = await (await api("/v1/tracks?points=600")).json();
+    state.sessions = body.sessions; state.replica = body.replica;
+    if (!state.selected && state.sessions.length) state.selected = state.sessions[0].session_id;
+    drawSessions(); draw();
+  } catch (e) { /* shown by the models refresh */ }
+}
+
+async function refreshImages() {
+  const sid = state.selected;
+  if (!sid) return;
+  document.getElementById("selected").textContent = sid.slice(0, 10);
+  for (const [id, path] of [["fpp", "frame.jpg"], ["gmp", "gmp.png"]]) {
+    try {
+      const img = document.getElementById(id);
+      const url = await blobUrl(`/v1/tracks/${encodeURIComponent(sid)}/${path}`);
+      if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
+      img.src = url; img.dataset.url = url;
+    } catch (e) { /* no frame or GMP yet */ }
+  }
+}
+
+function refreshAll() { refreshStatus(); refreshModels(); refreshTracks(); refreshImages(); }
+
+// ---------------------------------------------------------------- upload a video
+
+document.getElementById("upload-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const status = document.getElementById("upload-status");
+  const file = document.getElementById("video").files[0];
+  if (!file) return;
+  const form = new FormData();
+  form.append("video", file);
+  form.append("interval_s", document.getElementById("interval").value || "1");
+  const prior = document.getElementById("prior").value.trim();
+  if (prior) { const [lat, lon] = prior.split(",").map(Number); form.append("lat", lat); form.append("lon", lon); }
+  const model = document.getElementById("model").value.trim();
+  if (model) form.append("model", model);
+  status.textContent = `localising ${file.name} …`;
+  try {
+    const body = await (await api("/v1/localize:video", { method: "POST", body: form })).json();
+    const ok = body.results.filter(r => r.fix);
+    state.upload = ok.map(r => [r.t, r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m]);
+    status.textContent = `${ok.length} fixes of ${body.results.length} frames (session ${body.session_id.slice(0, 10)})`;
+    status.dataset.fixes = ok.length;
+    draw();
+  } catch (e) { status.textContent = "failed: " + e.message; }
+});
+
+refreshAll();
+setInterval(refreshStatus, 5000);
+setInterval(refreshModels, 10000);
+setInterval(refreshTracks, 1000);
+setInterval(refreshImages, 2000);

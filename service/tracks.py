@@ -1,0 +1,97 @@
+"""Recent fixes of this replica's sessions, for the operator page (`GET /v1/tracks`).
+
+A bounded, in-memory observer of the core: after each processed batch the core hands it the
+jobs, and it keeps, per recently active stored session (ephemeral unary calls are skipped), the
+last `max_points` fixes, a small JPEG of the latest frame (at most one per `thumb_every_s`) and
+the latest `strm.runtime` Fix, whose latent lets the page ask for the GMP reconstruction on
+demand. Only `max_sessions` sessions are kept (least recently active dropped). It is per
+replica by design: it is a view for people, not state; sessions themselves live in the store.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+from service import images
+
+
+@dataclass
+class Track:
+    session_id: str
+    model: str = ""
+    points: deque = field(default_factory=deque)  # (t, lat, lon, h_acc_m)
+    frames: int = 0
+    handoffs: int = 0
+    updated_at: float = 0.0  # wall clock
+    frame_jpeg: bytes | None = None
+    frame_t: float | None = None
+    thumb_wall: float = 0.0
+    last_fix: Any = None  # strm.runtime.stream.Fix of the newest point
+    gmp: tuple[bytes, str, float] | None = None  # the newest GMP the session's policy produced (data, format, t)
+
+    def summary(self, points: int | None = None) -> dict:
+        pts = list(self.points)[-points:] if points else list(self.points)
+        return {"session_id": self.session_id, "model": self.model, "frames": self.frames, "handoffs": self.handoffs,
+                "updated_at": self.updated_at, "has_frame": self.frame_jpeg is not None,
+                "points": [[round(t, 3), lat, lon, round(acc, 2)] for t, lat, lon, acc in pts]}
+
+
+class TrackLog:
+    def __init__(self, max_sessions: int = 32, max_points: int = 900, thumb_px: int = 192, thumb_every_s: float = 1.0):
+        self.max_sessions, self.max_points = max_sessions, max_points
+        self.thumb_px, self.thumb_every_s = thumb_px, thumb_every_s
+        self._tracks: OrderedDict[str, Track] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def record(self, jobs) -> None:
+        """Called by the core's worker after a batch: every job with a fix of a stored session."""
+        now = time.time()
+        for job in jobs:
+            out = getattr(job, "out", None)
+            state = job.att.state
+            if out is None or out.fix is None or state.ephemeral:
+                continue
+            with self._lock:
+                tr = self._tracks.pop(out.session_id, None) or Track(out.session_id, points=deque(maxlen=self.max_points))
+                self._tracks[out.session_id] = tr
+                while len(self._tracks) > self.max_sessions:
+                    self._tracks.popitem(last=False)
+            f = out.fix
+            tr.points.append((float(f.t), float(f.lat), float(f.lon), float(f.h_acc_m)))
+            tr.model, tr.frames, tr.handoffs, tr.updated_at, tr.last_fix = out.model, tr.frames + 1, state.handoffs, now, f
+            if out.gmp is not None:
+                tr.gmp = (out.gmp.data, out.gmp.format, float(f.t))
+            rgb = getattr(job, "rgb", None)
+            if rgb is not None and now - tr.thumb_wall >= self.thumb_every_s:
+                tr.frame_jpeg = images.encode(images.shrink(rgb, self.thumb_px), images.JPEG, 85)
+                tr.frame_t, tr.thumb_wall = float(f.t), now
+
+    def list(self, points: int | None = 300, active_within_s: float | None = None) -> list[dict]:
+        now = time.time()
+        with self._lock:
+            tracks = list(self._tracks.values())
+        tracks = [t for t in tracks if active_within_s is None or now - t.updated_at <= active_within_s]
+        return [t.summary(points) for t in reversed(tracks)]  # most recently active first
+
+    def get(self, session_id: str) -> Track | None:
+        with self._lock:
+            return self._tracks.get(session_id)
+
+    def gmp(self, session_id: str, registry) -> tuple[bytes, str] | None:
+        """The session's latest GMP: the one its policy produced, else decoded now from its last fix."""
+        tr = self.get(session_id)
+        if tr is None or tr.last_fix is None:
+            return None
+        if tr.gmp is not None and tr.gmp[2] == tr.last_fix.t:
+            return tr.gmp[0], tr.gmp[1]
+        from strm.runtime.stream import gmp_images
+
+        with registry.acquire(tr.model) as runtime:
+            if not runtime.manifest.with_recon:
+                return None
+            img = gmp_images(runtime, [tr.last_fix])[0]
+        return images.encode(img, images.PNG), images.PNG
