@@ -97,13 +97,31 @@ def _open_csv(path: Path, required: tuple[str, ...]) -> tuple[csv.reader, list[s
     except OSError as exc:
         raise DataFormatError(path, f"cannot open: {exc.strerror}") from exc
     reader = csv.reader(handle)
-    header = [h.strip() for h in next(reader, [])]
+    try:
+        header = [h.strip() for h in next(_rows(path, reader), [])]
+    except DataFormatError:
+        handle.close()
+        raise
     missing = [c for c in required if c not in header]
     if missing:
         handle.close()
         raise DataFormatError(path, f"header lacks column(s) {', '.join(missing)}; "
                                     f"expected {','.join(required)}", line=1)
     return reader, header, handle
+
+
+def _rows(path: Path, reader):
+    """The reader's rows; undecodable bytes or broken CSV become a DataFormatError, not a crash."""
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except UnicodeDecodeError as exc:
+            raise DataFormatError(path, f"not UTF-8 text: byte 0x{exc.object[exc.start]:02x} is invalid") from None
+        except csv.Error as exc:
+            raise DataFormatError(path, f"malformed CSV: {exc}", line=reader.line_num) from None
+        yield row
 
 
 def _parse_row(path: Path, row: list[str], header: list[str], line: int) -> dict[str, float]:
@@ -132,7 +150,7 @@ def read_track_csv(path: str | Path) -> Track:
     rows: dict[str, list[float]] = {c: [] for c in columns}
     prev = None
     with handle:
-        for line, row in enumerate(reader, start=2):
+        for line, row in enumerate(_rows(path, reader), start=2):
             if not row or all(not cell.strip() for cell in row):
                 continue
             v = _parse_row(path, row, header, line)
@@ -156,7 +174,7 @@ def read_frames_csv(path: str | Path) -> np.ndarray:
     reader, header, handle = _open_csv(path, ("frame_index", "t_unix_s"))
     times: list[float] = []
     with handle:
-        for line, row in enumerate(reader, start=2):
+        for line, row in enumerate(_rows(path, reader), start=2):
             if not row or all(not cell.strip() for cell in row):
                 continue
             v = _parse_row(path, row, header, line)
