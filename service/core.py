@@ -50,6 +50,7 @@ from strm.runtime.stream import Fix, fixes_for_windows, gmp_images, new_buffer
 
 log = logging.getLogger("strm.service")
 _M_PER_DEG = 111_320.0
+_T_MAX_ABS = 62_135_596_800.0  # seconds from 1970 to year 1: any capture time must be nearer than that
 
 
 # ----------------------------------------------------------------------------- value types
@@ -528,8 +529,8 @@ class LocalizationCore:
                 raise NotReady("the server is shutting down")
             if att.lost:
                 raise SessionBusy(att.session_id)
-            if not math.isfinite(frame.t):
-                raise InvalidFrame(f"capture time {frame.t!r} is not finite")
+            if not math.isfinite(frame.t) or abs(frame.t) > _T_MAX_ABS:
+                raise InvalidFrame(f"capture time {frame.t!r} s is not a usable time (more than 1969 years from 1970)")
             job.header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
                                       frame.width, frame.height)
             self.batcher.submit(att.worker, job)

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import logging
 import tempfile
 import time
 
 import grpc
 from google.protobuf import duration_pb2, timestamp_pb2
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -92,12 +94,26 @@ def frame_from(msg: lpb.Frame) -> FrameIn:
                    width=msg.width, height=msg.height, want_gmp=msg.want_gmp)
 
 
+def _timestamp(t: float) -> timestamp_pb2.Timestamp | None:
+    """A Timestamp for t, or None outside the range a Timestamp may hold (years 1 to 9999)."""
+    if not (_TS_MIN <= t <= _TS_MAX):
+        return None
+    seconds = int(t // 1)
+    return timestamp_pb2.Timestamp(seconds=seconds, nanos=min(999_999_999, int(round((t - seconds) * 1e9))))
+
+
+_TS_MIN, _TS_MAX = -62_135_596_800.0, 253_402_300_799.0
+
+
+def _malformed(exc: DecodeError, what: str) -> E.ValidationFailed:
+    return E.ValidationFailed([f"malformed {what} message (not valid protobuf): {exc}"], subject="stream")
+
+
 def result_pb(out: FrameOut) -> lpb.FrameResult:
-    seconds = int(out.t // 1)
     r = lpb.FrameResult(
         session_id=out.session_id,
         sequence=out.sequence,
-        capture_time=timestamp_pb2.Timestamp(seconds=seconds, nanos=int(round((out.t - seconds) * 1e9)) % 1_000_000_000),
+        capture_time=_timestamp(out.t),
         model=out.model,
         buffer_fill=out.fill,
         warming=out.warming,
@@ -138,6 +154,20 @@ def model_pb(rec) -> rpb.Model:
     )
 
 
+async def _decoded(requests, malformed: list):
+    """The request stream; a message that is not valid protobuf ends it and is kept in `malformed`."""
+    it = requests.__aiter__()
+    while True:
+        try:
+            req = await it.__anext__()
+        except StopAsyncIteration:
+            return
+        except DecodeError as exc:
+            malformed.append(exc)
+            return
+        yield req
+
+
 class _Base:
     def __init__(self, core: LocalizationCore, auth: Authenticator):
         self.core = core
@@ -173,6 +203,9 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
             first = await requests.__anext__()
         except StopAsyncIteration:
             return
+        except DecodeError as exc:
+            self._count(method, SC.INVALID_ARGUMENT)
+            await _abort(context, _malformed(exc, "StreamLocalizeRequest"))
         if not first.HasField("open"):
             self._count(method, SC.INVALID_ARGUMENT)
             await context.abort(SC.INVALID_ARGUMENT, "the first message of a stream must be `open`")
@@ -186,11 +219,12 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         pending: asyncio.Queue = asyncio.Queue()
         slots = asyncio.Semaphore(self.core.settings.stream_max_inflight)
         stop = object()
+        malformed: list[DecodeError] = []
         self.core.on_drain(att, lambda: pending.put_nowait(stop))
 
         async def reader():
             try:
-                async for req in requests:
+                async for req in _decoded(requests, malformed):
                     if self.core.draining or att.lost:
                         break
                     await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
@@ -218,6 +252,8 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
                 if att.lost:
                     ended = SessionBusy(att.session_id)
                     break
+            if ended is None and malformed:  # the frames before it were answered; the stream cannot go on
+                ended = _malformed(malformed[0], "StreamLocalizeRequest")
             if ended is None and self.core.draining:
                 ended = NotReady(f"the server is shutting down; resume with session_id={att.session_id}")
         finally:
@@ -253,7 +289,8 @@ class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
         # Spooled to an anonymous temporary file: no name from the request reaches the filesystem.
         with tempfile.SpooledTemporaryFile(max_size=64 << 20) as spool:
             size = 0
-            async for req in request_iterator:
+            malformed: list[DecodeError] = []
+            async for req in _decoded(request_iterator, malformed):
                 if req.HasField("metadata"):
                     aliases = list(req.metadata.aliases)
                 elif req.HasField("chunk"):
@@ -263,6 +300,9 @@ class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
                         self._count(method, status_of(exc))
                         await _abort(context, exc)
                     spool.write(req.chunk)
+            if malformed:
+                self._count(method, SC.INVALID_ARGUMENT)
+                await _abort(context, _malformed(malformed[0], "UploadModelRequest"))
             spool.seek(0)
             chunks = iter(lambda: spool.read(1 << 20), b"")
             rec = await self._call(context, method, self.core.upload, chunks, aliases)
@@ -300,13 +340,39 @@ SERVICE_NAMES = (
 )
 
 
+class _DecodeGuard(grpc.aio.ServerInterceptor):
+    """A unary request that is not valid protobuf answers INVALID_ARGUMENT, not UNKNOWN.
+
+    grpc.aio decodes a unary request before the servicer runs and reports a DecodeError as UNKNOWN
+    ("Unexpected ..."); this decodes it inside the handler instead. Streaming methods decode each
+    message as they read it (`_decoded`)."""
+
+    async def intercept_service(self, continuation, handler_call_details):
+        handler = await continuation(handler_call_details)
+        if handler is None or handler.request_streaming or handler.response_streaming or not handler.request_deserializer:
+            return handler
+        decode, behavior = handler.request_deserializer, handler.unary_unary
+        name = handler_call_details.method.rsplit("/", 1)[-1]
+
+        async def guarded(raw: bytes, context):
+            try:
+                request = decode(raw)
+            except DecodeError as exc:
+                await _abort(context, _malformed(exc, f"{name} request"))
+            result = behavior(request, context)
+            return await result if inspect.isawaitable(result) else result
+
+        return grpc.unary_unary_rpc_method_handler(guarded, request_deserializer=None,
+                                                   response_serializer=handler.response_serializer)
+
+
 class GrpcServer:
     """grpc.aio server with the two services, health and reflection."""
 
     def __init__(self, core: LocalizationCore, auth: Authenticator, host: str, port: int):
         s = core.settings
         self.core = core
-        self.server = grpc.aio.server(options=[
+        self.server = grpc.aio.server(interceptors=[_DecodeGuard()], options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.so_reuseport", 0),
