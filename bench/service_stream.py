@@ -18,9 +18,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import shutil
-import statistics
 import sys
 import tempfile
 import time
@@ -112,8 +110,8 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
         return lat, wall, n, sid, recv
 
 
-def single(server: Server, frames, gmp: bool, inflight: int):
-    lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight))
+def single(server: Server, frames, gmp: bool, inflight: int, spacing: float = 10.0):
+    lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight, spacing=spacing))
     warm = max(SEQ_LEN, len(lat) // 10)  # measured on full windows (seq_len frames at the interval) only
     return {"fps": (n - 1 - warm) / (recv[-1] - recv[warm]), "p50": pct(lat[warm:], 50), "p99": pct(lat[warm:], 99)}
 
@@ -172,7 +170,8 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
     return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": float("nan"), "p99": float("nan"), "batch": f"{batch:.1f}"}
 
 
-def batch_histogram(server: Server) -> str:
+def batch_stats(server: Server) -> tuple[float, float]:
+    """(frames, batches) so far, from the server's strm_batch_size histogram."""
     import httpx
 
     text = httpx.get(f"{server.rest}/metrics").text
@@ -182,7 +181,7 @@ def batch_histogram(server: Server) -> str:
             count = float(line.split()[-1])
         elif line.startswith("strm_batch_size_sum"):
             total = float(line.split()[-1])
-    return f"{total / count:.1f}" if count else "-"
+    return total, count
 
 
 def main() -> int:
@@ -205,37 +204,46 @@ def main() -> int:
         rows = []
         env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
                "STRM_INFERENCE_THREADS": str(args.inference_threads), "STRM_STREAM_MAX_INFLIGHT": "16"}
+        per = SEQ_LEN + (8 if args.quick else 24)
+
+        def row(name, r):
+            rows.append((name, r))
+            print(rows[-1], flush=True)
+
+        def multi(srv, label):
+            before = batch_stats(srv)
+            r = many(srv, frames, args.streams, per, 1)
+            after = batch_stats(srv)
+            r["batch"] = f"{(after[0] - before[0]) / max(1.0, after[1] - before[1]):.1f}"
+            row(f"{args.streams} streams, {label}", r)
+
         srv = Server(work, work / "registry", env={**env, "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"},
                      name="batched").start(timeout=180)
         try:
             for gmp in (False, True):
                 for inflight in (1, args.inflight):
-                    r = single(srv, frames[:n], gmp, inflight)
                     mode = "lock-step" if inflight == 1 else f"pipelined x{inflight}"
-                    rows.append((f"1 stream, GMP {'on ' if gmp else 'off'}, {mode}", r))
-                    print(rows[-1], flush=True)
-            per = SEQ_LEN + (8 if args.quick else 24)
-            r = many(srv, frames, args.streams, per, 1)
-            r["batch"] = batch_histogram(srv)
-            rows.append((f"{args.streams} streams, micro-batching (max 32, 2 ms)", r))
-            print(rows[-1], flush=True)
+                    row(f"1 stream, GMP {'on ' if gmp else 'off'}, {mode}", single(srv, frames[:n], gmp, inflight))
+            for inflight in (1, args.inflight):
+                mode = "lock-step" if inflight == 1 else f"pipelined x{inflight}"
+                row(f"1 stream, GMP off, {mode}, 10 Hz (windows <= {int(n * 0.1 / 10) + 1})",
+                    single(srv, frames[:n], False, inflight, 0.1))
+            multi(srv, "micro-batching (max 32, 2 ms)")
             state = session_bytes(srv, frames)
         finally:
             report = srv.stop()
         assert report.get("torch_imported") is False, report
-        srv = Server(work, work / "registry", env={**env, "STRM_MAX_BATCH": "1", "STRM_MAX_WAIT_MS": "0"},
-                     name="unbatched").start(timeout=180)
-        try:
-            r = many(srv, frames, args.streams, per, 1)
-            r["batch"] = batch_histogram(srv)
-            rows.append((f"{args.streams} streams, no micro-batching (max 1)", r))
-            print(rows[-1], flush=True)
-        finally:
-            srv.stop()
+        for label, extra in (("micro-batching, 2 workers", {"STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2",
+                                                            "STRM_INFERENCE_WORKERS": "2"}),
+                             ("no micro-batching (max 1)", {"STRM_MAX_BATCH": "1", "STRM_MAX_WAIT_MS": "0"})):
+            srv = Server(work, work / "registry", env={**env, **extra}, name=label.split()[0]).start(timeout=180)
+            try:
+                multi(srv, label)
+            finally:
+                srv.stop()
         for mb in (32, 1):
-            r = core_only(work / "registry", frames, args.streams, per, mb, args.inference_threads)
-            rows.append((f"{args.streams} sessions in-process (no transport), max_batch {mb}", r))
-            print(rows[-1], flush=True)
+            row(f"{args.streams} sessions in-process (no transport), max_batch {mb}",
+                core_only(work / "registry", frames, args.streams, per, mb, args.inference_threads))
         print_table(rows, state)
     finally:
         shutil.rmtree(work, ignore_errors=True)

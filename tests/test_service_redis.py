@@ -7,7 +7,6 @@ prefix per run, removed afterwards).
 from __future__ import annotations
 
 import queue
-import threading
 import uuid
 
 import cv2
