@@ -1,0 +1,84 @@
+# Envoy as the gRPC-aware L7 proxy in front of the replicas (docker-compose.yml).
+# gRPC: HTTP/2 to each replica, per-request (per-stream) round robin, active grpc.health.v1 checks
+# and outlier ejection, so a lost replica leaves the pool within seconds; a client whose stream
+# died resumes its session (same session_id) on whichever replica the next stream lands.
+# REST: HTTP/1.1 round robin with /readyz health checks.
+static_resources:
+  listeners:
+  - name: grpc
+    address: {socket_address: {address: 0.0.0.0, port_value: 50051}}
+    filter_chains:
+    - filters:
+      - name: envoy.filters.network.http_connection_manager
+        typed_config:
+          "@type": type.googleapis.com/envoy.extensions.filters.network.http_connection_manager.v3.HttpConnectionManager
+          stat_prefix: grpc
+          codec_type: HTTP2
+          stream_idle_timeout: 300s
+          http2_protocol_options: {max_concurrent_streams: 1000}
+          route_config:
+            name: grpc
+            virtual_hosts:
+            - name: strm
+              domains: ["*"]
+              routes:
+              - match: {prefix: "/", grpc: {}}
+                route:
+                  cluster: strm_grpc
+                  timeout: 0s            # streams live as long as the drive
+                  retry_policy: {retry_on: "unavailable,reset,connect-failure", num_retries: 2}
+          http_filters:
+          - name: envoy.filters.http.router
+            typed_config: {"@type": type.googleapis.com/envoy.extensions.filters.http.router.v3.Router}
+  - name: rest
+    address: {socket_address: {address: 0.0.0.0, port_value: 8080}}
+    filter_chains:
+    - filters:
+      - name: envoy.filters.network.http_connection_manager
+        typed_config:
+          "@type": type.googleapis.com/envoy.extensions.filters.network.http_connection_manager.v3.HttpConnectionManager
+          stat_prefix: rest
+          codec_type: AUTO
+          route_config:
+            name: rest
+            virtual_hosts:
+            - name: strm
+              domains: ["*"]
+              routes:
+              - match: {prefix: "/"}
+                route: {cluster: strm_rest, timeout: 300s}
+          http_filters:
+          - name: envoy.filters.http.router
+            typed_config: {"@type": type.googleapis.com/envoy.extensions.filters.http.router.v3.Router}
+  clusters:
+  - name: strm_grpc
+    type: STRICT_DNS
+    lb_policy: ROUND_ROBIN
+    connect_timeout: 1s
+    typed_extension_protocol_options:
+      envoy.extensions.upstreams.http.v3.HttpProtocolOptions:
+        "@type": type.googleapis.com/envoy.extensions.upstreams.http.v3.HttpProtocolOptions
+        explicit_http_config: {http2_protocol_options: {}}
+    health_checks:
+    - {timeout: 1s, interval: 2s, unhealthy_threshold: 2, healthy_threshold: 1, grpc_health_check: {}}
+    outlier_detection: {consecutive_5xx: 3, consecutive_gateway_failure: 2, base_ejection_time: 10s}
+    load_assignment:
+      cluster_name: strm_grpc
+      endpoints:
+      - lb_endpoints:
+        - endpoint: {address: {socket_address: {address: strm-1, port_value: 50051}}}
+        - endpoint: {address: {socket_address: {address: strm-2, port_value: 50051}}}
+  - name: strm_rest
+    type: STRICT_DNS
+    lb_policy: ROUND_ROBIN
+    connect_timeout: 1s
+    health_checks:
+    - {timeout: 1s, interval: 2s, unhealthy_threshold: 2, healthy_threshold: 1, http_health_check: {path: /readyz}}
+    load_assignment:
+      cluster_name: strm_rest
+      endpoints:
+      - lb_endpoints:
+        - endpoint: {address: {socket_address: {address: strm-1, port_value: 8080}}}
+        - endpoint: {address: {socket_address: {address: strm-2, port_value: 8080}}}
+admin:
+  address: {socket_address: {address: 127.0.0.1, port_value: 9901}}
