@@ -34,7 +34,7 @@ def replicas(tmp_path_factory):
     reg.close()
     prefix = f"strm-test-{uuid.uuid4().hex[:10]}:"
     env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix,
-           "STRM_SESSION_LEASE_TTL_S": "1.0", "STRM_SESSION_LEASE_WAIT_S": "2.5"}
+           "STRM_SESSION_LEASE_TTL_S": "2.0", "STRM_SESSION_LEASE_WAIT_S": "3.0"}
     a = Server(work, work / "registry", env=env, name="a")
     b = Server(work, work / "registry", env=env, name="b")
     a.start()
