@@ -24,6 +24,9 @@ COMMAND_MODULES = [
     "strm.commands.evaluate",
     "strm.commands.serve",
     "strm.commands.models",
+    "strm.commands.stream",
+    "strm.commands.localize",
+    "strm.commands.demo",
 ]
 
 

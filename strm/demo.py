@@ -1,0 +1,297 @@
+"""`strm demo`: the whole loop on one machine, from a simulated world to fixes streamed by a live service.
+
+    simulate a small world (tiny preset)  ->  build the HDF5 dataset  ->  train a small STRM (smoke preset)
+    ->  export the bundle (+ a satellite preview)  ->  start `strm serve` on loopback  ->  upload the bundle
+    over gRPC  ->  stream the held-out drive over gRPC with the client library (live fixes)  ->  accuracy
+    table (stream mode offline through strm.runtime, and the fixes the service returned, with the phone
+    GPS and retrieval baselines) and the report folder with its plots.
+
+Artifacts are cached under `CACHE/<key>/`, the key a hash of the configuration: a repeat run
+reuses the world, the dataset, the trained model and the bundle and only serves, streams and
+scores again. The service runs in a child process with a temporary registry and free ports,
+and never imports torch (its exit report says so).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+CACHE_VERSION = 1  # bump when the steps change what they write
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    drives: int = 4  # simulated days; the last one is held out
+    duration_s: float = 300.0
+    size: int = 64  # rendered video, FPP and GMP side
+    seed: int = 0
+    epochs: int | None = None  # None: the smoke preset's 15
+    stream_interval_s: float = 1.0
+    t_max_m: float = 20.0
+
+    @classmethod
+    def quick(cls) -> "DemoConfig":
+        """A minute-scale variant for tests: three 90 s days, two epochs."""
+        return cls(drives=3, duration_s=90.0, epochs=2)
+
+    def key(self) -> str:
+        blob = json.dumps({**asdict(self), "v": CACHE_VERSION}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+class Steps:
+    """Timing and cache bookkeeping for the printed log."""
+
+    def __init__(self, say):
+        self.say = say
+        self.times: dict[str, float] = {}
+        self.cached: list[str] = []
+
+    def run(self, name: str, done_marker: Path | None, fn):
+        if done_marker is not None and done_marker.exists():
+            self.cached.append(name)
+            self.say(f"[dim]· {name}: cached ({done_marker.parent})[/dim]")
+            return None
+        self.say(f"[bold cyan]▶ {name}[/bold cyan]")
+        t0 = time.perf_counter()
+        out = fn()
+        self.times[name] = time.perf_counter() - t0
+        if done_marker is not None:
+            done_marker.write_text(json.dumps({"seconds": self.times[name]}))
+        self.say(f"[green]✓ {name}[/green] in {self.times[name]:.1f} s")
+        return out
+
+
+# ----------------------------------------------------------------------------- the cached pipeline
+
+
+def simulate_world(cfg: DemoConfig, world: Path) -> None:
+    from strm.sim.simulate import SimConfig, simulate
+
+    if world.exists():
+        shutil.rmtree(world)
+    simulate(world, SimConfig(preset="tiny", drives=cfg.drives, seed=cfg.seed, duration_s=cfg.duration_s,
+                              size=(cfg.size, cfg.size), progress=False), overwrite=True)
+
+
+def build(cfg: DemoConfig, world: Path, dataset: Path) -> None:
+    from strm.data.pipeline import BuildConfig, build_dataset
+
+    drives = sorted((world / "drives").iterdir())
+    build_dataset(world / "region", drives, dataset,
+                  BuildConfig(fpp_size=(cfg.size, cfg.size), gmp_size_px=cfg.size, progress=False)).render()
+
+
+def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, held_out: str) -> None:
+    from strm.train import TrainConfig, train
+
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    train(TrainConfig(dataset=str(dataset), out=str(run_dir), preset="smoke", test_drives=[held_out], seed=cfg.seed,
+                      max_epochs=cfg.epochs))
+
+
+def export(run_dir: Path, bundle: Path, region_dir: Path) -> None:
+    from strm.checkpoint import load_checkpoint, read_checkpoint_metadata
+    from strm.export import export_bundle
+    from strm.preview import add_preview, render_region_preview
+
+    ckpt = run_dir / "best.safetensors"
+    _, extra = read_checkpoint_metadata(ckpt)
+    model, _ = load_checkpoint(ckpt)
+    region = tuple(extra["region_bbox"])
+    export_bundle(model, bundle, name="demo-town", region_bbox=region)
+    add_preview(bundle, render_region_preview(region_dir, region))
+
+
+# ----------------------------------------------------------------------------- the live service
+
+
+class LiveService:
+    """`strm serve` in a child process on loopback, with a temporary registry and fresh API keys."""
+
+    def __init__(self, workdir: Path):
+        self.workdir = workdir
+        self.admin_key = "demo-admin-" + secrets.token_hex(8)
+        self.client_key = "demo-client-" + secrets.token_hex(8)
+        keys = [{"name": "demo-admin", "sha256": hashlib.sha256(self.admin_key.encode()).hexdigest(), "scopes": ["admin"]},
+                {"name": "demo-client", "sha256": hashlib.sha256(self.client_key.encode()).hexdigest(),
+                 "scopes": ["localize"]}]
+        self.port_file = workdir / "ports.json"
+        self.log_path = workdir / "serve.log"
+        env = {**os.environ, "STRM_HOST": "127.0.0.1", "STRM_REST_PORT": "0", "STRM_GRPC_PORT": "0",
+               "STRM_REGISTRY_ROOT": str(workdir / "registry"), "STRM_API_KEYS": json.dumps(keys),
+               "STRM_SESSION_BACKEND": "memory", "STRM_SHUTDOWN_GRACE_S": "3"}
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "strm.cli", "serve", "--port-file", str(self.port_file)],
+                                     env=env, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT)
+        self.ports: dict = {}
+
+    def wait_ready(self, timeout_s: float = 120.0) -> None:
+        import httpx
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"strm serve exited with {self.proc.returncode}:\n{self.log_tail()}")
+            if not self.ports and self.port_file.exists():
+                self.ports = json.loads(self.port_file.read_text())
+            if self.ports:
+                try:
+                    if httpx.get(f"{self.rest}/readyz", timeout=2).status_code == 200:
+                        return
+                except httpx.HTTPError:
+                    pass
+            time.sleep(0.05)
+        raise TimeoutError(f"strm serve not ready in {timeout_s:.0f} s:\n{self.log_tail()}")
+
+    @property
+    def rest(self) -> str:
+        return f"http://127.0.0.1:{self.ports['rest']}"
+
+    @property
+    def grpc(self) -> str:
+        return f"127.0.0.1:{self.ports['grpc']}"
+
+    def log_tail(self) -> str:
+        return self.log_path.read_text(errors="replace")[-4000:] if self.log_path.exists() else ""
+
+    def stop(self) -> dict:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        try:
+            return json.loads(self.port_file.read_text())
+        except (OSError, ValueError):
+            return {}
+
+
+# ----------------------------------------------------------------------------- streaming and scoring
+
+
+def stream_frames(drive, interval_s: float):
+    """The frames stream-mode evaluation feeds (strm.evaluate.stream_drive): (indices, times)."""
+    from strm.data.sync import sample_frames
+
+    start = max(drive.frame_times[0], drive.rtk.t[0])
+    end = min(drive.frame_times[-1], drive.rtk.t[-1])
+    _, idx = sample_frames(drive.frame_times, start, end, interval_s, 0.5 * interval_s)
+    wanted = idx[idx >= 0]
+    return wanted, drive.frame_times[wanted]
+
+
+def served_result(offline, results):
+    """A DriveResult with the service's fixes in place of the offline ones (same frames, same truth)."""
+    from dataclasses import replace
+
+    from strm.runtime.geo import geodesic_distance_m
+
+    lat = np.array([r.fix.lat if r.ok else np.nan for r in results])
+    lon = np.array([r.fix.lon if r.ok else np.nan for r in results])
+    reported = np.array([r.fix.horizontal_accuracy_m if r.ok else np.nan for r in results])
+    err = np.where(offline.scored, geodesic_distance_m(offline.rtk_lat, offline.rtk_lon, lat, lon), np.nan)
+    return replace(offline, pred_lat=lat, pred_lon=lon, reported_m=reported,
+                   warming=np.array([r.warming for r in results]), error_m=err, phone_lat=None, phone_lon=None,
+                   phone_error_m=None, retrieval_lat=None, retrieval_lon=None, retrieval_error_m=None, samples=[])
+
+
+def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: bool = False, console=None) -> dict:
+    from rich.console import Console
+
+    console = console or Console()
+    say = console.print
+    t_start = time.perf_counter()
+    root = Path(cache_root) / cfg.key()
+    if fresh and root.exists():
+        shutil.rmtree(root)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    world, dataset, run_dir, bundle = root / "world", root / "dataset.h5", root / "run", root / "bundle"
+    report = Path(out) if out else root / "report"
+    steps = Steps(say)
+    say(f"[bold]strm demo[/bold]: {cfg.drives} simulated drives × {cfg.duration_s:.0f} s at {cfg.size}px, "
+        f"smoke-preset model; cache {root}")
+
+    steps.run("simulate the world", root / "world.done", lambda: simulate_world(cfg, world))
+    drives = sorted((world / "drives").iterdir())
+    held = drives[-1]
+    steps.run("build the dataset", root / "dataset.done", lambda: build(cfg, world, dataset))
+    steps.run(f"train (held out: {held.name})", root / "train.done", lambda: train_model(cfg, dataset, run_dir, held.name))
+    steps.run("export the bundle", root / "bundle.done", lambda: export(run_dir, bundle, world / "region"))
+
+    from strm.data.drive import iter_frames, load_drive
+    from strm.evaluate import ModelRun, evaluate_models
+    from strm.report import table, write_report
+    from strm.commands.stream import stream_with_display
+    from strm_client import Client, Frame
+    from strm_client.frames import encode_rgb
+
+    runs = steps.run("stream-mode evaluation through strm.runtime", None, lambda: evaluate_models(
+        {"transformer": [str(bundle)]}, [held], stream_interval_s=cfg.stream_interval_s, dataset=str(dataset),
+        retrieval=True, progress=False))
+
+    tmp = Path(tempfile.mkdtemp(prefix="strm-demo-"))
+    service = LiveService(tmp)
+    try:
+        steps.run("start strm serve on loopback", None, service.wait_ready)
+        say(f"  REST {service.rest}  gRPC {service.grpc}  operator page {service.rest}/", soft_wrap=True)
+        with Client(service.grpc, api_key=service.admin_key) as admin:
+            model = steps.run("upload the bundle over gRPC", None, lambda: admin.upload_model(bundle, aliases=["production"]))
+        say(f"  registered {model.ref} {model.aliases}, region {model.region}")
+
+        drive = load_drive(held)
+        wanted, times = stream_frames(drive, cfg.stream_interval_s)
+
+        def frames():
+            for (_, rgb), t in zip(iter_frames(drive.video, wanted), times):
+                data, enc, w, h = encode_rgb(rgb, "png")  # lossless: the served fixes must match offline ones
+                yield Frame(float(t), data, enc, w, h)
+
+        centre = ((model.region.min_lat + model.region.max_lat) / 2, (model.region.min_lon + model.region.max_lon) / 2)
+        with Client(service.grpc, api_key=service.client_key) as client:
+            stream = client.stream(frames(), prior=centre, gmp="every_n", gmp_every_n=30)
+            results = steps.run(f"stream {held.name} over gRPC ({len(times)} frames)", None,
+                                lambda: stream_with_display(stream, len(times), quiet=False, print_every=max(1, len(times) // 12),
+                                                            console=console))
+        exit_report = service.stop()
+    finally:
+        if service.proc.poll() is None:
+            service.stop()
+
+    offline = runs[0].results[0]
+    served = ModelRun("transformer (served, gRPC)", service.grpc, bundle, [served_result(offline, results)])
+    gap = np.nanmax(np.abs(np.c_[served.results[0].pred_lat - offline.pred_lat,
+                                 served.results[0].pred_lon - offline.pred_lon])) * 111_320.0
+    metrics = write_report(report, [*runs, served], world / "region", t_max_m=cfg.t_max_m,
+                           extra={"demo": {**asdict(cfg), "key": cfg.key(), "served_session": stream.session_id,
+                                           "served_vs_offline_max_m": float(gap)}})
+    shutil.rmtree(tmp, ignore_errors=True)
+    total = time.perf_counter() - t_start
+    console.file.flush()
+    print("\n" + table(metrics["methods"], cfg.t_max_m), flush=True)  # plain: a markdown table must not wrap
+    say(f"\nserved fixes vs offline stream mode: max difference {gap:.3f} m over {len(results)} frames; "
+        f"the serving process imported torch: {exit_report.get('torch_imported')}")
+    say(f"report: {report}/report.md (lpc.png, deviation.png, tracks.png, gmp_grid.png, metrics.json)")
+    say(f"total {total:.1f} s" + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""))
+    return {"metrics": metrics, "report": str(report), "seconds": total, "cached": steps.cached,
+            "served_vs_offline_max_m": float(gap), "torch_imported": exit_report.get("torch_imported"),
+            "session_id": stream.session_id, "results": len(results)}
