@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from service import images
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy
+from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy, StoreUnavailable
 from service.metrics import Metrics
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.sessions import (
@@ -111,6 +111,7 @@ class Attachment:
     owner: str
     worker: int
     lost: bool = False
+    lost_reason: STRMError | None = None  # why, when not another stream's lease (SessionBusy)
     resumed: bool = False
     pending: set = field(default_factory=set)
 
@@ -495,7 +496,10 @@ class LocalizationCore:
         except STRMError:
             pass
         finally:
-            await asyncio.to_thread(self.store.release, att.session_id, att.owner)
+            try:
+                await asyncio.to_thread(self.store.release, att.session_id, att.owner)
+            except StoreUnavailable as exc:  # the lease lapses by itself
+                log.warning("releasing session %s failed: %s", att.session_id, exc)
 
     def on_drain(self, att: Attachment, hook: Callable[[], None]) -> None:
         self._drain_hooks[id(att)] = hook
@@ -734,18 +738,25 @@ class LocalizationCore:
             if not job.att.state.ephemeral and job.out is not None:
                 seen[id(job.att)] = job.att
         for att in seen.values():
-            if att.lost:
-                continue
-            try:
-                nbytes = self.store.save(att.state, att.owner)
-                self.metrics.session_bytes.observe(nbytes)
-            except SessionBusy as exc:
-                att.lost = True
-                for job in batch:
-                    if job.att is att:
-                        job.out = self._error_out(job, exc)
-            except Exception as exc:  # the store is down: the fix is fine, the resume point is not
-                log.warning("saving session %s failed: %s", att.session_id, exc)
+            # An answer goes out only once the state that produced it is stored: a frame whose state
+            # could not be written is answered with the reason (ABORTED / UNAVAILABLE) and is resent
+            # by the client after it resumes, so no fix is lost or counted twice.
+            exc = (att.lost_reason or SessionBusy(att.session_id)) if att.lost else None
+            if exc is None:
+                try:
+                    nbytes = self.store.save(att.state, att.owner)
+                    self.metrics.session_bytes.observe(nbytes)
+                    continue
+                except SessionBusy as busy:
+                    exc = busy
+                except Exception as down:  # the store is down: the resume point is not written
+                    log.warning("saving session %s failed: %s", att.session_id, down)
+                    exc = StoreUnavailable(f"{down if isinstance(down, StoreUnavailable) else f'the session store failed: {down}'}"
+                                           f" (frame not processed; resume with session_id={att.session_id})")
+                att.lost, att.lost_reason = True, exc
+            for job in batch:
+                if job.att is att and job.out is not None:
+                    job.out = self._error_out(job, exc)
 
     # -- registry pass-through (blocking; the adapters run these in a thread)
 

@@ -40,3 +40,11 @@ class ModelUnavailable(STRMError):
 
 class NotReady(STRMError):
     """The registry is not loaded yet, or the server is draining."""
+
+
+class StoreUnavailable(NotReady):
+    """The shared session store (Redis) cannot be reached; the call can be retried once it is back."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0):
+        self.retry_after_s = retry_after_s
+        super().__init__(message)

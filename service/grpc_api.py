@@ -250,7 +250,7 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
                 slots.release()
                 yield lpb.StreamLocalizeResponse(result=result_pb(out))
                 if att.lost:
-                    ended = SessionBusy(att.session_id)
+                    ended = att.lost_reason or SessionBusy(att.session_id)
                     break
             if ended is None and malformed:  # the frames before it were answered; the stream cannot go on
                 ended = _malformed(malformed[0], "StreamLocalizeRequest")

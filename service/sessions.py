@@ -19,6 +19,7 @@ Redis keys (`prefix` from settings, unique per deployment or test run):
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import secrets
@@ -29,7 +30,7 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from service.errors import SessionBusy
+from service.errors import SessionBusy, StoreUnavailable
 from strm.errors import Overloaded, SessionNotFound, ValidationFailed
 from strm.runtime.buffer import WindowBuffer
 
@@ -308,6 +309,21 @@ return 0
 """
 
 
+def _redis_down(method):
+    """Redis unreachable (down, restarting, loading) -> StoreUnavailable: UNAVAILABLE / 503, retry later."""
+
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        import redis
+
+        try:
+            return method(self, *args, **kwargs)
+        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError) as exc:
+            raise StoreUnavailable(f"the session store (Redis) is unavailable: {exc}; retry shortly") from exc
+
+    return call
+
+
 class RedisSessionStore:
     """Sessions shared by replicas. Every write checks the lease inside one Lua script."""
 
@@ -332,6 +348,7 @@ class RedisSessionStore:
     def _now_ms() -> int:
         return int(time.time() * 1000)
 
+    @_redis_down
     def create(self, state: SessionState, owner: str) -> None:
         rc = self._create(
             keys=self._keys(state.session_id),
@@ -342,6 +359,7 @@ class RedisSessionStore:
         if rc == -2:
             raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
 
+    @_redis_down
     def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState:
         deadline = time.monotonic() + wait_s
         keys = self._keys(session_id)[:2]
@@ -357,6 +375,7 @@ class RedisSessionStore:
                 raise SessionBusy(session_id, retry_after_s=max(0.1, pttl_s))
             time.sleep(min(left, max(0.02, min(pttl_s, 0.25))))  # poll the lease until it lapses or is released
 
+    @_redis_down
     def save(self, state: SessionState, owner: str) -> None:
         now = self._now_ms()
         blob = state.to_bytes()
@@ -366,19 +385,23 @@ class RedisSessionStore:
             raise SessionBusy(state.session_id)
         return len(blob)
 
+    @_redis_down
     def renew(self, session_id: str, owner: str) -> bool:
         now = self._now_ms()
         return bool(self._renew(keys=self._keys(session_id), args=[owner, self.lease_ms, self.ttl_ms, now + self.ttl_ms, session_id]))
 
+    @_redis_down
     def release(self, session_id: str, owner: str) -> None:
         self._release(keys=[self._keys(session_id)[1]], args=[owner])
 
+    @_redis_down
     def peek(self, session_id: str) -> SessionState:
         value = self.redis.get(self._keys(session_id)[0])
         if value is None:
             raise SessionNotFound(f"session {session_id} is unknown or expired")
         return SessionState.from_bytes(value)
 
+    @_redis_down
     def delete(self, session_id: str) -> bool:
         state, lease, index = self._keys(session_id)
         pipe = self.redis.pipeline()
@@ -386,6 +409,7 @@ class RedisSessionStore:
         pipe.zrem(index, session_id)
         return bool(pipe.execute()[0])
 
+    @_redis_down
     def count(self) -> int:
         index = self._keys("x")[2]
         pipe = self.redis.pipeline()
@@ -393,6 +417,7 @@ class RedisSessionStore:
         pipe.zcard(index)
         return int(pipe.execute()[1])
 
+    @_redis_down
     def sweep(self) -> int:
         return int(self.redis.zremrangebyscore(self._keys("x")[2], "-inf", self._now_ms()))
 
