@@ -17,6 +17,7 @@ with the Redis catalog every other instance's through pub/sub.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import shutil
@@ -38,7 +39,7 @@ from model_registry.records import ChangeEvent, ModelRecord, event
 from model_registry.store import ContentStore, GCReport
 from model_registry.validate import UploadLimits, copy_bundle_dir, extract_archive, inspect_staged, receive_stream
 from model_registry import versions as V
-from strm.errors import BundleError, ModelNotFound, STRMError, ValidationFailed, VersionExists
+from strm.errors import BundleError, ModelNotFound, STRMError, StorageFull, ValidationFailed, VersionExists
 from strm.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest, sha256_file
 from strm.runtime import Runtime
 
@@ -60,6 +61,13 @@ def warm_runtime(rt: Runtime) -> None:
 
 def _now_iso() -> str:
     return datetime.now(timezone.utc).isoformat()
+
+
+def _raise_if_disk_full(exc: OSError) -> None:
+    """ENOSPC / EDQUOT while staging or storing an upload -> StorageFull (the staging is removed after)."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        raise StorageFull(f"no space left on the registry's disk for this upload ({exc.strerror}); "
+                          "nothing was stored") from exc
 
 
 class Registry:
@@ -259,6 +267,9 @@ class Registry:
                 raise ValidationFailed(reasons, subject=str(path))
             _faults.point("received")
             return self._ingest(files, aliases)
+        except OSError as exc:
+            _raise_if_disk_full(exc)
+            raise
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
@@ -276,6 +287,9 @@ class Registry:
                 raise ValidationFailed(reasons, subject="upload")
             archive.unlink()
             return self._ingest(files, aliases)
+        except OSError as exc:
+            _raise_if_disk_full(exc)
+            raise
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 

@@ -39,6 +39,7 @@ STATUS_OF: dict[type, grpc.StatusCode] = {
     E.NoModelForPosition: SC.NOT_FOUND,
     E.SessionNotFound: SC.NOT_FOUND,
     E.Overloaded: SC.RESOURCE_EXHAUSTED,
+    E.StorageFull: SC.RESOURCE_EXHAUSTED,
     E.BundleError: SC.INTERNAL,
     Unauthenticated: SC.UNAUTHENTICATED,
     PermissionDenied: SC.PERMISSION_DENIED,

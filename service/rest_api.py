@@ -29,6 +29,7 @@ HTTP_OF: dict[type, int] = {
     E.NoModelForPosition: 404,
     E.SessionNotFound: 404,
     E.Overloaded: 503,
+    E.StorageFull: 507,
     E.BundleError: 500,
     Unauthenticated: 401,
     PermissionDenied: 403,

@@ -51,6 +51,10 @@ class BundleError(STRMError):
     """A model bundle cannot be loaded (missing file, bad manifest, sha256 mismatch)."""
 
 
+class StorageFull(STRMError):
+    """The registry's disk has no room for an upload; nothing was stored."""
+
+
 class DataFormatError(STRMError):
     """A raw input file (video, log, image) is malformed. Names the file and, for text, the line."""
 
