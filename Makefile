@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test bench soak clean
 
 $(STAMP): pyproject.toml clients/python/pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,8 +21,13 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~15 min on 2 cores.
 bench: $(STAMP)
-	$(BIN)/python bench/model_cpu.py
+	$(BIN)/python bench/suite.py
+
+# Not in CI: 10 minutes at 32 streams (RSS growth and error responses), bench/results/soak.json.
+soak: $(STAMP)
+	$(BIN)/python bench/soak.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

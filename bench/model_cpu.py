@@ -32,6 +32,37 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(samples) * 1e3
 
 
+def part_timings(model, rt, repeats: int = 20) -> list[tuple[str, float, float]]:
+    """(part, torch eager ms, onnxruntime ms) for one frame's parts, on the same weights."""
+    cfg = model.cfg
+    rng = np.random.default_rng(0)
+    frame = rng.random((1, 3, *cfg.fpp_size), dtype=np.float32)
+    window_frames = rng.random((cfg.seq_len, 3, *cfg.fpp_size), dtype=np.float32)
+    mu_window = rng.standard_normal((1, cfg.seq_len, cfg.latent_dim), dtype=np.float32)
+    latent = rng.standard_normal((1, cfg.latent_dim), dtype=np.float32)
+    t = {k: torch.from_numpy(v) for k, v in
+         dict(frame=frame, window_frames=window_frames, mu_window=mu_window, latent=latent).items()}
+
+    def torch_full():
+        mu = model.encode(t["window_frames"]).unsqueeze(0)
+        out = model.run_head(mu)
+        model.decode(out.latent[:, -1])
+
+    def ort_full():
+        mu = rt.encode(window_frames)[None]
+        out = rt.head(mu)
+        rt.decode(out.latent[:, -1])
+
+    with torch.inference_mode():
+        return [
+            ("encoder (1 frame)", timed(lambda: model.encode(t["frame"]), repeats), timed(lambda: rt.encode(frame), repeats)),
+            (f"head ({cfg.seq_len}-frame window)", timed(lambda: model.run_head(t["mu_window"]), repeats),
+             timed(lambda: rt.head(mu_window), repeats)),
+            ("decoder (1 GMP)", timed(lambda: model.decode(t["latent"]), repeats), timed(lambda: rt.decode(latent), repeats)),
+            ("full-window recompute", timed(torch_full, repeats), timed(ort_full, repeats)),
+        ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--arch", choices=["transformer", "rnn"], default="transformer")
@@ -43,34 +74,7 @@ def main() -> None:
     model = STRM(cfg).eval()
     with tempfile.TemporaryDirectory() as tmp:
         rt = Runtime(export_bundle(model, f"{tmp}/bundle"))
-        rng = np.random.default_rng(0)
-        frame = rng.random((1, 3, 128, 128), dtype=np.float32)
-        window_frames = rng.random((cfg.seq_len, 3, 128, 128), dtype=np.float32)
-        mu_window = rng.standard_normal((1, cfg.seq_len, cfg.latent_dim), dtype=np.float32)
-        latent = rng.standard_normal((1, cfg.latent_dim), dtype=np.float32)
-        t = {k: torch.from_numpy(v) for k, v in
-             dict(frame=frame, window_frames=window_frames, mu_window=mu_window, latent=latent).items()}
-
-        def torch_full():
-            mu = model.encode(t["window_frames"]).unsqueeze(0)
-            out = model.run_head(mu)
-            model.decode(out.latent[:, -1])
-
-        def ort_full():
-            mu = rt.encode(window_frames)[None]
-            out = rt.head(mu)
-            rt.decode(out.latent[:, -1])
-
-        with torch.inference_mode():
-            rows = [
-                ("encoder (1 frame)", timed(lambda: model.encode(t["frame"]), args.repeats),
-                 timed(lambda: rt.encode(frame), args.repeats)),
-                (f"head ({cfg.seq_len}-frame window)", timed(lambda: model.run_head(t["mu_window"]), args.repeats),
-                 timed(lambda: rt.head(mu_window), args.repeats)),
-                ("decoder (1 GMP)", timed(lambda: model.decode(t["latent"]), args.repeats),
-                 timed(lambda: rt.decode(latent), args.repeats)),
-                ("full-window recompute", timed(torch_full, args.repeats), timed(ort_full, args.repeats)),
-            ]
+        rows = part_timings(model, rt, args.repeats)
     enc, head, dec = (rows[i][2] for i in range(3))
     print(f"STRM {cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters, 128x128, "
           f"torch {torch.__version__} ({torch.get_num_threads()} threads), {platform.processor() or platform.machine()}")

@@ -65,41 +65,37 @@ def report(label: str, ns: list[int]) -> dict:
     return row
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--regions", type=int, default=100_000)
-    ap.add_argument("--queries", type=int, default=100_000)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
-    rng = random.Random(args.seed)
-    regions = nested_regions(args.regions, rng)
-    campuses = [b for k, b in regions if k.startswith("campus")]
-    queries = []
-    for i in range(args.queries):
+def measure(regions: int = 100_000, queries: int = 100_000, seed: int = 0, quiet: bool = False) -> dict:
+    """Register `regions` nested regions, then time `queries` resolves; -> the figures (microseconds)."""
+    rng = random.Random(seed)
+    regs = nested_regions(regions, rng)
+    campuses = [b for k, b in regs if k.startswith("campus")]
+    qs = []
+    for i in range(queries):
         if i % 2 == 0 and campuses:
             b = rng.choice(campuses)
-            queries.append((rng.uniform(b[0], b[2]), rng.uniform(b[1], b[3])))
+            qs.append((rng.uniform(b[0], b[2]), rng.uniform(b[1], b[3])))
         else:
-            queries.append((rng.uniform(-50, 68), rng.uniform(-175, 173)))
+            qs.append((rng.uniform(-50, 68), rng.uniform(-175, 173)))
 
     ix = TileIndex()
     perf = time.perf_counter_ns
     gc.disable()
     try:
         reg_ns = []
-        for key, b in regions:
+        for key, b in regs:
             t0 = perf()
             ix.add(key, b, key)
             reg_ns.append(perf() - t0)
         res_ns = []
         hits = 0
-        for lat, lon in queries:
+        for lat, lon in qs:
             t0 = perf()
             found = ix.resolve(lat, lon)
             res_ns.append(perf() - t0)
             hits += bool(found)
         bbox_ns = []
-        for lat, lon in queries[: min(2000, len(queries))]:
+        for lat, lon in qs[: min(2000, len(qs))]:
             t0 = perf()
             ix.resolve_bbox(lat, lon, min(lat + 0.2, 85.0), min(lon + 0.2, 180.0))
             bbox_ns.append(perf() - t0)
@@ -107,18 +103,37 @@ def main(argv: list[str] | None = None) -> int:
         gc.enable()
 
     st = ix.stats()
-    print(f"tile index: {st.regions} regions, {st.buckets} buckets, populated zooms {list(st.zooms)}; "
-          f"python {sys.version.split()[0]}")
-    r_reg = report("register (TileIndex.add)", reg_ns)
-    r_res = report("resolve(lat, lon)", res_ns)
-    report("resolve_bbox (0.2 deg box)", bbox_ns)
-    print(f"resolve hit rate: {hits / len(queries):.1%}")
-    ok_res = r_res["p99"] <= TARGET_RESOLVE_P99_US
-    ok_reg = r_reg["p99"] <= TARGET_REGISTER_P99_US
-    print(f"target p99 resolve <= {TARGET_RESOLVE_P99_US:.0f} us: {'met' if ok_res else 'MISSED'}; "
-          f"target register <= {TARGET_REGISTER_P99_US:.0f} us (p99): {'met' if ok_reg else 'MISSED'}")
-    return 0
+    if not quiet:
+        print(f"tile index: {st.regions} regions, {st.buckets} buckets, populated zooms {list(st.zooms)}; "
+              f"python {sys.version.split()[0]}")
+    show = (lambda *a: None) if quiet else report
+    out = {"regions": st.regions, "queries": len(qs), "buckets": st.buckets,
+           "register_us": (show("register (TileIndex.add)", reg_ns) or _summary(reg_ns)),
+           "resolve_us": (show("resolve(lat, lon)", res_ns) or _summary(res_ns)),
+           "resolve_bbox_us": (show("resolve_bbox (0.2 deg box)", bbox_ns) or _summary(bbox_ns)),
+           "hit_rate": hits / len(qs)}
+    out["resolve_target_met"] = out["resolve_us"]["p99"] <= TARGET_RESOLVE_P99_US
+    out["register_target_met"] = out["register_us"]["p99"] <= TARGET_REGISTER_P99_US
+    return out
 
+
+def _summary(ns: list[int]) -> dict:
+    us = sorted(v / 1000 for v in ns)
+    return {"mean": statistics.fmean(us), "p50": percentile(us, 0.50), "p99": percentile(us, 0.99),
+            "p99.9": percentile(us, 0.999), "max": us[-1]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--regions", type=int, default=100_000)
+    ap.add_argument("--queries", type=int, default=100_000)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    r = measure(args.regions, args.queries, args.seed)
+    print(f"resolve hit rate: {r['hit_rate']:.1%}")
+    print(f"target p99 resolve <= {TARGET_RESOLVE_P99_US:.0f} us: {'met' if r['resolve_target_met'] else 'MISSED'}; "
+          f"target register <= {TARGET_REGISTER_P99_US:.0f} us (p99): {'met' if r['register_target_met'] else 'MISSED'}")
+    return 0
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -17,17 +17,11 @@ from pathlib import Path
 from strm.sim.simulate import SimConfig, simulate
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="campus")
-    ap.add_argument("--duration-s", type=float, default=3600.0)
-    ap.add_argument("--fps", type=float, default=1.0)
-    ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--budget-s", type=float, default=120.0)
-    args = ap.parse_args()
+def measure(preset: str = "campus", duration_s: float = 3600.0, fps: float = 1.0, size: int = 128,
+            budget_s: float = 120.0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = SimConfig(preset=args.preset, drives=1, seed=0, duration_s=args.duration_s, fps=args.fps,
-                        size=(args.size, args.size), progress=False)
+        cfg = SimConfig(preset=preset, drives=1, seed=0, duration_s=duration_s, fps=fps,
+                        size=(size, size), progress=False)
         start = time.perf_counter()
         meta = simulate(Path(tmp) / "world", cfg)
         seconds = time.perf_counter() - start
@@ -38,8 +32,8 @@ def main() -> None:
         from strm.sim.world import generate_world
         import numpy as np
 
-        world = generate_world(PRESETS[args.preset], 0)
-        cam = Camera(world, args.size, args.size)
+        world = generate_world(PRESETS[preset], 0)
+        cam = Camera(world, size, size)
         rng = np.random.default_rng(0)
         look, movers = Appearance.random(rng), Movers.random(world, rng)
         x0 = float(world.nodes[0])
@@ -47,12 +41,21 @@ def main() -> None:
         for i in range(200):
             cam.render(x0 + 1.5, x0 + 0.3 * i, 0.0, look, movers, float(i), rng)
         render_ms = (time.perf_counter() - t) / 200 * 1000
-    result = {"preset": args.preset, "duration_s": args.duration_s, "fps": args.fps, "size": args.size,
-              "frames": frames, "seconds": round(seconds, 1), "frames_per_s": round(frames / seconds, 1),
-              "render_ms_per_frame": round(render_ms, 2), "budget_s": args.budget_s,
-              "within_budget": seconds <= args.budget_s}
-    print(json.dumps(result, indent=2))
+    return {"preset": preset, "duration_s": duration_s, "fps": fps, "size": size,
+            "frames": frames, "seconds": round(seconds, 1), "frames_per_s": round(frames / seconds, 1),
+            "render_ms_per_frame": round(render_ms, 2), "budget_s": budget_s,
+            "within_budget": seconds <= budget_s}
 
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="campus")
+    ap.add_argument("--duration-s", type=float, default=3600.0)
+    ap.add_argument("--fps", type=float, default=1.0)
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--budget-s", type=float, default=120.0)
+    args = ap.parse_args()
+    print(json.dumps(measure(args.preset, args.duration_s, args.fps, args.size, args.budget_s), indent=2))
 
 if __name__ == "__main__":
     main()

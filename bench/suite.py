@@ -1,0 +1,582 @@
+"""`make bench`: every figure of BENCHMARKS.md, measured in one run on this machine.
+
+    .venv/bin/python bench/suite.py [--quick] [--only streaming,peer,...] [--out bench/results]
+
+Sections (each writes bench/results/<section>.json with the machine and the date):
+  machine    CPU, cores, load, library versions
+  gemm       fp32 GEMM GFLOP/s with numpy and onnxruntime, 1 thread and all cores: the machine's limit
+  flops      FLOPs per streamed frame, counted from the paper-size bundle's ONNX graphs (bench/flops.py)
+  parts      per-frame cost of encoder / head / decoder, torch eager vs onnxruntime (bench/model_cpu.py)
+  streaming  `strm serve` over gRPC loopback: 1 stream FPS and p50/p99, 1 / 8 / 64 concurrent streams,
+             bytes per session, and 64 sessions straight into the core (bench/service_stream.py)
+  peer       the naive peer on the same frames and weights: a TorchServe-style handler that decodes the
+             frame, then recomputes the whole 24-frame window in torch eager for every frame
+  registry   resolve latency at 100,000 regions (bench/registry.py), model cold load, upload validation
+             of the paper-size bundle
+  training   training samples/s on CPU (one sample = one 24-frame window)
+  simulate   simulator frames/s (bench/simulate_speed.py), short drive
+Then BENCHMARKS.md is written from the JSON files, with the ratios and targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as dt
+import json
+import os
+import platform
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "bench"))
+sys.path.insert(0, str(REPO))
+
+import service_stream as ss  # noqa: E402
+from service_support import drive_frames, jpeg  # noqa: E402
+
+RESULTS = REPO / "bench" / "results"
+CACHE = REPO / "artifacts" / "bench-suite"
+SEQ_LEN = ss.SEQ_LEN
+SECTIONS = ("machine", "gemm", "flops", "parts", "streaming", "peer", "registry", "training", "simulate")
+TARGET_PEER_GMP_OFF, TARGET_PEER_GMP_ON, TARGET_PEAK_FRACTION = 5.0, 2.0, 0.40
+
+
+def now_iso() -> str:
+    return dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        mem = f"{int(Path('/proc/meminfo').read_text().split()[1]) / 1e6:.0f} GB"
+    except (OSError, ValueError, IndexError):
+        pass
+    import onnxruntime as ort
+
+    versions = {"python": sys.version.split()[0], "numpy": np.__version__, "onnxruntime": ort.__version__}
+    try:
+        import torch
+
+        versions["torch"] = torch.__version__
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except ImportError:
+        gpu = None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"host": platform.node(), "cpu": cpu, "cores": cores, "memory": mem, "os": platform.platform(),
+            "load_avg_at_start": list(os.getloadavg()), "gpu": gpu, "versions": versions}
+
+
+def stamp(payload: dict, m: dict) -> dict:
+    return {"machine": {k: m[k] for k in ("host", "cpu", "cores")}, "date": now_iso(), **payload}
+
+
+# ----------------------------------------------------------------------------- the machine's limit
+
+
+def gemm(quick: bool) -> dict:
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    n = 1024
+    a = np.random.default_rng(0).standard_normal((n, n), dtype=np.float32)
+    b = np.random.default_rng(1).standard_normal((n, n), dtype=np.float32)
+    flop = 2.0 * n ** 3
+    reps = 5 if quick else 12
+
+    def best(fn):
+        fn()
+        return min(_timed(fn) for _ in range(reps))
+
+    out = {"n": n, "numpy_all_threads_gflops": flop / best(lambda: a @ b) / 1e9}
+    try:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1):
+            out["numpy_1_thread_gflops"] = flop / best(lambda: a @ b) / 1e9
+    except ImportError:
+        pass
+    graph = helper.make_graph([helper.make_node("MatMul", ["A", "B"], ["C"])], "gemm",
+                              [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n]),
+                               helper.make_tensor_value_info("B", TensorProto.FLOAT, [n, n])],
+                              [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = min(model.ir_version, 9)
+    blob = model.SerializeToString()
+    onnx.checker.check_model(model)
+    for threads, key in ((1, "ort_1_thread_gflops"), (0, "ort_all_threads_gflops")):
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        sess = ort.InferenceSession(blob, so, providers=["CPUExecutionProvider"])
+        out[key] = flop / best(lambda: sess.run(None, {"A": a, "B": b})) / 1e9
+    out["peak_gflops"] = max(v for k, v in out.items() if k.endswith("all_threads_gflops"))
+    out["peak_1_thread_gflops"] = max(v for k, v in out.items() if k.endswith("1_thread_gflops"))
+    return out
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+# ----------------------------------------------------------------------------- model and bundle
+
+
+def paper_model_and_bundle():
+    """The paper-size STRM (seed 0) and its bundle, exported from that very model (cached)."""
+    import torch
+
+    from strm.export import export_bundle
+    from strm.model import STRM, STRMConfig
+
+    CACHE.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    model = STRM(STRMConfig(norm_bbox=ss.NORM)).eval()
+    bundle = CACHE / "paper-bundle"
+    weights = CACHE / "paper-weights.pt"
+    if weights.exists() and (bundle / "manifest.json").exists():
+        model.load_state_dict(torch.load(weights, weights_only=True))
+    else:
+        shutil.rmtree(bundle, ignore_errors=True)
+        print(f"exporting a paper-size STRM ({model.num_parameters() / 1e6:.1f} M parameters)", flush=True)
+        export_bundle(model, bundle, name="sf", version=1)
+        torch.save(model.state_dict(), weights)
+    return model, bundle
+
+
+def bundle_bytes(bundle: Path) -> int:
+    return sum(f.stat().st_size for f in bundle.iterdir())
+
+
+# ----------------------------------------------------------------------------- streaming (ours)
+
+
+def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
+    from service_support import Server
+
+    n = 100 if quick else 200
+    per = SEQ_LEN + (8 if quick else 16)
+    work = Path(tempfile.mkdtemp(prefix="strm-suite-"))
+    rows: dict[str, dict] = {}
+    try:
+        ss.register(work / "registry", bundle)
+        env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
+               "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"}
+        srv = Server(work, work / "registry", env=env, name="suite").start(timeout=240)
+        try:
+            rows["1 stream, GMP off, lock-step"] = ss.single(srv, frames[:n], False, 1)
+            rows["1 stream, GMP off, pipelined x8"] = ss.single(srv, frames[:n], False, 8)
+            rows["1 stream, GMP every frame, pipelined x8"] = ss.single(srv, frames[:n], True, 8)
+            for k in (1, 8, 64):
+                before = ss.batch_stats(srv)
+                r = ss.many(srv, frames, k, per, 1)
+                after = ss.batch_stats(srv)
+                r["batch"] = (after[0] - before[0]) / max(1.0, after[1] - before[1])
+                rows[f"{k} concurrent streams, GMP off"] = r
+                print(k, r, flush=True)
+            state = ss.session_bytes(srv, frames)
+        finally:
+            report = srv.stop()
+        assert report.get("torch_imported") is False, report
+        core = ss.core_only(work / "registry", frames, 64, per, 32, 1)
+        core["batch"] = float(core["batch"])
+        rows["64 sessions in-process (no transport), max_batch 32"] = core
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    for r in rows.values():
+        for k in ("p50", "p99"):
+            if isinstance(r.get(k), float) and np.isnan(r[k]):
+                r[k] = None
+    return {"rows": rows, "session": {k: state[k] for k in ("state_bytes", "buffer_entries", "recent_frames", "frames")},
+            "frames_per_single_run": n, "frames_per_stream_multi": per,
+            "settings": "max_batch 32, max_wait 2 ms, 1 inference worker, 1 onnxruntime thread; client on the same host"}
+
+
+# ----------------------------------------------------------------------------- the naive peer
+
+
+class NaivePeerHandler:
+    """What a plain TorchServe handler for this model does: for every incoming frame, decode and
+    preprocess it, then run the model on the stream's whole 24-frame window in torch eager (no
+    encoder cache, no onnxruntime), postprocess to lat/lon (+ a PNG GMP)."""
+
+    def __init__(self, model, manifest, gmp: bool):
+        self.model, self.m, self.gmp = model, manifest, gmp
+        self.windows: dict[str, deque] = {}
+
+    def preprocess(self, data: bytes):
+        import cv2
+        import torch
+
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        rgb = cv2.resize(rgb, (self.m.fpp.width, self.m.fpp.height), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) * self.m.fpp.scale)
+
+    def handle(self, batch: list[tuple[str, bytes]]) -> list[dict]:
+        import torch
+
+        from service import images
+
+        xs = []
+        for sid, data in batch:
+            w = self.windows.setdefault(sid, deque(maxlen=self.m.seq_len))
+            w.append(self.preprocess(data))
+            xs.append(torch.stack(list(w)))
+        with torch.inference_mode():
+            mu = self.model.encode(torch.cat(xs))  # every frame of every window, every time
+            seqs = mu.split([len(x) for x in xs])
+            out = []
+            for s in seqs:  # windows differ in length while warming; full windows batch in one call
+                h = self.model.run_head(s[None])
+                r = {"coords": h.coords[0, -1].tolist()}
+                if self.gmp:
+                    img = self.model.decode(h.latent[:, -1])[0].clamp(0, 1).mul(255).byte().permute(1, 2, 0).numpy()
+                    r["gmp"] = images.encode(np.ascontiguousarray(img), images.PNG)
+                out.append(r)
+        b = self.m.norm_bbox
+        for r in out:
+            y, x = r["coords"]
+            r["lat"], r["lon"] = b.min_lat + y * (b.max_lat - b.min_lat), b.min_lon + x * (b.max_lon - b.min_lon)
+        return out
+
+
+def peer(model, bundle: Path, frames: list[bytes], quick: bool) -> dict:
+    import torch
+
+    from strm.manifest import read_manifest
+    from strm.runtime import Runtime, StreamLocalizer
+
+    m = read_manifest(bundle)
+    torch.set_num_threads(os.cpu_count() or 1)
+    n = 12 if quick else 30
+    out = {"torch_threads": torch.get_num_threads()}
+    # same weights: the peer's fix on a full window equals the streaming runtime's
+    sl = StreamLocalizer(Runtime(bundle))
+    h = NaivePeerHandler(model, m, gmp=False)
+    for i, data in enumerate(frames[:SEQ_LEN]):
+        want = sl.push_frame(10.0 * i, _rgb(data, m))
+        got = h.handle([("parity", data)])[0]
+    out["parity_max_abs_deg"] = max(abs(got["lat"] - want.lat), abs(got["lon"] - want.lon))
+    for gmp in (False, True):
+        h = NaivePeerHandler(model, m, gmp=gmp)
+        for data in frames[:SEQ_LEN]:  # fill the window: every timed frame recomputes 24 frames
+            h.handle([("s", data)])
+        lat = []
+        t0 = time.perf_counter()
+        for data in frames[SEQ_LEN: SEQ_LEN + n]:
+            t = time.perf_counter()
+            h.handle([("s", data)])
+            lat.append(time.perf_counter() - t)
+        wall = time.perf_counter() - t0
+        out[f"single_gmp_{'on' if gmp else 'off'}"] = {"fps": n / wall, "p50": ss.pct(lat, 50), "p99": ss.pct(lat, 99)}
+        print("peer", gmp, out[f"single_gmp_{'on' if gmp else 'off'}"], flush=True)
+    # the peer's best case with many streams: TorchServe batching 8 requests (8 streams) per call
+    h = NaivePeerHandler(model, m, gmp=False)
+    for data in frames[:SEQ_LEN]:
+        h.handle([(f"s{k}", data) for k in range(8)])
+    rounds = 3 if quick else 6
+    t0 = time.perf_counter()
+    for data in frames[SEQ_LEN: SEQ_LEN + rounds]:
+        h.handle([(f"s{k}", data) for k in range(8)])
+    out["batched_8_streams_gmp_off"] = {"fps": 8 * rounds / (time.perf_counter() - t0)}
+    print("peer batched", out["batched_8_streams_gmp_off"], flush=True)
+    return out
+
+
+def _rgb(data: bytes, m):
+    import cv2
+
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+# ----------------------------------------------------------------------------- registry, training, simulator
+
+
+def registry_figures(bundle: Path, quick: bool) -> dict:
+    import registry as rb
+    from model_registry import Registry
+    from service_support import pack
+
+    from strm.runtime import Runtime
+
+    out = {"index": rb.measure(20_000 if quick else 100_000, 20_000 if quick else 100_000, 0, quiet=True)}
+    size = bundle_bytes(bundle)
+    blob = pack(bundle)
+    work = Path(tempfile.mkdtemp(prefix="strm-suite-reg-"))
+    try:
+        reg = Registry(work / "registry")
+        t = time.perf_counter()
+        reg.upload_stream(iter([blob[i: i + (1 << 20)] for i in range(0, len(blob), 1 << 20)]))
+        out["upload_validation_s"] = time.perf_counter() - t
+        reg.close()
+        reg = Registry(work / "registry")  # a fresh process's view: nothing loaded
+        t = time.perf_counter()
+        reg.warm("sf")
+        out["cold_load_s"] = time.perf_counter() - t
+        reg.close()
+        t = time.perf_counter()
+        Runtime(bundle, verify=False)
+        out["runtime_open_no_verify_s"] = time.perf_counter() - t
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    out["bundle_bytes"] = size
+    out["archive_bytes"] = len(blob)
+    return out
+
+
+def training(model_cfg_seed: int, quick: bool) -> dict:
+    import torch
+
+    from strm.model import STRM, STRMConfig
+    from strm.train import pick_decode_steps
+
+    torch.manual_seed(model_cfg_seed)
+    torch.set_num_threads(os.cpu_count() or 1)
+    cfg = STRMConfig(norm_bbox=ss.NORM)
+    model = STRM(cfg).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    batch = 4
+    g = torch.Generator().manual_seed(0)
+    fpp = torch.rand(batch, cfg.seq_len, 3, *cfg.fpp_size, generator=g)
+    coords = torch.rand(batch, cfg.seq_len, 2, generator=g)
+    gmp = torch.rand(batch, cfg.seq_len, 3, *cfg.gmp_size, generator=g)
+    steps_k = 4  # the paper preset's decode_steps
+
+    def step():
+        out = model(fpp, decode_steps=pick_decode_steps(cfg.seq_len, steps_k, g))
+        terms = model.loss(out, coords, gmp, 0.5)
+        opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        opt.step()
+
+    step()  # warm-up
+    n = 2 if quick else 4
+    t = time.perf_counter()
+    for _ in range(n):
+        step()
+    s = (time.perf_counter() - t) / n
+    return {"batch_windows": batch, "seq_len": cfg.seq_len, "decode_steps": steps_k, "s_per_step": s,
+            "samples_per_s": batch / s, "frames_per_s": batch * cfg.seq_len / s, "torch_threads": torch.get_num_threads(),
+            "gpu": "not measured: no GPU in this session (the paper: batch-32 inference 37 ms, 2.12 GB on an RTX 3080)"}
+
+
+def simulate(quick: bool) -> dict:
+    import simulate_speed
+
+    return simulate_speed.measure(duration_s=120.0 if quick else 300.0, budget_s=120.0 * (300.0 / 3600.0))
+
+
+# ----------------------------------------------------------------------------- BENCHMARKS.md
+
+
+def write_markdown(results: Path, out: Path) -> None:
+    R = {p.stem: json.loads(p.read_text()) for p in sorted(results.glob("*.json"))}
+
+    def when(key):
+        r = R.get(key)
+        return f"{r['date'][:16].replace('T', ' ')}Z" if r else "not run"
+
+    m = R.get("machine", {})
+    lines = ["# Benchmarks", "",
+             "Written by `make bench` (`bench/suite.py`) from `bench/results/*.json`; every figure below was measured",
+             "on the machine named here, at the time in its row. Regenerate with `make bench` (about 15 min on 2 cores)",
+             "or one section with `python bench/suite.py --only SECTION`.", ""]
+    if m:
+        mm = m
+        lines += [f"**Machine:** `{mm['host']}`, {mm['cpu']}, {mm['cores']} cores available, {mm['memory']} RAM, "
+                  f"{mm['os']}; GPU: {mm['gpu'] or 'none'}; python {mm['versions']['python']}, numpy "
+                  f"{mm['versions']['numpy']}, onnxruntime {mm['versions']['onnxruntime']}, torch "
+                  f"{mm['versions'].get('torch', '-')}. Load average when the run started: "
+                  f"{', '.join(f'{x:.1f}' for x in mm['load_avg_at_start'])} (the box is shared; see notes).", ""]
+    host = m.get("host", "?")
+
+    def row(*cells):
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+
+    s, p, fl, gm = R.get("streaming"), R.get("peer"), R.get("flops"), R.get("gemm")
+    lines += ["## Streaming vs the naive peer", ""]
+    if s and p:
+        rows = s["rows"]
+        lines += ["Paper-size STRM (20.8 M parameters, 128x128, 24-frame windows 10 s apart: every measured frame has a "
+                  "full window). Ours: `strm serve` over gRPC loopback, client on the same host (" + s["settings"] + "). "
+                  "Peer: a TorchServe-style handler in-process (no transport at all, which favours it), torch eager, "
+                  f"{p['torch_threads']} threads, recomputing the whole window for every frame; same frames, same weights "
+                  f"(its fixes equal ours to {p['parity_max_abs_deg']:.1e} degrees).", ""]
+        row("scenario", "FPS", "p50 ms", "p99 ms", "mean batch", "machine", "measured")
+        row(*["---"] * 7)
+        for name, r in rows.items():
+            row(name, f"{r['fps']:.1f}", _ms(r.get("p50")), _ms(r.get("p99")), _b(r.get("batch")), host, when("streaming"))
+        for key, label in (("single_gmp_off", "peer: 1 stream, GMP off"), ("single_gmp_on", "peer: 1 stream, GMP every frame"),
+                           ("batched_8_streams_gmp_off", "peer: 8 streams batched per call, GMP off")):
+            r = p[key]
+            row(label, f"{r['fps']:.1f}", _ms(r.get("p50")), _ms(r.get("p99")), "8" if "batched" in key else "1", host, when("peer"))
+        sess = s["session"]
+        lines += ["", f"Bytes per session (serialised state with a full window: {sess['buffer_entries']} buffer entries, "
+                  f"{sess['recent_frames']} kept frames for handoff): **{sess['state_bytes']:,} B** ({host}, {when('streaming')}).", ""]
+        ours_off = rows["1 stream, GMP off, pipelined x8"]["fps"]
+        ours_on = rows["1 stream, GMP every frame, pipelined x8"]["fps"]
+        ours_64 = rows["64 concurrent streams, GMP off"]["fps"]
+        core_64 = rows["64 sessions in-process (no transport), max_batch 32"]["fps"]
+        r_off = ours_off / p["single_gmp_off"]["fps"]
+        r_on = ours_on / p["single_gmp_on"]["fps"]
+        r_64 = ours_64 / p["batched_8_streams_gmp_off"]["fps"]
+        r_core = core_64 / p["batched_8_streams_gmp_off"]["fps"]
+        lines += ["| ratio (ours / peer) | value | target | |", "|---|---:|---:|---|",
+                  f"| 1 stream, GMP off (gRPC pipelined vs peer) | {r_off:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_off >= TARGET_PEER_GMP_OFF)} |",
+                  f"| 1 stream, GMP every frame | {r_on:.1f}x | >= {TARGET_PEER_GMP_ON:.0f}x | {_met(r_on >= TARGET_PEER_GMP_ON)} |",
+                  f"| many streams: 64 over gRPC vs peer batching 8 | {r_64:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_64 >= TARGET_PEER_GMP_OFF)} |",
+                  f"| many streams, in-process both: 64 sessions in the core vs peer batching 8 | {r_core:.1f}x | - | |", ""]
+    if gm and fl:
+        lines += ["## The machine's limit", ""]
+        row("figure", "value", "machine", "measured")
+        row(*["---"] * 4)
+        for k, label in (("numpy_all_threads_gflops", "fp32 GEMM 1024^3, numpy, all threads"),
+                         ("numpy_1_thread_gflops", "fp32 GEMM, numpy, 1 thread"),
+                         ("ort_all_threads_gflops", "fp32 GEMM, onnxruntime MatMul, all threads"),
+                         ("ort_1_thread_gflops", "fp32 GEMM, onnxruntime MatMul, 1 thread")):
+            if k in gm:
+                row(label, f"{gm[k]:.1f} GFLOP/s", host, when("gemm"))
+        for k, label in (("encoder_per_frame", "encoder, one frame"), ("head_per_window", "head, one 24-frame window"),
+                         ("decoder_per_gmp", "decoder, one GMP"), ("streamed_frame", "**one streamed frame** (encode once + head)"),
+                         ("streamed_frame_gmp", "one streamed frame with a GMP"),
+                         ("naive_frame", "one naive-peer frame (24 encodes + head)")):
+            row(label, f"{fl[k] / 1e6:,.1f} MFLOP", "(graph count)", when("flops"))
+        lines += ["", "FLOPs are 2 x multiply-adds of the Conv/ConvTranspose/Gemm/MatMul nodes of the exported ONNX graphs "
+                  f"after shape inference (`bench/flops.py`); the attention products ({fl['attention_from_config'] / 1e6:.1f} MFLOP "
+                  "per window) come from the config because their shapes are runtime Reshapes.", ""]
+        if s:
+            peak, peak1 = gm["peak_gflops"], gm["peak_1_thread_gflops"]
+            lines += ["| path | frames/s | achieved GFLOP/s | fraction of the all-core GEMM peak | target |", "|---|---:|---:|---:|---|"]
+            for name in ("64 sessions in-process (no transport), max_batch 32", "64 concurrent streams, GMP off",
+                         "1 stream, GMP off, pipelined x8"):
+                fps = s["rows"][name]["fps"]
+                g = fps * fl["streamed_frame"] / 1e9
+                tgt = f">= {TARGET_PEAK_FRACTION:.0%}: {_met(g / peak >= TARGET_PEAK_FRACTION)}" if "max_batch 32" in name else ""
+                lines.append(f"| {name} | {fps:.1f} | {g:.1f} | {g / peak:.0%} (of 1 thread: {g / peak1:.0%}) | {tgt} |")
+            lines.append("")
+    rg = R.get("registry")
+    if rg:
+        ix = rg["index"]
+        lines += ["## Registry", ""]
+        row("figure", "value", "machine", "measured")
+        row(*["---"] * 4)
+        row(f"resolve(lat, lon), {ix['regions']:,} regions: p50 / p99 / p99.9",
+            f"{ix['resolve_us']['p50']:.1f} / {ix['resolve_us']['p99']:.1f} / {ix['resolve_us']['p99.9']:.1f} us "
+            f"(target p99 <= 50 us: {_met(ix['resolve_target_met'])})", host, when("registry"))
+        row("register a region at that size: p50 / p99", f"{ix['register_us']['p50']:.1f} / {ix['register_us']['p99']:.1f} us", host, when("registry"))
+        row(f"upload validation, paper-size bundle ({rg['bundle_bytes'] / 1e6:.1f} MB, .tar.gz {rg['archive_bytes'] / 1e6:.1f} MB): "
+            "receive, unpack, sha256, graph checks, test inference, store", f"{rg['upload_validation_s']:.2f} s", host, when("registry"))
+        row("model cold load (registry warm: sha256 verify + 3 onnxruntime sessions)", f"{rg['cold_load_s']:.2f} s", host, when("registry"))
+        row("  of which opening the 3 sessions alone", f"{rg['runtime_open_no_verify_s']:.2f} s", host, when("registry"))
+        lines.append("")
+    tr = R.get("training")
+    if tr:
+        lines += ["## Training", ""]
+        row("figure", "value", "machine", "measured")
+        row(*["---"] * 4)
+        row(f"CPU training, paper-size model, batch {tr['batch_windows']} windows x {tr['seq_len']} frames, "
+            f"{tr['decode_steps']} GMP steps decoded, Adam, {tr['torch_threads']} threads",
+            f"{tr['samples_per_s']:.2f} samples/s ({tr['frames_per_s']:.1f} frames/s, {tr['s_per_step']:.2f} s/step)", host, when("training"))
+        row("GPU: batch-32 inference time and peak memory (paper: 37 ms, 2.12 GB on an RTX 3080)", tr["gpu"], host, when("training"))
+        lines.append("")
+    sim = R.get("simulate")
+    if sim:
+        lines += ["## Simulator", ""]
+        row("figure", "value", "machine", "measured")
+        row(*["---"] * 4)
+        row(f"`strm simulate` {sim['preset']}, {sim['duration_s']:.0f} s of drive at {sim['fps']:g} fps, {sim['size']}px",
+            f"{sim['seconds']:.1f} s = {sim['frames_per_s']:.1f} frames/s (1 h would take ~{3600 / sim['duration_s'] * sim['seconds']:.0f} s; "
+            "target <= 120 s)", host, when("simulate"))
+        lines.append("")
+    pa = R.get("parts")
+    if pa:
+        lines += ["## Per-part cost, torch eager vs onnxruntime (`bench/model_cpu.py`)", ""]
+        row("part", "torch eager ms", "onnxruntime ms", "speed-up", "machine", "measured")
+        row(*["---"] * 6)
+        for name, a, b in pa["rows"]:
+            row(name, f"{a:.2f}", f"{b:.2f}", f"{a / b:.1f}x", host, when("parts"))
+        lines.append("")
+    notes = results / "NOTES.md"
+    if notes.exists():
+        lines += ["## Notes", "", notes.read_text().strip(), ""]
+    out.write_text("\n".join(lines) + "\n")
+
+
+def _ms(v):
+    return "-" if v is None else f"{v:.1f}"
+
+
+def _b(v):
+    return "-" if v is None else f"{float(v):.1f}"
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "**missed**"
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer frames and repeats (a smoke run)")
+    ap.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
+    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--markdown", default=str(REPO / "BENCHMARKS.md"))
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite BENCHMARKS.md from the JSON files")
+    args = ap.parse_args()
+    results = Path(args.out)
+    results.mkdir(parents=True, exist_ok=True)
+    if not args.markdown_only:
+        only = [x.strip() for x in args.only.split(",") if x.strip()]
+        m = machine()
+        (results / "machine.json").write_text(json.dumps(stamp(m, m), indent=2))
+        need_model = {"parts", "peer", "streaming", "registry", "flops"} & set(only)
+        model = bundle = None
+        if need_model:
+            model, bundle = paper_model_and_bundle()
+        frames = [jpeg(f) for f in drive_frames(240, size=(128, 128))]
+
+        def section(name, fn):
+            if name not in only:
+                return
+            t = time.perf_counter()
+            print(f"== {name}", flush=True)
+            payload = fn()
+            payload["section_s"] = round(time.perf_counter() - t, 1)
+            (results / f"{name}.json").write_text(json.dumps(stamp(payload, m), indent=2, default=float))
+
+        section("gemm", lambda: gemm(args.quick))
+        section("flops", lambda: __import__("flops").bundle_flops(bundle))
+        section("parts", lambda: {"rows": __import__("model_cpu").part_timings(model, __import__("strm.runtime", fromlist=["Runtime"]).Runtime(bundle), 5 if args.quick else 15)})
+        section("streaming", lambda: streaming(bundle, frames, args.quick))
+        section("peer", lambda: peer(model, bundle, frames, args.quick))
+        section("registry", lambda: registry_figures(bundle, args.quick))
+        section("training", lambda: training(0, args.quick))
+        section("simulate", lambda: simulate(args.quick))
+    write_markdown(results, Path(args.markdown))
+    print(f"wrote {args.markdown}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
