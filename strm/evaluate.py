@@ -210,7 +210,8 @@ def resolve_model(path: str | Path, cache_dir: Path | None = None) -> tuple[Path
 
         model, _ = load_checkpoint(ckpt)
         region = extra.get("region_bbox")
-        export_bundle(model, bundle, name=_slug(path.name), region_bbox=tuple(region) if region else None)
+        export_bundle(model, bundle, name=_slug(path.name), region_bbox=tuple(region) if region else None,
+                      accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
     if (path / "config.json").is_file():
         extra = {**json.loads((path / "config.json").read_text()).get("split", {}), **extra}
     return bundle, extra

@@ -122,6 +122,7 @@ def export_bundle(
     version: int = 1,
     region_bbox: tuple[float, float, float, float] | None = None,
     metrics: BundleMetrics | None = None,
+    accuracy_scale: float = 1.0,
 ) -> Path:
     """Write a complete bundle directory. It appears under `out_dir` only once complete."""
     cfg = model.cfg
@@ -146,6 +147,7 @@ def export_bundle(
             frame_interval_s=cfg.frame_interval_s,
             latent_dim=cfg.latent_dim,
             with_recon=cfg.with_recon,
+            accuracy_scale=accuracy_scale,
             config=cfg.to_dict(),
             metrics=metrics or BundleMetrics(),
             files={p.name: sha256_file(p) for p in paths.values()},

@@ -96,6 +96,11 @@ class BundleManifest(BaseModel):
     frame_interval_s: float = Field(gt=0, description="time between the frames of a window, seconds")
     latent_dim: int = Field(gt=0, description="D, the width of mu and latent")
     with_recon: bool = Field(default=True, description="False: the decoder graph is a stub yielding an empty batch")
+    accuracy_scale: float = Field(
+        default=1.0, gt=0,
+        description="multiplies the accuracy head's radius; fitted on validation data so that about 68 % of fixes "
+                    "lie within the reported radius",
+    )
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")

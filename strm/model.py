@@ -292,7 +292,7 @@ class STRM(nn.Module):
             z = mu
         out = self.head(z.view(B, L, -1))
         gmp = steps = None
-        if self.decoder is not None:
+        if self.decoder is not None and (decode_steps is None or len(decode_steps) > 0):
             steps = torch.arange(L, device=fpp.device) if decode_steps is None else torch.as_tensor(
                 decode_steps, device=fpp.device, dtype=torch.long
             )

@@ -207,6 +207,31 @@ def evaluate_loss(model: STRM, loader: DataLoader, device: torch.device, beta: f
     return {k: v / max(n, 1) for k, v in sums.items()}
 
 
+@torch.no_grad()
+def fit_accuracy_scale(model: STRM, loader: DataLoader, device: torch.device, quantile: float = 0.68) -> float:
+    """The factor that makes the reported radius hold `quantile` of the validation fixes.
+
+    The accuracy head learns its variance on training windows, where errors are smaller than
+    on unseen data; one scale fitted on held-out windows (temperature scaling) corrects the
+    over-confidence without touching the localiser."""
+    from strm.runtime.geo import CoordinateFrame
+
+    frame = CoordinateFrame(*model.cfg.norm_bbox)
+    ns, ew = frame.span_m
+    model.eval()
+    ratios = []
+    for batch in loader:
+        fpp, coords, _ = _batch_to(batch, device)
+        out = model(fpp, decode_steps=[])
+        err = (out.coords - coords).cpu().numpy()
+        error_m = np.hypot(err[..., 0] * ns, err[..., 1] * ew)
+        radius_m = frame.accuracy_radius_m(out.coord_logvar.cpu().numpy())
+        ratios.append((error_m / np.maximum(radius_m, 1e-6)).ravel())
+    if not ratios:
+        return 1.0
+    return float(np.quantile(np.concatenate(ratios), quantile))
+
+
 def train(cfg: TrainConfig) -> dict:
     """Train and return a summary (best val loss, epochs, wall time, paths)."""
     cfg = cfg.resolved()
@@ -334,7 +359,13 @@ def train(cfg: TrainConfig) -> dict:
         if d.world > 1:
             dist.barrier()
             dist.destroy_process_group()
-    summary = {"best_val_loss": state["best_val"], "epochs": state["epoch"], "steps": state["step"],
+    accuracy_scale = 1.0
+    if d.main and (out_dir / "best.safetensors").is_file():
+        best, best_extra = load_checkpoint(out_dir / "best.safetensors", map_location=str(device))
+        accuracy_scale = fit_accuracy_scale(best, val_loader, device)
+        save_checkpoint(out_dir / "best.safetensors", best, {**best_extra, "accuracy_scale": accuracy_scale})
+        print(f"accuracy radius calibrated on validation: x{accuracy_scale:.2f}")
+    summary = {"best_val_loss": state["best_val"], "accuracy_scale": accuracy_scale, "epochs": state["epoch"], "steps": state["step"],
                "wall_s": round(state["elapsed_s"], 1), "stop_reason": stop_reason, "run_dir": str(out_dir),
                "world_size": d.world, "device": str(device)}
     if d.main:

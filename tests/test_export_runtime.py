@@ -158,3 +158,12 @@ def test_cli_help_lists_subcommands():
     assert out.returncode == 0
     for command in ("export", "smoke"):
         assert command in out.stdout
+
+
+def test_calibrated_accuracy_scale_multiplies_the_radius(tmp_path):
+    model = STRM(tiny_config(norm_bbox=BBOX)).eval()
+    plain = Runtime(export_bundle(model, tmp_path / "a"))
+    scaled = Runtime(export_bundle(model, tmp_path / "b", accuracy_scale=2.5))
+    logvar = np.log(np.array([1e-4, 1e-4]))
+    assert scaled.manifest.accuracy_scale == 2.5
+    assert scaled.accuracy_m(logvar) == pytest.approx(2.5 * plain.accuracy_m(logvar))

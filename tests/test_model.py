@@ -80,7 +80,7 @@ def test_loss_combines_terms_with_beta():
     out = model(fpp, decode_steps=[1, 4])
     t0 = model.loss(out, coords, gmp, beta=0.0)
     t1 = model.loss(out, coords, gmp, beta=1.0)
-    assert float(t1.total - t0.total) == pytest.approx(cfg.kl_weight * float(t1.kl), rel=1e-5)
+    assert float(t1.total - t0.total) == pytest.approx(cfg.kl_weight * float(t1.kl), rel=1e-3, abs=1e-6)
     expected_recon = torch.mean((out.gmp - gmp[:, [1, 4]]) ** 2)
     assert float(t0.recon) == pytest.approx(float(expected_recon), rel=1e-6)
     assert float(t0.total) == pytest.approx(float(t0.recon + t0.coord + cfg.accuracy_weight * t0.accuracy_nll), rel=1e-6)

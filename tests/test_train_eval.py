@@ -81,6 +81,8 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
     assert "done:" in out.stdout
     for name in ("best.safetensors", "last.safetensors", "last.state.pt", "metrics.jsonl", "config.json"):
         assert (run_dir / name).is_file(), name
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["accuracy_scale"] > 0 and summary["epochs"] >= 1
     log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert {"train_coord", "train_recon", "train_kl", "val_coord", "beta"} <= set(log[0])
     assert log[-1]["beta"] > log[0]["beta"]

@@ -21,6 +21,7 @@ def run(args: argparse.Namespace) -> int:
     model, extra = load_checkpoint(args.checkpoint)
     region = extra.get("region_bbox")
     out = export_bundle(model, args.out, name=args.name, version=args.version,
-                        region_bbox=tuple(region) if region else None)
+                        region_bbox=tuple(region) if region else None,
+                        accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
     print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters)")
     return 0

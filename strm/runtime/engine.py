@@ -136,4 +136,5 @@ class Runtime:
         return self.frame.normalise(lat, lon)
 
     def accuracy_m(self, coord_logvar: np.ndarray) -> np.ndarray:
-        return self.frame.accuracy_radius_m(coord_logvar)
+        """Radius (m) expected to hold 68 % of fixes: the head's variance, calibrated."""
+        return self.manifest.accuracy_scale * self.frame.accuracy_radius_m(coord_logvar)
