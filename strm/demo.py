@@ -256,7 +256,9 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
         say(f"  REST {service.rest}  gRPC {service.grpc}  operator page {service.rest}/", soft_wrap=True)
         with Client(service.grpc, api_key=service.admin_key) as admin:
             model = steps.run("upload the bundle over gRPC", None, lambda: admin.upload_model(bundle, aliases=["production"]))
-        say(f"  registered {model.ref} {model.aliases}, region {model.region}")
+        r = model.region
+        say(f"  registered {model.ref} ({', '.join(model.aliases)}), region lat {r.min_lat:.5f}..{r.max_lat:.5f} "
+            f"lon {r.min_lon:.5f}..{r.max_lon:.5f}", soft_wrap=True)
 
         drive = load_drive(held)
         wanted, times = stream_frames(drive, cfg.stream_interval_s)
@@ -289,9 +291,9 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     console.file.flush()
     print("\n" + table(metrics["methods"], cfg.t_max_m), flush=True)  # plain: a markdown table must not wrap
     say(f"\nserved fixes vs offline stream mode: max difference {gap:.3f} m over {len(results)} frames; "
-        f"the serving process imported torch: {exit_report.get('torch_imported')}")
-    say(f"report: {report}/report.md (lpc.png, deviation.png, tracks.png, gmp_grid.png, metrics.json)")
-    say(f"total {total:.1f} s" + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""))
+        f"the serving process imported torch: {exit_report.get('torch_imported')}", soft_wrap=True)
+    say(f"report: {report}/report.md (lpc.png, deviation.png, tracks.png, gmp_grid.png, metrics.json)", soft_wrap=True)
+    say(f"total {total:.1f} s" + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""), soft_wrap=True)
     return {"metrics": metrics, "report": str(report), "seconds": total, "cached": steps.cached,
             "served_vs_offline_max_m": float(gap), "torch_imported": exit_report.get("torch_imported"),
             "session_id": stream.session_id, "results": len(results)}
