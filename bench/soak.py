@@ -68,8 +68,12 @@ async def stream_loop(target, frames, k, stop_at, fps, per_session, interval, pr
                         counters["frame_errors"] += 1
                         counters.setdefault("examples", []).append(r.status.message[:200])
                 await call.done_writing()
-                async for _ in call:
+                while await call.read() is not grpc.aio.EOF:
                     pass
+                await call.wait_for_connection()
+                if (await call.code()) != grpc.StatusCode.OK:
+                    counters["stream_errors"] += 1
+                    counters.setdefault("examples", []).append(f"{(await call.code()).name}: {await call.details()}"[:200])
                 counters["sessions"] += 1
             except grpc.aio.AioRpcError as exc:
                 counters["stream_errors"] += 1
