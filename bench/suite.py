@@ -260,15 +260,16 @@ class NaivePeerHandler:
 
 
 def peer(model, bundle: Path, frames: list[bytes], quick: bool) -> dict:
+    """The peer with 1 torch thread and with one per core; each figure is the better of the two
+    (torch's thread pool suffers more than onnxruntime's from a shared box: give the peer its best)."""
     import torch
 
     from strm.manifest import read_manifest
     from strm.runtime import Runtime, StreamLocalizer
 
     m = read_manifest(bundle)
-    torch.set_num_threads(os.cpu_count() or 1)
     n = 12 if quick else 30
-    out = {"torch_threads": torch.get_num_threads()}
+    out: dict = {}
     # same weights: the peer's fix on a full window equals the streaming runtime's
     sl = StreamLocalizer(Runtime(bundle))
     h = NaivePeerHandler(model, m, gmp=False)
@@ -276,29 +277,37 @@ def peer(model, bundle: Path, frames: list[bytes], quick: bool) -> dict:
         want = sl.push_frame(10.0 * i, _rgb(data, m))
         got = h.handle([("parity", data)])[0]
     out["parity_max_abs_deg"] = max(abs(got["lat"] - want.lat), abs(got["lon"] - want.lon))
-    for gmp in (False, True):
-        h = NaivePeerHandler(model, m, gmp=gmp)
-        for data in frames[:SEQ_LEN]:  # fill the window: every timed frame recomputes 24 frames
-            h.handle([("s", data)])
-        lat = []
+    runs: dict[str, dict] = {}
+    for threads in sorted({1, os.cpu_count() or 1}):
+        torch.set_num_threads(threads)
+        for gmp in (False, True):
+            h = NaivePeerHandler(model, m, gmp=gmp)
+            for data in frames[:SEQ_LEN]:  # fill the window: every timed frame recomputes 24 frames
+                h.handle([("s", data)])
+            lat = []
+            t0 = time.perf_counter()
+            for data in frames[SEQ_LEN: SEQ_LEN + n]:
+                t = time.perf_counter()
+                h.handle([("s", data)])
+                lat.append(time.perf_counter() - t)
+            wall = time.perf_counter() - t0
+            runs[f"single_gmp_{'on' if gmp else 'off'}@{threads}"] = {
+                "fps": n / wall, "p50": ss.pct(lat, 50), "p99": ss.pct(lat, 99), "torch_threads": threads}
+        # the peer's best case with many streams: TorchServe batching 8 requests (8 streams) per call
+        h = NaivePeerHandler(model, m, gmp=False)
+        for data in frames[:SEQ_LEN]:
+            h.handle([(f"s{k}", data) for k in range(8)])
+        rounds = 3 if quick else 6
         t0 = time.perf_counter()
-        for data in frames[SEQ_LEN: SEQ_LEN + n]:
-            t = time.perf_counter()
-            h.handle([("s", data)])
-            lat.append(time.perf_counter() - t)
-        wall = time.perf_counter() - t0
-        out[f"single_gmp_{'on' if gmp else 'off'}"] = {"fps": n / wall, "p50": ss.pct(lat, 50), "p99": ss.pct(lat, 99)}
-        print("peer", gmp, out[f"single_gmp_{'on' if gmp else 'off'}"], flush=True)
-    # the peer's best case with many streams: TorchServe batching 8 requests (8 streams) per call
-    h = NaivePeerHandler(model, m, gmp=False)
-    for data in frames[:SEQ_LEN]:
-        h.handle([(f"s{k}", data) for k in range(8)])
-    rounds = 3 if quick else 6
-    t0 = time.perf_counter()
-    for data in frames[SEQ_LEN: SEQ_LEN + rounds]:
-        h.handle([(f"s{k}", data) for k in range(8)])
-    out["batched_8_streams_gmp_off"] = {"fps": 8 * rounds / (time.perf_counter() - t0)}
-    print("peer batched", out["batched_8_streams_gmp_off"], flush=True)
+        for data in frames[SEQ_LEN: SEQ_LEN + rounds]:
+            h.handle([(f"s{k}", data) for k in range(8)])
+        runs[f"batched_8_streams_gmp_off@{threads}"] = {"fps": 8 * rounds / (time.perf_counter() - t0),
+                                                         "torch_threads": threads}
+        print("peer", threads, {k: round(v["fps"], 2) for k, v in runs.items()}, flush=True)
+    for key in ("single_gmp_off", "single_gmp_on", "batched_8_streams_gmp_off"):
+        out[key] = max((v for k, v in runs.items() if k.startswith(key + "@")), key=lambda v: v["fps"])
+    out["all_runs"] = runs
+    out["torch_threads"] = "best of " + "/".join(str(t) for t in sorted({1, os.cpu_count() or 1}))
     return out
 
 
@@ -419,7 +428,7 @@ def write_markdown(results: Path, out: Path) -> None:
         lines += ["Paper-size STRM (20.8 M parameters, 128x128, 24-frame windows 10 s apart: every measured frame has a "
                   "full window). Ours: `strm serve` over gRPC loopback, client on the same host (" + s["settings"] + "). "
                   "Peer: a TorchServe-style handler in-process (no transport at all, which favours it), torch eager, "
-                  f"{p['torch_threads']} threads, recomputing the whole window for every frame; same frames, same weights "
+                  f"{p['torch_threads']} threads (the better of the two per row), recomputing the whole window for every frame; same frames, same weights "
                   f"(its fixes equal ours to {p['parity_max_abs_deg']:.1e} degrees).", ""]
         row("scenario", "FPS", "p50 ms", "p99 ms", "mean batch", "machine", "measured")
         row(*["---"] * 7)
@@ -428,7 +437,8 @@ def write_markdown(results: Path, out: Path) -> None:
         for key, label in (("single_gmp_off", "peer: 1 stream, GMP off"), ("single_gmp_on", "peer: 1 stream, GMP every frame"),
                            ("batched_8_streams_gmp_off", "peer: 8 streams batched per call, GMP off")):
             r = p[key]
-            row(label, f"{r['fps']:.1f}", _ms(r.get("p50")), _ms(r.get("p99")), "8" if "batched" in key else "1", host, when("peer"))
+            row(f"{label} ({r['torch_threads']} torch thread{'s' if r['torch_threads'] > 1 else ''})", f"{r['fps']:.1f}",
+                _ms(r.get("p50")), _ms(r.get("p99")), "8" if "batched" in key else "1", host, when("peer"))
         sess = s["session"]
         lines += ["", f"Bytes per session (serialised state with a full window: {sess['buffer_entries']} buffer entries, "
                   f"{sess['recent_frames']} kept frames for handoff): **{sess['state_bytes']:,} B** ({host}, {when('streaming')}).", ""]
