@@ -106,8 +106,9 @@ def test_async_client_resumes_the_same_way(scripted):
             return [r async for r in client.stream(_frames(12), max_inflight=3)]
 
     results = asyncio.run(go())
-    assert [r.sequence for r in results] == list(range(1, 13))
-    assert len({r.session_id for r in results}) == 1 and len(servicer.opens) == 2
+    assert [r.sequence for r in results] == list(range(1, 13)), [r.sequence for r in results]
+    assert len({r.session_id for r in results}) == 1, {r.session_id for r in results}
+    assert len(servicer.opens) == 2 and servicer.opens[1] == results[0].session_id, (servicer.opens, servicer.seen)
 
 
 def test_a_non_retryable_error_is_raised(scripted):
@@ -141,6 +142,7 @@ def test_reconnecting_gives_up_after_its_budget():
 
 @pytest.fixture(scope="module")
 def replicas(tmp_path_factory):
+    """Replicas of one deployment (shared registry directory, shared Redis); `start(name)` adds one."""
     from model_registry import Registry
 
     work = tmp_path_factory.mktemp("client-replicas")
@@ -151,45 +153,74 @@ def replicas(tmp_path_factory):
     prefix = f"strm-client-test-{uuid.uuid4().hex[:10]}:"
     env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix,
            "STRM_SESSION_LEASE_TTL_S": "1.0", "STRM_SESSION_LEASE_WAIT_S": "2.5"}
-    a = Server(work, work / "registry", env=env, name="a").start()
-    b = Server(work, work / "registry", env=env, name="b").start()
-    yield a, b, bundle
-    a.kill()
-    b.stop()
+    started = []
+
+    def start(name):
+        srv = Server(work, work / "registry", env=env, name=name).start()
+        started.append(srv)
+        return srv
+
+    yield start, bundle
+    for srv in started:
+        srv.kill()
     r = redis.Redis.from_url(REDIS_URL)
     for key in r.scan_iter(f"{prefix}*"):
         r.delete(key)
 
 
-def test_stream_survives_kill_9_of_its_replica(replicas):
-    from strm.runtime import Runtime, StreamLocalizer
-
-    a, b, bundle = replicas
-    n, kill_at = 24, 9
-    rgbs = drive_frames(n, seed=72)
-    times = [2000.0 + i for i in range(n)]
-    frames = [(t, jpeg(rgb)) for t, rgb in zip(times, rgbs)]
-    events = []
-    results = []
-    with Client([a.grpc_target, b.grpc_target], api_key=CLIENT_KEY) as client:
-        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=4,
-                               on_event=lambda kind, info: events.append(info))
-        for r in stream:
-            results.append(r)
-            if len(results) == kill_at:
-                a.kill()  # SIGKILL with frames in flight: no goodbye, the lease lapses
-    assert [r.sequence for r in results] == list(range(1, n + 1))
-    assert all(r.ok for r in results), [r.message for r in results if not r.ok]
-    assert len({r.session_id for r in results}) == 1
-    assert stream.reconnects >= 1 and events[0]["from"] == a.grpc_target and events[-1]["to"] == b.grpc_target
-    assert results[-1].buffer_fill == 4 and not results[kill_at].warming  # the buffer came through Redis intact
-    # exactly the fixes of one uninterrupted stream
+def _offline_fixes(bundle, frames):
     import cv2
+
+    from strm.runtime import Runtime, StreamLocalizer
 
     sl = StreamLocalizer(Runtime(bundle))
     want = []
     for t, data in frames:
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         want.append(sl.push_frame(t, rgb))
+    return np.array([[f.lat, f.lon] for f in want])
+
+
+def _stream_and_kill(a, b, frames, kill_at, max_inflight):
+    events, results = [], []
+    with Client([a.grpc_target, b.grpc_target], api_key=CLIENT_KEY) as client:
+        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=max_inflight,
+                               on_event=lambda kind, info: events.append(info))
+        for r in stream:
+            results.append(r)
+            if len(results) == kill_at:
+                a.kill()  # SIGKILL with frames in flight: no goodbye, the lease just lapses
+    n = len(frames)
+    assert [r.sequence for r in results] == list(range(1, n + 1)), "every frame answered exactly once, in order"
+    assert all(r.ok for r in results), [r.message for r in results if not r.ok]
+    assert len({r.session_id for r in results}) == 1, "one session across replicas"
+    assert stream.reconnects >= 1 and events[0]["from"] == a.grpc_target and events[-1]["to"] == b.grpc_target
+    return results
+
+
+def test_stream_survives_kill_9_of_its_replica(replicas):
+    start, bundle = replicas
+    a, b = start("a"), start("b")
+    n, kill_at, inflight = 24, 9, 4
+    frames = [(2000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(n, seed=72))]
+    results = _stream_and_kill(a, b, frames, kill_at, inflight)
     got = np.array([[r.fix.lat, r.fix.lon] for r in results])
-    assert np.allclose(got, [[f.lat, f.lon] for f in want], atol=1e-6)
+    want = _offline_fixes(bundle, frames)
+    # Answered by the first replica, and every frame after the resent ones: exactly one uninterrupted
+    # stream's fixes (the buffer came through Redis intact). A resent frame the dead replica had
+    # already processed is processed again; its window may then miss history that its later frames
+    # pushed out of the buffer's span (README: max_inflight=1 makes even those exact).
+    assert np.allclose(got[:kill_at], want[:kill_at], atol=1e-6)
+    assert np.allclose(got[kill_at + inflight:], want[kill_at + inflight:], atol=1e-6)
+    assert results[-1].buffer_fill == 4 and not results[kill_at + inflight].warming
+
+
+def test_with_one_frame_in_flight_the_resumed_stream_is_bit_exact(replicas):
+    start, bundle = replicas
+    c, d = start("c"), start("d")
+    n, kill_at = 16, 6
+    frames = [(4000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(n, seed=73))]
+    results = _stream_and_kill(c, d, frames, kill_at, max_inflight=1)
+    got = np.array([[r.fix.lat, r.fix.lon] for r in results])
+    assert np.allclose(got, _offline_fixes(bundle, frames), atol=1e-6)
+    assert [r.buffer_fill for r in results[kill_at - 1:]] == [4] * (n - kill_at + 1)

@@ -6,7 +6,9 @@ after every processed batch and before the answers go out, and a frame at a time
 buffer already holds replaces that entry. So after a lost connection the client reopens the
 stream with the same `session_id` (on the same or another replica) and resends exactly its
 unanswered frames, oldest first: a frame the dead server had processed but not answered is
-processed again with the same result, a frame it never saw is processed for the first time.
+processed again from the stored history (the same fix, unless later frames it had also
+processed pushed part of that window out of the buffer's span), a frame it never saw is
+processed for the first time, exactly as in an uninterrupted stream.
 Every frame gets exactly one answer: answers for sequence numbers already answered (there are
 none by construction, but a proxy could replay) are dropped, and a per-frame UNAVAILABLE or
 ABORTED (the server was draining or lost the session's lease) keeps the frame for the resend.
