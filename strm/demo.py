@@ -214,7 +214,8 @@ def served_result(offline, results):
                    phone_error_m=None, retrieval_lat=None, retrieval_lon=None, retrieval_error_m=None, samples=[])
 
 
-def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: bool = False, console=None) -> dict:
+def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: bool = False, console=None,
+             keep_serving: bool = False) -> dict:
     from rich.console import Console
 
     console = console or Console()
@@ -274,10 +275,10 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
             results = steps.run(f"stream {held.name} over gRPC ({len(times)} frames)", None,
                                 lambda: stream_with_display(stream, len(times), quiet=False, print_every=max(1, len(times) // 12),
                                                             console=console))
-        exit_report = service.stop()
-    finally:
-        if service.proc.poll() is None:
-            service.stop()
+        exit_report = {} if keep_serving else service.stop()
+    except BaseException:
+        service.stop()
+        raise
 
     offline = runs[0].results[0]
     served = ModelRun("transformer (served, gRPC)", service.grpc, bundle, [served_result(offline, results)])
@@ -286,14 +287,28 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     metrics = write_report(report, [*runs, served], world / "region", t_max_m=cfg.t_max_m,
                            extra={"demo": {**asdict(cfg), "key": cfg.key(), "served_session": stream.session_id,
                                            "served_vs_offline_max_m": float(gap)}})
-    shutil.rmtree(tmp, ignore_errors=True)
     total = time.perf_counter() - t_start
     console.file.flush()
     print("\n" + table(metrics["methods"], cfg.t_max_m), flush=True)  # plain: a markdown table must not wrap
-    say(f"\nserved fixes vs offline stream mode: max difference {gap:.3f} m over {len(results)} frames; "
-        f"the serving process imported torch: {exit_report.get('torch_imported')}", soft_wrap=True)
     say(f"report: {report}/report.md (lpc.png, deviation.png, tracks.png, gmp_grid.png, metrics.json)", soft_wrap=True)
     say(f"total {total:.1f} s" + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""), soft_wrap=True)
+    if keep_serving:
+        say(f"\n[bold]operator page: {service.rest}/?key={service.client_key}[/bold] (Ctrl-C stops the service)",
+            soft_wrap=True)
+        def _stop(*_):
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGTERM, _stop)
+        try:
+            service.proc.wait()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        exit_report = service.stop()
+    say(f"served fixes vs offline stream mode: max difference {gap:.3f} m over {len(results)} frames; "
+        f"the serving process imported torch: {exit_report.get('torch_imported')}", soft_wrap=True)
+    shutil.rmtree(tmp, ignore_errors=True)
     return {"metrics": metrics, "report": str(report), "seconds": total, "cached": steps.cached,
             "served_vs_offline_max_m": float(gap), "torch_imported": exit_report.get("torch_imported"),
             "session_id": stream.session_id, "results": len(results)}

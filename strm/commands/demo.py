@@ -16,6 +16,8 @@ def register(subparsers) -> None:
     p.add_argument("--duration-s", type=float, help="seconds per drive (default 300)")
     p.add_argument("--epochs", type=int, help="training epochs (default: the smoke preset's)")
     p.add_argument("--seed", type=int, help="world and training seed (default 0)")
+    p.add_argument("--keep-serving", action="store_true",
+                   help="after streaming, keep the service up (operator page at /) until Ctrl-C")
     p.set_defaults(handler=run)
 
 
@@ -29,5 +31,5 @@ def run(args: argparse.Namespace) -> int:
                                    ("seed", args.seed)) if v is not None}
     if overrides.get("drives", 2) < 2:
         raise SystemExit("strm demo: --drives must be >= 2 (one is held out)")
-    run_demo(replace(cfg, **overrides), args.cache_dir, args.out, fresh=args.fresh)
+    run_demo(replace(cfg, **overrides), args.cache_dir, args.out, fresh=args.fresh, keep_serving=args.keep_serving)
     return 0
