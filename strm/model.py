@@ -36,7 +36,7 @@ class STRMConfig:
     n_layer: int = 8
     n_head: int = 16
     d_model: int = 256  # transformer/RNN width; the 1000-d latent is projected in and out
-    d_ff: int = 1024
+    d_ff: int = 512  # 2 x d_model: the head runs once per streamed frame, so its FLOPs set the FPS
     dropout: float = 0.1
     enc_channels: tuple[int, ...] = (16, 32, 32, 32)
     dec_channels: tuple[int, ...] = (512, 256, 128, 64, 32)
