@@ -142,17 +142,23 @@ def _timed(fn) -> float:
 
 
 def paper_model_and_bundle():
-    """The paper-size STRM (seed 0) and its bundle, exported from that very model (cached)."""
+    """The paper-size STRM (current STRMConfig defaults, seed 0) and its bundle, exported from that very
+    model; cached per config, so a change of the defaults re-exports."""
+    import hashlib
+
     import torch
 
     from strm.export import export_bundle
     from strm.model import STRM, STRMConfig
 
-    CACHE.mkdir(parents=True, exist_ok=True)
+    cfg = STRMConfig(norm_bbox=ss.NORM)
+    key = hashlib.sha256(cfg.to_json().encode()).hexdigest()[:12]
+    cache = CACHE / f"paper-{key}"
+    cache.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
-    model = STRM(STRMConfig(norm_bbox=ss.NORM)).eval()
-    bundle = CACHE / "paper-bundle"
-    weights = CACHE / "paper-weights.pt"
+    model = STRM(cfg).eval()
+    bundle = cache / "bundle"
+    weights = cache / "weights.pt"
     if weights.exists() and (bundle / "manifest.json").exists():
         model.load_state_dict(torch.load(weights, weights_only=True))
     else:
@@ -165,6 +171,19 @@ def paper_model_and_bundle():
 
 def bundle_bytes(bundle: Path) -> int:
     return sum(f.stat().st_size for f in bundle.iterdir())
+
+
+def parts(model, bundle: Path, quick: bool) -> dict:
+    """bench/model_cpu.py's per-part rows; torch at 1 thread like the onnxruntime sessions (on a shared
+    2-core box torch's 2-thread pool stalls: see the peer's all_runs)."""
+    import model_cpu
+    import torch
+
+    from strm.runtime import Runtime
+
+    torch.set_num_threads(1)
+    return {"rows": model_cpu.part_timings(model, Runtime(bundle, intra_op_threads=1), 5 if quick else 15),
+            "torch_threads": 1, "onnxruntime_threads": 1}
 
 
 # ----------------------------------------------------------------------------- streaming (ours)
@@ -425,7 +444,8 @@ def write_markdown(results: Path, out: Path) -> None:
     lines += ["## Streaming vs the naive peer", ""]
     if s and p:
         rows = s["rows"]
-        lines += ["Paper-size STRM (20.8 M parameters, 128x128, 24-frame windows 10 s apart: every measured frame has a "
+        params = f"{fl['parameters'] / 1e6:.1f} M parameters, d_ff {fl['config']['d_ff']}" if fl and "parameters" in fl else "paper size"
+        lines += [f"Paper-size STRM ({params}, 128x128, 24-frame windows 10 s apart: every measured frame has a "
                   "full window). Ours: `strm serve` over gRPC loopback, client on the same host (" + s["settings"] + "). "
                   "Peer: a TorchServe-style handler in-process (no transport at all, which favours it), torch eager, "
                   f"{p['torch_threads']} threads (the better of the two per row), recomputing the whole window for every frame; same frames, same weights "
@@ -519,7 +539,7 @@ def write_markdown(results: Path, out: Path) -> None:
         lines.append("")
     pa = R.get("parts")
     if pa:
-        lines += ["## Per-part cost, torch eager vs onnxruntime (`bench/model_cpu.py`)", ""]
+        lines += ["## Per-part cost, torch eager vs onnxruntime (`bench/model_cpu.py`), 1 thread each", ""]
         row("part", "torch eager ms", "onnxruntime ms", "speed-up", "machine", "measured")
         row(*["---"] * 6)
         for name, a, b in pa["rows"]:
@@ -576,8 +596,9 @@ def main() -> int:
             (results / f"{name}.json").write_text(json.dumps(stamp(payload, m), indent=2, default=float))
 
         section("gemm", lambda: gemm(args.quick))
-        section("flops", lambda: __import__("flops").bundle_flops(bundle))
-        section("parts", lambda: {"rows": __import__("model_cpu").part_timings(model, __import__("strm.runtime", fromlist=["Runtime"]).Runtime(bundle), 5 if args.quick else 15)})
+        section("flops", lambda: {**__import__("flops").bundle_flops(bundle), "parameters": model.num_parameters(),
+                                  "config": model.cfg.to_dict()})
+        section("parts", lambda: parts(model, bundle, args.quick))
         section("streaming", lambda: streaming(bundle, frames, args.quick))
         section("peer", lambda: peer(model, bundle, frames, args.quick))
         section("registry", lambda: registry_figures(bundle, args.quick))
