@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
+from urllib.parse import quote
 
 import httpx
 
@@ -39,6 +40,23 @@ class _Call(NamedTuple):
 
 def _json(resp: httpx.Response) -> Any:
     return resp.json()
+
+
+def _model(resp: httpx.Response) -> Model:
+    return Model.from_json(resp.json())
+
+
+def _models(resp: httpx.Response) -> list[Model]:
+    return [Model.from_json(m) for m in resp.json()["models"]]
+
+
+def _none(resp: httpx.Response) -> None:
+    return None
+
+
+def _seg(part: str) -> str:
+    """One path segment (a name, alias or NAME[@VERSION|ALIAS] ref), percent-encoded but for '@'."""
+    return quote(str(part), safe="@")
 
 
 def _results(resp: httpx.Response) -> list[FrameResult]:
@@ -109,8 +127,31 @@ class _Calls:
     def upload_model(bundle, aliases: Sequence[str]) -> _Call:
         blob = _bundle.bundle_bytes(bundle)
         return _Call("POST", "/v1/models", {"files": [("bundle", ("bundle.tar.gz", blob, "application/gzip"))],
-                                            "data": {"aliases": ",".join(aliases)}},
-                     lambda r: Model.from_json(r.json()))
+                                            "data": {"aliases": ",".join(aliases)}}, _model)
+
+    @staticmethod
+    def list_models(name: str | None, include_retired: bool) -> _Call:
+        params = {"include_retired": str(bool(include_retired)).lower(), **({"name": name} if name else {})}
+        return _Call("GET", "/v1/models", {"params": params}, _models)
+
+    @staticmethod
+    def get_model(ref: str) -> _Call:
+        return _Call("GET", f"/v1/models/{_seg(ref)}", {}, _model)
+
+    @staticmethod
+    def resolve(lat: float, lon: float) -> _Call:
+        return _Call("GET", "/v1/regions:resolve", {"params": {"lat": lat, "lon": lon}}, _models)
+
+    @staticmethod
+    def set_alias(name: str, alias: str, version: int) -> _Call:
+        """Point NAME@ALIAS at NAME@VERSION (admin scope); the answer is the version it now names."""
+        return _Call("PUT", f"/v1/models/{_seg(name)}/aliases/{_seg(alias)}", {"json": {"version": int(version)}},
+                     _model)
+
+    @staticmethod
+    def delete_model(ref: str) -> _Call:
+        """Remove a version and its artifacts (admin scope)."""
+        return _Call("DELETE", f"/v1/models/{_seg(ref)}", {}, _none)
 
 
 class _Base:
@@ -183,14 +224,19 @@ class RestClient(_Base):
         return self._do(_Calls.upload_model(bundle, aliases))
 
     def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
-        return [Model.from_json(m) for m in self._get("/v1/models", name=name,
-                                                      include_retired=str(include_retired).lower())["models"]]
+        return self._do(_Calls.list_models(name, include_retired))
 
     def get_model(self, ref: str) -> Model:
-        return Model.from_json(self._get(f"/v1/models/{ref}"))
+        return self._do(_Calls.get_model(ref))
 
     def resolve(self, lat: float, lon: float) -> list[Model]:
-        return [Model.from_json(m) for m in self._get("/v1/regions:resolve", lat=lat, lon=lon)["models"]]
+        return self._do(_Calls.resolve(lat, lon))
+
+    def set_alias(self, name: str, alias: str, version: int) -> Model:
+        return self._do(_Calls.set_alias(name, alias, version))
+
+    def delete_model(self, ref: str) -> None:
+        self._do(_Calls.delete_model(ref))
 
     def tracks(self) -> dict:
         """The replica's recently active sessions with their recent fixes (what the operator page shows)."""
@@ -239,9 +285,20 @@ class AsyncRestClient(_Base):
     async def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
         return await self._do(_Calls.upload_model(bundle, aliases))
 
-    async def list_models(self, name: str | None = None) -> list[Model]:
-        resp = await self._do(_Call("GET", "/v1/models", {"params": {"name": name} if name else {}}, _json))
-        return [Model.from_json(m) for m in resp["models"]]
+    async def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
+        return await self._do(_Calls.list_models(name, include_retired))
+
+    async def get_model(self, ref: str) -> Model:
+        return await self._do(_Calls.get_model(ref))
+
+    async def resolve(self, lat: float, lon: float) -> list[Model]:
+        return await self._do(_Calls.resolve(lat, lon))
+
+    async def set_alias(self, name: str, alias: str, version: int) -> Model:
+        return await self._do(_Calls.set_alias(name, alias, version))
+
+    async def delete_model(self, ref: str) -> None:
+        await self._do(_Calls.delete_model(ref))
 
     async def ready(self) -> bool:
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import json
 from dataclasses import dataclass, field
+from datetime import timezone
 from typing import Any
 
 # google.rpc.Code values a FrameResult's `code` may carry (0 = OK).
@@ -135,12 +136,14 @@ class Model:
     with_recon: bool
     retired: bool = False
     manifest: dict = field(default_factory=dict, compare=False, repr=False)
+    created_at: str = field(default="", compare=False)  # when the registry took it (ISO 8601); "" if not told
 
     @classmethod
     def from_pb(cls, m) -> "Model":
         manifest = json.loads(m.manifest_json) if m.manifest_json else {}
+        created = m.created_at.ToDatetime(tzinfo=timezone.utc).isoformat() if m.HasField("created_at") else ""
         return cls(m.name, m.version, m.ref, tuple(m.aliases), BoundingBox.of(m.region), BoundingBox.of(m.norm_bbox),
-                   m.arch, m.seq_len, m.frame_interval_s, m.with_recon, m.retired, manifest)
+                   m.arch, m.seq_len, m.frame_interval_s, m.with_recon, m.retired, manifest, created)
 
     @classmethod
     def from_json(cls, d: dict) -> "Model":
@@ -148,4 +151,4 @@ class Model:
         return cls(d["name"], int(d["version"]), d["ref"], tuple(d.get("aliases", ())), BoundingBox.of(m["region_bbox"]),
                    BoundingBox.of(m["norm_bbox"]), m.get("arch", ""), int(m.get("seq_len", 0)),
                    float(m.get("frame_interval_s", 0.0)), bool(m.get("with_recon", True)), bool(d.get("retired", False)),
-                   m)
+                   m, str(d.get("created_at") or ""))
