@@ -42,6 +42,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def remote_error_message(exc: BaseException) -> str | None:
+    """A service's error answer (`strm_client.rest.RestError`) as one clear message, else None.
+
+    strm_client is not imported here: if a command never loaded it, no RestError can occur.
+    """
+    rest = sys.modules.get("strm_client.rest")
+    if rest is None or not isinstance(exc, rest.RestError):
+        return None
+    from http import HTTPStatus
+
+    try:
+        phrase = HTTPStatus(exc.status).phrase
+    except ValueError:
+        phrase = "error"
+    body = exc.body
+    if isinstance(body, dict):
+        kind = body.get("error")
+        text = str(body.get("message") or body.get("detail") or "")
+        reasons = [str(r) for r in body.get("reasons") or ()]
+        joined = "; ".join(reasons)
+        if reasons and text.endswith(joined):  # "bundle failed validation: a; b" -> one reason a line
+            text = text[: len(text) - len(joined)].rstrip(": ")
+    else:
+        kind, text, reasons = None, str(body or "").strip()[:500], []
+    head = f"the service answered {exc.status} {phrase}" + (f" ({kind})" if kind else "")
+    return head + (f": {text}" if text else "") + "".join(f"\n  - {r}" for r in reasons)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -55,6 +83,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        message = remote_error_message(exc)
+        if message is None:
+            raise
+        print(f"strm {args.command}: error: {message}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,12 +1,15 @@
 """strm models upload|list|show|resolve|alias|retire|delete|gc|schema
 
 Works against a local registry directory (`--registry DIR`, default $STRM_REGISTRY_DIR or
-./.strm-registry) with its SQLite catalog, or the shared Redis catalog (`--catalog redis`).
+./.strm-registry) with its SQLite catalog, or the shared Redis catalog (`--catalog redis`),
+or against a running service (`--server URL`, its REST address, with `--api-key KEY`,
+default $STRM_API_KEY: `localize` scope to read, `admin` to upload, alias and delete).
 
 Every handler talks to a *target* returned by `open_target(args)`: anything with the
-methods of `RegistryTarget` below. `model_registry.Registry` is the local one; a client of a
-running service can be plugged in there (a `--server URL` option) without touching the
-handlers. Records may be `ModelRecord`s or plain dicts shaped like `ModelRecord.summary()`.
+methods of `RegistryTarget` below. `model_registry.Registry` is the local one; `RemoteTarget`
+adapts the REST client (`strm_client.rest.RestClient`) to it. Records may be `ModelRecord`s
+or plain dicts shaped like `ModelRecord.summary()`. The service's API has no retire, alias
+removal or gc: against a server those actions say so and exit 1.
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--redis-url", default=os.environ.get("STRM_REDIS_URL"), help="Redis URL for --catalog redis")
     p.add_argument("--redis-prefix", default=os.environ.get("STRM_REGISTRY_PREFIX", "strm:registry"),
                    help="Redis key prefix for --catalog redis")
+    p.add_argument("--server", metavar="URL", default=None,
+                   help="act on a running service (its REST address, e.g. http://127.0.0.1:8080) instead of --registry")
+    p.add_argument("--api-key", metavar="KEY", default=None,
+                   help="API key for --server (default: $STRM_API_KEY)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sub = p.add_subparsers(dest="models_command", metavar="ACTION", required=True)
 
@@ -88,11 +95,93 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def open_target(args: argparse.Namespace) -> RegistryTarget:
-    """The registry the command acts on. The plug-in point for a remote (service) target."""
+    """The registry the command acts on: a service's (`--server`) or a local one."""
+    if getattr(args, "server", None):
+        from strm_client.rest import RestClient  # lazily: the local commands need no HTTP client
+
+        return RemoteTarget(RestClient(args.server, api_key=args.api_key, timeout_s=300.0), args.server)
     from model_registry import Registry
 
     return Registry(args.registry, catalog=args.catalog, redis_url=args.redis_url, redis_prefix=args.redis_prefix,
                     cache_budget_bytes=0)
+
+
+class RemoteTarget:
+    """`RegistryTarget` over a running service's REST API (a `strm_client.rest.RestClient`).
+
+    Records come back as dicts shaped like `ModelRecord.summary()` (without the server-side
+    manifest_sha256 and artifact_dir); `get` adds the manifest. Server errors propagate as
+    `RestError`, which `strm.cli` prints; an unreachable server is a `STRMError`.
+    """
+
+    def __init__(self, client: Any, url: str):
+        self.client = client
+        self.url = url
+
+    @staticmethod
+    def _summary(model: Any, with_manifest: bool = False) -> dict:
+        m = model.manifest or {}
+        b = model.region
+        s = {"ref": model.ref, "name": model.name, "version": model.version, "aliases": list(model.aliases),
+             "retired": model.retired, "created_at": model.created_at or str(m.get("created_at", "")),
+             "arch": model.arch, "region_bbox": [b.min_lat, b.min_lon, b.max_lat, b.max_lon],
+             "seq_len": model.seq_len, "frame_interval_s": model.frame_interval_s, "with_recon": model.with_recon,
+             "metrics": m.get("metrics")}
+        if with_manifest:
+            s["manifest"] = m
+        return s
+
+    def _call(self, fn, *a, **kw):
+        import httpx
+
+        try:
+            return fn(*a, **kw)
+        except httpx.TransportError as exc:
+            from strm.errors import STRMError
+
+            raise STRMError(f"cannot reach the service at {self.url}: {exc or type(exc).__name__}") from None
+
+    def _unsupported(self, what: str, hint: str):
+        from strm.errors import STRMError
+
+        raise STRMError(f"the service's API has no way to {what}; run it on the registry directory instead "
+                        f"(strm models --registry DIR {hint})")
+
+    def upload(self, bundle_path: str, aliases: Sequence[str] = ()) -> dict:
+        # A directory is packed as .tar.gz by the client (strm_client.bundle), an archive sent as is.
+        try:
+            return self._summary(self._call(self.client.upload_model, bundle_path, aliases=list(aliases)))
+        except FileNotFoundError as exc:  # neither a bundle directory nor a .tar.gz
+            from strm.errors import STRMError
+
+            raise STRMError(str(exc)) from None
+
+    def list(self, name: str | None = None, include_retired: bool = False) -> list:
+        return [self._summary(m) for m in self._call(self.client.list_models, name, include_retired=include_retired)]
+
+    def get(self, ref: str) -> dict:
+        return self._summary(self._call(self.client.get_model, ref), with_manifest=True)
+
+    def resolve(self, lat: float, lon: float) -> list:
+        return [self._summary(m) for m in self._call(self.client.resolve, lat, lon)]
+
+    def set_alias(self, name: str, alias: str, version: int) -> dict:
+        return self._summary(self._call(self.client.set_alias, name, alias, version))
+
+    def remove_alias(self, name: str, alias: str) -> None:
+        self._unsupported("remove an alias", f"alias {name} {alias} --remove")
+
+    def retire(self, ref: str) -> dict:
+        self._unsupported("retire a version", f"retire {ref}")
+
+    def delete(self, ref: str) -> None:
+        self._call(self.client.delete_model, ref)
+
+    def gc(self, max_age_s: float = 3600.0):
+        self._unsupported("collect garbage", "gc")
+
+    def close(self) -> None:
+        self.client.close()
 
 
 def summary(record: Any) -> dict:
