@@ -468,13 +468,15 @@ def write_markdown(results: Path, out: Path) -> None:
         core_64 = rows["64 sessions in-process (no transport), max_batch 32"]["fps"]
         r_off = ours_off / p["single_gmp_off"]["fps"]
         r_on = ours_on / p["single_gmp_on"]["fps"]
-        r_64 = ours_64 / p["batched_8_streams_gmp_off"]["fps"]
-        r_core = core_64 / p["batched_8_streams_gmp_off"]["fps"]
+        # the peer's best many-stream throughput: one request at a time or 8 batched, whichever is faster
+        peer_many = max(p["single_gmp_off"]["fps"], p["batched_8_streams_gmp_off"]["fps"])
+        r_64 = ours_64 / peer_many
+        r_core = core_64 / peer_many
         lines += ["| ratio (ours / peer) | value | target | |", "|---|---:|---:|---|",
-                  f"| 1 stream, GMP off (gRPC pipelined vs peer) | {r_off:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_off >= TARGET_PEER_GMP_OFF)} |",
+                  f"| 1 stream, GMP off (ours over gRPC, pipelined x8, vs the peer in-process) | {r_off:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_off >= TARGET_PEER_GMP_OFF)} |",
                   f"| 1 stream, GMP every frame | {r_on:.1f}x | >= {TARGET_PEER_GMP_ON:.0f}x | {_met(r_on >= TARGET_PEER_GMP_ON)} |",
-                  f"| many streams: 64 over gRPC vs peer batching 8 | {r_64:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_64 >= TARGET_PEER_GMP_OFF)} |",
-                  f"| many streams, in-process both: 64 sessions in the core vs peer batching 8 | {r_core:.1f}x | - | |", ""]
+                  f"| many streams: 64 over gRPC vs the peer's best ({peer_many:.1f} FPS) | {r_64:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_64 >= TARGET_PEER_GMP_OFF)} |",
+                  f"| many streams, in-process both: 64 sessions in the core vs the peer's best | {r_core:.1f}x | - | |", ""]
     if gm and fl:
         lines += ["## The machine's limit", ""]
         row("figure", "value", "machine", "measured")
@@ -536,6 +538,20 @@ def write_markdown(results: Path, out: Path) -> None:
         row(f"`strm simulate` {sim['preset']}, {sim['duration_s']:.0f} s of drive at {sim['fps']:g} fps, {sim['size']}px",
             f"{sim['seconds']:.1f} s = {sim['frames_per_s']:.1f} frames/s (1 h would take ~{3600 / sim['duration_s'] * sim['seconds']:.0f} s; "
             "target <= 120 s)", host, when("simulate"))
+        lines.append("")
+    so = R.get("soak")
+    if so:
+        lines += ["## Soak (`make soak`, not in CI)", ""]
+        row("figure", "value", "machine", "measured")
+        row(*["---"] * 4)
+        row(f"{so['streams']} streams x {so['minutes']:g} min, {so['model']} model, {so['fps_per_stream_target']:g} fps per stream, "
+            "a new session every 120 frames", f"{so['frames']:,} frames ({so['aggregate_fps']:.1f} FPS), "
+            f"{so['sessions_completed']} sessions", so["host"], so["date"][:16].replace("T", " ") + "Z")
+        row(f"RSS after {so['warmup_s']:.0f} s warm-up -> end (target growth <= 5 %)",
+            f"{so['rss_after_warmup_mb']:.1f} -> {so['rss_end_mb']:.1f} MB ({so['rss_growth_after_warmup']:+.1%}): "
+            f"{_met(so['rss_growth_after_warmup'] <= 0.05)}", so["host"], so["date"][:16].replace("T", " ") + "Z")
+        row("error responses (target 0)", f"{so['frame_errors']} per-frame, {so['stream_errors']} stream: "
+            f"{_met(so['frame_errors'] == 0 and so['stream_errors'] == 0)}", so["host"], so["date"][:16].replace("T", " ") + "Z")
         lines.append("")
     pa = R.get("parts")
     if pa:
