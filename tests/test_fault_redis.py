@@ -158,4 +158,7 @@ def test_redis_restart_mid_stream_unavailable_then_recovers_by_itself(stack):
     r = httpx.post(f"{srv.rest}/v1/sessions", headers=C, json={"prior": {"lat": 48.01, "lon": 11.01}}, timeout=30)
     assert r.status_code == 201, r.text
     info = httpx.get(f"{srv.rest}/v1/sessions/{results[0].session_id}", headers=C, timeout=30).json()
-    assert info["frames"] == n, info
+    # A save that Redis applied but whose reply the crash cut off is answered UNAVAILABLE and resent, so
+    # the frame counter may count it twice; the buffer replaces an entry at the same capture time, which
+    # is why the fixes above still equal an uninterrupted stream exactly.
+    assert n <= info["frames"] <= n + 4 and info["last_fix"]["t"] == frames[-1][0], info
