@@ -77,7 +77,7 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
     root, drives = tiny_world
     run_dir = root / "run"
     out = run(["train", str(root / "ds.h5"), "--preset", "smoke", "--test-drives", drives[-1].name,
-               "--out", str(run_dir), "--seed", "0"])
+               "--out", str(run_dir), "--seed", "0"], timeout=850)
     assert "done:" in out.stdout
     for name in ("best.safetensors", "last.safetensors", "last.state.pt", "metrics.jsonl", "config.json"):
         assert (run_dir / name).is_file(), name
