@@ -153,3 +153,32 @@ def test_train_refuses_a_dataset_without_held_out_drive(tiny_world, tmp_path):
     out = subprocess.run([*STRM, "train", str(root / "ds.h5"), "--test-drives", "no_such_drive",
                           "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert out.returncode != 0 and "no_such_drive" in out.stderr
+
+
+def _result(drive: str, errors: np.ndarray, reported: float = 3.0):
+    from strm.evaluate import DriveResult
+
+    n = len(errors)
+    t = np.arange(n, dtype=float)
+    lat = 48.2 + np.linspace(0, 1e-3, n)
+    lon = np.full(n, 16.37)
+    return DriveResult(drive, t, lat, lon, np.full(n, 0.02), np.ones(n, bool), lat, lon,
+                       np.full(n, reported), np.zeros(n, bool), errors)
+
+
+def test_seeds_of_one_method_pool_and_keep_per_run_summaries(tmp_path):
+    from strm.evaluate import ModelRun
+    from strm.report import method_summaries, plot_lpc
+
+    runs = [ModelRun("transformer", "seed0", tmp_path, [_result("d", np.full(50, 2.0))]),
+            ModelRun("transformer", "seed1", tmp_path, [_result("d", np.full(50, 6.0))]),
+            ModelRun("rnn", "r0", tmp_path, [_result("d", np.full(50, 4.0))])]
+    summaries = method_summaries(runs, diagonal_m=100.0, t_max_m=20.0)
+    t = summaries["transformer"]
+    assert [s["median_m"] for s in t["per_run"]] == [2.0, 6.0]
+    assert t["pooled"]["n"] == 100 and t["pooled"]["auc"] == pytest.approx((0.9 + 0.7) / 2)
+    assert t["pooled"]["within_1x_accuracy"] == 0.5  # 2 m within 3 m, 6 m not
+    assert summaries["rnn"]["pooled"]["median_pct_diagonal"] == 4.0
+    assert "phone GPS" not in summaries  # no drive carried phone errors
+    plot_lpc(tmp_path / "lpc.png", runs, summaries, 20.0)
+    assert (tmp_path / "lpc.png").stat().st_size > 5_000
