@@ -1,4 +1,4 @@
-"""Service benchmark: a paper-size STRM (20.8 M parameters, 128x128) behind `strm serve`, over gRPC loopback.
+"""Service benchmark: a paper-size STRM (STRMConfig defaults, 128x128) behind `strm serve`, over gRPC loopback.
 
     .venv/bin/python bench/service_stream.py            # full run, prints a table
     .venv/bin/python bench/service_stream.py --quick    # fewer frames
