@@ -35,7 +35,7 @@ CACHE_VERSION = 1  # bump when the steps change what they write
 
 @dataclass(frozen=True)
 class DemoConfig:
-    drives: int = 4  # simulated days; the last one is held out
+    drives: int = 6  # simulated days; the last one is held out (5 training days: 5.4 m vs 9.9 m with 3)
     duration_s: float = 300.0
     size: int = 64  # rendered video, FPP and GMP side
     seed: int = 0

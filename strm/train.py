@@ -314,10 +314,11 @@ def train(cfg: TrainConfig) -> dict:
                 optimiser.step()
                 state["step"] += 1
                 batches += 1
-                for key, value in terms._asdict().items():
-                    sums[key] += float(value.detach())
-                bar.set_postfix(loss=f"{float(terms.total):.4f}", coord=f"{float(terms.coord):.4f}",
-                                recon=f"{float(terms.recon):.4f}", kl=f"{float(terms.kl):.4f}", beta=f"{beta:.2f}")
+                values = {key: float(value.detach()) for key, value in terms._asdict().items()}
+                for key, value in values.items():
+                    sums[key] += value
+                bar.set_postfix(loss=f"{values['total']:.4f}", coord=f"{values['coord']:.4f}",
+                                recon=f"{values['recon']:.4f}", kl=f"{values['kl']:.4f}", beta=f"{beta:.2f}")
                 if time.perf_counter() - started > budget_s:
                     break
             # Early stopping watches the paper's loss at the final beta = 1, so that epochs compare

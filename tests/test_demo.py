@@ -1,7 +1,7 @@
 """`strm demo --quick`: the whole loop end to end (simulate, build, train, export, serve, upload, stream
 over gRPC, score), then a repeat run that reuses every cached artifact.
 
-The full demo (`make demo`: 4 × 300 s drives, 15 epochs) takes minutes; the quick variant runs
+The full demo (`make demo`: 6 × 300 s drives, 15 epochs) takes minutes; the quick variant runs
 the same code on 3 × 90 s drives with 2 epochs.
 """
 

@@ -12,7 +12,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", help="report folder (default: CACHE/<key>/report)")
     p.add_argument("--quick", action="store_true", help="a minute-scale variant (3 × 90 s drives, 2 epochs)")
     p.add_argument("--fresh", action="store_true", help="ignore cached artifacts of this configuration")
-    p.add_argument("--drives", type=int, help="simulated drives (default 4; the last is held out)")
+    p.add_argument("--drives", type=int, help="simulated drives (default 6; the last is held out)")
     p.add_argument("--duration-s", type=float, help="seconds per drive (default 300)")
     p.add_argument("--epochs", type=int, help="training epochs (default: the smoke preset's)")
     p.add_argument("--seed", type=int, help="world and training seed (default 0)")
