@@ -198,3 +198,16 @@ def frame_msg(data: bytes, t: float, seq: int, **kw):
     sec = int(t)
     return lpb.Frame(data=data, capture_time=timestamp_pb2.Timestamp(seconds=sec, nanos=int(round((t - sec) * 1e9))),
                      sequence=seq, **kw)
+
+
+def offline_fixes(bundle: Path, frames) -> np.ndarray:
+    """(lat, lon) of each (t, jpeg bytes) frame streamed offline through strm.runtime: what a
+    served stream must equal."""
+    from strm.runtime import Runtime, StreamLocalizer
+
+    localizer = StreamLocalizer(Runtime(bundle))
+    fixes = []
+    for t, data in frames:
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        fixes.append(localizer.push_frame(t, rgb))
+    return np.array([[f.lat, f.lon] for f in fixes])

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, Server, drive_frames, jpeg, make_bundle
+from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, Server, drive_frames, jpeg, make_bundle, offline_fixes
 from strm_client import Client, FrameResult, Model, RestClient, RestError
 from strm_client.aio import AsyncClient
 from strm_client.rest import AsyncRestClient
@@ -29,15 +29,6 @@ def served(tmp_path_factory):
     srv.stop()
 
 
-def _offline(bundle, frames):
-    from strm.runtime import Runtime, StreamLocalizer
-
-    sl = StreamLocalizer(Runtime(bundle))
-    out = []
-    for t, data in frames:
-        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        out.append(sl.push_frame(t, rgb))
-    return np.array([[f.lat, f.lon] for f in out])
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +56,7 @@ def test_upload_and_registry_calls_are_typed(served, uploaded):
 def test_unary_and_rest_localize_match_offline_stream_mode(served, uploaded):
     srv, bundle, _ = served
     frames = [(100.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(6, seed=92))]
-    want = _offline(bundle, frames)
+    want = offline_fixes(bundle, frames)
     with Client(srv.grpc_target, api_key=CLIENT_KEY) as client:
         unary = client.localize(frames, prior=(48.01, 11.01))
     assert all(isinstance(r, FrameResult) and r.ok for r in unary)
@@ -104,7 +95,7 @@ def test_async_stream_matches_offline(served, uploaded):
 
     results = asyncio.run(go())
     assert [r.sequence for r in results] == list(range(1, 11))
-    assert np.allclose([[r.fix.lat, r.fix.lon] for r in results], _offline(bundle, frames), atol=1e-6)
+    assert np.allclose([[r.fix.lat, r.fix.lon] for r in results], offline_fixes(bundle, frames), atol=1e-6)
     assert [r.gmp is not None for r in results] == [i % 5 == 0 for i in range(10)]
     assert results[0].gmp.to_rgb().shape == (results[0].gmp.height, results[0].gmp.width, 3)
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import redis
 
-from service_support import CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle
+from service_support import CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle, offline_fixes
 from strm_client import Client, Frame, StreamError
 from strm_client._protos import localizer_pb2 as lpb
 from strm_client._protos import localizer_pb2_grpc as lgrpc
@@ -168,17 +168,6 @@ def replicas(tmp_path_factory):
         r.delete(key)
 
 
-def _offline_fixes(bundle, frames):
-    import cv2
-
-    from strm.runtime import Runtime, StreamLocalizer
-
-    sl = StreamLocalizer(Runtime(bundle))
-    want = []
-    for t, data in frames:
-        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        want.append(sl.push_frame(t, rgb))
-    return np.array([[f.lat, f.lon] for f in want])
 
 
 def _stream_and_kill(a, b, frames, kill_at, max_inflight):
@@ -205,7 +194,7 @@ def test_stream_survives_kill_9_of_its_replica(replicas):
     frames = [(2000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(n, seed=72))]
     results = _stream_and_kill(a, b, frames, kill_at, inflight)
     got = np.array([[r.fix.lat, r.fix.lon] for r in results])
-    want = _offline_fixes(bundle, frames)
+    want = offline_fixes(bundle, frames)
     # Answered by the first replica, and every frame after the resent ones: exactly one uninterrupted
     # stream's fixes (the buffer came through Redis intact). A resent frame the dead replica had
     # already processed is processed again; its window may then miss history that its later frames
@@ -222,5 +211,5 @@ def test_with_one_frame_in_flight_the_resumed_stream_is_bit_exact(replicas):
     frames = [(4000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(n, seed=73))]
     results = _stream_and_kill(c, d, frames, kill_at, max_inflight=1)
     got = np.array([[r.fix.lat, r.fix.lon] for r in results])
-    assert np.allclose(got, _offline_fixes(bundle, frames), atol=1e-6)
+    assert np.allclose(got, offline_fixes(bundle, frames), atol=1e-6)
     assert [r.buffer_fill for r in results[kill_at - 1:]] == [4] * (n - kill_at + 1)
