@@ -129,7 +129,9 @@ def test_redis_restart_mid_stream_unavailable_then_recovers_by_itself(stack):
 
     restarter = None
     with Client(srv.grpc_target, api_key=CLIENT_KEY) as client:
-        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=4,
+        # One frame in flight: with several, a frame the server processed but could not store may be
+        # re-run on a buffer that already holds its successors, and its fix can then differ.
+        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=1,
                                on_event=lambda kind, info: events.append((kind, info)))
         for r in stream:
             results.append(r)
