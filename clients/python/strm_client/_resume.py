@@ -152,6 +152,21 @@ class ResumeState:
             return True
         return code == "NOT_FOUND" and self.session_id is not None and not got_answers and self.restarted_sessions < 3
 
+    def plan_reconnect(self, code: str, details: str, got_answers: bool, backoff: "Backoff", targets,
+                       target: str) -> tuple[float, dict]:
+        """After a failed attempt: raise StreamError, or move to the next replica and return the
+        delay before reconnecting plus the 'reconnect' event. Shared by the sync and asyncio clients."""
+        if not self.retryable(code, got_answers):
+            raise StreamError(f"stream failed with {code}: {details}", code, self.session_id)
+        delay = backoff.next_delay()
+        if delay is None:
+            raise StreamError(f"no answer for {self.opts.reconnect_timeout_s:.0f} s while reconnecting "
+                              f"(last: {code}: {details})", code, self.session_id)
+        self.on_failure(code, got_answers)
+        targets.rotate()
+        return delay, {"code": code, "details": details, "from": target, "to": targets.current,
+                       "session_id": self.session_id, "unanswered": len(self.unacked), "delay_s": delay}
+
 
 class Backoff:
     """Exponential backoff with jitter; a deadline that restarts whenever an answer arrives."""

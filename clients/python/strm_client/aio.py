@@ -124,17 +124,8 @@ class AsyncFixStream:
                 call.cancel()
             if attempt["source_error"] is not None:
                 raise attempt["source_error"]
-            if not st.retryable(code, got):
-                raise StreamError(f"stream failed with {code}: {details}", code, st.session_id)
-            delay = backoff.next_delay()
-            if delay is None:
-                raise StreamError(f"no answer for {st.opts.reconnect_timeout_s:.0f} s while reconnecting "
-                                  f"(last: {code}: {details})", code, st.session_id)
-            st.on_failure(code, got)
-            self._client._targets.rotate()
-            self._on_event("reconnect", {"code": code, "details": details, "from": target,
-                                         "to": self._client._targets.current, "session_id": st.session_id,
-                                         "unanswered": len(st.unacked), "delay_s": delay})
+            delay, event = st.plan_reconnect(code, details, got, backoff, self._client._targets, target)
+            self._on_event("reconnect", event)
             await asyncio.sleep(delay)
 
 
