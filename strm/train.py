@@ -35,17 +35,19 @@ PRESETS: dict[str, dict] = {
         model=dict(latent_dim=64, d_model=64, n_layer=2, n_head=4, d_ff=128, seq_len=8, frame_interval_s=2.0,
                    enc_channels=(16, 32, 32, 32), dec_channels=(64, 32, 32, 16, 16), coord_hidden=64, dropout=0.0),
         # A fixed epoch count, not a clock, so that a loaded machine gives the same model.
-        train=dict(lr=2e-3, max_epochs=15, kl_anneal_steps=200, decode_steps=2, max_minutes=None, stride=1),
+        train=dict(lr=2e-3, max_epochs=15, kl_anneal_steps=200, decode_steps=2, max_minutes=None, stride=1,
+                   lr_plateau_patience=0),
     ),
     # Between the two: trains in well under 45 min on this 2-core machine.
     "medium": dict(
         model=dict(latent_dim=256, d_model=128, n_layer=4, n_head=8, d_ff=256, seq_len=12, frame_interval_s=5.0,
                    dec_channels=(128, 64, 64, 32, 32), coord_hidden=128, dropout=0.05),
-        train=dict(lr=1e-3, max_epochs=40, kl_anneal_steps=2000, decode_steps=2, max_minutes=40.0, stride=2),
+        train=dict(lr=1e-3, max_epochs=40, kl_anneal_steps=2000, decode_steps=2, max_minutes=40.0, stride=2,
+                   lr_plateau_patience=0),
     ),
     # The paper's configuration.
     "paper": dict(model=dict(), train=dict(lr=1e-4, max_epochs=200, kl_anneal_steps=10_000, decode_steps=4,
-                                           max_minutes=None, stride=1)),
+                                           max_minutes=None, stride=1, lr_plateau_patience=0)),
 }
 
 
@@ -63,6 +65,11 @@ class TrainConfig:
     max_epochs: int | None = None
     kl_anneal_steps: int | None = None
     patience: int = 5
+    # Cut the learning rate by lr_plateau_factor after this many epochs without a better
+    # validation loss (0 = constant rate, as in the paper). Must be < patience to act before
+    # early stopping does.
+    lr_plateau_patience: int | None = None
+    lr_plateau_factor: float = 0.3
     decode_steps: int | None = None  # GMP-decoded steps per sequence; None = preset, 0 = all
     val_fraction: float = 0.1
     seed: int = 0
@@ -78,7 +85,11 @@ class TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
         defaults = PRESETS[self.preset]["train"]
-        return replace(self, **{k: (defaults[k] if getattr(self, k) is None else getattr(self, k)) for k in defaults})
+        out = replace(self, **{k: (defaults[k] if getattr(self, k) is None else getattr(self, k)) for k in defaults})
+        if out.lr_plateau_patience and out.lr_plateau_patience >= out.patience:
+            raise ValueError(f"lr_plateau_patience ({out.lr_plateau_patience}) must be below the early-stopping "
+                             f"patience ({out.patience}), or the rate is never cut before training stops")
+        return out
 
 
 class PreloadedDataset(DriveDataset):
@@ -259,10 +270,14 @@ def train(cfg: TrainConfig) -> dict:
 
     model = STRM(mcfg).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_plateau_factor,
+                                                          patience=cfg.lr_plateau_patience - 1, threshold=0.0,
+                                                          min_lr=cfg.lr / 100)
+               if cfg.lr_plateau_patience else None)
     annealing = KLAnnealing(total_steps=cfg.kl_anneal_steps)
     state = {"epoch": 0, "step": 0, "best_val": math.inf, "bad_epochs": 0, "elapsed_s": 0.0}
     if cfg.resume:
-        state = _resume(out_dir, model, optimiser, annealing, state, device)
+        state = _resume(out_dir, model, optimiser, annealing, state, device, plateau)
     ddp_model = DistributedDataParallel(model) if d.world > 1 else model
 
     sampler = DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, seed=cfg.seed) if d.world > 1 else None
@@ -333,8 +348,11 @@ def train(cfg: TrainConfig) -> dict:
                 state["best_val"], state["bad_epochs"] = val_total, 0
             else:
                 state["bad_epochs"] += 1
+            if plateau is not None:
+                plateau.step(val_total)
             if d.main:
                 record = {"epoch": epoch, "step": state["step"], "beta": annealing.beta(),
+                          "lr": optimiser.param_groups[0]["lr"],
                           "elapsed_s": round(state["elapsed_s"], 2),
                           **{f"train_{k}": v / max(batches, 1) for k, v in sums.items()},
                           **{f"val_{k}": v for k, v in val.items()}, "best": improved}
@@ -347,7 +365,7 @@ def train(cfg: TrainConfig) -> dict:
                 if improved:
                     save_checkpoint(out_dir / "best.safetensors", model, meta)
                 save_checkpoint(out_dir / "last.safetensors", model, meta)
-                _save_state(out_dir, optimiser, annealing, state)
+                _save_state(out_dir, optimiser, annealing, state, plateau)
             if state["bad_epochs"] >= cfg.patience:
                 stop_reason = "early_stopping"
                 break
@@ -376,10 +394,11 @@ def train(cfg: TrainConfig) -> dict:
     return summary
 
 
-def _save_state(out_dir: Path, optimiser, annealing: KLAnnealing, state: dict) -> None:
+def _save_state(out_dir: Path, optimiser, annealing: KLAnnealing, state: dict, plateau=None) -> None:
     """Optimiser and loop state beside last.safetensors; plain tensors and numbers only, so
     it loads with weights_only=True."""
     payload = {"optimiser": optimiser.state_dict(), "annealing": annealing.state_dict(),
+               "plateau": plateau.state_dict() if plateau is not None else {},
                "state": {k: float(v) if isinstance(v, float) else v for k, v in state.items()},
                "torch_rng": torch.get_rng_state()}
     tmp = out_dir / "last.state.pt.tmp"
@@ -387,7 +406,7 @@ def _save_state(out_dir: Path, optimiser, annealing: KLAnnealing, state: dict) -
     os.replace(tmp, out_dir / "last.state.pt")
 
 
-def _resume(out_dir: Path, model: STRM, optimiser, annealing: KLAnnealing, state: dict, device) -> dict:
+def _resume(out_dir: Path, model: STRM, optimiser, annealing: KLAnnealing, state: dict, device, plateau=None) -> dict:
     ckpt, state_file = out_dir / "last.safetensors", out_dir / "last.state.pt"
     if not ckpt.is_file() or not state_file.is_file():
         raise FileNotFoundError(f"--resume needs {ckpt} and {state_file}")
@@ -398,6 +417,8 @@ def _resume(out_dir: Path, model: STRM, optimiser, annealing: KLAnnealing, state
     payload = torch.load(state_file, map_location=device, weights_only=True)
     optimiser.load_state_dict(payload["optimiser"])
     annealing.load_state_dict(payload["annealing"])
+    if plateau is not None and payload.get("plateau"):
+        plateau.load_state_dict(payload["plateau"])
     torch.set_rng_state(payload["torch_rng"].cpu())
     restored = {**state, **payload["state"]}
     print(f"resumed from epoch {restored['epoch']} step {restored['step']} (best val {restored['best_val']:.4f})")

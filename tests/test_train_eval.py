@@ -116,12 +116,25 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
 def test_resume_continues_from_the_last_epoch(tiny_world, tmp_path):
     root, drives = tiny_world
     args = ["train", str(root / "ds.h5"), "--preset", "smoke", "--arch", "rnn", "--test-drives", drives[-1].name,
-            "--out", str(tmp_path / "run"), "--stride", "4"]
-    run([*args, "--epochs", "1"])
-    out = run([*args, "--epochs", "2", "--resume"])
-    assert "resumed from epoch 1" in out.stdout
-    epochs = [json.loads(line)["epoch"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert epochs == [0, 1]
+            "--out", str(tmp_path / "run"), "--stride", "4", "--lr", "0.02", "--lr-plateau-patience", "1"]
+    run([*args, "--epochs", "2"])
+    out = run([*args, "--epochs", "4", "--resume"])
+    assert "resumed from epoch 2" in out.stdout
+    log = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [0, 1, 2, 3]
+    # With a plateau patience of 1 every epoch without a better validation loss cuts the rate
+    # x0.3 and every better one keeps it; across the resume too, so the scheduler's state survived.
+    lr = [0.02] + [r["lr"] for r in log]
+    for before, after, record in zip(lr, lr[1:], log):
+        assert after == pytest.approx(before * (1.0 if record["best"] else 0.3)), log
+
+
+def test_lr_plateau_patience_must_act_before_early_stopping(tiny_world, tmp_path):
+    root, drives = tiny_world
+    out = subprocess.run([*STRM, "train", str(root / "ds.h5"), "--preset", "smoke", "--test-drives", drives[-1].name,
+                          "--patience", "3", "--lr-plateau-patience", "3", "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode != 0 and "lr_plateau_patience" in out.stderr
 
 
 def test_no_recon_ablation_trains_and_exports(tiny_world, tmp_path):
