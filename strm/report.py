@@ -125,7 +125,10 @@ def plot_tracks(path: Path, runs: Sequence[ModelRun], region_dir: str | Path) ->
     ax.imshow(base.rgb)
     r0 = runs[0].results[0]
     col, row = base.to_pixel(r0.rtk_lat, r0.rtk_lon)
-    ax.plot(col, row, "-", color="white", lw=2.0, label="RTK")
+    # Unscored fixes (worse than the accuracy filter) break the line instead of drawing their
+    # metres of noise as if the vehicle had driven there.
+    col, row = np.where(r0.scored, col, np.nan), np.where(r0.scored, row, np.nan)
+    ax.plot(col, row, "-", color="white", lw=2.0, label="RTK (scored fixes)")
     for run in first_run_per_method(runs):
         r = run.results[0]
         c, w = base.to_pixel(r.pred_lat, r.pred_lon)
@@ -181,6 +184,17 @@ def table(summaries: dict, t_max_m: float) -> str:
     return "\n".join(lines)
 
 
+def seed_lines(summaries: dict) -> list[str]:
+    """One line per method of several runs (seeds): each run's median and AUC beside the pooled row."""
+    lines = []
+    for label, entry in summaries.items():
+        if len(entry["per_run"]) > 1:
+            runs = ", ".join(f"{Path(path).name} {r['median_m']:.2f} m / AUC {r['auc']:.3f}"
+                             for path, r in zip(entry["runs"], entry["per_run"]))
+            lines.append(f"- {label}: {len(entry['per_run'])} runs pooled in the row above; per run: {runs}.")
+    return lines + [""] if lines else []
+
+
 def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str | Path,
                  t_max_m: float = DEFAULT_T_MAX_M, extra: dict | None = None) -> dict:
     out = Path(out_dir)
@@ -207,6 +221,7 @@ def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str 
         f"Drives: {', '.join(metrics['drives'])}. Environment diagonal (RTK extent): {diagonal:.1f} m. "
         f"AUC is the area under the LPC curve over [0, {t_max_m:g} m] divided by {t_max_m:g} m.", "",
         table(summaries, t_max_m), "",
+        *seed_lines(summaries),
         "Accuracy calibration: the share of fixes whose error lies within the reported radius "
         "(target about 0.68) and within twice it.", "",
         "![LPC curves](lpc.png)", "", "![Deviation over time](deviation.png)", "",

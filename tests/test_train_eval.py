@@ -181,7 +181,7 @@ def _result(drive: str, errors: np.ndarray, reported: float = 3.0):
 
 def test_seeds_of_one_method_pool_and_keep_per_run_summaries(tmp_path):
     from strm.evaluate import ModelRun
-    from strm.report import method_summaries, plot_lpc
+    from strm.report import method_summaries, plot_lpc, seed_lines
 
     runs = [ModelRun("transformer", "seed0", tmp_path, [_result("d", np.full(50, 2.0))]),
             ModelRun("transformer", "seed1", tmp_path, [_result("d", np.full(50, 6.0))]),
@@ -195,3 +195,5 @@ def test_seeds_of_one_method_pool_and_keep_per_run_summaries(tmp_path):
     assert "phone GPS" not in summaries  # no drive carried phone errors
     plot_lpc(tmp_path / "lpc.png", runs, summaries, 20.0)
     assert (tmp_path / "lpc.png").stat().st_size > 5_000
+    lines = seed_lines(summaries)  # report.md: each seed's figures beside the pooled row
+    assert len([line for line in lines if line]) == 1 and "2.00 m" in lines[0] and "6.00 m" in lines[0]
