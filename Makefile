@@ -21,7 +21,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~15 min on 2 cores.
+# Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~70 s on an idle 2-core VM.
 bench: $(STAMP)
 	$(BIN)/python bench/suite.py
 

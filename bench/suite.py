@@ -426,7 +426,7 @@ def write_markdown(results: Path, out: Path) -> None:
     m = R.get("machine", {})
     lines = ["# Benchmarks", "",
              "Written by `make bench` (`bench/suite.py`) from `bench/results/*.json`; every figure below was measured",
-             "on the machine named here, at the time in its row. Regenerate with `make bench` (about 15 min on 2 cores)",
+             "on the machine named here, at the time in its row. Regenerate with `make bench` (about 70 s on an idle 2-core VM, minutes on a loaded one)",
              "or one section with `python bench/suite.py --only SECTION`.", ""]
     if m:
         mm = m
