@@ -113,6 +113,7 @@ class Attachment:
     lost: bool = False
     lost_reason: STRMError | None = None  # why, when not another stream's lease (SessionBusy)
     resumed: bool = False
+    stream: bool = False  # a StreamLocalize stream, not one REST call
     pending: set = field(default_factory=set)
 
     @property
@@ -439,8 +440,8 @@ class LocalizationCore:
     def _worker_of(self, session_id: str) -> int:
         return zlib.crc32(session_id.encode()) % len(self.batcher._queues)
 
-    def _attach(self, state: SessionState, owner: str, resumed: bool) -> Attachment:
-        att = Attachment(state, owner, self._worker_of(state.session_id), resumed=resumed)
+    def _attach(self, state: SessionState, owner: str, resumed: bool, stream: bool = False) -> Attachment:
+        att = Attachment(state, owner, self._worker_of(state.session_id), resumed=resumed, stream=stream)
         self._attachments[id(att)] = att
         self.metrics.active_sessions.set(len(self._attachments))
         return att
@@ -458,11 +459,11 @@ class LocalizationCore:
             except BaseException:
                 await asyncio.to_thread(self.store.release, session_id, owner)
                 raise
-            return self._attach(state, owner, resumed=True)
+            return self._attach(state, owner, resumed=True, stream=True)
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec)
         await asyncio.to_thread(self.store.create, state, owner)
-        return self._attach(state, owner, resumed=False)
+        return self._attach(state, owner, resumed=False, stream=True)
 
     def _revalidate_model(self, state: SessionState) -> None:
         """A resumed session whose model was deleted meanwhile re-routes from its last fix."""
@@ -570,6 +571,10 @@ class LocalizationCore:
         self.batcher.admit(len(frames))
         owner = new_owner(self.replica_id)
         check_session_id(session_id)
+        # A live stream here renews its lease until it ends: waiting for it (lease_wait_s, meant for
+        # the lease of a replica that died) would only delay the same refusal.
+        if any(a.stream and not a.lost and a.session_id == session_id for a in self._attachments.values()):
+            raise SessionBusy(session_id, holder="a live stream on this server")
         state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
         att = self._attach(state, owner, resumed=True)
         try:

@@ -24,10 +24,10 @@ class PermissionDenied(STRMError):
 class SessionBusy(STRMError):
     """Another stream (on this or another replica) holds the session's ownership lease."""
 
-    def __init__(self, session_id: str, retry_after_s: float = 1.0):
+    def __init__(self, session_id: str, retry_after_s: float = 1.0, holder: str = "another stream"):
         self.session_id = session_id
         self.retry_after_s = retry_after_s
-        super().__init__(f"session {session_id} is in use by another stream; retry in {retry_after_s:.1f} s")
+        super().__init__(f"session {session_id} is in use by {holder}; retry in {retry_after_s:.1f} s")
 
 
 class FrameDeadlineExceeded(STRMError):

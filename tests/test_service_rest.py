@@ -127,6 +127,31 @@ def test_sessions_lifecycle(http, uploaded):
     assert http.get("/v1/sessions/..%2F..%2Fetc", headers=C).status_code in (404, 422)
 
 
+def test_rest_push_to_a_session_a_live_stream_holds_is_refused_at_once(http, server, uploaded):
+    import queue
+
+    sid = http.post("/v1/sessions", headers=C, json={"model": "west"}).json()["session_id"]
+    rgbs = drive_frames(3, seed=8)
+    outbox: queue.Queue = queue.Queue()
+    outbox.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=sid)))
+    outbox.put(lpb.StreamLocalizeRequest(frame=frame_msg(jpeg(rgbs[0]), 1.0, 1)))
+    channel, loc, _ = grpc_stubs(server.grpc_target)
+    try:
+        responses = loc.StreamLocalize(iter(outbox.get, None), metadata=CLIENT, timeout=60)
+        assert next(responses).result.status.code == 0  # the stream holds the session now
+        r = http.post(f"/v1/sessions/{sid}/frames", headers=C, files=files_of([jpeg(rgbs[1])]), data={"timestamps": "2"})
+        assert r.status_code == 409 and "live stream on this server" in r.json()["message"], r.text
+        assert "Retry-After" in r.headers
+        outbox.put(None)  # the stream ends and lets go of the session
+        assert list(responses) == []
+    finally:
+        channel.close()
+    # the refused frame left no trace: the stream's frame and this one make the window
+    r = http.post(f"/v1/sessions/{sid}/frames", headers=C, files=files_of([jpeg(rgbs[2])]), data={"timestamps": "2"})
+    assert r.status_code == 200 and r.json()["results"][0]["buffer_fill"] == 2, r.text
+    assert http.delete(f"/v1/sessions/{sid}", headers=C).status_code == 204
+
+
 def test_max_sessions(http, server, uploaded):
     made, refused = [], None
     for _ in range(MAX_SESSIONS + 1):
