@@ -106,16 +106,13 @@ def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, held_out: str) ->
 
 
 def export(run_dir: Path, bundle: Path, region_dir: Path) -> None:
-    from strm.checkpoint import load_checkpoint, read_checkpoint_metadata
-    from strm.export import export_bundle
+    from strm.export import export_checkpoint
+    from strm.manifest import read_manifest
     from strm.preview import add_preview, render_region_preview
 
-    ckpt = run_dir / "best.safetensors"
-    _, extra = read_checkpoint_metadata(ckpt)
-    model, _ = load_checkpoint(ckpt)
-    region = tuple(extra["region_bbox"])
-    export_bundle(model, bundle, name="demo-town", region_bbox=region)
-    add_preview(bundle, render_region_preview(region_dir, region))
+    export_checkpoint(run_dir / "best.safetensors", bundle, name="demo-town")
+    b = read_manifest(bundle).region_bbox
+    add_preview(bundle, render_region_preview(region_dir, (b.min_lat, b.min_lon, b.max_lat, b.max_lon)))
 
 
 # ----------------------------------------------------------------------------- the live service

@@ -202,16 +202,13 @@ def resolve_model(path: str | Path, cache_dir: Path | None = None) -> tuple[Path
     if not ckpt.is_file():
         raise FileNotFoundError(f"{path} is neither a bundle (manifest.json) nor a run directory (best.safetensors)")
     bundle = path / "bundle"
-    from strm.checkpoint import load_checkpoint, read_checkpoint_metadata
+    from strm.checkpoint import read_checkpoint_metadata
     _, extra = read_checkpoint_metadata(ckpt)
     stale = not (bundle / "manifest.json").is_file() or (bundle / "manifest.json").stat().st_mtime < ckpt.stat().st_mtime
     if stale:
-        from strm.export import export_bundle
+        from strm.export import export_checkpoint
 
-        model, _ = load_checkpoint(ckpt)
-        region = extra.get("region_bbox")
-        export_bundle(model, bundle, name=_slug(path.name), region_bbox=tuple(region) if region else None,
-                      accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
+        export_checkpoint(ckpt, bundle, name=_slug(path.name))
     if (path / "config.json").is_file():
         extra = {**json.loads((path / "config.json").read_text()).get("split", {}), **extra}
     return bundle, extra

@@ -160,3 +160,15 @@ def export_bundle(
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return out_dir
+
+
+def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1) -> tuple[Path, STRM]:
+    """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
+    the region box and the accuracy scale fitted on validation. Returns (bundle_dir, model)."""
+    from strm.checkpoint import load_checkpoint
+
+    model, extra = load_checkpoint(checkpoint)
+    region = extra.get("region_bbox")
+    bundle = export_bundle(model, out_dir, name=name, version=version, region_bbox=tuple(region) if region else None,
+                           accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
+    return bundle, model

@@ -167,3 +167,16 @@ def test_calibrated_accuracy_scale_multiplies_the_radius(tmp_path):
     logvar = np.log(np.array([1e-4, 1e-4]))
     assert scaled.manifest.accuracy_scale == 2.5
     assert scaled.accuracy_m(logvar) == pytest.approx(2.5 * plain.accuracy_m(logvar))
+
+
+def test_export_checkpoint_carries_what_training_stored(tmp_path):
+    from strm.checkpoint import save_checkpoint
+    from strm.export import export_checkpoint
+
+    model = STRM(tiny_config(norm_bbox=BBOX)).eval()
+    region = (BBOX[0] + 0.001, BBOX[1] + 0.001, BBOX[2] - 0.001, BBOX[3] - 0.001)
+    save_checkpoint(tmp_path / "best.safetensors", model, {"region_bbox": list(region), "accuracy_scale": 0.7})
+    bundle, _ = export_checkpoint(tmp_path / "best.safetensors", tmp_path / "bundle", name="town", version=3)
+    m = read_manifest(bundle)
+    assert (m.name, m.version, m.accuracy_scale) == ("town", 3, 0.7)
+    assert (m.region_bbox.min_lat, m.region_bbox.min_lon, m.region_bbox.max_lat, m.region_bbox.max_lon) == pytest.approx(region)

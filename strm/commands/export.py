@@ -15,13 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.checkpoint import load_checkpoint
-    from strm.export import export_bundle
+    from strm.export import export_checkpoint
 
-    model, extra = load_checkpoint(args.checkpoint)
-    region = extra.get("region_bbox")
-    out = export_bundle(model, args.out, name=args.name, version=args.version,
-                        region_bbox=tuple(region) if region else None,
-                        accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
+    out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version)
     print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters)")
     return 0
