@@ -35,19 +35,17 @@ PRESETS: dict[str, dict] = {
         model=dict(latent_dim=64, d_model=64, n_layer=2, n_head=4, d_ff=128, seq_len=8, frame_interval_s=2.0,
                    enc_channels=(16, 32, 32, 32), dec_channels=(64, 32, 32, 16, 16), coord_hidden=64, dropout=0.0),
         # A fixed epoch count, not a clock, so that a loaded machine gives the same model.
-        train=dict(lr=2e-3, max_epochs=15, kl_anneal_steps=200, decode_steps=2, max_minutes=None, stride=1,
-                   lr_plateau_patience=0),
+        train=dict(lr=2e-3, max_epochs=15, kl_anneal_steps=200, decode_steps=2, max_minutes=None, stride=1),
     ),
     # Between the two: trains in well under 45 min on this 2-core machine.
     "medium": dict(
         model=dict(latent_dim=256, d_model=128, n_layer=4, n_head=8, d_ff=256, seq_len=12, frame_interval_s=5.0,
                    dec_channels=(128, 64, 64, 32, 32), coord_hidden=128, dropout=0.05),
-        train=dict(lr=1e-3, max_epochs=40, kl_anneal_steps=2000, decode_steps=2, max_minutes=40.0, stride=2,
-                   lr_plateau_patience=0),
+        train=dict(lr=1e-3, max_epochs=40, kl_anneal_steps=2000, decode_steps=2, max_minutes=40.0, stride=2),
     ),
     # The paper's configuration.
     "paper": dict(model=dict(), train=dict(lr=1e-4, max_epochs=200, kl_anneal_steps=10_000, decode_steps=4,
-                                           max_minutes=None, stride=1, lr_plateau_patience=0)),
+                                           max_minutes=None, stride=1)),
 }
 
 
@@ -68,7 +66,7 @@ class TrainConfig:
     # Cut the learning rate by lr_plateau_factor after this many epochs without a better
     # validation loss (0 = constant rate, as in the paper). Must be < patience to act before
     # early stopping does.
-    lr_plateau_patience: int | None = None
+    lr_plateau_patience: int = 0
     lr_plateau_factor: float = 0.3
     decode_steps: int | None = None  # GMP-decoded steps per sequence; None = preset, 0 = all
     val_fraction: float = 0.1

@@ -23,9 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs (default: the preset's)")
     p.add_argument("--kl-anneal-steps", type=int, help="steps for beta to rise from 0 to 1")
     p.add_argument("--patience", type=int, default=5, help="early-stopping patience in epochs")
-    p.add_argument("--lr-plateau-patience", type=int,
+    p.add_argument("--lr-plateau-patience", type=int, default=0,
                    help="cut the learning rate x0.3 after this many epochs without a better validation loss "
-                        "(0 = constant; default: the preset's)")
+                        "(default 0: a constant rate, as in the paper)")
     p.add_argument("--decode-steps", type=int, help="timesteps per sequence decoded to a GMP (0 = all)")
     p.add_argument("--max-minutes", type=float, help="wall-clock budget")
     p.add_argument("--stride", type=int, help="keep every N-th training window")
@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
         dataset=args.dataset, out=args.out, preset=args.preset, arch=args.arch, rnn_cell=args.rnn_cell,
         with_recon=not args.no_recon, test_drives=tuple(d for d in args.test_drives.split(",") if d),
         lr=args.lr, batch_size=args.batch_size, max_epochs=args.max_epochs, kl_anneal_steps=args.kl_anneal_steps,
-        patience=args.patience, lr_plateau_patience=args.lr_plateau_patience, decode_steps=args.decode_steps, seed=args.seed, max_minutes=args.max_minutes,
+        patience=args.patience, lr_plateau_patience=args.lr_plateau_patience, decode_steps=args.decode_steps,
+        seed=args.seed, max_minutes=args.max_minutes,
         stride=args.stride, num_workers=args.num_workers, device=args.device, resume=args.resume,
     )
     try:
