@@ -440,6 +440,12 @@ def write_markdown(results: Path, out: Path) -> None:
     def row(*cells):
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
 
+    def header(*columns):
+        row(*columns)
+        row(*["---"] * len(columns))
+
+    FIGURE = ("figure", "value", "machine", "measured")
+
     s, p, fl, gm = R.get("streaming"), R.get("peer"), R.get("flops"), R.get("gemm")
     lines += ["## Streaming vs the naive peer", ""]
     if s and p:
@@ -450,8 +456,7 @@ def write_markdown(results: Path, out: Path) -> None:
                   "Peer: a TorchServe-style handler in-process (no transport at all, which favours it), torch eager, "
                   f"{p['torch_threads']} threads (the better of the two per row), recomputing the whole window for every frame; same frames, same weights "
                   f"(its fixes equal ours to {p['parity_max_abs_deg']:.1e} degrees).", ""]
-        row("scenario", "FPS", "p50 ms", "p99 ms", "mean batch", "machine", "measured")
-        row(*["---"] * 7)
+        header("scenario", "FPS", "p50 ms", "p99 ms", "mean batch", "machine", "measured")
         for name, r in rows.items():
             row(name, f"{r['fps']:.1f}", _ms(r.get("p50")), _ms(r.get("p99")), _b(r.get("batch")), host, when("streaming"))
         for key, label in (("single_gmp_off", "peer: 1 stream, GMP off"), ("single_gmp_on", "peer: 1 stream, GMP every frame"),
@@ -479,8 +484,7 @@ def write_markdown(results: Path, out: Path) -> None:
                   f"| many streams, in-process both: 64 sessions in the core vs the peer's best | {r_core:.1f}x | - | |", ""]
     if gm and fl:
         lines += ["## The machine's limit", ""]
-        row("figure", "value", "machine", "measured")
-        row(*["---"] * 4)
+        header(*FIGURE)
         for k, label in (("numpy_all_threads_gflops", "fp32 GEMM 1024^3, numpy, all threads"),
                          ("numpy_1_thread_gflops", "fp32 GEMM, numpy, 1 thread"),
                          ("ort_all_threads_gflops", "fp32 GEMM, onnxruntime MatMul, all threads"),
@@ -509,8 +513,7 @@ def write_markdown(results: Path, out: Path) -> None:
     if rg:
         ix = rg["index"]
         lines += ["## Registry", ""]
-        row("figure", "value", "machine", "measured")
-        row(*["---"] * 4)
+        header(*FIGURE)
         row(f"resolve(lat, lon), {ix['regions']:,} regions: p50 / p99 / p99.9",
             f"{ix['resolve_us']['p50']:.1f} / {ix['resolve_us']['p99']:.1f} / {ix['resolve_us']['p99.9']:.1f} us "
             f"(target p99 <= 50 us: {_met(ix['resolve_target_met'])})", host, when("registry"))
@@ -523,8 +526,7 @@ def write_markdown(results: Path, out: Path) -> None:
     tr = R.get("training")
     if tr:
         lines += ["## Training", ""]
-        row("figure", "value", "machine", "measured")
-        row(*["---"] * 4)
+        header(*FIGURE)
         row(f"CPU training, paper-size model, batch {tr['batch_windows']} windows x {tr['seq_len']} frames, "
             f"{tr['decode_steps']} GMP steps decoded, Adam, {tr['torch_threads']} threads",
             f"{tr['samples_per_s']:.2f} samples/s ({tr['frames_per_s']:.1f} frames/s, {tr['s_per_step']:.2f} s/step)", host, when("training"))
@@ -533,8 +535,7 @@ def write_markdown(results: Path, out: Path) -> None:
     sim = R.get("simulate")
     if sim:
         lines += ["## Simulator", ""]
-        row("figure", "value", "machine", "measured")
-        row(*["---"] * 4)
+        header(*FIGURE)
         row(f"`strm simulate` {sim['preset']}, {sim['duration_s']:.0f} s of drive at {sim['fps']:g} fps, {sim['size']}px",
             f"{sim['seconds']:.1f} s = {sim['frames_per_s']:.1f} frames/s (1 h would take ~{3600 / sim['duration_s'] * sim['seconds']:.0f} s; "
             "target <= 120 s)", host, when("simulate"))
@@ -542,8 +543,7 @@ def write_markdown(results: Path, out: Path) -> None:
     so = R.get("soak")
     if so:
         lines += ["## Soak (`make soak`, not in CI)", ""]
-        row("figure", "value", "machine", "measured")
-        row(*["---"] * 4)
+        header(*FIGURE)
         row(f"{so['streams']} streams x {so['minutes']:g} min, {so['model']} model, {so['fps_per_stream_target']:g} fps per stream, "
             "a new session every 120 frames", f"{so['frames']:,} frames ({so['aggregate_fps']:.1f} FPS), "
             f"{so['sessions_completed']} sessions", so["host"], so["date"][:16].replace("T", " ") + "Z")
@@ -556,8 +556,7 @@ def write_markdown(results: Path, out: Path) -> None:
     pa = R.get("parts")
     if pa:
         lines += ["## Per-part cost, torch eager vs onnxruntime (`bench/model_cpu.py`), 1 thread each", ""]
-        row("part", "torch eager ms", "onnxruntime ms", "speed-up", "machine", "measured")
-        row(*["---"] * 6)
+        header("part", "torch eager ms", "onnxruntime ms", "speed-up", "machine", "measured")
         for name, a, b in pa["rows"]:
             row(name, f"{a:.2f}", f"{b:.2f}", f"{a / b:.1f}x", host, when("parts"))
         lines.append("")
