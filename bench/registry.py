@@ -57,12 +57,11 @@ def percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[min(len(sorted_values) - 1, int(q * len(sorted_values)))]
 
 
-def report(label: str, ns: list[int]) -> dict:
+def summarise(ns: list[int]) -> dict:
+    """Nanosecond timings -> mean / p50 / p99 / p99.9 / max in microseconds."""
     us = sorted(v / 1000 for v in ns)
-    row = {"mean": statistics.fmean(us), "p50": percentile(us, 0.50), "p99": percentile(us, 0.99),
-           "p99.9": percentile(us, 0.999), "max": us[-1]}
-    print(f"{label:<28} n={len(us):>7}  " + "  ".join(f"{k}={v:8.2f}us" for k, v in row.items()))
-    return row
+    return {"mean": statistics.fmean(us), "p50": percentile(us, 0.50), "p99": percentile(us, 0.99),
+            "p99.9": percentile(us, 0.999), "max": us[-1]}
 
 
 def measure(regions: int = 100_000, queries: int = 100_000, seed: int = 0, quiet: bool = False) -> dict:
@@ -106,21 +105,15 @@ def measure(regions: int = 100_000, queries: int = 100_000, seed: int = 0, quiet
     if not quiet:
         print(f"tile index: {st.regions} regions, {st.buckets} buckets, populated zooms {list(st.zooms)}; "
               f"python {sys.version.split()[0]}")
-    show = (lambda *a: None) if quiet else report
-    out = {"regions": st.regions, "queries": len(qs), "buckets": st.buckets,
-           "register_us": (show("register (TileIndex.add)", reg_ns) or _summary(reg_ns)),
-           "resolve_us": (show("resolve(lat, lon)", res_ns) or _summary(res_ns)),
-           "resolve_bbox_us": (show("resolve_bbox (0.2 deg box)", bbox_ns) or _summary(bbox_ns)),
-           "hit_rate": hits / len(qs)}
+    out = {"regions": st.regions, "queries": len(qs), "buckets": st.buckets, "hit_rate": hits / len(qs)}
+    for key, label, ns in (("register_us", "register (TileIndex.add)", reg_ns), ("resolve_us", "resolve(lat, lon)", res_ns),
+                           ("resolve_bbox_us", "resolve_bbox (0.2 deg box)", bbox_ns)):
+        out[key] = summarise(ns)
+        if not quiet:
+            print(f"{label:<28} n={len(ns):>7}  " + "  ".join(f"{k}={v:8.2f}us" for k, v in out[key].items()))
     out["resolve_target_met"] = out["resolve_us"]["p99"] <= TARGET_RESOLVE_P99_US
     out["register_target_met"] = out["register_us"]["p99"] <= TARGET_REGISTER_P99_US
     return out
-
-
-def _summary(ns: list[int]) -> dict:
-    us = sorted(v / 1000 for v in ns)
-    return {"mean": statistics.fmean(us), "p50": percentile(us, 0.50), "p99": percentile(us, 0.99),
-            "p99.9": percentile(us, 0.999), "max": us[-1]}
 
 
 def main(argv: list[str] | None = None) -> int:
