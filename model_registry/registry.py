@@ -369,7 +369,8 @@ class Registry:
         except BundleError as exc:
             raise BundleError(f"{rec.ref}: refusing a corrupt artifact: {exc}") from exc
         warm_runtime(rt)
-        nbytes = sum((rec.artifact_dir / f).stat().st_size for f in GRAPH_FILES.values())
+        loaded = list(GRAPH_FILES.values()) + ([rt.manifest.latent_map.file] if rt.manifest.latent_map else [])
+        nbytes = sum((rec.artifact_dir / f).stat().st_size for f in loaded)
         return rt, nbytes
 
     @contextmanager

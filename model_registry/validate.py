@@ -425,6 +425,21 @@ def check_inference(path: Path, spec: GraphSpec, window: int) -> list[str]:
     return reasons
 
 
+def check_latent_map(bundle: Path, manifest: BundleManifest) -> list[str]:
+    """A latent map must load as the plain arrays it should be, sized as the manifest says."""
+    from strm.errors import BundleError
+    from strm.runtime.latent_map import LatentMap
+
+    spec = manifest.latent_map
+    if spec is None or not (bundle / spec.file).is_file():
+        return []  # no map, or check_files already said it is missing
+    try:
+        LatentMap.load(bundle / spec.file, manifest.latent_dim, spec.frames)
+    except BundleError as exc:
+        return [f"{spec.file}: {str(exc).removeprefix(str(bundle / spec.file) + ': ')}"]
+    return []
+
+
 # --------------------------------------------------------------------------- the whole bundle
 
 
@@ -460,6 +475,7 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     manifest, reasons = check_manifest(raw)
     if manifest is not None:
         reasons += check_region(manifest)
+        reasons += check_latent_map(bundle, manifest)
     view = manifest if manifest is not None else graph_view(raw)
     listed = view.files if view is not None else _raw_files(raw)
     reasons += check_files(bundle, listed)
@@ -490,7 +506,7 @@ def validate_staged(bundle: Path, limits: UploadLimits, test_inference: bool = T
 
 
 __all__ = [
-    "UploadLimits", "ValidBundle", "check_files", "check_graph", "check_inference", "check_manifest",
+    "UploadLimits", "ValidBundle", "check_files", "check_graph", "check_inference", "check_latent_map", "check_manifest",
     "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "member_problem",
     "receive_stream", "validate_staged",
 ]

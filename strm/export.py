@@ -162,13 +162,39 @@ def export_bundle(
     return out_dir
 
 
-def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1) -> tuple[Path, STRM]:
+def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1,
+                      latent_map: bool = True, dataset: str | Path | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
-    the region box and the accuracy scale fitted on validation. Returns (bundle_dir, model)."""
+    the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
+    of the training dataset (`dataset`, by default the one training recorded, when it is still
+    there) become the bundle's latent map, calibrated on the run's validation drive and never
+    holding its test drives. Returns (bundle_dir, model)."""
     from strm.checkpoint import load_checkpoint
 
     model, extra = load_checkpoint(checkpoint)
     region = extra.get("region_bbox")
-    bundle = export_bundle(model, out_dir, name=name, version=version, region_bbox=tuple(region) if region else None,
-                           accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
-    return bundle, model
+    data_path = Path(dataset or extra.get("dataset") or "")
+    if dataset is not None and not data_path.is_file():
+        raise FileNotFoundError(f"{dataset}: no such dataset for the latent map")
+    with_map = latent_map and data_path.is_file()
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    # Built beside the target and moved into place whole, so no reader sees a bundle without its map.
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        bundle = export_bundle(model, staging / "bundle", name=name, version=version,
+                               region_bbox=tuple(region) if region else None,
+                               accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
+        if with_map:
+            from strm.data.dataset import DriveDataset
+            from strm.map_builder import add_latent_map, validation_drives
+
+            with DriveDataset(data_path) as data:
+                calibration = validation_drives(data, extra)
+            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(bundle, out_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return out_dir, model

@@ -1,7 +1,7 @@
 """The bundle manifest: how to feed a bundle's graphs and how to read their outputs.
 
-A bundle is `manifest.json` + `encoder.onnx` + `head.onnx` + `decoder.onnx`, and must be
-usable from its manifest alone. This module is torch-free; `model_registry` builds on it.
+A bundle is `manifest.json` + `encoder.onnx` + `head.onnx` + `decoder.onnx`, optionally a
+latent map (`latent_map.npz`) and a preview image, and must be usable from its manifest alone. This module is torch-free; `model_registry` builds on it.
 """
 
 from __future__ import annotations
@@ -79,6 +79,26 @@ class BundleMetrics(BaseModel):
     test_drives: list[str] = Field(default_factory=list, description="ids of the drives the metrics come from")
 
 
+class LatentMapSpec(BaseModel):
+    """The bundle's latent map: the region's training frames as (encoder mu, RTK position),
+    searched near the head's fix to refine it (see strm.runtime.latent_map)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    file: str = Field(default="latent_map.npz", description="npz in the bundle: descriptors (N, D) float16, lat, lon (N,)")
+    frames: int = Field(gt=0, description="N, the number of mapped frames")
+    k: int = Field(default=4, ge=1, le=64, description="matches averaged into the refined fix")
+    temperature: float = Field(default=0.02, gt=0, description="softmax temperature over the matches' cosine similarity")
+    gate_factor: float = Field(default=3.0, gt=0, description="search radius = gate_factor x the head's reported radius")
+    min_gate_m: float = Field(default=5.0, gt=0, description="the search radius is never below this, metres")
+    radius_scale: float = Field(
+        default=1.0, gt=0,
+        description="multiplies the matches' spread into the reported radius; fitted on a validation drive left "
+                    "out of the map so that about 68 % of fixes lie within it",
+    )
+    calibration: dict = Field(default_factory=dict, description="how radius_scale was fitted, with the errors seen")
+
+
 class BundleManifest(BaseModel):
     """manifest.json of a bundle. `files` maps each file name to its sha256 hex digest."""
 
@@ -101,6 +121,8 @@ class BundleManifest(BaseModel):
         description="multiplies the accuracy head's radius; fitted on validation data so that about 68 % of fixes "
                     "lie within the reported radius",
     )
+    latent_map: LatentMapSpec | None = Field(
+        default=None, description="present when the bundle carries a latent map that refines the head's fixes")
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")
@@ -125,6 +147,12 @@ class BundleManifest(BaseModel):
             if not re.fullmatch(r"[0-9a-f]{64}", digest):
                 raise ValueError(f"sha256 of {fname!r} is not 64 hex digits")
         return files
+
+    @model_validator(mode="after")
+    def _latent_map_listed(self) -> "BundleManifest":
+        if self.latent_map is not None and self.latent_map.file not in self.files:
+            raise ValueError(f"latent_map.file {self.latent_map.file!r} must be listed in files")
+        return self
 
     @property
     def ref(self) -> str:

@@ -289,6 +289,8 @@ def train(cfg: TrainConfig) -> dict:
         "dataset": str(Path(cfg.dataset).resolve()),
         "test_drives": list(cfg.test_drives),
         "val_mode": split.val_mode,
+        "val_drives": list(split.val_drives),
+        "val_fraction": cfg.val_fraction,
         "preset": cfg.preset,
         "seed": cfg.seed,
     }

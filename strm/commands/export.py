@@ -11,12 +11,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="bundle directory to write")
     p.add_argument("--name", default="region", help="region slug for the manifest (default: region)")
     p.add_argument("--version", type=int, default=1, help="bundle version, a positive integer")
+    p.add_argument("--dataset", help="frames for the latent map (default: the dataset the run trained on)")
+    p.add_argument("--no-latent-map", action="store_true",
+                   help="serve the head's fixes alone: no latent map of the training frames")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from strm.export import export_checkpoint
 
-    out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version)
-    print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters)")
+    from strm.manifest import read_manifest
+
+    out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version,
+                                   latent_map=not args.no_latent_map, dataset=args.dataset)
+    spec = read_manifest(out).latent_map
+    mapped = f", latent map of {spec.frames} frames" if spec else ", no latent map"
+    print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters{mapped})")
     return 0

@@ -13,6 +13,7 @@ import onnxruntime as ort
 from strm.errors import BundleError, InvalidFrame
 from strm.manifest import GRAPH_FILES, BundleManifest, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
+from strm.runtime.latent_map import LatentMap, MapParams
 
 
 class HeadResult(NamedTuple):
@@ -32,7 +33,7 @@ def session_options(intra_op_threads: int = 0) -> ort.SessionOptions:
 
 
 class Runtime:
-    """A loaded bundle. Thread-safe for concurrent `run` calls (onnxruntime sessions are)."""
+    """A loaded bundle (its graphs, and its latent map when it has one). Thread-safe for concurrent `run` calls (onnxruntime sessions are)."""
 
     def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0):
         self.bundle_dir = Path(bundle_dir)
@@ -53,6 +54,11 @@ class Runtime:
             }
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
+        self.latent_map: LatentMap | None = None
+        spec = self.manifest.latent_map
+        if spec is not None:
+            self.latent_map = LatentMap.load(self.bundle_dir / spec.file, self.latent_dim, spec.frames,
+                                             MapParams(**spec.model_dump(include=set(MapParams._fields))))
         self.frame = CoordinateFrame.from_bbox(self.manifest.norm_bbox)
         self.fpp_hw = (self.manifest.fpp.height, self.manifest.fpp.width)
         self.gmp_hw = (self.manifest.gmp.height, self.manifest.gmp.width)

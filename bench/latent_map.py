@@ -1,0 +1,62 @@
+"""Per-fix CPU cost and memory of the latent map's refinement (numpy only).
+
+    python bench/latent_map.py [--frames 10000 100000] [--dim 1000] [--repeats 200]
+
+Mapped frames lie along a simulated loop in a 120 m square, as a region's training drives
+would; each query refines a head fix near one of them. Rows: frames, D, resident size, the
+median and p99 time of `refine` (gate + search + average) and of `nearest` (the whole map).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from strm.runtime.latent_map import LatentMap, MapParams
+
+
+def loop_positions(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n positions on a square loop of side 120 m (at 48.2 N), a few metres of scatter."""
+    s = rng.uniform(0, 480, n)
+    side, along = (s // 120).astype(int), s % 120
+    x = np.choose(side, [along, np.full(n, 120.0), 120 - along, np.zeros(n)]) + rng.normal(0, 2, n)
+    y = np.choose(side, [np.zeros(n), along, np.full(n, 120.0), 120 - along]) + rng.normal(0, 2, n)
+    return 48.2 + y / 111_200.0, 16.37 + x / 74_100.0
+
+
+def timings(fn, args: list, repeats: int) -> tuple[float, float]:
+    fn(*args[0])  # warm-up
+    samples = []
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn(*args[i % len(args)])
+        samples.append(time.perf_counter() - start)
+    samples.sort()
+    return statistics.median(samples) * 1e3, samples[int(0.99 * (len(samples) - 1))] * 1e3
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, nargs="+", default=[10_000, 100_000])
+    p.add_argument("--dim", type=int, default=1000, help="latent size D (the paper's: 1000)")
+    p.add_argument("--repeats", type=int, default=200)
+    args = p.parse_args()
+    rng = np.random.default_rng(0)
+    print("| frames | D | resident MB | refine p50 ms | refine p99 ms | nearest p50 ms |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for n in args.frames:
+        lat, lon = loop_positions(n, rng)
+        m = LatentMap(rng.standard_normal((n, args.dim)).astype(np.float32), lat, lon, MapParams(k=4))
+        picks = rng.integers(0, n, 64)
+        queries = [(m.descriptors[j] + 0.1 * rng.standard_normal(args.dim).astype(np.float32),
+                    lat[j] + 1e-5, lon[j], 1.5) for j in picks]
+        refine = timings(m.refine, queries, args.repeats)
+        nearest = timings(m.nearest, [(q[0],) for q in queries], max(10, args.repeats // 10))
+        print(f"| {n} | {args.dim} | {m.nbytes / 1e6:.0f} | {refine[0]:.3f} | {refine[1]:.3f} | {nearest[0]:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

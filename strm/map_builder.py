@@ -1,0 +1,160 @@
+"""Give a bundle its latent map: the frames its model was trained on, encoded, with their RTK
+positions, and the refinement's settings fitted on a validation drive (torch-free).
+
+  add_latent_map(bundle_dir, dataset, exclude_drives, calibration_drives) -> LatentMapSpec
+
+Fitting never sees the drives a model is evaluated on: they are excluded from the map, and
+the calibration drive is left out of the map it is scored against, as a test drive would be.
+"""
+
+from __future__ import annotations
+
+from itertools import product
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from strm.data.dataset import DriveDataset
+from strm.manifest import LatentMapSpec, read_manifest, sha256_file, write_manifest
+from strm.runtime import Runtime, StreamLocalizer
+from strm.runtime.geo import geodesic_distance_m
+from strm.runtime.latent_map import LatentMap, MapParams
+
+MAP_FILE = "latent_map.npz"
+# Tried on the calibration drive; the lowest median error wins. k = 1 is plain nearest-frame
+# lookup inside the gate.
+K_CHOICES = (1, 2, 4, 8)
+TEMPERATURE_CHOICES = (0.002, 0.005, 0.02)
+RADIUS_QUANTILE = 0.68
+
+
+class HeadTrack(NamedTuple):
+    """The head's fixes over one calibration drive, streamed without a map."""
+
+    mu: np.ndarray  # (n, D)
+    lat: np.ndarray  # (n,) head fix
+    lon: np.ndarray
+    h_acc_m: np.ndarray
+    true_lat: np.ndarray  # (n,) RTK
+    true_lon: np.ndarray
+
+
+def encode_frames(runtime: Runtime, data: DriveDataset, indices: np.ndarray, batch: int = 256) -> np.ndarray:
+    """(n, D) encoder mu of the dataset's frames at `indices`."""
+    out = np.empty((len(indices), runtime.latent_dim), np.float32)
+    for i in range(0, len(indices), batch):
+        out[i:i + batch] = runtime.encode_frames(data.fpp(indices[i:i + batch]))
+    return out
+
+
+def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: np.ndarray) -> HeadTrack:
+    """One drive's frames, in time order, through the same buffer a stream uses, without a map."""
+    order = np.argsort(data.t[indices], kind="stable")
+    indices, mu = indices[order], mu[order]
+    localizer = StreamLocalizer(runtime, latent_map=None)
+    fixes = [localizer.push_mu(float(data.t[j]), m) for j, m in zip(indices, mu)]
+    return HeadTrack(mu, np.array([f.lat for f in fixes]), np.array([f.lon for f in fixes]),
+                     np.array([f.h_acc_m for f in fixes]), data.lat[indices], data.lon[indices])
+
+
+def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, np.ndarray]:
+    """Errors (m) and unscaled radii of the refined fixes; a fix left alone keeps the head's."""
+    lat, lon, radius = track.lat.copy(), track.lon.copy(), track.h_acc_m.copy()
+    for i in range(len(lat)):
+        refined = latent_map.refine(track.mu[i], track.lat[i], track.lon[i], track.h_acc_m[i])
+        if refined is not None:
+            lat[i], lon[i], radius[i] = refined
+    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius
+
+
+def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
+    """Errors (m) of the plain retrieval baseline over the track: the nearest frame anywhere."""
+    nearest = np.array([latent_map.nearest(mu)[:2] for mu in track.mu])
+    return geodesic_distance_m(track.true_lat, track.true_lon, nearest[:, 0], nearest[:, 1])
+
+
+def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapParams, dict]:
+    """Pick k and the temperature by the median error over the calibration drives, then the
+    radius scale that puts RADIUS_QUANTILE of them within the reported radius."""
+    head_errors = np.concatenate([geodesic_distance_m(t.true_lat, t.true_lon, t.lat, t.lon) for t, _ in tracks])
+    retrieval_errors = np.concatenate([retrieval_track(t, m) for t, m in tracks])
+    tried = {}
+    for k, temperature in product(K_CHOICES, TEMPERATURE_CHOICES):
+        if k == 1 and temperature != TEMPERATURE_CHOICES[0]:
+            continue  # one match: the temperature changes nothing
+        params = MapParams(k=k, temperature=temperature)
+        runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
+        errors = np.concatenate([e for e, _ in runs])
+        tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r in runs]))
+    (k, temperature), (median, errors, radii) = min(tried.items(), key=lambda kv: kv[1][0])
+    scale = float(np.quantile(errors / np.maximum(radii, 1e-6), RADIUS_QUANTILE))
+    report = {
+        "frames": int(len(errors)),
+        "head_median_m": round(float(np.median(head_errors)), 3),
+        "retrieval_median_m": round(float(np.median(retrieval_errors)), 3),
+        "refined_median_m": round(median, 3),
+        "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
+    }
+    return MapParams(k=k, temperature=temperature, radius_scale=scale), report
+
+
+def validation_drives(data: DriveDataset, extra: dict) -> list[str]:
+    """The run's validation drives (stored by strm train, or re-derived from its seed); for
+    runs validated on time blocks, the last training drive."""
+    if extra.get("val_drives"):
+        return list(extra["val_drives"])
+    from strm.data.splits import frame_roles
+
+    test = [d for d in extra.get("test_drives", []) if d in data.drives]
+    _, val, _ = frame_roles(data.t, data.drive, data.drives, test, float(extra.get("val_fraction", 0.1)),
+                            int(extra.get("seed", 0)))
+    if val:
+        return list(val)
+    present = [data.drives[i] for i in np.unique(data.drive)]
+    rest = [d for d in present if d not in test]
+    return rest[-1:] if len(rest) > 1 else []
+
+
+def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: Sequence[str] = (),
+                   calibration_drives: Sequence[str] = ()) -> LatentMapSpec:
+    """Write `latent_map.npz` into the bundle and describe it in the manifest.
+
+    The map holds every frame of the dataset outside `exclude_drives` (the test drives). With
+    no calibration drive the defaults are kept, and the radius is not fitted."""
+    bundle_dir = Path(bundle_dir)
+    runtime = Runtime(bundle_dir)
+    with DriveDataset(dataset) as data:
+        excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
+        mapped = np.flatnonzero(~np.isin(data.drive, excluded))
+        if len(mapped) == 0:
+            raise ValueError(f"{dataset}: no frames left for a latent map once {list(exclude_drives)} are excluded")
+        mu = encode_frames(runtime, data, mapped)
+        params, report = MapParams(), {"drives": []}
+        folds = []
+        for name in calibration_drives:
+            if name not in data.drives or name in exclude_drives:
+                continue
+            inside = data.drive[mapped] == data.drives.index(name)
+            if inside.all() or not inside.any():
+                continue
+            folds.append((stream_head(runtime, data, mapped[inside], mu[inside]),
+                          LatentMap(mu[~inside], data.lat[mapped[~inside]], data.lon[mapped[~inside]])))
+            report["drives"].append(name)
+        if folds:
+            params, fitted = calibrate(folds)
+            report.update(fitted)
+        latent_map = LatentMap(mu, data.lat[mapped], data.lon[mapped], params)
+    return attach_latent_map(bundle_dir, latent_map, report)
+
+
+def attach_latent_map(bundle_dir: str | Path, latent_map: LatentMap, calibration: dict | None = None) -> LatentMapSpec:
+    """Write the map into the bundle and list it, with its settings, in the manifest."""
+    bundle_dir = Path(bundle_dir)
+    path = latent_map.save(bundle_dir / MAP_FILE)
+    spec = LatentMapSpec(file=MAP_FILE, frames=len(latent_map), **latent_map.params._asdict(),
+                         calibration=calibration or {})
+    manifest = read_manifest(bundle_dir)
+    write_manifest(bundle_dir, manifest.model_copy(update={
+        "latent_map": spec, "files": {**manifest.files, MAP_FILE: sha256_file(path)}}))
+    return spec

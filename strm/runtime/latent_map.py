@@ -1,0 +1,196 @@
+"""The latent map: a region's training frames as (encoder mu, RTK position) pairs.
+
+One structure, two uses:
+  nearest(mu)                  - the retrieval baseline: the most similar frame anywhere
+  refine(mu, lat, lon, radius) - the served fix: the most similar frames near the sequence
+                                 head's fix (a gate that grows with its reported radius),
+                                 softmax-averaged
+
+Why refine: a regressor interpolates a position from appearance and lands about a metre off;
+a lookup among frames recorded with RTK at the same place lands within the spacing of those
+frames, but alone it jumps across the region whenever two places look alike. The head's fix
+bounds the search, which removes the jumps, and the map sharpens the fix. (Localisation
+pipelines pair a coarse prior with retrieval for the same reason.)
+"""
+
+from __future__ import annotations
+
+import copy
+import zipfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from strm.errors import BundleError
+from strm.runtime.geo import _GEOD
+
+MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
+
+# Matches whose spread sizes the reported radius (at least k).
+SPREAD_MATCHES = 8
+
+# The smallest radius the refined fix reports: matches that coincide still only know the
+# position to about the spacing of the mapped frames.
+RADIUS_FLOOR_M = 0.1
+
+
+class MapParams(NamedTuple):
+    """How fixes are refined; the manifest's LatentMapSpec carries the same fields."""
+
+    k: int = 4  # matches averaged into the refined fix
+    temperature: float = 0.02  # softmax temperature over their cosine similarities
+    gate_factor: float = 3.0  # search radius = gate_factor x the head's reported radius ...
+    min_gate_m: float = 5.0  # ... and never below this
+    radius_scale: float = 1.0  # reported radius = radius_scale x hypot(spread, RADIUS_FLOOR_M)
+
+
+class RefinedFix(NamedTuple):
+    lat: float
+    lon: float
+    h_acc_m: float
+
+
+class MapMatch(NamedTuple):
+    lat: float
+    lon: float
+    spread_m: float  # RMS distance of the SPREAD_MATCHES best matches from the answer
+    similarity: float  # cosine similarity of the best match
+    candidates: int  # mapped frames searched
+
+
+class LocalMetres(NamedTuple):
+    """Equirectangular metres about a centre: exact enough over a region a few km across."""
+
+    lat0: float
+    lon0: float
+    m_per_deg_lat: float
+    m_per_deg_lon: float
+
+    @classmethod
+    def around(cls, lat0: float, lon0: float) -> "LocalMetres":
+        d = 1e-3
+        ns = _GEOD.inv(lon0, lat0 - d / 2, lon0, lat0 + d / 2)[2] / d
+        ew = _GEOD.inv(lon0 - d / 2, lat0, lon0 + d / 2, lat0)[2] / d
+        return cls(lat0, lon0, float(ns), float(ew))
+
+    def to_xy(self, lat, lon) -> np.ndarray:
+        """(..., 2) east, north metres."""
+        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+        return np.stack([(lon - self.lon0) * self.m_per_deg_lon, (lat - self.lat0) * self.m_per_deg_lat], axis=-1)
+
+    def to_latlon(self, xy: np.ndarray) -> tuple[float, float]:
+        return float(self.lat0 + xy[1] / self.m_per_deg_lat), float(self.lon0 + xy[0] / self.m_per_deg_lon)
+
+
+class LatentMap:
+    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray, params: MapParams = MapParams()):
+        descriptors = np.asarray(descriptors, dtype=np.float32)
+        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+        if descriptors.ndim != 2 or len(descriptors) == 0 or lat.shape != (len(descriptors),) or lon.shape != lat.shape:
+            raise ValueError(f"a latent map needs descriptors (N, D) and lat, lon (N,), got {descriptors.shape}, "
+                             f"{lat.shape}, {lon.shape}")
+        if not (np.isfinite(descriptors).all() and np.isfinite(lat).all() and np.isfinite(lon).all()):
+            raise ValueError("a latent map's descriptors and positions must be finite")
+        norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
+        # float16 halves the memory a served model holds; only the gated rows are widened per query.
+        self.descriptors = (descriptors / np.maximum(norms, 1e-12)).astype(np.float16)  # (N, D) unit rows
+        self.lat, self.lon = lat, lon
+        self.params = params
+        self.local = LocalMetres.around(float(np.median(lat)), float(np.median(lon)))
+        self.xy = self.local.to_xy(lat, lon)  # (N, 2)
+
+    def __len__(self) -> int:
+        return len(self.lat)
+
+    def with_params(self, params: MapParams) -> "LatentMap":
+        """The same frames (arrays shared, not copied) under other settings."""
+        other = copy.copy(self)
+        other.params = params
+        return other
+
+    @property
+    def dim(self) -> int:
+        return self.descriptors.shape[1]
+
+    @property
+    def nbytes(self) -> int:
+        return self.descriptors.nbytes + self.xy.nbytes + self.lat.nbytes + self.lon.nbytes
+
+    # -- queries
+
+    def nearest(self, mu: np.ndarray) -> MapMatch:
+        """The single most similar frame of the whole map."""
+        return self._match(mu, np.arange(len(self)), k=1)
+
+    def search(self, mu: np.ndarray, lat: float, lon: float, radius_m: float) -> MapMatch | None:
+        """The softmax-weighted mean position of the k most similar frames within radius_m of
+        (lat, lon); None when no mapped frame lies that close."""
+        d = self.xy - self.local.to_xy(lat, lon)  # (N, 2)
+        inside = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m)
+        if len(inside) == 0:
+            return None
+        return self._match(mu, inside, self.params.k)
+
+    def refine(self, mu: np.ndarray, lat: float, lon: float, head_radius_m: float) -> RefinedFix | None:
+        """The head's fix (lat, lon, reported radius) refined by the frames around it."""
+        p = self.params
+        gate = max(p.gate_factor * float(head_radius_m), p.min_gate_m) if np.isfinite(head_radius_m) else p.min_gate_m
+        match = self.search(mu, lat, lon, gate)
+        if match is None:
+            return None
+        return RefinedFix(match.lat, match.lon, p.radius_scale * float(np.hypot(match.spread_m, RADIUS_FLOOR_M)))
+
+    def _match(self, mu: np.ndarray, candidates: np.ndarray, k: int) -> MapMatch:
+        q = np.asarray(mu, dtype=np.float32).ravel()
+        if q.shape != (self.dim,):
+            raise ValueError(f"mu has {q.size} values, the map's descriptors {self.dim}")
+        q = q / max(float(np.linalg.norm(q)), 1e-12)
+        sims = self.descriptors[candidates].astype(np.float32) @ q  # (C,)
+        # The answer averages the k best; the spread looks a little wider, at the frames that
+        # look almost as alike, because how far apart they lie is what makes a match uncertain.
+        n = min(max(k, SPREAD_MATCHES), len(candidates))
+        top = np.argpartition(-sims, n - 1)[:n] if n < len(candidates) else np.arange(len(candidates))
+        top = top[np.argsort(-sims[top], kind="stable")]  # (n,) best first
+        s = sims[top[:k]].astype(np.float64)
+        w = np.exp((s - s[0]) / self.params.temperature)
+        w /= w.sum()
+        xy = self.xy[candidates[top]]  # (n, 2)
+        centre = w @ xy[:k]
+        spread = float(np.sqrt(np.mean(np.sum((xy - centre) ** 2, axis=1))))
+        lat, lon = self.local.to_latlon(centre)
+        return MapMatch(lat, lon, spread, float(s[0]), len(candidates))
+
+    # -- the file in a bundle
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        with open(path, "wb") as fh:  # np.savez would append ".npz" to a name without it
+            np.savez(fh, descriptors=self.descriptors, lat=self.lat, lon=self.lon)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, latent_dim: int, frames: int | None = None,
+             params: MapParams = MapParams()) -> "LatentMap":
+        """Read a bundle's map, refusing anything but the three plain arrays it should hold."""
+        path = Path(path)
+        try:
+            with zipfile.ZipFile(path) as zf:
+                inflated = sum(info.file_size for info in zf.infolist())
+            if inflated > MAX_MAP_BYTES:
+                raise BundleError(f"{path}: inflates to {inflated} bytes, over {MAX_MAP_BYTES}")
+            with np.load(path, allow_pickle=False) as npz:
+                names = set(npz.files)
+                if names != {"descriptors", "lat", "lon"}:
+                    raise BundleError(f"{path}: expected arrays descriptors, lat, lon; found {sorted(names)}")
+                descriptors, lat, lon = npz["descriptors"], npz["lat"], npz["lon"]
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise BundleError(f"{path}: not a readable latent map: {exc}") from exc
+        if descriptors.ndim != 2 or descriptors.shape[1] != latent_dim:
+            raise BundleError(f"{path}: descriptors have shape {descriptors.shape}, the model's latent_dim is {latent_dim}")
+        if frames is not None and len(descriptors) != frames:
+            raise BundleError(f"{path}: holds {len(descriptors)} frames, the manifest says {frames}")
+        try:
+            return cls(descriptors, lat, lon, params)
+        except ValueError as exc:
+            raise BundleError(f"{path}: {exc}") from exc

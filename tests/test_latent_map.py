@@ -1,0 +1,226 @@
+"""The latent map: retrieval near the head's fix, its file in a bundle, and its use in a stream."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+from model_registry import Registry
+from registry_fixtures import CITY, bundles  # noqa: F401
+from strm.errors import BundleError, ValidationFailed
+from strm.manifest import MANIFEST_NAME, read_manifest
+from strm.map_builder import attach_latent_map
+from strm.runtime import Runtime, StreamLocalizer
+from strm.runtime.geo import geodesic_distance_m
+from strm.runtime.latent_map import RADIUS_FLOOR_M, LatentMap, MapParams
+
+LAT0, LON0 = 48.2, 16.37
+M_PER_DEG_LAT = 111_200.0  # near enough at 48 degrees for test geometry
+
+
+def _along_north(metres) -> tuple[np.ndarray, np.ndarray]:
+    metres = np.asarray(metres, float)
+    return LAT0 + metres / M_PER_DEG_LAT, np.full(len(metres), LON0)
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v)
+
+
+# ----------------------------------------------------------------------------- queries
+
+
+def test_nearest_answers_the_most_similar_frame_anywhere():
+    rng = np.random.default_rng(0)
+    desc = rng.standard_normal((50, 16)).astype(np.float32)
+    lat, lon = _along_north(np.arange(50) * 3.0)
+    m = LatentMap(desc, lat, lon)
+    for j in (0, 17, 49):
+        match = m.nearest(desc[j] * 5.0 + 0.01 * rng.standard_normal(16))  # scale does not matter: cosine
+        assert (match.lat, match.lon) == pytest.approx((lat[j], lon[j]), abs=1e-9)
+        assert match.similarity > 0.99 and match.candidates == 50
+
+
+def test_the_gate_keeps_a_look_alike_place_elsewhere_out():
+    # Two places 100 m apart look the same; the head's fix says which one we are at.
+    look = _unit([1, 0, 0, 0])
+    other = _unit([0, 1, 0, 0])
+    desc = np.stack([look, other, look, other])
+    lat, lon = _along_north([0.0, 2.0, 100.0, 102.0])
+    m = LatentMap(desc, lat, lon, MapParams(k=1, min_gate_m=10.0))
+    near_far = m.refine(look, *_along_north([98.0]), head_radius_m=1.0)
+    near_start = m.refine(look, *_along_north([1.5]), head_radius_m=1.0)
+    assert near_far.lat == pytest.approx(lat[2]) and near_start.lat == pytest.approx(lat[0])
+    # Nothing mapped within the gate: the head's fix stands.
+    assert m.refine(look, *_along_north([50.0]), head_radius_m=1.0) is None
+    # The gate grows with the head's reported radius: 3 x 20 m reaches the frame 48 m away.
+    assert m.refine(look, *_along_north([50.0]), head_radius_m=20.0) is not None
+
+
+def test_k_matches_are_softmax_averaged_by_similarity():
+    desc = np.stack([_unit([1, 0]), _unit([1, 0]), _unit([0, 1])])
+    lat, lon = _along_north([0.0, 2.0, 1.0])
+    equal = LatentMap(desc, lat, lon, MapParams(k=2, temperature=0.02, min_gate_m=50.0))
+    fix = equal.refine(_unit([1, 0]), lat[0], lon[0], 1.0)
+    assert geodesic_distance_m(fix.lat, fix.lon, *_along_north([1.0])) < 0.01  # halfway between the two
+
+    desc = np.stack([_unit([1, 0]), _unit([1, 0.3]), _unit([0, 1])])
+    sharp = LatentMap(desc, lat, lon, MapParams(k=2, temperature=0.001, min_gate_m=50.0))
+    fix = sharp.refine(_unit([1, 0]), lat[0], lon[0], 1.0)
+    assert geodesic_distance_m(fix.lat, fix.lon, lat[0], lon[0]) < 0.01  # the clearly better match wins
+
+
+def test_reported_radius_grows_with_how_far_apart_the_look_alikes_lie():
+    rng = np.random.default_rng(3)
+    base = _unit(rng.standard_normal(8))
+    near = np.stack([_unit(base + 0.01 * rng.standard_normal(8)) for _ in range(8)])
+    tight = LatentMap(near, *_along_north(np.linspace(0, 0.5, 8)), MapParams(k=1, min_gate_m=100.0, radius_scale=2.0))
+    loose = LatentMap(near, *_along_north(np.linspace(0, 20, 8)), MapParams(k=1, min_gate_m=100.0, radius_scale=2.0))
+    r_tight = tight.refine(base, *_along_north([0.2]), 1.0).h_acc_m
+    r_loose = loose.refine(base, *_along_north([10.0]), 1.0).h_acc_m
+    assert r_tight >= 2.0 * RADIUS_FLOOR_M and r_loose > 10 * r_tight
+
+
+# ----------------------------------------------------------------------------- the file
+
+
+def test_save_and_load_round_trip_in_float16(tmp_path):
+    rng = np.random.default_rng(1)
+    desc = rng.standard_normal((30, 12)).astype(np.float32)
+    lat, lon = _along_north(np.arange(30.0))
+    path = LatentMap(desc, lat, lon).save(tmp_path / "m.npz")
+    back = LatentMap.load(path, latent_dim=12, frames=30)
+    np.testing.assert_allclose(back.descriptors, desc / np.linalg.norm(desc, axis=1, keepdims=True), atol=2e-3)
+    np.testing.assert_array_equal(back.lat, lat)
+    assert back.nearest(desc[7]).lat == lat[7]
+
+
+def _npz(path, **arrays) -> None:
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+@pytest.mark.parametrize("case,words", [
+    ("wrong_dim", "latent_dim is 12"),
+    ("extra_array", "found ['descriptors', 'evil', 'lat', 'lon']"),
+    ("pickled", "not a readable latent map"),
+    ("not_zip", "not a readable latent map"),
+    ("count", "the manifest says 31"),
+    ("nan", "must be finite"),
+])
+def test_a_bad_map_file_is_refused_with_the_reason(tmp_path, case, words):
+    path = tmp_path / "m.npz"
+    desc = np.ones((30, 12), np.float16)
+    lat, lon = _along_north(np.arange(30.0))
+    if case == "wrong_dim":
+        _npz(path, descriptors=np.ones((30, 8), np.float16), lat=lat, lon=lon)
+    elif case == "extra_array":
+        _npz(path, descriptors=desc, lat=lat, lon=lon, evil=np.zeros(1))
+    elif case == "pickled":
+        _npz(path, descriptors=np.array([{"x": 1}] * 30, dtype=object), lat=lat, lon=lon)
+    elif case == "not_zip":
+        path.write_bytes(b"this is no zip archive")
+    elif case == "nan":
+        _npz(path, descriptors=desc, lat=np.where(np.arange(30) == 3, np.nan, lat), lon=lon)
+    else:
+        _npz(path, descriptors=desc, lat=lat, lon=lon)
+    with pytest.raises(BundleError) as info:
+        LatentMap.load(path, latent_dim=12, frames=31 if case == "count" else 30)
+    assert words in str(info.value) and str(path) in str(info.value)
+
+
+# ----------------------------------------------------------------------------- in a bundle and a stream
+
+
+def _mapped_bundle(bundles, tmp_path, frames_rgb, lat, lon, **params):  # noqa: F811
+    bundle = bundles.make("mapped", 1, CITY, dest=tmp_path / "mapped")
+    rt = Runtime(bundle)
+    mu = rt.encode_frames(list(frames_rgb))
+    attach_latent_map(bundle, LatentMap(mu, lat, lon, MapParams(**params)), {"drives": ["test"]})
+    return bundle
+
+
+def test_a_mapped_frame_streams_to_its_mapped_position(bundles, tmp_path):  # noqa: F811
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    # Mapped positions around the box's centre; the gate is wide enough for an untrained head.
+    lat, lon = 48.2 + 1e-4 * np.arange(6), np.full(6, 11.4)
+    bundle = _mapped_bundle(bundles, tmp_path, frames, lat, lon, k=1, min_gate_m=200_000.0, radius_scale=1.5)
+    manifest = read_manifest(bundle)
+    assert manifest.latent_map.frames == 6 and "latent_map.npz" in manifest.files
+
+    rt = Runtime(bundle)
+    plain = StreamLocalizer(rt, latent_map=None)
+    mapped = StreamLocalizer(rt)
+    for i, j in enumerate([3, 0, 5]):
+        head_fix = plain.push_frame(10.0 * i, frames[j])
+        fix = mapped.push_frame(10.0 * i, frames[j])
+        assert (fix.lat, fix.lon) == pytest.approx((lat[j], lon[j]), abs=1e-9)
+        assert fix.head == pytest.approx((head_fix.lat, head_fix.lon, head_fix.h_acc_m))
+        assert head_fix.head is None
+        assert fix.h_acc_m == pytest.approx(1.5 * np.hypot(rt.latent_map.search(
+            rt.encode_frames([frames[j]])[0], lat[j], lon[j], 200_000.0).spread_m, RADIUS_FLOOR_M), rel=1e-6)
+        assert rt.to_latlon(np.array(fix.norm))[0] == pytest.approx(fix.lat, abs=1e-9)
+
+
+def test_batched_fixes_are_refined_as_one_stream_would_be(bundles, tmp_path):  # noqa: F811
+    # The service's micro-batcher calls fixes_for_windows over many sessions' windows at once.
+    from strm.runtime.stream import fixes_for_windows, new_buffer
+
+    rng = np.random.default_rng(9)
+    frames = rng.integers(0, 256, (5, 32, 32, 3), dtype=np.uint8)
+    lat, lon = 48.2 + 2e-5 * np.arange(5), np.full(5, 11.4)
+    rt = Runtime(_mapped_bundle(bundles, tmp_path, frames, lat, lon, k=2, min_gate_m=200_000.0))
+    buffers = [new_buffer(rt) for _ in range(3)]
+    alone = [StreamLocalizer(rt) for _ in range(3)]
+    for step in range(3):
+        t = 10.0 * step
+        picks = [(step + s) % 5 for s in range(3)]
+        mus = rt.encode_frames([frames[j] for j in picks])
+        for b, mu in zip(buffers, mus):
+            b.add(t, mu)
+        batched = fixes_for_windows(rt, [t] * 3, [b.window_at(t) for b in buffers])
+        for fix, loc, j in zip(batched, alone, picks):
+            one = loc.push_frame(t, frames[j])
+            assert fix.head is not None
+            assert (fix.lat, fix.lon, fix.h_acc_m) == pytest.approx((one.lat, one.lon, one.h_acc_m), abs=1e-9)
+
+
+def test_runtime_refuses_a_bundle_whose_map_was_swapped(bundles, tmp_path):  # noqa: F811
+    frames = np.random.default_rng(6).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    bundle = _mapped_bundle(bundles, tmp_path, frames, np.full(4, 48.25), np.full(4, 11.4))
+    LatentMap(np.ones((4, read_manifest(bundle).latent_dim)), np.full(4, 48.3), np.full(4, 11.4)).save(
+        bundle / "latent_map.npz")
+    with pytest.raises(BundleError, match="latent_map.npz: sha256"):
+        Runtime(bundle)
+
+
+def test_registry_refuses_an_unreadable_map_and_keeps_nothing(bundles, tmp_path):  # noqa: F811
+    frames = np.random.default_rng(7).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    bundle = _mapped_bundle(bundles, tmp_path, frames, np.full(4, 48.25), np.full(4, 11.4))
+    buf = io.BytesIO()
+    np.savez(buf, descriptors=np.ones((4, 3), np.float16), lat=np.zeros(4), lon=np.zeros(4))
+    (bundle / "latent_map.npz").write_bytes(buf.getvalue())
+    bundles.rehash(bundle)  # the sha256 matches: only the content check can catch it
+    reg = Registry(tmp_path / "registry", durable=False)
+    try:
+        with pytest.raises(ValidationFailed) as info:
+            reg.upload(bundle)
+        assert any("latent_map.npz" in r and "latent_dim" in r for r in info.value.reasons), info.value.reasons
+        assert reg.list(include_retired=True) == []
+    finally:
+        reg.close()
+
+
+def test_manifest_must_list_the_map_it_names(bundles, tmp_path):  # noqa: F811
+    frames = np.random.default_rng(8).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    bundle = _mapped_bundle(bundles, tmp_path, frames, np.full(3, 48.25), np.full(3, 11.4))
+    manifest = json.loads((bundle / MANIFEST_NAME).read_text())
+    del manifest["files"]["latent_map.npz"]
+    (bundle / MANIFEST_NAME).write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="latent_map.file 'latent_map.npz' must be listed in files"):
+        Runtime(bundle)
