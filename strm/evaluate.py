@@ -3,7 +3,9 @@ frame through `strm.runtime` and the same window buffer the service uses; every 
 gets a fix, scored against RTK with the geodesic distance.
 
 Beside the model: phone GPS (when the drive has it) and a retrieval baseline (the nearest
-training frame by the model's encoder mu, answering with that frame's RTK position).
+training frame by the model's encoder mu, answering with that frame's RTK position). A model
+whose bundle has a latent map is reported twice: as served (the head's fix refined by the map)
+and as "head only", from the same stream.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from strm.data.drive import RawDrive, iter_frames, load_drive
 from strm.data.sync import interpolate_track, sample_frames
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
+from strm.runtime.latent_map import LatentMap
 
 DEFAULT_T_MAX_M = 20.0
 
@@ -81,31 +84,19 @@ def summarise(errors_m: np.ndarray, diagonal_m: float, t_max_m: float = DEFAULT_
 # ----------------------------------------------------------------------------- retrieval baseline
 
 
-class RetrievalIndex:
-    """Nearest training frame by cosine similarity of encoder mu; answers its RTK position."""
+def retrieval_map(runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
+                  max_frames: int = 20_000) -> LatentMap:
+    """The retrieval baseline's database: the training frames outside `exclude_drives`, by
+    encoder mu; `nearest` answers the most similar frame's RTK position."""
+    from strm.data.dataset import DriveDataset
+    from strm.map_builder import encode_frames
 
-    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray):
-        norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
-        self.descriptors = (descriptors / np.maximum(norms, 1e-12)).astype(np.float32)
-        self.lat, self.lon = np.asarray(lat), np.asarray(lon)
-
-    @classmethod
-    def from_dataset(cls, runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
-                     max_frames: int = 20_000, batch: int = 64) -> "RetrievalIndex":
-        from strm.data.dataset import DriveDataset
-
-        with DriveDataset(dataset_path) as data:
-            excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
-            idx = np.flatnonzero(~np.isin(data.drive, excluded))
-            if len(idx) > max_frames:
-                idx = idx[np.linspace(0, len(idx) - 1, max_frames).astype(np.int64)]
-            mus = [runtime.encode_frames(data.fpp(idx[i:i + batch])) for i in range(0, len(idx), batch)]
-            return cls(np.concatenate(mus), data.lat[idx], data.lon[idx])
-
-    def query(self, mu: np.ndarray) -> tuple[float, float]:
-        q = mu / max(float(np.linalg.norm(mu)), 1e-12)
-        j = int(np.argmax(self.descriptors @ q.astype(np.float32)))
-        return float(self.lat[j]), float(self.lon[j])
+    with DriveDataset(dataset_path) as data:
+        excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
+        idx = np.flatnonzero(~np.isin(data.drive, excluded))
+        if len(idx) > max_frames:
+            idx = idx[np.linspace(0, len(idx) - 1, max_frames).astype(np.int64)]
+        return LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])
 
 
 # ----------------------------------------------------------------------------- streaming one drive
@@ -130,11 +121,15 @@ class DriveResult:
     retrieval_lat: np.ndarray | None = None
     retrieval_lon: np.ndarray | None = None
     retrieval_error_m: np.ndarray | None = None
+    # The head's own fixes, when the latent map refined the served ones.
+    head_lat: np.ndarray | None = None
+    head_lon: np.ndarray | None = None
+    head_reported_m: np.ndarray | None = None
     samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
 
 
 def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval_s: float = 1.0,
-                 max_h_acc_m: float = 5.0, retrieval: RetrievalIndex | None = None,
+                 max_h_acc_m: float = 5.0, retrieval: LatentMap | None = None,
                  n_samples: int = 4) -> DriveResult:
     """Feed the drive's video as a continuous stream at `stream_interval_s`; one fix per frame.
 
@@ -154,6 +149,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     reported = np.full(n, np.nan)
     warming = np.zeros(n, dtype=bool)
     retr = np.full((n, 2), np.nan) if retrieval is not None else None
+    head = np.full((n, 3), np.nan) if runtime.latent_map is not None else None
     sample_at = set(np.linspace(n // 4, n - 1, n_samples).astype(int).tolist()) if n and n_samples else set()
     samples = []
     for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
@@ -162,8 +158,10 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         pred[i] = fix.lat, fix.lon
         reported[i] = fix.h_acc_m
         warming[i] = fix.warming
+        if head is not None:
+            head[i] = fix.head if fix.head is not None else (fix.lat, fix.lon, fix.h_acc_m)
         if retr is not None:
-            retr[i] = retrieval.query(mu)
+            retr[i] = retrieval.nearest(mu)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
@@ -179,11 +177,21 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         result.phone_lon = np.where(phone.valid, phone.lon, np.nan)
         ok = scored & phone.valid
         result.phone_error_m = np.where(ok, geodesic_distance_m(truth.lat, truth.lon, phone.lat, phone.lon), np.nan)
+    if head is not None:
+        result.head_lat, result.head_lon, result.head_reported_m = head[:, 0], head[:, 1], head[:, 2]
     if retr is not None:
         result.retrieval_lat, result.retrieval_lon = retr[:, 0], retr[:, 1]
         result.retrieval_error_m = np.where(
             scored, geodesic_distance_m(truth.lat, truth.lon, retr[:, 0], retr[:, 1]), np.nan)
     return result
+
+
+def head_only(result: DriveResult) -> DriveResult:
+    """The same stream scored on the head's own fixes, before the latent map refined them."""
+    error = np.where(result.scored, geodesic_distance_m(result.rtk_lat, result.rtk_lon, result.head_lat,
+                                                        result.head_lon), np.nan)
+    return DriveResult(result.drive, result.t, result.rtk_lat, result.rtk_lon, result.rtk_h_acc, result.scored,
+                       result.head_lat, result.head_lon, result.head_reported_m, result.warming, error)
 
 
 # ----------------------------------------------------------------------------- models
@@ -245,13 +253,18 @@ def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Pat
             data_path = dataset or meta.get("dataset")
             if first and retrieval and data_path:
                 exclude = list(meta.get("test_drives", [])) + [d.name for d in drives]
-                index = RetrievalIndex.from_dataset(runtime, data_path, exclude)
+                index = retrieval_map(runtime, data_path, exclude)
             results = []
             for drive in _progress(drives, f"{label} {Path(path).name}", progress):
                 results.append(stream_drive(runtime, drive, stream_interval_s, max_h_acc_m,
                                             retrieval=index, n_samples=4 if first else 0))
             runs.append(ModelRun(label, str(path), bundle, results))
             first = False
+    # Each method with a latent map also as its head alone, listed after all served methods.
+    for run in list(runs):
+        if all(r.head_lat is not None for r in run.results):
+            runs.append(ModelRun(f"{run.label} (head only)", run.path, run.bundle,
+                                 [head_only(r) for r in run.results]))
     return runs
 
 

@@ -195,6 +195,16 @@ def seed_lines(summaries: dict) -> list[str]:
     return lines + [""] if lines else []
 
 
+def map_lines(runs: Sequence[ModelRun]) -> list[str]:
+    """What "(head only)" means, when a method's bundle carries a latent map."""
+    if not any(r.label.endswith(" (head only)") for r in runs):
+        return []
+    return ["A method with a latent map is served as the sequence head's fix refined by the training frames "
+            "mapped near it (the bundle's `latent_map.npz`); its \"(head only)\" row scores the head's own "
+            "fixes from the same stream. \"retrieval\" searches the same training frames with no prior: the most "
+            "similar frame anywhere in the region.", ""]
+
+
 def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str | Path,
                  t_max_m: float = DEFAULT_T_MAX_M, extra: dict | None = None) -> dict:
     out = Path(out_dir)
@@ -222,6 +232,7 @@ def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str 
         f"AUC is the area under the LPC curve over [0, {t_max_m:g} m] divided by {t_max_m:g} m.", "",
         table(summaries, t_max_m), "",
         *seed_lines(summaries),
+        *map_lines(runs),
         "Accuracy calibration: the share of fixes whose error lies within the reported radius "
         "(target about 0.68) and within twice it.", "",
         "![LPC curves](lpc.png)", "", "![Deviation over time](deviation.png)", "",

@@ -97,6 +97,18 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
         assert (report / png).stat().st_size > 5_000, png
     assert "![LPC curves](lpc.png)" in (report / "report.md").read_text()
 
+    # The run's bundle carries a latent map of the training frames: never the held-out drive's,
+    # calibrated on a drive the map it was scored against did not hold.
+    from strm.data.dataset import DriveDataset
+
+    spec = json.loads((run_dir / "bundle" / "manifest.json").read_text())["latent_map"]
+    with DriveDataset(root / "ds.h5") as data:
+        assert spec["frames"] == int(np.sum(data.drive != data.drives.index(drives[-1].name)))
+    assert spec["calibration"]["drives"] and drives[-1].name not in spec["calibration"]["drives"]
+    assert spec["radius_scale"] > 0 and spec["calibration"]["frames"] > 100
+    head = metrics["methods"]["transformer (head only)"]["pooled"]
+    assert head["n"] == model["n"] and head["median_m"] != model["median_m"]
+
     # Baseline: always answer the centre of the region.
     with open(report / "predictions.csv") as fh:
         rows = [r for r in csv.DictReader(fh) if r["method"] == "transformer" and r["scored"] == "1"]
