@@ -121,6 +121,10 @@ class DriveResult:
     retrieval_lat: np.ndarray | None = None
     retrieval_lon: np.ndarray | None = None
     retrieval_error_m: np.ndarray | None = None
+    # Retrieval averaging the k best matches as the latent map does, but anywhere in the region.
+    retrieval_k_lat: np.ndarray | None = None
+    retrieval_k_lon: np.ndarray | None = None
+    retrieval_k_error_m: np.ndarray | None = None
     # The head's own fixes, when the latent map refined the served ones.
     head_lat: np.ndarray | None = None
     head_lon: np.ndarray | None = None
@@ -150,6 +154,10 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     warming = np.zeros(n, dtype=bool)
     retr = np.full((n, 2), np.nan) if retrieval is not None else None
     head = np.full((n, 3), np.nan) if runtime.latent_map is not None else None
+    # With a latent map, retrieval is also given its k-averaging, so that what the head's
+    # prior adds is measured apart from what the averaging adds.
+    retr_k = np.full((n, 2), np.nan) if retr is not None and head is not None else None
+    retrieval_k = retrieval.with_params(runtime.latent_map.params) if retr_k is not None else None
     sample_at = set(np.linspace(n // 4, n - 1, n_samples).astype(int).tolist()) if n and n_samples else set()
     samples = []
     for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
@@ -162,6 +170,8 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
             head[i] = fix.head if fix.head is not None else (fix.lat, fix.lon, fix.h_acc_m)
         if retr is not None:
             retr[i] = retrieval.nearest(mu)[:2]
+        if retr_k is not None:
+            retr_k[i] = retrieval_k.nearest(mu, k=retrieval_k.params.k)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
@@ -183,6 +193,10 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         result.retrieval_lat, result.retrieval_lon = retr[:, 0], retr[:, 1]
         result.retrieval_error_m = np.where(
             scored, geodesic_distance_m(truth.lat, truth.lon, retr[:, 0], retr[:, 1]), np.nan)
+    if retr_k is not None:
+        result.retrieval_k_lat, result.retrieval_k_lon = retr_k[:, 0], retr_k[:, 1]
+        result.retrieval_k_error_m = np.where(
+            scored, geodesic_distance_m(truth.lat, truth.lon, retr_k[:, 0], retr_k[:, 1]), np.nan)
     return result
 
 

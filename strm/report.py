@@ -24,6 +24,11 @@ def _mpl():
     return plt
 
 
+# The baselines that ride on the first model's stream: (label, DriveResult field prefix, LPC line style).
+BASELINES = (("phone GPS", "phone", "--"), ("retrieval", "retrieval", ":"),
+             ("retrieval (k-average)", "retrieval_k", "-."))
+
+
 def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float) -> dict[str, dict]:
     """Per method: each run's summary, and the summary of all its runs pooled."""
     out: dict[str, dict] = {}
@@ -35,14 +40,11 @@ def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float
         all_reported = np.concatenate([pooled(r.results, "reported_m") for r in group])
         out[label] = {"runs": [r.path for r in group], "per_run": per_run,
                       "pooled": summarise(all_errors, diagonal_m, t_max_m, all_reported)._asdict()}
-    base = runs[0].results
-    phone = pooled(base, "phone_error_m")
-    if np.isfinite(phone).any():
-        out["phone GPS"] = {"runs": [], "per_run": [], "pooled": summarise(phone, diagonal_m, t_max_m)._asdict()}
-    retrieval = pooled(base, "retrieval_error_m")
-    if np.isfinite(retrieval).any():
-        out["retrieval"] = {"runs": [runs[0].path], "per_run": [],
-                            "pooled": summarise(retrieval, diagonal_m, t_max_m)._asdict()}
+    for label, prefix, _ in BASELINES:
+        errors = pooled(runs[0].results, f"{prefix}_error_m")
+        if np.isfinite(errors).any():
+            out[label] = {"runs": [] if prefix == "phone" else [runs[0].path], "per_run": [],
+                          "pooled": summarise(errors, diagonal_m, t_max_m)._asdict()}
     return out
 
 
@@ -51,7 +53,7 @@ def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
         w = csv.writer(fh)
         w.writerow(["method", "run", "drive", "t_unix_s", "rtk_lat", "rtk_lon", "rtk_h_acc_m", "scored",
                     "pred_lat", "pred_lon", "error_m", "reported_accuracy_m", "warming",
-                    "phone_lat", "phone_lon", "retrieval_lat", "retrieval_lon"])
+                    *(f"{prefix}_{axis}" for _, prefix, _ in BASELINES for axis in ("lat", "lon"))])
         for run in runs:
             for r in run.results:
                 for i in range(len(r.t)):
@@ -61,7 +63,8 @@ def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
                                 f"{r.pred_lat[i]:.8f}", f"{r.pred_lon[i]:.8f}",
                                 "" if not np.isfinite(r.error_m[i]) else f"{r.error_m[i]:.3f}",
                                 f"{r.reported_m[i]:.3f}", int(r.warming[i]),
-                                opt(r.phone_lat), opt(r.phone_lon), opt(r.retrieval_lat), opt(r.retrieval_lon)])
+                                *(opt(getattr(r, f"{prefix}_{axis}")) for _, prefix, _ in BASELINES
+                                  for axis in ("lat", "lon"))])
 
 
 def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: float) -> None:
@@ -77,9 +80,9 @@ def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: flo
         line, = ax.plot(th, curves.mean(0), label=f"{label} (AUC {auc:.3f}, n={len(curves)})")
         if len(curves) > 1:
             ax.fill_between(th, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
-    for label, attr, style in (("phone GPS", "phone_error_m", "--"), ("retrieval", "retrieval_error_m", ":")):
+    for label, prefix, style in BASELINES:
         if label in summaries:
-            e = pooled(runs[0].results, attr)
+            e = pooled(runs[0].results, f"{prefix}_error_m")
             th, share = lpc_curve(e[np.isfinite(e)], t_max_m)
             ax.plot(th, share, style, label=f"{label} (AUC {summaries[label]['pooled']['auc']:.3f})")
     ax.set(xlabel="deviation threshold (m)", ylabel="share of fixes within threshold",
@@ -202,7 +205,8 @@ def map_lines(runs: Sequence[ModelRun]) -> list[str]:
     return ["A method with a latent map is served as the sequence head's fix refined by the training frames "
             "mapped near it (the bundle's `latent_map.npz`); its \"(head only)\" row scores the head's own "
             "fixes from the same stream. \"retrieval\" searches the same training frames with no prior: the most "
-            "similar frame anywhere in the region.", ""]
+            "similar frame anywhere in the region; \"retrieval (k-average)\" averages the k best anywhere, with the "
+            "map's own k and temperature, so the gain of the head's prior shows apart from that of the averaging.", ""]
 
 
 def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str | Path,

@@ -119,9 +119,9 @@ class LatentMap:
 
     # -- queries
 
-    def nearest(self, mu: np.ndarray) -> MapMatch:
-        """The single most similar frame of the whole map."""
-        return self._match(mu, np.arange(len(self)), k=1)
+    def nearest(self, mu: np.ndarray, k: int = 1) -> MapMatch:
+        """The most similar frame of the whole map (k > 1: the k best, softmax-averaged)."""
+        return self._match(mu, np.arange(len(self)), k=k)
 
     def search(self, mu: np.ndarray, lat: float, lon: float, radius_m: float) -> MapMatch | None:
         """The softmax-weighted mean position of the k most similar frames within radius_m of
