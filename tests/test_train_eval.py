@@ -156,6 +156,14 @@ def test_no_recon_ablation_trains_and_exports(tiny_world, tmp_path):
     run(["export", str(tmp_path / "run" / "best.safetensors"), "--out", str(tmp_path / "bundle")])
     manifest = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
     assert manifest["with_recon"] is False and manifest["region_bbox"]["min_lat"] < manifest["region_bbox"]["max_lat"]
+    assert manifest["latent_map"]["frames"] > 0  # from the dataset the run recorded
+
+    run(["export", str(tmp_path / "run" / "best.safetensors"), "--out", str(tmp_path / "plain"), "--no-latent-map"])
+    plain = json.loads((tmp_path / "plain" / "manifest.json").read_text())
+    assert plain["latent_map"] is None and "latent_map.npz" not in plain["files"]
+    out = subprocess.run([*STRM, "export", str(tmp_path / "run" / "best.safetensors"), "--out", str(tmp_path / "x"),
+                          "--dataset", str(tmp_path / "missing.h5")], capture_output=True, text=True, cwd=REPO)
+    assert out.returncode == 2 and "missing.h5: no such dataset" in out.stderr and not (tmp_path / "x").exists()
 
 
 def test_torchrun_ddp_with_gloo_on_two_cpu_processes(tiny_world, tmp_path):

@@ -22,8 +22,14 @@ def run(args: argparse.Namespace) -> int:
 
     from strm.manifest import read_manifest
 
-    out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version,
-                                   latent_map=not args.no_latent_map, dataset=args.dataset)
+    import sys
+
+    try:
+        out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version,
+                                       latent_map=not args.no_latent_map, dataset=args.dataset)
+    except (ValueError, FileNotFoundError) as exc:  # a bad name, version or dataset: the reason, not a traceback
+        print(f"strm export: error: {exc}", file=sys.stderr)
+        return 2
     spec = read_manifest(out).latent_map
     mapped = f", latent map of {spec.frames} frames" if spec else ", no latent map"
     print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters{mapped})")
