@@ -207,10 +207,8 @@ def served_result(offline, results):
     reported = np.array([r.fix.horizontal_accuracy_m if r.ok else np.nan for r in results])
     err = np.where(offline.scored, geodesic_distance_m(offline.rtk_lat, offline.rtk_lon, lat, lon), np.nan)
     return replace(offline, pred_lat=lat, pred_lon=lon, reported_m=reported,
-                   warming=np.array([r.warming for r in results]), error_m=err, phone_lat=None, phone_lon=None,
-                   phone_error_m=None, retrieval_lat=None, retrieval_lon=None, retrieval_error_m=None,
-                   retrieval_k_lat=None, retrieval_k_lon=None, retrieval_k_error_m=None, head_lat=None,
-                   head_lon=None, head_reported_m=None, samples=[])
+                   warming=np.array([r.warming for r in results]), error_m=err, baselines={}, head_only=None,
+                   samples=[])
 
 
 def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: bool = False, console=None,

@@ -102,6 +102,14 @@ def retrieval_map(runtime: Runtime, dataset_path: str | Path, exclude_drives: Se
 # ----------------------------------------------------------------------------- streaming one drive
 
 
+class Track(NamedTuple):
+    """A baseline's answer for each streamed frame, and its error (NaN where not scored)."""
+
+    lat: np.ndarray
+    lon: np.ndarray
+    error_m: np.ndarray
+
+
 @dataclass
 class DriveResult:
     drive: str
@@ -115,20 +123,11 @@ class DriveResult:
     reported_m: np.ndarray
     warming: np.ndarray
     error_m: np.ndarray
-    phone_lat: np.ndarray | None = None
-    phone_lon: np.ndarray | None = None
-    phone_error_m: np.ndarray | None = None
-    retrieval_lat: np.ndarray | None = None
-    retrieval_lon: np.ndarray | None = None
-    retrieval_error_m: np.ndarray | None = None
-    # Retrieval averaging the k best matches as the latent map does, but anywhere in the region.
-    retrieval_k_lat: np.ndarray | None = None
-    retrieval_k_lon: np.ndarray | None = None
-    retrieval_k_error_m: np.ndarray | None = None
-    # The head's own fixes, when the latent map refined the served ones.
-    head_lat: np.ndarray | None = None
-    head_lon: np.ndarray | None = None
-    head_reported_m: np.ndarray | None = None
+    # By key: "phone" (when the drive has it), "retrieval", and "retrieval_k", retrieval with the
+    # latent map's k-averaging but anywhere in the region (when the model has a map).
+    baselines: dict[str, Track] = field(default_factory=dict)
+    # The same stream scored on the head's own fixes, when the latent map refined the served ones.
+    head_only: "DriveResult | None" = None
     samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
 
 
@@ -149,63 +148,51 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     times = drive.frame_times[wanted]
     localizer = StreamLocalizer(runtime)
     n = len(wanted)
-    pred = np.full((n, 2), np.nan)
-    reported = np.full(n, np.nan)
+    served = np.full((n, 3), np.nan)  # lat, lon, reported radius
+    head = np.full((n, 3), np.nan)
     warming = np.zeros(n, dtype=bool)
-    retr = np.full((n, 2), np.nan) if retrieval is not None else None
-    head = np.full((n, 3), np.nan) if runtime.latent_map is not None else None
-    # With a latent map, retrieval is also given its k-averaging, so that what the head's
-    # prior adds is measured apart from what the averaging adds.
-    retr_k = np.full((n, 2), np.nan) if retr is not None and head is not None else None
-    retrieval_k = retrieval.with_params(runtime.latent_map.params) if retr_k is not None else None
+    lookups: dict[str, tuple[LatentMap, int]] = {}
+    if retrieval is not None:
+        lookups["retrieval"] = (retrieval, 1)
+        if runtime.latent_map is not None:
+            # So that what the head's prior adds is measured apart from what the averaging adds.
+            params = runtime.latent_map.params
+            lookups["retrieval_k"] = (retrieval.with_params(params), params.k)
+    found = {key: np.full((n, 2), np.nan) for key in lookups}
     sample_at = set(np.linspace(n // 4, n - 1, n_samples).astype(int).tolist()) if n and n_samples else set()
     samples = []
     for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
         mu = runtime.encode_frames([rgb])[0]
         fix = localizer.push_mu(float(times[i]), mu)
-        pred[i] = fix.lat, fix.lon
-        reported[i] = fix.h_acc_m
+        served[i] = fix.lat, fix.lon, fix.h_acc_m
+        head[i] = fix.head if fix.head is not None else served[i]
         warming[i] = fix.warming
-        if head is not None:
-            head[i] = fix.head if fix.head is not None else (fix.lat, fix.lon, fix.h_acc_m)
-        if retr is not None:
-            retr[i] = retrieval.nearest(mu)[:2]
-        if retr_k is not None:
-            retr_k[i] = retrieval_k.nearest(mu, k=retrieval_k.params.k)[:2]
+        for key, (index, k) in lookups.items():
+            found[key][i] = index.nearest(mu, k=k)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
     scored = truth.valid & (truth.h_acc <= max_h_acc_m)
-    error = np.where(scored, geodesic_distance_m(truth.lat, truth.lon, pred[:, 0], pred[:, 1]), np.nan)
-    result = DriveResult(drive.name, times, truth.lat, truth.lon, truth.h_acc, scored, pred[:, 0], pred[:, 1],
-                         reported, warming, error)
-    result.samples = [(t, fpp, gmp, float(np.interp(t, times, truth.lat)), float(np.interp(t, times, truth.lon)))
-                      for t, fpp, gmp in samples]
+
+    def errors(lat: np.ndarray, lon: np.ndarray, valid: np.ndarray = scored) -> np.ndarray:
+        return np.where(valid, geodesic_distance_m(truth.lat, truth.lon, lat, lon), np.nan)
+
+    def result(fixes: np.ndarray) -> DriveResult:
+        return DriveResult(drive.name, times, truth.lat, truth.lon, truth.h_acc, scored, fixes[:, 0], fixes[:, 1],
+                           fixes[:, 2], warming, errors(fixes[:, 0], fixes[:, 1]))
+
+    out = result(served)
+    out.samples = [(t, fpp, gmp, float(np.interp(t, times, truth.lat)), float(np.interp(t, times, truth.lon)))
+                   for t, fpp, gmp in samples]
+    if runtime.latent_map is not None:
+        out.head_only = result(head)
     if drive.phone is not None:
         phone = interpolate_track(drive.phone, times, max_gap_s=5.0)
-        result.phone_lat = np.where(phone.valid, phone.lat, np.nan)
-        result.phone_lon = np.where(phone.valid, phone.lon, np.nan)
-        ok = scored & phone.valid
-        result.phone_error_m = np.where(ok, geodesic_distance_m(truth.lat, truth.lon, phone.lat, phone.lon), np.nan)
-    if head is not None:
-        result.head_lat, result.head_lon, result.head_reported_m = head[:, 0], head[:, 1], head[:, 2]
-    if retr is not None:
-        result.retrieval_lat, result.retrieval_lon = retr[:, 0], retr[:, 1]
-        result.retrieval_error_m = np.where(
-            scored, geodesic_distance_m(truth.lat, truth.lon, retr[:, 0], retr[:, 1]), np.nan)
-    if retr_k is not None:
-        result.retrieval_k_lat, result.retrieval_k_lon = retr_k[:, 0], retr_k[:, 1]
-        result.retrieval_k_error_m = np.where(
-            scored, geodesic_distance_m(truth.lat, truth.lon, retr_k[:, 0], retr_k[:, 1]), np.nan)
-    return result
-
-
-def head_only(result: DriveResult) -> DriveResult:
-    """The same stream scored on the head's own fixes, before the latent map refined them."""
-    error = np.where(result.scored, geodesic_distance_m(result.rtk_lat, result.rtk_lon, result.head_lat,
-                                                        result.head_lon), np.nan)
-    return DriveResult(result.drive, result.t, result.rtk_lat, result.rtk_lon, result.rtk_h_acc, result.scored,
-                       result.head_lat, result.head_lon, result.head_reported_m, result.warming, error)
+        lat, lon = np.where(phone.valid, phone.lat, np.nan), np.where(phone.valid, phone.lon, np.nan)
+        out.baselines["phone"] = Track(lat, lon, errors(phone.lat, phone.lon, scored & phone.valid))
+    for key, latlon in found.items():
+        out.baselines[key] = Track(latlon[:, 0], latlon[:, 1], errors(latlon[:, 0], latlon[:, 1]))
+    return out
 
 
 # ----------------------------------------------------------------------------- models
@@ -276,9 +263,9 @@ def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Pat
             first = False
     # Each method with a latent map also as its head alone, listed after all served methods.
     for run in list(runs):
-        if all(r.head_lat is not None for r in run.results):
+        if all(r.head_only is not None for r in run.results):
             runs.append(ModelRun(f"{run.label} (head only)", run.path, run.bundle,
-                                 [head_only(r) for r in run.results]))
+                                 [r.head_only for r in run.results]))
     return runs
 
 
@@ -292,6 +279,12 @@ def _progress(items: Iterable, desc: str, enabled: bool):
 
 def pooled(results: Sequence[DriveResult], attr: str = "error_m") -> np.ndarray:
     arrays = [getattr(r, attr) for r in results if getattr(r, attr) is not None]
+    return np.concatenate(arrays) if arrays else np.zeros(0)
+
+
+def pooled_baseline(results: Sequence[DriveResult], key: str) -> np.ndarray:
+    """A baseline's errors over the drives that have it."""
+    arrays = [r.baselines[key].error_m for r in results if key in r.baselines]
     return np.concatenate(arrays) if arrays else np.zeros(0)
 
 

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 
 from strm.evaluate import (
-    DEFAULT_T_MAX_M, ModelRun, Summary, environment_diagonal_m, lpc_curve, pooled, summarise,
+    DEFAULT_T_MAX_M, ModelRun, Summary, environment_diagonal_m, lpc_curve, pooled, pooled_baseline, summarise,
 )
 
 
@@ -24,7 +24,7 @@ def _mpl():
     return plt
 
 
-# The baselines that ride on the first model's stream: (label, DriveResult field prefix, LPC line style).
+# The baselines that ride on the first model's stream: (label, key in DriveResult.baselines, LPC line style).
 BASELINES = (("phone GPS", "phone", "--"), ("retrieval", "retrieval", ":"),
              ("retrieval (k-average)", "retrieval_k", "-."))
 
@@ -40,10 +40,10 @@ def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float
         all_reported = np.concatenate([pooled(r.results, "reported_m") for r in group])
         out[label] = {"runs": [r.path for r in group], "per_run": per_run,
                       "pooled": summarise(all_errors, diagonal_m, t_max_m, all_reported)._asdict()}
-    for label, prefix, _ in BASELINES:
-        errors = pooled(runs[0].results, f"{prefix}_error_m")
+    for label, key, _ in BASELINES:
+        errors = pooled_baseline(runs[0].results, key)
         if np.isfinite(errors).any():
-            out[label] = {"runs": [] if prefix == "phone" else [runs[0].path], "per_run": [],
+            out[label] = {"runs": [] if key == "phone" else [runs[0].path], "per_run": [],
                           "pooled": summarise(errors, diagonal_m, t_max_m)._asdict()}
     return out
 
@@ -53,9 +53,11 @@ def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
         w = csv.writer(fh)
         w.writerow(["method", "run", "drive", "t_unix_s", "rtk_lat", "rtk_lon", "rtk_h_acc_m", "scored",
                     "pred_lat", "pred_lon", "error_m", "reported_accuracy_m", "warming",
-                    *(f"{prefix}_{axis}" for _, prefix, _ in BASELINES for axis in ("lat", "lon"))])
+                    *(f"{key}_{axis}" for _, key, _ in BASELINES for axis in ("lat", "lon"))])
         for run in runs:
             for r in run.results:
+                tracks = [r.baselines.get(key) for _, key, _ in BASELINES]
+                columns = [a for tr in tracks for a in ((None, None) if tr is None else (tr.lat, tr.lon))]
                 for i in range(len(r.t)):
                     opt = lambda a: "" if a is None or not np.isfinite(a[i]) else f"{a[i]:.8f}"  # noqa: E731
                     w.writerow([run.label, run.path, r.drive, f"{r.t[i]:.3f}", f"{r.rtk_lat[i]:.8f}",
@@ -63,8 +65,7 @@ def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
                                 f"{r.pred_lat[i]:.8f}", f"{r.pred_lon[i]:.8f}",
                                 "" if not np.isfinite(r.error_m[i]) else f"{r.error_m[i]:.3f}",
                                 f"{r.reported_m[i]:.3f}", int(r.warming[i]),
-                                *(opt(getattr(r, f"{prefix}_{axis}")) for _, prefix, _ in BASELINES
-                                  for axis in ("lat", "lon"))])
+                                *(opt(a) for a in columns)])
 
 
 def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: float) -> None:
@@ -80,9 +81,9 @@ def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: flo
         line, = ax.plot(th, curves.mean(0), label=f"{label} (AUC {auc:.3f}, n={len(curves)})")
         if len(curves) > 1:
             ax.fill_between(th, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
-    for label, prefix, style in BASELINES:
+    for label, key, style in BASELINES:
         if label in summaries:
-            e = pooled(runs[0].results, f"{prefix}_error_m")
+            e = pooled_baseline(runs[0].results, key)
             th, share = lpc_curve(e[np.isfinite(e)], t_max_m)
             ax.plot(th, share, style, label=f"{label} (AUC {summaries[label]['pooled']['auc']:.3f})")
     ax.set(xlabel="deviation threshold (m)", ylabel="share of fixes within threshold",
@@ -108,8 +109,8 @@ def plot_deviation_over_time(path: Path, runs: Sequence[ModelRun]) -> None:
         if run is runs[0]:
             ax.plot(r.t - r.t[0], r.reported_m, lw=0.6, alpha=0.7, label=f"{run.label} reported accuracy")
     r0 = runs[0].results[0]
-    if r0.phone_error_m is not None:
-        ax.plot(r0.t - r0.t[0], r0.phone_error_m, lw=0.6, alpha=0.8, label="phone GPS error")
+    if "phone" in r0.baselines:
+        ax.plot(r0.t - r0.t[0], r0.baselines["phone"].error_m, lw=0.6, alpha=0.8, label="phone GPS error")
     ax.set(xlabel=f"time in drive {r0.drive} (s)", ylabel="deviation (m)", title="Deviation over time")
     ax.set_ylim(0, max(5.0, float(np.nanpercentile(np.concatenate([pooled(r.results[:1]) for r in runs]), 98)) * 1.2))
     ax.grid(alpha=0.3)
@@ -136,8 +137,8 @@ def plot_tracks(path: Path, runs: Sequence[ModelRun], region_dir: str | Path) ->
         r = run.results[0]
         c, w = base.to_pixel(r.pred_lat, r.pred_lon)
         ax.plot(c, w, ".", ms=2.5, label=run.label)
-    if r0.phone_lat is not None:
-        c, w = base.to_pixel(r0.phone_lat, r0.phone_lon)
+    if "phone" in r0.baselines:
+        c, w = base.to_pixel(r0.baselines["phone"].lat, r0.baselines["phone"].lon)
         ax.plot(c, w, ".", ms=1.5, alpha=0.6, label="phone GPS")
     ax.set_title(f"Tracks over the satellite image, drive {r0.drive}")
     ax.legend(fontsize=8, loc="upper right")

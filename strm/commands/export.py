@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -19,10 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from strm.export import export_checkpoint
-
     from strm.manifest import read_manifest
-
-    import sys
 
     try:
         out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version,
