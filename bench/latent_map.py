@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 
-from strm.runtime.latent_map import LatentMap, MapParams
+from strm.manifest import MapSettings
+from strm.runtime.latent_map import LatentMap
 
 
 def loop_positions(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -49,7 +50,7 @@ def main() -> None:
     print("|---:|---:|---:|---:|---:|---:|")
     for n in args.frames:
         lat, lon = loop_positions(n, rng)
-        m = LatentMap(rng.standard_normal((n, args.dim)).astype(np.float32), lat, lon, MapParams(k=4))
+        m = LatentMap(rng.standard_normal((n, args.dim)).astype(np.float32), lat, lon, MapSettings(k=4))
         picks = rng.integers(0, n, 64)
         queries = [(m.descriptors[j] + 0.1 * rng.standard_normal(args.dim).astype(np.float32),
                     lat[j] + 1e-5, lon[j], 1.5) for j in picks]

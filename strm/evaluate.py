@@ -89,13 +89,10 @@ def retrieval_map(runtime: Runtime, dataset_path: str | Path, exclude_drives: Se
     """The retrieval baseline's database: the training frames outside `exclude_drives`, by
     encoder mu; `nearest` answers the most similar frame's RTK position."""
     from strm.data.dataset import DriveDataset
-    from strm.map_builder import encode_frames
+    from strm.map_builder import encode_frames, frames_outside
 
     with DriveDataset(dataset_path) as data:
-        excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
-        idx = np.flatnonzero(~np.isin(data.drive, excluded))
-        if len(idx) > max_frames:
-            idx = idx[np.linspace(0, len(idx) - 1, max_frames).astype(np.int64)]
+        idx = frames_outside(data, exclude_drives, max_frames)
         return LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])
 
 

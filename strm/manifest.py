@@ -79,14 +79,11 @@ class BundleMetrics(BaseModel):
     test_drives: list[str] = Field(default_factory=list, description="ids of the drives the metrics come from")
 
 
-class LatentMapSpec(BaseModel):
-    """The bundle's latent map: the region's training frames as (encoder mu, RTK position),
-    searched near the head's fix to refine it (see strm.runtime.latent_map)."""
+class MapSettings(BaseModel):
+    """How the runtime refines a head fix with the latent map (see strm.runtime.latent_map)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    file: str = Field(default="latent_map.npz", description="npz in the bundle: descriptors (N, D) float16, lat, lon (N,)")
-    frames: int = Field(gt=0, description="N, the number of mapped frames")
     k: int = Field(default=4, ge=1, le=64, description="matches averaged into the refined fix")
     temperature: float = Field(default=0.02, gt=0, description="softmax temperature over the matches' cosine similarity")
     gate_factor: float = Field(default=3.0, gt=0, description="search radius = gate_factor x the head's reported radius")
@@ -96,7 +93,19 @@ class LatentMapSpec(BaseModel):
         description="multiplies the matches' spread into the reported radius; fitted on a validation drive left "
                     "out of the map so that about 68 % of fixes lie within it",
     )
-    calibration: dict = Field(default_factory=dict, description="how radius_scale was fitted, with the errors seen")
+
+
+class LatentMapSpec(MapSettings):
+    """The bundle's latent map: the region's training frames as (encoder mu, RTK position),
+    searched near the head's fix to refine it, and the settings it is searched with."""
+
+    file: str = Field(default="latent_map.npz", description="npz in the bundle: descriptors (N, D) float16, lat, lon (N,)")
+    frames: int = Field(gt=0, description="N, the number of mapped frames")
+    calibration: dict = Field(default_factory=dict, description="how the settings were fitted, with the errors seen")
+
+    @property
+    def settings(self) -> MapSettings:
+        return MapSettings(**self.model_dump(include=set(MapSettings.model_fields)))
 
 
 class BundleManifest(BaseModel):

@@ -16,10 +16,10 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from strm.data.dataset import DriveDataset
-from strm.manifest import LatentMapSpec, read_manifest, sha256_file, write_manifest
+from strm.manifest import LatentMapSpec, MapSettings, read_manifest, sha256_file, write_manifest
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
-from strm.runtime.latent_map import LatentMap, MapParams
+from strm.runtime.latent_map import LatentMap
 
 MAP_FILE = "latent_map.npz"
 # Tried on the calibration drive; the lowest median error wins. k = 1 is plain nearest-frame
@@ -38,6 +38,15 @@ class HeadTrack(NamedTuple):
     h_acc_m: np.ndarray
     true_lat: np.ndarray  # (n,) RTK
     true_lon: np.ndarray
+
+
+def frames_outside(data: DriveDataset, exclude_drives: Sequence[str], max_frames: int | None = None) -> np.ndarray:
+    """Indices of the dataset's frames outside `exclude_drives`, evenly thinned to `max_frames`."""
+    excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
+    idx = np.flatnonzero(~np.isin(data.drive, excluded))
+    if max_frames is not None and len(idx) > max_frames:
+        idx = idx[np.linspace(0, len(idx) - 1, max_frames).astype(np.int64)]
+    return idx
 
 
 def encode_frames(runtime: Runtime, data: DriveDataset, indices: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -74,7 +83,7 @@ def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
     return geodesic_distance_m(track.true_lat, track.true_lon, nearest[:, 0], nearest[:, 1])
 
 
-def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapParams, dict]:
+def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapSettings, dict]:
     """Pick k and the temperature by the median error over the calibration drives, then the
     radius scale that puts RADIUS_QUANTILE of them within the reported radius."""
     head_errors = np.concatenate([geodesic_distance_m(t.true_lat, t.true_lon, t.lat, t.lon) for t, _ in tracks])
@@ -83,7 +92,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapParams, dic
     for k, temperature in product(K_CHOICES, TEMPERATURE_CHOICES):
         if k == 1 and temperature != TEMPERATURE_CHOICES[0]:
             continue  # one match: the temperature changes nothing
-        params = MapParams(k=k, temperature=temperature)
+        params = MapSettings(k=k, temperature=temperature)
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
         errors = np.concatenate([e for e, _ in runs])
         tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r in runs]))
@@ -96,7 +105,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapParams, dic
         "refined_median_m": round(median, 3),
         "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
     }
-    return MapParams(k=k, temperature=temperature, radius_scale=scale), report
+    return MapSettings(k=k, temperature=temperature, radius_scale=scale), report
 
 
 def validation_drives(data: DriveDataset, extra: dict) -> list[str]:
@@ -125,12 +134,11 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
     bundle_dir = Path(bundle_dir)
     runtime = Runtime(bundle_dir)
     with DriveDataset(dataset) as data:
-        excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
-        mapped = np.flatnonzero(~np.isin(data.drive, excluded))
+        mapped = frames_outside(data, exclude_drives)
         if len(mapped) == 0:
             raise ValueError(f"{dataset}: no frames left for a latent map once {list(exclude_drives)} are excluded")
         mu = encode_frames(runtime, data, mapped)
-        params, report = MapParams(), {"drives": []}
+        params, report = MapSettings(), {"drives": []}
         folds = []
         for name in calibration_drives:
             if name not in data.drives or name in exclude_drives:
@@ -152,7 +160,7 @@ def attach_latent_map(bundle_dir: str | Path, latent_map: LatentMap, calibration
     """Write the map into the bundle and list it, with its settings, in the manifest."""
     bundle_dir = Path(bundle_dir)
     path = latent_map.save(bundle_dir / MAP_FILE)
-    spec = LatentMapSpec(file=MAP_FILE, frames=len(latent_map), **latent_map.params._asdict(),
+    spec = LatentMapSpec(file=MAP_FILE, frames=len(latent_map), **latent_map.params.model_dump(include=set(MapSettings.model_fields)),
                          calibration=calibration or {})
     manifest = read_manifest(bundle_dir)
     write_manifest(bundle_dir, manifest.model_copy(update={

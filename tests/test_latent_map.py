@@ -11,11 +11,11 @@ import pytest
 from model_registry import Registry
 from registry_fixtures import CITY, bundles  # noqa: F401
 from strm.errors import BundleError, ValidationFailed
-from strm.manifest import MANIFEST_NAME, read_manifest
+from strm.manifest import MANIFEST_NAME, MapSettings, read_manifest
 from strm.map_builder import attach_latent_map
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
-from strm.runtime.latent_map import RADIUS_FLOOR_M, LatentMap, MapParams
+from strm.runtime.latent_map import RADIUS_FLOOR_M, LatentMap
 
 LAT0, LON0 = 48.2, 16.37
 M_PER_DEG_LAT = 111_200.0  # near enough at 48 degrees for test geometry
@@ -51,7 +51,7 @@ def test_the_gate_keeps_a_look_alike_place_elsewhere_out():
     other = _unit([0, 1, 0, 0])
     desc = np.stack([look, other, look, other])
     lat, lon = _along_north([0.0, 2.0, 100.0, 102.0])
-    m = LatentMap(desc, lat, lon, MapParams(k=1, min_gate_m=10.0))
+    m = LatentMap(desc, lat, lon, MapSettings(k=1, min_gate_m=10.0))
     near_far = m.refine(look, *_along_north([98.0]), head_radius_m=1.0)
     near_start = m.refine(look, *_along_north([1.5]), head_radius_m=1.0)
     assert near_far.lat == pytest.approx(lat[2]) and near_start.lat == pytest.approx(lat[0])
@@ -64,12 +64,12 @@ def test_the_gate_keeps_a_look_alike_place_elsewhere_out():
 def test_k_matches_are_softmax_averaged_by_similarity():
     desc = np.stack([_unit([1, 0]), _unit([1, 0]), _unit([0, 1])])
     lat, lon = _along_north([0.0, 2.0, 1.0])
-    equal = LatentMap(desc, lat, lon, MapParams(k=2, temperature=0.02, min_gate_m=50.0))
+    equal = LatentMap(desc, lat, lon, MapSettings(k=2, temperature=0.02, min_gate_m=50.0))
     fix = equal.refine(_unit([1, 0]), lat[0], lon[0], 1.0)
     assert geodesic_distance_m(fix.lat, fix.lon, *_along_north([1.0])) < 0.01  # halfway between the two
 
     desc = np.stack([_unit([1, 0]), _unit([1, 0.3]), _unit([0, 1])])
-    sharp = LatentMap(desc, lat, lon, MapParams(k=2, temperature=0.001, min_gate_m=50.0))
+    sharp = LatentMap(desc, lat, lon, MapSettings(k=2, temperature=0.001, min_gate_m=50.0))
     fix = sharp.refine(_unit([1, 0]), lat[0], lon[0], 1.0)
     assert geodesic_distance_m(fix.lat, fix.lon, lat[0], lon[0]) < 0.01  # the clearly better match wins
 
@@ -78,8 +78,8 @@ def test_reported_radius_grows_with_how_far_apart_the_look_alikes_lie():
     rng = np.random.default_rng(3)
     base = _unit(rng.standard_normal(8))
     near = np.stack([_unit(base + 0.01 * rng.standard_normal(8)) for _ in range(8)])
-    tight = LatentMap(near, *_along_north(np.linspace(0, 0.5, 8)), MapParams(k=1, min_gate_m=100.0, radius_scale=2.0))
-    loose = LatentMap(near, *_along_north(np.linspace(0, 20, 8)), MapParams(k=1, min_gate_m=100.0, radius_scale=2.0))
+    tight = LatentMap(near, *_along_north(np.linspace(0, 0.5, 8)), MapSettings(k=1, min_gate_m=100.0, radius_scale=2.0))
+    loose = LatentMap(near, *_along_north(np.linspace(0, 20, 8)), MapSettings(k=1, min_gate_m=100.0, radius_scale=2.0))
     r_tight = tight.refine(base, *_along_north([0.2]), 1.0).h_acc_m
     r_loose = loose.refine(base, *_along_north([10.0]), 1.0).h_acc_m
     assert r_tight >= 2.0 * RADIUS_FLOOR_M and r_loose > 10 * r_tight
@@ -140,7 +140,7 @@ def _mapped_bundle(bundles, tmp_path, frames_rgb, lat, lon, **params):  # noqa: 
     bundle = bundles.make("mapped", 1, CITY, dest=tmp_path / "mapped")
     rt = Runtime(bundle)
     mu = rt.encode_frames(list(frames_rgb))
-    attach_latent_map(bundle, LatentMap(mu, lat, lon, MapParams(**params)), {"drives": ["test"]})
+    attach_latent_map(bundle, LatentMap(mu, lat, lon, MapSettings(**params)), {"drives": ["test"]})
     return bundle
 
 

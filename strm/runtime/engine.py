@@ -13,7 +13,7 @@ import onnxruntime as ort
 from strm.errors import BundleError, InvalidFrame
 from strm.manifest import GRAPH_FILES, BundleManifest, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
-from strm.runtime.latent_map import LatentMap, MapParams
+from strm.runtime.latent_map import LatentMap
 
 
 class HeadResult(NamedTuple):
@@ -57,8 +57,7 @@ class Runtime:
         self.latent_map: LatentMap | None = None
         spec = self.manifest.latent_map
         if spec is not None:
-            self.latent_map = LatentMap.load(self.bundle_dir / spec.file, self.latent_dim, spec.frames,
-                                             MapParams(**spec.model_dump(include=set(MapParams._fields))))
+            self.latent_map = LatentMap.load(self.bundle_dir / spec.file, self.latent_dim, spec.frames, spec.settings)
         self.frame = CoordinateFrame.from_bbox(self.manifest.norm_bbox)
         self.fpp_hw = (self.manifest.fpp.height, self.manifest.fpp.width)
         self.gmp_hw = (self.manifest.gmp.height, self.manifest.gmp.width)

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from strm.errors import BundleError
+from strm.manifest import MapSettings
 from strm.runtime.geo import _GEOD
 
 MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
@@ -33,16 +34,6 @@ SPREAD_MATCHES = 8
 # The smallest radius the refined fix reports: matches that coincide still only know the
 # position to about the spacing of the mapped frames.
 RADIUS_FLOOR_M = 0.1
-
-
-class MapParams(NamedTuple):
-    """How fixes are refined; the manifest's LatentMapSpec carries the same fields."""
-
-    k: int = 4  # matches averaged into the refined fix
-    temperature: float = 0.02  # softmax temperature over their cosine similarities
-    gate_factor: float = 3.0  # search radius = gate_factor x the head's reported radius ...
-    min_gate_m: float = 5.0  # ... and never below this
-    radius_scale: float = 1.0  # reported radius = radius_scale x hypot(spread, RADIUS_FLOOR_M)
 
 
 class RefinedFix(NamedTuple):
@@ -84,7 +75,7 @@ class LocalMetres(NamedTuple):
 
 
 class LatentMap:
-    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray, params: MapParams = MapParams()):
+    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray, params: MapSettings = MapSettings()):
         descriptors = np.asarray(descriptors, dtype=np.float32)
         lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
         if descriptors.ndim != 2 or len(descriptors) == 0 or lat.shape != (len(descriptors),) or lon.shape != lat.shape:
@@ -103,7 +94,7 @@ class LatentMap:
     def __len__(self) -> int:
         return len(self.lat)
 
-    def with_params(self, params: MapParams) -> "LatentMap":
+    def with_params(self, params: MapSettings) -> "LatentMap":
         """The same frames (arrays shared, not copied) under other settings."""
         other = copy.copy(self)
         other.params = params
@@ -171,7 +162,7 @@ class LatentMap:
 
     @classmethod
     def load(cls, path: str | Path, latent_dim: int, frames: int | None = None,
-             params: MapParams = MapParams()) -> "LatentMap":
+             params: MapSettings = MapSettings()) -> "LatentMap":
         """Read a bundle's map, refusing anything but the three plain arrays it should hold."""
         path = Path(path)
         try:
