@@ -21,10 +21,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+import pyproj
 
 from strm.errors import BundleError
 from strm.manifest import MapSettings
-from strm.runtime.geo import _GEOD
 
 MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
 
@@ -50,28 +50,22 @@ class MapMatch(NamedTuple):
     candidates: int  # mapped frames searched
 
 
-class LocalMetres(NamedTuple):
-    """Equirectangular metres about a centre: exact enough over a region a few km across."""
+class LocalMetres:
+    """East/north metres about a centre: pyproj's azimuthal equidistant projection, exact in
+    distance from the centre and far finer than a metre over any region a model covers."""
 
-    lat0: float
-    lon0: float
-    m_per_deg_lat: float
-    m_per_deg_lon: float
-
-    @classmethod
-    def around(cls, lat0: float, lon0: float) -> "LocalMetres":
-        d = 1e-3
-        ns = _GEOD.inv(lon0, lat0 - d / 2, lon0, lat0 + d / 2)[2] / d
-        ew = _GEOD.inv(lon0 - d / 2, lat0, lon0 + d / 2, lat0)[2] / d
-        return cls(lat0, lon0, float(ns), float(ew))
+    def __init__(self, lat0: float, lon0: float):
+        local = pyproj.CRS.from_proj4(f"+proj=aeqd +lat_0={lat0} +lon_0={lon0} +datum=WGS84 +units=m")
+        self._to_xy = pyproj.Transformer.from_crs("EPSG:4326", local, always_xy=True)
 
     def to_xy(self, lat, lon) -> np.ndarray:
         """(..., 2) east, north metres."""
-        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
-        return np.stack([(lon - self.lon0) * self.m_per_deg_lon, (lat - self.lat0) * self.m_per_deg_lat], axis=-1)
+        x, y = self._to_xy.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
+        return np.stack([x, y], axis=-1)
 
     def to_latlon(self, xy: np.ndarray) -> tuple[float, float]:
-        return float(self.lat0 + xy[1] / self.m_per_deg_lat), float(self.lon0 + xy[0] / self.m_per_deg_lon)
+        lon, lat = self._to_xy.transform(float(xy[0]), float(xy[1]), direction="INVERSE")
+        return float(lat), float(lon)
 
 
 class LatentMap:
@@ -88,7 +82,7 @@ class LatentMap:
         self.descriptors = (descriptors / np.maximum(norms, 1e-12)).astype(np.float16)  # (N, D) unit rows
         self.lat, self.lon = lat, lon
         self.params = params
-        self.local = LocalMetres.around(float(np.median(lat)), float(np.median(lon)))
+        self.local = LocalMetres(float(np.median(lat)), float(np.median(lon)))
         self.xy = self.local.to_xy(lat, lon)  # (N, 2)
 
     def __len__(self) -> int:
