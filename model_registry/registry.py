@@ -369,8 +369,10 @@ class Registry:
         except BundleError as exc:
             raise BundleError(f"{rec.ref}: refusing a corrupt artifact: {exc}") from exc
         warm_runtime(rt)
-        loaded = list(GRAPH_FILES.values()) + ([rt.manifest.latent_map.file] if rt.manifest.latent_map else [])
-        nbytes = sum((rec.artifact_dir / f).stat().st_size for f in loaded)
+        # What the model holds in memory: its graphs, and its maps as loaded (the ground map's
+        # normalised copy is four times its image).
+        nbytes = sum((rec.artifact_dir / f).stat().st_size for f in GRAPH_FILES.values())
+        nbytes += sum(m.nbytes for m in (rt.latent_map, rt.ground_map) if m is not None)
         return rt, nbytes
 
     @contextmanager

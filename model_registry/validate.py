@@ -428,15 +428,38 @@ def check_inference(path: Path, spec: GraphSpec, window: int) -> list[str]:
 def check_latent_map(bundle: Path, manifest: BundleManifest) -> list[str]:
     """A latent map must load as the plain arrays it should be, sized as the manifest says."""
     from strm.errors import BundleError
+    from strm.runtime.engine import descriptor_dim
     from strm.runtime.latent_map import LatentMap
 
     spec = manifest.latent_map
     if spec is None or not (bundle / spec.file).is_file():
         return []  # no map, or check_files already said it is missing
     try:
-        LatentMap.load(bundle / spec.file, manifest.latent_dim, spec.frames)
+        LatentMap.load(bundle / spec.file, descriptor_dim(manifest, spec.descriptor), spec.frames)
     except BundleError as exc:
         return [f"{spec.file}: {str(exc).removeprefix(str(bundle / spec.file) + ': ')}"]
+    return []
+
+
+def check_tracker(bundle: Path, manifest: BundleManifest) -> list[str]:
+    """A ground map must load as the one plain image it should be, and a tracker must be able to
+    look through the bundle's camera at it."""
+    from strm.errors import BundleError
+    from strm.runtime.ground_map import GroundMap
+    from strm.runtime.tracker import Tracker
+
+    spec = manifest.ground_map
+    if spec is None or not (bundle / spec.file).is_file():
+        return []
+    try:
+        ground_map = GroundMap.load(bundle / spec.file, spec)
+    except BundleError as exc:
+        return [f"{spec.file}: {str(exc).removeprefix(str(bundle / spec.file) + ': ')}"]
+    if manifest.tracker is not None:
+        try:
+            Tracker(manifest.tracker, manifest.camera.scaled_to(manifest.fpp.width, manifest.fpp.height), ground_map, None)
+        except ValueError as exc:
+            return [f"tracker: {exc}"]
     return []
 
 
@@ -476,6 +499,7 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     if manifest is not None:
         reasons += check_region(manifest)
         reasons += check_latent_map(bundle, manifest)
+        reasons += check_tracker(bundle, manifest)
     view = manifest if manifest is not None else graph_view(raw)
     listed = view.files if view is not None else _raw_files(raw)
     reasons += check_files(bundle, listed)
@@ -507,6 +531,7 @@ def validate_staged(bundle: Path, limits: UploadLimits, test_inference: bool = T
 
 __all__ = [
     "UploadLimits", "ValidBundle", "check_files", "check_graph", "check_inference", "check_latent_map", "check_manifest",
+    "check_tracker",
     "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "member_problem",
     "receive_stream", "validate_staged",
 ]

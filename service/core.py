@@ -433,6 +433,7 @@ class LocalizationCore:
         m = rec.manifest
         state.model_ref = rec.ref
         state.buffer = None  # created on the first frame from the Runtime (new_buffer)
+        state.tracker = None  # likewise: a tracker's state is in the model's own map frame
         cap = self.settings.handoff_frames if self.settings.handoff_frames is not None else m.seq_len
         state.recent = RecentFrames(cap, 0.9 * m.frame_interval_s)
         state.outside = 0
@@ -636,12 +637,17 @@ class LocalizationCore:
             job.loop.call_soon_threadsafe(_resolve, job.future, job.out)
 
     def _run_model(self, runtime: Runtime, jobs: list[_Job]) -> None:
-        mus = runtime.encode(runtime.preprocess([j.rgb for j in jobs]))
+        pixels = runtime.preprocess([j.rgb for j in jobs])
+        mus = runtime.encode(pixels)
         ready: list[_Job] = []
-        for job, mu in zip(jobs, mus):
+        rows: list[int] = []
+        for row, (job, mu) in enumerate(zip(jobs, mus)):
             state = job.att.state
             if state.buffer is None:
                 state.buffer = new_buffer(runtime)
+            if state.tracker is None and runtime.tracker is not None:
+                # One seed for every stream: the same frames get the same fixes here and in `strm evaluate`.
+                state.tracker = runtime.tracker.new_state(seed=0)
             t = job.frame.t
             try:
                 if state.buffer.add(t, mu):
@@ -651,9 +657,12 @@ class LocalizationCore:
                 continue
             job.window = state.buffer.window_at(t)  # a copy: later frames of the batch do not change it
             ready.append(job)
+            rows.append(row)
         if not ready:
             return
-        fixes = fixes_for_windows(runtime, [j.frame.t for j in ready], [j.window for j in ready])
+        # A session's frames in one batch update its tracker in order, as a lone stream would.
+        fixes = fixes_for_windows(runtime, [j.frame.t for j in ready], [j.window for j in ready], pixels=pixels[rows],
+                                  trackers=[j.att.state.tracker for j in ready])
         want: list[int] = []
         m = runtime.manifest
         for i, (job, fix) in enumerate(zip(ready, fixes)):

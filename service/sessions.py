@@ -33,6 +33,7 @@ from typing import Protocol
 from service.errors import SessionBusy, StoreUnavailable
 from strm.errors import Overloaded, SessionNotFound, ValidationFailed
 from strm.runtime.buffer import WindowBuffer
+from strm.runtime.tracker import TrackerState
 
 _SESSION_ID = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
 GMP_NEVER, GMP_EVERY_N, GMP_ON_REQUEST = "never", "every_n", "on_request"
@@ -90,6 +91,7 @@ class SessionState:
     gmp_format: str = "png"
     image_encoding: str | None = None  # None = sniff
     buffer: WindowBuffer | None = None
+    tracker: TrackerState | None = None  # the model's tracker over this stream, when it has one
     recent: RecentFrames = field(default_factory=lambda: RecentFrames(0, 1.0))
     frames: int = 0  # frames that produced a fix
     last_fix: tuple[float, float, float, float] | None = None  # t, lat, lon, h_acc_m
@@ -100,7 +102,8 @@ class SessionState:
     updated_at: float = field(default_factory=time.time)
     ephemeral: bool = False  # unary Localize: never stored
 
-    _MAGIC = b"STRMSS1\n"
+    _MAGIC = b"STRMSS2\n"
+    _MAGIC_V1 = b"STRMSS1\n"  # before the tracker: read, never written
 
     # -- serialisation (shared by the Redis store and the bytes-per-session figure)
 
@@ -128,21 +131,29 @@ class SessionState:
         }
         header = json.dumps(meta, separators=(",", ":")).encode()
         buf = self.buffer.to_bytes() if self.buffer is not None else b""
-        parts = [self._MAGIC, struct.pack("<II", len(header), len(buf)), header, buf]
+        tracker = self.tracker.to_bytes() if self.tracker is not None else b""
+        parts = [self._MAGIC, struct.pack("<III", len(header), len(buf), len(tracker)), header, buf, tracker]
         parts.extend(b for _, b in self.recent.items)
         return b"".join(parts)
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> "SessionState":
-        if not blob.startswith(cls._MAGIC):
+        if blob.startswith(cls._MAGIC):
+            off = len(cls._MAGIC)
+            hlen, blen, tlen = struct.unpack_from("<III", blob, off)
+            off += 12
+        elif blob.startswith(cls._MAGIC_V1):
+            off = len(cls._MAGIC_V1)
+            (hlen, blen), tlen = struct.unpack_from("<II", blob, off), 0
+            off += 8
+        else:
             raise ValueError("not a serialised session")
-        off = len(cls._MAGIC)
-        hlen, blen = struct.unpack_from("<II", blob, off)
-        off += 8
         meta = json.loads(blob[off : off + hlen])
         off += hlen
         buffer = WindowBuffer.from_bytes(blob[off : off + blen]) if blen else None
         off += blen
+        tracker = TrackerState.from_bytes(blob[off : off + tlen]) if tlen else None
+        off += tlen
         items = []
         for t, size in zip(meta.pop("recent_times"), meta.pop("recent_sizes")):
             items.append((float(t), bytes(blob[off : off + size])))
@@ -153,7 +164,7 @@ class SessionState:
         for key in ("prior", "last_fix"):
             if meta[key] is not None:
                 meta[key] = tuple(meta[key])
-        return cls(buffer=buffer, recent=recent, **meta)
+        return cls(buffer=buffer, tracker=tracker, recent=recent, **meta)
 
     @property
     def nbytes(self) -> int:
@@ -162,8 +173,9 @@ class SessionState:
 
     @property
     def approx_nbytes(self) -> int:
-        """Cheap: buffer + kept frames + a JSON header of about 1 kB."""
-        return (self.buffer.nbytes if self.buffer is not None else 0) + self.recent.nbytes + 1024
+        """Cheap: buffer + tracker + kept frames + a JSON header of about 1 kB."""
+        return ((self.buffer.nbytes if self.buffer is not None else 0) + self.recent.nbytes + 1024
+                + (self.tracker.nbytes if self.tracker is not None else 0))
 
 
 class SessionStore(Protocol):

@@ -2,10 +2,11 @@
 frame through `strm.runtime` and the same window buffer the service uses; every streamed frame
 gets a fix, scored against RTK with the geodesic distance.
 
-Beside the model: phone GPS (when the drive has it) and a retrieval baseline (the nearest
-training frame by the model's encoder mu, answering with that frame's RTK position). A model
-whose bundle has a latent map is reported twice: as served (the head's fix refined by the map)
-and as "head only", from the same stream.
+Beside the model: phone GPS (when the drive has it) and retrieval baselines, each answering
+with the RTK position of the most similar training frame: by the model's encoder mu, and by
+a plain 32-pixel grey thumbnail (what a user would try first), whole or below its top quarter.
+A model whose bundle has a latent map is also reported as "head only", and one with a tracker
+as "no tracker" (head + latent map), all from the same stream.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from strm.data.sync import interpolate_track, sample_frames
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnails
 
 DEFAULT_T_MAX_M = 20.0
 
@@ -84,16 +86,40 @@ def summarise(errors_m: np.ndarray, diagonal_m: float, t_max_m: float = DEFAULT_
 # ----------------------------------------------------------------------------- retrieval baseline
 
 
+# Thumbnail baselines: key in DriveResult.baselines -> the share of the frame's top dropped.
+THUMBNAIL_BASELINES = {"thumbnail": 0.0, "thumbnail_ground": GROUND_SKIP_TOP}
+
+
+class Lookup(NamedTuple):
+    """A retrieval baseline: its database, how many matches it averages, and what it queries by."""
+
+    index: LatentMap
+    k: int
+    by: str  # "mu", or a key of THUMBNAIL_BASELINES
+
+
 def retrieval_map(runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
                   max_frames: int = 20_000) -> LatentMap:
     """The retrieval baseline's database: the training frames outside `exclude_drives`, by
     encoder mu; `nearest` answers the most similar frame's RTK position."""
+    return retrieval_maps(runtime, dataset_path, exclude_drives, max_frames)["retrieval"]
+
+
+def retrieval_maps(runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
+                   max_frames: int = 20_000) -> dict[str, LatentMap]:
+    """The retrieval baselines' databases over the training frames outside `exclude_drives`:
+    "retrieval" by encoder mu, and one per THUMBNAIL_BASELINES entry by grey thumbnail."""
     from strm.data.dataset import DriveDataset
     from strm.map_builder import encode_frames, frames_outside
 
     with DriveDataset(dataset_path) as data:
         idx = frames_outside(data, exclude_drives, max_frames)
-        return LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])
+        out = {"retrieval": LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])}
+        for key, skip in THUMBNAIL_BASELINES.items():
+            thumbs = np.concatenate([thumbnails(runtime.preprocess(data.fpp(idx[i:i + 256])), skip)
+                                     for i in range(0, len(idx), 256)])
+            out[key] = LatentMap(thumbs, data.lat[idx], data.lon[idx])
+        return out
 
 
 # ----------------------------------------------------------------------------- streaming one drive
@@ -120,16 +146,19 @@ class DriveResult:
     reported_m: np.ndarray
     warming: np.ndarray
     error_m: np.ndarray
-    # By key: "phone" (when the drive has it), "retrieval", and "retrieval_k", retrieval with the
-    # latent map's k-averaging but anywhere in the region (when the model has a map).
+    # By key: "phone" (when the drive has it), "retrieval", "retrieval_k" (retrieval with the
+    # latent map's k-averaging but anywhere in the region, when the model has a map), and the
+    # THUMBNAIL_BASELINES.
     baselines: dict[str, Track] = field(default_factory=dict)
     # The same stream scored on the head's own fixes, when the latent map refined the served ones.
     head_only: "DriveResult | None" = None
+    # ... and on the fixes before the tracker (head + latent map), when the bundle has a tracker.
+    untracked: "DriveResult | None" = None
     samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
 
 
 def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval_s: float = 1.0,
-                 max_h_acc_m: float = 5.0, retrieval: LatentMap | None = None,
+                 max_h_acc_m: float = 5.0, retrieval: LatentMap | dict[str, LatentMap] | None = None,
                  n_samples: int = 4) -> DriveResult:
     """Feed the drive's video as a continuous stream at `stream_interval_s`; one fix per frame.
 
@@ -147,25 +176,33 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     n = len(wanted)
     served = np.full((n, 3), np.nan)  # lat, lon, reported radius
     head = np.full((n, 3), np.nan)
+    untracked = np.full((n, 3), np.nan)
     warming = np.zeros(n, dtype=bool)
-    lookups: dict[str, tuple[LatentMap, int]] = {}
-    if retrieval is not None:
-        lookups["retrieval"] = (retrieval, 1)
-        if runtime.latent_map is not None:
+    lookups: dict[str, Lookup] = {}
+    databases = {"retrieval": retrieval} if isinstance(retrieval, LatentMap) else dict(retrieval or {})
+    if "retrieval" in databases:
+        lookups["retrieval"] = Lookup(databases["retrieval"], 1, "mu")
+        if runtime.latent_map is not None and runtime.latent_map.params.descriptor == "mu":
             # So that what the head's prior adds is measured apart from what the averaging adds.
             params = runtime.latent_map.params
-            lookups["retrieval_k"] = (retrieval.with_params(params), params.k)
+            lookups["retrieval_k"] = Lookup(databases["retrieval"].with_params(params), params.k, "mu")
+    for key in THUMBNAIL_BASELINES:
+        if key in databases:
+            lookups[key] = Lookup(databases[key], 1, key)
     found = {key: np.full((n, 2), np.nan) for key in lookups}
     sample_at = set(np.linspace(n // 4, n - 1, n_samples).astype(int).tolist()) if n and n_samples else set()
     samples = []
     for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
-        mu = runtime.encode_frames([rgb])[0]
-        fix = localizer.push_mu(float(times[i]), mu)
+        pixels = runtime.preprocess([rgb])
+        mu = runtime.encode(pixels)[0]
+        fix = localizer.push(float(times[i]), mu, pixels[0])
         served[i] = fix.lat, fix.lon, fix.h_acc_m
         head[i] = fix.head if fix.head is not None else served[i]
+        untracked[i] = fix.untracked if fix.untracked is not None else served[i]
         warming[i] = fix.warming
-        for key, (index, k) in lookups.items():
-            found[key][i] = index.nearest(mu, k=k)[:2]
+        for key, lookup in lookups.items():
+            query = mu if lookup.by == "mu" else thumbnails(pixels, THUMBNAIL_BASELINES[lookup.by])[0]
+            found[key][i] = lookup.index.nearest(query, k=lookup.k)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
@@ -181,8 +218,10 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     out = result(served)
     out.samples = [(t, fpp, gmp, float(np.interp(t, times, truth.lat)), float(np.interp(t, times, truth.lon)))
                    for t, fpp, gmp in samples]
-    if runtime.latent_map is not None:
+    if runtime.latent_map is not None or runtime.tracker is not None:
         out.head_only = result(head)
+    if runtime.tracker is not None:
+        out.untracked = result(untracked)
     if drive.phone is not None:
         phone = interpolate_track(drive.phone, times, max_gap_s=5.0)
         lat, lon = np.where(phone.valid, phone.lat, np.nan), np.where(phone.valid, phone.lon, np.nan)
@@ -251,18 +290,19 @@ def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Pat
             data_path = dataset or meta.get("dataset")
             if first and retrieval and data_path:
                 exclude = list(meta.get("test_drives", [])) + [d.name for d in drives]
-                index = retrieval_map(runtime, data_path, exclude)
+                index = retrieval_maps(runtime, data_path, exclude)
             results = []
             for drive in _progress(drives, f"{label} {Path(path).name}", progress):
                 results.append(stream_drive(runtime, drive, stream_interval_s, max_h_acc_m,
                                             retrieval=index, n_samples=4 if first else 0))
             runs.append(ModelRun(label, str(path), bundle, results))
             first = False
-    # Each method with a latent map also as its head alone, listed after all served methods.
-    for run in list(runs):
-        if all(r.head_only is not None for r in run.results):
-            runs.append(ModelRun(f"{run.label} (head only)", run.path, run.bundle,
-                                 [r.head_only for r in run.results]))
+    # Each method with a tracker also without it, and each with a latent map or tracker as its
+    # head alone, listed after all served methods.
+    for suffix, attr in ((" (no tracker)", "untracked"), (" (head only)", "head_only")):
+        for run in [r for r in runs if not r.label.endswith((" (no tracker)", " (head only)"))]:
+            if all(getattr(r, attr) is not None for r in run.results):
+                runs.append(ModelRun(f"{run.label}{suffix}", run.path, run.bundle, [getattr(r, attr) for r in run.results]))
     return runs
 
 

@@ -163,12 +163,16 @@ def export_bundle(
 
 
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1,
-                      latent_map: bool = True, dataset: str | Path | None = None) -> tuple[Path, STRM]:
+                      latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
+                      tracker: bool | None = None, region_dir: str | Path | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
-    there) become the bundle's latent map, calibrated on the run's validation drive and never
-    holding its test drives. Returns (bundle_dir, model)."""
+    there) become the bundle's latent map (looked up by `descriptor`), calibrated on the run's
+    validation drive and never holding its test drives. With `tracker` the bundle also gets the
+    region's image as a ground map and the tracker over it (strm.tracker_builder); with None,
+    whenever the dataset has a camera model and the tracker beats the fixes before it on the
+    validation drive. Returns (bundle_dir, model)."""
     from strm.checkpoint import load_checkpoint
 
     model, extra = load_checkpoint(checkpoint)
@@ -191,7 +195,15 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
 
             with DriveDataset(data_path) as data:
                 calibration = validation_drives(data, extra)
-            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration)
+                has_camera = data.info.camera is not None
+            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor)
+            if tracker or (tracker is None and has_camera):
+                from strm.tracker_builder import add_tracker
+
+                add_tracker(bundle, data_path, region_dir, extra.get("test_drives", []), calibration,
+                            force=bool(tracker))
+        elif tracker:
+            raise ValueError("the tracker draws its proposals from the latent map: it needs the training dataset")
         if out_dir.exists():
             shutil.rmtree(out_dir)
         os.replace(bundle, out_dir)

@@ -84,6 +84,9 @@ class MapSettings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
+    descriptor: Literal["mu", "thumbnail"] = Field(
+        default="mu", description="what a mapped frame is looked up by: the encoder's mu, or a grey thumbnail of the "
+                                  "frame below its top quarter (strm.runtime.thumbnail)")
     k: int = Field(default=4, ge=1, le=64, description="matches averaged into the refined fix")
     temperature: float = Field(default=0.02, gt=0, description="softmax temperature over the matches' cosine similarity")
     gate_factor: float = Field(default=3.0, gt=0, description="search radius = gate_factor x the head's reported radius")
@@ -99,13 +102,106 @@ class LatentMapSpec(MapSettings):
     """The bundle's latent map: the region's training frames as (encoder mu, RTK position),
     searched near the head's fix to refine it, and the settings it is searched with."""
 
-    file: str = Field(default="latent_map.npz", description="npz in the bundle: descriptors (N, D) float16, lat, lon (N,)")
+    file: str = Field(default="latent_map.npz",
+                      description="npz in the bundle: descriptors (N, D) float16, lat, lon (N,), optionally heading (N,)")
     frames: int = Field(gt=0, description="N, the number of mapped frames")
     calibration: dict = Field(default_factory=dict, description="how the settings were fitted, with the errors seen")
 
     @property
     def settings(self) -> MapSettings:
         return MapSettings(**self.model_dump(include=set(MapSettings.model_fields)))
+
+
+class CameraModel(BaseModel):
+    """Intrinsics and mounting of the first-person camera (a drive's `camera.json`, a bundle's
+    `camera`); the geometry is in strm.runtime.camera."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    width: int = Field(gt=0, le=8192, description="image width the intrinsics refer to, pixels")
+    height: int = Field(gt=0, le=8192, description="image height, pixels")
+    hfov_deg: float = Field(gt=1, lt=179, description="horizontal field of view, degrees")
+    cy_frac: float = Field(default=0.5, gt=0, lt=1, description="principal point row / height")
+    height_m: float = Field(gt=0, le=1000, description="lens height above the ground, metres")
+    pitch_deg: float = Field(ge=-10, le=90, description="downward tilt of the optical axis from the horizontal")
+    pitch_range_deg: tuple[float, float] | None = Field(
+        default=None, description="(min, max) pitch seen over the recordings, when it varies between them")
+
+    @property
+    def focal_px(self) -> float:
+        import math
+
+        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    def scaled_to(self, width: int, height: int) -> "CameraModel":
+        """The same camera for frames resized to (width, height); the field of view is kept."""
+        if width * self.height != height * self.width:
+            raise ValueError(f"resizing {self.width}x{self.height} to {width}x{height} changes the aspect ratio")
+        return self.model_copy(update={"width": int(width), "height": int(height)})
+
+    @property
+    def pitch_bounds(self) -> tuple[float, float]:
+        return self.pitch_range_deg or (self.pitch_deg, self.pitch_deg)
+
+
+class GroundMapSpec(BaseModel):
+    """The bundle's ground map: the region's satellite image, grey, north-up on the azimuthal
+    equidistant projection about (centre_lat, centre_lon) (strm.runtime.ground_map)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    file: str = Field(default="ground_map.npz", description="npz in the bundle: image (height, width) uint8")
+    centre_lat: float = Field(ge=-90, le=90)
+    centre_lon: float = Field(ge=-180, le=180)
+    res_m: float = Field(gt=0, le=100, description="metres per pixel")
+    x0: float = Field(description="local metres (east) of the image's left edge")
+    y0: float = Field(description="local metres (north) of the image's top edge")
+    width: int = Field(gt=0, le=20000)
+    height: int = Field(gt=0, le=20000)
+    lcn_sigma_m: float = Field(default=1.5, gt=0, description="neighbourhood of the local contrast normalisation")
+
+
+class TrackerSettings(BaseModel):
+    """The runtime's particle filter over (position, heading, pitch, speed), measured by
+    registering each frame against the ground map (strm.runtime.tracker)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    particles: int = Field(default=1000, ge=16, le=20000)
+    likelihood_gain: float = Field(default=25.0, gt=0, description="log-likelihood per unit of frame/map correlation")
+    heading_noise_deg: float = Field(default=5.0, ge=0, description="heading random walk, degrees per sqrt(s)")
+    turn_share: float = Field(default=0.3, ge=0, le=1, description="share of particles that may manoeuvre: turn "
+                                                                   "sharply, brake or speed up")
+    turn_noise_deg: float = Field(default=35.0, ge=0, description="their heading random walk, degrees per sqrt(s)")
+    position_noise_m: float = Field(default=0.5, ge=0, description="metres per sqrt(s) beyond the motion")
+    speed_noise_mps: float = Field(default=0.5, ge=0, description="speed random walk, m/s per sqrt(s)")
+    manoeuvre_speed_noise_mps: float = Field(default=2.0, ge=0, description="... of the particles that may turn sharply")
+    max_speed_mps: float = Field(default=8.0, gt=0)
+    pitch_noise_deg: float = Field(default=0.3, ge=0, description="pitch random walk, degrees per sqrt(s)")
+    injected: int = Field(default=20, ge=0, description="particles replaced each frame by the best searched proposals")
+    proposals: int = Field(default=2, ge=0, description="latent-map matches searched around per frame")
+    proposals_lost: int = Field(default=8, ge=0, description="... while lost, with a wider heading search")
+    lost_score: float = Field(default=0.1, description="below this correlation the filter counts as lost")
+    lost_drop: float = Field(default=0.5, ge=0, le=1, description="... or below this share of its recent typical "
+                                                                  "correlation while tracking")
+    search_m: float = Field(default=6.0, gt=0, description="half-width of the position search around a proposal")
+    search_step_m: float = Field(default=2.0, gt=0)
+    max_range_m: float = Field(default=60.0, gt=0, description="ground points further from the camera are not compared")
+    sample_step_px: int = Field(default=2, ge=1, le=64, description="pixel grid of the compared points")
+    lcn_sigma_px: float = Field(default=1.5, gt=0, description="local contrast neighbourhood in the frame, pixels")
+    cluster_m: float = Field(default=5.0, gt=0, description="cell size of the mode search for the fix")
+    max_gap_s: float = Field(default=30.0, gt=0, description="a longer pause starts the filter afresh")
+    radius_scale: float = Field(default=1.0, gt=0, description="multiplies the cluster's spread into the reported "
+                                                               "radius; fitted on a validation drive")
+    radius_floor_m: float = Field(default=0.3, gt=0, description="the smallest unscaled radius")
+    lost_radius_m: float = Field(default=25.0, gt=0, description="the radius reported while lost")
+
+
+class TrackerSpec(TrackerSettings):
+    """The bundle's tracker: its settings and how they were fitted."""
+
+    calibration: dict = Field(default_factory=dict, description="the validation drive(s), and the errors seen there "
+                                                                "with and without the tracker")
 
 
 class BundleManifest(BaseModel):
@@ -132,6 +228,11 @@ class BundleManifest(BaseModel):
     )
     latent_map: LatentMapSpec | None = Field(
         default=None, description="present when the bundle carries a latent map that refines the head's fixes")
+    camera: CameraModel | None = Field(default=None, description="the camera the training drives were recorded with")
+    ground_map: GroundMapSpec | None = Field(
+        default=None, description="present when the bundle carries the region's image for the tracker")
+    tracker: TrackerSpec | None = Field(
+        default=None, description="present when fixes are tracked over the ground map (needs camera and ground_map)")
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")
@@ -158,9 +259,12 @@ class BundleManifest(BaseModel):
         return files
 
     @model_validator(mode="after")
-    def _latent_map_listed(self) -> "BundleManifest":
-        if self.latent_map is not None and self.latent_map.file not in self.files:
-            raise ValueError(f"latent_map.file {self.latent_map.file!r} must be listed in files")
+    def _maps_listed(self) -> "BundleManifest":
+        for name, spec in (("latent_map", self.latent_map), ("ground_map", self.ground_map)):
+            if spec is not None and spec.file not in self.files:
+                raise ValueError(f"{name}.file {spec.file!r} must be listed in files")
+        if self.tracker is not None and (self.camera is None or self.ground_map is None):
+            raise ValueError("a tracker needs the bundle's camera and ground_map")
         return self
 
     @property

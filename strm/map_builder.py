@@ -32,7 +32,7 @@ RADIUS_QUANTILE = 0.68
 class HeadTrack(NamedTuple):
     """The head's fixes over one calibration drive, streamed without a map."""
 
-    mu: np.ndarray  # (n, D)
+    mu: np.ndarray  # (n, D) the frames' descriptors, of the map's kind (the encoder's mu by default)
     lat: np.ndarray  # (n,) head fix
     lon: np.ndarray
     h_acc_m: np.ndarray
@@ -57,13 +57,26 @@ def encode_frames(runtime: Runtime, data: DriveDataset, indices: np.ndarray, bat
     return out
 
 
-def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: np.ndarray) -> HeadTrack:
-    """One drive's frames, in time order, through the same buffer a stream uses, without a map."""
+def frame_descriptors(runtime: Runtime, data: DriveDataset, indices: np.ndarray, kind: str,
+                      mu: np.ndarray | None = None, batch: int = 256) -> np.ndarray:
+    """(n, D) descriptors of the dataset's frames at `indices`, of the latent map's `kind`."""
+    if kind == "mu":
+        return mu if mu is not None else encode_frames(runtime, data, indices, batch)
+    parts = [runtime.descriptors(kind, None, runtime.preprocess(data.fpp(indices[i:i + batch])))
+             for i in range(0, len(indices), batch)]
+    return np.concatenate(parts) if parts else np.zeros((0, runtime.descriptor_dim(kind)), np.float32)
+
+
+def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: np.ndarray,
+                query: np.ndarray | None = None) -> HeadTrack:
+    """One drive's frames, in time order, through the same buffer a stream uses, without a map.
+    `query` are their latent-map descriptors when these are not mu."""
     order = np.argsort(data.t[indices], kind="stable")
     indices, mu = indices[order], mu[order]
-    localizer = StreamLocalizer(runtime, latent_map=None)
+    query = mu if query is None else query[order]
+    localizer = StreamLocalizer(runtime, latent_map=None, tracker=None)
     fixes = [localizer.push_mu(float(data.t[j]), m) for j, m in zip(indices, mu)]
-    return HeadTrack(mu, np.array([f.lat for f in fixes]), np.array([f.lon for f in fixes]),
+    return HeadTrack(query, np.array([f.lat for f in fixes]), np.array([f.lon for f in fixes]),
                      np.array([f.h_acc_m for f in fixes]), data.lat[indices], data.lon[indices])
 
 
@@ -92,7 +105,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapSettings, d
     for k, temperature in product(K_CHOICES, TEMPERATURE_CHOICES):
         if k == 1 and temperature != TEMPERATURE_CHOICES[0]:
             continue  # one match: the temperature changes nothing
-        params = MapSettings(k=k, temperature=temperature)
+        params = tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature})
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
         errors = np.concatenate([e for e, _ in runs])
         tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r in runs]))
@@ -105,7 +118,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapSettings, d
         "refined_median_m": round(median, 3),
         "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
     }
-    return MapSettings(k=k, temperature=temperature, radius_scale=scale), report
+    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, "radius_scale": scale}), report
 
 
 def validation_drives(data: DriveDataset, extra: dict) -> list[str]:
@@ -125,34 +138,50 @@ def validation_drives(data: DriveDataset, extra: dict) -> list[str]:
     return rest[-1:] if len(rest) > 1 else []
 
 
+DESCRIPTORS = ("mu", "thumbnail")
+
+
 def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: Sequence[str] = (),
-                   calibration_drives: Sequence[str] = ()) -> LatentMapSpec:
+                   calibration_drives: Sequence[str] = (), descriptor: str = "auto") -> LatentMapSpec:
     """Write `latent_map.npz` into the bundle and describe it in the manifest.
 
-    The map holds every frame of the dataset outside `exclude_drives` (the test drives). With
-    no calibration drive the defaults are kept, and the radius is not fitted."""
+    The map holds every frame of the dataset outside `exclude_drives` (the test drives), looked
+    up by `descriptor` ("mu", "thumbnail", or "auto": whichever refines the calibration drives
+    better, mu without one), with its RTK position and heading. With no calibration drive the
+    defaults are kept, and the radius is not fitted."""
     bundle_dir = Path(bundle_dir)
     runtime = Runtime(bundle_dir)
+    if descriptor not in DESCRIPTORS + ("auto",):
+        raise ValueError(f"descriptor must be one of {DESCRIPTORS + ('auto',)}, got {descriptor!r}")
     with DriveDataset(dataset) as data:
         mapped = frames_outside(data, exclude_drives)
         if len(mapped) == 0:
             raise ValueError(f"{dataset}: no frames left for a latent map once {list(exclude_drives)} are excluded")
         mu = encode_frames(runtime, data, mapped)
-        params, report = MapSettings(), {"drives": []}
-        folds = []
-        for name in calibration_drives:
-            if name not in data.drives or name in exclude_drives:
-                continue
-            inside = data.drive[mapped] == data.drives.index(name)
-            if inside.all() or not inside.any():
-                continue
-            folds.append((stream_head(runtime, data, mapped[inside], mu[inside]),
-                          LatentMap(mu[~inside], data.lat[mapped[~inside]], data.lon[mapped[~inside]])))
-            report["drives"].append(name)
-        if folds:
-            params, fitted = calibrate(folds)
-            report.update(fitted)
-        latent_map = LatentMap(mu, data.lat[mapped], data.lon[mapped], params)
+        heading = data.heading[mapped].astype(np.float64)
+        heading = None if not np.isfinite(heading).all() else heading
+        calibration = [name for name in calibration_drives if name in data.drives and name not in exclude_drives
+                       and 0 < int(np.sum(data.drive[mapped] == data.drives.index(name))) < len(mapped)]
+        kinds = DESCRIPTORS if descriptor == "auto" and calibration else (("mu",) if descriptor == "auto" else (descriptor,))
+        fitted = {}
+        for kind in kinds:
+            keys = frame_descriptors(runtime, data, mapped, kind, mu)
+            base = MapSettings(descriptor=kind)
+            params, report = base, {"drives": calibration}
+            folds = []
+            for name in calibration:
+                inside = data.drive[mapped] == data.drives.index(name)
+                folds.append((stream_head(runtime, data, mapped[inside], mu[inside], keys[inside]),
+                              LatentMap(keys[~inside], data.lat[mapped[~inside]], data.lon[mapped[~inside]], base)))
+            if folds:
+                params, found = calibrate(folds)
+                report.update(found)
+            fitted[kind] = (keys, params, report)
+        kind = min(fitted, key=lambda k: fitted[k][2].get("refined_median_m", 0.0))
+        keys, params, report = fitted[kind]
+        if len(fitted) > 1:
+            report["descriptors_tried"] = {k: v[2].get("refined_median_m") for k, v in fitted.items()}
+        latent_map = LatentMap(keys, data.lat[mapped], data.lon[mapped], params, heading)
     return attach_latent_map(bundle_dir, latent_map, report)
 
 

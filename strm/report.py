@@ -26,7 +26,8 @@ def _mpl():
 
 # The baselines that ride on the first model's stream: (label, key in DriveResult.baselines, LPC line style).
 BASELINES = (("phone GPS", "phone", "--"), ("retrieval", "retrieval", ":"),
-             ("retrieval (k-average)", "retrieval_k", "-."))
+             ("retrieval (k-average)", "retrieval_k", "-."), ("thumbnail NN", "thumbnail", (0, (1, 3))),
+             ("thumbnail NN (below the top quarter)", "thumbnail_ground", (0, (5, 2, 1, 2))))
 
 
 def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float) -> dict[str, dict]:
@@ -85,7 +86,7 @@ def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: flo
         if label in summaries:
             e = pooled_baseline(runs[0].results, key)
             th, share = lpc_curve(e[np.isfinite(e)], t_max_m)
-            ax.plot(th, share, style, label=f"{label} (AUC {summaries[label]['pooled']['auc']:.3f})")
+            ax.plot(th, share, linestyle=style, label=f"{label} (AUC {summaries[label]['pooled']['auc']:.3f})")
     ax.set(xlabel="deviation threshold (m)", ylabel="share of fixes within threshold",
            title=f"LPC curve (AUC over [0, {t_max_m:g} m])", xlim=(0, t_max_m), ylim=(0, 1.01))
     ax.grid(alpha=0.3)
@@ -200,14 +201,24 @@ def seed_lines(summaries: dict) -> list[str]:
 
 
 def map_lines(runs: Sequence[ModelRun]) -> list[str]:
-    """What "(head only)" means, when a method's bundle carries a latent map."""
-    if not any(r.label.endswith(" (head only)") for r in runs):
-        return []
-    return ["A method with a latent map is served as the sequence head's fix refined by the training frames "
-            "mapped near it (the bundle's `latent_map.npz`); its \"(head only)\" row scores the head's own "
-            "fixes from the same stream. \"retrieval\" searches the same training frames with no prior: the most "
-            "similar frame anywhere in the region; \"retrieval (k-average)\" averages the k best anywhere, with the "
-            "map's own k and temperature, so the gain of the head's prior shows apart from that of the averaging.", ""]
+    """What "(head only)" and "(no tracker)" mean, when a method's bundle carries a latent map or a tracker."""
+    lines = []
+    if any(r.label.endswith(" (no tracker)") for r in runs):
+        lines += ["A method with a tracker is served as the particle filter's fix: each frame projected onto the "
+                  "ground through the camera model and correlated with the region's own image (the bundle's "
+                  "`ground_map.npz`) around pose hypotheses, which the latent map's most similar frames re-seed; "
+                  "its \"(no tracker)\" row scores the fixes before the tracker (head + latent map) from the same "
+                  "stream.", ""]
+    if any(r.label.endswith(" (head only)") for r in runs):
+        lines += ["A method with a latent map is served as the sequence head's fix refined by the training frames "
+                  "mapped near it (the bundle's `latent_map.npz`); its \"(head only)\" row scores the head's own "
+                  "fixes from the same stream. \"retrieval\" searches the same training frames with no prior: the "
+                  "most similar frame anywhere in the region; \"retrieval (k-average)\" averages the k best anywhere, "
+                  "with the map's own k and temperature, so the gain of the head's prior shows apart from that of the "
+                  "averaging. \"thumbnail NN\" answers the position of the training frame whose 32-pixel grey "
+                  "thumbnail correlates best, of the whole frame or of the frame below its top quarter (sky and haze).",
+                  ""]
+    return lines
 
 
 def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str | Path,

@@ -45,8 +45,8 @@ def test_simulate_writes_the_documented_raw_formats(tiny_world):
     world, _ = tiny_world
     assert (world / "region" / "base.tif").is_file()
     d0, d1 = world / "drives" / "drive_000", world / "drives" / "drive_001"
-    assert {p.name for p in d0.iterdir()} == {"video.avi", "frames.csv", "rtk.csv", "phone.csv"}
-    assert {p.name for p in d1.iterdir()} == {"video.avi", "frames.csv", "rtk.nmea", "phone.gpx"}
+    assert {p.name for p in d0.iterdir()} == {"video.avi", "frames.csv", "rtk.csv", "phone.csv", "camera.json"}
+    assert {p.name for p in d1.iterdir()} == {"video.avi", "frames.csv", "rtk.nmea", "phone.gpx", "camera.json"}
     import cv2
     cap = cv2.VideoCapture(str(d0 / "video.avi"))
     n = 0
@@ -122,7 +122,7 @@ def test_phone_error_model_median_and_outliers():
         t = np.arange(0, 1800.0)
         x = np.full(len(t), world.nodes[2]) + 0.5 * t % 100
         y = np.full(len(t), world.nodes[1])
-        m = sensors.phone(rng, world, t, x, y)
+        m = sensors.phone(rng, t, x, y, sensors.canyon_height(world, x, y))
         e = np.hypot(m.x - x, m.y - y)
         errs.append(e)
         # Bias varies slowly: away from outliers, consecutive errors are strongly correlated.

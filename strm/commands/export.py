@@ -14,21 +14,38 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--version", type=int, default=1, help="bundle version, a positive integer")
     p.add_argument("--dataset", help="frames for the latent map (default: the dataset the run trained on)")
     p.add_argument("--no-latent-map", action="store_true",
-                   help="serve the head's fixes alone: no latent map of the training frames")
+                   help="serve the head's fixes alone: no latent map of the training frames (and no tracker)")
+    p.add_argument("--map-descriptor", choices=["auto", "mu", "thumbnail"], default="auto",
+                   help="what the latent map looks frames up by: the encoder's mu, a grey thumbnail, or (default) "
+                        "whichever refines the validation drive better")
+    p.add_argument("--tracker", action=argparse.BooleanOptionalAction, default=None,
+                   help="track fixes over the region's image (default: when the drives had a camera.json and it "
+                        "localises the validation drive better than the fixes without it)")
+    p.add_argument("--region", help="region folder for the tracker's ground map (default: the dataset's)")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from strm.errors import DataFormatError
     from strm.export import export_checkpoint
     from strm.manifest import read_manifest
 
     try:
         out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version,
-                                       latent_map=not args.no_latent_map, dataset=args.dataset)
-    except (ValueError, FileNotFoundError) as exc:  # a bad name, version or dataset: the reason, not a traceback
+                                       latent_map=not args.no_latent_map, dataset=args.dataset,
+                                       descriptor=args.map_descriptor,
+                                       tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
+                                       region_dir=args.region)
+    except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
-    spec = read_manifest(out).latent_map
-    mapped = f", latent map of {spec.frames} frames" if spec else ", no latent map"
+    manifest = read_manifest(out)
+    spec = manifest.latent_map
+    mapped = f", latent map of {spec.frames} frames ({spec.descriptor})" if spec else ", no latent map"
+    if manifest.tracker is not None:
+        mapped += f", tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
+    elif spec is not None and args.tracker is None:
+        mapped += (", no tracker (the drives had no camera.json)" if manifest.camera is None else
+                   ", no tracker (it did not beat the fixes without it on the validation drive)")
     print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters{mapped})")
     return 0

@@ -18,6 +18,15 @@ def _size(text: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+def _pair(text: str) -> tuple[float, float]:
+    """'44.05,-123.07' -> (44.05, -123.07)."""
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two comma-separated numbers, got {text!r}") from None
+    return a, b
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="simulate a world: region GeoTIFF + raw drives",
                               description=__doc__)
@@ -27,22 +36,34 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration-s", type=float, default=None, help="seconds per drive (default: preset)")
     p.add_argument("--fps", type=float, default=None, help="video frame rate (default: preset)")
-    p.add_argument("--size", type=_size, default=(128, 128), help="render size N or WxH (default 128)")
+    p.add_argument("--size", type=_size, default=None,
+                   help="render size N or WxH (default 128; 256 with --ortho)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing region/ and drives/")
+    o = p.add_argument_group("a world from a real orthophoto (--ortho)")
+    o.add_argument("--ortho", metavar="GEOTIFF", help="render the drives from this georeferenced image, any CRS, "
+                                                      "with an oblique aerial camera (ignores --preset)")
+    o.add_argument("--centre", type=_pair, metavar="LAT,LON", help="centre of the driven square (default: the image's)")
+    o.add_argument("--extent-m", type=float, default=500.0, help="side of the driven square, metres (default 500)")
+    o.add_argument("--altitude-m", type=float, default=25.0, help="camera height above the ground (default 25)")
+    o.add_argument("--pitch-deg", type=_pair, default=(35.0, 45.0), metavar="MIN,MAX",
+                   help="each drive's camera pitch below the horizon is drawn from this range (default 35,45)")
+    o.add_argument("--hfov-deg", type=float, default=90.0, help="horizontal field of view (default 90)")
+    o.add_argument("--speed-mps", type=float, default=4.0, help="cruise speed (default 4)")
+    o.add_argument("--spacing-m", type=float, default=50.0, help="waypoint spacing of the route graph (default 50)")
+    o.add_argument("--route", metavar="GEOJSON", help="fly along these LineStrings instead of a graph over the open area")
+    o.add_argument("--no-traffic", action="store_true", help="no cars or people")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.sim.simulate import SimConfig, simulate
+    from strm.errors import DataFormatError
 
     if args.drives < 1:
         raise SystemExit("strm simulate: --drives must be >= 1")
-    cfg = SimConfig(preset=args.preset, drives=args.drives, seed=args.seed, duration_s=args.duration_s,
-                    fps=args.fps, size=args.size, progress=not args.quiet)
     try:
-        meta = simulate(args.world_dir, cfg, overwrite=args.overwrite)
-    except FileExistsError as exc:
+        meta = _simulate_ortho(args) if args.ortho else _simulate_procedural(args)
+    except (FileExistsError, DataFormatError, ValueError) as exc:
         raise SystemExit(f"strm simulate: {exc}") from None
     for d in meta["drives"]:
         print(f"{d['name']}: {d['frames']} frames, {d['duration_s']:.0f} s, {d['rtk']} + {d['phone']}, "
@@ -50,3 +71,26 @@ def run(args: argparse.Namespace) -> int:
               f"{d['phone_median_error_m']:.1f} m")
     print(f"wrote {args.world_dir}/region and {len(meta['drives'])} drives in {meta['seconds']:.1f} s")
     return 0
+
+
+def _simulate_procedural(args: argparse.Namespace) -> dict:
+    from strm.sim.simulate import SimConfig, simulate
+
+    cfg = SimConfig(preset=args.preset, drives=args.drives, seed=args.seed, duration_s=args.duration_s,
+                    fps=args.fps, size=args.size or (128, 128), progress=not args.quiet)
+    return simulate(args.world_dir, cfg, overwrite=args.overwrite)
+
+
+def _simulate_ortho(args: argparse.Namespace) -> dict:
+    from strm.sim.ortho import OrthoSimConfig, simulate_ortho
+
+    if args.pitch_deg[0] > args.pitch_deg[1]:
+        raise ValueError(f"--pitch-deg MIN,MAX needs MIN <= MAX, got {args.pitch_deg}")
+    defaults = OrthoSimConfig(ortho=args.ortho)
+    cfg = OrthoSimConfig(
+        ortho=args.ortho, drives=args.drives, seed=args.seed, duration_s=args.duration_s or defaults.duration_s,
+        fps=args.fps or defaults.fps, size=args.size or defaults.size,
+        centre=args.centre, extent_m=args.extent_m, altitude_m=args.altitude_m, pitch_deg=args.pitch_deg,
+        hfov_deg=args.hfov_deg, speed_mps=args.speed_mps, spacing_m=args.spacing_m, route_geojson=args.route,
+        traffic=not args.no_traffic, progress=not args.quiet)
+    return simulate_ortho(args.world_dir, cfg, overwrite=args.overwrite)

@@ -31,6 +31,14 @@ class DatasetInfo:
     fpp_size: tuple[int, int]  # (height, width)
     sample_interval_s: float
     drives: tuple[str, ...]  # drive id i is drives[i]
+    camera_json: str | None = None  # the drives' camera (strm.manifest.CameraModel), when they had camera.json
+    region_dir: str | None = None  # the region folder the dataset was built from (absolute), when recorded
+
+    @property
+    def camera(self):
+        from strm.manifest import CameraModel
+
+        return CameraModel.model_validate_json(self.camera_json) if self.camera_json else None
 
 
 class DriveDataset:
@@ -57,6 +65,8 @@ class DriveDataset:
                     fpp_size=tuple(int(v) for v in a["fpp_size"]),
                     sample_interval_s=float(a["sample_interval_s"]),
                     drives=tuple(json.loads(a["drives"])),
+                    camera_json=str(a["camera"]) if "camera" in a else None,
+                    region_dir=str(a["region_dir"]) if "region_dir" in a else None,
                 )
                 self.lat = f["lat"][:]
                 self.lon = f["lon"][:]

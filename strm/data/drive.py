@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
@@ -13,6 +13,11 @@ from strm.data.formats import (
     VIDEO_EXTENSIONS, NmeaSummary, Track, read_frames_csv, read_gpx, read_nmea, read_track_csv,
 )
 from strm.errors import DataFormatError
+
+if TYPE_CHECKING:
+    from strm.manifest import CameraModel
+
+CAMERA_FILE = "camera.json"
 
 
 @dataclass(frozen=True)
@@ -25,6 +30,7 @@ class RawDrive:
     phone: Track | None
     nmea_summary: NmeaSummary | None
     notes: tuple[str, ...]  # human-readable remarks for the build summary
+    camera: "CameraModel | None" = None  # from camera.json, when the drive folder has one
 
 
 def find_video(folder: Path) -> Path:
@@ -149,11 +155,25 @@ def load_drive(folder: str | Path) -> RawDrive:
             notes.append(f"{folder.name}: no frames.csv or video.json; video start taken as first RTK fix")
         frame_times = t0 + rel
 
+    camera = read_camera(folder / CAMERA_FILE) if (folder / CAMERA_FILE).is_file() else None
+
     _check_overlap(rtk, frame_times, video)
     if phone is not None and (phone.t[-1] < frame_times[0] or phone.t[0] > frame_times[-1]):
         raise DataFormatError(phone.source, f"no time overlap with the video {video.name} "
                                             f"({_span(frame_times)} vs log {_span(phone.t)})")
-    return RawDrive(folder.name, folder, video, frame_times, rtk, phone, nmea_summary, tuple(notes))
+    return RawDrive(folder.name, folder, video, frame_times, rtk, phone, nmea_summary, tuple(notes), camera)
+
+
+def read_camera(path: Path) -> "CameraModel":
+    """`camera.json`: the camera's intrinsics and mounting (strm.manifest.CameraModel)."""
+    from pydantic import ValidationError
+
+    from strm.manifest import CameraModel
+
+    try:
+        return CameraModel.model_validate_json(path.read_bytes())
+    except (OSError, ValidationError) as exc:
+        raise DataFormatError(path, f"is not a valid camera model: {exc}") from None
 
 
 def _span(t: np.ndarray) -> str:

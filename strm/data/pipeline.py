@@ -13,7 +13,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from strm.data.drive import RawDrive, iter_frames, load_drive
 from strm.data.geo import BaseImage, load_base_image
 from strm.data.sync import course_at, fill_nan_forward, interpolate_track, sample_frames
 from strm.errors import DataFormatError
+
+if TYPE_CHECKING:
+    from strm.manifest import CameraModel
 
 FORMAT_NAME = "strm-dataset"
 FORMAT_VERSION = 1
@@ -140,6 +143,24 @@ def check_coverage(base: BaseImage, drive: RawDrive, sel: _Selected) -> None:
                                          f"lat {b.min_lat:.6f}..{b.max_lat:.6f}, lon {b.min_lon:.6f}..{b.max_lon:.6f}")
 
 
+def shared_camera(drives: Sequence[RawDrive]) -> "CameraModel | None":
+    """The drives' camera: one intrinsics and mount, the pitch as their median and range.
+    None when no drive has a camera.json; an error when only some do or they disagree."""
+    cams = [d.camera for d in drives]
+    if all(c is None for c in cams):
+        return None
+    missing = [d.name for d in drives if d.camera is None]
+    if missing:
+        raise DataFormatError(drives[0].folder.parent, f"drives {missing} have no camera.json but others do")
+    fixed = {(c.width, c.height, c.hfov_deg, c.cy_frac, c.height_m) for c in cams}
+    if len(fixed) > 1:
+        raise DataFormatError(drives[0].folder.parent, f"the drives' camera.json files disagree on "
+                                                       f"(width, height, hfov_deg, cy_frac, height_m): {sorted(fixed)}")
+    pitches = [p for c in cams for p in c.pitch_bounds]
+    return cams[0].model_copy(update={"pitch_deg": float(np.median([c.pitch_deg for c in cams])),
+                                      "pitch_range_deg": (min(pitches), max(pitches))})
+
+
 def _create_datasets(f, cfg: BuildConfig) -> dict:
     w, h = cfg.fpp_size
     g = cfg.gmp_size_px
@@ -183,6 +204,7 @@ def build_dataset(region_dir: str | Path, drive_dirs: Sequence[str | Path], out:
     names = [d.name for d in drives]
     if len(set(names)) != len(names):
         raise DataFormatError(out, f"drive folder names must be unique (they are the drive ids): {names}")
+    camera = shared_camera(drives)
     summaries = [DriveSummary(d.name) for d in drives]
     selections = [select_frames(d, cfg, s) for d, s in zip(drives, summaries)]
     for d, sel in zip(drives, selections):
@@ -238,7 +260,10 @@ def build_dataset(region_dir: str | Path, drive_dirs: Sequence[str | Path], out:
                 "drives": json.dumps(names),
                 "base_image": base.path.name,
                 "base_crs": base.crs.to_string(),
+                "region_dir": str(Path(region_dir).resolve()),
             })
+            if camera is not None:
+                f.attrs["camera"] = camera.model_dump_json()
         os.replace(tmp, out)
     except BaseException:
         tmp.unlink(missing_ok=True)

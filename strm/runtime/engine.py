@@ -13,7 +13,10 @@ import onnxruntime as ort
 from strm.errors import BundleError, InvalidFrame
 from strm.manifest import GRAPH_FILES, BundleManifest, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
+from strm.runtime.ground_map import GroundMap
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
+from strm.runtime.tracker import Tracker
 
 
 class HeadResult(NamedTuple):
@@ -30,6 +33,11 @@ def session_options(intra_op_threads: int = 0) -> ort.SessionOptions:
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
     return opts
+
+
+def descriptor_dim(manifest: BundleManifest, kind: str) -> int:
+    """The width of the latent map's descriptors of `kind` for this bundle."""
+    return manifest.latent_dim if kind == "mu" else thumbnail_dim(manifest.fpp.height, manifest.fpp.width)
 
 
 class Runtime:
@@ -54,13 +62,25 @@ class Runtime:
             }
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
+        m = self.manifest
+        self.frame = CoordinateFrame.from_bbox(m.norm_bbox)
+        self.fpp_hw = (m.fpp.height, m.fpp.width)
+        self.gmp_hw = (m.gmp.height, m.gmp.width)
         self.latent_map: LatentMap | None = None
-        spec = self.manifest.latent_map
-        if spec is not None:
-            self.latent_map = LatentMap.load(self.bundle_dir / spec.file, self.latent_dim, spec.frames, spec.settings)
-        self.frame = CoordinateFrame.from_bbox(self.manifest.norm_bbox)
-        self.fpp_hw = (self.manifest.fpp.height, self.manifest.fpp.width)
-        self.gmp_hw = (self.manifest.gmp.height, self.manifest.gmp.width)
+        if m.latent_map is not None:
+            spec = m.latent_map
+            self.latent_map = LatentMap.load(self.bundle_dir / spec.file, self.descriptor_dim(spec.descriptor),
+                                             spec.frames, spec.settings)
+        self.ground_map: GroundMap | None = None
+        if m.ground_map is not None:
+            self.ground_map = GroundMap.load(self.bundle_dir / m.ground_map.file, m.ground_map)
+        self.tracker: Tracker | None = None
+        if m.tracker is not None:
+            try:
+                camera = m.camera.scaled_to(m.fpp.width, m.fpp.height)
+                self.tracker = Tracker(m.tracker, camera, self.ground_map, self.latent_map)
+            except ValueError as exc:
+                raise BundleError(f"{self.bundle_dir}: the tracker cannot use the bundle's camera: {exc}") from exc
 
     def verify(self) -> None:
         """Refuse a bundle whose files do not match the sha256 in its manifest."""
@@ -112,6 +132,18 @@ class Runtime:
 
     def encode_frames(self, frames_rgb) -> np.ndarray:
         return self.encode(self.preprocess(frames_rgb))
+
+    # -- what the latent map looks frames up by
+
+    def descriptor_dim(self, kind: str) -> int:
+        return descriptor_dim(self.manifest, kind)
+
+    def descriptors(self, kind: str, mu: np.ndarray, pixels: np.ndarray | None) -> np.ndarray | None:
+        """(N, D) descriptors of N frames from their mu (N, latent_dim) or encoder input (N, 3, h, w);
+        None when a thumbnail is wanted and the pixels are not at hand."""
+        if kind == "mu":
+            return mu
+        return None if pixels is None else thumbnails(pixels, GROUND_SKIP_TOP)
 
     def head(self, mu_window: np.ndarray) -> HeadResult:
         """(B, L, D) with 1 <= L <= seq_len -> HeadResult."""

@@ -69,7 +69,8 @@ class LocalMetres:
 
 
 class LatentMap:
-    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray, params: MapSettings = MapSettings()):
+    def __init__(self, descriptors: np.ndarray, lat: np.ndarray, lon: np.ndarray, params: MapSettings = MapSettings(),
+                 heading: np.ndarray | None = None):
         descriptors = np.asarray(descriptors, dtype=np.float32)
         lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
         if descriptors.ndim != 2 or len(descriptors) == 0 or lat.shape != (len(descriptors),) or lon.shape != lat.shape:
@@ -77,9 +78,16 @@ class LatentMap:
                              f"{lat.shape}, {lon.shape}")
         if not (np.isfinite(descriptors).all() and np.isfinite(lat).all() and np.isfinite(lon).all()):
             raise ValueError("a latent map's descriptors and positions must be finite")
+        if heading is not None:
+            heading = np.asarray(heading, np.float64)
+            if heading.shape != lat.shape or not np.isfinite(heading).all():
+                raise ValueError(f"a latent map's headings must be finite (N,), got {heading.shape}")
+        self.heading = heading  # (N,) degrees clockwise from true north, or None
         norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
-        # float16 halves the memory a served model holds; only the gated rows are widened per query.
-        self.descriptors = (descriptors / np.maximum(norms, 1e-12)).astype(np.float16)  # (N, D) unit rows
+        # Stored as float16 (half the file); held as those float16 values widened to float32, because
+        # numpy has no fast float16 product and widening the whole map per query costs more than
+        # the query (a global search over 7,000 thumbnails: 20 ms against 2 ms).
+        self.descriptors = (descriptors / np.maximum(norms, 1e-12)).astype(np.float16).astype(np.float32)  # (N, D)
         self.lat, self.lon = lat, lon
         self.params = params
         self.local = LocalMetres(float(np.median(lat)), float(np.median(lon)))
@@ -100,38 +108,74 @@ class LatentMap:
 
     @property
     def nbytes(self) -> int:
-        return self.descriptors.nbytes + self.xy.nbytes + self.lat.nbytes + self.lon.nbytes
+        extra = self.heading.nbytes if self.heading is not None else 0
+        return self.descriptors.nbytes + self.xy.nbytes + self.lat.nbytes + self.lon.nbytes + extra
 
     # -- queries
 
     def nearest(self, mu: np.ndarray, k: int = 1) -> MapMatch:
         """The most similar frame of the whole map (k > 1: the k best, softmax-averaged)."""
-        return self._match(mu, np.arange(len(self)), k=k)
+        return self._match(mu, np.arange(len(self)), k, self._similarities(mu))
 
-    def search(self, mu: np.ndarray, lat: float, lon: float, radius_m: float) -> MapMatch | None:
+    def within(self, lat: float, lon: float, radius_m: float) -> np.ndarray:
+        """Indices of the mapped frames within radius_m of (lat, lon)."""
+        d = self.xy - self.local.to_xy(lat, lon)  # (N, 2)
+        return np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m)
+
+    def gate_m(self, head_radius_m: float) -> float:
+        """The search radius around a head fix that reports head_radius_m."""
+        p = self.params
+        return max(p.gate_factor * float(head_radius_m), p.min_gate_m) if np.isfinite(head_radius_m) else p.min_gate_m
+
+    def similarities(self, mu: np.ndarray) -> np.ndarray:
+        """(N,) cosine similarity of a frame's descriptor with every mapped frame: compute once per
+        frame and hand to `ranked` and `refine`, which otherwise compute their own."""
+        return self._similarities(mu)
+
+    def ranked(self, mu: np.ndarray, n: int, candidates: np.ndarray | None = None,
+               sims: np.ndarray | None = None) -> np.ndarray:
+        """Indices of the n most similar mapped frames (among `candidates`, default all), best first.
+        `sims`: the frame's `similarities`, when already at hand."""
+        if sims is not None:
+            sims = sims if candidates is None else sims[candidates]
+        else:
+            sims = self._similarities(mu, candidates)
+        candidates = np.arange(len(self)) if candidates is None else np.asarray(candidates)
+        if len(candidates) == 0 or n <= 0:
+            return np.zeros(0, np.int64)
+        n = min(n, len(candidates))
+        top = np.argpartition(-sims, n - 1)[:n] if n < len(candidates) else np.arange(len(candidates))
+        return candidates[top[np.argsort(-sims[top], kind="stable")]]
+
+    def search(self, mu: np.ndarray, lat: float, lon: float, radius_m: float,
+               sims: np.ndarray | None = None) -> MapMatch | None:
         """The softmax-weighted mean position of the k most similar frames within radius_m of
         (lat, lon); None when no mapped frame lies that close."""
-        d = self.xy - self.local.to_xy(lat, lon)  # (N, 2)
-        inside = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m)
+        inside = self.within(lat, lon, radius_m)
         if len(inside) == 0:
             return None
-        return self._match(mu, inside, self.params.k)
+        return self._match(mu, inside, self.params.k, None if sims is None else sims[inside])
 
-    def refine(self, mu: np.ndarray, lat: float, lon: float, head_radius_m: float) -> RefinedFix | None:
+    def refine(self, mu: np.ndarray, lat: float, lon: float, head_radius_m: float,
+               sims: np.ndarray | None = None) -> RefinedFix | None:
         """The head's fix (lat, lon, reported radius) refined by the frames around it."""
-        p = self.params
-        gate = max(p.gate_factor * float(head_radius_m), p.min_gate_m) if np.isfinite(head_radius_m) else p.min_gate_m
-        match = self.search(mu, lat, lon, gate)
+        match = self.search(mu, lat, lon, self.gate_m(head_radius_m), sims)
         if match is None:
             return None
-        return RefinedFix(match.lat, match.lon, p.radius_scale * float(np.hypot(match.spread_m, RADIUS_FLOOR_M)))
+        return RefinedFix(match.lat, match.lon, self.params.radius_scale * float(np.hypot(match.spread_m, RADIUS_FLOOR_M)))
 
-    def _match(self, mu: np.ndarray, candidates: np.ndarray, k: int) -> MapMatch:
+    def _similarities(self, mu: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
+        """Cosine similarity of the query with the mapped frames at `candidates` (None: all)."""
         q = np.asarray(mu, dtype=np.float32).ravel()
         if q.shape != (self.dim,):
-            raise ValueError(f"mu has {q.size} values, the map's descriptors {self.dim}")
+            raise ValueError(f"the query descriptor has {q.size} values, the map's descriptors {self.dim}")
         q = q / max(float(np.linalg.norm(q)), 1e-12)
-        sims = self.descriptors[candidates].astype(np.float32) @ q  # (C,)
+        rows = self.descriptors if candidates is None else self.descriptors[candidates]
+        return rows @ q  # (C,)
+
+    def _match(self, mu: np.ndarray, candidates: np.ndarray, k: int, sims: np.ndarray | None = None) -> MapMatch:
+        if sims is None:
+            sims = self._similarities(mu, candidates)
         # The answer averages the k best; the spread looks a little wider, at the frames that
         # look almost as alike, because how far apart they lie is what makes a match uncertain.
         n = min(max(k, SPREAD_MATCHES), len(candidates))
@@ -150,14 +194,18 @@ class LatentMap:
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
+        arrays = {"descriptors": self.descriptors.astype(np.float16), "lat": self.lat, "lon": self.lon}
+        if self.heading is not None:
+            arrays["heading"] = self.heading.astype(np.float32)
         with open(path, "wb") as fh:  # np.savez would append ".npz" to a name without it
-            np.savez(fh, descriptors=self.descriptors, lat=self.lat, lon=self.lon)
+            np.savez(fh, **arrays)
         return path
 
     @classmethod
     def load(cls, path: str | Path, latent_dim: int, frames: int | None = None,
              params: MapSettings = MapSettings()) -> "LatentMap":
-        """Read a bundle's map, refusing anything but the three plain arrays it should hold."""
+        """Read a bundle's map, refusing anything but the plain arrays it should hold.
+        latent_dim is the width its descriptors must have."""
         path = Path(path)
         try:
             with zipfile.ZipFile(path) as zf:
@@ -166,9 +214,10 @@ class LatentMap:
                 raise BundleError(f"{path}: inflates to {inflated} bytes, over {MAX_MAP_BYTES}")
             with np.load(path, allow_pickle=False) as npz:
                 names = set(npz.files)
-                if names != {"descriptors", "lat", "lon"}:
-                    raise BundleError(f"{path}: expected arrays descriptors, lat, lon; found {sorted(names)}")
+                if names not in ({"descriptors", "lat", "lon"}, {"descriptors", "lat", "lon", "heading"}):
+                    raise BundleError(f"{path}: expected arrays descriptors, lat, lon (and heading); found {sorted(names)}")
                 descriptors, lat, lon = npz["descriptors"], npz["lat"], npz["lon"]
+                heading = npz["heading"] if "heading" in names else None
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             raise BundleError(f"{path}: not a readable latent map: {exc}") from exc
         if descriptors.ndim != 2 or descriptors.shape[1] != latent_dim:
@@ -176,6 +225,6 @@ class LatentMap:
         if frames is not None and len(descriptors) != frames:
             raise BundleError(f"{path}: holds {len(descriptors)} frames, the manifest says {frames}")
         try:
-            return cls(descriptors, lat, lon, params)
+            return cls(descriptors, lat, lon, params, heading)
         except ValueError as exc:
             raise BundleError(f"{path}: {exc}") from exc

@@ -9,6 +9,7 @@ import numpy as np
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.tracker import Tracker, TrackerState
 
 
 class Fix(NamedTuple):
@@ -20,8 +21,11 @@ class Fix(NamedTuple):
     warming: bool
     fill: int  # frames in the window that produced this fix
     latent: np.ndarray  # (D,) decoder input for this fix's GMP
-    # The head's own (lat, lon, h_acc_m) when the latent map refined this fix, else None.
+    # The head's own (lat, lon, h_acc_m) when the latent map or the tracker changed this fix, else None.
     head: tuple[float, float, float] | None = None
+    # The fix before the tracker (the head's, refined by the latent map) when the tracker made this one.
+    untracked: tuple[float, float, float] | None = None
+    heading_deg: float | None = None  # the tracker's camera heading, clockwise from true north
 
 
 def new_buffer(runtime: Runtime, **overrides) -> WindowBuffer:
@@ -43,25 +47,49 @@ def fix_from_head(runtime: Runtime, t: float, window: Window, coords, logvar, la
     )
 
 
-def refine_fix(runtime: Runtime, fix: Fix, mu: np.ndarray, latent_map: LatentMap) -> Fix:
-    """The head's fix, refined by the mapped frames around it that look most like `mu`."""
-    refined = latent_map.refine(mu, fix.lat, fix.lon, fix.h_acc_m)
-    if refined is None:
+def _moved(runtime: Runtime, fix: Fix, lat: float, lon: float, h_acc_m: float, **extra) -> Fix:
+    norm = runtime.from_latlon(lat, lon)
+    return fix._replace(lat=float(lat), lon=float(lon), h_acc_m=float(h_acc_m), norm=(float(norm[0]), float(norm[1])),
+                        head=fix.head or (fix.lat, fix.lon, fix.h_acc_m), **extra)
+
+
+def refine_fix(runtime: Runtime, fix: Fix, query: np.ndarray, latent_map: LatentMap,
+               sims: np.ndarray | None = None) -> Fix:
+    """The head's fix, refined by the mapped frames around it that look most like the frame
+    (`query`: its descriptor, of the map's kind; `sims`: its similarities to the map, if at hand)."""
+    refined = latent_map.refine(query, fix.lat, fix.lon, fix.h_acc_m, sims)
+    return fix if refined is None else _moved(runtime, fix, *refined)
+
+
+def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState, pixels: np.ndarray,
+              sims: np.ndarray | None) -> Fix:
+    """The fix as the tracker has it after this frame (unchanged until the tracker has started)."""
+    head = fix.head or (fix.lat, fix.lon, fix.h_acc_m)
+    tracked = tracker.update(state, fix.t, pixels, sims, head)
+    if tracked is None:
         return fix
-    norm = runtime.from_latlon(refined.lat, refined.lon)
-    return fix._replace(lat=refined.lat, lon=refined.lon, h_acc_m=refined.h_acc_m,
-                        norm=(float(norm[0]), float(norm[1])), head=(fix.lat, fix.lon, fix.h_acc_m))
+    return _moved(runtime, fix, tracked.lat, tracked.lon, tracked.h_acc_m, heading_deg=tracked.heading_deg,
+                  untracked=(fix.lat, fix.lon, fix.h_acc_m))
 
 
-def fixes_for_windows(runtime: Runtime, times, windows: list[Window],
-                      latent_map: LatentMap | None | str = "bundle") -> list[Fix]:
+def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map: LatentMap | None | str = "bundle",
+                      pixels: np.ndarray | None = None, trackers: list[TrackerState | None] | None = None,
+                      tracker: Tracker | None | str = "bundle") -> list[Fix]:
     """The head over many windows at once (e.g. of many sessions): one call per window length,
-    then each fix refined by the latent map ("bundle": the bundle's own, if any; None: none).
+    then each fix refined by the latent map ("bundle": the bundle's own, if any; None: none),
+    then tracked by the tracker over each frame's encoder input `pixels` (N, 3, h, w) with its
+    stream's state in `trackers` (updated in place; None entries are left alone).
 
     Equivalent to running each window alone; the service's micro-batcher uses it.
     """
-    if isinstance(latent_map, str):
-        latent_map = runtime.latent_map
+    latent_map = runtime.latent_map if isinstance(latent_map, str) else latent_map
+    tracker = runtime.tracker if isinstance(tracker, str) else tracker
+    queries = sims = None
+    if latent_map is not None:
+        mu = np.stack([w.mu[-1] for w in windows]) if windows else np.zeros((0, runtime.latent_dim), np.float32)
+        queries = runtime.descriptors(latent_map.params.descriptor, mu, pixels)
+        if queries is not None:  # one product per frame, shared by the refinement and the tracker
+            sims = [latent_map.similarities(q) for q in queries]
     fixes: list[Fix | None] = [None] * len(windows)
     by_len: dict[int, list[int]] = {}
     for i, window in enumerate(windows):
@@ -72,7 +100,13 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window],
             fix = fix_from_head(runtime, times[i], windows[i], out.coords[b, -1], out.coord_logvar[b, -1],
                                 out.latent[b, -1])
             # The window's last row is the frame the fix is for.
-            fixes[i] = fix if latent_map is None else refine_fix(runtime, fix, windows[i].mu[-1], latent_map)
+            if queries is not None:
+                fix = refine_fix(runtime, fix, queries[i], latent_map, sims[i])
+            fixes[i] = fix
+    if tracker is not None and trackers is not None and pixels is not None:
+        for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
+            if state is not None:
+                fixes[i] = track_fix(runtime, fixes[i], tracker, state, pixels[i], None if sims is None else sims[i])
     return fixes  # type: ignore[return-value]
 
 
@@ -82,21 +116,31 @@ def gmp_images(runtime: Runtime, fixes: list[Fix]) -> np.ndarray:
 
 
 class StreamLocalizer:
-    """Runtime + WindowBuffer for one stream. `push_mu` is the step after (batched) encoding."""
+    """Runtime + WindowBuffer (+ the tracker's state) for one stream. `push` is the step after
+    (batched) encoding; without the frame's pixels only the head and a mu-keyed latent map run."""
 
     def __init__(self, runtime: Runtime, buffer: WindowBuffer | None = None,
-                 latent_map: LatentMap | None | str = "bundle"):
+                 latent_map: LatentMap | None | str = "bundle", tracker: Tracker | None | str = "bundle",
+                 seed: int = 0):
         self.runtime = runtime
         self.buffer = buffer or new_buffer(runtime)
         self.latent_map = runtime.latent_map if isinstance(latent_map, str) else latent_map
+        self.tracker = runtime.tracker if isinstance(tracker, str) else tracker
+        self.tracker_state = self.tracker.new_state(seed) if self.tracker is not None else None
 
     def push_frame(self, t: float, frame_rgb: np.ndarray) -> Fix:
-        mu = self.runtime.encode_frames([frame_rgb])[0]
-        return self.push_mu(t, mu)
+        pixels = self.runtime.preprocess([frame_rgb])
+        return self.push(t, self.runtime.encode(pixels)[0], pixels[0])
 
     def push_mu(self, t: float, mu: np.ndarray) -> Fix:
+        return self.push(t, mu)
+
+    def push(self, t: float, mu: np.ndarray, pixels: np.ndarray | None = None) -> Fix:
+        """One frame by its mu (D,) and, for the tracker and thumbnail maps, its encoder input (3, h, w)."""
         self.buffer.add(t, mu)
-        return fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map)[0]
+        return fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
+                                 pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
+                                 tracker=self.tracker)[0]
 
     def gmp(self, fix: Fix) -> np.ndarray:
         """(Hg, Wg, 3) uint8 RGB reconstruction of the satellite view at this fix."""

@@ -10,11 +10,16 @@ with one searchsorted, so a 128x128 frame costs a few milliseconds of numpy.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from strm.manifest import CameraModel
 from strm.sim.world import BUILDING, LANDMARK, TREE, World
+
+
+# Vegetation's colour through the year, as RGB gains: lush, dry, autumn. A day mixes them.
+SEASONS = (np.array([0.92, 1.06, 0.92]), np.array([1.12, 1.04, 0.82]), np.array([1.2, 0.94, 0.72]))
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,7 @@ class Appearance:
     sun_azimuth_deg: float
     haze: float  # 0 = clear
     noise_sigma: float  # camera noise in 8-bit units
+    season: np.ndarray = field(default_factory=lambda: np.ones(3))  # RGB gain on vegetation: lush, dry or autumn
 
     @staticmethod
     def random(rng: np.random.Generator) -> "Appearance":
@@ -41,6 +47,7 @@ class Appearance:
             sun_azimuth_deg=float(rng.uniform(90, 270)),
             haze=float(rng.uniform(0.2, 0.6) if overcast else rng.uniform(0.05, 0.3)),
             noise_sigma=float(rng.uniform(2.0, 6.0)),
+            season=sum(w * g for w, g in zip(rng.dirichlet([1.0, 1.0, 0.6]), SEASONS)),
         )
 
 
@@ -65,17 +72,19 @@ class Movers:
     @staticmethod
     def random(world: World, rng: np.random.Generator) -> "Movers":
         p = world.preset
-        n_ped, n_veh = p.pedestrians, p.vehicles
-        k = n_ped + n_veh
+        n_ped, n_veh, n_park = p.pedestrians, p.vehicles, p.parked
+        k = n_ped + n_veh + n_park
         ped = np.arange(k) < n_ped
+        parked = np.arange(k) >= n_ped + n_veh
         half = p.street_w_m / 2
-        lateral = np.where(ped, rng.choice([-1, 1], k) * (half + 0.75), rng.choice([-1, 1], k) * half * 0.45)
+        side = rng.choice([-1, 1], k)
+        lateral = np.where(ped, side * (half + 0.75), np.where(parked, side * (half - 0.9), side * half * 0.45))
         lo, hi = world.nodes[0] - 10, world.nodes[-1] + 10
         return Movers(
             axis=rng.integers(0, 2, k), line=rng.choice(world.streets, k) + lateral,
-            start=np.full(k, lo), length=np.full(k, hi - lo),
-            speed=np.where(ped, rng.uniform(0.8, 1.6, k), rng.uniform(3.0, 8.0, k)),
-            phase=rng.uniform(0, 1000, k),
+            start=np.where(parked, rng.uniform(lo, hi, k), lo), length=np.where(parked, 1e-3, hi - lo),
+            speed=np.where(ped, rng.uniform(0.8, 1.6, k), np.where(parked, 0.0, rng.uniform(3.0, 8.0, k))),
+            phase=rng.uniform(0, 1000, k) * ~parked,
             radius=np.where(ped, 0.35, 1.1), height=np.where(ped, rng.uniform(1.5, 1.9, k), 1.5),
             colour=rng.uniform(30, 230, (k, 3)),
         )
@@ -88,14 +97,18 @@ class Movers:
         return x, y
 
 
+HORIZON_FRAC = 0.45  # the horizon's row / height: a lens shifted up shows more street
+
+
 class Camera:
     """Renders RGB uint8 frames of a world from (x, y, heading) poses."""
 
     def __init__(self, world: World, width: int = 128, height: int = 128, fov_deg: float = 90.0,
                  steps: int = 160, near_m: float = 0.4):
         self.world, self.w, self.h = world, width, height
+        self.fov_deg = fov_deg
         self.f = (width / 2) / math.tan(math.radians(fov_deg) / 2)
-        self.horizon = height * 0.45  # a slight downward pitch shows more street
+        self.horizon = height * HORIZON_FRAC
         self.cam_z = world.preset.camera_h_m
         far = world.preset.view_range_m
         self.dist = near_m * (far / near_m) ** (np.arange(steps) / (steps - 1))  # (S,)
@@ -106,6 +119,13 @@ class Camera:
         self.rows = rows
         self.sky_mix = np.clip((self.horizon - rows) / self.horizon, 0, 1)  # 0 at horizon, 1 at top
         self._col_offset = np.arange(width)[:, None] * (4 * height + 16)
+
+    @property
+    def model(self) -> CameraModel:
+        """This camera as a pinhole over flat ground (what a drive's camera.json records): a level
+        optical axis with the principal point at the horizon's row."""
+        return CameraModel(width=self.w, height=self.h, hfov_deg=self.fov_deg, cy_frac=HORIZON_FRAC,
+                           height_m=self.cam_z, pitch_deg=0.0)
 
     def render(self, x: float, y: float, heading_deg: float, look: Appearance,
                movers: Movers | None, t: float, rng: np.random.Generator) -> np.ndarray:
@@ -119,6 +139,9 @@ class Camera:
         kind = wd.kind[row, col]
         top = wd.top[row, col].astype(np.float32)
         fac = wd.facade[row, col].astype(np.float32)
+        for surface in (top, fac):  # the season on whatever is green: grass, trees
+            green = (surface[..., 1] > 1.1 * surface[..., 0]) & (surface[..., 1] > 1.1 * surface[..., 2])
+            surface[green] *= look.season.astype(np.float32)
         outside = (xs < 0) | (ys < 0) | (xs >= wd.size_m) | (ys >= wd.size_m)
         hgt[outside] = 0.0
 

@@ -17,7 +17,7 @@ class Measured:
     keep: np.ndarray  # False where the receiver logged nothing (an outage)
 
 
-def _ou(rng: np.random.Generator, t: np.ndarray, sigma: float, tau_s: float) -> np.ndarray:
+def ou_process(rng: np.random.Generator, t: np.ndarray, sigma: float, tau_s: float) -> np.ndarray:
     """Ornstein-Uhlenbeck process: a slowly varying bias with stationary std sigma."""
     out = np.empty(len(t))
     out[0] = rng.normal(0, sigma)
@@ -48,24 +48,31 @@ def rtk(rng: np.random.Generator, t: np.ndarray, x: np.ndarray, y: np.ndarray) -
     h_acc[bad] = rng.uniform(6.0, 20.0) * rng.uniform(0.8, 1.2, int(bad.sum()))
     sigma = h_acc / np.sqrt(2)
     # Degraded fixes wander slowly (correlated), good ones are white cm noise.
-    ex = np.where(bad, _ou(rng, t, 1.0, 10.0) * sigma, rng.normal(0, 1, len(t)) * sigma)
-    ey = np.where(bad, _ou(rng, t, 1.0, 10.0) * sigma, rng.normal(0, 1, len(t)) * sigma)
+    ex = np.where(bad, ou_process(rng, t, 1.0, 10.0) * sigma, rng.normal(0, 1, len(t)) * sigma)
+    ey = np.where(bad, ou_process(rng, t, 1.0, 10.0) * sigma, rng.normal(0, 1, len(t)) * sigma)
     return Measured(x + ex, y + ey, h_acc, ~outage)
 
 
-def phone(rng: np.random.Generator, world: World, t: np.ndarray, x: np.ndarray, y: np.ndarray) -> Measured:
-    """Slow bias (OU, 2 m, 60 s) + white noise (0.8 m) + urban-canyon outliers.
-
-    Outliers (8-30 m, multipath) get likelier next to tall buildings: the probability
-    grows with the tallest building within ~12 m.
-    """
-    bx, by = _ou(rng, t, 2.0, 60.0), _ou(rng, t, 2.0, 60.0)
-    nx, ny = rng.normal(0, 0.8, len(t)), rng.normal(0, 0.8, len(t))
-    canyon = np.zeros(len(t))
+def canyon_height(world: World, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The tallest building within ~12 m of each point, metres."""
+    canyon = np.zeros(len(x))
     for dx in (-12.0, 0.0, 12.0):
         for dy in (-12.0, 0.0, 12.0):
             r, c = world.cell(x + dx, y + dy)
             canyon = np.maximum(canyon, world.height[r, c])
+    return canyon
+
+
+def phone(rng: np.random.Generator, t: np.ndarray, x: np.ndarray, y: np.ndarray,
+          canyon: np.ndarray | None = None) -> Measured:
+    """Slow bias (OU, 2 m, 60 s) + white noise (0.8 m) + urban-canyon outliers.
+
+    Outliers (8-30 m, multipath) get likelier next to tall buildings: the probability
+    grows with `canyon`, the tallest building within ~12 m (none: open sky).
+    """
+    bx, by = ou_process(rng, t, 2.0, 60.0), ou_process(rng, t, 2.0, 60.0)
+    nx, ny = rng.normal(0, 0.8, len(t)), rng.normal(0, 0.8, len(t))
+    canyon = np.zeros(len(t)) if canyon is None else np.asarray(canyon, np.float64)
     p_out = 0.01 + 0.08 * np.clip(canyon / 40.0, 0, 1)
     out = rng.random(len(t)) < p_out
     size = rng.uniform(8.0, 30.0, len(t))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from strm.data.drive import CAMERA_FILE
 from strm.sim import sensors
 from strm.sim.presets import PRESETS, Preset
 from strm.sim.render import Appearance, Camera, Movers
@@ -100,7 +101,13 @@ def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: Sim
     folder.mkdir(parents=True, exist_ok=True)
     t0 = FIRST_DAY_UNIX_S + 86400.0 * index + float(rng.integers(0, 10 * 3600))
 
-    path = plan_route(world, preset.speed_mps * duration * 1.25, rng)
+    # Another day, another line: a constant offset from the lane's centre plus a slow wander.
+    lateral_rng = np.random.default_rng([cfg.seed, index, 19])
+    route_m = preset.speed_mps * duration * 1.25
+    steps = np.arange(int(route_m / 0.25) + 400) * 0.25 / max(preset.speed_mps, 1e-6)
+    lateral = (lateral_rng.normal(0.0, preset.lateral_sigma_m)
+               + sensors.ou_process(lateral_rng, steps, 0.5 * preset.lateral_sigma_m, 20.0))
+    path = plan_route(world, route_m, rng, lateral_m=lateral)
     motion_rng = np.random.default_rng([cfg.seed, index, 11])
 
     def pose(t_rel: np.ndarray):
@@ -123,6 +130,7 @@ def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: Sim
             video.write(camera.render(float(fx[i]), float(fy[i]), float(fh[i]), look, movers,
                                       float(frame_rel[i]), noise_rng))
     write_frames_csv(folder / "frames.csv", t0 + frame_rel)
+    (folder / CAMERA_FILE).write_text(camera.model.model_dump_json(indent=2) + "\n")
 
     # RTK on a fixed receiver clock: multiples of 1/rtk_hz from t0 (t0 is whole seconds).
     rtk_rel = np.arange(0.0, frame_rel[-1] + 1.0, 1.0 / preset.rtk_hz)
@@ -144,7 +152,7 @@ def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: Sim
     # Phone: 1 Hz, its own error model.
     ph_rel = np.arange(0.0, frame_rel[-1] + 1.0, 1.0)
     px, py, _ = pose(ph_rel)
-    pm = sensors.phone(rng, world, ph_rel, px, py)
+    pm = sensors.phone(rng, ph_rel, px, py, sensors.canyon_height(world, px, py))
     plat, plon = geo.to_latlon(pm.x, pm.y)
     if index % 2 == 0:
         write_track_csv(folder / "phone.csv", t0 + ph_rel, plat, plon, pm.h_acc)

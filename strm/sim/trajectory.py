@@ -64,7 +64,10 @@ def _join(a: tuple[int, int], b: tuple[int, int]) -> list[tuple[int, int]]:
     return path
 
 
-def plan_route(world: World, length_m: float, rng: np.random.Generator, step_m: float = 0.25) -> Path:
+def plan_route(world: World, length_m: float, rng: np.random.Generator, step_m: float = 0.25,
+               lateral_m: np.ndarray | float = 0.0) -> Path:
+    """A drive of at least length_m over the street grid, keeping right, `lateral_m` further
+    right of the lane's centre (a constant, or per `step_m` of arc length)."""
     nodes = world.nodes
     n = len(nodes)
     tours = _rounds(n)
@@ -76,22 +79,25 @@ def plan_route(world: World, length_m: float, rng: np.random.Generator, step_m: 
     # Drop repeated nodes (a tour may start where the last ended).
     pts = [seq[0]] + [p for prev, p in zip(seq[:-1], seq[1:]) if p != prev]
     xy = np.array([[nodes[i], nodes[j]] for i, j in pts], float)
-    dense = _densify(xy, step_m)
+    dense = densify(xy, step_m)
     # Round the corners: a moving average over ~ one street width.
     k = max(1, int(world.preset.street_w_m * 0.8 / step_m))
     kernel = np.ones(2 * k + 1) / (2 * k + 1)
     pad = np.pad(dense, ((k, k), (0, 0)), mode="edge")
     smooth = np.column_stack([np.convolve(pad[:, c], kernel, mode="valid") for c in range(2)])
-    smooth = _densify(smooth, step_m)  # re-space evenly after smoothing
+    smooth = densify(smooth, step_m)  # re-space evenly after smoothing
     d = np.gradient(smooth, axis=0)
     heading = np.degrees(np.arctan2(d[:, 0], d[:, 1])) % 360.0
     # Keep right: offset by a quarter street width to the right of travel.
     right = np.column_stack([np.cos(np.radians(heading)), -np.sin(np.radians(heading))])
-    lane = smooth + right * world.preset.street_w_m / 4
+    offset = np.asarray(lateral_m, np.float64)
+    if offset.ndim:
+        offset = np.interp(np.arange(len(smooth)), np.arange(len(offset)), offset)
+    lane = smooth + right * (world.preset.street_w_m / 4 + offset)[..., None]
     return Path(lane[:, 0], lane[:, 1], heading, step_m)
 
 
-def _densify(xy: np.ndarray, step_m: float) -> np.ndarray:
+def densify(xy: np.ndarray, step_m: float) -> np.ndarray:
     seg = np.hypot(*np.diff(xy, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     keep = np.concatenate([[True], seg > 1e-9])

@@ -1,0 +1,166 @@
+"""Give a bundle its tracker: the region's image as a ground map, the training drives' camera,
+and the tracker's settings with the radius fitted on a validation drive (torch-free).
+
+  add_tracker(bundle_dir, dataset, region_dir, exclude_drives, calibration_drives) -> TrackerSettings
+
+As for the latent map, fitting never sees the drives a model is evaluated on, and the
+calibration drive is left out of the latent map the tracker draws its proposals from.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from strm.data.dataset import DriveDataset
+from strm.errors import DataFormatError
+from strm.manifest import GroundMapSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file, write_manifest
+from strm.map_builder import MAP_FILE, frames_outside
+from strm.runtime import Runtime, StreamLocalizer
+from strm.runtime.geo import geodesic_distance_m
+from strm.runtime.ground_map import GroundMap
+from strm.runtime.latent_map import LatentMap
+from strm.runtime.tracker import Tracker
+
+GROUND_MAP_FILE = "ground_map.npz"
+GROUND_MAP_RES_M = 0.5
+RADIUS_QUANTILE = 0.68
+
+
+def build_ground_map(region_dir: str | Path, res_m: float = GROUND_MAP_RES_M) -> GroundMap:
+    """The region's base image, grey, reprojected (rasterio, area-averaged) onto the azimuthal
+    equidistant projection about its centre at res_m metres per pixel."""
+    import cv2
+    import rasterio.warp
+    from affine import Affine
+    from rasterio.crs import CRS
+
+    from strm.data.geo import load_base_image
+
+    base = load_base_image(region_dir)
+    box = base.bbox()
+    lat0, lon0 = (box.min_lat + box.max_lat) / 2, (box.min_lon + box.max_lon) / 2
+    local = CRS.from_proj4(f"+proj=aeqd +lat_0={lat0} +lon_0={lon0} +datum=WGS84 +units=m")
+    src_crs = CRS.from_wkt(base.crs.to_wkt())
+    left, bottom = base.transform * (0, base.height)
+    right, top = base.transform * (base.width, 0)
+    x0, y_min, x_max, y0 = rasterio.warp.transform_bounds(src_crs, local, min(left, right), min(bottom, top),
+                                                          max(left, right), max(bottom, top))
+    width, height = int(np.ceil((x_max - x0) / res_m)), int(np.ceil((y0 - y_min) / res_m))
+    grey = cv2.cvtColor(base.rgb, cv2.COLOR_RGB2GRAY)
+    out = np.zeros((height, width), np.uint8)
+    rasterio.warp.reproject(grey, out, src_transform=base.transform, src_crs=src_crs,
+                            dst_transform=Affine(res_m, 0.0, x0, 0.0, -res_m, y0), dst_crs=local,
+                            resampling=rasterio.warp.Resampling.average)
+    spec = GroundMapSpec(file=GROUND_MAP_FILE, centre_lat=lat0, centre_lon=lon0, res_m=res_m, x0=x0, y0=y0,
+                         width=width, height=height)
+    return GroundMap(out, spec)
+
+
+def fit_radius_scale(errors_m: np.ndarray, spread_m: np.ndarray, lost: np.ndarray, lost_radius_m: float,
+                     quantile: float = RADIUS_QUANTILE) -> float:
+    """The scale that puts `quantile` of the fixes within their reported radius
+    (radius = scale x spread, at least lost_radius_m while lost), by bisection."""
+    def share(scale: float) -> float:
+        radius = np.where(lost, np.maximum(scale * spread_m, lost_radius_m), scale * spread_m)
+        return float(np.mean(errors_m <= radius))
+
+    lo, hi = 1e-3, 1e4
+    for _ in range(60):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if share(mid) < quantile else (lo, mid)
+    return float(hi)
+
+
+def track_drive(runtime: Runtime, data: DriveDataset, indices: np.ndarray, latent_map: LatentMap | None,
+                tracker: Tracker) -> dict[str, np.ndarray]:
+    """One drive's frames in time order through head, latent map and tracker, as a stream."""
+    order = indices[np.argsort(data.t[indices], kind="stable")]
+    localizer = StreamLocalizer(runtime, latent_map=latent_map, tracker=tracker)
+    lat, lon, spread, lost = (np.full(len(order), np.nan) for _ in range(4))
+    before = np.full((len(order), 2), np.nan)
+    for i, j in enumerate(order):
+        pixels = runtime.preprocess(data.fpp([j]))
+        fix = localizer.push(float(data.t[j]), runtime.encode(pixels)[0], pixels[0])
+        state = localizer.tracker_state
+        lat[i], lon[i] = fix.lat, fix.lon
+        before[i] = fix.untracked[:2] if fix.untracked is not None else (fix.lat, fix.lon)
+        spread[i] = state.spread_m if fix.untracked is not None else np.nan
+        lost[i] = fix.untracked is None or tracker.is_lost(state)
+    truth = data.lat[order], data.lon[order]
+    return {"errors": geodesic_distance_m(*truth, lat, lon), "spread": spread, "lost": lost.astype(bool),
+            "untracked_errors": geodesic_distance_m(*truth, before[:, 0], before[:, 1])}
+
+
+def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | Path | None = None,
+                exclude_drives: Sequence[str] = (), calibration_drives: Sequence[str] = (),
+                settings: TrackerSettings = TrackerSettings(), force: bool = True) -> TrackerSpec | None:
+    """Write `ground_map.npz` into the bundle and add camera, ground map and tracker to the manifest.
+
+    The camera is the dataset's (its drives' camera.json); the region folder is `region_dir`,
+    by default the one the dataset was built from. On the calibration drives the radius is
+    fitted, and without `force` the tracker is kept only if it localises them better (AUC at
+    20 m) than the fixes before it; otherwise the bundle is left as it was and None returned."""
+    bundle_dir = Path(bundle_dir)
+    with DriveDataset(dataset) as data:
+        camera = data.info.camera
+        if camera is None:
+            raise DataFormatError(Path(dataset), "has no camera model: its drives had no camera.json, so the tracker "
+                                                 "cannot project frames onto the ground")
+        region = Path(region_dir or data.info.region_dir or "")
+        if not region.is_dir():
+            raise DataFormatError(region, "region folder not found (pass --region)")
+        ground_map = build_ground_map(region)
+        ground_map.save(bundle_dir / GROUND_MAP_FILE)
+        before = read_manifest(bundle_dir)
+        write_manifest(bundle_dir, before.model_copy(update={
+            "camera": camera, "ground_map": ground_map.spec, "tracker": TrackerSpec(**settings.model_dump()),
+            "files": {**before.files, GROUND_MAP_FILE: sha256_file(bundle_dir / GROUND_MAP_FILE)}}))
+        runs = []
+        runtime = Runtime(bundle_dir)
+        for name in calibration_drives:
+            if name not in data.drives or name in exclude_drives:
+                continue
+            inside = data.indices_of_drive(name)
+            if len(inside) == 0:
+                continue
+            latent_map = _map_without(runtime, data, exclude_drives, name)
+            tracker = Tracker(settings, runtime.tracker.camera, runtime.ground_map, latent_map)
+            runs.append((name, track_drive(runtime, data, inside, latent_map, tracker)))
+    if not runs:
+        return read_manifest(bundle_dir).tracker
+    from strm.evaluate import lpc_auc
+
+    joined = {key: np.concatenate([r[key] for _, r in runs]) for key in runs[0][1]}
+    ok = np.isfinite(joined["errors"])
+    errors, untracked = joined["errors"][ok], joined["untracked_errors"][ok]
+    spread = np.where(np.isfinite(joined["spread"][ok]), joined["spread"][ok], settings.lost_radius_m)
+    scale = fit_radius_scale(errors, spread, joined["lost"][ok], settings.lost_radius_m)
+    calibration = {"drives": [name for name, _ in runs], "frames": int(ok.sum()),
+                   "tracked_median_m": round(float(np.median(errors)), 3), "tracked_auc": round(lpc_auc(errors), 4),
+                   "untracked_median_m": round(float(np.median(untracked)), 3),
+                   "untracked_auc": round(lpc_auc(untracked), 4)}
+    calibration["kept"] = bool(force or calibration["tracked_auc"] >= calibration["untracked_auc"])
+    if not calibration["kept"]:  # the camera stays: it is a fact about the drives
+        (bundle_dir / GROUND_MAP_FILE).unlink()
+        write_manifest(bundle_dir, before.model_copy(update={"camera": camera}))
+        return None
+    spec = TrackerSpec(**{**settings.model_dump(), "radius_scale": scale, "calibration": calibration})
+    write_manifest(bundle_dir, read_manifest(bundle_dir).model_copy(update={"tracker": spec}))
+    return spec
+
+
+def _map_without(runtime: Runtime, data: DriveDataset, exclude_drives: Sequence[str], drive: str) -> LatentMap | None:
+    """The bundle's latent map less one drive's frames (its rows are the dataset's frames outside
+    the test drives, in dataset order)."""
+    lm = runtime.latent_map
+    if lm is None or not (runtime.bundle_dir / MAP_FILE).is_file():
+        return None
+    mapped = frames_outside(data, exclude_drives)
+    if len(mapped) != len(lm):
+        raise ValueError(f"the latent map holds {len(lm)} frames, the dataset {len(mapped)} outside the test drives")
+    keep = data.drive[mapped] != data.drives.index(drive)
+    return LatentMap(lm.descriptors[keep], lm.lat[keep], lm.lon[keep], lm.params,
+                     None if lm.heading is None else lm.heading[keep])

@@ -1,0 +1,158 @@
+"""The tracker: a particle filter registering frames against the region's own image, on a
+world rendered from a real orthophoto (a crop of Autzen). The STRM here is untrained, so
+whatever localises comes from the latent map's proposals and the ground map."""
+
+from __future__ import annotations
+
+import argparse
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from strm.commands import dataset as dataset_cmd
+from strm.commands import simulate as simulate_cmd
+from strm.data.dataset import open_dataset
+from strm.errors import BundleError
+from strm.evaluate import stream_drive
+from strm.manifest import read_manifest
+from strm.map_builder import add_latent_map
+from strm.runtime import Runtime, StreamLocalizer
+from strm.runtime.stream import fixes_for_windows, new_buffer
+from strm.runtime.tracker import TrackerState
+from strm.tracker_builder import add_tracker, fit_radius_scale
+
+FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="strm")
+    sub = parser.add_subparsers(dest="command")
+    simulate_cmd.register(sub)
+    dataset_cmd.register(sub)
+    args = parser.parse_args(argv)
+    return args.handler(args)
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory):
+    """A world of three days, a dataset of all, and a bundle whose maps hold the first two."""
+    from strm.testing import make_tiny_bundle
+
+    root = tmp_path_factory.mktemp("tracker")
+    world = root / "world"
+    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", "3", "--seed", "11",
+                "--duration-s", "240", "--fps", "5", "--size", "64", "--extent-m", "100", "--spacing-m", "25",
+                "--quiet"]) == 0
+    data = root / "ds.h5"
+    drives = sorted(str(p) for p in (world / "drives").iterdir())
+    assert cli(["dataset", "build", str(world / "region"), *drives, "--out", str(data), "--fpp-size", "64",
+                "--gmp-size", "32", "--quiet"]) == 0
+    with open_dataset(data) as ds:
+        box = tuple(ds.info.norm_bbox)
+    bundle = make_tiny_bundle(root / "bundle", name="autzen", norm_bbox=box, region_bbox=box, fpp_size=(64, 64))
+    add_latent_map(bundle, data, exclude_drives=["drive_002"], descriptor="thumbnail")
+    add_tracker(bundle, data, exclude_drives=["drive_002"])
+    return world, data, bundle
+
+
+def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    assert rt.tracker is not None and rt.latent_map.heading is not None
+    result = stream_drive(rt, world / "drives" / "drive_002", n_samples=0)
+    served = result.error_m[result.scored]
+    untracked = result.untracked.error_m[result.scored]
+    assert len(served) > 50
+    assert np.median(served) < 2.0 and np.percentile(served, 75) < 4.0
+    # The proposals alone (latent map, untrained head) are far worse than the registration.
+    assert np.median(untracked) > 2 * np.median(served)
+
+
+def test_a_stored_tracker_resumes_exactly(tracked):
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    from strm.data.drive import iter_frames, load_drive
+
+    drive = load_drive(world / "drives" / "drive_002")
+    idx = np.arange(0, 5 * 24, 5)
+    frames = [rgb for _, rgb in iter_frames(drive.video, idx)]
+    times = drive.frame_times[idx]
+    whole = StreamLocalizer(rt, seed=7)
+    expected = [whole.push_frame(float(t), f) for t, f in zip(times, frames)]
+    first = StreamLocalizer(rt, seed=7)
+    for t, f in zip(times[:12], frames[:12]):
+        first.push_frame(float(t), f)
+    blob = first.tracker_state.to_bytes()
+    assert len(blob) < 40_000  # 1000 particles of 5 floats and their weights, as float32
+    resumed = StreamLocalizer(rt, buffer=first.buffer, seed=0)
+    resumed.tracker_state = TrackerState.from_bytes(blob)
+    for t, f, want in zip(times[12:], frames[12:], expected[12:]):
+        got = resumed.push_frame(float(t), f)
+        assert (got.lat, got.lon, got.h_acc_m) == pytest.approx((want.lat, want.lon, want.h_acc_m), abs=1e-7)
+    with pytest.raises(ValueError, match="TrackerState"):
+        TrackerState.from_bytes(blob[:-4])
+
+
+def test_batched_streams_are_tracked_as_each_alone(tracked):
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    from strm.data.drive import iter_frames, load_drive
+
+    drives = [load_drive(world / "drives" / name) for name in ("drive_001", "drive_002")]
+    idx = np.arange(0, 5 * 8, 5)
+    frames = [[rgb for _, rgb in iter_frames(d.video, idx)] for d in drives]
+    alone = [StreamLocalizer(rt, seed=s) for s in (1, 2)]
+    buffers = [new_buffer(rt) for _ in range(2)]
+    states = [rt.tracker.new_state(1), rt.tracker.new_state(2)]
+    for k in range(len(idx)):
+        t = 1000.0 + k
+        pixels = rt.preprocess([frames[0][k], frames[1][k]])
+        mus = rt.encode(pixels)
+        for b, mu in zip(buffers, mus):
+            b.add(t, mu)
+        batched = fixes_for_windows(rt, [t, t], [b.window_at(t) for b in buffers], pixels=pixels, trackers=states)
+        for s in range(2):
+            one = alone[s].push_frame(t, frames[s][k])
+            assert (batched[s].lat, batched[s].lon) == pytest.approx((one.lat, one.lon), abs=1e-9)
+
+
+def test_the_radius_scale_puts_the_quantile_inside():
+    rng = np.random.default_rng(0)
+    spread = rng.uniform(0.5, 2.0, 2000)
+    errors = spread * np.abs(rng.normal(0, 1.5, 2000))
+    lost = np.zeros(2000, bool)
+    scale = fit_radius_scale(errors, spread, lost, lost_radius_m=25.0)
+    assert np.mean(errors <= scale * spread) == pytest.approx(0.68, abs=0.01)
+    lost[:500] = True  # lost fixes report at least 25 m, which already covers them
+    assert fit_radius_scale(errors, spread, lost, 25.0) < scale
+
+
+def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):
+    import shutil
+
+    from model_registry import Registry
+    from strm.errors import ValidationFailed
+    from strm.manifest import sha256_file, write_manifest
+
+    _, _, bundle = tracked
+    copy = tmp_path / "b"
+    shutil.copytree(bundle, copy)
+    buf = io.BytesIO()
+    np.savez(buf, image=np.zeros((3, 3), np.uint8))
+    (copy / "ground_map.npz").write_bytes(buf.getvalue())
+    with pytest.raises(BundleError, match="ground_map.npz: sha256"):
+        Runtime(copy)
+    m = read_manifest(copy)
+    write_manifest(copy, m.model_copy(update={"files": {**m.files, "ground_map.npz": sha256_file(copy / "ground_map.npz")}}))
+    with pytest.raises(BundleError, match="ground map image must be uint8"):
+        Runtime(copy)
+    reg = Registry(tmp_path / "registry", durable=False)
+    try:
+        with pytest.raises(ValidationFailed) as info:
+            reg.upload(copy)
+        assert any("ground_map.npz" in r for r in info.value.reasons), info.value.reasons
+        assert reg.list(include_retired=True) == []
+    finally:
+        reg.close()
