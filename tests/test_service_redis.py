@@ -18,6 +18,7 @@ import redis
 from service.protos import localizer_pb2 as lpb
 from service_support import CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
+from tracker_fixtures import tracked  # noqa: F401
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
 NORM = (47.99, 10.99, 48.03, 11.05)
@@ -128,3 +129,46 @@ def test_sigterm_drains_streams_and_hands_sessions_over(replicas, tmp_path):
     nxt = on_b.send(jpeg(rgbs[3]), 53.0, 3)
     on_b.close()
     assert nxt.status.code == 0 and nxt.buffer_fill == 4
+
+
+def test_a_tracked_stream_resumes_on_another_replica_with_its_tracker(tracked, tmp_path):  # noqa: F811
+    """The tracker's particles travel with the session through Redis: a stream moved to another
+    replica mid-drive gets exactly the fixes of one uninterrupted stream."""
+    from model_registry import Registry
+    from strm.data.drive import iter_frames, load_drive
+
+    world, _, bundle = tracked
+    reg = Registry(tmp_path / "registry")
+    reg.upload(bundle)
+    reg.close()
+    prefix = f"strm-test-{uuid.uuid4().hex[:10]}:"
+    env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix}
+    a = Server(tmp_path, tmp_path / "registry", env=env, name="ta")
+    b = Server(tmp_path, tmp_path / "registry", env=env, name="tb")
+    a.start()
+    b.start()
+    try:
+        drive = load_drive(world / "drives" / "drive_002")
+        idx = np.arange(0, 5 * 16, 5)
+        rgbs = [rgb for _, rgb in iter_frames(drive.video, idx)]
+        times = [float(t) for t in drive.frame_times[idx]]
+        opening = lpb.SessionOpen(prior=lpb.Prior(lat=float(drive.rtk.lat[0]), lon=float(drive.rtk.lon[0])))
+        on_a = OpenStream(a.grpc_target, opening)
+        first = [on_a.send(jpeg(rgbs[i]), times[i], i) for i in range(8)]
+        on_a.close()
+        sid = first[0].session_id
+        on_b = OpenStream(b.grpc_target, lpb.SessionOpen(session_id=sid))
+        rest = [on_b.send(jpeg(rgbs[i]), times[i], i) for i in range(8, 16)]
+        on_b.close()
+        assert all(r.status.code == 0 for r in first + rest), [r.status for r in first + rest]
+        sl = StreamLocalizer(Runtime(bundle))
+        want = [sl.push_frame(t, _decoded(f)) for f, t in zip(rgbs, times)]
+        assert sl.tracker_state is not None and want[-1].untracked is not None  # the tracker made these fixes
+        got = [[r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m] for r in first + rest]
+        assert np.allclose(got, [[f.lat, f.lon, f.h_acc_m] for f in want], atol=1e-6)
+    finally:
+        a.stop()
+        b.stop()
+        client = redis.Redis.from_url(REDIS_URL)
+        for key in client.scan_iter(f"{prefix}*"):
+            client.delete(key)

@@ -4,60 +4,23 @@ whatever localises comes from the latent map's proposals and the ground map."""
 
 from __future__ import annotations
 
-import argparse
 import io
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from strm.commands import dataset as dataset_cmd
-from strm.commands import simulate as simulate_cmd
-from strm.data.dataset import open_dataset
 from strm.errors import BundleError
 from strm.evaluate import stream_drive
 from strm.manifest import read_manifest
-from strm.map_builder import add_latent_map
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.stream import fixes_for_windows, new_buffer
 from strm.runtime.tracker import TrackerState
-from strm.tracker_builder import add_tracker, fit_radius_scale
+from strm.tracker_builder import fit_radius_scale
 
-FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
-
-
-def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="strm")
-    sub = parser.add_subparsers(dest="command")
-    simulate_cmd.register(sub)
-    dataset_cmd.register(sub)
-    args = parser.parse_args(argv)
-    return args.handler(args)
+from tracker_fixtures import tracked  # noqa: F401
 
 
-@pytest.fixture(scope="module")
-def tracked(tmp_path_factory):
-    """A world of three days, a dataset of all, and a bundle whose maps hold the first two."""
-    from strm.testing import make_tiny_bundle
-
-    root = tmp_path_factory.mktemp("tracker")
-    world = root / "world"
-    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", "3", "--seed", "11",
-                "--duration-s", "240", "--fps", "5", "--size", "64", "--extent-m", "100", "--spacing-m", "25",
-                "--quiet"]) == 0
-    data = root / "ds.h5"
-    drives = sorted(str(p) for p in (world / "drives").iterdir())
-    assert cli(["dataset", "build", str(world / "region"), *drives, "--out", str(data), "--fpp-size", "64",
-                "--gmp-size", "32", "--quiet"]) == 0
-    with open_dataset(data) as ds:
-        box = tuple(ds.info.norm_bbox)
-    bundle = make_tiny_bundle(root / "bundle", name="autzen", norm_bbox=box, region_bbox=box, fpp_size=(64, 64))
-    add_latent_map(bundle, data, exclude_drives=["drive_002"], descriptor="thumbnail")
-    add_tracker(bundle, data, exclude_drives=["drive_002"])
-    return world, data, bundle
-
-
-def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
+def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):  # noqa: F811
     world, _, bundle = tracked
     rt = Runtime(bundle)
     assert rt.tracker is not None and rt.latent_map.heading is not None
@@ -70,7 +33,7 @@ def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
     assert np.median(untracked) > 2 * np.median(served)
 
 
-def test_a_stored_tracker_resumes_exactly(tracked):
+def test_a_stored_tracker_resumes_exactly(tracked):  # noqa: F811
     world, _, bundle = tracked
     rt = Runtime(bundle)
     from strm.data.drive import iter_frames, load_drive
@@ -95,7 +58,7 @@ def test_a_stored_tracker_resumes_exactly(tracked):
         TrackerState.from_bytes(blob[:-4])
 
 
-def test_batched_streams_are_tracked_as_each_alone(tracked):
+def test_batched_streams_are_tracked_as_each_alone(tracked):  # noqa: F811
     world, _, bundle = tracked
     rt = Runtime(bundle)
     from strm.data.drive import iter_frames, load_drive
@@ -129,7 +92,7 @@ def test_the_radius_scale_puts_the_quantile_inside():
     assert fit_radius_scale(errors, spread, lost, 25.0) < scale
 
 
-def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):
+def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):  # noqa: F811
     import shutil
 
     from model_registry import Registry
@@ -156,3 +119,18 @@ def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):
         assert reg.list(include_retired=True) == []
     finally:
         reg.close()
+
+
+def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked, tmp_path):  # noqa: F811
+    import shutil
+
+    from strm.tracker_builder import add_tracker
+
+    _, data, bundle = tracked
+    copy = tmp_path / "b"
+    shutil.copytree(bundle, copy)
+    spec = add_tracker(copy, data, exclude_drives=["drive_002"], calibration_drives=["drive_001"], force=False)
+    cal = spec.calibration
+    assert cal["drives"] == ["drive_001"] and cal["frames"] > 100
+    assert cal["kept"] and cal["tracked_auc"] > cal["untracked_auc"]
+    assert read_manifest(copy).tracker.radius_scale == spec.radius_scale != 1.0

@@ -1,0 +1,50 @@
+"""A tracked bundle over a world rendered from a real orthophoto (a crop of Autzen), shared by
+the tracker and service tests: three days, a dataset of all, maps of the first two."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from strm.commands import dataset as dataset_cmd
+from strm.commands import simulate as simulate_cmd
+from strm.data.dataset import open_dataset
+from strm.map_builder import add_latent_map
+from strm.tracker_builder import add_tracker
+
+FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="strm")
+    sub = parser.add_subparsers(dest="command")
+    simulate_cmd.register(sub)
+    dataset_cmd.register(sub)
+    args = parser.parse_args(argv)
+    return args.handler(args)
+
+
+@pytest.fixture(scope="session")
+def tracked(tmp_path_factory):
+    """A world of three days, a dataset of all, and a bundle whose maps hold the first two."""
+    from strm.testing import make_tiny_bundle
+
+    root = tmp_path_factory.mktemp("tracker")
+    world = root / "world"
+    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", "3", "--seed", "11",
+                "--duration-s", "240", "--fps", "5", "--size", "64", "--extent-m", "100", "--spacing-m", "25",
+                "--quiet"]) == 0
+    data = root / "ds.h5"
+    drives = sorted(str(p) for p in (world / "drives").iterdir())
+    assert cli(["dataset", "build", str(world / "region"), *drives, "--out", str(data), "--fpp-size", "64",
+                "--gmp-size", "32", "--quiet"]) == 0
+    with open_dataset(data) as ds:
+        box = tuple(ds.info.norm_bbox)
+    bundle = make_tiny_bundle(root / "bundle", name="autzen", norm_bbox=box, region_bbox=box, fpp_size=(64, 64))
+    add_latent_map(bundle, data, exclude_drives=["drive_002"], descriptor="thumbnail")
+    add_tracker(bundle, data, exclude_drives=["drive_002"])
+    return world, data, bundle
+
+
