@@ -167,7 +167,7 @@ class TrackerSettings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    particles: int = Field(default=1000, ge=16, le=20000)
+    particles: int = Field(default=500, ge=16, le=20000)
     likelihood_gain: float = Field(default=25.0, gt=0, description="log-likelihood per unit of frame/map correlation")
     heading_noise_deg: float = Field(default=5.0, ge=0, description="heading random walk, degrees per sqrt(s)")
     turn_share: float = Field(default=0.3, ge=0, le=1, description="share of particles that may manoeuvre: turn "

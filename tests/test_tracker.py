@@ -48,7 +48,7 @@ def test_a_stored_tracker_resumes_exactly(tracked):  # noqa: F811
     for t, f in zip(times[:12], frames[:12]):
         first.push_frame(float(t), f)
     blob = first.tracker_state.to_bytes()
-    assert len(blob) < 40_000  # 1000 particles of 5 floats and their weights, as float32
+    assert len(blob) < 20_000  # 500 particles of 5 floats and their weights, as float32
     resumed = StreamLocalizer(rt, buffer=first.buffer, seed=0)
     resumed.tracker_state = TrackerState.from_bytes(blob)
     for t, f, want in zip(times[12:], frames[12:], expected[12:]):
