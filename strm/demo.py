@@ -207,7 +207,7 @@ def served_result(offline, results):
     reported = np.array([r.fix.horizontal_accuracy_m if r.ok else np.nan for r in results])
     err = np.where(offline.scored, geodesic_distance_m(offline.rtk_lat, offline.rtk_lon, lat, lon), np.nan)
     return replace(offline, pred_lat=lat, pred_lon=lon, reported_m=reported,
-                   warming=np.array([r.warming for r in results]), error_m=err, baselines={}, head_only=None,
+                   warming=np.array([r.warming for r in results]), error_m=err, baselines={}, head_only=None, untracked=None,
                    samples=[])
 
 

@@ -3,7 +3,6 @@ end through the raw formats and `strm dataset build`."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -12,8 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from strm.commands import dataset as dataset_cmd
-from strm.commands import simulate as simulate_cmd
+from strm.cli import main as cli
 from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive
 from strm.data.geo import load_base_image
@@ -23,15 +21,6 @@ from strm.sim.aerial import AerialDay, AerialRenderer
 from strm.sim.ortho_region import load_ortho
 
 FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
-
-
-def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="strm")
-    sub = parser.add_subparsers(dest="command")
-    simulate_cmd.register(sub)
-    dataset_cmd.register(sub)
-    args = parser.parse_args(argv)
-    return args.handler(args)
 
 
 @pytest.fixture(scope="module")

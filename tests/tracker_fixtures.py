@@ -3,27 +3,16 @@ the tracker and service tests: three days, a dataset of all, maps of the first t
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import pytest
 
-from strm.commands import dataset as dataset_cmd
-from strm.commands import simulate as simulate_cmd
+from strm.cli import main as cli
 from strm.data.dataset import open_dataset
 from strm.map_builder import add_latent_map
 from strm.tracker_builder import add_tracker
 
 FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
-
-
-def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="strm")
-    sub = parser.add_subparsers(dest="command")
-    simulate_cmd.register(sub)
-    dataset_cmd.register(sub)
-    args = parser.parse_args(argv)
-    return args.handler(args)
 
 
 @pytest.fixture(scope="session")

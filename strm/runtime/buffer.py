@@ -8,13 +8,12 @@ the entries nearest to t - k*interval for k = seq_len-1 ... 0, within a toleranc
 from __future__ import annotations
 
 import bisect
-import json
-import struct
 from typing import NamedTuple
 
 import numpy as np
 
 from strm.errors import InvalidFrame
+from strm.runtime import framing
 
 
 class Window(NamedTuple):
@@ -146,30 +145,22 @@ class WindowBuffer:
     # -- serialisation for shared session stores
 
     def to_bytes(self) -> bytes:
-        header = json.dumps(
-            {
-                "seq_len": self.seq_len,
-                "interval_s": self.interval_s,
-                "latent_dim": self.latent_dim,
-                "tolerance_s": self.tolerance_s,
-                "max_gap_s": self.max_gap_s,
-                "max_entries": self.max_entries,
-                "n": len(self._times),
-            }
-        ).encode()
+        meta = {
+            "seq_len": self.seq_len,
+            "interval_s": self.interval_s,
+            "latent_dim": self.latent_dim,
+            "tolerance_s": self.tolerance_s,
+            "max_gap_s": self.max_gap_s,
+            "max_entries": self.max_entries,
+            "n": len(self._times),
+        }
         times = np.asarray(self._times, dtype="<f8").tobytes()
         mus = (np.stack(self._mus) if self._mus else np.zeros((0, self.latent_dim), np.float32)).astype("<f4").tobytes()
-        return self._MAGIC + struct.pack("<I", len(header)) + header + times + mus
+        return framing.pack(self._MAGIC, meta, times + mus)
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> "WindowBuffer":
-        if not blob.startswith(cls._MAGIC):
-            raise ValueError("not a serialised WindowBuffer")
-        off = len(cls._MAGIC)
-        (hlen,) = struct.unpack_from("<I", blob, off)
-        off += 4
-        meta = json.loads(blob[off : off + hlen])
-        off += hlen
+        meta, off = framing.unpack(cls._MAGIC, blob, "WindowBuffer")
         n, d = meta.pop("n"), meta["latent_dim"]
         buf = cls(**meta)
         expected = off + n * 8 + n * d * 4

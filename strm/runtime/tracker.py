@@ -19,9 +19,7 @@ session can store it and resume on another replica.
 
 from __future__ import annotations
 
-import json
 import math
-import struct
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -29,6 +27,7 @@ import cv2
 import numpy as np
 
 from strm.manifest import CameraModel, TrackerSettings
+from strm.runtime import framing
 from strm.runtime.camera import CameraGeometry
 from strm.runtime.geo import CEP68_PER_SIGMA
 from strm.runtime.ground_map import COARSE_FACTOR, GroundMap, local_contrast
@@ -70,21 +69,14 @@ class TrackerState:
 
     def to_bytes(self) -> bytes:
         n = 0 if self.particles is None else len(self.particles)
-        header = json.dumps({"seed": self.seed, "steps": self.steps, "t": self.t, "score": self.score,
-                             "typical_score": self.typical_score, "spread_m": self.spread_m,
-                             "estimate": self.estimate, "n": n}).encode()
+        meta = {"seed": self.seed, "steps": self.steps, "t": self.t, "score": self.score,
+                "typical_score": self.typical_score, "spread_m": self.spread_m, "estimate": self.estimate, "n": n}
         body = b"" if n == 0 else (self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
-        return self._MAGIC + struct.pack("<I", len(header)) + header + body
+        return framing.pack(self._MAGIC, meta, body)
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> "TrackerState":
-        if not blob.startswith(cls._MAGIC):
-            raise ValueError("not a serialised TrackerState")
-        off = len(cls._MAGIC)
-        (hlen,) = struct.unpack_from("<I", blob, off)
-        off += 4
-        meta = json.loads(blob[off:off + hlen])
-        off += hlen
+        meta, off = framing.unpack(cls._MAGIC, blob, "TrackerState")
         n = int(meta.pop("n"))
         if len(blob) != off + n * 6 * 4:
             raise ValueError(f"serialised TrackerState has {len(blob)} bytes, expected {off + n * 24}")

@@ -14,7 +14,6 @@ world unchanged.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -28,9 +27,8 @@ from strm.sim.aerial import AerialDay, AerialMovers, AerialRenderer
 from strm.sim.ortho_region import OrthoRegion, load_ortho
 from strm.sim.routes import geojson_graph, grid_graph, random_walk, smooth_path
 from strm.sim.trajectory import arc_length_at
-from strm.sim.writers import (
-    VIDEO_NAME, VideoWriter, nmea_sentences, write_frames_csv, write_gpx, write_nmea, write_track_csv,
-)
+from strm.sim.simulate import clear_world_dir, write_gnss_logs
+from strm.sim.writers import VIDEO_NAME, VideoWriter, write_frames_csv
 
 FIRST_DAY_UNIX_S = 1714975200.0  # as the procedural simulator: drive k is recorded on day k
 
@@ -125,47 +123,17 @@ def simulate_ortho_drive(region: OrthoRegion, graph, index: int, folder: Path, c
     write_frames_csv(folder / "frames.csv", t0 + frame_rel)
     (folder / CAMERA_FILE).write_text(camera.model_dump_json(indent=2) + "\n")
 
-    rtk_rel = np.arange(0.0, frame_rel[-1] + 1.0, 1.0 / cfg.rtk_hz)
-    rx, ry, rh = pose(rtk_rel)
-    meas = sensors.rtk(rng, rtk_rel, rx, ry)
-    lat, lon = region.to_latlon(meas.x[meas.keep], meas.y[meas.keep])
-    t_rtk = t0 + rtk_rel[meas.keep]
-    heading = region.true_heading(rh[meas.keep])
-    alt = 120.0 + cfg.altitude_m + 0.5 * np.sin(rtk_rel[meas.keep] / 60.0)
-    h_acc = meas.h_acc[meas.keep]
-    if index % 2 == 0:
-        write_track_csv(folder / "rtk.csv", t_rtk, lat, lon, h_acc, alt=alt, heading=heading)
-    else:
-        write_nmea(folder / "rtk.nmea", (nmea_sentences(float(t_rtk[i]), float(lat[i]), float(lon[i]),
-                                                        float(h_acc[i]), float(alt[i]), float(heading[i]),
-                                                        cfg.speed_mps, 4 if h_acc[i] < 1 else 2)
-                                         for i in range(len(t_rtk))))
-
-    ph_rel = np.arange(0.0, frame_rel[-1] + 1.0, 1.0)
-    px, py, _ = pose(ph_rel)
-    pm = sensors.phone(rng, ph_rel, px, py)
-    plat, plon = region.to_latlon(pm.x, pm.y)
-    if index % 2 == 0:
-        write_track_csv(folder / "phone.csv", t0 + ph_rel, plat, plon, pm.h_acc)
-    else:
-        write_gpx(folder / "phone.gpx", t0 + ph_rel, plat, plon, pm.h_acc, alt=np.full(len(ph_rel), 145.0))
+    logs = write_gnss_logs(folder, index, t0, float(frame_rel[-1]), pose, region.to_latlon, region.true_heading,
+                           cfg.speed_mps, cfg.rtk_hz, rng, alt_m=120.0 + cfg.altitude_m)
     return {"name": folder.name, "t_start_unix_s": t0, "duration_s": float(frame_rel[-1]), "fps": cfg.fps,
-            "frames": n_frames, "rtk": "rtk.csv" if index % 2 == 0 else "rtk.nmea",
-            "phone": "phone.csv" if index % 2 == 0 else "phone.gpx",
-            "rtk_bad_fraction": float(np.mean(meas.h_acc > 5.0)),
-            "phone_median_error_m": float(np.median(np.hypot(pm.x - px, pm.y - py))),
+            "frames": n_frames, **logs,
             "path_length_m": float(path.length_m), "pitch_deg": camera.pitch_deg,
             "day": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(day).items()}}
 
 
 def simulate_ortho(world_dir: str | Path, cfg: OrthoSimConfig, overwrite: bool = False) -> dict:
     """Write the region folder and cfg.drives drives under world_dir; returns world.json's content."""
-    world_dir = Path(world_dir)
-    for sub in ("region", "drives"):
-        if (world_dir / sub).exists():
-            if not overwrite:
-                raise FileExistsError(f"{world_dir / sub} exists; pass --overwrite to replace it")
-            shutil.rmtree(world_dir / sub)
+    world_dir = clear_world_dir(world_dir, overwrite)
     start = time.perf_counter()
     region = load_ortho(cfg.ortho, cfg.centre, cfg.extent_m, cfg.view_margin_m)
     base = write_region(region, cfg.region_margin_m, world_dir / "region")

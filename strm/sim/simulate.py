@@ -132,39 +132,64 @@ def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: Sim
     write_frames_csv(folder / "frames.csv", t0 + frame_rel)
     (folder / CAMERA_FILE).write_text(camera.model.model_dump_json(indent=2) + "\n")
 
+    logs = write_gnss_logs(folder, index, t0, float(frame_rel[-1]), pose, geo.to_latlon, geo.true_heading,
+                           preset.speed_mps, preset.rtk_hz, rng, alt_m=180.0,
+                           canyon=lambda x, y: sensors.canyon_height(world, x, y))
+    return {"name": folder.name, "t_start_unix_s": t0, "duration_s": float(frame_rel[-1]), "fps": fps,
+            "frames": n_frames, **logs,
+            "path_length_m": float(path.length_m)}
+
+
+def write_gnss_logs(folder: Path, index: int, t0: float, end_rel_s: float, pose, to_latlon, true_heading,
+                    speed_mps: float, rtk_hz: float, rng: np.random.Generator, alt_m: float,
+                    canyon=None) -> dict:
+    """The RTK and phone logs of one drive, in the formats the pipeline reads; returns their
+    names and error figures for world.json.
+
+    `pose(t_rel)` -> (x, y, grid heading) in world metres, `to_latlon(x, y)`, `true_heading(grid)`;
+    `canyon(x, y)` -> the tallest building near each point (None: open sky). Even drives
+    write rtk.csv + phone.csv, odd ones rtk.nmea + phone.gpx, so both parsers see real input.
+    """
     # RTK on a fixed receiver clock: multiples of 1/rtk_hz from t0 (t0 is whole seconds).
-    rtk_rel = np.arange(0.0, frame_rel[-1] + 1.0, 1.0 / preset.rtk_hz)
+    rtk_rel = np.arange(0.0, end_rel_s + 1.0, 1.0 / rtk_hz)
     rx, ry, rh = pose(rtk_rel)
     meas = sensors.rtk(rng, rtk_rel, rx, ry)
-    lat, lon = geo.to_latlon(meas.x[meas.keep], meas.y[meas.keep])
+    lat, lon = to_latlon(meas.x[meas.keep], meas.y[meas.keep])
     t_rtk = t0 + rtk_rel[meas.keep]
-    heading = geo.true_heading(rh[meas.keep])
-    alt = 180.0 + 0.5 * np.sin(rtk_rel[meas.keep] / 60.0)
+    heading = true_heading(rh[meas.keep])
+    alt = alt_m + 0.5 * np.sin(rtk_rel[meas.keep] / 60.0)
     h_acc = meas.h_acc[meas.keep]
     if index % 2 == 0:
         write_track_csv(folder / "rtk.csv", t_rtk, lat, lon, h_acc, alt=alt, heading=heading)
     else:
         write_nmea(folder / "rtk.nmea", (nmea_sentences(float(t_rtk[i]), float(lat[i]), float(lon[i]),
                                                         float(h_acc[i]), float(alt[i]), float(heading[i]),
-                                                        preset.speed_mps, 4 if h_acc[i] < 1 else 2)
+                                                        speed_mps, 4 if h_acc[i] < 1 else 2)
                                          for i in range(len(t_rtk))))
 
     # Phone: 1 Hz, its own error model.
-    ph_rel = np.arange(0.0, frame_rel[-1] + 1.0, 1.0)
+    ph_rel = np.arange(0.0, end_rel_s + 1.0, 1.0)
     px, py, _ = pose(ph_rel)
-    pm = sensors.phone(rng, ph_rel, px, py, sensors.canyon_height(world, px, py))
-    plat, plon = geo.to_latlon(pm.x, pm.y)
+    pm = sensors.phone(rng, ph_rel, px, py, None if canyon is None else canyon(px, py))
+    plat, plon = to_latlon(pm.x, pm.y)
     if index % 2 == 0:
         write_track_csv(folder / "phone.csv", t0 + ph_rel, plat, plon, pm.h_acc)
     else:
-        write_gpx(folder / "phone.gpx", t0 + ph_rel, plat, plon, pm.h_acc, alt=np.full(len(ph_rel), 180.0))
-    truth_err = np.hypot(pm.x - px, pm.y - py)
-    return {"name": folder.name, "t_start_unix_s": t0, "duration_s": float(frame_rel[-1]), "fps": fps,
-            "frames": n_frames, "rtk": "rtk.csv" if index % 2 == 0 else "rtk.nmea",
-            "phone": "phone.csv" if index % 2 == 0 else "phone.gpx",
+        write_gpx(folder / "phone.gpx", t0 + ph_rel, plat, plon, pm.h_acc, alt=np.full(len(ph_rel), alt_m))
+    return {"rtk": "rtk.csv" if index % 2 == 0 else "rtk.nmea", "phone": "phone.csv" if index % 2 == 0 else "phone.gpx",
             "rtk_bad_fraction": float(np.mean(meas.h_acc > 5.0)),
-            "phone_median_error_m": float(np.median(truth_err)),
-            "path_length_m": float(path.length_m)}
+            "phone_median_error_m": float(np.median(np.hypot(pm.x - px, pm.y - py)))}
+
+
+def clear_world_dir(world_dir: str | Path, overwrite: bool) -> Path:
+    """Make room for a world: an existing region/ or drives/ is an error, or removed with `overwrite`."""
+    world_dir = Path(world_dir)
+    for sub in ("region", "drives"):
+        if (world_dir / sub).exists():
+            if not overwrite:
+                raise FileExistsError(f"{world_dir / sub} exists; pass --overwrite to replace it")
+            shutil.rmtree(world_dir / sub)
+    return world_dir
 
 
 def simulate(world_dir: str | Path, cfg: SimConfig = SimConfig(), overwrite: bool = False) -> dict:
@@ -172,12 +197,7 @@ def simulate(world_dir: str | Path, cfg: SimConfig = SimConfig(), overwrite: boo
     if cfg.preset not in PRESETS:
         raise ValueError(f"unknown preset {cfg.preset!r}; choose from {', '.join(PRESETS)}")
     preset = PRESETS[cfg.preset]
-    world_dir = Path(world_dir)
-    for sub in ("region", "drives"):
-        if (world_dir / sub).exists():
-            if not overwrite:
-                raise FileExistsError(f"{world_dir / sub} exists; pass --overwrite to replace it")
-            shutil.rmtree(world_dir / sub)
+    world_dir = clear_world_dir(world_dir, overwrite)
     start = time.perf_counter()
     world = generate_world(preset, cfg.seed)
     geo = GeoRef.around(cfg.centre_lat, cfg.centre_lon, world.size_m)
