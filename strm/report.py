@@ -121,12 +121,23 @@ def plot_deviation_over_time(path: Path, runs: Sequence[ModelRun]) -> None:
     plt.close(fig)
 
 
+CREDIT_FILE = "CREDIT.txt"  # in a region folder: who to credit wherever its image is shown
+
+
+def region_credit(region_dir: str | Path) -> str | None:
+    path = Path(region_dir) / CREDIT_FILE
+    return path.read_text().strip() or None if path.is_file() else None
+
+
 def plot_tracks(path: Path, runs: Sequence[ModelRun], region_dir: str | Path) -> None:
     from strm.data.geo import load_base_image
 
     plt = _mpl()
     base = load_base_image(region_dir)
     fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    credit = region_credit(region_dir)
+    if credit:
+        fig.text(0.01, 0.005, f"Imagery: {credit}", fontsize=6)
     ax.imshow(base.rgb)
     r0 = runs[0].results[0]
     col, row = base.to_pixel(r0.rtk_lat, r0.rtk_lon)
@@ -256,5 +267,8 @@ def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str 
     ]
     if has_grid:
         md += ["![FPP input, GMP truth, GMP reconstruction](gmp_grid.png)", ""]
+    credit = region_credit(region_dir)
+    if credit:
+        md += [f"Imagery of the region (in the plots, and behind the frames): {credit}.", ""]
     (out / "report.md").write_text("\n".join(md))
     return metrics

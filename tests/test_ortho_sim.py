@@ -29,7 +29,7 @@ def ortho_world(tmp_path_factory):
     world = root / "world"
     assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", "2", "--seed", "3",
                 "--duration-s", "40", "--fps", "5", "--size", "64", "--extent-m", "120", "--spacing-m", "30",
-                "--quiet"]) == 0
+                "--credit", "PDAL contributors, PDAL/data (CC BY 4.0)", "--quiet"]) == 0
     return world
 
 
@@ -42,6 +42,9 @@ def test_writes_the_documented_raw_formats_and_the_camera(ortho_world):
     assert cams[0].pitch_deg != cams[1].pitch_deg  # each day its own mount pitch
     meta = json.loads((ortho_world / "world.json").read_text())
     assert meta["source"] == "ortho" and meta["route_graph"]["edges"]
+    from strm.report import region_credit
+
+    assert region_credit(ortho_world / "region") == "PDAL contributors, PDAL/data (CC BY 4.0)"
     assert meta["metres_per_pixel"] == pytest.approx(0.3048, rel=1e-3)  # one foot, not one metre
 
 

@@ -52,6 +52,7 @@ def register(subparsers) -> None:
     o.add_argument("--spacing-m", type=float, default=50.0, help="waypoint spacing of the route graph (default 50)")
     o.add_argument("--route", metavar="GEOJSON", help="fly along these LineStrings instead of a graph over the open area")
     o.add_argument("--no-traffic", action="store_true", help="no cars or people")
+    o.add_argument("--credit", help="the image's attribution, kept as region/CREDIT.txt and printed by reports")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=run)
 
@@ -92,5 +93,5 @@ def _simulate_ortho(args: argparse.Namespace) -> dict:
         fps=args.fps or defaults.fps, size=args.size or defaults.size,
         centre=args.centre, extent_m=args.extent_m, altitude_m=args.altitude_m, pitch_deg=args.pitch_deg,
         hfov_deg=args.hfov_deg, speed_mps=args.speed_mps, spacing_m=args.spacing_m, route_geojson=args.route,
-        traffic=not args.no_traffic, progress=not args.quiet)
+        traffic=not args.no_traffic, credit=args.credit, progress=not args.quiet)
     return simulate_ortho(args.world_dir, cfg, overwrite=args.overwrite)

@@ -54,6 +54,7 @@ class OrthoSimConfig:
     region_margin_m: float = 100.0  # base image beyond the driven square
     view_margin_m: float = 300.0  # orthophoto the camera may see beyond the driven square
     traffic: bool = True
+    credit: str | None = None  # written to region/CREDIT.txt; reports print it wherever the image shows
     progress: bool = True
 
 
@@ -137,6 +138,10 @@ def simulate_ortho(world_dir: str | Path, cfg: OrthoSimConfig, overwrite: bool =
     start = time.perf_counter()
     region = load_ortho(cfg.ortho, cfg.centre, cfg.extent_m, cfg.view_margin_m)
     base = write_region(region, cfg.region_margin_m, world_dir / "region")
+    if cfg.credit:
+        from strm.report import CREDIT_FILE
+
+        (world_dir / "region" / CREDIT_FILE).write_text(cfg.credit.strip() + "\n")
     graph_rng = np.random.default_rng([cfg.seed, 3])
     if cfg.route_geojson:
         graph = geojson_graph(cfg.route_geojson, region.from_latlon)
