@@ -98,17 +98,11 @@ class Lookup(NamedTuple):
     by: str  # "mu", or a key of THUMBNAIL_BASELINES
 
 
-def retrieval_map(runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
-                  max_frames: int = 20_000) -> LatentMap:
-    """The retrieval baseline's database: the training frames outside `exclude_drives`, by
-    encoder mu; `nearest` answers the most similar frame's RTK position."""
-    return retrieval_maps(runtime, dataset_path, exclude_drives, max_frames)["retrieval"]
-
-
 def retrieval_maps(runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
                    max_frames: int = 20_000) -> dict[str, LatentMap]:
     """The retrieval baselines' databases over the training frames outside `exclude_drives`:
-    "retrieval" by encoder mu, and one per THUMBNAIL_BASELINES entry by grey thumbnail."""
+    "retrieval" by encoder mu, and one per THUMBNAIL_BASELINES entry by grey thumbnail; each
+    `nearest` answers the most similar frame's RTK position."""
     from strm.data.dataset import DriveDataset
     from strm.map_builder import encode_frames, frames_outside
 
@@ -158,7 +152,7 @@ class DriveResult:
 
 
 def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval_s: float = 1.0,
-                 max_h_acc_m: float = 5.0, retrieval: LatentMap | dict[str, LatentMap] | None = None,
+                 max_h_acc_m: float = 5.0, retrieval: dict[str, LatentMap] | None = None,
                  n_samples: int = 4) -> DriveResult:
     """Feed the drive's video as a continuous stream at `stream_interval_s`; one fix per frame.
 
@@ -179,7 +173,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     untracked = np.full((n, 3), np.nan)
     warming = np.zeros(n, dtype=bool)
     lookups: dict[str, Lookup] = {}
-    databases = {"retrieval": retrieval} if isinstance(retrieval, LatentMap) else dict(retrieval or {})
+    databases = retrieval or {}
     if "retrieval" in databases:
         lookups["retrieval"] = Lookup(databases["retrieval"], 1, "mu")
         if runtime.latent_map is not None and runtime.latent_map.params.descriptor == "mu":

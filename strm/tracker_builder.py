@@ -102,7 +102,8 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
     The camera is the dataset's (its drives' camera.json); the region folder is `region_dir`,
     by default the one the dataset was built from. On the calibration drives the radius is
     fitted, and without `force` the tracker is kept only if it localises them better (AUC at
-    20 m) than the fixes before it; otherwise the bundle is left as it was and None returned."""
+    20 m) than the fixes before it; otherwise the bundle is left without it (the figures go
+    into the latent map's `calibration` as "tracker") and None returned."""
     bundle_dir = Path(bundle_dir)
     with DriveDataset(dataset) as data:
         camera = data.info.camera
@@ -143,9 +144,15 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
                    "untracked_median_m": round(float(np.median(untracked)), 3),
                    "untracked_auc": round(lpc_auc(untracked), 4)}
     calibration["kept"] = bool(force or calibration["tracked_auc"] >= calibration["untracked_auc"])
-    if not calibration["kept"]:  # the camera stays: it is a fact about the drives
+    if not calibration["kept"]:
+        # The camera stays (a fact about the drives), and so does the evidence, beside the latent
+        # map's own calibration: why this bundle has no tracker.
         (bundle_dir / GROUND_MAP_FILE).unlink()
-        write_manifest(bundle_dir, before.model_copy(update={"camera": camera}))
+        update = {"camera": camera}
+        if before.latent_map is not None:
+            update["latent_map"] = before.latent_map.model_copy(
+                update={"calibration": {**before.latent_map.calibration, "tracker": calibration}})
+        write_manifest(bundle_dir, before.model_copy(update=update))
         return None
     spec = TrackerSpec(**{**settings.model_dump(), "radius_scale": scale, "calibration": calibration})
     write_manifest(bundle_dir, read_manifest(bundle_dir).model_copy(update={"tracker": spec}))

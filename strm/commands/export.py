@@ -45,7 +45,9 @@ def run(args: argparse.Namespace) -> int:
     if manifest.tracker is not None:
         mapped += f", tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
     elif spec is not None and args.tracker is None:
-        mapped += (", no tracker (the drives had no camera.json)" if manifest.camera is None else
-                   ", no tracker (it did not beat the fixes without it on the validation drive)")
+        dropped = spec.calibration.get("tracker")
+        mapped += (", no tracker (the drives had no camera.json)" if manifest.camera is None or not dropped else
+                   f", no tracker (on the validation drive it reached AUC {dropped['tracked_auc']:.3f}, the fixes "
+                   f"without it {dropped['untracked_auc']:.3f})")
     print(f"wrote bundle {out} ({model.cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters{mapped})")
     return 0
