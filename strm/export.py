@@ -164,12 +164,14 @@ def export_bundle(
 
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1,
                       latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
-                      tracker: bool | None = None, region_dir: str | Path | None = None) -> tuple[Path, STRM]:
+                      tracker: bool | None = None, region_dir: str | Path | None = None,
+                      map_refine: bool | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
     there) become the bundle's latent map (looked up by `descriptor`), calibrated on the run's
-    validation drive and never holding its test drives. With `tracker` the bundle also gets the
+    validation drive and never holding its test drives; it refines the head's fixes when
+    `map_refine`, or with None when that beats the head there. With `tracker` the bundle also gets the
     region's image as a ground map and the tracker over it (strm.tracker_builder); with None,
     whenever the dataset has a camera model and the tracker beats the fixes before it on the
     validation drive. Returns (bundle_dir, model)."""
@@ -196,7 +198,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             with DriveDataset(data_path) as data:
                 calibration = validation_drives(data, extra)
                 has_camera = data.info.camera is not None
-            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor)
+            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine)
             if tracker or (tracker is None and has_camera):
                 from strm.tracker_builder import add_tracker
 

@@ -84,6 +84,8 @@ class MapSettings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
+    refine: bool = Field(default=True, description="False: the map does not refine the head's fixes (it refined the "
+                                                  "validation drive worse than the head alone) and only seeds the tracker")
     descriptor: Literal["mu", "thumbnail"] = Field(
         default="mu", description="what a mapped frame is looked up by: the encoder's mu, or a grey thumbnail of the "
                                   "frame below its top quarter (strm.runtime.thumbnail)")

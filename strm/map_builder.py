@@ -96,9 +96,10 @@ def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
     return geodesic_distance_m(track.true_lat, track.true_lon, nearest[:, 0], nearest[:, 1])
 
 
-def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapSettings, dict]:
+def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = None) -> tuple[MapSettings, dict]:
     """Pick k and the temperature by the median error over the calibration drives, then the
-    radius scale that puts RADIUS_QUANTILE of them within the reported radius."""
+    radius scale that puts RADIUS_QUANTILE of them within the reported radius. With `refine`
+    None the map refines fixes only if that beats the head's median there."""
     head_errors = np.concatenate([geodesic_distance_m(t.true_lat, t.true_lon, t.lat, t.lon) for t, _ in tracks])
     retrieval_errors = np.concatenate([retrieval_track(t, m) for t, m in tracks])
     tried = {}
@@ -111,14 +112,17 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]]) -> tuple[MapSettings, d
         tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r in runs]))
     (k, temperature), (median, errors, radii) = min(tried.items(), key=lambda kv: kv[1][0])
     scale = float(np.quantile(errors / np.maximum(radii, 1e-6), RADIUS_QUANTILE))
+    head_median = float(np.median(head_errors))
     report = {
         "frames": int(len(errors)),
-        "head_median_m": round(float(np.median(head_errors)), 3),
+        "head_median_m": round(head_median, 3),
         "retrieval_median_m": round(float(np.median(retrieval_errors)), 3),
         "refined_median_m": round(median, 3),
         "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
     }
-    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, "radius_scale": scale}), report
+    refine = median < head_median if refine is None else refine
+    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, "radius_scale": scale,
+                                                  "refine": refine}), report
 
 
 def validation_drives(data: DriveDataset, extra: dict) -> list[str]:
@@ -142,13 +146,15 @@ DESCRIPTORS = ("mu", "thumbnail")
 
 
 def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: Sequence[str] = (),
-                   calibration_drives: Sequence[str] = (), descriptor: str = "auto") -> LatentMapSpec:
+                   calibration_drives: Sequence[str] = (), descriptor: str = "auto",
+                   refine: bool | None = None) -> LatentMapSpec:
     """Write `latent_map.npz` into the bundle and describe it in the manifest.
 
     The map holds every frame of the dataset outside `exclude_drives` (the test drives), looked
     up by `descriptor` ("mu", "thumbnail", or "auto": whichever refines the calibration drives
-    better, mu without one), with its RTK position and heading. With no calibration drive the
-    defaults are kept, and the radius is not fitted."""
+    better, mu without one), with its RTK position and heading. It refines the head's fixes when
+    `refine`, or with None when that beats the head on the calibration drives (otherwise it only
+    seeds a tracker). With no calibration drive the defaults are kept, and the radius is not fitted."""
     bundle_dir = Path(bundle_dir)
     runtime = Runtime(bundle_dir)
     if descriptor not in DESCRIPTORS + ("auto",):
@@ -174,8 +180,10 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
                 folds.append((stream_head(runtime, data, mapped[inside], mu[inside], keys[inside]),
                               LatentMap(keys[~inside], data.lat[mapped[~inside]], data.lon[mapped[~inside]], base)))
             if folds:
-                params, found = calibrate(folds)
+                params, found = calibrate(folds, refine)
                 report.update(found)
+            elif refine is not None:
+                params = params.model_copy(update={"refine": refine})
             fitted[kind] = (keys, params, report)
         kind = min(fitted, key=lambda k: fitted[k][2].get("refined_median_m", 0.0))
         keys, params, report = fitted[kind]

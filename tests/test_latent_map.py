@@ -61,6 +61,33 @@ def test_the_gate_keeps_a_look_alike_place_elsewhere_out():
     assert m.refine(look, *_along_north([50.0]), head_radius_m=20.0) is not None
 
 
+def test_a_map_that_does_not_refine_still_ranks_for_the_tracker():
+    desc = np.stack([_unit([1, 0, 0]), _unit([0, 1, 0]), _unit([0, 0, 1])])
+    lat, lon = _along_north([0.0, 10.0, 20.0])
+    m = LatentMap(desc, lat, lon, MapSettings(refine=False, min_gate_m=100.0), heading=np.array([0.0, 90.0, 180.0]))
+    assert m.refine(_unit([0, 1, 0]), lat[0], lon[0], 5.0) is None
+    assert list(m.ranked(_unit([0, 1, 0.1]), 2)) == [1, 2]
+
+
+def test_calibration_turns_refining_off_where_the_map_is_worse_than_the_head():
+    from strm.map_builder import HeadTrack, calibrate
+
+    rng = np.random.default_rng(3)
+    true_lat, true_lon = _along_north(np.arange(40) * 5.0)
+    queries = rng.standard_normal((40, 8)).astype(np.float32)
+    # The head is exact; the map holds other frames whose look says nothing about their place.
+    exact = HeadTrack(queries, true_lat, true_lon, np.full(40, 2.0), true_lat, true_lon)
+    noise = LatentMap(rng.standard_normal((200, 8)), *_along_north(rng.uniform(0, 200, 200)), MapSettings(min_gate_m=30.0))
+    params, report = calibrate([(exact, noise)])
+    assert not params.refine and report["refined_median_m"] > report["head_median_m"] == 0.0
+    # A map that knows every place (its frames are the queries) refines a head 8 m off.
+    off_lat, off_lon = _along_north(np.arange(40) * 5.0 + 8.0)
+    off = HeadTrack(queries, off_lat, off_lon, np.full(40, 5.0), true_lat, true_lon)
+    params, report = calibrate([(off, LatentMap(queries, true_lat, true_lon, MapSettings()))])
+    assert params.refine and report["refined_median_m"] < 1.0 < report["head_median_m"]
+    assert not calibrate([(off, LatentMap(queries, true_lat, true_lon, MapSettings()))], refine=False)[0].refine
+
+
 def test_k_matches_are_softmax_averaged_by_similarity():
     desc = np.stack([_unit([1, 0]), _unit([1, 0]), _unit([0, 1])])
     lat, lon = _along_north([0.0, 2.0, 1.0])

@@ -18,6 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--map-descriptor", choices=["auto", "mu", "thumbnail"], default="auto",
                    help="what the latent map looks frames up by: the encoder's mu, a grey thumbnail, or (default) "
                         "whichever refines the validation drive better")
+    p.add_argument("--map-refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="refine the head's fixes by the latent map (default: when that beats the head on the "
+                        "validation drive; otherwise the map only seeds the tracker)")
     p.add_argument("--tracker", action=argparse.BooleanOptionalAction, default=None,
                    help="track fixes over the region's image (default: when the drives had a camera.json and it "
                         "localises the validation drive better than the fixes without it)")
@@ -35,13 +38,14 @@ def run(args: argparse.Namespace) -> int:
                                        latent_map=not args.no_latent_map, dataset=args.dataset,
                                        descriptor=args.map_descriptor,
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
-                                       region_dir=args.region)
+                                       region_dir=args.region, map_refine=args.map_refine)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
     manifest = read_manifest(out)
     spec = manifest.latent_map
-    mapped = f", latent map of {spec.frames} frames ({spec.descriptor})" if spec else ", no latent map"
+    mapped = (f", latent map of {spec.frames} frames ({spec.descriptor}{'' if spec.refine else ', not refining'})"
+              if spec else ", no latent map")
     if manifest.tracker is not None:
         mapped += f", tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
     elif spec is not None and args.tracker is None:

@@ -158,7 +158,10 @@ class LatentMap:
 
     def refine(self, mu: np.ndarray, lat: float, lon: float, head_radius_m: float,
                sims: np.ndarray | None = None) -> RefinedFix | None:
-        """The head's fix (lat, lon, reported radius) refined by the frames around it."""
+        """The head's fix (lat, lon, reported radius) refined by the frames around it; None when no
+        mapped frame is near, or when this map does not refine (`params.refine` False)."""
+        if not self.params.refine:
+            return None
         match = self.search(mu, lat, lon, self.gate_m(head_radius_m), sims)
         if match is None:
             return None
