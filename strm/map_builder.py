@@ -16,6 +16,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from strm.data.dataset import DriveDataset
+from strm.evaluate import lpc_auc
 from strm.manifest import LatentMapSpec, MapSettings, read_manifest, sha256_file, write_manifest
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
@@ -118,6 +119,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         "head_median_m": round(head_median, 3),
         "retrieval_median_m": round(float(np.median(retrieval_errors)), 3),
         "refined_median_m": round(median, 3),
+        "refined_auc": round(lpc_auc(errors), 4),
         "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
     }
     refine = median < head_median if refine is None else refine
@@ -152,7 +154,7 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
 
     The map holds every frame of the dataset outside `exclude_drives` (the test drives), looked
     up by `descriptor` ("mu", "thumbnail", or "auto": whichever refines the calibration drives
-    better, mu without one), with its RTK position and heading. It refines the head's fixes when
+    better by the AUC, mu without one), with its RTK position and heading. It refines the head's fixes when
     `refine`, or with None when that beats the head on the calibration drives (otherwise it only
     seeds a tracker). With no calibration drive the defaults are kept, and the radius is not fitted."""
     bundle_dir = Path(bundle_dir)
@@ -185,10 +187,13 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
             elif refine is not None:
                 params = params.model_copy(update={"refine": refine})
             fitted[kind] = (keys, params, report)
-        kind = min(fitted, key=lambda k: fitted[k][2].get("refined_median_m", 0.0))
+        # By the AUC rather than the median: a descriptor whose lookups jump now and then to a
+        # look-alike place can have the better median and the worse fixes.
+        kind = max(fitted, key=lambda k: fitted[k][2].get("refined_auc", 0.0))
         keys, params, report = fitted[kind]
         if len(fitted) > 1:
-            report["descriptors_tried"] = {k: v[2].get("refined_median_m") for k, v in fitted.items()}
+            report["descriptors_tried"] = {k: {"refined_median_m": v[2].get("refined_median_m"),
+                                               "refined_auc": v[2].get("refined_auc")} for k, v in fitted.items()}
         latent_map = LatentMap(keys, data.lat[mapped], data.lon[mapped], params, heading)
     return attach_latent_map(bundle_dir, latent_map, report)
 

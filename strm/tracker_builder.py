@@ -16,6 +16,7 @@ import numpy as np
 
 from strm.data.dataset import DriveDataset
 from strm.errors import DataFormatError
+from strm.evaluate import lpc_auc
 from strm.manifest import GroundMapSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file, write_manifest
 from strm.map_builder import MAP_FILE, frames_outside
 from strm.runtime import Runtime, StreamLocalizer
@@ -132,8 +133,6 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
             runs.append((name, track_drive(runtime, data, inside, latent_map, tracker)))
     if not runs:
         return read_manifest(bundle_dir).tracker
-    from strm.evaluate import lpc_auc
-
     joined = {key: np.concatenate([r[key] for _, r in runs]) for key in runs[0][1]}
     ok = np.isfinite(joined["errors"])
     errors, untracked = joined["errors"][ok], joined["untracked_errors"][ok]
