@@ -119,6 +119,41 @@ class Camera:
         self.rows = rows
         self.sky_mix = np.clip((self.horizon - rows) / self.horizon, 0, 1)  # 0 at horizon, 1 at top
         self._col_offset = np.arange(width)[:, None] * (4 * height + 16)
+        # The ground is drawn from where each pixel's ray meets it exactly, filtered to the pixel's
+        # footprint: sampling it at the ray caster's distance steps would draw rings of constant
+        # distance, which follow the camera and tell a lookup where it is better than the scene does.
+        import cv2
+
+        levels = [world.top.astype(np.float32)]
+        while len(levels) < 6 and min(levels[-1].shape[:2]) > 8:
+            levels.append(cv2.pyrDown(levels[-1]))
+        self._ground_levels = levels
+        below = np.maximum(rows - self.horizon, 1e-3)  # rows below the horizon
+        self._ground_depth = self.f * self.cam_z / below  # (H,) perpendicular distance of the ground at each row
+        footprint = np.sqrt(self._ground_depth / self.f * self._ground_depth ** 2 / (self.f * self.cam_z))
+        self._ground_level = np.clip(np.floor(np.log2(np.maximum(footprint / world.res, 1.0))), 0,
+                                     len(levels) - 1).astype(np.int64)
+
+    def _ground_colour(self, x: float, y: float, ang: np.ndarray, look: "Appearance") -> np.ndarray:
+        """(W, H, 3) the ground texture where each pixel's ray meets flat ground (rows below the
+        horizon), bilinear from the pyramid level of the pixel's footprint, in the day's season."""
+        import cv2
+
+        wd = self.world
+        along = self._ground_depth[None, :] / self.cos_off[:, None]  # (W, H) distance along each ray
+        gx = x + np.sin(ang)[:, None] * along
+        gy = y + np.cos(ang)[:, None] * along
+        out = np.empty((self.w, self.h, 3), np.float32)
+        for level in np.unique(self._ground_level):
+            rows = np.flatnonzero(self._ground_level == level)
+            scale = 1.0 / (wd.res * 2 ** level)
+            mx = (gx[:, rows] * scale - 0.5).astype(np.float32)
+            my = ((wd.size_m - gy[:, rows]) * scale - 0.5).astype(np.float32)
+            out[:, rows] = cv2.remap(self._ground_levels[level], mx, my, cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        green = (out[..., 1] > 1.1 * out[..., 0]) & (out[..., 1] > 1.1 * out[..., 2])
+        out[green] *= look.season.astype(np.float32)
+        return out
 
     @property
     def model(self) -> CameraModel:
@@ -175,8 +210,13 @@ class Camera:
         z_pix = self.cam_z + (self.horizon - self.rows[None, :]) * d_pix / self.f
         h_pix = hgt[cols, s_idx]
         k_pix = kind[cols, s_idx]
-        wall = z_pix < h_pix - 0.05
+        # A wall needs height: at ground level a sample just past the ground point (the distance
+        # steps are coarse) would otherwise count as a wall of the cell's empty facade colour.
+        wall = (z_pix < h_pix - 0.05) & (h_pix > 0.05)
         colour = np.where(wall[..., None], fac[cols, s_idx], top[cols, s_idx])
+        ground = ~wall & ~sky & (h_pix < 0.05) & (self.rows[None, :] > self.horizon)
+        if ground.any():
+            colour[ground] = self._ground_colour(x, y, ang, look)[ground]
 
         # Walls: windows in rows of floors, and sun/shade by which face the ray entered.
         built = wall & ((k_pix == BUILDING) | (k_pix == LANDMARK))
