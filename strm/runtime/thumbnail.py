@@ -17,6 +17,11 @@ GROUND_SKIP_TOP = 0.25  # the latent map's thumbnails and the "thumbnail (ground
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
+def luma(pixels: np.ndarray) -> np.ndarray:
+    """Encoder input (..., 3, h, w) in [0, 1] -> grey (..., h, w) in [0, 1] (ITU-R BT.601 weights)."""
+    return np.einsum("...chw,c->...hw", np.asarray(pixels, np.float32), _LUMA)
+
+
 def _layout(h: int, w: int, skip_top: float) -> tuple[int, int]:
     """(rows dropped from the top, thumbnail rows) for an h x w frame."""
     top = int(round(h * skip_top))
@@ -31,7 +36,7 @@ def thumbnails(pixels: np.ndarray, skip_top: float = 0.0) -> np.ndarray:
     """(N, 3, h, w) float32 -> (N, thumbnail_dim(h, w, skip_top)) float32 unit rows."""
     pixels = np.asarray(pixels, np.float32)
     n, _, h, w = pixels.shape
-    grey = np.einsum("nchw,c->nhw", pixels, _LUMA)
+    grey = luma(pixels)
     top, rows = _layout(h, w, skip_top)
     out = np.empty((n, rows * WIDTH), np.float32)
     for i in range(n):

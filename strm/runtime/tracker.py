@@ -32,9 +32,9 @@ from strm.runtime.camera import CameraGeometry
 from strm.runtime.geo import CEP68_PER_SIGMA
 from strm.runtime.ground_map import COARSE_FACTOR, GroundMap, local_contrast
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.thumbnail import luma
 
 PITCH_BIN_DEG = 0.5  # the measurement's pitch resolution; offsets are precomputed per bin
-_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 X, Y, HEADING, PITCH, SPEED = range(5)
 
 
@@ -146,7 +146,7 @@ class Tracker:
         at level 0 and at the coarse level 1 (as the ground map's levels)."""
         if pixels.shape[1:] != (self.camera.height, self.camera.width):
             raise ValueError(f"frame is {pixels.shape[1:]}, the tracker's camera {self.camera.height}x{self.camera.width}")
-        grey = np.einsum("chw,c->hw", pixels, _LUMA) * np.float32(255.0)
+        grey = luma(pixels) * np.float32(255.0)
         sigma = self.settings.lcn_sigma_px
         coarse = cv2.GaussianBlur(grey, (0, 0), sigma * (COARSE_FACTOR - 1))
         out = []
