@@ -20,6 +20,7 @@ import redis
 
 from service_support import CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle, offline_fixes
 from strm_client import Client, Frame, StreamError
+from strm_client._resume import stream_status
 from strm_client._protos import localizer_pb2 as lpb
 from strm_client._protos import localizer_pb2_grpc as lgrpc
 from strm_client.aio import AsyncClient
@@ -127,6 +128,38 @@ def test_a_non_retryable_error_is_raised(scripted):
         with Client(f"127.0.0.1:{port}") as client, pytest.raises(StreamError) as err:
             list(client.stream(iter(_frames(3))))
         assert err.value.code == "PERMISSION_DENIED"
+    finally:
+        server.stop(0)
+
+
+def test_only_the_aio_write_race_counts_as_a_dropped_stream():
+    # grpc/grpc#36066: a write racing the server's trailers surfaces as INTERNAL from Core
+    race = 'UNKNOWN:Error received from peer {grpc_message:"Failed \\"execute_batch\\": (SendMessageOperation,)"}'
+    assert stream_status("INTERNAL", "Internal error from Core", race)[0] == "UNAVAILABLE"
+    assert stream_status("INTERNAL", "model crashed", "UNKNOWN:Error received from peer")[0] == "INTERNAL"
+    assert stream_status("PERMISSION_DENIED", "no", race) == ("PERMISSION_DENIED", "no")
+
+
+def test_the_async_client_raises_a_servers_internal_error():
+    class Broken(lgrpc.LocalizerServicer):
+        def StreamLocalize(self, request_iterator, context):
+            for _ in request_iterator:  # read to the half-close: no write can race the trailers
+                pass
+            context.abort(grpc.StatusCode.INTERNAL, "the model crashed")
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    lgrpc.add_LocalizerServicer_to_server(Broken(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+
+    async def go():
+        async with AsyncClient(f"127.0.0.1:{port}") as client:
+            return [r async for r in client.stream(_frames(3), reconnect_timeout_s=2.0)]
+
+    try:
+        with pytest.raises(StreamError) as err:
+            asyncio.run(go())
+        assert err.value.code == "INTERNAL" and "the model crashed" in str(err.value)
     finally:
         server.stop(0)
 

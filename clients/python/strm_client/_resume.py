@@ -25,11 +25,24 @@ from strm_client.frames import JPEG, PNG, RAW_RGB, Frame
 from strm_client.types import ABORTED, NOT_FOUND, RESOURCE_EXHAUSTED, UNAVAILABLE, FrameResult
 
 # Stream-level gRPC status codes after which the client reconnects and resumes.
-RETRYABLE = frozenset({"UNAVAILABLE", "ABORTED", "RESOURCE_EXHAUSTED", "INTERNAL_CONNECTION"})
+RETRYABLE = frozenset({"UNAVAILABLE", "ABORTED", "RESOURCE_EXHAUSTED"})
 # Per-frame codes meaning "not processed here; resend after reconnecting".
 _RESEND_CODES = frozenset({UNAVAILABLE, ABORTED})
 _ENCODING_PB = {JPEG: lpb.IMAGE_ENCODING_JPEG, PNG: lpb.IMAGE_ENCODING_PNG, RAW_RGB: lpb.IMAGE_ENCODING_RAW_RGB}
 _GMP_MODE_PB = {"never": lpb.GMP_MODE_NEVER, "every_n": lpb.GMP_MODE_EVERY_N, "on_request": lpb.GMP_MODE_ON_REQUEST}
+
+
+def stream_status(code: str, details: str, debug: str = "") -> tuple[str, str]:
+    """The status a failed stream attempt ended with, as (code name, details).
+
+    grpc.aio reports a request write that loses the race with the server's trailers as
+    INTERNAL "Internal error from Core" (debug string: a failed SendMessageOperation batch),
+    overwriting the status the server sent (grpc/grpc#36066). The server has ended the stream
+    then, so it is treated as a dropped stream: the resume resends what is unanswered, and a
+    server that really refuses says so again on the next attempt."""
+    if code == "INTERNAL" and "SendMessageOperation" in debug:
+        return "UNAVAILABLE", "the server ended the stream while a frame was being written"
+    return code, details
 
 
 class StreamError(RuntimeError):

@@ -23,7 +23,8 @@ from strm_client._protos import localizer_pb2 as lpb
 from strm_client._protos import localizer_pb2_grpc as lgrpc
 from strm_client._protos import model_registry_pb2 as rpb
 from strm_client._protos import model_registry_pb2_grpc as rgrpc
-from strm_client._resume import Backoff, ResumeState, StreamError, StreamOptions, frame_pb, policy_pb, prior_pb
+from strm_client._resume import (Backoff, ResumeState, StreamError, StreamOptions, frame_pb, policy_pb, prior_pb,
+                                  stream_status)
 from strm_client.client import CHANNEL_OPTIONS, Event, _Targets, api_key_from_env
 from strm_client.frames import JPEG, frames_of, to_frame
 from strm_client.types import FrameResult, Model
@@ -116,7 +117,7 @@ class AsyncFixStream:
                     return
                 code, details = "UNAVAILABLE", "the server ended the stream early"
             except grpc.aio.AioRpcError as exc:
-                code, details = exc.code().name, exc.details() or ""
+                code, details = stream_status(exc.code().name, exc.details() or "", exc.debug_error_string() or "")
             finally:
                 async with self._cond:
                     attempt["dead"] = True
