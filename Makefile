@@ -19,6 +19,7 @@ demo: $(STAMP)
 	$(BIN)/strm demo
 
 test: $(STAMP)
+	scripts/test-prereqs.sh
 	$(BIN)/python -m pytest -q
 
 # Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~70 s on an idle 2-core VM.
