@@ -8,6 +8,8 @@ Dependencies point one way: strm <- model_registry <- service. The bundle manife
 is `strm.manifest.BundleManifest`; see docs/bundle-format.md.
 """
 
+from pathlib import Path
+
 from model_registry.cache import CacheStats, ModelCache
 from model_registry.index import TileIndex
 from model_registry.records import ChangeEvent, ModelRecord
@@ -18,8 +20,11 @@ from model_registry.versions import LATEST, PRODUCTION, parse_ref
 from strm.errors import BundleError, ModelNotFound, NoModelForPosition, ValidationFailed, VersionExists
 from strm.manifest import BundleManifest
 
+# The one default registry location: `strm models` and `strm serve` both use it (or STRM_REGISTRY_ROOT).
+DEFAULT_REGISTRY_ROOT = Path(".strm-registry")
+
 __all__ = [
-    "LATEST", "PRODUCTION", "BundleError", "BundleManifest", "CacheStats", "ChangeEvent", "ContentStore", "GCReport",
+    "DEFAULT_REGISTRY_ROOT", "LATEST", "PRODUCTION", "BundleError", "BundleManifest", "CacheStats", "ChangeEvent", "ContentStore", "GCReport",
     "ModelCache", "ModelNotFound", "ModelRecord", "NoModelForPosition", "Registry", "TileIndex", "UploadLimits",
     "ValidationFailed", "VersionExists", "parse_ref",
 ]

@@ -17,6 +17,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from model_registry import DEFAULT_REGISTRY_ROOT
+
 Scope = Literal["localize", "admin"]
 
 
@@ -64,7 +66,7 @@ class ServiceSettings(BaseSettings):
     shutdown_grace_s: float = Field(10.0, ge=0)
 
     # -- registry (model_registry.Registry)
-    registry_root: Path = Path("artifacts/registry")
+    registry_root: Path = DEFAULT_REGISTRY_ROOT
     registry_catalog: Literal["sqlite", "redis"] = "sqlite"
     registry_redis_url: str | None = None
     model_cache_bytes: int = Field(2 << 30, gt=0)

@@ -85,3 +85,23 @@ def test_schema_describes_every_manifest_field(bundles):  # noqa: F811
 def test_schema_command_prints_it(capsys):
     assert main(["models", "schema"]) == 0
     assert json.loads(capsys.readouterr().out) == manifest_schema()
+
+
+def test_models_and_serve_share_one_default_registry(bundles, tmp_path, monkeypatch, capsys):  # noqa: F811
+    # a bundle uploaded with no --registry is what `strm serve`, also given none, loads
+    from model_registry import Registry
+    from service.settings import ServiceSettings
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("STRM_REGISTRY_ROOT", raising=False)
+    assert main(["models", "upload", str(bundles.make("munich", 1, CITY))]) == 0
+    capsys.readouterr()
+    served_root = ServiceSettings().registry_root
+    reg = Registry(served_root)
+    try:
+        assert [r.ref for r in reg.list()] == ["munich@1"]
+    finally:
+        reg.close()
+    monkeypatch.setenv("STRM_REGISTRY_ROOT", str(tmp_path / "elsewhere"))
+    assert main(["models", "list"]) == 0 and "munich" not in capsys.readouterr().out
+    assert ServiceSettings().registry_root == tmp_path / "elsewhere"

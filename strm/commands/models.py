@@ -1,7 +1,7 @@
 """strm models upload|list|show|resolve|alias|retire|delete|gc|schema
 
-Works against a local registry directory (`--registry DIR`, default $STRM_REGISTRY_DIR or
-./.strm-registry) with its SQLite catalog, or the shared Redis catalog (`--catalog redis`),
+Works against a local registry directory (`--registry DIR`, default $STRM_REGISTRY_ROOT or
+./.strm-registry, the same one `strm serve` reads) with its SQLite catalog, or the shared Redis catalog (`--catalog redis`),
 or against a running service (`--server URL`, its REST address, with `--api-key KEY`,
 default $STRM_API_KEY: `localize` scope to read, `admin` to upload, alias and delete).
 
@@ -20,9 +20,6 @@ import os
 import sys
 from typing import Any, Protocol, Sequence
 
-DEFAULT_REGISTRY_DIR = ".strm-registry"
-
-
 class RegistryTarget(Protocol):
     def upload(self, bundle_path: str, aliases: Sequence[str] = ()) -> Any: ...
     def list(self, name: str | None = None, include_retired: bool = False) -> list: ...
@@ -37,8 +34,10 @@ class RegistryTarget(Protocol):
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("models", help="the model registry: upload, list, show, resolve, alias, delete")
-    p.add_argument("--registry", default=os.environ.get("STRM_REGISTRY_DIR", DEFAULT_REGISTRY_DIR),
-                   help="registry directory (default: $STRM_REGISTRY_DIR or ./.strm-registry)")
+    from model_registry import DEFAULT_REGISTRY_ROOT
+
+    p.add_argument("--registry", default=os.environ.get("STRM_REGISTRY_ROOT", str(DEFAULT_REGISTRY_ROOT)),
+                   help=f"registry directory (default: $STRM_REGISTRY_ROOT or ./{DEFAULT_REGISTRY_ROOT}, as for strm serve)")
     p.add_argument("--catalog", choices=("sqlite", "redis"), default=os.environ.get("STRM_REGISTRY_CATALOG", "sqlite"),
                    help="catalog backend (default: sqlite, in the registry directory)")
     p.add_argument("--redis-url", default=os.environ.get("STRM_REDIS_URL"), help="Redis URL for --catalog redis")
