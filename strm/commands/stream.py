@@ -29,7 +29,7 @@ def register(subparsers) -> None:
     p.add_argument("--model", help="pin a model: name, name@version or name@alias")
     p.add_argument("--gpx", metavar="OUT.gpx", help="write the track as GPX")
     p.add_argument("--geojson", metavar="OUT.json", help="write the track as GeoJSON")
-    p.add_argument("--every-s", type=float, default=1.0, help="seconds of video between streamed frames (default 1; 0 = all)")
+    p.add_argument("--every-s", type=float, default=1.0, help="stream the frame nearest each multiple of this many seconds from the first (default 1; 0 = all)")
     p.add_argument("--start-time", type=float, help="unix time of the video's first frame (default: now)")
     p.add_argument("--api-key", help="API key (default: $STRM_API_KEY)")
     p.add_argument("--print-every", type=int, default=0, metavar="N", help="also print every N-th fix as a line")
@@ -64,15 +64,11 @@ def drive_frames(folder, every_s: float | None):
     import numpy as np
 
     from strm.data.drive import iter_frames, load_drive
-    from strm_client.frames import Frame, encode_rgb
+    from strm_client.frames import Frame, encode_rgb, nearest_to_grid
 
     drive = load_drive(folder)
     times = drive.frame_times
-    keep, last = [], None
-    for i, t in enumerate(times):
-        if not every_s or last is None or t - last >= every_s - 1e-6:
-            keep.append(i)
-            last = t
+    keep = [i for _, i in nearest_to_grid(((float(t), i) for i, t in enumerate(times)), every_s)]
     for i, rgb in iter_frames(drive.video, np.asarray(keep)):
         data, enc, w, h = encode_rgb(rgb)
         yield Frame(float(times[i]), data, enc, w, h)

@@ -7,12 +7,14 @@ on arrival), where an image is JPEG/PNG bytes or a uint8 RGB numpy array (HxWx3)
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, TypeVar
 
 JPEG, PNG, RAW_RGB = "jpeg", "png", "raw_rgb"
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -66,29 +68,63 @@ def to_frame(item: Any, encoding: str = JPEG) -> Frame:
     return Frame(float(t), data, enc, w, h)
 
 
+def nearest_to_grid(items: Iterable[tuple[float, T]], every_s: float | None) -> Iterator[tuple[float, T]]:
+    """Of time-ordered `(t, item)` pairs, the one nearest each grid time t0 + k * every_s between
+    the first item's time t0 and the last's, each item at most once and in order; all of them
+    when `every_s` is falsy. Grid times inside a gap of the stream get no item.
+
+    Real frame times jitter (0.492-0.510 s apart in a 2 fps drive), so a rule like "keep a
+    frame once every_s has passed since the last kept one" drifts and skips grid times.
+    Deciding a grid time needs the first item after it: one item of lookahead."""
+    if not every_s:
+        yield from items
+        return
+    t0: float | None = None
+    k = 0  # index of the next grid time to fill
+    before: tuple[float, T] | None = None  # the latest item before that grid time, not yet given out
+    for t, item in items:
+        if t0 is None:
+            t0 = t
+        grid = t0 + k * every_s
+        if t < grid:
+            before = (t, item)
+            continue
+        if before is not None and grid - before[0] < t - grid:
+            yield before
+            k += 1
+        before = None
+        if t < t0 + k * every_s:
+            before = (t, item)
+            continue
+        k = int(math.floor((t - t0) / every_s + 1e-9))  # the latest grid time at or before t
+        yield t, item
+        k += 1
+
+
 def video_frames(path: str | Path, every_s: float | None = None, start_time: float | None = None,
                  encoding: str = JPEG, fps: float | None = None) -> Iterator[Frame]:
     """Frames of a video file, timestamped `start_time` (default: now) + the container's presentation time.
 
-    `every_s` keeps one frame per that many seconds of video; `fps` overrides the container's rate."""
+    `every_s` keeps the frame nearest each multiple of that many seconds (nearest_to_grid); `fps`
+    overrides the container's rate."""
     import cv2
 
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise FileNotFoundError(f"{path}: opencv cannot open this video")
     t0 = time.time() if start_time is None else float(start_time)
-    last = None
-    i = 0
-    try:
+
+    def decoded() -> Iterator[tuple[float, Any]]:
+        i = 0
         while True:
             ok, bgr = cap.read()
             if not ok:
                 return
-            pts = i / fps if fps else cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            yield (i / fps if fps else cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0), bgr
             i += 1
-            if every_s and last is not None and pts - last < every_s - 1e-6:
-                continue
-            last = pts
+
+    try:
+        for pts, bgr in nearest_to_grid(decoded(), every_s):
             data, enc, w, h = encode_rgb(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), encoding)
             yield Frame(t0 + pts, data, enc, w, h)
     finally:
@@ -115,18 +151,18 @@ def camera_frames(index: int, every_s: float | None = None, encoding: str = JPEG
     cap = cv2.VideoCapture(int(index))
     if not cap.isOpened():
         raise RuntimeError(f"camera {index} cannot be opened")
-    last = None
-    n = 0
-    try:
-        while max_frames is None or n < max_frames:
+
+    def captured() -> Iterator[tuple[float, Any]]:
+        while True:
             ok, bgr = cap.read()
             if not ok:
                 return
-            t = time.time()
-            if every_s and last is not None and t - last < every_s:
-                continue
-            last = t
-            n += 1
+            yield time.time(), bgr
+
+    try:
+        for n, (t, bgr) in enumerate(nearest_to_grid(captured(), every_s)):
+            if max_frames is not None and n >= max_frames:
+                return
             data, enc, w, h = encode_rgb(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), encoding)
             yield Frame(t, data, enc, w, h)
     finally:
