@@ -301,11 +301,9 @@ def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Pat
 
 
 def _progress(items: Iterable, desc: str, enabled: bool):
-    if not enabled:
-        return items
-    from tqdm import tqdm
+    from strm.progress import progress_bar
 
-    return tqdm(items, desc=desc, leave=False)
+    return progress_bar(items, enabled=enabled, desc=desc, leave=False)
 
 
 def pooled(results: Sequence[DriveResult], attr: str = "error_m") -> np.ndarray:

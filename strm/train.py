@@ -21,7 +21,7 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
-from tqdm import tqdm
+from strm.progress import progress_bar
 
 from strm.checkpoint import load_checkpoint, save_checkpoint
 from strm.data.dataset import DriveDataset
@@ -313,7 +313,7 @@ def train(cfg: TrainConfig) -> dict:
             if sampler is not None:
                 sampler.set_epoch(epoch)
             ddp_model.train()
-            bar = tqdm(loader, desc=f"epoch {epoch}", disable=not d.main, leave=False, dynamic_ncols=True)
+            bar = progress_bar(loader, desc=f"epoch {epoch}", enabled=d.main, leave=False, dynamic_ncols=True)
             sums = {"total": 0.0, "recon": 0.0, "kl": 0.0, "coord": 0.0, "accuracy_nll": 0.0}
             batches = 0
             for batch in bar:

@@ -193,7 +193,7 @@ def build_dataset(region_dir: str | Path, drive_dirs: Sequence[str | Path], out:
                   cfg: BuildConfig = BuildConfig()) -> BuildSummary:
     import cv2
     import h5py
-    from tqdm import tqdm
+    from strm.progress import progress_bar
 
     out = Path(out)
     base = load_base_image(region_dir)
@@ -216,8 +216,8 @@ def build_dataset(region_dir: str | Path, drive_dirs: Sequence[str | Path], out:
     try:
         with h5py.File(tmp, "w") as f:
             ds = _create_datasets(f, cfg)
-            bar = tqdm(total=sum(len(s.t) for s in selections), unit="frame", desc="dataset build",
-                       disable=not cfg.progress)
+            bar = progress_bar(total=sum(len(s.t) for s in selections), unit="frame", desc="dataset build",
+                               enabled=cfg.progress)
             for drive_id, (drive, sel, summ) in enumerate(zip(drives, selections, summaries)):
                 batch: dict[str, list] = {k: [] for k in ds}
                 for j, (frame_no, rgb) in enumerate(iter_frames(drive.video, sel.frame_index)):

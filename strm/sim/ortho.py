@@ -86,7 +86,7 @@ def _ou(rng: np.random.Generator, n: int, dt: float, sigma: float, tau_s: float)
 
 
 def simulate_ortho_drive(region: OrthoRegion, graph, index: int, folder: Path, cfg: OrthoSimConfig) -> dict:
-    from tqdm import tqdm
+    from strm.progress import progress_bar
 
     rng = np.random.default_rng([cfg.seed, index, 7])
     folder.mkdir(parents=True, exist_ok=True)
@@ -117,8 +117,8 @@ def simulate_ortho_drive(region: OrthoRegion, graph, index: int, folder: Path, c
     renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, camera, day, movers,
                               np.random.default_rng([cfg.seed, index, 17]))
     with VideoWriter(folder / VIDEO_NAME, cfg.fps, cfg.size) as video:
-        for i in tqdm(range(n_frames), desc=f"render {folder.name}", unit="frame", disable=not cfg.progress,
-                      leave=False):
+        for i in progress_bar(range(n_frames), desc=f"render {folder.name}", unit="frame", enabled=cfg.progress,
+                              leave=False):
             video.write(renderer.render(float(fx[i]), float(fy[i]), float(fh[i]), float(pitch[i]),
                                         float(altitude[i]), float(frame_rel[i])))
     write_frames_csv(folder / "frames.csv", t0 + frame_rel)

@@ -93,7 +93,7 @@ def write_region(world: World, geo: GeoRef, region_dir: Path) -> Path:
 def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: SimConfig,
                    preset: Preset) -> dict:
     """Render one drive and write its raw logs; returns a description for world.json."""
-    from tqdm import tqdm
+    from strm.progress import progress_bar
 
     rng = np.random.default_rng([cfg.seed, index, 7])
     duration = cfg.duration_s or preset.duration_s
@@ -125,8 +125,8 @@ def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: Sim
     camera = Camera(world, cfg.size[0], cfg.size[1])
     noise_rng = np.random.default_rng([cfg.seed, index, 13])
     with VideoWriter(folder / VIDEO_NAME, fps, cfg.size) as video:
-        for i in tqdm(range(n_frames), desc=f"render {folder.name}", unit="frame", disable=not cfg.progress,
-                      leave=False):
+        for i in progress_bar(range(n_frames), desc=f"render {folder.name}", unit="frame", enabled=cfg.progress,
+                              leave=False):
             video.write(camera.render(float(fx[i]), float(fy[i]), float(fh[i]), look, movers,
                                       float(frame_rel[i]), noise_rng))
     write_frames_csv(folder / "frames.csv", t0 + frame_rel)
