@@ -39,36 +39,69 @@ class DemoConfig:
     duration_s: float = 300.0
     size: int = 64  # rendered video, FPP and GMP side
     seed: int = 0
-    epochs: int | None = None  # None: the smoke preset's 15
+    epochs: int | None = None  # at most; None: the smoke preset's 15
+    # Training stops at this budget once min_epochs are done, so a loaded machine gets a
+    # somewhat weaker model instead of a demo that takes several times as long.
+    train_budget_s: float = 120.0
+    min_epochs: int = 5
     stream_interval_s: float = 1.0
     t_max_m: float = 20.0
 
     @classmethod
     def quick(cls) -> "DemoConfig":
         """A minute-scale variant for tests: three 90 s days, two epochs."""
-        return cls(drives=3, duration_s=90.0, epochs=2)
+        return cls(drives=3, duration_s=90.0, epochs=2, min_epochs=2)
+
+    def estimates_s(self) -> dict[str, float]:
+        """Seconds per stage on an idle 2-core machine (measured for the default configuration,
+        scaled by the frames each stage handles); the printed estimate also scales by the load."""
+        days = self.drives * self.duration_s / (6 * 300.0)
+        held_out = self.duration_s / 300.0
+        return {"simulate": 20.0 * days, "dataset": 4.0 * days, "train": self.train_budget_s + 10.0,
+                "export": 12.0, "evaluate": 4.0 * held_out, "serve": 2.0, "upload": 2.0, "stream": 1.0 * held_out}
 
     def key(self) -> str:
         blob = json.dumps({**asdict(self), "v": CACHE_VERSION}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-class Steps:
-    """Timing and cache bookkeeping for the printed log."""
+def load_factor() -> float:
+    """How many times slower than idle this machine runs now (1-minute load over its cores)."""
+    try:
+        return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
+    except OSError:
+        return 1.0
 
-    def __init__(self, say):
-        self.say = say
+
+class Steps:
+    """Timing, estimates and cache bookkeeping for the printed log."""
+
+    def __init__(self, console, estimates_s: dict[str, float]):
+        self.console = console
+        self.say = console.print
+        self.estimates_s = estimates_s
         self.times: dict[str, float] = {}
         self.cached: list[str] = []
 
-    def run(self, name: str, done_marker: Path | None, fn):
+    def run(self, name: str, done_marker: Path | None, fn, estimate: str | None = None, spinner: bool = False):
+        """Run one stage: `estimate` names its entry in estimates_s; `spinner` shows a live
+        status for a stage that draws no progress bar of its own."""
         if done_marker is not None and done_marker.exists():
             self.cached.append(name)
             self.say(f"[dim]· {name}: cached ({done_marker.parent})[/dim]")
             return None
-        self.say(f"[bold cyan]▶ {name}[/bold cyan]")
+        note = ""
+        if estimate is not None:
+            load = 1.0 if estimate == "train" else load_factor()  # training runs to its time budget
+            seconds = self.estimates_s[estimate] * load
+            note = f" [dim](est. {seconds:.0f} s{f' at load ×{load:.1f}' if load > 1.2 else ''})[/dim]"
+        self.say(f"[bold cyan]▶ {name}[/bold cyan]{note}")
         t0 = time.perf_counter()
-        out = fn()
+        if spinner and self.console.is_terminal:
+            with self.console.status(name):
+                out = fn()
+        else:
+            out = fn()
         self.times[name] = time.perf_counter() - t0
         if done_marker is not None:
             done_marker.write_text(json.dumps({"seconds": self.times[name]}))
@@ -85,7 +118,7 @@ def simulate_world(cfg: DemoConfig, world: Path) -> None:
     if world.exists():
         shutil.rmtree(world)
     simulate(world, SimConfig(preset="tiny", drives=cfg.drives, seed=cfg.seed, duration_s=cfg.duration_s,
-                              size=(cfg.size, cfg.size), progress=False), overwrite=True)
+                              size=(cfg.size, cfg.size)), overwrite=True)
 
 
 def build(cfg: DemoConfig, world: Path, dataset: Path) -> None:
@@ -93,7 +126,7 @@ def build(cfg: DemoConfig, world: Path, dataset: Path) -> None:
 
     drives = sorted((world / "drives").iterdir())
     build_dataset(world / "region", drives, dataset,
-                  BuildConfig(fpp_size=(cfg.size, cfg.size), gmp_size_px=cfg.size, progress=False)).render()
+                  BuildConfig(fpp_size=(cfg.size, cfg.size), gmp_size_px=cfg.size)).render()
 
 
 def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, held_out: str) -> None:
@@ -102,7 +135,7 @@ def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, held_out: str) ->
     if run_dir.exists():
         shutil.rmtree(run_dir)
     train(TrainConfig(dataset=str(dataset), out=str(run_dir), preset="smoke", test_drives=[held_out], seed=cfg.seed,
-                      max_epochs=cfg.epochs))
+                      max_epochs=cfg.epochs, max_minutes=cfg.train_budget_s / 60.0, min_epochs=cfg.min_epochs))
 
 
 def export(run_dir: Path, bundle: Path, region_dir: Path) -> None:
@@ -225,16 +258,19 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     (root / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     world, dataset, run_dir, bundle = root / "world", root / "dataset.h5", root / "run", root / "bundle"
     report = Path(out) if out else root / "report"
-    steps = Steps(say)
+    steps = Steps(console, cfg.estimates_s())
     say(f"[bold]strm demo[/bold]: {cfg.drives} simulated drives × {cfg.duration_s:.0f} s at {cfg.size}px, "
-        f"smoke-preset model; cache {root}")
+        f"smoke-preset model (training budget {cfg.train_budget_s:.0f} s, at least {cfg.min_epochs} epochs); "
+        f"cache {root}")
 
-    steps.run("simulate the world", root / "world.done", lambda: simulate_world(cfg, world))
+    steps.run("simulate the world", root / "world.done", lambda: simulate_world(cfg, world), "simulate")
     drives = sorted((world / "drives").iterdir())
     held = drives[-1]
-    steps.run("build the dataset", root / "dataset.done", lambda: build(cfg, world, dataset))
-    steps.run(f"train (held out: {held.name})", root / "train.done", lambda: train_model(cfg, dataset, run_dir, held.name))
-    steps.run("export the bundle", root / "bundle.done", lambda: export(run_dir, bundle, world / "region"))
+    steps.run("build the dataset", root / "dataset.done", lambda: build(cfg, world, dataset), "dataset")
+    steps.run(f"train (held out: {held.name})", root / "train.done", lambda: train_model(cfg, dataset, run_dir, held.name),
+              "train")
+    steps.run("export the bundle", root / "bundle.done", lambda: export(run_dir, bundle, world / "region"), "export",
+              spinner=True)
 
     from strm.data.drive import iter_frames, load_drive
     from strm.evaluate import ModelRun, evaluate_models
@@ -245,15 +281,16 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
 
     runs = steps.run("stream-mode evaluation through strm.runtime", None, lambda: evaluate_models(
         {"transformer": [str(bundle)]}, [held], stream_interval_s=cfg.stream_interval_s, dataset=str(dataset),
-        retrieval=True, progress=False))
+        retrieval=True), "evaluate")
 
     tmp = Path(tempfile.mkdtemp(prefix="strm-demo-"))
     service = LiveService(tmp)
     try:
-        steps.run("start strm serve on loopback", None, service.wait_ready)
+        steps.run("start strm serve on loopback", None, service.wait_ready, "serve", spinner=True)
         say(f"  REST {service.rest}  gRPC {service.grpc}  operator page {service.rest}/", soft_wrap=True)
         with Client(service.grpc, api_key=service.admin_key) as admin:
-            model = steps.run("upload the bundle over gRPC", None, lambda: admin.upload_model(bundle, aliases=["production"]))
+            model = steps.run("upload the bundle over gRPC", None, lambda: admin.upload_model(bundle, aliases=["production"]),
+                              "upload", spinner=True)
         r = model.region
         say(f"  registered {model.ref} ({', '.join(model.aliases)}), region lat {r.min_lat:.5f}..{r.max_lat:.5f} "
             f"lon {r.min_lon:.5f}..{r.max_lon:.5f}", soft_wrap=True)
@@ -271,7 +308,7 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
             stream = client.stream(frames(), prior=centre, gmp="every_n", gmp_every_n=30)
             results = steps.run(f"stream {held.name} over gRPC ({len(times)} frames)", None,
                                 lambda: stream_with_display(stream, len(times), quiet=False, print_every=max(1, len(times) // 12),
-                                                            console=console))
+                                                            console=console), "stream")
         exit_report = {} if keep_serving else service.stop()
     except BaseException:
         service.stop()

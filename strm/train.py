@@ -72,6 +72,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     max_minutes: float | None = None
+    min_epochs: int = 0  # epochs the time budget never cuts (a minimum quality under load)
     stride: int | None = None
     num_workers: int = 0
     device: str = "auto"
@@ -334,7 +335,7 @@ def train(cfg: TrainConfig) -> dict:
                     sums[key] += value
                 bar.set_postfix(loss=f"{values['total']:.4f}", coord=f"{values['coord']:.4f}",
                                 recon=f"{values['recon']:.4f}", kl=f"{values['kl']:.4f}", beta=f"{beta:.2f}")
-                if time.perf_counter() - started > budget_s:
+                if time.perf_counter() - started > budget_s and state["epoch"] >= cfg.min_epochs:
                     break
             # Early stopping watches the paper's loss at the final beta = 1, so that epochs compare
             # on one scale while beta anneals; the accuracy head's NLL is left out, so an
@@ -369,7 +370,7 @@ def train(cfg: TrainConfig) -> dict:
             if state["bad_epochs"] >= cfg.patience:
                 stop_reason = "early_stopping"
                 break
-            if state["elapsed_s"] > budget_s:
+            if state["elapsed_s"] > budget_s and state["epoch"] >= cfg.min_epochs:
                 stop_reason = "time_budget"
                 break
     finally:

@@ -141,6 +141,15 @@ def test_resume_continues_from_the_last_epoch(tiny_world, tmp_path):
         assert after == pytest.approx(before * (1.0 if record["best"] else 0.3)), log
 
 
+def test_the_time_budget_stops_training_only_after_the_minimum_epochs(tiny_world, tmp_path):
+    root, drives = tiny_world
+    out = run(["train", str(root / "ds.h5"), "--preset", "smoke", "--test-drives", drives[-1].name, "--stride", "4",
+               "--epochs", "6", "--max-minutes", "0.0001", "--min-epochs", "2", "--out", str(tmp_path / "run")])
+    log = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [0, 1]
+    assert "done: time_budget after 2 epochs" in out.stdout
+
+
 def test_lr_plateau_patience_must_act_before_early_stopping(tiny_world, tmp_path):
     root, drives = tiny_world
     out = subprocess.run([*STRM, "train", str(root / "ds.h5"), "--preset", "smoke", "--test-drives", drives[-1].name,

@@ -28,6 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(default 0: a constant rate, as in the paper)")
     p.add_argument("--decode-steps", type=int, help="timesteps per sequence decoded to a GMP (0 = all)")
     p.add_argument("--max-minutes", type=float, help="wall-clock budget")
+    p.add_argument("--min-epochs", type=int, default=0, help="epochs the wall-clock budget never cuts (default 0)")
     p.add_argument("--stride", type=int, help="keep every N-th training window")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, dest="num_workers")
@@ -44,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         with_recon=not args.no_recon, test_drives=tuple(d for d in args.test_drives.split(",") if d),
         lr=args.lr, batch_size=args.batch_size, max_epochs=args.max_epochs, kl_anneal_steps=args.kl_anneal_steps,
         patience=args.patience, lr_plateau_patience=args.lr_plateau_patience, decode_steps=args.decode_steps,
-        seed=args.seed, max_minutes=args.max_minutes,
+        seed=args.seed, max_minutes=args.max_minutes, min_epochs=args.min_epochs,
         stride=args.stride, num_workers=args.num_workers, device=args.device, resume=args.resume,
     )
     try:
