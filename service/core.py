@@ -26,6 +26,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from service import images
+from service.auth import ADMIN, Principal
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy, StoreUnavailable
 from service.metrics import Metrics
 from service.registry_port import ModelRecordLike, RegistryPort
@@ -77,6 +78,9 @@ class FrameIn:
     width: int = 0
     height: int = 0
     want_gmp: bool = False
+    # The client's own sequence number, when it gives one (gRPC: sequence > 0; REST: `sequences`): the key
+    # under which the session keeps the answer, so a resent frame is answered once, not processed twice.
+    replay_key: int | None = None
 
 
 @dataclass
@@ -110,6 +114,7 @@ class Attachment:
     state: SessionState
     owner: str
     worker: int
+    principal: str = ""  # the API key name the frames are counted against (in-flight quota)
     lost: bool = False
     lost_reason: STRMError | None = None  # why, when not another stream's lease (SessionBusy)
     resumed: bool = False
@@ -331,13 +336,17 @@ class LocalizationCore:
         self.batcher = Batcher(self, settings.inference_workers, settings.max_batch, settings.max_wait_ms / 1000.0,
                                settings.queue_max_frames)
         self._tasks: list[asyncio.Task] = []
-        self.tracks = TrackLog()  # recent fixes per session, for the operator page (GET /v1/tracks)
+        # recent fixes per session, for the operator page (GET /v1/tracks); none outlives its session's idle TTL
+        self.tracks = TrackLog(max_idle_s=settings.session_idle_ttl_s)
+        self._inflight: dict[str, int] = {}  # principal -> frames admitted and not yet answered
+        self._inflight_freed: dict[str, asyncio.Event] = {}  # set when a principal's count goes down
 
     @staticmethod
     def _make_store(s: ServiceSettings) -> SessionStore:
         if s.session_backend == "redis":
-            return RedisSessionStore(s.redis_url, s.redis_prefix, s.max_sessions, s.session_idle_ttl_s, s.session_lease_ttl_s)
-        return MemorySessionStore(s.max_sessions, s.session_idle_ttl_s)
+            return RedisSessionStore(s.redis_url, s.redis_prefix, s.max_sessions, s.session_idle_ttl_s, s.session_lease_ttl_s,
+                                     max_per_principal=s.sessions_per_principal)
+        return MemorySessionStore(s.max_sessions, s.session_idle_ttl_s, max_per_principal=s.sessions_per_principal)
 
     @property
     def active_streams(self) -> int:
@@ -377,7 +386,8 @@ class LocalizationCore:
             await asyncio.sleep(period)
             try:
                 for att in list(self._attachments.values()):
-                    if not att.state.ephemeral and not await asyncio.to_thread(self.store.renew, att.session_id, att.owner):
+                    if not att.state.ephemeral and not await asyncio.to_thread(self.store.renew, att.session_id, att.owner,
+                                                                               att.state.principal):
                         att.lost = True
                 await asyncio.to_thread(self.store.sweep)
             except Exception:
@@ -441,30 +451,46 @@ class LocalizationCore:
     def _worker_of(self, session_id: str) -> int:
         return zlib.crc32(session_id.encode()) % len(self.batcher._queues)
 
-    def _attach(self, state: SessionState, owner: str, resumed: bool, stream: bool = False) -> Attachment:
-        att = Attachment(state, owner, self._worker_of(state.session_id), resumed=resumed, stream=stream)
+    @staticmethod
+    def _scope_of(principal: Principal) -> str | None:
+        """The owner a principal may act for: None (any) for admin, else its own name."""
+        return None if ADMIN in principal.scopes else principal.name
+
+    def _attach(self, state: SessionState, owner: str, resumed: bool, principal: Principal,
+                stream: bool = False) -> Attachment:
+        att = Attachment(state, owner, self._worker_of(state.session_id), principal=principal.name, resumed=resumed,
+                         stream=stream)
         self._attachments[id(att)] = att
         self.metrics.active_sessions.set(len(self._attachments))
         return att
 
-    async def open(self, spec: SessionSpec, session_id: str | None = None) -> Attachment:
-        """Open a new session, or resume `session_id` (waiting up to lease_wait_s for its lease)."""
+    async def _acquire(self, session_id: str, owner: str, principal: Principal) -> SessionState:
+        """Take the session's lease for `principal`: another principal's session is SessionNotFound, like an unknown id."""
+        check_session_id(session_id)
+        state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s,
+                                        self._scope_of(principal))
+        if state.principal is None:  # stored before sessions had owners: the first to attach claims it
+            state.principal = principal.name
+        return state
+
+    async def open(self, spec: SessionSpec, session_id: str | None = None, *, principal: Principal) -> Attachment:
+        """Open a new session for `principal`, or resume its `session_id` (waiting up to lease_wait_s for the lease)."""
         self.require_ready()
         owner = new_owner(self.replica_id)
         if session_id:
-            check_session_id(session_id)
-            state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
+            state = await self._acquire(session_id, owner, principal)
             try:
                 self._apply_policy(state, spec)
                 await asyncio.to_thread(self._revalidate_model, state)
             except BaseException:
                 await asyncio.to_thread(self.store.release, session_id, owner)
                 raise
-            return self._attach(state, owner, resumed=True, stream=True)
+            return self._attach(state, owner, resumed=True, principal=principal, stream=True)
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec)
+        state.principal = principal.name
         await asyncio.to_thread(self.store.create, state, owner)
-        return self._attach(state, owner, resumed=False, stream=True)
+        return self._attach(state, owner, resumed=False, principal=principal, stream=True)
 
     def _revalidate_model(self, state: SessionState) -> None:
         """A resumed session whose model was deleted meanwhile re-routes from its last fix."""
@@ -506,18 +532,43 @@ class LocalizationCore:
     def on_drain(self, att: Attachment, hook: Callable[[], None]) -> None:
         self._drain_hooks[id(att)] = hook
 
-    async def create_session(self, spec: SessionSpec) -> SessionState:
-        att = await self.open(spec)
+    async def create_session(self, spec: SessionSpec, *, principal: Principal) -> SessionState:
+        att = await self.open(spec, principal=principal)
         await self.close_attachment(att)
         return att.state
 
-    async def get_session(self, session_id: str) -> SessionState:
+    async def get_session(self, session_id: str, *, principal: Principal) -> SessionState:
         check_session_id(session_id)
-        return await asyncio.to_thread(self.store.peek, session_id)
+        return await asyncio.to_thread(self.store.peek, session_id, self._scope_of(principal))
 
-    async def delete_session(self, session_id: str) -> bool:
+    async def delete_session(self, session_id: str, *, principal: Principal) -> bool:
+        """End a session: the principal's own, or any for admin. Its operator track (frames, GMPs) goes with it."""
         check_session_id(session_id)
-        return await asyncio.to_thread(self.store.delete, session_id)
+        found = await asyncio.to_thread(self.store.delete, session_id, self._scope_of(principal))
+        if found:
+            self.tracks.drop(session_id)
+        return found
+
+    # -- the operator view (per replica): only the principal's own sessions, and only while they live
+
+    async def list_tracks(self, principal: Principal, points: int | None, active_within_s: float | None) -> list[dict]:
+        await self._forget_ended_tracks()
+        return self.tracks.list(points, active_within_s, owner=self._scope_of(principal))
+
+    async def track(self, session_id: str, principal: Principal):
+        """The session's track, or None when it is not this principal's or has ended (the same answer)."""
+        tr = self.tracks.get(session_id, owner=self._scope_of(principal))
+        if tr is not None and not await asyncio.to_thread(self.store.alive, [session_id]):
+            self.tracks.drop(session_id)  # ended on another replica (deleted there) or expired
+            return None
+        return tr
+
+    async def _forget_ended_tracks(self) -> None:
+        ids = self.tracks.ids()
+        alive = await asyncio.to_thread(self.store.alive, ids)
+        for sid in ids:
+            if sid not in alive:
+                self.tracks.drop(sid)
 
     # -- frames
 
@@ -535,49 +586,115 @@ class LocalizationCore:
                 raise NotReady("the server is shutting down")
             if att.lost:
                 raise SessionBusy(att.session_id)
+            stored = att.state.answers.get(frame.replay_key) if frame.replay_key is not None else None
+            if stored is not None:  # answered before a failover: the same answer again, not a second fix
+                fut.set_result(self._replayed_out(att.state, frame, stored, received))
+                return fut
             if not math.isfinite(frame.t) or abs(frame.t) > _T_MAX_ABS:
                 raise InvalidFrame(f"capture time {frame.t!r} s is not a usable time (more than 1969 years from 1970)")
             job.header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
                                       frame.width, frame.height)
-            self.batcher.submit(att.worker, job)
+            self._take_inflight(att.principal, 1)
+            try:
+                self.batcher.submit(att.worker, job)
+            except BaseException:
+                self._give_inflight(att.principal, 1)
+                raise
         except STRMError as exc:
             fut.set_result(self._error_out(job, exc))
             return fut
         att.pending.add(fut)
         fut.add_done_callback(att.pending.discard)
+        fut.add_done_callback(lambda _f, who=att.principal: self._give_inflight(who, 1))
         return fut
 
-    async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None) -> list[FrameOut]:
+    # -- the per-principal in-flight quota (event loop only: no lock needed)
+
+    def _check_inflight(self, principal: str, n: int) -> None:
+        limit = self.settings.inflight_per_principal
+        held = self._inflight.get(principal, 0)
+        if held + n > limit:
+            raise Overloaded(f"the API key {principal!r} has {held} frames in flight; {n} more would pass its quota of "
+                             f"{limit} (max_inflight_per_principal)", self.settings.retry_after_s)
+
+    def _take_inflight(self, principal: str, n: int) -> None:
+        self._check_inflight(principal, n)
+        self._inflight[principal] = self._inflight.get(principal, 0) + n
+
+    def _give_inflight(self, principal: str, n: int) -> None:
+        left = self._inflight.get(principal, 0) - n
+        if left > 0:
+            self._inflight[principal] = left
+        else:
+            self._inflight.pop(principal, None)
+        freed = self._inflight_freed.pop(principal, None)
+        if freed is not None:
+            freed.set()
+
+    async def inflight_slot(self, principal: str) -> None:
+        """Wait until `principal` may put one more frame in flight: a stream is slowed to its key's quota
+        (backpressure, like stream_max_inflight) instead of having frames refused."""
+        while self._inflight.get(principal, 0) >= self.settings.inflight_per_principal:
+            await self._inflight_freed.setdefault(principal, asyncio.Event()).wait()
+
+    # -- stored answers (exactly once across a failover)
+
+    @staticmethod
+    def _answer_of(out: FrameOut) -> dict:
+        """What a replayed answer needs, JSON-able (it is stored with the session state). No GMP image: a
+        replayed answer carries the fix, and the client asks for the GMP again if it needs it."""
+        f = out.fix
+        return {"t": f.t, "lat": f.lat, "lon": f.lon, "h": f.h_acc_m, "norm": list(f.norm), "warming": f.warming,
+                "fill": f.fill, "head": f.head, "untracked": f.untracked, "heading": f.heading_deg, "model": out.model,
+                "handoff": list(out.handoff) if out.handoff else None}
+
+    def _replayed_out(self, state: SessionState, frame: FrameIn, a: dict, received: float) -> FrameOut:
+        tup = lambda v: tuple(v) if v is not None else None  # noqa: E731
+        fix = Fix(t=a["t"], lat=a["lat"], lon=a["lon"], h_acc_m=a["h"], norm=tuple(a["norm"]), warming=a["warming"],
+                  fill=a["fill"], latent=np.zeros(0, np.float32), head=tup(a["head"]), untracked=tup(a["untracked"]),
+                  heading_deg=a["heading"])
+        self.metrics.frames.labels(a["model"] or "-", "replayed").inc()
+        return FrameOut(state.session_id, frame.sequence, fix.t, fix=fix, model=a["model"], fill=fix.fill,
+                        warming=fix.warming, handoff=tup(a["handoff"]), latency_s=time.perf_counter() - received)
+
+    async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None, *,
+                       principal: Principal) -> list[FrameOut]:
         """A sequence without a stored session: fixes in capture-time order."""
         self.require_ready()
         if len(frames) > self.settings.max_frames_per_request:
             raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
                                    subject="request")
         self.batcher.admit(len(frames))
+        self._check_inflight(principal.name, len(frames))
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, ephemeral=True)
-        att = self._attach(state, "ephemeral", resumed=False)
+        att = self._attach(state, "ephemeral", resumed=False, principal=principal)
         try:
             futs = [self.submit(att, f, deadline_s) for f in sorted(frames, key=lambda f: f.t)]
             return list(await asyncio.gather(*futs))
         finally:
             await self.close_attachment(att)
 
-    async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None) -> list[FrameOut]:
+    async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None, *,
+                   principal: Principal) -> list[FrameOut]:
         """REST: attach, push frames in order, detach."""
         if len(frames) > self.settings.max_frames_per_request:
             raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
                                    subject="request")
         self.require_ready()
         self.batcher.admit(len(frames))
+        self._check_inflight(principal.name, len(frames))
         owner = new_owner(self.replica_id)
         check_session_id(session_id)
         # A live stream here renews its lease until it ends: waiting for it (lease_wait_s, meant for
-        # the lease of a replica that died) would only delay the same refusal.
-        if any(a.stream and not a.lost and a.session_id == session_id for a in self._attachments.values()):
+        # the lease of a replica that died) would only delay the same refusal. Only for the session's
+        # own principal: anyone else gets the store's SessionNotFound, as for an unknown id.
+        scope = self._scope_of(principal)
+        if any(a.stream and not a.lost and a.session_id == session_id and a.state.owned_by(scope)
+               for a in self._attachments.values()):
             raise SessionBusy(session_id, holder="a live stream on this server")
-        state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
-        att = self._attach(state, owner, resumed=True)
+        state = await self._acquire(session_id, owner, principal)
+        att = self._attach(state, owner, resumed=True, principal=principal)
         try:
             await asyncio.to_thread(self._revalidate_model, state)
             futs = [self.submit(att, f) for f in frames]
@@ -751,6 +868,11 @@ class LocalizationCore:
         for job in batch:
             if not job.att.state.ephemeral and job.out is not None:
                 seen[id(job.att)] = job.att
+        cap = self.settings.session_replay_answers
+        for job in batch:  # the answers are stored with the state that produced them (one save below)
+            if (job.frame.replay_key is not None and job.out is not None and job.out.fix is not None
+                    and not job.att.state.ephemeral):
+                job.att.state.remember(job.frame.replay_key, self._answer_of(job.out), cap)
         for att in seen.values():
             # An answer goes out only once the state that produced it is stored: a frame whose state
             # could not be written is answered with the reason (ABORTED / UNAVAILABLE) and is resent

@@ -34,6 +34,10 @@ class FrameDeadlineExceeded(STRMError):
     """A frame waited longer than its deadline before it could be processed."""
 
 
+class StreamIdle(STRMError):
+    """A stream sent nothing for the session idle TTL and was closed (its session stays resumable until it expires)."""
+
+
 class ModelUnavailable(STRMError):
     """A session needs a model that is not (or no longer) in the registry."""
 

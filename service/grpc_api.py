@@ -20,9 +20,10 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service import images
-from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, StreamIdle,
+                            Unauthenticated)
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc as lgrpc
 from service.protos import model_registry_pb2 as rpb
@@ -45,6 +46,7 @@ STATUS_OF: dict[type, grpc.StatusCode] = {
     PermissionDenied: SC.PERMISSION_DENIED,
     SessionBusy: SC.ABORTED,
     FrameDeadlineExceeded: SC.DEADLINE_EXCEEDED,
+    StreamIdle: SC.DEADLINE_EXCEEDED,
     ModelUnavailable: SC.FAILED_PRECONDITION,
     NotReady: SC.UNAVAILABLE,
     E.STRMError: SC.INTERNAL,
@@ -92,7 +94,7 @@ def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSp
 def frame_from(msg: lpb.Frame) -> FrameIn:
     t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if msg.HasField("capture_time") else time.time()
     return FrameIn(data=msg.data, t=t, sequence=msg.sequence, encoding=_ENCODING.get(msg.encoding),
-                   width=msg.width, height=msg.height, want_gmp=msg.want_gmp)
+                   width=msg.width, height=msg.height, want_gmp=msg.want_gmp, replay_key=msg.sequence or None)
 
 
 def _timestamp(t: float) -> timestamp_pb2.Timestamp | None:
@@ -177,9 +179,9 @@ class _Base:
     def _count(self, method: str, code: grpc.StatusCode) -> None:
         self.core.metrics.requests.labels("grpc", method, code.name).inc()
 
-    async def _guard(self, context, scope: str, method: str) -> None:
+    async def _guard(self, context, scope: str, method: str) -> Principal:
         try:
-            self.auth.authorize(Authenticator.key_from_headers(context.invocation_metadata() or ()), scope)
+            return self.auth.authorize(Authenticator.key_from_headers(context.invocation_metadata() or ()), scope)
         except E.STRMError as exc:
             self._count(method, status_of(exc))
             await _abort(context, exc)
@@ -198,7 +200,7 @@ class _Base:
 class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
     async def StreamLocalize(self, request_iterator, context):
         method = "StreamLocalize"
-        await self._guard(context, LOCALIZE, method)
+        principal = await self._guard(context, LOCALIZE, method)
         requests = request_iterator.__aiter__()
         try:
             first = await requests.__anext__()
@@ -213,7 +215,8 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         o = first.open
         spec = spec_from(o.prior, o.HasField("prior"), o.model, o.gmp_policy, o.image_encoding)
         try:
-            att = await self.core.open(spec, o.session_id or None)
+            # another principal's session_id: NOT_FOUND, as for an unknown id
+            att = await self.core.open(spec, o.session_id or None, principal=principal)
         except E.STRMError as exc:
             self._count(method, status_of(exc))
             await _abort(context, exc)
@@ -221,14 +224,28 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         slots = asyncio.Semaphore(self.core.settings.stream_max_inflight)
         stop = object()
         malformed: list[DecodeError] = []
+        idle: list[StreamIdle] = []
+        idle_s = self.core.settings.session_idle_ttl_s
         self.core.on_drain(att, lambda: pending.put_nowait(stop))
 
         async def reader():
+            messages = _decoded(requests, malformed).__aiter__()
             try:
-                async for req in _decoded(requests, malformed):
+                while True:
+                    # A stream that sends nothing for the session idle TTL ends: it would hold its session
+                    # (and its lease, renewed while attached) forever.
+                    try:
+                        req = await asyncio.wait_for(messages.__anext__(), idle_s)
+                    except StopAsyncIteration:
+                        break
+                    except asyncio.TimeoutError:
+                        idle.append(StreamIdle(f"no message on this stream for {idle_s:g} s: the session idle timeout "
+                                               f"(session_idle_ttl_s) closed it; resume with session_id={att.session_id}"))
+                        break
                     if self.core.draining or att.lost:
                         break
                     await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
+                    await self.core.inflight_slot(att.principal)  # ... or its key's frames fill its quota
                     if req.HasField("frame"):
                         left = context.time_remaining()
                         fut = self.core.submit(att, frame_from(req.frame), left)
@@ -253,6 +270,8 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
                 if att.lost:
                     ended = att.lost_reason or SessionBusy(att.session_id)
                     break
+            if ended is None and idle:
+                ended = idle[0]
             if ended is None and malformed:  # the frames before it were answered; the stream cannot go on
                 ended = _malformed(malformed[0], "StreamLocalizeRequest")
             if ended is None and self.core.draining:
@@ -269,11 +288,12 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
 
     async def Localize(self, request, context):
         method = "Localize"
-        await self._guard(context, LOCALIZE, method)
+        principal = await self._guard(context, LOCALIZE, method)
         spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
                          request.image_encoding)
         try:
-            outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining())
+            outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining(),
+                                            principal=principal)
         except E.STRMError as exc:
             self._count(method, status_of(exc))
             await _abort(context, exc)

@@ -2,13 +2,15 @@
 
     GET  /                               the page (static HTML/JS/CSS from service/static, no build step)
     GET  /v1/tracks                      this replica's recently active sessions with their recent fixes
+                                         (a `localize` key sees its own sessions only, `admin` sees all)
     GET  /v1/tracks/{id}/frame.jpg       the session's latest camera frame (small JPEG)
     GET  /v1/tracks/{id}/gmp.png         its latest GMP reconstruction (decoded from the last fix if need be)
     GET  /v1/models/{ref}/preview.png    the region's satellite preview, when the bundle carries one
     POST /v1/localize:video              a video file: one frame per interval_s through a stored session
 
-The page itself needs no key; every /v1 route does (the page asks for one and keeps it in
-localStorage).
+The page itself needs no key; every /v1 route does. The page asks for the key in a password
+field, keeps it in sessionStorage and sends it as `Authorization: Bearer` from its JS: a key never
+travels in a URL (where logs, history and Referer headers would keep it).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from service import images
-from service.auth import LOCALIZE, Authenticator
+from service.auth import LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, LocalizationCore, SessionSpec
 from service.sessions import GMP_NEVER
 from strm import errors as E
@@ -66,8 +68,8 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     s = core.settings
 
     def need(scope: str):
-        async def dep(request: Request):
-            auth.authorize(Authenticator.key_from_headers(request.headers), scope)
+        async def dep(request: Request) -> Principal:
+            return auth.authorize(Authenticator.key_from_headers(request.headers), scope)
         return Depends(dep)
 
     @app.get("/", include_in_schema=False)
@@ -76,26 +78,26 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
 
     app.mount("/ui", StaticFiles(directory=STATIC), name="ui")
 
-    @app.get("/v1/tracks", dependencies=[need(LOCALIZE)], tags=["operator"])
-    async def tracks(points: int = 300, active_within_s: float | None = None):
-        return {"replica": core.replica_id, "sessions": core.tracks.list(points, active_within_s)}
+    @app.get("/v1/tracks", tags=["operator"])
+    async def tracks(points: int = 300, active_within_s: float | None = None, principal: Principal = need(LOCALIZE)):
+        return {"replica": core.replica_id, "sessions": await core.list_tracks(principal, points, active_within_s)}
 
-    def _track(session_id: str):
-        tr = core.tracks.get(session_id)
+    async def _track(session_id: str, principal: Principal):
+        tr = await core.track(session_id, principal)
         if tr is None:
             raise E.SessionNotFound(f"no recent track for session {session_id} on this replica")
         return tr
 
-    @app.get("/v1/tracks/{session_id}/frame.jpg", dependencies=[need(LOCALIZE)], tags=["operator"])
-    async def track_frame(session_id: str):
-        tr = _track(session_id)
+    @app.get("/v1/tracks/{session_id}/frame.jpg", tags=["operator"])
+    async def track_frame(session_id: str, principal: Principal = need(LOCALIZE)):
+        tr = await _track(session_id, principal)
         if tr.frame_jpeg is None:
             raise E.SessionNotFound(f"session {session_id} has no frame yet")
         return Response(tr.frame_jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
-    @app.get("/v1/tracks/{session_id}/gmp.png", dependencies=[need(LOCALIZE)], tags=["operator"])
-    async def track_gmp(session_id: str):
-        _track(session_id)
+    @app.get("/v1/tracks/{session_id}/gmp.png", tags=["operator"])
+    async def track_gmp(session_id: str, principal: Principal = need(LOCALIZE)):
+        await _track(session_id, principal)
         found = await asyncio.to_thread(core.tracks.gmp, session_id, core.require_ready())
         if found is None:
             raise E.SessionNotFound(f"session {session_id} has no GMP reconstruction (model without decoder?)")
@@ -110,12 +112,13 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
             raise E.ModelNotFound(f"{rec.ref} carries no {PREVIEW_NAME}")
         return FileResponse(path, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
-    @app.post("/v1/localize:video", dependencies=[need(LOCALIZE)], tags=["localize"])
+    @app.post("/v1/localize:video", tags=["localize"])
     async def localize_video(
         video: UploadFile = File(..., description="a video file opencv can decode (mp4, avi, mkv, ...)"),
         interval_s: float = Form(1.0, gt=0, le=60), lat: float | None = Form(None), lon: float | None = Form(None),
         accuracy_m: float = Form(0.0), model: str | None = Form(None),
         gmp: Literal["never", "every_n"] = Form(GMP_NEVER), gmp_every_n: int = Form(1, ge=1),
+        principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
             raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
@@ -126,12 +129,12 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
                 tmp.write(chunk)
             tmp.flush()
             frames = await asyncio.to_thread(video_frames, tmp.name, interval_s)
-        state = await core.create_session(spec)  # a stored session, so the page shows it live
+        state = await core.create_session(spec, principal=principal)  # a stored session, so the page shows it live
         try:
             outs = []
             step = s.max_frames_per_request
             for i in range(0, len(frames), step):
-                outs += await core.push(state.session_id, frames[i: i + step])
+                outs += await core.push(state.session_id, frames[i: i + step], principal=principal)
         finally:
-            await core.delete_session(state.session_id)
+            await core.delete_session(state.session_id, principal=principal)
         return {"session_id": state.session_id, "results": [result_json(o) for o in outs]}

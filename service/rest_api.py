@@ -17,9 +17,10 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import images
-from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, StreamIdle,
+                            Unauthenticated)
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
 from strm import errors as E
 
@@ -35,6 +36,7 @@ HTTP_OF: dict[type, int] = {
     PermissionDenied: 403,
     SessionBusy: 409,
     FrameDeadlineExceeded: 504,
+    StreamIdle: 408,
     ModelUnavailable: 409,
     NotReady: 503,
     E.STRMError: 500,
@@ -233,11 +235,26 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return response
 
     def need(scope: str):
-        async def dep(request: Request):
-            auth.authorize(Authenticator.key_from_headers(request.headers), scope)
+        async def dep(request: Request) -> Principal:
+            return auth.authorize(Authenticator.key_from_headers(request.headers), scope)
         return Depends(dep)
 
-    async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool) -> list[FrameIn]:
+    def read_sequences(sequences: list[str], n: int) -> list[int | None]:
+        """The client's sequence numbers (optional; one per image, >= 1): resending a frame with a sequence
+        the session already answered returns the stored answer instead of processing it again."""
+        if not sequences:
+            return [None] * n
+        seqs = []
+        for x in (x for item in sequences for x in item.split(",") if x.strip()):
+            if not x.strip().isdigit() or not 1 <= int(x) < 1 << 63:
+                raise E.ValidationFailed([f"sequence {x.strip()[:40]!r} is not a whole number >= 1"], subject="request")
+            seqs.append(int(x))
+        if len(seqs) != n:
+            raise E.ValidationFailed([f"{n} images but {len(seqs)} sequences"], subject="request")
+        return seqs
+
+    async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool,
+                          sequences: list[str] = ()) -> list[FrameIn]:
         ts = []
         for x in (x for item in timestamps for x in item.split(",") if x.strip()):
             try:
@@ -247,23 +264,25 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
                                          subject="request") from None
         if len(ts) != len(files):
             raise E.ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
+        keys = read_sequences(list(sequences), len(files))
         if len(files) > s.max_frames_per_request:
             raise E.ValidationFailed([f"at most {s.max_frames_per_request} images per request"], subject="request")
         frames = []
         for i, (f, t) in enumerate(zip(files, ts)):
             data = await f.read(s.max_frame_bytes + 1)  # the bytes only: the part's filename is never used
-            frames.append(FrameIn(data=data, t=t, sequence=i, want_gmp=want_gmp))
+            frames.append(FrameIn(data=data, t=t, sequence=keys[i] or i, want_gmp=want_gmp, replay_key=keys[i]))
         return frames
 
     # -- localisation
 
-    @app.post("/v1/localize", dependencies=[need(LOCALIZE)], tags=["localize"])
+    @app.post("/v1/localize", tags=["localize"])
     async def localize(
         images_: list[UploadFile] = File(..., alias="images", description="JPEG or PNG frames"),
         timestamps: list[str] = Form(..., description="capture times in seconds, one per image (repeated or comma-separated)"),
         lat: float | None = Form(None), lon: float | None = Form(None), accuracy_m: float = Form(0.0),
         model: str | None = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
         gmp_every_n: int = Form(1, ge=1), gmp_format: Literal["png", "jpeg"] = Form(images.PNG),
+        principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
             raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
@@ -271,33 +290,39 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
                            gmp_mode=GMP_EVERY_N if gmp == GMP_ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
                            gmp_format=gmp_format)
         frames = await read_frames(images_, timestamps, want_gmp=False)
-        outs = await core.localize(spec, frames)
+        outs = await core.localize(spec, frames, principal=principal)
         return {"results": [result_json(o) for o in outs]}
 
     # -- sessions
 
-    @app.post("/v1/sessions", status_code=201, dependencies=[need(LOCALIZE)], tags=["sessions"])
-    async def create_session(body: SessionIn):
-        return session_json(await core.create_session(spec_of(body)))
+    # A session belongs to the key that opened it: any other `localize` key gets 404 on it, as for an
+    # unknown id; an `admin` key may read and end any session.
 
-    @app.post("/v1/sessions/{session_id}/frames", dependencies=[need(LOCALIZE)], tags=["sessions"])
+    @app.post("/v1/sessions", status_code=201, tags=["sessions"])
+    async def create_session(body: SessionIn, principal: Principal = need(LOCALIZE)):
+        return session_json(await core.create_session(spec_of(body), principal=principal))
+
+    @app.post("/v1/sessions/{session_id}/frames", tags=["sessions"])
     async def push_frames(
         session_id: str,
         images_: list[UploadFile] = File(..., alias="images"),
         timestamps: list[str] = Form(...),
         want_gmp: bool = Form(False),
+        sequences: list[str] = Form(default=[], description="optional client sequence numbers (>= 1), one per "
+                                                             "image: a resent sequence gets its stored answer"),
+        principal: Principal = need(LOCALIZE),
     ):
-        frames = await read_frames(images_, timestamps, want_gmp=want_gmp)
-        outs = await core.push(session_id, frames)
+        frames = await read_frames(images_, timestamps, want_gmp=want_gmp, sequences=sequences)
+        outs = await core.push(session_id, frames, principal=principal)
         return {"results": [result_json(o) for o in outs]}
 
-    @app.get("/v1/sessions/{session_id}", dependencies=[need(LOCALIZE)], tags=["sessions"])
-    async def get_session(session_id: str):
-        return session_json(await core.get_session(session_id))
+    @app.get("/v1/sessions/{session_id}", tags=["sessions"])
+    async def get_session(session_id: str, principal: Principal = need(LOCALIZE)):
+        return session_json(await core.get_session(session_id, principal=principal))
 
-    @app.delete("/v1/sessions/{session_id}", status_code=204, dependencies=[need(LOCALIZE)], tags=["sessions"])
-    async def delete_session(session_id: str):
-        if not await core.delete_session(session_id):
+    @app.delete("/v1/sessions/{session_id}", status_code=204, tags=["sessions"])
+    async def delete_session(session_id: str, principal: Principal = need(LOCALIZE)):
+        if not await core.delete_session(session_id, principal=principal):
             raise E.SessionNotFound(f"session {session_id} is unknown or expired")
         return Response(status_code=204)
 

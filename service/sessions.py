@@ -9,12 +9,23 @@ stream lives: a killed replica's lease lapses and any replica can take the sessi
 the buffer as last written (the state is written after every processed batch of frames).
 
 State bytes per session are bounded: `WindowBuffer.max_nbytes` + ring frames (count x one
-downscaled JPEG) + a small JSON header; `SessionState.nbytes` is the serialised size.
+downscaled JPEG) + a small JSON header (with at most `session_replay_answers` stored answers);
+`SessionState.nbytes` is the serialised size.
+
+A session belongs to the principal (API key name) that opened it. Every store call that reads or
+takes a session can be given the caller's principal: a session of another principal then answers
+exactly like an unknown id (SessionNotFound), before any lease is touched, so the answer leaks
+nothing. `principal=None` means any owner (admin, and the server's own bookkeeping). A session
+stored before owners existed (no principal) is claimed by the first principal that attaches.
+Each store also counts the live sessions of each principal against `max_per_principal`, so one
+key cannot take every session slot.
 
 Redis keys (`prefix` from settings, unique per deployment or test run):
     {prefix}session:{id}   the serialised state, PX = idle TTL
     {prefix}lease:{id}     the owner token, PX = lease TTL
     {prefix}sessions       ZSET id -> expiry (ms), to count live sessions against max_sessions
+    {prefix}principal:{id} the owning principal's name, PX = idle TTL (checked inside the Lua scripts)
+    {prefix}owned:{name}   ZSET id -> expiry (ms) of one principal's sessions, against max_per_principal
 """
 
 from __future__ import annotations
@@ -101,9 +112,27 @@ class SessionState:
     created_at: float = field(default_factory=time.time)
     updated_at: float = field(default_factory=time.time)
     ephemeral: bool = False  # unary Localize: never stored
+    principal: str | None = None  # the API key name that owns it; None: stored before owners existed
+    # Answers already given, by client sequence number (oldest first, bounded): a frame resent after a
+    # failover gets its stored answer instead of being processed twice (exactly once).
+    answers: dict[int, dict] = field(default_factory=dict)
 
-    _MAGIC = b"STRMSS2\n"
+    _MAGIC = b"STRMSS3\n"  # + principal and answers in the header
+    _MAGIC_V2 = b"STRMSS2\n"  # before owners and answers: read, never written
     _MAGIC_V1 = b"STRMSS1\n"  # before the tracker: read, never written
+
+    def remember(self, sequence: int, answer: dict, capacity: int) -> None:
+        """Keep the answer to `sequence`; only the newest `capacity` answers are kept."""
+        if capacity <= 0:
+            return
+        self.answers.pop(sequence, None)
+        self.answers[sequence] = answer
+        while len(self.answers) > capacity:
+            del self.answers[next(iter(self.answers))]
+
+    def owned_by(self, principal: str | None) -> bool:
+        """Whether `principal` may use this session (None: any; an unowned legacy session: anyone)."""
+        return principal is None or self.principal is None or self.principal == principal
 
     # -- serialisation (shared by the Redis store and the bytes-per-session figure)
 
@@ -128,6 +157,8 @@ class SessionState:
             "last_sequence": self.last_sequence,
             "created_at": self.created_at,
             "updated_at": self.updated_at,
+            "principal": self.principal,
+            "answers": [[seq, a] for seq, a in self.answers.items()],
         }
         header = json.dumps(meta, separators=(",", ":")).encode()
         buf = self.buffer.to_bytes() if self.buffer is not None else b""
@@ -138,7 +169,7 @@ class SessionState:
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> "SessionState":
-        if blob.startswith(cls._MAGIC):
+        if blob.startswith(cls._MAGIC) or blob.startswith(cls._MAGIC_V2):
             off = len(cls._MAGIC)
             hlen, blen, tlen = struct.unpack_from("<III", blob, off)
             off += 12
@@ -164,6 +195,7 @@ class SessionState:
         for key in ("prior", "last_fix"):
             if meta[key] is not None:
                 meta[key] = tuple(meta[key])
+        meta["answers"] = {int(seq): a for seq, a in meta.get("answers", ())}
         return cls(buffer=buffer, tracker=tracker, recent=recent, **meta)
 
     @property
@@ -179,25 +211,39 @@ class SessionState:
 
 
 class SessionStore(Protocol):
-    """What the core needs from a store. Blocking calls: the core runs them off the event loop."""
+    """What the core needs from a store. Blocking calls: the core runs them off the event loop.
+
+    `principal`: the caller's API key name, or None for any owner (admin, housekeeping)."""
 
     def create(self, state: SessionState, owner: str) -> None: ...
-    def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState: ...
+    def acquire(self, session_id: str, owner: str, wait_s: float, principal: str | None = None) -> SessionState: ...
     def save(self, state: SessionState, owner: str) -> int: ...  # -> state bytes
-    def renew(self, session_id: str, owner: str) -> bool: ...
+    def renew(self, session_id: str, owner: str, principal: str | None = None) -> bool: ...
     def release(self, session_id: str, owner: str) -> None: ...
-    def peek(self, session_id: str) -> SessionState: ...
-    def delete(self, session_id: str) -> bool: ...
+    def peek(self, session_id: str, principal: str | None = None) -> SessionState: ...
+    def delete(self, session_id: str, principal: str | None = None) -> bool: ...
+    def alive(self, session_ids: list[str]) -> set[str]: ...
     def count(self) -> int: ...
     def sweep(self) -> int: ...
     def close(self) -> None: ...
 
 
+def _not_found(session_id: str) -> SessionNotFound:
+    # One message for "no such id", "expired" and "another principal's": the answer leaks nothing.
+    return SessionNotFound(f"session {session_id} is unknown or expired")
+
+
+def _per_principal_full(principal: str, limit: int) -> Overloaded:
+    return Overloaded(f"the API key {principal!r} holds its maximum of {limit} open sessions "
+                      "(max_sessions_per_principal); delete or let some expire", retry_after_s=5.0)
+
+
 class MemorySessionStore:
     """The default: sessions live in this process; the attachment lock is the lease."""
 
-    def __init__(self, max_sessions: int, idle_ttl_s: float, clock=time.monotonic):
+    def __init__(self, max_sessions: int, idle_ttl_s: float, clock=time.monotonic, max_per_principal: int | None = None):
         self.max_sessions = max_sessions
+        self.max_per_principal = max_per_principal or max_sessions
         self.idle_ttl_s = idle_ttl_s
         self._clock = clock
         self._cond = threading.Condition()
@@ -208,22 +254,28 @@ class MemorySessionStore:
             self._sweep_locked()
             if len(self._sessions) >= self.max_sessions:
                 raise Overloaded(f"the server holds its maximum of {self.max_sessions} sessions", retry_after_s=5.0)
+            if state.principal is not None:
+                held = sum(1 for e in self._sessions.values() if e[0].principal == state.principal)
+                if held >= self.max_per_principal:
+                    raise _per_principal_full(state.principal, self.max_per_principal)
             if state.session_id in self._sessions:
                 raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
             self._sessions[state.session_id] = [state, owner, self._clock()]
 
-    def _entry(self, session_id: str) -> list:
+    def _entry(self, session_id: str, principal: str | None = None) -> list:
         entry = self._sessions.get(session_id)
         if entry is None or (entry[1] is None and self._clock() - entry[2] > self.idle_ttl_s):
             self._sessions.pop(session_id, None)
-            raise SessionNotFound(f"session {session_id} is unknown or expired")
+            raise _not_found(session_id)
+        if not entry[0].owned_by(principal):
+            raise _not_found(session_id)
         return entry
 
-    def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState:
+    def acquire(self, session_id: str, owner: str, wait_s: float, principal: str | None = None) -> SessionState:
         deadline = self._clock() + wait_s
         with self._cond:
             while True:
-                entry = self._entry(session_id)
+                entry = self._entry(session_id, principal)
                 if entry[1] is None or entry[1] == owner:
                     entry[1], entry[2] = owner, self._clock()
                     return entry[0]
@@ -240,7 +292,7 @@ class MemorySessionStore:
             entry[0], entry[2] = state, self._clock()
         return state.approx_nbytes
 
-    def renew(self, session_id: str, owner: str) -> bool:
+    def renew(self, session_id: str, owner: str, principal: str | None = None) -> bool:
         with self._cond:
             entry = self._sessions.get(session_id)
             if entry is None or entry[1] != owner:
@@ -255,15 +307,24 @@ class MemorySessionStore:
                 entry[1], entry[2] = None, self._clock()
                 self._cond.notify_all()
 
-    def peek(self, session_id: str) -> SessionState:
+    def peek(self, session_id: str, principal: str | None = None) -> SessionState:
         with self._cond:
-            return self._entry(session_id)[0]
+            return self._entry(session_id, principal)[0]
 
-    def delete(self, session_id: str) -> bool:
+    def delete(self, session_id: str, principal: str | None = None) -> bool:
         with self._cond:
-            found = self._sessions.pop(session_id, None) is not None
+            try:
+                self._entry(session_id, principal)
+            except SessionNotFound:
+                return False
+            del self._sessions[session_id]
             self._cond.notify_all()
-            return found
+            return True
+
+    def alive(self, session_ids: list[str]) -> set[str]:
+        with self._cond:
+            self._sweep_locked()
+            return {sid for sid in session_ids if sid in self._sessions}
 
     def count(self) -> int:
         with self._cond:
@@ -285,17 +346,33 @@ class MemorySessionStore:
         pass
 
 
+# KEYS: state, lease, index, principal, owned. An empty principal argument means "any owner".
 _CREATE = """
 redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[5])
 if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[6]) then return -1 end
+if ARGV[8] ~= '' then
+  redis.call('ZREMRANGEBYSCORE', KEYS[5], '-inf', ARGV[5])
+  if redis.call('ZCARD', KEYS[5]) >= tonumber(ARGV[9]) then return -3 end
+end
 if redis.call('EXISTS', KEYS[1]) == 1 then return -2 end
 redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[4])
 redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3])
 redis.call('ZADD', KEYS[3], tonumber(ARGV[5]) + tonumber(ARGV[3]), ARGV[7])
+if ARGV[8] ~= '' then
+  redis.call('SET', KEYS[4], ARGV[8], 'PX', ARGV[3])
+  redis.call('ZADD', KEYS[5], tonumber(ARGV[5]) + tonumber(ARGV[3]), ARGV[7])
+end
 return 1
 """
-_ACQUIRE = """
-if redis.call('EXISTS', KEYS[1]) == 0 then return {-1, 0} end
+_OWNER_CHECK = """
+local function foreign(pkey, principal)
+  if principal == '' then return false end
+  local p = redis.call('GET', pkey)
+  return p ~= false and p ~= principal
+end
+"""
+_ACQUIRE = _OWNER_CHECK + """
+if redis.call('EXISTS', KEYS[1]) == 0 or foreign(KEYS[3], ARGV[3]) then return {-1, 0} end
 local cur = redis.call('GET', KEYS[2])
 if cur and cur ~= ARGV[1] then return {-2, redis.call('PTTL', KEYS[2])} end
 redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[2])
@@ -306,18 +383,33 @@ if redis.call('GET', KEYS[2]) ~= ARGV[1] then return 0 end
 redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3])
 redis.call('PEXPIRE', KEYS[2], ARGV[4])
 redis.call('ZADD', KEYS[3], ARGV[5], ARGV[6])
+if ARGV[7] ~= '' then
+  redis.call('SET', KEYS[4], ARGV[7], 'PX', ARGV[3])
+  redis.call('ZADD', KEYS[5], ARGV[5], ARGV[6])
+end
 return 1
 """
 _RENEW = """
 if redis.call('GET', KEYS[2]) ~= ARGV[1] then return 0 end
 redis.call('PEXPIRE', KEYS[2], ARGV[2])
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
+redis.call('PEXPIRE', KEYS[4], ARGV[3])
 redis.call('ZADD', KEYS[3], ARGV[4], ARGV[5])
+if ARGV[6] ~= '' then redis.call('ZADD', KEYS[5], ARGV[4], ARGV[5]) end
 return 1
 """
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
 return 0
+"""
+# KEYS: state, lease, index, principal. ARGV: principal ('' = any), session id, owned-key prefix.
+_DELETE = _OWNER_CHECK + """
+if redis.call('EXISTS', KEYS[1]) == 0 or foreign(KEYS[4], ARGV[1]) then return 0 end
+local p = redis.call('GET', KEYS[4])
+if p then redis.call('ZREM', ARGV[3] .. p, ARGV[2]) end
+redis.call('DEL', KEYS[1], KEYS[2], KEYS[4])
+redis.call('ZREM', KEYS[3], ARGV[2])
+return 1
 """
 
 
@@ -337,14 +429,16 @@ def _redis_down(method):
 
 
 class RedisSessionStore:
-    """Sessions shared by replicas. Every write checks the lease inside one Lua script."""
+    """Sessions shared by replicas. Every write checks the lease, and every read the owner, inside one Lua script."""
 
-    def __init__(self, url: str, prefix: str, max_sessions: int, idle_ttl_s: float, lease_ttl_s: float, client=None):
+    def __init__(self, url: str, prefix: str, max_sessions: int, idle_ttl_s: float, lease_ttl_s: float, client=None,
+                 max_per_principal: int | None = None):
         import redis
 
         self.redis = client or redis.Redis.from_url(url, socket_timeout=5.0, socket_connect_timeout=5.0)
         self.prefix = prefix
         self.max_sessions = max_sessions
+        self.max_per_principal = max_per_principal or max_sessions
         self.ttl_ms = max(1, int(idle_ttl_s * 1000))
         self.lease_ms = max(1, int(lease_ttl_s * 1000))
         self._create = self.redis.register_script(_CREATE)
@@ -352,9 +446,12 @@ class RedisSessionStore:
         self._save = self.redis.register_script(_SAVE)
         self._renew = self.redis.register_script(_RENEW)
         self._release = self.redis.register_script(_RELEASE)
+        self._delete = self.redis.register_script(_DELETE)
 
-    def _keys(self, sid: str) -> list[str]:
-        return [f"{self.prefix}session:{sid}", f"{self.prefix}lease:{sid}", f"{self.prefix}sessions"]
+    def _keys(self, sid: str, principal: str | None = None) -> list[str]:
+        """state, lease, index, principal, and the owner's index (when the owner is known)."""
+        return [f"{self.prefix}session:{sid}", f"{self.prefix}lease:{sid}", f"{self.prefix}sessions",
+                f"{self.prefix}principal:{sid}", f"{self.prefix}owned:{principal or ''}"]
 
     @staticmethod
     def _now_ms() -> int:
@@ -363,22 +460,25 @@ class RedisSessionStore:
     @_redis_down
     def create(self, state: SessionState, owner: str) -> None:
         rc = self._create(
-            keys=self._keys(state.session_id),
-            args=[owner, state.to_bytes(), self.ttl_ms, self.lease_ms, self._now_ms(), self.max_sessions, state.session_id],
+            keys=self._keys(state.session_id, state.principal),
+            args=[owner, state.to_bytes(), self.ttl_ms, self.lease_ms, self._now_ms(), self.max_sessions, state.session_id,
+                  state.principal or "", self.max_per_principal],
         )
         if rc == -1:
             raise Overloaded(f"the deployment holds its maximum of {self.max_sessions} sessions", retry_after_s=5.0)
+        if rc == -3:
+            raise _per_principal_full(state.principal or "", self.max_per_principal)
         if rc == -2:
             raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
 
     @_redis_down
-    def acquire(self, session_id: str, owner: str, wait_s: float) -> SessionState:
+    def acquire(self, session_id: str, owner: str, wait_s: float, principal: str | None = None) -> SessionState:
         deadline = time.monotonic() + wait_s
-        keys = self._keys(session_id)[:2]
+        state_key, lease_key, _, principal_key, _ = self._keys(session_id)
         while True:
-            rc, value = self._acquire(keys=keys, args=[owner, self.lease_ms])
+            rc, value = self._acquire(keys=[state_key, lease_key, principal_key], args=[owner, self.lease_ms, principal or ""])
             if rc == -1:
-                raise SessionNotFound(f"session {session_id} is unknown or expired")
+                raise _not_found(session_id)
             if rc == 1:
                 return SessionState.from_bytes(value)
             left = deadline - time.monotonic()
@@ -391,35 +491,47 @@ class RedisSessionStore:
     def save(self, state: SessionState, owner: str) -> None:
         now = self._now_ms()
         blob = state.to_bytes()
-        ok = self._save(keys=self._keys(state.session_id), args=[owner, blob, self.ttl_ms, self.lease_ms,
-                                                                  now + self.ttl_ms, state.session_id])
+        ok = self._save(keys=self._keys(state.session_id, state.principal),
+                        args=[owner, blob, self.ttl_ms, self.lease_ms, now + self.ttl_ms, state.session_id,
+                              state.principal or ""])
         if not ok:
             raise SessionBusy(state.session_id)
         return len(blob)
 
     @_redis_down
-    def renew(self, session_id: str, owner: str) -> bool:
+    def renew(self, session_id: str, owner: str, principal: str | None = None) -> bool:
         now = self._now_ms()
-        return bool(self._renew(keys=self._keys(session_id), args=[owner, self.lease_ms, self.ttl_ms, now + self.ttl_ms, session_id]))
+        return bool(self._renew(keys=self._keys(session_id, principal),
+                                args=[owner, self.lease_ms, self.ttl_ms, now + self.ttl_ms, session_id, principal or ""]))
 
     @_redis_down
     def release(self, session_id: str, owner: str) -> None:
         self._release(keys=[self._keys(session_id)[1]], args=[owner])
 
     @_redis_down
-    def peek(self, session_id: str) -> SessionState:
-        value = self.redis.get(self._keys(session_id)[0])
-        if value is None:
-            raise SessionNotFound(f"session {session_id} is unknown or expired")
-        return SessionState.from_bytes(value)
+    def peek(self, session_id: str, principal: str | None = None) -> SessionState:
+        state_key, _, _, principal_key, _ = self._keys(session_id)
+        value, owner = self.redis.mget([state_key, principal_key])
+        if value is None or (principal is not None and owner is not None and owner.decode() != principal):
+            raise _not_found(session_id)
+        state = SessionState.from_bytes(value)
+        if not state.owned_by(principal):
+            raise _not_found(session_id)
+        return state
 
     @_redis_down
-    def delete(self, session_id: str) -> bool:
-        state, lease, index = self._keys(session_id)
+    def delete(self, session_id: str, principal: str | None = None) -> bool:
+        return bool(self._delete(keys=self._keys(session_id)[:4],
+                                 args=[principal or "", session_id, f"{self.prefix}owned:"]))
+
+    @_redis_down
+    def alive(self, session_ids: list[str]) -> set[str]:
+        if not session_ids:
+            return set()
         pipe = self.redis.pipeline()
-        pipe.delete(state, lease)
-        pipe.zrem(index, session_id)
-        return bool(pipe.execute()[0])
+        for sid in session_ids:
+            pipe.exists(self._keys(sid)[0])
+        return {sid for sid, n in zip(session_ids, pipe.execute()) if n}
 
     @_redis_down
     def count(self) -> int:

@@ -78,6 +78,12 @@ class ServiceSettings(BaseSettings):
     max_sessions: int = Field(10_000, gt=0)
     session_lease_ttl_s: float = Field(10.0, gt=0, description="ownership lease of a session held by a stream")
     session_lease_wait_s: float | None = Field(None, ge=0, description="how long a resume waits for a lease; default lease ttl + 1 s")
+    max_sessions_per_principal: int | None = Field(
+        None, gt=0, description="open sessions one API key (principal) may hold; default half of max_sessions, so "
+                                "one key can never take every slot")
+    session_replay_answers: int = Field(
+        64, ge=0, description="answers a session keeps by client sequence number, so a frame resent after a failover "
+                              "gets its stored answer (exactly once); keep it >= stream_max_inflight; 0 = off")
 
     # -- routing and handoff
     handoff_margin_m: float = Field(25.0, ge=0, description="a fix must be this far outside the region to count")
@@ -95,6 +101,9 @@ class ServiceSettings(BaseSettings):
     inference_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
     queue_max_frames: int = Field(512, ge=1)
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
+    max_inflight_per_principal: int | None = Field(
+        None, gt=0, description="frames of one API key (all its streams and requests) queued or processing at once; "
+                                "default half of queue_max_frames, at least max_frames_per_request")
     frame_deadline_ms: float = Field(5000.0, gt=0)
     retry_after_s: float = Field(1.0, gt=0)
 
@@ -117,6 +126,18 @@ class ServiceSettings(BaseSettings):
         if not value or any(c.isspace() for c in value):
             raise ValueError("redis_prefix must be non-empty without whitespace")
         return value
+
+    @property
+    def sessions_per_principal(self) -> int:
+        if self.max_sessions_per_principal is not None:
+            return self.max_sessions_per_principal
+        return max(1, self.max_sessions // 2)
+
+    @property
+    def inflight_per_principal(self) -> int:
+        if self.max_inflight_per_principal is not None:
+            return self.max_inflight_per_principal
+        return max(self.queue_max_frames // 2, self.max_frames_per_request)  # one whole request always fits
 
     @property
     def lease_wait_s(self) -> float:

@@ -6,6 +6,12 @@ last `max_points` fixes, a small JPEG of the latest frame (at most one per `thum
 the latest `strm.runtime` Fix, whose latent lets the page ask for the GMP reconstruction on
 demand. Only `max_sessions` sessions are kept (least recently active dropped). It is per
 replica by design: it is a view for people, not state; sessions themselves live in the store.
+
+Camera frames are tenant data: each track remembers the principal that owns its session, and
+`list`/`get` given an `owner` show only that principal's tracks. A track is dropped when its
+session is deleted (`drop`, called by the core, which also drops tracks whose session the store
+no longer holds) and once it had no fix for `max_idle_s` (the session idle TTL), so no frame or
+GMP outlives its session.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from service import images
 @dataclass
 class Track:
     session_id: str
+    principal: str | None = None  # the owner of the session
     model: str = ""
     points: deque = field(default_factory=deque)  # (t, lat, lon, h_acc_m)
     frames: int = 0
@@ -41,8 +48,9 @@ class Track:
 
 
 class TrackLog:
-    def __init__(self, max_sessions: int = 32, max_points: int = 900, thumb_px: int = 192, thumb_every_s: float = 1.0):
-        self.max_sessions, self.max_points = max_sessions, max_points
+    def __init__(self, max_sessions: int = 32, max_points: int = 900, thumb_px: int = 192, thumb_every_s: float = 1.0,
+                 max_idle_s: float = float("inf")):
+        self.max_sessions, self.max_points, self.max_idle_s = max_sessions, max_points, max_idle_s
         self.thumb_px, self.thumb_every_s = thumb_px, thumb_every_s
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self._lock = threading.Lock()
@@ -56,7 +64,8 @@ class TrackLog:
             if out is None or out.fix is None or state.ephemeral:
                 continue
             with self._lock:
-                tr = self._tracks.pop(out.session_id, None) or Track(out.session_id, points=deque(maxlen=self.max_points))
+                tr = self._tracks.pop(out.session_id, None) or Track(out.session_id, state.principal,
+                                                                      points=deque(maxlen=self.max_points))
                 self._tracks[out.session_id] = tr
                 while len(self._tracks) > self.max_sessions:
                     self._tracks.popitem(last=False)
@@ -70,16 +79,34 @@ class TrackLog:
                 tr.frame_jpeg = images.encode(images.shrink(rgb, self.thumb_px), images.JPEG, 85)
                 tr.frame_t, tr.thumb_wall = float(f.t), now
 
-    def list(self, points: int | None = 300, active_within_s: float | None = None) -> list[dict]:
+    def _expire_locked(self) -> None:
+        now = time.time()
+        for sid in [sid for sid, t in self._tracks.items() if now - t.updated_at > self.max_idle_s]:
+            del self._tracks[sid]
+
+    def list(self, points: int | None = 300, active_within_s: float | None = None, owner: str | None = None) -> list[dict]:
+        """Most recently active first; with `owner`, only that principal's sessions."""
         now = time.time()
         with self._lock:
-            tracks = list(self._tracks.values())
+            self._expire_locked()
+            tracks = [t for t in self._tracks.values() if owner is None or t.principal == owner]
         tracks = [t for t in tracks if active_within_s is None or now - t.updated_at <= active_within_s]
-        return [t.summary(points) for t in reversed(tracks)]  # most recently active first
+        return [t.summary(points) for t in reversed(tracks)]
 
-    def get(self, session_id: str) -> Track | None:
+    def get(self, session_id: str, owner: str | None = None) -> Track | None:
+        """The track, or None when there is none or it is not `owner`'s (the same answer)."""
         with self._lock:
-            return self._tracks.get(session_id)
+            self._expire_locked()
+            tr = self._tracks.get(session_id)
+        return tr if tr is not None and (owner is None or tr.principal == owner) else None
+
+    def ids(self) -> list[str]:
+        with self._lock:
+            return list(self._tracks)
+
+    def drop(self, session_id: str) -> None:
+        with self._lock:
+            self._tracks.pop(session_id, None)
 
     def gmp(self, session_id: str, registry) -> tuple[bytes, str] | None:
         """The session's latest GMP: the one its policy produced, else decoded now from its last fix."""

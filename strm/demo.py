@@ -290,8 +290,9 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     say(f"report: {report}/report.md (lpc.png, deviation.png, tracks.png, gmp_grid.png, metrics.json)", soft_wrap=True)
     say(f"total {total:.1f} s" + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""), soft_wrap=True)
     if keep_serving:
-        say(f"\n[bold]operator page: {service.rest}/?key={service.client_key}[/bold] (Ctrl-C stops the service)",
-            soft_wrap=True)
+        # The key goes into the page's API key field, never into a URL (logs, history, Referer keep URLs).
+        say(f"\n[bold]operator page: {service.rest}/[/bold] (Ctrl-C stops the service)\n"
+            f"API key for its 'API key' field: {service.client_key}", soft_wrap=True)
         def _stop(*_):
             raise KeyboardInterrupt
 

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from service.auth import LOCALIZE, Principal
 from service.core import FrameIn, LocalizationCore, SessionSpec
 from service.errors import FrameDeadlineExceeded
 from service.registry_port import open_registry
@@ -16,6 +17,8 @@ from service.settings import ServiceSettings
 from service_support import WEST, drive_frames, jpeg, make_bundle
 from strm.errors import Overloaded
 from strm.runtime import Runtime, StreamLocalizer
+
+FLEET = Principal("fleet", frozenset({LOCALIZE}))
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 PRIOR = (48.01, 11.01, 0.0)
@@ -52,7 +55,7 @@ def test_micro_batches_across_sessions_give_the_sequential_fixes(registry_root):
     async def run():
         core = make_core(root, max_batch=64, max_wait_ms=20)
         try:
-            atts = [await core.open(SessionSpec(prior=PRIOR)) for _ in range(n_sessions)]
+            atts = [await core.open(SessionSpec(prior=PRIOR), principal=FLEET) for _ in range(n_sessions)]
             # every session sends all its frames at once, interleaved with the others
             futs = [[None] * n_frames for _ in range(n_sessions)]
             for i in range(n_frames):
@@ -83,7 +86,7 @@ def test_frame_deadline_and_bounded_queue(registry_root):
     root, _ = registry_root
 
     async def run():
-        core = make_core(root, queue_max_frames=3, max_batch=1)
+        core = make_core(root, queue_max_frames=3, max_batch=1, max_inflight_per_principal=10)
         gate = threading.Event()
         real = core._process
 
@@ -93,7 +96,7 @@ def test_frame_deadline_and_bounded_queue(registry_root):
 
         core._process = held
         try:
-            att = await core.open(SessionSpec(prior=PRIOR))
+            att = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
             data = jpeg(drive_frames(1)[0])
             late = core.submit(att, FrameIn(data, 1.0, 1), deadline_s=-1.0)  # already past its deadline
             await asyncio.sleep(0)
@@ -101,7 +104,7 @@ def test_frame_deadline_and_bounded_queue(registry_root):
             overflow = core.submit(att, FrameIn(data, 9.0, 9))
             assert overflow.done()  # answered at once: the queue is full
             with pytest.raises(Overloaded):
-                await core.localize(SessionSpec(prior=PRIOR), [FrameIn(data, 1.0)] * 2)
+                await core.localize(SessionSpec(prior=PRIOR), [FrameIn(data, 1.0)] * 2, principal=FLEET)
             gate.set()
             results = [await late] + [await f for f in queued] + [await overflow]
             await core.close_attachment(att)

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from service.protos import localizer_pb2 as lpb
-from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
-                             make_bundle, pack, png_bomb)
+from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, drive_frames, frame_msg,
+                             grpc_stubs, jpeg, make_bundle, pack, png_bomb)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 C = {"Authorization": f"Bearer {CLIENT_KEY}"}
+O = {"Authorization": f"Bearer {OTHER_KEY}"}
 MAX_SESSIONS = 4
 
 
@@ -152,26 +153,41 @@ def test_rest_push_to_a_session_a_live_stream_holds_is_refused_at_once(http, ser
     assert http.delete(f"/v1/sessions/{sid}", headers=C).status_code == 204
 
 
-def test_max_sessions(http, server, uploaded):
-    made, refused = [], None
-    for _ in range(MAX_SESSIONS + 1):
-        r = http.post("/v1/sessions", headers=C, json={"model": "west"})
-        if r.status_code == 503:
-            refused = r
-            break
-        assert r.status_code == 201
-        made.append(r.json()["session_id"])
-    assert refused is not None and "maximum of 4 sessions" in refused.json()["message"]
-    assert "Retry-After" in refused.headers
+def test_max_sessions_and_the_per_key_quota(http, server, uploaded):
+    """max_sessions=4, so each key may hold 2 (max_sessions_per_principal defaults to half): one key
+    filling its quota does not lock another out, and the server-wide limit still holds."""
+    made = []
+
+    def open_until_refused(headers):
+        for _ in range(MAX_SESSIONS + 1):
+            r = http.post("/v1/sessions", headers=headers, json={"model": "west"})
+            if r.status_code == 503:
+                assert "Retry-After" in r.headers
+                return r.json()["message"]
+            assert r.status_code == 201, r.text
+            made.append((headers, r.json()["session_id"]))
+        raise AssertionError("never refused")
+
+    assert "'client' holds its maximum of 2 open sessions" in open_until_refused(C)
     channel, loc, _ = grpc_stubs(server.grpc_target)
-    with pytest.raises(grpc.RpcError) as err:  # the same limit over gRPC
+    with pytest.raises(grpc.RpcError) as err:  # the same quota over gRPC
         list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")),
                                       lpb.StreamLocalizeRequest(frame=frame_msg(jpeg(drive_frames(1)[0]), 1.0, 1))]),
                                 metadata=CLIENT, timeout=10))
-    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "max_sessions_per_principal" in err.value.details()
+    before = len(made)
+    refused = open_until_refused(O)
+    assert len(made) > before, "the other key was locked out"
+    if "maximum of 4 sessions" not in refused:  # (earlier tests may have left a session behind)
+        assert "'other' holds its maximum of 2 open sessions" in refused
+        assert "maximum of 4 sessions" in open_until_refused(A)  # and now the server is full
+    with pytest.raises(grpc.RpcError) as err:
+        list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west"))]),
+                                metadata=ADMIN, timeout=10))
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "maximum of 4 sessions" in err.value.details()
     channel.close()
-    for sid in made:
-        assert http.delete(f"/v1/sessions/{sid}", headers=C).status_code == 204
+    for headers, sid in made:
+        assert http.delete(f"/v1/sessions/{sid}", headers=headers).status_code == 204
     assert http.post("/v1/sessions", headers=C, json={"model": "west"}).status_code == 201
 
 

@@ -129,7 +129,10 @@ def test_operator_page_renders_regions_tracks_and_an_uploaded_video(server, tmp_
     video = _write_video(tmp_path / "upload.mp4")
     driver = _driver(tmp_path)
     try:
-        driver.get(f"{srv.rest}/?key={CLIENT_KEY}")
+        driver.get(f"{srv.rest}/")  # no key in the URL: it is typed into the page, which sends it as a header
+        key_field = driver.find_element(By.ID, "api-key")
+        key_field.send_keys(CLIENT_KEY)
+        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
         # the region box, drawn over its preview image
         _wait(driver, "return document.querySelectorAll('#regions rect.region[data-ref=\"west@1\"]').length == 1",
               what="region box")

@@ -8,11 +8,12 @@ const state = { models: [], previews: {}, sessions: [], upload: null, selected: 
 
 // ---------------------------------------------------------------- API key and requests
 
-const params = new URLSearchParams(location.search);
-if (params.get("key")) localStorage.setItem("strm-api-key", params.get("key"));
+// The key is typed into the page and sent only as an Authorization header, never in a URL (where
+// server logs, browser history and Referer headers would keep it). It lives in sessionStorage: gone
+// with the tab.
 const keyInput = document.getElementById("api-key");
-keyInput.value = localStorage.getItem("strm-api-key") || "";
-keyInput.addEventListener("change", () => { localStorage.setItem("strm-api-key", keyInput.value.trim()); refreshAll(); });
+keyInput.value = sessionStorage.getItem("strm-api-key") || "";
+keyInput.addEventListener("change", () => { sessionStorage.setItem("strm-api-key", keyInput.value.trim()); refreshAll(); });
 
 function headers() {
   const k = (keyInput.value || "").trim();
