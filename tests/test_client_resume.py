@@ -188,20 +188,28 @@ def _stream_and_kill(a, b, frames, kill_at, max_inflight):
 
 
 def test_stream_survives_kill_9_of_its_replica(replicas):
+    from service_support import OTHER
+
     start, bundle = replicas
     a, b = start("a"), start("b")
-    n, kill_at, inflight = 24, 9, 4
+    n, kill_at, inflight = 24, 9, 6
     frames = [(2000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(n, seed=72))]
     results = _stream_and_kill(a, b, frames, kill_at, inflight)
     got = np.array([[r.fix.lat, r.fix.lon] for r in results])
-    want = offline_fixes(bundle, frames)
-    # Answered by the first replica, and every frame after the resent ones: exactly one uninterrupted
-    # stream's fixes (the buffer came through Redis intact). A resent frame the dead replica had
-    # already processed is processed again; its window may then miss history that its later frames
-    # pushed out of the buffer's span (README: max_inflight=1 makes even those exact).
-    assert np.allclose(got[:kill_at], want[:kill_at], atol=1e-6)
-    assert np.allclose(got[kill_at + inflight:], want[kill_at + inflight:], atol=1e-6)
-    assert results[-1].buffer_fill == 4 and not results[kill_at + inflight].warming
+    # Several frames were in flight when a died: those it had processed (and stored) but not answered
+    # get their stored answers from b, the rest are processed there for the first time. Every fix is
+    # exactly one uninterrupted stream's.
+    assert np.allclose(got, offline_fixes(bundle, frames), atol=1e-6)
+    assert results[-1].buffer_fill == 4 and not results[kill_at].warming
+    # the session moved to b with its owner: another key still cannot resume it there
+    channel = grpc.insecure_channel(b.grpc_target)
+    try:
+        with pytest.raises(grpc.RpcError) as err:
+            list(lgrpc.LocalizerStub(channel).StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=results[0].session_id))]),
+                                    metadata=OTHER, timeout=30))
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND
+    finally:
+        channel.close()
 
 
 def test_with_one_frame_in_flight_the_resumed_stream_is_bit_exact(replicas):

@@ -26,7 +26,7 @@ import redis
 
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc
-from service_support import CLIENT, CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle
+from service_support import CLIENT, CLIENT_KEY, OTHER, WEST, Server, drive_frames, jpeg, make_bundle
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 C = dict(CLIENT)
@@ -129,9 +129,9 @@ def test_redis_restart_mid_stream_unavailable_then_recovers_by_itself(stack):
 
     restarter = None
     with Client(srv.grpc_target, api_key=CLIENT_KEY) as client:
-        # One frame in flight: with several, a frame the server processed but could not store may be
-        # re-run on a buffer that already holds its successors, and its fix can then differ.
-        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=1,
+        # Several frames in flight: one the server processed and stored but could not answer gets the
+        # stored answer when it is resent (the session keeps its answers by sequence number).
+        stream = client.stream(iter(frames), prior=(48.01, 11.01), max_inflight=6,
                                on_event=lambda kind, info: events.append((kind, info)))
         for r in stream:
             results.append(r)
@@ -156,11 +156,20 @@ def test_redis_restart_mid_stream_unavailable_then_recovers_by_itself(stack):
     want = [sl.push_frame(t, cv2.cvtColor(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
             for t, d in frames]
     assert np.allclose([[r.fix.lat, r.fix.lon] for r in results], [[f.lat, f.lon] for f in want], atol=1e-6)
+    assert [r.buffer_fill for r in results] == [min(4, i + 1) for i in range(n)]
     # and new sessions work again, without restarting the service
     r = httpx.post(f"{srv.rest}/v1/sessions", headers=C, json={"prior": {"lat": 48.01, "lon": 11.01}}, timeout=30)
     assert r.status_code == 201, r.text
     info = httpx.get(f"{srv.rest}/v1/sessions/{results[0].session_id}", headers=C, timeout=30).json()
-    # A save that Redis applied but whose reply the crash cut off is answered UNAVAILABLE and resent, so
-    # the frame counter may count it twice; the buffer replaces an entry at the same capture time, which
-    # is why the fixes above still equal an uninterrupted stream exactly.
-    assert n <= info["frames"] <= n + 4 and info["last_fix"]["t"] == frames[-1][0], info
+    # A save that Redis applied but whose reply the crash cut off is answered UNAVAILABLE and resent: the
+    # resent frames get their stored answers, so no frame was processed twice.
+    assert info["frames"] == n and info["last_fix"]["t"] == frames[-1][0], info
+    # the owner came back with the session (the append-only file): another key still gets 404 / NOT_FOUND
+    sid = results[0].session_id
+    assert httpx.get(f"{srv.rest}/v1/sessions/{sid}", headers=dict(OTHER), timeout=30).status_code == 404
+    with grpc.insecure_channel(srv.grpc_target) as ch:
+        stub = localizer_pb2_grpc.LocalizerStub(ch)
+        with pytest.raises(grpc.RpcError) as err:
+            list(stub.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=sid))]),
+                                     metadata=OTHER, timeout=30))
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND

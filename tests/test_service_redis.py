@@ -16,7 +16,7 @@ import pytest
 import redis
 
 from service.protos import localizer_pb2 as lpb
-from service_support import CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
+from service_support import CLIENT, OTHER, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
 from tracker_fixtures import tracked  # noqa: F401
 
@@ -62,6 +62,12 @@ class OpenStream:
         self.q.put(lpb.StreamLocalizeRequest(frame=frame_msg(data, t, seq)))
         return next(self.responses).result
 
+    def send_all(self, frames):
+        """Every (data, t, seq) at once, several in flight, then their answers."""
+        for data, t, seq in frames:
+            self.q.put(lpb.StreamLocalizeRequest(frame=frame_msg(data, t, seq)))
+        return [next(self.responses).result for _ in frames]
+
     def close(self):
         self.q.put(None)
         self.channel.close()
@@ -76,7 +82,7 @@ def test_resume_on_another_replica_after_kill(replicas):
     rgbs = drive_frames(8, seed=42)
     times = [500.0 + i for i in range(8)]
     on_a = OpenStream(a.grpc_target, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)))
-    first = [on_a.send(jpeg(rgbs[i]), times[i], i) for i in range(5)]
+    first = on_a.send_all([(jpeg(rgbs[i]), times[i], i + 1) for i in range(5)])  # 5 in flight
     sid = first[0].session_id
     assert [r.buffer_fill for r in first] == [1, 2, 3, 4, 4]
     assert redis.Redis.from_url(REDIS_URL).exists(f"{prefix}session:{sid}")
@@ -88,6 +94,11 @@ def test_resume_on_another_replica_after_kill(replicas):
                                       lpb.StreamLocalizeRequest(frame=frame_msg(jpeg(rgbs[5]), times[5], 5))]),
                                 metadata=CLIENT, timeout=20))
     assert err.value.code() == grpc.StatusCode.ABORTED
+    # ... and to another key the session does not exist at all, on b too (the owner is in Redis)
+    with pytest.raises(grpc.RpcError) as err:
+        list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=sid))]),
+                                metadata=OTHER, timeout=20))
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
 
     a.kill()  # SIGKILL, with the stream open: no goodbye, the lease just lapses
     with pytest.raises(grpc.RpcError):
@@ -95,9 +106,12 @@ def test_resume_on_another_replica_after_kill(replicas):
     on_a.close()
 
     on_b = OpenStream(b.grpc_target, lpb.SessionOpen(session_id=sid))
-    rest = [on_b.send(jpeg(rgbs[i]), times[i], i) for i in range(5, 8)]
+    # 4 and 5 again, as if their answers had died with a, then 6..8: several in flight
+    out = on_b.send_all([(jpeg(rgbs[i]), times[i], i + 1) for i in range(3, 8)])
     on_b.close()
     channel.close()
+    resent, rest = out[:2], out[2:]
+    assert [(r.sequence, r.fix.lat, r.fix.lon) for r in resent] == [(r.sequence, r.fix.lat, r.fix.lon) for r in first[3:]]
     assert all(r.status.code == 0 and r.session_id == sid for r in rest)
     assert [r.buffer_fill for r in rest] == [4, 4, 4] and not rest[0].warming  # the buffer came through intact
     # and the fixes are exactly those of one uninterrupted stream
@@ -154,12 +168,17 @@ def test_a_tracked_stream_resumes_on_another_replica_with_its_tracker(tracked, t
         times = [float(t) for t in drive.frame_times[idx]]
         opening = lpb.SessionOpen(prior=lpb.Prior(lat=float(drive.rtk.lat[0]), lon=float(drive.rtk.lon[0])))
         on_a = OpenStream(a.grpc_target, opening)
-        first = [on_a.send(jpeg(rgbs[i]), times[i], i) for i in range(8)]
+        first = on_a.send_all([(jpeg(rgbs[i]), times[i], i + 1) for i in range(8)])  # 8 in flight
         on_a.close()
         sid = first[0].session_id
+        # Say the answers to 6..8 were lost with the connection: the client resends those frames to
+        # another replica, then goes on. They get their stored answers; processing them a second time
+        # would move the tracker's particles twice, and every later fix would differ.
         on_b = OpenStream(b.grpc_target, lpb.SessionOpen(session_id=sid))
-        rest = [on_b.send(jpeg(rgbs[i]), times[i], i) for i in range(8, 16)]
+        out = on_b.send_all([(jpeg(rgbs[i]), times[i], i + 1) for i in range(5, 16)])
         on_b.close()
+        resent, rest = out[:3], out[3:]
+        assert [(r.sequence, r.fix.lat, r.fix.lon) for r in resent] == [(r.sequence, r.fix.lat, r.fix.lon) for r in first[5:]]
         assert all(r.status.code == 0 for r in first + rest), [r.status for r in first + rest]
         sl = StreamLocalizer(Runtime(bundle))
         want = [sl.push_frame(t, _decoded(f)) for f, t in zip(rgbs, times)]

@@ -1,13 +1,11 @@
 """Reconnect-and-resume bookkeeping for one stream, shared by the sync and asyncio clients (no I/O here).
 
 The client numbers its frames 1, 2, 3, ... and keeps every frame it has sent but not yet had an
-answer for (at most `max_inflight`). The server writes a session's state (its window buffer)
-after every processed batch and before the answers go out, and a frame at a timestamp the
-buffer already holds replaces that entry. So after a lost connection the client reopens the
-stream with the same `session_id` (on the same or another replica) and resends exactly its
-unanswered frames, oldest first: a frame the dead server had processed but not answered is
-processed again from the stored history (the same fix, unless later frames it had also
-processed pushed part of that window out of the buffer's span), a frame it never saw is
+answer for (at most `max_inflight`). The server writes a session's state (its window buffer and
+its last answers by sequence number) after every processed batch and before the answers go out.
+So after a lost connection the client reopens the stream with the same `session_id` (on the same
+or another replica) and resends exactly its unanswered frames, oldest first: a frame the dead
+server had processed but not answered gets its stored answer back, a frame it never saw is
 processed for the first time, exactly as in an uninterrupted stream.
 Every frame gets exactly one answer: answers for sequence numbers already answered (there are
 none by construction, but a proxy could replay) are dropped, and a per-frame UNAVAILABLE or
