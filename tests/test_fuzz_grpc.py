@@ -249,3 +249,40 @@ def test_oversized_messages(loc, reg):
         reg.UploadModel(iter([rpb.UploadModelRequest(chunk=b"\x00" * (MAX_MESSAGE + 1))]), metadata=ADMIN, timeout=30)
     assert err.value.code() == SC.RESOURCE_EXHAUSTED
     assert_still_serving(loc)
+
+
+# ----------------------------------------------------------------------------- cross-tenant
+
+
+@pytest.fixture(scope="module")
+def owned_session(loc):
+    reqs = [lpb.StreamLocalizeRequest(open=lpb.SessionOpen(prior=PRIOR)),
+            lpb.StreamLocalizeRequest(frame=frame_msg(GOOD[0], 100.0, 1))]
+    out, code, _ = run_stream(loc, reqs)
+    assert code == SC.OK and out[0].status.code == 0
+    return out[0].session_id
+
+
+@FUZZ
+@given(session_id=st.one_of(st.just("OWNED"), st.text(max_size=80), st.from_regex(r"\A[A-Za-z0-9_-]{8,64}\Z")))
+def test_another_key_resuming_any_session_id_never_gets_in(loc, owned_session, session_id):
+    """Another key's resume of the owner's session, or of any id at all: NOT_FOUND (or INVALID_ARGUMENT for an
+    ill-formed id), never a stream, never ABORTED (which would say the session exists and is busy)."""
+    from service_support import OTHER
+
+    sid = owned_session if session_id == "OWNED" else session_id
+    reqs = [lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=sid)),
+            lpb.StreamLocalizeRequest(frame=frame_msg(GOOD[1], 101.0, 2))]
+    try:
+        out = [r.result for r in loc.StreamLocalize(iter(reqs), metadata=OTHER, timeout=30)]
+        code = SC.OK
+    except grpc.RpcError as exc:
+        out, code = [], exc.code()
+    if not sid:  # no id: a new session of the other key's own
+        assert code == SC.OK and out[0].status.code == 0 and out[0].session_id != owned_session
+    else:
+        assert code in (SC.NOT_FOUND, SC.INVALID_ARGUMENT) and out == [], (sid, code)
+    # the owner still resumes its session (nothing above took or ended it)
+    own = [lpb.StreamLocalizeRequest(open=lpb.SessionOpen(session_id=owned_session))]
+    got, code, details = run_stream(loc, own)
+    assert code == SC.OK, details

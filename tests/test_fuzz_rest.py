@@ -110,3 +110,44 @@ def test_regressions_found_by_fuzzing(server):
         assert r.status_code == 405 and "PUT is not allowed" in r.json()["message"], r.text
     r = httpx.get(f"{server.rest}/v1/models", timeout=30)
     assert r.status_code == 401 and r.json()["message"], r.text
+
+
+# ----------------------------------------------------------------------------- cross-tenant
+
+
+def test_another_keys_session_answers_like_any_unknown_id(server):
+    """Whatever another `localize` key sends to a session it does not own -- read, push, delete, its
+    tracks -- the answer is the one for an id nobody holds, and the owner's session is untouched."""
+    from hypothesis import strategies as st
+
+    from service_support import CLIENT_KEY, OTHER_KEY, drive_frames, jpeg
+
+    mine, theirs = {"Authorization": f"Bearer {CLIENT_KEY}"}, {"Authorization": f"Bearer {OTHER_KEY}"}
+    frame = jpeg(drive_frames(1, seed=3)[0])
+    with httpx.Client(base_url=server.rest, timeout=30) as http:
+        sid = http.post("/v1/sessions", headers=mine, json={"model": "west"}).json()["session_id"]
+        assert http.post(f"/v1/sessions/{sid}/frames", headers=mine, files=[("images", ("a.jpg", frame, "image/jpeg"))],
+                         data={"timestamps": "5"}).status_code == 200
+
+        def call(method: str, session_id: str, sub: str) -> httpx.Response:
+            if method == "POST":
+                return http.post(f"/v1/sessions/{session_id}/frames", headers=theirs,
+                                 files=[("images", ("a.jpg", frame, "image/jpeg"))], data={"timestamps": "6"})
+            return http.request(method, f"/v1/{sub}/{session_id}" + ("/frame.jpg" if sub == "tracks" else ""),
+                                headers=theirs)
+
+        @settings(max_examples=30, deadline=None, database=None, derandomize=True,
+                  suppress_health_check=[HealthCheck.function_scoped_fixture])
+        @given(method=st.sampled_from(["GET", "DELETE", "POST"]), sub=st.sampled_from(["sessions", "tracks"]),
+               other_id=st.from_regex(r"\A[A-Za-z0-9_-]{8,64}\Z"))
+        def probe(method, sub, other_id):
+            if method != "GET":
+                sub = "sessions"
+            r, unknown = call(method, sid, sub), call(method, other_id, sub)
+            assert r.status_code == unknown.status_code == 404, (method, sub, r.text, unknown.text)
+            assert r.text.replace(sid, other_id) == unknown.text
+
+        probe()
+        info = http.get(f"/v1/sessions/{sid}", headers=mine).json()
+        assert info["frames"] == 1 and info["buffer_entries"] == 1  # nothing the other key did reached it
+        assert http.delete(f"/v1/sessions/{sid}", headers=mine).status_code == 204
