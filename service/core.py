@@ -45,7 +45,8 @@ from service.sessions import (
 )
 from service.settings import ServiceSettings
 from service.tracks import TrackLog
-from strm.errors import InvalidFrame, ModelNotFound, NoModelForPosition, Overloaded, STRMError, ValidationFailed
+from strm.errors import (InvalidFrame, ModelNotFound, NoModelForPosition, Overloaded, SessionNotFound, STRMError,
+                         ValidationFailed)
 from strm.runtime import Runtime
 from strm.runtime.stream import Fix, fixes_for_windows, gmp_images, new_buffer
 
@@ -388,6 +389,9 @@ class LocalizationCore:
                 for att in list(self._attachments.values()):
                     if not att.state.ephemeral and not await asyncio.to_thread(self.store.renew, att.session_id, att.owner,
                                                                                att.state.principal):
+                        if not await asyncio.to_thread(self.store.alive, [att.session_id]):
+                            att.lost_reason = SessionNotFound(
+                                f"session {att.session_id} was ended (deleted) while attached; open a new one")
                         att.lost = True
                 await asyncio.to_thread(self.store.sweep)
             except Exception:
@@ -548,6 +552,10 @@ class LocalizationCore:
         if found:
             self.tracks.drop(session_id)
         return found
+
+    async def list_sessions(self, principal: Principal, limit: int) -> list[tuple[str, str | None]]:
+        """Live sessions: the principal's own, or every one for admin (with its owner)."""
+        return await asyncio.to_thread(self.store.list, self._scope_of(principal), limit)
 
     # -- the operator view (per replica): only the principal's own sessions, and only while they live
 
@@ -883,7 +891,7 @@ class LocalizationCore:
                     nbytes = self.store.save(att.state, att.owner)
                     self.metrics.session_bytes.observe(nbytes)
                     continue
-                except SessionBusy as busy:
+                except (SessionBusy, SessionNotFound) as busy:  # another's lease now, or the session was ended
                     exc = busy
                 except Exception as down:  # the store is down: the resume point is not written
                     log.warning("saving session %s failed: %s", att.session_id, down)

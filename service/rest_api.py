@@ -302,6 +302,14 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     async def create_session(body: SessionIn, principal: Principal = need(LOCALIZE)):
         return session_json(await core.create_session(spec_of(body), principal=principal))
 
+    @app.get("/v1/sessions", tags=["sessions"])
+    async def list_sessions(limit: int = Query(100, ge=1, le=1000), principal: Principal = need(LOCALIZE)):
+        """The key's own live sessions; for an admin key, every session with the key name that owns it."""
+        found = await core.list_sessions(principal, limit)
+        if ADMIN in principal.scopes:
+            return {"sessions": [{"session_id": sid, "principal": owner} for sid, owner in found]}
+        return {"sessions": [{"session_id": sid} for sid, _ in found]}
+
     @app.post("/v1/sessions/{session_id}/frames", tags=["sessions"])
     async def push_frames(
         session_id: str,

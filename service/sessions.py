@@ -223,6 +223,7 @@ class SessionStore(Protocol):
     def peek(self, session_id: str, principal: str | None = None) -> SessionState: ...
     def delete(self, session_id: str, principal: str | None = None) -> bool: ...
     def alive(self, session_ids: list[str]) -> set[str]: ...
+    def list(self, principal: str | None = None, limit: int = 100) -> list[tuple[str, str | None]]: ...
     def count(self) -> int: ...
     def sweep(self) -> int: ...
     def close(self) -> None: ...
@@ -231,6 +232,10 @@ class SessionStore(Protocol):
 def _not_found(session_id: str) -> SessionNotFound:
     # One message for "no such id", "expired" and "another principal's": the answer leaks nothing.
     return SessionNotFound(f"session {session_id} is unknown or expired")
+
+
+def _ended(session_id: str) -> SessionNotFound:
+    return SessionNotFound(f"session {session_id} was ended (deleted) while attached; open a new one")
 
 
 def _per_principal_full(principal: str, limit: int) -> Overloaded:
@@ -286,6 +291,8 @@ class MemorySessionStore:
 
     def save(self, state: SessionState, owner: str) -> None:
         with self._cond:
+            if state.session_id not in self._sessions:
+                raise _ended(state.session_id)
             entry = self._entry(state.session_id)
             if entry[1] != owner:
                 raise SessionBusy(state.session_id)
@@ -325,6 +332,14 @@ class MemorySessionStore:
         with self._cond:
             self._sweep_locked()
             return {sid for sid in session_ids if sid in self._sessions}
+
+    def list(self, principal: str | None = None, limit: int = 100) -> list[tuple[str, str | None]]:
+        """(id, owner) of live sessions, `principal`'s only unless None; sorted by id, at most `limit`."""
+        with self._cond:
+            self._sweep_locked()
+            found = sorted((sid, e[0].principal) for sid, e in self._sessions.items()
+                           if principal is None or e[0].principal == principal)
+        return found[:limit]
 
     def count(self) -> int:
         with self._cond:
@@ -379,6 +394,7 @@ redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[2])
 return {1, redis.call('GET', KEYS[1])}
 """
 _SAVE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
 if redis.call('GET', KEYS[2]) ~= ARGV[1] then return 0 end
 redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3])
 redis.call('PEXPIRE', KEYS[2], ARGV[4])
@@ -494,6 +510,8 @@ class RedisSessionStore:
         ok = self._save(keys=self._keys(state.session_id, state.principal),
                         args=[owner, blob, self.ttl_ms, self.lease_ms, now + self.ttl_ms, state.session_id,
                               state.principal or ""])
+        if ok == -1:  # deleted (admin or its owner ended it) while attached: attached sessions never expire
+            raise _ended(state.session_id)
         if not ok:
             raise SessionBusy(state.session_id)
         return len(blob)
@@ -532,6 +550,16 @@ class RedisSessionStore:
         for sid in session_ids:
             pipe.exists(self._keys(sid)[0])
         return {sid for sid, n in zip(session_ids, pipe.execute()) if n}
+
+    @_redis_down
+    def list(self, principal: str | None = None, limit: int = 100) -> list[tuple[str, str | None]]:
+        """(id, owner) of live sessions, `principal`'s only unless None; sorted by id, at most `limit`."""
+        index = self._keys("x", principal)[4 if principal is not None else 2]
+        ids = sorted(m.decode() for m in self.redis.zrangebyscore(index, self._now_ms(), "+inf"))[:limit]
+        if principal is not None or not ids:
+            return [(sid, principal) for sid in ids]
+        owners = self.redis.mget([self._keys(sid)[3] for sid in ids])
+        return [(sid, o.decode() if o is not None else None) for sid, o in zip(ids, owners)]
 
     @_redis_down
     def count(self) -> int:

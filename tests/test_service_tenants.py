@@ -178,6 +178,42 @@ def test_another_key_cannot_touch_a_session_while_its_owner_streams(server):
         assert mine.close() == []
 
 
+def test_a_key_lists_its_own_sessions_and_admin_lists_all(server):
+    with httpx.Client(base_url=server.rest, timeout=60) as http:
+        mine, theirs = _open(http, "client"), _open(http, "other")
+
+        def listed(who):
+            r = http.get("/v1/sessions", headers=H[who], params={"limit": 1000})
+            assert r.status_code == 200, r.text
+            return r.json()["sessions"]
+
+        assert mine in {x["session_id"] for x in listed("client")} and theirs not in {x["session_id"] for x in listed("client")}
+        assert theirs in {x["session_id"] for x in listed("other")} and mine not in {x["session_id"] for x in listed("other")}
+        everyone = {x["session_id"]: x["principal"] for x in listed("admin")}
+        assert everyone[mine] == "client" and everyone[theirs] == "other"
+        assert http.delete(f"/v1/sessions/{mine}", headers=H["client"]).status_code == 204
+        assert http.delete(f"/v1/sessions/{theirs}", headers=H["admin"]).status_code == 204  # admin ends any
+        assert not {mine, theirs} & {x["session_id"] for x in listed("admin")}
+
+
+def test_admin_ends_a_session_while_its_owner_streams(server):
+    frames = _frames(3, seed=102)
+    s = Stream(server.grpc_target, CLIENT, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)))
+    try:
+        sid = s.send(*frames[0], 1).session_id
+        with httpx.Client(base_url=server.rest, timeout=60) as http:
+            assert http.delete(f"/v1/sessions/{sid}", headers=H["admin"]).status_code == 204
+        # the stream learns it at its next frame (or lease renewal): NOT_FOUND, saying the session was ended
+        s.q.put(lpb.StreamLocalizeRequest(frame=frame_msg(frames[1][1], frames[1][0], 2)))
+        with pytest.raises(grpc.RpcError) as err:
+            for resp in s.responses:
+                assert resp.result.status.code == grpc.StatusCode.NOT_FOUND.value[0]
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND and "was ended" in err.value.details()
+    finally:
+        s.q.put(None)
+        s.channel.close()
+
+
 def test_tracks_show_a_key_only_its_own_sessions_and_go_with_the_session(server):
     with httpx.Client(base_url=server.rest, timeout=60) as http:
         sids = {}
