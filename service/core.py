@@ -652,8 +652,10 @@ class LocalizationCore:
         """What a replayed answer needs, JSON-able (it is stored with the session state). No GMP image: a
         replayed answer carries the fix, and the client asks for the GMP again if it needs it."""
         f = out.fix
-        return {"t": f.t, "lat": f.lat, "lon": f.lon, "h": f.h_acc_m, "norm": list(f.norm), "warming": f.warming,
-                "fill": f.fill, "head": f.head, "untracked": f.untracked, "heading": f.heading_deg, "model": out.model,
+        floats = lambda v: [float(x) for x in v] if v is not None else None  # noqa: E731  (numpy scalars -> JSON)
+        return {"t": float(f.t), "lat": float(f.lat), "lon": float(f.lon), "h": float(f.h_acc_m), "norm": floats(f.norm),
+                "warming": bool(f.warming), "fill": int(f.fill), "head": floats(f.head), "untracked": floats(f.untracked),
+                "heading": float(f.heading_deg) if f.heading_deg is not None else None, "model": out.model,
                 "handoff": list(out.handoff) if out.handoff else None}
 
     def _replayed_out(self, state: SessionState, frame: FrameIn, a: dict, received: float) -> FrameOut:

@@ -82,7 +82,7 @@ class ServiceSettings(BaseSettings):
         None, gt=0, description="open sessions one API key (principal) may hold; default half of max_sessions, so "
                                 "one key can never take every slot")
     session_replay_answers: int = Field(
-        64, ge=0, description="answers a session keeps by client sequence number, so a frame resent after a failover "
+        32, ge=0, description="answers a session keeps by client sequence number, so a frame resent after a failover "
                               "gets its stored answer (exactly once); keep it >= stream_max_inflight; 0 = off")
 
     # -- routing and handoff

@@ -227,6 +227,69 @@ def test_redis_store_fences_writes_with_the_lease(redis_store):
         store.peek(st.session_id)
 
 
+def test_session_state_keeps_its_owner_and_a_bounded_set_of_answers():
+    st = _state()
+    st.principal = "fleet-a"
+    for seq in range(1, 11):
+        st.remember(seq, {"lat": 48.0 + seq * 1e-6}, capacity=4)
+    assert list(st.answers) == [7, 8, 9, 10]  # the newest 4
+    back = SessionState.from_bytes(st.to_bytes())
+    assert back.principal == "fleet-a" and back.answers == st.answers
+    assert back.owned_by("fleet-a") and back.owned_by(None) and not back.owned_by("fleet-b")
+
+
+def test_a_session_stored_before_owners_is_still_read():
+    """STRMSS2 (before owners and stored answers): read, with no owner and no answers."""
+    import json
+
+    blob = _state().to_bytes()
+    hlen, blen, tlen = struct.unpack_from("<III", blob, 8)
+    meta = json.loads(blob[20:20 + hlen])
+    del meta["principal"], meta["answers"]
+    header = json.dumps(meta).encode()
+    old = b"STRMSS2\n" + struct.pack("<III", len(header), blen, tlen) + header + blob[20 + hlen:]
+    back = SessionState.from_bytes(old)
+    assert back.principal is None and back.answers == {} and back.frames == 6
+    assert back.owned_by("anyone")  # an unowned legacy session: the first principal to attach claims it
+
+
+def _owned(sid: str, principal: str) -> SessionState:
+    return SessionState(session_id=sid, principal=principal)
+
+
+@pytest.mark.parametrize("backend", ["memory", "redis"])
+def test_stores_hide_another_principals_session_and_count_per_principal(backend, redis_store):
+    if backend == "memory":
+        store = MemorySessionStore(max_sessions=3, idle_ttl_s=10.0, max_per_principal=2)
+    else:
+        store = RedisSessionStore("redis://127.0.0.1:6379/0", redis_store.prefix, 3, idle_ttl_s=5.0, lease_ttl_s=0.3,
+                                  max_per_principal=2)
+    store.create(_owned("sess-a-001", "a"), "o:1")
+    store.create(_owned("sess-a-002", "a"), "o:2")
+    with pytest.raises(Overloaded, match="max_sessions_per_principal"):
+        store.create(_owned("sess-a-003", "a"), "o:3")
+    store.create(_owned("sess-b-001", "b"), "o:4")  # b is not locked out by a
+    with pytest.raises(Overloaded, match="maximum of 3 sessions"):
+        store.create(_owned("sess-c-001", "c"), "o:5")
+    store.release("sess-a-001", "o:1")
+    for call in (lambda: store.peek("sess-a-001", "b"), lambda: store.acquire("sess-a-001", "o:6", 0.0, "b")):
+        with pytest.raises(SessionNotFound, match="unknown or expired"):
+            call()
+    with pytest.raises(SessionNotFound, match="unknown or expired"):  # held by o:2: still NOT_FOUND, not busy
+        store.acquire("sess-a-002", "o:7", 0.0, "b")
+    assert store.delete("sess-a-001", "b") is False and store.peek("sess-a-001", "a").principal == "a"
+    assert store.acquire("sess-a-001", "o:8", 0.0, "a").principal == "a"
+    assert store.peek("sess-b-001", None).principal == "b"  # None: any owner (admin)
+    assert [sid for sid, _ in store.list("a")] == ["sess-a-001", "sess-a-002"]
+    assert dict(store.list(None)) == {"sess-a-001": "a", "sess-a-002": "a", "sess-b-001": "b"}
+    assert store.alive(["sess-a-001", "sess-zzz-01"]) == {"sess-a-001"}
+    assert store.delete("sess-a-002", None)  # admin ends any; a may open another now
+    store.create(_owned("sess-a-003", "a"), "o:9")
+    with pytest.raises(SessionNotFound, match="was ended"):  # deleted while attached
+        store.delete("sess-a-001", "a")
+        store.save(_owned("sess-a-001", "a"), "o:8")
+
+
 def test_redis_store_expires_idle_sessions(redis_store):
     store = RedisSessionStore("redis://127.0.0.1:6379/0", redis_store.prefix, 10, idle_ttl_s=0.2, lease_ttl_s=0.1)
     store.create(SessionState(session_id="sess-idle1"), "o:1")
