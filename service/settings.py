@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 Scope = Literal["localize", "admin"]
@@ -23,7 +23,7 @@ Scope = Literal["localize", "admin"]
 class ApiKeyConfig(BaseModel):
     """A key is configured by its sha256 hex digest only; the key itself is never stored."""
 
-    name: str = "key"
+    name: str = Field("key", description="the principal: sessions belong to it; keys sharing a name (rotation) are one")
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     scopes: list[Scope] = Field(default_factory=lambda: ["localize"])
 
@@ -126,6 +126,14 @@ class ServiceSettings(BaseSettings):
         if not value or any(c.isspace() for c in value):
             raise ValueError("redis_prefix must be non-empty without whitespace")
         return value
+
+    @model_validator(mode="after")
+    def _replay_covers_the_pipeline(self) -> "ServiceSettings":
+        # Frames processed but unanswered at a failover are at most stream_max_inflight per stream.
+        if 0 < self.session_replay_answers < self.stream_max_inflight:
+            raise ValueError(f"session_replay_answers ({self.session_replay_answers}) must be 0 (off) or at least "
+                             f"stream_max_inflight ({self.stream_max_inflight})")
+        return self
 
     @property
     def sessions_per_principal(self) -> int:
