@@ -337,6 +337,20 @@ def test_one_key_at_its_session_quota_does_not_lock_out_another(short_ttl):
         r = http.post("/v1/sessions", headers=H["client"], json=PRIOR)
         assert r.status_code == 503 and "max_sessions_per_principal" in r.json()["message"], r.text
         theirs = _open(http, "other")  # the other key still gets a session
+        # the same over gRPC: the full key is refused, the other opens a stream
+        channel, loc, _ = grpc_stubs(short_ttl.grpc_target)
+        try:
+            opening = lpb.StreamLocalizeRequest(open=lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)))
+            frame = lpb.StreamLocalizeRequest(frame=frame_msg(jpeg(drive_frames(1, seed=103)[0]), 1.0, 1))
+            with pytest.raises(grpc.RpcError) as err:
+                list(loc.StreamLocalize(iter([opening, frame]), metadata=CLIENT, timeout=30))
+            assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert "max_sessions_per_principal" in err.value.details()
+            out = [m.result for m in loc.StreamLocalize(iter([opening, frame]), metadata=OTHER, timeout=30)]
+            assert out[0].status.code == 0
+        finally:
+            channel.close()
+        assert http.delete(f"/v1/sessions/{out[0].session_id}", headers=H["other"]).status_code == 204
         for who, sid in [("client", s) for s in mine] + [("other", theirs)]:
             assert http.delete(f"/v1/sessions/{sid}", headers=H[who]).status_code == 204
 
