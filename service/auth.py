@@ -4,6 +4,11 @@ A request carries its key as `authorization: Bearer <key>` (gRPC metadata or HTT
 `x-api-key: <key>`. Missing or unknown key -> Unauthenticated (401 / UNAUTHENTICATED); a known
 key without the scope -> PermissionDenied (403 / PERMISSION_DENIED). `admin` implies `localize`.
 
+The `Principal` a key authenticates as is its configured name (keys sharing a name, as in a
+rotation, are one principal). Sessions belong to the principal that opened it: another
+`localize` principal cannot see or touch them (service.sessions); `admin` may read, list and end any.
+Quotas (open sessions, frames in flight) are per principal.
+
     python -m service.auth hash KEY     # the sha256 to put in STRM_API_KEYS
     python -m service.auth new          # a fresh random key and its sha256
 """
