@@ -135,6 +135,7 @@ def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
 
 def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int) -> dict:
     """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
+    from service.auth import ANONYMOUS
     from service.core import FrameIn, LocalizationCore, SessionSpec
     from service.registry_port import open_registry
     from service.settings import ServiceSettings
@@ -146,7 +147,7 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
     async def run():
         core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))
         await asyncio.to_thread(core.load)
-        atts = [await core.open(SessionSpec(prior=(37.76, -122.44, 0.0))) for _ in range(streams)]
+        atts = [await core.open(SessionSpec(prior=(37.76, -122.44, 0.0)), principal=ANONYMOUS) for _ in range(streams)]
 
         async def drive(k, att):
             recv = []

@@ -5,7 +5,7 @@ A request carries its key as `authorization: Bearer <key>` (gRPC metadata or HTT
 key without the scope -> PermissionDenied (403 / PERMISSION_DENIED). `admin` implies `localize`.
 
 The `Principal` a key authenticates as is its configured name (keys sharing a name, as in a
-rotation, are one principal). Sessions belong to the principal that opened it: another
+rotation, are one principal). Sessions belong to the principal that opened them: another
 `localize` principal cannot see or touch them (service.sessions); `admin` may read, list and end any.
 Quotas (open sessions, frames in flight) are per principal.
 
