@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from model_registry import DEFAULT_REGISTRY_ROOT
@@ -25,7 +25,7 @@ Scope = Literal["localize", "admin"]
 class ApiKeyConfig(BaseModel):
     """A key is configured by its sha256 hex digest only; the key itself is never stored."""
 
-    name: str = "key"
+    name: str = Field("key", description="the principal: sessions belong to it; keys sharing a name (rotation) are one")
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
     scopes: list[Scope] = Field(default_factory=lambda: ["localize"])
 
@@ -80,6 +80,12 @@ class ServiceSettings(BaseSettings):
     max_sessions: int = Field(10_000, gt=0)
     session_lease_ttl_s: float = Field(10.0, gt=0, description="ownership lease of a session held by a stream")
     session_lease_wait_s: float | None = Field(None, ge=0, description="how long a resume waits for a lease; default lease ttl + 1 s")
+    max_sessions_per_principal: int | None = Field(
+        None, gt=0, description="open sessions one API key (principal) may hold; default half of max_sessions, so "
+                                "one key can never take every slot")
+    session_replay_answers: int = Field(
+        32, ge=0, description="answers a session keeps by client sequence number, so a frame resent after a failover "
+                              "gets its stored answer (exactly once); keep it >= stream_max_inflight; 0 = off")
 
     # -- routing and handoff
     handoff_margin_m: float = Field(25.0, ge=0, description="a fix must be this far outside the region to count")
@@ -97,6 +103,9 @@ class ServiceSettings(BaseSettings):
     inference_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
     queue_max_frames: int = Field(512, ge=1)
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
+    max_inflight_per_principal: int | None = Field(
+        None, gt=0, description="frames of one API key (all its streams and requests) queued or processing at once; "
+                                "default half of queue_max_frames, at least max_frames_per_request")
     frame_deadline_ms: float = Field(5000.0, gt=0)
     retry_after_s: float = Field(1.0, gt=0)
 
@@ -119,6 +128,26 @@ class ServiceSettings(BaseSettings):
         if not value or any(c.isspace() for c in value):
             raise ValueError("redis_prefix must be non-empty without whitespace")
         return value
+
+    @model_validator(mode="after")
+    def _replay_covers_the_pipeline(self) -> "ServiceSettings":
+        # Frames processed but unanswered at a failover are at most stream_max_inflight per stream.
+        if 0 < self.session_replay_answers < self.stream_max_inflight:
+            raise ValueError(f"session_replay_answers ({self.session_replay_answers}) must be 0 (off) or at least "
+                             f"stream_max_inflight ({self.stream_max_inflight})")
+        return self
+
+    @property
+    def sessions_per_principal(self) -> int:
+        if self.max_sessions_per_principal is not None:
+            return self.max_sessions_per_principal
+        return max(1, self.max_sessions // 2)
+
+    @property
+    def inflight_per_principal(self) -> int:
+        if self.max_inflight_per_principal is not None:
+            return self.max_inflight_per_principal
+        return max(self.queue_max_frames // 2, self.max_frames_per_request)  # one whole request always fits
 
     @property
     def lease_wait_s(self) -> float:
