@@ -10,7 +10,6 @@ import json
 import os
 from pathlib import Path
 
-import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -67,9 +66,3 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple
         raise CheckpointError(f"{path}: tensors do not match the config: {exc}") from exc
     model.eval()
     return model, extra
-
-
-def load_model_state(model: torch.nn.Module, path: str | os.PathLike) -> None:
-    """Load a checkpoint's tensors into an existing model (used by --resume)."""
-    loaded, _ = load_checkpoint(path)
-    model.load_state_dict(loaded.state_dict())

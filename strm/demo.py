@@ -316,8 +316,10 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
 
     offline = runs[0].results[0]
     served = ModelRun("transformer (served, gRPC)", service.grpc, bundle, [served_result(offline, results)])
-    gap = np.nanmax(np.abs(np.c_[served.results[0].pred_lat - offline.pred_lat,
-                                 served.results[0].pred_lon - offline.pred_lon])) * 111_320.0
+    from strm.runtime.geo import geodesic_distance_m
+
+    gap = float(np.nanmax(geodesic_distance_m(served.results[0].pred_lat, served.results[0].pred_lon,
+                                              offline.pred_lat, offline.pred_lon)))
     metrics = write_report(report, [*runs, served], world / "region", t_max_m=cfg.t_max_m,
                            extra={"demo": {**asdict(cfg), "key": cfg.key(), "served_session": stream.session_id,
                                            "served_vs_offline_max_m": float(gap)}})

@@ -7,7 +7,6 @@ latent map (`latent_map.npz`) and a preview image, and must be usable from its m
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from datetime import datetime, timezone
 from pathlib import Path
@@ -292,6 +291,3 @@ def write_manifest(bundle_dir: Path, manifest: BundleManifest) -> Path:
     path.write_text(manifest.model_dump_json(indent=2) + "\n")
     return path
 
-
-def manifest_json_schema() -> str:
-    return json.dumps(BundleManifest.model_json_schema(), indent=2)

@@ -32,9 +32,6 @@ def row_from_json(data: str) -> VersionRow:
 class Catalog(ABC):
     """Source of truth for versions and aliases. Thread-safe."""
 
-    #: True where changes made by other processes arrive through `subscribe`
-    announces: bool = False
-
     @abstractmethod
     def load(self, name: str) -> NameState: ...
 

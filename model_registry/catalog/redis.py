@@ -62,7 +62,6 @@ def encode_diff(old: NameState, new: NameState) -> tuple[dict[str, str], list[st
 
 
 class RedisCatalog(Catalog):
-    announces = True
 
     def __init__(self, url: str = "redis://127.0.0.1:6379/0", prefix: str = DEFAULT_PREFIX,
                  client: redis.Redis | None = None):

@@ -43,7 +43,6 @@ CREATE TABLE IF NOT EXISTS aliases (
 
 
 class SQLiteCatalog(Catalog):
-    announces = False
 
     def __init__(self, path: str | Path):
         self.path = Path(path)

@@ -9,8 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pyproj import Geod
 
 from strm.data.formats import Track
+
+_GEOD = Geod(ellps="WGS84")
 
 
 def sample_frames(frame_times: np.ndarray, start: float, end: float, interval_s: float,
@@ -87,10 +90,10 @@ def course_at(track: Track, t: np.ndarray, half_window_s: float = 1.0, min_move_
     clip = lambda x: np.clip(x, track.t[0], track.t[-1])  # noqa: E731
     a = interpolate_track(track, clip(t - half_window_s), np.inf)
     b = interpolate_track(track, clip(t + half_window_s), np.inf)
-    north = (b.lat - a.lat) * 111_320.0
-    east = (b.lon - a.lon) * 111_320.0 * np.cos(np.radians(a.lat))
-    course = np.degrees(np.arctan2(east, north)) % 360.0
-    course[np.hypot(east, north) < min_move_m] = np.nan
+    known = np.isfinite(a.lat) & np.isfinite(b.lat)
+    course = np.full(t.shape, np.nan)
+    azimuth, _, moved_m = _GEOD.inv(a.lon[known], a.lat[known], b.lon[known], b.lat[known])
+    course[known] = np.where(np.asarray(moved_m) < min_move_m, np.nan, np.asarray(azimuth) % 360.0)
     return course
 
 
