@@ -289,7 +289,7 @@ class MemorySessionStore:
                     raise SessionBusy(session_id, retry_after_s=1.0)
                 self._cond.wait(left)
 
-    def save(self, state: SessionState, owner: str) -> None:
+    def save(self, state: SessionState, owner: str) -> int:
         with self._cond:
             if state.session_id not in self._sessions:
                 raise _ended(state.session_id)
@@ -504,7 +504,7 @@ class RedisSessionStore:
             time.sleep(min(left, max(0.02, min(pttl_s, 0.25))))  # poll the lease until it lapses or is released
 
     @_redis_down
-    def save(self, state: SessionState, owner: str) -> None:
+    def save(self, state: SessionState, owner: str) -> int:
         now = self._now_ms()
         blob = state.to_bytes()
         ok = self._save(keys=self._keys(state.session_id, state.principal),
