@@ -42,8 +42,10 @@ class Track:
 
     def summary(self, points: int | None = None) -> dict:
         pts = list(self.points)[-points:] if points else list(self.points)
+        # age_s by the server's clock: the page must not compare updated_at with a skewed browser clock
         return {"session_id": self.session_id, "model": self.model, "frames": self.frames, "handoffs": self.handoffs,
-                "updated_at": self.updated_at, "has_frame": self.frame_jpeg is not None,
+                "updated_at": self.updated_at, "age_s": round(max(0.0, time.time() - self.updated_at), 2),
+                "has_frame": self.frame_jpeg is not None,
                 "points": [[round(t, 3), lat, lon, round(acc, 2)] for t, lat, lon, acc in pts]}
 
 

@@ -165,3 +165,44 @@ def test_operator_page_renders_regions_tracks_and_an_uploaded_video(server, tmp_
         assert shot.stat().st_size > 10_000
     finally:
         driver.quit()
+
+
+def test_the_page_lists_only_active_sessions_in_distinct_colours_and_no_broken_images(server, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    from service_support import OTHER_KEY
+    from strm_client import Client
+
+    srv, _, _ = server
+    driver = _driver(tmp_path)
+    try:
+        driver.get(f"{srv.rest}/?active_s=4")
+        key_field = driver.find_element(By.ID, "api-key")
+        key_field.send_keys(OTHER_KEY)  # a key with no sessions yet
+        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _wait(driver, "return document.querySelectorAll('#regions rect.region').length == 1", what="region box")
+        # before any data: no image element shows (no broken-image icon), the placeholders do
+        shown = driver.execute_script(
+            "return ['fpp', 'gmp'].map(id => { const i = document.getElementById(id);"
+            " return [i.hidden, getComputedStyle(i.nextElementSibling).display]; })")
+        assert shown == [[True, "flex"], [True, "flex"]], shown
+
+        sids = []
+        with Client(srv.grpc_target, api_key=OTHER_KEY) as client:
+            for k in range(10):  # more sessions than the old 8-colour palette had
+                frames = [(5000.0 + 100 * k + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(3, seed=90 + k))]
+                sids.append(list(client.stream(iter(frames), prior=(48.01, 11.01)))[0].session_id)
+        _wait(driver, f"return document.querySelectorAll('polyline.track').length == {len(sids)}", what="ten tracks")
+        colours = driver.execute_script(
+            "return [...document.querySelectorAll('polyline.track')].map(p => getComputedStyle(p).stroke)")
+        assert len(set(colours)) == len(sids), colours
+        _wait(driver, "const a = document.getElementById('fpp'); return !a.hidden && a.naturalWidth > 0",
+              what="the selected session's frame")
+        # while fresh they are listed; once no fix came for active_s they are idle: faded, not listed
+        assert _wait(driver, "return document.querySelectorAll('#sessions tbody tr').length") == len(sids)
+        _wait(driver, "return document.querySelectorAll('#sessions tbody tr').length == 0", timeout=20,
+              what="idle sessions leave the table")
+        assert driver.execute_script("return document.querySelectorAll('polyline.track.idle').length") == len(sids)
+        assert f"{len(sids)} idle" in driver.find_element(By.ID, "replica").text
+    finally:
+        driver.quit()

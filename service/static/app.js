@@ -3,8 +3,22 @@
 
 const SVGNS = "http://www.w3.org/2000/svg";
 const W = 800, H = 600, PAD = 24;
-const COLORS = ["#4cc2ff", "#ffb347", "#7bd88f", "#ff6b9a", "#c792ea", "#f7e463", "#5ee6d0", "#ff8c66"];
-const state = { models: [], previews: {}, sessions: [], upload: null, selected: null, replica: "" };
+// A session is "active" while its last fix is this recent; older ones are idle (resumable until
+// the server's idle TTL drops them) and are drawn faded, not listed. `/?active_s=N` overrides it.
+const ACTIVE_S = Number(new URLSearchParams(location.search).get("active_s")) || 30;
+const state = { models: [], previews: {}, sessions: [], upload: null, selected: null, replica: "", colors: {}, nColors: 0 };
+
+// One colour per session for as long as the page is open, and no two alike: hues a golden angle
+// apart never repeat, where a fixed palette cycles after a handful of sessions.
+function colorOf(sessionId) {
+  if (!(sessionId in state.colors)) {
+    const n = state.nColors++;
+    state.colors[sessionId] = `hsl(${((n * 137.508) % 360).toFixed(1)}, 80%, ${n % 2 ? 55 : 65}%)`;
+  }
+  return state.colors[sessionId];
+}
+
+const isActive = (s) => s.age_s <= ACTIVE_S;
 
 // ---------------------------------------------------------------- API key and requests
 
@@ -97,16 +111,18 @@ function draw() {
     const label = el("text", { x: x0 + 6, y: y0 + 16, class: "region-label" }, gReg);
     label.textContent = m.ref + (m.aliases.length ? " (" + m.aliases.join(", ") + ")" : "");
   }
-  state.sessions.forEach((s, i) => {
-    const color = COLORS[i % COLORS.length];
-    polyline(s.points, proj, { class: "track", "data-session": s.session_id, stroke: color,
-                               "stroke-width": s.session_id === state.selected ? 3 : 2 }, gTr);
+  state.sessions.forEach((s) => {
+    const color = colorOf(s.session_id);
+    polyline(s.points, proj, { class: "track" + (isActive(s) ? "" : " idle"), "data-session": s.session_id, stroke: color,
+                               "stroke-width": s.session_id === state.selected ? 3 : 2,
+                               "stroke-opacity": isActive(s) ? 1 : 0.35 }, gTr);
     const last = s.points[s.points.length - 1];
     if (last) {
       const [x, y] = proj(last[1], last[2]);
       el("circle", { cx: x.toFixed(1), cy: y.toFixed(1), r: 5, fill: color, stroke: "#000", class: "track-head" }, gTr);
     }
-    legend.insertAdjacentHTML("beforeend", `<span><i style="background:${color}"></i>${s.session_id.slice(0, 8)}</span>`);
+    legend.insertAdjacentHTML("beforeend", `<span data-session="${s.session_id}"><i style="background:${color}"></i>` +
+      `${s.session_id.slice(0, 8)}</span>`);
   });
   if (state.upload && state.upload.length) {
     polyline(state.upload, proj, { id: "upload-polyline", class: "upload", stroke: "#ffffff", "stroke-width": 2,
@@ -118,19 +134,21 @@ function draw() {
 function drawSessions() {
   const tbody = document.querySelector("#sessions tbody");
   tbody.innerHTML = "";
-  const now = Date.now() / 1000;
-  for (const s of state.sessions) {
+  const active = state.sessions.filter(isActive);
+  for (const s of active) {
     const last = s.points[s.points.length - 1];
     const tr = document.createElement("tr");
     tr.dataset.session = s.session_id;
     if (s.session_id === state.selected) tr.className = "selected";
     tr.innerHTML = `<td title="${s.session_id}">${s.session_id.slice(0, 10)}</td><td>${s.model}</td><td>${s.frames}</td>` +
       `<td>${last ? last[1].toFixed(6) + ", " + last[2].toFixed(6) + " ±" + last[3].toFixed(1) + " m" : "–"}</td>` +
-      `<td>${Math.max(0, now - s.updated_at).toFixed(0)} s</td>`;
+      `<td>${s.age_s.toFixed(0)} s</td>`;
     tr.addEventListener("click", () => { state.selected = s.session_id; drawSessions(); draw(); refreshImages(); });
     tbody.appendChild(tr);
   }
-  document.getElementById("replica").textContent = state.replica ? "replica " + state.replica : "";
+  const idle = state.sessions.length - active.length;
+  document.getElementById("replica").textContent = (state.replica ? "replica " + state.replica : "") +
+    (idle ? ` · ${idle} idle (no fix for ${ACTIVE_S} s)` : "");
 }
 
 // ---------------------------------------------------------------- polling
@@ -181,12 +199,14 @@ async function refreshImages() {
   if (!sid) return;
   document.getElementById("selected").textContent = sid.slice(0, 10);
   for (const [id, path] of [["fpp", "frame.jpg"], ["gmp", "gmp.png"]]) {
+    const img = document.getElementById(id);
     try {
-      const img = document.getElementById(id);
       const url = await blobUrl(`/v1/tracks/${encodeURIComponent(sid)}/${path}`);
       if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
+      img.onload = () => { img.hidden = false; };
+      img.onerror = () => { img.hidden = true; };
       img.src = url; img.dataset.url = url;
-    } catch (e) { /* no frame or GMP yet */ }
+    } catch (e) { img.hidden = img.dataset.url === undefined; /* no frame or GMP yet */ }
   }
 }
 
