@@ -4,7 +4,7 @@ An upload is received into a private staging directory (an archive is extracted 
 directory is copied there, so nothing can change under the checks), then validated. Every
 check runs and every reason is reported: size limits, safe archive members, the manifest
 schema, sha256 of every file, `onnx.checker`, graph inputs/outputs against the manifest, a
-test inference on zeros with finite outputs, and the region box.
+test inference on zeros and on seeded random inputs with finite outputs, and the region box.
 
 Archive extraction never lets a member name touch the filesystem: each accepted member is
 copied, by its validated base name, into a file this module creates. Links, devices,
@@ -17,6 +17,7 @@ import gzip
 import hashlib
 import json
 import os
+import re
 import tarfile
 import zlib
 from pathlib import Path, PurePosixPath
@@ -33,10 +34,20 @@ _COPY_CHUNK = 1 << 20
 
 
 class UploadLimits(NamedTuple):
-    max_upload_bytes: int = 4 << 30  # the archive as sent
-    max_unpacked_bytes: int = 8 << 30  # all files of the bundle together
+    """The upload gate's bounds: the one set of numbers. The service's settings take their defaults
+    from here and hand their values back in (service.registry_port.open_registry).
+
+    Every byte limit is checked from a tar member's header before its data is read, so an archive
+    that inflates past one is refused without inflating it; a graph is loaded only once it is known
+    to be under max_graph_bytes (validation then holds about twice that in memory)."""
+
+    max_upload_bytes: int = 2 << 30  # the archive as sent
+    max_unpacked_bytes: int = 4 << 30  # all files of the bundle together, unpacked
+    max_file_bytes: int = 2 << 30  # any one file of the bundle, unpacked
+    max_graph_bytes: int = 512 << 20  # one ONNX graph (encoder.onnx, head.onnx, decoder.onnx)
     max_members: int = 32  # archive members (files and directories)
-    max_manifest_bytes: int = 1 << 20
+    max_manifest_bytes: int = 256 << 10  # manifest.json: it is kept in the catalog and sent in every listing
+    max_manifest_depth: int = 32  # how deep manifest.json may nest objects and arrays
 
 
 class ValidBundle(NamedTuple):
@@ -89,13 +100,32 @@ def member_problem(m: tarfile.TarInfo) -> str | None:
 
 def split_member_path(name: str) -> tuple[str, str | None]:
     """(top directory or "", base name or None for a directory entry). Bundles are flat:
-    the files sit at the archive's top level or inside one directory."""
+    the files sit at the archive's top level or inside one directory. `./` prefixes, as
+    `tar -czf b.tar.gz -C dir .` writes them, are the top level."""
     parts = [p for p in PurePosixPath(name).parts if p != "."]
+    if not parts:
+        return "", None  # "." or "./": the archive's own top level
     if len(parts) == 1:
         return "", parts[0]
     if len(parts) == 2:
         return parts[0], parts[1]
     raise ValueError(f"{name!r}: nested path; a bundle's files sit at one level")
+
+
+def member_size_limit(base: str, limits: UploadLimits) -> tuple[int, str]:
+    """The most bytes the file `base` may unpack to, and what it is called in the refusal."""
+    if base == MANIFEST_NAME:
+        return limits.max_manifest_bytes, "max_manifest_bytes"
+    if base in GRAPH_FILES.values():
+        return min(limits.max_graph_bytes, limits.max_file_bytes), "max_graph_bytes"
+    return limits.max_file_bytes, "max_file_bytes"
+
+
+def size_problem(base: str, size: int, limits: UploadLimits) -> str | None:
+    limit, what = member_size_limit(base, limits)
+    if size > limit:
+        return f"{base}: unpacks to {size} bytes, over the limit of {limit} ({what})"
+    return None
 
 
 def _copy_bounded(src, dst_path: Path, size: int) -> None:
@@ -144,6 +174,9 @@ def extract_archive(archive: Path, dest: Path, limits: UploadLimits) -> list[str
                     continue
                 if m.isdir():
                     continue  # directories are implied by the files' paths
+                if base is None:
+                    reasons.append(f"{m.name!r}: a file must have a name")
+                    continue
                 tops.add(top)
                 if base in seen:
                     reasons.append(f"{m.name!r}: duplicate file {base!r}")
@@ -151,8 +184,12 @@ def extract_archive(archive: Path, dest: Path, limits: UploadLimits) -> list[str
                 seen.add(base)
                 total += m.size
                 if total > limits.max_unpacked_bytes:
-                    reasons.append(f"archive unpacks to more than {limits.max_unpacked_bytes} bytes")
+                    reasons.append(f"archive unpacks to more than {limits.max_unpacked_bytes} bytes (max_unpacked_bytes)")
                     break
+                too_big = size_problem(base, m.size, limits)
+                if too_big:  # from the header: nothing of it is inflated
+                    reasons.append(too_big)
+                    continue
                 if base.startswith("."):
                     reasons.append(f"{m.name!r}: hidden file")
                     continue
@@ -186,10 +223,12 @@ def copy_bundle_dir(src: Path, dest: Path, limits: UploadLimits) -> list[str]:
         elif e.name.startswith("."):
             reasons.append(f"{e.name!r}: hidden file")
         else:
-            total += e.stat(follow_symlinks=False).st_size
+            size = e.stat(follow_symlinks=False).st_size
+            total += size
+            reasons += filter(None, [size_problem(e.name, size, limits)])
             plain.append(e)
     if total > limits.max_unpacked_bytes:
-        reasons.append(f"bundle is {total} bytes, over the limit of {limits.max_unpacked_bytes}")
+        reasons.append(f"bundle is {total} bytes, over the limit of {limits.max_unpacked_bytes} (max_unpacked_bytes)")
     if reasons:
         return reasons
     for e in plain:
@@ -205,6 +244,38 @@ def copy_bundle_dir(src: Path, dest: Path, limits: UploadLimits) -> list[str]:
 
 def _pydantic_reasons(exc) -> list[str]:
     return [f"manifest: {'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()]
+
+
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_JSON_BRACKET = re.compile(rb"[\[\]{}]")
+
+
+def json_depth(raw: bytes, stop_past: int | None = None) -> int:
+    """How deep `raw` nests objects and arrays, found without recursion (strings are skipped, so a
+    bracket inside one does not count); stops counting once past `stop_past`. Malformed JSON gets
+    some depth: the parser that runs next says what is wrong with it."""
+    depth = deepest = 0
+    for m in _JSON_BRACKET.finditer(_JSON_STRING.sub(b'""', raw)):
+        if m.group() in (b"[", b"{"):
+            depth += 1
+            deepest = max(deepest, depth)
+            if stop_past is not None and deepest > stop_past:
+                break
+        else:
+            depth = max(0, depth - 1)
+    return deepest
+
+
+def manifest_bounds_problem(raw: bytes, limits: UploadLimits) -> str | None:
+    """Size and depth of manifest.json, checked before any parser sees it: a parser recursing into
+    1000 nested arrays ends in RecursionError, not in a reason."""
+    if len(raw) > limits.max_manifest_bytes:
+        return f"{MANIFEST_NAME} is {len(raw)} bytes, over the limit of {limits.max_manifest_bytes} (max_manifest_bytes)"
+    depth = json_depth(raw, stop_past=limits.max_manifest_depth)
+    if depth > limits.max_manifest_depth:
+        return (f"{MANIFEST_NAME} nests objects and arrays more than {limits.max_manifest_depth} levels deep "
+                "(max_manifest_depth)")
+    return None
 
 
 def check_manifest(raw: bytes) -> tuple[BundleManifest | None, list[str]]:
@@ -369,59 +440,96 @@ def _all_tensors(graph) -> Iterable:
                     yield from _all_tensors(g)
 
 
-def check_graph(path: Path, spec: GraphSpec | None) -> list[str]:
-    """onnx.checker plus the I/O contract. spec None (the manifest is unusable): checker only."""
+def check_graph(path: Path, spec: GraphSpec | None, max_bytes: int = UploadLimits().max_graph_bytes) -> list[str]:
+    """onnx.checker plus the I/O contract. spec None (the manifest is unusable): checker only.
+    The graph is loaded only when it is under max_bytes, and one copy of it is held at a time."""
     import onnx
     from onnx import external_data_helper
 
     fname = path.name
+    size = path.stat().st_size
+    if size > max_bytes:
+        return [f"{fname}: {size} bytes, over the limit of {max_bytes} for a graph (max_graph_bytes)"]
     try:
         model = onnx.load(str(path), load_external_data=False)
     except Exception as exc:  # protobuf's DecodeError and friends: anything that is not ONNX
         return [f"{fname}: not an ONNX model ({type(exc).__name__}: {str(exc)[:200]})"]
     # External data would make onnxruntime read files named inside the graph: refuse it.
-    if any(external_data_helper.uses_external_data(t) for t in _all_tensors(model.graph)):
+    external = any(external_data_helper.uses_external_data(t) for t in _all_tensors(model.graph))
+    initializers = {i.name for i in model.graph.initializer}
+    inputs = [vi for vi in model.graph.input if vi.name not in initializers]
+    outputs = list(model.graph.output)
+    del model  # the checker reads the file itself: no second copy beside this one
+    if external:
         return [f"{fname}: uses external data files; a bundle's graphs must be self-contained"]
     try:
-        onnx.checker.check_model(model, full_check=True)
+        onnx.checker.check_model(str(path), full_check=True)
     except Exception as exc:  # onnx.checker.ValidationError, shape-inference errors
         return [f"{fname}: onnx.checker: {str(exc).strip().splitlines()[0][:300]}"]
     if spec is None:
         return []
-    initializers = {i.name for i in model.graph.initializer}
-    inputs = [vi for vi in model.graph.input if vi.name not in initializers]
-    return (compare_io(fname, "inputs", inputs, spec.inputs)
-            + compare_io(fname, "outputs", list(model.graph.output), spec.outputs))
+    return compare_io(fname, "inputs", inputs, spec.inputs) + compare_io(fname, "outputs", outputs, spec.outputs)
+
+
+def _test_shape(t: TensorSpec, window: int) -> list[int]:
+    """Batch 1; a dynamic axis after the batch is the window, at its longest."""
+    return [1] + [window if d is DYN else d for d in t.dims[1:]]
 
 
 def zero_inputs(spec: GraphSpec, window: int) -> dict[str, np.ndarray]:
-    """Batch 1; a dynamic axis after the batch is the window, at its longest."""
+    return {t.name: np.zeros(_test_shape(t, window), dtype=np.float32) for t in spec.inputs}
+
+
+TEST_SEED = 0  # the random test inputs are the same on every upload: a refusal can be reproduced
+
+
+def random_inputs(spec: GraphSpec, window: int, pixel_scale: float, seed: int = TEST_SEED) -> dict[str, np.ndarray]:
+    """Inputs like real ones: a frame of random uint8 pixels times the manifest's scale, and latents
+    from a standard normal. A graph can be finite on zeros and NaN on anything else (a sqrt of a
+    negated sum, a log): zeros alone do not show that."""
+    rng = np.random.default_rng(seed)
     feeds = {}
     for t in spec.inputs:
-        shape = [1] + [window if d is DYN else d for d in t.dims[1:]]
-        feeds[t.name] = np.zeros(shape, dtype=np.float32)
+        shape = _test_shape(t, window)
+        if t.name == "fpp":
+            feeds[t.name] = (rng.integers(0, 256, shape).astype(np.float32) * np.float32(pixel_scale))
+        else:
+            feeds[t.name] = rng.standard_normal(shape, dtype=np.float32)
     return feeds
 
 
-def check_inference(path: Path, spec: GraphSpec, window: int) -> list[str]:
-    """Run the graph on zeros: outputs must have the manifest's shapes and be finite."""
+def check_inference(path: Path, spec: GraphSpec, window: int, pixel_scale: float = 1.0 / 255.0) -> list[str]:
+    """Run the graph on zeros and on seeded random inputs: outputs must have the manifest's shapes
+    and be finite on both."""
     import onnxruntime as ort
 
     from strm.runtime.engine import session_options
 
     fname = path.name
+    runs = (("zeros", zero_inputs(spec, window)),
+            (f"random inputs (seed {TEST_SEED})", random_inputs(spec, window, pixel_scale)))
     try:
         session = ort.InferenceSession(str(path), sess_options=session_options(1), providers=["CPUExecutionProvider"])
-        outputs = session.run([t.name for t in spec.outputs], zero_inputs(spec, window))
     except Exception as exc:  # onnxruntime raises its own untyped errors
-        return [f"{fname}: test inference on zeros failed: {str(exc).strip()[:300]}"]
-    reasons = []
-    for t, out in zip(spec.outputs, outputs):
-        want = tuple(1 if i == 0 else (window if d is DYN else d) for i, d in enumerate(t.dims))
-        if tuple(out.shape) != want:
-            reasons.append(f"{fname}: output {t.name!r} has shape {tuple(out.shape)} on zeros, the manifest needs {want}")
-        elif out.size and not np.isfinite(out).all():
-            reasons.append(f"{fname}: output {t.name!r} is not finite on zeros")
+        return [f"{fname}: onnxruntime cannot load the graph: {str(exc).strip()[:300]}"]
+    reasons: list[str] = []
+    for label, feeds in runs:
+        try:
+            outputs = session.run([t.name for t in spec.outputs], feeds)
+        except Exception as exc:
+            reasons.append(f"{fname}: test inference on {label} failed: {str(exc).strip()[:300]}")
+            break
+        for t, out in zip(spec.outputs, outputs):
+            want = tuple(1 if i == 0 else (window if d is DYN else d) for i, d in enumerate(t.dims))
+            if tuple(out.shape) != want:
+                reasons.append(f"{fname}: output {t.name!r} has shape {tuple(out.shape)} on {label}, "
+                               f"the manifest needs {want}")
+            elif out.size and not np.isfinite(out).all():
+                bad = int(out.size - np.isfinite(out).sum())
+                reasons.append(f"{fname}: output {t.name!r} is not finite on {label} "
+                               f"({bad} of {out.size} values are NaN or infinite)")
+        if reasons:
+            break  # one input that shows the fault is enough
     return reasons
 
 
@@ -493,8 +601,12 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
         return Inspection(bundle, None, None, [f"no {MANIFEST_NAME} in the bundle"])
     size = mpath.stat().st_size
     if size > limits.max_manifest_bytes:
-        return Inspection(bundle, None, None, [f"{MANIFEST_NAME} is {size} bytes, over {limits.max_manifest_bytes}"])
+        return Inspection(bundle, None, None, [f"{MANIFEST_NAME} is {size} bytes, over the limit of "
+                                               f"{limits.max_manifest_bytes} (max_manifest_bytes)"])
     raw = mpath.read_bytes()
+    problem = manifest_bounds_problem(raw, limits)
+    if problem:
+        return Inspection(bundle, None, None, [problem])
     manifest, reasons = check_manifest(raw)
     if manifest is not None:
         reasons += check_region(manifest)
@@ -511,13 +623,13 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
             if view is None:
                 reasons.append(f"{fname}: missing")
             continue  # with a manifest, check_files already said so
-        problems = check_graph(path, specs.get(key))
+        problems = check_graph(path, specs.get(key), limits.max_graph_bytes)
         reasons += problems
         graph_ok[key] = not problems
     if test_inference and view is not None:
         for key, fname in GRAPH_FILES.items():
             if graph_ok.get(key):  # onnxruntime only sees graphs that passed the checker
-                reasons += check_inference(bundle / fname, specs[key], view.seq_len)
+                reasons += check_inference(bundle / fname, specs[key], view.seq_len, view.fpp.scale)
     return Inspection(bundle, manifest, sha256_bytes(raw), reasons)
 
 
@@ -532,6 +644,7 @@ def validate_staged(bundle: Path, limits: UploadLimits, test_inference: bool = T
 __all__ = [
     "UploadLimits", "ValidBundle", "check_files", "check_graph", "check_inference", "check_latent_map", "check_manifest",
     "check_tracker",
-    "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "member_problem",
+    "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "json_depth",
+    "manifest_bounds_problem", "member_problem", "random_inputs",
     "receive_stream", "validate_staged",
 ]

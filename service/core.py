@@ -28,6 +28,7 @@ import numpy as np
 from service import images
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy, StoreUnavailable
 from service.metrics import Metrics
+from service.model_pages import ModelPage, PageRequest, page_of
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.sessions import (
     GMP_EVERY_N,
@@ -774,8 +775,13 @@ class LocalizationCore:
 
     # -- registry pass-through (blocking; the adapters run these in a thread)
 
-    def list_models(self, name: str | None = None, include_retired: bool = False):
-        return self.require_ready().list(name=name, include_retired=include_retired)
+    def list_models(self, name: str | None = None, include_retired: bool = False,
+                    page: PageRequest = PageRequest()) -> ModelPage:
+        """One page of the catalog (service.model_pages): its models and the token of the next."""
+        recs = self.require_ready().list(name=name, include_retired=include_retired)
+        s = self.settings
+        return page_of(recs, page, default_size=s.models_page_size, max_size=s.models_page_max,
+                       max_bytes=s.models_page_bytes)
 
     def get_model(self, ref: str):
         return self.require_ready().get(ref)

@@ -23,6 +23,7 @@ from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.model_pages import PageRequest
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc as lgrpc
 from service.protos import model_registry_pb2 as rpb
@@ -311,8 +312,9 @@ class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
 
     async def ListModels(self, request, context):
         await self._guard(context, LOCALIZE, "ListModels")
-        recs = await self._call(context, "ListModels", self.core.list_models, request.name or None, request.include_retired)
-        return rpb.ListModelsResponse(models=[model_pb(r) for r in recs])
+        page = await self._call(context, "ListModels", self.core.list_models, request.name or None,
+                                request.include_retired, PageRequest(request.page_size, request.page_token))
+        return rpb.ListModelsResponse(models=[model_pb(r) for r in page.models], next_page_token=page.next_page_token)
 
     async def GetModel(self, request, context):
         await self._guard(context, LOCALIZE, "GetModel")

@@ -50,4 +50,5 @@ def open_registry(settings, on_change=None) -> RegistryPort:
         cache_budget_bytes=settings.model_cache_bytes,
         on_change=on_change,
         runtime_threads=settings.inference_threads,
+        limits=settings.upload_limits,
     )

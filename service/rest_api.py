@@ -20,6 +20,7 @@ from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.model_pages import PageRequest
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
 from strm import errors as E
 
@@ -312,9 +313,11 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return model_json(rec)
 
     @app.get("/v1/models", dependencies=[need(LOCALIZE)], tags=["models"])
-    async def list_models(name: str | None = None, include_retired: bool = False):
-        recs = await asyncio.to_thread(core.list_models, name, include_retired)
-        return {"models": [model_json(r) for r in recs]}
+    async def list_models(name: str | None = None, include_retired: bool = False,
+                          page_size: int = Query(0, ge=0, description="0: the service's default"),
+                          page_token: str = Query("", description="next_page_token of the page before")):
+        page = await asyncio.to_thread(core.list_models, name, include_retired, PageRequest(page_size, page_token))
+        return {"models": [model_json(r) for r in page.models], "next_page_token": page.next_page_token}
 
     @app.get("/v1/models/{ref}", dependencies=[need(LOCALIZE)], tags=["models"])
     async def get_model(ref: str):

@@ -17,6 +17,10 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from model_registry.validate import UploadLimits
+
+_UPLOAD = UploadLimits()  # the upload gate's defaults: defined there once, configured here
+
 Scope = Literal["localize", "admin"]
 
 
@@ -70,6 +74,20 @@ class ServiceSettings(BaseSettings):
     model_cache_bytes: int = Field(2 << 30, gt=0)
     warm_models: list[str] = Field(default_factory=list, description="refs loaded before the server turns ready")
 
+    # -- model uploads (model_registry.UploadLimits; max_upload_bytes is under limits) and listings
+    max_unpacked_bytes: int = Field(_UPLOAD.max_unpacked_bytes, gt=0, description="a bundle's files together, unpacked")
+    max_bundle_file_bytes: int = Field(_UPLOAD.max_file_bytes, gt=0, description="any one file of a bundle, unpacked")
+    max_graph_bytes: int = Field(_UPLOAD.max_graph_bytes, gt=0,
+                                 description="one ONNX graph; validating it holds about twice this in memory")
+    max_archive_members: int = Field(_UPLOAD.max_members, gt=0, description="members of an uploaded archive")
+    max_manifest_bytes: int = Field(_UPLOAD.max_manifest_bytes, gt=0,
+                                    description="manifest.json; it is stored in the catalog and sent in listings")
+    max_manifest_depth: int = Field(_UPLOAD.max_manifest_depth, gt=0, description="nesting of manifest.json")
+    models_page_size: int = Field(50, gt=0, description="models per ListModels page when the request names none")
+    models_page_max: int = Field(500, gt=0, description="the most models per page; a larger page_size is cut to this")
+    models_page_bytes: int = Field(1 << 20, gt=0,
+                                   description="a page ends before its manifests pass this (at least one model a page)")
+
     # -- sessions
     session_backend: Literal["memory", "redis"] = "memory"
     redis_url: str = "redis://127.0.0.1:6379/0"
@@ -105,7 +123,7 @@ class ServiceSettings(BaseSettings):
     max_image_height: int = Field(4096, gt=0)
     max_image_pixels: int = Field(4096 * 3072, gt=0)
     max_frames_per_request: int = Field(256, gt=0)
-    max_upload_bytes: int = Field(2 << 30, gt=0)
+    max_upload_bytes: int = Field(_UPLOAD.max_upload_bytes, gt=0, description="an uploaded bundle archive as sent")
 
     # -- security
     api_keys: list[ApiKeyConfig] = Field(default_factory=list)
@@ -117,6 +135,15 @@ class ServiceSettings(BaseSettings):
         if not value or any(c.isspace() for c in value):
             raise ValueError("redis_prefix must be non-empty without whitespace")
         return value
+
+    @property
+    def upload_limits(self) -> UploadLimits:
+        return UploadLimits(
+            max_upload_bytes=self.max_upload_bytes, max_unpacked_bytes=self.max_unpacked_bytes,
+            max_file_bytes=self.max_bundle_file_bytes, max_graph_bytes=self.max_graph_bytes,
+            max_members=self.max_archive_members, max_manifest_bytes=self.max_manifest_bytes,
+            max_manifest_depth=self.max_manifest_depth,
+        )
 
     @property
     def lease_wait_s(self) -> float:

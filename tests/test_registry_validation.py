@@ -328,3 +328,223 @@ def test_upload_of_a_missing_path(reg, tmp_path):
 def test_stream_of_garbage(reg):
     assert_reason(rejected(reg, reg.upload_stream, iter([b"\x1f\x8b garbage"])), "truncated or corrupt")
     assert_reason(rejected(reg, reg.upload_stream, iter([io.BytesIO(b"").read()])), "")
+
+
+# ----------------------------------------------------------------------------- archives made the ordinary way
+
+
+def test_an_archive_made_by_tar_c_dot_is_accepted(reg, bundles, tmp_path):  # noqa: F811
+    import shutil
+    import subprocess
+
+    if shutil.which("tar") is None:
+        pytest.skip("needs the tar program")
+    b = bundles.make("dotted", 1, CITY)
+    archive = tmp_path / "b.tar.gz"
+    subprocess.run(["tar", "-czf", str(archive), "-C", str(b), "."], check=True)
+    with tarfile.open(archive) as tf:
+        assert "./" in tf.getnames() or "." in tf.getnames()  # the archive really has the `.` entry
+    assert reg.upload(archive).ref == "dotted@1"
+    # tarfile's own way of adding a directory as ".": members "." and "./manifest.json"
+    out = tmp_path / "py.tar.gz"
+    with tarfile.open(out, "w:gz") as tf:
+        tf.add(bundles.make("dotted", 2, CITY), arcname=".")
+    assert reg.upload(out).ref == "dotted@2"
+
+
+@pytest.mark.parametrize("attack, words", [
+    (lambda tf: add_member(tf, "./../escape.txt", b"x"), "'..'"),
+    (lambda tf: add_member(tf, "./a/b/c.onnx", b"x"), "nested path"),
+    (lambda tf: add_member(tf, "./link.onnx", type=tarfile.SYMTYPE, linkname="/etc/passwd"), "symbolic link"),
+    (lambda tf: add_member(tf, "./.hidden", b"x"), "hidden"),
+    (lambda tf: add_member(tf, "./encoder.onnx", b"again"), "duplicate"),
+    (lambda tf: add_member(tf, ".", b"x"), "must have a name"),  # a regular file named "."
+])
+def test_the_dot_prefix_hides_no_attack(reg, bundles, tmp_path, attack, words):  # noqa: F811
+    b = bundles.make("evil", 1, CITY)
+    out = tmp_path / "evil.tar.gz"
+    with tarfile.open(out, "w:gz") as tf:
+        add_member(tf, ".", type=tarfile.DIRTYPE)
+        for f in sorted(b.iterdir()):
+            tf.add(f, arcname=f"./{f.name}")
+        attack(tf)
+    assert_reason(rejected(reg, reg.upload, out), words)
+    assert not (tmp_path / "escape.txt").exists()
+
+
+# ----------------------------------------------------------------------------- manifest size and depth
+
+
+def _replace_config(bundle, config_json: str) -> None:
+    """Put raw JSON text in as the manifest's config (json.dumps cannot write 1000 levels)."""
+    m = json.loads((bundle / MANIFEST_NAME).read_text())
+    m["config"] = "@CONFIG@"
+    (bundle / MANIFEST_NAME).write_text(json.dumps(m).replace('"@CONFIG@"', config_json))
+
+
+def test_a_deeply_nested_manifest_is_refused_with_a_reason(reg, bundles, tmp_path):  # noqa: F811
+    for nest in ("[" * 1000 + "]" * 1000, '{"a":' * 1000 + "1" + "}" * 1000, "[" * 100_000):
+        b = bundles.make("deep", 1, CITY)
+        _replace_config(b, nest)
+        for upload in (b, pack(b, tmp_path / "deep.tar.gz")):
+            err = rejected(reg, reg.upload, upload)
+            assert err.reasons == [f"{MANIFEST_NAME} nests objects and arrays more than 32 levels deep "
+                                   "(max_manifest_depth)"], err.reasons
+
+
+def test_manifest_depth_limit_is_exact_and_brackets_in_strings_do_not_count(tmp_path, bundles):  # noqa: F811
+    reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_manifest_depth=6))
+    nested = lambda levels: '{"a":' * levels + "1" + "}" * levels  # noqa: E731 - config is the manifest's level 2
+    at_limit = bundles.make("depth", 1, CITY)
+    _replace_config(at_limit, nested(5))  # 1 (the manifest) + 5 = 6
+    assert reg.upload(at_limit).ref == "depth@1"
+    in_strings = bundles.make("depth", 2, CITY)
+    _replace_config(in_strings, json.dumps({"brackets": "[[[[[[[[{{{{{{{{" * 10, "quoted": 'a \\" [[[[ {{{{'}))
+    assert reg.upload(in_strings).ref == "depth@2"
+    over = bundles.make("depth", 3, CITY)
+    _replace_config(over, nested(6))
+    assert_reason(rejected(reg, reg.upload, over), "more than 6 levels deep")
+    reg.close()
+
+
+def test_json_depth_counts_without_recursion():
+    from model_registry.validate import json_depth
+
+    assert json_depth(b"1") == 0 and json_depth(b"{}") == 1 and json_depth(b'{"a": [1, {"b": []}]}') == 4
+    assert json_depth(b'["]]]]", "\\"[[[["]') == 1  # escaped quotes do not end a string
+    assert json_depth(b"[" * 10**6) == 10**6
+    assert json_depth(b"[" * 10**6, stop_past=40) == 41
+
+
+def test_an_oversize_manifest_is_refused_before_it_is_parsed(reg, bundles, tmp_path):  # noqa: F811
+    limit = UploadLimits().max_manifest_bytes
+    assert limit == 256 << 10
+    b = bundles.make("fat", 1, CITY, edit=lambda m: m["config"].update(pad="x" * limit))
+    size = (b / MANIFEST_NAME).stat().st_size
+    err = rejected(reg, reg.upload, b)  # a directory: from its size on disk
+    assert err.reasons == [f"{MANIFEST_NAME}: unpacks to {size} bytes, over the limit of {limit} (max_manifest_bytes)"]
+    err = rejected(reg, reg.upload, pack(b, tmp_path / "fat.tar.gz"))  # an archive: from the member's header
+    assert_reason(err, f"{MANIFEST_NAME}: unpacks to {size} bytes, over the limit of {limit}")
+    small = bundles.make("fat", 1, CITY, edit=lambda m: m["config"].update(pad="x" * (limit - 4096)))
+    assert reg.upload(small).ref == "fat@1"  # just under: accepted
+
+
+# ----------------------------------------------------------------------------- what validation holds in memory
+
+
+def test_a_graph_over_its_limit_is_refused_from_the_header(tmp_path, bundles):  # noqa: F811
+    b = bundles.make("inflating", 1, CITY)
+    (b / "encoder.onnx").write_bytes(bytes(8 << 20))  # 8 MiB of zeros: a few kB gzipped
+    bundles.rehash(b)
+    archive = pack(b, tmp_path / "bomb.tar.gz", top=None)
+    assert archive.stat().st_size < (8 << 20) // 40  # it inflates forty times over and more
+    reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_graph_bytes=4 << 20))
+    want = f"encoder.onnx: unpacks to {8 << 20} bytes, over the limit of {4 << 20} (max_graph_bytes)"
+    assert_reason(rejected(reg, reg.upload, archive), want)
+    assert_reason(rejected(reg, reg.upload, b), want)
+    data = archive.read_bytes()
+    assert_reason(rejected(reg, reg.upload_stream, iter([data])), want)
+    reg.close()
+
+
+def test_default_limits_refuse_a_graph_of_one_and_a_half_gib_from_its_header(tmp_path, bundles):  # noqa: F811
+    b = bundles.make("claims", 1, CITY)
+    out = tmp_path / "claims.tar.gz"
+    with tarfile.open(out, "w:gz") as tf:
+        for f in sorted(b.iterdir()):
+            if f.name != "encoder.onnx":
+                tf.add(f, arcname=f.name)
+        info = tarfile.TarInfo("encoder.onnx")
+        info.size = 3 << 29  # 1.5 GiB claimed, nothing sent: the header alone refuses it
+        tf.addfile(info)
+    reg = Registry(tmp_path / "r", durable=False)
+    assert_reason(rejected(reg, reg.upload, out), "encoder.onnx: unpacks to 1610612736 bytes", "(max_graph_bytes)")
+    reg.close()
+
+
+def test_check_graph_refuses_a_big_file_without_loading_it(tmp_path):
+    from model_registry.validate import check_graph
+
+    path = tmp_path / "encoder.onnx"
+    path.write_bytes(b"\x00" * 5000)  # not ONNX: loading it would say so
+    assert check_graph(path, None, max_bytes=4999) == [
+        "encoder.onnx: 5000 bytes, over the limit of 4999 for a graph (max_graph_bytes)"]
+    assert "not an ONNX model" in check_graph(path, None, max_bytes=5000)[0]
+
+
+def test_each_file_and_the_total_are_bounded(tmp_path, bundles):  # noqa: F811
+    b = bundles.make("files", 1, CITY)
+    (b / "notes.bin").write_bytes(bytes(3000))
+    reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_file_bytes=2999))
+    archive = pack(b, tmp_path / "files.tar.gz")
+    for upload in (b, archive):
+        err = rejected(reg, reg.upload, upload)
+        assert_reason(err, "notes.bin: unpacks to 3000 bytes, over the limit of 2999 (max_file_bytes)")
+    reg.close()
+
+
+# ----------------------------------------------------------------------------- finite on real input, not only zeros
+
+
+def nan_on_anything_but_zeros(path) -> None:
+    """Rewrite the encoder so that mu = mu + 0 * sqrt(-sum(fpp)): exact on zeros, NaN on any real frame."""
+    from onnx import helper
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
+    graph.initializer.append(numpy_helper.from_array(np.zeros((), np.float32), "zero_scalar"))
+    graph.node.extend([
+        helper.make_node("ReduceSum", ["fpp"], ["fpp_sum"], keepdims=0),
+        helper.make_node("Neg", ["fpp_sum"], ["fpp_neg"]),
+        helper.make_node("Sqrt", ["fpp_neg"], ["fpp_sqrt"]),
+        helper.make_node("Mul", ["fpp_sqrt", "zero_scalar"], ["poison"]),
+        helper.make_node("Add", ["mu_raw", "poison"], ["mu"]),
+    ])
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+
+
+def test_a_graph_finite_on_zeros_but_not_on_frames_is_refused(reg, bundles):  # noqa: F811
+    import onnxruntime as ort
+
+    b = bundles.make("sneaky", 1, CITY)
+    nan_on_anything_but_zeros(b / "encoder.onnx")
+    bundles.rehash(b)
+    sess = ort.InferenceSession(str(b / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    assert np.isfinite(sess.run(None, {"fpp": np.zeros((1, 3, 32, 32), np.float32)})[0]).all()  # zeros pass
+    err = rejected(reg, reg.upload, b)
+    assert_reason(err, "encoder.onnx: output 'mu' is not finite on random inputs (seed 0) (24 of 24 values")
+    assert not any("on zeros" in r for r in err.reasons)
+
+
+def test_random_test_inputs_are_seeded_and_like_frames():
+    from model_registry.validate import GraphSpec, TensorSpec, random_inputs
+
+    spec = GraphSpec((TensorSpec("fpp", (None, 3, 4, 5)),), ())
+    a, b = random_inputs(spec, 7, 1 / 255), random_inputs(spec, 7, 1 / 255)
+    assert np.array_equal(a["fpp"], b["fpp"]) and a["fpp"].shape == (1, 3, 4, 5) and a["fpp"].dtype == np.float32
+    assert 0 <= a["fpp"].min() and a["fpp"].max() <= 1 and a["fpp"].std() > 0.1
+    latent = random_inputs(GraphSpec((TensorSpec("mu", (None, None, 6)),), ()), 7, 1.0)["mu"]
+    assert latent.shape == (1, 7, 6) and latent.std() > 0.3
+
+
+# ----------------------------------------------------------------------------- one set of limits
+
+
+def test_the_service_settings_are_the_registrys_limits(tmp_path):
+    from service.registry_port import open_registry
+    from service.settings import ServiceSettings, load_settings
+
+    defaults = ServiceSettings().upload_limits
+    assert defaults == UploadLimits()  # one set: the service's defaults are the registry's
+    assert defaults.max_upload_bytes == 2 << 30 and defaults.max_manifest_bytes == 256 << 10
+    s = load_settings(registry_root=tmp_path / "r", max_upload_bytes=1000, max_unpacked_bytes=2000,
+                      max_bundle_file_bytes=300, max_graph_bytes=200, max_archive_members=5, max_manifest_bytes=100,
+                      max_manifest_depth=4)
+    reg = open_registry(s)
+    try:
+        assert reg.limits == UploadLimits(1000, 2000, 300, 200, 5, 100, 4)
+    finally:
+        reg.close()

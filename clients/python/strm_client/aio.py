@@ -192,10 +192,19 @@ class AsyncClient:
         resp = await stub.UploadModel(requests(), metadata=self._metadata, timeout=max(self.timeout_s, 300.0))
         return Model.from_pb(resp.model)
 
-    async def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
-        resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels,
-                                 rpb.ListModelsRequest(name=name or "", include_retired=include_retired))
-        return [Model.from_pb(m) for m in resp.models]
+    async def list_models(self, name: str | None = None, include_retired: bool = False,
+                          page_size: int = 0) -> list[Model]:
+        """Every matching model, fetched page by page (see Client.list_models)."""
+        models: list[Model] = []
+        token = ""
+        while True:
+            resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels,
+                                     rpb.ListModelsRequest(name=name or "", include_retired=include_retired,
+                                                           page_size=page_size, page_token=token))
+            models += [Model.from_pb(m) for m in resp.models]
+            token = resp.next_page_token
+            if not token:
+                return models
 
     async def get_model(self, ref: str) -> Model:
         resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).GetModel, rpb.GetModelRequest(ref=ref))

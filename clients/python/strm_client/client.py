@@ -263,10 +263,19 @@ class Client:
         resp = stub.UploadModel(requests(), metadata=self._metadata, timeout=max(self.timeout_s, 300.0))
         return Model.from_pb(resp.model)
 
-    def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
-        resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels,
-                           rpb.ListModelsRequest(name=name or "", include_retired=include_retired))
-        return [Model.from_pb(m) for m in resp.models]
+    def list_models(self, name: str | None = None, include_retired: bool = False, page_size: int = 0) -> list[Model]:
+        """Every matching model: the service answers in pages (page_size each, 0 = its default),
+        fetched here one after another."""
+        models: list[Model] = []
+        token = ""
+        while True:
+            resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels,
+                               rpb.ListModelsRequest(name=name or "", include_retired=include_retired,
+                                                     page_size=page_size, page_token=token))
+            models += [Model.from_pb(m) for m in resp.models]
+            token = resp.next_page_token
+            if not token:
+                return models
 
     def get_model(self, ref: str) -> Model:
         resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).GetModel, rpb.GetModelRequest(ref=ref))
@@ -291,7 +300,7 @@ class Client:
         while True:
             try:
                 grpc.channel_ready_future(self._targets.channel()).result(timeout=max(0.1, deadline - time.monotonic()))
-                self.list_models()
+                self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels, rpb.ListModelsRequest(page_size=1))
                 return
             except (grpc.FutureTimeoutError, grpc.RpcError):
                 if time.monotonic() > deadline:

@@ -50,6 +50,11 @@ def _models(resp: httpx.Response) -> list[Model]:
     return [Model.from_json(m) for m in resp.json()["models"]]
 
 
+def _model_page(resp: httpx.Response) -> tuple[list[Model], str]:
+    body = resp.json()
+    return [Model.from_json(m) for m in body["models"]], body.get("next_page_token") or ""
+
+
 def _none(resp: httpx.Response) -> None:
     return None
 
@@ -130,9 +135,11 @@ class _Calls:
                                             "data": {"aliases": ",".join(aliases)}}, _model)
 
     @staticmethod
-    def list_models(name: str | None, include_retired: bool) -> _Call:
-        params = {"include_retired": str(bool(include_retired)).lower(), **({"name": name} if name else {})}
-        return _Call("GET", "/v1/models", {"params": params}, _models)
+    def list_models(name: str | None, include_retired: bool, page_size: int = 0, page_token: str = "") -> _Call:
+        """One page: (models, next_page_token); the clients fetch every page."""
+        params = {"include_retired": str(bool(include_retired)).lower(), **({"name": name} if name else {}),
+                  **({"page_size": page_size} if page_size else {}), **({"page_token": page_token} if page_token else {})}
+        return _Call("GET", "/v1/models", {"params": params}, _model_page)
 
     @staticmethod
     def get_model(ref: str) -> _Call:
@@ -223,8 +230,15 @@ class RestClient(_Base):
     def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
         return self._do(_Calls.upload_model(bundle, aliases))
 
-    def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
-        return self._do(_Calls.list_models(name, include_retired))
+    def list_models(self, name: str | None = None, include_retired: bool = False, page_size: int = 0) -> list[Model]:
+        """Every matching model, fetched page by page (page_size each, 0 = the service's default)."""
+        models: list[Model] = []
+        token = ""
+        while True:
+            page, token = self._do(_Calls.list_models(name, include_retired, page_size, token))
+            models += page
+            if not token:
+                return models
 
     def get_model(self, ref: str) -> Model:
         return self._do(_Calls.get_model(ref))
@@ -285,8 +299,15 @@ class AsyncRestClient(_Base):
     async def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
         return await self._do(_Calls.upload_model(bundle, aliases))
 
-    async def list_models(self, name: str | None = None, include_retired: bool = False) -> list[Model]:
-        return await self._do(_Calls.list_models(name, include_retired))
+    async def list_models(self, name: str | None = None, include_retired: bool = False,
+                          page_size: int = 0) -> list[Model]:
+        models: list[Model] = []
+        token = ""
+        while True:
+            page, token = await self._do(_Calls.list_models(name, include_retired, page_size, token))
+            models += page
+            if not token:
+                return models
 
     async def get_model(self, ref: str) -> Model:
         return await self._do(_Calls.get_model(ref))
