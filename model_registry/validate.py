@@ -74,6 +74,29 @@ def receive_stream(chunks: Iterable[bytes], dest: Path, max_bytes: int) -> int:
     return total
 
 
+MAX_TAR_HEADER_BYTES = 64 << 10  # a pax or GNU long-name header; real ones are well under 1 kB
+
+
+class _HeaderRefused(tarfile.TarError):
+    pass
+
+
+class _BoundedTarInfo(tarfile.TarInfo):
+    """tarfile reads a pax or GNU long-name header's data into memory whole, whatever size it
+    claims, before any member reaches the checks below: bound it here (tarfile's documented hook
+    for member processing), and refuse GNU sparse members before their extension blocks are read."""
+
+    def _proc_member(self, tarfile_):
+        if self.type == tarfile.GNUTYPE_SPARSE:
+            raise _HeaderRefused(f"{self.name!r}: sparse file is not allowed")
+        extended = (tarfile.GNUTYPE_LONGNAME, tarfile.GNUTYPE_LONGLINK, tarfile.XHDTYPE, tarfile.XGLTYPE,
+                    tarfile.SOLARIS_XHDTYPE)
+        if self.type in extended and self.size > MAX_TAR_HEADER_BYTES:
+            raise _HeaderRefused(f"an extended tar header of {self.size} bytes, over the limit of "
+                                 f"{MAX_TAR_HEADER_BYTES}")
+        return super()._proc_member(tarfile_)
+
+
 def member_problem(m: tarfile.TarInfo) -> str | None:
     """Why an archive member is refused, or None. Pure: looks at the header only."""
     name = m.name
@@ -152,7 +175,7 @@ def extract_archive(archive: Path, dest: Path, limits: UploadLimits) -> list[str
         size = archive.stat().st_size
         if size > limits.max_upload_bytes:
             return [f"upload is {size} bytes, over the limit of {limits.max_upload_bytes}"]
-        with tarfile.open(archive, mode="r|*") as tf:
+        with tarfile.open(archive, mode="r|*", tarinfo=_BoundedTarInfo) as tf:
             for m in tf:
                 count += 1
                 if count > limits.max_members:
@@ -187,9 +210,9 @@ def extract_archive(archive: Path, dest: Path, limits: UploadLimits) -> list[str
                     reasons.append(f"archive unpacks to more than {limits.max_unpacked_bytes} bytes (max_unpacked_bytes)")
                     break
                 too_big = size_problem(base, m.size, limits)
-                if too_big:  # from the header: nothing of it is inflated
+                if too_big:  # from the header, and the reading stops: nothing of it is inflated, not even to skip it
                     reasons.append(too_big)
-                    continue
+                    break
                 if base.startswith("."):
                     reasons.append(f"{m.name!r}: hidden file")
                     continue
@@ -197,6 +220,8 @@ def extract_archive(archive: Path, dest: Path, limits: UploadLimits) -> list[str
                     src = tf.extractfile(m)
                     assert src is not None  # a regular file
                     _copy_bounded(src, dest / base, m.size)
+    except _HeaderRefused as exc:
+        reasons.append(str(exc))
     except (tarfile.TarError, EOFError, zlib.error, gzip.BadGzipFile) as exc:
         reasons.append(f"archive is truncated or corrupt: {exc}")
     if len(tops) > 1:

@@ -548,3 +548,47 @@ def test_the_service_settings_are_the_registrys_limits(tmp_path):
         assert reg.limits == UploadLimits(1000, 2000, 300, 200, 5, 100, 4)
     finally:
         reg.close()
+
+
+def _zeros_member(tf: tarfile.TarFile, name: str, size: int, kind=tarfile.REGTYPE) -> None:
+    """A member of `size` zero bytes, written without holding them."""
+
+    class Zeros(io.RawIOBase):
+        def __init__(self):
+            self.left = size
+
+        def readable(self):
+            return True
+
+        def readinto(self, b):
+            k = min(len(b), self.left)
+            b[:k] = bytes(k)
+            self.left -= k
+            return k
+
+    info = tarfile.TarInfo(name)
+    info.size, info.type = size, kind
+    tf.addfile(info, io.BufferedReader(Zeros(), 1 << 20))
+
+
+@pytest.mark.parametrize("kind, words", [
+    (tarfile.GNUTYPE_LONGNAME, "an extended tar header of 67108864 bytes, over the limit of 65536"),
+    (tarfile.XHDTYPE, "an extended tar header of 67108864 bytes, over the limit of 65536"),
+    (tarfile.GNUTYPE_SPARSE, "sparse file is not allowed"),
+])
+def test_extended_headers_cannot_make_tarfile_hold_an_inflated_blob(tmp_path, bundles, kind, words):  # noqa: F811
+    import tracemalloc
+
+    out = tmp_path / "header-bomb.tar.gz"
+    with tarfile.open(out, "w:gz", compresslevel=1) as tf:
+        _zeros_member(tf, "encoder.onnx", 64 << 20, kind)  # tarfile would read all 64 MiB as the header
+    reg = Registry(tmp_path / "r", durable=False)
+    tracemalloc.start()
+    try:
+        err = rejected(reg, reg.upload, out)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+        reg.close()
+    assert_reason(err, words)
+    assert peak < 16 << 20, peak  # far under the 64 MiB the header claims
