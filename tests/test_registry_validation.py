@@ -474,12 +474,12 @@ def test_check_graph_refuses_a_big_file_without_loading_it(tmp_path):
 
 def test_each_file_and_the_total_are_bounded(tmp_path, bundles):  # noqa: F811
     b = bundles.make("files", 1, CITY)
-    (b / "notes.bin").write_bytes(bytes(3000))
-    reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_file_bytes=2999))
+    (b / "notes.bin").write_bytes(bytes(300_000))  # bigger than any file of the tiny bundle
+    reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_file_bytes=299_999))
     archive = pack(b, tmp_path / "files.tar.gz")
     for upload in (b, archive):
         err = rejected(reg, reg.upload, upload)
-        assert_reason(err, "notes.bin: unpacks to 3000 bytes, over the limit of 2999 (max_file_bytes)")
+        assert err.reasons[-1] == "notes.bin: unpacks to 300000 bytes, over the limit of 299999 (max_file_bytes)"
     reg.close()
 
 
