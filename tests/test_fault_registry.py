@@ -8,7 +8,9 @@ of a kill -9 and the cache's corrupt-artifact check: tests/test_registry_crash.p
   and refuses it (per-frame INTERNAL naming the artifact, alias switch refused), while the previous
   version keeps serving;
 * kill -9 of the server during a streamed upload: after a restart the store holds exactly what it did,
-  and the same upload then succeeds.
+  and the same upload then succeeds;
+* an upload of a few MB that inflates to a 1.5 GiB encoder.onnx: refused from its tar header on both
+  adapters, the server's peak RSS growing by under 100 MB.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import pytest
 from service.protos import localizer_pb2 as lpb
 from service.protos import model_registry_pb2 as rpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
-                             make_bundle, pack)
+                             make_bundle, pack, upload_grpc)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -181,5 +183,73 @@ def test_kill_9_during_a_streamed_upload_leaves_the_store_as_it_was(tmp_path):
         with channel:
             out = stream(loc, lpb.SessionOpen(prior=PRIOR), FRAMES)
             assert {r.model for r in out} == {"west@2"} and [r.status.code for r in out] == [0, 0, 0]
+    finally:
+        srv.stop()
+
+
+def _status_kib(pid: int, field: str) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise KeyError(field)
+
+
+def inflating_archive(bundle, out, graph_bytes: int):
+    """The bundle's manifest and graphs, its encoder.onnx replaced by `graph_bytes` zero bytes: a few MB
+    of .tar.gz that inflate to gigabytes. The tar records are written by hand, in large blocks, so
+    that making it takes seconds and never holds the zeros."""
+    import gzip
+    import tarfile
+
+    def record(name: str, size: int) -> bytes:
+        info = tarfile.TarInfo(name)
+        info.size, info.mode = size, 0o644
+        return info.tobuf(format=tarfile.GNU_FORMAT)
+
+    zeros = memoryview(bytes(16 << 20))
+    with open(out, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=1, mtime=0) as gz:
+        for f in sorted(bundle.iterdir()):
+            if f.name != "encoder.onnx":
+                data = f.read_bytes()
+                gz.write(record(f.name, len(data)) + data + bytes(-len(data) % 512))
+        gz.write(record("encoder.onnx", graph_bytes))
+        left = graph_bytes
+        while left:
+            k = min(left, len(zeros))
+            gz.write(zeros[:k])
+            left -= k
+        gz.write(bytes(-graph_bytes % 512) + bytes(1024))  # the padding, then the end of the archive
+    return out
+
+
+def test_an_upload_that_inflates_to_gigabytes_is_refused_without_holding_them(tmp_path):
+    """The 1.5 GiB zero encoder.onnx of issue 14: refused from its tar header, on both adapters, with the
+    server's peak RSS (VmHWM, reset before) growing by under 100 MB."""
+    root = tmp_path / "registry"
+    srv = Server(tmp_path, root, name="inflating").start()  # the default limits
+    try:
+        good = make_bundle(tmp_path / "v1", "west", NORM, WEST, seed=98)
+        r = upload_rest(srv, pack(good), "production")  # onnx, onnxruntime and the gate are loaded and warm
+        assert r.status_code == 201, r.text
+        bomb = inflating_archive(good, tmp_path / "bomb.tar.gz", 3 << 29).read_bytes()
+        assert len(bomb) < 16 << 20  # MBs on the wire, 1.5 GiB unpacked
+        before_store = store_snapshot(root)
+        pid = srv.proc.pid
+        with open(f"/proc/{pid}/clear_refs", "w") as fh:
+            fh.write("5")  # reset VmHWM to the current RSS: what follows is measured alone
+        baseline = _status_kib(pid, "VmHWM")
+        want = "encoder.onnx: unpacks to 1610612736 bytes, over the limit of 536870912 (max_graph_bytes)"
+        r = upload_rest(srv, bomb)
+        assert r.status_code == 422 and want in r.json()["reasons"], r.text
+        channel, loc, reg = grpc_stubs(srv.grpc_target)
+        with channel:
+            with pytest.raises(grpc.RpcError) as err:
+                upload_grpc(reg, bomb)
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and want in err.value.details()
+            growth_kib = _status_kib(pid, "VmHWM") - baseline
+            assert growth_kib < 100 << 10, f"peak RSS grew by {growth_kib >> 10} MiB"
+            assert store_snapshot(root) == before_store and not any((root / "tmp").iterdir())
+            out = stream(loc, lpb.SessionOpen(prior=PRIOR), FRAMES)  # and it goes on serving
+            assert [r.status.code for r in out] == [0, 0, 0] and {r.model for r in out} == {"west@1"}
     finally:
         srv.stop()
