@@ -249,3 +249,20 @@ def test_oversized_messages(loc, reg):
         reg.UploadModel(iter([rpb.UploadModelRequest(chunk=b"\x00" * (MAX_MESSAGE + 1))]), metadata=ADMIN, timeout=30)
     assert err.value.code() == SC.RESOURCE_EXHAUSTED
     assert_still_serving(loc)
+
+
+def test_hostile_uploads_are_invalid_argument_with_their_reason(reg, loc, tmp_path):
+    """Archives and manifests built to break the upload gate (tests/hostile_bundles.py): each ends
+    INVALID_ARGUMENT with the reason in its details, never UNKNOWN, and the server streams on."""
+    from hostile_bundles import hostile_uploads
+
+    bundle = make_bundle(tmp_path / "hostile", "hostile", NORM, WEST, seed=3)
+    for case in hostile_uploads(bundle, tmp_path):
+        with pytest.raises(grpc.RpcError) as err:
+            upload_grpc(reg, case.blob)
+        assert err.value.code() == SC.INVALID_ARGUMENT and case.words in err.value.details(), \
+            (case.name, err.value.code(), err.value.details()[:400])
+    assert [m.ref for m in reg.ListModels(rpb.ListModelsRequest(), metadata=CLIENT, timeout=30).models] == ["west@1"]
+    out, code, _ = run_stream(loc, [lpb.StreamLocalizeRequest(open=lpb.SessionOpen(prior=PRIOR))]
+                              + [lpb.StreamLocalizeRequest(frame=frame_msg(d, 10.0 + i, i)) for i, d in enumerate(GOOD)])
+    assert code == SC.OK and [r.status.code for r in out] == [0, 0, 0]

@@ -3,7 +3,9 @@
 * frame decoder (service/images.py): any bytes -> a header and an RGB array matching it, or
   InvalidFrame; never another exception, never a decode past the limits; valid images round-trip.
 * bundle manifest (strm/manifest.py): any JSON -> a BundleManifest or a pydantic ValidationError;
-  valid manifests round-trip; a changed field is either still valid or refused, never mangled.
+  valid manifests round-trip; a changed field is either still valid or refused, never mangled; the
+  upload gate's depth count on the raw bytes equals the parsed depth.
+* ListModels page tokens (service/model_pages.py): any text -> a cursor or ValidationFailed.
 * NMEA and CSV (strm/data/formats.py): any text -> a Track or a DataFormatError naming the file;
   generated logs round-trip to the values written.
 
@@ -175,6 +177,58 @@ def test_names_versions_and_file_lists(name, version, extra_files):
     if m is not None:
         assert m.name == name and m.version == version
         assert BundleManifest.model_validate_json(m.model_dump_json()) == m
+
+
+def true_depth(value) -> int:
+    if isinstance(value, dict):
+        return 1 + max((true_depth(v) for v in value.values()), default=0)
+    if isinstance(value, list):
+        return 1 + max((true_depth(v) for v in value), default=0)
+    return 0
+
+
+@FUZZ
+@given(json_values, st.integers(0, 200))
+def test_manifest_depth_is_counted_exactly_on_the_bytes(value, wrap):
+    """json_depth (the upload gate's check before any parser recurses) agrees with the parsed depth,
+    strings full of brackets and quotes included, however deep the value is wrapped."""
+    from model_registry.validate import json_depth
+
+    raw = ("[" * wrap + json.dumps(value) + "]" * wrap).encode()
+    assert json_depth(raw) == true_depth(value) + wrap
+
+
+@FUZZ
+@given(st.binary(max_size=600) | json_values.map(json.dumps).map(str.encode))
+def test_manifest_bounds_any_bytes_is_a_reason_or_none(raw):
+    from model_registry.validate import UploadLimits, check_manifest, manifest_bounds_problem
+
+    problem = manifest_bounds_problem(raw, UploadLimits(max_manifest_bytes=400, max_manifest_depth=3))
+    assert problem is None or "max_manifest" in problem
+    if problem is None:
+        check_manifest(raw)  # a reason list or a manifest, never an exception
+
+
+@FUZZ
+@given(st.text(max_size=80) | st.binary(max_size=60).map(lambda b: __import__("base64").urlsafe_b64encode(b).decode()))
+def test_any_page_token_is_a_cursor_or_a_validation_error(token):
+    from service.model_pages import decode_token, encode_token
+    from strm.errors import ValidationFailed
+
+    try:
+        name, version = decode_token(token)
+    except ValidationFailed as exc:
+        assert "page_token" in str(exc)
+        return
+    assert decode_token(encode_token(name, version)) == (name, version)
+
+
+@FUZZ
+@given(st.text(max_size=70), st.integers(-2**63, 2**63))
+def test_page_tokens_round_trip(name, version):
+    from service.model_pages import decode_token, encode_token
+
+    assert decode_token(encode_token(name, version)) == (name, version)
 
 
 # ----------------------------------------------------------------------------- CSV

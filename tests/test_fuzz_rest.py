@@ -110,3 +110,19 @@ def test_regressions_found_by_fuzzing(server):
         assert r.status_code == 405 and "PUT is not allowed" in r.json()["message"], r.text
     r = httpx.get(f"{server.rest}/v1/models", timeout=30)
     assert r.status_code == 401 and r.json()["message"], r.text
+
+
+def test_hostile_uploads_are_422_with_their_reason(server, tmp_path):
+    """Archives and manifests built to break the upload gate (tests/hostile_bundles.py): each is a 422
+    whose reasons say what was wrong, and the server serves on."""
+    from hostile_bundles import hostile_uploads
+
+    bundle = make_bundle(tmp_path / "hostile", "hostile", NORM, WEST, seed=3)
+    with httpx.Client(base_url=server.rest, headers=A, timeout=60) as http:
+        for case in hostile_uploads(bundle, tmp_path):
+            r = http.post("/v1/models", files={"bundle": ("b.tar.gz", case.blob, "application/gzip")})
+            assert r.status_code == 422, (case.name, r.status_code, r.text[:400])
+            body = r.json()
+            assert body["error"] == "ValidationFailed" and any(case.words in x for x in body["reasons"]), (case.name, body)
+        assert [m["ref"] for m in http.get("/v1/models").json()["models"]] == ["west@1"]
+    assert httpx.get(f"{server.rest}/readyz", timeout=10).status_code == 200

@@ -20,6 +20,7 @@ import grpc
 import httpx
 import pytest
 
+from hostile_bundles import nan_on_anything_but_zeros
 from service.protos import model_registry_pb2 as rpb
 from service.protos import model_registry_pb2_grpc as rgrpc
 from service_support import ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, make_bundle, pack, upload_grpc
@@ -131,8 +132,6 @@ def test_the_dot_prefix_still_refuses_escapes_on_both_adapters(server, base, tmp
 
 
 def test_a_graph_finite_on_zeros_but_nan_on_frames_is_refused_on_both_adapters(server, base, tmp_path):
-    from test_registry_validation import nan_on_anything_but_zeros
-
     b = variant(base, tmp_path / "sneaky", "sneaky", 1)
     nan_on_anything_but_zeros(b / "encoder.onnx")
     m = json.loads((b / MANIFEST_NAME).read_text())

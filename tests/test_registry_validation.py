@@ -15,6 +15,7 @@ from onnx import numpy_helper
 
 from model_registry import Registry, UploadLimits
 from model_registry.validate import member_problem
+from hostile_bundles import hostile_uploads, nan_on_anything_but_zeros
 from registry_fixtures import CITY, add_member, bundles, catalog_snapshot, pack, tree_digest  # noqa: F401
 from strm.errors import ValidationFailed, VersionExists
 from strm.manifest import MANIFEST_NAME
@@ -486,26 +487,6 @@ def test_each_file_and_the_total_are_bounded(tmp_path, bundles):  # noqa: F811
 # ----------------------------------------------------------------------------- finite on real input, not only zeros
 
 
-def nan_on_anything_but_zeros(path) -> None:
-    """Rewrite the encoder so that mu = mu + 0 * sqrt(-sum(fpp)): exact on zeros, NaN on any real frame."""
-    from onnx import helper
-
-    model = onnx.load(str(path))
-    graph = model.graph
-    for node in graph.node:
-        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
-    graph.initializer.append(numpy_helper.from_array(np.zeros((), np.float32), "zero_scalar"))
-    graph.node.extend([
-        helper.make_node("ReduceSum", ["fpp"], ["fpp_sum"], keepdims=0),
-        helper.make_node("Neg", ["fpp_sum"], ["fpp_neg"]),
-        helper.make_node("Sqrt", ["fpp_neg"], ["fpp_sqrt"]),
-        helper.make_node("Mul", ["fpp_sqrt", "zero_scalar"], ["poison"]),
-        helper.make_node("Add", ["mu_raw", "poison"], ["mu"]),
-    ])
-    onnx.checker.check_model(model, full_check=True)
-    onnx.save(model, str(path))
-
-
 def test_a_graph_finite_on_zeros_but_not_on_frames_is_refused(reg, bundles):  # noqa: F811
     import onnxruntime as ort
 
@@ -592,3 +573,9 @@ def test_extended_headers_cannot_make_tarfile_hold_an_inflated_blob(tmp_path, bu
         reg.close()
     assert_reason(err, words)
     assert peak < 16 << 20, peak  # far under the 64 MiB the header claims
+
+
+def test_every_hostile_upload_is_refused_with_its_reason(reg, bundles, tmp_path):  # noqa: F811
+    for case in hostile_uploads(bundles.make("hostile", 1, CITY), tmp_path):
+        err = rejected(reg, reg.upload_stream, iter([case.blob[i:i + 65536] for i in range(0, len(case.blob), 65536)]))
+        assert_reason(err, case.words)

@@ -1,0 +1,127 @@
+"""Hostile model uploads, shared by the registry, fault and fuzz suites: each is a .tar.gz (bytes) built
+from a real bundle directory, with a words the refusal must contain.
+
+None of them holds what it claims in memory while it is built: the inflating members are written as
+zeros in blocks, or as a header alone.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import shutil
+import tarfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from strm.manifest import MANIFEST_NAME, sha256_file
+
+
+class Hostile(NamedTuple):
+    name: str
+    blob: bytes
+    words: str  # in one of the refusal's reasons
+
+
+def nan_on_anything_but_zeros(path: Path) -> None:
+    """Rewrite an encoder so that mu = mu + 0 * sqrt(-sum(fpp)): exact on zeros, NaN on any real frame."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
+    graph.initializer.append(numpy_helper.from_array(np.zeros((), np.float32), "zero_scalar"))
+    graph.node.extend([
+        helper.make_node("ReduceSum", ["fpp"], ["fpp_sum"], keepdims=0),
+        helper.make_node("Neg", ["fpp_sum"], ["fpp_neg"]),
+        helper.make_node("Sqrt", ["fpp_neg"], ["fpp_sqrt"]),
+        helper.make_node("Mul", ["fpp_sqrt", "zero_scalar"], ["poison"]),
+        helper.make_node("Add", ["mu_raw", "poison"], ["mu"]),
+    ])
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+
+
+def _record(name: str, size: int, kind: bytes = tarfile.REGTYPE) -> bytes:
+    info = tarfile.TarInfo(name)
+    info.size, info.mode, info.type = size, 0o644, kind
+    return info.tobuf(format=tarfile.GNU_FORMAT)
+
+
+def _archive(bundle: Path, *, skip: tuple[str, ...] = (), prefix: str = "", extra=None,
+             manifest: str | None = None) -> bytes:
+    """The bundle's files as tar records, then `extra(gz)` writing more records by hand."""
+    buf = io.BytesIO()
+    with gzip.GzipFile(fileobj=buf, mode="wb", compresslevel=6, mtime=0) as gz:
+        for f in sorted(bundle.iterdir()):
+            if f.name in skip:
+                continue
+            data = manifest.encode() if (f.name == MANIFEST_NAME and manifest is not None) else f.read_bytes()
+            gz.write(_record(prefix + f.name, len(data)) + data + bytes(-len(data) % 512))
+        if extra is not None:
+            extra(gz)
+        gz.write(bytes(1024))
+    return buf.getvalue()
+
+
+def _zeros(gz, name: str, size: int, kind: bytes = tarfile.REGTYPE) -> None:
+    gz.write(_record(name, size, kind))
+    block = memoryview(bytes(min(size, 4 << 20)))
+    left = size
+    while left:
+        k = min(left, len(block))
+        gz.write(block[:k])
+        left -= k
+    gz.write(bytes(-size % 512))
+
+
+def _member(name: str, data: bytes = b"", kind: bytes = tarfile.REGTYPE, linkname: str = ""):
+    def write(gz):
+        info = tarfile.TarInfo(name)
+        info.size, info.type, info.linkname = len(data), kind, linkname
+        gz.write(info.tobuf(format=tarfile.GNU_FORMAT) + data + bytes(-len(data) % 512))
+    return write
+
+
+def _with_config(bundle: Path, config_json: str) -> str:
+    m = json.loads((bundle / MANIFEST_NAME).read_text())
+    m["config"] = "@CONFIG@"
+    return json.dumps(m).replace('"@CONFIG@"', config_json)
+
+
+def hostile_uploads(bundle: Path, workdir: Path) -> list[Hostile]:
+    """Every hostile upload, from a valid bundle directory (left unchanged)."""
+    m = json.loads((bundle / MANIFEST_NAME).read_text())
+    fat = json.dumps({**m, "config": {"pad": "x" * (300 << 10)}})
+    sneaky = workdir / "sneaky-bundle"
+    shutil.rmtree(sneaky, ignore_errors=True)
+    shutil.copytree(bundle, sneaky)
+    nan_on_anything_but_zeros(sneaky / "encoder.onnx")
+    sm = json.loads((sneaky / MANIFEST_NAME).read_text())
+    sm["files"]["encoder.onnx"] = sha256_file(sneaky / "encoder.onnx")
+    (sneaky / MANIFEST_NAME).write_text(json.dumps(sm))
+    return [
+        Hostile("manifest nested 1000 deep", _archive(bundle, manifest=_with_config(bundle, "[" * 1000 + "]" * 1000)),
+                "max_manifest_depth"),
+        Hostile("manifest of 300 KiB", _archive(bundle, manifest=fat), "max_manifest_bytes"),
+        Hostile("graph claiming 1.5 GiB", _archive(bundle, skip=("encoder.onnx",),
+                                                   extra=lambda gz: gz.write(_record("encoder.onnx", 3 << 29))),
+                "max_graph_bytes"),
+        Hostile("GNU long-name header of 8 MiB",
+                _archive(bundle, extra=lambda gz: _zeros(gz, "././@LongLink", 8 << 20, tarfile.GNUTYPE_LONGNAME)),
+                "extended tar header"),
+        Hostile("pax header of 8 MiB", _archive(bundle, extra=lambda gz: _zeros(gz, "pax", 8 << 20, tarfile.XHDTYPE)),
+                "extended tar header"),
+        Hostile("'..' after './'", _archive(bundle, prefix="./", extra=_member("./../escape.txt", b"x")), "'..'"),
+        Hostile("absolute path", _archive(bundle, extra=_member("/etc/cron.d/evil", b"x")), "absolute path"),
+        Hostile("symbolic link", _archive(bundle, extra=_member("./link.onnx", kind=tarfile.SYMTYPE,
+                                                                 linkname="/etc/passwd")), "symbolic link"),
+        Hostile("nested after './'", _archive(bundle, prefix="./", extra=_member("./a/b/c.onnx", b"x")), "nested path"),
+        Hostile("graph finite on zeros, NaN on frames", _archive(sneaky),
+                "encoder.onnx: output 'mu' is not finite on random inputs"),
+    ]
