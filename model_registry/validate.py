@@ -16,6 +16,7 @@ from __future__ import annotations
 import gzip
 import hashlib
 import json
+import math
 import os
 import re
 import tarfile
@@ -505,6 +506,9 @@ def zero_inputs(spec: GraphSpec, window: int) -> dict[str, np.ndarray]:
     return {t.name: np.zeros(_test_shape(t, window), dtype=np.float32) for t in spec.inputs}
 
 
+# A test input no real bundle needs: a 4096 x 4096 RGB frame is 48 Mi values, a window of 1024 latents
+# of 65536 is 64 Mi. The manifest sets these sizes, and a graph's symbolic axes would take any.
+MAX_TEST_INPUT_VALUES = 64 << 20
 TEST_SEED = 0  # the random test inputs are the same on every upload: a refusal can be reproduced
 
 
@@ -531,16 +535,21 @@ def check_inference(path: Path, spec: GraphSpec, window: int, pixel_scale: float
     from strm.runtime.engine import session_options
 
     fname = path.name
-    runs = (("zeros", zero_inputs(spec, window)),
-            (f"random inputs (seed {TEST_SEED})", random_inputs(spec, window, pixel_scale)))
+    for t in spec.inputs:  # the manifest's sizes make these: bound them before allocating anything
+        shape = _test_shape(t, window)
+        if math.prod(shape) > MAX_TEST_INPUT_VALUES:
+            return [f"{fname}: the test input {t.name!r} would have shape {tuple(shape)}, more than "
+                    f"{MAX_TEST_INPUT_VALUES} values; the manifest's sizes are implausible"]
+    runs = (("zeros", lambda: zero_inputs(spec, window)),
+            (f"random inputs (seed {TEST_SEED})", lambda: random_inputs(spec, window, pixel_scale)))
     try:
         session = ort.InferenceSession(str(path), sess_options=session_options(1), providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own untyped errors
         return [f"{fname}: onnxruntime cannot load the graph: {str(exc).strip()[:300]}"]
     reasons: list[str] = []
-    for label, feeds in runs:
+    for label, make_feeds in runs:  # one set of inputs at a time
         try:
-            outputs = session.run([t.name for t in spec.outputs], feeds)
+            outputs = session.run([t.name for t in spec.outputs], make_feeds())
         except Exception as exc:
             reasons.append(f"{fname}: test inference on {label} failed: {str(exc).strip()[:300]}")
             break

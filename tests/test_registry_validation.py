@@ -579,3 +579,12 @@ def test_every_hostile_upload_is_refused_with_its_reason(reg, bundles, tmp_path)
     for case in hostile_uploads(bundles.make("hostile", 1, CITY), tmp_path):
         err = rejected(reg, reg.upload_stream, iter([case.blob[i:i + 65536] for i in range(0, len(case.blob), 65536)]))
         assert_reason(err, case.words)
+
+
+def test_test_inputs_are_bounded_before_they_are_allocated(reg, bundles, tmp_path):  # noqa: F811
+    from model_registry.validate import GraphSpec, TensorSpec, check_inference
+
+    huge = GraphSpec((TensorSpec("mu", (None, None, 1 << 30)),), ())  # a latent_dim no graph of a bundle has
+    reasons = check_inference(bundles.base / "head.onnx", huge, 1024)
+    assert reasons == ["head.onnx: the test input 'mu' would have shape (1, 1024, 1073741824), more than 67108864 "
+                       "values; the manifest's sizes are implausible"]

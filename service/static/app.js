@@ -145,8 +145,14 @@ async function refreshStatus() {
 
 async function refreshModels() {
   try {
-    const body = await (await api("/v1/models")).json();
-    state.models = body.models;
+    const models = [];  // the listing comes in pages: follow them all
+    let token = "";
+    do {
+      const page = await (await api("/v1/models" + (token ? `?page_token=${encodeURIComponent(token)}` : ""))).json();
+      models.push(...page.models);
+      token = page.next_page_token;
+    } while (token);
+    state.models = models;
     const ul = document.getElementById("models");
     ul.innerHTML = "";
     for (const m of state.models) {
