@@ -272,8 +272,9 @@ def _pydantic_reasons(exc) -> list[str]:
     return [f"manifest: {'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()]
 
 
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
-_JSON_BRACKET = re.compile(rb"[\[\]{}]")
+# A string (its closing quote optional, so an unterminated one ends the scan instead of making the
+# engine retry from every later quote: linear time on any input), or a bracket.
+_JSON_TOKEN = re.compile(rb'"(?:[^"\\]|\\.)*"?|[\[\]{}]', re.DOTALL)
 
 
 def json_depth(raw: bytes, stop_past: int | None = None) -> int:
@@ -281,8 +282,11 @@ def json_depth(raw: bytes, stop_past: int | None = None) -> int:
     bracket inside one does not count); stops counting once past `stop_past`. Malformed JSON gets
     some depth: the parser that runs next says what is wrong with it."""
     depth = deepest = 0
-    for m in _JSON_BRACKET.finditer(_JSON_STRING.sub(b'""', raw)):
-        if m.group() in (b"[", b"{"):
+    for m in _JSON_TOKEN.finditer(raw):
+        token = m.group()
+        if token.startswith(b'"'):
+            continue
+        if token in (b"[", b"{"):
             depth += 1
             deepest = max(deepest, depth)
             if stop_past is not None and deepest > stop_past:

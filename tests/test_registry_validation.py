@@ -415,6 +415,8 @@ def test_json_depth_counts_without_recursion():
     assert json_depth(b'["]]]]", "\\"[[[["]') == 1  # escaped quotes do not end a string
     assert json_depth(b"[" * 10**6) == 10**6
     assert json_depth(b"[" * 10**6, stop_past=40) == 41
+    # quotes that never close: a scanner that retried from every later quote would take hours on this
+    assert json_depth(b'"\\' * (128 << 10)) == 0 and json_depth(b'["' + b'\\"[' * (64 << 10)) == 1
 
 
 def test_an_oversize_manifest_is_refused_before_it_is_parsed(reg, bundles, tmp_path):  # noqa: F811
