@@ -23,7 +23,7 @@ import pytest
 from hostile_bundles import nan_on_anything_but_zeros
 from service.protos import model_registry_pb2 as rpb
 from service.protos import model_registry_pb2_grpc as rgrpc
-from service_support import ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, make_bundle, pack, upload_grpc
+from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, make_bundle, pack, upload_grpc
 from strm.manifest import MANIFEST_NAME, sha256_file
 
 NORM = (47.99, 10.99, 48.03, 11.05)
