@@ -367,13 +367,73 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
                                                    response_serializer=handler.response_serializer)
 
 
+# The scope each method needs, checked from the call's metadata by _AuthFirst before any request
+# message is read (the servicers' _guard then runs the same check on the same metadata).
+ADMIN_METHODS = frozenset({"UploadModel", "SetAlias", "DeleteModel"})
+
+
+def method_scope(full_method: str) -> str | None:
+    """The scope a /package.Service/Method needs; None for health and reflection."""
+    service_name, _, name = full_method.lstrip("/").rpartition("/")
+    if service_name not in SERVICE_NAMES:
+        return None
+    return ADMIN if name in ADMIN_METHODS else LOCALIZE
+
+
+class _AuthFirst(grpc.aio.ServerInterceptor):
+    """A call without a valid key (or scope) ends before its first request message is read.
+
+    grpc.aio reads a unary request before the servicer runs, and a client may push a stream's
+    messages up to the flow-control window: rejecting here, on the metadata alone, means
+    neither happens for an unauthenticated caller."""
+
+    def __init__(self, auth: Authenticator, on_reject):
+        self.auth, self.on_reject = auth, on_reject
+
+    async def intercept_service(self, continuation, handler_call_details):
+        scope = method_scope(handler_call_details.method)
+        if scope is not None:
+            try:
+                self.auth.authorize(Authenticator.key_from_headers(handler_call_details.invocation_metadata or ()), scope)
+            except E.STRMError as exc:
+                self.on_reject(handler_call_details.method.rsplit("/", 1)[-1], status_of(exc))
+                return _refusal(await continuation(handler_call_details), exc)
+        return await continuation(handler_call_details)
+
+
+def _refusal(handler, exc: E.STRMError):
+    """A handler of the same shape as `handler` that aborts with exc without reading the request."""
+    if handler is None:
+        return None
+
+    async def unary_in(request, context):
+        await _abort(context, exc)
+
+    async def stream_in(request_iterator, context):
+        await _abort(context, exc)
+
+    async def stream_out(request, context):
+        await _abort(context, exc)
+        yield  # pragma: no cover - makes this an async generator
+
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(stream_out, response_serializer=handler.response_serializer)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(stream_in, response_serializer=handler.response_serializer)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(stream_out, response_serializer=handler.response_serializer)
+    # request_deserializer=None: the (possibly large) request is never parsed.
+    return grpc.unary_unary_rpc_method_handler(unary_in, response_serializer=handler.response_serializer)
+
+
 class GrpcServer:
     """grpc.aio server with the two services, health and reflection."""
 
     def __init__(self, core: LocalizationCore, auth: Authenticator, host: str, port: int):
         s = core.settings
         self.core = core
-        self.server = grpc.aio.server(interceptors=[_DecodeGuard()], options=[
+        on_reject = lambda method, code: core.metrics.requests.labels("grpc", method, code.name).inc()  # noqa: E731
+        self.server = grpc.aio.server(interceptors=[_AuthFirst(auth, on_reject), _DecodeGuard()], options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.so_reuseport", 0),

@@ -18,12 +18,13 @@ import tempfile
 from pathlib import Path
 from typing import Literal
 
-from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
+from fastapi import FastAPI, File, Form, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from service import images
 from service.auth import LOCALIZE, Authenticator
+from service.rest_auth import need as need_scope
 from service.core import FrameIn, LocalizationCore, SessionSpec
 from service.sessions import GMP_NEVER
 from strm import errors as E
@@ -66,9 +67,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     s = core.settings
 
     def need(scope: str):
-        async def dep(request: Request):
-            auth.authorize(Authenticator.key_from_headers(request.headers), scope)
-        return Depends(dep)
+        return need_scope(auth, scope)
 
     @app.get("/", include_in_schema=False)
     async def index():

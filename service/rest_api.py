@@ -10,7 +10,7 @@ import asyncio
 import base64
 from typing import Literal
 
-from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
+from fastapi import FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
@@ -18,6 +18,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.rest_auth import AuthFirst
+from service.rest_auth import need as need_scope
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
@@ -192,7 +194,8 @@ class BodyLimit:
     async def _reject(send, limit: int):
         body = JSONResponse({"error": "PayloadTooLarge", "message": f"request body exceeds {limit} bytes"}).body
         await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})  # the rest of the body is never read
         await send({"type": "http.response.body", "body": body})
 
 
@@ -233,9 +236,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return response
 
     def need(scope: str):
-        async def dep(request: Request):
-            auth.authorize(Authenticator.key_from_headers(request.headers), scope)
-        return Depends(dep)
+        return need_scope(auth, scope)
 
     async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool) -> list[FrameIn]:
         ts = []
@@ -355,4 +356,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
 
     add_operator_routes(app, core, auth, result_json)  # the operator page at / and its /v1 helpers
     app.add_middleware(BodyLimit, default=s.max_message_bytes, upload=s.max_upload_bytes)
+    # Outermost: the key and its scope are checked before BodyLimit or a route reads any body.
+    app.add_middleware(AuthFirst, auth=auth, routes=lambda: app.router.routes, reject=error_response,
+                       on_reject=lambda path, code: core.metrics.requests.labels("rest", path, str(code)).inc())
     return app
