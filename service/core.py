@@ -44,9 +44,10 @@ from service.sessions import (
 )
 from service.settings import ServiceSettings
 from service.tracks import TrackLog
-from strm.errors import InvalidFrame, ModelNotFound, NoModelForPosition, Overloaded, STRMError, ValidationFailed
+from strm.errors import (InvalidFrame, ModelNotFound, ModelOutputNotFinite, NoModelForPosition, Overloaded, STRMError,
+                         ValidationFailed)
 from strm.runtime import Runtime
-from strm.runtime.stream import Fix, fixes_for_windows, gmp_images, new_buffer
+from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
 
 log = logging.getLogger("strm.service")
 _M_PER_DEG = 111_320.0
@@ -150,6 +151,22 @@ def _resolve(fut: asyncio.Future, value) -> None:
         fut.set_result(value)
 
 
+def check_spec(spec: SessionSpec) -> None:
+    """A prior must be finite and on the globe (NaN passes every `<` test, so it is named here)."""
+    if spec.prior is None:
+        return
+    lat, lon, acc = spec.prior
+    reasons = []
+    if not (math.isfinite(lat) and -90 <= lat <= 90):
+        reasons.append(f"prior.lat: {lat!r} is not a finite latitude in [-90, 90]")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        reasons.append(f"prior.lon: {lon!r} is not a finite longitude in [-180, 180]")
+    if not (math.isfinite(acc) and acc >= 0):
+        reasons.append(f"prior.accuracy_m: {acc!r} is not a finite number of metres >= 0")
+    if reasons:
+        raise ValidationFailed(reasons, subject="request")
+
+
 # ----------------------------------------------------------------------------- routing
 
 
@@ -186,6 +203,7 @@ class Router:
         return rec
 
     def pick(self, spec: SessionSpec) -> ModelRecordLike:
+        check_spec(spec)
         if spec.model:
             return self.registry.get(spec.model)
         if spec.prior is not None:
@@ -535,8 +553,12 @@ class LocalizationCore:
                 raise NotReady("the server is shutting down")
             if att.lost:
                 raise SessionBusy(att.session_id)
-            if not math.isfinite(frame.t) or abs(frame.t) > _T_MAX_ABS:
-                raise InvalidFrame(f"capture time {frame.t!r} s is not a usable time (more than 1969 years from 1970)")
+            if not math.isfinite(frame.t):
+                raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} is not a finite "
+                                   "number of seconds")
+            if abs(frame.t) > _T_MAX_ABS:
+                raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} s is not a usable "
+                                   "time (more than 1969 years from 1970)")
             job.header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
                                       frame.width, frame.height)
             self.batcher.submit(att.worker, job)
@@ -558,7 +580,9 @@ class LocalizationCore:
         state = self._new_state(spec, rec, ephemeral=True)
         att = self._attach(state, "ephemeral", resumed=False)
         try:
-            futs = [self.submit(att, f, deadline_s) for f in sorted(frames, key=lambda f: f.t)]
+            # A NaN key would scramble the sort; such frames go last and are refused one by one in submit.
+            in_order = sorted(frames, key=lambda f: (0, f.t) if math.isfinite(f.t) else (1, 0.0))
+            futs = [self.submit(att, f, deadline_s) for f in in_order]
             return list(await asyncio.gather(*futs))
         finally:
             await self.close_attachment(att)
@@ -639,10 +663,14 @@ class LocalizationCore:
     def _run_model(self, runtime: Runtime, jobs: list[_Job]) -> None:
         pixels = runtime.preprocess([j.rgb for j in jobs])
         mus = runtime.encode(pixels)
+        finite = finite_rows(mus)
         ready: list[_Job] = []
         rows: list[int] = []
         for row, (job, mu) in enumerate(zip(jobs, mus)):
             state = job.att.state
+            if not finite[row]:  # never into the session's buffer: it would poison every later window
+                job.out = self._error_out(job, ModelOutputNotFinite(runtime.ref, "encoder"))
+                continue
             if state.buffer is None:
                 state.buffer = new_buffer(runtime)
             if state.tracker is None and runtime.tracker is not None:
@@ -667,6 +695,9 @@ class LocalizationCore:
         m = runtime.manifest
         for i, (job, fix) in enumerate(zip(ready, fixes)):
             state = job.att.state
+            if isinstance(fix, STRMError):  # a non-finite head, latent-map or tracker output: nothing is kept
+                job.out = self._error_out(job, fix)
+                continue
             state.frames += 1
             state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
             state.last_sequence = max(state.last_sequence, job.frame.sequence)
@@ -676,13 +707,18 @@ class LocalizationCore:
             if m.with_recon and self._wants_gmp(state, job.frame):
                 want.append(i)
         if want:
-            imgs = gmp_images(runtime, [fixes[i] for i in want])
+            imgs = checked_gmp_images(runtime, [fixes[i] for i in want])
             for i, img in zip(want, imgs):
+                if isinstance(img, STRMError):
+                    ready[i].out = self._error_out(ready[i], img)
+                    continue
                 state = ready[i].att.state
                 ready[i].out.gmp = GmpOut(images.encode(img, state.gmp_format), state.gmp_format, m.gmp.width,
                                           m.gmp.height, m.gmp.meters_per_pixel)
                 self.metrics.gmp.labels(runtime.ref).inc()
         for job in ready:
+            if job.out.error is not None:
+                continue
             job.out.latency_s = time.perf_counter() - job.received
             self.metrics.frames.labels(runtime.ref, "OK").inc()
             self.metrics.frame_latency.labels(runtime.ref).observe(job.out.latency_s)
@@ -781,7 +817,7 @@ class LocalizationCore:
         return self.require_ready().get(ref)
 
     def resolve(self, lat: float, lon: float):
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
             raise ValidationFailed([f"lat={lat} lon={lon} is not a WGS84 position"], subject="request")
         return self.require_ready().resolve(lat, lon)
 

@@ -41,6 +41,7 @@ STATUS_OF: dict[type, grpc.StatusCode] = {
     E.Overloaded: SC.RESOURCE_EXHAUSTED,
     E.StorageFull: SC.RESOURCE_EXHAUSTED,
     E.BundleError: SC.INTERNAL,
+    E.ModelOutputNotFinite: SC.INTERNAL,
     Unauthenticated: SC.UNAUTHENTICATED,
     PermissionDenied: SC.PERMISSION_DENIED,
     SessionBusy: SC.ABORTED,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import math
 from typing import Literal
 
 from fastapi import FastAPI, File, Form, Query, Request, UploadFile
@@ -33,6 +34,7 @@ HTTP_OF: dict[type, int] = {
     E.Overloaded: 503,
     E.StorageFull: 507,
     E.BundleError: 500,
+    E.ModelOutputNotFinite: 500,  # the model is at fault, not the frame
     Unauthenticated: 401,
     PermissionDenied: 403,
     SessionBusy: 409,
@@ -53,11 +55,17 @@ def http_of(exc: BaseException) -> int:
     return 500
 
 
+def finite_or_none(x: float) -> float | None:
+    """JSON has no NaN or infinity: such a number goes out as null (the message says what it was)."""
+    return x if math.isfinite(x) else None
+
+
 def error_body(exc: BaseException) -> dict:
     body = {"error": type(exc).__name__, "message": str(exc)}
-    for attr in ("reasons", "lat", "lon", "ref", "scope", "session_id", "retry_after_s"):
+    for attr in ("reasons", "lat", "lon", "ref", "scope", "session_id", "retry_after_s", "model", "stage"):
         if hasattr(exc, attr):
-            body[attr] = getattr(exc, attr)
+            value = getattr(exc, attr)
+            body[attr] = finite_or_none(value) if isinstance(value, float) else value
     return body
 
 
@@ -75,9 +83,9 @@ def error_response(exc: BaseException) -> JSONResponse:
 
 
 class PriorIn(BaseModel):
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    accuracy_m: float = Field(0.0, ge=0)
+    lat: float = Field(ge=-90, le=90, allow_inf_nan=False)
+    lon: float = Field(ge=-180, le=180, allow_inf_nan=False)
+    accuracy_m: float = Field(0.0, ge=0, allow_inf_nan=False)
 
 
 class GmpPolicyIn(BaseModel):
@@ -106,7 +114,7 @@ def spec_of(body: SessionIn) -> SessionSpec:
 
 
 def result_json(out: FrameOut) -> dict:
-    r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": out.t, "model": out.model,
+    r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": finite_or_none(out.t), "model": out.model,
                "buffer_fill": out.fill, "warming": out.warming, "server_latency_ms": round(out.latency_s * 1000, 3)}
     if out.error is not None:
         r["status"] = {"code": http_of(out.error), **error_body(out.error)}

@@ -34,6 +34,16 @@ class Overloaded(STRMError):
         super().__init__(message)
 
 
+class ModelOutputNotFinite(STRMError):
+    """A model gave NaN or infinity for a frame. The frame gets this error instead of a fix, and
+    nothing of that output is kept (not in a session's buffer, its tracker or its last fix)."""
+
+    def __init__(self, model: str, stage: str):
+        self.model, self.stage = model, stage
+        super().__init__(f"model {model}: the {stage} gave a non-finite output (NaN or infinity) for this frame; "
+                         "no fix")
+
+
 class ValidationFailed(STRMError):
     """An artifact (bundle, manifest, upload) failed validation; carries every reason found."""
 

@@ -5,6 +5,8 @@ Sizes and memory are asserted; times are only reported (printed), never asserted
 
 from __future__ import annotations
 
+import hashlib
+import json
 import select
 import socket
 import time
@@ -12,11 +14,19 @@ from pathlib import Path
 
 import grpc
 import httpx
+import numpy as np
+import onnx
 import pytest
+from onnx import helper, numpy_helper
 
 from service.protos import localizer_pb2 as lpb
 from service.protos import model_registry_pb2 as rpb
-from service_support import CLIENT, CLIENT_KEY, Server, grpc_stubs
+from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
+                             make_bundle, pack)
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+A = {"Authorization": f"Bearer {ADMIN_KEY}"}
+C = {"Authorization": f"Bearer {CLIENT_KEY}"}
 
 GIB = 1 << 30
 MIB = 1 << 20
@@ -126,7 +136,7 @@ def test_grpc_streams_without_the_right_key_end_before_their_messages_are_read(s
         taken = [0]
 
         def stream():
-            yield lpb.StreamLocalizeRequest(open=lpb.StreamOpen())
+            yield lpb.StreamLocalizeRequest(open=lpb.SessionOpen())
             for i, chunk in enumerate(body_chunks(GIB)):
                 taken[0] += len(chunk)
                 yield lpb.StreamLocalizeRequest(frame=lpb.Frame(data=chunk, sequence=i))
@@ -144,3 +154,184 @@ def test_routes_without_a_key_still_answer(server):
     assert httpx.get(f"{server.rest}/healthz").status_code == 200
     assert httpx.get(f"{server.rest}/v1/models").status_code == 401
     assert httpx.get(f"{server.rest}/v1/no-such-route").status_code == 404
+
+
+# ----------------------------------------------------------------------------- item 5: NaN and infinity
+
+
+def strict_json(text: str):
+    """JSON as the standard has it: NaN, Infinity and -Infinity are refused."""
+    def refuse(name):
+        raise AssertionError(f"non-standard JSON constant {name} in a response")
+    return json.loads(text, parse_constant=refuse)
+
+
+def poison_encoder(bundle: Path, value: float, threshold: float = 0.9) -> Path:
+    """The bundle's encoder, plus `value` on the mu of each bright frame (mean input above threshold):
+    finite on zeros and on random frames, so it passes the upload checks, but not on such real frames.
+    NaN poisons the encoder's own output; 3e38 is finite but makes the head's LayerNorm overflow."""
+    path = bundle / "encoder.onnx"
+    model = onnx.load(path)
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
+    graph.initializer.extend([numpy_helper.from_array(np.array(threshold, np.float32), "bright"),
+                              numpy_helper.from_array(np.array(value, np.float32), "poison"),
+                              numpy_helper.from_array(np.array(0.0, np.float32), "nothing"),
+                              numpy_helper.from_array(np.array([1], np.int64), "one_axis")])
+    # Per frame of the batch: (N, 3, h, w) -> (N, 1) means.
+    graph.node.extend([helper.make_node("ReduceMean", ["fpp"], ["mean_n"], axes=[1, 2, 3], keepdims=0),
+                       helper.make_node("Unsqueeze", ["mean_n", "one_axis"], ["mean"]),
+                       helper.make_node("Greater", ["mean", "bright"], ["is_bright"]),
+                       helper.make_node("Where", ["is_bright", "poison", "nothing"], ["extra"]),
+                       helper.make_node("Add", ["mu_raw", "extra"], ["mu"])])
+    onnx.checker.check_model(model)
+    onnx.save(model, path)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    manifest["files"]["encoder.onnx"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (bundle / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return bundle
+
+
+def bright(rgb: np.ndarray) -> np.ndarray:
+    return np.clip(rgb.astype(np.int16) // 8 + 240, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def models(server, tmp_path_factory):
+    """west@1 (a sound model), nanenc@1 (encoder NaN on bright frames), hugehead@1 (its head overflows on them)."""
+    root = tmp_path_factory.mktemp("limits-bundles")
+    bundles = {"west": make_bundle(root / "west", "west", NORM, WEST, seed=4),
+               "nanenc": poison_encoder(make_bundle(root / "nanenc", "nanenc", NORM, WEST, seed=4), float("nan")),
+               "hugehead": poison_encoder(make_bundle(root / "hugehead", "hugehead", NORM, WEST, seed=4), 3e38)}
+    for name, bundle in bundles.items():
+        r = httpx.post(f"{server.rest}/v1/models", headers=A, timeout=120,
+                       files={"bundle": ("b.tar.gz", pack(bundle), "application/gzip")})
+        assert r.status_code == 201, r.text
+    return bundles
+
+
+def files_of(frames):
+    return [("images", (f"frame{i}.jpg", data, "image/jpeg")) for i, data in enumerate(frames)]
+
+
+@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-inf", "1e400", "-1e400"])
+def test_rest_timestamps_that_are_not_finite_get_a_per_frame_400(server, models, value):
+    frames = [jpeg(f) for f in drive_frames(3)]
+    r = httpx.post(f"{server.rest}/v1/localize", headers=C, files=files_of(frames), timeout=60,
+                   data={"timestamps": f"1.0,{value},3.0", "model": "west"})
+    assert r.status_code == 200, r.text
+    results = strict_json(r.text)["results"]
+    bad = [x for x in results if x["status"]["code"] != 200]
+    assert len(bad) == 1 and bad[0]["status"]["code"] == 400 and bad[0]["t"] is None
+    assert "timestamp" in bad[0]["status"]["message"] and bad[0]["status"]["error"] == "InvalidFrame"
+    assert sorted(x["t"] for x in results if x["status"]["code"] == 200) == [1.0, 3.0]
+
+
+@pytest.mark.parametrize("field, value", [("lat", "nan"), ("lon", "inf"), ("accuracy_m", "-inf"), ("lat", "1e400")])
+def test_rest_a_prior_that_is_not_finite_is_refused_naming_the_field(server, models, field, value):
+    data = {"timestamps": "1.0", "lat": "48.01", "lon": "11.01", field: value}
+    r = httpx.post(f"{server.rest}/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]), data=data,
+                   timeout=60)
+    assert r.status_code == 422, r.text
+    assert f"prior.{field}" in strict_json(r.text)["message"]
+
+
+@pytest.mark.parametrize("body", ['{"prior": {"lat": NaN, "lon": 11.01}}', '{"prior": {"lat": 48.01, "lon": Infinity}}',
+                                  '{"prior": {"lat": 48.01, "lon": 11.01, "accuracy_m": 1e400}}'])
+def test_rest_json_bodies_with_nan_or_infinity_are_refused(server, models, body):
+    r = httpx.post(f"{server.rest}/v1/sessions", headers={**C, "content-type": "application/json"}, content=body)
+    assert r.status_code == 422, r.text
+    strict_json(r.text)
+
+
+@pytest.mark.parametrize("lat, lon", [("nan", "11.0"), ("48.0", "inf"), ("1e400", "11.0")])
+def test_rest_query_floats_that_are_not_finite_are_refused(server, models, lat, lon):
+    r = httpx.get(f"{server.rest}/v1/regions:resolve", headers=C, params={"lat": lat, "lon": lon})
+    assert r.status_code == 422, r.text
+    strict_json(r.text)
+
+
+def test_grpc_priors_and_positions_that_are_not_finite_are_invalid_argument(server, models):
+    channel, loc, reg = grpc_stubs(server.grpc_target)
+    try:
+        for lat, lon, acc in ((float("nan"), 11.0, 0.0), (48.0, float("inf"), 0.0), (48.0, 11.0, float("-inf"))):
+            with pytest.raises(grpc.RpcError) as err:
+                loc.Localize(lpb.LocalizeRequest(prior=lpb.Prior(lat=lat, lon=lon, accuracy_m=acc),
+                                                 frames=[frame_msg(jpeg(drive_frames(1)[0]), 1.0, 0)]),
+                             metadata=CLIENT, timeout=30)
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "prior." in err.value.details()
+            with pytest.raises(grpc.RpcError) as err:
+                list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(
+                    prior=lpb.Prior(lat=lat, lon=lon, accuracy_m=acc)))]), metadata=CLIENT, timeout=30))
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        with pytest.raises(grpc.RpcError) as err:
+            reg.ResolveRegion(rpb.ResolveRegionRequest(lat=float("nan"), lon=11.0), metadata=CLIENT, timeout=30)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    finally:
+        channel.close()
+
+
+def sequence(n: int = 8, poisoned=(3,)):
+    """(t, jpeg) of a drive with bright frames at the `poisoned` indices."""
+    rgbs = drive_frames(n, seed=7)
+    return [(float(i + 1), jpeg(bright(rgb) if i in poisoned else rgb)) for i, rgb in enumerate(rgbs)]
+
+
+@pytest.mark.parametrize("model, stage", [("nanenc", "encoder"), ("hugehead", "head")])
+def test_rest_a_model_that_gives_nan_fails_only_those_frames_and_poisons_nothing(server, models, model, stage):
+    frames = sequence()
+    http = httpx.Client(base_url=server.rest, headers=C, timeout=60)
+    r = http.post("/v1/sessions", json={"model": model, "gmp_policy": {"mode": "every_n"}})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
+    r = http.post(f"/v1/sessions/{sid}/frames", files=files_of([d for _, d in frames]),
+                  data={"timestamps": ",".join(str(t) for t, _ in frames)})
+    assert r.status_code == 200, r.text
+    results = strict_json(r.text)["results"]
+    codes = [x["status"]["code"] for x in results]
+    assert codes[:3] == [200, 200, 200] and codes[3] == 500
+    failed = results[3]["status"]
+    assert failed["error"] == "ModelOutputNotFinite" and failed["model"] == f"{model}@1" and failed["stage"] == stage
+    assert model in failed["message"] and "fix" not in results[3]
+    if stage == "encoder":  # the NaN never reached the buffer: the very next frame localises again
+        assert codes[4:] == [200] * 4
+    else:  # the head's overflow lasts while the frame is in the window (seq_len 4), then the stream recovers
+        assert codes[4:] == [500, 500, 500, 200]
+    for x in results:
+        if "fix" in x:
+            assert np.isfinite([x["fix"]["lat"], x["fix"]["lon"], x["fix"]["horizontal_accuracy_m"]]).all()
+    # The session, the tracks and a clean model still answer, for this client and others.
+    session = strict_json(http.get(f"/v1/sessions/{sid}").text)
+    assert session["last_fix"] is not None and np.isfinite(list(session["last_fix"].values())).all()
+    assert http.get("/v1/tracks").status_code == 200 and strict_json(http.get("/v1/tracks").text)
+    gmp = http.get(f"/v1/tracks/{sid}/gmp.png")
+    assert gmp.status_code == 200
+    r = http.post("/v1/localize", files=files_of([d for _, d in frames[:2]]), data={"timestamps": "1,2", "model": "west"})
+    assert [x["status"]["code"] for x in strict_json(r.text)["results"]] == [200, 200]
+    assert http.delete(f"/v1/sessions/{sid}").status_code == 204
+    assert strict_json(http.get("/v1/tracks").text) is not None
+
+
+def test_grpc_a_model_that_gives_nan_is_a_per_frame_internal_error_never_a_nan_fix(server, models):
+    channel, loc, _ = grpc_stubs(server.grpc_target)
+    try:
+        frames = sequence()
+
+        def requests():
+            yield lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="nanenc"))
+            for i, (t, data) in enumerate(frames):
+                yield lpb.StreamLocalizeRequest(frame=frame_msg(data, t, i))
+
+        results = [r.result for r in loc.StreamLocalize(requests(), metadata=CLIENT, timeout=60)]
+        codes = [r.status.code for r in results]
+        assert codes == [0, 0, 0, grpc.StatusCode.INTERNAL.value[0], 0, 0, 0, 0]
+        assert "nanenc@1" in results[3].status.message and "encoder" in results[3].status.message
+        assert all(np.isfinite([r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m]).all() for r in results)
+        unary = loc.Localize(lpb.LocalizeRequest(model="hugehead", frames=[frame_msg(d, t, i) for i, (t, d) in
+                                                                          enumerate(frames[:5])]),
+                             metadata=CLIENT, timeout=60)
+        assert [r.status.code for r in unary.results][3:] == [grpc.StatusCode.INTERNAL.value[0]] * 2
+        assert all(np.isfinite([r.fix.lat, r.fix.lon]).all() for r in unary.results)
+    finally:
+        channel.close()

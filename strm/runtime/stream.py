@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import copy
+import math
 from typing import NamedTuple
 
 import numpy as np
+
+from strm.errors import ModelOutputNotFinite
 
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
@@ -26,6 +30,17 @@ class Fix(NamedTuple):
     # The fix before the tracker (the head's, refined by the latent map) when the tracker made this one.
     untracked: tuple[float, float, float] | None = None
     heading_deg: float | None = None  # the tracker's camera heading, clockwise from true north
+
+
+def finite_fix(fix: Fix) -> bool:
+    """Everything a fix carries out (position, accuracy, the decoder's latent) is finite."""
+    return (math.isfinite(fix.lat) and math.isfinite(fix.lon) and math.isfinite(fix.h_acc_m)
+            and math.isfinite(fix.norm[0]) and math.isfinite(fix.norm[1]) and bool(np.isfinite(fix.latent).all()))
+
+
+def finite_rows(values: np.ndarray) -> np.ndarray:
+    """(N, ...) -> (N,) bool: the rows with no NaN or infinity."""
+    return np.isfinite(values.reshape(len(values), -1)).all(axis=1)
 
 
 def new_buffer(runtime: Runtime, **overrides) -> WindowBuffer:
@@ -81,6 +96,10 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map
     stream's state in `trackers` (updated in place; None entries are left alone).
 
     Equivalent to running each window alone; the service's micro-batcher uses it.
+
+    A window whose head, latent-map refinement or tracker gives NaN or infinity gets a
+    ModelOutputNotFinite in its place instead of a Fix (naming the model and the stage); its
+    tracker state is left as it was before that frame.
     """
     latent_map = runtime.latent_map if isinstance(latent_map, str) else latent_map
     tracker = runtime.tracker if isinstance(tracker, str) else tracker
@@ -90,7 +109,7 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map
         queries = runtime.descriptors(latent_map.params.descriptor, mu, pixels)
         if queries is not None:  # one product per frame, shared by the refinement and the tracker
             sims = [latent_map.similarities(q) for q in queries]
-    fixes: list[Fix | None] = [None] * len(windows)
+    fixes: list[Fix | ModelOutputNotFinite | None] = [None] * len(windows)
     by_len: dict[int, list[int]] = {}
     for i, window in enumerate(windows):
         by_len.setdefault(window.fill, []).append(i)
@@ -100,19 +119,47 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map
             fix = fix_from_head(runtime, times[i], windows[i], out.coords[b, -1], out.coord_logvar[b, -1],
                                 out.latent[b, -1])
             # The window's last row is the frame the fix is for.
+            if not finite_fix(fix):
+                fixes[i] = ModelOutputNotFinite(runtime.ref, "head")
+                continue
             if queries is not None:
                 fix = refine_fix(runtime, fix, queries[i], latent_map, sims[i])
+                if not finite_fix(fix):
+                    fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
+                    continue
             fixes[i] = fix
     if tracker is not None and trackers is not None and pixels is not None:
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
-            if state is not None:
-                fixes[i] = track_fix(runtime, fixes[i], tracker, state, pixels[i], None if sims is None else sims[i])
+            if state is not None and isinstance(fixes[i], Fix):
+                before = copy.deepcopy(state.__dict__)  # a few small arrays
+                tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i], None if sims is None else sims[i])
+                if finite_fix(tracked) and _finite_state(state):
+                    fixes[i] = tracked
+                else:  # the filter is put back as it was before this frame
+                    state.__dict__.update(before)
+                    fixes[i] = ModelOutputNotFinite(runtime.ref, "tracker")
     return fixes  # type: ignore[return-value]
+
+
+def _finite_state(state: TrackerState) -> bool:
+    return all(v is None or bool(np.isfinite(v).all()) for v in (state.particles, state.logw, state.estimate))
 
 
 def gmp_images(runtime: Runtime, fixes: list[Fix]) -> np.ndarray:
     """(N, Hg, Wg, 3) uint8 RGB reconstructions for the fixes, in one decoder call."""
-    return runtime.gmp_to_uint8(runtime.decode(np.stack([f.latent for f in fixes])))
+    images = checked_gmp_images(runtime, fixes)
+    for img in images:
+        if isinstance(img, ModelOutputNotFinite):
+            raise img
+    return np.stack(images)
+
+
+def checked_gmp_images(runtime: Runtime, fixes: list[Fix]) -> list[np.ndarray | ModelOutputNotFinite]:
+    """Per fix, its (Hg, Wg, 3) uint8 reconstruction, or ModelOutputNotFinite where the decoder gave NaN or infinity."""
+    gmp = runtime.decode(np.stack([f.latent for f in fixes]))
+    ok = finite_rows(gmp)
+    images = runtime.gmp_to_uint8(np.where(ok[:, None, None, None], gmp, 0.0))
+    return [img if good else ModelOutputNotFinite(runtime.ref, "decoder (GMP)") for img, good in zip(images, ok)]
 
 
 class StreamLocalizer:
@@ -136,11 +183,17 @@ class StreamLocalizer:
         return self.push(t, mu)
 
     def push(self, t: float, mu: np.ndarray, pixels: np.ndarray | None = None) -> Fix:
-        """One frame by its mu (D,) and, for the tracker and thumbnail maps, its encoder input (3, h, w)."""
+        """One frame by its mu (D,) and, for the tracker and thumbnail maps, its encoder input (3, h, w).
+        Raises ModelOutputNotFinite (and keeps nothing of the frame) where the model gives NaN or infinity."""
+        if not np.isfinite(mu).all():
+            raise ModelOutputNotFinite(self.runtime.ref, "encoder")
         self.buffer.add(t, mu)
-        return fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
-                                 pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
-                                 tracker=self.tracker)[0]
+        fix = fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
+                                pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
+                                tracker=self.tracker)[0]
+        if isinstance(fix, ModelOutputNotFinite):
+            raise fix
+        return fix
 
     def gmp(self, fix: Fix) -> np.ndarray:
         """(Hg, Wg, 3) uint8 RGB reconstruction of the satellite view at this fix."""
