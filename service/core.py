@@ -26,7 +26,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from service import images
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy, StoreUnavailable
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, RequestTooLarge, SessionBusy,
+                            StoreUnavailable)
 from service.metrics import Metrics
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.sessions import (
@@ -569,12 +570,28 @@ class LocalizationCore:
         fut.add_done_callback(att.pending.discard)
         return fut
 
+    def check_request(self, frames: list[FrameIn], encoding: str | None = None) -> None:
+        """The per-request limits: the frame count, and the decoded-pixel budget summed from the frames'
+        headers (nothing is decoded; a frame whose header is bad is refused on its own in submit)."""
+        s = self.settings
+        if len(frames) > s.max_frames_per_request:
+            raise ValidationFailed([f"{len(frames)} frames; at most {s.max_frames_per_request} per request"],
+                                   subject="request")
+        total = 0
+        for f in frames:
+            try:
+                header = images.probe(f.data, f.encoding or encoding, self.limits, f.width, f.height)
+            except InvalidFrame:
+                continue
+            total += header.width * header.height
+        if total > s.max_request_pixels:
+            raise RequestTooLarge(f"the request's {len(frames)} frames hold {total} pixels; one request may hold "
+                                  f"{s.max_request_pixels} (max_request_pixels): send fewer or smaller frames")
+
     async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None) -> list[FrameOut]:
         """A sequence without a stored session: fixes in capture-time order."""
         self.require_ready()
-        if len(frames) > self.settings.max_frames_per_request:
-            raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
-                                   subject="request")
+        self.check_request(frames, spec.image_encoding)
         self.batcher.admit(len(frames))
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, ephemeral=True)
@@ -589,9 +606,7 @@ class LocalizationCore:
 
     async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None) -> list[FrameOut]:
         """REST: attach, push frames in order, detach."""
-        if len(frames) > self.settings.max_frames_per_request:
-            raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
-                                   subject="request")
+        self.check_request(frames)
         self.require_ready()
         self.batcher.admit(len(frames))
         owner = new_owner(self.replica_id)

@@ -48,3 +48,7 @@ class StoreUnavailable(NotReady):
     def __init__(self, message: str, retry_after_s: float = 1.0):
         self.retry_after_s = retry_after_s
         super().__init__(message)
+
+
+class RequestTooLarge(STRMError):
+    """A request asks for more work than one request may (its decoded-pixel budget); smaller requests are fine."""

@@ -22,7 +22,8 @@ from grpc_reflection.v1alpha import reflection
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
+                            SessionBusy, Unauthenticated)
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc as lgrpc
 from service.protos import model_registry_pb2 as rpb
@@ -48,6 +49,7 @@ STATUS_OF: dict[type, grpc.StatusCode] = {
     FrameDeadlineExceeded: SC.DEADLINE_EXCEEDED,
     ModelUnavailable: SC.FAILED_PRECONDITION,
     NotReady: SC.UNAVAILABLE,
+    RequestTooLarge: SC.INVALID_ARGUMENT,
     E.STRMError: SC.INTERNAL,
 }
 for _name, _code in (("ModelNotFound", SC.NOT_FOUND), ("VersionExists", SC.ALREADY_EXISTS)):

@@ -25,42 +25,15 @@ from fastapi.staticfiles import StaticFiles
 from service import images
 from service.auth import LOCALIZE, Authenticator
 from service.rest_auth import need as need_scope
-from service.core import FrameIn, LocalizationCore, SessionSpec
+from service.core import LocalizationCore, SessionSpec
+from service.errors import RequestTooLarge
+from service.video import VideoLimits, sample_frames
 from service.sessions import GMP_NEVER
 from strm import errors as E
 
 STATIC = Path(__file__).resolve().parent / "static"
 PREVIEW_NAME = "preview.png"
-MAX_VIDEO_FRAMES = 3600
-
-
-def video_frames(path: str, interval_s: float, max_frames: int = MAX_VIDEO_FRAMES) -> list[FrameIn]:
-    """Decode a video, keeping one frame per interval_s of presentation time, as raw RGB frames."""
-    import cv2
-
-    cap = cv2.VideoCapture(path)
-    if not cap.isOpened():
-        raise E.InvalidFrame("the upload is not a video opencv can decode")
-    frames: list[FrameIn] = []
-    last = None
-    try:
-        while len(frames) < max_frames:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            t = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-            if last is not None and t - last < interval_s - 1e-6:
-                continue
-            last = t
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            h, w = rgb.shape[:2]
-            frames.append(FrameIn(data=rgb.tobytes(), t=t, sequence=len(frames), encoding=images.RAW_RGB,
-                                  width=w, height=h))
-    finally:
-        cap.release()
-    if not frames:
-        raise E.InvalidFrame("the video holds no decodable frame")
-    return frames
+VIDEO_CHUNK_FRAMES = 16  # frames decoded ahead of the localiser
 
 
 def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result_json) -> None:
@@ -120,17 +93,32 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
             raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
         spec = SessionSpec(prior=(lat, lon, accuracy_m) if lat is not None else None, model=model or None,
                            gmp_mode=gmp, gmp_every_n=gmp_every_n)
+        limits = VideoLimits(core.limits, s.max_video_frames, s.max_request_pixels, s.max_video_decoded_pixels)
         with tempfile.NamedTemporaryFile(suffix=".video") as tmp:  # opencv reads from a path; the name is ours
+            size = 0
             while chunk := await video.read(1 << 20):
+                size += len(chunk)
+                if size > s.max_video_bytes:  # BodyLimit stops it first; the multipart part is checked as well
+                    raise RequestTooLarge(f"the video exceeds {s.max_video_bytes} bytes (max_video_bytes)")
                 tmp.write(chunk)
             tmp.flush()
-            frames = await asyncio.to_thread(video_frames, tmp.name, interval_s)
-        state = await core.create_session(spec)  # a stored session, so the page shows it live
-        try:
-            outs = []
-            step = s.max_frames_per_request
-            for i in range(0, len(frames), step):
-                outs += await core.push(state.session_id, frames[i: i + step])
-        finally:
-            await core.delete_session(state.session_id)
+            frames = sample_frames(tmp.name, interval_s, limits)
+            try:
+                # Decode a few frames, localise them, decode the next few: the video is never held decoded.
+                # The first frame comes before the session: a video refused outright opens none.
+                frame = await asyncio.to_thread(next, frames, None)
+                state = await core.create_session(spec)  # a stored session, so the page shows it live
+                try:
+                    outs, chunk = [], []
+                    step = min(s.max_frames_per_request, VIDEO_CHUNK_FRAMES)
+                    while frame is not None:
+                        chunk.append(frame)
+                        frame = await asyncio.to_thread(next, frames, None)
+                        if frame is None or len(chunk) == step:
+                            outs += await core.push(state.session_id, chunk)
+                            chunk = []
+                finally:
+                    await core.delete_session(state.session_id)
+            finally:
+                frames.close()
         return {"session_id": state.session_id, "results": [result_json(o) for o in outs]}

@@ -22,7 +22,8 @@ from service.auth import ADMIN, LOCALIZE, Authenticator
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, Unauthenticated
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
+                            SessionBusy, Unauthenticated)
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
 from strm import errors as E
 
@@ -41,6 +42,7 @@ HTTP_OF: dict[type, int] = {
     FrameDeadlineExceeded: 504,
     ModelUnavailable: 409,
     NotReady: 503,
+    RequestTooLarge: 413,
     E.STRMError: 500,
 }
 for _name, _code in (("ModelNotFound", 404), ("VersionExists", 409)):
@@ -157,20 +159,24 @@ def session_json(state: SessionState) -> dict:
 # ----------------------------------------------------------------------------- body size limit
 
 
+_MULTIPART_SLACK = 64 << 10  # the form's other fields and part headers around an upload
+
+
 class _TooLarge(Exception):
     pass
 
 
 class BodyLimit:
-    """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body."""
+    """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body. Routes that
+    take files have their own limits (`per_path`); every other body is held to `default`."""
 
-    def __init__(self, app, default: int, upload: int, upload_paths: tuple[str, ...] = ("/v1/models",)):
-        self.app, self.default, self.upload, self.upload_paths = app, default, upload, upload_paths
+    def __init__(self, app, default: int, per_path: dict[str, int]):
+        self.app, self.default, self.per_path = app, default, per_path
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        limit = self.upload if scope["path"] in self.upload_paths else self.default
+        limit = self.per_path.get(scope["path"], self.default)
         for name, value in scope.get("headers", ()):
             if name == b"content-length" and value.isdigit() and int(value) > limit:
                 return await self._reject(send, limit)
@@ -363,7 +369,9 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     from service.operator_api import add_routes as add_operator_routes
 
     add_operator_routes(app, core, auth, result_json)  # the operator page at / and its /v1 helpers
-    app.add_middleware(BodyLimit, default=s.max_message_bytes, upload=s.max_upload_bytes)
+    app.add_middleware(BodyLimit, default=s.max_message_bytes,
+                       per_path={"/v1/models": s.max_upload_bytes,
+                                 "/v1/localize:video": s.max_video_bytes + _MULTIPART_SLACK})
     # Outermost: the key and its scope are checked before BodyLimit or a route reads any body.
     app.add_middleware(AuthFirst, auth=auth, routes=lambda: app.router.routes, reject=error_response,
                        on_reject=lambda path, code: core.metrics.requests.labels("rest", path, str(code)).inc())

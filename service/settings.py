@@ -105,6 +105,12 @@ class ServiceSettings(BaseSettings):
     max_image_height: int = Field(4096, gt=0)
     max_image_pixels: int = Field(4096 * 3072, gt=0)
     max_frames_per_request: int = Field(256, gt=0)
+    max_request_pixels: int = Field(128 << 20, gt=0, description="decoded pixels one request may ask for: the sum "
+                                    "of width x height over its frames, read from their headers before decoding")
+    max_video_bytes: int = Field(64 << 20, gt=0, description="the largest /v1/localize:video upload")
+    max_video_frames: int = Field(3600, gt=0, description="frames one video upload may keep")
+    max_video_decoded_pixels: int = Field(2 << 30, gt=0, description="pixels one video upload may make the server "
+                                          "decode, sampled frames or not")
     max_upload_bytes: int = Field(2 << 30, gt=0)
 
     # -- security

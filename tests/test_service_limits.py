@@ -9,9 +9,11 @@ import hashlib
 import json
 import select
 import socket
+import struct
 import time
 from pathlib import Path
 
+import cv2
 import grpc
 import httpx
 import numpy as np
@@ -335,3 +337,113 @@ def test_grpc_a_model_that_gives_nan_is_a_per_frame_internal_error_never_a_nan_f
         assert all(np.isfinite([r.fix.lat, r.fix.lon]).all() for r in unary.results)
     finally:
         channel.close()
+
+
+# ----------------------------------------------------------------------------- item 3: /v1/localize:video
+
+
+def write_video(path: Path, frames, fourcc: str, fps: float = 2.0) -> Path:
+    h, w = frames[0].shape[:2]
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
+    assert out.isOpened()
+    for rgb in frames:
+        out.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    out.release()
+    return path
+
+
+def mjpg_avi(path: Path, jpegs: list[bytes], width: int, height: int, fps: int = 1) -> Path:
+    """A minimal AVI of MJPG frames that declares width x height whatever its JPEGs hold."""
+    def chunk(fourcc: bytes, data: bytes) -> bytes:
+        return fourcc + struct.pack("<I", len(data)) + data + (b"\0" if len(data) % 2 else b"")
+
+    def listing(kind: bytes, data: bytes) -> bytes:
+        return b"LIST" + struct.pack("<I", len(data) + 4) + kind + data
+
+    n, biggest = len(jpegs), max(len(j) for j in jpegs)
+    avih = struct.pack("<10I4x4x4x4x", 1_000_000 // fps, biggest * fps, 0, 0x10, n, 0, 1, biggest, width, height)
+    strh = b"vidsMJPG" + struct.pack("<IHHIIIIIIIIhhhh", 0, 0, 0, 0, 1, fps, 0, n, biggest, 0xFFFFFFFF, 0,
+                                      0, 0, width, height)
+    strf = struct.pack("<IiiHH4sIiiII", 40, width, height, 1, 24, b"MJPG", width * height * 3, 0, 0, 0, 0)
+    hdrl = listing(b"hdrl", chunk(b"avih", avih) + listing(b"strl", chunk(b"strh", strh) + chunk(b"strf", strf)))
+    movi, index, offset = b"", b"", 4
+    for jpg in jpegs:
+        piece = chunk(b"00dc", jpg)
+        index += b"00dc" + struct.pack("<III", 0x10, offset, len(jpg))
+        movi += piece
+        offset += len(piece)
+    body = b"AVI " + hdrl + listing(b"movi", movi) + chunk(b"idx1", index)
+    path.write_bytes(b"RIFF" + struct.pack("<I", len(body)) + body)
+    return path
+
+
+@pytest.fixture(scope="module")
+def huge_avi(tmp_path_factory) -> Path:
+    """Six 8000x8000 MJPG frames (a flat grey compresses to about 2.3 MB)."""
+    frame = np.full((8000, 8000, 3), 90, np.uint8)
+    return write_video(tmp_path_factory.mktemp("video") / "huge.avi", [frame] * 6, "MJPG", fps=1.0)
+
+
+def rss_bytes(pid: int) -> int:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS:"))) * 1024
+
+
+def peak_rss_bytes(pid: int) -> int:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmHWM:"))) * 1024
+
+
+def post_video(server, path: Path, **data) -> httpx.Response:
+    with path.open("rb") as f:
+        return httpx.post(f"{server.rest}/v1/localize:video", headers=C, timeout=120, data={"model": "west", **data},
+                          files={"video": (path.name, f, "video/x-msvideo")})
+
+
+def test_a_small_video_is_sampled_and_localised(server, models, tmp_path):
+    rgbs = drive_frames(12, seed=83)
+    for fourcc, name in (("MJPG", "v.avi"), ("mp4v", "v.mp4")):
+        r = post_video(server, write_video(tmp_path / name, rgbs, fourcc, fps=2.0), interval_s="1.0")
+        assert r.status_code == 200, r.text
+        results = strict_json(r.text)["results"]
+        assert [x["t"] for x in results] == [float(i) for i in range(6)] and all(x["status"]["code"] == 200 for x in results)
+
+
+@pytest.mark.parametrize("liar", [False, True], ids=["declared-8000x8000", "declared-64x48"])
+def test_an_avi_of_8000x8000_mjpg_frames_is_refused_without_decoding_them(server, models, huge_avi, tmp_path, liar):
+    video = huge_avi
+    if liar:  # declares 64x48, and so does its first frame: only each later frame's own JPEG header tells
+        big = jpeg(np.full((8000, 8000, 3), 90, np.uint8))
+        video = mjpg_avi(tmp_path / "liar.avi", [jpeg(drive_frames(1)[0])] + [big] * 5, 64, 48)
+    pid = server.ports["pid"]
+    post_video(server, write_video(tmp_path / "warm.avi", drive_frames(2), "MJPG"))  # the code paths are loaded
+    before = rss_bytes(pid)
+    Path(f"/proc/{pid}/clear_refs").write_text("5")  # restart the peak (VmHWM) from now
+    t0 = time.monotonic()
+    r = post_video(server, video)
+    elapsed = time.monotonic() - t0
+    grown, peak = rss_bytes(pid) - before, peak_rss_bytes(pid) - before
+    print(f"{video.name}: {r.status_code} in {elapsed:.3f} s, RSS {grown / MIB:+.1f} MiB, peak {peak / MIB:+.1f} MiB")
+    assert r.status_code == 400, r.text
+    assert "8000x8000" in strict_json(r.text)["message"]
+    assert grown < 100 * MIB and peak < 100 * MIB
+
+
+def test_a_video_over_the_pixel_budget_is_refused(tmp_path_factory, models):
+    work = tmp_path_factory.mktemp("video-budget")
+    rgbs = drive_frames(12, seed=83)  # 64x48: 3072 pixels a frame
+    video = write_video(work / "v.avi", rgbs, "MJPG", fps=2.0)
+    srv = Server(work, work / "registry", env={"STRM_MAX_REQUEST_PIXELS": str(5 * 3072),
+                                               "STRM_MAX_VIDEO_BYTES": str(len(video.read_bytes()) + 100)}).start()
+    try:
+        r = httpx.post(f"{srv.rest}/v1/models", headers=A, timeout=120,
+                       files={"bundle": ("b.tar.gz", pack(models["west"]), "application/gzip")})
+        assert r.status_code == 201, r.text
+        ok = post_video(srv, video, interval_s="2.5")  # 3 frames kept
+        assert ok.status_code == 200 and len(ok.json()["results"]) == 3
+        over = post_video(srv, video, interval_s="1.0")  # 6 frames kept
+        assert over.status_code == 413 and "max_request_pixels" in over.json()["message"], over.text
+        big = write_video(work / "big.avi", drive_frames(40, seed=1), "MJPG")
+        assert post_video(srv, big).status_code == 413
+    finally:
+        srv.stop()
