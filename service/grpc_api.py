@@ -440,6 +440,12 @@ class GrpcServer:
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.so_reuseport", 0),
+            # Slow or vanished clients: ping idle connections and drop the dead, close connections with
+            # no call, and bound the handshake (a connection that never finishes it holds a socket).
+            ("grpc.keepalive_time_ms", int(s.grpc_keepalive_time_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(s.grpc_keepalive_timeout_s * 1000)),
+            ("grpc.max_connection_idle_ms", int(s.grpc_max_connection_idle_s * 1000)),
+            ("grpc.server_handshake_timeout_ms", int(s.grpc_handshake_timeout_s * 1000)),
         ])
         lgrpc.add_LocalizerServicer_to_server(LocalizerServicer(core, auth), self.server)
         rgrpc.add_ModelRegistryServicer_to_server(ModelRegistryServicer(core, auth), self.server)

@@ -17,7 +17,9 @@ import socket
 import sys
 from pathlib import Path
 
+import h11
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from service.auth import Authenticator
 from service.core import LocalizationCore
@@ -38,6 +40,47 @@ class _Uvicorn(uvicorn.Server):
 
     def install_signal_handlers(self) -> None:  # uvicorn < 0.29
         pass
+
+
+class _HeaderTimeoutH11(H11Protocol):
+    """uvicorn's h11 protocol plus a header timeout, which uvicorn lacks: a connection that has not
+    finished a request's line and headers `header_timeout_s` after it opened (or after its last
+    response, once it sends a byte of the next request) is closed. Without it, a slowloris client
+    sending a header byte now and then holds its connection forever (any byte cancels uvicorn's
+    keep-alive timer, and nothing re-arms it until a response)."""
+
+    header_timeout_s = 10.0
+
+    def connection_made(self, transport) -> None:
+        super().connection_made(transport)
+        self._header_timer = self.loop.call_later(self.header_timeout_s, self._header_timeout)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        waiting_for_head = self.conn.their_state is h11.IDLE
+        if waiting_for_head and self._header_timer is None and not self.transport.is_closing():
+            self._header_timer = self.loop.call_later(self.header_timeout_s, self._header_timeout)
+        elif not waiting_for_head:
+            self._cancel_header_timer()
+
+    def connection_lost(self, exc) -> None:
+        self._cancel_header_timer()
+        super().connection_lost(exc)
+
+    def _cancel_header_timer(self) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+
+    def _header_timeout(self) -> None:
+        self._header_timer = None
+        if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+            log.info("closing a REST connection that sent no complete request head in %.1f s", self.header_timeout_s)
+            self.transport.close()
+
+
+def _http_protocol(header_timeout_s: float) -> type[H11Protocol]:
+    return type("HeaderTimeoutH11", (_HeaderTimeoutH11,), {"header_timeout_s": header_timeout_s})
 
 
 def _bind(host: str, port: int) -> socket.socket:
@@ -66,7 +109,9 @@ async def serve(settings: ServiceSettings, registry_factory=None, port_file: str
     await grpc_server.start()
     sock = _bind(settings.host, settings.rest_port)
     rest = _Uvicorn(uvicorn.Config(create_app(core, auth), log_level="warning", lifespan="off", access_log=False,
-                                   timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s))))
+                                   timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s)),
+                                   http=_http_protocol(settings.http_header_timeout_s),
+                                   timeout_keep_alive=settings.http_keepalive_timeout_s))
     rest_task = asyncio.create_task(rest.serve(sockets=[sock]))
     await core.start()
 

@@ -113,6 +113,15 @@ class ServiceSettings(BaseSettings):
                                           "decode, sampled frames or not")
     max_upload_bytes: int = Field(2 << 30, gt=0)
 
+    # -- slow clients (see deploy/README.md for what the proxy enforces in front of these)
+    http_header_timeout_s: float = Field(10.0, gt=0, description="a REST connection must finish its request "
+                                         "line and headers this long after it opens or starts a request")
+    http_keepalive_timeout_s: float = Field(5.0, gt=0, description="an idle REST keep-alive connection is closed")
+    grpc_keepalive_time_s: float = Field(60.0, gt=0, description="the server pings an idle gRPC connection")
+    grpc_keepalive_timeout_s: float = Field(20.0, gt=0, description="and closes it when the ping is not answered")
+    grpc_max_connection_idle_s: float = Field(300.0, gt=0, description="a gRPC connection with no call is closed")
+    grpc_handshake_timeout_s: float = Field(10.0, gt=0, description="a gRPC connection must finish its handshake")
+
     # -- security
     api_keys: list[ApiKeyConfig] = Field(default_factory=list)
     allow_anonymous: bool = Field(False, description="no keys needed (development only)")

@@ -447,3 +447,73 @@ def test_a_video_over_the_pixel_budget_is_refused(tmp_path_factory, models):
         assert post_video(srv, big).status_code == 413
     finally:
         srv.stop()
+
+
+# ----------------------------------------------------------------------------- item 8: slow clients
+
+
+@pytest.fixture(scope="module")
+def impatient(tmp_path_factory):
+    """A server with one-second header, keep-alive and handshake timeouts."""
+    work = tmp_path_factory.mktemp("impatient")
+    srv = Server(work, work / "registry", env={"STRM_HTTP_HEADER_TIMEOUT_S": "1", "STRM_HTTP_KEEPALIVE_TIMEOUT_S": "1",
+                                               "STRM_GRPC_HANDSHAKE_TIMEOUT_S": "1"}).start()
+    yield srv
+    srv.stop()
+
+
+def dribble(socks: list[socket.socket], payload: bytes, gap_s: float = 0.1, give_up_s: float = 60.0) -> list[str]:
+    """Send `payload` one byte per gap_s on every socket, never finishing it, until the server closes
+    each one (or give_up_s passes: then the ones still open are reported "open")."""
+    state = ["open"] * len(socks)
+    for s in socks:
+        s.setblocking(False)
+    start, i = time.monotonic(), 0
+    while "open" in state and time.monotonic() - start < give_up_s:
+        for k, s in enumerate(socks):
+            if state[k] != "open":
+                continue
+            try:
+                s.send(payload[i % len(payload): i % len(payload) + 1])
+                while data := s.recv(4096):  # a gRPC server says why (GOAWAY) before it closes
+                    pass
+                state[k] = "closed"
+            except BlockingIOError:
+                pass
+            except OSError:
+                state[k] = "closed"
+        i += 1
+        time.sleep(gap_s)
+    return state
+
+
+def test_rest_slowloris_connections_are_closed(impatient):
+    socks = [socket.create_connection(("127.0.0.1", impatient.ports["rest"])) for _ in range(20)]
+    t0 = time.monotonic()
+    head = b"GET /healthz HTTP/1.1\r\nhost: strm\r\nx-padding: " + b"a" * 10_000
+    assert dribble(socks, head) == ["closed"] * 20
+    print(f"20 slowloris connections closed after {time.monotonic() - t0:.2f} s")
+    assert httpx.get(f"{impatient.rest}/healthz").status_code == 200  # and the server still serves
+
+
+def test_rest_a_silent_connection_and_an_idle_keep_alive_connection_are_closed(impatient):
+    silent = socket.create_connection(("127.0.0.1", impatient.ports["rest"]))
+    silent.settimeout(30)
+    assert silent.recv(1) == b""  # never sent a byte: closed by the header timeout
+    idle = socket.create_connection(("127.0.0.1", impatient.ports["rest"]))
+    idle.sendall(b"GET /healthz HTTP/1.1\r\nhost: strm\r\n\r\n")
+    idle.settimeout(30)
+    answer = b""
+    while chunk := idle.recv(4096):
+        answer += chunk
+    assert answer.startswith(b"HTTP/1.1 200 ")  # answered, then closed once idle for the keep-alive timeout
+
+
+def test_grpc_a_connection_that_never_finishes_its_handshake_is_closed(impatient):
+    socks = [socket.create_connection(("127.0.0.1", impatient.ports["grpc"])) for _ in range(5)]
+    assert dribble(socks, b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\0" * 1000) == ["closed"] * 5
+    channel, loc, reg = grpc_stubs(impatient.grpc_target)
+    try:
+        assert reg.ListModels(rpb.ListModelsRequest(), metadata=CLIENT, timeout=30).models is not None
+    finally:
+        channel.close()
