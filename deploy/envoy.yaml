@@ -3,10 +3,33 @@
 # and outlier ejection, so a lost replica leaves the pool within seconds; a client whose stream
 # died resumes its session (same session_id) on whichever replica the next stream lands.
 # REST: HTTP/1.1 round robin with /readyz health checks.
+#
+# Limits: what this proxy enforces, and what the app enforces itself (docs/security.md lists
+# every limit with its default). The app never relies on the proxy: each one also holds with
+# clients that reach a replica directly.
+#   Envoy (here)                                   the app (STRM_* settings)
+#   request headers within 10 s                    http_header_timeout_s = 10 (REST), grpc_handshake_timeout_s = 10
+#     (request_headers_timeout)
+#   idle downstream connections closed             http_keepalive_timeout_s = 5 (REST),
+#     (common_http_protocol_options.idle_timeout)  grpc_max_connection_idle_s = 300, grpc keepalive pings
+#   a stream with no bytes either way for          - (a stream may pause between frames; the app's
+#     stream_idle_timeout is reset                   session_idle_ttl_s ends sessions nobody streams to)
+#   request headers at most 60 KiB                 h11's own header-size limit (REST)
+#     (max_request_headers_kb)
+#   per-connection buffers (1 MiB)                 -
+#   -                                              the key and its scope before any body byte is read
+#   -                                              body sizes: max_message_bytes (16 MiB, REST bodies and
+#                                                    gRPC messages), max_upload_bytes (models),
+#                                                    max_video_bytes (/v1/localize:video)
+#   -                                              frame size/pixels, max_request_pixels, queue bounds,
+#                                                    per-principal fairness and queue share, deadlines
+# Envoy does not buffer bodies here, so it sets no body-size limit of its own: it streams them
+# and the replica answers 401/403/413 early and closes the connection.
 static_resources:
   listeners:
   - name: grpc
     address: {socket_address: {address: 0.0.0.0, port_value: 50051}}
+    per_connection_buffer_limit_bytes: 1048576
     filter_chains:
     - filters:
       - name: envoy.filters.network.http_connection_manager
@@ -15,6 +38,8 @@ static_resources:
           stat_prefix: grpc
           codec_type: HTTP2
           stream_idle_timeout: 300s
+          request_headers_timeout: 10s
+          common_http_protocol_options: {idle_timeout: 300s}
           http2_protocol_options: {max_concurrent_streams: 1000}
           route_config:
             name: grpc
@@ -32,6 +57,7 @@ static_resources:
             typed_config: {"@type": type.googleapis.com/envoy.extensions.filters.http.router.v3.Router}
   - name: rest
     address: {socket_address: {address: 0.0.0.0, port_value: 8080}}
+    per_connection_buffer_limit_bytes: 1048576
     filter_chains:
     - filters:
       - name: envoy.filters.network.http_connection_manager
@@ -39,6 +65,10 @@ static_resources:
           "@type": type.googleapis.com/envoy.extensions.filters.network.http_connection_manager.v3.HttpConnectionManager
           stat_prefix: rest
           codec_type: AUTO
+          request_headers_timeout: 10s
+          stream_idle_timeout: 30s
+          max_request_headers_kb: 60
+          common_http_protocol_options: {idle_timeout: 60s}
           route_config:
             name: rest
             virtual_hosts:
