@@ -16,10 +16,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import queue
 import threading
 import time
 import zlib
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
@@ -117,6 +117,7 @@ class Attachment:
     resumed: bool = False
     stream: bool = False  # a StreamLocalize stream, not one REST call
     pending: set = field(default_factory=set)
+    principal: str = ""  # the API key's name: the batcher takes turns between principals
 
     @property
     def session_id(self) -> str:
@@ -241,17 +242,59 @@ class Router:
 # ----------------------------------------------------------------------------- the micro-batcher
 
 
-class Batcher:
-    """Per-worker FIFO queues; each worker thread takes up to max_batch frames, waiting at most
-    max_wait for more while other streams are active, and runs the whole batch."""
+class FairQueue:
+    """One worker's queue: a FIFO lane per principal, served round robin, so a principal with 500
+    frames queued and one with a single frame take turns (the single frame goes into the next
+    batch). A session's frames are all in one lane, so they keep their order."""
 
-    def __init__(self, core: "LocalizationCore", workers: int, max_batch: int, max_wait_s: float, max_queue: int):
+    def __init__(self):
+        self._lanes: OrderedDict[str, deque] = OrderedDict()
+        self._cond = threading.Condition()
+        self._stopped = False
+
+    def put(self, principal: str, job: "_Job") -> None:
+        with self._cond:
+            self._lanes.setdefault(principal, deque()).append(job)
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """What is queued is still handed out; then get() returns _STOP."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
+    def get(self, timeout: float | None = None):
+        """The next job in turn; None when `timeout` passes first; _STOP once stopped and empty."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._lanes or self._stopped, timeout):
+                return None
+            if not self._lanes:
+                return _STOP
+            principal, lane = self._lanes.popitem(last=False)
+            job = lane.popleft()
+            if lane:  # to the back of the round
+                self._lanes[principal] = lane
+            return job
+
+
+class Batcher:
+    """Per-worker fair queues (FairQueue); each worker thread takes up to max_batch frames, waiting
+    at most max_wait for more while other streams are active, and runs the whole batch. Besides the
+    queue's bound, one principal may hold at most `principal_max_queue` of its frames."""
+
+    def __init__(self, core: "LocalizationCore", workers: int, max_batch: int, max_wait_s: float, max_queue: int,
+                 principal_max_queue: int | None = None):
         self.core = core
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
-        self._queues = [queue.Queue() for _ in range(workers)]
+        self.principal_max_queue = min(max_queue, principal_max_queue or max_queue)
+        self._queues = [FairQueue() for _ in range(workers)]
+        core.metrics.queue_capacity.set(max_queue)
+        core.metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)
         self._depth = 0
+        self._by_principal: dict[str, int] = {}
+        self._refused_at = -math.inf
         self._lock = threading.Lock()
         self._threads = [
             threading.Thread(target=self._run, args=(q,), name=f"strm-infer-{i}", daemon=True)
@@ -264,27 +307,64 @@ class Batcher:
     def depth(self) -> int:
         return self._depth
 
-    def admit(self, n: int) -> None:
+    @property
+    def at_capacity(self) -> bool:
+        """The queue is full, or turned frames away for lack of room within the last retry_after_s."""
+        recently = time.monotonic() - self._refused_at < self.core.settings.retry_after_s
+        return self._depth >= self.max_queue or recently
+
+    def _refuse(self, reason: str, message: str, n: int = 1) -> Overloaded:
+        if reason == "queue_full":
+            self._refused_at = time.monotonic()
+        self.core.metrics.refused_frames.labels(reason).inc(n)
+        return Overloaded(message, self.core.settings.retry_after_s)
+
+    def queued(self, principal: str) -> int:
+        return self._by_principal.get(principal, 0)
+
+    def admit(self, n: int, principal: str = "") -> None:
         """Refuse a request of n frames up front when the queue cannot take them (REST / unary)."""
+        if self.queued(principal) + n > self.principal_max_queue:
+            raise self._refuse("principal_share", f"this API key has {self.queued(principal)} frames queued and may "
+                               f"have {self.principal_max_queue} (principal_max_queued_frames); {n} more do not fit", n)
         if self._depth + n > self.max_queue:
-            raise Overloaded(f"the inference queue cannot take {n} more frames ({self._depth} of {self.max_queue} queued)",
-                             self.core.settings.retry_after_s)
+            raise self._refuse("queue_full", f"the inference queue cannot take {n} more frames ({self._depth} of "
+                               f"{self.max_queue} queued)", n)
 
     def submit(self, worker: int, job: _Job) -> None:
+        principal = job.att.principal
         with self._lock:
+            if self._by_principal.get(principal, 0) >= self.principal_max_queue:
+                raise self._refuse("principal_share", f"this API key has {self.principal_max_queue} frames queued, its "
+                                   "share of the queue (principal_max_queued_frames)")
             if self._depth >= self.max_queue:
-                raise Overloaded(f"the inference queue is full ({self.max_queue} frames)", self.core.settings.retry_after_s)
+                raise self._refuse("queue_full", f"the inference queue is full ({self.max_queue} frames)")
             self._depth += 1
+            self._by_principal[principal] = self._by_principal.get(principal, 0) + 1
+        self._observe()
+        self._queues[worker].put(principal, job)
+
+    def _taken(self, batch: list[_Job]) -> None:
+        with self._lock:
+            self._depth -= len(batch)
+            for job in batch:
+                left = self._by_principal[job.att.principal] - 1
+                if left:
+                    self._by_principal[job.att.principal] = left
+                else:
+                    del self._by_principal[job.att.principal]
+        self._observe()
+
+    def _observe(self) -> None:
         self.core.metrics.queue_depth.set(self._depth)
-        self._queues[worker].put(job)
 
     def stop(self) -> None:
         for q in self._queues:
-            q.put(_STOP)
+            q.stop()
         for t in self._threads:
             t.join(timeout=10)
 
-    def _run(self, q: queue.Queue) -> None:
+    def _run(self, q: FairQueue) -> None:
         while True:
             first = q.get()
             if first is _STOP:
@@ -292,25 +372,20 @@ class Batcher:
             batch = [first]
             until = time.monotonic() + self.max_wait_s
             while len(batch) < self.max_batch:
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
+                item = q.get(timeout=0)
+                if item is None:
                     # Wait only while more streams are active than this batch serves.
                     sessions = len({id(j.att) for j in batch})
                     left = until - time.monotonic()
                     if left <= 0 or self.core.active_streams <= sessions:
                         break
-                    try:
-                        item = q.get(timeout=left)
-                    except queue.Empty:
+                    item = q.get(timeout=left)
+                    if item is None:
                         break
                 if item is _STOP:
-                    q.put(_STOP)
                     break
                 batch.append(item)
-            with self._lock:
-                self._depth -= len(batch)
-            self.core.metrics.queue_depth.set(self._depth)
+            self._taken(batch)
             self.core.metrics.batch_size.observe(len(batch))
             try:
                 self.core._process(batch)
@@ -348,7 +423,7 @@ class LocalizationCore:
         self._attachments: dict[int, Attachment] = {}
         self._drain_hooks: dict[int, Callable[[], None]] = {}
         self.batcher = Batcher(self, settings.inference_workers, settings.max_batch, settings.max_wait_ms / 1000.0,
-                               settings.queue_max_frames)
+                               settings.queue_max_frames, settings.principal_max_queued_frames)
         self._tasks: list[asyncio.Task] = []
         self.tracks = TrackLog()  # recent fixes per session, for the operator page (GET /v1/tracks)
 
@@ -460,13 +535,15 @@ class LocalizationCore:
     def _worker_of(self, session_id: str) -> int:
         return zlib.crc32(session_id.encode()) % len(self.batcher._queues)
 
-    def _attach(self, state: SessionState, owner: str, resumed: bool, stream: bool = False) -> Attachment:
-        att = Attachment(state, owner, self._worker_of(state.session_id), resumed=resumed, stream=stream)
+    def _attach(self, state: SessionState, owner: str, resumed: bool, stream: bool = False,
+                principal: str = "") -> Attachment:
+        att = Attachment(state, owner, self._worker_of(state.session_id), resumed=resumed, stream=stream,
+                         principal=principal)
         self._attachments[id(att)] = att
         self.metrics.active_sessions.set(len(self._attachments))
         return att
 
-    async def open(self, spec: SessionSpec, session_id: str | None = None) -> Attachment:
+    async def open(self, spec: SessionSpec, session_id: str | None = None, principal: str = "") -> Attachment:
         """Open a new session, or resume `session_id` (waiting up to lease_wait_s for its lease)."""
         self.require_ready()
         owner = new_owner(self.replica_id)
@@ -479,11 +556,11 @@ class LocalizationCore:
             except BaseException:
                 await asyncio.to_thread(self.store.release, session_id, owner)
                 raise
-            return self._attach(state, owner, resumed=True, stream=True)
+            return self._attach(state, owner, resumed=True, stream=True, principal=principal)
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec)
         await asyncio.to_thread(self.store.create, state, owner)
-        return self._attach(state, owner, resumed=False, stream=True)
+        return self._attach(state, owner, resumed=False, stream=True, principal=principal)
 
     def _revalidate_model(self, state: SessionState) -> None:
         """A resumed session whose model was deleted meanwhile re-routes from its last fix."""
@@ -588,14 +665,15 @@ class LocalizationCore:
             raise RequestTooLarge(f"the request's {len(frames)} frames hold {total} pixels; one request may hold "
                                   f"{s.max_request_pixels} (max_request_pixels): send fewer or smaller frames")
 
-    async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None) -> list[FrameOut]:
+    async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None,
+                       principal: str = "") -> list[FrameOut]:
         """A sequence without a stored session: fixes in capture-time order."""
         self.require_ready()
         self.check_request(frames, spec.image_encoding)
-        self.batcher.admit(len(frames))
+        self.batcher.admit(len(frames), principal)
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, ephemeral=True)
-        att = self._attach(state, "ephemeral", resumed=False)
+        att = self._attach(state, "ephemeral", resumed=False, principal=principal)
         try:
             # A NaN key would scramble the sort; such frames go last and are refused one by one in submit.
             in_order = sorted(frames, key=lambda f: (0, f.t) if math.isfinite(f.t) else (1, 0.0))
@@ -604,11 +682,12 @@ class LocalizationCore:
         finally:
             await self.close_attachment(att)
 
-    async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None) -> list[FrameOut]:
+    async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None,
+                   principal: str = "") -> list[FrameOut]:
         """REST: attach, push frames in order, detach."""
         self.check_request(frames)
         self.require_ready()
-        self.batcher.admit(len(frames))
+        self.batcher.admit(len(frames), principal)
         owner = new_owner(self.replica_id)
         check_session_id(session_id)
         # A live stream here renews its lease until it ends: waiting for it (lease_wait_s, meant for
@@ -616,7 +695,7 @@ class LocalizationCore:
         if any(a.stream and not a.lost and a.session_id == session_id for a in self._attachments.values()):
             raise SessionBusy(session_id, holder="a live stream on this server")
         state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s)
-        att = self._attach(state, owner, resumed=True)
+        att = self._attach(state, owner, resumed=True, principal=principal)
         try:
             await asyncio.to_thread(self._revalidate_model, state)
             futs = [self.submit(att, f) for f in frames]

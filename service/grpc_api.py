@@ -20,7 +20,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service import images
-from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
 from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
                             SessionBusy, Unauthenticated)
@@ -180,9 +180,9 @@ class _Base:
     def _count(self, method: str, code: grpc.StatusCode) -> None:
         self.core.metrics.requests.labels("grpc", method, code.name).inc()
 
-    async def _guard(self, context, scope: str, method: str) -> None:
+    async def _guard(self, context, scope: str, method: str) -> Principal:
         try:
-            self.auth.authorize(Authenticator.key_from_headers(context.invocation_metadata() or ()), scope)
+            return self.auth.authorize(Authenticator.key_from_headers(context.invocation_metadata() or ()), scope)
         except E.STRMError as exc:
             self._count(method, status_of(exc))
             await _abort(context, exc)
@@ -201,7 +201,7 @@ class _Base:
 class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
     async def StreamLocalize(self, request_iterator, context):
         method = "StreamLocalize"
-        await self._guard(context, LOCALIZE, method)
+        principal = await self._guard(context, LOCALIZE, method)
         requests = request_iterator.__aiter__()
         try:
             first = await requests.__anext__()
@@ -216,7 +216,7 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         o = first.open
         spec = spec_from(o.prior, o.HasField("prior"), o.model, o.gmp_policy, o.image_encoding)
         try:
-            att = await self.core.open(spec, o.session_id or None)
+            att = await self.core.open(spec, o.session_id or None, principal=principal.name)
         except E.STRMError as exc:
             self._count(method, status_of(exc))
             await _abort(context, exc)
@@ -272,11 +272,12 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
 
     async def Localize(self, request, context):
         method = "Localize"
-        await self._guard(context, LOCALIZE, method)
+        principal = await self._guard(context, LOCALIZE, method)
         spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
                          request.image_encoding)
         try:
-            outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining())
+            outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining(),
+                                            principal=principal.name)
         except E.STRMError as exc:
             self._count(method, status_of(exc))
             await _abort(context, exc)

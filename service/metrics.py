@@ -67,6 +67,11 @@ class Metrics:
         self.active_sessions = Gauge("strm_active_sessions", "sessions attached to a stream on this replica", registry=r)
         self.batch_size = Histogram("strm_batch_size", "frames per micro-batch", buckets=_BATCH_BUCKETS, registry=r)
         self.queue_depth = Gauge("strm_queue_depth", "frames waiting for the inference workers", registry=r)
+        self.at_capacity = Gauge("strm_at_capacity", "1 while the inference queue is full or turned frames away "
+                                 "for lack of room within retry_after_s (RESOURCE_EXHAUSTED / 503)", registry=r)
+        self.refused_frames = Counter("strm_refused_frames", "frames refused before queueing: queue_full, or "
+                                      "principal_share (one API key's share of the queue)", ["reason"], registry=r)
+        self.queue_capacity = Gauge("strm_queue_capacity", "frames the inference queue holds at most", registry=r)
         self.handoffs = Counter("strm_handoffs", "sessions handed to another model", ["from_model", "to_model"], registry=r)
         self.gmp = Counter("strm_gmp_images", "GMP images returned, per model", ["model"], registry=r)
         self.session_bytes = Histogram("strm_session_state_bytes", "serialised session state size at save",

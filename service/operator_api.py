@@ -23,7 +23,7 @@ from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from service import images
-from service.auth import LOCALIZE, Authenticator
+from service.auth import LOCALIZE, Authenticator, Principal
 from service.rest_auth import need as need_scope
 from service.core import LocalizationCore, SessionSpec
 from service.errors import RequestTooLarge
@@ -88,6 +88,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         interval_s: float = Form(1.0, gt=0, le=60), lat: float | None = Form(None), lon: float | None = Form(None),
         accuracy_m: float = Form(0.0), model: str | None = Form(None),
         gmp: Literal["never", "every_n"] = Form(GMP_NEVER), gmp_every_n: int = Form(1, ge=1),
+        principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
             raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
@@ -115,7 +116,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
                         chunk.append(frame)
                         frame = await asyncio.to_thread(next, frames, None)
                         if frame is None or len(chunk) == step:
-                            outs += await core.push(state.session_id, chunk)
+                            outs += await core.push(state.session_id, chunk, principal=principal.name)
                             chunk = []
                 finally:
                     await core.delete_session(state.session_id)

@@ -18,7 +18,7 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import images
-from service.auth import ADMIN, LOCALIZE, Authenticator
+from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
@@ -279,6 +279,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         lat: float | None = Form(None), lon: float | None = Form(None), accuracy_m: float = Form(0.0),
         model: str | None = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
         gmp_every_n: int = Form(1, ge=1), gmp_format: Literal["png", "jpeg"] = Form(images.PNG),
+        principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
             raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
@@ -286,7 +287,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
                            gmp_mode=GMP_EVERY_N if gmp == GMP_ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
                            gmp_format=gmp_format)
         frames = await read_frames(images_, timestamps, want_gmp=False)
-        outs = await core.localize(spec, frames)
+        outs = await core.localize(spec, frames, principal=principal.name)
         return {"results": [result_json(o) for o in outs]}
 
     # -- sessions
@@ -301,9 +302,10 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         images_: list[UploadFile] = File(..., alias="images"),
         timestamps: list[str] = Form(...),
         want_gmp: bool = Form(False),
+        principal: Principal = need(LOCALIZE),
     ):
         frames = await read_frames(images_, timestamps, want_gmp=want_gmp)
-        outs = await core.push(session_id, frames)
+        outs = await core.push(session_id, frames, principal=principal.name)
         return {"results": [result_json(o) for o in outs]}
 
     @app.get("/v1/sessions/{session_id}", dependencies=[need(LOCALIZE)], tags=["sessions"])
@@ -358,7 +360,12 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     @app.get("/readyz", tags=["ops"])
     async def readyz():
         if core.ready and not core.draining:
-            return {"status": "ready"}
+            # Still ready when full (a full replica refuses frames with 503 + Retry-After and recovers
+            # by itself); the capacity is here and in strm_at_capacity for autoscalers and people.
+            b = core.batcher
+            return {"status": "ready", "at_capacity": b.at_capacity,
+                    "capacity": {"queued_frames": b.depth, "max_queued_frames": b.max_queue,
+                                 "active_streams": core.active_streams}}
         status = "draining" if core.draining else ("failed" if core.load_error else "loading")
         return JSONResponse({"status": status, "error": core.load_error}, status_code=503)
 

@@ -15,15 +15,16 @@ from typing import Callable
 from fastapi import Depends, Request
 from starlette.routing import Match
 
-from service.auth import Authenticator
+from service.auth import Authenticator, Principal
 from strm.errors import STRMError
 
 
 def need(auth: Authenticator, scope: str):
-    """The dependency that declares (and, behind AuthFirst, re-checks) the scope a route needs."""
+    """The dependency that declares (and, behind AuthFirst, re-checks) the scope a route needs; its
+    value is the Principal."""
 
-    async def dep(request: Request):
-        auth.authorize(Authenticator.key_from_headers(request.headers), scope)
+    async def dep(request: Request) -> Principal:
+        return auth.authorize(Authenticator.key_from_headers(request.headers), scope)
 
     dep.required_scope = scope  # type: ignore[attr-defined]
     return Depends(dep)

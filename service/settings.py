@@ -94,6 +94,8 @@ class ServiceSettings(BaseSettings):
     # (bench/service_stream.py). Scale with inference_workers (sessions are spread over them) on bigger boxes.
     inference_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
     queue_max_frames: int = Field(512, ge=1)
+    principal_max_queued_frames: int = Field(256, ge=1, description="frames one API key may have queued at once "
+                                             "(in flight across its requests and streams)")
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
     frame_deadline_ms: float = Field(5000.0, gt=0)
     retry_after_s: float = Field(1.0, gt=0)

@@ -26,12 +26,15 @@ from service.auth import hash_key
 REPO = Path(__file__).resolve().parents[1]
 ADMIN_KEY = "test-admin-key-" + uuid.uuid4().hex[:8]
 CLIENT_KEY = "test-client-key-" + uuid.uuid4().hex[:8]
+OTHER_KEY = "test-other-key-" + uuid.uuid4().hex[:8]  # a second localize tenant
 API_KEYS = json.dumps([
     {"name": "admin", "sha256": hash_key(ADMIN_KEY), "scopes": ["admin"]},
     {"name": "client", "sha256": hash_key(CLIENT_KEY), "scopes": ["localize"]},
+    {"name": "other", "sha256": hash_key(OTHER_KEY), "scopes": ["localize"]},
 ])
 ADMIN = (("authorization", f"Bearer {ADMIN_KEY}"),)
 CLIENT = (("authorization", f"Bearer {CLIENT_KEY}"),)
+OTHER = (("authorization", f"Bearer {OTHER_KEY}"),)
 
 # Two adjacent regions (west | east) and the normalisation box they share.
 WEST = (48.00, 11.00, 48.02, 11.02)

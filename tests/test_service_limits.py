@@ -5,6 +5,7 @@ Sizes and memory are asserted; times are only reported (printed), never asserted
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import select
@@ -23,8 +24,8 @@ from onnx import helper, numpy_helper
 
 from service.protos import localizer_pb2 as lpb
 from service.protos import model_registry_pb2 as rpb
-from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
-                             make_bundle, pack)
+from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, drive_frames, frame_msg, grpc_stubs,
+                             jpeg, make_bundle, pack)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -517,3 +518,118 @@ def test_grpc_a_connection_that_never_finishes_its_handshake_is_closed(impatient
         assert reg.ListModels(rpb.ListModelsRequest(), metadata=CLIENT, timeout=30).models is not None
     finally:
         channel.close()
+
+
+# ----------------------------------------------------------------------------- item 6: compute
+
+
+@functools.lru_cache(maxsize=None)
+def big_frame(seed: int = 0) -> bytes:
+    """A real 4096x3072 JPEG (the largest frame allowed) that compresses to about half a megabyte:
+    cheap to send, about a tenth of a second to decode."""
+    x = np.linspace(0, 255, 4096, dtype=np.float32)
+    img = np.broadcast_to(x[None, :, None], (3072, 4096, 3)).astype(np.uint8).copy()
+    img[seed % 64::64] = 0
+    return jpeg(img, quality=80)
+
+
+@pytest.fixture(scope="module")
+def busy(tmp_path_factory, models):
+    """Small batches, a 2 s frame deadline, a 50-frame queue of which one key may hold 20."""
+    work = tmp_path_factory.mktemp("busy")
+    srv = Server(work, work / "registry", env={"STRM_MAX_BATCH": "2", "STRM_FRAME_DEADLINE_MS": "2000",
+                                               "STRM_QUEUE_MAX_FRAMES": "50", "STRM_PRINCIPAL_MAX_QUEUED_FRAMES": "20",
+                                               "STRM_RETRY_AFTER_S": "60"}).start()
+    r = httpx.post(f"{srv.rest}/v1/models", headers=A, timeout=120,
+                   files={"bundle": ("b.tar.gz", pack(models["west"]), "application/gzip")})
+    assert r.status_code == 201, r.text
+    yield srv
+    srv.stop()
+
+
+def flood(server, keys: list[str], frames: int = 10) -> list:
+    """One /v1/localize call of `frames` big frames per key in `keys`, all at once; -> their futures (status, json)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    data = [big_frame(i) for i in range(frames)]
+    pool = ThreadPoolExecutor(len(keys))
+
+    def call(key):
+        r = httpx.post(f"{server.rest}/v1/localize", headers={"Authorization": f"Bearer {key}"}, timeout=120,
+                       files=files_of(data), data={"timestamps": ",".join(str(i + 1) for i in range(frames))})
+        return r.status_code, r.json()
+
+    futures = [pool.submit(call, key) for key in keys]
+    pool.shutdown(wait=False)
+    return futures
+
+
+def wait_queued(server, at_least: int) -> dict:
+    """Poll /readyz until at_least frames are queued (a condition, not a sleep); -> the last answer."""
+    for _ in range(2000):
+        ready = httpx.get(f"{server.rest}/readyz").json()
+        if ready["capacity"]["queued_frames"] >= at_least:
+            return ready
+        time.sleep(0.005)
+    raise AssertionError(f"the flood never queued {at_least} frames: {ready}")
+
+
+def test_a_request_over_the_pixel_budget_is_refused_from_the_headers(server, models):
+    bomb_claims = [big_frame()] * 11  # 11 x 4096 x 3072 > 128 Mi pixels
+    r = httpx.post(f"{server.rest}/v1/localize", headers=C, files=files_of(bomb_claims), timeout=60,
+                   data={"timestamps": ",".join(str(i) for i in range(11)), "model": "west"})
+    assert r.status_code == 413 and "max_request_pixels" in r.json()["message"], r.text
+    channel, loc, _ = grpc_stubs(server.grpc_target)
+    try:
+        with pytest.raises(grpc.RpcError) as err:
+            loc.Localize(lpb.LocalizeRequest(model="west", frames=[frame_msg(d, i + 1.0, i) for i, d in
+                                                                   enumerate(bomb_claims)]), metadata=CLIENT, timeout=60)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "max_request_pixels" in err.value.details()
+    finally:
+        channel.close()
+    ten = httpx.post(f"{server.rest}/v1/localize", headers=C, files=files_of(bomb_claims[:10]), timeout=120,
+                     data={"timestamps": ",".join(str(i + 1) for i in range(10)), "model": "west"})
+    assert ten.status_code == 200 and all(x["status"]["code"] == 200 for x in ten.json()["results"])
+
+
+def test_one_key_flooding_does_not_starve_another(busy):
+    b_requests = flood(busy, [OTHER_KEY] * 2)  # 20 frames: all of its share, about 2 s of decoding
+    wait_queued(busy, 15)
+    t0 = time.monotonic()
+    r = httpx.post(f"{busy.rest}/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]), timeout=60,
+                   data={"timestamps": "1.0"})
+    waited = time.monotonic() - t0
+    # B, with frames still queued, cannot queue another 20: that is its whole share.
+    over_share = httpx.post(f"{busy.rest}/v1/localize", headers={"Authorization": f"Bearer {OTHER_KEY}"},
+                            files=files_of([jpeg(drive_frames(1)[0])] * 20), timeout=60,
+                            data={"timestamps": ",".join(str(i + 1) for i in range(20))})
+    b_codes = [code for f in b_requests for code in [x["status"]["code"] for x in f.result()[1]["results"]]]
+    print(f"A's frame answered in {waited:.3f} s while B had {len(b_codes)} frames in flight "
+          f"({b_codes.count(504)} of them past their deadline)")
+    assert r.status_code == 200, r.text
+    assert r.json()["results"][0]["status"]["code"] == 200, r.json()
+    assert over_share.status_code == 503 and "principal_max_queued_frames" in over_share.json()["message"]
+    # And over gRPC, while B floods again.
+    b_requests = flood(busy, [OTHER_KEY] * 2)
+    wait_queued(busy, 15)
+    channel, loc, _ = grpc_stubs(busy.grpc_target)
+    try:
+        out = loc.Localize(lpb.LocalizeRequest(frames=[frame_msg(jpeg(drive_frames(1)[0]), 1.0, 0)]), metadata=CLIENT,
+                           timeout=60)
+        assert out.results[0].status.code == 0, out.results[0].status.message
+    finally:
+        channel.close()
+    [f.result() for f in b_requests]
+
+
+def test_readyz_and_the_metrics_say_when_the_service_is_at_capacity(busy):
+    idle = httpx.get(f"{busy.rest}/readyz").json()
+    assert idle["status"] == "ready" and idle["capacity"]["max_queued_frames"] == 50
+    futures = flood(busy, [OTHER_KEY, CLIENT_KEY, ADMIN_KEY] * 2)  # 3 keys x their share of 20: more than the queue
+    results = [f.result() for f in futures]
+    refused = [body for code, body in results if code == 503]
+    assert any("inference queue cannot take" in body["message"] for body in refused), [(c, b.get("message")) for c, b in results]
+    ready = httpx.get(f"{busy.rest}/readyz")
+    assert ready.status_code == 200 and ready.json()["at_capacity"] is True  # for retry_after_s after a refusal
+    metrics = httpx.get(f"{busy.rest}/metrics").text
+    assert "strm_at_capacity 1.0" in metrics and 'strm_refused_frames_total{reason="queue_full"}' in metrics
