@@ -160,6 +160,7 @@ def session_json(state: SessionState) -> dict:
 
 
 _MULTIPART_SLACK = 64 << 10  # the form's other fields and part headers around an upload
+_DRAIN_MAX = 64 << 20  # how far past its limit a declared body is still read (and dropped) for the 413
 
 
 class _TooLarge(Exception):
@@ -179,7 +180,9 @@ class BodyLimit:
         limit = self.per_path.get(scope["path"], self.default)
         for name, value in scope.get("headers", ()):
             if name == b"content-length" and value.isdigit() and int(value) > limit:
-                return await self._reject(send, limit)
+                # A body a little over the limit is drained, so a client that sends it all before
+                # reading gets the 413; a far larger one is not read (the connection closes).
+                return await self._reject(send, limit, close=int(value) > limit + _DRAIN_MAX)
         seen = 0
         started = False
 
@@ -205,11 +208,12 @@ class BodyLimit:
                 await self._reject(send, limit)
 
     @staticmethod
-    async def _reject(send, limit: int):
+    async def _reject(send, limit: int, close: bool = False):
         body = JSONResponse({"error": "PayloadTooLarge", "message": f"request body exceeds {limit} bytes"}).body
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})  # the rest of the body is never read
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+        if close:
+            headers.append((b"connection", b"close"))
+        await send({"type": "http.response.start", "status": 413, "headers": headers})
         await send({"type": "http.response.body", "body": body})
 
 

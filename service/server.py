@@ -42,20 +42,57 @@ class _Uvicorn(uvicorn.Server):
         pass
 
 
+LINGER_BYTES = 256 << 10  # what a closing connection still reads (and drops) of a body in flight
+LINGER_S = 2.0
+
+
+class _LingeringTransport:
+    """The connection's transport, whose close() lingers while the client is still sending a body
+    the app refused (401/403/413 with `connection: close`): the answer is flushed and the write side
+    shut (FIN), then up to LINGER_BYTES / LINGER_S of the body are read and dropped before the socket
+    closes. Closing at once with unread bytes would send a RST, and the client, still writing, would
+    lose the answer; reading the whole body is what AuthFirst is there to avoid."""
+
+    def __init__(self, transport, protocol: "_HeaderTimeoutH11"):
+        self._transport, self._protocol = transport, protocol
+
+    def __getattr__(self, name):
+        return getattr(self._transport, name)
+
+    def close(self) -> None:
+        p = self._protocol
+        if p.lingering or self._transport.is_closing():
+            return
+        if p.conn.their_state is not h11.SEND_BODY or not self._transport.can_write_eof():
+            self._transport.close()
+            return
+        p.lingering, p.linger_left = True, LINGER_BYTES
+        self._transport.write_eof()
+        self._transport.resume_reading()
+        p.loop.call_later(LINGER_S, self._transport.close)
+
+
 class _HeaderTimeoutH11(H11Protocol):
     """uvicorn's h11 protocol plus a header timeout, which uvicorn lacks: a connection that has not
     finished a request's line and headers `header_timeout_s` after it opened (or after its last
     response, once it sends a byte of the next request) is closed. Without it, a slowloris client
     sending a header byte now and then holds its connection forever (any byte cancels uvicorn's
-    keep-alive timer, and nothing re-arms it until a response)."""
+    keep-alive timer, and nothing re-arms it until a response). Its close() lingers (_LingeringTransport)."""
 
     header_timeout_s = 10.0
+    lingering = False
+    linger_left = 0
 
     def connection_made(self, transport) -> None:
-        super().connection_made(transport)
+        super().connection_made(_LingeringTransport(transport, self))
         self._header_timer = self.loop.call_later(self.header_timeout_s, self._header_timeout)
 
     def data_received(self, data: bytes) -> None:
+        if self.lingering:  # the answer is out; drop what the client still sends, up to a bound
+            self.linger_left -= len(data)
+            if self.linger_left <= 0:
+                self.transport._transport.close()
+            return
         super().data_received(data)
         waiting_for_head = self.conn.their_state is h11.IDLE
         if waiting_for_head and self._header_timer is None and not self.transport.is_closing():
@@ -65,7 +102,13 @@ class _HeaderTimeoutH11(H11Protocol):
 
     def connection_lost(self, exc) -> None:
         self._cancel_header_timer()
+        self.lingering = False
         super().connection_lost(exc)
+
+    def eof_received(self) -> bool | None:
+        if self.lingering:  # the client has sent all it will: done lingering
+            self.transport._transport.close()
+        return super().eof_received()
 
     def _cancel_header_timer(self) -> None:
         if self._header_timer is not None:

@@ -152,6 +152,13 @@ def test_grpc_streams_without_the_right_key_end_before_their_messages_are_read(s
         channel.close()
 
 
+def test_a_client_that_sends_its_whole_body_before_reading_still_gets_the_401(server):
+    """The refused connection lingers (reads and drops a little) instead of resetting the client mid-send."""
+    for path in ("/v1/models", "/v1/localize"):
+        r = httpx.post(f"{server.rest}{path}", files={"bundle": ("b.tar.gz", b"\0" * (200 << 10))}, timeout=30)
+        assert r.status_code == 401 and r.json()["error"] == "Unauthenticated"
+
+
 def test_routes_without_a_key_still_answer(server):
     assert httpx.get(f"{server.rest}/readyz").status_code == 200
     assert httpx.get(f"{server.rest}/healthz").status_code == 200
@@ -535,10 +542,10 @@ def big_frame(seed: int = 0) -> bytes:
 
 @pytest.fixture(scope="module")
 def busy(tmp_path_factory, models):
-    """Small batches, a 2 s frame deadline, a 50-frame queue of which one key may hold 20."""
+    """Small batches, a 2 s frame deadline, a 30-frame queue of which one key may hold 20."""
     work = tmp_path_factory.mktemp("busy")
     srv = Server(work, work / "registry", env={"STRM_MAX_BATCH": "2", "STRM_FRAME_DEADLINE_MS": "2000",
-                                               "STRM_QUEUE_MAX_FRAMES": "50", "STRM_PRINCIPAL_MAX_QUEUED_FRAMES": "20",
+                                               "STRM_QUEUE_MAX_FRAMES": "30", "STRM_PRINCIPAL_MAX_QUEUED_FRAMES": "20",
                                                "STRM_RETRY_AFTER_S": "60"}).start()
     r = httpx.post(f"{srv.rest}/v1/models", headers=A, timeout=120,
                    files={"bundle": ("b.tar.gz", pack(models["west"]), "application/gzip")})
@@ -624,7 +631,7 @@ def test_one_key_flooding_does_not_starve_another(busy):
 
 def test_readyz_and_the_metrics_say_when_the_service_is_at_capacity(busy):
     idle = httpx.get(f"{busy.rest}/readyz").json()
-    assert idle["status"] == "ready" and idle["capacity"]["max_queued_frames"] == 50
+    assert idle["status"] == "ready" and idle["capacity"]["max_queued_frames"] == 30
     futures = flood(busy, [OTHER_KEY, CLIENT_KEY, ADMIN_KEY] * 2)  # 3 keys x their share of 20: more than the queue
     results = [f.result() for f in futures]
     refused = [body for code, body in results if code == 503]
