@@ -6,6 +6,7 @@ report through a port file; readiness is /readyz, never a sleep.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -214,3 +215,48 @@ def offline_fixes(bundle: Path, frames) -> np.ndarray:
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         fixes.append(localizer.push_frame(t, rgb))
     return np.array([[f.lat, f.lon] for f in fixes])
+
+
+# ----------------------------------------------------------------------------- non-finite numbers
+
+
+def strict_json(text: str):
+    """JSON as the standard has it: NaN, Infinity and -Infinity are refused."""
+    def refuse(name):
+        raise AssertionError(f"non-standard JSON constant {name} in a response")
+    return json.loads(text, parse_constant=refuse)
+
+
+def poison_encoder(bundle: Path, value: float, threshold: float = 0.9) -> Path:
+    """The bundle's encoder, plus `value` on the mu of each bright frame (mean input above threshold):
+    finite on zeros and on random frames, so it passes the upload checks, but not on such real frames.
+    NaN poisons the encoder's own output; 3e38 is finite but makes the head's LayerNorm overflow."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    path = bundle / "encoder.onnx"
+    model = onnx.load(path)
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
+    graph.initializer.extend([numpy_helper.from_array(np.array(threshold, np.float32), "bright"),
+                              numpy_helper.from_array(np.array(value, np.float32), "poison"),
+                              numpy_helper.from_array(np.array(0.0, np.float32), "nothing"),
+                              numpy_helper.from_array(np.array([1], np.int64), "one_axis")])
+    # Per frame of the batch: (N, 3, h, w) -> (N, 1) means.
+    graph.node.extend([helper.make_node("ReduceMean", ["fpp"], ["mean_n"], axes=[1, 2, 3], keepdims=0),
+                       helper.make_node("Unsqueeze", ["mean_n", "one_axis"], ["mean"]),
+                       helper.make_node("Greater", ["mean", "bright"], ["is_bright"]),
+                       helper.make_node("Where", ["is_bright", "poison", "nothing"], ["extra"]),
+                       helper.make_node("Add", ["mu_raw", "extra"], ["mu"])])
+    onnx.checker.check_model(model)
+    onnx.save(model, path)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    manifest["files"]["encoder.onnx"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (bundle / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return bundle
+
+
+def bright(rgb: np.ndarray) -> np.ndarray:
+    """The frame washed out to near white: what poison_encoder's graphs turn non-finite."""
+    return np.clip(rgb.astype(np.int16) // 8 + 240, 0, 255).astype(np.uint8)

@@ -26,7 +26,8 @@ import redis
 
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc
-from service_support import CLIENT, CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle
+from service_support import (CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, bright, drive_frames, jpeg, make_bundle,
+                             poison_encoder, strict_json)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 C = dict(CLIENT)
@@ -164,3 +165,46 @@ def test_redis_restart_mid_stream_unavailable_then_recovers_by_itself(stack):
     # the frame counter may count it twice; the buffer replaces an entry at the same capture time, which
     # is why the fixes above still equal an uninterrupted stream exactly.
     assert n <= info["frames"] <= n + 4 and info["last_fix"]["t"] == frames[-1][0], info
+
+
+def test_a_model_fault_in_one_keys_session_poisons_no_stored_session(tmp_path):
+    """Fault: `other`'s pinned model gives NaN on some frames. Those frames fail (naming the model);
+    nothing non-finite reaches Redis: its session resumes on a second replica and localises, and the
+    `client` key's session beside it is untouched."""
+    from model_registry import Registry
+
+    reg = Registry(tmp_path / "registry")
+    reg.upload(make_bundle(tmp_path / "west", "west", NORM, WEST, seed=81))
+    reg.upload(poison_encoder(make_bundle(tmp_path / "nanenc", "nanenc", NORM, WEST, seed=81), float("nan")))
+    reg.close()
+    (tmp_path / "redis").mkdir()
+    rp = RedisProc(tmp_path / "redis").start()
+    env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": rp.url, "STRM_REDIS_PREFIX": f"fault-{uuid.uuid4().hex[:8]}:"}
+    one = Server(tmp_path, tmp_path / "registry", env=env, name="one").start()
+    two = Server(tmp_path, tmp_path / "registry", env=env, name="two").start()
+    rgbs = drive_frames(10, seed=12)
+    files = lambda idx, poisoned=(): [("images", (f"{i}.jpg", jpeg(bright(rgbs[i]) if i in poisoned else rgbs[i]),  # noqa: E731
+                                                  "image/jpeg")) for i in idx]
+    stamps = lambda idx: {"timestamps": ",".join(str(i + 1) for i in idx)}  # noqa: E731
+    try:
+        b = httpx.Client(headers={"Authorization": f"Bearer {OTHER_KEY}"}, timeout=60)
+        a = httpx.Client(headers={"Authorization": f"Bearer {CLIENT_KEY}"}, timeout=60)
+        b_sid = b.post(f"{one.rest}/v1/sessions", json={"model": "nanenc"}).json()["session_id"]
+        a_sid = a.post(f"{one.rest}/v1/sessions", json={"model": "west"}).json()["session_id"]
+        r = b.post(f"{one.rest}/v1/sessions/{b_sid}/frames", files=files(range(5), poisoned=(2, 3)), data=stamps(range(5)))
+        results = strict_json(r.text)["results"]
+        assert [x["status"]["code"] for x in results] == [200, 200, 500, 500, 200]
+        assert all(x["status"]["model"] == "nanenc@1" for x in results[2:4])
+        r = a.post(f"{one.rest}/v1/sessions/{a_sid}/frames", files=files(range(5)), data=stamps(range(5)))
+        assert [x["status"]["code"] for x in strict_json(r.text)["results"]] == [200] * 5
+        # The second replica reads both sessions from Redis: finite, and they go on.
+        for client, sid, model in ((b, b_sid, "nanenc@1"), (a, a_sid, "west@1")):
+            info = strict_json(client.get(f"{two.rest}/v1/sessions/{sid}").text)
+            assert info["model"] == model and info["last_fix"]["t"] == 5.0
+            r = client.post(f"{two.rest}/v1/sessions/{sid}/frames", files=files(range(5, 10)), data=stamps(range(5, 10)))
+            assert [x["status"]["code"] for x in strict_json(r.text)["results"]] == [200] * 5
+        assert b.get(f"{two.rest}/v1/sessions/{b_sid}").json()["frames"] == 8  # the two failed frames left no trace
+    finally:
+        for srv in (one, two):
+            srv.stop()
+        rp.kill()

@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 
 from service.protos import localizer_pb2 as lpb
 from service.protos import model_registry_pb2 as rpb
-from service_support import ADMIN, CLIENT, WEST, Server, drive_frames, frame_msg, jpeg, make_bundle, pack, upload_grpc
+from service_support import (ADMIN, CLIENT, OTHER, WEST, Server, drive_frames, frame_msg, jpeg, make_bundle, pack, png_bomb,
+                             upload_grpc)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 PRIOR = lpb.Prior(lat=48.01, lon=11.01)
@@ -249,3 +250,87 @@ def test_oversized_messages(loc, reg):
         reg.UploadModel(iter([rpb.UploadModelRequest(chunk=b"\x00" * (MAX_MESSAGE + 1))]), metadata=ADMIN, timeout=30)
     assert err.value.code() == SC.RESOURCE_EXHAUSTED
     assert_still_serving(loc)
+
+
+# ----------------------------------------------------------------------------- another tenant's hostile calls
+
+
+class LiveStream:
+    """The `client` key's stream, kept open across calls: send() one frame, get its result back."""
+
+    def __init__(self, loc):
+        import queue
+        import threading
+
+        self._out: queue.Queue = queue.Queue()
+        self._results: queue.Queue = queue.Queue()
+
+        def requests():
+            yield lpb.StreamLocalizeRequest(open=lpb.SessionOpen(prior=PRIOR))
+            while (item := self._out.get()) is not None:
+                yield item
+
+        def run():
+            try:
+                for resp in loc.StreamLocalize(requests(), metadata=CLIENT, timeout=600):
+                    self._results.put(resp.result)
+            except grpc.RpcError as exc:
+                self._results.put(exc)
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+        self.sequence = 0
+
+    def send(self, data: bytes):
+        self.sequence += 1
+        self._out.put(lpb.StreamLocalizeRequest(frame=frame_msg(data, float(self.sequence), self.sequence)))
+        return self._results.get(timeout=120)
+
+    def close(self) -> None:
+        self._out.put(None)
+        self._thread.join(timeout=60)
+
+
+ATTACKS = st.sampled_from(["nan_prior", "inf_prior", "bomb_frames", "over_budget", "no_key", "nan_resolve"])
+
+
+@pytest.fixture(scope="module")
+def live(loc):
+    stream = LiveStream(loc)
+    yield stream
+    stream.close()
+
+
+@settings(max_examples=12, deadline=None, database=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.lists(ATTACKS, min_size=1, max_size=4))
+def test_another_keys_hostile_calls_leave_a_live_stream_alone(loc, reg, live, attacks):
+    for attack in attacks:
+        if attack in ("nan_prior", "inf_prior"):
+            bad = math.nan if attack == "nan_prior" else math.inf
+            opening = lpb.StreamLocalizeRequest(open=lpb.SessionOpen(prior=lpb.Prior(lat=bad, lon=11.01)))
+            try:
+                list(loc.StreamLocalize(iter([opening]), metadata=OTHER, timeout=30))
+                raise AssertionError("a non-finite prior opened a stream")
+            except grpc.RpcError as exc:
+                assert exc.code() == SC.INVALID_ARGUMENT and "prior.lat" in exc.details()
+        elif attack == "bomb_frames":  # tiny PNGs whose headers claim 30000x30000: refused per frame, never decoded
+            out = loc.Localize(lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(png_bomb(), float(i), i)
+                                                                        for i in range(8)]), metadata=OTHER, timeout=30)
+            assert [r.status.code for r in out.results] == [SC.INVALID_ARGUMENT.value[0]] * 8
+        elif attack == "over_budget":  # more pixels than one request may hold (the limits here: 8 frames)
+            with pytest.raises(grpc.RpcError) as err:
+                loc.Localize(lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(GOOD[0], float(i), i) for i in range(9)]),
+                             metadata=OTHER, timeout=30)
+            assert err.value.code() == SC.INVALID_ARGUMENT
+        elif attack == "no_key":
+            with pytest.raises(grpc.RpcError) as err:
+                loc.Localize(lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(GOOD[0], 1.0, 0)]), timeout=30)
+            assert err.value.code() == SC.UNAUTHENTICATED
+        else:
+            with pytest.raises(grpc.RpcError) as err:
+                reg.ResolveRegion(rpb.ResolveRegionRequest(lat=math.nan, lon=math.inf), metadata=OTHER, timeout=30)
+            assert err.value.code() == SC.INVALID_ARGUMENT
+    result = live.send(GOOD[live.sequence % len(GOOD)])
+    assert not isinstance(result, Exception), result
+    assert result.status.code == 0 and math.isfinite(result.fix.lat) and result.sequence == live.sequence

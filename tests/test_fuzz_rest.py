@@ -12,8 +12,10 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
 
-from service_support import ADMIN_KEY, WEST, Server, make_bundle, pack
+from service_support import (ADMIN_KEY, CLIENT_KEY, OTHER_KEY, WEST, Server, drive_frames, jpeg, make_bundle, pack,
+                             strict_json)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -110,3 +112,63 @@ def test_regressions_found_by_fuzzing(server):
         assert r.status_code == 405 and "PUT is not allowed" in r.json()["message"], r.text
     r = httpx.get(f"{server.rest}/v1/models", timeout=30)
     assert r.status_code == 401 and r.json()["message"], r.text
+
+
+# Numbers a form field or a JSON body can carry that are not finite, or overflow to infinity.
+NON_FINITE = (st.sampled_from(["nan", "NaN", "-nan", "inf", "-inf", "+inf", "Infinity", "-Infinity", "1e400", "-1e999"])
+              | st.builds(lambda sign, digits, e: f"{sign}{digits}e{e}", st.sampled_from(["", "-", "+"]),
+                          st.integers(1, 10**6), st.integers(309, 100_000))
+              | st.integers(310, 2000).map(lambda n: "9" * n))
+
+
+@pytest.fixture(scope="module")
+def tenant_session(server):
+    """A session of the `client` key, with two frames in it, that another key's fuzzing must leave alone."""
+    http = httpx.Client(base_url=server.rest, headers={"Authorization": f"Bearer {CLIENT_KEY}"}, timeout=30)
+    sid = http.post("/v1/sessions", json={"prior": {"lat": 48.01, "lon": 11.01}}).json()["session_id"]
+    frames = [jpeg(f) for f in drive_frames(64, seed=9)]
+    r = http.post(f"/v1/sessions/{sid}/frames", files=[("images", ("f.jpg", d, "image/jpeg")) for d in frames[:2]],
+                  data={"timestamps": "1,2"})
+    assert [x["status"]["code"] for x in r.json()["results"]] == [200, 200]
+    return _Tenant(http, sid, frames)
+
+
+class _Tenant:
+    def __init__(self, http, sid, frames):
+        self.http, self.sid, self.frames, self.step = http, sid, frames, 3
+
+    def __repr__(self) -> str:  # hypothesis prints the arguments of a failing example
+        return f"<session {self.sid} of the client key>"
+
+
+@settings(max_examples=40, deadline=None, database=None, derandomize=True,
+          suppress_health_check=list(HealthCheck))
+@given(ts=st.lists(NON_FINITE | st.floats(0, 1e6).map(str), min_size=1, max_size=3),
+       lat=st.none() | NON_FINITE, lon=NON_FINITE, acc=st.none() | NON_FINITE)
+def test_non_finite_numbers_from_one_key_answer_4xx_and_leave_another_keys_session_alone(server, tenant_session, ts,
+                                                                                        lat, lon, acc):
+    other = {"Authorization": f"Bearer {OTHER_KEY}"}
+    frame = tenant_session.frames[0]
+    data = {"timestamps": ",".join(ts), **({"lat": lat, "lon": lon} if lat is not None else {}),
+            **({"accuracy_m": acc} if acc is not None else {})}
+    with httpx.Client(base_url=server.rest, headers=other, timeout=30) as http:
+        r = http.post("/v1/localize", files=[("images", ("f.jpg", frame, "image/jpeg"))] * len(ts), data=data)
+        assert r.status_code < 500, r.text
+        body = strict_json(r.text)
+        if r.status_code == 200:
+            for x in body["results"]:
+                assert x["status"]["code"] in (200, 400) and (x["t"] is not None or x["status"]["code"] == 400), x
+        r = http.get("/v1/regions:resolve", params={"lat": lat or "nan", "lon": lon})
+        assert r.status_code == 422 or r.status_code == 200, r.text
+        strict_json(r.text)
+        r = http.post("/v1/sessions", content=f'{{"prior": {{"lat": {lat or "NaN"}, "lon": {lon}}}}}',
+                      headers={"content-type": "application/json"})
+        assert r.status_code in (201, 422), r.text
+        strict_json(r.text)
+    # The other key's session goes on: one more frame, one more fix, all of it finite.
+    tenant = tenant_session
+    r = tenant.http.post(f"/v1/sessions/{tenant.sid}/frames", data={"timestamps": str(tenant.step)},
+                         files=[("images", ("f.jpg", tenant.frames[tenant.step % len(tenant.frames)], "image/jpeg"))])
+    assert r.status_code == 200 and strict_json(r.text)["results"][0]["status"]["code"] == 200, r.text
+    assert strict_json(tenant.http.get(f"/v1/sessions/{tenant.sid}").text)["last_fix"]["t"] == tenant.step
+    tenant.step += 1

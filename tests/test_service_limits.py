@@ -6,8 +6,6 @@ Sizes and memory are asserted; times are only reported (printed), never asserted
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
 import select
 import socket
 import struct
@@ -18,14 +16,12 @@ import cv2
 import grpc
 import httpx
 import numpy as np
-import onnx
 import pytest
-from onnx import helper, numpy_helper
 
 from service.protos import localizer_pb2 as lpb
 from service.protos import model_registry_pb2 as rpb
-from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, drive_frames, frame_msg, grpc_stubs,
-                             jpeg, make_bundle, pack)
+from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, bright, drive_frames, frame_msg,
+                             grpc_stubs, jpeg, make_bundle, pack, poison_encoder, strict_json)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -119,6 +115,9 @@ def test_a_chunked_body_without_a_key_is_refused_before_it_is_read(server):
 
 
 def test_grpc_streams_without_the_right_key_end_before_their_messages_are_read(server):
+    """The servicer never reads such a stream. What the client gets to send first is bounded by
+    HTTP/2 flow control (the server's window, grown by BDP probing, plus the client's own buffers):
+    a few hundred KiB on an idle box, a few MiB on a busy one, never the GiB."""
     channel, loc, reg = grpc_stubs(server.grpc_target)
     try:
         for metadata, code in (((), grpc.StatusCode.UNAUTHENTICATED), (CLIENT, grpc.StatusCode.PERMISSION_DENIED)):
@@ -134,7 +133,7 @@ def test_grpc_streams_without_the_right_key_end_before_their_messages_are_read(s
                 reg.UploadModel(upload(), metadata=metadata, timeout=60)
             assert err.value.code() == code
             print(f"UploadModel {code.name}: {taken[0]} bytes taken from the generator")
-            assert taken[0] < MIB
+            assert taken[0] < 16 * MIB
 
         taken = [0]
 
@@ -147,7 +146,7 @@ def test_grpc_streams_without_the_right_key_end_before_their_messages_are_read(s
         with pytest.raises(grpc.RpcError) as err:
             list(loc.StreamLocalize(stream(), timeout=60))
         assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
-        assert taken[0] < MIB
+        assert taken[0] < 16 * MIB
     finally:
         channel.close()
 
@@ -167,44 +166,6 @@ def test_routes_without_a_key_still_answer(server):
 
 
 # ----------------------------------------------------------------------------- item 5: NaN and infinity
-
-
-def strict_json(text: str):
-    """JSON as the standard has it: NaN, Infinity and -Infinity are refused."""
-    def refuse(name):
-        raise AssertionError(f"non-standard JSON constant {name} in a response")
-    return json.loads(text, parse_constant=refuse)
-
-
-def poison_encoder(bundle: Path, value: float, threshold: float = 0.9) -> Path:
-    """The bundle's encoder, plus `value` on the mu of each bright frame (mean input above threshold):
-    finite on zeros and on random frames, so it passes the upload checks, but not on such real frames.
-    NaN poisons the encoder's own output; 3e38 is finite but makes the head's LayerNorm overflow."""
-    path = bundle / "encoder.onnx"
-    model = onnx.load(path)
-    graph = model.graph
-    for node in graph.node:
-        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
-    graph.initializer.extend([numpy_helper.from_array(np.array(threshold, np.float32), "bright"),
-                              numpy_helper.from_array(np.array(value, np.float32), "poison"),
-                              numpy_helper.from_array(np.array(0.0, np.float32), "nothing"),
-                              numpy_helper.from_array(np.array([1], np.int64), "one_axis")])
-    # Per frame of the batch: (N, 3, h, w) -> (N, 1) means.
-    graph.node.extend([helper.make_node("ReduceMean", ["fpp"], ["mean_n"], axes=[1, 2, 3], keepdims=0),
-                       helper.make_node("Unsqueeze", ["mean_n", "one_axis"], ["mean"]),
-                       helper.make_node("Greater", ["mean", "bright"], ["is_bright"]),
-                       helper.make_node("Where", ["is_bright", "poison", "nothing"], ["extra"]),
-                       helper.make_node("Add", ["mu_raw", "extra"], ["mu"])])
-    onnx.checker.check_model(model)
-    onnx.save(model, path)
-    manifest = json.loads((bundle / "manifest.json").read_text())
-    manifest["files"]["encoder.onnx"] = hashlib.sha256(path.read_bytes()).hexdigest()
-    (bundle / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    return bundle
-
-
-def bright(rgb: np.ndarray) -> np.ndarray:
-    return np.clip(rgb.astype(np.int16) // 8 + 240, 0, 255).astype(np.uint8)
 
 
 @pytest.fixture(scope="module")
