@@ -22,13 +22,12 @@ from fastapi import FastAPI, File, Form, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from service import images
 from service.auth import LOCALIZE, Authenticator, Principal
-from service.rest_auth import need as need_scope
 from service.core import LocalizationCore, SessionSpec
 from service.errors import RequestTooLarge
-from service.video import VideoLimits, sample_frames
+from service.rest_auth import need as need_scope
 from service.sessions import GMP_NEVER
+from service.video import VideoLimits, sample_frames
 from strm import errors as E
 
 STATIC = Path(__file__).resolve().parent / "static"

@@ -1,6 +1,7 @@
 """The REST adapter (FastAPI): thin route handlers over service.core, errors mapped once in HTTP_OF.
 
-OpenAPI at /openapi.json. Every /v1 route needs an API key (`Authorization: Bearer <key>`);
+OpenAPI at /openapi.json. Every /v1 route needs an API key (`Authorization: Bearer <key>`),
+checked with its scope from the headers before any body is read (service.rest_auth.AuthFirst);
 /healthz, /readyz and /metrics do not.
 """
 
@@ -19,11 +20,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
-from service.rest_auth import AuthFirst
-from service.rest_auth import need as need_scope
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
 from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
                             SessionBusy, Unauthenticated)
+from service.rest_auth import AuthFirst
+from service.rest_auth import need as need_scope
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
 from strm import errors as E
 
