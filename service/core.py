@@ -16,10 +16,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import queue
 import threading
 import time
 import zlib
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
@@ -27,7 +27,8 @@ import numpy as np
 
 from service import images
 from service.auth import ADMIN, Principal
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, NotReady, SessionBusy, StoreUnavailable
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, RequestTooLarge, SessionBusy,
+                            StoreUnavailable)
 from service.metrics import Metrics
 from service.model_pages import ModelPage, PageRequest, page_of
 from service.registry_port import ModelRecordLike, RegistryPort
@@ -46,10 +47,11 @@ from service.sessions import (
 )
 from service.settings import ServiceSettings
 from service.tracks import TrackLog
-from strm.errors import (InvalidFrame, ModelNotFound, NoModelForPosition, Overloaded, SessionNotFound, STRMError,
+from strm.errors import (InvalidFrame, ModelNotFound, ModelOutputNotFinite, NoModelForPosition, Overloaded,
+                         SessionNotFound, STRMError,
                          ValidationFailed)
 from strm.runtime import Runtime
-from strm.runtime.stream import Fix, fixes_for_windows, gmp_images, new_buffer
+from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
 
 log = logging.getLogger("strm.service")
 _M_PER_DEG = 111_320.0
@@ -157,6 +159,22 @@ def _resolve(fut: asyncio.Future, value) -> None:
         fut.set_result(value)
 
 
+def check_spec(spec: SessionSpec) -> None:
+    """A prior must be finite and on the globe (NaN passes every `<` test, so it is named here)."""
+    if spec.prior is None:
+        return
+    lat, lon, acc = spec.prior
+    reasons = []
+    if not (math.isfinite(lat) and -90 <= lat <= 90):
+        reasons.append(f"prior.lat: {lat!r} is not a finite latitude in [-90, 90]")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        reasons.append(f"prior.lon: {lon!r} is not a finite longitude in [-180, 180]")
+    if not (math.isfinite(acc) and acc >= 0):
+        reasons.append(f"prior.accuracy_m: {acc!r} is not a finite number of metres >= 0")
+    if reasons:
+        raise ValidationFailed(reasons, subject="request")
+
+
 # ----------------------------------------------------------------------------- routing
 
 
@@ -193,6 +211,7 @@ class Router:
         return rec
 
     def pick(self, spec: SessionSpec) -> ModelRecordLike:
+        check_spec(spec)
         if spec.model:
             return self.registry.get(spec.model)
         if spec.prior is not None:
@@ -229,17 +248,57 @@ class Router:
 # ----------------------------------------------------------------------------- the micro-batcher
 
 
+class FairQueue:
+    """One worker's queue: a FIFO lane per principal, served round robin, so a principal with 500
+    frames queued and one with a single frame take turns (the single frame goes into the next
+    batch). A session's frames are all in one lane, so they keep their order."""
+
+    def __init__(self):
+        self._lanes: OrderedDict[str, deque] = OrderedDict()
+        self._cond = threading.Condition()
+        self._stopped = False
+
+    def put(self, principal: str, job: "_Job") -> None:
+        with self._cond:
+            self._lanes.setdefault(principal, deque()).append(job)
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """What is queued is still handed out; then get() returns _STOP."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
+    def get(self, timeout: float | None = None):
+        """The next job in turn; None when `timeout` passes first; _STOP once stopped and empty."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._lanes or self._stopped, timeout):
+                return None
+            if not self._lanes:
+                return _STOP
+            principal, lane = self._lanes.popitem(last=False)
+            job = lane.popleft()
+            if lane:  # to the back of the round
+                self._lanes[principal] = lane
+            return job
+
+
 class Batcher:
-    """Per-worker FIFO queues; each worker thread takes up to max_batch frames, waiting at most
-    max_wait for more while other streams are active, and runs the whole batch."""
+    """Per-worker fair queues (FairQueue); each worker thread takes up to max_batch frames, waiting
+    at most max_wait for more while other streams are active, and runs the whole batch. What one
+    principal may hold of the queue is bounded before its frames get here (the core's in-flight
+    quota, max_inflight_per_principal)."""
 
     def __init__(self, core: "LocalizationCore", workers: int, max_batch: int, max_wait_s: float, max_queue: int):
         self.core = core
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
-        self._queues = [queue.Queue() for _ in range(workers)]
+        self._queues = [FairQueue() for _ in range(workers)]
+        core.metrics.queue_capacity.set(max_queue)
+        core.metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)
         self._depth = 0
+        self._refused_at = -math.inf
         self._lock = threading.Lock()
         self._threads = [
             threading.Thread(target=self._run, args=(q,), name=f"strm-infer-{i}", daemon=True)
@@ -252,27 +311,47 @@ class Batcher:
     def depth(self) -> int:
         return self._depth
 
+    @property
+    def at_capacity(self) -> bool:
+        """The queue is full, or turned frames away for lack of room within the last retry_after_s."""
+        recently = time.monotonic() - self._refused_at < self.core.settings.retry_after_s
+        return self._depth >= self.max_queue or recently
+
+    def _refuse(self, reason: str, message: str, n: int = 1) -> Overloaded:
+        if reason == "queue_full":
+            self._refused_at = time.monotonic()
+        self.core.metrics.refused_frames.labels(reason).inc(n)
+        return Overloaded(message, self.core.settings.retry_after_s)
+
     def admit(self, n: int) -> None:
         """Refuse a request of n frames up front when the queue cannot take them (REST / unary)."""
         if self._depth + n > self.max_queue:
-            raise Overloaded(f"the inference queue cannot take {n} more frames ({self._depth} of {self.max_queue} queued)",
-                             self.core.settings.retry_after_s)
+            raise self._refuse("queue_full", f"the inference queue cannot take {n} more frames ({self._depth} of "
+                               f"{self.max_queue} queued)", n)
 
     def submit(self, worker: int, job: _Job) -> None:
         with self._lock:
             if self._depth >= self.max_queue:
-                raise Overloaded(f"the inference queue is full ({self.max_queue} frames)", self.core.settings.retry_after_s)
+                raise self._refuse("queue_full", f"the inference queue is full ({self.max_queue} frames)")
             self._depth += 1
+        self._observe()
+        self._queues[worker].put(job.att.principal, job)
+
+    def _taken(self, batch: list[_Job]) -> None:
+        with self._lock:
+            self._depth -= len(batch)
+        self._observe()
+
+    def _observe(self) -> None:
         self.core.metrics.queue_depth.set(self._depth)
-        self._queues[worker].put(job)
 
     def stop(self) -> None:
         for q in self._queues:
-            q.put(_STOP)
+            q.stop()
         for t in self._threads:
             t.join(timeout=10)
 
-    def _run(self, q: queue.Queue) -> None:
+    def _run(self, q: FairQueue) -> None:
         while True:
             first = q.get()
             if first is _STOP:
@@ -280,25 +359,20 @@ class Batcher:
             batch = [first]
             until = time.monotonic() + self.max_wait_s
             while len(batch) < self.max_batch:
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
+                item = q.get(timeout=0)
+                if item is None:
                     # Wait only while more streams are active than this batch serves.
                     sessions = len({id(j.att) for j in batch})
                     left = until - time.monotonic()
                     if left <= 0 or self.core.active_streams <= sessions:
                         break
-                    try:
-                        item = q.get(timeout=left)
-                    except queue.Empty:
+                    item = q.get(timeout=left)
+                    if item is None:
                         break
                 if item is _STOP:
-                    q.put(_STOP)
                     break
                 batch.append(item)
-            with self._lock:
-                self._depth -= len(batch)
-            self.core.metrics.queue_depth.set(self._depth)
+            self._taken(batch)
             self.core.metrics.batch_size.observe(len(batch))
             try:
                 self.core._process(batch)
@@ -599,8 +673,12 @@ class LocalizationCore:
             if stored is not None:  # answered before a failover: the same answer again, not a second fix
                 fut.set_result(self._replayed_out(att.state, frame, stored, received))
                 return fut
-            if not math.isfinite(frame.t) or abs(frame.t) > _T_MAX_ABS:
-                raise InvalidFrame(f"capture time {frame.t!r} s is not a usable time (more than 1969 years from 1970)")
+            if not math.isfinite(frame.t):
+                raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} is not a finite "
+                                   "number of seconds")
+            if abs(frame.t) > _T_MAX_ABS:
+                raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} s is not a usable "
+                                   "time (more than 1969 years from 1970)")
             job.header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
                                       frame.width, frame.height)
             self._take_inflight(att.principal, 1)
@@ -623,6 +701,7 @@ class LocalizationCore:
         limit = self.settings.inflight_per_principal
         held = self._inflight.get(principal, 0)
         if held + n > limit:
+            self.metrics.refused_frames.labels("principal_quota").inc(n)
             raise Overloaded(f"the API key {principal!r} has {held} frames in flight; {n} more would pass its quota of "
                              f"{limit} (max_inflight_per_principal)", self.settings.retry_after_s)
 
@@ -668,20 +747,38 @@ class LocalizationCore:
         return FrameOut(state.session_id, frame.sequence, fix.t, fix=fix, model=a["model"], fill=fix.fill,
                         warming=fix.warming, handoff=tup(a["handoff"]), latency_s=time.perf_counter() - received)
 
+    def check_request(self, frames: list[FrameIn], encoding: str | None = None) -> None:
+        """The per-request limits: the frame count, and the decoded-pixel budget summed from the frames'
+        headers (nothing is decoded; a frame whose header is bad is refused on its own in submit)."""
+        s = self.settings
+        if len(frames) > s.max_frames_per_request:
+            raise ValidationFailed([f"{len(frames)} frames; at most {s.max_frames_per_request} per request"],
+                                   subject="request")
+        total = 0
+        for f in frames:
+            try:
+                header = images.probe(f.data, f.encoding or encoding, self.limits, f.width, f.height)
+            except InvalidFrame:
+                continue
+            total += header.width * header.height
+        if total > s.max_request_pixels:
+            raise RequestTooLarge(f"the request's {len(frames)} frames hold {total} pixels; one request may hold "
+                                  f"{s.max_request_pixels} (max_request_pixels): send fewer or smaller frames")
+
     async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None, *,
                        principal: Principal) -> list[FrameOut]:
         """A sequence without a stored session: fixes in capture-time order."""
         self.require_ready()
-        if len(frames) > self.settings.max_frames_per_request:
-            raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
-                                   subject="request")
+        self.check_request(frames, spec.image_encoding)
         self.batcher.admit(len(frames))
         self._check_inflight(principal.name, len(frames))
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, ephemeral=True)
         att = self._attach(state, "ephemeral", resumed=False, principal=principal)
         try:
-            futs = [self.submit(att, f, deadline_s) for f in sorted(frames, key=lambda f: f.t)]
+            # A NaN key would scramble the sort; such frames go last and are refused one by one in submit.
+            in_order = sorted(frames, key=lambda f: (0, f.t) if math.isfinite(f.t) else (1, 0.0))
+            futs = [self.submit(att, f, deadline_s) for f in in_order]
             return list(await asyncio.gather(*futs))
         finally:
             await self.close_attachment(att)
@@ -689,9 +786,7 @@ class LocalizationCore:
     async def push(self, session_id: str, frames: list[FrameIn], spec: SessionSpec | None = None, *,
                    principal: Principal) -> list[FrameOut]:
         """REST: attach, push frames in order, detach."""
-        if len(frames) > self.settings.max_frames_per_request:
-            raise ValidationFailed([f"{len(frames)} frames; at most {self.settings.max_frames_per_request} per request"],
-                                   subject="request")
+        self.check_request(frames)
         self.require_ready()
         self.batcher.admit(len(frames))
         self._check_inflight(principal.name, len(frames))
@@ -767,10 +862,14 @@ class LocalizationCore:
     def _run_model(self, runtime: Runtime, jobs: list[_Job]) -> None:
         pixels = runtime.preprocess([j.rgb for j in jobs])
         mus = runtime.encode(pixels)
+        finite = finite_rows(mus)
         ready: list[_Job] = []
         rows: list[int] = []
         for row, (job, mu) in enumerate(zip(jobs, mus)):
             state = job.att.state
+            if not finite[row]:  # never into the session's buffer: it would poison every later window
+                job.out = self._error_out(job, ModelOutputNotFinite(runtime.ref, "encoder"))
+                continue
             if state.buffer is None:
                 state.buffer = new_buffer(runtime)
             if state.tracker is None and runtime.tracker is not None:
@@ -795,6 +894,9 @@ class LocalizationCore:
         m = runtime.manifest
         for i, (job, fix) in enumerate(zip(ready, fixes)):
             state = job.att.state
+            if isinstance(fix, STRMError):  # a non-finite head, latent-map or tracker output: nothing is kept
+                job.out = self._error_out(job, fix)
+                continue
             state.frames += 1
             state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
             state.last_sequence = max(state.last_sequence, job.frame.sequence)
@@ -804,13 +906,18 @@ class LocalizationCore:
             if m.with_recon and self._wants_gmp(state, job.frame):
                 want.append(i)
         if want:
-            imgs = gmp_images(runtime, [fixes[i] for i in want])
+            imgs = checked_gmp_images(runtime, [fixes[i] for i in want])
             for i, img in zip(want, imgs):
+                if isinstance(img, STRMError):
+                    ready[i].out = self._error_out(ready[i], img)
+                    continue
                 state = ready[i].att.state
                 ready[i].out.gmp = GmpOut(images.encode(img, state.gmp_format), state.gmp_format, m.gmp.width,
                                           m.gmp.height, m.gmp.meters_per_pixel)
                 self.metrics.gmp.labels(runtime.ref).inc()
         for job in ready:
+            if job.out.error is not None:
+                continue
             job.out.latency_s = time.perf_counter() - job.received
             self.metrics.frames.labels(runtime.ref, "OK").inc()
             self.metrics.frame_latency.labels(runtime.ref).observe(job.out.latency_s)
@@ -919,7 +1026,7 @@ class LocalizationCore:
         return self.require_ready().get(ref)
 
     def resolve(self, lat: float, lon: float):
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
             raise ValidationFailed([f"lat={lat} lon={lon} is not a WGS84 position"], subject="request")
         return self.require_ready().resolve(lat, lon)
 

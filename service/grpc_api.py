@@ -22,8 +22,8 @@ from grpc_reflection.v1alpha import reflection
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, StreamIdle,
-                            Unauthenticated)
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
+                            SessionBusy, StreamIdle, Unauthenticated)
 from service.model_pages import PageRequest
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc as lgrpc
@@ -43,6 +43,7 @@ STATUS_OF: dict[type, grpc.StatusCode] = {
     E.Overloaded: SC.RESOURCE_EXHAUSTED,
     E.StorageFull: SC.RESOURCE_EXHAUSTED,
     E.BundleError: SC.INTERNAL,
+    E.ModelOutputNotFinite: SC.INTERNAL,
     Unauthenticated: SC.UNAUTHENTICATED,
     PermissionDenied: SC.PERMISSION_DENIED,
     SessionBusy: SC.ABORTED,
@@ -50,6 +51,7 @@ STATUS_OF: dict[type, grpc.StatusCode] = {
     StreamIdle: SC.DEADLINE_EXCEEDED,
     ModelUnavailable: SC.FAILED_PRECONDITION,
     NotReady: SC.UNAVAILABLE,
+    RequestTooLarge: SC.INVALID_ARGUMENT,
     E.STRMError: SC.INTERNAL,
 }
 for _name, _code in (("ModelNotFound", SC.NOT_FOUND), ("VersionExists", SC.ALREADY_EXISTS)):
@@ -389,16 +391,82 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
                                                    response_serializer=handler.response_serializer)
 
 
+# The scope each method needs, checked from the call's metadata by _AuthFirst before any request
+# message is read (the servicers' _guard then runs the same check on the same metadata).
+ADMIN_METHODS = frozenset({"UploadModel", "SetAlias", "DeleteModel"})
+
+
+def method_scope(full_method: str) -> str | None:
+    """The scope a /package.Service/Method needs; None for health and reflection."""
+    service_name, _, name = full_method.lstrip("/").rpartition("/")
+    if service_name not in SERVICE_NAMES:
+        return None
+    return ADMIN if name in ADMIN_METHODS else LOCALIZE
+
+
+class _AuthFirst(grpc.aio.ServerInterceptor):
+    """A call without a valid key (or scope) ends before its first request message is read.
+
+    grpc.aio reads a unary request before the servicer runs, and a client may push a stream's
+    messages up to the flow-control window: rejecting here, on the metadata alone, means
+    neither happens for an unauthenticated caller."""
+
+    def __init__(self, auth: Authenticator, on_reject):
+        self.auth, self.on_reject = auth, on_reject
+
+    async def intercept_service(self, continuation, handler_call_details):
+        scope = method_scope(handler_call_details.method)
+        if scope is not None:
+            try:
+                self.auth.authorize(Authenticator.key_from_headers(handler_call_details.invocation_metadata or ()), scope)
+            except E.STRMError as exc:
+                self.on_reject(handler_call_details.method.rsplit("/", 1)[-1], status_of(exc))
+                return _refusal(await continuation(handler_call_details), exc)
+        return await continuation(handler_call_details)
+
+
+def _refusal(handler, exc: E.STRMError):
+    """A handler of the same shape as `handler` that aborts with exc without reading the request."""
+    if handler is None:
+        return None
+
+    async def unary_in(request, context):
+        await _abort(context, exc)
+
+    async def stream_in(request_iterator, context):
+        await _abort(context, exc)
+
+    async def stream_out(request, context):
+        await _abort(context, exc)
+        yield  # pragma: no cover - makes this an async generator
+
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(stream_out, response_serializer=handler.response_serializer)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(stream_in, response_serializer=handler.response_serializer)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(stream_out, response_serializer=handler.response_serializer)
+    # request_deserializer=None: the (possibly large) request is never parsed.
+    return grpc.unary_unary_rpc_method_handler(unary_in, response_serializer=handler.response_serializer)
+
+
 class GrpcServer:
     """grpc.aio server with the two services, health and reflection."""
 
     def __init__(self, core: LocalizationCore, auth: Authenticator, host: str, port: int):
         s = core.settings
         self.core = core
-        self.server = grpc.aio.server(interceptors=[_DecodeGuard()], options=[
+        on_reject = lambda method, code: core.metrics.requests.labels("grpc", method, code.name).inc()  # noqa: E731
+        self.server = grpc.aio.server(interceptors=[_AuthFirst(auth, on_reject), _DecodeGuard()], options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.so_reuseport", 0),
+            # Slow or vanished clients: ping idle connections and drop the dead, close connections with
+            # no call, and bound the handshake (a connection that never finishes it holds a socket).
+            ("grpc.keepalive_time_ms", int(s.grpc_keepalive_time_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(s.grpc_keepalive_timeout_s * 1000)),
+            ("grpc.max_connection_idle_ms", int(s.grpc_max_connection_idle_s * 1000)),
+            ("grpc.server_handshake_timeout_ms", int(s.grpc_handshake_timeout_s * 1000)),
         ])
         lgrpc.add_LocalizerServicer_to_server(LocalizerServicer(core, auth), self.server)
         rgrpc.add_ModelRegistryServicer_to_server(ModelRegistryServicer(core, auth), self.server)

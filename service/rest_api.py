@@ -1,6 +1,7 @@
 """The REST adapter (FastAPI): thin route handlers over service.core, errors mapped once in HTTP_OF.
 
-OpenAPI at /openapi.json. Every /v1 route needs an API key (`Authorization: Bearer <key>`);
+OpenAPI at /openapi.json. Every /v1 route needs an API key (`Authorization: Bearer <key>`),
+checked with its scope from the headers before any body is read (service.rest_auth.AuthFirst);
 /healthz, /readyz and /metrics do not.
 """
 
@@ -8,9 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import math
 from typing import Literal
 
-from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
+from fastapi import FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
@@ -19,9 +21,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, SessionBusy, StreamIdle,
-                            Unauthenticated)
+from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
+                            SessionBusy, StreamIdle, Unauthenticated)
 from service.model_pages import PageRequest
+from service.rest_auth import AuthFirst
+from service.rest_auth import need as need_scope
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
 from strm import errors as E
 
@@ -33,6 +37,7 @@ HTTP_OF: dict[type, int] = {
     E.Overloaded: 503,
     E.StorageFull: 507,
     E.BundleError: 500,
+    E.ModelOutputNotFinite: 500,  # the model is at fault, not the frame
     Unauthenticated: 401,
     PermissionDenied: 403,
     SessionBusy: 409,
@@ -40,6 +45,7 @@ HTTP_OF: dict[type, int] = {
     StreamIdle: 408,
     ModelUnavailable: 409,
     NotReady: 503,
+    RequestTooLarge: 413,
     E.STRMError: 500,
 }
 for _name, _code in (("ModelNotFound", 404), ("VersionExists", 409)):
@@ -54,11 +60,17 @@ def http_of(exc: BaseException) -> int:
     return 500
 
 
+def finite_or_none(x: float) -> float | None:
+    """JSON has no NaN or infinity: such a number goes out as null (the message says what it was)."""
+    return x if math.isfinite(x) else None
+
+
 def error_body(exc: BaseException) -> dict:
     body = {"error": type(exc).__name__, "message": str(exc)}
-    for attr in ("reasons", "lat", "lon", "ref", "scope", "session_id", "retry_after_s"):
+    for attr in ("reasons", "lat", "lon", "ref", "scope", "session_id", "retry_after_s", "model", "stage"):
         if hasattr(exc, attr):
-            body[attr] = getattr(exc, attr)
+            value = getattr(exc, attr)
+            body[attr] = finite_or_none(value) if isinstance(value, float) else value
     return body
 
 
@@ -76,9 +88,9 @@ def error_response(exc: BaseException) -> JSONResponse:
 
 
 class PriorIn(BaseModel):
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    accuracy_m: float = Field(0.0, ge=0)
+    lat: float = Field(ge=-90, le=90, allow_inf_nan=False)
+    lon: float = Field(ge=-180, le=180, allow_inf_nan=False)
+    accuracy_m: float = Field(0.0, ge=0, allow_inf_nan=False)
 
 
 class GmpPolicyIn(BaseModel):
@@ -107,7 +119,7 @@ def spec_of(body: SessionIn) -> SessionSpec:
 
 
 def result_json(out: FrameOut) -> dict:
-    r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": out.t, "model": out.model,
+    r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": finite_or_none(out.t), "model": out.model,
                "buffer_fill": out.fill, "warming": out.warming, "server_latency_ms": round(out.latency_s * 1000, 3)}
     if out.error is not None:
         r["status"] = {"code": http_of(out.error), **error_body(out.error)}
@@ -150,23 +162,30 @@ def session_json(state: SessionState) -> dict:
 # ----------------------------------------------------------------------------- body size limit
 
 
+_MULTIPART_SLACK = 64 << 10  # the form's other fields and part headers around an upload
+_DRAIN_MAX = 64 << 20  # how far past its limit a declared body is still read (and dropped) for the 413
+
+
 class _TooLarge(Exception):
     pass
 
 
 class BodyLimit:
-    """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body."""
+    """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body. Routes that
+    take files have their own limits (`per_path`); every other body is held to `default`."""
 
-    def __init__(self, app, default: int, upload: int, upload_paths: tuple[str, ...] = ("/v1/models",)):
-        self.app, self.default, self.upload, self.upload_paths = app, default, upload, upload_paths
+    def __init__(self, app, default: int, per_path: dict[str, int]):
+        self.app, self.default, self.per_path = app, default, per_path
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        limit = self.upload if scope["path"] in self.upload_paths else self.default
+        limit = self.per_path.get(scope["path"], self.default)
         for name, value in scope.get("headers", ()):
             if name == b"content-length" and value.isdigit() and int(value) > limit:
-                return await self._reject(send, limit)
+                # A body a little over the limit is drained, so a client that sends it all before
+                # reading gets the 413; a far larger one is not read (the connection closes).
+                return await self._reject(send, limit, close=int(value) > limit + _DRAIN_MAX)
         seen = 0
         started = False
 
@@ -192,10 +211,12 @@ class BodyLimit:
                 await self._reject(send, limit)
 
     @staticmethod
-    async def _reject(send, limit: int):
+    async def _reject(send, limit: int, close: bool = False):
         body = JSONResponse({"error": "PayloadTooLarge", "message": f"request body exceeds {limit} bytes"}).body
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+        if close:
+            headers.append((b"connection", b"close"))
+        await send({"type": "http.response.start", "status": 413, "headers": headers})
         await send({"type": "http.response.body", "body": body})
 
 
@@ -236,9 +257,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return response
 
     def need(scope: str):
-        async def dep(request: Request) -> Principal:
-            return auth.authorize(Authenticator.key_from_headers(request.headers), scope)
-        return Depends(dep)
+        return need_scope(auth, scope)
 
     def read_sequences(sequences: list[str], n: int) -> list[int | None]:
         """The client's sequence numbers (optional; one per image, >= 1): resending a frame with a sequence
@@ -379,7 +398,12 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     @app.get("/readyz", tags=["ops"])
     async def readyz():
         if core.ready and not core.draining:
-            return {"status": "ready"}
+            # Still ready when full (a full replica refuses frames with 503 + Retry-After and recovers
+            # by itself); the capacity is here and in strm_at_capacity for autoscalers and people.
+            b = core.batcher
+            return {"status": "ready", "at_capacity": b.at_capacity,
+                    "capacity": {"queued_frames": b.depth, "max_queued_frames": b.max_queue,
+                                 "active_streams": core.active_streams}}
         status = "draining" if core.draining else ("failed" if core.load_error else "loading")
         return JSONResponse({"status": status, "error": core.load_error}, status_code=503)
 
@@ -390,5 +414,10 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     from service.operator_api import add_routes as add_operator_routes
 
     add_operator_routes(app, core, auth, result_json)  # the operator page at / and its /v1 helpers
-    app.add_middleware(BodyLimit, default=s.max_message_bytes, upload=s.max_upload_bytes)
+    app.add_middleware(BodyLimit, default=s.max_message_bytes,
+                       per_path={"/v1/models": s.max_upload_bytes,
+                                 "/v1/localize:video": s.max_video_bytes + _MULTIPART_SLACK})
+    # Outermost: the key and its scope are checked before BodyLimit or a route reads any body.
+    app.add_middleware(AuthFirst, auth=auth, routes=lambda: app.router.routes, reject=error_response,
+                       on_reject=lambda path, code: core.metrics.requests.labels("rest", path, str(code)).inc())
     return app

@@ -133,7 +133,22 @@ class ServiceSettings(BaseSettings):
     max_image_height: int = Field(4096, gt=0)
     max_image_pixels: int = Field(4096 * 3072, gt=0)
     max_frames_per_request: int = Field(256, gt=0)
+    max_request_pixels: int = Field(128 << 20, gt=0, description="decoded pixels one request may ask for: the sum "
+                                    "of width x height over its frames, read from their headers before decoding")
+    max_video_bytes: int = Field(64 << 20, gt=0, description="the largest /v1/localize:video upload")
+    max_video_frames: int = Field(3600, gt=0, description="frames one video upload may keep")
+    max_video_decoded_pixels: int = Field(2 << 30, gt=0, description="pixels one video upload may make the server "
+                                          "decode, sampled frames or not")
     max_upload_bytes: int = Field(_UPLOAD.max_upload_bytes, gt=0, description="an uploaded bundle archive as sent")
+
+    # -- slow clients (see deploy/README.md for what the proxy enforces in front of these)
+    http_header_timeout_s: float = Field(10.0, gt=0, description="a REST connection must finish its request "
+                                         "line and headers this long after it opens or starts a request")
+    http_keepalive_timeout_s: float = Field(5.0, gt=0, description="an idle REST keep-alive connection is closed")
+    grpc_keepalive_time_s: float = Field(60.0, gt=0, description="the server pings an idle gRPC connection")
+    grpc_keepalive_timeout_s: float = Field(20.0, gt=0, description="and closes it when the ping is not answered")
+    grpc_max_connection_idle_s: float = Field(300.0, gt=0, description="a gRPC connection with no call is closed")
+    grpc_handshake_timeout_s: float = Field(10.0, gt=0, description="a gRPC connection must finish its handshake")
 
     # -- security
     api_keys: list[ApiKeyConfig] = Field(default_factory=list)
