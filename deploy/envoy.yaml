@@ -22,7 +22,7 @@
 #                                                    gRPC messages), max_upload_bytes (models),
 #                                                    max_video_bytes (/v1/localize:video)
 #   -                                              frame size/pixels, max_request_pixels, queue bounds,
-#                                                    per-principal fairness and queue share, deadlines
+#                                                    per-principal fairness and quotas, deadlines
 # Envoy does not buffer bodies here, so it sets no body-size limit of its own: it streams them
 # and the replica answers 401/403/413 early and closes the connection.
 static_resources:

@@ -141,7 +141,7 @@ class ServiceSettings(BaseSettings):
                                           "decode, sampled frames or not")
     max_upload_bytes: int = Field(_UPLOAD.max_upload_bytes, gt=0, description="an uploaded bundle archive as sent")
 
-    # -- slow clients (see deploy/README.md for what the proxy enforces in front of these)
+    # -- slow clients (deploy/envoy.yaml and docs/security.md: what the proxy enforces in front of these)
     http_header_timeout_s: float = Field(10.0, gt=0, description="a REST connection must finish its request "
                                          "line and headers this long after it opens or starts a request")
     http_keepalive_timeout_s: float = Field(5.0, gt=0, description="an idle REST keep-alive connection is closed")
