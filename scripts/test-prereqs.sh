@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # What the test suite needs beyond the virtualenv, installed or started if missing:
 # a Redis on 127.0.0.1:6379 (the Redis session and catalog tests talk to a real one) and
-# Debian's headless Chromium + chromedriver (the operator page's browser test).
+# Debian's headless Chromium + chromedriver (the operator page's browser test), and Node.js + npm
+# (the third-party Node client in clients/node, whose npm packages tests/test_node_client.py installs).
 # Run by `make test`, so a fresh clone needs no other step; idempotent and quick when all is there.
 set -euo pipefail
 
@@ -11,6 +12,8 @@ need=()
 command -v redis-server >/dev/null || need+=(redis-server)
 command -v chromium >/dev/null || need+=(chromium)
 command -v chromedriver >/dev/null || need+=(chromium-driver)
+command -v node >/dev/null || need+=(nodejs)
+command -v npm >/dev/null || need+=(npm)
 if ((${#need[@]})); then
     echo "installing ${need[*]} (apt-get)"
     sudo_=""; [ "$(id -u)" -eq 0 ] || sudo_="sudo"

@@ -85,6 +85,9 @@ class FrameIn:
     # The client's own sequence number, when it gives one (gRPC: sequence > 0; REST: `sequences`): the key
     # under which the session keeps the answer, so a resent frame is answered once, not processed twice.
     replay_key: int | None = None
+    # The capture time exactly as the client sent it (gRPC: Timestamp seconds, nanos), echoed in the
+    # answer: `t`, a float, carries it only to ~0.4 us.
+    capture_time: tuple[int, int] | None = None
 
 
 @dataclass
@@ -109,6 +112,7 @@ class FrameOut:
     latency_s: float = 0.0
     gmp: GmpOut | None = None
     handoff: tuple[str, str, int] | None = None  # from, to, re-encoded frames
+    capture_time: tuple[int, int] | None = None  # FrameIn.capture_time, echoed
 
 
 @dataclass
@@ -744,7 +748,8 @@ class LocalizationCore:
                   fill=a["fill"], latent=np.zeros(0, np.float32), head=tup(a["head"]), untracked=tup(a["untracked"]),
                   heading_deg=a["heading"])
         self.metrics.frames.labels(a["model"] or "-", "replayed").inc()
-        return FrameOut(state.session_id, frame.sequence, fix.t, fix=fix, model=a["model"], fill=fix.fill,
+        return FrameOut(state.session_id, frame.sequence, fix.t, capture_time=frame.capture_time, fix=fix,
+                        model=a["model"], fill=fix.fill,
                         warming=fix.warming, handoff=tup(a["handoff"]), latency_s=time.perf_counter() - received)
 
     def check_request(self, frames: list[FrameIn], encoding: str | None = None) -> None:
@@ -812,7 +817,8 @@ class LocalizationCore:
 
     def _error_out(self, job: _Job, exc: STRMError) -> FrameOut:
         state = job.att.state
-        out = FrameOut(state.session_id, job.frame.sequence, job.frame.t, error=exc, model=state.model_ref or "",
+        out = FrameOut(state.session_id, job.frame.sequence, job.frame.t, capture_time=job.frame.capture_time,
+                       error=exc, model=state.model_ref or "",
                        latency_s=time.perf_counter() - job.received)
         self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()
         return out
@@ -901,7 +907,8 @@ class LocalizationCore:
             state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
             state.last_sequence = max(state.last_sequence, job.frame.sequence)
             state.updated_at = time.time()
-            job.out = FrameOut(state.session_id, job.frame.sequence, fix.t, fix=fix, model=runtime.ref, fill=fix.fill,
+            job.out = FrameOut(state.session_id, job.frame.sequence, fix.t, capture_time=job.frame.capture_time,
+                               fix=fix, model=runtime.ref, fill=fix.fill,
                                warming=fix.warming)
             if m.with_recon and self._wants_gmp(state, job.frame):
                 want.append(i)

@@ -95,9 +95,32 @@ def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSp
 
 
 def frame_from(msg: lpb.Frame) -> FrameIn:
-    t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if msg.HasField("capture_time") else time.time()
+    """A frame without a capture_time is stamped with the server's clock on arrival."""
+    timed = msg.HasField("capture_time")
+    t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if timed else time.time()
     return FrameIn(data=msg.data, t=t, sequence=msg.sequence, encoding=_ENCODING.get(msg.encoding),
-                   width=msg.width, height=msg.height, want_gmp=msg.want_gmp, replay_key=msg.sequence or None)
+                   width=msg.width, height=msg.height, want_gmp=msg.want_gmp, replay_key=msg.sequence or None,
+                   capture_time=(msg.capture_time.seconds, msg.capture_time.nanos) if timed else None)
+
+
+class CaptureClock:
+    """One time base per stream or request: every frame carries its capture_time, or none does (the
+    server's clock). Mixed, the server-clock frames would sit years from the recorded ones in one
+    window buffer, and every recorded frame after them would be refused as too old."""
+
+    def __init__(self, what: str) -> None:
+        self.what = what  # "stream" or "request", for the message
+        self.timed: bool | None = None
+
+    def check(self, msg: lpb.Frame) -> E.InvalidFrame | None:
+        timed = msg.HasField("capture_time")
+        if self.timed is None:
+            self.timed = timed
+        if timed == self.timed:
+            return None
+        return E.InvalidFrame(f"frame {msg.sequence}: capture_time is {'set' if timed else 'unset'} but the earlier "
+                              f"frames of this {self.what} {'had none' if timed else 'carry one'}: set it on every "
+                              "frame (recorded times) or on none (the server's clock)")
 
 
 def _timestamp(t: float) -> timestamp_pb2.Timestamp | None:
@@ -119,7 +142,8 @@ def result_pb(out: FrameOut) -> lpb.FrameResult:
     r = lpb.FrameResult(
         session_id=out.session_id,
         sequence=out.sequence,
-        capture_time=_timestamp(out.t),
+        capture_time=(timestamp_pb2.Timestamp(seconds=out.capture_time[0], nanos=out.capture_time[1])
+                      if out.capture_time is not None else _timestamp(out.t)),
         model=out.model,
         buffer_fill=out.fill,
         warming=out.warming,
@@ -129,6 +153,7 @@ def result_pb(out: FrameOut) -> lpb.FrameResult:
         r.status.code = status_of(out.error).value[0]
         r.status.message = str(out.error)
         return r
+    r.status.SetInParent()  # always present, code 0: a client need not know proto3 drops an all-default message
     f = out.fix
     r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m = f.lat, f.lon, f.h_acc_m
     r.fix.normalized.lat, r.fix.normalized.lon = f.norm
@@ -229,6 +254,7 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         malformed: list[DecodeError] = []
         idle: list[StreamIdle] = []
         idle_s = self.core.settings.session_idle_ttl_s
+        clock = CaptureClock("stream")
         self.core.on_drain(att, lambda: pending.put_nowait(stop))
 
         async def reader():
@@ -249,9 +275,13 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
                         break
                     await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
                     await self.core.inflight_slot(att.principal)  # ... or its key's frames fill its quota
-                    if req.HasField("frame"):
+                    mixed = clock.check(req.frame) if req.HasField("frame") else None
+                    if req.HasField("frame") and mixed is None:
                         left = context.time_remaining()
                         fut = self.core.submit(att, frame_from(req.frame), left)
+                    elif mixed is not None:
+                        fut = asyncio.get_running_loop().create_future()
+                        fut.set_result(FrameOut(att.session_id, req.frame.sequence, 0.0, error=mixed))
                     else:
                         fut = asyncio.get_running_loop().create_future()
                         fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
@@ -295,6 +325,10 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
                          request.image_encoding)
         try:
+            clock = CaptureClock("request")
+            mixed = [e for e in (clock.check(f) for f in request.frames) if e is not None]
+            if mixed:
+                raise mixed[0]
             outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining(),
                                             principal=principal)
         except E.STRMError as exc:

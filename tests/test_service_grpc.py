@@ -210,3 +210,33 @@ def test_health_and_reflection(server, uploaded):
         assert {"strm.v1.Localizer", "strm.v1.ModelRegistry", "grpc.health.v1.Health"} <= names
     finally:
         channel.close()
+
+
+def test_capture_times_are_echoed_exactly(stubs, uploaded):
+    from google.protobuf import timestamp_pb2
+
+    loc, _ = stubs
+    data = [jpeg(f) for f in drive_frames(3, seed=41)]
+    stamps = [timestamp_pb2.Timestamp(seconds=1765880000 + i, nanos=n)
+              for i, n in enumerate((497_838_000, 1, 999_999_999))]  # a float round trip would change each
+    frames = [lpb.Frame(data=d, capture_time=ts, sequence=i + 1) for i, (d, ts) in enumerate(zip(data, stamps))]
+    streamed = stream(loc, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)), frames)
+    unary = loc.Localize(lpb.LocalizeRequest(frames=frames, model="west"), metadata=CLIENT, timeout=60).results
+    for results in (streamed, unary):
+        assert [r.status.code for r in results] == [0, 0, 0]
+        assert [(r.capture_time.seconds, r.capture_time.nanos) for r in results] == \
+            [(ts.seconds, ts.nanos) for ts in stamps]
+
+
+def test_recorded_and_server_clock_frames_are_not_mixed(stubs, uploaded):
+    loc, _ = stubs
+    data = [jpeg(f) for f in drive_frames(3, seed=42)]
+    frames = [frame_msg(data[0], 2000.0, 1), lpb.Frame(data=data[1], sequence=2), frame_msg(data[2], 2001.0, 3)]
+    results = stream(loc, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)), frames)
+    assert [r.status.code for r in results] == [0, 3, 0]  # the stream goes on after the refused frame
+    assert "capture_time is unset" in results[1].status.message and "every frame" in results[1].status.message
+    with pytest.raises(grpc.RpcError) as err:
+        loc.Localize(lpb.LocalizeRequest(frames=frames, model="west"), metadata=CLIENT, timeout=60)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "capture_time" in err.value.details()
+    untimed = [lpb.Frame(data=d, sequence=i + 1) for i, d in enumerate(data)]  # all on the server's clock: fine
+    assert [r.status.code for r in stream(loc, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)), untimed)] == [0] * 3
