@@ -775,8 +775,8 @@ class LocalizationCore:
         """A sequence without a stored session: fixes in capture-time order."""
         self.require_ready()
         self.check_request(frames, spec.image_encoding)
+        self._check_inflight(principal.name, len(frames))  # the key's own quota first: the more specific answer
         self.batcher.admit(len(frames))
-        self._check_inflight(principal.name, len(frames))
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, ephemeral=True)
         att = self._attach(state, "ephemeral", resumed=False, principal=principal)
@@ -793,8 +793,8 @@ class LocalizationCore:
         """REST: attach, push frames in order, detach."""
         self.check_request(frames)
         self.require_ready()
+        self._check_inflight(principal.name, len(frames))  # the key's own quota first: the more specific answer
         self.batcher.admit(len(frames))
-        self._check_inflight(principal.name, len(frames))
         owner = new_owner(self.replica_id)
         check_session_id(session_id)
         # A live stream here renews its lease until it ends: waiting for it (lease_wait_s, meant for

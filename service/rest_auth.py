@@ -31,10 +31,16 @@ def need(auth: Authenticator, scope: str):
 
 
 def required_scope(route) -> str | None:
-    for dependency in getattr(route, "dependencies", ()) or ():
-        scope = getattr(dependency.dependency, "required_scope", None)
+    """The scope of the route's `need(...)`, whether it is declared in the decorator's dependencies or
+    as a parameter (`principal: Principal = need(LOCALIZE)`): FastAPI's dependency tree holds both."""
+    dependant = getattr(route, "dependant", None)
+    stack = list(dependant.dependencies) if dependant is not None else []
+    while stack:
+        dependency = stack.pop()
+        scope = getattr(dependency.call, "required_scope", None)
         if scope is not None:
             return scope
+        stack.extend(dependency.dependencies)
     return None
 
 

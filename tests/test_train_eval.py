@@ -107,7 +107,10 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
     assert spec["calibration"]["drives"] and drives[-1].name not in spec["calibration"]["drives"]
     assert spec["radius_scale"] > 0 and spec["calibration"]["frames"] > 100
     head = metrics["methods"]["transformer (head only)"]["pooled"]
-    assert head["n"] == model["n"] and head["median_m"] != model["median_m"]
+    # Served = the head refined by the map, when export found the map refines the calibration drive
+    # better than the head alone; else the head's own fixes (the map only seeds a tracker).
+    assert head["n"] == model["n"]
+    assert (head["median_m"] != model["median_m"]) == spec.get("refine", True), (head["median_m"], model["median_m"])
 
     # Baseline: always answer the centre of the region.
     with open(report / "predictions.csv") as fh:
