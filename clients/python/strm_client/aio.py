@@ -25,6 +25,7 @@ from strm_client._protos import model_registry_pb2 as rpb
 from strm_client._protos import model_registry_pb2_grpc as rgrpc
 from strm_client._resume import (Backoff, ResumeState, StreamError, StreamOptions, frame_pb, policy_pb, prior_pb,
                                   stream_status)
+from strm_client._pages import ModelPages
 from strm_client.client import CHANNEL_OPTIONS, Event, _Targets, api_key_from_env
 from strm_client.frames import JPEG, frames_of, to_frame
 from strm_client.types import FrameResult, Model
@@ -196,16 +197,10 @@ class AsyncClient:
     async def list_models(self, name: str | None = None, include_retired: bool = False,
                           page_size: int = 0) -> list[Model]:
         """Every matching model, fetched page by page (see Client.list_models)."""
-        models: list[Model] = []
-        token = ""
-        while True:
-            resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels,
-                                     rpb.ListModelsRequest(name=name or "", include_retired=include_retired,
-                                                           page_size=page_size, page_token=token))
-            models += [Model.from_pb(m) for m in resp.models]
-            token = resp.next_page_token
-            if not token:
-                return models
+        pages = ModelPages(name, include_retired, page_size)
+        while not pages.take(await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels, pages.request())):
+            pass
+        return pages.models
 
     async def get_model(self, ref: str) -> Model:
         resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).GetModel, rpb.GetModelRequest(ref=ref))

@@ -25,6 +25,7 @@ from strm_client._protos import localizer_pb2 as lpb
 from strm_client._protos import localizer_pb2_grpc as lgrpc
 from strm_client._protos import model_registry_pb2 as rpb
 from strm_client._protos import model_registry_pb2_grpc as rgrpc
+from strm_client._pages import ModelPages
 from strm_client._resume import Backoff, ResumeState, StreamError, StreamOptions, frame_pb, policy_pb, prior_pb
 from strm_client.frames import JPEG, Frame, frames_of, to_frame
 from strm_client.types import FrameResult, Model
@@ -266,16 +267,10 @@ class Client:
     def list_models(self, name: str | None = None, include_retired: bool = False, page_size: int = 0) -> list[Model]:
         """Every matching model: the service answers in pages (page_size each, 0 = its default),
         fetched here one after another."""
-        models: list[Model] = []
-        token = ""
-        while True:
-            resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels,
-                               rpb.ListModelsRequest(name=name or "", include_retired=include_retired,
-                                                     page_size=page_size, page_token=token))
-            models += [Model.from_pb(m) for m in resp.models]
-            token = resp.next_page_token
-            if not token:
-                return models
+        pages = ModelPages(name, include_retired, page_size)
+        while not pages.take(self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels, pages.request())):
+            pass
+        return pages.models
 
     def get_model(self, ref: str) -> Model:
         resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).GetModel, rpb.GetModelRequest(ref=ref))
