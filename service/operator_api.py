@@ -27,6 +27,7 @@ from fastapi.staticfiles import StaticFiles
 from service.auth import LOCALIZE, Authenticator, Principal
 from service.core import LocalizationCore, SessionSpec
 from service.errors import RequestTooLarge
+from service.rest_api import SessionId
 from service.rest_auth import need as need_scope
 from service.sessions import GMP_NEVER
 from service.video import VideoLimits, sample_frames
@@ -60,14 +61,14 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         return tr
 
     @app.get("/v1/tracks/{session_id}/frame.jpg", tags=["operator"])
-    async def track_frame(session_id: str, principal: Principal = need(LOCALIZE)):
+    async def track_frame(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         tr = await _track(session_id, principal)
         if tr.frame_jpeg is None:
             raise E.SessionNotFound(f"session {session_id} has no frame yet")
         return Response(tr.frame_jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
     @app.get("/v1/tracks/{session_id}/gmp.png", tags=["operator"])
-    async def track_gmp(session_id: str, principal: Principal = need(LOCALIZE)):
+    async def track_gmp(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         await _track(session_id, principal)
         found = await asyncio.to_thread(core.tracks.gmp, session_id, core.require_ready())
         if found is None:
@@ -86,8 +87,9 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     @app.post("/v1/localize:video", tags=["localize"])
     async def localize_video(
         video: UploadFile = File(..., description="a video file opencv can decode (mp4, avi, mkv, ...)"),
-        interval_s: float = Form(1.0, gt=0, le=60), lat: float | None = Form(None), lon: float | None = Form(None),
-        accuracy_m: float = Form(0.0), model: str | None = Form(None),
+        interval_s: float = Form(1.0, gt=0, le=60), lat: float = Form(None, ge=-90, le=90),
+        lon: float = Form(None, ge=-180, le=180),
+        accuracy_m: float = Form(0.0, ge=0), model: str = Form(None),
         gmp: Literal["never", "every_n"] = Form(GMP_NEVER), gmp_every_n: int = Form(1, ge=1),
         principal: Principal = need(LOCALIZE),
     ):

@@ -10,11 +10,11 @@ from __future__ import annotations
 import asyncio
 import base64
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
-from fastapi import FastAPI, File, Form, Query, Request, UploadFile
+from fastapi import FastAPI, File, Form, Path, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -26,7 +26,7 @@ from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, P
 from service.model_pages import PageRequest
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
-from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
+from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SESSION_ID_PATTERN, SessionState
 from strm import errors as E
 
 HTTP_OF: dict[type, int] = {
@@ -220,12 +220,54 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+# ----------------------------------------------------------------------------- the contract
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: the error class, a message naming the field or limit, and, for validation
+    errors, one reason per problem (some errors add fields of their own, e.g. `scope`, `lat`)."""
+    error: str
+    message: str
+    reasons: list[str] | None = None
+
+
+_ERROR = {"model": ErrorBody}
+# The answers any route may give besides its own (service/errors.py maps each error class to one).
+ERROR_RESPONSES: dict[int | str, dict] = {
+    400: {**_ERROR, "description": "a bad frame or request (InvalidFrame)"},
+    401: {**_ERROR, "description": "no or an unknown API key"},
+    403: {**_ERROR, "description": "the key lacks the route's scope"},
+    404: {**_ERROR, "description": "no such session, model, route or covering region (another key's session too)"},
+    405: {**_ERROR, "description": "the method is not allowed on this path (see Allow)"},
+    409: {**_ERROR, "description": "a conflict: the session is held by another stream, or the version exists"},
+    413: {**_ERROR, "description": "the body, or the request's decoded pixels, is over its limit"},
+    422: {**_ERROR, "description": "the request failed validation (one reason per field)"},
+    503: {**_ERROR, "description": "not ready, draining, or at capacity (Retry-After)"},
+}
+SessionId = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="8-64 characters of [A-Za-z0-9_-]")]
+Latitude = Annotated[float, Query(ge=-90, le=90, description="WGS84 degrees")]
+Longitude = Annotated[float, Query(ge=-180, le=180, description="WGS84 degrees")]
+
+
+def allowed_methods(app: FastAPI, scope) -> list[str]:
+    """Every method some route serves at this path (Starlette's 405 names only the first route's)."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in app.router.routes:
+        route_methods = getattr(route, "methods", None)
+        if route_methods and route.matches(scope)[0] is not Match.NONE:  # PARTIAL: the path, not the method
+            methods |= set(route_methods)
+    return sorted(methods)
+
+
 # ----------------------------------------------------------------------------- the app
 
 
 def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     app = FastAPI(title="strm localisation service", version="1", openapi_url="/openapi.json",
-                  description="Vision-based localisation over a database of regional STRMs.")
+                  description="Vision-based localisation over a database of regional STRMs.",
+                  responses=ERROR_RESPONSES)
     s = core.settings
 
     @app.exception_handler(E.STRMError)
@@ -244,10 +286,12 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         if exc.status_code == 404 and message == "Not Found":
             message = f"no route {request.url.path}"
-        elif exc.status_code == 405:
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
             message = f"{request.method} is not allowed on {request.url.path}"
+            headers["allow"] = ", ".join(allowed_methods(app, request.scope))
         return JSONResponse({"error": type(exc).__name__, "message": message}, status_code=exc.status_code,
-                            headers=getattr(exc, "headers", None))
+                            headers=headers or None)
 
     @app.middleware("http")
     async def _count(request: Request, call_next):
@@ -297,10 +341,14 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
 
     @app.post("/v1/localize", tags=["localize"])
     async def localize(
-        images_: list[UploadFile] = File(..., alias="images", description="JPEG or PNG frames"),
-        timestamps: list[str] = Form(..., description="capture times in seconds, one per image (repeated or comma-separated)"),
-        lat: float | None = Form(None), lon: float | None = Form(None), accuracy_m: float = Form(0.0),
-        model: str | None = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
+        images_: list[UploadFile] = File(..., alias="images", min_length=1, description="JPEG or PNG frames"),
+        timestamps: list[str] = Form(..., min_length=1,
+                                     description="capture times in seconds, one per image (repeated or comma-separated)"),
+        # Typed float, not float | None: a form field cannot be null, and a schema that says so
+        # would invite the string "null". Absent, they are None (defaults are not validated).
+        lat: float = Form(None, ge=-90, le=90), lon: float = Form(None, ge=-180, le=180),
+        accuracy_m: float = Form(0.0, ge=0),
+        model: str = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
         gmp_every_n: int = Form(1, ge=1), gmp_format: Literal["png", "jpeg"] = Form(images.PNG),
         principal: Principal = need(LOCALIZE),
     ):
@@ -332,9 +380,9 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
 
     @app.post("/v1/sessions/{session_id}/frames", tags=["sessions"])
     async def push_frames(
-        session_id: str,
-        images_: list[UploadFile] = File(..., alias="images"),
-        timestamps: list[str] = Form(...),
+        session_id: SessionId,
+        images_: list[UploadFile] = File(..., alias="images", min_length=1, description="JPEG or PNG frames"),
+        timestamps: list[str] = Form(..., min_length=1, description="capture times in seconds, one per image"),
         want_gmp: bool = Form(False),
         sequences: list[str] = Form(default=[], description="optional client sequence numbers (>= 1), one per "
                                                              "image: a resent sequence gets its stored answer"),
@@ -345,11 +393,11 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return {"results": [result_json(o) for o in outs]}
 
     @app.get("/v1/sessions/{session_id}", tags=["sessions"])
-    async def get_session(session_id: str, principal: Principal = need(LOCALIZE)):
+    async def get_session(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         return session_json(await core.get_session(session_id, principal=principal))
 
     @app.delete("/v1/sessions/{session_id}", status_code=204, tags=["sessions"])
-    async def delete_session(session_id: str, principal: Principal = need(LOCALIZE)):
+    async def delete_session(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         if not await core.delete_session(session_id, principal=principal):
             raise E.SessionNotFound(f"session {session_id} is unknown or expired")
         return Response(status_code=204)
@@ -385,7 +433,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return Response(status_code=204)
 
     @app.get("/v1/regions:resolve", dependencies=[need(LOCALIZE)], tags=["models"])
-    async def resolve(lat: float = Query(...), lon: float = Query(...)):
+    async def resolve(lat: Latitude, lon: Longitude):
         recs = await asyncio.to_thread(core.resolve, lat, lon)
         return {"lat": lat, "lon": lon, "models": [model_json(r) for r in recs]}
 
@@ -407,7 +455,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         status = "draining" if core.draining else ("failed" if core.load_error else "loading")
         return JSONResponse({"status": status, "error": core.load_error}, status_code=503)
 
-    @app.get("/metrics", tags=["ops"])
+    @app.get("/metrics", tags=["ops"], response_class=PlainTextResponse)
     async def metrics():
         return Response(core.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
 

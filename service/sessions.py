@@ -46,7 +46,8 @@ from strm.errors import Overloaded, SessionNotFound, ValidationFailed
 from strm.runtime.buffer import WindowBuffer
 from strm.runtime.tracker import TrackerState
 
-_SESSION_ID = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
+SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"  # also in the OpenAPI schema of every session_id path parameter
+_SESSION_ID = re.compile(SESSION_ID_PATTERN)
 GMP_NEVER, GMP_EVERY_N, GMP_ON_REQUEST = "never", "every_n", "on_request"
 
 
