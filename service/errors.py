@@ -1,11 +1,15 @@
 """Errors the service core raises on top of `strm.errors`.
 
-They extend the one hierarchy (every class is an `STRMError`) so each adapter still maps
-errors in one place: `service.grpc_api.STATUS_OF` and `service.rest_api.HTTP_OF`.
+They extend the one hierarchy (every class is an `STRMError`), and `ERROR_CODES` below is the
+one table from an error class to its gRPC status and HTTP status, used by both adapters (and
+carried in every REST per-frame status, so both transports speak google.rpc codes).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+from strm import errors as E
 from strm.errors import STRMError
 
 
@@ -56,3 +60,53 @@ class StoreUnavailable(NotReady):
 
 class RequestTooLarge(STRMError):
     """A request asks for more work than one request may (its decoded-pixel budget); smaller requests are fine."""
+
+
+# -- the one error table
+
+# google.rpc.Code: name -> number (what gRPC's FrameStatus.code and REST's status.rpc_code carry).
+RPC_CODE = {"OK": 0, "CANCELLED": 1, "UNKNOWN": 2, "INVALID_ARGUMENT": 3, "DEADLINE_EXCEEDED": 4, "NOT_FOUND": 5,
+            "ALREADY_EXISTS": 6, "PERMISSION_DENIED": 7, "RESOURCE_EXHAUSTED": 8, "FAILED_PRECONDITION": 9,
+            "ABORTED": 10, "OUT_OF_RANGE": 11, "UNIMPLEMENTED": 12, "INTERNAL": 13, "UNAVAILABLE": 14,
+            "DATA_LOSS": 15, "UNAUTHENTICATED": 16}
+
+
+class ErrorCodes(NamedTuple):
+    rpc: str  # a google.rpc.Code name, as grpc.StatusCode spells it
+    http: int
+
+    @property
+    def rpc_code(self) -> int:
+        return RPC_CODE[self.rpc]
+
+
+ERROR_CODES: dict[type, ErrorCodes] = {
+    E.InvalidFrame: ErrorCodes("INVALID_ARGUMENT", 400),
+    E.ValidationFailed: ErrorCodes("INVALID_ARGUMENT", 422),
+    E.NoModelForPosition: ErrorCodes("NOT_FOUND", 404),
+    E.ModelNotFound: ErrorCodes("NOT_FOUND", 404),
+    E.SessionNotFound: ErrorCodes("NOT_FOUND", 404),
+    E.VersionExists: ErrorCodes("ALREADY_EXISTS", 409),
+    E.Overloaded: ErrorCodes("RESOURCE_EXHAUSTED", 503),
+    E.StorageFull: ErrorCodes("RESOURCE_EXHAUSTED", 507),
+    E.BundleError: ErrorCodes("INTERNAL", 500),
+    E.ModelOutputNotFinite: ErrorCodes("INTERNAL", 500),  # the model is at fault, not the frame
+    Unauthenticated: ErrorCodes("UNAUTHENTICATED", 401),
+    PermissionDenied: ErrorCodes("PERMISSION_DENIED", 403),
+    SessionBusy: ErrorCodes("ABORTED", 409),
+    FrameDeadlineExceeded: ErrorCodes("DEADLINE_EXCEEDED", 504),
+    StreamIdle: ErrorCodes("DEADLINE_EXCEEDED", 408),
+    ModelUnavailable: ErrorCodes("FAILED_PRECONDITION", 409),
+    NotReady: ErrorCodes("UNAVAILABLE", 503),
+    RequestTooLarge: ErrorCodes("INVALID_ARGUMENT", 413),
+    STRMError: ErrorCodes("INTERNAL", 500),
+}
+OK_CODES = ErrorCodes("OK", 200)
+
+
+def codes_of(exc: BaseException) -> ErrorCodes:
+    """The table's entry for the error's nearest class (INTERNAL / 500 for anything else)."""
+    for cls in type(exc).__mro__:
+        if cls in ERROR_CODES:
+            return ERROR_CODES[cls]
+    return ERROR_CODES[STRMError]

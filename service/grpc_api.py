@@ -1,6 +1,6 @@
 """The gRPC adapter (grpc.aio): parse, authenticate, map errors. The work is in service.core.
 
-Errors map once, in STATUS_OF. Health (grpc.health.v1) says NOT_SERVING until the registry
+Errors map once, in service.errors.ERROR_CODES. Health (grpc.health.v1) says NOT_SERVING until the registry
 is loaded and again while draining; reflection is on.
 """
 
@@ -22,8 +22,7 @@ from grpc_reflection.v1alpha import reflection
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
-                            SessionBusy, StreamIdle, Unauthenticated)
+from service.errors import NotReady, SessionBusy, StreamIdle, codes_of
 from service.model_pages import PageRequest
 from service.protos import localizer_pb2 as lpb
 from service.protos import localizer_pb2_grpc as lgrpc
@@ -35,35 +34,8 @@ from strm import errors as E
 log = logging.getLogger("strm.service.grpc")
 SC = grpc.StatusCode
 
-STATUS_OF: dict[type, grpc.StatusCode] = {
-    E.InvalidFrame: SC.INVALID_ARGUMENT,
-    E.ValidationFailed: SC.INVALID_ARGUMENT,
-    E.NoModelForPosition: SC.NOT_FOUND,
-    E.SessionNotFound: SC.NOT_FOUND,
-    E.Overloaded: SC.RESOURCE_EXHAUSTED,
-    E.StorageFull: SC.RESOURCE_EXHAUSTED,
-    E.BundleError: SC.INTERNAL,
-    E.ModelOutputNotFinite: SC.INTERNAL,
-    Unauthenticated: SC.UNAUTHENTICATED,
-    PermissionDenied: SC.PERMISSION_DENIED,
-    SessionBusy: SC.ABORTED,
-    FrameDeadlineExceeded: SC.DEADLINE_EXCEEDED,
-    StreamIdle: SC.DEADLINE_EXCEEDED,
-    ModelUnavailable: SC.FAILED_PRECONDITION,
-    NotReady: SC.UNAVAILABLE,
-    RequestTooLarge: SC.INVALID_ARGUMENT,
-    E.STRMError: SC.INTERNAL,
-}
-for _name, _code in (("ModelNotFound", SC.NOT_FOUND), ("VersionExists", SC.ALREADY_EXISTS)):
-    if hasattr(E, _name):
-        STATUS_OF[getattr(E, _name)] = _code
-
-
 def status_of(exc: BaseException) -> grpc.StatusCode:
-    for cls in type(exc).__mro__:
-        if cls in STATUS_OF:
-            return STATUS_OF[cls]
-    return SC.INTERNAL
+    return SC[codes_of(exc).rpc]
 
 
 def _trailers(exc: BaseException) -> tuple:

@@ -1,4 +1,4 @@
-"""The REST adapter (FastAPI): thin route handlers over service.core, errors mapped once in HTTP_OF.
+"""The REST adapter (FastAPI): thin route handlers over service.core, errors mapped by service.errors.ERROR_CODES.
 
 OpenAPI at /openapi.json. Every /v1 route needs an API key (`Authorization: Bearer <key>`),
 checked with its scope from the headers before any body is read (service.rest_auth.AuthFirst);
@@ -21,43 +21,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import (FrameDeadlineExceeded, ModelUnavailable, NotReady, PermissionDenied, RequestTooLarge,
-                            SessionBusy, StreamIdle, Unauthenticated)
+from service.errors import OK_CODES, Unauthenticated, codes_of
 from service.model_pages import PageRequest
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SESSION_ID_PATTERN, SessionState
 from strm import errors as E
 
-HTTP_OF: dict[type, int] = {
-    E.InvalidFrame: 400,
-    E.ValidationFailed: 422,
-    E.NoModelForPosition: 404,
-    E.SessionNotFound: 404,
-    E.Overloaded: 503,
-    E.StorageFull: 507,
-    E.BundleError: 500,
-    E.ModelOutputNotFinite: 500,  # the model is at fault, not the frame
-    Unauthenticated: 401,
-    PermissionDenied: 403,
-    SessionBusy: 409,
-    FrameDeadlineExceeded: 504,
-    StreamIdle: 408,
-    ModelUnavailable: 409,
-    NotReady: 503,
-    RequestTooLarge: 413,
-    E.STRMError: 500,
-}
-for _name, _code in (("ModelNotFound", 404), ("VersionExists", 409)):
-    if hasattr(E, _name):
-        HTTP_OF[getattr(E, _name)] = _code
-
-
 def http_of(exc: BaseException) -> int:
-    for cls in type(exc).__mro__:
-        if cls in HTTP_OF:
-            return HTTP_OF[cls]
-    return 500
+    return codes_of(exc).http
 
 
 def finite_or_none(x: float) -> float | None:
@@ -118,14 +90,20 @@ def spec_of(body: SessionIn) -> SessionSpec:
     )
 
 
+def frame_status(codes) -> dict:
+    """A frame's status in the vocabulary gRPC's FrameStatus speaks (rpc, rpc_code: google.rpc.Code),
+    with the HTTP status a REST client would expect for it as `code`."""
+    return {"code": codes.http, "rpc": codes.rpc, "rpc_code": codes.rpc_code}
+
+
 def result_json(out: FrameOut) -> dict:
     r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": finite_or_none(out.t), "model": out.model,
                "buffer_fill": out.fill, "warming": out.warming, "server_latency_ms": round(out.latency_s * 1000, 3)}
     if out.error is not None:
-        r["status"] = {"code": http_of(out.error), **error_body(out.error)}
+        r["status"] = {**frame_status(codes_of(out.error)), **error_body(out.error)}
         return r
     f = out.fix
-    r["status"] = {"code": 200}
+    r["status"] = frame_status(OK_CODES)
     r["fix"] = {"lat": f.lat, "lon": f.lon, "horizontal_accuracy_m": f.h_acc_m,
                 "normalized": {"lat": f.norm[0], "lon": f.norm[1]}}
     if out.gmp is not None:
@@ -334,7 +312,9 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         frames = []
         for i, (f, t) in enumerate(zip(files, ts)):
             data = await f.read(s.max_frame_bytes + 1)  # the bytes only: the part's filename is never used
-            frames.append(FrameIn(data=data, t=t, sequence=keys[i] or i, want_gmp=want_gmp, replay_key=keys[i]))
+            # The client's own number when it gives one, as gRPC echoes Frame.sequence; else the image's
+            # position counted from 1 (0 is gRPC's "no number")
+            frames.append(FrameIn(data=data, t=t, sequence=keys[i] or i + 1, want_gmp=want_gmp, replay_key=keys[i]))
         return frames
 
     # -- localisation
@@ -350,6 +330,8 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         accuracy_m: float = Form(0.0, ge=0),
         model: str = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
         gmp_every_n: int = Form(1, ge=1), gmp_format: Literal["png", "jpeg"] = Form(images.PNG),
+        sequences: list[str] = Form(default=[], description="optional client numbers (>= 1), one per image, "
+                                                             "echoed in the results (default: 1, 2, 3, ...)"),
         principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
@@ -357,7 +339,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         spec = SessionSpec(prior=(lat, lon, accuracy_m) if lat is not None else None, model=model or None,
                            gmp_mode=GMP_EVERY_N if gmp == GMP_ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
                            gmp_format=gmp_format)
-        frames = await read_frames(images_, timestamps, want_gmp=False)
+        frames = await read_frames(images_, timestamps, want_gmp=False, sequences=sequences)
         outs = await core.localize(spec, frames, principal=principal)
         return {"results": [result_json(o) for o in outs]}
 

@@ -67,7 +67,7 @@ def sample_frames(path: str, interval_s: float, limits: VideoLimits) -> Iterator
                 pixels = header.width * header.height
                 decoded_px += pixels
                 _check_budget(decoded_px, limits.max_decoded_pixels, "decoded")
-                frame = FrameIn(data=data, t=t, sequence=kept, encoding=images.JPEG)
+                frame = FrameIn(data=data, t=t, sequence=kept + 1, encoding=images.JPEG)
             else:
                 ok, bgr = cap.retrieve()
                 if not ok:
@@ -76,7 +76,7 @@ def sample_frames(path: str, interval_s: float, limits: VideoLimits) -> Iterator
                 _check_size(w, h, limits.frame, f"frame {kept} of the video is")
                 pixels = w * h
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                frame = FrameIn(data=rgb.tobytes(), t=t, sequence=kept, encoding=images.RAW_RGB, width=w, height=h)
+                frame = FrameIn(data=rgb.tobytes(), t=t, sequence=kept + 1, encoding=images.RAW_RGB, width=w, height=h)
             kept_px += pixels
             _check_budget(kept_px, limits.max_kept_pixels, "kept")
             last = t

@@ -141,7 +141,7 @@ def test_strm_localize_over_rest(served, uploaded, tmp_path):
                           "--api-key", CLIENT_KEY, "--json"], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert out.returncode == 0, out.stdout + out.stderr
     rows = [json.loads(line) for line in out.stdout.splitlines()]
-    assert [r["sequence"] for r in rows] == [0, 1, 2, 3, 4] and all(r["fix"] for r in rows)
+    assert [r["sequence"] for r in rows] == [1, 2, 3, 4, 5] and all(r["fix"] for r in rows)
     assert [r["capture_time"] for r in rows] == [0.0, 1.0, 2.0, 3.0, 4.0]
     bad = subprocess.run([sys.executable, "-m", "strm.cli", "localize", *paths, "--server", srv.rest,
                           "--api-key", "wrong-key"], capture_output=True, text=True, timeout=120, cwd=REPO)

@@ -217,9 +217,53 @@ def test_ops_endpoints(http, uploaded):
         assert name in text, name
 
 
+def test_rest_and_grpc_speak_one_per_frame_status_vocabulary(http, server, uploaded):
+    """The same frames over both transports: REST's status carries gRPC's google.rpc code (name and
+    number) beside its HTTP status, and both echo the client's sequence numbers."""
+    from service_support import frame_msg, grpc_stubs
+    from service.protos import localizer_pb2 as lpb
+
+    good = jpeg(drive_frames(1)[0])
+    frames = [good, b"", good]
+    r = http.post("/v1/localize", headers=C, files=files_of(frames),
+                  data={"timestamps": "1,2,3", "lat": "48.01", "lon": "11.01", "sequences": "7,8,9"})
+    assert r.status_code == 200, r.text
+    rest = r.json()["results"]
+    channel, loc, _ = grpc_stubs(server.grpc_target)
+    try:
+        out = loc.Localize(lpb.LocalizeRequest(frames=[frame_msg(d, i + 1.0, 7 + i) for i, d in enumerate(frames)],
+                                               prior=lpb.Prior(lat=48.01, lon=11.01)), metadata=CLIENT, timeout=60)
+    finally:
+        channel.close()
+    assert [x["status"]["rpc_code"] for x in rest] == [g.status.code for g in out.results] == [0, 3, 0]
+    assert [x["status"]["rpc"] for x in rest] == ["OK", "INVALID_ARGUMENT", "OK"]
+    assert [x["status"]["code"] for x in rest] == [200, 400, 200]  # and the HTTP status for REST clients
+    assert [x["sequence"] for x in rest] == [g.sequence for g in out.results] == [7, 8, 9]
+    unnumbered = http.post("/v1/localize", headers=C, files=files_of([good, good]),
+                           data={"timestamps": "1,2", "lat": "48.01", "lon": "11.01"}).json()["results"]
+    assert [x["sequence"] for x in unnumbered] == [1, 2]  # counted from 1 when the client gives none
+
+
+def test_one_error_table_serves_both_adapters():
+    import grpc
+
+    from service import errors as SE
+    from service.grpc_api import status_of
+    from service.rest_api import http_of
+    from strm import errors as E
+
+    for exc in (E.InvalidFrame("x"), E.SessionNotFound("x"), SE.SessionBusy("s"), SE.ModelUnavailable("m"),
+                SE.RequestTooLarge("r"), E.Overloaded("o", 1.0), ValueError("not ours")):
+        codes = SE.codes_of(exc)
+        assert status_of(exc) == grpc.StatusCode[codes.rpc] and status_of(exc).value[0] == codes.rpc_code
+        assert http_of(exc) == codes.http
+    assert SE.codes_of(SE.ModelUnavailable("m")) == ("FAILED_PRECONDITION", 409)  # one answer on both transports
+
+
 def test_delete_model_over_rest(http, uploaded):
     assert http.delete("/v1/models/west@1", headers=A).status_code == 204
     assert http.get("/v1/models/west@1", headers=C).status_code == 404
     r = http.post("/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]),
                   data={"timestamps": "1", "lat": "48.01", "lon": "11.01"})
     assert r.status_code == 404
+

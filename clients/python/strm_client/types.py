@@ -8,10 +8,9 @@ from dataclasses import dataclass, field
 from datetime import timezone
 from typing import Any
 
-# google.rpc.Code values a FrameResult's `code` may carry (0 = OK).
+# google.rpc.Code values a FrameResult's `code` may carry (0 = OK): what gRPC's FrameStatus.code
+# and REST's status.rpc_code say, from the service's one error table (service.errors.ERROR_CODES).
 OK, INVALID_ARGUMENT, NOT_FOUND, ABORTED, RESOURCE_EXHAUSTED, FAILED_PRECONDITION, UNAVAILABLE = 0, 3, 5, 10, 8, 9, 14
-_HTTP_TO_RPC = {200: OK, 400: INVALID_ARGUMENT, 404: NOT_FOUND, 409: ABORTED, 422: INVALID_ARGUMENT,
-                503: UNAVAILABLE, 504: 4}
 
 
 @dataclass(frozen=True)
@@ -89,9 +88,9 @@ class FrameResult:
     @classmethod
     def from_json(cls, d: dict) -> "FrameResult":
         status = d.get("status") or {}
-        http = int(status.get("code", 200))
+        code = int(status.get("rpc_code", OK))
         fix = None
-        if http == 200 and d.get("fix"):
+        if code == OK and d.get("fix"):
             f = d["fix"]
             norm = f.get("normalized") or {}
             fix = Fix(f["lat"], f["lon"], f["horizontal_accuracy_m"],
@@ -103,7 +102,7 @@ class FrameResult:
                            g["meters_per_pixel"])
         handoff = Handoff(**d["handoff"]) if d.get("handoff") else None
         return cls(d.get("session_id", ""), int(d.get("sequence", 0)), float(d.get("t", 0.0)),
-                   _HTTP_TO_RPC.get(http, 2), status.get("message", ""), fix, d.get("model", ""),
+                   code, status.get("message", ""), fix, d.get("model", ""),
                    int(d.get("buffer_fill", 0)), bool(d.get("warming", True)),
                    float(d.get("server_latency_ms", 0.0)) / 1000.0, gmp, handoff)
 
