@@ -205,7 +205,8 @@ def test_rest_a_prior_that_is_not_finite_is_refused_naming_the_field(server, mod
     r = httpx.post(f"{server.rest}/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]), data=data,
                    timeout=60)
     assert r.status_code == 422, r.text
-    assert f"prior.{field}" in strict_json(r.text)["message"]
+    message = strict_json(r.text)["message"]  # names the form field (schema range) or the prior's (core check)
+    assert f"body.{field}:" in message or f"prior.{field}" in message, message
 
 
 @pytest.mark.parametrize("body", ['{"prior": {"lat": NaN, "lon": 11.01}}', '{"prior": {"lat": 48.01, "lon": Infinity}}',
@@ -593,10 +594,13 @@ def test_one_key_flooding_does_not_starve_another(busy):
 def test_readyz_and_the_metrics_say_when_the_service_is_at_capacity(busy):
     idle = httpx.get(f"{busy.rest}/readyz").json()
     assert idle["status"] == "ready" and idle["capacity"]["max_queued_frames"] == 30
-    futures = flood(busy, [OTHER_KEY, CLIENT_KEY, ADMIN_KEY] * 2)  # 3 keys x their share of 20: more than the queue
-    results = [f.result() for f in futures]
-    refused = [body for code, body in results if code == 503]
-    assert any("inference queue cannot take" in body["message"] for body in refused), [(c, b.get("message")) for c, b in results]
+    futures = flood(busy, [OTHER_KEY, CLIENT_KEY, OTHER_KEY])  # 30 frames, each key within its quota of 20
+    wait_queued(busy, 22)
+    data = [big_frame(i) for i in range(10)]  # a third key's 10 more do not fit the 30-frame queue
+    r = httpx.post(f"{busy.rest}/v1/localize", headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=120,
+                   files=files_of(data), data={"timestamps": ",".join(str(i + 1) for i in range(10))})
+    assert r.status_code == 503 and "inference queue cannot take" in r.json()["message"], r.text
+    [f.result() for f in futures]
     ready = httpx.get(f"{busy.rest}/readyz")
     assert ready.status_code == 200 and ready.json()["at_capacity"] is True  # for retry_after_s after a refusal
     metrics = httpx.get(f"{busy.rest}/metrics").text
