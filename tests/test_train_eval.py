@@ -76,8 +76,10 @@ def tiny_world(tmp_path_factory):
 def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_world):
     root, drives = tiny_world
     run_dir = root / "run"
+    # Training is deterministic for a seed and a thread count, and the thresholds below are for this
+    # one: with OMP_NUM_THREADS=1 (as a caller may export) the same seed trains another model.
     out = run(["train", str(root / "ds.h5"), "--preset", "smoke", "--test-drives", drives[-1].name,
-               "--out", str(run_dir), "--seed", "0"], timeout=850)
+               "--out", str(run_dir), "--seed", "0"], timeout=850, env={**os.environ, "OMP_NUM_THREADS": "2"})
     assert "done:" in out.stdout
     for name in ("best.safetensors", "last.safetensors", "last.state.pt", "metrics.jsonl", "config.json"):
         assert (run_dir / name).is_file(), name
@@ -89,7 +91,7 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
 
     report = root / "report"
     run(["evaluate", str(run_dir), str(drives[-1]), "--region", str(root / "world" / "region"),
-         "--out", str(report)])
+         "--out", str(report)], env={**os.environ, "OMP_NUM_THREADS": "2"})
     metrics = json.loads((report / "metrics.json").read_text())
     model = metrics["methods"]["transformer"]["pooled"]
     assert {"phone GPS", "retrieval"} <= set(metrics["methods"])
