@@ -105,8 +105,7 @@ def test_a_manifest_over_the_size_limit_is_refused_on_both_adapters(server, base
 
 
 def test_an_archive_made_with_tar_c_dot_is_accepted_on_both_adapters(server, base, tmp_path):
-    if shutil.which("tar") is None:
-        pytest.skip("needs the tar program")
+    assert shutil.which("tar"), "the tar program is missing: this test packs the way users do, with tar -C dir ."
     blobs = []
     for version in (1, 2):
         b = variant(base, tmp_path / f"dotted{version}", "dotted", version)

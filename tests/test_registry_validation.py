@@ -338,8 +338,7 @@ def test_an_archive_made_by_tar_c_dot_is_accepted(reg, bundles, tmp_path):  # no
     import shutil
     import subprocess
 
-    if shutil.which("tar") is None:
-        pytest.skip("needs the tar program")
+    assert shutil.which("tar"), "the tar program is missing: this test packs the way users do, with tar -C dir ."
     b = bundles.make("dotted", 1, CITY)
     archive = tmp_path / "b.tar.gz"
     subprocess.run(["tar", "-czf", str(archive), "-C", str(b), "."], check=True)
