@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,18 +18,13 @@ from strm.manifest import CameraModel
 from strm.runtime.camera import CameraGeometry
 from strm.sim.aerial import AerialDay, AerialRenderer
 from strm.sim.ortho_region import load_ortho
-
-FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
+from tracker_fixtures import FIXTURE, simulate_crop_world
 
 
 @pytest.fixture(scope="module")
 def ortho_world(tmp_path_factory):
     root = tmp_path_factory.mktemp("ortho")
-    world = root / "world"
-    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", "2", "--seed", "3",
-                "--duration-s", "40", "--fps", "5", "--size", "64", "--extent-m", "120", "--spacing-m", "30",
-                "--credit", "PDAL contributors, PDAL/data (CC BY 4.0)", "--quiet"]) == 0
-    return world
+    return simulate_crop_world(root / "world", 2, 3, 40, 120, 30, "--credit", "PDAL contributors, PDAL/data (CC BY 4.0)")
 
 
 def test_writes_the_documented_raw_formats_and_the_camera(ortho_world):

@@ -15,16 +15,22 @@ from strm.tracker_builder import add_tracker
 FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
 
 
+def simulate_crop_world(world: Path, drives: int, seed: int, duration_s: float, extent_m: float, spacing_m: float,
+                        *extra: str) -> Path:
+    """`strm simulate --ortho` over the test crop: 64 px frames at 5 fps."""
+    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", str(drives), "--seed", str(seed),
+                "--duration-s", str(duration_s), "--fps", "5", "--size", "64", "--extent-m", str(extent_m),
+                "--spacing-m", str(spacing_m), "--quiet", *extra]) == 0
+    return world
+
+
 @pytest.fixture(scope="session")
 def tracked(tmp_path_factory):
     """A world of three days, a dataset of all, and a bundle whose maps hold the first two."""
     from strm.testing import make_tiny_bundle
 
     root = tmp_path_factory.mktemp("tracker")
-    world = root / "world"
-    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--drives", "3", "--seed", "11",
-                "--duration-s", "240", "--fps", "5", "--size", "64", "--extent-m", "100", "--spacing-m", "25",
-                "--quiet"]) == 0
+    world = simulate_crop_world(root / "world", 3, 11, 240, 100, 25)
     data = root / "ds.h5"
     drives = sorted(str(p) for p in (world / "drives").iterdir())
     assert cli(["dataset", "build", str(world / "region"), *drives, "--out", str(data), "--fpp-size", "64",
