@@ -3,14 +3,16 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.toml | sha1sum | cut -c1-12)
+# protos/ installs non-editable (its build generates the Python code): a changed .proto reinstalls it.
+PROTOS := protos/pyproject.toml protos/setup.py protos/strm_protos/__init__.py $(sort $(wildcard protos/strm/v1/*.proto))
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.toml $(PROTOS) | sha1sum | cut -c1-12)
 
 .PHONY: venv demo test bench soak clean
 
-$(STAMP): pyproject.toml clients/python/pyproject.toml
+$(STAMP): pyproject.toml clients/python/pyproject.toml $(PROTOS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24,<27"
-	$(BIN)/python -m pip install -q -e ".[train,dev]" -e "clients/python[video,gpx]"
+	$(BIN)/python -m pip install -q ./protos -e ".[train,dev]" -e "clients/python[video,gpx]"
 	rm -f $(VENV)/.installed-* && touch $(STAMP)
 
 venv: $(STAMP)
@@ -31,4 +33,4 @@ soak: $(STAMP)
 	$(BIN)/python bench/soak.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info protos/build protos/*.egg-info

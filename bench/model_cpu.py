@@ -78,8 +78,8 @@ def main() -> None:
     enc, head, dec = (rows[i][2] for i in range(3))
     print(f"STRM {cfg.arch}, {model.num_parameters() / 1e6:.1f} M parameters, 128x128, "
           f"torch {torch.__version__} ({torch.get_num_threads()} threads), {platform.processor() or platform.machine()}")
-    print(f"| part | torch eager ms/frame | onnxruntime ms/frame | speed-up |")
-    print(f"|---|---:|---:|---:|")
+    print("| part | torch eager ms/frame | onnxruntime ms/frame | speed-up |")
+    print("|---|---:|---:|---:|")
     for name, a, b in rows:
         print(f"| {name} | {a:.2f} | {b:.2f} | {a / b:.1f}x |")
     print(f"streaming per frame (encode once + head), onnxruntime: {enc + head:.2f} ms = {1e3 / (enc + head):.0f} FPS; "

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "bench"))
 
-from service_support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
+from support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
 
 NORM = (37.70, -122.52, 37.82, -122.35)
 SEQ_LEN = 24  # the paper-size STRMConfig
@@ -70,8 +70,8 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
     """-> (latencies, wall_s, responses, session_id)."""
     import grpc
 
-    from service.protos import localizer_pb2 as lpb
-    from service.protos import localizer_pb2_grpc
+    from strm_protos import localizer_pb2 as lpb
+    from strm_protos import localizer_pb2_grpc
 
     policy = lpb.GmpPolicy(mode=lpb.GMP_MODE_EVERY_N if gmp else lpb.GMP_MODE_NEVER, every_n=1)
     async with grpc.aio.insecure_channel(target) as channel:
@@ -136,7 +136,8 @@ def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
 def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int) -> dict:
     """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
     from service.auth import ANONYMOUS
-    from service.core import FrameIn, LocalizationCore, SessionSpec
+    from service.core import LocalizationCore
+    from service.frames import FrameIn, SessionSpec
     from service.registry_port import open_registry
     from service.settings import ServiceSettings
 
@@ -160,8 +161,8 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
         results = await asyncio.gather(*[drive(k, a) for k, a in enumerate(atts)])
         for att in atts:
             await core.close_attachment(att)
-        m = core.metrics.batch_size
-        batch = m._sum.get() / max(1, sum(b.get() for b in m._buckets))
+        sample = core.metrics.registry.get_sample_value
+        batch = sample("strm_batch_size_sum") / max(1.0, sample("strm_batch_size_count"))
         await core.close()
         return results, batch
 

@@ -24,11 +24,10 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from service_support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
+from support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
 
 
 def rss_bytes(pid: int) -> int:
@@ -41,8 +40,8 @@ def rss_bytes(pid: int) -> int:
 async def stream_loop(target, frames, k, stop_at, fps, per_session, interval, prior, counters):
     import grpc
 
-    from service.protos import localizer_pb2 as lpb
-    from service.protos import localizer_pb2_grpc
+    from strm_protos import localizer_pb2 as lpb
+    from strm_protos import localizer_pb2_grpc
 
     period = 1.0 / fps
     async with grpc.aio.insecure_channel(target) as channel:
@@ -101,9 +100,10 @@ def main() -> int:
             _, bundle = suite.paper_model_and_bundle()
             name, prior, interval, size = "sf", (37.76, -122.44), 10.0, (128, 128)
         else:
-            from service_support import WEST, make_bundle
+            from support import WEST, make_tiny_bundle
 
-            bundle = make_bundle(work / "tiny", "west", (47.99, 10.99, 48.03, 11.05), WEST)
+            bundle = make_tiny_bundle(work / "tiny", name="west", norm_bbox=(47.99, 10.99, 48.03, 11.05),
+                                      region_bbox=WEST, frame_interval_s=1.0, seq_len=4)
             name, prior, interval, size = "west", (48.01, 11.01), 1.0, (48, 64)
         from model_registry import Registry
 

@@ -21,13 +21,11 @@ Then BENCHMARKS.md is written from the JSON files, with the ratios and targets.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import datetime as dt
 import json
 import os
 import platform
 import shutil
-import statistics
 import sys
 import tempfile
 import time
@@ -37,12 +35,11 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
 import service_stream as ss  # noqa: E402
-from service_support import drive_frames, jpeg  # noqa: E402
+from support import drive_frames, jpeg  # noqa: E402
 
 RESULTS = REPO / "bench" / "results"
 CACHE = REPO / "artifacts" / "bench-suite"
@@ -190,7 +187,7 @@ def parts(model, bundle: Path, quick: bool) -> dict:
 
 
 def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
-    from service_support import Server
+    from support import Server
 
     n = 100 if quick else 200
     per = SEQ_LEN + (8 if quick else 16)
@@ -342,7 +339,7 @@ def _rgb(data: bytes, m):
 def registry_figures(bundle: Path, quick: bool) -> dict:
     import registry as rb
     from model_registry import Registry
-    from service_support import pack
+    from support import pack_bundle as pack
 
     from strm.runtime import Runtime
 

@@ -2,7 +2,8 @@
 # Multi-stage build of the strm service. Build from the repository root:
 #   docker build -f deploy/Dockerfile --target serve -t strm:latest .
 #   docker build -f deploy/Dockerfile --target train -t strm-train:latest .   # adds torch, for training jobs
-# The serving image carries no torch (the base dependencies never pull it; the build checks),
+# The serving image carries no torch, matplotlib, rasterio or h5py (the base dependencies never pull
+# them: they are the [data] and [train] extras; the build checks),
 # runs as an unprivileged user and reports its health from /healthz.
 ARG PYTHON_VERSION=3.11
 
@@ -15,10 +16,19 @@ COPY pyproject.toml README.md ./
 COPY strm strm
 COPY model_registry model_registry
 COPY service service
+COPY strm_cli strm_cli
+COPY clients/python clients/python
 COPY protos protos
-RUN /opt/strm/bin/pip install . \
- && cd / && STRM_PROTOS_DIR=/src/protos /opt/strm/bin/python -m service.protos \
- && ! /opt/strm/bin/python -c "import torch" 2>/dev/null
+# ./protos (strm-protos) generates the wire contract's Python code while it builds: grpcio-tools is a
+# build requirement there and never lands in the virtualenv (checked, like torch).
+RUN /opt/strm/bin/pip install ./protos ./clients/python . \
+ && cd / && /opt/strm/bin/python -c "import strm_protos.localizer_pb2_grpc, strm_protos.model_registry_pb2_grpc" \
+ && ! /opt/strm/bin/python -c "import torch" 2>/dev/null \
+ && ! /opt/strm/bin/python -c "import matplotlib" 2>/dev/null \
+ && ! /opt/strm/bin/python -c "import rasterio" 2>/dev/null \
+ && ! /opt/strm/bin/python -c "import h5py" 2>/dev/null \
+ && /opt/strm/bin/strm --help >/dev/null \
+ && ! /opt/strm/bin/python -c "import grpc_tools" 2>/dev/null
 
 # ---------------------------------------------------------------- serve: the runtime image
 FROM python:${PYTHON_VERSION}-slim AS serve
@@ -26,10 +36,8 @@ RUN groupadd --system --gid 10001 strm \
  && useradd --system --uid 10001 --gid strm --home-dir /var/lib/strm --create-home strm \
  && mkdir -p /var/lib/strm/registry && chown -R strm:strm /var/lib/strm
 COPY --from=build /opt/strm /opt/strm
-COPY protos /opt/strm/protos
 ENV PATH=/opt/strm/bin:$PATH \
     PYTHONUNBUFFERED=1 \
-    STRM_PROTOS_DIR=/opt/strm/protos \
     STRM_REGISTRY_ROOT=/var/lib/strm/registry \
     STRM_REST_PORT=8080 \
     STRM_GRPC_PORT=50051
@@ -43,9 +51,12 @@ STOPSIGNAL SIGTERM
 ENTRYPOINT ["strm"]
 CMD ["serve"]
 
-# ---------------------------------------------------------------- train: serve + torch (the [train] extra's pin)
+# ---------------------------------------------------------------- train: serve + the [train] extra (data + torch)
 FROM serve AS train
 USER root
-RUN /opt/strm/bin/pip install --no-cache-dir "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
+COPY --from=build /src /tmp/strm-src
+RUN /opt/strm/bin/pip install --no-cache-dir "/tmp/strm-src[data]" \
+ && /opt/strm/bin/pip install --no-cache-dir "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu \
+ && rm -rf /tmp/strm-src
 USER 10001:10001
 CMD ["train", "--help"]

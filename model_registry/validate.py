@@ -51,12 +51,6 @@ class UploadLimits(NamedTuple):
     max_manifest_depth: int = 32  # how deep manifest.json may nest objects and arrays
 
 
-class ValidBundle(NamedTuple):
-    dir: Path  # the staging directory, holding exactly the manifest and the files it lists
-    manifest: BundleManifest
-    manifest_sha256: str  # of manifest.json as uploaded, byte for byte
-
-
 # --------------------------------------------------------------------------- receiving
 
 
@@ -671,18 +665,10 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     return Inspection(bundle, manifest, sha256_bytes(raw), reasons)
 
 
-def validate_staged(bundle: Path, limits: UploadLimits, test_inference: bool = True) -> ValidBundle:
-    """inspect_staged, raising ValidationFailed with every reason."""
-    found = inspect_staged(bundle, limits, test_inference)
-    if found.reasons or found.manifest is None:
-        raise ValidationFailed(found.reasons, subject=found.manifest.ref if found.manifest else "bundle")
-    return ValidBundle(bundle, found.manifest, found.manifest_sha256)
-
-
 __all__ = [
-    "UploadLimits", "ValidBundle", "check_files", "check_graph", "check_inference", "check_latent_map", "check_manifest",
+    "UploadLimits", "check_files", "check_graph", "check_inference", "check_latent_map", "check_manifest",
     "check_tracker",
     "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "json_depth",
     "manifest_bounds_problem", "member_problem", "random_inputs",
-    "receive_stream", "validate_staged",
+    "receive_stream",
 ]

@@ -21,13 +21,14 @@ from grpc_reflection.v1alpha import reflection
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
-from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
+from service.core import LocalizationCore
 from service.errors import NotReady, SessionBusy, StreamIdle, codes_of
+from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
-from service.protos import localizer_pb2 as lpb
-from service.protos import localizer_pb2_grpc as lgrpc
-from service.protos import model_registry_pb2 as rpb
-from service.protos import model_registry_pb2_grpc as rgrpc
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2_grpc as lgrpc
+from strm_protos import model_registry_pb2 as rpb
+from strm_protos import model_registry_pb2_grpc as rgrpc
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST
 from strm import errors as E
 

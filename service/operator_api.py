@@ -25,8 +25,9 @@ from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from service.auth import LOCALIZE, Authenticator, Principal
-from service.core import LocalizationCore, SessionSpec
+from service.core import LocalizationCore
 from service.errors import RequestTooLarge
+from service.frames import SessionSpec
 from service.rest_api import SessionId
 from service.rest_auth import need as need_scope
 from service.sessions import GMP_NEVER

@@ -20,8 +20,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
-from service.core import FrameIn, FrameOut, LocalizationCore, SessionSpec
-from service.errors import OK_CODES, Unauthenticated, codes_of
+from service.core import LocalizationCore
+from service.errors import OK_CODES, RPC_CODE, RequestTooLarge, Unauthenticated, codes_of
+from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
@@ -38,7 +39,9 @@ def finite_or_none(x: float) -> float | None:
 
 
 def error_body(exc: BaseException) -> dict:
-    body = {"error": type(exc).__name__, "message": str(exc)}
+    """The JSON of an error answer; `rpc`/`rpc_code` say what gRPC answers for the same error."""
+    codes = codes_of(exc)
+    body = {"error": type(exc).__name__, "message": str(exc), "rpc": codes.rpc, "rpc_code": codes.rpc_code}
     for attr in ("reasons", "lat", "lon", "ref", "scope", "session_id", "retry_after_s", "model", "stage"):
         if hasattr(exc, attr):
             value = getattr(exc, attr)
@@ -190,7 +193,8 @@ class BodyLimit:
 
     @staticmethod
     async def _reject(send, limit: int, close: bool = False):
-        body = JSONResponse({"error": "PayloadTooLarge", "message": f"request body exceeds {limit} bytes"}).body
+        body = JSONResponse(error_body(RequestTooLarge(f"request body exceeds {limit} bytes"))
+                            | {"error": "PayloadTooLarge"}).body
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
         if close:
             headers.append((b"connection", b"close"))
@@ -206,6 +210,8 @@ class ErrorBody(BaseModel):
     errors, one reason per problem (some errors add fields of their own, e.g. `scope`, `lat`)."""
     error: str
     message: str
+    rpc: str | None = Field(None, description="the google.rpc.Code name gRPC answers for the same error")
+    rpc_code: int | None = Field(None, description="its number")
     reasons: list[str] | None = None
 
 
@@ -256,8 +262,9 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     async def _bad_request(request: Request, exc: RequestValidationError):
         # The same body as ValidationFailed: a message a person can read, one reason per field.
         reasons = [f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
-        return JSONResponse({"error": "ValidationFailed", "message": "invalid request: " + "; ".join(reasons)[:2000],
-                             "reasons": reasons}, status_code=422)
+        failed = E.ValidationFailed(reasons, subject="request")
+        return JSONResponse(error_body(failed) | {"message": "invalid request: " + "; ".join(reasons)[:2000]},
+                            status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
@@ -268,8 +275,11 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         if exc.status_code == 405:
             message = f"{request.method} is not allowed on {request.url.path}"
             headers["allow"] = ", ".join(allowed_methods(app, request.scope))
-        return JSONResponse({"error": type(exc).__name__, "message": message}, status_code=exc.status_code,
-                            headers=headers or None)
+        body = {"error": type(exc).__name__, "message": message}
+        rpc = {404: "NOT_FOUND", 405: "UNIMPLEMENTED"}.get(exc.status_code)  # what gRPC says for no such route
+        if rpc:
+            body |= {"rpc": rpc, "rpc_code": RPC_CODE[rpc]}
+        return JSONResponse(body, status_code=exc.status_code, headers=headers or None)
 
     @app.middleware("http")
     async def _count(request: Request, call_next):

@@ -54,22 +54,22 @@ class _LingeringTransport:
     lose the answer; reading the whole body is what AuthFirst is there to avoid."""
 
     def __init__(self, transport, protocol: "_HeaderTimeoutH11"):
-        self._transport, self._protocol = transport, protocol
+        self.inner, self._protocol = transport, protocol
 
     def __getattr__(self, name):
-        return getattr(self._transport, name)
+        return getattr(self.inner, name)
 
     def close(self) -> None:
         p = self._protocol
-        if p.lingering or self._transport.is_closing():
+        if p.lingering or self.inner.is_closing():
             return
-        if p.conn.their_state is not h11.SEND_BODY or not self._transport.can_write_eof():
-            self._transport.close()
+        if p.conn.their_state is not h11.SEND_BODY or not self.inner.can_write_eof():
+            self.inner.close()
             return
         p.lingering, p.linger_left = True, LINGER_BYTES
-        self._transport.write_eof()
-        self._transport.resume_reading()
-        p.loop.call_later(LINGER_S, self._transport.close)
+        self.inner.write_eof()
+        self.inner.resume_reading()
+        p.loop.call_later(LINGER_S, self.inner.close)
 
 
 class _HeaderTimeoutH11(H11Protocol):
@@ -91,7 +91,7 @@ class _HeaderTimeoutH11(H11Protocol):
         if self.lingering:  # the answer is out; drop what the client still sends, up to a bound
             self.linger_left -= len(data)
             if self.linger_left <= 0:
-                self.transport._transport.close()
+                self.transport.inner.close()
             return
         super().data_received(data)
         waiting_for_head = self.conn.their_state is h11.IDLE
@@ -107,7 +107,7 @@ class _HeaderTimeoutH11(H11Protocol):
 
     def eof_received(self) -> bool | None:
         if self.lingering:  # the client has sent all it will: done lingering
-            self.transport._transport.close()
+            self.transport.inner.close()
         return super().eof_received()
 
     def _cancel_header_timer(self) -> None:

@@ -578,11 +578,6 @@ class RedisSessionStore:
         self.redis.close()
 
 
-def window_buffer_bound(seq_len: int, latent_dim: int) -> int:
-    """WindowBuffer.max_nbytes for the default max_entries, without building one."""
-    return WindowBuffer(seq_len, 1.0, latent_dim).max_nbytes
-
-
 __all__ = [
     "GMP_EVERY_N", "GMP_NEVER", "GMP_ON_REQUEST", "MemorySessionStore", "RecentFrames", "RedisSessionStore",
     "SessionState", "SessionStore", "check_session_id", "new_owner", "new_session_id",

@@ -1,7 +1,7 @@
 """Recent fixes of this replica's sessions, for the operator page (`GET /v1/tracks`).
 
-A bounded, in-memory observer of the core: after each processed batch the core hands it the
-jobs, and it keeps, per recently active stored session (ephemeral unary calls are skipped), the
+A bounded, in-memory observer of the frame pipeline: after each batch the pipeline hands it the
+fixes of stored sessions (`TrackedFix`), and it keeps, per recently active stored session (ephemeral unary calls are skipped), the
 last `max_points` fixes, a small JPEG of the latest frame (at most one per `thumb_every_s`) and
 the latest `strm.runtime` Fix, whose latent lets the page ask for the GMP reconstruction on
 demand. Only `max_sessions` sessions are kept (least recently active dropped). It is per
@@ -20,9 +20,23 @@ import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
 
 from service import images
+
+if TYPE_CHECKING:
+    from service.frames import FrameOut
+
+
+class TrackedFix(NamedTuple):
+    """One answered frame of a stored session, as the operator page shows it."""
+
+    out: "FrameOut"
+    principal: str | None  # the session's owner
+    handoffs: int  # the session's handoffs so far
+    rgb: np.ndarray | None  # the decoded frame, for the thumbnail
 
 
 @dataclass
@@ -57,26 +71,23 @@ class TrackLog:
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self._lock = threading.Lock()
 
-    def record(self, jobs) -> None:
-        """Called by the core's worker after a batch: every job with a fix of a stored session."""
+    def record(self, fixes: list[TrackedFix]) -> None:
+        """Called by the pipeline after a batch, with the answers of stored sessions; errors are skipped."""
         now = time.time()
-        for job in jobs:
-            out = getattr(job, "out", None)
-            state = job.att.state
-            if out is None or out.fix is None or state.ephemeral:
+        for out, principal, handoffs, rgb in fixes:
+            if out.fix is None:
                 continue
             with self._lock:
-                tr = self._tracks.pop(out.session_id, None) or Track(out.session_id, state.principal,
+                tr = self._tracks.pop(out.session_id, None) or Track(out.session_id, principal,
                                                                       points=deque(maxlen=self.max_points))
                 self._tracks[out.session_id] = tr
                 while len(self._tracks) > self.max_sessions:
                     self._tracks.popitem(last=False)
             f = out.fix
             tr.points.append((float(f.t), float(f.lat), float(f.lon), float(f.h_acc_m)))
-            tr.model, tr.frames, tr.handoffs, tr.updated_at, tr.last_fix = out.model, tr.frames + 1, state.handoffs, now, f
+            tr.model, tr.frames, tr.handoffs, tr.updated_at, tr.last_fix = out.model, tr.frames + 1, handoffs, now, f
             if out.gmp is not None:
                 tr.gmp = (out.gmp.data, out.gmp.format, float(f.t))
-            rgb = getattr(job, "rgb", None)
             if rgb is not None and now - tr.thumb_wall >= self.thumb_every_s:
                 tr.frame_jpeg = images.encode(images.shrink(rgb, self.thumb_px), images.JPEG, 85)
                 tr.frame_t, tr.thumb_wall = float(f.t), now

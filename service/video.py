@@ -21,8 +21,8 @@ from typing import Iterator
 import cv2
 
 from service import images
-from service.core import FrameIn
 from service.errors import RequestTooLarge
+from service.frames import FrameIn
 from strm.errors import InvalidFrame
 
 _MJPG = {b"MJPG", b"mjpg", b"AVRn", b"LJPG", b"JPGL", b"dmb1"}

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 
 from strm.evaluate import (
-    DEFAULT_T_MAX_M, ModelRun, Summary, environment_diagonal_m, lpc_curve, pooled, pooled_baseline, summarise,
+    DEFAULT_T_MAX_M, ModelRun, environment_diagonal_m, lpc_curve, pooled, pooled_baseline, summarise,
 )
 
 

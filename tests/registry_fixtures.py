@@ -1,4 +1,5 @@
-"""Fixtures and builders for the model registry tests.
+"""Builders for the model registry tests (their fixtures, `bundles`, `redis_prefix` and
+`make_registry`, are in conftest.py).
 
 Two tiny models are exported once per session (with and without a decoder); every other
 bundle is a copy of their graphs under a rewritten manifest, which keeps the suite fast:
@@ -16,9 +17,6 @@ import tarfile
 import uuid
 from pathlib import Path
 from typing import Callable
-
-import pytest
-import redis
 
 from strm.manifest import MANIFEST_NAME, sha256_file
 
@@ -58,11 +56,10 @@ class Bundles:
         (bundle / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2))
 
 
-@pytest.fixture(scope="session")
-def bundles(tmp_path_factory) -> Bundles:
+def make_bundles(root: Path) -> Bundles:
+    """The two bases under `root` (conftest.py's session fixture `bundles` makes them once)."""
     from strm.testing import make_tiny_bundle
 
-    root = tmp_path_factory.mktemp("bundles")
     base = make_tiny_bundle(root / "base", name="base", norm_bbox=NORM, seed=1)
     norecon = make_tiny_bundle(root / "base-norecon", name="base", norm_bbox=NORM, seed=2, with_recon=False)
     return Bundles(base, norecon, root)
@@ -107,41 +104,3 @@ def tree_digest(root: Path) -> str:
 
 def catalog_snapshot(reg) -> list:
     return [(r.ref, r.aliases, r.retired, r.manifest_sha256) for r in reg.list(include_retired=True)]
-
-
-@pytest.fixture
-def redis_prefix():
-    """A Redis key prefix no other test (or suite) uses; its keys are removed afterwards."""
-    client = redis.Redis.from_url(REDIS_URL)
-    try:
-        client.ping()
-    except redis.ConnectionError:
-        pytest.fail("these tests need Redis on 127.0.0.1:6379 (redis-server --port 6379)")
-    prefix = f"strm-test:registry:{uuid.uuid4().hex[:10]}"
-    yield prefix
-    keys = list(client.scan_iter(match=f"{prefix}:*"))
-    if keys:
-        client.delete(*keys)
-    client.close()
-
-
-@pytest.fixture(params=["sqlite", "redis"])
-def make_registry(request, tmp_path):
-    """Factory of registries on one artifact root and one catalog, for both backends."""
-    from model_registry import Registry
-
-    opened = []
-    prefix = request.getfixturevalue("redis_prefix") if request.param == "redis" else None
-
-    def factory(**kwargs):
-        if request.param == "redis":
-            kwargs.setdefault("redis_url", REDIS_URL)
-            kwargs.setdefault("redis_prefix", prefix)
-        reg = Registry(tmp_path / "registry", catalog=request.param, **kwargs)
-        opened.append(reg)
-        return reg
-
-    factory.backend = request.param
-    yield factory
-    for reg in opened:
-        reg.close()

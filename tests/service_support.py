@@ -1,38 +1,32 @@
 """Helpers for the service tests: tiny bundles, a synthetic drive, real server processes.
 
-Servers are real `strm serve` processes on loopback ports they pick themselves (port 0) and
-report through a port file; readiness is /readyz, never a sleep.
+Servers are real `strm serve` processes (service.live.LiveServer) on loopback ports they pick
+themselves (port 0) and report through a port file; readiness is /readyz, never a sleep. The
+fixtures that start them, and stop them whatever happens, are in conftest.py.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
-import os
-import signal
-import subprocess
 import sys
-import tarfile
-import time
 import uuid
 from pathlib import Path
 
 import cv2
-import httpx
 import numpy as np
 
-from service.auth import hash_key
+from service.live import LiveKeys, LiveServer
+from strm.testing import drive_frames, jpeg  # noqa: F401  (the suite's synthetic drive)
+from strm.testing import pack_bundle as pack  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[1]
 ADMIN_KEY = "test-admin-key-" + uuid.uuid4().hex[:8]
 CLIENT_KEY = "test-client-key-" + uuid.uuid4().hex[:8]
 OTHER_KEY = "test-other-key-" + uuid.uuid4().hex[:8]  # a second tenant: must never see CLIENT_KEY's sessions
-API_KEYS = json.dumps([
-    {"name": "admin", "sha256": hash_key(ADMIN_KEY), "scopes": ["admin"]},
-    {"name": "client", "sha256": hash_key(CLIENT_KEY), "scopes": ["localize"]},
-    {"name": "other", "sha256": hash_key(OTHER_KEY), "scopes": ["localize"]},
-])
+KEYS = LiveKeys(ADMIN_KEY, CLIENT_KEY, OTHER_KEY)  # principals admin, client, other
+API_KEYS = KEYS.settings_json()
+SERVE = [sys.executable, "-m", "strm_cli", "serve"]  # the suite's servers are real `strm serve` processes
 ADMIN = (("authorization", f"Bearer {ADMIN_KEY}"),)
 CLIENT = (("authorization", f"Bearer {CLIENT_KEY}"),)
 OTHER = (("authorization", f"Bearer {OTHER_KEY}"),)
@@ -48,28 +42,6 @@ def make_bundle(out: Path, name: str, norm_bbox, region_bbox, seed: int = 0, ver
 
     return make_tiny_bundle(out, name=name, version=version, norm_bbox=norm_bbox, region_bbox=region_bbox, seed=seed,
                             **{**TINY, **overrides})
-
-
-def pack(bundle: Path) -> bytes:
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
-        for f in sorted(bundle.iterdir()):
-            tf.add(f, arcname=f"bundle/{f.name}")
-    return buf.getvalue()
-
-
-def drive_frames(n: int, size=(48, 64), seed: int = 0) -> list[np.ndarray]:
-    """A synthetic drive: a textured scene sliding past the camera, one RGB frame per step."""
-    rng = np.random.default_rng(seed)
-    h, w = size
-    world = cv2.GaussianBlur(rng.integers(0, 255, (h, w * 4 + n * 3, 3), dtype=np.uint8), (7, 7), 0)
-    return [np.ascontiguousarray(world[:, 3 * i: 3 * i + w]) for i in range(n)]
-
-
-def jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    assert ok
-    return buf.tobytes()
 
 
 def png(rgb: np.ndarray) -> bytes:
@@ -90,93 +62,19 @@ def png_bomb(width: int = 30000, height: int = 30000) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 1024)) + chunk(b"IEND", b"")
 
 
-class Server:
-    """A `strm serve` process. `env` overrides STRM_* settings."""
+class Server(LiveServer):
+    """A `strm serve` process (service.live.LiveServer) with the suite's keys and one OpenMP thread.
+    `env` overrides STRM_* settings."""
 
     def __init__(self, workdir: Path, registry_root: Path, env: dict | None = None, name: str = "srv"):
-        self.workdir = Path(workdir)
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        self.port_file = self.workdir / f"{name}-{uuid.uuid4().hex[:6]}.ports.json"
-        self.log_path = self.workdir / f"{name}.log"
-        self.env = {
-            **os.environ,
-            "STRM_HOST": "127.0.0.1",
-            "STRM_REST_PORT": "0",
-            "STRM_GRPC_PORT": "0",
-            "STRM_REGISTRY_ROOT": str(registry_root),
-            "STRM_API_KEYS": API_KEYS,
-            "STRM_SHUTDOWN_GRACE_S": "3",
-            "OMP_NUM_THREADS": "1",
-            **(env or {}),
-        }
-        self.proc: subprocess.Popen | None = None
-        self.ports: dict = {}
-
-    def start(self, timeout: float = 60.0) -> "Server":
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([sys.executable, "-m", "strm.cli", "serve", "--port-file", str(self.port_file)],
-                                     cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + timeout
-        while not self.port_file.exists():
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"server did not listen in {timeout} s:\n{self.log()}")
-            time.sleep(0.02)
-        self.ports = json.loads(self.port_file.read_text())
-        self.wait_ready(deadline - time.monotonic())
-        return self
-
-    def wait_ready(self, timeout: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                if httpx.get(f"{self.rest}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"server not ready:\n{self.log()}")
-            time.sleep(0.02)
-
-    @property
-    def rest(self) -> str:
-        return f"http://127.0.0.1:{self.ports['rest']}"
-
-    @property
-    def grpc_target(self) -> str:
-        return f"127.0.0.1:{self.ports['grpc']}"
-
-    def log(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-6000:]
-        except OSError:
-            return ""
-
-    def stop(self, timeout: float = 20.0) -> dict:
-        """SIGTERM, wait, and return the exit report from the port file."""
-        if self.proc and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-                raise
-        self._log.close()
-        return json.loads(self.port_file.read_text())
-
-    def kill(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self._log.close()
+        super().__init__(workdir, registry_root, env={"OMP_NUM_THREADS": "1", **(env or {})}, keys=KEYS, name=name,
+                         command=SERVE, cwd=REPO)
 
 
 def grpc_stubs(target: str):
     import grpc
 
-    from service.protos import localizer_pb2_grpc, model_registry_pb2_grpc
+    from strm_protos import localizer_pb2_grpc, model_registry_pb2_grpc
 
     channel = grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 64 << 20),
                                                      ("grpc.max_send_message_length", 64 << 20)])
@@ -184,7 +82,7 @@ def grpc_stubs(target: str):
 
 
 def upload_grpc(registry_stub, blob: bytes, aliases=(), metadata=ADMIN, chunk: int = 64 << 10):
-    from service.protos import model_registry_pb2 as rpb
+    from strm_protos import model_registry_pb2 as rpb
 
     def gen():
         yield rpb.UploadModelRequest(metadata=rpb.UploadModelMetadata(aliases=list(aliases)))
@@ -197,7 +95,7 @@ def upload_grpc(registry_stub, blob: bytes, aliases=(), metadata=ADMIN, chunk: i
 def frame_msg(data: bytes, t: float, seq: int, **kw):
     from google.protobuf import timestamp_pb2
 
-    from service.protos import localizer_pb2 as lpb
+    from strm_protos import localizer_pb2 as lpb
 
     sec = int(t)
     return lpb.Frame(data=data, capture_time=timestamp_pb2.Timestamp(seconds=sec, nanos=int(round((t - sec) * 1e9))),

@@ -9,11 +9,12 @@ import subprocess
 import sys
 
 import cv2
+import grpc
 import numpy as np
 import pytest
 
 from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, Server, drive_frames, jpeg, make_bundle, offline_fixes
-from strm_client import Client, FrameResult, Model, RestClient, RestError
+from strm_client import Client, FrameResult, Model, RestClient, RestError, code_of
 from strm_client.aio import AsyncClient
 from strm_client.rest import AsyncRestClient
 
@@ -115,7 +116,7 @@ def test_strm_stream_writes_gpx_and_geojson(served, uploaded, tmp_path):
 
     srv, _, _ = served
     video = _video(tmp_path / "drive.mp4")
-    out = subprocess.run([sys.executable, "-m", "strm.cli", "stream", str(video), "--server", srv.grpc_target,
+    out = subprocess.run([sys.executable, "-m", "strm_cli", "stream", str(video), "--server", srv.grpc_target,
                           "--prior", "48.01,11.01", "--every-s", "1", "--api-key", CLIENT_KEY, "--start-time", "1700000000",
                           "--gpx", str(tmp_path / "t.gpx"), "--geojson", str(tmp_path / "t.json")],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
@@ -137,12 +138,57 @@ def test_strm_localize_over_rest(served, uploaded, tmp_path):
         p = tmp_path / f"f{i}.jpg"
         p.write_bytes(jpeg(rgb))
         paths.append(str(p))
-    out = subprocess.run([sys.executable, "-m", "strm.cli", "localize", *paths, "--server", srv.rest,
+    out = subprocess.run([sys.executable, "-m", "strm_cli", "localize", *paths, "--server", srv.rest,
                           "--api-key", CLIENT_KEY, "--json"], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert out.returncode == 0, out.stdout + out.stderr
     rows = [json.loads(line) for line in out.stdout.splitlines()]
     assert [r["sequence"] for r in rows] == [1, 2, 3, 4, 5] and all(r["fix"] for r in rows)
     assert [r["capture_time"] for r in rows] == [0.0, 1.0, 2.0, 3.0, 4.0]
-    bad = subprocess.run([sys.executable, "-m", "strm.cli", "localize", *paths, "--server", srv.rest,
+    bad = subprocess.run([sys.executable, "-m", "strm_cli", "localize", *paths, "--server", srv.rest,
                           "--api-key", "wrong-key"], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert bad.returncode == 1 and "401" in bad.stdout
+
+
+def test_async_client_moves_aliases_deletes_models_and_waits_ready(served, uploaded):
+    """AsyncClient's set_alias, delete_model and wait_ready (the sync Client's, from the one core)."""
+    srv, _, work = served
+    v2 = make_bundle(work / "west-v2", "west", NORM, WEST, seed=96, version=2)
+
+    async def go():
+        async with AsyncClient(srv.grpc_target, api_key=ADMIN_KEY) as admin:
+            assert await admin.wait_ready(timeout_s=30) is None
+            model = await admin.upload_model(v2)
+            try:
+                moved = await admin.set_alias("west", "production", model.version)
+                assert isinstance(moved, Model) and moved.ref == model.ref and "production" in moved.aliases
+                assert (await admin.get_model("west@production")).ref == model.ref
+                back = await admin.set_alias("west", "production", uploaded.version)
+                assert back.ref == uploaded.ref
+            finally:
+                assert await admin.delete_model(model.ref) is None
+            with pytest.raises(grpc.RpcError) as gone:
+                await admin.get_model(model.ref)
+            return model, [m.ref for m in await admin.list_models()], gone.value
+
+    model, refs, gone = asyncio.run(go())
+    assert model.ref == "west@2" and refs == ["west@1"]
+    assert gone.code() == grpc.StatusCode.NOT_FOUND and code_of(gone) == 5
+    with Client(srv.grpc_target, api_key=CLIENT_KEY) as client:
+        assert client.get_model("west@production").ref == "west@1"
+        with pytest.raises(grpc.RpcError) as denied:  # the localize scope cannot move aliases
+            client.set_alias("west", "production", 1)
+    assert denied.value.code() == grpc.StatusCode.PERMISSION_DENIED
+
+
+def test_wait_ready_gives_up_alike_in_both_clients():
+    """Nothing listens on port 9: both clients raise the same grpc error once timeout_s is spent."""
+    with Client("127.0.0.1:9") as client, pytest.raises(grpc.RpcError) as sync_err:
+        client.wait_ready(timeout_s=0.5)
+
+    async def go():
+        async with AsyncClient("127.0.0.1:9") as client:
+            await client.wait_ready(timeout_s=0.5)
+
+    with pytest.raises(grpc.RpcError) as async_err:
+        asyncio.run(go())
+    assert sync_err.value.code() == async_err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED

@@ -7,6 +7,7 @@ import json
 import h5py
 import numpy as np
 import pytest
+from pyproj import Geod
 from _data_fixtures import CENTRE, T0, make_drive, make_region, offset, straight_track
 
 from strm.data.dataset import open_dataset
@@ -50,7 +51,8 @@ def test_build_layout_sync_and_filter(tmp_path, region):
         red = ds.fpp(np.arange(len(ds)))[:, :, :, 0].mean(axis=(1, 2))
         np.testing.assert_allclose(red, (idx * 7) % 256, atol=6)
         # Phone: 3 m east of RTK, for both CSV and GPX.
-        east = (ds.phone_lon - ds.lon) * 111_320 * np.cos(np.radians(ds.lat))
+        azimuth, _, dist = Geod(ellps="WGS84").inv(ds.lon, ds.lat, ds.phone_lon, ds.phone_lat)
+        east = dist * np.sin(np.radians(azimuth))
         np.testing.assert_allclose(east, 3.0, atol=0.05)
         assert set(ds.drive.tolist()) == {0, 1} and np.all(np.diff(ds.drive) >= 0)
         # Frames of a drive are 1 s apart (every second frame of a 2 fps video).

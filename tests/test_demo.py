@@ -14,14 +14,14 @@ import sys
 import time
 from pathlib import Path
 
-from strm.demo import DemoConfig
+from strm_cli.demo import DemoConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _demo(cache: Path, *extra) -> tuple[str, float]:
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "strm.cli", "demo", "--quick", "--cache-dir", str(cache), *extra],
+    out = subprocess.run([sys.executable, "-m", "strm_cli", "demo", "--quick", "--cache-dir", str(cache), *extra],
                          capture_output=True, text=True, timeout=600, cwd=REPO, env={"COLUMNS": "200", **_env()})
     assert out.returncode == 0, f"{out.stdout[-4000:]}\n{out.stderr[-4000:]}"
     return out.stdout, time.perf_counter() - t0

@@ -21,8 +21,7 @@ K8S = DEPLOY / "k8s"
 FIELDS = {f"STRM_{name.upper()}" for name in ServiceSettings.model_fields}
 DEFAULTS = ServiceSettings.model_fields
 # Env names the manifests may set besides the settings: not ours, on purpose.
-OTHER_ENV = {"OMP_NUM_THREADS", "PYTHONUNBUFFERED", "PATH",
-             "STRM_PROTOS_DIR"}  # read by service.protos (where the .proto files are), not a setting
+OTHER_ENV = {"OMP_NUM_THREADS", "PYTHONUNBUFFERED", "PATH"}
 PLACEHOLDER_KEYS = json.dumps([{"name": "t", "sha256": "0" * 64, "scopes": ["admin"]}])
 
 
@@ -222,6 +221,8 @@ def test_dockerfile_is_multistage_non_root_torch_free_with_a_healthcheck():
     serve, build = stages["serve"], stages["build"]
     assert "torch" not in serve.lower() and "[train" not in build + serve
     assert 'import torch"' in build  # the build proves torch is absent from the serving virtualenv
+    for extra_only in ("matplotlib", "rasterio", "h5py"):  # ... and the data extra's libraries
+        assert f'! /opt/strm/bin/python -c "import {extra_only}"' in build, extra_only
     users = re.findall(r"^USER\s+(\S+)", serve, re.M)
     assert users and users[-1].split(":")[0] not in ("0", "root")
     assert re.search(r"^HEALTHCHECK .*", serve, re.M) and "/healthz" in serve and "/healthz" in rest_routes()
@@ -230,7 +231,10 @@ def test_dockerfile_is_multistage_non_root_torch_free_with_a_healthcheck():
     assert set(env) <= FIELDS | OTHER_ENV
     assert exposed == {int(env.get("STRM_REST_PORT", DEFAULTS["rest_port"].default)),
                        int(env.get("STRM_GRPC_PORT", DEFAULTS["grpc_port"].default))}
-    assert "STRM_PROTOS_DIR" in serve  # generated code is built from the shipped .proto files
+    # the wire contract's code is generated once, by building ./protos (strm-protos); grpcio-tools is a
+    # build requirement there and the build proves it is absent from the serving virtualenv
+    assert re.search(r"pip install [^\n]*\./protos\b", build)
+    assert 'import grpc_tools"' in build and "STRM_PROTOS_DIR" not in text and "service.protos" not in text
 
 
 @pytest.mark.parametrize("bad", ["STRM_GRPC_PROT", "STRM_SESION_BACKEND"])

@@ -154,7 +154,7 @@ def test_runtime_never_imports_torch(tmp_path):
 
 
 def test_cli_help_lists_subcommands():
-    out = subprocess.run([sys.executable, "-m", "strm.cli", "--help"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-m", "strm_cli", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0
     for command in ("export", "smoke"):
         assert command in out.stdout

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 import redis
 
-from service.protos import localizer_pb2 as lpb
-from service.protos import localizer_pb2_grpc
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2_grpc
 from service_support import (CLIENT, CLIENT_KEY, OTHER, OTHER_KEY, WEST, Server, bright, drive_frames, jpeg,
                              make_bundle, poison_encoder, strict_json)
 

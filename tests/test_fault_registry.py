@@ -24,8 +24,8 @@ import grpc
 import httpx
 import pytest
 
-from service.protos import localizer_pb2 as lpb
-from service.protos import model_registry_pb2 as rpb
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import model_registry_pb2 as rpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
                              make_bundle, pack, upload_grpc)
 

@@ -14,9 +14,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.protos import localizer_pb2 as lpb
-from service.protos import model_registry_pb2 as rpb
-from service_support import (ADMIN, CLIENT, OTHER, WEST, Server, drive_frames, frame_msg, jpeg, make_bundle, pack, png_bomb,
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import model_registry_pb2 as rpb
+from service_support import (ADMIN, CLIENT, OTHER, WEST, drive_frames, frame_msg, jpeg, make_bundle, pack, png_bomb,
                              upload_grpc)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
@@ -30,22 +30,16 @@ FUZZ = settings(max_examples=40, deadline=None, database=None, derandomize=True,
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("fuzz-grpc")
-    srv = Server(work, work / "registry", env={
-        "STRM_MAX_MESSAGE_BYTES": str(MAX_MESSAGE), "STRM_MAX_FRAME_BYTES": str(MAX_FRAME),
-        "STRM_MAX_UPLOAD_BYTES": str(MAX_UPLOAD), "STRM_MAX_FRAMES_PER_REQUEST": "8", "STRM_MAX_SESSIONS": "1000",
-    }).start()
-    yield srv
-    report = srv.stop()
-    assert report["torch_imported"] is False
+def server_env():  # of conftest.py's `server`
+    return {"STRM_MAX_MESSAGE_BYTES": str(MAX_MESSAGE), "STRM_MAX_FRAME_BYTES": str(MAX_FRAME),
+            "STRM_MAX_UPLOAD_BYTES": str(MAX_UPLOAD), "STRM_MAX_FRAMES_PER_REQUEST": "8", "STRM_MAX_SESSIONS": "1000"}
 
 
 @pytest.fixture(scope="module")
 def channel(server, tmp_path_factory):
     ch = grpc.insecure_channel(server.grpc_target, options=[("grpc.max_send_message_length", 64 << 20),
                                                             ("grpc.max_receive_message_length", 64 << 20)])
-    from service.protos import model_registry_pb2_grpc
+    from strm_protos import model_registry_pb2_grpc
 
     bundle = make_bundle(tmp_path_factory.mktemp("fuzz-grpc-bundle") / "west", "west", NORM, WEST, seed=2)
     upload_grpc(model_registry_pb2_grpc.ModelRegistryStub(ch), pack(bundle), aliases=["production"])
@@ -55,14 +49,14 @@ def channel(server, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def loc(channel):
-    from service.protos import localizer_pb2_grpc
+    from strm_protos import localizer_pb2_grpc
 
     return localizer_pb2_grpc.LocalizerStub(channel)
 
 
 @pytest.fixture(scope="module")
 def reg(channel):
-    from service.protos import model_registry_pb2_grpc
+    from strm_protos import model_registry_pb2_grpc
 
     return model_registry_pb2_grpc.ModelRegistryStub(channel)
 

@@ -14,7 +14,7 @@ import schemathesis
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from service_support import (ADMIN_KEY, CLIENT_KEY, OTHER_KEY, WEST, Server, drive_frames, jpeg, make_bundle, pack,
+from service_support import (ADMIN_KEY, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, jpeg, make_bundle, pack,
                              strict_json)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
@@ -23,16 +23,18 @@ EXAMPLES = 25  # per operation; about 14 operations
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("fuzz-rest")
-    srv = Server(work, work / "registry", env={"STRM_MAX_SESSIONS": "50", "STRM_MAX_UPLOAD_BYTES": str(4 << 20)}).start()
-    bundle = make_bundle(work / "west", "west", NORM, WEST, seed=1)
-    r = httpx.post(f"{srv.rest}/v1/models", headers=A, files={"bundle": ("b.tar.gz", pack(bundle), "application/gzip")},
+def server_env():  # of conftest.py's `server`
+    return {"STRM_MAX_SESSIONS": "50", "STRM_MAX_UPLOAD_BYTES": str(4 << 20)}
+
+
+@pytest.fixture(scope="module")
+def server(server):
+    """conftest.py's `server`, with west@1 (alias production) uploaded."""
+    bundle = make_bundle(server.workdir / "west", "west", NORM, WEST, seed=1)
+    r = httpx.post(f"{server.rest}/v1/models", headers=A, files={"bundle": ("b.tar.gz", pack(bundle), "application/gzip")},
                    data={"aliases": "production"}, timeout=60)
     assert r.status_code == 201, r.text
-    yield srv
-    report = srv.stop()
-    assert report["torch_imported"] is False
+    return server
 
 
 def check_answer(case, response) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from model_registry import Registry
-from registry_fixtures import CITY, bundles  # noqa: F401
+from registry_fixtures import CITY
 from strm.errors import BundleError, ValidationFailed
 from strm.manifest import MANIFEST_NAME, MapSettings, read_manifest
 from strm.map_builder import attach_latent_map
@@ -163,7 +163,7 @@ def test_a_bad_map_file_is_refused_with_the_reason(tmp_path, case, words):
 # ----------------------------------------------------------------------------- in a bundle and a stream
 
 
-def _mapped_bundle(bundles, tmp_path, frames_rgb, lat, lon, **params):  # noqa: F811
+def _mapped_bundle(bundles, tmp_path, frames_rgb, lat, lon, **params):
     bundle = bundles.make("mapped", 1, CITY, dest=tmp_path / "mapped")
     rt = Runtime(bundle)
     mu = rt.encode_frames(list(frames_rgb))
@@ -171,7 +171,7 @@ def _mapped_bundle(bundles, tmp_path, frames_rgb, lat, lon, **params):  # noqa: 
     return bundle
 
 
-def test_a_mapped_frame_streams_to_its_mapped_position(bundles, tmp_path):  # noqa: F811
+def test_a_mapped_frame_streams_to_its_mapped_position(bundles, tmp_path):
     rng = np.random.default_rng(5)
     frames = rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
     # Mapped positions around the box's centre; the gate is wide enough for an untrained head.
@@ -194,7 +194,7 @@ def test_a_mapped_frame_streams_to_its_mapped_position(bundles, tmp_path):  # no
         assert rt.to_latlon(np.array(fix.norm))[0] == pytest.approx(fix.lat, abs=1e-9)
 
 
-def test_batched_fixes_are_refined_as_one_stream_would_be(bundles, tmp_path):  # noqa: F811
+def test_batched_fixes_are_refined_as_one_stream_would_be(bundles, tmp_path):
     # The service's micro-batcher calls fixes_for_windows over many sessions' windows at once.
     from strm.runtime.stream import fixes_for_windows, new_buffer
 
@@ -217,7 +217,7 @@ def test_batched_fixes_are_refined_as_one_stream_would_be(bundles, tmp_path):  #
             assert (fix.lat, fix.lon, fix.h_acc_m) == pytest.approx((one.lat, one.lon, one.h_acc_m), abs=1e-9)
 
 
-def test_runtime_refuses_a_bundle_whose_map_was_swapped(bundles, tmp_path):  # noqa: F811
+def test_runtime_refuses_a_bundle_whose_map_was_swapped(bundles, tmp_path):
     frames = np.random.default_rng(6).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
     bundle = _mapped_bundle(bundles, tmp_path, frames, np.full(4, 48.25), np.full(4, 11.4))
     LatentMap(np.ones((4, read_manifest(bundle).latent_dim)), np.full(4, 48.3), np.full(4, 11.4)).save(
@@ -226,7 +226,7 @@ def test_runtime_refuses_a_bundle_whose_map_was_swapped(bundles, tmp_path):  # n
         Runtime(bundle)
 
 
-def test_registry_refuses_an_unreadable_map_and_keeps_nothing(bundles, tmp_path):  # noqa: F811
+def test_registry_refuses_an_unreadable_map_and_keeps_nothing(bundles, tmp_path):
     frames = np.random.default_rng(7).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
     bundle = _mapped_bundle(bundles, tmp_path, frames, np.full(4, 48.25), np.full(4, 11.4))
     buf = io.BytesIO()
@@ -243,7 +243,7 @@ def test_registry_refuses_an_unreadable_map_and_keeps_nothing(bundles, tmp_path)
         reg.close()
 
 
-def test_manifest_must_list_the_map_it_names(bundles, tmp_path):  # noqa: F811
+def test_manifest_must_list_the_map_it_names(bundles, tmp_path):
     frames = np.random.default_rng(8).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
     bundle = _mapped_bundle(bundles, tmp_path, frames, np.full(3, 48.25), np.full(3, 11.4))
     manifest = json.loads((bundle / MANIFEST_NAME).read_text())

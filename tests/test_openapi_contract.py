@@ -12,26 +12,23 @@ from pathlib import Path
 
 import httpx
 
-from service_support import ADMIN_KEY, WEST, Server, make_bundle, pack
+from service_support import ADMIN_KEY, WEST, make_bundle, pack
 
 REPO = Path(__file__).resolve().parents[1]
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 
-def test_schemathesis_with_every_check_finds_nothing(tmp_path):
+def test_schemathesis_with_every_check_finds_nothing(tmp_path, start_server):
     cli = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
     assert cli, "schemathesis is missing from the dev extra"
-    srv = Server(tmp_path, tmp_path / "registry").start()
-    try:
-        r = httpx.post(f"{srv.rest}/v1/models", headers={"authorization": f"Bearer {ADMIN_KEY}"}, timeout=60,
-                       files={"bundle": ("b.tar.gz", pack(make_bundle(tmp_path / "west", "west", NORM, WEST, seed=5)),
-                                         "application/gzip")})
-        assert r.status_code == 201, r.text
-        out = subprocess.run([cli, "run", f"{srv.rest}/openapi.json", "--checks", "all", "--max-examples", "8",
-                              "--workers", "1", "--seed", "20261216", "-H", f"Authorization: Bearer {ADMIN_KEY}"],
-                             cwd=REPO, capture_output=True, text=True, timeout=900)
-        assert out.returncode == 0, out.stdout[-6000:]
-        counts = re.search(r"(\d+) generated, (\d+) passed", out.stdout)
-        assert counts and counts[1] == counts[2] and int(counts[1]) > 300, out.stdout[-2000:]  # every case passed
-    finally:
-        srv.stop()
+    srv = start_server(tmp_path)
+    r = httpx.post(f"{srv.rest}/v1/models", headers={"authorization": f"Bearer {ADMIN_KEY}"}, timeout=60,
+                   files={"bundle": ("b.tar.gz", pack(make_bundle(tmp_path / "west", "west", NORM, WEST, seed=5)),
+                                     "application/gzip")})
+    assert r.status_code == 201, r.text
+    out = subprocess.run([cli, "run", f"{srv.rest}/openapi.json", "--checks", "all", "--max-examples", "8",
+                          "--workers", "1", "--seed", "20261216", "-H", f"Authorization: Bearer {ADMIN_KEY}"],
+                         cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-6000:]
+    counts = re.search(r"(\d+) generated, (\d+) passed", out.stdout)
+    assert counts and counts[1] == counts[2] and int(counts[1]) > 300, out.stdout[-2000:]  # every case passed

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from strm.cli import main as cli
+from strm_cli.main import main as cli
 from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive
 from strm.data.geo import load_base_image

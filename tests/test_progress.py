@@ -28,7 +28,7 @@ def test_a_bar_on_a_terminal_draws_unless_disabled():
 
 
 def test_the_cli_writes_no_redraws_to_a_log(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "strm.cli", "simulate", str(tmp_path / "w"), "--preset", "tiny",
+    out = subprocess.run([sys.executable, "-m", "strm_cli", "simulate", str(tmp_path / "w"), "--preset", "tiny",
                           "--drives", "1", "--duration-s", "20"], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from model_registry import PRODUCTION, Registry
-from registry_fixtures import CITY, CITY_POINT, bundles  # noqa: F401
+from registry_fixtures import CITY, CITY_POINT
 from strm.errors import BundleError
 from strm.manifest import GRAPH_FILES
 
@@ -19,7 +19,7 @@ def model_bytes(rec) -> int:
 
 
 @pytest.fixture
-def three(tmp_path, bundles):  # noqa: F811
+def three(tmp_path, bundles):
     """A registry whose budget holds two of its three (equal-sized) models."""
     probe = Registry(tmp_path / "registry", durable=False)
     recs = [probe.upload(bundles.make(n, 1, CITY)) for n in ("alpha", "beta", "gamma")]
@@ -102,7 +102,7 @@ def test_corrupt_artifact_is_refused_at_load(three):
         reg.warm("beta")
 
 
-def test_alias_switch_warms_the_new_version_first(tmp_path, bundles):  # noqa: F811
+def test_alias_switch_warms_the_new_version_first(tmp_path, bundles):
     reg = Registry(tmp_path / "registry", durable=False)
     reg.upload(bundles.make("munich", 1, CITY), aliases=[PRODUCTION])
     reg.upload(bundles.make("munich", 2, CITY))
@@ -125,7 +125,7 @@ def test_alias_switch_warms_the_new_version_first(tmp_path, bundles):  # noqa: F
     reg.close()
 
 
-def test_alias_does_not_move_to_a_corrupt_version(tmp_path, bundles):  # noqa: F811
+def test_alias_does_not_move_to_a_corrupt_version(tmp_path, bundles):
     reg = Registry(tmp_path / "registry", durable=False)
     reg.upload(bundles.make("munich", 1, CITY), aliases=[PRODUCTION])
     v2 = reg.upload(bundles.make("munich", 2, CITY))

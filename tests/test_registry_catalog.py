@@ -10,10 +10,7 @@ import pytest
 
 from model_registry import LATEST, PRODUCTION, Registry
 from model_registry.versions import NameState, VersionRow, add_version, parse_ref, retire, served_version
-from registry_fixtures import (  # noqa: F401
-    CAMPUS, CAMPUS_POINT, CITY, CITY_POINT, COUNTRY, COUNTRY_POINT, REDIS_URL, bundles, make_registry, redis_prefix,
-    tree_digest,
-)
+from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, CITY_POINT, COUNTRY, COUNTRY_POINT, REDIS_URL
 from strm.errors import ModelNotFound, ValidationFailed, VersionExists
 
 
@@ -26,7 +23,7 @@ def wait_for(predicate, timeout: float = 5.0) -> bool:
     return predicate()
 
 
-def test_versions_aliases_and_refs(make_registry, bundles):  # noqa: F811
+def test_versions_aliases_and_refs(make_registry, bundles):
     reg = make_registry()
     v1 = reg.upload(bundles.make("munich", 1, CITY))
     assert v1.ref == "munich@1" and v1.aliases == (LATEST,) and not v1.retired
@@ -54,7 +51,7 @@ def test_versions_aliases_and_refs(make_registry, bundles):  # noqa: F811
         reg.set_alias("munich", "42", 1)  # an all-digit alias would read as a version
 
 
-def test_immutable_and_monotonic(make_registry, bundles):  # noqa: F811
+def test_immutable_and_monotonic(make_registry, bundles):
     reg = make_registry()
     reg.upload(bundles.make("munich", 5, CITY))
     with pytest.raises(VersionExists, match="different content"):
@@ -67,7 +64,7 @@ def test_immutable_and_monotonic(make_registry, bundles):  # noqa: F811
     assert reg.upload(bundles.make("munich", 6, CITY)).aliases == (LATEST,)
 
 
-def test_retire_and_delete(make_registry, bundles):  # noqa: F811
+def test_retire_and_delete(make_registry, bundles):
     reg = make_registry()
     for v in (1, 2, 3):
         reg.upload(bundles.make("munich", v, CITY))
@@ -98,7 +95,7 @@ def test_retire_and_delete(make_registry, bundles):  # noqa: F811
     assert list(reg.store.objects.rglob("*")) == [p for p in reg.store.objects.rglob("*") if p.is_dir()]
 
 
-def test_resolve_nested_regions_and_served_versions(make_registry, bundles):  # noqa: F811
+def test_resolve_nested_regions_and_served_versions(make_registry, bundles):
     reg = make_registry()
     reg.upload(bundles.make("germany", 1, COUNTRY))
     reg.upload(bundles.make("munich", 1, CITY))
@@ -122,7 +119,7 @@ def test_resolve_nested_regions_and_served_versions(make_registry, bundles):  # 
     assert [r.name for r in reg.resolve(*CAMPUS_POINT)] == ["munich", "germany"]
 
 
-def test_a_restart_sees_the_same_catalog(make_registry, bundles):  # noqa: F811
+def test_a_restart_sees_the_same_catalog(make_registry, bundles):
     reg = make_registry()
     reg.upload(bundles.make("munich", 1, CITY), aliases=[PRODUCTION])
     reg.upload(bundles.make("munich", 2, CITY))
@@ -134,7 +131,7 @@ def test_a_restart_sees_the_same_catalog(make_registry, bundles):  # noqa: F811
     assert [r.ref for r in again.resolve(*CITY_POINT)] == ["munich@1"]
 
 
-def test_on_change_is_called_for_own_changes(make_registry, bundles):  # noqa: F811
+def test_on_change_is_called_for_own_changes(make_registry, bundles):
     seen = []
     reg = make_registry(on_change=seen.append)
     reg.upload(bundles.make("munich", 1, CITY))
@@ -146,7 +143,7 @@ def test_on_change_is_called_for_own_changes(make_registry, bundles):  # noqa: F
         ("retire", "munich", 1, None, True), ("delete", "munich", 1, None, True)]
 
 
-def test_concurrent_uploads_of_one_name_serialise(make_registry, bundles):  # noqa: F811
+def test_concurrent_uploads_of_one_name_serialise(make_registry, bundles):
     regs = [make_registry(), make_registry()]
     dirs = [bundles.make("munich", v, CITY) for v in range(1, 7)]
     errors = []
@@ -173,7 +170,7 @@ def test_concurrent_uploads_of_one_name_serialise(make_registry, bundles):  # no
 # ----------------------------------------------------------------------------- Redis: replicas
 
 
-def test_two_redis_replicas_see_each_other_through_pubsub(tmp_path, bundles, redis_prefix):  # noqa: F811
+def test_two_redis_replicas_see_each_other_through_pubsub(tmp_path, bundles, redis_prefix):
     events_b = []
     got = threading.Event()
 
@@ -206,7 +203,7 @@ def test_two_redis_replicas_see_each_other_through_pubsub(tmp_path, bundles, red
         b.close()
 
 
-def test_a_replica_answers_for_a_model_it_has_not_heard_of_yet(tmp_path, bundles, redis_prefix):  # noqa: F811
+def test_a_replica_answers_for_a_model_it_has_not_heard_of_yet(tmp_path, bundles, redis_prefix):
     a = Registry(tmp_path / "shared", catalog="redis", redis_url=REDIS_URL, redis_prefix=redis_prefix)
     b = Registry(tmp_path / "shared", catalog="redis", redis_url=REDIS_URL, redis_prefix=redis_prefix)
     try:
@@ -219,7 +216,7 @@ def test_a_replica_answers_for_a_model_it_has_not_heard_of_yet(tmp_path, bundles
         b.close()
 
 
-def test_redis_prefixes_isolate_registries(tmp_path, bundles, redis_prefix):  # noqa: F811
+def test_redis_prefixes_isolate_registries(tmp_path, bundles, redis_prefix):
     a = Registry(tmp_path / "a", catalog="redis", redis_url=REDIS_URL, redis_prefix=redis_prefix)
     other = Registry(tmp_path / "b", catalog="redis", redis_url=REDIS_URL, redis_prefix=redis_prefix + "-other")
     try:
@@ -253,7 +250,7 @@ def test_pure_transitions():
     assert parse_ref("a@7") == ("a", 7, None) and parse_ref("a@prod") == ("a", None, "prod")
 
 
-def test_an_older_state_never_overwrites_a_newer_one(make_registry, bundles):  # noqa: F811
+def test_an_older_state_never_overwrites_a_newer_one(make_registry, bundles):
     # the subscriber thread and a local commit may apply states of one name out of order
     reg = make_registry()
     reg.upload(bundles.make("munich", 1, CITY))

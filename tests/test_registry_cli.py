@@ -7,8 +7,8 @@ import json
 import pytest
 
 from model_registry.schema import DOCS_PATH, manifest_schema, schema_text
-from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, bundles, pack  # noqa: F401
-from strm.cli import main
+from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, pack
+from strm_cli.main import main
 
 
 @pytest.fixture
@@ -23,7 +23,7 @@ def cli(tmp_path, capsys):
     return run
 
 
-def test_models_commands_end_to_end(cli, bundles, tmp_path):  # noqa: F811
+def test_models_commands_end_to_end(cli, bundles, tmp_path):
     code, out, _ = cli("upload", str(bundles.make("munich", 1, CITY)), "--alias", "production")
     assert code == 0 and "registered munich@1 (aliases: latest, production)" in out
     code, rec, _ = cli("upload", str(pack(bundles.make("tum", 1, CAMPUS), tmp_path / "tum.tar.gz")), json_out=True)
@@ -61,7 +61,7 @@ def test_models_commands_end_to_end(cli, bundles, tmp_path):  # noqa: F811
     assert code == 0 and set(report) == {"tmp_removed", "bundles_removed", "objects_removed"}
 
 
-def test_rejected_upload_lists_every_reason(cli, bundles):  # noqa: F811
+def test_rejected_upload_lists_every_reason(cli, bundles):
     b = bundles.make("broken", 1, (48.0, 170.0, 48.1, -170.0), edit=lambda m: m.update(latent_dim=8))
     code, _, err = cli("upload", str(b))
     assert code == 1 and "rejected" in err
@@ -74,7 +74,7 @@ def test_published_schema_is_current():
         "docs/bundle-manifest.schema.json is stale: run `strm models schema --out docs/bundle-manifest.schema.json`")
 
 
-def test_schema_describes_every_manifest_field(bundles):  # noqa: F811
+def test_schema_describes_every_manifest_field(bundles):
     schema = manifest_schema()
     manifest = json.loads((bundles.base / "manifest.json").read_text())
     assert set(manifest) <= set(schema["properties"])
@@ -87,7 +87,7 @@ def test_schema_command_prints_it(capsys):
     assert json.loads(capsys.readouterr().out) == manifest_schema()
 
 
-def test_models_and_serve_share_one_default_registry(bundles, tmp_path, monkeypatch, capsys):  # noqa: F811
+def test_models_and_serve_share_one_default_registry(bundles, tmp_path, monkeypatch, capsys):
     # a bundle uploaded with no --registry is what `strm serve`, also given none, loads
     from model_registry import Registry
     from service.settings import ServiceSettings

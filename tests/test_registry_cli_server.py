@@ -1,6 +1,6 @@
 """`strm models --server URL ...`: the registry CLI against a real `strm serve` over loopback.
 
-Every command is a real `python -m strm.cli` process talking REST to the server through
+Every command is a real `python -m strm_cli` process talking REST to the server through
 strm_client; the server's errors (a key without the admin scope, an unknown version) must
 come out as one clear line and a non-zero exit.
 """
@@ -17,18 +17,13 @@ import sys
 import pytest
 from strm_client.rest import AsyncRestClient, RestError
 
-from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, Server, make_bundle, pack
+from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, make_bundle, pack
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 POINT = ("48.01", "11.01")  # inside WEST
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("cli-server")
-    srv = Server(work, work / "registry").start()
-    yield srv
-    srv.stop()
+# `server`: conftest.py's, a `strm serve` on the default settings with an empty registry.
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +44,7 @@ def strm_models(server_url: str, *argv: str, key: str | None = ADMIN_KEY, env_ke
     env = {k: v for k, v in os.environ.items() if k != "STRM_API_KEY"}
     if env_key is not None:
         env["STRM_API_KEY"] = env_key
-    cmd = [sys.executable, "-m", "strm.cli", "models", "--server", server_url, *(["--api-key", key] if key else []),
+    cmd = [sys.executable, "-m", "strm_cli", "models", "--server", server_url, *(["--api-key", key] if key else []),
            *(["--json"] if json_out else []), *argv]
     p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
     out = json.loads(p.stdout) if json_out and p.returncode == 0 else p.stdout

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from model_registry import Registry
-from registry_fixtures import CITY, CITY_POINT, bundles, pack  # noqa: F401
+from registry_fixtures import CITY, CITY_POINT, pack
 from strm.errors import ModelNotFound
 from strm.manifest import MANIFEST_NAME, sha256_file
 
@@ -81,7 +81,7 @@ def assert_store_whole(reg: Registry) -> None:
 
 
 @pytest.mark.parametrize("stage", ["streaming", "validated", "objects", "bundle", "committed"])
-def test_kill_9_during_upload(tmp_path, bundles, stage):  # noqa: F811
+def test_kill_9_during_upload(tmp_path, bundles, stage):
     root = tmp_path / "registry"
     with Registry(root) as reg:
         reg.upload(bundles.make("munich", 1, CITY), aliases=["production"])
@@ -113,7 +113,7 @@ def test_kill_9_during_upload(tmp_path, bundles, stage):  # noqa: F811
         assert_store_whole(reg)
 
 
-def test_gc_removes_an_orphaned_bundle(tmp_path, bundles):  # noqa: F811
+def test_gc_removes_an_orphaned_bundle(tmp_path, bundles):
     root = tmp_path / "registry"
     with Registry(root) as reg:
         reg.upload(bundles.make("munich", 1, CITY))

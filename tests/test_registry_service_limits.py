@@ -21,9 +21,9 @@ import httpx
 import pytest
 
 from hostile_bundles import nan_on_anything_but_zeros
-from service.protos import model_registry_pb2 as rpb
-from service.protos import model_registry_pb2_grpc as rgrpc
-from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, Server, make_bundle, pack, upload_grpc
+from strm_protos import model_registry_pb2 as rpb
+from strm_protos import model_registry_pb2_grpc as rgrpc
+from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, make_bundle, pack, upload_grpc
 from strm.manifest import MANIFEST_NAME, sha256_file
 
 NORM = (47.99, 10.99, 48.03, 11.05)
@@ -35,13 +35,7 @@ FAT_VERSIONS = 20
 FAT_PAD = 230 << 10  # each fat manifest: under the 256 KiB limit, 20 of them over 4 MiB
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("registry-limits")
-    srv = Server(work, work / "registry").start()  # the default limits
-    yield srv
-    report = srv.stop()
-    assert report["torch_imported"] is False
+# `server`: conftest.py's, a `strm serve` on the default limits with an empty registry.
 
 
 @pytest.fixture(scope="module")
@@ -248,7 +242,7 @@ def test_strm_models_list_shows_every_page(server, fat_catalog):
 
     from service_support import REPO
 
-    out = subprocess.run([sys.executable, "-m", "strm.cli", "models", "--server", server.rest, "--api-key", CLIENT_KEY,
+    out = subprocess.run([sys.executable, "-m", "strm_cli", "models", "--server", server.rest, "--api-key", CLIENT_KEY,
                           "--json", "list"], cwd=REPO, capture_output=True, text=True, timeout=120,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr

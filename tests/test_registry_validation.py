@@ -16,13 +16,13 @@ from onnx import numpy_helper
 from model_registry import Registry, UploadLimits
 from model_registry.validate import member_problem
 from hostile_bundles import hostile_uploads, nan_on_anything_but_zeros
-from registry_fixtures import CITY, add_member, bundles, catalog_snapshot, pack, tree_digest  # noqa: F401
+from registry_fixtures import CITY, add_member, catalog_snapshot, pack, tree_digest
 from strm.errors import ValidationFailed, VersionExists
 from strm.manifest import MANIFEST_NAME
 
 
 @pytest.fixture
-def reg(tmp_path, bundles):  # noqa: F811
+def reg(tmp_path, bundles):
     r = Registry(tmp_path / "registry", durable=False)
     r.upload(bundles.make("existing", 1, CITY), aliases=["production"])  # something for a rejection to leave alone
     yield r
@@ -52,7 +52,7 @@ def assert_reason(err: ValidationFailed, *words: str) -> None:
 # ----------------------------------------------------------------------------- accepted forms
 
 
-def test_directory_archive_and_stream_uploads_are_accepted(reg, bundles, tmp_path):  # noqa: F811
+def test_directory_archive_and_stream_uploads_are_accepted(reg, bundles, tmp_path):
     a = reg.upload(bundles.make("alpha", 1, CITY))
     b = reg.upload(pack(bundles.make("beta", 1, CITY), tmp_path / "beta.tar.gz", top="beta"))
     c = reg.upload(pack(bundles.make("gamma", 1, CITY), tmp_path / "gamma.tar.gz", top=None))
@@ -88,14 +88,14 @@ def _archive(tmp_path, bundle, extra, name="evil.tar.gz"):
     (lambda tf: add_member(tf, ".hidden", b"x"), "hidden"),
     (lambda tf: add_member(tf, "encoder.onnx", b"again"), "duplicate"),
 ])
-def test_archive_attacks_are_refused(reg, bundles, tmp_path, attack, words):  # noqa: F811
+def test_archive_attacks_are_refused(reg, bundles, tmp_path, attack, words):
     archive = _archive(tmp_path, bundles.make("evil", 1, CITY), attack)
     err = rejected(reg, reg.upload, archive)
     assert_reason(err, words)
     assert not (tmp_path / "escape.txt").exists() and not (reg.root / "escape.txt").exists()
 
 
-def test_every_bad_member_is_reported(reg, bundles, tmp_path):  # noqa: F811
+def test_every_bad_member_is_reported(reg, bundles, tmp_path):
     def attacks(tf):
         add_member(tf, "../up", b"x")
         add_member(tf, "s", type=tarfile.SYMTYPE, linkname="x")
@@ -104,7 +104,7 @@ def test_every_bad_member_is_reported(reg, bundles, tmp_path):  # noqa: F811
     assert_reason(err, "'..'", "symbolic link", "absolute path")
 
 
-def test_symlink_in_a_bundle_directory_is_refused(reg, bundles):  # noqa: F811
+def test_symlink_in_a_bundle_directory_is_refused(reg, bundles):
     b = bundles.make("linky", 1, CITY)
     (b / "extra").symlink_to("/etc/passwd")
     assert_reason(rejected(reg, reg.upload, b), "symbolic link")
@@ -118,7 +118,7 @@ def test_member_problem_is_pure():
 # ----------------------------------------------------------------------------- size limits
 
 
-def test_oversize_archive_is_refused(tmp_path, bundles):  # noqa: F811
+def test_oversize_archive_is_refused(tmp_path, bundles):
     archive = pack(bundles.make("big", 1, CITY), tmp_path / "big.tar.gz")
     reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_upload_bytes=archive.stat().st_size - 1))
     assert_reason(rejected(reg, reg.upload, archive), "over the limit")
@@ -134,7 +134,7 @@ def test_oversize_archive_is_refused(tmp_path, bundles):  # noqa: F811
     reg.close()
 
 
-def test_unpacked_size_and_member_count_are_bounded(tmp_path, bundles):  # noqa: F811
+def test_unpacked_size_and_member_count_are_bounded(tmp_path, bundles):
     b = bundles.make("big", 1, CITY)
     total = sum(f.stat().st_size for f in b.iterdir())
     archive = pack(b, tmp_path / "b.tar.gz")
@@ -147,7 +147,7 @@ def test_unpacked_size_and_member_count_are_bounded(tmp_path, bundles):  # noqa:
     reg.close()
 
 
-def test_gzip_bomb_header_is_refused_before_reading(tmp_path, bundles):  # noqa: F811
+def test_gzip_bomb_header_is_refused_before_reading(tmp_path, bundles):
     # a member claiming 1 TB: refused from its header, nothing is inflated
     out = tmp_path / "bomb.tar.gz"
     with tarfile.open(out, "w:gz") as tf:
@@ -162,7 +162,7 @@ def test_gzip_bomb_header_is_refused_before_reading(tmp_path, bundles):  # noqa:
 # ----------------------------------------------------------------------------- broken archives and files
 
 
-def test_truncated_archive_is_refused(reg, bundles, tmp_path):  # noqa: F811
+def test_truncated_archive_is_refused(reg, bundles, tmp_path):
     data = pack(bundles.make("cut", 1, CITY), tmp_path / "full.tar.gz").read_bytes()
     for cut in (len(data) // 2, len(data) - 30, 10):
         part = tmp_path / f"cut{cut}.tar.gz"
@@ -173,7 +173,7 @@ def test_truncated_archive_is_refused(reg, bundles, tmp_path):  # noqa: F811
     assert_reason(rejected(reg, reg.upload, junk), "truncated or corrupt")
 
 
-def test_non_onnx_file_is_refused(reg, bundles):  # noqa: F811
+def test_non_onnx_file_is_refused(reg, bundles):
     b = bundles.make("fake", 1, CITY)
     (b / "encoder.onnx").write_bytes(b"\x89PNG\r\n\x1a\n not a graph at all")
     bundles.rehash(b)  # the sha256 matches: the ONNX check is what refuses it
@@ -182,7 +182,7 @@ def test_non_onnx_file_is_refused(reg, bundles):  # noqa: F811
     assert not any("sha256" in r for r in err.reasons)
 
 
-def test_sha256_mismatch_missing_and_unlisted_files(reg, bundles):  # noqa: F811
+def test_sha256_mismatch_missing_and_unlisted_files(reg, bundles):
     b = bundles.make("tampered", 1, CITY)
     with open(b / "head.onnx", "ab") as fh:
         fh.write(b"\0")  # still parses as ONNX? does not matter: the sha256 must catch it
@@ -193,7 +193,7 @@ def test_sha256_mismatch_missing_and_unlisted_files(reg, bundles):  # noqa: F811
                   "notes.txt: present but not listed")
 
 
-def test_missing_or_invalid_manifest(reg, bundles):  # noqa: F811
+def test_missing_or_invalid_manifest(reg, bundles):
     b = bundles.make("nomanifest", 1, CITY)
     (b / MANIFEST_NAME).unlink()
     assert_reason(rejected(reg, reg.upload, b), "no manifest.json")
@@ -202,7 +202,7 @@ def test_missing_or_invalid_manifest(reg, bundles):  # noqa: F811
     assert_reason(rejected(reg, reg.upload, b), "manifest:")
 
 
-def test_manifest_schema_errors_are_all_reported(reg, bundles):  # noqa: F811
+def test_manifest_schema_errors_are_all_reported(reg, bundles):
     def edit(m):
         m["name"] = "Not A Slug"
         m["version"] = 0
@@ -216,7 +216,7 @@ def test_manifest_schema_errors_are_all_reported(reg, bundles):  # noqa: F811
 # ----------------------------------------------------------------------------- graphs against the manifest
 
 
-def test_shape_mismatch_is_refused(reg, bundles):  # noqa: F811
+def test_shape_mismatch_is_refused(reg, bundles):
     def edit(m):
         m["latent_dim"] = 8  # the graphs are 24 wide
         m["fpp"]["height"] = 64  # the encoder takes 32
@@ -225,7 +225,7 @@ def test_shape_mismatch_is_refused(reg, bundles):  # noqa: F811
                   "encoder.onnx: output 'mu' axis 1 is 24, the manifest needs 8", "head.onnx", "decoder.onnx")
 
 
-def test_gmp_size_mismatch_is_caught_by_the_test_inference(reg, bundles):  # noqa: F811
+def test_gmp_size_mismatch_is_caught_by_the_test_inference(reg, bundles):
     # the decoder's output H, W are symbolic in the graph: only running it shows the size
     def edit(m):
         m["gmp"]["height"] = 64
@@ -233,7 +233,7 @@ def test_gmp_size_mismatch_is_caught_by_the_test_inference(reg, bundles):  # noq
     assert_reason(err, "decoder.onnx: output 'gmp' has shape (1, 3, 32, 32) on zeros, the manifest needs (1, 3, 64, 32)")
 
 
-def test_renamed_graph_input_is_refused(reg, bundles):  # noqa: F811
+def test_renamed_graph_input_is_refused(reg, bundles):
     b = bundles.make("renamed", 1, CITY)
     model = onnx.load(str(b / "head.onnx"))
     old = model.graph.input[0].name
@@ -245,7 +245,7 @@ def test_renamed_graph_input_is_refused(reg, bundles):  # noqa: F811
     assert_reason(rejected(reg, reg.upload, b), "head.onnx: inputs are ['frames'], the manifest needs ['mu']")
 
 
-def test_non_finite_outputs_are_refused(reg, bundles):  # noqa: F811
+def test_non_finite_outputs_are_refused(reg, bundles):
     b = bundles.make("nan", 1, CITY)
     model = onnx.load(str(b / "encoder.onnx"))
     # poison every bias: the output on zeros is then NaN whatever the weights do
@@ -258,7 +258,7 @@ def test_non_finite_outputs_are_refused(reg, bundles):  # noqa: F811
     assert_reason(rejected(reg, reg.upload, b), "encoder.onnx: output 'mu' is not finite on zeros")
 
 
-def test_external_data_is_refused(reg, bundles):  # noqa: F811
+def test_external_data_is_refused(reg, bundles):
     from onnx import external_data_helper
 
     b = bundles.make("external", 1, CITY)
@@ -283,12 +283,12 @@ def test_external_data_is_refused(reg, bundles):  # noqa: F811
     ((84.0, 11.0, 86.0, 11.5), "Web-Mercator"),
     ((48.0, 11.0, 48.0000001, 11.5), "degenerate"),
 ])
-def test_bad_region_bbox_is_refused(reg, bundles, region, words):  # noqa: F811
+def test_bad_region_bbox_is_refused(reg, bundles, region, words):
     err = rejected(reg, reg.upload, bundles.make("badbox", 1, region))
     assert_reason(err, words)
 
 
-def test_all_reasons_together(reg, bundles):  # noqa: F811
+def test_all_reasons_together(reg, bundles):
     def edit(m):
         m["region_bbox"] = {"min_lat": 84.0, "min_lon": 11.0, "max_lat": 86.0, "max_lon": 11.5}
         m["latent_dim"] = 8
@@ -302,7 +302,7 @@ def test_all_reasons_together(reg, bundles):  # noqa: F811
 # ----------------------------------------------------------------------------- versions at the gate
 
 
-def test_taken_and_lower_versions_are_refused(reg, bundles):  # noqa: F811
+def test_taken_and_lower_versions_are_refused(reg, bundles):
     town = bundles.make("town", 2, CITY)
     first = reg.upload(town)
     # the same bundle, byte for byte, again: idempotent (a retry after a lost reply)
@@ -315,7 +315,7 @@ def test_taken_and_lower_versions_are_refused(reg, bundles):  # noqa: F811
     assert_reason(rejected(reg, reg.upload, bundles.make("town", 1, CITY)), "must be above 2")
 
 
-def test_a_refused_upload_says_what_it_was(reg, bundles):  # noqa: F811
+def test_a_refused_upload_says_what_it_was(reg, bundles):
     err = rejected(reg, reg.upload, bundles.make("shapes", 3, CITY, edit=lambda m: m.update(latent_dim=8)))
     assert err.subject == "shapes@3"
     assert str(err).startswith("shapes@3 failed validation: ")
@@ -334,7 +334,7 @@ def test_stream_of_garbage(reg):
 # ----------------------------------------------------------------------------- archives made the ordinary way
 
 
-def test_an_archive_made_by_tar_c_dot_is_accepted(reg, bundles, tmp_path):  # noqa: F811
+def test_an_archive_made_by_tar_c_dot_is_accepted(reg, bundles, tmp_path):
     import shutil
     import subprocess
 
@@ -360,7 +360,7 @@ def test_an_archive_made_by_tar_c_dot_is_accepted(reg, bundles, tmp_path):  # no
     (lambda tf: add_member(tf, "./encoder.onnx", b"again"), "duplicate"),
     (lambda tf: add_member(tf, ".", b"x"), "must have a name"),  # a regular file named "."
 ])
-def test_the_dot_prefix_hides_no_attack(reg, bundles, tmp_path, attack, words):  # noqa: F811
+def test_the_dot_prefix_hides_no_attack(reg, bundles, tmp_path, attack, words):
     b = bundles.make("evil", 1, CITY)
     out = tmp_path / "evil.tar.gz"
     with tarfile.open(out, "w:gz") as tf:
@@ -382,7 +382,7 @@ def _replace_config(bundle, config_json: str) -> None:
     (bundle / MANIFEST_NAME).write_text(json.dumps(m).replace('"@CONFIG@"', config_json))
 
 
-def test_a_deeply_nested_manifest_is_refused_with_a_reason(reg, bundles, tmp_path):  # noqa: F811
+def test_a_deeply_nested_manifest_is_refused_with_a_reason(reg, bundles, tmp_path):
     for nest in ("[" * 1000 + "]" * 1000, '{"a":' * 1000 + "1" + "}" * 1000, "[" * 100_000):
         b = bundles.make("deep", 1, CITY)
         _replace_config(b, nest)
@@ -392,7 +392,7 @@ def test_a_deeply_nested_manifest_is_refused_with_a_reason(reg, bundles, tmp_pat
                                    "(max_manifest_depth)"], err.reasons
 
 
-def test_manifest_depth_limit_is_exact_and_brackets_in_strings_do_not_count(tmp_path, bundles):  # noqa: F811
+def test_manifest_depth_limit_is_exact_and_brackets_in_strings_do_not_count(tmp_path, bundles):
     reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_manifest_depth=6))
     nested = lambda levels: '{"a":' * levels + "1" + "}" * levels  # noqa: E731 - config is the manifest's level 2
     at_limit = bundles.make("depth", 1, CITY)
@@ -418,7 +418,7 @@ def test_json_depth_counts_without_recursion():
     assert json_depth(b'"\\' * (128 << 10)) == 0 and json_depth(b'["' + b'\\"[' * (64 << 10)) == 1
 
 
-def test_an_oversize_manifest_is_refused_before_it_is_parsed(reg, bundles, tmp_path):  # noqa: F811
+def test_an_oversize_manifest_is_refused_before_it_is_parsed(reg, bundles, tmp_path):
     limit = UploadLimits().max_manifest_bytes
     assert limit == 256 << 10
     b = bundles.make("fat", 1, CITY, edit=lambda m: m["config"].update(pad="x" * limit))
@@ -434,7 +434,7 @@ def test_an_oversize_manifest_is_refused_before_it_is_parsed(reg, bundles, tmp_p
 # ----------------------------------------------------------------------------- what validation holds in memory
 
 
-def test_a_graph_over_its_limit_is_refused_from_the_header(tmp_path, bundles):  # noqa: F811
+def test_a_graph_over_its_limit_is_refused_from_the_header(tmp_path, bundles):
     b = bundles.make("inflating", 1, CITY)
     (b / "encoder.onnx").write_bytes(bytes(8 << 20))  # 8 MiB of zeros: a few kB gzipped
     bundles.rehash(b)
@@ -449,7 +449,7 @@ def test_a_graph_over_its_limit_is_refused_from_the_header(tmp_path, bundles):  
     reg.close()
 
 
-def test_default_limits_refuse_a_graph_of_one_and_a_half_gib_from_its_header(tmp_path, bundles):  # noqa: F811
+def test_default_limits_refuse_a_graph_of_one_and_a_half_gib_from_its_header(tmp_path, bundles):
     b = bundles.make("claims", 1, CITY)
     out = tmp_path / "claims.tar.gz"
     with tarfile.open(out, "w:gz") as tf:
@@ -474,7 +474,7 @@ def test_check_graph_refuses_a_big_file_without_loading_it(tmp_path):
     assert "not an ONNX model" in check_graph(path, None, max_bytes=5000)[0]
 
 
-def test_each_file_and_the_total_are_bounded(tmp_path, bundles):  # noqa: F811
+def test_each_file_and_the_total_are_bounded(tmp_path, bundles):
     b = bundles.make("files", 1, CITY)
     (b / "notes.bin").write_bytes(bytes(300_000))  # bigger than any file of the tiny bundle
     reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_file_bytes=299_999))
@@ -488,7 +488,7 @@ def test_each_file_and_the_total_are_bounded(tmp_path, bundles):  # noqa: F811
 # ----------------------------------------------------------------------------- finite on real input, not only zeros
 
 
-def test_a_graph_finite_on_zeros_but_not_on_frames_is_refused(reg, bundles):  # noqa: F811
+def test_a_graph_finite_on_zeros_but_not_on_frames_is_refused(reg, bundles):
     import onnxruntime as ort
 
     b = bundles.make("sneaky", 1, CITY)
@@ -558,7 +558,7 @@ def _zeros_member(tf: tarfile.TarFile, name: str, size: int, kind=tarfile.REGTYP
     (tarfile.XHDTYPE, "an extended tar header of 67108864 bytes, over the limit of 65536"),
     (tarfile.GNUTYPE_SPARSE, "sparse file is not allowed"),
 ])
-def test_extended_headers_cannot_make_tarfile_hold_an_inflated_blob(tmp_path, bundles, kind, words):  # noqa: F811
+def test_extended_headers_cannot_make_tarfile_hold_an_inflated_blob(tmp_path, bundles, kind, words):
     import tracemalloc
 
     out = tmp_path / "header-bomb.tar.gz"
@@ -576,13 +576,13 @@ def test_extended_headers_cannot_make_tarfile_hold_an_inflated_blob(tmp_path, bu
     assert peak < 16 << 20, peak  # far under the 64 MiB the header claims
 
 
-def test_every_hostile_upload_is_refused_with_its_reason(reg, bundles, tmp_path):  # noqa: F811
+def test_every_hostile_upload_is_refused_with_its_reason(reg, bundles, tmp_path):
     for case in hostile_uploads(bundles.make("hostile", 1, CITY), tmp_path):
         err = rejected(reg, reg.upload_stream, iter([case.blob[i:i + 65536] for i in range(0, len(case.blob), 65536)]))
         assert_reason(err, case.words)
 
 
-def test_test_inputs_are_bounded_before_they_are_allocated(reg, bundles, tmp_path):  # noqa: F811
+def test_test_inputs_are_bounded_before_they_are_allocated(reg, bundles, tmp_path):
     from model_registry.validate import GraphSpec, TensorSpec, check_inference
 
     huge = GraphSpec((TensorSpec("mu", (None, None, 1 << 30)),), ())  # a latent_dim no graph of a bundle has

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from service.auth import LOCALIZE, Principal
-from service.core import FrameIn, LocalizationCore, SessionSpec
+from service.core import LocalizationCore
+from service.frames import FrameIn, SessionSpec
 from service.errors import FrameDeadlineExceeded
 from service.registry_port import open_registry
 from service.settings import ServiceSettings
@@ -88,13 +89,13 @@ def test_frame_deadline_and_bounded_queue(registry_root):
     async def run():
         core = make_core(root, queue_max_frames=3, max_batch=1, max_inflight_per_principal=10)
         gate = threading.Event()
-        real = core._process
+        real = core.batcher.handle
 
         def held(batch):  # the worker waits: the queue fills up deterministically
             gate.wait(10)
             real(batch)
 
-        core._process = held
+        core.batcher.handle = held
         try:
             att = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
             data = jpeg(drive_frames(1)[0])

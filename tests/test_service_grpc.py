@@ -9,10 +9,10 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from service.protos import localizer_pb2 as lpb
-from service.protos import model_registry_pb2 as rpb
-from service_support import (ADMIN, CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle, pack,
-                             png_bomb, upload_grpc)
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import model_registry_pb2 as rpb
+from service_support import (ADMIN, CLIENT, WEST, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle, pack, png_bomb,
+                             upload_grpc)
 from strm.runtime import Runtime, StreamLocalizer
 
 NORM = (47.99, 10.99, 48.03, 11.05)
@@ -25,16 +25,7 @@ def bundle(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("grpc-server")
-    srv = Server(work, work / "registry").start()
-    yield srv
-    report = srv.stop()
-    assert report["stopped"] and report["torch_imported"] is False, report
-
-
-@pytest.fixture(scope="module")
-def stubs(server):
+def stubs(server):  # server: conftest.py's, a `strm serve` on the default settings
     channel, loc, reg = grpc_stubs(server.grpc_target)
     yield loc, reg
     channel.close()

@@ -15,8 +15,8 @@ import httpx
 import numpy as np
 import pytest
 
-from service.protos import localizer_pb2 as lpb
-from service_support import CLIENT, EAST, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
+from strm_protos import localizer_pb2 as lpb
+from service_support import CLIENT, EAST, WEST, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
 
 TARGET = ((EAST[0] + EAST[2]) / 2, (EAST[1] + EAST[3]) / 2)  # centre of the east region
@@ -42,7 +42,7 @@ def aimed_bundle(base, dest, name, region, rgbs):
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, start_module_server):
     from model_registry import Registry
 
     work = tmp_path_factory.mktemp("handoff")
@@ -53,9 +53,8 @@ def setup(tmp_path_factory):
     reg.upload(west)
     reg.upload(east)
     reg.close()
-    srv = Server(work, work / "registry", env={"STRM_HANDOFF_CONFIRM_FIXES": "3", "STRM_HANDOFF_MARGIN_M": "25"}).start()
-    yield srv, rgbs, east
-    assert srv.stop()["torch_imported"] is False
+    srv = start_module_server(work, env={"STRM_HANDOFF_CONFIRM_FIXES": "3", "STRM_HANDOFF_MARGIN_M": "25"})
+    return srv, rgbs, east
 
 
 def test_handoff_between_adjacent_regions(setup):

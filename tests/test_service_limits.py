@@ -18,8 +18,8 @@ import httpx
 import numpy as np
 import pytest
 
-from service.protos import localizer_pb2 as lpb
-from service.protos import model_registry_pb2 as rpb
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import model_registry_pb2 as rpb
 from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, bright, drive_frames, frame_msg,
                              grpc_stubs, jpeg, make_bundle, pack, poison_encoder, strict_json)
 
@@ -77,11 +77,8 @@ def push_body(port: int, head: bytes, chunks) -> tuple[int, bytes]:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("limits-server")
-    srv = Server(work, work / "registry", env={"STRM_MAX_UPLOAD_BYTES": str(4 * GIB)}).start()
-    yield srv
-    srv.stop()
+def server_env():  # of conftest.py's `server`
+    return {"STRM_MAX_UPLOAD_BYTES": str(4 * GIB)}
 
 
 # ----------------------------------------------------------------------------- item 4: the key before the body
@@ -423,13 +420,10 @@ def test_a_video_over_the_pixel_budget_is_refused(tmp_path_factory, models):
 
 
 @pytest.fixture(scope="module")
-def impatient(tmp_path_factory):
+def impatient(start_module_server):
     """A server with one-second header, keep-alive and handshake timeouts."""
-    work = tmp_path_factory.mktemp("impatient")
-    srv = Server(work, work / "registry", env={"STRM_HTTP_HEADER_TIMEOUT_S": "1", "STRM_HTTP_KEEPALIVE_TIMEOUT_S": "1",
-                                               "STRM_GRPC_HANDSHAKE_TIMEOUT_S": "1"}).start()
-    yield srv
-    srv.stop()
+    return start_module_server(env={"STRM_HTTP_HEADER_TIMEOUT_S": "1", "STRM_HTTP_KEEPALIVE_TIMEOUT_S": "1",
+                                    "STRM_GRPC_HANDSHAKE_TIMEOUT_S": "1"}, name="impatient")
 
 
 def dribble(socks: list[socket.socket], payload: bytes, gap_s: float = 0.1, give_up_s: float = 60.0) -> list[str]:
@@ -503,17 +497,14 @@ def big_frame(seed: int = 0) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def busy(tmp_path_factory, models):
+def busy(start_module_server, models):
     """Small batches, a 2 s frame deadline, a 30-frame queue of which one key may hold 20."""
-    work = tmp_path_factory.mktemp("busy")
-    srv = Server(work, work / "registry", env={"STRM_MAX_BATCH": "2", "STRM_FRAME_DEADLINE_MS": "2000",
-                                               "STRM_QUEUE_MAX_FRAMES": "30", "STRM_MAX_INFLIGHT_PER_PRINCIPAL": "20",
-                                               "STRM_RETRY_AFTER_S": "60"}).start()
+    srv = start_module_server(env={"STRM_MAX_BATCH": "2", "STRM_FRAME_DEADLINE_MS": "2000", "STRM_QUEUE_MAX_FRAMES": "30",
+                                   "STRM_MAX_INFLIGHT_PER_PRINCIPAL": "20", "STRM_RETRY_AFTER_S": "60"}, name="busy")
     r = httpx.post(f"{srv.rest}/v1/models", headers=A, timeout=120,
                    files={"bundle": ("b.tar.gz", pack(models["west"]), "application/gzip")})
     assert r.status_code == 201, r.text
-    yield srv
-    srv.stop()
+    return srv
 
 
 def flood(server, keys: list[str], frames: int = 10) -> list:

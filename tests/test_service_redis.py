@@ -15,17 +15,16 @@ import numpy as np
 import pytest
 import redis
 
-from service.protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2 as lpb
 from service_support import CLIENT, OTHER, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
-from tracker_fixtures import tracked  # noqa: F401
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 
 @pytest.fixture(scope="module")
-def replicas(tmp_path_factory):
+def replicas(tmp_path_factory, redis_namespace, start_module_server):
     from model_registry import Registry
 
     work = tmp_path_factory.mktemp("redis-replicas")
@@ -33,20 +32,14 @@ def replicas(tmp_path_factory):
     reg = Registry(work / "registry")
     reg.upload(bundle)
     reg.close()
-    prefix = f"strm-test-{uuid.uuid4().hex[:10]}:"
+    prefix = redis_namespace("strm-test")  # its keys are removed (and checked gone) after the module
     env = {"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix,
            "STRM_SESSION_LEASE_TTL_S": "2.0", "STRM_SESSION_LEASE_WAIT_S": "3.0"}
-    a = Server(work, work / "registry", env=env, name="a")
-    b = Server(work, work / "registry", env=env, name="b")
-    a.start()
-    b.start()
+    a = start_module_server(work, env=env, name="a")
+    b = start_module_server(work, env=env, name="b")
     yield a, b, bundle, prefix
     a.kill()
     b.stop()
-    client = redis.Redis.from_url(REDIS_URL)
-    for key in client.scan_iter(f"{prefix}*"):
-        client.delete(key)
-    assert not list(client.scan_iter(f"{prefix}*"))
 
 
 class OpenStream:
@@ -121,11 +114,10 @@ def test_resume_on_another_replica_after_kill(replicas):
     assert np.allclose(got, [[f.lat, f.lon] for f in want], atol=1e-6)
 
 
-def test_sigterm_drains_streams_and_hands_sessions_over(replicas, tmp_path):
+def test_sigterm_drains_streams_and_hands_sessions_over(replicas, tmp_path, start_server):
     _, b, bundle, prefix = replicas
-    c = Server(tmp_path, b.env["STRM_REGISTRY_ROOT"], env={k: v for k, v in b.env.items() if k.startswith("STRM_")
-                                                           and k not in ("STRM_REST_PORT", "STRM_GRPC_PORT")}, name="c")
-    c.start()
+    c = start_server(tmp_path, b.env["STRM_REGISTRY_ROOT"], env={k: v for k, v in b.env.items() if k.startswith("STRM_")
+                                                                 and k not in ("STRM_REST_PORT", "STRM_GRPC_PORT")}, name="c")
     rgbs = drive_frames(5, seed=43)
     on_c = OpenStream(c.grpc_target, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)))
     first = [on_c.send(jpeg(rgbs[i]), 50.0 + i, i) for i in range(3)]
@@ -145,7 +137,7 @@ def test_sigterm_drains_streams_and_hands_sessions_over(replicas, tmp_path):
     assert nxt.status.code == 0 and nxt.buffer_fill == 4
 
 
-def test_a_tracked_stream_resumes_on_another_replica_with_its_tracker(tracked, tmp_path):  # noqa: F811
+def test_a_tracked_stream_resumes_on_another_replica_with_its_tracker(tracked, tmp_path):
     """The tracker's particles travel with the session through Redis: a stream moved to another
     replica mid-drive gets exactly the fixes of one uninterrupted stream."""
     from model_registry import Registry

@@ -10,8 +10,8 @@ import httpx
 import numpy as np
 import pytest
 
-from service.protos import localizer_pb2 as lpb
-from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, drive_frames, frame_msg,
+from strm_protos import localizer_pb2 as lpb
+from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, frame_msg,
                              grpc_stubs, jpeg, make_bundle, pack, png_bomb)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
@@ -22,13 +22,8 @@ MAX_SESSIONS = 4
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    work = tmp_path_factory.mktemp("rest-server")
-    srv = Server(work, work / "registry", env={"STRM_MAX_SESSIONS": str(MAX_SESSIONS), "STRM_QUEUE_MAX_FRAMES": "6",
-                                               "STRM_MAX_MESSAGE_BYTES": str(2 << 20)}).start()
-    yield srv
-    report = srv.stop()
-    assert report["torch_imported"] is False
+def server_env():  # of conftest.py's `server`
+    return {"STRM_MAX_SESSIONS": str(MAX_SESSIONS), "STRM_QUEUE_MAX_FRAMES": "6", "STRM_MAX_MESSAGE_BYTES": str(2 << 20)}
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +216,7 @@ def test_rest_and_grpc_speak_one_per_frame_status_vocabulary(http, server, uploa
     """The same frames over both transports: REST's status carries gRPC's google.rpc code (name and
     number) beside its HTTP status, and both echo the client's sequence numbers."""
     from service_support import frame_msg, grpc_stubs
-    from service.protos import localizer_pb2 as lpb
+    from strm_protos import localizer_pb2 as lpb
 
     good = jpeg(drive_frames(1)[0])
     frames = [good, b"", good]

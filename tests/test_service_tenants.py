@@ -21,7 +21,7 @@ import httpx
 import pytest
 import redis
 
-from service.protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2 as lpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER, OTHER_KEY, WEST, Server, drive_frames,
                              frame_msg, grpc_stubs, jpeg, make_bundle)
 
@@ -33,44 +33,39 @@ UNKNOWN = "no-such-session-" + uuid.uuid4().hex[:12]  # a well-formed id nobody 
 PRIOR = {"prior": {"lat": 48.01, "lon": 11.01}}
 
 
-def _start(tmp_path_factory, backend: str, name: str, **env) -> tuple[Server, str | None]:
+def _start(request, name: str, **env) -> Server:
+    """A server with west@1 on the session backend request.param (srv.backend); a Redis one gets a key prefix of
+    its own (srv.prefix), whose keys conftest.py's `redis_namespace` removes after the module."""
     from model_registry import Registry
 
-    work = tmp_path_factory.mktemp(f"tenants-{name}-{backend}")
+    backend = request.param
+    work = request.getfixturevalue("tmp_path_factory").mktemp(f"tenants-{name}-{backend}")
     reg = Registry(work / "registry")
     reg.upload(make_bundle(work / "west", "west", NORM, WEST, seed=91))
     reg.close()
     prefix = None
     settings = {f"STRM_{k.upper()}": str(v) for k, v in env.items()}
     if backend == "redis":
-        prefix = f"strm-tenants-{uuid.uuid4().hex[:10]}:"
+        prefix = request.getfixturevalue("redis_namespace")("strm-tenants")
         settings.update({"STRM_SESSION_BACKEND": "redis", "STRM_REDIS_URL": REDIS_URL, "STRM_REDIS_PREFIX": prefix})
-    return Server(work, work / "registry", env=settings, name=f"{name}-{backend}").start(), prefix
+    srv = request.getfixturevalue("start_module_server")(work, env=settings, name=f"{name}-{backend}")
+    srv.backend, srv.prefix = backend, prefix
+    return srv
 
 
-def _cleanup(srv: Server, prefix: str | None) -> None:
+@pytest.fixture(scope="module", params=["memory", "redis"])
+def server(request):
+    srv = _start(request, "main", max_frames_per_request=8, max_inflight_per_principal=4)
+    yield srv
     srv.stop()
-    if prefix:
-        client = redis.Redis.from_url(REDIS_URL)
-        for key in client.scan_iter(f"{prefix}*"):
-            client.delete(key)
 
 
 @pytest.fixture(scope="module", params=["memory", "redis"])
-def server(request, tmp_path_factory):
-    srv, prefix = _start(tmp_path_factory, request.param, "main", max_frames_per_request=8,
-                         max_inflight_per_principal=4)
-    srv.backend, srv.prefix = request.param, prefix
-    yield srv
-    _cleanup(srv, prefix)
-
-
-@pytest.fixture(scope="module", params=["memory", "redis"])
-def short_ttl(request, tmp_path_factory):
+def short_ttl(request):
     """Sessions expire 3 s after their last use; at most 4 sessions, so each key may hold 2."""
-    srv, prefix = _start(tmp_path_factory, request.param, "ttl", session_idle_ttl_s=3.0, max_sessions=4)
+    srv = _start(request, "ttl", session_idle_ttl_s=3.0, max_sessions=4)
     yield srv
-    _cleanup(srv, prefix)
+    srv.stop()
 
 
 def _frames(n: int, seed: int, t0: float = 10.0) -> list[tuple[float, bytes]]:

@@ -1,4 +1,4 @@
-"""Unit tests of the service's pieces: images, auth, settings, session state and stores, routing, protos."""
+"""Unit tests of the service's pieces: images, auth, settings, session state and stores, routing."""
 
 from __future__ import annotations
 
@@ -186,10 +186,10 @@ def test_memory_store_limits_ttl_and_lease():
 
 
 @pytest.fixture
-def redis_store():
+def redis_store(redis_url):  # redis_url: conftest.py's, the shared Redis (or a failure that says it is missing)
     prefix = f"strm-test-{uuid.uuid4().hex[:8]}:"
-    client = redis.Redis.from_url("redis://127.0.0.1:6379/0")
-    store = RedisSessionStore("redis://127.0.0.1:6379/0", prefix, max_sessions=2, idle_ttl_s=5.0, lease_ttl_s=0.3)
+    client = redis.Redis.from_url(redis_url)
+    store = RedisSessionStore(redis_url, prefix, max_sessions=2, idle_ttl_s=5.0, lease_ttl_s=0.3)
     yield store
     for key in client.scan_iter(f"{prefix}*"):
         client.delete(key)
@@ -336,7 +336,7 @@ class _Reg:
 
 
 def test_router_hands_off_with_hysteresis():
-    from service.core import Router
+    from service.routing import Router
 
     router = Router(_Reg(), margin_m=100.0, confirm=3)
     st = SessionState(session_id="sess-route", model_ref="west@1")
@@ -353,39 +353,3 @@ def test_router_hands_off_with_hysteresis():
     assert router.pick(SimpleNamespace(model=None, prior=(0.5, 1.5, 0.0))).ref == "east@1"
     with pytest.raises(ValidationFailed, match="prior position or a model pin"):
         router.pick(SimpleNamespace(model=None, prior=None))
-
-
-# ----------------------------------------------------------------------------- protos
-
-
-def test_generated_code_comes_from_the_protos(tmp_path, monkeypatch):
-    import shutil
-    import subprocess
-
-    from service import protos
-
-    assert (protos.GENERATED / "STAMP").read_text() == protos._stamp(protos.protos_root())
-    # generate into a scratch folder from a copy of the protos, then change a .proto
-    root = tmp_path / "protos"
-    shutil.copytree(protos.protos_root(), root)
-    monkeypatch.setenv("STRM_PROTOS_DIR", str(root))
-    monkeypatch.setattr(protos, "GENERATED", tmp_path / "pkg" / "_generated")
-    out = protos.generate()
-    text = (out / "localizer_pb2_grpc.py").read_text()
-    assert "from strm.v1" not in text and "from . import localizer_pb2" in text
-    first = (out / "STAMP").read_text()
-    assert protos.generate() == out and (out / "STAMP").read_text() == first  # up to date: untouched
-    p = root / "strm" / "v1" / "localizer.proto"
-    p.write_text(p.read_text().replace("bool want_gmp = 7;", "bool want_gmp = 7;\n  string note = 99;"))
-    protos.generate()
-    assert (out / "STAMP").read_text() != first and "note" in (out / "localizer_pb2.pyi").read_text()
-
-    from service.protos import localizer_pb2, model_registry_pb2
-
-    assert localizer_pb2.DESCRIPTOR.package == "strm.v1"
-    assert set(localizer_pb2.DESCRIPTOR.services_by_name) == {"Localizer"}
-    assert set(model_registry_pb2.DESCRIPTOR.services_by_name["ModelRegistry"].methods_by_name) == {
-        "UploadModel", "ListModels", "GetModel", "ResolveRegion", "SetAlias", "DeleteModel"}
-    tracked = subprocess.run(["git", "ls-files", "service/_generated"], capture_output=True, text=True,
-                             cwd=protos.protos_root().parent).stdout
-    assert tracked == ""  # never committed

@@ -8,9 +8,10 @@ import json
 
 import numpy as np
 import pytest
+from pyproj import Geod
 
-from strm.commands import dataset as dataset_cmd
-from strm.commands import simulate as simulate_cmd
+from strm_cli.commands import dataset as dataset_cmd
+from strm_cli.commands import simulate as simulate_cmd
 from strm.data.dataset import open_dataset
 from strm.data.formats import read_track_csv
 from strm.sim import sensors
@@ -69,8 +70,7 @@ def test_simulate_then_build(tiny_world):
         assert ds.info.gmp_size == (128, 128) and ds.info.gmp_m_per_px == 0.5
         b = ds.info.region_bbox
         assert b.min_lat < 48.2 < b.max_lat and b.min_lon < 16.37 < b.max_lon
-        phone_err = np.hypot((ds.phone_lat - ds.lat) * 111_320,
-                             (ds.phone_lon - ds.lon) * 111_320 * np.cos(np.radians(ds.lat)))
+        phone_err = Geod(ellps="WGS84").inv(ds.lon, ds.lat, ds.phone_lon, ds.phone_lat)[2]
         assert np.isfinite(phone_err).mean() > 0.9
         assert 1.0 < np.nanmedian(phone_err) < 5.0
         # Street view, not a map: sky on top (bluish, bright), ground below (grey/dark).

@@ -17,10 +17,8 @@ from strm.runtime.stream import fixes_for_windows, new_buffer
 from strm.runtime.tracker import TrackerState
 from strm.tracker_builder import fit_radius_scale
 
-from tracker_fixtures import tracked  # noqa: F401
 
-
-def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):  # noqa: F811
+def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
     world, _, bundle = tracked
     rt = Runtime(bundle)
     assert rt.tracker is not None and rt.latent_map.heading is not None
@@ -33,7 +31,7 @@ def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):  # noqa: 
     assert np.median(untracked) > 2 * np.median(served)
 
 
-def test_a_stored_tracker_resumes_exactly(tracked):  # noqa: F811
+def test_a_stored_tracker_resumes_exactly(tracked):
     world, _, bundle = tracked
     rt = Runtime(bundle)
     from strm.data.drive import iter_frames, load_drive
@@ -58,7 +56,7 @@ def test_a_stored_tracker_resumes_exactly(tracked):  # noqa: F811
         TrackerState.from_bytes(blob[:-4])
 
 
-def test_batched_streams_are_tracked_as_each_alone(tracked):  # noqa: F811
+def test_batched_streams_are_tracked_as_each_alone(tracked):
     world, _, bundle = tracked
     rt = Runtime(bundle)
     from strm.data.drive import iter_frames, load_drive
@@ -92,7 +90,7 @@ def test_the_radius_scale_puts_the_quantile_inside():
     assert fit_radius_scale(errors, spread, lost, 25.0) < scale
 
 
-def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):  # noqa: F811
+def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):
     import shutil
 
     from model_registry import Registry
@@ -121,7 +119,7 @@ def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):  # noqa: F811
         reg.close()
 
 
-def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked, tmp_path):  # noqa: F811
+def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked, tmp_path):
     import shutil
 
     from strm.tracker_builder import add_tracker

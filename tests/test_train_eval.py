@@ -14,7 +14,7 @@ import pytest
 from strm.evaluate import lpc_auc, lpc_curve, summarise
 
 REPO = Path(__file__).resolve().parents[1]
-STRM = [sys.executable, "-m", "strm.cli"]
+STRM = [sys.executable, "-m", "strm_cli"]
 
 
 def run(args, timeout=600, **kw):
@@ -185,7 +185,7 @@ def test_torchrun_ddp_with_gloo_on_two_cpu_processes(tiny_world, tmp_path):
     torchrun = Path(sys.executable).with_name("torchrun")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "strm.cli", "train", str(root / "ds.h5"),
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "strm_cli", "train", str(root / "ds.h5"),
          "--preset", "smoke", "--test-drives", drives[-1].name, "--out", str(tmp_path / "ddp"), "--epochs", "1",
          "--stride", "2", "--device", "cpu"],
         capture_output=True, text=True, timeout=600, cwd=REPO, env=env)

@@ -18,7 +18,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service_support import ADMIN_KEY, CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle, pack
+from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
@@ -36,18 +36,17 @@ def _preview_rgb(h=120, w=150) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(server):
+    """(conftest.py's `server` with west@1 uploaded, west's bundle with its preview, the server's workdir)."""
     from strm.preview import add_preview
 
-    work = tmp_path_factory.mktemp("ui")
+    work = server.workdir
     bundle = make_bundle(work / "west", "west", NORM, WEST, seed=81)
     add_preview(bundle, _preview_rgb())
-    srv = Server(work, work / "registry").start()
-    r = httpx.post(f"{srv.rest}/v1/models", headers={"authorization": f"Bearer {ADMIN_KEY}"},
+    r = httpx.post(f"{server.rest}/v1/models", headers={"authorization": f"Bearer {ADMIN_KEY}"},
                    files={"bundle": ("b.tar.gz", pack(bundle), "application/gzip")}, timeout=60)
     assert r.status_code == 201, r.text
-    yield srv, bundle, work
-    srv.stop()
+    return server, bundle, work
 
 
 def test_static_page_needs_no_network_beyond_its_server():

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-
-from strm.cli import main as cli
+from strm_cli.main import main as cli
 from strm.data.dataset import open_dataset
 from strm.map_builder import add_latent_map
 from strm.tracker_builder import add_tracker
@@ -24,12 +22,11 @@ def simulate_crop_world(world: Path, drives: int, seed: int, duration_s: float, 
     return world
 
 
-@pytest.fixture(scope="session")
-def tracked(tmp_path_factory):
-    """A world of three days, a dataset of all, and a bundle whose maps hold the first two."""
+def make_tracked(root: Path):
+    """A world of three days, a dataset of all, and a bundle whose maps hold the first two, under
+    `root`: -> (world, dataset, bundle). conftest.py's session fixture `tracked` builds it once."""
     from strm.testing import make_tiny_bundle
 
-    root = tmp_path_factory.mktemp("tracker")
     world = simulate_crop_world(root / "world", 3, 11, 240, 100, 25)
     data = root / "ds.h5"
     drives = sorted(str(p) for p in (world / "drives").iterdir())

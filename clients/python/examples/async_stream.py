@@ -15,6 +15,7 @@ async def frames(path):
 
 async def main(path, server):
     async with AsyncClient(server) as client:
+        await client.wait_ready(timeout_s=30)  # the same methods as Client, awaited
         async for r in client.stream(frames(path)):
             print(r.sequence, r.fix)
 

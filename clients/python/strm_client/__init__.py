@@ -3,21 +3,21 @@
     from strm_client import Client, RestClient
     from strm_client.aio import AsyncClient
 
-Only the wire contract (`protos/strm/v1`, compiled on first import) is shared with the
-service; nothing here imports the service or torch.
+Only the wire contract (`strm_protos`, generated from `protos/strm/v1` when protos/ is built)
+is shared with the service; nothing here imports the service or torch.
 """
 
 from strm_client._resume import StreamError
 from strm_client.client import Client, FixStream
 from strm_client.frames import Frame, camera_frames, video_frames
 from strm_client.rest import AsyncRestClient, RestClient, RestError
-from strm_client.types import BoundingBox, Fix, FrameResult, GmpImage, Handoff, Model
+from strm_client.types import RPC_CODES, BoundingBox, Fix, FrameResult, GmpImage, Handoff, Model, code_of
 
 __version__ = "0.1.0"
 
 __all__ = [
     "AsyncRestClient", "BoundingBox", "Client", "Fix", "FixStream", "Frame", "FrameResult", "GmpImage", "Handoff",
-    "Model", "RestClient", "RestError", "StreamError", "camera_frames", "video_frames",
+    "Model", "RPC_CODES", "RestClient", "RestError", "StreamError", "camera_frames", "code_of", "video_frames",
 ]
 
 

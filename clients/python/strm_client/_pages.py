@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from strm_client._protos import model_registry_pb2 as rpb
+from strm_protos import model_registry_pb2 as rpb
 from strm_client.types import Model
 
 

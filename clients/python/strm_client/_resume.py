@@ -15,10 +15,11 @@ ABORTED (the server was draining or lost the session's lease) keeps the frame fo
 from __future__ import annotations
 
 import random
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-from strm_client._protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2 as lpb
 from strm_client.frames import JPEG, PNG, RAW_RGB, Frame
 from strm_client.types import ABORTED, NOT_FOUND, RESOURCE_EXHAUSTED, UNAVAILABLE, FrameResult
 
@@ -202,5 +203,129 @@ class Backoff:
         return d
 
 
-__all__ = ["Backoff", "RESOURCE_EXHAUSTED", "NOT_FOUND", "ResumeState", "StreamError", "StreamOptions",
-           "frame_pb", "policy_pb", "prior_pb"]
+def code_name(exc: BaseException) -> str:
+    """A grpc.RpcError's status code name (UNKNOWN for an error without one)."""
+    try:
+        return exc.code().name  # type: ignore[attr-defined]
+    except Exception:  # pragma: no cover - odd errors without a code
+        return "UNKNOWN"
+
+
+def details_of(exc: BaseException) -> str:
+    try:
+        return exc.details() or ""  # type: ignore[attr-defined]
+    except Exception:  # pragma: no cover
+        return str(exc)
+
+
+def debug_of(exc: BaseException) -> str:
+    try:
+        return exc.debug_error_string() or ""  # type: ignore[attr-defined]
+    except Exception:  # pragma: no cover - not every RpcError has one
+        return ""
+
+
+@dataclass
+class Attempt:
+    """One StreamLocalize call of a stream, from its open to its end."""
+
+    target: str
+    dead: bool = False  # the call has ended: its request side stops
+    got_answers: bool = False
+    source_error: BaseException | None = None  # the frame source raised: the stream ends with it
+    code: str | None = None  # how the call ended (None: with every frame answered)
+    details: str = ""
+
+
+class StreamLoop:
+    """The whole logic of one resumable stream, written once for both clients (no I/O, no locking).
+
+    A driver runs attempts until `done`, each one StreamLocalize call on the current target:
+
+        att = loop.attempt()
+        call = StreamLocalize(requests(att))    # the request side, on its own thread or task:
+            yield from loop.first_requests(att)   #   open + the unanswered frames, oldest first
+            loop: wait (under the driver's lock) until loop.may_read(att)   # backpressure
+                  if loop.should_stop(att): return
+                  frame = next(source)  -> loop.source_ended() / loop.source_failed(att, exc) and return
+                  req = loop.add(att, frame) (under the lock); None -> return; yield req
+        for resp in call:                       # the answer side
+            result = loop.answer(att, resp)       # under the lock, then wake the request side
+            if result is not None: deliver it
+        loop.ended(att)  or, on an RpcError, loop.failed(att, exc)
+        finally: att.dead = True (under the lock, wake the request side); cancel the call
+        delay = loop.after(att)                 # None: done; raises StreamError or the source's error
+        sleep(delay)
+
+    The driver supplies only its lock/condition, its sleep and its way of reading the source."""
+
+    def __init__(self, opts: StreamOptions, targets, on_event=None, clock=None):
+        self.state = ResumeState(opts)
+        self.targets = targets
+        self.backoff = Backoff(opts, clock or time.monotonic)
+        self._on_event = on_event or (lambda kind, info: None)
+
+    @property
+    def done(self) -> bool:
+        return self.state.done
+
+    def attempt(self) -> Attempt:
+        return Attempt(self.targets.current)
+
+    # -- the request side
+
+    def first_requests(self, att: Attempt) -> list[lpb.StreamLocalizeRequest]:
+        """What a call sends first: the open (resuming the session, if it has one), then every unanswered frame."""
+        return [self.state.open_request(), *self.state.resend_requests()]
+
+    def may_read(self, att: Attempt) -> bool:
+        """Whether the request side may go on (the condition it waits for): a free slot in the window, or the call's end."""
+        return att.dead or not self.state.window_full
+
+    def should_stop(self, att: Attempt) -> bool:
+        return att.dead or self.state.exhausted
+
+    def source_ended(self) -> None:
+        self.state.exhausted = True
+
+    def source_failed(self, att: Attempt, exc: BaseException) -> None:
+        att.source_error = exc
+
+    def add(self, att: Attempt, frame: Frame) -> lpb.StreamLocalizeRequest | None:
+        """Number the frame and keep it as unanswered (a later attempt resends it if need be); the
+        request to send, or None when the call has ended meanwhile."""
+        req = self.state.add(frame)
+        return None if att.dead else req
+
+    # -- the answer side
+
+    def answer(self, att: Attempt, resp: lpb.StreamLocalizeResponse) -> FrameResult | None:
+        att.got_answers = True
+        self.backoff.reset()
+        return self.state.accept(resp.result)
+
+    def ended(self, att: Attempt) -> None:
+        """The server closed the call with OK."""
+        if not self.state.done:
+            att.code, att.details = "UNAVAILABLE", "the server ended the stream early"
+
+    def failed(self, att: Attempt, exc: BaseException) -> None:
+        """The call ended with an RpcError."""
+        att.code, att.details = stream_status(code_name(exc), details_of(exc), debug_of(exc))
+
+    def after(self, att: Attempt) -> float | None:
+        """After a call: None when every frame is answered, else the seconds to wait before the
+        next attempt (on the next target, the 'reconnect' event told). Raises the source's error,
+        or StreamError when the status is not retryable or the reconnect budget is spent."""
+        if att.source_error is not None:
+            raise att.source_error
+        if self.state.done:
+            return None
+        delay, event = self.state.plan_reconnect(att.code or "UNAVAILABLE", att.details, att.got_answers,
+                                                 self.backoff, self.targets, att.target)
+        self._on_event("reconnect", event)
+        return delay
+
+
+__all__ = ["Attempt", "Backoff", "RESOURCE_EXHAUSTED", "NOT_FOUND", "ResumeState", "StreamError", "StreamLoop",
+           "StreamOptions", "code_name", "details_of", "frame_pb", "policy_pb", "prior_pb", "stream_status"]

@@ -1,4 +1,4 @@
-"""The asyncio gRPC client (grpc.aio), with the same reconnect-and-resume as the sync one.
+"""The asyncio gRPC client (grpc.aio): the same methods as the sync `Client`, awaited.
 
     from strm_client.aio import AsyncClient
 
@@ -8,25 +8,22 @@
 
 `frames` may be an async iterable, a sync iterable, a video path or a camera index (sync
 sources are read in a worker thread).
+
+Like client.py this is a thin driver of the one core: every call comes from
+`strm_client._core` (GrpcCore) and the stream's logic from `strm_client._resume` (StreamLoop),
+so reconnect-and-resume, retries and results are exactly the sync client's.
 """
 
 from __future__ import annotations
 
 import asyncio
-import time
 from typing import Any, AsyncIterator, Iterable, Sequence
 
 import grpc
+from strm_protos import localizer_pb2_grpc as lgrpc
 
-from strm_client import bundle as _bundle
-from strm_client._protos import localizer_pb2 as lpb
-from strm_client._protos import localizer_pb2_grpc as lgrpc
-from strm_client._protos import model_registry_pb2 as rpb
-from strm_client._protos import model_registry_pb2_grpc as rgrpc
-from strm_client._resume import (Backoff, ResumeState, StreamError, StreamOptions, frame_pb, policy_pb, prior_pb,
-                                  stream_status)
-from strm_client._pages import ModelPages
-from strm_client.client import CHANNEL_OPTIONS, Event, _Targets, api_key_from_env
+from strm_client._core import Event, GrpcCore, Operation, Sleep, step
+from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
 from strm_client.frames import JPEG, frames_of, to_frame
 from strm_client.types import FrameResult, Model
 
@@ -55,79 +52,85 @@ class _Source:
 
 
 class AsyncFixStream:
+    """An async iterator of FrameResults, one per source frame, in order, across reconnects
+    (FixStream's attributes: `session_id`, `reconnects`, `state`)."""
+
     def __init__(self, client: "AsyncClient", source: _Source, opts: StreamOptions, on_event: Event | None):
-        self._client = client
+        self._core = client._core
         self._source = source
-        self.state = ResumeState(opts)
-        self._cond = asyncio.Condition()
-        self._on_event = on_event or (lambda kind, info: None)
+        self._loop = StreamLoop(opts, self._core.targets, on_event)
+        self._cond: asyncio.Condition | None = None  # made in the running loop, on first use
+        self._iter = self._run()
+
+    @property
+    def state(self):
+        return self._loop.state
 
     @property
     def session_id(self) -> str | None:
-        return self.state.session_id
+        return self._loop.state.session_id
 
     @property
     def reconnects(self) -> int:
-        return self.state.reconnects
+        return self._loop.state.reconnects
 
-    def __aiter__(self) -> AsyncIterator[FrameResult]:
-        return self._run()
+    def __aiter__(self) -> "AsyncFixStream":
+        return self
 
-    async def _requests(self, attempt: dict):
-        st = self.state
-        for req in [st.open_request(), *st.resend_requests()]:
+    async def __anext__(self) -> FrameResult:
+        return await self._iter.__anext__()
+
+    async def close(self) -> None:
+        """Stop streaming (the call is cancelled; frames not yet answered get no answer)."""
+        await self._iter.aclose()
+
+    async def _requests(self, att: Attempt) -> AsyncIterator:
+        loop, cond = self._loop, self._cond
+        for req in loop.first_requests(att):
             yield req
         while True:
-            async with self._cond:
-                await self._cond.wait_for(lambda: attempt["dead"] or not st.window_full)
-                if attempt["dead"] or st.exhausted:
+            async with cond:
+                await cond.wait_for(lambda: loop.may_read(att))
+                if loop.should_stop(att):
                     return
             try:
                 frame = await self._source.next()
-            except Exception as exc:
-                attempt["source_error"] = exc
+            except Exception as exc:  # a broken source ends the stream with its own error
+                loop.source_failed(att, exc)
                 return
             if frame is _END:
-                st.exhausted = True
+                loop.source_ended()
                 return
-            req = st.add(frame)
-            if attempt["dead"]:
+            req = loop.add(att, frame)
+            if req is None:
                 return
             yield req
 
-    async def _run(self):
-        st = self.state
-        backoff = Backoff(st.opts, time.monotonic)
-        while not st.done:
-            attempt = {"dead": False, "source_error": None}
-            target = self._client._targets.current
-            stub = lgrpc.LocalizerStub(self._client._targets.channel())
-            call = stub.StreamLocalize(self._requests(attempt), metadata=self._client._metadata)
-            got = False
-            code = details = None
+    async def _run(self) -> AsyncIterator[FrameResult]:
+        loop, core = self._loop, self._core
+        self._cond = asyncio.Condition()
+        while not loop.done:
+            att = loop.attempt()
+            call = lgrpc.LocalizerStub(core.targets.channel()).StreamLocalize(self._requests(att),
+                                                                              metadata=core.metadata)
             try:
                 async for resp in call:
                     async with self._cond:
-                        result = st.accept(resp.result)
+                        result = loop.answer(att, resp)
                         self._cond.notify_all()
-                    got = True
-                    backoff.reset()
                     if result is not None:
                         yield result
-                if st.done:
-                    return
-                code, details = "UNAVAILABLE", "the server ended the stream early"
-            except grpc.aio.AioRpcError as exc:
-                code, details = stream_status(exc.code().name, exc.details() or "", exc.debug_error_string() or "")
+                loop.ended(att)
+            except grpc.RpcError as exc:  # grpc.aio.AioRpcError
+                loop.failed(att, exc)
             finally:
                 async with self._cond:
-                    attempt["dead"] = True
+                    att.dead = True
                     self._cond.notify_all()
                 call.cancel()
-            if attempt["source_error"] is not None:
-                raise attempt["source_error"]
-            delay, event = st.plan_reconnect(code, details, got, backoff, self._client._targets, target)
-            self._on_event("reconnect", event)
+            delay = loop.after(att)
+            if delay is None:
+                return
             await asyncio.sleep(delay)
 
 
@@ -136,16 +139,45 @@ class AsyncClient:
 
     def __init__(self, target: str | Sequence[str], api_key: str | None = None, *,
                  options: Sequence[tuple[str, Any]] = (), timeout_s: float = 60.0):
-        self.api_key = api_key_from_env(api_key)
-        self._metadata = (("authorization", f"Bearer {self.api_key}"),) if self.api_key else ()
-        self._options = [*CHANNEL_OPTIONS, *options]
-        self._targets = _Targets(target, lambda t: grpc.aio.insecure_channel(t, options=self._options))
-        self.timeout_s = timeout_s
+        self._core = GrpcCore(target, api_key, lambda t, opts: grpc.aio.insecure_channel(t, options=opts), options,
+                              timeout_s)
+
+    @property
+    def api_key(self) -> str | None:
+        return self._core.api_key
+
+    @property
+    def timeout_s(self) -> float:
+        """Seconds each unary call may take (an upload at least 300 s)."""
+        return self._core.timeout_s
+
+    @timeout_s.setter
+    def timeout_s(self, value: float) -> None:
+        self._core.timeout_s = value
+
+    async def _run(self, op: Operation):
+        """Carry out an operation of the core (see Client._run), awaiting its calls and sleeps."""
+        value = error = None
+        while True:
+            finished, cmd = step(op, value, error)
+            if finished:
+                return cmd
+            value = error = None
+            if isinstance(cmd, Sleep):
+                await asyncio.sleep(cmd.seconds)
+                continue
+            method, request, kwargs = self._core.invoke(cmd)
+            try:
+                value = await method(request, **kwargs)
+            except grpc.RpcError as exc:  # grpc.aio.AioRpcError
+                error = exc
+
+    # -- lifecycle
 
     async def close(self) -> None:
-        for ch in self._targets.channels():
+        for ch in self._core.targets.channels():
             await ch.close()
-        self._targets.clear()
+        self._core.targets.clear()
 
     async def __aenter__(self) -> "AsyncClient":
         return self
@@ -153,63 +185,54 @@ class AsyncClient:
     async def __aexit__(self, *exc) -> None:
         await self.close()
 
+    # -- streaming
+
     def stream(self, source: Any, *, prior=None, model: str | None = None, session_id: str | None = None,
                every_s: float | None = None, encoding: str = JPEG, gmp: str = "never", gmp_every_n: int = 1,
                gmp_format: str = "png", max_inflight: int = 8, reconnect_timeout_s: float = 60.0,
                on_event: Event | None = None) -> AsyncFixStream:
-        """See Client.stream; iterate with `async for`."""
+        """See Client.stream; iterate with `async for` (an async iterable of frames works as a source)."""
         opts = StreamOptions(prior=prior, model=model, session_id=session_id, gmp=gmp, gmp_every_n=gmp_every_n,
                              gmp_format=gmp_format, max_inflight=max_inflight, reconnect_timeout_s=reconnect_timeout_s)
         return AsyncFixStream(self, _Source(source, every_s, encoding), opts, on_event)
 
-    async def _unary(self, method, request, retries: int = 3):
-        for i in range(retries + 1):
-            try:
-                return await method(self._targets.channel())(request, metadata=self._metadata, timeout=self.timeout_s)
-            except grpc.aio.AioRpcError as exc:
-                if exc.code() != grpc.StatusCode.UNAVAILABLE or i == retries:
-                    raise
-                self._targets.rotate()
-                await asyncio.sleep(0.1 * 2 ** i)
+    # -- unary
 
     async def localize(self, frames: Iterable[Any], *, prior=None, model: str | None = None, encoding: str = JPEG,
                        gmp: str = "never", gmp_every_n: int = 1) -> list[FrameResult]:
-        req = lpb.LocalizeRequest(frames=[frame_pb(to_frame(f, encoding), i) for i, f in enumerate(frames)],
-                                  model=model or "", gmp_policy=policy_pb(gmp, gmp_every_n, "png"))
-        p = prior_pb(prior)
-        if p is not None:
-            req.prior.CopyFrom(p)
-        resp = await self._unary(lambda ch: lgrpc.LocalizerStub(ch).Localize, req)
-        return [FrameResult.from_pb(r) for r in resp.results]
+        """See Client.localize."""
+        return await self._run(self._core.localize(frames, prior, model, encoding, gmp, gmp_every_n))
+
+    # -- model registry
 
     async def upload_model(self, bundle, aliases: Sequence[str] = (), chunk_bytes: int = 1 << 20) -> Model:
-        blob = _bundle.bundle_bytes(bundle)
-
-        async def requests():
-            yield rpb.UploadModelRequest(metadata=rpb.UploadModelMetadata(aliases=list(aliases)))
-            for c in _bundle.chunks(blob, chunk_bytes):
-                yield rpb.UploadModelRequest(chunk=c)
-
-        stub = rgrpc.ModelRegistryStub(self._targets.channel())
-        resp = await stub.UploadModel(requests(), metadata=self._metadata, timeout=max(self.timeout_s, 300.0))
-        return Model.from_pb(resp.model)
+        """See Client.upload_model."""
+        return await self._run(self._core.upload_model(bundle, aliases, chunk_bytes))
 
     async def list_models(self, name: str | None = None, include_retired: bool = False,
                           page_size: int = 0) -> list[Model]:
-        """Every matching model, fetched page by page (see Client.list_models)."""
-        pages = ModelPages(name, include_retired, page_size)
-        while not pages.take(await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels, pages.request())):
-            pass
-        return pages.models
+        """See Client.list_models."""
+        return await self._run(self._core.list_models(name, include_retired, page_size))
 
     async def get_model(self, ref: str) -> Model:
-        resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).GetModel, rpb.GetModelRequest(ref=ref))
-        return Model.from_pb(resp.model)
+        """See Client.get_model."""
+        return await self._run(self._core.get_model(ref))
 
     async def resolve(self, lat: float, lon: float) -> list[Model]:
-        resp = await self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ResolveRegion,
-                                 rpb.ResolveRegionRequest(lat=lat, lon=lon))
-        return [Model.from_pb(m) for m in resp.models]
+        """See Client.resolve."""
+        return await self._run(self._core.resolve(lat, lon))
+
+    async def set_alias(self, name: str, alias: str, version: int) -> Model:
+        """See Client.set_alias."""
+        return await self._run(self._core.set_alias(name, alias, version))
+
+    async def delete_model(self, ref: str) -> None:
+        """See Client.delete_model."""
+        return await self._run(self._core.delete_model(ref))
+
+    async def wait_ready(self, timeout_s: float = 30.0) -> None:
+        """See Client.wait_ready."""
+        return await self._run(self._core.wait_ready(timeout_s))
 
 
 __all__ = ["AsyncClient", "AsyncFixStream", "StreamError"]

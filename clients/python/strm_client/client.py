@@ -9,85 +9,27 @@
 `target` may be a list of replicas (`["a:50051", "b:50051"]`): each reconnect moves to the next,
 so a stream survives the loss of a replica when the sessions live in Redis. Behind a gRPC-aware
 proxy (Envoy, a Kubernetes headless Service) give the one proxy address.
+
+This module is a thin driver: every call is written once in `strm_client._core` (GrpcCore) and
+the stream's logic once in `strm_client._resume` (StreamLoop); `strm_client.aio` drives the
+same core with grpc.aio. A failed call raises the grpc.RpcError (`strm_client.code_of` gives its
+google.rpc code, as for a RestError); a stream that cannot go on raises StreamError.
 """
 
 from __future__ import annotations
 
-import os
 import threading
 import time
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import grpc
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2_grpc as lgrpc
 
-from strm_client import bundle as _bundle
-from strm_client._protos import localizer_pb2 as lpb
-from strm_client._protos import localizer_pb2_grpc as lgrpc
-from strm_client._protos import model_registry_pb2 as rpb
-from strm_client._protos import model_registry_pb2_grpc as rgrpc
-from strm_client._pages import ModelPages
-from strm_client._resume import Backoff, ResumeState, StreamError, StreamOptions, frame_pb, policy_pb, prior_pb
-from strm_client.frames import JPEG, Frame, frames_of, to_frame
+from strm_client._core import CHANNEL_OPTIONS, Event, GrpcCore, Operation, Sleep, _Targets, api_key_from_env, step
+from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
+from strm_client.frames import JPEG, Frame, frames_of
 from strm_client.types import FrameResult, Model
-
-CHANNEL_OPTIONS = [
-    ("grpc.max_receive_message_length", 64 << 20),
-    ("grpc.max_send_message_length", 64 << 20),
-    ("grpc.keepalive_time_ms", 60_000),
-    ("grpc.keepalive_timeout_ms", 10_000),
-    ("grpc.enable_retries", 0),  # the client does its own resume
-]
-
-Event = Callable[[str, dict], None]
-
-
-def _code_name(exc: grpc.RpcError) -> str:
-    try:
-        return exc.code().name
-    except Exception:  # pragma: no cover - odd errors without a code
-        return "UNKNOWN"
-
-
-def _details(exc: grpc.RpcError) -> str:
-    try:
-        return exc.details() or ""
-    except Exception:  # pragma: no cover
-        return str(exc)
-
-
-def api_key_from_env(api_key: str | None) -> str | None:
-    return api_key if api_key is not None else os.environ.get("STRM_API_KEY") or None
-
-
-class _Targets:
-    """Round-robin over replica addresses, one channel each (created lazily)."""
-
-    def __init__(self, target: str | Sequence[str], make_channel):
-        self.targets = [target] if isinstance(target, str) else list(target)
-        if not self.targets:
-            raise ValueError("give at least one server address")
-        self.i = 0
-        self._make = make_channel
-        self._channels: dict[str, Any] = {}
-
-    @property
-    def current(self) -> str:
-        return self.targets[self.i]
-
-    def channel(self):
-        t = self.current
-        if t not in self._channels:
-            self._channels[t] = self._make(t)
-        return self._channels[t]
-
-    def rotate(self) -> None:
-        self.i = (self.i + 1) % len(self.targets)
-
-    def channels(self):
-        return list(self._channels.values())
-
-    def clear(self) -> None:
-        self._channels.clear()
 
 
 class FixStream:
@@ -96,20 +38,23 @@ class FixStream:
     Attributes while iterating: `session_id`, `reconnects`, `state` (the ResumeState)."""
 
     def __init__(self, client: "Client", source: Iterator[Frame], opts: StreamOptions, on_event: Event | None):
-        self._client = client
+        self._core = client._core
         self._source = source
-        self.state = ResumeState(opts)
-        self._cond = threading.Condition()
-        self._on_event = on_event or (lambda kind, info: None)
+        self._loop = StreamLoop(opts, self._core.targets, on_event)
+        self._cond = threading.Condition()  # the request side runs on grpc's thread
         self._iter = self._run()
 
     @property
+    def state(self):
+        return self._loop.state
+
+    @property
     def session_id(self) -> str | None:
-        return self.state.session_id
+        return self._loop.state.session_id
 
     @property
     def reconnects(self) -> int:
-        return self.state.reconnects
+        return self._loop.state.reconnects
 
     def __iter__(self) -> "FixStream":
         return self
@@ -118,69 +63,59 @@ class FixStream:
         return next(self._iter)
 
     def close(self) -> None:
+        """Stop streaming (the call is cancelled; frames not yet answered get no answer)."""
         self._iter.close()
 
-    def _requests(self, attempt: dict) -> Iterator[lpb.StreamLocalizeRequest]:
-        st = self.state
-        with self._cond:
-            first = [st.open_request(), *st.resend_requests()]
+    def _requests(self, att: Attempt) -> Iterator[lpb.StreamLocalizeRequest]:
+        loop, cond = self._loop, self._cond
+        with cond:
+            first = loop.first_requests(att)
         yield from first
         while True:
-            with self._cond:
-                while not attempt["dead"] and st.window_full:
-                    self._cond.wait(0.1)
-                if attempt["dead"] or st.exhausted:
+            with cond:
+                while not loop.may_read(att):
+                    cond.wait(0.1)
+                if loop.should_stop(att):
                     return
             try:
                 frame = next(self._source)
             except StopIteration:
-                with self._cond:
-                    st.exhausted = True
+                with cond:
+                    loop.source_ended()
                 return
             except Exception as exc:  # a broken source ends the stream with its own error
-                attempt["source_error"] = exc
+                loop.source_failed(att, exc)
                 return
-            with self._cond:
-                req = st.add(frame)  # unanswered from now on: a later attempt resends it if need be
-                if attempt["dead"]:
-                    return
+            with cond:
+                req = loop.add(att, frame)
+            if req is None:
+                return
             yield req
 
     def _run(self) -> Iterator[FrameResult]:
-        st = self.state
-        backoff = Backoff(st.opts, time.monotonic)
-        while not st.done:
-            attempt = {"dead": False, "source_error": None}
-            target = self._client._targets.current
-            stub = lgrpc.LocalizerStub(self._client._targets.channel())
-            call = stub.StreamLocalize(self._requests(attempt), metadata=self._client._metadata)
-            got = False
-            code = None
+        loop, core = self._loop, self._core
+        while not loop.done:
+            att = loop.attempt()
+            call = lgrpc.LocalizerStub(core.targets.channel()).StreamLocalize(self._requests(att),
+                                                                              metadata=core.metadata)
             try:
                 for resp in call:
                     with self._cond:
-                        result = st.accept(resp.result)
+                        result = loop.answer(att, resp)
                         self._cond.notify_all()
-                    got = True
-                    backoff.reset()
                     if result is not None:
                         yield result
-                if st.done:
-                    return
-                code, details = "UNAVAILABLE", "the server ended the stream early"
+                loop.ended(att)
             except grpc.RpcError as exc:
-                code, details = _code_name(exc), _details(exc)
+                loop.failed(att, exc)
             finally:
                 with self._cond:
-                    attempt["dead"] = True
+                    att.dead = True
                     self._cond.notify_all()
                 call.cancel()
-            if attempt["source_error"] is not None:
-                raise attempt["source_error"]
-            if code == "CANCELLED" and st.done:
+            delay = loop.after(att)
+            if delay is None:
                 return
-            delay, event = st.plan_reconnect(code, details, got, backoff, self._client._targets, target)
-            self._on_event("reconnect", event)
             time.sleep(delay)
 
 
@@ -189,18 +124,45 @@ class Client:
 
     def __init__(self, target: str | Sequence[str], api_key: str | None = None, *,
                  options: Sequence[tuple[str, Any]] = (), timeout_s: float = 60.0):
-        self.api_key = api_key_from_env(api_key)
-        self._metadata = (("authorization", f"Bearer {self.api_key}"),) if self.api_key else ()
-        self._options = [*CHANNEL_OPTIONS, *options]
-        self._targets = _Targets(target, lambda t: grpc.insecure_channel(t, options=self._options))
-        self.timeout_s = timeout_s
+        self._core = GrpcCore(target, api_key, lambda t, opts: grpc.insecure_channel(t, options=opts), options,
+                              timeout_s)
+
+    @property
+    def api_key(self) -> str | None:
+        return self._core.api_key
+
+    @property
+    def timeout_s(self) -> float:
+        """Seconds each unary call may take (an upload at least 300 s)."""
+        return self._core.timeout_s
+
+    @timeout_s.setter
+    def timeout_s(self, value: float) -> None:
+        self._core.timeout_s = value
+
+    def _run(self, op: Operation):
+        """Carry out an operation of the core: its calls, its sleeps; its result."""
+        value = error = None
+        while True:
+            finished, cmd = step(op, value, error)
+            if finished:
+                return cmd
+            value = error = None
+            if isinstance(cmd, Sleep):
+                time.sleep(cmd.seconds)
+                continue
+            method, request, kwargs = self._core.invoke(cmd)
+            try:
+                value = method(request, **kwargs)
+            except grpc.RpcError as exc:
+                error = exc
 
     # -- lifecycle
 
     def close(self) -> None:
-        for ch in self._targets.channels():
+        for ch in self._core.targets.channels():
             ch.close()
-        self._targets.clear()
+        self._core.targets.clear()
 
     def __enter__(self) -> "Client":
         return self
@@ -225,79 +187,41 @@ class Client:
 
     # -- unary
 
-    def _unary(self, method: Callable[[Any], Callable], request, retries: int = 3):
-        last = None
-        for i in range(retries + 1):
-            try:
-                return method(self._targets.channel())(request, metadata=self._metadata, timeout=self.timeout_s)
-            except grpc.RpcError as exc:
-                last = exc
-                if _code_name(exc) != "UNAVAILABLE" or i == retries:
-                    raise
-                self._targets.rotate()
-                time.sleep(0.1 * 2 ** i)
-        raise last  # pragma: no cover
-
     def localize(self, frames: Iterable[Any], *, prior=None, model: str | None = None, encoding: str = JPEG,
                  gmp: str = "never", gmp_every_n: int = 1) -> list[FrameResult]:
         """A whole image sequence in one call (no stored session): results in capture-time order."""
-        req = lpb.LocalizeRequest(frames=[frame_pb(to_frame(f, encoding), i) for i, f in enumerate(frames)],
-                                  model=model or "", gmp_policy=policy_pb(gmp, gmp_every_n, "png"))
-        p = prior_pb(prior)
-        if p is not None:
-            req.prior.CopyFrom(p)
-        resp = self._unary(lambda ch: lgrpc.LocalizerStub(ch).Localize, req)
-        return [FrameResult.from_pb(r) for r in resp.results]
+        return self._run(self._core.localize(frames, prior, model, encoding, gmp, gmp_every_n))
 
     # -- model registry
 
     def upload_model(self, bundle, aliases: Sequence[str] = (), chunk_bytes: int = 1 << 20) -> Model:
         """Upload a bundle directory or .tar.gz (admin scope)."""
-        blob = _bundle.bundle_bytes(bundle)
-
-        def requests():
-            yield rpb.UploadModelRequest(metadata=rpb.UploadModelMetadata(aliases=list(aliases)))
-            for c in _bundle.chunks(blob, chunk_bytes):
-                yield rpb.UploadModelRequest(chunk=c)
-
-        stub = rgrpc.ModelRegistryStub(self._targets.channel())
-        resp = stub.UploadModel(requests(), metadata=self._metadata, timeout=max(self.timeout_s, 300.0))
-        return Model.from_pb(resp.model)
+        return self._run(self._core.upload_model(bundle, aliases, chunk_bytes))
 
     def list_models(self, name: str | None = None, include_retired: bool = False, page_size: int = 0) -> list[Model]:
         """Every matching model: the service answers in pages (page_size each, 0 = its default),
         fetched here one after another."""
-        pages = ModelPages(name, include_retired, page_size)
-        while not pages.take(self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels, pages.request())):
-            pass
-        return pages.models
+        return self._run(self._core.list_models(name, include_retired, page_size))
 
     def get_model(self, ref: str) -> Model:
-        resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).GetModel, rpb.GetModelRequest(ref=ref))
-        return Model.from_pb(resp.model)
+        """One model by NAME, NAME@VERSION or NAME@ALIAS."""
+        return self._run(self._core.get_model(ref))
 
     def resolve(self, lat: float, lon: float) -> list[Model]:
-        resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ResolveRegion,
-                           rpb.ResolveRegionRequest(lat=lat, lon=lon))
-        return [Model.from_pb(m) for m in resp.models]
+        """The models whose region covers the position, best first."""
+        return self._run(self._core.resolve(lat, lon))
 
     def set_alias(self, name: str, alias: str, version: int) -> Model:
-        resp = self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).SetAlias,
-                           rpb.SetAliasRequest(name=name, alias=alias, version=version))
-        return Model.from_pb(resp.model)
+        """Point NAME@ALIAS at NAME@VERSION (admin scope); the answer is the version it now names."""
+        return self._run(self._core.set_alias(name, alias, version))
 
     def delete_model(self, ref: str) -> None:
-        self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).DeleteModel, rpb.DeleteModelRequest(ref=ref))
+        """Remove a version and its artifacts (admin scope)."""
+        return self._run(self._core.delete_model(ref))
 
     def wait_ready(self, timeout_s: float = 30.0) -> None:
         """Block until the current target answers ListModels (the registry is loaded)."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                grpc.channel_ready_future(self._targets.channel()).result(timeout=max(0.1, deadline - time.monotonic()))
-                self._unary(lambda ch: rgrpc.ModelRegistryStub(ch).ListModels, rpb.ListModelsRequest(page_size=1))
-                return
-            except (grpc.FutureTimeoutError, grpc.RpcError):
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
+        return self._run(self._core.wait_ready(timeout_s))
+
+
+__all__ = ["CHANNEL_OPTIONS", "Client", "Event", "FixStream", "StreamError", "_Targets", "api_key_from_env"]

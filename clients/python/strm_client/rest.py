@@ -18,17 +18,23 @@ from urllib.parse import quote
 import httpx
 
 from strm_client import bundle as _bundle
-from strm_client.client import api_key_from_env
+from strm_client._core import api_key_from_env
 from strm_client.frames import JPEG, to_frame
-from strm_client.types import FrameResult, Model
+from strm_client.types import RPC_NAMES, FrameResult, Model, rpc_code_of
 
 
 class RestError(RuntimeError):
+    """An error answer: `status` (HTTP), `body` (the server's JSON error body, or its text), and
+    `code` / `rpc`: the google.rpc code (number / name) gRPC gives the same error, as the server
+    said it (the body's `rpc_code` / `rpc`), guessed from the HTTP status only where it said none."""
+
     def __init__(self, status: int, body: Any):
         self.status = status
         self.body = body
+        self.code = rpc_code_of(body, status)
+        self.rpc = RPC_NAMES.get(self.code, "UNKNOWN")
         msg = body.get("message") if isinstance(body, dict) else str(body)
-        super().__init__(f"HTTP {status}: {msg}")
+        super().__init__(f"HTTP {status} ({self.rpc}): {msg}")
 
 
 class _Call(NamedTuple):
@@ -126,7 +132,19 @@ class _Calls:
     def push_frames(session_id: str, images, timestamps, want_gmp: bool, encoding) -> _Call:
         files = [("images", (f"frame{i}", *_image_bytes(item, encoding))) for i, item in enumerate(images)]
         data = {"timestamps": ",".join(repr(float(t)) for t in timestamps), "want_gmp": str(want_gmp).lower()}
-        return _Call("POST", f"/v1/sessions/{session_id}/frames", {"files": files, "data": data}, _results)
+        return _Call("POST", f"/v1/sessions/{_seg(session_id)}/frames", {"files": files, "data": data}, _results)
+
+    @staticmethod
+    def get_session(session_id: str) -> _Call:
+        return _Call("GET", f"/v1/sessions/{_seg(session_id)}", {}, _json)
+
+    @staticmethod
+    def delete_session(session_id: str) -> _Call:
+        return _Call("DELETE", f"/v1/sessions/{_seg(session_id)}", {}, _none)
+
+    @staticmethod
+    def tracks() -> _Call:
+        return _Call("GET", "/v1/tracks", {}, _json)
 
     @staticmethod
     def upload_model(bundle, aliases: Sequence[str]) -> _Call:
@@ -200,9 +218,6 @@ class RestClient(_Base):
     def _do(self, call: _Call):
         return call.parse(self._check(self._http.request(call.method, call.path, **call.kwargs)))
 
-    def _get(self, path: str, **params):
-        return self._do(_Call("GET", path, {"params": {k: v for k, v in params.items() if v is not None}}, _json))
-
     def localize(self, images: Sequence[Any], timestamps: Sequence[float] | None = None, *, prior=None,
                  model: str | None = None, gmp: str = "never", gmp_every_n: int = 1,
                  encoding: str = JPEG) -> list[FrameResult]:
@@ -222,10 +237,10 @@ class RestClient(_Base):
         return self._do(_Calls.push_frames(session_id, images, timestamps, want_gmp, encoding))
 
     def get_session(self, session_id: str) -> dict:
-        return self._get(f"/v1/sessions/{session_id}")
+        return self._do(_Calls.get_session(session_id))
 
     def delete_session(self, session_id: str) -> None:
-        self._check(self._http.delete(f"/v1/sessions/{session_id}"))
+        self._do(_Calls.delete_session(session_id))
 
     def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
         return self._do(_Calls.upload_model(bundle, aliases))
@@ -254,7 +269,7 @@ class RestClient(_Base):
 
     def tracks(self) -> dict:
         """The replica's recently active sessions with their recent fixes (what the operator page shows)."""
-        return self._get("/v1/tracks")
+        return self._do(_Calls.tracks())
 
     def ready(self) -> bool:
         try:
@@ -282,19 +297,28 @@ class AsyncRestClient(_Base):
     async def _do(self, call: _Call):
         return call.parse(self._check(await self._http.request(call.method, call.path, **call.kwargs)))
 
-    async def localize(self, images, timestamps=None, *, prior=None, model=None, gmp="never", gmp_every_n=1,
-                       encoding=JPEG) -> list[FrameResult]:
+    async def localize(self, images: Sequence[Any], timestamps: Sequence[float] | None = None, *, prior=None,
+                       model: str | None = None, gmp: str = "never", gmp_every_n: int = 1,
+                       encoding: str = JPEG) -> list[FrameResult]:
         return await self._do(_Calls.localize(images, timestamps, prior, model, gmp, gmp_every_n, encoding))
 
-    async def localize_video(self, video, interval_s: float = 1.0, *, prior=None, model=None, gmp="never",
-                             gmp_every_n=1) -> list[FrameResult]:
+    async def localize_video(self, video, interval_s: float = 1.0, *, prior=None, model: str | None = None,
+                             gmp: str = "never", gmp_every_n: int = 1) -> list[FrameResult]:
         return await self._do(_Calls.localize_video(video, interval_s, prior, model, gmp, gmp_every_n))
 
-    async def create_session(self, *, prior=None, model=None, gmp="never", gmp_every_n=1) -> dict:
+    async def create_session(self, *, prior=None, model: str | None = None, gmp: str = "never",
+                             gmp_every_n: int = 1) -> dict:
         return await self._do(_Calls.create_session(prior, model, gmp, gmp_every_n))
 
-    async def push_frames(self, session_id, images, timestamps, want_gmp=False, encoding=JPEG) -> list[FrameResult]:
+    async def push_frames(self, session_id: str, images: Sequence[Any], timestamps: Sequence[float],
+                          want_gmp: bool = False, encoding: str = JPEG) -> list[FrameResult]:
         return await self._do(_Calls.push_frames(session_id, images, timestamps, want_gmp, encoding))
+
+    async def get_session(self, session_id: str) -> dict:
+        return await self._do(_Calls.get_session(session_id))
+
+    async def delete_session(self, session_id: str) -> None:
+        await self._do(_Calls.delete_session(session_id))
 
     async def upload_model(self, bundle, aliases: Sequence[str] = ()) -> Model:
         return await self._do(_Calls.upload_model(bundle, aliases))
@@ -320,6 +344,9 @@ class AsyncRestClient(_Base):
 
     async def delete_model(self, ref: str) -> None:
         await self._do(_Calls.delete_model(ref))
+
+    async def tracks(self) -> dict:
+        return await self._do(_Calls.tracks())
 
     async def ready(self) -> bool:
         try:

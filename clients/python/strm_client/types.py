@@ -8,9 +8,68 @@ from dataclasses import dataclass, field
 from datetime import timezone
 from typing import Any
 
-# google.rpc.Code values a FrameResult's `code` may carry (0 = OK): what gRPC's FrameStatus.code
-# and REST's status.rpc_code say, from the service's one error table (service.errors.ERROR_CODES).
+# google.rpc.Code, name -> number: the vocabulary both transports speak. gRPC carries it as the
+# call's status and as each FrameStatus.code; REST as `rpc` / `rpc_code` in every per-frame status
+# and error body, beside the HTTP status (the service's one error table, service.errors.ERROR_CODES,
+# gives both for each error). A FrameResult's `code` and a RestError's `code` are such numbers.
+RPC_CODES: dict[str, int] = {
+    "OK": 0, "CANCELLED": 1, "UNKNOWN": 2, "INVALID_ARGUMENT": 3, "DEADLINE_EXCEEDED": 4, "NOT_FOUND": 5,
+    "ALREADY_EXISTS": 6, "PERMISSION_DENIED": 7, "RESOURCE_EXHAUSTED": 8, "FAILED_PRECONDITION": 9, "ABORTED": 10,
+    "OUT_OF_RANGE": 11, "UNIMPLEMENTED": 12, "INTERNAL": 13, "UNAVAILABLE": 14, "DATA_LOSS": 15, "UNAUTHENTICATED": 16,
+}
+RPC_NAMES: dict[int, str] = {v: k for k, v in RPC_CODES.items()}
 OK, INVALID_ARGUMENT, NOT_FOUND, ABORTED, RESOURCE_EXHAUSTED, FAILED_PRECONDITION, UNAVAILABLE = 0, 3, 5, 10, 8, 9, 14
+
+# Only for an answer that names no rpc code (a server older than the rpc fields, or a proxy's own
+# error page): the usual correspondence of HTTP statuses to google.rpc codes. It is a guess: one
+# HTTP status stands for several codes (409 is ABORTED, ALREADY_EXISTS or FAILED_PRECONDITION,
+# 503 UNAVAILABLE or RESOURCE_EXHAUSTED), which is why the server's own rpc code always wins.
+_HTTP_GUESS = {400: 3, 401: 16, 403: 7, 404: 5, 405: 12, 408: 4, 409: 10, 412: 9, 413: 3, 415: 3, 416: 11, 422: 3,
+               429: 8, 499: 1, 500: 13, 501: 12, 502: 14, 503: 14, 504: 4, 507: 8}
+
+
+def rpc_code_from_http(http: int) -> int:
+    """The google.rpc code an HTTP status most likely stands for (UNKNOWN where none is usual)."""
+    if 200 <= http < 300:
+        return OK
+    return _HTTP_GUESS.get(http, RPC_CODES["UNKNOWN"])
+
+
+def rpc_code_of(status: Any, http: int | None = None) -> int:
+    """The google.rpc code of a REST per-frame status or error body: the server's `rpc_code`, else its
+    `rpc` (the code's name), else a guess from the HTTP status (`http`, else the status's own `code`).
+    No status at all is OK."""
+    if not isinstance(status, dict):
+        return OK if http is None else rpc_code_from_http(http)
+    code = status.get("rpc_code")
+    if isinstance(code, int) and not isinstance(code, bool) and code in RPC_NAMES:
+        return code
+    name = status.get("rpc")
+    if isinstance(name, str) and name.upper() in RPC_CODES:
+        return RPC_CODES[name.upper()]
+    if http is None:
+        http = status.get("code")
+    if isinstance(http, int) and not isinstance(http, bool):
+        return rpc_code_from_http(http)
+    return OK
+
+
+def code_of(exc: BaseException) -> int | None:
+    """The google.rpc code of an error the client raised, whichever transport: a grpc.RpcError's
+    status, a RestError's (the server's rpc code), a StreamError's; None for any other error."""
+    code = getattr(exc, "code", None)
+    if callable(code):  # grpc.RpcError (grpc.Call): code() is a grpc.StatusCode
+        try:
+            value = code()
+        except Exception:  # pragma: no cover - an RpcError without a status
+            return None
+        value = getattr(value, "value", value)
+        return value[0] if isinstance(value, tuple) else None
+    if isinstance(code, str):  # StreamError: the code's name
+        return RPC_CODES.get(code)
+    if isinstance(code, int) and not isinstance(code, bool):
+        return code
+    return None
 
 
 @dataclass(frozen=True)
@@ -88,7 +147,7 @@ class FrameResult:
     @classmethod
     def from_json(cls, d: dict) -> "FrameResult":
         status = d.get("status") or {}
-        code = int(status.get("rpc_code", OK))
+        code = rpc_code_of(status)
         fix = None
         if code == OK and d.get("fix"):
             f = d["fix"]

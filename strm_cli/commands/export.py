@@ -7,7 +7,8 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("export", help="export a checkpoint to a bundle (3 ONNX graphs + manifest.json)")
+    p = subparsers.add_parser("export", help="export a checkpoint to a bundle (3 ONNX graphs + manifest.json; "
+                                           "needs the [train] extra)")
     p.add_argument("checkpoint", help="a .safetensors checkpoint written by strm train")
     p.add_argument("--out", required=True, help="bundle directory to write")
     p.add_argument("--name", default="region", help="region slug for the manifest (default: region)")

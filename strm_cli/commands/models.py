@@ -110,7 +110,7 @@ class RemoteTarget:
 
     Records come back as dicts shaped like `ModelRecord.summary()` (without the server-side
     manifest_sha256 and artifact_dir); `get` adds the manifest. Server errors propagate as
-    `RestError`, which `strm.cli` prints; an unreachable server is a `STRMError`.
+    `RestError`, which `strm_cli.main` prints; an unreachable server is a `STRMError`.
     """
 
     def __init__(self, client: Any, url: str):

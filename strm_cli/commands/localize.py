@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from strm.commands.stream import _latlon
+from strm_cli.commands.stream import _latlon
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v")
 

@@ -17,10 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import secrets
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -148,73 +146,6 @@ def export(run_dir: Path, bundle: Path, region_dir: Path) -> None:
     add_preview(bundle, render_region_preview(region_dir, (b.min_lat, b.min_lon, b.max_lat, b.max_lon)))
 
 
-# ----------------------------------------------------------------------------- the live service
-
-
-class LiveService:
-    """`strm serve` in a child process on loopback, with a temporary registry and fresh API keys."""
-
-    def __init__(self, workdir: Path):
-        self.workdir = workdir
-        self.admin_key = "demo-admin-" + secrets.token_hex(8)
-        self.client_key = "demo-client-" + secrets.token_hex(8)
-        keys = [{"name": "demo-admin", "sha256": hashlib.sha256(self.admin_key.encode()).hexdigest(), "scopes": ["admin"]},
-                {"name": "demo-client", "sha256": hashlib.sha256(self.client_key.encode()).hexdigest(),
-                 "scopes": ["localize"]}]
-        self.port_file = workdir / "ports.json"
-        self.log_path = workdir / "serve.log"
-        env = {**os.environ, "STRM_HOST": "127.0.0.1", "STRM_REST_PORT": "0", "STRM_GRPC_PORT": "0",
-               "STRM_REGISTRY_ROOT": str(workdir / "registry"), "STRM_API_KEYS": json.dumps(keys),
-               "STRM_SESSION_BACKEND": "memory", "STRM_SHUTDOWN_GRACE_S": "3"}
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "strm.cli", "serve", "--port-file", str(self.port_file)],
-                                     env=env, cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT)
-        self.ports: dict = {}
-
-    def wait_ready(self, timeout_s: float = 120.0) -> None:
-        import httpx
-
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"strm serve exited with {self.proc.returncode}:\n{self.log_tail()}")
-            if not self.ports and self.port_file.exists():
-                self.ports = json.loads(self.port_file.read_text())
-            if self.ports:
-                try:
-                    if httpx.get(f"{self.rest}/readyz", timeout=2).status_code == 200:
-                        return
-                except httpx.HTTPError:
-                    pass
-            time.sleep(0.05)
-        raise TimeoutError(f"strm serve not ready in {timeout_s:.0f} s:\n{self.log_tail()}")
-
-    @property
-    def rest(self) -> str:
-        return f"http://127.0.0.1:{self.ports['rest']}"
-
-    @property
-    def grpc(self) -> str:
-        return f"127.0.0.1:{self.ports['grpc']}"
-
-    def log_tail(self) -> str:
-        return self.log_path.read_text(errors="replace")[-4000:] if self.log_path.exists() else ""
-
-    def stop(self) -> dict:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        try:
-            return json.loads(self.port_file.read_text())
-        except (OSError, ValueError):
-            return {}
-
-
 # ----------------------------------------------------------------------------- streaming and scoring
 
 
@@ -272,10 +203,11 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     steps.run("export the bundle", root / "bundle.done", lambda: export(run_dir, bundle, world / "region"), "export",
               spinner=True)
 
+    from service.live import LiveKeys, LiveServer
     from strm.data.drive import iter_frames, load_drive
     from strm.evaluate import ModelRun, evaluate_models
     from strm.report import table, write_report
-    from strm.commands.stream import stream_with_display
+    from strm_cli.commands.stream import stream_with_display
     from strm_client import Client, Frame
     from strm_client.frames import encode_rgb
 
@@ -284,9 +216,11 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
         retrieval=True), "evaluate")
 
     tmp = Path(tempfile.mkdtemp(prefix="strm-demo-"))
-    service = LiveService(tmp)
+    # `strm serve` in a child process on loopback, with a temporary registry and fresh API keys.
+    service = LiveServer(tmp, keys=LiveKeys.fresh("demo", principal_prefix="demo-"), name="serve",
+                         settings={"session_backend": "memory"}, command=[sys.executable, "-m", "strm_cli", "serve"])
     try:
-        steps.run("start strm serve on loopback", None, service.wait_ready, "serve", spinner=True)
+        steps.run("start strm serve on loopback", None, lambda: service.start(timeout=120), "serve", spinner=True)
         say(f"  REST {service.rest}  gRPC {service.grpc}  operator page {service.rest}/", soft_wrap=True)
         with Client(service.grpc, api_key=service.admin_key) as admin:
             model = steps.run("upload the bundle over gRPC", None, lambda: admin.upload_model(bundle, aliases=["production"]),
@@ -309,9 +243,9 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
             results = steps.run(f"stream {held.name} over gRPC ({len(times)} frames)", None,
                                 lambda: stream_with_display(stream, len(times), quiet=False, print_every=max(1, len(times) // 12),
                                                             console=console), "stream")
-        exit_report = {} if keep_serving else service.stop()
+        exit_report = {} if keep_serving else service.stop(raise_on_timeout=False)
     except BaseException:
-        service.stop()
+        service.stop(raise_on_timeout=False)
         raise
 
     offline = runs[0].results[0]
@@ -342,7 +276,7 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
             pass
         finally:
             signal.signal(signal.SIGTERM, previous)
-        exit_report = service.stop()
+        exit_report = service.stop(raise_on_timeout=False)
     say(f"served fixes vs offline stream mode: max difference {gap:.3f} m over {len(results)} frames; "
         f"the serving process imported torch: {exit_report.get('torch_imported')}", soft_wrap=True)
     shutil.rmtree(tmp, ignore_errors=True)

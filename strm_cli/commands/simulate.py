@@ -28,7 +28,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("simulate", help="simulate a world: region GeoTIFF + raw drives",
+    p = subparsers.add_parser("simulate", help="simulate a world: region GeoTIFF + raw drives (needs the [data] extra)",
                               description=__doc__)
     p.add_argument("world_dir", metavar="WORLD_DIR")
     p.add_argument("--preset", choices=["campus", "downtown", "tiny"], default="campus")

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from strm.commands.simulate import _size
+from strm_cli.commands.simulate import _size
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("dataset", help="build training datasets from raw drives", description=__doc__)
+    p = subparsers.add_parser("dataset", help="build training datasets from raw drives (needs the [data] extra)", description=__doc__)
     sub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
     b = sub.add_parser("build", help="sync, filter, crop and store drives as one HDF5 file")
     b.add_argument("region_dir", metavar="REGION_DIR", help="folder with the base image")

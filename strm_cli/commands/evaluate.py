@@ -7,7 +7,8 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "evaluate", help="stream held-out drives through models; LPC/AUC report with baselines",
+        "evaluate", help="stream held-out drives through models; LPC/AUC report with baselines "
+                "(needs the [data] extra; [train] for a run dir)",
         description="MODEL is a bundle or a run directory; several comma-separated paths (seeds) form one "
                     "method with a mean curve and a min-max band. --compare adds more methods.")
     p.add_argument("model", help="bundle or run dir, or several comma-separated (seeds of one method)")

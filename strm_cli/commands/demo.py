@@ -1,4 +1,4 @@
-"""strm demo: simulate, build, train, export, serve, upload, stream over gRPC, score. See strm/demo.py."""
+"""strm demo: simulate, build, train, export, serve, upload, stream over gRPC, score. See strm_cli/demo.py."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="the end-to-end demo: simulated world -> trained model -> live service -> "
-                                           "streamed fixes -> accuracy table", description=__doc__)
+                                           "streamed fixes -> accuracy table (needs the [train] extra)", description=__doc__)
     p.add_argument("--cache-dir", default=".strm-cache/demo", help="artifact cache (default .strm-cache/demo)")
     p.add_argument("--out", help="report folder (default: CACHE/<key>/report)")
     p.add_argument("--quick", action="store_true", help="a minute-scale variant (3 × 90 s drives, 2 epochs)")
@@ -24,7 +24,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from strm.demo import DemoConfig, run_demo
+    from strm_cli.demo import DemoConfig, run_demo
 
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     overrides = {k: v for k, v in (("drives", args.drives), ("duration_s", args.duration_s), ("epochs", args.epochs),

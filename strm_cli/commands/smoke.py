@@ -6,7 +6,8 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("smoke", help="model smoke run: build, export, stream random frames via onnxruntime")
+    p = subparsers.add_parser("smoke", help="model smoke run: build, export, stream random frames via onnxruntime "
+                                          "(needs the [train] extra)")
     p.add_argument("--arch", choices=["transformer", "rnn"], default="transformer")
     p.add_argument("--out", default=".strm-cache/smoke-bundle", help="where to write the bundle")
     p.add_argument("--frames", type=int, default=30)

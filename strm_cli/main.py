@@ -1,8 +1,9 @@
 """The `strm` command line.
 
-Each subcommand lives in its own module under `strm.commands` and exposes
+Each subcommand lives in its own module under `strm_cli.commands` and exposes
 `register(subparsers)`. Modules import their heavy dependencies (torch, rasterio, ...)
-inside the handler, so `strm --help` stays fast and torch-free.
+inside the handler, so `strm --help` stays fast and torch-free, and a command whose extra
+is not installed says which one to install (`missing_extra_message`).
 """
 
 from __future__ import annotations
@@ -16,17 +17,17 @@ from strm.errors import STRMError
 
 # One line per command module; order is the order shown in --help.
 COMMAND_MODULES = [
-    "strm.commands.smoke",
-    "strm.commands.export",
-    "strm.commands.simulate",
-    "strm.commands.dataset",
-    "strm.commands.train",
-    "strm.commands.evaluate",
-    "strm.commands.serve",
-    "strm.commands.models",
-    "strm.commands.stream",
-    "strm.commands.localize",
-    "strm.commands.demo",
+    "strm_cli.commands.smoke",
+    "strm_cli.commands.export",
+    "strm_cli.commands.simulate",
+    "strm_cli.commands.dataset",
+    "strm_cli.commands.train",
+    "strm_cli.commands.evaluate",
+    "strm_cli.commands.serve",
+    "strm_cli.commands.models",
+    "strm_cli.commands.stream",
+    "strm_cli.commands.localize",
+    "strm_cli.commands.demo",
 ]
 
 
@@ -70,6 +71,30 @@ def remote_error_message(exc: BaseException) -> str | None:
     return head + (f": {text}" if text else "") + "".join(f"\n  - {r}" for r in reasons)
 
 
+# Optional dependencies by import name -> the extra of the `strm` distribution that installs them.
+# The serving install (the base dependencies) has none of them; `train` includes `data`.
+EXTRAS = {
+    "torch": "train",
+    "matplotlib": "data",
+    "rasterio": "data",
+    "h5py": "data",
+    "pynmea2": "data",
+    "gpxpy": "data",
+    "tqdm": "data",
+    "safetensors": "data",
+}
+
+
+def missing_extra_message(exc: ImportError) -> str | None:
+    """For an import of an optional dependency that is not installed: which extra to install, else None."""
+    name = (getattr(exc, "name", None) or "").partition(".")[0]
+    extra = EXTRAS.get(name)
+    if not isinstance(exc, ModuleNotFoundError) or extra is None:
+        return None
+    more = " (it includes the 'data' extra)" if extra == "train" else ""
+    return f"this command needs {name}, which is not installed: pip install 'strm[{extra}]'{more}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -83,6 +108,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:
+        message = missing_extra_message(exc)
+        if message is None:
+            raise
+        print(f"strm {args.command}: error: {message}", file=sys.stderr)
+        return 1
     except Exception as exc:
         message = remote_error_message(exc)
         if message is None:

@@ -1,0 +1,35 @@
+"""What the benchmarks share: a real server (service.live), its keys, and frames as the wire carries them.
+
+Not the test suite's helpers: bench runs from a checkout without importing tests/.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from google.protobuf import timestamp_pb2
+
+from service.live import LiveKeys, LiveServer
+from strm.testing import drive_frames, jpeg, make_tiny_bundle, pack_bundle  # noqa: F401  (re-exported)
+from strm_protos import localizer_pb2 as lpb
+
+REPO = Path(__file__).resolve().parents[1]
+KEYS = LiveKeys.fresh("bench")
+CLIENT = KEYS.metadata(KEYS.client)
+WEST = (48.00, 11.00, 48.02, 11.02)
+
+
+class Server(LiveServer):
+    """A real `strm serve` with the benchmark's keys; one OpenMP thread unless `env` says otherwise
+    (the published figures were measured so)."""
+
+    def __init__(self, workdir: Path, registry_root: Path, env: dict | None = None, name: str = "bench"):
+        super().__init__(workdir, registry_root, env={"OMP_NUM_THREADS": "1", **(env or {})}, keys=KEYS, name=name,
+                         command=[sys.executable, "-m", "strm_cli", "serve"], cwd=REPO)
+
+
+def frame_msg(data: bytes, t: float, seq: int, **kw) -> lpb.Frame:
+    sec = int(t)
+    return lpb.Frame(data=data, capture_time=timestamp_pb2.Timestamp(seconds=sec, nanos=int(round((t - sec) * 1e9))),
+                     sequence=seq, **kw)

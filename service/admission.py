@@ -1,0 +1,81 @@
+"""Admission, on the event loop, before a frame reaches a worker: the per-request limits, the
+capture-time check, and each API key's quota of frames in flight (max_inflight_per_principal).
+
+Nothing here decodes an image: the limits are checked on the headers (service.images.probe).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+from service import images
+from service.errors import RequestTooLarge
+from service.frames import FrameIn
+from service.metrics import Metrics
+from strm.errors import InvalidFrame, Overloaded, ValidationFailed
+
+T_MAX_ABS = 62_135_596_800.0  # seconds from 1970 to year 1: any capture time must be nearer than that
+
+
+def check_capture_time(frame: FrameIn) -> None:
+    if not math.isfinite(frame.t):
+        raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} is not a finite "
+                           "number of seconds")
+    if abs(frame.t) > T_MAX_ABS:
+        raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} s is not a usable "
+                           "time (more than 1969 years from 1970)")
+
+
+def check_request(frames: list[FrameIn], encoding: str | None, limits: images.Limits, max_frames: int,
+                  max_pixels: int) -> None:
+    """The per-request limits: the frame count, and the decoded-pixel budget summed from the frames'
+    headers (a frame whose header is bad is left out here and refused on its own at admission)."""
+    if len(frames) > max_frames:
+        raise ValidationFailed([f"{len(frames)} frames; at most {max_frames} per request"], subject="request")
+    total = 0
+    for f in frames:
+        try:
+            header = images.probe(f.data, f.encoding or encoding, limits, f.width, f.height)
+        except InvalidFrame:
+            continue
+        total += header.width * header.height
+    if total > max_pixels:
+        raise RequestTooLarge(f"the request's {len(frames)} frames hold {total} pixels; one request may hold "
+                              f"{max_pixels} (max_request_pixels): send fewer or smaller frames")
+
+
+class InflightQuota:
+    """Frames admitted and not yet answered, per principal. Used on the event loop only: no lock."""
+
+    def __init__(self, limit: int, retry_after_s: float, metrics: Metrics):
+        self.limit, self.retry_after_s, self.metrics = limit, retry_after_s, metrics
+        self._held: dict[str, int] = {}
+        self._freed: dict[str, asyncio.Event] = {}  # set when a principal's count goes down
+
+    def check(self, principal: str, n: int) -> None:
+        held = self._held.get(principal, 0)
+        if held + n > self.limit:
+            self.metrics.refused_frames.labels("principal_quota").inc(n)
+            raise Overloaded(f"the API key {principal!r} has {held} frames in flight; {n} more would pass its quota of "
+                             f"{self.limit} (max_inflight_per_principal)", self.retry_after_s)
+
+    def take(self, principal: str, n: int) -> None:
+        self.check(principal, n)
+        self._held[principal] = self._held.get(principal, 0) + n
+
+    def give(self, principal: str, n: int) -> None:
+        left = self._held.get(principal, 0) - n
+        if left > 0:
+            self._held[principal] = left
+        else:
+            self._held.pop(principal, None)
+        freed = self._freed.pop(principal, None)
+        if freed is not None:
+            freed.set()
+
+    async def slot(self, principal: str) -> None:
+        """Wait until `principal` may put one more frame in flight: a stream is slowed to its key's quota
+        (backpressure, like stream_max_inflight) instead of having frames refused."""
+        while self._held.get(principal, 0) >= self.limit:
+            await self._freed.setdefault(principal, asyncio.Event()).wait()

@@ -1,0 +1,164 @@
+"""The micro-batcher: per-worker fair queues, and worker threads that hand whole batches to one callable.
+
+Frames of one session always go to the same worker (`worker_of`) and keep their arrival order,
+so a batch that holds several frames of one session gives exactly the fixes of one-at-a-time
+processing. What one principal may hold of the queue is bounded before its frames get here
+(service.admission.InflightQuota).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import zlib
+from collections import OrderedDict, deque
+from typing import Callable
+
+from service.frames import Admitted
+from service.metrics import Metrics
+from strm.errors import Overloaded
+
+log = logging.getLogger("strm.service")
+
+STOP = object()
+
+
+class FairQueue:
+    """One worker's queue: a FIFO lane per principal, served round robin, so a principal with 500
+    frames queued and one with a single frame take turns (the single frame goes into the next
+    batch). A session's frames are all in one lane, so they keep their order."""
+
+    def __init__(self):
+        self._lanes: OrderedDict[str, deque] = OrderedDict()
+        self._cond = threading.Condition()
+        self._stopped = False
+
+    def put(self, principal: str, item) -> None:
+        with self._cond:
+            self._lanes.setdefault(principal, deque()).append(item)
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """What is queued is still handed out; then get() returns STOP."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
+    def get(self, timeout: float | None = None):
+        """The next item in turn; None when `timeout` passes first; STOP once stopped and empty."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._lanes or self._stopped, timeout):
+                return None
+            if not self._lanes:
+                return STOP
+            principal, lane = self._lanes.popitem(last=False)
+            item = lane.popleft()
+            if lane:  # to the back of the round
+                self._lanes[principal] = lane
+            return item
+
+
+class Batcher:
+    """Each worker thread takes up to max_batch frames, waiting at most max_wait for more while other
+    streams are active (`active_streams()`), and passes the batch to `handle`, which answers every
+    frame of it. `handle` is a plain attribute: whatever runs the batch (service.pipeline.FramePipeline)."""
+
+    def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[], int], metrics: Metrics,
+                 workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float):
+        self.handle = handle
+        self.active_streams = active_streams
+        self.metrics = metrics
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.max_queue = max_queue
+        self.retry_after_s = retry_after_s
+        self._queues = [FairQueue() for _ in range(workers)]
+        metrics.queue_capacity.set(max_queue)
+        metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)
+        self._depth = 0
+        self._refused_at = -math.inf
+        self._lock = threading.Lock()
+        self._threads = [
+            threading.Thread(target=self._run, args=(q,), name=f"strm-infer-{i}", daemon=True)
+            for i, q in enumerate(self._queues)
+        ]
+        for t in self._threads:
+            t.start()
+
+    @property
+    def depth(self) -> int:
+        return self._depth
+
+    @property
+    def at_capacity(self) -> bool:
+        """The queue is full, or turned frames away for lack of room within the last retry_after_s."""
+        recently = time.monotonic() - self._refused_at < self.retry_after_s
+        return self._depth >= self.max_queue or recently
+
+    def worker_of(self, session_id: str) -> int:
+        return zlib.crc32(session_id.encode()) % len(self._queues)
+
+    def _refuse(self, reason: str, message: str, n: int = 1) -> Overloaded:
+        if reason == "queue_full":
+            self._refused_at = time.monotonic()
+        self.metrics.refused_frames.labels(reason).inc(n)
+        return Overloaded(message, self.retry_after_s)
+
+    def admit(self, n: int) -> None:
+        """Refuse a request of n frames up front when the queue cannot take them (REST / unary)."""
+        if self._depth + n > self.max_queue:
+            raise self._refuse("queue_full", f"the inference queue cannot take {n} more frames ({self._depth} of "
+                               f"{self.max_queue} queued)", n)
+
+    def submit(self, job: Admitted) -> None:
+        with self._lock:
+            if self._depth >= self.max_queue:
+                raise self._refuse("queue_full", f"the inference queue is full ({self.max_queue} frames)")
+            self._depth += 1
+        self.metrics.queue_depth.set(self._depth)
+        self._queues[job.att.worker].put(job.att.principal, job)
+
+    def _taken(self, batch: list[Admitted]) -> None:
+        with self._lock:
+            self._depth -= len(batch)
+        self.metrics.queue_depth.set(self._depth)
+
+    def stop(self) -> None:
+        for q in self._queues:
+            q.stop()
+        for t in self._threads:
+            t.join(timeout=10)
+
+    def _next_batch(self, first: Admitted, q: FairQueue) -> list[Admitted]:
+        batch = [first]
+        until = time.monotonic() + self.max_wait_s
+        while len(batch) < self.max_batch:
+            item = q.get(timeout=0)
+            if item is None:
+                # Wait only while more streams are active than this batch serves.
+                sessions = len({id(j.att) for j in batch})
+                left = until - time.monotonic()
+                if left <= 0 or self.active_streams() <= sessions:
+                    break
+                item = q.get(timeout=left)
+                if item is None:
+                    break
+            if item is STOP:
+                break
+            batch.append(item)
+        return batch
+
+    def _run(self, q: FairQueue) -> None:
+        while True:
+            first = q.get()
+            if first is STOP:
+                return
+            batch = self._next_batch(first, q)
+            self._taken(batch)
+            self.metrics.batch_size.observe(len(batch))
+            try:
+                self.handle(batch)
+            except Exception:  # `handle` answers its frames itself; this only keeps the worker alive
+                log.exception("inference batch failed")

@@ -1,0 +1,192 @@
+"""The values of the frame path: what opens a session, a frame coming in, a frame going out, and
+the stages a frame passes through in the worker (Admitted -> Decoded -> Windowed -> FrameOut).
+
+Every stage value is frozen: a stage returns a new value instead of filling in the last one, so
+what a frame holds at each step is in its type. The one mutable value is the `Attachment`, a
+stream's (or one REST call's) lease on its session, shared by every frame it sends.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service import images
+from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
+from strm.errors import STRMError, ValidationFailed
+from strm.runtime.buffer import Window
+from strm.runtime.stream import Fix
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """What opens a session (a stream's first message, POST /v1/sessions, a unary Localize)."""
+
+    prior: tuple[float, float, float] | None = None  # lat, lon, accuracy_m
+    model: str | None = None  # pin: name, name@version or name@alias
+    gmp_mode: str = GMP_NEVER
+    gmp_every_n: int = 1
+    gmp_format: str = images.PNG
+    image_encoding: str | None = None
+
+
+def check_spec(spec: SessionSpec) -> None:
+    """A prior must be finite and on the globe (NaN passes every `<` test, so it is named here)."""
+    if spec.prior is None:
+        return
+    lat, lon, acc = spec.prior
+    reasons = []
+    if not (math.isfinite(lat) and -90 <= lat <= 90):
+        reasons.append(f"prior.lat: {lat!r} is not a finite latitude in [-90, 90]")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        reasons.append(f"prior.lon: {lon!r} is not a finite longitude in [-180, 180]")
+    if not (math.isfinite(acc) and acc >= 0):
+        reasons.append(f"prior.accuracy_m: {acc!r} is not a finite number of metres >= 0")
+    if reasons:
+        raise ValidationFailed(reasons, subject="request")
+
+
+def apply_policy(state: SessionState, spec: SessionSpec) -> None:
+    """The session's per-stream choices (GMP policy, image encoding), set on open and on resume."""
+    state.gmp_mode = spec.gmp_mode
+    state.gmp_every_n = max(1, spec.gmp_every_n)
+    state.gmp_format = spec.gmp_format
+    state.image_encoding = spec.image_encoding
+
+
+@dataclass(frozen=True)
+class FrameIn:
+    data: bytes
+    t: float
+    sequence: int = 0
+    encoding: str | None = None
+    width: int = 0
+    height: int = 0
+    want_gmp: bool = False
+    # The client's own sequence number, when it gives one (gRPC: sequence > 0; REST: `sequences`): the key
+    # under which the session keeps the answer, so a resent frame is answered once, not processed twice.
+    replay_key: int | None = None
+    # The capture time exactly as the client sent it (gRPC: Timestamp seconds, nanos), echoed in the
+    # answer: `t`, a float, carries it only to ~0.4 us.
+    capture_time: tuple[int, int] | None = None
+
+
+@dataclass(frozen=True)
+class GmpOut:
+    data: bytes
+    format: str
+    width: int
+    height: int
+    meters_per_pixel: float
+
+
+@dataclass(frozen=True)
+class FrameOut:
+    session_id: str
+    sequence: int
+    t: float
+    error: STRMError | None = None
+    fix: Fix | None = None
+    model: str = ""
+    fill: int = 0
+    warming: bool = True
+    latency_s: float = 0.0
+    gmp: GmpOut | None = None
+    handoff: tuple[str, str, int] | None = None  # from, to, re-encoded frames
+    capture_time: tuple[int, int] | None = None  # FrameIn.capture_time, echoed
+
+
+@dataclass(eq=False)
+class Attachment:
+    """A stream (or one REST call) holding a session's ownership lease."""
+
+    state: SessionState
+    owner: str
+    worker: int
+    principal: str = ""  # the API key name the frames are counted against (in-flight quota)
+    lost: bool = False
+    lost_reason: STRMError | None = None  # why, when not another stream's lease (SessionBusy)
+    resumed: bool = False
+    stream: bool = False  # a StreamLocalize stream, not one REST call
+    pending: set = field(default_factory=set)
+
+    @property
+    def session_id(self) -> str:
+        return self.state.session_id
+
+
+def error_out(att: Attachment, frame: FrameIn, exc: STRMError, received: float) -> FrameOut:
+    """The answer to a frame that failed (at admission or at any stage of the pipeline)."""
+    return FrameOut(att.session_id, frame.sequence, frame.t, capture_time=frame.capture_time, error=exc,
+                    model=att.state.model_ref or "", latency_s=time.perf_counter() - received)
+
+
+# ----------------------------------------------------------------------------- the worker's stages
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, a key of the batch's answers
+class Admitted:
+    """A frame that passed admission (header probed, quota taken) and waits in a worker's queue."""
+
+    att: Attachment
+    frame: FrameIn
+    header: images.FrameHeader
+    received: float  # perf_counter
+    deadline: float  # monotonic
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future
+
+    def error(self, exc: STRMError) -> FrameOut:
+        """This frame's answer when it fails at any stage."""
+        return error_out(self.att, self.frame, exc, self.received)
+
+
+@dataclass(frozen=True, eq=False)
+class Decoded:
+    admitted: Admitted
+    rgb: np.ndarray  # (H, W, 3) uint8
+
+
+@dataclass(frozen=True, eq=False)
+class Windowed:
+    decoded: Decoded
+    window: Window  # a copy of the session's buffer at this frame: later frames of the batch do not change it
+    row: int  # the frame's row in its model call's pixel batch
+
+
+def wants_gmp(state: SessionState, frame: FrameIn) -> bool:
+    """The session's GMP policy for a frame that has just produced its fix (state.frames counts it)."""
+    if state.gmp_mode == GMP_EVERY_N:
+        return (state.frames - 1) % state.gmp_every_n == 0
+    if state.gmp_mode == GMP_ON_REQUEST:
+        return frame.want_gmp
+    return False
+
+
+# ----------------------------------------------------------------------------- stored answers (exactly once)
+
+
+def answer_of(out: FrameOut) -> dict:
+    """What a replayed answer needs, JSON-able (it is stored with the session state). No GMP image: a
+    replayed answer carries the fix, and the client asks for the GMP again if it needs it."""
+    f = out.fix
+    floats = lambda v: [float(x) for x in v] if v is not None else None  # noqa: E731  (numpy scalars -> JSON)
+    return {"t": float(f.t), "lat": float(f.lat), "lon": float(f.lon), "h": float(f.h_acc_m), "norm": floats(f.norm),
+            "warming": bool(f.warming), "fill": int(f.fill), "head": floats(f.head), "untracked": floats(f.untracked),
+            "heading": float(f.heading_deg) if f.heading_deg is not None else None, "model": out.model,
+            "handoff": list(out.handoff) if out.handoff else None}
+
+
+def replayed_out(session_id: str, frame: FrameIn, a: dict, received: float) -> FrameOut:
+    """The stored answer `a` (answer_of) to a frame sent again."""
+    tup = lambda v: tuple(v) if v is not None else None  # noqa: E731
+    fix = Fix(t=a["t"], lat=a["lat"], lon=a["lon"], h_acc_m=a["h"], norm=tuple(a["norm"]), warming=a["warming"],
+              fill=a["fill"], latent=np.zeros(0, np.float32), head=tup(a["head"]), untracked=tup(a["untracked"]),
+              heading_deg=a["heading"])
+    return FrameOut(session_id, frame.sequence, fix.t, capture_time=frame.capture_time, fix=fix, model=a["model"],
+                    fill=fix.fill, warming=fix.warming, handoff=tup(a["handoff"]),
+                    latency_s=time.perf_counter() - received)

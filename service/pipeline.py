@@ -1,0 +1,256 @@
+"""The frame pipeline: what a worker thread does with one batch, top to bottom.
+
+    decode       Admitted -> Decoded          past-deadline frames answered, the image decoded
+    encode       Decoded  -> Windowed         per model, one encoder call for the whole batch; buffer.add, window_at
+    localize     Windowed -> FrameOut         the head, one call per window length (+ latent map, tracker)
+    gmp          FrameOut -> FrameOut         the GMP decoder, batched, for the frames the session's policy picks
+    route        per session, in frame order  keep the frame for a later handoff; hand off when the fix left the region
+    persist      per session                  save the state; a frame is answered only once its state is stored
+    answer       back on the event loop       each frame's future resolves to its FrameOut
+
+Every frame of the batch gets exactly one FrameOut (an error is a FrameOut too): the answers are
+collected in one dict keyed by the Admitted value, and stages return new values, never fill old ones.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import replace
+
+from service import images
+from service.errors import FrameDeadlineExceeded, ModelUnavailable, SessionBusy, StoreUnavailable
+from service.frames import Admitted, Attachment, Decoded, FrameOut, GmpOut, Windowed, answer_of, wants_gmp
+from service.metrics import Metrics
+from service.registry_port import RegistryPort
+from service.routing import Router
+from service.sessions import SessionStore
+from service.tracks import TrackedFix, TrackLog
+from strm.errors import InvalidFrame, ModelNotFound, ModelOutputNotFinite, SessionNotFound, STRMError
+from strm.runtime import Runtime
+from strm.runtime.stream import checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
+
+log = logging.getLogger("strm.service")
+
+Answers = dict[Admitted, FrameOut]
+
+
+def _resolve(fut: asyncio.Future, value) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+class FramePipeline:
+    """Runs batches of admitted frames (the Batcher's `handle`)."""
+
+    def __init__(self, registry: RegistryPort, router: Router, store: SessionStore, metrics: Metrics,
+                 tracks: TrackLog, *, handoff_frame_px: int, replay_answers: int):
+        self.registry = registry
+        self.router = router
+        self.store = store
+        self.metrics = metrics
+        self.tracks = tracks
+        self.handoff_frame_px = handoff_frame_px
+        self.replay_answers = replay_answers
+
+    def __call__(self, batch: list[Admitted]) -> None:
+        answers: Answers = {}
+        try:
+            self.run(batch, answers)
+        except Exception as exc:  # never let a worker die: fail what is not answered yet
+            log.exception("inference batch failed")
+            for job in batch:
+                if job not in answers and not job.future.cancelled():
+                    answers[job] = self.failed(job, STRMError(f"internal error: {exc}"))
+        for job, out in answers.items():
+            job.loop.call_soon_threadsafe(_resolve, job.future, out)
+
+    def failed(self, job: Admitted, exc: STRMError) -> FrameOut:
+        out = job.error(exc)
+        self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()
+        return out
+
+    def run(self, batch: list[Admitted], answers: Answers) -> None:
+        live = self.decode(batch, answers)
+        by_model: dict[str, list[Decoded]] = {}
+        for d in live:
+            by_model.setdefault(d.admitted.att.state.model_ref, []).append(d)
+        for ref, group in by_model.items():
+            try:
+                with self.registry.acquire(ref) as runtime:
+                    answers.update(self.localize(runtime, group))
+            except STRMError as exc:
+                if isinstance(exc, ModelNotFound):
+                    exc = ModelUnavailable(f"model {ref} is no longer in the registry: {exc}")
+                for d in group:
+                    if d.admitted not in answers:
+                        answers[d.admitted] = self.failed(d.admitted, exc)
+        self.route(live, answers)
+        self.persist(batch, answers)
+        try:
+            self.tracks.record([TrackedFix(answers[d.admitted], d.admitted.att.state.principal,
+                                           d.admitted.att.state.handoffs, d.rgb)
+                                for d in live if not d.admitted.att.state.ephemeral and d.admitted in answers])
+        except Exception:  # a view for people: never fails a batch
+            log.exception("recording tracks failed")
+
+    # -- the stages
+
+    def decode(self, batch: list[Admitted], answers: Answers) -> list[Decoded]:
+        """Frames whose client is still waiting, decoded; the rest answered (deadline, bad image) or dropped (cancelled)."""
+        now = time.monotonic()
+        live = []
+        for job in batch:
+            if job.future.cancelled():
+                continue
+            try:
+                if now > job.deadline:
+                    raise FrameDeadlineExceeded(
+                        f"frame {job.frame.sequence} waited {time.perf_counter() - job.received:.3f} s, past its deadline")
+                live.append(Decoded(job, images.decode(job.frame.data, job.header)))
+            except STRMError as exc:
+                answers[job] = self.failed(job, exc)
+        return live
+
+    def localize(self, runtime: Runtime, frames: list[Decoded]) -> Answers:
+        """One model over its frames of the batch: encoder, window buffers, head, GMP decoder."""
+        answers: Answers = {}
+        pixels = runtime.preprocess([d.rgb for d in frames])  # (N, 3, H, W) float32
+        windowed = self.encode(runtime, frames, pixels, answers)
+        if not windowed:
+            return answers
+        # A session's frames in one batch update its tracker in order, as a lone stream would.
+        fixes = fixes_for_windows(runtime, [w.decoded.admitted.frame.t for w in windowed], [w.window for w in windowed],
+                                  pixels=pixels[[w.row for w in windowed]],
+                                  trackers=[w.decoded.admitted.att.state.tracker for w in windowed])
+        located: list[Admitted] = []
+        want: list[Admitted] = []  # decided frame by frame: the policy counts the session's fixes so far
+        for w, fix in zip(windowed, fixes):
+            job = w.decoded.admitted
+            if isinstance(fix, STRMError):  # a non-finite head, latent-map or tracker output: nothing is kept
+                answers[job] = self.failed(job, fix)
+                continue
+            state = job.att.state
+            state.frames += 1
+            state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
+            state.last_sequence = max(state.last_sequence, job.frame.sequence)
+            state.updated_at = time.time()
+            answers[job] = FrameOut(state.session_id, job.frame.sequence, fix.t, capture_time=job.frame.capture_time,
+                                    fix=fix, model=runtime.ref, fill=fix.fill, warming=fix.warming)
+            located.append(job)
+            if runtime.manifest.with_recon and wants_gmp(state, job.frame):
+                want.append(job)
+        if want:
+            self.add_gmp(runtime, want, answers)
+        for job in located:
+            out = answers[job]
+            if out.error is not None:
+                continue
+            answers[job] = out = replace(out, latency_s=time.perf_counter() - job.received)
+            self.metrics.frames.labels(runtime.ref, "OK").inc()
+            self.metrics.frame_latency.labels(runtime.ref).observe(out.latency_s)
+        return answers
+
+    def encode(self, runtime: Runtime, frames: list[Decoded], pixels, answers: Answers) -> list[Windowed]:
+        mus = runtime.encode(pixels)  # (N, latent_dim)
+        finite = finite_rows(mus)
+        windowed = []
+        for row, (d, mu) in enumerate(zip(frames, mus)):
+            job, state = d.admitted, d.admitted.att.state
+            if not finite[row]:  # never into the session's buffer: it would poison every later window
+                answers[job] = self.failed(job, ModelOutputNotFinite(runtime.ref, "encoder"))
+                continue
+            if state.buffer is None:
+                state.buffer = new_buffer(runtime)
+            if state.tracker is None and runtime.tracker is not None:
+                # One seed for every stream: the same frames get the same fixes here and in `strm evaluate`.
+                state.tracker = runtime.tracker.new_state(seed=0)
+            try:
+                if state.buffer.add(job.frame.t, mu):
+                    state.recent.clear()  # a long gap: the old frames cannot make a window any more
+            except InvalidFrame as exc:
+                answers[job] = self.failed(job, exc)
+                continue
+            windowed.append(Windowed(d, state.buffer.window_at(job.frame.t), row))
+        return windowed
+
+    def add_gmp(self, runtime: Runtime, jobs: list[Admitted], answers: Answers) -> None:
+        g = runtime.manifest.gmp
+        images_ = checked_gmp_images(runtime, [answers[job].fix for job in jobs])
+        for job, img in zip(jobs, images_):
+            if isinstance(img, STRMError):
+                answers[job] = self.failed(job, img)
+                continue
+            fmt = job.att.state.gmp_format
+            gmp = GmpOut(images.encode(img, fmt), fmt, g.width, g.height, g.meters_per_pixel)
+            answers[job] = replace(answers[job], gmp=gmp)
+            self.metrics.gmp.labels(runtime.ref).inc()
+
+    def route(self, live: list[Decoded], answers: Answers) -> None:
+        """Per session, in frame order: keep the frame for a later handoff, then route on its fix.
+        A handoff at frame k re-runs the session's later frames of this batch on the new model,
+        so batching never changes the answers."""
+        per_session: dict[int, list[Decoded]] = {}
+        for d in live:
+            per_session.setdefault(id(d.admitted.att), []).append(d)
+        for frames in per_session.values():
+            for k, d in enumerate(frames):
+                out = answers.get(d.admitted)
+                state = d.admitted.att.state
+                if out is None or out.fix is None or out.model != state.model_ref:
+                    continue
+                if state.recent.capacity:
+                    rgb, px = d.rgb, self.handoff_frame_px
+                    state.recent.offer(d.admitted.frame.t,
+                                       make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
+                try:
+                    target = self.router.observe(state, out.fix)
+                    if target is None:
+                        continue
+                    later = [e for e in frames[k + 1:] if answers.get(e.admitted) is not None
+                             and answers[e.admitted].fix is not None]
+                    answers[d.admitted] = replace(out, handoff=self.router.hand_off(state, target, d.admitted.frame.t))
+                    if later:
+                        state.frames -= len(later)
+                        with self.registry.acquire(target.ref) as runtime:
+                            answers.update(self.localize(runtime, later))
+                except STRMError as exc:
+                    log.warning("handoff of session %s failed: %s", state.session_id, exc)
+
+    def persist(self, batch: list[Admitted], answers: Answers) -> None:
+        """Store each session's state once, with the answers it produced. An answer goes out only once
+        the state that produced it is stored: a frame whose state could not be written is answered with
+        the reason (ABORTED / UNAVAILABLE) and is resent by the client after it resumes, so no fix is
+        lost or counted twice."""
+        sessions: dict[int, Attachment] = {}
+        for job in batch:
+            if job.att.state.ephemeral or job not in answers:
+                continue
+            sessions[id(job.att)] = job.att
+            out = answers[job]
+            if job.frame.replay_key is not None and out.fix is not None:
+                job.att.state.remember(job.frame.replay_key, answer_of(out), self.replay_answers)
+        for att in sessions.values():
+            exc = self.save(att)
+            if exc is None:
+                continue
+            for job in batch:
+                if job.att is att and job in answers:
+                    answers[job] = self.failed(job, exc)
+
+    def save(self, att: Attachment) -> STRMError | None:
+        """None once stored; else why not, and the attachment is lost from then on."""
+        if att.lost:
+            return att.lost_reason or SessionBusy(att.session_id)
+        try:
+            self.metrics.session_bytes.observe(self.store.save(att.state, att.owner))
+            return None
+        except (SessionBusy, SessionNotFound) as busy:  # another's lease now, or the session was ended
+            exc: STRMError = busy
+        except Exception as down:  # the store is down: the resume point is not written
+            log.warning("saving session %s failed: %s", att.session_id, down)
+            exc = StoreUnavailable(f"{down if isinstance(down, StoreUnavailable) else f'the session store failed: {down}'}"
+                                   f" (frame not processed; resume with session_id={att.session_id})")
+        att.lost, att.lost_reason = True, exc
+        return exc

@@ -1,0 +1,156 @@
+"""Routing and handoff: which regional model serves a session, and moving it to the next region.
+
+A session's first model comes from its pin, else its prior position (the registry's tile index),
+else the only model there is. After each fix `observe` decides whether the session has left its
+model's region; `hand_off` then re-encodes the session's recent frames with the new model so its
+window is full again at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from pyproj import Geod
+
+from service import images
+from service.errors import ModelUnavailable
+from service.frames import SessionSpec, check_spec
+from service.metrics import Metrics
+from service.registry_port import ModelRecordLike, RegistryPort
+from service.sessions import RecentFrames, SessionState
+from strm.errors import ModelNotFound, NoModelForPosition, ValidationFailed
+from strm.runtime.stream import Fix, new_buffer
+
+log = logging.getLogger("strm.service")
+_GEOD = Geod(ellps="WGS84")
+
+
+def distance_outside_m(bbox, lat: float, lon: float) -> float:
+    """Metres on the WGS84 ellipsoid from (lat, lon) to the nearest point of the box; 0 inside."""
+    near_lat = min(max(lat, bbox.min_lat), bbox.max_lat)
+    near_lon = min(max(lon, bbox.min_lon), bbox.max_lon)
+    if (near_lat, near_lon) == (lat, lon):
+        return 0.0
+    return float(_GEOD.inv(lon, lat, near_lon, near_lat)[2])
+
+
+class Router:
+    """Picks a session's first model, then hands off when its own fixes leave the region.
+
+    Hysteresis: a fix counts as outside only `margin_m` beyond the region's box, and only
+    `confirm` consecutive outside fixes trigger a handoff; a fix back inside resets the count.
+    A pinned session never hands off.
+    """
+
+    def __init__(self, registry: RegistryPort, margin_m: float, confirm: int, *, handoff_frames: int | None = None,
+                 limits: images.Limits | None = None, metrics: Metrics | None = None):
+        self.registry = registry
+        self.margin_m = margin_m
+        self.confirm = confirm
+        self.handoff_frames = handoff_frames  # frames kept for a handoff; None: the model's seq_len
+        self.limits = limits or images.Limits()
+        self.metrics = metrics
+        self._records: dict[str, ModelRecordLike] = {}
+        self._lock = threading.Lock()
+
+    def forget(self, *_args, **_kwargs) -> None:
+        """Drop cached records (the registry's on_change hook)."""
+        with self._lock:
+            self._records.clear()
+
+    def record(self, ref: str) -> ModelRecordLike:
+        with self._lock:
+            rec = self._records.get(ref)
+        if rec is None:
+            try:
+                rec = self.registry.get(ref)
+            except ModelNotFound as exc:
+                raise ModelUnavailable(f"model {ref} is no longer in the registry") from exc
+            with self._lock:
+                self._records[ref] = rec
+        return rec
+
+    def covering(self, lat: float, lon: float, what: str = "the position") -> ModelRecordLike:
+        """The most specific model whose region holds the point."""
+        found = self.registry.resolve(lat, lon)
+        if not found:
+            raise NoModelForPosition(lat, lon, f"no registered model covers {what} lat={lat:.6f} lon={lon:.6f}")
+        return found[0]
+
+    def pick(self, spec: SessionSpec) -> ModelRecordLike:
+        check_spec(spec)
+        if spec.model:
+            return self.registry.get(spec.model)
+        if spec.prior is not None:
+            return self.covering(*spec.prior[:2], what="the prior")
+        names = sorted({r.name for r in self.registry.list()})
+        if len(names) == 1:  # a one-region deployment needs no prior
+            return self.registry.get(names[0])
+        raise ValidationFailed(
+            [f"a prior position or a model pin is needed to choose among {len(names)} models"], subject="session"
+        )
+
+    def assign(self, state: SessionState, rec: ModelRecordLike) -> None:
+        """Put the session on `rec`: a fresh buffer and tracker (made from the Runtime on the next frame)."""
+        m = rec.manifest
+        state.model_ref = rec.ref
+        state.buffer = None  # created on the first frame from the Runtime (new_buffer)
+        state.tracker = None  # likewise: a tracker's state is in the model's own map frame
+        cap = self.handoff_frames if self.handoff_frames is not None else m.seq_len
+        state.recent = RecentFrames(cap, 0.9 * m.frame_interval_s)
+        state.outside = 0
+
+    def reroute(self, state: SessionState) -> None:
+        """A resumed session whose model was deleted meanwhile: its pin again, else the model covering
+        its last fix (or its prior)."""
+        try:
+            self.record(state.model_ref)
+            return
+        except ModelUnavailable:
+            pos = state.last_fix[1:3] if state.last_fix else (state.prior[:2] if state.prior else None)
+            if state.pin:
+                rec = self.registry.get(state.pin)
+            elif pos is None:
+                raise
+            else:
+                rec = self.covering(*pos, what="the session's last position")
+        self.assign(state, rec)
+
+    def observe(self, state: SessionState, fix: Fix) -> ModelRecordLike | None:
+        """After each fix: the model to hand off to, or None."""
+        if state.pin or state.model_ref is None:
+            return None
+        region = self.record(state.model_ref).manifest.region_bbox
+        if distance_outside_m(region, fix.lat, fix.lon) <= self.margin_m:
+            state.outside = 0
+            return None
+        state.outside += 1
+        if state.outside < self.confirm:
+            return None
+        for rec in self.registry.resolve(fix.lat, fix.lon):
+            if rec.ref != state.model_ref:
+                state.outside = 0
+                return rec
+        return None  # nothing else covers the fix: stay on the current model
+
+    def hand_off(self, state: SessionState, target: ModelRecordLike, upto_t: float) -> tuple[str, str, int]:
+        """Move the session to `target`, re-encoding its recent frames (up to upto_t) into a fresh buffer.
+        Returns (from, to, frames re-encoded)."""
+        old = state.model_ref
+        frames = [item for item in state.recent.items if item[0] <= upto_t]
+        with self.registry.acquire(target.ref) as runtime:
+            buffer = new_buffer(runtime)
+            if frames:
+                rgbs = [images.decode(b, images.probe(b, images.JPEG, self.limits)) for _, b in frames]
+                mus = runtime.encode(runtime.preprocess(rgbs))
+                for (t, _), mu in zip(frames, mus):
+                    buffer.add(t, mu)
+        self.assign(state, target)
+        state.buffer = buffer
+        state.recent.items = frames[-state.recent.capacity:] if state.recent.capacity else []
+        state.handoffs += 1
+        if self.metrics is not None:
+            self.metrics.handoffs.labels(old or "-", target.ref).inc()
+        log.info("session %s handed off %s -> %s (%d frames re-encoded)", state.session_id, old, target.ref, len(frames))
+        return (old or "", target.ref, len(frames))
