@@ -61,13 +61,22 @@ def register(root: Path, bundle: Path) -> None:
         reg.close()
 
 
+def grid_times(n: int, t0: float, fps: float | None, warm: int = SEQ_LEN, interval: float = 10.0) -> list[float]:
+    """Capture times of n frames: `warm` frames one interval apart (a full window at once), then, with
+    `fps`, frames 1/fps apart (a camera at its own rate: a slots-mode grid advances once per interval);
+    without, every frame one interval after the last (each frame a full window of its own)."""
+    return [t0 + interval * i if fps is None or i < warm else t0 + interval * (warm - 1) + (i - warm + 1) / fps
+            for i in range(n)]
+
+
 def pct(values, q):
     return float(np.percentile(np.asarray(values) * 1000.0, q))
 
 
 async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inflight: int, session_id: str = "",
-                     spacing: float = 10.0):
-    """-> (latencies, wall_s, responses, session_id)."""
+                     spacing: float = 10.0, fps: float | None = None):
+    """-> (latencies, wall_s, responses, session_id). With `fps`: grid_times (after a full window)."""
+    times = grid_times(len(frames), t0, fps) if fps else [t0 + spacing * i for i in range(len(frames))]
     import grpc
 
     from strm_protos import localizer_pb2 as lpb
@@ -89,7 +98,7 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
             for i, data in enumerate(frames):
                 await slots.acquire()
                 sent[i] = time.perf_counter()
-                await call.write(lpb.StreamLocalizeRequest(frame=frame_msg(data, t0 + spacing * i, i)))
+                await call.write(lpb.StreamLocalizeRequest(frame=frame_msg(data, times[i], i)))
             await call.done_writing()
 
         start = time.perf_counter()
@@ -110,17 +119,19 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
         return lat, wall, n, sid, recv
 
 
-def single(server: Server, frames, gmp: bool, inflight: int, spacing: float = 10.0):
-    lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight, spacing=spacing))
+def single(server: Server, frames, gmp: bool, inflight: int, spacing: float = 10.0, fps: float | None = None):
+    lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight, spacing=spacing,
+                                                   fps=fps))
     warm = max(SEQ_LEN, len(lat) // 10)  # measured on full windows (seq_len frames at the interval) only
     return {"fps": (n - 1 - warm) / (recv[-1] - recv[warm]), "p50": pct(lat[warm:], 50), "p99": pct(lat[warm:], 99)}
 
 
-def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
+def many(server: Server, frames, streams: int, per_stream: int, inflight: int, fps: float | None = None):
     async def run():
         t = time.perf_counter()
         results = await asyncio.gather(*[
-            one_stream(server.grpc_target, frames[:per_stream], 5000.0 + 1000 * k, False, inflight) for k in range(streams)
+            one_stream(server.grpc_target, frames[:per_stream], 5000.0 + 1000 * k, False, inflight, fps=fps)
+            for k in range(streams)
         ])
         return results, time.perf_counter() - t
 
@@ -133,7 +144,8 @@ def many(server: Server, frames, streams: int, per_stream: int, inflight: int):
     return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": pct(lat, 50), "p99": pct(lat, 99)}
 
 
-def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int) -> dict:
+def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int,
+              fps: float | None = None) -> dict:
     """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
     from service.auth import ANONYMOUS
     from service.core import LocalizationCore
@@ -152,8 +164,9 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
 
         async def drive(k, att):
             recv = []
+            times = grid_times(per_stream, 0.0, fps)
             for i in range(per_stream):
-                out = await core.submit(att, FrameIn(frames[i % len(frames)], 10.0 * i, i))
+                out = await core.submit(att, FrameIn(frames[i % len(frames)], times[i], i))
                 assert out.error is None, out.error
                 recv.append(time.perf_counter())
             return recv

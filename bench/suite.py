@@ -44,7 +44,7 @@ from support import drive_frames, jpeg  # noqa: E402
 RESULTS = REPO / "bench" / "results"
 CACHE = REPO / "artifacts" / "bench-suite"
 SEQ_LEN = ss.SEQ_LEN
-SECTIONS = ("machine", "gemm", "flops", "parts", "streaming", "peer", "registry", "training", "simulate")
+SECTIONS = ("machine", "gemm", "flops", "parts", "streaming", "peer", "slots", "registry", "training", "simulate")
 TARGET_PEER_GMP_OFF, TARGET_PEER_GMP_ON, TARGET_PEAK_FRACTION = 5.0, 2.0, 0.40
 
 
@@ -138,7 +138,7 @@ def _timed(fn) -> float:
 # ----------------------------------------------------------------------------- model and bundle
 
 
-def paper_model_and_bundle():
+def paper_model_and_bundle(window_mode: str = "sliding"):
     """The paper-size STRM (current STRMConfig defaults, seed 0) and its bundle, exported from that very
     model; cached per config, so a change of the defaults re-exports."""
     import hashlib
@@ -148,7 +148,7 @@ def paper_model_and_bundle():
     from strm.export import export_bundle
     from strm.model import STRM, STRMConfig
 
-    cfg = STRMConfig(norm_bbox=ss.NORM)
+    cfg = STRMConfig(norm_bbox=ss.NORM, window_mode=window_mode)
     key = hashlib.sha256(cfg.to_json().encode()).hexdigest()[:12]
     cache = CACHE / f"paper-{key}"
     cache.mkdir(parents=True, exist_ok=True)
@@ -225,6 +225,105 @@ def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
     return {"rows": rows, "session": {k: state[k] for k in ("state_bytes", "buffer_entries", "recent_frames", "frames")},
             "frames_per_single_run": n, "frames_per_stream_multi": per,
             "settings": "max_batch 32, max_wait 2 ms, 1 inference worker, 1 onnxruntime thread; client on the same host"}
+
+
+# ----------------------------------------------------------------------------- slots vs sliding (issue 17)
+
+CAMERA_FPS = 10.0  # frames 0.1 s apart against the 10 s interval: a slots-mode grid advances once per 100 frames
+
+
+def slots(frames: list[bytes], quick: bool) -> dict:
+    """The paper-size model as a sliding-window head and as a slots-mode head (the same sizes), on the
+    same load: each stream first gets a full window (24 frames 10 s apart), then frames at CAMERA_FPS.
+    In-process (the core alone, one inference worker), over gRPC, the session's bytes, and where a
+    slots-mode frame's time goes."""
+    from support import Server
+
+    out: dict = {"camera_fps": CAMERA_FPS}
+    per = SEQ_LEN + (40 if quick else 100)
+    n = 150 if quick else 400
+    for mode in ("sliding", "slots"):
+        _, bundle = paper_model_and_bundle(mode)
+        work = Path(tempfile.mkdtemp(prefix=f"strm-suite-{mode}-"))
+        rows: dict[str, dict] = {}
+        try:
+            ss.register(work / "registry", bundle)
+            core = ss.core_only(work / "registry", frames, 64, per, 32, 1, fps=CAMERA_FPS)
+            rows["64 sessions in-process"] = {**core, "batch": float(core["batch"]), "ms_per_frame": 1000.0 / core["fps"]}
+            env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
+                   "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"}
+            srv = Server(work, work / "registry", env=env, name=f"suite-{mode}").start(timeout=240)
+            try:
+                rows["1 stream, lock-step"] = ss.single(srv, (frames * 4)[:n], False, 1, fps=CAMERA_FPS)
+                rows["64 concurrent streams"] = ss.many(srv, frames * 2, 64, per, 1, fps=CAMERA_FPS)
+                state = ss.session_bytes(srv, frames)
+            finally:
+                report = srv.stop()
+            assert report.get("torch_imported") is False, report
+            print(mode, {k: round(v["fps"], 1) for k, v in rows.items()}, state["state_bytes"], flush=True)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        out[mode] = {"rows": rows, "state_bytes": state["state_bytes"], "buffer_entries": state["buffer_entries"],
+                     "recent_frames": state["recent_frames"]}
+    out["breakdown"] = slot_breakdown(frames, quick)
+    out["latent_map"] = latent_map_scaling(quick)
+    return out
+
+
+def slot_breakdown(frames: list[bytes], quick: bool) -> dict:
+    """Per frame of a slots-mode stream at 64 sessions, ms: JPEG decode, the encoder (batch 32), the step
+    (batch 64), the prefix (one per session per interval: 1/100 of a call at CAMERA_FPS)."""
+    from service import images
+    from strm.runtime import Runtime
+
+    _, bundle = paper_model_and_bundle("slots")
+    rt = Runtime(bundle, intra_op_threads=1)
+    reps = 3 if quick else 8
+    rgb = [images.decode(f, images.probe(f, None, images.Limits())) for f in frames[:64]]
+    pixels = rt.preprocess(rgb[:32])
+    mu = rt.encode(np.concatenate([pixels, pixels]))  # (64, D)
+    slots_mu = np.repeat(mu[:, None], SEQ_LEN - 1, axis=1)
+    offsets = np.zeros((64, SEQ_LEN - 1), np.float32)
+    cache = rt.prefix(slots_mu, offsets)
+
+    def per_frame(fn, frames_per_call: int) -> float:
+        fn()
+        return min(_timed(fn) for _ in range(reps)) / frames_per_call * 1000.0
+
+    out = {
+        "jpeg_decode": per_frame(lambda: [images.decode(f, images.probe(f, None, images.Limits())) for f in frames[:32]], 32),
+        "preprocess": per_frame(lambda: rt.preprocess(rgb[:32]), 32),
+        "encoder": per_frame(lambda: rt.encode(pixels), 32),
+        "step": per_frame(lambda: rt.step(mu, np.zeros(64, np.float32), cache), 64),
+        "prefix_call": per_frame(lambda: rt.prefix(slots_mu, offsets), 64),
+        "sliding_head": per_frame(lambda: rt.head(np.concatenate([slots_mu, mu[:, None]], 1)[:32],
+                                                  np.zeros((32, SEQ_LEN), np.float32)), 32),
+    }
+    out["prefix_amortised"] = out["prefix_call"] / (CAMERA_FPS * 10.0)
+    return out
+
+
+def latent_map_scaling(quick: bool) -> dict:
+    """A latent map's refinement of one fix at 10^4 and 10^6 mapped frames (64-d thumbnail descriptors
+    spread over a 1 km square): the gated search alone (`refine`: the frames within the gate, then
+    their similarities), and with the similarities to every mapped frame first, as the tracker's
+    global proposals need them."""
+    from strm.runtime.latent_map import LatentMap
+
+    out = {}
+    rng = np.random.default_rng(0)
+    for n in (10_000, 100_000 if quick else 1_000_000):
+        desc = rng.standard_normal((n, 64), dtype=np.float32)
+        lm = LatentMap(desc, 37.76 + rng.uniform(-0.0045, 0.0045, n), -122.44 + rng.uniform(-0.0057, 0.0057, n))
+        q = desc[int(rng.integers(0, n))]
+        gated = lambda: lm.refine(q, 37.76, -122.44, 5.0)  # noqa: E731
+        with_sims = lambda: lm.refine(q, 37.76, -122.44, 5.0, lm.similarities(q))  # noqa: E731
+        reps = 3 if quick else 5
+        gated(), with_sims()
+        out[str(n)] = {"gated_ms": min(_timed(gated) for _ in range(reps)) * 1000.0,
+                       "with_global_similarities_ms": min(_timed(with_sims) for _ in range(reps)) * 1000.0,
+                       "frames_in_gate": int(len(lm.within(37.76, -122.44, lm.gate_m(5.0))))}
+    return out
 
 
 # ----------------------------------------------------------------------------- the naive peer
@@ -613,6 +712,7 @@ def main() -> int:
         section("parts", lambda: parts(model, bundle, args.quick))
         section("streaming", lambda: streaming(bundle, frames, args.quick))
         section("peer", lambda: peer(model, bundle, frames, args.quick))
+        section("slots", lambda: slots(frames, args.quick))
         section("registry", lambda: registry_figures(bundle, args.quick))
         section("training", lambda: training(0, args.quick))
         section("simulate", lambda: simulate(args.quick))

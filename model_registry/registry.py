@@ -53,7 +53,11 @@ def warm_runtime(rt: Runtime) -> None:
     paying for onnxruntime's lazy initialisation."""
     m = rt.manifest
     mu = rt.encode(np.zeros((1, 3, m.fpp.height, m.fpp.width), np.float32))
-    out = rt.head(np.zeros((1, m.seq_len, m.latent_dim), np.float32))
+    window = np.zeros((1, m.seq_len, m.latent_dim), np.float32)
+    offsets = np.zeros((1, m.seq_len), np.float32) if rt.slots else None
+    out = rt.head(window, offsets)
+    if rt.slots:
+        rt.step(window[:, -1], offsets[:, -1], rt.prefix(window[:, :-1], offsets[:, :-1]))
     if m.with_recon:
         rt.decode(out.latent[:, -1])
     del mu

@@ -29,7 +29,7 @@ import numpy as np
 from model_registry import _faults
 from model_registry.index import bbox_problems
 from strm.errors import ValidationFailed
-from strm.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest
+from strm.manifest import GRAPH_FILES, MANIFEST_NAME, STEP_GRAPH_FILES, BundleManifest
 
 _COPY_CHUNK = 1 << 20
 
@@ -134,7 +134,7 @@ def member_size_limit(base: str, limits: UploadLimits) -> tuple[int, str]:
     """The most bytes the file `base` may unpack to, and what it is called in the refusal."""
     if base == MANIFEST_NAME:
         return limits.max_manifest_bytes, "max_manifest_bytes"
-    if base in GRAPH_FILES.values():
+    if base in GRAPH_FILES.values() or base in STEP_GRAPH_FILES.values():
         return min(limits.max_graph_bytes, limits.max_file_bytes), "max_graph_bytes"
     return limits.max_file_bytes, "max_file_bytes"
 
@@ -384,6 +384,7 @@ def check_files(bundle: Path, listed: dict[str, str]) -> list[str]:
 # --------------------------------------------------------------------------- the graphs
 
 DYN = None  # a dimension that must be dynamic (batch, window)
+ANY = -1  # a dimension the manifest does not fix (a head cache's layers, heads, width)
 
 
 class TensorSpec(NamedTuple):
@@ -400,14 +401,64 @@ def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
     """What strm.export writes and strm.runtime feeds, from the manifest alone."""
     d = m.latent_dim
     gmp = TensorSpec("gmp", (DYN, 3, m.gmp.height, m.gmp.width) if m.with_recon else (DYN, 0))
-    return {
+    slots = m.head_mode == "slots"
+    head_in = (TensorSpec("mu", (DYN, DYN, d)),) + ((TensorSpec("offsets", (DYN, DYN)),) if slots else ())
+    specs = {
         "encoder": GraphSpec((TensorSpec("fpp", (DYN, m.fpp.channels, m.fpp.height, m.fpp.width)),),
                              (TensorSpec("mu", (DYN, d)),)),
-        "head": GraphSpec((TensorSpec("mu", (DYN, DYN, d)),),
+        "head": GraphSpec(head_in,
                           (TensorSpec("coords", (DYN, DYN, 2)), TensorSpec("coord_logvar", (DYN, DYN, 2)),
                            TensorSpec("latent", (DYN, DYN, d)))),
         "decoder": GraphSpec((TensorSpec("latent", (DYN, d)),), (gmp,)),
     }
+    if slots:  # the cache's sizes come from the model's width and depth, which the manifest does not fix
+        # transformer (n_layer, 2, batch, heads, slots, width / heads); RNN (states, batch, width)
+        cache = TensorSpec("cache", (ANY, ANY, DYN, ANY, DYN, ANY) if m.arch == "transformer" else (ANY, DYN, ANY))
+        specs["prefix"] = GraphSpec(head_in, (cache,))
+        specs["step"] = GraphSpec((TensorSpec("mu", (DYN, d)), TensorSpec("offset", (DYN,)), cache),
+                                  (TensorSpec("coords", (DYN, 2)), TensorSpec("coord_logvar", (DYN, 2)),
+                                   TensorSpec("latent", (DYN, d))))
+    return specs
+
+
+STEP_TOLERANCE = 1e-4  # normalised coordinates: step(prefix(slots)) against head(slots + newest)
+
+
+def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) -> list[str]:
+    """A slots-mode head streams through prefix.onnx and step.onnx: on seeded random slots, the step
+    must give what head.onnx gives for the same window's last row, finite, within STEP_TOLERANCE."""
+    import onnxruntime as ort
+
+    from strm.runtime.engine import session_options
+
+    seed = TEST_SEED if seed is None else seed
+    S, d = m.seq_len - 1, m.latent_dim
+    if S < 1:
+        return [f"a slots-mode head needs seq_len >= 2, the manifest says {m.seq_len}"]
+    if (S + 1) * d * 2 > MAX_TEST_INPUT_VALUES:
+        return [f"the test window of {S + 1} x {d} latents is implausibly large"]
+    rng = np.random.default_rng(seed)
+    mu = rng.standard_normal((2, S + 1, d), dtype=np.float32)
+    offsets = np.concatenate([rng.uniform(-0.5, 0.0, (2, S)), rng.uniform(0.0, 1.0, (2, 1))], axis=1).astype(np.float32)
+    try:
+        sessions = {key: ort.InferenceSession(str(bundle / GRAPH_FILES.get(key, STEP_GRAPH_FILES.get(key))),
+                                              sess_options=session_options(1), providers=["CPUExecutionProvider"])
+                    for key in ("head", "prefix", "step")}
+        full = sessions["head"].run(None, {"mu": mu, "offsets": offsets})
+        cache = sessions["prefix"].run(None, {"mu": mu[:, :S], "offsets": offsets[:, :S]})[0]
+        step = sessions["step"].run(None, {"mu": mu[:, S], "offset": offsets[:, S], "cache": cache})
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        return [f"prefix.onnx / step.onnx: test inference failed: {str(exc).strip()[:300]}"]
+    reasons = []
+    for name, a, b in zip(("coords", "coord_logvar", "latent"), full, step):
+        if b.shape != a[:, -1].shape:
+            reasons.append(f"step.onnx: output {name!r} has shape {b.shape}, head.onnx's last row {a[:, -1].shape}")
+        elif not np.isfinite(b).all():
+            reasons.append(f"step.onnx: output {name!r} is not finite on random inputs (seed {seed})")
+        elif name == "coords" and float(np.abs(a[:, -1] - b).max()) > STEP_TOLERANCE:
+            reasons.append(f"prefix.onnx + step.onnx disagree with head.onnx: coords differ by "
+                           f"{float(np.abs(a[:, -1] - b).max()):.2e} (> {STEP_TOLERANCE}) on random inputs (seed {seed})")
+    return reasons
 
 
 def _dims(value_info) -> list[int | str | None]:
@@ -441,7 +492,7 @@ def compare_io(fname: str, kind: str, actual: list, expected: tuple[TensorSpec, 
         for axis, (got, need) in enumerate(zip(dims, spec.dims)):
             if need is DYN and isinstance(got, int):
                 reasons.append(f"{fname}: {kind[:-1]} {vi.name!r} axis {axis} is fixed at {got} but must be dynamic")
-            elif need is not DYN and isinstance(got, int) and got != need:
+            elif need is not DYN and need != ANY and isinstance(got, int) and got != need:
                 reasons.append(f"{fname}: {kind[:-1]} {vi.name!r} axis {axis} is {got}, the manifest needs {need}")
     return reasons
 
@@ -649,7 +700,8 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     reasons += check_files(bundle, listed)
     specs = expected_graphs(view) if view is not None else {}
     graph_ok = {}
-    for key, fname in GRAPH_FILES.items():
+    graphs = {**GRAPH_FILES, **(STEP_GRAPH_FILES if view is not None and view.head_mode == "slots" else {})}
+    for key, fname in graphs.items():
         path = bundle / fname
         if not path.is_file():
             if view is None:
@@ -662,11 +714,14 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
         for key, fname in GRAPH_FILES.items():
             if graph_ok.get(key):  # onnxruntime only sees graphs that passed the checker
                 reasons += check_inference(bundle / fname, specs[key], view.seq_len, view.fpp.scale)
+        if view.head_mode == "slots" and all(graph_ok.get(k) for k in ("head", *STEP_GRAPH_FILES)) and not reasons:
+            reasons += check_step_graphs(bundle, view)
     return Inspection(bundle, manifest, sha256_bytes(raw), reasons)
 
 
 __all__ = [
     "UploadLimits", "check_files", "check_graph", "check_inference", "check_latent_map", "check_manifest",
+    "check_step_graphs",
     "check_tracker",
     "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "json_depth",
     "manifest_bounds_problem", "member_problem", "random_inputs",

@@ -93,7 +93,7 @@ class LocalizationCore:
         s = self.settings
         self.registry = self._registry_factory(self._registry_changed)
         self.router = Router(self.registry, s.handoff_margin_m, s.handoff_confirm_fixes, handoff_frames=s.handoff_frames,
-                             limits=self.limits, metrics=self.metrics)
+                             limits=self.limits, metrics=self.metrics, keep_within_m=s.handoff_keep_within_m)
         self.pipeline = FramePipeline(self.registry, self.router, self.store, self.metrics, self.tracks,
                                       handoff_frame_px=s.handoff_frame_px, replay_answers=s.session_replay_answers)
         self.metrics.watch_registry(self.registry.stats)

@@ -123,7 +123,8 @@ class FramePipeline:
         # A session's frames in one batch update its tracker in order, as a lone stream would.
         fixes = fixes_for_windows(runtime, [w.decoded.admitted.frame.t for w in windowed], [w.window for w in windowed],
                                   pixels=pixels[[w.row for w in windowed]],
-                                  trackers=[w.decoded.admitted.att.state.tracker for w in windowed])
+                                  trackers=[w.decoded.admitted.att.state.tracker for w in windowed],
+                                  buffers=[w.decoded.admitted.att.state.buffer for w in windowed])
         located: list[Admitted] = []
         want: list[Admitted] = []  # decided frame by frame: the policy counts the session's fixes so far
         for w, fix in zip(windowed, fixes):
@@ -200,10 +201,12 @@ class FramePipeline:
                 state = d.admitted.att.state
                 if out is None or out.fix is None or out.model != state.model_ref:
                     continue
-                if state.recent.capacity:
+                if state.recent.capacity and self.router.keeps_frames(state, out.fix):
                     rgb, px = d.rgb, self.handoff_frame_px
                     state.recent.offer(d.admitted.frame.t,
                                        make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
+                elif state.recent.items:  # no handoff is in sight: the session stores only its buffer
+                    state.recent.clear()
                 try:
                     target = self.router.observe(state, out.fix)
                     if target is None:

@@ -128,11 +128,11 @@ def model_json(rec) -> dict:
 
 
 def session_json(state: SessionState) -> dict:
-    window = state.buffer.window_at(state.buffer.newest_t) if state.buffer is not None and len(state.buffer) else None
+    fill, warming = state.buffer.newest_fill() if state.buffer is not None and len(state.buffer) else (0, True)
     return {
         "session_id": state.session_id, "model": state.model_ref, "pinned": bool(state.pin), "frames": state.frames,
         "buffer_entries": len(state.buffer) if state.buffer is not None else 0,
-        "buffer_fill": window.fill if window else 0, "warming": window.warming if window else True,
+        "buffer_fill": fill, "warming": warming,
         "last_fix": dict(zip(("t", "lat", "lon", "horizontal_accuracy_m"), state.last_fix)) if state.last_fix else None,
         "handoffs": state.handoffs, "state_bytes": state.nbytes, "recent_frames": len(state.recent.items),
         "gmp_policy": {"mode": state.gmp_mode, "every_n": state.gmp_every_n, "format": state.gmp_format},

@@ -44,20 +44,46 @@ class Router:
     """
 
     def __init__(self, registry: RegistryPort, margin_m: float, confirm: int, *, handoff_frames: int | None = None,
-                 limits: images.Limits | None = None, metrics: Metrics | None = None):
+                 limits: images.Limits | None = None, metrics: Metrics | None = None,
+                 keep_within_m: float | None = None):
         self.registry = registry
         self.margin_m = margin_m
         self.confirm = confirm
         self.handoff_frames = handoff_frames  # frames kept for a handoff; None: the model's seq_len
+        self.keep_within_m = keep_within_m  # keep them only this near another region; None: always
         self.limits = limits or images.Limits()
         self.metrics = metrics
         self._records: dict[str, ModelRecordLike] = {}
+        self._neighbours: dict[tuple, bool] = {}  # (model, ~100 m cell) -> another region is near
         self._lock = threading.Lock()
 
     def forget(self, *_args, **_kwargs) -> None:
-        """Drop cached records (the registry's on_change hook)."""
+        """Drop cached records and neighbourhoods (the registry's on_change hook)."""
         with self._lock:
             self._records.clear()
+            self._neighbours.clear()
+
+    def keeps_frames(self, state: SessionState, fix: Fix) -> bool:
+        """Whether the session should keep frames for a handoff: never when pinned (it never hands
+        off), else while another model's region lies within keep_within_m of the fix."""
+        if state.pin:
+            return False
+        if self.keep_within_m is None:
+            return True
+        key = (state.model_ref, round(fix.lat, 3), round(fix.lon, 3))
+        with self._lock:
+            near = self._neighbours.get(key)
+        if near is None:
+            r = self.keep_within_m
+            north, east = _GEOD.fwd(fix.lon, fix.lat, 0.0, r)[1], _GEOD.fwd(fix.lon, fix.lat, 90.0, r)[0]
+            south, west = _GEOD.fwd(fix.lon, fix.lat, 180.0, r)[1], _GEOD.fwd(fix.lon, fix.lat, 270.0, r)[0]
+            box = (max(south, -90.0), max(west, -180.0), min(north, 90.0), min(east, 180.0))
+            near = any(rec.ref != state.model_ref for rec in self.registry.resolve_bbox(*box))
+            with self._lock:
+                if len(self._neighbours) > 65_536:
+                    self._neighbours.clear()
+                self._neighbours[key] = near
+        return near
 
     def record(self, ref: str) -> ModelRecordLike:
         with self._lock:

@@ -1,6 +1,7 @@
 """Session state and its two stores: in-memory (default) and Redis (shared by replicas).
 
-A session is one vehicle's stream: the model it is on, its `WindowBuffer` of (t, mu), a bounded
+A session is one vehicle's stream: the model it is on, its buffer of latents (a `WindowBuffer` of
+(t, mu), or a `SlotBuffer` of the grid's slots for a slots-mode head), a bounded
 ring of recent downscaled frames (re-encoded for a new model at handoff), its GMP policy and its
 last fix. A stream *attaches* to a session for its lifetime: the attachment holds an ownership
 lease (a unique owner token) and every write is fenced by it, so two streams -- on one replica or
@@ -8,7 +9,7 @@ two -- never write one session at once. In Redis the lease is a key with a TTL, 
 stream lives: a killed replica's lease lapses and any replica can take the session over, with
 the buffer as last written (the state is written after every processed batch of frames).
 
-State bytes per session are bounded: `WindowBuffer.max_nbytes` + ring frames (count x one
+State bytes per session are bounded: the buffer's `max_nbytes` + ring frames (count x one
 downscaled JPEG) + a small JSON header (with at most `session_replay_answers` stored answers);
 `SessionState.nbytes` is the serialised size.
 
@@ -44,6 +45,7 @@ from typing import Protocol
 from service.errors import SessionBusy, StoreUnavailable
 from strm.errors import Overloaded, SessionNotFound, ValidationFailed
 from strm.runtime.buffer import WindowBuffer
+from strm.runtime.slots import SlotBuffer
 from strm.runtime.tracker import TrackerState
 
 SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"  # also in the OpenAPI schema of every session_id path parameter
@@ -102,7 +104,7 @@ class SessionState:
     gmp_every_n: int = 1
     gmp_format: str = "png"
     image_encoding: str | None = None  # None = sniff
-    buffer: WindowBuffer | None = None
+    buffer: WindowBuffer | SlotBuffer | None = None  # SlotBuffer for a slots-mode head
     tracker: TrackerState | None = None  # the model's tracker over this stream, when it has one
     recent: RecentFrames = field(default_factory=lambda: RecentFrames(0, 1.0))
     frames: int = 0  # frames that produced a fix
@@ -182,7 +184,8 @@ class SessionState:
             raise ValueError("not a serialised session")
         meta = json.loads(blob[off : off + hlen])
         off += hlen
-        buffer = WindowBuffer.from_bytes(blob[off : off + blen]) if blen else None
+        raw = blob[off : off + blen]
+        buffer = (SlotBuffer if SlotBuffer.is_serialised(raw) else WindowBuffer).from_bytes(raw) if blen else None
         off += blen
         tracker = TrackerState.from_bytes(blob[off : off + tlen]) if tlen else None
         off += tlen

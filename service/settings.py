@@ -109,6 +109,10 @@ class ServiceSettings(BaseSettings):
     handoff_confirm_fixes: int = Field(3, ge=1, description="consecutive outside fixes before a handoff")
     handoff_frames: int | None = Field(None, ge=0, description="recent frames kept for re-encoding; default seq_len")
     handoff_frame_px: int = Field(64, ge=8, le=1024, description="longer side of the kept (downscaled) frames")
+    handoff_keep_within_m: float | None = Field(
+        2000.0, gt=0, description="frames for a handoff are kept only while another model's region lies within this "
+                                  "distance of the session's fix (None: always): a session far from any other region, "
+                                  "or pinned, stores only its buffer")
 
     # -- inference
     max_batch: int = Field(32, ge=1)

@@ -4,7 +4,14 @@
   head.onnx     mu (B, L, D), 1 <= L <= seq_len           -> coords (B, L, 2), coord_logvar (B, L, 2), latent (B, L, D)
   decoder.onnx  latent (N, D)                             -> gmp (N, 3, Hg, Wg) in [0, 1]
 
-Batch and window length are dynamic axes.
+A slots-mode head (STRMConfig.window_mode "slots") takes each token's offset from its grid time,
+`offsets` (B, L), and comes with its streaming halves:
+  prefix.onnx   mu (B, S, D), offsets (B, S)              -> cache: per layer the slots' keys and values
+                                                             (n_layer, 2, B, h, S, d/h), or the RNN state (n, B, d)
+  step.onnx     mu (B, D), offset (B,), cache             -> coords (B, 2), coord_logvar (B, 2), latent (B, D)
+step(newest, prefix(slots)) equals the last row of head(slots + newest).
+
+Batch, window length and slot count are dynamic axes.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from strm.manifest import GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec, sha256_file, write_manifest
+from strm.manifest import GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec, sha256_file, write_manifest
 from strm.model import STRM
 
 OPSET = 17
@@ -38,9 +45,28 @@ class _Head(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, mu: torch.Tensor):
-        out = self.model.run_head(mu)
+    def forward(self, mu: torch.Tensor, offsets: torch.Tensor | None = None):
+        out = self.model.run_head(mu, offsets)
         return out.coords, out.coord_logvar, out.latent
+
+
+class _Prefix(nn.Module):
+    def __init__(self, model: STRM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, mu: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        return self.model.head.prefix(mu, offsets)
+
+
+class _Step(nn.Module):
+    def __init__(self, model: STRM):
+        super().__init__()
+        self.model = model
+
+    def forward(self, mu: torch.Tensor, offset: torch.Tensor, cache: torch.Tensor):
+        out = self.model.head.step(mu, offset, cache)
+        return out.coords[:, 0], out.coord_logvar[:, 0], out.latent[:, 0]
 
 
 class _Decoder(nn.Module):
@@ -81,11 +107,24 @@ def export_graphs(model: STRM, out_dir: Path) -> dict[str, Path]:
             {"fpp": {0: "batch"}, "mu": {0: "batch"}},
         )
         window = min(cfg.seq_len, 3) if cfg.seq_len > 1 else 1
-        _export(
-            _Head(model).eval(), (torch.randn(2, window, cfg.latent_dim),), paths["head"], ["mu"],
-            ["coords", "coord_logvar", "latent"],
-            {name: {0: "batch", 1: "window"} for name in ("mu", "coords", "coord_logvar", "latent")},
-        )
+        head_axes = {name: {0: "batch", 1: "window"} for name in ("mu", "coords", "coord_logvar", "latent")}
+        if cfg.window_mode == "slots":
+            paths.update({key: out_dir / fname for key, fname in STEP_GRAPH_FILES.items()})
+            mu, offsets = torch.randn(2, window, cfg.latent_dim), torch.rand(2, window) - 0.5
+            _export(_Head(model).eval(), (mu, offsets), paths["head"], ["mu", "offsets"],
+                    ["coords", "coord_logvar", "latent"], {**head_axes, "offsets": {0: "batch", 1: "window"}})
+            slots = max(window - 1, 1)
+            _export(_Prefix(model).eval(), (mu[:, :slots], offsets[:, :slots]), paths["prefix"], ["mu", "offsets"],
+                    ["cache"], {"mu": {0: "batch", 1: "slots"}, "offsets": {0: "batch", 1: "slots"},
+                                "cache": _cache_axes(cfg)})
+            cache = model.head.prefix(mu[:, :slots], offsets[:, :slots])
+            _export(_Step(model).eval(), (mu[:, -1], offsets[:, -1], cache), paths["step"], ["mu", "offset", "cache"],
+                    ["coords", "coord_logvar", "latent"],
+                    {"mu": {0: "batch"}, "offset": {0: "batch"}, "cache": _cache_axes(cfg),
+                     **{name: {0: "batch"} for name in ("coords", "coord_logvar", "latent")}})
+        else:
+            _export(_Head(model).eval(), (torch.randn(2, window, cfg.latent_dim),), paths["head"], ["mu"],
+                    ["coords", "coord_logvar", "latent"], head_axes)
         if model.decoder is not None:
             _export(
                 _Decoder(model).eval(), (torch.randn(2, cfg.latent_dim),), paths["decoder"], ["latent"], ["gmp"],
@@ -95,6 +134,11 @@ def export_graphs(model: STRM, out_dir: Path) -> dict[str, Path]:
             paths["decoder"] = _write_no_decoder(out_dir / GRAPH_FILES["decoder"], cfg.latent_dim)
     model.eval()  # the exporter restores each wrapper's mode, and a fresh wrapper starts in train mode
     return paths
+
+
+def _cache_axes(cfg) -> dict[int, str]:
+    """The dynamic axes of a head cache: (n_layer, 2, batch, h, slots, d/h), or the RNN's (n, batch, d)."""
+    return {2: "batch", 4: "slots"} if cfg.arch == "transformer" else {1: "batch"}
 
 
 def _write_no_decoder(path: Path, latent_dim: int) -> Path:
@@ -144,6 +188,7 @@ def export_bundle(
             fpp=ImageSpec(height=cfg.fpp_size[0], width=cfg.fpp_size[1]),
             gmp=GMPSpec(height=cfg.gmp_size[0], width=cfg.gmp_size[1], meters_per_pixel=cfg.gmp_meters_per_pixel),
             seq_len=cfg.seq_len,
+            head_mode=cfg.window_mode,
             frame_interval_s=cfg.frame_interval_s,
             latent_dim=cfg.latent_dim,
             with_recon=cfg.with_recon,

@@ -1,7 +1,8 @@
 """The bundle manifest: how to feed a bundle's graphs and how to read their outputs.
 
-A bundle is `manifest.json` + `encoder.onnx` + `head.onnx` + `decoder.onnx`, optionally a
-latent map (`latent_map.npz`) and a preview image, and must be usable from its manifest alone. This module is torch-free; `model_registry` builds on it.
+A bundle is `manifest.json` + `encoder.onnx` + `head.onnx` + `decoder.onnx` (+ `prefix.onnx` and
+`step.onnx` for a slots-mode head), optionally a latent map (`latent_map.npz`) and a preview image,
+and must be usable from its manifest alone. This module is torch-free; `model_registry` builds on it.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 MANIFEST_NAME = "manifest.json"
 GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decoder.onnx"}
+# head_mode "slots": the head split for streaming (slots -> cache once per interval; newest + cache per frame)
+STEP_GRAPH_FILES = {"prefix": "prefix.onnx", "step": "step.onnx"}
 SCHEMA_VERSION = 1
 _SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
@@ -219,6 +222,11 @@ class BundleManifest(BaseModel):
     fpp: ImageSpec = Field(description="the encoder's input frame")
     gmp: GMPSpec = Field(description="the decoder's output satellite view")
     seq_len: int = Field(gt=0, le=1024, description="the head's longest window, in frames")
+    head_mode: Literal["sliding", "slots"] = Field(
+        default="sliding",
+        description="sliding: a frame's window is the frames nearest t - k x interval (head.onnx per frame); slots: "
+                    "the frames on a fixed grid, then the frame itself with its offset (head.onnx takes `offsets`, "
+                    "and prefix.onnx / step.onnx stream it at one token per frame)")
     frame_interval_s: float = Field(gt=0, description="time between the frames of a window, seconds")
     latent_dim: int = Field(gt=0, description="D, the width of mu and latent")
     with_recon: bool = Field(default=True, description="False: the decoder graph is a stub yielding an empty batch")
@@ -264,6 +272,10 @@ class BundleManifest(BaseModel):
         for name, spec in (("latent_map", self.latent_map), ("ground_map", self.ground_map)):
             if spec is not None and spec.file not in self.files:
                 raise ValueError(f"{name}.file {spec.file!r} must be listed in files")
+        if self.head_mode == "slots":
+            missing = [f for f in STEP_GRAPH_FILES.values() if f not in self.files]
+            if missing:
+                raise ValueError(f"a slots-mode head needs {missing} listed in files")
         if self.tracker is not None and (self.camera is None or self.ground_map is None):
             raise ValueError("a tracker needs the bundle's camera and ground_map")
         return self

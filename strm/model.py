@@ -4,7 +4,8 @@ Read top to bottom:
   STRMConfig      - every hyper-parameter, paper defaults
   FrameEncoder    - (a) frame -> mu, logvar                  4 conv layers [16, 32, 32, 32], k=3
   SequenceHead    - (b) window of latents -> coords, accuracy, decoder latent
-                    "transformer" (causal, 8 layers, 16 heads) or "rnn" (GRU / LSTM)
+                    "transformer" (causal, 8 layers, 16 heads) or "rnn" (GRU / LSTM);
+                    in "slots" mode also prefix (slots -> cache) and step (newest + cache -> outputs)
   GMPDecoder      - (c) latent -> satellite view (GMP)        5 transposed convs [512, 256, 128, 64, 32], k=3
   STRM            - the composition, forward() and loss()
   KLAnnealing     - beta(t) rising linearly from 0 to 1
@@ -28,6 +29,11 @@ import torch.nn.functional as F
 @dataclass
 class STRMConfig:
     arch: str = "transformer"  # "transformer" | "rnn"
+    # "sliding": token k is the frame nearest t - (L-1-k)*interval, recomputed for every frame.
+    # "slots": the first L-1 tokens are frames on a fixed grid (slots) and the last is the frame
+    # itself, told its offset from the grid: the slots' keys/values (or RNN state) are cached
+    # until the grid advances, so a streamed frame runs one token through the head.
+    window_mode: str = "sliding"
     rnn_cell: str = "gru"  # "gru" | "lstm", used when arch == "rnn"
     rnn_layers: int = 2
     latent_dim: int = 1000
@@ -57,6 +63,8 @@ class STRMConfig:
     def __post_init__(self) -> None:
         if self.arch not in ("transformer", "rnn"):
             raise ValueError(f"arch must be 'transformer' or 'rnn', got {self.arch!r}")
+        if self.window_mode not in ("sliding", "slots"):
+            raise ValueError(f"window_mode must be 'sliding' or 'slots', got {self.window_mode!r}")
         if self.rnn_cell not in ("gru", "lstm"):
             raise ValueError(f"rnn_cell must be 'gru' or 'lstm', got {self.rnn_cell!r}")
         if self.arch == "transformer" and self.d_model % self.n_head:
@@ -126,14 +134,19 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.dropout = cfg.dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, past: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, L, C); past (2, B, h, S, C/h): the keys and values of S earlier tokens, which the L new
+        tokens follow. Returns the output (B, L, C) and the keys and values of all S + L tokens."""
         B, L, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)  # 3 x (B, L, C)
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, h, L, C/h)
-        y = F.scaled_dot_product_attention(
-            q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0
-        )  # (B, h, L, C/h)
-        return self.proj(y.transpose(1, 2).reshape(B, L, C))
+        drop = self.dropout if self.training else 0.0
+        if past is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=drop)  # (B, h, L, C/h)
+        else:  # one new token (L == 1) after the cached ones: it sees them all, so no mask
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, h, S+1, C/h)
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C)), torch.stack([k, v])
 
 
 class Block(nn.Module):
@@ -148,9 +161,10 @@ class Block(nn.Module):
             nn.Linear(cfg.d_model, cfg.d_ff), nn.GELU(), nn.Linear(cfg.d_ff, cfg.d_model), nn.Dropout(cfg.dropout)
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x))
-        return x + self.mlp(self.ln_2(x))
+    def forward(self, x: torch.Tensor, past: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        a, kv = self.attn(self.ln_1(x), past)
+        x = x + a
+        return x + self.mlp(self.ln_2(x)), kv
 
 
 class HeadOutput(NamedTuple):
@@ -171,6 +185,8 @@ class SequenceHead(nn.Module):
         self.cfg = cfg
         d = cfg.d_model
         self.in_proj = nn.Linear(cfg.latent_dim, d)
+        # Slots mode: each token's offset from its grid time, in intervals (the newest: delta in [0, 1)).
+        self.offset_proj = nn.Linear(1, d) if cfg.window_mode == "slots" else None
         if cfg.arch == "transformer":
             self.pos_emb = nn.Parameter(torch.zeros(cfg.seq_len, d))
             nn.init.normal_(self.pos_emb, std=0.02)
@@ -187,15 +203,19 @@ class SequenceHead(nn.Module):
         self.accuracy_mlp = nn.Sequential(nn.Linear(d, 64), nn.GELU(), nn.Linear(64, 2))
         self.latent_proj = nn.Linear(d, cfg.latent_dim)
 
-    def forward(self, z: torch.Tensor) -> HeadOutput:
-        B, L, _ = z.shape
+    def embed(self, z: torch.Tensor, offsets: torch.Tensor | None, start: int | torch.Tensor = 0) -> torch.Tensor:
+        """z (B, L, D), offsets (B, L) in intervals (slots mode) -> token features (B, L, d) at positions start.."""
         x = self.in_proj(z)  # (B, L, d)
+        if self.cfg.window_mode == "slots":
+            if offsets is None:
+                raise ValueError("a slots-mode head needs each token's offset from its grid time")
+            x = x + self.offset_proj(offsets.unsqueeze(-1).to(x.dtype))
         if self.rnn is None:
-            x = self.drop(x + self.pos_emb[:L])
-            for block in self.blocks:
-                x = block(x)
-        else:
-            x, _ = self.rnn(x)  # (B, L, d)
+            positions = torch.arange(z.shape[1], device=z.device) + start
+            x = self.drop(x + self.pos_emb[positions])
+        return x
+
+    def outputs(self, x: torch.Tensor) -> HeadOutput:
         h = self.ln_f(x)  # (B, L, d)
         # The accuracy head reads detached features: its NLL trains only itself and never
         # pulls the coordinate features away from the paper's loss.
@@ -204,6 +224,44 @@ class SequenceHead(nn.Module):
             coord_logvar=self.accuracy_mlp(h.detach()).clamp(-20.0, 5.0),  # (B, L, 2)
             latent=self.latent_proj(h),  # (B, L, D)
         )
+
+    def forward(self, z: torch.Tensor, offsets: torch.Tensor | None = None) -> HeadOutput:
+        x = self.embed(z, offsets)  # (B, L, d)
+        if self.rnn is None:
+            for block in self.blocks:
+                x, _ = block(x)
+        else:
+            x, _ = self.rnn(x)  # (B, L, d)
+        return self.outputs(x)
+
+    def prefix(self, z: torch.Tensor, offsets: torch.Tensor | None = None) -> torch.Tensor:
+        """The S slot tokens (B, S, D) -> what `step` needs of them: per layer their keys and values
+        (n_layer, 2, B, h, S, d/h), or the RNN's state after them (n_state, B, d)."""
+        x = self.embed(z, offsets)
+        if self.rnn is None:
+            cache = []
+            for block in self.blocks:
+                x, kv = block(x)
+                cache.append(kv)
+            return torch.stack(cache)
+        _, state = self.rnn(x)
+        return torch.cat(state) if isinstance(state, tuple) else state  # LSTM: (h; c) stacked
+
+    def step(self, z: torch.Tensor, offset: torch.Tensor | None, cache: torch.Tensor) -> HeadOutput:
+        """The newest token (B, D) after the cached slots -> its outputs (B, 1, ...): equal to the last
+        step of `forward` over slots + newest (causal attention: the slots never see the newest)."""
+        z = z.unsqueeze(1)  # (B, 1, D)
+        offset = None if offset is None else offset.reshape(-1, 1)
+        if self.rnn is None:
+            x = self.embed(z, offset, start=cache.shape[4])
+            for block, past in zip(self.blocks, cache):
+                x, _ = block(x, past)
+        else:
+            x = self.embed(z, offset)
+            n = self.cfg.rnn_layers
+            state = (cache[:n].contiguous(), cache[n:].contiguous()) if self.cfg.rnn_cell == "lstm" else cache
+            x, _ = self.rnn(x, state)
+        return self.outputs(x)
 
 
 # ----------------------------------------------------------------------------- (c) decoder
@@ -270,9 +328,9 @@ class STRM(nn.Module):
         """(N, 3, H, W) -> mu (N, D)."""
         return self.encoder(fpp)[0]
 
-    def run_head(self, mu_window: torch.Tensor) -> HeadOutput:
-        """(B, L, D) -> HeadOutput."""
-        return self.head(mu_window)
+    def run_head(self, mu_window: torch.Tensor, offsets: torch.Tensor | None = None) -> HeadOutput:
+        """(B, L, D) [, offsets (B, L) in slots mode] -> HeadOutput."""
+        return self.head(mu_window, offsets)
 
     def decode(self, latent: torch.Tensor) -> torch.Tensor:
         """(N, D) -> (N, 3, Hg, Wg)."""
@@ -281,16 +339,17 @@ class STRM(nn.Module):
         return self.decoder(latent)
 
     def forward(
-        self, fpp: torch.Tensor, decode_steps: Sequence[int] | torch.Tensor | None = None
+        self, fpp: torch.Tensor, decode_steps: Sequence[int] | torch.Tensor | None = None,
+        offsets: torch.Tensor | None = None,
     ) -> STRMOutput:
-        """fpp (B, L, 3, H, W). decode_steps picks which steps get a GMP (None = all)."""
+        """fpp (B, L, 3, H, W); offsets (B, L) in slots mode. decode_steps picks which steps get a GMP (None = all)."""
         B, L = fpp.shape[:2]
         mu, logvar = self.encoder(fpp.flatten(0, 1))  # (B*L, D) each
         if self.training:
             z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
         else:
             z = mu
-        out = self.head(z.view(B, L, -1))
+        out = self.head(z.view(B, L, -1), offsets)
         gmp = steps = None
         if self.decoder is not None and (decode_steps is None or len(decode_steps) > 0):
             steps = torch.arange(L, device=fpp.device) if decode_steps is None else torch.as_tensor(

@@ -56,6 +56,7 @@ class TrainConfig:
     preset: str = "smoke"
     arch: str = "transformer"
     rnn_cell: str = "gru"
+    window_mode: str = "sliding"  # "sliding" | "slots" (STRMConfig.window_mode)
     with_recon: bool = True
     test_drives: Sequence[str] = ()
     lr: float | None = None
@@ -114,6 +115,7 @@ def model_config_for(cfg: TrainConfig, data: DriveDataset) -> STRMConfig:
         **params,
         arch=cfg.arch,
         rnn_cell=cfg.rnn_cell,
+        window_mode=cfg.window_mode,
         with_recon=cfg.with_recon,
         fpp_size=tuple(info.fpp_size),
         gmp_size=tuple(info.gmp_size),
@@ -200,6 +202,11 @@ def _batch_to(batch: dict, device: torch.device) -> tuple[torch.Tensor, torch.Te
             batch["gmp"].to(device, non_blocking=True))
 
 
+def _offsets(batch: dict, device: torch.device) -> torch.Tensor | None:
+    """Each token's offset from its grid time (slots-mode windows), else None."""
+    return batch["offsets"].to(device, non_blocking=True) if "offsets" in batch else None
+
+
 @torch.no_grad()
 def evaluate_loss(model: STRM, loader: DataLoader, device: torch.device, beta: float) -> dict[str, float]:
     """Validation loss at the current beta; coordinate error also in normalised units."""
@@ -208,7 +215,7 @@ def evaluate_loss(model: STRM, loader: DataLoader, device: torch.device, beta: f
     n = 0
     for batch in loader:
         fpp, coords, gmp = _batch_to(batch, device)
-        out = model(fpp)
+        out = model(fpp, offsets=_offsets(batch, device))
         terms = model.loss(out, coords, gmp, beta)
         b = fpp.shape[0]
         for key, value in terms._asdict().items():
@@ -232,7 +239,7 @@ def fit_accuracy_scale(model: STRM, loader: DataLoader, device: torch.device, qu
     ratios = []
     for batch in loader:
         fpp, coords, _ = _batch_to(batch, device)
-        out = model(fpp, decode_steps=[])
+        out = model(fpp, decode_steps=[], offsets=_offsets(batch, device))
         err = (out.coords - coords).cpu().numpy()
         error_m = np.hypot(err[..., 0] * ns, err[..., 1] * ew)
         radius_m = frame.accuracy_radius_m(out.coord_logvar.cpu().numpy())
@@ -259,7 +266,7 @@ def train(cfg: TrainConfig) -> dict:
     mcfg = model_config_for(cfg, data)
     train_ds, val_ds, _, split = make_splits(
         data, cfg.test_drives, seq_len=mcfg.seq_len, frame_interval_s=mcfg.frame_interval_s,
-        stride=cfg.stride, val_fraction=cfg.val_fraction, seed=cfg.seed,
+        stride=cfg.stride, val_fraction=cfg.val_fraction, seed=cfg.seed, window_mode=mcfg.window_mode,
     )
     if len(train_ds) == 0 or len(val_ds) == 0:
         raise ValueError(
@@ -322,7 +329,7 @@ def train(cfg: TrainConfig) -> dict:
                 fpp = photometric_jitter(fpp, generator, cfg.augment)
                 steps = pick_decode_steps(mcfg.seq_len, cfg.decode_steps, generator)
                 beta = annealing.step()
-                out = ddp_model(fpp, decode_steps=steps)
+                out = ddp_model(fpp, decode_steps=steps, offsets=_offsets(batch, device))
                 terms = model.loss(out, coords, gmp, beta)
                 optimiser.zero_grad(set_to_none=True)
                 terms.total.backward()

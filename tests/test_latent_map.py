@@ -251,3 +251,19 @@ def test_manifest_must_list_the_map_it_names(bundles, tmp_path):
     (bundle / MANIFEST_NAME).write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match="latent_map.file 'latent_map.npz' must be listed in files"):
         Runtime(bundle)
+
+
+def test_the_gated_search_reads_the_frames_near_the_fix_and_finds_what_a_scan_finds():
+    from strm.runtime.latent_map import LatentMap
+
+    rng = np.random.default_rng(5)
+    n = 20_000
+    lm = LatentMap(rng.standard_normal((n, 8), dtype=np.float32), 37.76 + rng.uniform(-0.0045, 0.0045, n),
+                   -122.44 + rng.uniform(-0.0057, 0.0057, n))
+    for lat, lon, r in [(37.76, -122.44, 5.0), (37.7601, -122.4402, 40.0), (37.764, -122.435, 300.0),
+                        (37.70, -122.44, 5.0), (37.76, -122.44, 1e5)]:
+        d = lm.xy - lm.local.to_xy(lat, lon)
+        scan = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= r * r)
+        assert np.array_equal(lm.within(lat, lon, r), scan)
+    near = lm.index.candidates(lm.local.to_xy(37.76, -122.44), 5.0)
+    assert near is not None and len(near) < n / 100  # a 5 m gate looks at a few cells, not the map

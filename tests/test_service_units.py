@@ -334,6 +334,24 @@ class _Reg:
     def list(self, name=None, include_retired=False):
         return list(self.recs.values())
 
+    def resolve_bbox(self, min_lat, min_lon, max_lat, max_lon):
+        return [r for r in self.recs.values() if r.manifest.region_bbox.min_lat <= max_lat and min_lat <=
+                r.manifest.region_bbox.max_lat and r.manifest.region_bbox.min_lon <= max_lon and min_lon <=
+                r.manifest.region_bbox.max_lon]
+
+
+def test_frames_for_a_handoff_are_kept_only_while_another_region_is_near():
+    from service.routing import Router
+
+    router = Router(_Reg(), margin_m=100.0, confirm=3, keep_within_m=2000.0)
+    st = SessionState(session_id="sess-keep1", model_ref="west@1")
+    fix = lambda lon: SimpleNamespace(lat=0.5, lon=lon)  # noqa: E731
+    assert router.keeps_frames(st, fix(0.995))  # 556 m from the east region
+    assert not router.keeps_frames(st, fix(0.5))  # 55 km from it
+    pinned = SessionState(session_id="sess-keep2", model_ref="west@1", pin="west")
+    assert not router.keeps_frames(pinned, fix(0.995))  # a pinned session never hands off
+    assert Router(_Reg(), 100.0, 3, keep_within_m=None).keeps_frames(st, fix(0.5))  # None: always
+
 
 def test_router_hands_off_with_hysteresis():
     from service.routing import Router

@@ -55,3 +55,28 @@ def build_windows(t: np.ndarray, drive: np.ndarray, seq_len: int = 24, frame_int
 def default_tolerances(sample_interval_s: float) -> tuple[float, float]:
     """(tolerance_s, max_gap_s) that suit a dataset sampled every sample_interval_s."""
     return 0.5 * sample_interval_s, 3.0 * sample_interval_s
+
+
+def slot_window(t: np.ndarray, first: int, anchor: int, seq_len: int, frame_interval_s: float, delta_s: float,
+                tolerance_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The slots-mode window of the frame `anchor` (model window_mode "slots"), or None where its
+    drive does not reach back far enough.
+
+    The newest token is the anchor itself, `delta_s` in [0, interval) after the last grid time
+    g = t_anchor - delta_s; slot k (k = 0 .. seq_len-2, oldest first) is the newest frame at or
+    before g - (seq_len-2-k) * interval and no more than tolerance_s before it: the rule of the
+    runtime's SlotBuffer. `t` holds the frame times of the anchor's drive from index `first` on.
+
+    Returns (indices (seq_len,), offsets (seq_len,)): each token's offset from its grid time in
+    intervals (slots: <= 0; the newest: delta_s / interval).
+    """
+    t = np.asarray(t, dtype=np.float64)
+    grid = t[anchor] - delta_s - frame_interval_s * np.arange(seq_len - 2, -1, -1)  # (S,) oldest first
+    holders = np.searchsorted(t[first:anchor + 1], grid, side="right") - 1 + first  # newest frame <= g
+    if (holders < first).any() or (grid - t[holders] > tolerance_s).any():
+        return None
+    if seq_len > 2 and (np.diff(holders) <= 0).any():
+        return None
+    indices = np.append(holders, anchor)
+    offsets = np.append((t[holders] - grid) / frame_interval_s, delta_s / frame_interval_s)
+    return indices.astype(np.int64), offsets.astype(np.float32)

@@ -8,7 +8,7 @@ the entries nearest to t - k*interval for k = seq_len-1 ... 0, within a toleranc
 from __future__ import annotations
 
 import bisect
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -21,6 +21,10 @@ class Window(NamedTuple):
     times: np.ndarray  # (L,) float64 capture times of the rows
     warming: bool  # True while L < seq_len
     fill: int  # L
+    # A slots-mode window (strm.runtime.slots): each row's offset from its grid time, in intervals
+    # (L,) float32, and the key of the prefix its first L-1 rows give (None: no slots).
+    offsets: np.ndarray | None = None
+    key: Any = None
 
 
 class WindowBuffer:
@@ -141,6 +145,11 @@ class WindowBuffer:
         mu = np.stack([self._mus[j] for j in picked])
         times = np.array([self._times[j] for j in picked])
         return Window(mu, times, len(picked) < self.seq_len, len(picked))
+
+    def newest_fill(self) -> tuple[int, bool]:
+        """(fill, warming) of the newest frame's window."""
+        w = self.window_at(self.newest_t)
+        return w.fill, w.warming
 
     # -- serialisation for shared session stores
 

@@ -1,4 +1,4 @@
-"""onnxruntime sessions over a bundle's three graphs."""
+"""onnxruntime sessions over a bundle's graphs (three, or five with a slots-mode head's prefix and step)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import onnxruntime as ort
 
 from strm.errors import BundleError, InvalidFrame
-from strm.manifest import GRAPH_FILES, BundleManifest, read_manifest, sha256_file
+from strm.manifest import GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
 from strm.runtime.ground_map import GroundMap
 from strm.runtime.latent_map import LatentMap
@@ -56,9 +56,10 @@ class Runtime:
         opts = session_options(intra_op_threads)
         providers = ["CPUExecutionProvider"]
         try:
+            graphs = {**GRAPH_FILES, **(STEP_GRAPH_FILES if self.manifest.head_mode == "slots" else {})}
             self._sessions = {
                 key: ort.InferenceSession(str(self.bundle_dir / fname), sess_options=opts, providers=providers)
-                for key, fname in GRAPH_FILES.items()
+                for key, fname in graphs.items()
             }
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
@@ -145,13 +146,42 @@ class Runtime:
             return mu
         return None if pixels is None else thumbnails(pixels, GROUND_SKIP_TOP)
 
-    def head(self, mu_window: np.ndarray) -> HeadResult:
-        """(B, L, D) with 1 <= L <= seq_len -> HeadResult."""
+    @property
+    def slots(self) -> bool:
+        """A slots-mode head: windows are slots + the newest frame, streamed through prefix and step."""
+        return self.manifest.head_mode == "slots"
+
+    def head(self, mu_window: np.ndarray, offsets: np.ndarray | None = None) -> HeadResult:
+        """(B, L, D) with 1 <= L <= seq_len [, offsets (B, L) for a slots-mode head] -> HeadResult."""
         mu_window = np.ascontiguousarray(mu_window, dtype=np.float32)
         if mu_window.ndim != 3 or not 1 <= mu_window.shape[1] <= self.seq_len:
             raise ValueError(f"window must be (B, L<= {self.seq_len}, D), got {mu_window.shape}")
-        coords, logvar, latent = self._sessions["head"].run(None, {"mu": mu_window})
+        feeds = {"mu": mu_window}
+        if self.slots:
+            if offsets is None or np.shape(offsets) != mu_window.shape[:2]:
+                raise ValueError(f"a slots-mode head needs offsets {mu_window.shape[:2]}, got "
+                                 f"{None if offsets is None else np.shape(offsets)}")
+            feeds["offsets"] = np.ascontiguousarray(offsets, dtype=np.float32)
+        coords, logvar, latent = self._sessions["head"].run(None, feeds)
         return HeadResult(coords, logvar, latent)
+
+    def prefix(self, slot_mu: np.ndarray, slot_offsets: np.ndarray) -> np.ndarray:
+        """(B, S, D), (B, S) with 1 <= S < seq_len -> the cache `step` continues from."""
+        return self._sessions["prefix"].run(None, {"mu": np.ascontiguousarray(slot_mu, dtype=np.float32),
+                                                   "offsets": np.ascontiguousarray(slot_offsets, dtype=np.float32)})[0]
+
+    def step(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> HeadResult:
+        """The newest frame (B, D) with its offset (B,) after the cached slots -> HeadResult (B, 1, ...):
+        the last row of head(slots + newest)."""
+        coords, logvar, latent = self._sessions["step"].run(None, {
+            "mu": np.ascontiguousarray(mu, dtype=np.float32), "offset": np.ascontiguousarray(offset, dtype=np.float32),
+            "cache": np.ascontiguousarray(cache, dtype=np.float32)})
+        return HeadResult(coords[:, None], logvar[:, None], latent[:, None])
+
+    @property
+    def cache_batch_axis(self) -> int:
+        """The batch axis of a head cache (transformer: (n_layer, 2, B, h, S, d/h); RNN: (n, B, d))."""
+        return 2 if self.manifest.arch == "transformer" else 1
 
     def decode(self, latent: np.ndarray) -> np.ndarray:
         """(N, D) -> GMP (N, 3, Hg, Wg) float32 in [0, 1]."""

@@ -35,6 +35,10 @@ SPREAD_MATCHES = 8
 # position to about the spacing of the mapped frames.
 RADIUS_FLOOR_M = 0.1
 
+# Cell size of the spatial index `within` searches: a gated search reads the frames of the cells
+# its disk touches, so its cost follows the frames near the fix, not the size of the map.
+CELL_M = 25.0
+
 
 class RefinedFix(NamedTuple):
     lat: float
@@ -92,6 +96,7 @@ class LatentMap:
         self.params = params
         self.local = LocalMetres(float(np.median(lat)), float(np.median(lon)))
         self.xy = self.local.to_xy(lat, lon)  # (N, 2)
+        self.index = GridIndex(self.xy, CELL_M)
 
     def __len__(self) -> int:
         return len(self.lat)
@@ -118,9 +123,13 @@ class LatentMap:
         return self._match(mu, np.arange(len(self)), k, self._similarities(mu))
 
     def within(self, lat: float, lon: float, radius_m: float) -> np.ndarray:
-        """Indices of the mapped frames within radius_m of (lat, lon)."""
-        d = self.xy - self.local.to_xy(lat, lon)  # (N, 2)
-        return np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m)
+        """Indices of the mapped frames within radius_m of (lat, lon), ascending."""
+        centre = self.local.to_xy(lat, lon)
+        near = self.index.candidates(centre, radius_m)  # None: the disk covers most of the map
+        rows = self.xy if near is None else self.xy[near]
+        d = rows - centre  # (C, 2)
+        inside = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m)
+        return inside if near is None else near[inside]
 
     def gate_m(self, head_radius_m: float) -> float:
         """The search radius around a head fix that reports head_radius_m."""
@@ -231,3 +240,34 @@ class LatentMap:
             return cls(descriptors, lat, lon, params, heading)
         except ValueError as exc:
             raise BundleError(f"{path}: {exc}") from exc
+
+
+class GridIndex:
+    """The mapped frames bucketed by a square grid of `cell_m` (local metres): the frames whose cell
+    meets a disk, in ascending index order, without looking at the others."""
+
+    def __init__(self, xy: np.ndarray, cell_m: float):
+        self.cell_m = cell_m
+        cells = np.floor(xy / cell_m).astype(np.int64)  # (N, 2)
+        self.lo = cells.min(axis=0) if len(cells) else np.zeros(2, np.int64)
+        self.shape = (cells.max(axis=0) - self.lo + 1) if len(cells) else np.ones(2, np.int64)
+        keys = (cells[:, 0] - self.lo[0]) * self.shape[1] + (cells[:, 1] - self.lo[1])
+        self.order = np.argsort(keys, kind="stable")  # frame indices by cell
+        self.keys = keys[self.order]
+
+    def candidates(self, centre: np.ndarray, radius_m: float) -> np.ndarray | None:
+        centre = np.asarray(centre, np.float64).reshape(-1)
+        if centre.shape != (2,) or not np.isfinite(radius_m) or not np.isfinite(centre).all():
+            return None
+        lo = np.maximum(np.floor((centre - radius_m) / self.cell_m).astype(np.int64) - self.lo, 0)
+        hi = np.minimum(np.floor((centre + radius_m) / self.cell_m).astype(np.int64) - self.lo, self.shape - 1)
+        if (hi < lo).any():
+            return np.zeros(0, np.int64)
+        if (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * 4 > self.shape[0] * self.shape[1]:
+            return None  # most of the map: a plain scan is as cheap
+        columns = np.arange(lo[0], hi[0] + 1) * self.shape[1]
+        starts = np.searchsorted(self.keys, columns + lo[1], side="left")
+        ends = np.searchsorted(self.keys, columns + hi[1], side="right")
+        if not len(starts) or (ends - starts).sum() == 0:
+            return np.zeros(0, np.int64)
+        return np.sort(np.concatenate([self.order[a:b] for a, b in zip(starts, ends)]))

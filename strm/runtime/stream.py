@@ -12,6 +12,7 @@ from strm.errors import ModelOutputNotFinite
 
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
+from strm.runtime.slots import SlotBuffer
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.tracker import Tracker, TrackerState
 
@@ -43,8 +44,64 @@ def finite_rows(values: np.ndarray) -> np.ndarray:
     return np.isfinite(values.reshape(len(values), -1)).all(axis=1)
 
 
-def new_buffer(runtime: Runtime, **overrides) -> WindowBuffer:
-    return WindowBuffer(runtime.seq_len, runtime.frame_interval_s, runtime.latent_dim, **overrides)
+def new_buffer(runtime: Runtime, **overrides) -> WindowBuffer | SlotBuffer:
+    """The history a stream keeps for this model: slots for a slots-mode head, else a sliding buffer."""
+    kind = SlotBuffer if runtime.slots else WindowBuffer
+    return kind(runtime.seq_len, runtime.frame_interval_s, runtime.latent_dim, **overrides)
+
+
+def head_outputs(runtime: Runtime, windows: list[Window], buffers: list | None = None) -> list[tuple]:
+    """Per window, the head's (coords (2,), coord_logvar (2,), latent (D,)) for its last row.
+
+    Sliding windows: one head call per window length. Slots-mode windows with slots: the slots'
+    prefix comes from the window's buffer (`buffers[i].cache`) when it was computed from the same
+    slots, else one prefix call per slot count for all that need one (and it is kept there); then
+    one step call per slot count for all of them. Equal to head(slots + newest) (tests prove it)."""
+    results: list[tuple | None] = [None] * len(windows)
+    by_len: dict[int, list[int]] = {}
+    for i, window in enumerate(windows):
+        stepped = runtime.slots and window.fill > 1
+        by_len.setdefault(window.fill if not stepped else -window.fill, []).append(i)
+    for group, idx in by_len.items():
+        if group > 0:  # the whole window through head.onnx
+            offsets = np.stack([windows[i].offsets for i in idx]) if runtime.slots else None
+            out = runtime.head(np.stack([windows[i].mu for i in idx]), offsets)
+            for b, i in enumerate(idx):
+                results[i] = (out.coords[b, -1], out.coord_logvar[b, -1], out.latent[b, -1])
+            continue
+        caches = _prefixes(runtime, [windows[i] for i in idx], [buffers[i] if buffers else None for i in idx])
+        axis = runtime.cache_batch_axis
+        out = runtime.step(np.stack([windows[i].mu[-1] for i in idx]), np.array([windows[i].offsets[-1] for i in idx]),
+                           np.concatenate(caches, axis=axis))
+        for b, i in enumerate(idx):
+            results[i] = (out.coords[b, 0], out.coord_logvar[b, 0], out.latent[b, 0])
+    return results  # type: ignore[return-value]
+
+
+def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np.ndarray]:
+    """Each window's slot prefix, (..., 1, ...) on the cache's batch axis: reused from its buffer when
+    the key matches, else computed in one call for all the others (the same key once)."""
+    axis = runtime.cache_batch_axis
+    caches: list[np.ndarray | None] = [None] * len(windows)
+    todo: dict[tuple, list[int]] = {}
+    for i, (window, buf) in enumerate(zip(windows, buffers)):
+        cached = getattr(buf, "cache", None)
+        if cached is not None and window.key is not None and cached[0] == window.key:
+            caches[i] = cached[1]
+        else:
+            todo.setdefault((id(buf), window.key) if buf is not None else (i,), []).append(i)
+    if todo:
+        first = [idx[0] for idx in todo.values()]
+        built = runtime.prefix(np.stack([windows[i].mu[:-1] for i in first]),
+                               np.stack([windows[i].offsets[:-1] for i in first]))
+        for b, idx in enumerate(todo.values()):
+            one = np.take(built, [b], axis=axis)
+            for i in idx:
+                caches[i] = one
+            buf = buffers[idx[0]]
+            if buf is not None and windows[idx[0]].key is not None:
+                buf.cache = (windows[idx[0]].key, one)
+    return caches  # type: ignore[return-value]
 
 
 def fix_from_head(runtime: Runtime, t: float, window: Window, coords, logvar, latent) -> Fix:
@@ -89,8 +146,9 @@ def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState,
 
 def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map: LatentMap | None | str = "bundle",
                       pixels: np.ndarray | None = None, trackers: list[TrackerState | None] | None = None,
-                      tracker: Tracker | None | str = "bundle") -> list[Fix]:
-    """The head over many windows at once (e.g. of many sessions): one call per window length,
+                      tracker: Tracker | None | str = "bundle", buffers: list | None = None) -> list[Fix]:
+    """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
+    buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix),
     then each fix refined by the latent map ("bundle": the bundle's own, if any; None: none),
     then tracked by the tracker over each frame's encoder input `pixels` (N, 3, h, w) with its
     stream's state in `trackers` (updated in place; None entries are left alone).
@@ -107,27 +165,22 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map
     if latent_map is not None:
         mu = np.stack([w.mu[-1] for w in windows]) if windows else np.zeros((0, runtime.latent_dim), np.float32)
         queries = runtime.descriptors(latent_map.params.descriptor, mu, pixels)
-        if queries is not None:  # one product per frame, shared by the refinement and the tracker
+        if queries is not None and tracker is not None and trackers is not None:
+            # the tracker's proposals search the whole map: one product per frame, shared with the
+            # refinement; without a tracker the gated search compares only the frames near the fix
             sims = [latent_map.similarities(q) for q in queries]
     fixes: list[Fix | ModelOutputNotFinite | None] = [None] * len(windows)
-    by_len: dict[int, list[int]] = {}
-    for i, window in enumerate(windows):
-        by_len.setdefault(window.fill, []).append(i)
-    for idx in by_len.values():
-        out = runtime.head(np.stack([windows[i].mu for i in idx]))
-        for b, i in enumerate(idx):
-            fix = fix_from_head(runtime, times[i], windows[i], out.coords[b, -1], out.coord_logvar[b, -1],
-                                out.latent[b, -1])
-            # The window's last row is the frame the fix is for.
+    for i, (coords, logvar, latent) in enumerate(head_outputs(runtime, windows, buffers)):
+        fix = fix_from_head(runtime, times[i], windows[i], coords, logvar, latent)  # the window's last row
+        if not finite_fix(fix):
+            fixes[i] = ModelOutputNotFinite(runtime.ref, "head")
+            continue
+        if queries is not None:
+            fix = refine_fix(runtime, fix, queries[i], latent_map, None if sims is None else sims[i])
             if not finite_fix(fix):
-                fixes[i] = ModelOutputNotFinite(runtime.ref, "head")
+                fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
                 continue
-            if queries is not None:
-                fix = refine_fix(runtime, fix, queries[i], latent_map, sims[i])
-                if not finite_fix(fix):
-                    fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
-                    continue
-            fixes[i] = fix
+        fixes[i] = fix
     if tracker is not None and trackers is not None and pixels is not None:
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
             if state is not None and isinstance(fixes[i], Fix):
@@ -166,7 +219,7 @@ class StreamLocalizer:
     """Runtime + WindowBuffer (+ the tracker's state) for one stream. `push` is the step after
     (batched) encoding; without the frame's pixels only the head and a mu-keyed latent map run."""
 
-    def __init__(self, runtime: Runtime, buffer: WindowBuffer | None = None,
+    def __init__(self, runtime: Runtime, buffer: WindowBuffer | SlotBuffer | None = None,
                  latent_map: LatentMap | None | str = "bundle", tracker: Tracker | None | str = "bundle",
                  seed: int = 0):
         self.runtime = runtime
@@ -190,7 +243,7 @@ class StreamLocalizer:
         self.buffer.add(t, mu)
         fix = fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
                                 pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
-                                tracker=self.tracker)[0]
+                                tracker=self.tracker, buffers=[self.buffer])[0]
         if isinstance(fix, ModelOutputNotFinite):
             raise fix
         return fix

@@ -14,6 +14,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl, config.json)")
     p.add_argument("--arch", choices=["transformer", "rnn"], default="transformer")
     p.add_argument("--rnn-cell", choices=["gru", "lstm"], default="gru")
+    p.add_argument("--window-mode", choices=["sliding", "slots"], default="sliding",
+                   help="sliding: each frame's own window, recomputed per frame; slots: past frames on a fixed "
+                        "grid plus the frame itself with its offset, so serving caches the grid (O(1) per frame)")
     p.add_argument("--no-recon", action="store_true", help="the paper's ablation: no decoder, no reconstruction loss")
     p.add_argument("--preset", choices=["smoke", "medium", "paper"], default="smoke")
     p.add_argument("--test-drives", default="",
@@ -42,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(
         dataset=args.dataset, out=args.out, preset=args.preset, arch=args.arch, rnn_cell=args.rnn_cell,
-        with_recon=not args.no_recon, test_drives=tuple(d for d in args.test_drives.split(",") if d),
+        window_mode=args.window_mode, with_recon=not args.no_recon,
+        test_drives=tuple(d for d in args.test_drives.split(",") if d),
         lr=args.lr, batch_size=args.batch_size, max_epochs=args.max_epochs, kl_anneal_steps=args.kl_anneal_steps,
         patience=args.patience, lr_plateau_patience=args.lr_plateau_patience, decode_steps=args.decode_steps,
         seed=args.seed, max_minutes=args.max_minutes, min_epochs=args.min_epochs,

@@ -1,0 +1,177 @@
+"""The slot buffer: the history of one stream for a slots-mode head (manifest head_mode "slots").
+
+A window is S = seq_len - 1 *slots* and the frame itself. The slots sit on a fixed grid,
+g_j = origin + j * interval, counted from the stream's first frame: slot j holds the newest frame
+at or before g_j, no more than tolerance_s before it. A frame at t in cell m (g_m <= t < g_m+1)
+is localised from the longest unbroken run of slots m, m-1, ... (at most S) and itself, each
+token told its offset from its grid time in intervals (the frame: delta = (t - g_m) / interval).
+
+The slots of cell m do not change while frames arrive in that cell, so the head's work on them
+(the prefix: per-layer keys and values, or the RNN state) is cached here, `cache`, and reused
+until the grid advances: about once per interval, whatever the frame rate. The cache lives only
+in memory; `to_bytes` keeps the slot latents (float16 by default) and a small header, so a
+resumed or handed-off stream rebuilds it from exactly the same slots.
+
+A pure data structure (numpy only), shared by the service's session stores and `strm evaluate`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from strm.errors import InvalidFrame
+from strm.runtime import framing
+from strm.runtime.buffer import Window
+
+
+class SlotKey(NamedTuple):
+    """What a cached prefix was computed from: the run of slots and the buffer's slot version."""
+
+    first: int
+    last: int
+    version: int
+
+
+class SlotBuffer:
+    _MAGIC = b"STRMSB1\n"
+
+    def __init__(self, seq_len: int, interval_s: float, latent_dim: int, tolerance_s: float | None = None,
+                 max_gap_s: float | None = None, dtype: str = "float16"):
+        if seq_len < 2 or interval_s <= 0:
+            raise ValueError("a slots-mode window needs seq_len >= 2 and interval_s > 0")
+        self.seq_len = seq_len
+        self.slots = seq_len - 1
+        self.interval_s = float(interval_s)
+        self.latent_dim = latent_dim
+        self.tolerance_s = float(tolerance_s if tolerance_s is not None else 0.5 * interval_s)
+        self.max_gap_s = float(max_gap_s if max_gap_s is not None else 3.0 * interval_s)
+        self.dtype = np.dtype(dtype)
+        self.origin: float | None = None
+        self.newest_t: float | None = None
+        self._slots: dict[int, tuple[float, np.ndarray]] = {}  # grid index -> (t, mu)
+        self.version = 0  # bumped whenever a slot of the current cell's window changes
+        self._current: tuple[float, np.ndarray] | None = None  # the frame last added: the newest token
+        self.cache: tuple[SlotKey, Any] | None = None  # the prefix for SlotKey, in memory only
+
+    def __len__(self) -> int:
+        return len(self._slots)
+
+    @property
+    def span_s(self) -> float:
+        return self.slots * self.interval_s + self.tolerance_s
+
+    @property
+    def nbytes(self) -> int:
+        return len(self._slots) * (self.latent_dim * self.dtype.itemsize + 16)
+
+    @property
+    def max_nbytes(self) -> int:
+        # the current cell's S slots, one more for a late frame of the previous cell, the next cell's slot
+        return (self.slots + 2) * (self.latent_dim * self.dtype.itemsize + 16)
+
+    def clear(self) -> None:
+        self.origin = self.newest_t = self._current = self.cache = None
+        self._slots.clear()
+        self.version += 1
+
+    def cell(self, t: float) -> int:
+        return math.floor((t - self.origin) / self.interval_s + 1e-9)
+
+    def grid(self, j: int) -> float:
+        return self.origin + j * self.interval_s
+
+    def add(self, t: float, mu: np.ndarray) -> bool:
+        """Take one frame. Returns True when a long gap reset the history first (as WindowBuffer.add)."""
+        mu = np.asarray(mu, dtype=np.float32).reshape(-1)
+        if mu.shape[0] != self.latent_dim:
+            raise ValueError(f"latent has {mu.shape[0]} values, the buffer holds {self.latent_dim}")
+        if not np.isfinite(t):
+            raise InvalidFrame(f"timestamp {t!r} is not finite")
+        reset = False
+        if self.newest_t is not None:
+            if t - self.newest_t > self.max_gap_s:
+                self.clear()
+                reset = True
+            elif self.newest_t - t > self.span_s:
+                raise InvalidFrame(f"frame at t={t:.3f} is {self.newest_t - t:.1f} s older than the newest "
+                                   f"({self.newest_t:.3f}); the buffer keeps {self.span_s:.1f} s")
+        if self.origin is None:
+            self.origin = float(t)
+        if t < self.origin:
+            raise InvalidFrame(f"frame at t={t:.3f} is before the stream's first frame ({self.origin:.3f})")
+        # The slot this frame may hold: the first grid time at or after it, if within the tolerance.
+        j = math.ceil((t - self.origin) / self.interval_s - 1e-9)
+        held = self._slots.get(j)
+        if self.grid(j) - t <= self.tolerance_s and (held is None or t >= held[0]):
+            self._slots[j] = (float(t), mu.astype(self.dtype))
+            newest_cell = self.cell(max(t, self.newest_t if self.newest_t is not None else t))
+            if j <= newest_cell:  # a slot of a window already in use (j > newest cell: the next cell's slot)
+                self.version += 1
+        self.newest_t = float(t) if self.newest_t is None else max(self.newest_t, float(t))
+        self._current = (float(t), mu)
+        last = self.cell(self.newest_t)
+        for k in [k for k in self._slots if k < last - self.slots]:
+            del self._slots[k]
+        return reset
+
+    def run(self, m: int) -> list[int]:
+        """The slots of cell m's window, oldest first: the longest unbroken run back from m, at most S."""
+        picked = []
+        for j in range(m, m - self.slots, -1):
+            if j not in self._slots:
+                break
+            picked.append(j)
+        return picked[::-1]
+
+    def window_at(self, t: float) -> Window:
+        """The window of the frame last added (at t): its slots, then the frame with its offset."""
+        if self._current is None or self._current[0] != t:
+            raise ValueError(f"window_at({t}) must follow add() of that frame")
+        _, mu = self._current
+        m = self.cell(t)
+        run = self.run(m)
+        times = np.array([self._slots[j][0] for j in run] + [t])
+        offsets = np.array([(self._slots[j][0] - self.grid(j)) / self.interval_s for j in run]
+                           + [(t - self.grid(m)) / self.interval_s], np.float32)
+        rows = np.stack([self._slots[j][1].astype(np.float32) for j in run] + [mu])
+        fill = len(run) + 1
+        return Window(rows, times, fill < self.seq_len, fill, offsets, SlotKey(run[0], run[-1], self.version)
+                      if run else None)
+
+    def newest_fill(self) -> tuple[int, bool]:
+        """(fill, warming) of the newest frame's window."""
+        fill = len(self.run(self.cell(self.newest_t))) + 1
+        return fill, fill < self.seq_len
+
+    # -- serialisation for shared session stores: the slots, not the cache
+
+    def to_bytes(self) -> bytes:
+        keys = sorted(self._slots)
+        meta = {"seq_len": self.seq_len, "interval_s": self.interval_s, "latent_dim": self.latent_dim,
+                "tolerance_s": self.tolerance_s, "max_gap_s": self.max_gap_s, "dtype": self.dtype.name,
+                "origin": self.origin, "newest_t": self.newest_t, "version": self.version, "slots": keys}
+        times = np.array([self._slots[k][0] for k in keys], "<f8").tobytes()
+        mus = (np.stack([self._slots[k][1] for k in keys]) if keys else np.zeros((0, self.latent_dim), self.dtype))
+        return framing.pack(self._MAGIC, meta, times + mus.astype(self.dtype.newbyteorder("<")).tobytes())
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> "SlotBuffer":
+        meta, off = framing.unpack(cls._MAGIC, blob, "SlotBuffer")
+        keys, origin, newest, version = meta.pop("slots"), meta.pop("origin"), meta.pop("newest_t"), meta.pop("version")
+        buf = cls(**meta)
+        n, d = len(keys), buf.latent_dim
+        expected = off + n * 8 + n * d * buf.dtype.itemsize
+        if len(blob) != expected:
+            raise ValueError(f"serialised SlotBuffer has {len(blob)} bytes, expected {expected}")
+        times = np.frombuffer(blob, "<f8", count=n, offset=off)
+        mus = np.frombuffer(blob, buf.dtype.newbyteorder("<"), count=n * d, offset=off + n * 8).reshape(n, d)
+        buf.origin, buf.newest_t, buf.version = origin, newest, version
+        buf._slots = {int(k): (float(t), row.astype(buf.dtype)) for k, t, row in zip(keys, times, mus)}
+        return buf
+
+    @staticmethod
+    def is_serialised(blob: bytes) -> bool:
+        return blob.startswith(SlotBuffer._MAGIC)

@@ -1,0 +1,150 @@
+"""Slots-mode heads (issue 17): the streamed step equals a full recompute, the training windows are
+the runtime's, the session state is the slots and survives a resume exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from strm.data.sampler import slot_window
+from strm.runtime import Runtime
+from strm.runtime.slots import SlotBuffer
+from strm.runtime.stream import StreamLocalizer, fixes_for_windows, new_buffer
+from strm.testing import make_tiny_bundle
+
+INTERVAL = 2.0  # the tiny config's frame_interval_s is 10 s; the bundles below use 2 s
+
+
+@pytest.fixture(scope="module", params=["transformer", "rnn"])
+def runtime(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp(f"slots-{request.param}")
+    bundle = make_tiny_bundle(out / "b", window_mode="slots", arch=request.param, frame_interval_s=INTERVAL, seed=3)
+    return Runtime(bundle)
+
+
+def _stream_times(rng: np.random.Generator, n: int = 240) -> np.ndarray:
+    """~5 fps with jitter, dropped stretches, and some frames delivered late (out of order)."""
+    t = np.cumsum(rng.uniform(0.12, 0.28, n)) + 100.0
+    keep = np.ones(n, bool)
+    keep[60:75] = False  # a dropped stretch of about 3 s (more than one interval)
+    keep[rng.choice(n, 20, replace=False)] = False
+    t = t[keep]
+    order = np.arange(len(t))
+    for i in rng.choice(len(t) - 3, 12, replace=False):  # swap neighbours: late frames
+        order[i], order[i + 1] = order[i + 1], order[i]
+    return t[order]
+
+
+def test_the_streamed_step_equals_a_full_recompute(runtime):
+    rng = np.random.default_rng(0)
+    times = _stream_times(rng)
+    mus = rng.normal(size=(len(times), runtime.latent_dim)).astype(np.float32)
+    sl = StreamLocalizer(runtime, latent_map=None, tracker=None)
+    assert isinstance(sl.buffer, SlotBuffer)
+    prefixes = 0
+    cells = set()
+    worst = 0.0
+    for t, mu in zip(times, mus):
+        before = sl.buffer.cache
+        fix = sl.push_mu(float(t), mu)
+        window = sl.buffer.window_at(float(t))
+        prefixes += sl.buffer.cache is not before and sl.buffer.cache is not None
+        cells.add(sl.buffer.cell(float(t)))
+        full = runtime.head(window.mu[None], window.offsets[None])
+        worst = max(worst, float(np.abs(np.asarray(fix.norm) - full.coords[0, -1]).max()))
+        assert fix.fill == window.fill
+    assert worst <= 1e-5
+    assert len(cells) >= 20  # many slot boundaries crossed
+    assert prefixes <= len(cells) + 16  # a prefix per cell, plus rebuilds after late frames: not one per frame
+    assert prefixes < len(times) / 3
+
+
+def test_batched_windows_of_many_streams_equal_one_at_a_time(runtime):
+    rng = np.random.default_rng(1)
+    streams = [(_stream_times(rng, 80), rng.normal(size=(80, runtime.latent_dim)).astype(np.float32)) for _ in range(4)]
+    alone = [[StreamLocalizer(runtime, latent_map=None, tracker=None)] for _ in streams]
+    batched = [new_buffer(runtime) for _ in streams]
+    for k in range(min(len(ts) for ts, _ in streams)):
+        windows, times, buffers, want = [], [], [], []
+        for s, ((ts, mus), (sl,)) in enumerate(zip(streams, alone)):
+            want.append(sl.push_mu(float(ts[k]), mus[k]))
+            batched[s].add(float(ts[k]), mus[k])
+            windows.append(batched[s].window_at(float(ts[k])))
+            times.append(float(ts[k]))
+            buffers.append(batched[s])
+        got = fixes_for_windows(runtime, times, windows, latent_map=None, tracker=None, buffers=buffers)
+        for g, w in zip(got, want):
+            assert np.allclose(g.norm, w.norm, atol=1e-6) and g.fill == w.fill
+
+
+def test_training_windows_follow_the_runtime_rule(runtime):
+    """strm.data.sampler.slot_window picks the frames and offsets the SlotBuffer gives a stream."""
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.uniform(0.8, 1.2, 200))  # ~1 fps, in order (as a dataset stores a drive)
+    mus = np.arange(len(t))[:, None].repeat(runtime.latent_dim, 1).astype(np.float32)  # row i = frame i
+    buf = SlotBuffer(runtime.seq_len, INTERVAL, runtime.latent_dim, dtype="float32")
+    checked = 0
+    for i, ti in enumerate(t):
+        buf.add(float(ti), mus[i])
+        window = buf.window_at(float(ti))
+        if window.fill < runtime.seq_len:
+            continue
+        delta = ti - buf.grid(buf.cell(float(ti)))
+        found = slot_window(t, 0, i, runtime.seq_len, INTERVAL, delta, buf.tolerance_s)
+        assert found is not None
+        indices, offsets = found
+        assert indices.tolist() == window.mu[:, 0].astype(int).tolist()
+        assert np.allclose(offsets, window.offsets, atol=1e-6)
+        checked += 1
+    assert checked > 100
+
+
+def test_the_session_state_is_the_slots_and_a_resume_is_exact(runtime):
+    rng = np.random.default_rng(3)
+    times = _stream_times(rng, 120)
+    mus = rng.normal(size=(len(times), runtime.latent_dim)).astype(np.float32)
+    live = StreamLocalizer(runtime, latent_map=None, tracker=None)
+    moved = StreamLocalizer(runtime, latent_map=None, tracker=None)
+    for k, (t, mu) in enumerate(zip(times, mus)):
+        a = live.push_mu(float(t), mu)
+        if k % 17 == 5:  # the stream moves to another replica: only the bytes go with it, no cache
+            blob = moved.buffer.to_bytes()
+            moved.buffer = SlotBuffer.from_bytes(blob)
+            assert moved.buffer.cache is None
+            assert len(blob) <= moved.buffer.max_nbytes + 400
+        b = moved.push_mu(float(t), mu)
+        assert a.norm == b.norm and a.fill == b.fill
+
+
+def test_paper_size_slots_fit_in_64_kb():
+    buf = SlotBuffer(24, 10.0, 1000)
+    for i in range(300):
+        buf.add(100.0 + 0.1 * i * 7, np.ones(1000, np.float32))  # 0.7 s apart, 21 s: all slots filled
+    assert len(buf.to_bytes()) <= buf.max_nbytes + 400 <= 64 * 1024
+
+
+def test_a_bundle_without_step_graphs_keeps_working(tmp_path):
+    sliding = Runtime(make_tiny_bundle(tmp_path / "sliding"))
+    assert not sliding.slots and set(sliding.manifest.files) == {"encoder.onnx", "head.onnx", "decoder.onnx"}
+    sl = StreamLocalizer(sliding, latent_map=None, tracker=None)
+    fix = sl.push_mu(1.0, np.zeros(sliding.latent_dim, np.float32))
+    assert np.isfinite(fix.lat) and type(sl.buffer).__name__ == "WindowBuffer"
+
+
+def test_upload_validation_checks_that_prefix_and_step_agree_with_the_head(tmp_path):
+    import onnx
+
+    from model_registry.validate import UploadLimits, inspect_staged
+
+    bundle = make_tiny_bundle(tmp_path / "ok", window_mode="slots", frame_interval_s=INTERVAL)
+    assert inspect_staged(bundle, UploadLimits()).reasons == []
+    # A step graph from another model: right shapes, finite, but it does not continue this head's prefix.
+    other = make_tiny_bundle(tmp_path / "other", window_mode="slots", frame_interval_s=INTERVAL, seed=9)
+    model = onnx.load(str(other / "step.onnx"))
+    onnx.save(model, str(bundle / "step.onnx"))
+    from strm.manifest import read_manifest, sha256_file, write_manifest
+
+    m = read_manifest(bundle)
+    write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
+    reasons = inspect_staged(bundle, UploadLimits()).reasons
+    assert any("disagree with head.onnx" in r for r in reasons), reasons
