@@ -138,6 +138,9 @@ def _timed(fn) -> float:
 # ----------------------------------------------------------------------------- model and bundle
 
 
+EXPORT_REVISION = "2"  # bump when the exported graphs change for the same config (a cached bundle is re-exported)
+
+
 def paper_model_and_bundle(window_mode: str = "sliding"):
     """The paper-size STRM (current STRMConfig defaults, seed 0) and its bundle, exported from that very
     model; cached per config, so a change of the defaults re-exports."""
@@ -149,7 +152,7 @@ def paper_model_and_bundle(window_mode: str = "sliding"):
     from strm.model import STRM, STRMConfig
 
     cfg = STRMConfig(norm_bbox=ss.NORM, window_mode=window_mode)
-    key = hashlib.sha256(cfg.to_json().encode()).hexdigest()[:12]
+    key = hashlib.sha256((cfg.to_json() + EXPORT_REVISION).encode()).hexdigest()[:12]
     cache = CACHE / f"paper-{key}"
     cache.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
@@ -263,6 +266,10 @@ def slots(frames: list[bytes], quick: bool) -> dict:
             print(mode, {k: round(v["fps"], 1) for k, v in rows.items()}, state["state_bytes"], flush=True)
         finally:
             shutil.rmtree(work, ignore_errors=True)
+        for r in rows.values():
+            for k in ("p50", "p99"):
+                if isinstance(r.get(k), float) and np.isnan(r[k]):
+                    r[k] = None
         out[mode] = {"rows": rows, "state_bytes": state["state_bytes"], "buffer_entries": state["buffer_entries"],
                      "recent_frames": state["recent_frames"]}
     out["breakdown"] = slot_breakdown(frames, quick)
@@ -605,6 +612,9 @@ def write_markdown(results: Path, out: Path) -> None:
                 tgt = f">= {TARGET_PEAK_FRACTION:.0%}: {_met(g / peak >= TARGET_PEAK_FRACTION)}" if "max_batch 32" in name else ""
                 lines.append(f"| {name} | {fps:.1f} | {g:.1f} | {g / peak:.0%} (of 1 thread: {g / peak1:.0%}) | {tgt} |")
             lines.append("")
+    sl = R.get("slots")
+    if sl:
+        lines += _slots_markdown(sl, p, when("slots"), host)
     rg = R.get("registry")
     if rg:
         ix = rg["index"]
@@ -660,6 +670,55 @@ def write_markdown(results: Path, out: Path) -> None:
     if notes.exists():
         lines += ["## Notes", "", notes.read_text().strip(), ""]
     out.write_text("\n".join(lines) + "\n")
+
+
+def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[str]:
+    """The slots-mode head against the sliding one and the naive peer (issue 17's figures)."""
+    lines = ["## A streaming head at O(1) per frame: slots vs sliding windows", "",
+             f"The paper-size STRM as a sliding-window head and as a slots-mode head (`--window-mode slots`: the "
+             f"slots' keys and values cached, one token per frame through `step.onnx`), the same sizes and "
+             f"weights' seed. Each stream first gets a full window (24 frames 10 s apart), then frames "
+             f"{1 / sl['camera_fps']:.1f} s apart (a {sl['camera_fps']:.0f} fps camera: the slots' grid advances "
+             f"once per 100 frames). One inference worker, one onnxruntime thread, max_batch 32.", ""]
+    lines += ["| scenario | sliding FPS | slots FPS | slots p50 / p99 ms | speed-up | machine | measured |",
+              "|---|---:|---:|---:|---:|---|---|"]
+    for name in sl["slots"]["rows"]:
+        a, b = sl["sliding"]["rows"][name], sl["slots"]["rows"][name]
+        lat = f"{_ms(b.get('p50'))} / {_ms(b.get('p99'))}" if b.get("p50") is not None else "-"
+        lines.append(f"| {name} | {a['fps']:.1f} | {b['fps']:.1f} | {lat} | {b['fps'] / a['fps']:.1f}x | {host} | {measured} |")
+    lines.append("")
+    core = sl["slots"]["rows"]["64 sessions in-process"]
+    grpc64 = sl["slots"]["rows"]["64 concurrent streams"]
+    one = sl["slots"]["rows"]["1 stream, lock-step"]
+    rows = [("per-frame server compute, 64 sessions in-process (decode + encode + step + refinement)",
+             f"{core['ms_per_frame']:.2f} ms", "<= 0.5 ms", core["ms_per_frame"] <= 0.5),
+            ("1 stream over gRPC, lock-step", f"{one['fps']:.0f} FPS, p99 {_ms(one.get('p99'))} ms",
+             ">= 300 FPS, p99 <= 5 ms", one["fps"] >= 300 and (one.get("p99") or 1e9) <= 5.0),
+            ("bytes per session (serialised state, full window)", f"{sl['slots']['state_bytes']:,} B "
+             f"(sliding: {sl['sliding']['state_bytes']:,} B)", "<= 65,536 B", sl["slots"]["state_bytes"] <= 65536)]
+    if p:
+        peer_best = max(p["single_gmp_off"]["fps"], p["batched_8_streams_gmp_off"]["fps"])
+        rows += [(f"64 sessions in-process vs the naive peer's best ({peer_best:.1f} FPS)",
+                  f"{core['fps'] / peer_best:.1f}x", ">= 30x", core["fps"] / peer_best >= 30),
+                 ("64 streams over gRPC vs the naive peer's best", f"{grpc64['fps'] / peer_best:.1f}x", ">= 10x",
+                  grpc64["fps"] / peer_best >= 10)]
+    lines += ["| figure | value | target | |", "|---|---:|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {_met(d)} |" for a, b, c, d in rows]
+    bd = sl["breakdown"]
+    lines += ["", "Where a slots-mode frame's time goes (ms per frame, 64 sessions, one onnxruntime thread):", "",
+              "| JPEG decode | preprocess | encoder (batch 32) | step (batch 64) | prefix, amortised (1 per 100 frames) "
+              "| the sliding head instead (batch 32) |", "|---:|---:|---:|---:|---:|---:|",
+              f"| {bd['jpeg_decode']:.3f} | {bd['preprocess']:.3f} | {bd['encoder']:.3f} | {bd['step']:.3f} | "
+              f"{bd['prefix_amortised']:.3f} (a call: {bd['prefix_call']:.2f}) | {bd['sliding_head']:.3f} |", ""]
+    lm = sl.get("latent_map") or {}
+    if lm:
+        lines += ["Latent-map refinement of one fix (64-d descriptors over a 1 km square):", "",
+                  "| mapped frames | gated search (grid index) | with the similarities to every frame (tracker proposals) |",
+                  "|---:|---:|---:|"]
+        lines += [f"| {int(n):,} | {r['gated_ms']:.3f} ms ({r['frames_in_gate']} frames in the gate) | "
+                  f"{r['with_global_similarities_ms']:.2f} ms |" for n, r in lm.items()]
+        lines.append("")
+    return lines
 
 
 def _ms(v):

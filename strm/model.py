@@ -135,18 +135,24 @@ class CausalSelfAttention(nn.Module):
         self.dropout = cfg.dropout
 
     def forward(self, x: torch.Tensor, past: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, L, C); past (2, B, h, S, C/h): the keys and values of S earlier tokens, which the L new
-        tokens follow. Returns the output (B, L, C) and the keys and values of all S + L tokens."""
+        """x (B, L, C); past (2, B, h, S, C/h): the keys and values of S earlier tokens, which one new
+        token follows. Returns the output (B, L, C) and the keys and values: of the L tokens without
+        `past`; with it, `past` itself (a step adds nothing to the cache)."""
         B, L, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)  # 3 x (B, L, C)
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, h, L, C/h)
         drop = self.dropout if self.training else 0.0
         if past is None:
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=drop)  # (B, h, L, C/h)
-        else:  # one new token (L == 1) after the cached ones: it sees them all, so no mask
-            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, h, S+1, C/h)
-            y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
-        return self.proj(y.transpose(1, 2).reshape(B, L, C)), torch.stack([k, v])
+            return self.proj(y.transpose(1, 2).reshape(B, L, C)), torch.stack([k, v])
+        # One new token (L == 1) after the S cached ones: it sees them all, so no mask. The scores over
+        # the cache and over itself are taken apart, so the cache is read in place, never copied.
+        scale = 1.0 / math.sqrt(C // self.n_head)
+        scores = torch.cat([q @ past[0].transpose(-2, -1), (q * k).sum(-1, keepdim=True)], dim=-1) * scale
+        # scores (B, h, 1, S+1): the cached tokens, then the new one
+        w = torch.softmax(scores, dim=-1)
+        y = w[..., :-1] @ past[1] + w[..., -1:] * v  # (B, h, 1, C/h)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C)), past
 
 
 class Block(nn.Module):
