@@ -129,6 +129,15 @@ def gemm(quick: bool) -> dict:
     return out
 
 
+def json_rows(rows: dict[str, dict]) -> dict[str, dict]:
+    """The rows with NaN percentiles (none measured) as null: JSON has no NaN."""
+    for r in rows.values():
+        for k in ("p50", "p99"):
+            if isinstance(r.get(k), float) and np.isnan(r[k]):
+                r[k] = None
+    return rows
+
+
 def _timed(fn) -> float:
     t = time.perf_counter()
     fn()
@@ -221,11 +230,7 @@ def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
         rows["64 sessions in-process (no transport), max_batch 32"] = core
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    for r in rows.values():
-        for k in ("p50", "p99"):
-            if isinstance(r.get(k), float) and np.isnan(r[k]):
-                r[k] = None
-    return {"rows": rows, "session": {k: state[k] for k in ("state_bytes", "buffer_entries", "recent_frames", "frames")},
+    return {"rows": json_rows(rows), "session": {k: state[k] for k in ("state_bytes", "buffer_entries", "recent_frames", "frames")},
             "frames_per_single_run": n, "frames_per_stream_multi": per,
             "settings": "max_batch 32, max_wait 2 ms, 1 inference worker, 1 onnxruntime thread; client on the same host"}
 
@@ -266,11 +271,7 @@ def slots(frames: list[bytes], quick: bool) -> dict:
             print(mode, {k: round(v["fps"], 1) for k, v in rows.items()}, state["state_bytes"], flush=True)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-        for r in rows.values():
-            for k in ("p50", "p99"):
-                if isinstance(r.get(k), float) and np.isnan(r[k]):
-                    r[k] = None
-        out[mode] = {"rows": rows, "state_bytes": state["state_bytes"], "buffer_entries": state["buffer_entries"],
+        out[mode] = {"rows": json_rows(rows), "state_bytes": state["state_bytes"], "buffer_entries": state["buffer_entries"],
                      "recent_frames": state["recent_frames"]}
     out["breakdown"] = slot_breakdown(frames, quick)
     out["latent_map"] = latent_map_scaling(quick)

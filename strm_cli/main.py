@@ -108,14 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
-    except ModuleNotFoundError as exc:
-        message = missing_extra_message(exc)
-        if message is None:
-            raise
-        print(f"strm {args.command}: error: {message}", file=sys.stderr)
-        return 1
-    except Exception as exc:
-        message = remote_error_message(exc)
+    except Exception as exc:  # a missing extra, or a server's error: one line, not a traceback
+        message = missing_extra_message(exc) if isinstance(exc, ModuleNotFoundError) else remote_error_message(exc)
         if message is None:
             raise
         print(f"strm {args.command}: error: {message}", file=sys.stderr)

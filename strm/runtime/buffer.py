@@ -27,6 +27,16 @@ class Window(NamedTuple):
     key: Any = None
 
 
+def checked_entry(t: float, mu: np.ndarray, latent_dim: int) -> np.ndarray:
+    """A frame's latent as a buffer stores it, (latent_dim,) float32, after the checks every buffer makes."""
+    mu = np.asarray(mu, dtype=np.float32).reshape(-1)
+    if mu.shape[0] != latent_dim:
+        raise ValueError(f"latent has {mu.shape[0]} values, the buffer holds {latent_dim}")
+    if not np.isfinite(t):
+        raise InvalidFrame(f"timestamp {t!r} is not finite")
+    return mu
+
+
 class WindowBuffer:
     """Bounded in time (seq_len*interval) and in count (max_entries), whatever the frame rate."""
 
@@ -83,11 +93,7 @@ class WindowBuffer:
         Out-of-order frames are inserted in time order; a frame at an existing timestamp
         replaces it (a resumed client may resend); one older than the window span is refused.
         """
-        mu = np.asarray(mu, dtype=np.float32).reshape(-1)
-        if mu.shape[0] != self.latent_dim:
-            raise ValueError(f"latent has {mu.shape[0]} values, the buffer holds {self.latent_dim}")
-        if not np.isfinite(t):
-            raise InvalidFrame(f"timestamp {t!r} is not finite")
+        mu = checked_entry(t, mu, self.latent_dim)
         reset = False
         newest = self.newest_t
         if newest is not None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from strm.errors import InvalidFrame
 from strm.runtime import framing
-from strm.runtime.buffer import Window
+from strm.runtime.buffer import Window, checked_entry
 
 
 class SlotKey(NamedTuple):
@@ -85,11 +85,7 @@ class SlotBuffer:
 
     def add(self, t: float, mu: np.ndarray) -> bool:
         """Take one frame. Returns True when a long gap reset the history first (as WindowBuffer.add)."""
-        mu = np.asarray(mu, dtype=np.float32).reshape(-1)
-        if mu.shape[0] != self.latent_dim:
-            raise ValueError(f"latent has {mu.shape[0]} values, the buffer holds {self.latent_dim}")
-        if not np.isfinite(t):
-            raise InvalidFrame(f"timestamp {t!r} is not finite")
+        mu = checked_entry(t, mu, self.latent_dim)
         reset = False
         if self.newest_t is not None:
             if t - self.newest_t > self.max_gap_s:

@@ -215,6 +215,25 @@ class GrpcCore:
                 yield Sleep(0.1)
 
 
+class CoreSettings:
+    """What both gRPC clients expose of their GrpcCore (`self._core`)."""
+
+    _core: GrpcCore
+
+    @property
+    def api_key(self) -> str | None:
+        return self._core.api_key
+
+    @property
+    def timeout_s(self) -> float:
+        """Seconds each unary call may take (an upload at least 300 s)."""
+        return self._core.timeout_s
+
+    @timeout_s.setter
+    def timeout_s(self, value: float) -> None:
+        self._core.timeout_s = value
+
+
 def step(op: Operation, value: Any = None, error: BaseException | None = None) -> tuple[bool, Any]:
     """Advance `op` by one step: (True, its result) when it returned, else (False, the next command)."""
     try:
@@ -224,4 +243,4 @@ def step(op: Operation, value: Any = None, error: BaseException | None = None) -
     return False, cmd
 
 
-__all__ = ["CHANNEL_OPTIONS", "Event", "GrpcCore", "Operation", "Rpc", "Sleep", "api_key_from_env", "step"]
+__all__ = ["CHANNEL_OPTIONS", "CoreSettings", "Event", "GrpcCore", "Operation", "Rpc", "Sleep", "api_key_from_env", "step"]

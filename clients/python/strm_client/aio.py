@@ -22,7 +22,7 @@ from typing import Any, AsyncIterator, Iterable, Sequence
 import grpc
 from strm_protos import localizer_pb2_grpc as lgrpc
 
-from strm_client._core import Event, GrpcCore, Operation, Sleep, step
+from strm_client._core import CoreSettings, Event, GrpcCore, Operation, Sleep, step
 from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
 from strm_client.frames import JPEG, frames_of, to_frame
 from strm_client.types import FrameResult, Model
@@ -134,26 +134,13 @@ class AsyncFixStream:
             await asyncio.sleep(delay)
 
 
-class AsyncClient:
+class AsyncClient(CoreSettings):
     """grpc.aio client for the Localizer and ModelRegistry services (create it inside a running loop)."""
 
     def __init__(self, target: str | Sequence[str], api_key: str | None = None, *,
                  options: Sequence[tuple[str, Any]] = (), timeout_s: float = 60.0):
         self._core = GrpcCore(target, api_key, lambda t, opts: grpc.aio.insecure_channel(t, options=opts), options,
                               timeout_s)
-
-    @property
-    def api_key(self) -> str | None:
-        return self._core.api_key
-
-    @property
-    def timeout_s(self) -> float:
-        """Seconds each unary call may take (an upload at least 300 s)."""
-        return self._core.timeout_s
-
-    @timeout_s.setter
-    def timeout_s(self, value: float) -> None:
-        self._core.timeout_s = value
 
     async def _run(self, op: Operation):
         """Carry out an operation of the core (see Client._run), awaiting its calls and sleeps."""

@@ -26,7 +26,8 @@ import grpc
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
 
-from strm_client._core import CHANNEL_OPTIONS, Event, GrpcCore, Operation, Sleep, _Targets, api_key_from_env, step
+from strm_client._core import (CHANNEL_OPTIONS, CoreSettings, Event, GrpcCore, Operation, Sleep, api_key_from_env,
+                               step)
 from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
 from strm_client.frames import JPEG, Frame, frames_of
 from strm_client.types import FrameResult, Model
@@ -119,26 +120,13 @@ class FixStream:
             time.sleep(delay)
 
 
-class Client:
+class Client(CoreSettings):
     """gRPC client for the Localizer and ModelRegistry services."""
 
     def __init__(self, target: str | Sequence[str], api_key: str | None = None, *,
                  options: Sequence[tuple[str, Any]] = (), timeout_s: float = 60.0):
         self._core = GrpcCore(target, api_key, lambda t, opts: grpc.insecure_channel(t, options=opts), options,
                               timeout_s)
-
-    @property
-    def api_key(self) -> str | None:
-        return self._core.api_key
-
-    @property
-    def timeout_s(self) -> float:
-        """Seconds each unary call may take (an upload at least 300 s)."""
-        return self._core.timeout_s
-
-    @timeout_s.setter
-    def timeout_s(self, value: float) -> None:
-        self._core.timeout_s = value
 
     def _run(self, op: Operation):
         """Carry out an operation of the core: its calls, its sleeps; its result."""
@@ -224,4 +212,4 @@ class Client:
         return self._run(self._core.wait_ready(timeout_s))
 
 
-__all__ = ["CHANNEL_OPTIONS", "Client", "Event", "FixStream", "StreamError", "_Targets", "api_key_from_env"]
+__all__ = ["CHANNEL_OPTIONS", "Client", "Event", "FixStream", "StreamError", "api_key_from_env"]
