@@ -148,3 +148,17 @@ def test_upload_validation_checks_that_prefix_and_step_agree_with_the_head(tmp_p
     write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
     reasons = inspect_staged(bundle, UploadLimits()).reasons
     assert any("disagree with head.onnx" in r for r in reasons), reasons
+
+
+def test_a_stream_keeps_the_buffer_it_is_given_and_float16_slots_move_fixes_by_far_less_than_a_centimetre(runtime):
+    rng = np.random.default_rng(4)
+    times = _stream_times(rng, 120)
+    mus = rng.normal(size=(len(times), runtime.latent_dim)).astype(np.float32)
+    fixes = {}
+    for dtype in ("float16", "float32"):
+        given = SlotBuffer(runtime.seq_len, INTERVAL, runtime.latent_dim, dtype=dtype)
+        sl = StreamLocalizer(runtime, buffer=given, latent_map=None, tracker=None)
+        assert sl.buffer is given  # an empty buffer is falsy: it must not be swapped for a default one
+        fixes[dtype] = np.array([sl.push_mu(float(t), mu).norm for t, mu in zip(times, mus)])
+    diff = np.abs(fixes["float16"] - fixes["float32"])
+    assert 0 < diff.max() < 1e-3  # normalised units: the tiny bundle's box is ~1 km, so < 1 m; the real check is bench

@@ -223,7 +223,7 @@ class StreamLocalizer:
                  latent_map: LatentMap | None | str = "bundle", tracker: Tracker | None | str = "bundle",
                  seed: int = 0):
         self.runtime = runtime
-        self.buffer = buffer or new_buffer(runtime)
+        self.buffer = buffer if buffer is not None else new_buffer(runtime)  # an empty buffer is falsy
         self.latent_map = runtime.latent_map if isinstance(latent_map, str) else latent_map
         self.tracker = runtime.tracker if isinstance(tracker, str) else tracker
         self.tracker_state = self.tracker.new_state(seed) if self.tracker is not None else None
