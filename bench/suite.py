@@ -710,7 +710,9 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
               "| JPEG decode | preprocess | encoder (batch 32) | step (batch 64) | prefix, amortised (1 per 100 frames) "
               "| the sliding head instead (batch 32) |", "|---:|---:|---:|---:|---:|---:|",
               f"| {bd['jpeg_decode']:.3f} | {bd['preprocess']:.3f} | {bd['encoder']:.3f} | {bd['step']:.3f} | "
-              f"{bd['prefix_amortised']:.3f} (a call: {bd['prefix_call']:.2f}) | {bd['sliding_head']:.3f} |", ""]
+              f"{bd['prefix_amortised']:.3f} (a call: {bd['prefix_call']:.2f}) | {bd['sliding_head']:.3f} |", "",
+              f"Transport and the service around the model (64 streams over gRPC against 64 sessions in-process): "
+              f"{1000.0 / grpc64['fps'] - core['ms_per_frame']:.2f} ms per frame.", ""]
     lm = sl.get("latent_map") or {}
     if lm:
         lines += ["Latent-map refinement of one fix (64-d descriptors over a 1 km square):", "",
