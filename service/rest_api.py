@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import LocalizationCore
-from service.errors import OK_CODES, RPC_CODE, RequestTooLarge, Unauthenticated, codes_of
+from service.errors import OK_CODES, RPC_CODE, NotReady, RequestTooLarge, Unauthenticated, codes_of
 from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.rest_auth import AuthFirst
@@ -193,12 +193,12 @@ class BodyLimit:
 
     @staticmethod
     async def _reject(send, limit: int, close: bool = False):
-        body = JSONResponse(error_body(RequestTooLarge(f"request body exceeds {limit} bytes"))
-                            | {"error": "PayloadTooLarge"}).body
+        too_large = RequestTooLarge(f"request body exceeds {limit} bytes")
+        body = JSONResponse(error_body(too_large) | {"error": "PayloadTooLarge"}).body
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
         if close:
             headers.append((b"connection", b"close"))
-        await send({"type": "http.response.start", "status": 413, "headers": headers})
+        await send({"type": "http.response.start", "status": http_of(too_large), "headers": headers})
         await send({"type": "http.response.body", "body": body})
 
 
@@ -264,7 +264,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         reasons = [f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
         failed = E.ValidationFailed(reasons, subject="request")
         return JSONResponse(error_body(failed) | {"message": "invalid request: " + "; ".join(reasons)[:2000]},
-                            status_code=422)
+                            status_code=http_of(failed))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
@@ -445,7 +445,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
                     "capacity": {"queued_frames": b.depth, "max_queued_frames": b.max_queue,
                                  "active_streams": core.active_streams}}
         status = "draining" if core.draining else ("failed" if core.load_error else "loading")
-        return JSONResponse({"status": status, "error": core.load_error}, status_code=503)
+        return JSONResponse({"status": status, "error": core.load_error}, status_code=http_of(NotReady(status)))
 
     @app.get("/metrics", tags=["ops"], response_class=PlainTextResponse)
     async def metrics():
