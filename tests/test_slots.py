@@ -162,3 +162,67 @@ def test_a_stream_keeps_the_buffer_it_is_given_and_float16_slots_move_fixes_by_f
         fixes[dtype] = np.array([sl.push_mu(float(t), mu).norm for t, mu in zip(times, mus)])
     diff = np.abs(fixes["float16"] - fixes["float32"])
     assert 0 < diff.max() < 1e-3  # normalised units: the tiny bundle's box is ~1 km, so < 1 m; the real check is bench
+
+
+def test_the_service_serves_a_slots_bundle_as_the_runtime_streams_it_across_a_resume(tmp_path):
+    """Micro-batched sessions on the core (each batch's prefix rebuilds and steps together), a resume
+    from the stored state halfway: the fixes equal one StreamLocalizer per stream, frame by frame."""
+    import asyncio
+
+    import cv2
+
+    from model_registry import Registry
+    from service.auth import LOCALIZE, Principal
+    from service.core import LocalizationCore
+    from service.frames import FrameIn, SessionSpec
+    from service.registry_port import open_registry
+    from service.settings import ServiceSettings
+    from service_support import WEST, make_bundle
+    from strm.testing import drive_frames, jpeg
+
+    bundle = make_bundle(tmp_path / "west", "west", (47.99, 10.99, 48.03, 11.05), WEST, seed=52, window_mode="slots")
+    reg = Registry(tmp_path / "registry")
+    reg.upload(bundle)
+    reg.close()
+    settings = ServiceSettings(registry_root=tmp_path / "registry", allow_anonymous=True, max_batch=64, max_wait_ms=20)
+    fleet = Principal("fleet", frozenset({LOCALIZE}))
+    n_sessions, n_frames = 4, 24
+    drives = [[jpeg(f) for f in drive_frames(n_frames, seed=70 + k)] for k in range(n_sessions)]
+    times = [[100.0 + 0.3 * i + 0.07 * k for i in range(n_frames)] for k in range(n_sessions)]  # 1 s interval
+
+    async def run():
+        core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))
+        core.load()
+        outs = [[None] * n_frames for _ in range(n_sessions)]
+        try:
+            atts = [await core.open(SessionSpec(prior=(48.01, 11.01, 0.0)), principal=fleet) for _ in range(n_sessions)]
+            for lo, hi in ((0, n_frames // 2), (n_frames // 2, n_frames)):
+                futs = [[core.submit(att, FrameIn(drives[k][i], times[k][i], i + 1)) for i in range(lo, hi)]
+                        for k, att in enumerate(atts)]
+                for k, row in enumerate(futs):
+                    for i, f in zip(range(lo, hi), row):
+                        outs[k][i] = await f
+                ids = [att.session_id for att in atts]
+                for att in atts:
+                    await core.close_attachment(att)
+                atts = [await core.open(SessionSpec(), session_id=sid, principal=fleet) for sid in ids]  # resume
+            state = await core.get_session(atts[0].session_id, principal=fleet)
+            for att in atts:
+                await core.close_attachment(att)
+            return outs, state
+        finally:
+            await core.close()
+
+    outs, state = asyncio.run(run())
+    # in memory the replica keeps its cache; what another replica gets (the bytes) is the slots alone
+    assert isinstance(state.buffer, SlotBuffer) and state.buffer.cache is not None
+    stored = type(state).from_bytes(state.to_bytes())
+    assert isinstance(stored.buffer, SlotBuffer) and stored.buffer.cache is None
+    rt = Runtime(bundle)
+    for k in range(n_sessions):
+        sl = StreamLocalizer(rt)
+        for i in range(n_frames):
+            rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(drives[k][i], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            want, got = sl.push_frame(times[k][i], rgb), outs[k][i]
+            assert got.error is None, got.error
+            assert np.allclose([got.fix.lat, got.fix.lon], [want.lat, want.lon], atol=1e-9) and got.fill == want.fill
