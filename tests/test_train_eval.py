@@ -231,3 +231,26 @@ def test_seeds_of_one_method_pool_and_keep_per_run_summaries(tmp_path):
     assert (tmp_path / "lpc.png").stat().st_size > 5_000
     lines = seed_lines(summaries)  # report.md: each seed's figures beside the pooled row
     assert len([line for line in lines if line]) == 1 and "2.00 m" in lines[0] and "6.00 m" in lines[0]
+
+
+def test_slots_windows_draw_their_delta_over_the_whole_interval_with_the_runtimes_tolerance(tiny_world):
+    """Training sees the windows a stream gets: every drawn delta gives a slots window (the newest
+    frame at most half an interval before each grid time, as SlotBuffer keeps them), not a fallback to
+    the sliding window."""
+    from strm.data.torch_dataset import make_splits
+    from strm.runtime.slots import SlotBuffer
+
+    root, drives = tiny_world
+    train, _, _, _ = make_splits(root / "ds.h5", [drives[-1].name], seq_len=8, frame_interval_s=2.0,
+                                 window_mode="slots")
+    newest, fallbacks = [], 0
+    for i in range(len(train)):
+        idx, offsets = train.slots(i)
+        if idx.tolist() == train.windows[i].tolist() and offsets[-1] == 0.0:
+            fallbacks += 1  # the drive does not reach back far enough for the drawn delta
+            continue
+        assert -0.5 <= offsets[:-1].min() and offsets[:-1].max() <= 0.0  # half an interval, in intervals
+        newest.append(offsets[-1])
+    assert train.slot_tolerance_s == SlotBuffer(8, 2.0, 4).tolerance_s
+    assert fallbacks < 0.05 * len(train)
+    assert np.quantile(newest, 0.1) < 0.2 and np.quantile(newest, 0.9) > 0.8  # delta spread over the interval

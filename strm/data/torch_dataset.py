@@ -41,7 +41,9 @@ class WindowDataset(Dataset):
             windows = windows_for(self.data, seq_len, frame_interval_s, tolerance_s, max_gap_s, stride)
         self.windows = np.asarray(windows, dtype=np.int64)
         self.window_mode, self.frame_interval_s = window_mode, frame_interval_s
-        self.tolerance_s = default_tolerances(self.data.info.sample_interval_s)[0] if tolerance_s is None else tolerance_s
+        # A slot holds the newest frame at most half an interval before its grid time: the runtime's rule
+        # (strm.runtime.slots.SlotBuffer), not the sliding windows' tolerance of half a sample interval.
+        self.slot_tolerance_s = 0.5 * frame_interval_s
         self.random = random
         self._rng = np.random.default_rng(seed)
         drives = np.asarray(self.data.drive)
@@ -60,7 +62,7 @@ class WindowDataset(Dataset):
         fraction = self._rng.random() if self.random else (i * 0.6180339887498949) % 1.0
         for delta in (fraction * self.frame_interval_s, 0.0):
             found = slot_window(self.data.t, int(self._drive_start[anchor]), anchor, L, self.frame_interval_s, delta,
-                                self.tolerance_s)
+                                self.slot_tolerance_s)
             if found is not None:
                 return found
         idx = self.windows[i]
