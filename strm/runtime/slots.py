@@ -55,6 +55,7 @@ class SlotBuffer:
         self.version = 0  # bumped whenever a slot of the current cell's window changes
         self._current: tuple[float, np.ndarray] | None = None  # the frame last added: the newest token
         self.cache: tuple[SlotKey, Any] | None = None  # the prefix for SlotKey, in memory only
+        self._stacked: tuple[SlotKey | None, np.ndarray, np.ndarray, np.ndarray] | None = None  # see window_at
 
     def __len__(self) -> int:
         return len(self._slots)
@@ -73,7 +74,7 @@ class SlotBuffer:
         return (self.slots + 2) * (self.latent_dim * self.dtype.itemsize + 16)
 
     def clear(self) -> None:
-        self.origin = self.newest_t = self._current = self.cache = None
+        self.origin = self.newest_t = self._current = self.cache = self._stacked = None
         self._slots.clear()
         self.version += 1
 
@@ -129,13 +130,20 @@ class SlotBuffer:
         _, mu = self._current
         m = self.cell(t)
         run = self.run(m)
-        times = np.array([self._slots[j][0] for j in run] + [t])
-        offsets = np.array([(self._slots[j][0] - self.grid(j)) / self.interval_s for j in run]
-                           + [(t - self.grid(m)) / self.interval_s], np.float32)
-        rows = np.stack([self._slots[j][1].astype(np.float32) for j in run] + [mu])
+        key = SlotKey(run[0], run[-1], self.version) if run else None
+        if self._stacked is None or self._stacked[0] != key:
+            # The slots of a window change once per interval: their float32 rows, times and offsets
+            # are kept until then, so a frame costs one copy of them instead of S conversions.
+            self._stacked = (key, np.array([self._slots[j][0] for j in run], np.float64),
+                             np.array([(self._slots[j][0] - self.grid(j)) / self.interval_s for j in run], np.float32),
+                             np.array([self._slots[j][1] for j in run], np.float32).reshape(len(run), self.latent_dim))
+        _, slot_times, slot_offsets, slot_rows = self._stacked
         fill = len(run) + 1
-        return Window(rows, times, fill < self.seq_len, fill, offsets, SlotKey(run[0], run[-1], self.version)
-                      if run else None)
+        rows = np.empty((fill, self.latent_dim), np.float32)  # (L, D): the slots, then the frame
+        rows[:-1], rows[-1] = slot_rows, mu
+        times = np.append(slot_times, t)
+        offsets = np.append(slot_offsets, np.float32((t - self.grid(m)) / self.interval_s))
+        return Window(rows, times, fill < self.seq_len, fill, offsets, key)
 
     def newest_fill(self) -> tuple[int, bool]:
         """(fill, warming) of the newest frame's window."""
