@@ -36,9 +36,10 @@ log = logging.getLogger("strm.service")
 Answers = dict[Admitted, FrameOut]
 
 
-def _resolve(fut: asyncio.Future, value) -> None:
-    if not fut.done():
-        fut.set_result(value)
+def _resolve(answered: list[tuple[asyncio.Future, FrameOut]]) -> None:
+    for fut, value in answered:
+        if not fut.done():
+            fut.set_result(value)
 
 
 class FramePipeline:
@@ -63,8 +64,12 @@ class FramePipeline:
             for job in batch:
                 if job not in answers and not job.future.cancelled():
                     answers[job] = self.failed(job, STRMError(f"internal error: {exc}"))
+        # One wake-up per event loop for the whole batch, not one per frame.
+        by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future, FrameOut]]] = {}
         for job, out in answers.items():
-            job.loop.call_soon_threadsafe(_resolve, job.future, out)
+            by_loop.setdefault(job.loop, []).append((job.future, out))
+        for loop, answered in by_loop.items():
+            loop.call_soon_threadsafe(_resolve, answered)
 
     def failed(self, job: Admitted, exc: STRMError) -> FrameOut:
         out = job.error(exc)

@@ -2,7 +2,8 @@
 
 A bounded, in-memory observer of the frame pipeline: after each batch the pipeline hands it the
 fixes of stored sessions (`TrackedFix`), and it keeps, per recently active stored session (ephemeral unary calls are skipped), the
-last `max_points` fixes, a small JPEG of the latest frame (at most one per `thumb_every_s`) and
+last `max_points` fixes, a small copy of the latest frame (at most one per `thumb_every_s`,
+JPEG-encoded only when the page asks for it: most are never looked at) and
 the latest `strm.runtime` Fix, whose latent lets the page ask for the GMP reconstruction on
 demand. Only `max_sessions` sessions are kept (least recently active dropped). It is per
 replica by design: it is a view for people, not state; sessions themselves live in the store.
@@ -48,18 +49,30 @@ class Track:
     frames: int = 0
     handoffs: int = 0
     updated_at: float = 0.0  # wall clock
-    frame_jpeg: bytes | None = None
+    thumb: tuple[np.ndarray, bytes | None] | None = None  # the latest frame, shrunk; its JPEG once asked for
     frame_t: float | None = None
     thumb_wall: float = 0.0
     last_fix: Any = None  # strm.runtime.stream.Fix of the newest point
     gmp: tuple[bytes, str, float] | None = None  # the newest GMP the session's policy produced (data, format, t)
+
+    @property
+    def frame_jpeg(self) -> bytes | None:
+        thumb = self.thumb  # one read: the pipeline may put a newer frame meanwhile
+        if thumb is None:
+            return None
+        rgb, jpeg = thumb
+        if jpeg is None:
+            jpeg = images.encode(rgb, images.JPEG, 85)
+            if self.thumb is thumb:
+                self.thumb = (rgb, jpeg)
+        return jpeg
 
     def summary(self, points: int | None = None) -> dict:
         pts = list(self.points)[-points:] if points else list(self.points)
         # age_s by the server's clock: the page must not compare updated_at with a skewed browser clock
         return {"session_id": self.session_id, "model": self.model, "frames": self.frames, "handoffs": self.handoffs,
                 "updated_at": self.updated_at, "age_s": round(max(0.0, time.time() - self.updated_at), 2),
-                "has_frame": self.frame_jpeg is not None,
+                "has_frame": self.thumb is not None,
                 "points": [[round(t, 3), lat, lon, round(acc, 2)] for t, lat, lon, acc in pts]}
 
 
@@ -89,7 +102,7 @@ class TrackLog:
             if out.gmp is not None:
                 tr.gmp = (out.gmp.data, out.gmp.format, float(f.t))
             if rgb is not None and now - tr.thumb_wall >= self.thumb_every_s:
-                tr.frame_jpeg = images.encode(images.shrink(rgb, self.thumb_px), images.JPEG, 85)
+                tr.thumb = (images.shrink(rgb, self.thumb_px), None)
                 tr.frame_t, tr.thumb_wall = float(f.t), now
 
     def _expire_locked(self) -> None:
