@@ -29,7 +29,7 @@ import numpy as np
 from model_registry import _faults
 from model_registry.index import bbox_problems
 from strm.errors import ValidationFailed
-from strm.manifest import GRAPH_FILES, MANIFEST_NAME, STEP_GRAPH_FILES, BundleManifest
+from strm.manifest import GRAPH_FILES, MANIFEST_NAME, STEP_GRAPH_FILES, BundleManifest, cache_input_names
 
 _COPY_CHUNK = 1 << 20
 
@@ -411,11 +411,13 @@ def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
                            TensorSpec("latent", (DYN, DYN, d)))),
         "decoder": GraphSpec((TensorSpec("latent", (DYN, d)),), (gmp,)),
     }
-    if slots:  # the cache's sizes come from the model's width and depth, which the manifest does not fix
-        # transformer (n_layer, 2, batch, heads, slots, width / heads); RNN (states, batch, width)
-        cache = TensorSpec("cache", (ANY, ANY, DYN, ANY, DYN, ANY) if m.arch == "transformer" else (ANY, DYN, ANY))
-        specs["prefix"] = GraphSpec(head_in, (cache,))
-        specs["step"] = GraphSpec((TensorSpec("mu", (DYN, d)), TensorSpec("offset", (DYN,)), cache),
+    if slots:  # the cache's other sizes come from the model's width, which the manifest does not fix
+        # transformer (2 n_layer, batch, heads, slots, width / heads); RNN (states, batch, width)
+        n = m.cache_entries
+        entry = (DYN, ANY, DYN, ANY) if m.arch == "transformer" else (DYN, ANY)
+        specs["prefix"] = GraphSpec(head_in, (TensorSpec("cache", (n, *entry)),))
+        entries = tuple(TensorSpec(name, entry) for name in cache_input_names(n))
+        specs["step"] = GraphSpec((TensorSpec("mu", (DYN, d)), TensorSpec("offset", (DYN,)), *entries),
                                   (TensorSpec("coords", (DYN, 2)), TensorSpec("coord_logvar", (DYN, 2)),
                                    TensorSpec("latent", (DYN, d))))
     return specs
@@ -446,7 +448,10 @@ def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) 
                     for key in ("head", "prefix", "step")}
         full = sessions["head"].run(None, {"mu": mu, "offsets": offsets})
         cache = sessions["prefix"].run(None, {"mu": mu[:, :S], "offsets": offsets[:, :S]})[0]
-        step = sessions["step"].run(None, {"mu": mu[:, S], "offset": offsets[:, S], "cache": cache})
+        if len(cache) != m.cache_entries:
+            return [f"prefix.onnx: its cache has {len(cache)} entries, the manifest's cache_entries says {m.cache_entries}"]
+        step = sessions["step"].run(None, {"mu": mu[:, S], "offset": offsets[:, S],
+                                           **dict(zip(cache_input_names(len(cache)), cache))})
     except Exception as exc:  # onnxruntime raises its own untyped errors
         return [f"prefix.onnx / step.onnx: test inference failed: {str(exc).strip()[:300]}"]
     reasons = []

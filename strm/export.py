@@ -6,10 +6,12 @@
 
 A slots-mode head (STRMConfig.window_mode "slots") takes each token's offset from its grid time,
 `offsets` (B, L), and comes with its streaming halves:
-  prefix.onnx   mu (B, S, D), offsets (B, S)              -> cache: per layer the slots' keys and values
-                                                             (n_layer, 2, B, h, S, d/h), or the RNN state (n, B, d)
-  step.onnx     mu (B, D), offset (B,), cache             -> coords (B, 2), coord_logvar (B, 2), latent (B, D)
-step(newest, prefix(slots)) equals the last row of head(slots + newest).
+  prefix.onnx   mu (B, S, D), offsets (B, S)              -> cache (N, B, ...): per layer the slots' keys, then
+                                                             values (2 n_layer, B, h, S, d/h), or the RNN state (n, B, d)
+  step.onnx     mu (B, D), offset (B,), cache_0 .. cache_{N-1}  -> coords (B, 2), coord_logvar (B, 2), latent (B, D)
+step(newest, prefix(slots)) equals the last row of head(slots + newest). The step takes the cache's
+N entries as N inputs (the manifest's cache_entries): the runtime passes views of one array, and no op
+in the graph splits (copies) the cache on every frame.
 
 Batch, window length and slot count are dynamic axes.
 """
@@ -25,7 +27,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
+from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, cache_input_names, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
                            sha256_file, write_manifest)
 from strm.model import STRM
 
@@ -65,7 +67,7 @@ class _Step(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, mu: torch.Tensor, offset: torch.Tensor, cache: torch.Tensor):
+    def forward(self, mu: torch.Tensor, offset: torch.Tensor, *cache: torch.Tensor):
         out = self.model.head.step(mu, offset, cache)
         return out.coords[:, 0], out.coord_logvar[:, 0], out.latent[:, 0]
 
@@ -118,10 +120,12 @@ def export_graphs(model: STRM, out_dir: Path) -> dict[str, Path]:
             _export(_Prefix(model).eval(), (mu[:, :slots], offsets[:, :slots]), paths["prefix"], ["mu", "offsets"],
                     ["cache"], {"mu": {0: "batch", 1: "slots"}, "offsets": {0: "batch", 1: "slots"},
                                 "cache": _cache_axes(cfg)})
-            cache = model.head.prefix(mu[:, :slots], offsets[:, :slots])
-            _export(_Step(model).eval(), (mu[:, -1], offsets[:, -1], cache), paths["step"], ["mu", "offset", "cache"],
+            entries = tuple(model.head.prefix(mu[:, :slots], offsets[:, :slots]))
+            names = cache_input_names(len(entries))
+            entry_axes = {k - 1: v for k, v in _cache_axes(cfg).items()}
+            _export(_Step(model).eval(), (mu[:, -1], offsets[:, -1], *entries), paths["step"], ["mu", "offset", *names],
                     ["coords", "coord_logvar", "latent"],
-                    {"mu": {0: "batch"}, "offset": {0: "batch"}, "cache": _cache_axes(cfg),
+                    {"mu": {0: "batch"}, "offset": {0: "batch"}, **{name: entry_axes for name in names},
                      **{name: {0: "batch"} for name in ("coords", "coord_logvar", "latent")}})
         else:
             _export(_Head(model).eval(), (torch.randn(2, window, cfg.latent_dim),), paths["head"], ["mu"],
@@ -138,8 +142,15 @@ def export_graphs(model: STRM, out_dir: Path) -> dict[str, Path]:
 
 
 def _cache_axes(cfg) -> dict[int, str]:
-    """The dynamic axes of a head cache: (n_layer, 2, batch, h, slots, d/h), or the RNN's (n, batch, d)."""
-    return {2: "batch", 4: "slots"} if cfg.arch == "transformer" else {1: "batch"}
+    """The dynamic axes of a head cache: (2 n_layer, batch, h, slots, d/h), or the RNN's (n, batch, d)."""
+    return {1: "batch", 3: "slots"} if cfg.arch == "transformer" else {1: "batch"}
+
+
+def cache_entries(cfg) -> int:
+    """N, the entries of a slots-mode head's cache along its axis 0."""
+    if cfg.arch == "transformer":
+        return 2 * cfg.n_layer
+    return cfg.rnn_layers * (2 if cfg.rnn_cell == "lstm" else 1)
 
 
 def _write_no_decoder(path: Path, latent_dim: int) -> Path:
@@ -190,6 +201,7 @@ def export_bundle(
             gmp=GMPSpec(height=cfg.gmp_size[0], width=cfg.gmp_size[1], meters_per_pixel=cfg.gmp_meters_per_pixel),
             seq_len=cfg.seq_len,
             head_mode=cfg.window_mode,
+            cache_entries=cache_entries(cfg) if cfg.window_mode == "slots" else None,
             frame_interval_s=cfg.frame_interval_s,
             latent_dim=cfg.latent_dim,
             with_recon=cfg.with_recon,

@@ -19,6 +19,11 @@ MANIFEST_NAME = "manifest.json"
 GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decoder.onnx"}
 # head_mode "slots": the head split for streaming (slots -> cache once per interval; newest + cache per frame)
 STEP_GRAPH_FILES = {"prefix": "prefix.onnx", "step": "step.onnx"}
+
+
+def cache_input_names(entries: int) -> list[str]:
+    """step.onnx's inputs after mu and offset: one per entry of the prefix's cache (its axis 0)."""
+    return [f"cache_{i}" for i in range(entries)]
 SCHEMA_VERSION = 1
 _SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
@@ -227,6 +232,10 @@ class BundleManifest(BaseModel):
         description="sliding: a frame's window is the frames nearest t - k x interval (head.onnx per frame); slots: "
                     "the frames on a fixed grid, then the frame itself with its offset (head.onnx takes `offsets`, "
                     "and prefix.onnx / step.onnx stream it at one token per frame)")
+    cache_entries: int | None = Field(
+        default=None, ge=1, le=1024,
+        description="slots: N, the entries along axis 0 of prefix.onnx's cache (a transformer's keys and values "
+                    "per layer, or the RNN's states); step.onnx takes them as the inputs cache_0 .. cache_{N-1}")
     frame_interval_s: float = Field(gt=0, description="time between the frames of a window, seconds")
     latent_dim: int = Field(gt=0, description="D, the width of mu and latent")
     with_recon: bool = Field(default=True, description="False: the decoder graph is a stub yielding an empty batch")
@@ -276,6 +285,8 @@ class BundleManifest(BaseModel):
             missing = [f for f in STEP_GRAPH_FILES.values() if f not in self.files]
             if missing:
                 raise ValueError(f"a slots-mode head needs {missing} listed in files")
+            if self.cache_entries is None:
+                raise ValueError("a slots-mode head needs cache_entries, the inputs its step graph takes")
         if self.tracker is not None and (self.camera is None or self.ground_map is None):
             raise ValueError("a tracker needs the bundle's camera and ground_map")
         return self

@@ -134,10 +134,10 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.dropout = cfg.dropout
 
-    def forward(self, x: torch.Tensor, past: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, L, C); past (2, B, h, S, C/h): the keys and values of S earlier tokens, which one new
-        token follows. Returns the output (B, L, C) and the keys and values: of the L tokens without
-        `past`; with it, `past` itself (a step adds nothing to the cache)."""
+    def forward(self, x: torch.Tensor, past: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, L, C); past (keys, values), each (B, h, S, C/h): those of S earlier tokens, which one new
+        token follows. Returns the output (B, L, C) and the keys and values (2, B, h, L, C/h) of the L
+        tokens; with `past`, `past` itself (a step adds nothing to the cache)."""
         B, L, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)  # 3 x (B, L, C)
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, h, L, C/h)
@@ -167,7 +167,7 @@ class Block(nn.Module):
             nn.Linear(cfg.d_model, cfg.d_ff), nn.GELU(), nn.Linear(cfg.d_ff, cfg.d_model), nn.Dropout(cfg.dropout)
         )
 
-    def forward(self, x: torch.Tensor, past: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, past: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         a, kv = self.attn(self.ln_1(x), past)
         x = x + a
         return x + self.mlp(self.ln_2(x)), kv
@@ -241,29 +241,32 @@ class SequenceHead(nn.Module):
         return self.outputs(x)
 
     def prefix(self, z: torch.Tensor, offsets: torch.Tensor | None = None) -> torch.Tensor:
-        """The S slot tokens (B, S, D) -> what `step` needs of them: per layer their keys and values
-        (n_layer, 2, B, h, S, d/h), or the RNN's state after them (n_state, B, d)."""
+        """The S slot tokens (B, S, D) -> what `step` needs of them, as entries along axis 0: per layer
+        their keys, then their values (2 n_layer, B, h, S, d/h); or the RNN's state after them (n_state, B, d)."""
         x = self.embed(z, offsets)
         if self.rnn is None:
             cache = []
             for block in self.blocks:
-                x, kv = block(x)
+                x, kv = block(x)  # kv (2, B, h, S, d/h)
                 cache.append(kv)
-            return torch.stack(cache)
+            return torch.cat(cache)
         _, state = self.rnn(x)
         return torch.cat(state) if isinstance(state, tuple) else state  # LSTM: (h; c) stacked
 
-    def step(self, z: torch.Tensor, offset: torch.Tensor | None, cache: torch.Tensor) -> HeadOutput:
+    def step(self, z: torch.Tensor, offset: torch.Tensor | None, cache: torch.Tensor | Sequence[torch.Tensor]) -> HeadOutput:
         """The newest token (B, D) after the cached slots -> its outputs (B, 1, ...): equal to the last
-        step of `forward` over slots + newest (causal attention: the slots never see the newest)."""
+        step of `forward` over slots + newest (causal attention: the slots never see the newest).
+        `cache` is the prefix, or its entries one by one: the exported step takes each as its own
+        input, so that the runtime hands them over in place and no graph op splits them."""
         z = z.unsqueeze(1)  # (B, 1, D)
         offset = None if offset is None else offset.reshape(-1, 1)
         if self.rnn is None:
-            x = self.embed(z, offset, start=cache.shape[4])
-            for block, past in zip(self.blocks, cache):
-                x, _ = block(x, past)
+            x = self.embed(z, offset, start=cache[0].shape[2])
+            for layer, block in enumerate(self.blocks):
+                x, _ = block(x, (cache[2 * layer], cache[2 * layer + 1]))
         else:
             x = self.embed(z, offset)
+            cache = cache if isinstance(cache, torch.Tensor) else torch.stack(list(cache))  # (n_state, B, d)
             n = self.cfg.rnn_layers
             state = (cache[:n].contiguous(), cache[n:].contiguous()) if self.cfg.rnn_cell == "lstm" else cache
             x, _ = self.rnn(x, state)

@@ -226,3 +226,20 @@ def test_the_service_serves_a_slots_bundle_as_the_runtime_streams_it_across_a_re
             want, got = sl.push_frame(times[k][i], rgb), outs[k][i]
             assert got.error is None, got.error
             assert np.allclose([got.fix.lat, got.fix.lon], [want.lat, want.lon], atol=1e-9) and got.fill == want.fill
+
+
+def test_the_step_takes_the_cache_entries_the_manifest_declares(tmp_path):
+    from model_registry.validate import UploadLimits, inspect_staged
+    from strm.manifest import read_manifest, write_manifest
+
+    bundle = make_tiny_bundle(tmp_path / "b", window_mode="slots", frame_interval_s=INTERVAL)
+    m = read_manifest(bundle)
+    rt = Runtime(bundle)
+    slots = np.zeros((1, rt.seq_len - 1, rt.latent_dim), np.float32)
+    cache = rt.prefix(slots, np.zeros(slots.shape[:2], np.float32))
+    assert len(cache) == m.cache_entries == 2 * m.config["n_layer"]
+    with pytest.raises(ValueError, match="entries"):
+        rt.step(slots[:, 0], np.zeros(1, np.float32), cache[:-1])
+    write_manifest(bundle, m.model_copy(update={"cache_entries": m.cache_entries + 2}))
+    reasons = inspect_staged(bundle, UploadLimits()).reasons
+    assert any("step.onnx" in r and "cache_" in r for r in reasons), reasons

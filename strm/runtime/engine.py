@@ -11,12 +11,16 @@ import numpy as np
 import onnxruntime as ort
 
 from strm.errors import BundleError, InvalidFrame
-from strm.manifest import GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest, read_manifest, sha256_file
+from strm.manifest import GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest, cache_input_names, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
 from strm.runtime.ground_map import GroundMap
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
 from strm.runtime.tracker import Tracker
+
+
+# A slots-mode head's cache is (N entries, B, ...): a transformer's (2 n_layer, B, h, S, d/h), an RNN's (n, B, d)
+CACHE_BATCH_AXIS = 1
 
 
 class HeadResult(NamedTuple):
@@ -64,6 +68,7 @@ class Runtime:
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
         m = self.manifest
+        self._cache_inputs = cache_input_names(m.cache_entries) if m.head_mode == "slots" else []
         self.frame = CoordinateFrame.from_bbox(m.norm_bbox)
         self.fpp_hw = (m.fpp.height, m.fpp.width)
         self.gmp_hw = (m.gmp.height, m.gmp.width)
@@ -173,15 +178,16 @@ class Runtime:
     def step(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> HeadResult:
         """The newest frame (B, D) with its offset (B,) after the cached slots -> HeadResult (B, 1, ...):
         the last row of head(slots + newest)."""
+        cache = np.ascontiguousarray(cache, dtype=np.float32)
+        if len(cache) != len(self._cache_inputs):
+            raise ValueError(f"the cache has {len(cache)} entries, {self.ref}'s step takes {len(self._cache_inputs)}")
+        # cache[i] of a contiguous array is a contiguous view: onnxruntime reads each entry in place
         coords, logvar, latent = self._sessions["step"].run(None, {
             "mu": np.ascontiguousarray(mu, dtype=np.float32), "offset": np.ascontiguousarray(offset, dtype=np.float32),
-            "cache": np.ascontiguousarray(cache, dtype=np.float32)})
+            **{name: cache[i] for i, name in enumerate(self._cache_inputs)}})
         return HeadResult(coords[:, None], logvar[:, None], latent[:, None])
 
-    @property
-    def cache_batch_axis(self) -> int:
-        """The batch axis of a head cache (transformer: (n_layer, 2, B, h, S, d/h); RNN: (n, B, d))."""
-        return 2 if self.manifest.arch == "transformer" else 1
+    cache_batch_axis = CACHE_BATCH_AXIS
 
     def decode(self, latent: np.ndarray) -> np.ndarray:
         """(N, D) -> GMP (N, 3, Hg, Wg) float32 in [0, 1]."""
