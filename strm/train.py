@@ -7,6 +7,7 @@ GPUs, gloo on CPUs). Only rank 0 writes files.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -80,6 +81,36 @@ class TrainConfig:
     resume: bool = False
     augment: float = 1.0  # photometric jitter strength; 0 turns it off
     model_overrides: dict = field(default_factory=dict)
+    # Frame indices whose windows may train (strm.data.splits.stratified_anchors); None = every window.
+    train_anchors: Sequence[int] | None = None
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, **fields) -> "TrainConfig":
+        """A configuration file (`strm tune`'s best.json: {"train": {...}, "model": {...}}) under `fields`,
+        which win; `dataset` and `out` always come from `fields`."""
+        path = Path(path)
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not a readable JSON configuration ({exc})") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("train", {}), dict) \
+                or not isinstance(doc.get("model", {}), dict):
+            raise ValueError(f"{path}: wants an object with a 'train' and a 'model' object")
+        known = {f.name for f in dataclasses.fields(cls)} - {"dataset", "out", "train_anchors", "model_overrides"}
+        train_fields = doc.get("train", {})
+        unknown = sorted(set(train_fields) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown training field(s) {unknown} under 'train'")
+        model_fields = doc.get("model", {})
+        allowed = set(STRMConfig.__dataclass_fields__) - MODEL_FIELDS_FROM_DATA
+        unknown = sorted(set(model_fields) - allowed)
+        if unknown:
+            raise ValueError(f"{path}: unknown or data-given model field(s) {unknown} under 'model'")
+        merged = {**train_fields, **fields}
+        if "test_drives" in merged:
+            merged["test_drives"] = tuple(merged["test_drives"])
+        merged["model_overrides"] = {**model_fields, **fields.get("model_overrides", {})}
+        return cls(**merged)
 
     def resolved(self) -> "TrainConfig":
         if self.preset not in PRESETS:
@@ -90,6 +121,11 @@ class TrainConfig:
             raise ValueError(f"lr_plateau_patience ({out.lr_plateau_patience}) must be below the early-stopping "
                              f"patience ({out.patience}), or the rate is never cut before training stops")
         return out
+
+
+# STRMConfig fields that model_config_for takes from the dataset and the training flags, never from a file.
+MODEL_FIELDS_FROM_DATA = frozenset({"arch", "rnn_cell", "window_mode", "with_recon", "fpp_size", "gmp_size",
+                                    "norm_bbox", "gmp_meters_per_pixel"})
 
 
 class PreloadedDataset(DriveDataset):
@@ -249,157 +285,197 @@ def fit_accuracy_scale(model: STRM, loader: DataLoader, device: torch.device, qu
     return float(np.quantile(np.concatenate(ratios), quantile))
 
 
-def train(cfg: TrainConfig) -> dict:
-    """Train and return a summary (best val loss, epochs, wall time, paths)."""
-    cfg = cfg.resolved()
-    device_kind = "cuda" if cfg.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
-    d = init_distributed(device_kind)
-    device = pick_device(cfg.device, d)
-    seed_everything(cfg.seed + d.rank)
-    out_dir = Path(cfg.out)
-    if d.main:
-        out_dir.mkdir(parents=True, exist_ok=True)
+class Trainer:
+    """The training loop, one epoch at a time: `train` runs it to the end, `strm tune` steps several
+    seeds of one configuration in lock-step and reports each epoch to its scheduler.
 
-    data = PreloadedDataset(cfg.dataset)
-    if not cfg.test_drives and d.main:
-        print("note: no --test-drives; every drive of the dataset trains (keep evaluation drives out of it)")
-    mcfg = model_config_for(cfg, data)
-    train_ds, val_ds, _, split = make_splits(
-        data, cfg.test_drives, seq_len=mcfg.seq_len, frame_interval_s=mcfg.frame_interval_s,
-        stride=cfg.stride, val_fraction=cfg.val_fraction, seed=cfg.seed, window_mode=mcfg.window_mode,
-    )
-    if len(train_ds) == 0 or len(val_ds) == 0:
-        raise ValueError(
-            f"the split left {len(train_ds)} training and {len(val_ds)} validation windows of "
-            f"{mcfg.seq_len} x {mcfg.frame_interval_s} s; record longer drives or use a smaller preset"
+    `data` shares one preloaded dataset between trainers of the same file."""
+
+    def __init__(self, cfg: TrainConfig, data: DriveDataset | None = None):
+        self.cfg = cfg = cfg.resolved()
+        device_kind = "cuda" if cfg.device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+        self.dist = d = init_distributed(device_kind)
+        self.device = device = pick_device(cfg.device, d)
+        seed_everything(cfg.seed + d.rank)
+        self.out_dir = out_dir = Path(cfg.out)
+        if d.main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+
+        self.data = data = data if data is not None else PreloadedDataset(cfg.dataset)
+        if not cfg.test_drives and d.main:
+            print("note: no --test-drives; every drive of the dataset trains (keep evaluation drives out of it)")
+        self.mcfg = mcfg = model_config_for(cfg, data)
+        train_ds, val_ds, _, split = make_splits(
+            data, cfg.test_drives, seq_len=mcfg.seq_len, frame_interval_s=mcfg.frame_interval_s,
+            stride=cfg.stride, val_fraction=cfg.val_fraction, seed=cfg.seed, window_mode=mcfg.window_mode,
         )
+        if cfg.train_anchors is not None:
+            # a subsample (strm tune): the training windows whose newest frame is one of the anchors
+            train_ds.windows = train_ds.windows[np.isin(train_ds.windows[:, -1], np.asarray(cfg.train_anchors))]
+        if len(train_ds) == 0 or len(val_ds) == 0:
+            raise ValueError(
+                f"the split left {len(train_ds)} training and {len(val_ds)} validation windows of "
+                f"{mcfg.seq_len} x {mcfg.frame_interval_s} s; record longer drives or use a smaller preset"
+            )
+        self.split = split
 
-    model = STRM(mcfg).to(device)
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=cfg.lr_plateau_factor,
-                                                          patience=cfg.lr_plateau_patience - 1, threshold=0.0,
-                                                          min_lr=cfg.lr / 100)
-               if cfg.lr_plateau_patience else None)
-    annealing = KLAnnealing(total_steps=cfg.kl_anneal_steps)
-    state = {"epoch": 0, "step": 0, "best_val": math.inf, "bad_epochs": 0, "elapsed_s": 0.0}
-    if cfg.resume:
-        state = _resume(out_dir, model, optimiser, annealing, state, device, plateau)
-    ddp_model = DistributedDataParallel(model) if d.world > 1 else model
+        self.model = model = STRM(mcfg).to(device)
+        self.optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(
+            self.optimiser, factor=cfg.lr_plateau_factor, patience=cfg.lr_plateau_patience - 1, threshold=0.0,
+            min_lr=cfg.lr / 100) if cfg.lr_plateau_patience else None)
+        self.annealing = KLAnnealing(total_steps=cfg.kl_anneal_steps)
+        self.state = {"epoch": 0, "step": 0, "best_val": math.inf, "bad_epochs": 0, "elapsed_s": 0.0}
+        if cfg.resume:
+            self.state = _resume(out_dir, model, self.optimiser, self.annealing, self.state, device, self.plateau)
+        self.ddp_model = DistributedDataParallel(model) if d.world > 1 else model
 
-    sampler = DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, seed=cfg.seed) if d.world > 1 else None
-    loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
-                        num_workers=cfg.num_workers, drop_last=len(train_ds) >= cfg.batch_size * d.world,
-                        pin_memory=device.type == "cuda", persistent_workers=cfg.num_workers > 0)
-    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, num_workers=cfg.num_workers)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    extra = {
-        "region_bbox": list(data.info.region_bbox),
-        "dataset": str(Path(cfg.dataset).resolve()),
-        "test_drives": list(cfg.test_drives),
-        "val_mode": split.val_mode,
-        "val_drives": list(split.val_drives),
-        "val_fraction": cfg.val_fraction,
-        "preset": cfg.preset,
-        "seed": cfg.seed,
-    }
-    if d.main:
-        (out_dir / "config.json").write_text(json.dumps(
-            {"model": mcfg.to_dict(), "train": {k: v for k, v in asdict(cfg).items()}, "split": {
-                "train_windows": len(train_ds), "val_windows": len(val_ds), "val_mode": split.val_mode,
-                "test_drives": list(cfg.test_drives)}}, indent=2, default=list))
-        print(f"training {mcfg.arch}{'' if mcfg.with_recon else ' (no recon)'} preset={cfg.preset} "
-              f"{model.num_parameters() / 1e6:.2f} M params on {device} x{d.world}: "
-              f"{len(train_ds)} train / {len(val_ds)} val windows ({split.val_mode})")
+        self.sampler = (DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, seed=cfg.seed)
+                        if d.world > 1 else None)
+        self.loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=self.sampler is None,
+                                 sampler=self.sampler, num_workers=cfg.num_workers,
+                                 drop_last=len(train_ds) >= cfg.batch_size * d.world,
+                                 pin_memory=device.type == "cuda", persistent_workers=cfg.num_workers > 0)
+        self.val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, num_workers=cfg.num_workers)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.extra = {
+            "region_bbox": list(data.info.region_bbox),
+            "dataset": str(Path(cfg.dataset).resolve()),
+            "test_drives": list(cfg.test_drives),
+            "val_mode": split.val_mode,
+            "val_drives": list(split.val_drives),
+            "val_fraction": cfg.val_fraction,
+            "preset": cfg.preset,
+            "seed": cfg.seed,
+        }
+        if d.main:
+            train_fields = {k: v for k, v in asdict(cfg).items() if k != "train_anchors"}
+            (out_dir / "config.json").write_text(json.dumps(
+                {"model": mcfg.to_dict(), "train": train_fields, "split": {
+                    "train_windows": len(train_ds), "val_windows": len(val_ds), "val_mode": split.val_mode,
+                    "test_drives": list(cfg.test_drives),
+                    "subsampled": cfg.train_anchors is not None}}, indent=2, default=list))
+            print(f"training {mcfg.arch}{'' if mcfg.with_recon else ' (no recon)'} preset={cfg.preset} "
+                  f"{model.num_parameters() / 1e6:.2f} M params on {device} x{d.world}: "
+                  f"{len(train_ds)} train / {len(val_ds)} val windows ({split.val_mode})")
+        self.log = open(out_dir / "metrics.jsonl", "a") if d.main else None
+        self.budget_s = cfg.max_minutes * 60 if cfg.max_minutes else math.inf
+        self.started = time.perf_counter() - self.state["elapsed_s"]
+        # a resumed run that had already stopped stays stopped
+        self.stop_reason: str | None = ("max_epochs" if self.state["epoch"] >= cfg.max_epochs else
+                                        "early_stopping" if self.state["bad_epochs"] >= cfg.patience else None)
 
-    log = open(out_dir / "metrics.jsonl", "a") if d.main else None
-    budget_s = cfg.max_minutes * 60 if cfg.max_minutes else math.inf
-    started = time.perf_counter() - state["elapsed_s"]
-    stop_reason = "max_epochs"
-    try:
-        while state["epoch"] < cfg.max_epochs:
-            epoch = state["epoch"]
-            if sampler is not None:
-                sampler.set_epoch(epoch)
-            ddp_model.train()
-            bar = progress_bar(loader, desc=f"epoch {epoch}", enabled=d.main, leave=False, dynamic_ncols=True)
-            sums = {"total": 0.0, "recon": 0.0, "kl": 0.0, "coord": 0.0, "accuracy_nll": 0.0}
-            batches = 0
-            for batch in bar:
-                fpp, coords, gmp = _batch_to(batch, device)
-                fpp = photometric_jitter(fpp, generator, cfg.augment)
-                steps = pick_decode_steps(mcfg.seq_len, cfg.decode_steps, generator)
-                beta = annealing.step()
-                out = ddp_model(fpp, decode_steps=steps, offsets=_offsets(batch, device))
-                terms = model.loss(out, coords, gmp, beta)
-                optimiser.zero_grad(set_to_none=True)
-                terms.total.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-                optimiser.step()
-                state["step"] += 1
-                batches += 1
-                values = {key: float(value.detach()) for key, value in terms._asdict().items()}
-                for key, value in values.items():
-                    sums[key] += value
-                bar.set_postfix(loss=f"{values['total']:.4f}", coord=f"{values['coord']:.4f}",
-                                recon=f"{values['recon']:.4f}", kl=f"{values['kl']:.4f}", beta=f"{beta:.2f}")
-                if time.perf_counter() - started > budget_s and state["epoch"] >= cfg.min_epochs:
-                    break
-            # Early stopping watches the paper's loss at the final beta = 1, so that epochs compare
-            # on one scale while beta anneals; the accuracy head's NLL is left out, so an
-            # over-confident variance head cannot stop the localiser's training.
-            val = evaluate_loss(model, val_loader, device, beta=1.0)
-            val_total = all_mean(val["recon"] + mcfg.kl_weight * val["kl"] + val["coord"], d, device)
-            state["epoch"] += 1
-            state["elapsed_s"] = time.perf_counter() - started
-            improved = val_total < state["best_val"]
+    @property
+    def done(self) -> bool:
+        return self.stop_reason is not None
+
+    def run_epoch(self) -> dict:
+        """One epoch and its validation; returns the epoch's record (metrics.jsonl's line)."""
+        cfg, mcfg, d, model, device, state = self.cfg, self.mcfg, self.dist, self.model, self.device, self.state
+        epoch = state["epoch"]
+        if self.sampler is not None:
+            self.sampler.set_epoch(epoch)
+        self.ddp_model.train()
+        bar = progress_bar(self.loader, desc=f"epoch {epoch}", enabled=d.main, leave=False, dynamic_ncols=True)
+        sums = {"total": 0.0, "recon": 0.0, "kl": 0.0, "coord": 0.0, "accuracy_nll": 0.0}
+        batches = 0
+        for batch in bar:
+            fpp, coords, gmp = _batch_to(batch, device)
+            fpp = photometric_jitter(fpp, self.generator, cfg.augment)
+            steps = pick_decode_steps(mcfg.seq_len, cfg.decode_steps, self.generator)
+            beta = self.annealing.step()
+            out = self.ddp_model(fpp, decode_steps=steps, offsets=_offsets(batch, device))
+            terms = model.loss(out, coords, gmp, beta)
+            self.optimiser.zero_grad(set_to_none=True)
+            terms.total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            self.optimiser.step()
+            state["step"] += 1
+            batches += 1
+            values = {key: float(value.detach()) for key, value in terms._asdict().items()}
+            for key, value in values.items():
+                sums[key] += value
+            bar.set_postfix(loss=f"{values['total']:.4f}", coord=f"{values['coord']:.4f}",
+                            recon=f"{values['recon']:.4f}", kl=f"{values['kl']:.4f}", beta=f"{beta:.2f}")
+            if time.perf_counter() - self.started > self.budget_s and state["epoch"] >= cfg.min_epochs:
+                break
+        # Early stopping watches the paper's loss at the final beta = 1, so that epochs compare
+        # on one scale while beta anneals; the accuracy head's NLL is left out, so an
+        # over-confident variance head cannot stop the localiser's training.
+        val = evaluate_loss(model, self.val_loader, device, beta=1.0)
+        val_total = all_mean(val["recon"] + mcfg.kl_weight * val["kl"] + val["coord"], d, device)
+        state["epoch"] += 1
+        state["elapsed_s"] = time.perf_counter() - self.started
+        improved = val_total < state["best_val"]
+        if improved:
+            state["best_val"], state["bad_epochs"] = val_total, 0
+        else:
+            state["bad_epochs"] += 1
+        if self.plateau is not None:
+            self.plateau.step(val_total)
+        record = {"epoch": epoch, "step": state["step"], "beta": self.annealing.beta(),
+                  "lr": self.optimiser.param_groups[0]["lr"],
+                  "elapsed_s": round(state["elapsed_s"], 2),
+                  **{f"train_{k}": v / max(batches, 1) for k, v in sums.items()},
+                  **{f"val_{k}": v for k, v in val.items()}, "val_total": val_total, "best": improved}
+        if d.main:
+            self.log.write(json.dumps(record) + "\n")
+            self.log.flush()
+            print(f"epoch {epoch}: train {record['train_total']:.4f} (coord {record['train_coord']:.4f}) "
+                  f"val {val_total:.4f} (coord {val['coord']:.4f}){' *' if improved else ''} "
+                  f"[{state['elapsed_s']:.0f} s]")
+            meta = {**self.extra, "epoch": epoch, "step": state["step"], "val_loss": val_total}
             if improved:
-                state["best_val"], state["bad_epochs"] = val_total, 0
-            else:
-                state["bad_epochs"] += 1
-            if plateau is not None:
-                plateau.step(val_total)
-            if d.main:
-                record = {"epoch": epoch, "step": state["step"], "beta": annealing.beta(),
-                          "lr": optimiser.param_groups[0]["lr"],
-                          "elapsed_s": round(state["elapsed_s"], 2),
-                          **{f"train_{k}": v / max(batches, 1) for k, v in sums.items()},
-                          **{f"val_{k}": v for k, v in val.items()}, "best": improved}
-                log.write(json.dumps(record) + "\n")
-                log.flush()
-                print(f"epoch {epoch}: train {record['train_total']:.4f} (coord {record['train_coord']:.4f}) "
-                      f"val {val_total:.4f} (coord {val['coord']:.4f}){' *' if improved else ''} "
-                      f"[{state['elapsed_s']:.0f} s]")
-                meta = {**extra, "epoch": epoch, "step": state["step"], "val_loss": val_total}
-                if improved:
-                    save_checkpoint(out_dir / "best.safetensors", model, meta)
-                save_checkpoint(out_dir / "last.safetensors", model, meta)
-                _save_state(out_dir, optimiser, annealing, state, plateau)
-            if state["bad_epochs"] >= cfg.patience:
-                stop_reason = "early_stopping"
-                break
-            if state["elapsed_s"] > budget_s and state["epoch"] >= cfg.min_epochs:
-                stop_reason = "time_budget"
-                break
-    finally:
-        if log:
-            log.close()
-        if d.world > 1:
+                save_checkpoint(self.out_dir / "best.safetensors", model, meta)
+            save_checkpoint(self.out_dir / "last.safetensors", model, meta)
+            _save_state(self.out_dir, self.optimiser, self.annealing, state, self.plateau)
+        if state["bad_epochs"] >= cfg.patience:
+            self.stop_reason = "early_stopping"
+        elif state["elapsed_s"] > self.budget_s and state["epoch"] >= cfg.min_epochs:
+            self.stop_reason = "time_budget"
+        elif state["epoch"] >= cfg.max_epochs:
+            self.stop_reason = "max_epochs"
+        return record
+
+    def close(self) -> None:
+        if self.log:
+            self.log.close()
+            self.log = None
+        if self.dist.world > 1 and dist.is_initialized():
             dist.barrier()
             dist.destroy_process_group()
-    accuracy_scale = 1.0
-    if d.main and (out_dir / "best.safetensors").is_file():
-        best, best_extra = load_checkpoint(out_dir / "best.safetensors", map_location=str(device))
-        accuracy_scale = fit_accuracy_scale(best, val_loader, device)
-        save_checkpoint(out_dir / "best.safetensors", best, {**best_extra, "accuracy_scale": accuracy_scale})
-        print(f"accuracy radius calibrated on validation: x{accuracy_scale:.2f}")
-    summary = {"best_val_loss": state["best_val"], "accuracy_scale": accuracy_scale, "epochs": state["epoch"], "steps": state["step"],
-               "wall_s": round(state["elapsed_s"], 1), "stop_reason": stop_reason, "run_dir": str(out_dir),
-               "world_size": d.world, "device": str(device)}
-    if d.main:
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        print(f"done: {stop_reason} after {state['epoch']} epochs, best val {state['best_val']:.4f}, "
-              f"{state['elapsed_s']:.0f} s -> {out_dir / 'best.safetensors'}")
-    return summary
+
+    def finish(self) -> dict:
+        """Close the loop, calibrate the accuracy radius of best.safetensors and write summary.json."""
+        self.close()
+        d, state, out_dir = self.dist, self.state, self.out_dir
+        accuracy_scale = 1.0
+        if d.main and (out_dir / "best.safetensors").is_file():
+            best, best_extra = load_checkpoint(out_dir / "best.safetensors", map_location=str(self.device))
+            accuracy_scale = fit_accuracy_scale(best, self.val_loader, self.device)
+            save_checkpoint(out_dir / "best.safetensors", best, {**best_extra, "accuracy_scale": accuracy_scale})
+            print(f"accuracy radius calibrated on validation: x{accuracy_scale:.2f}")
+        summary = {"best_val_loss": state["best_val"], "accuracy_scale": accuracy_scale, "epochs": state["epoch"],
+                   "steps": state["step"], "wall_s": round(state["elapsed_s"], 1),
+                   "stop_reason": self.stop_reason or "stopped", "run_dir": str(out_dir),
+                   "world_size": d.world, "device": str(self.device),
+                   "parameters": self.model.num_parameters()}
+        if d.main:
+            (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            print(f"done: {summary['stop_reason']} after {state['epoch']} epochs, best val {state['best_val']:.4f}, "
+                  f"{state['elapsed_s']:.0f} s -> {out_dir / 'best.safetensors'}")
+        return summary
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train and return a summary (best val loss, epochs, wall time, paths)."""
+    trainer = Trainer(cfg)
+    try:
+        while not trainer.done:
+            trainer.run_epoch()
+    finally:
+        trainer.close()
+    return trainer.finish()
 
 
 def _save_state(out_dir: Path, optimiser, annealing: KLAnnealing, state: dict, plateau=None) -> None:

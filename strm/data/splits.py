@@ -75,3 +75,32 @@ def split_windows(windows: np.ndarray, t: np.ndarray, drive: np.ndarray, drive_n
     pure = np.all(r == r[:, :1], axis=1)
     pick = lambda role: windows[pure & (r[:, 0] == role)]  # noqa: E731
     return Split(pick(TRAIN), pick(VAL), pick(TEST), roles, tuple(test_drives), val_drives, mode)
+
+
+def stratified_anchors(lat: np.ndarray, lon: np.ndarray, drive: np.ndarray, roles: np.ndarray,
+                       fraction: float = 0.1, cell_m: float = 50.0, seed: int = 0) -> np.ndarray:
+    """The paper's search subsample: `fraction` of the training frames, drawn per stratum (a drive and a
+    square cell of `cell_m` metres), so that every drive and every part of the region is in it. Each
+    stratum keeps at least one frame. Returns sorted frame indices; a window trains on the subsample
+    when its newest frame is one of them, whatever the window's length and spacing."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"the subsample fraction must be in (0, 1], got {fraction}")
+    if cell_m <= 0:
+        raise ValueError(f"the subsample cell must be positive, got {cell_m} m")
+    lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+    frames = np.flatnonzero(np.asarray(roles) == TRAIN)
+    if not len(frames):
+        return frames
+    lat0, lon0 = lat[frames].min(), lon[frames].min()
+    north = (lat[frames] - lat0) * 111_320.0  # metres; a cell is a stratum, so the spherical error is moot
+    east = (lon[frames] - lon0) * 111_320.0 * np.cos(np.radians(lat0))
+    strata = np.stack([np.asarray(drive)[frames], (north // cell_m).astype(np.int64),
+                       (east // cell_m).astype(np.int64)], axis=1)
+    _, stratum = np.unique(strata, axis=0, return_inverse=True)
+    rng = np.random.default_rng(seed)
+    keep = []
+    for s in range(int(stratum.max()) + 1):
+        members = frames[stratum.ravel() == s]
+        n = max(1, int(round(fraction * len(members))))
+        keep.append(rng.choice(members, size=n, replace=False))
+    return np.sort(np.concatenate(keep))
