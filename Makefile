@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.
 $(STAMP): pyproject.toml clients/python/pyproject.toml $(PROTOS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24,<27"
-	$(BIN)/python -m pip install -q ./protos -e ".[train,dev]" -e "clients/python[video,gpx]"
+	$(BIN)/python -m pip install -q ./protos -e ".[train,tune,dev]" -e "clients/python[video,gpx]"
 	rm -f $(VENV)/.installed-* && touch $(STAMP)
 
 venv: $(STAMP)

@@ -2,6 +2,7 @@
 # Multi-stage build of the strm service. Build from the repository root:
 #   docker build -f deploy/Dockerfile --target serve -t strm:latest .
 #   docker build -f deploy/Dockerfile --target train -t strm-train:latest .   # adds torch, for training jobs
+#   docker build -f deploy/Dockerfile --target tune -t strm-tune:latest .     # adds Ray Tune, for `strm tune` nodes
 # The serving image carries no torch, matplotlib, rasterio or h5py (the base dependencies never pull
 # them: they are the [data] and [train] extras; the build checks),
 # runs as an unprivileged user and reports its health from /healthz.
@@ -60,3 +61,13 @@ RUN /opt/strm/bin/pip install --no-cache-dir "/tmp/strm-src[data]" \
  && rm -rf /tmp/strm-src
 USER 10001:10001
 CMD ["train", "--help"]
+
+# ---------------------------------------------------------------- tune: train + the [tune] extra (Ray Tune, Optuna)
+# The image of every node of a `strm tune` Ray cluster (deploy/ray/). The pins are pyproject.toml's [tune]
+# extra (tests/test_deploy_manifests.py holds them equal); torch stays the CPU wheel installed above.
+FROM train AS tune
+USER root
+RUN /opt/strm/bin/pip install --no-cache-dir "ray[tune]==2.61.0" "optuna==4.6.0" "pyyaml>=6,<7" \
+ && /opt/strm/bin/strm tune --help >/dev/null
+USER 10001:10001
+CMD ["tune", "--help"]

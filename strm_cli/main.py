@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "strm_cli.commands.simulate",
     "strm_cli.commands.dataset",
     "strm_cli.commands.train",
+    "strm_cli.commands.tune",
     "strm_cli.commands.evaluate",
     "strm_cli.commands.serve",
     "strm_cli.commands.models",
@@ -82,6 +83,9 @@ EXTRAS = {
     "gpxpy": "data",
     "tqdm": "data",
     "safetensors": "data",
+    "ray": "tune",
+    "optuna": "tune",
+    "yaml": "tune",
 }
 
 

@@ -241,3 +241,54 @@ def test_dockerfile_is_multistage_non_root_torch_free_with_a_healthcheck():
 def test_a_misspelt_env_name_is_caught(bad):
     with pytest.raises(AssertionError):
         settings_from({bad: "1"})
+
+
+# ----------------------------------------------------------------------------- deploy/ray: a cluster for `strm tune`
+
+
+def _tune_pins() -> dict[str, str]:
+    """pyproject.toml's [tune] extra, name -> requirement."""
+    import tomllib
+
+    extra = tomllib.loads((DEPLOY.parent / "pyproject.toml").read_text())["project"]["optional-dependencies"]["tune"]
+    return {re.split(r"[\[<>=]", req)[0]: req for req in extra if not req.startswith("strm")}
+
+
+def test_the_tune_image_installs_the_tune_extras_pins_and_runs_as_a_user():
+    stage = _stages((DEPLOY / "Dockerfile").read_text())["tune"]
+    for req in _tune_pins().values():
+        assert f'"{req}"' in stage, req
+    users = re.findall(r"^USER\s+(\S+)", stage, re.M)
+    assert users and users[-1].split(":")[0] not in ("0", "root")
+    assert "strm tune --help" in stage
+
+
+def test_the_ray_compose_file_has_a_head_and_workers_of_the_tune_image_on_a_shared_volume():
+    c = yaml.safe_load((DEPLOY / "ray" / "docker-compose.yml").read_text())
+    head, worker = c["services"]["ray-head"], c["services"]["ray-worker"]
+    for node in (head, worker):
+        assert node["image"] == "strm-tune:latest"
+        assert "tune-data:/data" in node["volumes"]
+    assert "--head" in head["command"] and "--port=6379" in head["command"]
+    assert "--address=ray-head:6379" in worker["command"]
+    assert worker["depends_on"]["ray-head"]["condition"] == "service_healthy"
+    assert worker["deploy"]["replicas"] >= 1 and "tune-data" in c["volumes"]
+
+
+def test_the_kuberay_cluster_matches_the_pinned_ray_and_shares_one_volume():
+    docs = [d for d in yaml.safe_load_all((DEPLOY / "ray" / "raycluster.yaml").read_text()) if d]
+    cluster = next(d for d in docs if d["kind"] == "RayCluster")
+    claim = next(d for d in docs if d["kind"] == "PersistentVolumeClaim")
+    assert cluster["apiVersion"] == "ray.io/v1"
+    assert _tune_pins()["ray"].endswith("==" + cluster["spec"]["rayVersion"])
+    assert "ReadWriteMany" in claim["spec"]["accessModes"]
+    pods = [cluster["spec"]["headGroupSpec"]["template"]["spec"],
+            *[g["template"]["spec"] for g in cluster["spec"]["workerGroupSpecs"]]]
+    for pod in pods:
+        assert pod["securityContext"]["runAsUser"] != 0
+        claims = {v["persistentVolumeClaim"]["claimName"] for v in pod["volumes"] if "persistentVolumeClaim" in v}
+        assert claims == {claim["metadata"]["name"]}
+        (container,) = pod["containers"]
+        assert container["image"] == "strm-tune:latest"
+        assert {"mountPath": "/data", "name": "data"} in container["volumeMounts"]
+        assert container["resources"]["limits"]["cpu"] == container["resources"]["requests"]["cpu"]

@@ -1,0 +1,237 @@
+"""Issue 18: `strm tune`, the paper's search on Ray Tune (OptunaSearch's TPE, ASHA), on a local Ray.
+
+The search tests run the real thing: `strm tune` in a subprocess starts a local Ray, trials train with the
+`strm train` loop and are scored by streaming a validation drive's video through strm.runtime."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from strm.data.splits import TEST, TRAIN, stratified_anchors
+from strm.tuning.space import SearchSpaceError, parse_space, trial_config
+from strm.train import TrainConfig
+
+REPO = Path(__file__).resolve().parents[1]
+STRM = [sys.executable, "-m", "strm_cli"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def run(args, timeout=600, ok=True):
+    out = subprocess.run([*STRM, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO, env=ENV)
+    if ok:
+        assert out.returncode == 0, f"strm {' '.join(map(str, args))} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out
+
+
+# ----------------------------------------------------------------------------- the space and the subsample
+
+
+def test_the_space_names_fields_and_kinds_and_says_which_entry_is_wrong():
+    space = parse_space({"base": {"preset": "smoke"}, "params": {
+        "lr": {"loguniform": [1e-4, 1e-2]}, "n_layer": {"randint": [1, 3]}, "window_mode": {"choice": ["sliding", "slots"]},
+        "d_model": 64}, "initial": [{"lr": 1e-3, "n_layer": 2}]})
+    assert [p.kind for p in space.params] == ["loguniform", "randint", "choice", "fixed"]
+    cfg = trial_config(space, {"lr": 2e-3, "n_layer": 3, "window_mode": "slots", "d_model": 64}, dataset="d", out="o")
+    assert (cfg.preset, cfg.lr, cfg.window_mode) == ("smoke", 2e-3, "slots")
+    assert cfg.model_overrides == {"n_layer": 3, "d_model": 64}
+    bad = [({"params": {"learning_rate": {"uniform": [0, 1]}}}, "params.learning_rate: not a searchable"),
+           ({"params": {"lr": {"loguniform": [0, 1]}}}, "positive low end"),
+           ({"params": {"lr": {"uniform": [1, 0]}}}, "low < high"),
+           ({"params": {"lr": {"normal": [0, 1]}}}, "wants one of"),
+           ({"params": {"n_layer": {"randint": [1.5, 3]}}}, "randint wants integers"),
+           ({"params": {"lr": 1e-3}, "initial": [{"seq_len": 8}]}, "initial[0]: ['seq_len']"),
+           ({"params": {"lr": 1e-3}, "base": {"preset": "huge"}}, "base.preset"),
+           ({"params": {}}, "non-empty 'params'")]
+    for doc, message in bad:
+        with pytest.raises(SearchSpaceError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            parse_space(doc, "space.yaml")
+
+
+def test_the_default_space_covers_the_papers_parameters():
+    from strm.tuning.space import load_space
+
+    space = load_space()
+    names = {p.name for p in space.params}
+    assert {"lr", "seq_len", "frame_interval_s", "latent_dim", "d_model", "n_head", "n_layer"} <= names
+    assert space.initial and set(space.initial[0]) <= names
+
+
+def test_the_stratified_subsample_keeps_every_drive_and_cell_and_never_a_held_out_frame():
+    rng = np.random.default_rng(0)
+    n = 6000
+    drive = np.repeat([0, 1, 2], n // 3)
+    lat = 37.0 + rng.uniform(0, 0.004, n)  # ~450 m x 350 m: about 70 cells of 50 m
+    lon = -122.0 + rng.uniform(0, 0.004, n)
+    lat[:5] = 37.01  # a far corner visited by five frames only: still in the subsample
+    roles = np.where(drive == 2, TEST, TRAIN)
+    kept = stratified_anchors(lat, lon, drive, roles, fraction=0.1, cell_m=50.0, seed=3)
+    assert np.all(roles[kept] == TRAIN) and len(np.unique(kept)) == len(kept)
+    assert 0.09 * 4000 < len(kept) < 0.13 * 4000
+    assert set(drive[kept]) == {0, 1} and np.any(kept < 5)
+    cells = lambda idx: {(d, int((a - 37.0) * 111320 // 50), int((o + 122.0) * 111320 * np.cos(np.radians(37.0)) // 50))  # noqa: E731
+                         for d, a, o in zip(drive[idx], lat[idx], lon[idx])}
+    train = np.flatnonzero(roles == TRAIN)
+    assert cells(kept) == cells(train)
+    assert np.array_equal(kept, stratified_anchors(lat, lon, drive, roles, 0.1, 50.0, seed=3))
+    with pytest.raises(ValueError, match="fraction"):
+        stratified_anchors(lat, lon, drive, roles, fraction=0.0)
+
+
+def test_a_configuration_file_trains_with_the_command_lines_flags_winning(tmp_path):
+    path = tmp_path / "best.json"
+    path.write_text(json.dumps({"train": {"preset": "smoke", "lr": 0.004, "window_mode": "slots"},
+                                "model": {"d_model": 32, "n_head": 2}, "search": {"score": 1.0}}))
+    cfg = TrainConfig.from_file(path, dataset="d.h5", out="run", lr=0.001)
+    assert (cfg.preset, cfg.lr, cfg.window_mode, cfg.model_overrides) == ("smoke", 0.001, "slots",
+                                                                          {"d_model": 32, "n_head": 2})
+    for doc, message in [({"train": {"learning_rate": 1}}, "unknown training field"),
+                         ({"model": {"fpp_size": [64, 64]}}, "data-given model field"),
+                         ([1, 2], "wants an object")]:
+        path.write_text(json.dumps(doc))
+        with pytest.raises(ValueError, match=message):
+            TrainConfig.from_file(path, dataset="d.h5", out="run")
+
+
+# ----------------------------------------------------------------------------- searches on a local Ray
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """Three short days of the tiny world at 64x64; drive_002 scores the configurations."""
+    root = tmp_path_factory.mktemp("tuneworld")
+    run(["simulate", root / "world", "--preset", "tiny", "--drives", "3", "--seed", "7", "--size", "64",
+         "--duration-s", "240", "--quiet"])
+    drives = sorted((root / "world" / "drives").iterdir())
+    run(["dataset", "build", root / "world" / "region", *drives, "--out", root / "ds.h5", "--fpp-size", "64",
+         "--gmp-size", "64", "--quiet"])
+    space = root / "space.yaml"
+    space.write_text(
+        "base: {preset: smoke, stride: 4}\n"
+        "params:\n"
+        "  lr: {loguniform: [1.0e-3, 5.0e-3]}\n"
+        "  n_head: {choice: [2, 4, 5]}\n"
+        "  d_model: 32\n"
+        "initial:\n"
+        "  - {lr: 2.0e-3, n_head: 4}\n"
+        "  - {lr: 2.0e-3, n_head: 5}\n"  # 32 is not divisible by 5: this trial fails
+        "  - {lr: 4.0e-3, n_head: 2}\n")
+    return root, drives, space
+
+
+def tune_args(root: Path, drives, space: Path, out: Path, samples: int, epochs: int) -> list:
+    return ["tune", root / "ds.h5", "--val-drives", drives[-1], "--space", space, "--out", out, "--samples", samples,
+            "--seeds", 2, "--epochs", epochs, "--subsample", 0.5, "--cpus", 2, "--eval-every", 1, "--no-progress"]
+
+
+def trial_rows(out: Path) -> list[dict]:
+    with open(out / "trials.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_tiny_search_reports_every_configuration_survives_a_failing_one_and_its_best_trains(world, tmp_path):
+    root, drives, space = world
+    out = tmp_path / "tune"
+    done = run(tune_args(root, drives, space, out, samples=3, epochs=2))
+    assert "failed: " in done.stderr and "not divisible by n_head 5" in done.stderr
+    rows = trial_rows(out)
+    assert sorted(r["status"] for r in rows) == ["completed", "completed", "error"]
+    failed = next(r for r in rows if r["status"] == "error")
+    assert failed["n_head"] == "5" and "not divisible" in failed["error"]
+    completed = [r for r in rows if r["status"] == "completed"]
+    for r in completed:
+        assert float(r["median_m"]) > 0 and 0 <= float(r["auc"]) <= 1 and r["median_m_std"] != ""
+        assert int(r["epochs"]) == 2
+    winner = min(completed, key=lambda r: float(r["median_m"]))
+    best = json.loads((out / "best.json").read_text())
+    assert best["model"] == {"n_head": int(winner["n_head"]), "d_model": 32}
+    assert best["train"]["lr"] == pytest.approx(float(winner["lr"]))
+    assert best["search"]["score"] == pytest.approx(float(winner["median_m"])) and best["search"]["seeds"] == 2
+    for name in ("report.md", "metric_vs_params.png", "progress.png", "subsample.json"):
+        assert (out / name).stat().st_size > 500, name
+    assert len((out / "trials.md").read_text().splitlines()) == 2 + 3
+    assert "not divisible by n_head 5" in (out / "report.md").read_text()
+
+    # the subsample: half the training frames, every training drive, never the scoring drive
+    from strm.data.dataset import DriveDataset
+
+    sub = json.loads((out / "subsample.json").read_text())
+    with DriveDataset(root / "ds.h5") as data:
+        anchors = np.asarray(sub["anchors"])
+        held = data.drives.index(drives[-1].name)
+        assert not np.any(np.asarray(data.drive)[anchors] == held)
+        assert set(sub["per_drive"]) == {d.name for d in drives[:-1]}
+        assert abs(len(anchors) - 0.5 * int(np.sum(np.asarray(data.drive) != held))) < 0.1 * len(anchors)
+
+    # best.json is a configuration `strm train --config` trains
+    run(["train", root / "ds.h5", "--config", out / "best.json", "--epochs", 1, "--test-drives", drives[-1].name,
+         "--out", tmp_path / "run"])
+    trained = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert trained["model"]["n_head"] == best["model"]["n_head"] and trained["model"]["d_model"] == 32
+    assert trained["train"]["lr"] == pytest.approx(best["train"]["lr"])
+
+
+def _results(out: Path) -> dict[str, list[dict]]:
+    found = {}
+    for path in (out / "search").glob("*/result.json"):
+        lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if lines:
+            found[path.parent.name] = lines
+    return found
+
+
+def test_an_interrupted_search_resumes_its_trials_from_their_checkpoints(world, tmp_path):
+    root, drives, space_all = world
+    space = tmp_path / "space.yaml"
+    space.write_text("base: {preset: smoke, stride: 4}\nparams:\n  lr: {loguniform: [1.0e-3, 5.0e-3]}\n"
+                     "  n_head: {choice: [2, 4]}\n  d_model: 32\n"
+                     "initial:\n  - {lr: 2.0e-3, n_head: 4}\n  - {lr: 3.0e-3, n_head: 2}\n")
+    out = tmp_path / "tune"
+    args = [*tune_args(root, drives, space, out, samples=2, epochs=4), "--max-concurrent", 1]
+    proc = subprocess.Popen([*STRM, *map(str, args)], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline:  # interrupt once the first trial is done and the second has reported
+            results = _results(out) if (out / "search").is_dir() else {}
+            if any(r[-1].get("trial_finished") for r in results.values()) and len(results) == 2 \
+                    and all(len(r) >= 1 for r in results.values()):
+                break
+            assert proc.poll() is None, proc.stdout.read()[-3000:]
+            time.sleep(0.1)
+        else:
+            pytest.fail("the search never reached its second trial")
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    before = _results(out)
+    unfinished = [name for name, r in before.items() if not r[-1].get("trial_finished")]
+    assert len(unfinished) == 1, {k: [x["training_iteration"] for x in v] for k, v in before.items()}
+    interrupted_at = before[unfinished[0]][-1]["training_iteration"]
+
+    again = run([*args[:-2], "--resume"])
+    assert "2 completed" in again.stdout
+    after = _results(out)
+    resumed = after[unfinished[0]]
+    last = resumed[-1]
+    # the trial went on from its checkpoint: its own epoch count carried on past the interruption
+    assert last["trial_finished"] and last["epochs"] == last["training_iteration"] == 4
+    assert last["iterations_since_restore"] == 4 - interrupted_at
+    assert [r["status"] for r in trial_rows(out)] == ["completed", "completed"]
+    assert (out / "best.json").is_file()
+
+    # a finished search folder is not overwritten, and --resume wants a search to resume
+    assert "already holds a search" in run(args, ok=False).stderr
+    missing = run([*tune_args(root, drives, space, tmp_path / "none", 2, 2), "--resume"], ok=False)
+    assert missing.returncode == 2 and "holds no search to resume" in missing.stderr
