@@ -29,7 +29,8 @@ def rows_from_results(results, metric: str) -> list[TrialRow]:
     for result in results:
         frame = result.metrics_dataframe
         if frame is not None and len(frame) and "timestamp" in frame:
-            starts.append(float(frame["timestamp"].min()) - float(frame.get("time_this_iter_s", [0]).iloc[0]))
+            first_iteration_s = float(frame["time_this_iter_s"].iloc[0]) if "time_this_iter_s" in frame else 0.0
+            starts.append(float(frame["timestamp"].min()) - first_iteration_s)
     t0 = min(starts) if starts else 0.0
     for result in results:
         metrics = dict(result.metrics or {})

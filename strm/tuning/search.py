@@ -125,6 +125,8 @@ def run_search(settings: SearchSettings):
         anchors=tuple(subsample["anchors"]) if settings.subsample < 1 else None,
         threads=settings.threads_per_trial, eval_every=settings.eval_every, max_epochs=settings.max_epochs,
         trial_minutes=settings.trial_minutes, stream_interval_s=settings.stream_interval_s)
+    # Every trial checkpoints each epoch, by design (num_to_keep=1): Ray's warning about it is noise here.
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     if not ray.is_initialized():
         if settings.address:
             ray.init(address=settings.address, log_to_driver=False)

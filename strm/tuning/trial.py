@@ -39,12 +39,8 @@ class TrialSettings:
     t_max_m: float = 20.0
 
 
-class SeedScore(dict):
-    """median_m, auc and the number of scored fixes of one seed's best checkpoint."""
-
-
 def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, stream_interval_s: float,
-                     t_max_m: float, threads: int) -> SeedScore:
+                     t_max_m: float, threads: int) -> dict:
     """Export the checkpoint as a head-only bundle and stream the validation drives through strm.runtime:
     the median error and the LPC AUC over their pooled fixes."""
     from strm.evaluate import environment_diagonal_m, pooled, stream_drive, summarise
@@ -58,7 +54,7 @@ def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, strea
     summary = summarise(pooled(results), environment_diagonal_m(results), t_max_m)
     if summary.n == 0 or not math.isfinite(summary.median_m):
         raise RuntimeError("the validation drives gave no scored fix (too short for the model's window?)")
-    return SeedScore(median_m=summary.median_m, auc=summary.auc, fixes=summary.n)
+    return {"median_m": summary.median_m, "auc": summary.auc, "fixes": summary.n}
 
 
 def mean_and_spread(values: Sequence[float]) -> tuple[float, float]:
@@ -145,7 +141,7 @@ def _metrics(trainers, state: dict, epoch: int, finished: bool) -> dict:
             "median_m_seeds": [s["median_m"] for s in scores], "auc": auc, "auc_std": auc_spread,
             "auc_seeds": [s["auc"] for s in scores], "epochs": epoch, "wall_s": round(state["wall_s"], 1),
             "parameters": trainers[0].model.num_parameters(), "seeds": len(trainers),
-            "stop_reasons": sorted({t.stop_reason or "running" for t in trainers}), "trial_finished": finished}
+            "stop_reasons": ",".join(sorted({t.stop_reason or "running" for t in trainers})), "trial_finished": finished}
 
 
 def _checkpoint_dir(work: Path, finished: bool) -> Path:
