@@ -232,34 +232,38 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
 
         async def reader():
             messages = _decoded(requests, malformed).__aiter__()
+            loop = asyncio.get_running_loop()
             try:
-                while True:
-                    # A stream that sends nothing for the session idle TTL ends: it would hold its session
-                    # (and its lease, renewed while attached) forever.
-                    try:
-                        req = await asyncio.wait_for(messages.__anext__(), idle_s)
-                    except StopAsyncIteration:
-                        break
-                    except asyncio.TimeoutError:
-                        idle.append(StreamIdle(f"no message on this stream for {idle_s:g} s: the session idle timeout "
-                                               f"(session_idle_ttl_s) closed it; resume with session_id={att.session_id}"))
-                        break
-                    if self.core.draining or att.lost:
-                        break
-                    await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
-                    await self.core.inflight_slot(att.principal)  # ... or its key's frames fill its quota
-                    mixed = clock.check(req.frame) if req.HasField("frame") else None
-                    if req.HasField("frame") and mixed is None:
-                        left = context.time_remaining()
-                        fut = self.core.submit(att, frame_from(req.frame), left)
-                    elif mixed is not None:
-                        fut = asyncio.get_running_loop().create_future()
-                        fut.set_result(FrameOut(att.session_id, req.frame.sequence, 0.0, error=mixed))
-                    else:
-                        fut = asyncio.get_running_loop().create_future()
-                        fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
-                            ["only the first message of a stream may be `open`"], subject="stream")))
-                    pending.put_nowait(fut)
+                # A stream that sends nothing for the session idle TTL ends: it would hold its session (and its
+                # lease, renewed while attached) forever. One timer per stream, pushed back for each message and
+                # off while the pipeline pushes back (wait_for would start a task for every message).
+                async with asyncio.timeout(None) as deadline:
+                    while True:
+                        deadline.reschedule(loop.time() + idle_s)
+                        try:
+                            req = await messages.__anext__()
+                        except StopAsyncIteration:
+                            break
+                        deadline.reschedule(None)
+                        if self.core.draining or att.lost:
+                            break
+                        await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
+                        await self.core.inflight_slot(att.principal)  # ... or its key's frames fill its quota
+                        mixed = clock.check(req.frame) if req.HasField("frame") else None
+                        if req.HasField("frame") and mixed is None:
+                            left = context.time_remaining()
+                            fut = self.core.submit(att, frame_from(req.frame), left)
+                        elif mixed is not None:
+                            fut = loop.create_future()
+                            fut.set_result(FrameOut(att.session_id, req.frame.sequence, 0.0, error=mixed))
+                        else:
+                            fut = loop.create_future()
+                            fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
+                                ["only the first message of a stream may be `open`"], subject="stream")))
+                        pending.put_nowait(fut)
+            except TimeoutError:
+                idle.append(StreamIdle(f"no message on this stream for {idle_s:g} s: the session idle timeout "
+                                       f"(session_idle_ttl_s) closed it; resume with session_id={att.session_id}"))
             finally:
                 pending.put_nowait(stop)
 
