@@ -231,7 +231,9 @@ def test_an_interrupted_search_resumes_its_trials_from_their_checkpoints(world, 
     assert [r["status"] for r in trial_rows(out)] == ["completed", "completed"]
     assert (out / "best.json").is_file()
 
-    # a finished search folder is not overwritten, and --resume wants a search to resume
+    # a finished search folder is not overwritten, --resume wants a search to resume, with the same protocol
+    changed = run([*args[:-2], "--resume", "--seeds", 3], ok=False)
+    assert changed.returncode == 2 and "seeds differ" in changed.stderr
     assert "already holds a search" in run(args, ok=False).stderr
     missing = run([*tune_args(root, drives, space, tmp_path / "none", 2, 2), "--resume"], ok=False)
     assert missing.returncode == 2 and "holds no search to resume" in missing.stderr

@@ -88,6 +88,22 @@ def held_out_drives(settings: SearchSettings) -> tuple[str, ...]:
     return tuple(dict.fromkeys([*settings.test_drives, *[n for n in val_names if n in names]]))
 
 
+# What a resumed search must share with the search it goes on with (the rest: budgets, display, CPUs).
+FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "subsample", "cell_m",
+                   "subsample_seed", "max_epochs", "eval_every", "stream_interval_s", "threads_per_trial")
+
+
+def _check_resumed_settings(settings: SearchSettings, saved_path: Path) -> None:
+    if not saved_path.is_file():
+        return
+    saved = json.loads(saved_path.read_text())
+    now = json.loads(json.dumps(asdict(settings)))  # tuples as lists, as they were saved
+    changed = [name for name in FIXED_ON_RESUME if name in saved and saved[name] != now[name]]
+    if changed:
+        raise SearchError(f"--resume: {', '.join(changed)} differ from the search in {saved_path.parent} "
+                          f"({', '.join(f'{n}={saved[n]!r}' for n in changed)}); resume with the same values")
+
+
 def run_search(settings: SearchSettings):
     """Run (or resume) the search; returns Ray Tune's ResultGrid. strm.tuning.report writes the outputs."""
     import ray
@@ -112,6 +128,8 @@ def run_search(settings: SearchSettings):
     if not settings.resume and experiment.exists():
         raise SearchError(f"{experiment} already holds a search: --resume to go on, or another --out")
     out.mkdir(parents=True, exist_ok=True)
+    if settings.resume:
+        _check_resumed_settings(settings, out / "settings.json")
     space = load_space(settings.space_path)
     (out / "space.json").write_text(json.dumps(space._asdict(), indent=1, default=list))
     held = held_out_drives(settings)
