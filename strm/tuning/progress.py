@@ -26,7 +26,10 @@ class TrialTable(Callback):
         return {**self.__dict__, "live": None}
 
     def setup(self, **info) -> None:
-        self.live = Live(self._table([]), console=Console(stderr=True), refresh_per_second=2, transient=False)
+        console = Console(stderr=True)
+        if not console.is_terminal:  # a log file: the whole table, not one cut to 80 columns
+            console = Console(stderr=True, width=240)
+        self.live = Live(self._table([]), console=console, refresh_per_second=2, transient=False)
         self.live.start()
 
     def _refresh(self, trials) -> None:
