@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.tuning.space import SearchSpace, load_space, to_ray
+from strm.tuning.space import load_space, to_ray
 from strm.tuning.trial import TrialSettings, run_trial
 
 EXPERIMENT = "search"  # TUNE_DIR/search: Ray Tune's experiment (trials, checkpoints, searcher state)
