@@ -27,8 +27,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, cache_input_names, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
-                           sha256_file, write_manifest)
+from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
+                           cache_input_names, sha256_file, write_manifest)
 from strm.model import STRM
 
 OPSET = 17

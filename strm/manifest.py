@@ -19,13 +19,13 @@ MANIFEST_NAME = "manifest.json"
 GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decoder.onnx"}
 # head_mode "slots": the head split for streaming (slots -> cache once per interval; newest + cache per frame)
 STEP_GRAPH_FILES = {"prefix": "prefix.onnx", "step": "step.onnx"}
+SCHEMA_VERSION = 1
+_SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
 
 def cache_input_names(entries: int) -> list[str]:
     """step.onnx's inputs after mu and offset: one per entry of the prefix's cache (its axis 0)."""
     return [f"cache_{i}" for i in range(entries)]
-SCHEMA_VERSION = 1
-_SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
 
 class BBox(BaseModel):
