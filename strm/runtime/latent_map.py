@@ -16,6 +16,7 @@ pipelines pair a coarse prior with retrieval for the same reason.)
 from __future__ import annotations
 
 import copy
+import math
 import zipfile
 from pathlib import Path
 from typing import NamedTuple
@@ -64,6 +65,10 @@ class LocalMetres:
 
     def to_xy(self, lat, lon) -> np.ndarray:
         """(..., 2) east, north metres."""
+        if np.ndim(lat) == 0 and np.ndim(lon) == 0:
+            # one point, once per fix: pyproj's scalar call is about 6x cheaper than its array path
+            x, y = self._to_xy.transform(float(lon), float(lat))
+            return np.array([x, y])
         x, y = self._to_xy.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
         return np.stack([x, y], axis=-1)
 
@@ -191,15 +196,20 @@ class LatentMap:
         # The answer averages the k best; the spread looks a little wider, at the frames that
         # look almost as alike, because how far apart they lie is what makes a match uncertain.
         n = min(max(k, SPREAD_MATCHES), len(candidates))
-        top = np.argpartition(-sims, n - 1)[:n] if n < len(candidates) else np.arange(len(candidates))
-        top = top[np.argsort(-sims[top], kind="stable")]  # (n,) best first
-        s = sims[top[:k]].astype(np.float64)
-        w = np.exp((s - s[0]) / self.params.temperature)
-        w /= w.sum()
-        xy = self.xy[candidates[top]]  # (n, 2)
-        centre = w @ xy[:k]
-        spread = float(np.sqrt(np.mean(np.sum((xy - centre) ** 2, axis=1))))
-        lat, lon = self.local.to_latlon(centre)
+        if n < len(candidates):
+            top = np.argpartition(-sims, n - 1)[:n]
+            top = top[np.argsort(-sims[top], kind="stable")]  # (n,) best first
+        else:
+            top = np.argsort(-sims, kind="stable")
+        # At most SPREAD_MATCHES points: Python floats beat a dozen numpy calls on (8, 2) arrays.
+        s = sims[top[:k]].tolist()
+        w = [math.exp((v - s[0]) / self.params.temperature) for v in s]
+        total = math.fsum(w)
+        points = self.xy[candidates[top]].tolist()  # n [x, y], best first
+        cx = math.fsum(wi * p[0] for wi, p in zip(w, points)) / total
+        cy = math.fsum(wi * p[1] for wi, p in zip(w, points)) / total
+        spread = math.sqrt(math.fsum((x - cx) ** 2 + (y - cy) ** 2 for x, y in points) / len(points))
+        lat, lon = self.local.to_latlon((cx, cy))
         return MapMatch(lat, lon, spread, float(s[0]), len(candidates))
 
     # -- the file in a bundle
@@ -259,15 +269,20 @@ class GridIndex:
         centre = np.asarray(centre, np.float64).reshape(-1)
         if centre.shape != (2,) or not np.isfinite(radius_m) or not np.isfinite(centre).all():
             return None
-        lo = np.maximum(np.floor((centre - radius_m) / self.cell_m).astype(np.int64) - self.lo, 0)
-        hi = np.minimum(np.floor((centre + radius_m) / self.cell_m).astype(np.int64) - self.lo, self.shape - 1)
-        if (hi < lo).any():
+        # Once per fix over a handful of cells: plain Python arithmetic, then one searchsorted,
+        # cost a fraction of the same on 2-element arrays.
+        (cx, cy), r, c = centre.tolist(), float(radius_m), self.cell_m
+        (lo_x, lo_y), (n_x, n_y) = self.lo.tolist(), self.shape.tolist()
+        x0, x1 = max(math.floor((cx - r) / c) - lo_x, 0), min(math.floor((cx + r) / c) - lo_x, n_x - 1)
+        y0, y1 = max(math.floor((cy - r) / c) - lo_y, 0), min(math.floor((cy + r) / c) - lo_y, n_y - 1)
+        if x1 < x0 or y1 < y0:
             return np.zeros(0, np.int64)
-        if (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * 4 > self.shape[0] * self.shape[1]:
+        if (x1 - x0 + 1) * (y1 - y0 + 1) * 4 > n_x * n_y:
             return None  # most of the map: a plain scan is as cheap
-        columns = np.arange(lo[0], hi[0] + 1) * self.shape[1]
-        starts = np.searchsorted(self.keys, columns + lo[1], side="left")
-        ends = np.searchsorted(self.keys, columns + hi[1], side="right")
-        if not len(starts) or (ends - starts).sum() == 0:
+        columns = np.arange(x0, x1 + 1) * n_y
+        bounds = np.searchsorted(self.keys, np.concatenate([columns + y0, columns + y1 + 1])).tolist()
+        starts, ends = bounds[:len(columns)], bounds[len(columns):]
+        parts = [self.order[a:b] for a, b in zip(starts, ends) if b > a]
+        if not parts:
             return np.zeros(0, np.int64)
-        return np.sort(np.concatenate([self.order[a:b] for a, b in zip(starts, ends)]))
+        return np.sort(parts[0] if len(parts) == 1 else np.concatenate(parts))
