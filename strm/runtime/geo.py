@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from pyproj import Geod
@@ -28,6 +29,9 @@ class CoordinateFrame:
 
     def normalise(self, lat, lon) -> np.ndarray:
         """(lat, lon) arrays -> (..., 2) in [0, 1] inside the box."""
+        if np.ndim(lat) == 0 and np.ndim(lon) == 0:  # one fix: plain floats, a third of the array path's cost
+            return np.array([(float(lat) - self.min_lat) / (self.max_lat - self.min_lat),
+                             (float(lon) - self.min_lon) / (self.max_lon - self.min_lon)])
         lat = np.asarray(lat, dtype=np.float64)
         lon = np.asarray(lon, dtype=np.float64)
         return np.stack(
@@ -41,7 +45,7 @@ class CoordinateFrame:
         lon = self.min_lon + norm[..., 1] * (self.max_lon - self.min_lon)
         return lat, lon
 
-    @property
+    @cached_property  # read for every fix's radius
     def span_m(self) -> tuple[float, float]:
         """Ground size (north-south, east-west) of the box in metres, through its centre."""
         mid_lat = (self.min_lat + self.max_lat) / 2
