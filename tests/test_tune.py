@@ -102,6 +102,56 @@ def test_a_configuration_file_trains_with_the_command_lines_flags_winning(tmp_pa
             TrainConfig.from_file(path, dataset="d.h5", out="run")
 
 
+# ----------------------------------------------------------------------------- why a trial did not finish
+
+
+def test_asha_records_the_trials_it_stops_and_decides_as_plain_asha(tmp_path):
+    from ray.tune.experiment import Trial
+    from ray.tune.schedulers import ASHAScheduler
+
+    from strm.tuning.scheduler import RecordingASHA, read_stopped
+
+    kwargs = dict(metric="val_loss", mode="min", time_attr="training_iteration", grace_period=1, max_t=9,
+                  reduction_factor=3)
+    recording, plain = RecordingASHA(tmp_path / "stopped.json", **kwargs), ASHAScheduler(**kwargs)
+    reports = [(0, 1, 0.30), (1, 1, 0.20), (2, 1, 0.90), (0, 2, 0.25), (3, 1, 0.95), (1, 3, 0.10), (0, 3, 0.50)]
+    decisions = {}
+    for name, scheduler in (("recording", recording), ("plain", plain)):
+        trials = [Trial("__fake", trial_id=f"t{i}", stub=True) for i in range(4)]
+        for trial in trials:
+            scheduler.on_trial_add(None, trial)
+        decisions[name] = [scheduler.on_trial_result(None, trials[i], {"training_iteration": it, "val_loss": loss})
+                           for i, it, loss in reports]
+    assert decisions["recording"] == decisions["plain"]
+    stopped = {f"t{reports[k][0]}": reports[k][1] for k, d in enumerate(decisions["plain"]) if d == "STOP"}
+    assert stopped and read_stopped(tmp_path / "stopped.json") == stopped
+    assert read_stopped(tmp_path / "none.json") == {}
+
+
+def test_the_report_tells_a_trial_asha_stopped_from_one_the_budget_cut(tmp_path):
+    import pandas as pd
+    from ray.tune import Result
+
+    from strm.tuning.report import rows_from_results
+
+    def result(trial_id, finished, error=None):
+        metrics = {"trial_id": trial_id, "trial_finished": finished, "median_m": 3.0, "timestamp": 10.0}
+        frame = pd.DataFrame([{**metrics, "time_this_iter_s": 1.0}])
+        return Result(metrics=metrics, checkpoint=None, error=error, path=str(tmp_path / trial_id),
+                      metrics_dataframe=frame)
+
+    # a trial the budget cut before its first report has no metrics: its configuration is the one Ray wrote
+    never = tmp_path / "run_trial_e"
+    never.mkdir()
+    (never / "params.json").write_text(json.dumps({"lr": 0.002, "n_head": 4}))
+    results = [result("a", True), result("b", False), result("c", False), result("d", False, RuntimeError("boom")),
+               Result(metrics={}, checkpoint=None, error=None, path=str(never))]
+    rows = rows_from_results(results, "median_m", asha_stopped={"b": 3})
+    assert {r.trial_id: r.status for r in rows} == {"a": "completed", "b": "stopped by ASHA", "c": "cut by the budget",
+                                                    "d": "error", "run_trial_e": "cut by the budget"}
+    assert rows[-1].params == {"lr": 0.002, "n_head": 4}
+
+
 # ----------------------------------------------------------------------------- searches on a local Ray
 
 

@@ -15,7 +15,7 @@ from strm.tuning.space import SearchSpace, best_config_document
 
 class TrialRow(NamedTuple):
     trial_id: str
-    status: str  # "completed", "stopped early" (ASHA or the budget) or "error"
+    status: str  # "completed", "stopped by ASHA", "cut by the budget" or "error"
     params: dict
     metrics: dict  # the last report: mean and spread over the seeds
     history: list[tuple[float, float]]  # (seconds since the search began, objective) per report
@@ -23,7 +23,13 @@ class TrialRow(NamedTuple):
     path: str
 
 
-def rows_from_results(results, metric: str) -> list[TrialRow]:
+STOPPED = ("stopped by ASHA", "cut by the budget")  # a trial that did not finish, and why
+
+
+def rows_from_results(results, metric: str, asha_stopped: dict[str, int] | None = None) -> list[TrialRow]:
+    """One row per trial. `asha_stopped`: the trials the scheduler stopped (strm.tuning.scheduler's
+    record); any other unfinished trial was cut by the search's time budget (or a stop by hand)."""
+    asha_stopped = asha_stopped or {}
     rows = []
     starts = []
     for result in results:
@@ -38,17 +44,23 @@ def rows_from_results(results, metric: str) -> list[TrialRow]:
         history = []
         if frame is not None and len(frame) and metric in frame:
             history = [(float(t) - t0, float(v)) for t, v in zip(frame["timestamp"], frame[metric])]
+        trial_id = metrics.get("trial_id") or Path(str(result.path)).name
         if result.error is not None:
             status = "error"
         elif metrics.get("trial_finished"):
             status = "completed"
         else:
-            status = "stopped early"
+            status = STOPPED[0] if str(trial_id) in asha_stopped else STOPPED[1]
         error = "" if result.error is None else str(result.error).strip().splitlines()[-1][:300]
-        trial_id = metrics.get("trial_id") or Path(str(result.path)).name
-        rows.append(TrialRow(str(trial_id), status, dict(result.config or {}), metrics, history, error,
-                             str(result.path)))
+        rows.append(TrialRow(str(trial_id), status, dict(result.config or _params_file(result.path)), metrics, history,
+                             error, str(result.path)))
     return rows
+
+
+def _params_file(trial_dir) -> dict:
+    """The configuration Ray wrote when the trial started: all there is of a trial that never reported."""
+    path = Path(str(trial_dir)) / "params.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def best_row(rows: list[TrialRow], metric: str) -> TrialRow | None:
@@ -129,7 +141,7 @@ def _plots(out: Path, rows: list[TrialRow], names: list[str], metric: str) -> li
         nrows = math.ceil(len(names) / cols)
         fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 3 * nrows), squeeze=False)
         for ax, name in zip(axes.ravel(), names):
-            for status, marker in (("completed", "o"), ("stopped early", "x")):
+            for status, marker in (("completed", "o"), (STOPPED[0], "x"), (STOPPED[1], "+")):
                 pts = [r for r in scored if r.status == status]
                 values = [r.params.get(name) for r in pts]
                 x = values if all(isinstance(v, (int, float)) for v in values) else [str(v) for v in values]
@@ -179,8 +191,9 @@ def _report(out: Path, rows, best, table: str, plots: list[str], metric: str, su
         f"{100 * subsample['fraction']:.0f} %), stratified by drive and {subsample['cell_m']:g} m cell, seed "
         f"{subsample['seed']}; held out of every trial: {', '.join(subsample['held_out_drives']) or 'none'} "
         "(`subsample.json` lists the frames).", "",
-        f"Trials: {len(rows)}, completed {sum(r.status == 'completed' for r in rows)}, stopped early "
-        f"{sum(r.status == 'stopped early' for r in rows)}, failed {sum(r.status == 'error' for r in rows)}.", "",
+        f"Trials: {len(rows)}, completed {sum(r.status == 'completed' for r in rows)}, stopped by ASHA "
+        f"{sum(r.status == STOPPED[0] for r in rows)}, cut by the budget {sum(r.status == STOPPED[1] for r in rows)}, "
+        f"failed {sum(r.status == 'error' for r in rows)}.", "",
     ]
     if best is not None:
         lines += [f"**Best:** trial {best.trial_id}: {metric} {_fmt(best.metrics[metric], best.metrics.get(metric + '_std'))}"

@@ -108,11 +108,11 @@ def run_search(settings: SearchSettings):
     """Run (or resume) the search; returns Ray Tune's ResultGrid. strm.tuning.report writes the outputs."""
     import ray
     from ray import tune
-    from ray.tune.schedulers import ASHAScheduler
     from ray.tune.search import ConcurrencyLimiter
     from ray.tune.search.optuna import OptunaSearch
 
     from strm.train import PRESETS
+    from strm.tuning.scheduler import STOPPED_FILE, RecordingASHA
 
     if settings.metric not in MODES:
         raise SearchError(f"--metric must be one of {sorted(MODES)}, got {settings.metric!r}")
@@ -174,7 +174,7 @@ def run_search(settings: SearchSettings):
             OptunaSearch(metric=settings.metric, mode=MODES[settings.metric],
                          points_to_evaluate=list(space.initial) or None, seed=settings.search_seed),
             max_concurrent=concurrent)
-        scheduler = ASHAScheduler(metric="val_loss", mode="min", time_attr="training_iteration",
+        scheduler = RecordingASHA(out / STOPPED_FILE, metric="val_loss", mode="min", time_attr="training_iteration",
                                   grace_period=min(settings.grace_epochs, max_epochs), max_t=max_epochs,
                                   reduction_factor=3)
         tune_config = tune.TuneConfig(search_alg=searcher, scheduler=scheduler, num_samples=settings.samples,

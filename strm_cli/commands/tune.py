@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -45,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from strm.tuning.report import rows_from_results, write_outputs
+    from strm.tuning.scheduler import STOPPED_FILE, read_stopped
     from strm.tuning.search import SearchError, SearchSettings, run_search
     from strm.tuning.space import SearchSpaceError
 
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from dataclasses import asdict
 
-    rows = rows_from_results(results, settings.metric)
+    rows = rows_from_results(results, settings.metric, read_stopped(Path(args.out) / STOPPED_FILE))
     summary = write_outputs(args.out, rows, space, settings.metric, subsample, asdict(settings))
     for row in rows:
         if row.status == "error":
