@@ -223,7 +223,7 @@ def export_bundle(
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1,
                       latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
                       tracker: bool | None = None, region_dir: str | Path | None = None,
-                      map_refine: bool | None = None) -> tuple[Path, STRM]:
+                      map_refine: bool | None = None, calibrate: bool = True) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -232,7 +232,9 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     `map_refine`, or with None when that beats the head there. With `tracker` the bundle also gets the
     region's image as a ground map and the tracker over it (strm.tracker_builder); with None,
     whenever the dataset has a camera model and the tracker beats the fixes before it on the
-    validation drive. Returns (bundle_dir, model)."""
+    validation drive. Without `calibrate` nothing is fitted or chosen on the validation drive: the map
+    (by mu, unless `descriptor` says otherwise) and the tracker (with None, whenever the dataset has a
+    camera model) keep their default settings. Returns (bundle_dir, model)."""
     from strm.checkpoint import load_checkpoint
 
     model, extra = load_checkpoint(checkpoint)
@@ -254,7 +256,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             from strm.map_builder import add_latent_map, validation_drives
 
             with DriveDataset(data_path) as data:
-                calibration = validation_drives(data, extra)
+                calibration = validation_drives(data, extra) if calibrate else []
                 has_camera = data.info.camera is not None
             add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine)
             if tracker or (tracker is None and has_camera):

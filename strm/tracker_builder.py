@@ -45,8 +45,8 @@ def build_ground_map(region_dir: str | Path, res_m: float = GROUND_MAP_RES_M) ->
     lat0, lon0 = (box.min_lat + box.max_lat) / 2, (box.min_lon + box.max_lon) / 2
     local = CRS.from_proj4(f"+proj=aeqd +lat_0={lat0} +lon_0={lon0} +datum=WGS84 +units=m")
     src_crs = CRS.from_wkt(base.crs.to_wkt())
-    left, bottom = base.transform * (0, base.height)
-    right, top = base.transform * (base.width, 0)
+    left, bottom = base.transform @ (0, base.height)
+    right, top = base.transform @ (base.width, 0)
     x0, y_min, x_max, y0 = rasterio.warp.transform_bounds(src_crs, local, min(left, right), min(bottom, top),
                                                           max(left, right), max(bottom, top))
     width, height = int(np.ceil((x_max - x0) / res_m)), int(np.ceil((y0 - y_min) / res_m))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -228,6 +229,32 @@ def test_a_tiny_search_reports_every_configuration_survives_a_failing_one_and_it
     trained = json.loads((tmp_path / "run" / "config.json").read_text())
     assert trained["model"]["n_head"] == best["model"]["n_head"] and trained["model"]["d_model"] == 32
     assert trained["train"]["lr"] == pytest.approx(best["train"]["lr"])
+    assert "the served fix" in (out / "report.md").read_text()
+
+
+def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_calibration(world, tmp_path):
+    from strm.data.dataset import DriveDataset
+    from strm.tuning.trial import score_checkpoint
+
+    root, drives, _ = world
+    run(["train", root / "ds.h5", "--preset", "smoke", "--stride", 4, "--epochs", 1, "--test-drives", drives[-1].name,
+         "--out", tmp_path / "run"])
+    checkpoint = tmp_path / "run" / "best.safetensors"
+    scores = {kind: score_checkpoint(checkpoint, tmp_path / kind, [drives[-1]], 1.0, 20.0, 1, kind, str(root / "ds.h5"))
+              for kind in ("served", "head")}
+    served = json.loads((tmp_path / "served" / "manifest.json").read_text())
+    with DriveDataset(root / "ds.h5") as data:
+        # every training frame is mapped, none of the drive that scores the trial
+        assert served["latent_map"]["frames"] == int(np.sum(data.drive != data.drives.index(drives[-1].name)))
+    assert served["latent_map"]["descriptor"] == "mu" and served["latent_map"]["radius_scale"] == 1.0
+    assert not served["latent_map"]["calibration"].get("drives"), "nothing may be fitted on the scoring drive"
+    assert served["tracker"] is not None and not served["tracker"].get("calibration")
+    head = json.loads((tmp_path / "head" / "manifest.json").read_text())
+    assert head.get("latent_map") is None and head.get("tracker") is None
+    for score in scores.values():
+        assert score["fixes"] > 100 and math.isfinite(score["median_m"]) and 0 <= score["auc"] <= 1
+    # the tracker over the map is what is served, and on this world it beats the one-epoch head alone
+    assert scores["served"]["median_m"] < scores["head"]["median_m"]
 
 
 def _results(out: Path) -> dict[str, list[dict]]:
@@ -246,7 +273,7 @@ def test_an_interrupted_search_resumes_its_trials_from_their_checkpoints(world, 
                      "  n_head: {choice: [2, 4]}\n  d_model: 32\n"
                      "initial:\n  - {lr: 2.0e-3, n_head: 4}\n  - {lr: 3.0e-3, n_head: 2}\n")
     out = tmp_path / "tune"
-    args = [*tune_args(root, drives, space, out, samples=2, epochs=4), "--max-concurrent", 1]
+    args = [*tune_args(root, drives, space, out, samples=2, epochs=4), "--score", "head", "--max-concurrent", 1]
     proc = subprocess.Popen([*STRM, *map(str, args)], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 300

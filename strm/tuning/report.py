@@ -178,13 +178,20 @@ def _plots(out: Path, rows: list[TrialRow], names: list[str], metric: str) -> li
     return written
 
 
+def _scored(settings: dict) -> str:
+    if settings.get("score", "served") == "head":
+        return "the head's own fix: head-only bundles"
+    return ("the served fix: each seed's bundle with the latent map of the training frames outside the held-out "
+            "drives, and the tracker where the dataset has a camera, at default settings")
+
+
 def _report(out: Path, rows, best, table: str, plots: list[str], metric: str, subsample: dict, settings: dict) -> None:
     kept, total = subsample["kept_frames"], subsample["training_frames"]
     lines = [
         "# strm tune report", "",
         f"Dataset `{settings['dataset']}`; configurations scored on the validation drives "
         f"{', '.join(Path(d).name for d in settings['val_drive_dirs'])} streamed through strm.runtime "
-        f"(head-only bundles, one frame every {settings['stream_interval_s']} s). Objective: **{metric}** "
+        f"({_scored(settings)}, one frame every {settings['stream_interval_s']} s). Objective: **{metric}** "
         f"({MODES[metric]}), the mean over {settings['seeds']} seeds per configuration (± their standard deviation).",
         "",
         f"Subsample: {kept} of {total} training frames ({100 * kept / max(total, 1):.1f} %, asked "

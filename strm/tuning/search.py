@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from strm.tuning.space import load_space, to_ray
-from strm.tuning.trial import TrialSettings, run_trial
+from strm.tuning.trial import SCORES, TrialSettings, run_trial
 
 EXPERIMENT = "search"  # TUNE_DIR/search: Ray Tune's experiment (trials, checkpoints, searcher state)
 MODES = {"median_m": "min", "auc": "max"}
@@ -31,6 +31,7 @@ class SearchSettings:
     samples: int = 20  # configurations
     seeds: int = 5  # per configuration
     metric: str = "median_m"  # or "auc"
+    score: str = "served"  # or "head" (strm.tuning.trial.SCORES)
     subsample: float = 0.1
     cell_m: float = 50.0
     subsample_seed: int = 0
@@ -89,8 +90,8 @@ def held_out_drives(settings: SearchSettings) -> tuple[str, ...]:
 
 
 # What a resumed search must share with the search it goes on with (the rest: budgets, display, CPUs).
-FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "subsample", "cell_m",
-                   "subsample_seed", "max_epochs", "eval_every", "stream_interval_s", "threads_per_trial")
+FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "score", "subsample",
+                   "cell_m", "subsample_seed", "max_epochs", "eval_every", "stream_interval_s", "threads_per_trial")
 
 
 def _check_resumed_settings(settings: SearchSettings, saved_path: Path) -> None:
@@ -116,6 +117,8 @@ def run_search(settings: SearchSettings):
 
     if settings.metric not in MODES:
         raise SearchError(f"--metric must be one of {sorted(MODES)}, got {settings.metric!r}")
+    if settings.score not in SCORES:
+        raise SearchError(f"--score must be one of {list(SCORES)}, got {settings.score!r}")
     if not settings.val_drive_dirs:
         raise SearchError("a search scores configurations on validation drives: give --val-drives")
     for d in settings.val_drive_dirs:
@@ -142,7 +145,7 @@ def run_search(settings: SearchSettings):
         val_drive_dirs=tuple(str(Path(d).resolve()) for d in settings.val_drive_dirs), held_out=held,
         anchors=tuple(subsample["anchors"]) if settings.subsample < 1 else None,
         threads=settings.threads_per_trial, eval_every=settings.eval_every, max_epochs=settings.max_epochs,
-        trial_minutes=settings.trial_minutes, stream_interval_s=settings.stream_interval_s)
+        trial_minutes=settings.trial_minutes, stream_interval_s=settings.stream_interval_s, score=settings.score)
     # Every trial checkpoints each epoch, by design (num_to_keep=1): Ray's warning about it is noise here.
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     if not ray.is_initialized():

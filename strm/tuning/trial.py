@@ -19,6 +19,9 @@ from strm.tuning.space import SearchSpace, trial_config
 
 # The metrics every report carries; the objective is median_m or auc, ASHA watches val_loss.
 METRICS = ("val_loss", "median_m", "auc")
+# What a configuration is scored by: the fix the service serves (the head, refined and tracked over the
+# latent map of the training frames), or the head's own fix.
+SCORES = ("served", "head")
 TRIAL_STATE = "trial.json"
 
 
@@ -37,18 +40,29 @@ class TrialSettings:
     trial_minutes: float | None = None
     stream_interval_s: float = 1.0
     t_max_m: float = 20.0
+    score: str = "served"
 
 
 def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, stream_interval_s: float,
-                     t_max_m: float, threads: int) -> dict:
-    """Export the checkpoint as a head-only bundle and stream the validation drives through strm.runtime:
-    the median error and the LPC AUC over their pooled fixes."""
+                     t_max_m: float, threads: int, score: str = "served", dataset: str | None = None) -> dict:
+    """Export the checkpoint and stream the validation drives through strm.runtime: the median error and
+    the LPC AUC over their pooled fixes.
+
+    `score` "served" exports what `strm export` would, less its calibration: the latent map of the
+    dataset's frames outside the held-out drives, and the tracker when the dataset has a camera, all at
+    their default settings (nothing is fitted on the drives that score the trial). "head" exports the
+    head alone."""
     from strm.evaluate import environment_diagonal_m, pooled, stream_drive, summarise
     from strm.export import export_checkpoint
     from strm.runtime import Runtime
 
+    if score not in SCORES:
+        raise ValueError(f"score must be one of {SCORES}, got {score!r}")
     shutil.rmtree(bundle_dir, ignore_errors=True)
-    export_checkpoint(checkpoint, bundle_dir, name="tune", latent_map=False, tracker=False)
+    if score == "served":
+        export_checkpoint(checkpoint, bundle_dir, name="tune", dataset=dataset, descriptor="mu", calibrate=False)
+    else:
+        export_checkpoint(checkpoint, bundle_dir, name="tune", latent_map=False, tracker=False)
     runtime = Runtime(bundle_dir, intra_op_threads=threads)
     results = [stream_drive(runtime, drive, stream_interval_s=stream_interval_s, n_samples=0) for drive in drives]
     summary = summarise(pooled(results), environment_diagonal_m(results), t_max_m)
@@ -109,7 +123,8 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
                     if finished or state["scored_epoch"].get(str(seed)) != best_epoch:
                         state["scores"][str(seed)] = score_checkpoint(
                             trainer.out_dir / "best.safetensors", work / f"bundle-{seed}", drives,
-                            settings.stream_interval_s, settings.t_max_m, settings.threads)
+                            settings.stream_interval_s, settings.t_max_m, settings.threads,
+                            settings.score, settings.dataset)
                         state["scored_epoch"][str(seed)] = best_epoch
             state["wall_s"] = time.perf_counter() - started
             metrics = _metrics(trainers, state, epoch, finished)
