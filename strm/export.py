@@ -69,7 +69,7 @@ class _Step(nn.Module):
 
     def forward(self, mu: torch.Tensor, offset: torch.Tensor, *cache: torch.Tensor):
         out = self.model.head.step(mu, offset, cache)
-        return out.coords[:, 0], out.coord_logvar[:, 0], out.latent[:, 0]
+        return out.coords, out.coord_logvar, out.latent
 
 
 class _Decoder(nn.Module):

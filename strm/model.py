@@ -130,29 +130,32 @@ class CausalSelfAttention(nn.Module):
     def __init__(self, cfg: STRMConfig):
         super().__init__()
         self.n_head = cfg.n_head
+        self.d_model = cfg.d_model
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.dropout = cfg.dropout
 
-    def forward(self, x: torch.Tensor, past: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, L, C); past (keys, values), each (B, h, S, C/h): those of S earlier tokens, which one new
-        token follows. Returns the output (B, L, C) and the keys and values (2, B, h, L, C/h) of the L
-        tokens; with `past`, `past` itself (a step adds nothing to the cache)."""
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, L, C) -> the output (B, L, C) and the keys and values (2, B, h, L, C/h) of the L tokens."""
         B, L, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)  # 3 x (B, L, C)
         q, k, v = (t.view(B, L, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, h, L, C/h)
-        drop = self.dropout if self.training else 0.0
-        if past is None:
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=drop)  # (B, h, L, C/h)
-            return self.proj(y.transpose(1, 2).reshape(B, L, C)), torch.stack([k, v])
-        # One new token (L == 1) after the S cached ones: it sees them all, so no mask. The scores over
-        # the cache and over itself are taken apart, so the cache is read in place, never copied.
-        scale = 1.0 / math.sqrt(C // self.n_head)
-        scores = torch.cat([q @ past[0].transpose(-2, -1), (q * k).sum(-1, keepdim=True)], dim=-1) * scale
-        # scores (B, h, 1, S+1): the cached tokens, then the new one
-        w = torch.softmax(scores, dim=-1)
-        y = w[..., :-1] @ past[1] + w[..., -1:] * v  # (B, h, 1, C/h)
-        return self.proj(y.transpose(1, 2).reshape(B, L, C)), past
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(y.transpose(1, 2).reshape(B, L, C)), torch.stack([k, v])  # y (B, h, L, C/h)
+
+    def step(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """One new token x (B, C) after S cached ones, whose keys and values are (B, h, S, C/h) each -> its
+        output (B, C). It sees them all, so there is no mask.
+
+        Kept 2-D, with shapes from the config and the batch as -1: the exported step then has no shape
+        arithmetic and each linear layer is one Gemm with its bias, which is what a batch of one costs."""
+        h, c = self.n_head, self.d_model
+        q, k, v = (t.reshape(-1, h, 1, c // h) for t in self.qkv(x).split(c, dim=-1))  # 3 x (B, h, 1, C/h)
+        # The scores over the cache and over itself are taken apart, so the cache is read in place, never copied.
+        scores = torch.cat([q @ keys.transpose(-2, -1), (q * k).sum(-1, keepdim=True)], dim=-1)  # (B, h, 1, S+1)
+        w = torch.softmax(scores * (1.0 / math.sqrt(c // h)), dim=-1)
+        y = w[..., :-1] @ values + w[..., -1:] * v  # (B, h, 1, C/h)
+        return self.proj(y.reshape(-1, c))
 
 
 class Block(nn.Module):
@@ -167,10 +170,15 @@ class Block(nn.Module):
             nn.Linear(cfg.d_model, cfg.d_ff), nn.GELU(), nn.Linear(cfg.d_ff, cfg.d_model), nn.Dropout(cfg.dropout)
         )
 
-    def forward(self, x: torch.Tensor, past: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        a, kv = self.attn(self.ln_1(x), past)
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a, kv = self.attn(self.ln_1(x))
         x = x + a
         return x + self.mlp(self.ln_2(x)), kv
+
+    def step(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """One token x (B, C) after the cached ones (CausalSelfAttention.step) -> (B, C)."""
+        x = x + self.attn.step(self.ln_1(x), keys, values)
+        return x + self.mlp(self.ln_2(x))
 
 
 class HeadOutput(NamedTuple):
@@ -254,23 +262,26 @@ class SequenceHead(nn.Module):
         return torch.cat(state) if isinstance(state, tuple) else state  # LSTM: (h; c) stacked
 
     def step(self, z: torch.Tensor, offset: torch.Tensor | None, cache: torch.Tensor | Sequence[torch.Tensor]) -> HeadOutput:
-        """The newest token (B, D) after the cached slots -> its outputs (B, 1, ...): equal to the last
-        step of `forward` over slots + newest (causal attention: the slots never see the newest).
+        """The newest token (B, D) after the cached slots -> its outputs (B, ...): equal to the last step
+        of `forward` over slots + newest (causal attention: the slots never see the newest).
         `cache` is the prefix, or its entries one by one: the exported step takes each as its own
         input, so that the runtime hands them over in place and no graph op splits them."""
-        z = z.unsqueeze(1)  # (B, 1, D)
-        offset = None if offset is None else offset.reshape(-1, 1)
         if self.rnn is None:
-            x = self.embed(z, offset, start=cache[0].shape[2])
+            x = self.in_proj(z)  # (B, d): the transformer's step stays 2-D (CausalSelfAttention.step)
+            if self.offset_proj is not None:
+                if offset is None:
+                    raise ValueError("a slots-mode head needs each token's offset from its grid time")
+                x = x + self.offset_proj(offset.reshape(-1, 1).to(x.dtype))
+            x = x + self.pos_emb[cache[0].shape[2]]  # the newest token's position: after the S cached ones
             for layer, block in enumerate(self.blocks):
-                x, _ = block(x, (cache[2 * layer], cache[2 * layer + 1]))
-        else:
-            x = self.embed(z, offset)
-            cache = cache if isinstance(cache, torch.Tensor) else torch.stack(list(cache))  # (n_state, B, d)
-            n = self.cfg.rnn_layers
-            state = (cache[:n].contiguous(), cache[n:].contiguous()) if self.cfg.rnn_cell == "lstm" else cache
-            x, _ = self.rnn(x, state)
-        return self.outputs(x)
+                x = block.step(x, cache[2 * layer], cache[2 * layer + 1])
+            return self.outputs(x)
+        x = self.embed(z.unsqueeze(1), None if offset is None else offset.reshape(-1, 1))  # (B, 1, d)
+        cache = cache if isinstance(cache, torch.Tensor) else torch.stack(list(cache))  # (n_state, B, d)
+        n = self.cfg.rnn_layers
+        state = (cache[:n].contiguous(), cache[n:].contiguous()) if self.cfg.rnn_cell == "lstm" else cache
+        x, _ = self.rnn(x, state)
+        return self.outputs(x[:, 0])
 
 
 # ----------------------------------------------------------------------------- (c) decoder
