@@ -28,7 +28,7 @@ import torch
 import torch.nn as nn
 
 from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
-                           cache_input_names, sha256_file, write_manifest)
+                           TrackerSettings, cache_input_names, serving_settings, sha256_file, write_manifest)
 from strm.model import STRM
 
 OPSET = 17
@@ -232,12 +232,19 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     `map_refine`, or with None when that beats the head there. With `tracker` the bundle also gets the
     region's image as a ground map and the tracker over it (strm.tracker_builder); with None,
     whenever the dataset has a camera model and the tracker beats the fixes before it on the
-    validation drive. Without `calibrate` nothing is fitted or chosen on the validation drive: the map
-    (by mu, unless `descriptor` says otherwise) and the tracker (with None, whenever the dataset has a
-    camera model) keep their default settings. Returns (bundle_dir, model)."""
+    validation drive. What the run's configuration fixed of the map and the tracker (its "serving"
+    settings, strm.manifest.serving_settings) is kept, and only the rest is fitted; an explicit
+    `descriptor` or `map_refine` wins over it. Without `calibrate` nothing is fitted or chosen on the
+    validation drive: the map (by mu, unless `descriptor` or the run says otherwise) and the tracker (with
+    None, whenever the dataset has a camera model) keep their settings. Returns (bundle_dir, model)."""
     from strm.checkpoint import load_checkpoint
 
     model, extra = load_checkpoint(checkpoint)
+    serving = serving_settings(extra.get("serving") or {}, f"{checkpoint}: serving")
+    fixed_map = dict(serving.get("map", {}))  # what is left once descriptor and refine are out: k, temperature, gates
+    run_descriptor, run_refine = fixed_map.pop("descriptor", "auto"), fixed_map.pop("refine", None)
+    descriptor = run_descriptor if descriptor == "auto" else descriptor
+    map_refine = run_refine if map_refine is None else map_refine
     region = extra.get("region_bbox")
     data_path = Path(dataset or extra.get("dataset") or "")
     if dataset is not None and not data_path.is_file():
@@ -258,12 +265,13 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             with DriveDataset(data_path) as data:
                 calibration = validation_drives(data, extra) if calibrate else []
                 has_camera = data.info.camera is not None
-            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine)
+            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine,
+                           fixed_map)
             if tracker or (tracker is None and has_camera):
                 from strm.tracker_builder import add_tracker
 
                 add_tracker(bundle, data_path, region_dir, extra.get("test_drives", []), calibration,
-                            force=bool(tracker))
+                            TrackerSettings(**serving.get("tracker", {})), force=bool(tracker))
         elif tracker:
             raise ValueError("the tracker draws its proposals from the latent map: it needs the training dataset")
         if out_dir.exists():

@@ -13,7 +13,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 MANIFEST_NAME = "manifest.json"
 GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decoder.onnx"}
@@ -204,6 +204,38 @@ class TrackerSettings(BaseModel):
                                                                "radius; fitted on a validation drive")
     radius_floor_m: float = Field(default=0.3, gt=0, description="the smallest unscaled radius")
     lost_radius_m: float = Field(default=25.0, gt=0, description="the radius reported while lost")
+
+
+# What a training configuration may fix of the pipeline behind the served fix (strm tune searches them
+# as tracker.NAME and map.NAME, best.json carries them under "serving", training stores them with the
+# checkpoint); strm export keeps them and fits only the rest on the validation drive.
+SERVING_FIELDS = {
+    "tracker": frozenset(TrackerSettings.model_fields) - {"radius_scale"},
+    "map": frozenset({"descriptor", "k", "temperature", "gate_factor", "min_gate_m", "refine"}),
+}
+
+
+def serving_settings(doc: object, where: str = "serving") -> dict[str, dict]:
+    """{"tracker": {...}, "map": {...}} (either may be left out), each checked against TrackerSettings and
+    MapSettings; a ValueError names the entry."""
+    if not isinstance(doc, dict) or sorted(set(doc) - set(SERVING_FIELDS)):
+        raise ValueError(f"{where}: wants an object with 'tracker' and/or 'map' objects, got {doc!r}")
+    out = {}
+    for part, model in (("tracker", TrackerSettings), ("map", MapSettings)):
+        fields = doc.get(part) or {}
+        if not isinstance(fields, dict):
+            raise ValueError(f"{where}.{part}: wants an object, got {fields!r}")
+        unknown = sorted(set(fields) - SERVING_FIELDS[part])
+        if unknown:
+            raise ValueError(f"{where}.{part}: unknown or fitted field(s) {unknown}; allowed: {sorted(SERVING_FIELDS[part])}")
+        try:
+            model(**fields)
+        except ValidationError as exc:
+            reasons = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+            raise ValueError(f"{where}.{part}: {reasons}") from None
+        if fields:
+            out[part] = dict(fields)
+    return out
 
 
 class TrackerSpec(TrackerSettings):

@@ -97,15 +97,19 @@ def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
     return geodesic_distance_m(track.true_lat, track.true_lon, nearest[:, 0], nearest[:, 1])
 
 
-def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = None) -> tuple[MapSettings, dict]:
-    """Pick k and the temperature by the median error over the calibration drives, then the
-    radius scale that puts RADIUS_QUANTILE of them within the reported radius. With `refine`
-    None the map refines fixes only if that beats the head's median there."""
+def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = None,
+              keep: Sequence[str] = ()) -> tuple[MapSettings, dict]:
+    """Pick k and the temperature (those not named in `keep`: the maps' own values) by the median error
+    over the calibration drives, then the radius scale that puts RADIUS_QUANTILE of them within the
+    reported radius. With `refine` None the map refines fixes only if that beats the head's median there."""
     head_errors = np.concatenate([geodesic_distance_m(t.true_lat, t.true_lon, t.lat, t.lon) for t, _ in tracks])
     retrieval_errors = np.concatenate([retrieval_track(t, m) for t, m in tracks])
     tried = {}
-    for k, temperature in product(K_CHOICES, TEMPERATURE_CHOICES):
-        if k == 1 and temperature != TEMPERATURE_CHOICES[0]:
+    given = tracks[0][1].params
+    k_choices = (given.k,) if "k" in keep else K_CHOICES
+    temperatures = (given.temperature,) if "temperature" in keep else TEMPERATURE_CHOICES
+    for k, temperature in product(k_choices, temperatures):
+        if k == 1 and temperature != temperatures[0]:
             continue  # one match: the temperature changes nothing
         params = tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature})
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
@@ -149,14 +153,15 @@ DESCRIPTORS = ("mu", "thumbnail")
 
 def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: Sequence[str] = (),
                    calibration_drives: Sequence[str] = (), descriptor: str = "auto",
-                   refine: bool | None = None) -> LatentMapSpec:
+                   refine: bool | None = None, fixed: dict | None = None) -> LatentMapSpec:
     """Write `latent_map.npz` into the bundle and describe it in the manifest.
 
     The map holds every frame of the dataset outside `exclude_drives` (the test drives), looked
     up by `descriptor` ("mu", "thumbnail", or "auto": whichever refines the calibration drives
     better by the AUC, mu without one), with its RTK position and heading. It refines the head's fixes when
     `refine`, or with None when that beats the head on the calibration drives (otherwise it only
-    seeds a tracker). With no calibration drive the defaults are kept, and the radius is not fitted."""
+    seeds a tracker). `fixed` MapSettings fields (k, temperature, the gates) are kept as given and never
+    fitted. With no calibration drive the defaults are kept, and the radius is not fitted."""
     bundle_dir = Path(bundle_dir)
     runtime = Runtime(bundle_dir)
     if descriptor not in DESCRIPTORS + ("auto",):
@@ -174,7 +179,7 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
         fitted = {}
         for kind in kinds:
             keys = frame_descriptors(runtime, data, mapped, kind, mu)
-            base = MapSettings(descriptor=kind)
+            base = MapSettings(**{**(fixed or {}), "descriptor": kind})
             params, report = base, {"drives": calibration}
             folds = []
             for name in calibration:
@@ -182,7 +187,7 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
                 folds.append((stream_head(runtime, data, mapped[inside], mu[inside], keys[inside]),
                               LatentMap(keys[~inside], data.lat[mapped[~inside]], data.lon[mapped[~inside]], base)))
             if folds:
-                params, found = calibrate(folds, refine)
+                params, found = calibrate(folds, refine, keep=tuple(fixed or ()))
                 report.update(found)
             elif refine is not None:
                 params = params.model_copy(update={"refine": refine})

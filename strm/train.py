@@ -27,6 +27,7 @@ from strm.progress import progress_bar
 from strm.checkpoint import load_checkpoint, save_checkpoint
 from strm.data.dataset import DriveDataset
 from strm.data.torch_dataset import make_splits
+from strm.manifest import serving_settings
 from strm.model import STRM, KLAnnealing, STRMConfig
 
 # Model sizes per preset. fpp/gmp sizes and the normalisation box come from the dataset.
@@ -81,13 +82,17 @@ class TrainConfig:
     resume: bool = False
     augment: float = 1.0  # photometric jitter strength; 0 turns it off
     model_overrides: dict = field(default_factory=dict)
+    # The latent map's and the tracker's settings this configuration fixes (strm.manifest.serving_settings):
+    # stored with the checkpoint, kept by `strm export`.
+    serving: dict = field(default_factory=dict)
     # Frame indices whose windows may train (strm.data.splits.stratified_anchors); None = every window.
     train_anchors: Sequence[int] | None = None
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, **fields) -> "TrainConfig":
-        """A configuration file (`strm tune`'s best.json: {"train": {...}, "model": {...}}) under `fields`,
-        which win; `dataset` and `out` always come from `fields`."""
+        """A configuration file (`strm tune`'s best.json: {"train": {...}, "model": {...}, and optionally
+        "serving": {"tracker": {...}, "map": {...}}}) under `fields`, which win; `dataset` and `out` always
+        come from `fields`."""
         path = Path(path)
         try:
             doc = json.loads(path.read_text())
@@ -96,7 +101,8 @@ class TrainConfig:
         if not isinstance(doc, dict) or not isinstance(doc.get("train", {}), dict) \
                 or not isinstance(doc.get("model", {}), dict):
             raise ValueError(f"{path}: wants an object with a 'train' and a 'model' object")
-        known = {f.name for f in dataclasses.fields(cls)} - {"dataset", "out", "train_anchors", "model_overrides"}
+        known = {f.name for f in dataclasses.fields(cls)} - {"dataset", "out", "train_anchors", "model_overrides",
+                                                            "serving"}
         train_fields = doc.get("train", {})
         unknown = sorted(set(train_fields) - known)
         if unknown:
@@ -110,6 +116,8 @@ class TrainConfig:
         if "test_drives" in merged:
             merged["test_drives"] = tuple(merged["test_drives"])
         merged["model_overrides"] = {**model_fields, **fields.get("model_overrides", {})}
+        if "serving" not in fields:
+            merged["serving"] = serving_settings(doc.get("serving", {}), f"{path}: serving")
         return cls(**merged)
 
     def resolved(self) -> "TrainConfig":
@@ -348,6 +356,8 @@ class Trainer:
             "preset": cfg.preset,
             "seed": cfg.seed,
         }
+        if cfg.serving:
+            self.extra["serving"] = serving_settings(cfg.serving)
         if d.main:
             train_fields = {k: v for k, v in asdict(cfg).items() if k != "train_anchors"}
             (out_dir / "config.json").write_text(json.dumps(

@@ -44,7 +44,18 @@ def test_the_space_names_fields_and_kinds_and_says_which_entry_is_wrong():
     assert [p.kind for p in space.params] == ["loguniform", "randint", "choice", "fixed"]
     cfg = trial_config(space, {"lr": 2e-3, "n_layer": 3, "window_mode": "slots", "d_model": 64}, dataset="d", out="o")
     assert (cfg.preset, cfg.lr, cfg.window_mode) == ("smoke", 2e-3, "slots")
-    assert cfg.model_overrides == {"n_layer": 3, "d_model": 64}
+    assert cfg.model_overrides == {"n_layer": 3, "d_model": 64} and cfg.serving == {}
+    # the served fix's settings: tracker.NAME and map.NAME, into the configuration's "serving"
+    served = parse_space({"params": {"tracker.particles": {"choice": [100, 200]}, "map.descriptor": "thumbnail",
+                                     "lr": 1e-3}})
+    point = {"tracker.particles": 200, "map.descriptor": "thumbnail", "lr": 1e-3}
+    assert trial_config(served, point, dataset="d", out="o").serving == {"tracker": {"particles": 200},
+                                                                          "map": {"descriptor": "thumbnail"}}
+    from strm.tuning.space import best_config_document
+
+    doc = best_config_document(served, point)
+    assert doc["serving"] == {"tracker": {"particles": 200}, "map": {"descriptor": "thumbnail"}}
+    assert "serving" not in best_config_document(space, {"lr": 2e-3})
     bad = [({"params": {"learning_rate": {"uniform": [0, 1]}}}, "params.learning_rate: not a searchable"),
            ({"params": {"lr": {"loguniform": [0, 1]}}}, "positive low end"),
            ({"params": {"lr": {"uniform": [1, 0]}}}, "low < high"),
@@ -52,10 +63,27 @@ def test_the_space_names_fields_and_kinds_and_says_which_entry_is_wrong():
            ({"params": {"n_layer": {"randint": [1.5, 3]}}}, "randint wants integers"),
            ({"params": {"lr": 1e-3}, "initial": [{"seq_len": 8}]}, "initial[0]: ['seq_len']"),
            ({"params": {"lr": 1e-3}, "base": {"preset": "huge"}}, "base.preset"),
-           ({"params": {}}, "non-empty 'params'")]
+           ({"params": {}}, "non-empty 'params'"),
+           ({"params": {"tracker.bogus": 3}}, "params.tracker.bogus: not a searchable"),
+           ({"params": {"map.file": "x.npz"}}, "params.map.file: not a searchable"),
+           ({"params": {"tracker.radius_scale": 2.0}}, "params.tracker.radius_scale: not a searchable")]
     for doc, message in bad:
         with pytest.raises(SearchSpaceError, match=message.replace("[", r"\[").replace("]", r"\]")):
             parse_space(doc, "space.yaml")
+
+
+def test_a_head_only_search_refuses_to_search_the_served_fixs_settings(tmp_path):
+    from strm.tuning.search import SearchError, SearchSettings, run_search
+
+    drive = tmp_path / "drive_009"
+    drive.mkdir()
+    space = tmp_path / "space.yaml"
+    space.write_text("params:\n  lr: {loguniform: [1.0e-3, 5.0e-3]}\n  tracker.particles: {choice: [100, 200]}\n")
+    settings = SearchSettings(dataset=str(tmp_path / "ds.h5"), out=str(tmp_path / "tune"), val_drive_dirs=(str(drive),),
+                              space_path=str(space), score="head")
+    with pytest.raises(SearchError, match=r"\['tracker.particles'\] set the served fix's latent map or tracker"):
+        run_search(settings)
+    assert not (tmp_path / "tune" / "search").exists()
 
 
 def test_the_default_space_covers_the_papers_parameters():
@@ -64,6 +92,7 @@ def test_the_default_space_covers_the_papers_parameters():
     space = load_space()
     names = {p.name for p in space.params}
     assert {"lr", "seq_len", "frame_interval_s", "latent_dim", "d_model", "n_head", "n_layer"} <= names
+    assert {"map.descriptor", "tracker.particles"} <= names  # the options added since: descriptor and filter
     assert space.initial and set(space.initial[0]) <= names
 
 
@@ -95,8 +124,16 @@ def test_a_configuration_file_trains_with_the_command_lines_flags_winning(tmp_pa
     cfg = TrainConfig.from_file(path, dataset="d.h5", out="run", lr=0.001)
     assert (cfg.preset, cfg.lr, cfg.window_mode, cfg.model_overrides) == ("smoke", 0.001, "slots",
                                                                           {"d_model": 32, "n_head": 2})
+    assert cfg.serving == {}
+    path.write_text(json.dumps({"train": {"preset": "smoke"}, "serving": {"tracker": {"particles": 300},
+                                                                       "map": {"k": 2, "descriptor": "mu"}}}))
+    assert TrainConfig.from_file(path, dataset="d.h5", out="run").serving == {"tracker": {"particles": 300},
+                                                                            "map": {"k": 2, "descriptor": "mu"}}
     for doc, message in [({"train": {"learning_rate": 1}}, "unknown training field"),
                          ({"model": {"fpp_size": [64, 64]}}, "data-given model field"),
+                         ({"serving": {"tracker": {"particles": 3}}}, "serving.tracker: particles: Input should be"),
+                         ({"serving": {"map": {"radius_scale": 2.0}}}, r"serving.map: unknown or fitted field\(s\) \['radius_scale'\]"),
+                         ({"serving": {"filter": {}}}, "wants an object with 'tracker' and/or 'map'"),
                          ([1, 2], "wants an object")]:
         path.write_text(json.dumps(doc))
         with pytest.raises(ValueError, match=message):
@@ -172,10 +209,11 @@ def world(tmp_path_factory):
         "  lr: {loguniform: [1.0e-3, 5.0e-3]}\n"
         "  n_head: {choice: [2, 4, 5]}\n"
         "  d_model: 32\n"
+        "  tracker.particles: {choice: [100, 200]}\n"
         "initial:\n"
-        "  - {lr: 2.0e-3, n_head: 4}\n"
-        "  - {lr: 2.0e-3, n_head: 5}\n"  # 32 is not divisible by 5: this trial fails
-        "  - {lr: 4.0e-3, n_head: 2}\n")
+        "  - {lr: 2.0e-3, n_head: 4, tracker.particles: 100}\n"
+        "  - {lr: 2.0e-3, n_head: 5, tracker.particles: 100}\n"  # 32 is not divisible by 5: this trial fails
+        "  - {lr: 4.0e-3, n_head: 2, tracker.particles: 200}\n")
     return root, drives, space
 
 
@@ -205,6 +243,7 @@ def test_a_tiny_search_reports_every_configuration_survives_a_failing_one_and_it
     winner = min(completed, key=lambda r: float(r["median_m"]))
     best = json.loads((out / "best.json").read_text())
     assert best["model"] == {"n_head": int(winner["n_head"]), "d_model": 32}
+    assert best["serving"] == {"tracker": {"particles": int(winner["tracker.particles"])}}
     assert best["train"]["lr"] == pytest.approx(float(winner["lr"]))
     assert best["search"]["score"] == pytest.approx(float(winner["median_m"])) and best["search"]["seeds"] == 2
     for name in ("report.md", "metric_vs_params.png", "progress.png", "subsample.json"):
@@ -229,6 +268,7 @@ def test_a_tiny_search_reports_every_configuration_survives_a_failing_one_and_it
     trained = json.loads((tmp_path / "run" / "config.json").read_text())
     assert trained["model"]["n_head"] == best["model"]["n_head"] and trained["model"]["d_model"] == 32
     assert trained["train"]["lr"] == pytest.approx(best["train"]["lr"])
+    assert trained["train"]["serving"] == best["serving"]
     assert "the served fix" in (out / "report.md").read_text()
 
 
@@ -237,7 +277,10 @@ def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_cali
     from strm.tuning.trial import score_checkpoint
 
     root, drives, _ = world
-    run(["train", root / "ds.h5", "--preset", "smoke", "--stride", 4, "--epochs", 1, "--test-drives", drives[-1].name,
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"train": {"preset": "smoke", "stride": 4}, "serving": {
+        "tracker": {"particles": 200, "sample_step_px": 3}, "map": {"k": 2, "descriptor": "mu"}}}))
+    run(["train", root / "ds.h5", "--config", config, "--epochs", 1, "--test-drives", drives[-1].name,
          "--out", tmp_path / "run"])
     checkpoint = tmp_path / "run" / "best.safetensors"
     scores = {kind: score_checkpoint(checkpoint, tmp_path / kind, [drives[-1]], 1.0, 20.0, 1, kind, str(root / "ds.h5"))
@@ -249,12 +292,24 @@ def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_cali
     assert served["latent_map"]["descriptor"] == "mu" and served["latent_map"]["radius_scale"] == 1.0
     assert not served["latent_map"]["calibration"].get("drives"), "nothing may be fitted on the scoring drive"
     assert served["tracker"] is not None and not served["tracker"].get("calibration")
+    # what the configuration fixed is what is served; the rest keeps its defaults
+    assert served["latent_map"]["k"] == 2 and served["latent_map"]["temperature"] == 0.02
+    assert (served["tracker"]["particles"], served["tracker"]["sample_step_px"]) == (200, 3)
     head = json.loads((tmp_path / "head" / "manifest.json").read_text())
     assert head.get("latent_map") is None and head.get("tracker") is None
     for score in scores.values():
         assert score["fixes"] > 100 and math.isfinite(score["median_m"]) and 0 <= score["auc"] <= 1
     # the tracker over the map is what is served, and on this world it beats the one-epoch head alone
     assert scores["served"]["median_m"] < scores["head"]["median_m"]
+
+    # strm export calibrates the rest on the run's validation drive and keeps what the configuration fixed
+    run(["export", checkpoint, "--out", tmp_path / "exported", "--tracker"])
+    exported = json.loads((tmp_path / "exported" / "manifest.json").read_text())
+    spec = exported["latent_map"]
+    assert spec["calibration"]["drives"] and spec["k"] == 2 and spec["descriptor"] == "mu"
+    assert set(spec["calibration"]["tried"]) == {f"k=2 t={t:g}" for t in (0.002, 0.005, 0.02)}
+    assert (exported["tracker"]["particles"], exported["tracker"]["sample_step_px"]) == (200, 3)
+    assert exported["tracker"]["calibration"]["drives"] == spec["calibration"]["drives"]
 
 
 def _results(out: Path) -> dict[str, list[dict]]:

@@ -2,9 +2,11 @@
 # Each parameter is one of
 #   {loguniform: [low, high]}  {uniform: [low, high]}  {quniform: [low, high, step]}
 #   {randint: [low, high]} (both ends included)  {choice: [a, b, ...]}  or a fixed value.
-# Names are `strm train` fields (lr, window_mode, augment, ...) or model fields (STRMConfig: seq_len,
-# frame_interval_s, latent_dim, d_model, n_head, n_layer, dropout, ...). The latent map and the tracker
-# are not searched here: `strm export` picks them on the validation drive by measurement.
+# Names are `strm train` fields (lr, window_mode, augment, ...), model fields (STRMConfig: seq_len,
+# frame_interval_s, latent_dim, d_model, n_head, n_layer, dropout, ...), or the served fix's settings:
+# map.NAME (the latent map: descriptor, k, temperature, gate_factor, min_gate_m, refine) and tracker.NAME
+# (strm.manifest.TrackerSettings: particles, likelihood_gain, sample_step_px, ...). Those go into
+# best.json's "serving", travel with the trained checkpoint, and `strm export` keeps them.
 base:
   preset: medium        # what every trial starts from; the parameters below replace its values
   arch: transformer
@@ -18,7 +20,10 @@ params:
   n_layer: {randint: [2, 8]}
   dropout: {uniform: [0.0, 0.2]}
   window_mode: {choice: [sliding, slots]}
+  map.descriptor: {choice: [mu, thumbnail]}
+  tracker.particles: {choice: [250, 500, 1000]}
+  tracker.likelihood_gain: {loguniform: [10.0, 60.0]}
 # Configurations tried first (the medium preset as is), then TPE takes over.
 initial:
   - {lr: 1.0e-3, seq_len: 12, frame_interval_s: 5.0, latent_dim: 256, d_model: 128, n_head: 8, n_layer: 4,
-     dropout: 0.05, window_mode: sliding}
+     dropout: 0.05, window_mode: sliding, map.descriptor: mu, tracker.particles: 500, tracker.likelihood_gain: 25.0}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.tuning.space import load_space, to_ray
+from strm.tuning.space import SERVING_PARAMS, load_space, to_ray
 from strm.tuning.trial import SCORES, TrialSettings, run_trial
 
 EXPERIMENT = "search"  # TUNE_DIR/search: Ray Tune's experiment (trials, checkpoints, searcher state)
@@ -134,6 +134,10 @@ def run_search(settings: SearchSettings):
     if settings.resume:
         _check_resumed_settings(settings, out / "settings.json")
     space = load_space(settings.space_path)
+    serving = [p.name for p in space.params if p.name in SERVING_PARAMS]
+    if serving and settings.score == "head":
+        raise SearchError(f"{space.source}: {serving} set the served fix's latent map or tracker, which --score head "
+                          "never streams: score served, or leave them out")
     (out / "space.json").write_text(json.dumps(space._asdict(), indent=1, default=list))
     held = held_out_drives(settings)
     subsample = prepare_subsample(settings, held)

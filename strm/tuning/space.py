@@ -6,6 +6,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from strm.manifest import SERVING_FIELDS
 from strm.model import STRMConfig
 from strm.train import MODEL_FIELDS_FROM_DATA, PRESETS, TrainConfig
 
@@ -14,6 +15,9 @@ KINDS = ("loguniform", "uniform", "quniform", "randint", "choice")
 TRAIN_PARAMS = frozenset({"lr", "batch_size", "kl_anneal_steps", "decode_steps", "augment", "window_mode", "arch",
                           "rnn_cell", "with_recon", "stride", "patience", "lr_plateau_patience"})
 MODEL_PARAMS = frozenset(STRMConfig.__dataclass_fields__) - MODEL_FIELDS_FROM_DATA
+# What the served fix's pipeline takes from a configuration: tracker.NAME (TrackerSettings) and map.NAME
+# (the latent map's MapSettings), kept by `strm export` (strm.manifest.SERVING_FIELDS).
+SERVING_PARAMS = frozenset(f"{part}.{name}" for part, names in SERVING_FIELDS.items() for name in names)
 # Fixed training fields of `base`, beside the preset.
 BASE_FIELDS = TRAIN_PARAMS | {"preset", "max_epochs", "max_minutes", "min_epochs", "val_fraction"}
 
@@ -76,8 +80,9 @@ def parse_space(doc: Any, source: str = "<space>") -> SearchSpace:
 
 def _param(name: str, spec: Any, source: str) -> Param:
     where = f"{source}: params.{name}"
-    if name not in TRAIN_PARAMS | MODEL_PARAMS:
-        raise SearchSpaceError(f"{where}: not a searchable training or model field")
+    if name not in TRAIN_PARAMS | MODEL_PARAMS | SERVING_PARAMS:
+        raise SearchSpaceError(f"{where}: not a searchable training or model field, nor tracker.NAME or map.NAME of "
+                               "the served fix")
     if not isinstance(spec, dict):
         return Param(name, "fixed", (spec,))
     if len(spec) != 1 or next(iter(spec)) not in KINDS:
@@ -109,17 +114,29 @@ def to_ray(space: SearchSpace) -> dict:
     return {p.name: make[p.kind](p.args) for p in space.params}
 
 
+def serving_params(params: dict) -> dict[str, dict]:
+    """A trial's tracker.NAME and map.NAME parameters -> {"tracker": {...}, "map": {...}} (the parts it sets)."""
+    out: dict[str, dict] = {}
+    for key, value in params.items():
+        if key in SERVING_PARAMS:
+            part, name = key.split(".", 1)
+            out.setdefault(part, {})[name] = value
+    return out
+
+
 def trial_config(space: SearchSpace, params: dict, **fields) -> TrainConfig:
     """The TrainConfig of one trial: the space's base, then the trial's parameters, then `fields`."""
     train = {k: v for k, v in params.items() if k in TRAIN_PARAMS}
     model = {k: v for k, v in params.items() if k in MODEL_PARAMS}
     model.update(fields.pop("model_overrides", {}))
-    return TrainConfig(**{**space.base, **train, **fields}, model_overrides=model)
+    return TrainConfig(**{**space.base, **train, **fields}, model_overrides=model, serving=serving_params(params))
 
 
 def best_config_document(space: SearchSpace, params: dict) -> dict:
-    """best.json's "train" and "model" objects, as `strm train --config` reads them."""
+    """best.json's "train" and "model" objects, and "serving" where the space searched the served fix's
+    settings, as `strm train --config` reads them."""
     train = {**space.base, **{k: v for k, v in params.items() if k in TRAIN_PARAMS}}
     model = {k: v for k, v in params.items() if k in MODEL_PARAMS}
-    return {"train": train, "model": model}
+    serving = serving_params(params)
+    return {"train": train, "model": model, **({"serving": serving} if serving else {})}
 

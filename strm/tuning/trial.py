@@ -49,9 +49,9 @@ def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, strea
     the LPC AUC over their pooled fixes.
 
     `score` "served" exports what `strm export` would, less its calibration: the latent map of the
-    dataset's frames outside the held-out drives, and the tracker when the dataset has a camera, all at
-    their default settings (nothing is fitted on the drives that score the trial). "head" exports the
-    head alone."""
+    dataset's frames outside the held-out drives, and the tracker when the dataset has a camera, at the
+    settings the trial's configuration fixed (its tracker.NAME and map.NAME parameters) and otherwise the
+    defaults; nothing is fitted on the drives that score the trial. "head" exports the head alone."""
     from strm.evaluate import environment_diagonal_m, pooled, stream_drive, summarise
     from strm.export import export_checkpoint
     from strm.runtime import Runtime
@@ -60,7 +60,7 @@ def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, strea
         raise ValueError(f"score must be one of {SCORES}, got {score!r}")
     shutil.rmtree(bundle_dir, ignore_errors=True)
     if score == "served":
-        export_checkpoint(checkpoint, bundle_dir, name="tune", dataset=dataset, descriptor="mu", calibrate=False)
+        export_checkpoint(checkpoint, bundle_dir, name="tune", dataset=dataset, calibrate=False)
     else:
         export_checkpoint(checkpoint, bundle_dir, name="tune", latent_map=False, tracker=False)
     runtime = Runtime(bundle_dir, intra_op_threads=threads)
