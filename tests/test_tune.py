@@ -160,9 +160,12 @@ def test_asha_records_the_trials_it_stops_and_decides_as_plain_asha(tmp_path):
             scheduler.on_trial_add(None, trial)
         decisions[name] = [scheduler.on_trial_result(None, trials[i], {"training_iteration": it, "val_loss": loss})
                            for i, it, loss in reports]
-    assert decisions["recording"] == decisions["plain"]
-    stopped = {f"t{reports[k][0]}": reports[k][1] for k, d in enumerate(decisions["plain"]) if d == "STOP"}
-    assert stopped and read_stopped(tmp_path / "stopped.json") == stopped
+        # a trial that reaches max_t has finished: ASHA says STOP to it too, but stopped nothing
+        decisions[name].append(scheduler.on_trial_result(None, trials[1], {"training_iteration": 9, "val_loss": 0.05,
+                                                                            "trial_finished": True}))
+    assert decisions["recording"] == decisions["plain"] and decisions["plain"][-1] == "STOP"
+    stopped = {f"t{reports[k][0]}": reports[k][1] for k, d in enumerate(decisions["plain"][:-1]) if d == "STOP"}
+    assert stopped and read_stopped(tmp_path / "stopped.json") == stopped and "t1" not in stopped
     assert read_stopped(tmp_path / "none.json") == {}
 
 

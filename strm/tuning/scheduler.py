@@ -21,7 +21,8 @@ class RecordingASHA(ASHAScheduler):
 
     def on_trial_result(self, tune_controller, trial, result: dict) -> str:
         decision = super().on_trial_result(tune_controller, trial, result)
-        if decision == TrialScheduler.STOP:
+        # ASHA also says STOP to a trial at max_t, which has finished anyway: not a decision to record.
+        if decision == TrialScheduler.STOP and not result.get("trial_finished"):
             stopped = read_stopped(self.record)
             stopped[trial.trial_id] = int(result.get("training_iteration", 0))
             Path(self.record).write_text(json.dumps(stopped, indent=1))
