@@ -182,7 +182,8 @@ def _scored(settings: dict) -> str:
     if settings.get("score", "served") == "head":
         return "the head's own fix: head-only bundles"
     return ("the served fix: each seed's bundle with the latent map of the training frames outside the held-out "
-            "drives, and the tracker where the dataset has a camera, at default settings")
+            "drives, and the tracker where the dataset has a camera, at the settings the configuration fixes "
+            "(its map.NAME and tracker.NAME parameters) and otherwise the defaults, with nothing fitted")
 
 
 def _report(out: Path, rows, best, table: str, plots: list[str], metric: str, subsample: dict, settings: dict) -> None:
