@@ -23,7 +23,9 @@ params:
   map.descriptor: {choice: [mu, thumbnail]}
   tracker.particles: {choice: [250, 500, 1000]}
   tracker.likelihood_gain: {loguniform: [10.0, 60.0]}
+  tracker.sample_step_px: {choice: [2, 3]}
 # Configurations tried first (the medium preset as is), then TPE takes over.
 initial:
   - {lr: 1.0e-3, seq_len: 12, frame_interval_s: 5.0, latent_dim: 256, d_model: 128, n_head: 8, n_layer: 4,
-     dropout: 0.05, window_mode: sliding, map.descriptor: mu, tracker.particles: 500, tracker.likelihood_gain: 25.0}
+     dropout: 0.05, window_mode: sliding, map.descriptor: mu, tracker.particles: 500, tracker.likelihood_gain: 25.0,
+     tracker.sample_step_px: 2}
