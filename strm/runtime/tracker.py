@@ -106,19 +106,19 @@ class Tracker:
         self.geometry = CameraGeometry(camera)
         lo, hi = camera.pitch_bounds
         self.pitch_range = (lo - 2.0, hi + 2.0)
-        # Compared pixels: a grid below the horizon (for the flattest pitch) out to max_range_m.
+        # Compared pixels: every step-th pixel below the horizon (for the flattest pitch) out to max_range_m,
+        # each projected from its centre (pixel i spans [i, i + 1), as the camera model and the renderer
+        # have it), so that the value read and the ground point it is compared at are the same pixel's.
         s = settings
         step = s.sample_step_px
-        us = np.arange(step / 2.0, camera.width, step)
-        vs = np.arange(step / 2.0, camera.height, step)
-        uu, vv = np.meshgrid(us, vs)
+        cols, rows = np.meshgrid(np.arange(step // 2, camera.width, step), np.arange(step // 2, camera.height, step))
+        uu, vv = cols + 0.5, rows + 0.5
         right, forward, valid = self.geometry.ground_offsets(uu, vv, self.pitch_range[0])
         keep = valid & (np.hypot(right, forward) <= s.max_range_m)
         if keep.sum() < 16:
             raise ValueError(f"the camera sees fewer than 16 compared ground points within {s.max_range_m} m")
         self.u, self.v = uu[keep], vv[keep]
-        self._rows = (self.v - 0.5).astype(np.int64)
-        self._cols = (self.u - 0.5).astype(np.int64)
+        self._rows, self._cols = rows[keep], cols[keep]
         bins = np.arange(self.pitch_range[0], self.pitch_range[1] + 1e-6, PITCH_BIN_DEG)
         self._pitch_bins = bins
         offsets = [self.geometry.ground_offsets(self.u, self.v, float(p)) for p in bins]
