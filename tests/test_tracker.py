@@ -132,3 +132,40 @@ def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked
     assert cal["drives"] == ["drive_001"] and cal["frames"] > 100
     assert cal["kept"] and cal["tracked_auc"] > cal["untracked_auc"]
     assert read_manifest(copy).tracker.radius_scale == spec.radius_scale != 1.0
+
+
+def test_a_frame_seen_from_a_pose_registers_at_that_pose_for_even_and_odd_strides(tracked):
+    """A frame made from the ground map through the camera (each pixel from its centre, as the renderer
+    has it) correlates best next to the pose it was made at, and at the same place for an even and an odd
+    compared-pixel stride: the value compared at a ground point is the pixel's that sees it. (Reading
+    the pixel half a pixel off, as even strides once did, put the peak 0.45 m ahead and 0.3 m aside.)"""
+    from strm.runtime.tracker import Tracker
+
+    _, _, bundle = tracked
+    rt = Runtime(bundle)
+    cam = rt.tracker.camera
+    pitch, heading = float(cam.pitch_deg), 35.0
+    s = rt.ground_map.spec
+    x, y = s.x0 + 0.5 * s.width * s.res_m, s.y0 - 0.5 * s.height * s.res_m  # the map's centre
+    h = np.radians(heading)
+    uu, vv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    right, forward, valid = rt.tracker.geometry.ground_offsets(uu, vv, pitch)
+    gx = x + np.nan_to_num(right) * np.cos(h) + np.nan_to_num(forward) * np.sin(h)
+    gy = y - np.nan_to_num(right) * np.sin(h) + np.nan_to_num(forward) * np.cos(h)
+    ground = np.where(valid, rt.ground_map.sample(gx.astype(np.float32), gy.astype(np.float32), 0), 0.0)
+    frame = np.repeat(((ground - ground.min()) / (ground.max() - ground.min()))[None].astype(np.float32), 3, axis=0)
+    shifts = np.arange(-0.6, 0.6001, 0.05)  # metres
+
+    def peak(step: int) -> tuple[float, float]:
+        tracker = Tracker(rt.tracker.settings.model_copy(update={"sample_step_px": step}), cam, rt.ground_map, None)
+        values = tracker.frame_values(frame)
+        found = []
+        for ex, ey in ((np.sin(h), np.cos(h)), (np.cos(h), -np.sin(h))):  # along the heading, then across it
+            poses = np.column_stack([x + shifts * ex, y + shifts * ey, np.full_like(shifts, heading),
+                                     np.full_like(shifts, pitch)])
+            found.append(float(shifts[int(np.argmax(tracker.scores(values, poses)))]))
+        return found[0], found[1]
+
+    even, odd = peak(2), peak(3)
+    assert np.allclose(even, odd, atol=0.051), (even, odd)
+    assert max(map(abs, even + odd)) <= 0.2 + 1e-9, (even, odd)
