@@ -147,7 +147,7 @@ def _timed(fn) -> float:
 # ----------------------------------------------------------------------------- model and bundle
 
 
-EXPORT_REVISION = "5"  # bump when the exported graphs change for the same config (a cached bundle is re-exported)
+EXPORT_REVISION = "6"  # bump when the exported graphs change for the same config (a cached bundle is re-exported)
 
 
 def paper_model_and_bundle(window_mode: str = "sliding"):

@@ -218,14 +218,15 @@ class SequenceHead(nn.Module):
         self.latent_proj = nn.Linear(d, cfg.latent_dim)
 
     def embed(self, z: torch.Tensor, offsets: torch.Tensor | None, start: int | torch.Tensor = 0) -> torch.Tensor:
-        """z (B, L, D), offsets (B, L) in intervals (slots mode) -> token features (B, L, d) at positions start.."""
-        x = self.in_proj(z)  # (B, L, d)
+        """z (B, L, D), offsets (B, L) in intervals (slots mode) -> token features (B, L, d) at positions start..;
+        or one token per row, z (B, D) and offsets (B,) -> (B, d) at position start (the 2-D step)."""
+        x = self.in_proj(z)  # (B, L, d) or (B, d)
         if self.cfg.window_mode == "slots":
             if offsets is None:
                 raise ValueError("a slots-mode head needs each token's offset from its grid time")
             x = x + self.offset_proj(offsets.unsqueeze(-1).to(x.dtype))
         if self.rnn is None:
-            positions = torch.arange(z.shape[1], device=z.device) + start
+            positions = start if z.dim() == 2 else torch.arange(z.shape[1], device=z.device) + start
             x = self.drop(x + self.pos_emb[positions])
         return x
 
@@ -267,12 +268,8 @@ class SequenceHead(nn.Module):
         `cache` is the prefix, or its entries one by one: the exported step takes each as its own
         input, so that the runtime hands them over in place and no graph op splits them."""
         if self.rnn is None:
-            x = self.in_proj(z)  # (B, d): the transformer's step stays 2-D (CausalSelfAttention.step)
-            if self.offset_proj is not None:
-                if offset is None:
-                    raise ValueError("a slots-mode head needs each token's offset from its grid time")
-                x = x + self.offset_proj(offset.reshape(-1, 1).to(x.dtype))
-            x = x + self.pos_emb[cache[0].shape[2]]  # the newest token's position: after the S cached ones
+            # (B, d): the transformer's step stays 2-D (CausalSelfAttention.step), after the S cached tokens
+            x = self.embed(z, None if offset is None else offset.reshape(-1), start=cache[0].shape[2])
             for layer, block in enumerate(self.blocks):
                 x = block.step(x, cache[2 * layer], cache[2 * layer + 1])
             return self.outputs(x)
