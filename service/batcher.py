@@ -62,10 +62,11 @@ class FairQueue:
 
 class Batcher:
     """Each worker thread takes up to max_batch frames, waiting at most max_wait for more while other
-    streams are active (`active_streams()`), and passes the batch to `handle`, which answers every
-    frame of it. `handle` is a plain attribute: whatever runs the batch (service.pipeline.FramePipeline)."""
+    streams of its own are active (`active_streams(worker)`), and passes the batch to `handle`, which
+    answers every frame of it. `handle` is a plain attribute: whatever runs the batch
+    (service.pipeline.FramePipeline)."""
 
-    def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[], int], metrics: Metrics,
+    def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[int], int], metrics: Metrics,
                  workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float):
         self.handle = handle
         self.active_streams = active_streams
@@ -81,7 +82,7 @@ class Batcher:
         self._refused_at = -math.inf
         self._lock = threading.Lock()
         self._threads = [
-            threading.Thread(target=self._run, args=(q,), name=f"strm-infer-{i}", daemon=True)
+            threading.Thread(target=self._run, args=(i, q), name=f"strm-infer-{i}", daemon=True)
             for i, q in enumerate(self._queues)
         ]
         for t in self._threads:
@@ -131,16 +132,17 @@ class Batcher:
         for t in self._threads:
             t.join(timeout=10)
 
-    def _next_batch(self, first: Admitted, q: FairQueue) -> list[Admitted]:
+    def _next_batch(self, worker: int, first: Admitted, q: FairQueue) -> list[Admitted]:
         batch = [first]
         until = time.monotonic() + self.max_wait_s
         while len(batch) < self.max_batch:
             item = q.get(timeout=0)
             if item is None:
-                # Wait only while more streams are active than this batch serves.
+                # Wait only while more of this worker's streams are active than this batch serves: the
+                # other workers' streams never come into this queue.
                 sessions = len({id(j.att) for j in batch})
                 left = until - time.monotonic()
-                if left <= 0 or self.active_streams() <= sessions:
+                if left <= 0 or self.active_streams(worker) <= sessions:
                     break
                 item = q.get(timeout=left)
                 if item is None:
@@ -150,12 +152,12 @@ class Batcher:
             batch.append(item)
         return batch
 
-    def _run(self, q: FairQueue) -> None:
+    def _run(self, worker: int, q: FairQueue) -> None:
         while True:
             first = q.get()
             if first is STOP:
                 return
-            batch = self._next_batch(first, q)
+            batch = self._next_batch(worker, first, q)
             self._taken(batch)
             self.metrics.batch_size.observe(len(batch))
             try:

@@ -74,8 +74,10 @@ class LocalizationCore:
         self.draining = False
         self.load_error: str | None = None
         self._attachments: dict[int, Attachment] = {}
+        self._attached_per_worker = [0] * s.inference_workers
         self._drain_hooks: dict[int, Callable[[], None]] = {}
-        self.batcher = Batcher(self._run_batch, lambda: len(self._attachments), self.metrics, s.inference_workers,
+        self.batcher = Batcher(self._run_batch, lambda worker: self._attached_per_worker[worker], self.metrics,
+                               s.inference_workers,
                                s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames, s.retry_after_s)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
         self._tasks: list[asyncio.Task] = []
@@ -179,6 +181,7 @@ class LocalizationCore:
         att = Attachment(state, owner, self.batcher.worker_of(state.session_id), principal=principal.name,
                          resumed=resumed, stream=stream)
         self._attachments[id(att)] = att
+        self._attached_per_worker[att.worker] += 1
         self.metrics.active_sessions.set(len(self._attachments))
         return att
 
@@ -213,7 +216,8 @@ class LocalizationCore:
         """Wait for the attachment's in-flight frames, then persist and release the lease."""
         if att.pending:
             await asyncio.gather(*list(att.pending), return_exceptions=True)
-        self._attachments.pop(id(att), None)
+        if self._attachments.pop(id(att), None) is not None:
+            self._attached_per_worker[att.worker] -= 1
         self._drain_hooks.pop(id(att), None)
         self.metrics.active_sessions.set(len(self._attachments))
         if att.state.ephemeral:

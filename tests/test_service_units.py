@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import threading
 import time
 import uuid
 from types import SimpleNamespace
@@ -371,3 +372,31 @@ def test_router_hands_off_with_hysteresis():
     assert router.pick(SimpleNamespace(model=None, prior=(0.5, 1.5, 0.0))).ref == "east@1"
     with pytest.raises(ValidationFailed, match="prior position or a model pin"):
         router.pick(SimpleNamespace(model=None, prior=None))
+
+
+# ----------------------------------------------------------------------------- batcher
+
+
+def test_a_worker_waits_for_its_own_streams_only():
+    """Two workers: worker 0 serves one stream, worker 1 fifty. A frame of worker 0's stream goes at
+    once; waiting max_wait for frames that only ever queue at worker 1 would hold it 30 s."""
+    from service.batcher import Batcher
+    from service.metrics import Metrics
+
+    handled = []
+    done = threading.Event()
+
+    def handle(batch):
+        handled.append(list(batch))
+        done.set()
+
+    streams = [1, 50]
+    batcher = Batcher(handle, lambda worker: streams[worker], Metrics(), workers=2, max_batch=32, max_wait_s=30.0,
+                      max_queue=100, retry_after_s=1.0)
+    try:
+        job = SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"))
+        batcher.submit(job)
+        assert done.wait(10.0), "the lone stream's frame waited for other workers' streams"
+        assert handled == [[job]] and batcher.depth == 0
+    finally:
+        batcher.stop()
