@@ -134,17 +134,21 @@ def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked
     assert read_manifest(copy).tracker.radius_scale == spec.radius_scale != 1.0
 
 
-def test_a_frame_seen_from_a_pose_registers_at_that_pose_for_even_and_odd_strides(tracked):
+@pytest.mark.parametrize("pitch_off_deg", [0.0, 0.25])
+def test_a_frame_seen_from_a_pose_registers_at_that_pose_for_even_and_odd_strides(tracked, pitch_off_deg):
     """A frame made from the ground map through the camera (each pixel from its centre, as the renderer
-    has it) correlates best next to the pose it was made at, and at the same place for an even and an odd
-    compared-pixel stride: the value compared at a ground point is the pixel's that sees it. (Reading
-    the pixel half a pixel off, as even strides once did, put the peak 0.45 m ahead and 0.3 m aside.)"""
-    from strm.runtime.tracker import Tracker
+    has it) correlates best at the pose it was made at, to the 5 cm of the search, for an even and an odd
+    compared-pixel stride and for a pitch between the tracker's pitch bins: the value compared at a
+    ground point is the pixel's that sees it, projected at the pose's own pitch. (Reading the pixel half
+    a pixel off, as even strides once did, put the peak 0.45 m ahead and 0.3 m aside; rounding the pitch
+    to its 0.5-degree bin put it 0.15 m ahead.)"""
+    from strm.runtime.tracker import PITCH_BIN_DEG, Tracker
 
     _, _, bundle = tracked
     rt = Runtime(bundle)
     cam = rt.tracker.camera
-    pitch, heading = float(cam.pitch_deg), 35.0
+    pitch, heading = float(cam.pitch_deg) + pitch_off_deg, 35.0
+    assert abs((pitch - rt.tracker.pitch_range[0]) / PITCH_BIN_DEG % 1.0 - 0.5) < 0.45  # off the bins
     s = rt.ground_map.spec
     x, y = s.x0 + 0.5 * s.width * s.res_m, s.y0 - 0.5 * s.height * s.res_m  # the map's centre
     h = np.radians(heading)
@@ -167,5 +171,4 @@ def test_a_frame_seen_from_a_pose_registers_at_that_pose_for_even_and_odd_stride
         return found[0], found[1]
 
     even, odd = peak(2), peak(3)
-    assert np.allclose(even, odd, atol=0.051), (even, odd)
-    assert max(map(abs, even + odd)) <= 0.2 + 1e-9, (even, odd)
+    assert max(map(abs, even + odd)) <= 0.05 + 1e-9, (even, odd)

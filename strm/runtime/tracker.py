@@ -34,7 +34,8 @@ from strm.runtime.ground_map import COARSE_FACTOR, GroundMap, local_contrast
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import luma
 
-PITCH_BIN_DEG = 0.5  # the measurement's pitch resolution; offsets are precomputed per bin
+PITCH_BIN_DEG = 0.5  # offsets are precomputed per bin and interpolated between bins
+SCORE_CHUNK = 2048  # poses scored at once: bounds the (poses, compared pixels) arrays
 X, Y, HEADING, PITCH, SPEED = range(5)
 
 
@@ -124,6 +125,10 @@ class Tracker:
         offsets = [self.geometry.ground_offsets(self.u, self.v, float(p)) for p in bins]
         self._right = np.stack([np.nan_to_num(r) for r, _, _ in offsets]).astype(np.float32)  # (bins, P)
         self._forward = np.stack([np.nan_to_num(f) for _, f, _ in offsets]).astype(np.float32)
+        # Per bin, the change to the next: a pose's offsets are interpolated at its own pitch, since a
+        # pitch rounded to the bin moves every ground point (0.2 degrees put the peak 0.15 m ahead).
+        self._right_step = np.diff(self._right, axis=0, append=self._right[-1:])
+        self._forward_step = np.diff(self._forward, axis=0, append=self._forward[-1:])
         if latent_map is not None:
             self._map_xy = ground_map.local.to_xy(latent_map.lat, latent_map.lon)  # (M, 2) in the tracker's frame
         grid = np.arange(-s.search_m, s.search_m + 1e-6, s.search_step_m)
@@ -159,20 +164,22 @@ class Tracker:
     def scores(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, level: int = 0) -> np.ndarray:
         """Correlation of the frame with the map for each pose (n, >=4: x, y, heading, pitch) -> (n,)."""
         v = values[level]
-        n = len(poses)
-        out = np.zeros(n)
-        b = np.clip(np.rint((poses[:, PITCH] - self._pitch_bins[0]) / PITCH_BIN_DEG), 0,
-                    len(self._pitch_bins) - 1).astype(np.int64)
-        for k in np.unique(b):
-            sel = np.flatnonzero(b == k)
-            h = np.radians(poses[sel, HEADING])[:, None]
+        out = np.zeros(len(poses))
+        last = len(self._pitch_bins) - 1
+        for lo in range(0, len(poses), SCORE_CHUNK):
+            chunk = poses[lo:lo + SCORE_CHUNK]
+            at = np.clip((chunk[:, PITCH] - self._pitch_bins[0]) / PITCH_BIN_DEG, 0.0, last)
+            k = np.minimum(at.astype(np.int64), last - 1)
+            frac = (at - k).astype(np.float32)[:, None]  # (n, 1)
+            r = self._right[k] + frac * self._right_step[k]  # (n, P) metres right of the camera
+            f = self._forward[k] + frac * self._forward_step[k]  # (n, P) metres ahead
+            h = np.radians(chunk[:, HEADING])[:, None]
             c, s = np.cos(h), np.sin(h)
-            r, f = self._right[k], self._forward[k]
-            gx = poses[sel, X, None] + r * c + f * s  # (n_k, P)
-            gy = poses[sel, Y, None] - r * s + f * c
+            gx = chunk[:, X, None] + r * c + f * s  # (n, P)
+            gy = chunk[:, Y, None] - r * s + f * c
             m = self.ground_map.sample(gx, gy, level)
             m = m - m.mean(axis=1, keepdims=True)
-            out[sel] = (m @ v) / np.maximum(np.linalg.norm(m, axis=1), 1e-6)
+            out[lo:lo + SCORE_CHUNK] = (m @ v) / np.maximum(np.linalg.norm(m, axis=1), 1e-6)
         return out
 
     # -- proposals
