@@ -1,8 +1,8 @@
 """The micro-batcher: per-worker fair queues, and worker threads that hand whole batches to one callable.
 
-Frames of one session always go to the same worker (`worker_of`) and keep their arrival order,
-so a batch that holds several frames of one session gives exactly the fixes of one-at-a-time
-processing. What one principal may hold of the queue is bounded before its frames get here
+Frames of one attachment (a stream, or one REST call: a session has one at a time, under its lease)
+always go to the worker it was given (`Attachment.worker`) and keep their arrival order, so a batch
+that holds several frames of one session gives exactly the fixes of one-at-a-time processing. What one principal may hold of the queue is bounded before its frames get here
 (service.admission.InflightQuota).
 """
 
@@ -12,7 +12,6 @@ import logging
 import math
 import threading
 import time
-import zlib
 from collections import OrderedDict, deque
 from typing import Callable
 
@@ -97,9 +96,6 @@ class Batcher:
         """The queue is full, or turned frames away for lack of room within the last retry_after_s."""
         recently = time.monotonic() - self._refused_at < self.retry_after_s
         return self._depth >= self.max_queue or recently
-
-    def worker_of(self, session_id: str) -> int:
-        return zlib.crc32(session_id.encode()) % len(self._queues)
 
     def _refuse(self, reason: str, message: str, n: int = 1) -> Overloaded:
         if reason == "queue_full":

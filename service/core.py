@@ -178,8 +178,10 @@ class LocalizationCore:
 
     def _attach(self, state: SessionState, owner: str, resumed: bool, principal: Principal,
                 stream: bool = False) -> Attachment:
-        att = Attachment(state, owner, self.batcher.worker_of(state.session_id), principal=principal.name,
-                         resumed=resumed, stream=stream)
+        # The least loaded worker. Hashing session ids split 64 streams over two workers 29/35 typically
+        # (one run in ten 26/38 or worse), and the busier worker set the pace while the other ran dry.
+        worker = min(range(len(self._attached_per_worker)), key=self._attached_per_worker.__getitem__)
+        att = Attachment(state, owner, worker, principal=principal.name, resumed=resumed, stream=stream)
         self._attachments[id(att)] = att
         self._attached_per_worker[att.worker] += 1
         self.metrics.active_sessions.set(len(self._attachments))

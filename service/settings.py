@@ -25,6 +25,14 @@ _UPLOAD = UploadLimits()  # the upload gate's defaults: defined there once, conf
 Scope = Literal["localize", "admin"]
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, as a container's cpuset sets it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 class ApiKeyConfig(BaseModel):
     """A key is configured by its sha256 hex digest only; the key itself is never stored."""
 
@@ -117,10 +125,12 @@ class ServiceSettings(BaseSettings):
     # -- inference
     max_batch: int = Field(32, ge=1)
     max_wait_ms: float = Field(2.0, ge=0)
-    inference_workers: int = Field(1, ge=1)
-    # One intra-op thread per worker by default: the same process runs the gRPC/REST event loop, and on a
-    # small (2-core) box onnxruntime's thread barriers lose badly to any competition for the cores
-    # (bench/service_stream.py). Scale with inference_workers (sessions are spread over them) on bigger boxes.
+    # A worker thread per core, each running its own batches with one onnxruntime thread: sessions are
+    # spread over the workers, and onnxruntime releases the GIL, so the cores run batches side by side.
+    # On the 2-core box two workers gave 64 streams over gRPC 1191 frames/s against 838 for one; one
+    # worker with two intra-op threads gave 745, its thread barriers losing to the event loop for the
+    # cores (bench/results/NOTES.md, 2026-12-21).
+    inference_workers: int = Field(0, ge=0, description="inference worker threads; 0 = one per core this process may use")
     inference_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
     queue_max_frames: int = Field(512, ge=1)
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
@@ -157,6 +167,11 @@ class ServiceSettings(BaseSettings):
     # -- security
     api_keys: list[ApiKeyConfig] = Field(default_factory=list)
     allow_anonymous: bool = Field(False, description="no keys needed (development only)")
+
+    @field_validator("inference_workers")
+    @classmethod
+    def _workers(cls, value: int) -> int:
+        return value or usable_cores()
 
     @field_validator("redis_prefix")
     @classmethod

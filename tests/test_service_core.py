@@ -83,6 +83,27 @@ def test_micro_batches_across_sessions_give_the_sequential_fixes(registry_root):
                            atol=1e-6)
 
 
+def test_streams_go_to_the_least_loaded_worker(registry_root):
+    """Attachments spread evenly over the workers, and a worker whose stream ended takes the next one."""
+    root, _ = registry_root
+
+    async def run():
+        core = make_core(root, inference_workers=3)
+        try:
+            atts = [await core.open(SessionSpec(prior=PRIOR), principal=FLEET) for _ in range(7)]
+            spread = sorted(sum(a.worker == w for a in atts) for w in range(3))
+            await core.close_attachment(atts[1])
+            again = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
+            out = await core.submit(again, FrameIn(jpeg(drive_frames(1, seed=5)[0]), 10.0, 0))
+            return spread, atts[1].worker, again.worker, out
+        finally:
+            await core.close()
+
+    spread, freed, reused, out = asyncio.run(run())
+    assert spread == [2, 2, 3] and reused == freed
+    assert out.error is None  # the frame went through that worker
+
+
 def test_frame_deadline_and_bounded_queue(registry_root):
     root, _ = registry_root
 

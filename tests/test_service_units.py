@@ -119,6 +119,15 @@ def test_settings_from_env_and_file(tmp_path, monkeypatch):
         ApiKeyConfig(sha256="not-a-digest")
 
 
+def test_inference_workers_default_to_one_per_usable_core(monkeypatch):
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    assert ServiceSettings().inference_workers == 3  # the process's cores, not the machine's
+    monkeypatch.setenv("STRM_INFERENCE_WORKERS", "1")
+    assert ServiceSettings().inference_workers == 1
+    with pytest.raises(ValueError):
+        ServiceSettings(inference_workers=-1)
+
+
 # ----------------------------------------------------------------------------- session state
 
 
