@@ -145,7 +145,7 @@ def many(server: Server, frames, streams: int, per_stream: int, inflight: int, f
 
 
 def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int,
-              fps: float | None = None) -> dict:
+              fps: float | None = None, workers: int = 1) -> dict:
     """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
     from service.auth import ANONYMOUS
     from service.core import LocalizationCore
@@ -155,7 +155,7 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
 
     settings = ServiceSettings(registry_root=root, allow_anonymous=True, max_batch=max_batch,
                                max_wait_ms=2 if max_batch > 1 else 0, queue_max_frames=100_000, max_sessions=10_000,
-                               inference_threads=threads)
+                               inference_threads=threads, inference_workers=workers)
 
     async def run():
         core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))

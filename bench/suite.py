@@ -208,7 +208,8 @@ def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
     try:
         ss.register(work / "registry", bundle)
         env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
-               "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"}
+               "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2",
+               "STRM_INFERENCE_WORKERS": "1"}
         srv = Server(work, work / "registry", env=env, name="suite").start(timeout=240)
         try:
             rows["1 stream, GMP off, lock-step"] = ss.single(srv, frames[:n], False, 1)
@@ -251,7 +252,9 @@ def slots(frames: list[bytes], quick: bool) -> dict:
     slots-mode frame's time goes."""
     from support import Server
 
-    out: dict = {"camera_fps": CAMERA_FPS}
+    from service.settings import usable_cores
+
+    out: dict = {"camera_fps": CAMERA_FPS, "inference_workers": usable_cores()}
     per = SEQ_LEN + (40 if quick else 100)
     n = 150 if quick else 400
     for mode in ("sliding", "slots"):
@@ -260,8 +263,10 @@ def slots(frames: list[bytes], quick: bool) -> dict:
         rows: dict[str, dict] = {}
         try:
             ss.register(work / "registry", bundle)
-            core = ss.core_only(work / "registry", frames, 64, per, SLOTS_MAX_BATCH, 1, fps=CAMERA_FPS)
-            rows["64 sessions in-process"] = {**core, "batch": float(core["batch"]), "ms_per_frame": 1000.0 / core["fps"]}
+            # One worker: what a core does. Then the server's default, a worker per core.
+            for label, workers in (("64 sessions in-process, 1 worker", 1), ("64 sessions in-process", 0)):
+                core = ss.core_only(work / "registry", frames, 64, per, SLOTS_MAX_BATCH, 1, fps=CAMERA_FPS, workers=workers)
+                rows[label] = {**core, "batch": float(core["batch"]), "ms_per_frame": 1000.0 / core["fps"]}
             env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
                    "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": str(SLOTS_MAX_BATCH), "STRM_MAX_WAIT_MS": "2"}
             srv = Server(work, work / "registry", env=env, name=f"suite-{mode}").start(timeout=240)
@@ -686,8 +691,8 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
              f"slots' keys and values cached, one token per frame through `step.onnx`), the same sizes and "
              f"weights' seed. Each stream first gets a full window (24 frames 10 s apart), then frames "
              f"{1 / sl['camera_fps']:.1f} s apart (a {sl['camera_fps']:.0f} fps camera: the slots' grid advances "
-             f"once per 100 frames). One inference worker, one onnxruntime thread, max_batch {SLOTS_MAX_BATCH} "
-             "(one batch for all 64 sessions: 12 % more frames/s in-process than 32).", ""]
+             f"once per 100 frames). {_workers_text(sl)}, one onnxruntime thread each, max_batch "
+             f"{SLOTS_MAX_BATCH} (one batch for all 64 sessions: 12 % more frames/s in-process than 32).", ""]
     lines += ["| scenario | sliding FPS | slots FPS | slots p50 / p99 ms | speed-up | machine | measured |",
               "|---|---:|---:|---:|---:|---|---|"]
     for name in sl["slots"]["rows"]:
@@ -703,15 +708,20 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
     refine = min(lm.items(), key=lambda kv: int(kv[0]))[1]["gated_ms"] if lm else 0.0
     model_ms = bd["jpeg_decode"] + bd["preprocess"] + bd["encoder"] + bd["step"] + bd["prefix_amortised"]
     compute = model_ms + refine
-    rows = [("per-frame server compute, 64 sessions: decode + preprocess + encode + step + prefix "
-             f"({model_ms:.2f} ms) + a latent map's refinement at 10,000 mapped frames ({refine:.2f} ms)",
-             f"{compute:.2f} ms", "<= 0.5 ms", compute <= 0.5),
-            ("per-frame wall time in-process (the compute and the Python around it: batching, sessions, fixes)",
-             f"{core['ms_per_frame']:.2f} ms", "", None),
-            ("1 stream over gRPC, lock-step", f"{one['fps']:.0f} FPS, p99 {_ms(one.get('p99'))} ms",
-             ">= 300 FPS, p99 <= 5 ms", one["fps"] >= 300 and (one.get("p99") or 1e9) <= 5.0),
-            ("bytes per session (serialised state, full window)", f"{sl['slots']['state_bytes']:,} B "
-             f"(sliding: {sl['sliding']['state_bytes']:,} B)", "<= 65,536 B", sl["slots"]["state_bytes"] <= 65536)]
+    one_worker = sl["slots"]["rows"].get("64 sessions in-process, 1 worker")
+    served_ms = core["ms_per_frame"] + refine  # the refinement at one core's cost: the bundle here has no map
+    rows = [(f"per-frame server time, 64 sessions in-process ({_workers_text(sl).lower()}): the wall time per frame "
+             f"({core['ms_per_frame']:.2f} ms: decode, encode, step, prefix and the Python around them) + a latent "
+             f"map's refinement at 10,000 mapped frames ({refine:.2f} ms)", f"{served_ms:.2f} ms", "<= 0.5 ms",
+             served_ms <= 0.5),
+            ("one core's compute per frame, 64 sessions: decode + preprocess + encode + step + prefix "
+             f"({model_ms:.2f} ms) + refinement ({refine:.2f} ms)", f"{compute:.2f} ms", "", None)]
+    if one_worker:
+        rows.append(("per-frame wall time in-process, 1 worker", f"{one_worker['ms_per_frame']:.2f} ms", "", None))
+    rows += [("1 stream over gRPC, lock-step", f"{one['fps']:.0f} FPS, p99 {_ms(one.get('p99'))} ms",
+              ">= 300 FPS, p99 <= 5 ms", one["fps"] >= 300 and (one.get("p99") or 1e9) <= 5.0),
+             ("bytes per session (serialised state, full window)", f"{sl['slots']['state_bytes']:,} B "
+              f"(sliding: {sl['sliding']['state_bytes']:,} B)", "<= 65,536 B", sl["slots"]["state_bytes"] <= 65536)]
     if p:
         peer_best = max(p["single_gmp_off"]["fps"], p["batched_8_streams_gmp_off"]["fps"])
         rows += [(f"64 sessions in-process vs the naive peer's best ({peer_best:.1f} FPS)",
@@ -735,6 +745,11 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
                   f"{r['with_global_similarities_ms']:.2f} ms |" for n, r in lm.items()]
         lines.append("")
     return lines
+
+
+def _workers_text(sl: dict) -> str:
+    n = sl.get("inference_workers", 1)
+    return "One inference worker" if n == 1 else f"A worker per core ({n} inference workers)"
 
 
 def _ms(v):
