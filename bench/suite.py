@@ -201,6 +201,8 @@ def parts(model, bundle: Path, quick: bool) -> dict:
 def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
     from support import Server
 
+    from service.settings import usable_cores
+
     n = 100 if quick else 200
     per = SEQ_LEN + (8 if quick else 16)
     work = Path(tempfile.mkdtemp(prefix="strm-suite-"))
@@ -208,8 +210,7 @@ def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
     try:
         ss.register(work / "registry", bundle)
         env = {"STRM_WARM_MODELS": json.dumps(["sf"]), "STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096",
-               "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2",
-               "STRM_INFERENCE_WORKERS": "1"}
+               "STRM_STREAM_MAX_INFLIGHT": "16", "STRM_MAX_BATCH": "32", "STRM_MAX_WAIT_MS": "2"}
         srv = Server(work, work / "registry", env=env, name="suite").start(timeout=240)
         try:
             rows["1 stream, GMP off, lock-step"] = ss.single(srv, frames[:n], False, 1)
@@ -226,14 +227,15 @@ def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
         finally:
             report = srv.stop()
         assert report.get("torch_imported") is False, report
-        core = ss.core_only(work / "registry", frames, 64, per, 32, 1)
+        core = ss.core_only(work / "registry", frames, 64, per, 32, 1, workers=0)
         core["batch"] = float(core["batch"])
         rows["64 sessions in-process (no transport), max_batch 32"] = core
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return {"rows": json_rows(rows), "session": {k: state[k] for k in ("state_bytes", "buffer_entries", "recent_frames", "frames")},
             "frames_per_single_run": n, "frames_per_stream_multi": per,
-            "settings": "max_batch 32, max_wait 2 ms, 1 inference worker, 1 onnxruntime thread; client on the same host"}
+            "settings": f"max_batch 32, max_wait 2 ms, {usable_cores()} inference workers (one per core), 1 onnxruntime "
+                        "thread each; client on the same host"}
 
 
 # ----------------------------------------------------------------------------- slots vs sliding (issue 17)
@@ -248,7 +250,7 @@ SLOTS_MAX_BATCH = 64
 def slots(frames: list[bytes], quick: bool) -> dict:
     """The paper-size model as a sliding-window head and as a slots-mode head (the same sizes), on the
     same load: each stream first gets a full window (24 frames 10 s apart), then frames at CAMERA_FPS.
-    In-process (the core alone, one inference worker), over gRPC, the session's bytes, and where a
+    In-process (the core alone: one inference worker, then one per core), over gRPC, the session's bytes, and where a
     slots-mode frame's time goes."""
     from support import Server
 
