@@ -250,8 +250,8 @@ SLOTS_MAX_BATCH = 64
 def slots(frames: list[bytes], quick: bool) -> dict:
     """The paper-size model as a sliding-window head and as a slots-mode head (the same sizes), on the
     same load: each stream first gets a full window (24 frames 10 s apart), then frames at CAMERA_FPS.
-    In-process (the core alone: one inference worker, then one per core), over gRPC, the session's bytes, and where a
-    slots-mode frame's time goes."""
+    In-process (the core alone: one inference worker, then one per core), over gRPC, the session's
+    bytes, and where a slots-mode frame's time goes."""
     from support import Server
 
     from service.settings import usable_cores

@@ -2,7 +2,8 @@
 
 Frames of one attachment (a stream, or one REST call: a session has one at a time, under its lease)
 always go to the worker it was given (`Attachment.worker`) and keep their arrival order, so a batch
-that holds several frames of one session gives exactly the fixes of one-at-a-time processing. What one principal may hold of the queue is bounded before its frames get here
+that holds several frames of one session gives exactly the fixes of one-at-a-time processing. What
+one principal may hold of the queue is bounded before its frames get here
 (service.admission.InflightQuota).
 """
 

@@ -77,8 +77,8 @@ class LocalizationCore:
         self._attached_per_worker = [0] * s.inference_workers
         self._drain_hooks: dict[int, Callable[[], None]] = {}
         self.batcher = Batcher(self._run_batch, lambda worker: self._attached_per_worker[worker], self.metrics,
-                               s.inference_workers,
-                               s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames, s.retry_after_s)
+                               s.inference_workers, s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames,
+                               s.retry_after_s)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
         self._tasks: list[asyncio.Task] = []
         # recent fixes per session, for the operator page (GET /v1/tracks); none outlives its session's idle TTL
