@@ -168,11 +168,14 @@ class Tracker:
         last = len(self._pitch_bins) - 1
         for lo in range(0, len(poses), SCORE_CHUNK):
             chunk = poses[lo:lo + SCORE_CHUNK]
-            at = np.clip((chunk[:, PITCH] - self._pitch_bins[0]) / PITCH_BIN_DEG, 0.0, last)
+            pitch = chunk[:, PITCH]
+            if pitch.min() == pitch.max():  # a search grid: one pitch, one row of offsets for every pose
+                pitch = pitch[:1]
+            at = np.clip((pitch - self._pitch_bins[0]) / PITCH_BIN_DEG, 0.0, last)
             k = np.minimum(at.astype(np.int64), last - 1)
-            frac = (at - k).astype(np.float32)[:, None]  # (n, 1)
-            r = self._right[k] + frac * self._right_step[k]  # (n, P) metres right of the camera
-            f = self._forward[k] + frac * self._forward_step[k]  # (n, P) metres ahead
+            frac = (at - k).astype(np.float32)[:, None]  # (n or 1, 1)
+            r = self._right[k] + frac * self._right_step[k]  # (n or 1, P) metres right of the camera
+            f = self._forward[k] + frac * self._forward_step[k]  # (n or 1, P) metres ahead
             h = np.radians(chunk[:, HEADING])[:, None]
             c, s = np.cos(h), np.sin(h)
             gx = chunk[:, X, None] + r * c + f * s  # (n, P)
