@@ -6,6 +6,7 @@ The search tests run the real thing: `strm tune` in a subprocess starts a local 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -167,6 +168,39 @@ def test_asha_records_the_trials_it_stops_and_decides_as_plain_asha(tmp_path):
     stopped = {f"t{reports[k][0]}": reports[k][1] for k, d in enumerate(decisions["plain"][:-1]) if d == "STOP"}
     assert stopped and read_stopped(tmp_path / "stopped.json") == stopped and "t1" not in stopped
     assert read_stopped(tmp_path / "none.json") == {}
+
+
+def test_a_trial_is_scored_wherever_asha_may_stop_it_and_at_its_end_only():
+    from ray.tune.experiment import Trial
+    from ray.tune.schedulers import ASHAScheduler
+
+    from strm.tuning.search import asha_rungs
+    from strm.tuning.space import parse_space
+    from strm.tuning.trial import TrialSettings, _scores_now
+
+    for grace, max_t in ((5, 30), (3, 10), (1, 9), (2, 2)):
+        rungs = asha_rungs(grace, max_t)
+        scheduler = ASHAScheduler(metric="val_loss", mode="min", time_attr="training_iteration", grace_period=grace,
+                                  max_t=max_t, reduction_factor=3)
+        trials = [Trial("__fake", trial_id=f"t{i}", stub=True) for i in range(30)]
+        stopped_at, running = set(), list(trials)
+        for trial in trials:
+            scheduler.on_trial_add(None, trial)
+        for epoch in range(1, max_t):  # the report at max_t is the trial's end, which is always scored
+            for k, trial in enumerate(list(running)):
+                loss = 1.0 / (1 + epoch) + 0.01 * ((k * 7919) % 30)
+                if scheduler.on_trial_result(None, trial, {"training_iteration": epoch, "val_loss": loss}) == "STOP":
+                    stopped_at.add(epoch)
+                    running.remove(trial)
+        assert stopped_at <= set(rungs), (grace, max_t, stopped_at, rungs)
+        assert max_t <= grace or stopped_at, "ASHA stopped nothing: the check above proves nothing"
+    assert asha_rungs(5, 30) == (5, 15) and asha_rungs(2, 2) == ()
+    settings = TrialSettings(dataset="d", space=parse_space({"params": {"lr": 1e-3}}), seeds=(0,), val_drive_dirs=(),
+                             held_out=(), anchors=None, score_epochs=(5, 15))
+    assert [e for e in range(1, 31) if _scores_now(settings, e, finished=False)] == [5, 15]
+    assert _scores_now(settings, 7, finished=True)
+    every_4 = dataclasses.replace(settings, eval_every=4)
+    assert [e for e in range(1, 13) if _scores_now(every_4, e, finished=False)] == [4, 5, 8, 12]
 
 
 def test_the_report_tells_a_trial_asha_stopped_from_one_the_budget_cut(tmp_path):

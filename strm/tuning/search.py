@@ -15,6 +15,17 @@ from strm.tuning.trial import SCORES, TrialSettings, run_trial
 
 EXPERIMENT = "search"  # TUNE_DIR/search: Ray Tune's experiment (trials, checkpoints, searcher state)
 MODES = {"median_m": "min", "auc": "max"}
+ASHA_REDUCTION = 3
+
+
+def asha_rungs(grace_epochs: int, max_epochs: int, reduction: int = ASHA_REDUCTION) -> tuple[int, ...]:
+    """The epochs at which ASHA may stop a trial: grace, grace x reduction, ... below max_epochs."""
+    rungs = []
+    epoch = max(1, grace_epochs)
+    while epoch < max_epochs:
+        rungs.append(epoch)
+        epoch *= reduction
+    return tuple(rungs)
 
 
 class SearchError(ValueError):
@@ -45,7 +56,7 @@ class SearchSettings:
     trial_minutes: float | None = None
     max_epochs: int | None = None
     grace_epochs: int = 2
-    eval_every: int = 2
+    eval_every: int = 0  # extra scores every N epochs; a trial is always scored at ASHA's rungs and its end
     stream_interval_s: float = 1.0
     progress: bool = True
 
@@ -148,7 +159,8 @@ def run_search(settings: SearchSettings):
         dataset=str(Path(settings.dataset).resolve()), space=space, seeds=tuple(range(settings.seeds)),
         val_drive_dirs=tuple(str(Path(d).resolve()) for d in settings.val_drive_dirs), held_out=held,
         anchors=tuple(subsample["anchors"]) if settings.subsample < 1 else None,
-        threads=settings.threads_per_trial, eval_every=settings.eval_every, max_epochs=settings.max_epochs,
+        threads=settings.threads_per_trial, eval_every=settings.eval_every,
+        score_epochs=asha_rungs(min(settings.grace_epochs, max_epochs), max_epochs), max_epochs=settings.max_epochs,
         trial_minutes=settings.trial_minutes, stream_interval_s=settings.stream_interval_s, score=settings.score)
     # Every trial checkpoints each epoch, by design (num_to_keep=1): Ray's warning about it is noise here.
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
@@ -183,7 +195,7 @@ def run_search(settings: SearchSettings):
             max_concurrent=concurrent)
         scheduler = RecordingASHA(out / STOPPED_FILE, metric="val_loss", mode="min", time_attr="training_iteration",
                                   grace_period=min(settings.grace_epochs, max_epochs), max_t=max_epochs,
-                                  reduction_factor=3)
+                                  reduction_factor=ASHA_REDUCTION)
         tune_config = tune.TuneConfig(search_alg=searcher, scheduler=scheduler, num_samples=settings.samples,
                                       time_budget_s=settings.budget_minutes * 60 if settings.budget_minutes else None)
         tuner = tune.Tuner(trainable, param_space=to_ray(space), tune_config=tune_config, run_config=run_config)

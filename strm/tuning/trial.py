@@ -35,7 +35,8 @@ class TrialSettings:
     held_out: tuple[str, ...]  # dataset drives no trial trains on: the validation drives and any test drive
     anchors: tuple[int, ...] | None  # the stratified subsample's frames (strm.data.splits.stratified_anchors)
     threads: int = 1
-    eval_every: int = 2
+    eval_every: int = 0  # also score every N epochs (0: only at score_epochs and at the end)
+    score_epochs: tuple[int, ...] = ()  # the epochs ASHA judges a trial at: a trial it stops there has a score
     max_epochs: int | None = None
     trial_minutes: float | None = None
     stream_interval_s: float = 1.0
@@ -117,7 +118,7 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
             if finished:
                 for trainer in trainers:
                     trainer.finish()
-            if finished or epoch % settings.eval_every == 0 or not state["scores"]:
+            if _scores_now(settings, epoch, finished):
                 for seed, trainer in zip(settings.seeds, trainers):
                     best_epoch = _best_epoch(trainer)
                     if finished or state["scored_epoch"].get(str(seed)) != best_epoch:
@@ -140,6 +141,14 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
         shutil.rmtree(work, ignore_errors=True)
 
 
+def _scores_now(settings: TrialSettings, epoch: int, finished: bool) -> bool:
+    """Whether this epoch's report carries a fresh score. A served score streams the validation drives
+    (about a minute a seed), so a trial is scored only where its score can be its last: at the end, and at
+    the epochs where ASHA may stop it."""
+    return (finished or epoch in settings.score_epochs
+            or (settings.eval_every > 0 and epoch % settings.eval_every == 0))
+
+
 def _best_epoch(trainer) -> int:
     """The epoch of the trainer's best.safetensors (its lowest validation loss so far)."""
     lines = (trainer.out_dir / "metrics.jsonl").read_text().splitlines()
@@ -150,8 +159,9 @@ def _best_epoch(trainer) -> int:
 def _metrics(trainers, state: dict, epoch: int, finished: bool) -> dict:
     val_loss, val_spread = mean_and_spread([t.state["best_val"] for t in trainers])
     scores = list(state["scores"].values())
-    median, median_spread = mean_and_spread([s["median_m"] for s in scores])
-    auc, auc_spread = mean_and_spread([s["auc"] for s in scores])
+    nan = (math.nan, math.nan)  # not scored yet: Optuna counts a trial that ends so as failed
+    median, median_spread = mean_and_spread([s["median_m"] for s in scores]) if scores else nan
+    auc, auc_spread = mean_and_spread([s["auc"] for s in scores]) if scores else nan
     return {"val_loss": val_loss, "val_loss_std": val_spread, "median_m": median, "median_m_std": median_spread,
             "median_m_seeds": [s["median_m"] for s in scores], "auc": auc, "auc_std": auc_spread,
             "auc_seeds": [s["auc"] for s in scores], "epochs": epoch, "wall_s": round(state["wall_s"], 1),

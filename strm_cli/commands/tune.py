@@ -40,8 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--trial-minutes", type=float, help="wall-clock budget of each seed's training")
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs per trial (default: the preset's)")
     p.add_argument("--grace-epochs", type=int, default=2, help="epochs before ASHA may stop a trial (default 2)")
-    p.add_argument("--eval-every", type=int, default=2,
-                   help="score the best checkpoint on the validation drives every N epochs (and at the end)")
+    p.add_argument("--eval-every", type=int, default=0,
+                   help="also score the best checkpoint on the validation drives every N epochs (default 0: "
+                        "only where it can be the trial's last score, at the end and at ASHA's rungs)")
     p.add_argument("--search-seed", type=int, default=0)
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no live table of the trials")
     p.set_defaults(handler=run)
