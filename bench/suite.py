@@ -147,7 +147,7 @@ def _timed(fn) -> float:
 # ----------------------------------------------------------------------------- model and bundle
 
 
-EXPORT_REVISION = "6"  # bump when the exported graphs change for the same config (a cached bundle is re-exported)
+EXPORT_REVISION = "7"  # bump when the exported graphs change for the same config (a cached bundle is re-exported)
 
 
 def paper_model_and_bundle(window_mode: str = "sliding"):
@@ -321,6 +321,14 @@ def slot_breakdown(frames: list[bytes], quick: bool) -> dict:
                                                   np.zeros((32, SEQ_LEN), np.float32)), 32),
     }
     out["prefix_amortised"] = out["prefix_call"] / (CAMERA_FPS * 10.0)
+    # A lone stream's frames run at batch one, and its grid crossing is the slowest of them: a prefix over
+    # every slot, or (built ahead in the worker's idle time, service/ahead.py) one step call for the new slot.
+    mu1, zero1 = mu[:1].copy(), np.zeros(1, np.float32)
+    cache1, ahead1 = np.ascontiguousarray(cache[:, :1]), np.ascontiguousarray(cache[:, :1, :, :-1])
+    out["batch_1"] = {"step": per_frame(lambda: rt.step(mu1, zero1, cache1), 1),
+                      "encoder": per_frame(lambda: rt.encode(pixels[:1]), 1),
+                      "prefix": per_frame(lambda: rt.prefix(slots_mu[:1], offsets[:1]), 1),
+                      "extend": per_frame(lambda: rt.extend(mu1, zero1, ahead1), 1)}
     return out
 
 
@@ -739,6 +747,12 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
               f"{bd['prefix_amortised']:.3f} (a call: {bd['prefix_call']:.2f}) | {bd['sliding_head']:.3f} |", "",
               f"Transport and the service around the model (64 streams over gRPC against 64 sessions in-process): "
               f"{1000.0 / grpc64['fps'] - core['ms_per_frame']:.2f} ms per frame.", ""]
+    if bd.get("batch_1"):
+        b1 = bd["batch_1"]
+        lines += [f"A lone stream runs at batch one: the encoder {b1['encoder']:.2f} ms, the step {b1['step']:.2f} ms. "
+                  f"Its grid crossing (one frame in 100) adds a prefix over every slot, {b1['prefix']:.2f} ms, or, "
+                  f"where the worker built the next prefix ahead in its idle time (`service/ahead.py`), one step "
+                  f"call for the new slot, {b1['extend']:.2f} ms.", ""]
     if lm:
         lines += ["Latent-map refinement of one fix (64-d descriptors over a 1 km square):", "",
                   "| mapped frames | gated search (grid index) | with the similarities to every frame (tracker proposals) |",

@@ -417,9 +417,10 @@ def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
         entry = (DYN, ANY, DYN, ANY) if m.arch == "transformer" else (DYN, ANY)
         specs["prefix"] = GraphSpec(head_in, (TensorSpec("cache", (n, *entry)),))
         entries = tuple(TensorSpec(name, entry) for name in cache_input_names(n))
+        token_cache = (TensorSpec("token_cache", (n, *entry)),) if m.step_token_cache else ()
         specs["step"] = GraphSpec((TensorSpec("mu", (DYN, d)), TensorSpec("offset", (DYN,)), *entries),
                                   (TensorSpec("coords", (DYN, 2)), TensorSpec("coord_logvar", (DYN, 2)),
-                                   TensorSpec("latent", (DYN, d))))
+                                   TensorSpec("latent", (DYN, d)), *token_cache))
     return specs
 
 
@@ -428,10 +429,12 @@ STEP_TOLERANCE = 1e-4  # normalised coordinates: step(prefix(slots)) against hea
 
 def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) -> list[str]:
     """A slots-mode head streams through prefix.onnx and step.onnx: on seeded random slots, the step
-    must give what head.onnx gives for the same window's last row, finite, within STEP_TOLERANCE."""
+    must give what head.onnx gives for the same window's last row, finite, within STEP_TOLERANCE; and
+    where the step says what its token adds to the cache, the prefix of S - 1 slots extended by the
+    S-th must be the prefix of S, within STEP_TOLERANCE."""
     import onnxruntime as ort
 
-    from strm.runtime.engine import session_options
+    from strm.runtime.engine import extended_cache, session_options
 
     seed = TEST_SEED if seed is None else seed
     S, d = m.seq_len - 1, m.latent_dim
@@ -452,9 +455,23 @@ def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) 
             return [f"prefix.onnx: its cache has {len(cache)} entries, the manifest's cache_entries says {m.cache_entries}"]
         step = sessions["step"].run(None, {"mu": mu[:, S], "offset": offsets[:, S],
                                            **dict(zip(cache_input_names(len(cache)), cache))})
+        extended = None
+        if m.step_token_cache and S > 1:
+            shorter = sessions["prefix"].run(None, {"mu": mu[:, :S - 1], "offsets": offsets[:, :S - 1]})[0]
+            token_cache, = sessions["step"].run(["token_cache"], {
+                "mu": mu[:, S - 1], "offset": offsets[:, S - 1], **dict(zip(cache_input_names(len(shorter)), shorter))})
+            extended = extended_cache(m.arch, shorter, token_cache)
     except Exception as exc:  # onnxruntime raises its own untyped errors
         return [f"prefix.onnx / step.onnx: test inference failed: {str(exc).strip()[:300]}"]
     reasons = []
+    if extended is not None:
+        if extended.shape != cache.shape:
+            reasons.append(f"step.onnx: its token_cache extends a prefix to {extended.shape}, prefix.onnx gives "
+                           f"{cache.shape} for one slot more")
+        elif not np.isfinite(extended).all() or float(np.abs(extended - cache).max()) > STEP_TOLERANCE:
+            reasons.append(f"step.onnx: its token_cache disagrees with prefix.onnx: a prefix extended by one slot "
+                           f"differs from the prefix of that many slots by {float(np.abs(extended - cache).max()):.2e} "
+                           f"(> {STEP_TOLERANCE}) on random inputs (seed {seed})")
     for name, a, b in zip(("coords", "coord_logvar", "latent"), full, step):
         if b.shape != a[:, -1].shape:
             reasons.append(f"step.onnx: output {name!r} has shape {b.shape}, head.onnx's last row {a[:, -1].shape}")

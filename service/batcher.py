@@ -67,8 +67,11 @@ class Batcher:
     (service.pipeline.FramePipeline)."""
 
     def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[int], int], metrics: Metrics,
-                 workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float):
+                 workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float,
+                 idle: Callable[[int], bool] | None = None):
         self.handle = handle
+        # One short unit of work for a worker with nothing queued (service.ahead); True: there may be more.
+        self.idle = idle
         self.active_streams = active_streams
         self.metrics = metrics
         self.max_batch = max_batch
@@ -150,8 +153,12 @@ class Batcher:
         return batch
 
     def _run(self, worker: int, q: FairQueue) -> None:
+        idle_work = False
         while True:
-            first = q.get()
+            first = q.get(timeout=0 if idle_work else None)
+            if first is None:  # nothing queued: a unit of idle work, then look again
+                idle_work = self._idle(worker)
+                continue
             if first is STOP:
                 return
             batch = self._next_batch(worker, first, q)
@@ -161,3 +168,11 @@ class Batcher:
                 self.handle(batch)
             except Exception:  # `handle` answers its frames itself; this only keeps the worker alive
                 log.exception("inference batch failed")
+            idle_work = self.idle is not None
+
+    def _idle(self, worker: int) -> bool:
+        try:
+            return self.idle(worker)
+        except Exception:  # idle work is an optimisation: never a reason for a worker to stop
+            log.exception("idle work failed")
+            return False

@@ -5,6 +5,7 @@ resume, close) and admission; the work on frames is in the modules it wires toge
 
   service.admission   per-request limits, capture times, each key's frames in flight
   service.batcher     fair per-worker queues; worker threads hand whole batches to ...
+  service.ahead       ... and, when idle, build each slots-mode stream's next prefix a token at a time
   service.pipeline    ... the FramePipeline: decode -> encode -> localize -> GMP -> route -> persist -> answer
   service.routing     which model serves a session, and the handoff to the next region
   service.sessions    the session state and its stores (memory, Redis)
@@ -22,6 +23,7 @@ from typing import Callable, Iterable
 
 from service import images
 from service.admission import InflightQuota, check_capture_time, check_request
+from service.ahead import AheadBuilder
 from service.auth import ADMIN, Principal
 from service.batcher import Batcher
 from service.errors import NotReady, SessionBusy, StoreUnavailable
@@ -76,9 +78,10 @@ class LocalizationCore:
         self._attachments: dict[int, Attachment] = {}
         self._attached_per_worker = [0] * s.inference_workers
         self._drain_hooks: dict[int, Callable[[], None]] = {}
+        self.ahead = AheadBuilder(s.inference_workers, lambda: self.registry) if s.build_ahead else None
         self.batcher = Batcher(self._run_batch, lambda worker: self._attached_per_worker[worker], self.metrics,
                                s.inference_workers, s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames,
-                               s.retry_after_s)
+                               s.retry_after_s, idle=self.ahead.work if self.ahead else None)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
         self._tasks: list[asyncio.Task] = []
         # recent fixes per session, for the operator page (GET /v1/tracks); none outlives its session's idle TTL
@@ -109,6 +112,8 @@ class LocalizationCore:
 
     def _run_batch(self, batch: list[Admitted]) -> None:
         self.pipeline(batch)  # frames reach a worker only after require_ready, so the pipeline exists
+        if self.ahead is not None:
+            self.ahead.touched(batch)
 
     async def start(self) -> None:
         """Load in the background; the listeners come up at once and report NOT_SERVING meanwhile."""
@@ -220,6 +225,8 @@ class LocalizationCore:
             await asyncio.gather(*list(att.pending), return_exceptions=True)
         if self._attachments.pop(id(att), None) is not None:
             self._attached_per_worker[att.worker] -= 1
+        if self.ahead is not None:
+            self.ahead.detached(att)
         self._drain_hooks.pop(id(att), None)
         self.metrics.active_sessions.set(len(self._attachments))
         if att.state.ephemeral:

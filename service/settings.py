@@ -132,6 +132,8 @@ class ServiceSettings(BaseSettings):
     # cores (bench/results/NOTES.md, 2026-12-21).
     inference_workers: int = Field(0, ge=0, description="inference worker threads; 0 = one per core this process may use")
     inference_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model; 0 = one per core")
+    build_ahead: bool = Field(True, description="an idle worker builds its slots-mode streams' next prefix one token "
+                                                "at a time, so that a grid crossing costs one step call (service.ahead)")
     queue_max_frames: int = Field(512, ge=1)
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
     max_inflight_per_principal: int | None = Field(

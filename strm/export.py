@@ -8,7 +8,9 @@ A slots-mode head (STRMConfig.window_mode "slots") takes each token's offset fro
 `offsets` (B, L), and comes with its streaming halves:
   prefix.onnx   mu (B, S, D), offsets (B, S)              -> cache (N, B, ...): per layer the slots' keys, then
                                                              values (2 n_layer, B, h, S, d/h), or the RNN state (n, B, d)
-  step.onnx     mu (B, D), offset (B,), cache_0 .. cache_{N-1}  -> coords (B, 2), coord_logvar (B, 2), latent (B, D)
+  step.onnx     mu (B, D), offset (B,), cache_0 .. cache_{N-1}  -> coords (B, 2), coord_logvar (B, 2), latent (B, D),
+                                                             token_cache: what the token adds to the cache (N, B, h, 1,
+                                                             d/h), or the RNN state after it (n, B, d)
 step(newest, prefix(slots)) equals the last row of head(slots + newest). The step takes the cache's
 N entries as N inputs (the manifest's cache_entries): the runtime passes views of one array, and no op
 in the graph splits (copies) the cache on every frame.
@@ -68,8 +70,8 @@ class _Step(nn.Module):
         self.model = model
 
     def forward(self, mu: torch.Tensor, offset: torch.Tensor, *cache: torch.Tensor):
-        out = self.model.head.step(mu, offset, cache)
-        return out.coords, out.coord_logvar, out.latent
+        out, token_cache = self.model.head.step_with_cache(mu, offset, cache)
+        return out.coords, out.coord_logvar, out.latent, token_cache
 
 
 class _Decoder(nn.Module):
@@ -124,9 +126,10 @@ def export_graphs(model: STRM, out_dir: Path) -> dict[str, Path]:
             names = cache_input_names(len(entries))
             entry_axes = {k - 1: v for k, v in _cache_axes(cfg).items()}
             _export(_Step(model).eval(), (mu[:, -1], offsets[:, -1], *entries), paths["step"], ["mu", "offset", *names],
-                    ["coords", "coord_logvar", "latent"],
+                    ["coords", "coord_logvar", "latent", "token_cache"],
                     {"mu": {0: "batch"}, "offset": {0: "batch"}, **{name: entry_axes for name in names},
-                     **{name: {0: "batch"} for name in ("coords", "coord_logvar", "latent")}})
+                     **{name: {0: "batch"} for name in ("coords", "coord_logvar", "latent")},
+                     "token_cache": {1: "batch"}})
         else:
             _export(_Head(model).eval(), (torch.randn(2, window, cfg.latent_dim),), paths["head"], ["mu"],
                     ["coords", "coord_logvar", "latent"], head_axes)
@@ -202,6 +205,7 @@ def export_bundle(
             seq_len=cfg.seq_len,
             head_mode=cfg.window_mode,
             cache_entries=cache_entries(cfg) if cfg.window_mode == "slots" else None,
+            step_token_cache=cfg.window_mode == "slots",
             frame_interval_s=cfg.frame_interval_s,
             latent_dim=cfg.latent_dim,
             with_recon=cfg.with_recon,

@@ -143,9 +143,9 @@ class CausalSelfAttention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(y.transpose(1, 2).reshape(B, L, C)), torch.stack([k, v])  # y (B, h, L, C/h)
 
-    def step(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    def step(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One new token x (B, C) after S cached ones, whose keys and values are (B, h, S, C/h) each -> its
-        output (B, C). It sees them all, so there is no mask.
+        output (B, C) and its own keys and values (2, B, h, 1, C/h). It sees them all, so there is no mask.
 
         Kept 2-D, with shapes from the config and the batch as -1: the exported step then has no shape
         arithmetic and each linear layer is one Gemm with its bias, which is what a batch of one costs."""
@@ -155,7 +155,7 @@ class CausalSelfAttention(nn.Module):
         scores = torch.cat([q @ keys.transpose(-2, -1), (q * k).sum(-1, keepdim=True)], dim=-1)  # (B, h, 1, S+1)
         w = torch.softmax(scores * (1.0 / math.sqrt(c // h)), dim=-1)
         y = w[..., :-1] @ values + w[..., -1:] * v  # (B, h, 1, C/h)
-        return self.proj(y.reshape(-1, c))
+        return self.proj(y.reshape(-1, c)), torch.stack([k, v])
 
 
 class Block(nn.Module):
@@ -175,10 +175,11 @@ class Block(nn.Module):
         x = x + a
         return x + self.mlp(self.ln_2(x)), kv
 
-    def step(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-        """One token x (B, C) after the cached ones (CausalSelfAttention.step) -> (B, C)."""
-        x = x + self.attn.step(self.ln_1(x), keys, values)
-        return x + self.mlp(self.ln_2(x))
+    def step(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One token x (B, C) after the cached ones (CausalSelfAttention.step) -> (B, C), and its keys and values."""
+        a, kv = self.attn.step(self.ln_1(x), keys, values)
+        x = x + a
+        return x + self.mlp(self.ln_2(x)), kv
 
 
 class HeadOutput(NamedTuple):
@@ -267,18 +268,28 @@ class SequenceHead(nn.Module):
         of `forward` over slots + newest (causal attention: the slots never see the newest).
         `cache` is the prefix, or its entries one by one: the exported step takes each as its own
         input, so that the runtime hands them over in place and no graph op splits them."""
+        return self.step_with_cache(z, offset, cache)[0]
+
+    def step_with_cache(self, z: torch.Tensor, offset: torch.Tensor | None,
+                        cache: torch.Tensor | Sequence[torch.Tensor]) -> tuple[HeadOutput, torch.Tensor]:
+        """`step`, and what the token adds to the cache: per layer its keys, then values (2 n_layer, B, h, 1, d/h),
+        to append on the slot axis; or the RNN's state after it (n_state, B, d), which replaces the cache.
+        prefix(slots + [token]) is the cache extended so (tests prove it): the runtime builds the next grid's
+        prefix one token at a time."""
         if self.rnn is None:
             # (B, d): the transformer's step stays 2-D (CausalSelfAttention.step), after the S cached tokens
             x = self.embed(z, None if offset is None else offset.reshape(-1), start=cache[0].shape[2])
+            added = []
             for layer, block in enumerate(self.blocks):
-                x = block.step(x, cache[2 * layer], cache[2 * layer + 1])
-            return self.outputs(x)
+                x, kv = block.step(x, cache[2 * layer], cache[2 * layer + 1])  # kv (2, B, h, 1, d/h)
+                added.append(kv)
+            return self.outputs(x), torch.cat(added)
         x = self.embed(z.unsqueeze(1), None if offset is None else offset.reshape(-1, 1))  # (B, 1, d)
         cache = cache if isinstance(cache, torch.Tensor) else torch.stack(list(cache))  # (n_state, B, d)
         n = self.cfg.rnn_layers
         state = (cache[:n].contiguous(), cache[n:].contiguous()) if self.cfg.rnn_cell == "lstm" else cache
-        x, _ = self.rnn(x, state)
-        return self.outputs(x[:, 0])
+        x, state = self.rnn(x, state)
+        return self.outputs(x[:, 0]), torch.cat(state) if isinstance(state, tuple) else state
 
 
 # ----------------------------------------------------------------------------- (c) decoder

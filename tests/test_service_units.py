@@ -409,3 +409,53 @@ def test_a_worker_waits_for_its_own_streams_only():
         assert handled == [[job]] and batcher.depth == 0
     finally:
         batcher.stop()
+
+
+def test_a_worker_does_idle_work_only_while_nothing_is_queued_and_stops_when_there_is_none():
+    from service.batcher import Batcher
+    from service.metrics import Metrics
+
+    events = []
+    lock = threading.Lock()
+    units_left = [5]
+    first_unit, second_batch = threading.Event(), threading.Event()
+
+    def handle(batch):
+        with lock:
+            events.append("batch")
+        if len([e for e in events if e == "batch"]) == 2:
+            second_batch.set()
+
+    def idle(worker):
+        assert worker == 0
+        with lock:
+            if units_left[0] == 0:
+                events.append("none")
+                return False
+            units_left[0] -= 1
+            events.append("unit")
+        first_unit.set()
+        time.sleep(0.01)
+        return True
+
+    batcher = Batcher(handle, lambda worker: 1, Metrics(), workers=1, max_batch=8, max_wait_s=0.0, max_queue=100,
+                      retry_after_s=1.0, idle=idle)
+    try:
+        job = lambda: SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"))  # noqa: E731
+        time.sleep(0.05)
+        assert events == [], "idle work before any frame"
+        batcher.submit(job())
+        assert first_unit.wait(5.0)
+        batcher.submit(job())  # a frame arriving amid idle work is served after the unit in hand
+        assert second_batch.wait(5.0)
+        time.sleep(0.2)
+        with lock:
+            seen = list(events)
+        # idle units only after a batch; the second frame between units; then units until none is left, and the
+        # worker blocks: exactly one "none" after each run of units
+        assert seen[0] == "batch" and seen.count("batch") == 2 and seen.count("unit") == 5, seen
+        second = seen.index("batch", 1)
+        assert 1 <= seen[1:second].count("unit") <= 2 and "none" not in seen[:second], seen
+        assert seen[-1] == "none" and seen.count("none") == 1, seen
+    finally:
+        batcher.stop()

@@ -9,7 +9,7 @@ import pytest
 from strm.data.sampler import slot_window
 from strm.runtime import Runtime
 from strm.runtime.slots import SlotBuffer
-from strm.runtime.stream import StreamLocalizer, fixes_for_windows, new_buffer
+from strm.runtime.stream import StreamLocalizer, build_ahead, fixes_for_windows, new_buffer
 from strm.testing import make_tiny_bundle
 
 INTERVAL = 2.0  # the tiny config's frame_interval_s is 10 s; the bundles below use 2 s
@@ -57,6 +57,79 @@ def test_the_streamed_step_equals_a_full_recompute(runtime):
     assert len(cells) >= 20  # many slot boundaries crossed
     assert prefixes <= len(cells) + 16  # a prefix per cell, plus rebuilds after late frames: not one per frame
     assert prefixes < len(times) / 3
+
+
+def _counting(monkeypatch, runtime, *names):
+    """Count the calls of these Runtime methods (on this instance)."""
+    calls = dict.fromkeys(names, 0)
+    for name in names:
+        method = getattr(runtime, name)
+
+        def counted(*args, _name=name, _method=method, **kwargs):
+            calls[_name] += 1
+            return _method(*args, **kwargs)
+
+        monkeypatch.setattr(runtime, name, counted)
+    return calls
+
+
+def test_a_prefix_built_ahead_a_token_at_a_time_turns_the_crossing_into_one_step_and_moves_no_fix(runtime, monkeypatch):
+    rng = np.random.default_rng(5)
+    times = _stream_times(rng)
+    mus = rng.normal(size=(len(times), runtime.latent_dim)).astype(np.float32)
+    plain, ahead = (StreamLocalizer(runtime, latent_map=None, tracker=None) for _ in range(2))
+    calls = _counting(monkeypatch, runtime, "prefix", "extend")
+    worst, crossings, built = 0.0, 0, 0
+    for k, (t, mu) in enumerate(zip(times, mus)):
+        want = plain.push_mu(float(t), mu)
+        before = dict(calls)
+        fix = ahead.push_mu(float(t), mu)
+        window = ahead.buffer.window_at(float(t))
+        full = runtime.head(window.mu[None], window.offsets[None])
+        worst = max(worst, float(np.abs(np.asarray(fix.norm) - full.coords[0, -1]).max()),
+                    float(np.abs(np.asarray(fix.norm) - np.asarray(want.norm)).max()))
+        crossings += calls["extend"] - before["extend"]
+        # the idle time between frames: all of it on most frames, a token or two on some, none on a few
+        budget = [100, 100, 100, 1, 2, 0][k % 6]
+        while budget and build_ahead(runtime, ahead.buffer):
+            budget -= 1
+            built += 1
+    assert worst <= 1e-5
+    cells = len({ahead.buffer.cell(float(t)) for t in times})
+    assert crossings >= cells / 2, (crossings, cells)  # most crossings: one step call for the new slot
+    assert built >= crossings * (runtime.seq_len - 2) / 2
+    # the late frames and the dropped stretch still rebuild prefixes in full, and are still exact (above)
+    assert calls["prefix"] > 0
+
+
+def test_a_step_without_token_cache_streams_as_before_and_builds_nothing_ahead(tmp_path):
+    import onnx
+
+    from model_registry.validate import UploadLimits, inspect_staged
+    from strm.manifest import read_manifest, sha256_file, write_manifest
+
+    bundle = make_tiny_bundle(tmp_path / "old", window_mode="slots", frame_interval_s=INTERVAL)
+    model = onnx.load(str(bundle / "step.onnx"))  # as exported before step.onnx said what its token adds
+    kept = [o for o in model.graph.output if o.name != "token_cache"]
+    del model.graph.output[:]
+    model.graph.output.extend(kept)
+    onnx.save(model, str(bundle / "step.onnx"))
+    m = read_manifest(bundle)
+    write_manifest(bundle, m.model_copy(update={"step_token_cache": False,
+                                                "files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
+    assert inspect_staged(bundle, UploadLimits()).reasons == []
+    rt = Runtime(bundle)
+    assert not rt.extends_cache
+    sl = StreamLocalizer(rt, latent_map=None, tracker=None)
+    rng = np.random.default_rng(6)
+    for t in 100.0 + 0.3 * np.arange(40):
+        window_fix = sl.push_mu(float(t), rng.normal(size=rt.latent_dim).astype(np.float32))
+        assert not build_ahead(rt, sl.buffer) and sl.buffer.ahead is None
+        assert np.isfinite(window_fix.lat)
+    # and a manifest that claims a token_cache the step does not output is refused
+    write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
+    reasons = inspect_staged(bundle, UploadLimits()).reasons
+    assert any("step.onnx" in r and "token_cache" in r for r in reasons), reasons
 
 
 def test_batched_windows_of_many_streams_equal_one_at_a_time(runtime):
@@ -148,6 +221,7 @@ def test_upload_validation_checks_that_prefix_and_step_agree_with_the_head(tmp_p
     write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
     reasons = inspect_staged(bundle, UploadLimits()).reasons
     assert any("disagree with head.onnx" in r for r in reasons), reasons
+    assert any("token_cache disagrees with prefix.onnx" in r for r in reasons), reasons
 
 
 def test_a_stream_keeps_the_buffer_it_is_given_and_float16_slots_move_fixes_by_far_less_than_a_centimetre(runtime):
@@ -243,3 +317,65 @@ def test_the_step_takes_the_cache_entries_the_manifest_declares(tmp_path):
     write_manifest(bundle, m.model_copy(update={"cache_entries": m.cache_entries + 2}))
     reasons = inspect_staged(bundle, UploadLimits()).reasons
     assert any("step.onnx" in r and "cache_" in r for r in reasons), reasons
+
+
+def test_an_idle_worker_builds_a_lone_streams_next_prefix_ahead_and_the_fixes_stay_the_runtimes(tmp_path, monkeypatch):
+    """A lock-step stream leaves its worker idle between frames: the worker builds the next cell's prefix
+    then (service.ahead), the crossing frames extend it by one slot, and the fixes are the runtime's."""
+    import asyncio
+
+    import cv2
+
+    from model_registry import Registry
+    from service.auth import LOCALIZE, Principal
+    from service.core import LocalizationCore
+    from service.frames import FrameIn, SessionSpec
+    from service.registry_port import open_registry
+    from service.settings import ServiceSettings
+    from service_support import WEST, make_bundle
+    from strm.testing import drive_frames, jpeg
+
+    bundle = make_bundle(tmp_path / "west", "west", (47.99, 10.99, 48.03, 11.05), WEST, seed=52, window_mode="slots")
+    reg = Registry(tmp_path / "registry")
+    reg.upload(bundle)
+    reg.close()
+    extended = []
+    original = Runtime.extend
+    monkeypatch.setattr(Runtime, "extend", lambda self, *a: extended.append(len(a[0])) or original(self, *a))
+    prefixed = []  # the slots of each prefix call
+    original_prefix = Runtime.prefix
+    monkeypatch.setattr(Runtime, "prefix", lambda self, mu, o: prefixed.append(mu.shape[1]) or original_prefix(self, mu, o))
+    settings = ServiceSettings(registry_root=tmp_path / "registry", allow_anonymous=True, inference_workers=1)
+    n_frames = 40
+    frames = [jpeg(f) for f in drive_frames(n_frames, seed=71)]
+    times = [100.0 + 0.3 * i for i in range(n_frames)]  # the bundle's interval is 1 s: a crossing every 3-4 frames
+
+    async def run():
+        core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))
+        core.load()
+        try:
+            att = await core.open(SessionSpec(prior=(48.01, 11.01, 0.0)), principal=Principal("fleet", frozenset({LOCALIZE})))
+            outs = []
+            for i in range(n_frames):
+                outs.append(await core.submit(att, FrameIn(frames[i], times[i], i + 1)))
+                await asyncio.sleep(0.02)  # the client's think time: the worker is idle
+            await core.close_attachment(att)
+            return outs
+        finally:
+            await core.close()
+
+    outs = asyncio.run(run())
+    served_prefixes, served_extends = list(prefixed), list(extended)
+    rt = Runtime(bundle)
+    sl = StreamLocalizer(rt)
+    for i in range(n_frames):
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(frames[i], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        want, got = sl.push_frame(times[i], rgb), outs[i]
+        assert got.error is None, got.error
+        assert np.allclose([got.fix.lat, got.fix.lon], [want.lat, want.lon], atol=1e-7) and got.fill == want.fill
+    cells = len({sl.buffer.cell(t) for t in times})
+    # the tokens built ahead and the crossings that extended them, all at batch one
+    assert len(served_extends) >= cells and set(served_extends) == {1}, served_extends
+    # no crossing rebuilt its prefix over every slot: each prefix call was a next prefix's first token
+    # (the first: the registry's warm-up of the model as it loads, on the first frame)
+    assert served_prefixes[0] == rt.seq_len - 1 and set(served_prefixes[1:]) == {1}, served_prefixes

@@ -21,6 +21,16 @@ from strm.runtime.tracker import Tracker
 
 # A slots-mode head's cache is (N entries, B, ...): a transformer's (2 n_layer, B, h, S, d/h), an RNN's (n, B, d)
 CACHE_BATCH_AXIS = 1
+CACHE_SLOT_AXIS = 3  # a transformer's
+STEP_OUTPUTS = ["coords", "coord_logvar", "latent"]
+
+
+def extended_cache(arch: str, cache: np.ndarray, token_cache: np.ndarray) -> np.ndarray:
+    """The cache after one more token, from step.onnx's token_cache: a transformer's keys and values
+    gain the token's on the slot axis; an RNN's state is the state after it."""
+    if arch == "transformer":
+        return np.concatenate([cache, token_cache], axis=CACHE_SLOT_AXIS)
+    return token_cache
 
 
 class HeadResult(NamedTuple):
@@ -178,14 +188,29 @@ class Runtime:
     def step(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> HeadResult:
         """The newest frame (B, D) with its offset (B,) after the cached slots -> HeadResult (B, 1, ...):
         the last row of head(slots + newest)."""
+        coords, logvar, latent = self._sessions["step"].run(STEP_OUTPUTS, self._step_feeds(mu, offset, cache))
+        return HeadResult(coords[:, None], logvar[:, None], latent[:, None])
+
+    @property
+    def extends_cache(self) -> bool:
+        """step.onnx also says what its token adds to the cache (bundles exported before it did not)."""
+        return self.manifest.step_token_cache
+
+    def extend(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> np.ndarray:
+        """Slot tokens (B, D) with their offsets (B,) after the cached ones -> the cache with them:
+        prefix(slots + token), one step call instead of a prefix over every slot."""
+        if not self.extends_cache:
+            raise BundleError(f"{self.ref}'s step.onnx does not output token_cache (exported before it did)")
+        token_cache, = self._sessions["step"].run(["token_cache"], self._step_feeds(mu, offset, cache))
+        return extended_cache(self.manifest.arch, np.ascontiguousarray(cache, dtype=np.float32), token_cache)
+
+    def _step_feeds(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> dict:
         cache = np.ascontiguousarray(cache, dtype=np.float32)
         if len(cache) != len(self._cache_inputs):
             raise ValueError(f"the cache has {len(cache)} entries, {self.ref}'s step takes {len(self._cache_inputs)}")
         # cache[i] of a contiguous array is a contiguous view: onnxruntime reads each entry in place
-        coords, logvar, latent = self._sessions["step"].run(None, {
-            "mu": np.ascontiguousarray(mu, dtype=np.float32), "offset": np.ascontiguousarray(offset, dtype=np.float32),
-            **{name: cache[i] for i, name in enumerate(self._cache_inputs)}})
-        return HeadResult(coords[:, None], logvar[:, None], latent[:, None])
+        return {"mu": np.ascontiguousarray(mu, dtype=np.float32), "offset": np.ascontiguousarray(offset, dtype=np.float32),
+                **{name: cache[i] for i, name in enumerate(self._cache_inputs)}}
 
     cache_batch_axis = CACHE_BATCH_AXIS
 

@@ -8,8 +8,10 @@ token told its offset from its grid time in intervals (the frame: delta = (t - g
 
 The slots of cell m do not change while frames arrive in that cell, so the head's work on them
 (the prefix: per-layer keys and values, or the RNN state) is cached here, `cache`, and reused
-until the grid advances: about once per interval, whatever the frame rate. The cache lives only
-in memory; `to_bytes` keeps the slot latents (float16 by default) and a small header, so a
+until the grid advances: about once per interval, whatever the frame rate. When the stream has idle
+time, the next cell's prefix less its newest slot (`ahead`) can be built one token at a time
+(strm.runtime.stream.build_ahead), so that the grid's advance costs one token, not a prefix of
+every slot. The caches live only in memory; `to_bytes` keeps the slot latents (float16 by default) and a small header, so a
 resumed or handed-off stream rebuilds it from exactly the same slots.
 
 A pure data structure (numpy only), shared by the service's session stores and `strm evaluate`.
@@ -35,6 +37,20 @@ class SlotKey(NamedTuple):
     version: int
 
 
+class AheadPrefix(NamedTuple):
+    """The next cell's prefix less its newest slot, built ahead: the slots (grid indices, oldest first)
+    as they were written (`stamps`), and the cache of the first `built` of them."""
+
+    slots: tuple[int, ...]
+    stamps: tuple[int, ...]
+    built: int
+    cache: Any  # None while built == 0
+
+    @property
+    def complete(self) -> bool:
+        return self.built == len(self.slots)
+
+
 class SlotBuffer:
     _MAGIC = b"STRMSB1\n"
 
@@ -52,9 +68,12 @@ class SlotBuffer:
         self.origin: float | None = None
         self.newest_t: float | None = None
         self._slots: dict[int, tuple[float, np.ndarray]] = {}  # grid index -> (t, mu)
+        self._stamps: dict[int, int] = {}  # grid index -> the write that put its frame there
+        self._writes = 0
         self.version = 0  # bumped whenever a slot of the current cell's window changes
         self._current: tuple[float, np.ndarray] | None = None  # the frame last added: the newest token
         self.cache: tuple[SlotKey, Any] | None = None  # the prefix for SlotKey, in memory only
+        self.ahead: AheadPrefix | None = None  # in memory only
         self._stacked: tuple[SlotKey | None, np.ndarray, np.ndarray, np.ndarray] | None = None  # see window_at
 
     def __len__(self) -> int:
@@ -74,8 +93,9 @@ class SlotBuffer:
         return (self.slots + 2) * (self.latent_dim * self.dtype.itemsize + 16)
 
     def clear(self) -> None:
-        self.origin = self.newest_t = self._current = self.cache = self._stacked = None
+        self.origin = self.newest_t = self._current = self.cache = self._stacked = self.ahead = None
         self._slots.clear()
+        self._stamps.clear()
         self.version += 1
 
     def cell(self, t: float) -> int:
@@ -104,6 +124,8 @@ class SlotBuffer:
         held = self._slots.get(j)
         if self.grid(j) - t <= self.tolerance_s and (held is None or t >= held[0]):
             self._slots[j] = (float(t), mu.astype(self.dtype))
+            self._writes += 1
+            self._stamps[j] = self._writes
             newest_cell = self.cell(max(t, self.newest_t if self.newest_t is not None else t))
             if j <= newest_cell:  # a slot of a window already in use (j > newest cell: the next cell's slot)
                 self.version += 1
@@ -112,6 +134,7 @@ class SlotBuffer:
         last = self.cell(self.newest_t)
         for k in [k for k in self._slots if k < last - self.slots]:
             del self._slots[k]
+            del self._stamps[k]
         return reset
 
     def run(self, m: int) -> list[int]:
@@ -145,6 +168,24 @@ class SlotBuffer:
         offsets = np.append(slot_offsets, np.float32((t - self.grid(m)) / self.interval_s))
         return Window(rows, times, fill < self.seq_len, fill, offsets, key)
 
+    def stamps(self, slots) -> tuple[int, ...]:
+        """What each slot holds, as the write that put it there (0: empty)."""
+        return tuple(self._stamps.get(j, 0) for j in slots)
+
+    def ahead_slots(self) -> tuple[int, ...]:
+        """The slots the next cell's window will have before its newest one, if that one is filled:
+        the newest cell's run, less its oldest slot when the run is already full."""
+        if self.newest_t is None:
+            return ()
+        m = self.cell(self.newest_t)
+        return tuple(j for j in self.run(m) if j > m - self.slots + 1)
+
+    def slot_rows(self, slots) -> tuple[np.ndarray, np.ndarray]:
+        """The latents (K, D) float32 and offsets (K,) of these slots, as a window gives them."""
+        mu = np.array([self._slots[j][1] for j in slots], np.float32).reshape(len(slots), self.latent_dim)
+        offsets = np.array([(self._slots[j][0] - self.grid(j)) / self.interval_s for j in slots], np.float32)
+        return mu, offsets
+
     def newest_fill(self) -> tuple[int, bool]:
         """(fill, warming) of the newest frame's window."""
         fill = len(self.run(self.cell(self.newest_t))) + 1
@@ -174,6 +215,8 @@ class SlotBuffer:
         mus = np.frombuffer(blob, buf.dtype.newbyteorder("<"), count=n * d, offset=off + n * 8).reshape(n, d)
         buf.origin, buf.newest_t, buf.version = origin, newest, version
         buf._slots = {int(k): (float(t), row.astype(buf.dtype)) for k, t, row in zip(keys, times, mus)}
+        buf._stamps = {int(k): i + 1 for i, k in enumerate(keys)}
+        buf._writes = len(keys)
         return buf
 
     @staticmethod

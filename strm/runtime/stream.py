@@ -12,7 +12,7 @@ from strm.errors import ModelOutputNotFinite
 
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
-from strm.runtime.slots import SlotBuffer
+from strm.runtime.slots import AheadPrefix, SlotBuffer
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.tracker import Tracker, TrackerState
 
@@ -80,16 +80,32 @@ def head_outputs(runtime: Runtime, windows: list[Window], buffers: list | None =
 
 def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np.ndarray]:
     """Each window's slot prefix, (..., 1, ...) on the cache's batch axis: reused from its buffer when
-    the key matches, else computed in one call for all the others (the same key once)."""
+    the key matches; else, where the buffer built the prefix of all its slots but the newest ahead
+    (build_ahead), that one extended by its newest slot, in one step call for all of them; else
+    computed in one call for all the others (the same key once)."""
     axis = runtime.cache_batch_axis
     caches: list[np.ndarray | None] = [None] * len(windows)
     todo: dict[tuple, list[int]] = {}
+    extend: dict[int, list[int]] = {}  # id(buffer) -> its windows, whose prefix is its ahead + one slot
     for i, (window, buf) in enumerate(zip(windows, buffers)):
         cached = getattr(buf, "cache", None)
         if cached is not None and window.key is not None and cached[0] == window.key:
             caches[i] = cached[1]
+        elif window.key is not None and _ahead_fits(buf, window):
+            extend.setdefault(id(buf), []).append(i)
         else:
             todo.setdefault((id(buf), window.key) if buf is not None else (i,), []).append(i)
+    if extend:
+        first = [idx[0] for idx in extend.values()]
+        built = runtime.extend(np.stack([windows[i].mu[-2] for i in first]),
+                               np.array([windows[i].offsets[-2] for i in first]),
+                               np.concatenate([buffers[i].ahead.cache for i in first], axis=axis))
+        for b, idx in enumerate(extend.values()):
+            one = np.take(built, [b], axis=axis)
+            for i in idx:
+                caches[i] = one
+            buf = buffers[idx[0]]
+            buf.cache, buf.ahead = (windows[idx[0]].key, one), None
     if todo:
         first = [idx[0] for idx in todo.values()]
         built = runtime.prefix(np.stack([windows[i].mu[:-1] for i in first]),
@@ -102,6 +118,45 @@ def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np
             if buf is not None and windows[idx[0]].key is not None:
                 buf.cache = (windows[idx[0]].key, one)
     return caches  # type: ignore[return-value]
+
+
+def _ahead_fits(buf, window: Window) -> bool:
+    """The buffer's ahead prefix is complete and is this window's slots but the newest, as they are now."""
+    ahead = getattr(buf, "ahead", None)
+    if ahead is None or not ahead.complete:
+        return False
+    slots = tuple(range(window.key.first, window.key.last))
+    return ahead.slots == slots and ahead.stamps == buf.stamps(slots)
+
+
+def build_ahead(runtime: Runtime, buf) -> bool:
+    """One token of the next cell's prefix less its newest slot (SlotBuffer.ahead), for a stream's
+    idle time: the grid's advance then costs one step call for the new slot instead of a prefix over
+    every slot (_prefixes). Returns whether it ran the model: False once the prefix is complete, and
+    for a buffer or a bundle with nothing to build ahead (sliding windows, a step without token_cache)."""
+    if not (isinstance(buf, SlotBuffer) and runtime.slots and runtime.extends_cache):
+        return False
+    slots = buf.ahead_slots()
+    if not slots:
+        buf.ahead = None
+        return False
+    stamps = buf.stamps(slots)
+    ahead = buf.ahead
+    if ahead is None or ahead.slots != slots or ahead.stamps != stamps:
+        ahead = buf.ahead = None
+        cached = buf.cache
+        if cached is not None and (cached[0].first, cached[0].last) == (slots[0], slots[-1]) \
+                and cached[0].version == buf.version:
+            # A warming window keeps its slots where they are: its cache is the next one's ahead.
+            buf.ahead = AheadPrefix(slots, stamps, len(slots), cached[1])
+            return False
+    if ahead is not None and ahead.complete:
+        return False
+    built = 0 if ahead is None else ahead.built
+    mu, offsets = buf.slot_rows(slots[built:built + 1])
+    cache = runtime.prefix(mu[None], offsets[None]) if built == 0 else runtime.extend(mu, offsets, ahead.cache)
+    buf.ahead = AheadPrefix(slots, stamps, built + 1, cache)
+    return True
 
 
 def fix_from_head(runtime: Runtime, t: float, window: Window, coords, logvar, latent) -> Fix:

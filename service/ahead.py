@@ -1,0 +1,67 @@
+"""Work for an idle inference worker: each slots-mode stream's next prefix, one token at a time.
+
+A slots-mode head rebuilds its prefix over every slot when the grid advances (once per interval):
+at batch one, about four step calls' worth, on the frame that crosses. The next cell's slots but
+its newest are known a whole interval earlier, so a worker with nothing queued builds their prefix
+one token (one step call) at a time (strm.runtime.stream.build_ahead), and the crossing frame then
+pays one step call for the new slot. Under load a worker is never idle and nothing here runs: the
+crossing frames' prefixes are batched as before.
+
+Only the worker that serves a stream touches its buffer here, and a stream is forgotten (under that
+worker's lock) before its session can be attached anywhere else.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import OrderedDict
+from typing import Callable
+
+from service.frames import Admitted, Attachment
+from service.registry_port import RegistryPort
+from strm.errors import STRMError
+from strm.runtime.stream import build_ahead
+
+log = logging.getLogger("strm.service")
+
+
+class AheadBuilder:
+    def __init__(self, workers: int, registry: Callable[[], RegistryPort | None]):
+        self._registry = registry
+        # per worker, the streams whose buffers changed since their next prefix was last complete
+        self._dirty: list[OrderedDict[int, Attachment]] = [OrderedDict() for _ in range(workers)]
+        self._locks = [threading.Lock() for _ in range(workers)]
+
+    def touched(self, batch: list[Admitted]) -> None:
+        """The streams of a batch just run (on its worker's thread)."""
+        for job in batch:
+            att = job.att
+            if att.stream and not att.lost:
+                with self._locks[att.worker]:
+                    self._dirty[att.worker][id(att)] = att
+
+    def detached(self, att: Attachment) -> None:
+        """The stream ended: once this returns, no idle work touches its buffer."""
+        with self._locks[att.worker]:
+            self._dirty[att.worker].pop(id(att), None)
+
+    def work(self, worker: int) -> bool:
+        """One token of one stream's next prefix; False when there is nothing left to build."""
+        registry = self._registry()
+        if registry is None:
+            return False
+        with self._locks[worker]:
+            dirty = self._dirty[worker]
+            while dirty:
+                key, att = next(iter(dirty.items()))
+                state = att.state
+                try:
+                    if state.buffer is not None and state.model_ref:
+                        with registry.acquire(state.model_ref) as runtime:
+                            if build_ahead(runtime, state.buffer):
+                                return True
+                except STRMError as exc:  # the model left the registry: its next frame will say so
+                    log.debug("no prefix ahead for session %s: %s", att.session_id, exc)
+                dirty.pop(key, None)
+            return False
