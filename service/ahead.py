@@ -42,9 +42,12 @@ class AheadBuilder:
                     self._dirty[att.worker][id(att)] = att
 
     def detached(self, att: Attachment) -> None:
-        """The stream ended: once this returns, no idle work touches its buffer."""
+        """The stream ended: once this returns, no idle work touches its buffer, and the prefix built
+        ahead for it (as large as its cache: 0.36 MB at paper size) is let go."""
         with self._locks[att.worker]:
             self._dirty[att.worker].pop(id(att), None)
+            if getattr(att.state.buffer, "ahead", None) is not None:
+                att.state.buffer.ahead = None
 
     def work(self, worker: int) -> bool:
         """One token of one stream's next prefix; False when there is nothing left to build."""

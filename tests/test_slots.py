@@ -359,7 +359,9 @@ def test_an_idle_worker_builds_a_lone_streams_next_prefix_ahead_and_the_fixes_st
             for i in range(n_frames):
                 outs.append(await core.submit(att, FrameIn(frames[i], times[i], i + 1)))
                 await asyncio.sleep(0.02)  # the client's think time: the worker is idle
+            assert att.state.buffer.ahead is not None and att.state.buffer.ahead.complete
             await core.close_attachment(att)
+            assert att.state.buffer.ahead is None, "a closed stream keeps its prefix built ahead"
             return outs
         finally:
             await core.close()
