@@ -4,8 +4,9 @@ A slots-mode head rebuilds its prefix over every slot when the grid advances (on
 at batch one, about four step calls' worth, on the frame that crosses. The next cell's slots but
 its newest are known a whole interval earlier, so a worker with nothing queued builds their prefix
 one token (one step call) at a time (strm.runtime.stream.build_ahead), and the crossing frame then
-pays one step call for the new slot. Under load a worker is never idle and nothing here runs: the
-crossing frames' prefixes are batched as before.
+pays one step call for the new slot. A worker whose batches hold several streams builds nothing
+ahead: it is rarely idle, a unit of idle work would hold up its next batch, and its crossings
+batch their prefixes as before.
 
 Only the worker that serves a stream touches its buffer here, and a stream is forgotten (under that
 worker's lock) before its session can be attached anywhere else.
@@ -34,12 +35,18 @@ class AheadBuilder:
         self._locks = [threading.Lock() for _ in range(workers)]
 
     def touched(self, batch: list[Admitted]) -> None:
-        """The streams of a batch just run (on its worker's thread)."""
-        for job in batch:
-            att = job.att
-            if att.stream and not att.lost:
-                with self._locks[att.worker]:
-                    self._dirty[att.worker][id(att)] = att
+        """The stream of a batch just run (on its worker's thread). Only a batch of one stream's frames
+        counts: a worker whose batches hold several streams has no idle time to give, and its crossings
+        batch their prefixes anyway, so it stops building ahead."""
+        if not batch:
+            return
+        att = batch[0].att
+        with self._locks[att.worker]:
+            dirty = self._dirty[att.worker]
+            if any(job.att is not att for job in batch):
+                dirty.clear()
+            elif att.stream and not att.lost:
+                dirty[id(att)] = att
 
     def detached(self, att: Attachment) -> None:
         """The stream ended: once this returns, no idle work touches its buffer, and the prefix built

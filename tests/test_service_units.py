@@ -459,3 +459,24 @@ def test_a_worker_does_idle_work_only_while_nothing_is_queued_and_stops_when_the
         assert seen[-1] == "none" and seen.count("none") == 1, seen
     finally:
         batcher.stop()
+
+
+def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
+    from service.ahead import AheadBuilder
+
+    def job(att):
+        return SimpleNamespace(att=att)
+
+    def att(name):
+        return SimpleNamespace(worker=0, stream=True, lost=False, session_id=name,
+                               state=SimpleNamespace(buffer=None, model_ref=""))
+
+    built = AheadBuilder(1, registry=lambda: SimpleNamespace())
+    a, b = att("a"), att("b")
+    built.touched([job(a), job(a)])
+    built.touched([job(b)])
+    assert list(built._dirty[0].values()) == [a, b]
+    built.touched([job(a), job(b)])  # a batch of two streams: the worker is busy, nothing is built ahead
+    assert not built._dirty[0]
+    built.touched([job(SimpleNamespace(worker=0, stream=False, lost=False))])  # one REST call: no stream to serve again
+    assert not built._dirty[0]
