@@ -203,6 +203,34 @@ def test_a_trial_is_scored_wherever_asha_may_stop_it_and_at_its_end_only():
     assert [e for e in range(1, 13) if _scores_now(every_4, e, finished=False)] == [4, 5, 8, 12]
 
 
+def test_asha_can_stop_trials_on_the_search_objective_instead_of_the_loss(tmp_path):
+    from ray.tune.experiment import Trial
+
+    from strm.tuning.scheduler import RecordingASHA
+    from strm.tuning.search import SearchError, SearchSettings, asha_settings
+
+    # (val_loss, served AUC) at the first rung, in the order they report: C has the worst loss and the best AUC,
+    # B the best loss and the worst AUC but one
+    reports = {"A": (0.2, 0.80), "B": (0.1, 0.50), "C": (0.3, 0.95), "D": (0.25, 0.60)}
+
+    def stopped(stop_on: str) -> set[str]:
+        settings = SearchSettings(dataset="d", out="o", val_drive_dirs=(), metric="auc", stop_on=stop_on)
+        scheduler = RecordingASHA(tmp_path / f"{stop_on}.json", **asha_settings(settings, max_epochs=9))
+        out = set()
+        for name, (loss, auc) in reports.items():
+            trial = Trial("__fake", trial_id=name, stub=True)
+            scheduler.on_trial_add(None, trial)
+            if scheduler.on_trial_result(None, trial, {"training_iteration": 3, "val_loss": loss, "auc": auc}) == "STOP":
+                out.add(name)
+        return out
+
+    on_loss, on_score = stopped("val_loss"), stopped("score")
+    assert "C" in on_loss and "B" not in on_loss, on_loss
+    assert "C" not in on_score and "B" in on_score, on_score
+    with pytest.raises(SearchError, match="--stop-on"):
+        asha_settings(SearchSettings(dataset="d", out="o", val_drive_dirs=(), stop_on="loss"), 9)
+
+
 def test_the_report_tells_a_trial_asha_stopped_from_one_the_budget_cut(tmp_path):
     import pandas as pd
     from ray.tune import Result
@@ -267,7 +295,7 @@ def trial_rows(out: Path) -> list[dict]:
 def test_a_tiny_search_reports_every_configuration_survives_a_failing_one_and_its_best_trains(world, tmp_path):
     root, drives, space = world
     out = tmp_path / "tune"
-    done = run(tune_args(root, drives, space, out, samples=3, epochs=2))
+    done = run(tune_args(root, drives, space, out, samples=3, epochs=2) + ["--stop-on", "score"])
     assert "failed: " in done.stderr and "not divisible by n_head 5" in done.stderr
     rows = trial_rows(out)
     assert sorted(r["status"] for r in rows) == ["completed", "completed", "error"]

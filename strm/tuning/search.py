@@ -18,6 +18,21 @@ MODES = {"median_m": "min", "auc": "max"}
 ASHA_REDUCTION = 3
 
 
+STOP_ON = ("val_loss", "score")
+
+
+def asha_settings(settings: "SearchSettings", max_epochs: int) -> dict:
+    """ASHA's arguments. It compares the trials at its rungs by their validation loss, or with
+    `stop_on` "score" by the search's objective itself: every trial is scored at each rung, and the
+    served fix can part ways with the loss (a configuration's map and tracker settings never touch it)."""
+    if settings.stop_on not in STOP_ON:
+        raise SearchError(f"--stop-on must be one of {list(STOP_ON)}, got {settings.stop_on!r}")
+    metric, mode = ("val_loss", "min") if settings.stop_on == "val_loss" else (settings.metric, MODES[settings.metric])
+    return {"metric": metric, "mode": mode, "time_attr": "training_iteration",
+            "grace_period": min(settings.grace_epochs, max_epochs), "max_t": max_epochs,
+            "reduction_factor": ASHA_REDUCTION}
+
+
 def asha_rungs(grace_epochs: int, max_epochs: int, reduction: int = ASHA_REDUCTION) -> tuple[int, ...]:
     """The epochs at which ASHA may stop a trial: grace, grace x reduction, ... below max_epochs."""
     rungs = []
@@ -57,6 +72,7 @@ class SearchSettings:
     max_epochs: int | None = None
     grace_epochs: int = 2
     eval_every: int = 0  # extra scores every N epochs; a trial is always scored at ASHA's rungs and its end
+    stop_on: str = "val_loss"  # what ASHA compares at its rungs: "val_loss", or "score" (the objective)
     stream_interval_s: float = 1.0
     progress: bool = True
 
@@ -101,8 +117,8 @@ def held_out_drives(settings: SearchSettings) -> tuple[str, ...]:
 
 
 # What a resumed search must share with the search it goes on with (the rest: budgets, display, CPUs).
-FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "score", "subsample",
-                   "cell_m", "subsample_seed", "max_epochs", "eval_every", "stream_interval_s", "threads_per_trial")
+FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "score", "stop_on",
+                   "subsample", "cell_m", "subsample_seed", "max_epochs", "eval_every", "stream_interval_s", "threads_per_trial")
 
 
 def _check_resumed_settings(settings: SearchSettings, saved_path: Path) -> None:
@@ -193,9 +209,7 @@ def run_search(settings: SearchSettings):
             OptunaSearch(metric=settings.metric, mode=MODES[settings.metric],
                          points_to_evaluate=list(space.initial) or None, seed=settings.search_seed),
             max_concurrent=concurrent)
-        scheduler = RecordingASHA(out / STOPPED_FILE, metric="val_loss", mode="min", time_attr="training_iteration",
-                                  grace_period=min(settings.grace_epochs, max_epochs), max_t=max_epochs,
-                                  reduction_factor=ASHA_REDUCTION)
+        scheduler = RecordingASHA(out / STOPPED_FILE, **asha_settings(settings, max_epochs))
         tune_config = tune.TuneConfig(search_alg=searcher, scheduler=scheduler, num_samples=settings.samples,
                                       time_budget_s=settings.budget_minutes * 60 if settings.budget_minutes else None)
         tuner = tune.Tuner(trainable, param_space=to_ray(space), tune_config=tune_config, run_config=run_config)

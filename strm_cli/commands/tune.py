@@ -28,6 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--score", choices=["served", "head"], default="served",
                    help="which fix the objective scores: the served one (the head refined and tracked over the "
                         "latent map of the training frames, at default settings; default) or the head's alone")
+    p.add_argument("--stop-on", choices=["val_loss", "score"], default="val_loss",
+                   help="what ASHA compares trials by at its rungs: the validation loss (default), or the objective "
+                        "itself (each trial is scored at every rung); the served fix's map and tracker settings "
+                        "never move the loss")
     p.add_argument("--subsample", type=float, default=0.1, help="share of the training frames (default 0.1)")
     p.add_argument("--cell-m", type=float, default=50.0, help="the subsample's spatial strata, metres (default 50)")
     p.add_argument("--threads-per-trial", type=int, default=1, help="torch and onnxruntime threads per trial")
@@ -57,8 +61,9 @@ def run(args: argparse.Namespace) -> int:
     settings = SearchSettings(
         dataset=args.dataset, out=args.out, val_drive_dirs=tuple(args.val_drives), space_path=args.space,
         test_drives=tuple(d for d in args.test_drives.split(",") if d), samples=args.samples, seeds=args.seeds,
-        metric=args.metric, score=args.score, subsample=args.subsample, cell_m=args.cell_m, search_seed=args.search_seed,
-        threads_per_trial=args.threads_per_trial, cpus=args.cpus, max_concurrent=args.max_concurrent,
+        metric=args.metric, score=args.score, stop_on=args.stop_on, subsample=args.subsample, cell_m=args.cell_m,
+        search_seed=args.search_seed, threads_per_trial=args.threads_per_trial, cpus=args.cpus,
+        max_concurrent=args.max_concurrent,
         address=args.address, resume=args.resume, budget_minutes=args.budget_minutes,
         trial_minutes=args.trial_minutes, max_epochs=args.max_epochs, grace_epochs=args.grace_epochs,
         eval_every=args.eval_every, progress=args.progress)
