@@ -1,12 +1,11 @@
-"""Work for an idle inference worker: each slots-mode stream's next prefix, one token at a time.
+"""Work for an idle inference worker: each slots-mode stream's next prefix, built beforehand.
 
-A slots-mode head rebuilds its prefix over every slot when the grid advances (once per interval):
-at batch one, about four step calls' worth, on the frame that crosses. The next cell's slots but
-its newest are known a whole interval earlier, so a worker with nothing queued builds their prefix
-one token (one step call) at a time (strm.runtime.stream.build_ahead), and the crossing frame then
-pays one step call for the new slot. A worker whose batches hold several streams builds nothing
-ahead: it is rarely idle, a unit of idle work would hold up its next batch, and its crossings
-batch their prefixes as before.
+A slots-mode head rebuilds its prefix over every slot when the grid advances (once per interval),
+on the frame that crosses: at batch one, three times the cost of a step. The next cell's slots but
+its newest are known an interval earlier, so a worker with nothing queued builds their prefix then
+(strm.runtime.stream.build_ahead, one prefix call), and the crossing frame pays one step call for
+the new slot. A worker whose batches hold several streams builds nothing ahead: it is rarely idle,
+a unit of idle work would hold up its next batch, and its crossings batch their prefixes as before.
 
 Only the worker that serves a stream touches its buffer here, and a stream is forgotten (under that
 worker's lock) before its session can be attached anywhere else.
@@ -57,7 +56,7 @@ class AheadBuilder:
                 att.state.buffer.ahead = None
 
     def work(self, worker: int) -> bool:
-        """One token of one stream's next prefix; False when there is nothing left to build."""
+        """One stream's next prefix; False when there is nothing left to build."""
         registry = self._registry()
         if registry is None:
             return False

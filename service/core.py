@@ -5,7 +5,7 @@ resume, close) and admission; the work on frames is in the modules it wires toge
 
   service.admission   per-request limits, capture times, each key's frames in flight
   service.batcher     fair per-worker queues; worker threads hand whole batches to ...
-  service.ahead       ... and, when idle, build each slots-mode stream's next prefix a token at a time
+  service.ahead       ... and, when idle, build each slots-mode stream's next prefix beforehand
   service.pipeline    ... the FramePipeline: decode -> encode -> localize -> GMP -> route -> persist -> answer
   service.routing     which model serves a session, and the handoff to the next region
   service.sessions    the session state and its stores (memory, Redis)

@@ -272,7 +272,7 @@ class BundleManifest(BaseModel):
         default=False,
         description="slots: step.onnx also outputs token_cache, what its token adds to the cache (a transformer's "
                     "keys and values per layer, (N, B, h, 1, d/h), appended on the slot axis; the RNN's state after "
-                    "it, which replaces the cache), so that the next grid's prefix can be built one token at a time")
+                    "it, which replaces the cache), so that a prefix built ahead of the grid's advance can be extended by the new slot")
     frame_interval_s: float = Field(gt=0, description="time between the frames of a window, seconds")
     latent_dim: int = Field(gt=0, description="D, the width of mu and latent")
     with_recon: bool = Field(default=True, description="False: the decoder graph is a stub yielding an empty batch")

@@ -274,8 +274,8 @@ class SequenceHead(nn.Module):
                         cache: torch.Tensor | Sequence[torch.Tensor]) -> tuple[HeadOutput, torch.Tensor]:
         """`step`, and what the token adds to the cache: per layer its keys, then values (2 n_layer, B, h, 1, d/h),
         to append on the slot axis; or the RNN's state after it (n_state, B, d), which replaces the cache.
-        prefix(slots + [token]) is the cache extended so (tests prove it): the runtime builds the next grid's
-        prefix one token at a time."""
+        prefix(slots + [token]) is the cache extended so (tests prove it): the runtime extends a prefix
+        built ahead of the grid's advance by the new slot."""
         if self.rnn is None:
             # (B, d): the transformer's step stays 2-D (CausalSelfAttention.step), after the S cached tokens
             x = self.embed(z, None if offset is None else offset.reshape(-1), start=cache[0].shape[2])

@@ -73,7 +73,7 @@ def _counting(monkeypatch, runtime, *names):
     return calls
 
 
-def test_a_prefix_built_ahead_a_token_at_a_time_turns_the_crossing_into_one_step_and_moves_no_fix(runtime, monkeypatch):
+def test_a_prefix_built_ahead_turns_the_crossing_into_one_step_and_moves_no_fix(runtime, monkeypatch):
     rng = np.random.default_rng(5)
     times = _stream_times(rng)
     mus = rng.normal(size=(len(times), runtime.latent_dim)).astype(np.float32)
@@ -89,15 +89,13 @@ def test_a_prefix_built_ahead_a_token_at_a_time_turns_the_crossing_into_one_step
         worst = max(worst, float(np.abs(np.asarray(fix.norm) - full.coords[0, -1]).max()),
                     float(np.abs(np.asarray(fix.norm) - np.asarray(want.norm)).max()))
         crossings += calls["extend"] - before["extend"]
-        # the idle time between frames: all of it on most frames, a token or two on some, none on a few
-        budget = [100, 100, 100, 1, 2, 0][k % 6]
-        while budget and build_ahead(runtime, ahead.buffer):
-            budget -= 1
-            built += 1
+        if k % 3:  # idle time after two frames in three
+            built += build_ahead(runtime, ahead.buffer)
+            assert not build_ahead(runtime, ahead.buffer), "built twice for the same slots"
     assert worst <= 1e-5
     cells = len({ahead.buffer.cell(float(t)) for t in times})
     assert crossings >= cells / 2, (crossings, cells)  # most crossings: one step call for the new slot
-    assert built >= crossings * (runtime.seq_len - 2) / 2
+    assert built >= crossings / 2  # (a warming window's cache is its next one's ahead: nothing to build)
     # the late frames and the dropped stretch still rebuild prefixes in full, and are still exact (above)
     assert calls["prefix"] > 0
 
@@ -359,7 +357,7 @@ def test_an_idle_worker_builds_a_lone_streams_next_prefix_ahead_and_the_fixes_st
             for i in range(n_frames):
                 outs.append(await core.submit(att, FrameIn(frames[i], times[i], i + 1)))
                 await asyncio.sleep(0.02)  # the client's think time: the worker is idle
-            assert att.state.buffer.ahead is not None and att.state.buffer.ahead.complete
+            assert att.state.buffer.ahead is not None
             await core.close_attachment(att)
             assert att.state.buffer.ahead is None, "a closed stream keeps its prefix built ahead"
             return outs
@@ -376,8 +374,8 @@ def test_an_idle_worker_builds_a_lone_streams_next_prefix_ahead_and_the_fixes_st
         assert got.error is None, got.error
         assert np.allclose([got.fix.lat, got.fix.lon], [want.lat, want.lon], atol=1e-7) and got.fill == want.fill
     cells = len({sl.buffer.cell(t) for t in times})
-    # the tokens built ahead and the crossings that extended them, all at batch one
-    assert len(served_extends) >= cells and set(served_extends) == {1}, served_extends
-    # no crossing rebuilt its prefix over every slot: each prefix call was a next prefix's first token
-    # (the first: the registry's warm-up of the model as it loads, on the first frame)
-    assert served_prefixes[0] == rt.seq_len - 1 and set(served_prefixes[1:]) == {1}, served_prefixes
+    # the crossings extended the prefixes built ahead, at batch one
+    assert len(served_extends) >= cells - 2 and set(served_extends) == {1}, served_extends
+    # no crossing rebuilt its prefix over every slot: each prefix call after the registry's warm-up of the
+    # model (on the first frame) was one built ahead, without the oldest slot
+    assert served_prefixes[0] == rt.seq_len - 1 and max(served_prefixes[1:]) < rt.seq_len - 1, served_prefixes

@@ -9,7 +9,7 @@ token told its offset from its grid time in intervals (the frame: delta = (t - g
 The slots of cell m do not change while frames arrive in that cell, so the head's work on them
 (the prefix: per-layer keys and values, or the RNN state) is cached here, `cache`, and reused
 until the grid advances: about once per interval, whatever the frame rate. When the stream has idle
-time, the next cell's prefix less its newest slot (`ahead`) can be built one token at a time
+time, the next cell's prefix less its newest slot (`ahead`) can be built beforehand
 (strm.runtime.stream.build_ahead), so that the grid's advance costs one token, not a prefix of
 every slot. The caches live only in memory; `to_bytes` keeps the slot latents (float16 by default) and a small header, so a
 resumed or handed-off stream rebuilds it from exactly the same slots.
@@ -38,17 +38,12 @@ class SlotKey(NamedTuple):
 
 
 class AheadPrefix(NamedTuple):
-    """The next cell's prefix less its newest slot, built ahead: the slots (grid indices, oldest first)
-    as they were written (`stamps`), and the cache of the first `built` of them."""
+    """The next cell's prefix less its newest slot, built ahead: its slots (grid indices, oldest
+    first), what they held then (`stamps`), and the cache."""
 
     slots: tuple[int, ...]
     stamps: tuple[int, ...]
-    built: int
-    cache: Any  # None while built == 0
-
-    @property
-    def complete(self) -> bool:
-        return self.built == len(self.slots)
+    cache: Any
 
 
 class SlotBuffer:

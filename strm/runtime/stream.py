@@ -81,7 +81,7 @@ def head_outputs(runtime: Runtime, windows: list[Window], buffers: list | None =
 def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np.ndarray]:
     """Each window's slot prefix, (..., 1, ...) on the cache's batch axis: reused from its buffer when
     the key matches; else, where the buffer built the prefix of all its slots but the newest ahead
-    (build_ahead), that one extended by its newest slot, in one step call for all of them; else
+    (build_ahead), that one extended by the newest slot, in one step call for all of them; else
     computed in one call for all the others (the same key once)."""
     axis = runtime.cache_batch_axis
     caches: list[np.ndarray | None] = [None] * len(windows)
@@ -121,19 +121,20 @@ def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np
 
 
 def _ahead_fits(buf, window: Window) -> bool:
-    """The buffer's ahead prefix is complete and is this window's slots but the newest, as they are now."""
+    """The buffer's ahead prefix is of this window's slots but the newest, as they are now."""
     ahead = getattr(buf, "ahead", None)
-    if ahead is None or not ahead.complete:
+    if ahead is None:
         return False
     slots = tuple(range(window.key.first, window.key.last))
     return ahead.slots == slots and ahead.stamps == buf.stamps(slots)
 
 
 def build_ahead(runtime: Runtime, buf) -> bool:
-    """One token of the next cell's prefix less its newest slot (SlotBuffer.ahead), for a stream's
-    idle time: the grid's advance then costs one step call for the new slot instead of a prefix over
-    every slot (_prefixes). Returns whether it ran the model: False once the prefix is complete, and
-    for a buffer or a bundle with nothing to build ahead (sliding windows, a step without token_cache)."""
+    """The next cell's prefix less its newest slot (SlotBuffer.ahead), in one prefix call, for a
+    stream's idle time: the grid's advance then costs one step call for the new slot (_prefixes)
+    instead of a prefix over every slot on the crossing frame. Returns whether it ran the model:
+    False when the ahead prefix is already there, and for a buffer or a bundle with nothing to build
+    ahead (sliding windows, a step without token_cache)."""
     if not (isinstance(buf, SlotBuffer) and runtime.slots and runtime.extends_cache):
         return False
     slots = buf.ahead_slots()
@@ -141,21 +142,15 @@ def build_ahead(runtime: Runtime, buf) -> bool:
         buf.ahead = None
         return False
     stamps = buf.stamps(slots)
-    ahead = buf.ahead
-    if ahead is None or ahead.slots != slots or ahead.stamps != stamps:
-        ahead = buf.ahead = None
-        cached = buf.cache
-        if cached is not None and (cached[0].first, cached[0].last) == (slots[0], slots[-1]) \
-                and cached[0].version == buf.version:
-            # A warming window keeps its slots where they are: its cache is the next one's ahead.
-            buf.ahead = AheadPrefix(slots, stamps, len(slots), cached[1])
-            return False
-    if ahead is not None and ahead.complete:
+    if buf.ahead is not None and (buf.ahead.slots, buf.ahead.stamps) == (slots, stamps):
         return False
-    built = 0 if ahead is None else ahead.built
-    mu, offsets = buf.slot_rows(slots[built:built + 1])
-    cache = runtime.prefix(mu[None], offsets[None]) if built == 0 else runtime.extend(mu, offsets, ahead.cache)
-    buf.ahead = AheadPrefix(slots, stamps, built + 1, cache)
+    cached = buf.cache
+    if cached is not None and (cached[0].first, cached[0].last, cached[0].version) == (slots[0], slots[-1], buf.version):
+        # A warming window keeps its slots where they are: its cache is the next one's ahead.
+        buf.ahead = AheadPrefix(slots, stamps, cached[1])
+        return False
+    mu, offsets = buf.slot_rows(slots)
+    buf.ahead = AheadPrefix(slots, stamps, runtime.prefix(mu[None], offsets[None]))
     return True
 
 
