@@ -11,8 +11,8 @@ The slots of cell m do not change while frames arrive in that cell, so the head'
 until the grid advances: about once per interval, whatever the frame rate. When the stream has idle
 time, the next cell's prefix less its newest slot (`ahead`) can be built beforehand
 (strm.runtime.stream.build_ahead), so that the grid's advance costs one token, not a prefix of
-every slot. The caches live only in memory; `to_bytes` keeps the slot latents (float16 by default) and a small header, so a
-resumed or handed-off stream rebuilds it from exactly the same slots.
+every slot. Both live only in memory; `to_bytes` keeps the slot latents (float16 by default) and a
+small header, so a resumed or handed-off stream rebuilds them from exactly the same slots.
 
 A pure data structure (numpy only), shared by the service's session stores and `strm evaluate`.
 """
