@@ -152,8 +152,8 @@ class SlotBuffer:
         if self._stacked is None or self._stacked[0] != key:
             # The slots of a window change once per interval: their float32 rows, times and offsets
             # are kept until then, so a frame costs one copy of them instead of S conversions.
-            mu, offsets = self.slot_rows(run)
-            self._stacked = (key, np.array([self._slots[j][0] for j in run], np.float64), offsets, mu)
+            rows, offsets = self.slot_rows(run)
+            self._stacked = (key, np.array([self._slots[j][0] for j in run], np.float64), offsets, rows)
         _, slot_times, slot_offsets, slot_rows = self._stacked
         fill = len(run) + 1
         rows = np.empty((fill, self.latent_dim), np.float32)  # (L, D): the slots, then the frame
