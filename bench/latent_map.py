@@ -4,7 +4,9 @@
 
 Mapped frames lie along a simulated loop in a 120 m square, as a region's training drives
 would; each query refines a head fix near one of them. Rows: frames, D, resident size, the
-median and p99 time of `refine` (gate + search + average) and of `nearest` (the whole map).
+median and p99 time of `refine` (gate + search + average), the median per fix of `refine_many` over
+the 64 fixes at once (as the service refines a micro-batch of 64 streams), and of `nearest` (the
+whole map).
 """
 
 from __future__ import annotations
@@ -46,8 +48,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=200)
     args = p.parse_args()
     rng = np.random.default_rng(0)
-    print("| frames | D | resident MB | refine p50 ms | refine p99 ms | nearest p50 ms |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("| frames | D | resident MB | refine p50 ms | refine p99 ms | refine_many x64, per fix p50 ms | nearest p50 ms |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.frames:
         lat, lon = loop_positions(n, rng)
         m = LatentMap(rng.standard_normal((n, args.dim)).astype(np.float32), lat, lon, MapSettings(k=4))
@@ -55,8 +57,11 @@ def main() -> None:
         queries = [(m.descriptors[j] + 0.1 * rng.standard_normal(args.dim).astype(np.float32),
                     lat[j] + 1e-5, lon[j], 1.5) for j in picks]
         refine = timings(m.refine, queries, args.repeats)
+        batch = [np.stack([q[0] for q in queries])] + [np.array([q[i] for q in queries]) for i in (1, 2, 3)]
+        many = timings(m.refine_many, [batch], max(10, args.repeats // 10))
         nearest = timings(m.nearest, [(q[0],) for q in queries], max(10, args.repeats // 10))
-        print(f"| {n} | {args.dim} | {m.nbytes / 1e6:.0f} | {refine[0]:.3f} | {refine[1]:.3f} | {nearest[0]:.2f} |")
+        print(f"| {n} | {args.dim} | {m.nbytes / 1e6:.0f} | {refine[0]:.3f} | {refine[1]:.3f} | "
+              f"{many[0] / len(queries):.3f} | {nearest[0]:.2f} |")
 
 
 if __name__ == "__main__":

@@ -333,10 +333,11 @@ def slot_breakdown(frames: list[bytes], quick: bool) -> dict:
 
 
 def latent_map_scaling(quick: bool) -> dict:
-    """A latent map's refinement of one fix at 10^4 and 10^6 mapped frames (64-d thumbnail descriptors
-    spread over a 1 km square): the gated search alone (`refine`: the frames within the gate, then
-    their similarities), and with the similarities to every mapped frame first, as the tracker's
-    global proposals need them."""
+    """A latent map's refinement at 10^4 and 10^6 mapped frames (64-d thumbnail descriptors spread over
+    a 1 km square): one fix's gated search (`refine`: the frames within the gate, then their
+    similarities), the same with the similarities to every mapped frame first, as the tracker's global
+    proposals need them, and per fix of a micro-batch of SLOTS_MAX_BATCH streams' fixes at once
+    (`refine_many`, as the service refines a batch), each fix at its own place."""
     from strm.runtime.latent_map import LatentMap
 
     out = {}
@@ -345,12 +346,18 @@ def latent_map_scaling(quick: bool) -> dict:
         desc = rng.standard_normal((n, 64), dtype=np.float32)
         lm = LatentMap(desc, 37.76 + rng.uniform(-0.0045, 0.0045, n), -122.44 + rng.uniform(-0.0057, 0.0057, n))
         q = desc[int(rng.integers(0, n))]
+        picks = rng.integers(0, n, SLOTS_MAX_BATCH)
+        queries, lats, lons = desc[picks], lm.lat[picks], lm.lon[picks]
+        radii = np.full(SLOTS_MAX_BATCH, 5.0)
         gated = lambda: lm.refine(q, 37.76, -122.44, 5.0)  # noqa: E731
         with_sims = lambda: lm.refine(q, 37.76, -122.44, 5.0, lm.similarities(q))  # noqa: E731
+        batch = lambda: lm.refine_many(queries, lats, lons, radii)  # noqa: E731
         reps = 3 if quick else 5
-        gated(), with_sims()
+        gated(), with_sims(), batch()
         out[str(n)] = {"gated_ms": min(_timed(gated) for _ in range(reps)) * 1000.0,
                        "with_global_similarities_ms": min(_timed(with_sims) for _ in range(reps)) * 1000.0,
+                       "batch": SLOTS_MAX_BATCH,
+                       "batch_per_fix_ms": min(_timed(batch) for _ in range(reps)) * 1000.0 / SLOTS_MAX_BATCH,
                        "frames_in_gate": int(len(lm.within(37.76, -122.44, lm.gate_m(5.0))))}
     return out
 
@@ -715,14 +722,18 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
     one = sl["slots"]["rows"]["1 stream, lock-step"]
     bd = sl["breakdown"]
     lm = sl.get("latent_map") or {}
-    refine = min(lm.items(), key=lambda kv: int(kv[0]))[1]["gated_ms"] if lm else 0.0
+    smallest = min(lm.items(), key=lambda kv: int(kv[0]))[1] if lm else {}
+    # the service refines a batch's fixes together (refine_many); older results have one fix's figure only
+    refine = smallest.get("batch_per_fix_ms", smallest.get("gated_ms", 0.0))
     model_ms = bd["jpeg_decode"] + bd["preprocess"] + bd["encoder"] + bd["step"] + bd["prefix_amortised"]
     compute = model_ms + refine
     one_worker = sl["slots"]["rows"].get("64 sessions in-process, 1 worker")
     served_ms = core["ms_per_frame"] + refine  # the refinement at one core's cost: the bundle here has no map
     rows = [(f"per-frame server time, 64 sessions in-process ({_workers_text(sl).lower()}): the wall time per frame "
              f"({core['ms_per_frame']:.2f} ms: decode, encode, step, prefix and the Python around them) + a latent "
-             f"map's refinement at 10,000 mapped frames ({refine:.2f} ms)", f"{served_ms:.2f} ms", "<= 0.5 ms",
+             f"map's refinement at 10,000 mapped frames ({refine:.3f} ms a fix"
+             f"{', refined a batch at a time' if 'batch_per_fix_ms' in smallest else ''})", f"{served_ms:.2f} ms",
+             "<= 0.5 ms",
              served_ms <= 0.5),
             ("one core's compute per frame, 64 sessions: decode + preprocess + encode + step + prefix "
              f"({model_ms:.2f} ms) + refinement ({refine:.2f} ms)", f"{compute:.2f} ms", "", None)]
@@ -754,11 +765,14 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
                   f"where the worker built the next prefix ahead in its idle time (`service/ahead.py`), one step "
                   f"call for the new slot, {b1['extend']:.2f} ms.", ""]
     if lm:
+        batched = all("batch_per_fix_ms" in r for r in lm.values())
         lines += ["Latent-map refinement of one fix (64-d descriptors over a 1 km square):", "",
-                  "| mapped frames | gated search (grid index) | with the similarities to every frame (tracker proposals) |",
-                  "|---:|---:|---:|"]
+                  "| mapped frames | gated search (grid index) | with the similarities to every frame (tracker proposals) |"
+                  + (f" a fix of a batch of {next(iter(lm.values()))['batch']} (`refine_many`) |" if batched else ""),
+                  "|---:|---:|---:|" + ("---:|" if batched else "")]
         lines += [f"| {int(n):,} | {r['gated_ms']:.3f} ms ({r['frames_in_gate']} frames in the gate) | "
-                  f"{r['with_global_similarities_ms']:.2f} ms |" for n, r in lm.items()]
+                  f"{r['with_global_similarities_ms']:.2f} ms |" + (f" {r['batch_per_fix_ms']:.3f} ms |" if batched else "")
+                  for n, r in lm.items()]
         lines.append("")
     return lines
 

@@ -84,8 +84,7 @@ def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: n
 def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, np.ndarray]:
     """Errors (m) and unscaled radii of the refined fixes; a fix left alone keeps the head's."""
     lat, lon, radius = track.lat.copy(), track.lon.copy(), track.h_acc_m.copy()
-    for i in range(len(lat)):
-        refined = latent_map.refine(track.mu[i], track.lat[i], track.lon[i], track.h_acc_m[i])
+    for i, refined in enumerate(latent_map.refine_many(track.mu, track.lat, track.lon, track.h_acc_m)):
         if refined is not None:
             lat[i], lon[i], radius[i] = refined
     return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius

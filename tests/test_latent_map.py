@@ -267,3 +267,41 @@ def test_the_gated_search_reads_the_frames_near_the_fix_and_finds_what_a_scan_fi
         assert np.array_equal(lm.within(lat, lon, r), scan)
     near = lm.index.candidates(lm.local.to_xy(37.76, -122.44), 5.0)
     assert near is not None and len(near) < n / 100  # a 5 m gate looks at a few cells, not the map
+
+
+@pytest.mark.parametrize("given_sims", [False, True])
+def test_a_batch_of_fixes_is_refined_as_each_alone_and_as_a_scan_would(given_sims):
+    from strm.manifest import MapSettings
+    from strm.runtime.latent_map import RADIUS_FLOOR_M, SPREAD_MATCHES, LatentMap
+
+    rng = np.random.default_rng(11)
+    n, b = 20_000, 48
+    desc = rng.standard_normal((n, 8), dtype=np.float32)
+    lm = LatentMap(desc, 37.76 + rng.uniform(-0.0045, 0.0045, n), -122.44 + rng.uniform(-0.0057, 0.0057, n),
+                   MapSettings(k=3, temperature=0.1, gate_factor=2.0, min_gate_m=0.5, radius_scale=1.3))
+    queries = desc[rng.integers(0, n, b)] + 0.5 * rng.standard_normal((b, 8), dtype=np.float32)
+    lat, lon = 37.76 + rng.uniform(-0.005, 0.005, b), -122.44 + rng.uniform(-0.006, 0.006, b)
+    # gates from a fraction of a metre (most find nothing) to the whole map (searched without the index)
+    radii = rng.choice([0.01, 2.0, 20.0, 150.0, 1e5, np.inf], b)
+    sims = [lm.similarities(q) for q in queries] if given_sims else None
+
+    batch = lm.refine_many(queries, lat, lon, radii, sims)
+    assert any(f is None for f in batch) and sum(f is not None for f in batch) > b // 2
+    for i in range(b):
+        assert batch[i] == lm.refine(queries[i], lat[i], lon[i], radii[i], None if sims is None else sims[i])
+        gate = lm.gate_m(radii[i])
+        d = lm.xy - lm.local.to_xy(lat[i], lon[i])
+        inside = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= gate * gate)
+        if len(inside) == 0:
+            assert batch[i] is None
+            continue
+        q = queries[i] / np.linalg.norm(queries[i])
+        s = (lm.descriptors[inside] @ q).astype(np.float64)
+        order = np.argsort(-s, kind="stable")[:max(3, SPREAD_MATCHES)]
+        w = np.exp((s[order[:3]] - s[order[0]]) / 0.1)
+        centre = w @ lm.xy[inside[order[:3]]] / w.sum()
+        spread = np.sqrt(np.mean(np.sum((lm.xy[inside[order]] - centre) ** 2, axis=1)))
+        want_lat, want_lon = lm.local.to_latlon(centre)
+        assert batch[i].lat == pytest.approx(want_lat, abs=1e-8)
+        assert batch[i].lon == pytest.approx(want_lon, abs=1e-8)
+        assert batch[i].h_acc_m == pytest.approx(1.3 * np.hypot(spread, RADIUS_FLOOR_M), rel=1e-5)

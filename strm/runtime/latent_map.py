@@ -4,7 +4,7 @@ One structure, two uses:
   nearest(mu)                  - the retrieval baseline: the most similar frame anywhere
   refine(mu, lat, lon, radius) - the served fix: the most similar frames near the sequence
                                  head's fix (a gate that grows with its reported radius),
-                                 softmax-averaged
+                                 softmax-averaged; refine_many does a micro-batch's fixes at once
 
 Why refine: a regressor interpolates a position from appearance and lands about a metre off;
 a lookup among frames recorded with RTK at the same place lands within the spacing of those
@@ -36,6 +36,10 @@ SPREAD_MATCHES = 8
 # position to about the spacing of the mapped frames.
 RADIUS_FLOOR_M = 0.1
 
+# A batch's gated searches run in groups of at most this many candidate frames (a fix with more
+# alone), so that fixes whose gates each cover a big map hold one gate's arrays at a time.
+GROUP_CANDIDATES = 1 << 16
+
 # Cell size of the spatial index `within` searches: a gated search reads the frames of the cells
 # its disk touches, so its cost follows the frames near the fix, not the size of the map.
 CELL_M = 25.0
@@ -65,16 +69,25 @@ class LocalMetres:
 
     def to_xy(self, lat, lon) -> np.ndarray:
         """(..., 2) east, north metres."""
-        if np.ndim(lat) == 0 and np.ndim(lon) == 0:
-            # one point, once per fix: pyproj's scalar call is about 6x cheaper than its array path
-            x, y = self._to_xy.transform(float(lon), float(lat))
-            return np.array([x, y])
-        x, y = self._to_xy.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
+        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+        if lat.size == 1 and lon.size == 1:
+            # one point: pyproj's scalar call is about 6x cheaper than its array path
+            x, y = self._to_xy.transform(float(lon.flat[0]), float(lat.flat[0]))
+            return np.array([x, y]).reshape((lat if lat.ndim >= lon.ndim else lon).shape + (2,))
+        x, y = self._to_xy.transform(lon, lat)
         return np.stack([x, y], axis=-1)
 
     def to_latlon(self, xy: np.ndarray) -> tuple[float, float]:
         lon, lat = self._to_xy.transform(float(xy[0]), float(xy[1]), direction="INVERSE")
         return float(lat), float(lon)
+
+    def to_latlon_many(self, x: list[float], y: list[float]) -> tuple[list[float], list[float]]:
+        """B east, north metres -> B lat, lon."""
+        if len(x) == 1:  # see to_xy
+            lat, lon = self.to_latlon((x[0], y[0]))
+            return [lat], [lon]
+        lon, lat = self._to_xy.transform(np.array(x), np.array(y), direction="INVERSE")
+        return lat.tolist(), lon.tolist()
 
 
 class LatentMap:
@@ -125,16 +138,13 @@ class LatentMap:
 
     def nearest(self, mu: np.ndarray, k: int = 1) -> MapMatch:
         """The most similar frame of the whole map (k > 1: the k best, softmax-averaged)."""
-        return self._match(mu, np.arange(len(self)), k, self._similarities(mu))
+        return self._matches(np.arange(len(self)), np.zeros(len(self), np.intp), 1, k, self._similarities(mu))[0]
 
     def within(self, lat: float, lon: float, radius_m: float) -> np.ndarray:
         """Indices of the mapped frames within radius_m of (lat, lon), ascending."""
         centre = self.local.to_xy(lat, lon)
-        near = self.index.candidates(centre, radius_m)  # None: the disk covers most of the map
-        rows = self.xy if near is None else self.xy[near]
-        d = rows - centre  # (C, 2)
-        inside = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m)
-        return inside if near is None else near[inside]
+        inside, _ = self._gated(centre[None], [float(radius_m)], [self.index.candidates(centre, radius_m)])
+        return inside
 
     def gate_m(self, head_radius_m: float) -> float:
         """The search radius around a head fix that reports head_radius_m."""
@@ -165,21 +175,53 @@ class LatentMap:
                sims: np.ndarray | None = None) -> MapMatch | None:
         """The softmax-weighted mean position of the k most similar frames within radius_m of
         (lat, lon); None when no mapped frame lies that close."""
-        inside = self.within(lat, lon, radius_m)
-        if len(inside) == 0:
-            return None
-        return self._match(mu, inside, self.params.k, None if sims is None else sims[inside])
+        return self.search_many(np.asarray(mu)[None], [lat], [lon], [radius_m], None if sims is None else [sims])[0]
+
+    def search_many(self, queries: np.ndarray, lat, lon, radius_m, sims: list[np.ndarray] | None = None,
+                    ) -> list[MapMatch | None]:
+        """`search` for B fixes at once: queries (B, D), lat, lon, radius_m (B,); `sims`: each query's
+        `similarities`, or None. Each fix's answer is the one it gets alone; a micro-batch costs a
+        few array calls per fix instead of a dozen."""
+        centres = self.local.to_xy(np.asarray(lat, np.float64), np.asarray(lon, np.float64)).reshape(-1, 2)  # (B, 2)
+        radii = [float(r) for r in radius_m]
+        if sims is None:
+            q = np.asarray(queries, np.float32).reshape(len(centres), -1)
+            if q.shape[1] != self.dim:
+                raise ValueError(f"the query descriptor has {q.shape[1]} values, the map's descriptors {self.dim}")
+            q = q / np.maximum(np.sqrt(np.einsum("ij,ij->i", q, q)), 1e-12)[:, None]  # (B, D)
+        near = [self.index.candidates(c, r) for c, r in zip(centres, radii)]  # None: the disk covers most of the map
+        sizes = [len(self) if n is None else len(n) for n in near]
+        matches: list[MapMatch | None] = []
+        lo = 0
+        while lo < len(near):
+            hi, total = lo + 1, sizes[lo]
+            while hi < len(near) and total + sizes[hi] <= GROUP_CANDIDATES:
+                total, hi = total + sizes[hi], hi + 1
+            idx, seg = self._gated(centres[lo:hi], radii[lo:hi], near[lo:hi])
+            bounds = seg.searchsorted(range(hi - lo + 1)).tolist()
+            parts = [idx[bounds[b]:bounds[b + 1]] for b in range(hi - lo)]
+            s = [self.descriptors[part] @ q[lo + b] if sims is None else sims[lo + b][part] for b, part in enumerate(parts)]
+            matches += self._matches(idx, seg, hi - lo, self.params.k, s[0] if len(s) == 1 else np.concatenate(s))
+            lo = hi
+        return matches
 
     def refine(self, mu: np.ndarray, lat: float, lon: float, head_radius_m: float,
                sims: np.ndarray | None = None) -> RefinedFix | None:
         """The head's fix (lat, lon, reported radius) refined by the frames around it; None when no
         mapped frame is near, or when this map does not refine (`params.refine` False)."""
+        return self.refine_many(np.asarray(mu)[None], [lat], [lon], [head_radius_m],
+                                None if sims is None else [sims])[0]
+
+    def refine_many(self, queries: np.ndarray, lat, lon, head_radius_m, sims: list[np.ndarray] | None = None,
+                    ) -> list[RefinedFix | None]:
+        """`refine` for B fixes at once (a micro-batch of many streams): queries (B, D), lat, lon,
+        head_radius_m (B,); `sims`: each query's `similarities`, or None."""
         if not self.params.refine:
-            return None
-        match = self.search(mu, lat, lon, self.gate_m(head_radius_m), sims)
-        if match is None:
-            return None
-        return RefinedFix(match.lat, match.lon, self.params.radius_scale * float(np.hypot(match.spread_m, RADIUS_FLOOR_M)))
+            return [None] * len(lat)
+        matches = self.search_many(queries, lat, lon, [self.gate_m(r) for r in head_radius_m], sims)
+        scale = self.params.radius_scale
+        return [None if m is None else RefinedFix(m.lat, m.lon, scale * math.hypot(m.spread_m, RADIUS_FLOOR_M))
+                for m in matches]
 
     def _similarities(self, mu: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
         """Cosine similarity of the query with the mapped frames at `candidates` (None: all)."""
@@ -190,27 +232,65 @@ class LatentMap:
         rows = self.descriptors if candidates is None else self.descriptors[candidates]
         return rows @ q  # (C,)
 
-    def _match(self, mu: np.ndarray, candidates: np.ndarray, k: int, sims: np.ndarray | None = None) -> MapMatch:
-        if sims is None:
-            sims = self._similarities(mu, candidates)
-        # The answer averages the k best; the spread looks a little wider, at the frames that
-        # look almost as alike, because how far apart they lie is what makes a match uncertain.
-        n = min(max(k, SPREAD_MATCHES), len(candidates))
-        if n < len(candidates):
-            top = np.argpartition(-sims, n - 1)[:n]
-            top = top[np.argsort(-sims[top], kind="stable")]  # (n,) best first
+    def _gated(self, centres: np.ndarray, radii: list[float], near: list[np.ndarray | None],
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The mapped frames among near[b] (None: all) within radii[b] of centres[b] (local metres,
+        (B, 2)): their indices, ascending within each b, and b for each (M,), grouped by b in order."""
+        near = [np.arange(len(self)) if n is None else n for n in near]
+        if len(near) == 1:
+            idx, seg = near[0], np.zeros(len(near[0]), np.intp)
+            d = self.xy[idx] - centres[0]  # (M, 2)
+            keep = np.einsum("ij,ij->i", d, d) <= radii[0] * radii[0]
         else:
-            top = np.argsort(-sims, kind="stable")
-        # At most SPREAD_MATCHES points: Python floats beat a dozen numpy calls on (8, 2) arrays.
-        s = sims[top[:k]].tolist()
-        w = [math.exp((v - s[0]) / self.params.temperature) for v in s]
-        total = math.fsum(w)
-        points = self.xy[candidates[top]].tolist()  # n [x, y], best first
-        cx = math.fsum(wi * p[0] for wi, p in zip(w, points)) / total
-        cy = math.fsum(wi * p[1] for wi, p in zip(w, points)) / total
-        spread = math.sqrt(math.fsum((x - cx) ** 2 + (y - cy) ** 2 for x, y in points) / len(points))
-        lat, lon = self.local.to_latlon((cx, cy))
-        return MapMatch(lat, lon, spread, float(s[0]), len(candidates))
+            idx, seg = np.concatenate(near), np.repeat(np.arange(len(near)), [len(n) for n in near])
+            d = self.xy[idx] - centres[seg]  # (M, 2)
+            r = np.asarray(radii, np.float64)
+            keep = np.einsum("ij,ij->i", d, d) <= (r * r)[seg]
+        return idx[keep], seg[keep]
+
+    def _matches(self, idx: np.ndarray, seg: np.ndarray, n_queries: int, k: int, sims: np.ndarray,
+                 ) -> list[MapMatch | None]:
+        """For each query b, the softmax-weighted mean position of the k most similar of its candidates
+        (idx where seg == b, grouped by b in order, `sims` their similarities), with the spread of the
+        SPREAD_MATCHES best; None for a query without candidates."""
+        n_spread = max(k, SPREAD_MATCHES)
+        counts = searched = np.bincount(seg, minlength=n_queries)  # (B,)
+        many = counts > 4 * n_spread
+        if len(idx) > 4 * n_spread and many.any():
+            # A query that searches much of a big map: its best by partition first, so that what
+            # is sorted below stays the size of the answers.
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            keep = np.ones(len(idx), bool)
+            for b in np.flatnonzero(many).tolist():
+                lo, hi = int(starts[b]), int(starts[b] + counts[b])
+                keep[lo:hi] = False
+                keep[lo + np.argpartition(-sims[lo:hi], n_spread - 1)[:n_spread]] = True
+            idx, sims = idx[keep], sims[keep]
+            counts = np.where(many, n_spread, counts)
+        # A few matches per query: Python floats beat a dozen numpy calls on (8, 2) arrays.
+        s, points = sims.tolist(), self.xy[idx].tolist()  # (M,), M [x, y]
+        found, answers, hi, temperature = [], [], 0, self.params.temperature
+        for b, count in enumerate(counts.tolist()):
+            lo, hi = hi, hi + count
+            if count == 0:
+                continue
+            # The answer averages the k best; the spread looks a little wider, at the frames that
+            # look almost as alike, because how far apart they lie is what makes a match uncertain.
+            best = sorted(range(lo, hi), key=s.__getitem__, reverse=True)[:n_spread]  # ties in index order
+            top = s[best[0]]
+            w = [math.exp((s[j] - top) / temperature) for j in best[:k]]
+            total = math.fsum(w)
+            cx = math.fsum(wi * points[j][0] for wi, j in zip(w, best)) / total
+            cy = math.fsum(wi * points[j][1] for wi, j in zip(w, best)) / total
+            spread = math.sqrt(math.fsum((points[j][0] - cx) ** 2 + (points[j][1] - cy) ** 2 for j in best) / len(best))
+            found.append(b)
+            answers.append((cx, cy, spread, top))
+        matches: list[MapMatch | None] = [None] * n_queries
+        if found:
+            lat, lon = self.local.to_latlon_many([a[0] for a in answers], [a[1] for a in answers])
+            for b, la, lo_, (_, _, spread, similarity) in zip(found, lat, lon, answers):
+                matches[b] = MapMatch(la, lo_, spread, similarity, int(searched[b]))
+        return matches
 
     # -- the file in a bundle
 
@@ -264,23 +344,26 @@ class GridIndex:
         keys = (cells[:, 0] - self.lo[0]) * self.shape[1] + (cells[:, 1] - self.lo[1])
         self.order = np.argsort(keys, kind="stable")  # frame indices by cell
         self.keys = keys[self.order]
+        self.lo_cell, self.n_cells = self.lo.tolist(), self.shape.tolist()  # read once per query
 
     def candidates(self, centre: np.ndarray, radius_m: float) -> np.ndarray | None:
-        centre = np.asarray(centre, np.float64).reshape(-1)
-        if centre.shape != (2,) or not np.isfinite(radius_m) or not np.isfinite(centre).all():
+        centre = np.asarray(centre, np.float64).reshape(-1).tolist()
+        if len(centre) != 2:
             return None
         # Once per fix over a handful of cells: plain Python arithmetic, then one searchsorted,
         # cost a fraction of the same on 2-element arrays.
-        (cx, cy), r, c = centre.tolist(), float(radius_m), self.cell_m
-        (lo_x, lo_y), (n_x, n_y) = self.lo.tolist(), self.shape.tolist()
+        (cx, cy), r, c = centre, float(radius_m), self.cell_m
+        if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(r)):
+            return None
+        (lo_x, lo_y), (n_x, n_y) = self.lo_cell, self.n_cells
         x0, x1 = max(math.floor((cx - r) / c) - lo_x, 0), min(math.floor((cx + r) / c) - lo_x, n_x - 1)
         y0, y1 = max(math.floor((cy - r) / c) - lo_y, 0), min(math.floor((cy + r) / c) - lo_y, n_y - 1)
         if x1 < x0 or y1 < y0:
             return np.zeros(0, np.int64)
         if (x1 - x0 + 1) * (y1 - y0 + 1) * 4 > n_x * n_y:
             return None  # most of the map: a plain scan is as cheap
-        columns = np.arange(x0, x1 + 1) * n_y
-        bounds = np.searchsorted(self.keys, np.concatenate([columns + y0, columns + y1 + 1])).tolist()
+        columns = [x * n_y for x in range(x0, x1 + 1)]
+        bounds = self.keys.searchsorted([col + y0 for col in columns] + [col + y1 + 1 for col in columns]).tolist()
         starts, ends = bounds[:len(columns)], bounds[len(columns):]
         parts = [self.order[a:b] for a, b in zip(starts, ends) if b > a]
         if not parts:

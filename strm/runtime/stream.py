@@ -175,14 +175,6 @@ def _moved(runtime: Runtime, fix: Fix, lat: float, lon: float, h_acc_m: float, *
                         head=fix.head or (fix.lat, fix.lon, fix.h_acc_m), **extra)
 
 
-def refine_fix(runtime: Runtime, fix: Fix, query: np.ndarray, latent_map: LatentMap,
-               sims: np.ndarray | None = None) -> Fix:
-    """The head's fix, refined by the mapped frames around it that look most like the frame
-    (`query`: its descriptor, of the map's kind; `sims`: its similarities to the map, if at hand)."""
-    refined = latent_map.refine(query, fix.lat, fix.lon, fix.h_acc_m, sims)
-    return fix if refined is None else _moved(runtime, fix, *refined)
-
-
 def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState, pixels: np.ndarray,
               sims: np.ndarray | None) -> Fix:
     """The fix as the tracker has it after this frame (unchanged until the tracker has started)."""
@@ -222,15 +214,17 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map
     fixes: list[Fix | ModelOutputNotFinite | None] = [None] * len(windows)
     for i, (coords, logvar, latent) in enumerate(head_outputs(runtime, windows, buffers)):
         fix = fix_from_head(runtime, times[i], windows[i], coords, logvar, latent)  # the window's last row
-        if not finite_fix(fix):
-            fixes[i] = ModelOutputNotFinite(runtime.ref, "head")
-            continue
-        if queries is not None:
-            fix = refine_fix(runtime, fix, queries[i], latent_map, None if sims is None else sims[i])
-            if not finite_fix(fix):
-                fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
-                continue
-        fixes[i] = fix
+        fixes[i] = fix if finite_fix(fix) else ModelOutputNotFinite(runtime.ref, "head")
+    if queries is not None:
+        # the whole batch's gated searches at once: their cost is array calls, not arithmetic
+        heads = [i for i, fix in enumerate(fixes) if isinstance(fix, Fix)]
+        if heads:
+            refined = latent_map.refine_many(queries[heads], [fixes[i].lat for i in heads],
+                                             [fixes[i].lon for i in heads], [fixes[i].h_acc_m for i in heads],
+                                             None if sims is None else [sims[i] for i in heads])
+            for i, r in zip(heads, refined):
+                fix = fixes[i] if r is None else _moved(runtime, fixes[i], *r)
+                fixes[i] = fix if finite_fix(fix) else ModelOutputNotFinite(runtime.ref, "latent map")
     if tracker is not None and trackers is not None and pixels is not None:
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
             if state is not None and isinstance(fixes[i], Fix):
