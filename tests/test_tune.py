@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -41,8 +42,10 @@ def run(args, timeout=600, ok=True):
 def test_the_space_names_fields_and_kinds_and_says_which_entry_is_wrong():
     space = parse_space({"base": {"preset": "smoke"}, "params": {
         "lr": {"loguniform": [1e-4, 1e-2]}, "n_layer": {"randint": [1, 3]}, "window_mode": {"choice": ["sliding", "slots"]},
-        "d_model": 64}, "initial": [{"lr": 1e-3, "n_layer": 2}]})
+        "d_model": 64}, "initial": [{"lr": 1e-3, "n_layer": 2, "window_mode": "slots", "d_model": 64}]})
     assert [p.kind for p in space.params] == ["loguniform", "randint", "choice", "fixed"]
+    # the searcher is given the searched parameters of an initial point: a fixed one is in every trial
+    assert space.initial == ({"lr": 1e-3, "n_layer": 2, "window_mode": "slots"},)
     cfg = trial_config(space, {"lr": 2e-3, "n_layer": 3, "window_mode": "slots", "d_model": 64}, dataset="d", out="o")
     assert (cfg.preset, cfg.lr, cfg.window_mode) == ("smoke", 2e-3, "slots")
     assert cfg.model_overrides == {"n_layer": 3, "d_model": 64} and cfg.serving == {}
@@ -63,13 +66,17 @@ def test_the_space_names_fields_and_kinds_and_says_which_entry_is_wrong():
            ({"params": {"lr": {"normal": [0, 1]}}}, "wants one of"),
            ({"params": {"n_layer": {"randint": [1.5, 3]}}}, "randint wants integers"),
            ({"params": {"lr": 1e-3}, "initial": [{"seq_len": 8}]}, "initial[0]: ['seq_len']"),
+           ({"params": {"lr": {"uniform": [0.1, 1]}, "d_model": 64}, "initial": [{"lr": 0.5, "d_model": 32}]},
+            "initial[0]: ['d_model'] differ from the space's fixed value(s) {'d_model': 64}"),
+           ({"params": {"lr": {"uniform": [0.1, 1]}, "n_head": {"choice": [2, 4]}}, "initial": [{"lr": 0.5}]},
+            "initial[0]: wants a value for every searched parameter; missing ['n_head']"),
            ({"params": {"lr": 1e-3}, "base": {"preset": "huge"}}, "base.preset"),
            ({"params": {}}, "non-empty 'params'"),
            ({"params": {"tracker.bogus": 3}}, "params.tracker.bogus: not a searchable"),
            ({"params": {"map.file": "x.npz"}}, "params.map.file: not a searchable"),
            ({"params": {"tracker.radius_scale": 2.0}}, "params.tracker.radius_scale: not a searchable")]
     for doc, message in bad:
-        with pytest.raises(SearchSpaceError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        with pytest.raises(SearchSpaceError, match=re.escape(message)):
             parse_space(doc, "space.yaml")
 
 

@@ -71,11 +71,24 @@ def parse_space(doc: Any, source: str = "<space>") -> SearchSpace:
     initial = doc.get("initial") or []
     if not isinstance(initial, list) or not all(isinstance(point, dict) for point in initial):
         raise SearchSpaceError(f"{source}: initial: wants a list of mappings")
+    fixed = {p.name: p.args[0] for p in params if p.kind == "fixed"}
+    searched = names - set(fixed)
+    points = []
     for k, point in enumerate(initial):
         extra = sorted(set(point) - names)
         if extra:
             raise SearchSpaceError(f"{source}: initial[{k}]: {extra} are not parameters of the space")
-    return SearchSpace(dict(base), params, tuple(dict(p) for p in initial), source)
+        clash = sorted(name for name in set(point) & set(fixed) if point[name] != fixed[name])
+        if clash:
+            raise SearchSpaceError(f"{source}: initial[{k}]: {clash} differ from the space's fixed value(s) "
+                                   f"{ {name: fixed[name] for name in clash} }")
+        missing = sorted(searched - set(point))
+        if missing:
+            raise SearchSpaceError(f"{source}: initial[{k}]: wants a value for every searched parameter; "
+                                   f"missing {missing}")
+        # the searcher sees the searched parameters only: a fixed one is in every trial anyway
+        points.append({name: value for name, value in point.items() if name in searched})
+    return SearchSpace(dict(base), params, tuple(points), source)
 
 
 def _param(name: str, spec: Any, source: str) -> Param:
