@@ -227,7 +227,8 @@ def export_bundle(
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1,
                       latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
                       tracker: bool | None = None, region_dir: str | Path | None = None,
-                      map_refine: bool | None = None, calibrate: bool = True) -> tuple[Path, STRM]:
+                      map_refine: bool | None = None, calibrate: bool = True,
+                      serving: dict | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -238,13 +239,18 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     whenever the dataset has a camera model and the tracker beats the fixes before it on the
     validation drive. What the run's configuration fixed of the map and the tracker (its "serving"
     settings, strm.manifest.serving_settings) is kept, and only the rest is fitted; an explicit
-    `descriptor` or `map_refine` wins over it. Without `calibrate` nothing is fitted or chosen on the
-    validation drive: the map (by mu, unless `descriptor` or the run says otherwise) and the tracker (with
-    None, whenever the dataset has a camera model) keep their settings. Returns (bundle_dir, model)."""
+    `descriptor` or `map_refine` wins over it, and so does each field `serving` names ({"map": {...},
+    "tracker": {...}}, as best.json of `strm tune` carries it): the served fix's settings do not touch
+    the weights, so a search of them applies to a model trained before. Without `calibrate` nothing is
+    fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
+    otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
+    settings. Returns (bundle_dir, model)."""
     from strm.checkpoint import load_checkpoint
 
     model, extra = load_checkpoint(checkpoint)
-    serving = serving_settings(extra.get("serving") or {}, f"{checkpoint}: serving")
+    run_serving = serving_settings(extra.get("serving") or {}, f"{checkpoint}: serving")
+    given = serving_settings(serving or {}, "serving")
+    serving = {part: {**run_serving.get(part, {}), **given.get(part, {})} for part in {*run_serving, *given}}
     fixed_map = dict(serving.get("map", {}))  # what is left once descriptor and refine are out: k, temperature, gates
     run_descriptor, run_refine = fixed_map.pop("descriptor", "auto"), fixed_map.pop("refine", None)
     descriptor = run_descriptor if descriptor == "auto" else descriptor

@@ -383,6 +383,20 @@ def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_cali
     assert (exported["tracker"]["particles"], exported["tracker"]["sample_step_px"]) == (200, 3)
     assert exported["tracker"]["calibration"]["drives"] == spec["calibration"]["drives"]
 
+    # a search of the served fix's settings applies to this model without training it again: each field
+    # that --serving names wins, the run's others stay
+    best = tmp_path / "best.json"
+    best.write_text(json.dumps({"train": {"preset": "smoke"}, "serving": {"tracker": {"particles": 300},
+                                                                          "map": {"k": 3}}}))
+    run(["export", checkpoint, "--out", tmp_path / "searched", "--tracker", "--serving", best])
+    searched = json.loads((tmp_path / "searched" / "manifest.json").read_text())
+    assert (searched["latent_map"]["k"], searched["latent_map"]["descriptor"]) == (3, "mu")
+    assert (searched["tracker"]["particles"], searched["tracker"]["sample_step_px"]) == (300, 3)
+    best.write_text(json.dumps({"serving": {"tracker": {"particles": 3}}}))
+    refused = run(["export", checkpoint, "--out", tmp_path / "refused", "--serving", best], ok=False)
+    assert refused.returncode == 2 and f"--serving {best}.tracker: particles" in refused.stderr
+    assert not (tmp_path / "refused").exists()
+
 
 def _results(out: Path) -> dict[str, list[dict]]:
     found = {}

@@ -26,7 +26,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="track fixes over the region's image (default: when the drives had a camera.json and it "
                         "localises the validation drive better than the fixes without it)")
     p.add_argument("--region", help="region folder for the tracker's ground map (default: the dataset's)")
+    p.add_argument("--serving", metavar="JSON",
+                   help="the served fix's settings to use instead of the run's: a best.json of strm tune (its "
+                        "\"serving\" object) or such an object, {\"map\": {...}, \"tracker\": {...}}; each field it "
+                        "names wins, and only the rest is fitted on the validation drive")
     p.set_defaults(handler=run)
+
+
+def read_serving(path: str) -> dict:
+    """The "serving" object of a best.json, or the file's own object; ValueError names the file."""
+    import json
+    from pathlib import Path
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--serving {path}: not a readable JSON file ({exc})") from None
+    if isinstance(doc, dict) and "serving" in doc:
+        doc = doc["serving"]
+    from strm.manifest import serving_settings
+
+    return serving_settings(doc, f"--serving {path}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,11 +55,12 @@ def run(args: argparse.Namespace) -> int:
     from strm.manifest import read_manifest
 
     try:
+        serving = read_serving(args.serving) if args.serving else None
         out, model = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version,
                                        latent_map=not args.no_latent_map, dataset=args.dataset,
                                        descriptor=args.map_descriptor,
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
-                                       region_dir=args.region, map_refine=args.map_refine)
+                                       region_dir=args.region, map_refine=args.map_refine, serving=serving)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
