@@ -200,7 +200,8 @@ class LatentMap:
             idx, seg = self._gated(centres[lo:hi], radii[lo:hi], near[lo:hi])
             bounds = seg.searchsorted(range(hi - lo + 1)).tolist()
             parts = [idx[bounds[b]:bounds[b + 1]] for b in range(hi - lo)]
-            s = [self.descriptors[part] @ q[lo + b] if sims is None else sims[lo + b][part] for b, part in enumerate(parts)]
+            s = [self.descriptors[part] @ q[lo + b] if sims is None else sims[lo + b][part]
+                 for b, part in enumerate(parts)]  # each fix's own product, as alone
             matches += self._matches(idx, seg, hi - lo, self.params.k, s[0] if len(s) == 1 else np.concatenate(s))
             lo = hi
         return matches
