@@ -352,11 +352,14 @@ def latent_map_scaling(quick: bool) -> dict:
         gated = lambda: lm.refine(q, 37.76, -122.44, 5.0)  # noqa: E731
         with_sims = lambda: lm.refine(q, 37.76, -122.44, 5.0, lm.similarities(q))  # noqa: E731
         batch = lambda: lm.refine_many(queries, lats, lons, radii)  # noqa: E731
+        one_by_one = lambda: [lm.refine(*fix) for fix in zip(queries, lats, lons, radii)]  # noqa: E731
         reps = 3 if quick else 5
-        gated(), with_sims(), batch()
+        gated(), with_sims(), batch(), one_by_one()
         out[str(n)] = {"gated_ms": min(_timed(gated) for _ in range(reps)) * 1000.0,
                        "with_global_similarities_ms": min(_timed(with_sims) for _ in range(reps)) * 1000.0,
                        "batch": SLOTS_MAX_BATCH,
+                       # the batch's places one at a time, then together: the same fixes and memory traffic
+                       "one_by_one_per_fix_ms": min(_timed(one_by_one) for _ in range(reps)) * 1000.0 / SLOTS_MAX_BATCH,
                        "batch_per_fix_ms": min(_timed(batch) for _ in range(reps)) * 1000.0 / SLOTS_MAX_BATCH,
                        "frames_in_gate": int(len(lm.within(37.76, -122.44, lm.gate_m(5.0))))}
     return out
@@ -765,13 +768,16 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
                   f"where the worker built the next prefix ahead in its idle time (`service/ahead.py`), one step "
                   f"call for the new slot, {b1['extend']:.2f} ms.", ""]
     if lm:
-        batched = all("batch_per_fix_ms" in r for r in lm.values())
+        batched = all("one_by_one_per_fix_ms" in r for r in lm.values())
+        width = next(iter(lm.values())).get("batch", SLOTS_MAX_BATCH)
         lines += ["Latent-map refinement of one fix (64-d descriptors over a 1 km square):", "",
-                  "| mapped frames | gated search (grid index) | with the similarities to every frame (tracker proposals) |"
-                  + (f" a fix of a batch of {next(iter(lm.values()))['batch']} (`refine_many`) |" if batched else ""),
-                  "|---:|---:|---:|" + ("---:|" if batched else "")]
+                  "| mapped frames | gated search (grid index), one place | with the similarities to every frame "
+                  "(tracker proposals) |" + (f" {width} places, one at a time | the {width} as one batch "
+                                             "(`refine_many`, as the service) |" if batched else ""),
+                  "|---:|---:|---:|" + ("---:|---:|" if batched else "")]
         lines += [f"| {int(n):,} | {r['gated_ms']:.3f} ms ({r['frames_in_gate']} frames in the gate) | "
-                  f"{r['with_global_similarities_ms']:.2f} ms |" + (f" {r['batch_per_fix_ms']:.3f} ms |" if batched else "")
+                  f"{r['with_global_similarities_ms']:.2f} ms |"
+                  + (f" {r['one_by_one_per_fix_ms']:.3f} ms | {r['batch_per_fix_ms']:.3f} ms |" if batched else "")
                   for n, r in lm.items()]
         lines.append("")
     return lines
