@@ -94,6 +94,20 @@ def test_a_head_only_search_refuses_to_search_the_served_fixs_settings(tmp_path)
     assert not (tmp_path / "tune" / "search").exists()
 
 
+def test_a_search_without_the_tracker_refuses_to_search_its_settings(tmp_path):
+    from strm.tuning.search import SearchError, SearchSettings, run_search
+
+    drive = tmp_path / "drive_009"
+    drive.mkdir()
+    space = tmp_path / "space.yaml"
+    space.write_text("params:\n  lr: {loguniform: [1.0e-3, 5.0e-3]}\n  tracker.particles: {choice: [100, 200]}\n")
+    settings = SearchSettings(dataset=str(tmp_path / "ds.h5"), out=str(tmp_path / "tune"), val_drive_dirs=(str(drive),),
+                              space_path=str(space), tracker=False)
+    with pytest.raises(SearchError, match=r"\['tracker.particles'\] set the tracker, which --no-tracker leaves out"):
+        run_search(settings)
+    assert not (tmp_path / "tune" / "search").exists()
+
+
 def test_the_default_space_covers_the_papers_parameters():
     from strm.tuning.space import load_space
 
@@ -357,6 +371,13 @@ def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_cali
     checkpoint = tmp_path / "run" / "best.safetensors"
     scores = {kind: score_checkpoint(checkpoint, tmp_path / kind, [drives[-1]], 1.0, 20.0, 1, kind, str(root / "ds.h5"))
               for kind in ("served", "head")}
+    # --no-tracker: the served fix is the head refined by the map, as export serves a region the tracker
+    # does not help
+    untracked = score_checkpoint(checkpoint, tmp_path / "untracked", [drives[-1]], 1.0, 20.0, 1, "served",
+                                 str(root / "ds.h5"), tracker=False)
+    manifest = json.loads((tmp_path / "untracked" / "manifest.json").read_text())
+    assert manifest["latent_map"]["k"] == 2 and manifest.get("tracker") is None
+    assert untracked["fixes"] > 100 and untracked["median_m"] != scores["served"]["median_m"]
     served = json.loads((tmp_path / "served" / "manifest.json").read_text())
     with DriveDataset(root / "ds.h5") as data:
         # every training frame is mapped, none of the drive that scores the trial

@@ -58,6 +58,7 @@ class SearchSettings:
     seeds: int = 5  # per configuration
     metric: str = "median_m"  # or "auc"
     score: str = "served"  # or "head" (strm.tuning.trial.SCORES)
+    tracker: bool | None = None  # the served score's tracker (None: when the dataset has a camera, as export)
     subsample: float = 0.1
     cell_m: float = 50.0
     subsample_seed: int = 0
@@ -117,7 +118,7 @@ def held_out_drives(settings: SearchSettings) -> tuple[str, ...]:
 
 
 # What a resumed search must share with the search it goes on with (the rest: budgets, display, CPUs).
-FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "score", "stop_on",
+FIXED_ON_RESUME = ("dataset", "val_drive_dirs", "space_path", "test_drives", "seeds", "metric", "score", "tracker", "stop_on",
                    "subsample", "cell_m", "subsample_seed", "max_epochs", "eval_every", "stream_interval_s", "threads_per_trial")
 
 
@@ -165,6 +166,10 @@ def run_search(settings: SearchSettings):
     if serving and settings.score == "head":
         raise SearchError(f"{space.source}: {serving} set the served fix's latent map or tracker, which --score head "
                           "never streams: score served, or leave them out")
+    tracked = [name for name in serving if name.startswith("tracker.")]
+    if tracked and settings.tracker is False:
+        raise SearchError(f"{space.source}: {tracked} set the tracker, which --no-tracker leaves out of the served "
+                          "fix: drop one or the other")
     (out / "space.json").write_text(json.dumps(space._asdict(), indent=1, default=list))
     held = held_out_drives(settings)
     subsample = prepare_subsample(settings, held)
@@ -177,7 +182,8 @@ def run_search(settings: SearchSettings):
         anchors=tuple(subsample["anchors"]) if settings.subsample < 1 else None,
         threads=settings.threads_per_trial, eval_every=settings.eval_every,
         score_epochs=asha_rungs(min(settings.grace_epochs, max_epochs), max_epochs), max_epochs=settings.max_epochs,
-        trial_minutes=settings.trial_minutes, stream_interval_s=settings.stream_interval_s, score=settings.score)
+        trial_minutes=settings.trial_minutes, stream_interval_s=settings.stream_interval_s, score=settings.score,
+        tracker=settings.tracker)
     # Every trial checkpoints each epoch, by design (num_to_keep=1): Ray's warning about it is noise here.
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     if not ray.is_initialized():

@@ -42,17 +42,20 @@ class TrialSettings:
     stream_interval_s: float = 1.0
     t_max_m: float = 20.0
     score: str = "served"
+    tracker: bool | None = None  # the served score's tracker: None when the dataset has a camera, as export
 
 
 def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, stream_interval_s: float,
-                     t_max_m: float, threads: int, score: str = "served", dataset: str | None = None) -> dict:
+                     t_max_m: float, threads: int, score: str = "served", dataset: str | None = None,
+                     tracker: bool | None = None) -> dict:
     """Export the checkpoint and stream the validation drives through strm.runtime: the median error and
     the LPC AUC over their pooled fixes.
 
     `score` "served" exports what `strm export` would, less its calibration: the latent map of the
-    dataset's frames outside the held-out drives, and the tracker when the dataset has a camera, at the
-    settings the trial's configuration fixed (its tracker.NAME and map.NAME parameters) and otherwise the
-    defaults; nothing is fitted on the drives that score the trial. "head" exports the head alone."""
+    dataset's frames outside the held-out drives, and the tracker when the dataset has a camera (`tracker`
+    None; True or False, as `strm export --tracker / --no-tracker`), at the settings the trial's
+    configuration fixed (its tracker.NAME and map.NAME parameters) and otherwise the defaults; nothing
+    is fitted on the drives that score the trial. "head" exports the head alone."""
     from strm.evaluate import environment_diagonal_m, pooled, stream_drive, summarise
     from strm.export import export_checkpoint
     from strm.runtime import Runtime
@@ -61,7 +64,7 @@ def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, strea
         raise ValueError(f"score must be one of {SCORES}, got {score!r}")
     shutil.rmtree(bundle_dir, ignore_errors=True)
     if score == "served":
-        export_checkpoint(checkpoint, bundle_dir, name="tune", dataset=dataset, calibrate=False)
+        export_checkpoint(checkpoint, bundle_dir, name="tune", dataset=dataset, calibrate=False, tracker=tracker)
     else:
         export_checkpoint(checkpoint, bundle_dir, name="tune", latent_map=False, tracker=False)
     runtime = Runtime(bundle_dir, intra_op_threads=threads)
@@ -125,7 +128,7 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
                         state["scores"][str(seed)] = score_checkpoint(
                             trainer.out_dir / "best.safetensors", work / f"bundle-{seed}", drives,
                             settings.stream_interval_s, settings.t_max_m, settings.threads,
-                            settings.score, settings.dataset)
+                            settings.score, settings.dataset, settings.tracker)
                         state["scored_epoch"][str(seed)] = best_epoch
             state["wall_s"] = time.perf_counter() - started
             metrics = _metrics(trainers, state, epoch, finished)

@@ -28,6 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--score", choices=["served", "head"], default="served",
                    help="which fix the objective scores: the served one (the head refined and tracked over the "
                         "latent map of the training frames, at default settings; default) or the head's alone")
+    p.add_argument("--tracker", action=argparse.BooleanOptionalAction, default=None,
+                   help="the served score's tracker, as strm export --tracker / --no-tracker: with --no-tracker the "
+                        "served fix is the head refined by the map, as export serves a region whose validation "
+                        "drive the tracker does not help (default: tracked whenever the dataset has a camera)")
     p.add_argument("--stop-on", choices=["val_loss", "score"], default="val_loss",
                    help="what ASHA compares trials by at its rungs: the validation loss (default), or the objective "
                         "itself (each trial is scored at every rung); the served fix's map and tracker settings "
@@ -61,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     settings = SearchSettings(
         dataset=args.dataset, out=args.out, val_drive_dirs=tuple(args.val_drives), space_path=args.space,
         test_drives=tuple(d for d in args.test_drives.split(",") if d), samples=args.samples, seeds=args.seeds,
-        metric=args.metric, score=args.score, stop_on=args.stop_on, subsample=args.subsample, cell_m=args.cell_m,
+        metric=args.metric, score=args.score, tracker=args.tracker, stop_on=args.stop_on, subsample=args.subsample,
+        cell_m=args.cell_m,
         search_seed=args.search_seed, threads_per_trial=args.threads_per_trial, cpus=args.cpus,
         max_concurrent=args.max_concurrent,
         address=args.address, resume=args.resume, budget_minutes=args.budget_minutes,
