@@ -80,7 +80,11 @@ def test_the_space_names_fields_and_kinds_and_says_which_entry_is_wrong():
             parse_space(doc, "space.yaml")
 
 
-def test_a_head_only_search_refuses_to_search_the_served_fixs_settings(tmp_path):
+@pytest.mark.parametrize("fields, message", [
+    ({"score": "head"}, r"\['tracker.particles'\] set the served fix's latent map or tracker"),
+    ({"tracker": False}, r"\['tracker.particles'\] set the tracker, which --no-tracker leaves out"),
+])
+def test_a_search_refuses_tracker_settings_that_its_score_never_streams(tmp_path, fields, message):
     from strm.tuning.search import SearchError, SearchSettings, run_search
 
     drive = tmp_path / "drive_009"
@@ -88,22 +92,8 @@ def test_a_head_only_search_refuses_to_search_the_served_fixs_settings(tmp_path)
     space = tmp_path / "space.yaml"
     space.write_text("params:\n  lr: {loguniform: [1.0e-3, 5.0e-3]}\n  tracker.particles: {choice: [100, 200]}\n")
     settings = SearchSettings(dataset=str(tmp_path / "ds.h5"), out=str(tmp_path / "tune"), val_drive_dirs=(str(drive),),
-                              space_path=str(space), score="head")
-    with pytest.raises(SearchError, match=r"\['tracker.particles'\] set the served fix's latent map or tracker"):
-        run_search(settings)
-    assert not (tmp_path / "tune" / "search").exists()
-
-
-def test_a_search_without_the_tracker_refuses_to_search_its_settings(tmp_path):
-    from strm.tuning.search import SearchError, SearchSettings, run_search
-
-    drive = tmp_path / "drive_009"
-    drive.mkdir()
-    space = tmp_path / "space.yaml"
-    space.write_text("params:\n  lr: {loguniform: [1.0e-3, 5.0e-3]}\n  tracker.particles: {choice: [100, 200]}\n")
-    settings = SearchSettings(dataset=str(tmp_path / "ds.h5"), out=str(tmp_path / "tune"), val_drive_dirs=(str(drive),),
-                              space_path=str(space), tracker=False)
-    with pytest.raises(SearchError, match=r"\['tracker.particles'\] set the tracker, which --no-tracker leaves out"):
+                              space_path=str(space), **fields)
+    with pytest.raises(SearchError, match=message):
         run_search(settings)
     assert not (tmp_path / "tune" / "search").exists()
 
