@@ -19,6 +19,7 @@ from service import images
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
 from strm.errors import STRMError, ValidationFailed
 from strm.runtime.buffer import Window
+from strm.runtime.slots import SlotWindow
 from strm.runtime.stream import Fix
 
 
@@ -154,7 +155,7 @@ class Decoded:
 @dataclass(frozen=True, eq=False)
 class Windowed:
     decoded: Decoded
-    window: Window  # a copy of the session's buffer at this frame: later frames of the batch do not change it
+    window: Window | SlotWindow  # a copy of the session's buffer at this frame: later frames of the batch do not change it
     row: int  # the frame's row in its model call's pixel batch
 
 

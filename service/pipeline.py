@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
+import weakref
 from dataclasses import replace
 
 from service import images
@@ -29,11 +31,14 @@ from service.sessions import SessionStore
 from service.tracks import TrackedFix, TrackLog
 from strm.errors import InvalidFrame, ModelNotFound, ModelOutputNotFinite, SessionNotFound, STRMError
 from strm.runtime import Runtime
+from strm.runtime.slots import StepCaches
 from strm.runtime.stream import checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
 
 log = logging.getLogger("strm.service")
 
 Answers = dict[Admitted, FrameOut]
+
+STEP_CACHE_MODELS = 4  # slots-mode models a worker keeps stacked caches for (see step_caches)
 
 
 def _resolve(answered: list[tuple[asyncio.Future, FrameOut]]) -> None:
@@ -54,6 +59,23 @@ class FramePipeline:
         self.tracks = tracks
         self.handoff_frame_px = handoff_frame_px
         self.replay_answers = replay_answers
+        self._worker = threading.local()
+
+    def step_caches(self, runtime: Runtime) -> StepCaches | None:
+        """This worker thread's stacked step caches for a slots-mode model (None for others): a worker
+        serves the same sessions batch after batch (Attachment.worker), so the stack is kept. Held
+        for the models loaded (weakly) and the last few of them, so memory stays bounded."""
+        if not runtime.slots:
+            return None
+        kept = getattr(self._worker, "step_caches", None)
+        if kept is None:
+            kept = self._worker.step_caches = weakref.WeakKeyDictionary()
+        caches = kept.get(runtime)
+        if caches is None:
+            if len(kept) >= STEP_CACHE_MODELS:
+                kept.clear()
+            caches = kept[runtime] = StepCaches(runtime.cache_batch_axis)
+        return caches
 
     def __call__(self, batch: list[Admitted]) -> None:
         answers: Answers = {}
@@ -129,7 +151,8 @@ class FramePipeline:
         fixes = fixes_for_windows(runtime, [w.decoded.admitted.frame.t for w in windowed], [w.window for w in windowed],
                                   pixels=pixels[[w.row for w in windowed]],
                                   trackers=[w.decoded.admitted.att.state.tracker for w in windowed],
-                                  buffers=[w.decoded.admitted.att.state.buffer for w in windowed])
+                                  buffers=[w.decoded.admitted.att.state.buffer for w in windowed],
+                                  step_caches=self.step_caches(runtime))
         located: list[Admitted] = []
         want: list[Admitted] = []  # decided frame by frame: the policy counts the session's fixes so far
         for w, fix in zip(windowed, fixes):

@@ -8,7 +8,7 @@ import pytest
 
 from strm.data.sampler import slot_window
 from strm.runtime import Runtime
-from strm.runtime.slots import SlotBuffer
+from strm.runtime.slots import SlotBuffer, StepCaches
 from strm.runtime.stream import StreamLocalizer, build_ahead, fixes_for_windows, new_buffer
 from strm.testing import make_tiny_bundle
 
@@ -146,6 +146,55 @@ def test_batched_windows_of_many_streams_equal_one_at_a_time(runtime):
         got = fixes_for_windows(runtime, times, windows, latent_map=None, tracker=None, buffers=buffers)
         for g, w in zip(got, want):
             assert np.allclose(g.norm, w.norm, atol=1e-6) and g.fill == w.fill
+
+
+def test_a_workers_kept_cache_stack_gives_each_stream_its_own_fix_whatever_the_batch(runtime):
+    """Batches of a changing make-up through one StepCaches: the same streams in another order,
+    streams whose prefix changed, a stream left out or come back, two frames of one stream."""
+    rng = np.random.default_rng(4)
+    n = 6
+    streams = [(np.sort(_stream_times(rng, 120)), rng.normal(size=(120, runtime.latent_dim)).astype(np.float32))
+               for _ in range(n)]
+    alone = [StreamLocalizer(runtime, latent_map=None, tracker=None) for _ in streams]
+    batched = [new_buffer(runtime) for _ in streams]
+    step_caches = StepCaches(runtime.cache_batch_axis)
+    nxt = [0] * n
+    for round_ in range(90):
+        members = list(rng.permutation(n)) if round_ % 3 else list(rng.choice(n, rng.integers(1, n), replace=False))
+        if round_ % 7 == 0:
+            members.append(members[0])  # two frames of one stream in one batch
+        windows, times, buffers, want = [], [], [], []
+        for s in members:
+            k = nxt[s]
+            nxt[s] += 1
+            ts, mus = streams[s]
+            t = float(ts[k])
+            want.append(alone[s].push_mu(t, mus[k]))
+            batched[s].add(t, mus[k])
+            windows.append(batched[s].window_at(t))
+            times.append(t)
+            buffers.append(batched[s])
+        got = fixes_for_windows(runtime, times, windows, latent_map=None, tracker=None, buffers=buffers,
+                                step_caches=step_caches)
+        for g, w in zip(got, want):
+            assert np.allclose(g.norm, w.norm, atol=1e-6) and g.fill == w.fill
+            assert np.allclose(g.latent, w.latent, atol=1e-5)
+
+
+def test_a_kept_cache_stack_is_reused_in_any_order_and_only_changed_rows_are_written():
+    caches = [np.full((2, 1, 3), float(i), np.float32) for i in range(4)]
+    step_caches = StepCaches(axis=1)
+    first, rows = step_caches.stack(caches)
+    assert rows == [0, 1, 2, 3] and first[0, :, 0].tolist() == [0, 1, 2, 3]
+    again, rows = step_caches.stack([caches[2], caches[0], caches[3], caches[1]])
+    assert again is first and rows == [2, 0, 3, 1]
+    changed = np.full((2, 1, 3), 9.0, np.float32)  # stream 1's prefix after its grid advanced
+    again, rows = step_caches.stack([caches[0], changed, caches[2], caches[3]])
+    assert again is first and rows == [0, 1, 2, 3] and first[:, 1].tolist() == changed[:, 0].tolist()
+    twice, rows = step_caches.stack([caches[0], caches[0], caches[2], caches[3]])
+    assert twice is not first and twice[0, :, 0].tolist() == [0, 0, 2, 3]
+    fewer, rows = step_caches.stack(caches[:3])
+    assert fewer is not first and fewer[0, :, 0].tolist() == [0, 1, 2] and rows == [0, 1, 2]
 
 
 def test_training_windows_follow_the_runtime_rule(runtime):

@@ -26,6 +26,16 @@ class Window(NamedTuple):
     offsets: np.ndarray | None = None
     key: Any = None
 
+    @property
+    def newest(self) -> np.ndarray:
+        """(D,) the frame's own row, the last."""
+        return self.mu[-1]
+
+    @property
+    def slot_mu(self) -> np.ndarray:
+        """(L-1, D) the rows before the frame's."""
+        return self.mu[:-1]
+
 
 def checked_entry(t: float, mu: np.ndarray, latent_dim: int) -> np.ndarray:
     """A frame's latent as a buffer stores it, (latent_dim,) float32, after the checks every buffer makes."""

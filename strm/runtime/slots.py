@@ -26,7 +26,7 @@ import numpy as np
 
 from strm.errors import InvalidFrame
 from strm.runtime import framing
-from strm.runtime.buffer import Window, checked_entry
+from strm.runtime.buffer import checked_entry
 
 
 class SlotKey(NamedTuple):
@@ -35,6 +35,25 @@ class SlotKey(NamedTuple):
     first: int
     last: int
     version: int
+
+
+class SlotWindow(NamedTuple):
+    """A slots-mode window, as Window gives it (mu, times, warming, fill, offsets, key), kept as its
+    slots' rows, shared by every frame of a cell and never written, and the frame's own row: a step
+    reads only that one, so a frame copies no slots."""
+
+    slot_mu: np.ndarray  # (L-1, D) float32, oldest first
+    newest: np.ndarray  # (D,) float32
+    times: np.ndarray  # (L,) float64
+    warming: bool
+    fill: int  # L
+    offsets: np.ndarray  # (L,) float32, each row's offset from its grid time, in intervals
+    key: SlotKey | None  # the prefix the slots give (None: no slots)
+
+    @property
+    def mu(self) -> np.ndarray:
+        """(L, D) float32: the slots, then the frame."""
+        return np.concatenate([self.slot_mu, self.newest[None]])
 
 
 class AheadPrefix(NamedTuple):
@@ -70,6 +89,7 @@ class SlotBuffer:
         self.cache: tuple[SlotKey, Any] | None = None  # the prefix for SlotKey, in memory only
         self.ahead: AheadPrefix | None = None  # in memory only
         self._stacked: tuple[SlotKey | None, np.ndarray, np.ndarray, np.ndarray] | None = None  # see window_at
+        self._pruned_at: int | None = None  # the newest cell when slots out of reach were last dropped
 
     def __len__(self) -> int:
         return len(self._slots)
@@ -88,7 +108,7 @@ class SlotBuffer:
         return (self.slots + 2) * (self.latent_dim * self.dtype.itemsize + 16)
 
     def clear(self) -> None:
-        self.origin = self.newest_t = self._current = self.cache = self._stacked = self.ahead = None
+        self.origin = self.newest_t = self._current = self.cache = self._stacked = self.ahead = self._pruned_at = None
         self._slots.clear()
         self._stamps.clear()
         self.version += 1
@@ -127,9 +147,11 @@ class SlotBuffer:
         self.newest_t = float(t) if self.newest_t is None else max(self.newest_t, float(t))
         self._current = (float(t), mu)
         last = self.cell(self.newest_t)
-        for k in [k for k in self._slots if k < last - self.slots]:
-            del self._slots[k]
-            del self._stamps[k]
+        if last != self._pruned_at or j < last - self.slots:  # slots fall out of use only as the grid advances
+            self._pruned_at = last
+            for k in [k for k in self._slots if k < last - self.slots]:
+                del self._slots[k]
+                del self._stamps[k]
         return reset
 
     def run(self, m: int) -> list[int]:
@@ -141,7 +163,7 @@ class SlotBuffer:
             picked.append(j)
         return picked[::-1]
 
-    def window_at(self, t: float) -> Window:
+    def window_at(self, t: float) -> SlotWindow:
         """The window of the frame last added (at t): its slots, then the frame with its offset."""
         if self._current is None or self._current[0] != t:
             raise ValueError(f"window_at({t}) must follow add() of that frame")
@@ -151,16 +173,16 @@ class SlotBuffer:
         key = SlotKey(run[0], run[-1], self.version) if run else None
         if self._stacked is None or self._stacked[0] != key:
             # The slots of a window change once per interval: their float32 rows, times and offsets
-            # are kept until then, so a frame costs one copy of them instead of S conversions.
+            # are kept until then and shared by the cell's windows, read-only, so a frame copies none.
             rows, offsets = self.slot_rows(run)
-            self._stacked = (key, np.array([self._slots[j][0] for j in run], np.float64), offsets, rows)
-        _, slot_times, slot_offsets, slot_rows = self._stacked
+            rows.flags.writeable = False
+            times = np.array([self._slots[j][0] for j in run] + [math.nan], np.float64)  # the frame's last
+            self._stacked = (key, times, np.append(offsets, np.float32(math.nan)), rows)
+        _, times, offsets, slot_rows = self._stacked
+        times, offsets = times.copy(), offsets.copy()
+        times[-1], offsets[-1] = t, (t - self.grid(m)) / self.interval_s
         fill = len(run) + 1
-        rows = np.empty((fill, self.latent_dim), np.float32)  # (L, D): the slots, then the frame
-        rows[:-1], rows[-1] = slot_rows, mu
-        times = np.append(slot_times, t)
-        offsets = np.append(slot_offsets, np.float32((t - self.grid(m)) / self.interval_s))
-        return Window(rows, times, fill < self.seq_len, fill, offsets, key)
+        return SlotWindow(slot_rows, mu, times, fill < self.seq_len, fill, offsets, key)
 
     def stamps(self, slots) -> tuple[int, ...]:
         """What each slot holds, as the write that put it there (0: empty)."""
@@ -216,3 +238,41 @@ class SlotBuffer:
     @staticmethod
     def is_serialised(blob: bytes) -> bool:
         return blob.startswith(SlotBuffer._MAGIC)
+
+
+class StepCaches:
+    """One worker's stacked slot caches for its step calls, kept from batch to batch.
+
+    A step call takes the batch's caches stacked on the batch axis: for a paper-size head, 377 kB a
+    session, so stacking them anew would copy as much memory per batch as the step reads. But a
+    stream's prefix changes once per interval and a worker's batches hold the same sessions, so the
+    stack is kept and only the rows whose cache changed are written. Rows are matched by the cache
+    arrays themselves, held here so that no other array can take their id. One stack per cache
+    shape (a warming window has fewer slots)."""
+
+    def __init__(self, axis: int):
+        self.axis = axis
+        self._stacks: dict[tuple[int, ...], tuple[list[Any], np.ndarray]] = {}  # shape -> (sources, stack)
+
+    def stack(self, caches: list[np.ndarray]) -> tuple[np.ndarray, list[int]]:
+        """The caches (each of batch size 1, all of one shape) stacked, and the row of caches[i] in it.
+        The stack has exactly len(caches) rows, in the kept stack's order, which need not be the
+        batch's. It is only read until the next call."""
+        if len({id(c) for c in caches}) != len(caches):  # two frames of one stream: a stack of its own
+            return np.concatenate(caches, axis=self.axis), list(range(len(caches)))
+        shape = caches[0].shape
+        kept = self._stacks.get(shape)
+        if kept is None or len(kept[0]) != len(caches):
+            stacked = np.concatenate(caches, axis=self.axis)
+            self._stacks[shape] = (list(caches), stacked)
+            return stacked, list(range(len(caches)))
+        sources, stacked = kept
+        row_of = {id(c): r for r, c in enumerate(sources)}
+        rows = [row_of.get(id(c), -1) for c in caches]
+        free = iter(sorted(set(range(len(sources))) - set(rows)))
+        for i, r in enumerate(rows):
+            if r < 0:  # a stream whose prefix changed, or a new one: a row that no cache of this batch holds
+                r = rows[i] = next(free)
+                np.copyto(stacked[(slice(None),) * self.axis + (slice(r, r + 1),)], caches[i])
+                sources[r] = caches[i]
+        return stacked, rows

@@ -12,7 +12,7 @@ from strm.errors import ModelOutputNotFinite
 
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
-from strm.runtime.slots import AheadPrefix, SlotBuffer
+from strm.runtime.slots import AheadPrefix, SlotBuffer, SlotWindow, StepCaches
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.tracker import Tracker, TrackerState
 
@@ -50,13 +50,15 @@ def new_buffer(runtime: Runtime, **overrides) -> WindowBuffer | SlotBuffer:
     return kind(runtime.seq_len, runtime.frame_interval_s, runtime.latent_dim, **overrides)
 
 
-def head_outputs(runtime: Runtime, windows: list[Window], buffers: list | None = None) -> list[tuple]:
+def head_outputs(runtime: Runtime, windows: list[Window | SlotWindow], buffers: list | None = None,
+                 step_caches: StepCaches | None = None) -> list[tuple]:
     """Per window, the head's (coords (2,), coord_logvar (2,), latent (D,)) for its last row.
 
     Sliding windows: one head call per window length. Slots-mode windows with slots: the slots'
     prefix comes from the window's buffer (`buffers[i].cache`) when it was computed from the same
     slots, else one prefix call per slot count for all that need one (and it is kept there); then
-    one step call per slot count for all of them. Equal to head(slots + newest) (tests prove it)."""
+    one step call per slot count for all of them, over the caches stacked by `step_caches` (a
+    worker's, kept between its batches) if given. Equal to head(slots + newest) (tests prove it)."""
     results: list[tuple | None] = [None] * len(windows)
     by_len: dict[int, list[int]] = {}
     for i, window in enumerate(windows):
@@ -70,15 +72,21 @@ def head_outputs(runtime: Runtime, windows: list[Window], buffers: list | None =
                 results[i] = (out.coords[b, -1], out.coord_logvar[b, -1], out.latent[b, -1])
             continue
         caches = _prefixes(runtime, [windows[i] for i in idx], [buffers[i] if buffers else None for i in idx])
-        axis = runtime.cache_batch_axis
-        out = runtime.step(np.stack([windows[i].mu[-1] for i in idx]), np.array([windows[i].offsets[-1] for i in idx]),
-                           np.concatenate(caches, axis=axis))
-        for b, i in enumerate(idx):
-            results[i] = (out.coords[b, 0], out.coord_logvar[b, 0], out.latent[b, 0])
+        if step_caches is not None:
+            cache, rows = step_caches.stack(caches)
+        else:
+            cache, rows = np.concatenate(caches, axis=runtime.cache_batch_axis), list(range(len(idx)))
+        mu = np.empty((len(idx), runtime.latent_dim), np.float32)  # in the stack's row order
+        offset = np.empty(len(idx), np.float32)
+        for r, i in zip(rows, idx):
+            mu[r], offset[r] = windows[i].newest, windows[i].offsets[-1]
+        out = runtime.step(mu, offset, cache)
+        for r, i in zip(rows, idx):
+            results[i] = (out.coords[r, 0], out.coord_logvar[r, 0], out.latent[r, 0])
     return results  # type: ignore[return-value]
 
 
-def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np.ndarray]:
+def _prefixes(runtime: Runtime, windows: list[SlotWindow], buffers: list) -> list[np.ndarray]:
     """Each window's slot prefix, (..., 1, ...) on the cache's batch axis: reused from its buffer when
     the key matches; else, where the buffer built the prefix of all its slots but the newest ahead
     (build_ahead), that one extended by the newest slot, in one step call for all of them; else
@@ -97,7 +105,7 @@ def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np
             todo.setdefault((id(buf), window.key) if buf is not None else (i,), []).append(i)
     if extend:
         first = [idx[0] for idx in extend.values()]
-        built = runtime.extend(np.stack([windows[i].mu[-2] for i in first]),
+        built = runtime.extend(np.stack([windows[i].slot_mu[-1] for i in first]),
                                np.array([windows[i].offsets[-2] for i in first]),
                                np.concatenate([buffers[i].ahead.cache for i in first], axis=axis))
         for b, idx in enumerate(extend.values()):
@@ -108,7 +116,7 @@ def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np
             buf.cache, buf.ahead = (windows[idx[0]].key, one), None
     if todo:
         first = [idx[0] for idx in todo.values()]
-        built = runtime.prefix(np.stack([windows[i].mu[:-1] for i in first]),
+        built = runtime.prefix(np.stack([windows[i].slot_mu for i in first]),
                                np.stack([windows[i].offsets[:-1] for i in first]))
         for b, idx in enumerate(todo.values()):
             one = np.take(built, [b], axis=axis)
@@ -120,7 +128,7 @@ def _prefixes(runtime: Runtime, windows: list[Window], buffers: list) -> list[np
     return caches  # type: ignore[return-value]
 
 
-def _ahead_fits(buf, window: Window) -> bool:
+def _ahead_fits(buf, window: SlotWindow) -> bool:
     """The buffer's ahead prefix is of this window's slots but the newest, as they are now."""
     ahead = getattr(buf, "ahead", None)
     if ahead is None:
@@ -154,7 +162,7 @@ def build_ahead(runtime: Runtime, buf) -> bool:
     return True
 
 
-def fix_from_head(runtime: Runtime, t: float, window: Window, coords, logvar, latent) -> Fix:
+def fix_from_head(runtime: Runtime, t: float, window: Window | SlotWindow, coords, logvar, latent) -> Fix:
     """coords, logvar (2,), latent (D,) of the window's last step -> Fix."""
     lat, lon = runtime.to_latlon(coords)
     return Fix(
@@ -186,11 +194,12 @@ def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState,
                   untracked=(fix.lat, fix.lon, fix.h_acc_m))
 
 
-def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map: LatentMap | None | str = "bundle",
+def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow], latent_map: LatentMap | None | str = "bundle",
                       pixels: np.ndarray | None = None, trackers: list[TrackerState | None] | None = None,
-                      tracker: Tracker | None | str = "bundle", buffers: list | None = None) -> list[Fix]:
+                      tracker: Tracker | None | str = "bundle", buffers: list | None = None,
+                      step_caches: StepCaches | None = None) -> list[Fix]:
     """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
-    buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix),
+    buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix; `step_caches`: see there),
     then each fix refined by the latent map ("bundle": the bundle's own, if any; None: none),
     then tracked by the tracker over each frame's encoder input `pixels` (N, 3, h, w) with its
     stream's state in `trackers` (updated in place; None entries are left alone).
@@ -205,14 +214,14 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window], latent_map
     tracker = runtime.tracker if isinstance(tracker, str) else tracker
     queries = sims = None
     if latent_map is not None:
-        mu = np.stack([w.mu[-1] for w in windows]) if windows else np.zeros((0, runtime.latent_dim), np.float32)
+        mu = np.stack([w.newest for w in windows]) if windows else np.zeros((0, runtime.latent_dim), np.float32)
         queries = runtime.descriptors(latent_map.params.descriptor, mu, pixels)
         if queries is not None and tracker is not None and trackers is not None:
             # the tracker's proposals search the whole map: one product per frame, shared with the
             # refinement; without a tracker the gated search compares only the frames near the fix
             sims = [latent_map.similarities(q) for q in queries]
     fixes: list[Fix | ModelOutputNotFinite | None] = [None] * len(windows)
-    for i, (coords, logvar, latent) in enumerate(head_outputs(runtime, windows, buffers)):
+    for i, (coords, logvar, latent) in enumerate(head_outputs(runtime, windows, buffers, step_caches)):
         fix = fix_from_head(runtime, times[i], windows[i], coords, logvar, latent)  # the window's last row
         fixes[i] = fix if finite_fix(fix) else ModelOutputNotFinite(runtime.ref, "head")
     if queries is not None:
