@@ -162,19 +162,20 @@ def build_ahead(runtime: Runtime, buf) -> bool:
     return True
 
 
-def fix_from_head(runtime: Runtime, t: float, window: Window | SlotWindow, coords, logvar, latent) -> Fix:
-    """coords, logvar (2,), latent (D,) of the window's last step -> Fix."""
+def fixes_from_heads(runtime: Runtime, times, windows: list[Window | SlotWindow], heads: list[tuple]) -> list:
+    """Per window, its head_outputs row (coords, logvar (2,), latent (D,)) -> Fix, or ModelOutputNotFinite
+    where any of it is NaN or infinite. The box's arithmetic runs once for the whole batch."""
+    if not heads:
+        return []
+    coords = np.stack([h[0] for h in heads]).astype(np.float64)  # (N, 2)
     lat, lon = runtime.to_latlon(coords)
-    return Fix(
-        t=float(t),
-        lat=float(lat),
-        lon=float(lon),
-        h_acc_m=float(runtime.accuracy_m(logvar)),
-        norm=(float(coords[0]), float(coords[1])),
-        warming=window.warming,
-        fill=window.fill,
-        latent=latent,
-    )
+    h_acc = runtime.accuracy_m(np.stack([h[1] for h in heads]))
+    finite = (np.isfinite(lat) & np.isfinite(lon) & np.isfinite(h_acc) & np.isfinite(coords).all(axis=1)
+              & finite_rows(np.stack([h[2] for h in heads])))
+    return [Fix(t=float(times[i]), lat=float(lat[i]), lon=float(lon[i]), h_acc_m=float(h_acc[i]),
+                norm=(float(coords[i, 0]), float(coords[i, 1])), warming=window.warming, fill=window.fill,
+                latent=heads[i][2])
+            if finite[i] else ModelOutputNotFinite(runtime.ref, "head") for i, window in enumerate(windows)]
 
 
 def _moved(runtime: Runtime, fix: Fix, lat: float, lon: float, h_acc_m: float, **extra) -> Fix:
@@ -220,10 +221,7 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
             # the tracker's proposals search the whole map: one product per frame, shared with the
             # refinement; without a tracker the gated search compares only the frames near the fix
             sims = [latent_map.similarities(q) for q in queries]
-    fixes: list[Fix | ModelOutputNotFinite | None] = [None] * len(windows)
-    for i, (coords, logvar, latent) in enumerate(head_outputs(runtime, windows, buffers, step_caches)):
-        fix = fix_from_head(runtime, times[i], windows[i], coords, logvar, latent)  # the window's last row
-        fixes[i] = fix if finite_fix(fix) else ModelOutputNotFinite(runtime.ref, "head")
+    fixes = fixes_from_heads(runtime, times, windows, head_outputs(runtime, windows, buffers, step_caches))
     if queries is not None:
         # the whole batch's gated searches at once: their cost is array calls, not arithmetic
         heads = [i for i, fix in enumerate(fixes) if isinstance(fix, Fix)]
