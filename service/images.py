@@ -116,12 +116,12 @@ def decode(data: bytes, header: FrameHeader) -> np.ndarray:
     """-> (H, W, 3) uint8 RGB, after probe()."""
     if header.encoding == RAW_RGB:
         return np.frombuffer(data, dtype=np.uint8).reshape(header.height, header.width, 3)
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
+    rgb = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)  # no BGR pass to undo
+    if rgb is None:
         raise InvalidFrame(f"corrupt {header.encoding.upper()}: the image data cannot be decoded")
-    if bgr.shape[:2] != (header.height, header.width):
-        raise InvalidFrame(f"decoded {bgr.shape[1]}x{bgr.shape[0]} but the header says {header.width}x{header.height}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if rgb.shape[:2] != (header.height, header.width):
+        raise InvalidFrame(f"decoded {rgb.shape[1]}x{rgb.shape[0]} but the header says {header.width}x{header.height}")
+    return rgb
 
 
 def encode(rgb: np.ndarray, fmt: str = PNG, jpeg_quality: int = 90) -> bytes:

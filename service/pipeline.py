@@ -2,8 +2,9 @@
 
     decode       Admitted -> Decoded          past-deadline frames answered, the image decoded
     encode       Decoded  -> Windowed         per model, one encoder call for the whole batch; buffer.add, window_at
-    localize     Windowed -> FrameOut         the head, one call per window length (+ latent map, tracker)
-    gmp          FrameOut -> FrameOut         the GMP decoder, batched, for the frames the session's policy picks
+    localize     Windowed -> Fix              the head, one call per window length (+ latent map, tracker)
+    gmp          Fix      -> GmpOut           the GMP decoder, batched, for the frames the session's policy picks;
+                                              then each frame's FrameOut
     route        per session, in frame order  keep the frame for a later handoff; hand off when the fix left the region
     persist      per session                  save the state; a frame is answered only once its state is stored
     answer       back on the event loop       each frame's future resolves to its FrameOut
@@ -32,7 +33,7 @@ from service.tracks import TrackedFix, TrackLog
 from strm.errors import InvalidFrame, ModelNotFound, ModelOutputNotFinite, SessionNotFound, STRMError
 from strm.runtime import Runtime
 from strm.runtime.slots import StepCaches
-from strm.runtime.stream import checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
+from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
 
 log = logging.getLogger("strm.service")
 
@@ -153,8 +154,8 @@ class FramePipeline:
                                   trackers=[w.decoded.admitted.att.state.tracker for w in windowed],
                                   buffers=[w.decoded.admitted.att.state.buffer for w in windowed],
                                   step_caches=self.step_caches(runtime))
-        located: list[Admitted] = []
-        want: list[Admitted] = []  # decided frame by frame: the policy counts the session's fixes so far
+        located: list[tuple[Admitted, Fix]] = []
+        want: list[tuple[Admitted, Fix]] = []  # decided frame by frame: the policy counts the session's fixes so far
         for w, fix in zip(windowed, fixes):
             job = w.decoded.admitted
             if isinstance(fix, STRMError):  # a non-finite head, latent-map or tracker output: nothing is kept
@@ -165,20 +166,23 @@ class FramePipeline:
             state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
             state.last_sequence = max(state.last_sequence, job.frame.sequence)
             state.updated_at = time.time()
-            answers[job] = FrameOut(state.session_id, job.frame.sequence, fix.t, capture_time=job.frame.capture_time,
-                                    fix=fix, model=runtime.ref, fill=fix.fill, warming=fix.warming)
-            located.append(job)
+            located.append((job, fix))
             if runtime.manifest.with_recon and wants_gmp(state, job.frame):
-                want.append(job)
-        if want:
-            self.add_gmp(runtime, want, answers)
-        for job in located:
-            out = answers[job]
-            if out.error is not None:
+                want.append((job, fix))
+        gmps = self.gmp(runtime, want, answers) if want else {}
+        now = time.perf_counter()
+        latency = self.metrics.frame_latency.labels(runtime.ref)
+        answered = 0
+        for job, fix in located:
+            if job in answers:  # its GMP failed
                 continue
-            answers[job] = out = replace(out, latency_s=time.perf_counter() - job.received)
-            self.metrics.frames.labels(runtime.ref, "OK").inc()
-            self.metrics.frame_latency.labels(runtime.ref).observe(out.latency_s)
+            answers[job] = out = FrameOut(job.att.state.session_id, job.frame.sequence, fix.t,
+                                          capture_time=job.frame.capture_time, fix=fix, model=runtime.ref, fill=fix.fill,
+                                          warming=fix.warming, latency_s=now - job.received, gmp=gmps.get(job))
+            latency.observe(out.latency_s)
+            answered += 1
+        if answered:
+            self.metrics.frames.labels(runtime.ref, "OK").inc(answered)
         return answers
 
     def encode(self, runtime: Runtime, frames: list[Decoded], pixels, answers: Answers) -> list[Windowed]:
@@ -204,17 +208,19 @@ class FramePipeline:
             windowed.append(Windowed(d, state.buffer.window_at(job.frame.t), row))
         return windowed
 
-    def add_gmp(self, runtime: Runtime, jobs: list[Admitted], answers: Answers) -> None:
+    def gmp(self, runtime: Runtime, located: list[tuple[Admitted, Fix]], answers: Answers) -> dict[Admitted, GmpOut]:
+        """The GMP of these frames, encoded in each session's format, in one decoder call; a frame
+        whose GMP is not finite is answered with the error instead."""
         g = runtime.manifest.gmp
-        images_ = checked_gmp_images(runtime, [answers[job].fix for job in jobs])
-        for job, img in zip(jobs, images_):
+        out: dict[Admitted, GmpOut] = {}
+        for (job, _), img in zip(located, checked_gmp_images(runtime, [fix for _, fix in located])):
             if isinstance(img, STRMError):
                 answers[job] = self.failed(job, img)
                 continue
             fmt = job.att.state.gmp_format
-            gmp = GmpOut(images.encode(img, fmt), fmt, g.width, g.height, g.meters_per_pixel)
-            answers[job] = replace(answers[job], gmp=gmp)
+            out[job] = GmpOut(images.encode(img, fmt), fmt, g.width, g.height, g.meters_per_pixel)
             self.metrics.gmp.labels(runtime.ref).inc()
+        return out
 
     def route(self, live: list[Decoded], answers: Answers) -> None:
         """Per session, in frame order: keep the frame for a later handoff, then route on its fix.

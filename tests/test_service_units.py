@@ -36,6 +36,8 @@ def test_probe_reads_dimensions_from_headers():
         out = images.decode(data, h)
         assert out.shape == (40, 56, 3) and out.dtype == np.uint8
     assert np.array_equal(images.decode(png(rgb), images.probe(png(rgb), None, LIMITS)), rgb)  # PNG is lossless, RGB order kept
+    lossy = images.decode(jpeg(rgb), images.probe(jpeg(rgb), None, LIMITS)).astype(int)
+    assert np.abs(lossy - rgb).mean() < 0.5 * np.abs(lossy[..., ::-1] - rgb).mean()  # JPEG: RGB order kept too
 
 
 def test_decompression_bomb_is_refused_from_the_header():
