@@ -195,8 +195,9 @@ def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState,
                   untracked=(fix.lat, fix.lon, fix.h_acc_m))
 
 
-def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow], latent_map: LatentMap | None | str = "bundle",
-                      pixels: np.ndarray | None = None, trackers: list[TrackerState | None] | None = None,
+def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow],
+                      latent_map: LatentMap | None | str = "bundle", pixels: np.ndarray | None = None,
+                      trackers: list[TrackerState | None] | None = None,
                       tracker: Tracker | None | str = "bundle", buffers: list | None = None,
                       step_caches: StepCaches | None = None) -> list[Fix]:
     """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
