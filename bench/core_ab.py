@@ -42,6 +42,12 @@ print(json.dumps({"fps": max(r["fps"] for r in rows), "batch": rows[0]["batch"]}
 """
 
 
+def median_line(fps: list[float]) -> str:
+    """Rounds' frames/s -> "median of N rounds X FPS, Y ms a frame"."""
+    med = statistics.median(fps)
+    return f"median of {len(fps)} rounds {med:.1f} FPS, {1000.0 / med:.3f} ms a frame"
+
+
 def one_round(tree: Path) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", ROUND, str(tree), str(REPO / "artifacts" / "bench-suite")], env=env,
@@ -63,8 +69,7 @@ def main() -> int:
             print(f"round {r} {name}: {row['fps']:.1f} FPS ({1000.0 / row['fps']:.3f} ms a frame), batch {row['batch']}",
                   flush=True)
     for name, fps in results.items():
-        med = statistics.median(fps)
-        print(f"{name} ({getattr(args, name)}): median of {len(fps)} rounds {med:.1f} FPS, {1000.0 / med:.3f} ms a frame")
+        print(f"{name} ({getattr(args, name)}): {median_line(fps)}")
     return 0
 
 

@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import service_stream as ss  # noqa: E402
 import suite  # noqa: E402
+from core_ab import median_line  # noqa: E402
 
 # (label, sessions, max_batch, workers, onnxruntime threads per worker)
 CONFIGS = [
@@ -55,8 +56,7 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
     base = statistics.median(fps[CONFIGS[0][0]])
     for label, values in fps.items():
-        med = statistics.median(values)
-        print(f"{label}: median {med:.1f} FPS ({1000.0 / med:.3f} ms a frame), {med / base:.2f}x the first row")
+        print(f"{label}: {median_line(values)}, {statistics.median(values) / base:.2f}x the first row")
     return 0
 
 
