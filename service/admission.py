@@ -11,7 +11,7 @@ import math
 
 from service import images
 from service.errors import RequestTooLarge
-from service.frames import FrameIn
+from service.frames import FrameIn, prior_problems
 from service.metrics import Metrics
 from strm.errors import InvalidFrame, Overloaded, ValidationFailed
 
@@ -19,6 +19,10 @@ T_MAX_ABS = 62_135_596_800.0  # seconds from 1970 to year 1: any capture time mu
 
 
 def check_capture_time(frame: FrameIn) -> None:
+    """The frame's capture time (and its prior, when it has one) are usable, else InvalidFrame."""
+    problems = prior_problems(frame.prior, f"frame {frame.sequence}: prior")
+    if problems:
+        raise InvalidFrame("; ".join(problems))
     if not math.isfinite(frame.t):
         raise InvalidFrame(f"frame {frame.sequence}: its timestamp (capture time) {frame.t!r} is not a finite "
                            "number of seconds")

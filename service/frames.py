@@ -37,18 +37,24 @@ class SessionSpec:
 
 def check_spec(spec: SessionSpec) -> None:
     """A prior must be finite and on the globe (NaN passes every `<` test, so it is named here)."""
-    if spec.prior is None:
-        return
-    lat, lon, acc = spec.prior
-    reasons = []
-    if not (math.isfinite(lat) and -90 <= lat <= 90):
-        reasons.append(f"prior.lat: {lat!r} is not a finite latitude in [-90, 90]")
-    if not (math.isfinite(lon) and -180 <= lon <= 180):
-        reasons.append(f"prior.lon: {lon!r} is not a finite longitude in [-180, 180]")
-    if not (math.isfinite(acc) and acc >= 0):
-        reasons.append(f"prior.accuracy_m: {acc!r} is not a finite number of metres >= 0")
+    reasons = prior_problems(spec.prior)
     if reasons:
         raise ValidationFailed(reasons, subject="request")
+
+
+def prior_problems(prior: tuple[float, float, float] | None, what: str = "prior") -> list[str]:
+    """What is wrong with a (lat, lon, accuracy_m) prior, if anything."""
+    if prior is None:
+        return []
+    lat, lon, acc = prior
+    reasons = []
+    if not (math.isfinite(lat) and -90 <= lat <= 90):
+        reasons.append(f"{what}.lat: {lat!r} is not a finite latitude in [-90, 90]")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        reasons.append(f"{what}.lon: {lon!r} is not a finite longitude in [-180, 180]")
+    if not (math.isfinite(acc) and acc >= 0):
+        reasons.append(f"{what}.accuracy_m: {acc!r} is not a finite number of metres >= 0")
+    return reasons
 
 
 def apply_policy(state: SessionState, spec: SessionSpec) -> None:
@@ -74,6 +80,8 @@ class FrameIn:
     # The capture time exactly as the client sent it (gRPC: Timestamp seconds, nanos), echoed in the
     # answer: `t`, a float, carries it only to ~0.4 us.
     capture_time: tuple[int, int] | None = None
+    # Where the client believes it was (lat, lon, accuracy_m), for the tracker; checked at admission.
+    prior: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)

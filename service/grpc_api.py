@@ -71,9 +71,10 @@ def frame_from(msg: lpb.Frame) -> FrameIn:
     """A frame without a capture_time is stamped with the server's clock on arrival."""
     timed = msg.HasField("capture_time")
     t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if timed else time.time()
+    prior = (msg.prior.lat, msg.prior.lon, msg.prior.accuracy_m) if msg.HasField("prior") else None
     return FrameIn(data=msg.data, t=t, sequence=msg.sequence, encoding=_ENCODING.get(msg.encoding),
                    width=msg.width, height=msg.height, want_gmp=msg.want_gmp, replay_key=msg.sequence or None,
-                   capture_time=(msg.capture_time.seconds, msg.capture_time.nanos) if timed else None)
+                   capture_time=(msg.capture_time.seconds, msg.capture_time.nanos) if timed else None, prior=prior)
 
 
 class CaptureClock:
@@ -130,6 +131,7 @@ def result_pb(out: FrameOut) -> lpb.FrameResult:
     f = out.fix
     r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m = f.lat, f.lon, f.h_acc_m
     r.fix.normalized.lat, r.fix.normalized.lon = f.norm
+    r.fix.lost = f.lost
     if out.gmp is not None:
         g = out.gmp
         r.gmp.data, r.gmp.format, r.gmp.width, r.gmp.height, r.gmp.meters_per_pixel = (

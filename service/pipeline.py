@@ -34,6 +34,7 @@ from strm.errors import InvalidFrame, ModelNotFound, ModelOutputNotFinite, Sessi
 from strm.runtime import Runtime
 from strm.runtime.slots import StepCaches
 from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
+from strm.runtime.tracker import Prior
 
 log = logging.getLogger("strm.service")
 
@@ -46,6 +47,16 @@ def _resolve(answered: list[tuple[asyncio.Future, FrameOut]]) -> None:
     for fut, value in answered:
         if not fut.done():
             fut.set_result(value)
+
+
+def tracker_prior(job: Admitted) -> Prior | None:
+    """The client's belief for this frame's tracker: the frame's own prior, else the session's prior
+    until its tracker has first found itself (an open's prior says where the stream started)."""
+    prior = job.frame.prior
+    state = job.att.state
+    if prior is None and state.prior is not None and (state.tracker is None or state.tracker.found_t is None):
+        prior = state.prior
+    return None if prior is None else Prior(*prior)
 
 
 class FramePipeline:
@@ -153,7 +164,8 @@ class FramePipeline:
                                   pixels=pixels[[w.row for w in windowed]],
                                   trackers=[w.decoded.admitted.att.state.tracker for w in windowed],
                                   buffers=[w.decoded.admitted.att.state.buffer for w in windowed],
-                                  step_caches=self.step_caches(runtime))
+                                  step_caches=self.step_caches(runtime),
+                                  priors=[tracker_prior(w.decoded.admitted) for w in windowed])
         located: list[tuple[Admitted, Fix]] = []
         want: list[tuple[Admitted, Fix]] = []  # decided frame by frame: the policy counts the session's fixes so far
         for w, fix in zip(windowed, fixes):

@@ -108,7 +108,7 @@ def result_json(out: FrameOut) -> dict:
     f = out.fix
     r["status"] = frame_status(OK_CODES)
     r["fix"] = {"lat": f.lat, "lon": f.lon, "horizontal_accuracy_m": f.h_acc_m,
-                "normalized": {"lat": f.norm[0], "lon": f.norm[1]}}
+                "normalized": {"lat": f.norm[0], "lon": f.norm[1]}, "lost": f.lost}
     if out.gmp is not None:
         g = out.gmp
         r["gmp"] = {"format": g.format, "width": g.width, "height": g.height, "meters_per_pixel": g.meters_per_pixel,
@@ -306,7 +306,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         return seqs
 
     async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool,
-                          sequences: list[str] = ()) -> list[FrameIn]:
+                          sequences: list[str] = (), prior: tuple[float, float, float] | None = None) -> list[FrameIn]:
         ts = []
         for x in (x for item in timestamps for x in item.split(",") if x.strip()):
             try:
@@ -324,7 +324,8 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
             data = await f.read(s.max_frame_bytes + 1)  # the bytes only: the part's filename is never used
             # The client's own number when it gives one, as gRPC echoes Frame.sequence; else the image's
             # position counted from 1 (0 is gRPC's "no number")
-            frames.append(FrameIn(data=data, t=t, sequence=keys[i] or i + 1, want_gmp=want_gmp, replay_key=keys[i]))
+            frames.append(FrameIn(data=data, t=t, sequence=keys[i] or i + 1, want_gmp=want_gmp, replay_key=keys[i],
+                                  prior=prior))
         return frames
 
     # -- localisation
@@ -378,9 +379,14 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         want_gmp: bool = Form(False),
         sequences: list[str] = Form(default=[], description="optional client sequence numbers (>= 1), one per "
                                                              "image: a resent sequence gets its stored answer"),
+        lat: float = Form(None, ge=-90, le=90, description="optional prior for these frames' tracker (with lon)"),
+        lon: float = Form(None, ge=-180, le=180), accuracy_m: float = Form(0.0, ge=0),
         principal: Principal = need(LOCALIZE),
     ):
-        frames = await read_frames(images_, timestamps, want_gmp=want_gmp, sequences=sequences)
+        if (lat is None) != (lon is None):
+            raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
+        frames = await read_frames(images_, timestamps, want_gmp=want_gmp, sequences=sequences,
+                                   prior=(lat, lon, accuracy_m) if lat is not None else None)
         outs = await core.push(session_id, frames, principal=principal)
         return {"results": [result_json(o) for o in outs]}
 

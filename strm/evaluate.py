@@ -149,6 +149,8 @@ class DriveResult:
     # ... and on the fixes before the tracker (head + latent map), when the bundle has a tracker.
     untracked: "DriveResult | None" = None
     samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
+    simulated: bool = False  # the drive comes from `strm simulate` (its phone track is the simulator's error model)
+    lost: np.ndarray | None = None  # bool per fix: the tracker said it was lost (all False without a tracker)
 
 
 def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval_s: float = 1.0,
@@ -172,6 +174,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     head = np.full((n, 3), np.nan)
     untracked = np.full((n, 3), np.nan)
     warming = np.zeros(n, dtype=bool)
+    lost = np.zeros(n, dtype=bool)
     lookups: dict[str, Lookup] = {}
     databases = retrieval or {}
     if "retrieval" in databases:
@@ -194,6 +197,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         head[i] = fix.head if fix.head is not None else served[i]
         untracked[i] = fix.untracked if fix.untracked is not None else served[i]
         warming[i] = fix.warming
+        lost[i] = fix.lost
         for key, lookup in lookups.items():
             query = mu if lookup.by == "mu" else thumbnails(pixels, THUMBNAIL_BASELINES[lookup.by])[0]
             found[key][i] = lookup.index.nearest(query, k=lookup.k)[:2]
@@ -210,6 +214,8 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
                            fixes[:, 2], warming, errors(fixes[:, 0], fixes[:, 1]))
 
     out = result(served)
+    out.simulated = simulated_drive(drive.folder)
+    out.lost = lost
     out.samples = [(t, fpp, gmp, float(np.interp(t, times, truth.lat)), float(np.interp(t, times, truth.lon)))
                    for t, fpp, gmp in samples]
     if runtime.latent_map is not None or runtime.tracker is not None:
@@ -223,6 +229,19 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     for key, latlon in found.items():
         out.baselines[key] = Track(latlon[:, 0], latlon[:, 1], errors(latlon[:, 0], latlon[:, 1]))
     return out
+
+
+def simulated_drive(folder: Path) -> bool:
+    """A drive of a world `strm simulate` wrote (its world.json beside drives/)."""
+    world = Path(folder).parent.parent / "world.json"
+    if not world.is_file():
+        return False
+    try:
+        import json
+
+        return isinstance(json.loads(world.read_text()).get("drives"), list)
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 # ----------------------------------------------------------------------------- models

@@ -228,7 +228,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                       latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
                       tracker: bool | None = None, region_dir: str | Path | None = None,
                       map_refine: bool | None = None, calibrate: bool = True,
-                      serving: dict | None = None) -> tuple[Path, STRM]:
+                      serving: dict | None = None, dem: str | Path | bool | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -241,7 +241,9 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     settings, strm.manifest.serving_settings) is kept, and only the rest is fitted; an explicit
     `descriptor` or `map_refine` wins over it, and so does each field `serving` names ({"map": {...},
     "tracker": {...}}, as best.json of `strm tune` carries it): the served fix's settings do not touch
-    the weights, so a search of them applies to a model trained before. Without `calibrate` nothing is
+    the weights, so a search of them applies to a model trained before. The tracker meets rays with the
+    ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
+    False: flat ground). Without `calibrate` nothing is
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
     settings. Returns (bundle_dir, model)."""
@@ -270,18 +272,26 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                                accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
         if with_map:
             from strm.data.dataset import DriveDataset
-            from strm.map_builder import add_latent_map, validation_drives
+            from strm.map_builder import add_latent_map, calibration_drives
 
             with DriveDataset(data_path) as data:
-                calibration = validation_drives(data, extra) if calibrate else []
+                calibration = calibration_drives(data, extra) if calibrate else []
                 has_camera = data.info.camera is not None
             add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine,
                            fixed_map)
             if tracker or (tracker is None and has_camera):
                 from strm.tracker_builder import add_tracker
 
+                if dem is None:
+                    from strm.data.dataset import DriveDataset
+                    from strm.data.geo import region_dem
+
+                    with DriveDataset(data_path) as data:
+                        found_region = region_dir or data.info.region_dir
+                    dem = region_dem(found_region) if found_region and Path(found_region).is_dir() else None
                 add_tracker(bundle, data_path, region_dir, extra.get("test_drives", []), calibration,
-                            TrackerSettings(**serving.get("tracker", {})), force=bool(tracker))
+                            TrackerSettings(**serving.get("tracker", {})), force=bool(tracker),
+                            dem=dem or None)
         elif tracker:
             raise ValueError("the tracker draws its proposals from the latent map: it needs the training dataset")
         if out_dir.exists():

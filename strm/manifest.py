@@ -123,24 +123,54 @@ class LatentMapSpec(MapSettings):
 
 class CameraModel(BaseModel):
     """Intrinsics and mounting of the first-person camera (a drive's `camera.json`, a bundle's
-    `camera`); the geometry is in strm.runtime.camera."""
+    `camera`); the geometry is in strm.runtime.camera.
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    What a gimbal or flight log gives is nominal: the tracker estimates the true height, pitch,
+    roll and the offset of the camera's heading from the direction of travel within the stated
+    errors. The lens is OpenCV's: pinhole with Brown-Conrady distortion (k1, k2, p1, p2, k3 on
+    normalised coordinates), the principal point at (width / 2, height x cy_frac)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     width: int = Field(gt=0, le=8192, description="image width the intrinsics refer to, pixels")
     height: int = Field(gt=0, le=8192, description="image height, pixels")
-    hfov_deg: float = Field(gt=1, lt=179, description="horizontal field of view, degrees")
+    hfov_deg: float = Field(gt=1, lt=179, description="horizontal field of view, degrees (of the undistorted pinhole)")
     cy_frac: float = Field(default=0.5, gt=0, lt=1, description="principal point row / height")
-    height_m: float = Field(gt=0, le=1000, description="lens height above the ground, metres")
+    k1: float = Field(default=0.0, ge=-5, le=5, description="radial distortion (OpenCV)")
+    k2: float = Field(default=0.0, ge=-5, le=5)
+    p1: float = Field(default=0.0, ge=-1, le=1, description="tangential distortion (OpenCV)")
+    p2: float = Field(default=0.0, ge=-1, le=1)
+    k3: float = Field(default=0.0, ge=-5, le=5)
+    height_m: float = Field(gt=0, le=1000, description="lens height above the ground, metres (nominal)")
+    height_error_m: float = Field(default=0.0, ge=0, le=500,
+                                  description="how far the true height above the ground may be from height_m: a "
+                                              "barometric error, the flight's altitude changes and, for a flight at "
+                                              "constant altitude, the relief under it")
     pitch_deg: float = Field(ge=-10, le=90, description="downward tilt of the optical axis from the horizontal")
     pitch_range_deg: tuple[float, float] | None = Field(
         default=None, description="(min, max) pitch seen over the recordings, when it varies between them")
+    roll_deg: float = Field(default=0.0, ge=-45, le=45, description="rotation about the optical axis, positive "
+                                                                    "when the image's right side goes down")
+    attitude_error_deg: float = Field(default=0.0, ge=0, le=30,
+                                      description="how far pitch and roll may be from pitch_deg (pitch_range_deg) "
+                                                  "and roll_deg: the mount's and the gimbal's error")
+    yaw_offset_deg: float = Field(default=0.0, ge=-180, le=180,
+                                  description="the camera's heading minus the direction of travel (0: looking "
+                                              "ahead), nominal")
+    yaw_offset_error_deg: float = Field(default=30.0, ge=0, le=180,
+                                        description="how far the true offset may be from yaw_offset_deg (a drone's "
+                                                    "crab in wind, a mount's error)")
 
     @property
     def focal_px(self) -> float:
         import math
 
         return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def distortion(self) -> tuple[float, float, float, float, float]:
+        """OpenCV's distCoeffs order."""
+        return (self.k1, self.k2, self.p1, self.p2, self.k3)
 
     def scaled_to(self, width: int, height: int) -> "CameraModel":
         """The same camera for frames resized to (width, height); the field of view is kept."""
@@ -170,11 +200,29 @@ class GroundMapSpec(BaseModel):
     lcn_sigma_m: float = Field(default=1.5, gt=0, description="neighbourhood of the local contrast normalisation")
 
 
-class TrackerSettings(BaseModel):
-    """The runtime's particle filter over (position, heading, pitch, speed), measured by
-    registering each frame against the ground map (strm.runtime.tracker)."""
+class TerrainSpec(BaseModel):
+    """The ground's heights under the ground map (a DEM given to `strm export --dem`, in any CRS,
+    resampled onto the ground map's local metres); the tracker meets each ray with them."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    file: str = Field(default="terrain.npz", description="npz in the bundle: height (height, width) float32, metres")
+    res_m: float = Field(gt=0, le=100, description="metres per cell")
+    x0: float = Field(description="local metres (east) of the grid's left edge, in the ground map's frame")
+    y0: float = Field(description="local metres (north) of the grid's top edge")
+    width: int = Field(gt=0, le=20000)
+    height: int = Field(gt=0, le=20000)
+    min_m: float = Field(description="the lowest height, metres")
+    max_m: float = Field(description="the highest height, metres")
+    source: str = Field(default="", description="the DEM it was made from, and its CRS")
+
+
+class TrackerSettings(BaseModel):
+    """The runtime's particle filter over the camera's pose (position, heading, pitch, roll,
+    altitude) and velocity, measured by registering each frame against the ground map
+    (strm.runtime.tracker)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     particles: int = Field(default=500, ge=16, le=20000)
     likelihood_gain: float = Field(default=25.0, gt=0, description="log-likelihood per unit of frame/map correlation")
@@ -183,13 +231,25 @@ class TrackerSettings(BaseModel):
                                                                    "sharply, brake or speed up")
     turn_noise_deg: float = Field(default=35.0, ge=0, description="their heading random walk, degrees per sqrt(s)")
     position_noise_m: float = Field(default=0.5, ge=0, description="metres per sqrt(s) beyond the motion")
-    speed_noise_mps: float = Field(default=0.5, ge=0, description="speed random walk, m/s per sqrt(s)")
-    manoeuvre_speed_noise_mps: float = Field(default=2.0, ge=0, description="... of the particles that may turn sharply")
-    max_speed_mps: float = Field(default=8.0, gt=0)
-    pitch_noise_deg: float = Field(default=0.3, ge=0, description="pitch random walk, degrees per sqrt(s)")
+    speed_noise_mps: float = Field(default=0.7, ge=0, description="velocity random walk, m/s per sqrt(s)")
+    manoeuvre_speed_noise_mps: float = Field(default=3.0, ge=0, description="... of the particles that may turn sharply")
+    max_speed_mps: float = Field(default=30.0, gt=0, description="no faster than this (cars and drones: 30 m/s)")
+    pitch_noise_deg: float = Field(default=0.3, ge=0, description="pitch and roll random walk, degrees per sqrt(s)")
+    height_noise_m: float = Field(default=0.3, ge=0, description="altitude random walk, metres per sqrt(s)")
     injected: int = Field(default=20, ge=0, description="particles replaced each frame by the best searched proposals")
     proposals: int = Field(default=2, ge=0, description="latent-map matches searched around per frame")
     proposals_lost: int = Field(default=8, ge=0, description="... while lost, with a wider heading search")
+    global_search: bool = Field(default=True, description="while lost, search the whole ground map for the frame "
+                                                          "(coarse-to-fine correlation over positions and headings)")
+    search_headings: int = Field(default=36, ge=4, le=360, description="headings the global search tries")
+    search_res_m: float = Field(default=2.0, gt=0, le=20, description="cell of the global search's coarse grid")
+    search_candidates: int = Field(default=12, ge=1, le=256, description="places the global search hands on")
+    recheck_every: int = Field(default=5, ge=0, description="frames between global searches while tracking, for "
+                                                             "a better place elsewhere (0: never)")
+    found_after: int = Field(default=3, ge=1, description="frames the fix must follow its motion, fitting the map, "
+                                                          "before it counts as found")
+    consistency_m: float = Field(default=4.0, gt=0, description="how far a fix may land from where the last one "
+                                                                "moved to, and still follow it")
     lost_score: float = Field(default=0.1, description="below this correlation the filter counts as lost")
     lost_drop: float = Field(default=0.5, ge=0, le=1, description="... or below this share of its recent typical "
                                                                   "correlation while tracking")
@@ -202,15 +262,16 @@ class TrackerSettings(BaseModel):
     max_gap_s: float = Field(default=30.0, gt=0, description="a longer pause starts the filter afresh")
     radius_scale: float = Field(default=1.0, gt=0, description="multiplies the cluster's spread into the reported "
                                                                "radius; fitted on a validation drive")
-    radius_floor_m: float = Field(default=0.3, gt=0, description="the smallest unscaled radius")
-    lost_radius_m: float = Field(default=25.0, gt=0, description="the radius reported while lost")
+    radius_floor_m: float = Field(default=0.3, gt=0, description="the smallest unscaled radius; fitted with "
+                                                                 "radius_scale, so that 95 % of fixes lie within twice it")
+    lost_radius_m: float = Field(default=25.0, gt=0, description="the smallest radius reported while lost")
 
 
 # What a training configuration may fix of the pipeline behind the served fix (strm tune searches them
 # as tracker.NAME and map.NAME, best.json carries them under "serving", training stores them with the
 # checkpoint); strm export keeps them and fits only the rest on the validation drive.
 SERVING_FIELDS = {
-    "tracker": frozenset(TrackerSettings.model_fields) - {"radius_scale"},
+    "tracker": frozenset(TrackerSettings.model_fields) - {"radius_scale", "radius_floor_m"},
     "map": frozenset({"descriptor", "k", "temperature", "gate_factor", "min_gate_m", "refine"}),
 }
 
@@ -288,6 +349,8 @@ class BundleManifest(BaseModel):
         default=None, description="present when the bundle carries the region's image for the tracker")
     tracker: TrackerSpec | None = Field(
         default=None, description="present when fixes are tracked over the ground map (needs camera and ground_map)")
+    terrain: TerrainSpec | None = Field(
+        default=None, description="the ground's heights for the tracker; absent: flat ground at height 0")
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")
@@ -315,7 +378,7 @@ class BundleManifest(BaseModel):
 
     @model_validator(mode="after")
     def _maps_listed(self) -> "BundleManifest":
-        for name, spec in (("latent_map", self.latent_map), ("ground_map", self.ground_map)):
+        for name, spec in (("latent_map", self.latent_map), ("ground_map", self.ground_map), ("terrain", self.terrain)):
             if spec is not None and spec.file not in self.files:
                 raise ValueError(f"{name}.file {spec.file!r} must be listed in files")
         if self.head_mode == "slots":
@@ -326,6 +389,8 @@ class BundleManifest(BaseModel):
                 raise ValueError("a slots-mode head needs cache_entries, the inputs its step graph takes")
         if self.tracker is not None and (self.camera is None or self.ground_map is None):
             raise ValueError("a tracker needs the bundle's camera and ground_map")
+        if self.terrain is not None and self.ground_map is None:
+            raise ValueError("terrain needs the ground_map whose frame it is on")
         return self
 
     @property

@@ -130,21 +130,15 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
                                                   "refine": refine}), report
 
 
-def validation_drives(data: DriveDataset, extra: dict) -> list[str]:
-    """The run's validation drives (stored by strm train, or re-derived from its seed); for
-    runs validated on time blocks, the last training drive."""
+def calibration_drives(data: DriveDataset, extra: dict) -> list[str]:
+    """The drives the served fix's settings are fitted on: held out of training, so that what is
+    fitted there (the radius scales, the map's settings, keeping the tracker) is what a new day
+    gets. The run's validation drives when validation held out whole drives; else its test drives
+    that this dataset holds. None when the run trained on every drive of the dataset (the
+    defaults are kept, and nothing is fitted)."""
     if extra.get("val_drives"):
-        return list(extra["val_drives"])
-    from strm.data.splits import frame_roles
-
-    test = [d for d in extra.get("test_drives", []) if d in data.drives]
-    _, val, _ = frame_roles(data.t, data.drive, data.drives, test, float(extra.get("val_fraction", 0.1)),
-                            int(extra.get("seed", 0)))
-    if val:
-        return list(val)
-    present = [data.drives[i] for i in np.unique(data.drive)]
-    rest = [d for d in present if d not in test]
-    return rest[-1:] if len(rest) > 1 else []
+        return [d for d in extra["val_drives"] if d in data.drives]
+    return [d for d in extra.get("test_drives", []) if d in data.drives]
 
 
 DESCRIPTORS = ("mu", "thumbnail")
@@ -172,8 +166,13 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
         mu = encode_frames(runtime, data, mapped)
         heading = data.heading[mapped].astype(np.float64)
         heading = None if not np.isfinite(heading).all() else heading
-        calibration = [name for name in calibration_drives if name in data.drives and name not in exclude_drives
-                       and 0 < int(np.sum(data.drive[mapped] == data.drives.index(name))) < len(mapped)]
+        # Calibration drives the map holds are left out of it while they are streamed (a fold each);
+        # drives held out of the map (and of training) are streamed against the whole map.
+        calibration = [name for name in calibration_drives if name in data.drives
+                       and len(data.indices_of_drive(name)) and int(np.sum(data.drive[mapped] != data.drives.index(name)))]
+        held_out = {name: data.indices_of_drive(name) for name in calibration
+                    if not np.any(data.drive[mapped] == data.drives.index(name))}
+        held_mu = {name: encode_frames(runtime, data, idx) for name, idx in held_out.items()}
         kinds = DESCRIPTORS if descriptor == "auto" and calibration else (("mu",) if descriptor == "auto" else (descriptor,))
         fitted = {}
         for kind in kinds:
@@ -183,6 +182,11 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
             folds = []
             for name in calibration:
                 inside = data.drive[mapped] == data.drives.index(name)
+                if name in held_out:
+                    idx, m = held_out[name], held_mu[name]
+                    folds.append((stream_head(runtime, data, idx, m, frame_descriptors(runtime, data, idx, kind, m)),
+                                  LatentMap(keys, data.lat[mapped], data.lon[mapped], base)))
+                    continue
                 folds.append((stream_head(runtime, data, mapped[inside], mu[inside], keys[inside]),
                               LatentMap(keys[~inside], data.lat[mapped[~inside]], data.lon[mapped[~inside]], base)))
             if folds:

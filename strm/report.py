@@ -30,6 +30,16 @@ BASELINES = (("phone GPS", "phone", "--"), ("retrieval", "retrieval", ":"),
              ("thumbnail NN (below the top quarter)", "thumbnail_ground", (0, (5, 2, 1, 2))))
 
 
+SIMULATED_PHONE = "phone GPS (simulated error model)"
+
+
+def baselines_of(runs: Sequence[ModelRun]) -> tuple:
+    """BASELINES, with the phone row labelled as what it is when the drives' phone track was simulated."""
+    simulated = bool(runs) and any(r.simulated for r in runs[0].results)
+    return tuple((SIMULATED_PHONE if key == "phone" and simulated else label, key, style)
+                 for label, key, style in BASELINES)
+
+
 def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float) -> dict[str, dict]:
     """Per method: each run's summary, and the summary of all its runs pooled."""
     out: dict[str, dict] = {}
@@ -41,7 +51,7 @@ def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float
         all_reported = np.concatenate([pooled(r.results, "reported_m") for r in group])
         out[label] = {"runs": [r.path for r in group], "per_run": per_run,
                       "pooled": summarise(all_errors, diagonal_m, t_max_m, all_reported)._asdict()}
-    for label, key, _ in BASELINES:
+    for label, key, _ in baselines_of(runs):
         errors = pooled_baseline(runs[0].results, key)
         if np.isfinite(errors).any():
             out[label] = {"runs": [] if key == "phone" else [runs[0].path], "per_run": [],
@@ -82,7 +92,7 @@ def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: flo
         line, = ax.plot(th, curves.mean(0), label=f"{label} (AUC {auc:.3f}, n={len(curves)})")
         if len(curves) > 1:
             ax.fill_between(th, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
-    for label, key, style in BASELINES:
+    for label, key, style in baselines_of(runs):
         if label in summaries:
             e = pooled_baseline(runs[0].results, key)
             th, share = lpc_curve(e[np.isfinite(e)], t_max_m)
@@ -111,7 +121,8 @@ def plot_deviation_over_time(path: Path, runs: Sequence[ModelRun]) -> None:
             ax.plot(r.t - r.t[0], r.reported_m, lw=0.6, alpha=0.7, label=f"{run.label} reported accuracy")
     r0 = runs[0].results[0]
     if "phone" in r0.baselines:
-        ax.plot(r0.t - r0.t[0], r0.baselines["phone"].error_m, lw=0.6, alpha=0.8, label="phone GPS error")
+        phone = SIMULATED_PHONE if r0.simulated else "phone GPS"
+        ax.plot(r0.t - r0.t[0], r0.baselines["phone"].error_m, lw=0.6, alpha=0.8, label=f"{phone} error")
     ax.set(xlabel=f"time in drive {r0.drive} (s)", ylabel="deviation (m)", title="Deviation over time")
     ax.set_ylim(0, max(5.0, float(np.nanpercentile(np.concatenate([pooled(r.results[:1]) for r in runs]), 98)) * 1.2))
     ax.grid(alpha=0.3)
@@ -151,7 +162,7 @@ def plot_tracks(path: Path, runs: Sequence[ModelRun], region_dir: str | Path) ->
         ax.plot(c, w, ".", ms=2.5, label=run.label)
     if "phone" in r0.baselines:
         c, w = base.to_pixel(r0.baselines["phone"].lat, r0.baselines["phone"].lon)
-        ax.plot(c, w, ".", ms=1.5, alpha=0.6, label="phone GPS")
+        ax.plot(c, w, ".", ms=1.5, alpha=0.6, label=SIMULATED_PHONE if r0.simulated else "phone GPS")
     ax.set_title(f"Tracks over the satellite image, drive {r0.drive}")
     ax.legend(fontsize=8, loc="upper right")
     ax.set_axis_off()

@@ -1,5 +1,6 @@
 """`strm simulate --ortho`: a world from a real orthophoto (a crop of Autzen, in feet), end to
-end through the raw formats and `strm dataset build`."""
+end through the raw formats and `strm dataset build`; the simulator's own camera and terrain,
+and what a real flight adds (--real-flight)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,9 @@ from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive
 from strm.data.geo import load_base_image
 from strm.manifest import CameraModel
-from strm.runtime.camera import CameraGeometry
 from strm.sim.aerial import AerialDay, AerialRenderer
 from strm.sim.ortho_region import load_ortho
+from strm.sim.raycast import Lens, Terrain, attitude, cast
 from tracker_fixtures import FIXTURE, simulate_crop_world
 
 
@@ -62,15 +63,15 @@ def test_a_camera_looking_straight_down_sees_the_base_image_at_the_rtk_fix():
     day = AerialDay.random(np.random.default_rng(0))
     plain = dataclasses.replace(day, gain=1.0, gamma=1.0, tint=np.ones(3), saturation=1.0, vegetation=np.ones(3),
                                 cloud_cover=0.0, noise_sigma=0.0, blur_sigma_px=0.0, visibility_m=1e9)
-    camera = CameraModel(width=128, height=128, hfov_deg=90, height_m=25.0, pitch_deg=90.0)
-    renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, camera, plain, None, np.random.default_rng(0))
+    renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, Lens.from_fov(128, 128, 90.0), plain, None,
+                              np.random.default_rng(0))
     from strm.data.geo import BaseImage
     from affine import Affine
 
     base = BaseImage(region.rgb, Affine.from_gdal(*region.transform), region.crs_wkt, FIXTURE)
     for x, y in [(30.0, 40.0), (90.0, 70.0)]:
         # Heading up = true north: the crop below is north-up.
-        img = renderer.render(x, y, -region.convergence_deg, 90.0, 25.0, 0.0).astype(float)
+        img = renderer.render(x, y, 25.0, -region.convergence_deg, 90.0, 0.0, 0.0).astype(float)
         lat, lon = region.to_latlon(x, y)
         crop = base.crop(float(lat), float(lon), 50.0, 128).astype(float)  # 25 m up, 90 degrees: 50 m across
         inner = (slice(8, -8), slice(8, -8))
@@ -79,24 +80,57 @@ def test_a_camera_looking_straight_down_sees_the_base_image_at_the_rtk_fix():
         assert err < 6.0 and shifted > err + 2.0  # aligned to about a pixel (0.4 m), and a 3-pixel shift is worse
 
 
-def test_the_camera_geometry_round_trips():
-    camera = CameraModel(width=64, height=48, hfov_deg=80, cy_frac=0.5, height_m=20.0, pitch_deg=38.0)
+def test_the_simulators_camera_and_the_trackers_agree_though_written_apart():
+    """strm.sim.raycast (Newton's method, scipy's Euler angles) and strm.runtime.camera (OpenCV's
+    undistortPoints and projectPoints, rotations by hand) are two implementations of one camera:
+    the same lens gives the same rays, the same attitude the same rotation, and a ray cast against
+    the terrain projects back to the pixel it left from."""
+    from strm.runtime.camera import CameraGeometry, rotations
+
+    k = dict(k1=-0.12, k2=0.03, p1=0.0005, p2=-0.0005, k3=0.001)
+    camera = CameraModel(width=64, height=48, hfov_deg=80, cy_frac=0.5, height_m=20.0, pitch_deg=38.0, **k)
+    lens = Lens.from_fov(64, 48, 80, **k)
     geo = CameraGeometry(camera)
-    u, v = np.meshgrid(np.arange(0.5, 64, 7), np.arange(geo.horizon_v() + 2, 48, 5))
-    right, forward, valid = geo.ground_offsets(u.ravel(), v.ravel())
-    assert valid.all() and (forward > 0).all()
-    heading = 57.0
-    h = math.radians(heading)
-    gx = 100 + right * math.cos(h) + forward * math.sin(h)
-    gy = 200 - right * math.sin(h) + forward * math.cos(h)
-    uv, depth = geo.project(np.column_stack([gx, gy, np.zeros_like(gx)]), 100.0, 200.0, heading)
+    u, v = np.meshgrid(np.arange(0.5, 64, 7), np.arange(0.5, 48, 5))
+    assert geo.rays(u.ravel(), v.ravel()) == pytest.approx(lens.rays(u, v).reshape(-1, 3), abs=1e-9)
+    for yaw, pitch, roll in [(57.0, 38.0, 0.0), (301.0, 20.0, -4.0), (12.0, 89.0, 7.5)]:
+        assert rotations(yaw, pitch, roll) == pytest.approx(attitude(yaw, pitch, roll), abs=1e-12)
+    terrain = Terrain(np.add.outer(np.linspace(0, 6, 40), np.linspace(0, 3, 40)), -50.0, 250.0, 5.0)
+    origin = np.array([100.0, 200.0, 30.0])
+    rays = lens.rays(u, v).reshape(-1, 3) @ attitude(57.0, 38.0, 2.0).T
+    ground, hit = cast(terrain, origin, rays)
+    assert hit.all()
+    assert ground[:, 2] == pytest.approx(terrain.height(ground[:, 0], ground[:, 1]), abs=0.02)
+    uv, depth = geo.project(ground, *origin, 57.0, 38.0, 2.0)
     assert (depth > 0).all()
-    assert uv == pytest.approx(np.column_stack([u.ravel(), v.ravel()]), abs=1e-6)
-    H = geo.plane_to_image(100.0, 200.0, heading)
-    p = np.column_stack([gx, gy, np.ones_like(gx)]) @ H.T
-    assert p[:, :2] / p[:, 2:] == pytest.approx(uv, abs=1e-6)
-    # Above the horizon no ray meets the ground.
-    assert not geo.ground_offsets(np.array([32.0]), np.array([geo.horizon_v() - 1]))[2].any()
+    assert uv == pytest.approx(np.column_stack([u.ravel(), v.ravel()]), abs=0.02)
+
+
+def test_the_simulator_never_imports_the_trackers_camera():
+    """A world rendered through the tracker's own camera code agrees with the tracker by
+    construction: no module of strm.sim imports strm.runtime.camera (or the tracker), and importing
+    the whole simulator does not load it."""
+    import ast
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import strm.sim
+
+    banned = ("strm.runtime.camera", "strm.runtime.tracker")
+    for path in Path(strm.sim.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            assert not any(n.startswith(b) for n in names for b in banned), f"{path.name} imports {names}"
+    code = ("import sys, strm.sim.ortho, strm.sim.aerial, strm.sim.raycast, strm.sim.terrain, strm.sim.another_year; "
+            "print(sorted(m for m in sys.modules if m in %r))" % (banned,))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_dataset_build_keeps_the_drives_camera(ortho_world, tmp_path):
@@ -143,3 +177,40 @@ def test_a_geojson_route_is_flown(tmp_path):
     # On the L-shaped line (within the day's lateral offset): either on y = 20 or on x = 100.
     off = np.minimum(np.abs(y[good] - 20.0) + np.maximum(0, x[good] - 100.0), np.abs(x[good] - 100.0) + np.maximum(0, 20.0 - y[good]))
     assert np.median(off) < 8.0
+
+
+def test_a_real_flight_adds_terrain_altitude_error_lens_mount_speed_and_another_map(tmp_path):
+    """--real-flight: the map is another year's survey (another CRS and resolution, shifted about a
+    metre, not the render source), a DEM comes in a third CRS, camera.json carries the lens and
+    states errors that hold what was flown, and the speed is the drive's own."""
+    import rasterio
+    from pyproj import Geod
+
+    world = tmp_path / "w"
+    assert cli(["simulate", str(world), "--ortho", str(FIXTURE), "--extent-m", "120", "--drives", "2",
+                "--duration-s", "30", "--fps", "2", "--size", "64", "--real-flight", "--speed-mps", "12,20",
+                "--quiet"]) == 0
+    with rasterio.open(world / "region" / "base.tif") as m, rasterio.open(world / "truth" / "source.tif") as src:
+        assert m.crs.to_epsg() == 32610 and src.crs.to_epsg() == 2994  # the survey's UTM, the source's feet
+        assert 0.4 <= m.res[0] <= 0.6
+    with rasterio.open(world / "region" / "dem.tif") as dem:
+        assert dem.crs.to_epsg() == 32610 and dem.res == (1.0, 1.0)
+        heights = dem.read(1, masked=True)
+        assert 6.0 < float(heights.max() - heights.min()) < 10.0
+    meta = json.loads((world / "world.json").read_text())
+    assert 0.99 < math.hypot(*meta["map"]["shift_m"]) < 1.01
+    base = load_base_image(world / "region")  # the DEM beside the map is not taken for a second image
+    assert base.crs.to_epsg() == 32610
+    for d, truth in zip(sorted((world / "drives").iterdir()), meta["drives"]):
+        cam = load_drive(d).camera
+        assert cam.distortion == pytest.approx((-0.12, 0.03, 0.0005, -0.0005, 0.0))
+        lo, hi = truth["truth"]["height_above_ground_m"]
+        assert cam.height_m - cam.height_error_m <= lo <= hi <= cam.height_m + cam.height_error_m
+        assert abs(truth["truth"]["mount_roll_deg"]) <= 3.0 <= cam.attitude_error_deg
+        assert abs(truth["truth"]["mount_yaw_deg"]) <= 15.0 <= cam.yaw_offset_error_deg
+        assert 12.0 <= truth["truth"]["cruise_mps"] <= 20.0
+        drive = load_drive(d)
+        good = drive.rtk.h_acc < 1
+        _, _, step = Geod(ellps="WGS84").inv(drive.rtk.lon[good][:-1], drive.rtk.lat[good][:-1],
+                                             drive.rtk.lon[good][1:], drive.rtk.lat[good][1:])
+        assert np.max(step / np.diff(drive.rtk.t[good])) < 25.0  # slowed for the turns, never over the cap

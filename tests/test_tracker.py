@@ -134,41 +134,54 @@ def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked
     assert read_manifest(copy).tracker.radius_scale == spec.radius_scale != 1.0
 
 
-@pytest.mark.parametrize("pitch_off_deg", [0.0, 0.25])
-def test_a_frame_seen_from_a_pose_registers_at_that_pose_for_even_and_odd_strides(tracked, pitch_off_deg):
-    """A frame made from the ground map through the camera (each pixel from its centre, as the renderer
-    has it) correlates best at the pose it was made at, to the 5 cm of the search, for an even and an odd
-    compared-pixel stride and for a pitch between the tracker's pitch bins: the value compared at a
-    ground point is the pixel's that sees it, projected at the pose's own pitch. (Reading the pixel half
-    a pixel off, as even strides once did, put the peak 0.45 m ahead and 0.3 m aside; rounding the pitch
-    to its 0.5-degree bin put it 0.15 m ahead.)"""
-    from strm.runtime.tracker import PITCH_BIN_DEG, Tracker
+@pytest.mark.parametrize("lens, roll_deg, relief_m", [((0.0, 0.0, 0.0, 0.0, 0.0), 0.0, 0.0),
+                                                     ((-0.12, 0.03, 0.0005, -0.0005, 0.0), 3.0, 8.0)])
+def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens, roll_deg, relief_m):
+    """A frame rendered by the simulator's own camera (strm.sim.raycast: its own lens model, attitude
+    and ray casting against the terrain; never strm.runtime.camera) correlates best, in each of the six
+    pose dimensions, at the pose it was rendered from: for a flat world seen through a pinhole, and for
+    rolling terrain (its DEM given to the tracker in another CRS) through a distorting, rolled lens."""
+    import dataclasses
 
-    _, _, bundle = tracked
-    rt = Runtime(bundle)
-    cam = rt.tracker.camera
-    pitch, heading = float(cam.pitch_deg) + pitch_off_deg, 35.0
-    assert abs((pitch - rt.tracker.pitch_range[0]) / PITCH_BIN_DEG % 1.0 - 0.5) < 0.45  # off the bins
-    s = rt.ground_map.spec
-    x, y = s.x0 + 0.5 * s.width * s.res_m, s.y0 - 0.5 * s.height * s.res_m  # the map's centre
-    h = np.radians(heading)
-    uu, vv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-    right, forward, valid = rt.tracker.geometry.ground_offsets(uu, vv, pitch)
-    gx = x + np.nan_to_num(right) * np.cos(h) + np.nan_to_num(forward) * np.sin(h)
-    gy = y - np.nan_to_num(right) * np.sin(h) + np.nan_to_num(forward) * np.cos(h)
-    ground = np.where(valid, rt.ground_map.sample(gx.astype(np.float32), gy.astype(np.float32), 0), 0.0)
-    frame = np.repeat(((ground - ground.min()) / (ground.max() - ground.min()))[None].astype(np.float32), 3, axis=0)
-    shifts = np.arange(-0.6, 0.6001, 0.05)  # metres
+    from strm.manifest import CameraModel, TrackerSettings
+    from strm.runtime.tracker import ALT, DIMS, HEADING, PITCH, ROLL, X, Y, Tracker
+    from strm.sim.aerial import AerialDay, AerialRenderer
+    from strm.sim.ortho import write_region
+    from strm.sim.ortho_region import load_ortho
+    from strm.sim.raycast import Lens, Terrain
+    from strm.sim.terrain import procedural_terrain, write_dem
+    from strm.tracker_builder import build_ground_map, build_terrain
+    from tracker_fixtures import FIXTURE
 
-    def peak(step: int) -> tuple[float, float]:
-        tracker = Tracker(rt.tracker.settings.model_copy(update={"sample_step_px": step}), cam, rt.ground_map, None)
-        values = tracker.frame_values(frame)
-        found = []
-        for ex, ey in ((np.sin(h), np.cos(h)), (np.cos(h), -np.sin(h))):  # along the heading, then across it
-            poses = np.column_stack([x + shifts * ex, y + shifts * ey, np.full_like(shifts, heading),
-                                     np.full_like(shifts, pitch)])
-            found.append(float(shifts[int(np.argmax(tracker.scores(values, poses)))]))
-        return found[0], found[1]
-
-    even, odd = peak(2), peak(3)
-    assert max(map(abs, even + odd)) <= 0.05 + 1e-9, (even, odd)
+    region = load_ortho(FIXTURE, None, 120.0, 80.0)
+    write_region(region, 60.0, tmp_path)
+    ground_map = build_ground_map(tmp_path)
+    terrain, heights = Terrain.flat(), None
+    if relief_m:
+        terrain = procedural_terrain(region, relief_m, np.random.default_rng(1))
+        write_dem(tmp_path / "dem.tif", terrain, region, 1.0, 0.0, np.random.default_rng(2))
+        heights = build_terrain(tmp_path / "dem.tif", ground_map.spec)
+    day = AerialDay.random(np.random.default_rng(0))
+    plain = dataclasses.replace(day, cloud_cover=0.0, noise_sigma=0.0, blur_sigma_px=0.0, visibility_m=1e9)
+    coefficients = dict(zip(("k1", "k2", "p1", "p2", "k3"), lens))
+    renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, Lens.from_fov(64, 64, 90.0, **coefficients),
+                              plain, None, np.random.default_rng(0), terrain)
+    camera = CameraModel(width=64, height=64, hfov_deg=90, height_m=25, pitch_deg=40, attitude_error_deg=5,
+                         height_error_m=5, **coefficients)
+    tracker = Tracker(TrackerSettings(), camera, ground_map, None, heights)
+    for x, y, yaw, pitch in [(60.0, 50.0, 30.0, 41.0), (45.0, 75.0, 200.0, 37.5)]:
+        z = float(terrain.height(x, y)) + 26.0
+        frame = renderer.render(x, y, z, yaw, pitch, roll_deg, 0.0)
+        values = tracker.frame_values(tracker.frame_grey(np.moveaxis(frame.astype(np.float32) / 255, -1, 0)))
+        lat, lon = region.to_latlon(x, y)
+        pose = np.zeros((1, DIMS))
+        pose[0, :2] = ground_map.local.to_xy(np.array([float(lat)]), np.array([float(lon)]))[0]
+        pose[0, HEADING], pose[0, PITCH], pose[0, ROLL], pose[0, ALT] = float(region.true_heading(yaw)), pitch, roll_deg, z
+        # To a decimetre and a few tenths of a degree: about what a 64-pixel frame resolves at 30 m.
+        for dim, span, tolerance in ((X, 1.0, 0.15), (Y, 1.0, 0.15), (HEADING, 2.0, 0.4), (PITCH, 2.0, 0.4),
+                                     (ROLL, 2.0, 0.4), (ALT, 2.0, 0.3)):
+            offsets = np.linspace(-span, span, 41)
+            poses = np.repeat(pose, len(offsets), axis=0)
+            poses[:, dim] += offsets
+            peak = float(offsets[int(np.argmax(tracker.scores(values, poses)))])
+            assert abs(peak) <= tolerance + 1e-9, (dim, peak)

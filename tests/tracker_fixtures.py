@@ -1,5 +1,7 @@
 """A tracked bundle over a world rendered from a real orthophoto (a crop of Autzen), shared by
-the tracker and service tests: three days, a dataset of all, maps of the first two."""
+the tracker and service tests: three days of a real flight (relief with its DEM, camera.json's
+height off by up to 3 m, lens distortion, mount offsets, gimbal noise, the map as another year's
+survey, shifted a metre), a dataset of all, maps of the first two."""
 
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ def make_tracked(root: Path):
     `root`: -> (world, dataset, bundle). conftest.py's session fixture `tracked` builds it once."""
     from strm.testing import make_tiny_bundle
 
-    world = simulate_crop_world(root / "world", 3, 11, 240, 100, 25)
+    world = simulate_crop_world(root / "world", 3, 11, 240, 100, 25, "--real-flight", "--speed-mps", "4,8")
     data = root / "ds.h5"
     drives = sorted(str(p) for p in (world / "drives").iterdir())
     assert cli(["dataset", "build", str(world / "region"), *drives, "--out", str(data), "--fpp-size", "64",
@@ -36,7 +38,7 @@ def make_tracked(root: Path):
         box = tuple(ds.info.norm_bbox)
     bundle = make_tiny_bundle(root / "bundle", name="autzen", norm_bbox=box, region_bbox=box, fpp_size=(64, 64))
     add_latent_map(bundle, data, exclude_drives=["drive_002"], descriptor="thumbnail")
-    add_tracker(bundle, data, exclude_drives=["drive_002"])
+    add_tracker(bundle, data, exclude_drives=["drive_002"], dem=world / "region" / "dem.tif")
     return world, data, bundle
 
 

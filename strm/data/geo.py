@@ -19,6 +19,7 @@ import numpy as np
 from strm.errors import DataFormatError
 
 GEOTIFF_EXTENSIONS = (".tif", ".tiff")
+DEM_STEM = "dem"  # region/dem.tif: the ground's heights, not an image (strm export takes it for the tracker)
 PLAIN_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
 
@@ -145,12 +146,22 @@ def _apply(t, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t.a * u + t.b * v + t.c, t.d * u + t.e * v + t.f
 
 
+def region_dem(region_dir: str | Path) -> Path | None:
+    """The region folder's DEM (dem.tif), when it has one."""
+    for ext in GEOTIFF_EXTENSIONS:
+        path = Path(region_dir) / f"{DEM_STEM}{ext}"
+        if path.is_file():
+            return path
+    return None
+
+
 def load_base_image(region_dir: str | Path) -> BaseImage:
     """Find and open the base image of a region folder (see docs/data-format.md)."""
     region_dir = Path(region_dir)
     if not region_dir.is_dir():
         raise DataFormatError(region_dir, "region folder does not exist")
-    files = sorted(p for p in region_dir.iterdir() if p.suffix.lower() in GEOTIFF_EXTENSIONS + PLAIN_EXTENSIONS)
+    files = sorted(p for p in region_dir.iterdir() if p.suffix.lower() in GEOTIFF_EXTENSIONS + PLAIN_EXTENSIONS
+                   and p.stem.lower() != DEM_STEM)
     tiffs = [p for p in files if p.suffix.lower() in GEOTIFF_EXTENSIONS]
     if tiffs:
         if len(tiffs) > 1:

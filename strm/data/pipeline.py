@@ -152,13 +152,18 @@ def shared_camera(drives: Sequence[RawDrive]) -> "CameraModel | None":
     missing = [d.name for d in drives if d.camera is None]
     if missing:
         raise DataFormatError(drives[0].folder.parent, f"drives {missing} have no camera.json but others do")
-    fixed = {(c.width, c.height, c.hfov_deg, c.cy_frac, c.height_m) for c in cams}
+    fixed = {(c.width, c.height, c.hfov_deg, c.cy_frac, c.distortion, c.height_m, c.yaw_offset_deg) for c in cams}
     if len(fixed) > 1:
-        raise DataFormatError(drives[0].folder.parent, f"the drives' camera.json files disagree on "
-                                                       f"(width, height, hfov_deg, cy_frac, height_m): {sorted(fixed)}")
+        raise DataFormatError(drives[0].folder.parent, f"the drives' camera.json files disagree on (width, height, "
+                                                       f"hfov_deg, cy_frac, distortion, height_m, yaw_offset_deg): "
+                                                       f"{sorted(fixed)}")
     pitches = [p for c in cams for p in c.pitch_bounds]
-    return cams[0].model_copy(update={"pitch_deg": float(np.median([c.pitch_deg for c in cams])),
-                                      "pitch_range_deg": (min(pitches), max(pitches))})
+    return cams[0].model_copy(update={
+        "pitch_deg": float(np.median([c.pitch_deg for c in cams])), "pitch_range_deg": (min(pitches), max(pitches)),
+        "roll_deg": float(np.median([c.roll_deg for c in cams])),
+        "height_error_m": max(c.height_error_m for c in cams),
+        "attitude_error_deg": max(c.attitude_error_deg for c in cams),
+        "yaw_offset_error_deg": max(c.yaw_offset_error_deg for c in cams)})
 
 
 def _create_datasets(f, cfg: BuildConfig) -> dict:

@@ -1,29 +1,41 @@
-"""A pinhole camera over flat ground: where each pixel's ray meets the ground, and back.
+"""The tracker's camera: where each pixel's ray goes, and where it meets the ground.
 
-World frame: metres, x east, y north, z up; the ground is z = 0. The camera sits at
-(x, y, height_m), looks along `heading_deg` (clockwise from north), pitched down by
-`pitch_deg` from the horizontal, no roll. Image axes: u right, v down, pixel centres at
-+0.5. The simulator renders through it and the tracker measures through it, so both agree
-on the geometry by construction.
+World frame: metres, x east, y north, z up. A camera pose is its position (x, y, z) and its
+attitude: heading clockwise from north, pitch down from the horizontal, roll about the optical
+axis (positive when the image's right side goes down). Image axes: u right, v down, continuous
+coordinates with pixel centres at +0.5 (OpenCV's integer centres are these minus 0.5). The lens
+is OpenCV's model (cv2.undistortPoints / cv2.projectPoints with the camera's k1, k2, p1, p2, k3).
+
+The simulator has its own camera code (strm.sim.raycast) and never imports this module, so a
+world it renders cannot agree with the tracker by construction.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
+import cv2
 import numpy as np
 
 from strm.manifest import CameraModel
 
+__all__ = ["CameraGeometry", "rotations"]
 
-def rotation(heading_deg: float, pitch_deg: float) -> np.ndarray:
-    """(3, 3) world-from-camera rotation; columns are the camera's right, down, forward axes."""
-    h, p = math.radians(heading_deg), math.radians(pitch_deg)
-    forward = np.array([math.sin(h) * math.cos(p), math.cos(h) * math.cos(p), -math.sin(p)])
-    right = np.array([math.cos(h), -math.sin(h), 0.0])
-    down = np.cross(forward, right)
-    return np.column_stack([right, down, forward])
+
+def rotations(heading_deg, pitch_deg, roll_deg) -> np.ndarray:
+    """(..., 3, 3) world-from-camera rotations; columns are the camera's right, down, forward axes."""
+    h, p, r = (np.radians(np.asarray(a, np.float64)) for a in (heading_deg, pitch_deg, roll_deg))
+    h, p, r = np.broadcast_arrays(h, p, r)
+    sh, ch, sp, cp, sr, cr = np.sin(h), np.cos(h), np.sin(p), np.cos(p), np.sin(r), np.cos(r)
+    forward = np.stack([sh * cp, ch * cp, -sp], axis=-1)
+    right0 = np.stack([ch, -sh, np.zeros_like(h)], axis=-1)
+    down0 = np.cross(forward, right0)
+    # Roll turns the right axis towards down about the optical axis.
+    right = cr[..., None] * right0 + sr[..., None] * down0
+    down = -sr[..., None] * right0 + cr[..., None] * down0
+    return np.stack([right, down, forward], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -32,53 +44,43 @@ class CameraGeometry:
 
     @property
     def K(self) -> np.ndarray:
+        """OpenCV's camera matrix (integer pixel centres)."""
         m = self.model
         f = m.focal_px
-        return np.array([[f, 0.0, m.width / 2.0], [0.0, f, m.height * m.cy_frac], [0.0, 0.0, 1.0]])
+        return np.array([[f, 0.0, m.width / 2.0 - 0.5], [0.0, f, m.height * m.cy_frac - 0.5], [0.0, 0.0, 1.0]])
 
-    def plane_to_image(self, x: float, y: float, heading_deg: float, pitch_deg: float | None = None,
-                       height_m: float | None = None, plane_z: float = 0.0) -> np.ndarray:
-        """(3, 3) homography: world (X, Y, 1) on the plane z = plane_z -> image (u, v, 1), in
-        continuous pixel coordinates (the top-left pixel's centre is (0.5, 0.5))."""
-        m = self.model
-        pitch = m.pitch_deg if pitch_deg is None else pitch_deg
-        z = (m.height_m if height_m is None else height_m) - plane_z
-        R = rotation(heading_deg, pitch)
-        return self.K @ R.T @ np.array([[1.0, 0.0, -x], [0.0, 1.0, -y], [0.0, 0.0, -z]])
+    @cached_property
+    def dist(self) -> np.ndarray:
+        return np.asarray(self.model.distortion, np.float64)
 
-    def project(self, points: np.ndarray, x: float, y: float, heading_deg: float, pitch_deg: float | None = None,
-                height_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """World points (N, 3) -> continuous pixel coordinates (N, 2) and depth along the
-        optical axis (N,); a point with depth <= 0 is behind the camera."""
-        m = self.model
-        pitch = m.pitch_deg if pitch_deg is None else pitch_deg
-        z = m.height_m if height_m is None else height_m
-        cam = (np.asarray(points, np.float64) - np.array([x, y, z])) @ rotation(heading_deg, pitch)  # (N, 3)
+    def rays(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(N, 3) unit rays in the camera frame (right, down, forward) through pixels (u, v), undistorted."""
+        pts = np.column_stack([np.ravel(u) - 0.5, np.ravel(v) - 0.5]).astype(np.float64)[:, None, :]
+        ideal = cv2.undistortPoints(pts, self.K, self.dist, None, None, None,
+                                        (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))[:, 0, :]
+        d = np.column_stack([ideal, np.ones(len(ideal))])
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def to_pixels(self, cam: np.ndarray) -> np.ndarray:
+        """Camera-frame points (N, 3), in front of the camera, -> (N, 2) continuous pixel coordinates."""
+        uv, _ = cv2.projectPoints(np.asarray(cam, np.float64).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
+        return uv[:, 0, :] + 0.5
+
+    def project(self, points: np.ndarray, x: float, y: float, z: float, heading_deg: float, pitch_deg: float,
+                roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """World points (N, 3) -> continuous pixel coordinates (N, 2) and depth along the optical
+        axis (N,); a point with depth <= 0 is behind the camera (its pixel is NaN)."""
+        R = rotations(heading_deg, pitch_deg, roll_deg)
+        cam = (np.asarray(points, np.float64) - np.array([x, y, z])) @ R  # (N, 3)
         depth = cam[:, 2]
-        uvw = cam @ self.K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = uvw[:, :2] / uvw[:, 2:3]
+        uv = np.full((len(cam), 2), np.nan)
+        front = depth > 1e-6
+        if front.any():
+            uv[front] = self.to_pixels(cam[front])
         return uv, depth
 
-    def horizon_v(self, pitch_deg: float | None = None) -> float:
-        """Image row of the horizon (rays above it never meet the ground)."""
+    def horizon_v(self, pitch_deg: float) -> float:
+        """Image row of the horizon at the principal column for an undistorted view (rays above it
+        never meet flat ground)."""
         m = self.model
-        pitch = m.pitch_deg if pitch_deg is None else pitch_deg
-        return m.height * m.cy_frac - m.focal_px * math.tan(math.radians(pitch))
-
-    def ground_offsets(self, u: np.ndarray, v: np.ndarray, pitch_deg: float | None = None,
-                       height_m: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Where the rays of pixels (u, v) meet the ground, relative to the camera and in its
-        heading frame: (right_m, forward_m, valid). Rays at or above the horizon are invalid."""
-        m = self.model
-        pitch = math.radians(m.pitch_deg if pitch_deg is None else pitch_deg)
-        h = m.height_m if height_m is None else height_m
-        f = m.focal_px
-        a = (np.asarray(u, np.float64) - m.width / 2.0) / f  # right component of the ray (camera frame)
-        b = (np.asarray(v, np.float64) - m.height * m.cy_frac) / f  # down component
-        # Ray in the heading frame (right, forward, up) for a camera pitched down by `pitch`.
-        forward = math.cos(pitch) - b * math.sin(pitch)
-        up = -math.sin(pitch) - b * math.cos(pitch)
-        valid = up < -1e-6
-        t = np.where(valid, h / np.where(valid, -up, 1.0), np.nan)
-        return a * t, forward * t, valid
+        return m.height * m.cy_frac - m.focal_px * math.tan(math.radians(pitch_deg))

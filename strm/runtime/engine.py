@@ -14,6 +14,7 @@ from strm.errors import BundleError, InvalidFrame
 from strm.manifest import GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest, cache_input_names, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
 from strm.runtime.ground_map import GroundMap
+from strm.runtime.terrain import GroundHeights
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
 from strm.runtime.tracker import Tracker
@@ -90,11 +91,14 @@ class Runtime:
         self.ground_map: GroundMap | None = None
         if m.ground_map is not None:
             self.ground_map = GroundMap.load(self.bundle_dir / m.ground_map.file, m.ground_map)
+        self.terrain: GroundHeights | None = None
+        if m.terrain is not None:
+            self.terrain = GroundHeights.load(self.bundle_dir / m.terrain.file, m.terrain)
         self.tracker: Tracker | None = None
         if m.tracker is not None:
             try:
                 camera = m.camera.scaled_to(m.fpp.width, m.fpp.height)
-                self.tracker = Tracker(m.tracker, camera, self.ground_map, self.latent_map)
+                self.tracker = Tracker(m.tracker, camera, self.ground_map, self.latent_map, self.terrain)
             except ValueError as exc:
                 raise BundleError(f"{self.bundle_dir}: the tracker cannot use the bundle's camera: {exc}") from exc
 

@@ -49,9 +49,26 @@ class GroundMap:
         coarse = cv2.GaussianBlur(image.astype(np.float32), (0, 0), sigma_px * (COARSE_FACTOR - 1))
         self.levels = (local_contrast(image, sigma_px), local_contrast(coarse, sigma_px * COARSE_FACTOR))
 
+        self._search: dict[float, tuple[np.ndarray, float, float]] = {}
+
     @property
     def nbytes(self) -> int:
-        return self.image.nbytes + sum(level.nbytes for level in self.levels)
+        return self.image.nbytes + sum(level.nbytes for level in self.levels) + sum(
+            level.nbytes for level, _, _ in self._search.values())
+
+    def search_level(self, res_m: float) -> tuple[np.ndarray, float, float, float]:
+        """The map on a coarse grid for the tracker's global search: (image, x0, y0, res), local-contrast
+        normalised over the coarse level's neighbourhood; its cells are an integer number of map pixels."""
+        s = self.spec
+        factor = max(1, int(round(res_m / s.res_m)))
+        if factor not in self._search:
+            h, w = (self.image.shape[0] // factor) * factor, (self.image.shape[1] // factor) * factor
+            small = cv2.resize(self.image[:h, :w].astype(np.float32), (w // factor, h // factor),
+                               interpolation=cv2.INTER_AREA)
+            sigma = s.lcn_sigma_m * COARSE_FACTOR / (factor * s.res_m)
+            self._search[factor] = (local_contrast(small, sigma), s.x0, s.y0)
+        image, x0, y0 = self._search[factor]
+        return image, x0, y0, factor * s.res_m
 
     def sample(self, x: np.ndarray, y: np.ndarray, level: int = 0) -> np.ndarray:
         """Normalised values at local metres (x east, y north), bilinear; 0 off the map."""

@@ -14,7 +14,7 @@ from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
 from strm.runtime.slots import AheadPrefix, SlotBuffer, SlotWindow, StepCaches
 from strm.runtime.latent_map import LatentMap
-from strm.runtime.tracker import Tracker, TrackerState
+from strm.runtime.tracker import Prior, Tracker, TrackerState
 
 
 class Fix(NamedTuple):
@@ -31,6 +31,8 @@ class Fix(NamedTuple):
     # The fix before the tracker (the head's, refined by the latent map) when the tracker made this one.
     untracked: tuple[float, float, float] | None = None
     heading_deg: float | None = None  # the tracker's camera heading, clockwise from true north
+    # The tracker has not (yet) found itself: the fix is its best guess, and h_acc_m covers where it may be.
+    lost: bool = False
 
 
 def finite_fix(fix: Fix) -> bool:
@@ -185,26 +187,27 @@ def _moved(runtime: Runtime, fix: Fix, lat: float, lon: float, h_acc_m: float, *
 
 
 def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState, pixels: np.ndarray,
-              sims: np.ndarray | None) -> Fix:
+              sims: np.ndarray | None, prior: Prior | None = None) -> Fix:
     """The fix as the tracker has it after this frame (unchanged until the tracker has started)."""
     head = fix.head or (fix.lat, fix.lon, fix.h_acc_m)
-    tracked = tracker.update(state, fix.t, pixels, sims, head)
+    tracked = tracker.update(state, fix.t, pixels, sims, head, prior)
     if tracked is None:
         return fix
     return _moved(runtime, fix, tracked.lat, tracked.lon, tracked.h_acc_m, heading_deg=tracked.heading_deg,
-                  untracked=(fix.lat, fix.lon, fix.h_acc_m))
+                  untracked=(fix.lat, fix.lon, fix.h_acc_m), lost=tracked.lost)
 
 
 def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow],
                       latent_map: LatentMap | None | str = "bundle", pixels: np.ndarray | None = None,
                       trackers: list[TrackerState | None] | None = None,
                       tracker: Tracker | None | str = "bundle", buffers: list | None = None,
-                      step_caches: StepCaches | None = None) -> list[Fix]:
+                      step_caches: StepCaches | None = None, priors: list[Prior | None] | None = None) -> list[Fix]:
     """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
     buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix; `step_caches`: see there),
     then each fix refined by the latent map ("bundle": the bundle's own, if any; None: none),
     then tracked by the tracker over each frame's encoder input `pixels` (N, 3, h, w) with its
-    stream's state in `trackers` (updated in place; None entries are left alone).
+    stream's state in `trackers` (updated in place; None entries are left alone), with the client's
+    prior position for each frame, if any, in `priors`.
 
     Equivalent to running each window alone; the service's micro-batcher uses it.
 
@@ -237,7 +240,8 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
             if state is not None and isinstance(fixes[i], Fix):
                 before = copy.deepcopy(state.__dict__)  # a few small arrays
-                tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i], None if sims is None else sims[i])
+                tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i], None if sims is None else sims[i],
+                                    priors[i] if priors else None)
                 if finite_fix(tracked) and _finite_state(state):
                     fixes[i] = tracked
                 else:  # the filter is put back as it was before this frame
@@ -287,15 +291,16 @@ class StreamLocalizer:
     def push_mu(self, t: float, mu: np.ndarray) -> Fix:
         return self.push(t, mu)
 
-    def push(self, t: float, mu: np.ndarray, pixels: np.ndarray | None = None) -> Fix:
-        """One frame by its mu (D,) and, for the tracker and thumbnail maps, its encoder input (3, h, w).
+    def push(self, t: float, mu: np.ndarray, pixels: np.ndarray | None = None, prior: Prior | None = None) -> Fix:
+        """One frame by its mu (D,) and, for the tracker and thumbnail maps, its encoder input (3, h, w);
+        `prior` is the client's belief of where it is, for the tracker.
         Raises ModelOutputNotFinite (and keeps nothing of the frame) where the model gives NaN or infinity."""
         if not np.isfinite(mu).all():
             raise ModelOutputNotFinite(self.runtime.ref, "encoder")
         self.buffer.add(t, mu)
         fix = fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
                                 pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
-                                tracker=self.tracker, buffers=[self.buffer])[0]
+                                tracker=self.tracker, buffers=[self.buffer], priors=[prior])[0]
         if isinstance(fix, ModelOutputNotFinite):
             raise fix
         return fix

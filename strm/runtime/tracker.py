@@ -1,20 +1,27 @@
 """The tracker: a particle filter that follows one stream over the region's ground map.
 
-Each particle is a camera pose hypothesis (x, y, heading, pitch, speed) in the ground map's
-local metres. Per frame:
-  1. predict   - move every particle by its speed and heading over the time since the last
-                 frame, with noise; a share of them may turn sharply (corners, U-turns);
-  2. propose   - search a small grid of poses around a few places and keep the best as fresh
-                 particles: where the filter expects to be, and the latent map's most similar
-                 frames (their recorded pose); while lost, more of them and every heading;
-  3. measure   - project a grid of the frame's pixels onto the ground through the camera model
-                 and correlate them with the ground map there (local-contrast normalised, so
+Each particle is a camera pose and velocity hypothesis: (x, y) in the ground map's local
+metres, heading, pitch, roll, altitude, and the velocity in the camera's heading frame
+(forward, right), so that a camera looking off the direction of travel (a drone's crab, a
+side mount) moves as it does. Per frame:
+  1. predict   - move every particle by its velocity over the capture-time gap, with noise;
+                 a share of them may turn sharply (corners, U-turns) and brake or speed up;
+                 pitch, roll and altitude walk within the camera's stated errors;
+  2. propose   - while lost (and every `recheck_every` frames while tracking), search the whole
+                 ground map for the frame: its ground projection, on a coarse grid, correlated
+                 with the map at every place and heading (cv2.matchTemplate); add the latent
+                 map's most similar frames and the client's prior; refine the best on the full
+                 map and put them in as fresh particles;
+  3. measure   - meet the rays of a grid of the frame's pixels with the ground (the bundle's
+                 terrain, else flat) through the camera model (lens distortion included) and
+                 correlate the frame with the ground map there (local-contrast normalised, so
                  the day's light and colour drop out); weight by exp(gain x correlation);
   4. estimate  - the densest cell of particles by weight, its weighted mean and spread;
-  5. resample  - when the weights have collapsed onto few particles.
-The proposals make recovery global: a filter that has lost the track re-acquires it as
-soon as the latent map offers a match near the truth. The state is a few arrays, so a
-session can store it and resume on another replica.
+  5. decide    - found only after the fix has followed its own motion while fitting the map
+                 for `found_after` frames; lost otherwise, with a radius that covers the
+                 particles (and, before it was ever found, the whole map);
+  6. resample  - when the weights have collapsed onto few particles.
+The state is a few arrays, so a session can store it and resume on another replica.
 """
 
 from __future__ import annotations
@@ -28,15 +35,28 @@ import numpy as np
 
 from strm.manifest import CameraModel, TrackerSettings
 from strm.runtime import framing
-from strm.runtime.camera import CameraGeometry
+from strm.runtime.camera import CameraGeometry, rotations
 from strm.runtime.geo import CEP68_PER_SIGMA
 from strm.runtime.ground_map import COARSE_FACTOR, GroundMap, local_contrast
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import luma
 
-PITCH_BIN_DEG = 0.5  # offsets are precomputed per bin and interpolated between bins
-SCORE_CHUNK = 2048  # poses scored at once: bounds the (poses, compared pixels) arrays
-X, Y, HEADING, PITCH, SPEED = range(5)
+import os
+_DEBUG = bool(os.environ.get("STRM_TRACKER_DEBUG"))
+
+__all__ = ["Pose", "Prior", "TrackedFix", "Tracker", "TrackerState"]
+
+SCORE_CHUNK = 1024  # poses scored at once: bounds the (poses, compared pixels, 3) arrays
+X, Y, HEADING, PITCH, ROLL, ALT, VF, VR = range(8)
+DIMS = 8
+TERRAIN_ITERATIONS = 3  # a ray meets the terrain by this many fixed-point steps from the ground below the camera
+RECENT = 16  # searched poses kept for the next frame's velocities
+POLISHED = 4  # searched poses and best particles climbed to their peak each frame
+FRESH_PENALTY = 4.0  # log weight a fresh particle starts below the best one while the filter is tracking
+FRESH_PENALTY_LOST = 1.0  # ... and while it is lost
+LOSE_AFTER = 2  # frames in a row that do not follow or fit before a found fix counts as lost
+MIN_SHARE = 0.7  # a fix whose densest cluster holds less of the weight than this is ambiguous: lost
 
 
 class TrackedFix(NamedTuple):
@@ -48,6 +68,14 @@ class TrackedFix(NamedTuple):
     lost: bool
 
 
+class Prior(NamedTuple):
+    """A position the client believes in: WGS84 degrees and its 68 % radius in metres."""
+
+    lat: float
+    lon: float
+    accuracy_m: float
+
+
 @dataclass
 class TrackerState:
     """One stream's filter. `particles` is None until the first frame with a proposal."""
@@ -57,35 +85,58 @@ class TrackerState:
     t: float | None = None
     score: float = 0.0
     typical_score: float = 0.0  # a running mean of the score while tracking: what "well" looks like here
-    spread_m: float = 0.0  # the last fix's radius before radius_scale (and before the lost radius)
+    spread_m: float = 0.0  # the last fix's particle spread (radius-68), before the floor, the scale and the lost radius
     estimate: tuple[float, float, float] | None = None  # x, y, heading of the last fix
-    particles: np.ndarray | None = None  # (N, 5) float32: x, y, heading_deg, pitch_deg, speed_mps
-    logw: np.ndarray | None = field(default=None, repr=False)  # (N,) log weights
+    streak: int = 0  # frames in a row the fix followed its motion and fitted the map
+    misses: int = 0  # frames in a row it did not, while tracking
+    found_t: float | None = None  # capture time of the last fix that counted as found (since the restart)
+    last_search: int = -(10 ** 9)  # `steps` at the last global search
+    lost: bool = True
+    # The last frame's searched poses (k, 3: x, y, heading) at time t: a fresh pose this frame takes its
+    # velocity from the one it most plausibly moved from.
+    recent: np.ndarray | None = None  # (k, 3) float32
+    particles: np.ndarray | None = None  # (N, 8) float32: x, y, heading, pitch, roll, altitude, v_forward, v_right
+    logw: np.ndarray | None = field(default=None, repr=False)  # (N,) float32 log weights
 
-    _MAGIC = b"STRMTK1\n"
+    _MAGIC = b"STRMTK2\n"
+    _MAGIC_V1 = b"STRMTK1\n"  # (x, y, heading, pitch, speed) particles: read as a filter to start afresh
 
     @property
     def nbytes(self) -> int:
-        return 0 if self.particles is None else self.particles.nbytes + self.logw.nbytes
+        return (0 if self.particles is None else self.particles.nbytes + self.logw.nbytes) + \
+            (0 if self.recent is None else self.recent.nbytes)
 
     def to_bytes(self) -> bytes:
         n = 0 if self.particles is None else len(self.particles)
         meta = {"seed": self.seed, "steps": self.steps, "t": self.t, "score": self.score,
-                "typical_score": self.typical_score, "spread_m": self.spread_m, "estimate": self.estimate, "n": n}
+                "typical_score": self.typical_score, "spread_m": self.spread_m, "estimate": self.estimate,
+                "streak": self.streak, "misses": self.misses, "found_t": self.found_t, "last_search": self.last_search, "lost": self.lost,
+                "recent": 0 if self.recent is None else len(self.recent), "n": n}
         body = b"" if n == 0 else (self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
+        if self.recent is not None:
+            body += self.recent.astype("<f4").tobytes()
         return framing.pack(self._MAGIC, meta, body)
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> "TrackerState":
+        if blob[:len(cls._MAGIC_V1)] == cls._MAGIC_V1:
+            meta, _ = framing.unpack(cls._MAGIC_V1, blob, "TrackerState")
+            return cls(seed=int(meta["seed"]), steps=int(meta["steps"]))
         meta, off = framing.unpack(cls._MAGIC, blob, "TrackerState")
-        n = int(meta.pop("n"))
-        if len(blob) != off + n * 6 * 4:
-            raise ValueError(f"serialised TrackerState has {len(blob)} bytes, expected {off + n * 24}")
+        n, k = int(meta.pop("n")), int(meta.pop("recent"))
+        expected = off + n * (DIMS + 1) * 4 + k * 3 * 4
+        if len(blob) != expected:
+            raise ValueError(f"serialised TrackerState has {len(blob)} bytes, expected {expected}")
         state = cls(seed=int(meta["seed"]), steps=int(meta["steps"]), t=meta["t"], score=float(meta["score"]),
-                    typical_score=float(meta["typical_score"]), spread_m=float(meta["spread_m"]), estimate=tuple(meta["estimate"]) if meta["estimate"] is not None else None)
+                    typical_score=float(meta["typical_score"]), spread_m=float(meta["spread_m"]),
+                    estimate=tuple(meta["estimate"]) if meta["estimate"] is not None else None,
+                    streak=int(meta["streak"]), misses=int(meta["misses"]), found_t=meta["found_t"], last_search=int(meta["last_search"]),
+                    lost=bool(meta["lost"]))
         if n:
-            state.particles = np.frombuffer(blob, "<f4", n * 5, off).reshape(n, 5).astype(np.float32)
-            state.logw = np.frombuffer(blob, "<f4", n, off + n * 20).astype(np.float64)
+            state.particles = np.frombuffer(blob, "<f4", n * DIMS, off).reshape(n, DIMS).astype(np.float32)
+            state.logw = np.frombuffer(blob, "<f4", n, off + n * DIMS * 4).astype(np.float32)
+        if k:
+            state.recent = np.frombuffer(blob, "<f4", k * 3, off + n * (DIMS + 1) * 4).reshape(k, 3).astype(np.float32)
         return state
 
 
@@ -95,63 +146,81 @@ class Pose(NamedTuple):
     heading_deg: float
 
 
+class Attitude(NamedTuple):
+    """What a searched pose takes from the filter (or the camera's nominal values): pitch, roll, height above ground."""
+
+    pitch_deg: float
+    roll_deg: float
+    agl_m: float
+
+
 class Tracker:
     """Shared by every stream of one bundle (it holds no per-stream state)."""
 
     def __init__(self, settings: TrackerSettings, camera: CameraModel, ground_map: GroundMap,
-                 latent_map: LatentMap | None):
+                 latent_map: LatentMap | None, terrain: GroundHeights | None = None):
         self.settings = settings
         self.camera = camera
         self.ground_map = ground_map
         self.latent_map = latent_map
+        self.terrain = terrain if terrain is not None else GroundHeights.flat()
         self.geometry = CameraGeometry(camera)
-        lo, hi = camera.pitch_bounds
-        self.pitch_range = (lo - 2.0, hi + 2.0)
-        # Compared pixels: every step-th pixel below the horizon (for the flattest pitch) out to max_range_m,
-        # each projected from its centre (pixel i spans [i, i + 1), as the camera model and the renderer
-        # have it), so that the value read and the ground point it is compared at are the same pixel's.
         s = settings
+        att = camera.attitude_error_deg
+        lo, hi = camera.pitch_bounds
+        self.pitch_bounds = (lo - att, hi + att)
+        self.roll_bounds = (camera.roll_deg - att, camera.roll_deg + att)
+        h, e = camera.height_m, max(camera.height_error_m, 0.03 * camera.height_m)
+        self.agl_bounds = (max(0.3, h - e), h + e)
+        self.nominal = Attitude(float(np.mean(camera.pitch_bounds)), camera.roll_deg, h)
+        # Compared pixels: every step-th pixel whose ray meets the ground, within max_range_m, at the
+        # flattest and most rolled attitude the camera may have at its nominal height.
         step = s.sample_step_px
         cols, rows = np.meshgrid(np.arange(step // 2, camera.width, step), np.arange(step // 2, camera.height, step))
-        uu, vv = cols + 0.5, rows + 0.5
-        right, forward, valid = self.geometry.ground_offsets(uu, vv, self.pitch_range[0])
-        keep = valid & (np.hypot(right, forward) <= s.max_range_m)
+        rays = self.geometry.rays(cols.ravel() + 0.5, rows.ravel() + 0.5)  # (P, 3)
+        keep = np.ones(len(rays), bool)
+        for roll in (self.roll_bounds[0], self.roll_bounds[1]):
+            world = rays @ rotations(0.0, self.pitch_bounds[0], roll).T
+            down = world[:, 2] < -0.02
+            reach = np.where(down, h / np.maximum(-world[:, 2], 1e-6), np.inf) * np.hypot(world[:, 0], world[:, 1])
+            keep &= down & (reach <= s.max_range_m)
         if keep.sum() < 16:
             raise ValueError(f"the camera sees fewer than 16 compared ground points within {s.max_range_m} m")
-        self.u, self.v = uu[keep], vv[keep]
-        self._rows, self._cols = rows[keep], cols[keep]
-        bins = np.arange(self.pitch_range[0], self.pitch_range[1] + 1e-6, PITCH_BIN_DEG)
-        self._pitch_bins = bins
-        offsets = [self.geometry.ground_offsets(self.u, self.v, float(p)) for p in bins]
-        self._right = np.stack([np.nan_to_num(r) for r, _, _ in offsets]).astype(np.float32)  # (bins, P)
-        self._forward = np.stack([np.nan_to_num(f) for _, f, _ in offsets]).astype(np.float32)
-        # Per bin, the change to the next: a pose's offsets are interpolated at its own pitch, since a
-        # pitch rounded to the bin moves every ground point (0.2 degrees put the peak 0.15 m ahead).
-        self._right_step = np.diff(self._right, axis=0, append=self._right[-1:])
-        self._forward_step = np.diff(self._forward, axis=0, append=self._forward[-1:])
+        self.rays = rays[keep]
+        self._rays32 = np.ascontiguousarray(self.rays.T, np.float32)
+        self._rows, self._cols = rows.ravel()[keep], cols.ravel()[keep]
         if latent_map is not None:
             self._map_xy = ground_map.local.to_xy(latent_map.lat, latent_map.lon)  # (M, 2) in the tracker's frame
         grid = np.arange(-s.search_m, s.search_m + 1e-6, s.search_step_m)
         gx, gy = np.meshgrid(grid, grid)
         self._search = np.column_stack([gx.ravel(), gy.ravel()])
+        spec = ground_map.spec
+        self.map_radius_m = 0.5 * math.hypot(spec.width, spec.height) * spec.res_m  # covers the map from its centre
+        self._global = GlobalSearch(self, s.search_res_m, s.search_headings) if s.global_search else None
 
     def new_state(self, seed: int = 0) -> TrackerState:
         return TrackerState(seed=int(seed))
 
     def is_lost(self, state: TrackerState) -> bool:
-        """The last frame fitted the map badly: in absolute terms, or against how well frames
-        fitted while the filter was tracking (textureless ground fits less well everywhere)."""
+        """The last fix is not (yet) to be trusted."""
+        return state.lost
+
+    def fits_badly(self, score: float, typical: float) -> bool:
+        """A frame fitted the map badly: in absolute terms, or against how well frames fitted while
+        the filter was tracking (textureless ground fits less well everywhere)."""
         s = self.settings
-        return state.score < max(s.lost_score, s.lost_drop * state.typical_score)
+        return score < max(s.lost_score, s.lost_drop * typical)
 
     # -- measurement
 
-    def frame_values(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(3, h, w) encoder input in [0, 1] -> (P,) normalised grey values at the compared pixels,
-        at level 0 and at the coarse level 1 (as the ground map's levels)."""
+    def frame_grey(self, pixels: np.ndarray) -> np.ndarray:
         if pixels.shape[1:] != (self.camera.height, self.camera.width):
             raise ValueError(f"frame is {pixels.shape[1:]}, the tracker's camera {self.camera.height}x{self.camera.width}")
-        grey = luma(pixels) * np.float32(255.0)
+        return luma(pixels) * np.float32(255.0)
+
+    def frame_values(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h, w) grey frame -> (P,) normalised grey values at the compared pixels, at level 0 and
+        at the coarse level 1 (as the ground map's levels)."""
         sigma = self.settings.lcn_sigma_px
         coarse = cv2.GaussianBlur(grey, (0, 0), sigma * (COARSE_FACTOR - 1))
         out = []
@@ -161,27 +230,39 @@ class Tracker:
             out.append(values / max(float(np.linalg.norm(values)), 1e-6))
         return out[0], out[1]
 
+    def ground_points(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where the compared pixels' rays meet the ground for poses (n, >= 6) -> gx, gy (n, P) float32
+        and valid (n, P): the ray goes down and meets the ground within 1.5 x max_range_m."""
+        R = rotations(poses[:, HEADING], poses[:, PITCH], poses[:, ROLL]).astype(np.float32)[..., None]  # (n, 3, 3, 1)
+        r = self._rays32  # (3, P)
+        # world ray = R @ camera ray, written out: (n, P) per component, no (n, P, 3) temporaries
+        dx = R[:, 0, 0] * r[0] + R[:, 0, 1] * r[1] + R[:, 0, 2] * r[2]
+        dy = R[:, 1, 0] * r[0] + R[:, 1, 1] * r[1] + R[:, 1, 2] * r[2]
+        dz = R[:, 2, 0] * r[0] + R[:, 2, 1] * r[1] + R[:, 2, 2] * r[2]
+        down = dz < -1e-3
+        inv = np.where(down, -1.0 / np.where(down, dz, -1.0), 0.0).astype(np.float32)
+        x0 = poses[:, X, None].astype(np.float32)
+        y0 = poses[:, Y, None].astype(np.float32)
+        z0 = poses[:, ALT, None].astype(np.float32)
+        ground = self.terrain.at(x0, y0)  # (n, 1): below the camera, where the fixed point starts
+        for i in range(1 if self.terrain.is_flat else TERRAIN_ITERATIONS):
+            t = np.maximum(z0 - ground, 0.05) * inv
+            gx, gy = x0 + dx * t, y0 + dy * t
+            if not self.terrain.is_flat and i < TERRAIN_ITERATIONS - 1:
+                ground = self.terrain.at(gx, gy)
+        reach = t * np.sqrt(dx * dx + dy * dy)
+        return gx, gy, down & (reach <= 1.5 * self.settings.max_range_m)
+
     def scores(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, level: int = 0) -> np.ndarray:
-        """Correlation of the frame with the map for each pose (n, >=4: x, y, heading, pitch) -> (n,)."""
+        """Correlation of the frame with the map for each pose (n, >= 6) -> (n,)."""
         v = values[level]
         out = np.zeros(len(poses))
-        last = len(self._pitch_bins) - 1
         for lo in range(0, len(poses), SCORE_CHUNK):
-            chunk = poses[lo:lo + SCORE_CHUNK]
-            pitch = chunk[:, PITCH]
-            if pitch.min() == pitch.max():  # a search grid: one pitch, one row of offsets for every pose
-                pitch = pitch[:1]
-            at = np.clip((pitch - self._pitch_bins[0]) / PITCH_BIN_DEG, 0.0, last)
-            k = np.minimum(at.astype(np.int64), last - 1)
-            frac = (at - k).astype(np.float32)[:, None]  # (n or 1, 1)
-            r = self._right[k] + frac * self._right_step[k]  # (n or 1, P) metres right of the camera
-            f = self._forward[k] + frac * self._forward_step[k]  # (n or 1, P) metres ahead
-            h = np.radians(chunk[:, HEADING])[:, None]
-            c, s = np.cos(h), np.sin(h)
-            gx = chunk[:, X, None] + r * c + f * s  # (n, P)
-            gy = chunk[:, Y, None] - r * s + f * c
+            gx, gy, valid = self.ground_points(poses[lo:lo + SCORE_CHUNK])
             m = self.ground_map.sample(gx, gy, level)
-            m = m - m.mean(axis=1, keepdims=True)
+            m = np.where(valid, m, 0.0)
+            m = m - m.sum(axis=1, keepdims=True) / np.maximum(valid.sum(axis=1, keepdims=True), 1)
+            m = np.where(valid, m, 0.0)
             out[lo:lo + SCORE_CHUNK] = (m @ v) / np.maximum(np.linalg.norm(m, axis=1), 1e-6)
         return out
 
@@ -194,6 +275,8 @@ class Tracker:
         if lm is None or sims is None or lm.heading is None:
             return []
         n = self.settings.proposals_lost if lost else self.settings.proposals
+        if n == 0:
+            return []
         picked = list(lm.ranked(None, n, sims=sims))
         if head is not None and np.isfinite(head[0]):
             picked += list(lm.ranked(None, max(1, n // 2), lm.within(head[0], head[1], lm.gate_m(head[2])), sims=sims))
@@ -204,18 +287,28 @@ class Tracker:
                 out.append(Pose(float(self._map_xy[i, 0]), float(self._map_xy[i, 1]), float(lm.heading[i])))
         return out
 
+    def full_poses(self, xy: np.ndarray, headings: np.ndarray, att: Attitude) -> np.ndarray:
+        """Every position of xy (n, 2) with every heading, at attitude `att` -> (n * len(headings), 8)."""
+        n, k = len(xy), len(headings)
+        out = np.zeros((n * k, DIMS))
+        out[:, X:Y + 1] = np.repeat(xy, k, axis=0)
+        out[:, HEADING] = np.tile(headings, n)
+        out[:, PITCH], out[:, ROLL] = att.pitch_deg, att.roll_deg
+        out[:, ALT] = self.terrain.at(out[:, X], out[:, Y]).astype(np.float64) + att.agl_m
+        return out
+
     def _search_around(self, values: tuple[np.ndarray, np.ndarray], centres: list[tuple[Pose, np.ndarray, float]],
-                       pitch: float, keep: int, refine: int = 8) -> np.ndarray:
-        """The `keep` best poses (k, 4) near the centres: a position grid (scaled by each centre's
+                       att: Attitude, keep: int, refine: int = 8) -> np.ndarray:
+        """The `keep` best poses (k, 8) near the centres: a position grid (scaled by each centre's
         factor) x heading offsets around each, then a finer grid around the `refine` best (the
         correlation peak is about a metre and a few degrees wide, narrower than the grid). A wide
         grid (factor > 1) is scored on the coarse level, whose peak is as much wider, and its
         `refine` best go on to level 0."""
         if not centres:
-            return np.zeros((0, 4))
+            return np.zeros((0, DIMS))
         cands, steps, scores = [], [], []
         for pose, headings, scale in centres:
-            poses = _poses(self._search * scale + np.array([pose.x, pose.y]), pose.heading_deg + headings, pitch)
+            poses = self.full_poses(self._search * scale + np.array([pose.x, pose.y]), pose.heading_deg + headings, att)
             step_h = float(np.min(np.diff(headings))) if len(headings) > 1 else 10.0
             if scale > 1:
                 coarse = self.scores(values, poses, level=1)
@@ -228,87 +321,240 @@ class Tracker:
         for k in np.argsort(-score)[:refine]:
             dxy, dh = step[k] / 2
             grid = np.array([(a, b) for a in (-dxy, 0.0, dxy) for b in (-dxy, 0.0, dxy) if a or b])
-            fine.append(_poses(cand[k, :2] + grid, cand[k, HEADING] + np.array([-dh, 0.0, dh]), pitch))
-            fine.append(_poses(cand[k, None, :2], cand[k, HEADING] + np.array([-dh, dh]), pitch))
+            fine.append(self.full_poses(cand[k, :2] + grid, cand[k, HEADING] + np.array([-dh, 0.0, dh]), att))
+            fine.append(self.full_poses(cand[k, None, :2], cand[k, HEADING] + np.array([-dh, dh]), att))
         if fine:
             fine = np.concatenate(fine)
             cand, score = np.concatenate([cand, fine]), np.concatenate([score, self.scores(values, fine)])
         return cand[np.argsort(-score)[:keep]]
 
+    def polish(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, iterations: int = 8) -> np.ndarray:
+        """Each pose (k, 8) climbed to the nearest correlation peak over position, heading, pitch,
+        roll and altitude (a pattern search, all k at once): every iteration tries a step up and down
+        each of them and takes the best; a pose that found nothing better halves its steps. The
+        filter's grid searches fix the attitude; this is what finds it, to the fraction of a degree
+        and of a metre the correlation peak allows."""
+        poses = np.array(poses, np.float64)
+        if len(poses) == 0:
+            return poses
+        # Moves: x, y (m), heading, pitch, roll (deg), altitude (m), and pitch and altitude each with the
+        # camera moved along its heading to keep the ground under the image centre where it was: the
+        # correlation peak is a ridge along those, which steps of one coordinate at a time cannot climb.
+        steps = np.tile(np.array([1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0]), (len(poses), 1))
+        best = self.scores(values, poses)
+        rows = np.arange(len(poses))
+        for _ in range(iterations):
+            trial = np.repeat(poses[:, None, :], 2 * steps.shape[1], axis=1)  # (k, 16, 8)
+            for j, dim in enumerate((X, Y, HEADING, PITCH, ROLL, ALT)):
+                trial[:, 2 * j, dim] += steps[:, j]
+                trial[:, 2 * j + 1, dim] -= steps[:, j]
+            agl = np.maximum(poses[:, ALT] - self.terrain.at(poses[:, X], poses[:, Y]), 0.5)
+            pitch = np.radians(np.clip(poses[:, PITCH], 5.0, 89.0))
+            h = np.radians(poses[:, HEADING])
+            centre = agl / np.tan(pitch)  # ground distance ahead of the image centre
+            for j, sign in ((12, 1.0), (13, -1.0)):  # pitch about the centre point
+                p2 = np.radians(np.clip(poses[:, PITCH] + sign * steps[:, 6], 5.0, 89.0))
+                ahead = centre - agl / np.tan(p2)
+                trial[:, j, PITCH] = poses[:, PITCH] + sign * steps[:, 6]
+                trial[:, j, X] += ahead * np.sin(h)
+                trial[:, j, Y] += ahead * np.cos(h)
+            for j, sign in ((14, 1.0), (15, -1.0)):  # altitude along the ray through the centre
+                ahead = -sign * steps[:, 7] / np.tan(pitch)
+                trial[:, j, ALT] += sign * steps[:, 7]
+                trial[:, j, X] += ahead * np.sin(h)
+                trial[:, j, Y] += ahead * np.cos(h)
+            flat = trial.reshape(-1, DIMS)
+            self._clamp(flat)
+            sc = self.scores(values, flat).reshape(len(poses), -1)
+            k = np.argmax(sc, axis=1)
+            better = sc[rows, k] > best + 1e-4
+            poses[better] = flat.reshape(trial.shape)[np.flatnonzero(better), k[better]]
+            best = np.where(better, sc[rows, k], best)
+            steps[~better] *= 0.5
+        return poses
+
     # -- one frame
 
     def update(self, state: TrackerState, t: float, pixels: np.ndarray, sims: np.ndarray | None = None,
-               head: tuple[float, float, float] | None = None) -> TrackedFix | None:
+               head: tuple[float, float, float] | None = None, prior: Prior | None = None) -> TrackedFix | None:
         """Advance the filter to the frame at time t. `sims` is the frame's similarity to each
-        frame of the latent map and `head` the sequence head's (lat, lon, radius), both for proposals.
-        Returns None while the filter has nothing to start from (no proposal yet)."""
+        frame of the latent map and `head` the sequence head's (lat, lon, radius), both for
+        proposals; `prior` the client's own belief, if any. Returns None while the filter has
+        nothing to start from (no proposal yet)."""
         s = self.settings
         rng = np.random.default_rng([state.seed, state.steps])
         state.steps += 1
-        values = self.frame_values(pixels)
+        grey = self.frame_grey(pixels)
+        values = self.frame_values(grey)
         restart = state.particles is None or state.t is None or not (0.0 <= t - state.t <= s.max_gap_s)
-        lost = restart or self.is_lost(state)
-        props = self.proposals(sims, head, lost)
-        wide = np.arange(-30.0, 30.1, 15.0) if lost else np.arange(-20.0, 20.1, 10.0)
         if restart:
-            if not props:
+            state.streak, state.misses, state.found_t, state.lost = 0, 0, None, True
+        lost = state.lost
+        prior_xy = None
+        if prior is not None and all(math.isfinite(v) for v in prior) and prior.accuracy_m > 0:
+            px, py = self.ground_map.local.to_xy(np.array([prior.lat]), np.array([prior.lon]))[0]
+            prior_xy = (float(px), float(py), float(prior.accuracy_m))
+        att = self.nominal if restart else self._attitude(state)
+        candidates = self.proposals(sims, head, lost)
+        # Search the whole map while lost, every recheck_every frames while tracking (a look-alike may hold the
+        # track), and whenever a frame fits much worse than frames have been fitting.
+        doubtful = state.typical_score > 0 and state.score < 0.8 * state.typical_score
+        if self._global is not None and (lost or doubtful or (
+                s.recheck_every and state.steps - state.last_search >= s.recheck_every)):
+            candidates = self._global.candidates(grey, att, prior_xy) + candidates
+            state.last_search = state.steps
+        wide = np.arange(-30.0, 30.1, 15.0) if lost else np.arange(-20.0, 20.1, 10.0)
+        near = np.arange(-10.0, 10.1, 5.0)
+        centres = [(p, near, 1.0) for p in candidates]
+        if prior_xy is not None:
+            centres.append((Pose(prior_xy[0], prior_xy[1], 0.0), np.arange(0.0, 360.0, 30.0), 2.0))
+        if restart:
+            if not centres:
                 state.particles = None
                 return None
-            pitch = float(np.mean(self.camera.pitch_bounds))
-            seeds = self._search_around(values, [(p, wide, 1.0) for p in props], pitch, keep=max(8, s.particles // 20))
-            pick = rng.integers(0, len(seeds), s.particles)
-            P = np.empty((s.particles, 5))
-            P[:, :4] = seeds[pick]
-            P[:, X:Y + 1] += rng.normal(0, s.search_step_m / 2, (s.particles, 2))
-            P[:, HEADING] += rng.normal(0, 5.0, s.particles)
-            P[:, PITCH] = rng.uniform(*self.camera.pitch_bounds, s.particles) if self.camera.pitch_range_deg \
-                else self.camera.pitch_deg
-            P[:, SPEED] = rng.uniform(0.0, s.max_speed_mps * 0.75, s.particles)
+            seeds = self._search_around(values, centres, att, keep=max(8, s.particles // 20))
+            seeds[:POLISHED] = self.polish(values, seeds[:POLISHED])
+            P = self._seed(seeds, s.particles, rng)
             logw = np.zeros(s.particles)
+            state.recent = seeds[:RECENT, :HEADING + 1].astype(np.float32)
         else:
             P = state.particles.astype(np.float64)
             logw = state.logw.astype(np.float64)
-            self._predict(P, t - state.t, rng)
-            centres = []
+            dt = t - state.t
+            self._predict(P, dt, rng)
+            # Where the filter expects the fix, and how sure it is: the predicted particles' weighted mean and spread.
+            w = _normalised(logw)
+            expected = w @ P[:, :2]
+            expected_spread = math.sqrt(max(float(w @ np.sum((P[:, :2] - expected) ** 2, axis=1)), 0.0))
             if state.estimate is not None:
                 ex, ey, eh = state.estimate
                 w = _normalised(logw)
-                speed, dt = float(w @ P[:, SPEED]), t - state.t
-                ahead = Pose(ex + speed * dt * math.sin(math.radians(eh)), ey + speed * dt * math.cos(math.radians(eh)), eh)
+                vx, vy = _world_velocity(P, w)
+                ahead = Pose(ex + vx * dt, ey + vy * dt, eh)
                 if lost:  # it may have turned anywhere since: every heading, on a wider grid about the last fix
                     centres.append((Pose(ex, ey, eh), np.arange(0.0, 360.0, 30.0), 2.0))
                 centres.append((ahead, np.arange(-60.0, 60.1, 15.0), 1.0))
-            centres += [(p, wide, 1.0) for p in props]
             if s.injected and centres:
+                fresh = self._search_around(values, centres, att, keep=s.injected * (2 if lost else 1))
+                # The best few, and the filter's own best particles, climbed to their peaks in all six pose dimensions.
+                top = P[np.argsort(-logw)[:POLISHED]]
+                fresh = np.concatenate([self.polish(values, np.concatenate([fresh[:POLISHED], top])), fresh])
+                # Each fresh pose twice: moving as the filter's particles do, and as it moved from the last
+                # frame's searched pose it most plausibly came from (when there is one).
+                moved = self._velocities_from(fresh, state.recent, dt)
+                has = np.isfinite(moved[:, 0])
+                fresh = np.concatenate([fresh, fresh[has]])
                 w = _normalised(logw)
-                pitch = float(w @ P[:, PITCH])
-                fresh = self._search_around(values, centres, pitch, keep=s.injected)
+                donors = rng.choice(len(P), len(fresh), p=w)
                 weakest = np.argsort(logw)[:len(fresh)]
-                P[weakest, :4] = fresh
-                P[weakest, SPEED] = float(np.median(P[:, SPEED]))
-                logw[weakest] = float(np.median(logw))
+                fresh, donors = fresh[:len(weakest)], donors[:len(weakest)]
+                P[weakest, :ALT + 1] = fresh[:, :ALT + 1]
+                P[weakest, PITCH] = P[donors, PITCH]
+                P[weakest, ROLL] = P[donors, ROLL]
+                P[weakest, ALT] = self.terrain.at(fresh[:, X], fresh[:, Y]) + (P[donors, ALT] - self.terrain.at(P[donors, X], P[donors, Y]))
+                P[weakest, VF:VR + 1] = P[donors, VF:VR + 1]
+                second = np.arange(len(weakest)) >= len(weakest) - int(has.sum())
+                if second.any():
+                    P[weakest[second], VF:VR + 1] = moved[has][:int(second.sum())]
+                # Fresh particles start below the filter's belief: they must fit better than the particles they
+                # join to take the fix over (while lost the belief is worth little, and they compete almost equally).
+                logw[weakest] = float(np.max(logw)) - (FRESH_PENALTY_LOST if lost else FRESH_PENALTY)
+                state.recent = fresh[:RECENT, :HEADING + 1].astype(np.float32)
+            if prior_xy is not None:
+                d = np.hypot(P[:, X] - prior_xy[0], P[:, Y] - prior_xy[1])
+                logw = logw - 0.5 * np.minimum((np.maximum(d - 2.0 * prior_xy[2], 0.0) / prior_xy[2]) ** 2, 50.0)
 
         score = self.scores(values, P)
         logw = logw + s.likelihood_gain * score
         w = _normalised(logw)
-        fix_xy, heading, spread = self._estimate(P, w)
+        fix_xy, heading, spread, share = self._estimate(P, w)
         state.score = float(w @ score)
-        lost_now = self.is_lost(state)
-        if not lost_now:
+        # The fix follows its motion when it lands where the predicted particles said it would.
+        follows = not restart and state.estimate is not None and float(np.hypot(*(fix_xy - expected))) <= \
+            s.consistency_m + 2.0 * min(expected_spread, 10.0)
+        fits = not self.fits_badly(state.score, state.typical_score)
+        good = follows and fits
+        if state.lost:  # acquiring: found once the fix has followed its motion, fitting the map, for found_after frames
+            state.streak = state.streak + 1 if good else (1 if fits and restart else 0)
+            state.misses = 0
+            state.lost = state.streak < s.found_after or share < MIN_SHARE
+        else:  # tracking: one bad frame (a passing car, a blurred turn) widens the radius but keeps the track
+            state.misses = 0 if good else state.misses + 1
+            state.lost = state.misses >= LOSE_AFTER or share < MIN_SHARE
+            state.streak = state.streak + 1 if good else 0
+        if _DEBUG:
+            print(f"    dbg follows {follows} fits {fits} share {share:.2f} typical {state.typical_score:.3f} "
+                  f"spread {spread:.2f} est ({fix_xy[0]:.1f},{fix_xy[1]:.1f})")
+        if not state.lost:
             state.typical_score = state.score if state.typical_score == 0 else 0.9 * state.typical_score + 0.1 * state.score
+            state.found_t = float(t)
         state.estimate = (float(fix_xy[0]), float(fix_xy[1]), heading)
         state.t = float(t)
         if 1.0 / float(np.sum(w * w)) < s.particles / 2:
             P, logw = self._resample(P, w, rng)
         else:
             logw = np.log(np.maximum(w, 1e-300))
-        state.particles, state.logw = P.astype(np.float32), logw
-        state.spread_m = math.hypot(spread, s.radius_floor_m)
-        radius = s.radius_scale * state.spread_m
-        if lost_now:
-            radius = max(radius, s.lost_radius_m)
+        self._clamp(P)
+        # Kept as it is stored, so that a session resumed from its bytes goes on exactly as this one.
+        state.particles, state.logw = P.astype(np.float32), logw.astype(np.float32)
+        state.spread_m = spread
+        radius = s.radius_scale * math.hypot(spread, s.radius_floor_m)
+        if state.lost:
+            reach = _weighted_quantile(np.hypot(P[:, X] - fix_xy[0], P[:, Y] - fix_xy[1]), w, 0.95)
+            floor = self.map_radius_m if state.found_t is None else \
+                s.lost_radius_m + s.max_speed_mps * 0.5 * max(t - state.found_t, 0.0)
+            radius = max(radius, reach, min(floor, self.map_radius_m))
         lat, lon = self.ground_map.local.to_latlon(fix_xy)
-        return TrackedFix(lat, lon, float(radius), heading, state.score, lost_now)
+        return TrackedFix(lat, lon, float(radius), heading, state.score, state.lost)
+
+    def _velocities_from(self, fresh: np.ndarray, recent: np.ndarray | None, dt: float) -> np.ndarray:
+        """(k, 2) velocity (forward, right) in each fresh pose's heading frame, from the last frame's
+        searched pose it most plausibly came from: reachable at max_speed_mps, its heading within
+        45 degrees, and moving as the camera's yaw offset allows; NaN where none is."""
+        out = np.full((len(fresh), 2), np.nan)
+        if recent is None or len(recent) == 0 or dt <= 0:
+            return out
+        s, cam = self.settings, self.camera
+        dx = fresh[:, None, X] - recent[None, :, 0]  # (k, m)
+        dy = fresh[:, None, Y] - recent[None, :, 1]
+        dist = np.hypot(dx, dy)
+        turn = np.abs((fresh[:, None, HEADING] - recent[None, :, 2] + 180.0) % 360.0 - 180.0)
+        course = np.degrees(np.arctan2(dx, dy))
+        offset = np.abs((fresh[:, None, HEADING] - course - cam.yaw_offset_deg + 180.0) % 360.0 - 180.0)
+        slow = dist < 1.0 * dt
+        ok = (dist <= s.max_speed_mps * dt) & (turn <= 45.0) & (slow | (offset <= cam.yaw_offset_error_deg + 15.0))
+        cost = np.where(ok, turn / 45.0 + offset / 90.0, np.inf)
+        best = np.argmin(cost, axis=1)
+        rows = np.flatnonzero(np.isfinite(cost[np.arange(len(fresh)), best]))
+        for i in rows:
+            j = best[i]
+            vx, vy = dx[i, j] / dt, dy[i, j] / dt
+            h = math.radians(fresh[i, HEADING])
+            out[i] = (vx * math.sin(h) + vy * math.cos(h), vx * math.cos(h) - vy * math.sin(h))
+        return out
+
+    def _attitude(self, state: TrackerState) -> Attitude:
+        """The filter's weighted pitch, roll and height above the ground: searched poses take them."""
+        P, w = state.particles.astype(np.float64), _normalised(state.logw.astype(np.float64))
+        agl = P[:, ALT] - self.terrain.at(P[:, X], P[:, Y])
+        return Attitude(float(w @ P[:, PITCH]), float(w @ P[:, ROLL]), float(w @ agl))
+
+    def _seed(self, seeds: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n particles about the seed poses, each with its own attitude, height and velocity drawn
+        from what the camera says of itself."""
+        s, cam = self.settings, self.camera
+        P = np.empty((n, DIMS))
+        P[:] = seeds[rng.integers(0, len(seeds), n)]
+        P[:, X:Y + 1] += rng.normal(0, s.search_step_m / 2, (n, 2))
+        P[:, HEADING] += rng.normal(0, 3.0, n)
+        P[:, PITCH] = rng.uniform(*self.pitch_bounds, n)
+        P[:, ROLL] = rng.uniform(*self.roll_bounds, n)
+        P[:, ALT] = self.terrain.at(P[:, X], P[:, Y]) + rng.uniform(*self.agl_bounds, n)
+        speed = rng.uniform(0.0, s.max_speed_mps, n)
+        # The camera's heading minus the direction of travel, within its stated error.
+        offset = np.radians(cam.yaw_offset_deg + rng.uniform(-1, 1, n) * cam.yaw_offset_error_deg)
+        P[:, VF], P[:, VR] = speed * np.cos(offset), -speed * np.sin(offset)
+        return P
 
     def _predict(self, P: np.ndarray, dt: float, rng: np.random.Generator) -> None:
         s, n = self.settings, len(P)
@@ -316,16 +562,36 @@ class Tracker:
         # A share of the particles may manoeuvre: turn sharply and brake or speed up (corners, U-turns).
         turning = rng.random(n) < s.turn_share
         P[:, HEADING] += rng.normal(0, 1, n) * np.where(turning, s.turn_noise_deg, s.heading_noise_deg) * root
-        speed_noise = np.where(turning, s.manoeuvre_speed_noise_mps, s.speed_noise_mps) * root
-        P[:, SPEED] = np.clip(P[:, SPEED] + rng.normal(0, 1, n) * speed_noise, 0.0, s.max_speed_mps)
-        P[:, PITCH] = np.clip(P[:, PITCH] + rng.normal(0, s.pitch_noise_deg * root, n), *self.pitch_range)
+        v_noise = np.where(turning, s.manoeuvre_speed_noise_mps, s.speed_noise_mps) * root
+        P[:, VF] += rng.normal(0, 1, n) * v_noise
+        P[:, VR] += rng.normal(0, 1, n) * v_noise * 0.5
+        P[:, PITCH] += rng.normal(0, s.pitch_noise_deg * root, n)
+        P[:, ROLL] += rng.normal(0, s.pitch_noise_deg * root, n)
+        P[:, ALT] += rng.normal(0, s.height_noise_m * root, n)
+        self._clamp(P)
         h = np.radians(P[:, HEADING])
-        P[:, X] += P[:, SPEED] * dt * np.sin(h) + rng.normal(0, s.position_noise_m * root, n)
-        P[:, Y] += P[:, SPEED] * dt * np.cos(h) + rng.normal(0, s.position_noise_m * root, n)
-        P[:, HEADING] %= 360.0
+        sh, ch = np.sin(h), np.cos(h)
+        P[:, X] += (P[:, VF] * sh + P[:, VR] * ch) * dt + rng.normal(0, s.position_noise_m * root, n)
+        P[:, Y] += (P[:, VF] * ch - P[:, VR] * sh) * dt + rng.normal(0, s.position_noise_m * root, n)
+        self._clamp_height(P)
 
-    def _estimate(self, P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """The weighted mean of the densest cell's neighbourhood: (x, y), heading, radius-68 spread."""
+    def _clamp(self, P: np.ndarray) -> None:
+        P[:, HEADING] %= 360.0
+        P[:, PITCH] = np.clip(P[:, PITCH], *self.pitch_bounds)
+        P[:, ROLL] = np.clip(P[:, ROLL], *self.roll_bounds)
+        speed = np.hypot(P[:, VF], P[:, VR])
+        over = speed > self.settings.max_speed_mps
+        if over.any():
+            P[over, VF:VR + 1] *= (self.settings.max_speed_mps / speed[over])[:, None]
+        self._clamp_height(P)
+
+    def _clamp_height(self, P: np.ndarray) -> None:
+        ground = self.terrain.at(P[:, X], P[:, Y])
+        P[:, ALT] = ground + np.clip(P[:, ALT] - ground, *self.agl_bounds)
+
+    def _estimate(self, P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+        """The weighted mean of the densest cell's neighbourhood: (x, y), heading, radius-68 spread,
+        and the share of the weight it holds."""
         cell = np.floor(P[:, :2] / self.settings.cluster_m).astype(np.int64)
         _, inverse = np.unique(cell[:, 0] * 1_000_003 + cell[:, 1], return_inverse=True)
         best = np.argmax(np.bincount(inverse, weights=w))
@@ -337,7 +603,7 @@ class Tracker:
         spread = CEP68_PER_SIGMA * math.sqrt(max(float(wn @ np.sum(d * d, axis=1)) / 2.0, 0.0))
         h = np.radians(P[near, HEADING])
         heading = math.degrees(math.atan2(float(wn @ np.sin(h)), float(wn @ np.cos(h)))) % 360.0
-        return xy, heading, spread
+        return xy, heading, spread, float(w[near].sum())
 
     def _resample(self, P: np.ndarray, w: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Systematic resampling, with a little jitter so copies spread out again."""
@@ -347,13 +613,126 @@ class Tracker:
         out = P[idx].copy()
         out[:, X:Y + 1] += rng.normal(0, 0.2, (n, 2))
         out[:, HEADING] += rng.normal(0, 1.0, n)
+        out[:, PITCH] += rng.normal(0, 0.2, n)
+        out[:, ROLL] += rng.normal(0, 0.2, n)
+        out[:, ALT] += rng.normal(0, 0.1, n)
+        out[:, VF:VR + 1] += rng.normal(0, 0.2, (n, 2))
         return out, np.zeros(n)
 
 
-def _poses(xy: np.ndarray, headings: np.ndarray, pitch: float) -> np.ndarray:
-    """Every position of xy (n, 2) with every heading: (n * len(headings), 4) x, y, heading, pitch."""
-    return np.column_stack([np.repeat(xy, len(headings), axis=0), np.tile(headings, len(xy)),
-                            np.full(len(xy) * len(headings), pitch)])
+class GlobalSearch:
+    """The frame's ground projection on a coarse grid, correlated with the whole ground map at
+    every position and `headings` headings (cv2.matchTemplate, which correlates by DFT)."""
+
+    def __init__(self, tracker: Tracker, res_m: float, headings: int):
+        self.tracker = tracker
+        self.headings = np.arange(headings) * (360.0 / headings)
+        gm = tracker.ground_map
+        self.image, self.x0, self.y0, self.res_m = gm.search_level(float(res_m))
+        self.image_sq = self.image * self.image
+        self.sigma = gm.spec.lcn_sigma_m * COARSE_FACTOR / self.res_m
+        self.half = int(math.ceil(tracker.settings.max_range_m / self.res_m))
+        self._tables: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def tables(self, att: Attitude) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per heading, the frame pixel (u, v) under each template cell, and whether there is one: (K, S, S)."""
+        key = (round(att.pitch_deg), round(att.roll_deg), round(att.agl_m))
+        if key in self._tables:
+            return self._tables[key]
+        tr, S, c = self.tracker, 2 * self.half + 1, self.half
+        cam = tr.camera
+        j, i = np.meshgrid(np.arange(S), np.arange(S))
+        east, north = (j - c) * self.res_m, (c - i) * self.res_m
+        ground = np.stack([east.ravel(), north.ravel(), np.full(S * S, -float(key[2]))], axis=1)
+        us, vs, oks = [], [], []
+        for heading in self.headings:
+            R = rotations(heading, key[0], key[1])
+            camera = ground @ R  # (S*S, 3) in the camera frame
+            front = camera[:, 2] > 0.5
+            uv = np.full((S * S, 2), -1.0)
+            uv[front] = tr.geometry.to_pixels(camera[front])
+            ok = front & (np.hypot(east, north).ravel() <= tr.settings.max_range_m) & \
+                (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            us.append(uv[:, 0].reshape(S, S) - 0.5)
+            vs.append(uv[:, 1].reshape(S, S) - 0.5)
+            oks.append(ok.reshape(S, S))
+        out = (np.stack(us).astype(np.float32), np.stack(vs).astype(np.float32), np.stack(oks))
+        if len(self._tables) > 64:
+            self._tables.clear()
+        self._tables[key] = out
+        return out
+
+    def candidates(self, grey: np.ndarray, att: Attitude, prior_xy: tuple[float, float, float] | None = None,
+                   per_heading: int = 3, separation_m: float = 10.0) -> list[Pose]:
+        """The best `search_candidates` places and headings for the frame, at least
+        `separation_m` apart; near the prior (within 3 x its radius + 20 m) when one is given."""
+        us, vs, oks = self.tables(att)
+        tr = self.tracker
+        blurred = cv2.GaussianBlur(grey, (0, 0), max(0.5, self.sigma * 0.3))
+        found = []
+        c = self.half
+        allowed = None
+        if prior_xy is not None:
+            H, W = self.image.shape[0] - 2 * c, self.image.shape[1] - 2 * c
+            cols, rows = np.meshgrid(np.arange(W), np.arange(H))
+            x = self.x0 + (cols + c + 0.5) * self.res_m
+            y = self.y0 - (rows + c + 0.5) * self.res_m
+            allowed = np.hypot(x - prior_xy[0], y - prior_xy[1]) <= 3.0 * prior_xy[2] + 20.0
+        for k, heading in enumerate(self.headings):
+            mask = oks[k].astype(np.float32)
+            n = float(mask.sum())
+            if n < 16:
+                continue
+            template = cv2.remap(blurred, us[k], vs[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) * mask
+            template = _masked_local_contrast(template, mask, self.sigma)
+            template -= mask * (template.sum() / n)
+            norm = float(np.linalg.norm(template))
+            if norm < 1e-6:
+                continue
+            num = cv2.matchTemplate(self.image, template, cv2.TM_CCORR)
+            energy = cv2.matchTemplate(self.image_sq, mask, cv2.TM_CCORR)
+            response = num / (norm * np.sqrt(np.maximum(energy, 1e-3 * n)))
+            if allowed is not None:
+                response = np.where(allowed, response, -1.0)
+            peaks = (response >= cv2.dilate(response, np.ones((5, 5), np.uint8))) & (response > 0)
+            rows, cols = np.nonzero(peaks)
+            if len(rows) == 0:
+                continue
+            top = np.argsort(-response[rows, cols])[:per_heading]
+            for r, col in zip(rows[top], cols[top]):
+                x = self.x0 + (col + c + 0.5) * self.res_m
+                y = self.y0 - (r + c + 0.5) * self.res_m
+                found.append((float(response[r, col]), x, y, float(heading)))
+        found.sort(key=lambda f: -f[0])
+        out: list[Pose] = []
+        for _, x, y, heading in found:
+            if all(math.hypot(x - p.x, y - p.y) >= separation_m for p in out):
+                out.append(Pose(x, y, heading))
+            if len(out) >= tr.settings.search_candidates:
+                break
+        return out
+
+
+def _masked_local_contrast(image: np.ndarray, mask: np.ndarray, sigma: float, floor: float = 4.0) -> np.ndarray:
+    """local_contrast over the masked cells only (normalised convolution), 0 outside the mask."""
+    weight = cv2.GaussianBlur(mask, (0, 0), sigma) + 1e-6
+    mean = cv2.GaussianBlur(image * mask, (0, 0), sigma) / weight
+    d = (image - mean) * mask
+    spread = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma) / weight)
+    return d / (spread + np.float32(floor))
+
+
+def _world_velocity(P: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    h = np.radians(P[:, HEADING])
+    vx = P[:, VF] * np.sin(h) + P[:, VR] * np.cos(h)
+    vy = P[:, VF] * np.cos(h) - P[:, VR] * np.sin(h)
+    return float(w @ vx), float(w @ vy)
+
+
+def _weighted_quantile(values: np.ndarray, w: np.ndarray, q: float) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(w[order])
+    return float(values[order][min(int(np.searchsorted(cum, q * cum[-1])), len(values) - 1)])
 
 
 def _normalised(logw: np.ndarray) -> np.ndarray:

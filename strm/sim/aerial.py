@@ -1,12 +1,13 @@
-"""An oblique aerial camera over a real orthophoto, one day at a time.
+"""An oblique aerial camera over a real orthophoto draped on terrain, one day at a time.
 
-The ground is the orthophoto on the plane z = 0 (no relief: what a planar homography
-gives, which is exact for flat ground and what a drone 25 m up sees of a flat campus).
-A frame is a few `cv2.warpPerspective` calls, one per band of rows, each band from the
-level of a Gaussian pyramid whose pixels match the band's ground footprint, so distant
-rows do not alias. On top of the ground: the day's colour grade and season (set once per
-day on the whole image), drifting cloud shadows, parked and moving cars and people with
-their shadows, haze with distance, a sky above the horizon, blur and sensor noise.
+Each frame is ray cast (strm.sim.raycast, the simulator's own lens and attitude) against the
+terrain on a coarse grid of supersampled pixels; between grid rays the ground points are
+interpolated, and where a grid cell straddles the horizon every pixel casts its own ray. Each
+supersampled pixel reads the level of a Gaussian pyramid whose pixels match its ground
+footprint, and the frame is then averaged down, so distant ground does not alias. On top of
+the ground: the day's colour grade and season (set once per day on the whole image),
+drifting cloud shadows, parked and moving cars and people with their shadows, haze with
+distance, a sky where rays miss the ground, blur and sensor noise.
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from strm.manifest import CameraModel
-from strm.runtime.camera import CameraGeometry
+from strm.sim.raycast import Lens, Terrain, attitude, cast
 from strm.sim.routes import RouteGraph
 
 PYRAMID_LEVELS = 6
-COARSE_STEP_PX = 8  # haze and cloud shadows are smooth: computed on a grid this coarse, then resized
+SUPERSAMPLE = 2  # rays per output pixel along each axis
+GRID_STEP_PX = 4  # supersampled pixels between the rays cast against the terrain
 
 
 @dataclass(frozen=True)
@@ -147,13 +148,29 @@ class AerialMovers:
         return self.start + self.direction * along[:, None], self.direction * sign
 
 
-class AerialRenderer:
-    """Renders (H, W, 3) uint8 RGB frames of one day over a graded orthophoto."""
+def _gather(image: np.ndarray, col: np.ndarray, row: np.ndarray, border: tuple) -> np.ndarray:
+    """Bilinear samples of `image` at n scattered pixel coordinates -> (n, channels) float32
+    (through cv2.remap, whose maps must be under 32767 wide)."""
+    n = len(col)
+    width = 1024
+    rows = -(-n // width)
+    c = np.zeros(rows * width, np.float32)
+    r = np.zeros(rows * width, np.float32)
+    c[:n], r[:n] = col, row
+    out = cv2.remap(image, c.reshape(rows, width), r.reshape(rows, width), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    return out.reshape(rows * width, -1)[:n].astype(np.float32)
 
-    def __init__(self, ortho_rgb: np.ndarray, res_m: float, top_left_m: tuple[float, float], camera: CameraModel,
-                 day: AerialDay, movers: AerialMovers | None, rng: np.random.Generator):
-        self.camera = camera
-        self.geometry = CameraGeometry(camera)
+
+class AerialRenderer:
+    """Renders (H, W, 3) uint8 RGB frames of one day over a graded orthophoto on `terrain`."""
+
+    def __init__(self, ortho_rgb: np.ndarray, res_m: float, top_left_m: tuple[float, float], lens: Lens,
+                 day: AerialDay, movers: AerialMovers | None, rng: np.random.Generator,
+                 terrain: Terrain | None = None):
+        self.lens = lens
+        self.fine = lens.scaled(SUPERSAMPLE)
+        self.terrain = terrain if terrain is not None else Terrain.flat()
         self.day = day
         self.movers = movers
         self.res_m = float(res_m)
@@ -163,18 +180,19 @@ class AerialRenderer:
         for _ in range(PYRAMID_LEVELS - 1):
             self.levels.append(cv2.pyrDown(self.levels[-1]))
         self.haze = day.haze_rgb.astype(np.float32)
-        self._border = tuple(float(v) for v in day.haze_rgb)
         self._clouds = self._cloud_field(ortho_rgb.shape[:2], rng)
-        self._noise = [rng.normal(0.0, day.noise_sigma, (camera.height, camera.width, 3)).astype(np.float32)
+        self._noise = [rng.normal(0.0, day.noise_sigma, (lens.height, lens.width, 3)).astype(np.float32)
                        for _ in range(6)]
         self._rng = rng
-        step = COARSE_STEP_PX
-        self._coarse_u = (np.arange(camera.width // step) + 0.5) * step
-        self._coarse_v = (np.arange(camera.height // step) + 0.5) * step
-        rows = np.arange(camera.height) + 0.5
-        self._rows = rows
-        sky_mix = np.clip(1.0 - rows / camera.height * 2.0, 0.0, 1.0)[:, None]
-        self._sky = (self.haze[None, :] * (1 - sky_mix) + day.sky_top_rgb.astype(np.float32)[None, :] * sky_mix)
+        W, H, g = self.fine.width, self.fine.height, GRID_STEP_PX
+        # Grid rays through the centres of every g-th supersampled pixel, one step beyond the last
+        # row and column, so that fine pixel i sits at grid coordinate i / g.
+        gu = np.arange(W // g + 1) * g + 0.5
+        gv = np.arange(H // g + 1) * g + 0.5
+        self._grid_rays = self.fine.rays(*np.meshgrid(gu, gv))  # (Gh, Gw, 3)
+        fu, fv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+        self._to_grid = (fu / g, fv / g)
+        self._fine_rays = self.fine.rays(fu + 0.5, fv + 0.5).astype(np.float32)  # (H, W, 3), for the horizon and sky
 
     def _cloud_field(self, shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray | None:
         """Light left by cloud shadows on a 4 m grid over the image (tiles seamlessly)."""
@@ -197,93 +215,81 @@ class AerialRenderer:
 
     # -- geometry
 
-    def _band_levels(self, pitch_deg: float, height_m: float) -> np.ndarray:
-        """Pyramid level per image row (-1: at or above the horizon)."""
-        f = self.camera.focal_px
-        cy = self.camera.height * self.camera.cy_frac
-        below = math.radians(pitch_deg) + np.arctan((self._rows - cy) / f)  # angle below the horizontal
-        ok = below > math.radians(0.2)
-        rng_m = height_m / np.sin(np.where(ok, below, 1.0))
-        across = rng_m / f
-        along = across / np.sin(np.where(ok, below, 1.0))
-        footprint = np.sqrt(across * along)
-        level = np.floor(np.log2(np.maximum(footprint / self.res_m, 1.0))).astype(np.int64)
-        return np.where(ok, np.clip(level, 0, PYRAMID_LEVELS - 1), -1)
+    def ground(self, origin: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per supersampled pixel, the ground point its ray meets, (H, W, 3) float32, and whether it meets it."""
+        Gh, Gw, _ = self._grid_rays.shape
+        pts, hit = cast(self.terrain, origin, self._grid_rays.reshape(-1, 3) @ R.T)
+        grid = np.concatenate([pts.reshape(Gh, Gw, 3), hit.reshape(Gh, Gw, 1)], axis=2).astype(np.float32)
+        fine = cv2.remap(grid, *self._to_grid, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        points, share = fine[..., :3], fine[..., 3]
+        hit = share > 0.999
+        mixed = (share > 1e-3) & ~hit
+        if mixed.any():  # cells across the horizon: every pixel its own ray
+            exact, ok = cast(self.terrain, origin, self._fine_rays[mixed].astype(np.float64) @ R.T)
+            points[mixed] = exact.astype(np.float32)
+            hit[mixed] = ok
+        return points, hit
 
-    def _ground_warp(self, H: np.ndarray, levels: np.ndarray) -> np.ndarray:
-        """Every ground row from its pyramid level; rows above the horizon stay haze-coloured."""
-        W, Hh = self.camera.width, self.camera.height
-        out = np.empty((Hh, W, 3), np.uint8)
-        out[:] = np.asarray(self._border, np.uint8)
+    def _texture(self, gx: np.ndarray, gy: np.ndarray, hit: np.ndarray) -> np.ndarray:
+        """(H, W, 3) float32 ground colour, each pixel from the pyramid level of its footprint."""
         x0, y0 = self.top_left
-        v = 0
-        while v < Hh:
-            lev = int(levels[v])
-            v1 = v + 1
-            while v1 < Hh and levels[v1] == lev:
-                v1 += 1
-            if lev >= 0:
-                r = self.res_m * (2 ** lev)
-                A = np.array([[r, 0.0, x0 + 0.5 * r], [0.0, -r, y0 - 0.5 * r], [0.0, 0.0, 1.0]])
-                S = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5 - v], [0.0, 0.0, 1.0]])
-                out[v:v1] = cv2.warpPerspective(self.levels[lev], S @ H @ A, (W, v1 - v), flags=cv2.INTER_LINEAR,
-                                                borderMode=cv2.BORDER_CONSTANT, borderValue=self._border)
-            v = v1
+        col = (gx - x0) / self.res_m
+        row = (y0 - gy) / self.res_m
+        dcu, dcv = np.gradient(col, axis=1), np.gradient(col, axis=0)
+        dru, drv = np.gradient(row, axis=1), np.gradient(row, axis=0)
+        footprint = np.sqrt(np.maximum(np.abs(dcu * drv - dcv * dru), 1e-12))  # source pixels per pixel, per side
+        level = np.clip(np.floor(np.log2(np.maximum(footprint, 1.0))), 0, PYRAMID_LEVELS - 1).astype(np.int64)
+        out = np.zeros(gx.shape + (3,), np.float32)
+        border = tuple(float(v) for v in self.day.haze_rgb)
+        level = np.where(hit, level, -1)
+        for lev in np.flatnonzero(np.bincount(level.ravel() + 1, minlength=PYRAMID_LEVELS + 1)[1:]):
+            sel = level == lev
+            scale = 2.0 ** -lev
+            out[sel] = _gather(self.levels[lev], col[sel] * scale - 0.5, row[sel] * scale - 0.5, border)
         return out
-
-    def _coarse_ground(self, x: float, y: float, heading_deg: float, pitch_deg: float, height_m: float):
-        uu, vv = np.meshgrid(self._coarse_u, self._coarse_v)
-        right, forward, valid = self.geometry.ground_offsets(uu, vv, pitch_deg, height_m)
-        h = math.radians(heading_deg)
-        gx = x + right * math.cos(h) + forward * math.sin(h)
-        gy = y - right * math.sin(h) + forward * math.cos(h)
-        dist = np.sqrt(right ** 2 + forward ** 2 + height_m ** 2)
-        return gx, gy, np.where(valid, dist, np.inf)
 
     # -- one frame
 
-    def render(self, x: float, y: float, heading_deg: float, pitch_deg: float, height_m: float,
+    def render(self, x: float, y: float, z: float, yaw_deg: float, pitch_deg: float, roll_deg: float,
                t: float) -> np.ndarray:
-        cam, day = self.camera, self.day
-        H = self.geometry.plane_to_image(x, y, heading_deg, pitch_deg, height_m)
-        levels = self._band_levels(pitch_deg, height_m)
-        ground = self._ground_warp(H, levels).astype(np.float32)
+        """The frame of a camera at local metres (x, y) and altitude z (the terrain's heights), at time t."""
+        day = self.day
+        origin = np.array([x, y, z], np.float64)
+        R = attitude(yaw_deg, pitch_deg, roll_deg)
+        points, hit = self.ground(origin, R)
+        gx, gy = points[..., 0], points[..., 1]
+        img = self._texture(gx, gy, hit)
         if self.movers is not None:
-            self._draw_movers(ground, x, y, heading_deg, pitch_deg, height_m, t)
-
-        gx, gy, dist = self._coarse_ground(x, y, heading_deg, pitch_deg, height_m)
-        size = (cam.width, cam.height)
-        light = np.ones_like(dist, dtype=np.float32)
+            self._draw_movers(img, origin, R, t)
+        light = np.ones(gx.shape, np.float32)
         if self._clouds is not None:
             cell = 4.0
             x0, y0 = self.top_left
             col = ((gx - day.wind_mps[0] * t - x0) / cell).astype(np.float32)
             row = ((y0 - (gy - day.wind_mps[1] * t)) / cell).astype(np.float32)
-            col = np.where(np.isfinite(col), col, 0).astype(np.float32)
-            row = np.where(np.isfinite(row), row, 0).astype(np.float32)
             light = cv2.remap(self._clouds, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        fog = (1.0 - np.exp(-dist / day.visibility_m)).astype(np.float32)
-        light = cv2.resize(light, size, interpolation=cv2.INTER_LINEAR)[..., None]
-        fog = cv2.resize(fog, size, interpolation=cv2.INTER_LINEAR)[..., None]
-        img = ground * light * (1.0 - fog) + self.haze * fog
-
-        horizon = self.geometry.horizon_v(pitch_deg)
-        sky_rows = self._rows < horizon + 1.0
-        if sky_rows.any():
-            img[sky_rows] = self._sky[sky_rows][:, None, :]
+        d = points - origin.astype(np.float32)
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+        fog = -np.expm1(dist * np.float32(-1.0 / day.visibility_m))[..., None]
+        img = img * light[..., None] * (1.0 - fog) + self.haze * fog
+        if not hit.all():
+            up = self._fine_rays @ R[2].astype(np.float32)  # sine of each ray's elevation
+            sky_mix = np.clip(up * 4.0, 0.0, 1.0)[..., None].astype(np.float32)
+            sky = self.haze * (1 - sky_mix) + day.sky_top_rgb.astype(np.float32) * sky_mix
+            img[~hit] = sky[~hit]
+        img = cv2.resize(img, (self.lens.width, self.lens.height), interpolation=cv2.INTER_AREA)
         if day.blur_sigma_px > 0.3:
             img = cv2.GaussianBlur(img, (0, 0), day.blur_sigma_px)
         img += self._noise[int(self._rng.integers(0, len(self._noise)))]
         return np.clip(img, 0, 255).astype(np.uint8)
 
-    def _draw_movers(self, img: np.ndarray, x: float, y: float, heading_deg: float, pitch_deg: float,
-                     height_m: float, t: float, max_range_m: float = 160.0) -> None:
+    def _draw_movers(self, img: np.ndarray, origin: np.ndarray, R: np.ndarray, t: float,
+                     max_range_m: float = 160.0) -> None:
         mv = self.movers
         centre, direction = mv.positions(t)
-        h = math.radians(heading_deg)
-        rel = centre - np.array([x, y])
-        ahead = rel @ np.array([math.sin(h), math.cos(h)])
-        near = np.flatnonzero((ahead > 2.0) & (np.einsum("ij,ij->i", rel, rel) < max_range_m ** 2))
+        rel = centre - origin[:2]
+        forward = R[:2, 2] / max(float(np.linalg.norm(R[:2, 2])), 1e-9)
+        near = np.flatnonzero((rel @ forward > 2.0) & (np.einsum("ij,ij->i", rel, rel) < max_range_m ** 2))
         if len(near) == 0:
             return
         u = direction[near]  # (k, 2)
@@ -295,13 +301,17 @@ class AerialRenderer:
         lift = -np.array([math.sin(sun), math.cos(sun)]) * 0.7  # shadows point away from the sun
         k = len(near)
         hgt = mv.height[near][:, None, None]
+        base = self.terrain.height(centre[near, 0], centre[near, 1])[:, None, None]  # (k, 1, 1)
         shadow_xy = np.concatenate([corners, corners + lift * hgt], axis=1)  # (k, 8, 2)
         pts = np.concatenate([
-            np.concatenate([shadow_xy, np.zeros((k, 8, 1))], axis=2),
-            np.concatenate([corners, np.broadcast_to(hgt, (k, 4, 1))], axis=2)], axis=1)  # (k, 12, 3)
-        uv, depth = self.geometry.project(pts.reshape(-1, 3), x, y, heading_deg, pitch_deg, height_m)
-        uv, depth = (uv - 0.5).reshape(k, 12, 2), depth.reshape(k, 12)
-        limit = 4 * max(self.camera.width, self.camera.height)
+            np.concatenate([shadow_xy, np.broadcast_to(base, (k, 8, 1))], axis=2),
+            np.concatenate([corners, base + np.broadcast_to(hgt, (k, 4, 1))], axis=2)], axis=1)  # (k, 12, 3)
+        cam = (pts.reshape(-1, 3) - origin) @ R  # camera frame
+        depth = cam[:, 2]
+        u_px, v_px = self.fine.pixels(np.where(depth[:, None] > 0.1, cam, 1.0))
+        uv = (np.stack([u_px, v_px], axis=-1) - 0.5).reshape(k, 12, 2)
+        depth = depth.reshape(k, 12)
+        limit = 4 * max(self.fine.width, self.fine.height)
         ok = (depth > 0.5).all(axis=1) & (np.abs(uv) < limit).all(axis=(1, 2))
         uv = np.rint(np.where(np.isfinite(uv), uv, 0)).astype(np.int32)
         shadow = np.zeros(img.shape[:2], np.uint8)
@@ -310,4 +320,4 @@ class AerialRenderer:
         if shadow.any():
             img[shadow.astype(bool)] *= 0.55
         for i in np.flatnonzero(ok):
-            cv2.fillConvexPoly(img, uv[i, 8:], tuple(float(v) for v in mv.colour[near[i]]))
+            cv2.fillConvexPoly(img, cv2.convexHull(uv[i, 8:]), tuple(float(v) for v in mv.colour[near[i]]))

@@ -184,7 +184,7 @@ def write_gnss_logs(folder: Path, index: int, t0: float, end_rel_s: float, pose,
 def clear_world_dir(world_dir: str | Path, overwrite: bool) -> Path:
     """Make room for a world: an existing region/ or drives/ is an error, or removed with `overwrite`."""
     world_dir = Path(world_dir)
-    for sub in ("region", "drives"):
+    for sub in ("region", "drives", "truth"):
         if (world_dir / sub).exists():
             if not overwrite:
                 raise FileExistsError(f"{world_dir / sub} exists; pass --overwrite to replace it")

@@ -26,6 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="track fixes over the region's image (default: when the drives had a camera.json and it "
                         "localises the validation drive better than the fixes without it)")
     p.add_argument("--region", help="region folder for the tracker's ground map (default: the dataset's)")
+    p.add_argument("--dem", metavar="GEOTIFF",
+                   help="the ground's heights for the tracker: a DEM in any CRS, metres (default: the region "
+                        "folder's dem.tif when it has one; without one the ground is taken as flat)")
+    p.add_argument("--no-dem", action="store_true", help="take the ground as flat even when the region has a dem.tif")
     p.add_argument("--serving", metavar="JSON",
                    help="the served fix's settings to use instead of the run's: a best.json of strm tune (its "
                         "\"serving\" object) or such an object, {\"map\": {...}, \"tracker\": {...}}; each field it "
@@ -60,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
                                        latent_map=not args.no_latent_map, dataset=args.dataset,
                                        descriptor=args.map_descriptor,
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
-                                       region_dir=args.region, map_refine=args.map_refine, serving=serving)
+                                       region_dir=args.region, map_refine=args.map_refine, serving=serving,
+                                       dem=False if args.no_dem else args.dem)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
@@ -70,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
               if spec else ", no latent map")
     if manifest.tracker is not None:
         mapped += f", tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
+        if manifest.terrain is not None:
+            mapped += f" on terrain of {manifest.terrain.max_m - manifest.terrain.min_m:.1f} m relief ({manifest.terrain.source})"
     elif spec is not None and args.tracker is None:
         dropped = spec.calibration.get("tracker")
         mapped += (", no tracker (the drives had no camera.json)" if manifest.camera is None or not dropped else

@@ -27,6 +27,38 @@ def _pair(text: str) -> tuple[float, float]:
     return a, b
 
 
+def _floats(n: int):
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}") from None
+        if len(values) != n:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}")
+        return values
+    return parse
+
+
+def _speed(text: str) -> tuple[float, float]:
+    """'4' -> (4, 4); '4,20' -> (4, 20): each drive's cruise speed is drawn from the range."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected V or MIN,MAX in m/s, got {text!r}") from None
+    if len(values) == 1:
+        values *= 2
+    if len(values) != 2 or not 0 < values[0] <= values[1] <= 60:
+        raise argparse.ArgumentTypeError(f"expected V or MIN,MAX with 0 < MIN <= MAX <= 60 m/s, got {text!r}")
+    return values[0], values[1]
+
+
+# --real-flight's values, each of which its own flag overrides (strm.sim.ortho.Flight.real).
+_FLIGHT_FLAGS = {"relief_m": "terrain_relief_m", "dem": "dem", "altitude_error_m": "altitude_error_m",
+                 "altitude_wander_m": "altitude_wander_m", "lens": "lens", "mount_roll_deg": "mount_roll_deg",
+                 "mount_yaw_deg": "mount_yaw_deg", "gimbal_noise_deg": "gimbal_noise_deg",
+                 "speed_mps": "speed_mps", "another_map": "another_map", "map_shift_m": "map_shift_m"}
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="simulate a world: region GeoTIFF + raw drives (needs the [data] extra)",
                               description=__doc__)
@@ -48,11 +80,37 @@ def register(subparsers) -> None:
     o.add_argument("--pitch-deg", type=_pair, default=(35.0, 45.0), metavar="MIN,MAX",
                    help="each drive's camera pitch below the horizon is drawn from this range (default 35,45)")
     o.add_argument("--hfov-deg", type=float, default=90.0, help="horizontal field of view (default 90)")
-    o.add_argument("--speed-mps", type=float, default=4.0, help="cruise speed (default 4)")
+    o.add_argument("--speed-mps", type=_speed, default=None, metavar="V|MIN,MAX",
+                   help="cruise speed, or a range each drive draws its own from (default 4; --real-flight 4,20); "
+                        "slowed for turns")
     o.add_argument("--spacing-m", type=float, default=50.0, help="waypoint spacing of the route graph (default 50)")
     o.add_argument("--route", metavar="GEOJSON", help="fly along these LineStrings instead of a graph over the open area")
     o.add_argument("--no-traffic", action="store_true", help="no cars or people")
     o.add_argument("--credit", help="the image's attribution, kept as region/CREDIT.txt and printed by reports")
+    o.add_argument("--first-drive", type=int, default=0, metavar="N",
+                   help="number the drives from N: with the same seed and flags, drive N alone is re-rendered "
+                        "as the full world renders it")
+    r = p.add_argument_group("what a real flight adds (each off by default; --real-flight switches all on)")
+    r.add_argument("--real-flight", action="store_true",
+                   help="all of the below at typical values: 8 m of relief, camera.json's height off by up to 3 m, "
+                        "mild barrel distortion, mount roll 3 and yaw 15 degrees, 1 degree gimbal noise, 4-20 m/s, "
+                        "and the map as another year's survey")
+    r.add_argument("--dem", metavar="GEOTIFF", default=None,
+                   help="the ground's heights (any CRS, metres); written as region/dem.tif as a survey gives it")
+    r.add_argument("--relief-m", type=float, default=None, help="procedural rolling relief, lowest to highest, metres")
+    r.add_argument("--altitude-error-m", type=float, default=None,
+                   help="the camera's true altitude is off camera.json's height by up to this (a barometric error)")
+    r.add_argument("--altitude-wander-m", type=float, default=None, help="slow wander of the altitude (std, metres)")
+    r.add_argument("--lens", type=_floats(5), default=None, metavar="K1,K2,P1,P2,K3",
+                   help="OpenCV distortion coefficients of the lens (written to camera.json)")
+    r.add_argument("--mount-roll-deg", type=float, default=None, help="each drive's mount roll, within +- this")
+    r.add_argument("--mount-yaw-deg", type=float, default=None,
+                   help="each drive's camera heading off the direction of travel, within +- this")
+    r.add_argument("--gimbal-noise-deg", type=float, default=None, help="attitude noise on yaw, pitch and roll (std)")
+    r.add_argument("--another-map", action=argparse.BooleanOptionalAction, default=None,
+                   help="region/base.tif as another year's survey: season, shadows, parked cars, another CRS and "
+                        "resolution, a shifted georeference")
+    r.add_argument("--map-shift-m", type=float, default=None, help="that survey's georeferencing error, metres")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=run)
 
@@ -83,15 +141,22 @@ def _simulate_procedural(args: argparse.Namespace) -> dict:
 
 
 def _simulate_ortho(args: argparse.Namespace) -> dict:
-    from strm.sim.ortho import OrthoSimConfig, simulate_ortho
+    import dataclasses
+
+    from strm.sim.ortho import Flight, OrthoSimConfig, simulate_ortho
 
     if args.pitch_deg[0] > args.pitch_deg[1]:
         raise ValueError(f"--pitch-deg MIN,MAX needs MIN <= MAX, got {args.pitch_deg}")
     defaults = OrthoSimConfig(ortho=args.ortho)
+    flight = Flight.real() if args.real_flight else Flight()
+    overrides = {field: getattr(args, flag) for flag, field in _FLIGHT_FLAGS.items() if getattr(args, flag) is not None}
+    flight = dataclasses.replace(flight, **overrides)
+    speed = flight.speed_mps or (defaults.speed_mps, defaults.speed_mps)
     cfg = OrthoSimConfig(
         ortho=args.ortho, drives=args.drives, seed=args.seed, duration_s=args.duration_s or defaults.duration_s,
         fps=args.fps or defaults.fps, size=args.size or defaults.size,
         centre=args.centre, extent_m=args.extent_m, altitude_m=args.altitude_m, pitch_deg=args.pitch_deg,
-        hfov_deg=args.hfov_deg, speed_mps=args.speed_mps, spacing_m=args.spacing_m, route_geojson=args.route,
-        traffic=not args.no_traffic, credit=args.credit, progress=not args.quiet)
+        hfov_deg=args.hfov_deg, speed_mps=speed[0], spacing_m=args.spacing_m, route_geojson=args.route,
+        traffic=not args.no_traffic, credit=args.credit, progress=not args.quiet, flight=flight,
+        first_drive=args.first_drive)
     return simulate_ortho(args.world_dir, cfg, overwrite=args.overwrite)

@@ -78,6 +78,8 @@ class Fix:
     lon: float
     horizontal_accuracy_m: float
     normalized: tuple[float, float] = (float("nan"), float("nan"))
+    # The model's tracker has not found itself yet (or lost the track): a best guess, whose radius covers it.
+    lost: bool = False
 
 
 @dataclass(frozen=True)
@@ -131,7 +133,8 @@ class FrameResult:
     def from_pb(cls, r) -> "FrameResult":
         fix = None
         if r.status.code == 0 and r.HasField("fix"):
-            fix = Fix(r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m, (r.fix.normalized.lat, r.fix.normalized.lon))
+            fix = Fix(r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m, (r.fix.normalized.lat, r.fix.normalized.lon),
+                      r.fix.lost)
         gmp = None
         if r.HasField("gmp") and r.gmp.data:
             gmp = GmpImage(bytes(r.gmp.data), "jpeg" if r.gmp.format == 2 else "png", r.gmp.width, r.gmp.height,
@@ -153,7 +156,7 @@ class FrameResult:
             f = d["fix"]
             norm = f.get("normalized") or {}
             fix = Fix(f["lat"], f["lon"], f["horizontal_accuracy_m"],
-                      (norm.get("lat", float("nan")), norm.get("lon", float("nan"))))
+                      (norm.get("lat", float("nan")), norm.get("lon", float("nan"))), bool(f.get("lost", False)))
         gmp = None
         if d.get("gmp"):
             g = d["gmp"]
