@@ -55,13 +55,16 @@ def measure_ortho(ortho: str, duration_s: float = 120.0, fps: float = 5.0, size:
     """One drive over the orthophoto, end to end; and the renderer alone (no video, no logs)."""
     import numpy as np
 
-    from strm.sim.ortho import OrthoSimConfig, drive_camera, simulate_ortho
     from strm.sim.aerial import AerialDay, AerialMovers, AerialRenderer
+    from strm.sim.ortho import Flight, OrthoSimConfig, simulate_ortho
     from strm.sim.ortho_region import load_ortho
+    from strm.sim.raycast import Lens
     from strm.sim.routes import grid_graph
+    from strm.sim.terrain import procedural_terrain
 
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = OrthoSimConfig(ortho=ortho, drives=1, duration_s=duration_s, fps=fps, size=(size, size), progress=False)
+        cfg = OrthoSimConfig(ortho=ortho, drives=1, duration_s=duration_s, fps=fps, size=(size, size), progress=False,
+                             flight=Flight.real())
         start = time.perf_counter()
         meta = simulate_ortho(Path(tmp) / "world", cfg)
         seconds = time.perf_counter() - start
@@ -69,12 +72,14 @@ def measure_ortho(ortho: str, duration_s: float = 120.0, fps: float = 5.0, size:
     mask, cell = region.open_mask()
     rng = np.random.default_rng(0)
     graph = grid_graph(mask, cell, region.top_left_m, region.extent_m, cfg.spacing_m, rng)
-    renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, drive_camera(cfg, rng), AerialDay.random(rng),
-                              AerialMovers.random(graph, region.extent_m, rng), rng)
+    terrain = procedural_terrain(region, 8.0, rng)
+    lens = Lens.from_fov(size, size, cfg.hfov_deg, k1=-0.12, k2=0.03)
+    renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, lens, AerialDay.random(rng),
+                              AerialMovers.random(graph, region.extent_m, rng), rng, terrain)
     x, y = graph.nodes[len(graph.nodes) // 2]
     t = time.perf_counter()
     for i in range(300):
-        renderer.render(float(x), float(y + 0.8 * i), 30.0, 40.0, 25.0, 0.2 * i)
+        renderer.render(float(x), float(y + 0.8 * i), 25.0 + float(terrain.height(x, y)), 30.0, 40.0, 2.0, 0.2 * i)
     render_fps = 300 / (time.perf_counter() - t)
     frames = meta["drives"][0]["frames"]
     return {"ortho": Path(ortho).name, "duration_s": duration_s, "fps": fps, "size": size, "frames": frames,

@@ -33,7 +33,7 @@ def measure(bundle: str, drive_dir: str, frames: int = 300, every_s: float = 1.0
     rgb = [f for _, f in iter_frames(drive.video, idx)]
     times = drive.frame_times[idx]
     out = {"bundle": bundle, "frames": len(idx), "particles": rt.tracker.settings.particles,
-           "compared_points": int(len(rt.tracker.u))}
+           "compared_points": int(len(rt.tracker.rays))}
     for label, tracker in (("with_tracker", "bundle"), ("without_tracker", None)):
         loc = StreamLocalizer(rt, tracker=tracker)
         ms = []

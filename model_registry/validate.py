@@ -655,10 +655,11 @@ def check_latent_map(bundle: Path, manifest: BundleManifest) -> list[str]:
 
 
 def check_tracker(bundle: Path, manifest: BundleManifest) -> list[str]:
-    """A ground map must load as the one plain image it should be, and a tracker must be able to
-    look through the bundle's camera at it."""
+    """A ground map (and the terrain) must load as the one plain array each should be, and a tracker
+    must be able to look through the bundle's camera at it."""
     from strm.errors import BundleError
     from strm.runtime.ground_map import GroundMap
+    from strm.runtime.terrain import GroundHeights
     from strm.runtime.tracker import Tracker
 
     spec = manifest.ground_map
@@ -668,9 +669,17 @@ def check_tracker(bundle: Path, manifest: BundleManifest) -> list[str]:
         ground_map = GroundMap.load(bundle / spec.file, spec)
     except BundleError as exc:
         return [f"{spec.file}: {str(exc).removeprefix(str(bundle / spec.file) + ': ')}"]
+    terrain = None
+    if manifest.terrain is not None and (bundle / manifest.terrain.file).is_file():
+        path = bundle / manifest.terrain.file
+        try:
+            terrain = GroundHeights.load(path, manifest.terrain)
+        except BundleError as exc:
+            return [f"{manifest.terrain.file}: {str(exc).removeprefix(str(path) + ': ')}"]
     if manifest.tracker is not None:
         try:
-            Tracker(manifest.tracker, manifest.camera.scaled_to(manifest.fpp.width, manifest.fpp.height), ground_map, None)
+            Tracker(manifest.tracker, manifest.camera.scaled_to(manifest.fpp.width, manifest.fpp.height), ground_map,
+                    None, terrain)
         except ValueError as exc:
             return [f"tracker: {exc}"]
     return []

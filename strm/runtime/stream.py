@@ -284,9 +284,9 @@ class StreamLocalizer:
         self.tracker = runtime.tracker if isinstance(tracker, str) else tracker
         self.tracker_state = self.tracker.new_state(seed) if self.tracker is not None else None
 
-    def push_frame(self, t: float, frame_rgb: np.ndarray) -> Fix:
+    def push_frame(self, t: float, frame_rgb: np.ndarray, prior: Prior | None = None) -> Fix:
         pixels = self.runtime.preprocess([frame_rgb])
-        return self.push(t, self.runtime.encode(pixels)[0], pixels[0])
+        return self.push(t, self.runtime.encode(pixels)[0], pixels[0], prior=prior)
 
     def push_mu(self, t: float, mu: np.ndarray) -> Fix:
         return self.push(t, mu)
