@@ -1,6 +1,7 @@
 """The tracker: a particle filter registering frames against the region's own image, on a
-world rendered from a real orthophoto (a crop of Autzen). The STRM here is untrained, so
-whatever localises comes from the latent map's proposals and the ground map."""
+world rendered from a real orthophoto (a crop of Autzen) by the simulator's own camera, with what
+a real flight adds (tracker_fixtures). The STRM here is untrained, so whatever localises comes
+from the global search, the latent map's proposals and the ground map."""
 
 from __future__ import annotations
 
@@ -19,9 +20,18 @@ from strm.tracker_builder import fit_radius_scale
 
 
 def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
+    """Another day, seen by a camera other than the one the bundle assumes: its mount rolled and turned
+    off the direction of travel, its altitude off camera.json's height, over relief, against a map
+    that is another year's survey shifted a metre."""
+    import json
+
     world, _, bundle = tracked
     rt = Runtime(bundle)
-    assert rt.tracker is not None and rt.latent_map.heading is not None
+    assert rt.tracker is not None and rt.latent_map.heading is not None and rt.terrain is not None
+    truth = json.loads((world / "world.json").read_text())["drives"][2]["truth"]
+    low, high = truth["height_above_ground_m"]
+    assert abs(truth["mount_yaw_deg"]) > 5 and high - low > 3.0  # camera.json says 25 m and looking ahead
+    assert rt.tracker.camera.roll_deg == 0.0 and rt.tracker.camera.yaw_offset_deg == 0.0
     result = stream_drive(rt, world / "drives" / "drive_002", n_samples=0)
     served = result.error_m[result.scored]
     untracked = result.untracked.error_m[result.scored]
@@ -29,6 +39,45 @@ def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
     assert np.median(served) < 2.0 and np.percentile(served, 75) < 4.0
     # The proposals alone (latent map, untrained head) are far worse than the registration.
     assert np.median(untracked) > 2 * np.median(served)
+
+
+def test_a_cold_start_is_lost_until_found_and_its_radius_holds_the_truth(tracked):
+    """From a cold start the fixes say they are lost until the filter has followed a few frames, and
+    while lost their radius covers the truth; once found, the fixes are where the drive is."""
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    result = stream_drive(rt, world / "drives" / "drive_001", n_samples=0)
+    lost, ok = result.lost, result.scored
+    assert lost[0] and not lost.all()
+    first_found = int(np.flatnonzero(~lost)[0])
+    assert first_found <= 10  # found within ten frames, ten seconds at one a second
+    assert np.all(result.error_m[ok & lost] <= result.reported_m[ok & lost])
+    assert np.median(result.error_m[ok & ~lost]) < 2.0
+
+
+def test_a_fast_flight_is_tracked(tmp_path):
+    """20-25 m/s (a car on a highway, a drone in transit), frames a second apart: each moves more than
+    the view's depth between frames, and the filter follows by the capture times, not a speed prior."""
+    from strm.data.dataset import open_dataset
+    from strm.testing import make_tiny_bundle
+    from strm.tracker_builder import add_tracker
+    from strm_cli.main import main as cli
+    from tracker_fixtures import simulate_crop_world
+
+    world = simulate_crop_world(tmp_path / "w", 1, 5, 90, 200, 50, "--speed-mps", "20,25", "--fps", "1",
+                                "--no-traffic")
+    data = tmp_path / "ds.h5"
+    assert cli(["dataset", "build", str(world / "region"), str(world / "drives" / "drive_000"), "--out", str(data),
+                "--fpp-size", "64", "--gmp-size", "32", "--quiet"]) == 0
+    with open_dataset(data) as ds:
+        box = tuple(ds.info.norm_bbox)
+    bundle = make_tiny_bundle(tmp_path / "b", name="fast", norm_bbox=box, region_bbox=box, fpp_size=(64, 64))
+    add_tracker(bundle, data)
+    result = stream_drive(Runtime(bundle), world / "drives" / "drive_000", n_samples=0)
+    ok = result.scored
+    steps = np.diff(result.t)
+    assert np.median(steps) == pytest.approx(1.0, abs=0.1)
+    assert ok.sum() > 40 and np.median(result.error_m[ok]) < 2.0 and np.percentile(result.error_m[ok], 80) < 4.0
 
 
 def test_a_stored_tracker_resumes_exactly(tracked):

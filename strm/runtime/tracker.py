@@ -52,9 +52,10 @@ X, Y, HEADING, PITCH, ROLL, ALT, VF, VR = range(8)
 DIMS = 8
 TERRAIN_ITERATIONS = 3  # a ray meets the terrain by this many fixed-point steps from the ground below the camera
 RECENT = 16  # searched poses kept for the next frame's velocities
-POLISHED = 4  # searched poses and best particles climbed to their peak each frame
+POLISHED = 8  # searched poses and best particles climbed to their peak each frame
 FRESH_PENALTY = 4.0  # log weight a fresh particle starts below the best one while the filter is tracking
 FRESH_PENALTY_LOST = 1.0  # ... and while it is lost
+DRIFT_MPS = 3.0  # how fast a lost track's true position drifts from its prediction (speed changes, turns)
 LOSE_AFTER = 2  # frames in a row that do not follow or fit before a found fix counts as lost
 MIN_SHARE = 0.7  # a fix whose densest cluster holds less of the weight than this is ambiguous: lost
 
@@ -434,11 +435,17 @@ class Tracker:
                 if lost:  # it may have turned anywhere since: every heading, on a wider grid about the last fix
                     centres.append((Pose(ex, ey, eh), np.arange(0.0, 360.0, 30.0), 2.0))
                 centres.append((ahead, np.arange(-60.0, 60.1, 15.0), 1.0))
+                # A corner taken between two frames turns the camera by up to a right angle or more, and slows
+                # it: every heading, on a wider grid, halfway to where it would be had it gone straight on.
+                halfway = Pose(ex + vx * dt / 2, ey + vy * dt / 2, eh)
+                centres.append((halfway, np.arange(0.0, 360.0, 30.0), 1.5))
             if s.injected and centres:
                 fresh = self._search_around(values, centres, att, keep=s.injected * (2 if lost else 1))
                 # The best few, and the filter's own best particles, climbed to their peaks in all six pose dimensions.
                 top = P[np.argsort(-logw)[:POLISHED]]
                 fresh = np.concatenate([self.polish(values, np.concatenate([fresh[:POLISHED], top])), fresh])
+                if _DEBUG:
+                    self._dbg_fresh = fresh.copy()
                 # Each fresh pose twice: moving as the filter's particles do, and as it moved from the last
                 # frame's searched pose it most plausibly came from (when there is one).
                 moved = self._velocities_from(fresh, state.recent, dt)
@@ -448,17 +455,21 @@ class Tracker:
                 donors = rng.choice(len(P), len(fresh), p=w)
                 weakest = np.argsort(logw)[:len(fresh)]
                 fresh, donors = fresh[:len(weakest)], donors[:len(weakest)]
+                # The pose as searched (at the filter's attitude, or climbed to its own); the velocity a donor's.
                 P[weakest, :ALT + 1] = fresh[:, :ALT + 1]
-                P[weakest, PITCH] = P[donors, PITCH]
-                P[weakest, ROLL] = P[donors, ROLL]
-                P[weakest, ALT] = self.terrain.at(fresh[:, X], fresh[:, Y]) + (P[donors, ALT] - self.terrain.at(P[donors, X], P[donors, Y]))
                 P[weakest, VF:VR + 1] = P[donors, VF:VR + 1]
                 second = np.arange(len(weakest)) >= len(weakest) - int(has.sum())
                 if second.any():
                     P[weakest[second], VF:VR + 1] = moved[has][:int(second.sum())]
                 # Fresh particles start below the filter's belief: they must fit better than the particles they
                 # join to take the fix over (while lost the belief is worth little, and they compete almost equally).
-                logw[weakest] = float(np.max(logw)) - (FRESH_PENALTY_LOST if lost else FRESH_PENALTY)
+                logw[weakest] = float(np.max(logw)) - self._fresh_penalty(state, t, lost)
+                if state.found_t is not None:
+                    # A place far from where the track was going must fit better the further it is, unless the
+                    # track was found long ago: the camera can only have gone so far since.
+                    reach = 2.0 * s.consistency_m + DRIFT_MPS * max(t - state.found_t, 0.0)
+                    d = np.hypot(P[weakest, X] - expected[0], P[weakest, Y] - expected[1])
+                    logw[weakest] -= 0.5 * (d / reach) ** 2
                 state.recent = fresh[:RECENT, :HEADING + 1].astype(np.float32)
             if prior_xy is not None:
                 d = np.hypot(P[:, X] - prior_xy[0], P[:, Y] - prior_xy[1])
@@ -468,6 +479,14 @@ class Tracker:
         logw = logw + s.likelihood_gain * score
         w = _normalised(logw)
         fix_xy, heading, spread, share = self._estimate(P, w)
+        # The fix is the correlation peak nearest the particles' estimate (their mean sits where the
+        # motion noise spread them, a fraction of a metre off the peak); a peak further than the cluster
+        # is not the cluster's, and the mean stands.
+        centre = P[int(np.argmax(w))].copy()
+        centre[X:Y + 1], centre[HEADING] = fix_xy, heading
+        peak = self.polish(values, centre[None])[0]
+        if float(np.hypot(*(peak[:2] - fix_xy))) < 2.0:
+            fix_xy = peak[:2].copy()
         state.score = float(w @ score)
         # The fix follows its motion when it lands where the predicted particles said it would.
         follows = not restart and state.estimate is not None and float(np.hypot(*(fix_xy - expected))) <= \
@@ -506,6 +525,17 @@ class Tracker:
             radius = max(radius, reach, min(floor, self.map_radius_m))
         lat, lon = self.ground_map.local.to_latlon(fix_xy)
         return TrackedFix(lat, lon, float(radius), heading, state.score, state.lost)
+
+    @staticmethod
+    def _fresh_penalty(state: TrackerState, t: float, lost: bool) -> float:
+        """How far below the filter's belief fresh particles start: well below while it tracks; while
+        it is lost, less the longer ago it was last found (a track lost a moment ago, on ground the frame
+        cannot tell apart, is still the best guess; one lost long ago is worth little)."""
+        if not lost:
+            return FRESH_PENALTY
+        if state.found_t is None:
+            return FRESH_PENALTY_LOST
+        return FRESH_PENALTY_LOST + (FRESH_PENALTY - FRESH_PENALTY_LOST) * math.exp(-max(t - state.found_t, 0.0) / 15.0)
 
     def _velocities_from(self, fresh: np.ndarray, recent: np.ndarray | None, dt: float) -> np.ndarray:
         """(k, 2) velocity (forward, right) in each fresh pose's heading frame, from the last frame's

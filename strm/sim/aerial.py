@@ -104,7 +104,11 @@ class AerialMovers:
 
     @staticmethod
     def random(graph: RouteGraph, extent_m: float, rng: np.random.Generator, cars: int = 60, parked: int = 80,
-               people: int = 120) -> "AerialMovers":
+               people: int = 120, per_extent_m: float = 500.0) -> "AerialMovers":
+        """`cars`, `parked` and `people` per square of side `per_extent_m`: as many over the driven square
+        as its area holds at that density (at least one of each)."""
+        area = (extent_m / per_extent_m) ** 2
+        cars, parked, people = (max(1, int(round(n * area))) for n in (cars, parked, people))
         edges = np.asarray(graph.edges)
         a, b = graph.nodes[edges[:, 0]], graph.nodes[edges[:, 1]]
 

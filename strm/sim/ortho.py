@@ -42,6 +42,7 @@ from strm.sim.writers import VIDEO_NAME, VideoWriter, write_frames_csv
 
 FIRST_DAY_UNIX_S = 1714975200.0  # as the procedural simulator: drive k is recorded on day k
 WALK_SPEED_MPS = 25.0
+TURN_SMOOTHING_M = 12.0
 
 
 @dataclass(frozen=True)
@@ -163,20 +164,27 @@ def _ou(rng: np.random.Generator, n: int, dt: float, sigma: float, tau_s: float)
 
 
 def travelled(path, t_rel: np.ndarray, cruise_mps: float, rng: np.random.Generator, lateral_accel_mps2: float = 3.0,
-              dt: float = 0.05) -> np.ndarray:
-    """Arc length at times t_rel: the cruise speed, varying slowly by about 15 %, and slowed
-    for the turns (lateral acceleration at most `lateral_accel_mps2`)."""
+              accel_mps2: float = 2.5, dt: float = 0.05) -> np.ndarray:
+    """Arc length at times t_rel: the cruise speed, varying slowly by about 15 %, slowed for the
+    turns (lateral acceleration at most `lateral_accel_mps2`), braking ahead of them and speeding up
+    after them at no more than `accel_mps2`, from standstill at t = 0."""
     heading = np.unwrap(np.radians(path.heading))
     curvature = np.abs(np.gradient(heading, path.step_m))
-    k = max(1, int(4.0 / path.step_m))
+    k = max(1, int(1.0 / path.step_m))
     curvature = np.convolve(curvature, np.ones(2 * k + 1) / (2 * k + 1), mode="same")
     limit = np.sqrt(lateral_accel_mps2 / np.maximum(curvature, 1e-6))
+    # Brake in time: the speed at each point is at most what braking at accel_mps2 reaches the next limit from.
+    reach = 2.0 * accel_mps2 * path.step_m
+    for i in range(len(limit) - 2, -1, -1):
+        limit[i] = min(limit[i], math.sqrt(limit[i + 1] ** 2 + reach))
     steps = int(math.ceil(float(np.max(t_rel)) / dt)) + 2
     variation = 1.0 + _ou(rng, steps, dt, 0.15, 30.0)
     s = np.zeros(steps)
+    v = 0.0
     for i in range(1, steps):
         at = min(int(s[i - 1] / path.step_m), len(limit) - 1)
-        v = min(cruise_mps * max(variation[i], 0.3), limit[at])
+        target = min(cruise_mps * max(variation[i], 0.3), limit[at])
+        v = min(target, v + accel_mps2 * dt) if target > v else max(target, v - 2.0 * accel_mps2 * dt)
         s[i] = s[i - 1] + v * dt
     return np.interp(t_rel, np.arange(steps) * dt, s)
 
@@ -204,7 +212,9 @@ def simulate_ortho_drive(region: OrthoRegion, graph, index: int, folder: Path, c
     waypoints = random_walk(graph, max(WALK_SPEED_MPS, cfg.speed_mps, cruise) * cfg.duration_s * 1.3 + 100.0, rng)
     n_path = int(np.sum(np.hypot(*np.diff(waypoints, axis=0).T)) / step) + 2
     lateral = rng.normal(0.0, cfg.lateral_sigma_m) + _ou(rng, n_path, step / cfg.speed_mps, 0.8, 20.0)
-    path = smooth_path(waypoints, turn_radius_m=6.0, lateral_m=lateral, step_m=step)
+    # Corners rounded over 12 m: the tightest turn comes out about 6 m in radius, which the speed limit
+    # for the turn then takes at a yaw rate a car or a drone on a mission flies (tens of degrees a second).
+    path = smooth_path(waypoints, turn_radius_m=TURN_SMOOTHING_M, lateral_m=lateral, step_m=step)
     timing_rng = np.random.default_rng([cfg.seed, index, 11])
 
     motion_rng = np.random.default_rng([cfg.seed, index, 13])
