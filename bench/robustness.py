@@ -32,7 +32,7 @@ FACTORS = {
     "none": [],
     "terrain": ["--relief-m", "8"],
     "altitude": ["--altitude-error-m", "3", "--altitude-wander-m", "1"],
-    "lens": ["--lens", "-0.12,0.03,0.0005,-0.0005,0"],
+    "lens": ["--lens=-0.12,0.03,0.0005,-0.0005,0"],  # "=": the value starts with a minus sign
     "mount": ["--mount-roll-deg", "3", "--mount-yaw-deg", "15"],
     "gimbal": ["--gimbal-noise-deg", "1"],
     "speed": ["--speed-mps", "4,20"],

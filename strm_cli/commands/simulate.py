@@ -102,7 +102,8 @@ def register(subparsers) -> None:
                    help="the camera's true altitude is off camera.json's height by up to this (a barometric error)")
     r.add_argument("--altitude-wander-m", type=float, default=None, help="slow wander of the altitude (std, metres)")
     r.add_argument("--lens", type=_floats(5), default=None, metavar="K1,K2,P1,P2,K3",
-                   help="OpenCV distortion coefficients of the lens (written to camera.json)")
+                   help="OpenCV distortion coefficients of the lens (written to camera.json); a value that starts "
+                        "with a minus sign needs '=': --lens=-0.12,0.03,0,0,0")
     r.add_argument("--mount-roll-deg", type=float, default=None, help="each drive's mount roll, within +- this")
     r.add_argument("--mount-yaw-deg", type=float, default=None,
                    help="each drive's camera heading off the direction of travel, within +- this")
