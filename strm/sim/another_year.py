@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["MapChange", "another_year"]
+__all__ = ["MapChange", "another_year", "write_survey"]
 
 
 @dataclass(frozen=True)
@@ -132,3 +132,27 @@ def jpeg_round_trip(rgb: np.ndarray, quality: int) -> np.ndarray:
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def write_survey(path, rgb: np.ndarray, transform, crs, res_m: float, change: MapChange, rng: np.random.Generator,
+                 utm_wkt: str):
+    """The image `rgb` (georeferenced by the rasterio `transform` in `crs`, `res_m` ground metres a
+    pixel) written to `path` as another year's survey: changed (another_year), resampled into
+    `utm_wkt` at the survey's resolution (cubic), JPEG-compressed, and georeferenced `change.shift_m` off."""
+    import rasterio
+    import rasterio.warp
+    from affine import Affine
+
+    from strm.sim.writers import write_geotiff
+
+    changed = another_year(rgb, res_m, change, rng)
+    dst_transform, dw, dh = rasterio.warp.calculate_default_transform(
+        crs, utm_wkt, rgb.shape[1], rgb.shape[0], *rasterio.transform.array_bounds(rgb.shape[0], rgb.shape[1], transform),
+        resolution=change.res_m)
+    out = np.zeros((3, dh, dw), np.uint8)
+    rasterio.warp.reproject(np.moveaxis(changed, -1, 0), out, src_transform=transform, src_crs=crs,
+                            dst_transform=dst_transform, dst_crs=utm_wkt, resampling=rasterio.warp.Resampling.cubic)
+    out = jpeg_round_trip(np.ascontiguousarray(np.moveaxis(out, 0, -1)), change.jpeg_quality)
+    # The survey's georeferencing error: the image is where the map says it is, give or take a metre.
+    write_geotiff(path, out, Affine.translation(*change.shift_m) @ dst_transform, rasterio.crs.CRS.from_wkt(utm_wkt))
+    return path

@@ -32,7 +32,7 @@ from strm.data.drive import CAMERA_FILE
 from strm.manifest import CameraModel
 from strm.sim import sensors
 from strm.sim.aerial import AerialDay, AerialMovers, AerialRenderer
-from strm.sim.another_year import MapChange, another_year, jpeg_round_trip
+from strm.sim.another_year import MapChange, write_survey
 from strm.sim.ortho_region import OrthoRegion, load_ortho
 from strm.sim.raycast import Lens, Terrain
 from strm.sim.routes import geojson_graph, grid_graph, random_walk, smooth_path
@@ -122,24 +122,12 @@ def write_region(region: OrthoRegion, margin_m: float, region_dir: Path, change:
     if change is None:
         write_geotiff(path, rgb, transform, crs)
         return path
-    import rasterio.warp
     from pyproj import CRS
 
-    rgb = another_year(rgb, region.res_m, change, rng if rng is not None else np.random.default_rng(0))
     lat, lon = region.to_latlon(region.extent_m / 2, region.extent_m / 2)
     utm = CRS.from_epsg((32600 if float(lat) >= 0 else 32700) + int((float(lon) + 180) // 6) + 1).to_wkt()
-    bands = np.moveaxis(rgb, -1, 0)
-    dst_transform, dw, dh = rasterio.warp.calculate_default_transform(
-        crs, utm, rgb.shape[1], rgb.shape[0], *rasterio.transform.array_bounds(rgb.shape[0], rgb.shape[1], transform),
-        resolution=change.res_m)
-    out = np.zeros((3, dh, dw), np.uint8)
-    rasterio.warp.reproject(bands, out, src_transform=transform, src_crs=crs, dst_transform=dst_transform,
-                            dst_crs=utm, resampling=rasterio.warp.Resampling.cubic)
-    out = jpeg_round_trip(np.ascontiguousarray(np.moveaxis(out, 0, -1)), change.jpeg_quality)
-    # The survey's georeferencing error: the image is where the map says it is, give or take a metre.
-    shifted = Affine.translation(*change.shift_m) @ dst_transform
-    write_geotiff(path, out, shifted, rasterio.crs.CRS.from_wkt(utm))
-    return path
+    return write_survey(path, rgb, transform, crs, region.res_m, change,
+                        rng if rng is not None else np.random.default_rng(0), utm)
 
 
 def drive_camera(cfg: OrthoSimConfig, rng: np.random.Generator) -> CameraModel:

@@ -24,6 +24,9 @@ class Preset:
     vehicles: int
     parked: int = 0  # cars parked along the kerbs, placed anew every day
     lateral_sigma_m: float = 0.0  # day-to-day offset of the driven line from the lane's centre
+    # What real streets have and a real map shows (strm.sim.world.street_detail): lane and kerb lines,
+    # crosswalks, stop lines, manholes, street furniture, shop fronts and signs, facades of their own.
+    street_detail: bool = False
 
 
 PRESETS: dict[str, Preset] = {
@@ -36,7 +39,7 @@ PRESETS: dict[str, Preset] = {
     "downtown": Preset("downtown", extent_m=920.0, margin_m=48.0, block_m=80.0, street_w_m=14.0,
                        speed_mps=3.6, m_per_px=0.5, camera_h_m=1.5, building_h_m=(10.0, 45.0),
                        view_range_m=160.0, duration_s=1800.0, fps=2.0, rtk_hz=5.0, pedestrians=300,
-                       vehicles=150, parked=200, lateral_sigma_m=1.0),
+                       vehicles=150, parked=200, lateral_sigma_m=1.0, street_detail=True),
     # A few blocks; five-minute drives (long enough for 24 x 10 s windows). Tests shorten them.
     "tiny": Preset("tiny", extent_m=60.0, margin_m=48.0, block_m=20.0, street_w_m=5.0,
                    speed_mps=1.5, m_per_px=0.5, camera_h_m=1.4, building_h_m=(5.0, 16.0),

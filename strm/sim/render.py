@@ -162,6 +162,26 @@ class Camera:
         return CameraModel(width=self.w, height=self.h, hfov_deg=self.fov_deg, cy_frac=HORIZON_FRAC,
                            height_m=self.cam_z, pitch_deg=0.0)
 
+    def _facade_detail(self, colour: np.ndarray, built: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                       z: np.ndarray, along: np.ndarray) -> np.ndarray:
+        """Each building's own facade: its window grid (floor height, window width and pitch), and on
+        the ground floor its shop front (display windows in the shop's colour) under its sign."""
+        wd = self.world
+        style = wd.style[rows, cols].astype(np.float32) / 10.0  # (W, H, 3) metres
+        floor, win, pitch = np.maximum(style[..., 0], 2.0), style[..., 1], np.maximum(style[..., 2], 0.5)
+        shop = wd.shop[rows, cols].astype(np.float32)
+        sign = wd.sign[rows, cols].astype(np.float32)
+        has_shop = built & (shop.sum(axis=-1) > 0)
+        upper = built & ~(has_shop & (z < 4.0))
+        window = upper & ((z % floor) > 0.35 * floor) & ((z % floor) < 0.8 * floor) & ((along % pitch) < win)
+        out = np.where(window[..., None], colour * 0.45 + np.array([40, 55, 75], np.float32), colour)
+        front = has_shop & (z < 3.2)
+        display = front & (z > 0.4) & (z < 2.6) & ((along % 4.0) < 3.2)
+        out = np.where(front[..., None], shop, out)
+        out = np.where(display[..., None], shop * 0.35 + np.array([30, 35, 45], np.float32), out)
+        board = has_shop & (z >= 3.2) & (z < 4.0)
+        return np.where(board[..., None], sign, out)
+
     def render(self, x: float, y: float, heading_deg: float, look: Appearance,
                movers: Movers | None, t: float, rng: np.random.Generator) -> np.ndarray:
         wd = self.world
@@ -224,8 +244,12 @@ class Camera:
         s_prev = np.maximum(s_idx - 1, 0)
         x_face = col[cols, s_idx] != col[cols, s_prev]
         along = np.where(x_face, yh, xh)
-        window = built & ((z_pix % 3.2) > 1.1) & ((z_pix % 3.2) < 2.4) & ((along % 3.0) < 1.8) & (k_pix == BUILDING)
-        colour = np.where(window[..., None], colour * 0.45 + np.array([40, 55, 75], np.float32), colour)
+        if wd.style is None:
+            window = built & ((z_pix % 3.2) > 1.1) & ((z_pix % 3.2) < 2.4) & ((along % 3.0) < 1.8) & (k_pix == BUILDING)
+            colour = np.where(window[..., None], colour * 0.45 + np.array([40, 55, 75], np.float32), colour)
+        else:
+            colour = self._facade_detail(colour, built & (k_pix == BUILDING), row[cols, s_idx], col[cols, s_idx],
+                                         z_pix, along)
         sun = math.radians(look.sun_azimuth_deg)
         face_light = np.where(x_face, 0.78 + 0.22 * abs(math.sin(sun)), 0.78 + 0.22 * abs(math.cos(sun)))
         colour = np.where(wall[..., None], colour * face_light[..., None], colour)

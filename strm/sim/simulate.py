@@ -44,6 +44,7 @@ class SimConfig:
     centre_lat: float = 48.2
     centre_lon: float = 16.37
     progress: bool = True
+    another_map: bool = False  # region/base.tif as another year's survey, not the rendered ground (strm.sim.another_year)
 
 
 @dataclass(frozen=True)
@@ -80,14 +81,24 @@ class GeoRef:
         return (np.asarray(grid_heading_deg) + self.grid_north_azimuth_deg) % 360.0
 
 
-def write_region(world: World, geo: GeoRef, region_dir: Path) -> Path:
+def write_region(world: World, geo: GeoRef, region_dir: Path, change=None, rng: np.random.Generator | None = None,
+                 name: str = "base.tif") -> Path:
+    """The world seen from above as a GeoTIFF in its UTM zone: as rendered, or as another year's survey
+    (`change`, a strm.sim.another_year.MapChange)."""
+    from rasterio.crs import CRS
     from rasterio.transform import from_origin
 
     region_dir.mkdir(parents=True, exist_ok=True)
-    path = region_dir / "base.tif"
+    path = region_dir / name
     transform = from_origin(geo.easting0, geo.northing0 + world.size_m, world.res, world.res)
-    write_geotiff(path, world.top, transform, f"EPSG:{geo.epsg}")
-    return path
+    if change is None:
+        write_geotiff(path, world.top, transform, f"EPSG:{geo.epsg}")
+        return path
+    from strm.sim.another_year import write_survey
+
+    utm = CRS.from_epsg(geo.epsg).to_wkt()
+    return write_survey(path, world.top, transform, CRS.from_epsg(geo.epsg), world.res, change,
+                        rng if rng is not None else np.random.default_rng(0), utm)
 
 
 def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: SimConfig,
@@ -201,11 +212,18 @@ def simulate(world_dir: str | Path, cfg: SimConfig = SimConfig(), overwrite: boo
     start = time.perf_counter()
     world = generate_world(preset, cfg.seed)
     geo = GeoRef.around(cfg.centre_lat, cfg.centre_lon, world.size_m)
-    base = write_region(world, geo, world_dir / "region")
+    change = None
+    if cfg.another_map:
+        from strm.sim.another_year import MapChange
+
+        change = MapChange.random(np.random.default_rng([cfg.seed, 31]))
+        write_region(world, geo, world_dir / "truth", name="source.tif")
+    base = write_region(world, geo, world_dir / "region", change, np.random.default_rng([cfg.seed, 37]))
     drives = [simulate_drive(world, geo, i, world_dir / "drives" / f"drive_{i:03d}", cfg, preset)
               for i in range(cfg.drives)]
     meta = {"preset": asdict(preset), "config": {**asdict(cfg), "size": list(cfg.size)},
             "base_image": str(base.relative_to(world_dir)), "crs": f"EPSG:{geo.epsg}",
+            "map": None if change is None else asdict(change),
             "world_size_m": world.size_m, "drives": drives,
             "seconds": round(time.perf_counter() - start, 2)}
     (world_dir / "world.json").write_text(json.dumps(meta, indent=2))

@@ -14,7 +14,7 @@ import numpy as np
 
 from strm.sim.presets import Preset
 
-GROUND, BUILDING, TREE, LANDMARK, WATER = 0, 1, 2, 3, 4
+GROUND, BUILDING, TREE, LANDMARK, WATER, FURNITURE = 0, 1, 2, 3, 4, 5
 
 ROAD = np.array([78, 80, 84])
 SIDEWALK = np.array([168, 164, 156])
@@ -22,6 +22,9 @@ GRASS = np.array([86, 128, 62])
 PLAZA = np.array([196, 176, 140])
 POOL = np.array([60, 110, 170])
 MARKING = np.array([235, 235, 225])
+KERB = np.array([198, 196, 190])
+MANHOLE = np.array([52, 50, 48])
+POLE = np.array([70, 74, 78])
 
 
 @dataclass
@@ -35,6 +38,11 @@ class World:
     kind: np.ndarray  # uint8 (n, n): GROUND, BUILDING, TREE, LANDMARK, WATER
     streets: np.ndarray  # street centre-line coordinates (same for x and y), metres
     nodes: np.ndarray  # coordinates of the street lines that bound the driven area
+    # Per cell of a building (street_detail worlds): its facade's window grid (floor height, window width
+    # and window pitch, decimetres) and its shop front's colour, the sign above it; None elsewhere.
+    style: np.ndarray | None = None  # uint8 (n, n, 3)
+    shop: np.ndarray | None = None  # uint8 (n, n, 3); 0 where a building has no shop front
+    sign: np.ndarray | None = None  # uint8 (n, n, 3)
 
     @property
     def n(self) -> int:
@@ -85,9 +93,13 @@ def generate_world(preset: Preset, seed: int) -> World:
     top[sidewalk] = SIDEWALK
     top[road] = ROAD
     # Dashed centre lines (not inside intersections) give the ground some structure.
-    dash_x = (dx < 0.15) & (dy > half) & ((yy % 4.0) < 2.0)
-    dash_y = (dy < 0.15) & (dx > half) & ((xx % 4.0) < 2.0)
+    line_w = max(0.15, res / 2) if preset.street_detail else 0.15
+    dash_x = (dx < line_w) & (dy > half) & ((yy % 4.0) < 2.0)
+    dash_y = (dy < line_w) & (dx > half) & ((xx % 4.0) < 2.0)
     top[(dash_x | dash_y) & road] = MARKING
+    detail = StreetDetail.empty(n) if preset.street_detail else None
+    if detail is not None:
+        street_markings(rng, preset, res, xx, yy, dx, dy, half, walk, top, height, kind, facade)
 
     # Blocks: each is one of: buildings, park with trees, plaza with a pool.
     edges = np.concatenate([[-preset.block_m], streets, [size + preset.block_m]])
@@ -103,7 +115,8 @@ def generate_world(preset: Preset, seed: int) -> World:
             bxx, byy = xx[sub], yy[sub]
             bheight, bkind, btop, bfacade = height[sub], kind[sub], top[sub], facade[sub]
             if u < 0.62:
-                _buildings(rng, preset, x0, x1, y0, y1, bxx, byy, bheight, bkind, btop, bfacade)
+                _buildings(rng, preset, x0, x1, y0, y1, bxx, byy, bheight, bkind, btop, bfacade,
+                           None if detail is None else detail.window(sub))
             elif u < 0.85:
                 for _ in range(int(rng.integers(3, 9))):
                     trees.append((rng.uniform(x0 + 2, x1 - 2), rng.uniform(y0 + 2, y1 - 2),
@@ -135,7 +148,75 @@ def generate_world(preset: Preset, seed: int) -> World:
     top += rng.normal(0, 5, top.shape)
     top = np.clip(top, 0, 255).astype(np.uint8)
     facade = np.clip(facade, 0, 255).astype(np.uint8)
-    return World(preset, size, res, height, top, facade, kind, streets, nodes)
+    if detail is None:
+        return World(preset, size, res, height, top, facade, kind, streets, nodes)
+    return World(preset, size, res, height, top, facade, kind, streets, nodes, detail.style, detail.shop, detail.sign)
+
+
+@dataclass
+class StreetDetail:
+    """The facade rasters of a street_detail world, filled block by block."""
+
+    style: np.ndarray
+    shop: np.ndarray
+    sign: np.ndarray
+
+    @staticmethod
+    def empty(n: int) -> "StreetDetail":
+        return StreetDetail(np.zeros((n, n, 3), np.uint8), np.zeros((n, n, 3), np.uint8), np.zeros((n, n, 3), np.uint8))
+
+    def window(self, sub: tuple[slice, slice]) -> "StreetDetail":
+        return StreetDetail(self.style[sub], self.shop[sub], self.sign[sub])
+
+
+def street_markings(rng, preset, res, xx, yy, dx, dy, half, walk, top, height, kind, facade) -> None:
+    """What a real street has on and beside its surface, as a map shows it from above: solid lane
+    edges, kerbs, zebra crosswalks and stop lines at every arm of an intersection, manholes, and street
+    furniture (lamp posts, bins, benches) on the sidewalks."""
+    near = np.minimum(dx, dy)
+    road = near < half
+    cell = max(res, 0.3)
+    # Kerb: the sidewalk's edge; lane edge lines a lane-width in from it.
+    kerb = (near >= half) & (near < half + cell)
+    top[kerb] = KERB
+    edge_x = (np.abs(dx - (half - 0.8)) < cell / 2) & (dy > half + walk)
+    edge_y = (np.abs(dy - (half - 0.8)) < cell / 2) & (dx > half + walk)
+    top[(edge_x | edge_y) & road] = MARKING
+    # Crosswalks: stripes along the street's direction, across its width, just outside the intersection;
+    # a stop line behind them on the approaching lane.
+    band = (half + walk + 0.5, half + walk + 3.5)
+    cross_x = road & (dx < half) & (dy >= band[0]) & (dy < band[1]) & ((xx % 1.2) < 0.6)  # a north-south street
+    cross_y = road & (dy < half) & (dx >= band[0]) & (dx < band[1]) & ((yy % 1.2) < 0.6)
+    top[cross_x | cross_y] = MARKING
+    stop_x = road & (dx < half) & (np.abs(dy - (band[1] + 1.0)) < cell / 2)
+    stop_y = road & (dy < half) & (np.abs(dx - (band[1] + 1.0)) < cell / 2)
+    top[stop_x | stop_y] = MARKING
+    # Manholes and drain covers: dark discs, about one every 25 m of road, placed at random.
+    n = top.shape[0]
+    candidates = np.flatnonzero(road.ravel() & ~(cross_x | cross_y).ravel())
+    count = int(road.sum() * res * res / (25.0 * preset.street_w_m))
+    for idx in rng.choice(candidates, size=min(count, len(candidates)), replace=False):
+        r, c = divmod(int(idx), n)
+        radius = int(round(rng.uniform(0.4, 0.7) / res))
+        r0, r1, c0, c1 = max(r - radius, 0), min(r + radius + 1, n), max(c - radius, 0), min(c + radius + 1, n)
+        rr, cc = np.ogrid[r0:r1, c0:c1]
+        disc = (rr - r) ** 2 + (cc - c) ** 2 <= radius * radius
+        top[r0:r1, c0:c1][disc] = MANHOLE * rng.uniform(0.8, 1.2)
+    # Street furniture on the sidewalks: lamp posts every 20-30 m, now and then a bin or a bench.
+    side = (near >= half + cell) & (near < half + walk) & ~(dx < half + walk) | (near >= half + cell) & (
+        near < half + walk) & ~(dy < half + walk)
+    spots = np.flatnonzero(side.ravel())
+    count = int(len(spots) * res / 12.0)
+    for idx in rng.choice(spots, size=min(count, len(spots)), replace=False):
+        r, c = divmod(int(idx), n)
+        if kind[r, c] != GROUND:
+            continue
+        lamp = rng.random() < 0.55
+        kind[r, c] = FURNITURE
+        height[r, c] = rng.uniform(4.5, 7.0) if lamp else rng.uniform(0.8, 1.2)
+        facade[r, c] = POLE if lamp else _colour(rng, (0.3, 0.8), (0.3, 0.7))
+        top[r, c] = POLE * 0.8 if lamp else facade[r, c]
+
 
 
 def _window(x0: float, x1: float, y0: float, y1: float, res: float, size: float, n: int) -> tuple[slice, slice]:
@@ -145,8 +226,9 @@ def _window(x0: float, x1: float, y0: float, y1: float, res: float, size: float,
     return slice(r0, r1), slice(c0, c1)
 
 
-def _buildings(rng, preset, x0, x1, y0, y1, xx, yy, height, kind, top, facade) -> None:
-    """Split a block into 1-4 buildings, each with its own height, facade and roof colour."""
+def _buildings(rng, preset, x0, x1, y0, y1, xx, yy, height, kind, top, facade, detail=None) -> None:
+    """Split a block into 1-4 buildings, each with its own height, facade and roof colour (and, with
+    `detail`, its own window grid and material, a shop front and a sign)."""
     split_x = (x1 - x0) > 14 and rng.random() < 0.7
     split_y = (y1 - y0) > 14 and rng.random() < 0.7
     xs = [x0, rng.uniform(x0 + 0.4 * (x1 - x0), x0 + 0.6 * (x1 - x0)), x1] if split_x else [x0, x1]
@@ -161,6 +243,20 @@ def _buildings(rng, preset, x0, x1, y0, y1, xx, yy, height, kind, top, facade) -
             height[m] = h
             kind[m] = BUILDING
             facade[m] = _colour(rng, (0.25, 0.7), (0.45, 0.9))
+            if detail is not None:
+                material = rng.choice(["brick", "render", "glass", "concrete"], p=[0.3, 0.35, 0.15, 0.2])
+                base = {"brick": _colour(rng, (0.45, 0.75), (0.45, 0.7), hue=rng.uniform(0.0, 0.06)),
+                        "render": _colour(rng, (0.1, 0.5), (0.6, 0.95)),
+                        "glass": _colour(rng, (0.2, 0.5), (0.3, 0.55), hue=rng.uniform(0.5, 0.65)),
+                        "concrete": _colour(rng, (0.0, 0.1), (0.45, 0.75))}[material]
+                facade[m] = base
+                floor = {"glass": rng.uniform(3.4, 4.2)}.get(material, rng.uniform(2.8, 3.6))
+                win = {"glass": rng.uniform(1.6, 2.4), "brick": rng.uniform(0.8, 1.3)}.get(material, rng.uniform(1.0, 1.8))
+                pitch = win + (rng.uniform(0.2, 0.5) if material == "glass" else rng.uniform(0.8, 2.2))
+                detail.style[m] = (int(round(floor * 10)), int(round(win * 10)), int(round(pitch * 10)))
+                if rng.random() < 0.6:  # a shop front on the ground floor, and its sign
+                    detail.shop[m] = np.clip(_colour(rng, (0.4, 0.95), (0.35, 0.95)), 1, 255)
+                    detail.sign[m] = np.clip(_colour(rng, (0.7, 1.0), (0.7, 1.0)), 1, 255)
             roof = _colour(rng, (0.05, 0.35), (0.35, 0.7), hue=rng.choice([0.05, 0.08, 0.6, 0.0]))
             top[m] = roof
             # A roof outline and a rooftop box: visible structure in the satellite view.

@@ -137,7 +137,8 @@ def _simulate_procedural(args: argparse.Namespace) -> dict:
     from strm.sim.simulate import SimConfig, simulate
 
     cfg = SimConfig(preset=args.preset, drives=args.drives, seed=args.seed, duration_s=args.duration_s,
-                    fps=args.fps, size=args.size or (128, 128), progress=not args.quiet)
+                    fps=args.fps, size=args.size or (128, 128), progress=not args.quiet,
+                    another_map=bool(args.another_map or args.real_flight))
     return simulate(args.world_dir, cfg, overwrite=args.overwrite)
 
 
