@@ -29,7 +29,8 @@ import numpy as np
 from model_registry import _faults
 from model_registry.index import bbox_problems
 from strm.errors import ValidationFailed
-from strm.manifest import GRAPH_FILES, MANIFEST_NAME, STEP_GRAPH_FILES, BundleManifest, cache_input_names
+from strm.manifest import (GRAPH_FILES, MANIFEST_NAME, PLACE_GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest,
+                           bundle_graphs, cache_input_names)
 
 _COPY_CHUNK = 1 << 20
 
@@ -134,7 +135,7 @@ def member_size_limit(base: str, limits: UploadLimits) -> tuple[int, str]:
     """The most bytes the file `base` may unpack to, and what it is called in the refusal."""
     if base == MANIFEST_NAME:
         return limits.max_manifest_bytes, "max_manifest_bytes"
-    if base in GRAPH_FILES.values() or base in STEP_GRAPH_FILES.values():
+    if base in GRAPH_FILES.values() or base in STEP_GRAPH_FILES.values() or base in PLACE_GRAPH_FILES.values():
         return min(limits.max_graph_bytes, limits.max_file_bytes), "max_graph_bytes"
     return limits.max_file_bytes, "max_file_bytes"
 
@@ -421,6 +422,9 @@ def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
         specs["step"] = GraphSpec((TensorSpec("mu", (DYN, d)), TensorSpec("offset", (DYN,)), *entries),
                                   (TensorSpec("coords", (DYN, 2)), TensorSpec("coord_logvar", (DYN, 2)),
                                    TensorSpec("latent", (DYN, d)), *token_cache))
+    if m.place is not None:
+        specs["place"] = GraphSpec((TensorSpec("fpp", (DYN, m.fpp.channels, m.fpp.height, m.fpp.width)),),
+                                   (TensorSpec("descriptor", (DYN, m.place.dim)),))
     return specs
 
 
@@ -731,7 +735,7 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     reasons += check_files(bundle, listed)
     specs = expected_graphs(view) if view is not None else {}
     graph_ok = {}
-    graphs = {**GRAPH_FILES, **(STEP_GRAPH_FILES if view is not None and view.head_mode == "slots" else {})}
+    graphs = bundle_graphs(view) if view is not None else dict(GRAPH_FILES)
     for key, fname in graphs.items():
         path = bundle / fname
         if not path.is_file():
@@ -742,7 +746,7 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
         reasons += problems
         graph_ok[key] = not problems
     if test_inference and view is not None:
-        for key, fname in GRAPH_FILES.items():
+        for key, fname in {**GRAPH_FILES, **(PLACE_GRAPH_FILES if view.place is not None else {})}.items():
             if graph_ok.get(key):  # onnxruntime only sees graphs that passed the checker
                 reasons += check_inference(bundle / fname, specs[key], view.seq_len, view.fpp.scale)
         if view.head_mode == "slots" and all(graph_ok.get(k) for k in ("head", *STEP_GRAPH_FILES)) and not reasons:

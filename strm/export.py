@@ -224,11 +224,35 @@ def export_bundle(
     return out_dir
 
 
+def attach_place(bundle_dir: str | Path, run_dir: str | Path):
+    """Put a `strm place train` run's descriptor into the bundle as place.onnx, listed in the manifest."""
+    import json
+
+    from strm.manifest import PlaceSpec, read_manifest
+    from strm.place import PLACE_FILE, export_place
+
+    bundle_dir, run_dir = Path(bundle_dir), Path(run_dir)
+    if not (run_dir / "place.json").is_file():
+        raise FileNotFoundError(f"{run_dir}: not a place run (no place.json; `strm place train` writes one)")
+    summary = json.loads((run_dir / "place.json").read_text())
+    path = export_place(run_dir, bundle_dir / PLACE_FILE)
+    m = read_manifest(bundle_dir)
+    if tuple(summary["config"]["fpp_size"]) != (m.fpp.height, m.fpp.width):
+        raise ValueError(f"{run_dir}: the place descriptor takes {tuple(summary['config']['fpp_size'])} frames, the "
+                         f"bundle's encoder {(m.fpp.height, m.fpp.width)}")
+    spec = PlaceSpec(dim=int(summary["config"]["out_channels"]) * int(summary["config"]["out_rows"]),
+                     training={k: summary[k] for k in ("dataset", "train_drives", "val_drives", "val_recall_at_1",
+                                                       "epochs", "parameters")})
+    write_manifest(bundle_dir, m.model_copy(update={"place": spec, "files": {**m.files, PLACE_FILE: sha256_file(path)}}))
+    return spec
+
+
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "region", version: int = 1,
                       latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
                       tracker: bool | None = None, region_dir: str | Path | None = None,
                       map_refine: bool | None = None, calibrate: bool = True,
-                      serving: dict | None = None, dem: str | Path | bool | None = None) -> tuple[Path, STRM]:
+                      serving: dict | None = None, dem: str | Path | bool | None = None,
+                      place: str | Path | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -243,7 +267,8 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     "tracker": {...}}, as best.json of `strm tune` carries it): the served fix's settings do not touch
     the weights, so a search of them applies to a model trained before. The tracker meets rays with the
     ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
-    False: flat ground). Without `calibrate` nothing is
+    False: flat ground). With `place` (a `strm place train` run directory) the bundle carries its place
+    descriptor (place.onnx), which the latent map may be looked up by. Without `calibrate` nothing is
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
     settings. Returns (bundle_dir, model)."""
@@ -270,6 +295,8 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
         bundle = export_bundle(model, staging / "bundle", name=name, version=version,
                                region_bbox=tuple(region) if region else None,
                                accuracy_scale=float(extra.get("accuracy_scale", 1.0)))
+        if place is not None:
+            attach_place(bundle, place)
         if with_map:
             from strm.data.dataset import DriveDataset
             from strm.map_builder import add_latent_map, calibration_drives

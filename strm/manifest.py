@@ -19,6 +19,8 @@ MANIFEST_NAME = "manifest.json"
 GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decoder.onnx"}
 # head_mode "slots": the head split for streaming (slots -> cache once per interval; newest + cache per frame)
 STEP_GRAPH_FILES = {"prefix": "prefix.onnx", "step": "step.onnx"}
+# A bundle with a place descriptor (manifest.place): frames -> descriptors trained for place recognition
+PLACE_GRAPH_FILES = {"place": "place.onnx"}
 SCHEMA_VERSION = 1
 _SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
@@ -93,9 +95,10 @@ class MapSettings(BaseModel):
 
     refine: bool = Field(default=True, description="False: the map does not refine the head's fixes (it refined the "
                                                   "validation drive worse than the head alone) and only seeds the tracker")
-    descriptor: Literal["mu", "thumbnail"] = Field(
-        default="mu", description="what a mapped frame is looked up by: the encoder's mu, or a grey thumbnail of the "
-                                  "frame below its top quarter (strm.runtime.thumbnail)")
+    descriptor: Literal["mu", "thumbnail", "place"] = Field(
+        default="mu", description="what a mapped frame is looked up by: the encoder's mu, a grey thumbnail of the "
+                                  "frame below its top quarter (strm.runtime.thumbnail), or the bundle's place "
+                                  "descriptor (place.onnx, trained for place recognition: strm.place)")
     k: int = Field(default=4, ge=1, le=64, description="matches averaged into the refined fix")
     temperature: float = Field(default=0.02, gt=0, description="softmax temperature over the matches' cosine similarity")
     gate_factor: float = Field(default=3.0, gt=0, description="search radius = gate_factor x the head's reported radius")
@@ -200,6 +203,17 @@ class GroundMapSpec(BaseModel):
     lcn_sigma_m: float = Field(default=1.5, gt=0, description="neighbourhood of the local contrast normalisation")
 
 
+class PlaceSpec(BaseModel):
+    """The bundle's place descriptor: place.onnx, fpp (N, 3, H, W) in [0, 1] -> descriptor (N, dim),
+    unit length, trained for place recognition (strm.place)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    file: Literal["place.onnx"] = "place.onnx"
+    dim: int = Field(gt=0, le=4096)
+    training: dict = Field(default_factory=dict, description="what it was trained on and its validation recall")
+
+
 class TerrainSpec(BaseModel):
     """The ground's heights under the ground map (a DEM given to `strm export --dem`, in any CRS,
     resampled onto the ground map's local metres); the tracker meets each ray with them."""
@@ -239,6 +253,10 @@ class TrackerSettings(BaseModel):
     injected: int = Field(default=20, ge=0, description="particles replaced each frame by the best searched proposals")
     proposals: int = Field(default=2, ge=0, description="latent-map matches searched around per frame")
     proposals_lost: int = Field(default=8, ge=0, description="... while lost, with a wider heading search")
+    appearance_gain: float = Field(default=0.0, ge=0, description="log-likelihood per unit of the frame's "
+                                   "descriptor similarity to the mapped frames near a particle (sequence matching over "
+                                   "the latent map, strm.runtime.tracker.AppearanceGrid); 0: the ground alone")
+    appearance_radius_m: float = Field(default=6.0, gt=0, description="... near: within this distance")
     global_search: bool = Field(default=True, description="while lost, search the whole ground map for the frame "
                                                           "(coarse-to-fine correlation over positions and headings)")
     search_headings: int = Field(default=36, ge=4, le=360, description="headings the global search tries")
@@ -351,6 +369,8 @@ class BundleManifest(BaseModel):
         default=None, description="present when fixes are tracked over the ground map (needs camera and ground_map)")
     terrain: TerrainSpec | None = Field(
         default=None, description="the ground's heights for the tracker; absent: flat ground at height 0")
+    place: PlaceSpec | None = Field(
+        default=None, description="a place descriptor (place.onnx) the latent map may look frames up by")
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")
@@ -391,11 +411,21 @@ class BundleManifest(BaseModel):
             raise ValueError("a tracker needs the bundle's camera and ground_map")
         if self.terrain is not None and self.ground_map is None:
             raise ValueError("terrain needs the ground_map whose frame it is on")
+        if self.place is not None and self.place.file not in self.files:
+            raise ValueError(f"place.file {self.place.file!r} must be listed in files")
+        if self.latent_map is not None and self.latent_map.descriptor == "place" and self.place is None:
+            raise ValueError("a latent map looked up by the place descriptor needs the bundle's place graph")
         return self
 
     @property
     def ref(self) -> str:
         return f"{self.name}@{self.version}"
+
+
+def bundle_graphs(m: "BundleManifest") -> dict[str, str]:
+    """The ONNX graphs a bundle with this manifest carries: key -> file name."""
+    return {**GRAPH_FILES, **(STEP_GRAPH_FILES if m.head_mode == "slots" else {}),
+            **(PLACE_GRAPH_FILES if m.place is not None else {})}
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

@@ -141,7 +141,7 @@ def calibration_drives(data: DriveDataset, extra: dict) -> list[str]:
     return [d for d in extra.get("test_drives", []) if d in data.drives]
 
 
-DESCRIPTORS = ("mu", "thumbnail")
+DESCRIPTORS = ("mu", "thumbnail", "place")
 
 
 def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: Sequence[str] = (),
@@ -150,8 +150,9 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
     """Write `latent_map.npz` into the bundle and describe it in the manifest.
 
     The map holds every frame of the dataset outside `exclude_drives` (the test drives), looked
-    up by `descriptor` ("mu", "thumbnail", or "auto": whichever refines the calibration drives
-    better by the AUC, mu without one), with its RTK position and heading. It refines the head's fixes when
+    up by `descriptor` ("mu", "thumbnail", "place" (the bundle's place.onnx), or "auto": whichever
+    refines the calibration drives better by the AUC, of those the bundle has; mu without a calibration
+    drive), with its RTK position and heading. It refines the head's fixes when
     `refine`, or with None when that beats the head on the calibration drives (otherwise it only
     seeds a tracker). `fixed` MapSettings fields (k, temperature, the gates) are kept as given and never
     fitted. With no calibration drive the defaults are kept, and the radius is not fitted."""
@@ -173,7 +174,10 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
         held_out = {name: data.indices_of_drive(name) for name in calibration
                     if not np.any(data.drive[mapped] == data.drives.index(name))}
         held_mu = {name: encode_frames(runtime, data, idx) for name, idx in held_out.items()}
-        kinds = DESCRIPTORS if descriptor == "auto" and calibration else (("mu",) if descriptor == "auto" else (descriptor,))
+        available = tuple(k for k in DESCRIPTORS if k != "place" or runtime.manifest.place is not None)
+        if descriptor == "place" and runtime.manifest.place is None:
+            raise ValueError("the place descriptor needs a place graph in the bundle (strm export --place RUN_DIR)")
+        kinds = available if descriptor == "auto" and calibration else (("mu",) if descriptor == "auto" else (descriptor,))
         fitted = {}
         for kind in kinds:
             keys = frame_descriptors(runtime, data, mapped, kind, mu)

@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "strm_cli.commands.dataset",
     "strm_cli.commands.train",
     "strm_cli.commands.tune",
+    "strm_cli.commands.place",
     "strm_cli.commands.evaluate",
     "strm_cli.commands.serve",
     "strm_cli.commands.models",

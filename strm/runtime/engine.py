@@ -11,7 +11,7 @@ import numpy as np
 import onnxruntime as ort
 
 from strm.errors import BundleError, InvalidFrame
-from strm.manifest import GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest, cache_input_names, read_manifest, sha256_file
+from strm.manifest import BundleManifest, bundle_graphs, cache_input_names, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
 from strm.runtime.ground_map import GroundMap
 from strm.runtime.terrain import GroundHeights
@@ -52,6 +52,10 @@ def session_options(intra_op_threads: int = 0) -> ort.SessionOptions:
 
 def descriptor_dim(manifest: BundleManifest, kind: str) -> int:
     """The width of the latent map's descriptors of `kind` for this bundle."""
+    if kind == "place":
+        if manifest.place is None:
+            raise BundleError(f"{manifest.ref} has no place descriptor")
+        return manifest.place.dim
     return manifest.latent_dim if kind == "mu" else thumbnail_dim(manifest.fpp.height, manifest.fpp.width)
 
 
@@ -71,7 +75,7 @@ class Runtime:
         opts = session_options(intra_op_threads)
         providers = ["CPUExecutionProvider"]
         try:
-            graphs = {**GRAPH_FILES, **(STEP_GRAPH_FILES if self.manifest.head_mode == "slots" else {})}
+            graphs = bundle_graphs(self.manifest)
             self._sessions = {
                 key: ort.InferenceSession(str(self.bundle_dir / fname), sess_options=opts, providers=providers)
                 for key, fname in graphs.items()
@@ -163,7 +167,17 @@ class Runtime:
         None when a thumbnail is wanted and the pixels are not at hand."""
         if kind == "mu":
             return mu
-        return None if pixels is None else thumbnails(pixels, GROUND_SKIP_TOP)
+        if pixels is None:
+            return None
+        if kind == "place":
+            return self.place(pixels)
+        return thumbnails(pixels, GROUND_SKIP_TOP)
+
+    def place(self, fpp: np.ndarray) -> np.ndarray:
+        """(N, 3, h, w) encoder input -> (N, dim) place descriptors (place.onnx)."""
+        if "place" not in self._sessions:
+            raise BundleError(f"{self.ref} has no place descriptor")
+        return self._sessions["place"].run(None, {"fpp": np.ascontiguousarray(fpp, dtype=np.float32)})[0]
 
     @property
     def slots(self) -> bool:

@@ -198,6 +198,8 @@ class Tracker:
         spec = ground_map.spec
         self.map_radius_m = 0.5 * math.hypot(spec.width, spec.height) * spec.res_m  # covers the map from its centre
         self._global = GlobalSearch(self, s.search_res_m, s.search_headings) if s.global_search else None
+        self._appearance = (AppearanceGrid(self._map_xy, latent_map.heading, s.appearance_radius_m)
+                            if latent_map is not None and s.appearance_gain > 0 else None)
 
     def new_state(self, seed: int = 0) -> TrackerState:
         return TrackerState(seed=int(seed))
@@ -477,6 +479,8 @@ class Tracker:
 
         score = self.scores(values, P)
         logw = logw + s.likelihood_gain * score
+        if self._appearance is not None and sims is not None:
+            logw = logw + s.appearance_gain * self._appearance.likelihood(sims, P)
         w = _normalised(logw)
         fix_xy, heading, spread, share = self._estimate(P, w)
         # The fix is the correlation peak nearest the particles' estimate (their mean sits where the
@@ -648,6 +652,45 @@ class Tracker:
         out[:, ALT] += rng.normal(0, 0.1, n)
         out[:, VF:VR + 1] += rng.normal(0, 0.2, (n, 2))
         return out, np.zeros(n)
+
+
+class AppearanceGrid:
+    """Sequence matching over the latent map, as the particle filter's second measurement: a particle
+    weighs how much the frame looks like the mapped frames recorded near it (within radius_m, and
+    within 45 degrees of its heading when the map has headings). Over frames the weights multiply, so
+    a place whose frames keep looking like the stream's, in the order the motion allows, wins.
+
+    Mapped frames go into cells of radius_m and heading bins of 45 degrees; per frame, each cell keeps
+    the highest similarity in it and its neighbours (cv2.dilate), and a particle reads its cell's."""
+
+    BINS = 8
+
+    def __init__(self, xy: np.ndarray, heading: np.ndarray | None, radius_m: float):
+        self.cell = float(radius_m)
+        self.x0, self.y0 = float(xy[:, 0].min()) - 2 * self.cell, float(xy[:, 1].min()) - 2 * self.cell
+        self.cols = int((xy[:, 0].max() - self.x0) / self.cell) + 3
+        self.rows = int((xy[:, 1].max() - self.y0) / self.cell) + 3
+        self.c = ((xy[:, 0] - self.x0) / self.cell).astype(np.int64)
+        self.r = ((xy[:, 1] - self.y0) / self.cell).astype(np.int64)
+        self.headed = heading is not None
+        self.b = ((np.asarray(heading) % 360.0) / (360.0 / self.BINS)).astype(np.int64) % self.BINS if self.headed \
+            else np.zeros(len(xy), np.int64)
+
+    def likelihood(self, sims: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """(N,) per particle: the best similarity of the frame to a mapped frame near it, and
+        the frame's median similarity where no mapped frame is near (no evidence either way)."""
+        floor = float(np.median(sims))
+        bins = self.BINS if self.headed else 1
+        grid = np.full((bins, self.rows, self.cols), floor, np.float32)
+        np.maximum.at(grid, (self.b if self.headed else np.zeros_like(self.b), self.r, self.c), sims.astype(np.float32))
+        kernel = np.ones((3, 3), np.uint8)
+        spread = np.stack([cv2.dilate(g, kernel) for g in grid])
+        if self.headed:  # a particle's heading bin and the two beside it
+            spread = np.maximum(spread, np.maximum(np.roll(spread, 1, axis=0), np.roll(spread, -1, axis=0)))
+        c = np.clip(((P[:, X] - self.x0) / self.cell).astype(np.int64), 0, self.cols - 1)
+        r = np.clip(((P[:, Y] - self.y0) / self.cell).astype(np.int64), 0, self.rows - 1)
+        b = ((P[:, HEADING] % 360.0) / (360.0 / self.BINS)).astype(np.int64) % self.BINS if self.headed else 0
+        return spread[b, r, c].astype(np.float64)
 
 
 class GlobalSearch:

@@ -16,9 +16,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", help="frames for the latent map (default: the dataset the run trained on)")
     p.add_argument("--no-latent-map", action="store_true",
                    help="serve the head's fixes alone: no latent map of the training frames (and no tracker)")
-    p.add_argument("--map-descriptor", choices=["auto", "mu", "thumbnail"], default="auto",
-                   help="what the latent map looks frames up by: the encoder's mu, a grey thumbnail, or (default) "
-                        "whichever refines the validation drive better")
+    p.add_argument("--map-descriptor", choices=["auto", "mu", "thumbnail", "place"], default="auto",
+                   help="what the latent map looks frames up by: the encoder's mu, a grey thumbnail, the place "
+                        "descriptor of --place, or (default) whichever refines the validation drive better")
+    p.add_argument("--place", metavar="RUN_DIR",
+                   help="carry this `strm place train` run's place descriptor (place.onnx), for the latent map")
     p.add_argument("--map-refine", action=argparse.BooleanOptionalAction, default=None,
                    help="refine the head's fixes by the latent map (default: when that beats the head on the "
                         "validation drive; otherwise the map only seeds the tracker)")
@@ -65,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                                        descriptor=args.map_descriptor,
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
                                        region_dir=args.region, map_refine=args.map_refine, serving=serving,
-                                       dem=False if args.no_dem else args.dem)
+                                       dem=False if args.no_dem else args.dem, place=args.place)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
