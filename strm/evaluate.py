@@ -95,20 +95,25 @@ class Lookup(NamedTuple):
 
     index: LatentMap
     k: int
-    by: str  # "mu", or a key of THUMBNAIL_BASELINES
+    by: str  # "mu", "place", or a key of THUMBNAIL_BASELINES
 
 
 def retrieval_maps(runtime: Runtime, dataset_path: str | Path, exclude_drives: Sequence[str],
                    max_frames: int = 20_000) -> dict[str, LatentMap]:
     """The retrieval baselines' databases over the training frames outside `exclude_drives`:
-    "retrieval" by encoder mu, and one per THUMBNAIL_BASELINES entry by grey thumbnail; each
-    `nearest` answers the most similar frame's RTK position."""
+    "retrieval" by encoder mu, "retrieval_place" by the bundle's place descriptor when it has one,
+    and one per THUMBNAIL_BASELINES entry by grey thumbnail; each `nearest` answers the most similar
+    frame's RTK position."""
     from strm.data.dataset import DriveDataset
     from strm.map_builder import encode_frames, frames_outside
 
     with DriveDataset(dataset_path) as data:
         idx = frames_outside(data, exclude_drives, max_frames)
         out = {"retrieval": LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])}
+        if runtime.manifest.place is not None:
+            from strm.map_builder import frame_descriptors
+
+            out["retrieval_place"] = LatentMap(frame_descriptors(runtime, data, idx, "place"), data.lat[idx], data.lon[idx])
         for key, skip in THUMBNAIL_BASELINES.items():
             thumbs = np.concatenate([thumbnails(runtime.preprocess(data.fpp(idx[i:i + 256])), skip)
                                      for i in range(0, len(idx), 256)])
@@ -183,6 +188,8 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
             # So that what the head's prior adds is measured apart from what the averaging adds.
             params = runtime.latent_map.params
             lookups["retrieval_k"] = Lookup(databases["retrieval"].with_params(params), params.k, "mu")
+    if "retrieval_place" in databases:
+        lookups["retrieval_place"] = Lookup(databases["retrieval_place"], 1, "place")
     for key in THUMBNAIL_BASELINES:
         if key in databases:
             lookups[key] = Lookup(databases[key], 1, key)
@@ -199,7 +206,8 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         warming[i] = fix.warming
         lost[i] = fix.lost
         for key, lookup in lookups.items():
-            query = mu if lookup.by == "mu" else thumbnails(pixels, THUMBNAIL_BASELINES[lookup.by])[0]
+            query = (mu if lookup.by == "mu" else runtime.place(pixels)[0] if lookup.by == "place"
+                     else thumbnails(pixels, THUMBNAIL_BASELINES[lookup.by])[0])
             found[key][i] = lookup.index.nearest(query, k=lookup.k)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))

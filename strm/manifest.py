@@ -239,7 +239,8 @@ class TrackerSettings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     particles: int = Field(default=500, ge=16, le=20000)
-    likelihood_gain: float = Field(default=25.0, gt=0, description="log-likelihood per unit of frame/map correlation")
+    likelihood_gain: float = Field(default=25.0, ge=0, description="log-likelihood per unit of frame/map correlation "
+                                                                   "(0: the ground is not weighed, only searched)")
     heading_noise_deg: float = Field(default=5.0, ge=0, description="heading random walk, degrees per sqrt(s)")
     turn_share: float = Field(default=0.3, ge=0, le=1, description="share of particles that may manoeuvre: turn "
                                                                    "sharply, brake or speed up")

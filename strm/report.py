@@ -26,7 +26,8 @@ def _mpl():
 
 # The baselines that ride on the first model's stream: (label, key in DriveResult.baselines, LPC line style).
 BASELINES = (("phone GPS", "phone", "--"), ("retrieval", "retrieval", ":"),
-             ("retrieval (k-average)", "retrieval_k", "-."), ("thumbnail NN", "thumbnail", (0, (1, 3))),
+             ("retrieval (k-average)", "retrieval_k", "-."),
+             ("retrieval (place descriptor)", "retrieval_place", (0, (3, 1))), ("thumbnail NN", "thumbnail", (0, (1, 3))),
              ("thumbnail NN (below the top quarter)", "thumbnail_ground", (0, (5, 2, 1, 2))))
 
 
@@ -226,19 +227,23 @@ def map_lines(runs: Sequence[ModelRun]) -> list[str]:
     """What "(head only)" and "(no tracker)" mean, when a method's bundle carries a latent map or a tracker."""
     lines = []
     if any(r.label.endswith(" (no tracker)") for r in runs):
-        lines += ["A method with a tracker is served as the particle filter's fix: each frame projected onto the "
-                  "ground through the camera model and correlated with the region's own image (the bundle's "
-                  "`ground_map.npz`) around pose hypotheses, which the latent map's most similar frames re-seed; "
-                  "its \"(no tracker)\" row scores the fixes before the tracker (head + latent map) from the same "
-                  "stream.", ""]
+        lines += ["A method with a tracker is served as the particle filter's fix: each frame's rays, through the "
+                  "camera model and its lens, met with the ground (the bundle's terrain, else flat) and the frame "
+                  "correlated with the region's own image (the bundle's `ground_map.npz`) around pose hypotheses, "
+                  "which a search of the whole map and the latent map's most similar frames re-seed (and, where the "
+                  "tracker's appearance gain is set, weighted by how much the frame looks like the frames mapped "
+                  "near each hypothesis); its \"(no tracker)\" row scores the fixes before the tracker (head + "
+                  "latent map) from the same stream.", ""]
     if any(r.label.endswith(" (head only)") for r in runs):
         lines += ["A method with a latent map is served as the sequence head's fix refined by the training frames "
                   "mapped near it (the bundle's `latent_map.npz`); its \"(head only)\" row scores the head's own "
                   "fixes from the same stream. \"retrieval\" searches the same training frames with no prior: the "
                   "most similar frame anywhere in the region; \"retrieval (k-average)\" averages the k best anywhere, "
                   "with the map's own k and temperature, so the gain of the head's prior shows apart from that of the "
-                  "averaging. \"thumbnail NN\" answers the position of the training frame whose 32-pixel grey "
-                  "thumbnail correlates best, of the whole frame or of the frame below its top quarter (sky and haze).",
+                  "averaging. \"retrieval (place descriptor)\" looks the frame up by the bundle's place descriptor "
+                  "(trained for place recognition, strm.place), when it has one. \"thumbnail NN\" answers the position "
+                  "of the training frame whose 32-pixel grey thumbnail correlates best, of the whole frame or of the "
+                  "frame below its top quarter (sky and haze).",
                   ""]
     return lines
 
