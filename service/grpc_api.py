@@ -303,6 +303,11 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         principal = await self._guard(context, LOCALIZE, method)
         spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
                          request.image_encoding)
+        limit = self.core.settings.max_frames_per_request
+        if len(request.frames) > limit:  # counted before any frame is looked at
+            exc = E.ValidationFailed([f"{len(request.frames)} frames; at most {limit} per request"], subject="request")
+            self._count(method, status_of(exc))
+            await _abort(context, exc)
         try:
             clock = CaptureClock("request")
             mixed = [e for e in (clock.check(f) for f in request.frames) if e is not None]
@@ -394,7 +399,9 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
 
         async def guarded(raw: bytes, context):
             try:
-                request = decode(raw)
+                # Off the event loop: a small message of a million empty frames takes a while to parse,
+                # and no other call may wait on it.
+                request = await asyncio.to_thread(decode, raw)
             except DecodeError as exc:
                 await _abort(context, _malformed(exc, f"{name} request"))
             result = behavior(request, context)
