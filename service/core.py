@@ -399,5 +399,10 @@ class LocalizationCore:
         return reg.get(f"{name}@{alias}")
 
     def delete_model(self, ref: str):
+        """Delete one version, named explicitly (name@version or name@alias): a bare name would delete
+        whichever version is latest, and move `latest` silently."""
+        if "@" not in ref:
+            raise ValidationFailed([f"ref: {ref!r} names no version; delete name@version or name@alias"],
+                                   subject="request")
         reg = self.require_ready()
         return reg.delete(reg.get(ref).ref)
