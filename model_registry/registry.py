@@ -40,7 +40,7 @@ from model_registry.store import ContentStore, GCReport
 from model_registry.validate import UploadLimits, copy_bundle_dir, extract_archive, inspect_staged, receive_stream
 from model_registry import versions as V
 from strm.errors import BundleError, ModelNotFound, STRMError, StorageFull, ValidationFailed, VersionExists
-from strm.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest, sha256_file
+from strm.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest, sha256_file, stored_manifest
 from strm.runtime import Runtime
 
 log = logging.getLogger(__name__)
@@ -123,7 +123,7 @@ class Registry:
     def _manifest(self, row: V.VersionRow) -> BundleManifest:
         m = self._manifests.get(row.manifest_sha256)
         if m is None:
-            m = self._manifests[row.manifest_sha256] = BundleManifest.model_validate_json(row.manifest_json)
+            m = self._manifests[row.manifest_sha256] = stored_manifest(row.manifest_json)
         return m
 
     def _build_records(self, state: V.NameState) -> dict[int, ModelRecord]:

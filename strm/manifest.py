@@ -33,7 +33,7 @@ def cache_input_names(entries: int) -> list[str]:
 class BBox(BaseModel):
     """A WGS84 box. Crossing the antimeridian is not supported: split such a region in two."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     min_lat: float = Field(ge=-90, le=90, description="southern edge, degrees WGS84")
     min_lon: float = Field(ge=-180, le=180, description="western edge, degrees WGS84")
@@ -62,7 +62,7 @@ class ImageSpec(BaseModel):
     """How a frame becomes the encoder's input tensor: resize to (height, width), RGB,
     multiply by `scale`, lay out as NCHW float32."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     height: int = Field(gt=0, le=4096)
     width: int = Field(gt=0, le=4096)
@@ -80,7 +80,7 @@ class GMPSpec(ImageSpec):
 
 
 class BundleMetrics(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     auc: float | None = Field(default=None, ge=0, le=1, description="area under the error CDF up to auc_t_max_m")
     auc_t_max_m: float | None = Field(default=None, gt=0, description="T_max of the AUC, metres")
@@ -91,7 +91,7 @@ class BundleMetrics(BaseModel):
 class MapSettings(BaseModel):
     """How the runtime refines a head fix with the latent map (see strm.runtime.latent_map)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     refine: bool = Field(default=True, description="False: the map does not refine the head's fixes (it refined the "
                                                   "validation drive worse than the head alone) and only seeds the tracker")
@@ -190,7 +190,7 @@ class GroundMapSpec(BaseModel):
     """The bundle's ground map: the region's satellite image, grey, north-up on the azimuthal
     equidistant projection about (centre_lat, centre_lon) (strm.runtime.ground_map)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     file: str = Field(default="ground_map.npz", description="npz in the bundle: image (height, width) uint8")
     centre_lat: float = Field(ge=-90, le=90)
@@ -328,7 +328,7 @@ class TrackerSpec(TrackerSettings):
 class BundleManifest(BaseModel):
     """manifest.json of a bundle. `files` maps each file name to its sha256 hex digest."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     schema_version: Literal[1] = SCHEMA_VERSION
     name: str = Field(description="region slug: lowercase letters, digits and '-', at most 63 characters")
@@ -421,6 +421,29 @@ class BundleManifest(BaseModel):
     @property
     def ref(self) -> str:
         return f"{self.name}@{self.version}"
+
+
+def stored_manifest(text: str | bytes) -> BundleManifest:
+    """A manifest as a registry holds it. One stored before non-finite numbers were refused may carry
+    an infinity (1e400) or a NaN: it is read with each clamped to the largest finite float (NaN to 0),
+    so that the registry still lists it (and JSON can carry it), while no upload can store one now."""
+    try:
+        return BundleManifest.model_validate_json(text)
+    except ValidationError:
+        import json
+        import math
+        import sys
+
+        def finite(v):
+            if isinstance(v, float) and not math.isfinite(v):
+                return 0.0 if math.isnan(v) else math.copysign(sys.float_info.max, v)
+            if isinstance(v, dict):
+                return {k: finite(x) for k, x in v.items()}
+            if isinstance(v, list):
+                return [finite(x) for x in v]
+            return v
+
+        return BundleManifest.model_validate(finite(json.loads(text)))
 
 
 def bundle_graphs(m: "BundleManifest") -> dict[str, str]:
