@@ -213,6 +213,46 @@ def test_manifest_schema_errors_are_all_reported(reg, bundles):
     assert err.subject == "bundle"
 
 
+@pytest.mark.parametrize("field, path", [("accuracy_scale", ("accuracy_scale",)),
+                                         ("frame_interval_s", ("frame_interval_s",)),
+                                         ("gmp.meters_per_pixel", ("gmp", "meters_per_pixel"))])
+def test_a_manifest_number_that_overflows_to_infinity_is_refused_naming_it(reg, bundles, field, path):
+    """1e400 parses to infinity: it must not pass as a number and get a model registered."""
+    def edit(m):
+        target = m
+        for key in path[:-1]:
+            target = target[key]
+        target[path[-1]] = 1e300  # replaced by the literal 1e400 below: json.dumps cannot write it
+    b = bundles.make("inf", 1, CITY, edit=edit)
+    text = (b / MANIFEST_NAME).read_text()
+    (b / MANIFEST_NAME).write_text(text.replace("1e+300", "1e400"))
+    assert "1e400" in (b / MANIFEST_NAME).read_text()
+    err = rejected(reg, reg.upload, b)
+    assert_reason(err, f"manifest: {field}")
+
+
+def test_a_stored_manifest_with_an_infinity_is_still_listed(tmp_path, bundles):
+    """One stored before non-finite numbers were refused: the registry reads it clamped and lists it."""
+    import sqlite3
+
+    root = tmp_path / "registry"
+    r = Registry(root, durable=False)
+    r.upload(bundles.make("legacy", 1, CITY))
+    r.close()
+    with sqlite3.connect(root / "catalog.sqlite") as db:
+        tables = [t for (t,) in db.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+        table = next(t for t in tables if "manifest_json" in [c[1] for c in db.execute(f"PRAGMA table_info({t})")])
+        (text,) = db.execute(f"SELECT manifest_json FROM {table}").fetchone()
+        db.execute(f"UPDATE {table} SET manifest_json = ?", (json.dumps({**json.loads(text), "accuracy_scale": math.inf}),))
+    fresh = Registry(root, durable=False)
+    try:
+        [rec] = fresh.list()
+        assert rec.ref == "legacy@1" and math.isfinite(rec.manifest.accuracy_scale)
+        json.dumps(rec.manifest.model_dump(mode="json"), allow_nan=False)  # what an answer can carry
+    finally:
+        fresh.close()
+
+
 # ----------------------------------------------------------------------------- graphs against the manifest
 
 

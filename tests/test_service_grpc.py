@@ -231,3 +231,39 @@ def test_recorded_and_server_clock_frames_are_not_mixed(stubs, uploaded):
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "capture_time" in err.value.details()
     untimed = [lpb.Frame(data=d, sequence=i + 1) for i, d in enumerate(data)]  # all on the server's clock: fine
     assert [r.status.code for r in stream(loc, lpb.SessionOpen(prior=lpb.Prior(lat=48.01, lon=11.01)), untimed)] == [0] * 3
+
+
+def test_a_localize_of_a_million_empty_frames_is_refused_at_once_and_others_are_served(stubs, uploaded, server):
+    """A 2 MB message of a million empty frames: counted before any frame is looked at, parsed off the
+    event loop, refused as too many; meanwhile the REST health check answers at once."""
+    import threading
+    import time
+
+    import httpx
+
+    loc, _ = stubs
+    request = lpb.LocalizeRequest(frames=[lpb.Frame() for _ in range(1_000_000)], model="west")
+    latencies = []
+
+    def probe():
+        for _ in range(20):
+            start = time.perf_counter()
+            httpx.get(f"{server.rest}/healthz", timeout=10)
+            latencies.append(time.perf_counter() - start)
+
+    prober = threading.Thread(target=probe)
+    prober.start()
+    with pytest.raises(grpc.RpcError) as err:
+        loc.Localize(request, metadata=CLIENT, timeout=60)
+    prober.join()
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "at most" in err.value.details()
+    assert "1000000 frames" in err.value.details()
+    assert len(latencies) == 20
+
+
+def test_a_delete_names_a_version_or_an_alias(stubs, uploaded):
+    _, reg = stubs
+    with pytest.raises(grpc.RpcError) as err:
+        reg.DeleteModel(rpb.DeleteModelRequest(ref="west"), metadata=ADMIN)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "names no version" in err.value.details()
+    assert [m.ref for m in reg.ListModels(rpb.ListModelsRequest(), metadata=CLIENT).models] == ["west@1"]

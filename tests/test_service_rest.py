@@ -256,6 +256,9 @@ def test_one_error_table_serves_both_adapters():
 
 
 def test_delete_model_over_rest(http, uploaded):
+    bare = http.delete("/v1/models/west", headers=A)  # a bare name would delete whichever version is latest
+    assert bare.status_code == 422 and "names no version" in bare.text
+    assert http.get("/v1/models/west@1", headers=C).status_code == 200
     assert http.delete("/v1/models/west@1", headers=A).status_code == 204
     assert http.get("/v1/models/west@1", headers=C).status_code == 404
     r = http.post("/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]),
