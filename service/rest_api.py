@@ -147,10 +147,6 @@ _MULTIPART_SLACK = 64 << 10  # the form's other fields and part headers around a
 _DRAIN_MAX = 64 << 20  # how far past its limit a declared body is still read (and dropped) for the 413
 
 
-class _TooLarge(Exception):
-    pass
-
-
 class BodyLimit:
     """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body. Routes that
     take files have their own limits (`per_path`); every other body is held to `default`."""
@@ -168,28 +164,37 @@ class BodyLimit:
                 # reading gets the 413; a far larger one is not read (the connection closes).
                 return await self._reject(send, limit, close=int(value) > limit + _DRAIN_MAX)
         seen = 0
-        started = False
+        started = rejected = False
 
         async def limited_receive():
-            nonlocal seen
+            nonlocal seen, rejected
+            if rejected:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > limit:
-                    raise _TooLarge()
+                    # Answered here, and nothing more is read: the app sees the client gone (a parser
+                    # would otherwise turn the error into its own 400 after reading on).
+                    rejected = True
+                    if not started:
+                        await self._reject(send, limit, close=True)
+                    return {"type": "http.disconnect"}
             return message
 
         async def tracking_send(message):
             nonlocal started
+            if rejected:
+                return  # the 413 went out already
             if message["type"] == "http.response.start":
                 started = True
             await send(message)
 
         try:
             await self.app(scope, limited_receive, tracking_send)
-        except _TooLarge:
-            if not started:
-                await self._reject(send, limit)
+        except Exception:
+            if not rejected:  # after a 413, the app's complaint that the client went away is ours
+                raise
 
     @staticmethod
     async def _reject(send, limit: int, close: bool = False):

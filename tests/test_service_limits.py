@@ -111,6 +111,18 @@ def test_a_chunked_body_without_a_key_is_refused_before_it_is_read(server):
     assert sent < MIB
 
 
+def test_a_chunked_body_over_the_limit_gets_413_and_is_read_no_further(server):
+    """With the right key, a chunked body (no Content-Length) is counted as it streams: past the limit it is
+    answered 413 at once and nothing more is read (a form parser would otherwise say 400 after reading on)."""
+    head = (b"POST /v1/sessions/0123456789abcdef0123456789abcdef/frames HTTP/1.1\r\nhost: strm\r\n"
+            b"content-type: multipart/form-data; boundary=xyz\r\n" + f"authorization: Bearer {CLIENT_KEY}\r\n".encode()
+            + b"transfer-encoding: chunked\r\n\r\n")
+    chunks = (b"%x\r\n" % len(c) + c + b"\r\n" for c in body_chunks(GIB))
+    sent, answer = push_body(server.ports["rest"], head, chunks)
+    assert answer.startswith(b"HTTP/1.1 413 "), answer[:200]
+    assert sent < 64 * MIB
+
+
 def test_grpc_streams_without_the_right_key_end_before_their_messages_are_read(server):
     """The servicer never reads such a stream. What the client gets to send first is bounded by
     HTTP/2 flow control (the server's window, grown by BDP probing, plus the client's own buffers):
