@@ -18,8 +18,17 @@ from strm.errors import InvalidFrame, Overloaded, ValidationFailed
 T_MAX_ABS = 62_135_596_800.0  # seconds from 1970 to year 1: any capture time must be nearer than that
 
 
+MAX_SEQUENCE = (1 << 63) - 1  # a client's frame number: a signed 64-bit integer on every transport
+
+
 def check_capture_time(frame: FrameIn) -> None:
-    """The frame's capture time (and its prior, when it has one) are usable, else InvalidFrame."""
+    """The frame's number, capture time (and its prior, when it has one) are usable, else InvalidFrame."""
+    if not 0 <= frame.sequence <= MAX_SEQUENCE:
+        raise InvalidFrame(f"frame sequence {frame.sequence} is not a number in [1, {MAX_SEQUENCE}] (a uint64 "
+                           "sent as -1 arrives as 2^64 - 1)")
+    if frame.capture_time is not None and not 0 <= frame.capture_time[1] < 1_000_000_000:
+        raise InvalidFrame(f"frame {frame.sequence}: capture_time.nanos {frame.capture_time[1]} is not in "
+                           "[0, 999999999] (a Timestamp's nanos are a fraction of its seconds)")
     problems = prior_problems(frame.prior, f"frame {frame.sequence}: prior")
     if problems:
         raise InvalidFrame("; ".join(problems))

@@ -56,7 +56,16 @@ _GMP_FORMAT = {lpb.GMP_FORMAT_JPEG: images.JPEG}
 _GMP_FORMAT_PB = {images.PNG: lpb.GMP_FORMAT_PNG, images.JPEG: lpb.GMP_FORMAT_JPEG}
 
 
+def _known(value: int, table: dict, field: str) -> None:
+    """An enum value this server knows (proto3 keeps unknown numbers: `encoding: 7` arrives as 7)."""
+    if value and value not in table:
+        raise E.ValidationFailed([f"{field}: {value} is not a known value"], subject="request")
+
+
 def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSpec:
+    _known(policy.mode, _GMP_MODE, "gmp_policy.mode")
+    _known(policy.format, {**_GMP_FORMAT, lpb.GMP_FORMAT_PNG: images.PNG}, "gmp_policy.format")
+    _known(encoding, _ENCODING, "image_encoding")
     return SessionSpec(
         prior=(prior.lat, prior.lon, prior.accuracy_m) if has_prior else None,
         model=model or None,
@@ -72,6 +81,8 @@ def frame_from(msg: lpb.Frame) -> FrameIn:
     timed = msg.HasField("capture_time")
     t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if timed else time.time()
     prior = (msg.prior.lat, msg.prior.lon, msg.prior.accuracy_m) if msg.HasField("prior") else None
+    if msg.encoding and msg.encoding not in _ENCODING:
+        raise E.InvalidFrame(f"frame {msg.sequence}: encoding {msg.encoding} is not a known value")
     return FrameIn(data=msg.data, t=t, sequence=msg.sequence, encoding=_ENCODING.get(msg.encoding),
                    width=msg.width, height=msg.height, want_gmp=msg.want_gmp, replay_key=msg.sequence or None,
                    capture_time=(msg.capture_time.seconds, msg.capture_time.nanos) if timed else None, prior=prior)
@@ -216,8 +227,8 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
             self._count(method, SC.INVALID_ARGUMENT)
             await context.abort(SC.INVALID_ARGUMENT, "the first message of a stream must be `open`")
         o = first.open
-        spec = spec_from(o.prior, o.HasField("prior"), o.model, o.gmp_policy, o.image_encoding)
         try:
+            spec = spec_from(o.prior, o.HasField("prior"), o.model, o.gmp_policy, o.image_encoding)
             # another principal's session_id: NOT_FOUND, as for an unknown id
             att = await self.core.open(spec, o.session_id or None, principal=principal)
         except E.STRMError as exc:
@@ -252,12 +263,19 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
                         await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
                         await self.core.inflight_slot(att.principal)  # ... or its key's frames fill its quota
                         mixed = clock.check(req.frame) if req.HasField("frame") else None
-                        if req.HasField("frame") and mixed is None:
+                        try:
+                            frame = frame_from(req.frame) if req.HasField("frame") and mixed is None else None
+                        except E.InvalidFrame as exc:  # one bad frame never ends the stream
+                            frame, mixed = None, exc
+                        if frame is not None:
                             left = context.time_remaining()
-                            fut = self.core.submit(att, frame_from(req.frame), left)
+                            fut = self.core.submit(att, frame, left)
                         elif mixed is not None:
                             fut = loop.create_future()
-                            fut.set_result(FrameOut(att.session_id, req.frame.sequence, 0.0, error=mixed))
+                            ct = req.frame.capture_time
+                            fut.set_result(FrameOut(att.session_id, req.frame.sequence, ct.seconds + ct.nanos * 1e-9,
+                                                    error=mixed, capture_time=(ct.seconds, ct.nanos)
+                                                    if req.frame.HasField("capture_time") else None))
                         else:
                             fut = loop.create_future()
                             fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
@@ -301,8 +319,12 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
     async def Localize(self, request, context):
         method = "Localize"
         principal = await self._guard(context, LOCALIZE, method)
-        spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
-                         request.image_encoding)
+        try:
+            spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
+                             request.image_encoding)
+        except E.STRMError as exc:
+            self._count(method, status_of(exc))
+            await _abort(context, exc)
         limit = self.core.settings.max_frames_per_request
         if len(request.frames) > limit:  # counted before any frame is looked at
             exc = E.ValidationFailed([f"{len(request.frames)} frames; at most {limit} per request"], subject="request")

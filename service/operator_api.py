@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 from typing import Literal
 
-from fastapi import FastAPI, File, Form, UploadFile
+from fastapi import FastAPI, File, Form, Query, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
@@ -52,7 +52,9 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     app.mount("/ui", StaticFiles(directory=STATIC), name="ui")
 
     @app.get("/v1/tracks", tags=["operator"])
-    async def tracks(points: int = 300, active_within_s: float | None = None, principal: Principal = need(LOCALIZE)):
+    async def tracks(points: int = Query(300, ge=1, le=10_000),
+                     active_within_s: float | None = Query(None, ge=0, allow_inf_nan=False),
+                     principal: Principal = need(LOCALIZE)):
         return {"replica": core.replica_id, "sessions": await core.list_tracks(principal, points, active_within_s)}
 
     async def _track(session_id: str, principal: Principal):

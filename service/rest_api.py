@@ -147,6 +147,37 @@ _MULTIPART_SLACK = 64 << 10  # the form's other fields and part headers around a
 _DRAIN_MAX = 64 << 20  # how far past its limit a declared body is still read (and dropped) for the 413
 
 
+SECURITY_HEADERS = (
+    # The operator page loads its own script and style, and images as blob: URLs from its own fetches.
+    (b"content-security-policy", b"default-src 'self'; img-src 'self' blob: data:; style-src 'self' 'unsafe-inline'; "
+                                 b"frame-ancestors 'none'; base-uri 'none'; form-action 'self'"),
+    (b"x-frame-options", b"DENY"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+)
+
+
+class SecurityHeaders:
+    """Pure ASGI: every answer (the page, the API, the refusals) says not to be framed, sniffed or to load
+    anything from elsewhere."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def with_headers(message):
+            if message["type"] == "http.response.start":
+                present = {name.lower() for name, _ in message.get("headers", ())}
+                message = {**message, "headers": [*message.get("headers", ()),
+                                                  *(h for h in SECURITY_HEADERS if h[0] not in present)]}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
 class BodyLimit:
     """Pure ASGI: 413 past the limit, from Content-Length or while streaming the body. Routes that
     take files have their own limits (`per_path`); every other body is held to `default`."""
@@ -303,7 +334,8 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
             return [None] * n
         seqs = []
         for x in (x for item in sequences for x in item.split(",") if x.strip()):
-            if not x.strip().isdigit() or not 1 <= int(x) < 1 << 63:
+            # ASCII digits only: str.isdigit() and int() take "１" (fullwidth) and "²" for digits too
+            if not (x.strip().isascii() and x.strip().isdigit()) or not 1 <= int(x) < 1 << 63:
                 raise E.ValidationFailed([f"sequence {x.strip()[:40]!r} is not a whole number >= 1"], subject="request")
             seqs.append(int(x))
         if len(seqs) != n:
@@ -315,6 +347,8 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         ts = []
         for x in (x for item in timestamps for x in item.split(",") if x.strip()):
             try:
+                if not x.strip().isascii():  # float() takes fullwidth and other Unicode digits too
+                    raise ValueError(x)
                 ts.append(float(x))
             except ValueError:
                 raise E.ValidationFailed([f"timestamp {x.strip()[:40]!r} is not a number of seconds"],
@@ -471,4 +505,5 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     # Outermost: the key and its scope are checked before BodyLimit or a route reads any body.
     app.add_middleware(AuthFirst, auth=auth, routes=lambda: app.router.routes, reject=error_response,
                        on_reject=lambda path, code: core.metrics.requests.labels("rest", path, str(code)).inc())
+    app.add_middleware(SecurityHeaders)  # outermost: on every answer, refusals included
     return app

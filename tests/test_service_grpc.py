@@ -267,3 +267,24 @@ def test_a_delete_names_a_version_or_an_alias(stubs, uploaded):
         reg.DeleteModel(rpb.DeleteModelRequest(ref="west"), metadata=ADMIN)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "names no version" in err.value.details()
     assert [m.ref for m in reg.ListModels(rpb.ListModelsRequest(), metadata=CLIENT).models] == ["west@1"]
+
+
+def test_out_of_range_numbers_and_unknown_enums_are_refused(stubs, uploaded):
+    """nanos outside [0, 1e9), a uint64 sequence sent as -1, an encoding this server does not know: each
+    refused for its frame, and the stream goes on; an unknown enum in `open` refuses the stream."""
+    loc, _ = stubs
+    data = jpeg(drive_frames(1, seed=5)[0])
+    bad_nanos = frame_msg(data, 3000.0, 1)
+    bad_nanos.capture_time.nanos = 1_500_000_000
+    minus_one = frame_msg(data, 3001.0, (1 << 64) - 1)
+    unknown = frame_msg(data, 3002.0, 3)
+    unknown.encoding = 7
+    good = frame_msg(data, 3003.0, 4)
+    results = stream(loc, lpb.SessionOpen(model="west"), [bad_nanos, minus_one, unknown, good])
+    assert [r.status.code for r in results] == [3, 3, 3, 0], [r.status for r in results]
+    assert "nanos" in results[0].status.message and "sequence" in results[1].status.message
+    assert "encoding 7" in results[2].status.message
+    assert results[0].capture_time.seconds == 3000  # a refused frame's capture time is echoed too
+    with pytest.raises(grpc.RpcError) as err:
+        stream(loc, lpb.SessionOpen(model="west", gmp_policy=lpb.GmpPolicy(mode=9)), [good])
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "gmp_policy.mode" in err.value.details()

@@ -265,3 +265,21 @@ def test_delete_model_over_rest(http, uploaded):
                   data={"timestamps": "1", "lat": "48.01", "lon": "11.01"})
     assert r.status_code == 404
 
+
+
+def test_only_ascii_digits_are_numbers_and_track_points_are_positive(http, uploaded):
+    frame = jpeg(drive_frames(1)[0])
+    sid = http.post("/v1/sessions", headers=C, json={"model": "west"}).json()["session_id"]
+    for field, value in (("sequences", "\uff11"), ("timestamps", "\uff11")):  # a fullwidth "1"
+        data = {"timestamps": "5", field: value}
+        r = http.post(f"/v1/sessions/{sid}/frames", headers=C, files=files_of([frame]), data=data)
+        assert r.status_code == 422, (field, r.text)
+    for points in ("-5", "0"):
+        assert http.get("/v1/tracks", headers=C, params={"points": points}).status_code == 422
+
+
+def test_every_answer_says_not_to_be_framed_sniffed_or_to_load_from_elsewhere(http, uploaded):
+    for path, headers in (("/", {}), ("/v1/models", C), ("/v1/models", {}), ("/healthz", {})):
+        r = http.get(path, headers=headers)
+        assert r.headers["x-frame-options"] == "DENY" and r.headers["x-content-type-options"] == "nosniff", path
+        assert "default-src 'self'" in r.headers["content-security-policy"], path
