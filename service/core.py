@@ -26,7 +26,7 @@ from service.admission import InflightQuota, check_capture_time, check_request
 from service.ahead import AheadBuilder
 from service.auth import ADMIN, Principal
 from service.batcher import Batcher
-from service.errors import NotReady, SessionBusy, StoreUnavailable
+from service.errors import FrameInFlight, NotReady, SessionBusy, StoreUnavailable
 from service.frames import (Admitted, Attachment, FrameIn, FrameOut, SessionSpec, apply_policy, error_out,
                             replayed_out)
 from service.metrics import Metrics
@@ -304,6 +304,8 @@ class LocalizationCore:
                 self.metrics.frames.labels(stored["model"] or "-", "replayed").inc()
                 fut.set_result(replayed_out(att.session_id, frame, stored, received))
                 return fut
+            if frame.replay_key is not None and frame.replay_key in att.in_flight:
+                raise FrameInFlight(frame.replay_key)  # processed twice, it would move the session twice
             check_capture_time(frame)
             header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
                                   frame.width, frame.height)
@@ -320,6 +322,9 @@ class LocalizationCore:
             return fut
         att.pending.add(fut)
         fut.add_done_callback(att.pending.discard)
+        if frame.replay_key is not None:
+            att.in_flight.add(frame.replay_key)
+            fut.add_done_callback(lambda _f, key=frame.replay_key: att.in_flight.discard(key))
         fut.add_done_callback(lambda _f, who=att.principal: self.inflight.give(who, 1))
         return fut
 

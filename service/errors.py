@@ -34,6 +34,15 @@ class SessionBusy(STRMError):
         super().__init__(f"session {session_id} is in use by {holder}; retry in {retry_after_s:.1f} s")
 
 
+class FrameInFlight(STRMError):
+    """A frame resent with the number of one still being processed: the first copy's answer is the one."""
+
+    def __init__(self, sequence: int):
+        self.sequence = sequence
+        super().__init__(f"frame {sequence} is already in flight on this stream: it is answered once, as the first "
+                         "copy; resend only after its answer (or after a reconnect) to get the stored answer")
+
+
 class FrameDeadlineExceeded(STRMError):
     """A frame waited longer than its deadline before it could be processed."""
 
@@ -94,6 +103,7 @@ ERROR_CODES: dict[type, ErrorCodes] = {
     Unauthenticated: ErrorCodes("UNAUTHENTICATED", 401),
     PermissionDenied: ErrorCodes("PERMISSION_DENIED", 403),
     SessionBusy: ErrorCodes("ABORTED", 409),
+    FrameInFlight: ErrorCodes("ABORTED", 409),
     FrameDeadlineExceeded: ErrorCodes("DEADLINE_EXCEEDED", 504),
     StreamIdle: ErrorCodes("DEADLINE_EXCEEDED", 408),
     ModelUnavailable: ErrorCodes("FAILED_PRECONDITION", 409),

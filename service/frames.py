@@ -122,6 +122,7 @@ class Attachment:
     resumed: bool = False
     stream: bool = False  # a StreamLocalize stream, not one REST call
     pending: set = field(default_factory=set)
+    in_flight: set = field(default_factory=set)  # the replay keys of its frames now in the pipeline
 
     @property
     def session_id(self) -> str:

@@ -288,3 +288,22 @@ def test_out_of_range_numbers_and_unknown_enums_are_refused(stubs, uploaded):
     with pytest.raises(grpc.RpcError) as err:
         stream(loc, lpb.SessionOpen(model="west", gmp_policy=lpb.GmpPolicy(mode=9)), [good])
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "gmp_policy.mode" in err.value.details()
+
+
+def test_a_sequence_resent_while_its_first_copy_is_in_flight_is_answered_once(stubs, uploaded):
+    """Processed twice, a frame would move the session twice and get two different fixes: the copy sent
+    while the first is in flight is refused (ABORTED), and the first copy's answer is the one."""
+    loc, _ = stubs
+    data = [jpeg(f) for f in drive_frames(3, seed=9)]
+    frames = [frame_msg(data[0], 4000.0, 1), frame_msg(data[1], 4001.0, 2), frame_msg(data[1], 4001.0, 2),
+              frame_msg(data[2], 4002.0, 3)]
+    results = stream(loc, lpb.SessionOpen(model="west"), frames)
+    assert [r.sequence for r in results] == [1, 2, 2, 3]
+    codes = [r.status.code for r in results]
+    # The copy is refused when the first is still in flight; had the first been answered already, the copy
+    # gets its stored answer. Either way one fix, never two different ones.
+    fixes = {(r.fix.lat, r.fix.lon) for r in results if r.sequence == 2 and r.status.code == 0}
+    assert len(fixes) == 1 and codes[0] == codes[3] == 0
+    assert codes[2] in (0, 10), codes
+    if codes[2] == 10:
+        assert "in flight" in results[2].status.message
