@@ -216,7 +216,7 @@ class LocalizationCore:
             return self._attach(state, owner, resumed=True, principal=principal, stream=True)
         rec = await asyncio.to_thread(self.router.pick, spec)
         state = self._new_state(spec, rec, principal)
-        await asyncio.to_thread(self.store.create, state, owner)
+        await asyncio.to_thread(self.store.create, state, owner, self.settings.session_limit_for(principal.scopes))
         return self._attach(state, owner, resumed=False, principal=principal, stream=True)
 
     async def close_attachment(self, att: Attachment) -> None:

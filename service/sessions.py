@@ -219,7 +219,7 @@ class SessionStore(Protocol):
 
     `principal`: the caller's API key name, or None for any owner (admin, housekeeping)."""
 
-    def create(self, state: SessionState, owner: str) -> None: ...
+    def create(self, state: SessionState, owner: str, limit: int | None = None) -> None: ...
     def acquire(self, session_id: str, owner: str, wait_s: float, principal: str | None = None) -> SessionState: ...
     def save(self, state: SessionState, owner: str) -> int: ...  # -> state bytes
     def renew(self, session_id: str, owner: str, principal: str | None = None) -> bool: ...
@@ -258,11 +258,14 @@ class MemorySessionStore:
         self._cond = threading.Condition()
         self._sessions: dict[str, list] = {}  # id -> [state, owner | None, last_used]
 
-    def create(self, state: SessionState, owner: str) -> None:
+    def create(self, state: SessionState, owner: str, limit: int | None = None) -> None:
+        """`limit`: how many sessions there may be once this one is open (default max_sessions; a key
+        without the admin scope gets less, so that room is left for an admin)."""
+        limit = self.max_sessions if limit is None else min(limit, self.max_sessions)
         with self._cond:
             self._sweep_locked()
-            if len(self._sessions) >= self.max_sessions:
-                raise Overloaded(f"the server holds its maximum of {self.max_sessions} sessions", retry_after_s=5.0)
+            if len(self._sessions) >= limit:
+                raise Overloaded(f"the server holds its maximum of {limit} sessions", retry_after_s=5.0)
             if state.principal is not None:
                 held = sum(1 for e in self._sessions.values() if e[0].principal == state.principal)
                 if held >= self.max_per_principal:
@@ -478,14 +481,15 @@ class RedisSessionStore:
         return int(time.time() * 1000)
 
     @_redis_down
-    def create(self, state: SessionState, owner: str) -> None:
+    def create(self, state: SessionState, owner: str, limit: int | None = None) -> None:
+        limit = self.max_sessions if limit is None else min(limit, self.max_sessions)
         rc = self._create(
             keys=self._keys(state.session_id, state.principal),
-            args=[owner, state.to_bytes(), self.ttl_ms, self.lease_ms, self._now_ms(), self.max_sessions, state.session_id,
+            args=[owner, state.to_bytes(), self.ttl_ms, self.lease_ms, self._now_ms(), limit, state.session_id,
                   state.principal or "", self.max_per_principal],
         )
         if rc == -1:
-            raise Overloaded(f"the deployment holds its maximum of {self.max_sessions} sessions", retry_after_s=5.0)
+            raise Overloaded(f"the deployment holds its maximum of {limit} sessions", retry_after_s=5.0)
         if rc == -3:
             raise _per_principal_full(state.principal or "", self.max_per_principal)
         if rc == -2:

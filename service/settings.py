@@ -106,8 +106,11 @@ class ServiceSettings(BaseSettings):
     session_lease_ttl_s: float = Field(10.0, gt=0, description="ownership lease of a session held by a stream")
     session_lease_wait_s: float | None = Field(None, ge=0, description="how long a resume waits for a lease; default lease ttl + 1 s")
     max_sessions_per_principal: int | None = Field(
-        None, gt=0, description="open sessions one API key (principal) may hold; default half of max_sessions, so "
-                                "one key can never take every slot")
+        None, gt=0, description="open sessions one API key (principal) may hold; default a tenth of max_sessions "
+                                "(at least 1), so that neither one key nor two can take every slot")
+    admin_reserved_sessions: int | None = Field(
+        None, ge=0, description="sessions only a key with the admin scope may open once the rest are taken; default "
+                                "1 % of max_sessions (at least 1)")
     session_replay_answers: int = Field(
         32, ge=0, description="answers a session keeps by client sequence number, so a frame resent after a failover "
                               "gets its stored answer (exactly once); keep it >= stream_max_inflight; 0 = off")
@@ -194,7 +197,15 @@ class ServiceSettings(BaseSettings):
     def sessions_per_principal(self) -> int:
         if self.max_sessions_per_principal is not None:
             return self.max_sessions_per_principal
-        return max(1, self.max_sessions // 2)
+        return max(1, self.max_sessions // 10)
+
+    def session_limit_for(self, scopes) -> int:
+        """How many sessions there may be once a key with these scopes opens one: all of max_sessions for
+        an admin, less the admin's reserve for every other key."""
+        if "admin" in scopes:
+            return self.max_sessions
+        reserve = self.admin_reserved_sessions if self.admin_reserved_sessions is not None else max(1, self.max_sessions // 100)
+        return max(1, self.max_sessions - reserve)
 
     @property
     def inflight_per_principal(self) -> int:

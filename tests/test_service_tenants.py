@@ -62,8 +62,9 @@ def server(request):
 
 @pytest.fixture(scope="module", params=["memory", "redis"])
 def short_ttl(request):
-    """Sessions expire 3 s after their last use; at most 4 sessions, so each key may hold 2."""
-    srv = _start(request, "ttl", session_idle_ttl_s=3.0, max_sessions=4)
+    """Sessions expire 3 s after their last use; at most 4 sessions, each key 2 of them, none kept for an admin."""
+    srv = _start(request, "ttl", session_idle_ttl_s=3.0, max_sessions=4, max_sessions_per_principal=2,
+                 admin_reserved_sessions=0)
     yield srv
     srv.stop()
 
@@ -348,6 +349,34 @@ def test_one_key_at_its_session_quota_does_not_lock_out_another(short_ttl):
         assert http.delete(f"/v1/sessions/{out[0].session_id}", headers=H["other"]).status_code == 204
         for who, sid in [("client", s) for s in mine] + [("other", theirs)]:
             assert http.delete(f"/v1/sessions/{sid}", headers=H[who]).status_code == 204
+
+
+@pytest.fixture(scope="module", params=["memory", "redis"])
+def crowded(request):
+    """At most 10 sessions, each key as many as it likes: only the admin's reserve is left to the admin."""
+    srv = _start(request, "crowded", max_sessions=10, max_sessions_per_principal=10)
+    yield srv
+    srv.stop()
+
+
+def test_keys_that_take_every_session_they_may_leave_the_admin_its_reserve(crowded):
+    """Two keys filling the server between them never lock out an admin: the last 1 % (at least one
+    session) is for a key with the admin scope."""
+    with httpx.Client(base_url=crowded.rest, timeout=60) as http:
+        held = [("client" if i % 2 else "other", _open(http, "client" if i % 2 else "other")) for i in range(9)]
+        r = http.post("/v1/sessions", headers=H["client"], json=PRIOR)
+        assert r.status_code == 503 and "maximum of 9 sessions" in r.json()["message"], r.text
+        admin = _open(http, "admin")
+        for who, sid in held + [("admin", admin)]:
+            assert http.delete(f"/v1/sessions/{sid}", headers=H[who]).status_code == 204
+
+
+def test_the_default_quotas_leave_room_for_other_keys():
+    from service.settings import ServiceSettings
+
+    s = ServiceSettings(max_sessions=10_000)
+    assert s.sessions_per_principal == 1000  # two keys at their quota hold a fifth of the slots
+    assert s.session_limit_for({"localize"}) == 9_900 and s.session_limit_for({"admin"}) == 10_000
 
 
 def test_a_stream_that_only_opens_is_closed_by_the_idle_timeout(short_ttl):
