@@ -87,6 +87,13 @@ class Authenticator:
         return principal
 
 
+USAGE = """usage: python -m service.auth hash KEY   the sha256 of KEY, to put in STRM_API_KEYS
+       python -m service.auth new        a fresh random key and its sha256
+
+STRM_API_KEYS is a JSON list of {"name", "sha256", "scopes"}, e.g.
+  [{"name": "fleet-a", "sha256": "<hex>", "scopes": ["localize"]}, {"name": "ops", "sha256": "<hex>", "scopes": ["admin"]}]"""
+
+
 def _main(argv: list[str]) -> int:
     if len(argv) == 2 and argv[0] == "hash":
         print(hash_key(argv[1]))
@@ -95,7 +102,10 @@ def _main(argv: list[str]) -> int:
         key = secrets.token_urlsafe(32)
         print(f"key:    {key}\nsha256: {hash_key(key)}")
         return 0
-    print(__doc__.strip().splitlines()[-2:], file=sys.stderr)
+    if len(argv) == 1 and argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return 0
+    print(USAGE, file=sys.stderr)
     return 2
 
 

@@ -49,6 +49,10 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     async def index():
         return FileResponse(STATIC / "index.html", media_type="text/html")
 
+    @app.get("/favicon.ico", include_in_schema=False)
+    async def favicon():
+        return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml", headers={"Cache-Control": "max-age=86400"})
+
     app.mount("/ui", StaticFiles(directory=STATIC), name="ui")
 
     @app.get("/v1/tracks", tags=["operator"])
@@ -84,7 +88,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         rec = await asyncio.to_thread(core.get_model, ref)
         path = Path(getattr(rec, "artifact_dir", "")) / PREVIEW_NAME
         if PREVIEW_NAME not in rec.manifest.files or not path.is_file():
-            raise E.ModelNotFound(f"{rec.ref} carries no {PREVIEW_NAME}")
+            raise E.ModelNotFound(rec.ref, f"{rec.ref} carries no {PREVIEW_NAME}")
         return FileResponse(path, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
     @app.post("/v1/localize:video", tags=["localize"])

@@ -283,3 +283,16 @@ def test_every_answer_says_not_to_be_framed_sniffed_or_to_load_from_elsewhere(ht
         r = http.get(path, headers=headers)
         assert r.headers["x-frame-options"] == "DENY" and r.headers["x-content-type-options"] == "nosniff", path
         assert "default-src 'self'" in r.headers["content-security-policy"], path
+
+
+def test_small_things_a_client_meets(http, uploaded):
+    """The preview's 404 names what is missing, the page has its icon, and the key tool prints its usage."""
+    import subprocess
+    import sys
+
+    r = http.get("/v1/models/west@1/preview.png", headers=C)
+    assert r.status_code == 404 and r.json()["message"] == "west@1 carries no preview.png"
+    icon = http.get("/favicon.ico")
+    assert icon.status_code == 200 and icon.headers["content-type"].startswith("image/svg+xml")
+    out = subprocess.run([sys.executable, "-m", "service.auth", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "STRM_API_KEYS" in out.stdout and "[" not in out.stdout.splitlines()[0]
