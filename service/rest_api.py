@@ -506,4 +506,38 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     app.add_middleware(AuthFirst, auth=auth, routes=lambda: app.router.routes, reject=error_response,
                        on_reject=lambda path, code: core.metrics.requests.labels("rest", path, str(code)).inc())
     app.add_middleware(SecurityHeaders)  # outermost: on every answer, refusals included
+    app.openapi = lambda: _with_security(app)
     return app
+
+
+SECURITY_SCHEMES = {
+    "bearer": {"type": "http", "scheme": "bearer", "description": "an API key: `Authorization: Bearer <key>`"},
+    "apiKey": {"type": "apiKey", "in": "header", "name": "x-api-key", "description": "the same key as `x-api-key`"},
+}
+
+
+def _with_security(app: FastAPI) -> dict:
+    """The OpenAPI document with the key schemes declared, and each route that needs a key saying so
+    (with the scope it needs); routes without one (/, /metrics, /openapi.json, health) declare none."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+
+    from service.rest_auth import required_scope
+
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schema.setdefault("components", {})["securitySchemes"] = SECURITY_SCHEMES
+    for route in app.routes:
+        scope = required_scope(route)
+        operations = schema.get("paths", {}).get(getattr(route, "path", None), {})
+        for method in getattr(route, "methods", ()) or ():
+            op = operations.get(method.lower())
+            if op is None:
+                continue
+            if scope is None:
+                op["security"] = []
+            else:
+                op["security"] = [{"bearer": []}, {"apiKey": []}]
+                op["description"] = (op.get("description", "") + f"\n\nNeeds an API key with the `{scope}` scope.").strip()
+    app.openapi_schema = schema
+    return schema

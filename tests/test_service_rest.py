@@ -296,3 +296,17 @@ def test_small_things_a_client_meets(http, uploaded):
     assert icon.status_code == 200 and icon.headers["content-type"].startswith("image/svg+xml")
     out = subprocess.run([sys.executable, "-m", "service.auth", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "STRM_API_KEYS" in out.stdout and "[" not in out.stdout.splitlines()[0]
+
+
+def test_the_spec_declares_the_keys_and_which_routes_need_one(http):
+    spec = http.get("/openapi.json").json()
+    schemes = spec["components"]["securitySchemes"]
+    assert schemes["bearer"] == {**schemes["bearer"], "type": "http", "scheme": "bearer"}
+    assert schemes["apiKey"]["in"] == "header" and schemes["apiKey"]["name"] == "x-api-key"
+    paths = spec["paths"]
+    assert paths["/v1/localize"]["post"]["security"] == [{"bearer": []}, {"apiKey": []}]
+    assert "`admin` scope" in paths["/v1/models"]["post"]["description"]
+    assert paths["/healthz"]["get"]["security"] == [] and paths["/metrics"]["get"]["security"] == []
+    for path, item in paths.items():
+        if path.startswith("/v1/"):
+            assert all(op.get("security") for op in item.values() if isinstance(op, dict)), path
