@@ -75,6 +75,10 @@ static_resources:
             - name: strm
               domains: ["*"]
               routes:
+              # /metrics is for the scraper inside the deployment (it reads each replica directly), not for
+              # the outside: the proxy answers it 404 (docs/security.md).
+              - match: {path: "/metrics"}
+                direct_response: {status: 404}
               - match: {prefix: "/"}
                 route: {cluster: strm_rest, timeout: 300s}
           http_filters:

@@ -292,3 +292,11 @@ def test_the_kuberay_cluster_matches_the_pinned_ray_and_shares_one_volume():
         assert container["image"] == "strm-tune:latest"
         assert {"mountPath": "/data", "name": "data"} in container["volumeMounts"]
         assert container["resources"]["limits"]["cpu"] == container["resources"]["requests"]["cpu"]
+
+
+def test_the_proxy_does_not_expose_metrics():
+    envoy = yaml.safe_load((DEPLOY / "envoy.yaml").read_text())
+    rest = next(ln for ln in envoy["static_resources"]["listeners"] if ln["name"] != "grpc" and "rest" in yaml.safe_dump(ln))
+    routes = rest["filter_chains"][0]["filters"][0]["typed_config"]["route_config"]["virtual_hosts"][0]["routes"]
+    first = next(r for r in routes if r["match"].get("path") == "/metrics" or r["match"].get("prefix") == "/")
+    assert first["match"].get("path") == "/metrics" and first["direct_response"]["status"] == 404
