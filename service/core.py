@@ -342,6 +342,8 @@ class LocalizationCore:
     async def localize(self, spec: SessionSpec, frames: list[FrameIn], deadline_s: float | None = None, *,
                        principal: Principal) -> list[FrameOut]:
         """A sequence without a stored session: fixes in capture-time order."""
+        if not frames:
+            raise ValidationFailed(["frames: at least one frame is needed"], subject="request")
         self.require_ready()
         self._admit_request(frames, spec.image_encoding, principal)
         rec = await asyncio.to_thread(self.router.pick, spec)
@@ -388,6 +390,8 @@ class LocalizationCore:
                        max_bytes=s.models_page_bytes)
 
     def get_model(self, ref: str):
+        if not ref:
+            raise ValidationFailed(["ref: empty; name a model as name, name@version or name@alias"], subject="request")
         return self.require_ready().get(ref)
 
     def resolve(self, lat: float, lon: float):
@@ -399,6 +403,8 @@ class LocalizationCore:
         return self.require_ready().upload_stream(chunks, aliases=tuple(aliases))
 
     def set_alias(self, name: str, alias: str, version: int):
+        if version < 1:  # as REST's schema says (version >= 1): one mistake, one answer
+            raise ValidationFailed([f"version: {version} is not a version (versions start at 1)"], subject="request")
         reg = self.require_ready()
         reg.set_alias(name, alias, version)
         return reg.get(f"{name}@{alias}")

@@ -62,12 +62,20 @@ def _known(value: int, table: dict, field: str) -> None:
         raise E.ValidationFailed([f"{field}: {value} is not a known value"], subject="request")
 
 
+def _paired(prior, field: str = "prior") -> None:
+    """lat and lon come together (proto3 would read a missing one as 0: a place in the Gulf of Guinea)."""
+    if prior.HasField("lat") != prior.HasField("lon"):
+        raise E.ValidationFailed([f"{field}: give both lat and lon, or neither"], subject="request")
+
+
 def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSpec:
+    if has_prior:
+        _paired(prior)
     _known(policy.mode, _GMP_MODE, "gmp_policy.mode")
     _known(policy.format, {**_GMP_FORMAT, lpb.GMP_FORMAT_PNG: images.PNG}, "gmp_policy.format")
     _known(encoding, _ENCODING, "image_encoding")
     return SessionSpec(
-        prior=(prior.lat, prior.lon, prior.accuracy_m) if has_prior else None,
+        prior=(prior.lat, prior.lon, prior.accuracy_m) if has_prior and prior.HasField("lat") else None,
         model=model or None,
         gmp_mode=_GMP_MODE.get(policy.mode, GMP_NEVER),
         gmp_every_n=max(1, policy.every_n or 1),
@@ -80,7 +88,12 @@ def frame_from(msg: lpb.Frame) -> FrameIn:
     """A frame without a capture_time is stamped with the server's clock on arrival."""
     timed = msg.HasField("capture_time")
     t = msg.capture_time.seconds + msg.capture_time.nanos * 1e-9 if timed else time.time()
-    prior = (msg.prior.lat, msg.prior.lon, msg.prior.accuracy_m) if msg.HasField("prior") else None
+    prior = None
+    if msg.HasField("prior"):
+        if msg.prior.HasField("lat") != msg.prior.HasField("lon"):
+            raise E.InvalidFrame(f"frame {msg.sequence}: prior: give both lat and lon, or neither")
+        if msg.prior.HasField("lat"):
+            prior = (msg.prior.lat, msg.prior.lon, msg.prior.accuracy_m)
     if msg.encoding and msg.encoding not in _ENCODING:
         raise E.InvalidFrame(f"frame {msg.sequence}: encoding {msg.encoding} is not a known value")
     return FrameIn(data=msg.data, t=t, sequence=msg.sequence, encoding=_ENCODING.get(msg.encoding),

@@ -307,3 +307,34 @@ def test_a_sequence_resent_while_its_first_copy_is_in_flight_is_answered_once(st
     assert codes[2] in (0, 10), codes
     if codes[2] == 10:
         assert "in flight" in results[2].status.message
+
+
+def test_one_mistake_gets_one_code_on_both_transports(stubs, uploaded, server):
+    """INVALID_ARGUMENT over gRPC where REST answers 422, for each of these."""
+    import httpx
+
+    loc, reg = stubs
+    rest = httpx.Client(base_url=server.rest, timeout=60)
+    admin, client = dict([ADMIN[0]]), dict([CLIENT[0]])
+    frame = jpeg(drive_frames(1, seed=7)[0])
+    cases = [
+        (lambda: reg.SetAlias(rpb.SetAliasRequest(name="west", alias="zero", version=0), metadata=ADMIN),
+         lambda: rest.put("/v1/models/west/aliases/zero", headers=admin, json={"version": 0}), "version"),
+        (lambda: loc.Localize(lpb.LocalizeRequest(model="west"), metadata=CLIENT, timeout=30),
+         lambda: rest.post("/v1/localize", headers=client, data={"timestamps": "1", "model": "west"}), "frames"),
+        (lambda: loc.Localize(lpb.LocalizeRequest(frames=[frame_msg(frame, 1.0, 1)], prior=lpb.Prior(lat=48.01)),
+                              metadata=CLIENT, timeout=30),
+         lambda: rest.post("/v1/localize", headers=client, files=[("images", ("f.jpg", frame, "image/jpeg"))],
+                           data={"timestamps": "1", "lat": "48.01"}), "lat"),
+        (lambda: reg.GetModel(rpb.GetModelRequest(ref=""), metadata=CLIENT), None, "ref"),
+    ]
+    try:
+        for call, rest_call, word in cases:
+            with pytest.raises(grpc.RpcError) as err:
+                call()
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (word, err.value.details())
+            assert word in err.value.details(), (word, err.value.details())
+            if rest_call is not None:
+                assert rest_call().status_code == 422, word
+    finally:
+        rest.close()
