@@ -29,6 +29,7 @@ HERE = Path(__file__).resolve().parent
 PACKAGE = "strm_protos"
 PROTO_DIR = Path("strm") / "v1"
 GENERATED = ("*_pb2.py", "*_pb2.pyi", "*_pb2_grpc.py")
+DESCRIPTOR_SET = "descriptors.binpb"  # every file with its imports, comments (source info) and json names: reflection serves it
 _IMPORT_RE = re.compile(r"^from strm\.v1 import (\w+_pb2)", re.MULTILINE)
 # Used where grpcio-tools is absent (metadata of an sdist built without it); same bounds as before.
 FLOORS = {"grpcio": "grpcio>=1.66,<2", "protobuf": "protobuf>=5.27,<8"}
@@ -55,9 +56,11 @@ def generate(out: Path, root: Path = HERE) -> list[Path]:
     written = []
     with tempfile.TemporaryDirectory() as tmp:
         rc = protoc.main(["grpc_tools.protoc", f"-I{root}", f"-I{include}", f"--python_out={tmp}",
-                          f"--pyi_out={tmp}", f"--grpc_python_out={tmp}", *map(str, protos)])
+                          f"--pyi_out={tmp}", f"--grpc_python_out={tmp}", f"--descriptor_set_out={out / DESCRIPTOR_SET}",
+                          "--include_imports", "--include_source_info", *map(str, protos)])
         if rc != 0:
             raise RuntimeError(f"protoc failed ({rc}) on {root / PROTO_DIR}")
+        written.append(out / DESCRIPTOR_SET)
         for path in sorted((Path(tmp) / PROTO_DIR).iterdir()):
             target = out / path.name
             target.write_text(_IMPORT_RE.sub(r"from . import \1", path.read_text()))

@@ -17,7 +17,6 @@ import grpc
 from google.protobuf import duration_pb2, timestamp_pb2
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
@@ -25,9 +24,11 @@ from service.core import LocalizationCore
 from service.errors import NotReady, SessionBusy, StreamIdle, codes_of
 from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
+from service.reflection import add_reflection
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
 from strm_protos import model_registry_pb2 as rpb
+from strm_protos import descriptor_set
 from strm_protos import model_registry_pb2_grpc as rgrpc
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST
 from strm import errors as E
@@ -527,7 +528,7 @@ class GrpcServer:
         rgrpc.add_ModelRegistryServicer_to_server(ModelRegistryServicer(core, auth), self.server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
-        reflection.enable_server_reflection((*SERVICE_NAMES, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+        add_reflection(self.server, (*SERVICE_NAMES, health.SERVICE_NAME), descriptor_set())
         self.port = self.server.add_insecure_port(f"{host}:{port}")
         self._watch: asyncio.Task | None = None
 

@@ -198,7 +198,26 @@ def test_health_and_reflection(server, uploaded):
         r = reflection_pb2_grpc.ServerReflectionStub(channel)
         resp = next(r.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=5))
         names = {s.name for s in resp.list_services_response.service}
-        assert {"strm.v1.Localizer", "strm.v1.ModelRegistry", "grpc.health.v1.Health"} <= names
+        assert {"strm.v1.Localizer", "strm.v1.ModelRegistry", "grpc.health.v1.Health",
+                "grpc.reflection.v1.ServerReflection", "grpc.reflection.v1alpha.ServerReflection"} <= names
+        # v1, as newer grpcurl, Postman and grpcui ask first; the descriptors carry the comments and json names
+        from google.protobuf import descriptor_pb2
+
+        v1 = channel.stream_stream("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+                                   request_serializer=reflection_pb2.ServerReflectionRequest.SerializeToString,
+                                   response_deserializer=reflection_pb2.ServerReflectionResponse.FromString)
+        resp = next(v1(iter([reflection_pb2.ServerReflectionRequest(file_containing_symbol="strm.v1.Localizer")]),
+                       timeout=5))
+        files = {f.name: f for f in map(descriptor_pb2.FileDescriptorProto.FromString,
+                                        resp.file_descriptor_response.file_descriptor_proto)}
+        assert {"strm/v1/localizer.proto", "google/protobuf/timestamp.proto"} <= set(files)
+        localizer = files["strm/v1/localizer.proto"]
+        comments = " ".join(loc.leading_comments for loc in localizer.source_code_info.location)
+        assert "Localizer turns first-person camera frames into positions" in comments
+        frame = next(m for m in localizer.message_type if m.name == "Frame")
+        assert next(f for f in frame.field if f.name == "capture_time").json_name == "captureTime"
+        missing = next(v1(iter([reflection_pb2.ServerReflectionRequest(file_containing_symbol="no.Such")]), timeout=5))
+        assert missing.error_response.error_code == grpc.StatusCode.NOT_FOUND.value[0]
     finally:
         channel.close()
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["PROTO_FILES", "proto_root"]
+__all__ = ["PROTO_FILES", "descriptor_set", "proto_root"]
 
 # Relative to proto_root(), as protoc and grpc reflection name them.
 PROTO_FILES = ("strm/v1/localizer.proto", "strm/v1/model_registry.proto")
@@ -25,3 +25,9 @@ def proto_root() -> Path:
         if all((root / name).is_file() for name in PROTO_FILES):
             return root
     raise FileNotFoundError(f"no {PROTO_FILES} under {here / 'proto'} or {here.parent}")
+
+
+def descriptor_set() -> bytes:
+    """The serialized google.protobuf.FileDescriptorSet of the strm.v1 files and their imports, with
+    their comments (source info) and json names, as protoc wrote it when this distribution was built."""
+    return (Path(__file__).resolve().parent / "descriptors.binpb").read_bytes()
