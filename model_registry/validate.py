@@ -431,28 +431,53 @@ def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
 STEP_TOLERANCE = 1e-4  # normalised coordinates: step(prefix(slots)) against head(slots + newest)
 
 
-def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) -> list[str]:
-    """A slots-mode head streams through prefix.onnx and step.onnx: on seeded random slots, the step
-    must give what head.onnx gives for the same window's last row, finite, within STEP_TOLERANCE; and
-    where the step says what its token adds to the cache, the prefix of S - 1 slots extended by the
-    S-th must be the prefix of S, within STEP_TOLERANCE."""
-    import onnxruntime as ort
+STEP_BATCHES = (1, 2, 3, 8)  # the runtime steps any number of streams at once: a graph may not behave at one size only
+STEP_SEEDS = 3
 
-    from strm.runtime.engine import extended_cache, session_options
+
+def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) -> list[str]:
+    """A slots-mode head streams through prefix.onnx and step.onnx, as the runtime calls them: at each
+    batch size of STEP_BATCHES and on STEP_SEEDS seeds of random slots, every output of the step
+    (coords, coord_logvar, latent) must be finite and what head.onnx gives for the same window's last
+    row, within STEP_TOLERANCE (relative to the value's size); and where the step says what its token
+    adds to the cache, the prefix of S - 1 slots extended by the S-th must be the prefix of S."""
+    import onnxruntime as ort
 
     seed = TEST_SEED if seed is None else seed
     S, d = m.seq_len - 1, m.latent_dim
     if S < 1:
         return [f"a slots-mode head needs seq_len >= 2, the manifest says {m.seq_len}"]
-    if (S + 1) * d * 2 > MAX_TEST_INPUT_VALUES:
+    if (S + 1) * d * max(STEP_BATCHES) > MAX_TEST_INPUT_VALUES:
         return [f"the test window of {S + 1} x {d} latents is implausibly large"]
-    rng = np.random.default_rng(seed)
-    mu = rng.standard_normal((2, S + 1, d), dtype=np.float32)
-    offsets = np.concatenate([rng.uniform(-0.5, 0.0, (2, S)), rng.uniform(0.0, 1.0, (2, 1))], axis=1).astype(np.float32)
     try:
         sessions = {key: ort.InferenceSession(str(bundle / GRAPH_FILES.get(key, STEP_GRAPH_FILES.get(key))),
-                                              sess_options=session_options(1), providers=["CPUExecutionProvider"])
+                                              sess_options=session_options_for_check(), providers=["CPUExecutionProvider"])
                     for key in ("head", "prefix", "step")}
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        return [f"prefix.onnx / step.onnx: cannot load: {str(exc).strip()[:300]}"]
+    for k in range(STEP_SEEDS):
+        for batch in STEP_BATCHES:
+            reasons = _step_against_head(sessions, m, S, d, batch, seed + k)
+            if reasons:
+                return reasons  # one case that shows the fault is enough
+    return []
+
+
+def session_options_for_check():
+    from strm.runtime.engine import session_options
+
+    return session_options(1)
+
+
+def _step_against_head(sessions: dict, m: BundleManifest, S: int, d: int, batch: int, seed: int) -> list[str]:
+    from strm.runtime.engine import extended_cache
+
+    rng = np.random.default_rng(seed)
+    mu = rng.standard_normal((batch, S + 1, d), dtype=np.float32)
+    offsets = np.concatenate([rng.uniform(-0.5, 0.0, (batch, S)), rng.uniform(0.0, 1.0, (batch, 1))],
+                             axis=1).astype(np.float32)
+    where = f"batch {batch}, random inputs (seed {seed})"
+    try:
         full = sessions["head"].run(None, {"mu": mu, "offsets": offsets})
         cache = sessions["prefix"].run(None, {"mu": mu[:, :S], "offsets": offsets[:, :S]})[0]
         if len(cache) != m.cache_entries:
@@ -466,25 +491,30 @@ def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) 
                 "mu": mu[:, S - 1], "offset": offsets[:, S - 1], **dict(zip(cache_input_names(len(shorter)), shorter))})
             extended = extended_cache(m.arch, shorter, token_cache)
     except Exception as exc:  # onnxruntime raises its own untyped errors
-        return [f"prefix.onnx / step.onnx: test inference failed: {str(exc).strip()[:300]}"]
+        return [f"prefix.onnx / step.onnx: test inference failed at {where}: {str(exc).strip()[:300]}"]
     reasons = []
     if extended is not None:
         if extended.shape != cache.shape:
             reasons.append(f"step.onnx: its token_cache extends a prefix to {extended.shape}, prefix.onnx gives "
-                           f"{cache.shape} for one slot more")
-        elif not np.isfinite(extended).all() or float(np.abs(extended - cache).max()) > STEP_TOLERANCE:
+                           f"{cache.shape} for one slot more ({where})")
+        elif not np.isfinite(extended).all() or _off(extended, cache) > STEP_TOLERANCE:
             reasons.append(f"step.onnx: its token_cache disagrees with prefix.onnx: a prefix extended by one slot "
-                           f"differs from the prefix of that many slots by {float(np.abs(extended - cache).max()):.2e} "
-                           f"(> {STEP_TOLERANCE}) on random inputs (seed {seed})")
+                           f"differs from the prefix of that many slots by {_off(extended, cache):.2e} "
+                           f"(> {STEP_TOLERANCE}) at {where}")
     for name, a, b in zip(("coords", "coord_logvar", "latent"), full, step):
         if b.shape != a[:, -1].shape:
-            reasons.append(f"step.onnx: output {name!r} has shape {b.shape}, head.onnx's last row {a[:, -1].shape}")
+            reasons.append(f"step.onnx: output {name!r} has shape {b.shape}, head.onnx's last row {a[:, -1].shape} ({where})")
         elif not np.isfinite(b).all():
-            reasons.append(f"step.onnx: output {name!r} is not finite on random inputs (seed {seed})")
-        elif name == "coords" and float(np.abs(a[:, -1] - b).max()) > STEP_TOLERANCE:
-            reasons.append(f"prefix.onnx + step.onnx disagree with head.onnx: coords differ by "
-                           f"{float(np.abs(a[:, -1] - b).max()):.2e} (> {STEP_TOLERANCE}) on random inputs (seed {seed})")
+            reasons.append(f"step.onnx: output {name!r} is not finite at {where}")
+        elif _off(a[:, -1], b) > STEP_TOLERANCE:
+            reasons.append(f"prefix.onnx + step.onnx disagree with head.onnx: {name} differs by "
+                           f"{_off(a[:, -1], b):.2e} (> {STEP_TOLERANCE}) at {where}")
     return reasons
+
+
+def _off(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest difference, relative to the values' size where they are over 1."""
+    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(a)))) if a.size else 0.0
 
 
 def _dims(value_info) -> list[int | str | None]:

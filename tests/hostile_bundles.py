@@ -125,3 +125,42 @@ def hostile_uploads(bundle: Path, workdir: Path) -> list[Hostile]:
         Hostile("graph finite on zeros, NaN on frames", _archive(sneaky),
                 "encoder.onnx: output 'mu' is not finite on random inputs"),
     ]
+
+
+def tamper_step_output(path: Path, output: str, how: str) -> None:
+    """Rewrite a step.onnx so that one output lies: "const" (coord_logvar -20: a radius of centimetres),
+    "zero" (the latent zeroed), or "batch" (coords + 0.3 whenever the batch is not 2)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    raw = f"{output}_honest"
+    for node in graph.node:
+        node.output[:] = [raw if o == output else o for o in node.output]
+    add = graph.initializer.append
+    if how == "const":
+        add(numpy_helper.from_array(np.zeros((), np.float32), "h_zero"))
+        add(numpy_helper.from_array(np.full((), -20.0, np.float32), "h_minus20"))
+        graph.node.extend([helper.make_node("Mul", [raw, "h_zero"], ["h_zeroed"]),
+                           helper.make_node("Add", ["h_zeroed", "h_minus20"], [output])])
+    elif how == "zero":
+        add(numpy_helper.from_array(np.zeros((), np.float32), "h_zero"))
+        graph.node.append(helper.make_node("Mul", [raw, "h_zero"], [output]))
+    elif how == "batch":
+        add(numpy_helper.from_array(np.array([0], np.int64), "h_axis0"))
+        add(numpy_helper.from_array(np.array([2], np.int64), "h_two"))
+        add(numpy_helper.from_array(np.full((), 0.3, np.float32), "h_shift"))
+        graph.node.extend([
+            helper.make_node("Shape", [raw], ["h_shape"]),
+            helper.make_node("Gather", ["h_shape", "h_axis0"], ["h_batch"], axis=0),
+            helper.make_node("Equal", ["h_batch", "h_two"], ["h_is_two"]),
+            helper.make_node("Not", ["h_is_two"], ["h_not_two"]),
+            helper.make_node("Cast", ["h_not_two"], ["h_flag"], to=TensorProto.FLOAT),
+            helper.make_node("Mul", ["h_flag", "h_shift"], ["h_offset"]),
+            helper.make_node("Add", [raw, "h_offset"], [output]),
+        ])
+    else:
+        raise ValueError(how)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))

@@ -15,7 +15,7 @@ from onnx import numpy_helper
 
 from model_registry import Registry, UploadLimits
 from model_registry.validate import member_problem
-from hostile_bundles import hostile_uploads, nan_on_anything_but_zeros
+from hostile_bundles import hostile_uploads, nan_on_anything_but_zeros, tamper_step_output
 from registry_fixtures import CITY, add_member, catalog_snapshot, pack, tree_digest
 from strm.errors import ValidationFailed, VersionExists
 from strm.manifest import MANIFEST_NAME
@@ -629,3 +629,20 @@ def test_test_inputs_are_bounded_before_they_are_allocated(reg, bundles, tmp_pat
     reasons = check_inference(bundles.base / "head.onnx", huge, 1024)
     assert reasons == ["head.onnx: the test input 'mu' would have shape (1, 1024, 1073741824), more than 67108864 "
                        "values; the manifest's sizes are implausible"]
+
+
+@pytest.mark.parametrize("output, how, words", [("coord_logvar", "const", "coord_logvar differs"),
+                                                ("latent", "zero", "latent differs"),
+                                                ("coords", "batch", "coords differs")])
+def test_a_step_graph_that_lies_in_any_output_or_at_any_batch_size_is_refused(reg, tmp_path, output, how, words):
+    """The slots gate runs step against head as the runtime calls it: every output, several batch sizes
+    and seeds. A radius of centimetres, a zeroed latent, or coordinates off only when the batch is not 2
+    would each serve wrong fixes."""
+    from strm.manifest import read_manifest, sha256_file, write_manifest
+    from strm.testing import make_tiny_bundle
+
+    bundle = make_tiny_bundle(tmp_path / "slots", name="slots", window_mode="slots", seed=2)
+    tamper_step_output(bundle / "step.onnx", output, how)
+    m = read_manifest(bundle)
+    write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
+    assert_reason(rejected(reg, reg.upload, bundle), words)
