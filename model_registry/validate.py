@@ -681,8 +681,8 @@ def check_latent_map(bundle: Path, manifest: BundleManifest) -> list[str]:
     spec = manifest.latent_map
     if spec is None or not (bundle / spec.file).is_file():
         return []  # no map, or check_files already said it is missing
-    try:
-        LatentMap.load(bundle / spec.file, descriptor_dim(manifest, spec.descriptor), spec.frames)
+    try:  # streamed: what a model cache will later load, checked without holding it here
+        LatentMap.inspect(bundle / spec.file, descriptor_dim(manifest, spec.descriptor), spec.frames)
     except BundleError as exc:
         return [f"{spec.file}: {str(exc).removeprefix(str(bundle / spec.file) + ': ')}"]
     return []

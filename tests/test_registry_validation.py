@@ -646,3 +646,53 @@ def test_a_step_graph_that_lies_in_any_output_or_at_any_batch_size_is_refused(re
     m = read_manifest(bundle)
     write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
     assert_reason(rejected(reg, reg.upload, bundle), words)
+
+
+def test_a_latent_map_bomb_is_checked_a_chunk_at_a_time(tmp_path):
+    """A map that inflates to hundreds of MB from a tiny archive is checked without being held: the
+    gate's peak allocation stays a few chunks, whatever the map inflates to; one whose size does not
+    match its declared shape, or that holds a NaN, is refused."""
+    import tracemalloc
+    import zipfile
+
+    from strm.errors import BundleError
+    from strm.runtime.latent_map import LatentMap
+
+    n, d = 60_000, 2048  # 245 MB of float16 zeros: a few hundred kB compressed
+    bomb = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("descriptors.npy", "w", force_zip64=True) as fh:
+            fh.write(_npy_header((n, d), np.float16))
+            for _ in range(n // 1000):
+                fh.write(bytes(1000 * d * 2))
+        for name in ("lat", "lon"):
+            with zf.open(f"{name}.npy", "w") as fh:
+                np.lib.format.write_array(fh, np.zeros(n))
+    assert bomb.stat().st_size < 2 << 20
+    tracemalloc.start()
+    assert LatentMap.inspect(bomb, d, n) == n
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 64 << 20, peak  # against 245 MB inflated
+    with pytest.raises(BundleError, match="the manifest says"):
+        LatentMap.inspect(bomb, d, n + 1)
+    short = tmp_path / "short.npz"
+    with zipfile.ZipFile(short, "w") as zf:
+        with zf.open("descriptors.npy", "w") as fh:
+            fh.write(_npy_header((10, 4), np.float16))
+            fh.write(bytes(10 * 4 * 2 - 2))  # two bytes short of its shape
+        for name in ("lat", "lon"):
+            with zf.open(f"{name}.npy", "w") as fh:
+                np.lib.format.write_array(fh, np.zeros(10))
+    with pytest.raises(BundleError, match="needs 80"):
+        LatentMap.inspect(short, 4, 10)
+    nan = tmp_path / "nan.npz"
+    np.savez(nan, descriptors=np.full((3, 4), np.nan, np.float16), lat=np.zeros(3), lon=np.zeros(3))
+    with pytest.raises(BundleError, match="NaN"):
+        LatentMap.inspect(nan, 4, 3)
+
+
+def _npy_header(shape, dtype) -> bytes:
+    out = io.BytesIO()  # the magic and the header, as numpy writes them before an array's bytes
+    np.lib.format.write_array_header_1_0(out, {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": shape})
+    return out.getvalue()

@@ -304,6 +304,61 @@ class LatentMap:
             np.savez(fh, **arrays)
         return path
 
+    @staticmethod
+    def inspect(path: str | Path, latent_dim: int, frames: int | None = None, chunk_bytes: int = 8 << 20) -> int:
+        """What `load` checks, without holding the map: each array's header read from the archive, its
+        shape and type against what the manifest says, its size against what that shape needs, and its
+        values checked finite a chunk at a time. Memory stays within a few chunks whatever the map
+        inflates to (an upload gate must not be made to hold a bomb). Returns the number of frames."""
+        path = Path(path)
+        wanted = {"descriptors": ((np.float16, np.float32), 2), "lat": ((np.float64,), 1), "lon": ((np.float64,), 1),
+                  "heading": ((np.float32, np.float64), 1)}
+        try:
+            with zipfile.ZipFile(path) as zf:
+                members = {info.filename.removesuffix(".npy"): info for info in zf.infolist()}
+                if sum(info.file_size for info in members.values()) > MAX_MAP_BYTES:
+                    raise BundleError(f"{path}: inflates to {sum(i.file_size for i in members.values())} bytes, "
+                                      f"over {MAX_MAP_BYTES}")
+                if set(members) not in ({"descriptors", "lat", "lon"}, {"descriptors", "lat", "lon", "heading"}):
+                    raise BundleError(f"{path}: expected arrays descriptors, lat, lon (and heading); found "
+                                      f"{sorted(members)}")
+                n = None
+                for name in ("descriptors", "lat", "lon", "heading"):
+                    if name not in members:
+                        continue
+                    with zf.open(members[name]) as fh:
+                        version = np.lib.format.read_magic(fh)
+                        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                       else np.lib.format.read_array_header_2_0)
+                        shape, fortran, dtype = read_header(fh)
+                        dtypes, ndim = wanted[name]
+                        if dtype.type not in dtypes or len(shape) != ndim or fortran or dtype.hasobject:
+                            raise BundleError(f"{path}: {name} is {dtype} {shape}, not a plain {ndim}-d array of "
+                                              f"{' or '.join(np.dtype(t).name for t in dtypes)}")
+                        if name == "descriptors":
+                            n = shape[0]
+                            if shape[1] != latent_dim:
+                                raise BundleError(f"{path}: descriptors have shape {shape}, the model's latent_dim is "
+                                                  f"{latent_dim}")
+                            if frames is not None and n != frames:
+                                raise BundleError(f"{path}: holds {n} frames, the manifest says {frames}")
+                        elif shape != (n,):
+                            raise BundleError(f"{path}: {name} has shape {shape}, the descriptors {n} rows")
+                        size = int(np.prod(shape)) * dtype.itemsize
+                        if members[name].file_size != fh.tell() + size:
+                            raise BundleError(f"{path}: {name} holds {members[name].file_size - fh.tell()} bytes of "
+                                              f"data, its shape {shape} needs {size}")
+                        step = max(dtype.itemsize, chunk_bytes // dtype.itemsize * dtype.itemsize)
+                        for _ in range(0, size, step):
+                            block = np.frombuffer(fh.read(step), dtype)
+                            if not np.isfinite(block).all():
+                                raise BundleError(f"{path}: {name} holds NaN or infinite values")
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise BundleError(f"{path}: not a readable latent map: {exc}") from exc
+        if not n:
+            raise BundleError(f"{path}: holds no frames")
+        return int(n)
+
     @classmethod
     def load(cls, path: str | Path, latent_dim: int, frames: int | None = None,
              params: MapSettings = MapSettings()) -> "LatentMap":
