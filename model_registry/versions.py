@@ -27,7 +27,11 @@ from strm.errors import ModelNotFound, ValidationFailed, VersionExists
 LATEST = "latest"
 PRODUCTION = "production"
 # Aliases are slugs that are not all digits, so "name@7" is always a version.
-_ALIAS = re.compile(r"^(?![0-9]+$)[a-z0-9][a-z0-9_-]{0,62}$")
+# A slug that is never all digits (that would read as a version); no look-ahead, so that the OpenAPI
+# schema (and pydantic's regex engine) can carry the same pattern.
+ALIAS_PATTERN = r"^(?:[a-z][a-z0-9_-]*|[0-9][a-z0-9_-]*[a-z_-][a-z0-9_-]*)$"
+ALIAS_MAX_LENGTH = 63
+_ALIAS = re.compile(ALIAS_PATTERN)
 
 
 class VersionRow(NamedTuple):
@@ -88,7 +92,7 @@ def parse_ref(ref: str) -> Ref:
 
 
 def check_alias_name(alias: str) -> list[str]:
-    if not _ALIAS.match(alias):
+    if not _ALIAS.match(alias) or len(alias) > ALIAS_MAX_LENGTH:
         return [f"alias {alias!r} must be a slug (lowercase letters, digits, '-', '_') and not all digits"]
     return []
 

@@ -10,7 +10,7 @@ import asyncio
 import math
 
 from service import images
-from service.errors import RequestTooLarge
+from service.errors import QuotaExceeded, RequestTooLarge
 from service.frames import FrameIn, prior_problems
 from service.metrics import Metrics
 from strm.errors import InvalidFrame, Overloaded, ValidationFailed
@@ -70,7 +70,7 @@ class InflightQuota:
         held = self._held.get(principal, 0)
         if held + n > self.limit:
             self.metrics.refused_frames.labels("principal_quota").inc(n)
-            raise Overloaded(f"the API key {principal!r} has {held} frames in flight; {n} more would pass its quota of "
+            raise QuotaExceeded(f"the API key {principal!r} has {held} frames in flight; {n} more would pass its quota of "
                              f"{self.limit} (max_inflight_per_principal)", self.retry_after_s)
 
     def take(self, principal: str, n: int) -> None:

@@ -67,6 +67,10 @@ class StoreUnavailable(NotReady):
         super().__init__(message)
 
 
+class QuotaExceeded(E.Overloaded):
+    """One API key holds its share (max_sessions_per_principal): the caller's own limit, not the server's."""
+
+
 class RequestTooLarge(STRMError):
     """A request asks for more work than one request may (its decoded-pixel budget); smaller requests are fine."""
 
@@ -96,6 +100,7 @@ ERROR_CODES: dict[type, ErrorCodes] = {
     E.ModelNotFound: ErrorCodes("NOT_FOUND", 404),
     E.SessionNotFound: ErrorCodes("NOT_FOUND", 404),
     E.VersionExists: ErrorCodes("ALREADY_EXISTS", 409),
+    QuotaExceeded: ErrorCodes("RESOURCE_EXHAUSTED", 429),
     E.Overloaded: ErrorCodes("RESOURCE_EXHAUSTED", 503),
     E.StorageFull: ErrorCodes("RESOURCE_EXHAUSTED", 507),
     E.BundleError: ErrorCodes("INTERNAL", 500),

@@ -30,6 +30,7 @@ from service.errors import RequestTooLarge
 from service.frames import SessionSpec
 from service.rest_api import SessionId
 from service.rest_auth import need as need_scope
+from service.rest_schema import TracksOut, VideoOut, answer, image_response
 from service.sessions import GMP_NEVER
 from service.video import VideoLimits, sample_frames
 from strm import errors as E
@@ -55,7 +56,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
 
     app.mount("/ui", StaticFiles(directory=STATIC), name="ui")
 
-    @app.get("/v1/tracks", tags=["operator"])
+    @app.get("/v1/tracks", tags=["operator"], responses=answer(TracksOut))
     async def tracks(points: int = Query(300, ge=1, le=10_000),
                      active_within_s: float | None = Query(None, ge=0, allow_inf_nan=False),
                      principal: Principal = need(LOCALIZE)):
@@ -67,14 +68,17 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
             raise E.SessionNotFound(f"no recent track for session {session_id} on this replica")
         return tr
 
-    @app.get("/v1/tracks/{session_id}/frame.jpg", tags=["operator"])
+    @app.get("/v1/tracks/{session_id}/frame.jpg", tags=["operator"], response_class=Response,
+             responses=image_response("the session's latest frame, downscaled", "image/jpeg"))
     async def track_frame(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         tr = await _track(session_id, principal)
         if tr.frame_jpeg is None:
             raise E.SessionNotFound(f"session {session_id} has no frame yet")
         return Response(tr.frame_jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
-    @app.get("/v1/tracks/{session_id}/gmp.png", tags=["operator"])
+    @app.get("/v1/tracks/{session_id}/gmp.png", tags=["operator"], response_class=Response,
+             responses=image_response("the GMP of the latest fix, in the session's gmp_policy format", "image/png",
+                                      "image/jpeg"))
     async def track_gmp(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         await _track(session_id, principal)
         found = await asyncio.to_thread(core.tracks.gmp, session_id, core.require_ready())
@@ -83,7 +87,8 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         data, fmt = found
         return Response(data, media_type=f"image/{fmt}", headers={"Cache-Control": "no-store"})
 
-    @app.get("/v1/models/{ref}/preview.png", dependencies=[need(LOCALIZE)], tags=["models"])
+    @app.get("/v1/models/{ref}/preview.png", dependencies=[need(LOCALIZE)], tags=["models"], response_class=Response,
+             responses=image_response("the region's satellite preview", "image/png"))
     async def model_preview(ref: str):
         rec = await asyncio.to_thread(core.get_model, ref)
         path = Path(getattr(rec, "artifact_dir", "")) / PREVIEW_NAME
@@ -91,7 +96,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
             raise E.ModelNotFound(rec.ref, f"{rec.ref} carries no {PREVIEW_NAME}")
         return FileResponse(path, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
-    @app.post("/v1/localize:video", tags=["localize"])
+    @app.post("/v1/localize:video", tags=["localize"], responses=answer(VideoOut))
     async def localize_video(
         video: UploadFile = File(..., description="a video file opencv can decode (mp4, avi, mkv, ...)"),
         interval_s: float = Form(1.0, gt=0, le=60), lat: float = Form(None, ge=-90, le=90),

@@ -26,6 +26,9 @@ from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
+from service.rest_schema import (HealthOut, LocalizeOut, ModelListOut, ModelOut, ReadyOut, ResolveOut,
+                                 SessionListOut, SessionOut, answer)
+from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SESSION_ID_PATTERN, SessionState
 from strm import errors as E
 
@@ -262,9 +265,14 @@ ERROR_RESPONSES: dict[int | str, dict] = {
     409: {**_ERROR, "description": "a conflict: the session is held by another stream, or the version exists"},
     413: {**_ERROR, "description": "the body, or the request's decoded pixels, is over its limit"},
     422: {**_ERROR, "description": "the request failed validation (one reason per field)"},
+    429: {**_ERROR, "description": "the API key holds its quota of sessions or frames in flight (Retry-After)"},
     503: {**_ERROR, "description": "not ready, draining, or at capacity (Retry-After)"},
 }
 SessionId = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="8-64 characters of [A-Za-z0-9_-]")]
+AliasName = Annotated[str, Path(pattern=ALIAS_PATTERN, max_length=ALIAS_MAX_LENGTH, description="a slug of lowercase letters, digits, '-' and '_', "
+                                                               "not all digits")]
+# A delete names what it deletes: a bare name would take whichever version is latest.
+VersionRef = Annotated[str, Path(pattern=r"^[^@]+@[^@]+$", description="name@version or name@alias")]
 Latitude = Annotated[float, Query(ge=-90, le=90, description="WGS84 degrees")]
 Longitude = Annotated[float, Query(ge=-180, le=180, description="WGS84 degrees")]
 
@@ -369,7 +377,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
 
     # -- localisation
 
-    @app.post("/v1/localize", tags=["localize"])
+    @app.post("/v1/localize", tags=["localize"], responses=answer(LocalizeOut))
     async def localize(
         images_: list[UploadFile] = File(..., alias="images", min_length=1, description="JPEG or PNG frames"),
         timestamps: list[str] = Form(..., min_length=1,
@@ -398,11 +406,11 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     # A session belongs to the key that opened it: any other `localize` key gets 404 on it, as for an
     # unknown id; an `admin` key may read and end any session.
 
-    @app.post("/v1/sessions", status_code=201, tags=["sessions"])
+    @app.post("/v1/sessions", status_code=201, tags=["sessions"], responses=answer(SessionOut, 201, "Created"))
     async def create_session(body: SessionIn, principal: Principal = need(LOCALIZE)):
         return session_json(await core.create_session(spec_of(body), principal=principal))
 
-    @app.get("/v1/sessions", tags=["sessions"])
+    @app.get("/v1/sessions", tags=["sessions"], responses=answer(SessionListOut))
     async def list_sessions(limit: int = Query(100, ge=1, le=1000), principal: Principal = need(LOCALIZE)):
         """The key's own live sessions; for an admin key, every session with the key name that owns it."""
         found = await core.list_sessions(principal, limit)
@@ -410,7 +418,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
             return {"sessions": [{"session_id": sid, "principal": owner} for sid, owner in found]}
         return {"sessions": [{"session_id": sid} for sid, _ in found]}
 
-    @app.post("/v1/sessions/{session_id}/frames", tags=["sessions"])
+    @app.post("/v1/sessions/{session_id}/frames", tags=["sessions"], responses=answer(LocalizeOut))
     async def push_frames(
         session_id: SessionId,
         images_: list[UploadFile] = File(..., alias="images", min_length=1, description="JPEG or PNG frames"),
@@ -429,11 +437,11 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         outs = await core.push(session_id, frames, principal=principal)
         return {"results": [result_json(o) for o in outs]}
 
-    @app.get("/v1/sessions/{session_id}", tags=["sessions"])
+    @app.get("/v1/sessions/{session_id}", tags=["sessions"], responses=answer(SessionOut))
     async def get_session(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         return session_json(await core.get_session(session_id, principal=principal))
 
-    @app.delete("/v1/sessions/{session_id}", status_code=204, tags=["sessions"])
+    @app.delete("/v1/sessions/{session_id}", status_code=204, tags=["sessions"], response_class=Response)
     async def delete_session(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         if not await core.delete_session(session_id, principal=principal):
             raise E.SessionNotFound(f"session {session_id} is unknown or expired")
@@ -441,7 +449,8 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
 
     # -- models
 
-    @app.post("/v1/models", status_code=201, dependencies=[need(ADMIN)], tags=["models"])
+    @app.post("/v1/models", status_code=201, dependencies=[need(ADMIN)], tags=["models"],
+              responses=answer(ModelOut, 201, "Created"))
     async def upload_model(bundle: UploadFile = File(..., description="the bundle as .tar.gz"),
                            aliases: list[str] = Form(default=[])):
         names = [a.strip() for item in aliases for a in item.split(",") if a.strip()]
@@ -449,38 +458,39 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         rec = await asyncio.to_thread(core.upload, chunks, names)
         return model_json(rec)
 
-    @app.get("/v1/models", dependencies=[need(LOCALIZE)], tags=["models"])
+    @app.get("/v1/models", dependencies=[need(LOCALIZE)], tags=["models"], responses=answer(ModelListOut))
     async def list_models(name: str | None = None, include_retired: bool = False,
                           page_size: int = Query(0, ge=0, description="0: the service's default"),
                           page_token: str = Query("", description="next_page_token of the page before")):
         page = await asyncio.to_thread(core.list_models, name, include_retired, PageRequest(page_size, page_token))
         return {"models": [model_json(r) for r in page.models], "next_page_token": page.next_page_token}
 
-    @app.get("/v1/models/{ref}", dependencies=[need(LOCALIZE)], tags=["models"])
+    @app.get("/v1/models/{ref}", dependencies=[need(LOCALIZE)], tags=["models"], responses=answer(ModelOut))
     async def get_model(ref: str):
         return model_json(await asyncio.to_thread(core.get_model, ref))
 
-    @app.put("/v1/models/{name}/aliases/{alias}", dependencies=[need(ADMIN)], tags=["models"])
-    async def set_alias(name: str, alias: str, body: AliasIn):
+    @app.put("/v1/models/{name}/aliases/{alias}", dependencies=[need(ADMIN)], tags=["models"], responses=answer(ModelOut))
+    async def set_alias(name: str, alias: AliasName, body: AliasIn):
         return model_json(await asyncio.to_thread(core.set_alias, name, alias, body.version))
 
-    @app.delete("/v1/models/{ref}", status_code=204, dependencies=[need(ADMIN)], tags=["models"])
-    async def delete_model(ref: str):
+    @app.delete("/v1/models/{ref}", status_code=204, dependencies=[need(ADMIN)], tags=["models"],
+                response_class=Response)
+    async def delete_model(ref: VersionRef):
         await asyncio.to_thread(core.delete_model, ref)
         return Response(status_code=204)
 
-    @app.get("/v1/regions:resolve", dependencies=[need(LOCALIZE)], tags=["models"])
+    @app.get("/v1/regions:resolve", dependencies=[need(LOCALIZE)], tags=["models"], responses=answer(ResolveOut))
     async def resolve(lat: Latitude, lon: Longitude):
         recs = await asyncio.to_thread(core.resolve, lat, lon)
         return {"lat": lat, "lon": lon, "models": [model_json(r) for r in recs]}
 
     # -- operations
 
-    @app.get("/healthz", tags=["ops"])
+    @app.get("/healthz", tags=["ops"], responses=answer(HealthOut))
     async def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz", tags=["ops"])
+    @app.get("/readyz", tags=["ops"], responses=answer(ReadyOut))
     async def readyz():
         if core.ready and not core.draining:
             # Still ready when full (a full replica refuses frames with 503 + Retry-After and recovers

@@ -113,6 +113,8 @@ class Router:
         names = sorted({r.name for r in self.registry.list()})
         if len(names) == 1:  # a one-region deployment needs no prior
             return self.registry.get(names[0])
+        if not names:
+            raise ModelNotFound("", "the registry holds no model yet: upload one first")
         raise ValidationFailed(
             [f"a prior position or a model pin is needed to choose among {len(names)} models"], subject="session"
         )

@@ -42,7 +42,7 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from service.errors import SessionBusy, StoreUnavailable
+from service.errors import QuotaExceeded, SessionBusy, StoreUnavailable
 from strm.errors import Overloaded, SessionNotFound, ValidationFailed
 from strm.runtime.buffer import WindowBuffer
 from strm.runtime.slots import SlotBuffer
@@ -242,8 +242,8 @@ def _ended(session_id: str) -> SessionNotFound:
     return SessionNotFound(f"session {session_id} was ended (deleted) while attached; open a new one")
 
 
-def _per_principal_full(principal: str, limit: int) -> Overloaded:
-    return Overloaded(f"the API key {principal!r} holds its maximum of {limit} open sessions "
+def _per_principal_full(principal: str, limit: int) -> QuotaExceeded:
+    return QuotaExceeded(f"the API key {principal!r} holds its maximum of {limit} open sessions "
                       "(max_sessions_per_principal); delete or let some expire", retry_after_s=5.0)
 
 

@@ -49,7 +49,7 @@ def test_quick_demo_end_to_end_then_cached(tmp_path):
     header = next(ln for ln in first.splitlines() if ln.startswith("| method |"))
     for col in ("median m", "median % diag", "AUC (T_max 20 m)", "p90 m"):
         assert col in header
-    for label in ("transformer", "transformer (served, gRPC)", "phone GPS", "retrieval"):
+    for label in ("transformer", "transformer (served, gRPC)", "phone GPS (simulated error model)", "retrieval"):
         cells = _row(first, label)
         assert float(cells[1]) >= 0 and 0 <= float(cells[3]) <= 1, cells
     # the fixes the service streamed back are exactly the offline stream-mode fixes
@@ -61,7 +61,7 @@ def test_quick_demo_end_to_end_then_cached(tmp_path):
     for name in ("report.md", "metrics.json", "lpc.png", "deviation.png", "tracks.png", "gmp_grid.png"):
         assert (report / name).is_file(), name
     metrics = json.loads((report / "metrics.json").read_text())
-    assert {"transformer", "transformer (served, gRPC)", "phone GPS", "retrieval"} <= set(metrics["methods"])
+    assert {"transformer", "transformer (served, gRPC)", "phone GPS (simulated error model)", "retrieval"} <= set(metrics["methods"])
     key_dir = cache / DemoConfig.quick().key()
     assert (key_dir / "bundle" / "preview.png").is_file()
 

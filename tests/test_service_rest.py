@@ -23,7 +23,8 @@ MAX_SESSIONS = 4
 
 @pytest.fixture(scope="module")
 def server_env():  # of conftest.py's `server`
-    return {"STRM_MAX_SESSIONS": str(MAX_SESSIONS), "STRM_QUEUE_MAX_FRAMES": "6", "STRM_MAX_MESSAGE_BYTES": str(2 << 20)}
+    return {"STRM_MAX_SESSIONS": str(MAX_SESSIONS), "STRM_MAX_SESSIONS_PER_PRINCIPAL": "2",
+            "STRM_ADMIN_RESERVED_SESSIONS": "1", "STRM_QUEUE_MAX_FRAMES": "6", "STRM_MAX_MESSAGE_BYTES": str(2 << 20)}
 
 
 @pytest.fixture(scope="module")
@@ -149,21 +150,22 @@ def test_rest_push_to_a_session_a_live_stream_holds_is_refused_at_once(http, ser
 
 
 def test_max_sessions_and_the_per_key_quota(http, server, uploaded):
-    """max_sessions=4, so each key may hold 2 (max_sessions_per_principal defaults to half): one key
-    filling its quota does not lock another out, and the server-wide limit still holds."""
+    """max_sessions=4, two a key, one kept for an admin: one key filling its quota (429, its own
+    limit) does not lock another out, the others fill the server (503) but for the admin's room."""
     made = []
 
     def open_until_refused(headers):
         for _ in range(MAX_SESSIONS + 1):
             r = http.post("/v1/sessions", headers=headers, json={"model": "west"})
-            if r.status_code == 503:
+            if r.status_code in (429, 503):
                 assert "Retry-After" in r.headers
-                return r.json()["message"]
+                return r.status_code, r.json()["message"]
             assert r.status_code == 201, r.text
             made.append((headers, r.json()["session_id"]))
         raise AssertionError("never refused")
 
-    assert "'client' holds its maximum of 2 open sessions" in open_until_refused(C)
+    assert open_until_refused(C) == (429, "the API key 'client' holds its maximum of 2 open sessions "
+                                          "(max_sessions_per_principal); delete or let some expire")
     channel, loc, _ = grpc_stubs(server.grpc_target)
     with pytest.raises(grpc.RpcError) as err:  # the same quota over gRPC
         list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")),
@@ -171,11 +173,10 @@ def test_max_sessions_and_the_per_key_quota(http, server, uploaded):
                                 metadata=CLIENT, timeout=10))
     assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "max_sessions_per_principal" in err.value.details()
     before = len(made)
-    refused = open_until_refused(O)
+    status, refused = open_until_refused(O)
     assert len(made) > before, "the other key was locked out"
-    if "maximum of 4 sessions" not in refused:  # (earlier tests may have left a session behind)
-        assert "'other' holds its maximum of 2 open sessions" in refused
-        assert "maximum of 4 sessions" in open_until_refused(A)  # and now the server is full
+    assert status == 503 and "maximum of 3 sessions" in refused  # all but the admin's one
+    assert open_until_refused(A) == (503, "the server holds its maximum of 4 sessions")
     with pytest.raises(grpc.RpcError) as err:
         list(loc.StreamLocalize(iter([lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west"))]),
                                 metadata=ADMIN, timeout=10))
@@ -183,7 +184,8 @@ def test_max_sessions_and_the_per_key_quota(http, server, uploaded):
     channel.close()
     for headers, sid in made:
         assert http.delete(f"/v1/sessions/{sid}", headers=headers).status_code == 204
-    assert http.post("/v1/sessions", headers=C, json={"model": "west"}).status_code == 201
+    r = http.post("/v1/sessions", headers=C, json={"model": "west"})  # room again
+    assert r.status_code == 201 and http.delete(f"/v1/sessions/{r.json()['session_id']}", headers=C).status_code == 204
 
 
 def test_rest_auth_cases(http, uploaded):
@@ -255,25 +257,16 @@ def test_one_error_table_serves_both_adapters():
     assert SE.codes_of(SE.ModelUnavailable("m")) == ("FAILED_PRECONDITION", 409)  # one answer on both transports
 
 
-def test_delete_model_over_rest(http, uploaded):
-    bare = http.delete("/v1/models/west", headers=A)  # a bare name would delete whichever version is latest
-    assert bare.status_code == 422 and "names no version" in bare.text
-    assert http.get("/v1/models/west@1", headers=C).status_code == 200
-    assert http.delete("/v1/models/west@1", headers=A).status_code == 204
-    assert http.get("/v1/models/west@1", headers=C).status_code == 404
-    r = http.post("/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]),
-                  data={"timestamps": "1", "lat": "48.01", "lon": "11.01"})
-    assert r.status_code == 404
-
-
-
 def test_only_ascii_digits_are_numbers_and_track_points_are_positive(http, uploaded):
     frame = jpeg(drive_frames(1)[0])
-    sid = http.post("/v1/sessions", headers=C, json={"model": "west"}).json()["session_id"]
+    r = http.post("/v1/sessions", headers=C, json={"model": "west"})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
     for field, value in (("sequences", "\uff11"), ("timestamps", "\uff11")):  # a fullwidth "1"
         data = {"timestamps": "5", field: value}
         r = http.post(f"/v1/sessions/{sid}/frames", headers=C, files=files_of([frame]), data=data)
         assert r.status_code == 422, (field, r.text)
+    assert http.delete(f"/v1/sessions/{sid}", headers=C).status_code == 204
     for points in ("-5", "0"):
         assert http.get("/v1/tracks", headers=C, params={"points": points}).status_code == 422
 
@@ -310,3 +303,15 @@ def test_the_spec_declares_the_keys_and_which_routes_need_one(http):
     for path, item in paths.items():
         if path.startswith("/v1/"):
             assert all(op.get("security") for op in item.values() if isinstance(op, dict)), path
+
+
+# Last in the module: it deletes the model the other tests use.
+def test_delete_model_over_rest(http, uploaded):
+    bare = http.delete("/v1/models/west", headers=A)  # a bare name would delete whichever version is latest
+    assert bare.status_code == 422 and "path.ref" in bare.json()["message"], bare.text
+    assert http.get("/v1/models/west@1", headers=C).status_code == 200
+    assert http.delete("/v1/models/west@1", headers=A).status_code == 204
+    assert http.get("/v1/models/west@1", headers=C).status_code == 404
+    r = http.post("/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]),
+                  data={"timestamps": "1", "lat": "48.01", "lon": "11.01"})
+    assert r.status_code == 404

@@ -306,7 +306,7 @@ def test_frames_in_flight_are_bounded_per_key(server):
     with httpx.Client(base_url=server.rest, timeout=60) as http:
         r = http.post("/v1/localize", headers=H["client"], files=_files(frames[:5]),
                       data={"timestamps": ",".join(str(t) for t, _ in frames[:5]), **{"lat": "48.01", "lon": "11.01"}})
-        assert r.status_code == 503 and "max_inflight_per_principal" in r.json()["message"], r.text
+        assert r.status_code == 429 and "max_inflight_per_principal" in r.json()["message"], r.text
         assert "Retry-After" in r.headers
         r = http.post("/v1/localize", headers=H["other"], files=_files(frames[:4]),
                       data={"timestamps": ",".join(str(t) for t, _ in frames[:4]), "lat": "48.01", "lon": "11.01"})
@@ -331,7 +331,7 @@ def test_one_key_at_its_session_quota_does_not_lock_out_another(short_ttl):
     with httpx.Client(base_url=short_ttl.rest, timeout=60) as http:
         mine = [_open(http, "client"), _open(http, "client")]
         r = http.post("/v1/sessions", headers=H["client"], json=PRIOR)
-        assert r.status_code == 503 and "max_sessions_per_principal" in r.json()["message"], r.text
+        assert r.status_code == 429 and "max_sessions_per_principal" in r.json()["message"], r.text
         theirs = _open(http, "other")  # the other key still gets a session
         # the same over gRPC: the full key is refused, the other opens a stream
         channel, loc, _ = grpc_stubs(short_ttl.grpc_target)

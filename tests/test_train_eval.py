@@ -94,7 +94,7 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
          "--out", str(report)], env={**os.environ, "OMP_NUM_THREADS": "2"})
     metrics = json.loads((report / "metrics.json").read_text())
     model = metrics["methods"]["transformer"]["pooled"]
-    assert {"phone GPS", "retrieval"} <= set(metrics["methods"])
+    assert {"phone GPS (simulated error model)", "retrieval"} <= set(metrics["methods"])
     for png in ("lpc.png", "deviation.png", "tracks.png", "gmp_grid.png"):
         assert (report / png).stat().st_size > 5_000, png
     assert "![LPC curves](lpc.png)" in (report / "report.md").read_text()
@@ -230,7 +230,7 @@ def test_seeds_of_one_method_pool_and_keep_per_run_summaries(tmp_path):
     assert t["pooled"]["n"] == 100 and t["pooled"]["auc"] == pytest.approx((0.9 + 0.7) / 2)
     assert t["pooled"]["within_1x_accuracy"] == 0.5  # 2 m within 3 m, 6 m not
     assert summaries["rnn"]["pooled"]["median_pct_diagonal"] == 4.0
-    assert "phone GPS" not in summaries  # no drive carried phone errors
+    assert not any(k.startswith("phone GPS") for k in summaries)  # no drive carried phone errors
     plot_lpc(tmp_path / "lpc.png", runs, summaries, 20.0)
     assert (tmp_path / "lpc.png").stat().st_size > 5_000
     lines = seed_lines(summaries)  # report.md: each seed's figures beside the pooled row
