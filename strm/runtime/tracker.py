@@ -42,8 +42,6 @@ from strm.runtime.latent_map import LatentMap
 from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import luma
 
-import os
-_DEBUG = bool(os.environ.get("STRM_TRACKER_DEBUG"))
 
 __all__ = ["Pose", "Prior", "TrackedFix", "Tracker", "TrackerState"]
 
@@ -446,8 +444,6 @@ class Tracker:
                 # The best few, and the filter's own best particles, climbed to their peaks in all six pose dimensions.
                 top = P[np.argsort(-logw)[:POLISHED]]
                 fresh = np.concatenate([self.polish(values, np.concatenate([fresh[:POLISHED], top])), fresh])
-                if _DEBUG:
-                    self._dbg_fresh = fresh.copy()
                 # Each fresh pose twice: moving as the filter's particles do, and as it moved from the last
                 # frame's searched pose it most plausibly came from (when there is one).
                 moved = self._velocities_from(fresh, state.recent, dt)
@@ -505,9 +501,6 @@ class Tracker:
             state.misses = 0 if good else state.misses + 1
             state.lost = state.misses >= LOSE_AFTER or share < MIN_SHARE
             state.streak = state.streak + 1 if good else 0
-        if _DEBUG:
-            print(f"    dbg follows {follows} fits {fits} share {share:.2f} typical {state.typical_score:.3f} "
-                  f"spread {spread:.2f} est ({fix_xy[0]:.1f},{fix_xy[1]:.1f})")
         if not state.lost:
             state.typical_score = state.score if state.typical_score == 0 else 0.9 * state.typical_score + 0.1 * state.score
             state.found_t = float(t)
