@@ -90,6 +90,7 @@ class Registry:
         durable: bool = True,
         runtime_threads: int = 0,
         warm_on_switch: bool = True,
+        run_timeout_s: float | None = None,
     ):
         self.root = Path(root)
         self.store = ContentStore(self.root, durable=durable)
@@ -97,6 +98,7 @@ class Registry:
         self.id = uuid.uuid4().hex[:12]
         self._test_inference = test_inference
         self._runtime_threads = runtime_threads
+        self._run_timeout_s = run_timeout_s
         self._warm_on_switch = warm_on_switch
         self._on_change = on_change
         self._lock = threading.RLock()  # guards the mirror below and the index writes
@@ -369,7 +371,8 @@ class Registry:
             raise BundleError(f"{rec.ref}: {mpath} has sha256 {actual[:12]}..., the catalog recorded "
                               f"{rec.manifest_sha256[:12]}...; refusing a corrupt artifact")
         try:
-            rt = Runtime(rec.artifact_dir, verify=True, intra_op_threads=self._runtime_threads)
+            rt = Runtime(rec.artifact_dir, verify=True, intra_op_threads=self._runtime_threads,
+                         run_timeout_s=self._run_timeout_s)
         except BundleError as exc:
             raise BundleError(f"{rec.ref}: refusing a corrupt artifact: {exc}") from exc
         warm_runtime(rt)

@@ -50,6 +50,9 @@ class UploadLimits(NamedTuple):
     max_members: int = 32  # archive members (files and directories)
     max_manifest_bytes: int = 256 << 10  # manifest.json: it is kept in the catalog and sent in every listing
     max_manifest_depth: int = 32  # how deep manifest.json may nest objects and arrays
+    # One test inference of one graph (batch 1, a full window): many times what the paper-size model's
+    # graphs take on one core, so that only a graph that would stall every stream sharing its worker fails.
+    max_graph_run_s: float = 0.5
 
 
 # --------------------------------------------------------------------------- receiving
@@ -571,6 +574,17 @@ def _all_tensors(graph) -> Iterable:
                     yield from _all_tensors(g)
 
 
+# Ops whose cost the graph's shapes do not bound: a loop's trip count, a branch, a data-dependent
+# output size are all decided by values at run time.
+UNBOUNDED_OPS = frozenset({"Loop", "Scan", "If", "SequenceMap"})
+
+
+def unbounded_ops(model) -> list[str]:
+    """Names of the nodes (and local functions' nodes) whose op is in UNBOUNDED_OPS."""
+    nodes = [*model.graph.node, *(n for f in model.functions for n in f.node)]
+    return [f"{n.op_type} ({n.name or 'unnamed'})" for n in nodes if n.op_type in UNBOUNDED_OPS]
+
+
 def check_graph(path: Path, spec: GraphSpec | None, max_bytes: int = UploadLimits().max_graph_bytes) -> list[str]:
     """onnx.checker plus the I/O contract. spec None (the manifest is unusable): checker only.
     The graph is loaded only when it is under max_bytes, and one copy of it is held at a time."""
@@ -587,12 +601,16 @@ def check_graph(path: Path, spec: GraphSpec | None, max_bytes: int = UploadLimit
         return [f"{fname}: not an ONNX model ({type(exc).__name__}: {str(exc)[:200]})"]
     # External data would make onnxruntime read files named inside the graph: refuse it.
     external = any(external_data_helper.uses_external_data(t) for t in _all_tensors(model.graph))
+    unbounded = unbounded_ops(model)
     initializers = {i.name for i in model.graph.initializer}
     inputs = [vi for vi in model.graph.input if vi.name not in initializers]
     outputs = list(model.graph.output)
     del model  # the checker reads the file itself: no second copy beside this one
     if external:
         return [f"{fname}: uses external data files; a bundle's graphs must be self-contained"]
+    if unbounded:
+        return [f"{fname}: uses {', '.join(unbounded[:5])}: a bundle's graphs must be straight-line, with a cost "
+                f"their shapes bound ({', '.join(sorted(UNBOUNDED_OPS))} are refused)"]
     try:
         onnx.checker.check_model(str(path), full_check=True)
     except Exception as exc:  # onnx.checker.ValidationError, shape-inference errors
@@ -632,12 +650,14 @@ def random_inputs(spec: GraphSpec, window: int, pixel_scale: float, seed: int = 
     return feeds
 
 
-def check_inference(path: Path, spec: GraphSpec, window: int, pixel_scale: float = 1.0 / 255.0) -> list[str]:
+def check_inference(path: Path, spec: GraphSpec, window: int, pixel_scale: float = 1.0 / 255.0,
+                    max_run_s: float = UploadLimits().max_graph_run_s) -> list[str]:
     """Run the graph on zeros and on seeded random inputs: outputs must have the manifest's shapes
-    and be finite on both."""
+    and be finite on both, and each run must end within max_run_s (a run past it is stopped)."""
     import onnxruntime as ort
 
     from strm.runtime.engine import session_options
+    from strm.runtime.watchdog import InferenceTimeout, run_with_deadline
 
     fname = path.name
     for t in spec.inputs:  # the manifest's sizes make these: bound them before allocating anything
@@ -653,8 +673,13 @@ def check_inference(path: Path, spec: GraphSpec, window: int, pixel_scale: float
         return [f"{fname}: onnxruntime cannot load the graph: {str(exc).strip()[:300]}"]
     reasons: list[str] = []
     for label, make_feeds in runs:  # one set of inputs at a time
+        feeds = make_feeds()
         try:
-            outputs = session.run([t.name for t in spec.outputs], make_feeds())
+            outputs = run_with_deadline(session, [t.name for t in spec.outputs], feeds, max_run_s, f"{fname} on {label}")
+        except InferenceTimeout:
+            reasons.append(f"{fname}: test inference on {label} ran past {max_run_s:g} s and was stopped: the graph "
+                           f"costs more than a served model may (max_graph_run_s)")
+            break
         except Exception as exc:
             reasons.append(f"{fname}: test inference on {label} failed: {str(exc).strip()[:300]}")
             break
@@ -778,7 +803,8 @@ def inspect_staged(bundle: Path, limits: UploadLimits, test_inference: bool = Tr
     if test_inference and view is not None:
         for key, fname in {**GRAPH_FILES, **(PLACE_GRAPH_FILES if view.place is not None else {})}.items():
             if graph_ok.get(key):  # onnxruntime only sees graphs that passed the checker
-                reasons += check_inference(bundle / fname, specs[key], view.seq_len, view.fpp.scale)
+                reasons += check_inference(bundle / fname, specs[key], view.seq_len, view.fpp.scale,
+                                           limits.max_graph_run_s)
         if view.head_mode == "slots" and all(graph_ok.get(k) for k in ("head", *STEP_GRAPH_FILES)) and not reasons:
             reasons += check_step_graphs(bundle, view)
     return Inspection(bundle, manifest, sha256_bytes(raw), reasons)
@@ -789,6 +815,6 @@ __all__ = [
     "check_step_graphs",
     "check_tracker",
     "Inspection", "copy_bundle_dir", "expected_graphs", "extract_archive", "inspect_staged", "json_depth",
-    "manifest_bounds_problem", "member_problem", "random_inputs",
+    "manifest_bounds_problem", "member_problem", "random_inputs", "UNBOUNDED_OPS", "unbounded_ops",
     "receive_stream",
 ]

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 from strm import errors as E
 from strm.errors import STRMError
+from strm.runtime.watchdog import InferenceTimeout
 
 
 class Unauthenticated(STRMError):
@@ -110,6 +111,7 @@ ERROR_CODES: dict[type, ErrorCodes] = {
     SessionBusy: ErrorCodes("ABORTED", 409),
     FrameInFlight: ErrorCodes("ABORTED", 409),
     FrameDeadlineExceeded: ErrorCodes("DEADLINE_EXCEEDED", 504),
+    InferenceTimeout: ErrorCodes("DEADLINE_EXCEEDED", 504),  # the model's graph overran inference_timeout_ms
     StreamIdle: ErrorCodes("DEADLINE_EXCEEDED", 408),
     ModelUnavailable: ErrorCodes("FAILED_PRECONDITION", 409),
     NotReady: ErrorCodes("UNAVAILABLE", 503),

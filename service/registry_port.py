@@ -51,5 +51,6 @@ def open_registry(settings, on_change=None) -> RegistryPort:
         cache_budget_bytes=settings.model_cache_bytes,
         on_change=on_change,
         runtime_threads=settings.inference_threads,
+        run_timeout_s=settings.inference_timeout_ms / 1000.0,
         limits=settings.upload_limits,
     )

@@ -92,6 +92,9 @@ class ServiceSettings(BaseSettings):
     max_manifest_bytes: int = Field(_UPLOAD.max_manifest_bytes, gt=0,
                                     description="manifest.json; it is stored in the catalog and sent in listings")
     max_manifest_depth: int = Field(_UPLOAD.max_manifest_depth, gt=0, description="nesting of manifest.json")
+    max_graph_run_s: float = Field(_UPLOAD.max_graph_run_s, gt=0, allow_inf_nan=False,
+                                   description="an upload's test inference of one graph (batch 1, a full window) "
+                                               "must end within this; a graph that costs more is refused")
     models_page_size: int = Field(50, gt=0, description="models per ListModels page when the request names none")
     models_page_max: int = Field(500, gt=0, description="the most models per page; a larger page_size is cut to this")
     models_page_bytes: int = Field(1 << 20, gt=0,
@@ -143,6 +146,10 @@ class ServiceSettings(BaseSettings):
         None, gt=0, description="frames of one API key (all its streams and requests) queued or processing at once; "
                                 "default half of queue_max_frames, at least max_frames_per_request")
     frame_deadline_ms: float = Field(5000.0, gt=0)
+    inference_timeout_ms: float = Field(
+        2000.0, gt=0, allow_inf_nan=False,
+        description="one graph call (a batch through one model's encoder, head or decoder) past this is stopped and "
+                    "its frames answered DEADLINE_EXCEEDED, so that the worker goes on with the next batch")
     retry_after_s: float = Field(1.0, gt=0)
 
     # -- limits
@@ -219,7 +226,7 @@ class ServiceSettings(BaseSettings):
             max_upload_bytes=self.max_upload_bytes, max_unpacked_bytes=self.max_unpacked_bytes,
             max_file_bytes=self.max_bundle_file_bytes, max_graph_bytes=self.max_graph_bytes,
             max_members=self.max_archive_members, max_manifest_bytes=self.max_manifest_bytes,
-            max_manifest_depth=self.max_manifest_depth,
+            max_manifest_depth=self.max_manifest_depth, max_graph_run_s=self.max_graph_run_s,
         )
 
     @property

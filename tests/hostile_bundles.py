@@ -47,6 +47,47 @@ def nan_on_anything_but_zeros(path: Path) -> None:
     onnx.save(model, str(path))
 
 
+def costly_encoder(path: Path, *, loop: bool, matmuls: int = 40, size: int = 512) -> None:
+    """Rewrite an encoder so that mu = mu + 0 * sum(W^matmuls): its outputs unchanged, its cost set by a
+    chain of (size x size) MatMuls, written out (straight-line) or as a Loop of `matmuls` iterations."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    model = onnx.load(str(path))
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["mu_raw" if o == "mu" else o for o in node.output]
+    w = np.eye(size, dtype=np.float32)
+    graph.initializer.extend([numpy_helper.from_array(w, "costly_w"), numpy_helper.from_array(np.zeros((), np.float32), "costly_zero")])
+    # Start from the input, or onnxruntime folds the whole chain into a constant when it loads the graph.
+    graph.node.extend([helper.make_node("ReduceSum", ["fpp"], ["costly_fpp_sum"], keepdims=0),
+                       helper.make_node("Mul", ["costly_w", "costly_fpp_sum"], ["costly_x"])])
+    if loop:
+        body = helper.make_graph(
+            [helper.make_node("Identity", ["cond_in"], ["cond_out"]), helper.make_node("MatMul", ["x_in", "costly_w"], ["x_out"])],
+            "costly_body",
+            [helper.make_tensor_value_info("i", TensorProto.INT64, []), helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+             helper.make_tensor_value_info("x_in", TensorProto.FLOAT, [size, size])],
+            [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+             helper.make_tensor_value_info("x_out", TensorProto.FLOAT, [size, size])])
+        graph.initializer.extend([numpy_helper.from_array(np.array(matmuls, np.int64), "costly_trips"),
+                                  numpy_helper.from_array(np.array(True), "costly_cond")])
+        graph.node.append(helper.make_node("Loop", ["costly_trips", "costly_cond", "costly_x"], ["costly_out"], body=body))
+    else:
+        prev = "costly_x"
+        for i in range(matmuls):
+            graph.node.append(helper.make_node("MatMul", [prev, "costly_w"], [f"costly_{i}"]))
+            prev = f"costly_{i}"
+        graph.node.append(helper.make_node("Identity", [prev], ["costly_out"]))
+    graph.node.extend([
+        helper.make_node("ReduceSum", ["costly_out"], ["costly_sum"], keepdims=0),
+        helper.make_node("Mul", ["costly_sum", "costly_zero"], ["costly_nothing"]),
+        helper.make_node("Add", ["mu_raw", "costly_nothing"], ["mu"]),
+    ])
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+
+
 def _record(name: str, size: int, kind: bytes = tarfile.REGTYPE) -> bytes:
     info = tarfile.TarInfo(name)
     info.size, info.mode, info.type = size, 0o644, kind

@@ -15,7 +15,7 @@ from onnx import numpy_helper
 
 from model_registry import Registry, UploadLimits
 from model_registry.validate import member_problem
-from hostile_bundles import hostile_uploads, nan_on_anything_but_zeros, tamper_step_output
+from hostile_bundles import costly_encoder, hostile_uploads, nan_on_anything_but_zeros, tamper_step_output
 from registry_fixtures import CITY, add_member, catalog_snapshot, pack, tree_digest
 from strm.errors import ValidationFailed, VersionExists
 from strm.manifest import MANIFEST_NAME
@@ -296,6 +296,28 @@ def test_non_finite_outputs_are_refused(reg, bundles):
     onnx.save(model, str(b / "encoder.onnx"))
     bundles.rehash(b)
     assert_reason(rejected(reg, reg.upload, b), "encoder.onnx: output 'mu' is not finite on zeros")
+
+
+def test_a_loop_is_refused_before_anything_runs_it(reg, bundles):
+    b = bundles.make("loop", 1, CITY)
+    costly_encoder(b / "encoder.onnx", loop=True, matmuls=100_000)  # hours, were it run
+    bundles.rehash(b)
+    assert_reason(rejected(reg, reg.upload, b), "encoder.onnx: uses Loop", "straight-line")
+
+
+def test_a_graph_that_costs_more_than_the_budget_is_stopped_and_refused(tmp_path, bundles):
+    b = bundles.make("costly", 1, CITY)
+    costly_encoder(b / "encoder.onnx", loop=False, matmuls=60, size=512)  # straight-line, a few seconds a call
+    bundles.rehash(b)
+    strict = Registry(tmp_path / "strict", durable=False, limits=UploadLimits(max_graph_run_s=0.05))
+    lenient = Registry(tmp_path / "lenient", durable=False, limits=UploadLimits(max_graph_run_s=600))
+    try:
+        assert_reason(rejected(strict, strict.upload, b), "encoder.onnx: test inference on zeros ran past 0.05 s",
+                      "max_graph_run_s")
+        assert lenient.upload(b).ref == "costly@1"  # the same graph within a budget it fits
+    finally:
+        strict.close()
+        lenient.close()
 
 
 def test_external_data_is_refused(reg, bundles):

@@ -18,6 +18,7 @@ from strm.runtime.terrain import GroundHeights
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
 from strm.runtime.tracker import Tracker
+from strm.runtime.watchdog import run_with_deadline
 
 
 # A slots-mode head's cache is (N entries, B, ...): a transformer's (2 n_layer, B, h, S, d/h), an RNN's (n, B, d)
@@ -62,8 +63,12 @@ def descriptor_dim(manifest: BundleManifest, kind: str) -> int:
 class Runtime:
     """A loaded bundle (its graphs, and its latent map when it has one). Thread-safe for concurrent `run` calls (onnxruntime sessions are)."""
 
-    def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0):
+    def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0,
+                 run_timeout_s: float | None = None):
         self.bundle_dir = Path(bundle_dir)
+        # Any one graph call past this is stopped (InferenceTimeout), so that a costly graph frees its
+        # worker instead of holding every later batch behind it; None: no deadline.
+        self.run_timeout_s = run_timeout_s
         try:
             self.manifest: BundleManifest = read_manifest(self.bundle_dir)
         except FileNotFoundError as exc:
@@ -148,11 +153,14 @@ class Runtime:
         out *= np.float32(self.manifest.fpp.scale)
         return out
 
+    def _run(self, key: str, outputs, feeds: dict) -> list:
+        return run_with_deadline(self._sessions[key], outputs, feeds, self.run_timeout_s, f"{self.ref}'s {key} graph")
+
     # -- the three graphs
 
     def encode(self, fpp: np.ndarray) -> np.ndarray:
         """(N, 3, h, w) float32 -> mu (N, D)."""
-        return self._sessions["encoder"].run(None, {"fpp": np.ascontiguousarray(fpp, dtype=np.float32)})[0]
+        return self._run("encoder", None, {"fpp": np.ascontiguousarray(fpp, dtype=np.float32)})[0]
 
     def encode_frames(self, frames_rgb) -> np.ndarray:
         return self.encode(self.preprocess(frames_rgb))
@@ -177,7 +185,7 @@ class Runtime:
         """(N, 3, h, w) encoder input -> (N, dim) place descriptors (place.onnx)."""
         if "place" not in self._sessions:
             raise BundleError(f"{self.ref} has no place descriptor")
-        return self._sessions["place"].run(None, {"fpp": np.ascontiguousarray(fpp, dtype=np.float32)})[0]
+        return self._run("place", None, {"fpp": np.ascontiguousarray(fpp, dtype=np.float32)})[0]
 
     @property
     def slots(self) -> bool:
@@ -195,18 +203,18 @@ class Runtime:
                 raise ValueError(f"a slots-mode head needs offsets {mu_window.shape[:2]}, got "
                                  f"{None if offsets is None else np.shape(offsets)}")
             feeds["offsets"] = np.ascontiguousarray(offsets, dtype=np.float32)
-        coords, logvar, latent = self._sessions["head"].run(None, feeds)
+        coords, logvar, latent = self._run("head", None, feeds)
         return HeadResult(coords, logvar, latent)
 
     def prefix(self, slot_mu: np.ndarray, slot_offsets: np.ndarray) -> np.ndarray:
         """(B, S, D), (B, S) with 1 <= S < seq_len -> the cache `step` continues from."""
-        return self._sessions["prefix"].run(None, {"mu": np.ascontiguousarray(slot_mu, dtype=np.float32),
+        return self._run("prefix", None, {"mu": np.ascontiguousarray(slot_mu, dtype=np.float32),
                                                    "offsets": np.ascontiguousarray(slot_offsets, dtype=np.float32)})[0]
 
     def step(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> HeadResult:
         """The newest frame (B, D) with its offset (B,) after the cached slots -> HeadResult (B, 1, ...):
         the last row of head(slots + newest)."""
-        coords, logvar, latent = self._sessions["step"].run(STEP_OUTPUTS, self._step_feeds(mu, offset, cache))
+        coords, logvar, latent = self._run("step", STEP_OUTPUTS, self._step_feeds(mu, offset, cache))
         return HeadResult(coords[:, None], logvar[:, None], latent[:, None])
 
     @property
@@ -219,7 +227,7 @@ class Runtime:
         prefix(slots + token), one step call instead of a prefix over every slot."""
         if not self.extends_cache:
             raise BundleError(f"{self.ref}'s step.onnx does not output token_cache (exported before it did)")
-        token_cache, = self._sessions["step"].run(["token_cache"], self._step_feeds(mu, offset, cache))
+        token_cache, = self._run("step", ["token_cache"], self._step_feeds(mu, offset, cache))
         return extended_cache(self.manifest.arch, np.ascontiguousarray(cache, dtype=np.float32), token_cache)
 
     def _step_feeds(self, mu: np.ndarray, offset: np.ndarray, cache: np.ndarray) -> dict:
@@ -236,7 +244,7 @@ class Runtime:
         """(N, D) -> GMP (N, 3, Hg, Wg) float32 in [0, 1]."""
         if not self.manifest.with_recon:
             raise BundleError(f"{self.ref} was trained without reconstruction and has no decoder")
-        return self._sessions["decoder"].run(None, {"latent": np.ascontiguousarray(latent, dtype=np.float32)})[0]
+        return self._run("decoder", None, {"latent": np.ascontiguousarray(latent, dtype=np.float32)})[0]
 
     @staticmethod
     def gmp_to_uint8(gmp: np.ndarray) -> np.ndarray:
