@@ -580,7 +580,7 @@ def test_one_key_flooding_does_not_starve_another(busy):
           f"({b_codes.count(504)} of them past their deadline)")
     assert r.status_code == 200, r.text
     assert r.json()["results"][0]["status"]["code"] == 200, r.json()
-    assert over_share.status_code == 503 and "max_inflight_per_principal" in over_share.json()["message"]
+    assert over_share.status_code == 429 and "max_inflight_per_principal" in over_share.json()["message"]
     # And over gRPC, while B floods again.
     b_requests = flood(busy, [OTHER_KEY] * 2)
     wait_queued(busy, 15)
