@@ -26,18 +26,26 @@ STOP = object()
 
 
 class FairQueue:
-    """One worker's queue: a FIFO lane per principal, served round robin, so a principal with 500
-    frames queued and one with a single frame take turns (the single frame goes into the next
-    batch). A session's frames are all in one lane, so they keep their order."""
+    """One worker's queue: a FIFO lane per principal, served in fair-queueing order by each frame's
+    cost (service.frames.Admitted.cost: what its model's inference takes). A frame's tag is where its
+    principal's work would end were the worker shared equally: the later of now (the virtual time)
+    and its lane's last tag, plus its cost; the smallest tag goes first. So a principal whose frames
+    cost ten times as much gets a tenth as many through, a principal with 500 frames queued and one
+    with a single frame take turns, and a lane that was idle starts at now, with no saved credit.
+    A session's frames are all in one lane, so they keep their order."""
 
     def __init__(self):
-        self._lanes: OrderedDict[str, deque] = OrderedDict()
+        self._lanes: dict[str, deque] = {}  # principal -> deque of (tag, item)
+        self._last: dict[str, float] = {}  # principal -> its newest tag (while its lane is not empty)
+        self._now = 0.0  # the virtual time: the tag of the frame served last
         self._cond = threading.Condition()
         self._stopped = False
 
-    def put(self, principal: str, item) -> None:
+    def put(self, principal: str, item, cost: float = 1.0) -> None:
         with self._cond:
-            self._lanes.setdefault(principal, deque()).append(item)
+            tag = max(self._now, self._last.get(principal, 0.0)) + max(0.0, cost)
+            self._last[principal] = tag
+            self._lanes.setdefault(principal, deque()).append((tag, item))
             self._cond.notify()
 
     def stop(self) -> None:
@@ -53,10 +61,12 @@ class FairQueue:
                 return None
             if not self._lanes:
                 return STOP
-            principal, lane = self._lanes.popitem(last=False)
-            item = lane.popleft()
-            if lane:  # to the back of the round
-                self._lanes[principal] = lane
+            principal = min(self._lanes, key=lambda p: self._lanes[p][0][0])
+            lane = self._lanes[principal]
+            tag, item = lane.popleft()
+            self._now = max(self._now, tag)
+            if not lane:
+                del self._lanes[principal], self._last[principal]
             return item
 
 
@@ -68,7 +78,7 @@ class Batcher:
 
     def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[int], int], metrics: Metrics,
                  workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float,
-                 idle: Callable[[int], bool] | None = None):
+                 idle: Callable[[int], bool] | None = None, busy: Callable[[], bool] | None = None):
         self.handle = handle
         # One short unit of work for a worker with nothing queued (service.ahead); True: there may be more.
         self.idle = idle
@@ -78,6 +88,7 @@ class Batcher:
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
         self.retry_after_s = retry_after_s
+        self.busy = busy  # another stage before the queue is over its budget (service.decoding)
         self._queues = [FairQueue() for _ in range(workers)]
         metrics.queue_capacity.set(max_queue)
         metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)
@@ -97,9 +108,10 @@ class Batcher:
 
     @property
     def at_capacity(self) -> bool:
-        """The queue is full, or turned frames away for lack of room within the last retry_after_s."""
+        """The queue is full, turned frames away for lack of room within the last retry_after_s, or the
+        decoding before it is over its budget."""
         recently = time.monotonic() - self._refused_at < self.retry_after_s
-        return self._depth >= self.max_queue or recently
+        return self._depth >= self.max_queue or recently or bool(self.busy and self.busy())
 
     def _refuse(self, reason: str, message: str, n: int = 1) -> Overloaded:
         if reason == "queue_full":
@@ -113,13 +125,25 @@ class Batcher:
             raise self._refuse("queue_full", f"the inference queue cannot take {n} more frames ({self._depth} of "
                                f"{self.max_queue} queued)", n)
 
-    def submit(self, job: Admitted) -> None:
+    def reserve(self) -> None:
+        """Count one frame against the queue from its admission (it may still be decoding), or refuse it."""
         with self._lock:
             if self._depth >= self.max_queue:
                 raise self._refuse("queue_full", f"the inference queue is full ({self.max_queue} frames)")
             self._depth += 1
         self.metrics.queue_depth.set(self._depth)
-        self._queues[job.att.worker].put(job.att.principal, job)
+
+    def unreserve(self) -> None:
+        """A reserved frame that never reached the queue (answered while it was decoded)."""
+        self._taken([None])
+
+    def put(self, job: Admitted) -> None:
+        """A reserved frame, into its worker's queue."""
+        self._queues[job.att.worker].put(job.att.principal, job, job.cost)
+
+    def submit(self, job: Admitted) -> None:
+        self.reserve()
+        self.put(job)
 
     def _taken(self, batch: list[Admitted]) -> None:
         with self._lock:

@@ -26,6 +26,7 @@ from service.admission import InflightQuota, check_capture_time, check_request
 from service.ahead import AheadBuilder
 from service.auth import ADMIN, Principal
 from service.batcher import Batcher
+from service.decoding import DecodeStage
 from service.errors import FrameInFlight, NotReady, SessionBusy, StoreUnavailable
 from service.frames import (Admitted, Attachment, FrameIn, FrameOut, SessionSpec, apply_policy, error_out,
                             replayed_out)
@@ -83,6 +84,11 @@ class LocalizationCore:
                                s.inference_workers, s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames,
                                s.retry_after_s, idle=self.ahead.work if self.ahead else None)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
+        self.decoder = DecodeStage(s.decode_workers, s.decodes_per_principal, s.decoded_bytes_per_principal,
+                                   s.max_decoded_bytes, enqueue=self.batcher.put, fail=self._decode_failed,
+                                   input_size=self._input_size)
+        self._input_sizes: dict[str, tuple[int, int]] = {}  # model ref -> its encoder's (w, h): refs never change
+        self.batcher.busy = lambda: self.decoder.saturated
         self._tasks: list[asyncio.Task] = []
         # recent fixes per session, for the operator page (GET /v1/tracks); none outlives its session's idle TTL
         self.tracks = TrackLog(max_idle_s=s.session_idle_ttl_s)
@@ -109,6 +115,27 @@ class LocalizationCore:
     def _registry_changed(self, *_args, **_kwargs) -> None:
         if self.router is not None:  # the registry may report changes while it opens, before the router exists
             self.router.forget()
+
+    def _input_size(self, job: Admitted) -> tuple[int, int] | None:
+        """The (w, h) the frame's model takes (a handoff may still change the model: its frames are then
+        resized again by Runtime.preprocess)."""
+        ref = job.att.state.model_ref
+        if not ref or self.registry is None:
+            return None
+        size = self._input_sizes.get(ref)
+        if size is None:
+            try:
+                fpp = self.registry.get(ref).manifest.fpp
+            except STRMError:
+                return None
+            size = self._input_sizes[ref] = (fpp.width, fpp.height)
+        return size
+
+    def _decode_failed(self, job: Admitted, exc: STRMError) -> None:
+        self.batcher.unreserve()
+        out = job.error(exc)
+        self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()
+        job.future.set_result(out)
 
     def _run_batch(self, batch: list[Admitted]) -> None:
         self.pipeline(batch)  # frames reach a worker only after require_ready, so the pipeline exists
@@ -167,6 +194,7 @@ class LocalizationCore:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         await asyncio.to_thread(self.batcher.stop)
+        self.decoder.close()
         if self.registry is not None:
             await asyncio.to_thread(self.registry.close)
         await asyncio.to_thread(self.store.close)
@@ -311,10 +339,12 @@ class LocalizationCore:
                                   frame.width, frame.height)
             self.inflight.take(att.principal, 1)
             try:
-                self.batcher.submit(Admitted(att, frame, header, received, time.monotonic() + budget, loop, fut))
+                self.batcher.reserve()
             except BaseException:
                 self.inflight.give(att.principal, 1)
                 raise
+            cost = self.pipeline.frame_cost(att.state.model_ref) if self.pipeline is not None else 1.0
+            self.decoder.submit(Admitted(att, frame, header, received, time.monotonic() + budget, loop, fut, cost=cost))
         except STRMError as exc:
             out = error_out(att, frame, exc, received)
             self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()

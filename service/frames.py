@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -149,6 +149,14 @@ class Admitted:
     deadline: float  # monotonic
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future
+    # Decoded before it reached the queue (service.decoding): at its model's input size, and a small view
+    # of it for the operator page and handoffs, so the batch holds no full-size frame.
+    rgb: np.ndarray | None = None
+    view: np.ndarray | None = None
+    cost: float = 1.0  # what the fair queue charges its principal for it (service.batcher.FairQueue)
+
+    def with_rgb(self, rgb: np.ndarray, view: np.ndarray) -> "Admitted":
+        return replace(self, rgb=rgb, view=view)
 
     def error(self, exc: STRMError) -> FrameOut:
         """This frame's answer when it fails at any stage."""
@@ -158,7 +166,11 @@ class Admitted:
 @dataclass(frozen=True, eq=False)
 class Decoded:
     admitted: Admitted
-    rgb: np.ndarray  # (H, W, 3) uint8
+    rgb: np.ndarray  # (H, W, 3) uint8, at the model's input size when the decode stage knew it
+    view: np.ndarray  # (h, w, 3) uint8, the longer side at most VIEW_PX: for the operator page and handoffs
+
+
+VIEW_PX = 192  # the longer side of Decoded.view (the operator page's thumbnails are this size)
 
 
 @dataclass(frozen=True, eq=False)

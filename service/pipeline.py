@@ -24,7 +24,7 @@ from dataclasses import replace
 
 from service import images
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, SessionBusy, StoreUnavailable
-from service.frames import Admitted, Attachment, Decoded, FrameOut, GmpOut, Windowed, answer_of, wants_gmp
+from service.frames import VIEW_PX, Admitted, Attachment, Decoded, FrameOut, GmpOut, Windowed, answer_of, wants_gmp
 from service.metrics import Metrics
 from service.registry_port import RegistryPort
 from service.routing import Router
@@ -47,6 +47,27 @@ def _resolve(answered: list[tuple[asyncio.Future, FrameOut]]) -> None:
     for fut, value in answered:
         if not fut.done():
             fut.set_result(value)
+
+
+class FrameCosts:
+    """What one frame of each model costs the worker (seconds, an exponential moving average over its
+    batches), as the fair queue charges it; relative to the cheapest model seen, so a frame of an
+    ordinary model costs about 1. Written by the workers, read on the event loop: a dict of floats."""
+
+    def __init__(self, smoothing: float = 0.2):
+        self.smoothing = smoothing
+        self._seconds: dict[str, float] = {}
+
+    def observe(self, ref: str, seconds: float) -> None:
+        old = self._seconds.get(ref)
+        self._seconds[ref] = seconds if old is None else old + self.smoothing * (seconds - old)
+
+    def of(self, ref: str | None) -> float:
+        seconds = self._seconds.get(ref) if ref else None
+        if not seconds:
+            return 1.0
+        cheapest = min(self._seconds.values())
+        return max(1.0, seconds / cheapest) if cheapest > 0 else 1.0
 
 
 def tracker_prior(job: Admitted) -> Prior | None:
@@ -72,6 +93,11 @@ class FramePipeline:
         self.handoff_frame_px = handoff_frame_px
         self.replay_answers = replay_answers
         self._worker = threading.local()
+        self._costs = FrameCosts()
+
+    def frame_cost(self, ref: str | None) -> float:
+        """What the fair queue charges for one frame of model `ref` (1: the cheapest model's frame)."""
+        return self._costs.of(ref)
 
     def step_caches(self, runtime: Runtime) -> StepCaches | None:
         """This worker thread's stacked step caches for a slots-mode model (None for others): a worker
@@ -118,7 +144,9 @@ class FramePipeline:
         for ref, group in by_model.items():
             try:
                 with self.registry.acquire(ref) as runtime:
+                    started = time.perf_counter()
                     answers.update(self.localize(runtime, group))
+                    self._costs.observe(ref, (time.perf_counter() - started) / len(group))
             except STRMError as exc:
                 if isinstance(exc, ModelNotFound):
                     exc = ModelUnavailable(f"model {ref} is no longer in the registry: {exc}")
@@ -129,7 +157,7 @@ class FramePipeline:
         self.persist(batch, answers)
         try:
             self.tracks.record([TrackedFix(answers[d.admitted], d.admitted.att.state.principal,
-                                           d.admitted.att.state.handoffs, d.rgb)
+                                           d.admitted.att.state.handoffs, d.view)
                                 for d in live if not d.admitted.att.state.ephemeral and d.admitted in answers])
         except Exception:  # a view for people: never fails a batch
             log.exception("recording tracks failed")
@@ -147,7 +175,11 @@ class FramePipeline:
                 if now > job.deadline:
                     raise FrameDeadlineExceeded(
                         f"frame {job.frame.sequence} waited {time.perf_counter() - job.received:.3f} s, past its deadline")
-                live.append(Decoded(job, images.decode(job.frame.data, job.header)))
+                if job.rgb is not None:
+                    live.append(Decoded(job, job.rgb, job.view))
+                else:
+                    rgb = images.decode(job.frame.data, job.header)
+                    live.append(Decoded(job, rgb, images.shrink(rgb, VIEW_PX)))
             except STRMError as exc:
                 answers[job] = self.failed(job, exc)
         return live
@@ -248,7 +280,7 @@ class FramePipeline:
                 if out is None or out.fix is None or out.model != state.model_ref:
                     continue
                 if state.recent.capacity and self.router.keeps_frames(state, out.fix):
-                    rgb, px = d.rgb, self.handoff_frame_px
+                    rgb, px = d.view, self.handoff_frame_px
                     state.recent.offer(d.admitted.frame.t,
                                        make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
                 elif state.recent.items:  # no handoff is in sight: the session stores only its buffer

@@ -141,6 +141,14 @@ class ServiceSettings(BaseSettings):
     build_ahead: bool = Field(True, description="an idle worker builds its slots-mode streams' next prefix one token "
                                                 "at a time, so that a grid crossing costs one step call (service.ahead)")
     queue_max_frames: int = Field(512, ge=1)
+    # Frames are decoded before the queue (service.decoding), so that one key's costly images never sit in
+    # front of another key's frames in a batch.
+    decode_workers: int = Field(0, ge=0, description="image decoding threads; 0 = one per core this process may use")
+    decodes_per_principal: int = Field(1, ge=1, description="frames of one API key decoded at once")
+    decoded_bytes_per_principal: int = Field(
+        256 << 20, gt=0, description="decoded frames (width x height x 3 bytes) one API key may hold in the pipeline; "
+                                     "its further frames wait to be decoded")
+    max_decoded_bytes: int = Field(1 << 30, gt=0, description="decoded frames all keys together may hold in the pipeline")
     stream_max_inflight: int = Field(8, ge=1, description="frames of one stream in the pipeline at once")
     max_inflight_per_principal: int | None = Field(
         None, gt=0, description="frames of one API key (all its streams and requests) queued or processing at once; "
@@ -179,6 +187,11 @@ class ServiceSettings(BaseSettings):
     # -- security
     api_keys: list[ApiKeyConfig] = Field(default_factory=list)
     allow_anonymous: bool = Field(False, description="no keys needed (development only)")
+
+    @field_validator("decode_workers")
+    @classmethod
+    def _decode_workers(cls, value: int) -> int:
+        return value or usable_cores()
 
     @field_validator("inference_workers")
     @classmethod

@@ -405,7 +405,7 @@ def test_a_worker_waits_for_its_own_streams_only():
     batcher = Batcher(handle, lambda worker: streams[worker], Metrics(), workers=2, max_batch=32, max_wait_s=30.0,
                       max_queue=100, retry_after_s=1.0)
     try:
-        job = SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"))
+        job = SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"), cost=1.0)
         batcher.submit(job)
         assert done.wait(10.0), "the lone stream's frame waited for other workers' streams"
         assert handled == [[job]] and batcher.depth == 0
@@ -443,7 +443,7 @@ def test_a_worker_does_idle_work_only_while_nothing_is_queued_and_stops_when_the
     batcher = Batcher(handle, lambda worker: 1, Metrics(), workers=1, max_batch=8, max_wait_s=0.0, max_queue=100,
                       retry_after_s=1.0, idle=idle)
     try:
-        job = lambda: SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"))  # noqa: E731
+        job = lambda: SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"), cost=1.0)  # noqa: E731
         time.sleep(0.05)
         assert events == [], "idle work before any frame"
         batcher.submit(job())
@@ -467,7 +467,7 @@ def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
     from service.ahead import AheadBuilder
 
     def job(att):
-        return SimpleNamespace(att=att)
+        return SimpleNamespace(att=att, cost=1.0)
 
     def att(name):
         return SimpleNamespace(worker=0, stream=True, lost=False, session_id=name,
@@ -482,3 +482,68 @@ def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
     assert not built._dirty[0]
     built.touched([job(SimpleNamespace(worker=0, stream=False, lost=False))])  # one REST call: no stream to serve again
     assert not built._dirty[0]
+
+
+# ----------------------------------------------------------------------------- fair queueing by cost
+
+
+def test_the_fair_queue_charges_each_frame_its_cost_and_keeps_no_credit_for_an_idle_lane():
+    from service.batcher import FairQueue
+
+    q = FairQueue()
+    for i in range(5):
+        q.put("costly", ("costly", i), cost=10.0)
+    for i in range(20):
+        q.put("cheap", ("cheap", i), cost=1.0)
+    served = [q.get(timeout=0) for _ in range(11)]
+    # ten cheap frames for one costly one, and each lane in its own order
+    assert [who for who, _ in served] == ["cheap"] * 9 + ["costly", "cheap"]
+    assert [i for who, i in served if who == "cheap"] == list(range(10))
+    while q.get(timeout=0) is not None:  # drain
+        pass
+    for i in range(3):
+        q.put("costly", ("costly", i), cost=10.0)
+    assert q.get(timeout=0) == ("costly", 0)
+    q.put("late", ("late", 0), cost=1.0)  # idle until now: it starts at the current virtual time
+    assert q.get(timeout=0) == ("late", 0)
+
+
+def test_the_decode_stage_keeps_a_streams_order_and_holds_a_key_to_its_decoded_bytes():
+    import asyncio
+
+    import numpy as np
+
+    from service import images
+    from service.decoding import DecodeStage
+
+    def admitted(att, loop, rgb_size: int, seq: int):
+        data = images.encode(np.full((rgb_size, rgb_size, 3), seq * 20, np.uint8), images.JPEG)
+        header = images.probe(data, images.JPEG, images.Limits(1 << 24, 4096, 4096, 1 << 24))
+        return SimpleNamespace(att=att, frame=SimpleNamespace(data=data, sequence=seq), header=header,
+                               deadline=float("inf"), future=loop.create_future(), loop=loop,
+                               with_rgb=lambda rgb, view, s=seq: ("decoded", s, rgb.shape))
+
+    async def run():
+        loop = asyncio.get_running_loop()
+        queued, failed = [], []
+        stage = DecodeStage(2, 1, bytes_per_principal=3 * 600 * 600, max_bytes=1 << 30,
+                            enqueue=queued.append, fail=lambda job, exc: failed.append(exc))
+        a, b = SimpleNamespace(principal="a"), SimpleNamespace(principal="b")
+        jobs = [admitted(a, loop, 1200, 1), admitted(a, loop, 16, 2), admitted(b, loop, 16, 3)]
+        for job in jobs:
+            stage.submit(job)
+        for _ in range(200):  # a's second frame waits: a's first holds all of a's room
+            await asyncio.sleep(0.01)
+            if len(queued) == 2:
+                break
+        assert sorted(q[1] for q in queued) == [1, 3]  # b's frame was not held behind a's
+        jobs[0].future.set_result("answered")  # a's first frame answered: its bytes are free again
+        for _ in range(200):
+            await asyncio.sleep(0.01)
+            if len(queued) == 3:
+                break
+        assert queued[2][1] == 2 and not failed
+        assert next(q[2] for q in queued if q[1] == 1) == (1200, 1200, 3)  # no model size known: kept whole
+        stage.close()
+
+    asyncio.run(run())

@@ -1,0 +1,165 @@
+"""One tenant floods, another streams lock-step: the second's latency (issue 32 item 2).
+
+    .venv/bin/python bench/tenant_flood.py [--flood-streams 6] [--frames 60] [--seconds 30]
+
+A real `strm serve` with a tiny model. Tenant B (the `client` key) sends one frame over a gRPC stream
+and waits for its answer before the next, `--frames` times: first with the server idle, then while
+tenant A (the `other` key) floods over `--flood-streams` gRPC streams with small JPEGs whose headers
+say 4096x3072 (flat colour: about 100 KB each, 12.6 Mpx to decode), as fast as the server takes them.
+Reports B's p50 / p99 / max latency idle and flooded, its errors, A's answers, the server's RSS growth
+and whether /readyz said at_capacity during the flood; writes bench/results/tenant_flood.json.
+Target: B's flooded p99 within 2x its idle p99.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+sys.path.insert(0, str(REPO))
+
+from support import KEYS, WEST, Server, drive_frames, frame_msg, jpeg, make_tiny_bundle  # noqa: E402
+from strm_protos import localizer_pb2 as lpb  # noqa: E402
+from strm_protos import localizer_pb2_grpc as lgrpc  # noqa: E402
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+
+
+def rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmRSS")
+
+
+def lock_step(target: str, frames: list[bytes], n: int) -> tuple[list[float], int]:
+    """n frames, one at a time over one stream: each frame's round trip (s) and the non-OK answers."""
+    import queue
+
+    requests: queue.Queue = queue.Queue()
+    requests.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")))
+    latencies, errors = [], 0
+    with grpc.insecure_channel(target) as channel:
+        stub = lgrpc.LocalizerStub(channel)
+        answers = stub.StreamLocalize(iter(requests.get, None), metadata=KEYS.metadata(KEYS.client), timeout=600)
+        for i in range(n):
+            sent = time.perf_counter()
+            requests.put(lpb.StreamLocalizeRequest(frame=frame_msg(frames[i % len(frames)], 1.0 + i, i + 1)))
+            answer = next(answers)
+            latencies.append(time.perf_counter() - sent)
+            errors += answer.result.status.code != 0
+        requests.put(None)
+    return latencies, errors
+
+
+def flood(target: str, frame: bytes, stop: threading.Event, counts: dict) -> None:
+    """As many frames as the stream may have in flight, until stopped; counts its answers by code."""
+    import queue
+
+    requests: queue.Queue = queue.Queue()
+    requests.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")))
+    seq = 0
+    try:
+        with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
+            stub = lgrpc.LocalizerStub(channel)
+            answers = stub.StreamLocalize(iter(requests.get, None), metadata=KEYS.metadata(KEYS.other), timeout=600)
+            for _ in range(8):  # stream_max_inflight
+                seq += 1
+                requests.put(lpb.StreamLocalizeRequest(frame=frame_msg(frame, float(seq), seq)))
+            for answer in answers:
+                code = answer.result.status.code
+                counts[code] = counts.get(code, 0) + 1
+                if stop.is_set():
+                    break
+                seq += 1
+                requests.put(lpb.StreamLocalizeRequest(frame=frame_msg(frame, float(seq), seq)))
+            requests.put(None)
+    except grpc.RpcError as exc:
+        counts[f"stream {exc.code().name}"] = counts.get(f"stream {exc.code().name}", 0) + 1
+
+
+def summary(latencies: list[float]) -> dict:
+    ms = np.asarray(latencies) * 1000
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+            "frames": len(ms)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--flood-streams", type=int, default=6)
+    ap.add_argument("--frames", type=int, default=60, help="B's lock-step frames, idle and flooded each")
+    ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
+    args = ap.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix="strm-flood-"))
+    try:
+        from model_registry import Registry
+
+        reg = Registry(work / "registry")
+        reg.upload(make_tiny_bundle(work / "west", name="west", version=1, norm_bbox=NORM, region_bbox=WEST, seed=1,
+                                    frame_interval_s=1.0, seq_len=4))
+        reg.close()
+        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps(["west"])}).start()
+        try:
+            b_frames = [jpeg(f) for f in drive_frames(8, seed=3)]
+            big = jpeg(np.full((3072, 4096, 3), 90, np.uint8))
+            lock_step(srv.grpc_target, b_frames, 10)  # warm
+            idle, idle_errors = lock_step(srv.grpc_target, b_frames, args.frames)
+            pid = srv.ports["pid"]
+            rss_before = rss_bytes(pid)
+            stop, counts = threading.Event(), {}
+            floods = [threading.Thread(target=flood, args=(srv.grpc_target, big, stop, counts), daemon=True)
+                      for _ in range(args.flood_streams)]
+            for t in floods:
+                t.start()
+            time.sleep(2.0)  # the flood is under way
+            at_capacity, peak_rss = [], [rss_before]
+
+            def watch():
+                while not stop.is_set():
+                    r = httpx.get(f"{srv.rest}/readyz", timeout=10).json()
+                    at_capacity.append(bool(r.get("at_capacity")))
+                    peak_rss.append(rss_bytes(pid))
+                    time.sleep(0.5)
+
+            watcher = threading.Thread(target=watch, daemon=True)
+            watcher.start()
+            flooded, flooded_errors = lock_step(srv.grpc_target, b_frames, args.frames)
+            stop.set()
+            for t in floods:
+                t.join(60)
+            watcher.join(10)
+        finally:
+            srv.stop()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    idle_s, flooded_s = summary(idle), summary(flooded)
+    result = {
+        "when": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%MZ"),
+        "flood": {"streams": args.flood_streams, "frame": "4096x3072 flat JPEG", "frame_bytes": len(big),
+                  "answers_by_code": {str(k): v for k, v in counts.items()}},
+        "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
+        "p99_ratio": flooded_s["p99_ms"] / idle_s["p99_ms"],
+        "rss_growth_mib": (max(peak_rss) - rss_before) / (1 << 20),
+        "readyz_at_capacity_share": float(np.mean(at_capacity)) if at_capacity else None,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
