@@ -18,6 +18,8 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
+
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import LocalizationCore
@@ -26,9 +28,8 @@ from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
-from service.rest_schema import (HealthOut, LocalizeOut, ModelListOut, ModelOut, ReadyOut, ResolveOut,
-                                 SessionListOut, SessionOut, answer)
-from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
+from service.rest_schema import (MODEL_LINKS, SESSION_LINKS, HealthOut, LocalizeOut, ModelListOut, ModelOut, ReadyOut,
+                                 ResolveOut, SessionListOut, SessionOut, answer)
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SESSION_ID_PATTERN, SessionState
 from strm import errors as E
 
@@ -406,7 +407,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     # A session belongs to the key that opened it: any other `localize` key gets 404 on it, as for an
     # unknown id; an `admin` key may read and end any session.
 
-    @app.post("/v1/sessions", status_code=201, tags=["sessions"], responses=answer(SessionOut, 201, "Created"))
+    @app.post("/v1/sessions", status_code=201, tags=["sessions"], responses=answer(SessionOut, 201, "Created", SESSION_LINKS))
     async def create_session(body: SessionIn, principal: Principal = need(LOCALIZE)):
         return session_json(await core.create_session(spec_of(body), principal=principal))
 
@@ -450,7 +451,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     # -- models
 
     @app.post("/v1/models", status_code=201, dependencies=[need(ADMIN)], tags=["models"],
-              responses=answer(ModelOut, 201, "Created"))
+              responses=answer(ModelOut, 201, "Created", MODEL_LINKS))
     async def upload_model(bundle: UploadFile = File(..., description="the bundle as .tar.gz"),
                            aliases: list[str] = Form(default=[])):
         names = [a.strip() for item in aliases for a in item.split(",") if a.strip()]

@@ -13,7 +13,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 
 __all__ = ["BINARY", "HealthOut", "LocalizeOut", "ModelListOut", "ModelOut", "ReadyOut", "ResolveOut",
-           "SessionListOut", "SessionOut", "TracksOut", "VideoOut", "answer", "image_response"]
+           "SessionListOut", "SessionOut", "TracksOut", "VideoOut", "answer", "image_response", "MODEL_LINKS",
+           "SESSION_LINKS"]
 
 
 class FrameStatusOut(BaseModel):
@@ -171,9 +172,30 @@ class TracksOut(BaseModel):
 BINARY = {"schema": {"type": "string", "format": "binary"}}
 
 
-def answer(model: type[BaseModel], status: int = 200, description: str = "OK") -> dict:
-    """`responses=` for a route whose success body is `model`'s JSON."""
-    return {status: {"description": description, "model": model}}
+def answer(model: type[BaseModel], status: int = 200, description: str = "OK", links: dict | None = None) -> dict:
+    """`responses=` for a route whose success body is `model`'s JSON (with OpenAPI links to the
+    routes its values address, for generated clients and stateful testing)."""
+    return {status: {"description": description, "model": model, **({"links": links} if links else {})}}
+
+
+def _links(parameter: str, pointer: str, operations: dict[str, str]) -> dict:
+    return {name: {"operationId": op, "parameters": {parameter: f"$response.body#/{pointer}"}}
+            for name, op in operations.items()}
+
+
+# The operation ids FastAPI gives the routes (function name, path, method).
+SESSION_LINKS = _links("session_id", "session_id", {
+    "GetSession": "get_session_v1_sessions__session_id__get",
+    "PushFrames": "push_frames_v1_sessions__session_id__frames_post",
+    "DeleteSession": "delete_session_v1_sessions__session_id__delete",
+    "TrackFrame": "track_frame_v1_tracks__session_id__frame_jpg_get",
+    "TrackGmp": "track_gmp_v1_tracks__session_id__gmp_png_get",
+})
+MODEL_LINKS = _links("ref", "ref", {
+    "GetModel": "get_model_v1_models__ref__get",
+    "Preview": "model_preview_v1_models__ref__preview_png_get",
+    "DeleteModel": "delete_model_v1_models__ref__delete",
+})
 
 
 def image_response(description: str, *media_types: str) -> dict:

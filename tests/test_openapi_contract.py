@@ -26,6 +26,11 @@ def test_schemathesis_with_every_check_finds_nothing(tmp_path, start_server):
                    files={"bundle": ("b.tar.gz", pack(make_bundle(tmp_path / "west", "west", NORM, WEST, seed=5)),
                                      "application/gzip")})
     assert r.status_code == 201, r.text
+    spec = httpx.get(f"{srv.rest}/openapi.json", timeout=30).json()
+    ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
+    links = [link for path in spec["paths"].values() for op in path.values()
+             for answer in op["responses"].values() for link in answer.get("links", {}).values()]
+    assert len(links) >= 8 and {link["operationId"] for link in links} <= ids  # every link names a real operation
     out = subprocess.run([cli, "run", f"{srv.rest}/openapi.json", "--checks", "all", "--max-examples", "8",
                           "--workers", "1", "--seed", "20261216", "-H", f"Authorization: Bearer {ADMIN_KEY}"],
                          cwd=REPO, capture_output=True, text=True, timeout=900)
