@@ -1,8 +1,8 @@
 """One tenant floods, another streams lock-step: the second's latency (issue 32 item 2).
 
-    .venv/bin/python bench/tenant_flood.py [--flood-streams 6] [--frames 60] [--seconds 30]
+    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 60]
 
-A real `strm serve` with a tiny model. Tenant B (the `client` key) sends one frame over a gRPC stream
+A real `strm serve` with the paper-size model (or the test suite's tiny one). Tenant B (the `client` key) sends one frame over a gRPC stream
 and waits for its answer before the next, `--frames` times: first with the server idle, then while
 tenant A (the `other` key) floods over `--flood-streams` gRPC streams with small JPEGs whose headers
 say 4096x3072 (flat colour: about 100 KB each, 12.6 Mpx to decode), as fast as the server takes them.
@@ -45,19 +45,19 @@ def rss_bytes(pid: int) -> int:
     raise RuntimeError("no VmRSS")
 
 
-def lock_step(target: str, frames: list[bytes], n: int) -> tuple[list[float], int]:
+def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: float) -> tuple[list[float], int]:
     """n frames, one at a time over one stream: each frame's round trip (s) and the non-OK answers."""
     import queue
 
     requests: queue.Queue = queue.Queue()
-    requests.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")))
+    requests.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model=model)))
     latencies, errors = [], 0
     with grpc.insecure_channel(target) as channel:
         stub = lgrpc.LocalizerStub(channel)
         answers = stub.StreamLocalize(iter(requests.get, None), metadata=KEYS.metadata(KEYS.client), timeout=600)
         for i in range(n):
             sent = time.perf_counter()
-            requests.put(lpb.StreamLocalizeRequest(frame=frame_msg(frames[i % len(frames)], 1.0 + i, i + 1)))
+            requests.put(lpb.StreamLocalizeRequest(frame=frame_msg(frames[i % len(frames)], interval * (1 + i), i + 1)))
             answer = next(answers)
             latencies.append(time.perf_counter() - sent)
             errors += answer.result.status.code != 0
@@ -65,12 +65,12 @@ def lock_step(target: str, frames: list[bytes], n: int) -> tuple[list[float], in
     return latencies, errors
 
 
-def flood(target: str, frame: bytes, stop: threading.Event, counts: dict) -> None:
+def flood(target: str, frame: bytes, stop: threading.Event, counts: dict, model: str) -> None:
     """As many frames as the stream may have in flight, until stopped; counts its answers by code."""
     import queue
 
     requests: queue.Queue = queue.Queue()
-    requests.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west")))
+    requests.put(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model=model)))
     seq = 0
     try:
         with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
@@ -99,6 +99,7 @@ def summary(latencies: list[float]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", choices=["paper", "tiny"], default="paper")
     ap.add_argument("--flood-streams", type=int, default=6)
     ap.add_argument("--frames", type=int, default=60, help="B's lock-step frames, idle and flooded each")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
@@ -108,20 +109,28 @@ def main() -> None:
     try:
         from model_registry import Registry
 
+        if args.model == "paper":
+            import suite
+
+            _, bundle = suite.paper_model_and_bundle()
+            name, interval, size = "sf", 10.0, (128, 128)
+        else:
+            bundle = make_tiny_bundle(work / "west", name="west", version=1, norm_bbox=NORM, region_bbox=WEST, seed=1,
+                                      frame_interval_s=1.0, seq_len=4)
+            name, interval, size = "west", 1.0, (48, 64)
         reg = Registry(work / "registry")
-        reg.upload(make_tiny_bundle(work / "west", name="west", version=1, norm_bbox=NORM, region_bbox=WEST, seed=1,
-                                    frame_interval_s=1.0, seq_len=4))
+        reg.upload(bundle)
         reg.close()
-        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps(["west"])}).start()
+        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps([name])}).start(timeout=240)
         try:
-            b_frames = [jpeg(f) for f in drive_frames(8, seed=3)]
+            b_frames = [jpeg(f) for f in drive_frames(8, seed=3, size=size)]
             big = jpeg(np.full((3072, 4096, 3), 90, np.uint8))
-            lock_step(srv.grpc_target, b_frames, 10)  # warm
-            idle, idle_errors = lock_step(srv.grpc_target, b_frames, args.frames)
+            lock_step(srv.grpc_target, b_frames, 30, name, interval)  # warm: full windows from here on
+            idle, idle_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
             pid = srv.ports["pid"]
             rss_before = rss_bytes(pid)
             stop, counts = threading.Event(), {}
-            floods = [threading.Thread(target=flood, args=(srv.grpc_target, big, stop, counts), daemon=True)
+            floods = [threading.Thread(target=flood, args=(srv.grpc_target, big, stop, counts, name), daemon=True)
                       for _ in range(args.flood_streams)]
             for t in floods:
                 t.start()
@@ -137,7 +146,7 @@ def main() -> None:
 
             watcher = threading.Thread(target=watch, daemon=True)
             watcher.start()
-            flooded, flooded_errors = lock_step(srv.grpc_target, b_frames, args.frames)
+            flooded, flooded_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
             stop.set()
             for t in floods:
                 t.join(60)
@@ -148,7 +157,7 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     idle_s, flooded_s = summary(idle), summary(flooded)
     result = {
-        "when": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%MZ"),
+        "when": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
         "flood": {"streams": args.flood_streams, "frame": "4096x3072 flat JPEG", "frame_bytes": len(big),
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
