@@ -419,12 +419,54 @@ SERVICE_NAMES = (
 )
 
 
+def occurrences_over(raw: bytes, field_number: int, limit: int) -> bool:
+    """Whether the top-level length-delimited field `field_number` occurs more than `limit` times in a
+    serialized message, read from its wire format and stopping at the first one past the limit: a
+    message of a million empty frames is refused after reading limit + 1 of them, never parsed."""
+    i, n, seen, end = 0, 0, 0, len(raw)
+
+    def varint(i: int) -> tuple[int, int]:
+        value = shift = 0
+        while True:
+            if i >= end or shift > 63:
+                raise DecodeError("truncated or overlong varint")
+            b = raw[i]
+            value |= (b & 0x7F) << shift
+            i, shift = i + 1, shift + 7
+            if not b & 0x80:
+                return value, i
+
+    while i < end:
+        key, i = varint(i)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            _, i = varint(i)
+        elif wire == 1:
+            i += 8
+        elif wire == 5:
+            i += 4
+        elif wire == 2:
+            n, i = varint(i)
+            i += n
+            if number == field_number:
+                seen += 1
+                if seen > limit:
+                    return True
+        else:  # groups (3, 4) are not in these messages; the parser reports the rest
+            return False
+    return False
+
+
 class _DecodeGuard(grpc.aio.ServerInterceptor):
     """A unary request that is not valid protobuf answers INVALID_ARGUMENT, not UNKNOWN.
 
     grpc.aio decodes a unary request before the servicer runs and reports a DecodeError as UNKNOWN
     ("Unexpected ..."); this decodes it inside the handler instead. Streaming methods decode each
-    message as they read it (`_decoded`)."""
+    message as they read it (`_decoded`). A Localize with more frames than a request may hold is
+    refused from its wire format, before it is parsed."""
+
+    def __init__(self, max_frames_per_request: int):
+        self.max_frames = max_frames_per_request
 
     async def intercept_service(self, continuation, handler_call_details):
         handler = await continuation(handler_call_details)
@@ -435,6 +477,9 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
 
         async def guarded(raw: bytes, context):
             try:
+                if name == "Localize" and occurrences_over(raw, LOCALIZE_FRAMES_FIELD, self.max_frames):
+                    await _abort(context, E.ValidationFailed(
+                        [f"more than {self.max_frames} frames; at most {self.max_frames} per request"], subject="request"))
                 # Off the event loop: a small message of a million empty frames takes a while to parse,
                 # and no other call may wait on it.
                 request = await asyncio.to_thread(decode, raw)
@@ -446,6 +491,8 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
         return grpc.unary_unary_rpc_method_handler(guarded, request_deserializer=None,
                                                    response_serializer=handler.response_serializer)
 
+
+LOCALIZE_FRAMES_FIELD = lpb.LocalizeRequest.DESCRIPTOR.fields_by_name["frames"].number
 
 # The scope each method needs, checked from the call's metadata by _AuthFirst before any request
 # message is read (the servicers' _guard then runs the same check on the same metadata).
@@ -513,7 +560,8 @@ class GrpcServer:
         s = core.settings
         self.core = core
         on_reject = lambda method, code: core.metrics.requests.labels("grpc", method, code.name).inc()  # noqa: E731
-        self.server = grpc.aio.server(interceptors=[_AuthFirst(auth, on_reject), _DecodeGuard()], options=[
+        guards = [_AuthFirst(auth, on_reject), _DecodeGuard(s.max_frames_per_request)]
+        self.server = grpc.aio.server(interceptors=guards, options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.so_reuseport", 0),

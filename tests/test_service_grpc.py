@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import cv2
 import grpc
 import numpy as np
@@ -253,8 +255,8 @@ def test_recorded_and_server_clock_frames_are_not_mixed(stubs, uploaded):
 
 
 def test_a_localize_of_a_million_empty_frames_is_refused_at_once_and_others_are_served(stubs, uploaded, server):
-    """A 2 MB message of a million empty frames: counted before any frame is looked at, parsed off the
-    event loop, refused as too many; meanwhile the REST health check answers at once."""
+    """A 2 MB message of a million empty frames: refused as too many from its wire format, after reading
+    one frame past the limit, never parsed; meanwhile the REST health check answers."""
     import threading
     import time
 
@@ -276,7 +278,7 @@ def test_a_localize_of_a_million_empty_frames_is_refused_at_once_and_others_are_
         loc.Localize(request, metadata=CLIENT, timeout=60)
     prober.join()
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "at most" in err.value.details()
-    assert "1000000 frames" in err.value.details()
+    assert re.search(r"more than (\d+) frames; at most \1 per request", err.value.details()), err.value.details()
     assert len(latencies) == 20
 
 
