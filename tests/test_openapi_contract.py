@@ -32,7 +32,7 @@ def test_schemathesis_with_every_check_finds_nothing(tmp_path, start_server):
              for answer in op["responses"].values() for link in answer.get("links", {}).values()]
     assert len(links) >= 8 and {link["operationId"] for link in links} <= ids  # every link names a real operation
     out = subprocess.run([cli, "run", f"{srv.rest}/openapi.json", "--checks", "all", "--max-examples", "8",
-                          "--workers", "1", "--seed", "20261216", "-H", f"Authorization: Bearer {ADMIN_KEY}"],
+                          "--workers", "1", "--seed", "20261224", "-H", f"Authorization: Bearer {ADMIN_KEY}"],
                          cwd=REPO, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-6000:]
     counts = re.search(r"(\d+) generated, (\d+) passed", out.stdout)
