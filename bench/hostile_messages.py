@@ -25,17 +25,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import CLIENT, WEST, Server, make_tiny_bundle  # noqa: E402
+from support import CLIENT, Server, bench_model, rss_bytes  # noqa: E402
 from strm_protos import localizer_pb2 as lpb  # noqa: E402
 
-NORM = (47.99, 10.99, 48.03, 11.05)
-
-
-def rss_bytes(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError("no VmRSS")
 
 
 def main() -> None:
@@ -45,8 +37,7 @@ def main() -> None:
         from model_registry import Registry
 
         reg = Registry(work / "registry")
-        reg.upload(make_tiny_bundle(work / "west", name="west", norm_bbox=NORM, region_bbox=WEST, frame_interval_s=1.0,
-                                    seq_len=4))
+        reg.upload(bench_model("tiny", work)[0])
         reg.close()
         srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps(["west"])}).start()
         try:

@@ -27,14 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
+from support import CLIENT, Server, bench_model, drive_frames, frame_msg, jpeg, rss_bytes  # noqa: E402
 
-
-def rss_bytes(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError("no VmRSS")
 
 
 async def stream_loop(target, frames, k, stop_at, fps, per_session, interval, prior, counters):
@@ -94,17 +88,7 @@ def main() -> int:
 
     work = Path(tempfile.mkdtemp(prefix="strm-soak-"))
     try:
-        if args.model == "paper":
-            import suite
-
-            _, bundle = suite.paper_model_and_bundle()
-            name, prior, interval, size = "sf", (37.76, -122.44), 10.0, (128, 128)
-        else:
-            from support import WEST, make_tiny_bundle
-
-            bundle = make_tiny_bundle(work / "tiny", name="west", norm_bbox=(47.99, 10.99, 48.03, 11.05),
-                                      region_bbox=WEST, frame_interval_s=1.0, seq_len=4)
-            name, prior, interval, size = "west", (48.01, 11.01), 1.0, (48, 64)
+        bundle, name, prior, interval, size = bench_model(args.model, work)
         from model_registry import Registry
 
         reg = Registry(work / "registry")

@@ -33,3 +33,27 @@ def frame_msg(data: bytes, t: float, seq: int, **kw) -> lpb.Frame:
     sec = int(t)
     return lpb.Frame(data=data, capture_time=timestamp_pb2.Timestamp(seconds=sec, nanos=int(round((t - sec) * 1e9))),
                      sequence=seq, **kw)
+
+
+NORM = (47.99, 10.99, 48.03, 11.05)
+
+
+def rss_bytes(pid: int) -> int:
+    """A process's resident set size, from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmRSS")
+
+
+def bench_model(kind: str, work: Path):
+    """The bundle a service benchmark serves: the paper-size STRM ("paper", cached by bench/suite.py) or the
+    test suite's tiny one ("tiny") -> (bundle, its name, a prior inside it, seconds between frames, (h, w))."""
+    if kind == "paper":
+        import suite
+
+        _, bundle = suite.paper_model_and_bundle()
+        return bundle, "sf", (37.76, -122.44), 10.0, (128, 128)
+    bundle = make_tiny_bundle(work / "tiny", name="west", norm_bbox=NORM, region_bbox=WEST, frame_interval_s=1.0,
+                              seq_len=4)
+    return bundle, "west", (48.01, 11.01), 1.0, (48, 64)

@@ -31,18 +31,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import KEYS, WEST, Server, drive_frames, frame_msg, jpeg, make_tiny_bundle  # noqa: E402
+from support import KEYS, Server, bench_model, drive_frames, frame_msg, jpeg, rss_bytes  # noqa: E402
 from strm_protos import localizer_pb2 as lpb  # noqa: E402
 from strm_protos import localizer_pb2_grpc as lgrpc  # noqa: E402
 
-NORM = (47.99, 10.99, 48.03, 11.05)
-
-
-def rss_bytes(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError("no VmRSS")
 
 
 def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: float) -> tuple[list[float], int]:
@@ -109,15 +101,7 @@ def main() -> None:
     try:
         from model_registry import Registry
 
-        if args.model == "paper":
-            import suite
-
-            _, bundle = suite.paper_model_and_bundle()
-            name, interval, size = "sf", 10.0, (128, 128)
-        else:
-            bundle = make_tiny_bundle(work / "west", name="west", version=1, norm_bbox=NORM, region_bbox=WEST, seed=1,
-                                      frame_interval_s=1.0, seq_len=4)
-            name, interval, size = "west", 1.0, (48, 64)
+        bundle, name, _, interval, size = bench_model(args.model, work)
         reg = Registry(work / "registry")
         reg.upload(bundle)
         reg.close()
