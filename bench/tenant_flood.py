@@ -93,6 +93,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", choices=["paper", "tiny"], default="paper")
     ap.add_argument("--flood-streams", type=int, default=6)
+    ap.add_argument("--env", nargs="*", default=[], help="STRM_*=VALUE settings of the server")
     ap.add_argument("--frames", type=int, default=60, help="B's lock-step frames, idle and flooded each")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
     args = ap.parse_args()
@@ -105,7 +106,7 @@ def main() -> None:
         reg = Registry(work / "registry")
         reg.upload(bundle)
         reg.close()
-        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps([name])}).start(timeout=240)
+        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps([name]), **dict(e.split("=", 1) for e in args.env)}).start(timeout=240)
         try:
             b_frames = [jpeg(f) for f in drive_frames(8, seed=3, size=size)]
             big = jpeg(np.full((3072, 4096, 3), 90, np.uint8))
