@@ -307,7 +307,7 @@ def test_a_loop_is_refused_before_anything_runs_it(reg, bundles):
 
 def test_a_graph_that_costs_more_than_the_budget_is_stopped_and_refused(tmp_path, bundles):
     b = bundles.make("costly", 1, CITY)
-    costly_encoder(b / "encoder.onnx", loop=False, matmuls=60, size=512)  # straight-line, a few seconds a call
+    costly_encoder(b / "encoder.onnx", loop=False, matmuls=200, size=512)  # straight-line, a third of a second a call
     bundles.rehash(b)
     strict = Registry(tmp_path / "strict", durable=False, limits=UploadLimits(max_graph_run_s=0.05))
     lenient = Registry(tmp_path / "lenient", durable=False, limits=UploadLimits(max_graph_run_s=600))

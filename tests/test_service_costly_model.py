@@ -34,7 +34,7 @@ def test_a_costly_model_is_stopped_at_its_deadline_and_another_tenant_is_served(
     from model_registry import Registry, UploadLimits
 
     slow = make_bundle(tmp_path / "slow", "slow", NORM, EAST, seed=3)
-    costly_encoder(slow / "encoder.onnx", loop=False, matmuls=200, size=512)  # seconds a call
+    costly_encoder(slow / "encoder.onnx", loop=False, matmuls=150, size=1024)  # over a second a call
     _rehash(slow)
     reg = Registry(tmp_path / "registry", limits=UploadLimits(max_graph_run_s=600))  # the operator let it in
     reg.upload(slow)
