@@ -257,8 +257,22 @@ _CONFIG_FILE: dict[str, str | None] = {}
 
 def load_settings(config_file: str | os.PathLike | None = None, **overrides) -> ServiceSettings:
     """Settings from overrides > env > file."""
+    from pydantic import ValidationError
+    from pydantic_settings import SettingsError
+
     _CONFIG_FILE["path"] = str(config_file) if config_file else None
     try:
         return ServiceSettings(**overrides)
+    except SettingsError as exc:  # a value that is not even JSON: say which variable and what it must be
+        field = str(exc).partition('field "')[2].partition('"')[0]
+        env = f"STRM_{field.upper()}" if field else "a STRM_* variable"
+        raise ValueError(f"{env} is not valid JSON{KEYS_HELP if field == 'api_keys' else ''}") from None
+    except ValidationError as exc:
+        reasons = "; ".join(f"STRM_{'_'.join(str(p) for p in e['loc'][:1]).upper()}: {e['msg']}" for e in exc.errors())
+        raise ValueError(f"invalid settings: {reasons}") from None
     finally:
         _CONFIG_FILE.clear()
+
+
+KEYS_HELP = (": it must be a JSON list of {\"name\": ..., \"sha256\": ..., \"scopes\": [\"localize\" | \"admin\"]}; "
+             "`python -m service.auth new` prints a fresh key and its sha256")

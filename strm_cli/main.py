@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Spatial Temporal Reasoning Models: vision-only localisation service and toolkit.",
     )
     parser.add_argument("--version", action="version", version=f"strm {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module_name in COMMAND_MODULES:
         importlib.import_module(module_name).register(subparsers)
@@ -100,6 +101,51 @@ def missing_extra_message(exc: ImportError) -> str | None:
     return f"this command needs {name}, which is not installed: pip install 'strm[{extra}]'{more}"
 
 
+# What to do about a service's refusal, by its gRPC status name (and a phrase of its message).
+HINTS = (
+    ("UNAUTHENTICATED", "", "give an API key: --api-key KEY, or export STRM_API_KEY=KEY"),
+    ("PERMISSION_DENIED", "", "this key lacks the scope the call needs (docs/security.md)"),
+    ("INVALID_ARGUMENT", "to choose among", "say where the drive starts (--prior LAT,LON) or which model (--model NAME)"),
+    ("UNAVAILABLE", "", "is `strm serve` running at --server? (REST :8080, gRPC :50051)"),
+)
+
+
+def one_line(exc: BaseException) -> str:
+    """Any error of a command as one line a person can act on."""
+    message = missing_extra_message(exc) if isinstance(exc, ModuleNotFoundError) else remote_error_message(exc)
+    if message is not None:
+        body = getattr(exc, "body", None)
+        rpc = body.get("rpc") if isinstance(body, dict) else None
+        hint = next((h for c, phrase, h in HINTS if c == rpc and phrase in message), None)
+        return " ".join(message.split()) + (f" ({hint})" if hint else "")
+    code = getattr(exc, "code", None)
+    code = code() if callable(code) else code  # grpc.RpcError.code() or strm_client's StreamError.code
+    name = getattr(code, "name", code) if code is not None else None
+    details = exc.details() if callable(getattr(exc, "details", None)) else str(exc)
+    text = " ".join(str(details).split()) or type(exc).__name__
+    if isinstance(name, str):
+        hint = next((h for c, phrase, h in HINTS if c == name and phrase in text), None)
+        if name not in text:
+            text = f"{name}: {text}"
+        return text + (f" ({hint})" if hint else "")
+    if isinstance(exc, (OSError, ValueError)):  # our own messages name the file or setting
+        return text
+    return f"{text} ({type(exc).__name__}; --debug shows the traceback)"
+
+
+def _let_helper_threads_finish(budget_s: float = 1.0) -> None:
+    """A failed call may leave grpc's request thread a moment of work: a daemon thread still running
+    Python when the interpreter exits is torn down mid-call (and can abort the process), so give them
+    up to budget_s to end."""
+    import threading
+    import time
+
+    until = time.monotonic() + budget_s
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and thread.daemon:
+            thread.join(max(0.0, until - time.monotonic()))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -108,16 +154,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.handler(args) or 0)
-    except STRMError as exc:
-        print(f"strm {args.command}: error: {exc}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         return 130
-    except Exception as exc:  # a missing extra, or a server's error: one line, not a traceback
-        message = missing_extra_message(exc) if isinstance(exc, ModuleNotFoundError) else remote_error_message(exc)
-        if message is None:
+    except Exception as exc:  # one line that says what to do, not a traceback (--debug: the traceback)
+        if args.debug:
             raise
+        message = str(exc) if isinstance(exc, STRMError) else one_line(exc)
         print(f"strm {args.command}: error: {message}", file=sys.stderr)
+        _let_helper_threads_finish()
         return 1
 
 

@@ -109,6 +109,32 @@ def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
     return next((folder / n for n in names if (folder / n).is_file()), None)
 
 
+def video_frame_times(folder: Path, video: Path, fallback_t0: float | None = None) -> tuple[np.ndarray, str | None]:
+    """The capture time (Unix s) of each frame of a drive's video, from frames.csv, else the container's
+    times from video.json's start, else from `fallback_t0` (the first RTK fix; 0 when None), with a note
+    saying so. Needs no RTK log: streaming a drive needs only its video and times."""
+    frames_csv = folder / "frames.csv"
+    if frames_csv.is_file():
+        frame_times = read_frames_csv(frames_csv)
+        n_video = count_frames(video)
+        if n_video != len(frame_times):
+            raise DataFormatError(frames_csv, f"lists {len(frame_times)} frames but {video.name} "
+                                              f"decodes to {n_video}")
+        return frame_times, None
+    # Container times are relative; the absolute start comes from video.json when the recorder wrote
+    # one, else we assume video and RTK logger started together.
+    rel = container_times(video)
+    meta = folder / "video.json"
+    if meta.is_file():
+        try:
+            t0 = float(json.loads(meta.read_text())["t_start_unix_s"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise DataFormatError(meta, f"needs a numeric 't_start_unix_s': {exc}") from None
+        return t0 + rel, None
+    start = "the first RTK fix" if fallback_t0 is not None else "0"
+    return (fallback_t0 or 0.0) + rel, f"{folder.name}: no frames.csv or video.json; video start taken as {start}"
+
+
 def load_drive(folder: str | Path) -> RawDrive:
     """Parse every log of a drive folder and check that they fit together in time."""
     folder = Path(folder)
@@ -133,27 +159,9 @@ def load_drive(folder: str | Path) -> RawDrive:
     if phone_path is not None:
         phone = read_gpx(phone_path) if phone_path.suffix == ".gpx" else read_track_csv(phone_path)
 
-    frames_csv = folder / "frames.csv"
-    if frames_csv.is_file():
-        frame_times = read_frames_csv(frames_csv)
-        n_video = count_frames(video)
-        if n_video != len(frame_times):
-            raise DataFormatError(frames_csv, f"lists {len(frame_times)} frames but {video.name} "
-                                              f"decodes to {n_video}")
-    else:
-        # Container times are relative; the absolute start comes from video.json when
-        # the recorder wrote one, else we assume video and RTK logger started together.
-        rel = container_times(video)
-        meta = folder / "video.json"
-        if meta.is_file():
-            try:
-                t0 = float(json.loads(meta.read_text())["t_start_unix_s"])
-            except (ValueError, KeyError, TypeError) as exc:
-                raise DataFormatError(meta, f"needs a numeric 't_start_unix_s': {exc}") from None
-        else:
-            t0 = float(rtk.t[0])
-            notes.append(f"{folder.name}: no frames.csv or video.json; video start taken as first RTK fix")
-        frame_times = t0 + rel
+    frame_times, note = video_frame_times(folder, video, fallback_t0=float(rtk.t[0]))
+    if note:
+        notes.append(note)
 
     camera = read_camera(folder / CAMERA_FILE) if (folder / CAMERA_FILE).is_file() else None
 

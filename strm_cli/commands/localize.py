@@ -38,20 +38,17 @@ def run(args: argparse.Namespace) -> int:
     from strm_client.tracks import write_geojson, write_gpx
 
     with RestClient(args.server, api_key=args.api_key) as rest:
-        try:
-            if len(args.images) == 1 and args.images[0].lower().endswith(VIDEO_SUFFIXES):
-                results = rest.localize_video(args.images[0], args.interval, prior=args.prior, model=args.model)
+        # A refusal (RestError) is strm_cli.main's to print: one line, with what to do about it.
+        if len(args.images) == 1 and args.images[0].lower().endswith(VIDEO_SUFFIXES):
+            results = rest.localize_video(args.images[0], args.interval, prior=args.prior, model=args.model)
+        else:
+            if args.timestamps:
+                ts = [float(x) for x in args.timestamps.split(",") if x.strip()]
+                if len(ts) != len(args.images):
+                    raise ValueError(f"{len(args.images)} images but {len(ts)} timestamps")
             else:
-                if args.timestamps:
-                    ts = [float(x) for x in args.timestamps.split(",") if x.strip()]
-                    if len(ts) != len(args.images):
-                        raise SystemExit(f"strm localize: {len(args.images)} images but {len(ts)} timestamps")
-                else:
-                    ts = [i * args.interval for i in range(len(args.images))]
-                results = rest.localize(args.images, ts, prior=args.prior, model=args.model)
-        except RestError as exc:
-            print(f"strm localize: {exc}")
-            return 1
+                ts = [i * args.interval for i in range(len(args.images))]
+            results = rest.localize(args.images, ts, prior=args.prior, model=args.model)
     for r in results:
         if args.json:
             d = dataclasses.asdict(r)

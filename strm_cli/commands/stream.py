@@ -60,18 +60,29 @@ def frame_source(video: str, every_s: float | None, start_time: float | None):
 
 
 def drive_frames(folder, every_s: float | None):
-    """A drive folder's video with its recorded capture times (docs/data-format.md)."""
+    """A drive folder's video with its recorded capture times (docs/data-format.md): the video and
+    frames.csv (or video.json); its RTK and phone logs are not needed."""
     import numpy as np
 
-    from strm.data.drive import iter_frames, load_drive
+    from strm.data.drive import find_video, iter_frames, video_frame_times
     from strm_client.frames import Frame, encode_rgb, nearest_to_grid
 
-    drive = load_drive(folder)
-    times = drive.frame_times
+    video = find_video(folder)
+    times, _ = video_frame_times(folder, video)
     keep = [i for _, i in nearest_to_grid(((float(t), i) for i, t in enumerate(times)), every_s)]
-    for i, rgb in iter_frames(drive.video, np.asarray(keep)):
+    for i, rgb in iter_frames(video, np.asarray(keep)):
         data, enc, w, h = encode_rgb(rgb)
         yield Frame(float(times[i]), data, enc, w, h)
+
+
+def started(frames, source: str):
+    """The same frames, the first one read now: opening the source (and its errors) comes first."""
+    import itertools
+
+    first = next(frames, None)
+    if first is None:
+        raise ValueError(f"{source}: no frames to stream")
+    return itertools.chain([first], frames)
 
 
 def stream_with_display(results, total: int | None, quiet: bool, print_every: int = 0, console=None):
@@ -107,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     every = args.every_s or None
     frames, total = frame_source(args.video, every, args.start_time)
+    frames = started(frames, args.video)  # a missing or unreadable source fails here, before any connection
 
     def on_event(kind, info):
         console.print(f"[yellow]{kind}[/yellow]: {info['code']} from {info['from']}; resuming session "

@@ -109,9 +109,11 @@ def video_frames(path: str | Path, every_s: float | None = None, start_time: flo
     overrides the container's rate."""
     import cv2
 
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such file")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
-        raise FileNotFoundError(f"{path}: opencv cannot open this video")
+        raise ValueError(f"{path}: not a video opencv can read")
     t0 = time.time() if start_time is None else float(start_time)
 
     def decoded() -> Iterator[tuple[float, Any]]:
