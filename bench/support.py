@@ -57,3 +57,16 @@ def bench_model(kind: str, work: Path):
     bundle = make_tiny_bundle(work / "tiny", name="west", norm_bbox=NORM, region_bbox=WEST, frame_interval_s=1.0,
                               seq_len=4)
     return bundle, "west", (48.01, 11.01), 1.0, (48, 64)
+
+
+def serving(work: Path, bundle: Path, name: str, env: dict | None = None, label: str = "bench") -> Server:
+    """A started `strm serve` over a fresh registry in `work` holding `bundle`, warmed before it turns ready."""
+    import json
+
+    from model_registry import Registry
+
+    reg = Registry(work / "registry")
+    reg.upload(bundle)
+    reg.close()
+    return Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps([name]), **(env or {})},
+                  name=label).start(timeout=240)

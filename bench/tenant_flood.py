@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import KEYS, Server, bench_model, drive_frames, frame_msg, jpeg, rss_bytes  # noqa: E402
+from support import KEYS, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving  # noqa: E402
 from strm_protos import localizer_pb2 as lpb  # noqa: E402
 from strm_protos import localizer_pb2_grpc as lgrpc  # noqa: E402
 
@@ -100,13 +100,8 @@ def main() -> None:
 
     work = Path(tempfile.mkdtemp(prefix="strm-flood-"))
     try:
-        from model_registry import Registry
-
         bundle, name, _, interval, size = bench_model(args.model, work)
-        reg = Registry(work / "registry")
-        reg.upload(bundle)
-        reg.close()
-        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps([name]), **dict(e.split("=", 1) for e in args.env)}).start(timeout=240)
+        srv = serving(work, bundle, name, dict(e.split("=", 1) for e in args.env), label="flood")
         try:
             b_frames = [jpeg(f) for f in drive_frames(8, seed=3, size=size)]
             big = jpeg(np.full((3072, 4096, 3), 90, np.uint8))
