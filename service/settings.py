@@ -268,7 +268,8 @@ def load_settings(config_file: str | os.PathLike | None = None, **overrides) -> 
         env = f"STRM_{field.upper()}" if field else "a STRM_* variable"
         raise ValueError(f"{env} is not valid JSON{KEYS_HELP if field == 'api_keys' else ''}") from None
     except ValidationError as exc:
-        reasons = "; ".join(f"STRM_{'_'.join(str(p) for p in e['loc'][:1]).upper()}: {e['msg']}" for e in exc.errors())
+        reasons = "; ".join(f"STRM_{str(e['loc'][0]).upper()} ({e['loc'][0]}): {e['msg']}" if e["loc"] else e["msg"]
+                            for e in exc.errors())
         raise ValueError(f"invalid settings: {reasons}") from None
     finally:
         _CONFIG_FILE.clear()

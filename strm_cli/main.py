@@ -104,7 +104,6 @@ def missing_extra_message(exc: ImportError) -> str | None:
 # What to do about a service's refusal, by its gRPC status name (and a phrase of its message).
 HINTS = (
     ("UNAUTHENTICATED", "", "give an API key: --api-key KEY, or export STRM_API_KEY=KEY"),
-    ("PERMISSION_DENIED", "", "this key lacks the scope the call needs (docs/security.md)"),
     ("INVALID_ARGUMENT", "to choose among", "say where the drive starts (--prior LAT,LON) or which model (--model NAME)"),
     ("UNAVAILABLE", "", "is `strm serve` running at --server? (REST :8080, gRPC :50051)"),
 )

@@ -146,7 +146,7 @@ def test_strm_localize_over_rest(served, uploaded, tmp_path):
     assert [r["capture_time"] for r in rows] == [0.0, 1.0, 2.0, 3.0, 4.0]
     bad = subprocess.run([sys.executable, "-m", "strm_cli", "localize", *paths, "--server", srv.rest,
                           "--api-key", "wrong-key"], capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert bad.returncode == 1 and "401" in bad.stdout
+    assert bad.returncode == 1 and "401" in bad.stderr and "--api-key" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_async_client_moves_aliases_deletes_models_and_waits_ready(served, uploaded):

@@ -106,7 +106,9 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
     spec = json.loads((run_dir / "bundle" / "manifest.json").read_text())["latent_map"]
     with DriveDataset(root / "ds.h5") as data:
         assert spec["frames"] == int(np.sum(data.drive != data.drives.index(drives[-1].name)))
-    assert spec["calibration"]["drives"] and drives[-1].name not in spec["calibration"]["drives"]
+    # Calibrated on drives held out of training (strm.map_builder.calibration_drives): with time-block
+    # validation that is the run's test drive, never a drive the model trained on.
+    assert spec["calibration"]["drives"] == [drives[-1].name]  # the run's --test-drives
     assert spec["radius_scale"] > 0 and spec["calibration"]["frames"] > 100
     head = metrics["methods"]["transformer (head only)"]["pooled"]
     # Served = the head refined by the map, when export found the map refines the calibration drive
