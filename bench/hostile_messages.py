@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import CLIENT, Server, bench_model, rss_bytes  # noqa: E402
+from support import CLIENT, bench_model, rss_bytes, serving  # noqa: E402
 from strm_protos import localizer_pb2 as lpb  # noqa: E402
 
 
@@ -34,12 +34,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="strm-hostile-"))
     rows = []
     try:
-        from model_registry import Registry
-
-        reg = Registry(work / "registry")
-        reg.upload(bench_model("tiny", work)[0])
-        reg.close()
-        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps(["west"])}).start()
+        bundle, name, *_ = bench_model("tiny", work)
+        srv = serving(work, bundle, name, label="hostile")
         try:
             pid = srv.ports["pid"]
             with grpc.insecure_channel(srv.grpc_target, options=[("grpc.max_send_message_length", 64 << 20)]) as ch:

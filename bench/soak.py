@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import CLIENT, Server, bench_model, drive_frames, frame_msg, jpeg, rss_bytes  # noqa: E402
+from support import CLIENT, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving  # noqa: E402
 
 
 
@@ -89,14 +89,8 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="strm-soak-"))
     try:
         bundle, name, prior, interval, size = bench_model(args.model, work)
-        from model_registry import Registry
-
-        reg = Registry(work / "registry")
-        reg.upload(bundle)
-        reg.close()
         frames = [jpeg(f) for f in drive_frames(64, size=size)]
-        srv = Server(work, work / "registry", env={"STRM_WARM_MODELS": json.dumps([name]), "STRM_MAX_SESSIONS": "1000",
-                                                   "STRM_QUEUE_MAX_FRAMES": "4096"}, name="soak").start(timeout=240)
+        srv = serving(work, bundle, name, {"STRM_MAX_SESSIONS": "1000", "STRM_QUEUE_MAX_FRAMES": "4096"}, label="soak")
         pid = srv.ports["pid"]
         counters = {"frames": 0, "frame_errors": 0, "stream_errors": 0, "sessions": 0}
         samples: list[tuple[float, int, int]] = []

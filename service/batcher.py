@@ -78,7 +78,7 @@ class Batcher:
 
     def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[int], int], metrics: Metrics,
                  workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float,
-                 idle: Callable[[int], bool] | None = None, busy: Callable[[], bool] | None = None):
+                 idle: Callable[[int], bool] | None = None):
         self.handle = handle
         # One short unit of work for a worker with nothing queued (service.ahead); True: there may be more.
         self.idle = idle
@@ -88,7 +88,8 @@ class Batcher:
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
         self.retry_after_s = retry_after_s
-        self.busy = busy  # another stage before the queue is over its budget (service.decoding)
+        # Set by the owner: whether a stage before the queue is over its budget (service.decoding).
+        self.busy: Callable[[], bool] | None = None
         self._queues = [FairQueue() for _ in range(workers)]
         metrics.queue_capacity.set(max_queue)
         metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)

@@ -68,18 +68,8 @@ class DecodeStage:
         self._decoding: dict[str, int] = defaultdict(int)
         self._held: dict[str, int] = defaultdict(int)  # decoded bytes in the pipeline, per principal
         self._total = 0
-        self._waiting = 0
-        self._changed: asyncio.Condition | None = None
+        self._waiters: list[asyncio.Future] = []  # frames waiting for room, woken at every release
         self._tails: dict[int, asyncio.Future] = {}  # attachment id -> its newest frame's decode task
-
-    @property
-    def backlog(self) -> int:
-        """Frames waiting for a decode slot or for decoded-bytes room."""
-        return self._waiting
-
-    @property
-    def held_bytes(self) -> int:
-        return self._total
 
     @property
     def saturated(self) -> bool:
@@ -94,28 +84,19 @@ class DecodeStage:
         self._tails[key] = task
         task.add_done_callback(lambda t, k=key: self._tails.pop(k, None) if self._tails.get(k) is t else None)
 
-    def forget(self, att) -> None:
-        self._tails.pop(id(att), None)
-
     async def _run(self, job: Admitted, before: asyncio.Future | None) -> None:
-        if self._changed is None:
-            self._changed = asyncio.Condition()
         if before is not None:
             await asyncio.wait([before])  # order within the attachment; its outcome is its own
         principal, size = job.att.principal, decoded_bytes(job.header)
         size = min(size, self.bytes_per_principal)  # one frame over the share still gets in, alone
         try:
-            async with self._changed:
-                self._waiting += 1
-                try:
-                    await self._changed.wait_for(lambda: self._fits(principal, size) or job.future.done())
-                finally:
-                    self._waiting -= 1
-                if job.future.done():  # cancelled, or answered while it waited
-                    return
-                self._decoding[principal] += 1
-                self._held[principal] += size
-                self._total += size
+            while not (self._fits(principal, size) or job.future.done()):
+                await self._changed()
+            if job.future.done():  # cancelled, or answered while it waited
+                return
+            self._decoding[principal] += 1
+            self._held[principal] += size
+            self._total += size
             job.future.add_done_callback(lambda _f: self._release(principal, size))
             try:
                 if time.monotonic() > job.deadline:
@@ -123,9 +104,8 @@ class DecodeStage:
                 rgb, view = await asyncio.get_running_loop().run_in_executor(
                     self.pool, prepare, job.frame.data, job.header, self.input_size(job))
             finally:
-                async with self._changed:
-                    self._decoding[principal] -= 1
-                    self._changed.notify_all()
+                self._decoding[principal] -= 1
+                self._wake()
             if not job.future.done():
                 self.enqueue(job.with_rgb(rgb, view))
         except STRMError as exc:
@@ -144,13 +124,19 @@ class DecodeStage:
         self._total -= size
         if not self._held[principal]:
             del self._held[principal]
-        changed = self._changed
+        self._wake()
 
-        async def notify():
-            async with changed:
-                changed.notify_all()
+    def _changed(self) -> asyncio.Future:
+        """A future that resolves at the next release of a decode slot or of decoded bytes."""
+        waiter = asyncio.get_running_loop().create_future()
+        self._waiters.append(waiter)
+        return waiter
 
-        asyncio.ensure_future(notify())
+    def _wake(self) -> None:
+        waiters, self._waiters = self._waiters, []
+        for waiter in waiters:
+            if not waiter.done():
+                waiter.set_result(None)
 
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)

@@ -57,17 +57,18 @@ class FrameCosts:
     def __init__(self, smoothing: float = 0.2):
         self.smoothing = smoothing
         self._seconds: dict[str, float] = {}
+        self._cheapest = 0.0  # kept by observe(), so that of() is a lookup on the event loop
 
     def observe(self, ref: str, seconds: float) -> None:
         old = self._seconds.get(ref)
         self._seconds[ref] = seconds if old is None else old + self.smoothing * (seconds - old)
+        self._cheapest = min(self._seconds.values())
 
     def of(self, ref: str | None) -> float:
         seconds = self._seconds.get(ref) if ref else None
-        if not seconds:
+        if not seconds or self._cheapest <= 0:
             return 1.0
-        cheapest = min(self._seconds.values())
-        return max(1.0, seconds / cheapest) if cheapest > 0 else 1.0
+        return max(1.0, seconds / self._cheapest)
 
 
 def tracker_prior(job: Admitted) -> Prior | None:

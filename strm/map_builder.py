@@ -160,6 +160,8 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
     runtime = Runtime(bundle_dir)
     if descriptor not in DESCRIPTORS + ("auto",):
         raise ValueError(f"descriptor must be one of {DESCRIPTORS + ('auto',)}, got {descriptor!r}")
+    if descriptor == "place" and runtime.manifest.place is None:  # before any frame is encoded
+        raise ValueError("the place descriptor needs a place graph in the bundle (strm export --place RUN_DIR)")
     with DriveDataset(dataset) as data:
         mapped = frames_outside(data, exclude_drives)
         if len(mapped) == 0:
@@ -175,8 +177,6 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
                     if not np.any(data.drive[mapped] == data.drives.index(name))}
         held_mu = {name: encode_frames(runtime, data, idx) for name, idx in held_out.items()}
         available = tuple(k for k in DESCRIPTORS if k != "place" or runtime.manifest.place is not None)
-        if descriptor == "place" and runtime.manifest.place is None:
-            raise ValueError("the place descriptor needs a place graph in the bundle (strm export --place RUN_DIR)")
         kinds = available if descriptor == "auto" and calibration else (("mu",) if descriptor == "auto" else (descriptor,))
         fitted = {}
         for kind in kinds:

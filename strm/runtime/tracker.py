@@ -45,6 +45,7 @@ from strm.runtime.thumbnail import luma
 
 __all__ = ["Pose", "Prior", "TrackedFix", "Tracker", "TrackerState"]
 
+NEIGHBOURS = np.ones((3, 3), np.uint8)  # a cell and the eight around it (AppearanceGrid)
 SCORE_CHUNK = 1024  # poses scored at once: bounds the (poses, compared pixels, 3) arrays
 X, Y, HEADING, PITCH, ROLL, ALT, VF, VR = range(8)
 DIMS = 8
@@ -668,16 +669,16 @@ class AppearanceGrid:
         self.headed = heading is not None
         self.b = ((np.asarray(heading) % 360.0) / (360.0 / self.BINS)).astype(np.int64) % self.BINS if self.headed \
             else np.zeros(len(xy), np.int64)
+        self.shape = (self.BINS if self.headed else 1, self.rows, self.cols)
+        self.cells = np.ravel_multi_index((self.b, self.r, self.c), self.shape)  # each mapped frame's cell, once
 
     def likelihood(self, sims: np.ndarray, P: np.ndarray) -> np.ndarray:
         """(N,) per particle: the best similarity of the frame to a mapped frame near it, and
         the frame's median similarity where no mapped frame is near (no evidence either way)."""
         floor = float(np.median(sims))
-        bins = self.BINS if self.headed else 1
-        grid = np.full((bins, self.rows, self.cols), floor, np.float32)
-        np.maximum.at(grid, (self.b if self.headed else np.zeros_like(self.b), self.r, self.c), sims.astype(np.float32))
-        kernel = np.ones((3, 3), np.uint8)
-        spread = np.stack([cv2.dilate(g, kernel) for g in grid])
+        grid = np.full(self.shape, floor, np.float32)
+        np.maximum.at(grid.reshape(-1), self.cells, sims.astype(np.float32))
+        spread = np.stack([cv2.dilate(g, NEIGHBOURS) for g in grid])
         if self.headed:  # a particle's heading bin and the two beside it
             spread = np.maximum(spread, np.maximum(np.roll(spread, 1, axis=0), np.roll(spread, -1, axis=0)))
         c = np.clip(((P[:, X] - self.x0) / self.cell).astype(np.int64), 0, self.cols - 1)

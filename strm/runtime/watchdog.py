@@ -18,7 +18,7 @@ import onnxruntime as ort
 
 from strm.errors import STRMError
 
-__all__ = ["WATCHDOG", "InferenceTimeout", "RunWatchdog", "is_terminated", "run_with_deadline"]
+__all__ = ["InferenceTimeout", "run_with_deadline"]
 
 
 class InferenceTimeout(STRMError):

@@ -8,6 +8,7 @@ and resumes its session on UNAVAILABLE; several comma-separated servers are trie
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def _latlon(text: str) -> tuple[float, float]:
@@ -68,7 +69,9 @@ def drive_frames(folder, every_s: float | None):
     from strm_client.frames import Frame, encode_rgb, nearest_to_grid
 
     video = find_video(folder)
-    times, _ = video_frame_times(folder, video)
+    times, note = video_frame_times(folder, video)
+    if note:
+        print(f"strm stream: warning: {note}", file=sys.stderr)
     keep = [i for _, i in nearest_to_grid(((float(t), i) for i, t in enumerate(times)), every_s)]
     for i, rgb in iter_frames(video, np.asarray(keep)):
         data, enc, w, h = encode_rgb(rgb)
