@@ -29,14 +29,21 @@ from strm.errors import STRMError
 __all__ = ["DecodeStage", "decoded_bytes", "prepare"]
 
 
-def decoded_bytes(header: images.FrameHeader) -> int:
-    return header.width * header.height * 3
+def decoded_bytes(header: images.FrameHeader, size: tuple[int, int] | None = None) -> int:
+    h, w = images.decoded_shape(header, _needed(size))
+    return w * h * 3
+
+
+def _needed(size: tuple[int, int] | None) -> tuple[int, int] | None:
+    """What a frame must keep when decoded: the model's input and the view (the longer side VIEW_PX)."""
+    return None if size is None else (max(size[0], VIEW_PX), max(size[1], VIEW_PX))
 
 
 def prepare(data: bytes, header: images.FrameHeader, size: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
     """The frame decoded and brought to its model's input size (w, h) as `Runtime.preprocess` would bring
-    it (INTER_AREA: the same pixels), and its small view; None: the size is not known, keep it whole."""
-    rgb = images.decode(data, header)
+    it (INTER_AREA: the same pixels; a large JPEG decoded reduced first, images.decode), and its small
+    view; None: the size is not known, keep it whole."""
+    rgb = images.decode(data, header, _needed(size))
     view = images.shrink(rgb, VIEW_PX)
     if size is not None and rgb.shape[1::-1] != tuple(size):
         rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
@@ -87,7 +94,8 @@ class DecodeStage:
     async def _run(self, job: Admitted, before: asyncio.Future | None) -> None:
         if before is not None:
             await asyncio.wait([before])  # order within the attachment; its outcome is its own
-        principal, size = job.att.principal, decoded_bytes(job.header)
+        principal, input_size = job.att.principal, self.input_size(job)
+        size = decoded_bytes(job.header, input_size)
         size = min(size, self.bytes_per_principal)  # one frame over the share still gets in, alone
         try:
             while not (self._fits(principal, size) or job.future.done()):
@@ -102,7 +110,7 @@ class DecodeStage:
                 if time.monotonic() > job.deadline:
                     raise FrameDeadlineExceeded(f"frame {job.frame.sequence} waited past its deadline to be decoded")
                 rgb, view = await asyncio.get_running_loop().run_in_executor(
-                    self.pool, prepare, job.frame.data, job.header, self.input_size(job))
+                    self.pool, prepare, job.frame.data, job.header, input_size)
             finally:
                 self._decoding[principal] -= 1
                 self._wake()

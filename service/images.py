@@ -112,14 +112,40 @@ def probe(data: bytes, encoding: str | None, limits: Limits, width: int = 0, hei
     return FrameHeader(encoding, width, height)
 
 
-def decode(data: bytes, header: FrameHeader) -> np.ndarray:
-    """-> (H, W, 3) uint8 RGB, after probe()."""
+# libjpeg decodes at 1/2, 1/4 or 1/8 of the size by its DCT, for a fraction of the cost of the whole
+# image and of the resize after it. Only where the reduced image keeps twice the size that is needed, so
+# that what is resized to the model's input afterwards is the same box average within a grey level.
+_JPEG_REDUCED = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+
+
+def jpeg_reduction(header: FrameHeader, at_least: tuple[int, int] | None) -> int:
+    """The largest factor (1, 2, 4 or 8) a JPEG can be decoded smaller by and keep 2 x `at_least` (w, h)."""
+    if header.encoding != JPEG or at_least is None:
+        return 1
+    w, h = at_least
+    for factor in (8, 4, 2):
+        if header.width // factor >= 2 * w and header.height // factor >= 2 * h:
+            return factor
+    return 1
+
+
+def decoded_shape(header: FrameHeader, at_least: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(height, width) that decode() gives for this header and `at_least`."""
+    f = jpeg_reduction(header, at_least)
+    return -(-header.height // f), -(-header.width // f)
+
+
+def decode(data: bytes, header: FrameHeader, at_least: tuple[int, int] | None = None) -> np.ndarray:
+    """-> (H, W, 3) uint8 RGB, after probe(). With `at_least` (w, h), a large JPEG comes out reduced
+    (decoded_shape) but never below twice that size."""
     if header.encoding == RAW_RGB:
         return np.frombuffer(data, dtype=np.uint8).reshape(header.height, header.width, 3)
-    rgb = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)  # no BGR pass to undo
+    factor = jpeg_reduction(header, at_least)
+    flags = cv2.IMREAD_COLOR_RGB | (_JPEG_REDUCED[factor] if factor > 1 else 0)  # no BGR pass to undo
+    rgb = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if rgb is None:
         raise InvalidFrame(f"corrupt {header.encoding.upper()}: the image data cannot be decoded")
-    if rgb.shape[:2] != (header.height, header.width):
+    if rgb.shape[:2] != decoded_shape(header, at_least):
         raise InvalidFrame(f"decoded {rgb.shape[1]}x{rgb.shape[0]} but the header says {header.width}x{header.height}")
     return rgb
 

@@ -252,7 +252,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                       tracker: bool | None = None, region_dir: str | Path | None = None,
                       map_refine: bool | None = None, calibrate: bool = True,
                       serving: dict | None = None, dem: str | Path | bool | None = None,
-                      place: str | Path | None = None) -> tuple[Path, STRM]:
+                      place: str | Path | None = None, tracker_profile: str = "auto") -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -267,7 +267,8 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     "tracker": {...}}, as best.json of `strm tune` carries it): the served fix's settings do not touch
     the weights, so a search of them applies to a model trained before. The tracker meets rays with the
     ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
-    False: flat ground). With `place` (a `strm place train` run directory) the bundle carries its place
+    False: flat ground), starting from the settings of `tracker_profile` (strm.tracker_builder.TRACKER_PROFILES;
+"auto" by the camera's height). With `place` (a `strm place train` run directory) the bundle carries its place
     descriptor (place.onnx), which the latent map may be looked up by. Without `calibrate` nothing is
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
@@ -303,11 +304,12 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
 
             with DriveDataset(data_path) as data:
                 calibration = calibration_drives(data, extra) if calibrate else []
-                has_camera = data.info.camera is not None
+                camera = data.info.camera
             add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine,
                            fixed_map)
-            if tracker or (tracker is None and has_camera):
+            if tracker or (tracker is None and camera is not None):
                 from strm.tracker_builder import add_tracker
+                from strm.tracker_builder import tracker_profile as profile_of
 
                 if dem is None:
                     from strm.data.dataset import DriveDataset
@@ -316,9 +318,10 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                     with DriveDataset(data_path) as data:
                         found_region = region_dir or data.info.region_dir
                     dem = region_dem(found_region) if found_region and Path(found_region).is_dir() else None
+                profile, start = profile_of(tracker_profile, camera)
                 add_tracker(bundle, data_path, region_dir, extra.get("test_drives", []), calibration,
-                            TrackerSettings(**serving.get("tracker", {})), force=bool(tracker),
-                            dem=dem or None)
+                            TrackerSettings(**{**start, **serving.get("tracker", {})}), force=bool(tracker),
+                            dem=dem or None, profile=profile)
         elif tracker:
             raise ValueError("the tracker draws its proposals from the latent map: it needs the training dataset")
         if out_dir.exists():

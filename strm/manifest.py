@@ -258,6 +258,9 @@ class TrackerSettings(BaseModel):
                                    "descriptor similarity to the mapped frames near a particle (sequence matching over "
                                    "the latent map, strm.runtime.tracker.AppearanceGrid); 0: the ground alone")
     appearance_radius_m: float = Field(default=6.0, gt=0, description="... near: within this distance")
+    odometry_gain: float = Field(default=0.0, ge=0, description="log-likelihood per unit of agreement between the "
+                                 "frame's road and the last frame's, moved by a particle's own motion (ground-plane "
+                                 "odometry for a street-level camera, strm.runtime.odometry); 0: off")
     global_search: bool = Field(default=True, description="while lost, search the whole ground map for the frame "
                                                           "(coarse-to-fine correlation over positions and headings)")
     search_headings: int = Field(default=36, ge=4, le=360, description="headings the global search tries")

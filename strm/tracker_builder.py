@@ -28,6 +28,31 @@ from strm.runtime.latent_map import LatentMap
 from strm.runtime.terrain import GroundHeights
 from strm.runtime.tracker import Tracker
 
+# What a camera's height makes of the ground it registers (strm export --tracker-profile):
+# - aerial: the whole view is ground, and the whole map is searched when lost;
+# - street: a camera a metre or two up sees the road ahead in a thin band, and buildings, cars and
+#   people above it. Only the road within max_range_m is compared (what lies further is mostly not
+#   road, and each pixel spans metres of it), on a finer grid (the markings' correlation peak is
+#   under a metre wide), and the map is never searched whole: a street's markings look alike across
+#   the city. Where the camera is, and which way it looks along a street, comes from the place
+#   descriptor instead: the latent map's proposals and the appearance likelihood (sequence matching).
+TRACKER_PROFILES: dict[str, dict] = {
+    "aerial": {},
+    "street": {"global_search": False, "max_range_m": 20.0, "sample_step_px": 2, "search_step_m": 1.0,
+               "appearance_gain": 10.0},
+}
+STREET_LEVEL_M = 5.0  # auto: cameras this close to the ground or closer take the street profile
+
+
+def tracker_profile(name: str, camera) -> tuple[str, dict]:
+    """("aerial" | "street", its settings) for a profile name or "auto" (by the camera's height)."""
+    if name == "auto":
+        name = "street" if camera is not None and camera.height_m <= STREET_LEVEL_M else "aerial"
+    if name not in TRACKER_PROFILES:
+        raise ValueError(f"unknown tracker profile {name!r}; choose from auto, {', '.join(TRACKER_PROFILES)}")
+    return name, dict(TRACKER_PROFILES[name])
+
+
 GROUND_MAP_FILE = "ground_map.npz"
 TERRAIN_FILE = "terrain.npz"
 GROUND_MAP_RES_M = 0.5
@@ -162,14 +187,15 @@ def track_drive(runtime: Runtime, data: DriveDataset, indices: np.ndarray, laten
 def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | Path | None = None,
                 exclude_drives: Sequence[str] = (), calibration_drives: Sequence[str] = (),
                 settings: TrackerSettings = TrackerSettings(), force: bool = True,
-                dem: str | Path | None = None) -> TrackerSpec | None:
+                dem: str | Path | None = None, profile: str = "aerial") -> TrackerSpec | None:
     """Write `ground_map.npz` (and, with a DEM, `terrain.npz`) into the bundle and add camera,
     ground map, terrain and tracker to the manifest.
 
     The camera is the dataset's (its drives' camera.json); the region folder is `region_dir`,
     by default the one the dataset was built from. On the calibration drives (held out of
     training) the radius is fitted, and without `force` the tracker is kept only if it localises
-    them better (AUC at 20 m) than the fixes before it; otherwise the bundle is left without it
+    them better (AUC at 20 m) than the fixes before it (`profile` names where `settings` started,
+    TRACKER_PROFILES); otherwise the bundle is left without it
     (the figures go into the latent map's `calibration` as "tracker") and None returned."""
     bundle_dir = Path(bundle_dir)
     with DriveDataset(dataset) as data:
@@ -215,7 +241,7 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
     scale, floor = fit_radius(errors, spread, fixed) if (~lost).any() else (settings.radius_scale,
                                                                             settings.radius_floor_m)
     radius = np.where(lost, fixed, scale * np.hypot(spread, floor))
-    calibration = {"drives": [name for name, _ in runs], "frames": int(ok.sum()),
+    calibration = {"profile": profile, "drives": [name for name, _ in runs], "frames": int(ok.sum()),
                    "tracked_median_m": round(float(np.median(errors)), 3), "tracked_auc": round(lpc_auc(errors), 4),
                    "untracked_median_m": round(float(np.median(untracked)), 3),
                    "untracked_auc": round(lpc_auc(untracked), 4),

@@ -8,6 +8,7 @@ import time
 import uuid
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import redis
@@ -38,6 +39,27 @@ def test_probe_reads_dimensions_from_headers():
     assert np.array_equal(images.decode(png(rgb), images.probe(png(rgb), None, LIMITS)), rgb)  # PNG is lossless, RGB order kept
     lossy = images.decode(jpeg(rgb), images.probe(jpeg(rgb), None, LIMITS)).astype(int)
     assert np.abs(lossy - rgb).mean() < 0.5 * np.abs(lossy[..., ::-1] - rgb).mean()  # JPEG: RGB order kept too
+
+
+def test_a_large_jpeg_is_decoded_reduced_to_what_the_model_and_view_need_and_keeps_its_pixels():
+    from service.decoding import decoded_bytes, prepare
+
+    rng = np.random.default_rng(3)
+    rgb = cv2.resize(rng.integers(0, 256, (96, 128, 3), dtype=np.uint8), (2048, 1536), interpolation=cv2.INTER_CUBIC)
+    data = jpeg(rgb)
+    header = images.probe(data, None, images.Limits())
+    # Twice the model's input and the 192 px view is all a decode must keep: 2048x1536 -> 1/4 (512x384).
+    assert images.jpeg_reduction(header, (192, 192)) == 4
+    assert images.decode(data, header, (192, 192)).shape == (384, 512, 3)
+    assert decoded_bytes(header, (64, 64)) == 512 * 384 * 3 < decoded_bytes(header)
+    # Nothing smaller than twice what is needed, PNG never: those decode whole.
+    assert images.jpeg_reduction(header, (600, 600)) == 1
+    assert images.jpeg_reduction(images.FrameHeader(images.PNG, 2048, 1536), (64, 64)) == 1
+    # The model's input is the full decode's box average within a grey level.
+    reduced, view = prepare(data, header, (64, 64))
+    whole = cv2.resize(images.decode(data, header), (64, 64), interpolation=cv2.INTER_AREA)
+    assert reduced.shape == (64, 64, 3) and max(view.shape[:2]) == 192
+    assert np.abs(reduced.astype(int) - whole).max() <= 2 and np.abs(reduced.astype(int) - whole).mean() < 0.5
 
 
 def test_decompression_bomb_is_refused_from_the_header():

@@ -80,8 +80,18 @@ def test_a_fast_flight_is_tracked(tmp_path):
     assert ok.sum() > 40 and np.median(result.error_m[ok]) < 2.0 and np.percentile(result.error_m[ok], 80) < 4.0
 
 
-def test_a_stored_tracker_resumes_exactly(tracked):
+@pytest.mark.parametrize("odometry", [False, True])
+def test_a_stored_tracker_resumes_exactly(tracked, tmp_path, odometry):
     world, _, bundle = tracked
+    if odometry:  # the state then also holds the last frame's road, top-down
+        import shutil
+
+        from strm.manifest import write_manifest
+
+        shutil.copytree(bundle, tmp_path / "bundle")
+        bundle = tmp_path / "bundle"
+        m = read_manifest(bundle)
+        write_manifest(bundle, m.model_copy(update={"tracker": m.tracker.model_copy(update={"odometry_gain": 25.0})}))
     rt = Runtime(bundle)
     from strm.data.drive import iter_frames, load_drive
 
@@ -94,8 +104,9 @@ def test_a_stored_tracker_resumes_exactly(tracked):
     first = StreamLocalizer(rt, seed=7)
     for t, f in zip(times[:12], frames[:12]):
         first.push_frame(float(t), f)
+    assert (first.tracker_state.view is not None) == odometry
     blob = first.tracker_state.to_bytes()
-    assert len(blob) < 20_000  # 500 particles of 5 floats and their weights, as float32
+    assert len(blob) < 24_000  # 500 particles of 8 floats and their weights as float32, the road view as float16
     resumed = StreamLocalizer(rt, buffer=first.buffer, seed=0)
     resumed.tracker_state = TrackerState.from_bytes(blob)
     for t, f, want in zip(times[12:], frames[12:], expected[12:]):
@@ -234,3 +245,17 @@ def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens
             poses[:, dim] += offsets
             peak = float(offsets[int(np.argmax(tracker.scores(values, poses)))])
             assert abs(peak) <= tolerance + 1e-9, (dim, peak)
+
+
+def test_the_tracker_profile_follows_the_cameras_height():
+    from strm.manifest import CameraModel
+    from strm.tracker_builder import tracker_profile
+
+    car = CameraModel(width=64, height=64, hfov_deg=90.0, height_m=1.5, pitch_deg=0.0)
+    drone = CameraModel(width=64, height=64, hfov_deg=90.0, height_m=25.0, pitch_deg=40.0)
+    assert tracker_profile("auto", car)[0] == "street" and tracker_profile("auto", drone)[0] == "aerial"
+    name, street = tracker_profile("street", drone)  # named, it wins over the height
+    assert name == "street" and street["global_search"] is False and street["max_range_m"] < 60.0
+    assert tracker_profile("aerial", car) == ("aerial", {})
+    with pytest.raises(ValueError, match="unknown tracker profile"):
+        tracker_profile("underwater", car)

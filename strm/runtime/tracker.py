@@ -15,7 +15,10 @@ side mount) moves as it does. Per frame:
   3. measure   - meet the rays of a grid of the frame's pixels with the ground (the bundle's
                  terrain, else flat) through the camera model (lens distortion included) and
                  correlate the frame with the ground map there (local-contrast normalised, so
-                 the day's light and colour drop out); weight by exp(gain x correlation);
+                 the day's light and colour drop out); weight by exp(gain x correlation); with a
+                 latent map, also by how much the frame looks like the frames recorded near each
+                 particle (AppearanceGrid), and for a street-level camera by how well the road
+                 ahead moved as the particle did since the last frame (strm.runtime.odometry);
   4. estimate  - the densest cell of particles by weight, its weighted mean and spread;
   5. decide    - found only after the fix has followed its own motion while fitting the map
                  for `found_after` frames; lost otherwise, with a radius that covers the
@@ -39,6 +42,7 @@ from strm.runtime.camera import CameraGeometry, rotations
 from strm.runtime.geo import CEP68_PER_SIGMA
 from strm.runtime.ground_map import COARSE_FACTOR, GroundMap, local_contrast
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.odometry import GroundOdometry
 from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import luma
 
@@ -97,6 +101,7 @@ class TrackerState:
     recent: np.ndarray | None = None  # (k, 3) float32
     particles: np.ndarray | None = None  # (N, 8) float32: x, y, heading, pitch, roll, altitude, v_forward, v_right
     logw: np.ndarray | None = field(default=None, repr=False)  # (N,) float32 log weights
+    view: np.ndarray | None = field(default=None, repr=False)  # the last frame's road, top-down (odometry), float16
 
     _MAGIC = b"STRMTK2\n"
     _MAGIC_V1 = b"STRMTK1\n"  # (x, y, heading, pitch, speed) particles: read as a filter to start afresh
@@ -104,17 +109,20 @@ class TrackerState:
     @property
     def nbytes(self) -> int:
         return (0 if self.particles is None else self.particles.nbytes + self.logw.nbytes) + \
-            (0 if self.recent is None else self.recent.nbytes)
+            (0 if self.recent is None else self.recent.nbytes) + (0 if self.view is None else self.view.nbytes)
 
     def to_bytes(self) -> bytes:
         n = 0 if self.particles is None else len(self.particles)
         meta = {"seed": self.seed, "steps": self.steps, "t": self.t, "score": self.score,
                 "typical_score": self.typical_score, "spread_m": self.spread_m, "estimate": self.estimate,
                 "streak": self.streak, "misses": self.misses, "found_t": self.found_t, "last_search": self.last_search, "lost": self.lost,
-                "recent": 0 if self.recent is None else len(self.recent), "n": n}
+                "recent": 0 if self.recent is None else len(self.recent), "n": n,
+                "view": None if self.view is None else list(self.view.shape)}
         body = b"" if n == 0 else (self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
         if self.recent is not None:
             body += self.recent.astype("<f4").tobytes()
+        if self.view is not None:
+            body += self.view.astype("<f2").tobytes()
         return framing.pack(self._MAGIC, meta, body)
 
     @classmethod
@@ -124,7 +132,9 @@ class TrackerState:
             return cls(seed=int(meta["seed"]), steps=int(meta["steps"]))
         meta, off = framing.unpack(cls._MAGIC, blob, "TrackerState")
         n, k = int(meta.pop("n")), int(meta.pop("recent"))
-        expected = off + n * (DIMS + 1) * 4 + k * 3 * 4
+        view = meta.pop("view", None)
+        view_shape = (int(view[0]), int(view[1])) if view else None
+        expected = off + n * (DIMS + 1) * 4 + k * 3 * 4 + (0 if view_shape is None else view_shape[0] * view_shape[1] * 2)
         if len(blob) != expected:
             raise ValueError(f"serialised TrackerState has {len(blob)} bytes, expected {expected}")
         state = cls(seed=int(meta["seed"]), steps=int(meta["steps"]), t=meta["t"], score=float(meta["score"]),
@@ -137,6 +147,9 @@ class TrackerState:
             state.logw = np.frombuffer(blob, "<f4", n, off + n * DIMS * 4).astype(np.float32)
         if k:
             state.recent = np.frombuffer(blob, "<f4", k * 3, off + n * (DIMS + 1) * 4).reshape(k, 3).astype(np.float32)
+        if view_shape is not None:
+            at = off + n * (DIMS + 1) * 4 + k * 3 * 4
+            state.view = np.frombuffer(blob, "<f2", view_shape[0] * view_shape[1], at).reshape(view_shape).astype(np.float16)
         return state
 
 
@@ -197,6 +210,7 @@ class Tracker:
         spec = ground_map.spec
         self.map_radius_m = 0.5 * math.hypot(spec.width, spec.height) * spec.res_m  # covers the map from its centre
         self._global = GlobalSearch(self, s.search_res_m, s.search_headings) if s.global_search else None
+        self._odometry = GroundOdometry(camera) if s.odometry_gain > 0 else None
         self._appearance = (AppearanceGrid(self._map_xy, latent_map.heading, s.appearance_radius_m)
                             if latent_map is not None and s.appearance_gain > 0 else None)
 
@@ -423,6 +437,7 @@ class Tracker:
             P = state.particles.astype(np.float64)
             logw = state.logw.astype(np.float64)
             dt = t - state.t
+            turned_from = P[:, HEADING].copy()  # each particle's heading at the last frame, for the odometry
             self._predict(P, dt, rng)
             # Where the filter expects the fix, and how sure it is: the predicted particles' weighted mean and spread.
             w = _normalised(logw)
@@ -456,6 +471,7 @@ class Tracker:
                 fresh, donors = fresh[:len(weakest)], donors[:len(weakest)]
                 # The pose as searched (at the filter's attitude, or climbed to its own); the velocity a donor's.
                 P[weakest, :ALT + 1] = fresh[:, :ALT + 1]
+                turned_from[weakest] = np.nan  # a fresh pose's turn since the last frame is not known
                 P[weakest, VF:VR + 1] = P[donors, VF:VR + 1]
                 second = np.arange(len(weakest)) >= len(weakest) - int(has.sum())
                 if second.any():
@@ -476,6 +492,15 @@ class Tracker:
 
         score = self.scores(values, P)
         logw = logw + s.likelihood_gain * score
+        view = None
+        if self._odometry is not None:
+            view = self._odometry.view(grey)
+            dt = 0.0 if restart else t - state.t
+            profile = None if state.view is None or dt <= 0 else self._odometry.profile(
+                state.view.astype(np.float32), view, s.max_speed_mps * dt)
+            if profile is not None:  # a particle moved as the road did between the frames fits better
+                turn = (P[:, HEADING] - turned_from + 180.0) % 360.0 - 180.0
+                logw = logw + s.odometry_gain * self._odometry.likelihood(profile, P[:, VF] * dt, P[:, VR] * dt, turn)
         if self._appearance is not None and sims is not None:
             logw = logw + s.appearance_gain * self._appearance.likelihood(sims, P)
         w = _normalised(logw)
@@ -507,6 +532,7 @@ class Tracker:
             state.found_t = float(t)
         state.estimate = (float(fix_xy[0]), float(fix_xy[1]), heading)
         state.t = float(t)
+        state.view = None if view is None else view.astype(np.float16)
         if 1.0 / float(np.sum(w * w)) < s.particles / 2:
             P, logw = self._resample(P, w, rng)
         else:

@@ -27,6 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tracker", action=argparse.BooleanOptionalAction, default=None,
                    help="track fixes over the region's image (default: when the drives had a camera.json and it "
                         "localises the validation drive better than the fixes without it)")
+    p.add_argument("--tracker-profile", choices=["auto", "aerial", "street"], default="auto",
+                   help="what the tracker starts from: the whole view as ground and global search (aerial), or "
+                        "the road ahead only, finer, found by the place descriptor (street); default: street "
+                        "for a camera 5 m or less above the ground")
     p.add_argument("--region", help="region folder for the tracker's ground map (default: the dataset's)")
     p.add_argument("--dem", metavar="GEOTIFF",
                    help="the ground's heights for the tracker: a DEM in any CRS, metres (default: the region "
@@ -67,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
                                        descriptor=args.map_descriptor,
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
                                        region_dir=args.region, map_refine=args.map_refine, serving=serving,
-                                       dem=False if args.no_dem else args.dem, place=args.place)
+                                       dem=False if args.no_dem else args.dem, place=args.place,
+                                       tracker_profile=args.tracker_profile)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
@@ -76,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
     mapped = (f", latent map of {spec.frames} frames ({spec.descriptor}{'' if spec.refine else ', not refining'})"
               if spec else ", no latent map")
     if manifest.tracker is not None:
-        mapped += f", tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
+        profile = manifest.tracker.calibration.get("profile", "aerial")
+        mapped += f", {profile} tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
         if manifest.terrain is not None:
             mapped += f" on terrain of {manifest.terrain.max_m - manifest.terrain.min_m:.1f} m relief ({manifest.terrain.source})"
     elif spec is not None and args.tracker is None:
