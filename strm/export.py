@@ -30,7 +30,8 @@ import torch
 import torch.nn as nn
 
 from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
-                           TrackerSettings, cache_input_names, serving_settings, sha256_file, write_manifest)
+                           TrackerSettings, cache_input_names, read_manifest, serving_settings, sha256_file,
+                           write_manifest)
 from strm.model import STRM
 
 OPSET = 17
@@ -268,7 +269,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     the weights, so a search of them applies to a model trained before. The tracker meets rays with the
     ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
     False: flat ground), starting from the settings of `tracker_profile` (strm.tracker_builder.TRACKER_PROFILES;
-"auto" by the camera's height). With `place` (a `strm place train` run directory) the bundle carries its place
+"auto": each profile the camera's height allows, the one that localises the validation drive best kept). With `place` (a `strm place train` run directory) the bundle carries its place
     descriptor (place.onnx), which the latent map may be looked up by. Without `calibrate` nothing is
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
@@ -308,8 +309,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine,
                            fixed_map)
             if tracker or (tracker is None and camera is not None):
-                from strm.tracker_builder import add_tracker
-                from strm.tracker_builder import tracker_profile as profile_of
+                from strm.tracker_builder import TRACKER_PROFILES, add_tracker, calibrated_auc, tracker_profiles
 
                 if dem is None:
                     from strm.data.dataset import DriveDataset
@@ -318,10 +318,24 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                     with DriveDataset(data_path) as data:
                         found_region = region_dir or data.info.region_dir
                     dem = region_dem(found_region) if found_region and Path(found_region).is_dir() else None
-                profile, start = profile_of(tracker_profile, camera)
-                add_tracker(bundle, data_path, region_dir, extra.get("test_drives", []), calibration,
-                            TrackerSettings(**{**start, **serving.get("tracker", {})}), force=bool(tracker),
-                            dem=dem or None, profile=profile)
+                # Each profile on its own copy, fitted on the validation drive; the best localising one is kept.
+                tried = []
+                # Nothing to choose by without a validation drive: the first (aerial, for "auto").
+                profiles = tracker_profiles(tracker_profile, camera)[:None if calibration else 1]
+                for profile in profiles:
+                    target = staging / f"tracker-{profile}"
+                    shutil.copytree(bundle, target)
+                    settings = TrackerSettings(**{**TRACKER_PROFILES[profile], **serving.get("tracker", {})})
+                    add_tracker(target, data_path, region_dir, extra.get("test_drives", []), calibration, settings,
+                                force=bool(tracker), dem=dem or None, profile=profile)
+                    tried.append(target)
+                shutil.rmtree(bundle)
+                os.replace(max(tried, key=calibrated_auc), bundle)
+                kept = read_manifest(bundle)
+                if len(tried) > 1 and kept.tracker is not None:  # what each profile reached on the validation drive
+                    aucs = {t.name.removeprefix("tracker-"): calibrated_auc(t if t.exists() else bundle) for t in tried}
+                    write_manifest(bundle, kept.model_copy(update={"tracker": kept.tracker.model_copy(update={
+                        "calibration": {**kept.tracker.calibration, "profiles_auc": aucs}})}))
         elif tracker:
             raise ValueError("the tracker draws its proposals from the latent map: it needs the training dataset")
         if out_dir.exists():

@@ -41,16 +41,25 @@ TRACKER_PROFILES: dict[str, dict] = {
     "street": {"global_search": False, "max_range_m": 20.0, "sample_step_px": 2, "search_step_m": 1.0,
                "appearance_gain": 10.0},
 }
-STREET_LEVEL_M = 5.0  # auto: cameras this close to the ground or closer take the street profile
+STREET_LEVEL_M = 5.0  # auto: cameras this close to the ground or closer try the street profile too
 
 
-def tracker_profile(name: str, camera) -> tuple[str, dict]:
-    """("aerial" | "street", its settings) for a profile name or "auto" (by the camera's height)."""
+def tracker_profiles(name: str, camera) -> list[str]:
+    """The profiles export tries, on the validation drive, for a profile name or "auto": the aerial one,
+    and for a camera STREET_LEVEL_M or less above the ground the street one too."""
     if name == "auto":
-        name = "street" if camera is not None and camera.height_m <= STREET_LEVEL_M else "aerial"
+        return ["aerial", "street"] if camera is not None and camera.height_m <= STREET_LEVEL_M else ["aerial"]
     if name not in TRACKER_PROFILES:
         raise ValueError(f"unknown tracker profile {name!r}; choose from auto, {', '.join(TRACKER_PROFILES)}")
-    return name, dict(TRACKER_PROFILES[name])
+    return [name]
+
+
+def calibrated_auc(bundle_dir: str | Path) -> float:
+    """The validation drive's AUC as add_tracker measured it for the bundle's tracker (kept or dropped); -1 if none."""
+    m = read_manifest(bundle_dir)
+    calibration = m.tracker.calibration if m.tracker is not None else \
+        (m.latent_map.calibration.get("tracker") if m.latent_map is not None else None)
+    return float(calibration.get("tracked_auc", -1.0)) if calibration else -1.0
 
 
 GROUND_MAP_FILE = "ground_map.npz"

@@ -247,15 +247,14 @@ def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens
             assert abs(peak) <= tolerance + 1e-9, (dim, peak)
 
 
-def test_the_tracker_profile_follows_the_cameras_height():
+def test_the_tracker_profiles_tried_follow_the_cameras_height():
     from strm.manifest import CameraModel
-    from strm.tracker_builder import tracker_profile
+    from strm.tracker_builder import TRACKER_PROFILES, tracker_profiles
 
     car = CameraModel(width=64, height=64, hfov_deg=90.0, height_m=1.5, pitch_deg=0.0)
     drone = CameraModel(width=64, height=64, hfov_deg=90.0, height_m=25.0, pitch_deg=40.0)
-    assert tracker_profile("auto", car)[0] == "street" and tracker_profile("auto", drone)[0] == "aerial"
-    name, street = tracker_profile("street", drone)  # named, it wins over the height
-    assert name == "street" and street["global_search"] is False and street["max_range_m"] < 60.0
-    assert tracker_profile("aerial", car) == ("aerial", {})
+    assert tracker_profiles("auto", car) == ["aerial", "street"] and tracker_profiles("auto", drone) == ["aerial"]
+    assert tracker_profiles("street", drone) == ["street"]  # named, it wins over the height
+    assert TRACKER_PROFILES["street"]["global_search"] is False and TRACKER_PROFILES["street"]["max_range_m"] < 60.0
     with pytest.raises(ValueError, match="unknown tracker profile"):
-        tracker_profile("underwater", car)
+        tracker_profiles("underwater", car)

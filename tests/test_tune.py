@@ -393,6 +393,10 @@ def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_cali
     assert set(spec["calibration"]["tried"]) == {f"k=2 t={t:g}" for t in (0.002, 0.005, 0.02)}
     assert (exported["tracker"]["particles"], exported["tracker"]["sample_step_px"]) == (200, 3)
     assert exported["tracker"]["calibration"]["drives"] == spec["calibration"]["drives"]
+    # a robot's camera 1.4 m up: both tracker profiles were fitted on the validation drive, the better one kept
+    tried = exported["tracker"]["calibration"]["profiles_auc"]
+    assert set(tried) == {"aerial", "street"}
+    assert exported["tracker"]["calibration"]["profile"] == max(tried, key=tried.get)
 
     # a search of the served fix's settings applies to this model without training it again: each field
     # that --serving names wins, the run's others stay

@@ -29,8 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "localises the validation drive better than the fixes without it)")
     p.add_argument("--tracker-profile", choices=["auto", "aerial", "street"], default="auto",
                    help="what the tracker starts from: the whole view as ground and global search (aerial), or "
-                        "the road ahead only, finer, found by the place descriptor (street); default: street "
-                        "for a camera 5 m or less above the ground")
+                        "the road ahead only, finer, found by the place descriptor (street); default: both for a "
+                        "camera 5 m or less above the ground, keeping the one that localises the validation drive "
+                        "better")
     p.add_argument("--region", help="region folder for the tracker's ground map (default: the dataset's)")
     p.add_argument("--dem", metavar="GEOTIFF",
                    help="the ground's heights for the tracker: a DEM in any CRS, metres (default: the region "
