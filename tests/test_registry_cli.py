@@ -26,6 +26,8 @@ def cli(tmp_path, capsys):
 def test_models_commands_end_to_end(cli, bundles, tmp_path):
     code, out, _ = cli("upload", str(bundles.make("munich", 1, CITY)), "--alias", "production")
     assert code == 0 and "registered munich@1 (aliases: latest, production)" in out
+    code, out, _ = cli("upload", str(bundles.make("munich", 1, CITY)), "--alias", "production")  # the same again
+    assert code == 0 and out.startswith("already registered (this very bundle) munich@1")
     code, rec, _ = cli("upload", str(pack(bundles.make("tum", 1, CAMPUS), tmp_path / "tum.tar.gz")), json_out=True)
     assert code == 0 and rec["ref"] == "tum@1"
     cli("upload", str(bundles.make("munich", 2, CITY)))

@@ -18,6 +18,7 @@ import argparse
 import json
 import os
 import sys
+from datetime import datetime, timezone
 from typing import Any, Protocol, Sequence
 
 class RegistryTarget(Protocol):
@@ -216,6 +217,7 @@ def _with_target(fn):
 def _upload(args, target) -> int:
     from strm.errors import ValidationFailed
 
+    started = datetime.now(timezone.utc)
     try:
         rec = target.upload(args.bundle, aliases=args.alias)
     except ValidationFailed as exc:
@@ -224,7 +226,14 @@ def _upload(args, target) -> int:
             print(f"  - {reason}", file=sys.stderr)
         return 1
     s = summary(rec)
-    _emit(args, s, f"registered {s['ref']} (aliases: {', '.join(s['aliases']) or '-'})")
+    try:
+        created = datetime.fromisoformat(str(s.get("created_at", "")))
+        before = (created if created.tzinfo else created.replace(tzinfo=timezone.utc)) < started
+    except (TypeError, ValueError):  # a server that does not say when: take it as new
+        before = False
+    # An identical bundle under the same version is the version already there: nothing was added.
+    verb = "already registered (this very bundle)" if before else "registered"
+    _emit(args, s, f"{verb} {s['ref']} (aliases: {', '.join(s['aliases']) or '-'})")
     return 0
 
 
