@@ -170,11 +170,11 @@ async def serve(settings: ServiceSettings, registry_factory=None, port_file: str
         tmp = Path(f"{port_file}.tmp")
         tmp.write_text(json.dumps(ports))
         os.replace(tmp, port_file)
-    log.warning("strm serve: REST on %s:%d, gRPC on %s:%d", settings.host, ports["rest"], settings.host, ports["grpc"])
+    log.info("strm serve: REST on %s:%d, gRPC on %s:%d", settings.host, ports["rest"], settings.host, ports["grpc"])
 
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait({stopper, rest_task}, return_when=asyncio.FIRST_COMPLETED)
-    log.warning("strm serve: draining (grace %.1f s)", settings.shutdown_grace_s)
+    log.info("strm serve: draining (grace %.1f s)", settings.shutdown_grace_s)
     await grpc_server.begin_drain()
     await core.drain(settings.shutdown_grace_s)
     await grpc_server.stop(max(0.5, settings.shutdown_grace_s / 2))
@@ -185,7 +185,7 @@ async def serve(settings: ServiceSettings, registry_factory=None, port_file: str
     stopper.cancel()
     if port_file:  # an exit report: the serving process must never have imported torch
         Path(port_file).write_text(json.dumps({**ports, "stopped": True, "torch_imported": "torch" in sys.modules}))
-    log.warning("strm serve: stopped")
+    log.info("strm serve: stopped")
 
 
 def run(settings: ServiceSettings, port_file: str | None = None) -> int:

@@ -215,7 +215,7 @@ def train_place(dataset: str | Path, out_dir: str | Path, train_drives=None, val
                 loss.backward()
                 opt.step()
                 sched.step()
-                losses.append(float(loss))
+                losses.append(loss.item())
             score = recall_at_1(net, data, val, train) if val is not None else -float(np.mean(losses))
             record = {"epoch": epoch, "loss": round(float(np.mean(losses)), 4), "val_recall_at_1": round(score, 4),
                       "seconds": round(time.perf_counter() - start, 1)}
