@@ -48,7 +48,7 @@ def frame_source(video: str, every_s: float | None, start_time: float | None):
         return camera_frames(int(video), every_s), None
     path = Path(video)
     if path.is_dir():
-        return drive_frames(path, every_s), None
+        return drive_frames(path, every_s)
     n = video_frame_count(path)
     if n and every_s:
         import cv2
@@ -61,8 +61,9 @@ def frame_source(video: str, every_s: float | None, start_time: float | None):
 
 
 def drive_frames(folder, every_s: float | None):
-    """A drive folder's video with its recorded capture times (docs/data-format.md): the video and
-    frames.csv (or video.json); its RTK and phone logs are not needed."""
+    """(frames, their count): a drive folder's video with its recorded capture times
+    (docs/data-format.md), from the video and frames.csv (or video.json); its RTK and phone logs
+    are not needed."""
     import numpy as np
 
     from strm.data.drive import find_video, iter_frames, video_frame_times
@@ -73,9 +74,12 @@ def drive_frames(folder, every_s: float | None):
     if note:
         print(f"strm stream: warning: {note}", file=sys.stderr)
     keep = [i for _, i in nearest_to_grid(((float(t), i) for i, t in enumerate(times)), every_s)]
-    for i, rgb in iter_frames(video, np.asarray(keep)):
-        data, enc, w, h = encode_rgb(rgb)
-        yield Frame(float(times[i]), data, enc, w, h)
+
+    def frames():
+        for i, rgb in iter_frames(video, np.asarray(keep)):
+            data, enc, w, h = encode_rgb(rgb)
+            yield Frame(float(times[i]), data, enc, w, h)
+    return frames(), len(keep)
 
 
 def started(frames, source: str):
@@ -109,6 +113,7 @@ def stream_with_display(results, total: int | None, quiet: bool, print_every: in
             progress.update(task, advance=1, description=desc)
             if print_every and len(out) % print_every == 0:
                 progress.console.print(desc, highlight=False)
+        progress.update(task, total=len(out))  # the count was an estimate from the container's header
     return out
 
 
