@@ -229,7 +229,7 @@ def attach_place(bundle_dir: str | Path, run_dir: str | Path):
     """Put a `strm place train` run's descriptor into the bundle as place.onnx, listed in the manifest."""
     import json
 
-    from strm.manifest import PlaceSpec, read_manifest
+    from strm.manifest import PlaceSpec
     from strm.place import PLACE_FILE, export_place
 
     bundle_dir, run_dir = Path(bundle_dir), Path(run_dir)
@@ -318,24 +318,26 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                     with DriveDataset(data_path) as data:
                         found_region = region_dir or data.info.region_dir
                     dem = region_dem(found_region) if found_region and Path(found_region).is_dir() else None
-                # Each profile on its own copy, fitted on the validation drive; the best localising one is kept.
-                tried = []
-                # Nothing to choose by without a validation drive: the first (aerial, for "auto").
+                # Nothing to choose by without a validation drive: the first (aerial, for "auto"). With several,
+                # each is fitted on its own copy and the one that localises the validation drive best is kept.
                 profiles = tracker_profiles(tracker_profile, camera)[:None if calibration else 1]
+                tried = {}
                 for profile in profiles:
-                    target = staging / f"tracker-{profile}"
-                    shutil.copytree(bundle, target)
+                    target = bundle if len(profiles) == 1 else staging / f"tracker-{profile}"
+                    if target != bundle:
+                        shutil.copytree(bundle, target)
                     settings = TrackerSettings(**{**TRACKER_PROFILES[profile], **serving.get("tracker", {})})
                     add_tracker(target, data_path, region_dir, extra.get("test_drives", []), calibration, settings,
                                 force=bool(tracker), dem=dem or None, profile=profile)
-                    tried.append(target)
-                shutil.rmtree(bundle)
-                os.replace(max(tried, key=calibrated_auc), bundle)
-                kept = read_manifest(bundle)
-                if len(tried) > 1 and kept.tracker is not None:  # what each profile reached on the validation drive
-                    aucs = {t.name.removeprefix("tracker-"): calibrated_auc(t if t.exists() else bundle) for t in tried}
-                    write_manifest(bundle, kept.model_copy(update={"tracker": kept.tracker.model_copy(update={
-                        "calibration": {**kept.tracker.calibration, "profiles_auc": aucs}})}))
+                    tried[profile] = calibrated_auc(target)
+                if len(profiles) > 1:
+                    best = max(tried, key=tried.get)
+                    shutil.rmtree(bundle)
+                    os.replace(staging / f"tracker-{best}", bundle)
+                    kept = read_manifest(bundle)
+                    if kept.tracker is not None:  # what each profile reached on the validation drive
+                        write_manifest(bundle, kept.model_copy(update={"tracker": kept.tracker.model_copy(update={
+                            "calibration": {**kept.tracker.calibration, "profiles_auc": tried}})}))
         elif tracker:
             raise ValueError("the tracker draws its proposals from the latent map: it needs the training dataset")
         if out_dir.exists():

@@ -437,7 +437,8 @@ class Tracker:
             P = state.particles.astype(np.float64)
             logw = state.logw.astype(np.float64)
             dt = t - state.t
-            turned_from = P[:, HEADING].copy()  # each particle's heading at the last frame, for the odometry
+            # Each particle's heading at the last frame, for the odometry's turn between the frames.
+            turned_from = P[:, HEADING].copy() if self._odometry is not None else None
             self._predict(P, dt, rng)
             # Where the filter expects the fix, and how sure it is: the predicted particles' weighted mean and spread.
             w = _normalised(logw)
@@ -471,7 +472,8 @@ class Tracker:
                 fresh, donors = fresh[:len(weakest)], donors[:len(weakest)]
                 # The pose as searched (at the filter's attitude, or climbed to its own); the velocity a donor's.
                 P[weakest, :ALT + 1] = fresh[:, :ALT + 1]
-                turned_from[weakest] = np.nan  # a fresh pose's turn since the last frame is not known
+                if turned_from is not None:
+                    turned_from[weakest] = np.nan  # a fresh pose's turn since the last frame is not known
                 P[weakest, VF:VR + 1] = P[donors, VF:VR + 1]
                 second = np.arange(len(weakest)) >= len(weakest) - int(has.sum())
                 if second.any():
