@@ -49,7 +49,7 @@ class AheadBuilder:
 
     def detached(self, att: Attachment) -> None:
         """The stream ended: once this returns, no idle work touches its buffer, and the prefix built
-        ahead for it (as large as its cache: 0.36 MB at paper size) is let go."""
+        ahead for it (as large as its cache) is let go."""
         with self._locks[att.worker]:
             self._dirty[att.worker].pop(id(att), None)
             if getattr(att.state.buffer, "ahead", None) is not None:

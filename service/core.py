@@ -211,8 +211,8 @@ class LocalizationCore:
 
     def _attach(self, state: SessionState, owner: str, resumed: bool, principal: Principal,
                 stream: bool = False) -> Attachment:
-        # The least loaded worker. Hashing session ids split 64 streams over two workers 29/35 typically
-        # (one run in ten 26/38 or worse), and the busier worker set the pace while the other ran dry.
+        # The least loaded worker: hashing session ids splits streams unevenly between workers, and the
+        # busier one sets the pace while the other runs dry.
         worker = min(range(len(self._attached_per_worker)), key=self._attached_per_worker.__getitem__)
         att = Attachment(state, owner, worker, principal=principal.name, resumed=resumed, stream=stream)
         self._attachments[id(att)] = att

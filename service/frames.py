@@ -103,6 +103,7 @@ class FrameOut:
     model: str = ""
     fill: int = 0
     warming: bool = True
+    warming_reason: str = ""  # Fix.warming_reason
     latency_s: float = 0.0
     gmp: GmpOut | None = None
     handoff: tuple[str, str, int] | None = None  # from, to, re-encoded frames
@@ -200,6 +201,7 @@ def answer_of(out: FrameOut) -> dict:
     return {"t": float(f.t), "lat": float(f.lat), "lon": float(f.lon), "h": float(f.h_acc_m), "norm": floats(f.norm),
             "warming": bool(f.warming), "fill": int(f.fill), "head": floats(f.head), "untracked": floats(f.untracked),
             "heading": float(f.heading_deg) if f.heading_deg is not None else None, "model": out.model,
+            "warming_reason": f.warming_reason,
             "handoff": list(out.handoff) if out.handoff else None}
 
 
@@ -208,7 +210,7 @@ def replayed_out(session_id: str, frame: FrameIn, a: dict, received: float) -> F
     tup = lambda v: tuple(v) if v is not None else None  # noqa: E731
     fix = Fix(t=a["t"], lat=a["lat"], lon=a["lon"], h_acc_m=a["h"], norm=tuple(a["norm"]), warming=a["warming"],
               fill=a["fill"], latent=np.zeros(0, np.float32), head=tup(a["head"]), untracked=tup(a["untracked"]),
-              heading_deg=a["heading"])
+              heading_deg=a["heading"], warming_reason=a.get("warming_reason", ""))
     return FrameOut(session_id, frame.sequence, fix.t, capture_time=frame.capture_time, fix=fix, model=a["model"],
-                    fill=fix.fill, warming=fix.warming, handoff=tup(a["handoff"]),
+                    fill=fix.fill, warming=fix.warming, warming_reason=fix.warming_reason, handoff=tup(a["handoff"]),
                     latency_s=time.perf_counter() - received)

@@ -146,6 +146,7 @@ def result_pb(out: FrameOut) -> lpb.FrameResult:
         model=out.model,
         buffer_fill=out.fill,
         warming=out.warming,
+        warming_reason=out.warming_reason,
         server_latency=duration_pb2.Duration(nanos=int(out.latency_s * 1e9) % 1_000_000_000, seconds=int(out.latency_s)),
     )
     if out.error is not None:

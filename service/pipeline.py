@@ -223,7 +223,8 @@ class FramePipeline:
                 continue
             answers[job] = out = FrameOut(job.att.state.session_id, job.frame.sequence, fix.t,
                                           capture_time=job.frame.capture_time, fix=fix, model=runtime.ref, fill=fix.fill,
-                                          warming=fix.warming, latency_s=now - job.received, gmp=gmps.get(job))
+                                          warming=fix.warming, warming_reason=fix.warming_reason,
+                                          latency_s=now - job.received, gmp=gmps.get(job))
             latency.observe(out.latency_s)
             answered += 1
         if answered:

@@ -105,7 +105,8 @@ def frame_status(codes) -> dict:
 
 def result_json(out: FrameOut) -> dict:
     r: dict = {"session_id": out.session_id, "sequence": out.sequence, "t": finite_or_none(out.t), "model": out.model,
-               "buffer_fill": out.fill, "warming": out.warming, "server_latency_ms": round(out.latency_s * 1000, 3)}
+               "buffer_fill": out.fill, "warming": out.warming, "warming_reason": out.warming_reason,
+               "server_latency_ms": round(out.latency_s * 1000, 3)}
     if out.error is not None:
         r["status"] = {**frame_status(codes_of(out.error)), **error_body(out.error)}
         return r

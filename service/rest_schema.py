@@ -61,6 +61,8 @@ class FrameResultOut(BaseModel):
     model: str
     buffer_fill: int
     warming: bool
+    warming_reason: str = Field("", description="set while warming when the frames come too far apart for the "
+                                                "model's window to fill: how far apart they must be")
     server_latency_ms: float
     status: FrameStatusOut
     fix: FixOut | None = None

@@ -253,7 +253,8 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                       tracker: bool | None = None, region_dir: str | Path | None = None,
                       map_refine: bool | None = None, calibrate: bool = True,
                       serving: dict | None = None, dem: str | Path | bool | None = None,
-                      place: str | Path | None = None, tracker_profile: str = "auto") -> tuple[Path, STRM]:
+                      place: str | Path | None = None, tracker_profile: str = "auto",
+                      map_held_out: bool = False) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -270,7 +271,10 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
     False: flat ground), starting from the settings of `tracker_profile` (strm.tracker_builder.TRACKER_PROFILES;
 "auto": each profile the camera's height allows, the one that localises the validation drive best kept). With `place` (a `strm place train` run directory) the bundle carries its place
-    descriptor (place.onnx), which the latent map may be looked up by. Without `calibrate` nothing is
+    descriptor (place.onnx), which the latent map may be looked up by. With `map_held_out` the map also
+    holds the drives the run held out of training (a validation day, not a test day): the served fix is
+    fitted on each of them against the map without it, and a day like it is there when served. Without
+    `calibrate` nothing is
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
     settings. Returns (bundle_dir, model)."""
@@ -306,7 +310,8 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             with DriveDataset(data_path) as data:
                 calibration = calibration_drives(data, extra) if calibrate else []
                 camera = data.info.camera
-            add_latent_map(bundle, data_path, extra.get("test_drives", []), calibration, descriptor, map_refine,
+            unmapped = [] if map_held_out else list(extra.get("test_drives", []))
+            add_latent_map(bundle, data_path, unmapped, calibration, descriptor, map_refine,
                            fixed_map)
             if tracker or (tracker is None and camera is not None):
                 from strm.tracker_builder import TRACKER_PROFILES, add_tracker, calibrated_auc, tracker_profiles
@@ -327,7 +332,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                     if target != bundle:
                         shutil.copytree(bundle, target)
                     settings = TrackerSettings(**{**TRACKER_PROFILES[profile], **serving.get("tracker", {})})
-                    add_tracker(target, data_path, region_dir, extra.get("test_drives", []), calibration, settings,
+                    add_tracker(target, data_path, region_dir, unmapped, calibration, settings,
                                 force=bool(tracker), dem=dem or None, profile=profile)
                     tried[profile] = calibrated_auc(target)
                 if len(profiles) > 1:

@@ -212,6 +212,44 @@ def table(summaries: dict, t_max_m: float) -> str:
     return "\n".join(lines)
 
 
+# (key, name, better when higher): the three numbers a verdict reads.
+VERDICT_METRICS = (("median_m", "median", False), ("auc", "AUC", True), ("p90_m", "p90", False))
+
+
+def _figure(key: str, value: float) -> str:
+    return f"{value:.3f}" if key == "auc" else f"{value:.2f} m"
+
+
+def verdict(summaries: dict, method: str, reference: str) -> str:
+    """One line that reads the median, the AUC and the p90 of `method` against `reference` (the phone,
+    say), and names any other row that beats `method` on the AUC: a median alone flatters a method
+    whose bad fixes are far off."""
+    mine, theirs = summaries[method]["pooled"], summaries[reference]["pooled"]
+    wins, losses = [], []
+    for key, name, higher in VERDICT_METRICS:
+        a, b = mine.get(key), theirs.get(key)
+        if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
+            continue
+        (wins if (a > b if higher else a < b) else losses).append(f"{name} ({_figure(key, a)} vs {_figure(key, b)})")
+    if not wins and not losses:
+        return f"verdict: {method} and {reference} cannot be compared (no scored fixes)"
+    if not losses:
+        text = f"{method} beats {reference} on all of " + ", ".join(wins)
+    elif not wins:
+        text = f"{method} is worse than {reference} on all of " + ", ".join(losses)
+    else:
+        text = f"{method} beats {reference} on {', '.join(wins)} but loses on {', '.join(losses)}"
+        if any(w.startswith("median") for w in wins):
+            text += ": usually closer, but its bad fixes are further off"
+    auc = mine.get("auc")
+    better = [f"{label} ({s['pooled']['auc']:.3f})" for label, s in summaries.items()
+              if label not in (method, reference) and auc is not None and s["pooled"].get("auc") is not None
+              and s["pooled"]["auc"] > auc]
+    if better:
+        text += "; better AUC than it: " + ", ".join(better)
+    return "verdict: " + text
+
+
 def seed_lines(summaries: dict) -> list[str]:
     """One line per method of several runs (seeds): each run's median and AUC beside the pooled row."""
     lines = []

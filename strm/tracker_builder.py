@@ -16,6 +16,8 @@ from typing import Sequence
 import numpy as np
 
 from strm.data.dataset import DriveDataset
+from strm.data.drive import iter_frames, load_drive
+from strm.data.sync import interpolate_track, sample_frames
 from strm.errors import DataFormatError
 from strm.evaluate import lpc_auc
 from strm.manifest import (GroundMapSpec, TerrainSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file,
@@ -193,6 +195,45 @@ def track_drive(runtime: Runtime, data: DriveDataset, indices: np.ndarray, laten
             "untracked_errors": geodesic_distance_m(*truth, before[:, 0], before[:, 1])}
 
 
+def raw_drive_folder(data: DriveDataset, drive: str) -> Path | None:
+    """The recorded drive a dataset's drive was built from, where the world keeps its usual layout
+    (WORLD/region beside WORLD/drives/NAME, docs/data-format.md); None when it is not at hand."""
+    if not data.info.region_dir:
+        return None
+    folder = Path(data.info.region_dir).parent / "drives" / drive
+    return folder if (folder / "frames.csv").is_file() else None
+
+
+def track_raw_drive(runtime: Runtime, folder: Path, interval_s: float, latent_map: LatentMap | None,
+                    tracker: Tracker, max_h_acc_m: float = 5.0) -> dict[str, np.ndarray]:
+    """As track_drive, from the drive's video as a stream sends it: every frame at `interval_s`,
+    also those a dataset drops (RTK worse than `max_h_acc_m`), which are fed but not scored. The
+    tracker must come through the stretches without a fix as it will when served."""
+    drive = load_drive(folder)
+    start, end = max(drive.frame_times[0], drive.rtk.t[0]), min(drive.frame_times[-1], drive.rtk.t[-1])
+    _, idx = sample_frames(drive.frame_times, start, end, interval_s, 0.5 * interval_s)
+    wanted = idx[idx >= 0]
+    times = drive.frame_times[wanted]
+    localizer = StreamLocalizer(runtime, latent_map=latent_map, tracker=tracker)
+    lat, lon, spread, radius = (np.full(len(wanted), np.nan) for _ in range(4))
+    lost = np.ones(len(wanted), bool)
+    before = np.full((len(wanted), 2), np.nan)
+    for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
+        pixels = runtime.preprocess([rgb])
+        fix = localizer.push(float(times[i]), runtime.encode(pixels)[0], pixels[0])
+        lat[i], lon[i], radius[i] = fix.lat, fix.lon, fix.h_acc_m
+        before[i] = fix.untracked[:2] if fix.untracked is not None else (fix.lat, fix.lon)
+        spread[i] = localizer.tracker_state.spread_m if fix.untracked is not None else np.nan
+        lost[i] = fix.untracked is None or tracker.is_lost(localizer.tracker_state)
+    truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
+    scored = truth.valid & (truth.h_acc <= max_h_acc_m)
+    keep = lambda a: a[scored]  # noqa: E731
+    return {"errors": geodesic_distance_m(truth.lat[scored], truth.lon[scored], lat[scored], lon[scored]),
+            "spread": keep(spread), "lost": keep(lost), "radius": keep(radius),
+            "untracked_errors": geodesic_distance_m(truth.lat[scored], truth.lon[scored], before[scored, 0],
+                                                    before[scored, 1])}
+
+
 def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | Path | None = None,
                 exclude_drives: Sequence[str] = (), calibration_drives: Sequence[str] = (),
                 settings: TrackerSettings = TrackerSettings(), force: bool = True,
@@ -227,7 +268,7 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
         write_manifest(bundle_dir, before.model_copy(update={
             "camera": camera, "ground_map": ground_map.spec, "tracker": TrackerSpec(**settings.model_dump()),
             "terrain": None if terrain is None else terrain.spec, "files": {**before.files, **files}}))
-        runs = []
+        runs, streamed = [], []
         runtime = Runtime(bundle_dir)
         for name in calibration_drives:
             if name not in data.drives:
@@ -237,7 +278,10 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
                 continue
             latent_map = _map_without(runtime, data, exclude_drives, name)
             tracker = Tracker(settings, runtime.tracker.camera, runtime.ground_map, latent_map, runtime.terrain)
-            runs.append((name, track_drive(runtime, data, inside, latent_map, tracker)))
+            folder = raw_drive_folder(data, name)
+            streamed += [name] if folder is not None else []
+            runs.append((name, track_drive(runtime, data, inside, latent_map, tracker) if folder is None else
+                         track_raw_drive(runtime, folder, data.info.sample_interval_s, latent_map, tracker)))
     if not runs:
         return read_manifest(bundle_dir).tracker
     joined = {key: np.concatenate([r[key] for _, r in runs]) for key in runs[0][1]}
@@ -251,9 +295,12 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
                                                                             settings.radius_floor_m)
     radius = np.where(lost, fixed, scale * np.hypot(spread, floor))
     calibration = {"profile": profile, "drives": [name for name, _ in runs], "frames": int(ok.sum()),
+                   "streamed_from_video": streamed,
                    "tracked_median_m": round(float(np.median(errors)), 3), "tracked_auc": round(lpc_auc(errors), 4),
                    "untracked_median_m": round(float(np.median(untracked)), 3),
                    "untracked_auc": round(lpc_auc(untracked), 4),
+                   "tracked_p90_m": round(float(np.quantile(errors, 0.9)), 3),
+                   "untracked_p90_m": round(float(np.quantile(untracked, 0.9)), 3),
                    "lost_share": round(float(np.mean(lost)), 4),
                    "within_1x": round(float(np.mean(errors <= radius)), 4),
                    "within_2x": round(float(np.mean(errors <= 2 * radius)), 4)}

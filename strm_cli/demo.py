@@ -28,12 +28,15 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-CACHE_VERSION = 1  # bump when the steps change what they write
+CACHE_VERSION = 2  # bump when the steps change what they write
 
 
 @dataclass(frozen=True)
 class DemoConfig:
-    drives: int = 6  # simulated days; the last one is held out (5 training days: 5.4 m vs 9.9 m with 3)
+    # Simulated days: the last is the test drive, outside the dataset; the one before it is held out of
+    # training as the validation drive, on which export fits the served fix (5 training days: 5.4 m
+    # against 9.9 m with 3).
+    drives: int = 7
     duration_s: float = 300.0
     size: int = 64  # rendered video, FPP and GMP side
     seed: int = 0
@@ -41,22 +44,26 @@ class DemoConfig:
     # Training stops at this budget once min_epochs are done, so a loaded machine gets a
     # somewhat weaker model instead of a demo that takes several times as long.
     train_budget_s: float = 120.0
-    min_epochs: int = 5
+    min_epochs: int = 2
     stream_interval_s: float = 1.0
     t_max_m: float = 20.0
 
     @classmethod
     def quick(cls) -> "DemoConfig":
-        """A minute-scale variant for tests: three 90 s days, two epochs."""
-        return cls(drives=3, duration_s=90.0, epochs=2, min_epochs=2)
+        """A minute-scale variant for tests: four 90 s days, two epochs."""
+        return cls(drives=4, duration_s=90.0, epochs=2, min_epochs=2)
 
     def estimates_s(self) -> dict[str, float]:
         """Seconds per stage on an idle 2-core machine (measured for the default configuration,
         scaled by the frames each stage handles); the printed estimate also scales by the load."""
-        days = self.drives * self.duration_s / (6 * 300.0)
+        days = self.drives * self.duration_s / (7 * 300.0)
         held_out = self.duration_s / 300.0
-        return {"simulate": 20.0 * days, "dataset": 4.0 * days, "train": self.train_budget_s + 10.0,
-                "export": 12.0, "evaluate": 4.0 * held_out, "serve": 2.0, "upload": 2.0, "stream": 1.0 * held_out}
+        # export fits the latent map and each tracker profile on the held-out drive's video; evaluation
+        # and the stream run the tracker on every frame
+        train = min(self.train_budget_s, (self.epochs or 15) * 13.0 * days) + 10.0
+        return {"simulate": 10.0 * days, "dataset": 2.0 * days, "train": train,
+                "export": 30.0 * held_out, "evaluate": 15.0 * held_out, "serve": 2.0, "upload": 2.0,
+                "stream": 10.0 * held_out}
 
     def key(self) -> str:
         blob = json.dumps({**asdict(self), "v": CACHE_VERSION}, sort_keys=True)
@@ -79,6 +86,7 @@ class Steps:
         self.say = console.print
         self.estimates_s = estimates_s
         self.times: dict[str, float] = {}
+        self.estimated: dict[str, float] = {}  # seconds, scaled by the load, of the stages that ran
         self.cached: list[str] = []
 
     def run(self, name: str, done_marker: Path | None, fn, estimate: str | None = None, spinner: bool = False):
@@ -92,6 +100,7 @@ class Steps:
         if estimate is not None:
             load = 1.0 if estimate == "train" else load_factor()  # training runs to its time budget
             seconds = self.estimates_s[estimate] * load
+            self.estimated[name] = seconds
             note = f" [dim](est. {seconds:.0f} s{f' at load ×{load:.1f}' if load > 1.2 else ''})[/dim]"
         self.say(f"[bold cyan]▶ {name}[/bold cyan]{note}")
         t0 = time.perf_counter()
@@ -103,7 +112,8 @@ class Steps:
         self.times[name] = time.perf_counter() - t0
         if done_marker is not None:
             done_marker.write_text(json.dumps({"seconds": self.times[name]}))
-        self.say(f"[green]✓ {name}[/green] in {self.times[name]:.1f} s")
+        against = f" (est. {self.estimated[name]:.0f} s)" if name in self.estimated else ""
+        self.say(f"[green]✓ {name}[/green] in {self.times[name]:.1f} s{against}")
         return out
 
 
@@ -120,19 +130,20 @@ def simulate_world(cfg: DemoConfig, world: Path) -> None:
 
 
 def build(cfg: DemoConfig, world: Path, dataset: Path) -> None:
+    """The dataset of every drive but the last (the test drive)."""
     from strm.data.pipeline import BuildConfig, build_dataset
 
-    drives = sorted((world / "drives").iterdir())
+    drives = sorted((world / "drives").iterdir())[:-1]
     build_dataset(world / "region", drives, dataset,
                   BuildConfig(fpp_size=(cfg.size, cfg.size), gmp_size_px=cfg.size)).render()
 
 
-def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, held_out: str) -> None:
+def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, validation: str) -> None:
     from strm.train import TrainConfig, train
 
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    train(TrainConfig(dataset=str(dataset), out=str(run_dir), preset="smoke", test_drives=[held_out], seed=cfg.seed,
+    train(TrainConfig(dataset=str(dataset), out=str(run_dir), preset="smoke", test_drives=[validation], seed=cfg.seed,
                       max_epochs=cfg.epochs, max_minutes=cfg.train_budget_s / 60.0, min_epochs=cfg.min_epochs))
 
 
@@ -175,6 +186,30 @@ def served_result(offline, results):
                    samples=[])
 
 
+# What each row of the demo's table is, by the start of its label.
+ROW_NOTES = (
+    ("transformer (served, gRPC)", "the fixes the live service streamed back for the same frames (must equal the row above)"),
+    ("transformer (head only)", "the sequence model alone, before the latent map refines its fix"),
+    ("transformer", "the exported bundle, streamed offline through strm.runtime: one fix per frame from the frames so far"),
+    ("phone GPS", "the simulator's error model of a phone GPS on the same drive (not a phone)"),
+    ("retrieval (k-average)", "the k most similar training frames by encoder mu, anywhere, averaged; no sequence"),
+    ("retrieval (place descriptor)", "the most similar training frame by the place descriptor, anywhere; no sequence"),
+    ("retrieval", "the single most similar training frame by encoder mu, anywhere in the region; no sequence"),
+    ("thumbnail NN (below", "the training frame whose grey 32-pixel thumbnail below the top quarter correlates best"),
+    ("thumbnail NN", "the training frame whose grey 32-pixel thumbnail correlates best: a model-free baseline"),
+)
+
+
+def row_notes(labels) -> list[str]:
+    """One line per row of the table, saying what it measures."""
+    lines = []
+    for label in labels:
+        note = next((text for start, text in ROW_NOTES if label.startswith(start)), None)
+        if note is not None:
+            lines.append(f"  {label}: {note}")
+    return ["rows:", *lines] if lines else []
+
+
 def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: bool = False, console=None,
              keep_serving: bool = False) -> dict:
     from rich.console import Console
@@ -196,9 +231,10 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
 
     steps.run("simulate the world", root / "world.done", lambda: simulate_world(cfg, world), "simulate")
     drives = sorted((world / "drives").iterdir())
-    held = drives[-1]
+    held, validation = drives[-1], drives[-2]
     steps.run("build the dataset", root / "dataset.done", lambda: build(cfg, world, dataset), "dataset")
-    steps.run(f"train (held out: {held.name})", root / "train.done", lambda: train_model(cfg, dataset, run_dir, held.name),
+    steps.run(f"train (validation: {validation.name}; test: {held.name})", root / "train.done",
+              lambda: train_model(cfg, dataset, run_dir, validation.name),
               "train")
     steps.run("export the bundle", root / "bundle.done", lambda: export(run_dir, bundle, world / "region"), "export",
               spinner=True)
@@ -206,7 +242,7 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     from service.live import LiveKeys, LiveServer
     from strm.data.drive import iter_frames, load_drive
     from strm.evaluate import ModelRun, evaluate_models
-    from strm.report import table, write_report
+    from strm.report import table, verdict, write_report
     from strm_cli.commands.stream import stream_with_display
     from strm_client import Client, Frame
     from strm_client.frames import encode_rgb
@@ -260,8 +296,15 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     total = time.perf_counter() - t_start
     console.file.flush()
     print("\n" + table(metrics["methods"], cfg.t_max_m), flush=True)  # plain: a markdown table must not wrap
+    for line in row_notes(metrics["methods"]):
+        say(line, soft_wrap=True, highlight=False)
+    served_label, phone = served.label, next((k for k in metrics["methods"] if k.startswith("phone GPS")), None)
+    if phone is not None:
+        say(verdict(metrics["methods"], served_label, phone), soft_wrap=True, highlight=False)
     say(f"report: {report}/report.md (lpc.png, deviation.png, tracks.png, gmp_grid.png, metrics.json)", soft_wrap=True)
-    say(f"total {total:.1f} s" + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""), soft_wrap=True)
+    estimate = sum(steps.estimated.values())
+    say(f"total {total:.1f} s against an estimate of {estimate:.0f} s"
+        + (f" (cached: {', '.join(steps.cached)})" if steps.cached else ""), soft_wrap=True)
     if keep_serving:
         # The key goes into the page's API key field, never into a URL (logs, history, Referer keep URLs).
         say(f"\n[bold]operator page: {service.rest}/[/bold] (Ctrl-C stops the service)\n"

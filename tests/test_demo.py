@@ -1,8 +1,8 @@
 """`strm demo --quick`: the whole loop end to end (simulate, build, train, export, serve, upload, stream
 over gRPC, score), then a repeat run that reuses every cached artifact.
 
-The full demo (`make demo`: 6 × 300 s drives, 15 epochs) takes minutes; the quick variant runs
-the same code on 3 × 90 s drives with 2 epochs.
+The full demo (`make demo`: 7 × 300 s drives, at most 15 epochs) takes minutes; the quick variant runs
+the same code on 4 × 90 s drives with 2 epochs.
 """
 
 from __future__ import annotations
@@ -49,14 +49,18 @@ def test_quick_demo_end_to_end_then_cached(tmp_path):
     header = next(ln for ln in first.splitlines() if ln.startswith("| method |"))
     for col in ("median m", "median % diag", "AUC (T_max 20 m)", "p90 m"):
         assert col in header
-    for label in ("transformer", "transformer (served, gRPC)", "phone GPS (simulated error model)", "retrieval"):
-        cells = _row(first, label)
-        assert float(cells[1]) >= 0 and 0 <= float(cells[3]) <= 1, cells
+    # Two epochs on two 90 s days: far from the full demo, but the served fix must already be of the
+    # place (a fix anywhere in the region sits near half its diagonal) and better than the head alone.
+    served, head = _row(first, "transformer (served, gRPC)"), _row(first, "transformer (head only)")
+    assert float(served[2]) < 35.0 and float(served[1]) < float(head[1]), (served, head)
+    assert float(served[3]) > float(head[3]), (served, head)  # AUC
+    assert re.search(r"^verdict: transformer \(served, gRPC\) .* phone GPS", first, re.M)
+    assert "rows:" in first and re.search(r"^total [\d.]+ s against an estimate of \d+ s", first, re.M)
     # the fixes the service streamed back are exactly the offline stream-mode fixes
     assert _row(first, "transformer")[1:] == _row(first, "transformer (served, gRPC)")[1:]
     assert re.search(r"max difference 0\.000 m over \d+ frames", first)
     assert "the serving process imported torch: False" in first
-    assert "demo-town@1" in first and "stream drive_002 over gRPC" in first
+    assert "demo-town@1" in first and "stream drive_003 over gRPC" in first
     report = Path(re.search(r"report: (\S+)/report\.md", first).group(1))
     for name in ("report.md", "metrics.json", "lpc.png", "deviation.png", "tracks.png", "gmp_grid.png"):
         assert (report / name).is_file(), name

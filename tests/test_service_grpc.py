@@ -359,3 +359,14 @@ def test_one_mistake_gets_one_code_on_both_transports(stubs, uploaded, server):
                 assert rest_call().status_code == 422, word
     finally:
         rest.close()
+
+
+def test_frames_too_sparse_for_the_window_are_told_why_they_stay_warming(stubs, uploaded):
+    loc, _ = stubs
+    rgbs = drive_frames(3, seed=12)
+    req = lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(jpeg(rgb), 100.0 + 10 * i, i) for i, rgb in enumerate(rgbs)])
+    res = loc.Localize(req, metadata=CLIENT, timeout=30).results
+    assert [r.buffer_fill for r in res] == [1, 1, 1] and all(r.warming for r in res)
+    assert res[0].warming_reason == "" and all("at most 1.5 s apart" in r.warming_reason for r in res[1:])
+    dense = lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(jpeg(rgb), 200.0 + i, i) for i, rgb in enumerate(rgbs)])
+    assert [r.warming_reason for r in loc.Localize(dense, metadata=CLIENT, timeout=30).results] == [""] * 3

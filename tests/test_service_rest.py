@@ -71,10 +71,23 @@ def test_rest_localize_sequence_with_gmp(http, uploaded):
     res = r.json()["results"]
     assert [x["status"]["code"] for x in res] == [200] * 5
     assert [x["buffer_fill"] for x in res] == [1, 2, 3, 4, 4] and [x["warming"] for x in res] == [True] * 3 + [False] * 2
+    assert [x["warming_reason"] for x in res] == [""] * 5  # filling, not too sparse
     assert all(np.isfinite([x["fix"]["lat"], x["fix"]["lon"], x["fix"]["horizontal_accuracy_m"]]).all() for x in res)
     assert [("gmp" in x) for x in res] == [True, False, True, False, True]
     img = cv2.imdecode(np.frombuffer(base64.b64decode(res[2]["gmp"]["data_base64"]), np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (32, 32, 3)
+
+
+def test_frames_too_sparse_for_the_window_are_told_why_they_stay_warming(http, uploaded):
+    frames = [jpeg(f) for f in drive_frames(3, seed=5)]
+    r = http.post("/v1/localize", headers=C, files=files_of(frames),
+                  data={"timestamps": ["0", "10", "20"], "lat": "48.01", "lon": "11.01"})
+    assert r.status_code == 200, r.text
+    res = r.json()["results"]
+    assert [x["buffer_fill"] for x in res] == [1, 1, 1] and all(x["warming"] for x in res)
+    assert res[0]["warming_reason"] == ""  # a first frame is only filling
+    assert all("10 s after the previous one" in x["warming_reason"] and "at most 1.5 s apart" in x["warming_reason"]
+               for x in res[1:]), res
 
 
 def test_rest_bad_frames_and_limits(http, uploaded):
@@ -315,3 +328,4 @@ def test_delete_model_over_rest(http, uploaded):
     r = http.post("/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]),
                   data={"timestamps": "1", "lat": "48.01", "lon": "11.01"})
     assert r.status_code == 404
+

@@ -205,3 +205,63 @@ def test_the_page_lists_only_active_sessions_in_distinct_colours_and_no_broken_i
         assert f"{len(sids)} idle" in driver.find_element(By.ID, "replica").text
     finally:
         driver.quit()
+
+
+def test_the_page_asks_for_a_key_and_is_not_green_while_its_calls_are_refused(server, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    srv, _, _ = server
+    driver = _driver(tmp_path)
+    note_shown = "return !document.getElementById('key-note').hidden"
+    try:
+        driver.get(f"{srv.rest}/")
+        badge = _wait(driver, "const s = document.getElementById('status');"
+                              "return s.className.includes('warn') && s.textContent", what="a warning badge")
+        assert "no API key" in badge and driver.execute_script(note_shown)  # ready, but nothing can be read
+        key_field = driver.find_element(By.ID, "api-key")
+        key_field.send_keys("not-a-key")
+        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _wait(driver, "return document.getElementById('status').textContent.includes('refused')", what="a refused key")
+        key_field.clear()
+        key_field.send_keys(CLIENT_KEY)
+        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _wait(driver, "return document.getElementById('status').className == 'pill ok'", what="the green badge")
+        assert driver.execute_script(note_shown) is False  # the note is gone once the key is taken
+    finally:
+        driver.quit()
+
+
+def test_the_latest_frame_follows_the_active_session(server, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    from service_support import OTHER_KEY
+    from strm_client import Client
+
+    srv, _, _ = server
+    driver = _driver(tmp_path)
+    try:
+        with Client(srv.grpc_target, api_key=OTHER_KEY) as client:
+            old = list(client.stream(iter([(7000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(3, seed=70))]),
+                                     prior=(48.01, 11.01)))[0].session_id
+            time.sleep(3)  # the first session goes idle (active_s=2)
+            driver.get(f"{srv.rest}/?active_s=2")
+            key_field = driver.find_element(By.ID, "api-key")
+            key_field.send_keys(OTHER_KEY)
+            driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+            _wait(driver, f"return document.querySelector('polyline.track[data-session=\"{old}\"]')", what="old track")
+
+            def frames():
+                for i, rgb in enumerate(drive_frames(12, seed=71)):
+                    time.sleep(0.25)
+                    yield 8000.0 + i, jpeg(rgb)
+
+            new = None
+            for r in client.stream(frames(), prior=(48.01, 11.01)):
+                new = r.session_id
+            _wait(driver, f"return document.getElementById('selected').textContent == '{new[:10]}'",
+                  what="the active session selected")
+            legend = driver.execute_script(
+                f"return document.querySelector('#legend span[data-session=\"{old}\"]').className")
+            assert legend == "idle"  # its swatch is faded, as its track is
+    finally:
+        driver.quit()

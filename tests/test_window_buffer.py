@@ -99,3 +99,31 @@ def test_serialisation_round_trip():
         WindowBuffer.from_bytes(buf.to_bytes()[:-3])
     with pytest.raises(ValueError):
         WindowBuffer.from_bytes(b"garbage")
+
+
+@pytest.mark.parametrize("kind", ["sliding", "slots"])
+def test_frames_too_sparse_to_fill_a_window_say_so_and_a_filling_window_does_not(kind):
+    from strm.runtime.slots import SlotBuffer
+
+    make = (lambda: WindowBuffer(seq_len=4, interval_s=1.0, latent_dim=4)) if kind == "sliding" else \
+        (lambda: SlotBuffer(seq_len=4, interval_s=1.0, latent_dim=4))
+    sparse = make()
+    for t in (0.0, 10.0, 20.0):  # wider than the 3 s a window bridges: each frame starts afresh
+        sparse.add(t, mu(t))
+        w = sparse.window_at(t)
+        assert w.warming and set(w.times.tolist()) == {t}  # the frame alone (a slots window counts its own slot)
+        assert (w.reason == "") == (t == 0.0), w.reason  # a first frame is only filling
+    assert "10 s after the previous one" in w.reason and "at most 1.5 s apart" in w.reason
+    gappy = make()
+    for t in (0.0, 2.0, 4.0):  # within the bridge, but no frame near t - 1 s
+        gappy.add(t, mu(t))
+    w = gappy.window_at(4.0)
+    assert set(w.times.tolist()) == {4.0} and "2 s after the previous one" in w.reason and "frame interval of 1 s" in w.reason
+    dense = make()
+    for t in range(6):
+        dense.add(float(t), mu(t))
+        w = dense.window_at(float(t))
+        assert w.reason == "" and (t == 0 or len(set(w.times.tolist())) > 1)
+    dense.add(9.0, mu(9))  # a pause: the window starts again and says why
+    w = dense.window_at(9.0)
+    assert set(w.times.tolist()) == {9.0} and "started again" in w.reason

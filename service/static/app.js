@@ -6,7 +6,8 @@ const W = 800, H = 600, PAD = 24;
 // A session is "active" while its last fix is this recent; older ones are idle (resumable until
 // the server's idle TTL drops them) and are drawn faded, not listed. `/?active_s=N` overrides it.
 const ACTIVE_S = Number(new URLSearchParams(location.search).get("active_s")) || 30;
-const state = { models: [], previews: {}, sessions: [], upload: null, selected: null, replica: "", colors: {}, nColors: 0 };
+const state = { models: [], previews: {}, sessions: [], upload: null, selected: null, picked: false, replica: "",
+                colors: {}, nColors: 0, auth: "unknown" };
 
 // One colour per session for as long as the page is open, and no two alike: hues a golden angle
 // apart never repeat, where a fixed palette cycles after a handful of sessions.
@@ -34,8 +35,19 @@ function headers() {
   return k ? { Authorization: "Bearer " + k } : {};
 }
 
+// What the data calls say of the key: "ok", "missing" (none typed) or "refused" (401/403). The
+// status badge reads it too: a ready service is no use to a page whose every call is refused.
+function noteAuth(status) {
+  const now = status === 401 || status === 403 ? (headers().Authorization ? "refused" : "missing") : "ok";
+  if (now === state.auth) return;
+  state.auth = now;
+  document.getElementById("key-note").hidden = now === "ok";
+  refreshStatus();
+}
+
 async function api(path, opts = {}) {
   const r = await fetch(path, { ...opts, headers: { ...headers(), ...(opts.headers || {}) } });
+  if (r.status === 401 || r.status === 403 || path.startsWith("/v1/models")) noteAuth(r.ok ? 200 : r.status);
   if (!r.ok) {
     let msg = r.status + "";
     try { msg += ": " + (await r.json()).message; } catch (e) { /* not JSON */ }
@@ -121,8 +133,9 @@ function draw() {
       const [x, y] = proj(last[1], last[2]);
       el("circle", { cx: x.toFixed(1), cy: y.toFixed(1), r: 5, fill: color, stroke: "#000", class: "track-head" }, gTr);
     }
-    legend.insertAdjacentHTML("beforeend", `<span data-session="${s.session_id}"><i style="background:${color}"></i>` +
-      `${s.session_id.slice(0, 8)}</span>`);
+    // the swatch is drawn as its track is: faded while the session is idle
+    legend.insertAdjacentHTML("beforeend", `<span data-session="${s.session_id}"${isActive(s) ? "" : ' class="idle"'}>` +
+      `<i style="background:${color}"></i>${s.session_id.slice(0, 8)}${isActive(s) ? "" : " (idle)"}</span>`);
   });
   if (state.upload && state.upload.length) {
     polyline(state.upload, proj, { id: "upload-polyline", class: "upload", stroke: "#ffffff", "stroke-width": 2,
@@ -143,7 +156,9 @@ function drawSessions() {
     tr.innerHTML = `<td title="${s.session_id}">${s.session_id.slice(0, 10)}</td><td>${s.model}</td><td>${s.frames}</td>` +
       `<td>${last ? last[1].toFixed(6) + ", " + last[2].toFixed(6) + " ±" + last[3].toFixed(1) + " m" : "–"}</td>` +
       `<td>${s.age_s.toFixed(0)} s</td>`;
-    tr.addEventListener("click", () => { state.selected = s.session_id; drawSessions(); draw(); refreshImages(); });
+    tr.addEventListener("click", () => {
+      state.selected = s.session_id; state.picked = true; drawSessions(); draw(); refreshImages();
+    });
     tbody.appendChild(tr);
   }
   const idle = state.sessions.length - active.length;
@@ -158,7 +173,10 @@ async function refreshStatus() {
   try {
     const r = await fetch("/readyz");
     const body = await r.json();
-    pill.textContent = body.status; pill.className = "pill " + (r.ok ? "ok" : "bad");
+    if (r.ok && state.auth !== "ok" && state.auth !== "unknown") {
+      pill.textContent = body.status + (state.auth === "missing" ? " · no API key" : " · API key refused");
+      pill.className = "pill warn";
+    } else { pill.textContent = body.status; pill.className = "pill " + (r.ok ? "ok" : "bad"); }
   } catch (e) { pill.textContent = "unreachable"; pill.className = "pill bad"; }
 }
 
@@ -195,7 +213,14 @@ async function refreshTracks() {
   try {
     const body = await (await api("/v1/tracks?points=600")).json();
     state.sessions = body.sessions; state.replica = body.replica;
-    if (!state.selected && state.sessions.length) state.selected = state.sessions[0].session_id;
+    // The latest frame follows the most recently active session, unless one was picked in the table
+    // and is still there.
+    const picked = state.picked && state.sessions.some(s => s.session_id === state.selected);
+    const current = state.sessions.find(s => s.session_id === state.selected);
+    if (!picked && (!current || !isActive(current))) {
+      const freshest = [...state.sessions].sort((a, b) => a.age_s - b.age_s)[0];
+      if (freshest && (!current || isActive(freshest))) state.selected = freshest.session_id;
+    }
     drawSessions(); draw();
   } catch (e) { /* shown by the models refresh */ }
 }

@@ -109,6 +109,10 @@ def make_splits(path: str | Path | DriveDataset, test_drives: Sequence[str], *, 
     slots-mode delta for every item; val and test keep one per window)."""
     data = path if isinstance(path, DriveDataset) else DriveDataset(path)
     windows = windows_for(data, seq_len, frame_interval_s, tolerance_s, max_gap_s, stride)
+    if len(windows) == 0:
+        raise ValueError(f"{data.path}: no drive holds one window of {seq_len} frames {frame_interval_s:g} s apart "
+                         f"({(seq_len - 1) * frame_interval_s:g} s unbroken): record longer drives, or choose a preset "
+                         f"with a shorter window (--preset smoke)")
     split = split_windows(windows, data.t, data.drive, data.drives, test_drives, val_fraction, seed)
     common = dict(frame_interval_s=frame_interval_s, tolerance_s=tolerance_s, window_mode=window_mode)
     return (WindowDataset(data, split.train, random=True, seed=seed, **common), WindowDataset(data, split.val, **common),

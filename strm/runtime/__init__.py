@@ -1,7 +1,7 @@
 """The one inference path: numpy + onnxruntime over a bundle. Never imports torch.
 
 Evaluation and the service both go through here:
-  Runtime          - the three graphs of a bundle: encode, head, decode, lat/lon conversion
+  Runtime          - a bundle's graphs (encode, head or prefix + step, decode, place) and lat/lon conversion
   WindowBuffer     - (t, mu) history of one stream; window_at(t) picks the sequence
   StreamLocalizer  - Runtime + WindowBuffer: one fix per pushed frame
 """

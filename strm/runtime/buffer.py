@@ -25,6 +25,9 @@ class Window(NamedTuple):
     # (L,) float32, and the key of the prefix its first L-1 rows give (None: no slots).
     offsets: np.ndarray | None = None
     key: Any = None
+    # Set while warming when the gap before the frame is too wide for the window to reach past it
+    # (short_window_reason): frames this sparse never fill a window, which a client should be told.
+    reason: str = ""
 
     @property
     def newest(self) -> np.ndarray:
@@ -35,6 +38,20 @@ class Window(NamedTuple):
     def slot_mu(self) -> np.ndarray:
         """(L-1, D) the rows before the frame's."""
         return self.mu[:-1]
+
+
+def short_window_reason(gap_s: float | None, interval_s: float, tolerance_s: float, max_gap_s: float) -> str:
+    """Why a frame's window stops at the frame itself, when the gap since the stream's previous frame
+    (`gap_s`, None for a first frame) is the cause; '' when it is not (the stream is still filling)."""
+    if gap_s is None or gap_s <= interval_s + tolerance_s:
+        return ""
+    widest = interval_s + tolerance_s
+    if gap_s > max_gap_s:
+        what = f"more than the {max_gap_s:g} s a window bridges, so the window started again"
+    else:
+        what = f"wider than the model's frame interval of {interval_s:g} s (±{tolerance_s:g} s)"
+    return (f"this frame came {gap_s:.3g} s after the previous one, {what}: the window fills only "
+            f"while frames come at most {widest:g} s apart")
 
 
 def checked_entry(t: float, mu: np.ndarray, latent_dim: int) -> np.ndarray:
@@ -73,6 +90,9 @@ class WindowBuffer:
         self.max_entries = int(max_entries if max_entries is not None else 4 * seq_len)
         self._times: list[float] = []
         self._mus: list[np.ndarray] = []
+        # The newest frame's distance from the newest before it (None: it was the first), for its
+        # window's reason; a frame's window is taken right after it is added, so this is never stored.
+        self.gap_s: float | None = None
 
     def __len__(self) -> int:
         return len(self._times)
@@ -106,6 +126,8 @@ class WindowBuffer:
         mu = checked_entry(t, mu, self.latent_dim)
         reset = False
         newest = self.newest_t
+        if newest is None or t > newest:
+            self.gap_s = None if newest is None else t - newest
         if newest is not None:
             if t - newest > self.max_gap_s:
                 self.clear()
@@ -160,7 +182,10 @@ class WindowBuffer:
             return Window(np.zeros((0, self.latent_dim), np.float32), np.zeros(0), True, 0)
         mu = np.stack([self._mus[j] for j in picked])
         times = np.array([self._times[j] for j in picked])
-        return Window(mu, times, len(picked) < self.seq_len, len(picked))
+        warming = len(picked) < self.seq_len
+        reason = (short_window_reason(self.gap_s, self.interval_s, self.tolerance_s, self.max_gap_s)
+                  if warming and len(picked) == 1 and t == self.newest_t else "")
+        return Window(mu, times, warming, len(picked), reason=reason)
 
     def newest_fill(self) -> tuple[int, bool]:
         """(fill, warming) of the newest frame's window."""

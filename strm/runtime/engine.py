@@ -61,7 +61,7 @@ def descriptor_dim(manifest: BundleManifest, kind: str) -> int:
 
 
 class Runtime:
-    """A loaded bundle (its graphs, and its latent map when it has one). Thread-safe for concurrent `run` calls (onnxruntime sessions are)."""
+    """A loaded bundle (its graphs, and its latent map when it has one). Its graph calls may run from several threads at once (onnxruntime sessions are thread-safe)."""
 
     def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0,
                  run_timeout_s: float | None = None):
@@ -156,7 +156,7 @@ class Runtime:
     def _run(self, key: str, outputs, feeds: dict) -> list:
         return run_with_deadline(self._sessions[key], outputs, feeds, self.run_timeout_s, f"{self.ref}'s {key} graph")
 
-    # -- the three graphs
+    # -- the graphs
 
     def encode(self, fpp: np.ndarray) -> np.ndarray:
         """(N, 3, h, w) float32 -> mu (N, D)."""

@@ -26,7 +26,7 @@ import numpy as np
 
 from strm.errors import InvalidFrame
 from strm.runtime import framing
-from strm.runtime.buffer import checked_entry
+from strm.runtime.buffer import checked_entry, short_window_reason
 
 
 class SlotKey(NamedTuple):
@@ -49,6 +49,7 @@ class SlotWindow(NamedTuple):
     fill: int  # L
     offsets: np.ndarray  # (L,) float32, each row's offset from its grid time, in intervals
     key: SlotKey | None  # the prefix the slots give (None: no slots)
+    reason: str = ""  # as Window.reason
 
     @property
     def mu(self) -> np.ndarray:
@@ -90,6 +91,7 @@ class SlotBuffer:
         self.ahead: AheadPrefix | None = None  # in memory only
         self._stacked: tuple[SlotKey | None, np.ndarray, np.ndarray, np.ndarray] | None = None  # see window_at
         self._pruned_at: int | None = None  # the newest cell when slots out of reach were last dropped
+        self.gap_s: float | None = None  # as WindowBuffer.gap_s
 
     def __len__(self) -> int:
         return len(self._slots)
@@ -123,6 +125,8 @@ class SlotBuffer:
         """Take one frame. Returns True when a long gap reset the history first (as WindowBuffer.add)."""
         mu = checked_entry(t, mu, self.latent_dim)
         reset = False
+        if self.newest_t is None or t > self.newest_t:
+            self.gap_s = None if self.newest_t is None else t - self.newest_t
         if self.newest_t is not None:
             if t - self.newest_t > self.max_gap_s:
                 self.clear()
@@ -182,7 +186,10 @@ class SlotBuffer:
         times, offsets = times.copy(), offsets.copy()
         times[-1], offsets[-1] = t, (t - self.grid(m)) / self.interval_s
         fill = len(run) + 1
-        return SlotWindow(slot_rows, mu, times, fill < self.seq_len, fill, offsets, key)
+        alone = all(self._slots[j][0] == t for j in run)  # no frame before this one (its own slot aside)
+        reason = (short_window_reason(self.gap_s, self.interval_s, self.tolerance_s, self.max_gap_s)
+                  if alone and t == self.newest_t else "")
+        return SlotWindow(slot_rows, mu, times, fill < self.seq_len, fill, offsets, key, reason)
 
     def stamps(self, slots) -> tuple[int, ...]:
         """What each slot holds, as the write that put it there (0: empty)."""
@@ -243,8 +250,8 @@ class SlotBuffer:
 class StepCaches:
     """One worker's stacked slot caches for its step calls, kept from batch to batch.
 
-    A step call takes the batch's caches stacked on the batch axis: for a paper-size head, 377 kB a
-    session, so stacking them anew would copy as much memory per batch as the step reads. But a
+    A step call takes the batch's caches stacked on the batch axis, hundreds of kB a session at paper
+    size, so stacking them anew would copy as much memory per batch as the step reads. But a
     stream's prefix changes once per interval and a worker's batches hold the same sessions, so the
     stack is kept and only the rows whose cache changed are written. Rows are matched by the cache
     arrays themselves, held here so that no other array can take their id. One stack per cache

@@ -33,6 +33,7 @@ class Fix(NamedTuple):
     heading_deg: float | None = None  # the tracker's camera heading, clockwise from true north
     # The tracker has not (yet) found itself: the fix is its best guess, and h_acc_m covers where it may be.
     lost: bool = False
+    warming_reason: str = ""  # the window's reason (Window.reason): frames too sparse to fill it
 
 
 def finite_fix(fix: Fix) -> bool:
@@ -176,7 +177,7 @@ def fixes_from_heads(runtime: Runtime, times, windows: list[Window | SlotWindow]
               & finite_rows(np.stack([h[2] for h in heads])))
     return [Fix(t=float(times[i]), lat=float(lat[i]), lon=float(lon[i]), h_acc_m=float(h_acc[i]),
                 norm=(float(coords[i, 0]), float(coords[i, 1])), warming=window.warming, fill=window.fill,
-                latent=heads[i][2])
+                latent=heads[i][2], warming_reason=window.reason)
             if finite[i] else ModelOutputNotFinite(runtime.ref, "head") for i, window in enumerate(windows)]
 
 

@@ -37,6 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the ground's heights for the tracker: a DEM in any CRS, metres (default: the region "
                         "folder's dem.tif when it has one; without one the ground is taken as flat)")
     p.add_argument("--no-dem", action="store_true", help="take the ground as flat even when the region has a dem.tif")
+    p.add_argument("--map-held-out", action="store_true",
+                   help="the latent map also holds the drives the run held out of training (its validation day, "
+                        "never a test day): the served fix is fitted on each against the map without it")
     p.add_argument("--serving", metavar="JSON",
                    help="the served fix's settings to use instead of the run's: a best.json of strm tune (its "
                         "\"serving\" object) or such an object, {\"map\": {...}, \"tracker\": {...}}; each field it "
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
                                        region_dir=args.region, map_refine=args.map_refine, serving=serving,
                                        dem=False if args.no_dem else args.dem, place=args.place,
-                                       tracker_profile=args.tracker_profile)
+                                       tracker_profile=args.tracker_profile, map_held_out=args.map_held_out)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2

@@ -33,6 +33,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
     import json
+    import sys
 
     from strm_client import RestClient, RestError
     from strm_client.tracks import write_geojson, write_gpx
@@ -59,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
                   f"±{r.fix.horizontal_accuracy_m:.1f} m  {r.model}{'  warming' if r.warming else ''}")
         else:
             print(f"{r.sequence:4d}  error {r.code}: {r.message}")
+    sparse = [r for r in results if r.warming_reason]
+    if sparse:  # every fix of such a call is a one-frame window: say why, once
+        print(f"note: {len(sparse)} of {len(results)} fixes were warming because {sparse[-1].warming_reason} "
+              f"(--interval sets the spacing)", file=sys.stderr)
     if args.geojson:
         write_geojson(args.geojson, results)
     if args.gpx:

@@ -101,10 +101,14 @@ def stream_with_display(results, total: int | None, quiet: bool, print_every: in
     out = []
     progress = Progress(TextColumn("[bold]stream"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                         TextColumn("{task.description}"), console=console, disable=quiet, transient=False)
+    told = False  # why frames this sparse never leave warm-up: said once
     with progress:
         task = progress.add_task("", total=total)
         for r in results:
             out.append(r)
+            if r.warming_reason and not told:
+                progress.console.print(f"[yellow]warming[/yellow]: {r.warming_reason}", highlight=False)
+                told = True
             if r.ok:
                 desc = (f"#{r.sequence} {r.fix.lat:.6f}, {r.fix.lon:.6f} ±{r.fix.horizontal_accuracy_m:.1f} m "
                         f"{r.model}{' warming' if r.warming else ''}")

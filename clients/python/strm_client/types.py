@@ -124,6 +124,7 @@ class FrameResult:
     server_latency_s: float = 0.0
     gmp: GmpImage | None = None
     handoff: Handoff | None = None
+    warming_reason: str = ""  # set while warming when the frames are too sparse for the window to fill
 
     @property
     def ok(self) -> bool:
@@ -145,7 +146,7 @@ class FrameResult:
         t = r.capture_time.seconds + r.capture_time.nanos * 1e-9
         latency = r.server_latency.seconds + r.server_latency.nanos * 1e-9
         return cls(r.session_id, r.sequence, t, r.status.code, r.status.message, fix, r.model, r.buffer_fill,
-                   r.warming, latency, gmp, handoff)
+                   r.warming, latency, gmp, handoff, r.warming_reason)
 
     @classmethod
     def from_json(cls, d: dict) -> "FrameResult":
@@ -166,7 +167,7 @@ class FrameResult:
         return cls(d.get("session_id", ""), int(d.get("sequence", 0)), float(d.get("t", 0.0)),
                    code, status.get("message", ""), fix, d.get("model", ""),
                    int(d.get("buffer_fill", 0)), bool(d.get("warming", True)),
-                   float(d.get("server_latency_ms", 0.0)) / 1000.0, gmp, handoff)
+                   float(d.get("server_latency_ms", 0.0)) / 1000.0, gmp, handoff, str(d.get("warming_reason", "")))
 
 
 @dataclass(frozen=True)
