@@ -25,6 +25,7 @@ import shutil
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Sequence
 
 import torch
 import torch.nn as nn
@@ -254,7 +255,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                       map_refine: bool | None = None, calibrate: bool = True,
                       serving: dict | None = None, dem: str | Path | bool | None = None,
                       place: str | Path | None = None, tracker_profile: str = "auto",
-                      map_held_out: bool = False) -> tuple[Path, STRM]:
+                      map_held_out: bool = False, fit_drives: Sequence[str] | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
     the region box and the accuracy scale fitted on validation. With `latent_map`, the frames
     of the training dataset (`dataset`, by default the one training recorded, when it is still
@@ -273,7 +274,9 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
 "auto": each profile the camera's height allows, the one that localises the validation drive best kept). With `place` (a `strm place train` run directory) the bundle carries its place
     descriptor (place.onnx), which the latent map may be looked up by. With `map_held_out` the map also
     holds the drives the run held out of training (a validation day, not a test day): the served fix is
-    fitted on each of them against the map without it, and a day like it is there when served. Without
+    fitted on each of them against the map without it, and a day like it is there when served.
+    `fit_drives` names the dataset's drives the served fix is fitted on instead of the run's held-out
+    ones (several days: a radius fitted on one day's weather reports another's poorly). Without
     `calibrate` nothing is
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
@@ -309,6 +312,11 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
 
             with DriveDataset(data_path) as data:
                 calibration = calibration_drives(data, extra) if calibrate else []
+                if fit_drives:
+                    missing = [d for d in fit_drives if d not in data.drives]
+                    if missing:
+                        raise ValueError(f"--fit-drives {missing}: not drives of {data_path}")
+                    calibration = list(fit_drives)
                 camera = data.info.camera
             unmapped = [] if map_held_out else list(extra.get("test_drives", []))
             add_latent_map(bundle, data_path, unmapped, calibration, descriptor, map_refine,

@@ -108,6 +108,15 @@ class MapSettings(BaseModel):
         description="multiplies the matches' spread into the reported radius; fitted on a validation drive left "
                     "out of the map so that about 68 % of fixes lie within it",
     )
+    confident_similarity: float | None = Field(
+        default=None, ge=-1.0, le=1.0,
+        description="a fix whose best match is at least this similar (cosine) reports radius_scale x the spread, "
+                    "any other unsure_radius_scale x the spread; fitted with both scales on the validation drive, "
+                    "where a look-alike place and the right one differ more in how alike they look than in how far "
+                    "apart the matches lie. None: one scale for every fix",
+    )
+    unsure_radius_scale: float | None = Field(default=None, gt=0,
+                                              description="the radius scale of a fix below confident_similarity")
 
 
 class LatentMapSpec(MapSettings):

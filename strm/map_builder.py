@@ -81,13 +81,56 @@ def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: n
                      np.array([f.h_acc_m for f in fixes]), data.lat[indices], data.lon[indices])
 
 
-def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, np.ndarray]:
-    """Errors (m) and unscaled radii of the refined fixes; a fix left alone keeps the head's."""
+def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Errors (m), unscaled radii and best-match similarities (NaN: left alone, keeping the head's fix)
+    of the refined fixes."""
     lat, lon, radius = track.lat.copy(), track.lon.copy(), track.h_acc_m.copy()
-    for i, refined in enumerate(latent_map.refine_many(track.mu, track.lat, track.lon, track.h_acc_m)):
+    similarity = np.full(len(lat), np.nan)
+    unscaled = latent_map.with_params(latent_map.params.model_copy(
+        update={"radius_scale": 1.0, "confident_similarity": None, "unsure_radius_scale": None}))
+    for i, refined in enumerate(unscaled.refine_many(track.mu, track.lat, track.lon, track.h_acc_m)):
         if refined is not None:
-            lat[i], lon[i], radius[i] = refined
-    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius
+            lat[i], lon[i], radius[i], similarity[i] = refined
+    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity
+
+
+# Candidate thresholds of a confident match: quantiles of the calibration drive's best-match similarity.
+CONFIDENCE_QUANTILES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+SPLIT_MARGIN = 0.8  # two radius scales replace one only where they lower its interval score this much
+
+
+def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndarray) -> dict:
+    """The radius scale(s) that put RADIUS_QUANTILE of the fixes within their radius: one for all, or one
+    for the fixes whose best match is at least `confident_similarity` alike and one for the rest (each
+    covering RADIUS_QUANTILE of its own), whichever scores better by the interval score (the radius,
+    plus how far a fix lies outside it over 1 - RADIUS_QUANTILE: tight where that is right, wide where
+    the misses are far)."""
+    ratio = errors / np.maximum(radii, 1e-6)
+
+    def score(scale: np.ndarray) -> float:
+        reported = scale * radii
+        return float(np.mean(reported + np.maximum(errors - reported, 0.0) / (1.0 - RADIUS_QUANTILE)))
+
+    one = float(np.quantile(ratio, RADIUS_QUANTILE))
+    best = {"radius_scale": one, "confident_similarity": None, "unsure_radius_scale": None}
+    # Two scales fit any sample a little better than one: they must earn it by a clear margin.
+    best_size = SPLIT_MARGIN * score(np.full(len(radii), one))
+    found = np.isfinite(similarity)
+    if found.sum() < 20:
+        return best
+    for q in CONFIDENCE_QUANTILES:
+        threshold = float(np.quantile(similarity[found], q))
+        sure = found & (similarity >= threshold)
+        unsure = ~sure
+        if sure.sum() < 10 or unsure.sum() < 10:
+            continue
+        sure_scale = float(np.quantile(ratio[sure], RADIUS_QUANTILE))
+        unsure_scale = float(np.quantile(ratio[unsure], RADIUS_QUANTILE))
+        size = score(np.where(sure, sure_scale, unsure_scale))
+        if size < best_size:
+            best, best_size = {"radius_scale": sure_scale, "confident_similarity": threshold,
+                               "unsure_radius_scale": unsure_scale}, size
+    return best
 
 
 def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
@@ -112,10 +155,11 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
             continue  # one match: the temperature changes nothing
         params = tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature})
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
-        errors = np.concatenate([e for e, _ in runs])
-        tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r in runs]))
-    (k, temperature), (median, errors, radii) = min(tried.items(), key=lambda kv: kv[1][0])
-    scale = float(np.quantile(errors / np.maximum(radii, 1e-6), RADIUS_QUANTILE))
+        errors = np.concatenate([e for e, _, _ in runs])
+        tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r, _ in runs]),
+                                   np.concatenate([s for _, _, s in runs]))
+    (k, temperature), (median, errors, radii, similarity) = min(tried.items(), key=lambda kv: kv[1][0])
+    scales = fit_radius_scales(errors, radii, similarity)
     head_median = float(np.median(head_errors))
     report = {
         "frames": int(len(errors)),
@@ -126,7 +170,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
     }
     refine = median < head_median if refine is None else refine
-    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, "radius_scale": scale,
+    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, **scales,
                                                   "refine": refine}), report
 
 

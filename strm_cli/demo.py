@@ -43,7 +43,7 @@ class DemoConfig:
     epochs: int | None = None  # at most; None: the smoke preset's 15
     # Training stops at this budget once min_epochs are done, so a loaded machine gets a
     # somewhat weaker model instead of a demo that takes several times as long.
-    train_budget_s: float = 120.0
+    train_budget_s: float = 90.0
     min_epochs: int = 2
     stream_interval_s: float = 1.0
     t_max_m: float = 20.0

@@ -305,3 +305,40 @@ def test_a_batch_of_fixes_is_refined_as_each_alone_and_as_a_scan_would(given_sim
         assert batch[i].lat == pytest.approx(want_lat, abs=1e-8)
         assert batch[i].lon == pytest.approx(want_lon, abs=1e-8)
         assert batch[i].h_acc_m == pytest.approx(1.3 * np.hypot(spread, RADIUS_FLOOR_M), rel=1e-5)
+
+
+def test_the_radius_scale_follows_how_alike_the_best_match_looks_where_that_sharpens_it():
+    from strm.map_builder import RADIUS_QUANTILE, fit_radius_scales
+
+    rng = np.random.default_rng(3)
+    n = 400
+    radii = rng.uniform(2.0, 6.0, n)
+    similarity = rng.uniform(0.5, 1.0, n)
+    # Alike matches are right to about their spread; the others are look-alike places, far off.
+    errors = np.where(similarity >= 0.8, rng.uniform(0.0, 1.0, n), rng.uniform(5.0, 100.0, n)) * radii
+    fit = fit_radius_scales(errors, radii, similarity)
+    assert fit["confident_similarity"] is not None and 0.75 <= fit["confident_similarity"] <= 0.85
+    assert fit["radius_scale"] < 1.5 < fit["unsure_radius_scale"]
+    sure = similarity >= fit["confident_similarity"]
+    scale = np.where(sure, fit["radius_scale"], fit["unsure_radius_scale"])
+    for group in (sure, ~sure):  # each covers its share
+        assert np.mean(errors[group] <= scale[group] * radii[group]) == pytest.approx(RADIUS_QUANTILE, abs=0.03)
+    # Where similarity says nothing of the error, one scale for all
+    flat = fit_radius_scales(rng.uniform(0, 3, n) * radii, radii, similarity)
+    assert flat["confident_similarity"] is None and flat["unsure_radius_scale"] is None
+    assert np.mean(rng.uniform(0, 3, n) <= flat["radius_scale"]) == pytest.approx(RADIUS_QUANTILE, abs=0.08)
+
+
+def test_a_refined_fix_reports_the_scale_of_its_confidence():
+    d = _unit([1.0, 0.0, 0.0])
+    lat, lon = _along_north([0.0, 1.0, 2.0, 3.0])
+    m = LatentMap(np.stack([d, d, d, _unit([0.0, 1.0, 0.0])]), lat, lon,
+                  MapSettings(k=2, radius_scale=1.0, confident_similarity=0.9, unsure_radius_scale=10.0,
+                              min_gate_m=100.0))
+    sure = m.refine(d, lat[0], lon[0], 1.0)
+    unsure = m.refine(_unit([0.6, 0.8, 0.0]), lat[0], lon[0], 1.0)  # 0.8 alike at best: below 0.9
+    assert sure.similarity == pytest.approx(1.0, abs=1e-3) and unsure.similarity < 0.9
+    spread_sure = m.search(d, lat[0], lon[0], 100.0).spread_m
+    spread_unsure = m.search(_unit([0.6, 0.8, 0.0]), lat[0], lon[0], 100.0).spread_m
+    assert sure.h_acc_m == pytest.approx(1.0 * np.hypot(spread_sure, RADIUS_FLOOR_M), rel=1e-6)
+    assert unsure.h_acc_m == pytest.approx(10.0 * np.hypot(spread_unsure, RADIUS_FLOOR_M), rel=1e-6)

@@ -398,6 +398,24 @@ def test_a_served_score_streams_the_bundle_strm_export_would_build_less_its_cali
     assert set(tried) == {"aerial", "street"}
     assert exported["tracker"]["calibration"]["profile"] == max(tried, key=tried.get)
 
+    # the tracker is fitted on the validation drive's video, as a stream sends it (the frames a dataset
+    # drops for their RTK too)
+    assert exported["tracker"]["calibration"]["streamed_from_video"] == spec["calibration"]["drives"]
+    # --map-held-out: the map also holds the held-out (validation) drive, which is fitted against the map less it
+    run(["export", checkpoint, "--out", tmp_path / "held", "--no-tracker", "--map-held-out"])
+    held = json.loads((tmp_path / "held" / "manifest.json").read_text())["latent_map"]
+    with DriveDataset(root / "ds.h5") as data:
+        assert held["frames"] == len(data.drive) > spec["frames"]
+    assert held["calibration"]["drives"] == spec["calibration"]["drives"] == [drives[-1].name]
+    # --fit-drives: fitted on the named days, each against the map less it
+    run(["export", checkpoint, "--out", tmp_path / "fitted", "--no-tracker", "--map-held-out", "--fit-drives",
+         drives[0].name, drives[-1].name])
+    fitted = json.loads((tmp_path / "fitted" / "manifest.json").read_text())["latent_map"]
+    assert fitted["calibration"]["drives"] == [drives[0].name, drives[-1].name]
+    assert fitted["calibration"]["frames"] > held["calibration"]["frames"]
+    wrong = run(["export", checkpoint, "--out", tmp_path / "nofit", "--fit-drives", "drive_999"], ok=False)
+    assert wrong.returncode == 2 and "drive_999" in wrong.stderr and not (tmp_path / "nofit").exists()
+
     # a search of the served fix's settings applies to this model without training it again: each field
     # that --serving names wins, the run's others stay
     best = tmp_path / "best.json"

@@ -49,6 +49,7 @@ class RefinedFix(NamedTuple):
     lat: float
     lon: float
     h_acc_m: float
+    similarity: float = math.nan  # of the best match (its confidence, MapSettings.confident_similarity)
 
 
 class MapMatch(NamedTuple):
@@ -220,9 +221,16 @@ class LatentMap:
         if not self.params.refine:
             return [None] * len(lat)
         matches = self.search_many(queries, lat, lon, [self.gate_m(r) for r in head_radius_m], sims)
-        scale = self.params.radius_scale
-        return [None if m is None else RefinedFix(m.lat, m.lon, scale * math.hypot(m.spread_m, RADIUS_FLOOR_M))
+        return [None if m is None else RefinedFix(m.lat, m.lon, self.radius_scale_of(m.similarity)
+                                                  * math.hypot(m.spread_m, RADIUS_FLOOR_M), m.similarity)
                 for m in matches]
+
+    def radius_scale_of(self, similarity: float) -> float:
+        """The scale from a match's spread to its reported radius, for a best match this similar."""
+        p = self.params
+        if p.confident_similarity is None or p.unsure_radius_scale is None or similarity >= p.confident_similarity:
+            return p.radius_scale
+        return p.unsure_radius_scale
 
     def _similarities(self, mu: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
         """Cosine similarity of the query with the mapped frames at `candidates` (None: all)."""

@@ -235,7 +235,7 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
                                              [fixes[i].lon for i in heads], [fixes[i].h_acc_m for i in heads],
                                              None if sims is None else [sims[i] for i in heads])
             for i, r in zip(heads, refined):
-                fix = fixes[i] if r is None else _moved(runtime, fixes[i], *r)
+                fix = fixes[i] if r is None else _moved(runtime, fixes[i], r.lat, r.lon, r.h_acc_m)
                 fixes[i] = fix if finite_fix(fix) else ModelOutputNotFinite(runtime.ref, "latent map")
     if tracker is not None and trackers is not None and pixels is not None:
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other

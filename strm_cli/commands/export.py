@@ -40,6 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--map-held-out", action="store_true",
                    help="the latent map also holds the drives the run held out of training (its validation day, "
                         "never a test day): the served fix is fitted on each against the map without it")
+    p.add_argument("--fit-drives", nargs="+", metavar="DRIVE",
+                   help="the dataset's drives to fit the served fix on (its map's settings, radius, tracker) "
+                        "instead of the run's held-out drive: several days fit a radius that holds on another")
     p.add_argument("--serving", metavar="JSON",
                    help="the served fix's settings to use instead of the run's: a best.json of strm tune (its "
                         "\"serving\" object) or such an object, {\"map\": {...}, \"tracker\": {...}}; each field it "
@@ -76,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
                                        tracker=False if args.no_latent_map and args.tracker is None else args.tracker,
                                        region_dir=args.region, map_refine=args.map_refine, serving=serving,
                                        dem=False if args.no_dem else args.dem, place=args.place,
-                                       tracker_profile=args.tracker_profile, map_held_out=args.map_held_out)
+                                       tracker_profile=args.tracker_profile, map_held_out=args.map_held_out,
+                                       fit_drives=args.fit_drives)
     except (ValueError, FileNotFoundError, DataFormatError) as exc:  # the reason, not a traceback
         print(f"strm export: error: {exc}", file=sys.stderr)
         return 2
