@@ -104,6 +104,16 @@ def _driver(tmp_path):
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
 
 
+def _type_key(driver, key: str) -> None:
+    """Type an API key into the page's field, as its user does (never into the URL)."""
+    from selenium.webdriver.common.by import By
+
+    field = driver.find_element(By.ID, "api-key")
+    field.clear()
+    field.send_keys(key)
+    driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", field)
+
+
 def _wait(driver, js: str, timeout=30.0, what=""):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -129,9 +139,7 @@ def test_operator_page_renders_regions_tracks_and_an_uploaded_video(server, tmp_
     driver = _driver(tmp_path)
     try:
         driver.get(f"{srv.rest}/")  # no key in the URL: it is typed into the page, which sends it as a header
-        key_field = driver.find_element(By.ID, "api-key")
-        key_field.send_keys(CLIENT_KEY)
-        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _type_key(driver, CLIENT_KEY)
         # the region box, drawn over its preview image
         _wait(driver, "return document.querySelectorAll('#regions rect.region[data-ref=\"west@1\"]').length == 1",
               what="region box")
@@ -176,9 +184,7 @@ def test_the_page_lists_only_active_sessions_in_distinct_colours_and_no_broken_i
     driver = _driver(tmp_path)
     try:
         driver.get(f"{srv.rest}/?active_s=4")
-        key_field = driver.find_element(By.ID, "api-key")
-        key_field.send_keys(OTHER_KEY)  # a key with no sessions yet
-        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _type_key(driver, OTHER_KEY)  # a key with no sessions yet
         _wait(driver, "return document.querySelectorAll('#regions rect.region').length == 1", what="region box")
         # before any data: no image element shows (no broken-image icon), the placeholders do
         shown = driver.execute_script(
@@ -208,8 +214,6 @@ def test_the_page_lists_only_active_sessions_in_distinct_colours_and_no_broken_i
 
 
 def test_the_page_asks_for_a_key_and_is_not_green_while_its_calls_are_refused(server, tmp_path):
-    from selenium.webdriver.common.by import By
-
     srv, _, _ = server
     driver = _driver(tmp_path)
     note_shown = "return !document.getElementById('key-note').hidden"
@@ -218,13 +222,9 @@ def test_the_page_asks_for_a_key_and_is_not_green_while_its_calls_are_refused(se
         badge = _wait(driver, "const s = document.getElementById('status');"
                               "return s.className.includes('warn') && s.textContent", what="a warning badge")
         assert "no API key" in badge and driver.execute_script(note_shown)  # ready, but nothing can be read
-        key_field = driver.find_element(By.ID, "api-key")
-        key_field.send_keys("not-a-key")
-        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _type_key(driver, "not-a-key")
         _wait(driver, "return document.getElementById('status').textContent.includes('refused')", what="a refused key")
-        key_field.clear()
-        key_field.send_keys(CLIENT_KEY)
-        driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+        _type_key(driver, CLIENT_KEY)
         _wait(driver, "return document.getElementById('status').className == 'pill ok'", what="the green badge")
         assert driver.execute_script(note_shown) is False  # the note is gone once the key is taken
     finally:
@@ -232,8 +232,6 @@ def test_the_page_asks_for_a_key_and_is_not_green_while_its_calls_are_refused(se
 
 
 def test_the_latest_frame_follows_the_active_session(server, tmp_path):
-    from selenium.webdriver.common.by import By
-
     from service_support import OTHER_KEY
     from strm_client import Client
 
@@ -245,9 +243,7 @@ def test_the_latest_frame_follows_the_active_session(server, tmp_path):
                                      prior=(48.01, 11.01)))[0].session_id
             time.sleep(3)  # the first session goes idle (active_s=2)
             driver.get(f"{srv.rest}/?active_s=2")
-            key_field = driver.find_element(By.ID, "api-key")
-            key_field.send_keys(OTHER_KEY)
-            driver.execute_script("arguments[0].dispatchEvent(new Event('change'))", key_field)
+            _type_key(driver, OTHER_KEY)
             _wait(driver, f"return document.querySelector('polyline.track[data-session=\"{old}\"]')", what="old track")
 
             def frames():
