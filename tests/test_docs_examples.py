@@ -1,6 +1,7 @@
 """docs/examples.md runs: every shell block, top to bottom, against a live `strm serve` on loopback,
 with real curl and jq (and grpcurl, or tests/tools/grpcurl where it is not installed). A block fails
-when any of its commands does (`set -euo pipefail`; the checks are `jq -e` and `grep -q`)."""
+when any of its commands does (`set -euo pipefail`; the checks are `jq -e` and `grep`, never `grep -q`, which stops reading at its
+first match and under pipefail fails the line with its writer's SIGPIPE)."""
 
 from __future__ import annotations
 

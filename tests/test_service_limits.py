@@ -21,7 +21,7 @@ import pytest
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import model_registry_pb2 as rpb
 from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, bright, drive_frames, frame_msg,
-                             grpc_stubs, jpeg, make_bundle, pack, poison_encoder, strict_json)
+                             grpc_stubs, jpeg, make_bundle, pack, png, poison_encoder, strict_json)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -519,11 +519,20 @@ def busy(start_module_server, models):
     return srv
 
 
-def flood(server, keys: list[str], frames: int = 10) -> list:
-    """One /v1/localize call of `frames` big frames per key in `keys`, all at once; -> their futures (status, json)."""
+def big_png_frame(seed: int = 0) -> bytes:
+    """big_frame as a PNG: no reduced decode for it (a JPEG's DCT scaling), a full 4096x3072 decode."""
+    x = np.linspace(0, 255, 4096, dtype=np.float32)
+    img = np.broadcast_to(x[None, :, None], (3072, 4096, 3)).astype(np.uint8).copy()
+    img[seed % 64::64] = 0
+    return png(img)
+
+
+def flood(server, keys: list[str], frames: int = 10, make=big_frame) -> list:
+    """One /v1/localize call of `frames` big frames (`make(i)`) per key in `keys`, all at once; -> their
+    futures (status, json)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    data = [big_frame(i) for i in range(frames)]
+    data = [make(i) for i in range(frames)]
     pool = ThreadPoolExecutor(len(keys))
 
     def call(key):
@@ -597,9 +606,10 @@ def test_one_key_flooding_does_not_starve_another(busy):
 def test_readyz_and_the_metrics_say_when_the_service_is_at_capacity(busy):
     idle = httpx.get(f"{busy.rest}/readyz").json()
     assert idle["status"] == "ready" and idle["capacity"]["max_queued_frames"] == 30
-    futures = flood(busy, [OTHER_KEY, CLIENT_KEY, OTHER_KEY])  # 30 frames, each key within its quota of 20
-    wait_queued(busy, 22)
     data = [big_frame(i) for i in range(10)]  # a third key's 10 more do not fit the 30-frame queue
+    # 30 frames, each key within its quota of 20; PNGs, which hold the queue for their full decode
+    futures = flood(busy, [OTHER_KEY, CLIENT_KEY, OTHER_KEY], make=big_png_frame)
+    wait_queued(busy, 22)
     r = httpx.post(f"{busy.rest}/v1/localize", headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=120,
                    files=files_of(data), data={"timestamps": ",".join(str(i + 1) for i in range(10))})
     assert r.status_code == 503 and "inference queue cannot take" in r.json()["message"], r.text
