@@ -104,6 +104,14 @@ def _driver(tmp_path):
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
 
 
+@pytest.fixture
+def driver(tmp_path):
+    """A headless Chromium for one test, closed after it."""
+    browser = _driver(tmp_path)
+    yield browser
+    browser.quit()
+
+
 def _type_key(driver, key: str) -> None:
     """Type an API key into the page's field, as its user does (never into the URL)."""
     from selenium.webdriver.common.by import By
@@ -129,135 +137,119 @@ def _wait(driver, js: str, timeout=30.0, what=""):
     raise AssertionError(f"timed out waiting for {what or js}; browser log: {logs}")
 
 
-def test_operator_page_renders_regions_tracks_and_an_uploaded_video(server, tmp_path):
+def test_operator_page_renders_regions_tracks_and_an_uploaded_video(server, driver, tmp_path):
     from selenium.webdriver.common.by import By
 
     srv, _, work = server
     results = _stream_a_track(srv)
     sid = results[0].session_id
     video = _write_video(tmp_path / "upload.mp4")
-    driver = _driver(tmp_path)
-    try:
-        driver.get(f"{srv.rest}/")  # no key in the URL: it is typed into the page, which sends it as a header
-        _type_key(driver, CLIENT_KEY)
-        # the region box, drawn over its preview image
-        _wait(driver, "return document.querySelectorAll('#regions rect.region[data-ref=\"west@1\"]').length == 1",
-              what="region box")
-        _wait(driver, "const i = document.querySelector('#previews image.preview');"
-                      "return i && i.getAttribute('href').startsWith('blob:')", what="region preview image")
-        box = driver.execute_script("const r = document.querySelector('rect.region').getBBox();"
-                                    "return [r.width, r.height]")
-        assert box[0] > 100 and box[1] > 100, box  # the region fills the map
-        # the streamed session's track, with one vertex per fix
-        n_points = _wait(driver, f"const p = document.querySelector('polyline.track[data-session=\"{sid}\"]');"
-                                 "return p && p.points.numberOfItems", what="session track")
-        assert n_points == len(results)
-        assert driver.find_element(By.CSS_SELECTOR, f"#sessions tr[data-session='{sid}']")
-        # the latest frame and GMP of the selected session
-        _wait(driver, "const a = document.getElementById('fpp'), b = document.getElementById('gmp');"
-                      "return a.complete && a.naturalWidth > 0 && b.complete && b.naturalWidth > 0",
-              what="FPP frame and GMP images")
-        # upload a video through the form: REST localize, the track is plotted
-        driver.find_element(By.ID, "video").send_keys(str(video))
-        driver.find_element(By.ID, "upload-button").click()
-        n_up = _wait(driver, "const p = document.getElementById('upload-polyline');"
-                             "return p && p.points.numberOfItems", timeout=60, what="uploaded video track")
-        assert n_up >= 5
-        assert "fixes of" in driver.find_element(By.ID, "upload-status").text
-        time.sleep(0.5)
-        ARTIFACTS.mkdir(exist_ok=True)
-        shot = ARTIFACTS / "operator-page.png"
-        assert driver.save_screenshot(str(shot))
-        print(f"screenshot: {shot}")
-        assert shot.stat().st_size > 10_000
-    finally:
-        driver.quit()
+    driver.get(f"{srv.rest}/")  # no key in the URL: it is typed into the page, which sends it as a header
+    _type_key(driver, CLIENT_KEY)
+    # the region box, drawn over its preview image
+    _wait(driver, "return document.querySelectorAll('#regions rect.region[data-ref=\"west@1\"]').length == 1",
+          what="region box")
+    _wait(driver, "const i = document.querySelector('#previews image.preview');"
+                  "return i && i.getAttribute('href').startsWith('blob:')", what="region preview image")
+    box = driver.execute_script("const r = document.querySelector('rect.region').getBBox();"
+                                "return [r.width, r.height]")
+    assert box[0] > 100 and box[1] > 100, box  # the region fills the map
+    # the streamed session's track, with one vertex per fix
+    n_points = _wait(driver, f"const p = document.querySelector('polyline.track[data-session=\"{sid}\"]');"
+                             "return p && p.points.numberOfItems", what="session track")
+    assert n_points == len(results)
+    assert driver.find_element(By.CSS_SELECTOR, f"#sessions tr[data-session='{sid}']")
+    # the latest frame and GMP of the selected session
+    _wait(driver, "const a = document.getElementById('fpp'), b = document.getElementById('gmp');"
+                  "return a.complete && a.naturalWidth > 0 && b.complete && b.naturalWidth > 0",
+          what="FPP frame and GMP images")
+    # upload a video through the form: REST localize, the track is plotted
+    driver.find_element(By.ID, "video").send_keys(str(video))
+    driver.find_element(By.ID, "upload-button").click()
+    n_up = _wait(driver, "const p = document.getElementById('upload-polyline');"
+                         "return p && p.points.numberOfItems", timeout=60, what="uploaded video track")
+    assert n_up >= 5
+    assert "fixes of" in driver.find_element(By.ID, "upload-status").text
+    time.sleep(0.5)
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "operator-page.png"
+    assert driver.save_screenshot(str(shot))
+    print(f"screenshot: {shot}")
+    assert shot.stat().st_size > 10_000
 
 
-def test_the_page_lists_only_active_sessions_in_distinct_colours_and_no_broken_images(server, tmp_path):
+def test_the_page_lists_only_active_sessions_in_distinct_colours_and_no_broken_images(server, driver):
     from selenium.webdriver.common.by import By
 
     from service_support import OTHER_KEY
     from strm_client import Client
 
     srv, _, _ = server
-    driver = _driver(tmp_path)
-    try:
-        driver.get(f"{srv.rest}/?active_s=4")
-        _type_key(driver, OTHER_KEY)  # a key with no sessions yet
-        _wait(driver, "return document.querySelectorAll('#regions rect.region').length == 1", what="region box")
-        # before any data: no image element shows (no broken-image icon), the placeholders do
-        shown = driver.execute_script(
-            "return ['fpp', 'gmp'].map(id => { const i = document.getElementById(id);"
-            " return [i.hidden, getComputedStyle(i.nextElementSibling).display]; })")
-        assert shown == [[True, "flex"], [True, "flex"]], shown
+    driver.get(f"{srv.rest}/?active_s=4")
+    _type_key(driver, OTHER_KEY)  # a key with no sessions yet
+    _wait(driver, "return document.querySelectorAll('#regions rect.region').length == 1", what="region box")
+    # before any data: no image element shows (no broken-image icon), the placeholders do
+    shown = driver.execute_script(
+        "return ['fpp', 'gmp'].map(id => { const i = document.getElementById(id);"
+        " return [i.hidden, getComputedStyle(i.nextElementSibling).display]; })")
+    assert shown == [[True, "flex"], [True, "flex"]], shown
 
-        sids = []
-        with Client(srv.grpc_target, api_key=OTHER_KEY) as client:
-            for k in range(10):  # more sessions than the old 8-colour palette had
-                frames = [(5000.0 + 100 * k + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(3, seed=90 + k))]
-                sids.append(list(client.stream(iter(frames), prior=(48.01, 11.01)))[0].session_id)
-        _wait(driver, f"return document.querySelectorAll('polyline.track').length == {len(sids)}", what="ten tracks")
-        colours = driver.execute_script(
-            "return [...document.querySelectorAll('polyline.track')].map(p => getComputedStyle(p).stroke)")
-        assert len(set(colours)) == len(sids), colours
-        _wait(driver, "const a = document.getElementById('fpp'); return !a.hidden && a.naturalWidth > 0",
-              what="the selected session's frame")
-        # while fresh they are listed; once no fix came for active_s they are idle: faded, not listed
-        assert _wait(driver, "return document.querySelectorAll('#sessions tbody tr').length") == len(sids)
-        _wait(driver, "return document.querySelectorAll('#sessions tbody tr').length == 0", timeout=20,
-              what="idle sessions leave the table")
-        assert driver.execute_script("return document.querySelectorAll('polyline.track.idle').length") == len(sids)
-        assert f"{len(sids)} idle" in driver.find_element(By.ID, "replica").text
-    finally:
-        driver.quit()
+    sids = []
+    with Client(srv.grpc_target, api_key=OTHER_KEY) as client:
+        for k in range(10):  # more sessions than the old 8-colour palette had
+            frames = [(5000.0 + 100 * k + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(3, seed=90 + k))]
+            sids.append(list(client.stream(iter(frames), prior=(48.01, 11.01)))[0].session_id)
+    _wait(driver, f"return document.querySelectorAll('polyline.track').length == {len(sids)}", what="ten tracks")
+    colours = driver.execute_script(
+        "return [...document.querySelectorAll('polyline.track')].map(p => getComputedStyle(p).stroke)")
+    assert len(set(colours)) == len(sids), colours
+    _wait(driver, "const a = document.getElementById('fpp'); return !a.hidden && a.naturalWidth > 0",
+          what="the selected session's frame")
+    # while fresh they are listed; once no fix came for active_s they are idle: faded, not listed
+    assert _wait(driver, "return document.querySelectorAll('#sessions tbody tr').length") == len(sids)
+    _wait(driver, "return document.querySelectorAll('#sessions tbody tr').length == 0", timeout=20,
+          what="idle sessions leave the table")
+    assert driver.execute_script("return document.querySelectorAll('polyline.track.idle').length") == len(sids)
+    assert f"{len(sids)} idle" in driver.find_element(By.ID, "replica").text
 
 
-def test_the_page_asks_for_a_key_and_is_not_green_while_its_calls_are_refused(server, tmp_path):
+def test_the_page_asks_for_a_key_and_is_not_green_while_its_calls_are_refused(server, driver):
     srv, _, _ = server
-    driver = _driver(tmp_path)
     note_shown = "return !document.getElementById('key-note').hidden"
-    try:
-        driver.get(f"{srv.rest}/")
-        badge = _wait(driver, "const s = document.getElementById('status');"
-                              "return s.className.includes('warn') && s.textContent", what="a warning badge")
-        assert "no API key" in badge and driver.execute_script(note_shown)  # ready, but nothing can be read
-        _type_key(driver, "not-a-key")
-        _wait(driver, "return document.getElementById('status').textContent.includes('refused')", what="a refused key")
-        _type_key(driver, CLIENT_KEY)
-        _wait(driver, "return document.getElementById('status').className == 'pill ok'", what="the green badge")
-        assert driver.execute_script(note_shown) is False  # the note is gone once the key is taken
-    finally:
-        driver.quit()
+    driver.get(f"{srv.rest}/")
+    badge = _wait(driver, "const s = document.getElementById('status');"
+                          "return s.className.includes('warn') && s.textContent", what="a warning badge")
+    assert "no API key" in badge and driver.execute_script(note_shown)  # ready, but nothing can be read
+    _type_key(driver, "not-a-key")
+    _wait(driver, "return document.getElementById('status').textContent.includes('refused')", what="a refused key")
+    _type_key(driver, CLIENT_KEY)
+    _wait(driver, "return document.getElementById('status').className == 'pill ok'", what="the green badge")
+    assert driver.execute_script(note_shown) is False  # the note is gone once the key is taken
 
 
-def test_the_latest_frame_follows_the_active_session(server, tmp_path):
+def test_the_latest_frame_follows_the_active_session(server, driver):
     from service_support import OTHER_KEY
     from strm_client import Client
 
     srv, _, _ = server
-    driver = _driver(tmp_path)
-    try:
-        with Client(srv.grpc_target, api_key=OTHER_KEY) as client:
-            old = list(client.stream(iter([(7000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(3, seed=70))]),
-                                     prior=(48.01, 11.01)))[0].session_id
-            time.sleep(3)  # the first session goes idle (active_s=2)
-            driver.get(f"{srv.rest}/?active_s=2")
-            _type_key(driver, OTHER_KEY)
-            _wait(driver, f"return document.querySelector('polyline.track[data-session=\"{old}\"]')", what="old track")
+    with Client(srv.grpc_target, api_key=OTHER_KEY) as client:
+        old = list(client.stream(iter([(7000.0 + i, jpeg(rgb)) for i, rgb in enumerate(drive_frames(3, seed=70))]),
+                                 prior=(48.01, 11.01)))[0].session_id
+        time.sleep(3)  # the first session goes idle (active_s=2)
+        driver.get(f"{srv.rest}/?active_s=2")
+        _type_key(driver, OTHER_KEY)
+        _wait(driver, f"return document.querySelector('polyline.track[data-session=\"{old}\"]')", what="old track")
 
-            def frames():
-                for i, rgb in enumerate(drive_frames(12, seed=71)):
-                    time.sleep(0.25)
-                    yield 8000.0 + i, jpeg(rgb)
+        def frames():
+            for i, rgb in enumerate(drive_frames(12, seed=71)):
+                time.sleep(0.25)
+                yield 8000.0 + i, jpeg(rgb)
 
-            new = None
-            for r in client.stream(frames(), prior=(48.01, 11.01)):
-                new = r.session_id
-            _wait(driver, f"return document.getElementById('selected').textContent == '{new[:10]}'",
-                  what="the active session selected")
-            legend = driver.execute_script(
-                f"return document.querySelector('#legend span[data-session=\"{old}\"]').className")
-            assert legend == "idle"  # its swatch is faded, as its track is
-    finally:
-        driver.quit()
+        new = None
+        for r in client.stream(frames(), prior=(48.01, 11.01)):
+            new = r.session_id
+        _wait(driver, f"return document.getElementById('selected').textContent == '{new[:10]}'",
+              what="the active session selected")
+        legend = driver.execute_script(
+            f"return document.querySelector('#legend span[data-session=\"{old}\"]').className")
+        assert legend == "idle"  # its swatch is faded, as its track is
