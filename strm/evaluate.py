@@ -19,7 +19,7 @@ from typing import Iterable, NamedTuple, Sequence
 import numpy as np
 
 from strm.data.drive import RawDrive, iter_frames, load_drive
-from strm.data.sync import interpolate_track, sample_frames
+from strm.data.sync import interpolate_track, stream_frames
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import LatentMap
@@ -168,11 +168,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
     """
     if not isinstance(drive, RawDrive):
         drive = load_drive(drive)
-    start = max(drive.frame_times[0], drive.rtk.t[0])
-    end = min(drive.frame_times[-1], drive.rtk.t[-1])
-    targets, frame_idx = sample_frames(drive.frame_times, start, end, stream_interval_s, 0.5 * stream_interval_s)
-    wanted = frame_idx[frame_idx >= 0]
-    times = drive.frame_times[wanted]
+    wanted, times = stream_frames(drive, stream_interval_s)
     localizer = StreamLocalizer(runtime)
     n = len(wanted)
     served = np.full((n, 3), np.nan)  # lat, lon, reported radius

@@ -17,7 +17,7 @@ import numpy as np
 
 from strm.data.dataset import DriveDataset
 from strm.data.drive import iter_frames, load_drive
-from strm.data.sync import interpolate_track, sample_frames
+from strm.data.sync import interpolate_track, stream_frames
 from strm.errors import DataFormatError
 from strm.evaluate import lpc_auc
 from strm.manifest import (GroundMapSpec, TerrainSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file,
@@ -174,25 +174,37 @@ def fit_radius_scale(errors_m: np.ndarray, spread_m: np.ndarray, lost: np.ndarra
     return float(hi)
 
 
-def track_drive(runtime: Runtime, data: DriveDataset, indices: np.ndarray, latent_map: LatentMap | None,
-                tracker: Tracker) -> dict[str, np.ndarray]:
-    """One drive's frames in time order through head, latent map and tracker, as a stream."""
-    order = indices[np.argsort(data.t[indices], kind="stable")]
+def _track(runtime: Runtime, latent_map: LatentMap | None, tracker: Tracker, times: np.ndarray,
+           images) -> tuple[np.ndarray, ...]:
+    """Frames (time order, RGB or dataset FPP) through head, latent map and tracker as a stream:
+    lat, lon, spread, radius, lost and the (lat, lon) before the tracker, per frame."""
     localizer = StreamLocalizer(runtime, latent_map=latent_map, tracker=tracker)
-    lat, lon, spread, radius = (np.full(len(order), np.nan) for _ in range(4))
-    lost = np.ones(len(order), bool)
-    before = np.full((len(order), 2), np.nan)
-    for i, j in enumerate(order):
-        pixels = runtime.preprocess(data.fpp([j]))
-        fix = localizer.push(float(data.t[j]), runtime.encode(pixels)[0], pixels[0])
+    lat, lon, spread, radius = (np.full(len(times), np.nan) for _ in range(4))
+    lost = np.ones(len(times), bool)
+    before = np.full((len(times), 2), np.nan)
+    for i, image in enumerate(images):
+        pixels = runtime.preprocess([image])
+        fix = localizer.push(float(times[i]), runtime.encode(pixels)[0], pixels[0])
         state = localizer.tracker_state
         lat[i], lon[i], radius[i] = fix.lat, fix.lon, fix.h_acc_m
         before[i] = fix.untracked[:2] if fix.untracked is not None else (fix.lat, fix.lon)
         spread[i] = state.spread_m if fix.untracked is not None else np.nan
         lost[i] = fix.untracked is None or tracker.is_lost(state)
-    truth = data.lat[order], data.lon[order]
-    return {"errors": geodesic_distance_m(*truth, lat, lon), "spread": spread, "lost": lost, "radius": radius,
-            "untracked_errors": geodesic_distance_m(*truth, before[:, 0], before[:, 1])}
+    return lat, lon, spread, radius, lost, before
+
+
+def _scored(true_lat, true_lon, tracked: tuple[np.ndarray, ...], keep: np.ndarray | slice = slice(None)) -> dict:
+    lat, lon, spread, radius, lost, before = (a[keep] for a in tracked)
+    return {"errors": geodesic_distance_m(true_lat, true_lon, lat, lon), "spread": spread, "lost": lost,
+            "radius": radius, "untracked_errors": geodesic_distance_m(true_lat, true_lon, before[:, 0], before[:, 1])}
+
+
+def track_drive(runtime: Runtime, data: DriveDataset, indices: np.ndarray, latent_map: LatentMap | None,
+                tracker: Tracker) -> dict[str, np.ndarray]:
+    """One drive's dataset frames in time order through head, latent map and tracker, as a stream."""
+    order = indices[np.argsort(data.t[indices], kind="stable")]
+    tracked = _track(runtime, latent_map, tracker, data.t[order], (data.fpp([j])[0] for j in order))
+    return _scored(data.lat[order], data.lon[order], tracked)
 
 
 def raw_drive_folder(data: DriveDataset, drive: str) -> Path | None:
@@ -210,28 +222,11 @@ def track_raw_drive(runtime: Runtime, folder: Path, interval_s: float, latent_ma
     also those a dataset drops (RTK worse than `max_h_acc_m`), which are fed but not scored. The
     tracker must come through the stretches without a fix as it will when served."""
     drive = load_drive(folder)
-    start, end = max(drive.frame_times[0], drive.rtk.t[0]), min(drive.frame_times[-1], drive.rtk.t[-1])
-    _, idx = sample_frames(drive.frame_times, start, end, interval_s, 0.5 * interval_s)
-    wanted = idx[idx >= 0]
-    times = drive.frame_times[wanted]
-    localizer = StreamLocalizer(runtime, latent_map=latent_map, tracker=tracker)
-    lat, lon, spread, radius = (np.full(len(wanted), np.nan) for _ in range(4))
-    lost = np.ones(len(wanted), bool)
-    before = np.full((len(wanted), 2), np.nan)
-    for i, (_, rgb) in enumerate(iter_frames(drive.video, wanted)):
-        pixels = runtime.preprocess([rgb])
-        fix = localizer.push(float(times[i]), runtime.encode(pixels)[0], pixels[0])
-        lat[i], lon[i], radius[i] = fix.lat, fix.lon, fix.h_acc_m
-        before[i] = fix.untracked[:2] if fix.untracked is not None else (fix.lat, fix.lon)
-        spread[i] = localizer.tracker_state.spread_m if fix.untracked is not None else np.nan
-        lost[i] = fix.untracked is None or tracker.is_lost(localizer.tracker_state)
+    wanted, times = stream_frames(drive, interval_s)
+    tracked = _track(runtime, latent_map, tracker, times, (rgb for _, rgb in iter_frames(drive.video, wanted)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)
     scored = truth.valid & (truth.h_acc <= max_h_acc_m)
-    keep = lambda a: a[scored]  # noqa: E731
-    return {"errors": geodesic_distance_m(truth.lat[scored], truth.lon[scored], lat[scored], lon[scored]),
-            "spread": keep(spread), "lost": keep(lost), "radius": keep(radius),
-            "untracked_errors": geodesic_distance_m(truth.lat[scored], truth.lon[scored], before[scored, 0],
-                                                    before[scored, 1])}
+    return _scored(truth.lat[scored], truth.lon[scored], tracked, scored)
 
 
 def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | Path | None = None,

@@ -160,17 +160,6 @@ def export(run_dir: Path, bundle: Path, region_dir: Path) -> None:
 # ----------------------------------------------------------------------------- streaming and scoring
 
 
-def stream_frames(drive, interval_s: float):
-    """The frames stream-mode evaluation feeds (strm.evaluate.stream_drive): (indices, times)."""
-    from strm.data.sync import sample_frames
-
-    start = max(drive.frame_times[0], drive.rtk.t[0])
-    end = min(drive.frame_times[-1], drive.rtk.t[-1])
-    _, idx = sample_frames(drive.frame_times, start, end, interval_s, 0.5 * interval_s)
-    wanted = idx[idx >= 0]
-    return wanted, drive.frame_times[wanted]
-
-
 def served_result(offline, results):
     """A DriveResult with the service's fixes in place of the offline ones (same frames, same truth)."""
     from dataclasses import replace
@@ -241,6 +230,7 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
 
     from service.live import LiveKeys, LiveServer
     from strm.data.drive import iter_frames, load_drive
+    from strm.data.sync import stream_frames
     from strm.evaluate import ModelRun, evaluate_models
     from strm.report import table, verdict, write_report
     from strm_cli.commands.stream import stream_with_display

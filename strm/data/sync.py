@@ -16,6 +16,16 @@ from strm.data.formats import Track
 _GEOD = Geod(ellps="WGS84")
 
 
+def stream_frames(drive, interval_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The frames a stream at `interval_s` sends of a recorded drive (strm.data.drive.RawDrive), over the
+    span its video and RTK share: (frame indices, their times)."""
+    start = max(drive.frame_times[0], drive.rtk.t[0])
+    end = min(drive.frame_times[-1], drive.rtk.t[-1])
+    _, idx = sample_frames(drive.frame_times, start, end, interval_s, 0.5 * interval_s)
+    wanted = idx[idx >= 0]
+    return wanted, drive.frame_times[wanted]
+
+
 def sample_frames(frame_times: np.ndarray, start: float, end: float, interval_s: float,
                   tolerance_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Regular sample times start, start+interval, ... <= end, and the nearest frame of each.

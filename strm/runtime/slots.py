@@ -186,9 +186,10 @@ class SlotBuffer:
         times, offsets = times.copy(), offsets.copy()
         times[-1], offsets[-1] = t, (t - self.grid(m)) / self.interval_s
         fill = len(run) + 1
-        alone = all(self._slots[j][0] == t for j in run)  # no frame before this one (its own slot aside)
-        reason = (short_window_reason(self.gap_s, self.interval_s, self.tolerance_s, self.max_gap_s)
-                  if alone and t == self.newest_t else "")
+        reason = short_window_reason(self.gap_s, self.interval_s, self.tolerance_s, self.max_gap_s) \
+            if t == self.newest_t else ""
+        if reason and any(self._slots[j][0] != t for j in run):  # a frame before this one is in the window
+            reason = ""
         return SlotWindow(slot_rows, mu, times, fill < self.seq_len, fill, offsets, key, reason)
 
     def stamps(self, slots) -> tuple[int, ...]:
