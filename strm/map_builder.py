@@ -20,7 +20,7 @@ from strm.evaluate import lpc_auc
 from strm.manifest import LatentMapSpec, MapSettings, read_manifest, sha256_file, write_manifest
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
-from strm.runtime.latent_map import LatentMap
+from strm.runtime.latent_map import LatentMap, radius_scales
 
 MAP_FILE = "latent_map.npz"
 # Tried on the calibration drive; the lowest median error wins. k = 1 is plain nearest-frame
@@ -94,43 +94,107 @@ def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, n
     return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity
 
 
-# Candidate thresholds of a confident match: quantiles of the calibration drive's best-match similarity.
+# Candidate thresholds of a confident match: quantiles of the calibration drives' best-match similarity.
 CONFIDENCE_QUANTILES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 SPLIT_MARGIN = 0.8  # two radius scales replace one only where they lower its interval score this much
+# With this many calibration days a radius model is chosen by how well it covers a day it was not fitted on.
+HELD_OUT_DAYS = 3
+COVERAGE_MARGIN = 0.01  # and another model replaces one scale only where it misses by this much less
 
 
-def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndarray) -> dict:
-    """The radius scale(s) that put RADIUS_QUANTILE of the fixes within their radius: one for all, or one
-    for the fixes whose best match is at least `confident_similarity` alike and one for the rest (each
-    covering RADIUS_QUANTILE of its own), whichever scores better by the interval score (the radius,
-    plus how far a fix lies outside it over 1 - RADIUS_QUANTILE: tight where that is right, wide where
-    the misses are far)."""
-    ratio = errors / np.maximum(radii, 1e-6)
+class RadiusFit(NamedTuple):
+    scales: dict  # MapSettings' radius_scale, confident_similarity, unsure_radius_scale
+    model: str  # which radius model was kept
+    held_out_coverage: dict  # {day: share within the radius fitted on the other days}, {} with too few days
+
+
+def _scale(ratio: np.ndarray) -> float:
+    """The scale that puts RADIUS_QUANTILE of these error-to-spread ratios within it (never 0: matches
+    that land exactly still report a radius)."""
+    return max(float(np.quantile(ratio, RADIUS_QUANTILE)), 1e-3)
+
+
+def _one_scale(ratio: np.ndarray, similarity: np.ndarray) -> dict:
+    return {"radius_scale": _scale(ratio), "confident_similarity": None,
+            "unsure_radius_scale": None}
+
+
+def _two_scales(threshold: float):
+    """The model that splits the fixes at this best-match similarity, each side with the scale that
+    covers RADIUS_QUANTILE of its own."""
+    def fit(ratio: np.ndarray, similarity: np.ndarray) -> dict | None:
+        sure = similarity >= threshold
+        if sure.sum() < 10 or (~sure).sum() < 10:
+            return None
+        return {"radius_scale": _scale(ratio[sure]), "confident_similarity": threshold,
+                "unsure_radius_scale": _scale(ratio[~sure])}
+    return fit
+
+
+def radius_models(similarity: np.ndarray) -> dict:
+    """The radius models tried, by name: one scale, and two split at each CONFIDENCE_QUANTILES of
+    `similarity` (the thresholds fixed here, so that a model is the same on every subset it is fitted to)."""
+    thresholds = np.clip(np.quantile(similarity, CONFIDENCE_QUANTILES), -1.0, 1.0) if len(similarity) else []
+    return {"one scale": _one_scale, **{f"two scales, split at similarity {t:.3f} (the {q:.0%} quantile)": _two_scales(float(t))
+                                        for q, t in zip(CONFIDENCE_QUANTILES, thresholds)}}
+
+
+def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray) -> np.ndarray:
+    return ratio <= radius_scales(MapSettings(**scales), similarity)
+
+
+def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndarray,
+                      day: np.ndarray | None = None) -> RadiusFit:
+    """The radius scale(s) that put RADIUS_QUANTILE of the refined fixes (finite `similarity`) within
+    their radius: one for all, or one for the fixes whose best match is at least `confident_similarity`
+    alike and one for the rest (each covering RADIUS_QUANTILE of its own).
+
+    With `day` (each fix's calibration drive) naming at least HELD_OUT_DAYS days, the model kept is the
+    one whose scales, fitted on all days but one, best cover that day (the RMS of each left-out day's
+    share within the radius about RADIUS_QUANTILE): what a new day gets, weather and all, not what the
+    pooled days get. With fewer days, by the interval score (the radius, plus how far a fix lies outside
+    it over 1 - RADIUS_QUANTILE), where two scales must beat one by SPLIT_MARGIN."""
+    found = np.isfinite(similarity)
+    ratio = (errors / np.maximum(radii, 1e-6))[found]
+    similarity = similarity[found]
+    one = _one_scale(ratio, similarity)
+    if len(ratio) < 20:
+        return RadiusFit(one, "one scale", {})
+    days = None if day is None else np.asarray(day)[found]
+    if days is not None and len(np.unique(days)) >= HELD_OUT_DAYS:
+        coverage, misfit = {}, {}
+        models = radius_models(similarity)
+        for name, model in models.items():
+            shares = {}
+            for d in np.unique(days):
+                rest = days != d
+                scales = model(ratio[rest], similarity[rest])
+                if scales is None:
+                    break
+                shares[str(d)] = float(np.mean(_covered(scales, ratio[~rest], similarity[~rest])))
+            else:
+                coverage[name] = shares
+                misfit[name] = float(np.sqrt(np.mean((np.array(list(shares.values())) - RADIUS_QUANTILE) ** 2)))
+        name = min(misfit, key=misfit.get)
+        if misfit[name] > misfit["one scale"] - COVERAGE_MARGIN:
+            name = "one scale"
+        return RadiusFit(models[name](ratio, similarity), name, coverage[name])
 
     def score(scale: np.ndarray) -> float:
-        reported = scale * radii
-        return float(np.mean(reported + np.maximum(errors - reported, 0.0) / (1.0 - RADIUS_QUANTILE)))
+        reported = scale * radii[found]
+        return float(np.mean(reported + np.maximum(errors[found] - reported, 0.0) / (1.0 - RADIUS_QUANTILE)))
 
-    one = float(np.quantile(ratio, RADIUS_QUANTILE))
-    best = {"radius_scale": one, "confident_similarity": None, "unsure_radius_scale": None}
+    best, best_name = one, "one scale"
     # Two scales fit any sample a little better than one: they must earn it by a clear margin.
-    best_size = SPLIT_MARGIN * score(np.full(len(radii), one))
-    found = np.isfinite(similarity)
-    if found.sum() < 20:
-        return best
-    for q in CONFIDENCE_QUANTILES:
-        threshold = float(np.quantile(similarity[found], q))
-        sure = found & (similarity >= threshold)
-        unsure = ~sure
-        if sure.sum() < 10 or unsure.sum() < 10:
+    best_size = SPLIT_MARGIN * score(np.full(len(ratio), one["radius_scale"]))
+    for name, model in list(radius_models(similarity).items())[1:]:
+        scales = model(ratio, similarity)
+        if scales is None:
             continue
-        sure_scale = float(np.quantile(ratio[sure], RADIUS_QUANTILE))
-        unsure_scale = float(np.quantile(ratio[unsure], RADIUS_QUANTILE))
-        size = score(np.where(sure, sure_scale, unsure_scale))
+        size = score(radius_scales(MapSettings(**scales), similarity))
         if size < best_size:
-            best, best_size = {"radius_scale": sure_scale, "confident_similarity": threshold,
-                               "unsure_radius_scale": unsure_scale}, size
-    return best
+            best, best_name, best_size = scales, name, size
+    return RadiusFit(best, best_name, {})
 
 
 def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
@@ -159,7 +223,8 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r, _ in runs]),
                                    np.concatenate([s for _, _, s in runs]))
     (k, temperature), (median, errors, radii, similarity) = min(tried.items(), key=lambda kv: kv[1][0])
-    scales = fit_radius_scales(errors, radii, similarity)
+    day = np.concatenate([np.full(len(t.lat), i) for i, (t, _) in enumerate(tracks)])
+    radius = fit_radius_scales(errors, radii, similarity, day if len(tracks) >= HELD_OUT_DAYS else None)
     head_median = float(np.median(head_errors))
     report = {
         "frames": int(len(errors)),
@@ -168,9 +233,12 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         "refined_median_m": round(median, 3),
         "refined_auc": round(lpc_auc(errors), 4),
         "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
+        "radius_model": radius.model,
     }
+    if radius.held_out_coverage:  # in the order of `tracks`, as report["drives"] names them
+        report["held_out_day_coverage"] = [round(radius.held_out_coverage[str(i)], 3) for i in range(len(tracks))]
     refine = median < head_median if refine is None else refine
-    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, **scales,
+    return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, **radius.scales,
                                                   "refine": refine}), report
 
 

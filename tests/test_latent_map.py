@@ -316,7 +316,7 @@ def test_the_radius_scale_follows_how_alike_the_best_match_looks_where_that_shar
     similarity = rng.uniform(0.5, 1.0, n)
     # Alike matches are right to about their spread; the others are look-alike places, far off.
     errors = np.where(similarity >= 0.8, rng.uniform(0.0, 1.0, n), rng.uniform(5.0, 100.0, n)) * radii
-    fit = fit_radius_scales(errors, radii, similarity)
+    fit = fit_radius_scales(errors, radii, similarity).scales
     assert fit["confident_similarity"] is not None and 0.75 <= fit["confident_similarity"] <= 0.85
     assert fit["radius_scale"] < 1.5 < fit["unsure_radius_scale"]
     sure = similarity >= fit["confident_similarity"]
@@ -324,7 +324,7 @@ def test_the_radius_scale_follows_how_alike_the_best_match_looks_where_that_shar
     for group in (sure, ~sure):  # each covers its share
         assert np.mean(errors[group] <= scale[group] * radii[group]) == pytest.approx(RADIUS_QUANTILE, abs=0.03)
     # Where similarity says nothing of the error, one scale for all
-    flat = fit_radius_scales(rng.uniform(0, 3, n) * radii, radii, similarity)
+    flat = fit_radius_scales(rng.uniform(0, 3, n) * radii, radii, similarity).scales
     assert flat["confident_similarity"] is None and flat["unsure_radius_scale"] is None
     assert np.mean(rng.uniform(0, 3, n) <= flat["radius_scale"]) == pytest.approx(RADIUS_QUANTILE, abs=0.08)
 
@@ -342,3 +342,39 @@ def test_a_refined_fix_reports_the_scale_of_its_confidence():
     spread_unsure = m.search(_unit([0.6, 0.8, 0.0]), lat[0], lon[0], 100.0).spread_m
     assert sure.h_acc_m == pytest.approx(1.0 * np.hypot(spread_sure, RADIUS_FLOOR_M), rel=1e-6)
     assert unsure.h_acc_m == pytest.approx(10.0 * np.hypot(spread_unsure, RADIUS_FLOOR_M), rel=1e-6)
+
+
+def test_the_radius_model_is_chosen_by_how_it_covers_a_day_it_was_not_fitted_on():
+    from strm.map_builder import RADIUS_QUANTILE, fit_radius_scales
+    from strm.runtime.latent_map import radius_scales
+
+    rng = np.random.default_rng(5)
+    per_day = 500
+    # Five days: four clear ones where most lookups find the right place, one hazy where most find
+    # a look-alike. Right matches look alike and lie within about their spread; wrong ones neither.
+    right_share = np.array([0.95, 0.9, 0.95, 0.4, 0.9])
+    day = np.repeat(np.arange(5), per_day)
+    right = rng.uniform(size=day.size) < right_share[day]
+    radii = rng.uniform(2.0, 6.0, day.size)
+    similarity = np.where(right, rng.uniform(0.8, 1.0, day.size), rng.uniform(0.4, 0.8, day.size))
+    errors = np.where(right, rng.uniform(0.0, 1.0, day.size), rng.uniform(5.0, 100.0, day.size)) * radii
+
+    fit = fit_radius_scales(errors, radii, similarity, day)
+    assert fit.model.startswith("two scales")
+    shares = np.array(list(fit.held_out_coverage.values()))
+    assert len(shares) == 5 and np.all(np.abs(shares - RADIUS_QUANTILE) < 0.06)
+    # One scale for the pooled days would have told every clear day far too wide
+    pooled = fit_radius_scales(errors, radii, similarity).scales
+    if pooled["confident_similarity"] is None:
+        clear = day != 3
+        assert np.mean(errors[clear] <= pooled["radius_scale"] * radii[clear]) > RADIUS_QUANTILE + 0.1
+    scale = radius_scales(MapSettings(**fit.scales), similarity)
+    for d in range(5):  # the kept model, fitted on all days, covers each day about alike
+        inside = day == d
+        assert np.mean(errors[inside] <= scale[inside] * radii[inside]) == pytest.approx(RADIUS_QUANTILE, abs=0.06)
+
+    # Days alike, and similarity that says nothing of the error: one scale
+    flat_errors = rng.uniform(0.0, 3.0, day.size) * radii
+    flat = fit_radius_scales(flat_errors, radii, rng.uniform(0.5, 1.0, day.size), day)
+    assert flat.model == "one scale" and flat.scales["confident_similarity"] is None
+    assert np.mean(flat_errors <= flat.scales["radius_scale"] * radii) == pytest.approx(RADIUS_QUANTILE, abs=0.01)

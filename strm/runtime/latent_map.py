@@ -45,6 +45,15 @@ GROUP_CANDIDATES = 1 << 16
 CELL_M = 25.0
 
 
+def radius_scales(params: MapSettings, similarity: np.ndarray) -> np.ndarray:
+    """(n,) the scale from each match's spread to its reported radius, for best matches this similar
+    (n,): one scale, or where `params` set a confident similarity, another below it."""
+    similarity = np.asarray(similarity, np.float64)
+    if params.confident_similarity is None or params.unsure_radius_scale is None:
+        return np.full(similarity.shape, params.radius_scale)
+    return np.where(similarity >= params.confident_similarity, params.radius_scale, params.unsure_radius_scale)
+
+
 class RefinedFix(NamedTuple):
     lat: float
     lon: float
@@ -227,10 +236,7 @@ class LatentMap:
 
     def radius_scale_of(self, similarity: float) -> float:
         """The scale from a match's spread to its reported radius, for a best match this similar."""
-        p = self.params
-        if p.confident_similarity is None or p.unsure_radius_scale is None or similarity >= p.confident_similarity:
-            return p.radius_scale
-        return p.unsure_radius_scale
+        return float(radius_scales(self.params, np.array([similarity]))[0])
 
     def _similarities(self, mu: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
         """Cosine similarity of the query with the mapped frames at `candidates` (None: all)."""
