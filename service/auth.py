@@ -19,6 +19,7 @@ import hashlib
 import hmac
 import secrets
 import sys
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Iterable, Mapping
 
@@ -41,6 +42,10 @@ class Principal:
 
 
 ANONYMOUS = Principal("anonymous", frozenset({ADMIN, LOCALIZE}))
+
+# The principal the current call authenticated as: set once per call, where the transport checks the
+# key before it reads a body (the gRPC interceptor, the REST middleware), and read by its handlers.
+current_principal: ContextVar[Principal] = ContextVar("current_principal")
 
 
 class Authenticator:
