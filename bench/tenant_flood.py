@@ -1,6 +1,6 @@
 """One tenant floods, another streams lock-step: the second's latency (issue 32 item 2).
 
-    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 60]
+    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 300]
 
 A real `strm serve` with the paper-size model (or the test suite's tiny one). Tenant B (the `client` key) sends one frame over a gRPC stream
 and waits for its answer before the next, `--frames` times: first with the server idle, then while
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import multiprocessing
 import shutil
 import sys
 import tempfile
@@ -57,7 +58,7 @@ def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: fl
     return latencies, errors
 
 
-def flood(target: str, frame: bytes, stop: threading.Event, counts: dict, model: str) -> None:
+def flood(target: str, frame: bytes, stop, counts: dict, model: str, metadata) -> None:
     """As many frames as the stream may have in flight, until stopped; counts its answers by code."""
     import queue
 
@@ -67,7 +68,7 @@ def flood(target: str, frame: bytes, stop: threading.Event, counts: dict, model:
     try:
         with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
             stub = lgrpc.LocalizerStub(channel)
-            answers = stub.StreamLocalize(iter(requests.get, None), metadata=KEYS.metadata(KEYS.other), timeout=600)
+            answers = stub.StreamLocalize(iter(requests.get, None), metadata=metadata, timeout=600)
             for _ in range(8):  # stream_max_inflight
                 seq += 1
                 requests.put(lpb.StreamLocalizeRequest(frame=frame_msg(frame, float(seq), seq)))
@@ -83,6 +84,19 @@ def flood(target: str, frame: bytes, stop: threading.Event, counts: dict, model:
         counts[f"stream {exc.code().name}"] = counts.get(f"stream {exc.code().name}", 0) + 1
 
 
+def flood_process(target: str, frame: bytes, streams: int, stop, results, model: str, metadata) -> None:
+    """Tenant A, a client of its own: `streams` flooding streams in one process, so that its client
+    threads never hold the GIL that B's client needs (a separate fleet would not)."""
+    counts: dict = {}
+    threads = [threading.Thread(target=flood, args=(target, frame, stop, counts, model, metadata), daemon=True)
+               for _ in range(streams)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    results.put(counts)
+
+
 def summary(latencies: list[float]) -> dict:
     ms = np.asarray(latencies) * 1000
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
@@ -94,7 +108,7 @@ def main() -> None:
     ap.add_argument("--model", choices=["paper", "tiny"], default="paper")
     ap.add_argument("--flood-streams", type=int, default=6)
     ap.add_argument("--env", nargs="*", default=[], help="STRM_*=VALUE settings of the server")
-    ap.add_argument("--frames", type=int, default=60, help="B's lock-step frames, idle and flooded each")
+    ap.add_argument("--frames", type=int, default=300, help="B's lock-step frames, idle and flooded each")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
     args = ap.parse_args()
 
@@ -109,11 +123,11 @@ def main() -> None:
             idle, idle_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
             pid = srv.ports["pid"]
             rss_before = rss_bytes(pid)
-            stop, counts = threading.Event(), {}
-            floods = [threading.Thread(target=flood, args=(srv.grpc_target, big, stop, counts, name), daemon=True)
-                      for _ in range(args.flood_streams)]
-            for t in floods:
-                t.start()
+            context = multiprocessing.get_context("spawn")
+            stop, results = context.Event(), context.Queue()
+            flooder = context.Process(target=flood_process, args=(srv.grpc_target, big, args.flood_streams, stop,
+                                                                 results, name, KEYS.metadata(KEYS.other)), daemon=True)
+            flooder.start()
             time.sleep(2.0)  # the flood is under way
             at_capacity, peak_rss = [], [rss_before]
 
@@ -128,8 +142,8 @@ def main() -> None:
             watcher.start()
             flooded, flooded_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
             stop.set()
-            for t in floods:
-                t.join(60)
+            counts = results.get(timeout=120)
+            flooder.join(60)
             watcher.join(10)
         finally:
             srv.stop()
