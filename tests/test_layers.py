@@ -1,4 +1,4 @@
-"""One layer per package: strm <- model_registry <- service <- strm_client <- strm_cli.
+"""One layer per package: strm <- model_registry <- service <- strm_cli, and strm_cli <- strm_client (a sibling of service).
 
 The contracts are `[tool.importlinter]` in pyproject.toml; `lint-imports` checks every import
 statement, lazy ones inside functions included. The serving path is also checked at run time:
