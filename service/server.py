@@ -25,7 +25,7 @@ from service.auth import Authenticator
 from service.core import LocalizationCore
 from service.grpc_api import GrpcServer
 from service.registry_port import open_registry
-from service.rest_api import create_app
+from service.rest.app import create_app
 from service.settings import ServiceSettings
 
 log = logging.getLogger("strm.service")

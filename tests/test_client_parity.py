@@ -127,7 +127,7 @@ def test_every_entry_of_the_services_error_table_reads_back_as_its_grpc_code():
     (the client does not import the service; this test does, to hold it to the one table)."""
     pytest.importorskip("fastapi")
     from service.errors import ERROR_CODES
-    from service.rest_api import frame_status
+    from service.rest.encode import frame_status
 
     for cls, codes in ERROR_CODES.items():
         status = {**frame_status(codes), "error": cls.__name__, "message": "m"}

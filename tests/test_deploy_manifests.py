@@ -65,10 +65,11 @@ def settings_from(env: dict[str, str]) -> ServiceSettings:
 
 def rest_routes() -> set[str]:
     from service.metrics import Metrics
-    from service.rest_api import create_app
+    from service.rest.app import create_app
+    from service.rest.deps import served_routes
 
     app = create_app(SimpleNamespace(settings=ServiceSettings(allow_anonymous=True), metrics=Metrics()), None)
-    return {getattr(r, "path", "") for r in app.routes}
+    return {getattr(r, "path", "") for r in served_routes(app)}
 
 
 # ----------------------------------------------------------------------------- everything parses

@@ -259,7 +259,7 @@ def test_one_error_table_serves_both_adapters():
 
     from service import errors as SE
     from service.grpc_api import status_of
-    from service.rest_api import http_of
+    from service.rest.errors import http_of
     from strm import errors as E
 
     for exc in (E.InvalidFrame("x"), E.SessionNotFound("x"), SE.SessionBusy("s"), SE.ModelUnavailable("m"),

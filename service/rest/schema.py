@@ -1,6 +1,6 @@
 """The REST answers' shapes, for the OpenAPI document (and so for generated clients and schemathesis).
 
-The handlers build their JSON with `service.rest_api`'s `*_json` functions; these models only say
+The handlers build their JSON with `service.rest.encode`'s `*_json` functions; these models only say
 what that JSON is. They are declared as each route's documented response, not as a `response_model`
 that would re-validate every answer, and `tests/test_openapi_contract.py` checks the real answers
 against them.
