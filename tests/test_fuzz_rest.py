@@ -112,6 +112,7 @@ def test_regressions_found_by_fuzzing(server):
         assert r.status_code == 404 and r.json()["message"] == "no route /v1/no-such-route", r.text
         r = http.put("/healthz")
         assert r.status_code == 405 and "PUT is not allowed" in r.json()["message"], r.text
+        assert r.headers.get_list("allow") == ["GET"], r.headers  # one Allow, every method of the path
     r = httpx.get(f"{server.rest}/v1/models", timeout=30)
     assert r.status_code == 401 and r.json()["message"], r.text
 

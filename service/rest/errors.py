@@ -108,6 +108,8 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     headers = dict(getattr(exc, "headers", None) or {})
     if exc.status_code == 405:
         message = f"{request.method} is not allowed on {request.url.path}"
+        # Starlette's own Allow names the one route it matched; ours every method of the path, once.
+        headers = {k: v for k, v in headers.items() if k.lower() != "allow"}
         headers["allow"] = ", ".join(allowed_methods(request.app, request.scope))
     body = {"error": type(exc).__name__, "message": message}
     rpc = {404: "NOT_FOUND", 405: "UNIMPLEMENTED"}.get(exc.status_code)  # what gRPC says for no such route
