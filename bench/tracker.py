@@ -22,7 +22,7 @@ def measure(bundle: str, drive_dir: str, frames: int = 300, every_s: float = 1.0
 
     from strm.data.drive import iter_frames, load_drive
     from strm.data.sync import sample_frames
-    from strm.runtime import Runtime, StreamLocalizer
+    from strm.runtime import FROM_BUNDLE, Runtime, StreamLocalizer
 
     rt = Runtime(bundle, intra_op_threads=1)
     if rt.tracker is None:
@@ -34,7 +34,7 @@ def measure(bundle: str, drive_dir: str, frames: int = 300, every_s: float = 1.0
     times = drive.frame_times[idx]
     out = {"bundle": bundle, "frames": len(idx), "particles": rt.tracker.settings.particles,
            "compared_points": int(len(rt.tracker.rays))}
-    for label, tracker in (("with_tracker", "bundle"), ("without_tracker", None)):
+    for label, tracker in (("with_tracker", FROM_BUNDLE), ("without_tracker", None)):
         loc = StreamLocalizer(rt, tracker=tracker)
         ms = []
         for t, frame in zip(times, rgb):

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import copy
+import enum
 import math
-from typing import NamedTuple
+from typing import Final, NamedTuple
 
 import numpy as np
 
@@ -34,6 +35,16 @@ class Fix(NamedTuple):
     # The tracker has not (yet) found itself: the fix is its best guess, and h_acc_m covers where it may be.
     lost: bool = False
     warming_reason: str = ""  # the window's reason (Window.reason): frames too sparse to fill it
+
+
+class FromBundle(enum.Enum):
+    """The latent map or tracker the runtime's bundle carries, if any (`Runtime.latent_map`,
+    `Runtime.tracker`): the default, where None means none at all."""
+
+    BUNDLE = "bundle"
+
+
+FROM_BUNDLE: Final = FromBundle.BUNDLE
 
 
 def finite_fix(fix: Fix) -> bool:
@@ -199,13 +210,13 @@ def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState,
 
 
 def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow],
-                      latent_map: LatentMap | None | str = "bundle", pixels: np.ndarray | None = None,
+                      latent_map: LatentMap | FromBundle | None = FROM_BUNDLE, pixels: np.ndarray | None = None,
                       trackers: list[TrackerState | None] | None = None,
-                      tracker: Tracker | None | str = "bundle", buffers: list | None = None,
+                      tracker: Tracker | FromBundle | None = FROM_BUNDLE, buffers: list | None = None,
                       step_caches: StepCaches | None = None, priors: list[Prior | None] | None = None) -> list[Fix]:
     """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
     buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix; `step_caches`: see there),
-    then each fix refined by the latent map ("bundle": the bundle's own, if any; None: none),
+    then each fix refined by the latent map (FROM_BUNDLE: the bundle's own, if any; None: none),
     then tracked by the tracker over each frame's encoder input `pixels` (N, 3, h, w) with its
     stream's state in `trackers` (updated in place; None entries are left alone), with the client's
     prior position for each frame, if any, in `priors`.
@@ -216,8 +227,8 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
     ModelOutputNotFinite in its place instead of a Fix (naming the model and the stage); its
     tracker state is left as it was before that frame.
     """
-    latent_map = runtime.latent_map if isinstance(latent_map, str) else latent_map
-    tracker = runtime.tracker if isinstance(tracker, str) else tracker
+    latent_map = runtime.latent_map if latent_map is FROM_BUNDLE else latent_map
+    tracker = runtime.tracker if tracker is FROM_BUNDLE else tracker
     queries = sims = None
     if latent_map is not None:
         mu = np.stack([w.newest for w in windows]) if windows else np.zeros((0, runtime.latent_dim), np.float32)
@@ -277,12 +288,13 @@ class StreamLocalizer:
     (batched) encoding; without the frame's pixels only the head and a mu-keyed latent map run."""
 
     def __init__(self, runtime: Runtime, buffer: WindowBuffer | SlotBuffer | None = None,
-                 latent_map: LatentMap | None | str = "bundle", tracker: Tracker | None | str = "bundle",
+                 latent_map: LatentMap | FromBundle | None = FROM_BUNDLE,
+                 tracker: Tracker | FromBundle | None = FROM_BUNDLE,
                  seed: int = 0):
         self.runtime = runtime
         self.buffer = buffer if buffer is not None else new_buffer(runtime)  # an empty buffer is falsy
-        self.latent_map = runtime.latent_map if isinstance(latent_map, str) else latent_map
-        self.tracker = runtime.tracker if isinstance(tracker, str) else tracker
+        self.latent_map = runtime.latent_map if latent_map is FROM_BUNDLE else latent_map
+        self.tracker = runtime.tracker if tracker is FROM_BUNDLE else tracker
         self.tracker_state = self.tracker.new_state(seed) if self.tracker is not None else None
 
     def push_frame(self, t: float, frame_rgb: np.ndarray, prior: Prior | None = None) -> Fix:
