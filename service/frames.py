@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from service import images
-from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
+from service.sessions import GmpMode, SessionState
 from strm.errors import STRMError, ValidationFailed
 from strm.runtime.buffer import Window
 from strm.runtime.slots import SlotWindow
@@ -29,7 +29,7 @@ class SessionSpec:
 
     prior: tuple[float, float, float] | None = None  # lat, lon, accuracy_m
     model: str | None = None  # pin: name, name@version or name@alias
-    gmp_mode: str = GMP_NEVER
+    gmp_mode: GmpMode = GmpMode.NEVER
     gmp_every_n: int = 1
     gmp_format: str = images.PNG
     image_encoding: str | None = None
@@ -59,7 +59,7 @@ def prior_problems(prior: tuple[float, float, float] | None, what: str = "prior"
 
 def apply_policy(state: SessionState, spec: SessionSpec) -> None:
     """The session's per-stream choices (GMP policy, image encoding), set on open and on resume."""
-    state.gmp_mode = spec.gmp_mode
+    state.gmp_mode = GmpMode(spec.gmp_mode)  # a REST field arrives as its plain string
     state.gmp_every_n = max(1, spec.gmp_every_n)
     state.gmp_format = spec.gmp_format
     state.image_encoding = spec.image_encoding
@@ -183,9 +183,9 @@ class Windowed:
 
 def wants_gmp(state: SessionState, frame: FrameIn) -> bool:
     """The session's GMP policy for a frame that has just produced its fix (state.frames counts it)."""
-    if state.gmp_mode == GMP_EVERY_N:
+    if state.gmp_mode == GmpMode.EVERY_N:
         return (state.frames - 1) % state.gmp_every_n == 0
-    if state.gmp_mode == GMP_ON_REQUEST:
+    if state.gmp_mode == GmpMode.ON_REQUEST:
         return frame.want_gmp
     return False
 

@@ -30,7 +30,7 @@ from strm_protos import localizer_pb2_grpc as lgrpc
 from strm_protos import model_registry_pb2 as rpb
 from strm_protos import descriptor_set
 from strm_protos import model_registry_pb2_grpc as rgrpc
-from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST
+from service.sessions import GmpMode
 from strm import errors as E
 
 log = logging.getLogger("strm.service.grpc")
@@ -51,8 +51,8 @@ async def _abort(context: grpc.aio.ServicerContext, exc: BaseException):
 
 _ENCODING = {lpb.IMAGE_ENCODING_JPEG: images.JPEG, lpb.IMAGE_ENCODING_PNG: images.PNG,
              lpb.IMAGE_ENCODING_RAW_RGB: images.RAW_RGB}
-_GMP_MODE = {lpb.GMP_MODE_UNSPECIFIED: GMP_NEVER, lpb.GMP_MODE_NEVER: GMP_NEVER, lpb.GMP_MODE_EVERY_N: GMP_EVERY_N,
-             lpb.GMP_MODE_ON_REQUEST: GMP_ON_REQUEST}
+_GMP_MODE = {lpb.GMP_MODE_UNSPECIFIED: GmpMode.NEVER, lpb.GMP_MODE_NEVER: GmpMode.NEVER,
+             lpb.GMP_MODE_EVERY_N: GmpMode.EVERY_N, lpb.GMP_MODE_ON_REQUEST: GmpMode.ON_REQUEST}
 _GMP_FORMAT = {lpb.GMP_FORMAT_JPEG: images.JPEG}
 _GMP_FORMAT_PB = {images.PNG: lpb.GMP_FORMAT_PNG, images.JPEG: lpb.GMP_FORMAT_JPEG}
 
@@ -78,7 +78,7 @@ def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSp
     return SessionSpec(
         prior=(prior.lat, prior.lon, prior.accuracy_m) if has_prior and prior.HasField("lat") else None,
         model=model or None,
-        gmp_mode=_GMP_MODE.get(policy.mode, GMP_NEVER),
+        gmp_mode=_GMP_MODE.get(policy.mode, GmpMode.NEVER),
         gmp_every_n=max(1, policy.every_n or 1),
         gmp_format=_GMP_FORMAT.get(policy.format, images.PNG),
         image_encoding=_ENCODING.get(encoding),

@@ -12,6 +12,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+from service.sessions import GmpMode
+
 __all__ = ["BINARY", "HealthOut", "LocalizeOut", "ModelListOut", "ModelOut", "ReadyOut", "ResolveOut",
            "SessionListOut", "SessionOut", "TracksOut", "VideoOut", "answer", "image_response", "MODEL_LINKS",
            "SESSION_LINKS"]
@@ -86,7 +88,7 @@ class LastFixOut(BaseModel):
 
 
 class GmpPolicyOut(BaseModel):
-    mode: Literal["never", "every_n", "on_request"]
+    mode: GmpMode
     every_n: int
     format: Literal["png", "jpeg"]
 

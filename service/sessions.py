@@ -40,6 +40,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Protocol
 
 from service.errors import QuotaExceeded, SessionBusy, StoreUnavailable
@@ -50,7 +51,20 @@ from strm.runtime.tracker import TrackerState
 
 SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"  # also in the OpenAPI schema of every session_id path parameter
 _SESSION_ID = re.compile(SESSION_ID_PATTERN)
-GMP_NEVER, GMP_EVERY_N, GMP_ON_REQUEST = "never", "every_n", "on_request"
+
+
+# Its values are the wire's (the REST `gmp_policy.mode` and `gmp` form field, the stored session JSON);
+# grpc_api maps the proto's GmpMode onto them. Its docstring is the OpenAPI document's description.
+class GmpMode(StrEnum):
+    """When a session's answers carry a GMP: never, on every N-th frame, or on the frames that ask (want_gmp)."""
+
+    NEVER = "never"
+    EVERY_N = "every_n"
+    ON_REQUEST = "on_request"
+
+
+# The names service.rest_api and service.operator_api import; they go once those name GmpMode.
+GMP_NEVER, GMP_EVERY_N, GMP_ON_REQUEST = GmpMode.NEVER, GmpMode.EVERY_N, GmpMode.ON_REQUEST
 
 
 def new_session_id() -> str:
@@ -100,7 +114,7 @@ class SessionState:
     model_ref: str | None = None  # "name@version" the buffer belongs to
     pin: str | None = None  # as the client gave it; a pinned session never hands off
     prior: tuple[float, float, float] | None = None  # lat, lon, accuracy_m
-    gmp_mode: str = GMP_NEVER
+    gmp_mode: GmpMode = GmpMode.NEVER
     gmp_every_n: int = 1
     gmp_format: str = "png"
     image_encoding: str | None = None  # None = sniff
@@ -200,6 +214,7 @@ class SessionState:
             if meta[key] is not None:
                 meta[key] = tuple(meta[key])
         meta["answers"] = {int(seq): a for seq, a in meta.get("answers", ())}
+        meta["gmp_mode"] = GmpMode(meta["gmp_mode"])
         return cls(buffer=buffer, tracker=tracker, recent=recent, **meta)
 
     @property
@@ -586,6 +601,6 @@ class RedisSessionStore:
 
 
 __all__ = [
-    "GMP_EVERY_N", "GMP_NEVER", "GMP_ON_REQUEST", "MemorySessionStore", "RecentFrames", "RedisSessionStore",
+    "GMP_EVERY_N", "GMP_NEVER", "GMP_ON_REQUEST", "GmpMode", "MemorySessionStore", "RecentFrames", "RedisSessionStore",
     "SessionState", "SessionStore", "check_session_id", "new_owner", "new_session_id",
 ]
