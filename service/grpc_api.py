@@ -1,4 +1,5 @@
-"""The gRPC adapter (grpc.aio): parse, authenticate, map errors. The work is in service.core.
+"""The gRPC adapter (grpc.aio): parse, authenticate (once per call, in _AuthFirst), map errors. The work
+is in service.core; a StreamLocalize call is a StreamCall.
 
 Errors map once, in service.errors.ERROR_CODES. Health (grpc.health.v1) says NOT_SERVING until the registry
 is loaded and again while draining; reflection is on.
@@ -12,6 +13,7 @@ import inspect
 import logging
 import tempfile
 import time
+from typing import AsyncIterator, NoReturn
 
 import grpc
 from google.protobuf import duration_pb2, timestamp_pb2
@@ -19,10 +21,10 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from service import images
-from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
+from service.auth import ADMIN, LOCALIZE, Authenticator, current_principal
 from service.core import LocalizationCore
 from service.errors import NotReady, SessionBusy, StreamIdle, codes_of
-from service.frames import FrameIn, FrameOut, SessionSpec
+from service.frames import Attachment, FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.reflection import add_reflection
 from strm_protos import localizer_pb2 as lpb
@@ -186,58 +188,135 @@ def model_pb(rec) -> rpb.Model:
     )
 
 
-async def _decoded(requests, malformed: list):
-    """The request stream; a message that is not valid protobuf ends it and is kept in `malformed`."""
-    it = requests.__aiter__()
-    while True:
-        try:
-            req = await it.__anext__()
-        except StopAsyncIteration:
-            return
-        except DecodeError as exc:
-            malformed.append(exc)
-            return
-        yield req
-
-
 class _Base:
-    def __init__(self, core: LocalizationCore, auth: Authenticator):
+    def __init__(self, core: LocalizationCore):
         self.core = core
-        self.auth = auth
 
     def _count(self, method: str, code: grpc.StatusCode) -> None:
         self.core.metrics.requests.labels("grpc", method, code.name).inc()
 
-    async def _guard(self, context, scope: str, method: str) -> Principal:
-        try:
-            return self.auth.authorize(Authenticator.key_from_headers(context.invocation_metadata() or ()), scope)
-        except E.STRMError as exc:
-            self._count(method, status_of(exc))
-            await _abort(context, exc)
+    async def _refuse(self, context, method: str, exc: E.STRMError) -> NoReturn:
+        self._count(method, status_of(exc))
+        await _abort(context, exc)
+        raise AssertionError("context.abort returned")  # pragma: no cover
 
     async def _call(self, context, method: str, fn, *args):
         """Run a blocking core call in a thread; map its error."""
         try:
             result = await asyncio.to_thread(fn, *args)
         except E.STRMError as exc:
-            self._count(method, status_of(exc))
-            await _abort(context, exc)
+            await self._refuse(context, method, exc)
         self._count(method, SC.OK)
         return result
+
+
+_STOP = object()  # the end of a stream's answers, in StreamCall.pending
+
+
+class StreamCall:
+    """One StreamLocalize call on its attached session: a reader and a writer, under one TaskGroup.
+
+    The reader turns each message into a future answer, in order, and stops reading while
+    `stream_max_inflight` of the stream's frames (or its key's quota) are in the pipeline; the writer
+    sends the answers in that order. A bad frame gets an error answer and the stream goes on; the call
+    ends when the client closes its side, when nothing arrives for the session idle TTL, on a message
+    that is not valid protobuf, when the session is lost, or when the server drains. `ended` says why,
+    when it is not the client's close. The writer sends with `context.write` rather than from an async
+    generator: a TaskGroup cannot be held across a generator's `yield` (its cancellation would land in
+    grpc's code, or in the finalizer that closes the generator)."""
+
+    def __init__(self, core: LocalizationCore, att: Attachment, requests: AsyncIterator[lpb.StreamLocalizeRequest],
+                 context: grpc.aio.ServicerContext):
+        self.core, self.att, self.requests, self.context = core, att, requests, context
+        self.pending: asyncio.Queue[asyncio.Future | object] = asyncio.Queue()
+        self.slots = asyncio.Semaphore(core.settings.stream_max_inflight)
+        self.clock = CaptureClock("stream")
+        self.ended: E.STRMError | None = None
+        self.reader: asyncio.Task | None = None
+        self.writer: asyncio.Task | None = None
+
+    async def run(self) -> E.STRMError | None:
+        """Read and answer until the call ends; then wait for its frames and let go of the session. -> `ended`."""
+        self.core.on_drain(self.att, lambda: self.pending.put_nowait(_STOP))
+        try:
+            async with asyncio.TaskGroup() as group:
+                self.reader = group.create_task(self.read())
+                self.writer = group.create_task(self.write())
+            if self.ended is None and self.core.draining:
+                self.ended = NotReady(f"the server is shutting down; resume with session_id={self.att.session_id}")
+        finally:
+            await self.core.close_attachment(self.att)
+        return self.ended
+
+    async def read(self) -> None:
+        idle_s = self.core.settings.session_idle_ttl_s
+        loop = asyncio.get_running_loop()
+        try:
+            # A stream that sends nothing for the session idle TTL ends: it would hold its session (and its
+            # lease, renewed while attached) forever. One timer per stream, pushed back for each message and
+            # off while the pipeline pushes back (wait_for would start a task for every message).
+            async with asyncio.timeout(idle_s) as deadline:
+                async for req in self.requests:
+                    deadline.reschedule(None)
+                    if self.core.draining or self.att.lost:
+                        break
+                    await self.slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
+                    await self.core.inflight_slot(self.att.principal)  # ... or its key's frames fill its quota
+                    self.pending.put_nowait(self.answer(req))
+                    deadline.reschedule(loop.time() + idle_s)
+        except TimeoutError:
+            self.ended = self.ended or StreamIdle(
+                f"no message on this stream for {idle_s:g} s: the session idle timeout (session_idle_ttl_s) "
+                f"closed it; resume with session_id={self.att.session_id}")
+        except DecodeError as exc:  # the frames before it are answered; the stream cannot go on
+            self.ended = self.ended or _malformed(exc, "StreamLocalizeRequest")
+        finally:
+            self.pending.put_nowait(_STOP)
+
+    def answer(self, req: lpb.StreamLocalizeRequest) -> asyncio.Future:
+        """The future answer to one message: the pipeline's for a frame, else an error answer at once."""
+        if req.HasField("frame"):
+            error = self.clock.check(req.frame)
+            if error is None:
+                try:
+                    frame = frame_from(req.frame)
+                except E.InvalidFrame as exc:  # one bad frame never ends the stream
+                    error = exc
+                else:
+                    return self.core.submit(self.att, frame, self.context.time_remaining())
+            ct = req.frame.capture_time
+            out = FrameOut(self.att.session_id, req.frame.sequence, ct.seconds + ct.nanos * 1e-9, error=error,
+                           capture_time=(ct.seconds, ct.nanos) if req.frame.HasField("capture_time") else None)
+        else:
+            out = FrameOut(self.att.session_id, 0, 0.0, error=E.ValidationFailed(
+                ["only the first message of a stream may be `open`"], subject="stream"))
+        fut = asyncio.get_running_loop().create_future()
+        fut.set_result(out)
+        return fut
+
+    async def write(self) -> None:
+        try:
+            while (fut := await self.pending.get()) is not _STOP:
+                out = await fut
+                self.slots.release()
+                await self.context.write(lpb.StreamLocalizeResponse(result=result_pb(out)))
+                if self.att.lost:
+                    self.ended = self.att.lost_reason or SessionBusy(self.att.session_id)
+                    return
+        finally:
+            self.reader.cancel()
 
 
 class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
     async def StreamLocalize(self, request_iterator, context):
         method = "StreamLocalize"
-        principal = await self._guard(context, LOCALIZE, method)
-        requests = request_iterator.__aiter__()
+        requests = aiter(request_iterator)
         try:
-            first = await requests.__anext__()
-        except StopAsyncIteration:
-            return
+            first = await anext(requests, None)
         except DecodeError as exc:
-            self._count(method, SC.INVALID_ARGUMENT)
-            await _abort(context, _malformed(exc, "StreamLocalizeRequest"))
+            await self._refuse(context, method, _malformed(exc, "StreamLocalizeRequest"))
+        if first is None:
+            return
         if not first.HasField("open"):
             self._count(method, SC.INVALID_ARGUMENT)
             await context.abort(SC.INVALID_ARGUMENT, "the first message of a stream must be `open`")
@@ -245,116 +324,34 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
         try:
             spec = spec_from(o.prior, o.HasField("prior"), o.model, o.gmp_policy, o.image_encoding)
             # another principal's session_id: NOT_FOUND, as for an unknown id
-            att = await self.core.open(spec, o.session_id or None, principal=principal)
+            att = await self.core.open(spec, o.session_id or None, principal=current_principal.get())
         except E.STRMError as exc:
-            self._count(method, status_of(exc))
-            await _abort(context, exc)
-        pending: asyncio.Queue = asyncio.Queue()
-        slots = asyncio.Semaphore(self.core.settings.stream_max_inflight)
-        stop = object()
-        malformed: list[DecodeError] = []
-        idle: list[StreamIdle] = []
-        idle_s = self.core.settings.session_idle_ttl_s
-        clock = CaptureClock("stream")
-        self.core.on_drain(att, lambda: pending.put_nowait(stop))
-
-        async def reader():
-            messages = _decoded(requests, malformed).__aiter__()
-            loop = asyncio.get_running_loop()
-            try:
-                # A stream that sends nothing for the session idle TTL ends: it would hold its session (and its
-                # lease, renewed while attached) forever. One timer per stream, pushed back for each message and
-                # off while the pipeline pushes back (wait_for would start a task for every message).
-                async with asyncio.timeout(None) as deadline:
-                    while True:
-                        deadline.reschedule(loop.time() + idle_s)
-                        try:
-                            req = await messages.__anext__()
-                        except StopAsyncIteration:
-                            break
-                        deadline.reschedule(None)
-                        if self.core.draining or att.lost:
-                            break
-                        await slots.acquire()  # backpressure: stop reading the stream while the pipeline is full
-                        await self.core.inflight_slot(att.principal)  # ... or its key's frames fill its quota
-                        mixed = clock.check(req.frame) if req.HasField("frame") else None
-                        try:
-                            frame = frame_from(req.frame) if req.HasField("frame") and mixed is None else None
-                        except E.InvalidFrame as exc:  # one bad frame never ends the stream
-                            frame, mixed = None, exc
-                        if frame is not None:
-                            left = context.time_remaining()
-                            fut = self.core.submit(att, frame, left)
-                        elif mixed is not None:
-                            fut = loop.create_future()
-                            ct = req.frame.capture_time
-                            fut.set_result(FrameOut(att.session_id, req.frame.sequence, ct.seconds + ct.nanos * 1e-9,
-                                                    error=mixed, capture_time=(ct.seconds, ct.nanos)
-                                                    if req.frame.HasField("capture_time") else None))
-                        else:
-                            fut = loop.create_future()
-                            fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
-                                ["only the first message of a stream may be `open`"], subject="stream")))
-                        pending.put_nowait(fut)
-            except TimeoutError:
-                idle.append(StreamIdle(f"no message on this stream for {idle_s:g} s: the session idle timeout "
-                                       f"(session_idle_ttl_s) closed it; resume with session_id={att.session_id}"))
-            finally:
-                pending.put_nowait(stop)
-
-        task = asyncio.create_task(reader())
-        ended = None
-        try:
-            while True:
-                fut = await pending.get()
-                if fut is stop:
-                    break
-                out = await fut
-                slots.release()
-                yield lpb.StreamLocalizeResponse(result=result_pb(out))
-                if att.lost:
-                    ended = att.lost_reason or SessionBusy(att.session_id)
-                    break
-            if ended is None and idle:
-                ended = idle[0]
-            if ended is None and malformed:  # the frames before it were answered; the stream cannot go on
-                ended = _malformed(malformed[0], "StreamLocalizeRequest")
-            if ended is None and self.core.draining:
-                ended = NotReady(f"the server is shutting down; resume with session_id={att.session_id}")
-        finally:
-            task.cancel()
-            with contextlib.suppress(BaseException):
-                await task
-            await self.core.close_attachment(att)
+            await self._refuse(context, method, exc)
+        ended = await StreamCall(self.core, att, requests, context).run()
         if ended is not None:
-            self._count(method, status_of(ended))
-            await _abort(context, ended)
+            await self._refuse(context, method, ended)
         self._count(method, SC.OK)
 
     async def Localize(self, request, context):
         method = "Localize"
-        principal = await self._guard(context, LOCALIZE, method)
         try:
             spec = spec_from(request.prior, request.HasField("prior"), request.model, request.gmp_policy,
                              request.image_encoding)
         except E.STRMError as exc:
-            self._count(method, status_of(exc))
-            await _abort(context, exc)
+            await self._refuse(context, method, exc)
         limit = self.core.settings.max_frames_per_request
         if len(request.frames) > limit:  # counted before any frame is looked at
-            exc = E.ValidationFailed([f"{len(request.frames)} frames; at most {limit} per request"], subject="request")
-            self._count(method, status_of(exc))
-            await _abort(context, exc)
+            await self._refuse(context, method, E.ValidationFailed(
+                [f"{len(request.frames)} frames; at most {limit} per request"], subject="request"))
         try:
             clock = CaptureClock("request")
             mixed = [e for e in (clock.check(f) for f in request.frames) if e is not None]
             if mixed:
                 raise mixed[0]
             outs = await self.core.localize(spec, [frame_from(f) for f in request.frames], context.time_remaining(),
-                                            principal=principal)
+                                            principal=current_principal.get())
         except E.STRMError as exc:
-            self._count(method, status_of(exc))
-            await _abort(context, exc)
+            await self._refuse(context, method, exc)
         self._count(method, SC.OK)
         return lpb.LocalizeResponse(results=[result_pb(o) for o in outs])
 
@@ -362,54 +359,46 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
 class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
     async def UploadModel(self, request_iterator, context):
         method = "UploadModel"
-        await self._guard(context, ADMIN, method)
         aliases: list[str] = []
         limit = self.core.settings.max_upload_bytes
         # Spooled to an anonymous temporary file: no name from the request reaches the filesystem.
         with tempfile.SpooledTemporaryFile(max_size=64 << 20) as spool:
             size = 0
-            malformed: list[DecodeError] = []
-            async for req in _decoded(request_iterator, malformed):
-                if req.HasField("metadata"):
-                    aliases = list(req.metadata.aliases)
-                elif req.HasField("chunk"):
-                    size += len(req.chunk)
-                    if size > limit:
-                        exc = E.ValidationFailed([f"upload exceeds {limit} bytes"], subject="upload")
-                        self._count(method, status_of(exc))
-                        await _abort(context, exc)
-                    spool.write(req.chunk)
-            if malformed:
-                self._count(method, SC.INVALID_ARGUMENT)
-                await _abort(context, _malformed(malformed[0], "UploadModelRequest"))
+            try:
+                async for req in request_iterator:
+                    if req.HasField("metadata"):
+                        aliases = list(req.metadata.aliases)
+                    elif req.HasField("chunk"):
+                        size += len(req.chunk)
+                        if size > limit:
+                            await self._refuse(context, method, E.ValidationFailed(
+                                [f"upload exceeds {limit} bytes"], subject="upload"))
+                        spool.write(req.chunk)
+            except DecodeError as exc:
+                await self._refuse(context, method, _malformed(exc, "UploadModelRequest"))
             spool.seek(0)
             chunks = iter(lambda: spool.read(1 << 20), b"")
             rec = await self._call(context, method, self.core.upload, chunks, aliases)
         return rpb.UploadModelResponse(model=model_pb(rec))
 
     async def ListModels(self, request, context):
-        await self._guard(context, LOCALIZE, "ListModels")
         page = await self._call(context, "ListModels", self.core.list_models, request.name or None,
                                 request.include_retired, PageRequest(request.page_size, request.page_token))
         return rpb.ListModelsResponse(models=[model_pb(r) for r in page.models], next_page_token=page.next_page_token)
 
     async def GetModel(self, request, context):
-        await self._guard(context, LOCALIZE, "GetModel")
         rec = await self._call(context, "GetModel", self.core.get_model, request.ref)
         return rpb.GetModelResponse(model=model_pb(rec))
 
     async def ResolveRegion(self, request, context):
-        await self._guard(context, LOCALIZE, "ResolveRegion")
         recs = await self._call(context, "ResolveRegion", self.core.resolve, request.lat, request.lon)
         return rpb.ResolveRegionResponse(models=[model_pb(r) for r in recs])
 
     async def SetAlias(self, request, context):
-        await self._guard(context, ADMIN, "SetAlias")
         rec = await self._call(context, "SetAlias", self.core.set_alias, request.name, request.alias, request.version)
         return rpb.SetAliasResponse(model=model_pb(rec))
 
     async def DeleteModel(self, request, context):
-        await self._guard(context, ADMIN, "DeleteModel")
         await self._call(context, "DeleteModel", self.core.delete_model, request.ref)
         return rpb.DeleteModelResponse()
 
@@ -463,8 +452,8 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
 
     grpc.aio decodes a unary request before the servicer runs and reports a DecodeError as UNKNOWN
     ("Unexpected ..."); this decodes it inside the handler instead. Streaming methods decode each
-    message as they read it (`_decoded`). A Localize with more frames than a request may hold is
-    refused from its wire format, before it is parsed."""
+    message as they read it (StreamCall.read, UploadModel). A Localize with more frames than a request
+    may hold is refused from its wire format, before it is parsed."""
 
     def __init__(self, max_frames_per_request: int):
         self.max_frames = max_frames_per_request
@@ -496,7 +485,7 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
 LOCALIZE_FRAMES_FIELD = lpb.LocalizeRequest.DESCRIPTOR.fields_by_name["frames"].number
 
 # The scope each method needs, checked from the call's metadata by _AuthFirst before any request
-# message is read (the servicers' _guard then runs the same check on the same metadata).
+# message is read: the call's one key check.
 ADMIN_METHODS = frozenset({"UploadModel", "SetAlias", "DeleteModel"})
 
 
@@ -509,11 +498,14 @@ def method_scope(full_method: str) -> str | None:
 
 
 class _AuthFirst(grpc.aio.ServerInterceptor):
-    """A call without a valid key (or scope) ends before its first request message is read.
+    """The call's key check, on its metadata alone: a call without a valid key (or scope) ends before
+    its first request message is read; any other call runs with its principal in `current_principal`.
 
     grpc.aio reads a unary request before the servicer runs, and a client may push a stream's
-    messages up to the flow-control window: rejecting here, on the metadata alone, means
-    neither happens for an unauthenticated caller."""
+    messages up to the flow-control window: rejecting here means neither happens for an
+    unauthenticated caller. grpc.aio runs a call's interceptors and its handler in the one task it
+    starts for that call, so the value set here is the handler's, and no other call's
+    (tests/test_grpc_principal.py)."""
 
     def __init__(self, auth: Authenticator, on_reject):
         self.auth, self.on_reject = auth, on_reject
@@ -522,11 +514,17 @@ class _AuthFirst(grpc.aio.ServerInterceptor):
         scope = method_scope(handler_call_details.method)
         if scope is not None:
             try:
-                self.auth.authorize(Authenticator.key_from_headers(handler_call_details.invocation_metadata or ()), scope)
+                key = Authenticator.key_from_headers(handler_call_details.invocation_metadata or ())
+                current_principal.set(self.auth.authorize(key, scope))
             except E.STRMError as exc:
                 self.on_reject(handler_call_details.method.rsplit("/", 1)[-1], status_of(exc))
                 return _refusal(await continuation(handler_call_details), exc)
         return await continuation(handler_call_details)
+
+
+def interceptors(auth: Authenticator, max_frames_per_request: int, on_reject) -> list[grpc.aio.ServerInterceptor]:
+    """The server's interceptors, in order: the key first, then the unary decode guard."""
+    return [_AuthFirst(auth, on_reject), _DecodeGuard(max_frames_per_request)]
 
 
 def _refusal(handler, exc: E.STRMError):
@@ -561,8 +559,7 @@ class GrpcServer:
         s = core.settings
         self.core = core
         on_reject = lambda method, code: core.metrics.requests.labels("grpc", method, code.name).inc()  # noqa: E731
-        guards = [_AuthFirst(auth, on_reject), _DecodeGuard(s.max_frames_per_request)]
-        self.server = grpc.aio.server(interceptors=guards, options=[
+        self.server = grpc.aio.server(interceptors=interceptors(auth, s.max_frames_per_request, on_reject), options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),
             ("grpc.so_reuseport", 0),
@@ -573,8 +570,8 @@ class GrpcServer:
             ("grpc.max_connection_idle_ms", int(s.grpc_max_connection_idle_s * 1000)),
             ("grpc.server_handshake_timeout_ms", int(s.grpc_handshake_timeout_s * 1000)),
         ])
-        lgrpc.add_LocalizerServicer_to_server(LocalizerServicer(core, auth), self.server)
-        rgrpc.add_ModelRegistryServicer_to_server(ModelRegistryServicer(core, auth), self.server)
+        lgrpc.add_LocalizerServicer_to_server(LocalizerServicer(core), self.server)
+        rgrpc.add_ModelRegistryServicer_to_server(ModelRegistryServicer(core), self.server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         add_reflection(self.server, (*SERVICE_NAMES, health.SERVICE_NAME), descriptor_set())

@@ -370,3 +370,40 @@ def test_frames_too_sparse_for_the_window_are_told_why_they_stay_warming(stubs, 
     assert res[0].warming_reason == "" and all("at most 1.5 s apart" in r.warming_reason for r in res[1:])
     dense = lpb.LocalizeRequest(prior=PRIOR, frames=[frame_msg(jpeg(rgb), 200.0 + i, i) for i, rgb in enumerate(rgbs)])
     assert [r.warming_reason for r in loc.Localize(dense, metadata=CLIENT, timeout=30).results] == [""] * 3
+
+
+def test_a_stream_the_client_cancels_with_frames_in_flight_lets_go_of_its_session(stubs, uploaded, server):
+    """Cancelled mid-stream, the call waits for its frames and lets go of its session (its attachment
+    and lease): the replica's attached sessions go back to none, and the session resumes."""
+    import threading
+
+    import httpx
+
+    loc, _ = stubs
+    data = [jpeg(f) for f in drive_frames(7, seed=21)]
+    hold = threading.Event()
+
+    def gen():
+        yield lpb.StreamLocalizeRequest(open=lpb.SessionOpen(model="west"))
+        for i, d in enumerate(data[:6]):
+            yield lpb.StreamLocalizeRequest(frame=frame_msg(d, 5000.0 + i, i + 1))
+        hold.wait(60)  # the client's side stays open: only the cancel ends the call
+
+    def attached() -> float:
+        text = httpx.get(f"{server.rest}/metrics", timeout=30).text
+        return float(re.search(r"^strm_active_sessions (\S+)$", text, re.M)[1])
+
+    call = loc.StreamLocalize(gen(), metadata=CLIENT, timeout=60)
+    try:
+        first = next(call).result
+        assert first.status.code == 0 and attached() == 1
+        call.cancel()
+        for _ in range(600):
+            if attached() == 0:
+                break
+            threading.Event().wait(0.05)
+        assert attached() == 0
+    finally:
+        hold.set()
+    again = stream(loc, lpb.SessionOpen(session_id=first.session_id, model="west"), [frame_msg(data[6], 5010.0, 100)])
+    assert again[0].status.code == 0 and again[0].session_id == first.session_id
