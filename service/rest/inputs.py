@@ -12,7 +12,7 @@ from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
 
 from service import images
 from service.frames import FrameIn, SessionSpec
-from service.sessions import GMP_NEVER, SESSION_ID_PATTERN
+from service.sessions import SESSION_ID_PATTERN, GmpMode
 from service.settings import ServiceSettings
 from strm import errors as E
 
@@ -27,7 +27,7 @@ class PriorIn(BaseModel):
 
 
 class GmpPolicyIn(BaseModel):
-    mode: Literal["never", "every_n", "on_request"] = GMP_NEVER
+    mode: GmpMode = GmpMode.NEVER
     every_n: int = Field(1, ge=1)
     format: Literal["png", "jpeg"] = images.PNG
 

@@ -13,7 +13,7 @@ from service.rest.deps import CoreDep, need
 from service.rest.encode import result_json
 from service.rest.inputs import both_or_neither, read_frames
 from service.rest.schema import LocalizeOut, answer
-from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST
+from service.sessions import GmpMode
 
 __all__ = ["router"]
 
@@ -30,7 +30,7 @@ async def localize(
     # would invite the string "null". Absent, they are None (defaults are not validated).
     lat: float = Form(None, ge=-90, le=90), lon: float = Form(None, ge=-180, le=180),
     accuracy_m: float = Form(0.0, ge=0),
-    model: str = Form(None), gmp: Literal["never", "every_n", "on_request"] = Form(GMP_NEVER),
+    model: str = Form(None), gmp: GmpMode = Form(GmpMode.NEVER),
     gmp_every_n: int = Form(1, ge=1), gmp_format: Literal["png", "jpeg"] = Form(images.PNG),
     sequences: list[str] = Form(default=[], description="optional client numbers (>= 1), one per image, "
                                                          "echoed in the results (default: 1, 2, 3, ...)"),
@@ -38,7 +38,7 @@ async def localize(
 ):
     both_or_neither(lat, lon)
     spec = SessionSpec(prior=(lat, lon, accuracy_m) if lat is not None else None, model=model or None,
-                       gmp_mode=GMP_EVERY_N if gmp == GMP_ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
+                       gmp_mode=GmpMode.EVERY_N if gmp == GmpMode.ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
                        gmp_format=gmp_format)
     frames = await read_frames(core.settings, images_, timestamps, want_gmp=False, sequences=sequences)
     outs = await core.localize(spec, frames, principal=principal)

@@ -32,7 +32,7 @@ from service.rest.deps import CoreDep, need
 from service.rest.encode import result_json
 from service.rest.inputs import SessionId, both_or_neither
 from service.rest.schema import TracksOut, VideoOut, answer, image_response
-from service.sessions import GMP_NEVER
+from service.sessions import GmpMode
 from service.tracks import Track
 from service.video import VideoLimits, sample_frames
 from strm import errors as E
@@ -113,7 +113,7 @@ async def localize_video(
     interval_s: float = Form(1.0, gt=0, le=60), lat: float = Form(None, ge=-90, le=90),
     lon: float = Form(None, ge=-180, le=180),
     accuracy_m: float = Form(0.0, ge=0), model: str = Form(None),
-    gmp: Literal["never", "every_n"] = Form(GMP_NEVER), gmp_every_n: int = Form(1, ge=1),
+    gmp: Literal[GmpMode.NEVER, GmpMode.EVERY_N] = Form(GmpMode.NEVER), gmp_every_n: int = Form(1, ge=1),
     principal: Principal = need(LOCALIZE),
 ):
     both_or_neither(lat, lon)
