@@ -6,6 +6,10 @@ One structure, two uses:
                                  head's fix (a gate that grows with its reported radius),
                                  softmax-averaged; refine_many does a micro-batch's fixes at once
 
+A map of more than INDEX_MIN_FRAMES frames answers its whole-map lookups (`nearest`, `ranked` over
+the whole map, a gate that covers most of it) from a SimilarityIndex built at load: the index names
+INDEX_CANDIDATES frames, and their similarities are computed exactly. A smaller map scans, exactly.
+
 Why refine: a regressor interpolates a position from appearance and lands about a metre off;
 a lookup among frames recorded with RTK at the same place lands within the spacing of those
 frames, but alone it jumps across the region whenever two places look alike. The head's fix
@@ -26,6 +30,7 @@ import pyproj
 
 from strm.errors import BundleError
 from strm.manifest import MapSettings
+from strm.runtime.similarity_index import SimilarityIndex
 
 MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
 
@@ -43,6 +48,15 @@ GROUP_CANDIDATES = 1 << 16
 # Cell size of the spatial index `within` searches: a gated search reads the frames of the cells
 # its disk touches, so its cost follows the frames near the fix, not the size of the map.
 CELL_M = 25.0
+
+# Maps with more frames than this build a SimilarityIndex at load for their whole-map lookups.
+# Smaller ones scan, exactly: the maps bundles are evaluated with (and the retrieval baselines',
+# at most 20,000 frames) answer as they always have.
+INDEX_MIN_FRAMES = 50_000
+
+# Frames a whole-map lookup takes from the index and compares exactly: several times the matches an
+# answer reads (SPREAD_MATCHES), so that a gate which drops some of them still keeps enough.
+INDEX_CANDIDATES = 64
 
 
 def radius_scales(params: MapSettings, similarity: np.ndarray) -> np.ndarray:
@@ -125,12 +139,14 @@ class LatentMap:
         self.local = LocalMetres(float(np.median(lat)), float(np.median(lon)))
         self.xy = self.local.to_xy(lat, lon)  # (N, 2)
         self.index = GridIndex(self.xy, CELL_M)
+        # derived from the descriptors, never stored: the file stays the arrays above
+        self.similarity_index = SimilarityIndex(self.descriptors) if len(self) > INDEX_MIN_FRAMES else None
 
     def __len__(self) -> int:
         return len(self.lat)
 
     def with_params(self, params: MapSettings) -> "LatentMap":
-        """The same frames (arrays shared, not copied) under other settings."""
+        """The same frames (arrays and similarity index shared, not copied) under other settings."""
         other = copy.copy(self)
         other.params = params
         return other
@@ -141,14 +157,18 @@ class LatentMap:
 
     @property
     def nbytes(self) -> int:
-        extra = self.heading.nbytes if self.heading is not None else 0
+        extra = (self.heading.nbytes if self.heading is not None else 0) + (
+            self.similarity_index.nbytes if self.similarity_index is not None else 0)
         return self.descriptors.nbytes + self.xy.nbytes + self.lat.nbytes + self.lon.nbytes + extra
 
     # -- queries
 
     def nearest(self, mu: np.ndarray, k: int = 1) -> MapMatch:
         """The most similar frame of the whole map (k > 1: the k best, softmax-averaged)."""
-        return self._matches(np.arange(len(self)), np.zeros(len(self), np.intp), 1, k, self._similarities(mu))[0]
+        if self.similarity_index is None:
+            return self._matches(np.arange(len(self)), np.zeros(len(self), np.intp), 1, k, self._similarities(mu))[0]
+        idx = self.similarity_index.top(self._unit(mu), max(INDEX_CANDIDATES, k))
+        return self._matches(idx, np.zeros(len(idx), np.intp), 1, k, self._similarities(mu, idx))[0]
 
     def within(self, lat: float, lon: float, radius_m: float) -> np.ndarray:
         """Indices of the mapped frames within radius_m of (lat, lon), ascending."""
@@ -169,7 +189,9 @@ class LatentMap:
     def ranked(self, mu: np.ndarray, n: int, candidates: np.ndarray | None = None,
                sims: np.ndarray | None = None) -> np.ndarray:
         """Indices of the n most similar mapped frames (among `candidates`, default all), best first.
-        `sims`: the frame's `similarities`, when already at hand."""
+        `sims`: the frame's `similarities`, when already at hand (else `mu` is compared)."""
+        if sims is None and candidates is None and self.similarity_index is not None and n > 0:
+            candidates = self.similarity_index.top(self._unit(mu), max(INDEX_CANDIDATES, n))
         if sims is not None:
             sims = sims if candidates is None else sims[candidates]
         else:
@@ -200,6 +222,16 @@ class LatentMap:
                 raise ValueError(f"the query descriptor has {q.shape[1]} values, the map's descriptors {self.dim}")
             q = q / np.maximum(np.sqrt(np.einsum("ij,ij->i", q, q)), 1e-12)[:, None]  # (B, D)
         near = [self.index.candidates(c, r) for c, r in zip(centres, radii)]  # None: the disk covers most of the map
+        if sims is None and self.similarity_index is not None:
+            enough = max(self.params.k, SPREAD_MATCHES)  # the matches an answer reads
+            for b in [b for b, n in enumerate(near) if n is None]:
+                # The index finds a frame's look-alikes, not the best of what is left once they are
+                # gated out: its candidates answer only when its best matches all lie in the disk.
+                top = self.similarity_index.top(q[b], INDEX_CANDIDATES)
+                best = top[np.argsort(-(self.descriptors[top] @ q[b]), kind="stable")[:enough]]
+                d = self.xy[best] - centres[b]
+                if len(best) == enough and bool((np.einsum("ij,ij->i", d, d) <= radii[b] * radii[b]).all()):
+                    near[b] = top
         sizes = [len(self) if n is None else len(n) for n in near]
         matches: list[MapMatch | None] = []
         lo = 0
@@ -238,12 +270,16 @@ class LatentMap:
         """The scale from a match's spread to its reported radius, for a best match this similar."""
         return float(radius_scales(self.params, np.array([similarity]))[0])
 
-    def _similarities(self, mu: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
-        """Cosine similarity of the query with the mapped frames at `candidates` (None: all)."""
+    def _unit(self, mu: np.ndarray) -> np.ndarray:
+        """The query descriptor (D,) scaled to unit length."""
         q = np.asarray(mu, dtype=np.float32).ravel()
         if q.shape != (self.dim,):
             raise ValueError(f"the query descriptor has {q.size} values, the map's descriptors {self.dim}")
-        q = q / max(float(np.linalg.norm(q)), 1e-12)
+        return q / max(float(np.linalg.norm(q)), 1e-12)
+
+    def _similarities(self, mu: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
+        """Cosine similarity of the query with the mapped frames at `candidates` (None: all)."""
+        q = self._unit(mu)
         rows = self.descriptors if candidates is None else self.descriptors[candidates]
         return rows @ q  # (C,)
 

@@ -188,10 +188,10 @@ def _moved(runtime: Runtime, fix: Fix, lat: float, lon: float, h_acc_m: float, *
 
 
 def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState, pixels: np.ndarray,
-              sims: np.ndarray | None, prior: Prior | None = None) -> Fix:
+              query: np.ndarray | None, sims: np.ndarray | None, prior: Prior | None = None) -> Fix:
     """The fix as the tracker has it after this frame (unchanged until the tracker has started)."""
     head = fix.head or (fix.lat, fix.lon, fix.h_acc_m)
-    tracked = tracker.update(state, fix.t, pixels, sims, head, prior)
+    tracked = tracker.update(state, fix.t, pixels, query, head, prior, sims)
     if tracked is None:
         return fix
     return _moved(runtime, fix, tracked.lat, tracked.lon, tracked.h_acc_m, heading_deg=tracked.heading_deg,
@@ -222,9 +222,10 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
     if latent_map is not None:
         mu = np.stack([w.newest for w in windows]) if windows else np.zeros((0, runtime.latent_dim), np.float32)
         queries = runtime.descriptors(latent_map.params.descriptor, mu, pixels)
-        if queries is not None and tracker is not None and trackers is not None:
-            # the tracker's proposals search the whole map: one product per frame, shared with the
-            # refinement; without a tracker the gated search compares only the frames near the fix
+        if queries is not None and tracker is not None and trackers is not None and tracker.needs_similarities:
+            # the tracker reads the frame's similarity to every mapped frame: one product per frame,
+            # shared with the refinement; otherwise the gated search compares only the frames near
+            # the fix, and the tracker's proposals ask the map's similarity index
             sims = [latent_map.similarities(q) for q in queries]
     fixes = fixes_from_heads(runtime, times, windows, head_outputs(runtime, windows, buffers, step_caches))
     if queries is not None:
@@ -241,7 +242,8 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
             if state is not None and isinstance(fixes[i], Fix):
                 before = copy.deepcopy(state.__dict__)  # a few small arrays
-                tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i], None if sims is None else sims[i],
+                tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i],
+                                    None if queries is None else queries[i], None if sims is None else sims[i],
                                     priors[i] if priors else None)
                 if finite_fix(tracked) and _finite_state(state):
                     fixes[i] = tracked

@@ -284,18 +284,28 @@ class Tracker:
 
     # -- proposals
 
-    def proposals(self, sims: np.ndarray | None, head: tuple[float, float, float] | None, lost: bool) -> list[Pose]:
-        """Recorded poses of the latent map's frames most like this one (`sims`: the frame's
-        similarity to each mapped frame): near the head's fix (within the latent map's gate) and anywhere."""
+    @property
+    def needs_similarities(self) -> bool:
+        """Whether a frame's similarity to every mapped frame is worth computing for `update`: the
+        appearance likelihood reads them all, and a map without a similarity index would scan them
+        for the proposals anyway (computed once, they serve the refinement too)."""
         lm = self.latent_map
-        if lm is None or sims is None or lm.heading is None:
+        return lm is not None and (self._appearance is not None or lm.similarity_index is None)
+
+    def proposals(self, query: np.ndarray | None, sims: np.ndarray | None, head: tuple[float, float, float] | None,
+                  lost: bool) -> list[Pose]:
+        """Recorded poses of the latent map's frames most like this one (`query`: its descriptor for
+        the map; `sims`: its similarity to each mapped frame, when at hand): near the head's fix
+        (within the latent map's gate) and anywhere."""
+        lm = self.latent_map
+        if lm is None or (query is None and sims is None) or lm.heading is None:
             return []
         n = self.settings.proposals_lost if lost else self.settings.proposals
         if n == 0:
             return []
-        picked = list(lm.ranked(None, n, sims=sims))
+        picked = list(lm.ranked(query, n, sims=sims))
         if head is not None and np.isfinite(head[0]):
-            picked += list(lm.ranked(None, max(1, n // 2), lm.within(head[0], head[1], lm.gate_m(head[2])), sims=sims))
+            picked += list(lm.ranked(query, max(1, n // 2), lm.within(head[0], head[1], lm.gate_m(head[2])), sims=sims))
         seen, out = set(), []
         for i in picked:
             if i not in seen:
@@ -391,12 +401,14 @@ class Tracker:
 
     # -- one frame
 
-    def update(self, state: TrackerState, t: float, pixels: np.ndarray, sims: np.ndarray | None = None,
-               head: tuple[float, float, float] | None = None, prior: Prior | None = None) -> TrackedFix | None:
-        """Advance the filter to the frame at time t. `sims` is the frame's similarity to each
-        frame of the latent map and `head` the sequence head's (lat, lon, radius), both for
-        proposals; `prior` the client's own belief, if any. Returns None while the filter has
-        nothing to start from (no proposal yet)."""
+    def update(self, state: TrackerState, t: float, pixels: np.ndarray, query: np.ndarray | None = None,
+               head: tuple[float, float, float] | None = None, prior: Prior | None = None,
+               sims: np.ndarray | None = None) -> TrackedFix | None:
+        """Advance the filter to the frame at time t. `query` is the frame's descriptor for the latent
+        map, `sims` its similarity to each mapped frame (when `needs_similarities`: the appearance
+        likelihood reads them) and `head` the sequence head's (lat, lon, radius), all for proposals;
+        `prior` the client's own belief, if any. Returns None while the filter has nothing to start
+        from (no proposal yet)."""
         s = self.settings
         rng = np.random.default_rng([state.seed, state.steps])
         state.steps += 1
@@ -411,7 +423,7 @@ class Tracker:
             px, py = self.ground_map.local.to_xy(np.array([prior.lat]), np.array([prior.lon]))[0]
             prior_xy = (float(px), float(py), float(prior.accuracy_m))
         att = self.nominal if restart else self._attitude(state)
-        candidates = self.proposals(sims, head, lost)
+        candidates = self.proposals(query, sims, head, lost)
         # Search the whole map while lost, every recheck_every frames while tracking (a look-alike may hold the
         # track), and whenever a frame fits much worse than frames have been fitting.
         doubtful = state.typical_score > 0 and state.score < 0.8 * state.typical_score
