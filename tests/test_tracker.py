@@ -258,3 +258,25 @@ def test_the_tracker_profiles_tried_follow_the_cameras_height():
     assert TRACKER_PROFILES["street"]["global_search"] is False and TRACKER_PROFILES["street"]["max_range_m"] < 60.0
     with pytest.raises(ValueError, match="unknown tracker profile"):
         tracker_profiles("underwater", car)
+
+
+def test_a_map_with_a_similarity_index_proposes_what_a_scan_proposes(tracked, monkeypatch):
+    """A map big enough for a similarity index hands the tracker's proposals to it instead of a
+    frame's similarity to every mapped frame; here every list of the index is read, so the stream
+    must come out as it does from the scan."""
+    import strm.runtime.latent_map as latent_map
+    from strm.data.drive import iter_frames, load_drive
+    from strm.runtime.similarity_index import PROBES
+
+    world, _, bundle = tracked
+    scanned = Runtime(bundle)
+    monkeypatch.setattr(latent_map, "INDEX_MIN_FRAMES", 0)
+    indexed = Runtime(bundle)
+    assert scanned.latent_map.similarity_index is None and scanned.tracker.needs_similarities
+    assert indexed.latent_map.similarity_index is not None and indexed.latent_map.similarity_index.lists <= PROBES
+    assert indexed.tracker.latent_map is indexed.latent_map and not indexed.tracker.needs_similarities
+    drive = load_drive(world / "drives" / "drive_002")
+    a, b = StreamLocalizer(scanned, seed=3), StreamLocalizer(indexed, seed=3)
+    for k, (_, rgb) in enumerate(iter_frames(drive.video, np.arange(0, 60, 5))):
+        one, other = a.push_frame(1000.0 + k, rgb), b.push_frame(1000.0 + k, rgb)
+        assert (other.lat, other.lon, other.h_acc_m) == pytest.approx((one.lat, one.lon, one.h_acc_m), abs=1e-9)
