@@ -5,7 +5,7 @@ and the latent map compares those exactly.
 An inverted file: k-means puts the frames into about sqrt(N) lists, and a query reads the PROBES
 lists whose centroids look most like it. A region's frames come in runs of look-alikes (a drive's
 consecutive frames, the same place on another day), which land in the same list or the next ones,
-so a frame's best matches are found by reading a few percent of the map. Each list holds its
+so a frame's best matches are found by reading PROBES of the sqrt(N) lists. Each list holds its
 frames' descriptors as float16, which the map's descriptors already are: the index's similarities
 are the map's own, and what it can miss is only a frame in a list it did not read.
 """
