@@ -39,6 +39,9 @@ class SimilarityIndex:
         index = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatIP(dim), dim, self.lists, faiss.ScalarQuantizer.QT_fp16,
                                               faiss.METRIC_INNER_PRODUCT, False)  # not by residual: the vectors
         index.cp.max_points_per_centroid = TRAIN_PER_LIST  # the sample below is already that size
+        # One thread, as every inference worker runs: a build at load must not take the cores the
+        # workers serve on (and OpenMP's spinning threads stall when the cores are shared).
+        faiss.omp_set_num_threads(1)
         sample = np.random.default_rng(0).choice(n, min(n, self.lists * TRAIN_PER_LIST), replace=False)
         index.train(descriptors[np.sort(sample)])
         index.add(descriptors)
