@@ -73,10 +73,16 @@ def pct(values, q):
     return float(np.percentile(np.asarray(values) * 1000.0, q))
 
 
+PRIOR = (37.76, -122.44)  # inside the paper-size bundle's box
+
+
 async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inflight: int, session_id: str = "",
-                     spacing: float = 10.0, fps: float | None = None):
-    """-> (latencies, wall_s, responses, session_id). With `fps`: grid_times (after a full window)."""
-    times = grid_times(len(frames), t0, fps) if fps else [t0 + spacing * i for i in range(len(frames))]
+                     spacing: float = 10.0, fps: float | None = None, times: list[float] | None = None,
+                     prior: tuple[float, float] | None = PRIOR):
+    """-> (latencies, wall_s, responses, session_id). With `fps`: grid_times (after a full window); with
+    `times`, the frames' own capture times (a recorded drive's); `prior`: the open's, None for none."""
+    if times is None:
+        times = grid_times(len(frames), t0, fps) if fps else [t0 + spacing * i for i in range(len(frames))]
     import grpc
 
     from strm_protos import localizer_pb2 as lpb
@@ -87,7 +93,8 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
         stub = localizer_pb2_grpc.LocalizerStub(channel)
         call = stub.StreamLocalize(metadata=CLIENT)
         await call.write(lpb.StreamLocalizeRequest(open=lpb.SessionOpen(
-            session_id=session_id, prior=lpb.Prior(lat=37.76, lon=-122.44), gmp_policy=policy)))
+            session_id=session_id, prior=None if prior is None else lpb.Prior(lat=prior[0], lon=prior[1]),
+            gmp_policy=policy)))
         sent: dict[int, float] = {}
         lat: list[float] = []
         recv: list[float] = []
@@ -119,34 +126,42 @@ async def one_stream(target: str, frames: list[bytes], t0: float, gmp: bool, inf
         return lat, wall, n, sid, recv
 
 
-def single(server: Server, frames, gmp: bool, inflight: int, spacing: float = 10.0, fps: float | None = None):
+def single(server: Server, frames, gmp: bool, inflight: int, spacing: float = 10.0, fps: float | None = None,
+           times: list[float] | None = None, prior: tuple[float, float] | None = PRIOR, warm: int = SEQ_LEN):
     lat, wall, n, _, recv = asyncio.run(one_stream(server.grpc_target, frames, 1000.0, gmp, inflight, spacing=spacing,
-                                                   fps=fps))
-    warm = max(SEQ_LEN, len(lat) // 10)  # measured on full windows (seq_len frames at the interval) only
+                                                   fps=fps, times=times, prior=prior))
+    warm = max(warm, len(lat) // 10)  # measured on full windows (seq_len frames at the interval) only
     return {"fps": (n - 1 - warm) / (recv[-1] - recv[warm]), "p50": pct(lat[warm:], 50), "p99": pct(lat[warm:], 99)}
 
 
-def many(server: Server, frames, streams: int, per_stream: int, inflight: int, fps: float | None = None):
+def many(server: Server, frames, streams: int, per_stream: int, inflight: int, fps: float | None = None,
+         times: list[float] | None = None, prior: tuple[float, float] | None = PRIOR, warm: int = SEQ_LEN):
+    """`streams` concurrent streams of `per_stream` frames (each its own session; with `times`, every
+    stream the same drive), counted once every stream has had `warm` answers."""
     async def run():
         t = time.perf_counter()
         results = await asyncio.gather(*[
-            one_stream(server.grpc_target, frames[:per_stream], 5000.0 + 1000 * k, False, inflight, fps=fps)
+            one_stream(server.grpc_target, frames[:per_stream], 5000.0 + 1000 * k, False, inflight, fps=fps,
+                       times=None if times is None else times[:per_stream], prior=prior)
             for k in range(streams)
         ])
         return results, time.perf_counter() - t
 
     # warm-up round, then the measured one; counted once every stream has full windows
-    asyncio.run(one_stream(server.grpc_target, frames[:20], 1.0, False, 1))
+    asyncio.run(one_stream(server.grpc_target, frames[:20], 1.0, False, 1, times=None if times is None else times[:20],
+                           prior=prior))
     results, wall = asyncio.run(run())
-    start = max(r[4][SEQ_LEN - 1] for r in results)
+    start = max(r[4][warm - 1] for r in results)
     recv = sorted(t for r in results for t in r[4] if t > start)
     lat = [x for r in results for x, t in zip(r[0], r[4]) if t > start]
     return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": pct(lat, 50), "p99": pct(lat, 99)}
 
 
 def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int, threads: int,
-              fps: float | None = None, workers: int = 1) -> dict:
-    """The same load straight into the core (no gRPC, no client): what inference alone sustains."""
+              fps: float | None = None, workers: int = 1, times: list[float] | None = None,
+              prior: tuple[float, float] | None = PRIOR, warm: int = SEQ_LEN, frame_deadline_ms: float = 5000.0) -> dict:
+    """The same load straight into the core (no gRPC, no client): what inference alone sustains, and
+    each frame's submit-to-answer time (p50/p99) once every stream has had `warm` answers."""
     from service.auth import ANONYMOUS
     from service.core import LocalizationCore
     from service.frames import FrameIn, SessionSpec
@@ -155,21 +170,25 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
 
     settings = ServiceSettings(registry_root=root, allow_anonymous=True, max_batch=max_batch,
                                max_wait_ms=2 if max_batch > 1 else 0, queue_max_frames=100_000, max_sessions=10_000,
-                               inference_threads=threads, inference_workers=workers)
+                               inference_threads=threads, inference_workers=workers,
+                               frame_deadline_ms=frame_deadline_ms)
 
     async def run():
         core = LocalizationCore(settings, lambda cb: open_registry(settings, cb))
         await asyncio.to_thread(core.load)
-        atts = [await core.open(SessionSpec(prior=(37.76, -122.44, 0.0)), principal=ANONYMOUS) for _ in range(streams)]
+        spec = SessionSpec(prior=None if prior is None else (prior[0], prior[1], 0.0))
+        atts = [await core.open(spec, principal=ANONYMOUS) for _ in range(streams)]
+        stamps = grid_times(per_stream, 0.0, fps) if times is None else times
 
         async def drive(k, att):
-            recv = []
-            times = grid_times(per_stream, 0.0, fps)
+            recv, lat = [], []
             for i in range(per_stream):
-                out = await core.submit(att, FrameIn(frames[i % len(frames)], times[i], i))
+                sent = time.perf_counter()
+                out = await core.submit(att, FrameIn(frames[i % len(frames)], stamps[i], i))
                 assert out.error is None, out.error
                 recv.append(time.perf_counter())
-            return recv
+                lat.append(recv[-1] - sent)
+            return recv, lat
 
         results = await asyncio.gather(*[drive(k, a) for k, a in enumerate(atts)])
         for att in atts:
@@ -180,9 +199,10 @@ def core_only(root: Path, frames, streams: int, per_stream: int, max_batch: int,
         return results, batch
 
     results, batch = asyncio.run(run())
-    start = max(r[SEQ_LEN - 1] for r in results)
-    recv = sorted(t for r in results for t in r if t > start)
-    return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": float("nan"), "p99": float("nan"), "batch": f"{batch:.1f}"}
+    start = max(r[warm - 1] for r, _ in results)
+    recv = sorted(t for r, _ in results for t in r if t > start)
+    lat = [x for r, lats in results for x, t in zip(lats, r) if t > start]
+    return {"fps": (len(recv) - 1) / (recv[-1] - recv[0]), "p50": pct(lat, 50), "p99": pct(lat, 99), "batch": f"{batch:.1f}"}
 
 
 def batch_stats(server: Server) -> tuple[float, float]:
