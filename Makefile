@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 PROTOS := protos/pyproject.toml protos/setup.py protos/strm_protos/__init__.py $(sort $(wildcard protos/strm/v1/*.proto))
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.toml $(PROTOS) | sha1sum | cut -c1-12)
 
-.PHONY: venv demo test bench soak clean
+.PHONY: venv demo test bench bench-tracker soak clean
 
 $(STAMP): pyproject.toml clients/python/pyproject.toml $(PROTOS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,11 @@ test: $(STAMP)
 # Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~70 s on an idle 2-core VM.
 bench: $(STAMP)
 	$(BIN)/python bench/suite.py
+
+# Not in `make bench` (minutes: 64 tracked sessions in-process and over gRPC): the bundle as served with its
+# tracker beside the same bundle without it, and where the tracker's time goes, bench/results/tracker.json.
+bench-tracker: $(STAMP)
+	$(BIN)/python bench/suite.py --only tracker
 
 # Not in CI: 10 minutes at 32 streams (RSS growth and error responses), bench/results/soak.json.
 soak: $(STAMP)

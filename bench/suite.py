@@ -15,6 +15,9 @@ Sections (each writes bench/results/<section>.json with the machine and the date
              of the paper-size bundle
   training   training samples/s on CPU (one sample = one 24-frame window)
   simulate   simulator frames/s (bench/simulate_speed.py), short drive
+  tracker    not in the default run (minutes): the bundle as served with its tracker (bench/tracked.py), with
+             and without it: 1 stream lock-step and 64 sessions in-process, 1 and 64 streams over gRPC, where
+             the tracker's time goes, its state's bytes (`--only tracker`, `make bench-tracker`)
 Then BENCHMARKS.md is written from the JSON files, with the ratios and targets.
 """
 
@@ -44,7 +47,10 @@ from support import drive_frames, jpeg  # noqa: E402
 RESULTS = REPO / "bench" / "results"
 CACHE = REPO / "artifacts" / "bench-suite"
 SEQ_LEN = ss.SEQ_LEN
-SECTIONS = ("machine", "gemm", "flops", "parts", "streaming", "peer", "slots", "registry", "training", "simulate")
+SECTIONS = ("machine", "gemm", "flops", "parts", "streaming", "peer", "slots", "registry", "training", "simulate",
+            "tracker")
+# `tracker` takes minutes (64 tracked sessions, in-process and over gRPC): `--only tracker`, `make bench-tracker`.
+DEFAULT_SECTIONS = tuple(name for name in SECTIONS if name != "tracker")
 TARGET_PEER_GMP_OFF, TARGET_PEER_GMP_ON, TARGET_PEAK_FRACTION = 5.0, 2.0, 0.40
 
 
@@ -82,7 +88,9 @@ def machine() -> dict:
 
 
 def stamp(payload: dict, m: dict) -> dict:
-    return {"machine": {k: m[k] for k in ("host", "cpu", "cores")}, "date": now_iso(), **payload}
+    """A section's figures with where and when they were measured; the load average is the section's end's."""
+    return {"machine": {k: m[k] for k in ("host", "cpu", "cores")}, "date": now_iso(),
+            "load_avg": [round(x, 2) for x in os.getloadavg()], **payload}
 
 
 # ----------------------------------------------------------------------------- the machine's limit
@@ -365,6 +373,230 @@ def latent_map_scaling(quick: bool) -> dict:
     return out
 
 
+# ----------------------------------------------------------------------------- the served method with its tracker (issue 33)
+
+TRACKER_WARM = 10  # a filter starts lost and searches the whole map: frames are counted after each stream's first 10
+TRACKER_MAX_BATCH = 32
+# 64 streams starting lost at once queue for longer than the service's default frame deadline (5 s) on a
+# 2-core machine: the bench waits for every frame, to measure them all.
+TRACKER_DEADLINE_MS = 120_000.0
+# The tracker's methods a fix's time is split by, each timed without the wrapped methods it calls (a
+# stage's time is its own): class attribute -> stage. Wrapped in the bench process only.
+TRACKER_STAGES = {
+    ("Tracker", "frame_grey"): "frame: grey and local contrast",
+    ("Tracker", "frame_values"): "frame: grey and local contrast",
+    ("Tracker", "ground_points"): "projection: rays to the ground",
+    ("Tracker", "scores"): "correlation: map sampling and scoring",
+    ("GlobalSearch", "candidates"): "proposals: global search (matchTemplate)",
+    ("Tracker", "proposals"): "proposals: latent-map matches",
+    ("LatentMap", "similarities"): "proposals: latent-map similarities",
+    ("Tracker", "_search_around"): "proposals: grids around them",
+    ("Tracker", "polish"): "proposals: polish (pattern search)",
+    ("Tracker", "_velocities_from"): "proposals: grids around them",
+    ("Tracker", "_seed"): "predict",
+    ("Tracker", "_predict"): "predict",
+    ("Tracker", "_attitude"): "predict",
+    ("AppearanceGrid", "likelihood"): "appearance likelihood",
+    ("GroundOdometry", "view"): "odometry",
+    ("GroundOdometry", "profile"): "odometry",
+    ("GroundOdometry", "likelihood"): "odometry",
+    ("Tracker", "_estimate"): "estimate",
+    ("Tracker", "_resample"): "resampling",
+    ("Tracker", "update"): "the rest of update (weights, decisions, state)",
+}
+
+
+class StageTimer:
+    """Exclusive wall time per stage of wrapped methods: a call's time less that of the wrapped calls
+    inside it. `install` wraps the class attributes, `remove` puts them back."""
+
+    def __init__(self, targets: dict[tuple[object, str], str]):
+        self.targets = targets
+        self.seconds: dict[str, float] = {}
+        self.poses = 0  # poses projected (ground_points' rows): what the projection and correlation scale with
+        self._stack: list[float] = []
+        self._saved: list[tuple[object, str, object]] = []
+
+    def install(self) -> "StageTimer":
+        for (owner, name), stage in self.targets.items():
+            fn = owner.__dict__[name]
+            self._saved.append((owner, name, fn))
+            setattr(owner, name, self._timed(fn, stage, name == "ground_points"))
+        return self
+
+    def remove(self) -> None:
+        for owner, name, fn in reversed(self._saved):
+            setattr(owner, name, fn)
+        self._saved.clear()
+
+    def _timed(self, fn, stage: str, counts_poses: bool):
+        import functools
+
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            if counts_poses:
+                self.poses += len(args[1])
+            self._stack.append(0.0)
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                took = time.perf_counter() - start
+                inner = self._stack.pop()
+                self.seconds[stage] = self.seconds.get(stage, 0.0) + took - inner
+                if self._stack:
+                    self._stack[-1] += took
+        return timed
+
+
+def one_blas_thread():
+    """threadpoolctl's limit on the BLAS threads where it is installed (the server runs with
+    OMP_NUM_THREADS=1); else the libraries' own thread counts (tracker.json's blas_threads says which)."""
+    try:
+        from threadpoolctl import threadpool_limits as limits
+    except ImportError:
+        import contextlib
+
+        return contextlib.nullcontext()
+    return limits(1)
+
+
+def _blas_threads() -> str:
+    try:
+        import threadpoolctl  # noqa: F401
+    except ImportError:
+        return f"the library default (no threadpoolctl; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')})"
+    return "1 (threadpoolctl)"
+
+
+def _uptime() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def _lockstep(bundle: Path, rgb: list[np.ndarray], times: list[float], tracker: bool, timer: StageTimer | None = None):
+    """One stream through StreamLocalizer, a frame at a time (decoded already; preprocess, encode, head,
+    latent map, tracker): -> (row, localizer)."""
+    from strm.runtime import Runtime, StreamLocalizer
+
+    loc = StreamLocalizer(Runtime(bundle, intra_op_threads=1), tracker="bundle" if tracker else None)
+    ms = []
+    if timer is not None:
+        timer.install()
+    try:
+        for t, frame in zip(times, rgb):
+            start = time.perf_counter()
+            loc.push_frame(t, frame)
+            ms.append(time.perf_counter() - start)
+    finally:
+        if timer is not None:
+            timer.remove()
+    counted = np.array(ms[TRACKER_WARM:])
+    return {"fps": len(counted) / counted.sum(), "p50": ss.pct(counted, 50), "p99": ss.pct(counted, 99),
+            "mean_ms": float(counted.mean() * 1000.0), "first_frames_mean_ms": float(np.mean(ms[:TRACKER_WARM]) * 1000.0),
+            "all_frames_mean_ms": float(np.mean(ms) * 1000.0), "frames": len(counted)}, loc
+
+
+def tracker_served(quick: bool) -> dict:
+    """The bundle as served with its tracker (bench/tracked.py: a tiny STRM, its latent map and ground-map
+    tracker over the orthophoto crop), on the held-out drive's frames a second apart, and the same bundle
+    without its tracker: one stream lock-step in-process (StreamLocalizer), 64 sessions in-process (the
+    service core: one inference worker, then one per core), one stream and 64 streams over gRPC through
+    `strm serve`; where the tracker's time goes (StageTimer over a lock-step stream); its state's bytes."""
+    import tracked as tk
+    from support import Server
+
+    from service.settings import usable_cores
+    from strm.runtime import Runtime
+    from strm.runtime.latent_map import LatentMap
+    from strm.runtime.odometry import GroundOdometry
+    from strm.runtime.tracker import AppearanceGrid, GlobalSearch, Tracker
+
+    load, up = list(os.getloadavg()), _uptime()
+    t = tk.tracked_bundle(CACHE)
+    rt = Runtime(t.bundle, intra_op_threads=1)
+    tr = rt.tracker
+    n = min(len(t.jpegs), 60 if quick else 240)
+    per = TRACKER_WARM + (10 if quick else 30)
+    rgb, times = t.rgb[:n], t.times[:n]
+    out: dict = {
+        "load_avg_at_start": load, "uptime_at_start": up, "inference_workers": usable_cores(),
+        "blas_threads_in_process": _blas_threads(),
+        "ort_1_thread_gemm_gflops": gemm(True)["ort_1_thread_gflops"],  # the machine's speed, beside the head figures'
+        "bundle": {"model": "tiny STRM (strm.testing.tiny_config), untrained", "frame_px": list(rgb[0].shape[:2]),
+                   "fpp_px": [rt.manifest.fpp.height, rt.manifest.fpp.width], "seq_len": rt.manifest.seq_len,
+                   "particles": tr.settings.particles, "compared_points": int(len(tr.rays)),
+                   "global_search": tr.settings.global_search, "recheck_every": tr.settings.recheck_every,
+                   "latent_map_frames": len(rt.latent_map) if rt.latent_map is not None else 0,
+                   "ground_map_px": [tr.ground_map.spec.height, tr.ground_map.spec.width],
+                   "ground_map_res_m": tr.ground_map.spec.res_m},
+        "drive": {"frames": len(t.jpegs), "seconds_between_frames": float(np.median(np.diff(t.times))),
+                  "counted_after": TRACKER_WARM, "lock_step_frames": n, "frames_per_stream_64": per}}
+    rows: dict[str, dict[str, dict]] = {"with tracker": {}, "without tracker": {}}
+    for label, bundle in (("with tracker", t.bundle), ("without tracker", t.untracked)):
+        r = rows[label]
+        work = Path(tempfile.mkdtemp(prefix="strm-suite-tracker-"))
+        try:
+            ss.register(work / "registry", bundle)
+            with one_blas_thread():  # one BLAS thread in-process where it can, as the server's OMP_NUM_THREADS=1
+                r["1 stream lock-step, in-process (StreamLocalizer)"], loc = _lockstep(bundle, rgb, times,
+                                                                                       label == "with tracker")
+                if loc.tracker_state is not None:
+                    out["state"] = {"tracker_state_bytes": len(loc.tracker_state.to_bytes()),
+                                    "tracker_arrays_bytes": loc.tracker_state.nbytes}
+                for name, workers in (("64 sessions in-process, 1 worker", 1), ("64 sessions in-process", 0)):
+                    core = ss.core_only(work / "registry", t.jpegs, 64, per, TRACKER_MAX_BATCH, 1, workers=workers,
+                                        times=t.times, prior=None, warm=TRACKER_WARM,
+                                        frame_deadline_ms=TRACKER_DEADLINE_MS)
+                    r[name] = {**core, "batch": float(core["batch"]), "ms_per_frame": 1000.0 / core["fps"]}
+            env = {"STRM_WARM_MODELS": json.dumps(["autzen"]), "STRM_MAX_SESSIONS": "1000",
+                   "STRM_QUEUE_MAX_FRAMES": "4096", "STRM_STREAM_MAX_INFLIGHT": "16",
+                   "STRM_MAX_BATCH": str(TRACKER_MAX_BATCH), "STRM_MAX_WAIT_MS": "2",
+                   "STRM_FRAME_DEADLINE_MS": str(TRACKER_DEADLINE_MS)}
+            srv = Server(work, work / "registry", env=env, name="suite-tracker").start(timeout=240)
+            try:
+                r["1 stream over gRPC, lock-step"] = ss.single(srv, t.jpegs[:n], False, 1, times=times, prior=None,
+                                                               warm=TRACKER_WARM)
+                r["64 streams over gRPC"] = ss.many(srv, t.jpegs, 64, per, 1, times=t.times, prior=None, warm=TRACKER_WARM)
+                if label == "with tracker":
+                    out.setdefault("state", {})["session_state_bytes"] = _session_state_bytes(srv, t)
+            finally:
+                report = srv.stop()
+            assert report.get("torch_imported") is False, report
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        print(label, {k: round(v["fps"], 1) for k, v in r.items()}, flush=True)
+    out["rows"] = {label: json_rows(r) for label, r in rows.items()}
+    classes = {"Tracker": Tracker, "GlobalSearch": GlobalSearch, "LatentMap": LatentMap, "AppearanceGrid": AppearanceGrid,
+               "GroundOdometry": GroundOdometry}
+    timer = StageTimer({(classes[c], m): stage for (c, m), stage in TRACKER_STAGES.items()})
+    with one_blas_thread():
+        timed, _ = _lockstep(t.bundle, rgb, times, True, timer)
+    fixes = n  # every frame's tracker time, the first (lost) ones too: the shares are of all of it
+    total = sum(timer.seconds.values())
+    out["stages"] = {"fixes": fixes, "tracker_ms_per_fix": total / fixes * 1000.0, "poses_projected_per_fix": timer.poses / fixes,
+                     "step_ms_per_fix_timed": timed["all_frames_mean_ms"],
+                     "ms_per_fix": {k: v / fixes * 1000.0 for k, v in sorted(timer.seconds.items(), key=lambda kv: -kv[1])},
+                     "share": {k: v / total for k, v in sorted(timer.seconds.items(), key=lambda kv: -kv[1])}}
+    return out
+
+
+def _session_state_bytes(srv, t) -> int:
+    """A served session's serialised state (window, latent-map and tracker state) after 40 frames of the drive."""
+    import asyncio
+
+    import httpx
+    from support import CLIENT
+
+    _, _, _, sid, _ = asyncio.run(ss.one_stream(srv.grpc_target, t.jpegs[:40], 0.0, False, 1, times=t.times[:40],
+                                                prior=None))
+    return int(httpx.get(f"{srv.rest}/v1/sessions/{sid}", headers=dict(CLIENT)).json()["state_bytes"])
+
+
 # ----------------------------------------------------------------------------- the naive peer
 
 
@@ -562,7 +794,8 @@ def write_markdown(results: Path, out: Path) -> None:
     lines = ["# Benchmarks", "",
              "Written by `make bench` (`bench/suite.py`) from `bench/results/*.json`; every figure below was measured",
              "on the machine named here, at the time in its row. Regenerate with `make bench` (about 70 s on an idle 2-core VM, minutes on a loaded one)",
-             "or one section with `python bench/suite.py --only SECTION`.", ""]
+             "or one section with `python bench/suite.py --only SECTION`; the tracker's section is not in the default run "
+             "(minutes): `make bench-tracker` (`--only tracker`).", ""]
     if m:
         mm = m
         lines += [f"**Machine:** `{mm['host']}`, {mm['cpu']}, {mm['cores']} cores available, {mm['memory']} RAM, "
@@ -571,6 +804,7 @@ def write_markdown(results: Path, out: Path) -> None:
                   f"{mm['versions'].get('torch', '-')}. Load average when the run started: "
                   f"{', '.join(f'{x:.1f}' for x in mm['load_avg_at_start'])} (the box is shared; see notes).", ""]
     host = m.get("host", "?")
+    lines += _provenance_markdown(R)
 
     def row(*cells):
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
@@ -647,6 +881,9 @@ def write_markdown(results: Path, out: Path) -> None:
     sl = R.get("slots")
     if sl:
         lines += _slots_markdown(sl, p, when("slots"), host)
+    tk = R.get("tracker")
+    if tk:
+        lines += _tracker_markdown(tk, p, tk["machine"]["host"], when("tracker"))
     rg = R.get("registry")
     if rg:
         ix = rg["index"]
@@ -677,7 +914,10 @@ def write_markdown(results: Path, out: Path) -> None:
         row(f"`strm simulate` {sim['preset']}, {sim['duration_s']:.0f} s of drive at {sim['fps']:g} fps, {sim['size']}px",
             f"{sim['seconds']:.1f} s = {sim['frames_per_s']:.1f} frames/s (1 h would take ~{3600 / sim['duration_s'] * sim['seconds']:.0f} s; "
             "target <= 120 s)", host, when("simulate"))
-        lines.append("")
+        lines += ["", "Not in `make bench`, from the run logs of docs/results/realcam-2026-12-24/: `strm simulate --ortho ... --real-flight`",
+                  "renders through its own ray caster against the terrain (Newton-inverted lens distortion, 2x2 supersampling, 256 px):",
+                  "four 1200 s drives at 2 fps, 9,600 frames, took 421 s in each of two processes side by side on the two cores, about",
+                  "23 frames/s per process (the flat-ground renderer it replaced drew about 100 frames/s).", ""]
     so = R.get("soak")
     if so:
         lines += ["## Soak (`make soak`, not in CI)", ""]
@@ -783,6 +1023,91 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
     return lines
 
 
+TRACKER_TARGETS = {"per_core_ms": 3.0, "grpc_fps": 150.0, "grpc_p99_ms": 10.0, "peer_ratio": 10.0, "state_bytes": 16384}
+
+
+def _load(r: dict) -> str:
+    load = r.get("load_avg") or r.get("load_avg_at_start")
+    return "not recorded" if not load else " / ".join(f"{x:.1f}" for x in load)
+
+
+def _provenance_markdown(R: dict) -> list[str]:
+    """Which figures were measured on which machine, when, and under what load (each section's JSON)."""
+    lines = ["## Which machine, under what load", "",
+             "Each section's figures come from its own JSON file, written when that section last ran: the sections "
+             "below were not all measured in one run, nor on one machine. Load average is 1 / 5 / 15 min, at the "
+             "end of the section's run (the tracker's: at its start); older files did not record it. On a 2-core "
+             "machine a load above 2 means other work shared the cores, and the figures are indicative only.", "",
+             "| section | machine | CPU | cores | measured | load average |", "|---|---|---|---:|---|---|"]
+    for name, r in R.items():
+        if name == "machine" or not ("machine" in r or "host" in r):
+            continue
+        mm = r.get("machine") or {"host": r["host"], "cpu": "-", "cores": "-"}
+        lines.append(f"| {name} | {mm['host']} | {mm['cpu']} | {mm['cores']} | {r['date'][:16].replace('T', ' ')}Z | "
+                     f"{_load(r)} |")
+    return lines + [""]
+
+
+def _tracker_markdown(tr: dict, p: dict | None, host: str, measured: str) -> list[str]:
+    """The bundle as served with its tracker beside the same bundle without it (issue 33)."""
+    b, d, st, T = tr["bundle"], tr["drive"], tr["stages"], TRACKER_TARGETS
+    load = _load(tr)
+    lines = ["## The served method with its tracker", "",
+             f"The bundle as served: {b['model']} ({b['fpp_px'][0]}x{b['fpp_px'][1]} encoder input, "
+             f"{b['seq_len']}-frame windows), its latent map ({b['latent_map_frames']:,} frames) and its ground-map "
+             f"tracker ({b['particles']} particles, {b['compared_points']} compared points, a "
+             f"{b['ground_map_px'][1]}x{b['ground_map_px'][0]} px ground map at {b['ground_map_res_m']:g} m, global "
+             f"search {'on' if b['global_search'] else 'off'}, every {b['recheck_every']} frames while tracking), "
+             f"built by `bench/tracked.py` over the committed orthophoto crop (tests/fixtures/autzen_crop.tif). "
+             f"Frames: the held-out drive's {b['frame_px'][1]}x{b['frame_px'][0]} px frames "
+             f"{d['seconds_between_frames']:g} s apart, as JPEG; each stream is counted after its first "
+             f"{d['counted_after']} frames (a filter starts lost and searches the whole map). One stream: "
+             f"{d['lock_step_frames']} frames; 64 sessions: {d['frames_per_stream_64']} frames each, every session the "
+             f"same drive with its own filter. In-process: one onnxruntime thread (BLAS: {tr.get('blas_threads_in_process', '1')}); the core with one "
+             f"inference worker, then one per core ({tr['inference_workers']}); over gRPC: `strm serve` on loopback, "
+             f"max_batch {TRACKER_MAX_BATCH}, max_wait 2 ms, a worker per core, the client on the same host; the frame "
+             f"deadline raised from 5 s to {TRACKER_DEADLINE_MS / 1000:.0f} s (64 streams starting lost at once queue "
+             f"past 5 s on this machine). "
+             f"Without the tracker: the same bundle less its tracker (head and latent map). "
+             f"**Machine and load:** {host}, onnxruntime one-thread GEMM {tr['ort_1_thread_gemm_gflops']:.1f} GFLOP/s "
+             f"(the head-only figures' machine: see the machine's limit), load average {load} when it started "
+             f"(`{tr.get('uptime_at_start', '')}`).", "",
+             "| scenario | head only: FPS | p50 / p99 ms | with the tracker: FPS | p50 / p99 ms | cost of the tracker | "
+             "machine | load | measured |", "|---|---:|---:|---:|---:|---:|---|---|---|"]
+    off, on = tr["rows"]["without tracker"], tr["rows"]["with tracker"]
+    for name in on:
+        a, c = off[name], on[name]
+        lines.append(f"| {name} | {a['fps']:.1f} | {_ms(a.get('p50'))} / {_ms(a.get('p99'))} | {c['fps']:.1f} | "
+                     f"{_ms(c.get('p50'))} / {_ms(c.get('p99'))} | {a['fps'] / c['fps']:.1f}x | {host} | {load} | {measured} |")
+    core1, grpc1, grpc64 = on["64 sessions in-process, 1 worker"], on["1 stream over gRPC, lock-step"], on["64 streams over gRPC"]
+    per_core = 1000.0 / core1["fps"]
+    state = tr["state"]
+    rows = [(f"a tracked fix at 64 sessions in-process, one worker (one core): wall time per frame",
+             f"{per_core:.2f} ms", f"<= {T['per_core_ms']:g} ms", per_core <= T["per_core_ms"]),
+            ("one tracked stream over gRPC, lock-step", f"{grpc1['fps']:.0f} FPS, p99 {_ms(grpc1.get('p99'))} ms",
+             f">= {T['grpc_fps']:.0f} FPS, p99 <= {T['grpc_p99_ms']:g} ms",
+             grpc1["fps"] >= T["grpc_fps"] and (grpc1.get("p99") or 1e9) <= T["grpc_p99_ms"])]
+    if p:
+        peer_best = max(p["single_gmp_off"]["fps"], p["batched_8_streams_gmp_off"]["fps"])
+        rows.append((f"the served method at 64 streams over gRPC vs the naive peer's best ({peer_best:.1f} FPS, peer.json: "
+                     f"the paper-size model, {p['date'][:10]}, {p['machine']['host']}, load {_load(p)})",
+                     f"{grpc64['fps'] / peer_best:.1f}x", f">= {T['peer_ratio']:g}x", grpc64["fps"] / peer_best >= T["peer_ratio"]))
+    rows.append(("tracker state per session (serialised TrackerState)", f"{state['tracker_state_bytes']:,} B "
+                 f"(the whole session: {state.get('session_state_bytes', 0):,} B)", f"<= {T['state_bytes']:,} B",
+                 state["tracker_state_bytes"] <= T["state_bytes"]))
+    lines += ["", "Targets (issue 33), from this run:", "", "| figure | value | target | |", "|---|---:|---|---|"]
+    lines += [f"| {a} | {v} | {t} | {_met(ok)} |" for a, v, t, ok in rows]
+    lines += ["", f"Where a tracked fix's time goes (`StageTimer`: the tracker's methods wrapped in the bench process, "
+              f"each stage's own time without the wrapped calls inside it; one stream lock-step, all "
+              f"{st['fixes']} frames including the first, lost ones; {st['poses_projected_per_fix']:,.0f} poses "
+              f"projected and scored per fix; the timed step {st['step_ms_per_fix_timed']:.2f} ms a frame). "
+              "`polish` also climbs each frame's estimate to its correlation peak.", "",
+              "| stage | ms per fix | share of the tracker |", "|---|---:|---:|"]
+    lines += [f"| {k} | {v:.3f} | {st['share'][k]:.0%} |" for k, v in st["ms_per_fix"].items()]
+    lines += [f"| **the tracker, all stages** | **{st['tracker_ms_per_fix']:.2f}** | 100% |", ""]
+    return lines
+
+
 def _workers_text(sl: dict) -> str:
     n = sl.get("inference_workers", 1)
     return "One inference worker" if n == 1 else f"A worker per core ({n} inference workers)"
@@ -806,7 +1131,8 @@ def _met(ok: bool | None) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer frames and repeats (a smoke run)")
-    ap.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
+    ap.add_argument("--only", default=",".join(DEFAULT_SECTIONS),
+                    help=f"comma-separated sections of {', '.join(SECTIONS)} (default: all but tracker)")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--markdown", default=str(REPO / "BENCHMARKS.md"))
     ap.add_argument("--markdown-only", action="store_true", help="rewrite BENCHMARKS.md from the JSON files")
@@ -816,7 +1142,8 @@ def main() -> int:
     if not args.markdown_only:
         only = [x.strip() for x in args.only.split(",") if x.strip()]
         m = machine()
-        (results / "machine.json").write_text(json.dumps(stamp(m, m), indent=2))
+        if "machine" in only:  # the page's machine line: left as it was by a run of other sections alone
+            (results / "machine.json").write_text(json.dumps(stamp(m, m), indent=2))
         need_model = {"parts", "peer", "streaming", "registry", "flops"} & set(only)
         model = bundle = None
         if need_model:
@@ -842,6 +1169,7 @@ def main() -> int:
         section("registry", lambda: registry_figures(bundle, args.quick))
         section("training", lambda: training(0, args.quick))
         section("simulate", lambda: simulate(args.quick))
+        section("tracker", lambda: tracker_served(args.quick))
     write_markdown(results, Path(args.markdown))
     print(f"wrote {args.markdown}")
     return 0
