@@ -501,12 +501,13 @@ def _lockstep(bundle: Path, rgb: list[np.ndarray], times: list[float], tracker: 
             "all_frames_mean_ms": float(np.mean(ms) * 1000.0), "frames": len(counted)}, loc
 
 
-def tracker_served(quick: bool) -> dict:
+def tracker_served(quick: bool, sessions: int = 64) -> dict:
     """The bundle as served with its tracker (bench/tracked.py: a tiny STRM, its latent map and ground-map
     tracker over the orthophoto crop), on the held-out drive's frames a second apart, and the same bundle
     without its tracker: one stream lock-step in-process (StreamLocalizer), 64 sessions in-process (the
     service core: one inference worker, then one per core), one stream and 64 streams over gRPC through
-    `strm serve`; where the tracker's time goes (StageTimer over a lock-step stream); its state's bytes."""
+    `strm serve`; where the tracker's time goes (StageTimer over a lock-step stream); its state's bytes.
+    `sessions` 0 leaves the many-session rows out (on a loaded machine they queue for minutes)."""
     import tracked as tk
     from support import Server
 
@@ -524,7 +525,7 @@ def tracker_served(quick: bool) -> dict:
     per = TRACKER_WARM + (10 if quick else 30)
     rgb, times = t.rgb[:n], t.times[:n]
     out: dict = {
-        "load_avg_at_start": load, "uptime_at_start": up, "inference_workers": usable_cores(),
+        "quick": quick, "load_avg_at_start": load, "uptime_at_start": up, "inference_workers": usable_cores(),
         "blas_threads_in_process": _blas_threads(),
         "ort_1_thread_gemm_gflops": gemm(True)["ort_1_thread_gflops"],  # the machine's speed, beside the head figures'
         "bundle": {"model": "tiny STRM (strm.testing.tiny_config), untrained", "frame_px": list(rgb[0].shape[:2]),
@@ -535,7 +536,8 @@ def tracker_served(quick: bool) -> dict:
                    "ground_map_px": [tr.ground_map.spec.height, tr.ground_map.spec.width],
                    "ground_map_res_m": tr.ground_map.spec.res_m},
         "drive": {"frames": len(t.jpegs), "seconds_between_frames": float(np.median(np.diff(t.times))),
-                  "counted_after": TRACKER_WARM, "lock_step_frames": n, "frames_per_stream_64": per}}
+                  "counted_after": TRACKER_WARM, "lock_step_frames": n, "sessions": sessions,
+                  "frames_per_stream_64": per}}
     rows: dict[str, dict[str, dict]] = {"with tracker": {}, "without tracker": {}}
     for label, bundle in (("with tracker", t.bundle), ("without tracker", t.untracked)):
         r = rows[label]
@@ -548,8 +550,9 @@ def tracker_served(quick: bool) -> dict:
                 if loc.tracker_state is not None:
                     out["state"] = {"tracker_state_bytes": len(loc.tracker_state.to_bytes()),
                                     "tracker_arrays_bytes": loc.tracker_state.nbytes}
-                for name, workers in (("64 sessions in-process, 1 worker", 1), ("64 sessions in-process", 0)):
-                    core = ss.core_only(work / "registry", t.jpegs, 64, per, TRACKER_MAX_BATCH, 1, workers=workers,
+                for name, workers in ((f"{sessions} sessions in-process, 1 worker", 1),
+                                      (f"{sessions} sessions in-process", 0))[:2 if sessions else 0]:
+                    core = ss.core_only(work / "registry", t.jpegs, sessions, per, TRACKER_MAX_BATCH, 1, workers=workers,
                                         times=t.times, prior=None, warm=TRACKER_WARM,
                                         frame_deadline_ms=TRACKER_DEADLINE_MS)
                     r[name] = {**core, "batch": float(core["batch"]), "ms_per_frame": 1000.0 / core["fps"]}
@@ -561,7 +564,9 @@ def tracker_served(quick: bool) -> dict:
             try:
                 r["1 stream over gRPC, lock-step"] = ss.single(srv, t.jpegs[:n], False, 1, times=times, prior=None,
                                                                warm=TRACKER_WARM)
-                r["64 streams over gRPC"] = ss.many(srv, t.jpegs, 64, per, 1, times=t.times, prior=None, warm=TRACKER_WARM)
+                if sessions:
+                    r[f"{sessions} streams over gRPC"] = ss.many(srv, t.jpegs, sessions, per, 1, times=t.times, prior=None,
+                                                                 warm=TRACKER_WARM)
                 if label == "with tracker":
                     out.setdefault("state", {})["session_state_bytes"] = _session_state_bytes(srv, t)
             finally:
@@ -1060,17 +1065,21 @@ def _tracker_markdown(tr: dict, p: dict | None, host: str, measured: str) -> lis
              f"search {'on' if b['global_search'] else 'off'}, every {b['recheck_every']} frames while tracking), "
              f"built by `bench/tracked.py` over the committed orthophoto crop (tests/fixtures/autzen_crop.tif). "
              f"Frames: the held-out drive's {b['frame_px'][1]}x{b['frame_px'][0]} px frames "
-             f"{d['seconds_between_frames']:g} s apart, as JPEG; each stream is counted after its first "
+             f"{d['seconds_between_frames']:.1f} s apart, as JPEG; each stream is counted after its first "
              f"{d['counted_after']} frames (a filter starts lost and searches the whole map). One stream: "
-             f"{d['lock_step_frames']} frames; 64 sessions: {d['frames_per_stream_64']} frames each, every session the "
-             f"same drive with its own filter. In-process: one onnxruntime thread (BLAS: {tr.get('blas_threads_in_process', '1')}); the core with one "
+             f"{d['lock_step_frames']} frames"
+             f"{' (a `--quick` run)' if tr.get('quick') else ''}; "
+             + (f"{d['sessions']} sessions: {d['frames_per_stream_64']} frames each, every session the same drive with "
+                f"its own filter" if d.get("sessions", 64) else "no many-session rows in this run (`--tracker-sessions 0`)")
+             + f". In-process: one onnxruntime thread (BLAS: {tr.get('blas_threads_in_process', '1')}); the core with one "
              f"inference worker, then one per core ({tr['inference_workers']}); over gRPC: `strm serve` on loopback, "
              f"max_batch {TRACKER_MAX_BATCH}, max_wait 2 ms, a worker per core, the client on the same host; the frame "
              f"deadline raised from 5 s to {TRACKER_DEADLINE_MS / 1000:.0f} s (64 streams starting lost at once queue "
              f"past 5 s on this machine). "
              f"Without the tracker: the same bundle less its tracker (head and latent map). "
              f"**Machine and load:** {host}, onnxruntime one-thread GEMM {tr['ort_1_thread_gemm_gflops']:.1f} GFLOP/s "
-             f"(the head-only figures' machine: see the machine's limit), load average {load} when it started "
+             f"(the head-only figures' machine: see the machine's limit), load average "
+             f"{_load({'load_avg': tr.get('load_avg_at_start')})} when it started, {load} at its end "
              f"(`{tr.get('uptime_at_start', '')}`).", "",
              "| scenario | head only: FPS | p50 / p99 ms | with the tracker: FPS | p50 / p99 ms | cost of the tracker | "
              "machine | load | measured |", "|---|---:|---:|---:|---:|---:|---|---|---|"]
@@ -1079,19 +1088,22 @@ def _tracker_markdown(tr: dict, p: dict | None, host: str, measured: str) -> lis
         a, c = off[name], on[name]
         lines.append(f"| {name} | {a['fps']:.1f} | {_ms(a.get('p50'))} / {_ms(a.get('p99'))} | {c['fps']:.1f} | "
                      f"{_ms(c.get('p50'))} / {_ms(c.get('p99'))} | {a['fps'] / c['fps']:.1f}x | {host} | {load} | {measured} |")
-    core1, grpc1, grpc64 = on["64 sessions in-process, 1 worker"], on["1 stream over gRPC, lock-step"], on["64 streams over gRPC"]
-    per_core = 1000.0 / core1["fps"]
+    core1, grpc1, grpc64 = on.get("64 sessions in-process, 1 worker"), on["1 stream over gRPC, lock-step"], on.get("64 streams over gRPC")
     state = tr["state"]
-    rows = [(f"a tracked fix at 64 sessions in-process, one worker (one core): wall time per frame",
-             f"{per_core:.2f} ms", f"<= {T['per_core_ms']:g} ms", per_core <= T["per_core_ms"]),
-            ("one tracked stream over gRPC, lock-step", f"{grpc1['fps']:.0f} FPS, p99 {_ms(grpc1.get('p99'))} ms",
+    rows = [("a tracked fix at 64 sessions in-process, one worker (one core): wall time per frame",
+             f"{1000.0 / core1['fps']:.2f} ms" if core1 else "not measured in this run", f"<= {T['per_core_ms']:g} ms",
+             1000.0 / core1["fps"] <= T["per_core_ms"] if core1 else None),
+            ("one tracked stream over gRPC, lock-step", f"{grpc1['fps']:.1f} FPS, p99 {_ms(grpc1.get('p99'))} ms",
              f">= {T['grpc_fps']:.0f} FPS, p99 <= {T['grpc_p99_ms']:g} ms",
              grpc1["fps"] >= T["grpc_fps"] and (grpc1.get("p99") or 1e9) <= T["grpc_p99_ms"])]
-    if p:
+    if p and grpc64:
         peer_best = max(p["single_gmp_off"]["fps"], p["batched_8_streams_gmp_off"]["fps"])
         rows.append((f"the served method at 64 streams over gRPC vs the naive peer's best ({peer_best:.1f} FPS, peer.json: "
                      f"the paper-size model, {p['date'][:10]}, {p['machine']['host']}, load {_load(p)})",
                      f"{grpc64['fps'] / peer_best:.1f}x", f">= {T['peer_ratio']:g}x", grpc64["fps"] / peer_best >= T["peer_ratio"]))
+    else:
+        rows.append(("the served method at 64 streams over gRPC vs the naive peer's best", "not measured in this run",
+                     f">= {T['peer_ratio']:g}x", None))
     rows.append(("tracker state per session (serialised TrackerState)", f"{state['tracker_state_bytes']:,} B "
                  f"(the whole session: {state.get('session_state_bytes', 0):,} B)", f"<= {T['state_bytes']:,} B",
                  state["tracker_state_bytes"] <= T["state_bytes"]))
@@ -1133,6 +1145,8 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer frames and repeats (a smoke run)")
     ap.add_argument("--only", default=",".join(DEFAULT_SECTIONS),
                     help=f"comma-separated sections of {', '.join(SECTIONS)} (default: all but tracker)")
+    ap.add_argument("--tracker-sessions", type=int, default=64,
+                    help="the tracker section's many-session rows (0: the lock-step rows, stages and state only)")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--markdown", default=str(REPO / "BENCHMARKS.md"))
     ap.add_argument("--markdown-only", action="store_true", help="rewrite BENCHMARKS.md from the JSON files")
@@ -1169,7 +1183,7 @@ def main() -> int:
         section("registry", lambda: registry_figures(bundle, args.quick))
         section("training", lambda: training(0, args.quick))
         section("simulate", lambda: simulate(args.quick))
-        section("tracker", lambda: tracker_served(args.quick))
+        section("tracker", lambda: tracker_served(args.quick, args.tracker_sessions))
     write_markdown(results, Path(args.markdown))
     print(f"wrote {args.markdown}")
     return 0
