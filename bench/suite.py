@@ -1041,7 +1041,7 @@ def _provenance_markdown(R: dict) -> list[str]:
     lines = ["## Which machine, under what load", "",
              "Each section's figures come from its own JSON file, written when that section last ran: the sections "
              "below were not all measured in one run, nor on one machine. Load average is 1 / 5 / 15 min, at the "
-             "end of the section's run (the tracker's: at its start); older files did not record it. On a 2-core "
+             "end of the section's run; older files did not record it. On a 2-core "
              "machine a load above 2 means other work shared the cores, and the figures are indicative only.", "",
              "| section | machine | CPU | cores | measured | load average |", "|---|---|---|---:|---|---|"]
     for name, r in R.items():
