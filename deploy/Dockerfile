@@ -64,7 +64,7 @@ CMD ["train", "--help"]
 
 # ---------------------------------------------------------------- tune: train + the [tune] extra (Ray Tune, Optuna)
 # The image of every node of a `strm tune` Ray cluster (deploy/ray/). The pins are pyproject.toml's [tune]
-# extra (tests/test_deploy_manifests.py holds them equal); torch stays the CPU wheel installed above.
+# extra (tests/deploy/test_deploy_manifests.py holds them equal); torch stays the CPU wheel installed above.
 FROM train AS tune
 USER root
 RUN /opt/strm/bin/pip install --no-cache-dir "ray[tune]==2.61.0" "optuna==4.6.0" "pyyaml>=6,<7" \

@@ -2,7 +2,7 @@
 # What the test suite needs beyond the virtualenv, installed or started if missing:
 # a Redis on 127.0.0.1:6379 (the Redis session and catalog tests talk to a real one) and
 # Debian's headless Chromium + chromedriver (the operator page's browser test), and Node.js + npm
-# (the third-party Node client in clients/node, whose npm packages tests/test_node_client.py installs), and
+# (the third-party Node client in clients/node, whose npm packages tests/clients/test_node_client.py installs), and
 # curl and jq (the runnable examples of docs/examples.md).
 # Run by `make test`, so a fresh clone needs no other step; idempotent and quick when all is there.
 set -euo pipefail
@@ -15,7 +15,7 @@ command -v chromium >/dev/null || need+=(chromium)
 command -v chromedriver >/dev/null || need+=(chromium-driver)
 command -v node >/dev/null || need+=(nodejs)
 command -v npm >/dev/null || need+=(npm)
-command -v curl >/dev/null || need+=(curl)  # docs/examples.md, run by tests/test_docs_examples.py
+command -v curl >/dev/null || need+=(curl)  # docs/examples.md, run by tests/docs/test_docs_examples.py
 command -v jq >/dev/null || need+=(jq)
 command -v file >/dev/null || need+=(file)
 if ((${#need[@]})); then

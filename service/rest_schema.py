@@ -2,7 +2,7 @@
 
 The handlers build their JSON with `service.rest_api`'s `*_json` functions; these models only say
 what that JSON is. They are declared as each route's documented response, not as a `response_model`
-that would re-validate every answer, and `tests/test_openapi_contract.py` checks the real answers
+that would re-validate every answer, and `tests/service/test_openapi_contract.py` checks the real answers
 against them.
 """
 

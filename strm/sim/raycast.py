@@ -1,7 +1,7 @@
 """The simulator's own camera: a lens, a mount, a pose, and rays cast against the terrain.
 
 Written apart from the runtime's camera model on purpose (the tracker must never agree with
-the renderer by construction; tests/test_sim_independence.py fails if this package imports
+the renderer by construction; tests/strm/sim/test_ortho_sim.py fails if this package imports
 `strm.runtime.camera`). Conventions:
 
 - world: local metres, x east, y north, z up (the terrain's heights in the same metres);

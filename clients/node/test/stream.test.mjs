@@ -1,4 +1,4 @@
-// node --test against a live `strm serve` (tests/test_node_client.py starts one and sets):
+// node --test against a live `strm serve` (tests/clients/test_node_client.py starts one and sets):
 //   STRM_GRPC_TARGET  host:port      STRM_API_KEY  a localize key
 //   STRM_FRAMES       a JSON file: [{ "path": "0.jpg", "seconds": 1000, "nanos": 5 }, ...]
 //   STRM_NODE_OUT     where to write the fixes, for the Python side to compare

@@ -19,7 +19,7 @@ from pathlib import Path
 import strm_protos
 from strm_protos import localizer_pb2, localizer_pb2_grpc, model_registry_pb2, model_registry_pb2_grpc
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PROTOS = ROOT / "protos"
 GENERATED = ("localizer_pb2", "localizer_pb2_grpc", "model_registry_pb2", "model_registry_pb2_grpc")
 

@@ -14,7 +14,7 @@ import httpx
 
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
 
-NODE_DIR = Path(__file__).resolve().parents[1] / "clients" / "node"
+NODE_DIR = Path(__file__).resolve().parents[2] / "clients" / "node"
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 

@@ -5,7 +5,7 @@ append-only file so a restart keeps what it acknowledged. While it is down the s
 UNAVAILABLE / 503 naming the session store -- per frame, then for the stream, for new sessions
 over gRPC and REST -- and once it is back the service recovers by itself: the client library
 resumes the same session and every frame gets exactly one fix, equal to an uninterrupted stream.
-(A replica killed mid-stream: tests/test_client_resume.py::test_stream_survives_kill_9_of_its_replica.)
+(A replica killed mid-stream: tests/clients/test_resume.py::test_stream_survives_kill_9_of_its_replica.)
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ import httpx
 
 from service_support import ADMIN_KEY, WEST, make_bundle, pack
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 

@@ -15,7 +15,7 @@ import cv2
 
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DOC = REPO / "docs" / "examples.md"
 NORM = (47.99, 10.99, 48.03, 11.05)
 

@@ -1,6 +1,6 @@
 """strm.runtime with graphs that give NaN or infinity on some frames: the frame fails with
 ModelOutputNotFinite (naming the model and the stage) and the stream's state keeps nothing of it.
-The service's answers for the same cases: tests/test_service_limits.py."""
+The service's answers for the same cases: tests/service/test_limits.py."""
 
 from __future__ import annotations
 

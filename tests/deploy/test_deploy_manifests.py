@@ -16,7 +16,7 @@ import yaml
 
 from service.settings import ServiceSettings
 
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 K8S = DEPLOY / "k8s"
 FIELDS = {f"STRM_{name.upper()}" for name in ServiceSettings.model_fields}
 DEFAULTS = ServiceSettings.model_fields

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from strm_cli.demo import DemoConfig
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _demo(cache: Path, *extra) -> tuple[str, float]:

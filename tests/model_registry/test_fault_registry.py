@@ -1,5 +1,5 @@
 """Faults in the model store, through the service (the registry's own tests cover every upload stage
-of a kill -9 and the cache's corrupt-artifact check: tests/test_registry_crash.py, test_registry_cache.py).
+of a kill -9 and the cache's corrupt-artifact check: tests/model_registry/test_crash.py, test_cache.py).
 
 * disk full during an upload: the registry root is a small tmpfs; the upload that does not fit is
   answered with a clean error (507 / RESOURCE_EXHAUSTED naming the disk), the store and catalog are as

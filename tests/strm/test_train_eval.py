@@ -13,7 +13,7 @@ import pytest
 
 from strm.evaluate import lpc_auc, lpc_curve, summarise
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STRM = [sys.executable, "-m", "strm_cli"]
 
 

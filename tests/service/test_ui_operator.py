@@ -21,8 +21,8 @@ import pytest
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
-ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
-STATIC = Path(__file__).resolve().parents[1] / "service" / "static"
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+STATIC = Path(__file__).resolve().parents[2] / "service" / "static"
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 
