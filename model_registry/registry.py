@@ -78,7 +78,7 @@ class Registry:
     def __init__(
         self,
         root: str | os.PathLike,
-        catalog: Literal["sqlite", "redis"] = "sqlite",
+        catalog: Literal["sqlite", "redis"] | Catalog = "sqlite",
         redis_url: str | None = None,
         cache_budget_bytes: int = 2 << 30,
         on_change: ChangeCallback | None = None,
@@ -112,7 +112,9 @@ class Registry:
         self._catalog.subscribe(self._on_remote)
         self.refresh()
 
-    def _open_catalog(self, kind: str, redis_url: str | None, prefix: str, sqlite_path) -> Catalog:
+    def _open_catalog(self, kind: str | Catalog, redis_url: str | None, prefix: str, sqlite_path) -> Catalog:
+        if isinstance(kind, Catalog):  # opened by the caller (the tests' catalogs that lag or never listen)
+            return kind
         if kind == "sqlite":
             return SQLiteCatalog(Path(sqlite_path) if sqlite_path else self.root / "catalog.sqlite")
         if kind == "redis":

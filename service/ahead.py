@@ -47,6 +47,11 @@ class AheadBuilder:
             elif att.stream and not att.lost:
                 dirty[id(att)] = att
 
+    def pending(self, worker: int) -> list[Attachment]:
+        """The streams `worker` would build ahead for, in the order it would (a copy)."""
+        with self._locks[worker]:
+            return list(self._dirty[worker].values())
+
     def detached(self, att: Attachment) -> None:
         """The stream ended: once this returns, no idle work touches its buffer, and the prefix built
         ahead for it (as large as its cache) is let go."""

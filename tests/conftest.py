@@ -83,21 +83,34 @@ def redis_prefix(redis_url):
 
 @pytest.fixture(params=["sqlite", "redis"])
 def make_registry(request, tmp_path):
-    """Factory of registries on one artifact root and one catalog, for both backends."""
+    """Factory of registries on one artifact root and one catalog, for both backends.
+
+    make_registry.open_catalog(cls) opens that one catalog as `cls`, a test's subclass of the backend's
+    class (make_registry.catalog_type), for make_registry(catalog=...)."""
     from model_registry import Registry
+    from model_registry.catalog import RedisCatalog, SQLiteCatalog
 
     opened = []
     prefix = request.getfixturevalue("redis_prefix") if request.param == "redis" else None
+    catalog_type = RedisCatalog if request.param == "redis" else SQLiteCatalog
+
+    def open_catalog(cls: type = catalog_type):
+        assert issubclass(cls, catalog_type), (cls, catalog_type)
+        if request.param == "redis":
+            return cls(REDIS_URL, prefix=prefix)
+        (tmp_path / "registry").mkdir(exist_ok=True)
+        return cls(tmp_path / "registry" / "catalog.sqlite")
 
     def factory(**kwargs):
-        if request.param == "redis":
+        if request.param == "redis" and "catalog" not in kwargs:
             kwargs.setdefault("redis_url", REDIS_URL)
             kwargs.setdefault("redis_prefix", prefix)
-        reg = Registry(tmp_path / "registry", catalog=request.param, **kwargs)
+        kwargs.setdefault("catalog", request.param)
+        reg = Registry(tmp_path / "registry", **kwargs)
         opened.append(reg)
         return reg
 
-    factory.backend = request.param
+    factory.backend, factory.catalog_type, factory.open_catalog = request.param, catalog_type, open_catalog
     yield factory
     for reg in opened:
         reg.close()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from model_registry import PRODUCTION, Registry
+from model_registry.catalog import SQLiteCatalog
 from registry_fixtures import CITY, CITY_POINT
 from strm.errors import BundleError
 from strm.manifest import GRAPH_FILES
@@ -103,19 +104,20 @@ def test_corrupt_artifact_is_refused_at_load(three):
 
 
 def test_alias_switch_warms_the_new_version_first(tmp_path, bundles):
-    reg = Registry(tmp_path / "registry", durable=False)
+    seen_loaded = []
+
+    class Watched(SQLiteCatalog):
+        def transact(self, name, fn, change):  # look at the cache at the moment of the switch
+            if change.kind == "alias":
+                seen_loaded.append("munich@2" in reg.cache)
+            return super().transact(name, fn, change)
+
+    reg = Registry(tmp_path / "registry", catalog=Watched(tmp_path / "catalog.sqlite"), durable=False)
     reg.upload(bundles.make("munich", 1, CITY), aliases=[PRODUCTION])
     reg.upload(bundles.make("munich", 2, CITY))
     served = reg.resolve(*CITY_POINT)[0]
     with reg.acquire(served.ref):  # traffic on v1
         pass
-    seen_loaded = []
-    original = reg._catalog.transact
-
-    def transact(name, fn, change):  # look at the cache at the moment of the switch
-        seen_loaded.append("munich@2" in reg.cache)
-        return original(name, fn, change)
-    reg._catalog.transact = transact
     reg.set_alias("munich", PRODUCTION, 2)
     assert seen_loaded == [True]  # loaded and warmed before the alias moved
     loads = reg.stats()["loads"]

@@ -9,6 +9,7 @@ import time
 import pytest
 
 from model_registry import LATEST, PRODUCTION, Registry
+from model_registry.catalog import RedisCatalog
 from model_registry.versions import NameState, VersionRow, add_version, parse_ref, retire, served_version
 from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, CITY_POINT, COUNTRY, COUNTRY_POINT, REDIS_URL
 from strm.errors import ModelNotFound, ValidationFailed, VersionExists
@@ -204,11 +205,13 @@ def test_two_redis_replicas_see_each_other_through_pubsub(tmp_path, bundles, red
 
 
 def test_a_replica_answers_for_a_model_it_has_not_heard_of_yet(tmp_path, bundles, redis_prefix):
+    class Deaf(RedisCatalog):
+        def subscribe(self, callback):
+            pass  # b never listens
+
     a = Registry(tmp_path / "shared", catalog="redis", redis_url=REDIS_URL, redis_prefix=redis_prefix)
-    b = Registry(tmp_path / "shared", catalog="redis", redis_url=REDIS_URL, redis_prefix=redis_prefix)
+    b = Registry(tmp_path / "shared", catalog=Deaf(REDIS_URL, prefix=redis_prefix))
     try:
-        b._catalog._stop.set()  # b stops listening
-        b._catalog._thread.join()
         a.upload(bundles.make("munich", 1, CITY))
         assert b.get("munich@1").ref == "munich@1"  # a miss asks the catalog before failing
     finally:
@@ -252,10 +255,18 @@ def test_pure_transitions():
 
 def test_an_older_state_never_overwrites_a_newer_one(make_registry, bundles):
     # the subscriber thread and a local commit may apply states of one name out of order
-    reg = make_registry()
+    held = {}
+
+    class Late(make_registry.catalog_type):  # hands out a state read earlier, as a late subscriber thread would
+        def load(self, name):
+            return held.pop(name, None) or super().load(name)
+
+    catalog = make_registry.open_catalog(Late)
+    reg = make_registry(catalog=catalog)
     reg.upload(bundles.make("munich", 1, CITY))
-    stale = reg._catalog.load("munich")
+    stale = catalog.load("munich")
     reg.upload(bundles.make("munich", 2, CITY))
-    assert reg._catalog.load("munich").rev == stale.rev + 1
-    reg._apply(stale)
+    assert catalog.load("munich").rev == stale.rev + 1
+    held["munich"] = stale
+    reg.refresh("munich")  # applies the stale state
     assert reg.get("munich").ref == "munich@2"

@@ -18,8 +18,8 @@ def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
     a, b = att("a"), att("b")
     built.touched([job(a), job(a)])
     built.touched([job(b)])
-    assert list(built._dirty[0].values()) == [a, b]
+    assert built.pending(0) == [a, b]
     built.touched([job(a), job(b)])  # a batch of two streams: the worker is busy, nothing is built ahead
-    assert not built._dirty[0]
+    assert not built.pending(0)
     built.touched([job(SimpleNamespace(worker=0, stream=False, lost=False))])  # one REST call: no stream to serve again
-    assert not built._dirty[0]
+    assert not built.pending(0)

@@ -65,8 +65,8 @@ def test_micro_batches_across_sessions_give_the_sequential_fixes(registry_root):
             outs = [[await f for f in row] for row in futs]
             for att in atts:
                 await core.close_attachment(att)
-            metric = core.metrics.batch_size
-            count = metric._sum.get(), sum(b.get() for b in metric._buckets)
+            read = core.metrics.registry.get_sample_value  # frames batched, and how many batches
+            count = read("strm_batch_size_sum"), read("strm_batch_size_count")
             return outs, count
         finally:
             await core.close()
