@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 PROTOS := protos/pyproject.toml protos/setup.py protos/strm_protos/__init__.py $(sort $(wildcard protos/strm/v1/*.proto))
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.toml $(PROTOS) | sha1sum | cut -c1-12)
 
-.PHONY: venv demo test bench soak clean
+.PHONY: venv demo test test-fast bench soak clean
 
 $(STAMP): pyproject.toml clients/python/pyproject.toml $(PROTOS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,9 +20,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/strm demo
 
+# The whole suite, one test file per worker (a module's servers and fixtures are started once), the 25
+# slowest tests listed at the end.
 test: $(STAMP)
 	scripts/test-prereqs.sh
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile --durations=25
+
+# The unit tests only: no Redis, no server, no other process (the markers: pyproject.toml, tests/conftest.py).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not service and not e2e"
 
 # Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~70 s on an idle 2-core VM.
 bench: $(STAMP)

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.e2e  # lint-imports and fresh interpreters
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 

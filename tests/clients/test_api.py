@@ -18,6 +18,8 @@ from strm_client import Client, FrameResult, Model, RestClient, RestError, code_
 from strm_client.aio import AsyncClient
 from strm_client.rest import AsyncRestClient
 
+pytestmark = pytest.mark.e2e  # live servers
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 

@@ -18,6 +18,8 @@ from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, EAST, WEST, Server, d
 from strm_client import Client, RestClient, RestError, code_of
 from strm_client.types import RPC_CODES
 
+pytestmark = pytest.mark.e2e  # a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 
 

@@ -11,8 +11,11 @@ import subprocess
 from pathlib import Path
 
 import httpx
+import pytest
 
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
+
+pytestmark = pytest.mark.e2e  # npm and a live server
 
 NODE_DIR = Path(__file__).resolve().parents[2] / "clients" / "node"
 NORM = (47.99, 10.99, 48.03, 11.05)

@@ -25,6 +25,8 @@ from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
 from strm_client.aio import AsyncClient
 
+pytestmark = pytest.mark.e2e  # live replicas and in-process gRPC servers
+
 REDIS_URL = "redis://127.0.0.1:6379/0"
 NORM = (47.99, 10.99, 48.03, 11.05)
 

@@ -12,8 +12,11 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
 
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
+
+pytestmark = pytest.mark.e2e  # curl and grpcurl against a live server
 
 REPO = Path(__file__).resolve().parents[2]
 DOC = REPO / "docs" / "examples.md"

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.e2e  # virtualenvs, the CLI, a live server
+
 REPO = Path(__file__).resolve().parents[2]
 
 # Appended to a command to make its work small; the command's own flags and paths stay as written.

@@ -19,6 +19,8 @@ from registry_fixtures import CITY, CITY_POINT, pack
 from strm.errors import ModelNotFound
 from strm.manifest import MANIFEST_NAME, sha256_file
 
+pytestmark = pytest.mark.e2e  # processes killed with -9
+
 UPLOADER = textwrap.dedent("""
     import sys, time
     from model_registry import Registry, _faults

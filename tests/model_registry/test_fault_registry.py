@@ -29,6 +29,8 @@ from strm_protos import model_registry_pb2 as rpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
                              make_bundle, pack, upload_grpc)
 
+pytestmark = pytest.mark.e2e  # processes killed with -9, a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 PRIOR = lpb.Prior(lat=48.01, lon=11.01)

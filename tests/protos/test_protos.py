@@ -16,8 +16,11 @@ import types
 import zipfile
 from pathlib import Path
 
+import pytest
 import strm_protos
 from strm_protos import localizer_pb2, localizer_pb2_grpc, model_registry_pb2, model_registry_pb2_grpc
+
+pytestmark = pytest.mark.e2e  # pip builds the protos wheel
 
 ROOT = Path(__file__).resolve().parents[2]
 PROTOS = ROOT / "protos"

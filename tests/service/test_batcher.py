@@ -6,6 +6,11 @@ import threading
 import time
 from types import SimpleNamespace
 
+import pytest
+
+pytestmark = pytest.mark.service  # the batcher's worker threads
+
+
 def test_a_worker_waits_for_its_own_streams_only():
     """Two workers: worker 0 serves one stream, worker 1 fifty. A frame of worker 0's stream goes at
     once; waiting max_wait for frames that only ever queue at worker 1 would hold it 30 s."""

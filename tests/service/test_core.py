@@ -19,6 +19,8 @@ from service_support import WEST, drive_frames, jpeg, make_bundle
 from strm.errors import Overloaded
 from strm.runtime import Runtime, StreamLocalizer
 
+pytestmark = pytest.mark.service  # the localization core in-process
+
 FLEET = Principal("fleet", frozenset({LOCALIZE}))
 
 NORM = (47.99, 10.99, 48.03, 11.05)

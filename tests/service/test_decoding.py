@@ -4,6 +4,11 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import pytest
+
+pytestmark = pytest.mark.service  # the decode stage on an event loop
+
+
 def test_the_decode_stage_keeps_a_streams_order_and_holds_a_key_to_its_decoded_bytes():
     import asyncio
 

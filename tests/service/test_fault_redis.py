@@ -33,7 +33,8 @@ NORM = (47.99, 10.99, 48.03, 11.05)
 C = dict(CLIENT)
 STORE_DOWN = "session store (Redis) is unavailable"
 
-pytestmark = pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs redis-server")
+pytestmark = [pytest.mark.e2e,  # a live server and a Redis it restarts
+              pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs redis-server")]
 
 
 def free_port() -> int:

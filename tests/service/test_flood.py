@@ -10,10 +10,13 @@ import threading
 
 import grpc
 import numpy as np
+import pytest
 
 from service_support import CLIENT, OTHER, WEST, drive_frames, frame_msg, jpeg, make_bundle
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
+
+pytestmark = pytest.mark.e2e  # a live server
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 

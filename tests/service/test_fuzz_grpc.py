@@ -19,6 +19,8 @@ from strm_protos import model_registry_pb2 as rpb
 from service_support import (ADMIN, CLIENT, OTHER, WEST, drive_frames, frame_msg, jpeg, make_bundle, pack, png_bomb,
                              upload_grpc)
 
+pytestmark = pytest.mark.e2e  # a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 PRIOR = lpb.Prior(lat=48.01, lon=11.01)
 MAX_MESSAGE = 1 << 20

@@ -17,6 +17,8 @@ from hypothesis import strategies as st
 from service_support import (ADMIN_KEY, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, jpeg, make_bundle, pack,
                              strict_json)
 
+pytestmark = pytest.mark.e2e  # schemathesis against a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 EXAMPLES = 25  # per operation; about 14 operations

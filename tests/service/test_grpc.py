@@ -17,6 +17,8 @@ from service_support import (ADMIN, CLIENT, WEST, drive_frames, frame_msg, grpc_
                              upload_grpc)
 from strm.runtime import Runtime, StreamLocalizer
 
+pytestmark = pytest.mark.e2e  # a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 PRIOR = lpb.Prior(lat=48.01, lon=11.01, accuracy_m=30.0)
 

@@ -19,6 +19,8 @@ from strm_protos import localizer_pb2 as lpb
 from service_support import CLIENT, EAST, WEST, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
 
+pytestmark = pytest.mark.e2e  # live servers
+
 TARGET = ((EAST[0] + EAST[2]) / 2, (EAST[1] + EAST[3]) / 2)  # centre of the east region
 SPAN = 0.002  # degrees: the norm box is small, so the answers stay near TARGET
 

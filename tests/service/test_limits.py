@@ -23,6 +23,8 @@ from strm_protos import model_registry_pb2 as rpb
 from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, bright, drive_frames, frame_msg,
                              grpc_stubs, jpeg, make_bundle, pack, png, poison_encoder, strict_json)
 
+pytestmark = pytest.mark.e2e  # live servers
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 C = {"Authorization": f"Bearer {CLIENT_KEY}"}

@@ -10,6 +10,8 @@ import pytest
 
 from service.live import LiveKeys, LiveServer, settings_env
 
+pytestmark = pytest.mark.e2e  # live servers
+
 
 def test_settings_become_strm_variables():
     assert settings_env({"max_sessions": 8, "allow_anonymous": False, "warm_models": ["west@1"],

@@ -11,8 +11,11 @@ import sys
 from pathlib import Path
 
 import httpx
+import pytest
 
 from service_support import ADMIN_KEY, WEST, make_bundle, pack
+
+pytestmark = pytest.mark.e2e  # schemathesis against a live server
 
 REPO = Path(__file__).resolve().parents[2]
 NORM = (47.99, 10.99, 48.03, 11.05)

@@ -19,6 +19,8 @@ from strm_protos import localizer_pb2 as lpb
 from service_support import CLIENT, OTHER, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
 
+pytestmark = pytest.mark.e2e  # live replicas on Redis
+
 REDIS_URL = "redis://127.0.0.1:6379/0"
 NORM = (47.99, 10.99, 48.03, 11.05)
 

@@ -14,6 +14,8 @@ from strm_protos import localizer_pb2 as lpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, frame_msg,
                              grpc_stubs, jpeg, make_bundle, pack, png_bomb)
 
+pytestmark = pytest.mark.e2e  # a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 C = {"Authorization": f"Bearer {CLIENT_KEY}"}

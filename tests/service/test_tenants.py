@@ -25,6 +25,8 @@ from strm_protos import localizer_pb2 as lpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER, OTHER_KEY, WEST, Server, drive_frames,
                              frame_msg, grpc_stubs, jpeg, make_bundle)
 
+pytestmark = pytest.mark.e2e  # live servers on memory and Redis stores
+
 REDIS_URL = "redis://127.0.0.1:6379/0"
 NORM = (47.99, 10.99, 48.03, 11.05)
 H = {"client": {"Authorization": f"Bearer {CLIENT_KEY}"}, "other": {"Authorization": f"Bearer {OTHER_KEY}"},

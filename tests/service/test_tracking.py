@@ -15,6 +15,8 @@ from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.tracker import Prior
 from strm_protos import localizer_pb2 as lpb
 
+pytestmark = pytest.mark.e2e  # a live server
+
 
 def _decoded(rgb):
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg(rgb), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)

@@ -20,6 +20,8 @@ import pytest
 
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle, pack
 
+pytestmark = pytest.mark.e2e  # Chromium against a live server
+
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 STATIC = Path(__file__).resolve().parents[2] / "service" / "static"

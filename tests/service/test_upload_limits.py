@@ -26,6 +26,8 @@ from strm_protos import model_registry_pb2_grpc as rgrpc
 from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, make_bundle, pack, upload_grpc
 from strm.manifest import MANIFEST_NAME, sha256_file
 
+pytestmark = pytest.mark.e2e  # a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 C = {"Authorization": f"Bearer {CLIENT_KEY}"}

@@ -17,6 +17,8 @@ import pytest
 
 from service_support import ADMIN_KEY, CLIENT_KEY, WEST, drive_frames, make_bundle, pack
 
+pytestmark = pytest.mark.e2e  # a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 A, C = ({"Authorization": f"Bearer {k}"} for k in (ADMIN_KEY, CLIENT_KEY))
 MIB = 1 << 20

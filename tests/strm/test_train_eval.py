@@ -13,6 +13,8 @@ import pytest
 
 from strm.evaluate import lpc_auc, lpc_curve, summarise
 
+pytestmark = pytest.mark.e2e  # torchrun
+
 REPO = Path(__file__).resolve().parents[2]
 STRM = [sys.executable, "-m", "strm_cli"]
 

@@ -24,6 +24,8 @@ from strm.data.splits import TEST, TRAIN, stratified_anchors
 from strm.tuning.space import SearchSpaceError, parse_space, trial_config
 from strm.train import TrainConfig
 
+pytestmark = pytest.mark.e2e  # Ray
+
 REPO = Path(__file__).resolve().parents[2]
 STRM = [sys.executable, "-m", "strm_cli"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}

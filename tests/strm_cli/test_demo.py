@@ -14,7 +14,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from strm_cli.demo import DemoConfig
+
+pytestmark = pytest.mark.e2e  # the demo's processes
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -14,6 +14,8 @@ import pytest
 
 from service_support import CLIENT_KEY, WEST, drive_frames, jpeg, make_bundle
 
+pytestmark = pytest.mark.e2e  # the CLI as a process, a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 STRM = [sys.executable, "-m", "strm_cli"]
 

@@ -19,6 +19,8 @@ from strm_client.rest import AsyncRestClient, RestError
 
 from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, make_bundle, pack
 
+pytestmark = pytest.mark.e2e  # the CLI as a process, a live server
+
 NORM = (47.99, 10.99, 48.03, 11.05)
 POINT = ("48.01", "11.01")  # inside WEST
 
