@@ -15,9 +15,10 @@
 Heavy imports stay inside the fixtures: collecting a module that uses none of them costs nothing.
 
 Markers (pyproject.toml): a test that uses the shared Redis or a live server through these fixtures is
-marked `e2e` here (pytest_collection_modifyitems); a module or test that starts other processes in its own
-way (Chromium, npm, torchrun, Ray, the `strm` CLI) says so with `pytestmark` or a decorator, as does one
-that runs the service in-process (`service`). What is left is a unit test: `make test-fast` runs those.
+marked `e2e` here (pytest_collection_modifyitems), one that uses `tracked` `slow`; a module or test that
+starts other processes in its own way (Chromium, npm, torchrun, Ray, the `strm` CLI) says so with
+`pytestmark` or a decorator, as does one that runs the service in-process (`service`) or builds a world of
+its own (`slow`). What is left is a unit test: `make test-fast` runs those.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ REDIS_URL = "redis://127.0.0.1:6379/0"  # what scripts/test-prereqs.sh starts
 
 # Fixtures that reach another process: the shared Redis, or a `strm serve` (each depends on one of these).
 E2E_FIXTURES = frozenset({"redis_url", "start_server", "start_module_server"})
+SLOW_FIXTURES = frozenset({"tracked"})  # a world of three days, simulated and tracked
 
 
 def pytest_collection_modifyitems(items) -> None:
@@ -43,6 +45,8 @@ def pytest_collection_modifyitems(items) -> None:
         params = getattr(getattr(item, "callspec", None), "params", {})
         if fixtures & E2E_FIXTURES or params.get("make_registry") == "redis":
             item.add_marker(pytest.mark.e2e)
+        if fixtures & SLOW_FIXTURES:
+            item.add_marker(pytest.mark.slow)
 
 
 # ----------------------------------------------------------------------------- Redis

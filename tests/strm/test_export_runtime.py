@@ -134,6 +134,7 @@ def test_stream_localizer_encodes_each_frame_once(tmp_path):
     assert loc.gmp(fixes[-1]).shape == (32, 32, 3)
 
 
+@pytest.mark.e2e  # a fresh interpreter
 def test_runtime_never_imports_torch(tmp_path):
     bundle = export_bundle(STRM(tiny_config(norm_bbox=BBOX)), tmp_path / "b")
     script = textwrap.dedent(f"""
@@ -153,6 +154,7 @@ def test_runtime_never_imports_torch(tmp_path):
     assert out.stdout.strip() == "ok 6"
 
 
+@pytest.mark.e2e  # the CLI as a process
 def test_cli_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "strm_cli", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0

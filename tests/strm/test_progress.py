@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from strm.progress import progress_bar
 
 
@@ -27,6 +29,7 @@ def test_a_bar_on_a_terminal_draws_unless_disabled():
     assert "3/3" in shown.getvalue() and hidden.getvalue() == ""
 
 
+@pytest.mark.e2e  # the CLI as a process
 def test_the_cli_writes_no_redraws_to_a_log(tmp_path):
     out = subprocess.run([sys.executable, "-m", "strm_cli", "simulate", str(tmp_path / "w"), "--preset", "tiny",
                           "--drives", "1", "--duration-s", "20"], capture_output=True, text=True, timeout=300,

@@ -285,6 +285,7 @@ def test_a_stream_keeps_the_buffer_it_is_given_and_float16_slots_move_fixes_by_f
     assert 0 < diff.max() < 1e-3  # normalised units: the tiny bundle's box is ~1 km, so < 1 m; the real check is bench
 
 
+@pytest.mark.service  # the localization core in-process
 def test_the_service_serves_a_slots_bundle_as_the_runtime_streams_it_across_a_resume(tmp_path):
     """Micro-batched sessions on the core (each batch's prefix rebuilds and steps together), a resume
     from the stored state halfway: the fixes equal one StreamLocalizer per stream, frame by frame."""
@@ -366,6 +367,7 @@ def test_the_step_takes_the_cache_entries_the_manifest_declares(tmp_path):
     assert any("step.onnx" in r and "cache_" in r for r in reasons), reasons
 
 
+@pytest.mark.service  # the localization core in-process
 def test_an_idle_worker_builds_a_lone_streams_next_prefix_ahead_and_the_fixes_stay_the_runtimes(tmp_path, monkeypatch):
     """A lock-step stream leaves its worker idle between frames: the worker builds the next cell's prefix
     then (service.ahead), the crossing frames extend it by one slot, and the fixes are the runtime's."""

@@ -106,6 +106,7 @@ def test_the_simulators_camera_and_the_trackers_agree_though_written_apart():
     assert uv == pytest.approx(np.column_stack([u.ravel(), v.ravel()]), abs=0.02)
 
 
+@pytest.mark.e2e  # a fresh interpreter
 def test_the_simulator_never_imports_the_trackers_camera():
     """A world rendered through the tracker's own camera code agrees with the tracker by
     construction: no module of strm.sim imports strm.runtime.camera (or the tracker), and importing
