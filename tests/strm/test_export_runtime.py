@@ -51,6 +51,7 @@ def test_onnx_parity_tiny(tmp_path, arch, cell):
     _parity(model, bundle, cfg.seq_len, cfg.latent_dim, cfg.fpp_size)
 
 
+@pytest.mark.slow  # the paper-size model exported
 def test_onnx_parity_paper_size_transformer(tmp_path):
     torch.manual_seed(0)
     model = STRM(STRMConfig(norm_bbox=BBOX)).eval()

@@ -55,6 +55,7 @@ def test_a_cold_start_is_lost_until_found_and_its_radius_holds_the_truth(tracked
     assert np.median(result.error_m[ok & ~lost]) < 2.0
 
 
+@pytest.mark.slow  # a simulated flight, tracked
 def test_a_fast_flight_is_tracked(tmp_path):
     """20-25 m/s (a car on a highway, a drone in transit), frames a second apart: each moves more than
     the view's depth between frames, and the filter follows by the capture times, not a speed prior."""
@@ -196,6 +197,7 @@ def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked
 
 @pytest.mark.parametrize("lens, roll_deg, relief_m", [((0.0, 0.0, 0.0, 0.0, 0.0), 0.0, 0.0),
                                                      ((-0.12, 0.03, 0.0005, -0.0005, 0.0), 3.0, 8.0)])
+@pytest.mark.slow  # simulated frames
 def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens, roll_deg, relief_m):
     """A frame rendered by the simulator's own camera (strm.sim.raycast: its own lens model, attitude
     and ray casting against the terrain; never strm.runtime.camera) correlates best, in each of the six

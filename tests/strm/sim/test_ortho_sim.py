@@ -21,6 +21,8 @@ from strm.sim.ortho_region import load_ortho
 from strm.sim.raycast import Lens, Terrain, attitude, cast
 from tracker_fixtures import FIXTURE, simulate_crop_world
 
+pytestmark = pytest.mark.slow  # a simulated world
+
 
 @pytest.fixture(scope="module")
 def ortho_world(tmp_path_factory):

@@ -20,6 +20,8 @@ from strm.sim.render import Appearance, Camera
 from strm.sim.simulate import SimConfig, simulate
 from strm.sim.world import BUILDING, LANDMARK, TREE, generate_world
 
+pytestmark = pytest.mark.slow  # a simulated world
+
 
 def cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="strm")
