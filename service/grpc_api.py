@@ -505,7 +505,7 @@ class _AuthFirst(grpc.aio.ServerInterceptor):
     messages up to the flow-control window: rejecting here means neither happens for an
     unauthenticated caller. grpc.aio runs a call's interceptors and its handler in the one task it
     starts for that call, so the value set here is the handler's, and no other call's
-    (tests/test_grpc_principal.py)."""
+    (tests/service/test_grpc_principal.py)."""
 
     def __init__(self, auth: Authenticator, on_reject):
         self.auth, self.on_reject = auth, on_reject

@@ -13,6 +13,12 @@
   itself and asks for this one).
 
 Heavy imports stay inside the fixtures: collecting a module that uses none of them costs nothing.
+
+Markers (pyproject.toml): a test that uses the shared Redis or a live server through these fixtures is
+marked `e2e` here (pytest_collection_modifyitems), one that uses `tracked` `slow`; a module or test that
+starts other processes in its own way (Chromium, npm, torchrun, Ray, the `strm` CLI) says so with
+`pytestmark` or a decorator, as does one that runs the service in-process (`service`) or builds a world of
+its own (`slow`). What is left is a unit test: `make test-fast` runs those.
 """
 
 from __future__ import annotations
@@ -24,6 +30,23 @@ from pathlib import Path
 import pytest
 
 REDIS_URL = "redis://127.0.0.1:6379/0"  # what scripts/test-prereqs.sh starts
+
+
+# ----------------------------------------------------------------------------- markers
+
+# Fixtures that reach another process: the shared Redis, or a `strm serve` (each depends on one of these).
+E2E_FIXTURES = frozenset({"redis_url", "start_server", "start_module_server"})
+SLOW_FIXTURES = frozenset({"tracked"})  # a world of three days, simulated and tracked
+
+
+def pytest_collection_modifyitems(items) -> None:
+    for item in items:
+        fixtures = set(getattr(item, "fixturenames", ()))
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        if fixtures & E2E_FIXTURES or params.get("make_registry") == "redis":
+            item.add_marker(pytest.mark.e2e)
+        if fixtures & SLOW_FIXTURES:
+            item.add_marker(pytest.mark.slow)
 
 
 # ----------------------------------------------------------------------------- Redis
@@ -83,21 +106,34 @@ def redis_prefix(redis_url):
 
 @pytest.fixture(params=["sqlite", "redis"])
 def make_registry(request, tmp_path):
-    """Factory of registries on one artifact root and one catalog, for both backends."""
+    """Factory of registries on one artifact root and one catalog, for both backends.
+
+    make_registry.open_catalog(cls) opens that one catalog as `cls`, a test's subclass of the backend's
+    class (make_registry.catalog_type), for make_registry(catalog=...)."""
     from model_registry import Registry
+    from model_registry.catalog import RedisCatalog, SQLiteCatalog
 
     opened = []
     prefix = request.getfixturevalue("redis_prefix") if request.param == "redis" else None
+    catalog_type = RedisCatalog if request.param == "redis" else SQLiteCatalog
+
+    def open_catalog(cls: type = catalog_type):
+        assert issubclass(cls, catalog_type), (cls, catalog_type)
+        if request.param == "redis":
+            return cls(REDIS_URL, prefix=prefix)
+        (tmp_path / "registry").mkdir(exist_ok=True)
+        return cls(tmp_path / "registry" / "catalog.sqlite")
 
     def factory(**kwargs):
-        if request.param == "redis":
+        if request.param == "redis" and "catalog" not in kwargs:
             kwargs.setdefault("redis_url", REDIS_URL)
             kwargs.setdefault("redis_prefix", prefix)
-        reg = Registry(tmp_path / "registry", catalog=request.param, **kwargs)
+        kwargs.setdefault("catalog", request.param)
+        reg = Registry(tmp_path / "registry", **kwargs)
         opened.append(reg)
         return reg
 
-    factory.backend = request.param
+    factory.backend, factory.catalog_type, factory.open_catalog = request.param, catalog_type, open_catalog
     yield factory
     for reg in opened:
         reg.close()

@@ -19,8 +19,9 @@ import numpy as np
 
 __all__ = ["PROBES", "TRAIN_PER_LIST", "SimilarityIndex"]
 
-# Lists a query reads: the recall at the map sizes the index serves (tests/test_latent_map_ann.py
-# holds it on a synthetic map; bench/latent_map.py --global measures it).
+# Lists a query reads: the recall at the map sizes the index serves
+# (tests/strm/runtime/test_latent_map_ann.py holds it on a synthetic map; bench/latent_map.py --global
+# measures it).
 PROBES = 48
 
 # Frames of the k-means sample per list (a sample, so that building the index at load stays a
