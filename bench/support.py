@@ -1,4 +1,4 @@
-"""What the benchmarks share: a real server (service.live), its keys, and frames as the wire carries them.
+"""What the benchmarks share: a real server (service.testing), its keys, and frames as the wire carries them.
 
 Not the test suite's helpers: bench runs from a checkout without importing tests/.
 """
@@ -10,7 +10,7 @@ from pathlib import Path
 
 from google.protobuf import timestamp_pb2
 
-from service.live import LiveKeys, LiveServer
+from service.testing import LiveKeys, LiveServer
 from strm.testing import drive_frames, jpeg, make_tiny_bundle, pack_bundle  # noqa: F401  (re-exported)
 from strm_protos import localizer_pb2 as lpb
 

@@ -228,7 +228,7 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     steps.run("export the bundle", root / "bundle.done", lambda: export(run_dir, bundle, world / "region"), "export",
               spinner=True)
 
-    from service.live import LiveKeys, LiveServer
+    from service.testing import LiveKeys, LiveServer
     from strm.data.drive import iter_frames, load_drive
     from strm.data.sync import stream_frames
     from strm.evaluate import ModelRun, evaluate_models

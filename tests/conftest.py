@@ -5,7 +5,7 @@
   registry catalog on sqlite and on Redis).
 * Bundles: `bundles` (the registry tests' two exported bases, copied under rewritten manifests) and
   `tracked` (a world from the orthophoto crop, its dataset and a tracked bundle), each built once a session.
-* Servers, real `strm serve` processes (service_support.Server, a service.live.LiveServer with the
+* Servers, real `strm serve` processes (service_support.Server, a service.testing.LiveServer with the
   suite's API keys: ADMIN_KEY, CLIENT_KEY, OTHER_KEY there): `start_server` (in a test) and
   `start_module_server` (in a module-scoped fixture) start them, and stop every one still running when
   their scope ends, checking its exit report; `server` is a module's own server, configured by

@@ -1,6 +1,6 @@
 """Helpers for the service tests: tiny bundles, a synthetic drive, real server processes.
 
-Servers are real `strm serve` processes (service.live.LiveServer) on loopback ports they pick
+Servers are real `strm serve` processes (service.testing.LiveServer) on loopback ports they pick
 themselves (port 0) and report through a port file; readiness is /readyz, never a sleep. The
 fixtures that start them, and stop them whatever happens, are in conftest.py.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service.live import LiveKeys, LiveServer
+from service.testing import LiveKeys, LiveServer
 from strm.testing import drive_frames, jpeg  # noqa: F401  (the suite's synthetic drive)
 from strm.testing import pack_bundle as pack  # noqa: F401
 
@@ -63,7 +63,7 @@ def png_bomb(width: int = 30000, height: int = 30000) -> bytes:
 
 
 class Server(LiveServer):
-    """A `strm serve` process (service.live.LiveServer) with the suite's keys and one OpenMP thread.
+    """A `strm serve` process (service.testing.LiveServer) with the suite's keys and one OpenMP thread.
     `env` overrides STRM_* settings."""
 
     def __init__(self, workdir: Path, registry_root: Path, env: dict | None = None, name: str = "srv"):

@@ -1,5 +1,5 @@
-"""service.live: the live-server helper of the tests, the demo and bench/, on its own entry point
-(`python -m service.live`; the suite's other servers run `strm serve`)."""
+"""service.testing: the live-server helper of the tests, the demo and bench/, on its own entry point
+(`python -m service.testing`; the suite's other servers run `strm serve`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.live import LiveKeys, LiveServer, settings_env
+from service.testing import LiveKeys, LiveServer, settings_env
 
 pytestmark = pytest.mark.e2e  # live servers
 

@@ -1,6 +1,7 @@
-"""A live service: the real gRPC + REST server in a child process on loopback, for tests, demos and benchmarks.
+"""A harness, not part of serving: the real gRPC + REST server in a child process on loopback, for the
+tests, the demo and the benchmarks (as `starlette.testclient` is Starlette's).
 
-    from service.live import LiveKeys, LiveServer
+    from service.testing import LiveKeys, LiveServer
 
     with LiveServer(workdir, settings={"max_sessions": 8}) as srv:   # registry: workdir/registry
         Client(srv.grpc_target, api_key=srv.keys.admin).upload_model(bundle)
@@ -10,7 +11,7 @@
 The server binds free ports (port 0) and reports them through a port file; it is ready when /readyz
 answers 200, never after a sleep. stop() is SIGTERM (the service drains, persists its sessions and
 writes its exit report into the port file), kill() is SIGKILL (a crash). The child runs
-`python -m service.live` (below: `service.server.run` on the STRM_* settings, what `strm serve` runs
+`python -m service.testing` (below: `service.server.run` on the STRM_* settings, what `strm serve` runs
 without flags); `command=` runs something else that takes `--port-file PATH`, e.g. `strm serve`.
 
 Settings come from the environment, as for `strm serve`: the parent's, then this module's defaults
@@ -100,7 +101,7 @@ def settings_env(settings: Mapping[str, Any] | None) -> dict[str, str]:
 
 def serve_command() -> list[str]:
     """The child LiveServer runs unless told otherwise: this module's main() in this interpreter."""
-    return [sys.executable, "-m", "service.live"]
+    return [sys.executable, "-m", "service.testing"]
 
 
 class LiveServer:
@@ -263,7 +264,7 @@ def _ready(url: str) -> bool:
 def main(argv: list[str] | None = None) -> int:
     """What LiveServer runs: the service on the STRM_* settings (plus an optional settings file),
     writing {rest, grpc, pid} to --port-file once listening and its exit report there at the end."""
-    parser = argparse.ArgumentParser(prog="python -m service.live", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m service.testing", description=main.__doc__)
     parser.add_argument("--config", help="TOML or JSON settings file (also STRM_CONFIG_FILE)")
     parser.add_argument("--port-file", help="write {rest, grpc, pid} as JSON here once listening")
     args = parser.parse_args(argv)
