@@ -69,7 +69,7 @@ def graph_flops(path: str | Path, inputs: dict[str, list[int]]) -> dict:
 
 def bundle_flops(bundle: str | Path, window: int | None = None) -> dict:
     """Per-call FLOPs of the three graphs and what one streamed frame costs."""
-    from strm.manifest import read_manifest
+    from strm.bundle.manifest import read_manifest
 
     bundle = Path(bundle)
     m = read_manifest(bundle)

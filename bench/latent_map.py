@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from strm.manifest import MapSettings
+from strm.bundle.manifest import MapSettings
 from strm.runtime.latent_map import LatentMap
 
 

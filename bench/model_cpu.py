@@ -17,8 +17,8 @@ import time
 import numpy as np
 import torch
 
-from strm.export import export_bundle
-from strm.model import STRM, STRMConfig
+from strm.export.onnx_export import export_bundle
+from strm.models.model import STRM, STRMConfig
 from strm.runtime import Runtime
 
 

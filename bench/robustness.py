@@ -9,7 +9,7 @@ the same seed gives the same routes, days and traffic), so each row differs from
 by one thing. "all" is --real-flight, the world the bundles were trained on (its own drives 006 and 007
 when --base-world is given). Each bundle (one per training seed) then gets that world's tracker: its
 ground map from the world's region image, its DEM when it has one, the camera of its camera.json, and
-the radius fitted on drive_006 (strm.tracker_builder.add_tracker; the STRM's graphs and latent map are
+the radius fitted on drive_006 (strm.export.tracker_builder.add_tracker; the STRM's graphs and latent map are
 the bundle's own). drive_007 is streamed as `strm evaluate` streams it. Writes DIR/robustness.json and
 DIR/robustness.md: per factor and seed, and pooled over the seeds, the served fix's median, AUC at 20 m,
 p90 and the share within 1x and 2x its radius, beside the phone's (the simulator's error model).
@@ -70,7 +70,7 @@ def dataset(world: Path) -> Path:
 
 def variant(bundle: Path, world: Path, data: Path, out: Path) -> Path:
     from strm.data.geo import region_dem
-    from strm.tracker_builder import add_tracker
+    from strm.export.tracker_builder import add_tracker
 
     if (out / "manifest.json").is_file():
         return out
@@ -79,7 +79,7 @@ def variant(bundle: Path, world: Path, data: Path, out: Path) -> Path:
     shutil.copytree(bundle, tmp)
     for stale in ("ground_map.npz", "terrain.npz"):
         (tmp / stale).unlink(missing_ok=True)
-    from strm.manifest import read_manifest, write_manifest
+    from strm.bundle.manifest import read_manifest, write_manifest
 
     m = read_manifest(tmp)
     write_manifest(tmp, m.model_copy(update={
@@ -92,10 +92,11 @@ def variant(bundle: Path, world: Path, data: Path, out: Path) -> Path:
 
 
 def evaluate(bundles: list[Path], drive: Path) -> dict:
-    from strm.evaluate import environment_diagonal_m, evaluate_models, pooled
-    from strm.report import method_summaries
+    from strm.evaluation.evaluate import ModelSource, environment_diagonal_m, evaluate_models, pooled
+    from strm.evaluation.report import method_summaries
 
-    runs = evaluate_models({"served": [str(b) for b in bundles]}, [drive], retrieval=False, progress=False)
+    models = {"served": [ModelSource(str(b), Path(b), {}) for b in bundles]}
+    runs = evaluate_models(models, [drive], retrieval=False, progress=False)
     diagonal = environment_diagonal_m(runs[0].results)
     summaries = method_summaries(runs, diagonal, 20.0)
     lost = [float(sum(int(r.lost[r.scored].sum()) for r in run.results) / max(1, sum(int(r.scored.sum()) for r in run.results)))

@@ -41,8 +41,8 @@ def paper_bundle(cache: Path) -> Path:
         return out
     import torch
 
-    from strm.export import export_bundle
-    from strm.model import STRM, STRMConfig
+    from strm.export.onnx_export import export_bundle
+    from strm.models.model import STRM, STRMConfig
 
     torch.manual_seed(0)
     model = STRM(STRMConfig(norm_bbox=NORM)).eval()

@@ -157,8 +157,8 @@ def paper_model_and_bundle(window_mode: str = "sliding"):
 
     import torch
 
-    from strm.export import export_bundle
-    from strm.model import STRM, STRMConfig
+    from strm.export.onnx_export import export_bundle
+    from strm.models.model import STRM, STRMConfig
 
     cfg = STRMConfig(norm_bbox=ss.NORM, window_mode=window_mode)
     key = hashlib.sha256((cfg.to_json() + EXPORT_REVISION).encode()).hexdigest()[:12]
@@ -418,7 +418,7 @@ def peer(model, bundle: Path, frames: list[bytes], quick: bool) -> dict:
     (torch's thread pool suffers more than onnxruntime's from a shared box: give the peer its best)."""
     import torch
 
-    from strm.manifest import read_manifest
+    from strm.bundle.manifest import read_manifest
     from strm.runtime import Runtime, StreamLocalizer
 
     m = read_manifest(bundle)
@@ -509,8 +509,8 @@ def registry_figures(bundle: Path, quick: bool) -> dict:
 def training(model_cfg_seed: int, quick: bool) -> dict:
     import torch
 
-    from strm.model import STRM, STRMConfig
-    from strm.train import pick_decode_steps
+    from strm.models.model import STRM, STRMConfig
+    from strm.training.train import pick_decode_steps
 
     torch.manual_seed(model_cfg_seed)
     torch.set_num_threads(os.cpu_count() or 1)

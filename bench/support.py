@@ -11,7 +11,8 @@ from pathlib import Path
 from google.protobuf import timestamp_pb2
 
 from service.live import LiveKeys, LiveServer
-from strm.testing import drive_frames, jpeg, make_tiny_bundle, pack_bundle  # noqa: F401  (re-exported)
+from strm.bundle.testing import drive_frames, jpeg, pack_bundle  # noqa: F401  (re-exported)
+from strm.export.testing import make_tiny_bundle  # noqa: F401  (re-exported)
 from strm_protos import localizer_pb2 as lpb
 
 REPO = Path(__file__).resolve().parents[1]

@@ -9,7 +9,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from strm.manifest import BundleManifest
+from strm.bundle.manifest import BundleManifest
 
 ChangeKind = Literal["upload", "alias", "unalias", "retire", "delete", "resync"]
 

@@ -31,16 +31,17 @@ from typing import Callable, Iterable, Iterator, Literal, Sequence
 import numpy as np
 
 from model_registry import _faults
+from model_registry import versions as V
 from model_registry.cache import ModelCache
 from model_registry.catalog import Catalog, RedisCatalog, SQLiteCatalog
 from model_registry.catalog.redis import DEFAULT_PREFIX
+from model_registry.errors import ModelNotFound, StorageFull, ValidationFailed, VersionExists
 from model_registry.index import TileIndex
 from model_registry.records import ChangeEvent, ModelRecord, event
 from model_registry.store import ContentStore, GCReport
 from model_registry.validate import UploadLimits, copy_bundle_dir, extract_archive, inspect_staged, receive_stream
-from model_registry import versions as V
-from strm.errors import BundleError, ModelNotFound, STRMError, StorageFull, ValidationFailed, VersionExists
-from strm.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest, sha256_file, stored_manifest
+from strm.bundle.errors import BundleError, STRMError
+from strm.bundle.manifest import GRAPH_FILES, MANIFEST_NAME, BundleManifest, sha256_file, stored_manifest
 from strm.runtime import Runtime
 
 log = logging.getLogger(__name__)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from strm.manifest import SCHEMA_VERSION, BundleManifest
+from strm.bundle.manifest import SCHEMA_VERSION, BundleManifest
 
 SCHEMA_ID = f"urn:strm:bundle-manifest:v{SCHEMA_VERSION}"
 DOCS_PATH = Path(__file__).resolve().parent.parent / "docs" / "bundle-manifest.schema.json"

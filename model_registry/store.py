@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Iterable, NamedTuple
 
 from model_registry import _faults
-from strm.manifest import MANIFEST_NAME
+from strm.bundle.manifest import MANIFEST_NAME
 
 _NO_LINK = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS}
 

@@ -27,10 +27,10 @@ from typing import Iterable, NamedTuple
 import numpy as np
 
 from model_registry import _faults
+from model_registry.errors import ValidationFailed
 from model_registry.index import bbox_problems
-from strm.errors import ValidationFailed
-from strm.manifest import (GRAPH_FILES, MANIFEST_NAME, PLACE_GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest,
-                           bundle_graphs, cache_input_names)
+from strm.bundle.manifest import (GRAPH_FILES, MANIFEST_NAME, PLACE_GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest,
+                                  bundle_graphs, cache_input_names)
 
 _COPY_CHUNK = 1 << 20
 
@@ -402,7 +402,7 @@ class GraphSpec(NamedTuple):
 
 
 def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
-    """What strm.export writes and strm.runtime feeds, from the manifest alone."""
+    """What strm.export.onnx_export writes and strm.runtime feeds, from the manifest alone."""
     d = m.latent_dim
     gmp = TensorSpec("gmp", (DYN, 3, m.gmp.height, m.gmp.width) if m.with_recon else (DYN, 0))
     slots = m.head_mode == "slots"
@@ -699,7 +699,7 @@ def check_inference(path: Path, spec: GraphSpec, window: int, pixel_scale: float
 
 def check_latent_map(bundle: Path, manifest: BundleManifest) -> list[str]:
     """A latent map must load as the plain arrays it should be, sized as the manifest says."""
-    from strm.errors import BundleError
+    from strm.bundle.errors import BundleError
     from strm.runtime.engine import descriptor_dim
     from strm.runtime.latent_map import LatentMap
 
@@ -716,7 +716,7 @@ def check_latent_map(bundle: Path, manifest: BundleManifest) -> list[str]:
 def check_tracker(bundle: Path, manifest: BundleManifest) -> list[str]:
     """A ground map (and the terrain) must load as the one plain array each should be, and a tracker
     must be able to look through the bundle's camera at it."""
-    from strm.errors import BundleError
+    from strm.bundle.errors import BundleError
     from strm.runtime.ground_map import GroundMap
     from strm.runtime.terrain import GroundHeights
     from strm.runtime.tracker import Tracker

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Mapping, NamedTuple, Sequence
 
-from strm.errors import ModelNotFound, ValidationFailed, VersionExists
+from model_registry.errors import ModelNotFound, ValidationFailed, VersionExists
 
 LATEST = "latest"
 PRODUCTION = "production"

@@ -9,11 +9,12 @@ from __future__ import annotations
 import asyncio
 import math
 
+from model_registry.errors import ValidationFailed
 from service import images
-from service.errors import QuotaExceeded, RequestTooLarge
+from service.errors import Overloaded, QuotaExceeded, RequestTooLarge
 from service.frames import FrameIn, prior_problems
 from service.metrics import Metrics
-from strm.errors import InvalidFrame, Overloaded, ValidationFailed
+from strm.bundle.errors import InvalidFrame
 
 T_MAX_ABS = 62_135_596_800.0  # seconds from 1970 to year 1: any capture time must be nearer than that
 

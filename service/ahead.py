@@ -20,7 +20,7 @@ from typing import Callable
 
 from service.frames import Admitted, Attachment
 from service.registry_port import RegistryPort
-from strm.errors import STRMError
+from strm.bundle.errors import STRMError
 from strm.runtime.stream import build_ahead
 
 log = logging.getLogger("strm.service")

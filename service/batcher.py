@@ -16,9 +16,9 @@ import time
 from collections import OrderedDict, deque
 from typing import Callable
 
+from service.errors import Overloaded
 from service.frames import Admitted
 from service.metrics import Metrics
-from strm.errors import Overloaded
 
 log = logging.getLogger("strm.service")
 

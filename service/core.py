@@ -21,13 +21,14 @@ import math
 import time
 from typing import Callable, Iterable
 
+from model_registry.errors import ValidationFailed
 from service import images
 from service.admission import InflightQuota, check_capture_time, check_request
 from service.ahead import AheadBuilder
 from service.auth import ADMIN, Principal
 from service.batcher import Batcher
 from service.decoding import DecodeStage
-from service.errors import FrameInFlight, NotReady, SessionBusy, StoreUnavailable
+from service.errors import FrameInFlight, NotReady, SessionBusy, SessionNotFound, StoreUnavailable
 from service.frames import (Admitted, Attachment, FrameIn, FrameOut, SessionSpec, apply_policy, error_out,
                             replayed_out)
 from service.metrics import Metrics
@@ -39,7 +40,7 @@ from service.sessions import (MemorySessionStore, RedisSessionStore, SessionStat
                               new_owner, new_session_id)
 from service.settings import ServiceSettings
 from service.tracks import TrackLog
-from strm.errors import SessionNotFound, STRMError, ValidationFailed
+from strm.bundle.errors import STRMError
 
 log = logging.getLogger("strm.service")
 

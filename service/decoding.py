@@ -24,7 +24,7 @@ import numpy as np
 from service import images
 from service.errors import FrameDeadlineExceeded
 from service.frames import VIEW_PX, Admitted
-from strm.errors import STRMError
+from strm.bundle.errors import STRMError
 
 __all__ = ["DecodeStage", "decoded_bytes", "prepare"]
 

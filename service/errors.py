@@ -1,4 +1,4 @@
-"""Errors the service core raises on top of `strm.errors`.
+"""Errors the service core raises on top of `strm.bundle.errors` and `model_registry.errors`.
 
 They extend the one hierarchy (every class is an `STRMError`), and `ERROR_CODES` below is the
 one table from an error class to its gRPC status and HTTP status, used by both adapters (and
@@ -9,9 +9,29 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from strm import errors as E
-from strm.errors import STRMError
+from model_registry.errors import ModelNotFound, StorageFull, ValidationFailed, VersionExists
+from strm.bundle.errors import BundleError, InvalidFrame, ModelOutputNotFinite, STRMError
 from strm.runtime.watchdog import InferenceTimeout
+
+
+class NoModelForPosition(STRMError):
+    """No registered model covers the requested position."""
+
+    def __init__(self, lat: float, lon: float, message: str | None = None):
+        self.lat, self.lon = lat, lon
+        super().__init__(message or f"no model covers lat={lat:.6f} lon={lon:.6f}")
+
+
+class SessionNotFound(STRMError):
+    """The session id is unknown or has expired."""
+
+
+class Overloaded(STRMError):
+    """A bounded queue or limit is full; the caller should retry later."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0):
+        self.retry_after_s = retry_after_s
+        super().__init__(message)
 
 
 class Unauthenticated(STRMError):
@@ -68,7 +88,7 @@ class StoreUnavailable(NotReady):
         super().__init__(message)
 
 
-class QuotaExceeded(E.Overloaded):
+class QuotaExceeded(Overloaded):
     """One API key holds its share (max_sessions_per_principal): the caller's own limit, not the server's."""
 
 
@@ -95,17 +115,17 @@ class ErrorCodes(NamedTuple):
 
 
 ERROR_CODES: dict[type, ErrorCodes] = {
-    E.InvalidFrame: ErrorCodes("INVALID_ARGUMENT", 400),
-    E.ValidationFailed: ErrorCodes("INVALID_ARGUMENT", 422),
-    E.NoModelForPosition: ErrorCodes("NOT_FOUND", 404),
-    E.ModelNotFound: ErrorCodes("NOT_FOUND", 404),
-    E.SessionNotFound: ErrorCodes("NOT_FOUND", 404),
-    E.VersionExists: ErrorCodes("ALREADY_EXISTS", 409),
+    InvalidFrame: ErrorCodes("INVALID_ARGUMENT", 400),
+    ValidationFailed: ErrorCodes("INVALID_ARGUMENT", 422),
+    NoModelForPosition: ErrorCodes("NOT_FOUND", 404),
+    ModelNotFound: ErrorCodes("NOT_FOUND", 404),
+    SessionNotFound: ErrorCodes("NOT_FOUND", 404),
+    VersionExists: ErrorCodes("ALREADY_EXISTS", 409),
     QuotaExceeded: ErrorCodes("RESOURCE_EXHAUSTED", 429),
-    E.Overloaded: ErrorCodes("RESOURCE_EXHAUSTED", 503),
-    E.StorageFull: ErrorCodes("RESOURCE_EXHAUSTED", 507),
-    E.BundleError: ErrorCodes("INTERNAL", 500),
-    E.ModelOutputNotFinite: ErrorCodes("INTERNAL", 500),  # the model is at fault, not the frame
+    Overloaded: ErrorCodes("RESOURCE_EXHAUSTED", 503),
+    StorageFull: ErrorCodes("RESOURCE_EXHAUSTED", 507),
+    BundleError: ErrorCodes("INTERNAL", 500),
+    ModelOutputNotFinite: ErrorCodes("INTERNAL", 500),  # the model is at fault, not the frame
     Unauthenticated: ErrorCodes("UNAUTHENTICATED", 401),
     PermissionDenied: ErrorCodes("PERMISSION_DENIED", 403),
     SessionBusy: ErrorCodes("ABORTED", 409),

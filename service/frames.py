@@ -15,9 +15,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from model_registry.errors import ValidationFailed
 from service import images
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
-from strm.errors import STRMError, ValidationFailed
+from strm.bundle.errors import STRMError
 from strm.runtime.buffer import Window
 from strm.runtime.slots import SlotWindow
 from strm.runtime.stream import Fix

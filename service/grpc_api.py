@@ -18,6 +18,7 @@ from google.protobuf import duration_pb2, timestamp_pb2
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from model_registry.errors import ValidationFailed
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import LocalizationCore
@@ -31,7 +32,7 @@ from strm_protos import model_registry_pb2 as rpb
 from strm_protos import descriptor_set
 from strm_protos import model_registry_pb2_grpc as rgrpc
 from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST
-from strm import errors as E
+from strm.bundle import errors as E
 
 log = logging.getLogger("strm.service.grpc")
 SC = grpc.StatusCode
@@ -60,13 +61,13 @@ _GMP_FORMAT_PB = {images.PNG: lpb.GMP_FORMAT_PNG, images.JPEG: lpb.GMP_FORMAT_JP
 def _known(value: int, table: dict, field: str) -> None:
     """An enum value this server knows (proto3 keeps unknown numbers: `encoding: 7` arrives as 7)."""
     if value and value not in table:
-        raise E.ValidationFailed([f"{field}: {value} is not a known value"], subject="request")
+        raise ValidationFailed([f"{field}: {value} is not a known value"], subject="request")
 
 
 def _paired(prior, field: str = "prior") -> None:
     """lat and lon come together (proto3 would read a missing one as 0: a place in the Gulf of Guinea)."""
     if prior.HasField("lat") != prior.HasField("lon"):
-        raise E.ValidationFailed([f"{field}: give both lat and lon, or neither"], subject="request")
+        raise ValidationFailed([f"{field}: give both lat and lon, or neither"], subject="request")
 
 
 def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSpec:
@@ -133,8 +134,8 @@ def _timestamp(t: float) -> timestamp_pb2.Timestamp | None:
 _TS_MIN, _TS_MAX = -62_135_596_800.0, 253_402_300_799.0
 
 
-def _malformed(exc: DecodeError, what: str) -> E.ValidationFailed:
-    return E.ValidationFailed([f"malformed {what} message (not valid protobuf): {exc}"], subject="stream")
+def _malformed(exc: DecodeError, what: str) -> ValidationFailed:
+    return ValidationFailed([f"malformed {what} message (not valid protobuf): {exc}"], subject="stream")
 
 
 def result_pb(out: FrameOut) -> lpb.FrameResult:
@@ -293,7 +294,7 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
                                                     if req.frame.HasField("capture_time") else None))
                         else:
                             fut = loop.create_future()
-                            fut.set_result(FrameOut(att.session_id, 0, 0.0, error=E.ValidationFailed(
+                            fut.set_result(FrameOut(att.session_id, 0, 0.0, error=ValidationFailed(
                                 ["only the first message of a stream may be `open`"], subject="stream")))
                         pending.put_nowait(fut)
             except TimeoutError:
@@ -342,7 +343,7 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
             await _abort(context, exc)
         limit = self.core.settings.max_frames_per_request
         if len(request.frames) > limit:  # counted before any frame is looked at
-            exc = E.ValidationFailed([f"{len(request.frames)} frames; at most {limit} per request"], subject="request")
+            exc = ValidationFailed([f"{len(request.frames)} frames; at most {limit} per request"], subject="request")
             self._count(method, status_of(exc))
             await _abort(context, exc)
         try:
@@ -375,7 +376,7 @@ class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
                 elif req.HasField("chunk"):
                     size += len(req.chunk)
                     if size > limit:
-                        exc = E.ValidationFailed([f"upload exceeds {limit} bytes"], subject="upload")
+                        exc = ValidationFailed([f"upload exceeds {limit} bytes"], subject="upload")
                         self._count(method, status_of(exc))
                         await _abort(context, exc)
                     spool.write(req.chunk)
@@ -479,7 +480,7 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
         async def guarded(raw: bytes, context):
             try:
                 if name == "Localize" and occurrences_over(raw, LOCALIZE_FRAMES_FIELD, self.max_frames):
-                    await _abort(context, E.ValidationFailed(
+                    await _abort(context, ValidationFailed(
                         [f"more than {self.max_frames} frames; at most {self.max_frames} per request"], subject="request"))
                 # Off the event loop: a small message of a million empty frames takes a while to parse,
                 # and no other call may wait on it.

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from strm.errors import InvalidFrame
+from strm.bundle.errors import InvalidFrame
 
 JPEG, PNG, RAW_RGB = "jpeg", "png", "raw_rgb"
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"

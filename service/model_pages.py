@@ -17,8 +17,8 @@ import binascii
 import json
 from typing import Iterable, NamedTuple, Sequence
 
+from model_registry.errors import ValidationFailed
 from service.registry_port import ModelRecordLike
-from strm.errors import ValidationFailed
 
 _TOKEN_VERSION = 1
 

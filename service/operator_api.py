@@ -24,16 +24,15 @@ from fastapi import FastAPI, File, Form, Query, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
+from model_registry.errors import ModelNotFound, ValidationFailed
 from service.auth import LOCALIZE, Authenticator, Principal
 from service.core import LocalizationCore
-from service.errors import RequestTooLarge
+from service.errors import RequestTooLarge, SessionNotFound
 from service.frames import SessionSpec
-from service.rest_api import SessionId
 from service.rest_auth import need as need_scope
-from service.rest_schema import TracksOut, VideoOut, answer, image_response
+from service.rest_schema import SessionId, TracksOut, VideoOut, answer, image_response
 from service.sessions import GMP_NEVER
 from service.video import VideoLimits, sample_frames
-from strm import errors as E
 
 STATIC = Path(__file__).resolve().parent / "static"
 PREVIEW_NAME = "preview.png"
@@ -65,7 +64,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     async def _track(session_id: str, principal: Principal):
         tr = await core.track(session_id, principal)
         if tr is None:
-            raise E.SessionNotFound(f"no recent track for session {session_id} on this replica")
+            raise SessionNotFound(f"no recent track for session {session_id} on this replica")
         return tr
 
     @app.get("/v1/tracks/{session_id}/frame.jpg", tags=["operator"], response_class=Response,
@@ -73,7 +72,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
     async def track_frame(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         tr = await _track(session_id, principal)
         if tr.frame_jpeg is None:
-            raise E.SessionNotFound(f"session {session_id} has no frame yet")
+            raise SessionNotFound(f"session {session_id} has no frame yet")
         return Response(tr.frame_jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
     @app.get("/v1/tracks/{session_id}/gmp.png", tags=["operator"], response_class=Response,
@@ -83,7 +82,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         await _track(session_id, principal)
         found = await asyncio.to_thread(core.tracks.gmp, session_id, core.require_ready())
         if found is None:
-            raise E.SessionNotFound(f"session {session_id} has no GMP reconstruction (model without decoder?)")
+            raise SessionNotFound(f"session {session_id} has no GMP reconstruction (model without decoder?)")
         data, fmt = found
         return Response(data, media_type=f"image/{fmt}", headers={"Cache-Control": "no-store"})
 
@@ -93,7 +92,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         rec = await asyncio.to_thread(core.get_model, ref)
         path = Path(getattr(rec, "artifact_dir", "")) / PREVIEW_NAME
         if PREVIEW_NAME not in rec.manifest.files or not path.is_file():
-            raise E.ModelNotFound(rec.ref, f"{rec.ref} carries no {PREVIEW_NAME}")
+            raise ModelNotFound(rec.ref, f"{rec.ref} carries no {PREVIEW_NAME}")
         return FileResponse(path, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
     @app.post("/v1/localize:video", tags=["localize"], responses=answer(VideoOut))
@@ -106,7 +105,7 @@ def add_routes(app: FastAPI, core: LocalizationCore, auth: Authenticator, result
         principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
-            raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
+            raise ValidationFailed(["give both lat and lon, or neither"], subject="request")
         spec = SessionSpec(prior=(lat, lon, accuracy_m) if lat is not None else None, model=model or None,
                            gmp_mode=gmp, gmp_every_n=gmp_every_n)
         limits = VideoLimits(core.limits, s.max_video_frames, s.max_request_pixels, s.max_video_decoded_pixels)

@@ -22,15 +22,16 @@ import time
 import weakref
 from dataclasses import replace
 
+from model_registry.errors import ModelNotFound
 from service import images
-from service.errors import FrameDeadlineExceeded, ModelUnavailable, SessionBusy, StoreUnavailable
+from service.errors import FrameDeadlineExceeded, ModelUnavailable, SessionBusy, SessionNotFound, StoreUnavailable
 from service.frames import VIEW_PX, Admitted, Attachment, Decoded, FrameOut, GmpOut, Windowed, answer_of, wants_gmp
 from service.metrics import Metrics
 from service.registry_port import RegistryPort
 from service.routing import Router
 from service.sessions import SessionStore
 from service.tracks import TrackedFix, TrackLog
-from strm.errors import InvalidFrame, ModelNotFound, ModelOutputNotFinite, SessionNotFound, STRMError
+from strm.bundle.errors import InvalidFrame, ModelOutputNotFinite, STRMError
 from strm.runtime import Runtime
 from strm.runtime.slots import StepCaches
 from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer

@@ -10,7 +10,7 @@ from __future__ import annotations
 from contextlib import AbstractContextManager
 from typing import Any, Iterable, Protocol
 
-from strm.manifest import BundleManifest
+from strm.bundle.manifest import BundleManifest
 from strm.runtime import Runtime
 
 

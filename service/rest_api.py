@@ -18,20 +18,22 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from model_registry.errors import ValidationFailed
 from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
 
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, Principal
 from service.core import LocalizationCore
-from service.errors import OK_CODES, RPC_CODE, NotReady, RequestTooLarge, Unauthenticated, codes_of
+from service.errors import OK_CODES, RPC_CODE, NotReady, RequestTooLarge, SessionNotFound, Unauthenticated, codes_of
 from service.frames import FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
+from service.operator_api import add_routes as add_operator_routes
 from service.rest_auth import AuthFirst
 from service.rest_auth import need as need_scope
 from service.rest_schema import (MODEL_LINKS, SESSION_LINKS, HealthOut, LocalizeOut, ModelListOut, ModelOut, ReadyOut,
-                                 ResolveOut, SessionListOut, SessionOut, answer)
-from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SESSION_ID_PATTERN, SessionState
-from strm import errors as E
+                                 ResolveOut, SessionId, SessionListOut, SessionOut, answer)
+from service.sessions import GMP_EVERY_N, GMP_NEVER, GMP_ON_REQUEST, SessionState
+from strm.bundle import errors as E
 
 def http_of(exc: BaseException) -> int:
     return codes_of(exc).http
@@ -270,7 +272,6 @@ ERROR_RESPONSES: dict[int | str, dict] = {
     429: {**_ERROR, "description": "the API key holds its quota of sessions or frames in flight (Retry-After)"},
     503: {**_ERROR, "description": "not ready, draining, or at capacity (Retry-After)"},
 }
-SessionId = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="8-64 characters of [A-Za-z0-9_-]")]
 AliasName = Annotated[str, Path(pattern=ALIAS_PATTERN, max_length=ALIAS_MAX_LENGTH, description="a slug of lowercase letters, digits, '-' and '_', "
                                                                "not all digits")]
 # A delete names what it deletes: a bare name would take whichever version is latest.
@@ -308,7 +309,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     async def _bad_request(request: Request, exc: RequestValidationError):
         # The same body as ValidationFailed: a message a person can read, one reason per field.
         reasons = [f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
-        failed = E.ValidationFailed(reasons, subject="request")
+        failed = ValidationFailed(reasons, subject="request")
         return JSONResponse(error_body(failed) | {"message": "invalid request: " + "; ".join(reasons)[:2000]},
                             status_code=http_of(failed))
 
@@ -346,10 +347,10 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         for x in (x for item in sequences for x in item.split(",") if x.strip()):
             # ASCII digits only: str.isdigit() and int() take "１" (fullwidth) and "²" for digits too
             if not (x.strip().isascii() and x.strip().isdigit()) or not 1 <= int(x) < 1 << 63:
-                raise E.ValidationFailed([f"sequence {x.strip()[:40]!r} is not a whole number >= 1"], subject="request")
+                raise ValidationFailed([f"sequence {x.strip()[:40]!r} is not a whole number >= 1"], subject="request")
             seqs.append(int(x))
         if len(seqs) != n:
-            raise E.ValidationFailed([f"{n} images but {len(seqs)} sequences"], subject="request")
+            raise ValidationFailed([f"{n} images but {len(seqs)} sequences"], subject="request")
         return seqs
 
     async def read_frames(files: list[UploadFile], timestamps: list[str], want_gmp: bool,
@@ -361,13 +362,13 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
                     raise ValueError(x)
                 ts.append(float(x))
             except ValueError:
-                raise E.ValidationFailed([f"timestamp {x.strip()[:40]!r} is not a number of seconds"],
+                raise ValidationFailed([f"timestamp {x.strip()[:40]!r} is not a number of seconds"],
                                          subject="request") from None
         if len(ts) != len(files):
-            raise E.ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
+            raise ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
         keys = read_sequences(list(sequences), len(files))
         if len(files) > s.max_frames_per_request:
-            raise E.ValidationFailed([f"at most {s.max_frames_per_request} images per request"], subject="request")
+            raise ValidationFailed([f"at most {s.max_frames_per_request} images per request"], subject="request")
         frames = []
         for i, (f, t) in enumerate(zip(files, ts)):
             data = await f.read(s.max_frame_bytes + 1)  # the bytes only: the part's filename is never used
@@ -395,7 +396,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
-            raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
+            raise ValidationFailed(["give both lat and lon, or neither"], subject="request")
         spec = SessionSpec(prior=(lat, lon, accuracy_m) if lat is not None else None, model=model or None,
                            gmp_mode=GMP_EVERY_N if gmp == GMP_ON_REQUEST else gmp, gmp_every_n=gmp_every_n,
                            gmp_format=gmp_format)
@@ -433,7 +434,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
         principal: Principal = need(LOCALIZE),
     ):
         if (lat is None) != (lon is None):
-            raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
+            raise ValidationFailed(["give both lat and lon, or neither"], subject="request")
         frames = await read_frames(images_, timestamps, want_gmp=want_gmp, sequences=sequences,
                                    prior=(lat, lon, accuracy_m) if lat is not None else None)
         outs = await core.push(session_id, frames, principal=principal)
@@ -446,7 +447,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     @app.delete("/v1/sessions/{session_id}", status_code=204, tags=["sessions"], response_class=Response)
     async def delete_session(session_id: SessionId, principal: Principal = need(LOCALIZE)):
         if not await core.delete_session(session_id, principal=principal):
-            raise E.SessionNotFound(f"session {session_id} is unknown or expired")
+            raise SessionNotFound(f"session {session_id} is unknown or expired")
         return Response(status_code=204)
 
     # -- models
@@ -507,8 +508,6 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     @app.get("/metrics", tags=["ops"], response_class=PlainTextResponse)
     async def metrics():
         return Response(core.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
-
-    from service.operator_api import add_routes as add_operator_routes
 
     add_operator_routes(app, core, auth, result_json)  # the operator page at / and its /v1 helpers
     app.add_middleware(BodyLimit, default=s.max_message_bytes,

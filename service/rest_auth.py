@@ -16,7 +16,7 @@ from fastapi import Depends, Request
 from starlette.routing import Match
 
 from service.auth import Authenticator, Principal
-from strm.errors import STRMError
+from strm.bundle.errors import STRMError
 
 
 def need(auth: Authenticator, scope: str):

@@ -1,4 +1,5 @@
-"""The REST answers' shapes, for the OpenAPI document (and so for generated clients and schemathesis).
+"""The REST answers' shapes, and the session id path parameter every session route takes, for the OpenAPI
+document (and so for generated clients and schemathesis).
 
 The handlers build their JSON with `service.rest_api`'s `*_json` functions; these models only say
 what that JSON is. They are declared as each route's documented response, not as a `response_model`
@@ -8,13 +9,18 @@ against them.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+from fastapi import Path
 from pydantic import BaseModel, Field
 
+from service.sessions import SESSION_ID_PATTERN
+
 __all__ = ["BINARY", "HealthOut", "LocalizeOut", "ModelListOut", "ModelOut", "ReadyOut", "ResolveOut",
-           "SessionListOut", "SessionOut", "TracksOut", "VideoOut", "answer", "image_response", "MODEL_LINKS",
-           "SESSION_LINKS"]
+           "SessionId", "SessionListOut", "SessionOut", "TracksOut", "VideoOut", "answer", "image_response",
+           "MODEL_LINKS", "SESSION_LINKS"]
+
+SessionId = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="8-64 characters of [A-Za-z0-9_-]")]
 
 
 class FrameStatusOut(BaseModel):

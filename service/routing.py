@@ -13,13 +13,13 @@ import threading
 
 from pyproj import Geod
 
+from model_registry.errors import ModelNotFound, ValidationFailed
 from service import images
-from service.errors import ModelUnavailable
+from service.errors import ModelUnavailable, NoModelForPosition
 from service.frames import SessionSpec, check_spec
 from service.metrics import Metrics
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.sessions import RecentFrames, SessionState
-from strm.errors import ModelNotFound, NoModelForPosition, ValidationFailed
 from strm.runtime.stream import Fix, new_buffer
 
 log = logging.getLogger("strm.service")

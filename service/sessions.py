@@ -42,8 +42,8 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from service.errors import QuotaExceeded, SessionBusy, StoreUnavailable
-from strm.errors import Overloaded, SessionNotFound, ValidationFailed
+from model_registry.errors import ValidationFailed
+from service.errors import Overloaded, QuotaExceeded, SessionBusy, SessionNotFound, StoreUnavailable
 from strm.runtime.buffer import WindowBuffer
 from strm.runtime.slots import SlotBuffer
 from strm.runtime.tracker import TrackerState

@@ -26,7 +26,7 @@ import av
 from service import images
 from service.errors import RequestTooLarge
 from service.frames import FrameIn
-from strm.errors import InvalidFrame
+from strm.bundle.errors import InvalidFrame
 
 __all__ = ["VideoLimits", "sample_frames"]
 

@@ -139,7 +139,7 @@ def build(cfg: DemoConfig, world: Path, dataset: Path) -> None:
 
 
 def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, validation: str) -> None:
-    from strm.train import TrainConfig, train
+    from strm.training.train import TrainConfig, train
 
     if run_dir.exists():
         shutil.rmtree(run_dir)
@@ -148,9 +148,9 @@ def train_model(cfg: DemoConfig, dataset: Path, run_dir: Path, validation: str) 
 
 
 def export(run_dir: Path, bundle: Path, region_dir: Path) -> None:
-    from strm.export import export_checkpoint
-    from strm.manifest import read_manifest
-    from strm.preview import add_preview, render_region_preview
+    from strm.bundle.manifest import read_manifest
+    from strm.export.onnx_export import export_checkpoint
+    from strm.export.preview import add_preview, render_region_preview
 
     export_checkpoint(run_dir / "best.safetensors", bundle, name="demo-town")
     b = read_manifest(bundle).region_bbox
@@ -231,15 +231,15 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
     from service.live import LiveKeys, LiveServer
     from strm.data.drive import iter_frames, load_drive
     from strm.data.sync import stream_frames
-    from strm.evaluate import ModelRun, evaluate_models
-    from strm.report import table, verdict, write_report
+    from strm.evaluation.evaluate import ModelRun, ModelSource, evaluate_models
+    from strm.evaluation.report import table, verdict, write_report
     from strm_cli.commands.stream import stream_with_display
     from strm_client import Client, Frame
     from strm_client.frames import encode_rgb
 
     runs = steps.run("stream-mode evaluation through strm.runtime", None, lambda: evaluate_models(
-        {"transformer": [str(bundle)]}, [held], stream_interval_s=cfg.stream_interval_s, dataset=str(dataset),
-        retrieval=True), "evaluate")
+        {"transformer": [ModelSource(str(bundle), bundle, {})]}, [held], stream_interval_s=cfg.stream_interval_s,
+        dataset=str(dataset), retrieval=True), "evaluate")
 
     tmp = Path(tempfile.mkdtemp(prefix="strm-demo-"))
     # `strm serve` in a child process on loopback, with a temporary registry and fresh API keys.

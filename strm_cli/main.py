@@ -13,7 +13,7 @@ import importlib
 import sys
 
 from strm import __version__
-from strm.errors import STRMError
+from strm.bundle.errors import STRMError
 
 # One line per command module; order is the order shown in --help.
 COMMAND_MODULES = [

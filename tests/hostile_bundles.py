@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from strm.manifest import MANIFEST_NAME, sha256_file
+from strm.bundle.manifest import MANIFEST_NAME, sha256_file
 
 
 class Hostile(NamedTuple):

@@ -18,7 +18,7 @@ import uuid
 from pathlib import Path
 from typing import Callable
 
-from strm.manifest import MANIFEST_NAME, sha256_file
+from strm.bundle.manifest import MANIFEST_NAME, sha256_file
 
 NORM = (48.0, 11.0, 48.5, 11.8)
 COUNTRY = (47.27, 5.87, 55.06, 15.04)  # Germany-ish
@@ -58,7 +58,7 @@ class Bundles:
 
 def make_bundles(root: Path) -> Bundles:
     """The two bases under `root` (conftest.py's session fixture `bundles` makes them once)."""
-    from strm.testing import make_tiny_bundle
+    from strm.export.testing import make_tiny_bundle
 
     base = make_tiny_bundle(root / "base", name="base", norm_bbox=NORM, seed=1)
     norecon = make_tiny_bundle(root / "base-norecon", name="base", norm_bbox=NORM, seed=2, with_recon=False)

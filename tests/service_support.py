@@ -17,8 +17,8 @@ import cv2
 import numpy as np
 
 from service.live import LiveKeys, LiveServer
-from strm.testing import drive_frames, jpeg  # noqa: F401  (the suite's synthetic drive)
-from strm.testing import pack_bundle as pack  # noqa: F401
+from strm.bundle.testing import drive_frames, jpeg  # noqa: F401  (the suite's synthetic drive)
+from strm.bundle.testing import pack_bundle as pack  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[1]
 ADMIN_KEY = "test-admin-key-" + uuid.uuid4().hex[:8]
@@ -38,7 +38,7 @@ TINY = dict(frame_interval_s=1.0, seq_len=4)
 
 
 def make_bundle(out: Path, name: str, norm_bbox, region_bbox, seed: int = 0, version: int = 1, **overrides) -> Path:
-    from strm.testing import make_tiny_bundle
+    from strm.export.testing import make_tiny_bundle
 
     return make_tiny_bundle(out, name=name, version=version, norm_bbox=norm_bbox, region_bbox=region_bbox, seed=seed,
                             **{**TINY, **overrides})

@@ -7,8 +7,8 @@ import datetime as dt
 import numpy as np
 import pytest
 
+from strm.bundle.errors import DataFormatError
 from strm.data.formats import read_frames_csv, read_gpx, read_nmea, read_track_csv
-from strm.errors import DataFormatError
 from strm.sim.writers import nmea_sentences, write_gpx
 
 

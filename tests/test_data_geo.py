@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from _data_fixtures import CENTRE, GEOD, make_region, offset
 
+from strm.bundle.errors import DataFormatError
 from strm.data.geo import load_base_image
-from strm.errors import DataFormatError
 
 RED = (255, 0, 0)
 

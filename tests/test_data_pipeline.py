@@ -10,10 +10,10 @@ import pytest
 from pyproj import Geod
 from _data_fixtures import CENTRE, T0, make_drive, make_region, offset, straight_track
 
+from strm.bundle.errors import DataFormatError
 from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive
 from strm.data.pipeline import DROP_H_ACC, BuildConfig, build_dataset
-from strm.errors import DataFormatError
 
 CFG = BuildConfig(fpp_size=(32, 32), gmp_size_px=64, gmp_ground_m=32.0, progress=False)
 

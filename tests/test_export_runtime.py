@@ -8,12 +8,12 @@ import onnx
 import pytest
 import torch
 
-from strm.errors import BundleError
-from strm.export import export_bundle
-from strm.manifest import read_manifest
-from strm.model import STRM, STRMConfig
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import read_manifest
+from strm.export.onnx_export import export_bundle
+from strm.export.testing import tiny_config
+from strm.models.model import STRM, STRMConfig
 from strm.runtime import Runtime, StreamLocalizer
-from strm.testing import tiny_config
 
 BBOX = (48.20, 16.36, 48.21, 16.38)
 
@@ -170,8 +170,8 @@ def test_calibrated_accuracy_scale_multiplies_the_radius(tmp_path):
 
 
 def test_export_checkpoint_carries_what_training_stored(tmp_path):
-    from strm.checkpoint import save_checkpoint
-    from strm.export import export_checkpoint
+    from strm.export.onnx_export import export_checkpoint
+    from strm.models.checkpoint import save_checkpoint
 
     model = STRM(tiny_config(norm_bbox=BBOX)).eval()
     region = (BBOX[0] + 0.001, BBOX[1] + 0.001, BBOX[2] - 0.001, BBOX[3] - 0.001)

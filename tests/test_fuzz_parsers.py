@@ -2,7 +2,7 @@
 
 * frame decoder (service/images.py): any bytes -> a header and an RGB array matching it, or
   InvalidFrame; never another exception, never a decode past the limits; valid images round-trip.
-* bundle manifest (strm/manifest.py): any JSON -> a BundleManifest or a pydantic ValidationError;
+* bundle manifest (strm/bundle/manifest.py): any JSON -> a BundleManifest or a pydantic ValidationError;
   valid manifests round-trip; a changed field is either still valid or refused, never mangled; the
   upload gate's depth count on the raw bytes equals the parsed depth.
 * ListModels page tokens (service/model_pages.py): any text -> a cursor or ValidationFailed.
@@ -27,9 +27,9 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from service import images
+from strm.bundle.errors import DataFormatError, InvalidFrame
+from strm.bundle.manifest import BundleManifest
 from strm.data.formats import read_frames_csv, read_nmea, read_track_csv
-from strm.errors import DataFormatError, InvalidFrame
-from strm.manifest import BundleManifest
 from strm.sim.writers import nmea_sentences
 
 FUZZ = settings(max_examples=120, deadline=None, database=None, derandomize=True,
@@ -212,8 +212,8 @@ def test_manifest_bounds_any_bytes_is_a_reason_or_none(raw):
 @FUZZ
 @given(st.text(max_size=80) | st.binary(max_size=60).map(lambda b: __import__("base64").urlsafe_b64encode(b).decode()))
 def test_any_page_token_is_a_cursor_or_a_validation_error(token):
+    from model_registry.errors import ValidationFailed
     from service.model_pages import decode_token, encode_token
-    from strm.errors import ValidationFailed
 
     try:
         name, version = decode_token(token)

@@ -10,9 +10,10 @@ import pytest
 
 from model_registry import Registry
 from registry_fixtures import CITY
-from strm.errors import BundleError, ValidationFailed
-from strm.manifest import MANIFEST_NAME, MapSettings, read_manifest
-from strm.map_builder import attach_latent_map
+from model_registry.errors import ValidationFailed
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import MANIFEST_NAME, MapSettings, read_manifest
+from strm.export.map_builder import attach_latent_map
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import RADIUS_FLOOR_M, LatentMap
@@ -70,7 +71,7 @@ def test_a_map_that_does_not_refine_still_ranks_for_the_tracker():
 
 
 def test_calibration_turns_refining_off_where_the_map_is_worse_than_the_head():
-    from strm.map_builder import HeadTrack, calibrate
+    from strm.export.map_builder import HeadTrack, calibrate
 
     rng = np.random.default_rng(3)
     true_lat, true_lon = _along_north(np.arange(40) * 5.0)
@@ -271,7 +272,7 @@ def test_the_gated_search_reads_the_frames_near_the_fix_and_finds_what_a_scan_fi
 
 @pytest.mark.parametrize("given_sims", [False, True])
 def test_a_batch_of_fixes_is_refined_as_each_alone_and_as_a_scan_would(given_sims):
-    from strm.manifest import MapSettings
+    from strm.bundle.manifest import MapSettings
     from strm.runtime.latent_map import RADIUS_FLOOR_M, SPREAD_MATCHES, LatentMap
 
     rng = np.random.default_rng(11)
@@ -308,7 +309,7 @@ def test_a_batch_of_fixes_is_refined_as_each_alone_and_as_a_scan_would(given_sim
 
 
 def test_the_radius_scale_follows_how_alike_the_best_match_looks_where_that_sharpens_it():
-    from strm.map_builder import RADIUS_QUANTILE, fit_radius_scales
+    from strm.export.map_builder import RADIUS_QUANTILE, fit_radius_scales
 
     rng = np.random.default_rng(3)
     n = 400
@@ -345,7 +346,7 @@ def test_a_refined_fix_reports_the_scale_of_its_confidence():
 
 
 def test_the_radius_model_is_chosen_by_how_it_covers_a_day_it_was_not_fitted_on():
-    from strm.map_builder import RADIUS_QUANTILE, fit_radius_scales
+    from strm.export.map_builder import RADIUS_QUANTILE, fit_radius_scales
     from strm.runtime.latent_map import radius_scales
 
     rng = np.random.default_rng(5)

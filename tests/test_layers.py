@@ -1,8 +1,9 @@
 """One layer per package: strm <- model_registry <- service <- strm_cli, and strm_cli <- strm_client (a sibling of service).
 
 The contracts are `[tool.importlinter]` in pyproject.toml; `lint-imports` checks every import
-statement, lazy ones inside functions included. The serving path is also checked at run time:
-importing `service.server` loads none of the training or data-pipeline libraries.
+statement, lazy ones inside functions included (and, inside strm, one package per concern). No
+module is in an import cycle, function-level imports counted. The serving path is also checked at
+run time: importing `service.server` loads none of the training or data-pipeline libraries.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ BIN = Path(sys.executable).parent
 
 # What the serving install (the base dependencies) does not have: the `data` and `train` extras.
 NOT_SERVING = ("torch", "matplotlib", "rasterio", "h5py", "pynmea2", "tqdm", "safetensors")
+FIRST_PARTY = ("strm", "model_registry", "service", "strm_cli")
 
 
 def test_import_contracts_are_kept():
@@ -28,6 +30,22 @@ def test_import_contracts_are_kept():
     out = subprocess.run([str(lint), "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, f"lint-imports failed:\n{out.stdout}\n{out.stderr}"
     assert "0 broken" in out.stdout, out.stdout
+
+
+def test_no_module_is_in_an_import_cycle():
+    """A function-level import may put off a heavy dependency (torch, h5py), never hide a cycle: with
+    every import inside a function lifted to the top of its module, the modules still import in order."""
+    import grimp
+
+    graph = grimp.build_graph(*FIRST_PARTY, include_external_packages=False, cache_dir=None)
+    cycles = []
+    for importer in sorted(graph.modules):
+        for imported in sorted(graph.find_modules_directly_imported_by(importer)):
+            back = graph.find_shortest_chain(importer=imported, imported=importer)
+            if back:
+                lines = [d["line_number"] for d in graph.get_import_details(importer=importer, imported=imported)]
+                cycles.append(f"{importer} (line {', '.join(map(str, lines))}) -> " + " -> ".join(back))
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
 
 
 def test_the_server_imports_none_of_the_extras_or_the_cli():

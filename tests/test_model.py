@@ -3,9 +3,9 @@ import math
 import pytest
 import torch
 
-from strm.model import STRM, KLAnnealing, STRMConfig, coord_distance, kl_divergence
+from strm.models.model import STRM, KLAnnealing, STRMConfig, coord_distance, kl_divergence
 
-from strm.testing import tiny_config as tiny
+from strm.export.testing import tiny_config as tiny
 
 
 @pytest.mark.parametrize("arch,cell", [("transformer", "gru"), ("rnn", "gru"), ("rnn", "lstm")])

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from strm.manifest import CameraModel
+from strm.bundle.manifest import CameraModel
 from strm.runtime.odometry import GroundOdometry
 from strm.runtime.thumbnail import luma
 from strm.sim.presets import PRESETS

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from strm_cli.main import main as cli
+from strm.bundle.manifest import CameraModel
 from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive
 from strm.data.geo import load_base_image
-from strm.manifest import CameraModel
 from strm.sim.aerial import AerialDay, AerialRenderer
 from strm.sim.ortho_region import load_ortho
 from strm.sim.raycast import Lens, Terrain, attitude, cast
@@ -37,7 +37,7 @@ def test_writes_the_documented_raw_formats_and_the_camera(ortho_world):
     assert cams[0].pitch_deg != cams[1].pitch_deg  # each day its own mount pitch
     meta = json.loads((ortho_world / "world.json").read_text())
     assert meta["source"] == "ortho" and meta["route_graph"]["edges"]
-    from strm.report import region_credit
+    from strm.evaluation.report import region_credit
 
     assert region_credit(ortho_world / "region") == "PDAL contributors, PDAL/data (CC BY 4.0)"
     assert meta["metres_per_pixel"] == pytest.approx(0.3048, rel=1e-3)  # one foot, not one metre

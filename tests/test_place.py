@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from strm.data.dataset import open_dataset
-from strm.place import PlaceConfig, PlaceFrames, describe, load_place, pairs, train_place
+from strm.models.place import PlaceConfig, PlaceFrames, describe, load_place, pairs, train_place
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_training_keeps_the_best_validation_recall_and_exports_the_same_descript
     import onnxruntime as ort
     import torch
 
-    from strm.place import export_place
+    from strm.models.place import export_place
 
     data, out, summary = place_run
     assert (out / "place.pt").is_file() and (out / "metrics.jsonl").is_file()
@@ -60,9 +60,9 @@ def test_training_keeps_the_best_validation_recall_and_exports_the_same_descript
 
 def test_a_bundle_looks_frames_up_by_its_place_descriptor_and_passes_the_upload_gate(place_run, tracked, tmp_path):
     from model_registry import Registry
-    from strm.export import attach_place
-    from strm.manifest import read_manifest
-    from strm.map_builder import add_latent_map
+    from strm.bundle.manifest import read_manifest
+    from strm.export.map_builder import add_latent_map
+    from strm.export.onnx_export import attach_place
     from strm.runtime import Runtime
 
     data, out, _ = place_run

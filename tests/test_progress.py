@@ -7,7 +7,7 @@ import os
 import subprocess
 import sys
 
-from strm.progress import progress_bar
+from strm.data.progress import progress_bar
 
 
 def test_a_bar_on_a_file_that_is_not_a_terminal_is_hidden():

@@ -10,8 +10,8 @@ import pytest
 
 from model_registry import PRODUCTION, Registry
 from registry_fixtures import CITY, CITY_POINT
-from strm.errors import BundleError
-from strm.manifest import GRAPH_FILES
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import GRAPH_FILES
 
 
 def model_bytes(rec) -> int:

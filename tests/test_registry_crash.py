@@ -16,8 +16,8 @@ import pytest
 
 from model_registry import Registry
 from registry_fixtures import CITY, CITY_POINT, pack
-from strm.errors import ModelNotFound
-from strm.manifest import MANIFEST_NAME, sha256_file
+from model_registry.errors import ModelNotFound
+from strm.bundle.manifest import MANIFEST_NAME, sha256_file
 
 UPLOADER = textwrap.dedent("""
     import sys, time

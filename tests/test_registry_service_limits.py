@@ -24,7 +24,7 @@ from hostile_bundles import nan_on_anything_but_zeros
 from strm_protos import model_registry_pb2 as rpb
 from strm_protos import model_registry_pb2_grpc as rgrpc
 from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, make_bundle, pack, upload_grpc
-from strm.manifest import MANIFEST_NAME, sha256_file
+from strm.bundle.manifest import MANIFEST_NAME, sha256_file
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}

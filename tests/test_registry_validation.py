@@ -17,8 +17,8 @@ from model_registry import Registry, UploadLimits
 from model_registry.validate import member_problem
 from hostile_bundles import costly_encoder, hostile_uploads, nan_on_anything_but_zeros, tamper_step_output
 from registry_fixtures import CITY, add_member, catalog_snapshot, pack, tree_digest
-from strm.errors import ValidationFailed, VersionExists
-from strm.manifest import MANIFEST_NAME
+from model_registry.errors import ValidationFailed, VersionExists
+from strm.bundle.manifest import MANIFEST_NAME
 
 
 @pytest.fixture
@@ -660,8 +660,8 @@ def test_a_step_graph_that_lies_in_any_output_or_at_any_batch_size_is_refused(re
     """The slots gate runs step against head as the runtime calls it: every output, several batch sizes
     and seeds. A radius of centimetres, a zeroed latent, or coordinates off only when the batch is not 2
     would each serve wrong fixes."""
-    from strm.manifest import read_manifest, sha256_file, write_manifest
-    from strm.testing import make_tiny_bundle
+    from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
+    from strm.export.testing import make_tiny_bundle
 
     bundle = make_tiny_bundle(tmp_path / "slots", name="slots", window_mode="slots", seed=2)
     tamper_step_output(bundle / "step.onnx", output, how)
@@ -677,7 +677,7 @@ def test_a_latent_map_bomb_is_checked_a_chunk_at_a_time(tmp_path):
     import tracemalloc
     import zipfile
 
-    from strm.errors import BundleError
+    from strm.bundle.errors import BundleError
     from strm.runtime.latent_map import LatentMap
 
     n, d = 60_000, 2048  # 245 MB of float16 zeros: a few hundred kB compressed

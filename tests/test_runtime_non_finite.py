@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from service_support import WEST, bright, drive_frames, make_bundle, poison_encoder
-from strm.errors import ModelOutputNotFinite
+from strm.bundle.errors import ModelOutputNotFinite
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.stream import checked_gmp_images, gmp_images
 

@@ -11,12 +11,12 @@ import pytest
 
 from service.auth import LOCALIZE, Principal
 from service.core import LocalizationCore
-from service.frames import FrameIn, SessionSpec
 from service.errors import FrameDeadlineExceeded
+from service.frames import FrameIn, SessionSpec
 from service.registry_port import open_registry
 from service.settings import ServiceSettings
 from service_support import WEST, drive_frames, jpeg, make_bundle
-from strm.errors import Overloaded
+from service.errors import Overloaded
 from strm.runtime import Runtime, StreamLocalizer
 
 FLEET = Principal("fleet", frozenset({LOCALIZE}))

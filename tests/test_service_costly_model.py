@@ -10,7 +10,7 @@ import httpx
 
 from hostile_bundles import costly_encoder
 from service_support import ADMIN_KEY, CLIENT_KEY, EAST, OTHER_KEY, WEST, drive_frames, jpeg, make_bundle
-from strm.manifest import read_manifest, sha256_file, write_manifest
+from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A, C, O = ({"Authorization": f"Bearer {k}"} for k in (ADMIN_KEY, CLIENT_KEY, OTHER_KEY))

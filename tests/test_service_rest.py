@@ -260,10 +260,10 @@ def test_one_error_table_serves_both_adapters():
     from service import errors as SE
     from service.grpc_api import status_of
     from service.rest_api import http_of
-    from strm import errors as E
+    from strm.bundle import errors as E
 
-    for exc in (E.InvalidFrame("x"), E.SessionNotFound("x"), SE.SessionBusy("s"), SE.ModelUnavailable("m"),
-                SE.RequestTooLarge("r"), E.Overloaded("o", 1.0), ValueError("not ours")):
+    for exc in (E.InvalidFrame("x"), SE.SessionNotFound("x"), SE.SessionBusy("s"), SE.ModelUnavailable("m"),
+                SE.RequestTooLarge("r"), SE.Overloaded("o", 1.0), ValueError("not ours")):
         codes = SE.codes_of(exc)
         assert status_of(exc) == grpc.StatusCode[codes.rpc] and status_of(exc).value[0] == codes.rpc_code
         assert http_of(exc) == codes.http

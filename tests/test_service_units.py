@@ -19,8 +19,10 @@ from service.errors import PermissionDenied, SessionBusy, Unauthenticated
 from service.sessions import MemorySessionStore, RecentFrames, RedisSessionStore, SessionState, check_session_id
 from service.settings import ApiKeyConfig, ServiceSettings, load_settings
 from service_support import drive_frames, jpeg, png, png_bomb
-from strm.errors import InvalidFrame, Overloaded, SessionNotFound, ValidationFailed
-from strm.manifest import BBox
+from model_registry.errors import ValidationFailed
+from service.errors import Overloaded, SessionNotFound
+from strm.bundle.errors import InvalidFrame
+from strm.bundle.manifest import BBox
 from strm.runtime.buffer import WindowBuffer
 
 LIMITS = images.Limits(max_bytes=1 << 20, max_width=1024, max_height=1024, max_pixels=1024 * 768)

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from strm.data.sampler import slot_window
+from strm.export.testing import make_tiny_bundle
 from strm.runtime import Runtime
 from strm.runtime.slots import SlotBuffer, StepCaches
 from strm.runtime.stream import StreamLocalizer, build_ahead, fixes_for_windows, new_buffer
-from strm.testing import make_tiny_bundle
 
 INTERVAL = 2.0  # the tiny config's frame_interval_s is 10 s; the bundles below use 2 s
 
@@ -104,7 +104,7 @@ def test_a_step_without_token_cache_streams_as_before_and_builds_nothing_ahead(t
     import onnx
 
     from model_registry.validate import UploadLimits, inspect_staged
-    from strm.manifest import read_manifest, sha256_file, write_manifest
+    from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
 
     bundle = make_tiny_bundle(tmp_path / "old", window_mode="slots", frame_interval_s=INTERVAL)
     model = onnx.load(str(bundle / "step.onnx"))  # as exported before step.onnx said what its token adds
@@ -262,7 +262,7 @@ def test_upload_validation_checks_that_prefix_and_step_agree_with_the_head(tmp_p
     other = make_tiny_bundle(tmp_path / "other", window_mode="slots", frame_interval_s=INTERVAL, seed=9)
     model = onnx.load(str(other / "step.onnx"))
     onnx.save(model, str(bundle / "step.onnx"))
-    from strm.manifest import read_manifest, sha256_file, write_manifest
+    from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
 
     m = read_manifest(bundle)
     write_manifest(bundle, m.model_copy(update={"files": {**m.files, "step.onnx": sha256_file(bundle / "step.onnx")}}))
@@ -299,7 +299,7 @@ def test_the_service_serves_a_slots_bundle_as_the_runtime_streams_it_across_a_re
     from service.registry_port import open_registry
     from service.settings import ServiceSettings
     from service_support import WEST, make_bundle
-    from strm.testing import drive_frames, jpeg
+    from strm.bundle.testing import drive_frames, jpeg
 
     bundle = make_bundle(tmp_path / "west", "west", (47.99, 10.99, 48.03, 11.05), WEST, seed=52, window_mode="slots")
     reg = Registry(tmp_path / "registry")
@@ -351,7 +351,7 @@ def test_the_service_serves_a_slots_bundle_as_the_runtime_streams_it_across_a_re
 
 def test_the_step_takes_the_cache_entries_the_manifest_declares(tmp_path):
     from model_registry.validate import UploadLimits, inspect_staged
-    from strm.manifest import read_manifest, write_manifest
+    from strm.bundle.manifest import read_manifest, write_manifest
 
     bundle = make_tiny_bundle(tmp_path / "b", window_mode="slots", frame_interval_s=INTERVAL)
     m = read_manifest(bundle)
@@ -380,7 +380,7 @@ def test_an_idle_worker_builds_a_lone_streams_next_prefix_ahead_and_the_fixes_st
     from service.registry_port import open_registry
     from service.settings import ServiceSettings
     from service_support import WEST, make_bundle
-    from strm.testing import drive_frames, jpeg
+    from strm.bundle.testing import drive_frames, jpeg
 
     bundle = make_bundle(tmp_path / "west", "west", (47.99, 10.99, 48.03, 11.05), WEST, seed=52, window_mode="slots")
     reg = Registry(tmp_path / "registry")

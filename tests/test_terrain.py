@@ -7,13 +7,13 @@ import io
 import numpy as np
 import pytest
 
-from strm.errors import BundleError, DataFormatError
-from strm.manifest import TerrainSpec
+from strm.bundle.errors import BundleError, DataFormatError
+from strm.bundle.manifest import TerrainSpec
+from strm.export.tracker_builder import build_ground_map, build_terrain
 from strm.runtime.terrain import GroundHeights
 from strm.sim.ortho import write_region
 from strm.sim.ortho_region import load_ortho
 from strm.sim.terrain import procedural_terrain, write_dem
-from strm.tracker_builder import build_ground_map, build_terrain
 from tracker_fixtures import FIXTURE
 
 

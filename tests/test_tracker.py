@@ -10,13 +10,13 @@ import io
 import numpy as np
 import pytest
 
-from strm.errors import BundleError
-from strm.evaluate import stream_drive
-from strm.manifest import read_manifest
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import read_manifest
+from strm.evaluation.evaluate import stream_drive
+from strm.export.tracker_builder import fit_radius_scale
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.stream import fixes_for_windows, new_buffer
 from strm.runtime.tracker import TrackerState
-from strm.tracker_builder import fit_radius_scale
 
 
 def test_the_tracker_localises_another_day_to_a_metre_or_two(tracked):
@@ -59,8 +59,8 @@ def test_a_fast_flight_is_tracked(tmp_path):
     """20-25 m/s (a car on a highway, a drone in transit), frames a second apart: each moves more than
     the view's depth between frames, and the filter follows by the capture times, not a speed prior."""
     from strm.data.dataset import open_dataset
-    from strm.testing import make_tiny_bundle
-    from strm.tracker_builder import add_tracker
+    from strm.export.testing import make_tiny_bundle
+    from strm.export.tracker_builder import add_tracker
     from strm_cli.main import main as cli
     from tracker_fixtures import simulate_crop_world
 
@@ -86,7 +86,7 @@ def test_a_stored_tracker_resumes_exactly(tracked, tmp_path, odometry):
     if odometry:  # the state then also holds the last frame's road, top-down
         import shutil
 
-        from strm.manifest import write_manifest
+        from strm.bundle.manifest import write_manifest
 
         shutil.copytree(bundle, tmp_path / "bundle")
         bundle = tmp_path / "bundle"
@@ -154,8 +154,8 @@ def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):
     import shutil
 
     from model_registry import Registry
-    from strm.errors import ValidationFailed
-    from strm.manifest import sha256_file, write_manifest
+    from model_registry.errors import ValidationFailed
+    from strm.bundle.manifest import sha256_file, write_manifest
 
     _, _, bundle = tracked
     copy = tmp_path / "b"
@@ -182,7 +182,7 @@ def test_a_corrupt_ground_map_is_refused(tracked, tmp_path):
 def test_export_fits_the_radius_and_keeps_the_tracker_only_when_it_helps(tracked, tmp_path):
     import shutil
 
-    from strm.tracker_builder import add_tracker
+    from strm.export.tracker_builder import add_tracker
 
     _, data, bundle = tracked
     copy = tmp_path / "b"
@@ -203,14 +203,14 @@ def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens
     rolling terrain (its DEM given to the tracker in another CRS) through a distorting, rolled lens."""
     import dataclasses
 
-    from strm.manifest import CameraModel, TrackerSettings
+    from strm.bundle.manifest import CameraModel, TrackerSettings
+    from strm.export.tracker_builder import build_ground_map, build_terrain
     from strm.runtime.tracker import ALT, DIMS, HEADING, PITCH, ROLL, X, Y, Tracker
     from strm.sim.aerial import AerialDay, AerialRenderer
     from strm.sim.ortho import write_region
     from strm.sim.ortho_region import load_ortho
     from strm.sim.raycast import Lens, Terrain
     from strm.sim.terrain import procedural_terrain, write_dem
-    from strm.tracker_builder import build_ground_map, build_terrain
     from tracker_fixtures import FIXTURE
 
     region = load_ortho(FIXTURE, None, 120.0, 80.0)
@@ -248,8 +248,8 @@ def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens
 
 
 def test_the_tracker_profiles_tried_follow_the_cameras_height():
-    from strm.manifest import CameraModel
-    from strm.tracker_builder import TRACKER_PROFILES, tracker_profiles
+    from strm.bundle.manifest import CameraModel
+    from strm.export.tracker_builder import TRACKER_PROFILES, tracker_profiles
 
     car = CameraModel(width=64, height=64, hfov_deg=90.0, height_m=1.5, pitch_deg=0.0)
     drone = CameraModel(width=64, height=64, hfov_deg=90.0, height_m=25.0, pitch_deg=40.0)

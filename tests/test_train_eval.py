@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from strm.evaluate import lpc_auc, lpc_curve, summarise
+from strm.evaluation.metrics import lpc_auc, lpc_curve, summarise
 
 REPO = Path(__file__).resolve().parents[1]
 STRM = [sys.executable, "-m", "strm_cli"]
@@ -106,7 +106,7 @@ def test_smoke_preset_trains_and_streams_far_better_than_the_region_centre(tiny_
     spec = json.loads((run_dir / "bundle" / "manifest.json").read_text())["latent_map"]
     with DriveDataset(root / "ds.h5") as data:
         assert spec["frames"] == int(np.sum(data.drive != data.drives.index(drives[-1].name)))
-    # Calibrated on drives held out of training (strm.map_builder.calibration_drives): with time-block
+    # Calibrated on drives held out of training (strm.export.map_builder.calibration_drives): with time-block
     # validation that is the run's test drive, never a drive the model trained on.
     assert spec["calibration"]["drives"] == [drives[-1].name]  # the run's --test-drives
     assert spec["radius_scale"] > 0 and spec["calibration"]["frames"] > 100
@@ -209,7 +209,7 @@ def test_train_refuses_a_dataset_without_held_out_drive(tiny_world, tmp_path):
 
 
 def _result(drive: str, errors: np.ndarray, reported: float = 3.0):
-    from strm.evaluate import DriveResult
+    from strm.evaluation.evaluate import DriveResult
 
     n = len(errors)
     t = np.arange(n, dtype=float)
@@ -220,8 +220,8 @@ def _result(drive: str, errors: np.ndarray, reported: float = 3.0):
 
 
 def test_seeds_of_one_method_pool_and_keep_per_run_summaries(tmp_path):
-    from strm.evaluate import ModelRun
-    from strm.report import method_summaries, plot_lpc, seed_lines
+    from strm.evaluation.evaluate import ModelRun
+    from strm.evaluation.report import method_summaries, plot_lpc, seed_lines
 
     runs = [ModelRun("transformer", "seed0", tmp_path, [_result("d", np.full(50, 2.0))]),
             ModelRun("transformer", "seed1", tmp_path, [_result("d", np.full(50, 6.0))]),

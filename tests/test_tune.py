@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from strm.data.splits import TEST, TRAIN, stratified_anchors
+from strm.training.train import TrainConfig
 from strm.tuning.space import SearchSpaceError, parse_space, trial_config
-from strm.train import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 STRM = [sys.executable, "-m", "strm_cli"]

@@ -38,7 +38,7 @@ def _preview_rgb(h=120, w=150) -> np.ndarray:
 @pytest.fixture(scope="module")
 def server(server):
     """(conftest.py's `server` with west@1 uploaded, west's bundle with its preview, the server's workdir)."""
-    from strm.preview import add_preview
+    from strm.export.preview import add_preview
 
     work = server.workdir
     bundle = make_bundle(work / "west", "west", NORM, WEST, seed=81)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from strm.errors import InvalidFrame
+from strm.bundle.errors import InvalidFrame
 from strm.runtime import WindowBuffer
 
 

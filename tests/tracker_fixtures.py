@@ -9,8 +9,8 @@ from pathlib import Path
 
 from strm_cli.main import main as cli
 from strm.data.dataset import open_dataset
-from strm.map_builder import add_latent_map
-from strm.tracker_builder import add_tracker
+from strm.export.map_builder import add_latent_map
+from strm.export.tracker_builder import add_tracker
 
 FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
 
@@ -27,7 +27,7 @@ def simulate_crop_world(world: Path, drives: int, seed: int, duration_s: float, 
 def make_tracked(root: Path):
     """A world of three days, a dataset of all, and a bundle whose maps hold the first two, under
     `root`: -> (world, dataset, bundle). conftest.py's session fixture `tracked` builds it once."""
-    from strm.testing import make_tiny_bundle
+    from strm.export.testing import make_tiny_bundle
 
     world = simulate_crop_world(root / "world", 3, 11, 240, 100, 25, "--real-flight", "--speed-mps", "4,8")
     data = root / "ds.h5"

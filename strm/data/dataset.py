@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from strm.bundle.errors import DataFormatError
 from strm.data.geo import BBox
-from strm.errors import DataFormatError
 
 FORMAT_NAME = "strm-dataset"
 
@@ -31,12 +31,12 @@ class DatasetInfo:
     fpp_size: tuple[int, int]  # (height, width)
     sample_interval_s: float
     drives: tuple[str, ...]  # drive id i is drives[i]
-    camera_json: str | None = None  # the drives' camera (strm.manifest.CameraModel), when they had camera.json
+    camera_json: str | None = None  # the drives' camera (strm.bundle.manifest.CameraModel), when they had camera.json
     region_dir: str | None = None  # the region folder the dataset was built from (absolute), when recorded
 
     @property
     def camera(self):
-        from strm.manifest import CameraModel
+        from strm.bundle.manifest import CameraModel
 
         return CameraModel.model_validate_json(self.camera_json) if self.camera_json else None
 

@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
+from strm.bundle.errors import DataFormatError
 from strm.data.formats import (
     VIDEO_EXTENSIONS, NmeaSummary, Track, read_frames_csv, read_gpx, read_nmea, read_track_csv,
 )
-from strm.errors import DataFormatError
 
 if TYPE_CHECKING:
-    from strm.manifest import CameraModel
+    from strm.bundle.manifest import CameraModel
 
 CAMERA_FILE = "camera.json"
 
@@ -173,10 +173,10 @@ def load_drive(folder: str | Path) -> RawDrive:
 
 
 def read_camera(path: Path) -> "CameraModel":
-    """`camera.json`: the camera's intrinsics and mounting (strm.manifest.CameraModel)."""
+    """`camera.json`: the camera's intrinsics and mounting (strm.bundle.manifest.CameraModel)."""
     from pydantic import ValidationError
 
-    from strm.manifest import CameraModel
+    from strm.bundle.manifest import CameraModel
 
     try:
         return CameraModel.model_validate_json(path.read_bytes())

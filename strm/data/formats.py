@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.errors import DataFormatError
+from strm.bundle.errors import DataFormatError
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v")
 

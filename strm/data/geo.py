@@ -16,10 +16,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from strm.errors import DataFormatError
+from strm.bundle.errors import DataFormatError
 
 GEOTIFF_EXTENSIONS = (".tif", ".tiff")
 DEM_STEM = "dem"  # region/dem.tif: the ground's heights, not an image (strm export takes it for the tracker)
+CREDIT_FILE = "CREDIT.txt"  # in a region folder: who to credit wherever its image is shown
 PLAIN_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
 

@@ -17,13 +17,13 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from strm.bundle.errors import DataFormatError
 from strm.data.drive import RawDrive, iter_frames, load_drive
 from strm.data.geo import BaseImage, load_base_image
 from strm.data.sync import course_at, fill_nan_forward, interpolate_track, sample_frames
-from strm.errors import DataFormatError
 
 if TYPE_CHECKING:
-    from strm.manifest import CameraModel
+    from strm.bundle.manifest import CameraModel
 
 FORMAT_NAME = "strm-dataset"
 FORMAT_VERSION = 1
@@ -198,7 +198,7 @@ def build_dataset(region_dir: str | Path, drive_dirs: Sequence[str | Path], out:
                   cfg: BuildConfig = BuildConfig()) -> BuildSummary:
     import cv2
     import h5py
-    from strm.progress import progress_bar
+    from strm.data.progress import progress_bar
 
     out = Path(out)
     base = load_base_image(region_dir)

@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from strm.errors import InvalidFrame
+from strm.bundle.errors import InvalidFrame
 from strm.runtime import framing
 
 

@@ -19,7 +19,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from strm.manifest import CameraModel
+from strm.bundle.manifest import CameraModel
 
 __all__ = ["CameraGeometry", "rotations"]
 

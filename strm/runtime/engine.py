@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from strm.errors import BundleError, InvalidFrame
-from strm.manifest import BundleManifest, bundle_graphs, cache_input_names, read_manifest, sha256_file
+from strm.bundle.errors import BundleError, InvalidFrame
+from strm.bundle.manifest import BundleManifest, bundle_graphs, cache_input_names, read_manifest, sha256_file
 from strm.runtime.geo import CoordinateFrame
 from strm.runtime.ground_map import GroundMap
-from strm.runtime.terrain import GroundHeights
 from strm.runtime.latent_map import LatentMap
+from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
 from strm.runtime.tracker import Tracker
 from strm.runtime.watchdog import run_with_deadline

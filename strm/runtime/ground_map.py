@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from strm.errors import BundleError
-from strm.manifest import GroundMapSpec
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import GroundMapSpec
 from strm.runtime.latent_map import LocalMetres
 
 COARSE_FACTOR = 2.5  # level 1 of the map and the frame: this many times the level-0 neighbourhood

@@ -24,8 +24,8 @@ from typing import NamedTuple
 import numpy as np
 import pyproj
 
-from strm.errors import BundleError
-from strm.manifest import MapSettings
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import MapSettings
 
 MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
 

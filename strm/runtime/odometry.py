@@ -21,7 +21,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from strm.manifest import CameraModel
+from strm.bundle.manifest import CameraModel
 from strm.runtime.camera import CameraGeometry
 from strm.runtime.ground_map import local_contrast
 

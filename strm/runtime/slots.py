@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from strm.errors import InvalidFrame
+from strm.bundle.errors import InvalidFrame
 from strm.runtime import framing
 from strm.runtime.buffer import checked_entry, short_window_reason
 

@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from strm.errors import ModelOutputNotFinite
+from strm.bundle.errors import ModelOutputNotFinite
 
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime

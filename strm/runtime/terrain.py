@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from strm.errors import BundleError
-from strm.manifest import TerrainSpec
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import TerrainSpec
 
 __all__ = ["GroundHeights", "MAX_TERRAIN_CELLS"]
 

@@ -36,7 +36,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from strm.manifest import CameraModel, TrackerSettings
+from strm.bundle.manifest import CameraModel, TrackerSettings
 from strm.runtime import framing
 from strm.runtime.camera import CameraGeometry, rotations
 from strm.runtime.geo import CEP68_PER_SIGMA

@@ -16,7 +16,7 @@ from typing import Iterator
 
 import onnxruntime as ort
 
-from strm.errors import STRMError
+from strm.bundle.errors import STRMError
 
 __all__ = ["InferenceTimeout", "run_with_deadline"]
 

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from strm.bundle.manifest import CameraModel
 from strm.data.drive import CAMERA_FILE
-from strm.manifest import CameraModel
 from strm.sim import sensors
 from strm.sim.aerial import AerialDay, AerialMovers, AerialRenderer
 from strm.sim.another_year import MapChange, write_survey
@@ -179,7 +179,7 @@ def travelled(path, t_rel: np.ndarray, cruise_mps: float, rng: np.random.Generat
 
 def simulate_ortho_drive(region: OrthoRegion, graph, index: int, folder: Path, cfg: OrthoSimConfig,
                          terrain: Terrain, relief_m: float) -> dict:
-    from strm.progress import progress_bar
+    from strm.data.progress import progress_bar
 
     f = cfg.flight
     rng = np.random.default_rng([cfg.seed, index, 7])
@@ -296,7 +296,7 @@ def simulate_ortho(world_dir: str | Path, cfg: OrthoSimConfig, overwrite: bool =
         inner = terrain.z  # the relief a flight over the driven square may see under it
         relief_m = float(np.ptp(inner))
     if cfg.credit:
-        from strm.report import CREDIT_FILE
+        from strm.data.geo import CREDIT_FILE
 
         (world_dir / "region" / CREDIT_FILE).write_text(cfg.credit.strip() + "\n")
     graph_rng = np.random.default_rng([cfg.seed, 3])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.errors import DataFormatError
+from strm.bundle.errors import DataFormatError
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from strm.manifest import CameraModel
+from strm.bundle.manifest import CameraModel
 from strm.sim.world import BUILDING, LANDMARK, TREE, World
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.errors import DataFormatError
+from strm.bundle.errors import DataFormatError
 from strm.sim.trajectory import Path as SampledPath
 from strm.sim.trajectory import densify
 

@@ -104,7 +104,7 @@ def write_region(world: World, geo: GeoRef, region_dir: Path, change=None, rng: 
 def simulate_drive(world: World, geo: GeoRef, index: int, folder: Path, cfg: SimConfig,
                    preset: Preset) -> dict:
     """Render one drive and write its raw logs; returns a description for world.json."""
-    from strm.progress import progress_bar
+    from strm.data.progress import progress_bar
 
     rng = np.random.default_rng([cfg.seed, index, 7])
     duration = cfg.duration_s or preset.duration_s

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.errors import DataFormatError
+from strm.bundle.errors import DataFormatError
 from strm.sim.ortho_region import OrthoRegion
 from strm.sim.raycast import Terrain
 

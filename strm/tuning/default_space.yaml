@@ -5,7 +5,7 @@
 # Names are `strm train` fields (lr, window_mode, augment, ...), model fields (STRMConfig: seq_len,
 # frame_interval_s, latent_dim, d_model, n_head, n_layer, dropout, ...), or the served fix's settings:
 # map.NAME (the latent map: descriptor, k, temperature, gate_factor, min_gate_m, refine) and tracker.NAME
-# (strm.manifest.TrackerSettings: particles, likelihood_gain, sample_step_px, ...). Those go into
+# (strm.bundle.manifest.TrackerSettings: particles, likelihood_gain, sample_step_px, ...). Those go into
 # best.json's "serving", travel with the trained checkpoint, and `strm export` keeps them.
 base:
   preset: medium        # what every trial starts from; the parameters below replace its values

@@ -140,7 +140,7 @@ def run_search(settings: SearchSettings):
     from ray.tune.search import ConcurrencyLimiter
     from ray.tune.search.optuna import OptunaSearch
 
-    from strm.train import PRESETS
+    from strm.training.train import PRESETS
     from strm.tuning.scheduler import STOPPED_FILE, RecordingASHA
 
     if settings.metric not in MODES:

@@ -6,9 +6,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from strm.manifest import SERVING_FIELDS
-from strm.model import STRMConfig
-from strm.train import MODEL_FIELDS_FROM_DATA, PRESETS, TrainConfig
+from strm.bundle.manifest import SERVING_FIELDS
+from strm.models.model import STRMConfig
+from strm.training.train import MODEL_FIELDS_FROM_DATA, PRESETS, TrainConfig
 
 KINDS = ("loguniform", "uniform", "quniform", "randint", "choice")
 # TrainConfig fields a search may set; the rest of a trial's parameters are model (STRMConfig) fields.
@@ -16,7 +16,7 @@ TRAIN_PARAMS = frozenset({"lr", "batch_size", "kl_anneal_steps", "decode_steps",
                           "rnn_cell", "with_recon", "stride", "patience", "lr_plateau_patience"})
 MODEL_PARAMS = frozenset(STRMConfig.__dataclass_fields__) - MODEL_FIELDS_FROM_DATA
 # What the served fix's pipeline takes from a configuration: tracker.NAME (TrackerSettings) and map.NAME
-# (the latent map's MapSettings), kept by `strm export` (strm.manifest.SERVING_FIELDS).
+# (the latent map's MapSettings), kept by `strm export` (strm.bundle.manifest.SERVING_FIELDS).
 SERVING_PARAMS = frozenset(f"{part}.{name}" for part, names in SERVING_FIELDS.items() for name in names)
 # Fixed training fields of `base`, beside the preset.
 BASE_FIELDS = TRAIN_PARAMS | {"preset", "max_epochs", "max_minutes", "min_epochs", "val_fraction"}

@@ -56,8 +56,9 @@ def score_checkpoint(checkpoint: Path, bundle_dir: Path, drives: Sequence, strea
     None; True or False, as `strm export --tracker / --no-tracker`), at the settings the trial's
     configuration fixed (its tracker.NAME and map.NAME parameters) and otherwise the defaults; nothing
     is fitted on the drives that score the trial. "head" exports the head alone."""
-    from strm.evaluate import environment_diagonal_m, pooled, stream_drive, summarise
-    from strm.export import export_checkpoint
+    from strm.evaluation.evaluate import environment_diagonal_m, pooled, stream_drive
+    from strm.evaluation.metrics import summarise
+    from strm.export.onnx_export import export_checkpoint
     from strm.runtime import Runtime
 
     if score not in SCORES:
@@ -87,7 +88,7 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
     from ray import tune
 
     from strm.data.drive import load_drive
-    from strm.train import PreloadedDataset, Trainer
+    from strm.training.train import PreloadedDataset, Trainer
 
     torch.set_num_threads(settings.threads)
     work = Path(tempfile.mkdtemp(prefix="strm-trial-"))

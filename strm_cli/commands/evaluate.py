@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,9 +27,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
+def resolve_model(path: str | Path, cache_dir: Path | None = None) -> tuple[Path, dict]:
+    """A bundle directory as is; a run directory is exported (once) from its best checkpoint.
+
+    Returns (bundle_dir, run metadata such as the training dataset and test drives)."""
+    import json
+
+    path = Path(path)
+    if (path / "manifest.json").is_file():
+        return path, {}
+    ckpt = path / "best.safetensors"
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{path} is neither a bundle (manifest.json) nor a run directory (best.safetensors)")
+    bundle = path / "bundle"
+    from strm.models.checkpoint import read_checkpoint_metadata
+    _, extra = read_checkpoint_metadata(ckpt)
+    stale = not (bundle / "manifest.json").is_file() or (bundle / "manifest.json").stat().st_mtime < ckpt.stat().st_mtime
+    if stale:
+        from strm.export.onnx_export import export_checkpoint
+
+        export_checkpoint(ckpt, bundle, name=_slug(path.name))
+    if (path / "config.json").is_file():
+        extra = {**json.loads((path / "config.json").read_text()).get("split", {}), **extra}
+    return bundle, extra
+
+
+def _slug(text: str) -> str:
+    import re
+
+    slug = re.sub(r"[^a-z0-9-]+", "-", text.lower()).strip("-")
+    return slug[:63] or "model"
+
+
 def _label_for(path: str) -> str:
-    from strm.evaluate import resolve_model
-    from strm.manifest import read_manifest
+    from strm.bundle.manifest import read_manifest
 
     bundle, _ = resolve_model(path)
     m = read_manifest(bundle)
@@ -36,8 +68,8 @@ def _label_for(path: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.evaluate import evaluate_models
-    from strm.report import table, write_report
+    from strm.evaluation.evaluate import ModelSource, evaluate_models
+    from strm.evaluation.report import table, write_report
 
     paths = [p for p in args.model.split(",") if p]
     groups = {args.label or _label_for(paths[0]): paths}
@@ -46,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
         if not rest:
             raise SystemExit(f"--compare wants LABEL=PATH[,PATH...], got {spec!r}")
         groups[label] = [p for p in rest.split(",") if p]
-    runs = evaluate_models(groups, args.drives, stream_interval_s=args.stream_interval, max_h_acc_m=args.max_h_acc,
+    models = {label: [ModelSource(p, *resolve_model(p)) for p in group] for label, group in groups.items()}
+    runs = evaluate_models(models, args.drives, stream_interval_s=args.stream_interval, max_h_acc_m=args.max_h_acc,
                            dataset=args.dataset, retrieval=not args.no_retrieval)
     metrics = write_report(args.out, runs, args.region, t_max_m=args.t_max)
     print(table(metrics["methods"], args.t_max))

@@ -61,15 +61,15 @@ def read_serving(path: str) -> dict:
         raise ValueError(f"--serving {path}: not a readable JSON file ({exc})") from None
     if isinstance(doc, dict) and "serving" in doc:
         doc = doc["serving"]
-    from strm.manifest import serving_settings
+    from strm.bundle.manifest import serving_settings
 
     return serving_settings(doc, f"--serving {path}")
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.errors import DataFormatError
-    from strm.export import export_checkpoint
-    from strm.manifest import read_manifest
+    from strm.bundle.errors import DataFormatError
+    from strm.bundle.manifest import read_manifest
+    from strm.export.onnx_export import export_checkpoint
 
     try:
         serving = read_serving(args.serving) if args.serving else None

@@ -137,12 +137,12 @@ class RemoteTarget:
         try:
             return fn(*a, **kw)
         except httpx.TransportError as exc:
-            from strm.errors import STRMError
+            from strm.bundle.errors import STRMError
 
             raise STRMError(f"cannot reach the service at {self.url}: {exc or type(exc).__name__}") from None
 
     def _unsupported(self, what: str, hint: str):
-        from strm.errors import STRMError
+        from strm.bundle.errors import STRMError
 
         raise STRMError(f"the service's API has no way to {what}; run it on the registry directory instead "
                         f"(strm models --registry DIR {hint})")
@@ -152,7 +152,7 @@ class RemoteTarget:
         try:
             return self._summary(self._call(self.client.upload_model, bundle_path, aliases=list(aliases)))
         except FileNotFoundError as exc:  # neither a bundle directory nor a .tar.gz
-            from strm.errors import STRMError
+            from strm.bundle.errors import STRMError
 
             raise STRMError(str(exc)) from None
 
@@ -215,7 +215,7 @@ def _with_target(fn):
 
 @_with_target
 def _upload(args, target) -> int:
-    from strm.errors import ValidationFailed
+    from model_registry.errors import ValidationFailed
 
     started = datetime.now(timezone.utc)
     try:

@@ -1,4 +1,4 @@
-"""`strm place train DATASET --out RUN_DIR`: a place descriptor trained for place recognition (strm.place)."""
+"""`strm place train DATASET --out RUN_DIR`: a place descriptor trained for place recognition (strm.models.place)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.place import PlaceConfig, train_place
+    from strm.models.place import PlaceConfig, train_place
 
     from strm.data.dataset import DriveDataset
 

@@ -117,7 +117,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.errors import DataFormatError
+    from strm.bundle.errors import DataFormatError
 
     if args.drives < 1:
         raise SystemExit("strm simulate: --drives must be >= 1")

@@ -19,8 +19,8 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from strm.export import export_bundle
-    from strm.model import STRM, STRMConfig
+    from strm.export.onnx_export import export_bundle
+    from strm.models.model import STRM, STRMConfig
     from strm.runtime import Runtime, StreamLocalizer
 
     cfg = STRMConfig(arch=args.arch, norm_bbox=(48.20, 16.36, 48.21, 16.38))

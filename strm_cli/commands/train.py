@@ -52,7 +52,7 @@ FIELDS = ("arch", "rnn_cell", "window_mode", "with_recon", "preset", "lr", "batc
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.train import TrainConfig, train
+    from strm.training.train import TrainConfig, train
 
     given = {name: getattr(args, name) for name in FIELDS if getattr(args, name) is not None}
     if args.test_drives is not None:

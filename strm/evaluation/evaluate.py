@@ -25,63 +25,6 @@ from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnails
 
-DEFAULT_T_MAX_M = 20.0
-
-
-# ----------------------------------------------------------------------------- metrics
-
-
-def lpc_curve(errors_m: np.ndarray, t_max_m: float = DEFAULT_T_MAX_M, n: int = 201) -> tuple[np.ndarray, np.ndarray]:
-    """Localisation-precision curve: share of fixes within each threshold in [0, t_max]."""
-    thresholds = np.linspace(0.0, t_max_m, n)
-    errors = np.sort(np.asarray(errors_m, dtype=np.float64))
-    if len(errors) == 0:
-        return thresholds, np.zeros_like(thresholds)
-    share = np.searchsorted(errors, thresholds, side="right") / len(errors)
-    return thresholds, share
-
-
-def lpc_auc(errors_m: np.ndarray, t_max_m: float = DEFAULT_T_MAX_M) -> float:
-    """Area under the LPC curve over [0, t_max], divided by t_max (1.0 = every fix exact).
-
-    Exact for the step function: the mean over fixes of (t_max - min(e, t_max)) / t_max.
-    """
-    errors = np.asarray(errors_m, dtype=np.float64)
-    if len(errors) == 0:
-        return float("nan")
-    return float(np.mean(1.0 - np.minimum(errors, t_max_m) / t_max_m))
-
-
-class Summary(NamedTuple):
-    n: int
-    median_m: float
-    mean_m: float
-    p90_m: float
-    median_pct_diagonal: float
-    auc: float
-    auc_t_max_m: float
-    within_1x_accuracy: float | None  # share of fixes whose error <= the reported radius
-    within_2x_accuracy: float | None
-
-
-def summarise(errors_m: np.ndarray, diagonal_m: float, t_max_m: float = DEFAULT_T_MAX_M,
-              reported_m: np.ndarray | None = None) -> Summary:
-    e = np.asarray(errors_m, dtype=np.float64)
-    e = e[np.isfinite(e)]
-    if len(e) == 0:
-        nan = float("nan")
-        return Summary(0, nan, nan, nan, nan, nan, t_max_m, None, None)
-    within1 = within2 = None
-    if reported_m is not None:
-        r = np.asarray(reported_m, dtype=np.float64)
-        ok = np.isfinite(np.asarray(errors_m)) & np.isfinite(r)
-        if ok.any():
-            within1 = float(np.mean(np.asarray(errors_m)[ok] <= r[ok]))
-            within2 = float(np.mean(np.asarray(errors_m)[ok] <= 2 * r[ok]))
-    median = float(np.median(e))
-    return Summary(len(e), median, float(np.mean(e)), float(np.percentile(e, 90)),
-                   100.0 * median / diagonal_m, lpc_auc(e, t_max_m), t_max_m, within1, within2)
-
 
 # ----------------------------------------------------------------------------- retrieval baseline
 
@@ -105,13 +48,13 @@ def retrieval_maps(runtime: Runtime, dataset_path: str | Path, exclude_drives: S
     and one per THUMBNAIL_BASELINES entry by grey thumbnail; each `nearest` answers the most similar
     frame's RTK position."""
     from strm.data.dataset import DriveDataset
-    from strm.map_builder import encode_frames, frames_outside
+    from strm.evaluation.frames import encode_frames, frames_outside
 
     with DriveDataset(dataset_path) as data:
         idx = frames_outside(data, exclude_drives, max_frames)
         out = {"retrieval": LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])}
         if runtime.manifest.place is not None:
-            from strm.map_builder import frame_descriptors
+            from strm.evaluation.frames import frame_descriptors
 
             out["retrieval_place"] = LatentMap(frame_descriptors(runtime, data, idx, "place"), data.lat[idx], data.lon[idx])
         for key, skip in THUMBNAIL_BASELINES.items():
@@ -251,36 +194,13 @@ def simulated_drive(folder: Path) -> bool:
 # ----------------------------------------------------------------------------- models
 
 
-def resolve_model(path: str | Path, cache_dir: Path | None = None) -> tuple[Path, dict]:
-    """A bundle directory as is; a run directory is exported (once) from its best checkpoint.
+class ModelSource(NamedTuple):
+    """A bundle to evaluate, the path it was named by (the bundle, or the run it was exported from),
+    and what that run recorded (its training `dataset` and `test_drives`; empty for a bare bundle)."""
 
-    Returns (bundle_dir, run metadata such as the training dataset and test drives)."""
-    import json
-
-    path = Path(path)
-    if (path / "manifest.json").is_file():
-        return path, {}
-    ckpt = path / "best.safetensors"
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"{path} is neither a bundle (manifest.json) nor a run directory (best.safetensors)")
-    bundle = path / "bundle"
-    from strm.checkpoint import read_checkpoint_metadata
-    _, extra = read_checkpoint_metadata(ckpt)
-    stale = not (bundle / "manifest.json").is_file() or (bundle / "manifest.json").stat().st_mtime < ckpt.stat().st_mtime
-    if stale:
-        from strm.export import export_checkpoint
-
-        export_checkpoint(ckpt, bundle, name=_slug(path.name))
-    if (path / "config.json").is_file():
-        extra = {**json.loads((path / "config.json").read_text()).get("split", {}), **extra}
-    return bundle, extra
-
-
-def _slug(text: str) -> str:
-    import re
-
-    slug = re.sub(r"[^a-z0-9-]+", "-", text.lower()).strip("-")
-    return slug[:63] or "model"
+    path: str
+    bundle: Path
+    run: dict
 
 
 @dataclass
@@ -291,17 +211,16 @@ class ModelRun:
     results: list[DriveResult]
 
 
-def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Path], stream_interval_s: float = 1.0,
-                    max_h_acc_m: float = 5.0, dataset: str | None = None, retrieval: bool = True,
-                    progress: bool = True) -> list[ModelRun]:
+def evaluate_models(groups: dict[str, list[ModelSource]], drive_dirs: Sequence[str | Path],
+                    stream_interval_s: float = 1.0, max_h_acc_m: float = 5.0, dataset: str | None = None,
+                    retrieval: bool = True, progress: bool = True) -> list[ModelRun]:
     """Stream every drive through every model. The baselines (phone GPS, retrieval) ride on
     the first model's stream, so they are scored on exactly the same frames."""
     drives = [load_drive(d) for d in drive_dirs]
     runs: list[ModelRun] = []
     first = True
-    for label, paths in groups.items():
-        for path in paths:
-            bundle, meta = resolve_model(path)
+    for label, models in groups.items():
+        for path, bundle, meta in models:
             runtime = Runtime(bundle)
             index = None
             data_path = dataset or meta.get("dataset")
@@ -324,7 +243,7 @@ def evaluate_models(groups: dict[str, list[str]], drive_dirs: Sequence[str | Pat
 
 
 def _progress(items: Iterable, desc: str, enabled: bool):
-    from strm.progress import progress_bar
+    from strm.data.progress import progress_bar
 
     return progress_bar(items, enabled=enabled, desc=desc, leave=False)
 

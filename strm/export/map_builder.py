@@ -15,9 +15,10 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from strm.bundle.manifest import LatentMapSpec, MapSettings, read_manifest, sha256_file, write_manifest
 from strm.data.dataset import DriveDataset
-from strm.evaluate import lpc_auc
-from strm.manifest import LatentMapSpec, MapSettings, read_manifest, sha256_file, write_manifest
+from strm.evaluation.frames import encode_frames, frame_descriptors, frames_outside
+from strm.evaluation.metrics import lpc_auc
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import LatentMap, radius_scales
@@ -39,33 +40,6 @@ class HeadTrack(NamedTuple):
     h_acc_m: np.ndarray
     true_lat: np.ndarray  # (n,) RTK
     true_lon: np.ndarray
-
-
-def frames_outside(data: DriveDataset, exclude_drives: Sequence[str], max_frames: int | None = None) -> np.ndarray:
-    """Indices of the dataset's frames outside `exclude_drives`, evenly thinned to `max_frames`."""
-    excluded = [data.drives.index(d) for d in exclude_drives if d in data.drives]
-    idx = np.flatnonzero(~np.isin(data.drive, excluded))
-    if max_frames is not None and len(idx) > max_frames:
-        idx = idx[np.linspace(0, len(idx) - 1, max_frames).astype(np.int64)]
-    return idx
-
-
-def encode_frames(runtime: Runtime, data: DriveDataset, indices: np.ndarray, batch: int = 256) -> np.ndarray:
-    """(n, D) encoder mu of the dataset's frames at `indices`."""
-    out = np.empty((len(indices), runtime.latent_dim), np.float32)
-    for i in range(0, len(indices), batch):
-        out[i:i + batch] = runtime.encode_frames(data.fpp(indices[i:i + batch]))
-    return out
-
-
-def frame_descriptors(runtime: Runtime, data: DriveDataset, indices: np.ndarray, kind: str,
-                      mu: np.ndarray | None = None, batch: int = 256) -> np.ndarray:
-    """(n, D) descriptors of the dataset's frames at `indices`, of the latent map's `kind`."""
-    if kind == "mu":
-        return mu if mu is not None else encode_frames(runtime, data, indices, batch)
-    parts = [runtime.descriptors(kind, None, runtime.preprocess(data.fpp(indices[i:i + batch])))
-             for i in range(0, len(indices), batch)]
-    return np.concatenate(parts) if parts else np.zeros((0, runtime.descriptor_dim(kind)), np.float32)
 
 
 def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: np.ndarray,

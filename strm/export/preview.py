@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strm.manifest import read_manifest, sha256_file, write_manifest
+from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
 
 PREVIEW_NAME = "preview.png"
 

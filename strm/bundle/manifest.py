@@ -98,7 +98,7 @@ class MapSettings(BaseModel):
     descriptor: Literal["mu", "thumbnail", "place"] = Field(
         default="mu", description="what a mapped frame is looked up by: the encoder's mu, a grey thumbnail of the "
                                   "frame below its top quarter (strm.runtime.thumbnail), or the bundle's place "
-                                  "descriptor (place.onnx, trained for place recognition: strm.place)")
+                                  "descriptor (place.onnx, trained for place recognition: strm.models.place)")
     k: int = Field(default=4, ge=1, le=64, description="matches averaged into the refined fix")
     temperature: float = Field(default=0.02, gt=0, description="softmax temperature over the matches' cosine similarity")
     gate_factor: float = Field(default=3.0, gt=0, description="search radius = gate_factor x the head's reported radius")
@@ -214,7 +214,7 @@ class GroundMapSpec(BaseModel):
 
 class PlaceSpec(BaseModel):
     """The bundle's place descriptor: place.onnx, fpp (N, 3, H, W) in [0, 1] -> descriptor (N, dim),
-    unit length, trained for place recognition (strm.place)."""
+    unit length, trained for place recognition (strm.models.place)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 

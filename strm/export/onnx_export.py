@@ -30,10 +30,10 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from strm.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
-                           TrackerSettings, cache_input_names, read_manifest, serving_settings, sha256_file,
-                           write_manifest)
-from strm.model import STRM
+from strm.bundle.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
+                                  TrackerSettings, cache_input_names, read_manifest, serving_settings, sha256_file,
+                                  write_manifest)
+from strm.models.model import STRM
 
 OPSET = 17
 
@@ -230,8 +230,8 @@ def attach_place(bundle_dir: str | Path, run_dir: str | Path):
     """Put a `strm place train` run's descriptor into the bundle as place.onnx, listed in the manifest."""
     import json
 
-    from strm.manifest import PlaceSpec
-    from strm.place import PLACE_FILE, export_place
+    from strm.bundle.manifest import PlaceSpec
+    from strm.models.place import PLACE_FILE, export_place
 
     bundle_dir, run_dir = Path(bundle_dir), Path(run_dir)
     if not (run_dir / "place.json").is_file():
@@ -262,15 +262,15 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     there) become the bundle's latent map (looked up by `descriptor`), calibrated on the run's
     validation drive and never holding its test drives; it refines the head's fixes when
     `map_refine`, or with None when that beats the head there. With `tracker` the bundle also gets the
-    region's image as a ground map and the tracker over it (strm.tracker_builder); with None,
+    region's image as a ground map and the tracker over it (strm.export.tracker_builder); with None,
     whenever the dataset has a camera model and the tracker beats the fixes before it on the
     validation drive. What the run's configuration fixed of the map and the tracker (its "serving"
-    settings, strm.manifest.serving_settings) is kept, and only the rest is fitted; an explicit
+    settings, strm.bundle.manifest.serving_settings) is kept, and only the rest is fitted; an explicit
     `descriptor` or `map_refine` wins over it, and so does each field `serving` names ({"map": {...},
     "tracker": {...}}, as best.json of `strm tune` carries it): the served fix's settings do not touch
     the weights, so a search of them applies to a model trained before. The tracker meets rays with the
     ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
-    False: flat ground), starting from the settings of `tracker_profile` (strm.tracker_builder.TRACKER_PROFILES;
+    False: flat ground), starting from the settings of `tracker_profile` (strm.export.tracker_builder.TRACKER_PROFILES;
 "auto": each profile the camera's height allows, the one that localises the validation drive best kept). With `place` (a `strm place train` run directory) the bundle carries its place
     descriptor (place.onnx), which the latent map may be looked up by. With `map_held_out` the map also
     holds the drives the run held out of training (a validation day, not a test day): the served fix is
@@ -281,7 +281,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     fitted or chosen on the validation drive: the map (by mu, unless `descriptor` or the run says
     otherwise) and the tracker (with None, whenever the dataset has a camera model) keep their
     settings. Returns (bundle_dir, model)."""
-    from strm.checkpoint import load_checkpoint
+    from strm.models.checkpoint import load_checkpoint
 
     model, extra = load_checkpoint(checkpoint)
     run_serving = serving_settings(extra.get("serving") or {}, f"{checkpoint}: serving")
@@ -308,7 +308,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             attach_place(bundle, place)
         if with_map:
             from strm.data.dataset import DriveDataset
-            from strm.map_builder import add_latent_map, calibration_drives
+            from strm.export.map_builder import add_latent_map, calibration_drives
 
             with DriveDataset(data_path) as data:
                 calibration = calibration_drives(data, extra) if calibrate else []
@@ -322,7 +322,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
             add_latent_map(bundle, data_path, unmapped, calibration, descriptor, map_refine,
                            fixed_map)
             if tracker or (tracker is None and camera is not None):
-                from strm.tracker_builder import TRACKER_PROFILES, add_tracker, calibrated_auc, tracker_profiles
+                from strm.export.tracker_builder import TRACKER_PROFILES, add_tracker, calibrated_auc, tracker_profiles
 
                 if dem is None:
                     from strm.data.dataset import DriveDataset

@@ -22,13 +22,13 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
-from strm.progress import progress_bar
+from strm.data.progress import progress_bar
 
-from strm.checkpoint import load_checkpoint, save_checkpoint
+from strm.bundle.manifest import serving_settings
 from strm.data.dataset import DriveDataset
 from strm.data.torch_dataset import make_splits
-from strm.manifest import serving_settings
-from strm.model import STRM, KLAnnealing, STRMConfig
+from strm.models.checkpoint import load_checkpoint, save_checkpoint
+from strm.models.model import STRM, KLAnnealing, STRMConfig
 
 # Model sizes per preset. fpp/gmp sizes and the normalisation box come from the dataset.
 PRESETS: dict[str, dict] = {
@@ -82,7 +82,7 @@ class TrainConfig:
     resume: bool = False
     augment: float = 1.0  # photometric jitter strength; 0 turns it off
     model_overrides: dict = field(default_factory=dict)
-    # The latent map's and the tracker's settings this configuration fixes (strm.manifest.serving_settings):
+    # The latent map's and the tracker's settings this configuration fixes (strm.bundle.manifest.serving_settings):
     # stored with the checkpoint, kept by `strm export`.
     serving: dict = field(default_factory=dict)
     # Frame indices whose windows may train (strm.data.splits.stratified_anchors); None = every window.

@@ -15,14 +15,15 @@ from typing import Sequence
 
 import numpy as np
 
+from strm.bundle.errors import DataFormatError
+from strm.bundle.manifest import (GroundMapSpec, TerrainSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file,
+                                  write_manifest)
 from strm.data.dataset import DriveDataset
 from strm.data.drive import iter_frames, load_drive
 from strm.data.sync import interpolate_track, stream_frames
-from strm.errors import DataFormatError
-from strm.evaluate import lpc_auc
-from strm.manifest import (GroundMapSpec, TerrainSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file,
-                           write_manifest)
-from strm.map_builder import MAP_FILE, frames_outside
+from strm.evaluation.frames import frames_outside
+from strm.evaluation.metrics import lpc_auc
+from strm.export.map_builder import MAP_FILE
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.ground_map import GroundMap

@@ -1,6 +1,6 @@
-"""Small models and synthetic data for tests, benchmarks and examples.
+"""Synthetic frames and bundle archives for tests, benchmarks and examples: numpy and opencv only.
 
-The tiny models need torch (the `train` extra); the frames and archives need only numpy and opencv.
+The tiny models that export test bundles need torch; they are `strm.export.testing`.
 """
 
 from __future__ import annotations
@@ -12,30 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from strm.model import STRMConfig
-
-TINY = dict(
-    latent_dim=24, d_model=32, n_head=4, n_layer=2, d_ff=64, seq_len=6, fpp_size=(32, 32), gmp_size=(32, 32),
-    enc_channels=(8, 8, 8, 8), dec_channels=(16, 16, 8, 8, 8), coord_hidden=16,
-)
-
-
-def tiny_config(**overrides) -> STRMConfig:
-    """A model of a few hundred thousand parameters that exports in under a second."""
-    return STRMConfig(**{**TINY, **overrides})
-
-
-def make_tiny_bundle(out_dir: str | Path, name: str = "tiny", version: int = 1,
-                     norm_bbox=(48.20, 16.36, 48.21, 16.38), region_bbox=None, seed: int = 0, **overrides) -> Path:
-    """Export an untrained tiny model as a complete bundle."""
-    import torch
-
-    from strm.export import export_bundle
-    from strm.model import STRM
-
-    torch.manual_seed(seed)
-    model = STRM(tiny_config(norm_bbox=tuple(norm_bbox), **overrides)).eval()
-    return export_bundle(model, out_dir, name=name, version=version, region_bbox=region_bbox)
+__all__ = ["drive_frames", "jpeg", "pack_bundle"]
 
 
 def pack_bundle(bundle: str | Path) -> bytes:

@@ -10,9 +10,9 @@ from typing import Sequence
 
 import numpy as np
 
-from strm.evaluate import (
-    DEFAULT_T_MAX_M, ModelRun, environment_diagonal_m, lpc_curve, pooled, pooled_baseline, summarise,
-)
+from strm.data.geo import CREDIT_FILE
+from strm.evaluation.evaluate import ModelRun, environment_diagonal_m, pooled, pooled_baseline
+from strm.evaluation.metrics import DEFAULT_T_MAX_M, lpc_curve, summarise
 
 
 def _mpl():
@@ -131,9 +131,6 @@ def plot_deviation_over_time(path: Path, runs: Sequence[ModelRun]) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-CREDIT_FILE = "CREDIT.txt"  # in a region folder: who to credit wherever its image is shown
 
 
 def region_credit(region_dir: str | Path) -> str | None:
@@ -279,7 +276,7 @@ def map_lines(runs: Sequence[ModelRun]) -> list[str]:
                   "most similar frame anywhere in the region; \"retrieval (k-average)\" averages the k best anywhere, "
                   "with the map's own k and temperature, so the gain of the head's prior shows apart from that of the "
                   "averaging. \"retrieval (place descriptor)\" looks the frame up by the bundle's place descriptor "
-                  "(trained for place recognition, strm.place), when it has one. \"thumbnail NN\" answers the position "
+                  "(trained for place recognition, strm.models.place), when it has one. \"thumbnail NN\" answers the position "
                   "of the training frame whose 32-pixel grey thumbnail correlates best, of the whole frame or of the "
                   "frame below its top quarter (sky and haze).",
                   ""]

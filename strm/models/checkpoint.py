@@ -13,10 +13,10 @@ from pathlib import Path
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from strm.errors import CheckpointError
-from strm.model import STRM, STRMConfig
+from strm.bundle.errors import CheckpointError
+from strm.models.model import STRM, STRMConfig
 
-FORMAT = "strm.checkpoint.v1"
+FORMAT = "strm.models.checkpoint.v1"
 
 
 def save_checkpoint(path: str | os.PathLike, model: STRM, extra: dict | None = None) -> Path:

@@ -1,0 +1,1 @@
+"""The torch models: the STRM itself, the place network (with its own training loop), and checkpoints."""

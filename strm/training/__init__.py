@@ -1,0 +1,1 @@
+"""`strm train`: the STRM's training loop over the dataset, on one device or several (torch)."""
