@@ -48,14 +48,12 @@ def retrieval_maps(runtime: Runtime, dataset_path: str | Path, exclude_drives: S
     and one per THUMBNAIL_BASELINES entry by grey thumbnail; each `nearest` answers the most similar
     frame's RTK position."""
     from strm.data.dataset import DriveDataset
-    from strm.evaluation.frames import encode_frames, frames_outside
+    from strm.evaluation.frames import encode_frames, frame_descriptors, frames_outside
 
     with DriveDataset(dataset_path) as data:
         idx = frames_outside(data, exclude_drives, max_frames)
         out = {"retrieval": LatentMap(encode_frames(runtime, data, idx), data.lat[idx], data.lon[idx])}
         if runtime.manifest.place is not None:
-            from strm.evaluation.frames import frame_descriptors
-
             out["retrieval_place"] = LatentMap(frame_descriptors(runtime, data, idx, "place"), data.lat[idx], data.lon[idx])
         for key, skip in THUMBNAIL_BASELINES.items():
             thumbs = np.concatenate([thumbnails(runtime.preprocess(data.fpp(idx[i:i + 256])), skip)
