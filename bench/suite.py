@@ -165,8 +165,8 @@ def paper_model_and_bundle(window_mode: str = "sliding"):
 
     import torch
 
-    from strm.export import export_bundle
-    from strm.model import STRM, STRMConfig
+    from strm.export.onnx_export import export_bundle
+    from strm.models.model import STRM, STRMConfig
 
     cfg = STRMConfig(norm_bbox=ss.NORM, window_mode=window_mode)
     key = hashlib.sha256((cfg.to_json() + EXPORT_REVISION).encode()).hexdigest()[:12]
@@ -528,7 +528,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
         "quick": quick, "load_avg_at_start": load, "uptime_at_start": up, "inference_workers": usable_cores(),
         "blas_threads_in_process": _blas_threads(),
         "ort_1_thread_gemm_gflops": gemm(True)["ort_1_thread_gflops"],  # the machine's speed, beside the head figures'
-        "bundle": {"model": "tiny STRM (strm.testing.tiny_config), untrained", "frame_px": list(rgb[0].shape[:2]),
+        "bundle": {"model": "tiny STRM (strm.export.testing.tiny_config), untrained", "frame_px": list(rgb[0].shape[:2]),
                    "fpp_px": [rt.manifest.fpp.height, rt.manifest.fpp.width], "seq_len": rt.manifest.seq_len,
                    "particles": tr.settings.particles, "compared_points": int(len(tr.rays)),
                    "global_search": tr.settings.global_search, "recheck_every": tr.settings.recheck_every,
@@ -655,7 +655,7 @@ def peer(model, bundle: Path, frames: list[bytes], quick: bool) -> dict:
     (torch's thread pool suffers more than onnxruntime's from a shared box: give the peer its best)."""
     import torch
 
-    from strm.manifest import read_manifest
+    from strm.bundle.manifest import read_manifest
     from strm.runtime import Runtime, StreamLocalizer
 
     m = read_manifest(bundle)
@@ -746,8 +746,8 @@ def registry_figures(bundle: Path, quick: bool) -> dict:
 def training(model_cfg_seed: int, quick: bool) -> dict:
     import torch
 
-    from strm.model import STRM, STRMConfig
-    from strm.train import pick_decode_steps
+    from strm.models.model import STRM, STRMConfig
+    from strm.training.train import pick_decode_steps
 
     torch.manual_seed(model_cfg_seed)
     torch.set_num_threads(os.cpu_count() or 1)

@@ -17,6 +17,7 @@ import argparse
 import datetime as dt
 import json
 import multiprocessing
+import os
 import shutil
 import sys
 import tempfile
@@ -84,9 +85,13 @@ def flood(target: str, frame: bytes, stop, counts: dict, model: str, metadata) -
         counts[f"stream {exc.code().name}"] = counts.get(f"stream {exc.code().name}", 0) + 1
 
 
-def flood_process(target: str, frame: bytes, streams: int, stop, results, model: str, metadata) -> None:
+def flood_process(target: str, frame: bytes, streams: int, stop, results, model: str, metadata, nice: int) -> None:
     """Tenant A, a client of its own: `streams` flooding streams in one process, so that its client
-    threads never hold the GIL that B's client needs (a separate fleet would not)."""
+    threads never hold the GIL that B's client needs (a separate fleet would not). `nice` lowers its
+    priority: on one small machine A's client otherwise takes the cores the server and B share, which
+    A's own fleet would not."""
+    if nice:
+        os.nice(nice)
     counts: dict = {}
     threads = [threading.Thread(target=flood, args=(target, frame, stop, counts, model, metadata), daemon=True)
                for _ in range(streams)]
@@ -107,6 +112,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", choices=["paper", "tiny"], default="paper")
     ap.add_argument("--flood-streams", type=int, default=6)
+    ap.add_argument("--flood-nice", type=int, default=0, help="A's client process runs this much nicer (0: as B's)")
     ap.add_argument("--env", nargs="*", default=[], help="STRM_*=VALUE settings of the server")
     ap.add_argument("--frames", type=int, default=300, help="B's lock-step frames, idle and flooded each")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
@@ -126,7 +132,7 @@ def main() -> None:
             context = multiprocessing.get_context("spawn")
             stop, results = context.Event(), context.Queue()
             flooder = context.Process(target=flood_process, args=(srv.grpc_target, big, args.flood_streams, stop,
-                                                                 results, name, KEYS.metadata(KEYS.other)), daemon=True)
+                                                                 results, name, KEYS.metadata(KEYS.other), args.flood_nice), daemon=True)
             flooder.start()
             time.sleep(2.0)  # the flood is under way
             at_capacity, peak_rss = [], [rss_before]
@@ -152,7 +158,7 @@ def main() -> None:
     idle_s, flooded_s = summary(idle), summary(flooded)
     result = {
         "when": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
-        "flood": {"streams": args.flood_streams, "frame": "4096x3072 flat JPEG", "frame_bytes": len(big),
+        "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice, "frame": "4096x3072 flat JPEG", "frame_bytes": len(big),
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
         "p99_ratio": flooded_s["p99_ms"] / idle_s["p99_ms"],

@@ -58,9 +58,9 @@ def tracked_bundle(cache: Path) -> Tracked:
 
 def _build(root: Path) -> None:
     from strm.data.dataset import open_dataset
-    from strm.map_builder import add_latent_map
-    from strm.testing import make_tiny_bundle
-    from strm.tracker_builder import add_tracker
+    from strm.export.map_builder import add_latent_map
+    from strm.export.testing import make_tiny_bundle
+    from strm.export.tracker_builder import add_tracker
     from strm_cli.main import main as cli
 
     print("building the tracked bundle over the orthophoto crop (once: cached)", flush=True)
@@ -80,8 +80,8 @@ def _build(root: Path) -> None:
 def without_tracker(bundle: Path, out: Path) -> Path:
     """A copy of `bundle` less its tracker (its ground map and terrain go too): what the same model
     serves without it."""
-    from strm.manifest import read_manifest, write_manifest
-    from strm.tracker_builder import GROUND_MAP_FILE, TERRAIN_FILE
+    from strm.bundle.manifest import read_manifest, write_manifest
+    from strm.export.tracker_builder import GROUND_MAP_FILE, TERRAIN_FILE
 
     shutil.copytree(bundle, out)
     for name in (GROUND_MAP_FILE, TERRAIN_FILE):

@@ -17,7 +17,8 @@ import numpy as np
 
 from service import images
 from service.sessions import GmpMode, SessionState
-from strm.errors import STRMError, ValidationFailed
+from strm.bundle.errors import STRMError
+from model_registry.errors import ValidationFailed
 from strm.runtime.buffer import Window
 from strm.runtime.slots import SlotWindow
 from strm.runtime.stream import Fix

@@ -20,6 +20,7 @@ from google.protobuf import duration_pb2, timestamp_pb2
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from model_registry.errors import ValidationFailed
 from service import images
 from service.auth import ADMIN, LOCALIZE, Authenticator, current_principal
 from service.core import LocalizationCore
@@ -33,7 +34,7 @@ from strm_protos import model_registry_pb2 as rpb
 from strm_protos import descriptor_set
 from strm_protos import model_registry_pb2_grpc as rgrpc
 from service.sessions import GmpMode
-from strm import errors as E
+from strm.bundle import errors as E
 
 log = logging.getLogger("strm.service.grpc")
 SC = grpc.StatusCode
@@ -62,13 +63,13 @@ _GMP_FORMAT_PB = {images.PNG: lpb.GMP_FORMAT_PNG, images.JPEG: lpb.GMP_FORMAT_JP
 def _known(value: int, table: dict, field: str) -> None:
     """An enum value this server knows (proto3 keeps unknown numbers: `encoding: 7` arrives as 7)."""
     if value and value not in table:
-        raise E.ValidationFailed([f"{field}: {value} is not a known value"], subject="request")
+        raise ValidationFailed([f"{field}: {value} is not a known value"], subject="request")
 
 
 def _paired(prior, field: str = "prior") -> None:
     """lat and lon come together (proto3 would read a missing one as 0: a place in the Gulf of Guinea)."""
     if prior.HasField("lat") != prior.HasField("lon"):
-        raise E.ValidationFailed([f"{field}: give both lat and lon, or neither"], subject="request")
+        raise ValidationFailed([f"{field}: give both lat and lon, or neither"], subject="request")
 
 
 def spec_from(prior, has_prior: bool, model: str, policy, encoding) -> SessionSpec:
@@ -135,8 +136,8 @@ def _timestamp(t: float) -> timestamp_pb2.Timestamp | None:
 _TS_MIN, _TS_MAX = -62_135_596_800.0, 253_402_300_799.0
 
 
-def _malformed(exc: DecodeError, what: str) -> E.ValidationFailed:
-    return E.ValidationFailed([f"malformed {what} message (not valid protobuf): {exc}"], subject="stream")
+def _malformed(exc: DecodeError, what: str) -> ValidationFailed:
+    return ValidationFailed([f"malformed {what} message (not valid protobuf): {exc}"], subject="stream")
 
 
 def result_pb(out: FrameOut) -> lpb.FrameResult:
@@ -288,7 +289,7 @@ class StreamCall:
             out = FrameOut(self.att.session_id, req.frame.sequence, ct.seconds + ct.nanos * 1e-9, error=error,
                            capture_time=(ct.seconds, ct.nanos) if req.frame.HasField("capture_time") else None)
         else:
-            out = FrameOut(self.att.session_id, 0, 0.0, error=E.ValidationFailed(
+            out = FrameOut(self.att.session_id, 0, 0.0, error=ValidationFailed(
                 ["only the first message of a stream may be `open`"], subject="stream"))
         fut = asyncio.get_running_loop().create_future()
         fut.set_result(out)
@@ -341,7 +342,7 @@ class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
             await self._refuse(context, method, exc)
         limit = self.core.settings.max_frames_per_request
         if len(request.frames) > limit:  # counted before any frame is looked at
-            await self._refuse(context, method, E.ValidationFailed(
+            await self._refuse(context, method, ValidationFailed(
                 [f"{len(request.frames)} frames; at most {limit} per request"], subject="request"))
         try:
             clock = CaptureClock("request")
@@ -371,7 +372,7 @@ class ModelRegistryServicer(_Base, rgrpc.ModelRegistryServicer):
                     elif req.HasField("chunk"):
                         size += len(req.chunk)
                         if size > limit:
-                            await self._refuse(context, method, E.ValidationFailed(
+                            await self._refuse(context, method, ValidationFailed(
                                 [f"upload exceeds {limit} bytes"], subject="upload"))
                         spool.write(req.chunk)
             except DecodeError as exc:
@@ -468,7 +469,7 @@ class _DecodeGuard(grpc.aio.ServerInterceptor):
         async def guarded(raw: bytes, context):
             try:
                 if name == "Localize" and occurrences_over(raw, LOCALIZE_FRAMES_FIELD, self.max_frames):
-                    await _abort(context, E.ValidationFailed(
+                    await _abort(context, ValidationFailed(
                         [f"more than {self.max_frames} frames; at most {self.max_frames} per request"], subject="request"))
                 # Off the event loop: a small message of a million empty frames takes a while to parse,
                 # and no other call may wait on it.

@@ -13,9 +13,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import Scope
 
+from model_registry.errors import ValidationFailed
 from service.errors import RPC_CODE, Unauthenticated, codes_of
 from service.rest.deps import served_routes
-from strm import errors as E
+from strm.bundle import errors as E
 
 __all__ = ["ERROR_RESPONSES", "ErrorBody", "add_error_handlers", "allowed_methods", "error_body", "error_response",
            "finite_or_none", "http_of"]
@@ -95,7 +96,7 @@ async def _bad_request(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     # The same body as ValidationFailed: a message a person can read, one reason per field.
     reasons = [f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors()]
-    failed = E.ValidationFailed(reasons, subject="request")
+    failed = ValidationFailed(reasons, subject="request")
     return JSONResponse(error_body(failed) | {"message": "invalid request: " + "; ".join(reasons)[:2000]},
                         status_code=http_of(failed))
 

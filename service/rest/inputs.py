@@ -8,13 +8,13 @@ from typing import Annotated, Literal, Sequence
 from fastapi import Path, Query, UploadFile
 from pydantic import BaseModel, Field
 
+from model_registry.errors import ValidationFailed
 from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
 
 from service import images
 from service.frames import FrameIn, SessionSpec
 from service.sessions import SESSION_ID_PATTERN, GmpMode
 from service.settings import ServiceSettings
-from strm import errors as E
 
 __all__ = ["AliasIn", "AliasName", "GmpPolicyIn", "Latitude", "Longitude", "PriorIn", "SessionId", "SessionIn",
            "VersionRef", "both_or_neither", "read_frames", "read_sequences", "spec_of"]
@@ -62,7 +62,7 @@ Longitude = Annotated[float, Query(ge=-180, le=180, description="WGS84 degrees")
 
 def both_or_neither(lat: float | None, lon: float | None) -> None:
     if (lat is None) != (lon is None):
-        raise E.ValidationFailed(["give both lat and lon, or neither"], subject="request")
+        raise ValidationFailed(["give both lat and lon, or neither"], subject="request")
 
 
 def read_sequences(sequences: Sequence[str], n: int) -> list[int | None]:
@@ -74,10 +74,10 @@ def read_sequences(sequences: Sequence[str], n: int) -> list[int | None]:
     for x in (x for item in sequences for x in item.split(",") if x.strip()):
         # ASCII digits only: str.isdigit() and int() take "１" (fullwidth) and "²" for digits too
         if not (x.strip().isascii() and x.strip().isdigit()) or not 1 <= int(x) < 1 << 63:
-            raise E.ValidationFailed([f"sequence {x.strip()[:40]!r} is not a whole number >= 1"], subject="request")
+            raise ValidationFailed([f"sequence {x.strip()[:40]!r} is not a whole number >= 1"], subject="request")
         seqs.append(int(x))
     if len(seqs) != n:
-        raise E.ValidationFailed([f"{n} images but {len(seqs)} sequences"], subject="request")
+        raise ValidationFailed([f"{n} images but {len(seqs)} sequences"], subject="request")
     return seqs
 
 
@@ -90,13 +90,13 @@ async def read_frames(s: ServiceSettings, files: list[UploadFile], timestamps: l
                 raise ValueError(x)
             ts.append(float(x))
         except ValueError:
-            raise E.ValidationFailed([f"timestamp {x.strip()[:40]!r} is not a number of seconds"],
+            raise ValidationFailed([f"timestamp {x.strip()[:40]!r} is not a number of seconds"],
                                      subject="request") from None
     if len(ts) != len(files):
-        raise E.ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
+        raise ValidationFailed([f"{len(files)} images but {len(ts)} timestamps"], subject="request")
     keys = read_sequences(sequences, len(files))
     if len(files) > s.max_frames_per_request:
-        raise E.ValidationFailed([f"at most {s.max_frames_per_request} images per request"], subject="request")
+        raise ValidationFailed([f"at most {s.max_frames_per_request} images per request"], subject="request")
     frames = []
     for i, (f, t) in enumerate(zip(files, ts)):
         data = await f.read(s.max_frame_bytes + 1)  # the bytes only: the part's filename is never used

@@ -27,7 +27,7 @@ from service.errors import RequestTooLarge
 from service.metrics import Metrics
 from service.rest.deps import required_scope
 from service.rest.errors import error_body, http_of
-from strm.errors import STRMError
+from strm.bundle.errors import STRMError
 
 __all__ = ["SECURITY_HEADERS", "AuthFirst", "BodyLimit", "RequestCount", "SecurityHeaders"]
 

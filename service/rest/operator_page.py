@@ -24,9 +24,10 @@ from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
+from model_registry.errors import ModelNotFound
 from service.auth import LOCALIZE, Principal
 from service.core import LocalizationCore
-from service.errors import RequestTooLarge
+from service.errors import RequestTooLarge, SessionNotFound
 from service.frames import SessionSpec
 from service.rest.deps import CoreDep, need
 from service.rest.encode import result_json
@@ -35,7 +36,6 @@ from service.rest.schema import TracksOut, VideoOut, answer, image_response
 from service.sessions import GmpMode
 from service.tracks import Track
 from service.video import VideoLimits, sample_frames
-from strm import errors as E
 
 __all__ = ["STATIC", "router", "static_files"]
 
@@ -71,7 +71,7 @@ async def tracks(core: CoreDep, points: int = Query(300, ge=1, le=10_000),
 async def _track(core: LocalizationCore, session_id: str, principal: Principal) -> Track:
     tr = await core.track(session_id, principal)
     if tr is None:
-        raise E.SessionNotFound(f"no recent track for session {session_id} on this replica")
+        raise SessionNotFound(f"no recent track for session {session_id} on this replica")
     return tr
 
 
@@ -80,7 +80,7 @@ async def _track(core: LocalizationCore, session_id: str, principal: Principal) 
 async def track_frame(core: CoreDep, session_id: SessionId, principal: Principal = need(LOCALIZE)):
     tr = await _track(core, session_id, principal)
     if tr.frame_jpeg is None:
-        raise E.SessionNotFound(f"session {session_id} has no frame yet")
+        raise SessionNotFound(f"session {session_id} has no frame yet")
     return Response(tr.frame_jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
 
@@ -91,7 +91,7 @@ async def track_gmp(core: CoreDep, session_id: SessionId, principal: Principal =
     await _track(core, session_id, principal)
     found = await asyncio.to_thread(core.tracks.gmp, session_id, core.require_ready())
     if found is None:
-        raise E.SessionNotFound(f"session {session_id} has no GMP reconstruction (model without decoder?)")
+        raise SessionNotFound(f"session {session_id} has no GMP reconstruction (model without decoder?)")
     data, fmt = found
     return Response(data, media_type=f"image/{fmt}", headers={"Cache-Control": "no-store"})
 
@@ -102,7 +102,7 @@ async def model_preview(core: CoreDep, ref: str):
     rec = await asyncio.to_thread(core.get_model, ref)
     path = Path(getattr(rec, "artifact_dir", "")) / PREVIEW_NAME
     if PREVIEW_NAME not in rec.manifest.files or not path.is_file():
-        raise E.ModelNotFound(rec.ref, f"{rec.ref} carries no {PREVIEW_NAME}")
+        raise ModelNotFound(rec.ref, f"{rec.ref} carries no {PREVIEW_NAME}")
     return FileResponse(path, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
 

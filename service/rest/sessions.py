@@ -9,12 +9,12 @@ from __future__ import annotations
 from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.responses import Response
 
+from service.errors import SessionNotFound
 from service.auth import ADMIN, LOCALIZE, Principal
 from service.rest.deps import CoreDep, need
 from service.rest.encode import result_json, session_json
 from service.rest.inputs import SessionId, SessionIn, both_or_neither, read_frames, spec_of
 from service.rest.schema import SESSION_LINKS, LocalizeOut, SessionListOut, SessionOut, answer
-from strm import errors as E
 
 __all__ = ["router"]
 
@@ -63,5 +63,5 @@ async def get_session(core: CoreDep, session_id: SessionId, principal: Principal
 @router.delete("/v1/sessions/{session_id}", status_code=204, response_class=Response)
 async def delete_session(core: CoreDep, session_id: SessionId, principal: Principal = need(LOCALIZE)):
     if not await core.delete_session(session_id, principal=principal):
-        raise E.SessionNotFound(f"session {session_id} is unknown or expired")
+        raise SessionNotFound(f"session {session_id} is unknown or expired")
     return Response(status_code=204)

@@ -11,8 +11,8 @@ import pytest
 from model_registry import PRODUCTION, Registry
 from model_registry.catalog import SQLiteCatalog
 from registry_fixtures import CITY, CITY_POINT
-from strm.errors import BundleError
-from strm.manifest import GRAPH_FILES
+from strm.bundle.errors import BundleError
+from strm.bundle.manifest import GRAPH_FILES
 
 
 def model_bytes(rec) -> int:

@@ -11,7 +11,7 @@ import pytest
 
 from hostile_bundles import costly_encoder
 from service_support import ADMIN_KEY, CLIENT_KEY, EAST, OTHER_KEY, WEST, drive_frames, jpeg, make_bundle
-from strm.manifest import read_manifest, sha256_file, write_manifest
+from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
 
 pytestmark = pytest.mark.e2e  # a live server
 

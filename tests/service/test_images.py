@@ -10,7 +10,7 @@ import pytest
 
 from service import images
 from service_support import drive_frames, jpeg, png, png_bomb
-from strm.errors import InvalidFrame
+from strm.bundle.errors import InvalidFrame
 
 LIMITS = images.Limits(max_bytes=1 << 20, max_width=1024, max_height=1024, max_pixels=1024 * 768)
 

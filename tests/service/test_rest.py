@@ -10,6 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
+from service.errors import Overloaded, SessionNotFound
 from strm_protos import localizer_pb2 as lpb
 from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, frame_msg,
                              grpc_stubs, jpeg, make_bundle, pack, png_bomb)
@@ -262,10 +263,10 @@ def test_one_error_table_serves_both_adapters():
     from service import errors as SE
     from service.grpc_api import status_of
     from service.rest.errors import http_of
-    from strm import errors as E
+    from strm.bundle import errors as E
 
-    for exc in (E.InvalidFrame("x"), E.SessionNotFound("x"), SE.SessionBusy("s"), SE.ModelUnavailable("m"),
-                SE.RequestTooLarge("r"), E.Overloaded("o", 1.0), ValueError("not ours")):
+    for exc in (E.InvalidFrame("x"), SessionNotFound("x"), SE.SessionBusy("s"), SE.ModelUnavailable("m"),
+                SE.RequestTooLarge("r"), Overloaded("o", 1.0), ValueError("not ours")):
         codes = SE.codes_of(exc)
         assert status_of(exc) == grpc.StatusCode[codes.rpc] and status_of(exc).value[0] == codes.rpc_code
         assert http_of(exc) == codes.http

@@ -7,8 +7,8 @@ from types import SimpleNamespace
 import pytest
 
 from service.sessions import SessionState
-from strm.errors import ValidationFailed
-from strm.manifest import BBox
+from model_registry.errors import ValidationFailed
+from strm.bundle.manifest import BBox
 
 class _Rec(SimpleNamespace):
     @property

@@ -13,7 +13,8 @@ import redis
 
 from service.errors import SessionBusy
 from service.sessions import MemorySessionStore, RecentFrames, RedisSessionStore, SessionState, check_session_id
-from strm.errors import Overloaded, SessionNotFound, ValidationFailed
+from model_registry.errors import ValidationFailed
+from service.errors import Overloaded, SessionNotFound
 from strm.runtime.buffer import WindowBuffer
 
 def _state(seq_len=4, d=8, n=6) -> SessionState:

@@ -8,7 +8,7 @@ import copy
 import numpy as np
 import pytest
 
-from strm.manifest import MapSettings
+from strm.bundle.manifest import MapSettings
 from strm.runtime.latent_map import INDEX_CANDIDATES, INDEX_MIN_FRAMES, LatentMap
 
 LAT0, LON0 = 48.2, 16.37
