@@ -92,7 +92,7 @@ def server_env():  # of conftest.py's `server`
     ("/v1/localize", None, 401),
     ("/v1/localize:video", None, 401),
     ("/v1/sessions/0123456789abcdef0123456789abcdef/frames", None, 401),
-])
+], ids=lambda v: "localize-key" if v == CLIENT_KEY else None)  # the key is random: every xdist worker must see one id
 def test_a_1_gib_body_without_the_right_key_is_refused_before_it_is_read(server, path, key, status):
     head = (f"POST {path} HTTP/1.1\r\nhost: strm\r\ncontent-type: multipart/form-data; boundary=xyz\r\n"
             f"content-length: {GIB}\r\n" + (f"authorization: Bearer {key}\r\n" if key else "") + "\r\n").encode()
