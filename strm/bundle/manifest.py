@@ -117,6 +117,19 @@ class MapSettings(BaseModel):
     )
     unsure_radius_scale: float | None = Field(default=None, gt=0,
                                               description="the radius scale of a fix below confident_similarity")
+    radius_similarity_slope: float | None = Field(
+        default=None, ge=0, le=200,
+        description="the radius scale grows as the best match looks less alike: radius_scale x "
+                    "exp(slope x (1 - similarity)) x the spread; chosen with radius_scale by how well it covers "
+                    "calibration days it was not fitted on. None: the scale does not follow the similarity "
+                    "(or follows it in two steps, confident_similarity)",
+    )
+
+    @model_validator(mode="after")
+    def _one_radius_model(self) -> "MapSettings":
+        if self.radius_similarity_slope is not None and self.confident_similarity is not None:
+            raise ValueError("radius_similarity_slope and confident_similarity are two radius models: give one")
+        return self
 
 
 class LatentMapSpec(MapSettings):

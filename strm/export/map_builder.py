@@ -71,13 +71,15 @@ def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, n
 # Candidate thresholds of a confident match: quantiles of the calibration drives' best-match similarity.
 CONFIDENCE_QUANTILES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 SPLIT_MARGIN = 0.8  # two radius scales replace one only where they lower its interval score this much
+# Slopes tried for a scale that grows as the best match looks less alike (radius_similarity_slope).
+SIMILARITY_SLOPES = (2.0, 5.0, 10.0, 20.0, 40.0)
 # With this many calibration days a radius model is chosen by how well it covers a day it was not fitted on.
 HELD_OUT_DAYS = 3
 COVERAGE_MARGIN = 0.01  # and another model replaces one scale only where it misses by this much less
 
 
 class RadiusFit(NamedTuple):
-    scales: dict  # MapSettings' radius_scale, confident_similarity, unsure_radius_scale
+    scales: dict  # MapSettings' radius_scale, confident_similarity, unsure_radius_scale, radius_similarity_slope
     model: str  # which radius model was kept
     held_out_coverage: dict  # {day: share within the radius fitted on the other days}, {} with too few days
 
@@ -90,7 +92,17 @@ def _scale(ratio: np.ndarray) -> float:
 
 def _one_scale(ratio: np.ndarray, similarity: np.ndarray) -> dict:
     return {"radius_scale": _scale(ratio), "confident_similarity": None,
-            "unsure_radius_scale": None}
+            "unsure_radius_scale": None, "radius_similarity_slope": None}
+
+
+def _sloped_scale(slope: float):
+    """The model whose scale grows by exp(slope x (1 - similarity)): a look-alike place's match is
+    less alike than the right place's, by degrees rather than at one threshold."""
+    def fit(ratio: np.ndarray, similarity: np.ndarray) -> dict:
+        growth = np.exp(slope * (1.0 - np.clip(similarity, -1.0, 1.0)))
+        return {"radius_scale": _scale(ratio / growth), "confident_similarity": None,
+                "unsure_radius_scale": None, "radius_similarity_slope": slope}
+    return fit
 
 
 def _two_scales(threshold: float):
@@ -101,16 +113,19 @@ def _two_scales(threshold: float):
         if sure.sum() < 10 or (~sure).sum() < 10:
             return None
         return {"radius_scale": _scale(ratio[sure]), "confident_similarity": threshold,
-                "unsure_radius_scale": _scale(ratio[~sure])}
+                "unsure_radius_scale": _scale(ratio[~sure]), "radius_similarity_slope": None}
     return fit
 
 
 def radius_models(similarity: np.ndarray) -> dict:
-    """The radius models tried, by name: one scale, and two split at each CONFIDENCE_QUANTILES of
-    `similarity` (the thresholds fixed here, so that a model is the same on every subset it is fitted to)."""
+    """The radius models tried, by name: one scale; two, split at each CONFIDENCE_QUANTILES of
+    `similarity` (the thresholds fixed here, so that a model is the same on every subset it is fitted
+    to); and one that grows with each of SIMILARITY_SLOPES as the match looks less alike."""
     thresholds = np.clip(np.quantile(similarity, CONFIDENCE_QUANTILES), -1.0, 1.0) if len(similarity) else []
-    return {"one scale": _one_scale, **{f"two scales, split at similarity {t:.3f} (the {q:.0%} quantile)": _two_scales(float(t))
-                                        for q, t in zip(CONFIDENCE_QUANTILES, thresholds)}}
+    return {"one scale": _one_scale,
+            **{f"two scales, split at similarity {t:.3f} (the {q:.0%} quantile)": _two_scales(float(t))
+               for q, t in zip(CONFIDENCE_QUANTILES, thresholds)},
+            **{f"a scale growing as exp({b:g} x (1 - similarity))": _sloped_scale(b) for b in SIMILARITY_SLOPES}}
 
 
 def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray) -> np.ndarray:
@@ -120,8 +135,9 @@ def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray) -> np.ndar
 def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndarray,
                       day: np.ndarray | None = None) -> RadiusFit:
     """The radius scale(s) that put RADIUS_QUANTILE of the refined fixes (finite `similarity`) within
-    their radius: one for all, or one for the fixes whose best match is at least `confident_similarity`
-    alike and one for the rest (each covering RADIUS_QUANTILE of its own).
+    their radius: one for all; one for the fixes whose best match is at least `confident_similarity`
+    alike and one for the rest (each covering RADIUS_QUANTILE of its own); or one that grows as
+    exp(radius_similarity_slope x (1 - similarity)) (radius_models).
 
     With `day` (each fix's calibration drive) naming at least HELD_OUT_DAYS days, the model kept is the
     one whose scales, fitted on all days but one, best cover that day (the RMS of each left-out day's

@@ -61,8 +61,12 @@ INDEX_CANDIDATES = 64
 
 def radius_scales(params: MapSettings, similarity: np.ndarray) -> np.ndarray:
     """(n,) the scale from each match's spread to its reported radius, for best matches this similar
-    (n,): one scale, or where `params` set a confident similarity, another below it."""
+    (n,): one scale; one that grows as the match looks less alike (`radius_similarity_slope`); or,
+    where `params` set a confident similarity, another below it."""
     similarity = np.asarray(similarity, np.float64)
+    if params.radius_similarity_slope is not None:  # an unknown similarity counts as none at all
+        alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
+        return params.radius_scale * np.exp(params.radius_similarity_slope * (1.0 - alike))
     if params.confident_similarity is None or params.unsure_radius_scale is None:
         return np.full(similarity.shape, params.radius_scale)
     return np.where(similarity >= params.confident_similarity, params.radius_scale, params.unsure_radius_scale)

@@ -361,7 +361,7 @@ def test_the_radius_model_is_chosen_by_how_it_covers_a_day_it_was_not_fitted_on(
     errors = np.where(right, rng.uniform(0.0, 1.0, day.size), rng.uniform(5.0, 100.0, day.size)) * radii
 
     fit = fit_radius_scales(errors, radii, similarity, day)
-    assert fit.model.startswith("two scales")
+    assert fit.model != "one scale"  # two scales, or one that grows as the match looks less alike
     shares = np.array(list(fit.held_out_coverage.values()))
     assert len(shares) == 5 and np.all(np.abs(shares - RADIUS_QUANTILE) < 0.06)
     # One scale for the pooled days would have told every clear day far too wide
@@ -379,3 +379,33 @@ def test_the_radius_model_is_chosen_by_how_it_covers_a_day_it_was_not_fitted_on(
     flat = fit_radius_scales(flat_errors, radii, rng.uniform(0.5, 1.0, day.size), day)
     assert flat.model == "one scale" and flat.scales["confident_similarity"] is None
     assert np.mean(flat_errors <= flat.scales["radius_scale"] * radii) == pytest.approx(RADIUS_QUANTILE, abs=0.01)
+
+
+def test_a_radius_that_grows_as_the_match_looks_less_alike_is_kept_where_the_error_grows_so():
+    from strm.export.map_builder import RADIUS_QUANTILE, fit_radius_scales
+    from strm.runtime.latent_map import radius_scales
+
+    rng = np.random.default_rng(7)
+    per_day = 600
+    # Five days whose matches look alike to different degrees (a hazy day's less so); the error grows
+    # smoothly as the match looks less alike, with no one threshold between right and wrong.
+    centre = np.array([0.95, 0.93, 0.94, 0.80, 0.92])
+    day = np.repeat(np.arange(5), per_day)
+    similarity = np.clip(centre[day] + rng.normal(0.0, 0.04, day.size), 0.5, 1.0)
+    radii = rng.uniform(2.0, 6.0, day.size)
+    errors = rng.exponential(1.0, day.size) * np.exp(10.0 * (1.0 - similarity)) * radii
+
+    fit = fit_radius_scales(errors, radii, similarity, day)
+    assert fit.model.startswith("a scale growing") and fit.scales["radius_similarity_slope"] == 10.0
+    shares = np.array(list(fit.held_out_coverage.values()))
+    assert np.all(np.abs(shares - RADIUS_QUANTILE) < 0.05), shares
+    # One scale for the pooled days would tell the hazy day far too narrow
+    one = np.quantile(errors / radii, RADIUS_QUANTILE)
+    assert np.mean(errors[day == 3] <= one * radii[day == 3]) < RADIUS_QUANTILE - 0.2
+    scale = radius_scales(MapSettings(**fit.scales), similarity)
+    assert np.mean(errors <= scale * radii) == pytest.approx(RADIUS_QUANTILE, abs=0.02)
+
+
+def test_a_manifest_gives_one_radius_model():
+    with pytest.raises(ValueError, match="two radius models"):
+        MapSettings(confident_similarity=0.9, unsure_radius_scale=2.0, radius_similarity_slope=10.0)
