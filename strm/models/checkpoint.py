@@ -16,7 +16,7 @@ from safetensors.torch import load_file, save_file
 from strm.bundle.errors import CheckpointError
 from strm.models.model import STRM, STRMConfig
 
-FORMAT = "strm.models.checkpoint.v1"
+FORMAT = "strm.checkpoint.v1"  # on disk in every checkpoint written: never follows a module rename
 
 
 def save_checkpoint(path: str | os.PathLike, model: STRM, extra: dict | None = None) -> Path:

@@ -63,3 +63,14 @@ def test_tensors_not_matching_config(tmp_path):
     save_file({k: v.contiguous() for k, v in other.items()}, str(path), metadata=meta)
     with pytest.raises(CheckpointError, match="do not match the config"):
         load_checkpoint(path)
+
+
+def test_the_on_disk_format_name_stays_what_earlier_checkpoints_carry(tmp_path):
+    """Checkpoints written before the package split say 'strm.checkpoint.v1' in their metadata; a
+    rename of the module must not make every earlier run unreadable."""
+    from safetensors import safe_open
+
+    path = save_checkpoint(tmp_path / "ck.safetensors", STRM(tiny()))
+    with safe_open(str(path), "pt") as f:
+        assert f.metadata()["format"] == "strm.checkpoint.v1"
+    load_checkpoint(path)
