@@ -29,7 +29,7 @@ test: $(STAMP)
 # The unit tests only: no Redis, no server, no other process, no simulated world (the markers:
 # pyproject.toml, tests/conftest.py).
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow and not service and not e2e"
+	$(BIN)/python -m pytest -q -n auto -m "not slow and not service and not e2e"
 
 # Every figure of BENCHMARKS.md, measured in one run (bench/results/*.json); ~70 s on an idle 2-core VM.
 bench: $(STAMP)
