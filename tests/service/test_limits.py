@@ -576,7 +576,7 @@ def test_a_request_over_the_pixel_budget_is_refused_from_the_headers(server, mod
 
 
 def test_one_key_flooding_does_not_starve_another(busy):
-    b_requests = flood(busy, [OTHER_KEY] * 2)  # 20 frames: all of its share, about 2 s of decoding
+    b_requests = flood(busy, [OTHER_KEY] * 2, make=big_png_frame)  # 20 frames: all of its share, seconds of decoding
     wait_queued(busy, 15)
     t0 = time.monotonic()
     r = httpx.post(f"{busy.rest}/v1/localize", headers=C, files=files_of([jpeg(drive_frames(1)[0])]), timeout=60,
@@ -593,7 +593,7 @@ def test_one_key_flooding_does_not_starve_another(busy):
     assert r.json()["results"][0]["status"]["code"] == 200, r.json()
     assert over_share.status_code == 429 and "max_inflight_per_principal" in over_share.json()["message"]
     # And over gRPC, while B floods again.
-    b_requests = flood(busy, [OTHER_KEY] * 2)
+    b_requests = flood(busy, [OTHER_KEY] * 2, make=big_png_frame)
     wait_queued(busy, 15)
     channel, loc, _ = grpc_stubs(busy.grpc_target)
     try:
