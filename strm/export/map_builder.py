@@ -177,7 +177,8 @@ def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndar
     best, best_name = one, "one scale"
     # Two scales fit any sample a little better than one: they must earn it by a clear margin.
     best_size = SPLIT_MARGIN * score(np.full(len(ratio), one["radius_scale"]))
-    for name, model in list(radius_models(similarity).items())[1:]:
+    # One or two days cannot show whether a sloped scale carries to a new day: only the split is tried.
+    for name, model in [(n, m) for n, m in radius_models(similarity).items() if n.startswith("two scales")]:
         scales = model(ratio, similarity)
         if scales is None:
             continue
