@@ -21,6 +21,7 @@ from typing import Callable
 from service.frames import Admitted, Attachment
 from service.registry_port import RegistryPort
 from strm.bundle.errors import STRMError
+from strm.runtime.slots import SlotBuffer
 from strm.runtime.stream import build_ahead
 
 log = logging.getLogger("strm.service")
@@ -57,8 +58,8 @@ class AheadBuilder:
         ahead for it (as large as its cache) is let go."""
         with self._locks[att.worker]:
             self._dirty[att.worker].pop(id(att), None)
-            if getattr(att.state.buffer, "ahead", None) is not None:
-                att.state.buffer.ahead = None
+            if isinstance(att.state.buffer, SlotBuffer):
+                att.state.buffer.drop_ahead()
 
     def work(self, worker: int) -> bool:
         """One stream's next prefix; False when there is nothing left to build."""

@@ -215,6 +215,52 @@ class SlotBuffer:
         fill = len(self.run(self.cell(self.newest_t))) + 1
         return fill, fill < self.seq_len
 
+    # -- the prefix caches (in memory only): what strm.runtime.stream reads and keeps through these
+
+    def cached_prefix(self, key: SlotKey | None) -> Any | None:
+        """The prefix kept for `key`, if it is the one kept."""
+        if key is None or self.cache is None or self.cache[0] != key:
+            return None
+        return self.cache[1]
+
+    def keep_prefix(self, key: SlotKey, cache: Any) -> None:
+        self.cache = (key, cache)
+
+    def ahead_prefix(self, key: SlotKey) -> Any | None:
+        """The prefix built ahead when it is of `key`'s slots but the newest, as they are now."""
+        if self.ahead is None:
+            return None
+        slots = tuple(range(key.first, key.last))
+        return self.ahead.cache if self.ahead.slots == slots and self.ahead.stamps == self.stamps(slots) else None
+
+    def keep_extended(self, key: SlotKey, cache: Any) -> None:
+        """The prefix for `key`, made from the one built ahead: that one is used up."""
+        self.cache, self.ahead = (key, cache), None
+
+    def slots_to_build_ahead(self) -> tuple[int, ...]:
+        """The next cell's slots but its newest whose prefix is still to be built: () when it is built
+        already or there is none to build. A warming window keeps its slots where they are, so its
+        cached prefix is the next one's ahead: it is taken as such, and () returned."""
+        slots = self.ahead_slots()
+        if not slots:
+            self.ahead = None
+            return ()
+        stamps = self.stamps(slots)
+        if self.ahead is not None and (self.ahead.slots, self.ahead.stamps) == (slots, stamps):
+            return ()
+        if self.cache is not None and (self.cache[0].first, self.cache[0].last, self.cache[0].version) == (
+                slots[0], slots[-1], self.version):
+            self.ahead = AheadPrefix(slots, stamps, self.cache[1])
+            return ()
+        return slots
+
+    def keep_ahead(self, slots: tuple[int, ...], cache: Any) -> None:
+        self.ahead = AheadPrefix(slots, self.stamps(slots), cache)
+
+    def drop_ahead(self) -> None:
+        """Let go of the prefix built ahead (as large as the cache): the stream has ended here."""
+        self.ahead = None
+
     # -- serialisation for shared session stores: the slots, not the cache
 
     def to_bytes(self) -> bytes:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import enum
 import math
 from typing import Final, NamedTuple
@@ -13,7 +12,7 @@ from strm.bundle.errors import ModelOutputNotFinite
 
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
-from strm.runtime.slots import AheadPrefix, SlotBuffer, SlotWindow, StepCaches
+from strm.runtime.slots import SlotBuffer, SlotWindow, StepCaches
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.tracker import Prior, Tracker, TrackerState
 
@@ -69,7 +68,7 @@ def head_outputs(runtime: Runtime, windows: list[Window | SlotWindow], buffers: 
     """Per window, the head's (coords (2,), coord_logvar (2,), latent (D,)) for its last row.
 
     Sliding windows: one head call per window length. Slots-mode windows with slots: the slots'
-    prefix comes from the window's buffer (`buffers[i].cache`) when it was computed from the same
+    prefix comes from the window's buffer (`SlotBuffer.cached_prefix`) when it was computed from the same
     slots, else one prefix call per slot count for all that need one (and it is kept there); then
     one step call per slot count for all of them, over the caches stacked by `step_caches` (a
     worker's, kept between its batches) if given. Equal to head(slots + newest) (tests prove it)."""
@@ -104,30 +103,33 @@ def _prefixes(runtime: Runtime, windows: list[SlotWindow], buffers: list) -> lis
     """Each window's slot prefix, (..., 1, ...) on the cache's batch axis: reused from its buffer when
     the key matches; else, where the buffer built the prefix of all its slots but the newest ahead
     (build_ahead), that one extended by the newest slot, in one step call for all of them; else
-    computed in one call for all the others (the same key once)."""
+    computed in one call for all the others (the same key once). The buffers keep what is built."""
     axis = runtime.cache_batch_axis
     caches: list[np.ndarray | None] = [None] * len(windows)
     todo: dict[tuple, list[int]] = {}
     extend: dict[int, list[int]] = {}  # id(buffer) -> its windows, whose prefix is its ahead + one slot
+    ahead: dict[int, np.ndarray] = {}  # id(buffer) -> its prefix built ahead
     for i, (window, buf) in enumerate(zip(windows, buffers)):
-        cached = getattr(buf, "cache", None)
-        if cached is not None and window.key is not None and cached[0] == window.key:
-            caches[i] = cached[1]
-        elif window.key is not None and _ahead_fits(buf, window):
+        kept = buf.cached_prefix(window.key) if buf is not None else None
+        if kept is not None:
+            caches[i] = kept
+            continue
+        built_ahead = buf.ahead_prefix(window.key) if buf is not None and window.key is not None else None
+        if built_ahead is not None:
             extend.setdefault(id(buf), []).append(i)
+            ahead[id(buf)] = built_ahead
         else:
             todo.setdefault((id(buf), window.key) if buf is not None else (i,), []).append(i)
     if extend:
         first = [idx[0] for idx in extend.values()]
         built = runtime.extend(np.stack([windows[i].slot_mu[-1] for i in first]),
                                np.array([windows[i].offsets[-2] for i in first]),
-                               np.concatenate([buffers[i].ahead.cache for i in first], axis=axis))
+                               np.concatenate([ahead[key] for key in extend], axis=axis))
         for b, idx in enumerate(extend.values()):
             one = np.take(built, [b], axis=axis)
             for i in idx:
                 caches[i] = one
-            buf = buffers[idx[0]]
-            buf.cache, buf.ahead = (windows[idx[0]].key, one), None
+            buffers[idx[0]].keep_extended(windows[idx[0]].key, one)
     if todo:
         first = [idx[0] for idx in todo.values()]
         built = runtime.prefix(np.stack([windows[i].slot_mu for i in first]),
@@ -138,17 +140,8 @@ def _prefixes(runtime: Runtime, windows: list[SlotWindow], buffers: list) -> lis
                 caches[i] = one
             buf = buffers[idx[0]]
             if buf is not None and windows[idx[0]].key is not None:
-                buf.cache = (windows[idx[0]].key, one)
+                buf.keep_prefix(windows[idx[0]].key, one)
     return caches  # type: ignore[return-value]
-
-
-def _ahead_fits(buf, window: SlotWindow) -> bool:
-    """The buffer's ahead prefix is of this window's slots but the newest, as they are now."""
-    ahead = getattr(buf, "ahead", None)
-    if ahead is None:
-        return False
-    slots = tuple(range(window.key.first, window.key.last))
-    return ahead.slots == slots and ahead.stamps == buf.stamps(slots)
 
 
 def build_ahead(runtime: Runtime, buf) -> bool:
@@ -159,20 +152,11 @@ def build_ahead(runtime: Runtime, buf) -> bool:
     ahead (sliding windows, a step without token_cache)."""
     if not (isinstance(buf, SlotBuffer) and runtime.slots and runtime.extends_cache):
         return False
-    slots = buf.ahead_slots()
+    slots = buf.slots_to_build_ahead()
     if not slots:
-        buf.ahead = None
-        return False
-    stamps = buf.stamps(slots)
-    if buf.ahead is not None and (buf.ahead.slots, buf.ahead.stamps) == (slots, stamps):
-        return False
-    cached = buf.cache
-    if cached is not None and (cached[0].first, cached[0].last, cached[0].version) == (slots[0], slots[-1], buf.version):
-        # A warming window keeps its slots where they are: its cache is the next one's ahead.
-        buf.ahead = AheadPrefix(slots, stamps, cached[1])
         return False
     mu, offsets = buf.slot_rows(slots)
-    buf.ahead = AheadPrefix(slots, stamps, runtime.prefix(mu[None], offsets[None]))
+    buf.keep_ahead(slots, runtime.prefix(mu[None], offsets[None]))
     return True
 
 
@@ -252,14 +236,14 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
     if tracker is not None and trackers is not None and pixels is not None:
         for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
             if state is not None and isinstance(fixes[i], Fix):
-                before = copy.deepcopy(state.__dict__)  # a few small arrays
+                before = state.copy()  # a few small arrays
                 tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i],
                                     None if queries is None else queries[i], None if sims is None else sims[i],
                                     priors[i] if priors else None)
                 if finite_fix(tracked) and _finite_state(state):
                     fixes[i] = tracked
                 else:  # the filter is put back as it was before this frame
-                    state.__dict__.update(before)
+                    state.restore(before)
                     fixes[i] = ModelOutputNotFinite(runtime.ref, "tracker")
     return fixes  # type: ignore[return-value]
 

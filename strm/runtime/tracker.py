@@ -29,8 +29,9 @@ The state is a few arrays, so a session can store it and resume on another repli
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import NamedTuple
 
 import cv2
@@ -105,6 +106,15 @@ class TrackerState:
 
     _MAGIC = b"STRMTK2\n"
     _MAGIC_V1 = b"STRMTK1\n"  # (x, y, heading, pitch, speed) particles: read as a filter to start afresh
+
+    def copy(self) -> "TrackerState":
+        """A copy that shares no array with this state (to put it back with `restore`)."""
+        return copy.deepcopy(self)
+
+    def restore(self, saved: "TrackerState") -> None:
+        """Become `saved` again (a `copy` taken before a frame whose update is not kept), field by field."""
+        for f in fields(self):
+            setattr(self, f.name, getattr(saved, f.name))
 
     @property
     def nbytes(self) -> int:
