@@ -29,8 +29,7 @@ from service.auth import ADMIN, Principal
 from service.batcher import Batcher
 from service.decoding import DecodeStage
 from service.errors import FrameInFlight, NotReady, SessionBusy, SessionNotFound, StoreUnavailable
-from service.frames import (Admitted, Attachment, FrameIn, FrameOut, SessionSpec, apply_policy, error_out,
-                            replayed_out)
+from service.frames import Admitted, Attachment, FrameIn, FrameOut, SessionSpec, error_out, replayed_out
 from service.metrics import Metrics
 from service.model_pages import ModelPage, PageRequest, page_of
 from service.pipeline import FramePipeline
@@ -120,7 +119,7 @@ class LocalizationCore:
     def _input_size(self, job: Admitted) -> tuple[int, int] | None:
         """The (w, h) the frame's model takes (a handoff may still change the model: its frames are then
         resized again by Runtime.preprocess)."""
-        ref = job.att.state.model_ref
+        ref = job.att.view.model_ref
         if not ref or self.registry is None:
             return None
         size = self._input_sizes.get(ref)
@@ -164,12 +163,11 @@ class LocalizationCore:
             await asyncio.sleep(period)
             try:
                 for att in list(self._attachments.values()):
-                    if not att.state.ephemeral and not await asyncio.to_thread(self.store.renew, att.session_id, att.owner,
-                                                                               att.state.principal):
-                        if not await asyncio.to_thread(self.store.alive, [att.session_id]):
-                            att.lost_reason = SessionNotFound(
-                                f"session {att.session_id} was ended (deleted) while attached; open a new one")
-                        att.lost = True
+                    if not att.view.ephemeral and not await asyncio.to_thread(self.store.renew, att.session_id, att.owner,
+                                                                              att.view.principal):
+                        ended = not await asyncio.to_thread(self.store.alive, [att.session_id])
+                        att.lose(SessionNotFound(f"session {att.session_id} was ended (deleted) while attached; "
+                                                 "open a new one") if ended else SessionBusy(att.session_id))
                 await asyncio.to_thread(self.store.sweep)
             except Exception:
                 log.exception("session housekeeping failed")
@@ -206,9 +204,15 @@ class LocalizationCore:
                    ephemeral: bool = False) -> SessionState:
         state = SessionState(session_id=new_session_id(), pin=spec.model or None, prior=spec.prior, ephemeral=ephemeral,
                              principal=principal.name)
-        apply_policy(state, spec)
-        self.router.assign(state, rec)
+        state.set_policy(spec.gmp_mode, spec.gmp_every_n, spec.gmp_format, spec.image_encoding)
+        state.put_on(*self.router.assignment(rec))
         return state
+
+    async def _reroute(self, state: SessionState) -> None:
+        """A resumed session onto a model that is still there (before it is attached)."""
+        onto = await asyncio.to_thread(self.router.reroute, state)
+        if onto is not None:
+            state.put_on(*onto)
 
     def _attach(self, state: SessionState, owner: str, resumed: bool, principal: Principal,
                 stream: bool = False) -> Attachment:
@@ -226,8 +230,7 @@ class LocalizationCore:
         check_session_id(session_id)
         state = await asyncio.to_thread(self.store.acquire, session_id, owner, self.settings.lease_wait_s,
                                         scope_of(principal))
-        if state.principal is None:  # stored before sessions had owners: the first to attach claims it
-            state.principal = principal.name
+        state.claim(principal.name)
         return state
 
     async def open(self, spec: SessionSpec, session_id: str | None = None, *, principal: Principal) -> Attachment:
@@ -237,8 +240,8 @@ class LocalizationCore:
         if session_id:
             state = await self._acquire(session_id, owner, principal)
             try:
-                apply_policy(state, spec)
-                await asyncio.to_thread(self.router.reroute, state)
+                state.set_policy(spec.gmp_mode, spec.gmp_every_n, spec.gmp_format, spec.image_encoding)
+                await self._reroute(state)
             except BaseException:
                 await asyncio.to_thread(self.store.release, session_id, owner)
                 raise
@@ -258,7 +261,7 @@ class LocalizationCore:
             self.ahead.detached(att)
         self._drain_hooks.pop(id(att), None)
         self.metrics.active_sessions.set(len(self._attachments))
-        if att.state.ephemeral:
+        if att.view.ephemeral:
             return
         try:
             if not att.lost:
@@ -328,7 +331,7 @@ class LocalizationCore:
                 raise NotReady("the server is shutting down")
             if att.lost:
                 raise SessionBusy(att.session_id)
-            stored = att.state.answers.get(frame.replay_key) if frame.replay_key is not None else None
+            stored = att.view.answers.get(frame.replay_key) if frame.replay_key is not None else None
             if stored is not None:  # answered before a failover: the same answer again, not a second fix
                 self.metrics.frames.labels(stored["model"] or "-", "replayed").inc()
                 fut.set_result(replayed_out(att.session_id, frame, stored, received))
@@ -336,7 +339,7 @@ class LocalizationCore:
             if frame.replay_key is not None and frame.replay_key in att.in_flight:
                 raise FrameInFlight(frame.replay_key)  # processed twice, it would move the session twice
             check_capture_time(frame)
-            header = images.probe(frame.data, frame.encoding or att.state.image_encoding, self.limits,
+            header = images.probe(frame.data, frame.encoding or att.view.image_encoding, self.limits,
                                   frame.width, frame.height)
             self.inflight.take(att.principal, 1)
             try:
@@ -344,7 +347,7 @@ class LocalizationCore:
             except BaseException:
                 self.inflight.give(att.principal, 1)
                 raise
-            cost = self.pipeline.frame_cost(att.state.model_ref) if self.pipeline is not None else 1.0
+            cost = self.pipeline.frame_cost(att.view.model_ref) if self.pipeline is not None else 1.0
             self.decoder.submit(Admitted(att, frame, header, received, time.monotonic() + budget, loop, fut, cost=cost))
         except STRMError as exc:
             out = error_out(att, frame, exc, received)
@@ -398,13 +401,17 @@ class LocalizationCore:
         # the lease of a replica that died) would only delay the same refusal. Only for the session's
         # own principal: anyone else gets the store's SessionNotFound, as for an unknown id.
         scope = scope_of(principal)
-        if any(a.stream and not a.lost and a.session_id == session_id and a.state.owned_by(scope)
+        if any(a.stream and not a.lost and a.session_id == session_id and a.view.owned_by(scope)
                for a in self._attachments.values()):
             raise SessionBusy(session_id, holder="a live stream on this server")
         state = await self._acquire(session_id, owner, principal)
+        try:
+            await self._reroute(state)
+        except BaseException:
+            await asyncio.to_thread(self.store.release, session_id, owner)
+            raise
         att = self._attach(state, owner, resumed=True, principal=principal)
         try:
-            await asyncio.to_thread(self.router.reroute, state)
             futs = [self.submit(att, f) for f in frames]
             return list(await asyncio.gather(*futs))
         finally:

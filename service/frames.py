@@ -3,20 +3,22 @@ the stages a frame passes through in the worker (Admitted -> Decoded -> Windowed
 
 Every stage value is frozen: a stage returns a new value instead of filling in the last one, so
 what a frame holds at each step is in its type. The one mutable value is the `Attachment`, a
-stream's (or one REST call's) lease on its session, shared by every frame it sends.
+stream's (or one REST call's) lease on its session, shared by every frame it sends: its session
+state is its worker's, and the event loop reads the snapshot the worker publishes (`view`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from service import images
-from service.sessions import GmpMode, SessionState
+from service.sessions import GmpMode, SessionState, SessionView
 from strm.bundle.errors import STRMError
 from model_registry.errors import ValidationFailed
 from strm.runtime.buffer import Window
@@ -56,14 +58,6 @@ def prior_problems(prior: tuple[float, float, float] | None, what: str = "prior"
     if not (math.isfinite(acc) and acc >= 0):
         reasons.append(f"{what}.accuracy_m: {acc!r} is not a finite number of metres >= 0")
     return reasons
-
-
-def apply_policy(state: SessionState, spec: SessionSpec) -> None:
-    """The session's per-stream choices (GMP policy, image encoding), set on open and on resume."""
-    state.gmp_mode = GmpMode(spec.gmp_mode)  # a REST field arrives as its plain string
-    state.gmp_every_n = max(1, spec.gmp_every_n)
-    state.gmp_format = spec.gmp_format
-    state.image_encoding = spec.image_encoding
 
 
 @dataclass(frozen=True)
@@ -113,28 +107,56 @@ class FrameOut:
 
 @dataclass(eq=False)
 class Attachment:
-    """A stream (or one REST call) holding a session's ownership lease."""
+    """A stream (or one REST call) holding a session's ownership lease.
+
+    `state` is its worker's: only the worker that serves the session (`worker`) changes it, through
+    SessionState's methods. The event loop reads `view`, the snapshot the worker publishes after each
+    stored batch. Losing the lease is the one thing both sides report: `lose` keeps the first reason."""
 
     state: SessionState
     owner: str
     worker: int
     principal: str = ""  # the API key name the frames are counted against (in-flight quota)
-    lost: bool = False
-    lost_reason: STRMError | None = None  # why, when not another stream's lease (SessionBusy)
     resumed: bool = False
     stream: bool = False  # a StreamLocalize stream, not one REST call
     pending: set = field(default_factory=set)
     in_flight: set = field(default_factory=set)  # the replay keys of its frames now in the pipeline
+    view: SessionView = field(init=False)
+    _lost: STRMError | None = field(default=None, init=False, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.view = self.state.snapshot()
+
+    def publish(self) -> None:
+        """The worker's state as it is now (stored), for the event loop."""
+        self.view = self.state.snapshot()
+
+    def lose(self, reason: STRMError) -> STRMError:
+        """The lease is lost (another stream holds it, the session was ended, the store failed): no more
+        frames are stored. Returns the reason that counts, the first one given."""
+        with self._lock:
+            if self._lost is None:
+                self._lost = reason
+            return self._lost
+
+    @property
+    def lost(self) -> bool:
+        return self._lost is not None
+
+    @property
+    def lost_reason(self) -> STRMError | None:
+        return self._lost
 
     @property
     def session_id(self) -> str:
-        return self.state.session_id
+        return self.view.session_id
 
 
 def error_out(att: Attachment, frame: FrameIn, exc: STRMError, received: float) -> FrameOut:
     """The answer to a frame that failed (at admission or at any stage of the pipeline)."""
     return FrameOut(att.session_id, frame.sequence, frame.t, capture_time=frame.capture_time, error=exc,
-                    model=att.state.model_ref or "", latency_s=time.perf_counter() - received)
+                    model=att.view.model_ref or "", latency_s=time.perf_counter() - received)
 
 
 # ----------------------------------------------------------------------------- the worker's stages

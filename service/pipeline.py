@@ -9,8 +9,10 @@
     persist      per session                  save the state; a frame is answered only once its state is stored
     answer       back on the event loop       each frame's future resolves to its FrameOut
 
-Every frame of the batch gets exactly one FrameOut (an error is a FrameOut too): the answers are
-collected in one dict keyed by the Admitted value, and stages return new values, never fill old ones.
+Every frame of the batch gets exactly one FrameOut (an error is a FrameOut too), keyed by its Admitted
+value. Each stage returns its answers; none fills in another's. The sessions' states are changed only
+here, on the worker that serves them, through SessionState's methods; after persist each attachment
+publishes its snapshot (Attachment.publish) for the event loop.
 """
 
 from __future__ import annotations
@@ -118,14 +120,12 @@ class FramePipeline:
         return caches
 
     def __call__(self, batch: list[Admitted]) -> None:
-        answers: Answers = {}
         try:
-            self.run(batch, answers)
-        except Exception as exc:  # never let a worker die: fail what is not answered yet
+            answers = self.run(batch)
+        except Exception as exc:  # never let a worker die: the batch's frames are answered with the error
             log.exception("inference batch failed")
-            for job in batch:
-                if job not in answers and not job.future.cancelled():
-                    answers[job] = self.failed(job, STRMError(f"internal error: {exc}"))
+            answers = {job: self.failed(job, STRMError(f"internal error: {exc}"))
+                       for job in batch if not job.future.cancelled()}
         # One wake-up per event loop for the whole batch, not one per frame.
         by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future, FrameOut]]] = {}
         for job, out in answers.items():
@@ -138,38 +138,33 @@ class FramePipeline:
         self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()
         return out
 
-    def run(self, batch: list[Admitted], answers: Answers) -> None:
-        live = self.decode(batch, answers)
+    def run(self, batch: list[Admitted]) -> Answers:
+        """The batch through every stage; each frame's answer (none for a frame whose client has gone)."""
+        live, answers = self.decode(batch)
         by_model: dict[str, list[Decoded]] = {}
         for d in live:
             by_model.setdefault(d.admitted.att.state.model_ref, []).append(d)
         for ref, group in by_model.items():
-            try:
-                with self.registry.acquire(ref) as runtime:
-                    started = time.perf_counter()
-                    answers.update(self.localize(runtime, group))
-                    self._costs.observe(ref, (time.perf_counter() - started) / len(group))
-            except STRMError as exc:
-                if isinstance(exc, ModelNotFound):
-                    exc = ModelUnavailable(f"model {ref} is no longer in the registry: {exc}")
-                for d in group:
-                    if d.admitted not in answers:
-                        answers[d.admitted] = self.failed(d.admitted, exc)
-        self.route(live, answers)
-        self.persist(batch, answers)
+            answers.update(self.localize_on(ref, group))
+        answers = self.route(live, answers)
+        answers = self.persist(batch, answers)
+        for att in {id(job.att): job.att for job in batch}.values():
+            att.publish()
         try:
             self.tracks.record([TrackedFix(answers[d.admitted], d.admitted.att.state.principal,
                                            d.admitted.att.state.handoffs, d.view)
                                 for d in live if not d.admitted.att.state.ephemeral and d.admitted in answers])
         except Exception:  # a view for people: never fails a batch
             log.exception("recording tracks failed")
+        return answers
 
     # -- the stages
 
-    def decode(self, batch: list[Admitted], answers: Answers) -> list[Decoded]:
-        """Frames whose client is still waiting, decoded; the rest answered (deadline, bad image) or dropped (cancelled)."""
+    def decode(self, batch: list[Admitted]) -> tuple[list[Decoded], Answers]:
+        """Frames whose client is still waiting, decoded; the others' answers (deadline, bad image); the
+        cancelled ones dropped."""
         now = time.monotonic()
-        live = []
+        live, refused = [], {}
         for job in batch:
             if job.future.cancelled():
                 continue
@@ -183,14 +178,27 @@ class FramePipeline:
                     rgb = images.decode(job.frame.data, job.header)
                     live.append(Decoded(job, rgb, images.shrink(rgb, VIEW_PX)))
             except STRMError as exc:
-                answers[job] = self.failed(job, exc)
-        return live
+                refused[job] = self.failed(job, exc)
+        return live, refused
+
+    def localize_on(self, ref: str, frames: list[Decoded]) -> Answers:
+        """`localize` on the model `ref`, which the frames' sessions are on; every frame answered with the
+        error where the model cannot run."""
+        try:
+            with self.registry.acquire(ref) as runtime:
+                started = time.perf_counter()
+                answers = self.localize(runtime, frames)
+                self._costs.observe(ref, (time.perf_counter() - started) / len(frames))
+                return answers
+        except STRMError as exc:
+            if isinstance(exc, ModelNotFound):
+                exc = ModelUnavailable(f"model {ref} is no longer in the registry: {exc}")
+            return {d.admitted: self.failed(d.admitted, exc) for d in frames}
 
     def localize(self, runtime: Runtime, frames: list[Decoded]) -> Answers:
         """One model over its frames of the batch: encoder, window buffers, head, GMP decoder."""
-        answers: Answers = {}
         pixels = runtime.preprocess([d.rgb for d in frames])  # (N, 3, H, W) float32
-        windowed = self.encode(runtime, frames, pixels, answers)
+        windowed, answers = self.encode(runtime, frames, pixels)
         if not windowed:
             return answers
         # A session's frames in one batch update its tracker in order, as a lone stream would.
@@ -208,71 +216,68 @@ class FramePipeline:
                 answers[job] = self.failed(job, fix)
                 continue
             state = job.att.state
-            state.frames += 1
-            state.last_fix = (fix.t, fix.lat, fix.lon, fix.h_acc_m)
-            state.last_sequence = max(state.last_sequence, job.frame.sequence)
-            state.updated_at = time.time()
+            state.record_fix(fix.t, fix.lat, fix.lon, fix.h_acc_m, job.frame.sequence)
             located.append((job, fix))
             if runtime.manifest.with_recon and wants_gmp(state, job.frame):
                 want.append((job, fix))
-        gmps = self.gmp(runtime, want, answers) if want else {}
+        gmps = self.gmp(runtime, want) if want else {}
         now = time.perf_counter()
         latency = self.metrics.frame_latency.labels(runtime.ref)
         answered = 0
         for job, fix in located:
-            if job in answers:  # its GMP failed
+            gmp = gmps.get(job)
+            if isinstance(gmp, STRMError):
+                answers[job] = self.failed(job, gmp)
                 continue
-            answers[job] = out = FrameOut(job.att.state.session_id, job.frame.sequence, fix.t,
+            answers[job] = out = FrameOut(job.att.session_id, job.frame.sequence, fix.t,
                                           capture_time=job.frame.capture_time, fix=fix, model=runtime.ref, fill=fix.fill,
                                           warming=fix.warming, warming_reason=fix.warming_reason,
-                                          latency_s=now - job.received, gmp=gmps.get(job))
+                                          latency_s=now - job.received, gmp=gmp)
             latency.observe(out.latency_s)
             answered += 1
         if answered:
             self.metrics.frames.labels(runtime.ref, "OK").inc(answered)
         return answers
 
-    def encode(self, runtime: Runtime, frames: list[Decoded], pixels, answers: Answers) -> list[Windowed]:
+    def encode(self, runtime: Runtime, frames: list[Decoded], pixels) -> tuple[list[Windowed], Answers]:
+        """The encoder over the frames, each latent into its session's buffer: the windows they end, and
+        the answers of the frames refused (a non-finite latent, a frame out of time order)."""
         mus = runtime.encode(pixels)  # (N, latent_dim)
         finite = finite_rows(mus)
-        windowed = []
+        windowed, refused = [], {}
         for row, (d, mu) in enumerate(zip(frames, mus)):
             job, state = d.admitted, d.admitted.att.state
             if not finite[row]:  # never into the session's buffer: it would poison every later window
-                answers[job] = self.failed(job, ModelOutputNotFinite(runtime.ref, "encoder"))
+                refused[job] = self.failed(job, ModelOutputNotFinite(runtime.ref, "encoder"))
                 continue
-            if state.buffer is None:
-                state.buffer = new_buffer(runtime)
-            if state.tracker is None and runtime.tracker is not None:
-                # One seed for every stream: the same frames get the same fixes here and in `strm evaluate`.
-                state.tracker = runtime.tracker.new_state(seed=0)
+            # One seed for every stream: the same frames get the same fixes here and in `strm evaluate`.
+            state.start_history(lambda: new_buffer(runtime),
+                                (lambda: runtime.tracker.new_state(seed=0)) if runtime.tracker is not None else None)
             try:
-                if state.buffer.add(job.frame.t, mu):
-                    state.recent.clear()  # a long gap: the old frames cannot make a window any more
+                windowed.append(Windowed(d, state.add_latent(job.frame.t, mu), row))
             except InvalidFrame as exc:
-                answers[job] = self.failed(job, exc)
-                continue
-            windowed.append(Windowed(d, state.buffer.window_at(job.frame.t), row))
-        return windowed
+                refused[job] = self.failed(job, exc)
+        return windowed, refused
 
-    def gmp(self, runtime: Runtime, located: list[tuple[Admitted, Fix]], answers: Answers) -> dict[Admitted, GmpOut]:
-        """The GMP of these frames, encoded in each session's format, in one decoder call; a frame
-        whose GMP is not finite is answered with the error instead."""
+    def gmp(self, runtime: Runtime, located: list[tuple[Admitted, Fix]]) -> dict[Admitted, GmpOut | STRMError]:
+        """The GMP of these frames, encoded in each session's format, in one decoder call; the error
+        instead where a GMP is not finite."""
         g = runtime.manifest.gmp
-        out: dict[Admitted, GmpOut] = {}
+        out: dict[Admitted, GmpOut | STRMError] = {}
         for (job, _), img in zip(located, checked_gmp_images(runtime, [fix for _, fix in located])):
             if isinstance(img, STRMError):
-                answers[job] = self.failed(job, img)
+                out[job] = img
                 continue
             fmt = job.att.state.gmp_format
             out[job] = GmpOut(images.encode(img, fmt), fmt, g.width, g.height, g.meters_per_pixel)
             self.metrics.gmp.labels(runtime.ref).inc()
         return out
 
-    def route(self, live: list[Decoded], answers: Answers) -> None:
+    def route(self, live: list[Decoded], answers: Answers) -> Answers:
         """Per session, in frame order: keep the frame for a later handoff, then route on its fix.
         A handoff at frame k re-runs the session's later frames of this batch on the new model,
-        so batching never changes the answers."""
+        so batching never changes the answers. Returns the answers, those changed by a handoff new."""
+        answers = dict(answers)
         per_session: dict[int, list[Decoded]] = {}
         for d in live:
             per_session.setdefault(id(d.admitted.att), []).append(d)
@@ -284,29 +289,32 @@ class FramePipeline:
                     continue
                 if state.recent.capacity and self.router.keeps_frames(state, out.fix):
                     rgb, px = d.view, self.handoff_frame_px
-                    state.recent.offer(d.admitted.frame.t,
-                                       make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
-                elif state.recent.items:  # no handoff is in sight: the session stores only its buffer
-                    state.recent.clear()
+                    state.keep_recent(d.admitted.frame.t,
+                                      make=lambda: images.encode(images.shrink(rgb, px), images.JPEG, 90))
+                elif state.recent.items:
+                    state.drop_recent()
                 try:
-                    target = self.router.observe(state, out.fix)
-                    if target is None:
+                    decision = self.router.observe(state, out.fix)
+                    state.count_outside(decision.outside)
+                    if decision.target is None:
                         continue
                     later = [e for e in frames[k + 1:] if answers.get(e.admitted) is not None
                              and answers[e.admitted].fix is not None]
-                    answers[d.admitted] = replace(out, handoff=self.router.hand_off(state, target, d.admitted.frame.t))
+                    handoff = self.router.hand_off(state, decision.target, d.admitted.frame.t)
+                    state.hand_off_to(handoff.onto.model_ref, handoff.onto.recent, handoff.buffer)
+                    answers[d.admitted] = replace(out, handoff=handoff.summary)
                     if later:
-                        state.frames -= len(later)
-                        with self.registry.acquire(target.ref) as runtime:
-                            answers.update(self.localize(runtime, later))
+                        state.retract_fixes(len(later))
+                        answers.update(self.localize_on(handoff.onto.model_ref, later))
                 except STRMError as exc:
                     log.warning("handoff of session %s failed: %s", state.session_id, exc)
+        return answers
 
-    def persist(self, batch: list[Admitted], answers: Answers) -> None:
+    def persist(self, batch: list[Admitted], answers: Answers) -> Answers:
         """Store each session's state once, with the answers it produced. An answer goes out only once
         the state that produced it is stored: a frame whose state could not be written is answered with
         the reason (ABORTED / UNAVAILABLE) and is resent by the client after it resumes, so no fix is
-        lost or counted twice."""
+        lost or counted twice. Returns the answers, those of frames not stored replaced by the reason."""
         sessions: dict[int, Attachment] = {}
         for job in batch:
             if job.att.state.ephemeral or job not in answers:
@@ -315,6 +323,7 @@ class FramePipeline:
             out = answers[job]
             if job.frame.replay_key is not None and out.fix is not None:
                 job.att.state.remember(job.frame.replay_key, answer_of(out), self.replay_answers)
+        answers = dict(answers)
         for att in sessions.values():
             exc = self.save(att)
             if exc is None:
@@ -322,11 +331,12 @@ class FramePipeline:
             for job in batch:
                 if job.att is att and job in answers:
                     answers[job] = self.failed(job, exc)
+        return answers
 
     def save(self, att: Attachment) -> STRMError | None:
         """None once stored; else why not, and the attachment is lost from then on."""
         if att.lost:
-            return att.lost_reason or SessionBusy(att.session_id)
+            return att.lost_reason
         try:
             self.metrics.session_bytes.observe(self.store.save(att.state, att.owner))
             return None
@@ -336,5 +346,4 @@ class FramePipeline:
             log.warning("saving session %s failed: %s", att.session_id, down)
             exc = StoreUnavailable(f"{down if isinstance(down, StoreUnavailable) else f'the session store failed: {down}'}"
                                    f" (frame not processed; resume with session_id={att.session_id})")
-        att.lost, att.lost_reason = True, exc
-        return exc
+        return att.lose(exc)

@@ -3,13 +3,15 @@
 A session's first model comes from its pin, else its prior position (the registry's tile index),
 else the only model there is. After each fix `observe` decides whether the session has left its
 model's region; `hand_off` then re-encodes the session's recent frames with the new model so its
-window is full again at once.
+window is full again at once. The router decides and builds; it changes no session: the session's
+worker applies what it returns (SessionState.put_on, count_outside, hand_off_to).
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+from typing import NamedTuple
 
 from pyproj import Geod
 
@@ -20,7 +22,9 @@ from service.frames import SessionSpec, check_spec
 from service.metrics import Metrics
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.sessions import RecentFrames, SessionState
-from strm.runtime.stream import Fix, new_buffer
+from strm.runtime.buffer import WindowBuffer
+from strm.runtime.slots import SlotBuffer
+from strm.runtime.stream import Fix, history_of
 
 log = logging.getLogger("strm.service")
 _GEOD = Geod(ellps="WGS84")
@@ -119,22 +123,18 @@ class Router:
             [f"a prior position or a model pin is needed to choose among {len(names)} models"], subject="session"
         )
 
-    def assign(self, state: SessionState, rec: ModelRecordLike) -> None:
-        """Put the session on `rec`: a fresh buffer and tracker (made from the Runtime on the next frame)."""
-        m = rec.manifest
-        state.model_ref = rec.ref
-        state.buffer = None  # created on the first frame from the Runtime (new_buffer)
-        state.tracker = None  # likewise: a tracker's state is in the model's own map frame
-        cap = self.handoff_frames if self.handoff_frames is not None else m.seq_len
-        state.recent = RecentFrames(cap, 0.9 * m.frame_interval_s)
-        state.outside = 0
+    def assignment(self, rec: ModelRecordLike) -> Assignment:
+        """What putting a session on `rec` takes (SessionState.put_on): its ref, and a ring for the frames
+        a later handoff re-encodes."""
+        cap = self.handoff_frames if self.handoff_frames is not None else rec.manifest.seq_len
+        return Assignment(rec.ref, RecentFrames(cap, 0.9 * rec.manifest.frame_interval_s))
 
-    def reroute(self, state: SessionState) -> None:
+    def reroute(self, state: SessionState) -> Assignment | None:
         """A resumed session whose model was deleted meanwhile: its pin again, else the model covering
-        its last fix (or its prior)."""
+        its last fix (or its prior). None while its model is still there."""
         try:
             self.record(state.model_ref)
-            return
+            return None
         except ModelUnavailable:
             pos = state.last_fix[1:3] if state.last_fix else (state.prior[:2] if state.prior else None)
             if state.pin:
@@ -143,42 +143,63 @@ class Router:
                 raise
             else:
                 rec = self.covering(*pos, what="the session's last position")
-        self.assign(state, rec)
+        return self.assignment(rec)
 
-    def observe(self, state: SessionState, fix: Fix) -> ModelRecordLike | None:
-        """After each fix: the model to hand off to, or None."""
+    def observe(self, state: SessionState, fix: Fix) -> RouteDecision:
+        """After each fix: how many fixes in a row are now outside the region, and the model to hand
+        off to, if it is time."""
         if state.pin or state.model_ref is None:
-            return None
+            return RouteDecision(0, None)
         region = self.record(state.model_ref).manifest.region_bbox
         if distance_outside_m(region, fix.lat, fix.lon) <= self.margin_m:
-            state.outside = 0
-            return None
-        state.outside += 1
-        if state.outside < self.confirm:
-            return None
+            return RouteDecision(0, None)
+        outside = state.outside + 1
+        if outside < self.confirm:
+            return RouteDecision(outside, None)
         for rec in self.registry.resolve(fix.lat, fix.lon):
             if rec.ref != state.model_ref:
-                state.outside = 0
-                return rec
-        return None  # nothing else covers the fix: stay on the current model
+                return RouteDecision(0, rec)
+        return RouteDecision(outside, None)  # nothing else covers the fix: stay on the current model
 
-    def hand_off(self, state: SessionState, target: ModelRecordLike, upto_t: float) -> tuple[str, str, int]:
-        """Move the session to `target`, re-encoding its recent frames (up to upto_t) into a fresh buffer.
-        Returns (from, to, frames re-encoded)."""
-        old = state.model_ref
+    def hand_off(self, state: SessionState, target: ModelRecordLike, upto_t: float) -> Handoff:
+        """The session's history for `target`: its recent frames (up to upto_t) re-encoded into a fresh
+        buffer of that model (SessionState.hand_off_to takes it)."""
         frames = [item for item in state.recent.items if item[0] <= upto_t]
         with self.registry.acquire(target.ref) as runtime:
-            buffer = new_buffer(runtime)
-            if frames:
-                rgbs = [images.decode(b, images.probe(b, images.JPEG, self.limits)) for _, b in frames]
-                mus = runtime.encode(runtime.preprocess(rgbs))
-                for (t, _), mu in zip(frames, mus):
-                    buffer.add(t, mu)
-        self.assign(state, target)
-        state.buffer = buffer
-        state.recent.items = frames[-state.recent.capacity:] if state.recent.capacity else []
-        state.handoffs += 1
+            rgbs = [images.decode(b, images.probe(b, images.JPEG, self.limits)) for _, b in frames]
+            buffer = history_of(runtime, [t for t, _ in frames], rgbs)
+        onto = self.assignment(target)
+        onto.recent.items = frames[-onto.recent.capacity:] if onto.recent.capacity else []
         if self.metrics is not None:
-            self.metrics.handoffs.labels(old or "-", target.ref).inc()
-        log.info("session %s handed off %s -> %s (%d frames re-encoded)", state.session_id, old, target.ref, len(frames))
-        return (old or "", target.ref, len(frames))
+            self.metrics.handoffs.labels(state.model_ref or "-", target.ref).inc()
+        log.info("session %s handed off %s -> %s (%d frames re-encoded)", state.session_id, state.model_ref,
+                 target.ref, len(frames))
+        return Handoff(state.model_ref or "", onto, buffer, len(frames))
+
+
+class Assignment(NamedTuple):
+    """A model for a session (SessionState.put_on)."""
+
+    model_ref: str
+    recent: RecentFrames
+
+
+class RouteDecision(NamedTuple):
+    """Router.observe: fixes in a row outside the region (SessionState.count_outside), and where to go."""
+
+    outside: int
+    target: ModelRecordLike | None
+
+
+class Handoff(NamedTuple):
+    """Router.hand_off: the session's next model, its history re-encoded for it, and what the answer says."""
+
+    from_ref: str
+    onto: Assignment
+    buffer: WindowBuffer | SlotBuffer
+    frames: int  # re-encoded
+
+    @property
+    def summary(self) -> tuple[str, str, int]:
+        """(from, to, frames re-encoded): FrameOut.handoff."""
+        return (self.from_ref, self.onto.model_ref, self.frames)

@@ -39,14 +39,16 @@ import struct
 import threading
 import time
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
+from types import MappingProxyType
 from typing import Protocol
 
 from model_registry.errors import ValidationFailed
 from service.errors import Overloaded, QuotaExceeded, SessionBusy, SessionNotFound, StoreUnavailable
-from strm.runtime.buffer import WindowBuffer
-from strm.runtime.slots import SlotBuffer
+from strm.runtime.buffer import Window, WindowBuffer
+from strm.runtime.slots import SlotBuffer, SlotWindow
 from strm.runtime.tracker import TrackerState
 
 SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"  # also in the OpenAPI schema of every session_id path parameter
@@ -135,6 +137,73 @@ class SessionState:
     _MAGIC_V2 = b"STRMSS2\n"  # before owners and answers: read, never written
     _MAGIC_V1 = b"STRMSS1\n"  # before the tracker: read, never written
 
+    # -- what changes a session. Before it is attached (open, resume) the event loop sets it up; once
+    # attached, only the worker that serves it calls these, and the event loop reads `snapshot()`s.
+
+    def set_policy(self, gmp_mode: GmpMode | str, gmp_every_n: int, gmp_format: str,
+                   image_encoding: str | None) -> None:
+        """The stream's own choices (GMP policy, image encoding), given on open and on resume."""
+        self.gmp_mode = GmpMode(gmp_mode)  # a REST field arrives as its plain string
+        self.gmp_every_n = max(1, gmp_every_n)
+        self.gmp_format = gmp_format
+        self.image_encoding = image_encoding
+
+    def claim(self, principal: str) -> None:
+        """A session stored before sessions had owners belongs to the first principal that attaches."""
+        if self.principal is None:
+            self.principal = principal
+
+    def put_on(self, model_ref: str, recent: RecentFrames) -> None:
+        """Serve the session with another model from its next frame: a fresh buffer and tracker (made
+        from that model's Runtime on the next frame, `start_history`), and an empty ring of frames."""
+        self.model_ref = model_ref
+        self.buffer = None
+        self.tracker = None  # a tracker's state is in the model's own map frame
+        self.recent = recent
+        self.outside = 0
+
+    def hand_off_to(self, model_ref: str, recent: RecentFrames, buffer: WindowBuffer | SlotBuffer) -> None:
+        """`put_on`, with the history already re-encoded for the new model (service.routing.Handoff)."""
+        self.put_on(model_ref, recent)
+        self.buffer = buffer
+        self.handoffs += 1
+
+    def start_history(self, new_buffer, new_tracker=None) -> None:
+        """The buffer (and tracker) of the session's model, made on its first frame there."""
+        if self.buffer is None:
+            self.buffer = new_buffer()
+        if self.tracker is None and new_tracker is not None:
+            self.tracker = new_tracker()
+
+    def add_latent(self, t: float, mu) -> Window | SlotWindow:
+        """The frame's latent into the buffer; the window it ends. A long gap empties the buffer, and the
+        recent frames with it: they cannot make a window any more."""
+        if self.buffer.add(t, mu):
+            self.recent.clear()
+        return self.buffer.window_at(t)
+
+    def record_fix(self, t: float, lat: float, lon: float, h_acc_m: float, sequence: int) -> None:
+        self.frames += 1
+        self.last_fix = (t, lat, lon, h_acc_m)
+        self.last_sequence = max(self.last_sequence, sequence)
+        self.updated_at = time.time()
+
+    def retract_fixes(self, n: int) -> None:
+        """The last `n` fixes do not count: a handoff runs those frames again on the new model."""
+        self.frames -= n
+
+    def keep_recent(self, t: float, make) -> bool:
+        """Offer the frame at `t` to the ring kept for a handoff (`make()` builds its JPEG when kept)."""
+        return self.recent.offer(t, make=make)
+
+    def drop_recent(self) -> None:
+        """No handoff is in sight: the session stores only its buffer."""
+        self.recent.clear()
+
+    def count_outside(self, outside: int) -> None:
+        """Consecutive fixes outside the model's region, as the router counts them (its hysteresis)."""
+        self.outside = outside
+
     def remember(self, sequence: int, answer: dict, capacity: int) -> None:
         """Keep the answer to `sequence`; only the newest `capacity` answers are kept."""
         if capacity <= 0:
@@ -147,6 +216,11 @@ class SessionState:
     def owned_by(self, principal: str | None) -> bool:
         """Whether `principal` may use this session (None: any; an unowned legacy session: anyone)."""
         return principal is None or self.principal is None or self.principal == principal
+
+    def snapshot(self) -> "SessionView":
+        """What the event loop may read of the session, frozen as it is now."""
+        return SessionView(self.session_id, self.principal, self.model_ref, self.image_encoding, self.ephemeral,
+                           MappingProxyType(dict(self.answers)))
 
     # -- serialisation (shared by the Redis store and the bytes-per-session figure)
 
@@ -219,11 +293,21 @@ class SessionState:
         """Exact: the serialised size."""
         return len(self.to_bytes())
 
-    @property
-    def approx_nbytes(self) -> int:
-        """Cheap: buffer + tracker + kept frames + a JSON header of about 1 kB."""
-        return ((self.buffer.nbytes if self.buffer is not None else 0) + self.recent.nbytes + 1024
-                + (self.tracker.nbytes if self.tracker is not None else 0))
+
+@dataclass(frozen=True)
+class SessionView:
+    """A frozen snapshot of an attached session (SessionState.snapshot), published by the worker that
+    serves it after each batch is stored: all that the event loop reads while frames are in flight."""
+
+    session_id: str
+    principal: str | None
+    model_ref: str | None
+    image_encoding: str | None
+    ephemeral: bool
+    answers: Mapping[int, dict]  # the stored answers by client sequence number (exactly once)
+
+    def owned_by(self, principal: str | None) -> bool:
+        return principal is None or self.principal is None or self.principal == principal
 
 
 class SessionStore(Protocol):
@@ -260,7 +344,11 @@ def _per_principal_full(principal: str, limit: int) -> QuotaExceeded:
 
 
 class MemorySessionStore:
-    """The default: sessions live in this process; the attachment lock is the lease."""
+    """The default: sessions live in this process; the attachment lock is the lease.
+
+    It keeps each session serialised, as Redis does: what `acquire` and `peek` hand out is a copy,
+    never the object a worker is changing, so both stores behave alike behind SessionStore and every
+    test exercises the serialisation."""
 
     def __init__(self, max_sessions: int, idle_ttl_s: float, clock=time.monotonic, max_per_principal: int | None = None):
         self.max_sessions = max_sessions
@@ -268,30 +356,31 @@ class MemorySessionStore:
         self.idle_ttl_s = idle_ttl_s
         self._clock = clock
         self._cond = threading.Condition()
-        self._sessions: dict[str, list] = {}  # id -> [state, owner | None, last_used]
+        self._sessions: dict[str, _Stored] = {}
 
     def create(self, state: SessionState, owner: str, limit: int | None = None) -> None:
         """`limit`: how many sessions there may be once this one is open (default max_sessions; a key
         without the admin scope gets less, so that room is left for an admin)."""
         limit = self.max_sessions if limit is None else min(limit, self.max_sessions)
+        blob = state.to_bytes()
         with self._cond:
             self._sweep_locked()
             if len(self._sessions) >= limit:
                 raise Overloaded(f"the server holds its maximum of {limit} sessions", retry_after_s=5.0)
             if state.principal is not None:
-                held = sum(1 for e in self._sessions.values() if e[0].principal == state.principal)
+                held = sum(1 for e in self._sessions.values() if e.principal == state.principal)
                 if held >= self.max_per_principal:
                     raise _per_principal_full(state.principal, self.max_per_principal)
             if state.session_id in self._sessions:
                 raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
-            self._sessions[state.session_id] = [state, owner, self._clock()]
+            self._sessions[state.session_id] = _Stored(blob, state.principal, owner, self._clock())
 
-    def _entry(self, session_id: str, principal: str | None = None) -> list:
+    def _entry(self, session_id: str, principal: str | None = None) -> "_Stored":
         entry = self._sessions.get(session_id)
-        if entry is None or (entry[1] is None and self._clock() - entry[2] > self.idle_ttl_s):
+        if entry is None or (entry.owner is None and self._clock() - entry.used > self.idle_ttl_s):
             self._sessions.pop(session_id, None)
             raise _not_found(session_id)
-        if not entry[0].owned_by(principal):
+        if not (principal is None or entry.principal is None or entry.principal == principal):
             raise _not_found(session_id)
         return entry
 
@@ -300,42 +389,46 @@ class MemorySessionStore:
         with self._cond:
             while True:
                 entry = self._entry(session_id, principal)
-                if entry[1] is None or entry[1] == owner:
-                    entry[1], entry[2] = owner, self._clock()
-                    return entry[0]
+                if entry.owner is None or entry.owner == owner:
+                    entry.owner, entry.used = owner, self._clock()
+                    blob = entry.blob
+                    break
                 left = deadline - self._clock()
                 if left <= 0:
                     raise SessionBusy(session_id, retry_after_s=1.0)
                 self._cond.wait(left)
+        return SessionState.from_bytes(blob)
 
     def save(self, state: SessionState, owner: str) -> int:
+        blob = state.to_bytes()
         with self._cond:
             if state.session_id not in self._sessions:
                 raise _ended(state.session_id)
             entry = self._entry(state.session_id)
-            if entry[1] != owner:
+            if entry.owner != owner:
                 raise SessionBusy(state.session_id)
-            entry[0], entry[2] = state, self._clock()
-        return state.approx_nbytes
+            entry.blob, entry.principal, entry.used = blob, state.principal, self._clock()
+        return len(blob)
 
     def renew(self, session_id: str, owner: str, principal: str | None = None) -> bool:
         with self._cond:
             entry = self._sessions.get(session_id)
-            if entry is None or entry[1] != owner:
+            if entry is None or entry.owner != owner:
                 return False
-            entry[2] = self._clock()
+            entry.used = self._clock()
             return True
 
     def release(self, session_id: str, owner: str) -> None:
         with self._cond:
             entry = self._sessions.get(session_id)
-            if entry is not None and entry[1] == owner:
-                entry[1], entry[2] = None, self._clock()
+            if entry is not None and entry.owner == owner:
+                entry.owner, entry.used = None, self._clock()
                 self._cond.notify_all()
 
     def peek(self, session_id: str, principal: str | None = None) -> SessionState:
         with self._cond:
-            return self._entry(session_id, principal)[0]
+            blob = self._entry(session_id, principal).blob
+        return SessionState.from_bytes(blob)
 
     def delete(self, session_id: str, principal: str | None = None) -> bool:
         with self._cond:
@@ -356,8 +449,8 @@ class MemorySessionStore:
         """(id, owner) of live sessions, `principal`'s only unless None; sorted by id, at most `limit`."""
         with self._cond:
             self._sweep_locked()
-            found = sorted((sid, e[0].principal) for sid, e in self._sessions.items()
-                           if principal is None or e[0].principal == principal)
+            found = sorted((sid, e.principal) for sid, e in self._sessions.items()
+                           if principal is None or e.principal == principal)
         return found[:limit]
 
     def count(self) -> int:
@@ -367,7 +460,7 @@ class MemorySessionStore:
 
     def _sweep_locked(self) -> int:
         now = self._clock()
-        idle = [sid for sid, (_, owner, used) in self._sessions.items() if owner is None and now - used > self.idle_ttl_s]
+        idle = [sid for sid, e in self._sessions.items() if e.owner is None and now - e.used > self.idle_ttl_s]
         for sid in idle:
             del self._sessions[sid]
         return len(idle)
@@ -378,6 +471,16 @@ class MemorySessionStore:
 
     def close(self) -> None:
         pass
+
+
+@dataclass
+class _Stored:
+    """One session in the memory store: its serialised state, its owning principal, and its lease."""
+
+    blob: bytes
+    principal: str | None
+    owner: str | None  # the attachment holding the lease, None while detached
+    used: float  # the store's clock at the last write, renewal or release
 
 
 # KEYS: state, lease, index, principal, owned. An empty principal argument means "any owner".
@@ -599,5 +702,5 @@ class RedisSessionStore:
 
 __all__ = [
     "GmpMode", "MemorySessionStore", "RecentFrames", "RedisSessionStore",
-    "SessionState", "SessionStore", "check_session_id", "new_owner", "new_session_id",
+    "SessionState", "SessionStore", "SessionView", "check_session_id", "new_owner", "new_session_id",
 ]

@@ -61,13 +61,21 @@ def test_router_hands_off_with_hysteresis():
     router = Router(_Reg(), margin_m=100.0, confirm=3)
     st = SessionState(session_id="sess-route", model_ref="west@1")
     fix = lambda lon: SimpleNamespace(lat=0.5, lon=lon)  # noqa: E731
-    assert router.observe(st, fix(1.0005)) is None  # 55 m outside: within the margin
+
+    def observe(state, f):  # as the pipeline does: the router decides, the session keeps the count
+        decision = router.observe(state, f)
+        state.count_outside(decision.outside)
+        return decision.target
+
+    assert observe(st, fix(1.0005)) is None  # 55 m outside: within the margin
     assert st.outside == 0
-    assert router.observe(st, fix(1.01)) is None and router.observe(st, fix(1.01)) is None
-    assert router.observe(st, fix(0.99)) is None and st.outside == 0  # back inside: the count restarts
-    assert [router.observe(st, fix(1.01)) for _ in range(3)][-1].ref == "east@1"
+    assert observe(st, fix(1.01)) is None and observe(st, fix(1.01)) is None and st.outside == 2
+    assert router.observe(st, fix(1.01)).target.ref == "east@1" and st.outside == 2  # deciding changes nothing
+    assert observe(st, fix(0.99)) is None and st.outside == 0  # back inside: the count restarts
+    assert [observe(st, fix(1.01)) for _ in range(3)][-1].ref == "east@1"
+    assert st.outside == 0  # handed off: the count starts again on the new model
     pinned = SessionState(session_id="sess-pinnd", model_ref="west@1", pin="west")
-    assert all(router.observe(pinned, fix(1.5)) is None for _ in range(5))
+    assert all(observe(pinned, fix(1.5)) is None for _ in range(5))
     with pytest.raises(Exception, match="covers the prior"):
         router.pick(SimpleNamespace(model=None, prior=(5.0, 5.0, 0.0)))
     assert router.pick(SimpleNamespace(model=None, prior=(0.5, 1.5, 0.0))).ref == "east@1"

@@ -199,3 +199,56 @@ def test_redis_store_expires_idle_sessions(redis_store):
         assert time.monotonic() < deadline
         time.sleep(0.05)
     assert store.count() == 0
+
+
+@pytest.mark.parametrize("backend", ["memory", "redis"])
+def test_both_stores_hand_out_copies_and_keep_only_what_is_saved(backend, redis_store):
+    """What a store hands out is never the object a worker changes: a change is seen only once saved,
+    by the same serialisation on both backends."""
+    if backend == "memory":
+        store = MemorySessionStore(max_sessions=3, idle_ttl_s=10.0)
+    else:
+        store = RedisSessionStore("redis://127.0.0.1:6379/0", redis_store.prefix, 3, idle_ttl_s=5.0, lease_ttl_s=5.0)
+    created = _state()
+    store.create(created, "o:1")
+    created.record_fix(99.0, 1.0, 2.0, 3.0, sequence=7)  # the creator's object: not the stored session
+    live = store.acquire(created.session_id, "o:1", 0.0)
+    assert live is not created and (live.frames, live.last_fix) == (6, (15.0, 48.0, 11.0, 3.0))
+    live.record_fix(16.0, 48.1, 11.1, 2.5, sequence=7)
+    live.buffer.add(16.0, np.full(8, 6, np.float32))
+    before = store.peek(created.session_id)
+    assert before is not live and (before.frames, len(before.buffer)) == (6, len(created.buffer))
+    assert store.save(live, "o:1") == len(live.to_bytes())
+    after = store.peek(created.session_id)
+    assert after is not store.peek(created.session_id)  # each read its own copy
+    assert (after.frames, after.last_fix, after.last_sequence) == (7, (16.0, 48.1, 11.1, 2.5), 7)
+    assert after.to_bytes() == live.to_bytes()
+    after.record_fix(17.0, 0.0, 0.0, 1.0, sequence=8)  # a reader's change goes nowhere
+    assert store.peek(created.session_id).frames == 7
+
+
+def test_an_attachment_publishes_its_snapshot_only_when_its_worker_does():
+    from service.frames import Attachment
+
+    state = _state()
+    att = Attachment(state, "o:1", worker=0)
+    view = att.view
+    state.remember(3, {"lat": 1.0}, capacity=4)
+    state.record_fix(16.0, 1.0, 2.0, 3.0, sequence=3)
+    assert att.view is view and 3 not in att.view.answers  # not yet published
+    with pytest.raises(TypeError):
+        att.view.answers[4] = {}  # read-only
+    att.publish()
+    assert att.view.answers[3] == {"lat": 1.0} and 3 not in view.answers
+    state.remember(4, {"lat": 2.0}, capacity=4)
+    assert 4 not in att.view.answers  # a snapshot: later changes are not in it
+
+
+def test_an_attachment_keeps_the_first_reason_it_was_lost():
+    from service.frames import Attachment
+
+    att = Attachment(_state(), "o:1", worker=0)
+    assert not att.lost and att.lost_reason is None
+    first = SessionNotFound("ended")
+    assert att.lose(first) is first and att.lose(SessionBusy("sess-0001")) is first
+    assert att.lost and att.lost_reason is first

@@ -336,10 +336,8 @@ def test_the_service_serves_a_slots_bundle_as_the_runtime_streams_it_across_a_re
             await core.close()
 
     outs, state = asyncio.run(run())
-    # in memory the replica keeps its cache; what another replica gets (the bytes) is the slots alone
-    assert isinstance(state.buffer, SlotBuffer) and state.buffer.cache is not None
-    stored = type(state).from_bytes(state.to_bytes())
-    assert isinstance(stored.buffer, SlotBuffer) and stored.buffer.cache is None
+    # both stores keep the bytes: what a resume gets, on this replica or another, is the slots alone
+    assert isinstance(state.buffer, SlotBuffer) and state.buffer.cache is None and len(state.buffer) > 0
     rt = Runtime(bundle)
     for k in range(n_sessions):
         sl = StreamLocalizer(rt)
