@@ -65,6 +65,8 @@ def _stream(target: str, session_id: str, frames: list[bytes], answers: dict, er
 
 
 def _read(rest: str, session_ids: list[str], reads: dict, stop: threading.Event) -> None:
+    """Read every session in turn until stopped, each read in this reader's own list (one reader's reads
+    follow each other; two readers' may finish in either order)."""
     headers = KEYS.headers(KEYS.client)
     with httpx.Client(base_url=rest, headers=headers, timeout=30) as http:
         while not stop.is_set():
@@ -82,10 +84,10 @@ def test_every_read_of_a_streaming_session_is_a_snapshot_it_was_stored_in(live):
     assert all(r.status_code == 201 for r in opened), [r.text for r in opened]
     sids = [r.json()["session_id"] for r in opened]
     answers = {sid: {} for sid in sids}
-    reads: dict[str, list] = {sid: [] for sid in sids}
+    per_reader: list[dict[str, list]] = [{sid: [] for sid in sids} for _ in range(2)]
     errors: list = []
     stop = threading.Event()
-    readers = [threading.Thread(target=_read, args=(live.rest, sids, reads, stop)) for _ in range(2)]
+    readers = [threading.Thread(target=_read, args=(live.rest, sids, reads, stop)) for reads in per_reader]
     for t in readers:
         t.start()
     time.sleep(0.2)
@@ -101,10 +103,11 @@ def test_every_read_of_a_streaming_session_is_a_snapshot_it_was_stored_in(live):
     assert not errors, errors[:5]
     for sid in sids:  # and once more, now that every answer is out (each only once its state was stored)
         r = httpx.get(f"{live.rest}/v1/sessions/{sid}", headers=headers)
-        reads[sid].append((r.status_code, r.json()))
+        for reads in per_reader:
+            reads[sid].append((r.status_code, r.json()))
 
     mid_stream = 0
-    for sid in sids:
+    for sid, reads in ((sid, reads) for sid in sids for reads in per_reader):
         assert sorted(answers[sid]) == list(range(1, FRAMES + 1))
         # each frame's fix as answered: every frame makes one (frames in order, sequence i + 1)
         fix_of = {seq: np.array(a) for seq, a in answers[sid].items()}
@@ -112,7 +115,7 @@ def test_every_read_of_a_streaming_session_is_a_snapshot_it_was_stored_in(live):
         for status, body in reads[sid]:
             assert status == 200, body
             n = body["frames"]
-            assert 0 <= n <= FRAMES and n >= seen, (n, seen)  # never back in time
+            assert 0 <= n <= FRAMES and n >= seen, (n, seen)  # never back in time, as one reader reads it
             seen = n
             if n == 0:
                 assert body["last_fix"] is None
