@@ -73,10 +73,10 @@ class FairQueue:
 class Batcher:
     """Each worker thread takes up to max_batch frames, waiting at most max_wait for more while other
     streams of its own are active (`active_streams(worker)`), and passes the batch to `handle`, which
-    answers every frame of it. `handle` is a plain attribute: whatever runs the batch
-    (service.pipeline.FramePipeline)."""
+    answers every frame of it: the service.pipeline.FramePipeline, a plain attribute that its owner
+    sets once there is a pipeline (before any frame is admitted)."""
 
-    def __init__(self, handle: Callable[[list[Admitted]], None], active_streams: Callable[[int], int], metrics: Metrics,
+    def __init__(self, handle: Callable[[list[Admitted]], None] | None, active_streams: Callable[[int], int], metrics: Metrics,
                  workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float,
                  idle: Callable[[int], bool] | None = None):
         self.handle = handle

@@ -80,7 +80,9 @@ class LocalizationCore:
         self._attached_per_worker = [0] * s.inference_workers
         self._drain_hooks: dict[int, Callable[[], None]] = {}
         self.ahead = AheadBuilder(s.inference_workers, lambda: self.registry) if s.build_ahead else None
-        self.batcher = Batcher(self._run_batch, lambda worker: self._attached_per_worker[worker], self.metrics,
+        # The batcher's workers run the pipeline, which exists once the registry is loaded (`load`): frames
+        # reach a worker only after require_ready.
+        self.batcher = Batcher(None, lambda worker: self._attached_per_worker[worker], self.metrics,
                                s.inference_workers, s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames,
                                s.retry_after_s, idle=self.ahead.work if self.ahead else None)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
@@ -104,9 +106,11 @@ class LocalizationCore:
         s = self.settings
         self.registry = self._registry_factory(self._registry_changed)
         self.router = Router(self.registry, s.handoff_margin_m, s.handoff_confirm_fixes, handoff_frames=s.handoff_frames,
-                             limits=self.limits, metrics=self.metrics, keep_within_m=s.handoff_keep_within_m)
+                             keep_within_m=s.handoff_keep_within_m)
         self.pipeline = FramePipeline(self.registry, self.router, self.store, self.metrics, self.tracks,
-                                      handoff_frame_px=s.handoff_frame_px, replay_answers=s.session_replay_answers)
+                                      handoff_frame_px=s.handoff_frame_px, replay_answers=s.session_replay_answers,
+                                      limits=self.limits, after_batch=self.ahead.touched if self.ahead else None)
+        self.batcher.handle = self.pipeline
         self.metrics.watch_registry(self.registry.stats)
         for ref in s.warm_models:
             self.registry.warm(ref)
@@ -136,11 +140,6 @@ class LocalizationCore:
         out = job.error(exc)
         self.metrics.frames.labels(out.model or "-", type(exc).__name__).inc()
         job.future.set_result(out)
-
-    def _run_batch(self, batch: list[Admitted]) -> None:
-        self.pipeline(batch)  # frames reach a worker only after require_ready, so the pipeline exists
-        if self.ahead is not None:
-            self.ahead.touched(batch)
 
     async def start(self) -> None:
         """Load in the background; the listeners come up at once and report NOT_SERVING meanwhile."""

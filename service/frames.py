@@ -217,23 +217,34 @@ def wants_gmp(state: SessionState, frame: FrameIn) -> bool:
 
 
 def answer_of(out: FrameOut) -> dict:
-    """What a replayed answer needs, JSON-able (it is stored with the session state). No GMP image: a
-    replayed answer carries the fix, and the client asks for the GMP again if it needs it."""
-    f = out.fix
-    floats = lambda v: [float(x) for x in v] if v is not None else None  # noqa: E731  (numpy scalars -> JSON)
-    return {"t": float(f.t), "lat": float(f.lat), "lon": float(f.lon), "h": float(f.h_acc_m), "norm": floats(f.norm),
-            "warming": bool(f.warming), "fill": int(f.fill), "head": floats(f.head), "untracked": floats(f.untracked),
-            "heading": float(f.heading_deg) if f.heading_deg is not None else None, "model": out.model,
-            "warming_reason": f.warming_reason,
-            "handoff": list(out.handoff) if out.handoff else None}
+    """What a replayed answer needs, JSON-able (it is stored with the session state): the fix as the Fix
+    type has it, less its latent (no GMP: a replayed answer carries the fix, and the client asks for
+    the GMP again if it needs it), its model and handoff. Built from Fix's own fields, so a field added
+    there is stored and replayed with no change here; each transport then serialises the FrameOut it
+    gives back as it does every other (grpc_api.result_pb, rest.encode.result_json)."""
+    fix = {name: _plain(value) for name, value in out.fix._asdict().items() if name != "latent"}
+    return {"fix": fix, "model": out.model, "handoff": list(out.handoff) if out.handoff else None}
+
+
+def _plain(value):
+    """numpy scalars and tuples as JSON has them."""
+    if isinstance(value, (tuple, list, np.ndarray)):
+        return [_plain(v) for v in value]
+    return value.item() if isinstance(value, np.generic) else value
+
+
+# How answers stored before the fix was kept by its own field names (STRMSS3 sessions of earlier releases)
+# name them: read, never written.
+_EARLIER_FIX_KEYS = {"t": "t", "lat": "lat", "lon": "lon", "h": "h_acc_m", "norm": "norm", "warming": "warming",
+                     "fill": "fill", "head": "head", "untracked": "untracked", "heading": "heading_deg",
+                     "warming_reason": "warming_reason"}
 
 
 def replayed_out(session_id: str, frame: FrameIn, a: dict, received: float) -> FrameOut:
     """The stored answer `a` (answer_of) to a frame sent again."""
-    tup = lambda v: tuple(v) if v is not None else None  # noqa: E731
-    fix = Fix(t=a["t"], lat=a["lat"], lon=a["lon"], h_acc_m=a["h"], norm=tuple(a["norm"]), warming=a["warming"],
-              fill=a["fill"], latent=np.zeros(0, np.float32), head=tup(a["head"]), untracked=tup(a["untracked"]),
-              heading_deg=a["heading"], warming_reason=a.get("warming_reason", ""))
+    stored = a["fix"] if "fix" in a else {new: a[old] for old, new in _EARLIER_FIX_KEYS.items() if old in a}
+    fix = Fix(**{name: tuple(v) if isinstance(v, list) else v for name, v in stored.items() if name in Fix._fields},
+              latent=np.zeros(0, np.float32))
     return FrameOut(session_id, frame.sequence, fix.t, capture_time=frame.capture_time, fix=fix, model=a["model"],
-                    fill=fix.fill, warming=fix.warming, warming_reason=fix.warming_reason, handoff=tup(a["handoff"]),
-                    latency_s=time.perf_counter() - received)
+                    fill=fix.fill, warming=fix.warming, warming_reason=fix.warming_reason,
+                    handoff=tuple(a["handoff"]) if a.get("handoff") else None, latency_s=time.perf_counter() - received)

@@ -23,19 +23,23 @@ import threading
 import time
 import weakref
 from dataclasses import replace
+from typing import Callable
+
+import numpy as np
 
 from model_registry.errors import ModelNotFound
 from service import images
 from service.errors import FrameDeadlineExceeded, ModelUnavailable, SessionBusy, SessionNotFound, StoreUnavailable
 from service.frames import VIEW_PX, Admitted, Attachment, Decoded, FrameOut, GmpOut, Windowed, answer_of, wants_gmp
 from service.metrics import Metrics
-from service.registry_port import RegistryPort
+from service.registry_port import ModelRecordLike, RegistryPort
 from service.routing import Router
-from service.sessions import SessionStore
+from service.sessions import SessionState, SessionStore
 from service.tracks import TrackedFix, TrackLog
 from strm.bundle.errors import InvalidFrame, ModelOutputNotFinite, STRMError
 from strm.runtime import Runtime
-from strm.runtime.slots import StepCaches
+from strm.runtime.buffer import Window
+from strm.runtime.slots import SlotWindow, StepCaches
 from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
 from strm.runtime.tracker import Prior
 
@@ -84,12 +88,39 @@ def tracker_prior(job: Admitted) -> Prior | None:
     return None if prior is None else Prior(*prior)
 
 
+def add_latents(runtime: Runtime, frames: list[tuple[SessionState, float]],
+                pixels: np.ndarray) -> list[Window | SlotWindow | STRMError]:
+    """The encoder over the frames' pixels (N, 3, H, W), in one call, and each latent into its session's
+    buffer (made for this model on its first frame there): per frame the window it ends, or why not (a
+    latent that is not finite never enters a buffer: it would poison every later window; a frame
+    out of time order). Frames of one session in time order: they enter its buffer in turn."""
+    mus = runtime.encode(pixels)  # (N, latent_dim)
+    finite = finite_rows(mus)
+    out: list[Window | SlotWindow | STRMError] = []
+    for (state, t), mu, ok in zip(frames, mus, finite):
+        if not ok:
+            out.append(ModelOutputNotFinite(runtime.ref, "encoder"))
+            continue
+        # One seed for every stream: the same frames get the same fixes here and in `strm evaluate`.
+        state.start_history(lambda: new_buffer(runtime),
+                            (lambda: runtime.tracker.new_state(seed=0)) if runtime.tracker is not None else None)
+        try:
+            out.append(state.add_latent(t, mu))
+        except InvalidFrame as exc:
+            out.append(exc)
+    return out
+
+
 class FramePipeline:
     """Runs batches of admitted frames (the Batcher's `handle`)."""
 
     def __init__(self, registry: RegistryPort, router: Router, store: SessionStore, metrics: Metrics,
-                 tracks: TrackLog, *, handoff_frame_px: int, replay_answers: int):
+                 tracks: TrackLog, *, handoff_frame_px: int, replay_answers: int, limits: images.Limits | None = None,
+                 after_batch: Callable[[list[Admitted]], None] | None = None):
         self.registry = registry
+        self.limits = limits or images.Limits()  # of the frames a handoff decodes again (its own JPEGs)
+        # Called with each batch once it is answered, on the worker's thread (service.ahead.AheadBuilder.touched).
+        self.after_batch = after_batch
         self.router = router
         self.store = store
         self.metrics = metrics
@@ -132,6 +163,11 @@ class FramePipeline:
             by_loop.setdefault(job.loop, []).append((job.future, out))
         for loop, answered in by_loop.items():
             loop.call_soon_threadsafe(_resolve, answered)
+        if self.after_batch is not None:
+            try:
+                self.after_batch(batch)
+            except Exception:  # work for later batches: never a reason to fail this one
+                log.exception("after-batch work failed")
 
     def failed(self, job: Admitted, exc: STRMError) -> FrameOut:
         out = job.error(exc)
@@ -242,22 +278,32 @@ class FramePipeline:
     def encode(self, runtime: Runtime, frames: list[Decoded], pixels) -> tuple[list[Windowed], Answers]:
         """The encoder over the frames, each latent into its session's buffer: the windows they end, and
         the answers of the frames refused (a non-finite latent, a frame out of time order)."""
-        mus = runtime.encode(pixels)  # (N, latent_dim)
-        finite = finite_rows(mus)
+        windows = add_latents(runtime, [(d.admitted.att.state, d.admitted.frame.t) for d in frames], pixels)
         windowed, refused = [], {}
-        for row, (d, mu) in enumerate(zip(frames, mus)):
-            job, state = d.admitted, d.admitted.att.state
-            if not finite[row]:  # never into the session's buffer: it would poison every later window
-                refused[job] = self.failed(job, ModelOutputNotFinite(runtime.ref, "encoder"))
-                continue
-            # One seed for every stream: the same frames get the same fixes here and in `strm evaluate`.
-            state.start_history(lambda: new_buffer(runtime),
-                                (lambda: runtime.tracker.new_state(seed=0)) if runtime.tracker is not None else None)
-            try:
-                windowed.append(Windowed(d, state.add_latent(job.frame.t, mu), row))
-            except InvalidFrame as exc:
-                refused[job] = self.failed(job, exc)
+        for row, (d, window) in enumerate(zip(frames, windows)):
+            if isinstance(window, STRMError):
+                refused[d.admitted] = self.failed(d.admitted, window)
+            else:
+                windowed.append(Windowed(d, window, row))
         return windowed, refused
+
+    def hand_off(self, state: SessionState, target: ModelRecordLike, upto_t: float) -> tuple[str, str, int]:
+        """Move the session to `target`, its recent frames (up to upto_t) encoded again by that model, so
+        its window is full at once. Returns (from, to, frames re-encoded): FrameOut.handoff."""
+        old = state.model_ref or ""
+        frames = state.recent.until(upto_t)
+        onto = self.router.assignment(target)
+        state.hand_off_to(onto.model_ref, onto.recent.with_items(frames))
+        with self.registry.acquire(target.ref) as runtime:
+            rgbs = [images.decode(b, images.probe(b, images.JPEG, self.limits)) for _, b in frames]
+            failed = [w for w in add_latents(runtime, [(state, t) for t, _ in frames], runtime.preprocess(rgbs))
+                      if isinstance(w, STRMError)] if rgbs else []
+        if failed:
+            log.warning("session %s: %d of its recent frames did not encode on %s: %s", state.session_id, len(failed),
+                        target.ref, failed[0])
+        self.metrics.handoffs.labels(old or "-", target.ref).inc()
+        log.info("session %s handed off %s -> %s (%d frames re-encoded)", state.session_id, old, target.ref, len(frames))
+        return (old, target.ref, len(frames))
 
     def gmp(self, runtime: Runtime, located: list[tuple[Admitted, Fix]]) -> dict[Admitted, GmpOut | STRMError]:
         """The GMP of these frames, encoded in each session's format, in one decoder call; the error
@@ -300,12 +346,11 @@ class FramePipeline:
                         continue
                     later = [e for e in frames[k + 1:] if answers.get(e.admitted) is not None
                              and answers[e.admitted].fix is not None]
-                    handoff = self.router.hand_off(state, decision.target, d.admitted.frame.t)
-                    state.hand_off_to(handoff.onto.model_ref, handoff.onto.recent, handoff.buffer)
-                    answers[d.admitted] = replace(out, handoff=handoff.summary)
+                    answers[d.admitted] = replace(out, handoff=self.hand_off(state, decision.target,
+                                                                             d.admitted.frame.t))
                     if later:
                         state.retract_fixes(len(later))
-                        answers.update(self.localize_on(handoff.onto.model_ref, later))
+                        answers.update(self.localize_on(decision.target.ref, later))
                 except STRMError as exc:
                     log.warning("handoff of session %s failed: %s", state.session_id, exc)
         return answers

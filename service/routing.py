@@ -2,9 +2,9 @@
 
 A session's first model comes from its pin, else its prior position (the registry's tile index),
 else the only model there is. After each fix `observe` decides whether the session has left its
-model's region; `hand_off` then re-encodes the session's recent frames with the new model so its
-window is full again at once. The router decides and builds; it changes no session: the session's
-worker applies what it returns (SessionState.put_on, count_outside, hand_off_to).
+model's region, and which model to hand off to. The router decides; it changes no session: the
+session's worker applies what it returns (SessionState.put_on, count_outside), and the pipeline
+does the handoff (service.pipeline.FramePipeline.hand_off).
 """
 
 from __future__ import annotations
@@ -16,15 +16,11 @@ from typing import NamedTuple
 from pyproj import Geod
 
 from model_registry.errors import ModelNotFound, ValidationFailed
-from service import images
 from service.errors import ModelUnavailable, NoModelForPosition
 from service.frames import SessionSpec, check_spec
-from service.metrics import Metrics
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.sessions import RecentFrames, SessionState
-from strm.runtime.buffer import WindowBuffer
-from strm.runtime.slots import SlotBuffer
-from strm.runtime.stream import Fix, history_of
+from strm.runtime.stream import Fix
 
 log = logging.getLogger("strm.service")
 _GEOD = Geod(ellps="WGS84")
@@ -48,15 +44,12 @@ class Router:
     """
 
     def __init__(self, registry: RegistryPort, margin_m: float, confirm: int, *, handoff_frames: int | None = None,
-                 limits: images.Limits | None = None, metrics: Metrics | None = None,
                  keep_within_m: float | None = None):
         self.registry = registry
         self.margin_m = margin_m
         self.confirm = confirm
         self.handoff_frames = handoff_frames  # frames kept for a handoff; None: the model's seq_len
         self.keep_within_m = keep_within_m  # keep them only this near another region; None: always
-        self.limits = limits or images.Limits()
-        self.metrics = metrics
         self._records: dict[str, ModelRecordLike] = {}
         self._neighbours: dict[tuple, bool] = {}  # (model, ~100 m cell) -> another region is near
         self._lock = threading.Lock()
@@ -161,21 +154,6 @@ class Router:
                 return RouteDecision(0, rec)
         return RouteDecision(outside, None)  # nothing else covers the fix: stay on the current model
 
-    def hand_off(self, state: SessionState, target: ModelRecordLike, upto_t: float) -> Handoff:
-        """The session's history for `target`: its recent frames (up to upto_t) re-encoded into a fresh
-        buffer of that model (SessionState.hand_off_to takes it)."""
-        frames = [item for item in state.recent.items if item[0] <= upto_t]
-        with self.registry.acquire(target.ref) as runtime:
-            rgbs = [images.decode(b, images.probe(b, images.JPEG, self.limits)) for _, b in frames]
-            buffer = history_of(runtime, [t for t, _ in frames], rgbs)
-        onto = self.assignment(target)
-        onto.recent.items = frames[-onto.recent.capacity:] if onto.recent.capacity else []
-        if self.metrics is not None:
-            self.metrics.handoffs.labels(state.model_ref or "-", target.ref).inc()
-        log.info("session %s handed off %s -> %s (%d frames re-encoded)", state.session_id, state.model_ref,
-                 target.ref, len(frames))
-        return Handoff(state.model_ref or "", onto, buffer, len(frames))
-
 
 class Assignment(NamedTuple):
     """A model for a session (SessionState.put_on)."""
@@ -189,17 +167,3 @@ class RouteDecision(NamedTuple):
 
     outside: int
     target: ModelRecordLike | None
-
-
-class Handoff(NamedTuple):
-    """Router.hand_off: the session's next model, its history re-encoded for it, and what the answer says."""
-
-    from_ref: str
-    onto: Assignment
-    buffer: WindowBuffer | SlotBuffer
-    frames: int  # re-encoded
-
-    @property
-    def summary(self) -> tuple[str, str, int]:
-        """(from, to, frames re-encoded): FrameOut.handoff."""
-        return (self.from_ref, self.onto.model_ref, self.frames)

@@ -102,6 +102,14 @@ class RecentFrames:
     def clear(self) -> None:
         self.items.clear()
 
+    def until(self, t: float) -> list[tuple[float, bytes]]:
+        """The frames kept at or before `t`, oldest first."""
+        return [item for item in self.items if item[0] <= t]
+
+    def with_items(self, items: list[tuple[float, bytes]]) -> "RecentFrames":
+        """This ring (empty, as a new model's is) holding the newest `capacity` of `items`."""
+        return RecentFrames(self.capacity, self.min_spacing_s, items[-self.capacity:] if self.capacity > 0 else [])
+
     @property
     def nbytes(self) -> int:
         return sum(len(b) + 12 for _, b in self.items)
@@ -162,10 +170,10 @@ class SessionState:
         self.recent = recent
         self.outside = 0
 
-    def hand_off_to(self, model_ref: str, recent: RecentFrames, buffer: WindowBuffer | SlotBuffer) -> None:
-        """`put_on`, with the history already re-encoded for the new model (service.routing.Handoff)."""
+    def hand_off_to(self, model_ref: str, recent: RecentFrames) -> None:
+        """`put_on` in the course of a stream: its recent frames are then encoded by the new model
+        (`add_latent`), so its window is full again at once."""
         self.put_on(model_ref, recent)
-        self.buffer = buffer
         self.handoffs += 1
 
     def start_history(self, new_buffer, new_tracker=None) -> None:

@@ -63,16 +63,6 @@ def new_buffer(runtime: Runtime, **overrides) -> WindowBuffer | SlotBuffer:
     return kind(runtime.seq_len, runtime.frame_interval_s, runtime.latent_dim, **overrides)
 
 
-def history_of(runtime: Runtime, times: list[float], rgbs: list[np.ndarray]) -> WindowBuffer | SlotBuffer:
-    """A fresh buffer of this model holding these frames (RGB, in time order), encoded in one call:
-    a stream's history after a handoff to the model."""
-    buffer = new_buffer(runtime)
-    if rgbs:
-        for t, mu in zip(times, runtime.encode(runtime.preprocess(rgbs))):
-            buffer.add(t, mu)
-    return buffer
-
-
 def head_outputs(runtime: Runtime, windows: list[Window | SlotWindow], buffers: list | None = None,
                  step_caches: StepCaches | None = None) -> list[tuple]:
     """Per window, the head's (coords (2,), coord_logvar (2,), latent (D,)) for its last row.

@@ -90,3 +90,19 @@ def test_each_name_the_frame_path_cites_exists(hop: str, column: str):
         files += sorted(p for p in (where if where.is_dir() else where.parent).glob("*.py") if p != where)
         assert any(name in _defined(f) for f in files), (
             f"hop {hop}: `{name}` is not defined in {where.relative_to(REPO)} or its package")
+
+
+def test_the_frame_path_runs_through_at_most_eight_files():
+    """The files the hops run in (those a row cites outside its brackets, which name what a hop calls
+    there): a newcomer reads at most eight, and the prose under the table names the same, in order."""
+    files: list[Path] = []
+    for _, column in ROWS:
+        outside = column
+        while re.search(r"\([^()]*\)", outside):
+            outside = re.sub(r"\([^()]*\)", "", outside)
+        for path, name in _citations(outside):
+            if name is None and path not in files:
+                files.append(path)
+    assert len(files) <= 8, [str(f.relative_to(REPO)) for f in files]
+    prose = DOC.read_text().split("To follow a frame, read eight files", 1)[1].split(". ", 1)[0]
+    assert [REPO / p for p in re.findall(r"`([^`]+\.py)`", prose)] == files
