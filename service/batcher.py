@@ -48,6 +48,18 @@ class FairQueue:
             self._lanes.setdefault(principal, deque()).append((tag, item))
             self._cond.notify()
 
+    def get_from(self, principal: str):
+        """The next item of `principal`'s lane, if one is queued (never waits)."""
+        with self._cond:
+            lane = self._lanes.get(principal)
+            if not lane:
+                return None
+            tag, item = lane.popleft()
+            self._now = max(self._now, tag)
+            if not lane:
+                del self._lanes[principal], self._last[principal]
+            return item
+
     def stop(self) -> None:
         """What is queued is still handed out; then get() returns STOP."""
         with self._cond:
@@ -78,8 +90,12 @@ class Batcher:
 
     def __init__(self, handle: Callable[[list[Admitted]], None] | None, active_streams: Callable[[int], int], metrics: Metrics,
                  workers: int, max_batch: int, max_wait_s: float, max_queue: int, retry_after_s: float,
-                 idle: Callable[[int], bool] | None = None):
+                 idle: Callable[[int], bool] | None = None, keys_on: Callable[[int], int] | None = None,
+                 shared_max_batch: int | None = None):
         self.handle = handle
+        # How many API keys have streams on a worker; while more than one, batches follow shared_max_batch.
+        self.keys_on = keys_on
+        self.shared_max_batch = shared_max_batch or max_batch
         # One short unit of work for a worker with nothing queued (service.ahead); True: there may be more.
         self.idle = idle
         self.active_streams = active_streams
@@ -159,6 +175,17 @@ class Batcher:
 
     def _next_batch(self, worker: int, first: Admitted, q: FairQueue) -> list[Admitted]:
         batch = [first]
+        if self.keys_on is not None and self.keys_on(worker) > 1:
+            # Keys share this worker: a batch is one key's frames, a few, as queued now. Another key's frame
+            # (first in fair order once it comes) then waits behind one short batch, not a full one
+            # that also holds the others' frames: a key's cost stays its own.
+            principal = first.att.principal
+            while len(batch) < min(self.max_batch, self.shared_max_batch):
+                item = q.get_from(principal)
+                if item is None:
+                    break
+                batch.append(item)
+            return batch
         until = time.monotonic() + self.max_wait_s
         while len(batch) < self.max_batch:
             item = q.get(timeout=0)

@@ -19,6 +19,7 @@ import asyncio
 import logging
 import math
 import time
+from collections import Counter
 from typing import Callable, Iterable
 
 from model_registry.errors import ValidationFailed
@@ -78,13 +79,16 @@ class LocalizationCore:
         self.load_error: str | None = None
         self._attachments: dict[int, Attachment] = {}
         self._attached_per_worker = [0] * s.inference_workers
+        self._keys_per_worker: list[Counter[str]] = [Counter() for _ in range(s.inference_workers)]  # attachments by key
         self._drain_hooks: dict[int, Callable[[], None]] = {}
         self.ahead = AheadBuilder(s.inference_workers, lambda: self.registry) if s.build_ahead else None
         # The batcher's workers run the pipeline, which exists once the registry is loaded (`load`): frames
         # reach a worker only after require_ready.
         self.batcher = Batcher(None, lambda worker: self._attached_per_worker[worker], self.metrics,
                                s.inference_workers, s.max_batch, s.max_wait_ms / 1000.0, s.queue_max_frames,
-                               s.retry_after_s, idle=self.ahead.work if self.ahead else None)
+                               s.retry_after_s, idle=self.ahead.work if self.ahead else None,
+                               keys_on=lambda worker: len(self._keys_per_worker[worker]),
+                               shared_max_batch=s.shared_max_batch)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
         self.decoder = DecodeStage(s.decode_workers, s.decodes_per_principal, s.decoded_bytes_per_principal,
                                    s.max_decoded_bytes, enqueue=self.batcher.put, fail=self._decode_failed,
@@ -221,6 +225,7 @@ class LocalizationCore:
         att = Attachment(state, owner, worker, principal=principal.name, resumed=resumed, stream=stream)
         self._attachments[id(att)] = att
         self._attached_per_worker[att.worker] += 1
+        self._keys_per_worker[att.worker][att.principal] += 1
         self.metrics.active_sessions.set(len(self._attachments))
         return att
 
@@ -256,6 +261,10 @@ class LocalizationCore:
             await asyncio.gather(*list(att.pending), return_exceptions=True)
         if self._attachments.pop(id(att), None) is not None:
             self._attached_per_worker[att.worker] -= 1
+            keys = self._keys_per_worker[att.worker]
+            keys[att.principal] -= 1
+            if keys[att.principal] <= 0:
+                del keys[att.principal]
         if self.ahead is not None:
             self.ahead.detached(att)
         self._drain_hooks.pop(id(att), None)

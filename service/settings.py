@@ -131,6 +131,10 @@ class ServiceSettings(BaseSettings):
     # -- inference
     max_batch: int = Field(32, ge=1)
     max_wait_ms: float = Field(2.0, ge=0)
+    shared_max_batch: int = Field(
+        4, ge=1, description="while more than one API key streams on an inference worker, a batch holds one key's "
+                             "frames only, at most this many, taken without waiting: another key's frame then waits "
+                             "behind this much work at most")
     # A worker thread per core, each running its own batches with one onnxruntime thread: sessions are
     # spread over the workers, and onnxruntime releases the GIL, so the cores run batches side by side.
     # On the 2-core box two workers gave 64 streams over gRPC 1191 frames/s against 838 for one; one

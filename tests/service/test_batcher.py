@@ -105,3 +105,53 @@ def test_the_fair_queue_charges_each_frame_its_cost_and_keeps_no_credit_for_an_i
     assert q.get(timeout=0) == ("costly", 0)
     q.put("late", ("late", 0), cost=1.0)  # idle until now: it starts at the current virtual time
     assert q.get(timeout=0) == ("late", 0)
+
+
+def test_keys_sharing_a_worker_get_short_batches_of_their_own_frames():
+    """Two keys stream on one worker: each batch holds one key's frames, at most shared_max_batch, so
+    the other key's frame (first in fair order when it comes) waits behind one short batch. With one
+    key alone on the worker, batches fill up to max_batch as before."""
+    from service.batcher import Batcher
+    from service.metrics import Metrics
+
+    handled: list[list] = []
+    release = threading.Event()
+    started = threading.Event()
+
+    def handle(batch):
+        handled.append([job.att.principal for job in batch])
+        started.set()
+        release.wait(10.0)
+
+    keys = [2]
+    batcher = Batcher(handle, lambda worker: 3, Metrics(), workers=1, max_batch=32, max_wait_s=0.0, max_queue=100,
+                      retry_after_s=1.0, keys_on=lambda worker: keys[0], shared_max_batch=3)
+    job = lambda who: SimpleNamespace(att=SimpleNamespace(worker=0, principal=who), cost=1.0)  # noqa: E731
+    try:
+        batcher.submit(job("a"))  # held in handle: the worker is busy while the rest queue
+        assert started.wait(5.0)
+        for _ in range(7):
+            batcher.submit(job("a"))
+        batcher.submit(job("b"))
+        release.set()
+        deadline = time.monotonic() + 10.0
+        while sum(map(len, handled)) < 9 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # b's frame ties with a's next (fair tags: a's lane was served up to now) and comes after one short batch
+        assert handled == [["a"], ["a", "a", "a"], ["b"], ["a", "a", "a"], ["a"]]
+        handled.clear()
+        keys[0] = 1  # one key alone: a full batch again
+        release.clear()
+        started.clear()
+        batcher.submit(job("a"))
+        assert started.wait(5.0)
+        for _ in range(7):
+            batcher.submit(job("a"))
+        release.set()
+        deadline = time.monotonic() + 10.0
+        while sum(map(len, handled)) < 8 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert handled == [["a"], ["a"] * 7]
+    finally:
+        release.set()
+        batcher.stop()
