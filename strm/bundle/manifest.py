@@ -124,11 +124,32 @@ class MapSettings(BaseModel):
                     "calibration days it was not fitted on. None: the scale does not follow the similarity "
                     "(or follows it in two steps, confident_similarity)",
     )
+    agree_speed_mps: float | None = Field(
+        default=None, gt=0, le=10_000,
+        description="the radius follows whether consecutive fixes of a stream agree: a refined fix whose jump rate "
+                    "(metres from the stream's previous served fix over the seconds since it) is at most this many "
+                    "m/s reports radius_scale x the spread, any other (the stream's first fix, one whose previous "
+                    "fix is more than 3 frame intervals old, one that jumps faster) jump_radius_scale x the spread "
+                    "(x exp(radius_similarity_slope x (1 - similarity)) where that is given too). A look-alike "
+                    "place's lookup rarely continues along the route; the right place's consecutive fixes agree. "
+                    "Fitted with jump_radius_scale by how well it covers calibration days it was not fitted on. "
+                    "None: the radius does not read the stream",
+    )
+    jump_radius_scale: float | None = Field(
+        default=None, gt=0,
+        description="the radius scale of a refined fix that does not agree with the stream's previous fix "
+                    "(agree_speed_mps); given with it or not at all",
+    )
 
     @model_validator(mode="after")
     def _one_radius_model(self) -> "MapSettings":
         if self.radius_similarity_slope is not None and self.confident_similarity is not None:
             raise ValueError("radius_similarity_slope and confident_similarity are two radius models: give one")
+        if (self.agree_speed_mps is None) != (self.jump_radius_scale is None):
+            raise ValueError("agree_speed_mps and jump_radius_scale make one radius model: give both or neither")
+        if self.agree_speed_mps is not None and self.confident_similarity is not None:
+            raise ValueError("agree_speed_mps and confident_similarity are two radius models: give one (the "
+                             "agreement model may grow its jumping fixes' scale by radius_similarity_slope)")
         return self
 
 

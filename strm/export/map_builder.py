@@ -64,7 +64,7 @@ def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, n
         update={"radius_scale": 1.0, "confident_similarity": None, "unsure_radius_scale": None}))
     for i, refined in enumerate(unscaled.refine_many(track.mu, track.lat, track.lon, track.h_acc_m)):
         if refined is not None:
-            lat[i], lon[i], radius[i], similarity[i] = refined
+            lat[i], lon[i], radius[i], similarity[i] = refined[:4]
     return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity
 
 

@@ -30,6 +30,7 @@ import pyproj
 
 from strm.bundle.errors import BundleError
 from strm.bundle.manifest import MapSettings
+from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.similarity_index import SimilarityIndex
 
 MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
@@ -58,12 +59,53 @@ INDEX_MIN_FRAMES = 50_000
 # answer reads (SPREAD_MATCHES), so that a gate which drops some of them still keeps enough.
 INDEX_CANDIDATES = 64
 
+# A stream's previous served fix counts for the agreement radius (MapSettings.agree_speed_mps) only
+# while it is at most this many of the bundle's frame intervals older than the fix: over a longer gap
+# a jump to a look-alike place divides down to the speed of a car. An older one, one at the same time
+# or later (a resent or out-of-order frame), or none (a stream's first fix) leaves the jump unknown,
+# and an unknown jump counts as one that does not agree.
+AGREE_GAP_INTERVALS = 3
 
-def radius_scales(params: MapSettings, similarity: np.ndarray) -> np.ndarray:
+
+def jump_rates(dt_s, prev_lat, prev_lon, lat, lon, max_gap_s: float) -> np.ndarray:
+    """(n,) m/s from each previous served fix (prev_lat, prev_lon) to its fix (lat, lon) dt_s seconds
+    later: the geodesic distance over dt_s; NaN (unknown) where dt_s is not in (0, max_gap_s] or a
+    position is not finite. The runtime (LatentMap.agreed) and export (map_builder.refine_track) both
+    read a jump here, so that the fit sees what a stream is served."""
+    dt_s, prev_lat, prev_lon, lat, lon = np.broadcast_arrays(
+        *(np.asarray(a, np.float64) for a in (dt_s, prev_lat, prev_lon, lat, lon)))
+    known = (dt_s > 0) & (dt_s <= max_gap_s) & np.isfinite(prev_lat) & np.isfinite(prev_lon) \
+        & np.isfinite(lat) & np.isfinite(lon)
+    rates = np.full(dt_s.shape, np.nan)
+    if known.any():
+        rates[known] = geodesic_distance_m(prev_lat[known], prev_lon[known], lat[known], lon[known]) / dt_s[known]
+    return rates
+
+
+def agreeing(params: MapSettings, jump_mps) -> np.ndarray:
+    """(n,) bool: the fixes whose jump rate (m/s, NaN: unknown) agrees with their stream's previous fix
+    under `params` (at most agree_speed_mps); none where `params` do not read agreement."""
+    jump_mps = np.asarray(jump_mps, np.float64)
+    if params.agree_speed_mps is None:
+        return np.zeros(jump_mps.shape, bool)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(jump_mps) & (jump_mps <= params.agree_speed_mps)
+
+
+def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndarray | None = None) -> np.ndarray:
     """(n,) the scale from each match's spread to its reported radius, for best matches this similar
     (n,): one scale; one that grows as the match looks less alike (`radius_similarity_slope`); or,
-    where `params` set a confident similarity, another below it."""
+    where `params` set a confident similarity, another below it. Where `params` read agreement
+    (`agree_speed_mps`), a fix whose jump rate `jump_mps` (n,) (None or NaN: unknown) agrees reports
+    radius_scale and any other jump_radius_scale, grown by the slope where one is given."""
     similarity = np.asarray(similarity, np.float64)
+    if params.agree_speed_mps is not None and params.jump_radius_scale is not None:
+        jump_mps = np.full(similarity.shape, np.nan) if jump_mps is None else np.asarray(jump_mps, np.float64)
+        jumping = np.full(similarity.shape, params.jump_radius_scale)
+        if params.radius_similarity_slope is not None:
+            alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
+            jumping = jumping * np.exp(params.radius_similarity_slope * (1.0 - alike))
+        return np.where(agreeing(params, jump_mps), params.radius_scale, jumping)
     if params.radius_similarity_slope is not None:  # an unknown similarity counts as none at all
         alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
         return params.radius_scale * np.exp(params.radius_similarity_slope * (1.0 - alike))
@@ -77,6 +119,9 @@ class RefinedFix(NamedTuple):
     lon: float
     h_acc_m: float
     similarity: float = math.nan  # of the best match (its confidence, MapSettings.confident_similarity)
+    spread_m: float = math.nan  # of the matches (MapMatch.spread_m): h_acc_m is a scale x hypot(spread, floor)
+    # m/s from the stream's previous served fix (LatentMap.agreed); NaN: unknown, or not read by this map
+    jump_mps: float = math.nan
 
 
 class MapMatch(NamedTuple):
@@ -262,17 +307,38 @@ class LatentMap:
     def refine_many(self, queries: np.ndarray, lat, lon, head_radius_m, sims: list[np.ndarray] | None = None,
                     ) -> list[RefinedFix | None]:
         """`refine` for B fixes at once (a micro-batch of many streams): queries (B, D), lat, lon,
-        head_radius_m (B,); `sims`: each query's `similarities`, or None."""
+        head_radius_m (B,); `sims`: each query's `similarities`, or None. The map is stateless: each
+        fix's radius is that of a fix with no previous one (under an agreement model, one that does
+        not agree); `agreed` gives it the radius of its jump from its stream's previous fix."""
         if not self.params.refine:
             return [None] * len(lat)
         matches = self.search_many(queries, lat, lon, [self.gate_m(r) for r in head_radius_m], sims)
         return [None if m is None else RefinedFix(m.lat, m.lon, self.radius_scale_of(m.similarity)
-                                                  * math.hypot(m.spread_m, RADIUS_FLOOR_M), m.similarity)
+                                                  * math.hypot(m.spread_m, RADIUS_FLOOR_M), m.similarity, m.spread_m)
                 for m in matches]
 
-    def radius_scale_of(self, similarity: float) -> float:
-        """The scale from a match's spread to its reported radius, for a best match this similar."""
-        return float(radius_scales(self.params, np.array([similarity]))[0])
+    @property
+    def reads_agreement(self) -> bool:
+        """Whether a refined fix's radius depends on its stream's previous fix (`agreed`)."""
+        return self.params.agree_speed_mps is not None and self.params.jump_radius_scale is not None
+
+    def agreed(self, fix: RefinedFix, t: float, previous: tuple | None, max_gap_s: float) -> RefinedFix:
+        """The refined fix at time t with the radius of its jump from its stream's previous served fix
+        `previous` (t, lat, lon, ...; None: none), which counts when at most max_gap_s older
+        (jump_rates). Unchanged where this map's radius does not read agreement."""
+        if not self.reads_agreement:
+            return fix
+        jump = math.nan
+        if previous is not None:
+            jump = float(jump_rates(float(t) - float(previous[0]), previous[1], previous[2], fix.lat, fix.lon,
+                                    max_gap_s))
+        return fix._replace(h_acc_m=self.radius_scale_of(fix.similarity, jump)
+                            * math.hypot(fix.spread_m, RADIUS_FLOOR_M), jump_mps=jump)
+
+    def radius_scale_of(self, similarity: float, jump_mps: float = math.nan) -> float:
+        """The scale from a match's spread to its reported radius, for a best match this similar and a
+        fix that jumped this fast from its stream's previous one (NaN: unknown)."""
+        return float(radius_scales(self.params, np.array([similarity]), np.array([jump_mps]))[0])
 
     def _unit(self, mu: np.ndarray) -> np.ndarray:
         """The query descriptor (D,) scaled to unit length."""

@@ -13,7 +13,7 @@ from strm.bundle.errors import ModelOutputNotFinite
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
 from strm.runtime.slots import SlotBuffer, SlotWindow, StepCaches
-from strm.runtime.latent_map import LatentMap
+from strm.runtime.latent_map import AGREE_GAP_INTERVALS, LatentMap, RefinedFix
 from strm.runtime.tracker import Prior, Tracker, TrackerState
 
 
@@ -207,13 +207,20 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
                       latent_map: LatentMap | FromBundle | None = FROM_BUNDLE, pixels: np.ndarray | None = None,
                       trackers: list[TrackerState | None] | None = None,
                       tracker: Tracker | FromBundle | None = FROM_BUNDLE, buffers: list | None = None,
-                      step_caches: StepCaches | None = None, priors: list[Prior | None] | None = None) -> list[Fix]:
+                      step_caches: StepCaches | None = None, priors: list[Prior | None] | None = None,
+                      previous: list[tuple | None] | None = None) -> list[Fix]:
     """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
     buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix; `step_caches`: see there),
     then each fix refined by the latent map (FROM_BUNDLE: the bundle's own, if any; None: none),
     then tracked by the tracker over each frame's encoder input `pixels` (N, 3, h, w) with its
     stream's state in `trackers` (updated in place; None entries are left alone), with the client's
     prior position for each frame, if any, in `priors`.
+
+    `previous`: each window's stream's last served fix before this batch, (t, lat, lon, ...) or None,
+    which a map whose radius reads agreement (MapSettings.agree_speed_mps) measures the refined fix's
+    jump from (LatentMap.agreed; counted while at most AGREE_GAP_INTERVALS frame intervals old).
+    Windows of one stream share their buffer (`buffers[i]` the same object): the later one's previous
+    fix is the earlier one's served fix (after the tracker), as if they came one at a time.
 
     Equivalent to running each window alone; the service's micro-batcher uses it.
 
@@ -233,28 +240,44 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
             # the fix, and the tracker's proposals ask the map's similarity index
             sims = [latent_map.similarities(q) for q in queries]
     fixes = fixes_from_heads(runtime, times, windows, head_outputs(runtime, windows, buffers, step_caches))
+    refined: list[RefinedFix | None] = [None] * len(fixes)
     if queries is not None:
         # the whole batch's gated searches at once: their cost is array calls, not arithmetic
         heads = [i for i, fix in enumerate(fixes) if isinstance(fix, Fix)]
         if heads:
-            refined = latent_map.refine_many(queries[heads], [fixes[i].lat for i in heads],
-                                             [fixes[i].lon for i in heads], [fixes[i].h_acc_m for i in heads],
-                                             None if sims is None else [sims[i] for i in heads])
-            for i, r in zip(heads, refined):
-                fix = fixes[i] if r is None else _moved(runtime, fixes[i], r.lat, r.lon, r.h_acc_m)
-                fixes[i] = fix if finite_fix(fix) else ModelOutputNotFinite(runtime.ref, "latent map")
-    if tracker is not None and trackers is not None and pixels is not None:
-        for i, state in enumerate(trackers):  # in order: a stream's frames of one batch follow each other
-            if state is not None and isinstance(fixes[i], Fix):
-                before = state.copy()  # a few small arrays
-                tracked = track_fix(runtime, fixes[i], tracker, state, pixels[i],
-                                    None if queries is None else queries[i], None if sims is None else sims[i],
-                                    priors[i] if priors else None)
-                if finite_fix(tracked) and _finite_state(state):
-                    fixes[i] = tracked
-                else:  # the filter is put back as it was before this frame
-                    state.restore(before)
-                    fixes[i] = ModelOutputNotFinite(runtime.ref, "tracker")
+            for i, r in zip(heads, latent_map.refine_many(queries[heads], [fixes[i].lat for i in heads],
+                                                          [fixes[i].lon for i in heads],
+                                                          [fixes[i].h_acc_m for i in heads],
+                                                          None if sims is None else [sims[i] for i in heads])):
+                refined[i] = r
+    tracking = tracker is not None and trackers is not None and pixels is not None
+    max_gap_s = AGREE_GAP_INTERVALS * runtime.frame_interval_s
+    served: dict[int, tuple] = {}  # id(buffer) -> (t, lat, lon) of its stream's fix served earlier in this batch
+    for i, fix in enumerate(fixes):  # in order: a stream's frames of one batch follow each other
+        if not isinstance(fix, Fix):
+            continue
+        stream = id(buffers[i]) if buffers is not None and buffers[i] is not None else None
+        if refined[i] is not None:
+            before = served[stream] if stream in served else (previous[i] if previous is not None else None)
+            r = latent_map.agreed(refined[i], fix.t, before, max_gap_s)
+            fix = _moved(runtime, fix, r.lat, r.lon, r.h_acc_m)
+            if not finite_fix(fix):
+                fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
+                continue
+        state = trackers[i] if tracking else None
+        if state is not None:
+            kept = state.copy()  # a few small arrays
+            tracked = track_fix(runtime, fix, tracker, state, pixels[i],
+                                None if queries is None else queries[i], None if sims is None else sims[i],
+                                priors[i] if priors else None)
+            if not (finite_fix(tracked) and _finite_state(state)):  # the filter is put back as it was
+                state.restore(kept)
+                fixes[i] = ModelOutputNotFinite(runtime.ref, "tracker")
+                continue
+            fix = tracked
+        fixes[i] = fix
+        if stream is not None:
+            served[stream] = (fix.t, fix.lat, fix.lon)
     return fixes  # type: ignore[return-value]
 
 
@@ -292,6 +315,7 @@ class StreamLocalizer:
         self.latent_map = runtime.latent_map if latent_map is FROM_BUNDLE else latent_map
         self.tracker = runtime.tracker if tracker is FROM_BUNDLE else tracker
         self.tracker_state = self.tracker.new_state(seed) if self.tracker is not None else None
+        self.last_fix: tuple[float, float, float] | None = None  # (t, lat, lon) served last, for the map's radius
 
     def push_frame(self, t: float, frame_rgb: np.ndarray, prior: Prior | None = None) -> Fix:
         pixels = self.runtime.preprocess([frame_rgb])
@@ -309,9 +333,11 @@ class StreamLocalizer:
         self.buffer.add(t, mu)
         fix = fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
                                 pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
-                                tracker=self.tracker, buffers=[self.buffer], priors=[prior])[0]
+                                tracker=self.tracker, buffers=[self.buffer], priors=[prior],
+                                previous=[self.last_fix])[0]
         if isinstance(fix, ModelOutputNotFinite):
             raise fix
+        self.last_fix = (fix.t, fix.lat, fix.lon)
         return fix
 
     def gmp(self, fix: Fix) -> np.ndarray:

@@ -409,3 +409,139 @@ def test_a_radius_that_grows_as_the_match_looks_less_alike_is_kept_where_the_err
 def test_a_manifest_gives_one_radius_model():
     with pytest.raises(ValueError, match="two radius models"):
         MapSettings(confident_similarity=0.9, unsure_radius_scale=2.0, radius_similarity_slope=10.0)
+
+
+# ----------------------------------------------------------------------------- the radius of a stream's fixes
+
+
+def test_the_agreement_radius_grows_by_the_slope_only_where_a_fix_jumps():
+    from strm.runtime.latent_map import radius_scales
+
+    agree = MapSettings(radius_scale=0.7, agree_speed_mps=20.0, jump_radius_scale=3.0)
+    similarity = np.array([0.9, 0.9, 0.9, 0.9, 0.6])
+    jump = np.array([5.0, 20.0, 21.0, np.nan, 1.0])  # at most 20 m/s agrees; unknown does not
+    assert radius_scales(agree, similarity, jump) == pytest.approx([0.7, 0.7, 3.0, 3.0, 0.7])
+    assert radius_scales(agree, similarity) == pytest.approx([3.0] * 5)  # no stream: none agrees
+    sloped = agree.model_copy(update={"radius_similarity_slope": 10.0})
+    assert radius_scales(sloped, similarity, jump) == pytest.approx(
+        [0.7, 0.7, 3.0 * np.exp(1.0), 3.0 * np.exp(1.0), 0.7])
+
+
+def test_one_radius_model_and_finite_agreement_settings():
+    with pytest.raises(ValueError, match="give both or neither"):
+        MapSettings(agree_speed_mps=20.0)
+    with pytest.raises(ValueError, match="give both or neither"):
+        MapSettings(jump_radius_scale=3.0)
+    with pytest.raises(ValueError, match="two radius models"):
+        MapSettings(agree_speed_mps=20.0, jump_radius_scale=3.0, confident_similarity=0.9, unsure_radius_scale=2.0)
+    MapSettings(agree_speed_mps=20.0, jump_radius_scale=3.0, radius_similarity_slope=10.0)  # the jumping fixes' slope
+    for bad in (float("nan"), float("inf"), -float("inf"), 0.0, -1.0):
+        with pytest.raises(ValueError):
+            MapSettings(agree_speed_mps=bad, jump_radius_scale=3.0)
+        with pytest.raises(ValueError):
+            MapSettings(agree_speed_mps=20.0, jump_radius_scale=bad)
+    for text in ('{"agree_speed_mps": NaN, "jump_radius_scale": 3.0}', '{"agree_speed_mps": 20.0, "jump_radius_scale": 1e400}',
+                 '{"agree_speed_mps": Infinity, "jump_radius_scale": 3.0}'):
+        with pytest.raises(ValueError):
+            MapSettings.model_validate_json(text)
+
+
+def _agreement_bundle(bundles, tmp_path):
+    """A bundle whose map holds six frames: four 5 m apart along a street, two on a look-alike street
+    400 m away; fixes that move at most 2 m/s from the last report 1.5 x the spread, others 6 x."""
+    rng = np.random.default_rng(12)
+    frames = rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    lat = 48.2 + np.array([0.0, 5.0, 10.0, 15.0, 400.0, 405.0]) / M_PER_DEG_LAT
+    lon = np.full(6, 11.4)
+    bundle = _mapped_bundle(bundles, tmp_path, frames, lat, lon, k=1, min_gate_m=200_000.0, radius_scale=1.5,
+                            agree_speed_mps=2.0, jump_radius_scale=6.0)
+    return bundle, frames, lat, lon
+
+
+def _expected_radius(rt, frame, lat, lon, previous, t) -> tuple[float, bool]:
+    """What the fit assumed: the agreeing scale where the fix moved at most agree_speed_mps from the
+    stream's previous fix at most 3 frame intervals before it, else the jumping one, x hypot(spread, floor)."""
+    p = rt.latent_map.params
+    spread = rt.latent_map.search(rt.encode_frames([frame])[0], lat, lon, 200_000.0).spread_m
+    agrees = False
+    if previous is not None and 0 < t - previous[0] <= 3 * rt.frame_interval_s:
+        agrees = float(geodesic_distance_m(previous[1], previous[2], lat, lon)) / (t - previous[0]) <= p.agree_speed_mps
+    return (p.radius_scale if agrees else p.jump_radius_scale) * np.hypot(spread, RADIUS_FLOOR_M), agrees
+
+
+def test_a_stream_reports_the_scale_of_its_agreement_with_the_previous_fix(bundles, tmp_path):
+    bundle, frames, lat, lon = _agreement_bundle(bundles, tmp_path)
+    manifest = read_manifest(bundle)
+    assert (manifest.latent_map.agree_speed_mps, manifest.latent_map.jump_radius_scale) == (2.0, 6.0)
+    rt = Runtime(bundle)
+    assert rt.frame_interval_s == 10.0
+    loc = StreamLocalizer(rt)
+    # along the street, onto the look-alike one and back, then a gap of five frame intervals, a step on,
+    # a frame resent at the same time, and one step back in time (out of order)
+    steps = [(0.0, 0), (10.0, 1), (20.0, 2), (30.0, 4), (40.0, 3), (90.0, 2), (100.0, 3), (100.0, 3), (95.0, 2)]
+    previous, agreed = None, []
+    for t, j in steps:
+        fix = loc.push_frame(t, frames[j])
+        assert (fix.lat, fix.lon) == pytest.approx((lat[j], lon[j]), abs=1e-9)
+        radius, agrees = _expected_radius(rt, frames[j], lat[j], lon[j], previous, t)
+        assert fix.h_acc_m == pytest.approx(radius, rel=1e-6)
+        agreed.append(agrees)
+        previous = (fix.t, fix.lat, fix.lon)
+    assert agreed == [False, True, True, False, False, False, True, False, False]
+    assert loc.last_fix == previous
+
+
+def test_a_batch_holding_two_frames_of_a_stream_agrees_as_one_at_a_time(bundles, tmp_path):
+    from strm.runtime.stream import fixes_for_windows, new_buffer
+
+    bundle, frames, lat, lon = _agreement_bundle(bundles, tmp_path)
+    rt = Runtime(bundle)
+    # Stream A starts on the look-alike street and comes back: its second frame of the second batch agrees
+    # with its first there, not with the fix it had before the batch. B walks the street.
+    plan = {"A": [(0.0, 4), (10.0, 0), (20.0, 1), (30.0, 2)], "B": [(0.0, 0), (10.0, 1), (20.0, 2), (30.0, 5)]}
+    batches = [[("A", 0), ("B", 0)], [("A", 1), ("B", 1), ("A", 2)], [("B", 2), ("A", 3), ("B", 3)]]
+    alone = {}
+    for s, steps in plan.items():
+        loc = StreamLocalizer(rt)
+        alone[s] = [loc.push_frame(t, frames[j]) for t, j in steps]
+    buffers = {s: new_buffer(rt) for s in plan}
+    last: dict[str, tuple | None] = {s: None for s in plan}
+    for batch in batches:
+        windows, times = [], []
+        for s, i in batch:  # as the service does: each frame's window right after it joins its buffer
+            t, j = plan[s][i]
+            buffers[s].add(t, rt.encode_frames([frames[j]])[0])
+            windows.append(buffers[s].window_at(t))
+            times.append(t)
+        fixes = fixes_for_windows(rt, times, windows, buffers=[buffers[s] for s, _ in batch],
+                                  previous=[last[s] for s, _ in batch])
+        for (s, i), fix in zip(batch, fixes):
+            want = alone[s][i]
+            assert (fix.lat, fix.lon, fix.h_acc_m) == pytest.approx((want.lat, want.lon, want.h_acc_m), abs=1e-9)
+            last[s] = (fix.t, fix.lat, fix.lon, fix.h_acc_m)  # the service's state.last_fix
+    # A's third frame agreed with its second (in the same batch), which had jumped from its first
+    agreed = []
+    for s, steps in plan.items():
+        previous = None
+        for fix, (t, j) in zip(alone[s], steps):
+            agreed.append(_expected_radius(rt, frames[j], lat[j], lon[j], previous, t)[1])
+            previous = (fix.t, fix.lat, fix.lon)
+    assert agreed == [False, False, True, True] + [False, True, True, False]
+
+
+def test_the_agreement_settings_round_trip_through_a_manifest_and_a_non_finite_one_is_refused(bundles, tmp_path):
+    bundle, *_ = _agreement_bundle(bundles, tmp_path)
+    spec = read_manifest(bundle).latent_map
+    assert spec.settings == MapSettings(k=1, min_gate_m=200_000.0, radius_scale=1.5, agree_speed_mps=2.0,
+                                        jump_radius_scale=6.0)
+    assert Runtime(bundle).latent_map.params == spec.settings
+    text = (bundle / MANIFEST_NAME).read_text()
+    for field in ("agree_speed_mps", "jump_radius_scale"):
+        value = json.dumps(getattr(spec, field))
+        assert f'"{field}": {value}' in text
+        (bundle / MANIFEST_NAME).write_text(text.replace(f'"{field}": {value}', f'"{field}": 1e400'))
+        with pytest.raises(BundleError, match=field):
+            Runtime(bundle)
+    (bundle / MANIFEST_NAME).write_text(text.replace('"jump_radius_scale": 6.0', '"jump_radius_scale": null'))
+    with pytest.raises(BundleError, match="give both or neither"):
+        Runtime(bundle)
