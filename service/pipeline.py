@@ -207,7 +207,8 @@ class FramePipeline:
                                   trackers=[w.decoded.admitted.att.state.tracker for w in windowed],
                                   buffers=[w.decoded.admitted.att.state.buffer for w in windowed],
                                   step_caches=self.step_caches(runtime),
-                                  priors=[tracker_prior(w.decoded.admitted) for w in windowed])
+                                  priors=[tracker_prior(w.decoded.admitted) for w in windowed],
+                                  previous=[w.decoded.admitted.att.state.last_fix for w in windowed])  # map radius
         located: list[tuple[Admitted, Fix]] = []
         want: list[tuple[Admitted, Fix]] = []  # decided frame by frame: the policy counts the session's fixes so far
         for w, fix in zip(windowed, fixes):
