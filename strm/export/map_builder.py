@@ -9,6 +9,7 @@ the calibration drive is left out of the map it is scored against, as a test dri
 
 from __future__ import annotations
 
+import math
 from itertools import product
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -21,7 +22,7 @@ from strm.evaluation.frames import encode_frames, frame_descriptors, frames_outs
 from strm.evaluation.metrics import lpc_auc
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
-from strm.runtime.latent_map import LatentMap, radius_scales
+from strm.runtime.latent_map import AGREE_GAP_INTERVALS, RADIUS_FLOOR_M, LatentMap, agreeing, jump_rates, radius_scales
 
 MAP_FILE = "latent_map.npz"
 # Tried on the calibration drive; the lowest median error wins. k = 1 is plain nearest-frame
@@ -40,6 +41,8 @@ class HeadTrack(NamedTuple):
     h_acc_m: np.ndarray
     true_lat: np.ndarray  # (n,) RTK
     true_lon: np.ndarray
+    t: np.ndarray | None = None  # (n,) the frames' times, ascending (None: no jump rates, every jump unknown)
+    frame_interval_s: float | None = None  # the bundle's, for how old a previous fix may be (AGREE_GAP_INTERVALS)
 
 
 def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: np.ndarray,
@@ -52,20 +55,31 @@ def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: n
     localizer = StreamLocalizer(runtime, latent_map=None, tracker=None)
     fixes = [localizer.push_mu(float(data.t[j]), m) for j, m in zip(indices, mu)]
     return HeadTrack(query, np.array([f.lat for f in fixes]), np.array([f.lon for f in fixes]),
-                     np.array([f.h_acc_m for f in fixes]), data.lat[indices], data.lon[indices])
+                     np.array([f.h_acc_m for f in fixes]), data.lat[indices], data.lon[indices],
+                     np.array([f.t for f in fixes]), runtime.frame_interval_s)
 
 
-def refine_track(track: HeadTrack, latent_map: LatentMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Errors (m), unscaled radii and best-match similarities (NaN: left alone, keeping the head's fix)
-    of the refined fixes."""
+def refine_track(track: HeadTrack, latent_map: LatentMap,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Errors (m), unscaled radii (hypot(spread, RADIUS_FLOOR_M)), best-match similarities (NaN: left
+    alone, keeping the head's fix) and jump rates (m/s, NaN: unknown) of the refined fixes.
+
+    A fix's jump rate is from the drive's previous fix in time order, refined or (where the map left
+    it) the head's: the fix a stream was served before it by a bundle without a tracker, read by
+    latent_map.jump_rates as the runtime reads it (unknown for the first fix and after a gap of more
+    than AGREE_GAP_INTERVALS frame intervals)."""
     lat, lon, radius = track.lat.copy(), track.lon.copy(), track.h_acc_m.copy()
     similarity = np.full(len(lat), np.nan)
-    unscaled = latent_map.with_params(latent_map.params.model_copy(
-        update={"radius_scale": 1.0, "confident_similarity": None, "unsure_radius_scale": None}))
-    for i, refined in enumerate(unscaled.refine_many(track.mu, track.lat, track.lon, track.h_acc_m)):
+    for i, refined in enumerate(latent_map.refine_many(track.mu, track.lat, track.lon, track.h_acc_m)):
         if refined is not None:
-            lat[i], lon[i], radius[i], similarity[i] = refined[:4]
-    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity
+            lat[i], lon[i], similarity[i] = refined.lat, refined.lon, refined.similarity
+            radius[i] = math.hypot(refined.spread_m, RADIUS_FLOOR_M)
+    jump = np.full(len(lat), np.nan)
+    if track.t is not None and track.frame_interval_s is not None and len(lat) > 1:
+        t = np.asarray(track.t, np.float64)
+        jump[1:] = jump_rates(t[1:] - t[:-1], lat[:-1], lon[:-1], lat[1:], lon[1:],
+                              AGREE_GAP_INTERVALS * track.frame_interval_s)
+    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity, jump
 
 
 # Candidate thresholds of a confident match: quantiles of the calibration drives' best-match similarity.
@@ -73,15 +87,36 @@ CONFIDENCE_QUANTILES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
 SPLIT_MARGIN = 0.8  # two radius scales replace one only where they lower its interval score this much
 # Slopes tried for a scale that grows as the best match looks less alike (radius_similarity_slope).
 SIMILARITY_SLOPES = (2.0, 5.0, 10.0, 20.0, 40.0)
+# Candidate speeds up to which consecutive fixes agree (agree_speed_mps), m/s: a fixed list, doubling,
+# from a walk at a frame a second to a car at ten. The right place's consecutive fixes move at the
+# camera's speed plus their errors over the frame interval; a lookup on a look-alike street jumps tens to
+# hundreds of metres. (Quantiles of the calibration jump rates fall on either side of the gap between
+# the two: a fixed ladder has a rung in it.)
+AGREE_SPEEDS_MPS = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0)
 # With this many calibration days a radius model is chosen by how well it covers a day it was not fitted on.
 HELD_OUT_DAYS = 3
 COVERAGE_MARGIN = 0.01  # and another model replaces one scale only where it misses by this much less
+# The agreement models read the stream as well as the frame, and are many (each speed alone and with each
+# slope): they replace the model kept from the others only where they miss by this many standard errors
+# of a day's share less (sqrt(q (1 - q) / fixes a day), at least COVERAGE_MARGIN). Fitted to jumps that
+# say nothing, the best of them came out under the model kept from the others by up to 1.2 standard
+# errors in synthetic worlds of 600 fixes a day (30 worlds each of three kinds), and once by 2 in a
+# world of 1,500 a day whose error the two-scale split fits only roughly (a random split with its own
+# scales hedges between them); tests/strm/runtime/test_latent_map.py holds a few of those worlds.
+AGREEMENT_MARGIN_SE = 1.5
+# The MapSettings fields a radius model sets (every model sets all of them, None where it does not use one).
+RADIUS_FIELDS = ("radius_scale", "confident_similarity", "unsure_radius_scale", "radius_similarity_slope",
+                 "agree_speed_mps", "jump_radius_scale")
+
+
+AGREEMENT_PREFIX = "one scale where a fix agrees with the last"  # the agreement models' names begin so
 
 
 class RadiusFit(NamedTuple):
-    scales: dict  # MapSettings' radius_scale, confident_similarity, unsure_radius_scale, radius_similarity_slope
+    scales: dict  # MapSettings' RADIUS_FIELDS
     model: str  # which radius model was kept
     held_out_coverage: dict  # {day: share within the radius fitted on the other days}, {} with too few days
+    held_out_rms: dict | None = None  # {model: RMS of its held-out shares about RADIUS_QUANTILE}, None: too few days
 
 
 def _scale(ratio: np.ndarray) -> float:
@@ -90,85 +125,140 @@ def _scale(ratio: np.ndarray) -> float:
     return max(float(np.quantile(ratio, RADIUS_QUANTILE)), 1e-3)
 
 
-def _one_scale(ratio: np.ndarray, similarity: np.ndarray) -> dict:
-    return {"radius_scale": _scale(ratio), "confident_similarity": None,
-            "unsure_radius_scale": None, "radius_similarity_slope": None}
+def _model(**fields) -> dict:
+    return {**dict.fromkeys(RADIUS_FIELDS), **fields}
+
+
+def _growth(slope: float, similarity: np.ndarray) -> np.ndarray:
+    return np.exp(slope * (1.0 - np.clip(similarity, -1.0, 1.0)))
+
+
+def _one_scale(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict:
+    return _model(radius_scale=_scale(ratio))
 
 
 def _sloped_scale(slope: float):
     """The model whose scale grows by exp(slope x (1 - similarity)): a look-alike place's match is
     less alike than the right place's, by degrees rather than at one threshold."""
-    def fit(ratio: np.ndarray, similarity: np.ndarray) -> dict:
-        growth = np.exp(slope * (1.0 - np.clip(similarity, -1.0, 1.0)))
-        return {"radius_scale": _scale(ratio / growth), "confident_similarity": None,
-                "unsure_radius_scale": None, "radius_similarity_slope": slope}
+    def fit(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict:
+        return _model(radius_scale=_scale(ratio / _growth(slope, similarity)), radius_similarity_slope=slope)
     return fit
 
 
 def _two_scales(threshold: float):
     """The model that splits the fixes at this best-match similarity, each side with the scale that
     covers RADIUS_QUANTILE of its own."""
-    def fit(ratio: np.ndarray, similarity: np.ndarray) -> dict | None:
+    def fit(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict | None:
         sure = similarity >= threshold
         if sure.sum() < 10 or (~sure).sum() < 10:
             return None
-        return {"radius_scale": _scale(ratio[sure]), "confident_similarity": threshold,
-                "unsure_radius_scale": _scale(ratio[~sure]), "radius_similarity_slope": None}
+        return _model(radius_scale=_scale(ratio[sure]), confident_similarity=threshold,
+                      unsure_radius_scale=_scale(ratio[~sure]))
     return fit
 
 
-def radius_models(similarity: np.ndarray) -> dict:
+def _agreement(speed: float, slope: float | None = None):
+    """The model that splits the fixes at this jump rate from their stream's previous fix (an unknown
+    jump counts as one over it), each side with the scale that covers RADIUS_QUANTILE of its own: a
+    look-alike place's lookup rarely continues along the route. With `slope`, the scale of the fixes
+    that jump grows by exp(slope x (1 - similarity)) as in _sloped_scale."""
+    rule = MapSettings(agree_speed_mps=speed, jump_radius_scale=1.0)
+
+    def fit(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict | None:
+        agree = agreeing(rule, jump)
+        if agree.sum() < 10 or (~agree).sum() < 10:
+            return None
+        growth = 1.0 if slope is None else _growth(slope, similarity)
+        return _model(radius_scale=_scale(ratio[agree]), agree_speed_mps=speed,
+                      jump_radius_scale=_scale((ratio / growth)[~agree]), radius_similarity_slope=slope)
+    return fit
+
+
+def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None) -> dict:
     """The radius models tried, by name: one scale; two, split at each CONFIDENCE_QUANTILES of
     `similarity` (the thresholds fixed here, so that a model is the same on every subset it is fitted
-    to); and one that grows with each of SIMILARITY_SLOPES as the match looks less alike."""
+    to); one that grows with each of SIMILARITY_SLOPES as the match looks less alike; and, given the
+    fixes' `jump` rates (m/s, NaN: unknown), two split at each of AGREE_SPEEDS_MPS, alone and with each
+    slope on the fixes that jump (where a side holds fewer than 10 fixes, the model is left out)."""
     thresholds = np.clip(np.quantile(similarity, CONFIDENCE_QUANTILES), -1.0, 1.0) if len(similarity) else []
-    return {"one scale": _one_scale,
-            **{f"two scales, split at similarity {t:.3f} (the {q:.0%} quantile)": _two_scales(float(t))
-               for q, t in zip(CONFIDENCE_QUANTILES, thresholds)},
-            **{f"a scale growing as exp({b:g} x (1 - similarity))": _sloped_scale(b) for b in SIMILARITY_SLOPES}}
+    models = {"one scale": _one_scale,
+              **{f"two scales, split at similarity {t:.3f} (the {q:.0%} quantile)": _two_scales(float(t))
+                 for q, t in zip(CONFIDENCE_QUANTILES, thresholds)},
+              **{f"a scale growing as exp({b:g} x (1 - similarity))": _sloped_scale(b) for b in SIMILARITY_SLOPES}}
+    if jump is not None and np.isfinite(jump).any():
+        for v in AGREE_SPEEDS_MPS:
+            agree = f"{AGREEMENT_PREFIX} (a jump of at most {v:g} m/s)"
+            models[f"{agree}, another where not"] = _agreement(v)
+            for b in SIMILARITY_SLOPES:
+                models[f"{agree}, another growing as exp({b:g} x (1 - similarity)) where not"] = _agreement(v, b)
+    return models
 
 
-def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray) -> np.ndarray:
-    return ratio <= radius_scales(MapSettings(**scales), similarity)
+def _reads_agreement(name: str) -> bool:
+    return name.startswith(AGREEMENT_PREFIX)
+
+
+def agreement_margin(days: np.ndarray) -> float:
+    """How much less an agreement model must miss the held-out days by (RMS of their shares) than the
+    model kept from the others: AGREEMENT_MARGIN_SE standard errors of a day's share at its median
+    number of fixes, at least COVERAGE_MARGIN."""
+    per_day = float(np.median(np.unique(days, return_counts=True)[1]))
+    return max(COVERAGE_MARGIN, AGREEMENT_MARGIN_SE * math.sqrt(RADIUS_QUANTILE * (1.0 - RADIUS_QUANTILE) / per_day))
+
+
+def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> np.ndarray:
+    return ratio <= radius_scales(MapSettings(**scales), similarity, jump)
 
 
 def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndarray,
-                      day: np.ndarray | None = None) -> RadiusFit:
+                      day: np.ndarray | None = None, jump: np.ndarray | None = None) -> RadiusFit:
     """The radius scale(s) that put RADIUS_QUANTILE of the refined fixes (finite `similarity`) within
     their radius: one for all; one for the fixes whose best match is at least `confident_similarity`
-    alike and one for the rest (each covering RADIUS_QUANTILE of its own); or one that grows as
-    exp(radius_similarity_slope x (1 - similarity)) (radius_models).
+    alike and one for the rest (each covering RADIUS_QUANTILE of its own); one that grows as
+    exp(radius_similarity_slope x (1 - similarity)); or one for the fixes whose `jump` rate from their
+    stream's previous fix (m/s, NaN or None: unknown) is at most `agree_speed_mps` and another
+    (`jump_radius_scale`, perhaps grown by the slope) for the rest (radius_models).
 
     With `day` (each fix's calibration drive) naming at least HELD_OUT_DAYS days, the model kept is the
     one whose scales, fitted on all days but one, best cover that day (the RMS of each left-out day's
     share within the radius about RADIUS_QUANTILE): what a new day gets, weather and all, not what the
-    pooled days get. With fewer days, by the interval score (the radius, plus how far a fix lies outside
-    it over 1 - RADIUS_QUANTILE), where two scales must beat one by SPLIT_MARGIN."""
+    pooled days get; another model replaces one scale only where it misses by COVERAGE_MARGIN less, and an
+    agreement model the model so kept only where it misses by AGREEMENT_MARGIN_SE standard errors less
+    (`agreement_margin`). With fewer days, by the interval score (the radius, plus how far a fix lies outside
+    it over 1 - RADIUS_QUANTILE), where two scales split by similarity must beat one by SPLIT_MARGIN: one
+    or two days cannot show whether a sloped scale or the agreement split carries to a new day."""
     found = np.isfinite(similarity)
     ratio = (errors / np.maximum(radii, 1e-6))[found]
     similarity = similarity[found]
-    one = _one_scale(ratio, similarity)
+    jump = np.full(len(similarity), np.nan) if jump is None else np.asarray(jump, np.float64)[found]
+    one = _one_scale(ratio, similarity, jump)
     if len(ratio) < 20:
         return RadiusFit(one, "one scale", {})
     days = None if day is None else np.asarray(day)[found]
     if days is not None and len(np.unique(days)) >= HELD_OUT_DAYS:
         coverage, misfit = {}, {}
-        models = radius_models(similarity)
+        models = radius_models(similarity, jump)
         for name, model in models.items():
             shares = {}
             for d in np.unique(days):
                 rest = days != d
-                scales = model(ratio[rest], similarity[rest])
+                scales = model(ratio[rest], similarity[rest], jump[rest])
                 if scales is None:
                     break
-                shares[str(d)] = float(np.mean(_covered(scales, ratio[~rest], similarity[~rest])))
+                shares[str(d)] = float(np.mean(_covered(scales, ratio[~rest], similarity[~rest], jump[~rest])))
             else:
                 coverage[name] = shares
                 misfit[name] = float(np.sqrt(np.mean((np.array(list(shares.values())) - RADIUS_QUANTILE) ** 2)))
-        name = min(misfit, key=misfit.get)
+        frame_only = {n: v for n, v in misfit.items() if not _reads_agreement(n)}
+        name = min(frame_only, key=frame_only.get)
         if misfit[name] > misfit["one scale"] - COVERAGE_MARGIN:
             name = "one scale"
-        return RadiusFit(models[name](ratio, similarity), name, coverage[name])
+        agreement = {n: v for n, v in misfit.items() if _reads_agreement(n)}
+        if agreement:
+            best = min(agreement, key=agreement.get)
+            if agreement[best] < misfit[name] - agreement_margin(days):
+                name = best
+        return RadiusFit(models[name](ratio, similarity, jump), name, coverage[name], misfit)
 
     def score(scale: np.ndarray) -> float:
         reported = scale * radii[found]
@@ -179,7 +269,7 @@ def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndar
     best_size = SPLIT_MARGIN * score(np.full(len(ratio), one["radius_scale"]))
     # One or two days cannot show whether a sloped scale carries to a new day: only the split is tried.
     for name, model in [(n, m) for n, m in radius_models(similarity).items() if n.startswith("two scales")]:
-        scales = model(ratio, similarity)
+        scales = model(ratio, similarity, jump)
         if scales is None:
             continue
         size = score(radius_scales(MapSettings(**scales), similarity))
@@ -210,12 +300,12 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
             continue  # one match: the temperature changes nothing
         params = tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature})
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
-        errors = np.concatenate([e for e, _, _ in runs])
-        tried[(k, temperature)] = (float(np.median(errors)), errors, np.concatenate([r for _, r, _ in runs]),
-                                   np.concatenate([s for _, _, s in runs]))
-    (k, temperature), (median, errors, radii, similarity) = min(tried.items(), key=lambda kv: kv[1][0])
+        errors = np.concatenate([run[0] for run in runs])
+        tried[(k, temperature)] = (float(np.median(errors)), errors, *(np.concatenate([run[j] for run in runs])
+                                                                        for j in (1, 2, 3)))
+    (k, temperature), (median, errors, radii, similarity, jump) = min(tried.items(), key=lambda kv: kv[1][0])
     day = np.concatenate([np.full(len(t.lat), i) for i, (t, _) in enumerate(tracks)])
-    radius = fit_radius_scales(errors, radii, similarity, day if len(tracks) >= HELD_OUT_DAYS else None)
+    radius = fit_radius_scales(errors, radii, similarity, day if len(tracks) >= HELD_OUT_DAYS else None, jump)
     head_median = float(np.median(head_errors))
     report = {
         "frames": int(len(errors)),
@@ -228,6 +318,9 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
     }
     if radius.held_out_coverage:  # in the order of `tracks`, as report["drives"] names them
         report["held_out_day_coverage"] = [round(radius.held_out_coverage[str(i)], 3) for i in range(len(tracks))]
+    if radius.held_out_rms:  # every model tried, as the held-out days scored it (the smallest is kept)
+        report["held_out_rms"] = {name: round(v, 4) for name, v in sorted(radius.held_out_rms.items(),
+                                                                          key=lambda kv: kv[1])}
     refine = median < head_median if refine is None else refine
     return tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature, **radius.scales,
                                                   "refine": refine}), report

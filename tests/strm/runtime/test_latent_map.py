@@ -414,6 +414,87 @@ def test_a_manifest_gives_one_radius_model():
 # ----------------------------------------------------------------------------- the radius of a stream's fixes
 
 
+def _drive(rng, right_share, per_day, radii):
+    """Days of fixes one second apart from a car at 8-14 m/s along a street: a right lookup lies within
+    about its radius of the truth, a wrong one on a look-alike street 50-300 m away. Returns each fix's
+    error (m), day and jump rate from the previous fix of its day (m/s, NaN for a day's first)."""
+    day = np.repeat(np.arange(len(right_share)), per_day)
+    right = rng.uniform(size=day.size) < np.asarray(right_share)[day]
+    along = np.concatenate([np.cumsum(np.full(per_day, v)) for v in rng.uniform(8.0, 14.0, len(right_share))])
+    error = np.where(right, rng.uniform(0.0, 1.0, day.size) * radii, rng.uniform(50.0, 300.0, day.size))
+    theta = rng.uniform(0.0, 2 * np.pi, day.size)
+    fix = np.stack([error * np.cos(theta), along + error * np.sin(theta)], axis=1)
+    jump = np.full(day.size, np.nan)
+    same = day[1:] == day[:-1]
+    jump[1:][same] = np.linalg.norm(fix[1:] - fix[:-1], axis=1)[same]  # over 1 s
+    return error, day, jump
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_radius_reads_whether_consecutive_fixes_agree_where_a_look_alike_place_jumps(seed):
+    from strm.export.map_builder import AGREEMENT_PREFIX, RADIUS_QUANTILE, fit_radius_scales
+    from strm.runtime.latent_map import agreeing, radius_scales
+
+    rng = np.random.default_rng(seed)
+    per_day = 500
+    radii = rng.uniform(2.0, 6.0, 5 * per_day)
+    # Five days, one hazy where nearly half the lookups find a look-alike street. Every match looks alike
+    # to the same degree (the look-alike is a twin): the similarity says nothing of right or wrong; whether
+    # the fix continues along the route from the last one does.
+    errors, day, jump = _drive(rng, [0.95, 0.9, 0.95, 0.55, 0.9], per_day, radii)
+    similarity = rng.uniform(0.85, 0.95, day.size)
+
+    fit = fit_radius_scales(errors, radii, similarity, day, jump)
+    assert fit.model.startswith(AGREEMENT_PREFIX), fit.model
+    params = MapSettings(**fit.scales)
+    # the speed between the right place's steps (up to about 26 m/s) and a look-alike's (50 m/s and up)
+    assert 16.0 <= params.agree_speed_mps <= 64.0 and params.confident_similarity is None
+    scale = radius_scales(params, similarity, jump)  # as the runtime applies it
+    agree = agreeing(params, jump)
+    assert np.median(scale[~agree]) > 10 * params.radius_scale  # a fix that jumps may be a look-alike
+    shares = np.array(list(fit.held_out_coverage.values()))
+    assert len(shares) == 5 and np.all(np.abs(shares - RADIUS_QUANTILE) < 0.08), shares
+    # the models of one frame miss: one scale tells the clear days too wide and the hazy one too narrow
+    frame_only = {name: rms for name, rms in fit.held_out_rms.items() if not name.startswith(AGREEMENT_PREFIX)}
+    assert min(frame_only.values()) > 0.1 > 0.045 > fit.held_out_rms[fit.model]
+    one = np.quantile(errors / radii, RADIUS_QUANTILE)
+    assert np.mean(errors[day == 3] <= one * radii[day == 3]) < RADIUS_QUANTILE - 0.2
+    # the kept model, fitted on all days, covers each day about alike
+    for d in range(5):
+        inside = day == d
+        assert np.mean(errors[inside] <= scale[inside] * radii[inside]) == pytest.approx(RADIUS_QUANTILE, abs=0.08)
+
+
+# Worlds where, without the margin an agreement model must win by, one of them would be kept: the best
+# of many models fitted to noise covers the held-out days a little better by chance.
+@pytest.mark.parametrize("world, seed", [("sloped", 1), ("sloped", 8), ("flat", 5), ("flat", 11)])
+def test_jumps_that_say_nothing_of_the_error_leave_the_radius_to_the_frame(world, seed):
+    from strm.export.map_builder import AGREEMENT_PREFIX, fit_radius_scales
+
+    rng = np.random.default_rng(seed)
+    per_day = 600
+    day = np.repeat(np.arange(5), per_day)
+    radii = rng.uniform(2.0, 6.0, day.size)
+    if world == "sloped":  # the error grows as the match looks less alike (a hazy day's less so)
+        similarity = np.clip(np.array([0.95, 0.93, 0.94, 0.80, 0.92])[day] + rng.normal(0.0, 0.04, day.size), 0.5, 1.0)
+        errors = rng.exponential(1.0, day.size) * np.exp(10.0 * (1.0 - similarity)) * radii
+    else:  # days alike, and nothing says anything of the error
+        similarity = rng.uniform(0.5, 1.0, day.size)
+        errors = rng.uniform(0.0, 3.0, day.size) * radii
+    # jumps of any rate, a tenth unknown, whatever the error
+    jump = np.where(rng.uniform(size=day.size) < 0.1, np.nan, rng.uniform(0.0, 300.0, day.size))
+
+    fit = fit_radius_scales(errors, radii, similarity, day, jump)
+    assert not fit.model.startswith(AGREEMENT_PREFIX), fit.model
+    assert fit.scales["agree_speed_mps"] is None and fit.scales["jump_radius_scale"] is None
+    assert sum(name.startswith(AGREEMENT_PREFIX) for name in fit.held_out_rms) >= 40  # they were tried
+    if world == "sloped":
+        assert fit.model.startswith("a scale growing") and fit.scales["radius_similarity_slope"] == 10.0
+    # the model kept is the one kept without the stream
+    without = fit_radius_scales(errors, radii, similarity, day)
+    assert (without.model, without.scales) == (fit.model, fit.scales)
+
+
 def test_the_agreement_radius_grows_by_the_slope_only_where_a_fix_jumps():
     from strm.runtime.latent_map import radius_scales
 
@@ -527,6 +608,33 @@ def test_a_batch_holding_two_frames_of_a_stream_agrees_as_one_at_a_time(bundles,
             agreed.append(_expected_radius(rt, frames[j], lat[j], lon[j], previous, t)[1])
             previous = (fix.t, fix.lat, fix.lon)
     assert agreed == [False, False, True, True] + [False, True, True, False]
+
+
+def test_export_reads_each_fixs_jump_from_the_fix_served_before_it_as_a_stream_would():
+    from strm.export.map_builder import HeadTrack, refine_track
+
+    desc = np.eye(6, dtype=np.float32)
+    lat, lon = _along_north([0.0, 4.0, 8.0, 12.0, 16.0, 20.0])
+    m = LatentMap(desc, lat, lon, MapSettings(k=1, gate_factor=1.0, min_gate_m=3.0))
+    # Each frame looks like one mapped frame; the head is a metre off, but for the fourth frame, which it
+    # puts 1 km away, where nothing is mapped: that fix stays the head's. The fifth comes after a gap.
+    t = np.array([0.0, 1.0, 2.0, 3.0, 10.0, 11.0])
+    head_lat, head_lon = _along_north([1.0, 5.0, 9.0, 1000.0, 17.0, 21.0])
+    track = HeadTrack(desc, head_lat, head_lon, np.full(6, 1.0), lat, lon, t, 1.0)
+    errors, radii, similarity, jump = refine_track(track, m)
+    served_lat = np.where(np.arange(6) == 3, head_lat, lat)
+    assert np.isnan(similarity[3]) and radii[3] == 1.0 and errors[3] == pytest.approx(988.0, abs=0.5)
+    assert errors[[0, 1, 2, 4, 5]] == pytest.approx(0.0, abs=1e-6)
+    for i in (0, 1, 2, 4, 5):
+        spread = m.search(desc[i], head_lat[i], head_lon[i], 3.0).spread_m
+        assert radii[i] == pytest.approx(np.hypot(spread, RADIUS_FLOOR_M), rel=1e-9)
+    want = [np.nan] + [float(geodesic_distance_m(served_lat[i - 1], LON0, served_lat[i], LON0)) / (t[i] - t[i - 1])
+                       for i in range(1, 6)]
+    want[4] = np.nan  # 7 s after the one before it: more than 3 frame intervals
+    np.testing.assert_allclose(jump, want, rtol=1e-9)
+    assert jump[1] == pytest.approx(4.0, rel=1e-3) and jump[3] > 900 and jump[5] == pytest.approx(4.0, rel=1e-3)
+    # Without the frames' times every jump is unknown
+    assert np.isnan(refine_track(track._replace(t=None), m)[3]).all()
 
 
 def test_the_agreement_settings_round_trip_through_a_manifest_and_a_non_finite_one_is_refused(bundles, tmp_path):
