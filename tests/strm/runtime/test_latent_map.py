@@ -409,3 +409,247 @@ def test_a_radius_that_grows_as_the_match_looks_less_alike_is_kept_where_the_err
 def test_a_manifest_gives_one_radius_model():
     with pytest.raises(ValueError, match="two radius models"):
         MapSettings(confident_similarity=0.9, unsure_radius_scale=2.0, radius_similarity_slope=10.0)
+
+
+# ----------------------------------------------------------------------------- the radius of a stream's fixes
+
+
+def _drive(rng, right_share, per_day, radii):
+    """Days of fixes one second apart from a car at 8-14 m/s along a street: a right lookup lies within
+    about its radius of the truth, a wrong one on a look-alike street 50-300 m away. Returns each fix's
+    error (m), day and jump rate from the previous fix of its day (m/s, NaN for a day's first)."""
+    day = np.repeat(np.arange(len(right_share)), per_day)
+    right = rng.uniform(size=day.size) < np.asarray(right_share)[day]
+    along = np.concatenate([np.cumsum(np.full(per_day, v)) for v in rng.uniform(8.0, 14.0, len(right_share))])
+    error = np.where(right, rng.uniform(0.0, 1.0, day.size) * radii, rng.uniform(50.0, 300.0, day.size))
+    theta = rng.uniform(0.0, 2 * np.pi, day.size)
+    fix = np.stack([error * np.cos(theta), along + error * np.sin(theta)], axis=1)
+    jump = np.full(day.size, np.nan)
+    same = day[1:] == day[:-1]
+    jump[1:][same] = np.linalg.norm(fix[1:] - fix[:-1], axis=1)[same]  # over 1 s
+    return error, day, jump
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_radius_reads_whether_consecutive_fixes_agree_where_a_look_alike_place_jumps(seed):
+    from strm.export.map_builder import AGREEMENT_PREFIX, RADIUS_QUANTILE, fit_radius_scales
+    from strm.runtime.latent_map import agreeing, radius_scales
+
+    rng = np.random.default_rng(seed)
+    per_day = 500
+    radii = rng.uniform(2.0, 6.0, 5 * per_day)
+    # Five days, one hazy where nearly half the lookups find a look-alike street. Every match looks alike
+    # to the same degree (the look-alike is a twin): the similarity says nothing of right or wrong; whether
+    # the fix continues along the route from the last one does.
+    errors, day, jump = _drive(rng, [0.95, 0.9, 0.95, 0.55, 0.9], per_day, radii)
+    similarity = rng.uniform(0.85, 0.95, day.size)
+
+    fit = fit_radius_scales(errors, radii, similarity, day, jump)
+    assert fit.model.startswith(AGREEMENT_PREFIX), fit.model
+    params = MapSettings(**fit.scales)
+    # the speed between the right place's steps (up to about 26 m/s) and a look-alike's (50 m/s and up)
+    assert 16.0 <= params.agree_speed_mps <= 64.0 and params.confident_similarity is None
+    scale = radius_scales(params, similarity, jump)  # as the runtime applies it
+    agree = agreeing(params, jump)
+    assert np.median(scale[~agree]) > 10 * params.radius_scale  # a fix that jumps may be a look-alike
+    shares = np.array(list(fit.held_out_coverage.values()))
+    assert len(shares) == 5 and np.all(np.abs(shares - RADIUS_QUANTILE) < 0.08), shares
+    # the models of one frame miss: one scale tells the clear days too wide and the hazy one too narrow
+    frame_only = {name: rms for name, rms in fit.held_out_rms.items() if not name.startswith(AGREEMENT_PREFIX)}
+    assert min(frame_only.values()) > 0.1 > 0.045 > fit.held_out_rms[fit.model]
+    one = np.quantile(errors / radii, RADIUS_QUANTILE)
+    assert np.mean(errors[day == 3] <= one * radii[day == 3]) < RADIUS_QUANTILE - 0.2
+    # the kept model, fitted on all days, covers each day about alike
+    for d in range(5):
+        inside = day == d
+        assert np.mean(errors[inside] <= scale[inside] * radii[inside]) == pytest.approx(RADIUS_QUANTILE, abs=0.08)
+
+
+# Worlds where, without the margin an agreement model must win by, one of them would be kept: the best
+# of many models fitted to noise covers the held-out days a little better by chance.
+@pytest.mark.parametrize("world, seed", [("sloped", 1), ("sloped", 8), ("flat", 5), ("flat", 11)])
+def test_jumps_that_say_nothing_of_the_error_leave_the_radius_to_the_frame(world, seed):
+    from strm.export.map_builder import AGREEMENT_PREFIX, fit_radius_scales
+
+    rng = np.random.default_rng(seed)
+    per_day = 600
+    day = np.repeat(np.arange(5), per_day)
+    radii = rng.uniform(2.0, 6.0, day.size)
+    if world == "sloped":  # the error grows as the match looks less alike (a hazy day's less so)
+        similarity = np.clip(np.array([0.95, 0.93, 0.94, 0.80, 0.92])[day] + rng.normal(0.0, 0.04, day.size), 0.5, 1.0)
+        errors = rng.exponential(1.0, day.size) * np.exp(10.0 * (1.0 - similarity)) * radii
+    else:  # days alike, and nothing says anything of the error
+        similarity = rng.uniform(0.5, 1.0, day.size)
+        errors = rng.uniform(0.0, 3.0, day.size) * radii
+    # jumps of any rate, a tenth unknown, whatever the error
+    jump = np.where(rng.uniform(size=day.size) < 0.1, np.nan, rng.uniform(0.0, 300.0, day.size))
+
+    fit = fit_radius_scales(errors, radii, similarity, day, jump)
+    assert not fit.model.startswith(AGREEMENT_PREFIX), fit.model
+    assert fit.scales["agree_speed_mps"] is None and fit.scales["jump_radius_scale"] is None
+    assert sum(name.startswith(AGREEMENT_PREFIX) for name in fit.held_out_rms) >= 40  # they were tried
+    if world == "sloped":
+        assert fit.model.startswith("a scale growing") and fit.scales["radius_similarity_slope"] == 10.0
+    # the model kept is the one kept without the stream
+    without = fit_radius_scales(errors, radii, similarity, day)
+    assert (without.model, without.scales) == (fit.model, fit.scales)
+
+
+def test_the_agreement_radius_grows_by_the_slope_only_where_a_fix_jumps():
+    from strm.runtime.latent_map import radius_scales
+
+    agree = MapSettings(radius_scale=0.7, agree_speed_mps=20.0, jump_radius_scale=3.0)
+    similarity = np.array([0.9, 0.9, 0.9, 0.9, 0.6])
+    jump = np.array([5.0, 20.0, 21.0, np.nan, 1.0])  # at most 20 m/s agrees; unknown does not
+    assert radius_scales(agree, similarity, jump) == pytest.approx([0.7, 0.7, 3.0, 3.0, 0.7])
+    assert radius_scales(agree, similarity) == pytest.approx([3.0] * 5)  # no stream: none agrees
+    sloped = agree.model_copy(update={"radius_similarity_slope": 10.0})
+    assert radius_scales(sloped, similarity, jump) == pytest.approx(
+        [0.7, 0.7, 3.0 * np.exp(1.0), 3.0 * np.exp(1.0), 0.7])
+
+
+def test_one_radius_model_and_finite_agreement_settings():
+    with pytest.raises(ValueError, match="give both or neither"):
+        MapSettings(agree_speed_mps=20.0)
+    with pytest.raises(ValueError, match="give both or neither"):
+        MapSettings(jump_radius_scale=3.0)
+    with pytest.raises(ValueError, match="two radius models"):
+        MapSettings(agree_speed_mps=20.0, jump_radius_scale=3.0, confident_similarity=0.9, unsure_radius_scale=2.0)
+    MapSettings(agree_speed_mps=20.0, jump_radius_scale=3.0, radius_similarity_slope=10.0)  # the jumping fixes' slope
+    for bad in (float("nan"), float("inf"), -float("inf"), 0.0, -1.0):
+        with pytest.raises(ValueError):
+            MapSettings(agree_speed_mps=bad, jump_radius_scale=3.0)
+        with pytest.raises(ValueError):
+            MapSettings(agree_speed_mps=20.0, jump_radius_scale=bad)
+    for text in ('{"agree_speed_mps": NaN, "jump_radius_scale": 3.0}', '{"agree_speed_mps": 20.0, "jump_radius_scale": 1e400}',
+                 '{"agree_speed_mps": Infinity, "jump_radius_scale": 3.0}'):
+        with pytest.raises(ValueError):
+            MapSettings.model_validate_json(text)
+
+
+def _agreement_bundle(bundles, tmp_path):
+    """A bundle whose map holds six frames: four 5 m apart along a street, two on a look-alike street
+    400 m away; fixes that move at most 2 m/s from the last report 1.5 x the spread, others 6 x."""
+    rng = np.random.default_rng(12)
+    frames = rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    lat = 48.2 + np.array([0.0, 5.0, 10.0, 15.0, 400.0, 405.0]) / M_PER_DEG_LAT
+    lon = np.full(6, 11.4)
+    bundle = _mapped_bundle(bundles, tmp_path, frames, lat, lon, k=1, min_gate_m=200_000.0, radius_scale=1.5,
+                            agree_speed_mps=2.0, jump_radius_scale=6.0)
+    return bundle, frames, lat, lon
+
+
+def _expected_radius(rt, frame, lat, lon, previous, t) -> tuple[float, bool]:
+    """What the fit assumed: the agreeing scale where the fix moved at most agree_speed_mps from the
+    stream's previous fix at most 3 frame intervals before it, else the jumping one, x hypot(spread, floor)."""
+    p = rt.latent_map.params
+    spread = rt.latent_map.search(rt.encode_frames([frame])[0], lat, lon, 200_000.0).spread_m
+    agrees = False
+    if previous is not None and 0 < t - previous[0] <= 3 * rt.frame_interval_s:
+        agrees = float(geodesic_distance_m(previous[1], previous[2], lat, lon)) / (t - previous[0]) <= p.agree_speed_mps
+    return (p.radius_scale if agrees else p.jump_radius_scale) * np.hypot(spread, RADIUS_FLOOR_M), agrees
+
+
+def test_a_stream_reports_the_scale_of_its_agreement_with_the_previous_fix(bundles, tmp_path):
+    bundle, frames, lat, lon = _agreement_bundle(bundles, tmp_path)
+    manifest = read_manifest(bundle)
+    assert (manifest.latent_map.agree_speed_mps, manifest.latent_map.jump_radius_scale) == (2.0, 6.0)
+    rt = Runtime(bundle)
+    assert rt.frame_interval_s == 10.0
+    loc = StreamLocalizer(rt)
+    # along the street, onto the look-alike one and back, then a gap of five frame intervals, a step on,
+    # a frame resent at the same time, and one step back in time (out of order)
+    steps = [(0.0, 0), (10.0, 1), (20.0, 2), (30.0, 4), (40.0, 3), (90.0, 2), (100.0, 3), (100.0, 3), (95.0, 2)]
+    previous, agreed = None, []
+    for t, j in steps:
+        fix = loc.push_frame(t, frames[j])
+        assert (fix.lat, fix.lon) == pytest.approx((lat[j], lon[j]), abs=1e-9)
+        radius, agrees = _expected_radius(rt, frames[j], lat[j], lon[j], previous, t)
+        assert fix.h_acc_m == pytest.approx(radius, rel=1e-6)
+        agreed.append(agrees)
+        previous = (fix.t, fix.lat, fix.lon)
+    assert agreed == [False, True, True, False, False, False, True, False, False]
+    assert loc.last_fix == previous
+
+
+def test_a_batch_holding_two_frames_of_a_stream_agrees_as_one_at_a_time(bundles, tmp_path):
+    from strm.runtime.stream import fixes_for_windows, new_buffer
+
+    bundle, frames, lat, lon = _agreement_bundle(bundles, tmp_path)
+    rt = Runtime(bundle)
+    # Stream A starts on the look-alike street and comes back: its second frame of the second batch agrees
+    # with its first there, not with the fix it had before the batch. B walks the street.
+    plan = {"A": [(0.0, 4), (10.0, 0), (20.0, 1), (30.0, 2)], "B": [(0.0, 0), (10.0, 1), (20.0, 2), (30.0, 5)]}
+    batches = [[("A", 0), ("B", 0)], [("A", 1), ("B", 1), ("A", 2)], [("B", 2), ("A", 3), ("B", 3)]]
+    alone = {}
+    for s, steps in plan.items():
+        loc = StreamLocalizer(rt)
+        alone[s] = [loc.push_frame(t, frames[j]) for t, j in steps]
+    buffers = {s: new_buffer(rt) for s in plan}
+    last: dict[str, tuple | None] = {s: None for s in plan}
+    for batch in batches:
+        windows, times = [], []
+        for s, i in batch:  # as the service does: each frame's window right after it joins its buffer
+            t, j = plan[s][i]
+            buffers[s].add(t, rt.encode_frames([frames[j]])[0])
+            windows.append(buffers[s].window_at(t))
+            times.append(t)
+        fixes = fixes_for_windows(rt, times, windows, buffers=[buffers[s] for s, _ in batch],
+                                  previous=[last[s] for s, _ in batch])
+        for (s, i), fix in zip(batch, fixes):
+            want = alone[s][i]
+            assert (fix.lat, fix.lon, fix.h_acc_m) == pytest.approx((want.lat, want.lon, want.h_acc_m), abs=1e-9)
+            last[s] = (fix.t, fix.lat, fix.lon, fix.h_acc_m)  # the service's state.last_fix
+    # A's third frame agreed with its second (in the same batch), which had jumped from its first
+    agreed = []
+    for s, steps in plan.items():
+        previous = None
+        for fix, (t, j) in zip(alone[s], steps):
+            agreed.append(_expected_radius(rt, frames[j], lat[j], lon[j], previous, t)[1])
+            previous = (fix.t, fix.lat, fix.lon)
+    assert agreed == [False, False, True, True] + [False, True, True, False]
+
+
+def test_export_reads_each_fixs_jump_from_the_fix_served_before_it_as_a_stream_would():
+    from strm.export.map_builder import HeadTrack, refine_track
+
+    desc = np.eye(6, dtype=np.float32)
+    lat, lon = _along_north([0.0, 4.0, 8.0, 12.0, 16.0, 20.0])
+    m = LatentMap(desc, lat, lon, MapSettings(k=1, gate_factor=1.0, min_gate_m=3.0))
+    # Each frame looks like one mapped frame; the head is a metre off, but for the fourth frame, which it
+    # puts 1 km away, where nothing is mapped: that fix stays the head's. The fifth comes after a gap.
+    t = np.array([0.0, 1.0, 2.0, 3.0, 10.0, 11.0])
+    head_lat, head_lon = _along_north([1.0, 5.0, 9.0, 1000.0, 17.0, 21.0])
+    track = HeadTrack(desc, head_lat, head_lon, np.full(6, 1.0), lat, lon, t, 1.0)
+    errors, radii, similarity, jump = refine_track(track, m)
+    served_lat = np.where(np.arange(6) == 3, head_lat, lat)
+    assert np.isnan(similarity[3]) and radii[3] == 1.0 and errors[3] == pytest.approx(988.0, abs=0.5)
+    assert errors[[0, 1, 2, 4, 5]] == pytest.approx(0.0, abs=1e-6)
+    for i in (0, 1, 2, 4, 5):
+        spread = m.search(desc[i], head_lat[i], head_lon[i], 3.0).spread_m
+        assert radii[i] == pytest.approx(np.hypot(spread, RADIUS_FLOOR_M), rel=1e-9)
+    want = [np.nan] + [float(geodesic_distance_m(served_lat[i - 1], LON0, served_lat[i], LON0)) / (t[i] - t[i - 1])
+                       for i in range(1, 6)]
+    want[4] = np.nan  # 7 s after the one before it: more than 3 frame intervals
+    np.testing.assert_allclose(jump, want, rtol=1e-9)
+    assert jump[1] == pytest.approx(4.0, rel=1e-3) and jump[3] > 900 and jump[5] == pytest.approx(4.0, rel=1e-3)
+    # Without the frames' times every jump is unknown
+    assert np.isnan(refine_track(track._replace(t=None), m)[3]).all()
+
+
+def test_the_agreement_settings_round_trip_through_a_manifest_and_a_non_finite_one_is_refused(bundles, tmp_path):
+    bundle, *_ = _agreement_bundle(bundles, tmp_path)
+    spec = read_manifest(bundle).latent_map
+    assert spec.settings == MapSettings(k=1, min_gate_m=200_000.0, radius_scale=1.5, agree_speed_mps=2.0,
+                                        jump_radius_scale=6.0)
+    assert Runtime(bundle).latent_map.params == spec.settings
+    text = (bundle / MANIFEST_NAME).read_text()
+    for field in ("agree_speed_mps", "jump_radius_scale"):
+        value = json.dumps(getattr(spec, field))
+        assert f'"{field}": {value}' in text
+        (bundle / MANIFEST_NAME).write_text(text.replace(f'"{field}": {value}', f'"{field}": 1e400'))
+        with pytest.raises(BundleError, match=field):
+            Runtime(bundle)
+    (bundle / MANIFEST_NAME).write_text(text.replace('"jump_radius_scale": 6.0', '"jump_radius_scale": null'))
+    with pytest.raises(BundleError, match="give both or neither"):
+        Runtime(bundle)
