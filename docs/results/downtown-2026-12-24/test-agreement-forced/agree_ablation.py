@@ -1,0 +1,49 @@
+"""Ablation row, not used to choose: the served bundle with the agreement radius model export ranked best
+(by held-out RMS) forced, its scales fitted on the same five calibration days as export's fit; written as
+a copy of the bundle with only the radius fields changed."""
+import json, shutil, sys
+from pathlib import Path
+import numpy as np
+from strm.runtime import Runtime
+from strm.runtime.latent_map import LatentMap
+from strm.bundle.manifest import MapSettings
+from strm.data.dataset import DriveDataset
+from strm.evaluation.frames import encode_frames, frame_descriptors
+from strm.export import map_builder as mb
+
+src, out, dataset = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
+man = json.loads((src / "manifest.json").read_text())
+spec = man["latent_map"]
+cal = spec["calibration"]
+name = min((n for n in cal["held_out_rms"] if mb._reads_agreement(n)), key=cal["held_out_rms"].get)
+print("forcing:", name, cal["held_out_rms"][name], flush=True)
+rt = Runtime(src)
+npz = np.load(src / spec["file"])
+keys, mlat, mlon = npz["descriptors"], npz["lat"], npz["lon"]
+params = MapSettings(**{k: v for k, v in spec.items() if k in MapSettings.model_fields})
+errors, radii, sims, jumps, day = [], [], [], [], []
+with DriveDataset(dataset) as data:
+    for d, drive in enumerate(cal["drives"]):
+        idx = data.indices_of_drive(drive)
+        mu = encode_frames(rt, data, idx)
+        q = frame_descriptors(rt, data, idx, "place", mu)
+        track = mb.stream_head(rt, data, idx, mu, q)
+        inside = np.isin(np.round(mlat, 9) + 1j * np.round(mlon, 9), np.round(data.lat[idx], 9) + 1j * np.round(data.lon[idx], 9))
+        print(drive, len(idx), "frames;", int(inside.sum()), "of them in the map (left out of its fold)", flush=True)
+        fold = LatentMap(keys[~inside], mlat[~inside], mlon[~inside], params)
+        e, r, s, j = mb.refine_track(track, fold)
+        errors.append(e); radii.append(r); sims.append(s); jumps.append(j); day.append(np.full(len(e), d))
+errors, radii, sims, jumps, day = map(np.concatenate, (errors, radii, sims, jumps, day))
+fit = mb.fit_radius_scales(errors, radii, sims, day, jumps)
+print("export's rule keeps:", fit.model, {k: round(v, 3) for k, v in fit.held_out_coverage.items()}, flush=True)
+found = np.isfinite(sims)
+ratio = (errors / np.maximum(radii, 1e-6))[found]
+scales = mb.radius_models(sims[found], jumps[found])[name](ratio, sims[found], jumps[found])
+print("forced scales:", scales, flush=True)
+if out.exists():
+    shutil.rmtree(out)
+shutil.copytree(src, out)
+spec.update(scales)
+spec["calibration"] = {**cal, "radius_model": name + " (forced for an ablation row)"}
+(out / "manifest.json").write_text(json.dumps(man, indent=2))
+print("wrote", out)
