@@ -19,9 +19,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import service_stream as ss  # noqa: E402
-import suite  # noqa: E402
-from support import Server  # noqa: E402
+import service_stream as ss
+import suite
+from support import Server
 
 
 def main() -> int:

@@ -25,9 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import CLIENT, bench_model, rss_bytes, serving  # noqa: E402
-from strm_protos import localizer_pb2 as lpb  # noqa: E402
-
+from strm_protos import localizer_pb2 as lpb
+from support import CLIENT, bench_model, rss_bytes, serving
 
 
 def main() -> None:
@@ -79,7 +78,7 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     out = REPO / "bench" / "results" / "hostile_messages.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"when": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%MZ"), "rows": rows},
+    out.write_text(json.dumps({"when": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%MZ"), "rows": rows},
                               indent=2))
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from model_registry.index import TileIndex  # noqa: E402
+from model_registry.index import TileIndex
 
 TARGET_RESOLVE_P99_US = 50.0
 TARGET_REGISTER_P99_US = 1000.0

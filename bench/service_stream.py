@@ -29,7 +29,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 
-from support import CLIENT, Server, drive_frames, frame_msg, jpeg  # noqa: E402
+from support import CLIENT, Server, drive_frames, frame_msg, jpeg
 
 NORM = (37.70, -122.52, 37.82, -122.35)
 SEQ_LEN = 24  # the paper-size STRMConfig

@@ -30,10 +30,11 @@ def measure(preset: str = "campus", duration_s: float = 3600.0, fps: float = 1.0
         seconds = time.perf_counter() - start
         frames = meta["drives"][0]["frames"]
         # Render-only share, from a separate short timing (no I/O).
+        import numpy as np
+
         from strm.sim.presets import PRESETS
         from strm.sim.render import Appearance, Camera, Movers
         from strm.sim.world import generate_world
-        import numpy as np
 
         world = generate_world(PRESETS[preset], 0)
         cam = Camera(world, size, size)

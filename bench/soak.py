@@ -27,8 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import CLIENT, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving  # noqa: E402
-
+from support import CLIENT, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving
 
 
 async def stream_loop(target, frames, k, stop_at, fps, per_session, interval, prior, counters):
@@ -120,7 +119,7 @@ def main() -> int:
         peak = max(s[1] for s in warm or samples)
         wall = samples[-1][0]
         result = {
-            "date": dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat(), "host": __import__("platform").node(),
+            "date": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(), "host": __import__("platform").node(),
             "model": args.model, "streams": args.streams, "minutes": args.minutes, "warmup_s": args.warmup_s,
             "fps_per_stream_target": args.fps, "frames": counters["frames"], "aggregate_fps": counters["frames"] / wall,
             "sessions_completed": counters["sessions"], "frame_errors": counters["frame_errors"],

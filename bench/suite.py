@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import importlib.util
 import json
 import os
 import platform
@@ -41,8 +42,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-import service_stream as ss  # noqa: E402
-from support import drive_frames, jpeg  # noqa: E402
+import service_stream as ss
+from support import drive_frames, jpeg
 
 RESULTS = REPO / "bench" / "results"
 CACHE = REPO / "artifacts" / "bench-suite"
@@ -55,7 +56,7 @@ TARGET_PEER_GMP_OFF, TARGET_PEER_GMP_ON, TARGET_PEAK_FRACTION = 5.0, 2.0, 0.40
 
 
 def now_iso() -> str:
-    return dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat()
+    return dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat()
 
 
 def machine() -> dict:
@@ -193,9 +194,9 @@ def bundle_bytes(bundle: Path) -> int:
 def parts(model, bundle: Path, quick: bool) -> dict:
     """bench/model_cpu.py's per-part rows; torch at 1 thread like the onnxruntime sessions (on a shared
     2-core box torch's 2-thread pool stalls: see the peer's all_runs)."""
-    import model_cpu
     import torch
 
+    import model_cpu
     from strm.runtime import Runtime
 
     torch.set_num_threads(1)
@@ -207,9 +208,8 @@ def parts(model, bundle: Path, quick: bool) -> dict:
 
 
 def streaming(bundle: Path, frames: list[bytes], quick: bool) -> dict:
-    from support import Server
-
     from service.settings import usable_cores
+    from support import Server
 
     n = 100 if quick else 200
     per = SEQ_LEN + (8 if quick else 16)
@@ -260,9 +260,8 @@ def slots(frames: list[bytes], quick: bool) -> dict:
     same load: each stream first gets a full window (24 frames 10 s apart), then frames at CAMERA_FPS.
     In-process (the core alone: one inference worker, then one per core), over gRPC, the session's
     bytes, and where a slots-mode frame's time goes."""
-    from support import Server
-
     from service.settings import usable_cores
+    from support import Server
 
     out: dict = {"camera_fps": CAMERA_FPS, "inference_workers": usable_cores()}
     per = SEQ_LEN + (40 if quick else 100)
@@ -357,10 +356,19 @@ def latent_map_scaling(quick: bool) -> dict:
         picks = rng.integers(0, n, SLOTS_MAX_BATCH)
         queries, lats, lons = desc[picks], lm.lat[picks], lm.lon[picks]
         radii = np.full(SLOTS_MAX_BATCH, 5.0)
-        gated = lambda: lm.refine(q, 37.76, -122.44, 5.0)  # noqa: E731
-        with_sims = lambda: lm.refine(q, 37.76, -122.44, 5.0, lm.similarities(q))  # noqa: E731
-        batch = lambda: lm.refine_many(queries, lats, lons, radii)  # noqa: E731
-        one_by_one = lambda: [lm.refine(*fix) for fix in zip(queries, lats, lons, radii)]  # noqa: E731
+
+        def gated():
+            return lm.refine(q, 37.76, -122.44, 5.0)
+
+        def with_sims():
+            return lm.refine(q, 37.76, -122.44, 5.0, lm.similarities(q))
+
+        def batch():
+            return lm.refine_many(queries, lats, lons, radii)
+
+        def one_by_one():
+            return [lm.refine(*fix) for fix in zip(queries, lats, lons, radii)]
+
         reps = 3 if quick else 5
         gated(), with_sims(), batch(), one_by_one()
         out[str(n)] = {"gated_ms": min(_timed(gated) for _ in range(reps)) * 1000.0,
@@ -417,7 +425,7 @@ class StageTimer:
         self._stack: list[float] = []
         self._saved: list[tuple[object, str, object]] = []
 
-    def install(self) -> "StageTimer":
+    def install(self) -> StageTimer:
         for (owner, name), stage in self.targets.items():
             fn = owner.__dict__[name]
             self._saved.append((owner, name, fn))
@@ -462,9 +470,7 @@ def one_blas_thread():
 
 
 def _blas_threads() -> str:
-    try:
-        import threadpoolctl  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("threadpoolctl") is None:
         return f"the library default (no threadpoolctl; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')})"
     return "1 (threadpoolctl)"
 
@@ -509,13 +515,12 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
     `strm serve`; where the tracker's time goes (StageTimer over a lock-step stream); its state's bytes.
     `sessions` 0 leaves the many-session rows out (on a loaded machine they queue for minutes)."""
     import tracked as tk
-    from support import Server
-
     from service.settings import usable_cores
     from strm.runtime import Runtime
     from strm.runtime.latent_map import LatentMap
     from strm.runtime.odometry import GroundOdometry
     from strm.runtime.tracker import AppearanceGrid, GlobalSearch, Tracker
+    from support import Server
 
     load, up = list(os.getloadavg()), _uptime()
     t = tk.tracked_bundle(CACHE)
@@ -595,6 +600,7 @@ def _session_state_bytes(srv, t) -> int:
     import asyncio
 
     import httpx
+
     from support import CLIENT
 
     _, _, _, sid, _ = asyncio.run(ss.one_stream(srv.grpc_target, t.jpegs[:40], 0.0, False, 1, times=t.times[:40],
@@ -714,9 +720,8 @@ def _rgb(data: bytes, m):
 def registry_figures(bundle: Path, quick: bool) -> dict:
     import registry as rb
     from model_registry import Registry
-    from support import pack_bundle as pack
-
     from strm.runtime import Runtime
+    from support import pack_bundle as pack
 
     out = {"index": rb.measure(20_000 if quick else 100_000, 20_000 if quick else 100_000, 0, quiet=True)}
     size = bundle_bytes(bundle)
@@ -798,7 +803,8 @@ def write_markdown(results: Path, out: Path) -> None:
     m = R.get("machine", {})
     lines = ["# Benchmarks", "",
              "Written by `make bench` (`bench/suite.py`) from `bench/results/*.json`; every figure below was measured",
-             "on the machine named here, at the time in its row. Regenerate with `make bench` (about 70 s on an idle 2-core VM, minutes on a loaded one)",
+             "on the machine named here, at the time in its row. Regenerate with `make bench` (about 70 s on an idle "
+             "2-core VM, minutes on a loaded one)",
              "or one section with `python bench/suite.py --only SECTION`; the tracker's section is not in the default run "
              "(minutes): `make bench-tracker` (`--only tracker`).", ""]
     if m:
@@ -828,7 +834,8 @@ def write_markdown(results: Path, out: Path) -> None:
         lines += [f"Paper-size STRM ({params}, 128x128, 24-frame windows 10 s apart: every measured frame has a "
                   "full window). Ours: `strm serve` over gRPC loopback, client on the same host (" + s["settings"] + "). "
                   "Peer: a TorchServe-style handler in-process (no transport at all, which favours it), torch eager, "
-                  f"{p['torch_threads']} threads (the better of the two per row), recomputing the whole window for every frame; same frames, same weights "
+                  f"{p['torch_threads']} threads (the better of the two per row), recomputing the whole window for every "
+                  "frame; same frames, same weights "
                   f"(its fixes equal ours to {p['parity_max_abs_deg']:.1e} degrees).", ""]
         header("scenario", "FPS", "p50 ms", "p99 ms", "mean batch", "machine", "measured")
         for name, r in rows.items():
@@ -852,9 +859,11 @@ def write_markdown(results: Path, out: Path) -> None:
         r_64 = ours_64 / peer_many
         r_core = core_64 / peer_many
         lines += ["| ratio (ours / peer) | value | target | |", "|---|---:|---:|---|",
-                  f"| 1 stream, GMP off (ours over gRPC, pipelined x8, vs the peer in-process) | {r_off:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_off >= TARGET_PEER_GMP_OFF)} |",
+                  "| 1 stream, GMP off (ours over gRPC, pipelined x8, vs the peer in-process) | "
+                  f"{r_off:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_off >= TARGET_PEER_GMP_OFF)} |",
                   f"| 1 stream, GMP every frame | {r_on:.1f}x | >= {TARGET_PEER_GMP_ON:.0f}x | {_met(r_on >= TARGET_PEER_GMP_ON)} |",
-                  f"| many streams: 64 over gRPC vs the peer's best ({peer_many:.1f} FPS) | {r_64:.1f}x | >= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_64 >= TARGET_PEER_GMP_OFF)} |",
+                  f"| many streams: 64 over gRPC vs the peer's best ({peer_many:.1f} FPS) | {r_64:.1f}x | "
+                  f">= {TARGET_PEER_GMP_OFF:.0f}x | {_met(r_64 >= TARGET_PEER_GMP_OFF)} |",
                   f"| many streams, in-process both: 64 sessions in the core vs the peer's best | {r_core:.1f}x | - | |", ""]
     if gm and fl:
         lines += ["## The machine's limit", ""]
@@ -897,7 +906,8 @@ def write_markdown(results: Path, out: Path) -> None:
         row(f"resolve(lat, lon), {ix['regions']:,} regions: p50 / p99 / p99.9",
             f"{ix['resolve_us']['p50']:.1f} / {ix['resolve_us']['p99']:.1f} / {ix['resolve_us']['p99.9']:.1f} us "
             f"(target p99 <= 50 us: {_met(ix['resolve_target_met'])})", host, when("registry"))
-        row("register a region at that size: p50 / p99", f"{ix['register_us']['p50']:.1f} / {ix['register_us']['p99']:.1f} us", host, when("registry"))
+        row("register a region at that size: p50 / p99",
+            f"{ix['register_us']['p50']:.1f} / {ix['register_us']['p99']:.1f} us", host, when("registry"))
         row(f"upload validation, paper-size bundle ({rg['bundle_bytes'] / 1e6:.1f} MB, .tar.gz {rg['archive_bytes'] / 1e6:.1f} MB): "
             "receive, unpack, sha256, graph checks, test inference, store", f"{rg['upload_validation_s']:.2f} s", host, when("registry"))
         row("model cold load (registry warm: sha256 verify + 3 onnxruntime sessions)", f"{rg['cold_load_s']:.2f} s", host, when("registry"))
@@ -909,7 +919,8 @@ def write_markdown(results: Path, out: Path) -> None:
         header(*FIGURE)
         row(f"CPU training, paper-size model, batch {tr['batch_windows']} windows x {tr['seq_len']} frames, "
             f"{tr['decode_steps']} GMP steps decoded, Adam, {tr['torch_threads']} threads",
-            f"{tr['samples_per_s']:.2f} samples/s ({tr['frames_per_s']:.1f} frames/s, {tr['s_per_step']:.2f} s/step)", host, when("training"))
+            f"{tr['samples_per_s']:.2f} samples/s ({tr['frames_per_s']:.1f} frames/s, {tr['s_per_step']:.2f} s/step)",
+            host, when("training"))
         row("GPU: batch-32 inference time and peak memory (paper: 37 ms, 2.12 GB on an RTX 3080)", tr["gpu"], host, when("training"))
         lines.append("")
     sim = R.get("simulate")
@@ -917,9 +928,11 @@ def write_markdown(results: Path, out: Path) -> None:
         lines += ["## Simulator", ""]
         header(*FIGURE)
         row(f"`strm simulate` {sim['preset']}, {sim['duration_s']:.0f} s of drive at {sim['fps']:g} fps, {sim['size']}px",
-            f"{sim['seconds']:.1f} s = {sim['frames_per_s']:.1f} frames/s (1 h would take ~{3600 / sim['duration_s'] * sim['seconds']:.0f} s; "
+            f"{sim['seconds']:.1f} s = {sim['frames_per_s']:.1f} frames/s "
+            f"(1 h would take ~{3600 / sim['duration_s'] * sim['seconds']:.0f} s; "
             "target <= 120 s)", host, when("simulate"))
-        lines += ["", "Not in `make bench`, from the run logs of docs/results/realcam-2026-12-24/: `strm simulate --ortho ... --real-flight`",
+        lines += ["", "Not in `make bench`, from the run logs of docs/results/realcam-2026-12-24/: "
+                      "`strm simulate --ortho ... --real-flight`",
                   "renders through its own ray caster against the terrain (Newton-inverted lens distortion, 2x2 supersampling, 256 px):",
                   "four 1200 s drives at 2 fps, 9,600 frames, took 421 s in each of two processes side by side on the two cores, about",
                   "23 frames/s per process (the flat-ground renderer it replaced drew about 100 frames/s).", ""]
@@ -1000,7 +1013,8 @@ def _slots_markdown(sl: dict, p: dict | None, measured: str, host: str) -> list[
     lines += ["| figure | value | target | |", "|---|---:|---|---|"]
     lines += [f"| {a} | {b} | {c} | {_met(d)} |" for a, b, c, d in rows]
     lines += ["", "Where a slots-mode frame's time goes (ms per frame, 64 sessions, one onnxruntime thread):", "",
-              f"| JPEG decode | preprocess | encoder (batch {bd.get('batch', 32)}) | step (batch {bd.get('batch', 64)}) | prefix, amortised (1 per 100 frames) "
+              f"| JPEG decode | preprocess | encoder (batch {bd.get('batch', 32)}) | step (batch {bd.get('batch', 64)}) "
+              "| prefix, amortised (1 per 100 frames) "
               "| the sliding head instead (batch 32) |", "|---:|---:|---:|---:|---:|---:|",
               f"| {bd['jpeg_decode']:.3f} | {bd['preprocess']:.3f} | {bd['encoder']:.3f} | {bd['step']:.3f} | "
               f"{bd['prefix_amortised']:.3f} (a call: {bd['prefix_call']:.2f}) | {bd['sliding_head']:.3f} |", "",

@@ -12,7 +12,7 @@ from google.protobuf import timestamp_pb2
 
 from service.testing import LiveKeys, LiveServer
 from strm.bundle.testing import drive_frames, jpeg, pack_bundle  # noqa: F401  (re-exported)
-from strm.export.testing import make_tiny_bundle  # noqa: F401  (re-exported)
+from strm.export.testing import make_tiny_bundle
 from strm_protos import localizer_pb2 as lpb
 
 REPO = Path(__file__).resolve().parents[1]

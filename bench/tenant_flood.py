@@ -33,10 +33,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
-from support import KEYS, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving  # noqa: E402
-from strm_protos import localizer_pb2 as lpb  # noqa: E402
-from strm_protos import localizer_pb2_grpc as lgrpc  # noqa: E402
-
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2_grpc as lgrpc
+from support import KEYS, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving
 
 
 def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: float) -> tuple[list[float], int]:
@@ -157,7 +156,7 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     idle_s, flooded_s = summary(idle), summary(flooded)
     result = {
-        "when": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
+        "when": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
         "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice, "frame": "4096x3072 flat JPEG", "frame_bytes": len(big),
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},

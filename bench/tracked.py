@@ -44,10 +44,9 @@ def tracked_bundle(cache: Path) -> Tracked:
     if not (untracked / "manifest.json").exists():
         shutil.rmtree(root, ignore_errors=True)
         _build(root)
+    from service import images
     from strm.data.drive import iter_frames, load_drive
     from support import jpeg
-
-    from service import images
 
     drive = load_drive(root / "world" / "drives" / STREAMED)
     idx = np.arange(0, len(drive.frame_times), EVERY)

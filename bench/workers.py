@@ -20,9 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import service_stream as ss  # noqa: E402
-import suite  # noqa: E402
-from core_ab import median_line  # noqa: E402
+import service_stream as ss
+import suite
+from core_ab import median_line
 
 # (label, sessions, max_batch, workers, onnxruntime threads per worker)
 CONFIGS = [

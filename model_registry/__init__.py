@@ -25,7 +25,8 @@ from strm.bundle.manifest import BundleManifest
 DEFAULT_REGISTRY_ROOT = Path(".strm-registry")
 
 __all__ = [
-    "DEFAULT_REGISTRY_ROOT", "LATEST", "PRODUCTION", "BundleError", "BundleManifest", "CacheStats", "ChangeEvent", "ContentStore", "GCReport",
+    "DEFAULT_REGISTRY_ROOT", "LATEST", "PRODUCTION", "BundleError", "BundleManifest", "CacheStats", "ChangeEvent",
+    "ContentStore", "GCReport",
     "ModelCache", "ModelNotFound", "ModelRecord", "Registry", "TileIndex", "UploadLimits",
     "ValidationFailed", "VersionExists", "parse_ref",
 ]

@@ -5,7 +5,7 @@ Production code calls `point(stage)`, a no-op unless a test process installed a 
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 _hook: Callable[[str], None] | None = None
 

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Any, Iterable, NamedTuple
+from collections.abc import Iterable
+from typing import Any, NamedTuple
 
 import mercantile
 
@@ -136,7 +137,7 @@ def coarse_key(entry_zoom: int, tile: mercantile.Tile) -> int:
     return (entry_zoom << 56) | bucket_key(tile)
 
 
-def coarse_tiles(entry: "IndexEntry") -> set[mercantile.Tile]:
+def coarse_tiles(entry: IndexEntry) -> set[mercantile.Tile]:
     zc = max(entry.zoom - COARSE_STEP, 0)
     return {mercantile.parent(t, zoom=zc) if zc < t.z else t for t in entry.tiles}
 

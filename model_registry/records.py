@@ -64,7 +64,7 @@ class ChangeEvent(NamedTuple):
         return json.dumps({k: v for k, v in self._asdict().items() if k != "local"})
 
     @classmethod
-    def from_json(cls, data: str | bytes) -> "ChangeEvent":
+    def from_json(cls, data: str | bytes) -> ChangeEvent:
         raw = json.loads(data)
         return cls(kind=raw["kind"], name=raw["name"], version=raw.get("version"), alias=raw.get("alias"),
                    origin=raw.get("origin", ""), at=float(raw.get("at", 0.0)), local=False)

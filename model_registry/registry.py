@@ -23,10 +23,11 @@ import os
 import shutil
 import threading
 import uuid
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -65,7 +66,7 @@ def warm_runtime(rt: Runtime) -> None:
 
 
 def _now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat()
+    return datetime.now(UTC).isoformat()
 
 
 def _raise_if_disk_full(exc: OSError) -> None:
@@ -207,7 +208,7 @@ class Registry:
             return
         try:
             self._on_change(change)
-        except Exception:  # noqa: BLE001 - a listener's bug must not undo a committed change
+        except Exception:
             log.exception("on_change listener failed on %s", change)
 
     def _commit(self, name: str, fn: Callable[[V.NameState], V.NameState], change: ChangeEvent) -> V.NameState:
@@ -415,7 +416,7 @@ class Registry:
         self._catalog.close()
         self.cache.clear()
 
-    def __enter__(self) -> "Registry":
+    def __enter__(self) -> Registry:
         return self
 
     def __exit__(self, *exc) -> None:

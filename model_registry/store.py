@@ -26,8 +26,9 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable, NamedTuple
+from typing import NamedTuple
 
 from model_registry import _faults
 from strm.bundle.manifest import MANIFEST_NAME

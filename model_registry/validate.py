@@ -21,16 +21,24 @@ import os
 import re
 import tarfile
 import zlib
+from collections.abc import Iterable
 from pathlib import Path, PurePosixPath
-from typing import Iterable, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
 from model_registry import _faults
 from model_registry.errors import ValidationFailed
 from model_registry.index import bbox_problems
-from strm.bundle.manifest import (GRAPH_FILES, MANIFEST_NAME, PLACE_GRAPH_FILES, STEP_GRAPH_FILES, BundleManifest,
-                                  bundle_graphs, cache_input_names)
+from strm.bundle.manifest import (
+    GRAPH_FILES,
+    MANIFEST_NAME,
+    PLACE_GRAPH_FILES,
+    STEP_GRAPH_FILES,
+    BundleManifest,
+    bundle_graphs,
+    cache_input_names,
+)
 
 _COPY_CHUNK = 1 << 20
 

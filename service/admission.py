@@ -11,7 +11,7 @@ import math
 
 from model_registry.errors import ValidationFailed
 from service import images
-from service.errors import Overloaded, QuotaExceeded, RequestTooLarge
+from service.errors import QuotaExceeded, RequestTooLarge
 from service.frames import FrameIn, prior_problems
 from service.metrics import Metrics
 from strm.bundle.errors import InvalidFrame

@@ -19,9 +19,9 @@ import hashlib
 import hmac
 import secrets
 import sys
+from collections.abc import Iterable, Mapping
 from contextvars import ContextVar
 from dataclasses import dataclass
-from typing import Iterable, Mapping
 
 from service.errors import PermissionDenied, Unauthenticated
 from service.settings import ApiKeyConfig

@@ -13,8 +13,8 @@ import logging
 import math
 import threading
 import time
-from collections import OrderedDict, deque
-from typing import Callable
+from collections import deque
+from collections.abc import Callable
 
 from service.errors import Overloaded
 from service.frames import Admitted

@@ -20,7 +20,7 @@ import logging
 import math
 import time
 from collections import Counter
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 from model_registry.errors import ValidationFailed
 from service import images
@@ -36,8 +36,15 @@ from service.model_pages import ModelPage, PageRequest, page_of
 from service.pipeline import FramePipeline
 from service.registry_port import ModelRecordLike, RegistryPort
 from service.routing import Router
-from service.sessions import (MemorySessionStore, RedisSessionStore, SessionState, SessionStore, check_session_id,
-                              new_owner, new_session_id)
+from service.sessions import (
+    MemorySessionStore,
+    RedisSessionStore,
+    SessionState,
+    SessionStore,
+    check_session_id,
+    new_owner,
+    new_session_id,
+)
 from service.settings import ServiceSettings
 from service.tracks import TrackLog
 from strm.bundle.errors import STRMError

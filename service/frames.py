@@ -17,10 +17,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from model_registry.errors import ValidationFailed
 from service import images
 from service.sessions import GmpMode, SessionState, SessionView
 from strm.bundle.errors import STRMError
-from model_registry.errors import ValidationFailed
 from strm.runtime.buffer import Window
 from strm.runtime.slots import SlotWindow
 from strm.runtime.stream import Fix
@@ -179,7 +179,7 @@ class Admitted:
     view: np.ndarray | None = None
     cost: float = 1.0  # what the fair queue charges its principal for it (service.batcher.FairQueue)
 
-    def with_rgb(self, rgb: np.ndarray, view: np.ndarray) -> "Admitted":
+    def with_rgb(self, rgb: np.ndarray, view: np.ndarray) -> Admitted:
         return replace(self, rgb=rgb, view=view)
 
     def error(self, exc: STRMError) -> FrameOut:

@@ -13,7 +13,8 @@ import inspect
 import logging
 import tempfile
 import time
-from typing import AsyncIterator, NoReturn
+from collections.abc import AsyncIterator
+from typing import NoReturn
 
 import grpc
 from google.protobuf import duration_pb2, timestamp_pb2
@@ -28,13 +29,14 @@ from service.errors import NotReady, SessionBusy, StreamIdle, codes_of
 from service.frames import Attachment, FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.reflection import add_reflection
+from service.sessions import GmpMode
+from strm.bundle import errors as E
+from strm.bundle.manifest import BBox
+from strm_protos import descriptor_set
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
 from strm_protos import model_registry_pb2 as rpb
-from strm_protos import descriptor_set
 from strm_protos import model_registry_pb2_grpc as rgrpc
-from service.sessions import GmpMode
-from strm.bundle import errors as E
 
 log = logging.getLogger("strm.service.grpc")
 SC = grpc.StatusCode
@@ -179,7 +181,10 @@ def model_pb(rec) -> rpb.Model:
             created.FromNanoseconds(int(created_at * 1e9))
         else:
             created.FromDatetime(created_at)
-    box = lambda b: rpb.BoundingBox(min_lat=b.min_lat, min_lon=b.min_lon, max_lat=b.max_lat, max_lon=b.max_lon)  # noqa: E731
+
+    def box(b: BBox) -> rpb.BoundingBox:
+        return rpb.BoundingBox(min_lat=b.min_lat, min_lon=b.min_lon, max_lat=b.max_lat, max_lon=b.max_lon)
+
     return rpb.Model(
         name=rec.name, version=rec.version, ref=rec.ref, aliases=sorted(getattr(rec, "aliases", ()) or ()),
         region=box(m.region_bbox), norm_bbox=box(m.norm_bbox), arch=m.arch, seq_len=m.seq_len,
@@ -559,7 +564,10 @@ class GrpcServer:
     def __init__(self, core: LocalizationCore, auth: Authenticator, host: str, port: int):
         s = core.settings
         self.core = core
-        on_reject = lambda method, code: core.metrics.requests.labels("grpc", method, code.name).inc()  # noqa: E731
+
+        def on_reject(method: str, code: grpc.StatusCode) -> None:
+            core.metrics.requests.labels("grpc", method, code.name).inc()
+
         self.server = grpc.aio.server(interceptors=interceptors(auth, s.max_frames_per_request, on_reject), options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),

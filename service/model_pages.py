@@ -15,7 +15,8 @@ from __future__ import annotations
 import base64
 import binascii
 import json
-from typing import Iterable, NamedTuple, Sequence
+from collections.abc import Iterable, Sequence
+from typing import NamedTuple
 
 from model_registry.errors import ValidationFailed
 from service.registry_port import ModelRecordLike

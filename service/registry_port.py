@@ -7,8 +7,9 @@ loaded `strm.runtime.Runtime`s).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from contextlib import AbstractContextManager
-from typing import Any, Iterable, Protocol
+from typing import Any, Protocol
 
 from strm.bundle.manifest import BundleManifest
 from strm.runtime import Runtime

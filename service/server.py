@@ -53,7 +53,7 @@ class _LingeringTransport:
     closes. Closing at once with unread bytes would send a RST, and the client, still writing, would
     lose the answer; reading the whole body is what AuthFirst is there to avoid."""
 
-    def __init__(self, transport, protocol: "_HeaderTimeoutH11"):
+    def __init__(self, transport, protocol: _HeaderTimeoutH11):
         self.inner, self._protocol = transport, protocol
 
     def __getattr__(self, name):

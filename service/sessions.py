@@ -106,7 +106,7 @@ class RecentFrames:
         """The frames kept at or before `t`, oldest first."""
         return [item for item in self.items if item[0] <= t]
 
-    def with_items(self, items: list[tuple[float, bytes]]) -> "RecentFrames":
+    def with_items(self, items: list[tuple[float, bytes]]) -> RecentFrames:
         """This ring (empty, as a new model's is) holding the newest `capacity` of `items`."""
         return RecentFrames(self.capacity, self.min_spacing_s, items[-self.capacity:] if self.capacity > 0 else [])
 
@@ -225,7 +225,7 @@ class SessionState:
         """Whether `principal` may use this session (None: any; an unowned legacy session: anyone)."""
         return principal is None or self.principal is None or self.principal == principal
 
-    def snapshot(self) -> "SessionView":
+    def snapshot(self) -> SessionView:
         """What the event loop may read of the session, frozen as it is now."""
         return SessionView(self.session_id, self.principal, self.model_ref, self.image_encoding, self.ephemeral,
                            MappingProxyType(dict(self.answers)))
@@ -264,7 +264,7 @@ class SessionState:
         return b"".join(parts)
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "SessionState":
+    def from_bytes(cls, blob: bytes) -> SessionState:
         if blob.startswith(cls._MAGIC) or blob.startswith(cls._MAGIC_V2):
             off = len(cls._MAGIC)
             hlen, blen, tlen = struct.unpack_from("<III", blob, off)
@@ -383,7 +383,7 @@ class MemorySessionStore:
                 raise ValidationFailed([f"session {state.session_id} exists"], subject="request")
             self._sessions[state.session_id] = _Stored(blob, state.principal, owner, self._clock())
 
-    def _entry(self, session_id: str, principal: str | None = None) -> "_Stored":
+    def _entry(self, session_id: str, principal: str | None = None) -> _Stored:
         entry = self._sessions.get(session_id)
         if entry is None or (entry.owner is None and self._clock() - entry.used > self.idle_ttl_s):
             self._sessions.pop(session_id, None)

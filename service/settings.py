@@ -210,7 +210,7 @@ class ServiceSettings(BaseSettings):
         return value
 
     @model_validator(mode="after")
-    def _replay_covers_the_pipeline(self) -> "ServiceSettings":
+    def _replay_covers_the_pipeline(self) -> ServiceSettings:
         # Frames processed but unanswered at a failover are at most stream_max_inflight per stream.
         if 0 < self.session_replay_answers < self.stream_max_inflight:
             raise ValueError(f"session_replay_answers ({self.session_replay_answers}) must be 0 (off) or at least "

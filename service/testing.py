@@ -33,9 +33,10 @@ import time
 import urllib.error
 import urllib.request
 import uuid
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding `service`: the child's cwd by default
 SHUTDOWN_GRACE_S = "3"
@@ -52,7 +53,7 @@ class LiveKeys:
     names: tuple[str, str, str] = ("admin", "client", "other")
 
     @classmethod
-    def fresh(cls, label: str = "live", principal_prefix: str = "") -> "LiveKeys":
+    def fresh(cls, label: str = "live", principal_prefix: str = "") -> LiveKeys:
         """New random keys, `<label>-admin-key-<hex>` ...; principals `<principal_prefix>admin` ..."""
         def key(role: str) -> str:
             return f"{label}-{role}-key-{secrets.token_hex(8)}"
@@ -143,7 +144,7 @@ class LiveServer:
 
     # ------------------------------------------------------------------------- lifecycle
 
-    def start(self, timeout: float = 60.0, wait: bool = True) -> "LiveServer":
+    def start(self, timeout: float = 60.0, wait: bool = True) -> LiveServer:
         """Start the child and (unless wait=False) wait until it is ready: see wait_ready()."""
         if self.running:
             raise RuntimeError(f"{self.name} is already running (pid {self.proc.pid})")
@@ -203,7 +204,7 @@ class LiveServer:
             self.proc.wait()
         self._close_log()
 
-    def __enter__(self) -> "LiveServer":
+    def __enter__(self) -> LiveServer:
         if not self.running:
             self.start()
         return self

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 class TrackedFix(NamedTuple):
     """One answered frame of a stored session, as the operator page shows it."""
 
-    out: "FrameOut"
+    out: FrameOut
     principal: str | None  # the session's owner
     handoffs: int  # the session's handoffs so far
     rgb: np.ndarray | None  # the decoded frame, for the thumbnail

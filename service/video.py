@@ -17,9 +17,9 @@ Frames are yielded one at a time: the caller pushes them on in small chunks and 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Iterator
 
 import av
 

@@ -49,7 +49,7 @@ class DemoConfig:
     t_max_m: float = 20.0
 
     @classmethod
-    def quick(cls) -> "DemoConfig":
+    def quick(cls) -> DemoConfig:
         """A minute-scale variant for tests: four 90 s days, two epochs."""
         return cls(drives=4, duration_s=90.0, epochs=2, min_epochs=2)
 

@@ -11,7 +11,13 @@ import numpy as np
 from pyproj import Geod, Transformer
 
 from strm.sim.writers import (
-    VIDEO_NAME, VideoWriter, nmea_sentences, write_frames_csv, write_geotiff, write_gpx, write_nmea,
+    VIDEO_NAME,
+    VideoWriter,
+    nmea_sentences,
+    write_frames_csv,
+    write_geotiff,
+    write_gpx,
+    write_nmea,
     write_track_csv,
 )
 

@@ -190,7 +190,7 @@ class ServerStarter:
                 continue
             try:
                 report = srv.stop()
-            except Exception as exc:  # noqa: BLE001 - stop the others first, then fail
+            except Exception as exc:
                 problems.append(f"{srv.name}: {exc!r}\n{srv.log()}")
                 srv.kill()
                 continue

@@ -15,8 +15,8 @@ import os
 import shutil
 import tarfile
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from strm.bundle.manifest import MANIFEST_NAME, sha256_file
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from service.testing import LiveKeys, LiveServer
 from strm.bundle.testing import drive_frames, jpeg  # noqa: F401  (the suite's synthetic drive)
-from strm.bundle.testing import pack_bundle as pack  # noqa: F401
+from strm.bundle.testing import pack_bundle as pack  # noqa: F401  (re-exported: the suite's bundle packer)
 
 REPO = Path(__file__).resolve().parents[1]
 ADMIN_KEY = "test-admin-key-" + uuid.uuid4().hex[:8]

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from strm_cli.main import main as cli
 from strm.data.dataset import open_dataset
 from strm.export.map_builder import add_latent_map
 from strm.export.tracker_builder import add_tracker
+from strm_cli.main import main as cli
 
 FIXTURE = Path(__file__).parent / "fixtures" / "autzen_crop.tif"
 

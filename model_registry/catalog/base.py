@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Callable
 
 from model_registry.records import ChangeEvent
 from model_registry.versions import NameState, VersionRow
@@ -43,8 +43,8 @@ class Catalog(ABC):
         """Apply `fn` to the current state of `name` atomically and return the new state.
         Whatever `fn` raises propagates and nothing is written."""
 
-    def subscribe(self, callback: EventCallback) -> None:
+    def subscribe(self, callback: EventCallback) -> None:  # noqa: B027 - optional: a local catalog has no one else
         """Call `callback` for changes made elsewhere (kind "resync": reload everything)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional: nothing to release by default
         pass

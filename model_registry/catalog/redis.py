@@ -149,7 +149,7 @@ class RedisCatalog(Catalog):
                 log.warning("registry event subscription lost (%s); resubscribing", exc)
                 try:
                     pubsub.close()
-                except Exception:  # noqa: BLE001 - best effort on a broken connection
+                except Exception:
                     pass
                 time.sleep(backoff)
                 backoff = min(backoff * 2, 5.0)
@@ -158,11 +158,11 @@ class RedisCatalog(Catalog):
                 except (redis.ConnectionError, redis.TimeoutError, OSError):
                     continue
                 callback(ChangeEvent("resync", "", origin="", at=time.time(), local=False))
-            except Exception:  # noqa: BLE001 - a callback bug must not kill the subscription
+            except Exception:
                 log.exception("registry change handler failed")
         try:
             pubsub.close()
-        except Exception:  # noqa: BLE001
+        except Exception:
             pass
 
     def close(self) -> None:

@@ -3,14 +3,14 @@ frames read into the core's `FrameIn`s."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Sequence
+from collections.abc import Sequence
+from typing import Annotated, Literal
 
 from fastapi import Path, Query, UploadFile
 from pydantic import BaseModel, Field
 
 from model_registry.errors import ValidationFailed
 from model_registry.versions import ALIAS_MAX_LENGTH, ALIAS_PATTERN
-
 from service import images
 from service.frames import FrameIn, SessionSpec
 from service.sessions import SESSION_ID_PATTERN, GmpMode
@@ -52,8 +52,8 @@ def spec_of(body: SessionIn) -> SessionSpec:
 
 
 SessionId = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="8-64 characters of [A-Za-z0-9_-]")]
-AliasName = Annotated[str, Path(pattern=ALIAS_PATTERN, max_length=ALIAS_MAX_LENGTH, description="a slug of lowercase letters, digits, '-' and '_', "
-                                                               "not all digits")]
+AliasName = Annotated[str, Path(pattern=ALIAS_PATTERN, max_length=ALIAS_MAX_LENGTH,
+                                description="a slug of lowercase letters, digits, '-' and '_', not all digits")]
 # A delete names what it deletes: a bare name would take whichever version is latest.
 VersionRef = Annotated[str, Path(pattern=r"^[^@]+@[^@]+$", description="name@version or name@alias")]
 Latitude = Annotated[float, Query(ge=-90, le=90, description="WGS84 degrees")]

@@ -16,7 +16,7 @@ hands to the handler: one key check per request.
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from fastapi.responses import JSONResponse, Response
 from starlette.routing import BaseRoute, Match

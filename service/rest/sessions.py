@@ -9,8 +9,8 @@ from __future__ import annotations
 from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.responses import Response
 
-from service.errors import SessionNotFound
 from service.auth import ADMIN, LOCALIZE, Principal
+from service.errors import SessionNotFound
 from service.rest.deps import CoreDep, need
 from service.rest.encode import result_json, session_json
 from service.rest.inputs import SessionId, SessionIn, both_or_neither, read_frames, spec_of

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import re
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
 
@@ -41,7 +41,7 @@ class BBox(BaseModel):
     max_lon: float = Field(ge=-180, le=180, description="eastern edge, degrees WGS84")
 
     @model_validator(mode="after")
-    def _ordered(self) -> "BBox":
+    def _ordered(self) -> BBox:
         if not self.min_lat < self.max_lat:
             raise ValueError(f"min_lat ({self.min_lat}) must be < max_lat ({self.max_lat})")
         if not self.min_lon < self.max_lon:
@@ -142,7 +142,7 @@ class MapSettings(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _one_radius_model(self) -> "MapSettings":
+    def _one_radius_model(self) -> MapSettings:
         if self.radius_similarity_slope is not None and self.confident_similarity is not None:
             raise ValueError("radius_similarity_slope and confident_similarity are two radius models: give one")
         if (self.agree_speed_mps is None) != (self.jump_radius_scale is None):
@@ -218,7 +218,7 @@ class CameraModel(BaseModel):
         """OpenCV's distCoeffs order."""
         return (self.k1, self.k2, self.p1, self.p2, self.k3)
 
-    def scaled_to(self, width: int, height: int) -> "CameraModel":
+    def scaled_to(self, width: int, height: int) -> CameraModel:
         """The same camera for frames resized to (width, height); the field of view is kept."""
         if width * self.height != height * self.width:
             raise ValueError(f"resizing {self.width}x{self.height} to {width}x{height} changes the aspect ratio")
@@ -420,7 +420,7 @@ class BundleManifest(BaseModel):
         default=None, description="a place descriptor (place.onnx) the latent map may look frames up by")
     config: dict = Field(default_factory=dict, description="the STRMConfig the graphs were exported from")
     metrics: BundleMetrics = Field(default_factory=BundleMetrics)
-    created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc), description="export time, ISO 8601")
+    created_at: datetime = Field(default_factory=lambda: datetime.now(UTC), description="export time, ISO 8601")
     files: dict[str, str] = Field(description="file name -> sha256 hex")
 
     @field_validator("name")
@@ -444,7 +444,7 @@ class BundleManifest(BaseModel):
         return files
 
     @model_validator(mode="after")
-    def _maps_listed(self) -> "BundleManifest":
+    def _maps_listed(self) -> BundleManifest:
         for name, spec in (("latent_map", self.latent_map), ("ground_map", self.ground_map), ("terrain", self.terrain)):
             if spec is not None and spec.file not in self.files:
                 raise ValueError(f"{name}.file {spec.file!r} must be listed in files")
@@ -492,7 +492,7 @@ def stored_manifest(text: str | bytes) -> BundleManifest:
         return BundleManifest.model_validate(finite(json.loads(text)))
 
 
-def bundle_graphs(m: "BundleManifest") -> dict[str, str]:
+def bundle_graphs(m: BundleManifest) -> dict[str, str]:
     """The ONNX graphs a bundle with this manifest carries: key -> file name."""
     return {**GRAPH_FILES, **(STEP_GRAPH_FILES if m.head_mode == "slots" else {}),
             **(PLACE_GRAPH_FILES if m.place is not None else {})}

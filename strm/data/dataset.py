@@ -134,7 +134,7 @@ class DriveDataset:
             self._file.close()
             self._file = None
 
-    def __enter__(self) -> "DriveDataset":
+    def __enter__(self) -> DriveDataset:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from strm.bundle.errors import DataFormatError
 from strm.data.formats import (
-    VIDEO_EXTENSIONS, NmeaSummary, Track, read_frames_csv, read_gpx, read_nmea, read_track_csv,
+    VIDEO_EXTENSIONS,
+    NmeaSummary,
+    Track,
+    read_frames_csv,
+    read_gpx,
+    read_nmea,
+    read_track_csv,
 )
 
 if TYPE_CHECKING:
@@ -30,7 +37,7 @@ class RawDrive:
     phone: Track | None
     nmea_summary: NmeaSummary | None
     notes: tuple[str, ...]  # human-readable remarks for the build summary
-    camera: "CameraModel | None" = None  # from camera.json, when the drive folder has one
+    camera: CameraModel | None = None  # from camera.json, when the drive folder has one
 
 
 def find_video(folder: Path) -> Path:
@@ -172,7 +179,7 @@ def load_drive(folder: str | Path) -> RawDrive:
     return RawDrive(folder.name, folder, video, frame_times, rtk, phone, nmea_summary, tuple(notes), camera)
 
 
-def read_camera(path: Path) -> "CameraModel":
+def read_camera(path: Path) -> CameraModel:
     """`camera.json`: the camera's intrinsics and mounting (strm.bundle.manifest.CameraModel)."""
     from pydantic import ValidationError
 

@@ -278,7 +278,7 @@ def _nmea_rows(path: Path, epochs: list[dict], summary: NmeaSummary) -> dict[str
             continue
         stamp = dt.datetime.combine(date, e["tod"])
         if stamp.tzinfo is None:
-            stamp = stamp.replace(tzinfo=dt.timezone.utc)
+            stamp = stamp.replace(tzinfo=dt.UTC)
         t = stamp.timestamp()
         if rows["t_unix_s"] and not t > rows["t_unix_s"][-1]:
             raise DataFormatError(path, f"epoch time {stamp.isoformat()} does not increase", line=e["line"])
@@ -320,7 +320,7 @@ def read_gpx(path: str | Path) -> Track:
                 number += 1
                 if point.time is None:
                     raise DataFormatError(path, f"track point {number} has no <time>")
-                stamp = point.time if point.time.tzinfo else point.time.replace(tzinfo=dt.timezone.utc)
+                stamp = point.time if point.time.tzinfo else point.time.replace(tzinfo=dt.UTC)
                 t = stamp.timestamp()
                 h_acc = 5.0 * point.horizontal_dilution if point.horizontal_dilution else math.inf
                 try:

@@ -100,7 +100,7 @@ class BaseImage:
         _, jac = self.local_frame(float(lat), float(lon))
         return float(1.0 / math.sqrt(abs(np.linalg.det(jac))))
 
-    def downsampled(self, factor: int) -> "BaseImage":
+    def downsampled(self, factor: int) -> BaseImage:
         """The image averaged down by an integer factor, so crops at coarser resolution
         do not alias (warpAffine only interpolates, it does not low-pass)."""
         import cv2

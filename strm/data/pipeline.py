@@ -11,9 +11,10 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -143,7 +144,7 @@ def check_coverage(base: BaseImage, drive: RawDrive, sel: _Selected) -> None:
                                          f"lat {b.min_lat:.6f}..{b.max_lat:.6f}, lon {b.min_lon:.6f}..{b.max_lon:.6f}")
 
 
-def shared_camera(drives: Sequence[RawDrive]) -> "CameraModel | None":
+def shared_camera(drives: Sequence[RawDrive]) -> CameraModel | None:
     """The drives' camera: one intrinsics and mount, the pitch as their median and range.
     None when no drive has a camera.json; an error when only some do or they disagree."""
     cams = [d.camera for d in drives]
@@ -198,6 +199,7 @@ def build_dataset(region_dir: str | Path, drive_dirs: Sequence[str | Path], out:
                   cfg: BuildConfig = BuildConfig()) -> BuildSummary:
     import cv2
     import h5py
+
     from strm.data.progress import progress_bar
 
     out = Path(out)

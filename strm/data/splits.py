@@ -12,8 +12,8 @@ window straddling a block edge is dropped rather than leaking frames across.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -73,7 +73,10 @@ def split_windows(windows: np.ndarray, t: np.ndarray, drive: np.ndarray, drive_n
                                           min_drives_for_drive_val, span)
     r = roles[windows]
     pure = np.all(r == r[:, :1], axis=1)
-    pick = lambda role: windows[pure & (r[:, 0] == role)]  # noqa: E731
+
+    def pick(role: int) -> np.ndarray:
+        return windows[pure & (r[:, 0] == role)]
+
     return Split(pick(TRAIN), pick(VAL), pick(TEST), roles, tuple(test_drives), val_drives, mode)
 
 

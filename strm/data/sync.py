@@ -37,7 +37,8 @@ def sample_frames(frame_times: np.ndarray, start: float, end: float, interval_s:
     if end < start:
         return np.zeros(0), np.zeros(0, dtype=np.int64)
     targets = start + interval_s * np.arange(int(np.floor((end - start) / interval_s + 1e-9)) + 1)
-    right = np.clip(np.searchsorted(frame_times, targets), 1, len(frame_times) - 1) if len(frame_times) > 1 else np.zeros(len(targets), dtype=np.int64)
+    right = (np.clip(np.searchsorted(frame_times, targets), 1, len(frame_times) - 1) if len(frame_times) > 1
+             else np.zeros(len(targets), dtype=np.int64))
     left = np.maximum(right - 1, 0)
     pick_left = np.abs(frame_times[left] - targets) <= np.abs(frame_times[right] - targets)
     nearest = np.where(pick_left, left, right)
@@ -97,7 +98,10 @@ def course_at(track: Track, t: np.ndarray, half_window_s: float = 1.0, min_move_
     turning into heading noise at walking speed. NaN where the vehicle barely moved.
     """
     t = np.asarray(t, float)
-    clip = lambda x: np.clip(x, track.t[0], track.t[-1])  # noqa: E731
+
+    def clip(x: np.ndarray) -> np.ndarray:
+        return np.clip(x, track.t[0], track.t[-1])
+
     a = interpolate_track(track, clip(t - half_window_s), np.inf)
     b = interpolate_track(track, clip(t + half_window_s), np.inf)
     known = np.isfinite(a.lat) & np.isfinite(b.lat)

@@ -6,8 +6,8 @@ strm.data.sampler / strm.data.splits (numpy) and file access in strm.data.datase
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -75,7 +75,10 @@ class WindowDataset(Dataset):
             idx, offsets = self.slots(i)
         else:
             idx = self.windows[i]
-        to_float = lambda a: torch.from_numpy(a).permute(0, 3, 1, 2).float().div_(255.0)  # noqa: E731
+
+        def to_float(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(a).permute(0, 3, 1, 2).float().div_(255.0)
+
         coords = self.data.normalise(self.data.lat[idx], self.data.lon[idx]).astype(np.float32)
         item = {
             "fpp": to_float(self.data.fpp(idx)),

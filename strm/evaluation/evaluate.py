@@ -12,9 +12,10 @@ as "no tracker" (head + latent map), all from the same stream.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,7 +25,6 @@ from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnails
-
 
 # ----------------------------------------------------------------------------- retrieval baseline
 
@@ -91,9 +91,9 @@ class DriveResult:
     # THUMBNAIL_BASELINES.
     baselines: dict[str, Track] = field(default_factory=dict)
     # The same stream scored on the head's own fixes, when the latent map refined the served ones.
-    head_only: "DriveResult | None" = None
+    head_only: DriveResult | None = None
     # ... and on the fixes before the tracker (head + latent map), when the bundle has a tracker.
-    untracked: "DriveResult | None" = None
+    untracked: DriveResult | None = None
     samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
     simulated: bool = False  # the drive comes from `strm simulate` (its phone track is the simulator's error model)
     lost: np.ndarray | None = None  # bool per fix: the tracker said it was lost (all False without a tracker)

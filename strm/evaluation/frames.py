@@ -3,7 +3,7 @@ drives it is scored on), and their descriptors through a bundle's runtime (torch
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-from datetime import datetime, timezone
+from collections.abc import Sequence
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -61,6 +61,9 @@ def method_summaries(runs: Sequence[ModelRun], diagonal_m: float, t_max_m: float
 
 
 def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
+    def opt(a: np.ndarray | None, i: int) -> str:  # a baseline's coordinate: blank where it has none
+        return "" if a is None or not np.isfinite(a[i]) else f"{a[i]:.8f}"
+
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["method", "run", "drive", "t_unix_s", "rtk_lat", "rtk_lon", "rtk_h_acc_m", "scored",
@@ -71,13 +74,12 @@ def write_predictions(path: Path, runs: Sequence[ModelRun]) -> None:
                 tracks = [r.baselines.get(key) for _, key, _ in BASELINES]
                 columns = [a for tr in tracks for a in ((None, None) if tr is None else (tr.lat, tr.lon))]
                 for i in range(len(r.t)):
-                    opt = lambda a: "" if a is None or not np.isfinite(a[i]) else f"{a[i]:.8f}"  # noqa: E731
                     w.writerow([run.label, run.path, r.drive, f"{r.t[i]:.3f}", f"{r.rtk_lat[i]:.8f}",
                                 f"{r.rtk_lon[i]:.8f}", f"{r.rtk_h_acc[i]:.3f}", int(r.scored[i]),
                                 f"{r.pred_lat[i]:.8f}", f"{r.pred_lon[i]:.8f}",
                                 "" if not np.isfinite(r.error_m[i]) else f"{r.error_m[i]:.3f}",
                                 f"{r.reported_m[i]:.3f}", int(r.warming[i]),
-                                *(opt(a) for a in columns)])
+                                *(opt(a, i) for a in columns)])
 
 
 def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: float) -> None:
@@ -181,7 +183,7 @@ def plot_gmp_grid(path: Path, run: ModelRun, region_dir: str | Path) -> bool:
     base = load_base_image(region_dir)
     plt = _mpl()
     fig, axes = plt.subplots(len(samples), 3, figsize=(7.2, 2.4 * len(samples)), squeeze=False)
-    for row, (t, fpp, recon, lat, lon) in zip(axes, samples):
+    for row, (_t, fpp, recon, lat, lon) in zip(axes, samples):
         truth = base.crop(lat, lon, ground_m, manifest.gmp.width)
         for ax, img, title in zip(row, (fpp, truth, recon), ("FPP input", "GMP truth", "GMP reconstruction")):
             if img is not None:
@@ -195,7 +197,9 @@ def plot_gmp_grid(path: Path, run: ModelRun, region_dir: str | Path) -> bool:
 
 
 def _row(label: str, s: dict) -> str:
-    f = lambda v, fmt: "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)  # noqa: E731
+    def f(v, fmt: str) -> str:
+        return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
+
     return (f"| {label} | {f(s['median_m'], '.2f')} | {f(s['median_pct_diagonal'], '.2f')} | {f(s['auc'], '.3f')} | "
             f"{f(s['p90_m'], '.2f')} | {f(s['mean_m'], '.2f')} | {f(s['within_1x_accuracy'], '.2f')} | "
             f"{f(s['within_2x_accuracy'], '.2f')} | {s['n']} |")
@@ -295,7 +299,7 @@ def write_report(out_dir: str | Path, runs: Sequence[ModelRun], region_dir: str 
     plot_tracks(out / "tracks.png", runs, region_dir)
     has_grid = plot_gmp_grid(out / "gmp_grid.png", runs[0], region_dir)
     metrics = {
-        "created_at": datetime.now(timezone.utc).isoformat(),
+        "created_at": datetime.now(UTC).isoformat(),
         "auc_t_max_m": t_max_m,
         "environment_diagonal_m": diagonal,
         "drives": [r.drive for r in runs[0].results],

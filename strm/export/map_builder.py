@@ -10,9 +10,10 @@ the calibration drive is left out of the map it is scored against, as a test dri
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from itertools import product
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 

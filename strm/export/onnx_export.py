@@ -24,15 +24,27 @@ import os
 import shutil
 import tempfile
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 import torch.nn as nn
 
-from strm.bundle.manifest import (GRAPH_FILES, STEP_GRAPH_FILES, BBox, BundleManifest, BundleMetrics, GMPSpec, ImageSpec,
-                                  TrackerSettings, cache_input_names, read_manifest, serving_settings, sha256_file,
-                                  write_manifest)
+from strm.bundle.manifest import (
+    GRAPH_FILES,
+    STEP_GRAPH_FILES,
+    BBox,
+    BundleManifest,
+    BundleMetrics,
+    GMPSpec,
+    ImageSpec,
+    TrackerSettings,
+    cache_input_names,
+    read_manifest,
+    serving_settings,
+    sha256_file,
+    write_manifest,
+)
 from strm.models.model import STRM
 
 OPSET = 17
@@ -270,9 +282,10 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
     "tracker": {...}}, as best.json of `strm tune` carries it): the served fix's settings do not touch
     the weights, so a search of them applies to a model trained before. The tracker meets rays with the
     ground's heights from `dem` (a GeoTIFF, any CRS; None: the region folder's dem.tif when it has one;
-    False: flat ground), starting from the settings of `tracker_profile` (strm.export.tracker_builder.TRACKER_PROFILES;
-"auto": each profile the camera's height allows, the one that localises the validation drive best kept). With `place` (a `strm place train` run directory) the bundle carries its place
-    descriptor (place.onnx), which the latent map may be looked up by. With `map_held_out` the map also
+    False: flat ground), starting from the settings of `tracker_profile`
+    (strm.export.tracker_builder.TRACKER_PROFILES; "auto": each profile the camera's height allows, the one
+    that localises the validation drive best kept). With `place` (a `strm place train` run directory) the
+    bundle carries its place descriptor (place.onnx), which the latent map may be looked up by. With `map_held_out` the map also
     holds the drives the run held out of training (a validation day, not a test day): the served fix is
     fitted on each of them against the map without it, and a day like it is there when served.
     `fit_drives` names the dataset's drives the served fix is fitted on instead of the run's held-out

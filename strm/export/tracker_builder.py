@@ -10,14 +10,21 @@ calibration drive is left out of the latent map the tracker draws its proposals 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from strm.bundle.errors import DataFormatError
-from strm.bundle.manifest import (GroundMapSpec, TerrainSpec, TrackerSettings, TrackerSpec, read_manifest, sha256_file,
-                                  write_manifest)
+from strm.bundle.manifest import (
+    GroundMapSpec,
+    TerrainSpec,
+    TrackerSettings,
+    TrackerSpec,
+    read_manifest,
+    sha256_file,
+    write_manifest,
+)
 from strm.data.dataset import DriveDataset
 from strm.data.drive import iter_frames, load_drive
 from strm.data.sync import interpolate_track, stream_frames

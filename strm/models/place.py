@@ -103,7 +103,7 @@ class PlaceFrames:
     heading: np.ndarray  # (n,) degrees
 
     @staticmethod
-    def of(data, drives, centre: tuple[float, float] | None = None) -> "PlaceFrames":
+    def of(data, drives, centre: tuple[float, float] | None = None) -> PlaceFrames:
         from strm.runtime.latent_map import LocalMetres
 
         ids = [data.drives.index(d) for d in drives]

@@ -209,7 +209,7 @@ class WindowBuffer:
         return framing.pack(self._MAGIC, meta, times + mus)
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "WindowBuffer":
+    def from_bytes(cls, blob: bytes) -> WindowBuffer:
         meta, off = framing.unpack(cls._MAGIC, blob, "WindowBuffer")
         n, d = meta.pop("n"), meta["latent_dim"]
         buf = cls(**meta)

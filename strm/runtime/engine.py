@@ -20,7 +20,6 @@ from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
 from strm.runtime.tracker import Tracker
 from strm.runtime.watchdog import run_with_deadline
 
-
 # A slots-mode head's cache is (N entries, B, ...): a transformer's (2 n_layer, B, h, S, d/h), an RNN's (n, B, d)
 CACHE_BATCH_AXIS = 1
 CACHE_SLOT_AXIS = 3  # a transformer's
@@ -61,7 +60,8 @@ def descriptor_dim(manifest: BundleManifest, kind: str) -> int:
 
 
 class Runtime:
-    """A loaded bundle (its graphs, and its latent map when it has one). Its graph calls may run from several threads at once (onnxruntime sessions are thread-safe)."""
+    """A loaded bundle (its graphs, and its latent map when it has one). Its graph calls may run from several
+    threads at once (onnxruntime sessions are thread-safe)."""
 
     def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0,
                  run_timeout_s: float | None = None):

@@ -22,7 +22,7 @@ class CoordinateFrame:
     max_lon: float
 
     @classmethod
-    def from_bbox(cls, bbox) -> "CoordinateFrame":
+    def from_bbox(cls, bbox) -> CoordinateFrame:
         if hasattr(bbox, "as_tuple"):
             bbox = bbox.as_tuple()
         return cls(*map(float, bbox))

@@ -91,7 +91,7 @@ class GroundMap:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, spec: GroundMapSpec) -> "GroundMap":
+    def load(cls, path: str | Path, spec: GroundMapSpec) -> GroundMap:
         """Read a bundle's ground map, refusing anything but the one plain array it should hold."""
         path = Path(path)
         if spec.width * spec.height > MAX_GROUND_MAP_PIXELS:

@@ -194,7 +194,7 @@ class LatentMap:
     def __len__(self) -> int:
         return len(self.lat)
 
-    def with_params(self, params: MapSettings) -> "LatentMap":
+    def with_params(self, params: MapSettings) -> LatentMap:
         """The same frames (arrays and similarity index shared, not copied) under other settings."""
         other = copy.copy(self)
         other.params = params
@@ -481,7 +481,7 @@ class LatentMap:
 
     @classmethod
     def load(cls, path: str | Path, latent_dim: int, frames: int | None = None,
-             params: MapSettings = MapSettings()) -> "LatentMap":
+             params: MapSettings = MapSettings()) -> LatentMap:
         """Read a bundle's map, refusing anything but the plain arrays it should hold.
         latent_dim is the width its descriptors must have."""
         path = Path(path)

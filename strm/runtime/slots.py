@@ -273,7 +273,7 @@ class SlotBuffer:
         return framing.pack(self._MAGIC, meta, times + mus.astype(self.dtype.newbyteorder("<")).tobytes())
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "SlotBuffer":
+    def from_bytes(cls, blob: bytes) -> SlotBuffer:
         meta, off = framing.unpack(cls._MAGIC, blob, "SlotBuffer")
         keys, origin, newest, version = meta.pop("slots"), meta.pop("origin"), meta.pop("newest_t"), meta.pop("version")
         buf = cls(**meta)

@@ -9,11 +9,10 @@ from typing import Final, NamedTuple
 import numpy as np
 
 from strm.bundle.errors import ModelOutputNotFinite
-
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
-from strm.runtime.slots import SlotBuffer, SlotWindow, StepCaches
 from strm.runtime.latent_map import AGREE_GAP_INTERVALS, LatentMap, RefinedFix
+from strm.runtime.slots import SlotBuffer, SlotWindow, StepCaches
 from strm.runtime.tracker import Prior, Tracker, TrackerState
 
 

@@ -35,7 +35,7 @@ class GroundHeights:
         self.min_m, self.max_m = float(height.min()), float(height.max())
 
     @staticmethod
-    def flat() -> "GroundHeights":
+    def flat() -> GroundHeights:
         return GroundHeights(None, None)
 
     @property
@@ -78,7 +78,7 @@ class GroundHeights:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, spec: TerrainSpec) -> "GroundHeights":
+    def load(cls, path: str | Path, spec: TerrainSpec) -> GroundHeights:
         """Read a bundle's terrain, refusing anything but the one plain finite array it should hold."""
         path = Path(path)
         if spec.width * spec.height > MAX_TERRAIN_CELLS:

@@ -47,7 +47,6 @@ from strm.runtime.odometry import GroundOdometry
 from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import luma
 
-
 __all__ = ["Pose", "Prior", "TrackedFix", "Tracker", "TrackerState"]
 
 NEIGHBOURS = np.ones((3, 3), np.uint8)  # a cell and the eight around it (AppearanceGrid)
@@ -107,11 +106,11 @@ class TrackerState:
     _MAGIC = b"STRMTK2\n"
     _MAGIC_V1 = b"STRMTK1\n"  # (x, y, heading, pitch, speed) particles: read as a filter to start afresh
 
-    def copy(self) -> "TrackerState":
+    def copy(self) -> TrackerState:
         """A copy that shares no array with this state (to put it back with `restore`)."""
         return copy.deepcopy(self)
 
-    def restore(self, saved: "TrackerState") -> None:
+    def restore(self, saved: TrackerState) -> None:
         """Become `saved` again (a `copy` taken before a frame whose update is not kept), field by field."""
         for f in fields(self):
             setattr(self, f.name, getattr(saved, f.name))
@@ -136,7 +135,7 @@ class TrackerState:
         return framing.pack(self._MAGIC, meta, body)
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "TrackerState":
+    def from_bytes(cls, blob: bytes) -> TrackerState:
         if blob[:len(cls._MAGIC_V1)] == cls._MAGIC_V1:
             meta, _ = framing.unpack(cls._MAGIC_V1, blob, "TrackerState")
             return cls(seed=int(meta["seed"]), steps=int(meta["steps"]))
@@ -441,7 +440,6 @@ class Tracker:
                 s.recheck_every and state.steps - state.last_search >= s.recheck_every)):
             candidates = self._global.candidates(grey, att, prior_xy) + candidates
             state.last_search = state.steps
-        wide = np.arange(-30.0, 30.1, 15.0) if lost else np.arange(-20.0, 20.1, 10.0)
         near = np.arange(-10.0, 10.1, 5.0)
         centres = [(p, near, 1.0) for p in candidates]
         if prior_xy is not None:

@@ -11,8 +11,8 @@ import heapq
 import itertools
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import onnxruntime as ort
 

@@ -47,7 +47,7 @@ class AerialDay:
     sun_azimuth_deg: float
 
     @staticmethod
-    def random(rng: np.random.Generator) -> "AerialDay":
+    def random(rng: np.random.Generator) -> AerialDay:
         overcast = rng.random() < 0.3
         season = [np.array([0.92, 1.06, 0.92]), np.array([1.12, 1.04, 0.82]), np.array([1.2, 0.94, 0.72])]
         mix = rng.dirichlet([1.0, 1.0, 0.6])
@@ -104,7 +104,7 @@ class AerialMovers:
 
     @staticmethod
     def random(graph: RouteGraph, extent_m: float, rng: np.random.Generator, cars: int = 60, parked: int = 80,
-               people: int = 120, per_extent_m: float = 500.0) -> "AerialMovers":
+               people: int = 120, per_extent_m: float = 500.0) -> AerialMovers:
         """`cars`, `parked` and `people` per square of side `per_extent_m`: as many over the driven square
         as its area holds at that density (at least one of each)."""
         area = (extent_m / per_extent_m) ** 2

@@ -35,7 +35,7 @@ class MapChange:
     jpeg_quality: int
 
     @staticmethod
-    def random(rng: np.random.Generator, shift_m: float = 1.0) -> "MapChange":
+    def random(rng: np.random.Generator, shift_m: float = 1.0) -> MapChange:
         angle = rng.uniform(0, 2 * math.pi)
         return MapChange(
             season_gain=tuple(float(v) for v in rng.choice([[0.9, 1.08, 0.9], [1.12, 1.02, 0.8], [1.2, 0.95, 0.75]])
@@ -80,7 +80,8 @@ def another_year(rgb: np.ndarray, res_m: float, change: MapChange, rng: np.rando
     k = abs(change.canopy_growth_px)
     if k:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
-        tree_colour = cv2.blur(img * canopy[..., None], (15, 15)) / np.maximum(cv2.blur(canopy.astype(np.float32), (15, 15)), 1e-3)[..., None]
+        tree_colour = (cv2.blur(img * canopy[..., None], (15, 15))
+                       / np.maximum(cv2.blur(canopy.astype(np.float32), (15, 15)), 1e-3)[..., None])
         if change.canopy_growth_px > 0:
             grown = cv2.dilate(canopy.astype(np.uint8), kernel).astype(bool) & ~canopy
             img[grown] = tree_colour[grown]

@@ -63,7 +63,7 @@ class Flight:
     map_shift_m: float = 1.0  # ... with its georeferencing off by this much
 
     @staticmethod
-    def real(dem: str | None = None) -> "Flight":
+    def real(dem: str | None = None) -> Flight:
         return Flight(terrain_relief_m=8.0, dem=dem, altitude_error_m=3.0, altitude_wander_m=1.0,
                       lens=(-0.12, 0.03, 0.0005, -0.0005, 0.0), mount_roll_deg=3.0, mount_yaw_deg=15.0,
                       gimbal_noise_deg=1.0, speed_mps=(4.0, 20.0), another_map=True)
@@ -265,7 +265,7 @@ def write_true_poses(path: Path, t, region: OrthoRegion, x, y, z, yaw, pitch, ro
     with open(path, "w") as f:
         f.write("t_unix_s,lat,lon,alt_m,agl_m,heading_deg,pitch_deg,roll_deg\n")
         for row in zip(t, lat, lon, z, agl, region.true_heading(yaw), pitch, roll):
-            f.write("%.3f,%.8f,%.8f,%.3f,%.3f,%.3f,%.3f,%.3f\n" % row)
+            f.write("{:.3f},{:.8f},{:.8f},{:.3f},{:.3f},{:.3f},{:.3f},{:.3f}\n".format(*row))
 
 
 def world_terrain(region: OrthoRegion, cfg: OrthoSimConfig) -> Terrain:

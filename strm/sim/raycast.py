@@ -43,11 +43,11 @@ class Lens:
     k3: float = 0.0
 
     @staticmethod
-    def from_fov(width: int, height: int, hfov_deg: float, cy_frac: float = 0.5, **distortion: float) -> "Lens":
+    def from_fov(width: int, height: int, hfov_deg: float, cy_frac: float = 0.5, **distortion: float) -> Lens:
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return Lens(width, height, f, f, width / 2.0, height * cy_frac, **distortion)
 
-    def scaled(self, factor: float) -> "Lens":
+    def scaled(self, factor: float) -> Lens:
         """The same lens for an image `factor` times as large (distortion is on normalised coordinates)."""
         return Lens(int(round(self.width * factor)), int(round(self.height * factor)), self.fx * factor,
                     self.fy * factor, self.cx * factor, self.cy * factor, self.k1, self.k2, self.p1, self.p2, self.k3)
@@ -114,7 +114,7 @@ class Terrain:
     res_m: float
 
     @staticmethod
-    def flat(height_m: float = 0.0) -> "Terrain":
+    def flat(height_m: float = 0.0) -> Terrain:
         return Terrain(np.full((1, 1), float(height_m)), -1e9, 1e9, 2e9)
 
     @property

@@ -17,7 +17,6 @@ import numpy as np
 from strm.bundle.manifest import CameraModel
 from strm.sim.world import BUILDING, LANDMARK, TREE, World
 
-
 # Vegetation's colour through the year, as RGB gains: lush, dry, autumn. A day mixes them.
 SEASONS = (np.array([0.92, 1.06, 0.92]), np.array([1.12, 1.04, 0.82]), np.array([1.2, 0.94, 0.72]))
 
@@ -36,7 +35,7 @@ class Appearance:
     season: np.ndarray = field(default_factory=lambda: np.ones(3))  # RGB gain on vegetation: lush, dry or autumn
 
     @staticmethod
-    def random(rng: np.random.Generator) -> "Appearance":
+    def random(rng: np.random.Generator) -> Appearance:
         overcast = rng.random() < 0.35
         sky_top = np.array([150, 155, 165]) if overcast else np.array([70, 120, 200]) * rng.uniform(0.85, 1.1)
         sky_hor = np.array([200, 200, 205]) if overcast else np.array([185, 205, 230]) * rng.uniform(0.9, 1.05)
@@ -70,7 +69,7 @@ class Movers:
     colour: np.ndarray  # (k, 3)
 
     @staticmethod
-    def random(world: World, rng: np.random.Generator) -> "Movers":
+    def random(world: World, rng: np.random.Generator) -> Movers:
         p = world.preset
         n_ped, n_veh, n_park = p.pedestrians, p.vehicles, p.parked
         k = n_ped + n_veh + n_park
@@ -134,7 +133,7 @@ class Camera:
         self._ground_level = np.clip(np.floor(np.log2(np.maximum(footprint / world.res, 1.0))), 0,
                                      len(levels) - 1).astype(np.int64)
 
-    def _ground_colour(self, x: float, y: float, ang: np.ndarray, look: "Appearance") -> np.ndarray:
+    def _ground_colour(self, x: float, y: float, ang: np.ndarray, look: Appearance) -> np.ndarray:
         """(W, H, 3) the ground texture where each pixel's ray meets flat ground (rows below the
         horizon), bilinear from the pyramid level of the pixel's footprint, in the day's season."""
         import cv2

@@ -124,7 +124,7 @@ def _largest_component(pts: np.ndarray, edges: list[tuple[int, int]]) -> RouteGr
     for a, b in edges:
         parent[root(a)] = root(b)
     sizes: dict[int, int] = {}
-    for a, b in edges:
+    for a, _ in edges:
         sizes[root(a)] = sizes.get(root(a), 0) + 1
     if not sizes:
         raise ValueError("the route graph has no edge: the region has too little open ground (or the lines none)")

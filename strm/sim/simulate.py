@@ -26,7 +26,13 @@ from strm.sim.render import Appearance, Camera, Movers
 from strm.sim.trajectory import arc_length_at, plan_route
 from strm.sim.world import World, generate_world
 from strm.sim.writers import (
-    VIDEO_NAME, VideoWriter, nmea_sentences, write_frames_csv, write_geotiff, write_gpx, write_nmea,
+    VIDEO_NAME,
+    VideoWriter,
+    nmea_sentences,
+    write_frames_csv,
+    write_geotiff,
+    write_gpx,
+    write_nmea,
     write_track_csv,
 )
 
@@ -57,7 +63,7 @@ class GeoRef:
     grid_north_azimuth_deg: float  # true azimuth of grid north (meridian convergence)
 
     @staticmethod
-    def around(lat: float, lon: float, size_m: float) -> "GeoRef":
+    def around(lat: float, lon: float, size_m: float) -> GeoRef:
         from pyproj import Geod, Transformer
 
         zone = int((lon + 180) // 6) + 1

@@ -162,10 +162,10 @@ class StreetDetail:
     sign: np.ndarray
 
     @staticmethod
-    def empty(n: int) -> "StreetDetail":
+    def empty(n: int) -> StreetDetail:
         return StreetDetail(np.zeros((n, n, 3), np.uint8), np.zeros((n, n, 3), np.uint8), np.zeros((n, n, 3), np.uint8))
 
-    def window(self, sub: tuple[slice, slice]) -> "StreetDetail":
+    def window(self, sub: tuple[slice, slice]) -> StreetDetail:
         return StreetDetail(self.style[sub], self.shop[sub], self.sign[sub])
 
 
@@ -262,7 +262,8 @@ def _buildings(rng, preset, x0, x1, y0, y1, xx, yy, height, kind, top, facade, d
             # A roof outline and a rooftop box: visible structure in the satellite view.
             edge = m & ~((xx >= a0 + inset + 0.8) & (xx < a1 - inset - 0.8) & (yy >= b0 + inset + 0.8) & (yy < b1 - inset - 0.8))
             top[edge] = roof * 0.7
-            cx, cy = rng.uniform(a0 + inset + 2, max(a0 + inset + 2, a1 - inset - 2)), rng.uniform(b0 + inset + 2, max(b0 + inset + 2, b1 - inset - 2))
+            cx = rng.uniform(a0 + inset + 2, max(a0 + inset + 2, a1 - inset - 2))
+            cy = rng.uniform(b0 + inset + 2, max(b0 + inset + 2, b1 - inset - 2))
             box = m & (np.abs(xx - cx) < 1.2) & (np.abs(yy - cy) < 1.2)
             top[box] = roof * 1.25
 

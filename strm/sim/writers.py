@@ -7,8 +7,8 @@ OpenCV for the video, pynmea2 for NMEA sentences, gpxpy for GPX.
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -43,7 +43,7 @@ class VideoWriter:
     def close(self) -> None:
         self._w.release()
 
-    def __enter__(self) -> "VideoWriter":
+    def __enter__(self) -> VideoWriter:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -84,7 +84,7 @@ def nmea_sentences(t: float, lat: float, lon: float, h_acc: float, alt: float, h
     """RMC + GGA + GST for one epoch, rendered (with checksums) by pynmea2."""
     import pynmea2
 
-    stamp = dt.datetime.fromtimestamp(t, dt.timezone.utc)
+    stamp = dt.datetime.fromtimestamp(t, dt.UTC)
     hms = stamp.strftime("%H%M%S") + f".{stamp.microsecond // 10000:02d}"
     la, ns = _nmea_angle(lat, True)
     lo, ew = _nmea_angle(lon, False)
@@ -115,7 +115,7 @@ def write_gpx(path: Path, t, lat, lon, h_acc, alt=None, name: str = "phone") -> 
     for i in range(len(t)):
         p = gpxpy.gpx.GPXTrackPoint(float(lat[i]), float(lon[i]),
                                     elevation=float(alt[i]) if alt is not None else None,
-                                    time=dt.datetime.fromtimestamp(float(t[i]), dt.timezone.utc))
+                                    time=dt.datetime.fromtimestamp(float(t[i]), dt.UTC))
         p.horizontal_dilution = round(float(h_acc[i]) / 5.0, 2)
         segment.points.append(p)
     path.write_text(gpx.to_xml(version="1.1"))

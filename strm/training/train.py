@@ -13,19 +13,19 @@ import math
 import os
 import random
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
-from strm.data.progress import progress_bar
 
 from strm.bundle.manifest import serving_settings
 from strm.data.dataset import DriveDataset
+from strm.data.progress import progress_bar
 from strm.data.torch_dataset import make_splits
 from strm.models.checkpoint import load_checkpoint, save_checkpoint
 from strm.models.model import STRM, KLAnnealing, STRMConfig
@@ -89,7 +89,7 @@ class TrainConfig:
     train_anchors: Sequence[int] | None = None
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike, **fields) -> "TrainConfig":
+    def from_file(cls, path: str | os.PathLike, **fields) -> TrainConfig:
         """A configuration file (`strm tune`'s best.json: {"train": {...}, "model": {...}, and optionally
         "serving": {"tracker": {...}, "map": {...}}}) under `fields`, which win; `dataset` and `out` always
         come from `fields`."""
@@ -120,7 +120,7 @@ class TrainConfig:
             merged["serving"] = serving_settings(doc.get("serving", {}), f"{path}: serving")
         return cls(**merged)
 
-    def resolved(self) -> "TrainConfig":
+    def resolved(self) -> TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
         defaults = PRESETS[self.preset]["train"]
@@ -230,7 +230,10 @@ def photometric_jitter(fpp: torch.Tensor, generator: torch.Generator, strength: 
     if strength <= 0:
         return fpp
     B = fpp.shape[0]
-    rand = lambda *shape: torch.rand(*shape, generator=generator).to(fpp.device)  # noqa: E731
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=generator).to(fpp.device)
+
     gain = 1 + strength * (rand(B, 1, 1, 1, 1) * 0.6 - 0.3)  # brightness
     cast = 1 + strength * (rand(B, 1, 3, 1, 1) * 0.2 - 0.1)  # white balance
     mean = fpp.mean(dim=(2, 3, 4), keepdim=True)

@@ -21,7 +21,7 @@ ASHA_REDUCTION = 3
 STOP_ON = ("val_loss", "score")
 
 
-def asha_settings(settings: "SearchSettings", max_epochs: int) -> dict:
+def asha_settings(settings: SearchSettings, max_epochs: int) -> dict:
     """ASHA's arguments. It compares the trials at its rungs by their validation loss, or with
     `stop_on` "score" by the search's objective itself: every trial is scored at each rung, and the
     served fix can part ways with the loss (a configuration's map and tracker settings never touch it)."""

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from strm_client import RestClient, RestError
+    from strm_client import RestClient
     from strm_client.tracks import write_geojson, write_gpx
 
     with RestClient(args.server, api_key=args.api_key) as rest:

@@ -18,8 +18,10 @@ import argparse
 import json
 import os
 import sys
-from datetime import datetime, timezone
-from typing import Any, Protocol, Sequence
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from typing import Any, Protocol
+
 
 class RegistryTarget(Protocol):
     def upload(self, bundle_path: str, aliases: Sequence[str] = ()) -> Any: ...
@@ -217,7 +219,7 @@ def _with_target(fn):
 def _upload(args, target) -> int:
     from model_registry.errors import ValidationFailed
 
-    started = datetime.now(timezone.utc)
+    started = datetime.now(UTC)
     try:
         rec = target.upload(args.bundle, aliases=args.alias)
     except ValidationFailed as exc:
@@ -228,7 +230,7 @@ def _upload(args, target) -> int:
     s = summary(rec)
     try:
         created = datetime.fromisoformat(str(s.get("created_at", "")))
-        before = (created if created.tzinfo else created.replace(tzinfo=timezone.utc)) < started
+        before = (created if created.tzinfo else created.replace(tzinfo=UTC)) < started
     except (TypeError, ValueError):  # a server that does not say when: take it as new
         before = False
     # An identical bundle under the same version is the version already there: nothing was added.

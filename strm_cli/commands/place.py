@@ -23,9 +23,8 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from strm.models.place import PlaceConfig, train_place
-
     from strm.data.dataset import DriveDataset
+    from strm.models.place import PlaceConfig, train_place
 
     try:
         with DriveDataset(args.dataset) as data:

@@ -30,7 +30,8 @@ def register(subparsers) -> None:
     p.add_argument("--model", help="pin a model: name, name@version or name@alias")
     p.add_argument("--gpx", metavar="OUT.gpx", help="write the track as GPX")
     p.add_argument("--geojson", metavar="OUT.json", help="write the track as GeoJSON")
-    p.add_argument("--every-s", type=float, default=1.0, help="stream the frame nearest each multiple of this many seconds from the first (default 1; 0 = all)")
+    p.add_argument("--every-s", type=float, default=1.0,
+                   help="stream the frame nearest each multiple of this many seconds from the first (default 1; 0 = all)")
     p.add_argument("--start-time", type=float, help="unix time of the video's first frame (default: now)")
     p.add_argument("--api-key", help="API key (default: $STRM_API_KEY)")
     p.add_argument("--print-every", type=int, default=0, metavar="N", help="also print every N-th fix as a line")

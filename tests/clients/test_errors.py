@@ -14,7 +14,18 @@ import threading
 import grpc
 import pytest
 
-from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, EAST, WEST, Server, drive_frames, grpc_stubs, jpeg, make_bundle
+from service_support import (
+    ADMIN_KEY,
+    CLIENT,
+    CLIENT_KEY,
+    EAST,
+    WEST,
+    Server,
+    drive_frames,
+    grpc_stubs,
+    jpeg,
+    make_bundle,
+)
 from strm_client import Client, RestClient, RestError, code_of
 from strm_client.types import RPC_CODES
 

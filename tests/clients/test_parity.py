@@ -71,7 +71,7 @@ def test_async_methods_are_coroutines_and_sync_ones_are_not(sync_cls, async_cls)
             assert "AsyncFixStream" in inspect.signature(async_fn).return_annotation
         else:
             assert inspect.iscoroutinefunction(async_fn), name
-    for sync_name, async_name in PROTOCOL.items():
+    for async_name in PROTOCOL.values():
         if hasattr(async_cls, async_name) and async_name != "__aiter__":
             assert inspect.iscoroutinefunction(getattr(async_cls, async_name)), async_name
 

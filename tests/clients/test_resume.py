@@ -21,9 +21,9 @@ import redis
 from service_support import CLIENT_KEY, WEST, Server, drive_frames, jpeg, make_bundle, offline_fixes
 from strm_client import Client, Frame, StreamError
 from strm_client._resume import stream_status
+from strm_client.aio import AsyncClient
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
-from strm_client.aio import AsyncClient
 
 pytestmark = pytest.mark.e2e  # live replicas and in-process gRPC servers
 

@@ -10,9 +10,9 @@ import pytest
 
 from model_registry import LATEST, PRODUCTION, Registry
 from model_registry.catalog import RedisCatalog
+from model_registry.errors import ModelNotFound, ValidationFailed, VersionExists
 from model_registry.versions import NameState, VersionRow, add_version, parse_ref, retire, served_version
 from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, CITY_POINT, COUNTRY, COUNTRY_POINT, REDIS_URL
-from model_registry.errors import ModelNotFound, ValidationFailed, VersionExists
 
 
 def wait_for(predicate, timeout: float = 5.0) -> bool:

@@ -15,8 +15,8 @@ import time
 import pytest
 
 from model_registry import Registry
-from registry_fixtures import CITY, CITY_POINT, pack
 from model_registry.errors import ModelNotFound
+from registry_fixtures import CITY, CITY_POINT, pack
 from strm.bundle.manifest import MANIFEST_NAME, sha256_file
 
 pytestmark = pytest.mark.e2e  # processes killed with -9

@@ -18,16 +18,27 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import uuid
 
 import grpc
 import httpx
 import pytest
 
+from service_support import (
+    ADMIN,
+    ADMIN_KEY,
+    CLIENT,
+    WEST,
+    Server,
+    drive_frames,
+    frame_msg,
+    grpc_stubs,
+    jpeg,
+    make_bundle,
+    pack,
+    upload_grpc,
+)
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import model_registry_pb2 as rpb
-from service_support import (ADMIN, ADMIN_KEY, CLIENT, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg,
-                             make_bundle, pack, upload_grpc)
 
 pytestmark = pytest.mark.e2e  # processes killed with -9, a live server
 

@@ -8,7 +8,15 @@ import mercantile
 import pytest
 
 from model_registry.index import (
-    MAX_LAT, MAX_TILES, MAX_ZOOM, BBoxTuple, TileIndex, bbox_problems, bucket_key, covering_tiles, index_zoom,
+    MAX_LAT,
+    MAX_TILES,
+    MAX_ZOOM,
+    BBoxTuple,
+    TileIndex,
+    bbox_problems,
+    bucket_key,
+    covering_tiles,
+    index_zoom,
     tile_count,
 )
 from registry_fixtures import CAMPUS, CAMPUS_POINT, CITY, CITY_POINT, COUNTRY, COUNTRY_POINT

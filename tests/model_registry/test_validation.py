@@ -13,11 +13,11 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from model_registry import Registry, UploadLimits
-from model_registry.validate import member_problem
 from hostile_bundles import costly_encoder, hostile_uploads, nan_on_anything_but_zeros, tamper_step_output
-from registry_fixtures import CITY, add_member, catalog_snapshot, pack, tree_digest
+from model_registry import Registry, UploadLimits
 from model_registry.errors import ValidationFailed, VersionExists
+from model_registry.validate import member_problem
+from registry_fixtures import CITY, add_member, catalog_snapshot, pack, tree_digest
 from strm.bundle.manifest import MANIFEST_NAME
 
 
@@ -456,7 +456,10 @@ def test_a_deeply_nested_manifest_is_refused_with_a_reason(reg, bundles, tmp_pat
 
 def test_manifest_depth_limit_is_exact_and_brackets_in_strings_do_not_count(tmp_path, bundles):
     reg = Registry(tmp_path / "r", durable=False, limits=UploadLimits(max_manifest_depth=6))
-    nested = lambda levels: '{"a":' * levels + "1" + "}" * levels  # noqa: E731 - config is the manifest's level 2
+
+    def nested(levels: int) -> str:  # config is the manifest's level 2
+        return '{"a":' * levels + "1" + "}" * levels
+
     at_limit = bundles.make("depth", 1, CITY)
     _replace_config(at_limit, nested(5))  # 1 (the manifest) + 5 = 6
     assert reg.upload(at_limit).ref == "depth@1"

@@ -17,6 +17,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+
 import strm_protos
 from strm_protos import localizer_pb2, localizer_pb2_grpc, model_registry_pb2, model_registry_pb2_grpc
 
@@ -71,7 +72,10 @@ def test_the_build_generates_the_code_into_the_wheel(tmp_path):
     wheel = _wheel_from(src, tmp_path / "dist")
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
-        read = lambda name: z.read(name).decode()  # noqa: E731
+
+        def read(name: str) -> str:
+            return z.read(name).decode()
+
         assert {f"strm_protos/{m}.py" for m in GENERATED} <= names
         assert {"strm_protos/localizer_pb2.pyi", "strm_protos/py.typed", "strm_protos/__init__.py"} <= names
         assert {f"strm_protos/proto/{name}" for name in strm_protos.PROTO_FILES} <= names

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+
 def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
     from service.ahead import AheadBuilder
 

@@ -8,6 +8,7 @@ from service.auth import ADMIN, LOCALIZE, Authenticator, hash_key
 from service.errors import PermissionDenied, Unauthenticated
 from service.settings import ApiKeyConfig
 
+
 def test_api_keys_are_hashed_and_scoped():
     auth = Authenticator([ApiKeyConfig(name="a", sha256=hash_key("adm"), scopes=["admin"]),
                           ApiKeyConfig(name="c", sha256=hash_key("cli"), scopes=["localize"])])

@@ -66,7 +66,10 @@ def test_a_worker_does_idle_work_only_while_nothing_is_queued_and_stops_when_the
     batcher = Batcher(handle, lambda worker: 1, Metrics(), workers=1, max_batch=8, max_wait_s=0.0, max_queue=100,
                       retry_after_s=1.0, idle=idle)
     try:
-        job = lambda: SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"), cost=1.0)  # noqa: E731
+
+        def job():
+            return SimpleNamespace(att=SimpleNamespace(worker=0, principal="fleet"), cost=1.0)
+
         time.sleep(0.05)
         assert events == [], "idle work before any frame"
         batcher.submit(job())

@@ -11,12 +11,11 @@ import pytest
 
 from service.auth import LOCALIZE, Principal
 from service.core import LocalizationCore
-from service.errors import FrameDeadlineExceeded
+from service.errors import FrameDeadlineExceeded, Overloaded
 from service.frames import FrameIn, SessionSpec
 from service.registry_port import open_registry
 from service.settings import ServiceSettings
 from service_support import WEST, drive_frames, jpeg, make_bundle
-from service.errors import Overloaded
 from strm.runtime import Runtime, StreamLocalizer
 
 pytestmark = pytest.mark.service  # the localization core in-process
@@ -166,7 +165,10 @@ def test_health_is_not_serving_until_the_registry_is_loaded(registry_root):
         statuses = []
         async with grpc.aio.insecure_channel(f"127.0.0.1:{server.port}") as channel:
             stub = health_pb2_grpc.HealthStub(channel)
-            check = lambda: stub.Check(health_pb2.HealthCheckRequest(service="strm.v1.Localizer"), timeout=5)  # noqa: E731
+
+            def check():
+                return stub.Check(health_pb2.HealthCheckRequest(service="strm.v1.Localizer"), timeout=5)
+
             statuses.append((await check()).status)
             release.set()
             watch = stub.Watch(health_pb2.HealthCheckRequest(service="strm.v1.Localizer"), timeout=10)

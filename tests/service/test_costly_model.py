@@ -16,7 +16,7 @@ from strm.bundle.manifest import read_manifest, sha256_file, write_manifest
 pytestmark = pytest.mark.e2e  # a live server
 
 NORM = (47.99, 10.99, 48.03, 11.05)
-A, C, O = ({"Authorization": f"Bearer {k}"} for k in (ADMIN_KEY, CLIENT_KEY, OTHER_KEY))
+A, C, OTHER_AUTH = ({"Authorization": f"Bearer {k}"} for k in (ADMIN_KEY, CLIENT_KEY, OTHER_KEY))
 
 
 def _rehash(bundle) -> None:
@@ -47,7 +47,7 @@ def test_a_costly_model_is_stopped_at_its_deadline_and_another_tenant_is_served(
                                       "STRM_FRAME_DEADLINE_MS": "60000"})
 
     answers: dict[str, list[dict]] = {}
-    flood = threading.Thread(target=lambda: answers.setdefault("slow", _localize(srv.rest, O, "slow", n=4)))
+    flood = threading.Thread(target=lambda: answers.setdefault("slow", _localize(srv.rest, OTHER_AUTH, "slow", n=4)))
     flood.start()
     answers["west"] = _localize(srv.rest, C, "west")  # while the other key's frames hold the one worker
     flood.join(120)

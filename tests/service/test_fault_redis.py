@@ -24,10 +24,22 @@ import numpy as np
 import pytest
 import redis
 
+from service_support import (
+    CLIENT,
+    CLIENT_KEY,
+    OTHER,
+    OTHER_KEY,
+    WEST,
+    Server,
+    bright,
+    drive_frames,
+    jpeg,
+    make_bundle,
+    poison_encoder,
+    strict_json,
+)
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc
-from service_support import (CLIENT, CLIENT_KEY, OTHER, OTHER_KEY, WEST, Server, bright, drive_frames, jpeg,
-                             make_bundle, poison_encoder, strict_json)
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 C = dict(CLIENT)
@@ -49,7 +61,7 @@ class RedisProc:
     def __init__(self, workdir):
         self.dir, self.port, self.proc = workdir, free_port(), None
 
-    def start(self, timeout: float = 20.0) -> "RedisProc":
+    def start(self, timeout: float = 20.0) -> RedisProc:
         self.proc = subprocess.Popen(
             ["redis-server", "--bind", "127.0.0.1", "--port", str(self.port), "--dir", str(self.dir), "--save", "",
              "--appendonly", "yes", "--appendfsync", "always", "--daemonize", "no"],
@@ -193,9 +205,14 @@ def test_a_model_fault_in_one_keys_session_poisons_no_stored_session(tmp_path):
     one = Server(tmp_path, tmp_path / "registry", env=env, name="one").start()
     two = Server(tmp_path, tmp_path / "registry", env=env, name="two").start()
     rgbs = drive_frames(10, seed=12)
-    files = lambda idx, poisoned=(): [("images", (f"{i}.jpg", jpeg(bright(rgbs[i]) if i in poisoned else rgbs[i]),  # noqa: E731
-                                                  "image/jpeg")) for i in idx]
-    stamps = lambda idx: {"timestamps": ",".join(str(i + 1) for i in idx)}  # noqa: E731
+
+    def files(idx, poisoned=()):
+        return [("images", (f"{i}.jpg", jpeg(bright(rgbs[i]) if i in poisoned else rgbs[i]), "image/jpeg"))
+                for i in idx]
+
+    def stamps(idx):
+        return {"timestamps": ",".join(str(i + 1) for i in idx)}
+
     try:
         b = httpx.Client(headers={"Authorization": f"Bearer {OTHER_KEY}"}, timeout=60)
         a = httpx.Client(headers={"Authorization": f"Bearer {CLIENT_KEY}"}, timeout=60)

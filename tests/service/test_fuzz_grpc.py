@@ -14,10 +14,21 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from service_support import (
+    ADMIN,
+    CLIENT,
+    OTHER,
+    WEST,
+    drive_frames,
+    frame_msg,
+    jpeg,
+    make_bundle,
+    pack,
+    png_bomb,
+    upload_grpc,
+)
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import model_registry_pb2 as rpb
-from service_support import (ADMIN, CLIENT, OTHER, WEST, drive_frames, frame_msg, jpeg, make_bundle, pack, png_bomb,
-                             upload_grpc)
 
 pytestmark = pytest.mark.e2e  # a live server
 

@@ -14,8 +14,7 @@ import schemathesis
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from service_support import (ADMIN_KEY, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, jpeg, make_bundle, pack,
-                             strict_json)
+from service_support import ADMIN_KEY, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, jpeg, make_bundle, pack, strict_json
 
 pytestmark = pytest.mark.e2e  # schemathesis against a live server
 

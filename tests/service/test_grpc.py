@@ -11,11 +11,22 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from service_support import (
+    ADMIN,
+    CLIENT,
+    WEST,
+    drive_frames,
+    frame_msg,
+    grpc_stubs,
+    jpeg,
+    make_bundle,
+    pack,
+    png_bomb,
+    upload_grpc,
+)
+from strm.runtime import Runtime, StreamLocalizer
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import model_registry_pb2 as rpb
-from service_support import (ADMIN, CLIENT, WEST, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle, pack, png_bomb,
-                             upload_grpc)
-from strm.runtime import Runtime, StreamLocalizer
 
 pytestmark = pytest.mark.e2e  # a live server
 

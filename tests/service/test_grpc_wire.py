@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+
 def test_frames_are_counted_from_the_wire_format_and_the_count_stops_past_the_limit():
     from google.protobuf.message import DecodeError
 

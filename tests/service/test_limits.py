@@ -18,10 +18,26 @@ import httpx
 import numpy as np
 import pytest
 
+from service_support import (
+    ADMIN_KEY,
+    CLIENT,
+    CLIENT_KEY,
+    OTHER_KEY,
+    WEST,
+    Server,
+    bright,
+    drive_frames,
+    frame_msg,
+    grpc_stubs,
+    jpeg,
+    make_bundle,
+    pack,
+    png,
+    poison_encoder,
+    strict_json,
+)
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import model_registry_pb2 as rpb
-from service_support import (ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, Server, bright, drive_frames, frame_msg,
-                             grpc_stubs, jpeg, make_bundle, pack, png, poison_encoder, strict_json)
 
 pytestmark = pytest.mark.e2e  # live servers
 
@@ -186,7 +202,7 @@ def models(server, tmp_path_factory):
     bundles = {"west": make_bundle(root / "west", "west", NORM, WEST, seed=4),
                "nanenc": poison_encoder(make_bundle(root / "nanenc", "nanenc", NORM, WEST, seed=4), float("nan")),
                "hugehead": poison_encoder(make_bundle(root / "hugehead", "hugehead", NORM, WEST, seed=4), 3e38)}
-    for name, bundle in bundles.items():
+    for bundle in bundles.values():
         r = httpx.post(f"{server.rest}/v1/models", headers=A, timeout=120,
                        files={"bundle": ("b.tar.gz", pack(bundle), "application/gzip")})
         assert r.status_code == 201, r.text
@@ -453,7 +469,7 @@ def dribble(socks: list[socket.socket], payload: bytes, gap_s: float = 0.1, give
                 continue
             try:
                 s.send(payload[i % len(payload): i % len(payload) + 1])
-                while data := s.recv(4096):  # a gRPC server says why (GOAWAY) before it closes
+                while s.recv(4096):  # a gRPC server says why (GOAWAY) before it closes
                     pass
                 state[k] = "closed"
             except BlockingIOError:
@@ -500,7 +516,7 @@ def test_grpc_a_connection_that_never_finishes_its_handshake_is_closed(impatient
 # ----------------------------------------------------------------------------- item 6: compute
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def big_frame(seed: int = 0) -> bytes:
     """A real 4096x3072 JPEG (the largest frame allowed) that compresses to about half a megabyte:
     cheap to send, about a tenth of a second to decode."""

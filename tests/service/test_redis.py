@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import redis
 
-from strm_protos import localizer_pb2 as lpb
 from service_support import CLIENT, OTHER, WEST, Server, drive_frames, frame_msg, grpc_stubs, jpeg, make_bundle
 from strm.runtime import Runtime, StreamLocalizer
+from strm_protos import localizer_pb2 as lpb
 
 pytestmark = pytest.mark.e2e  # live replicas on Redis
 

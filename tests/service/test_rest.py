@@ -11,16 +11,29 @@ import numpy as np
 import pytest
 
 from service.errors import Overloaded, SessionNotFound
+from service_support import (
+    ADMIN,
+    ADMIN_KEY,
+    CLIENT,
+    CLIENT_KEY,
+    OTHER_KEY,
+    WEST,
+    drive_frames,
+    frame_msg,
+    grpc_stubs,
+    jpeg,
+    make_bundle,
+    pack,
+    png_bomb,
+)
 from strm_protos import localizer_pb2 as lpb
-from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER_KEY, WEST, drive_frames, frame_msg,
-                             grpc_stubs, jpeg, make_bundle, pack, png_bomb)
 
 pytestmark = pytest.mark.e2e  # a live server
 
 NORM = (47.99, 10.99, 48.03, 11.05)
 A = {"Authorization": f"Bearer {ADMIN_KEY}"}
 C = {"Authorization": f"Bearer {CLIENT_KEY}"}
-O = {"Authorization": f"Bearer {OTHER_KEY}"}
+OTHER_AUTH = {"Authorization": f"Bearer {OTHER_KEY}"}
 MAX_SESSIONS = 4
 
 
@@ -189,7 +202,7 @@ def test_max_sessions_and_the_per_key_quota(http, server, uploaded):
                                 metadata=CLIENT, timeout=10))
     assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "max_sessions_per_principal" in err.value.details()
     before = len(made)
-    status, refused = open_until_refused(O)
+    status, refused = open_until_refused(OTHER_AUTH)
     assert len(made) > before, "the other key was locked out"
     assert status == 503 and "maximum of 3 sessions" in refused  # all but the admin's one
     assert open_until_refused(A) == (503, "the server holds its maximum of 4 sessions")

@@ -3,13 +3,12 @@ handed that principal (service.auth.current_principal), on a real uvicorn over l
 
 from __future__ import annotations
 
-import pytest
-
 import asyncio
 import socket
 from types import SimpleNamespace
 
 import httpx
+import pytest
 import uvicorn
 
 from service.auth import Authenticator, Principal, hash_key

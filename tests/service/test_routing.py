@@ -6,9 +6,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from service.sessions import SessionState
 from model_registry.errors import ValidationFailed
+from service.sessions import SessionState
 from strm.bundle.manifest import BBox
+
 
 class _Rec(SimpleNamespace):
     @property
@@ -47,7 +48,10 @@ def test_frames_for_a_handoff_are_kept_only_while_another_region_is_near():
 
     router = Router(_Reg(), margin_m=100.0, confirm=3, keep_within_m=2000.0)
     st = SessionState(session_id="sess-keep1", model_ref="west@1")
-    fix = lambda lon: SimpleNamespace(lat=0.5, lon=lon)  # noqa: E731
+
+    def fix(lon):
+        return SimpleNamespace(lat=0.5, lon=lon)
+
     assert router.keeps_frames(st, fix(0.995))  # 556 m from the east region
     assert not router.keeps_frames(st, fix(0.5))  # 55 km from it
     pinned = SessionState(session_id="sess-keep2", model_ref="west@1", pin="west")
@@ -60,7 +64,10 @@ def test_router_hands_off_with_hysteresis():
 
     router = Router(_Reg(), margin_m=100.0, confirm=3)
     st = SessionState(session_id="sess-route", model_ref="west@1")
-    fix = lambda lon: SimpleNamespace(lat=0.5, lon=lon)  # noqa: E731
+
+    def fix(lon):
+        return SimpleNamespace(lat=0.5, lon=lon)
+
 
     def observe(state, f):  # as the pipeline does: the router decides, the session keeps the count
         decision = router.observe(state, f)

@@ -58,7 +58,7 @@ def _stream(target: str, session_id: str, frames: list[bytes], answers: dict, er
                 errors.append((r.sequence, r.status.message))
             answers[r.sequence] = (r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m)
         requests.put(None)
-    except Exception as exc:  # noqa: BLE001 - reported by the test, which then fails
+    except Exception as exc:  # reported by the test, which then fails
         errors.append(("stream", repr(exc)))
     finally:
         channel.close()

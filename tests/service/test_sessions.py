@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import redis
 
-from service.errors import SessionBusy
-from service.sessions import MemorySessionStore, RecentFrames, RedisSessionStore, SessionState, check_session_id
 from model_registry.errors import ValidationFailed
-from service.errors import Overloaded, SessionNotFound
+from service.errors import Overloaded, SessionBusy, SessionNotFound
+from service.sessions import MemorySessionStore, RecentFrames, RedisSessionStore, SessionState, check_session_id
 from strm.runtime.buffer import WindowBuffer
+
 
 def _state(seq_len=4, d=8, n=6) -> SessionState:
     buf = WindowBuffer(seq_len, 1.0, d)

@@ -7,10 +7,11 @@ import pytest
 from service.auth import hash_key
 from service.settings import ApiKeyConfig, ServiceSettings, load_settings
 
+
 def test_settings_from_env_and_file(tmp_path, monkeypatch):
     cfg = tmp_path / "service.toml"
-    cfg.write_text('grpc_port = 6000\nmax_batch = 7\n[[api_keys]]\nname = "f"\nsha256 = "%s"\nscopes = ["admin"]\n'
-                   % hash_key("k"))
+    cfg.write_text('grpc_port = 6000\nmax_batch = 7\n[[api_keys]]\nname = "f"\nsha256 = "{}"\nscopes = ["admin"]\n'
+                   .format(hash_key("k")))
     monkeypatch.setenv("STRM_MAX_BATCH", "9")
     monkeypatch.setenv("STRM_SESSION_BACKEND", "redis")
     s = load_settings(cfg)

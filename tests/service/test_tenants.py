@@ -21,9 +21,21 @@ import httpx
 import pytest
 import redis
 
+from service_support import (
+    ADMIN_KEY,
+    CLIENT,
+    CLIENT_KEY,
+    OTHER,
+    OTHER_KEY,
+    WEST,
+    Server,
+    drive_frames,
+    frame_msg,
+    grpc_stubs,
+    jpeg,
+    make_bundle,
+)
 from strm_protos import localizer_pb2 as lpb
-from service_support import (ADMIN, ADMIN_KEY, CLIENT, CLIENT_KEY, OTHER, OTHER_KEY, WEST, Server, drive_frames,
-                             frame_msg, grpc_stubs, jpeg, make_bundle)
 
 pytestmark = pytest.mark.e2e  # live servers on memory and Redis stores
 
@@ -139,7 +151,7 @@ def test_another_key_gets_not_found_like_an_unknown_id(server):
         sid = _open(http, "client")
         assert _push(http, "client", sid, _frames(2, seed=92)).status_code == 200
         frames = _frames(1, seed=93, t0=20.0)
-        for method, path, kw in (("GET", "", {}), ("DELETE", "", {})):
+        for method, path in (("GET", ""), ("DELETE", "")):
             _same_as_unknown(http.request(method, f"/v1/sessions/{sid}{path}", headers=H["other"]),
                              http.request(method, f"/v1/sessions/{UNKNOWN}{path}", headers=H["other"]), sid)
         _same_as_unknown(_push(http, "other", sid, frames), _push(http, "other", UNKNOWN, frames), sid)

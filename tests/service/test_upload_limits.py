@@ -21,10 +21,10 @@ import httpx
 import pytest
 
 from hostile_bundles import nan_on_anything_but_zeros
-from strm_protos import model_registry_pb2 as rpb
-from strm_protos import model_registry_pb2_grpc as rgrpc
 from service_support import ADMIN_KEY, CLIENT, CLIENT_KEY, WEST, make_bundle, pack, upload_grpc
 from strm.bundle.manifest import MANIFEST_NAME, sha256_file
+from strm_protos import model_registry_pb2 as rpb
+from strm_protos import model_registry_pb2_grpc as rgrpc
 
 pytestmark = pytest.mark.e2e  # a live server
 

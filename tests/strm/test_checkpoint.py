@@ -5,10 +5,9 @@ import torch
 from safetensors.torch import save_file
 
 from strm.bundle.errors import CheckpointError
+from strm.export.testing import tiny_config as tiny
 from strm.models.checkpoint import load_checkpoint, save_checkpoint
 from strm.models.model import STRM
-
-from strm.export.testing import tiny_config as tiny
 
 
 def test_round_trip_keeps_weights_config_and_extra(tmp_path):

@@ -3,9 +3,8 @@ import math
 import pytest
 import torch
 
-from strm.models.model import STRM, KLAnnealing, STRMConfig, coord_distance, kl_divergence
-
 from strm.export.testing import tiny_config as tiny
+from strm.models.model import STRM, KLAnnealing, STRMConfig, coord_distance, kl_divergence
 
 
 @pytest.mark.parametrize("arch,cell", [("transformer", "gru"), ("rnn", "gru"), ("rnn", "lstm")])

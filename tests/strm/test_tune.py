@@ -122,8 +122,11 @@ def test_the_stratified_subsample_keeps_every_drive_and_cell_and_never_a_held_ou
     assert np.all(roles[kept] == TRAIN) and len(np.unique(kept)) == len(kept)
     assert 0.09 * 4000 < len(kept) < 0.13 * 4000
     assert set(drive[kept]) == {0, 1} and np.any(kept < 5)
-    cells = lambda idx: {(d, int((a - 37.0) * 111320 // 50), int((o + 122.0) * 111320 * np.cos(np.radians(37.0)) // 50))  # noqa: E731
-                         for d, a, o in zip(drive[idx], lat[idx], lon[idx])}
+
+    def cells(idx):
+        return {(d, int((a - 37.0) * 111320 // 50), int((o + 122.0) * 111320 * np.cos(np.radians(37.0)) // 50))
+                for d, a, o in zip(drive[idx], lat[idx], lon[idx])}
+
     train = np.flatnonzero(roles == TRAIN)
     assert cells(kept) == cells(train)
     assert np.array_equal(kept, stratified_anchors(lat, lon, drive, roles, 0.1, 50.0, seed=3))

@@ -15,9 +15,9 @@ import subprocess
 import sys
 
 import pytest
-from strm_client.rest import AsyncRestClient, RestError
 
 from service_support import ADMIN_KEY, CLIENT_KEY, REPO, WEST, make_bundle, pack
+from strm_client.rest import AsyncRestClient, RestError
 
 pytestmark = pytest.mark.e2e  # the CLI as a process, a live server
 

@@ -29,20 +29,21 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Generator, Iterable, Iterator, Sequence
+from typing import Any
 
 import grpc
-from strm_protos import localizer_pb2 as lpb
-from strm_protos import localizer_pb2_grpc as lgrpc
-from strm_protos import model_registry_pb2 as rpb
-from strm_protos import model_registry_pb2_grpc as rgrpc
 
 from strm_client import bundle as _bundle
 from strm_client._pages import ModelPages
 from strm_client._resume import code_name, frame_pb, policy_pb, prior_pb
 from strm_client.frames import to_frame
 from strm_client.types import FrameResult, Model
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2_grpc as lgrpc
+from strm_protos import model_registry_pb2 as rpb
+from strm_protos import model_registry_pb2_grpc as rgrpc
 
 CHANNEL_OPTIONS = [
     ("grpc.max_receive_message_length", 64 << 20),

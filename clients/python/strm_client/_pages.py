@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from strm_protos import model_registry_pb2 as rpb
 from strm_client.types import Model
+from strm_protos import model_registry_pb2 as rpb
 
 
 class ModelPages:

@@ -19,9 +19,9 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-from strm_protos import localizer_pb2 as lpb
 from strm_client.frames import JPEG, PNG, RAW_RGB, Frame
 from strm_client.types import ABORTED, NOT_FOUND, RESOURCE_EXHAUSTED, UNAVAILABLE, FrameResult
+from strm_protos import localizer_pb2 as lpb
 
 # Stream-level gRPC status codes after which the client reconnects and resumes.
 RETRYABLE = frozenset({"UNAVAILABLE", "ABORTED", "RESOURCE_EXHAUSTED"})
@@ -164,7 +164,7 @@ class ResumeState:
             return True
         return code == "NOT_FOUND" and self.session_id is not None and not got_answers and self.restarted_sessions < 3
 
-    def plan_reconnect(self, code: str, details: str, got_answers: bool, backoff: "Backoff", targets,
+    def plan_reconnect(self, code: str, details: str, got_answers: bool, backoff: Backoff, targets,
                        target: str) -> tuple[float, dict]:
         """After a failed attempt: raise StreamError, or move to the next replica and return the
         delay before reconnecting plus the 'reconnect' event. Shared by the sync and asyncio clients."""

@@ -17,15 +17,16 @@ so reconnect-and-resume, retries and results are exactly the sync client's.
 from __future__ import annotations
 
 import asyncio
-from typing import Any, AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncIterator, Iterable, Sequence
+from typing import Any
 
 import grpc
-from strm_protos import localizer_pb2_grpc as lgrpc
 
 from strm_client._core import CoreSettings, Event, GrpcCore, Operation, Sleep, step
 from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
 from strm_client.frames import JPEG, frames_of, to_frame
 from strm_client.types import FrameResult, Model
+from strm_protos import localizer_pb2_grpc as lgrpc
 
 _END = object()
 
@@ -55,7 +56,7 @@ class AsyncFixStream:
     """An async iterator of FrameResults, one per source frame, in order, across reconnects
     (FixStream's attributes: `session_id`, `reconnects`, `state`)."""
 
-    def __init__(self, client: "AsyncClient", source: _Source, opts: StreamOptions, on_event: Event | None):
+    def __init__(self, client: AsyncClient, source: _Source, opts: StreamOptions, on_event: Event | None):
         self._core = client._core
         self._source = source
         self._loop = StreamLoop(opts, self._core.targets, on_event)
@@ -74,7 +75,7 @@ class AsyncFixStream:
     def reconnects(self) -> int:
         return self._loop.state.reconnects
 
-    def __aiter__(self) -> "AsyncFixStream":
+    def __aiter__(self) -> AsyncFixStream:
         return self
 
     async def __anext__(self) -> FrameResult:
@@ -166,7 +167,7 @@ class AsyncClient(CoreSettings):
             await ch.close()
         self._core.targets.clear()
 
-    async def __aenter__(self) -> "AsyncClient":
+    async def __aenter__(self) -> AsyncClient:
         return self
 
     async def __aexit__(self, *exc) -> None:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import io
 import tarfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 
 def bundle_bytes(bundle: str | Path | bytes) -> bytes:

@@ -20,17 +20,17 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
 
 import grpc
-from strm_protos import localizer_pb2 as lpb
-from strm_protos import localizer_pb2_grpc as lgrpc
 
-from strm_client._core import (CHANNEL_OPTIONS, CoreSettings, Event, GrpcCore, Operation, Sleep, api_key_from_env,
-                               step)
+from strm_client._core import CHANNEL_OPTIONS, CoreSettings, Event, GrpcCore, Operation, Sleep, api_key_from_env, step
 from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
 from strm_client.frames import JPEG, Frame, frames_of
 from strm_client.types import FrameResult, Model
+from strm_protos import localizer_pb2 as lpb
+from strm_protos import localizer_pb2_grpc as lgrpc
 
 
 class FixStream:
@@ -38,7 +38,7 @@ class FixStream:
 
     Attributes while iterating: `session_id`, `reconnects`, `state` (the ResumeState)."""
 
-    def __init__(self, client: "Client", source: Iterator[Frame], opts: StreamOptions, on_event: Event | None):
+    def __init__(self, client: Client, source: Iterator[Frame], opts: StreamOptions, on_event: Event | None):
         self._core = client._core
         self._source = source
         self._loop = StreamLoop(opts, self._core.targets, on_event)
@@ -57,7 +57,7 @@ class FixStream:
     def reconnects(self) -> int:
         return self._loop.state.reconnects
 
-    def __iter__(self) -> "FixStream":
+    def __iter__(self) -> FixStream:
         return self
 
     def __next__(self) -> FrameResult:
@@ -152,7 +152,7 @@ class Client(CoreSettings):
             ch.close()
         self._core.targets.clear()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -11,8 +11,9 @@ either transport. Errors come back as `RestError` with the server's JSON error b
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple
 from urllib.parse import quote
 
 import httpx
@@ -209,7 +210,7 @@ class RestClient(_Base):
     def close(self) -> None:
         self._http.close()
 
-    def __enter__(self) -> "RestClient":
+    def __enter__(self) -> RestClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -288,7 +289,7 @@ class AsyncRestClient(_Base):
     async def close(self) -> None:
         await self._http.aclose()
 
-    async def __aenter__(self) -> "AsyncRestClient":
+    async def __aenter__(self) -> AsyncRestClient:
         return self
 
     async def __aexit__(self, *exc) -> None:

@@ -131,7 +131,7 @@ class FrameResult:
         return self.code == OK and self.fix is not None
 
     @classmethod
-    def from_pb(cls, r) -> "FrameResult":
+    def from_pb(cls, r) -> FrameResult:
         fix = None
         if r.status.code == 0 and r.HasField("fix"):
             fix = Fix(r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m, (r.fix.normalized.lat, r.fix.normalized.lon),
@@ -149,7 +149,7 @@ class FrameResult:
                    r.warming, latency, gmp, handoff, r.warming_reason)
 
     @classmethod
-    def from_json(cls, d: dict) -> "FrameResult":
+    def from_json(cls, d: dict) -> FrameResult:
         status = d.get("status") or {}
         code = rpc_code_of(status)
         fix = None
@@ -178,7 +178,7 @@ class BoundingBox:
     max_lon: float
 
     @classmethod
-    def of(cls, b: Any) -> "BoundingBox":
+    def of(cls, b: Any) -> BoundingBox:
         if isinstance(b, dict):
             return cls(b["min_lat"], b["min_lon"], b["max_lat"], b["max_lon"])
         return cls(b.min_lat, b.min_lon, b.max_lat, b.max_lon)
@@ -201,14 +201,14 @@ class Model:
     created_at: str = field(default="", compare=False)  # when the registry took it (ISO 8601); "" if not told
 
     @classmethod
-    def from_pb(cls, m) -> "Model":
+    def from_pb(cls, m) -> Model:
         manifest = json.loads(m.manifest_json) if m.manifest_json else {}
         created = m.created_at.ToDatetime(tzinfo=timezone.utc).isoformat() if m.HasField("created_at") else ""
         return cls(m.name, m.version, m.ref, tuple(m.aliases), BoundingBox.of(m.region), BoundingBox.of(m.norm_bbox),
                    m.arch, m.seq_len, m.frame_interval_s, m.with_recon, m.retired, manifest, created)
 
     @classmethod
-    def from_json(cls, d: dict) -> "Model":
+    def from_json(cls, d: dict) -> Model:
         m = d.get("manifest", {})
         return cls(d["name"], int(d["version"]), d["ref"], tuple(d.get("aliases", ())), BoundingBox.of(m["region_bbox"]),
                    BoundingBox.of(m["norm_bbox"]), m.get("arch", ""), int(m.get("seq_len", 0)),

@@ -70,7 +70,7 @@ def test_nmea_epochs_time_position_accuracy(tmp_path):
     tr, summary = read_nmea(p)
     assert len(tr) == 5 and summary.epochs == 5 and not summary.checksum_error_lines
     # 1_715_000_000 = 2024-05-06 12:53:20 UTC: date from RMC, time from GGA.
-    assert dt.datetime.fromtimestamp(tr.t[0], dt.timezone.utc) == dt.datetime(2024, 5, 6, 12, 53, 20, tzinfo=dt.timezone.utc)
+    assert dt.datetime.fromtimestamp(tr.t[0], dt.UTC) == dt.datetime(2024, 5, 6, 12, 53, 20, tzinfo=dt.UTC)
     np.testing.assert_allclose(np.diff(tr.t), 0.2, atol=1e-6)
     np.testing.assert_allclose(tr.lat, 48.2 + 1e-6 * np.arange(5), atol=1e-8)
     np.testing.assert_allclose(tr.lon, 16.37 + 2e-6 * np.arange(5), atol=1e-8)
@@ -94,7 +94,7 @@ def test_nmea_checksum_errors_counted_and_skipped(tmp_path):
 
 
 def test_nmea_without_date_is_an_error(tmp_path):
-    lines = [l for l in _nmea_lines() if "RMC" not in l]
+    lines = [line for line in _nmea_lines() if "RMC" not in line]
     p = write(tmp_path / "rtk.nmea", "\n".join(lines))
     with pytest.raises(DataFormatError, match="RMC date"):
         read_nmea(p)

@@ -8,8 +8,8 @@ import math
 import cv2
 import numpy as np
 import pytest
-from _data_fixtures import CENTRE, GEOD, make_region, offset
 
+from _data_fixtures import CENTRE, GEOD, make_region, offset
 from strm.bundle.errors import DataFormatError
 from strm.data.geo import load_base_image
 

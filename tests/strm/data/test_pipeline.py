@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 from pyproj import Geod
-from _data_fixtures import CENTRE, T0, make_drive, make_region, offset, straight_track
 
+from _data_fixtures import CENTRE, T0, make_drive, make_region, offset, straight_track
 from strm.bundle.errors import DataFormatError
 from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from model_registry import Registry
-from registry_fixtures import CITY
 from model_registry.errors import ValidationFailed
+from registry_fixtures import CITY
 from strm.bundle.errors import BundleError
 from strm.bundle.manifest import MANIFEST_NAME, MapSettings, read_manifest
 from strm.export.map_builder import attach_latent_map

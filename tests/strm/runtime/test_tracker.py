@@ -207,7 +207,7 @@ def test_a_frame_the_simulator_renders_registers_at_its_true_pose(tmp_path, lens
 
     from strm.bundle.manifest import CameraModel, TrackerSettings
     from strm.export.tracker_builder import build_ground_map, build_terrain
-    from strm.runtime.tracker import ALT, DIMS, HEADING, PITCH, ROLL, X, Y, Tracker
+    from strm.runtime.tracker import ALT, DIMS, HEADING, PITCH, ROLL, Tracker, X, Y
     from strm.sim.aerial import AerialDay, AerialRenderer
     from strm.sim.ortho import write_region
     from strm.sim.ortho_region import load_ortho

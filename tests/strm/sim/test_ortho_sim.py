@@ -11,7 +11,6 @@ import math
 import numpy as np
 import pytest
 
-from strm_cli.main import main as cli
 from strm.bundle.manifest import CameraModel
 from strm.data.dataset import open_dataset
 from strm.data.drive import load_drive
@@ -19,6 +18,7 @@ from strm.data.geo import load_base_image
 from strm.sim.aerial import AerialDay, AerialRenderer
 from strm.sim.ortho_region import load_ortho
 from strm.sim.raycast import Lens, Terrain, attitude, cast
+from strm_cli.main import main as cli
 from tracker_fixtures import FIXTURE, simulate_crop_world
 
 pytestmark = pytest.mark.slow  # a simulated world
@@ -67,8 +67,9 @@ def test_a_camera_looking_straight_down_sees_the_base_image_at_the_rtk_fix():
                                 cloud_cover=0.0, noise_sigma=0.0, blur_sigma_px=0.0, visibility_m=1e9)
     renderer = AerialRenderer(region.rgb, region.res_m, region.top_left_m, Lens.from_fov(128, 128, 90.0), plain, None,
                               np.random.default_rng(0))
-    from strm.data.geo import BaseImage
     from affine import Affine
+
+    from strm.data.geo import BaseImage
 
     base = BaseImage(region.rgb, Affine.from_gdal(*region.transform), region.crs_wkt, FIXTURE)
     for x, y in [(30.0, 40.0), (90.0, 70.0)]:
@@ -131,7 +132,7 @@ def test_the_simulator_never_imports_the_trackers_camera():
                 continue
             assert not any(n.startswith(b) for n in names for b in banned), f"{path.name} imports {names}"
     code = ("import sys, strm.sim.ortho, strm.sim.aerial, strm.sim.raycast, strm.sim.terrain, strm.sim.another_year; "
-            "print(sorted(m for m in sys.modules if m in %r))" % (banned,))
+            f"print(sorted(m for m in sys.modules if m in {banned!r}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

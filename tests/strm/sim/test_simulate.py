@@ -10,15 +10,14 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from strm_cli.commands import dataset as dataset_cmd
-from strm_cli.commands import simulate as simulate_cmd
 from strm.data.dataset import open_dataset
-from strm.data.formats import read_track_csv
 from strm.sim import sensors
 from strm.sim.presets import PRESETS
 from strm.sim.render import Appearance, Camera
 from strm.sim.simulate import SimConfig, simulate
 from strm.sim.world import BUILDING, LANDMARK, TREE, generate_world
+from strm_cli.commands import dataset as dataset_cmd
+from strm_cli.commands import simulate as simulate_cmd
 
 pytestmark = pytest.mark.slow  # a simulated world
 
@@ -83,6 +82,7 @@ def test_simulate_then_build(tiny_world):
         g = ds.gmp([0, len(ds) - 1]).astype(float)
         assert np.abs(g[0] - g[1]).mean() > 5
     import torch  # noqa: F401  (the DataLoader-facing part)
+
     from strm.data.torch_dataset import make_splits
     train, val, test, split = make_splits(out, ["drive_001"], seq_len=4, frame_interval_s=3.0)
     assert len(train) > 0 and len(test) > 0
@@ -98,7 +98,10 @@ def test_simulation_is_deterministic(tmp_path):
     simulate(tmp_path / "a", cfg)
     simulate(tmp_path / "b", cfg)
     simulate(tmp_path / "c", SimConfig(**{**cfg.__dict__, "seed": 4}))
-    rtk = lambda w: (w / "drives" / "drive_000" / "rtk.csv").read_text()  # noqa: E731
+
+    def rtk(w):
+        return (w / "drives" / "drive_000" / "rtk.csv").read_text()
+
     assert rtk(tmp_path / "a") == rtk(tmp_path / "b") != rtk(tmp_path / "c")
     with pytest.raises(FileExistsError):
         simulate(tmp_path / "a", cfg)
