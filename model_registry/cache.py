@@ -114,7 +114,7 @@ class ModelCache:
                     return slot
                 future = self._loading.get(ref)
                 owner = future is None
-                if owner:
+                if future is None:
                     self._misses += 1
                     future = self._loading[ref] = Future()
             if owner:

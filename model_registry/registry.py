@@ -17,6 +17,7 @@ with the Redis catalog every other instance's through pub/sub.
 
 from __future__ import annotations
 
+import builtins
 import errno
 import logging
 import os
@@ -58,7 +59,7 @@ def warm_runtime(rt: Runtime) -> None:
     window = np.zeros((1, m.seq_len, m.latent_dim), np.float32)
     offsets = np.zeros((1, m.seq_len), np.float32) if rt.slots else None
     out = rt.head(window, offsets)
-    if rt.slots:
+    if offsets is not None:  # a slots-mode head
         rt.step(window[:, -1], offsets[:, -1], rt.prefix(window[:, :-1], offsets[:, :-1]))
     if m.with_recon:
         rt.decode(out.latent[:, -1])
@@ -245,11 +246,11 @@ class Registry:
             out = [rec for n in names for _, rec in sorted(self._records.get(n, {}).items())]
         return [rec for rec in out if include_retired or not rec.retired]
 
-    def resolve(self, lat: float, lon: float) -> list[ModelRecord]:
+    def resolve(self, lat: float, lon: float) -> builtins.list[ModelRecord]:
         """The served models whose region contains the point, most specific first."""
         return self.index.resolve(lat, lon)
 
-    def resolve_bbox(self, min_lat: float, min_lon: float, max_lat: float, max_lon: float) -> list[ModelRecord]:
+    def resolve_bbox(self, min_lat: float, min_lon: float, max_lat: float, max_lon: float) -> builtins.list[ModelRecord]:
         """The served models whose region overlaps the box, most specific first."""
         try:
             return self.index.resolve_bbox(min_lat, min_lon, max_lat, max_lon)
@@ -307,24 +308,24 @@ class Registry:
         found = inspect_staged(files, self.limits, self._test_inference)
         reasons = list(found.reasons)
         reasons += [r for a in aliases for r in V.check_alias_name(a)]
-        m = found.manifest
+        m, sha = found.manifest, found.manifest_sha256  # sha is None only where m is
         conflicts = []
-        if m is not None:
-            conflicts = V.upload_conflicts(self._catalog.load(m.name), m.version, found.manifest_sha256)
+        if m is not None and sha is not None:
+            conflicts = V.upload_conflicts(self._catalog.load(m.name), m.version, sha)
         subject = m.ref if m is not None else "bundle"
         if conflicts:
             raise VersionExists(conflicts + reasons, subject=subject)
-        if reasons or m is None:
+        if reasons or m is None or sha is None:
             raise ValidationFailed(reasons, subject=subject)
         _faults.point("validated")
-        bundle_dir, created = self.store.commit_bundle(files, found.manifest_sha256, m.files)
-        row = V.VersionRow(m.version, (files / MANIFEST_NAME).read_text(), found.manifest_sha256, _now_iso())
+        bundle_dir, created = self.store.commit_bundle(files, sha, m.files)
+        row = V.VersionRow(m.version, (files / MANIFEST_NAME).read_text(), sha, _now_iso())
         change = event("upload", m.name, self.id, version=m.version)
         try:
             self._commit(m.name, lambda s: V.add_version(s, row, aliases), change)
         except BaseException:
             if created:  # lost a race to a conflicting upload: leave the store as it was
-                self.store.remove_bundle(found.manifest_sha256)
+                self.store.remove_bundle(sha)
             raise
         _faults.point("committed")
         return self.get(m.ref)

@@ -101,7 +101,7 @@ class _BoundedTarInfo(tarfile.TarInfo):
         if self.type in extended and self.size > MAX_TAR_HEADER_BYTES:
             raise _HeaderRefused(f"an extended tar header of {self.size} bytes, over the limit of "
                                  f"{MAX_TAR_HEADER_BYTES}")
-        return super()._proc_member(tarfile_)
+        return super()._proc_member(tarfile_)  # type: ignore[misc]  # CPython's private hook, not in typeshed
 
 
 def member_problem(m: tarfile.TarInfo) -> str | None:
@@ -426,6 +426,7 @@ def expected_graphs(m: BundleManifest) -> dict[str, GraphSpec]:
     if slots:  # the cache's other sizes come from the model's width, which the manifest does not fix
         # transformer (2 n_layer, batch, heads, slots, width / heads); RNN (states, batch, width)
         n = m.cache_entries
+        assert n is not None, "BundleManifest requires cache_entries of a slots-mode head"
         entry = (DYN, ANY, DYN, ANY) if m.arch == "transformer" else (DYN, ANY)
         specs["prefix"] = GraphSpec(head_in, (TensorSpec("cache", (n, *entry)),))
         entries = tuple(TensorSpec(name, entry) for name in cache_input_names(n))
@@ -461,7 +462,8 @@ def check_step_graphs(bundle: Path, m: BundleManifest, seed: int | None = None) 
     if (S + 1) * d * max(STEP_BATCHES) > MAX_TEST_INPUT_VALUES:
         return [f"the test window of {S + 1} x {d} latents is implausibly large"]
     try:
-        sessions = {key: ort.InferenceSession(str(bundle / GRAPH_FILES.get(key, STEP_GRAPH_FILES.get(key))),
+        files = {**STEP_GRAPH_FILES, **GRAPH_FILES}
+        sessions = {key: ort.InferenceSession(str(bundle / files[key]),
                                               sess_options=session_options_for_check(), providers=["CPUExecutionProvider"])
                     for key in ("head", "prefix", "step")}
     except Exception as exc:  # onnxruntime raises its own untyped errors
@@ -743,7 +745,7 @@ def check_tracker(bundle: Path, manifest: BundleManifest) -> list[str]:
             terrain = GroundHeights.load(path, manifest.terrain)
         except BundleError as exc:
             return [f"{manifest.terrain.file}: {str(exc).removeprefix(str(path) + ': ')}"]
-    if manifest.tracker is not None:
+    if manifest.tracker is not None and manifest.camera is not None:  # BundleManifest: a tracker has a camera
         try:
             Tracker(manifest.tracker, manifest.camera.scaled_to(manifest.fpp.width, manifest.fpp.height), ground_map,
                     None, terrain)

@@ -42,7 +42,7 @@ log = logging.getLogger("strm.service.grpc")
 SC = grpc.StatusCode
 
 def status_of(exc: BaseException) -> grpc.StatusCode:
-    return SC[codes_of(exc).rpc]
+    return grpc.StatusCode[codes_of(exc).rpc]
 
 
 def _trailers(exc: BaseException) -> tuple:
@@ -160,6 +160,7 @@ def result_pb(out: FrameOut) -> lpb.FrameResult:
         return r
     r.status.SetInParent()  # always present, code 0: a client need not know proto3 drops an all-default message
     f = out.fix
+    assert f is not None, "a frame answered without an error has a fix"
     r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m = f.lat, f.lon, f.h_acc_m
     r.fix.normalized.lat, r.fix.normalized.lon = f.norm
     r.fix.lost = f.lost
@@ -302,7 +303,7 @@ class StreamCall:
 
     async def write(self) -> None:
         try:
-            while (fut := await self.pending.get()) is not _STOP:
+            while isinstance(fut := await self.pending.get(), asyncio.Future):  # until _STOP
                 out = await fut
                 self.slots.release()
                 await self.context.write(lpb.StreamLocalizeResponse(result=result_pb(out)))
@@ -310,7 +311,8 @@ class StreamCall:
                     self.ended = self.att.lost_reason or SessionBusy(self.att.session_id)
                     return
         finally:
-            self.reader.cancel()
+            if self.reader is not None:
+                self.reader.cancel()
 
 
 class LocalizerServicer(_Base, lgrpc.LocalizerServicer):

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Final
 
 import cv2
 import numpy as np
 
 from strm.bundle.errors import InvalidFrame
 
-JPEG, PNG, RAW_RGB = "jpeg", "png", "raw_rgb"
+JPEG: Final = "jpeg"
+PNG: Final = "png"
+RAW_RGB: Final = "raw_rgb"
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 # SOF markers that carry the frame size (C4 = DHT, C8 = JPG extension, CC = DAC are not SOFs).
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}

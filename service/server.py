@@ -16,6 +16,7 @@ import signal
 import socket
 import sys
 from pathlib import Path
+from typing import cast
 
 import h11
 import uvicorn
@@ -82,16 +83,19 @@ class _HeaderTimeoutH11(H11Protocol):
     header_timeout_s = 10.0
     lingering = False
     linger_left = 0
+    _header_timer: asyncio.TimerHandle | None = None
 
     def connection_made(self, transport) -> None:
-        super().connection_made(_LingeringTransport(transport, self))
+        self._socket_transport = transport
+        # duck-typed: every attribute but close() is the socket transport's
+        super().connection_made(cast(asyncio.Transport, _LingeringTransport(transport, self)))
         self._header_timer = self.loop.call_later(self.header_timeout_s, self._header_timeout)
 
     def data_received(self, data: bytes) -> None:
         if self.lingering:  # the answer is out; drop what the client still sends, up to a bound
             self.linger_left -= len(data)
             if self.linger_left <= 0:
-                self.transport.inner.close()
+                self._socket_transport.close()
             return
         super().data_received(data)
         waiting_for_head = self.conn.their_state is h11.IDLE
@@ -105,10 +109,10 @@ class _HeaderTimeoutH11(H11Protocol):
         self.lingering = False
         super().connection_lost(exc)
 
-    def eof_received(self) -> bool | None:
+    def eof_received(self) -> None:
         if self.lingering:  # the client has sent all it will: done lingering
-            self.transport.inner.close()
-        return super().eof_received()
+            self._socket_transport.close()
+        super().eof_received()
 
     def _cancel_header_timer(self) -> None:
         if self._header_timer is not None:
@@ -154,7 +158,8 @@ async def serve(settings: ServiceSettings, registry_factory=None, port_file: str
     rest = _Uvicorn(uvicorn.Config(create_app(core, auth), log_level="warning", lifespan="off", access_log=False,
                                    timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s)),
                                    http=_http_protocol(settings.http_header_timeout_s),
-                                   timeout_keep_alive=settings.http_keepalive_timeout_s))
+                                   # annotated int, used as call_later's delay: a float is what it takes
+                                   timeout_keep_alive=settings.http_keepalive_timeout_s))  # type: ignore[arg-type]
     rest_task = asyncio.create_task(rest.serve(sockets=[sock]))
     await core.start()
 

@@ -25,6 +25,10 @@ _UPLOAD = UploadLimits()  # the upload gate's defaults: defined there once, conf
 Scope = Literal["localize", "admin"]
 
 
+def _localize_only() -> list[Scope]:
+    return ["localize"]
+
+
 def usable_cores() -> int:
     """The cores this process may run on (its affinity mask, as a container's cpuset sets it)."""
     try:
@@ -38,7 +42,7 @@ class ApiKeyConfig(BaseModel):
 
     name: str = Field("key", description="the principal: sessions belong to it; keys sharing a name (rotation) are one")
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-    scopes: list[Scope] = Field(default_factory=lambda: ["localize"])
+    scopes: list[Scope] = Field(default_factory=_localize_only)
 
 
 class _FileSource(PydanticBaseSettingsSource):

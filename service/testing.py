@@ -36,7 +36,7 @@ import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding `service`: the child's cwd by default
 SHUTDOWN_GRACE_S = "3"
@@ -59,7 +59,7 @@ class LiveKeys:
             return f"{label}-{role}-key-{secrets.token_hex(8)}"
 
         return cls(key("admin"), key("client"), key("other"),
-                   tuple(f"{principal_prefix}{r}" for r in ("admin", "client", "other")))
+                   (f"{principal_prefix}admin", f"{principal_prefix}client", f"{principal_prefix}other"))
 
     def configs(self) -> list[dict]:
         """The server's view of them (ServiceSettings.api_keys): sha256 hex digests (service.auth.hash_key)
@@ -140,13 +140,13 @@ class LiveServer:
         self.proc: subprocess.Popen | None = None
         self.ports: dict = {}
         self.report: dict | None = None  # the exit report, once stop() has read it
-        self._log = None
+        self._log: BinaryIO | None = None
 
     # ------------------------------------------------------------------------- lifecycle
 
     def start(self, timeout: float = 60.0, wait: bool = True) -> LiveServer:
         """Start the child and (unless wait=False) wait until it is ready: see wait_ready()."""
-        if self.running:
+        if self.proc is not None and self.running:
             raise RuntimeError(f"{self.name} is already running (pid {self.proc.pid})")
         self.port_file.unlink(missing_ok=True)
         self.ports, self.report = {}, None

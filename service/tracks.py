@@ -17,6 +17,7 @@ GMP outlives its session.
 
 from __future__ import annotations
 
+import builtins
 import threading
 import time
 from collections import OrderedDict, deque
@@ -126,7 +127,7 @@ class TrackLog:
             tr = self._tracks.get(session_id)
         return tr if tr is not None and (owner is None or tr.principal == owner) else None
 
-    def ids(self) -> list[str]:
+    def ids(self) -> builtins.list[str]:
         with self._lock:
             return list(self._tracks)
 

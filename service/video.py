@@ -17,7 +17,7 @@ Frames are yielded one at a time: the caller pushes them on in small chunks and 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -41,7 +41,7 @@ class VideoLimits:
     max_decoded_pixels: int  # sum over every frame decoded, kept or not
 
 
-def sample_frames(path: str, interval_s: float, limits: VideoLimits) -> Iterator[FrameIn]:
+def sample_frames(path: str, interval_s: float, limits: VideoLimits) -> Generator[FrameIn, None, None]:
     """One frame per interval_s of presentation time; raises InvalidFrame / RequestTooLarge at the first breach."""
     try:
         container = av.open(path, mode="r")

@@ -304,7 +304,8 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
 
         previous = signal.signal(signal.SIGTERM, _stop)
         try:
-            service.proc.wait()
+            if service.proc is not None:  # started above
+                service.proc.wait()
         except KeyboardInterrupt:
             pass
         finally:

@@ -120,7 +120,8 @@ def one_line(exc: BaseException) -> str:
     code = getattr(exc, "code", None)
     code = code() if callable(code) else code  # grpc.RpcError.code() or strm_client's StreamError.code
     name = getattr(code, "name", code) if code is not None else None
-    details = exc.details() if callable(getattr(exc, "details", None)) else str(exc)
+    details_of = getattr(exc, "details", None)  # grpc.RpcError.details()
+    details = details_of() if callable(details_of) else str(exc)
     text = " ".join(str(details).split()) or type(exc).__name__
     if isinstance(name, str):
         hint = next((h for c, phrase, h in HINTS if c == name and phrase in text), None)

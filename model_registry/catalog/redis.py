@@ -20,8 +20,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Mapping
+from typing import Any, cast
 
 import redis
+from redis.typing import EncodableT, FieldT
 
 from model_registry.catalog.base import Catalog, EventCallback, Transition, next_state, row_from_json, row_to_json
 from model_registry.records import ChangeEvent
@@ -30,6 +33,11 @@ from model_registry.versions import NameState
 log = logging.getLogger(__name__)
 
 DEFAULT_PREFIX = "strm:registry"
+
+
+def _text(reply: Any) -> dict[str, str]:
+    """A hash as this catalog's client returns it: str fields and values (decode_responses=True)."""
+    return cast("dict[str, str]", reply)
 
 
 def decode_state(name: str, fields: dict[str, str]) -> NameState:
@@ -77,14 +85,14 @@ class RedisCatalog(Catalog):
         return f"{self.prefix}:name:{name}"
 
     def load(self, name: str) -> NameState:
-        return decode_state(name, self._redis.hgetall(self._key(name)))
+        return decode_state(name, _text(self._redis.hgetall(self._key(name))))
 
     def load_all(self) -> dict[str, NameState]:
-        names = sorted(self._redis.smembers(self._names_key))
+        names: list[str] = sorted(cast("set[str]", self._redis.smembers(self._names_key)))
         pipe = self._redis.pipeline(transaction=False)
         for n in names:
             pipe.hgetall(self._key(n))
-        return {n: decode_state(n, fields) for n, fields in zip(names, pipe.execute()) if fields}
+        return {n: decode_state(n, _text(fields)) for n, fields in zip(names, pipe.execute()) if fields}
 
     def transact(self, name: str, fn: Transition, change: ChangeEvent) -> NameState:
         key = self._key(name)
@@ -92,14 +100,14 @@ class RedisCatalog(Catalog):
             while True:
                 try:
                     pipe.watch(key)
-                    old = decode_state(name, pipe.hgetall(key))
+                    old = decode_state(name, _text(pipe.hgetall(key)))
                     new = next_state(old, fn)
                     put, drop = encode_diff(old, new)
                     pipe.multi()
                     if drop:
                         pipe.hdel(key, *drop)
                     if put:
-                        pipe.hset(key, mapping=put)
+                        pipe.hset(key, mapping=cast("Mapping[FieldT, EncodableT]", put))  # str -> str
                     pipe.sadd(self._names_key, name)
                     pipe.publish(self.channel, change.to_json())
                     pipe.execute()

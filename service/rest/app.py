@@ -41,7 +41,7 @@ def create_app(core: LocalizationCore, auth: Authenticator) -> FastAPI:
     app.add_middleware(AuthFirst, auth=auth, routes=lambda: served_routes(app), reject=error_response,
                        on_reject=lambda path, code: core.metrics.requests.labels("rest", path, str(code)).inc())
     app.add_middleware(SecurityHeaders)  # outermost: on every answer, refusals included
-    app.openapi = lambda: _with_security(app)  # type: ignore[method-assign]
+    app.openapi = lambda: _with_security(app)  # type: ignore[method-assign]  # FastAPI's documented override
     return app
 
 

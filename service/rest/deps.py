@@ -11,16 +11,16 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
+import fastapi.routing
 from fastapi import Depends, FastAPI, Request
 from starlette.routing import BaseRoute
 
 from service.auth import Principal, current_principal
 from service.core import LocalizationCore
 
-try:  # newer FastAPI keeps an included router as one entry of app.routes, and says what it holds
-    from fastapi.routing import iter_route_contexts
-except ImportError:  # older FastAPI copies an included router's routes into app.routes
-    iter_route_contexts = None
+# Newer FastAPI keeps an included router as one entry of app.routes, and says what it holds; older
+# FastAPI copies an included router's routes into app.routes (and has no iter_route_contexts).
+iter_route_contexts = getattr(fastapi.routing, "iter_route_contexts", None)
 
 __all__ = ["CoreDep", "core_of", "need", "required_scope", "served_routes"]
 
@@ -42,7 +42,7 @@ def need(scope: str) -> Any:
         except LookupError:  # a wiring fault, not the client's: the route was reached without AuthFirst
             raise RuntimeError(f"a route that needs {scope!r} was reached without AuthFirst") from None
 
-    principal.required_scope = scope  # type: ignore[attr-defined]
+    principal.required_scope = scope  # type: ignore[attr-defined]  # a mark on the function, read by required_scope
     return Depends(principal)
 
 

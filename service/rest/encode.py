@@ -4,6 +4,7 @@ for the OpenAPI document)."""
 from __future__ import annotations
 
 import base64
+from typing import Any
 
 from service.errors import OK_CODES, ErrorCodes, codes_of
 from service.frames import FrameOut
@@ -28,6 +29,7 @@ def result_json(out: FrameOut) -> dict:
         r["status"] = {**frame_status(codes_of(out.error)), **error_body(out.error)}
         return r
     f = out.fix
+    assert f is not None, "a frame answered without an error has a fix"
     r["status"] = frame_status(OK_CODES)
     r["fix"] = {"lat": f.lat, "lon": f.lon, "horizontal_accuracy_m": f.h_acc_m,
                 "normalized": {"lat": f.norm[0], "lon": f.norm[1]}, "lost": f.lost}
@@ -42,7 +44,7 @@ def result_json(out: FrameOut) -> dict:
 
 def model_json(rec: ModelRecordLike) -> dict:
     m = rec.manifest
-    created = getattr(rec, "created_at", None)
+    created: Any = getattr(rec, "created_at", None)
     return {"name": rec.name, "version": rec.version, "ref": rec.ref, "aliases": sorted(getattr(rec, "aliases", ()) or ()),
             "retired": bool(getattr(rec, "retired", False)),
             "created_at": created.isoformat() if hasattr(created, "isoformat") else created,

@@ -112,7 +112,7 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
         # Starlette's own Allow names the one route it matched; ours every method of the path, once.
         headers = {k: v for k, v in headers.items() if k.lower() != "allow"}
         headers["allow"] = ", ".join(allowed_methods(request.app, request.scope))
-    body = {"error": type(exc).__name__, "message": message}
+    body: dict[str, str | int] = {"error": type(exc).__name__, "message": message}
     rpc = {404: "NOT_FOUND", 405: "UNIMPLEMENTED"}.get(exc.status_code)  # what gRPC says for no such route
     if rpc:
         body |= {"rpc": rpc, "rpc_code": RPC_CODE[rpc]}

@@ -70,7 +70,7 @@ def read_sequences(sequences: Sequence[str], n: int) -> list[int | None]:
     the session already answered returns the stored answer instead of processing it again."""
     if not sequences:
         return [None] * n
-    seqs = []
+    seqs: list[int | None] = []
     for x in (x for item in sequences for x in item.split(",") if x.strip()):
         # ASCII digits only: str.isdigit() and int() take "１" (fullwidth) and "²" for digits too
         if not (x.strip().isascii() and x.strip().isdigit()) or not 1 <= int(x) < 1 << 63:

@@ -28,7 +28,7 @@ from model_registry.errors import ModelNotFound
 from service.auth import LOCALIZE, Principal
 from service.core import LocalizationCore
 from service.errors import RequestTooLarge, SessionNotFound
-from service.frames import SessionSpec
+from service.frames import FrameIn, FrameOut, SessionSpec
 from service.rest.deps import CoreDep, need
 from service.rest.encode import result_json
 from service.rest.inputs import SessionId, both_or_neither
@@ -136,14 +136,15 @@ async def localize_video(
             frame = await asyncio.to_thread(next, frames, None)
             state = await core.create_session(spec, principal=principal)  # a stored session, so the page shows it live
             try:
-                outs, chunk = [], []
+                outs: list[FrameOut] = []
+                batch: list[FrameIn] = []
                 step = min(s.max_frames_per_request, VIDEO_CHUNK_FRAMES)
                 while frame is not None:
-                    chunk.append(frame)
+                    batch.append(frame)
                     frame = await asyncio.to_thread(next, frames, None)
-                    if frame is None or len(chunk) == step:
-                        outs += await core.push(state.session_id, chunk, principal=principal)
-                        chunk = []
+                    if frame is None or len(batch) == step:
+                        outs += await core.push(state.session_id, batch, principal=principal)
+                        batch = []
             finally:
                 await core.delete_session(state.session_id, principal=principal)
         finally:

@@ -11,7 +11,7 @@ import hashlib
 import re
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal
+from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -21,7 +21,7 @@ GRAPH_FILES = {"encoder": "encoder.onnx", "head": "head.onnx", "decoder": "decod
 STEP_GRAPH_FILES = {"prefix": "prefix.onnx", "step": "step.onnx"}
 # A bundle with a place descriptor (manifest.place): frames -> descriptors trained for place recognition
 PLACE_GRAPH_FILES = {"place": "place.onnx"}
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Final = 1
 _SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
 
@@ -506,7 +506,7 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def read_manifest(bundle_dir: Path) -> BundleManifest:
+def read_manifest(bundle_dir: str | Path) -> BundleManifest:
     path = Path(bundle_dir) / MANIFEST_NAME
     return BundleManifest.model_validate_json(path.read_bytes())
 

@@ -20,6 +20,12 @@ from strm.data.geo import BBox
 FORMAT_NAME = "strm-dataset"
 
 
+def _pair(value) -> tuple[int, int]:
+    """An (h, w) size attribute as the writer stored it."""
+    h, w = (int(v) for v in value)
+    return h, w
+
+
 @dataclass(frozen=True)
 class DatasetInfo:
     region_bbox: BBox
@@ -44,7 +50,7 @@ class DatasetInfo:
 class DriveDataset:
     """Frames of one built dataset, ordered by drive then time."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | os.PathLike):
         import h5py
 
         self.path = Path(path)
@@ -60,9 +66,9 @@ class DriveDataset:
                     norm_bbox=BBox(*map(float, a["norm_bbox"])),
                     gmp_ground_m=float(a["gmp_ground_m"]),
                     gmp_m_per_px=float(a["gmp_m_per_px"]),
-                    gmp_size=tuple(int(v) for v in a["gmp_size"]),
+                    gmp_size=_pair(a["gmp_size"]),
                     gmp_orientation=str(a["gmp_orientation"]),
-                    fpp_size=tuple(int(v) for v in a["fpp_size"]),
+                    fpp_size=_pair(a["fpp_size"]),
                     sample_interval_s=float(a["sample_interval_s"]),
                     drives=tuple(json.loads(a["drives"])),
                     camera_json=str(a["camera"]) if "camera" in a else None,
@@ -79,7 +85,7 @@ class DriveDataset:
         except OSError as exc:
             raise DataFormatError(self.path, f"cannot be read as HDF5: {exc}") from exc
         self._file = None
-        self._pid = None
+        self._pid: int | None = None
 
     def __len__(self) -> int:
         return len(self.t)

@@ -10,8 +10,10 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -79,19 +81,19 @@ def _track(path: Path, rows: dict[str, list[float]]) -> Track:
     )
 
 
-def _check_fix(path: Path, line: int, lat: float, lon: float, h_acc: float) -> None:
+def _check_fix(path: Path, line: int | None, lat: float, lon: float, h_acc: float) -> None:
     if not (-90.0 <= lat <= 90.0) or not (-180.0 <= lon <= 180.0):
         raise DataFormatError(path, f"lat/lon out of range: {lat}, {lon}", line=line)
     if not h_acc >= 0.0:  # also rejects NaN
         raise DataFormatError(path, f"h_acc_m must be >= 0, got {h_acc}", line=line)
 
 
-def _check_increasing(path: Path, t: float, prev: float | None, line: int) -> None:
+def _check_increasing(path: Path, t: float, prev: float | None, line: int | None) -> None:
     if prev is not None and not t > prev:
         raise DataFormatError(path, f"timestamps must increase ({t} after {prev})", line=line)
 
 
-def _open_csv(path: Path, required: tuple[str, ...]) -> tuple[csv.reader, list[str], object]:
+def _open_csv(path: Path, required: tuple[str, ...]) -> tuple[Iterator[list[str]], list[str], TextIO]:
     try:
         handle = open(path, newline="", encoding="utf-8")
     except OSError as exc:

@@ -147,12 +147,12 @@ def check_coverage(base: BaseImage, drive: RawDrive, sel: _Selected) -> None:
 def shared_camera(drives: Sequence[RawDrive]) -> CameraModel | None:
     """The drives' camera: one intrinsics and mount, the pitch as their median and range.
     None when no drive has a camera.json; an error when only some do or they disagree."""
-    cams = [d.camera for d in drives]
-    if all(c is None for c in cams):
+    if all(d.camera is None for d in drives):
         return None
     missing = [d.name for d in drives if d.camera is None]
     if missing:
         raise DataFormatError(drives[0].folder.parent, f"drives {missing} have no camera.json but others do")
+    cams = [d.camera for d in drives if d.camera is not None]  # every drive's
     fixed = {(c.width, c.height, c.hfov_deg, c.cy_frac, c.distortion, c.height_m, c.yaw_offset_deg) for c in cams}
     if len(fixed) > 1:
         raise DataFormatError(drives[0].folder.parent, f"the drives' camera.json files disagree on (width, height, "

@@ -117,6 +117,9 @@ def make_splits(path: str | Path | DriveDataset, test_drives: Sequence[str], *, 
                          f"({(seq_len - 1) * frame_interval_s:g} s unbroken): record longer drives, or choose a preset "
                          f"with a shorter window (--preset smoke)")
     split = split_windows(windows, data.t, data.drive, data.drives, test_drives, val_fraction, seed)
-    common = dict(frame_interval_s=frame_interval_s, tolerance_s=tolerance_s, window_mode=window_mode)
-    return (WindowDataset(data, split.train, random=True, seed=seed, **common), WindowDataset(data, split.val, **common),
-            WindowDataset(data, split.test, **common), split)
+
+    def part(rows: np.ndarray, random: bool = False) -> WindowDataset:
+        return WindowDataset(data, rows, frame_interval_s=frame_interval_s, tolerance_s=tolerance_s,
+                             window_mode=window_mode, random=random, seed=seed if random else 0)
+
+    return part(split.train, random=True), part(split.val), part(split.test), split

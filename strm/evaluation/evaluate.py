@@ -36,7 +36,7 @@ THUMBNAIL_BASELINES = {"thumbnail": 0.0, "thumbnail_ground": GROUND_SKIP_TOP}
 class Lookup(NamedTuple):
     """A retrieval baseline: its database, how many matches it averages, and what it queries by."""
 
-    index: LatentMap
+    database: LatentMap
     k: int
     by: str  # "mu", "place", or a key of THUMBNAIL_BASELINES
 
@@ -145,7 +145,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         for key, lookup in lookups.items():
             query = (mu if lookup.by == "mu" else runtime.place(pixels)[0] if lookup.by == "place"
                      else thumbnails(pixels, THUMBNAIL_BASELINES[lookup.by])[0])
-            found[key][i] = lookup.index.nearest(query, k=lookup.k)[:2]
+            found[key][i] = lookup.database.nearest(query, k=lookup.k)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)

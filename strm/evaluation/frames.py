@@ -35,6 +35,9 @@ def frame_descriptors(runtime: Runtime, data: DriveDataset, indices: np.ndarray,
     """(n, D) descriptors of the dataset's frames at `indices`, of the latent map's `kind`."""
     if kind == "mu":
         return mu if mu is not None else encode_frames(runtime, data, indices, batch)
-    parts = [runtime.descriptors(kind, None, runtime.preprocess(data.fpp(indices[i:i + batch])))
-             for i in range(0, len(indices), batch)]
+    parts = []
+    for i in range(0, len(indices), batch):
+        part = runtime.descriptors(kind, None, runtime.preprocess(data.fpp(indices[i:i + batch])))
+        assert part is not None, "the pixels are given"
+        parts.append(part)
     return np.concatenate(parts) if parts else np.zeros((0, runtime.descriptor_dim(kind)), np.float32)

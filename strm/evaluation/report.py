@@ -90,11 +90,11 @@ def plot_lpc(path: Path, runs: Sequence[ModelRun], summaries: dict, t_max_m: flo
         for run in (r for r in runs if r.label == label):
             th, share = lpc_curve(pooled(run.results)[np.isfinite(pooled(run.results))], t_max_m)
             curves.append(share)
-        curves = np.array(curves)
+        shares = np.array(curves)
         auc = summaries[label]["pooled"]["auc"]
-        line, = ax.plot(th, curves.mean(0), label=f"{label} (AUC {auc:.3f}, n={len(curves)})")
-        if len(curves) > 1:
-            ax.fill_between(th, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
+        line, = ax.plot(th, shares.mean(0), label=f"{label} (AUC {auc:.3f}, n={len(shares)})")
+        if len(shares) > 1:
+            ax.fill_between(th, shares.min(0), shares.max(0), color=line.get_color(), alpha=0.2)
     for label, key, style in baselines_of(runs):
         if label in summaries:
             e = pooled_baseline(runs[0].results, key)
@@ -226,7 +226,8 @@ def verdict(summaries: dict, method: str, reference: str) -> str:
     say), and names any other row that beats `method` on the AUC: a median alone flatters a method
     whose bad fixes are far off."""
     mine, theirs = summaries[method]["pooled"], summaries[reference]["pooled"]
-    wins, losses = [], []
+    wins: list[str] = []
+    losses: list[str] = []
     for key, name, higher in VERDICT_METRICS:
         a, b = mine.get(key), theirs.get(key)
         if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):

@@ -26,6 +26,7 @@ import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn as nn
@@ -265,7 +266,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                       latent_map: bool = True, dataset: str | Path | None = None, descriptor: str = "auto",
                       tracker: bool | None = None, region_dir: str | Path | None = None,
                       map_refine: bool | None = None, calibrate: bool = True,
-                      serving: dict | None = None, dem: str | Path | bool | None = None,
+                      serving: dict | None = None, dem: str | Path | Literal[False] | None = None,
                       place: str | Path | None = None, tracker_profile: str = "auto",
                       map_held_out: bool = False, fit_drives: Sequence[str] | None = None) -> tuple[Path, STRM]:
     """A `strm train` checkpoint -> bundle, carrying what training stored beside the weights:
@@ -357,7 +358,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, name: str = "
                                 force=bool(tracker), dem=dem or None, profile=profile)
                     tried[profile] = calibrated_auc(target)
                 if len(profiles) > 1:
-                    best = max(tried, key=tried.get)
+                    best = max(tried, key=lambda p: tried[p])
                     shutil.rmtree(bundle)
                     os.replace(staging / f"tracker-{best}", bundle)
                     kept = read_manifest(bundle)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -152,7 +153,7 @@ def fit_radius(errors_m: np.ndarray, spread_m: np.ndarray, fixed_m: np.ndarray,
     of all fixes lie within 1 x their radius and, as nearly as the floor allows, `quantiles[1]`
     within 2 x. Fixes with a finite `fixed_m` (the lost ones) keep that radius."""
     fixed = np.isfinite(fixed_m)
-    best = None
+    best: tuple[float, float, float] | None = None
     for floor in np.geomspace(0.05, 10.0, 41):
         base = np.hypot(spread_m, floor)
         scale = fit_radius_scale(errors_m, np.where(fixed, 1.0, base), fixed, 0.0, quantiles[0],
@@ -161,6 +162,7 @@ def fit_radius(errors_m: np.ndarray, spread_m: np.ndarray, fixed_m: np.ndarray,
         miss = abs(float(np.mean(errors_m <= 2 * radius)) - quantiles[1])
         if best is None or miss < best[0] - 1e-9:
             best = (miss, scale, float(floor))
+    assert best is not None  # the grid of floors is not empty
     return best[1], best[2]
 
 
@@ -194,6 +196,7 @@ def _track(runtime: Runtime, latent_map: LatentMap | None, tracker: Tracker, tim
         pixels = runtime.preprocess([image])
         fix = localizer.push(float(times[i]), runtime.encode(pixels)[0], pixels[0])
         state = localizer.tracker_state
+        assert state is not None, "the localizer has the tracker"
         lat[i], lon[i], radius[i] = fix.lat, fix.lon, fix.h_acc_m
         before[i] = fix.untracked[:2] if fix.untracked is not None else (fix.lat, fix.lon)
         spread[i] = state.spread_m if fix.untracked is not None else np.nan
@@ -273,6 +276,7 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
             "terrain": None if terrain is None else terrain.spec, "files": {**before.files, **files}}))
         runs, streamed = [], []
         runtime = Runtime(bundle_dir)
+        assert runtime.tracker is not None and runtime.ground_map is not None, "the manifest written above has both"
         for name in calibration_drives:
             if name not in data.drives:
                 continue
@@ -297,7 +301,7 @@ def add_tracker(bundle_dir: str | Path, dataset: str | Path, region_dir: str | P
     scale, floor = fit_radius(errors, spread, fixed) if (~lost).any() else (settings.radius_scale,
                                                                             settings.radius_floor_m)
     radius = np.where(lost, fixed, scale * np.hypot(spread, floor))
-    calibration = {"profile": profile, "drives": [name for name, _ in runs], "frames": int(ok.sum()),
+    calibration: dict[str, Any] = {"profile": profile, "drives": [name for name, _ in runs], "frames": int(ok.sum()),
                    "streamed_from_video": streamed,
                    "tracked_median_m": round(float(np.median(errors)), 3), "tracked_auc": round(lpc_auc(errors), 4),
                    "untracked_median_m": round(float(np.median(untracked)), 3),

@@ -226,6 +226,7 @@ class SequenceHead(nn.Module):
         if self.cfg.window_mode == "slots":
             if offsets is None:
                 raise ValueError("a slots-mode head needs each token's offset from its grid time")
+            assert self.offset_proj is not None, "a slots-mode head has it"
             x = x + self.offset_proj(offsets.unsqueeze(-1).to(x.dtype))
         if self.rnn is None:
             positions = start if z.dim() == 2 else torch.arange(z.shape[1], device=z.device) + start
@@ -282,6 +283,7 @@ class SequenceHead(nn.Module):
             x = self.embed(z, None if offset is None else offset.reshape(-1), start=cache[0].shape[2])
             added = []
             for layer, block in enumerate(self.blocks):
+                assert isinstance(block, Block)  # nn.ModuleList's items are typed Module
                 x, kv = block.step(x, cache[2 * layer], cache[2 * layer + 1])  # kv (2, B, h, 1, d/h)
                 added.append(kv)
             return self.outputs(x), torch.cat(added)

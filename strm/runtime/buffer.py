@@ -189,6 +189,8 @@ class WindowBuffer:
 
     def newest_fill(self) -> tuple[int, bool]:
         """(fill, warming) of the newest frame's window."""
+        if self.newest_t is None:  # no frame yet
+            return 0, True
         w = self.window_at(self.newest_t)
         return w.fill, w.warming
 

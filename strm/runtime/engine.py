@@ -88,7 +88,11 @@ class Runtime:
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
         m = self.manifest
-        self._cache_inputs = cache_input_names(m.cache_entries) if m.head_mode == "slots" else []
+        if m.head_mode == "slots":
+            assert m.cache_entries is not None, "BundleManifest requires cache_entries of a slots-mode head"
+            self._cache_inputs = cache_input_names(m.cache_entries)
+        else:
+            self._cache_inputs = []
         self.frame = CoordinateFrame.from_bbox(m.norm_bbox)
         self.fpp_hw = (m.fpp.height, m.fpp.width)
         self.gmp_hw = (m.gmp.height, m.gmp.width)
@@ -105,6 +109,7 @@ class Runtime:
             self.terrain = GroundHeights.load(self.bundle_dir / m.terrain.file, m.terrain)
         self.tracker: Tracker | None = None
         if m.tracker is not None:
+            assert m.camera is not None and self.ground_map is not None, "BundleManifest: a tracker has both"
             try:
                 camera = m.camera.scaled_to(m.fpp.width, m.fpp.height)
                 self.tracker = Tracker(m.tracker, camera, self.ground_map, self.latent_map, self.terrain)
@@ -170,9 +175,10 @@ class Runtime:
     def descriptor_dim(self, kind: str) -> int:
         return descriptor_dim(self.manifest, kind)
 
-    def descriptors(self, kind: str, mu: np.ndarray, pixels: np.ndarray | None) -> np.ndarray | None:
+    def descriptors(self, kind: str, mu: np.ndarray | None, pixels: np.ndarray | None) -> np.ndarray | None:
         """(N, D) descriptors of N frames from their mu (N, latent_dim) or encoder input (N, 3, h, w);
-        None when a thumbnail is wanted and the pixels are not at hand."""
+        None when a thumbnail or place descriptor is wanted and the pixels are not at hand (or mu is, and
+        mu is not)."""
         if kind == "mu":
             return mu
         if pixels is None:

@@ -235,7 +235,7 @@ class LatentMap:
         frame and hand to `ranked` and `refine`, which otherwise compute their own."""
         return self._similarities(mu)
 
-    def ranked(self, mu: np.ndarray, n: int, candidates: np.ndarray | None = None,
+    def ranked(self, mu: np.ndarray | None, n: int, candidates: np.ndarray | None = None,
                sims: np.ndarray | None = None) -> np.ndarray:
         """Indices of the n most similar mapped frames (among `candidates`, default all), best first.
         `sims`: the frame's `similarities`, when already at hand (else `mu` is compared)."""

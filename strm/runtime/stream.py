@@ -95,7 +95,7 @@ def head_outputs(runtime: Runtime, windows: list[Window | SlotWindow], buffers: 
         out = runtime.step(mu, offset, cache)
         for r, i in zip(rows, idx):
             results[i] = (out.coords[r, 0], out.coord_logvar[r, 0], out.latent[r, 0])
-    return results  # type: ignore[return-value]
+    return results  # type: ignore[return-value]  # each window's entry is filled above
 
 
 def _prefixes(runtime: Runtime, windows: list[SlotWindow], buffers: list) -> list[np.ndarray]:
@@ -140,7 +140,7 @@ def _prefixes(runtime: Runtime, windows: list[SlotWindow], buffers: list) -> lis
             buf = buffers[idx[0]]
             if buf is not None and windows[idx[0]].key is not None:
                 buf.keep_prefix(windows[idx[0]].key, one)
-    return caches  # type: ignore[return-value]
+    return caches  # type: ignore[return-value]  # each window's entry is filled above
 
 
 def build_ahead(runtime: Runtime, buf) -> bool:
@@ -159,7 +159,8 @@ def build_ahead(runtime: Runtime, buf) -> bool:
     return True
 
 
-def fixes_from_heads(runtime: Runtime, times, windows: list[Window | SlotWindow], heads: list[tuple]) -> list:
+def fixes_from_heads(runtime: Runtime, times, windows: list[Window | SlotWindow],
+                     heads: list[tuple]) -> list[Fix | ModelOutputNotFinite]:
     """Per window, its head_outputs row (coords, logvar (2,), latent (D,)) -> Fix, or ModelOutputNotFinite
     where any of it is NaN or infinite. The box's arithmetic runs once for the whole batch."""
     if not heads:
@@ -197,7 +198,7 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
                       trackers: list[TrackerState | None] | None = None,
                       tracker: Tracker | FromBundle | None = FROM_BUNDLE, buffers: list | None = None,
                       step_caches: StepCaches | None = None, priors: list[Prior | None] | None = None,
-                      previous: list[tuple | None] | None = None) -> list[Fix]:
+                      previous: list[tuple | None] | None = None) -> list[Fix | ModelOutputNotFinite]:
     """The head over many windows at once (e.g. of many sessions): head_outputs (with each window's
     buffer in `buffers`, a slots-mode head reuses the buffer's cached prefix; `step_caches`: see there),
     then each fix refined by the latent map (FROM_BUNDLE: the bundle's own, if any; None: none),
@@ -267,7 +268,7 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
         fixes[i] = fix
         if stream is not None:
             served[stream] = (fix.t, fix.lat, fix.lon)
-    return fixes  # type: ignore[return-value]
+    return fixes
 
 
 def _finite_state(state: TrackerState) -> bool:

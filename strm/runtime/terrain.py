@@ -26,6 +26,8 @@ class GroundHeights:
             self.height_grid, self.spec = None, None
             self.min_m = self.max_m = 0.0
             return
+        if spec is None:
+            raise ValueError("terrain heights need their TerrainSpec")
         height = np.asarray(height)
         if height.dtype != np.float32 or height.shape != (spec.height, spec.width):
             raise ValueError(f"terrain must be float32 {(spec.height, spec.width)}, got {height.dtype} {height.shape}")
@@ -52,7 +54,7 @@ class GroundHeights:
 
     def at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Heights (float32) at local metres, bilinear; the nearest edge's beyond the grid."""
-        if self.height_grid is None:
+        if self.height_grid is None or self.spec is None:
             return np.zeros(np.shape(x), np.float32)
         s = self.spec
         col = ((np.asarray(x) - s.x0) / s.res_m - 0.5).astype(np.float32)
@@ -72,6 +74,8 @@ class GroundHeights:
     # -- the file in a bundle
 
     def save(self, path: str | Path) -> Path:
+        if self.height_grid is None:
+            raise ValueError("flat ground has no terrain file")
         path = Path(path)
         with open(path, "wb") as fh:
             np.savez_compressed(fh, height=self.height_grid)

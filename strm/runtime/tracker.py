@@ -117,7 +117,7 @@ class TrackerState:
 
     @property
     def nbytes(self) -> int:
-        return (0 if self.particles is None else self.particles.nbytes + self.logw.nbytes) + \
+        return (0 if self.particles is None or self.logw is None else self.particles.nbytes + self.logw.nbytes) + \
             (0 if self.recent is None else self.recent.nbytes) + (0 if self.view is None else self.view.nbytes)
 
     def to_bytes(self) -> bytes:
@@ -127,7 +127,8 @@ class TrackerState:
                 "streak": self.streak, "misses": self.misses, "found_t": self.found_t, "last_search": self.last_search, "lost": self.lost,
                 "recent": 0 if self.recent is None else len(self.recent), "n": n,
                 "view": None if self.view is None else list(self.view.shape)}
-        body = b"" if n == 0 else (self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
+        body = b"" if self.particles is None or self.logw is None else (
+            self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
         if self.recent is not None:
             body += self.recent.astype("<f4").tobytes()
         if self.view is not None:
@@ -359,8 +360,8 @@ class Tracker:
             fine.append(self.full_poses(cand[k, :2] + grid, cand[k, HEADING] + np.array([-dh, 0.0, dh]), att))
             fine.append(self.full_poses(cand[k, None, :2], cand[k, HEADING] + np.array([-dh, dh]), att))
         if fine:
-            fine = np.concatenate(fine)
-            cand, score = np.concatenate([cand, fine]), np.concatenate([score, self.scores(values, fine)])
+            polished = np.concatenate(fine)
+            cand, score = np.concatenate([cand, polished]), np.concatenate([score, self.scores(values, polished)])
         return cand[np.argsort(-score)[:keep]]
 
     def polish(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, iterations: int = 8) -> np.ndarray:
@@ -454,6 +455,7 @@ class Tracker:
             logw = np.zeros(s.particles)
             state.recent = seeds[:RECENT, :HEADING + 1].astype(np.float32)
         else:
+            assert state.particles is not None and state.logw is not None and state.t is not None, "a running filter"
             P = state.particles.astype(np.float64)
             logw = state.logw.astype(np.float64)
             dt = t - state.t
@@ -517,7 +519,7 @@ class Tracker:
         view = None
         if self._odometry is not None:
             view = self._odometry.view(grey)
-            dt = 0.0 if restart else t - state.t
+            dt = 0.0 if restart or state.t is None else t - state.t
             profile = None if state.view is None or dt <= 0 else self._odometry.profile(
                 state.view.astype(np.float32), view, s.max_speed_mps * dt)
             if profile is not None:  # a particle moved as the road did between the frames fits better
@@ -611,6 +613,7 @@ class Tracker:
 
     def _attitude(self, state: TrackerState) -> Attitude:
         """The filter's weighted pitch, roll and height above the ground: searched poses take them."""
+        assert state.particles is not None and state.logw is not None, "a running filter"
         P, w = state.particles.astype(np.float64), _normalised(state.logw.astype(np.float64))
         agl = P[:, ALT] - self.terrain.at(P[:, X], P[:, Y])
         return Attitude(float(w @ P[:, PITCH]), float(w @ P[:, ROLL]), float(w @ agl))
@@ -810,11 +813,11 @@ class GlobalSearch:
             if allowed is not None:
                 response = np.where(allowed, response, -1.0)
             peaks = (response >= cv2.dilate(response, np.ones((5, 5), np.uint8))) & (response > 0)
-            rows, cols = np.nonzero(peaks)
-            if len(rows) == 0:
+            peak_rows, peak_cols = np.nonzero(peaks)
+            if len(peak_rows) == 0:
                 continue
-            top = np.argsort(-response[rows, cols])[:per_heading]
-            for r, col in zip(rows[top], cols[top]):
+            top = np.argsort(-response[peak_rows, peak_cols])[:per_heading]
+            for r, col in zip(peak_rows[top], peak_cols[top]):
                 x = self.x0 + (col + c + 0.5) * self.res_m
                 y = self.y0 - (r + c + 0.5) * self.res_m
                 found.append((float(response[r, col]), x, y, float(heading)))

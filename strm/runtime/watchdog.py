@@ -89,6 +89,6 @@ def run_with_deadline(session: ort.InferenceSession, outputs, feeds: dict, timeo
         try:
             return session.run(outputs, feeds, opts)
         except Exception as exc:
-            if opts is not None and opts.terminate and is_terminated(exc):
+            if opts is not None and timeout_s is not None and opts.terminate and is_terminated(exc):
                 raise InferenceTimeout(what, timeout_s) from None
             raise

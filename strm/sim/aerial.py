@@ -57,7 +57,7 @@ class AerialDay:
             gamma=float(rng.uniform(0.8, 1.25)),
             tint=rng.uniform(0.92, 1.08, 3) * (np.array([1.06, 1.0, 0.9]) if rng.random() < 0.3 else 1.0),
             saturation=float(rng.uniform(0.6, 1.2) * (0.8 if overcast else 1.0)),
-            vegetation=sum(w * s for w, s in zip(mix, season)),
+            vegetation=np.asarray(sum(w * s for w, s in zip(mix, season))),
             haze_rgb=haze,
             sky_top_rgb=np.array([150.0, 155.0, 165.0]) if overcast else np.array([70.0, 120.0, 200.0]),
             visibility_m=float(rng.uniform(180.0, 350.0) if overcast else rng.uniform(300.0, 900.0)),
@@ -265,7 +265,7 @@ class AerialRenderer:
         img = self._texture(gx, gy, hit)
         if self.movers is not None:
             self._draw_movers(img, origin, R, t)
-        light = np.ones(gx.shape, np.float32)
+        light: np.ndarray = np.ones(gx.shape, np.float32)
         if self._clouds is not None:
             cell = 4.0
             x0, y0 = self.top_left
@@ -290,6 +290,8 @@ class AerialRenderer:
     def _draw_movers(self, img: np.ndarray, origin: np.ndarray, R: np.ndarray, t: float,
                      max_range_m: float = 160.0) -> None:
         mv = self.movers
+        if mv is None:
+            return
         centre, direction = mv.positions(t)
         rel = centre - origin[:2]
         forward = R[:2, 2] / max(float(np.linalg.norm(R[:2, 2])), 1e-9)

@@ -22,6 +22,11 @@ import numpy as np
 __all__ = ["MapChange", "another_year", "write_survey"]
 
 
+def _rgb(gains: np.ndarray) -> tuple[float, float, float]:
+    r, g, b = (float(v) for v in gains)
+    return r, g, b
+
+
 @dataclass(frozen=True)
 class MapChange:
     season_gain: tuple[float, float, float]  # RGB gain on vegetation
@@ -38,8 +43,8 @@ class MapChange:
     def random(rng: np.random.Generator, shift_m: float = 1.0) -> MapChange:
         angle = rng.uniform(0, 2 * math.pi)
         return MapChange(
-            season_gain=tuple(float(v) for v in rng.choice([[0.9, 1.08, 0.9], [1.12, 1.02, 0.8], [1.2, 0.95, 0.75]])
-                              * rng.uniform(0.95, 1.05, 3)),
+            season_gain=_rgb(rng.choice([[0.9, 1.08, 0.9], [1.12, 1.02, 0.8], [1.2, 0.95, 0.75]])
+                             * rng.uniform(0.95, 1.05, 3)),
             canopy_growth_px=int(rng.choice([-2, -1, 1, 2, 3])),
             sun_azimuth_deg=float(rng.uniform(100, 260)),
             sun_elevation_deg=float(rng.uniform(30, 60)),
@@ -103,7 +108,7 @@ def another_year(rgb: np.ndarray, res_m: float, change: MapChange, rng: np.rando
     c8 = canopy.astype(np.uint8)
     for d in np.arange(res_m, reach_m, max(res_m, 0.5)):
         dx, dy = away[0] * d / res_m, away[1] * d / res_m
-        M = np.float32([[1, 0, dx], [0, 1, dy]])
+        M = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
         shadow |= cv2.warpAffine(c8, M, (c8.shape[1], c8.shape[0]), flags=cv2.INTER_NEAREST).astype(bool)
     shadow &= ~canopy
     soft = cv2.GaussianBlur(shadow.astype(np.float32), (0, 0), 0.6 / res_m)
@@ -132,7 +137,10 @@ def jpeg_round_trip(rgb: np.ndarray, quality: int) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
-    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise RuntimeError("JPEG decoding failed")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def write_survey(path, rgb: np.ndarray, transform, crs, res_m: float, change: MapChange, rng: np.random.Generator,

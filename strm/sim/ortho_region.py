@@ -70,10 +70,10 @@ class OrthoRegion:
 
     def window_rgb(self, x0: float, y0: float, x1: float, y1: float) -> tuple[np.ndarray, tuple]:
         """The pixels covering local box [x0, x1] x [y0, y1] and their GDAL geotransform."""
-        c0, r0 = self.to_pixel(x0, y1)
-        c1, r1 = self.to_pixel(x1, y0)
-        c0, r0 = int(math.floor(c0)), int(math.floor(r0))
-        c1, r1 = int(math.ceil(c1)), int(math.ceil(r1))
+        left, top = self.to_pixel(x0, y1)
+        right, bottom = self.to_pixel(x1, y0)
+        c0, r0 = int(math.floor(left)), int(math.floor(top))
+        c1, r1 = int(math.ceil(right)), int(math.ceil(bottom))
         if c0 < 0 or r0 < 0 or c1 > self.rgb.shape[1] or r1 > self.rgb.shape[0]:
             raise ValueError("window leaves the orthophoto")
         c, a, b, f, d, e = self.transform

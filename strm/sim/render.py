@@ -46,7 +46,7 @@ class Appearance:
             sun_azimuth_deg=float(rng.uniform(90, 270)),
             haze=float(rng.uniform(0.2, 0.6) if overcast else rng.uniform(0.05, 0.3)),
             noise_sigma=float(rng.uniform(2.0, 6.0)),
-            season=sum(w * g for w, g in zip(rng.dirichlet([1.0, 1.0, 0.6]), SEASONS)),
+            season=np.asarray(sum(w * g for w, g in zip(rng.dirichlet([1.0, 1.0, 0.6]), SEASONS))),
         )
 
 
@@ -123,7 +123,7 @@ class Camera:
         # distance, which follow the camera and tell a lookup where it is better than the scene does.
         import cv2
 
-        levels = [world.top.astype(np.float32)]
+        levels: list[np.ndarray] = [world.top.astype(np.float32)]
         while len(levels) < 6 and min(levels[-1].shape[:2]) > 8:
             levels.append(cv2.pyrDown(levels[-1]))
         self._ground_levels = levels
@@ -166,6 +166,7 @@ class Camera:
         """Each building's own facade: its window grid (floor height, window width and pitch), and on
         the ground floor its shop front (display windows in the shop's colour) under its sign."""
         wd = self.world
+        assert wd.style is not None and wd.shop is not None and wd.sign is not None, "a world with buildings"
         style = wd.style[rows, cols].astype(np.float32) / 10.0  # (W, H, 3) metres
         floor, win, pitch = np.maximum(style[..., 0], 2.0), style[..., 1], np.maximum(style[..., 2], 0.5)
         shop = wd.shop[rows, cols].astype(np.float32)

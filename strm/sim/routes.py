@@ -82,7 +82,9 @@ def geojson_graph(path: str | Path, to_local) -> RouteGraph:
     lines = []
     for feature in features:
         geom = feature.get("geometry", feature) if isinstance(feature, dict) else None
-        kind = geom.get("type") if isinstance(geom, dict) else None
+        if not isinstance(geom, dict):
+            continue
+        kind = geom.get("type")
         if kind == "LineString":
             lines.append(geom["coordinates"])
         elif kind == "MultiLineString":
@@ -128,7 +130,7 @@ def _largest_component(pts: np.ndarray, edges: list[tuple[int, int]]) -> RouteGr
         sizes[root(a)] = sizes.get(root(a), 0) + 1
     if not sizes:
         raise ValueError("the route graph has no edge: the region has too little open ground (or the lines none)")
-    best = max(sizes, key=sizes.get)
+    best = max(sizes, key=lambda r: sizes[r])
     keep = sorted({i for e in edges for i in e if root(i) == best})
     remap = {old: new for new, old in enumerate(keep)}
     return RouteGraph(pts[keep], tuple((remap[a], remap[b]) for a, b in edges if root(a) == best))
@@ -163,6 +165,6 @@ def smooth_path(waypoints: np.ndarray, turn_radius_m: float, lateral_m: np.ndarr
     heading = np.degrees(np.arctan2(d[:, 0], d[:, 1])) % 360.0
     right = np.column_stack([np.cos(np.radians(heading)), -np.sin(np.radians(heading))])
     offset = np.broadcast_to(np.asarray(lateral_m, np.float64), (len(smooth),)) if np.ndim(lateral_m) == 0 \
-        else np.interp(np.arange(len(smooth)) * step_m, np.arange(len(lateral_m)) * step_m, lateral_m)
+        else np.interp(np.arange(len(smooth)) * step_m, np.arange(np.size(lateral_m)) * step_m, lateral_m)
     lane = smooth + right * offset[:, None]
     return SampledPath(lane[:, 0], lane[:, 1], heading, step_m)

@@ -33,7 +33,7 @@ class VideoWriter:
         import cv2
 
         self._cv2 = cv2
-        self._w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), float(fps), size)
+        self._w = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*VIDEO_FOURCC), float(fps), size)
         if not self._w.isOpened():
             raise RuntimeError(f"OpenCV cannot write {VIDEO_FOURCC} video to {path}")
 

@@ -16,6 +16,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -161,8 +162,8 @@ def model_config_for(cfg: TrainConfig, data: DriveDataset) -> STRMConfig:
         rnn_cell=cfg.rnn_cell,
         window_mode=cfg.window_mode,
         with_recon=cfg.with_recon,
-        fpp_size=tuple(info.fpp_size),
-        gmp_size=tuple(info.gmp_size),
+        fpp_size=(int(info.fpp_size[0]), int(info.fpp_size[1])),
+        gmp_size=(int(info.gmp_size[0]), int(info.gmp_size[1])),
         norm_bbox=(nb.min_lat, nb.min_lon, nb.max_lat, nb.max_lon),
         gmp_meters_per_pixel=info.gmp_m_per_px,
     )
@@ -280,6 +281,7 @@ def fit_accuracy_scale(model: STRM, loader: DataLoader, device: torch.device, qu
     over-confidence without touching the localiser."""
     from strm.runtime.geo import CoordinateFrame
 
+    assert model.cfg.norm_bbox is not None, "a trained model's config has the dataset's norm_bbox"
     frame = CoordinateFrame(*model.cfg.norm_bbox)
     ns, ew = frame.span_m
     model.eval()
@@ -316,6 +318,11 @@ class Trainer:
         if not cfg.test_drives and d.main:
             print("note: no --test-drives; every drive of the dataset trains (keep evaluation drives out of it)")
         self.mcfg = mcfg = model_config_for(cfg, data)
+        # resolved(): the preset fills each of these that the configuration left None
+        assert cfg.lr is not None and cfg.max_epochs is not None and cfg.kl_anneal_steps is not None \
+            and cfg.stride is not None and cfg.decode_steps is not None, "TrainConfig.resolved() fills them"
+        self.max_epochs: int = cfg.max_epochs
+        self.decode_steps: int = cfg.decode_steps
         train_ds, val_ds, _, split = make_splits(
             data, cfg.test_drives, seq_len=mcfg.seq_len, frame_interval_s=mcfg.frame_interval_s,
             stride=cfg.stride, val_fraction=cfg.val_fraction, seed=cfg.seed, window_mode=mcfg.window_mode,
@@ -336,13 +343,13 @@ class Trainer:
             self.optimiser, factor=cfg.lr_plateau_factor, patience=cfg.lr_plateau_patience - 1, threshold=0.0,
             min_lr=cfg.lr / 100) if cfg.lr_plateau_patience else None)
         self.annealing = KLAnnealing(total_steps=cfg.kl_anneal_steps)
-        self.state = {"epoch": 0, "step": 0, "best_val": math.inf, "bad_epochs": 0, "elapsed_s": 0.0}
+        self.state: dict[str, Any] = {"epoch": 0, "step": 0, "best_val": math.inf, "bad_epochs": 0, "elapsed_s": 0.0}
         if cfg.resume:
             self.state = _resume(out_dir, model, self.optimiser, self.annealing, self.state, device, self.plateau)
         self.ddp_model = DistributedDataParallel(model) if d.world > 1 else model
 
-        self.sampler = (DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, seed=cfg.seed)
-                        if d.world > 1 else None)
+        self.sampler: DistributedSampler | None = (
+            DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, seed=cfg.seed) if d.world > 1 else None)
         self.loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=self.sampler is None,
                                  sampler=self.sampler, num_workers=cfg.num_workers,
                                  drop_last=len(train_ds) >= cfg.batch_size * d.world,
@@ -395,7 +402,7 @@ class Trainer:
         for batch in bar:
             fpp, coords, gmp = _batch_to(batch, device)
             fpp = photometric_jitter(fpp, self.generator, cfg.augment)
-            steps = pick_decode_steps(mcfg.seq_len, cfg.decode_steps, self.generator)
+            steps = pick_decode_steps(mcfg.seq_len, self.decode_steps, self.generator)
             beta = self.annealing.step()
             out = self.ddp_model(fpp, decode_steps=steps, offsets=_offsets(batch, device))
             terms = model.loss(out, coords, gmp, beta)
@@ -431,7 +438,7 @@ class Trainer:
                   "elapsed_s": round(state["elapsed_s"], 2),
                   **{f"train_{k}": v / max(batches, 1) for k, v in sums.items()},
                   **{f"val_{k}": v for k, v in val.items()}, "val_total": val_total, "best": improved}
-        if d.main:
+        if self.log is not None:  # the main process's
             self.log.write(json.dumps(record) + "\n")
             self.log.flush()
             print(f"epoch {epoch}: train {record['train_total']:.4f} (coord {record['train_coord']:.4f}) "
@@ -446,7 +453,7 @@ class Trainer:
             self.stop_reason = "early_stopping"
         elif state["elapsed_s"] > self.budget_s and state["epoch"] >= cfg.min_epochs:
             self.stop_reason = "time_budget"
-        elif state["epoch"] >= cfg.max_epochs:
+        elif state["epoch"] >= self.max_epochs:
             self.stop_reason = "max_epochs"
         return record
 

@@ -25,7 +25,7 @@ class TrialTable(Callback):
     def __getstate__(self) -> dict:  # Ray pickles the callbacks with the experiment (for --resume)
         return {**self.__dict__, "live": None}
 
-    def setup(self, **info) -> None:
+    def setup(self, stop=None, num_samples=None, total_num_samples=None, **info) -> None:
         console = Console(stderr=True)
         if not console.is_terminal:  # a log file: the whole table, not one cut to 80 columns
             console = Console(stderr=True, width=240)

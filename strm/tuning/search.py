@@ -197,7 +197,7 @@ def run_search(settings: SearchSettings):
     concurrent = settings.max_concurrent or max(1, cpus // settings.threads_per_trial)
     trainable = tune.with_resources(tune.with_parameters(run_trial, settings=trial_settings),
                                     {"cpu": settings.threads_per_trial})
-    callbacks = []
+    callbacks: list[tune.Callback] = []
     if settings.progress:
         from strm.tuning.progress import TrialTable
 

@@ -12,6 +12,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -92,7 +93,7 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
 
     torch.set_num_threads(settings.threads)
     work = Path(tempfile.mkdtemp(prefix="strm-trial-"))
-    state = {"scores": {}, "scored_epoch": {}, "wall_s": 0.0}
+    state: dict[str, Any] = {"scores": {}, "scored_epoch": {}, "wall_s": 0.0}
     restored = tune.get_checkpoint()
     if restored is not None:
         with restored.as_directory() as saved:
@@ -101,7 +102,8 @@ def run_trial(config: dict, settings: TrialSettings) -> None:
     started = time.perf_counter() - state["wall_s"]
     data = PreloadedDataset(settings.dataset)
     drives = [load_drive(d) for d in settings.val_drive_dirs]
-    fields = dict(dataset=settings.dataset, test_drives=settings.held_out, train_anchors=settings.anchors)
+    fields: dict[str, Any] = dict(dataset=settings.dataset, test_drives=settings.held_out,
+                                  train_anchors=settings.anchors)
     if settings.max_epochs is not None:
         fields["max_epochs"] = settings.max_epochs
     if settings.trial_minutes is not None:
@@ -179,7 +181,7 @@ def _checkpoint_dir(work: Path, finished: bool) -> Path:
     out = Path(tempfile.mkdtemp(prefix="strm-trial-ckpt-"))
     shutil.copy2(work / TRIAL_STATE, out / TRIAL_STATE)
     for seed_dir in sorted(work.glob("seed-*")):
-        keep = ("best.safetensors", "metrics.jsonl", "config.json", "summary.json")
+        keep: tuple[str, ...] = ("best.safetensors", "metrics.jsonl", "config.json", "summary.json")
         if not finished:
             keep += ("last.safetensors", "last.state.pt")
         (out / seed_dir.name).mkdir()

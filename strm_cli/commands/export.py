@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     spec = manifest.latent_map
     mapped = (f", latent map of {spec.frames} frames ({spec.descriptor}{'' if spec.refine else ', not refining'})"
               if spec else ", no latent map")
-    if manifest.tracker is not None:
+    if manifest.tracker is not None and manifest.ground_map is not None:  # BundleManifest: a tracker has both
         profile = manifest.tracker.calibration.get("profile", "aerial")
         mapped += f", {profile} tracker over a {manifest.ground_map.width}x{manifest.ground_map.height} ground map"
         if manifest.terrain is not None:

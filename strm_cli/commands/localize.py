@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
             d = dataclasses.asdict(r)
             d.pop("gmp", None)
             print(json.dumps(d))
-        elif r.ok:
+        elif r.ok and r.fix is not None:
             print(f"{r.sequence:4d}  t={r.capture_time:10.3f}  {r.fix.lat:.6f} {r.fix.lon:.6f}  "
                   f"±{r.fix.horizontal_accuracy_m:.1f} m  {r.model}{'  warming' if r.warming else ''}")
         else:

@@ -15,19 +15,20 @@ removal or gc: against a server those actions say so and exit 1.
 from __future__ import annotations
 
 import argparse
+import builtins
 import json
 import os
 import sys
 from collections.abc import Sequence
 from datetime import UTC, datetime
-from typing import Any, Protocol
+from typing import Any, NoReturn, Protocol
 
 
 class RegistryTarget(Protocol):
     def upload(self, bundle_path: str, aliases: Sequence[str] = ()) -> Any: ...
     def list(self, name: str | None = None, include_retired: bool = False) -> list: ...
     def get(self, ref: str) -> Any: ...
-    def resolve(self, lat: float, lon: float) -> list: ...
+    def resolve(self, lat: float, lon: float) -> builtins.list: ...
     def set_alias(self, name: str, alias: str, version: int) -> Any: ...
     def remove_alias(self, name: str, alias: str) -> None: ...
     def retire(self, ref: str) -> Any: ...
@@ -141,9 +142,9 @@ class RemoteTarget:
         except httpx.TransportError as exc:
             from strm.bundle.errors import STRMError
 
-            raise STRMError(f"cannot reach the service at {self.url}: {exc or type(exc).__name__}") from None
+            raise STRMError(f"cannot reach the service at {self.url}: {str(exc) or type(exc).__name__}") from None
 
-    def _unsupported(self, what: str, hint: str):
+    def _unsupported(self, what: str, hint: str) -> NoReturn:
         from strm.bundle.errors import STRMError
 
         raise STRMError(f"the service's API has no way to {what}; run it on the registry directory instead "
@@ -164,7 +165,7 @@ class RemoteTarget:
     def get(self, ref: str) -> dict:
         return self._summary(self._call(self.client.get_model, ref), with_manifest=True)
 
-    def resolve(self, lat: float, lon: float) -> list:
+    def resolve(self, lat: float, lon: float) -> builtins.list:
         return [self._summary(m) for m in self._call(self.client.resolve, lat, lon)]
 
     def set_alias(self, name: str, alias: str, version: int) -> dict:

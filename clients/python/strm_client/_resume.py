@@ -147,7 +147,7 @@ class ResumeState:
         del self.unacked[seq]
         result = FrameResult.from_pb(result_pb)
         self.answered += 1
-        if result.ok:
+        if result.ok and result.fix is not None:
             self.last_fix = (result.fix.lat, result.fix.lon)
         return result
 

@@ -17,7 +17,7 @@ so reconnect-and-resume, retries and results are exactly the sync client's.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncGenerator, AsyncIterator, Iterable, Sequence
 from typing import Any
 
 import grpc
@@ -29,6 +29,10 @@ from strm_client.types import FrameResult, Model
 from strm_protos import localizer_pb2_grpc as lgrpc
 
 _END = object()
+
+
+def _next_or_end(it: Any) -> Any:
+    return next(it, _END)
 
 
 class _Source:
@@ -49,7 +53,7 @@ class _Source:
                 return to_frame(await self._aiter.__anext__(), self.encoding)
             except StopAsyncIteration:
                 return _END
-        return await asyncio.to_thread(next, self._iter, _END)
+        return await asyncio.to_thread(_next_or_end, self._iter)
 
 
 class AsyncFixStream:
@@ -87,8 +91,9 @@ class AsyncFixStream:
 
     async def _requests(self, att: Attempt) -> AsyncIterator:
         loop, cond = self._loop, self._cond
-        for req in loop.first_requests(att):
-            yield req
+        assert cond is not None, "_run makes the condition before it sends any request"
+        for first in loop.first_requests(att):
+            yield first
         while True:
             async with cond:
                 await cond.wait_for(lambda: loop.may_read(att))
@@ -107,7 +112,7 @@ class AsyncFixStream:
                 return
             yield req
 
-    async def _run(self) -> AsyncIterator[FrameResult]:
+    async def _run(self) -> AsyncGenerator[FrameResult, None]:
         loop, core = self._loop, self._core
         self._cond = asyncio.Condition()
         while not loop.done:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from typing import Any
 
 import grpc
@@ -93,7 +93,7 @@ class FixStream:
                 return
             yield req
 
-    def _run(self) -> Iterator[FrameResult]:
+    def _run(self) -> Generator[FrameResult, None, None]:
         loop, core = self._loop, self._core
         while not loop.done:
             att = loop.attempt()

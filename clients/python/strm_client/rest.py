@@ -104,11 +104,11 @@ class _Calls:
         for i, item in enumerate(images):
             data, ctype = _image_bytes(item, encoding)
             files.append(("images", (f"frame{i}", data, ctype)))
-        data = {"timestamps": ",".join(repr(float(t)) for t in ts), "gmp": gmp, "gmp_every_n": str(gmp_every_n),
-                **_prior_fields(prior)}
+        fields = {"timestamps": ",".join(repr(float(t)) for t in ts), "gmp": gmp, "gmp_every_n": str(gmp_every_n),
+                  **_prior_fields(prior)}
         if model:
-            data["model"] = model
-        return _Call("POST", "/v1/localize", {"files": files, "data": data}, _results)
+            fields["model"] = model
+        return _Call("POST", "/v1/localize", {"files": files, "data": fields}, _results)
 
     @staticmethod
     def localize_video(video, interval_s, prior, model, gmp, gmp_every_n) -> _Call:

@@ -7,25 +7,25 @@ from collections.abc import Iterable
 from datetime import datetime, timezone
 from pathlib import Path
 
-from strm_client.types import FrameResult
+from strm_client.types import Fix, FrameResult
 
 
-def _ok(results: Iterable[FrameResult]) -> list[FrameResult]:
-    return [r for r in results if r.ok]
+def _ok(results: Iterable[FrameResult]) -> list[tuple[FrameResult, Fix]]:
+    return [(r, r.fix) for r in results if r.ok and r.fix is not None]
 
 
 def to_geojson(results: Iterable[FrameResult], name: str = "strm track") -> dict:
     """A FeatureCollection: the track as a LineString, and one Point per fix with its properties."""
     fixes = _ok(results)
     line = {"type": "Feature", "properties": {"name": name, "fixes": len(fixes)},
-            "geometry": {"type": "LineString", "coordinates": [[r.fix.lon, r.fix.lat] for r in fixes]}}
+            "geometry": {"type": "LineString", "coordinates": [[f.lon, f.lat] for _, f in fixes]}}
     points = [{"type": "Feature",
-               "geometry": {"type": "Point", "coordinates": [r.fix.lon, r.fix.lat]},
+               "geometry": {"type": "Point", "coordinates": [f.lon, f.lat]},
                "properties": {"sequence": r.sequence, "t": r.capture_time,
                               "time": datetime.fromtimestamp(r.capture_time, timezone.utc).isoformat(),
-                              "horizontal_accuracy_m": r.fix.horizontal_accuracy_m, "model": r.model,
+                              "horizontal_accuracy_m": f.horizontal_accuracy_m, "model": r.model,
                               "warming": r.warming, "session_id": r.session_id}}
-              for r in fixes]
+              for r, f in fixes]
     return {"type": "FeatureCollection", "features": [line, *points]}
 
 
@@ -42,10 +42,10 @@ def to_gpx(results: Iterable[FrameResult], name: str = "strm track") -> str:
     gpx.creator = "strm"
     track = gpxpy.gpx.GPXTrack(name=name)
     seg = gpxpy.gpx.GPXTrackSegment()
-    for r in _ok(results):
-        p = gpxpy.gpx.GPXTrackPoint(r.fix.lat, r.fix.lon, time=datetime.fromtimestamp(r.capture_time, timezone.utc))
+    for r, f in _ok(results):
+        p = gpxpy.gpx.GPXTrackPoint(f.lat, f.lon, time=datetime.fromtimestamp(r.capture_time, timezone.utc))
         p.horizontal_dilution = None
-        p.comment = f"seq {r.sequence} ±{r.fix.horizontal_accuracy_m:.1f} m {r.model}"
+        p.comment = f"seq {r.sequence} ±{f.horizontal_accuracy_m:.1f} m {r.model}"
         seg.points.append(p)
     track.segments.append(seg)
     gpx.tracks.append(track)

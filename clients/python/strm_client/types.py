@@ -98,6 +98,8 @@ class GmpImage:
         import numpy as np
 
         bgr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"the GMP image ({self.format}, {len(self.data)} bytes) does not decode")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
