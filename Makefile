@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 PROTOS := protos/pyproject.toml protos/setup.py protos/strm_protos/__init__.py $(sort $(wildcard protos/strm/v1/*.proto))
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml clients/python/pyproject.toml $(PROTOS) | sha1sum | cut -c1-12)
 
-.PHONY: venv demo test test-fast bench bench-tracker soak clean
+.PHONY: venv demo lint test test-fast bench bench-tracker soak clean
 
 $(STAMP): pyproject.toml clients/python/pyproject.toml $(PROTOS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,9 +20,17 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/strm demo
 
-# The whole suite, one test file per worker (a module's servers and fixtures are started once), the 25
-# slowest tests listed at the end.
-test: $(STAMP)
+# The static checks (pyproject.toml): ruff ([tool.ruff]; no formatter), mypy ([tool.mypy]) and the import
+# contracts (lint-imports, [tool.importlinter]; tests/test_layers.py runs it too). A few seconds each once
+# mypy's cache (.mypy_cache) is warm; its first run, about a minute.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+	$(BIN)/lint-imports --no-cache
+
+# The static checks, then the whole suite, one test file per worker (a module's servers and fixtures are
+# started once), the 25 slowest tests listed at the end.
+test: lint
 	scripts/test-prereqs.sh
 	$(BIN)/python -m pytest -q -n auto --dist loadfile --durations=25
 
