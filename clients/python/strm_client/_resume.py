@@ -206,21 +206,21 @@ class Backoff:
 def code_name(exc: BaseException) -> str:
     """A grpc.RpcError's status code name (UNKNOWN for an error without one)."""
     try:
-        return exc.code().name  # type: ignore[attr-defined]
+        return exc.code().name  # type: ignore[attr-defined]  # an RpcError is also a grpc.Call
     except Exception:  # pragma: no cover - odd errors without a code
         return "UNKNOWN"
 
 
 def details_of(exc: BaseException) -> str:
     try:
-        return exc.details() or ""  # type: ignore[attr-defined]
+        return exc.details() or ""  # type: ignore[attr-defined]  # likewise
     except Exception:  # pragma: no cover
         return str(exc)
 
 
 def debug_of(exc: BaseException) -> str:
     try:
-        return exc.debug_error_string() or ""  # type: ignore[attr-defined]
+        return exc.debug_error_string() or ""  # type: ignore[attr-defined]  # likewise
     except Exception:  # pragma: no cover - not every RpcError has one
         return ""
 
