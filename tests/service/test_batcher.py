@@ -129,7 +129,10 @@ def test_keys_sharing_a_worker_get_short_batches_of_their_own_frames():
     keys = [2]
     batcher = Batcher(handle, lambda worker: 3, Metrics(), workers=1, max_batch=32, max_wait_s=0.0, max_queue=100,
                       retry_after_s=1.0, keys_on=lambda worker: keys[0], shared_max_batch=3)
-    job = lambda who: SimpleNamespace(att=SimpleNamespace(worker=0, principal=who), cost=1.0)  # noqa: E731
+
+    def job(who):
+        return SimpleNamespace(att=SimpleNamespace(worker=0, principal=who), cost=1.0)
+
     try:
         batcher.submit(job("a"))  # held in handle: the worker is busy while the rest queue
         assert started.wait(5.0)
