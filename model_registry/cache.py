@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import contextmanager
-from typing import Callable, Iterator, NamedTuple
+from typing import NamedTuple
 
 from model_registry.records import ModelRecord
 from strm.runtime import Runtime
@@ -113,7 +114,7 @@ class ModelCache:
                     return slot
                 future = self._loading.get(ref)
                 owner = future is None
-                if owner:
+                if future is None:
                     self._misses += 1
                     future = self._loading[ref] = Future()
             if owner:

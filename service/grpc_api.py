@@ -13,7 +13,8 @@ import inspect
 import logging
 import tempfile
 import time
-from typing import AsyncIterator, NoReturn
+from collections.abc import AsyncIterator
+from typing import NoReturn
 
 import grpc
 from google.protobuf import duration_pb2, timestamp_pb2
@@ -28,19 +29,20 @@ from service.errors import NotReady, SessionBusy, StreamIdle, codes_of
 from service.frames import Attachment, FrameIn, FrameOut, SessionSpec
 from service.model_pages import PageRequest
 from service.reflection import add_reflection
+from service.sessions import GmpMode
+from strm.bundle import errors as E
+from strm.bundle.manifest import BBox
+from strm_protos import descriptor_set
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
 from strm_protos import model_registry_pb2 as rpb
-from strm_protos import descriptor_set
 from strm_protos import model_registry_pb2_grpc as rgrpc
-from service.sessions import GmpMode
-from strm.bundle import errors as E
 
 log = logging.getLogger("strm.service.grpc")
 SC = grpc.StatusCode
 
 def status_of(exc: BaseException) -> grpc.StatusCode:
-    return SC[codes_of(exc).rpc]
+    return grpc.StatusCode[codes_of(exc).rpc]
 
 
 def _trailers(exc: BaseException) -> tuple:
@@ -158,6 +160,7 @@ def result_pb(out: FrameOut) -> lpb.FrameResult:
         return r
     r.status.SetInParent()  # always present, code 0: a client need not know proto3 drops an all-default message
     f = out.fix
+    assert f is not None, "a frame answered without an error has a fix"
     r.fix.lat, r.fix.lon, r.fix.horizontal_accuracy_m = f.lat, f.lon, f.h_acc_m
     r.fix.normalized.lat, r.fix.normalized.lon = f.norm
     r.fix.lost = f.lost
@@ -179,7 +182,10 @@ def model_pb(rec) -> rpb.Model:
             created.FromNanoseconds(int(created_at * 1e9))
         else:
             created.FromDatetime(created_at)
-    box = lambda b: rpb.BoundingBox(min_lat=b.min_lat, min_lon=b.min_lon, max_lat=b.max_lat, max_lon=b.max_lon)  # noqa: E731
+
+    def box(b: BBox) -> rpb.BoundingBox:
+        return rpb.BoundingBox(min_lat=b.min_lat, min_lon=b.min_lon, max_lat=b.max_lat, max_lon=b.max_lon)
+
     return rpb.Model(
         name=rec.name, version=rec.version, ref=rec.ref, aliases=sorted(getattr(rec, "aliases", ()) or ()),
         region=box(m.region_bbox), norm_bbox=box(m.norm_bbox), arch=m.arch, seq_len=m.seq_len,
@@ -297,7 +303,7 @@ class StreamCall:
 
     async def write(self) -> None:
         try:
-            while (fut := await self.pending.get()) is not _STOP:
+            while isinstance(fut := await self.pending.get(), asyncio.Future):  # until _STOP
                 out = await fut
                 self.slots.release()
                 await self.context.write(lpb.StreamLocalizeResponse(result=result_pb(out)))
@@ -305,7 +311,8 @@ class StreamCall:
                     self.ended = self.att.lost_reason or SessionBusy(self.att.session_id)
                     return
         finally:
-            self.reader.cancel()
+            if self.reader is not None:
+                self.reader.cancel()
 
 
 class LocalizerServicer(_Base, lgrpc.LocalizerServicer):
@@ -559,7 +566,10 @@ class GrpcServer:
     def __init__(self, core: LocalizationCore, auth: Authenticator, host: str, port: int):
         s = core.settings
         self.core = core
-        on_reject = lambda method, code: core.metrics.requests.labels("grpc", method, code.name).inc()  # noqa: E731
+
+        def on_reject(method: str, code: grpc.StatusCode) -> None:
+            core.metrics.requests.labels("grpc", method, code.name).inc()
+
         self.server = grpc.aio.server(interceptors=interceptors(auth, s.max_frames_per_request, on_reject), options=[
             ("grpc.max_receive_message_length", s.max_message_bytes),
             ("grpc.max_send_message_length", s.max_message_bytes),

@@ -33,9 +33,10 @@ import time
 import urllib.error
 import urllib.request
 import uuid
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, BinaryIO
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding `service`: the child's cwd by default
 SHUTDOWN_GRACE_S = "3"
@@ -52,13 +53,13 @@ class LiveKeys:
     names: tuple[str, str, str] = ("admin", "client", "other")
 
     @classmethod
-    def fresh(cls, label: str = "live", principal_prefix: str = "") -> "LiveKeys":
+    def fresh(cls, label: str = "live", principal_prefix: str = "") -> LiveKeys:
         """New random keys, `<label>-admin-key-<hex>` ...; principals `<principal_prefix>admin` ..."""
         def key(role: str) -> str:
             return f"{label}-{role}-key-{secrets.token_hex(8)}"
 
         return cls(key("admin"), key("client"), key("other"),
-                   tuple(f"{principal_prefix}{r}" for r in ("admin", "client", "other")))
+                   (f"{principal_prefix}admin", f"{principal_prefix}client", f"{principal_prefix}other"))
 
     def configs(self) -> list[dict]:
         """The server's view of them (ServiceSettings.api_keys): sha256 hex digests (service.auth.hash_key)
@@ -139,13 +140,13 @@ class LiveServer:
         self.proc: subprocess.Popen | None = None
         self.ports: dict = {}
         self.report: dict | None = None  # the exit report, once stop() has read it
-        self._log = None
+        self._log: BinaryIO | None = None
 
     # ------------------------------------------------------------------------- lifecycle
 
-    def start(self, timeout: float = 60.0, wait: bool = True) -> "LiveServer":
+    def start(self, timeout: float = 60.0, wait: bool = True) -> LiveServer:
         """Start the child and (unless wait=False) wait until it is ready: see wait_ready()."""
-        if self.running:
+        if self.proc is not None and self.running:
             raise RuntimeError(f"{self.name} is already running (pid {self.proc.pid})")
         self.port_file.unlink(missing_ok=True)
         self.ports, self.report = {}, None
@@ -203,7 +204,7 @@ class LiveServer:
             self.proc.wait()
         self._close_log()
 
-    def __enter__(self) -> "LiveServer":
+    def __enter__(self) -> LiveServer:
         if not self.running:
             self.start()
         return self

@@ -17,6 +17,7 @@ GMP outlives its session.
 
 from __future__ import annotations
 
+import builtins
 import threading
 import time
 from collections import OrderedDict, deque
@@ -34,7 +35,7 @@ if TYPE_CHECKING:
 class TrackedFix(NamedTuple):
     """One answered frame of a stored session, as the operator page shows it."""
 
-    out: "FrameOut"
+    out: FrameOut
     principal: str | None  # the session's owner
     handoffs: int  # the session's handoffs so far
     rgb: np.ndarray | None  # the decoded frame, for the thumbnail
@@ -126,7 +127,7 @@ class TrackLog:
             tr = self._tracks.get(session_id)
         return tr if tr is not None and (owner is None or tr.principal == owner) else None
 
-    def ids(self) -> list[str]:
+    def ids(self) -> builtins.list[str]:
         with self._lock:
             return list(self._tracks)
 

@@ -49,7 +49,7 @@ class DemoConfig:
     t_max_m: float = 20.0
 
     @classmethod
-    def quick(cls) -> "DemoConfig":
+    def quick(cls) -> DemoConfig:
         """A minute-scale variant for tests: four 90 s days, two epochs."""
         return cls(drives=4, duration_s=90.0, epochs=2, min_epochs=2)
 
@@ -304,7 +304,8 @@ def run_demo(cfg: DemoConfig, cache_root: Path, out: Path | None = None, fresh: 
 
         previous = signal.signal(signal.SIGTERM, _stop)
         try:
-            service.proc.wait()
+            if service.proc is not None:  # started above
+                service.proc.wait()
         except KeyboardInterrupt:
             pass
         finally:

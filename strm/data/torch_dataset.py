@@ -6,8 +6,8 @@ strm.data.sampler / strm.data.splits (numpy) and file access in strm.data.datase
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -75,7 +75,10 @@ class WindowDataset(Dataset):
             idx, offsets = self.slots(i)
         else:
             idx = self.windows[i]
-        to_float = lambda a: torch.from_numpy(a).permute(0, 3, 1, 2).float().div_(255.0)  # noqa: E731
+
+        def to_float(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(a).permute(0, 3, 1, 2).float().div_(255.0)
+
         coords = self.data.normalise(self.data.lat[idx], self.data.lon[idx]).astype(np.float32)
         item = {
             "fpp": to_float(self.data.fpp(idx)),
@@ -114,6 +117,9 @@ def make_splits(path: str | Path | DriveDataset, test_drives: Sequence[str], *, 
                          f"({(seq_len - 1) * frame_interval_s:g} s unbroken): record longer drives, or choose a preset "
                          f"with a shorter window (--preset smoke)")
     split = split_windows(windows, data.t, data.drive, data.drives, test_drives, val_fraction, seed)
-    common = dict(frame_interval_s=frame_interval_s, tolerance_s=tolerance_s, window_mode=window_mode)
-    return (WindowDataset(data, split.train, random=True, seed=seed, **common), WindowDataset(data, split.val, **common),
-            WindowDataset(data, split.test, **common), split)
+
+    def part(rows: np.ndarray, random: bool = False) -> WindowDataset:
+        return WindowDataset(data, rows, frame_interval_s=frame_interval_s, tolerance_s=tolerance_s,
+                             window_mode=window_mode, random=random, seed=seed if random else 0)
+
+    return part(split.train, random=True), part(split.val), part(split.test), split

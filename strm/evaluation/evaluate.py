@@ -12,9 +12,10 @@ as "no tracker" (head + latent map), all from the same stream.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,7 +25,6 @@ from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnails
-
 
 # ----------------------------------------------------------------------------- retrieval baseline
 
@@ -36,7 +36,7 @@ THUMBNAIL_BASELINES = {"thumbnail": 0.0, "thumbnail_ground": GROUND_SKIP_TOP}
 class Lookup(NamedTuple):
     """A retrieval baseline: its database, how many matches it averages, and what it queries by."""
 
-    index: LatentMap
+    database: LatentMap
     k: int
     by: str  # "mu", "place", or a key of THUMBNAIL_BASELINES
 
@@ -91,9 +91,9 @@ class DriveResult:
     # THUMBNAIL_BASELINES.
     baselines: dict[str, Track] = field(default_factory=dict)
     # The same stream scored on the head's own fixes, when the latent map refined the served ones.
-    head_only: "DriveResult | None" = None
+    head_only: DriveResult | None = None
     # ... and on the fixes before the tracker (head + latent map), when the bundle has a tracker.
-    untracked: "DriveResult | None" = None
+    untracked: DriveResult | None = None
     samples: list = field(default_factory=list)  # (t, fpp uint8, gmp reconstruction uint8, rtk lat, lon)
     simulated: bool = False  # the drive comes from `strm simulate` (its phone track is the simulator's error model)
     lost: np.ndarray | None = None  # bool per fix: the tracker said it was lost (all False without a tracker)
@@ -145,7 +145,7 @@ def stream_drive(runtime: Runtime, drive: RawDrive | str | Path, stream_interval
         for key, lookup in lookups.items():
             query = (mu if lookup.by == "mu" else runtime.place(pixels)[0] if lookup.by == "place"
                      else thumbnails(pixels, THUMBNAIL_BASELINES[lookup.by])[0])
-            found[key][i] = lookup.index.nearest(query, k=lookup.k)[:2]
+            found[key][i] = lookup.database.nearest(query, k=lookup.k)[:2]
         if i in sample_at and runtime.manifest.with_recon:
             samples.append((float(times[i]), rgb, localizer.gmp(fix)))
     truth = interpolate_track(drive.rtk, times, max_gap_s=2.0)

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -87,7 +88,7 @@ class STRMConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "STRMConfig":
+    def from_dict(cls, data: dict) -> STRMConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -225,6 +226,7 @@ class SequenceHead(nn.Module):
         if self.cfg.window_mode == "slots":
             if offsets is None:
                 raise ValueError("a slots-mode head needs each token's offset from its grid time")
+            assert self.offset_proj is not None, "a slots-mode head has it"
             x = x + self.offset_proj(offsets.unsqueeze(-1).to(x.dtype))
         if self.rnn is None:
             positions = start if z.dim() == 2 else torch.arange(z.shape[1], device=z.device) + start
@@ -281,6 +283,7 @@ class SequenceHead(nn.Module):
             x = self.embed(z, None if offset is None else offset.reshape(-1), start=cache[0].shape[2])
             added = []
             for layer, block in enumerate(self.blocks):
+                assert isinstance(block, Block)  # nn.ModuleList's items are typed Module
                 x, kv = block.step(x, cache[2 * layer], cache[2 * layer + 1])  # kv (2, B, h, 1, d/h)
                 added.append(kv)
             return self.outputs(x), torch.cat(added)

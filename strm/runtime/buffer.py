@@ -189,6 +189,8 @@ class WindowBuffer:
 
     def newest_fill(self) -> tuple[int, bool]:
         """(fill, warming) of the newest frame's window."""
+        if self.newest_t is None:  # no frame yet
+            return 0, True
         w = self.window_at(self.newest_t)
         return w.fill, w.warming
 
@@ -209,7 +211,7 @@ class WindowBuffer:
         return framing.pack(self._MAGIC, meta, times + mus)
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "WindowBuffer":
+    def from_bytes(cls, blob: bytes) -> WindowBuffer:
         meta, off = framing.unpack(cls._MAGIC, blob, "WindowBuffer")
         n, d = meta.pop("n"), meta["latent_dim"]
         buf = cls(**meta)

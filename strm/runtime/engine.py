@@ -20,7 +20,6 @@ from strm.runtime.thumbnail import GROUND_SKIP_TOP, thumbnail_dim, thumbnails
 from strm.runtime.tracker import Tracker
 from strm.runtime.watchdog import run_with_deadline
 
-
 # A slots-mode head's cache is (N entries, B, ...): a transformer's (2 n_layer, B, h, S, d/h), an RNN's (n, B, d)
 CACHE_BATCH_AXIS = 1
 CACHE_SLOT_AXIS = 3  # a transformer's
@@ -61,7 +60,8 @@ def descriptor_dim(manifest: BundleManifest, kind: str) -> int:
 
 
 class Runtime:
-    """A loaded bundle (its graphs, and its latent map when it has one). Its graph calls may run from several threads at once (onnxruntime sessions are thread-safe)."""
+    """A loaded bundle (its graphs, and its latent map when it has one). Its graph calls may run from several
+    threads at once (onnxruntime sessions are thread-safe)."""
 
     def __init__(self, bundle_dir: str | os.PathLike, verify: bool = True, intra_op_threads: int = 0,
                  run_timeout_s: float | None = None):
@@ -88,7 +88,11 @@ class Runtime:
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise BundleError(f"{self.bundle_dir}: onnxruntime cannot load a graph: {exc}") from exc
         m = self.manifest
-        self._cache_inputs = cache_input_names(m.cache_entries) if m.head_mode == "slots" else []
+        if m.head_mode == "slots":
+            assert m.cache_entries is not None, "BundleManifest requires cache_entries of a slots-mode head"
+            self._cache_inputs = cache_input_names(m.cache_entries)
+        else:
+            self._cache_inputs = []
         self.frame = CoordinateFrame.from_bbox(m.norm_bbox)
         self.fpp_hw = (m.fpp.height, m.fpp.width)
         self.gmp_hw = (m.gmp.height, m.gmp.width)
@@ -105,6 +109,7 @@ class Runtime:
             self.terrain = GroundHeights.load(self.bundle_dir / m.terrain.file, m.terrain)
         self.tracker: Tracker | None = None
         if m.tracker is not None:
+            assert m.camera is not None and self.ground_map is not None, "BundleManifest: a tracker has both"
             try:
                 camera = m.camera.scaled_to(m.fpp.width, m.fpp.height)
                 self.tracker = Tracker(m.tracker, camera, self.ground_map, self.latent_map, self.terrain)
@@ -170,9 +175,10 @@ class Runtime:
     def descriptor_dim(self, kind: str) -> int:
         return descriptor_dim(self.manifest, kind)
 
-    def descriptors(self, kind: str, mu: np.ndarray, pixels: np.ndarray | None) -> np.ndarray | None:
+    def descriptors(self, kind: str, mu: np.ndarray | None, pixels: np.ndarray | None) -> np.ndarray | None:
         """(N, D) descriptors of N frames from their mu (N, latent_dim) or encoder input (N, 3, h, w);
-        None when a thumbnail is wanted and the pixels are not at hand."""
+        None when a thumbnail or place descriptor is wanted and the pixels are not at hand (or mu is, and
+        mu is not)."""
         if kind == "mu":
             return mu
         if pixels is None:

@@ -194,7 +194,7 @@ class LatentMap:
     def __len__(self) -> int:
         return len(self.lat)
 
-    def with_params(self, params: MapSettings) -> "LatentMap":
+    def with_params(self, params: MapSettings) -> LatentMap:
         """The same frames (arrays and similarity index shared, not copied) under other settings."""
         other = copy.copy(self)
         other.params = params
@@ -235,7 +235,7 @@ class LatentMap:
         frame and hand to `ranked` and `refine`, which otherwise compute their own."""
         return self._similarities(mu)
 
-    def ranked(self, mu: np.ndarray, n: int, candidates: np.ndarray | None = None,
+    def ranked(self, mu: np.ndarray | None, n: int, candidates: np.ndarray | None = None,
                sims: np.ndarray | None = None) -> np.ndarray:
         """Indices of the n most similar mapped frames (among `candidates`, default all), best first.
         `sims`: the frame's `similarities`, when already at hand (else `mu` is compared)."""
@@ -481,7 +481,7 @@ class LatentMap:
 
     @classmethod
     def load(cls, path: str | Path, latent_dim: int, frames: int | None = None,
-             params: MapSettings = MapSettings()) -> "LatentMap":
+             params: MapSettings = MapSettings()) -> LatentMap:
         """Read a bundle's map, refusing anything but the plain arrays it should hold.
         latent_dim is the width its descriptors must have."""
         path = Path(path)

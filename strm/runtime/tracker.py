@@ -47,7 +47,6 @@ from strm.runtime.odometry import GroundOdometry
 from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import luma
 
-
 __all__ = ["Pose", "Prior", "TrackedFix", "Tracker", "TrackerState"]
 
 NEIGHBOURS = np.ones((3, 3), np.uint8)  # a cell and the eight around it (AppearanceGrid)
@@ -107,18 +106,18 @@ class TrackerState:
     _MAGIC = b"STRMTK2\n"
     _MAGIC_V1 = b"STRMTK1\n"  # (x, y, heading, pitch, speed) particles: read as a filter to start afresh
 
-    def copy(self) -> "TrackerState":
+    def copy(self) -> TrackerState:
         """A copy that shares no array with this state (to put it back with `restore`)."""
         return copy.deepcopy(self)
 
-    def restore(self, saved: "TrackerState") -> None:
+    def restore(self, saved: TrackerState) -> None:
         """Become `saved` again (a `copy` taken before a frame whose update is not kept), field by field."""
         for f in fields(self):
             setattr(self, f.name, getattr(saved, f.name))
 
     @property
     def nbytes(self) -> int:
-        return (0 if self.particles is None else self.particles.nbytes + self.logw.nbytes) + \
+        return (0 if self.particles is None or self.logw is None else self.particles.nbytes + self.logw.nbytes) + \
             (0 if self.recent is None else self.recent.nbytes) + (0 if self.view is None else self.view.nbytes)
 
     def to_bytes(self) -> bytes:
@@ -128,7 +127,8 @@ class TrackerState:
                 "streak": self.streak, "misses": self.misses, "found_t": self.found_t, "last_search": self.last_search, "lost": self.lost,
                 "recent": 0 if self.recent is None else len(self.recent), "n": n,
                 "view": None if self.view is None else list(self.view.shape)}
-        body = b"" if n == 0 else (self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
+        body = b"" if self.particles is None or self.logw is None else (
+            self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
         if self.recent is not None:
             body += self.recent.astype("<f4").tobytes()
         if self.view is not None:
@@ -136,7 +136,7 @@ class TrackerState:
         return framing.pack(self._MAGIC, meta, body)
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "TrackerState":
+    def from_bytes(cls, blob: bytes) -> TrackerState:
         if blob[:len(cls._MAGIC_V1)] == cls._MAGIC_V1:
             meta, _ = framing.unpack(cls._MAGIC_V1, blob, "TrackerState")
             return cls(seed=int(meta["seed"]), steps=int(meta["steps"]))
@@ -360,8 +360,8 @@ class Tracker:
             fine.append(self.full_poses(cand[k, :2] + grid, cand[k, HEADING] + np.array([-dh, 0.0, dh]), att))
             fine.append(self.full_poses(cand[k, None, :2], cand[k, HEADING] + np.array([-dh, dh]), att))
         if fine:
-            fine = np.concatenate(fine)
-            cand, score = np.concatenate([cand, fine]), np.concatenate([score, self.scores(values, fine)])
+            polished = np.concatenate(fine)
+            cand, score = np.concatenate([cand, polished]), np.concatenate([score, self.scores(values, polished)])
         return cand[np.argsort(-score)[:keep]]
 
     def polish(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, iterations: int = 8) -> np.ndarray:
@@ -441,7 +441,6 @@ class Tracker:
                 s.recheck_every and state.steps - state.last_search >= s.recheck_every)):
             candidates = self._global.candidates(grey, att, prior_xy) + candidates
             state.last_search = state.steps
-        wide = np.arange(-30.0, 30.1, 15.0) if lost else np.arange(-20.0, 20.1, 10.0)
         near = np.arange(-10.0, 10.1, 5.0)
         centres = [(p, near, 1.0) for p in candidates]
         if prior_xy is not None:
@@ -456,6 +455,7 @@ class Tracker:
             logw = np.zeros(s.particles)
             state.recent = seeds[:RECENT, :HEADING + 1].astype(np.float32)
         else:
+            assert state.particles is not None and state.logw is not None and state.t is not None, "a running filter"
             P = state.particles.astype(np.float64)
             logw = state.logw.astype(np.float64)
             dt = t - state.t
@@ -519,7 +519,7 @@ class Tracker:
         view = None
         if self._odometry is not None:
             view = self._odometry.view(grey)
-            dt = 0.0 if restart else t - state.t
+            dt = 0.0 if restart or state.t is None else t - state.t
             profile = None if state.view is None or dt <= 0 else self._odometry.profile(
                 state.view.astype(np.float32), view, s.max_speed_mps * dt)
             if profile is not None:  # a particle moved as the road did between the frames fits better
@@ -613,6 +613,7 @@ class Tracker:
 
     def _attitude(self, state: TrackerState) -> Attitude:
         """The filter's weighted pitch, roll and height above the ground: searched poses take them."""
+        assert state.particles is not None and state.logw is not None, "a running filter"
         P, w = state.particles.astype(np.float64), _normalised(state.logw.astype(np.float64))
         agl = P[:, ALT] - self.terrain.at(P[:, X], P[:, Y])
         return Attitude(float(w @ P[:, PITCH]), float(w @ P[:, ROLL]), float(w @ agl))
@@ -812,11 +813,11 @@ class GlobalSearch:
             if allowed is not None:
                 response = np.where(allowed, response, -1.0)
             peaks = (response >= cv2.dilate(response, np.ones((5, 5), np.uint8))) & (response > 0)
-            rows, cols = np.nonzero(peaks)
-            if len(rows) == 0:
+            peak_rows, peak_cols = np.nonzero(peaks)
+            if len(peak_rows) == 0:
                 continue
-            top = np.argsort(-response[rows, cols])[:per_heading]
-            for r, col in zip(rows[top], cols[top]):
+            top = np.argsort(-response[peak_rows, peak_cols])[:per_heading]
+            for r, col in zip(peak_rows[top], peak_cols[top]):
                 x = self.x0 + (col + c + 0.5) * self.res_m
                 y = self.y0 - (r + c + 0.5) * self.res_m
                 found.append((float(response[r, col]), x, y, float(heading)))

@@ -47,7 +47,7 @@ class AerialDay:
     sun_azimuth_deg: float
 
     @staticmethod
-    def random(rng: np.random.Generator) -> "AerialDay":
+    def random(rng: np.random.Generator) -> AerialDay:
         overcast = rng.random() < 0.3
         season = [np.array([0.92, 1.06, 0.92]), np.array([1.12, 1.04, 0.82]), np.array([1.2, 0.94, 0.72])]
         mix = rng.dirichlet([1.0, 1.0, 0.6])
@@ -57,7 +57,7 @@ class AerialDay:
             gamma=float(rng.uniform(0.8, 1.25)),
             tint=rng.uniform(0.92, 1.08, 3) * (np.array([1.06, 1.0, 0.9]) if rng.random() < 0.3 else 1.0),
             saturation=float(rng.uniform(0.6, 1.2) * (0.8 if overcast else 1.0)),
-            vegetation=sum(w * s for w, s in zip(mix, season)),
+            vegetation=np.asarray(sum(w * s for w, s in zip(mix, season))),
             haze_rgb=haze,
             sky_top_rgb=np.array([150.0, 155.0, 165.0]) if overcast else np.array([70.0, 120.0, 200.0]),
             visibility_m=float(rng.uniform(180.0, 350.0) if overcast else rng.uniform(300.0, 900.0)),
@@ -104,7 +104,7 @@ class AerialMovers:
 
     @staticmethod
     def random(graph: RouteGraph, extent_m: float, rng: np.random.Generator, cars: int = 60, parked: int = 80,
-               people: int = 120, per_extent_m: float = 500.0) -> "AerialMovers":
+               people: int = 120, per_extent_m: float = 500.0) -> AerialMovers:
         """`cars`, `parked` and `people` per square of side `per_extent_m`: as many over the driven square
         as its area holds at that density (at least one of each)."""
         area = (extent_m / per_extent_m) ** 2
@@ -265,7 +265,7 @@ class AerialRenderer:
         img = self._texture(gx, gy, hit)
         if self.movers is not None:
             self._draw_movers(img, origin, R, t)
-        light = np.ones(gx.shape, np.float32)
+        light: np.ndarray = np.ones(gx.shape, np.float32)
         if self._clouds is not None:
             cell = 4.0
             x0, y0 = self.top_left
@@ -290,6 +290,8 @@ class AerialRenderer:
     def _draw_movers(self, img: np.ndarray, origin: np.ndarray, R: np.ndarray, t: float,
                      max_range_m: float = 160.0) -> None:
         mv = self.movers
+        if mv is None:
+            return
         centre, direction = mv.positions(t)
         rel = centre - origin[:2]
         forward = R[:2, 2] / max(float(np.linalg.norm(R[:2, 2])), 1e-9)

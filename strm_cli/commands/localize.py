@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from strm_client import RestClient, RestError
+    from strm_client import RestClient
     from strm_client.tracks import write_geojson, write_gpx
 
     with RestClient(args.server, api_key=args.api_key) as rest:
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
             d = dataclasses.asdict(r)
             d.pop("gmp", None)
             print(json.dumps(d))
-        elif r.ok:
+        elif r.ok and r.fix is not None:
             print(f"{r.sequence:4d}  t={r.capture_time:10.3f}  {r.fix.lat:.6f} {r.fix.lon:.6f}  "
                   f"±{r.fix.horizontal_accuracy_m:.1f} m  {r.model}{'  warming' if r.warming else ''}")
         else:

@@ -15,17 +15,20 @@ removal or gc: against a server those actions say so and exit 1.
 from __future__ import annotations
 
 import argparse
+import builtins
 import json
 import os
 import sys
-from datetime import datetime, timezone
-from typing import Any, Protocol, Sequence
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from typing import Any, NoReturn, Protocol
+
 
 class RegistryTarget(Protocol):
     def upload(self, bundle_path: str, aliases: Sequence[str] = ()) -> Any: ...
     def list(self, name: str | None = None, include_retired: bool = False) -> list: ...
     def get(self, ref: str) -> Any: ...
-    def resolve(self, lat: float, lon: float) -> list: ...
+    def resolve(self, lat: float, lon: float) -> builtins.list: ...
     def set_alias(self, name: str, alias: str, version: int) -> Any: ...
     def remove_alias(self, name: str, alias: str) -> None: ...
     def retire(self, ref: str) -> Any: ...
@@ -139,9 +142,9 @@ class RemoteTarget:
         except httpx.TransportError as exc:
             from strm.bundle.errors import STRMError
 
-            raise STRMError(f"cannot reach the service at {self.url}: {exc or type(exc).__name__}") from None
+            raise STRMError(f"cannot reach the service at {self.url}: {str(exc) or type(exc).__name__}") from None
 
-    def _unsupported(self, what: str, hint: str):
+    def _unsupported(self, what: str, hint: str) -> NoReturn:
         from strm.bundle.errors import STRMError
 
         raise STRMError(f"the service's API has no way to {what}; run it on the registry directory instead "
@@ -162,7 +165,7 @@ class RemoteTarget:
     def get(self, ref: str) -> dict:
         return self._summary(self._call(self.client.get_model, ref), with_manifest=True)
 
-    def resolve(self, lat: float, lon: float) -> list:
+    def resolve(self, lat: float, lon: float) -> builtins.list:
         return [self._summary(m) for m in self._call(self.client.resolve, lat, lon)]
 
     def set_alias(self, name: str, alias: str, version: int) -> dict:
@@ -217,7 +220,7 @@ def _with_target(fn):
 def _upload(args, target) -> int:
     from model_registry.errors import ValidationFailed
 
-    started = datetime.now(timezone.utc)
+    started = datetime.now(UTC)
     try:
         rec = target.upload(args.bundle, aliases=args.alias)
     except ValidationFailed as exc:
@@ -228,7 +231,7 @@ def _upload(args, target) -> int:
     s = summary(rec)
     try:
         created = datetime.fromisoformat(str(s.get("created_at", "")))
-        before = (created if created.tzinfo else created.replace(tzinfo=timezone.utc)) < started
+        before = (created if created.tzinfo else created.replace(tzinfo=UTC)) < started
     except (TypeError, ValueError):  # a server that does not say when: take it as new
         before = False
     # An identical bundle under the same version is the version already there: nothing was added.

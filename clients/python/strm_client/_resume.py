@@ -19,9 +19,9 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-from strm_protos import localizer_pb2 as lpb
 from strm_client.frames import JPEG, PNG, RAW_RGB, Frame
 from strm_client.types import ABORTED, NOT_FOUND, RESOURCE_EXHAUSTED, UNAVAILABLE, FrameResult
+from strm_protos import localizer_pb2 as lpb
 
 # Stream-level gRPC status codes after which the client reconnects and resumes.
 RETRYABLE = frozenset({"UNAVAILABLE", "ABORTED", "RESOURCE_EXHAUSTED"})
@@ -147,7 +147,7 @@ class ResumeState:
         del self.unacked[seq]
         result = FrameResult.from_pb(result_pb)
         self.answered += 1
-        if result.ok:
+        if result.ok and result.fix is not None:
             self.last_fix = (result.fix.lat, result.fix.lon)
         return result
 
@@ -164,7 +164,7 @@ class ResumeState:
             return True
         return code == "NOT_FOUND" and self.session_id is not None and not got_answers and self.restarted_sessions < 3
 
-    def plan_reconnect(self, code: str, details: str, got_answers: bool, backoff: "Backoff", targets,
+    def plan_reconnect(self, code: str, details: str, got_answers: bool, backoff: Backoff, targets,
                        target: str) -> tuple[float, dict]:
         """After a failed attempt: raise StreamError, or move to the next replica and return the
         delay before reconnecting plus the 'reconnect' event. Shared by the sync and asyncio clients."""
@@ -206,21 +206,21 @@ class Backoff:
 def code_name(exc: BaseException) -> str:
     """A grpc.RpcError's status code name (UNKNOWN for an error without one)."""
     try:
-        return exc.code().name  # type: ignore[attr-defined]
+        return exc.code().name  # type: ignore[attr-defined]  # an RpcError is also a grpc.Call
     except Exception:  # pragma: no cover - odd errors without a code
         return "UNKNOWN"
 
 
 def details_of(exc: BaseException) -> str:
     try:
-        return exc.details() or ""  # type: ignore[attr-defined]
+        return exc.details() or ""  # type: ignore[attr-defined]  # likewise
     except Exception:  # pragma: no cover
         return str(exc)
 
 
 def debug_of(exc: BaseException) -> str:
     try:
-        return exc.debug_error_string() or ""  # type: ignore[attr-defined]
+        return exc.debug_error_string() or ""  # type: ignore[attr-defined]  # likewise
     except Exception:  # pragma: no cover - not every RpcError has one
         return ""
 

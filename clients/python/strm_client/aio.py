@@ -17,17 +17,22 @@ so reconnect-and-resume, retries and results are exactly the sync client's.
 from __future__ import annotations
 
 import asyncio
-from typing import Any, AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncGenerator, AsyncIterator, Iterable, Sequence
+from typing import Any
 
 import grpc
-from strm_protos import localizer_pb2_grpc as lgrpc
 
 from strm_client._core import CoreSettings, Event, GrpcCore, Operation, Sleep, step
 from strm_client._resume import Attempt, StreamError, StreamLoop, StreamOptions
 from strm_client.frames import JPEG, frames_of, to_frame
 from strm_client.types import FrameResult, Model
+from strm_protos import localizer_pb2_grpc as lgrpc
 
 _END = object()
+
+
+def _next_or_end(it: Any) -> Any:
+    return next(it, _END)
 
 
 class _Source:
@@ -48,14 +53,14 @@ class _Source:
                 return to_frame(await self._aiter.__anext__(), self.encoding)
             except StopAsyncIteration:
                 return _END
-        return await asyncio.to_thread(next, self._iter, _END)
+        return await asyncio.to_thread(_next_or_end, self._iter)
 
 
 class AsyncFixStream:
     """An async iterator of FrameResults, one per source frame, in order, across reconnects
     (FixStream's attributes: `session_id`, `reconnects`, `state`)."""
 
-    def __init__(self, client: "AsyncClient", source: _Source, opts: StreamOptions, on_event: Event | None):
+    def __init__(self, client: AsyncClient, source: _Source, opts: StreamOptions, on_event: Event | None):
         self._core = client._core
         self._source = source
         self._loop = StreamLoop(opts, self._core.targets, on_event)
@@ -74,7 +79,7 @@ class AsyncFixStream:
     def reconnects(self) -> int:
         return self._loop.state.reconnects
 
-    def __aiter__(self) -> "AsyncFixStream":
+    def __aiter__(self) -> AsyncFixStream:
         return self
 
     async def __anext__(self) -> FrameResult:
@@ -86,8 +91,9 @@ class AsyncFixStream:
 
     async def _requests(self, att: Attempt) -> AsyncIterator:
         loop, cond = self._loop, self._cond
-        for req in loop.first_requests(att):
-            yield req
+        assert cond is not None, "_run makes the condition before it sends any request"
+        for first in loop.first_requests(att):
+            yield first
         while True:
             async with cond:
                 await cond.wait_for(lambda: loop.may_read(att))
@@ -106,7 +112,7 @@ class AsyncFixStream:
                 return
             yield req
 
-    async def _run(self) -> AsyncIterator[FrameResult]:
+    async def _run(self) -> AsyncGenerator[FrameResult, None]:
         loop, core = self._loop, self._core
         self._cond = asyncio.Condition()
         while not loop.done:
@@ -166,7 +172,7 @@ class AsyncClient(CoreSettings):
             await ch.close()
         self._core.targets.clear()
 
-    async def __aenter__(self) -> "AsyncClient":
+    async def __aenter__(self) -> AsyncClient:
         return self
 
     async def __aexit__(self, *exc) -> None:
