@@ -1,15 +1,23 @@
 """Ablation row, not used to choose: the served bundle with the agreement radius model export ranked best
 (by held-out RMS) forced, its scales fitted on the same five calibration days as export's fit; written as
-a copy of the bundle with only the radius fields changed."""
-import json, shutil, sys
+a copy of the bundle with only the radius fields changed.
+
+    PYTHONPATH=. python agree_ablation.py bundles/agree-s0 bundles/agreeforced-s0 downtown-big/place64.h5
+"""
+
+import json
+import shutil
+import sys
 from pathlib import Path
+
 import numpy as np
-from strm.runtime import Runtime
-from strm.runtime.latent_map import LatentMap
+
 from strm.bundle.manifest import MapSettings
 from strm.data.dataset import DriveDataset
 from strm.evaluation.frames import encode_frames, frame_descriptors
 from strm.export import map_builder as mb
+from strm.runtime import Runtime
+from strm.runtime.latent_map import LatentMap
 
 src, out, dataset = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 man = json.loads((src / "manifest.json").read_text())
@@ -28,11 +36,13 @@ with DriveDataset(dataset) as data:
         mu = encode_frames(rt, data, idx)
         q = frame_descriptors(rt, data, idx, "place", mu)
         track = mb.stream_head(rt, data, idx, mu, q)
-        inside = np.isin(np.round(mlat, 9) + 1j * np.round(mlon, 9), np.round(data.lat[idx], 9) + 1j * np.round(data.lon[idx], 9))
+        inside = np.isin(np.round(mlat, 9) + 1j * np.round(mlon, 9),
+                         np.round(data.lat[idx], 9) + 1j * np.round(data.lon[idx], 9))
         print(drive, len(idx), "frames;", int(inside.sum()), "of them in the map (left out of its fold)", flush=True)
         fold = LatentMap(keys[~inside], mlat[~inside], mlon[~inside], params)
         e, r, s, j = mb.refine_track(track, fold)
-        errors.append(e); radii.append(r); sims.append(s); jumps.append(j); day.append(np.full(len(e), d))
+        for out_list, value in zip((errors, radii, sims, jumps, day), (e, r, s, j, np.full(len(e), d))):
+            out_list.append(value)
 errors, radii, sims, jumps, day = map(np.concatenate, (errors, radii, sims, jumps, day))
 fit = mb.fit_radius_scales(errors, radii, sims, day, jumps)
 print("export's rule keeps:", fit.model, {k: round(v, 3) for k, v in fit.held_out_coverage.items()}, flush=True)
