@@ -152,7 +152,7 @@ class Batcher:
 
     def unreserve(self) -> None:
         """A reserved frame that never reached the queue (answered while it was decoded)."""
-        self._taken([None])
+        self._release(1)
 
     def put(self, job: Admitted) -> None:
         """A reserved frame, into its worker's queue."""
@@ -163,8 +163,11 @@ class Batcher:
         self.put(job)
 
     def _taken(self, batch: list[Admitted]) -> None:
+        self._release(len(batch))
+
+    def _release(self, n: int) -> None:
         with self._lock:
-            self._depth -= len(batch)
+            self._depth -= n
         self.metrics.queue_depth.set(self._depth)
 
     def stop(self) -> None:
@@ -217,12 +220,15 @@ class Batcher:
             self._taken(batch)
             self.metrics.batch_size.observe(len(batch))
             try:
+                assert self.handle is not None, "frames reach a worker only once its owner has set handle"
                 self.handle(batch)
             except Exception:  # `handle` answers its frames itself; this only keeps the worker alive
                 log.exception("inference batch failed")
             idle_work = self.idle is not None
 
     def _idle(self, worker: int) -> bool:
+        if self.idle is None:
+            return False
         try:
             return self.idle(worker)
         except Exception:  # idle work is an optimisation: never a reason for a worker to stop

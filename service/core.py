@@ -16,6 +16,7 @@ docs/architecture.md follows one frame through these, one hop per line.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import time
@@ -62,6 +63,14 @@ def make_store(s: ServiceSettings) -> SessionStore:
 def scope_of(principal: Principal) -> str | None:
     """The owner a principal may act for: None (any) for admin, else its own name."""
     return None if ADMIN in principal.scopes else principal.name
+
+
+def _discard_key(in_flight: set, key: int, _future: asyncio.Future) -> None:
+    in_flight.discard(key)
+
+
+def _give_slot(quota: InflightQuota, principal: str, _future: asyncio.Future) -> None:
+    quota.give(principal, 1)
 
 
 class LocalizationCore:
@@ -126,6 +135,12 @@ class LocalizationCore:
         for ref in s.warm_models:
             self.registry.warm(ref)
         self.ready = True
+
+    def _router(self) -> Router:
+        """The router, once the registry is loaded (every call that routes comes after require_ready)."""
+        if self.router is None:
+            raise NotReady("the model registry is not loaded yet")
+        return self.router
 
     def _registry_changed(self, *_args, **_kwargs) -> None:
         if self.router is not None:  # the registry may report changes while it opens, before the router exists
@@ -215,12 +230,12 @@ class LocalizationCore:
         state = SessionState(session_id=new_session_id(), pin=spec.model or None, prior=spec.prior, ephemeral=ephemeral,
                              principal=principal.name)
         state.set_policy(spec.gmp_mode, spec.gmp_every_n, spec.gmp_format, spec.image_encoding)
-        state.put_on(*self.router.assignment(rec))
+        state.put_on(*self._router().assignment(rec))
         return state
 
     async def _reroute(self, state: SessionState) -> None:
         """A resumed session onto a model that is still there (before it is attached)."""
-        onto = await asyncio.to_thread(self.router.reroute, state)
+        onto = await asyncio.to_thread(self._router().reroute, state)
         if onto is not None:
             state.put_on(*onto)
 
@@ -257,7 +272,7 @@ class LocalizationCore:
                 await asyncio.to_thread(self.store.release, session_id, owner)
                 raise
             return self._attach(state, owner, resumed=True, principal=principal, stream=True)
-        rec = await asyncio.to_thread(self.router.pick, spec)
+        rec = await asyncio.to_thread(self._router().pick, spec)
         state = self._new_state(spec, rec, principal)
         await asyncio.to_thread(self.store.create, state, owner, self.settings.session_limit_for(principal.scopes))
         return self._attach(state, owner, resumed=False, principal=principal, stream=True)
@@ -373,8 +388,8 @@ class LocalizationCore:
         fut.add_done_callback(att.pending.discard)
         if frame.replay_key is not None:
             att.in_flight.add(frame.replay_key)
-            fut.add_done_callback(lambda _f, key=frame.replay_key: att.in_flight.discard(key))
-        fut.add_done_callback(lambda _f, who=att.principal: self.inflight.give(who, 1))
+            fut.add_done_callback(functools.partial(_discard_key, att.in_flight, frame.replay_key))
+        fut.add_done_callback(functools.partial(_give_slot, self.inflight, att.principal))
         return fut
 
     async def inflight_slot(self, principal: str) -> None:
@@ -395,7 +410,7 @@ class LocalizationCore:
             raise ValidationFailed(["frames: at least one frame is needed"], subject="request")
         self.require_ready()
         self._admit_request(frames, spec.image_encoding, principal)
-        rec = await asyncio.to_thread(self.router.pick, spec)
+        rec = await asyncio.to_thread(self._router().pick, spec)
         att = self._attach(self._new_state(spec, rec, principal, ephemeral=True), "ephemeral", resumed=False,
                            principal=principal)
         try:

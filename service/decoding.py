@@ -11,6 +11,7 @@ in front of another's. An attachment's frames still reach the queue in their ord
 from __future__ import annotations
 
 import asyncio
+import functools
 import os
 import threading
 import time
@@ -83,13 +84,18 @@ class DecodeStage:
         """Decoded frames fill (nearly) all the room there is: new frames wait to be decoded."""
         return self._total >= 0.9 * self.max_bytes
 
+    def _forget_tail(self, key, task: asyncio.Task) -> None:
+        """A stream's last decode is done: forget it, unless a later one has taken its place."""
+        if self._tails.get(key) is task:
+            self._tails.pop(key, None)
+
     def submit(self, job: Admitted) -> None:
         """Decode `job` after the attachment's previous frame, then hand it to `enqueue`."""
         key = id(job.att)
         before = self._tails.get(key)
         task = asyncio.ensure_future(self._run(job, before))
         self._tails[key] = task
-        task.add_done_callback(lambda t, k=key: self._tails.pop(k, None) if self._tails.get(k) is t else None)
+        task.add_done_callback(functools.partial(self._forget_tail, key))
 
     async def _run(self, job: Admitted, before: asyncio.Future | None) -> None:
         if before is not None:

@@ -14,6 +14,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -222,6 +223,7 @@ def answer_of(out: FrameOut) -> dict:
     the GMP again if it needs it), its model and handoff. Built from Fix's own fields, so a field added
     there is stored and replayed with no change here; each transport then serialises the FrameOut it
     gives back as it does every other (grpc_api.result_pb, rest.encode.result_json)."""
+    assert out.fix is not None, "only an answer with a fix is stored"
     fix = {name: _plain(value) for name, value in out.fix._asdict().items() if name != "latent"}
     return {"fix": fix, "model": out.model, "handoff": list(out.handoff) if out.handoff else None}
 
@@ -243,8 +245,9 @@ _EARLIER_FIX_KEYS = {"t": "t", "lat": "lat", "lon": "lon", "h": "h_acc_m", "norm
 def replayed_out(session_id: str, frame: FrameIn, a: dict, received: float) -> FrameOut:
     """The stored answer `a` (answer_of) to a frame sent again."""
     stored = a["fix"] if "fix" in a else {new: a[old] for old, new in _EARLIER_FIX_KEYS.items() if old in a}
-    fix = Fix(**{name: tuple(v) if isinstance(v, list) else v for name, v in stored.items() if name in Fix._fields},
-              latent=np.zeros(0, np.float32))
+    fields: dict[str, Any] = {name: tuple(v) if isinstance(v, list) else v for name, v in stored.items()
+                              if name in Fix._fields}
+    fix = Fix(**fields, latent=np.zeros(0, np.float32))
     return FrameOut(session_id, frame.sequence, fix.t, capture_time=frame.capture_time, fix=fix, model=a["model"],
                     fill=fix.fill, warming=fix.warming, warming_reason=fix.warming_reason,
                     handoff=tuple(a["handoff"]) if a.get("handoff") else None, latency_s=time.perf_counter() - received)

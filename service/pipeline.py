@@ -178,8 +178,8 @@ class FramePipeline:
         """The batch through every stage; each frame's answer (none for a frame whose client has gone)."""
         live, answers = self.decode(batch)
         by_model: dict[str, list[Decoded]] = {}
-        for d in live:
-            by_model.setdefault(d.admitted.att.state.model_ref, []).append(d)
+        for d in live:  # every attached session is on a model (put_on)
+            by_model.setdefault(d.admitted.att.state.model_ref or "", []).append(d)
         for ref, group in by_model.items():
             answers.update(self.localize_on(ref, group))
         answers = self.route(live, answers)
@@ -208,7 +208,7 @@ class FramePipeline:
                 if now > job.deadline:
                     raise FrameDeadlineExceeded(
                         f"frame {job.frame.sequence} waited {time.perf_counter() - job.received:.3f} s, past its deadline")
-                if job.rgb is not None:
+                if job.rgb is not None and job.view is not None:
                     live.append(Decoded(job, job.rgb, job.view))
                 else:
                     rgb = images.decode(job.frame.data, job.header)

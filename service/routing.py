@@ -126,8 +126,10 @@ class Router:
         """A resumed session whose model was deleted meanwhile: its pin again, else the model covering
         its last fix (or its prior). None while its model is still there."""
         try:
-            self.record(state.model_ref)
-            return None
+            if state.model_ref is not None:
+                self.record(state.model_ref)
+                return None
+            raise ModelUnavailable(f"session {state.session_id} is on no model")
         except ModelUnavailable:
             pos = state.last_fix[1:3] if state.last_fix else (state.prior[:2] if state.prior else None)
             if state.pin:

@@ -43,7 +43,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from types import MappingProxyType
-from typing import Protocol
+from typing import Protocol, cast
 
 from model_registry.errors import ValidationFailed
 from service.errors import Overloaded, QuotaExceeded, SessionBusy, SessionNotFound, StoreUnavailable
@@ -186,9 +186,12 @@ class SessionState:
     def add_latent(self, t: float, mu) -> Window | SlotWindow:
         """The frame's latent into the buffer; the window it ends. A long gap empties the buffer, and the
         recent frames with it: they cannot make a window any more."""
-        if self.buffer.add(t, mu):
+        buffer = self.buffer
+        if buffer is None:
+            raise RuntimeError(f"session {self.session_id}: a latent before its buffer (start_history)")
+        if buffer.add(t, mu):
             self.recent.clear()
-        return self.buffer.window_at(t)
+        return buffer.window_at(t)
 
     def record_fix(self, t: float, lat: float, lon: float, h_acc_m: float, sequence: int) -> None:
         self.frames += 1
@@ -660,7 +663,7 @@ class RedisSessionStore:
     @_redis_down
     def peek(self, session_id: str, principal: str | None = None) -> SessionState:
         state_key, _, _, principal_key, _ = self._keys(session_id)
-        value, owner = self.redis.mget([state_key, principal_key])
+        value, owner = cast("list[bytes | None]", self.redis.mget([state_key, principal_key]))
         if value is None or (principal is not None and owner is not None and owner.decode() != principal):
             raise _not_found(session_id)
         state = SessionState.from_bytes(value)
@@ -686,10 +689,11 @@ class RedisSessionStore:
     def list(self, principal: str | None = None, limit: int = 100) -> list[tuple[str, str | None]]:
         """(id, owner) of live sessions, `principal`'s only unless None; sorted by id, at most `limit`."""
         index = self._keys("x", principal)[4 if principal is not None else 2]
-        ids = sorted(m.decode() for m in self.redis.zrangebyscore(index, self._now_ms(), "+inf"))[:limit]
+        members = cast("list[bytes]", self.redis.zrangebyscore(index, self._now_ms(), "+inf"))
+        ids = sorted(m.decode() for m in members)[:limit]
         if principal is not None or not ids:
             return [(sid, principal) for sid in ids]
-        owners = self.redis.mget([self._keys(sid)[3] for sid in ids])
+        owners = cast("list[bytes | None]", self.redis.mget([self._keys(sid)[3] for sid in ids]))
         return [(sid, o.decode() if o is not None else None) for sid, o in zip(ids, owners)]
 
     @_redis_down
