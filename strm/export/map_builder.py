@@ -13,7 +13,7 @@ import math
 from collections.abc import Sequence
 from itertools import product
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -251,12 +251,12 @@ def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndar
                 coverage[name] = shares
                 misfit[name] = float(np.sqrt(np.mean((np.array(list(shares.values())) - RADIUS_QUANTILE) ** 2)))
         frame_only = {n: v for n, v in misfit.items() if not _reads_agreement(n)}
-        name = min(frame_only, key=frame_only.get)
+        name = min(frame_only, key=frame_only.__getitem__)
         if misfit[name] > misfit["one scale"] - COVERAGE_MARGIN:
             name = "one scale"
         agreement = {n: v for n, v in misfit.items() if _reads_agreement(n)}
         if agreement:
-            best = min(agreement, key=agreement.get)
+            best = min(agreement, key=agreement.__getitem__)
             if agreement[best] < misfit[name] - agreement_margin(days):
                 name = best
         return RadiusFit(models[name](ratio, similarity, jump), name, coverage[name], misfit)
@@ -285,6 +285,16 @@ def retrieval_track(track: HeadTrack, latent_map: LatentMap) -> np.ndarray:
     return geodesic_distance_m(track.true_lat, track.true_lon, nearest[:, 0], nearest[:, 1])
 
 
+class Tried(NamedTuple):
+    """One (k, temperature) over the calibration drives: the median error and refine_track's arrays."""
+
+    median: float
+    errors: np.ndarray
+    radii: np.ndarray
+    similarity: np.ndarray
+    jump: np.ndarray
+
+
 def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = None,
               keep: Sequence[str] = ()) -> tuple[MapSettings, dict]:
     """Pick k and the temperature (those not named in `keep`: the maps' own values) by the median error
@@ -292,7 +302,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
     reported radius. With `refine` None the map refines fixes only if that beats the head's median there."""
     head_errors = np.concatenate([geodesic_distance_m(t.true_lat, t.true_lon, t.lat, t.lon) for t, _ in tracks])
     retrieval_errors = np.concatenate([retrieval_track(t, m) for t, m in tracks])
-    tried = {}
+    tried: dict[tuple[int, float], Tried] = {}
     given = tracks[0][1].params
     k_choices = (given.k,) if "k" in keep else K_CHOICES
     temperatures = (given.temperature,) if "temperature" in keep else TEMPERATURE_CHOICES
@@ -302,9 +312,9 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         params = tracks[0][1].params.model_copy(update={"k": k, "temperature": temperature})
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
         errors = np.concatenate([run[0] for run in runs])
-        tried[(k, temperature)] = (float(np.median(errors)), errors, *(np.concatenate([run[j] for run in runs])
-                                                                        for j in (1, 2, 3)))
-    (k, temperature), (median, errors, radii, similarity, jump) = min(tried.items(), key=lambda kv: kv[1][0])
+        tried[(k, temperature)] = Tried(float(np.median(errors)), errors, *(np.concatenate([run[j] for run in runs])
+                                                                           for j in (1, 2, 3)))
+    (k, temperature), (median, errors, radii, similarity, jump) = min(tried.items(), key=lambda kv: kv[1].median)
     day = np.concatenate([np.full(len(t.lat), i) for i, (t, _) in enumerate(tracks)])
     radius = fit_radius_scales(errors, radii, similarity, day if len(tracks) >= HELD_OUT_DAYS else None, jump)
     head_median = float(np.median(head_errors))
@@ -314,7 +324,7 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         "retrieval_median_m": round(float(np.median(retrieval_errors)), 3),
         "refined_median_m": round(median, 3),
         "refined_auc": round(lpc_auc(errors), 4),
-        "tried": {f"k={kk} t={tt:g}": round(v[0], 3) for (kk, tt), v in tried.items()},
+        "tried": {f"k={kk} t={tt:g}": round(v.median, 3) for (kk, tt), v in tried.items()},
         "radius_model": radius.model,
     }
     if radius.held_out_coverage:  # in the order of `tracks`, as report["drives"] names them
@@ -379,7 +389,8 @@ def add_latent_map(bundle_dir: str | Path, dataset: str | Path, exclude_drives: 
         for kind in kinds:
             keys = frame_descriptors(runtime, data, mapped, kind, mu)
             base = MapSettings(**{**(fixed or {}), "descriptor": kind})
-            params, report = base, {"drives": calibration}
+            params = base
+            report: dict[str, Any] = {"drives": calibration}
             folds = []
             for name in calibration:
                 inside = data.drive[mapped] == data.drives.index(name)

@@ -150,7 +150,7 @@ class LocalMetres:
         x, y = self._to_xy.transform(lon, lat)
         return np.stack([x, y], axis=-1)
 
-    def to_latlon(self, xy: np.ndarray) -> tuple[float, float]:
+    def to_latlon(self, xy: np.ndarray | tuple[float, float]) -> tuple[float, float]:
         lon, lat = self._to_xy.transform(float(xy[0]), float(xy[1]), direction="INVERSE")
         return float(lat), float(lon)
 
@@ -215,9 +215,14 @@ class LatentMap:
     def nearest(self, mu: np.ndarray, k: int = 1) -> MapMatch:
         """The most similar frame of the whole map (k > 1: the k best, softmax-averaged)."""
         if self.similarity_index is None:
-            return self._matches(np.arange(len(self)), np.zeros(len(self), np.intp), 1, k, self._similarities(mu))[0]
-        idx = self.similarity_index.top(self._unit(mu), max(INDEX_CANDIDATES, k))
-        return self._matches(idx, np.zeros(len(idx), np.intp), 1, k, self._similarities(mu, idx))[0]
+            idx = np.arange(len(self))
+            found = self._matches(idx, np.zeros(len(idx), np.intp), 1, k, self._similarities(mu))[0]
+        else:
+            idx = self.similarity_index.top(self._unit(mu), max(INDEX_CANDIDATES, k))
+            found = self._matches(idx, np.zeros(len(idx), np.intp), 1, k, self._similarities(mu, idx))[0]
+        if found is None:
+            raise ValueError("the latent map holds no frame")
+        return found
 
     def within(self, lat: float, lon: float, radius_m: float) -> np.ndarray:
         """Indices of the mapped frames within radius_m of (lat, lon), ascending."""
@@ -239,11 +244,13 @@ class LatentMap:
                sims: np.ndarray | None = None) -> np.ndarray:
         """Indices of the n most similar mapped frames (among `candidates`, default all), best first.
         `sims`: the frame's `similarities`, when already at hand (else `mu` is compared)."""
-        if sims is None and candidates is None and self.similarity_index is not None and n > 0:
-            candidates = self.similarity_index.top(self._unit(mu), max(INDEX_CANDIDATES, n))
         if sims is not None:
             sims = sims if candidates is None else sims[candidates]
         else:
+            if mu is None:
+                raise ValueError("ranked needs the frame's descriptor (mu) or its similarities (sims)")
+            if candidates is None and self.similarity_index is not None and n > 0:
+                candidates = self.similarity_index.top(self._unit(mu), max(INDEX_CANDIDATES, n))
             sims = self._similarities(mu, candidates)
         candidates = np.arange(len(self)) if candidates is None else np.asarray(candidates)
         if len(candidates) == 0 or n <= 0:
@@ -357,13 +364,13 @@ class LatentMap:
                ) -> tuple[np.ndarray, np.ndarray]:
         """The mapped frames among near[b] (None: all) within radii[b] of centres[b] (local metres,
         (B, 2)): their indices, ascending within each b, and b for each (M,), grouped by b in order."""
-        near = [np.arange(len(self)) if n is None else n for n in near]
-        if len(near) == 1:
-            idx, seg = near[0], np.zeros(len(near[0]), np.intp)
+        near_all = [np.arange(len(self)) if n is None else n for n in near]
+        if len(near_all) == 1:
+            idx, seg = near_all[0], np.zeros(len(near_all[0]), np.intp)
             d = self.xy[idx] - centres[0]  # (M, 2)
             keep = np.einsum("ij,ij->i", d, d) <= radii[0] * radii[0]
         else:
-            idx, seg = np.concatenate(near), np.repeat(np.arange(len(near)), [len(n) for n in near])
+            idx, seg = np.concatenate(near_all), np.repeat(np.arange(len(near_all)), [len(n) for n in near_all])
             d = self.xy[idx] - centres[seg]  # (M, 2)
             r = np.asarray(radii, np.float64)
             keep = np.einsum("ij,ij->i", d, d) <= (r * r)[seg]
@@ -523,12 +530,12 @@ class GridIndex:
         self.lo_cell, self.n_cells = self.lo.tolist(), self.shape.tolist()  # read once per query
 
     def candidates(self, centre: np.ndarray, radius_m: float) -> np.ndarray | None:
-        centre = np.asarray(centre, np.float64).reshape(-1).tolist()
-        if len(centre) != 2:
+        point = np.asarray(centre, np.float64).reshape(-1).tolist()
+        if len(point) != 2:
             return None
         # Once per fix over a handful of cells: plain Python arithmetic, then one searchsorted,
         # cost a fraction of the same on 2-element arrays.
-        (cx, cy), r, c = centre, float(radius_m), self.cell_m
+        (cx, cy), r, c = point, float(radius_m), self.cell_m
         if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(r)):
             return None
         (lo_x, lo_y), (n_x, n_y) = self.lo_cell, self.n_cells

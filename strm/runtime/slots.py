@@ -116,10 +116,15 @@ class SlotBuffer:
         self.version += 1
 
     def cell(self, t: float) -> int:
-        return math.floor((t - self.origin) / self.interval_s + 1e-9)
+        return math.floor((t - self._origin()) / self.interval_s + 1e-9)
 
     def grid(self, j: int) -> float:
-        return self.origin + j * self.interval_s
+        return self._origin() + j * self.interval_s
+
+    def _origin(self) -> float:
+        if self.origin is None:
+            raise ValueError("the slot grid starts with the stream's first frame: no frame yet")
+        return self.origin
 
     def add(self, t: float, mu: np.ndarray) -> bool:
         """Take one frame. Returns True when a long gap reset the history first (as WindowBuffer.add)."""
@@ -212,6 +217,8 @@ class SlotBuffer:
 
     def newest_fill(self) -> tuple[int, bool]:
         """(fill, warming) of the newest frame's window."""
+        if self.newest_t is None:
+            return 0, True
         fill = len(self.run(self.cell(self.newest_t))) + 1
         return fill, fill < self.seq_len
 

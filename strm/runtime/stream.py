@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 import math
-from typing import Final, NamedTuple
+from typing import Final, NamedTuple, cast
 
 import numpy as np
 
@@ -78,20 +78,21 @@ def head_outputs(runtime: Runtime, windows: list[Window | SlotWindow], buffers: 
         by_len.setdefault(window.fill if not stepped else -window.fill, []).append(i)
     for group, idx in by_len.items():
         if group > 0:  # the whole window through head.onnx
-            offsets = np.stack([windows[i].offsets for i in idx]) if runtime.slots else None
+            offsets = np.stack([cast("SlotWindow", windows[i]).offsets for i in idx]) if runtime.slots else None
             out = runtime.head(np.stack([windows[i].mu for i in idx]), offsets)
             for b, i in enumerate(idx):
                 results[i] = (out.coords[b, -1], out.coord_logvar[b, -1], out.latent[b, -1])
             continue
-        caches = _prefixes(runtime, [windows[i] for i in idx], [buffers[i] if buffers else None for i in idx])
+        stepped_windows = cast("list[SlotWindow]", [windows[i] for i in idx])  # slots-mode windows with slots
+        caches = _prefixes(runtime, stepped_windows, [buffers[i] if buffers else None for i in idx])
         if step_caches is not None:
             cache, rows = step_caches.stack(caches)
         else:
             cache, rows = np.concatenate(caches, axis=runtime.cache_batch_axis), list(range(len(idx)))
         mu = np.empty((len(idx), runtime.latent_dim), np.float32)  # in the stack's row order
         offset = np.empty(len(idx), np.float32)
-        for r, i in zip(rows, idx):
-            mu[r], offset[r] = windows[i].newest, windows[i].offsets[-1]
+        for r, w in zip(rows, stepped_windows):
+            mu[r], offset[r] = w.newest, w.offsets[-1]
         out = runtime.step(mu, offset, cache)
         for r, i in zip(rows, idx):
             results[i] = (out.coords[r, 0], out.coord_logvar[r, 0], out.latent[r, 0])
@@ -231,14 +232,14 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
             sims = [latent_map.similarities(q) for q in queries]
     fixes = fixes_from_heads(runtime, times, windows, head_outputs(runtime, windows, buffers, step_caches))
     refined: list[RefinedFix | None] = [None] * len(fixes)
-    if queries is not None:
+    if queries is not None and latent_map is not None:
         # the whole batch's gated searches at once: their cost is array calls, not arithmetic
-        heads = [i for i, fix in enumerate(fixes) if isinstance(fix, Fix)]
+        heads = [(i, fix) for i, fix in enumerate(fixes) if isinstance(fix, Fix)]
         if heads:
-            for i, r in zip(heads, latent_map.refine_many(queries[heads], [fixes[i].lat for i in heads],
-                                                          [fixes[i].lon for i in heads],
-                                                          [fixes[i].h_acc_m for i in heads],
-                                                          None if sims is None else [sims[i] for i in heads])):
+            rows = [i for i, _ in heads]
+            for i, r in zip(rows, latent_map.refine_many(queries[rows], [f.lat for _, f in heads],
+                                                         [f.lon for _, f in heads], [f.h_acc_m for _, f in heads],
+                                                         None if sims is None else [sims[i] for i in rows])):
                 refined[i] = r
     tracking = tracker is not None and trackers is not None and pixels is not None
     max_gap_s = AGREE_GAP_INTERVALS * runtime.frame_interval_s
@@ -247,15 +248,16 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
         if not isinstance(fix, Fix):
             continue
         stream = id(buffers[i]) if buffers is not None and buffers[i] is not None else None
-        if refined[i] is not None:
+        found = refined[i]
+        if found is not None and latent_map is not None:
             before = served[stream] if stream in served else (previous[i] if previous is not None else None)
-            r = latent_map.agreed(refined[i], fix.t, before, max_gap_s)
+            r = latent_map.agreed(found, fix.t, before, max_gap_s)
             fix = _moved(runtime, fix, r.lat, r.lon, r.h_acc_m)
             if not finite_fix(fix):
                 fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
                 continue
-        state = trackers[i] if tracking else None
-        if state is not None:
+        state = trackers[i] if trackers is not None and tracking else None
+        if state is not None and tracker is not None and pixels is not None:
             kept = state.copy()  # a few small arrays
             tracked = track_fix(runtime, fix, tracker, state, pixels[i],
                                 None if queries is None else queries[i], None if sims is None else sims[i],
@@ -277,10 +279,11 @@ def _finite_state(state: TrackerState) -> bool:
 
 def gmp_images(runtime: Runtime, fixes: list[Fix]) -> np.ndarray:
     """(N, Hg, Wg, 3) uint8 RGB reconstructions for the fixes, in one decoder call."""
-    images = checked_gmp_images(runtime, fixes)
-    for img in images:
+    images = []
+    for img in checked_gmp_images(runtime, fixes):
         if isinstance(img, ModelOutputNotFinite):
             raise img
+        images.append(img)
     return np.stack(images)
 
 
