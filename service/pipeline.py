@@ -39,8 +39,9 @@ from service.tracks import TrackedFix, TrackLog
 from strm.bundle.errors import InvalidFrame, ModelOutputNotFinite, STRMError
 from strm.runtime import Runtime
 from strm.runtime.buffer import Window
+from strm.runtime.latent_map import MapTrack
 from strm.runtime.slots import SlotWindow, StepCaches
-from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, new_buffer
+from strm.runtime.stream import Fix, checked_gmp_images, finite_rows, fixes_for_windows, followed_track, new_buffer
 from strm.runtime.tracker import Prior
 
 log = logging.getLogger("strm.service")
@@ -76,6 +77,11 @@ class FrameCosts:
         if not seconds or self._cheapest <= 0:
             return 1.0
         return max(1.0, seconds / self._cheapest)
+
+
+def stream_track(state: SessionState) -> MapTrack | tuple | None:
+    """The session's fixes as the map's radius reads them: its track, or (stored before tracks) its last fix."""
+    return MapTrack(*state.map_track) if state.map_track is not None else state.last_fix
 
 
 def tracker_prior(job: Admitted) -> Prior | None:
@@ -244,7 +250,7 @@ class FramePipeline:
                                   buffers=[w.decoded.admitted.att.state.buffer for w in windowed],
                                   step_caches=self.step_caches(runtime),
                                   priors=[tracker_prior(w.decoded.admitted) for w in windowed],
-                                  previous=[w.decoded.admitted.att.state.last_fix for w in windowed])  # map radius
+                                  previous=[stream_track(w.decoded.admitted.att.state) for w in windowed])
         located: list[tuple[Admitted, Fix]] = []
         want: list[tuple[Admitted, Fix]] = []  # decided frame by frame: the policy counts the session's fixes so far
         for w, fix in zip(windowed, fixes):
@@ -253,7 +259,8 @@ class FramePipeline:
                 answers[job] = self.failed(job, fix)
                 continue
             state = job.att.state
-            state.record_fix(fix.t, fix.lat, fix.lon, fix.h_acc_m, job.frame.sequence)
+            state.record_fix(fix.t, fix.lat, fix.lon, fix.h_acc_m, job.frame.sequence,
+                             followed_track(runtime, stream_track(state), fix))
             located.append((job, fix))
             if runtime.manifest.with_recon and wants_gmp(state, job.frame):
                 want.append((job, fix))

@@ -130,6 +130,7 @@ class SessionState:
     recent: RecentFrames = field(default_factory=lambda: RecentFrames(0, 1.0))
     frames: int = 0  # frames that produced a fix
     last_fix: tuple[float, float, float, float] | None = None  # t, lat, lon, h_acc_m
+    map_track: tuple | None = None  # strm.runtime.latent_map.MapTrack after the last fix, for the map's radius
     outside: int = 0  # consecutive fixes outside the model's region (handoff hysteresis)
     handoffs: int = 0
     last_sequence: int = 0
@@ -193,9 +194,12 @@ class SessionState:
             self.recent.clear()
         return buffer.window_at(t)
 
-    def record_fix(self, t: float, lat: float, lon: float, h_acc_m: float, sequence: int) -> None:
+    def record_fix(self, t: float, lat: float, lon: float, h_acc_m: float, sequence: int,
+                   map_track: tuple | None = None) -> None:
         self.frames += 1
         self.last_fix = (t, lat, lon, h_acc_m)
+        if map_track is not None:
+            self.map_track = tuple(map_track)
         self.last_sequence = max(self.last_sequence, sequence)
         self.updated_at = time.time()
 
@@ -251,6 +255,7 @@ class SessionState:
             "recent_sizes": [len(b) for _, b in self.recent.items],
             "frames": self.frames,
             "last_fix": self.last_fix,
+            "map_track": self.map_track,
             "outside": self.outside,
             "handoffs": self.handoffs,
             "last_sequence": self.last_sequence,
@@ -292,7 +297,8 @@ class SessionState:
         if off != len(blob):
             raise ValueError(f"serialised session has {len(blob)} bytes, expected {off}")
         recent = RecentFrames(meta.pop("recent_capacity"), meta.pop("recent_spacing_s"), items)
-        for key in ("prior", "last_fix"):
+        meta.setdefault("map_track", None)  # stored before the course radius
+        for key in ("prior", "last_fix", "map_track"):
             if meta[key] is not None:
                 meta[key] = tuple(meta[key])
         meta["answers"] = {int(seq): a for seq, a in meta.get("answers", ())}

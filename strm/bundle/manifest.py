@@ -141,8 +141,36 @@ class MapSettings(BaseModel):
                     "(agree_speed_mps); given with it or not at all",
     )
 
+    steady_radius_scale: float | None = Field(
+        default=None, gt=0,
+        description="the radius follows how far a stream's fixes stray from a steady course: a refined fix reports "
+                    "steady_radius_scale x hypot(0.1 m, wobble) (x hypot with the spread too where "
+                    "steady_reads_spread), its wobble the root of an exponentially weighted mean square (weight "
+                    "steady_decay on the newest) of each served fix's distance from where the two before it, held at "
+                    "their velocity, put it; a fix whose wobble is unknown (a stream's first two fixes, or after a "
+                    "gap of more than 3 frame intervals) reports radius_scale x the spread. Fitted by how well it "
+                    "covers calibration days it was not fitted on. None: the radius does not read the course",
+    )
+    steady_decay: float | None = Field(default=None, gt=0, le=1,
+                                       description="the newest fix's weight in the wobble's mean square "
+                                                   "(steady_radius_scale); given with it or not at all")
+    steady_reads_spread: bool = Field(default=False,
+                                      description="the steady radius also reads the matches' spread "
+                                                  "(steady_radius_scale)")
+
+    @property
+    def reads_course(self) -> bool:
+        """Whether a refined fix's radius reads its stream's course (steady_radius_scale)."""
+        return self.steady_radius_scale is not None and self.steady_decay is not None
+
     @model_validator(mode="after")
     def _one_radius_model(self) -> MapSettings:
+        if (self.steady_radius_scale is None) != (self.steady_decay is None):
+            raise ValueError("steady_radius_scale and steady_decay make one radius model: give both or neither")
+        if self.steady_radius_scale is not None and any(
+                v is not None for v in (self.confident_similarity, self.radius_similarity_slope, self.agree_speed_mps)):
+            raise ValueError("steady_radius_scale is a radius model of its own: give it without confident_similarity, "
+                             "radius_similarity_slope or agree_speed_mps")
         if self.radius_similarity_slope is not None and self.confident_similarity is not None:
             raise ValueError("radius_similarity_slope and confident_similarity are two radius models: give one")
         if (self.agree_speed_mps is None) != (self.jump_radius_scale is None):

@@ -23,7 +23,16 @@ from strm.evaluation.frames import encode_frames, frame_descriptors, frames_outs
 from strm.evaluation.metrics import lpc_auc
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.geo import geodesic_distance_m
-from strm.runtime.latent_map import AGREE_GAP_INTERVALS, RADIUS_FLOOR_M, LatentMap, agreeing, jump_rates, radius_scales
+from strm.runtime.latent_map import (
+    AGREE_GAP_INTERVALS,
+    RADIUS_FLOOR_M,
+    LatentMap,
+    MapTrack,
+    advanced,
+    agreeing,
+    jump_rates,
+    radius_scales,
+)
 
 MAP_FILE = "latent_map.npz"
 # Tried on the calibration drive; the lowest median error wins. k = 1 is plain nearest-frame
@@ -61,9 +70,10 @@ def stream_head(runtime: Runtime, data: DriveDataset, indices: np.ndarray, mu: n
 
 
 def refine_track(track: HeadTrack, latent_map: LatentMap,
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Errors (m), unscaled radii (hypot(spread, RADIUS_FLOOR_M)), best-match similarities (NaN: left
-    alone, keeping the head's fix) and jump rates (m/s, NaN: unknown) of the refined fixes.
+    alone, keeping the head's fix), jump rates (m/s, NaN: unknown) and wobbles (n, len(STEADY_DECAYS))
+    (m, NaN: unknown; `wobbles`) of the refined fixes.
 
     A fix's jump rate is from the drive's previous fix in time order, refined or (where the map left
     it) the head's: the fix a stream was served before it by a bundle without a tracker, read by
@@ -80,7 +90,24 @@ def refine_track(track: HeadTrack, latent_map: LatentMap,
         t = np.asarray(track.t, np.float64)
         jump[1:] = jump_rates(t[1:] - t[:-1], lat[:-1], lon[:-1], lat[1:], lon[1:],
                               AGREE_GAP_INTERVALS * track.frame_interval_s)
-    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity, jump
+    return geodesic_distance_m(track.true_lat, track.true_lon, lat, lon), radius, similarity, jump, \
+        wobbles(track, lat, lon)
+
+
+def wobbles(track: HeadTrack, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """(n, len(STEADY_DECAYS)) metres each fix (lat, lon) of the drive and those before it stray from a
+    steady course, for each decay: the root of the mean square latent_map.advanced keeps, as the
+    runtime reads it over the fixes a stream is served (NaN: unknown)."""
+    out = np.full((len(lat), len(STEADY_DECAYS)), np.nan)
+    if track.t is None or track.frame_interval_s is None:
+        return out
+    max_gap_s = AGREE_GAP_INTERVALS * track.frame_interval_s
+    for j, decay in enumerate(STEADY_DECAYS):
+        course: MapTrack | None = None
+        for i, (t, la, lo) in enumerate(zip(np.asarray(track.t, np.float64), lat, lon)):
+            course = advanced(course, float(t), float(la), float(lo), max_gap_s, decay)
+            out[i, j] = math.sqrt(course.wobble_ms)
+    return out
 
 
 # Candidate thresholds of a confident match: quantiles of the calibration drives' best-match similarity.
@@ -94,6 +121,9 @@ SIMILARITY_SLOPES = (2.0, 5.0, 10.0, 20.0, 40.0)
 # hundreds of metres. (Quantiles of the calibration jump rates fall on either side of the gap between
 # the two: a fixed ladder has a rung in it.)
 AGREE_SPEEDS_MPS = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0)
+# Candidate weights of the newest fix in the course's wobble (steady_decay): from a memory of about ten
+# fixes to the last fix's residual alone.
+STEADY_DECAYS = (0.1, 0.3, 1.0)
 # With this many calibration days a radius model is chosen by how well it covers a day it was not fitted on.
 HELD_OUT_DAYS = 3
 COVERAGE_MARGIN = 0.01  # and another model replaces one scale only where it misses by this much less
@@ -107,10 +137,11 @@ COVERAGE_MARGIN = 0.01  # and another model replaces one scale only where it mis
 AGREEMENT_MARGIN_SE = 1.5
 # The MapSettings fields a radius model sets (every model sets all of them, None where it does not use one).
 RADIUS_FIELDS = ("radius_scale", "confident_similarity", "unsure_radius_scale", "radius_similarity_slope",
-                 "agree_speed_mps", "jump_radius_scale")
+                 "agree_speed_mps", "jump_radius_scale", "steady_radius_scale", "steady_decay", "steady_reads_spread")
 
 
 AGREEMENT_PREFIX = "one scale where a fix agrees with the last"  # the agreement models' names begin so
+STEADY_PREFIX = "a scale of the course's wobble"  # and the steady ones so
 
 
 class RadiusFit(NamedTuple):
@@ -127,21 +158,36 @@ def _scale(ratio: np.ndarray) -> float:
 
 
 def _model(**fields) -> dict:
-    return {**dict.fromkeys(RADIUS_FIELDS), **fields}
+    return {**dict.fromkeys(RADIUS_FIELDS), "steady_reads_spread": False, **fields}
+
+
+class StreamReads(NamedTuple):
+    """What a radius model may read of each refined fix's stream, beside its own match: (n,) arrays."""
+
+    jump: np.ndarray  # m/s from the previous served fix (NaN: unknown)
+    spread: np.ndarray  # m, the matches' spread
+    wobble: np.ndarray  # (n, len(STEADY_DECAYS)) m, the course's wobble for each decay (NaN: unknown)
+
+    def take(self, rows: np.ndarray) -> StreamReads:
+        return StreamReads(self.jump[rows], self.spread[rows], self.wobble[rows])
+
+    def wobble_of(self, scales: dict) -> np.ndarray | None:
+        decay = scales.get("steady_decay")
+        return None if decay is None else self.wobble[:, STEADY_DECAYS.index(decay)]
 
 
 def _growth(slope: float, similarity: np.ndarray) -> np.ndarray:
     return np.exp(slope * (1.0 - np.clip(similarity, -1.0, 1.0)))
 
 
-def _one_scale(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict:
+def _one_scale(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict:
     return _model(radius_scale=_scale(ratio))
 
 
 def _sloped_scale(slope: float):
     """The model whose scale grows by exp(slope x (1 - similarity)): a look-alike place's match is
     less alike than the right place's, by degrees rather than at one threshold."""
-    def fit(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict:
+    def fit(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict:
         return _model(radius_scale=_scale(ratio / _growth(slope, similarity)), radius_similarity_slope=slope)
     return fit
 
@@ -149,7 +195,7 @@ def _sloped_scale(slope: float):
 def _two_scales(threshold: float):
     """The model that splits the fixes at this best-match similarity, each side with the scale that
     covers RADIUS_QUANTILE of its own."""
-    def fit(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict | None:
+    def fit(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict | None:
         sure = similarity >= threshold
         if sure.sum() < 10 or (~sure).sum() < 10:
             return None
@@ -165,8 +211,8 @@ def _agreement(speed: float, slope: float | None = None):
     that jump grows by exp(slope x (1 - similarity)) as in _sloped_scale."""
     rule = MapSettings(agree_speed_mps=speed, jump_radius_scale=1.0)
 
-    def fit(ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> dict | None:
-        agree = agreeing(rule, jump)
+    def fit(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict | None:
+        agree = agreeing(rule, reads.jump)
         if agree.sum() < 10 or (~agree).sum() < 10:
             return None
         growth = 1.0 if slope is None else _growth(slope, similarity)
@@ -175,7 +221,29 @@ def _agreement(speed: float, slope: float | None = None):
     return fit
 
 
-def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None) -> dict:
+def _steady(decay: float, reads_spread: bool):
+    """The model whose radius is a scale of the course's wobble (hypot with the floor, and with the
+    spread where `reads_spread`), for the fixes whose wobble is known; the rest get one scale of their
+    spread: a look-alike place's lookup leaves the course, and the right place's fixes wobble about it
+    by about their error, whatever the day's weather."""
+    column = STEADY_DECAYS.index(decay)
+
+    def fit(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict | None:
+        wobble = reads.wobble[:, column]
+        known = np.isfinite(wobble)
+        if known.sum() < 10:
+            return None
+        base = np.hypot(RADIUS_FLOOR_M, wobble[known])
+        if reads_spread:
+            base = np.hypot(base, reads.spread[known])
+        errors = ratio[known] * np.hypot(reads.spread[known], RADIUS_FLOOR_M)
+        rest = _scale(ratio[~known]) if (~known).sum() >= 10 else _scale(ratio)
+        return _model(radius_scale=rest, steady_radius_scale=_scale(errors / base), steady_decay=decay,
+                      steady_reads_spread=reads_spread)
+    return fit
+
+
+def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None, wobble: np.ndarray | None = None) -> dict:
     """The radius models tried, by name: one scale; two, split at each CONFIDENCE_QUANTILES of
     `similarity` (the thresholds fixed here, so that a model is the same on every subset it is fitted
     to); one that grows with each of SIMILARITY_SLOPES as the match looks less alike; and, given the
@@ -192,11 +260,20 @@ def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None) -> dic
             models[f"{agree}, another where not"] = _agreement(v)
             for b in SIMILARITY_SLOPES:
                 models[f"{agree}, another growing as exp({b:g} x (1 - similarity)) where not"] = _agreement(v, b)
+    if wobble is not None and np.isfinite(wobble).any():
+        for decay in STEADY_DECAYS:
+            for reads_spread in (False, True):
+                spread = " and the spread" if reads_spread else ""
+                models[f"{STEADY_PREFIX}{spread} (the newest fix weighing {decay:g})"] = _steady(decay, reads_spread)
     return models
 
 
 def _reads_agreement(name: str) -> bool:
     return name.startswith(AGREEMENT_PREFIX)
+
+
+def _reads_stream(name: str) -> bool:
+    return name.startswith((AGREEMENT_PREFIX, STEADY_PREFIX))
 
 
 def agreement_margin(days: np.ndarray) -> float:
@@ -207,18 +284,20 @@ def agreement_margin(days: np.ndarray) -> float:
     return max(COVERAGE_MARGIN, AGREEMENT_MARGIN_SE * math.sqrt(RADIUS_QUANTILE * (1.0 - RADIUS_QUANTILE) / per_day))
 
 
-def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray, jump: np.ndarray) -> np.ndarray:
-    return ratio <= radius_scales(MapSettings(**scales), similarity, jump)
+def _covered(scales: dict, ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> np.ndarray:
+    return ratio <= radius_scales(MapSettings(**scales), similarity, reads.jump, reads.spread, reads.wobble_of(scales))
 
 
 def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndarray,
-                      day: np.ndarray | None = None, jump: np.ndarray | None = None) -> RadiusFit:
+                      day: np.ndarray | None = None, jump: np.ndarray | None = None,
+                      wobble: np.ndarray | None = None) -> RadiusFit:
     """The radius scale(s) that put RADIUS_QUANTILE of the refined fixes (finite `similarity`) within
     their radius: one for all; one for the fixes whose best match is at least `confident_similarity`
     alike and one for the rest (each covering RADIUS_QUANTILE of its own); one that grows as
     exp(radius_similarity_slope x (1 - similarity)); or one for the fixes whose `jump` rate from their
     stream's previous fix (m/s, NaN or None: unknown) is at most `agree_speed_mps` and another
-    (`jump_radius_scale`, perhaps grown by the slope) for the rest (radius_models).
+    (`jump_radius_scale`, perhaps grown by the slope) for the rest; or one of each fix's course's
+    `wobble` (n, len(STEADY_DECAYS)), m, NaN or None: unknown (`steady_radius_scale`; radius_models).
 
     With `day` (each fix's calibration drive) naming at least HELD_OUT_DAYS days, the model kept is the
     one whose scales, fitted on all days but one, best cover that day (the RMS of each left-out day's
@@ -232,34 +311,37 @@ def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndar
     ratio = (errors / np.maximum(radii, 1e-6))[found]
     similarity = similarity[found]
     jump = np.full(len(similarity), np.nan) if jump is None else np.asarray(jump, np.float64)[found]
-    one = _one_scale(ratio, similarity, jump)
+    wobble = np.full((len(similarity), len(STEADY_DECAYS)), np.nan) if wobble is None \
+        else np.asarray(wobble, np.float64).reshape(len(found), len(STEADY_DECAYS))[found]
+    reads = StreamReads(jump, np.sqrt(np.maximum(radii[found] ** 2 - RADIUS_FLOOR_M ** 2, 0.0)), wobble)
+    one = _one_scale(ratio, similarity, reads)
     if len(ratio) < 20:
         return RadiusFit(one, "one scale", {})
     days = None if day is None else np.asarray(day)[found]
     if days is not None and len(np.unique(days)) >= HELD_OUT_DAYS:
         coverage, misfit = {}, {}
-        models = radius_models(similarity, jump)
+        models = radius_models(similarity, jump, wobble)
         for name, model in models.items():
             shares = {}
             for d in np.unique(days):
                 rest = days != d
-                scales = model(ratio[rest], similarity[rest], jump[rest])
+                scales = model(ratio[rest], similarity[rest], reads.take(rest))
                 if scales is None:
                     break
-                shares[str(d)] = float(np.mean(_covered(scales, ratio[~rest], similarity[~rest], jump[~rest])))
+                shares[str(d)] = float(np.mean(_covered(scales, ratio[~rest], similarity[~rest], reads.take(~rest))))
             else:
                 coverage[name] = shares
                 misfit[name] = float(np.sqrt(np.mean((np.array(list(shares.values())) - RADIUS_QUANTILE) ** 2)))
-        frame_only = {n: v for n, v in misfit.items() if not _reads_agreement(n)}
+        frame_only = {n: v for n, v in misfit.items() if not _reads_stream(n)}
         name = min(frame_only, key=frame_only.__getitem__)
         if misfit[name] > misfit["one scale"] - COVERAGE_MARGIN:
             name = "one scale"
-        agreement = {n: v for n, v in misfit.items() if _reads_agreement(n)}
-        if agreement:
-            best = min(agreement, key=agreement.__getitem__)
-            if agreement[best] < misfit[name] - agreement_margin(days):
+        of_stream = {n: v for n, v in misfit.items() if _reads_stream(n)}
+        if of_stream:
+            best = min(of_stream, key=of_stream.__getitem__)
+            if of_stream[best] < misfit[name] - agreement_margin(days):
                 name = best
-        return RadiusFit(models[name](ratio, similarity, jump), name, coverage[name], misfit)
+        return RadiusFit(models[name](ratio, similarity, reads), name, coverage[name], misfit)
 
     def score(scale: np.ndarray) -> float:
         reported = scale * radii[found]
@@ -270,7 +352,7 @@ def fit_radius_scales(errors: np.ndarray, radii: np.ndarray, similarity: np.ndar
     best_size = SPLIT_MARGIN * score(np.full(len(ratio), one["radius_scale"]))
     # One or two days cannot show whether a sloped scale carries to a new day: only the split is tried.
     for name, model in [(n, m) for n, m in radius_models(similarity).items() if n.startswith("two scales")]:
-        scales = model(ratio, similarity, jump)
+        scales = model(ratio, similarity, reads)
         if scales is None:
             continue
         size = score(radius_scales(MapSettings(**scales), similarity))
@@ -293,6 +375,7 @@ class Tried(NamedTuple):
     radii: np.ndarray
     similarity: np.ndarray
     jump: np.ndarray
+    wobble: np.ndarray
 
 
 def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = None,
@@ -313,10 +396,11 @@ def calibrate(tracks: list[tuple[HeadTrack, LatentMap]], refine: bool | None = N
         runs = [refine_track(t, m.with_params(params)) for t, m in tracks]
         errors = np.concatenate([run[0] for run in runs])
         tried[(k, temperature)] = Tried(float(np.median(errors)), errors, *(np.concatenate([run[j] for run in runs])
-                                                                           for j in (1, 2, 3)))
-    (k, temperature), (median, errors, radii, similarity, jump) = min(tried.items(), key=lambda kv: kv[1].median)
+                                                                           for j in (1, 2, 3, 4)))
+    (k, temperature), (median, errors, radii, similarity, jump, wobble) = min(tried.items(),
+                                                                               key=lambda kv: kv[1].median)
     day = np.concatenate([np.full(len(t.lat), i) for i, (t, _) in enumerate(tracks)])
-    radius = fit_radius_scales(errors, radii, similarity, day if len(tracks) >= HELD_OUT_DAYS else None, jump)
+    radius = fit_radius_scales(errors, radii, similarity, day if len(tracks) >= HELD_OUT_DAYS else None, jump, wobble)
     head_median = float(np.median(head_errors))
     report = {
         "frames": int(len(errors)),

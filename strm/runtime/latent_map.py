@@ -33,6 +33,8 @@ from strm.bundle.manifest import MapSettings
 from strm.runtime.geo import geodesic_distance_m
 from strm.runtime.similarity_index import SimilarityIndex
 
+WGS84_A, WGS84_E2 = 6_378_137.0, 6.69437999014e-3  # semi-major axis (m), first eccentricity squared
+
 MAX_MAP_BYTES = 1 << 30  # uncompressed; refuses a map that would inflate past this in memory
 
 # Matches whose spread sizes the reported radius (at least k).
@@ -82,6 +84,71 @@ def jump_rates(dt_s, prev_lat, prev_lon, lat, lon, max_gap_s: float) -> np.ndarr
     return rates
 
 
+class MapTrack(NamedTuple):
+    """A stream's served fixes as the map's radius reads them (MapSettings.agree_speed_mps,
+    steady_radius_scale): the last one, the one before it, and the exponentially weighted mean square
+    of the fixes' wobble about a steady course (NaN: unknown)."""
+
+    t: float
+    lat: float
+    lon: float
+    t0: float = math.nan
+    lat0: float = math.nan
+    lon0: float = math.nan
+    wobble_ms: float = math.nan  # m^2
+
+
+def as_track(previous) -> MapTrack | None:
+    """A stream's previous fix as a MapTrack: a MapTrack, a served fix (t, lat, lon, ...), or None."""
+    if previous is None or isinstance(previous, MapTrack):
+        return previous
+    return MapTrack(float(previous[0]), float(previous[1]), float(previous[2]))
+
+
+def course_residual_m(track: MapTrack | None, t: float, lat: float, lon: float, max_gap_s: float) -> float:
+    """Metres from (lat, lon) at time t to where the track's last two fixes, held at their velocity,
+    put it; NaN (unknown) with fewer than two fixes, after a gap of more than max_gap_s, or where a
+    position is not finite."""
+    if track is None or not (0 < t - track.t <= max_gap_s and 0 < track.t - track.t0 <= max_gap_s):
+        return math.nan
+    if not all(math.isfinite(v) for v in (lat, lon, track.lat, track.lon, track.lat0, track.lon0)):
+        return math.nan
+    before, now = _east_north(track, track.lat0, track.lon0), _east_north(track, lat, lon)
+    predicted = -before * ((t - track.t) / (track.t - track.t0))
+    return float(np.hypot(*(now - predicted)))
+
+
+def _east_north(origin: MapTrack, lat: float, lon: float) -> np.ndarray:
+    """East, north metres of (lat, lon) from the track's last fix, on the WGS84 ellipsoid's tangent
+    plane there (its radii of curvature): a course residual is a few metres to a few hundred, where
+    this is far finer than the fixes, and a stream's every fix reads it (a projection built per fix
+    would cost more than the lookup)."""
+    phi = math.radians(origin.lat)
+    w = 1.0 - WGS84_E2 * math.sin(phi) ** 2
+    prime_vertical, meridian = WGS84_A / math.sqrt(w), WGS84_A * (1.0 - WGS84_E2) / w ** 1.5
+    return np.array([math.radians(lon - origin.lon) * prime_vertical * math.cos(phi),
+                     math.radians(lat - origin.lat) * meridian])
+
+
+def advanced(track: MapTrack | None, t: float, lat: float, lon: float, max_gap_s: float,
+             decay: float) -> MapTrack:
+    """The track after its stream's fix (t, lat, lon): the wobble's mean square takes the fix's course
+    residual with weight `decay` (the first known one alone), and is unknown again after a gap. A fix
+    no later than the track's last (a resent or out-of-order frame) leaves it as it is."""
+    if track is not None and not t > track.t:
+        return track
+    residual = course_residual_m(track, t, lat, lon, max_gap_s)
+    if track is None or not math.isfinite(residual):
+        ms = math.nan
+    elif math.isfinite(track.wobble_ms):
+        ms = decay * residual ** 2 + (1.0 - decay) * track.wobble_ms
+    else:
+        ms = residual ** 2
+    if track is None:
+        return MapTrack(float(t), float(lat), float(lon))
+    return MapTrack(float(t), float(lat), float(lon), track.t, track.lat, track.lon, ms)
+
+
 def agreeing(params: MapSettings, jump_mps) -> np.ndarray:
     """(n,) bool: the fixes whose jump rate (m/s, NaN: unknown) agrees with their stream's previous fix
     under `params` (at most agree_speed_mps); none where `params` do not read agreement."""
@@ -92,13 +159,27 @@ def agreeing(params: MapSettings, jump_mps) -> np.ndarray:
         return np.isfinite(jump_mps) & (jump_mps <= params.agree_speed_mps)
 
 
-def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndarray | None = None) -> np.ndarray:
-    """(n,) the scale from each match's spread to its reported radius, for best matches this similar
-    (n,): one scale; one that grows as the match looks less alike (`radius_similarity_slope`); or,
-    where `params` set a confident similarity, another below it. Where `params` read agreement
-    (`agree_speed_mps`), a fix whose jump rate `jump_mps` (n,) (None or NaN: unknown) agrees reports
-    radius_scale and any other jump_radius_scale, grown by the slope where one is given."""
+def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndarray | None = None,
+                  spread_m: np.ndarray | None = None, wobble_m: np.ndarray | None = None) -> np.ndarray:
+    """(n,) the scale from each match's spread to its reported radius (which is the scale x
+    hypot(spread, RADIUS_FLOOR_M)), for best matches this similar (n,): one scale; one that grows as
+    the match looks less alike (`radius_similarity_slope`); or, where `params` set a confident
+    similarity, another below it. Where `params` read agreement (`agree_speed_mps`), a fix whose jump
+    rate `jump_mps` (n,) (None or NaN: unknown) agrees reports radius_scale and any other
+    jump_radius_scale, grown by the slope where one is given. Where they read the course
+    (`steady_radius_scale`), a fix of known wobble `wobble_m` (n,) and spread `spread_m` (n,) reports
+    steady_radius_scale x hypot(RADIUS_FLOOR_M, wobble[, spread]), any other radius_scale x the spread."""
     similarity = np.asarray(similarity, np.float64)
+    if params.reads_course and params.steady_radius_scale is not None:
+        nan = np.full(similarity.shape, np.nan)
+        wobble = nan if wobble_m is None else np.asarray(wobble_m, np.float64)
+        spread = nan if spread_m is None else np.asarray(spread_m, np.float64)
+        known = np.isfinite(wobble) & np.isfinite(spread)
+        base = np.hypot(RADIUS_FLOOR_M, np.where(known, wobble, 0.0))
+        if params.steady_reads_spread:
+            base = np.hypot(base, np.where(known, spread, 0.0))
+        steady = params.steady_radius_scale * base / np.hypot(np.where(known, spread, 0.0), RADIUS_FLOOR_M)
+        return np.where(known, steady, params.radius_scale)
     if params.agree_speed_mps is not None and params.jump_radius_scale is not None:
         jump_mps = np.full(similarity.shape, np.nan) if jump_mps is None else np.asarray(jump_mps, np.float64)
         jumping = np.full(similarity.shape, params.jump_radius_scale)
@@ -122,6 +203,8 @@ class RefinedFix(NamedTuple):
     spread_m: float = math.nan  # of the matches (MapMatch.spread_m): h_acc_m is a scale x hypot(spread, floor)
     # m/s from the stream's previous served fix (LatentMap.agreed); NaN: unknown, or not read by this map
     jump_mps: float = math.nan
+    # metres the stream's fixes stray from a steady course, this one included (LatentMap.agreed); NaN: unknown
+    wobble_m: float = math.nan
 
 
 class MapMatch(NamedTuple):
@@ -329,23 +412,39 @@ class LatentMap:
         """Whether a refined fix's radius depends on its stream's previous fix (`agreed`)."""
         return self.params.agree_speed_mps is not None and self.params.jump_radius_scale is not None
 
-    def agreed(self, fix: RefinedFix, t: float, previous: tuple | None, max_gap_s: float) -> RefinedFix:
-        """The refined fix at time t with the radius of its jump from its stream's previous served fix
-        `previous` (t, lat, lon, ...; None: none), which counts when at most max_gap_s older
-        (jump_rates). Unchanged where this map's radius does not read agreement."""
-        if not self.reads_agreement:
-            return fix
-        jump = math.nan
-        if previous is not None:
-            jump = float(jump_rates(float(t) - float(previous[0]), previous[1], previous[2], fix.lat, fix.lon,
-                                    max_gap_s))
-        return fix._replace(h_acc_m=self.radius_scale_of(fix.similarity, jump)
-                            * math.hypot(fix.spread_m, RADIUS_FLOOR_M), jump_mps=jump)
+    @property
+    def reads_stream(self) -> bool:
+        """Whether a refined fix's radius depends on its stream's earlier fixes (`agreed`)."""
+        return self.reads_agreement or self.params.reads_course
 
-    def radius_scale_of(self, similarity: float, jump_mps: float = math.nan) -> float:
-        """The scale from a match's spread to its reported radius, for a best match this similar and a
-        fix that jumped this fast from its stream's previous one (NaN: unknown)."""
-        return float(radius_scales(self.params, np.array([similarity]), np.array([jump_mps]))[0])
+    def followed(self, previous, t: float, lat: float, lon: float, max_gap_s: float) -> MapTrack:
+        """The stream's track (`previous`: a MapTrack, a served fix (t, lat, lon, ...) or None) after
+        its served fix (t, lat, lon), as this map's radius reads it."""
+        return advanced(as_track(previous), t, lat, lon, max_gap_s, self.params.steady_decay or 1.0)
+
+    def agreed(self, fix: RefinedFix, t: float, previous, max_gap_s: float) -> RefinedFix:
+        """The refined fix at time t with the radius its stream's earlier fixes give it: its jump from
+        the previous served fix (`previous`: a MapTrack, a served fix (t, lat, lon, ...), or None),
+        which counts when at most max_gap_s older (jump_rates), and its course's wobble (`followed`).
+        Unchanged where this map's radius reads neither."""
+        if not self.reads_stream:
+            return fix
+        track = as_track(previous)
+        jump = wobble = math.nan
+        if track is not None:
+            jump = float(jump_rates(float(t) - track.t, track.lat, track.lon, fix.lat, fix.lon, max_gap_s))
+        if self.params.reads_course:
+            wobble = math.sqrt(self.followed(track, t, fix.lat, fix.lon, max_gap_s).wobble_ms)
+        return fix._replace(h_acc_m=self.radius_scale_of(fix.similarity, jump, fix.spread_m, wobble)
+                            * math.hypot(fix.spread_m, RADIUS_FLOOR_M), jump_mps=jump, wobble_m=wobble)
+
+    def radius_scale_of(self, similarity: float, jump_mps: float = math.nan, spread_m: float = math.nan,
+                        wobble_m: float = math.nan) -> float:
+        """The scale from a match's spread to its reported radius, for a best match this similar, a
+        fix that jumped this fast from its stream's previous one and whose course wobbles this much
+        (NaN: unknown)."""
+        return float(radius_scales(self.params, np.array([similarity]), np.array([jump_mps]),
+                                   np.array([spread_m]), np.array([wobble_m]))[0])
 
     def _unit(self, mu: np.ndarray) -> np.ndarray:
         """The query descriptor (D,) scaled to unit length."""

@@ -11,7 +11,7 @@ import numpy as np
 from strm.bundle.errors import ModelOutputNotFinite
 from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
-from strm.runtime.latent_map import AGREE_GAP_INTERVALS, LatentMap, RefinedFix
+from strm.runtime.latent_map import AGREE_GAP_INTERVALS, LatentMap, MapTrack, RefinedFix, advanced, as_track
 from strm.runtime.slots import SlotBuffer, SlotWindow, StepCaches
 from strm.runtime.tracker import Prior, Tracker, TrackerState
 
@@ -207,9 +207,10 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
     stream's state in `trackers` (updated in place; None entries are left alone), with the client's
     prior position for each frame, if any, in `priors`.
 
-    `previous`: each window's stream's last served fix before this batch, (t, lat, lon, ...) or None,
-    which a map whose radius reads agreement (MapSettings.agree_speed_mps) measures the refined fix's
-    jump from (LatentMap.agreed; counted while at most AGREE_GAP_INTERVALS frame intervals old).
+    `previous`: each window's stream's track before this batch (`followed_track` of its last served
+    fix; or that fix, (t, lat, lon, ...); or None), which a map whose radius reads the stream
+    (MapSettings.agree_speed_mps, steady_radius_scale) measures the refined fix's jump and wobble
+    from (LatentMap.agreed; counted while at most AGREE_GAP_INTERVALS frame intervals old).
     Windows of one stream share their buffer (`buffers[i]` the same object): the later one's previous
     fix is the earlier one's served fix (after the tracker), as if they came one at a time.
 
@@ -243,14 +244,14 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
                 refined[i] = r
     tracking = tracker is not None and trackers is not None and pixels is not None
     max_gap_s = AGREE_GAP_INTERVALS * runtime.frame_interval_s
-    served: dict[int, tuple] = {}  # id(buffer) -> (t, lat, lon) of its stream's fix served earlier in this batch
+    served: dict[int, MapTrack] = {}  # id(buffer) -> its stream's track after its fix served earlier in this batch
     for i, fix in enumerate(fixes):  # in order: a stream's frames of one batch follow each other
         if not isinstance(fix, Fix):
             continue
         stream = id(buffers[i]) if buffers is not None and buffers[i] is not None else None
+        before = served[stream] if stream in served else (previous[i] if previous is not None else None)
         found = refined[i]
         if found is not None and latent_map is not None:
-            before = served[stream] if stream in served else (previous[i] if previous is not None else None)
             r = latent_map.agreed(found, fix.t, before, max_gap_s)
             fix = _moved(runtime, fix, r.lat, r.lon, r.h_acc_m)
             if not finite_fix(fix):
@@ -269,8 +270,20 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
             fix = tracked
         fixes[i] = fix
         if stream is not None:
-            served[stream] = (fix.t, fix.lat, fix.lon)
+            served[stream] = followed_track(runtime, before, fix, latent_map)
     return fixes
+
+
+def followed_track(runtime: Runtime, previous, fix: Fix,
+                   latent_map: LatentMap | FromBundle | None = FROM_BUNDLE) -> MapTrack:
+    """The stream's track (`previous`: a MapTrack, its last served fix (t, lat, lon, ...), or None)
+    after its served `fix`, as the map's radius reads it (LatentMap.followed): what a caller keeps
+    and passes to its next batch's `fixes_for_windows(previous=...)`."""
+    latent_map = runtime.latent_map if latent_map is FROM_BUNDLE else latent_map
+    max_gap_s = AGREE_GAP_INTERVALS * runtime.frame_interval_s
+    if latent_map is None:
+        return advanced(as_track(previous), fix.t, fix.lat, fix.lon, max_gap_s, 1.0)
+    return latent_map.followed(previous, fix.t, fix.lat, fix.lon, max_gap_s)
 
 
 def _finite_state(state: TrackerState) -> bool:
@@ -308,7 +321,7 @@ class StreamLocalizer:
         self.latent_map = runtime.latent_map if latent_map is FROM_BUNDLE else latent_map
         self.tracker = runtime.tracker if tracker is FROM_BUNDLE else tracker
         self.tracker_state = self.tracker.new_state(seed) if self.tracker is not None else None
-        self.last_fix: tuple[float, float, float] | None = None  # (t, lat, lon) served last, for the map's radius
+        self.track: MapTrack | None = None  # the fixes served so far, as the map's radius reads them
 
     def push_frame(self, t: float, frame_rgb: np.ndarray, prior: Prior | None = None) -> Fix:
         pixels = self.runtime.preprocess([frame_rgb])
@@ -327,10 +340,10 @@ class StreamLocalizer:
         fix = fixes_for_windows(self.runtime, [t], [self.buffer.window_at(t)], self.latent_map,
                                 pixels=None if pixels is None else pixels[None], trackers=[self.tracker_state],
                                 tracker=self.tracker, buffers=[self.buffer], priors=[prior],
-                                previous=[self.last_fix])[0]
+                                previous=[self.track])[0]
         if isinstance(fix, ModelOutputNotFinite):
             raise fix
-        self.last_fix = (fix.t, fix.lat, fix.lon)
+        self.track = followed_track(self.runtime, self.track, fix, self.latent_map)
         return fix
 
     def gmp(self, fix: Fix) -> np.ndarray:

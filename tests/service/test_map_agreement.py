@@ -1,5 +1,6 @@
-"""A latent map whose radius reads whether a session's consecutive fixes agree: the service measures
-each frame's jump from the session's last served fix, across batches as within one, as a lone stream."""
+"""A latent map whose radius reads a session's earlier fixes (whether consecutive fixes agree, or how
+far they stray from a steady course): the service measures each frame's jump and wobble from the
+session's served fixes, across batches as within one, as a lone stream."""
 
 from __future__ import annotations
 
@@ -34,11 +35,15 @@ PLAN = {"A": [(10.0, 0), (11.0, 1), (12.0, 2), (13.0, 3), (14.0, 4)],
         "C": [(10.0, 4), (11.0, 3), (15.0, 2), (16.0, 1), (17.0, 0)]}
 
 
-@pytest.fixture(scope="module")
-def mapped(tmp_path_factory):
+RADIUS_MODELS = {"agreement": dict(agree_speed_mps=2.0, jump_radius_scale=6.0),
+                 "course": dict(steady_radius_scale=2.0, steady_decay=0.5)}
+
+
+@pytest.fixture(scope="module", params=sorted(RADIUS_MODELS))
+def mapped(tmp_path_factory, request):
     from model_registry import Registry
 
-    work = tmp_path_factory.mktemp("agreement")
+    work = tmp_path_factory.mktemp(request.param)
     bundle = make_bundle(work / "west", "west", NORM, WEST, seed=51)
     rt = Runtime(bundle)
     assert rt.frame_interval_s == 1.0
@@ -46,15 +51,15 @@ def mapped(tmp_path_factory):
     lat, lon = 48.01 + ALONG_M / M_PER_DEG_LAT, np.full(len(ALONG_M), 11.01)
     attach_latent_map(bundle, LatentMap(rt.encode_frames(frames), lat, lon,
                                         MapSettings(k=1, min_gate_m=200_000.0, radius_scale=1.5,
-                                                    agree_speed_mps=2.0, jump_radius_scale=6.0)))
+                                                    **RADIUS_MODELS[request.param])))
     reg = Registry(work / "registry")
     reg.upload(bundle)
     reg.close()
-    return work / "registry", bundle, frames
+    return work / "registry", bundle, frames, request.param
 
 
-def test_sessions_batched_report_the_radii_of_their_agreement_as_lone_streams(mapped):
-    root, bundle, frames = mapped
+def test_sessions_batched_report_the_radii_of_their_stream_as_lone_streams(mapped):
+    root, bundle, frames, model = mapped
 
     async def run():
         s = ServiceSettings(registry_root=root, allow_anonymous=True, max_batch=64, max_wait_ms=20)
@@ -91,5 +96,9 @@ def test_sessions_batched_report_the_radii_of_their_agreement_as_lone_streams(ma
         for w, (_, j) in zip(want, steps):
             spread = rt.latent_map.search(rt.encode_frames([frames[j]])[0], w.lat, w.lon, 200_000.0).spread_m
             scales.append(round(w.h_acc_m / np.hypot(spread, RADIUS_FLOOR_M), 6))
-    # what a lone stream is served: a first fix, a jump and the fix after a gap do not agree
-    assert scales == [6.0, 1.5, 1.5, 1.5, 1.5] + [6.0, 1.5, 6.0, 6.0, 1.5] + [6.0, 1.5, 6.0, 1.5, 1.5]
+    if model == "agreement":  # what a lone stream is served: a first fix, a jump and the fix after a gap do not agree
+        assert scales == [6.0, 1.5, 1.5, 1.5, 1.5] + [6.0, 1.5, 6.0, 6.0, 1.5] + [6.0, 1.5, 6.0, 1.5, 1.5]
+    else:  # the first two fixes and those right after C's gap have no course yet; B's jump wobbles by hundreds of metres
+        unknown = [0, 1, 5, 6, 10, 11, 12, 13]
+        assert [scales[i] for i in unknown] == [1.5] * len(unknown)
+        assert [o.fix.h_acc_m for o in outs["B"]][2] > 100.0 > 1.0 > outs["A"][4].fix.h_acc_m

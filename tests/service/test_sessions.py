@@ -44,6 +44,19 @@ def test_session_state_round_trips_and_is_bounded():
         SessionState.from_bytes(st.to_bytes()[:-1])
 
 
+def test_the_course_the_maps_radius_reads_is_stored_with_the_session():
+    from strm.runtime.latent_map import MapTrack
+
+    st = _state()
+    assert SessionState.from_bytes(st.to_bytes()).map_track is None
+    track = MapTrack(15.0, 48.0, 11.0, 14.0, 47.9999, 11.0, float("nan"))
+    st.record_fix(16.0, 48.0001, 11.0, 2.0, 7, map_track=track)
+    back = SessionState.from_bytes(st.to_bytes())
+    assert MapTrack(*back.map_track)[:6] == track[:6] and np.isnan(back.map_track[6])
+    st.record_fix(17.0, 48.0002, 11.0, 2.0, 8, map_track=track._replace(wobble_ms=2.5))
+    assert SessionState.from_bytes(st.to_bytes()).map_track[6] == 2.5
+
+
 def test_recent_frames_keep_about_one_per_interval():
     r = RecentFrames(4, 0.9)
     kept = [r.offer(t, b"f") for t in np.arange(0, 3.01, 0.25)]
@@ -141,7 +154,7 @@ def test_a_session_stored_before_owners_is_still_read():
     blob = _state().to_bytes()
     hlen, blen, tlen = struct.unpack_from("<III", blob, 8)
     meta = json.loads(blob[20:20 + hlen])
-    del meta["principal"], meta["answers"]
+    del meta["principal"], meta["answers"], meta["map_track"]
     header = json.dumps(meta).encode()
     old = b"STRMSS2\n" + struct.pack("<III", len(header), blen, tlen) + header + blob[20 + hlen:]
     back = SessionState.from_bytes(old)

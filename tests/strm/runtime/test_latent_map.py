@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -569,11 +570,13 @@ def test_a_stream_reports_the_scale_of_its_agreement_with_the_previous_fix(bundl
         agreed.append(agrees)
         previous = (fix.t, fix.lat, fix.lon)
     assert agreed == [False, True, True, False, False, False, True, False, False]
-    assert loc.last_fix == previous
+    # the track keeps the latest fix in time: the frame from the past does not move it
+    assert loc.track is not None and tuple(loc.track[:3]) == pytest.approx((100.0, lat[3], lon[3]))
+    assert previous[0] == 95.0
 
 
 def test_a_batch_holding_two_frames_of_a_stream_agrees_as_one_at_a_time(bundles, tmp_path):
-    from strm.runtime.stream import fixes_for_windows, new_buffer
+    from strm.runtime.stream import fixes_for_windows, followed_track, new_buffer
 
     bundle, frames, lat, lon = _agreement_bundle(bundles, tmp_path)
     rt = Runtime(bundle)
@@ -586,7 +589,7 @@ def test_a_batch_holding_two_frames_of_a_stream_agrees_as_one_at_a_time(bundles,
         loc = StreamLocalizer(rt)
         alone[s] = [loc.push_frame(t, frames[j]) for t, j in steps]
     buffers = {s: new_buffer(rt) for s in plan}
-    last: dict[str, tuple | None] = {s: None for s in plan}
+    last: dict[str, Any] = {s: None for s in plan}
     for batch in batches:
         windows, times = [], []
         for s, i in batch:  # as the service does: each frame's window right after it joins its buffer
@@ -599,7 +602,7 @@ def test_a_batch_holding_two_frames_of_a_stream_agrees_as_one_at_a_time(bundles,
         for (s, i), fix in zip(batch, fixes):
             want = alone[s][i]
             assert (fix.lat, fix.lon, fix.h_acc_m) == pytest.approx((want.lat, want.lon, want.h_acc_m), abs=1e-9)
-            last[s] = (fix.t, fix.lat, fix.lon, fix.h_acc_m)  # the service's state.last_fix
+            last[s] = followed_track(rt, last[s], fix)  # the service's state.map_track
     # A's third frame agreed with its second (in the same batch), which had jumped from its first
     agreed = []
     for s, steps in plan.items():
@@ -621,7 +624,7 @@ def test_export_reads_each_fixs_jump_from_the_fix_served_before_it_as_a_stream_w
     t = np.array([0.0, 1.0, 2.0, 3.0, 10.0, 11.0])
     head_lat, head_lon = _along_north([1.0, 5.0, 9.0, 1000.0, 17.0, 21.0])
     track = HeadTrack(desc, head_lat, head_lon, np.full(6, 1.0), lat, lon, t, 1.0)
-    errors, radii, similarity, jump = refine_track(track, m)
+    errors, radii, similarity, jump, _ = refine_track(track, m)
     served_lat = np.where(np.arange(6) == 3, head_lat, lat)
     assert np.isnan(similarity[3]) and radii[3] == 1.0 and errors[3] == pytest.approx(988.0, abs=0.5)
     assert errors[[0, 1, 2, 4, 5]] == pytest.approx(0.0, abs=1e-6)

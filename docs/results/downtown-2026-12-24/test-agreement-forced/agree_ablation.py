@@ -40,7 +40,7 @@ with DriveDataset(dataset) as data:
                          np.round(data.lat[idx], 9) + 1j * np.round(data.lon[idx], 9))
         print(drive, len(idx), "frames;", int(inside.sum()), "of them in the map (left out of its fold)", flush=True)
         fold = LatentMap(keys[~inside], mlat[~inside], mlon[~inside], params)
-        e, r, s, j = mb.refine_track(track, fold)
+        e, r, s, j, _ = mb.refine_track(track, fold)
         for out_list, value in zip((errors, radii, sims, jumps, day), (e, r, s, j, np.full(len(e), d))):
             out_list.append(value)
 errors, radii, sims, jumps, day = map(np.concatenate, (errors, radii, sims, jumps, day))
