@@ -76,6 +76,12 @@ def check_session_id(session_id: str) -> str:
     return session_id
 
 
+def may_use(principal: str | None, owner: str | None) -> bool:
+    """Whether the caller `principal` (None: admin or housekeeping, any owner) may use a session owned
+    by `owner` (None: stored before owners existed, so the first principal to attach claims it)."""
+    return principal is None or owner is None or owner == principal
+
+
 def new_owner(replica_id: str) -> str:
     """A unique token per attachment: fencing works between streams of one replica too."""
     return f"{replica_id}:{uuid.uuid4().hex[:12]}"
@@ -229,8 +235,8 @@ class SessionState:
             del self.answers[next(iter(self.answers))]
 
     def owned_by(self, principal: str | None) -> bool:
-        """Whether `principal` may use this session (None: any; an unowned legacy session: anyone)."""
-        return principal is None or self.principal is None or self.principal == principal
+        """Whether `principal` may use this session (may_use)."""
+        return may_use(principal, self.principal)
 
     def snapshot(self) -> SessionView:
         """What the event loop may read of the session, frozen as it is now."""
@@ -324,7 +330,7 @@ class SessionView:
     answers: Mapping[int, dict]  # the stored answers by client sequence number (exactly once)
 
     def owned_by(self, principal: str | None) -> bool:
-        return principal is None or self.principal is None or self.principal == principal
+        return may_use(principal, self.principal)
 
 
 class SessionStore(Protocol):
@@ -397,7 +403,7 @@ class MemorySessionStore:
         if entry is None or (entry.owner is None and self._clock() - entry.used > self.idle_ttl_s):
             self._sessions.pop(session_id, None)
             raise _not_found(session_id)
-        if not (principal is None or entry.principal is None or entry.principal == principal):
+        if not may_use(principal, entry.principal):
             raise _not_found(session_id)
         return entry
 
@@ -720,5 +726,5 @@ class RedisSessionStore:
 
 __all__ = [
     "GmpMode", "MemorySessionStore", "RecentFrames", "RedisSessionStore",
-    "SessionState", "SessionStore", "SessionView", "check_session_id", "new_owner", "new_session_id",
+    "SessionState", "SessionStore", "SessionView", "check_session_id", "may_use", "new_owner", "new_session_id",
 ]
