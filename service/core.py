@@ -108,7 +108,7 @@ class LocalizationCore:
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
         self.decoder = DecodeStage(s.decode_workers, s.decodes_per_principal, s.decoded_bytes_per_principal,
                                    s.max_decoded_bytes, enqueue=self.batcher.put, fail=self._decode_failed,
-                                   input_size=self._input_size)
+                                   input_size=self._input_size, nice=s.decode_nice)
         self._input_sizes: dict[str, tuple[int, int]] = {}  # model ref -> its encoder's (w, h): refs never change
         self.batcher.busy = lambda: self.decoder.saturated
         self._tasks: list[asyncio.Task] = []

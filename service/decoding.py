@@ -51,17 +51,14 @@ def prepare(data: bytes, header: images.FrameHeader, size: tuple[int, int] | Non
     return rgb, view
 
 
-def _yield_to_inference() -> None:
+def _yield_to_inference(nice: int) -> None:
     """Decoding threads run at a lower scheduling priority than the inference workers (Linux: a thread's
     own nice value), so a flood of costly frames being decoded takes the cores only when inference
     leaves them idle; a small frame's decode is short either way."""
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), DECODE_NICE)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     except (AttributeError, OSError):  # not Linux, or not allowed: the same priority as the rest
         pass
-
-
-DECODE_NICE = 5
 
 
 class DecodeStage:
@@ -69,8 +66,9 @@ class DecodeStage:
 
     def __init__(self, workers: int, per_principal: int, bytes_per_principal: int, max_bytes: int,
                  enqueue: Callable[[Admitted], None], fail: Callable[[Admitted, STRMError], None],
-                 input_size: Callable[[Admitted], tuple[int, int] | None] = lambda job: None):
-        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="strm-decode", initializer=_yield_to_inference)
+                 input_size: Callable[[Admitted], tuple[int, int] | None] = lambda job: None, nice: int = 5):
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="strm-decode",
+                                       initializer=_yield_to_inference, initargs=(nice,))
         self.per_principal, self.bytes_per_principal, self.max_bytes = per_principal, bytes_per_principal, max_bytes
         self.enqueue, self.fail, self.input_size = enqueue, fail, input_size
         self._decoding: dict[str, int] = defaultdict(int)

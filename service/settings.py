@@ -153,6 +153,8 @@ class ServiceSettings(BaseSettings):
     # front of another key's frames in a batch.
     decode_workers: int = Field(0, ge=0, description="image decoding threads; 0 = one per core this process may use")
     decodes_per_principal: int = Field(1, ge=1, description="frames of one API key decoded at once")
+    decode_nice: int = Field(5, ge=0, le=19, description="how much lower than the inference workers the decoding "
+                                                         "threads are scheduled (Linux: each thread's nice value)")
     decoded_bytes_per_principal: int = Field(
         256 << 20, gt=0, description="decoded frames (width x height x 3 bytes) one API key may hold in the pipeline; "
                                      "its further frames wait to be decoded")

@@ -48,3 +48,23 @@ def test_the_decode_stage_keeps_a_streams_order_and_holds_a_key_to_its_decoded_b
         stage.close()
 
     asyncio.run(run())
+
+
+def test_decoding_threads_run_at_the_nice_value_they_are_given():
+    import os
+    import sys
+    import threading
+
+    from service.decoding import DecodeStage
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("a thread's own nice value is Linux's")
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    for nice in (5, 19):
+        stage = DecodeStage(1, 1, 1 << 20, 1 << 30, enqueue=lambda job: None, fail=lambda job, exc: None, nice=nice)
+        try:
+            seen = stage.pool.submit(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id())).result(10)
+        finally:
+            stage.close()
+        # a process already nicer than asked (a test run under `nice`) cannot be made less nice unprivileged
+        assert seen == nice or seen == base > nice
