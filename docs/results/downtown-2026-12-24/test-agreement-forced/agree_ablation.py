@@ -48,7 +48,9 @@ fit = mb.fit_radius_scales(errors, radii, sims, day, jumps)
 print("export's rule keeps:", fit.model, {k: round(v, 3) for k, v in fit.held_out_coverage.items()}, flush=True)
 found = np.isfinite(sims)
 ratio = (errors / np.maximum(radii, 1e-6))[found]
-scales = mb.radius_models(sims[found], jumps[found])[name](ratio, sims[found], jumps[found])
+reads = mb.StreamReads(jumps[found], np.sqrt(np.maximum(radii[found] ** 2 - mb.RADIUS_FLOOR_M ** 2, 0.0)),
+                       np.full((int(found.sum()), len(mb.STEADY_DECAYS)), np.nan))  # (the signature of later passes)
+scales = mb.radius_models(sims[found], jumps[found])[name](ratio, sims[found], reads)
 print("forced scales:", scales, flush=True)
 if out.exists():
     shutil.rmtree(out)
