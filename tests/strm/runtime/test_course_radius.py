@@ -71,12 +71,8 @@ def test_the_wobble_weighs_the_newest_residual_by_the_decay():
     assert math.sqrt(track.wobble_ms) > 1.0  # the step aside and back is remembered
 
 
-def test_course_settings_come_whole_and_finite():
+def test_course_settings_are_a_model_of_their_own_and_finite():
     MapSettings(steady_radius_scale=2.0, steady_decay=0.3, steady_reads_spread=True)
-    with pytest.raises(ValueError, match="give both or neither"):
-        MapSettings(steady_radius_scale=2.0)
-    with pytest.raises(ValueError, match="give both or neither"):
-        MapSettings(steady_decay=0.3)
     with pytest.raises(ValueError, match="radius model of its own"):
         MapSettings(steady_radius_scale=2.0, steady_decay=0.3, agree_speed_mps=8.0, jump_radius_scale=3.0)
     with pytest.raises(ValueError, match="radius model of its own"):

@@ -510,10 +510,11 @@ def test_the_agreement_radius_grows_by_the_slope_only_where_a_fix_jumps():
 
 
 def test_one_radius_model_and_finite_agreement_settings():
-    with pytest.raises(ValueError, match="give both or neither"):
-        MapSettings(agree_speed_mps=20.0)
-    with pytest.raises(ValueError, match="give both or neither"):
-        MapSettings(jump_radius_scale=3.0)
+    for pair in ({"agree_speed_mps": 20.0, "jump_radius_scale": 3.0}, {"steady_radius_scale": 2.0, "steady_decay": 0.3}):
+        MapSettings(**pair)
+        for alone in pair.items():
+            with pytest.raises(ValueError, match="give both or neither"):
+                MapSettings(**dict([alone]))
     with pytest.raises(ValueError, match="two radius models"):
         MapSettings(agree_speed_mps=20.0, jump_radius_scale=3.0, confident_similarity=0.9, unsure_radius_scale=2.0)
     MapSettings(agree_speed_mps=20.0, jump_radius_scale=3.0, radius_similarity_slope=10.0)  # the jumping fixes' slope
