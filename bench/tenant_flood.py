@@ -112,6 +112,8 @@ def main() -> None:
     ap.add_argument("--model", choices=["paper", "tiny"], default="paper")
     ap.add_argument("--flood-streams", type=int, default=6)
     ap.add_argument("--flood-nice", type=int, default=0, help="A's client process runs this much nicer (0: as B's)")
+    ap.add_argument("--flood-size", default="4096x3072", help="A's frames, WxH of flat colour (default: what the "
+                                                              "limits admit at most)")
     ap.add_argument("--env", nargs="*", default=[], help="STRM_*=VALUE settings of the server")
     ap.add_argument("--frames", type=int, default=300, help="B's lock-step frames, idle and flooded each")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
@@ -123,7 +125,8 @@ def main() -> None:
         srv = serving(work, bundle, name, dict(e.split("=", 1) for e in args.env), label="flood")
         try:
             b_frames = [jpeg(f) for f in drive_frames(8, seed=3, size=size)]
-            big = jpeg(np.full((3072, 4096, 3), 90, np.uint8))
+            width, height = (int(v) for v in args.flood_size.split("x"))
+            big = jpeg(np.full((height, width, 3), 90, np.uint8))
             lock_step(srv.grpc_target, b_frames, 30, name, interval)  # warm: full windows from here on
             idle, idle_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
             pid = srv.ports["pid"]
@@ -157,7 +160,8 @@ def main() -> None:
     idle_s, flooded_s = summary(idle), summary(flooded)
     result = {
         "when": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
-        "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice, "frame": "4096x3072 flat JPEG", "frame_bytes": len(big),
+        "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice, "frame": f"{args.flood_size} flat JPEG",
+                  "frame_bytes": len(big),
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
         "p99_ratio": flooded_s["p99_ms"] / idle_s["p99_ms"],

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 
 from model_registry.errors import ValidationFailed
 from service import images
@@ -60,12 +61,27 @@ def check_request(frames: list[FrameIn], encoding: str | None, limits: images.Li
 
 
 class InflightQuota:
-    """Frames admitted and not yet answered, per principal. Used on the event loop only: no lock."""
+    """Frames admitted and not yet answered, per principal. Used on the event loop only: no lock.
 
-    def __init__(self, limit: int, retry_after_s: float, metrics: Metrics):
+    A stream waits for a slot (`slot`) while its key holds `limit` frames, or `shared_limit` while
+    other keys stream too (`keys_streaming`): every frame crosses the one event loop several times,
+    which serves its ready work in order, so another key's frame queues behind about as many of a
+    flooding key's steps as that key has frames in flight. A small share (a frame per worker) keeps
+    that queue short, for a lower throughput of the flooding key while others stream."""
+
+    def __init__(self, limit: int, retry_after_s: float, metrics: Metrics, shared_limit: int | None = None,
+                 keys_streaming: Callable[[], int] | None = None):
         self.limit, self.retry_after_s, self.metrics = limit, retry_after_s, metrics
+        self.shared_limit = min(limit, shared_limit) if shared_limit else limit
+        self.keys_streaming = keys_streaming
         self._held: dict[str, int] = {}
         self._freed: dict[str, asyncio.Event] = {}  # set when a principal's count goes down
+
+    def stream_limit(self) -> int:
+        """What a stream's key may hold in flight now."""
+        if self.keys_streaming is not None and self.keys_streaming() > 1:
+            return self.shared_limit
+        return self.limit
 
     def check(self, principal: str, n: int) -> None:
         held = self._held.get(principal, 0)
@@ -91,5 +107,5 @@ class InflightQuota:
     async def slot(self, principal: str) -> None:
         """Wait until `principal` may put one more frame in flight: a stream is slowed to its key's quota
         (backpressure, like stream_max_inflight) instead of having frames refused."""
-        while self._held.get(principal, 0) >= self.limit:
+        while self._held.get(principal, 0) >= self.stream_limit():
             await self._freed.setdefault(principal, asyncio.Event()).wait()

@@ -105,7 +105,8 @@ class LocalizationCore:
                                s.retry_after_s, idle=self.ahead.work if self.ahead else None,
                                keys_on=lambda worker: len(self._keys_per_worker[worker]),
                                shared_max_batch=s.shared_max_batch)
-        self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics)
+        self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics,
+                                      s.shared_inflight_per_principal_limit, self._keys_streaming)
         self.decoder = DecodeStage(s.decode_workers, s.decodes_per_principal, s.decoded_bytes_per_principal,
                                    s.max_decoded_bytes, enqueue=self.batcher.put, fail=self._decode_failed,
                                    input_size=self._input_size, nice=s.decode_nice)
@@ -145,6 +146,11 @@ class LocalizationCore:
     def _registry_changed(self, *_args, **_kwargs) -> None:
         if self.router is not None:  # the registry may report changes while it opens, before the router exists
             self.router.forget()
+
+    def _keys_streaming(self) -> int:
+        """How many API keys have sessions attached on this replica (streams, and requests being answered)."""
+        keys = self._keys_per_worker
+        return len(keys[0]) if len(keys) == 1 else len(set().union(*keys))
 
     def _input_size(self, job: Admitted) -> tuple[int, int] | None:
         """The (w, h) the frame's model takes (a handoff may still change the model: its frames are then

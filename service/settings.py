@@ -163,6 +163,10 @@ class ServiceSettings(BaseSettings):
     max_inflight_per_principal: int | None = Field(
         None, gt=0, description="frames of one API key (all its streams and requests) queued or processing at once; "
                                 "default half of queue_max_frames, at least max_frames_per_request")
+    shared_inflight_per_principal: int | None = Field(
+        None, gt=0, description="while more than one API key streams, the frames one key's streams may have in "
+                                "flight; default one per inference worker (another key's frame queues on the event "
+                                "loop behind about this many of its steps)")
     frame_deadline_ms: float = Field(5000.0, gt=0)
     inference_timeout_ms: float = Field(
         2000.0, gt=0, allow_inf_nan=False,
@@ -236,6 +240,12 @@ class ServiceSettings(BaseSettings):
             return self.max_sessions
         reserve = self.admin_reserved_sessions if self.admin_reserved_sessions is not None else max(1, self.max_sessions // 100)
         return max(1, self.max_sessions - reserve)
+
+    @property
+    def shared_inflight_per_principal_limit(self) -> int:
+        if self.shared_inflight_per_principal is not None:
+            return self.shared_inflight_per_principal
+        return max(1, self.inference_workers)
 
     @property
     def inflight_per_principal(self) -> int:
