@@ -488,8 +488,9 @@ def _lockstep(bundle: Path, rgb: list[np.ndarray], times: list[float], tracker: 
     """One stream through StreamLocalizer, a frame at a time (decoded already; preprocess, encode, head,
     latent map, tracker): -> (row, localizer)."""
     from strm.runtime import Runtime, StreamLocalizer
+    from strm.runtime.stream import FROM_BUNDLE
 
-    loc = StreamLocalizer(Runtime(bundle, intra_op_threads=1), tracker="bundle" if tracker else None)
+    loc = StreamLocalizer(Runtime(bundle, intra_op_threads=1), tracker=FROM_BUNDLE if tracker else None)
     ms = []
     if timer is not None:
         timer.install()
