@@ -393,13 +393,12 @@ TRACKER_DEADLINE_MS = 120_000.0
 TRACKER_STAGES = {
     ("Tracker", "frame_grey"): "frame: grey and local contrast",
     ("Tracker", "frame_values"): "frame: grey and local contrast",
-    ("Tracker", "ground_points"): "projection: rays to the ground",
-    ("Tracker", "scores"): "correlation: map sampling and scoring",
+    ("GroundProjection", "pixels"): "projection: rays to the ground",
+    ("GroundProjection", "correlations"): "correlation: map sampling and scoring",
+    ("Tracker", "score_many"): "correlation: map sampling and scoring",
     ("GlobalSearch", "candidates"): "proposals: global search (matchTemplate)",
     ("Tracker", "proposals"): "proposals: latent-map matches",
     ("LatentMap", "similarities"): "proposals: latent-map similarities",
-    ("Tracker", "_search_around"): "proposals: grids around them",
-    ("Tracker", "polish"): "proposals: polish (pattern search)",
     ("Tracker", "_velocities_from"): "proposals: grids around them",
     ("Tracker", "_seed"): "predict",
     ("Tracker", "_predict"): "predict",
@@ -421,7 +420,7 @@ class StageTimer:
     def __init__(self, targets: dict[tuple[object, str], str]):
         self.targets = targets
         self.seconds: dict[str, float] = {}
-        self.poses = 0  # poses projected (ground_points' rows): what the projection and correlation scale with
+        self.poses = 0  # poses projected (GroundProjection.pixels' rows): what the projection and correlation scale with
         self._stack: list[float] = []
         self._saved: list[tuple[object, str, object]] = []
 
@@ -429,7 +428,7 @@ class StageTimer:
         for (owner, name), stage in self.targets.items():
             fn = owner.__dict__[name]
             self._saved.append((owner, name, fn))
-            setattr(owner, name, self._timed(fn, stage, name == "ground_points"))
+            setattr(owner, name, self._timed(fn, stage, name == "pixels"))
         return self
 
     def remove(self) -> None:
@@ -520,6 +519,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
     from strm.runtime import Runtime
     from strm.runtime.latent_map import LatentMap
     from strm.runtime.odometry import GroundOdometry
+    from strm.runtime.projection import GroundProjection
     from strm.runtime.tracker import AppearanceGrid, GlobalSearch, Tracker
     from support import Server
 
@@ -583,7 +583,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
         print(label, {k: round(v["fps"], 1) for k, v in r.items()}, flush=True)
     out["rows"] = {label: json_rows(r) for label, r in rows.items()}
     classes = {"Tracker": Tracker, "GlobalSearch": GlobalSearch, "LatentMap": LatentMap, "AppearanceGrid": AppearanceGrid,
-               "GroundOdometry": GroundOdometry}
+               "GroundOdometry": GroundOdometry, "GroundProjection": GroundProjection}
     timer = StageTimer({(classes[c], m): stage for (c, m), stage in TRACKER_STAGES.items()})
     with one_blas_thread():
         timed, _ = _lockstep(t.bundle, rgb, times, True, timer)

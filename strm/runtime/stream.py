@@ -13,7 +13,7 @@ from strm.runtime.buffer import Window, WindowBuffer
 from strm.runtime.engine import Runtime
 from strm.runtime.latent_map import AGREE_GAP_INTERVALS, LatentMap, RefinedFix
 from strm.runtime.slots import SlotBuffer, SlotWindow, StepCaches
-from strm.runtime.tracker import Prior, Tracker, TrackerState
+from strm.runtime.tracker import Prior, TrackedFix, Tracker, TrackerFrame, TrackerState
 
 
 class Fix(NamedTuple):
@@ -183,11 +183,15 @@ def _moved(runtime: Runtime, fix: Fix, lat: float, lon: float, h_acc_m: float, *
                         head=fix.head or (fix.lat, fix.lon, fix.h_acc_m), **extra)
 
 
-def track_fix(runtime: Runtime, fix: Fix, tracker: Tracker, state: TrackerState, pixels: np.ndarray,
-              query: np.ndarray | None, sims: np.ndarray | None, prior: Prior | None = None) -> Fix:
-    """The fix as the tracker has it after this frame (unchanged until the tracker has started)."""
+def tracker_frame(fix: Fix, state: TrackerState, pixels: np.ndarray, query: np.ndarray | None,
+                  sims: np.ndarray | None, prior: Prior | None = None) -> TrackerFrame:
+    """What the tracker takes for this frame: the fix's time and the head's fix beside the frame."""
     head = fix.head or (fix.lat, fix.lon, fix.h_acc_m)
-    tracked = tracker.update(state, fix.t, pixels, query, head, prior, sims)
+    return TrackerFrame(state, fix.t, pixels, query, head, prior, sims)
+
+
+def tracked_fix(runtime: Runtime, fix: Fix, tracked: TrackedFix | None) -> Fix:
+    """The fix as the tracker has it after this frame (unchanged until the tracker has started)."""
     if tracked is None:
         return fix
     return _moved(runtime, fix, tracked.lat, tracked.lon, tracked.h_acc_m, heading_deg=tracked.heading_deg,
@@ -213,7 +217,9 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
     Windows of one stream share their buffer (`buffers[i]` the same object): the later one's previous
     fix is the earlier one's served fix (after the tracker), as if they came one at a time.
 
-    Equivalent to running each window alone; the service's micro-batcher uses it.
+    Equivalent to running each window alone; the service's micro-batcher uses it. The tracker updates
+    the batch's streams side by side (Tracker.update_many: their poses projected and scored together),
+    a round per frame of a stream in the batch.
 
     A window whose head, latent-map refinement or tracker gives NaN or infinity gets a
     ModelOutputNotFinite in its place instead of a Fix (naming the model and the stage); its
@@ -244,32 +250,53 @@ def fixes_for_windows(runtime: Runtime, times, windows: list[Window | SlotWindow
     tracking = tracker is not None and trackers is not None and pixels is not None
     max_gap_s = AGREE_GAP_INTERVALS * runtime.frame_interval_s
     served: dict[int, tuple] = {}  # id(buffer) -> (t, lat, lon) of its stream's fix served earlier in this batch
-    for i, fix in enumerate(fixes):  # in order: a stream's frames of one batch follow each other
-        if not isinstance(fix, Fix):
-            continue
-        stream = id(buffers[i]) if buffers is not None and buffers[i] is not None else None
-        found = refined[i]
-        if found is not None and latent_map is not None:
-            before = served[stream] if stream in served else (previous[i] if previous is not None else None)
-            r = latent_map.agreed(found, fix.t, before, max_gap_s)
-            fix = _moved(runtime, fix, r.lat, r.lon, r.h_acc_m)
-            if not finite_fix(fix):
-                fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
+    # Rounds: a stream's k-th frame of the batch goes in round k, after its earlier ones (a stream is its buffer
+    # and its tracker state), so that each round's tracker updates run side by side, one frame per stream.
+    rounds: dict[int, list[int]] = {}
+    last: dict[tuple[str, int], int] = {}
+    for i in range(len(fixes)):
+        keys = [("buffer", id(buffers[i]))] if buffers is not None and buffers[i] is not None else []
+        if tracking and trackers is not None and trackers[i] is not None:
+            keys.append(("tracker", id(trackers[i])))
+        k = max((last[key] + 1 for key in keys if key in last), default=0)
+        for key in keys:
+            last[key] = k
+        rounds.setdefault(k, []).append(i)
+    for k in sorted(rounds):
+        updates: list[tuple[int, Fix, TrackerState]] = []
+        for i in rounds[k]:
+            fix = fixes[i]
+            if not isinstance(fix, Fix):
                 continue
-        state = trackers[i] if trackers is not None and tracking else None
-        if state is not None and tracker is not None and pixels is not None:
-            kept = state.copy()  # a few small arrays
-            tracked = track_fix(runtime, fix, tracker, state, pixels[i],
-                                None if queries is None else queries[i], None if sims is None else sims[i],
-                                priors[i] if priors else None)
-            if not (finite_fix(tracked) and _finite_state(state)):  # the filter is put back as it was
-                state.restore(kept)
-                fixes[i] = ModelOutputNotFinite(runtime.ref, "tracker")
-                continue
-            fix = tracked
-        fixes[i] = fix
-        if stream is not None:
-            served[stream] = (fix.t, fix.lat, fix.lon)
+            found = refined[i]
+            if found is not None and latent_map is not None:
+                stream = id(buffers[i]) if buffers is not None and buffers[i] is not None else None
+                before = served[stream] if stream in served else (previous[i] if previous is not None else None)
+                r = latent_map.agreed(found, fix.t, before, max_gap_s)
+                fix = _moved(runtime, fix, r.lat, r.lon, r.h_acc_m)
+                if not finite_fix(fix):
+                    fixes[i] = ModelOutputNotFinite(runtime.ref, "latent map")
+                    continue
+            fixes[i] = fix
+            state = trackers[i] if trackers is not None and tracking else None
+            if state is not None:
+                updates.append((i, fix, state))
+        if updates and tracker is not None and pixels is not None:
+            kept = [state.copy() for _, _, state in updates]  # a few small arrays each
+            frames = [tracker_frame(fix, state, pixels[i], None if queries is None else queries[i],
+                                    None if sims is None else sims[i], priors[i] if priors else None)
+                      for i, fix, state in updates]
+            for (i, fix, state), before_state, tracked in zip(updates, kept, tracker.update_many(frames)):
+                moved = tracked_fix(runtime, fix, tracked)
+                if not (finite_fix(moved) and _finite_state(state)):  # the filter is put back as it was
+                    state.restore(before_state)
+                    fixes[i] = ModelOutputNotFinite(runtime.ref, "tracker")
+                else:
+                    fixes[i] = moved
+        for i in rounds[k]:
+            fix = fixes[i]
+            if isinstance(fix, Fix) and buffers is not None and buffers[i] is not None:
+                served[id(buffers[i])] = (fix.t, fix.lat, fix.lon)
     return fixes
 
 

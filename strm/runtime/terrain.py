@@ -71,6 +71,13 @@ class GroundHeights:
             return out.ravel()[:n].reshape(shape)
         return cv2.remap(self.height_grid, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
+    def at_cells(self, col: np.ndarray, row: np.ndarray) -> np.ndarray:
+        """Heights at the grid's own cell coordinates (2-D float32 arrays under 32767 a side, OpenCV's
+        integer centres), bilinear; the nearest edge's beyond the grid."""
+        if self.height_grid is None:
+            return np.zeros(np.shape(col), np.float32)
+        return cv2.remap(self.height_grid, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
     # -- the file in a bundle
 
     def save(self, path: str | Path) -> Path:

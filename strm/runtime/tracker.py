@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field, fields
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import cv2
 import numpy as np
@@ -44,13 +45,14 @@ from strm.runtime.geo import CEP68_PER_SIGMA
 from strm.runtime.ground_map import COARSE_FACTOR, GroundMap, local_contrast
 from strm.runtime.latent_map import LatentMap
 from strm.runtime.odometry import GroundOdometry
+from strm.runtime.projection import GroundProjection
 from strm.runtime.terrain import GroundHeights
 from strm.runtime.thumbnail import luma
 
-__all__ = ["Pose", "Prior", "TrackedFix", "Tracker", "TrackerState"]
+__all__ = ["Pose", "Prior", "ScoreRequest", "TrackedFix", "Tracker", "TrackerFrame", "TrackerState"]
 
 NEIGHBOURS = np.ones((3, 3), np.uint8)  # a cell and the eight around it (AppearanceGrid)
-SCORE_CHUNK = 1024  # poses scored at once: bounds the (poses, compared pixels, 3) arrays
+SCORE_CHUNK = 256  # poses projected and scored at once: their (poses, compared pixels) arrays stay in cache
 X, Y, HEADING, PITCH, ROLL, ALT, VF, VR = range(8)
 DIMS = 8
 TERRAIN_ITERATIONS = 3  # a ray meets the terrain by this many fixed-point steps from the ground below the camera
@@ -72,12 +74,38 @@ class TrackedFix(NamedTuple):
     lost: bool
 
 
+class ScoreRequest(NamedTuple):
+    """What a step of a frame's update asks to have scored: poses against the frame's values at a level."""
+
+    values: np.ndarray  # (P,) the frame's normalised values at `level`
+    poses: np.ndarray  # (n, >= 6)
+    level: int
+
+
+R = TypeVar("R")
+# A step of a frame's update that yields what it needs scored and is sent the scores, request by request,
+# until it returns its result: Tracker.run_scoring drives many side by side, their poses scored together.
+Scoring = Generator[list[ScoreRequest], list[np.ndarray], R]
+
+
 class Prior(NamedTuple):
     """A position the client believes in: WGS84 degrees and its 68 % radius in metres."""
 
     lat: float
     lon: float
     accuracy_m: float
+
+
+class TrackerFrame(NamedTuple):
+    """One stream's frame for `Tracker.update_many`: its state and what `Tracker.update` takes."""
+
+    state: TrackerState
+    t: float
+    pixels: np.ndarray
+    query: np.ndarray | None = None
+    head: tuple[float, float, float] | None = None
+    prior: Prior | None = None
+    sims: np.ndarray | None = None
 
 
 @dataclass
@@ -210,7 +238,7 @@ class Tracker:
         if keep.sum() < 16:
             raise ValueError(f"the camera sees fewer than 16 compared ground points within {s.max_range_m} m")
         self.rays = rays[keep]
-        self._rays32 = np.ascontiguousarray(self.rays.T, np.float32)
+        self.projection = GroundProjection(self.rays, ground_map, self.terrain, 1.5 * s.max_range_m, TERRAIN_ITERATIONS)
         self._rows, self._cols = rows.ravel()[keep], cols.ravel()[keep]
         if latent_map is not None:
             self._map_xy = ground_map.local.to_xy(latent_map.lat, latent_map.lon)  # (M, 2) in the tracker's frame
@@ -258,39 +286,63 @@ class Tracker:
 
     def ground_points(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where the compared pixels' rays meet the ground for poses (n, >= 6) -> gx, gy (n, P) float32
-        and valid (n, P): the ray goes down and meets the ground within 1.5 x max_range_m."""
-        R = rotations(poses[:, HEADING], poses[:, PITCH], poses[:, ROLL]).astype(np.float32)[..., None]  # (n, 3, 3, 1)
-        r = self._rays32  # (3, P)
-        # world ray = R @ camera ray, written out: (n, P) per component, no (n, P, 3) temporaries
-        dx = R[:, 0, 0] * r[0] + R[:, 0, 1] * r[1] + R[:, 0, 2] * r[2]
-        dy = R[:, 1, 0] * r[0] + R[:, 1, 1] * r[1] + R[:, 1, 2] * r[2]
-        dz = R[:, 2, 0] * r[0] + R[:, 2, 1] * r[1] + R[:, 2, 2] * r[2]
-        down = dz < -1e-3
-        inv = np.where(down, -1.0 / np.where(down, dz, -1.0), 0.0).astype(np.float32)
-        x0 = poses[:, X, None].astype(np.float32)
-        y0 = poses[:, Y, None].astype(np.float32)
-        z0 = poses[:, ALT, None].astype(np.float32)
-        ground = self.terrain.at(x0, y0)  # (n, 1): below the camera, where the fixed point starts
-        for i in range(1 if self.terrain.is_flat else TERRAIN_ITERATIONS):
-            t = np.maximum(z0 - ground, 0.05) * inv
-            gx, gy = x0 + dx * t, y0 + dy * t
-            if not self.terrain.is_flat and i < TERRAIN_ITERATIONS - 1:
-                ground = self.terrain.at(gx, gy)
-        reach = t * np.sqrt(dx * dx + dy * dy)
-        return gx, gy, down & (reach <= 1.5 * self.settings.max_range_m)
+        local metres and valid (n, P): the ray goes down and meets the ground within 1.5 x max_range_m."""
+        cols, rows, valid = self.projection.pixels(poses)
+        gx, gy = self.projection.metres(cols, rows)
+        return gx.astype(np.float32), gy.astype(np.float32), valid
 
     def scores(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, level: int = 0) -> np.ndarray:
         """Correlation of the frame with the map for each pose (n, >= 6) -> (n,)."""
-        v = values[level]
-        out = np.zeros(len(poses))
-        for lo in range(0, len(poses), SCORE_CHUNK):
-            gx, gy, valid = self.ground_points(poses[lo:lo + SCORE_CHUNK])
-            m = self.ground_map.sample(gx, gy, level)
-            m = np.where(valid, m, 0.0)
-            m = m - m.sum(axis=1, keepdims=True) / np.maximum(valid.sum(axis=1, keepdims=True), 1)
-            m = np.where(valid, m, 0.0)
-            out[lo:lo + SCORE_CHUNK] = (m @ v) / np.maximum(np.linalg.norm(m, axis=1), 1e-6)
+        return self.score_many([ScoreRequest(values[level], poses, level)])[0]
+
+    def score_many(self, requests: Sequence[ScoreRequest]) -> list[np.ndarray]:
+        """Every request's scores, (n_i,) each, from as few projections as their levels allow: the poses of
+        all of them (of one stream's frame or of many) stacked, each row with its own frame's values."""
+        out = [np.zeros(len(r.poses)) for r in requests]
+        for level in sorted({r.level for r in requests}):
+            chosen = [i for i, r in enumerate(requests) if r.level == level and len(r.poses)]
+            if not chosen:
+                continue
+            poses = np.concatenate([requests[i].poses[:, :ALT + 1] for i in chosen]).astype(np.float64)
+            counts = [len(requests[i].poses) for i in chosen]
+            values = np.repeat(np.stack([requests[i].values for i in chosen]).astype(np.float32), counts, axis=0)
+            scores = np.empty(len(poses))
+            for lo in range(0, len(poses), SCORE_CHUNK):
+                cols, rows, valid = self.projection.pixels(poses[lo:lo + SCORE_CHUNK])
+                scores[lo:lo + SCORE_CHUNK] = self.projection.correlations(cols, rows, valid,
+                                                                           values[lo:lo + SCORE_CHUNK], level)
+            for i, part in zip(chosen, np.split(scores, np.cumsum(counts)[:-1])):
+                out[i] = part
         return out
+
+    def run_scoring(self, steps: Sequence[Scoring[R]]) -> list[R]:
+        """Drive steps side by side: each round, what every unfinished step asks is scored in one
+        `score_many`, and each is sent its own scores. -> each step's result."""
+        results: dict[int, R] = {}
+        pending: dict[int, list[ScoreRequest]] = {}
+
+        def advance(i: int, sent: list[np.ndarray] | None) -> None:
+            try:
+                pending[i] = steps[i].send(sent)  # type: ignore[arg-type]  # None starts a generator
+            except StopIteration as done:
+                results[i] = done.value
+                pending.pop(i, None)
+
+        for i in range(len(steps)):
+            advance(i, None)
+        while pending:
+            order = list(pending)
+            scored = self.score_many([r for i in order for r in pending[i]])
+            at = 0
+            for i in order:
+                k = len(pending[i])
+                advance(i, scored[at:at + k])
+                at += k
+        return [results[i] for i in range(len(steps))]
+
+    def _scored(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, level: int = 0) -> Scoring[np.ndarray]:
+        (scores,) = yield [ScoreRequest(values[level], poses, level)]
+        return scores
 
     # -- proposals
 
@@ -334,7 +386,7 @@ class Tracker:
         return out
 
     def _search_around(self, values: tuple[np.ndarray, np.ndarray], centres: list[tuple[Pose, np.ndarray, float]],
-                       att: Attitude, keep: int, refine: int = 8) -> np.ndarray:
+                       att: Attitude, keep: int, refine: int = 8) -> Scoring[np.ndarray]:
         """The `keep` best poses (k, 8) near the centres: a position grid (scaled by each centre's
         factor) x heading offsets around each, then a finer grid around the `refine` best (the
         correlation peak is about a metre and a few degrees wide, narrower than the grid). A wide
@@ -342,17 +394,19 @@ class Tracker:
         `refine` best go on to level 0."""
         if not centres:
             return np.zeros((0, DIMS))
-        cands, steps, scores = [], [], []
-        for pose, headings, scale in centres:
-            poses = self.full_poses(self._search * scale + np.array([pose.x, pose.y]), pose.heading_deg + headings, att)
+        grids = [self.full_poses(self._search * scale + np.array([pose.x, pose.y]), pose.heading_deg + headings, att)
+                 for pose, headings, scale in centres]
+        wide = [k for k, (_, _, scale) in enumerate(centres) if scale > 1]
+        if wide:
+            coarse = yield [ScoreRequest(values[1], grids[k], 1) for k in wide]
+            for k, c in zip(wide, coarse):
+                grids[k] = grids[k][np.argsort(-c)[:refine]]
+        scores = yield [ScoreRequest(values[0], g, 0) for g in grids]
+        steps = []
+        for (_, headings, scale), g in zip(centres, grids):
             step_h = float(np.min(np.diff(headings))) if len(headings) > 1 else 10.0
-            if scale > 1:
-                coarse = self.scores(values, poses, level=1)
-                poses = poses[np.argsort(-coarse)[:refine]]
-            cands.append(poses)
-            scores.append(self.scores(values, poses))
-            steps.append(np.tile([self.settings.search_step_m * scale, step_h], (len(poses), 1)))
-        cand, step, score = np.concatenate(cands), np.concatenate(steps), np.concatenate(scores)
+            steps.append(np.tile([self.settings.search_step_m * scale, step_h], (len(g), 1)))
+        cand, step, score = np.concatenate(grids), np.concatenate(steps), np.concatenate(scores)
         fine = []
         for k in np.argsort(-score)[:refine]:
             dxy, dh = step[k] / 2
@@ -361,10 +415,15 @@ class Tracker:
             fine.append(self.full_poses(cand[k, None, :2], cand[k, HEADING] + np.array([-dh, dh]), att))
         if fine:
             polished = np.concatenate(fine)
-            cand, score = np.concatenate([cand, polished]), np.concatenate([score, self.scores(values, polished)])
+            extra = yield from self._scored(values, polished)
+            cand, score = np.concatenate([cand, polished]), np.concatenate([score, extra])
         return cand[np.argsort(-score)[:keep]]
 
     def polish(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, iterations: int = 8) -> np.ndarray:
+        """`_polish` alone."""
+        return self.run_scoring([self._polish(values, poses, iterations)])[0]
+
+    def _polish(self, values: tuple[np.ndarray, np.ndarray], poses: np.ndarray, iterations: int = 8) -> Scoring[np.ndarray]:
         """Each pose (k, 8) climbed to the nearest correlation peak over position, heading, pitch,
         roll and altitude (a pattern search, all k at once): every iteration tries a step up and down
         each of them and takes the best; a pose that found nothing better halves its steps. The
@@ -377,7 +436,7 @@ class Tracker:
         # camera moved along its heading to keep the ground under the image centre where it was: the
         # correlation peak is a ridge along those, which steps of one coordinate at a time cannot climb.
         steps = np.tile(np.array([1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0]), (len(poses), 1))
-        best = self.scores(values, poses)
+        best = yield from self._scored(values, poses)
         rows = np.arange(len(poses))
         for _ in range(iterations):
             trial = np.repeat(poses[:, None, :], 2 * steps.shape[1], axis=1)  # (k, 16, 8)
@@ -401,7 +460,7 @@ class Tracker:
                 trial[:, j, Y] += ahead * np.cos(h)
             flat = trial.reshape(-1, DIMS)
             self._clamp(flat)
-            sc = self.scores(values, flat).reshape(len(poses), -1)
+            sc = (yield from self._scored(values, flat)).reshape(len(poses), -1)
             k = np.argmax(sc, axis=1)
             better = sc[rows, k] > best + 1e-4
             poses[better] = flat.reshape(trial.shape)[np.flatnonzero(better), k[better]]
@@ -414,6 +473,19 @@ class Tracker:
     def update(self, state: TrackerState, t: float, pixels: np.ndarray, query: np.ndarray | None = None,
                head: tuple[float, float, float] | None = None, prior: Prior | None = None,
                sims: np.ndarray | None = None) -> TrackedFix | None:
+        """One stream's frame: `update_many` of it alone."""
+        return self.update_many([TrackerFrame(state, t, pixels, query, head, prior, sims)])[0]
+
+    def update_many(self, frames: Sequence[TrackerFrame]) -> list[TrackedFix | None]:
+        """A frame of each of many streams (each its own state), their updates side by side: every
+        round of scoring one projection of all their poses. The same as updating each alone."""
+        if len({id(f.state) for f in frames}) != len(frames):
+            raise ValueError("update_many takes one frame per stream: a state appears twice")
+        return self.run_scoring([self._update(*f) for f in frames])
+
+    def _update(self, state: TrackerState, t: float, pixels: np.ndarray, query: np.ndarray | None = None,
+                head: tuple[float, float, float] | None = None, prior: Prior | None = None,
+                sims: np.ndarray | None = None) -> Scoring[TrackedFix | None]:
         """Advance the filter to the frame at time t. `query` is the frame's descriptor for the latent
         map, `sims` its similarity to each mapped frame (when `needs_similarities`: the appearance
         likelihood reads them) and `head` the sequence head's (lat, lon, radius), all for proposals;
@@ -449,8 +521,8 @@ class Tracker:
             if not centres:
                 state.particles = None
                 return None
-            seeds = self._search_around(values, centres, att, keep=max(8, s.particles // 20))
-            seeds[:POLISHED] = self.polish(values, seeds[:POLISHED])
+            seeds = yield from self._search_around(values, centres, att, keep=max(8, s.particles // 20))
+            seeds[:POLISHED] = yield from self._polish(values, seeds[:POLISHED])
             P = self._seed(seeds, s.particles, rng)
             logw = np.zeros(s.particles)
             state.recent = seeds[:RECENT, :HEADING + 1].astype(np.float32)
@@ -479,10 +551,11 @@ class Tracker:
                 halfway = Pose(ex + vx * dt / 2, ey + vy * dt / 2, eh)
                 centres.append((halfway, np.arange(0.0, 360.0, 30.0), 1.5))
             if s.injected and centres:
-                fresh = self._search_around(values, centres, att, keep=s.injected * (2 if lost else 1))
+                fresh = yield from self._search_around(values, centres, att, keep=s.injected * (2 if lost else 1))
                 # The best few, and the filter's own best particles, climbed to their peaks in all six pose dimensions.
                 top = P[np.argsort(-logw)[:POLISHED]]
-                fresh = np.concatenate([self.polish(values, np.concatenate([fresh[:POLISHED], top])), fresh])
+                climbed = yield from self._polish(values, np.concatenate([fresh[:POLISHED], top]))
+                fresh = np.concatenate([climbed, fresh])
                 # Each fresh pose twice: moving as the filter's particles do, and as it moved from the last
                 # frame's searched pose it most plausibly came from (when there is one).
                 moved = self._velocities_from(fresh, state.recent, dt)
@@ -514,7 +587,7 @@ class Tracker:
                 d = np.hypot(P[:, X] - prior_xy[0], P[:, Y] - prior_xy[1])
                 logw = logw - 0.5 * np.minimum((np.maximum(d - 2.0 * prior_xy[2], 0.0) / prior_xy[2]) ** 2, 50.0)
 
-        score = self.scores(values, P)
+        score = yield from self._scored(values, P)
         logw = logw + s.likelihood_gain * score
         view = None
         if self._odometry is not None:
@@ -534,7 +607,7 @@ class Tracker:
         # is not the cluster's, and the mean stands.
         centre = P[int(np.argmax(w))].copy()
         centre[X:Y + 1], centre[HEADING] = fix_xy, heading
-        peak = self.polish(values, centre[None])[0]
+        peak = (yield from self._polish(values, centre[None]))[0]
         if float(np.hypot(*(peak[:2] - fix_xy))) < 2.0:
             fix_xy = peak[:2].copy()
         state.score = float(w @ score)

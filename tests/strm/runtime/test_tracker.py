@@ -140,6 +140,36 @@ def test_batched_streams_are_tracked_as_each_alone(tracked):
             assert (batched[s].lat, batched[s].lon) == pytest.approx((one.lat, one.lon), abs=1e-9)
 
 
+def test_streams_updated_side_by_side_are_each_updated_alone(tracked):
+    """Tracker.update_many over three streams (other drives, seeds, one with a prior, one starting late)
+    scores all their poses together; each stream's fixes and filter come out as from its own updates."""
+    from strm.data.drive import iter_frames, load_drive
+    from strm.runtime.tracker import Prior, TrackerFrame
+
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    tr = rt.tracker
+    idx = np.arange(0, 5 * 10, 5)
+    frames = [[rt.preprocess([rgb])[0] for _, rgb in iter_frames(load_drive(world / "drives" / name).video, idx)]
+              for name in ("drive_000", "drive_001", "drive_002")]
+    prior = Prior(tr.ground_map.spec.centre_lat, tr.ground_map.spec.centre_lon, 80.0)  # the map's middle, roughly
+    together = [tr.new_state(s) for s in (4, 5, 6)]
+    alone = [tr.new_state(s) for s in (4, 5, 6)]
+    for k in range(len(idx)):
+        t = 2000.0 + k
+        live = [s for s in range(3) if s != 2 or k >= 3]
+        batched = tr.update_many([TrackerFrame(together[s], t, frames[s][k], prior=prior if s == 1 else None)
+                                  for s in live])
+        for s, got in zip(live, batched):
+            want = tr.update(alone[s], t, frames[s][k], prior=prior if s == 1 else None)
+            assert got == want
+            assert np.array_equal(together[s].particles, alone[s].particles)
+            assert np.array_equal(together[s].logw, alone[s].logw)
+    assert sum(not s.lost for s in together) >= 1  # something was found: the batches did real work
+    with pytest.raises(ValueError, match="twice"):
+        tr.update_many([TrackerFrame(together[0], 3000.0, frames[0][0]), TrackerFrame(together[0], 3001.0, frames[0][1])])
+
+
 def test_the_radius_scale_puts_the_quantile_inside():
     rng = np.random.default_rng(0)
     spread = rng.uniform(0.5, 2.0, 2000)
