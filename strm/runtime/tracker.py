@@ -63,6 +63,12 @@ FRESH_PENALTY_LOST = 1.0  # ... and while it is lost
 DRIFT_MPS = 3.0  # how fast a lost track's true position drifts from its prediction (speed changes, turns)
 LOSE_AFTER = 2  # frames in a row that do not follow or fit before a found fix counts as lost
 MIN_SHARE = 0.7  # a fix whose densest cluster holds less of the weight than this is ambiguous: lost
+# A particle's fields as a session stores them: position, heading and altitude need float32 (hundreds of metres
+# to a centimetre, 360 degrees to a hundredth); pitch and roll (tens of degrees), the velocity (tens of m/s) and
+# the log weight fit float16 to a few hundredths. The filter keeps them so rounded, so a resumed session goes on
+# exactly as the one it was stored from.
+WIDE = [X, Y, HEADING, ALT]
+NARROW = [PITCH, ROLL, VF, VR]
 
 
 class TrackedFix(NamedTuple):
@@ -131,7 +137,8 @@ class TrackerState:
     logw: np.ndarray | None = field(default=None, repr=False)  # (N,) float32 log weights
     view: np.ndarray | None = field(default=None, repr=False)  # the last frame's road, top-down (odometry), float16
 
-    _MAGIC = b"STRMTK2\n"
+    _MAGIC = b"STRMTK3\n"
+    _MAGIC_V2 = b"STRMTK2\n"  # every particle field and weight float32: read, never written
     _MAGIC_V1 = b"STRMTK1\n"  # (x, y, heading, pitch, speed) particles: read as a filter to start afresh
 
     def copy(self) -> TrackerState:
@@ -148,6 +155,12 @@ class TrackerState:
         return (0 if self.particles is None or self.logw is None else self.particles.nbytes + self.logw.nbytes) + \
             (0 if self.recent is None else self.recent.nbytes) + (0 if self.view is None else self.view.nbytes)
 
+    def keep(self, particles: np.ndarray, logw: np.ndarray) -> None:
+        """Hold the filter's particles (N, 8) and log weights (N,) as they are stored."""
+        P = particles.astype(np.float32)
+        P[:, NARROW] = P[:, NARROW].astype(np.float16)
+        self.particles, self.logw = P, logw.astype(np.float16).astype(np.float32)
+
     def to_bytes(self) -> bytes:
         n = 0 if self.particles is None else len(self.particles)
         meta = {"seed": self.seed, "steps": self.steps, "t": self.t, "score": self.score,
@@ -156,7 +169,8 @@ class TrackerState:
                 "recent": 0 if self.recent is None else len(self.recent), "n": n,
                 "view": None if self.view is None else list(self.view.shape)}
         body = b"" if self.particles is None or self.logw is None else (
-            self.particles.astype("<f4").tobytes() + self.logw.astype("<f4").tobytes())
+            self.particles[:, WIDE].astype("<f4").tobytes() + self.particles[:, NARROW].astype("<f2").tobytes()
+            + self.logw.astype("<f2").tobytes())
         if self.recent is not None:
             body += self.recent.astype("<f4").tobytes()
         if self.view is not None:
@@ -168,11 +182,13 @@ class TrackerState:
         if blob[:len(cls._MAGIC_V1)] == cls._MAGIC_V1:
             meta, _ = framing.unpack(cls._MAGIC_V1, blob, "TrackerState")
             return cls(seed=int(meta["seed"]), steps=int(meta["steps"]))
-        meta, off = framing.unpack(cls._MAGIC, blob, "TrackerState")
+        v2 = blob[:len(cls._MAGIC_V2)] == cls._MAGIC_V2
+        meta, off = framing.unpack(cls._MAGIC_V2 if v2 else cls._MAGIC, blob, "TrackerState")
         n, k = int(meta.pop("n")), int(meta.pop("recent"))
         view = meta.pop("view", None)
         view_shape = (int(view[0]), int(view[1])) if view else None
-        expected = off + n * (DIMS + 1) * 4 + k * 3 * 4 + (0 if view_shape is None else view_shape[0] * view_shape[1] * 2)
+        per_particle = (DIMS + 1) * 4 if v2 else len(WIDE) * 4 + (len(NARROW) + 1) * 2
+        expected = off + n * per_particle + k * 3 * 4 + (0 if view_shape is None else view_shape[0] * view_shape[1] * 2)
         if len(blob) != expected:
             raise ValueError(f"serialised TrackerState has {len(blob)} bytes, expected {expected}")
         state = cls(seed=int(meta["seed"]), steps=int(meta["steps"]), t=meta["t"], score=float(meta["score"]),
@@ -180,13 +196,21 @@ class TrackerState:
                     estimate=tuple(meta["estimate"]) if meta["estimate"] is not None else None,
                     streak=int(meta["streak"]), misses=int(meta["misses"]), found_t=meta["found_t"], last_search=int(meta["last_search"]),
                     lost=bool(meta["lost"]))
-        if n:
+        if n and v2:
             state.particles = np.frombuffer(blob, "<f4", n * DIMS, off).reshape(n, DIMS).astype(np.float32)
             state.logw = np.frombuffer(blob, "<f4", n, off + n * DIMS * 4).astype(np.float32)
+        elif n:
+            P = np.empty((n, DIMS), np.float32)
+            P[:, WIDE] = np.frombuffer(blob, "<f4", n * len(WIDE), off).reshape(n, len(WIDE))
+            at = off + n * len(WIDE) * 4
+            P[:, NARROW] = np.frombuffer(blob, "<f2", n * len(NARROW), at).reshape(n, len(NARROW))
+            state.particles = P
+            state.logw = np.frombuffer(blob, "<f2", n, at + n * len(NARROW) * 2).astype(np.float32)
+        at = off + n * per_particle
         if k:
-            state.recent = np.frombuffer(blob, "<f4", k * 3, off + n * (DIMS + 1) * 4).reshape(k, 3).astype(np.float32)
+            state.recent = np.frombuffer(blob, "<f4", k * 3, at).reshape(k, 3).astype(np.float32)
         if view_shape is not None:
-            at = off + n * (DIMS + 1) * 4 + k * 3 * 4
+            at += k * 3 * 4
             state.view = np.frombuffer(blob, "<f2", view_shape[0] * view_shape[1], at).reshape(view_shape).astype(np.float16)
         return state
 
@@ -636,7 +660,7 @@ class Tracker:
             logw = np.log(np.maximum(w, 1e-300))
         self._clamp(P)
         # Kept as it is stored, so that a session resumed from its bytes goes on exactly as this one.
-        state.particles, state.logw = P.astype(np.float32), logw.astype(np.float32)
+        state.keep(P, logw)
         state.spread_m = spread
         radius = s.radius_scale * math.hypot(spread, s.radius_floor_m)
         if state.lost:

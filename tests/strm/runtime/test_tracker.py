@@ -107,7 +107,8 @@ def test_a_stored_tracker_resumes_exactly(tracked, tmp_path, odometry):
         first.push_frame(float(t), f)
     assert (first.tracker_state.view is not None) == odometry
     blob = first.tracker_state.to_bytes()
-    assert len(blob) < 24_000  # 500 particles of 8 floats and their weights as float32, the road view as float16
+    # 500 particles of 4 float32 and 5 float16 fields, and the road view as float16 (issue 33: 16 KB without it)
+    assert len(blob) <= (24_000 if odometry else 16_384)
     resumed = StreamLocalizer(rt, buffer=first.buffer, seed=0)
     resumed.tracker_state = TrackerState.from_bytes(blob)
     for t, f, want in zip(times[12:], frames[12:], expected[12:]):
@@ -168,6 +169,37 @@ def test_streams_updated_side_by_side_are_each_updated_alone(tracked):
     assert sum(not s.lost for s in together) >= 1  # something was found: the batches did real work
     with pytest.raises(ValueError, match="twice"):
         tr.update_many([TrackerFrame(together[0], 3000.0, frames[0][0]), TrackerFrame(together[0], 3001.0, frames[0][1])])
+
+
+def test_a_state_is_stored_compactly_and_read_back_as_kept_and_an_older_one_still_reads():
+    import json
+    import struct
+
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-300, 300, (500, 2)), rng.uniform(0, 360, 500), rng.uniform(30, 50, 500),
+                         rng.uniform(-6, 6, 500), rng.uniform(20, 140, 500), rng.normal(0, 8, (500, 2))])
+    logw = np.log(rng.dirichlet(np.ones(500)))
+    state = TrackerState(seed=3, steps=9, t=12.5, lost=False, estimate=(1.0, 2.0, 3.0),
+                         recent=rng.normal(0, 50, (16, 3)).astype(np.float32))
+    state.keep(P, logw)
+    # Rounded as stored: position and altitude to float32's centimetres and better, attitude and speed to float16's.
+    assert np.abs(state.particles[:, :3] - P[:, :3]).max() < 1e-3 and np.abs(state.particles[:, 5] - P[:, 5]).max() < 1e-4
+    assert np.abs(state.particles[:, [3, 4, 6, 7]] - P[:, [3, 4, 6, 7]]).max() < 0.02
+    assert np.abs(np.exp(state.logw) - np.exp(logw)).max() < 1e-4
+    blob = state.to_bytes()
+    assert len(blob) <= 16_384
+    back = TrackerState.from_bytes(blob)
+    assert np.array_equal(back.particles, state.particles) and np.array_equal(back.logw, state.logw)
+    assert np.array_equal(back.recent, state.recent) and back.estimate == state.estimate and not back.lost
+    # A session stored before the compact format (every field float32) reads as it was.
+    meta = json.loads(blob[12:12 + struct.unpack_from("<I", blob, 8)[0]])
+    body = P.astype("<f4").tobytes() + logw.astype("<f4").tobytes() + state.recent.astype("<f4").tobytes()
+    header = json.dumps(meta).encode()
+    old = TrackerState.from_bytes(b"STRMTK2\n" + struct.pack("<I", len(header)) + header + body)
+    assert np.array_equal(old.particles, P.astype(np.float32)) and np.array_equal(old.logw, logw.astype(np.float32))
+    assert np.array_equal(old.recent, state.recent) and old.steps == 9
+    with pytest.raises(ValueError, match="TrackerState"):
+        TrackerState.from_bytes(b"STRMTK2\n" + struct.pack("<I", len(header)) + header + body[:-2])
 
 
 def test_the_radius_scale_puts_the_quantile_inside():
