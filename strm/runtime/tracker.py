@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
 from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field, fields
 from typing import NamedTuple, TypeVar
@@ -56,6 +57,7 @@ SCORE_CHUNK = 256  # poses projected and scored at once: their (poses, compared 
 X, Y, HEADING, PITCH, ROLL, ALT, VF, VR = range(8)
 DIMS = 8
 TERRAIN_ITERATIONS = 3  # a ray meets the terrain by this many fixed-point steps from the ground below the camera
+ENERGY_CACHE_BYTES = 8 << 20  # the global search's map energies kept per tracker (a few attitudes' worth)
 RECENT = 16  # searched poses kept for the next frame's velocities
 POLISHED = 8  # searched poses and best particles climbed to their peak each frame
 FRESH_PENALTY = 4.0  # log weight a fresh particle starts below the best one while the filter is tracking
@@ -848,6 +850,8 @@ class GlobalSearch:
         self.sigma = gm.spec.lcn_sigma_m * COARSE_FACTOR / self.res_m
         self.half = int(math.ceil(tracker.settings.max_range_m / self.res_m))
         self._tables: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._spreads: dict[tuple, np.ndarray] = {}  # (attitude key, heading) -> the map's spread under the mask
+        self._spreads_lock = threading.Lock()  # inference workers are threads sharing a bundle's tracker
 
     def tables(self, att: Attitude) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per heading, the frame pixel (u, v) under each template cell, and whether there is one: (K, S, S)."""
@@ -877,6 +881,21 @@ class GlobalSearch:
         self._tables[key] = out
         return out
 
+    def _spread(self, att: Attitude, k: int, mask: np.ndarray, n: float) -> np.ndarray:
+        """The map's root energy under heading k's mask at every place: the frame's own template changes
+        every frame, its mask only with the attitude, so this is kept (within ENERGY_CACHE_BYTES)."""
+        key = (round(att.pitch_deg), round(att.roll_deg), round(att.agl_m), k)
+        kept = self._spreads.get(key)
+        if kept is not None:
+            return kept
+        spread = np.sqrt(np.maximum(cv2.matchTemplate(self.image_sq, mask, cv2.TM_CCORR), 1e-3 * n))
+        with self._spreads_lock:
+            while self._spreads and (len(self._spreads) + 1) * spread.nbytes > ENERGY_CACHE_BYTES:
+                self._spreads.pop(next(iter(self._spreads)))  # the oldest first
+            if spread.nbytes <= ENERGY_CACHE_BYTES:
+                self._spreads[key] = spread
+        return spread
+
     def candidates(self, grey: np.ndarray, att: Attitude, prior_xy: tuple[float, float, float] | None = None,
                    per_heading: int = 3, separation_m: float = 10.0) -> list[Pose]:
         """The best `search_candidates` places and headings for the frame, at least
@@ -905,8 +924,7 @@ class GlobalSearch:
             if norm < 1e-6:
                 continue
             num = cv2.matchTemplate(self.image, template, cv2.TM_CCORR)
-            energy = cv2.matchTemplate(self.image_sq, mask, cv2.TM_CCORR)
-            response = num / (norm * np.sqrt(np.maximum(energy, 1e-3 * n)))
+            response = num / (norm * self._spread(att, k, mask, n))
             if allowed is not None:
                 response = np.where(allowed, response, -1.0)
             peaks = (response >= cv2.dilate(response, np.ones((5, 5), np.uint8))) & (response > 0)

@@ -117,3 +117,18 @@ def test_a_pose_scores_the_same_alone_and_in_any_batch_and_as_a_masked_correlati
         m = m.astype(np.float64) - m.mean()
         want = float(m @ values[0][ok]) / max(float(np.linalg.norm(m)), 1e-6)
         assert together[k] == pytest.approx(want, abs=2e-5)
+
+
+def test_the_global_search_finds_the_same_with_its_map_energies_kept_or_not(monkeypatch):
+    import strm.runtime.tracker as tracker_module
+
+    ground_map, terrain = _world(6.0)
+    tracker = Tracker(TrackerSettings(max_range_m=40.0), CAMERA, ground_map, None, terrain)
+    search = tracker._global
+    assert search is not None
+    grey = np.random.default_rng(3).uniform(0, 255, (CAMERA.height, CAMERA.width)).astype(np.float32)
+    first = search.candidates(grey, tracker.nominal)
+    assert search._spreads and search.candidates(grey, tracker.nominal) == first  # the second from what was kept
+    monkeypatch.setattr(tracker_module, "ENERGY_CACHE_BYTES", 0)
+    uncached = Tracker(TrackerSettings(max_range_m=40.0), CAMERA, ground_map, None, terrain)._global
+    assert uncached is not None and uncached.candidates(grey, tracker.nominal) == first and not uncached._spreads
