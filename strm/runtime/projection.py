@@ -90,8 +90,9 @@ class GroundProjection:
         cols += u0 * np.float32(self.zoom) + np.float32(self.offset[0])
         rows = dv * scale
         rows += v0 * np.float32(self.zoom) + np.float32(self.offset[1])
-        cols[~valid] = OFF_MAP
-        rows[~valid] = OFF_MAP
+        if not valid.all():  # most poses see every compared point
+            cols[~valid] = OFF_MAP
+            rows[~valid] = OFF_MAP
         return cols, rows, valid
 
     def metres(self, cols: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,8 +108,11 @@ class GroundProjection:
         any batch."""
         m = cv2.remap(self.ground_map.levels[level], cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                       borderValue=0)  # (n, P): 0 where invalid (OFF_MAP) or off the map
-        v = np.where(valid, np.asarray(values, np.float32), np.float32(0.0))  # (n, P)
-        count = np.maximum(np.count_nonzero(valid, axis=1), 1).astype(np.float64)
+        everywhere = bool(valid.all())  # most poses see every compared point: the masks change nothing then
+        v = np.broadcast_to(np.asarray(values, np.float32), m.shape) if everywhere else \
+            np.where(valid, np.asarray(values, np.float32), np.float32(0.0))  # (n, P)
+        count = np.full(len(m), float(m.shape[1])) if everywhere else \
+            np.maximum(np.count_nonzero(valid, axis=1), 1).astype(np.float64)
         total = m.sum(axis=1, dtype=np.float64)
         squares = np.einsum("ij,ij->i", m, m, dtype=np.float64)
         dot = np.einsum("ij,ij->i", m, v, dtype=np.float64)
