@@ -7,11 +7,12 @@ side mount) moves as it does. Per frame:
   1. predict   - move every particle by its velocity over the capture-time gap, with noise;
                  a share of them may turn sharply (corners, U-turns) and brake or speed up;
                  pitch, roll and altitude walk within the camera's stated errors;
-  2. propose   - while lost (and every `recheck_every` frames while tracking), search the whole
-                 ground map for the frame: its ground projection, on a coarse grid, correlated
-                 with the map at every place and heading (cv2.matchTemplate); add the latent
-                 map's most similar frames and the client's prior; refine the best on the full
-                 map and put them in as fresh particles;
+  2. propose   - while lost (and every `recheck_every` frames while tracking, twice that while tracking
+                 well), search the whole ground map for the frame: its ground projection, on a
+                 coarse grid, correlated with the map at every place and heading
+                 (cv2.matchTemplate); add the latent map's most similar frames and the client's
+                 prior; refine the best on the full map and put them in as fresh particles (fewer
+                 climbed to their peaks while tracking well);
   3. measure   - meet the rays of a grid of the frame's pixels with the ground (the bundle's
                  terrain, else flat) through the camera model (lens distortion included) and
                  correlate the frame with the ground map there (local-contrast normalised, so
@@ -60,6 +61,10 @@ TERRAIN_ITERATIONS = 3  # a ray meets the terrain by this many fixed-point steps
 ENERGY_CACHE_BYTES = 8 << 20  # the global search's map energies kept per tracker (a few attitudes' worth)
 RECENT = 16  # searched poses kept for the next frame's velocities
 POLISHED = 8  # searched poses and best particles climbed to their peak each frame
+# While the filter tracks well (found a while, following its motion, the frame fitting the map about as well as
+# frames have been), it spends less: it climbs half as many poses and searches the whole map half as often.
+WELL_SCORE = 0.9  # ... fitting at least this share of the typical score
+POLISHED_WELL = 4
 FRESH_PENALTY = 4.0  # log weight a fresh particle starts below the best one while the filter is tracking
 FRESH_PENALTY_LOST = 1.0  # ... and while it is lost
 DRIFT_MPS = 3.0  # how fast a lost track's true position drifts from its prediction (speed changes, turns)
@@ -284,6 +289,13 @@ class Tracker:
     def is_lost(self, state: TrackerState) -> bool:
         """The last fix is not (yet) to be trusted."""
         return state.lost
+
+    def tracking_well(self, state: TrackerState) -> bool:
+        """The filter has been found for a while, following its motion, and the last frame fitted the map
+        about as well as frames have been fitting: this frame may spend less (fewer poses climbed to
+        their peaks, rarer searches of the whole map)."""
+        return (not state.lost and state.streak >= self.settings.found_after and state.typical_score > 0
+                and state.score >= WELL_SCORE * state.typical_score)
 
     def fits_badly(self, score: float, typical: float) -> bool:
         """A frame fitted the map badly: in absolute terms, or against how well frames fitted while
@@ -526,6 +538,9 @@ class Tracker:
         if restart:
             state.streak, state.misses, state.found_t, state.lost = 0, 0, None, True
         lost = state.lost
+        well = not restart and self.tracking_well(state)
+        polished = POLISHED_WELL if well else POLISHED
+        recheck = s.recheck_every * (2 if well else 1)
         prior_xy = None
         if prior is not None and all(math.isfinite(v) for v in prior) and prior.accuracy_m > 0:
             px, py = self.ground_map.local.to_xy(np.array([prior.lat]), np.array([prior.lon]))[0]
@@ -536,7 +551,7 @@ class Tracker:
         # track), and whenever a frame fits much worse than frames have been fitting.
         doubtful = state.typical_score > 0 and state.score < 0.8 * state.typical_score
         if self._global is not None and (lost or doubtful or (
-                s.recheck_every and state.steps - state.last_search >= s.recheck_every)):
+                recheck and state.steps - state.last_search >= recheck)):
             candidates = self._global.candidates(grey, att, prior_xy) + candidates
             state.last_search = state.steps
         near = np.arange(-10.0, 10.1, 5.0)
@@ -579,8 +594,8 @@ class Tracker:
             if s.injected and centres:
                 fresh = yield from self._search_around(values, centres, att, keep=s.injected * (2 if lost else 1))
                 # The best few, and the filter's own best particles, climbed to their peaks in all six pose dimensions.
-                top = P[np.argsort(-logw)[:POLISHED]]
-                climbed = yield from self._polish(values, np.concatenate([fresh[:POLISHED], top]))
+                top = P[np.argsort(-logw)[:polished]]
+                climbed = yield from self._polish(values, np.concatenate([fresh[:polished], top]))
                 fresh = np.concatenate([climbed, fresh])
                 # Each fresh pose twice: moving as the filter's particles do, and as it moved from the last
                 # frame's searched pose it most plausibly came from (when there is one).

@@ -202,6 +202,22 @@ def test_a_state_is_stored_compactly_and_read_back_as_kept_and_an_older_one_stil
         TrackerState.from_bytes(b"STRMTK2\n" + struct.pack("<I", len(header)) + header + body[:-2])
 
 
+def test_the_filter_spends_less_only_while_found_following_and_fitting_as_it_has_been():
+    from strm.bundle.manifest import CameraModel, GroundMapSpec, TrackerSettings
+    from strm.runtime.ground_map import GroundMap
+    from strm.runtime.tracker import Tracker
+
+    spec = GroundMapSpec(centre_lat=44.0, centre_lon=-123.0, res_m=0.5, x0=-50.0, y0=50.0, width=200, height=200)
+    ground_map = GroundMap(np.random.default_rng(0).integers(0, 256, (200, 200), dtype=np.uint8), spec)
+    camera = CameraModel(width=32, height=32, hfov_deg=80.0, height_m=25.0, pitch_deg=40.0)
+    tracker = Tracker(TrackerSettings(found_after=3, global_search=False), camera, ground_map, None)
+    well = TrackerState(lost=False, streak=3, typical_score=0.5, score=0.46)
+    assert tracker.tracking_well(well)
+    for change in ({"lost": True}, {"streak": 2}, {"score": 0.44}, {"typical_score": 0.0}):
+        assert not tracker.tracking_well(TrackerState(**{**dict(lost=False, streak=3, typical_score=0.5, score=0.46),
+                                                         **change})), change
+
+
 def test_the_radius_scale_puts_the_quantile_inside():
     rng = np.random.default_rng(0)
     spread = rng.uniform(0.5, 2.0, 2000)
