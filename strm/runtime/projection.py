@@ -67,9 +67,9 @@ class GroundProjection:
         # so a pose scores the same in any batch).
         R = (R * np.array([1.0 / cell, -1.0 / cell, 1.0])[None, :, None]).transpose(1, 0, 2)  # (3, n, 3)
         d = np.einsum("nk,kp->np", R.astype(np.float32).reshape(3 * n, 3), self.rays).reshape(3, n, p)
-        du, dv, dz = d[0], d[1], d[2]
+        du, dv, dz = d[0], d[1], d[2]  # (n, P) each, contiguous; written over in place below (no new arrays)
         valid = dz < -MIN_DOWN
-        inv = np.minimum(dz, -MIN_DOWN)
+        inv = np.minimum(dz, -MIN_DOWN, out=dz)
         np.divide(-1.0, inv, out=inv)  # metres of ray per metre of drop (positive)
         du *= inv  # cells moved per metre of drop
         dv *= inv
@@ -78,17 +78,24 @@ class GroundProjection:
         z0 = poses[:, ALT].astype(np.float32)[:, None]
         below = self.terrain.at(poses[:, X, None].astype(np.float32), poses[:, Y, None].astype(np.float32))
         drop = np.maximum(z0 - below, np.float32(MIN_DROP_M))  # (n, 1), then (n, P)
+        col, row = np.empty_like(du), np.empty_like(du)
         for _ in range(self.iterations):
-            col, row = u0 + drop * du, v0 + drop * dv
-            drop = np.maximum(z0 - self.terrain.at_cells(col, row), np.float32(MIN_DROP_M))
-        reach2 = du * du
-        reach2 += dv * dv
-        reach2 *= drop * drop
+            np.multiply(drop, du, out=col)
+            col += u0
+            np.multiply(drop, dv, out=row)
+            row += v0
+            if drop.shape != col.shape:
+                drop = np.empty_like(col)
+            np.subtract(z0, self.terrain.at_cells(col, row), out=drop)
+            np.maximum(drop, np.float32(MIN_DROP_M), out=drop)
+        reach2 = np.multiply(du, du, out=col)
+        reach2 += np.multiply(dv, dv, out=row)
+        reach2 *= np.multiply(drop, drop, out=row if drop.shape == row.shape else None)
         valid &= reach2 <= np.float32(self.max_reach_cells2)
         scale = drop * np.float32(self.zoom)  # map pixels per cell of the ray's run, (n, 1) or (n, P)
-        cols = du * scale
+        cols = np.multiply(du, scale, out=du)
         cols += u0 * np.float32(self.zoom) + np.float32(self.offset[0])
-        rows = dv * scale
+        rows = np.multiply(dv, scale, out=dv)
         rows += v0 * np.float32(self.zoom) + np.float32(self.offset[1])
         if not valid.all():  # most poses see every compared point
             cols[~valid] = OFF_MAP
