@@ -10,9 +10,9 @@ side mount) moves as it does. Per frame:
   2. propose   - while lost (and every `recheck_every` frames while tracking, twice that while tracking
                  well), search the whole ground map for the frame: its ground projection, on a
                  coarse grid, correlated with the map at every place and heading
-                 (cv2.matchTemplate); add the latent map's most similar frames and the client's
-                 prior; refine the best on the full map and put them in as fresh particles (fewer
-                 climbed to their peaks while tracking well);
+                 (cv2.matchTemplate); add the latent map's most similar frames (not while
+                 tracking well) and the client's prior; refine the best on the full map and put
+                 them in as fresh particles (fewer climbed to their peaks while tracking well);
   3. measure   - meet the rays of a grid of the frame's pixels with the ground (the bundle's
                  terrain, else flat) through the camera model (lens distortion included) and
                  correlate the frame with the ground map there (local-contrast normalised, so
@@ -62,7 +62,8 @@ ENERGY_CACHE_BYTES = 8 << 20  # the global search's map energies kept per tracke
 RECENT = 16  # searched poses kept for the next frame's velocities
 POLISHED = 8  # searched poses and best particles climbed to their peak each frame
 # While the filter tracks well (found a while, following its motion, the frame fitting the map about as well as
-# frames have been), it spends less: it climbs half as many poses and searches the whole map half as often.
+# frames have been), it spends less: it climbs half as many poses, searches the whole map half as often, and
+# searches around no latent-map matches.
 WELL_SCORE = 0.9  # ... fitting at least this share of the typical score
 POLISHED_WELL = 4
 FRESH_PENALTY = 4.0  # log weight a fresh particle starts below the best one while the filter is tracking
@@ -293,7 +294,7 @@ class Tracker:
     def tracking_well(self, state: TrackerState) -> bool:
         """The filter has been found for a while, following its motion, and the last frame fitted the map
         about as well as frames have been fitting: this frame may spend less (fewer poses climbed to
-        their peaks, rarer searches of the whole map)."""
+        their peaks, rarer searches of the whole map, none around the latent map's matches)."""
         return (not state.lost and state.streak >= self.settings.found_after and state.typical_score > 0
                 and state.score >= WELL_SCORE * state.typical_score)
 
@@ -546,7 +547,9 @@ class Tracker:
             px, py = self.ground_map.local.to_xy(np.array([prior.lat]), np.array([prior.lon]))[0]
             prior_xy = (float(px), float(py), float(prior.accuracy_m))
         att = self.nominal if restart else self._attitude(state)
-        candidates = self.proposals(query, sims, head, lost)
+        # While tracking well the filter's own neighbourhood and the rarer global search hold the track: the latent
+        # map's matches are for finding it again.
+        candidates = [] if well else self.proposals(query, sims, head, lost)
         # Search the whole map while lost, every recheck_every frames while tracking (a look-alike may hold the
         # track), and whenever a frame fits much worse than frames have been fitting.
         doubtful = state.typical_score > 0 and state.score < 0.8 * state.typical_score
