@@ -1128,7 +1128,9 @@ def _tracker_markdown(tr: dict, p: dict | None, host: str, measured: str) -> lis
               f"each stage's own time without the wrapped calls inside it; one stream lock-step, all "
               f"{st['fixes']} frames including the first, lost ones; {st['poses_projected_per_fix']:,.0f} poses "
               f"projected and scored per fix; the timed step {st['step_ms_per_fix_timed']:.2f} ms a frame). "
-              "`polish` also climbs each frame's estimate to its correlation peak.", "",
+              "The grids around proposals and the polish (each frame's estimate climbed to its correlation peak "
+              "too) ask for their poses' scores from inside the update (Tracker.run_scoring), so their own "
+              "arithmetic is in \"the rest of update\" and their scoring in projection and correlation.", "",
               "| stage | ms per fix | share of the tracker |", "|---|---:|---:|"]
     lines += [f"| {k} | {v:.3f} | {st['share'][k]:.0%} |" for k, v in st["ms_per_fix"].items()]
     lines += [f"| **the tracker, all stages** | **{st['tracker_ms_per_fix']:.2f}** | 100% |", ""]

@@ -141,6 +141,36 @@ def test_batched_streams_are_tracked_as_each_alone(tracked):
             assert (batched[s].lat, batched[s].lon) == pytest.approx((one.lat, one.lon), abs=1e-9)
 
 
+def test_a_batch_with_two_frames_of_one_stream_tracks_them_in_order_beside_another_stream(tracked):
+    """fixes_for_windows puts a stream's second frame of the batch in a later round of tracker updates
+    than its first (the service's micro-batches hold such); each stream comes out as alone."""
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    from strm.data.drive import iter_frames, load_drive
+
+    idx = np.arange(0, 5 * 12, 5)
+    frames = [[rgb for _, rgb in iter_frames(load_drive(world / "drives" / name).video, idx)]
+              for name in ("drive_001", "drive_002")]
+    alone = [StreamLocalizer(rt, seed=s) for s in (1, 2)]
+    buffers = [new_buffer(rt) for _ in range(2)]
+    states = [rt.tracker.new_state(1), rt.tracker.new_state(2)]
+    last: list = [None, None]
+    for k in range(0, len(idx) - 1, 2):
+        # stream 0: frames k and k + 1; stream 1: frame k, between them
+        rows = [(0, k), (1, k), (0, k + 1)]
+        times = [1000.0 + f for _, f in rows]
+        pixels = rt.preprocess([frames[s][f] for s, f in rows])
+        for (s, _), t, mu in zip(rows, times, rt.encode(pixels)):
+            buffers[s].add(t, mu)
+        batched = fixes_for_windows(rt, times, [buffers[s].window_at(t) for (s, _), t in zip(rows, times)],
+                                    pixels=pixels, trackers=[states[s] for s, _ in rows],
+                                    buffers=[buffers[s] for s, _ in rows], previous=[last[s] for s, _ in rows])
+        for (s, f), t, got in zip(rows, times, batched):
+            one = alone[s].push_frame(t, frames[s][f])
+            assert (got.lat, got.lon, got.h_acc_m) == pytest.approx((one.lat, one.lon, one.h_acc_m), abs=1e-9)
+            last[s] = (got.t, got.lat, got.lon)
+
+
 def test_streams_updated_side_by_side_are_each_updated_alone(tracked):
     """Tracker.update_many over three streams (other drives, seeds, one with a prior, one starting late)
     scores all their poses together; each stream's fixes and filter come out as from its own updates."""
