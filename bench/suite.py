@@ -409,7 +409,7 @@ TRACKER_STAGES = {
     ("GroundOdometry", "likelihood"): "odometry",
     ("Tracker", "_estimate"): "estimate",
     ("Tracker", "_resample"): "resampling",
-    ("Tracker", "update"): "the rest of update (weights, decisions, state)",
+    ("Tracker", "update_many"): "the rest of update (weights, decisions, state)",  # update calls it, as the service does
 }
 
 
