@@ -4,7 +4,6 @@ its own bilinear lookup, a ray and a pose at a time in metres."""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
@@ -106,14 +105,12 @@ def test_a_pose_scores_the_same_alone_and_in_any_batch_and_as_a_masked_correlati
     mixed = tracker.score_many([ScoreRequest(other[0], poses[:70], 0), ScoreRequest(values[0], poses, 0),
                                 ScoreRequest(values[1], poses[:9], 1)])
     assert np.array_equal(mixed[1], together) and np.array_equal(mixed[2], tracker.scores(values, poses[:9], level=1))
-    # The correlation written out: the map sampled at the valid points, less its mean there, against the frame.
+    # The correlation written out: the map sampled at the valid points (by metres, GroundMap.sample), less its
+    # mean there, against the frame.
     gx, gy, valid = tracker.ground_points(poses[:50])
     for k in range(50):
         ok = valid[k]
-        s = ground_map.spec
-        col = ((gx[k][ok] - s.x0) / s.res_m - 0.5)[None].astype(np.float32)
-        row = ((s.y0 - gy[k][ok]) / s.res_m - 0.5)[None].astype(np.float32)
-        m = cv2.remap(ground_map.levels[0], col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)[0]
+        m = ground_map.sample(gx[k][ok][None], gy[k][ok][None])[0]
         m = m.astype(np.float64) - m.mean()
         want = float(m @ values[0][ok]) / max(float(np.linalg.norm(m)), 1e-6)
         assert together[k] == pytest.approx(want, abs=2e-5)
