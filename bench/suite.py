@@ -393,13 +393,12 @@ TRACKER_DEADLINE_MS = 120_000.0
 TRACKER_STAGES = {
     ("Tracker", "frame_grey"): "frame: grey and local contrast",
     ("Tracker", "frame_values"): "frame: grey and local contrast",
-    ("Tracker", "ground_points"): "projection: rays to the ground",
-    ("Tracker", "scores"): "correlation: map sampling and scoring",
+    ("GroundProjection", "pixels"): "projection: rays to the ground",
+    ("GroundProjection", "correlations"): "correlation: map sampling and scoring",
+    ("Tracker", "score_many"): "correlation: map sampling and scoring",
     ("GlobalSearch", "candidates"): "proposals: global search (matchTemplate)",
     ("Tracker", "proposals"): "proposals: latent-map matches",
     ("LatentMap", "similarities"): "proposals: latent-map similarities",
-    ("Tracker", "_search_around"): "proposals: grids around them",
-    ("Tracker", "polish"): "proposals: polish (pattern search)",
     ("Tracker", "_velocities_from"): "proposals: grids around them",
     ("Tracker", "_seed"): "predict",
     ("Tracker", "_predict"): "predict",
@@ -410,7 +409,7 @@ TRACKER_STAGES = {
     ("GroundOdometry", "likelihood"): "odometry",
     ("Tracker", "_estimate"): "estimate",
     ("Tracker", "_resample"): "resampling",
-    ("Tracker", "update"): "the rest of update (weights, decisions, state)",
+    ("Tracker", "update_many"): "the rest of update (weights, decisions, state)",  # update calls it, as the service does
 }
 
 
@@ -421,7 +420,7 @@ class StageTimer:
     def __init__(self, targets: dict[tuple[object, str], str]):
         self.targets = targets
         self.seconds: dict[str, float] = {}
-        self.poses = 0  # poses projected (ground_points' rows): what the projection and correlation scale with
+        self.poses = 0  # poses projected (GroundProjection.pixels' rows): what the projection and correlation scale with
         self._stack: list[float] = []
         self._saved: list[tuple[object, str, object]] = []
 
@@ -429,7 +428,7 @@ class StageTimer:
         for (owner, name), stage in self.targets.items():
             fn = owner.__dict__[name]
             self._saved.append((owner, name, fn))
-            setattr(owner, name, self._timed(fn, stage, name == "ground_points"))
+            setattr(owner, name, self._timed(fn, stage, name == "pixels"))
         return self
 
     def remove(self) -> None:
@@ -488,8 +487,9 @@ def _lockstep(bundle: Path, rgb: list[np.ndarray], times: list[float], tracker: 
     """One stream through StreamLocalizer, a frame at a time (decoded already; preprocess, encode, head,
     latent map, tracker): -> (row, localizer)."""
     from strm.runtime import Runtime, StreamLocalizer
+    from strm.runtime.stream import FROM_BUNDLE
 
-    loc = StreamLocalizer(Runtime(bundle, intra_op_threads=1), tracker="bundle" if tracker else None)
+    loc = StreamLocalizer(Runtime(bundle, intra_op_threads=1), tracker=FROM_BUNDLE if tracker else None)
     ms = []
     if timer is not None:
         timer.install()
@@ -519,6 +519,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
     from strm.runtime import Runtime
     from strm.runtime.latent_map import LatentMap
     from strm.runtime.odometry import GroundOdometry
+    from strm.runtime.projection import GroundProjection
     from strm.runtime.tracker import AppearanceGrid, GlobalSearch, Tracker
     from support import Server
 
@@ -582,7 +583,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
         print(label, {k: round(v["fps"], 1) for k, v in r.items()}, flush=True)
     out["rows"] = {label: json_rows(r) for label, r in rows.items()}
     classes = {"Tracker": Tracker, "GlobalSearch": GlobalSearch, "LatentMap": LatentMap, "AppearanceGrid": AppearanceGrid,
-               "GroundOdometry": GroundOdometry}
+               "GroundOdometry": GroundOdometry, "GroundProjection": GroundProjection}
     timer = StageTimer({(classes[c], m): stage for (c, m), stage in TRACKER_STAGES.items()})
     with one_blas_thread():
         timed, _ = _lockstep(t.bundle, rgb, times, True, timer)
@@ -1127,7 +1128,9 @@ def _tracker_markdown(tr: dict, p: dict | None, host: str, measured: str) -> lis
               f"each stage's own time without the wrapped calls inside it; one stream lock-step, all "
               f"{st['fixes']} frames including the first, lost ones; {st['poses_projected_per_fix']:,.0f} poses "
               f"projected and scored per fix; the timed step {st['step_ms_per_fix_timed']:.2f} ms a frame). "
-              "`polish` also climbs each frame's estimate to its correlation peak.", "",
+              "The grids around proposals and the polish (each frame's estimate climbed to its correlation peak "
+              "too) ask for their poses' scores from inside the update (Tracker.run_scoring), so their own "
+              "arithmetic is in \"the rest of update\" and their scoring in projection and correlation.", "",
               "| stage | ms per fix | share of the tracker |", "|---|---:|---:|"]
     lines += [f"| {k} | {v:.3f} | {st['share'][k]:.0%} |" for k, v in st["ms_per_fix"].items()]
     lines += [f"| **the tracker, all stages** | **{st['tracker_ms_per_fix']:.2f}** | 100% |", ""]

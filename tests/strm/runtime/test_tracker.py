@@ -107,7 +107,8 @@ def test_a_stored_tracker_resumes_exactly(tracked, tmp_path, odometry):
         first.push_frame(float(t), f)
     assert (first.tracker_state.view is not None) == odometry
     blob = first.tracker_state.to_bytes()
-    assert len(blob) < 24_000  # 500 particles of 8 floats and their weights as float32, the road view as float16
+    # 500 particles of 4 float32 and 5 float16 fields, and the road view as float16 (issue 33: 16 KB without it)
+    assert len(blob) <= (24_000 if odometry else 16_384)
     resumed = StreamLocalizer(rt, buffer=first.buffer, seed=0)
     resumed.tracker_state = TrackerState.from_bytes(blob)
     for t, f, want in zip(times[12:], frames[12:], expected[12:]):
@@ -138,6 +139,113 @@ def test_batched_streams_are_tracked_as_each_alone(tracked):
         for s in range(2):
             one = alone[s].push_frame(t, frames[s][k])
             assert (batched[s].lat, batched[s].lon) == pytest.approx((one.lat, one.lon), abs=1e-9)
+
+
+def test_a_batch_with_two_frames_of_one_stream_tracks_them_in_order_beside_another_stream(tracked):
+    """fixes_for_windows puts a stream's second frame of the batch in a later round of tracker updates
+    than its first (the service's micro-batches hold such); each stream comes out as alone."""
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    from strm.data.drive import iter_frames, load_drive
+
+    idx = np.arange(0, 5 * 12, 5)
+    frames = [[rgb for _, rgb in iter_frames(load_drive(world / "drives" / name).video, idx)]
+              for name in ("drive_001", "drive_002")]
+    alone = [StreamLocalizer(rt, seed=s) for s in (1, 2)]
+    buffers = [new_buffer(rt) for _ in range(2)]
+    states = [rt.tracker.new_state(1), rt.tracker.new_state(2)]
+    last: list = [None, None]
+    for k in range(0, len(idx) - 1, 2):
+        # stream 0: frames k and k + 1; stream 1: frame k, between them
+        rows = [(0, k), (1, k), (0, k + 1)]
+        times = [1000.0 + f for _, f in rows]
+        pixels = rt.preprocess([frames[s][f] for s, f in rows])
+        for (s, _), t, mu in zip(rows, times, rt.encode(pixels)):
+            buffers[s].add(t, mu)
+        batched = fixes_for_windows(rt, times, [buffers[s].window_at(t) for (s, _), t in zip(rows, times)],
+                                    pixels=pixels, trackers=[states[s] for s, _ in rows],
+                                    buffers=[buffers[s] for s, _ in rows], previous=[last[s] for s, _ in rows])
+        for (s, f), t, got in zip(rows, times, batched):
+            one = alone[s].push_frame(t, frames[s][f])
+            assert (got.lat, got.lon, got.h_acc_m) == pytest.approx((one.lat, one.lon, one.h_acc_m), abs=1e-9)
+            last[s] = (got.t, got.lat, got.lon)
+
+
+def test_streams_updated_side_by_side_are_each_updated_alone(tracked):
+    """Tracker.update_many over three streams (other drives, seeds, one with a prior, one starting late)
+    scores all their poses together; each stream's fixes and filter come out as from its own updates."""
+    from strm.data.drive import iter_frames, load_drive
+    from strm.runtime.tracker import Prior, TrackerFrame
+
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    tr = rt.tracker
+    idx = np.arange(0, 5 * 10, 5)
+    frames = [[rt.preprocess([rgb])[0] for _, rgb in iter_frames(load_drive(world / "drives" / name).video, idx)]
+              for name in ("drive_000", "drive_001", "drive_002")]
+    prior = Prior(tr.ground_map.spec.centre_lat, tr.ground_map.spec.centre_lon, 80.0)  # the map's middle, roughly
+    together = [tr.new_state(s) for s in (4, 5, 6)]
+    alone = [tr.new_state(s) for s in (4, 5, 6)]
+    for k in range(len(idx)):
+        t = 2000.0 + k
+        live = [s for s in range(3) if s != 2 or k >= 3]
+        batched = tr.update_many([TrackerFrame(together[s], t, frames[s][k], prior=prior if s == 1 else None)
+                                  for s in live])
+        for s, got in zip(live, batched):
+            want = tr.update(alone[s], t, frames[s][k], prior=prior if s == 1 else None)
+            assert got == want
+            assert np.array_equal(together[s].particles, alone[s].particles)
+            assert np.array_equal(together[s].logw, alone[s].logw)
+    assert sum(not s.lost for s in together) >= 1  # something was found: the batches did real work
+    with pytest.raises(ValueError, match="twice"):
+        tr.update_many([TrackerFrame(together[0], 3000.0, frames[0][0]), TrackerFrame(together[0], 3001.0, frames[0][1])])
+
+
+def test_a_state_is_stored_compactly_and_read_back_as_kept_and_an_older_one_still_reads():
+    import json
+    import struct
+
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-300, 300, (500, 2)), rng.uniform(0, 360, 500), rng.uniform(30, 50, 500),
+                         rng.uniform(-6, 6, 500), rng.uniform(20, 140, 500), rng.normal(0, 8, (500, 2))])
+    logw = np.log(rng.dirichlet(np.ones(500)))
+    state = TrackerState(seed=3, steps=9, t=12.5, lost=False, estimate=(1.0, 2.0, 3.0),
+                         recent=rng.normal(0, 50, (16, 3)).astype(np.float32))
+    state.keep(P, logw)
+    # Rounded as stored: position and altitude to float32's centimetres and better, attitude and speed to float16's.
+    assert np.abs(state.particles[:, :3] - P[:, :3]).max() < 1e-3 and np.abs(state.particles[:, 5] - P[:, 5]).max() < 1e-4
+    assert np.abs(state.particles[:, [3, 4, 6, 7]] - P[:, [3, 4, 6, 7]]).max() < 0.02
+    assert np.abs(np.exp(state.logw) - np.exp(logw)).max() < 1e-4
+    blob = state.to_bytes()
+    assert len(blob) <= 16_384
+    back = TrackerState.from_bytes(blob)
+    assert np.array_equal(back.particles, state.particles) and np.array_equal(back.logw, state.logw)
+    assert np.array_equal(back.recent, state.recent) and back.estimate == state.estimate and not back.lost
+    # A session stored before the compact format (every field float32) reads as it was.
+    meta = json.loads(blob[12:12 + struct.unpack_from("<I", blob, 8)[0]])
+    body = P.astype("<f4").tobytes() + logw.astype("<f4").tobytes() + state.recent.astype("<f4").tobytes()
+    header = json.dumps(meta).encode()
+    old = TrackerState.from_bytes(b"STRMTK2\n" + struct.pack("<I", len(header)) + header + body)
+    assert np.array_equal(old.particles, P.astype(np.float32)) and np.array_equal(old.logw, logw.astype(np.float32))
+    assert np.array_equal(old.recent, state.recent) and old.steps == 9
+    with pytest.raises(ValueError, match="TrackerState"):
+        TrackerState.from_bytes(b"STRMTK2\n" + struct.pack("<I", len(header)) + header + body[:-2])
+
+
+def test_the_filter_spends_less_only_while_found_following_and_fitting_as_it_has_been():
+    from strm.bundle.manifest import CameraModel, GroundMapSpec, TrackerSettings
+    from strm.runtime.ground_map import GroundMap
+    from strm.runtime.tracker import Tracker
+
+    spec = GroundMapSpec(centre_lat=44.0, centre_lon=-123.0, res_m=0.5, x0=-50.0, y0=50.0, width=200, height=200)
+    ground_map = GroundMap(np.random.default_rng(0).integers(0, 256, (200, 200), dtype=np.uint8), spec)
+    camera = CameraModel(width=32, height=32, hfov_deg=80.0, height_m=25.0, pitch_deg=40.0)
+    tracker = Tracker(TrackerSettings(found_after=3, global_search=False), camera, ground_map, None)
+    well = TrackerState(lost=False, streak=3, typical_score=0.5, score=0.46)
+    assert tracker.tracking_well(well)
+    for change in ({"lost": True}, {"streak": 2}, {"score": 0.44}, {"typical_score": 0.0}):
+        assert not tracker.tracking_well(TrackerState(**{**dict(lost=False, streak=3, typical_score=0.5, score=0.46),
+                                                         **change})), change
 
 
 def test_the_radius_scale_puts_the_quantile_inside():
