@@ -268,10 +268,6 @@ def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None, wobble
     return models
 
 
-def _reads_agreement(name: str) -> bool:
-    return name.startswith(AGREEMENT_PREFIX)
-
-
 def _reads_stream(name: str) -> bool:
     return name.startswith((AGREEMENT_PREFIX, STEADY_PREFIX))
 
