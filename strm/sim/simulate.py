@@ -14,7 +14,9 @@ import json
 import math
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
+from itertools import repeat
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +53,7 @@ class SimConfig:
     centre_lon: float = 16.37
     progress: bool = True
     another_map: bool = False  # region/base.tif as another year's survey, not the rendered ground (strm.sim.another_year)
+    workers: int = 1  # drives rendered at once, one process each (a drive depends on its index alone)
 
 
 @dataclass(frozen=True)
@@ -225,8 +228,13 @@ def simulate(world_dir: str | Path, cfg: SimConfig = SimConfig(), overwrite: boo
         change = MapChange.random(np.random.default_rng([cfg.seed, 31]))
         write_region(world, geo, world_dir / "truth", name="source.tif")
     base = write_region(world, geo, world_dir / "region", change, np.random.default_rng([cfg.seed, 37]))
-    drives = [simulate_drive(world, geo, i, world_dir / "drives" / f"drive_{i:03d}", cfg, preset)
-              for i in range(cfg.drives)]
+    folders = [world_dir / "drives" / f"drive_{i:03d}" for i in range(cfg.drives)]
+    if cfg.workers > 1 and cfg.drives > 1:
+        with ProcessPoolExecutor(max_workers=min(cfg.workers, cfg.drives)) as pool:
+            drives = list(pool.map(simulate_drive, repeat(world), repeat(geo), range(cfg.drives), folders,
+                                   repeat(cfg), repeat(preset)))
+    else:
+        drives = [simulate_drive(world, geo, i, folder, cfg, preset) for i, folder in enumerate(folders)]
     meta = {"preset": asdict(preset), "config": {**asdict(cfg), "size": list(cfg.size)},
             "base_image": str(base.relative_to(world_dir)), "crs": f"EPSG:{geo.epsg}",
             "map": None if change is None else asdict(change),

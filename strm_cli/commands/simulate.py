@@ -71,6 +71,8 @@ def register(subparsers) -> None:
     p.add_argument("--size", type=_size, default=None,
                    help="render size N or WxH (default 128; 256 with --ortho)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing region/ and drives/")
+    p.add_argument("--workers", type=int, default=1,
+                   help="drives rendered at once, one process each (the same world as one at a time; procedural only)")
     o = p.add_argument_group("a world from a real orthophoto (--ortho)")
     o.add_argument("--ortho", metavar="GEOTIFF", help="render the drives from this georeferenced image, any CRS, "
                                                       "with an oblique aerial camera (ignores --preset)")
@@ -136,9 +138,11 @@ def run(args: argparse.Namespace) -> int:
 def _simulate_procedural(args: argparse.Namespace) -> dict:
     from strm.sim.simulate import SimConfig, simulate
 
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
     cfg = SimConfig(preset=args.preset, drives=args.drives, seed=args.seed, duration_s=args.duration_s,
                     fps=args.fps, size=args.size or (128, 128), progress=not args.quiet,
-                    another_map=bool(args.another_map or args.real_flight))
+                    another_map=bool(args.another_map or args.real_flight), workers=args.workers)
     return simulate(args.world_dir, cfg, overwrite=args.overwrite)
 
 

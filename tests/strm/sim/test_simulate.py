@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import cv2
 import numpy as np
 import pytest
 from pyproj import Geod
@@ -105,6 +106,26 @@ def test_simulation_is_deterministic(tmp_path):
     assert rtk(tmp_path / "a") == rtk(tmp_path / "b") != rtk(tmp_path / "c")
     with pytest.raises(FileExistsError):
         simulate(tmp_path / "a", cfg)
+
+
+def test_drives_rendered_in_parallel_are_the_drives_rendered_one_at_a_time(tmp_path):
+    cfg = SimConfig(preset="tiny", drives=2, seed=3, duration_s=6, fps=1, size=(32, 32), progress=False)
+    simulate(tmp_path / "serial", cfg)
+    simulate(tmp_path / "parallel", SimConfig(**{**cfg.__dict__, "workers": 2}))
+    for name in ("drive_000/rtk.csv", "drive_000/frames.csv", "drive_001/rtk.nmea", "drive_001/phone.gpx"):
+        assert (tmp_path / "serial" / "drives" / name).read_bytes() == (tmp_path / "parallel" / "drives" / name).read_bytes()
+    serial, parallel = (cv2.VideoCapture(str(tmp_path / w / "drives" / "drive_001" / "video.avi"))
+                        for w in ("serial", "parallel"))
+    frames = 0
+    while True:
+        ok_a, a = serial.read()
+        ok_b, b = parallel.read()
+        assert ok_a == ok_b
+        if not ok_a:
+            break
+        np.testing.assert_array_equal(a, b)
+        frames += 1
+    assert frames == 6
 
 
 def test_rtk_has_cm_noise_and_bad_stretches():
