@@ -148,8 +148,11 @@ class MapSettings(BaseModel):
                     "steady_reads_spread), its wobble the root of an exponentially weighted mean square (weight "
                     "steady_decay on the newest) of each served fix's distance from where the two before it, held at "
                     "their velocity, put it; a fix whose wobble is unknown (a stream's first two fixes, or after a "
-                    "gap of more than 3 frame intervals) reports radius_scale x the spread. Fitted by how well it "
-                    "covers calibration days it was not fitted on. None: the radius does not read the course",
+                    "gap of more than 3 frame intervals) reports radius_scale x the spread. With "
+                    "radius_similarity_slope, both grow by exp(slope x (1 - similarity)): the course shows a "
+                    "day's error along the right street, the similarity a look-alike street whose lookups "
+                    "continue along the route. Fitted by how well it covers calibration days it was not fitted "
+                    "on. None: the radius does not read the course",
     )
     steady_decay: float | None = Field(default=None, gt=0, le=1,
                                        description="the newest fix's weight in the wobble's mean square "
@@ -168,9 +171,9 @@ class MapSettings(BaseModel):
         if (self.steady_radius_scale is None) != (self.steady_decay is None):
             raise ValueError("steady_radius_scale and steady_decay make one radius model: give both or neither")
         if self.steady_radius_scale is not None and any(
-                v is not None for v in (self.confident_similarity, self.radius_similarity_slope, self.agree_speed_mps)):
-            raise ValueError("steady_radius_scale is a radius model of its own: give it without confident_similarity, "
-                             "radius_similarity_slope or agree_speed_mps")
+                v is not None for v in (self.confident_similarity, self.agree_speed_mps)):
+            raise ValueError("steady_radius_scale is a radius model of its own: give it without confident_similarity "
+                             "or agree_speed_mps (it may grow by radius_similarity_slope)")
         if self.radius_similarity_slope is not None and self.confident_similarity is not None:
             raise ValueError("radius_similarity_slope and confident_similarity are two radius models: give one")
         if (self.agree_speed_mps is None) != (self.jump_radius_scale is None):

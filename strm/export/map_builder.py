@@ -221,11 +221,13 @@ def _agreement(speed: float, slope: float | None = None):
     return fit
 
 
-def _steady(decay: float, reads_spread: bool):
+def _steady(decay: float, reads_spread: bool, slope: float | None = None):
     """The model whose radius is a scale of the course's wobble (hypot with the floor, and with the
     spread where `reads_spread`), for the fixes whose wobble is known; the rest get one scale of their
     spread: a look-alike place's lookup leaves the course, and the right place's fixes wobble about it
-    by about their error, whatever the day's weather."""
+    by about their error, whatever the day's weather. With `slope`, both grow by exp(slope x (1 -
+    similarity)) as in _sloped_scale: a look-alike street whose lookups continue along the route wobbles
+    little, but its matches look less alike."""
     column = STEADY_DECAYS.index(decay)
 
     def fit(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict | None:
@@ -233,13 +235,14 @@ def _steady(decay: float, reads_spread: bool):
         known = np.isfinite(wobble)
         if known.sum() < 10:
             return None
+        grown = ratio / (1.0 if slope is None else _growth(slope, similarity))
         base = np.hypot(RADIUS_FLOOR_M, wobble[known])
         if reads_spread:
             base = np.hypot(base, reads.spread[known])
-        errors = ratio[known] * np.hypot(reads.spread[known], RADIUS_FLOOR_M)
-        rest = _scale(ratio[~known]) if (~known).sum() >= 10 else _scale(ratio)
+        errors = grown[known] * np.hypot(reads.spread[known], RADIUS_FLOOR_M)
+        rest = _scale(grown[~known]) if (~known).sum() >= 10 else _scale(grown)
         return _model(radius_scale=rest, steady_radius_scale=_scale(errors / base), steady_decay=decay,
-                      steady_reads_spread=reads_spread)
+                      steady_reads_spread=reads_spread, radius_similarity_slope=slope)
     return fit
 
 
@@ -248,7 +251,9 @@ def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None, wobble
     `similarity` (the thresholds fixed here, so that a model is the same on every subset it is fitted
     to); one that grows with each of SIMILARITY_SLOPES as the match looks less alike; and, given the
     fixes' `jump` rates (m/s, NaN: unknown), two split at each of AGREE_SPEEDS_MPS, alone and with each
-    slope on the fixes that jump (where a side holds fewer than 10 fixes, the model is left out)."""
+    slope on the fixes that jump (where a side holds fewer than 10 fixes, the model is left out); and,
+    given their course's `wobble`, a scale of it at each of STEADY_DECAYS, with and without the spread,
+    alone and grown by each slope."""
     thresholds = np.clip(np.quantile(similarity, CONFIDENCE_QUANTILES), -1.0, 1.0) if len(similarity) else []
     models = {"one scale": _one_scale,
               **{f"two scales, split at similarity {t:.3f} (the {q:.0%} quantile)": _two_scales(float(t))
@@ -264,7 +269,10 @@ def radius_models(similarity: np.ndarray, jump: np.ndarray | None = None, wobble
         for decay in STEADY_DECAYS:
             for reads_spread in (False, True):
                 spread = " and the spread" if reads_spread else ""
-                models[f"{STEADY_PREFIX}{spread} (the newest fix weighing {decay:g})"] = _steady(decay, reads_spread)
+                course = f"{STEADY_PREFIX}{spread} (the newest fix weighing {decay:g})"
+                models[course] = _steady(decay, reads_spread)
+                for b in SIMILARITY_SLOPES:
+                    models[f"{course}, growing as exp({b:g} x (1 - similarity))"] = _steady(decay, reads_spread, b)
     return models
 
 

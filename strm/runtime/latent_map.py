@@ -159,6 +159,15 @@ def agreeing(params: MapSettings, jump_mps) -> np.ndarray:
         return np.isfinite(jump_mps) & (jump_mps <= params.agree_speed_mps)
 
 
+def _similarity_growth(params: MapSettings, similarity: np.ndarray) -> np.ndarray:
+    """(n,) exp(radius_similarity_slope x (1 - similarity)), ones without a slope; an unknown similarity
+    counts as none at all."""
+    if params.radius_similarity_slope is None:
+        return np.ones(similarity.shape)
+    alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
+    return np.exp(params.radius_similarity_slope * (1.0 - alike))
+
+
 def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndarray | None = None,
                   spread_m: np.ndarray | None = None, wobble_m: np.ndarray | None = None) -> np.ndarray:
     """(n,) the scale from each match's spread to its reported radius (which is the scale x
@@ -168,7 +177,8 @@ def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndar
     rate `jump_mps` (n,) (None or NaN: unknown) agrees reports radius_scale and any other
     jump_radius_scale, grown by the slope where one is given. Where they read the course
     (`steady_radius_scale`), a fix of known wobble `wobble_m` (n,) and spread `spread_m` (n,) reports
-    steady_radius_scale x hypot(RADIUS_FLOOR_M, wobble[, spread]), any other radius_scale x the spread."""
+    steady_radius_scale x hypot(RADIUS_FLOOR_M, wobble[, spread]), any other radius_scale x the spread,
+    both grown by the slope where one is given."""
     similarity = np.asarray(similarity, np.float64)
     if params.reads_course and params.steady_radius_scale is not None:
         nan = np.full(similarity.shape, np.nan)
@@ -179,17 +189,13 @@ def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndar
         if params.steady_reads_spread:
             base = np.hypot(base, np.where(known, spread, 0.0))
         steady = params.steady_radius_scale * base / np.hypot(np.where(known, spread, 0.0), RADIUS_FLOOR_M)
-        return np.where(known, steady, params.radius_scale)
+        return np.where(known, steady, params.radius_scale) * _similarity_growth(params, similarity)
     if params.agree_speed_mps is not None and params.jump_radius_scale is not None:
         jump_mps = np.full(similarity.shape, np.nan) if jump_mps is None else np.asarray(jump_mps, np.float64)
-        jumping = np.full(similarity.shape, params.jump_radius_scale)
-        if params.radius_similarity_slope is not None:
-            alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
-            jumping = jumping * np.exp(params.radius_similarity_slope * (1.0 - alike))
+        jumping = params.jump_radius_scale * _similarity_growth(params, similarity)
         return np.where(agreeing(params, jump_mps), params.radius_scale, jumping)
-    if params.radius_similarity_slope is not None:  # an unknown similarity counts as none at all
-        alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
-        return params.radius_scale * np.exp(params.radius_similarity_slope * (1.0 - alike))
+    if params.radius_similarity_slope is not None:
+        return params.radius_scale * _similarity_growth(params, similarity)
     if params.confident_similarity is None or params.unsure_radius_scale is None:
         return np.full(similarity.shape, params.radius_scale)
     return np.where(similarity >= params.confident_similarity, params.radius_scale, params.unsure_radius_scale)

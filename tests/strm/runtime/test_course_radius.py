@@ -11,7 +11,13 @@ from pyproj import Geod
 
 from registry_fixtures import CITY
 from strm.bundle.manifest import MapSettings
-from strm.export.map_builder import STEADY_DECAYS, STEADY_PREFIX, attach_latent_map, fit_radius_scales
+from strm.export.map_builder import (
+    SIMILARITY_SLOPES,
+    STEADY_DECAYS,
+    STEADY_PREFIX,
+    attach_latent_map,
+    fit_radius_scales,
+)
 from strm.runtime import Runtime, StreamLocalizer
 from strm.runtime.latent_map import RADIUS_FLOOR_M, LatentMap, advanced, course_residual_m
 
@@ -76,7 +82,8 @@ def test_course_settings_are_a_model_of_their_own_and_finite():
     with pytest.raises(ValueError, match="radius model of its own"):
         MapSettings(steady_radius_scale=2.0, steady_decay=0.3, agree_speed_mps=8.0, jump_radius_scale=3.0)
     with pytest.raises(ValueError, match="radius model of its own"):
-        MapSettings(steady_radius_scale=2.0, steady_decay=0.3, radius_similarity_slope=10.0)
+        MapSettings(steady_radius_scale=2.0, steady_decay=0.3, confident_similarity=0.9, unsure_radius_scale=3.0)
+    MapSettings(steady_radius_scale=2.0, steady_decay=0.3, radius_similarity_slope=10.0)  # the course grown by the slope
     for bad in (float("nan"), float("inf"), 0.0, -1.0):
         with pytest.raises(ValueError):
             MapSettings(steady_radius_scale=bad, steady_decay=0.3)
@@ -125,7 +132,8 @@ def test_a_wobble_that_says_nothing_of_the_error_leaves_the_radius_to_the_frame(
     fit = fit_radius_scales(errors, radii, similarity, day, wobble=wobble)
     assert not fit.model.startswith(STEADY_PREFIX), fit.model
     assert fit.scales["steady_radius_scale"] is None
-    assert sum(name.startswith(STEADY_PREFIX) for name in fit.held_out_rms) == 2 * len(STEADY_DECAYS)  # tried
+    tried = sum(name.startswith(STEADY_PREFIX) for name in fit.held_out_rms)
+    assert tried == 2 * len(STEADY_DECAYS) * (1 + len(SIMILARITY_SLOPES))
     assert (fit.model, fit.scales) == (lambda f: (f.model, f.scales))(fit_radius_scales(errors, radii, similarity, day))
 
 
@@ -199,3 +207,36 @@ def test_a_batch_holding_two_frames_of_a_stream_reads_its_course_as_one_at_a_tim
             assert (fix.lat, fix.lon, fix.h_acc_m) == pytest.approx((want.lat, want.lon, want.h_acc_m), abs=1e-9)
             tracks[s] = followed_track(rt, tracks[s], fix)  # as the service keeps state.map_track
     assert len({round(f.h_acc_m, 6) for f in alone["A"]}) >= 3  # the radius did follow the course
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_the_course_grown_by_the_similarity_covers_a_look_alike_day_the_course_alone_misses(seed):
+    """Four days whose error follows their wobble and one (a hazy day on look-alike streets) whose
+    lookups continue along the route: it wobbles little, but its matches look less alike."""
+    rng = np.random.default_rng(seed)
+    day, radii, similarity = _days(rng)
+    level = np.array([0.7, 1.0, 1.5, 2.5, 1.2])[day]
+    wobble = level[:, None] * rng.uniform(0.8, 1.25, (day.size, len(STEADY_DECAYS)))
+    errors = level * rng.rayleigh(1.0, day.size)
+    hazy = day == 4
+    similarity[hazy] = np.clip(rng.normal(0.75, 0.02, hazy.sum()), -1.0, 1.0)
+    errors[hazy] *= 20.0  # tens of metres off, wobbling as little as the rest
+    fit = fit_radius_scales(errors, radii, similarity, day, wobble=wobble)
+    course_alone = [n for n in fit.held_out_rms if n.startswith(STEADY_PREFIX) and "growing" not in n]
+    assert fit.model.startswith(STEADY_PREFIX) and "growing" in fit.model, fit.model
+    assert fit.held_out_rms[fit.model] < min(fit.held_out_rms[n] for n in course_alone) - 0.05
+    params = MapSettings(**fit.scales)
+    assert params.reads_course and params.radius_similarity_slope in SIMILARITY_SLOPES
+    # as the runtime applies it, computed here from the manifest's words: the course's scale x the
+    # growth, so the hazy day's radius is its wobble's scale times exp(slope x (1 - similarity))
+    from strm.runtime.latent_map import radius_scales
+
+    spread = np.sqrt(radii ** 2 - RADIUS_FLOOR_M ** 2)
+    w = wobble[:, STEADY_DECAYS.index(params.steady_decay)]
+    base = np.hypot(RADIUS_FLOOR_M, w)
+    if params.steady_reads_spread:
+        base = np.hypot(base, spread)
+    expected = params.steady_radius_scale * base * np.exp(params.radius_similarity_slope * (1.0 - similarity))
+    reported = radius_scales(params, similarity, None, spread, w) * radii
+    np.testing.assert_allclose(reported, expected, rtol=1e-9)
+    assert np.mean(errors[hazy] <= reported[hazy]) > 0.4
