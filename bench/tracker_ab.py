@@ -7,6 +7,7 @@ session at a time, this one a session at a time and through Tracker.update_many,
 
     git show af69cb9:strm/runtime/tracker.py > /tmp/old_tracker.py
     python bench/tracker_ab.py /tmp/old_tracker.py --frames 60 --sessions 64 --timed 5 --warm 10
+    # an older projection too: --old-projection /tmp/old_projection.py (git show REV:strm/runtime/projection.py)
 
 The older module is loaded beside strm.runtime's own (it imports the same camera, ground map and
 terrain modules), so it must be one these still serve.
@@ -29,13 +30,27 @@ sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
 
-def load_old(path: str):
-    spec = importlib.util.spec_from_file_location("old_tracker", path)
+def load_module(name: str, path: str):
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
-    sys.modules["old_tracker"] = module  # dataclasses look their module up
+    sys.modules[name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
     return module
+
+
+def load_old(path: str, projection_path: str | None = None):
+    """The older tracker module; with `projection_path`, importing the older strm/runtime/projection.py
+    in place of this one's (restored after)."""
+    if projection_path is None:
+        return load_module("old_tracker", path)
+    import strm.runtime.projection as current
+
+    sys.modules["strm.runtime.projection"] = load_module("old_projection", projection_path)
+    try:
+        return load_module("old_tracker", path)
+    finally:
+        sys.modules["strm.runtime.projection"] = current
 
 
 def main() -> int:
@@ -47,12 +62,13 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("old_tracker", help="an older strm/runtime/tracker.py")
+    ap.add_argument("--old-projection", help="the older strm/runtime/projection.py it imports, where this one's differs")
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--sessions", type=int, default=64)
     ap.add_argument("--timed", type=int, default=5, help="frames timed per session")
     ap.add_argument("--warm", type=int, default=10, help="frames per session before the timed ones")
     args = ap.parse_args()
-    old_mod = load_old(args.old_tracker)
+    old_mod = load_old(args.old_tracker, args.old_projection)
     t = tk.tracked_bundle(REPO / "artifacts" / "bench-suite")
     rt = Runtime(t.bundle, intra_op_threads=1)
     new = rt.tracker
