@@ -674,6 +674,8 @@ class Tracker:
         state.estimate = (float(fix_xy[0]), float(fix_xy[1]), heading)
         state.t = float(t)
         state.view = None if view is None else view.astype(np.float16)
+        # A lost fix reaches as far as the particles it was drawn from (weighed as they were, before resampling).
+        reach = _weighted_quantile(np.hypot(P[:, X] - fix_xy[0], P[:, Y] - fix_xy[1]), w, 0.95) if state.lost else 0.0
         if 1.0 / float(np.sum(w * w)) < s.particles / 2:
             P, logw = self._resample(P, w, rng)
         else:
@@ -684,7 +686,6 @@ class Tracker:
         state.spread_m = spread
         radius = s.radius_scale * math.hypot(spread, s.radius_floor_m)
         if state.lost:
-            reach = _weighted_quantile(np.hypot(P[:, X] - fix_xy[0], P[:, Y] - fix_xy[1]), w, 0.95)
             floor = self.map_radius_m if state.found_t is None else \
                 s.lost_radius_m + s.max_speed_mps * 0.5 * max(t - state.found_t, 0.0)
             radius = max(radius, reach, min(floor, self.map_radius_m))

@@ -118,6 +118,44 @@ def test_a_stored_tracker_resumes_exactly(tracked, tmp_path, odometry):
         TrackerState.from_bytes(blob[:-4])
 
 
+def test_a_lost_fix_reaches_as_far_as_the_particles_it_was_drawn_from(tracked, monkeypatch):
+    """A lost fix's reach is the weighted quantile of the particles that made it, with their own
+    weights: read before they are resampled for the next frame (the resampled particles, paired with
+    the weights of the ones they replaced, would say anything)."""
+    import strm.runtime.tracker as tracker_module
+    from strm.data.drive import iter_frames, load_drive
+
+    world, _, bundle = tracked
+    rt = Runtime(bundle)
+    drive = load_drive(world / "drives" / "drive_001")
+    idx = np.arange(0, 3 * 5, 5)
+    frames = [rgb for _, rgb in iter_frames(drive.video, idx)]
+    calls: list[tuple[str, np.ndarray]] = []
+    quantile, resample = tracker_module._weighted_quantile, tracker_module.Tracker._resample
+
+    def recorded_quantile(values, w, q):
+        calls.append(("quantile", np.asarray(w).copy()))
+        return quantile(values, w, q)
+
+    def recorded_resample(self, P, w, rng):
+        calls.append(("resample", np.asarray(w).copy()))
+        return resample(self, P, w, rng)
+
+    monkeypatch.setattr(tracker_module, "_weighted_quantile", recorded_quantile)
+    monkeypatch.setattr(tracker_module.Tracker, "_resample", recorded_resample)
+    loc = StreamLocalizer(rt, seed=3)
+    for t, f in zip(drive.frame_times[idx], frames):
+        calls.clear()
+        fix = loc.push_frame(float(t), f)
+        if fix.lost and any(name == "resample" for name, _ in calls):
+            break
+    else:
+        pytest.fail("a cold start resamples while lost")
+    names = [name for name, _ in calls]
+    assert names.index("quantile") < names.index("resample")
+    assert np.array_equal(calls[names.index("quantile")][1], calls[names.index("resample")][1])
+
+
 def test_batched_streams_are_tracked_as_each_alone(tracked):
     world, _, bundle = tracked
     rt = Runtime(bundle)
