@@ -514,6 +514,8 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
     service core: one inference worker, then one per core), one stream and 64 streams over gRPC through
     `strm serve`; where the tracker's time goes (StageTimer over a lock-step stream); its state's bytes.
     `sessions` 0 leaves the many-session rows out (on a loaded machine they queue for minutes)."""
+    import cv2
+
     import tracked as tk
     from service.settings import usable_cores
     from strm.runtime import Runtime
@@ -525,6 +527,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
 
     load, up = list(os.getloadavg()), _uptime()
     t = tk.tracked_bundle(CACHE)
+    cv2.setNumThreads(1)  # the lock-step row on one core, as a served worker's OpenCV calls (ServiceCore)
     rt = Runtime(t.bundle, intra_op_threads=1)
     tr = rt.tracker
     n = min(len(t.jpegs), 60 if quick else 240)
@@ -532,7 +535,7 @@ def tracker_served(quick: bool, sessions: int = 64) -> dict:
     rgb, times = t.rgb[:n], t.times[:n]
     out: dict = {
         "quick": quick, "load_avg_at_start": load, "uptime_at_start": up, "inference_workers": usable_cores(),
-        "blas_threads_in_process": _blas_threads(),
+        "blas_threads_in_process": _blas_threads(), "opencv_threads_in_process": cv2.getNumThreads(),
         "ort_1_thread_gemm_gflops": gemm(True)["ort_1_thread_gflops"],  # the machine's speed, beside the head figures'
         "bundle": {"model": "tiny STRM (strm.export.testing.tiny_config), untrained", "frame_px": list(rgb[0].shape[:2]),
                    "fpp_px": [rt.manifest.fpp.height, rt.manifest.fpp.width], "seq_len": rt.manifest.seq_len,
@@ -1086,7 +1089,8 @@ def _tracker_markdown(tr: dict, p: dict | None, host: str, measured: str) -> lis
              f"{' (a `--quick` run)' if tr.get('quick') else ''}; "
              + (f"{d['sessions']} sessions: {d['frames_per_stream_64']} frames each, every session the same drive with "
                 f"its own filter" if d.get("sessions", 64) else "no many-session rows in this run (`--tracker-sessions 0`)")
-             + f". In-process: one onnxruntime thread (BLAS: {tr.get('blas_threads_in_process', '1')}); the core with one "
+             + f". In-process: one onnxruntime thread (BLAS: {tr.get('blas_threads_in_process', '1')}; OpenCV: "
+             f"{tr.get('opencv_threads_in_process', 'its default')}); the core with one "
              f"inference worker, then one per core ({tr['inference_workers']}); over gRPC: `strm serve` on loopback, "
              f"max_batch {TRACKER_MAX_BATCH}, max_wait 2 ms, a worker per core, the client on the same host; the frame "
              f"deadline raised from 5 s to {TRACKER_DEADLINE_MS / 1000:.0f} s (64 streams starting lost at once queue "

@@ -23,6 +23,8 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 
+import cv2
+
 from model_registry.errors import ValidationFailed
 from service import images
 from service.admission import InflightQuota, check_capture_time, check_request
@@ -46,7 +48,7 @@ from service.sessions import (
     new_owner,
     new_session_id,
 )
-from service.settings import ServiceSettings
+from service.settings import ServiceSettings, usable_cores
 from service.tracks import TrackLog
 from strm.bundle.errors import STRMError
 
@@ -90,6 +92,9 @@ class LocalizationCore:
         self.pipeline: FramePipeline | None = None
         self.store: SessionStore = store or make_store(s)
         self.limits = images.Limits(s.max_frame_bytes, s.max_image_width, s.max_image_height, s.max_image_pixels)
+        # OpenCV's own thread pool (the tracker's remap, blur and template matching) would give every inference
+        # worker a thread per core: each gets inference_threads, as its onnxruntime sessions do (process-wide).
+        cv2.setNumThreads(s.inference_threads or usable_cores())
         self.ready = False
         self.draining = False
         self.load_error: str | None = None

@@ -184,3 +184,18 @@ def test_health_is_not_serving_until_the_registry_is_loaded(registry_root):
 
     S = health_pb2.HealthCheckResponse
     assert asyncio.run(run()) == [S.NOT_SERVING, S.SERVING, S.NOT_SERVING]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_each_workers_opencv_calls_get_its_inference_threads(registry_root, threads):
+    """OpenCV's pool (the tracker's remap, blur, template matching) is sized as onnxruntime's per
+    worker, not a thread per core for every worker."""
+    root, _ = registry_root
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(7)
+    try:
+        s = ServiceSettings(registry_root=root, allow_anonymous=True, inference_threads=threads)
+        LocalizationCore(s, lambda cb: open_registry(s, cb))
+        assert cv2.getNumThreads() == threads
+    finally:
+        cv2.setNumThreads(before)
