@@ -32,6 +32,7 @@ from strm.runtime.latent_map import (
     agreeing,
     jump_rates,
     radius_scales,
+    similarity_growth,
 )
 
 MAP_FILE = "latent_map.npz"
@@ -176,10 +177,6 @@ class StreamReads(NamedTuple):
         return None if decay is None else self.wobble[:, STEADY_DECAYS.index(decay)]
 
 
-def _growth(slope: float, similarity: np.ndarray) -> np.ndarray:
-    return np.exp(slope * (1.0 - np.clip(similarity, -1.0, 1.0)))
-
-
 def _one_scale(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict:
     return _model(radius_scale=_scale(ratio))
 
@@ -188,7 +185,7 @@ def _sloped_scale(slope: float):
     """The model whose scale grows by exp(slope x (1 - similarity)): a look-alike place's match is
     less alike than the right place's, by degrees rather than at one threshold."""
     def fit(ratio: np.ndarray, similarity: np.ndarray, reads: StreamReads) -> dict:
-        return _model(radius_scale=_scale(ratio / _growth(slope, similarity)), radius_similarity_slope=slope)
+        return _model(radius_scale=_scale(ratio / similarity_growth(slope, similarity)), radius_similarity_slope=slope)
     return fit
 
 
@@ -215,7 +212,7 @@ def _agreement(speed: float, slope: float | None = None):
         agree = agreeing(rule, reads.jump)
         if agree.sum() < 10 or (~agree).sum() < 10:
             return None
-        growth = 1.0 if slope is None else _growth(slope, similarity)
+        growth = similarity_growth(slope, similarity)
         return _model(radius_scale=_scale(ratio[agree]), agree_speed_mps=speed,
                       jump_radius_scale=_scale((ratio / growth)[~agree]), radius_similarity_slope=slope)
     return fit
@@ -235,7 +232,7 @@ def _steady(decay: float, reads_spread: bool, slope: float | None = None):
         known = np.isfinite(wobble)
         if known.sum() < 10:
             return None
-        grown = ratio / (1.0 if slope is None else _growth(slope, similarity))
+        grown = ratio / similarity_growth(slope, similarity)
         base = np.hypot(RADIUS_FLOOR_M, wobble[known])
         if reads_spread:
             base = np.hypot(base, reads.spread[known])

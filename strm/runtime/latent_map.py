@@ -159,13 +159,13 @@ def agreeing(params: MapSettings, jump_mps) -> np.ndarray:
         return np.isfinite(jump_mps) & (jump_mps <= params.agree_speed_mps)
 
 
-def _similarity_growth(params: MapSettings, similarity: np.ndarray) -> np.ndarray:
-    """(n,) exp(radius_similarity_slope x (1 - similarity)), ones without a slope; an unknown similarity
-    counts as none at all."""
-    if params.radius_similarity_slope is None:
+def similarity_growth(slope: float | None, similarity: np.ndarray) -> np.ndarray:
+    """(n,) how a radius grows as the best match looks less alike: exp(slope x (1 - similarity)), ones
+    without a slope; an unknown similarity counts as none at all."""
+    similarity = np.asarray(similarity, np.float64)
+    if slope is None:
         return np.ones(similarity.shape)
-    alike = np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)
-    return np.exp(params.radius_similarity_slope * (1.0 - alike))
+    return np.exp(slope * (1.0 - np.clip(np.nan_to_num(similarity, nan=0.0), -1.0, 1.0)))
 
 
 def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndarray | None = None,
@@ -189,13 +189,13 @@ def radius_scales(params: MapSettings, similarity: np.ndarray, jump_mps: np.ndar
         if params.steady_reads_spread:
             base = np.hypot(base, np.where(known, spread, 0.0))
         steady = params.steady_radius_scale * base / np.hypot(np.where(known, spread, 0.0), RADIUS_FLOOR_M)
-        return np.where(known, steady, params.radius_scale) * _similarity_growth(params, similarity)
+        return np.where(known, steady, params.radius_scale) * similarity_growth(params.radius_similarity_slope, similarity)
     if params.agree_speed_mps is not None and params.jump_radius_scale is not None:
         jump_mps = np.full(similarity.shape, np.nan) if jump_mps is None else np.asarray(jump_mps, np.float64)
-        jumping = params.jump_radius_scale * _similarity_growth(params, similarity)
+        jumping = params.jump_radius_scale * similarity_growth(params.radius_similarity_slope, similarity)
         return np.where(agreeing(params, jump_mps), params.radius_scale, jumping)
     if params.radius_similarity_slope is not None:
-        return params.radius_scale * _similarity_growth(params, similarity)
+        return params.radius_scale * similarity_growth(params.radius_similarity_slope, similarity)
     if params.confident_similarity is None or params.unsure_radius_scale is None:
         return np.full(similarity.shape, params.radius_scale)
     return np.where(similarity >= params.confident_similarity, params.radius_scale, params.unsure_radius_scale)
