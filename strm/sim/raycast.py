@@ -2,7 +2,7 @@
 
 Written apart from the runtime's camera model on purpose (the tracker must never agree with
 the renderer by construction; tests/strm/sim/test_ortho_sim.py fails if this package imports
-`strm.runtime.camera`). Conventions:
+the runtime's camera module or the tracker). Conventions:
 
 - world: local metres, x east, y north, z up (the terrain's heights in the same metres);
 - camera: x right, y down, z along the optical axis (OpenCV's);
