@@ -1,14 +1,16 @@
 """One tenant floods, another streams lock-step: the second's latency (issue 32 item 2).
 
-    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 300]
+    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 1200] [--rounds 4]
 
 A real `strm serve` with the paper-size model (or the test suite's tiny one). Tenant B (the `client` key) sends one frame over a gRPC stream
 and waits for its answer before the next, `--frames` times: first with the server idle, then while
 tenant A (the `other` key) floods over `--flood-streams` gRPC streams with small JPEGs whose headers
 say 4096x3072 (flat colour: about 100 KB each, 12.6 Mpx to decode), as fast as the server takes them.
-Reports B's p50 / p99 / max latency idle and flooded, its errors, A's answers, the server's RSS growth
-and whether /readyz said at_capacity during the flood; writes bench/results/tenant_flood.json.
-Target: B's flooded p99 within 2x its idle p99.
+The idle and flooded runs alternate over `--rounds` rounds (each `--frames` / rounds frames), so that
+the machine drifting (another job, the server's own warm-up) weighs on both alike; the latencies are
+pooled over the rounds. Reports B's p50 / p99 / max latency idle and flooded (and per round), its
+errors, A's answers, the server's RSS growth and whether /readyz said at_capacity during the flood;
+writes bench/results/tenant_flood.json. Target: B's flooded p99 within 2x its idle p99.
 """
 
 from __future__ import annotations
@@ -115,10 +117,12 @@ def main() -> None:
     ap.add_argument("--flood-size", default="4096x3072", help="A's frames, WxH of flat colour (default: what the "
                                                               "limits admit at most)")
     ap.add_argument("--env", nargs="*", default=[], help="STRM_*=VALUE settings of the server")
-    ap.add_argument("--frames", type=int, default=300, help="B's lock-step frames, idle and flooded each")
+    ap.add_argument("--frames", type=int, default=1200, help="B's lock-step frames, idle and flooded each")
+    ap.add_argument("--rounds", type=int, default=4, help="idle and flooded runs alternate this many times")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tenant_flood.json"))
     args = ap.parse_args()
 
+    load_at_start = os.getloadavg()
     work = Path(tempfile.mkdtemp(prefix="strm-flood-"))
     try:
         bundle, name, _, interval, size = bench_model(args.model, work)
@@ -128,31 +132,42 @@ def main() -> None:
             width, height = (int(v) for v in args.flood_size.split("x"))
             big = jpeg(np.full((height, width, 3), 90, np.uint8))
             lock_step(srv.grpc_target, b_frames, 30, name, interval)  # warm: full windows from here on
-            idle, idle_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
             pid = srv.ports["pid"]
             rss_before = rss_bytes(pid)
-            context = multiprocessing.get_context("spawn")
-            stop, results = context.Event(), context.Queue()
-            flooder = context.Process(target=flood_process, args=(srv.grpc_target, big, args.flood_streams, stop,
-                                                                 results, name, KEYS.metadata(KEYS.other), args.flood_nice), daemon=True)
-            flooder.start()
-            time.sleep(2.0)  # the flood is under way
+            per_round = max(1, args.frames // args.rounds)
+            idle, flooded, idle_errors, flooded_errors, rounds = [], [], 0, 0, []
+            counts: dict = {}
             at_capacity, peak_rss = [], [rss_before]
+            context = multiprocessing.get_context("spawn")
+            for _ in range(args.rounds):
+                lat, err = lock_step(srv.grpc_target, b_frames, per_round, name, interval)
+                idle += lat
+                idle_errors += err
+                stop, results = context.Event(), context.Queue()
+                flooder = context.Process(target=flood_process, args=(srv.grpc_target, big, args.flood_streams, stop,
+                                                                     results, name, KEYS.metadata(KEYS.other),
+                                                                     args.flood_nice), daemon=True)
+                flooder.start()
+                time.sleep(2.0)  # the flood is under way
 
-            def watch():
-                while not stop.is_set():
-                    r = httpx.get(f"{srv.rest}/readyz", timeout=10).json()
-                    at_capacity.append(bool(r.get("at_capacity")))
-                    peak_rss.append(rss_bytes(pid))
-                    time.sleep(0.5)
+                def watch():
+                    while not stop.is_set():
+                        r = httpx.get(f"{srv.rest}/readyz", timeout=10).json()
+                        at_capacity.append(bool(r.get("at_capacity")))
+                        peak_rss.append(rss_bytes(pid))
+                        time.sleep(0.5)
 
-            watcher = threading.Thread(target=watch, daemon=True)
-            watcher.start()
-            flooded, flooded_errors = lock_step(srv.grpc_target, b_frames, args.frames, name, interval)
-            stop.set()
-            counts = results.get(timeout=120)
-            flooder.join(60)
-            watcher.join(10)
+                watcher = threading.Thread(target=watch, daemon=True)
+                watcher.start()
+                flat, ferr = lock_step(srv.grpc_target, b_frames, per_round, name, interval)
+                flooded += flat
+                flooded_errors += ferr
+                stop.set()
+                for code, n in results.get(timeout=120).items():
+                    counts[code] = counts.get(code, 0) + n
+                flooder.join(60)
+                watcher.join(10)
+                rounds.append({"idle_p99_ms": summary(lat)["p99_ms"], "flooded_p99_ms": summary(flat)["p99_ms"]})
         finally:
             srv.stop()
     finally:
@@ -160,10 +175,12 @@ def main() -> None:
     idle_s, flooded_s = summary(idle), summary(flooded)
     result = {
         "when": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
+        "load_avg": {"start": [round(v, 2) for v in load_at_start], "end": [round(v, 2) for v in os.getloadavg()]},
         "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice, "frame": f"{args.flood_size} flat JPEG",
                   "frame_bytes": len(big),
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
+        "rounds": rounds,
         "p99_ratio": flooded_s["p99_ms"] / idle_s["p99_ms"],
         "rss_growth_mib": (max(peak_rss) - rss_before) / (1 << 20),
         "readyz_at_capacity_share": float(np.mean(at_capacity)) if at_capacity else None,

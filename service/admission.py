@@ -66,8 +66,9 @@ class InflightQuota:
     A stream waits for a slot (`slot`) while its key holds `limit` frames, or `shared_limit` while
     other keys stream too (`keys_streaming`): every frame crosses the one event loop several times,
     which serves its ready work in order, so another key's frame queues behind about as many of a
-    flooding key's steps as that key has frames in flight. A small share (a frame per worker) keeps
-    that queue short, for a lower throughput of the flooding key while others stream."""
+    flooding key's steps as that key has frames in flight. A small share (a frame per worker but one)
+    keeps that queue short and a worker free for the others' frames (LocalizationCore._rehome sends
+    them there), for a lower throughput of the flooding key while others stream."""
 
     def __init__(self, limit: int, retry_after_s: float, metrics: Metrics, shared_limit: int | None = None,
                  keys_streaming: Callable[[], int] | None = None):

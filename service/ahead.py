@@ -41,8 +41,11 @@ class AheadBuilder:
         if not batch:
             return
         att = batch[0].att
-        with self._locks[att.worker]:
-            dirty = self._dirty[att.worker]
+        worker = att.worker
+        with self._locks[worker]:
+            if att.worker != worker:  # it moved to another worker (`moved`), which touches it after its own batch
+                return
+            dirty = self._dirty[worker]
             if any(job.att is not att for job in batch):
                 dirty.clear()
             elif att.stream and not att.lost:
@@ -52,6 +55,17 @@ class AheadBuilder:
         """The streams `worker` would build ahead for, in the order it would (a copy)."""
         with self._locks[worker]:
             return list(self._dirty[worker].values())
+
+    def moved(self, att: Attachment, worker: int) -> None:
+        """The stream's frames go to `worker` from now on (it has none in flight). Once this returns, its
+        old worker's idle work no longer touches its buffer; the prefix built ahead for it is kept."""
+        old = att.worker
+        with self._locks[old]:
+            was = self._dirty[old].pop(id(att), None)
+            att.worker = worker
+        if was is not None:
+            with self._locks[worker]:
+                self._dirty[worker][id(att)] = att
 
     def detached(self, att: Attachment) -> None:
         """The stream ended: once this returns, no idle work touches its buffer, and the prefix built

@@ -1,7 +1,8 @@
 """The micro-batcher: per-worker fair queues, and worker threads that hand whole batches to one callable.
 
 Frames of one attachment (a stream, or one REST call: a session has one at a time, under its lease)
-always go to the worker it was given (`Attachment.worker`) and keep their arrival order, so a batch
+go to its worker (`Attachment.worker`, which changes only while none of its frames is in flight:
+LocalizationCore._rehome) and keep their arrival order, so a batch
 that holds several frames of one session gives exactly the fixes of one-at-a-time processing. What
 one principal may hold of the queue is bounded before its frames get here
 (service.admission.InflightQuota).
@@ -60,6 +61,10 @@ class FairQueue:
                 del self._lanes[principal], self._last[principal]
             return item
 
+    @property
+    def empty(self) -> bool:
+        return not self._lanes
+
     def stop(self) -> None:
         """What is queued is still handed out; then get() returns STOP."""
         with self._cond:
@@ -107,6 +112,7 @@ class Batcher:
         # Set by the owner: whether a stage before the queue is over its budget (service.decoding).
         self.busy: Callable[[], bool] | None = None
         self._queues = [FairQueue() for _ in range(workers)]
+        self._running = [False] * workers  # each worker's: whether it is running a batch (read anywhere)
         metrics.queue_capacity.set(max_queue)
         metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)
         self._depth = 0
@@ -153,6 +159,10 @@ class Batcher:
     def unreserve(self) -> None:
         """A reserved frame that never reached the queue (answered while it was decoded)."""
         self._release(1)
+
+    def idle_workers(self) -> list[int]:
+        """The workers running no batch with nothing queued, as of now (a hint: it may change at once)."""
+        return [w for w, q in enumerate(self._queues) if not self._running[w] and q.empty]
 
     def put(self, job: Admitted) -> None:
         """A reserved frame, into its worker's queue."""
@@ -216,6 +226,7 @@ class Batcher:
                 continue
             if first is STOP:
                 return
+            self._running[worker] = True
             batch = self._next_batch(worker, first, q)
             self._taken(batch)
             self.metrics.batch_size.observe(len(batch))
@@ -224,6 +235,8 @@ class Batcher:
                 self.handle(batch)
             except Exception:  # `handle` answers its frames itself; this only keeps the worker alive
                 log.exception("inference batch failed")
+            finally:
+                self._running[worker] = False
             idle_work = self.idle is not None
 
     def _idle(self, worker: int) -> bool:

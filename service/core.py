@@ -262,6 +262,29 @@ class LocalizationCore:
         self.metrics.active_sessions.set(len(self._attachments))
         return att
 
+    def _rehome(self, att: Attachment) -> None:
+        """Before a frame of an attachment with none in flight: when its worker is busy (a batch running or
+        frames queued) and another is idle, the attachment moves there. Its frames keep their order (none
+        is in flight to overtake), and a frame of one key no longer waits behind another key's batch on
+        its worker while a core has nothing to do. (Called on the event loop, as _attach.)"""
+        if att.pending or len(self._attached_per_worker) == 1:
+            return
+        idle = self.batcher.idle_workers()
+        if not idle or att.worker in idle:
+            return
+        worker = min(idle, key=self._attached_per_worker.__getitem__)
+        old = att.worker
+        if self.ahead is not None:
+            self.ahead.moved(att, worker)
+        else:
+            att.worker = worker
+        for w, step in ((old, -1), (worker, 1)):
+            self._attached_per_worker[w] += step
+            keys = self._keys_per_worker[w]
+            keys[att.principal] += step
+            if keys[att.principal] <= 0:
+                del keys[att.principal]
+
     async def _acquire(self, session_id: str, owner: str, principal: Principal) -> SessionState:
         """Take the session's lease for `principal`: another principal's session is SessionNotFound, like an unknown id."""
         check_session_id(session_id)
@@ -389,6 +412,7 @@ class LocalizationCore:
                 self.inflight.give(att.principal, 1)
                 raise
             cost = self.pipeline.frame_cost(att.view.model_ref) if self.pipeline is not None else 1.0
+            self._rehome(att)
             self.decoder.submit(Admitted(att, frame, header, received, time.monotonic() + budget, loop, fut, cost=cost))
         except STRMError as exc:
             out = error_out(att, frame, exc, received)

@@ -110,7 +110,8 @@ class FrameOut:
 class Attachment:
     """A stream (or one REST call) holding a session's ownership lease.
 
-    `state` is its worker's: only the worker that serves the session (`worker`) changes it, through
+    `state` is its worker's: only the worker that serves the session (`worker`, which the event loop
+    may change while none of its frames is in flight) changes it, through
     SessionState's methods. The event loop reads `view`, the snapshot the worker publishes after each
     stored batch. Losing the lease is the one thing both sides report: `lose` keeps the first reason."""
 

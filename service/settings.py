@@ -165,8 +165,8 @@ class ServiceSettings(BaseSettings):
                                 "default half of queue_max_frames, at least max_frames_per_request")
     shared_inflight_per_principal: int | None = Field(
         None, gt=0, description="while more than one API key streams, the frames one key's streams may have in "
-                                "flight; default one per inference worker (another key's frame queues on the event "
-                                "loop behind about this many of its steps)")
+                                "flight; default one less than the inference workers, at least one: a worker is left "
+                                "for the other keys' frames, which go to an idle worker when theirs is busy")
     frame_deadline_ms: float = Field(5000.0, gt=0)
     inference_timeout_ms: float = Field(
         2000.0, gt=0, allow_inf_nan=False,
@@ -245,7 +245,7 @@ class ServiceSettings(BaseSettings):
     def shared_inflight_per_principal_limit(self) -> int:
         if self.shared_inflight_per_principal is not None:
             return self.shared_inflight_per_principal
-        return max(1, self.inference_workers)
+        return max(1, self.inference_workers - 1)
 
     @property
     def inflight_per_principal(self) -> int:

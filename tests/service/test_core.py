@@ -105,6 +105,53 @@ def test_streams_go_to_the_least_loaded_worker(registry_root):
     assert out.error is None  # the frame went through that worker
 
 
+def test_a_stream_with_no_frame_in_flight_moves_to_an_idle_worker_when_its_own_is_busy(registry_root):
+    """A frame of a stream with none in flight, whose worker is running a batch, goes to the idle
+    worker and is answered while that batch still runs; a frame of a stream with one in flight waits
+    behind it on its worker, in order."""
+    root, _ = registry_root
+
+    async def run():
+        core = make_core(root, inference_workers=2)
+        gate = threading.Event()
+        real = core.batcher.handle
+
+        def held(batch):  # worker 0 runs its batch until the gate opens
+            if threading.current_thread().name == "strm-infer-0":
+                gate.wait(20)
+            real(batch)
+
+        core.batcher.handle = held
+        try:
+            data = [jpeg(f) for f in drive_frames(2, seed=7)]
+            a = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
+            b = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
+            c = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
+            placed = (a.worker, b.worker, c.worker)
+            first = core.submit(a, FrameIn(data[0], 10.0, 0))
+            while not core.batcher._running[0]:  # worker 0 has taken a's frame and is held in it
+                await asyncio.sleep(0.005)
+            second = core.submit(a, FrameIn(data[1], 10.5, 1))  # a's first frame is in flight: a stays
+            moved = await asyncio.wait_for(core.submit(c, FrameIn(data[0], 10.0, 0)), 15)
+            waiting = (first.done(), second.done())
+            counts = list(core._attached_per_worker)
+            gate.set()
+            outs = [await first, await second]
+            for att in (a, b, c):
+                await core.close_attachment(att)
+            return placed, (a.worker, c.worker), moved, waiting, counts, outs
+        finally:
+            gate.set()
+            await core.close()
+
+    placed, (a_worker, c_worker), moved, waiting, counts, outs = asyncio.run(run())
+    assert placed == (0, 1, 0)
+    assert moved.error is None and c_worker == 1  # answered while worker 0 was held: it ran on worker 1
+    assert waiting == (False, False) and a_worker == 0
+    assert counts == [1, 2]
+    assert all(o.error is None for o in outs) and [o.sequence for o in outs] == [0, 1]
+
+
 def test_frame_deadline_and_bounded_queue(registry_root):
     root, _ = registry_root
 
