@@ -8,7 +8,7 @@ tenant A (the `other` key) floods over `--flood-streams` gRPC streams with small
 say 4096x3072 (flat colour: about 100 KB each, 12.6 Mpx to decode), as fast as the server takes them.
 The idle and flooded runs alternate over `--rounds` rounds (each `--frames` / rounds frames), so that
 the machine drifting (another job, the server's own warm-up) weighs on both alike; the latencies are
-pooled over the rounds. Reports B's p50 / p99 / max latency idle and flooded (and per round), its
+pooled over the rounds. Reports B's p50 / p99 / max latency idle and flooded (and per round; also as the server measured it), its
 errors, A's answers, the server's RSS growth and whether /readyz said at_capacity during the flood;
 writes bench/results/tenant_flood.json. Target: B's flooded p99 within 2x its idle p99.
 """
@@ -40,8 +40,10 @@ from strm_protos import localizer_pb2_grpc as lgrpc
 from support import KEYS, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving
 
 
-def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: float) -> tuple[list[float], int]:
-    """n frames, one at a time over one stream: each frame's round trip (s) and the non-OK answers."""
+def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: float,
+              server: list[float] | None = None) -> tuple[list[float], int]:
+    """n frames, one at a time over one stream: each frame's round trip (s) and the non-OK answers;
+    `server` gets each frame's server_latency (s), as the server measured it."""
     import queue
 
     requests: queue.Queue = queue.Queue()
@@ -56,6 +58,8 @@ def lock_step(target: str, frames: list[bytes], n: int, model: str, interval: fl
             answer = next(answers)
             latencies.append(time.perf_counter() - sent)
             errors += answer.result.status.code != 0
+            if server is not None:
+                server.append(answer.result.server_latency.ToTimedelta().total_seconds())
         requests.put(None)
     return latencies, errors
 
@@ -136,11 +140,13 @@ def main() -> None:
             rss_before = rss_bytes(pid)
             per_round = max(1, args.frames // args.rounds)
             idle, flooded, idle_errors, flooded_errors, rounds = [], [], 0, 0, []
+            idle_server: list[float] = []
+            flooded_server: list[float] = []
             counts: dict = {}
             at_capacity, peak_rss = [], [rss_before]
             context = multiprocessing.get_context("spawn")
             for _ in range(args.rounds):
-                lat, err = lock_step(srv.grpc_target, b_frames, per_round, name, interval)
+                lat, err = lock_step(srv.grpc_target, b_frames, per_round, name, interval, idle_server)
                 idle += lat
                 idle_errors += err
                 stop, results = context.Event(), context.Queue()
@@ -159,7 +165,7 @@ def main() -> None:
 
                 watcher = threading.Thread(target=watch, daemon=True)
                 watcher.start()
-                flat, ferr = lock_step(srv.grpc_target, b_frames, per_round, name, interval)
+                flat, ferr = lock_step(srv.grpc_target, b_frames, per_round, name, interval, flooded_server)
                 flooded += flat
                 flooded_errors += ferr
                 stop.set()
@@ -181,6 +187,7 @@ def main() -> None:
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
         "rounds": rounds,
+        "b_server_latency": {"idle": summary(idle_server), "flooded": summary(flooded_server)},
         "p99_ratio": flooded_s["p99_ms"] / idle_s["p99_ms"],
         "rss_growth_mib": (max(peak_rss) - rss_before) / (1 << 20),
         "readyz_at_capacity_share": float(np.mean(at_capacity)) if at_capacity else None,
