@@ -156,7 +156,7 @@ def main() -> None:
                 flooder.start()
                 time.sleep(2.0)  # the flood is under way
 
-                def watch():
+                def watch(stop=stop):  # this round's flag: a late watcher must not outlive its round
                     while not stop.is_set():
                         r = httpx.get(f"{srv.rest}/readyz", timeout=10).json()
                         at_capacity.append(bool(r.get("at_capacity")))

@@ -8,7 +8,7 @@ the new slot. A worker whose batches hold several streams builds nothing ahead: 
 a unit of idle work would hold up its next batch, and its crossings batch their prefixes as before.
 
 Only the worker that serves a stream touches its buffer here, and a stream is forgotten (under that
-worker's lock) before its session can be attached anywhere else.
+worker's lock) before its session can be attached anywhere else, or moves to another worker (`moved`).
 """
 
 from __future__ import annotations
@@ -34,21 +34,18 @@ class AheadBuilder:
         self._dirty: list[OrderedDict[int, Attachment]] = [OrderedDict() for _ in range(workers)]
         self._locks = [threading.Lock() for _ in range(workers)]
 
-    def touched(self, batch: list[Admitted]) -> None:
-        """The stream of a batch just run (on its worker's thread). Only a batch of one stream's frames
+    def touched(self, batch: list[Admitted], worker: int) -> None:
+        """The stream of a batch `worker` just ran (on its thread). Only a batch of one stream's frames
         counts: a worker whose batches hold several streams has no idle time to give, and its crossings
         batch their prefixes anyway, so it stops building ahead."""
         if not batch:
             return
         att = batch[0].att
-        worker = att.worker
         with self._locks[worker]:
-            if att.worker != worker:  # it moved to another worker (`moved`), which touches it after its own batch
-                return
             dirty = self._dirty[worker]
             if any(job.att is not att for job in batch):
                 dirty.clear()
-            elif att.stream and not att.lost:
+            elif att.stream and not att.lost and att.worker == worker:  # not moved away since (`moved`)
                 dirty[id(att)] = att
 
     def pending(self, worker: int) -> list[Attachment]:
@@ -56,16 +53,24 @@ class AheadBuilder:
         with self._locks[worker]:
             return list(self._dirty[worker].values())
 
-    def moved(self, att: Attachment, worker: int) -> None:
-        """The stream's frames go to `worker` from now on (it has none in flight). Once this returns, its
-        old worker's idle work no longer touches its buffer; the prefix built ahead for it is kept."""
+    def moved(self, att: Attachment, worker: int) -> bool:
+        """Send the stream's frames to `worker` from now on (it has none in flight): once this returns
+        True, its old worker's idle work no longer touches its buffer; the prefix built ahead for it is
+        kept. False, and nothing changes, while the old worker is building a prefix: the caller (the
+        event loop) must not wait for that."""
         old = att.worker
-        with self._locks[old]:
+        lock = self._locks[old]
+        if not lock.acquire(blocking=False):
+            return False
+        try:
             was = self._dirty[old].pop(id(att), None)
             att.worker = worker
+        finally:
+            lock.release()
         if was is not None:
             with self._locks[worker]:
                 self._dirty[worker][id(att)] = att
+        return True
 
     def detached(self, att: Attachment) -> None:
         """The stream ended: once this returns, no idle work touches its buffer, and the prefix built

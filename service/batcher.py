@@ -113,6 +113,8 @@ class Batcher:
         self.busy: Callable[[], bool] | None = None
         self._queues = [FairQueue() for _ in range(workers)]
         self._running = [False] * workers  # each worker's: whether it is running a batch (read anywhere)
+        self._serving: list[frozenset[int]] = [frozenset()] * workers  # ids of the attachments in its batch
+        self._local = threading.local()  # .worker on each worker's own thread
         metrics.queue_capacity.set(max_queue)
         metrics.at_capacity.set_function(lambda: 1.0 if self.at_capacity else 0.0)
         self._depth = 0
@@ -161,8 +163,18 @@ class Batcher:
         self._release(1)
 
     def idle_workers(self) -> list[int]:
-        """The workers running no batch with nothing queued, as of now (a hint: it may change at once)."""
+        """The workers running no batch with nothing queued, as of now: a hint (it may change at once; a
+        worker counts as running from taking a batch's first frame until its after-batch work is done)."""
         return [w for w, q in enumerate(self._queues) if not self._running[w] and q.empty]
+
+    def in_batch(self, att) -> bool:
+        """Whether a batch now running holds a frame of `att` (its future may be resolved or cancelled
+        while the batch still runs: only the batch's end lets go of the attachment's state)."""
+        return any(id(att) in serving for serving in self._serving)
+
+    def current_worker(self) -> int | None:
+        """The worker whose thread calls this (None on any other thread)."""
+        return getattr(self._local, "worker", None)
 
     def put(self, job: Admitted) -> None:
         """A reserved frame, into its worker's queue."""
@@ -218,6 +230,7 @@ class Batcher:
         return batch
 
     def _run(self, worker: int, q: FairQueue) -> None:
+        self._local.worker = worker
         idle_work = False
         while True:
             first = q.get(timeout=0 if idle_work else None)
@@ -228,6 +241,7 @@ class Batcher:
                 return
             self._running[worker] = True
             batch = self._next_batch(worker, first, q)
+            self._serving[worker] = frozenset(id(job.att) for job in batch)
             self._taken(batch)
             self.metrics.batch_size.observe(len(batch))
             try:
@@ -236,6 +250,7 @@ class Batcher:
             except Exception:  # `handle` answers its frames itself; this only keeps the worker alive
                 log.exception("inference batch failed")
             finally:
+                self._serving[worker] = frozenset()
                 self._running[worker] = False
             idle_work = self.idle is not None
 

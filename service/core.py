@@ -135,7 +135,7 @@ class LocalizationCore:
                              keep_within_m=s.handoff_keep_within_m)
         self.pipeline = FramePipeline(self.registry, self.router, self.store, self.metrics, self.tracks,
                                       handoff_frame_px=s.handoff_frame_px, replay_answers=s.session_replay_answers,
-                                      limits=self.limits, after_batch=self.ahead.touched if self.ahead else None)
+                                      limits=self.limits, after_batch=self._after_batch if self.ahead else None)
         self.batcher.handle = self.pipeline
         self.metrics.watch_registry(self.registry.stats)
         for ref in s.warm_models:
@@ -262,20 +262,27 @@ class LocalizationCore:
         self.metrics.active_sessions.set(len(self._attachments))
         return att
 
+    def _after_batch(self, batch: list) -> None:
+        """On the worker's thread, once its batch is answered."""
+        worker = self.batcher.current_worker()
+        if self.ahead is not None and worker is not None:
+            self.ahead.touched(batch, worker)
+
     def _rehome(self, att: Attachment) -> None:
         """Before a frame of an attachment with none in flight: when its worker is busy (a batch running or
         frames queued) and another is idle, the attachment moves there. Its frames keep their order (none
         is in flight to overtake), and a frame of one key no longer waits behind another key's batch on
         its worker while a core has nothing to do. (Called on the event loop, as _attach.)"""
-        if att.pending or len(self._attached_per_worker) == 1:
+        if att.pending or len(self._attached_per_worker) == 1 or id(att) not in self._attachments:
             return
         idle = self.batcher.idle_workers()
-        if not idle or att.worker in idle:
-            return
+        if not idle or att.worker in idle or self.batcher.in_batch(att):
+            return  # in a running batch: a frame whose future was cancelled still runs there, on its state
         worker = min(idle, key=self._attached_per_worker.__getitem__)
         old = att.worker
         if self.ahead is not None:
-            self.ahead.moved(att, worker)
+            if not self.ahead.moved(att, worker):
+                return
         else:
             att.worker = worker
         for w, step in ((old, -1), (worker, 1)):

@@ -142,8 +142,9 @@ class FramePipeline:
 
     def step_caches(self, runtime: Runtime) -> StepCaches | None:
         """This worker thread's stacked step caches for a slots-mode model (None for others): a worker
-        serves the same sessions batch after batch (Attachment.worker), so the stack is kept. Held
-        for the models loaded (weakly) and the last few of them, so memory stays bounded."""
+        mostly serves the same sessions batch after batch (Attachment.worker; a stream that moved is
+        restacked), so the stack is kept. Held for the models loaded (weakly) and the last few of them,
+        so memory stays bounded."""
         if not runtime.slots:
             return None
         kept = getattr(self._worker, "step_caches", None)

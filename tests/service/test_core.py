@@ -129,7 +129,9 @@ def test_a_stream_with_no_frame_in_flight_moves_to_an_idle_worker_when_its_own_i
             c = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
             placed = (a.worker, b.worker, c.worker)
             first = core.submit(a, FrameIn(data[0], 10.0, 0))
-            while not core.batcher._running[0]:  # worker 0 has taken a's frame and is held in it
+            for _ in range(2000):  # until worker 0 has taken a's frame and is held in it
+                if core.batcher.in_batch(a):
+                    break
                 await asyncio.sleep(0.005)
             second = core.submit(a, FrameIn(data[1], 10.5, 1))  # a's first frame is in flight: a stays
             moved = await asyncio.wait_for(core.submit(c, FrameIn(data[0], 10.0, 0)), 15)
@@ -137,19 +139,31 @@ def test_a_stream_with_no_frame_in_flight_moves_to_an_idle_worker_when_its_own_i
             counts = list(core._attached_per_worker)
             gate.set()
             outs = [await first, await second]
+            # c's worker is idle now: its next frame stays there
+            again = await core.submit(c, FrameIn(data[1], 10.5, 1))
             for att in (a, b, c):
                 await core.close_attachment(att)
-            return placed, (a.worker, c.worker), moved, waiting, counts, outs
+            left = list(core._attached_per_worker), [dict(k) for k in core._keys_per_worker]
+            return placed, (a.worker, c.worker), moved, waiting, counts, outs, (again, c.worker), left
         finally:
             gate.set()
             await core.close()
 
-    placed, (a_worker, c_worker), moved, waiting, counts, outs = asyncio.run(run())
+    placed, (a_worker, c_worker), moved, waiting, counts, outs, (again, c_after), left = asyncio.run(run())
     assert placed == (0, 1, 0)
     assert moved.error is None and c_worker == 1  # answered while worker 0 was held: it ran on worker 1
     assert waiting == (False, False) and a_worker == 0
     assert counts == [1, 2]
     assert all(o.error is None for o in outs) and [o.sequence for o in outs] == [0, 1]
+    assert again.error is None and c_after == 1
+    assert left == ([0, 0], [{}, {}])  # the moved stream's counts went with it, and left with it
+
+
+def test_while_keys_share_a_key_may_fill_every_worker_but_one():
+    assert ServiceSettings(inference_workers=4).shared_inflight_per_principal_limit == 3
+    assert ServiceSettings(inference_workers=2).shared_inflight_per_principal_limit == 1
+    assert ServiceSettings(inference_workers=1).shared_inflight_per_principal_limit == 1
+    assert ServiceSettings(inference_workers=2, shared_inflight_per_principal=2).shared_inflight_per_principal_limit == 2
 
 
 def test_frame_deadline_and_bounded_queue(registry_root):
