@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import threading
 from types import SimpleNamespace
+
+from service.ahead import AheadBuilder
+
+
+def job(att):
+    return SimpleNamespace(att=att, cost=1.0)
+
+
+def att(name):
+    return SimpleNamespace(worker=0, stream=True, lost=False, session_id=name,
+                           state=SimpleNamespace(buffer=None, model_ref=""))
 
 
 def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
-    from service.ahead import AheadBuilder
-
-    def job(att):
-        return SimpleNamespace(att=att, cost=1.0)
-
-    def att(name):
-        return SimpleNamespace(worker=0, stream=True, lost=False, session_id=name,
-                               state=SimpleNamespace(buffer=None, model_ref=""))
-
     built = AheadBuilder(1, registry=lambda: SimpleNamespace())
     a, b = att("a"), att("b")
     built.touched([job(a), job(a)], 0)
@@ -27,17 +30,6 @@ def test_only_a_worker_serving_one_stream_at_a_time_builds_ahead():
 
 
 def test_a_stream_that_moves_is_built_ahead_by_its_new_worker_only():
-    import threading
-
-    from service.ahead import AheadBuilder
-
-    def job(att):
-        return SimpleNamespace(att=att, cost=1.0)
-
-    def att(name):
-        return SimpleNamespace(worker=0, stream=True, lost=False, session_id=name,
-                               state=SimpleNamespace(buffer=None, model_ref=""))
-
     built = AheadBuilder(2, registry=lambda: SimpleNamespace())
     a, b = att("a"), att("b")
     built.touched([job(a)], 0)
