@@ -2,10 +2,9 @@
 
 Frames of one attachment (a stream, or one REST call: a session has one at a time, under its lease)
 go to its worker (`Attachment.worker`, which changes only while none of its frames is in flight:
-LocalizationCore._rehome) and keep their arrival order, so a batch
-that holds several frames of one session gives exactly the fixes of one-at-a-time processing. What
-one principal may hold of the queue is bounded before its frames get here
-(service.admission.InflightQuota).
+LocalizationCore._rehome) and keep their arrival order, so a batch that holds several frames of one
+session gives exactly the fixes of one-at-a-time processing. What one principal may hold of the
+queue is bounded before its frames get here (service.admission.InflightQuota).
 """
 
 from __future__ import annotations
