@@ -7,7 +7,10 @@ Nothing here decodes an image: the limits are checked on the headers (service.im
 from __future__ import annotations
 
 import asyncio
+import heapq
 import math
+import time
+from collections import deque
 from collections.abc import Callable
 
 from model_registry.errors import ValidationFailed
@@ -68,21 +71,37 @@ class InflightQuota:
     which serves its ready work in order, so another key's frame queues behind about as many of a
     flooding key's steps as that key has frames in flight. A small share (a frame per worker but one)
     keeps that queue short and a worker free for the others' frames (LocalizationCore._rehome sends
-    them there), for a lower throughput of the flooding key while others stream."""
+    them there), for a lower throughput of the flooding key while others stream.
+
+    While others stream, a backlogged key (one whose stream waited for a slot) is also paced to
+    `shared_duty`: a slot its frame leaves rests for the frame's time in flight x (1 / duty - 1) before
+    it takes the next. A frame's time in flight is what it cost (its decoding, its batch, its rounds
+    through the event loop and gRPC), so a key with costly frames rests longer. Fair queueing decides
+    whose frame goes next, but a batch, once started, is not preempted, and the event loop, gRPC's
+    threads and the decoding pool are shared: a flood that keeps every core busy delays the others'
+    frames at each of those steps. Pacing leaves the cores that headroom."""
 
     def __init__(self, limit: int, retry_after_s: float, metrics: Metrics, shared_limit: int | None = None,
-                 keys_streaming: Callable[[], int] | None = None):
+                 keys_streaming: Callable[[], int] | None = None, shared_duty: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic):
+        if not 0.0 < shared_duty <= 1.0:
+            raise ValueError(f"shared_duty {shared_duty!r} is not in (0, 1]")
         self.limit, self.retry_after_s, self.metrics = limit, retry_after_s, metrics
         self.shared_limit = min(limit, shared_limit) if shared_limit else limit
         self.keys_streaming = keys_streaming
+        self.rest_per_busy = 1.0 / shared_duty - 1.0
+        self.clock = clock
         self._held: dict[str, int] = {}
+        self._taken: dict[str, deque[float]] = {}  # per principal, when each frame in flight was taken (oldest first)
+        self._resting: dict[str, list[float]] = {}  # per backlogged principal, a heap of when its resting slots open
         self._freed: dict[str, asyncio.Event] = {}  # set when a principal's count goes down
+
+    def sharing(self) -> bool:
+        return self.keys_streaming is not None and self.keys_streaming() > 1
 
     def stream_limit(self) -> int:
         """What a stream's key may hold in flight now."""
-        if self.keys_streaming is not None and self.keys_streaming() > 1:
-            return self.shared_limit
-        return self.limit
+        return self.shared_limit if self.sharing() else self.limit
 
     def check(self, principal: str, n: int) -> None:
         held = self._held.get(principal, 0)
@@ -94,19 +113,51 @@ class InflightQuota:
     def take(self, principal: str, n: int) -> None:
         self.check(principal, n)
         self._held[principal] = self._held.get(principal, 0) + n
+        self._taken.setdefault(principal, deque()).extend([self.clock()] * n)
 
     def give(self, principal: str, n: int) -> None:
+        now = self.clock()
+        taken = self._taken.get(principal)
+        starts = [taken.popleft() for _ in range(min(n, len(taken)))] if taken else []
+        if taken is not None and not taken:
+            del self._taken[principal]
         left = self._held.get(principal, 0) - n
         if left > 0:
             self._held[principal] = left
         else:
             self._held.pop(principal, None)
         freed = self._freed.pop(principal, None)
-        if freed is not None:
+        if freed is not None:  # a stream of this key waits for a slot: it is backlogged
+            if self.rest_per_busy > 0 and self.sharing():
+                resting = self._resting.setdefault(principal, [])
+                for start in starts:
+                    rest = (now - start) * self.rest_per_busy
+                    heapq.heappush(resting, now + rest)
+                    self.metrics.paced_seconds.inc(rest)
             freed.set()
+
+    def rest_left(self, principal: str) -> tuple[int, float]:
+        """How many of `principal`'s slots rest now, and the seconds until the first of them opens."""
+        resting = self._resting.get(principal)
+        now = self.clock()
+        while resting and resting[0] <= now:
+            heapq.heappop(resting)
+        if not resting:
+            self._resting.pop(principal, None)
+            return 0, 0.0
+        return len(resting), resting[0] - now
 
     async def slot(self, principal: str) -> None:
         """Wait until `principal` may put one more frame in flight: a stream is slowed to its key's quota
-        (backpressure, like stream_max_inflight) instead of having frames refused."""
-        while self._held.get(principal, 0) >= self.stream_limit():
-            await self._freed.setdefault(principal, asyncio.Event()).wait()
+        (backpressure, like stream_max_inflight) instead of having frames refused, and paced while
+        others stream."""
+        while True:
+            limit, held = self.stream_limit(), self._held.get(principal, 0)
+            if held >= limit:
+                await self._freed.setdefault(principal, asyncio.Event()).wait()
+                continue
+            resting, opens_in = self.rest_left(principal)
+            if resting and held + resting >= limit and self.sharing():
+                await asyncio.sleep(opens_in)
+                continue
+            return

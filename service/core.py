@@ -111,7 +111,8 @@ class LocalizationCore:
                                keys_on=lambda worker: len(self._keys_per_worker[worker]),
                                shared_max_batch=s.shared_max_batch)
         self.inflight = InflightQuota(s.inflight_per_principal, s.retry_after_s, self.metrics,
-                                      s.shared_inflight_per_principal_limit, self._keys_streaming)
+                                      s.shared_inflight_per_principal_limit, self._keys_streaming,
+                                      shared_duty=s.shared_duty)
         self.decoder = DecodeStage(s.decode_workers, s.decodes_per_principal, s.decoded_bytes_per_principal,
                                    s.max_decoded_bytes, enqueue=self.batcher.put, fail=self._decode_failed,
                                    input_size=self._input_size, nice=s.decode_nice)

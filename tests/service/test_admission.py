@@ -44,3 +44,91 @@ def test_the_shared_limit_never_exceeds_the_keys_quota():
     quota = InflightQuota(3, 1.0, Metrics(), shared_limit=10, keys_streaming=lambda: 2)
     assert quota.stream_limit() == 3
     assert InflightQuota(3, 1.0, Metrics()).stream_limit() == 3
+
+
+class Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_a_backlogged_key_rests_its_slot_for_what_its_frame_cost_while_another_key_streams():
+    keys, clock = {"a", "b"}, Clock()
+
+    async def run():
+        metrics = Metrics()
+        quota = InflightQuota(8, 1.0, metrics, shared_limit=1, keys_streaming=lambda: len(keys), shared_duty=0.25,
+                              clock=clock)
+        quota.take("a", 1)
+        waiting = asyncio.ensure_future(quota.slot("a"))  # a's next frame waits: a is backlogged
+        await asyncio.sleep(0)
+        clock.now += 0.010
+        quota.give("a", 1)  # 10 ms in flight at duty 1/4: its slot rests 30 ms
+        assert quota.rest_left("a") == (1, pytest.approx(0.030))
+        assert metrics.paced_seconds._value.get() == pytest.approx(0.030)
+        for _ in range(3):
+            await asyncio.sleep(0.005)
+            assert not waiting.done()
+        clock.now += 0.031
+        await asyncio.wait_for(waiting, 1)
+        assert quota.rest_left("a") == (0, 0.0)
+        # a costlier frame rests longer
+        quota.take("a", 1)
+        waiting = asyncio.ensure_future(quota.slot("a"))
+        await asyncio.sleep(0)
+        clock.now += 0.100
+        quota.give("a", 1)
+        assert quota.rest_left("a") == (1, pytest.approx(0.300))
+        keys.discard("b")  # alone again: no rest
+        await asyncio.wait_for(waiting, 1)
+
+    asyncio.run(run())
+
+
+def test_a_key_that_never_waited_for_a_slot_is_not_paced():
+    clock = Clock()
+
+    async def run():
+        quota = InflightQuota(8, 1.0, Metrics(), shared_limit=1, keys_streaming=lambda: 2, shared_duty=0.5, clock=clock)
+        for _ in range(3):  # lock-step: the next frame is sent after the answer
+            await asyncio.wait_for(quota.slot("b"), 1)
+            quota.take("b", 1)
+            clock.now += 0.020
+            quota.give("b", 1)
+            assert quota.rest_left("b") == (0, 0.0)
+
+    asyncio.run(run())
+
+
+def test_a_key_alone_is_not_paced_and_duty_one_never_rests():
+    keys, clock = {"a"}, Clock()
+
+    async def run():
+        for duty, sharing in ((0.5, False), (1.0, True)):
+            if sharing:
+                keys.add("b")
+            quota = InflightQuota(1, 1.0, Metrics(), shared_limit=1, keys_streaming=lambda: len(keys),
+                                  shared_duty=duty, clock=clock)
+            quota.take("a", 1)
+            waiting = asyncio.ensure_future(quota.slot("a"))
+            await asyncio.sleep(0)
+            clock.now += 0.050
+            quota.give("a", 1)
+            assert quota.rest_left("a") == (0, 0.0)
+            await asyncio.wait_for(waiting, 1)
+
+    asyncio.run(run())
+
+
+@pytest.mark.parametrize("duty", [0.0, -0.5, 1.5, float("nan")])
+def test_a_duty_outside_zero_to_one_is_refused(duty):
+    from pydantic import ValidationError
+
+    from service.settings import ServiceSettings
+
+    with pytest.raises(ValueError, match="shared_duty"):
+        InflightQuota(8, 1.0, Metrics(), shared_duty=duty)
+    with pytest.raises(ValidationError, match="shared_duty"):
+        ServiceSettings(shared_duty=duty)

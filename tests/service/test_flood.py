@@ -9,6 +9,7 @@ import queue
 import threading
 
 import grpc
+import httpx
 import numpy as np
 import pytest
 
@@ -65,3 +66,7 @@ def test_a_key_flooding_costly_frames_does_not_hold_up_another_keys_stream(tmp_p
             t.join(120)
     assert served == [0] * 30  # every frame OK: none past its deadline, none refused
     assert sum(c == 0 for codes in flooded for c in codes) > 0  # the flood was served too, at its own pace
+    # ... and paced while the other key streamed (shared_duty): its slots rested between its frames
+    paced = [line for line in httpx.get(f"{srv.rest}/metrics", timeout=30).text.splitlines()
+             if line.startswith("strm_paced_seconds_total")]
+    assert paced and float(paced[0].split()[-1]) > 0
