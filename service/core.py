@@ -119,6 +119,7 @@ class LocalizationCore:
         self._input_sizes: dict[str, tuple[int, int]] = {}  # model ref -> its encoder's (w, h): refs never change
         self.batcher.busy = lambda: self.decoder.saturated
         self._tasks: list[asyncio.Task] = []
+        self._closing: set[asyncio.Task] = set()  # close_attachment's, held until done (they outlive a cancelled caller)
         # recent fixes per session, for the operator page (GET /v1/tracks); none outlives its session's idle TTL
         self.tracks = TrackLog(max_idle_s=s.session_idle_ttl_s)
 
@@ -226,6 +227,8 @@ class LocalizationCore:
             await asyncio.sleep(0.02)
 
     async def close(self) -> None:
+        if self._closing:  # attachments letting go: their sessions saved and leases released first
+            await asyncio.gather(*self._closing, return_exceptions=True)
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -320,7 +323,15 @@ class LocalizationCore:
         return self._attach(state, owner, resumed=False, principal=principal, stream=True)
 
     async def close_attachment(self, att: Attachment) -> None:
-        """Wait for the attachment's in-flight frames, then persist and release the lease."""
+        """Wait for the attachment's in-flight frames, then persist and release the lease. It runs to its end
+        even when the caller is cancelled while it waits (a client's cancel or deadline can cancel the call
+        again as it lets go): a lease left held would refuse the session's resume until it lapsed."""
+        task = asyncio.ensure_future(self._close_attachment(att))
+        self._closing.add(task)
+        task.add_done_callback(self._closing.discard)
+        await asyncio.shield(task)
+
+    async def _close_attachment(self, att: Attachment) -> None:
         if att.pending:
             await asyncio.gather(*list(att.pending), return_exceptions=True)
         if self._attachments.pop(id(att), None) is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -157,6 +158,58 @@ def test_a_stream_with_no_frame_in_flight_moves_to_an_idle_worker_when_its_own_i
     assert all(o.error is None for o in outs) and [o.sequence for o in outs] == [0, 1]
     assert again.error is None and c_after == 1
     assert left == ([0, 0], [{}, {}])  # the moved stream's counts went with it, and left with it
+
+
+def test_a_close_cancelled_twice_while_it_lets_go_still_releases_the_lease(registry_root):
+    """A stream's call cancelled again while it lets go of its session (a client's cancel, then its
+    deadline): the session is still saved and its lease released, so it resumes without waiting for the
+    lease to lapse."""
+    root, _ = registry_root
+
+    async def run():
+        core = make_core(root, session_lease_wait_s=2.0)  # the lease itself lasts 10 s
+        saving, go_on = threading.Event(), threading.Event()
+        real_save, real_release, released = core.store.save, core.store.release, threading.Event()
+
+        def slow_save(*args):
+            saving.set()
+            go_on.wait(20)
+            return real_save(*args)
+
+        def release(*args):
+            real_release(*args)
+            released.set()
+
+        try:
+            att = await core.open(SessionSpec(prior=PRIOR), principal=FLEET)
+            out = await core.submit(att, FrameIn(jpeg(drive_frames(1, seed=7)[0]), 10.0, 1))
+            core.store.save, core.store.release = slow_save, release
+            # One thread for to_thread: the release is queued behind the save, where a cancel would drop it.
+            asyncio.get_running_loop().set_default_executor(ThreadPoolExecutor(1))
+            closing = asyncio.ensure_future(core.close_attachment(att))
+            while not saving.is_set():
+                await asyncio.sleep(0.01)
+            closing.cancel()  # cancelled while the save runs ...
+            for _ in range(3):
+                await asyncio.sleep(0)
+            closing.cancel()  # ... and again while it lets go
+            await asyncio.gather(closing, return_exceptions=True)
+            go_on.set()
+            for _ in range(500):  # the save, then the release (if it is still to come)
+                if released.is_set():
+                    break
+                await asyncio.sleep(0.01)
+            again = await core.open(SessionSpec(prior=PRIOR), att.session_id, principal=FLEET)
+            resumed = again.session_id == att.session_id
+            await core.close_attachment(again)
+            return out, closing.cancelled(), resumed
+        finally:
+            go_on.set()
+            await core.close()
+
+    out, cancelled, resumed = asyncio.run(run())
+    assert out.error is None and cancelled
+    assert resumed
 
 
 def test_while_keys_share_a_key_may_fill_every_worker_but_one():
