@@ -73,9 +73,9 @@ class InflightQuota:
     keeps that queue short and a worker free for the others' frames (LocalizationCore._rehome sends
     them there), for a lower throughput of the flooding key while others stream.
 
-    While others stream, a backlogged key (one whose stream waited for a slot) is also paced to
-    `shared_duty`: a slot its frame leaves rests for the frame's time in flight x (1 / duty - 1) before
-    it takes the next. A frame's time in flight is what it cost (its decoding, its batch, its rounds
+    While another key streams that is not backlogged itself, a backlogged key (one whose stream waited
+    for a slot) is also paced to `shared_duty`: a slot its frame leaves rests for the frame's time in
+    flight x (1 / duty - 1) before it takes the next. A frame's time in flight is what it cost (its decoding, its batch, its rounds
     through the event loop and gRPC), so a key with costly frames rests longer. Fair queueing decides
     whose frame goes next, but a batch, once started, is not preempted, and the event loop, gRPC's
     threads and the decoding pool are shared: a flood that keeps every core busy delays the others'
@@ -128,13 +128,21 @@ class InflightQuota:
             self._held.pop(principal, None)
         freed = self._freed.pop(principal, None)
         if freed is not None:  # a stream of this key waits for a slot: it is backlogged
-            if self.rest_per_busy > 0 and self.sharing():
+            if self.rest_per_busy > 0 and self._a_light_key_streams(principal, now):
                 resting = self._resting.setdefault(principal, [])
                 for start in starts:
                     rest = (now - start) * self.rest_per_busy
                     heapq.heappush(resting, now + rest)
                     self.metrics.paced_seconds.inc(rest)
             freed.set()
+
+    def _a_light_key_streams(self, principal: str, now: float) -> bool:
+        """Whether another key streams without waiting for slots: the one pacing leaves room for. When every
+        key that streams is backlogged, resting would only leave the workers idle."""
+        for other in [p for p, opens in self._resting.items() if not opens or max(opens) <= now]:
+            del self._resting[other]
+        backlogged = {principal, *self._freed, *self._resting}
+        return self.keys_streaming is not None and self.keys_streaming() > len(backlogged)
 
     def rest_left(self, principal: str) -> tuple[int, float]:
         """How many of `principal`'s slots rest now, and the seconds until the first of them opens."""
@@ -150,7 +158,7 @@ class InflightQuota:
     async def slot(self, principal: str) -> None:
         """Wait until `principal` may put one more frame in flight: a stream is slowed to its key's quota
         (backpressure, like stream_max_inflight) instead of having frames refused, and paced while
-        others stream."""
+        a light key streams."""
         while True:
             limit, held = self.stream_limit(), self._held.get(principal, 0)
             if held >= limit:

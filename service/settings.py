@@ -169,9 +169,10 @@ class ServiceSettings(BaseSettings):
                                 "for the other keys' frames, which go to an idle worker when theirs is busy")
     shared_duty: float = Field(
         0.5, gt=0, le=1, allow_inf_nan=False,
-        description="while more than one API key streams, the share of the time a key whose streams wait for a slot "
-                    "may keep each of its slots busy: a slot its frame leaves rests for that frame's time in flight "
-                    "x (1 / shared_duty - 1), which leaves the cores headroom for the other keys' frames; 1: no rest")
+        description="while another API key streams that does not wait for slots itself, the share of the time a key "
+                    "whose streams wait for a slot may keep each of its slots busy: a slot its frame leaves rests for "
+                    "that frame's time in flight x (1 / shared_duty - 1), which leaves the cores headroom for the other "
+                    "keys' frames; 1: no rest")
     frame_deadline_ms: float = Field(5000.0, gt=0)
     inference_timeout_ms: float = Field(
         2000.0, gt=0, allow_inf_nan=False,

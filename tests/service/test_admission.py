@@ -132,3 +132,33 @@ def test_a_duty_outside_zero_to_one_is_refused(duty):
         InflightQuota(8, 1.0, Metrics(), shared_duty=duty)
     with pytest.raises(ValidationError, match="shared_duty"):
         ServiceSettings(shared_duty=duty)
+
+
+def test_keys_that_are_all_backlogged_are_not_paced_until_a_light_key_streams():
+    keys, clock = {"a", "b"}, Clock()
+
+    async def run():
+        quota = InflightQuota(8, 1.0, Metrics(), shared_limit=1, keys_streaming=lambda: len(keys), shared_duty=0.5,
+                              clock=clock)
+        quota.take("a", 1)
+        quota.take("b", 1)
+        waiting = [asyncio.ensure_future(quota.slot(k)) for k in ("a", "b")]  # both floods wait for a slot
+        await asyncio.sleep(0)
+        clock.now += 0.010
+        quota.give("a", 1)  # b is backlogged too: resting would leave the workers idle
+        assert quota.rest_left("a") == (0, 0.0)
+        await asyncio.wait_for(waiting[0], 1)
+        keys.add("c")  # a light key streams now (it never waits)
+        quota.take("a", 1)
+        waiting[0] = asyncio.ensure_future(quota.slot("a"))
+        await asyncio.sleep(0)
+        clock.now += 0.010
+        quota.give("a", 1)
+        assert quota.rest_left("a") == (1, pytest.approx(0.010))
+        clock.now += 0.011
+        quota.give("b", 1)  # c is light: b is paced too, for its 31 ms in flight
+        assert quota.rest_left("b") == (1, pytest.approx(0.031))
+        clock.now += 0.032
+        await asyncio.wait_for(asyncio.gather(*waiting), 1)
+
+    asyncio.run(run())
