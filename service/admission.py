@@ -10,7 +10,6 @@ import asyncio
 import heapq
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 
 from model_registry.errors import ValidationFailed
@@ -92,7 +91,6 @@ class InflightQuota:
         self.rest_per_busy = 1.0 / shared_duty - 1.0
         self.clock = clock
         self._held: dict[str, int] = {}
-        self._taken: dict[str, deque[float]] = {}  # per principal, when each frame in flight was taken (oldest first)
         self._resting: dict[str, list[float]] = {}  # per backlogged principal, a heap of when its resting slots open
         self._freed: dict[str, asyncio.Event] = {}  # set when a principal's count goes down
 
@@ -113,14 +111,11 @@ class InflightQuota:
     def take(self, principal: str, n: int) -> None:
         self.check(principal, n)
         self._held[principal] = self._held.get(principal, 0) + n
-        self._taken.setdefault(principal, deque()).extend([self.clock()] * n)
 
-    def give(self, principal: str, n: int) -> None:
+    def give(self, principal: str, n: int, busy_s: float = 0.0) -> None:
+        """`n` frames answered, which were in flight `busy_s` seconds (FrameOut.latency_s): what a backlogged
+        key's slot rests for."""
         now = self.clock()
-        taken = self._taken.get(principal)
-        starts = [taken.popleft() for _ in range(min(n, len(taken)))] if taken else []
-        if taken is not None and not taken:
-            del self._taken[principal]
         left = self._held.get(principal, 0) - n
         if left > 0:
             self._held[principal] = left
@@ -128,18 +123,16 @@ class InflightQuota:
             self._held.pop(principal, None)
         freed = self._freed.pop(principal, None)
         if freed is not None:  # a stream of this key waits for a slot: it is backlogged
-            if self.rest_per_busy > 0 and self._a_light_key_streams(principal, now):
-                resting = self._resting.setdefault(principal, [])
-                for start in starts:
-                    rest = (now - start) * self.rest_per_busy
-                    heapq.heappush(resting, now + rest)
-                    self.metrics.paced_seconds.inc(rest)
+            if busy_s > 0 and self.rest_per_busy > 0 and self._a_light_key_streams(principal, now):
+                rest = busy_s * self.rest_per_busy
+                heapq.heappush(self._resting.setdefault(principal, []), now + rest)
+                self.metrics.paced_seconds.inc(rest)
             freed.set()
 
     def _a_light_key_streams(self, principal: str, now: float) -> bool:
         """Whether another key streams without waiting for slots: the one pacing leaves room for. When every
         key that streams is backlogged, resting would only leave the workers idle."""
-        for other in [p for p, opens in self._resting.items() if not opens or max(opens) <= now]:
+        for other in [p for p, opens in self._resting.items() if max(opens) <= now]:
             del self._resting[other]
         backlogged = {principal, *self._freed, *self._resting}
         return self.keys_streaming is not None and self.keys_streaming() > len(backlogged)

@@ -71,8 +71,9 @@ def _discard_key(in_flight: set, key: int, _future: asyncio.Future) -> None:
     in_flight.discard(key)
 
 
-def _give_slot(quota: InflightQuota, principal: str, _future: asyncio.Future) -> None:
-    quota.give(principal, 1)
+def _give_slot(quota: InflightQuota, principal: str, future: asyncio.Future) -> None:
+    answered = not future.cancelled() and future.exception() is None
+    quota.give(principal, 1, future.result().latency_s if answered else 0.0)
 
 
 class LocalizationCore:

@@ -72,7 +72,7 @@ class Metrics:
         self.refused_frames = Counter("strm_refused_frames", "frames refused before queueing: queue_full, or "
                                       "principal_quota (one API key over max_inflight_per_principal)", ["reason"], registry=r)
         self.paced_seconds = Counter("strm_paced_seconds", "seconds the stream slots of a key whose streams wait for a "
-                                     "slot rested while other keys streamed (shared_duty)", registry=r)
+                                     "slot rested while a key that does not wait streamed (shared_duty)", registry=r)
         self.queue_capacity = Gauge("strm_queue_capacity", "frames the inference queue holds at most", registry=r)
         self.handoffs = Counter("strm_handoffs", "sessions handed to another model", ["from_model", "to_model"], registry=r)
         self.gmp = Counter("strm_gmp_images", "GMP images returned, per model", ["model"], registry=r)

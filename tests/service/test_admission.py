@@ -65,7 +65,7 @@ def test_a_backlogged_key_rests_its_slot_for_what_its_frame_cost_while_another_k
         waiting = asyncio.ensure_future(quota.slot("a"))  # a's next frame waits: a is backlogged
         await asyncio.sleep(0)
         clock.now += 0.010
-        quota.give("a", 1)  # 10 ms in flight at duty 1/4: its slot rests 30 ms
+        quota.give("a", 1, 0.010)  # 10 ms in flight at duty 1/4: its slot rests 30 ms
         assert quota.rest_left("a") == (1, pytest.approx(0.030))
         assert metrics.paced_seconds._value.get() == pytest.approx(0.030)
         for _ in range(3):
@@ -79,7 +79,7 @@ def test_a_backlogged_key_rests_its_slot_for_what_its_frame_cost_while_another_k
         waiting = asyncio.ensure_future(quota.slot("a"))
         await asyncio.sleep(0)
         clock.now += 0.100
-        quota.give("a", 1)
+        quota.give("a", 1, 0.100)
         assert quota.rest_left("a") == (1, pytest.approx(0.300))
         keys.discard("b")  # alone again: no rest
         await asyncio.wait_for(waiting, 1)
@@ -96,7 +96,7 @@ def test_a_key_that_never_waited_for_a_slot_is_not_paced():
             await asyncio.wait_for(quota.slot("b"), 1)
             quota.take("b", 1)
             clock.now += 0.020
-            quota.give("b", 1)
+            quota.give("b", 1, 0.020)
             assert quota.rest_left("b") == (0, 0.0)
 
     asyncio.run(run())
@@ -115,7 +115,7 @@ def test_a_key_alone_is_not_paced_and_duty_one_never_rests():
             waiting = asyncio.ensure_future(quota.slot("a"))
             await asyncio.sleep(0)
             clock.now += 0.050
-            quota.give("a", 1)
+            quota.give("a", 1, 0.050)
             assert quota.rest_left("a") == (0, 0.0)
             await asyncio.wait_for(waiting, 1)
 
@@ -145,7 +145,7 @@ def test_keys_that_are_all_backlogged_are_not_paced_until_a_light_key_streams():
         waiting = [asyncio.ensure_future(quota.slot(k)) for k in ("a", "b")]  # both floods wait for a slot
         await asyncio.sleep(0)
         clock.now += 0.010
-        quota.give("a", 1)  # b is backlogged too: resting would leave the workers idle
+        quota.give("a", 1, 0.010)  # b is backlogged too: resting would leave the workers idle
         assert quota.rest_left("a") == (0, 0.0)
         await asyncio.wait_for(waiting[0], 1)
         keys.add("c")  # a light key streams now (it never waits)
@@ -153,10 +153,10 @@ def test_keys_that_are_all_backlogged_are_not_paced_until_a_light_key_streams():
         waiting[0] = asyncio.ensure_future(quota.slot("a"))
         await asyncio.sleep(0)
         clock.now += 0.010
-        quota.give("a", 1)
+        quota.give("a", 1, 0.010)
         assert quota.rest_left("a") == (1, pytest.approx(0.010))
         clock.now += 0.011
-        quota.give("b", 1)  # c is light: b is paced too, for its 31 ms in flight
+        quota.give("b", 1, 0.031)  # c is light: b is paced too, for its 31 ms in flight
         assert quota.rest_left("b") == (1, pytest.approx(0.031))
         clock.now += 0.032
         await asyncio.wait_for(asyncio.gather(*waiting), 1)
