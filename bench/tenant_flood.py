@@ -1,11 +1,13 @@
 """One tenant floods, another streams lock-step: the second's latency (issue 32 item 2).
 
-    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 1200] [--rounds 4]
+    .venv/bin/python bench/tenant_flood.py [--model paper|tiny] [--flood-streams 6] [--frames 1200] [--rounds 4] \
+        [--flood-encoding jpeg|png] [--flood-size WxH]
 
 A real `strm serve` with the paper-size model (or the test suite's tiny one). Tenant B (the `client` key) sends one frame over a gRPC stream
 and waits for its answer before the next, `--frames` times: first with the server idle, then while
-tenant A (the `other` key) floods over `--flood-streams` gRPC streams with small JPEGs whose headers
-say 4096x3072 (flat colour: about 100 KB each, 12.6 Mpx to decode), as fast as the server takes them.
+tenant A (the `other` key) floods over `--flood-streams` gRPC streams with flat-colour frames of what the
+limits admit at most, as fast as the server takes them: JPEGs of 4096x3072 (about 200 KB; decoded reduced,
+12.6 Mpx of entropy decoding each) or, with `--flood-encoding png`, PNGs, decoded whole.
 The idle and flooded runs alternate over `--rounds` rounds (each `--frames` / rounds frames), so that
 the machine drifting (another job, the server's own warm-up) weighs on both alike; the latencies are
 pooled over the rounds. Reports B's p50 / p99 / max latency idle and flooded (and per round; also as the server measured it), its
@@ -35,6 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
+from service import images
 from strm_protos import localizer_pb2 as lpb
 from strm_protos import localizer_pb2_grpc as lgrpc
 from support import KEYS, bench_model, drive_frames, frame_msg, jpeg, rss_bytes, serving
@@ -118,6 +121,8 @@ def main() -> None:
     ap.add_argument("--model", choices=["paper", "tiny"], default="paper")
     ap.add_argument("--flood-streams", type=int, default=6)
     ap.add_argument("--flood-nice", type=int, default=0, help="A's client process runs this much nicer (0: as B's)")
+    ap.add_argument("--flood-encoding", choices=["jpeg", "png"], default="jpeg",
+                    help="A's frames' format (a PNG is decoded whole: libpng has no reduced decode)")
     ap.add_argument("--flood-size", default="4096x3072", help="A's frames, WxH of flat colour (default: what the "
                                                               "limits admit at most)")
     ap.add_argument("--env", nargs="*", default=[], help="STRM_*=VALUE settings of the server")
@@ -134,7 +139,8 @@ def main() -> None:
         try:
             b_frames = [jpeg(f) for f in drive_frames(8, seed=3, size=size)]
             width, height = (int(v) for v in args.flood_size.split("x"))
-            big = jpeg(np.full((height, width, 3), 90, np.uint8))
+            flat = np.full((height, width, 3), 90, np.uint8)
+            big = jpeg(flat) if args.flood_encoding == "jpeg" else images.encode(flat, images.PNG)
             lock_step(srv.grpc_target, b_frames, 30, name, interval)  # warm: full windows from here on
             pid = srv.ports["pid"]
             rss_before = rss_bytes(pid)
@@ -182,7 +188,8 @@ def main() -> None:
     result = {
         "when": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%MZ"), "model": args.model,
         "load_avg": {"start": [round(v, 2) for v in load_at_start], "end": [round(v, 2) for v in os.getloadavg()]},
-        "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice, "frame": f"{args.flood_size} flat JPEG",
+        "flood": {"streams": args.flood_streams, "client_nice": args.flood_nice,
+                  "frame": f"{args.flood_size} flat {args.flood_encoding.upper()}",
                   "frame_bytes": len(big),
                   "answers_by_code": {str(k): v for k, v in counts.items()}},
         "b_idle": {**idle_s, "errors": idle_errors}, "b_flooded": {**flooded_s, "errors": flooded_errors},
