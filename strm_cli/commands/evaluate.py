@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from strm_cli.commands import positive_seconds
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -22,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", help="training dataset for the retrieval baseline (default: the run's own)")
     p.add_argument("--no-retrieval", action="store_true")
     p.add_argument("--t-max", type=float, default=20.0, help="AUC threshold range in metres (default 20)")
-    p.add_argument("--stream-interval", type=float, default=1.0, help="seconds between streamed frames")
+    p.add_argument("--stream-interval", type=positive_seconds, default=1.0, help="seconds between streamed frames")
     p.add_argument("--max-h-acc", type=float, default=5.0, help="score only frames whose RTK h_acc is within this")
     p.set_defaults(handler=run)
 

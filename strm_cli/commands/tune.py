@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from strm_cli.commands import positive_seconds
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -51,6 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-every", type=int, default=0,
                    help="also score the best checkpoint on the validation drives every N epochs (default 0: "
                         "only where it can be the trial's last score, at the end and at ASHA's rungs)")
+    p.add_argument("--stream-interval", type=positive_seconds, default=1.0, dest="stream_interval_s",
+                   help="seconds between the frames each configuration's score streams (as strm evaluate's)")
     p.add_argument("--search-seed", type=int, default=0)
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no live table of the trials")
     p.set_defaults(handler=run)
@@ -71,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         max_concurrent=args.max_concurrent,
         address=args.address, resume=args.resume, budget_minutes=args.budget_minutes,
         trial_minutes=args.trial_minutes, max_epochs=args.max_epochs, grace_epochs=args.grace_epochs,
-        eval_every=args.eval_every, progress=args.progress)
+        eval_every=args.eval_every, stream_interval_s=args.stream_interval_s, progress=args.progress)
     try:
         results, space, subsample = run_search(settings)
     except (SearchError, SearchSpaceError, FileNotFoundError) as exc:

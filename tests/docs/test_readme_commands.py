@@ -29,7 +29,8 @@ REPO = Path(__file__).resolve().parents[2]
 SMALLER = {
     "simulate": ["--duration-s", "300", "--size", "64", "--quiet"],
     "train": ["--epochs", "1"],
-    "tune": ["--samples", "1", "--seeds", "1", "--epochs", "1", "--no-progress", "--cpus", "2"],
+    "tune": ["--samples", "1", "--seeds", "1", "--epochs", "1", "--no-progress", "--cpus", "2", "--stream-interval", "3"],
+    "evaluate": ["--stream-interval", "3"],
 }
 # Commands of the first block shown with placeholder inputs or a server, or covered by their own
 # tests (the demo, an orthophoto world): they are parsed, not run here.
