@@ -50,8 +50,10 @@ class DemoConfig:
 
     @classmethod
     def quick(cls) -> DemoConfig:
-        """A minute-scale variant for tests: four 90 s days, two epochs."""
-        return cls(drives=4, duration_s=90.0, epochs=2, min_epochs=2)
+        """A minute-scale variant for tests: six 150 s days (four to train on), the smoke preset's early
+        stopping. With two training days of 90 s the served fix was of the place for one world seed in three;
+        with these, for eight in eleven (bench/results/NOTES.md, 2026-12-25)."""
+        return cls(drives=6, duration_s=150.0)
 
     def estimates_s(self) -> dict[str, float]:
         """Seconds per stage on an idle 2-core machine (measured for the default configuration,

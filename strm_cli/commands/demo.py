@@ -10,9 +10,9 @@ def register(subparsers) -> None:
                                            "streamed fixes -> accuracy table (needs the [train] extra)", description=__doc__)
     p.add_argument("--cache-dir", default=".strm-cache/demo", help="artifact cache (default .strm-cache/demo)")
     p.add_argument("--out", help="report folder (default: CACHE/<key>/report)")
-    p.add_argument("--quick", action="store_true", help="a minute-scale variant (3 × 90 s drives, 2 epochs)")
+    p.add_argument("--quick", action="store_true", help="a minute-scale variant (6 × 150 s drives)")
     p.add_argument("--fresh", action="store_true", help="ignore cached artifacts of this configuration")
-    p.add_argument("--drives", type=int, help="simulated drives (default 6; the last is held out)")
+    p.add_argument("--drives", type=int, help="simulated drives (default 7: the last is the test drive, the one before it validation)")
     p.add_argument("--duration-s", type=float, help="seconds per drive (default 300)")
     p.add_argument("--epochs", type=int, help="training epochs (default: the smoke preset's)")
     p.add_argument("--seed", type=int, help="world and training seed (default 0)")
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     overrides = {k: v for k, v in (("drives", args.drives), ("duration_s", args.duration_s), ("epochs", args.epochs),
                                    ("seed", args.seed)) if v is not None}
-    if overrides.get("drives", 2) < 2:
-        raise SystemExit("strm demo: --drives must be >= 2 (one is held out)")
+    if overrides.get("drives", 3) < 3:
+        raise SystemExit("strm demo: --drives must be >= 3 (the last is the test drive, the one before it validation)")
     run_demo(replace(cfg, **overrides), args.cache_dir, args.out, fresh=args.fresh, keep_serving=args.keep_serving)
     return 0
