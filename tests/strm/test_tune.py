@@ -300,7 +300,8 @@ def world(tmp_path_factory):
 
 def tune_args(root: Path, drives, space: Path, out: Path, samples: int, epochs: int) -> list:
     return ["tune", root / "ds.h5", "--val-drives", drives[-1], "--space", space, "--out", out, "--samples", samples,
-            "--seeds", 2, "--epochs", epochs, "--subsample", 0.5, "--cpus", 2, "--eval-every", 1, "--no-progress"]
+            "--seeds", 2, "--epochs", epochs, "--subsample", 0.5, "--cpus", 2, "--eval-every", 1, "--no-progress",
+            "--stream-interval", 3]
 
 
 def trial_rows(out: Path) -> list[dict]:
