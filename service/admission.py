@@ -113,8 +113,8 @@ class InflightQuota:
         self._held[principal] = self._held.get(principal, 0) + n
 
     def give(self, principal: str, n: int, busy_s: float = 0.0) -> None:
-        """`n` frames answered, which were in flight `busy_s` seconds (FrameOut.latency_s): what a backlogged
-        key's slot rests for."""
+        """`n` frames answered, each in flight `busy_s` seconds (FrameOut.latency_s): what each of a backlogged
+        key's `n` slots rests for."""
         now = self.clock()
         left = self._held.get(principal, 0) - n
         if left > 0:
@@ -125,8 +125,10 @@ class InflightQuota:
         if freed is not None:  # a stream of this key waits for a slot: it is backlogged
             if busy_s > 0 and self.rest_per_busy > 0 and self._a_light_key_streams(principal, now):
                 rest = busy_s * self.rest_per_busy
-                heapq.heappush(self._resting.setdefault(principal, []), now + rest)
-                self.metrics.paced_seconds.inc(rest)
+                resting = self._resting.setdefault(principal, [])
+                for _ in range(n):
+                    heapq.heappush(resting, now + rest)
+                self.metrics.paced_seconds.inc(n * rest)
             freed.set()
 
     def _a_light_key_streams(self, principal: str, now: float) -> bool:

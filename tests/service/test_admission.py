@@ -83,6 +83,21 @@ def test_a_backlogged_key_rests_its_slot_for_what_its_frame_cost_while_another_k
         assert quota.rest_left("a") == (1, pytest.approx(0.300))
         keys.discard("b")  # alone again: no rest
         await asyncio.wait_for(waiting, 1)
+        # frames answered together rest a slot each
+        keys.add("b")
+        quota.take("a", 3)
+        waiting = asyncio.ensure_future(quota.slot("a"))
+        await asyncio.sleep(0)
+        clock.now += 0.400
+        paced = metrics.paced_seconds._value.get()
+        quota.give("a", 2, 0.020)
+        assert quota.rest_left("a") == (2, pytest.approx(0.060))
+        assert metrics.paced_seconds._value.get() - paced == pytest.approx(0.120)
+        await asyncio.sleep(0)
+        quota.give("a", 1)  # the third, refused before it ran, never took a worker: no rest
+        assert quota.rest_left("a") == (2, pytest.approx(0.060))
+        clock.now += 0.061
+        await asyncio.wait_for(waiting, 1)
 
     asyncio.run(run())
 
