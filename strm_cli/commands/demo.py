@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from strm_cli.commands import demo_drives, positive_seconds
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="the end-to-end demo: simulated world -> trained model -> live service -> "
@@ -12,8 +14,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", help="report folder (default: CACHE/<key>/report)")
     p.add_argument("--quick", action="store_true", help="a minute-scale variant (6 × 150 s drives)")
     p.add_argument("--fresh", action="store_true", help="ignore cached artifacts of this configuration")
-    p.add_argument("--drives", type=int, help="simulated drives (default 7: the last is the test drive, the one before it validation)")
-    p.add_argument("--duration-s", type=float, help="seconds per drive (default 300)")
+    p.add_argument("--drives", type=demo_drives,
+                   help="simulated drives, at least 3 (default 7: the last is the test drive, the one before it validation)")
+    p.add_argument("--duration-s", type=positive_seconds, help="seconds per drive (default 300)")
     p.add_argument("--epochs", type=int, help="training epochs (default: the smoke preset's)")
     p.add_argument("--seed", type=int, help="world and training seed (default 0)")
     p.add_argument("--keep-serving", action="store_true",
@@ -29,7 +32,5 @@ def run(args: argparse.Namespace) -> int:
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     overrides = {k: v for k, v in (("drives", args.drives), ("duration_s", args.duration_s), ("epochs", args.epochs),
                                    ("seed", args.seed)) if v is not None}
-    if overrides.get("drives", 3) < 3:
-        raise SystemExit("strm demo: --drives must be >= 3 (the last is the test drive, the one before it validation)")
     run_demo(replace(cfg, **overrides), args.cache_dir, args.out, fresh=args.fresh, keep_serving=args.keep_serving)
     return 0

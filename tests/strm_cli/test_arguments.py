@@ -29,3 +29,15 @@ def test_a_stream_interval_reaches_the_command_as_seconds(command):
     assert getattr(args, "stream_interval", getattr(args, "stream_interval_s", None)) == 2.5
     default = build_parser().parse_args(COMMANDS[command])
     assert getattr(default, "stream_interval", getattr(default, "stream_interval_s", None)) == 1.0
+
+
+@pytest.mark.parametrize("flag, bad", [("--drives", "2"), ("--drives", "many"), ("--duration-s", "nan"),
+                                       ("--duration-s", "0"), ("--duration-s", "-inf")])
+def test_the_demos_drives_and_durations_are_checked_where_they_are_read(flag, bad, capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["demo", f"{flag}={bad}"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert flag in err and repr(bad) in err, err
+    args = build_parser().parse_args(["demo", "--drives", "3", "--duration-s", "60"])
+    assert (args.drives, args.duration_s) == (3, 60.0)

@@ -64,17 +64,17 @@ def test_quick_demo_end_to_end_then_cached(tmp_path):
     for col in ("median m", "median % diag", "AUC (T_max 20 m)", "p90 m"):
         assert col in header
     served, phone = _row(first, "transformer (served, gRPC)"), _row(first, "phone GPS (simulated error model)")
-    verdict = re.search(r"^verdict: transformer \(served, gRPC\) (.*) phone GPS", first, re.M)
-    assert verdict, first[-3000:]
+    said = next(line for line in first.splitlines() if line.startswith("verdict: "))
+    assert re.match(r"verdict: transformer \(served, gRPC\) .* phone GPS", said), first[-3000:]
     # the verdict reads the table: median and p90 lower, AUC higher is better
     wins = sum([float(served[1]) < float(phone[1]), float(served[3]) > float(phone[3]), float(served[4]) < float(phone[4])])
-    said = next(line for line in first.splitlines() if line.startswith("verdict: "))
+    opening = said.removeprefix("verdict: transformer (served, gRPC) ")
     if wins == 3:
-        assert verdict.group(1).startswith("beats") and "loses" not in said, (said, wins)
+        assert opening.startswith("beats") and "loses" not in said, (said, wins)
     elif wins == 0:
-        assert verdict.group(1).startswith("is worse than"), (said, wins)
+        assert opening.startswith("is worse than"), (said, wins)
     else:
-        assert verdict.group(1).startswith("beats") and " but loses on " in said, (said, wins)
+        assert opening.startswith("beats") and " but loses on " in said, (said, wins)
     assert "rows:" in first and re.search(r"^total [\d.]+ s against an estimate of \d+ s", first, re.M)
     # the fixes the service streamed back are exactly the offline stream-mode fixes
     assert _row(first, "transformer")[1:] == _row(first, "transformer (served, gRPC)")[1:]
